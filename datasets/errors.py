@@ -1,0 +1,35 @@
+"""Typed errors and warnings of the readers. Every message names the file and the problem."""
+
+from __future__ import annotations
+
+
+class DatasetError(ValueError):
+    """Base class: a recording cannot be read as asked."""
+
+
+class MissingFileError(DatasetError, FileNotFoundError):
+    """The file does not exist."""
+
+
+class UnknownFormatError(DatasetError):
+    """No adapter handles this file type (or the named format is unknown)."""
+
+
+class CorruptFileError(DatasetError):
+    """Truncated data, a header that lies about the data, undecodable content."""
+
+
+class EmptyCloudError(DatasetError):
+    """The cloud has no finite points."""
+
+
+class ShapeError(DatasetError):
+    """An array has the wrong shape or dtype."""
+
+
+class TooLargeError(DatasetError):
+    """A header or array declares an absurd size (beyond the configured limit)."""
+
+
+class NonFiniteWarning(UserWarning):
+    """NaN/inf points were dropped; the message says how many."""

@@ -1,0 +1,138 @@
+"""The records that cross package boundaries: :class:`Cloud` and :class:`Trajectory`.
+
+Arrays are plain numpy in metres / radians / seconds, with explicit frames (see ``docs/conventions.md``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from geometry import Transform
+
+from .errors import EmptyCloudError, ShapeError
+
+__all__ = ["Cloud", "Trajectory", "Intrinsics"]
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (OpenCV convention: x right, y down, z forward)."""
+
+    fx: float = 525.0
+    fy: float = 525.0
+    cx: float = 319.5
+    cy: float = 239.5
+    width: int = 640
+    height: int = 480
+
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Intrinsics":
+        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+
+
+@dataclass(frozen=True, eq=False)
+class Cloud:
+    """A point cloud.
+
+    Attributes
+    ----------
+    points : (N, 3) float64, metres, in frame ``frame``; all finite (readers drop NaN/inf and count them).
+    fields : extra per-point arrays by name, each with first dimension N (``rgb`` (N, 3) uint8,
+        ``intensity`` (N,), ``label`` (N,), normals ``normal_x``...). Unknown fields are kept as read.
+    frame : name of the frame the points are expressed in (``cam`` for camera clouds).
+    source : where it came from (a path, ``synthetic:<object>:<seed>``...).
+    dropped_nonfinite : number of points dropped by the reader for NaN/inf coordinates.
+    organized_shape : (height, width) when read from an organized cloud, else None.
+    """
+
+    points: np.ndarray
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+    frame: str = "cam"
+    source: str = ""
+    dropped_nonfinite: int = 0
+    organized_shape: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ShapeError(f"{self.source or 'cloud'}: points must have shape (N, 3), got {p.shape}")
+        object.__setattr__(self, "points", p)
+        for k, v in self.fields.items():
+            if len(v) != len(p):
+                raise ShapeError(f"{self.source or 'cloud'}: field '{k}' has {len(v)} entries for {len(p)} points")
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self.points) == 0:
+            raise EmptyCloudError(f"{self.source or 'cloud'}: cloud is empty")
+        return self.points.min(axis=0), self.points.max(axis=0)
+
+    def transformed(self, T_new_frame: Transform, new_frame: str) -> "Cloud":
+        """The same cloud expressed in ``new_frame`` (``T_new_frame`` maps this frame into it)."""
+        return Cloud(T_new_frame.apply(self.points), dict(self.fields), new_frame, self.source, self.dropped_nonfinite)
+
+    def select(self, mask_or_index) -> "Cloud":
+        idx = np.asarray(mask_or_index)
+        return Cloud(
+            self.points[idx], {k: v[idx] for k, v in self.fields.items()}, self.frame, self.source, self.dropped_nonfinite
+        )
+
+    def require_nonempty(self) -> "Cloud":
+        if len(self.points) == 0:
+            raise EmptyCloudError(f"{self.source or 'cloud'}: cloud has no finite points")
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A recorded (or planned) joint trajectory.
+
+    Attributes
+    ----------
+    t : (N,) float64 seconds, non-decreasing.
+    q : (N, J) float64 joint positions (radians / metres) or, for other recordings, any J channels.
+    joint_names : J channel names.
+    label : optional outcome label (``success``, ``failure``, or a finer name such as ``object_slip``).
+    meta : free JSON-serialisable metadata (robot, task, seed, misalignment, slip_time, ...).
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    joint_names: tuple[str, ...]
+    label: str | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=np.float64)
+        q = np.asarray(self.q, dtype=np.float64)
+        names = tuple(str(n) for n in self.joint_names)
+        if t.ndim != 1:
+            raise ShapeError(f"trajectory t must have shape (N,), got {t.shape}")
+        if q.ndim != 2 or q.shape[0] != t.shape[0]:
+            raise ShapeError(f"trajectory q must have shape (N={t.shape[0]}, J), got {q.shape}")
+        if q.shape[1] != len(names):
+            raise ShapeError(f"trajectory has {q.shape[1]} channels but {len(names)} joint names")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "q", q)
+        object.__setattr__(self, "joint_names", names)
+        json.dumps(self.meta)  # must be serialisable; raises TypeError naming the value otherwise
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1] - self.t[0]) if len(self.t) else 0.0

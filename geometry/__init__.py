@@ -1,0 +1,24 @@
+"""geometry: the one rigid-transform type, pose errors and the pose file. Used by every other package."""
+
+from .errors import PoseError, Symmetry, pose_error, symmetric_pose_error, symmetry_group
+from .posefile import FramedPose, PoseFileError, pose_from_dict, pose_to_dict, read_pose_file, write_pose_file
+from .transform import Transform, TransformError, is_rotation_matrix, slerp, stack_matrices
+
+__all__ = [
+    "Transform",
+    "TransformError",
+    "is_rotation_matrix",
+    "slerp",
+    "stack_matrices",
+    "PoseError",
+    "Symmetry",
+    "pose_error",
+    "symmetric_pose_error",
+    "symmetry_group",
+    "FramedPose",
+    "PoseFileError",
+    "pose_from_dict",
+    "pose_to_dict",
+    "read_pose_file",
+    "write_pose_file",
+]

@@ -1,0 +1,95 @@
+import json
+
+import numpy as np
+import pytest
+
+from geometry import (
+    PoseFileError,
+    Symmetry,
+    Transform,
+    pose_error,
+    read_pose_file,
+    symmetric_pose_error,
+    symmetry_group,
+    write_pose_file,
+)
+
+
+def test_pose_error_known_answer():
+    gt = Transform.from_euler("xyz", [10, 20, 30], [0.1, 0.2, 0.3], degrees=True)
+    est = gt @ Transform.from_rotvec([0, 0, np.radians(7.0)], [0.0, 0.0, 0.0])
+    est = Transform(est.rotation, est.translation + [0.03, 0.0, 0.04])  # 5 cm
+    e = pose_error(est, gt)
+    assert e.et_cm == pytest.approx(5.0, abs=1e-9)
+    assert e.eq_deg == pytest.approx(7.0, abs=1e-6)
+    assert e.e == pytest.approx(12.0, abs=1e-6)
+
+
+def test_pose_error_matches_seed_formula():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = Transform.random(rng), Transform.random(rng)
+        qo, qg = a.quat_xyzw, b.quat_xyzw
+        expected = np.degrees(np.arccos(np.clip(2 * np.dot(qo, qg) ** 2 - 1, -1, 1)))
+        assert pose_error(a, b).eq_deg == pytest.approx(expected, abs=1e-6)
+        assert pose_error(a, b).eq_deg == pytest.approx(np.degrees((a.inverse() @ b).angle), abs=1e-5)
+
+
+def test_symmetry_group_sizes():
+    assert len(symmetry_group([Symmetry((0, 0, 1), 3)])) == 3
+    assert len(symmetry_group([Symmetry((0, 0, 1), 2), Symmetry((1, 0, 0), 2)])) == 4  # box: D2
+    assert len(symmetry_group([])) == 1
+
+
+def test_symmetric_error_valve_120_deg():
+    gt = Transform.from_euler("zyx", [5, 10, -20], [0.2, -0.1, 1.0], degrees=True)
+    est = gt @ Transform.from_rotvec([0, 0, np.radians(120.0 + 2.0)])
+    assert pose_error(est, gt).eq_deg > 100
+    e = symmetric_pose_error(est, gt, [Symmetry((0, 0, 1), 3)])
+    assert e.eq_deg == pytest.approx(2.0, abs=1e-6)
+
+
+def test_pose_file_round_trip(tmp_path):
+    T = Transform.from_euler("xyz", [0.3, -0.2, 1.1], [0.5, 0.1, 0.9])
+    p = write_pose_file(tmp_path / "p.json", T, "cam", "obj")
+    fp = read_pose_file(p)
+    assert fp.parent == "cam" and fp.child == "obj"
+    assert fp.T.almost_equal(T, atol_m=1e-12, atol_rad=1e-12)
+    # matrix form
+    (tmp_path / "m.json").write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": T.matrix.tolist()}))
+    assert read_pose_file(tmp_path / "m.json").T.almost_equal(T, atol_m=1e-12, atol_rad=1e-9)
+
+
+@pytest.mark.parametrize(
+    "obj, words",
+    [
+        ({"matrix": np.diag([1.0, 1, 2, 1]).tolist()}, "not rigid"),
+        ({"matrix": [[1, 0, 0]]}, "4 rows"),
+        ({"translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 2]}, "unit"),
+        ({"translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1.0 + 2e-6]}, "unit"),
+        ({"translation_m": [0, float("nan"), 0], "quaternion_xyzw": [0, 0, 0, 1]}, "NaN"),
+        ({"translation_m": [0, 0, 0]}, "both"),
+        ({"foo": 1}, "unknown keys"),
+        ({}, "needs"),
+    ],
+)
+def test_pose_file_rejects(tmp_path, obj, words):
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps(obj, allow_nan=True))
+    with pytest.raises(PoseFileError, match=words) as ei:
+        read_pose_file(p)
+    assert "bad.json" in str(ei.value)
+
+
+def test_pose_file_accepts_tiny_quaternion_error(tmp_path):
+    p = tmp_path / "ok.json"
+    p.write_text(json.dumps({"parent": "a", "child": "b", "translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1 + 5e-7]}))
+    assert read_pose_file(p).T.angle < 1e-9
+
+
+def test_pose_file_missing_and_garbage(tmp_path):
+    with pytest.raises(PoseFileError, match="not found"):
+        read_pose_file(tmp_path / "nope.json")
+    (tmp_path / "g.json").write_text("{not json")
+    with pytest.raises(PoseFileError, match="not valid JSON"):
+        read_pose_file(tmp_path / "g.json")

@@ -1,0 +1,3 @@
+from ugm.cli import main
+
+main()

@@ -1,0 +1,139 @@
+"""One pydantic root config with a section per package.
+
+Precedence: defaults < YAML file (``--config FILE`` or ``UGM_CONFIG``) < environment (``UGM_<SECTION>__<KEY>``,
+values parsed as YAML scalars, e.g. ``UGM_ALIGNMENT__METHOD=kiss``) < command-line flags. Unknown keys anywhere
+are an error naming the key.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from alignment.config import AlignmentConfig
+from datasets.config import DatasetsConfig
+from monitoring.config import MonitoringConfig
+from perception.config import PerceptionConfig
+from planning.config import PlanningConfig
+
+__all__ = ["UgmConfig", "ServiceConfig", "ConfigError", "load_config", "dump_config"]
+
+ENV_PREFIX = "UGM_"
+#: Environment variables that are not config keys.
+ENV_RESERVED = {"UGM_CONFIG", "UGM_DEBUG", "UGM_API_KEY"}
+
+
+class ConfigError(ValueError):
+    """The configuration cannot be used; the message names the source and key."""
+
+
+class ServiceConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    host: str = Field("127.0.0.1", description="Bind address; loopback unless configured otherwise.")
+    port: int = Field(8000, ge=0, le=65535)
+    api_keys: list[str] = Field(default_factory=list, description="Accepted X-API-Key values (also UGM_API_KEY).")
+
+
+class UgmConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    datasets: DatasetsConfig = Field(default_factory=DatasetsConfig)
+    alignment: AlignmentConfig = Field(default_factory=AlignmentConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    planning: PlanningConfig = Field(default_factory=PlanningConfig)
+    monitoring: MonitoringConfig = Field(default_factory=MonitoringConfig)
+    service: ServiceConfig = Field(default_factory=ServiceConfig)
+
+
+def _deep_merge(base: dict, over: Mapping) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _env_layer(env: Mapping[str, str]) -> dict:
+    layer: dict[str, Any] = {}
+    for name, raw in env.items():
+        if not name.startswith(ENV_PREFIX) or name in ENV_RESERVED:
+            continue
+        path = name[len(ENV_PREFIX) :].lower().split("__")
+        if len(path) < 2 or not all(path):
+            raise ConfigError(f"environment variable {name}: expected {ENV_PREFIX}<SECTION>__<KEY>")
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError as e:
+            raise ConfigError(f"environment variable {name}: not a valid value ({e})") from None
+        node = layer
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = value
+    return layer
+
+
+def _yaml_layer(path: Path) -> dict:
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    return data
+
+
+def _explain(e: ValidationError, source: str) -> str:
+    parts = []
+    for err in e.errors():
+        loc = ".".join(str(x) for x in err["loc"])
+        msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+        parts.append(f"{loc}: {msg}")
+    return f"invalid configuration ({source}): " + "; ".join(parts)
+
+
+def load_config(
+    path: str | Path | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> UgmConfig:
+    """Build the config from the layers. ``overrides`` is a nested mapping from command-line flags."""
+    env = os.environ if env is None else env
+    if path is None and env.get("UGM_CONFIG"):
+        path = env["UGM_CONFIG"]
+    data: dict = {}
+    sources = ["defaults"]
+    if path is not None:
+        data = _deep_merge(data, _yaml_layer(Path(path)))
+        sources.append(str(path))
+    env_layer = _env_layer(env)
+    if env_layer:
+        data = _deep_merge(data, env_layer)
+        sources.append("environment")
+    if env.get("UGM_API_KEY"):
+        keys = list(data.get("service", {}).get("api_keys", []))
+        data = _deep_merge(data, {"service": {"api_keys": keys + [env["UGM_API_KEY"]]}})
+    if overrides:
+        data = _deep_merge(data, overrides)
+        sources.append("flags")
+    try:
+        return UgmConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_explain(e, " < ".join(sources))) from None
+
+
+def dump_config(cfg: UgmConfig | None = None, *, hide_secrets: bool = True) -> str:
+    """The config as YAML (all defaults when ``cfg`` is None). API keys are masked unless asked."""
+    data = (cfg or UgmConfig()).model_dump(mode="json")
+    if hide_secrets and data.get("service", {}).get("api_keys"):
+        data["service"]["api_keys"] = ["***"] * len(data["service"]["api_keys"])
+    return yaml.safe_dump(data, sort_keys=False)
