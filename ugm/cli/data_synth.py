@@ -1,0 +1,9 @@
+"""CLI: ``ugm data synth``."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(data_app: typer.Typer) -> None:
+    """Add the command to the ``data`` group."""
