@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -32,11 +32,29 @@ class ConfigError(ValueError):
 
 
 class ServiceConfig(BaseModel):
+    """``ugm serve``: bind address, API keys, limits, audit log and logging (see docs/service.md)."""
+
     model_config = ConfigDict(extra="forbid")
 
     host: str = Field("127.0.0.1", description="Bind address; loopback unless configured otherwise.")
     port: int = Field(8000, ge=0, le=65535)
     api_keys: list[str] = Field(default_factory=list, description="Accepted X-API-Key values (also UGM_API_KEY).")
+    # Limits (safe defaults: a 640x480 float64 cloud is ~7.4 MB, so 64 MB leaves room for ASCII PLY).
+    max_body_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Largest request body accepted (bytes).")
+    max_points: int = Field(2_000_000, gt=0, description="Largest uploaded cloud (points).")
+    request_timeout_s: float = Field(60.0, gt=0, description="Per-request wall time before 504.")
+    heavy_workers: int = Field(1, ge=1, le=64, description="Alignments/plans/executions run at once.")
+    heavy_queue: int = Field(4, ge=0, le=1024, description="Heavy jobs waiting for a worker before 503.")
+    retry_after_s: int = Field(2, ge=1, description="Retry-After header on 503 (seconds).")
+    max_connections: int = Field(256, ge=1, description="Open connections before uvicorn answers 503.")
+    max_clouds: int = Field(32, ge=1, description="Uploaded clouds kept in memory (oldest dropped first).")
+    cloud_ttl_s: float = Field(3600.0, gt=0, description="Uploaded clouds expire after this (seconds).")
+    max_plans: int = Field(64, ge=1, description="Plans kept for confirm/execute (oldest dropped first).")
+    # Operations.
+    audit_log: str = Field("out/service/audit.jsonl", description="JSON Lines audit log of operator actions.")
+    log_format: Literal["json", "text"] = Field("json", description="Structured (JSON) or plain log lines.")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    shutdown_grace_s: float = Field(30.0, gt=0, description="Wait this long for in-flight work on SIGTERM.")
 
 
 class UgmConfig(BaseModel):
