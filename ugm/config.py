@@ -39,6 +39,7 @@ class ServiceConfig(BaseModel):
     host: str = Field("127.0.0.1", description="Bind address; loopback unless configured otherwise.")
     port: int = Field(8000, ge=0, le=65535)
     api_keys: list[str] = Field(default_factory=list, description="Accepted X-API-Key values (also UGM_API_KEY).")
+    allow_public_bind: bool = Field(False, description="Allow a non-loopback host (the API key is still required).")
     # Limits (safe defaults: a 640x480 float64 cloud is ~7.4 MB, so 64 MB leaves room for ASCII PLY).
     max_body_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Largest request body accepted (bytes).")
     max_points: int = Field(2_000_000, gt=0, description="Largest uploaded cloud (points).")

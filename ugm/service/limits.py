@@ -1,0 +1,229 @@
+"""Limits: request body size, per-request time, and a bounded queue for heavy work (then 503 + Retry-After).
+
+Heavy work (alignment, planning, execution in physics) runs on a fixed pool of worker threads so the event loop
+stays free for the light, latency-sensitive calls (monitor samples). At most ``workers`` jobs run and at most
+``queue`` wait; the next one is refused at once with 503 and ``Retry-After`` rather than piling up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Callable, TypeVar
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .errors import ApiError
+from .metrics import Registry
+
+__all__ = ["BodyLimitMiddleware", "TimeoutMiddleware", "HeavyWork", "BodyTooLarge"]
+
+log = logging.getLogger("ugm.service")
+R = TypeVar("R")
+
+
+class BodyTooLarge(Exception):
+    """Raised from ``receive`` once the streamed body passes the limit."""
+
+
+async def _send_json(send: Send, status: int, body: dict, headers: list[tuple[bytes, bytes]] | None = None) -> None:
+    raw = json.dumps(body).encode()
+    hdrs = [(b"content-type", b"application/json"), (b"content-length", str(len(raw)).encode())] + (headers or [])
+    await send({"type": "http.response.start", "status": status, "headers": hdrs})
+    await send({"type": "http.response.body", "body": raw})
+
+
+class BodyLimitMiddleware:
+    """413 ``too_large`` when ``Content-Length`` or the streamed body exceeds ``max_bytes``."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = int(max_bytes)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        detail = f"request body is larger than the limit of {self.max_bytes} bytes (service.max_body_bytes)"
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    await _send_json(send, 400, {"error": "bad_request", "detail": "Content-Length is not a number"})
+                    return
+                if declared > self.max_bytes:
+                    await _send_json(send, 413, {"error": "too_large", "detail": detail})
+                    return
+        seen = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise BodyTooLarge()
+            return msg
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except BodyTooLarge:
+            if not started:
+                await _send_json(send, 413, {"error": "too_large", "detail": detail})
+
+
+class TimeoutMiddleware:
+    """504 ``timeout`` when an HTTP request takes longer than ``timeout_s`` (WebSockets are not limited).
+
+    Heavy jobs carry the same limit themselves (:class:`HeavyWork`); this one covers everything else.
+    """
+
+    def __init__(self, app: ASGIApp, timeout_s: float) -> None:
+        self.app = app
+        self.timeout_s = float(timeout_s)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(msg: Message) -> None:
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            async with asyncio.timeout(self.timeout_s):
+                await self.app(scope, receive, tracking_send)
+        except TimeoutError:
+            if not started:
+                detail = f"the request took longer than {self.timeout_s:g} s (service.request_timeout_s)"
+                await _send_json(send, 504, {"error": "timeout", "detail": detail})
+
+
+class HeavyWork:
+    """A bounded pool for CPU-heavy calls.
+
+    Parameters
+    ----------
+    workers : jobs that run at once (threads).
+    queue : jobs that may wait for a worker; one more is refused with 503 ``busy`` and ``Retry-After``.
+    timeout_s : wall time from admission to answer; past it the caller gets 504 (a job still waiting is
+        cancelled; one already running finishes in its thread and keeps its slot until then, so the
+        limits stay true).
+    retry_after_s : value of the ``Retry-After`` header on 503.
+    """
+
+    def __init__(
+        self,
+        *,
+        workers: int = 1,
+        queue: int = 4,
+        timeout_s: float = 60.0,
+        retry_after_s: int = 2,
+        metrics: Registry | None = None,
+    ) -> None:
+        self.workers = int(workers)
+        self.queue = int(queue)
+        self.timeout_s = float(timeout_s)
+        self.retry_after_s = int(retry_after_s)
+        self.metrics = metrics or Registry()
+        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ugm-heavy")
+        self._lock = threading.Lock()
+        self._admitted = 0  # running + waiting
+        self._running = 0
+        self._closing = False
+        self._idle = threading.Condition(self._lock)
+
+    @property
+    def admitted(self) -> int:
+        return self._admitted
+
+    def _update_gauges(self) -> None:
+        self.metrics.heavy_running.set(self._running)
+        self.metrics.heavy_queued.set(self._admitted - self._running)
+
+    def _call(self, kind: str, fn: Callable[..., R], args: tuple, kwargs: dict) -> R:
+        with self._lock:
+            self._running += 1
+            self._update_gauges()
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.metrics.heavy_duration.observe(time.perf_counter() - t0, kind=kind)
+            with self._lock:
+                self._running -= 1
+                self._update_gauges()
+
+    def _release(self, _fut: Future) -> None:
+        with self._lock:
+            self._admitted -= 1
+            self._update_gauges()
+            self._idle.notify_all()
+
+    def submit(self, kind: str, fn: Callable[..., R], *args: Any, **kwargs: Any) -> Future:
+        """Admit a job or raise :class:`ApiError` 503 (queue full or shutting down)."""
+        with self._lock:
+            if self._closing:
+                raise ApiError(503, "shutting_down", "the service is shutting down", headers=self._retry())
+            if self._admitted >= self.workers + self.queue:
+                self.metrics.heavy_rejected.inc(kind=kind)
+                raise ApiError(
+                    503,
+                    "busy",
+                    f"{self._running} heavy jobs running and {self._admitted - self._running} waiting "
+                    f"(service.heavy_workers={self.workers}, service.heavy_queue={self.queue}); "
+                    f"retry in {self.retry_after_s} s",
+                    headers=self._retry(),
+                )
+            self._admitted += 1
+            self._update_gauges()
+        fut = self._pool.submit(self._call, kind, fn, args, kwargs)
+        fut.add_done_callback(self._release)
+        return fut
+
+    def _retry(self) -> dict[str, str]:
+        return {"Retry-After": str(self.retry_after_s)}
+
+    async def run(self, kind: str, fn: Callable[..., R], *args: Any, timeout_s: float | None = None, **kwargs: Any) -> R:
+        """Run ``fn(*args, **kwargs)`` on a worker and await it (503 when full, 504 past the time limit)."""
+        fut = self.submit(kind, fn, *args, **kwargs)
+        limit = self.timeout_s if timeout_s is None else float(timeout_s)
+        try:
+            # shield: a client that goes away must not cancel the bookkeeping of a running job.
+            return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), limit)
+        except TimeoutError:
+            fut.cancel()  # only takes effect while it is still waiting
+            self.metrics.heavy_timeouts.inc(kind=kind)
+            raise ApiError(
+                504, "timeout", f"{kind} took longer than {limit:g} s (service.request_timeout_s)"
+            ) from None
+
+    def drain(self, timeout_s: float) -> bool:
+        """Refuse new jobs, wait up to ``timeout_s`` for admitted ones to finish. True when all finished."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            self._closing = True
+            while self._admitted > 0:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._idle.wait(left)
+            done = self._admitted == 0
+        self._pool.shutdown(wait=done, cancel_futures=not done)
+        return done
