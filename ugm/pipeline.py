@@ -1,0 +1,796 @@
+"""The end-to-end job: capture -> operator hint -> snap (trust check) -> plan -> execute in physics -> monitor.
+
+``run_demo(out_dir, seed=0)`` runs it on the embedded default (a synthetic valve scene, no data, no network) and
+writes ``report.html`` + ``demo_report.json``. Two cases:
+
+- ``nominal``: the operator's hint is a few cm / degrees off; the snap fixes it and the turn succeeds.
+- ``recovery``: the valve (on a loose mount) is knocked after the first capture, so the snap that was right for
+  that cloud is wrong for the world; the grasp fails in physics, the online monitor flags it, the pipeline stops
+  the motion, takes a fresh cloud, re-snaps (the last estimate as hint), re-plans and retries, at most
+  ``max_retries`` times, then hands back to the operator.
+
+The joins between packages live here (they never import each other): ``T_base_valve = T_base_cam @ T_cam_obj``.
+Every stage goes through a small adapter; a stage whose package is not built yet raises
+:class:`StageUnavailable`, which the demo records ("stage X not available yet: ...") and degrades around.
+
+Frames: ``cam`` (camera optical frame, OpenCV axes), ``obj`` = ``valve`` (the valve template frame, +z its turning
+axis towards the camera/robot), ``base`` (the robot base). Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+
+from geometry import Transform, symmetric_pose_error
+
+__all__ = [
+    "DEFAULT_T_BASE_CAM",
+    "PipelineError",
+    "StageUnavailable",
+    "StageRun",
+    "Attempt",
+    "CaseRun",
+    "DemoReport",
+    "Capture",
+    "MonitoredExecution",
+    "capture_valve",
+    "simulate_hint",
+    "snap_valve",
+    "valve_spec",
+    "plan_turn",
+    "execute_monitored",
+    "ensure_library",
+    "stage_availability",
+    "run_demo",
+]
+
+StageName = Literal["capture", "hint", "snap", "plan", "library", "execute", "monitor", "report"]
+StageStatus = Literal["ok", "unavailable", "failed", "skipped"]
+CaseName = Literal["nominal", "recovery"]
+CaseOutcome = Literal["success", "handed_back", "incomplete", "missed_failure"]
+AttemptOutcome = Literal[
+    "success",  # executed to the end, the monitor said ok and the physics agrees
+    "flagged",  # the online monitor raised its flag; the motion was stopped
+    "untrusted_snap",  # the trust check refused the snap; nothing was executed
+    "plan_failed",  # no plan for the snapped pose
+    "missed_failure",  # the physics says the turn failed but the monitor did not flag it
+    "incomplete",  # a stage is not available yet
+]
+
+#: The fixed camera mount of the demo, ``T_base_cam``: the camera sits 0.35 m behind and 0.15 m above the robot
+#: base origin... looking along the base's +x (camera z forward = base +x, camera x right = base -y,
+#: camera y down = base -z). A valve seen 0.85-0.95 m in front of the camera then lies 0.50-0.60 m in front of
+#: the panda at shoulder height, facing the robot (valve +z = base -x), well inside its 0.855 m reach.
+DEFAULT_T_BASE_CAM = Transform(
+    np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
+    np.array([-0.35, 0.0, 0.45]),
+)
+
+
+class PipelineError(ValueError):
+    """The pipeline was asked something it cannot do (bad argument); the message says what."""
+
+
+class StageUnavailable(RuntimeError):
+    """A stage's package does not provide what the pipeline needs yet (it is being built)."""
+
+    def __init__(self, stage: str, reason: str) -> None:
+        super().__init__(f"stage '{stage}' not available yet: {reason}")
+        self.stage = stage
+        self.reason = reason
+
+
+def _need(stage: str, module: str, *names: str) -> Any:
+    """Import ``module`` and return its attributes ``names`` (one object or a tuple) or raise StageUnavailable."""
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:  # the package (or a module it imports) is not there yet
+        raise StageUnavailable(stage, f"cannot import {module} ({e})") from None
+    out = []
+    for n in names:
+        if not hasattr(mod, n):
+            raise StageUnavailable(stage, f"{module}.{n} does not exist yet")
+        out.append(getattr(mod, n))
+    return out[0] if len(out) == 1 else tuple(out)
+
+
+# ============================================================================ typed records
+
+
+@dataclass(frozen=True)
+class StageRun:
+    """One stage of one attempt: what happened and how long it took (wall seconds)."""
+
+    stage: StageName
+    status: StageStatus
+    time_s: float
+    detail: str = ""
+
+    def to_dict(self) -> dict:
+        return {"stage": self.stage, "status": self.status, "time_s": round(self.time_s, 4), "detail": self.detail}
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """One depth capture of the valve.
+
+    cloud : datasets.Cloud in frame ``cam`` (points (N, 3) float64 metres; ``label`` field 1 = valve points).
+    T_cam_obj : the TRUE valve pose at capture time (ground truth of the synthetic camera).
+    intrinsics : the camera's pinhole intrinsics (pixels).
+    source : ``synthetic:valve:<seed>`` or ``rerender:<seed>``.
+    """
+
+    cloud: Any
+    T_cam_obj: Transform
+    intrinsics: Any
+    source: str
+
+
+@dataclass(frozen=True, eq=False)
+class MonitoredExecution:
+    """A plan executed in physics while the online monitor watched.
+
+    t : (N,) float64 seconds from the start of the execution, 50 Hz; only what was executed (cut at the stop).
+    q : (N, J) float64 joint positions (rad) in ``joint_names`` order.
+    label : the physics' own label of the FULL run (``success`` or a failure name), ground truth.
+    slip_time_s : when the grasp was lost (seconds from start) or None.
+    flagged : the online monitor raised its flag.
+    flag_time_s : when (seconds from start) or None.
+    stopped_at_s : where the pipeline stopped the motion (= flag time) or None when it ran to the end.
+    verdict : the final verdict as a dict (``status`` ok | failed | unknown, ``nearest``: list of library matches
+        ``{"id", "label", "distance"}``, ...).
+    nearest_t, nearest_q : the nearest library match's series, (M,), (M, J), or None.
+    online_trace : list of ``{"t", "status", "score"}`` snapshots of the online verdict over time.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    joint_names: tuple[str, ...]
+    label: str
+    slip_time_s: float | None
+    flagged: bool
+    flag_time_s: float | None
+    stopped_at_s: float | None
+    verdict: dict
+    nearest_t: np.ndarray | None = None
+    nearest_q: np.ndarray | None = None
+    nearest_label: str | None = None
+    online_trace: tuple[dict, ...] = ()
+    full_duration_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {
+            "label": self.label,
+            "slip_time_s": self.slip_time_s,
+            "flagged": self.flagged,
+            "flag_time_s": self.flag_time_s,
+            "stopped_at_s": self.stopped_at_s,
+            "executed_s": float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
+            "full_duration_s": self.full_duration_s,
+            "n_samples": int(len(self.t)),
+            "verdict": self.verdict,
+            "nearest_label": self.nearest_label,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Attempt:
+    """One try of a case: capture, hint, snap, plan, execute+monitor."""
+
+    index: int
+    outcome: AttemptOutcome
+    stages: tuple[StageRun, ...]
+    capture: Capture | None = None
+    T_cam_obj_hint: Transform | None = None
+    snap: dict | None = None  # AlignmentResult.to_dict()
+    T_cam_obj_snap: Transform | None = None
+    snap_error: dict | None = None  # vs the truth at execution time: {"et_cm", "eq_deg"}
+    hint_error: dict | None = None
+    T_base_valve_est: Transform | None = None
+    plan: Any = None  # planning.types.Plan
+    execution: MonitoredExecution | None = None
+    note: str = ""
+
+    @property
+    def time_s(self) -> float:
+        return float(sum(s.time_s for s in self.stages))
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {
+            "index": self.index,
+            "outcome": self.outcome,
+            "note": self.note,
+            "time_s": round(self.time_s, 4),
+            "stages": [s.to_dict() for s in self.stages],
+        }
+        if self.capture is not None:
+            d["cloud"] = {"source": self.capture.source, "n_points": int(len(self.capture.cloud.points))}
+        if self.T_cam_obj_hint is not None:
+            d["T_cam_obj_hint"] = self.T_cam_obj_hint.to_dict("cam", "obj")
+        if self.hint_error is not None:
+            d["hint_error"] = self.hint_error
+        if self.snap is not None:
+            d["snap"] = self.snap
+        if self.snap_error is not None:
+            d["snap_error"] = self.snap_error
+        if self.T_base_valve_est is not None:
+            d["T_base_valve_est"] = self.T_base_valve_est.to_dict("base", "valve")
+        if self.plan is not None:
+            d["plan"] = {
+                "segments": [s.name for s in self.plan.segments],
+                "duration_s": float(sum(s.t[-1] - s.t[0] for s in self.plan.segments)),
+                "planning_time_s": [float(x) for x in self.plan.planning_time_s],
+            }
+        if self.execution is not None:
+            d["execution"] = self.execution.to_dict()
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class CaseRun:
+    """One story of the demo (``nominal`` or ``recovery``) with its attempts."""
+
+    name: CaseName
+    story: str
+    outcome: CaseOutcome
+    attempts: tuple[Attempt, ...]
+    T_cam_obj_true: Transform | None = None  # at execution time of the last attempt
+    T_base_valve_true: Transform | None = None
+    fault: dict | None = None
+
+    @property
+    def time_s(self) -> float:
+        return float(sum(a.time_s for a in self.attempts))
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {
+            "name": self.name,
+            "story": self.story,
+            "outcome": self.outcome,
+            "n_attempts": len(self.attempts),
+            "time_s": round(self.time_s, 4),
+            "attempts": [a.to_dict() for a in self.attempts],
+        }
+        if self.T_base_valve_true is not None:
+            d["T_base_valve_true"] = self.T_base_valve_true.to_dict("base", "valve")
+        if self.fault is not None:
+            d["fault"] = self.fault
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class DemoReport:
+    """What ``run_demo`` did: the cases, which stages exist, the timings, and where the files are."""
+
+    out_dir: Path
+    seed: int
+    cases: tuple[CaseRun, ...]
+    availability: dict[str, str]  # stage -> "ok" or the reason it is not available yet
+    timings_s: dict[str, float]  # setup (library), per case, total
+    settings: dict[str, Any]
+    report_html: Path | None = None
+    report_json: Path | None = None
+    library: dict | None = None
+
+    @property
+    def complete(self) -> bool:
+        """True when every stage ran (nothing was unavailable)."""
+        return all(v == "ok" for v in self.availability.values())
+
+    def case(self, name: CaseName) -> CaseRun:
+        for c in self.cases:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    def to_dict(self) -> dict:
+        return {
+            "seed": self.seed,
+            "complete": self.complete,
+            "availability": dict(self.availability),
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "settings": self.settings,
+            "library": self.library,
+            "cases": [c.to_dict() for c in self.cases],
+            "report_html": str(self.report_html) if self.report_html else None,
+        }
+
+
+# ============================================================================ stage adapters
+
+
+def capture_valve(
+    seed: int,
+    *,
+    T_cam_obj: Transform | None = None,
+    noise_seed: int | None = None,
+    distance_m: tuple[float, float] = (0.85, 0.95),
+    max_tilt_deg: float = 15.0,
+) -> Capture:
+    """A synthetic depth capture of the valve.
+
+    With ``T_cam_obj=None`` the scene is ``datasets.synthetic.make_scene("valve", seed, ...)`` (wall behind, no
+    distractors, the valve distance and tilt drawn in the given ranges). With ``T_cam_obj`` given, the same kind of
+    scene is rendered with the valve at that pose and fresh sensor noise from ``noise_seed`` (a fresh cloud of a
+    valve that may have moved).
+    """
+    make_scene = _need("capture", "datasets.synthetic", "make_scene")
+    kwargs: dict[str, Any] = dict(distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0, background="wall")
+    if T_cam_obj is None:
+        scene = make_scene("valve", int(seed), **kwargs)
+        return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, f"synthetic:valve:{seed}")
+    render_scene = _need("capture", "datasets.synthetic", "render_scene")
+    s = int(seed if noise_seed is None else noise_seed)
+    scene = render_scene("valve", T_cam_obj, seed=s, background="wall")
+    return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, f"rerender:valve:{s}")
+
+
+def simulate_hint(
+    T_cam_obj_true: Transform, rng: np.random.Generator, *, error_cm: float, error_deg: float
+) -> Transform:
+    """A simulated operator hint: the true pose moved by exactly ``error_cm`` along a random direction and
+    rotated by exactly ``error_deg`` about a random axis through the object centre (in the object frame)."""
+    if not (np.isfinite(error_cm) and np.isfinite(error_deg)) or error_cm < 0 or error_deg < 0:
+        raise PipelineError(f"hint error must be finite and >= 0, got {error_cm} cm, {error_deg} deg")
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    dT = Transform.from_rotvec(a * np.deg2rad(error_deg))
+    T = T_cam_obj_true @ dT
+    return Transform(T.rotation, T.translation + d * error_cm / 100.0)
+
+
+def pose_error_dict(T_est: Transform, T_true: Transform) -> dict:
+    """Symmetry-aware error of a valve pose estimate: ``et_cm``, ``eq_deg`` and ``e`` = et_cm + eq_deg."""
+    sym = _valve_symmetry()
+    e = symmetric_pose_error(T_est, T_true, sym) if sym is not None else None
+    if e is None:
+        from geometry import pose_error
+
+        e = pose_error(T_est, T_true)
+    et, eq = float(e.et_cm), float(e.eq_deg)
+    return {"et_cm": round(et, 3), "eq_deg": round(eq, 3), "e": round(et + eq, 3)}
+
+
+def _valve_symmetry():
+    try:
+        from datasets.synthetic import object_spec
+
+        return object_spec("valve").symmetry
+    except Exception:  # synthetic not built yet: fall back to the plain pose error
+        return None
+
+
+def snap_valve(cloud: Any, T_cam_obj_hint: Transform, *, method: str = "default") -> Any:
+    """``alignment.snap`` of the ``valve`` template from the hint; returns its ``AlignmentResult``."""
+    snap = _need("snap", "alignment", "snap")
+    get_template = _need("snap", "alignment.templates", "get_template")
+    return snap(cloud, get_template("valve"), T_cam_obj_hint, method=method)
+
+
+def valve_spec() -> Any:
+    """The planner's ``ValveSpec`` built from the ``valve`` template, through the planning CLI's own helper."""
+    mod = importlib.import_module("ugm.cli.planning")
+    for name in ("valve_spec_from_template", "valve_spec_from_template_name", "_valve_spec_from_template"):
+        fn = getattr(mod, name, None)
+        if fn is not None:
+            try:
+                return fn("valve")
+            except TypeError:
+                return fn()
+    raise StageUnavailable("plan", "ugm.cli.planning has no ValveSpec-from-template helper yet")
+
+
+def plan_turn(
+    T_base_valve: Transform,
+    *,
+    robot: str = "panda",
+    turn_rad: float = np.deg2rad(45.0),
+    budget_s: float = 5.0,
+    seed: int = 0,
+    robot_model: Any = None,
+) -> Any:
+    """``planning.tasks.valve.plan_valve`` for the snapped valve pose; returns a ``Plan`` (4 segments)."""
+    load_robot = _need("plan", "planning.robots", "load_robot")
+    plan_valve = _need("plan", "planning.tasks.valve", "plan_valve")
+    model = robot_model if robot_model is not None else load_robot(robot)
+    return plan_valve(model, T_base_valve, valve_spec(), turn_rad=float(turn_rad), budget_s=budget_s, seed=seed)
+
+
+def ensure_library(
+    path: Path, *, T_base_valve: Transform, robot: str = "panda", n: int = 40, seed: int = 0, turn_rad: float
+) -> dict:
+    """Build the demo's small trajectory library on first use (cached in ``path``); returns a summary dict.
+
+    The library holds physics executions of the valve turn planned for ``T_base_valve`` with the true valve
+    perturbed as the monitoring library does (so it has both successes and failed grasps). A re-run with the
+    file present adds only what is missing (the monitoring grow function's own contract)."""
+    grow = _need("library", "monitoring", "grow_library")
+    return grow(
+        Path(path), robot=robot, task="valve", n=n, seed=seed, T_base_valve=T_base_valve, turn_rad=float(turn_rad)
+    )
+
+
+def execute_monitored(
+    plan: Any,
+    T_base_valve_true: Transform,
+    *,
+    library_path: Path,
+    seed: int = 0,
+    stop_on_flag: bool = True,
+) -> MonitoredExecution:
+    """Execute ``plan`` in physics against the TRUE valve pose while the online monitor is fed the samples as they
+    arrive (50 Hz); on a flag the motion is stopped there (``stop_on_flag``)."""
+    raise StageUnavailable("execute", "monitoring execution is not wired yet")
+
+
+# ============================================================================ orchestration
+
+
+def stage_availability() -> dict[str, str]:
+    """For each stage: ``"ok"`` when its package provides what the pipeline calls, else why not (cheap probe)."""
+    probes: dict[str, list[tuple[str, str]]] = {
+        "capture": [("datasets.synthetic", "make_scene"), ("datasets.synthetic", "render_scene")],
+        "snap": [("alignment", "snap"), ("alignment.templates", "get_template")],
+        "plan": [("planning.robots", "load_robot"), ("planning.tasks.valve", "plan_valve")],
+        "library": [("monitoring", "grow_library")],
+        "execute": [("monitoring", "execute_plan")],
+        "monitor": [("monitoring", "OnlineMonitor")],
+    }
+    out = {}
+    for stage, needs in probes.items():
+        out[stage] = "ok"
+        for mod, name in needs:
+            try:
+                _need(stage, mod, name)
+            except StageUnavailable as e:
+                out[stage] = e.reason
+                break
+    return out
+
+
+class _Clock:
+    """Collects StageRuns for one attempt."""
+
+    def __init__(self) -> None:
+        self.runs: list[StageRun] = []
+
+    def run(self, stage: StageName, fn: Callable[[], Any], *, detail: Callable[[Any], str] | None = None) -> Any:
+        t0 = time.perf_counter()
+        try:
+            out = fn()
+        except StageUnavailable as e:
+            self.runs.append(StageRun(stage, "unavailable", time.perf_counter() - t0, e.reason))
+            raise
+        except Exception as e:
+            self.runs.append(StageRun(stage, "failed", time.perf_counter() - t0, f"{type(e).__name__}: {e}"))
+            raise
+        self.runs.append(StageRun(stage, "ok", time.perf_counter() - t0, detail(out) if detail else ""))
+        return out
+
+    def skip(self, stage: StageName, why: str) -> None:
+        self.runs.append(StageRun(stage, "skipped", 0.0, why))
+
+
+def run_demo(
+    out_dir: str | Path = "out/demo",
+    *,
+    seed: int = 0,
+    cases: Sequence[CaseName] = ("nominal", "recovery"),
+    max_retries: int = 2,
+    hint_error_cm: float = 3.0,
+    hint_error_deg: float = 8.0,
+    knock_cm: float = 3.0,
+    knock_deg: float = 10.0,
+    robot: str = "panda",
+    turn_deg: float = 45.0,
+    snap_method: str = "default",
+    T_base_cam: Transform = DEFAULT_T_BASE_CAM,
+    library_path: str | Path | None = None,
+    library_n: int = 40,
+    plan_budget_s: float = 5.0,
+    write_report: bool = True,
+    on_event: Callable[[str], None] | None = None,
+) -> DemoReport:
+    """Run the demo cases and write ``out_dir/report.html`` and ``out_dir/demo_report.json``.
+
+    Parameters
+    ----------
+    seed : the one seed; the scene, hints, fresh clouds and physics draw derived seeds from it.
+    max_retries : retries after a flagged (or refused) attempt before handing back to the operator.
+    hint_error_cm, hint_error_deg : the simulated operator's hint error (exact magnitudes, random directions).
+    knock_cm, knock_deg : how far the valve moves after the first capture in the ``recovery`` case.
+    T_base_cam : the fixed camera mount (see :data:`DEFAULT_T_BASE_CAM`).
+    library_path : the demo library's SQLite file (default ``out_dir/demo_library.sqlite``), built on first use.
+    on_event : called with a short line per step (the CLI prints them / advances its progress bar).
+    """
+    if max_retries < 0:
+        raise PipelineError(f"max_retries must be >= 0, got {max_retries}")
+    unknown = [c for c in cases if c not in ("nominal", "recovery")]
+    if unknown or not cases:
+        raise PipelineError(f"cases must be a non-empty subset of nominal, recovery; got {list(cases)}")
+    t_all = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    emit = on_event or (lambda _msg: None)
+    lib_path = Path(library_path) if library_path is not None else out / "demo_library.sqlite"
+    turn_rad = float(np.deg2rad(turn_deg))
+    availability = stage_availability()
+    for stage, why in availability.items():
+        if why != "ok":
+            emit(f"[{stage}] not available yet: {why}")
+    settings = {
+        "seed": seed,
+        "cases": list(cases),
+        "max_retries": max_retries,
+        "hint_error_cm": hint_error_cm,
+        "hint_error_deg": hint_error_deg,
+        "knock_cm": knock_cm,
+        "knock_deg": knock_deg,
+        "robot": robot,
+        "turn_deg": turn_deg,
+        "snap_method": snap_method,
+        "T_base_cam": T_base_cam.to_dict("base", "cam"),
+        "library_path": str(lib_path),
+        "library_n": library_n,
+        "plan_budget_s": plan_budget_s,
+    }
+    timings: dict[str, float] = {}
+
+    # ---- the first capture: both cases look at the same valve mount through the same first cloud
+    first: Capture | None = None
+    first_err = ""
+    t0 = time.perf_counter()
+    try:
+        first = capture_valve(seed)
+        emit(f"[capture] {len(first.cloud.points)} points from {first.source}")
+    except StageUnavailable as e:
+        first_err = e.reason
+        emit(f"[capture] not available yet: {e.reason}")
+    timings["first_capture_s"] = time.perf_counter() - t0
+
+    # ---- the demo library (built on first use, cached in lib_path)
+    library: dict | None = None
+    robot_model = None
+    if first is not None:
+        T_base_valve_nominal = T_base_cam @ first.T_cam_obj
+        t0 = time.perf_counter()
+        try:
+            emit(f"[library] {lib_path} ({'cached' if lib_path.exists() else 'building on first use'})")
+            library = ensure_library(
+                lib_path, T_base_valve=T_base_valve_nominal, robot=robot, n=library_n, seed=seed, turn_rad=turn_rad
+            )
+            library = dict(library) if isinstance(library, dict) else {"summary": str(library)}
+            library.setdefault("path", str(lib_path))
+        except StageUnavailable as e:
+            library = {"path": str(lib_path), "unavailable": e.reason}
+            emit(f"[library] not available yet: {e.reason}")
+        timings["library_s"] = time.perf_counter() - t0
+        try:
+            robot_model = _need("plan", "planning.robots", "load_robot")(robot)
+        except StageUnavailable:
+            robot_model = None
+
+    # ---- the cases
+    runs: list[CaseRun] = []
+    for ci, name in enumerate(cases):
+        t0 = time.perf_counter()
+        emit(f"== case {name}")
+        if first is None:
+            runs.append(
+                CaseRun(
+                    name,
+                    _STORIES[name],
+                    "incomplete",
+                    (Attempt(0, "incomplete", (StageRun("capture", "unavailable", 0.0, first_err),)),),
+                )
+            )
+        else:
+            runs.append(
+                _run_case(
+                    name,
+                    ci,
+                    first,
+                    seed=seed,
+                    max_retries=max_retries,
+                    hint_error_cm=hint_error_cm,
+                    hint_error_deg=hint_error_deg,
+                    knock_cm=knock_cm,
+                    knock_deg=knock_deg,
+                    robot=robot,
+                    robot_model=robot_model,
+                    turn_rad=turn_rad,
+                    snap_method=snap_method,
+                    T_base_cam=T_base_cam,
+                    library_path=lib_path,
+                    plan_budget_s=plan_budget_s,
+                    emit=emit,
+                )
+            )
+        timings[f"case_{name}_s"] = time.perf_counter() - t0
+        emit(f"== case {name}: {runs[-1].outcome} after {len(runs[-1].attempts)} attempt(s)")
+    timings["total_s"] = time.perf_counter() - t_all
+
+    report = DemoReport(out, seed, tuple(runs), availability, timings, settings, library=library)
+    if write_report:
+        from ugm.report import write_report as _write
+
+        t0 = time.perf_counter()
+        html, js = _write(report, out)
+        timings["report_s"] = time.perf_counter() - t0
+        timings["total_s"] = time.perf_counter() - t_all
+        report = DemoReport(out, seed, tuple(runs), availability, timings, settings, html, js, library)
+        # the JSON is rewritten so its timings include the report itself
+        from ugm.report import write_json_atomic
+
+        write_json_atomic(js, report.to_dict())
+        emit(f"[report] {html}")
+    return report
+
+
+_STORIES: dict[str, str] = {
+    "nominal": (
+        "The operator drops the valve template a few centimetres and degrees off; the snap pulls it onto the "
+        "cloud, the trust check accepts it, the planner plans the turn for the snapped pose and the arm turns "
+        "the valve in physics while the online monitor watches."
+    ),
+    "recovery": (
+        "After the first capture the valve, on a loose mount, is knocked out of place. The snap is right for the "
+        "cloud it saw but wrong for the world, so the hand misses the rim. The online monitor flags the motion, "
+        "the pipeline stops it, takes a fresh cloud, re-snaps from its last estimate, re-plans and retries "
+        "(at most max_retries times before handing back to the operator)."
+    ),
+}
+
+
+def _derived_rng(*keys: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(k) for k in keys]))
+
+
+def _derived_seed(*keys: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def _exact_perturbation(rng: np.random.Generator, *, cm: float, deg: float) -> Transform:
+    """A rigid motion of exactly ``cm`` (random direction) and ``deg`` (random axis), applied in the object frame
+    (``T_cam_obj_new = T_cam_obj @ D``)."""
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    return Transform.from_rotvec(a * np.deg2rad(deg), d * cm / 100.0)
+
+
+def _run_case(
+    name: CaseName,
+    case_index: int,
+    first: Capture,
+    *,
+    seed: int,
+    max_retries: int,
+    hint_error_cm: float,
+    hint_error_deg: float,
+    knock_cm: float,
+    knock_deg: float,
+    robot: str,
+    robot_model: Any,
+    turn_rad: float,
+    snap_method: str,
+    T_base_cam: Transform,
+    library_path: Path,
+    plan_budget_s: float,
+    emit: Callable[[str], None],
+) -> CaseRun:
+    rng = _derived_rng(seed, 100 + case_index)
+    T_cam_obj_captured = first.T_cam_obj
+    fault = None
+    if name == "recovery":
+        # the valve moves after the first capture: the truth at execution time is no longer what the cloud shows
+        D = _exact_perturbation(rng, cm=knock_cm, deg=knock_deg)
+        T_cam_obj_true = T_cam_obj_captured @ D
+        fault = {"kind": "valve_knocked_after_capture", "cm": knock_cm, "deg": knock_deg,
+                 "T_obj_before_obj_after": D.to_dict("obj_before", "obj_after")}
+    else:
+        T_cam_obj_true = T_cam_obj_captured
+    T_base_valve_true = T_base_cam @ T_cam_obj_true
+    hint = simulate_hint(T_cam_obj_captured, rng, error_cm=hint_error_cm, error_deg=hint_error_deg)
+
+    attempts: list[Attempt] = []
+    outcome: CaseOutcome = "handed_back"
+    for k in range(1 + max_retries):
+        clock = _Clock()
+        a: dict[str, Any] = {"index": k, "T_cam_obj_hint": hint}
+        try:
+            # 1. the cloud: the first capture, or a fresh one of the valve where it is now
+            if k == 0:
+                cap = first
+                clock.runs.append(StageRun("capture", "ok", 0.0, f"first capture {cap.source}"))
+            else:
+                cap = clock.run(
+                    "capture",
+                    lambda: capture_valve(seed, T_cam_obj=T_cam_obj_true, noise_seed=_derived_seed(seed, 200 + case_index, k)),
+                    detail=lambda c: f"fresh cloud {c.source}",
+                )
+            a["capture"] = cap
+            a["hint_error"] = pose_error_dict(hint, cap.T_cam_obj)
+            emit(f"[{name} #{k}] hint off by {a['hint_error']['et_cm']:.1f} cm, {a['hint_error']['eq_deg']:.1f} deg")
+
+            # 2. snap with its trust check
+            res = clock.run(
+                "snap",
+                lambda: snap_valve(cap.cloud, hint, method=snap_method),
+                detail=lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
+            )
+            a["snap"] = res.to_dict()
+            a["T_cam_obj_snap"] = res.T_cam_obj
+            a["snap_error"] = pose_error_dict(res.T_cam_obj, T_cam_obj_true)
+            emit(
+                f"[{name} #{k}] snap trusted={bool(res.trusted)} conf={float(res.confidence):.2f}, "
+                f"off the true valve by {a['snap_error']['et_cm']:.2f} cm, {a['snap_error']['eq_deg']:.2f} deg"
+            )
+            if not bool(res.trusted):
+                for s in ("plan", "execute", "monitor"):
+                    clock.skip(s, "snap not trusted")
+                attempts.append(Attempt(outcome="untrusted_snap", stages=tuple(clock.runs), note="the trust check "
+                                        "refused the snap; a fresh cloud is taken", **a))
+                continue
+            T_base_valve_est = T_base_cam @ res.T_cam_obj
+            a["T_base_valve_est"] = T_base_valve_est
+
+            # 3. plan the turn for the snapped pose
+            try:
+                plan = clock.run(
+                    "plan",
+                    lambda: plan_turn(T_base_valve_est, robot=robot, turn_rad=turn_rad, budget_s=plan_budget_s,
+                                      seed=_derived_seed(seed, 300 + case_index, k), robot_model=robot_model),
+                    detail=lambda p: f"{len(p.segments)} segments, {sum(p.planning_time_s):.2f} s planning",
+                )
+            except StageUnavailable:
+                raise
+            except ValueError as e:
+                for s in ("execute", "monitor"):
+                    clock.skip(s, "no plan")
+                attempts.append(Attempt(outcome="plan_failed", stages=tuple(clock.runs), note=str(e), **a))
+                emit(f"[{name} #{k}] planning failed: {e}")
+                continue
+            a["plan"] = plan
+
+            # 4. execute in physics against the TRUE valve, the online monitor watching
+            exe = clock.run(
+                "execute",
+                lambda: execute_monitored(plan, T_base_valve_true, library_path=library_path,
+                                          seed=_derived_seed(seed, 400 + case_index, k)),
+                detail=lambda e: f"physics label {e.label}, flagged={e.flagged}",
+            )
+            a["execution"] = exe
+            clock.runs.append(StageRun("monitor", "ok", 0.0, f"verdict {exe.verdict.get('status')}"))
+        except StageUnavailable as e:
+            emit(f"[{name} #{k}] stopped: {e}")
+            attempts.append(Attempt(outcome="incomplete", stages=tuple(clock.runs), note=str(e), **a))
+            outcome = "incomplete"
+            break
+
+        if exe.flagged:
+            emit(f"[{name} #{k}] monitor flagged at t={exe.flag_time_s:.2f} s: motion stopped")
+            attempts.append(Attempt(outcome="flagged", stages=tuple(clock.runs),
+                                    note="the online monitor flagged the motion; it was stopped", **a))
+            hint = res.T_cam_obj  # re-snap from the last estimate on a fresh cloud
+            continue
+        if exe.label == "success":
+            attempts.append(Attempt(outcome="success", stages=tuple(clock.runs), note="valve turned", **a))
+            outcome = "success"
+        else:
+            attempts.append(Attempt(outcome="missed_failure", stages=tuple(clock.runs),
+                                    note=f"the physics says {exe.label} but the monitor did not flag it", **a))
+            outcome = "missed_failure"
+        break
+    else:
+        emit(f"[{name}] {1 + max_retries} attempts used: handing back to the operator")
+    return CaseRun(name, _STORIES[name], outcome, tuple(attempts), T_cam_obj_true, T_base_valve_true, fault)
