@@ -52,7 +52,9 @@ class Cloud:
     frame : name of the frame the points are expressed in (``cam`` for camera clouds).
     source : where it came from (a path, ``synthetic:<object>:<seed>``...).
     dropped_nonfinite : number of points dropped by the reader for NaN/inf coordinates.
-    organized_shape : (height, width) when read from an organized cloud, else None.
+    organized_shape : (height, width) when read from an organized cloud (or a depth image), else None.
+    organized_index : (N,) int64 row-major index ``v * width + u`` of each kept point in the organized grid
+        (None for unorganized clouds). Lets writers restore the full grid and maps points back to pixels.
     """
 
     points: np.ndarray
@@ -61,6 +63,7 @@ class Cloud:
     source: str = ""
     dropped_nonfinite: int = 0
     organized_shape: tuple[int, int] | None = None
+    organized_index: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.points, dtype=np.float64)
@@ -70,6 +73,18 @@ class Cloud:
         for k, v in self.fields.items():
             if len(v) != len(p):
                 raise ShapeError(f"{self.source or 'cloud'}: field '{k}' has {len(v)} entries for {len(p)} points")
+        if self.organized_shape is not None:
+            h, w = (int(x) for x in self.organized_shape)
+            object.__setattr__(self, "organized_shape", (h, w))
+        if self.organized_index is not None:
+            idx = np.asarray(self.organized_index, dtype=np.int64)
+            if idx.shape != (len(p),):
+                raise ShapeError(
+                    f"{self.source or 'cloud'}: organized_index must have shape ({len(p)},), got {idx.shape}"
+                )
+            if self.organized_shape is None:
+                raise ShapeError(f"{self.source or 'cloud'}: organized_index given without organized_shape")
+            object.__setattr__(self, "organized_index", idx)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -82,13 +97,47 @@ class Cloud:
 
     def transformed(self, T_new_frame: Transform, new_frame: str) -> "Cloud":
         """The same cloud expressed in ``new_frame`` (``T_new_frame`` maps this frame into it)."""
-        return Cloud(T_new_frame.apply(self.points), dict(self.fields), new_frame, self.source, self.dropped_nonfinite)
+        fields = dict(self.fields)
+        # Normals are directions: rotate them with the points so they stay consistent.
+        n = self.normals
+        if n is not None:
+            n2 = n @ T_new_frame.rotation.T
+            for i, name in enumerate(("normal_x", "normal_y", "normal_z")):
+                fields[name] = n2[:, i].astype(fields[name].dtype, copy=False)
+        return Cloud(
+            T_new_frame.apply(self.points),
+            fields,
+            new_frame,
+            self.source,
+            self.dropped_nonfinite,
+            self.organized_shape,
+            self.organized_index,
+        )
 
     def select(self, mask_or_index) -> "Cloud":
         idx = np.asarray(mask_or_index)
         return Cloud(
-            self.points[idx], {k: v[idx] for k, v in self.fields.items()}, self.frame, self.source, self.dropped_nonfinite
+            self.points[idx],
+            {k: v[idx] for k, v in self.fields.items()},
+            self.frame,
+            self.source,
+            self.dropped_nonfinite,
+            self.organized_shape,
+            None if self.organized_index is None else self.organized_index[idx],
         )
+
+    @property
+    def rgb(self) -> np.ndarray | None:
+        """(N, 3) uint8 colours, or None when the cloud has none."""
+        return self.fields.get("rgb")
+
+    @property
+    def normals(self) -> np.ndarray | None:
+        """(N, 3) float64 normals from the ``normal_x/normal_y/normal_z`` fields, or None."""
+        names = ("normal_x", "normal_y", "normal_z")
+        if not all(k in self.fields for k in names):
+            return None
+        return np.stack([np.asarray(self.fields[k], dtype=np.float64).reshape(-1) for k in names], axis=1)
 
     def require_nonempty(self) -> "Cloud":
         if len(self.points) == 0:

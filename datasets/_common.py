@@ -1,0 +1,145 @@
+"""Helpers shared by the readers: file checks, atomic writes, finite filtering, packed-colour handling."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Iterator
+
+import numpy as np
+
+from .errors import MissingFileError, NonFiniteWarning, ShapeError, TooLargeError
+
+__all__ = [
+    "DEFAULT_MAX_POINTS",
+    "DEFAULT_MAX_FILE_MB",
+    "check_input_file",
+    "atomic_write",
+    "drop_nonfinite",
+    "unpack_rgb",
+    "pack_rgb_float",
+    "pack_rgba_uint",
+    "check_points_limit",
+]
+
+#: Same defaults as :class:`datasets.config.DatasetsConfig` (kept here so the core works without config).
+DEFAULT_MAX_POINTS = 50_000_000
+DEFAULT_MAX_FILE_MB = 4096.0
+
+
+def check_input_file(path: str | os.PathLike, *, max_file_mb: float | None = None, allow_dir: bool = False) -> Path:
+    """Return ``path`` as a Path after checking it exists, is a file (or a folder when allowed) and is not absurdly big.
+
+    Raises :class:`MissingFileError` / :class:`TooLargeError` naming the file.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise MissingFileError(f"{p}: no such file")
+    if p.is_dir():
+        if not allow_dir:
+            raise MissingFileError(f"{p}: is a folder, expected a file")
+        return p
+    limit = DEFAULT_MAX_FILE_MB if max_file_mb is None else max_file_mb
+    size_mb = p.stat().st_size / 2**20
+    if size_mb > limit:
+        raise TooLargeError(f"{p}: file is {size_mb:.1f} MB, above the limit of {limit:g} MB (datasets.max_file_mb)")
+    return p
+
+
+def check_points_limit(path: str | os.PathLike, n: int, max_points: int | None) -> None:
+    """Refuse a header/array that declares more than ``max_points`` points (absurd sizes), before allocating."""
+    limit = DEFAULT_MAX_POINTS if max_points is None else max_points
+    if n > limit:
+        raise TooLargeError(f"{path}: declares {n} points, above the limit of {limit} (datasets.max_points)")
+
+
+@contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``.
+
+    A failure half-way leaves any existing file at ``path`` untouched (nothing saved is lost).
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def drop_nonfinite(
+    points: np.ndarray, fields: dict[str, np.ndarray], *, source: str, warn: bool = True
+) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None, int]:
+    """Drop rows whose x, y or z is NaN/inf.
+
+    Parameters
+    ----------
+    points : (N, 3) float array.
+    fields : per-point arrays, first dimension N.
+
+    Returns
+    -------
+    points (M, 3) float64, fields (first dimension M), kept (N,) bool mask or None when nothing was dropped,
+    and the number dropped. Emits a :class:`NonFiniteWarning` naming ``source`` and the count when ``warn``.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ShapeError(f"{source}: points must have shape (N, 3), got {pts.shape}")
+    finite = np.isfinite(pts).all(axis=1)
+    n_bad = int(len(pts) - finite.sum())
+    if n_bad == 0:
+        return pts, fields, None, 0
+    if warn:
+        warnings.warn(
+            NonFiniteWarning(f"{source}: dropped {n_bad} of {len(pts)} points with NaN/inf coordinates"),
+            stacklevel=4,
+        )
+    return pts[finite], {k: v[finite] for k, v in fields.items()}, finite, n_bad
+
+
+def unpack_rgb(packed: np.ndarray, *, with_alpha: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Unpack PCL-style packed colour (a float32 or uint32 holding 0xAARRGGBB) into (N, 3) uint8 rgb (+ (N,) alpha)."""
+    a = np.ascontiguousarray(packed).reshape(-1)
+    if a.dtype.itemsize != 4:
+        # Packed colour is 4 bytes by definition; an 8-byte field holds a float value, not a packed colour.
+        a = a.astype(np.float32)
+    u = a.view(np.uint32)
+    rgb = np.stack([(u >> 16) & 0xFF, (u >> 8) & 0xFF, u & 0xFF], axis=1).astype(np.uint8)
+    alpha = ((u >> 24) & 0xFF).astype(np.uint8) if with_alpha else None
+    return rgb, alpha
+
+
+def _as_rgb_u8(rgb: np.ndarray, source: str) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 2 or rgb.shape[1] != 3:
+        raise ShapeError(f"{source}: field 'rgb' must have shape (N, 3), got {rgb.shape}")
+    if rgb.dtype != np.uint8:
+        if np.issubdtype(rgb.dtype, np.floating) and rgb.size and float(np.nanmax(rgb)) <= 1.0:
+            rgb = np.round(rgb * 255.0)  # colours in [0, 1]
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    return rgb
+
+
+def pack_rgba_uint(rgb: np.ndarray, alpha: np.ndarray | None = None, *, source: str = "cloud") -> np.ndarray:
+    """(N, 3) rgb (+ (N,) alpha) -> (N,) uint32 0xAARRGGBB (alpha 255 when not given)."""
+    c = _as_rgb_u8(rgb, source).astype(np.uint32)
+    a = np.full(len(c), 255, np.uint32) if alpha is None else np.asarray(alpha).astype(np.uint32)
+    return (a << 24) | (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+
+
+def pack_rgb_float(rgb: np.ndarray, *, source: str = "cloud") -> np.ndarray:
+    """(N, 3) rgb -> (N,) float32 holding 0x00RRGGBB bit-for-bit (PCL's ``rgb`` F 4 field)."""
+    c = _as_rgb_u8(rgb, source).astype(np.uint32)
+    return ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype(np.uint32).view(np.float32)

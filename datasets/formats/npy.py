@@ -1,0 +1,204 @@
+"""NumPy clouds.
+
+- ``.npy``: an (N, 3) or (N, >3) float array (columns beyond x y z become ``col3``...), an organized (H, W, 3)
+  array, or a structured array with ``x y z`` fields (other fields kept, packed ``rgb``/``rgba`` unpacked).
+- ``.npz`` (our cloud layout, documented in docs/datasets.md): ``points`` (N, 3) float64 (or ``xyz``), every other
+  array with first dimension N is a field of that name, and ``_ugm_meta`` (a JSON string: ``frame``,
+  ``organized_shape``). Organized clouds are stored as their full grid (NaN at dropped pixels).
+
+Arrays are read without pickle (``allow_pickle=False``); the header is checked before any data is loaded.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .._common import atomic_write, check_points_limit, unpack_rgb
+from ..errors import CorruptFileError, ShapeError
+from ..registry import CloudFormat, RawCloud, full_grid, register_cloud_format
+from ..types import Cloud
+
+__all__ = ["NpyFormat", "NpzFormat"]
+
+META_KEY = "_ugm_meta"
+
+
+def _npy_header(path: Path, f) -> tuple[tuple[int, ...], np.dtype]:
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    except Exception as e:
+        raise CorruptFileError(f"{path}: not a valid .npy array ({e})") from None
+    return tuple(shape), dtype
+
+
+def _load_checked(path: Path, f, size_left: int, max_points: int | None, what: str) -> np.ndarray:
+    """Read one .npy stream after checking its declared shape against the limit and the bytes available."""
+    start = f.tell()
+    shape, dtype = _npy_header(path, f)
+    if dtype.hasobject:
+        raise CorruptFileError(f"{path}: {what} holds Python objects (pickled data is refused)")
+    n = shape[0] if shape else 1
+    if len(shape) == 3:
+        n = shape[0] * shape[1]
+    check_points_limit(path, n, max_points)
+    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    have = size_left - (f.tell() - start)
+    if have < need:
+        raise CorruptFileError(f"{path}: {what} truncated: shape {shape} needs {need} bytes, found {have}")
+    f.seek(start)
+    try:
+        return np.lib.format.read_array(f, allow_pickle=False)
+    except Exception as e:
+        raise CorruptFileError(f"{path}: cannot read {what} ({e})") from None
+
+
+def _table_to_raw(path: Path, a: np.ndarray) -> RawCloud:
+    if a.dtype.names:
+        names = a.dtype.names
+        for axis in "xyz":
+            if axis not in names:
+                raise ShapeError(f"{path}: structured array has no '{axis}' field (has: {' '.join(names)})")
+        flat = a.reshape(-1)
+        pts = np.stack([flat[c].astype(np.float64) for c in "xyz"], axis=1)
+        fields: dict[str, np.ndarray] = {}
+        for k in names:
+            if k in "xyz":
+                continue
+            col = np.ascontiguousarray(flat[k])
+            if k in ("rgb", "rgba") and col.dtype.itemsize == 4 and col.ndim == 1:
+                rgb, alpha = unpack_rgb(col, with_alpha=k == "rgba")
+                fields["rgb"] = rgb
+                if alpha is not None:
+                    fields["alpha"] = alpha
+            else:
+                fields[k] = col
+        org = tuple(a.shape) if a.ndim == 2 else None
+        return RawCloud(pts, fields, org)  # type: ignore[arg-type]
+    if a.dtype.kind not in "fiu":
+        raise ShapeError(f"{path}: array of dtype {a.dtype} is not a point array")
+    if a.ndim == 3 and a.shape[2] >= 3:
+        h, w = a.shape[:2]
+        flat = a.reshape(h * w, a.shape[2]).astype(np.float64)
+        extra = {f"col{j}": flat[:, j].copy() for j in range(3, flat.shape[1])}
+        return RawCloud(np.ascontiguousarray(flat[:, :3]), extra, (h, w))
+    if a.ndim == 2 and a.shape[1] >= 3:
+        a = a.astype(np.float64)
+        extra = {f"col{j}": a[:, j].copy() for j in range(3, a.shape[1])}
+        return RawCloud(np.ascontiguousarray(a[:, :3]), extra, None)
+    raise ShapeError(f"{path}: expected an (N, 3) or (H, W, 3) point array, got shape {a.shape}")
+
+
+@register_cloud_format
+class NpyFormat(CloudFormat):
+    name = "npy"
+    suffixes = (".npy",)
+    description = "NumPy .npy: (N, 3+), (H, W, 3) or structured x y z [+ fields]"
+    write_encodings = ("npy",)
+
+    def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            a = _load_checked(path, f, size, max_points, "array")
+        raw = _table_to_raw(path, a)
+        raw.details = {"encoding": "npy", "shape": list(a.shape), "dtype": str(a.dtype)}
+        return raw
+
+    def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
+        # A structured array keeps the fields (each field one column; multi-valued fields as sub-arrays).
+        cols: list[tuple[str, np.ndarray]] = [("x", cloud.points[:, 0]), ("y", cloud.points[:, 1]), ("z", cloud.points[:, 2])]
+        for k, v in cloud.fields.items():
+            v = np.asarray(v)
+            if v.dtype.hasobject:
+                raise ShapeError(f"{path}: field '{k}' holds Python objects and cannot be written to .npy")
+            cols.append((k, v))
+        if len(cols) == 3:
+            arr = cloud.points
+        else:
+            dt = np.dtype([(k, v.dtype, v.shape[1:]) if v.ndim > 1 else (k, v.dtype) for k, v in cols])
+            arr = np.empty(len(cloud), dtype=dt)
+            for k, v in cols:
+                arr[k] = v
+        with atomic_write(path, "wb") as f:
+            np.save(f, arr, allow_pickle=False)
+
+
+@register_cloud_format
+class NpzFormat(CloudFormat):
+    name = "npz"
+    suffixes = (".npz",)
+    description = "NumPy .npz: points (N, 3) + one array per field + _ugm_meta JSON"
+    write_encodings = ("compressed", "uncompressed")
+
+    def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
+        try:
+            zf = zipfile.ZipFile(path)
+        except (zipfile.BadZipFile, OSError) as e:
+            raise CorruptFileError(f"{path}: not a valid .npz archive ({e})") from None
+        with zf:
+            members = {m.filename[:-4] if m.filename.endswith(".npy") else m.filename: m for m in zf.infolist()}
+            key = "points" if "points" in members else ("xyz" if "xyz" in members else None)
+            if key is None:
+                raise ShapeError(f"{path}: .npz has no 'points' (or 'xyz') array; keys: {', '.join(sorted(members))}")
+
+            def load(name: str) -> np.ndarray:
+                m = members[name]
+                try:
+                    with zf.open(m) as fh:
+                        buf = io.BytesIO(fh.read())
+                except (zipfile.BadZipFile, OSError, EOFError) as e:
+                    raise CorruptFileError(f"{path}: array '{name}' is corrupt ({e})") from None
+                return _load_checked(path, buf, m.file_size, max_points, f"array '{name}'")
+
+            pts = load(key)
+            meta: dict = {}
+            if META_KEY in members:
+                try:
+                    meta = json.loads(str(load(META_KEY)))
+                except json.JSONDecodeError as e:
+                    raise CorruptFileError(f"{path}: '{META_KEY}' is not valid JSON ({e})") from None
+            raw = _table_to_raw(path, pts)
+            n = len(raw.points)
+            for name in members:
+                if name in (key, META_KEY):
+                    continue
+                a = load(name)
+                if a.ndim == 0 or len(a) != n:
+                    if a.ndim >= 2 and raw.organized_shape and a.shape[:2] == raw.organized_shape:
+                        a = a.reshape((n,) + a.shape[2:])
+                    else:
+                        raise ShapeError(f"{path}: array '{name}' has shape {a.shape}, expected first dimension {n}")
+                raw.fields[name] = a
+        org = meta.get("organized_shape")
+        if org is not None:
+            h, w = int(org[0]), int(org[1])
+            if h * w != n:
+                raise CorruptFileError(f"{path}: organized_shape {h}x{w} does not match {n} points")
+            raw.organized_shape = (h, w)
+        raw.frame = str(meta.get("frame", raw.frame))
+        raw.details = {"encoding": "npz", "keys": sorted(members)}
+        return raw
+
+    def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
+        grid = full_grid(cloud)
+        pts, fields = grid if grid is not None else (cloud.points, dict(cloud.fields))
+        arrays: dict[str, np.ndarray] = {"points": np.asarray(pts, dtype=np.float64)}
+        for k, v in fields.items():
+            if k in ("points", "xyz", META_KEY):
+                raise ShapeError(f"{path}: field name '{k}' is reserved in our .npz layout")
+            v = np.asarray(v)
+            if v.dtype.hasobject:
+                raise ShapeError(f"{path}: field '{k}' holds Python objects and cannot be written to .npz")
+            arrays[k] = v
+        meta = {"frame": cloud.frame, "organized_shape": list(cloud.organized_shape) if grid is not None else None}
+        arrays[META_KEY] = np.array(json.dumps(meta))
+        with atomic_write(path, "wb") as f:
+            (np.savez_compressed if encoding != "uncompressed" else np.savez)(f, **arrays)

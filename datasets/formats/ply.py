@@ -1,0 +1,183 @@
+"""PLY (ascii / binary) through plyfile: the ``vertex`` element with every property kept.
+
+Colour properties (``red green blue`` or ``r g b`` or ``diffuse_*``) become ``rgb`` (N, 3) uint8 (+ ``alpha``);
+normals ``nx ny nz`` become ``normal_x normal_y normal_z`` (the PCL names, so :attr:`Cloud.normals` finds them);
+other properties keep their names and dtypes. Faces are counted (``details["faces"]``), not returned.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .._common import atomic_write, check_points_limit
+from ..errors import CorruptFileError, ShapeError
+from ..registry import CloudFormat, RawCloud, register_cloud_format
+from ..types import Cloud
+
+__all__ = ["PlyFormat"]
+
+_COLOUR_SETS = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
+_NORMALS = {"nx": "normal_x", "ny": "normal_y", "nz": "normal_z"}
+_PLY_SIZES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+}
+
+
+def _precheck(path: Path, max_points: int | None) -> dict:
+    """Read the header ourselves: refuse absurd element counts and truncated binary bodies before plyfile runs."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if not head.startswith(b"ply"):
+        raise CorruptFileError(f"{path}: not a PLY file (no 'ply' magic)")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise CorruptFileError(f"{path}: PLY header has no end_header (truncated or not a PLY file)")
+    text = head[:end].decode("ascii", errors="replace")
+    body_start = end + len(b"end_header")
+    # The body starts after the line break that ends `end_header`.
+    while body_start < len(head) and head[body_start : body_start + 1] in (b"\r", b"\n"):
+        body_start += 1
+        if head[body_start - 1 : body_start] == b"\n":
+            break
+    fmt = re.search(r"^format\s+(\S+)", text, re.M)
+    elements: list[tuple[str, int, list[str]]] = []
+    for line in text.splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "element" and len(parts) == 3:
+            try:
+                elements.append((parts[1], int(parts[2]), []))
+            except ValueError:
+                raise CorruptFileError(f"{path}: PLY element count is not an integer: {line!r}") from None
+        elif parts[0] == "property" and elements:
+            elements[-1][2].append(line)
+    vertex = [e for e in elements if e[0] == "vertex"]
+    if not vertex:
+        raise CorruptFileError(f"{path}: PLY has no 'vertex' element")
+    n_vertex = vertex[0][1]
+    check_points_limit(path, n_vertex, max_points)
+    info = {"encoding": fmt.group(1) if fmt else "?", "elements": {e[0]: e[1] for e in elements}}
+    # For binary files whose elements have only fixed-size properties the body size is known exactly.
+    if fmt and fmt.group(1).startswith("binary"):
+        total = 0
+        fixed = True
+        for _, count, props in elements:
+            rec = 0
+            for p in props:
+                pp = p.split()
+                if pp[1] == "list" or pp[1] not in _PLY_SIZES:
+                    fixed = False
+                    break
+                rec += _PLY_SIZES[pp[1]]
+            if not fixed:
+                break
+            total += rec * count
+        if fixed:
+            have = path.stat().st_size - body_start
+            if have < total:
+                raise CorruptFileError(
+                    f"{path}: PLY binary data truncated: the header declares {total} bytes, found {have}"
+                )
+    return info
+
+
+@register_cloud_format
+class PlyFormat(CloudFormat):
+    name = "ply"
+    suffixes = (".ply",)
+    description = "PLY ascii/binary (vertex element; every property kept)"
+    write_encodings = ("binary_little_endian", "ascii")
+
+    def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
+        from plyfile import PlyData
+
+        info = _precheck(path, max_points)
+        try:
+            ply = PlyData.read(str(path), mmap=False)
+        except Exception as e:  # plyfile raises several types (PlyParseError, ValueError, struct errors)
+            raise CorruptFileError(f"{path}: cannot parse PLY ({type(e).__name__}: {e})") from None
+        try:
+            v = ply["vertex"].data
+        except KeyError:
+            raise CorruptFileError(f"{path}: PLY has no 'vertex' element") from None
+        names = list(v.dtype.names or ())
+        for axis in "xyz":
+            if axis not in names:
+                raise CorruptFileError(f"{path}: PLY vertex has no '{axis}' property (has: {' '.join(names)})")
+        points = np.stack([np.asarray(v[a], dtype=np.float64) for a in "xyz"], axis=1)
+        fields: dict[str, np.ndarray] = {}
+        used = {"x", "y", "z"}
+        for trio in _COLOUR_SETS:
+            if all(c in names for c in trio):
+                fields["rgb"] = np.stack([_to_u8(v[c]) for c in trio], axis=1)
+                used.update(trio)
+                alpha = "alpha" if "alpha" in names else ("a" if trio[0] == "r" and "a" in names else None)
+                if alpha:
+                    fields["alpha"] = _to_u8(v[alpha])
+                    used.add(alpha)
+                break
+        for k in names:
+            if k in used:
+                continue
+            col = v[k]
+            if col.dtype == object:  # a list property on vertices: keep as an object array of arrays
+                fields[k] = np.asarray(col)
+            else:
+                fields[_NORMALS.get(k, k)] = np.ascontiguousarray(col).astype(col.dtype.newbyteorder("="))
+        faces = sum(len(ply[e].data) for e in ("face",) if e in [el.name for el in ply.elements])
+        info["faces"] = int(faces)
+        return RawCloud(points, fields, None, details=info)
+
+    def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
+        from plyfile import PlyData, PlyElement
+
+        n = len(cloud)
+        cols: list[tuple[str, np.ndarray]] = [
+            ("x", cloud.points[:, 0].astype(np.float32)),
+            ("y", cloud.points[:, 1].astype(np.float32)),
+            ("z", cloud.points[:, 2].astype(np.float32)),
+        ]
+        back = {v: k for k, v in _NORMALS.items()}
+        for k, a in cloud.fields.items():
+            a = np.asarray(a)
+            if k == "rgb":
+                if a.ndim != 2 or a.shape[1] != 3:
+                    raise ShapeError(f"{path}: field 'rgb' must have shape (N, 3), got {a.shape}")
+                c = a if a.dtype == np.uint8 else np.clip(a, 0, 255).astype(np.uint8)
+                cols += [("red", c[:, 0]), ("green", c[:, 1]), ("blue", c[:, 2])]
+            elif k == "alpha":
+                cols.append(("alpha", a.astype(np.uint8)))
+            elif a.ndim == 1 and a.dtype.kind in "fuib":
+                cols.append((back.get(k, k), a.astype(np.uint8) if a.dtype == np.bool_ else a))
+            elif a.ndim == 2 and a.dtype.kind in "fui":
+                # Multi-valued fields (e.g. descriptors) become name_0, name_1, ...
+                cols += [(f"{k}_{j}", a[:, j]) for j in range(a.shape[1])]
+            else:
+                raise ShapeError(f"{path}: field '{k}' with shape {a.shape} and dtype {a.dtype} cannot be written to PLY")
+        dt = np.dtype([(nm, a.dtype.newbyteorder("<") if a.dtype.itemsize > 1 else a.dtype) for nm, a in cols])
+        rec = np.empty(n, dtype=dt)
+        for nm, a in cols:
+            rec[nm] = a
+        el = PlyElement.describe(rec, "vertex")
+        text = encoding == "ascii"
+        with atomic_write(path, "wb") as f:
+            PlyData([el], text=text, byte_order="<").write(f)
+
+
+def _to_u8(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype == np.uint8:
+        return a.copy()
+    if a.dtype.kind == "f":
+        # Float colours are in [0, 1] by the usual convention (meshes exported by Blender, Open3D).
+        scale = 255.0 if a.size == 0 or float(np.nanmax(a)) <= 1.0 else 1.0
+        return np.clip(np.round(a * scale), 0, 255).astype(np.uint8)
+    if a.dtype.itemsize > 1:
+        # 16-bit colours: keep the top byte.
+        return (a.astype(np.uint32) >> (8 * (a.dtype.itemsize - 1))).astype(np.uint8) if a.max(initial=0) > 255 else a.astype(np.uint8)
+    return a.astype(np.uint8)
