@@ -1,0 +1,156 @@
+"""Harness: a real ``ugm serve`` process on loopback for the service tests.
+
+The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus two test-only heavy routes
+(``/test/block`` waits on a gate the test opens with ``/test/release``; ``/test/sleep`` sleeps), added in a
+launcher script so the product carries no test routes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import httpx
+import yaml
+
+API_KEY = "test-key-0123456789"
+OTHER_KEY = "second-key-abcdefgh"
+
+LAUNCHER = textwrap.dedent(
+    """
+    import sys, threading, time
+    from fastapi import Request
+    from ugm.config import load_config
+    from ugm.service.server import serve
+
+    cfg = load_config(sys.argv[1])
+    try:
+        from ugm.service.app import create_app
+        app = create_app(cfg)
+    except ImportError:  # before the app module exists: the hardening on a bare app
+        from fastapi import FastAPI
+        from ugm.service.hardening import install
+        app = FastAPI(title="ugm")
+        @app.get("/health")
+        async def health():
+            return {"status": "ok"}
+        install(app, cfg.service)
+
+    GATE = threading.Event()
+
+    @app.post("/test/block")
+    async def block(request: Request):
+        return {"released": await request.app.state.heavy.run("test", GATE.wait, 30.0)}
+
+    @app.post("/test/release")
+    async def release():
+        GATE.set()
+        return {"ok": True}
+
+    @app.post("/test/sleep")
+    async def sleep(request: Request, s: float = 1.0):
+        def work():
+            time.sleep(s)
+            request.app.state.audit.record("test_sleep_done", s=s)
+            return s
+        return {"slept": await request.app.state.heavy.run("test", work)}
+
+    serve(cfg, app=app)
+    """
+)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    proc: subprocess.Popen
+    url: str
+    workdir: Path
+    log_path: Path
+    audit_path: Path
+    config_path: Path
+
+    def client(self, key: str | None = API_KEY, **kw) -> httpx.Client:
+        headers = {"X-API-Key": key} if key else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=kw.pop("timeout", 30.0), **kw)
+
+    def log_text(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+
+def write_config(workdir: Path, **service) -> Path:
+    cfg = {
+        "service": {
+            "host": "127.0.0.1",
+            "port": free_port(),
+            "api_keys": [API_KEY, OTHER_KEY],
+            "audit_log": str(workdir / "audit.jsonl"),
+            "log_format": "json",
+            **service,
+        }
+    }
+    path = workdir / "service.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def start_server(workdir: Path, *, wait_s: float = 60.0, **service) -> Server:
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = write_config(workdir, **service)
+    cfg = yaml.safe_load(cfg_path.read_text())["service"]
+    launcher = workdir / "launch.py"
+    launcher.write_text(LAUNCHER)
+    log_path = workdir / "server.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, str(launcher), str(cfg_path)], stdout=log, stderr=subprocess.STDOUT, env=env,
+            cwd=workdir,
+        )
+    url = f"http://127.0.0.1:{cfg['port']}"
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{log_path.read_text()}")
+        try:
+            if httpx.get(url + "/health", timeout=1.0).status_code == 200:
+                return Server(proc, url, workdir, log_path, Path(cfg["audit_log"]), cfg_path)
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    proc.kill()
+    raise RuntimeError(f"server did not come up in {wait_s} s:\n{log_path.read_text()}")
+
+
+@contextmanager
+def running_server(workdir: Path, **service) -> Iterator[Server]:
+    srv = start_server(workdir, **service)
+    try:
+        yield srv
+    finally:
+        srv.stop()

@@ -1,0 +1,120 @@
+"""API key on every endpoint but /health, keys never logged, loopback bind unless configured."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+import pytest
+import websockets
+from websockets.exceptions import InvalidStatus
+from service_harness import API_KEY, OTHER_KEY, start_server
+
+from ugm.config import load_config
+from ugm.service.security import ServiceSecurityError, check_bind, is_loopback, validate_keys
+
+
+def _paths(server) -> list[tuple[str, str]]:
+    with server.client() as c:
+        schema = c.get("/openapi.json").json()
+    out = []
+    for path, ops in schema["paths"].items():
+        for method in ops:
+            out.append((method.upper(), path.replace("{", "").replace("}", "")))
+    return out
+
+
+def test_health_is_public(server):
+    r = httpx.get(server.url + "/health")
+    assert r.status_code == 200
+
+
+def test_every_other_endpoint_needs_the_key(server):
+    paths = _paths(server) + [("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/no/such/route")]
+    assert len(paths) > 5
+    for method, path in paths:
+        if path == "/health":
+            continue
+        for headers in ({}, {"X-API-Key": "wrong-key-123456"}, {"X-API-Key": API_KEY[:-1]}):
+            r = httpx.request(method, server.url + path, headers=headers, timeout=10)
+            assert r.status_code == 401, (method, path, headers, r.status_code)
+            body = r.json()
+            assert body["error"] == "unauthorized" and body["detail"], body
+
+
+def test_both_configured_keys_work(server):
+    for key in (API_KEY, OTHER_KEY):
+        with server.client(key) as c:
+            assert c.get("/metrics").status_code == 200
+
+
+def test_openapi_declares_the_key_scheme(server):
+    with server.client() as c:
+        schema = c.get("/openapi.json").json()
+    assert schema["components"]["securitySchemes"]["ApiKey"] == {"type": "apiKey", "in": "header", "name": "X-API-Key"}
+    for path, ops in schema["paths"].items():
+        for op in ops.values():
+            assert ("security" in op) == (path != "/health"), path
+
+
+def test_websocket_needs_the_key(server):
+    url = server.url.replace("http://", "ws://") + "/v1/monitor/sessions/x/stream"
+
+    async def attempt():
+        async with websockets.connect(url, open_timeout=5):
+            pass
+
+    with pytest.raises(InvalidStatus) as e:
+        asyncio.run(attempt())
+    assert e.value.response.status_code == 403
+
+
+def test_keys_never_reach_the_log_or_the_audit(server):
+    with server.client() as c:
+        c.get("/metrics")
+        c.post("/v1/align", json={"cloud_id": "nope", "template": "valve", "hint": {"translation_m": [0, 0, 1],
+                                                                                 "quaternion_xyzw": [0, 0, 0, 1]}})
+    httpx.get(server.url + "/metrics", headers={"X-API-Key": "attacker-guess-1"})
+    log = server.log_text()
+    assert '"route": "/metrics"' in log  # the access log is there...
+    for secret in (API_KEY, OTHER_KEY, "attacker-guess-1"):
+        assert secret not in log  # ...without any key
+        if server.audit_path.exists():
+            assert secret not in server.audit_path.read_text()
+    # Access lines are JSON objects and name the key by position only.
+    lines = [json.loads(x) for x in log.splitlines() if x.startswith("{") and '"request"' in x]
+    ids = {ln.get("key_id") for ln in lines if ln.get("route") == "/metrics" and ln["status"] == 200}
+    assert "key#1" in ids and ids <= {"key#1", "key#2"}, ids
+
+
+def test_key_rules():
+    with pytest.raises(ServiceSecurityError, match="no API key"):
+        validate_keys([])
+    with pytest.raises(ServiceSecurityError, match="at least"):
+        validate_keys(["short"])
+    assert validate_keys(["long-enough-key"]) == ("long-enough-key",)
+
+
+def test_key_from_environment():
+    cfg = load_config(env={"UGM_API_KEY": "env-key-987654321"})
+    assert cfg.service.api_keys == ["env-key-987654321"]
+
+
+def test_bind_rules():
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10")
+    check_bind("127.0.0.1", allow_public=False)
+    with pytest.raises(ServiceSecurityError, match="allow_public_bind"):
+        check_bind("0.0.0.0", allow_public=False)
+    check_bind("0.0.0.0", allow_public=True)
+
+
+def test_server_refuses_to_start_without_a_key(tmp_path):
+    with pytest.raises(RuntimeError, match="no API key"):
+        start_server(tmp_path, api_keys=[], wait_s=30)
+
+
+def test_server_refuses_public_bind_without_consent(tmp_path):
+    with pytest.raises(RuntimeError, match="allow_public_bind"):
+        start_server(tmp_path, host="0.0.0.0", wait_s=30)
