@@ -33,3 +33,7 @@ class TooLargeError(DatasetError):
 
 class NonFiniteWarning(UserWarning):
     """NaN/inf points were dropped; the message says how many."""
+
+
+class UnknownTopicError(DatasetError):
+    """A bag has no such topic, or the topic holds another message type; the message lists the topics."""

@@ -135,6 +135,12 @@ def detect_cloud_format(path: str | os.PathLike) -> CloudFormat:
             return a
     known = sorted({s for a in _REGISTRY.values() for s in a.suffixes})
     what = f"suffix '{suf}'" if suf else "no suffix"
+    if suf in (".png", ".tif", ".tiff", ".exr"):
+        raise UnknownFormatError(
+            f"{p}: an image is not a cloud by itself: a depth image needs intrinsics; call "
+            "datasets.depth_to_cloud(path, intrinsics, depth_scale), pass format='tum_depth' (TUM, 640x480 Kinect), "
+            "or use a BOP layout (<scene>/depth/<im>.png beside scene_camera.json)"
+        )
     raise UnknownFormatError(
         f"{p}: unknown cloud format ({what}); known suffixes: {' '.join(known)}; or pass format= one of "
         f"{', '.join(sorted(_REGISTRY))}"

@@ -1,3 +1,3 @@
 """Built-in cloud format adapters, one module each. Importing this package registers them."""
 
-from . import npy, pcd, ply, xyz  # noqa: F401
+from . import bag, depthimg, npy, pcd, ply, xyz  # noqa: F401
