@@ -88,6 +88,8 @@ def _solve_from(robot, data, q0, targets, *, tol_m, tol_rad, max_iter, damping, 
     m = 6 * len(targets)
     J = np.empty((m, n))
     e = np.empty(m)
+    prev = np.inf
+    stall = 0
     for it in range(max_iter):
         pin.forwardKinematics(model, data, q)
         emax_m = emax_r = 0.0
@@ -99,6 +101,12 @@ def _solve_from(robot, data, q0, targets, *, tol_m, tol_rad, max_iter, damping, 
             emax_r = max(emax_r, float(np.linalg.norm(err[3:])))
         if emax_m <= tol_m and emax_r <= tol_rad:
             return q, emax_m, emax_r, it, True
+        # Give up early on a start that stalls (a joint limit or a far local minimum): restarts are cheaper.
+        cur = emax_m + 0.1 * emax_r
+        stall = stall + 1 if cur > 0.95 * prev else 0
+        if stall >= 8:
+            return q, emax_m, emax_r, it, False
+        prev = min(prev, cur)
         pin.computeJointJacobians(model, data, q)
         for k, (fid, M_t) in enumerate(targets):
             Jk = pin.getFrameJacobian(model, data, fid, pin.LOCAL)

@@ -1,0 +1,398 @@
+"""Path search: OMPL for free motions (RRTConnect and others by name) with simplification; for motions under a
+pose constraint, pose-path continuation with Newton projection, CBiRRT (our implementation), or OMPL's
+ProjectedStateSpace (kept as an option; see docs/planning.md for the measured comparison).
+
+Paths are (K, J) float64 joint waypoints (rad/m) in the robot's ``joint_names`` order; consecutive waypoints are
+joined by straight joint-space segments. ``validity(q) -> bool`` is a collision + limits check
+(:meth:`planning.collision.CollisionScene.is_valid`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Literal, Sequence
+
+import numpy as np
+
+from geometry import Transform
+
+from .constraints import ConstraintSet
+from .errors import InputError, PlanningFailed
+
+__all__ = [
+    "OMPL_PLANNERS",
+    "densify",
+    "segment_valid",
+    "path_valid",
+    "plan_free",
+    "follow_pose_path",
+    "plan_cbirrt",
+    "plan_ompl_projected",
+    "shortcut",
+]
+
+OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "KPIECE1", "BKPIECE1", "LBKPIECE1", "EST", "BiEST", "SBL",
+                 "LazyRRT", "BITstar", "InformedRRTstar", "STRIDE", "PDST", "FMT")
+
+#: Joint-space resolution of motion checks: 1 degree, the benchmark's dense-check step.
+DEFAULT_RESOLUTION_RAD = np.deg2rad(1.0)
+
+
+def densify(path: np.ndarray, max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> np.ndarray:
+    """Insert linear points so no joint moves more than ``max_step_rad`` between consecutive waypoints."""
+    path = np.asarray(path, dtype=np.float64)
+    out = [path[0]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(np.abs(b - a).max() / max_step_rad)))
+        for s in np.arange(1, n + 1) / n:
+            out.append(a + s * (b - a))
+    return np.asarray(out)
+
+
+def segment_valid(validity: Callable[[np.ndarray], bool], a: np.ndarray, b: np.ndarray,
+                  max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> bool:
+    """Check the straight joint-space motion a -> b every ``max_step_rad`` (end point included, start excluded).
+
+    Points are visited in bisection order, so a blocked motion is usually found early.
+    """
+    n = max(1, int(np.ceil(np.abs(b - a).max() / max_step_rad)))
+    if not validity(b):
+        return False
+    order = _bisection_order(n)
+    for k in order:
+        if not validity(a + (k / n) * (b - a)):
+            return False
+    return True
+
+
+def _bisection_order(n: int) -> list[int]:
+    """Interior indices 1..n-1 in breadth-first midpoint order (coarse to fine)."""
+    from collections import deque
+
+    out: list[int] = []
+    todo = deque([(0, n)])
+    while todo:
+        lo, hi = todo.popleft()
+        if hi - lo < 2:
+            continue
+        mid = (lo + hi) // 2
+        out.append(mid)
+        todo.append((lo, mid))
+        todo.append((mid, hi))
+    return out
+
+
+def path_valid(validity, path: np.ndarray, max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> bool:
+    return validity(path[0]) and all(segment_valid(validity, a, b, max_step_rad) for a, b in zip(path[:-1], path[1:]))
+
+
+def shortcut(validity, path: np.ndarray, rng: np.random.Generator, *, iterations: int = 60,
+             max_step_rad: float = DEFAULT_RESOLUTION_RAD, deadline: float | None = None) -> np.ndarray:
+    """Random shortcutting: replace a sub-path by a straight motion when that motion is valid."""
+    path = [np.asarray(p, float) for p in path]
+    for _ in range(iterations):
+        if len(path) < 3 or (deadline is not None and time.perf_counter() > deadline):
+            break
+        i, j = sorted(rng.choice(len(path), 2, replace=False))
+        if j - i < 2:
+            continue
+        if segment_valid(validity, path[i], path[j], max_step_rad):
+            path = path[: i + 1] + path[j:]
+    return np.asarray(path)
+
+
+def _ompl_quiet():
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LOG_ERROR)
+
+
+def plan_free(
+    robot,
+    validity: Callable[[np.ndarray], bool],
+    q_start: np.ndarray,
+    q_goal: np.ndarray,
+    *,
+    planner: str = "RRTConnect",
+    budget_s: float = 5.0,
+    seed: int = 0,
+    resolution_rad: float = DEFAULT_RESOLUTION_RAD,
+    simplify: bool = True,
+) -> np.ndarray:
+    """A collision-free joint path q_start -> q_goal, (K, J); raises :class:`PlanningFailed` within ``budget_s``.
+
+    The straight motion is tried first (often valid near the task); otherwise OMPL ``planner`` searches in the
+    joint box with motions checked every ``resolution_rad``, then the path is simplified (OMPL's simplifier,
+    then random shortcuts) and re-checked densely.
+    """
+    q_start = robot.check_q(q_start, "q_start")
+    q_goal = robot.check_q(q_goal, "q_goal")
+    if planner not in OMPL_PLANNERS:
+        raise InputError(f"unknown planner '{planner}'; choose one of {', '.join(OMPL_PLANNERS)}")
+    t0 = time.perf_counter()
+    if not validity(q_start):
+        raise PlanningFailed("free motion: the start configuration is in collision or outside the joint limits")
+    if not validity(q_goal):
+        raise PlanningFailed("free motion: the goal configuration is in collision or outside the joint limits")
+    if segment_valid(validity, q_start, q_goal, resolution_rad):
+        return np.stack([q_start, q_goal])
+
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    _ompl_quiet()
+    ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+    n = robot.n_joints
+    space = ob.RealVectorStateSpace(n)
+    bounds = ob.RealVectorBounds(n)
+    for i in range(n):
+        bounds.setLow(i, float(robot.lower[i]))
+        bounds.setHigh(i, float(robot.upper[i]))
+    space.setBounds(bounds)
+    ss = og.SimpleSetup(space)
+    buf = np.empty(n)
+
+    def ok(state) -> bool:
+        for i in range(n):
+            buf[i] = state[i]
+        return bool(validity(buf))
+
+    ss.setStateValidityChecker(ok)
+    si = ss.getSpaceInformation()
+    # OMPL checks motions by L2 distance; an L2 step of resolution_rad bounds every joint's step by it.
+    si.setStateValidityCheckingResolution(float(resolution_rad / space.getMaximumExtent()))
+    start, goal = space.allocState(), space.allocState()
+    for i in range(n):
+        start[i] = float(q_start[i])
+        goal[i] = float(q_goal[i])
+    ss.setStartAndGoalStates(start, goal)
+    pl = getattr(og, planner)(si)
+    ss.setPlanner(pl)
+    remaining = budget_s - (time.perf_counter() - t0)
+    if remaining <= 0:
+        raise PlanningFailed("free motion: no time left in the budget")
+    status = ss.solve(float(remaining) * 0.8)
+    if not ss.haveExactSolutionPath():
+        raise PlanningFailed(f"free motion: {planner} found no path within {budget_s:.1f} s ({status})")
+    if simplify:
+        ss.simplifySolution(max(0.01, 0.3 * (budget_s - (time.perf_counter() - t0))))
+    p = ss.getSolutionPath()
+    path = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
+    rng = np.random.default_rng(seed)
+    if simplify:
+        path = shortcut(validity, path, rng, deadline=t0 + budget_s)
+    if not path_valid(validity, path, resolution_rad):
+        raise PlanningFailed("free motion: the simplified path failed the dense re-check")
+    return path
+
+
+def follow_pose_path(
+    robot,
+    validity: Callable[[np.ndarray], bool],
+    q_start: np.ndarray,
+    poses: Callable[[float], Sequence[Transform]],
+    *,
+    frames: Sequence[str] | None = None,
+    n_steps: int,
+    max_joint_step_rad: float = 0.1,
+    tol_m: float = 1e-5,
+    tol_rad: float = 1e-5,
+    max_iter: int = 30,
+) -> np.ndarray:
+    """Continuation: track hand poses ``poses(s)`` (one per frame) for s = 0 .. 1 in ``n_steps`` steps, projecting
+    each step from the previous configuration (damped Newton on the pose residual, joint limits enforced).
+    Returns (n_steps + 1, J); row 0 is ``q_start``.
+
+    Raises :class:`PlanningFailed` when a step does not converge, jumps more than ``max_joint_step_rad`` in a joint
+    (a branch switch) or the straight motion between steps is not valid.
+    """
+    import pinocchio as pin
+
+    from .kinematics import _solve_from
+
+    frames = list(robot.tool_frames[: len(poses(0.0))]) if frames is None else list(frames)
+    fids = [robot.frame_id(f) for f in frames]
+    data = robot.new_data()
+    q = robot.check_q(q_start, "q_start")
+    path = [q]
+    for k in range(1, n_steps + 1):
+        s = k / n_steps
+        targets = [(fid, pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))) for fid, T in zip(fids, poses(s))]
+        qn, _, _, _, ok = _solve_from(robot, data, q, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter,
+                                      damping=1e-6, step_limit=0.3)
+        if not ok:
+            raise PlanningFailed(f"pose path: projection did not converge at s = {s:.3f}")
+        if np.abs(qn - q).max() > max_joint_step_rad:
+            raise PlanningFailed(f"pose path: joint jump of {np.abs(qn - q).max():.2f} rad at s = {s:.3f}")
+        if not segment_valid(validity, q, qn):
+            raise PlanningFailed(f"pose path: collision or joint limit at s = {s:.3f}")
+        path.append(qn)
+        q = qn
+    return np.asarray(path)
+
+
+def _constrained_extend(cs: ConstraintSet, validity, q_from, q_to, step_rad):
+    """CBiRRT extend: step from q_from towards q_to, projecting every step; returns the new projected states."""
+    out = []
+    q = q_from
+    for _ in range(50):
+        d = q_to - q
+        dist = float(np.abs(d).max())
+        if dist < 1e-3:
+            break
+        qs = q + d * min(1.0, step_rad / dist)
+        qp = cs.project(qs)
+        if qp is None:
+            break
+        # Progress check: the projection must bring us closer to the target and not jump.
+        if np.abs(qp - q).max() > 2 * step_rad or np.abs(q_to - qp).max() >= dist - 1e-6:
+            break
+        if not _constrained_segment_ok(cs, validity, q, qp):
+            break
+        out.append(qp)
+        q = qp
+    return out
+
+
+def _constrained_segment_ok(cs, validity, a, b, step=DEFAULT_RESOLUTION_RAD, tol_m=1e-3, tol_rad=np.deg2rad(0.5)):
+    """The straight motion a -> b stays valid and close to the constraint (checked every ``step``)."""
+    n = max(1, int(np.ceil(np.abs(b - a).max() / step)))
+    for k in range(1, n + 1):
+        q = a + (k / n) * (b - a)
+        if not validity(q):
+            return False
+        if k < n:
+            em, er = cs.errors(q)
+            if em > tol_m or er > tol_rad:
+                return False
+    return True
+
+
+def plan_cbirrt(
+    robot,
+    validity: Callable[[np.ndarray], bool],
+    constraints: ConstraintSet,
+    q_start: np.ndarray,
+    q_goals: Sequence[np.ndarray],
+    *,
+    budget_s: float = 5.0,
+    seed: int = 0,
+    step_rad: float = 0.05,
+) -> np.ndarray:
+    """CBiRRT (Berenson 2009): bidirectional RRT in joint space whose every extension is projected onto the
+    constraint set; trees from ``q_start`` and the goal configurations grow towards random samples and each
+    other. Returns a path whose consecutive waypoints are at most ~``2 step_rad`` apart, all on the constraint."""
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    ta = [np.asarray(q_start, float)]
+    pa = [-1]
+    tb = [np.asarray(g, float) for g in q_goals]
+    pb = [-1] * len(tb)
+    trees = [(ta, pa), (tb, pb)]
+    swap = False
+    while time.perf_counter() - t0 < budget_s:
+        (A, PA), (B, PB) = trees if not swap else trees[::-1]
+        q_rand = robot.random_configuration(rng)
+        near = int(np.argmin(np.abs(np.asarray(A) - q_rand).max(axis=1)))
+        new = _constrained_extend(constraints, validity, A[near], q_rand, step_rad)
+        parent = near
+        for q in new:
+            A.append(q)
+            PA.append(parent)
+            parent = len(A) - 1
+        if new:
+            q_new = A[-1]
+            nb = int(np.argmin(np.abs(np.asarray(B) - q_new).max(axis=1)))
+            conn = _constrained_extend(constraints, validity, B[nb], q_new, step_rad)
+            parent_b = nb
+            for q in conn:
+                B.append(q)
+                PB.append(parent_b)
+                parent_b = len(B) - 1
+            end_b = B[parent_b]
+            if np.abs(end_b - q_new).max() < 1e-3 or (conn and _constrained_segment_ok(constraints, validity, end_b, q_new)
+                                                    and np.abs(end_b - q_new).max() < 2 * step_rad):
+                # Joined: walk both trees back to their roots.
+                ia, ib = len(A) - 1, parent_b
+                pa_path, pb_path = [], []
+                while ia != -1:
+                    pa_path.append(A[ia])
+                    ia = PA[ia]
+                while ib != -1:
+                    pb_path.append(B[ib])
+                    ib = PB[ib]
+                first, second = (pa_path[::-1], pb_path) if not swap else (pb_path[::-1], pa_path)
+                return np.asarray(first + second)
+        swap = not swap
+    raise PlanningFailed(f"constrained motion: CBiRRT found no path within {budget_s:.1f} s")
+
+
+def plan_ompl_projected(
+    robot,
+    validity: Callable[[np.ndarray], bool],
+    constraints: ConstraintSet,
+    q_start: np.ndarray,
+    q_goal: np.ndarray,
+    *,
+    budget_s: float = 5.0,
+    seed: int = 0,
+    planner: str = "RRTConnect",
+    delta: float = 0.05,
+) -> np.ndarray:
+    """OMPL's ProjectedStateSpace with our constraint (Python callbacks for F(q) and its Jacobian).
+
+    In OMPL 2.0.1's nanobind bindings this works only with states filled through ``state.copy([...])``;
+    indexing a constrained state from Python is not supported. Kept as an option and measured against
+    continuation and CBiRRT (docs/planning.md); run it in a subprocess if you distrust the bindings.
+    """
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    _ompl_quiet()
+    ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+    n = robot.n_joints
+    m = constraints.dim
+    cs = constraints
+
+    class _C(ob.Constraint):
+        def __init__(self):
+            super().__init__(n, m, 1e-4)
+
+        def function(self, x, out):
+            out[:] = cs.residual(np.asarray(x))
+
+        def jacobian(self, x, out):
+            out[:, :] = cs.jacobian(np.asarray(x))
+
+    space = ob.RealVectorStateSpace(n)
+    bounds = ob.RealVectorBounds(n)
+    for i in range(n):
+        bounds.setLow(i, float(robot.lower[i]))
+        bounds.setHigh(i, float(robot.upper[i]))
+    space.setBounds(bounds)
+    con = _C()
+    css = ob.ProjectedStateSpace(space, con)
+    csi = ob.ConstrainedSpaceInformation(css)
+    css.setDelta(delta)
+    ss = og.SimpleSetup(csi)
+    buf = np.empty(n)
+
+    def ok(state) -> bool:
+        v = css.copyToReals(state) if hasattr(css, "copyToReals") else None
+        buf[:] = v
+        return bool(validity(buf))
+
+    ss.setStateValidityChecker(ok)
+    start, goal = css.allocState(), css.allocState()
+    start.copy([float(x) for x in q_start])
+    goal.copy([float(x) for x in q_goal])
+    ss.setStartAndGoalStates(start, goal)
+    ss.setPlanner(getattr(og, planner)(csi))
+    ss.solve(float(budget_s))
+    if not ss.haveExactSolutionPath():
+        raise PlanningFailed(f"constrained motion: OMPL ProjectedStateSpace found no path within {budget_s:.1f} s")
+    p = ss.getSolutionPath()
+    p.interpolate()
+    return np.array([css.copyToReals(p.getState(k)) for k in range(p.getStateCount())])

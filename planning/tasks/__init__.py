@@ -1,0 +1,1 @@
+"""Tasks built on the planning core (the valve task)."""
