@@ -20,7 +20,18 @@ from .objects import (
     object_mesh,
     object_spec,
 )
-from .scene import LABEL_BACKGROUND, LABEL_OBJECT, PRIMITIVES, Background, Scene, SceneError, make_scene, scene_rng
+from .io import SceneFileError, draw_scene, load_scene, save_scene, scene_to_dict
+from .scene import (
+    LABEL_BACKGROUND,
+    LABEL_OBJECT,
+    PRIMITIVES,
+    Background,
+    Scene,
+    SceneError,
+    distractor_mesh,
+    make_scene,
+    scene_rng,
+)
 
 __all__ = [
     "OBJECTS",
@@ -40,7 +51,13 @@ __all__ = [
     "SceneError",
     "Background",
     "make_scene",
+    "distractor_mesh",
     "scene_rng",
+    "save_scene",
+    "load_scene",
+    "scene_to_dict",
+    "draw_scene",
+    "SceneFileError",
     "LABEL_BACKGROUND",
     "LABEL_OBJECT",
     "PRIMITIVES",

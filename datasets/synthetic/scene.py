@@ -18,7 +18,7 @@ How a scene is laid out (all random draws from one generator seeded by ``(seed, 
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -30,7 +30,7 @@ from ..types import Cloud, Intrinsics
 from .camera import KinectNoise, depth_to_points, project_bbox_pixels, render_depth, render_ids
 from .objects import OBJECTS, ObjectSpec, _build, check_object_name, object_spec
 
-__all__ = ["Scene", "SceneError", "make_scene", "Background", "LABEL_BACKGROUND", "LABEL_OBJECT", "PRIMITIVES"]
+__all__ = ["Scene", "SceneError", "make_scene", "distractor_mesh", "Background", "LABEL_BACKGROUND", "LABEL_OBJECT", "PRIMITIVES"]
 
 Background = Literal["wall", "table"]
 LABEL_NONE = -1  # pixel with no return (label image only)
@@ -53,8 +53,9 @@ class Scene:
 
     Attributes
     ----------
-    cloud : the measured cloud, frame ``cam``, points (N, 3) float64 metres (float32-exact, so a PCD round
-        trip is lossless); field ``label`` (N,) int32: 0 background, 1 the object, 2.. distractors.
+    cloud : the measured cloud, frame ``cam``: points (N, 3) float64 metres, float32-exact (so a PCD round trip
+        is lossless); field ``label`` (N,) int32: 0 background, 1 the object, 2.. distractors; organized
+        (``organized_shape`` = (H, W), ``organized_index`` the pixel of each point).
     T_cam_obj : the object's true pose (maps object-frame points into the camera frame).
     intrinsics : the camera.
     object : the object name (one of ``OBJECTS``); ``template`` the template to align (the same name).
@@ -63,6 +64,7 @@ class Scene:
     label_image : (H, W) int32 per pixel: -1 no return, else the cloud's label.
     T_cam_distractors : true poses of the distractors (label 2 + i is ``T_cam_distractors[i]``).
     distractors : their kinds (a task object name or a primitive: block, cylinder, sphere).
+    distractor_dims : the primitives' dimensions (empty dicts for task objects); see :func:`distractor_mesh`.
     background : ``wall`` or ``table``.
     T_cam_support : pose of the support frame (origin on the wall / table top under the object, +z out).
     noise : whether the Kinect noise model was applied.
@@ -81,7 +83,12 @@ class Scene:
     label_image: np.ndarray | None = None
     T_cam_support: Transform | None = None
     noise: bool = True
-    distractor_meshes: tuple[trimesh.Trimesh, ...] = field(default=(), repr=False)
+    distractor_dims: tuple[dict[str, float], ...] = ()
+
+    @property
+    def distractor_meshes(self) -> tuple[trimesh.Trimesh, ...]:
+        """The distractors' meshes, each in its own frame (place with ``T_cam_distractors``)."""
+        return tuple(distractor_mesh(k, d)[0] for k, d in zip(self.distractors, self.distractor_dims))
 
     @property
     def object_spec(self) -> ObjectSpec:
@@ -116,16 +123,40 @@ def _box(lo, hi) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=hi - lo, transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
 
 
-def _primitive(kind: str, rng: np.random.Generator) -> tuple[trimesh.Trimesh, float, float]:
-    """A random primitive: (mesh centred at its origin, support_z_m, footprint radius)."""
+def _primitive_dims(kind: str, rng: np.random.Generator) -> dict[str, float]:
+    """Random dimensions (metres) of a distractor primitive."""
     if kind == "block":
         e = rng.uniform([0.06, 0.06, 0.05], [0.30, 0.25, 0.30])
-        return trimesh.creation.box(extents=e), -e[2] / 2, float(np.hypot(e[0], e[1]) / 2)
+        return {"x_m": float(e[0]), "y_m": float(e[1]), "z_m": float(e[2])}
     if kind == "cylinder":
-        r, h = rng.uniform(0.03, 0.09), rng.uniform(0.06, 0.30)
-        return trimesh.creation.cylinder(radius=r, height=h, sections=32), -h / 2, float(r)
-    r = rng.uniform(0.03, 0.10)
-    return trimesh.creation.icosphere(subdivisions=3, radius=r), -r, float(r)
+        return {"radius_m": float(rng.uniform(0.03, 0.09)), "height_m": float(rng.uniform(0.06, 0.30))}
+    return {"radius_m": float(rng.uniform(0.03, 0.10))}
+
+
+def distractor_mesh(kind: str, dims: dict[str, float] | None = None) -> tuple[trimesh.Trimesh, float, float]:
+    """A distractor's mesh in its own frame: ``(mesh, support_z_m, footprint_radius_m)``.
+
+    ``kind`` is a task object (``dims`` ignored) or a primitive of :data:`PRIMITIVES` with its ``dims``
+    (``block``: x_m, y_m, z_m; ``cylinder``: radius_m, height_m (axis z); ``sphere``: radius_m), centred at
+    its origin.
+    """
+    if kind in OBJECTS:
+        spec = object_spec(kind)
+        return _build(kind)[0], spec.support_z_m, spec.footprint_radius_m
+    dims = dims or {}
+    try:
+        if kind == "block":
+            e = np.array([dims["x_m"], dims["y_m"], dims["z_m"]], float)
+            return trimesh.creation.box(extents=e), -e[2] / 2, float(np.hypot(e[0], e[1]) / 2)
+        if kind == "cylinder":
+            r, h = float(dims["radius_m"]), float(dims["height_m"])
+            return trimesh.creation.cylinder(radius=r, height=h, sections=32), -h / 2, r
+        if kind == "sphere":
+            r = float(dims["radius_m"])
+            return trimesh.creation.icosphere(subdivisions=3, radius=r), -r, r
+    except KeyError as e:
+        raise SceneError(f"distractor {kind!r} needs dimension {e.args[0]!r}") from None
+    raise SceneError(f"unknown distractor kind {kind!r}; choose a task object or one of {', '.join(PRIMITIVES)}")
 
 
 def _look_at(p_S: np.ndarray, target_S: np.ndarray, up_S: np.ndarray) -> np.ndarray:
@@ -241,13 +272,12 @@ def make_scene(
     placed: list[tuple[np.ndarray, float]] = [(np.zeros(2), spec.footprint_radius_m)]
     d_meshes: list[trimesh.Trimesh] = []
     d_kinds: list[str] = []
+    d_dims: list[dict[str, float]] = []
     d_poses_S: list[Transform] = []
     for _ in range(n_req):
         kind = str(kinds_all[int(rng.integers(len(kinds_all)))])
-        if kind in PRIMITIVES:
-            mesh, sz, r = _primitive(kind, rng)
-        else:
-            mesh, sz, r = _build(kind)[0], object_spec(kind).support_z_m, object_spec(kind).footprint_radius_m
+        dims = _primitive_dims(kind, rng) if kind in PRIMITIVES else {}
+        mesh, sz, r = distractor_mesh(kind, dims)
         yaw_d = rng.uniform(0.0, 2.0 * np.pi)
         tries = rng.uniform(size=(20, 2))
         for a, g in tries:
@@ -257,6 +287,7 @@ def make_scene(
                 placed.append((c, r))
                 d_meshes.append(mesh)
                 d_kinds.append(kind)
+                d_dims.append(dims)
                 d_poses_S.append(Transform(_rz(yaw_d), (c[0], c[1], -sz)))
                 break
 
@@ -296,7 +327,14 @@ def make_scene(
     pts, pix = depth_to_points(depth, intrinsics)
     pts = pts.astype(np.float32).astype(np.float64)  # float32-exact: a PCD round trip loses nothing
     labels = label_img.reshape(-1)[pix].astype(np.int32)
-    cloud = Cloud(pts, {"label": labels}, frame="cam", source=f"synthetic:{name}:{int(seed)}")
+    cloud = Cloud(
+        pts,
+        {"label": labels},
+        frame="cam",
+        source=f"synthetic:{name}:{int(seed)}",
+        organized_shape=(intrinsics.height, intrinsics.width),
+        organized_index=pix,
+    )
     return Scene(
         cloud=cloud,
         T_cam_obj=T_cam_S @ T_S_obj,
@@ -311,7 +349,7 @@ def make_scene(
         label_image=label_img,
         T_cam_support=T_cam_S,
         noise=bool(noise),
-        distractor_meshes=tuple(d_meshes[i] for i in keep),
+        distractor_dims=tuple(d_dims[i] for i in keep),
     )
 
 
