@@ -31,6 +31,7 @@ from geometry import Transform, symmetric_pose_error
 
 __all__ = [
     "DEFAULT_T_BASE_CAM",
+    "camera_mount",
     "PipelineError",
     "StageUnavailable",
     "StageRun",
@@ -40,6 +41,7 @@ __all__ = [
     "Capture",
     "MonitoredExecution",
     "capture_valve",
+    "recapture",
     "simulate_hint",
     "snap_valve",
     "valve_spec",
@@ -63,14 +65,22 @@ AttemptOutcome = Literal[
     "incomplete",  # a stage is not available yet
 ]
 
-#: The fixed camera mount of the demo, ``T_base_cam``: the camera sits 0.35 m behind and 0.15 m above the robot
-#: base origin... looking along the base's +x (camera z forward = base +x, camera x right = base -y,
-#: camera y down = base -z). A valve seen 0.85-0.95 m in front of the camera then lies 0.50-0.60 m in front of
-#: the panda at shoulder height, facing the robot (valve +z = base -x), well inside its 0.855 m reach.
-DEFAULT_T_BASE_CAM = Transform(
-    np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
-    np.array([-0.35, 0.0, 0.45]),
-)
+def camera_mount(position_m: Sequence[float], pitch_deg: float) -> Transform:
+    """``T_base_cam`` of a camera at ``position_m`` (base frame) looking along the base's +x, pitched down by
+    ``pitch_deg`` (camera z forward, x = base -y (right), y down-ish), OpenCV axes."""
+    a = np.deg2rad(pitch_deg)
+    z = np.array([np.cos(a), 0.0, -np.sin(a)])
+    x = np.array([0.0, -1.0, 0.0])
+    y = np.cross(z, x)
+    return Transform(np.stack([x, y, z], axis=1), np.asarray(position_m, dtype=float))
+
+
+#: The fixed camera mount of the demo, ``T_base_cam``: a head camera 0.15 m behind and 0.80 m above the panda's
+#: base origin, looking forward (base +x) and 20 deg down. The demo scene puts the valve 0.80-0.85 m in front of
+#: the camera, facing it within 15 deg (the valve's +z towards the camera), so the valve centre lies ~0.60 m in
+#: front of the base at ~0.53 m height, ~0.63 m from the shoulder: well inside the panda's 0.855 m reach, with the
+#: hand approaching the valve face from above-behind, where the camera is.
+DEFAULT_T_BASE_CAM = camera_mount((-0.15, 0.0, 0.80), 20.0)
 
 
 class PipelineError(ValueError):
@@ -123,13 +133,14 @@ class Capture:
     cloud : datasets.Cloud in frame ``cam`` (points (N, 3) float64 metres; ``label`` field 1 = valve points).
     T_cam_obj : the TRUE valve pose at capture time (ground truth of the synthetic camera).
     intrinsics : the camera's pinhole intrinsics (pixels).
-    source : ``synthetic:valve:<seed>`` or ``rerender:<seed>``.
+    source : ``synthetic:valve:<seed>`` or ``recapture:valve:<seed>``.
     """
 
     cloud: Any
     T_cam_obj: Transform
     intrinsics: Any
     source: str
+    scene: Any = None  # the datasets.synthetic.Scene of a first capture (its support frame), else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,27 +319,50 @@ class DemoReport:
 def capture_valve(
     seed: int,
     *,
-    T_cam_obj: Transform | None = None,
-    noise_seed: int | None = None,
-    distance_m: tuple[float, float] = (0.85, 0.95),
+    distance_m: tuple[float, float] = (0.80, 0.85),
     max_tilt_deg: float = 15.0,
 ) -> Capture:
-    """A synthetic depth capture of the valve.
-
-    With ``T_cam_obj=None`` the scene is ``datasets.synthetic.make_scene("valve", seed, ...)`` (wall behind, no
-    distractors, the valve distance and tilt drawn in the given ranges). With ``T_cam_obj`` given, the same kind of
-    scene is rendered with the valve at that pose and fresh sensor noise from ``noise_seed`` (a fresh cloud of a
-    valve that may have moved).
-    """
+    """The first synthetic depth capture of the valve: ``datasets.synthetic.make_scene("valve", seed, ...)`` with a
+    wall behind and no distractors, the valve 0.80-0.85 m from the camera and facing it within 15 deg (so that,
+    through :data:`DEFAULT_T_BASE_CAM`, it lies in the panda's reach)."""
     make_scene = _need("capture", "datasets.synthetic", "make_scene")
-    kwargs: dict[str, Any] = dict(distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0, background="wall")
-    if T_cam_obj is None:
-        scene = make_scene("valve", int(seed), **kwargs)
-        return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, f"synthetic:valve:{seed}")
-    render_scene = _need("capture", "datasets.synthetic", "render_scene")
-    s = int(seed if noise_seed is None else noise_seed)
-    scene = render_scene("valve", T_cam_obj, seed=s, background="wall")
-    return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, f"rerender:valve:{s}")
+    scene = make_scene("valve", int(seed), distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0,
+                       background="wall")
+    return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, scene.cloud.source or f"synthetic:valve:{seed}",
+                   scene)
+
+
+def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture:
+    """A fresh cloud of the same place with the valve at ``T_cam_obj_now`` (it may have moved since ``first``) and
+    fresh sensor noise from ``seed``: the valve mesh, the wall and the floor of ``first`` ray-cast again through
+    the same Kinect-like camera model (``datasets.synthetic.render_depth``)."""
+    render_depth, depth_to_points, object_mesh = _need(
+        "capture", "datasets.synthetic", "render_depth", "depth_to_points", "object_mesh"
+    )
+    import trimesh
+
+    scene = first.scene
+    if scene is None or getattr(scene, "T_cam_support", None) is None:
+        raise PipelineError("recapture needs the first capture's scene (with its support frame)")
+    T_cam_S = scene.T_cam_support
+    # the floor height below the wall frame, from the first capture's background points off the wall plane
+    bg = first.cloud.points[first.cloud.fields["label"] == 0]
+    p_S = T_cam_S.inverse().apply(bg) if len(bg) else np.zeros((0, 3))
+    off_wall = p_S[p_S[:, 2] > 0.02]
+    floor_y = float(np.median(off_wall[:, 1])) if len(off_wall) > 50 else -1.0
+    wall = trimesh.creation.box(bounds=[(-5.0, floor_y - 0.2, -0.1), (5.0, 4.0, 0.0)])
+    floor = trimesh.creation.box(bounds=[(-5.0, floor_y - 0.1, 0.0), (5.0, floor_y, 6.0)])
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0FFEE]))
+    depth, idx = render_depth(
+        [(object_mesh("valve"), T_cam_obj_now), (wall, T_cam_S), (floor, T_cam_S)], first.intrinsics, rng=rng
+    )
+    pts, pix = depth_to_points(depth, first.intrinsics)
+    labels = (idx.reshape(-1)[pix] == 0).astype(np.int32)  # 1 = the valve, 0 = background
+    from datasets import Cloud
+
+    cloud = Cloud(pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam",
+                  source=f"recapture:valve:{seed}")
+    return Capture(cloud, T_cam_obj_now, first.intrinsics, cloud.source, None)
 
 
 def simulate_hint(
@@ -437,7 +471,7 @@ def execute_monitored(
 def stage_availability() -> dict[str, str]:
     """For each stage: ``"ok"`` when its package provides what the pipeline calls, else why not (cheap probe)."""
     probes: dict[str, list[tuple[str, str]]] = {
-        "capture": [("datasets.synthetic", "make_scene"), ("datasets.synthetic", "render_scene")],
+        "capture": [("datasets.synthetic", "make_scene"), ("datasets.synthetic", "render_depth")],
         "snap": [("alignment", "snap"), ("alignment.templates", "get_template")],
         "plan": [("planning.robots", "load_robot"), ("planning.tasks.valve", "plan_valve")],
         "library": [("monitoring", "grow_library")],
@@ -715,7 +749,7 @@ def _run_case(
             else:
                 cap = clock.run(
                     "capture",
-                    lambda: capture_valve(seed, T_cam_obj=T_cam_obj_true, noise_seed=_derived_seed(seed, 200 + case_index, k)),
+                    lambda: recapture(first, T_cam_obj_true, seed=_derived_seed(seed, 200 + case_index, k)),
                     detail=lambda c: f"fresh cloud {c.source}",
                 )
             a["capture"] = cap

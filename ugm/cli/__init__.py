@@ -51,9 +51,9 @@ def config_dump(ctx: typer.Context) -> None:
 
 
 def _register_all() -> None:
-    from . import alignment, data, monitoring, perception, planning, service
+    from . import alignment, data, demo, monitoring, perception, planning, service, ui
 
-    for mod in (data, alignment, perception, planning, monitoring, service):
+    for mod in (data, alignment, perception, planning, monitoring, service, demo, ui):
         mod.register(app, bench_app)
 
 

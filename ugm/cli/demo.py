@@ -1,0 +1,49 @@
+"""``ugm demo``: the end-to-end job on the embedded default (synthetic valve, no data, no network)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ._common import console, err_console
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``ugm demo`` to the root app."""
+
+    @app.command("demo")
+    def demo(
+        ctx: typer.Context,
+        out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder (report.html, demo_report.json)."),
+        seed: int = typer.Option(0, "--seed", help="The one seed of the run."),
+        max_retries: int = typer.Option(2, "--max-retries", min=0, help="Retries before handing back to the operator."),
+        case: Optional[str] = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
+        library: Optional[Path] = typer.Option(
+            None, "--library", help="Demo library SQLite file (default OUT/demo_library.sqlite; built on first use)."
+        ),
+    ) -> None:
+        """Snap a hinted valve template, plan the turn, execute it in physics, monitor it, write report.html."""
+        from rich.table import Table
+
+        from ugm.pipeline import run_demo
+
+        from ._common import split_list
+
+        ctx.obj.config()  # a broken config file is an error here too
+        cases = tuple(split_list(case) or ("nominal", "recovery"))
+        report = run_demo(
+            out, seed=seed, max_retries=max_retries, cases=cases, library_path=library,  # type: ignore[arg-type]
+            on_event=lambda msg: err_console.print(msg, markup=False, highlight=False),
+        )
+        table = Table(title=f"ugm demo (seed {seed})")
+        for col in ("case", "outcome", "attempts", "wall s"):
+            table.add_column(col)
+        for c in report.cases:
+            table.add_row(c.name, c.outcome, str(len(c.attempts)), f"{c.time_s:.2f}")
+        console.print(table)
+        missing = {k: v for k, v in report.availability.items() if v != "ok"}
+        for stage, why in missing.items():
+            console.print(f"[yellow]stage {stage} not available yet:[/] {why}", highlight=False)
+        console.print(f"total {report.timings_s.get('total_s', 0.0):.1f} s · report: [bold]{report.report_html}[/]")

@@ -1,0 +1,41 @@
+"""``ugm ui``: the operator's web page (viser) on the embedded synthetic valve scene."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ._common import console, err_console
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``ugm ui`` to the root app."""
+
+    @app.command("ui")
+    def ui(
+        ctx: typer.Context,
+        port: int = typer.Option(8080, "--port", help="Port to serve the page on (0: any free port)."),
+        host: Optional[str] = typer.Option(
+            None, "--host", help="Bind address (default: service.host, loopback). Non-loopback needs an API key."
+        ),
+        seed: int = typer.Option(0, "--seed", help="Seed of the synthetic valve scene and the simulated hint."),
+        library: Optional[Path] = typer.Option(
+            None, "--library", help="Trajectory library for the monitor (default: out/demo/demo_library.sqlite)."
+        ),
+    ) -> None:
+        """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
+        from ugm.pipeline import capture_valve
+        from ugm.ui import OperatorUI
+
+        cfg = ctx.obj.config()
+        bind = host if host is not None else cfg.service.host
+        lib = library if library is not None else Path("out/demo/demo_library.sqlite")
+        capture = capture_valve(seed)
+        page = OperatorUI(capture, host=bind, port=port, api_keys=cfg.service.api_keys, library_path=lib, seed=seed)
+        page.start()
+        console.print(f"operator page on [bold]{page.url}[/] (Ctrl-C to stop)")
+        if not lib.exists():
+            err_console.print(f"note: no library at {lib} yet; run `ugm demo` once so Confirm can monitor")
+        page.serve_forever()

@@ -1,0 +1,396 @@
+"""The operator's web page (viser): the scene cloud and the valve template, a transform gizmo for the hint, a
+Snap button, the snapped result coloured by its trust check (green trusted, red not), a Plan button that previews
+the motion as a ghost robot, and a Confirm button before anything executes.
+
+Security: the page binds to loopback unless an API key is configured (``service.api_keys`` or ``UGM_API_KEY``).
+With a key, every browser first sees only a key prompt; the scene and the controls are sent to that browser only
+after it enters a valid key (everything is client-scoped, nothing is broadcast).
+
+Everything is drawn in the robot ``base`` frame (metres); the cloud is moved there by the fixed ``T_base_cam``.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import threading
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from geometry import Transform
+from ugm.pipeline import DEFAULT_T_BASE_CAM, Capture, PipelineError, StageUnavailable
+
+from .session import OperatorError, OperatorSession
+
+__all__ = ["UiError", "OperatorUI", "is_loopback"]
+
+_HINT_COLOUR = (255, 140, 0)
+_TRUSTED_COLOUR = (40, 190, 70)
+_UNTRUSTED_COLOUR = (220, 40, 40)
+_GHOST_COLOUR = (80, 150, 255)
+_ROBOT_COLOUR = (200, 200, 205)
+
+
+class UiError(ValueError):
+    """The page cannot be served as asked (e.g. a non-loopback bind without an API key)."""
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _wxyz(T: Transform) -> np.ndarray:
+    x, y, z, w = T.quat_xyzw
+    return np.array([w, x, y, z])
+
+
+def _from_wxyz(position: Sequence[float], wxyz: Sequence[float]) -> Transform:
+    w, x, y, z = (float(v) for v in wxyz)
+    q = np.array([x, y, z, w])
+    return Transform.from_quat(q / np.linalg.norm(q), np.asarray(position, dtype=float))
+
+
+def _depth_colours(z: np.ndarray) -> np.ndarray:
+    """(N,) depths -> (N, 3) uint8 colours (near warm, far cool) so the valve stands out of the wall."""
+    import matplotlib
+
+    lo, hi = np.percentile(z, [2, 98])
+    s = np.clip((z - lo) / max(hi - lo, 1e-6), 0, 1)
+    return (matplotlib.colormaps["viridis"](1.0 - s)[:, :3] * 255).astype(np.uint8)
+
+
+def _template_points(n: int = 2500) -> np.ndarray:
+    """(n, 3) valve template points in the object frame (metres)."""
+    rng = np.random.default_rng(0)
+    try:
+        from alignment.templates import get_template
+
+        return np.asarray(get_template("valve").sample_points(n, rng), dtype=float)
+    except Exception:  # alignment not built yet: the synthetic mesh is the same shape
+        import trimesh
+
+        from datasets.synthetic import object_mesh
+
+        return np.asarray(trimesh.sample.sample_surface(object_mesh("valve"), n, seed=0)[0], dtype=float)
+
+
+class OperatorUI:
+    """Serve the operator page for one capture.
+
+    Parameters
+    ----------
+    capture : the cloud the operator works on (``ugm.pipeline.capture_valve``) with its synthetic ground truth.
+    host, port : where to bind (port 0 = any free port; :attr:`port` tells which after :meth:`start`).
+    api_keys : accepted keys; required when ``host`` is not loopback.
+    T_base_cam : the fixed camera mount. robot : the robot name. turn_rad : the commanded valve turn.
+    library_path : the trajectory library the monitor compares against (Confirm needs it).
+    max_points : the cloud is subsampled (seeded) to this many points for the browser.
+    """
+
+    def __init__(
+        self,
+        capture: Capture,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        api_keys: Sequence[str] = (),
+        T_base_cam: Transform = DEFAULT_T_BASE_CAM,
+        robot: str = "panda",
+        turn_rad: float = float(np.deg2rad(45.0)),
+        snap_method: str = "default",
+        library_path: Path | None = None,
+        hint_error_cm: float = 3.0,
+        hint_error_deg: float = 8.0,
+        max_points: int = 60_000,
+        seed: int = 0,
+    ) -> None:
+        keys = tuple(k for k in api_keys if k)
+        if not is_loopback(host) and not keys:
+            raise UiError(
+                f"refusing to serve the operator page on {host}: not loopback and no API key configured "
+                "(set service.api_keys in the config or UGM_API_KEY)"
+            )
+        if not (0 <= int(port) <= 65535):
+            raise UiError(f"port must be in 0..65535, got {port}")
+        self.capture = capture
+        self.host = host
+        self._port_req = int(port)
+        self._keys = keys
+        self.T_base_cam = T_base_cam
+        self.robot = robot
+        self.turn_rad = float(turn_rad)
+        self.snap_method = snap_method
+        self.library_path = library_path
+        self.hint_error = (float(hint_error_cm), float(hint_error_deg))
+        self.seed = int(seed)
+        self.server: Any = None
+        self.sessions: dict[int, OperatorSession] = {}
+        self._stop = threading.Event()
+        # what every page shows, computed once
+        pts = np.asarray(capture.cloud.points, dtype=np.float64)
+        if len(pts) > max_points:
+            idx = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
+            pts = pts[np.sort(idx)]
+        self._cloud_base = T_base_cam.apply(pts).astype(np.float32)
+        self._cloud_colours = _depth_colours(pts[:, 2])
+        self._template = _template_points().astype(np.float32)
+        self._robot_meshes = None
+        try:
+            from planning.robots import load_robot
+
+            from .robot_view import RobotMeshes
+
+            self._robot_meshes = RobotMeshes(load_robot(robot))
+        except Exception as e:  # planning not built (yet): the page works without the robot
+            self._robot_error = f"{type(e).__name__}: {e}"
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> int:
+        """Start serving (viser runs its own threads); returns the bound port."""
+        import viser
+
+        self.server = viser.ViserServer(host=self.host, port=self._port_req, verbose=False)
+        self.server.gui.configure_theme(control_width="large")
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(lambda c: self.sessions.pop(c.client_id, None))
+        return self.port
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port()) if self.server is not None else self._port_req
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def serve_forever(self) -> None:
+        """Block until interrupted (Ctrl-C)."""
+        if self.server is None:
+            self.start()
+        try:
+            while not self._stop.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.stop()
+
+    # ------------------------------------------------------------------ per client
+    def _on_connect(self, client) -> None:
+        if not self._keys:
+            self._build(client)
+            return
+        gui = client.gui
+        note = gui.add_markdown("**ugm operator**: enter the API key to open the session.")
+        key = gui.add_text("API key", "")
+        unlock = gui.add_button("Unlock")
+
+        @unlock.on_click
+        def _(_ev) -> None:
+            given = key.value.encode()
+            if any(hmac.compare_digest(given, k.encode()) for k in self._keys):
+                for h in (note, key, unlock):
+                    h.remove()
+                self._build(client)
+            else:
+                note.content = "**ugm operator**: wrong key."
+
+    def _build(self, client) -> None:
+        session = OperatorSession(
+            self.capture, T_base_cam=self.T_base_cam, robot=self.robot, turn_rad=self.turn_rad,
+            snap_method=self.snap_method, library_path=self.library_path, seed=self.seed,
+        )
+        self.sessions[client.client_id] = session
+        scene, gui = client.scene, client.gui
+        scene.set_up_direction("+z")
+        T_true = session.T_base_obj_true
+        client.camera.position = tuple(np.array([-0.55, -1.05, 1.05]))
+        client.camera.look_at = tuple(0.5 * T_true.translation + np.array([0.05, 0.0, 0.0]))
+
+        scene.add_frame("/base", axes_length=0.15, axes_radius=0.006)
+        scene.add_frame("/camera", axes_length=0.08, axes_radius=0.004, position=self.T_base_cam.translation,
+                        wxyz=_wxyz(self.T_base_cam))
+        scene.add_point_cloud("/cloud", self._cloud_base, self._cloud_colours, point_size=0.004,
+                              point_shape="square")
+        hint0 = session.simulated_hint(error_cm=self.hint_error[0], error_deg=self.hint_error[1])
+        session.set_hint(hint0)
+        gizmo = scene.add_transform_controls("/hint", scale=0.22, position=hint0.translation, wxyz=_wxyz(hint0))
+        scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005,
+                              point_shape="circle")
+        robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
+        if self._robot_meshes is not None:
+            self._set_robot(robot_handles, self._robot_meshes.robot.home)
+
+        gui.add_markdown("### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the "
+                         "ghost, **Confirm**.")
+        status = gui.add_markdown("**status:** ready: hint placed (orange)")
+        b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
+        b_plan = gui.add_button("Plan", disabled=True, hint="plan the valve turn; preview it as a ghost robot")
+        b_confirm = gui.add_button("Confirm", disabled=True, color="green",
+                                   hint="execute the previewed plan (simulation) with the monitor watching")
+        details = gui.add_markdown("")
+        state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
+
+        def set_status(text: str) -> None:
+            status.content = f"**status:** {text}"
+
+        def stop_anim() -> None:
+            ev = state.get("anim")
+            if ev is not None:
+                ev.set()
+                state["anim"] = None
+
+        @gizmo.on_update
+        def _(_ev) -> None:
+            if state["busy"]:
+                return
+            session.set_hint(_from_wxyz(gizmo.position, gizmo.wxyz))
+            b_plan.disabled = True
+            b_confirm.disabled = True
+            stop_anim()
+            for h in state["ghost"]:
+                h.visible = False
+            if state["snap"] is not None:
+                state["snap"].visible = False
+            set_status("hint moved: press Snap")
+
+        @b_snap.on_click
+        def _(_ev) -> None:
+            state["busy"] = True
+            b_snap.disabled = True
+            b_plan.disabled = True
+            b_confirm.disabled = True
+            stop_anim()
+            set_status("snapping…")
+            try:
+                view = session.snap(_from_wxyz(gizmo.position, gizmo.wxyz))
+            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+                set_status(f"snap failed: {e}")
+                return
+            finally:
+                state["busy"] = False
+                b_snap.disabled = False
+            colour = _TRUSTED_COLOUR if view.trusted else _UNTRUSTED_COLOUR
+            state["snap"] = scene.add_point_cloud(
+                "/snap", self._template, colour, point_size=0.006, point_shape="circle",
+                position=view.T_base_obj.translation, wxyz=_wxyz(view.T_base_obj),
+            )
+            word = "trusted" if view.trusted else "NOT trusted"
+            set_status(f"snapped ({word}), confidence {view.confidence:.2f}")
+            details.content = (
+                f"snap in {view.time_s:.2f} s · off the (synthetic) truth by {view.error['et_cm']:.2f} cm, "
+                f"{view.error['eq_deg']:.2f}°"
+            )
+            b_plan.disabled = not view.trusted
+
+        @b_plan.on_click
+        def _(_ev) -> None:
+            b_plan.disabled = True
+            set_status("planning…")
+            try:
+                plan = session.make_plan()
+            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+                set_status(f"plan failed: {e}")
+                b_plan.disabled = False
+                return
+            q = np.concatenate([s.q for s in plan.segments], axis=0)
+            t = np.concatenate([s.t - s.t[0] + sum(p.t[-1] - p.t[0] for p in plan.segments[:i])
+                                for i, s in enumerate(plan.segments)])
+            if not state["ghost"]:
+                state["ghost"] = self._add_robot(scene, "/ghost", _GHOST_COLOUR, 0.35)
+            for h in state["ghost"]:
+                h.visible = True
+            self._add_tool_path(scene, "/plan_path", q)
+            state["anim"] = self._animate(state["ghost"], t, q, loop=True)
+            set_status(f"plan ready ({', '.join(s.name for s in plan.segments)}, {t[-1]:.1f} s): check the ghost, "
+                       "then Confirm")
+            b_confirm.disabled = False
+
+        @b_confirm.on_click
+        def _(_ev) -> None:
+            b_confirm.disabled = True
+            b_snap.disabled = True
+            stop_anim()
+            for h in state["ghost"]:
+                h.visible = False
+            set_status("executing (simulation) with the monitor watching…")
+            try:
+                exe = session.confirm()
+            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+                set_status(f"execute failed: {e}")
+                b_snap.disabled = False
+                return
+            b_snap.disabled = False
+            self._animate(robot_handles, exe.t - exe.t[0], exe.q, loop=False)
+            verdict = exe.verdict.get("status", "?")
+            flag = f", flagged at {exe.flag_time_s:.2f} s and stopped" if exe.flagged else ""
+            set_status(f"executed: physics says **{exe.label}**, monitor says **{verdict}**{flag}")
+
+    # ------------------------------------------------------------------ robot drawing
+    def _add_robot(self, scene, root: str, colour, opacity: float | None) -> list:
+        if self._robot_meshes is None:
+            return []
+        return [
+            scene.add_mesh_simple(f"{root}/{lm.name}", lm.vertices, lm.faces, color=colour, opacity=opacity,
+                                  cast_shadow=False, receive_shadow=False)
+            for lm in self._robot_meshes.links
+        ]
+
+    def _set_robot(self, handles: list, q: np.ndarray) -> None:
+        if not handles or self._robot_meshes is None:
+            return
+        for h, T in zip(handles, self._robot_meshes.poses(q)):
+            h.position = T.translation
+            h.wxyz = _wxyz(T)
+
+    def _add_tool_path(self, scene, name: str, q: np.ndarray) -> None:
+        if self._robot_meshes is None:
+            return
+        robot = self._robot_meshes.robot
+        data = robot.new_data()
+        idx = np.linspace(0, len(q) - 1, min(len(q), 200)).astype(int)
+        p = np.array([robot.fk(q[i], data=data).translation for i in idx])
+        if len(p) >= 2:
+            seg = np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
+            scene.add_line_segments(name, seg, colors=_GHOST_COLOUR, line_width=3.0)
+
+    def _animate(self, handles: list, t: np.ndarray, q: np.ndarray, *, loop: bool) -> threading.Event | None:
+        """Play ``q`` (N, J) at times ``t`` (N,) s on the robot ``handles`` in a thread; returns its stop event."""
+        if not handles or len(q) == 0:
+            return None
+        stop = threading.Event()
+
+        def run() -> None:
+            fps = 15.0
+            while not stop.is_set() and not self._stop.is_set():
+                t0 = time.perf_counter()
+                while not stop.is_set() and not self._stop.is_set():
+                    now = time.perf_counter() - t0
+                    if now > t[-1]:
+                        break
+                    i = int(np.searchsorted(t, now))
+                    self._set_robot(handles, q[min(i, len(q) - 1)])
+                    time.sleep(1.0 / fps)
+                self._set_robot(handles, q[-1])
+                if not loop:
+                    return
+                stop.wait(0.8)
+
+        threading.Thread(target=run, daemon=True, name="ugm-ui-anim").start()
+        return stop
