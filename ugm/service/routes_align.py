@@ -66,7 +66,9 @@ class AlignRequest(BaseModel):
     cloud_id: str = Field(..., max_length=64, description="Id returned by POST /v1/clouds.")
     template: str = Field(..., max_length=128, description="Template name (alignment.templates), e.g. 'valve'.")
     hint: PoseIn = Field(..., description="The operator's hint T_cam_obj (parent 'cam', child 'obj').")
-    method: Optional[str] = Field(None, max_length=32, description="Snap method; the config default when omitted.")
+    method: Optional[Literal["default", "baseline", "kiss"]] = Field(
+        None, description="Snap method (alignment.snap); its default when omitted."
+    )
 
 
 def _sniff(data: bytes) -> str | None:
@@ -176,7 +178,7 @@ async def get_cloud(request: Request, cloud_id: str) -> CloudInfo:
 
 def run_snap(cloud: Any, template_name: str, T_cam_obj_hint: Any, method: str | None) -> dict:
     """The ``ugm align`` JSON for one hint (runs on a heavy worker)."""
-    import alignment
+    from alignment.snap import snap
     from alignment.templates import get_template
 
     try:
@@ -184,7 +186,7 @@ def run_snap(cloud: Any, template_name: str, T_cam_obj_hint: Any, method: str | 
     except (KeyError, FileNotFoundError) as e:
         raise ApiError(404, "unknown_template", f"no template named {template_name!r} ({e})") from None
     kwargs = {} if method is None else {"method": method}
-    result = alignment.snap(cloud, template, T_cam_obj_hint, **kwargs)
+    result = snap(cloud, template, T_cam_obj_hint, **kwargs)
     return result.to_dict()
 
 
