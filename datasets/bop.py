@@ -24,8 +24,8 @@ from .types import Cloud, Intrinsics
 
 __all__ = ["BopObjectPose", "BopFrame", "read_bop_camera", "load_bop_frame", "bop_scene_camera", "bop_units_per_metre"]
 
-#: Largest |R^T R - I| accepted in a BOP rotation before it is re-orthonormalised (the files carry 8 decimals).
-_ROT_TOL = 1e-4
+#: Largest |R^T R - I| accepted in a BOP rotation before it is re-orthonormalised (LM-O GT deviates up to 3e-4).
+_ROT_TOL = 1e-2
 
 
 @dataclass(frozen=True)

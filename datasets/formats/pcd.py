@@ -186,33 +186,44 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
 
 def _decode_ascii(path: Path, body: bytes, h: PcdHeader, dt: np.dtype) -> np.ndarray:
     ncol = sum(h.count)
-    try:
-        vals = np.array(body.split(), dtype=np.float64)
-    except ValueError as e:
-        raise CorruptFileError(f"{path}: PCD ascii data has a non-numeric value ({e})") from None
-    if vals.size != h.points * ncol:
-        rows = vals.size / ncol
+    tokens = body.split()
+    if len(tokens) != h.points * ncol:
+        rows = len(tokens) / ncol
         raise CorruptFileError(
-            f"{path}: PCD ascii data holds {vals.size} values ({rows:g} rows of {ncol}), "
+            f"{path}: PCD ascii data holds {len(tokens)} values ({rows:g} rows of {ncol}), "
             f"but the header declares {h.points} points (truncated or lying header)"
         )
-    vals = vals.reshape(h.points, ncol)
+    table = np.array(tokens, dtype=bytes).reshape(h.points, ncol) if tokens else np.zeros((0, ncol), "S1")
     out = np.zeros(h.points, dtype=dt)
     col = 0
-    for name, t, c in zip(dt.names, h.type, h.count):
-        block = vals[:, col : col + c]
+    for name, c in zip(dt.names, h.count):
+        block = table[:, col : col + c]
         fdt = dt.fields[name][0].base
-        if name in ("rgb", "rgba") and fdt.itemsize == 4:
-            # Packed colours are written as the integer or float whose bits are 0xAARRGGBB.
-            block = _ascii_packed(block[:, 0], fdt)
-            out[name] = block
-        else:
-            out[name] = block.reshape((h.points,) + dt.fields[name][0].shape).astype(fdt)
+        shape = (h.points,) + dt.fields[name][0].shape
+        try:
+            if name in ("rgb", "rgba") and fdt.itemsize == 4:
+                # Packed colours are written as the integer or float whose bits are 0xAARRGGBB.
+                out[name] = _ascii_packed(block[:, 0].astype(np.float64), fdt)
+            elif fdt.kind in "iu":
+                # Parse integers as integers: 64-bit values do not survive a trip through float64.
+                try:
+                    out[name] = block.astype(fdt).reshape(shape)
+                except ValueError:
+                    out[name] = block.astype(np.float64).astype(fdt).reshape(shape)
+            else:
+                out[name] = block.astype(fdt).reshape(shape)
+        except ValueError as e:
+            raise CorruptFileError(f"{path}: PCD ascii field '{name}' has a non-numeric value ({e})") from None
         col += c
     return out
 
 
 def _ascii_packed(v: np.ndarray, fdt: np.dtype) -> np.ndarray:
+    # PCL writes a packed colour in ASCII as the unsigned integer of its bits, even for a TYPE F field; other
+    # writers print the float value (a tiny denormal). Integer values >= 1 can only be the former.
+    as_bits = bool(v.size) and np.all(v == np.round(v)) and np.nanmax(v) >= 1 and np.nanmax(v) < 2**32
+    if as_bits:
+        return v.astype(np.uint64).astype(np.uint32).view(fdt) if fdt.kind == "f" else v.astype(np.uint32).astype(fdt)
     if fdt.kind == "f":
         return v.astype(np.float32)
     return v.astype(np.uint32).astype(fdt)
@@ -337,24 +348,23 @@ def _columns(path: Path, pts: np.ndarray, fields: dict[str, np.ndarray]) -> tupl
 
 
 def _ascii_body(rec: np.ndarray, names: list[str]) -> str:
+    if len(rec) == 0:
+        return ""
     cols = []
     fmts = []
     for nm in names:
         a = rec[nm]
         a2 = a.reshape(len(a), -1)
-        if nm == "rgb" and a.dtype == np.float32:
-            # Write packed float colours as their exact value (%.9g round-trips float32 bit patterns).
-            fmts.extend(["%.9g"] * a2.shape[1])
-            cols.append(a2.astype(np.float64))
+        if nm in ("rgb", "rgba") and a.dtype.itemsize == 4:
+            # Packed colours as the unsigned integer of their bits, as PCL writes them.
+            fmts.extend(["%d"] * a2.shape[1])
+            cols.append(np.ascontiguousarray(a2).view(np.uint32).astype(np.int64))
         elif a.dtype.kind == "f":
             fmts.extend(["%.9g" if a.dtype.itemsize == 4 else "%.17g"] * a2.shape[1])
             cols.append(a2.astype(np.float64))
         else:
             fmts.extend(["%d"] * a2.shape[1])
             cols.append(a2.astype(np.float64) if a.dtype.itemsize < 8 else a2)
-    if not cols or len(rec) == 0:
-        return ""
-    lines = []
     # Build row strings column by column (fast enough for clouds of ~1e6 points).
     strs = []
     for c, block in enumerate(cols):
