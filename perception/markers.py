@@ -224,7 +224,7 @@ def solve_marker_pose(corners_px: np.ndarray, size_m: float, camera: CameraModel
     out = []
     for i in range(int(k)):
         R, _ = cv2.Rodrigues(rvecs[i])
-        out.append(PoseCandidate(Transform(_ortho(R), tvecs[i].ravel()), float(errs[i][0]) * f, None, 4))
+        out.append(PoseCandidate(_fast_transform(R, tvecs[i]), float(errs[i][0]) * f, None, 4))
     out.sort(key=lambda c: c.rms_px)
     return out
 
@@ -235,19 +235,31 @@ def _ortho(R: np.ndarray) -> np.ndarray:
     return Q if np.linalg.det(Q) > 0 else U @ np.diag([1.0, 1.0, -1.0]) @ Vt
 
 
-def _skew_batch(v: np.ndarray) -> np.ndarray:
-    S = np.zeros((v.shape[0], 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return S
+def _fast_transform(R: np.ndarray, t: np.ndarray) -> Transform:
+    """A :class:`Transform` from a rotation that is orthonormal by construction (Rodrigues / SVD output),
+    skipping the validation (it costs more than the whole pose step on a loaded machine)."""
+    T = object.__new__(Transform)
+    R = np.array(R, dtype=np.float64)
+    t = np.array(t, dtype=np.float64).reshape(3)
+    R.flags.writeable = False
+    t.flags.writeable = False
+    object.__setattr__(T, "rotation", R)
+    object.__setattr__(T, "translation", t)
+    return T
 
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / th**2 * K @ K
+    """Rotation matrix (3, 3) of a rotation vector (3,) in radians."""
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
+
+
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) of a rotation matrix."""
+    import cv2
+
+    return cv2.Rodrigues(np.ascontiguousarray(R, dtype=np.float64))[0].ravel()
 
 
 def refine_pose(
@@ -260,7 +272,8 @@ def refine_pose(
     weights: np.ndarray | None = None,
     pixel_noise_px: float = 0.3,
     huber_px: float = 1.5,
-    iterations: int = 10,
+    iterations: int = 4,
+    tol: float = 1e-9,
 ) -> PoseCandidate:
     """Weighted, robust (Huber IRLS) Gauss-Newton on ``T_cam_obj`` from 2D-3D correspondences.
 
@@ -268,7 +281,8 @@ def refine_pose(
     normalized : (N, 2) float64 undistorted normalised image coordinates of the same points.
     weights : (N,) non-negative prior weights (e.g. per marker); 1 when None.
     Residuals are in pixels (normalised error times fx, fy). The returned covariance is
-    ``pixel_noise_px^2 (J^T W J)^-1`` in the left-perturbation ``(dp, dtheta)`` of :class:`PoseCandidate`.
+    ``pixel_noise_px^2 (J^T W J)^-1`` in the left perturbation ``(dp, dtheta)`` of :class:`PoseCandidate`
+    (``p = p_hat + dp``, ``R = exp(dtheta) R_hat``).
     """
     X = np.asarray(points_obj, dtype=np.float64).reshape(-1, 3)
     uv = np.asarray(normalized, dtype=np.float64).reshape(-1, 2)
@@ -278,48 +292,43 @@ def refine_pose(
     w0 = np.ones(N) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
     R = np.array(T0.rotation)
     p = np.array(T0.translation)
-    f = np.array([fx, fy])
+    J = np.empty((2 * N, 6))
+    Jx, Jy = J[:N], J[N:]
     for it in range(iterations + 1):
         RX = X @ R.T
         Pc = RX + p
-        Z = Pc[:, 2]
-        if np.any(Z <= 1e-6):
+        if Pc[:, 2].min() <= 1e-6:
             raise PerceptionError("pose refinement diverged: points behind the camera")
-        iz = 1.0 / Z
-        proj = Pc[:, :2] * iz[:, None]
-        r = ((proj - uv) * f).ravel()  # (2N,) pixels
-        # d proj / d Pc: (N, 2, 3), scaled to pixels
-        Jp = np.zeros((N, 2, 3))
-        Jp[:, 0, 0] = iz * fx
-        Jp[:, 0, 2] = -Pc[:, 0] * iz * iz * fx
-        Jp[:, 1, 1] = iz * fy
-        Jp[:, 1, 2] = -Pc[:, 1] * iz * iz * fy
-        # d Pc / d(dp, dtheta) = [I, -[R X]x]
-        Jt = -Jp @ _skew_batch(RX)
-        J = np.concatenate([Jp, Jt], axis=2).reshape(2 * N, 6)
-        # Huber weights on the per-point residual norm, times the prior weights
-        e = np.linalg.norm(r.reshape(N, 2), axis=1)
-        hw = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-12))
-        w = np.repeat(w0 * hw, 2)
-        JtW = J.T * w
+        iz = 1.0 / Pc[:, 2]
+        xn, yn = Pc[:, 0] * iz, Pc[:, 1] * iz
+        r = np.concatenate([(xn - uv[:, 0]) * fx, (yn - uv[:, 1]) * fy])
+        ax, ay = fx * iz, fy * iz
+        # rows d r / d(dp, dtheta); d Pc / d dtheta = -[RX]x, so a . (dtheta x RX) = dtheta . (RX x a)
+        Jx[:, 0], Jx[:, 1], Jx[:, 2] = ax, 0.0, -ax * xn
+        Jx[:, 3], Jx[:, 4], Jx[:, 5] = RX[:, 1] * Jx[:, 2], RX[:, 2] * ax - RX[:, 0] * Jx[:, 2], -RX[:, 1] * ax
+        Jy[:, 0], Jy[:, 1], Jy[:, 2] = 0.0, ay, -ay * yn
+        Jy[:, 3], Jy[:, 4], Jy[:, 5] = RX[:, 1] * Jy[:, 2] - RX[:, 2] * ay, -RX[:, 0] * Jy[:, 2], RX[:, 0] * ay
+        e = np.hypot(r[:N], r[N:])
+        w = w0 * np.minimum(1.0, huber_px / np.maximum(e, 1e-12))
+        w2 = np.concatenate([w, w])
+        JtW = J.T * w2
         H = JtW @ J
         if it == iterations:
             break
         try:
-            dx = -np.linalg.solve(H + 1e-12 * np.eye(6), JtW @ r)
+            dx = np.linalg.solve(H, -(JtW @ r))
         except np.linalg.LinAlgError:
             raise PerceptionError("pose refinement is degenerate (points collinear?)") from None
         p = p + dx[:3]
         R = _exp_so3(dx[3:]) @ R
-        if np.linalg.norm(dx[:3]) < 1e-10 and np.linalg.norm(dx[3:]) < 1e-10:
-            # converged: one more pass computes J, r at the final estimate
-            iterations = it + 1
-    rms = float(np.sqrt(np.mean(np.sum(r.reshape(N, 2) ** 2, axis=1))))
+        if np.abs(dx).max() < tol:
+            break
+    rms = float(np.sqrt(np.mean(r[:N] ** 2 + r[N:] ** 2)))
     try:
         cov = pixel_noise_px**2 * np.linalg.inv(H)
     except np.linalg.LinAlgError:
         cov = None
-    return PoseCandidate(Transform(_ortho(R), p), rms, cov, N)
+    return PoseCandidate(_fast_transform(R, p), rms, cov, N)
 
 
 def detections_for_ids(det: MarkerDetections, ids: Sequence[int]) -> MarkerDetections:

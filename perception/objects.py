@@ -29,7 +29,15 @@ from geometry import PoseFileError, Transform, pose_from_dict
 
 from .camera import CameraModel
 from .errors import NoMarkersError, ObjectFileError, UnknownMarkerError
-from .markers import MarkerDetections, PoseCandidate, get_dictionary, marker_object_points, refine_pose, solve_marker_pose
+from .markers import (
+    MarkerDetections,
+    PoseCandidate,
+    _fast_transform,
+    get_dictionary,
+    marker_object_points,
+    refine_pose,
+    solve_marker_pose,
+)
 
 __all__ = [
     "MarkerSpec",
@@ -350,6 +358,11 @@ class ObjectPoseEstimator:
         self.pixel_noise_px = float(pixel_noise_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
         self._charuco = None
+        self._ids = np.asarray(obj.ids, dtype=np.int64)
+        self._corner_table = {i: obj.corners_obj(i) for i in obj.ids}
+        allc = obj.all_corners_obj()
+        sv = np.linalg.svd(allc - allc.mean(axis=0), compute_uv=False)
+        self._planar = bool(sv[2] <= 1e-9 * max(sv[0], 1e-12))
         if use_charuco_corners and obj.board is not None and obj.board.type == "charuco":
             import cv2
 
@@ -359,39 +372,61 @@ class ObjectPoseEstimator:
 
     def estimate(self, det: MarkerDetections, image: np.ndarray | None = None) -> ObjectEstimate | None:
         """The fused pose, or None when no marker of the object is in ``det``."""
-        known = np.isin(det.ids, np.asarray(self.obj.ids))
-        if not np.any(known):
+        import cv2
+
+        known = np.isin(det.ids, self._ids)
+        if not known.any():
             return None
-        det = det.select(known)
-        # duplicates of one id (a misdetection or a reflection): keep the larger one
-        side = det.side_px()
-        order = np.argsort(-side)
-        _, first = np.unique(det.ids[order], return_index=True)
-        det = det.select(np.sort(order[first]))
-        side = det.side_px()
+        if not known.all():
+            det = det.select(known)
+        if len(np.unique(det.ids)) < len(det):
+            # duplicates of one id (a misdetection or a reflection): keep the larger one
+            order = np.argsort(-det.side_px())
+            _, first = np.unique(det.ids[order], return_index=True)
+            det = det.select(np.sort(order[first]))
         c = det.corners_px
         sides = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2)
+        side = sides.mean(axis=1)
         w_m = (sides.min(axis=1) / np.maximum(sides.max(axis=1), 1e-9)) * np.minimum(1.0, side / 30.0)
-        best = int(np.argmax(side * w_m))
-        spec = self.obj.marker(int(det.ids[best]))
-        T_marker_obj = spec.T_obj_marker.inverse()
-        seeds = [cand.T @ T_marker_obj for cand in solve_marker_pose(c[best], spec.size_m, self.camera)]
-
-        P = np.concatenate([self.obj.corners_obj(int(i)) for i in det.ids])
+        P = np.concatenate([self._corner_table[int(i)] for i in det.ids])
         n = self.camera.normalize(c.reshape(-1, 2))
         w = np.repeat(w_m, 4)
         if self._charuco is not None and image is not None:
             pts = self._charuco_points(image)
             if pts is not None:
                 P, n, w = pts[0], pts[1], np.ones(len(pts[0]))
+        f = 0.5 * (self.camera.fx + self.camera.fy)
+        # seeds: both planar solutions when the visible points are coplanar (IPPE over all of them), else both
+        # IPPE_SQUARE solutions of the best-seen marker carried to the object frame
+        seeds: list[tuple[Transform, float]] = []
+        if len(det) == 1 or self._planar:
+            try:
+                k, rv, tv, err = cv2.solvePnPGeneric(P, n.reshape(-1, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+            except cv2.error:
+                k = 0
+            for i in range(int(k)):
+                seeds.append((_fast_transform(cv2.Rodrigues(rv[i])[0], tv[i]), float(err[i][0]) * f))
+        if not seeds:
+            best = int(np.argmax(side * w_m))
+            spec = self.obj.marker(int(det.ids[best]))
+            T_marker_obj = spec.T_obj_marker.inverse()
+            for cand in solve_marker_pose(c[best], spec.size_m, self.camera):
+                T = cand.T @ T_marker_obj
+                seeds.append((T, _reproj_rms(P, n, T, f)))
+        seeds.sort(key=lambda s: s[1])
+        seeds = [s for s in seeds if s[1] <= self.ambiguity_ratio * seeds[0][1] + 0.5]
         fx, fy = self.camera.fx, self.camera.fy
         cands: list[PoseCandidate] = []
-        for T0 in seeds:
+        # one marker: IPPE_SQUARE is already the optimum of its 4 corners, and Gauss-Newton in that flat valley can
+        # jump to the other planar solution; only evaluate the covariance there
+        iters = 0 if len(P) <= 4 else 4
+        for T0, _ in seeds:
             try:
-                cand = refine_pose(P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px)
+                cand = refine_pose(P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px,
+                                   iterations=iters)
             except ValueError:
                 continue
-            if any((cand.T.inverse() @ o.T).angle < np.radians(0.5) for o in cands):
+            if any(_angle_between(cand.T.rotation, o.T.rotation) < np.radians(0.5) for o in cands):
                 continue
             cands.append(cand)
         if not cands:
@@ -410,6 +445,19 @@ class ObjectPoseEstimator:
         op, ip = self._cv_board.matchImagePoints(cc, ci)
         P = self._T_obj_board.apply(np.asarray(op, dtype=np.float64).reshape(-1, 3))
         return P, self.camera.normalize(np.asarray(ip, dtype=np.float64).reshape(-1, 2)), None
+
+
+def _reproj_rms(P: np.ndarray, n: np.ndarray, T: Transform, f: float) -> float:
+    Pc = P @ T.rotation.T + T.translation
+    if Pc[:, 2].min() <= 0:
+        return float("inf")
+    d = Pc[:, :2] / Pc[:, 2:3] - n
+    return float(f * np.sqrt(np.mean(np.sum(d * d, axis=1))))
+
+
+def _angle_between(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = 0.5 * (np.trace(Ra.T @ Rb) - 1.0)
+    return float(np.arccos(min(1.0, max(-1.0, c))))
 
 
 def estimate_object_pose(

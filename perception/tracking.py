@@ -17,7 +17,7 @@ import numpy as np
 from geometry import Transform
 
 from .camera import CameraModel
-from .markers import MarkerDetections, MarkerDetector, PoseCandidate, _exp_so3
+from .markers import MarkerDetections, MarkerDetector, PoseCandidate, _exp_so3, _fast_transform, _log_so3
 from .objects import ObjectEstimate, ObjectModel, ObjectPoseEstimator
 
 __all__ = ["TrackState", "TrackedPose", "PoseFilter", "ObjectTracker", "log_so3"]
@@ -27,9 +27,7 @@ TrackState = Literal["searching", "tracking", "coasting", "lost", "reacquired"]
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) of a rotation matrix (radians)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_rotvec()
+    return _log_so3(R)
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,7 +58,7 @@ class TrackedPose:
             return None
         dt = float(t) - self.t
         R = _exp_so3(self.velocity[3:] * dt) @ self.T_cam_obj.rotation
-        return Transform(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
+        return _fast_transform(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
 
 
 class PoseFilter:
@@ -74,6 +72,8 @@ class PoseFilter:
         (the object really moved, e.g. it was bumped).
     lost_after_s : without an accepted fix for longer than this, the track is lost.
     min_meas_std_m, min_meas_std_rad : floors on the measurement standard deviation (model error).
+    merge_deg : two gated candidates closer than this are merged rather than chosen between (0: never; merging
+        biases the pose whenever the true pose is not midway between the two planar solutions).
     """
 
     def __init__(
@@ -86,6 +86,7 @@ class PoseFilter:
         lost_after_s: float = 0.5,
         min_meas_std_m: float = 2e-4,
         min_meas_std_rad: float = 2e-3,
+        merge_deg: float = 0.0,
     ) -> None:
         self.qa = float(accel_noise_m_s2) ** 2
         self.qw = float(ang_accel_noise_rad_s2) ** 2
@@ -93,6 +94,8 @@ class PoseFilter:
         self.reinit_after = int(reinit_after_rejections)
         self.lost_after_s = float(lost_after_s)
         self.floor = np.diag([min_meas_std_m**2] * 3 + [min_meas_std_rad**2] * 3)
+        self.merge_deg = float(merge_deg)
+        self._fq_dt: float | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -114,14 +117,18 @@ class PoseFilter:
     def lost(self) -> bool:
         return self.t_fix is not None and self.t is not None and (self.t - self.t_fix) > self.lost_after_s
 
-    def _Q(self, dt: float) -> np.ndarray:
-        Q = np.zeros((12, 12))
-        for blk, q in ((0, self.qa), (3, self.qw)):
-            i, j = slice(blk, blk + 3), slice(blk + 6, blk + 9)
-            Q[i, i] = np.eye(3) * q * dt**3 / 3
-            Q[i, j] = Q[j, i] = np.eye(3) * q * dt**2 / 2
-            Q[j, j] = np.eye(3) * q * dt
-        return Q
+    def _FQ(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._fq_dt != dt:
+            F = np.eye(12)
+            F[0:3, 6:9] = F[3:6, 9:12] = np.eye(3) * dt
+            Q = np.zeros((12, 12))
+            for blk, q in ((0, self.qa), (3, self.qw)):
+                i, j = slice(blk, blk + 3), slice(blk + 6, blk + 9)
+                Q[i, i] = np.eye(3) * q * dt**3 / 3
+                Q[i, j] = Q[j, i] = np.eye(3) * q * dt**2 / 2
+                Q[j, j] = np.eye(3) * q * dt
+            self._fq_dt, self._fq = dt, (F, Q)
+        return self._fq
 
     def _propagate(self, t: float) -> None:
         dt = float(t) - float(self.t)
@@ -131,28 +138,25 @@ class PoseFilter:
             return
         self.p = self.p + self.v * dt
         self.R = _exp_so3(self.w * dt) @ self.R
-        F = np.eye(12)
-        F[0:3, 6:9] = np.eye(3) * dt
-        F[3:6, 9:12] = np.eye(3) * dt
-        self.P = F @ self.P @ F.T + self._Q(dt)
+        F, Q = self._FQ(dt)
+        self.P = F @ self.P @ F.T + Q
         self.t = float(t)
 
     def pose(self) -> Transform:
-        return Transform(self.R, self.p)
+        return _fast_transform(self.R, self.p)
 
     def pose_at(self, t: float) -> Transform:
         """Constant-velocity prediction at ``t`` without changing the filter."""
         dt = float(t) - float(self.t)
-        return Transform(_exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
+        return _fast_transform(_exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
 
     def _meas_cov(self, c: PoseCandidate) -> np.ndarray:
-        Rm = self.floor.copy()
-        if c.cov is not None and np.all(np.isfinite(c.cov)):
-            Rm = Rm + 0.5 * (c.cov + c.cov.T)
-        return Rm
+        if c.cov is not None:
+            return self.floor + 0.5 * (c.cov + c.cov.T)
+        return self.floor
 
     def _innovation(self, c: PoseCandidate) -> tuple[np.ndarray, np.ndarray, float]:
-        y = np.concatenate([c.T.translation - self.p, log_so3(c.T.rotation @ self.R.T)])
+        y = np.concatenate([c.T.translation - self.p, _log_so3(c.T.rotation @ self.R.T)])
         S = self.P[:6, :6] + self._meas_cov(c)
         d2 = float(y @ np.linalg.solve(S, y))
         return y, S, d2
@@ -170,32 +174,52 @@ class PoseFilter:
         self.t_fix = float(t)
         self._rejected = []
 
+    @staticmethod
+    def merge(a: PoseCandidate, b: PoseCandidate) -> PoseCandidate:
+        """Moment-matched merge of two planar-ambiguity candidates that the measurement cannot tell apart:
+        the geodesic midpoint, with the covariance widened by their spread."""
+        d = np.concatenate([b.T.translation - a.T.translation, _log_so3(b.T.rotation @ a.T.rotation.T)])
+        R = _exp_so3(0.5 * d[3:]) @ a.T.rotation
+        T = _fast_transform(R, a.T.translation + 0.5 * d[:3])
+        ca = a.cov if a.cov is not None else np.zeros((6, 6))
+        cb = b.cov if b.cov is not None else np.zeros((6, 6))
+        return PoseCandidate(T, max(a.rms_px, b.rms_px), 0.5 * (ca + cb) + 0.25 * np.outer(d, d), a.n_points)
+
     def step(self, t: float, candidates: Sequence[PoseCandidate] = ()) -> tuple[TrackState, bool, PoseCandidate | None]:
         """Advance to ``t`` and fuse the best consistent candidate (if any).
 
         Returns ``(state, rejected, used_candidate)``. With several candidates (the planar ambiguity) the one
-        with the smallest Mahalanobis distance to the prediction is used; at (re)initialisation, the one with the
-        lowest reprojection error.
+        with the smallest Mahalanobis distance to the prediction is used; when two pass the gate and lie within
+        ``merge_deg`` of each other (the head-on case, where neither can be trusted), their moment-matched merge
+        is used instead of guessing. At (re)initialisation: the lowest reprojection error (or the merge).
         """
+        cands = list(candidates)
         was_lost = (not self.initialized) or self.lost
-        if not self.initialized or self.lost:
-            if not candidates:
+        if was_lost:
+            if not cands:
                 if self.initialized:
                     self._propagate(t)
                 return ("lost" if self.ever_fixed else "searching"), False, None
-            c = min(candidates, key=lambda k: k.rms_px)
+            cands.sort(key=lambda k: k.rms_px)
+            c = cands[0]
+            if len(cands) > 1 and (c.T.inverse() @ cands[1].T).angle < np.radians(self.merge_deg):
+                c = self.merge(c, cands[1])
             state: TrackState = "reacquired" if self.ever_fixed else "tracking"
             self._seed(t, c)
             self.ever_fixed = True
             return state, False, c
         self._propagate(t)
-        if not candidates:
+        if not cands:
             return ("lost" if self.lost else "coasting"), False, None
-        scored = [(self._innovation(c), c) for c in candidates]
-        (y, S, d2), c = min(scored, key=lambda s: s[0][2])
+        scored = sorted(((self._innovation(c), c) for c in cands), key=lambda s: s[0][2])
+        (y, S, d2), c = scored[0]
+        if (len(scored) > 1 and scored[1][0][2] <= self.gate_chi2 and d2 <= self.gate_chi2
+                and (c.T.inverse() @ scored[1][1].T).angle < np.radians(self.merge_deg)):
+            c = self.merge(c, scored[1][1])
+            y, S, d2 = self._innovation(c)
         if d2 > self.gate_chi2:
             # outlier: keep coasting, but re-seed when several rejected fixes agree with each other
-            best = min(candidates, key=lambda k: k.rms_px)
+            best = min(cands, key=lambda k: k.rms_px)
             if self._rejected and (self._rejected[-1].T.inverse() @ best.T).angle > np.radians(10):
                 self._rejected = []
             self._rejected.append(best)
@@ -204,16 +228,14 @@ class PoseFilter:
                 return "reacquired", False, best
             return ("lost" if self.lost else "coasting"), True, None
         self._rejected = []
-        H = np.zeros((6, 12))
-        H[:, :6] = np.eye(6)
-        K = self.P @ H.T @ np.linalg.inv(S)
+        K = self.P[:, :6] @ np.linalg.inv(S)
         dx = K @ y
         self.p = self.p + dx[0:3]
         self.R = _exp_so3(dx[3:6]) @ self.R
         self.v = self.v + dx[6:9]
         self.w = self.w + dx[9:12]
-        IKH = np.eye(12) - K @ H
-        self.P = IKH @ self.P @ IKH.T + K @ self._meas_cov(c) @ K.T
+        P = self.P - K @ self.P[:6, :]
+        self.P = 0.5 * (P + P.T)
         self.t_fix = float(t)
         return ("reacquired" if was_lost and self.ever_fixed else "tracking"), False, c
 
