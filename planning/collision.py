@@ -91,9 +91,9 @@ def voxelize(points: np.ndarray, voxel_m: float) -> np.ndarray:
 
 
 def cache_dir() -> Path:
-    """Where derived per-robot data is cached (``UGM_CACHE_DIR`` or ``~/.cache/ugm``)/planning."""
-    root = Path(os.environ.get("UGM_CACHE_DIR", Path.home() / ".cache" / "ugm"))
-    return root / "planning"
+    """Where derived per-robot data is cached: ``$XDG_CACHE_HOME/ugm/planning`` (default ``~/.cache``)."""
+    root = Path(os.environ.get("XDG_CACHE_HOME") or (Path.home() / ".cache"))
+    return root / "ugm" / "planning"
 
 
 def _fcl_geometry(geom):
@@ -152,7 +152,8 @@ _PAIRS_MEMO: dict[tuple[str, int, int], frozenset[tuple[int, int]]] = {}
 def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool = True) -> frozenset[tuple[int, int]]:
     """Self-collision pairs (i, j) of geometry indices (i < j) never checked.
 
-    Disabled: pairs on the same or adjacent joints (parent/child), pairs that never collide over ``samples``
+    Disabled: pairs on the same or adjacent joints (parent/child), pairs the robot's SRDF disables (when it has
+    one: MoveIt sampled them on the real meshes), pairs that never collide over ``samples``
     random configurations (they cannot meet within the limits) and pairs that collide in every sample (they
     touch by design). Computed once per robot and cached in :func:`cache_dir` (and in memory).
     """
@@ -174,12 +175,17 @@ def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool
     model = robot.model
     ng = len(gm.geometryObjects)
     pj = [int(g.parentJoint) for g in gm.geometryObjects]
+    links = [model.frames[int(g.parentFrame)].name for g in gm.geometryObjects]
+    srdf = robot.srdf_disabled_links
     disabled: set[tuple[int, int]] = set()
     candidates = []
     for i in range(ng):
         for j in range(i + 1, ng):
             a, b = pj[i], pj[j]
             if a == b or model.parents[a] == b or model.parents[b] == a:
+                disabled.add((i, j))
+            elif (min(links[i], links[j]), max(links[i], links[j])) in srdf:
+                # The SRDF's pairs were sampled on the real meshes; our convex hulls over-approximate them.
                 disabled.add((i, j))
             else:
                 candidates.append((i, j))

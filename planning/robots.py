@@ -62,6 +62,7 @@ class RobotSpec:
     home: tuple[float, ...]
     locked: Mapping[str, float] = field(default_factory=dict)
     accel_limits_rad_s2: tuple[float, ...] | None = None
+    srdf: str | None = None
 
 
 _PR2_ARM = ("shoulder_pan", "shoulder_lift", "upper_arm_roll", "elbow_flex", "forearm_roll", "wrist_flex", "wrist_roll")
@@ -77,6 +78,7 @@ ROBOTS: dict[str, RobotSpec] = {
         locked={"panda_finger_joint1": 0.035, "panda_finger_joint2": 0.035},
         # Franka datasheet acceleration limits.
         accel_limits_rad_s2=(15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0),
+        srdf="panda_description/srdf/panda.srdf",
     ),
     "ur5": RobotSpec(
         urdf="ur_description/urdf/ur5_robot.urdf",
@@ -84,12 +86,14 @@ ROBOTS: dict[str, RobotSpec] = {
                 "wrist_3_joint"),
         tools=(("ugm_tool", "tool0", Transform.identity()),),
         home=(0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0),
+        srdf="ur_description/srdf/ur5.srdf",
     ),
     "xarm7": RobotSpec(
         urdf="xarm_description/urdf/xarm7.urdf",
         joints=tuple(f"joint{i}" for i in range(1, 8)),
         tools=(("ugm_tool", "link_eef", Transform.identity()),),
         home=(0.0, -0.4, 0.0, 0.6, 0.0, 1.0, 0.0),
+        srdf="xarm_description/srdf/xarm7.srdf",
     ),
     "pr2": RobotSpec(
         urdf="pr2_description/urdf/pr2.urdf",
@@ -100,6 +104,7 @@ ROBOTS: dict[str, RobotSpec] = {
         ),
         home=(-0.6, 0.3, -1.2, -1.6, 0.0, -0.6, 0.0, 0.6, 0.3, 1.2, -1.6, 0.0, -0.6, 0.0),
         locked={"torso_lift_joint": 0.2},
+        srdf="pr2_description/srdf/pr2.srdf",
     ),
 }
 ROBOT_NAMES: tuple[str, ...] = tuple(ROBOTS)
@@ -181,6 +186,7 @@ class RobotModel:
         home: Sequence[float] | None = None,
         locked: Mapping[str, float] | None = None,
         accel_limits_rad_s2: Sequence[float] | None = None,
+        srdf_text: str | None = None,
         source: str = "<urdf>",
     ) -> None:
         import pinocchio as pin
@@ -189,7 +195,8 @@ class RobotModel:
             name=name, urdf_text=urdf_text, package_dirs=[Path(p) for p in package_dirs],
             joints=None if joints is None else list(joints), tools=None if tools is None else list(tools),
             home=None if home is None else list(home), locked=dict(locked or {}),
-            accel_limits_rad_s2=None if accel_limits_rad_s2 is None else list(accel_limits_rad_s2), source=source,
+            accel_limits_rad_s2=None if accel_limits_rad_s2 is None else list(accel_limits_rad_s2),
+            srdf_text=srdf_text, source=source,
         )
         self.name = name
         self.source = source
@@ -270,7 +277,10 @@ class RobotModel:
         self.named_configurations: dict[str, np.ndarray] = {"home": h}
         for a in (self.lower, self.upper, self.velocity_limits, self.accel_limits, self.home):
             a.flags.writeable = False
-        self.urdf_hash = hashlib.sha256((xml + "|" + ",".join(self.joint_names)).encode()).hexdigest()[:16]
+        self.srdf_disabled_links: frozenset[tuple[str, str]] = _srdf_disabled(srdf_text, source)
+        self.urdf_hash = hashlib.sha256(
+            (xml + "|" + ",".join(self.joint_names) + "|" + str(sorted(self.srdf_disabled_links))).encode()
+        ).hexdigest()[:16]
 
     # ---------------------------------------------------------------- basics
     @property
@@ -332,6 +342,22 @@ class RobotModel:
         return f"RobotModel({self.name!r}, joints={self.n_joints}, tools={list(self.tool_frames)})"
 
 
+def _srdf_disabled(text: str | None, source: str) -> frozenset[tuple[str, str]]:
+    """Link pairs an SRDF marks ``disable_collisions`` (MoveIt computed them on the real meshes)."""
+    if not text:
+        return frozenset()
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as e:
+        raise RobotLoadError(f"{source}: the SRDF is not valid XML ({e})") from None
+    out = set()
+    for d in root.iter("disable_collisions"):
+        a, b = d.get("link1"), d.get("link2")
+        if a and b:
+            out.add((min(a, b), max(a, b)))
+    return frozenset(out)
+
+
 def _rebuild(kwargs: dict[str, Any]) -> RobotModel:
     return RobotModel(**kwargs)
 
@@ -340,9 +366,13 @@ def _rebuild(kwargs: dict[str, Any]) -> RobotModel:
 def _load_named(name: str) -> RobotModel:
     spec = _spec(name)
     path, pkgs = robot_urdf(name)
+    srdf = None
+    if spec.srdf:
+        sp = pkgs[0] / "example-robot-data" / "robots" / spec.srdf
+        srdf = sp.read_text() if sp.is_file() else None
     return RobotModel(
         name, path.read_text(), pkgs, joints=spec.joints, tools=spec.tools, home=spec.home, locked=spec.locked,
-        accel_limits_rad_s2=spec.accel_limits_rad_s2, source=str(path),
+        accel_limits_rad_s2=spec.accel_limits_rad_s2, srdf_text=srdf, source=str(path),
     )
 
 
