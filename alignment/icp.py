@@ -1,0 +1,250 @@
+"""Registration backends: the robust point-to-plane ICP of ``default``, Open3D point-to-point ICP (``baseline``),
+kiss-icp's voxel-map registration (``kiss``) and FPFH + RANSAC (the global fallback).
+
+All take source points in the object frame and a target in the camera frame and return ``T_cam_obj``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry import Transform
+
+__all__ = ["IcpOutcome", "point_to_plane_icp", "open3d_point_to_point", "kiss_register", "fpfh_ransac"]
+
+
+@dataclass(frozen=True)
+class IcpOutcome:
+    """``T_cam_obj`` after registration and the number of iterations run."""
+
+    T_cam_obj: Transform
+    iterations: int
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector ``w`` (radians)."""
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+
+
+def point_to_plane_icp(
+    src_obj: np.ndarray,
+    src_normals_obj: np.ndarray,
+    tree,
+    tgt_points: np.ndarray,
+    T_cam_obj: Transform,
+    *,
+    max_corr_m: float,
+    kernel_m: float,
+    max_iterations: int,
+    tol_m: float = 1e-5,
+    tol_rad: float = 1e-5,
+    damping: float = 1e-6,
+) -> IcpOutcome:
+    """Gauss-Newton point-to-plane ICP with a Tukey biweight kernel, on the *template's* normals.
+
+    The residual of a pair is ``r = n . (p - q)`` with ``p = R s + t`` the template point, ``n = R n_s`` its
+    (exact, mesh) normal and ``q`` the nearest scene point: template normals are exact while normals estimated on
+    thin scene parts (a valve's 8 mm spokes) are not, and the spokes carry the rotation about the valve axis.
+
+    Parameters
+    ----------
+    src_obj, src_normals_obj : (S, 3) float64 template points and unit normals, object frame (metres).
+    tree : ``scipy.spatial.cKDTree`` over ``tgt_points`` (P, 3) float64, camera frame, metres.
+    T_cam_obj : the initial pose.
+    max_corr_m : nearest neighbours farther than this are not correspondences.
+    kernel_m : Tukey cut-off ``c``: weight ``(1 - (r/c)^2)^2`` for ``|r| < c``, else 0.
+    max_iterations : iteration cap; stops earlier when the update is below ``tol_m`` / ``tol_rad``.
+    damping : Levenberg-style diagonal term relative to the trace: keeps sliding directions (a flat face) from
+        blowing up.
+    """
+    R = np.array(T_cam_obj.rotation)
+    t = np.array(T_cam_obj.translation)
+    it = 0
+    for it in range(1, max_iterations + 1):
+        p = src_obj @ R.T + t
+        d, j = tree.query(p, k=1, distance_upper_bound=max_corr_m)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            break
+        p, q = p[ok], tgt_points[j[ok]]
+        n = src_normals_obj[ok] @ R.T
+        r = np.einsum("ij,ij->i", n, p - q)
+        w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+        J = np.hstack([np.cross(q, n), n])  # (K, 6): d r / d (omega, delta) for a left update, normal rotating too
+        JW = J * w[:, None]
+        H = JW.T @ J
+        g = JW.T @ r
+        H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
+        try:
+            x = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            break
+        dR = _rodrigues(x[:3])
+        R, t = dR @ R, dR @ t + x[3:]
+        if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
+            break
+    U, _, Vt = np.linalg.svd(R)  # re-project: products of many small updates drift off SO(3)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return IcpOutcome(Transform(R, t), it)
+
+
+def open3d_point_to_point(
+    src_obj: np.ndarray, tgt_points: np.ndarray, T_cam_obj: Transform, *, max_corr_m: float, max_iterations: int
+) -> IcpOutcome:
+    """Open3D point-to-point ICP (the seed's method). Iterations are run in chunks of 10 so they can be counted
+    (Open3D does not report them); stops when a chunk no longer moves the pose (1e-6 m / rad)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src_obj))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt_points))
+    T = T_cam_obj.matrix
+    done = 0
+    chunk = 10
+    while done < max_iterations:
+        n = min(chunk, max_iterations - done)
+        res = reg.registration_icp(
+            src, tgt, max_corr_m, T, reg.TransformationEstimationPointToPoint(), reg.ICPConvergenceCriteria(1e-6, 1e-6, n)
+        )
+        T_new = np.asarray(res.transformation)
+        done += n
+        moved = np.abs(T_new - T).max()
+        T = T_new
+        if moved < 1e-6:
+            break
+    return IcpOutcome(Transform.from_matrix(T, tol=1e-4), done)
+
+
+def kiss_register(
+    src_obj: np.ndarray,
+    tgt_points: np.ndarray,
+    T_cam_obj: Transform,
+    *,
+    voxel_m: float,
+    max_corr_m: float,
+    kernel_m: float,
+    max_iterations: int,
+) -> IcpOutcome:
+    """kiss-icp's registration: the target in a voxel hash map, point-to-point with a Geman-McClure kernel.
+
+    kiss-icp does not report its iteration count either; ``iterations`` is the cap.
+    """
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
+
+    vmap = VoxelHashMap(voxel_size=voxel_m, max_distance=1e4, max_points_per_voxel=20)
+    vmap.add_points(np.ascontiguousarray(tgt_points))
+    reg = Registration(max_num_iterations=max_iterations, convergence_criterion=1e-4, max_num_threads=1)
+    T = reg.align_points_to_map(
+        np.ascontiguousarray(src_obj), vmap, T_cam_obj.matrix, max_correspondance_distance=max_corr_m, kernel=kernel_m
+    )
+    return IcpOutcome(Transform.from_matrix(np.asarray(T), tol=1e-4), max_iterations)
+
+
+def fpfh_ransac(
+    src_obj: np.ndarray,
+    src_normals: np.ndarray,
+    tgt_points: np.ndarray,
+    tgt_normals: np.ndarray,
+    *,
+    voxel_m: float,
+    seed: int,
+    max_iterations: int = 20000,
+) -> Transform | None:
+    """Global registration in the crop: FPFH features + RANSAC (Open3D). None when RANSAC finds nothing."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(seed)
+
+    def pcd(p, n):
+        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        c.normals = o3d.utility.Vector3dVector(n)
+        return c
+
+    src, tgt = pcd(src_obj, src_normals), pcd(tgt_points, tgt_normals)
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel_m, max_nn=100)
+    fs, ft = reg.compute_fpfh_feature(src, param), reg.compute_fpfh_feature(tgt, param)
+    dist = 2.0 * voxel_m
+    res = reg.registration_ransac_based_on_feature_matching(
+        src, tgt, fs, ft, True, dist, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        reg.RANSACConvergenceCriteria(max_iterations, 0.999),
+    )
+    if res.fitness <= 0:
+        return None
+    try:
+        return Transform.from_matrix(np.asarray(res.transformation), tol=1e-4)
+    except ValueError:
+        return None
+
+
+def projective_point_to_plane(
+    src_obj: np.ndarray,
+    src_normals_obj: np.ndarray,
+    scene_xyz: np.ndarray,
+    intrinsics,
+    T_cam_obj: Transform,
+    *,
+    max_corr_m: float,
+    kernel_m: float,
+    max_iterations: int,
+    tol_m: float = 1e-5,
+    tol_rad: float = 1e-5,
+    damping: float = 1e-6,
+) -> IcpOutcome:
+    """Point-to-plane ICP with projective data association (as KinectFusion): each template point is paired with
+    the scene point seen through the pixel it projects to. O(1) per point instead of a KD-tree query, so the fine
+    stages can use thousands of template points; valid once the pose is within a couple of centimetres.
+
+    ``scene_xyz`` is the (H * W, 3) float64 scene point per pixel (camera frame, metres; NaN where there is none),
+    ``intrinsics`` the camera; the other parameters are those of :func:`point_to_plane_icp`.
+    """
+    K = intrinsics
+    W, H = K.width, K.height
+    R = np.array(T_cam_obj.rotation)
+    t = np.array(T_cam_obj.translation)
+    it = 0
+    for it in range(1, max_iterations + 1):
+        p = src_obj @ R.T + t
+        z = p[:, 2]
+        front = z > 1e-3
+        u = np.full(len(p), -1, dtype=np.int64)
+        v = np.full(len(p), -1, dtype=np.int64)
+        u[front] = np.rint(K.fx * p[front, 0] / z[front] + K.cx).astype(np.int64)
+        v[front] = np.rint(K.fy * p[front, 1] / z[front] + K.cy).astype(np.int64)
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        q = np.full_like(p, np.nan)
+        q[inside] = scene_xyz[v[inside] * W + u[inside]]
+        dq = p - q
+        ok = inside & np.isfinite(q[:, 0]) & (np.einsum("ij,ij->i", np.nan_to_num(dq), np.nan_to_num(dq)) < max_corr_m**2)
+        if ok.sum() < 6:
+            break
+        p, q = p[ok], q[ok]
+        n = src_normals_obj[ok] @ R.T
+        r = np.einsum("ij,ij->i", n, p - q)
+        w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+        J = np.hstack([np.cross(q, n), n])
+        JW = J * w[:, None]
+        Hm = JW.T @ J
+        g = JW.T @ r
+        Hm[np.diag_indices(6)] += damping * max(np.trace(Hm), 1e-12)
+        try:
+            x = -np.linalg.solve(Hm, g)
+        except np.linalg.LinAlgError:
+            break
+        dR = _rodrigues(x[:3])
+        R, t = dR @ R, dR @ t + x[3:]
+        if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
+            break
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return IcpOutcome(Transform(R, t), it)

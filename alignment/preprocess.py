@@ -1,0 +1,188 @@
+"""Scene preparation for snapping: crop around the hint, remove the dominant plane, downsample, normals.
+
+Each step is public (layered API, as small_gicp does); :func:`prepare_scene` chains them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geometry import Transform
+
+from .errors import ObjectNotInViewError
+
+__all__ = ["Prepared", "crop_box", "remove_dominant_plane", "voxel_downsample", "estimate_normals", "prepare_scene"]
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """The scene around a hint, ready for registration (all camera frame, metres).
+
+    Attributes
+    ----------
+    crop : (C, 3) float64, every scene point inside the crop box (before plane removal): the free-space check and
+        the fine registration target are cut from it.
+    points : (P, 3) float64, the crop downsampled to ``voxel_m`` without the dominant plane: the coarse target.
+    plane : (4,) float64 plane ``(a, b, c, d)``, ``a x + b y + c z + d = 0`` with unit ``(a, b, c)``, that was
+        removed, or None.
+    n_plane_points : coarse points removed as the plane.
+    voxel_m : the coarse voxel size.
+    """
+
+    crop: np.ndarray
+    points: np.ndarray
+    plane: np.ndarray | None
+    n_plane_points: int
+    voxel_m: float
+
+    def off_plane(self, points: np.ndarray, distance_m: float) -> np.ndarray:
+        """Boolean mask (N,) of ``points`` farther than ``distance_m`` from the removed plane (all True if none)."""
+        if self.plane is None:
+            return np.ones(len(points), dtype=bool)
+        return np.abs(points @ self.plane[:3] + self.plane[3]) > distance_m
+
+
+def crop_box(points_cam: np.ndarray, T_cam_obj_hint: Transform, half_extent_m: np.ndarray | float) -> np.ndarray:
+    """Boolean mask (N,) of the points inside a box of ``half_extent_m`` (scalar or (3,), metres) centred on the
+    hint and aligned with the hint's object frame."""
+    h = np.broadcast_to(np.asarray(half_extent_m, dtype=np.float64), (3,))
+    c = T_cam_obj_hint.translation
+    # cheap pre-test on columns (numpy's (N,3)@(3,3) is slow): the box lies inside the ball of radius |h|
+    r2 = float(h @ h)
+    d = points_cam - c
+    near = np.einsum("ij,ij->i", d, d) <= r2
+    idx = np.nonzero(near)[0]
+    dn = d[idx]
+    R = T_cam_obj_hint.rotation
+    inside = np.ones(len(idx), dtype=bool)
+    for j in range(3):  # coordinate j in the hint frame, column by column (faster than a matmul here)
+        inside &= np.abs(dn[:, 0] * R[0, j] + dn[:, 1] * R[1, j] + dn[:, 2] * R[2, j]) <= h[j]
+    mask = np.zeros(len(points_cam), dtype=bool)
+    mask[idx[inside]] = True
+    return mask
+
+
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """(M, 3) float64: one point per occupied voxel (the centroid of its points), ``voxel_m`` metres."""
+    if len(points) == 0:
+        return points.reshape(0, 3)
+    k = np.floor(points / voxel_m).astype(np.int64)
+    k -= k.min(axis=0)
+    key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    out = np.empty((len(cnt), 3))
+    for j in range(3):
+        out[:, j] = np.bincount(inv, weights=points[:, j], minlength=len(cnt)) / cnt
+    return out
+
+
+def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> np.ndarray:
+    """(N, 3) float64 unit normals by local PCA (hybrid radius / k-NN), flipped to face the camera origin."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn))
+    n = np.asarray(pc.normals, dtype=np.float64)
+    flip = np.einsum("ij,ij->i", n, points) > 0  # camera at the origin: normals point back at it
+    n[flip] *= -1.0
+    return n
+
+
+def remove_dominant_plane(
+    points: np.ndarray,
+    *,
+    distance_m: float,
+    min_extent_m: float,
+    min_area_m2: float = np.inf,
+    voxel_m: float = 0.0,
+    min_fraction: float = 0.15,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Find the dominant plane (RANSAC) and return ``(keep_mask (N,), plane (4,) or None)``.
+
+    The plane is removed only when it holds at least ``min_fraction`` of the points **and** it is larger than the
+    template could be: its inliers spread over more than ``min_extent_m`` in both in-plane directions, or (for
+    voxel-downsampled ``points`` of size ``voxel_m``) they cover more than ``min_area_m2``. A wall or a table is
+    larger than the template, a face of the object itself is not (so a box's or a door's big face survives).
+    Up to three planes are tried, largest first.
+    """
+    import open3d as o3d
+
+    n = len(points)
+    if n < 50:
+        return np.ones(n, dtype=bool), None
+    o3d.utility.random.seed(seed)  # RANSAC draws from Open3D's global generator; seed it for reproducibility
+    sub = points[:: max(1, n // 4000)]  # RANSAC on a thinned copy, inliers counted on all points
+    for _attempt in range(3):  # the largest plane may be the object's own face: then look for the next one
+        if len(sub) < 50:
+            return np.ones(n, dtype=bool), None
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+        plane, sub_inl = pc.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
+        plane = np.asarray(plane, dtype=np.float64) / np.linalg.norm(plane[:3])
+        inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
+        if len(inl) < min_fraction * n:
+            return np.ones(n, dtype=bool), None
+        q = points[inl]
+        # in-plane spread: the two largest principal extents of the inliers (5-95 % range, robust to strays)
+        c = q - q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(c[:: max(1, len(c) // 2000)], full_matrices=False)
+        proj = c @ Vt[:2].T
+        spread = np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)
+        if np.min(spread) >= min_extent_m or len(inl) * voxel_m**2 >= min_area_m2:
+            break
+        sub = np.delete(sub, np.asarray(sub_inl, dtype=np.int64), axis=0)
+    else:
+        return np.ones(n, dtype=bool), None
+    keep = np.ones(n, dtype=bool)
+    keep[inl] = False
+    return keep, np.asarray(plane, dtype=np.float64)
+
+
+def prepare_scene(
+    points_cam: np.ndarray,
+    T_cam_obj_hint: Transform,
+    *,
+    template_radius_m: float,
+    template_extents_m: np.ndarray | None = None,
+    crop_margin_m: float,
+    voxel_m: float,
+    remove_plane: bool,
+    plane_distance_m: float,
+    min_crop_points: int,
+    seed: int = 0,
+) -> Prepared:
+    """Crop (a cube of half-size ``template_radius_m + crop_margin_m`` in the hint frame), downsample to
+    ``voxel_m``, optionally remove the dominant plane. Raises :class:`ObjectNotInViewError` when fewer than
+    ``min_crop_points`` points are in the crop, or almost none are left beside the plane."""
+    half = template_radius_m + crop_margin_m
+    mask = crop_box(points_cam, T_cam_obj_hint, half)
+    crop = points_cam[mask]
+    if len(crop) < min_crop_points:
+        raise ObjectNotInViewError(
+            f"object not in view of the hint: the crop around it holds {len(crop)} scene points "
+            f"(need >= {min_crop_points}; crop half-size {half:.3f} m around "
+            f"t = {np.round(T_cam_obj_hint.translation, 3).tolist()} m)"
+        )
+    # the coarse target needs no more than ~a few points per voxel: thin very dense crops first (speed)
+    step = max(1, len(crop) // 60000)
+    down = voxel_downsample(crop[::step], voxel_m)
+    plane = None
+    n_plane = 0
+    if remove_plane:
+        ext = np.sort(np.asarray(template_extents_m if template_extents_m is not None else [2 * template_radius_m] * 3))
+        keep, plane = remove_dominant_plane(
+            down, distance_m=plane_distance_m, min_extent_m=1.1 * ext[2], min_area_m2=2.0 * ext[1] * ext[2],
+            voxel_m=voxel_m, seed=seed,
+        )
+        if plane is not None:
+            plane = plane / np.linalg.norm(plane[:3])
+        n_plane = int((~keep).sum())
+        down = down[keep]
+    if len(down) < max(10, min_crop_points // 10):
+        raise ObjectNotInViewError(
+            f"object not in view of the hint: only {len(down)} points remain near the hint after removing the "
+            f"dominant plane (the hint may be on an empty wall or table)"
+        )
+    return Prepared(crop, down, plane, n_plane, voxel_m)

@@ -1,0 +1,398 @@
+"""``snap(cloud, template, T_cam_obj_hint)``: put an operator-hinted template onto the cloud and say whether to
+trust it.
+
+Steps (each public elsewhere): crop a box around the hint, remove the dominant plane, downsample, normals
+(:mod:`alignment.preprocess`); register with the chosen method (:mod:`alignment.icp`); verify the pose and
+turn its features into a calibrated confidence (:mod:`alignment.verify`).
+
+Methods
+-------
+``baseline``  the seed's method: Open3D point-to-point ICP from the hint, the full template (uniformly sampled,
+              hidden side included), up to 500 iterations.
+``kiss``      kiss-icp's registration (voxel hash map, robust kernel) from the hint, full template.
+``default``   visibility-aware template (ray-cast from the camera at the current guess, re-cast at every
+              coarse-to-fine stage), robust (Tukey) point-to-plane ICP with correspondence distances 8 -> 1 cm;
+              when the verification score of the refined hint is low: more hypotheses (a translation search by
+              3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
+              the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
+              local result is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal, Sequence
+
+import numpy as np
+
+from datasets import Cloud, Intrinsics
+from geometry import Transform, TransformError
+
+from .errors import AlignmentError, HintError
+from .preprocess import Prepared, prepare_scene
+from .render import Renderer, View, scene_xyz_image
+from .templates import Template, get_template
+from .verify import Features, TrustModel, compute_features, load_trust_model
+
+__all__ = ["AlignmentResult", "snap", "Method", "METHODS", "SnapParams", "as_hint"]
+
+Method = Literal["baseline", "kiss", "default"]
+METHODS: tuple[str, ...] = ("baseline", "kiss", "default")
+
+
+@dataclass(frozen=True)
+class SnapParams:
+    """Tuning of :func:`snap` (metres, counts). The defaults are the ones the benchmark measured."""
+
+    crop_margin_m: float = 0.35  # covers the benchmark's worst guess (31 units -> up to 31 cm of translation)
+    voxel_m: float = 0.008  # coarse target (whole crop)
+    fine_voxel_m: float = 0.0025  # fine target (around the current pose)
+    remove_plane: bool = True
+    plane_distance_m: float = 0.012
+    min_crop_points: int = 50
+    inlier_m: float = 0.01  # fitness / RMSE threshold
+    depth_tol_m: float = 0.02  # free-space check tolerance
+    coarse_points: int = 600  # visible template points per coarse view
+    fine_points: int = 2500  # ... per fine view
+    coarse_stages: tuple[tuple[float, int], ...] = ((0.08, 10), (0.04, 10))
+    fine_stages: tuple[tuple[float, int], ...] = ((0.02, 8), (0.01, 20))
+    accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
+    accept_free_space: float = 0.03
+    fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
+    n_translation_peaks: int = 3
+    baseline_points: int = 2000
+    baseline_max_corr_m: float = 0.05
+    baseline_iterations: int = 500
+    kiss_max_corr_m: float = 0.05
+    kiss_iterations: int = 500
+
+
+@dataclass(frozen=True, eq=False)
+class AlignmentResult:
+    """The outcome of :func:`snap`.
+
+    Attributes
+    ----------
+    T_cam_obj : the snapped pose (object frame -> camera frame).
+    fitness : share of the template's *visible* points (at ``T_cam_obj``) with a scene point within ``inlier_m``.
+    inlier_rmse : RMS distance of those inlier pairs, metres.
+    iterations : ICP iterations run in total (all stages and hypotheses).
+    time_s : wall time of the snap, seconds (crop to verdict).
+    trusted : ``confidence >= threshold`` of the trust model.
+    confidence : calibrated probability that the snap is a success (symmetry-aware E < 0.3 units).
+    method : the method name.
+    template : the template name.
+    features : the verification features (see :mod:`alignment.verify`).
+    n_crop_points : scene points inside the crop box.
+    hypotheses : how many starting poses were refined.
+    fallback_used : whether the global FPFH + RANSAC fallback ran.
+    """
+
+    T_cam_obj: Transform
+    fitness: float
+    inlier_rmse: float
+    iterations: int
+    time_s: float
+    trusted: bool
+    confidence: float
+    method: str
+    template: str = ""
+    features: dict[str, float] = field(default_factory=dict)
+    n_crop_points: int = 0
+    hypotheses: int = 1
+    fallback_used: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``ugm align`` JSON."""
+        return {
+            "T_cam_obj": self.T_cam_obj.to_dict("cam", "obj"),
+            "fitness": self.fitness,
+            "inlier_rmse": self.inlier_rmse,
+            "iterations": self.iterations,
+            "time_s": self.time_s,
+            "trusted": self.trusted,
+            "confidence": self.confidence,
+            "method": self.method,
+            "template": self.template,
+            "features": dict(self.features),
+            "n_crop_points": self.n_crop_points,
+            "hypotheses": self.hypotheses,
+            "fallback_used": self.fallback_used,
+        }
+
+
+def as_hint(T: Transform | np.ndarray | Sequence) -> Transform:
+    """The hint as a :class:`Transform`; a 4x4 array is checked (NaN, non-rigid) and named in the error."""
+    if isinstance(T, Transform):
+        return T
+    try:
+        return Transform.from_matrix(np.asarray(T, dtype=float))
+    except (TransformError, ValueError, TypeError) as e:
+        raise HintError(f"hint T_cam_obj is not a rigid transform: {e}") from None
+
+
+# ------------------------------------------------------------------------------ the shared context
+class _Context:
+    """Everything one snap reuses: the prepared scene, its KD-trees and depth image, the renderer."""
+
+    def __init__(self, prep: Prepared, renderer: Renderer, intrinsics: Intrinsics, params: SnapParams):
+        from scipy.spatial import cKDTree
+
+        self.prep = prep
+        self.renderer = renderer
+        self.params = params
+        self.radius = renderer.template.radius_m
+        self.tree = cKDTree(prep.points)
+        self.intrinsics = intrinsics
+        # the crop as one point per pixel: its depth for the free-space check, and (plane-free) for projective
+        # association in the fine stages
+        xyz = scene_xyz_image(prep.crop, intrinsics)
+        self.depth = np.nan_to_num(xyz[:, 2], nan=0.0).reshape(intrinsics.height, intrinsics.width)
+        self.scene_xyz = xyz
+        if prep.plane is not None:
+            self.scene_xyz = xyz.copy()
+            on = ~prep.off_plane(np.nan_to_num(xyz, nan=1e6), params.plane_distance_m)
+            self.scene_xyz[on] = np.nan
+        self.iterations = 0
+
+    def view(self, T: Transform, fine: bool = False) -> View:
+        return self.renderer.view(T, target_points=self.params.fine_points if fine else self.params.coarse_points)
+
+    def features(self, T: Transform) -> Features:
+        return compute_features(
+            self.view(T, fine=True), T, self.tree, self.depth, self.scene_xyz, self.intrinsics,
+            inlier_m=self.params.inlier_m, depth_tol_m=self.params.depth_tol_m,
+        )
+
+    def _stages(self, T: Transform, stages, fine: bool) -> Transform:
+        from .icp import point_to_plane_icp, projective_point_to_plane
+
+        for corr, iters in stages:
+            v = self.view(T, fine=fine)
+            if len(v.points_obj) < 6:
+                break
+            if fine:
+                out = projective_point_to_plane(
+                    v.points_obj, v.normals_obj, self.scene_xyz, self.intrinsics, T,
+                    max_corr_m=corr, kernel_m=corr, max_iterations=iters,
+                )
+            else:
+                out = point_to_plane_icp(
+                    v.points_obj, v.normals_obj, self.tree, self.prep.points, T,
+                    max_corr_m=corr, kernel_m=corr, max_iterations=iters,
+                )
+            self.iterations += out.iterations
+            T = out.T_cam_obj
+        return T
+
+    def refine(self, T: Transform) -> Transform:
+        """Coarse-to-fine robust point-to-plane ICP, re-casting the visible template at every stage: coarse
+        stages on the whole (plane-free) crop, fine stages on the full-resolution points near the pose."""
+        T = self._stages(T, self.params.coarse_stages, False)
+        return self._stages(T, self.params.fine_stages, True)
+
+
+_RENDERERS: dict[tuple[int, Intrinsics, int], tuple[Template, Renderer]] = {}
+
+
+def _renderer(template: Template, intrinsics: Intrinsics, target_points: int) -> Renderer:
+    """Renderers are cached per (template object, camera): building the ray-casting scene costs a few ms."""
+    key = (id(template), intrinsics, target_points)
+    hit = _RENDERERS.get(key)
+    if hit is not None and hit[0] is template:
+        return hit[1]
+    if len(_RENDERERS) > 32:
+        _RENDERERS.clear()
+    r = Renderer(template, intrinsics, target_points=target_points)
+    _RENDERERS[key] = (template, r)
+    return r
+
+
+# ------------------------------------------------------------------------------ snap
+def snap(
+    cloud: Cloud | np.ndarray,
+    template: Template | str,
+    T_cam_obj_hint: Transform | np.ndarray,
+    *,
+    method: Method = "default",
+    intrinsics: Intrinsics | None = None,
+    params: SnapParams | None = None,
+    trust: TrustModel | None = None,
+    seed: int = 0,
+) -> AlignmentResult:
+    """Snap ``template`` onto ``cloud`` starting from the operator's hint.
+
+    Parameters
+    ----------
+    cloud : the scene, a :class:`datasets.Cloud` in frame ``cam`` or an (N, 3) float64 array (camera frame, m).
+    template : a :class:`Template` or a name / file for :func:`get_template`.
+    T_cam_obj_hint : the operator's rough pose of the template in the camera frame (Transform or 4x4 array).
+    method : ``"default"``, ``"baseline"`` or ``"kiss"`` (see the module docstring).
+    intrinsics : the camera that took the cloud (default: the 640x480 Kinect-style camera); used to cast the
+        visible template and for the free-space check.
+    params : tuning (:class:`SnapParams`); trust : the trust model (default: the shipped calibration).
+    seed : seeds every random draw (template sampling, RANSAC).
+
+    Raises
+    ------
+    HintError : the hint is not a finite rigid transform.
+    ObjectNotInViewError : the crop around the hint holds too few points.
+    TemplateError : the template cannot be found or read.
+    AlignmentError : an unknown method, or an empty / malformed cloud.
+    """
+    t0 = time.perf_counter()
+    if method not in METHODS:
+        raise AlignmentError(f"unknown alignment method {method!r}; choose one of {', '.join(METHODS)}")
+    params = params or SnapParams()
+    K = intrinsics or Intrinsics()
+    hint = as_hint(T_cam_obj_hint)
+    if not isinstance(template, Template):
+        template = get_template(template)
+    pts = cloud.points if isinstance(cloud, Cloud) else np.asarray(cloud, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise AlignmentError(f"cloud points must have shape (N, 3), got {pts.shape}")
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise AlignmentError("the cloud has no finite points")
+    if hint.translation[2] <= 0:
+        raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
+
+    prep = prepare_scene(
+        pts, hint, template_radius_m=template.radius_m, template_extents_m=template.extents_m, crop_margin_m=params.crop_margin_m, voxel_m=params.voxel_m,
+        remove_plane=params.remove_plane, plane_distance_m=params.plane_distance_m,
+        min_crop_points=params.min_crop_points, seed=seed,
+    )
+    ctx = _Context(prep, _renderer(template, K, params.coarse_points), K, params)
+    rng = np.random.default_rng(seed)
+    n_hyp, fallback = 1, False
+    if method == "baseline":
+        from .icp import open3d_point_to_point
+
+        src = template.sample_points(params.baseline_points, rng)
+        out = open3d_point_to_point(
+            src, prep.points, hint, max_corr_m=params.baseline_max_corr_m, max_iterations=params.baseline_iterations
+        )
+        T, ctx.iterations = out.T_cam_obj, out.iterations
+    elif method == "kiss":
+        from .icp import kiss_register
+
+        src = template.sample_points(params.baseline_points, rng)
+        out = kiss_register(
+            src, prep.points, hint, voxel_m=params.voxel_m, max_corr_m=params.kiss_max_corr_m,
+            kernel_m=params.kiss_max_corr_m / 3.0, max_iterations=params.kiss_iterations,
+        )
+        T, ctx.iterations = out.T_cam_obj, out.iterations
+    else:
+        T, n_hyp, fallback = _default(ctx, template, hint, seed)
+    f = ctx.features(T)
+    model = trust or load_trust_model()
+    conf = model.confidence(f)
+    return AlignmentResult(
+        T_cam_obj=T, fitness=f.fitness, inlier_rmse=f.inlier_rmse, iterations=ctx.iterations,
+        time_s=time.perf_counter() - t0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
+        template=template.name, features=f.to_dict(), n_crop_points=len(prep.crop), hypotheses=n_hyp,
+        fallback_used=fallback,
+    )
+
+
+def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
+    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
+    p = ctx.params
+    best_T = ctx.refine(hint)
+    best_f = ctx.features(best_T)
+    n_hyp = 1
+    def good(f: Features) -> bool:
+        return f.score >= p.accept_score and f.free_space <= p.accept_free_space
+
+    if good(best_f):
+        return best_T, n_hyp, False
+    for T0 in _hypotheses(ctx, template, hint):
+        n_hyp += 1
+        T = ctx.refine(T0)
+        f = ctx.features(T)
+        if f.score > best_f.score:
+            best_T, best_f = T, f
+        if good(best_f):
+            return best_T, n_hyp, False
+    fallback = False
+    if best_f.score < p.fallback_score:
+        from .icp import fpfh_ransac
+
+        fallback = True
+        from .preprocess import estimate_normals
+
+        v = ctx.view(hint)
+        if len(v.points_obj) >= 20:
+            T_g = fpfh_ransac(v.points_obj, v.normals_obj, ctx.prep.points,
+                              estimate_normals(ctx.prep.points, radius_m=3.0 * p.voxel_m),
+                              voxel_m=p.voxel_m, seed=seed)
+            if T_g is not None:
+                n_hyp += 1
+                T = ctx.refine(T_g)
+                f = ctx.features(T)
+                if f.score > best_f.score:
+                    best_T, best_f = T, f
+    return best_T, n_hyp, fallback
+
+
+def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Transform]:
+    """Extra starting poses: the best translations for the hint's rotation found by 3-D cross-correlation of
+    occupancy grids (covers large translation errors), and rotations about the symmetry axis and the
+    viewing axis (cover large rotation errors)."""
+    out = translation_peaks(ctx, hint, n_peaks=ctx.params.n_translation_peaks)
+    axis = np.array(template.symmetry[0].axis, dtype=float) if template.symmetry else np.array([0.0, 0.0, 1.0])
+    axis /= np.linalg.norm(axis)
+    order = template.symmetry[0].order if template.symmetry else 1
+    half = math.pi / order  # halfway to the next symmetric copy: the worst place to start
+    for a in (half * 0.5, -half * 0.5):
+        out.append(hint @ Transform.from_rotvec(axis * a))
+    return out
+
+
+def translation_peaks(
+    ctx: _Context, T: Transform, *, n_peaks: int, cell_m: float = 0.02, max_shift_m: float | None = None
+) -> list[Transform]:
+    """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
+    scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop."""
+    from scipy.ndimage import maximum_filter
+    from scipy.signal import fftconvolve
+
+    v = ctx.view(T)
+    if len(v.points_obj) < 10:
+        return []
+    max_shift_m = ctx.params.crop_margin_m if max_shift_m is None else max_shift_m
+    m = T.apply(v.points_obj)  # visible template in the camera frame
+    s = ctx.prep.points
+    lo = s.min(axis=0) - 0.1
+    hi = s.max(axis=0) + 0.1
+    shape = np.ceil((hi - lo) / cell_m).astype(int) + 1
+    grid = np.zeros(shape, dtype=np.float32)
+    idx = np.floor((s - lo) / cell_m).astype(int)
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
+    grid = maximum_filter(grid, size=2)  # a cell of slack for rotation error
+    c = m.mean(axis=0)
+    mi = np.floor((m - c) / cell_m).astype(int)
+    mi -= mi.min(axis=0)
+    ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
+    ker[mi[:, 0], mi[:, 1], mi[:, 2]] = 1.0
+    corr = fftconvolve(grid, ker[::-1, ::-1, ::-1], mode="same")
+    # the offset between kernel centre and template centroid (mode='same' centres the kernel)
+    # scipy's 'same' keeps full[i + (K-1)//2]: kernel cell j overlays grid cell i - ceil((K-1)/2) + j
+    a = np.ceil((np.array(ker.shape) - 1) / 2.0)
+    off = (mi.mean(axis=0) + 0.5 - a) * cell_m
+    peaks = []
+    flat = corr.ravel()
+    order = np.argsort(flat)[::-1]
+    for k in order[:4000]:
+        ijk = np.array(np.unravel_index(k, corr.shape))
+        pos = lo + ijk * cell_m + off
+        if np.linalg.norm(pos - c) > max_shift_m:  # farther than any guess error the crop was sized for
+            continue
+        if any(np.linalg.norm(pos - q) < 0.05 for q in peaks):
+            continue
+        peaks.append(pos)
+        if len(peaks) >= n_peaks:
+            break
+    return [Transform(T.rotation, T.translation + (q - c)) for q in peaks]

@@ -1,0 +1,9 @@
+# The synthetic 3-spoke valve wheel. Dimensions and symmetry come from datasets.synthetic.VALVE / object_spec;
+# nothing is copied here. Six rim grasps (every 60 deg) approach the wheel face along -z.
+name: valve
+kind: synthetic
+object: valve
+units: m
+symmetry: object
+grasps: {pattern: rim, count: 6, radius_param: rim_radius_m}
+description: 3-spoke valve wheel (rim, spokes, hub, stem into the wall); turning axis +z

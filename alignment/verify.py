@@ -1,0 +1,181 @@
+"""Verification of a snapped pose: features that fitness and RMSE alone miss, and the calibrated trust model.
+
+Features (all computed at one pose from the template's visible view and the scene crop)
+---------------------------------------------------------------------------------------
+``fitness``      share of visible template points with a scene point within ``inlier_m`` (nearest neighbour in the
+                 coarse registration target: the crop in 8 mm voxels, plane removed). Open3D's definition, but
+                 over the *visible* template, not the full one.
+``inlier_rmse``  RMS point-to-plane distance (template normals) between each visible template point and the scene
+                 point seen through its pixel, over the pairs closer than ``inlier_m``, metres.
+``free_space``   share of the visible template's pixels where the camera measured a return *behind* the template
+                 surface by more than ``depth_tol_m``: the camera saw through where the object would be, which is
+                 impossible if the pose is right. A snap onto the wrong side, or half off the object, scores high here
+                 although its inliers fit well.
+``occluded``     share of those pixels where the scene is in front of the template (occluders; allowed, but many
+                 of them mean little evidence).
+``missing``      share of those pixels with no return at all.
+``consistent``   share of those pixels whose measured depth agrees with the template's within ``depth_tol_m``.
+``n_visible``    how many template points are visible (log10 in the model).
+
+``score = consistent * fitness - 2 * free_space`` ranks hypotheses; the trust model is a logistic regression
+on the features, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
+:mod:`alignment.calibrate`), giving ``confidence`` = P(success | features).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import CalibrationError
+from .render import View
+
+__all__ = ["Features", "compute_features", "TrustModel", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
+
+CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
+FEATURE_NAMES: tuple[str, ...] = ("fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "log_visible")
+
+
+@dataclass(frozen=True)
+class Features:
+    """Verification features at one pose (see the module docstring for definitions)."""
+
+    fitness: float
+    inlier_rmse: float
+    free_space: float
+    occluded: float
+    missing: float
+    consistent: float
+    n_visible: int
+    inlier_m: float
+
+    @property
+    def score(self) -> float:
+        """Hypothesis ranking score in [-2, 1] (higher is better)."""
+        return self.consistent * self.fitness - 2.0 * self.free_space
+
+    def vector(self) -> np.ndarray:
+        """(len(FEATURE_NAMES),) float64 in the order of :data:`FEATURE_NAMES`."""
+        return np.array(
+            [
+                self.fitness,
+                self.inlier_rmse / self.inlier_m if self.inlier_m > 0 else 0.0,
+                self.free_space,
+                self.occluded,
+                self.missing,
+                self.consistent,
+                math.log10(max(self.n_visible, 1)),
+            ]
+        )
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "fitness": self.fitness,
+            "inlier_rmse": self.inlier_rmse,
+            "free_space": self.free_space,
+            "occluded": self.occluded,
+            "missing": self.missing,
+            "consistent": self.consistent,
+            "n_visible": self.n_visible,
+            "score": self.score,
+        }
+
+
+def compute_features(
+    view: View,
+    T_cam_obj,
+    tree,
+    depth_image: np.ndarray,
+    scene_xyz: np.ndarray,
+    intrinsics,
+    *,
+    inlier_m: float,
+    depth_tol_m: float,
+) -> Features:
+    """Features of the pose ``T_cam_obj`` whose visible template is ``view``.
+
+    ``tree`` is a ``scipy.spatial.cKDTree`` over the coarse registration target (camera frame); ``depth_image``
+    (H, W) float64 metres (0 = no return) is the scene crop's depth; ``scene_xyz`` (H * W, 3) its point per pixel
+    with the plane removed (NaN where none).
+    """
+    n = len(view.points_obj)
+    if n == 0:
+        return Features(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, inlier_m)
+    p_cam = T_cam_obj.apply(view.points_obj)
+    d, _ = tree.query(p_cam, k=1, distance_upper_bound=inlier_m)
+    fitness = float(np.isfinite(d).mean())
+    q = scene_xyz[view.pixels[:, 1] * intrinsics.width + view.pixels[:, 0]]
+    n_cam = T_cam_obj.apply_vectors(view.normals_obj)
+    r = np.abs(np.einsum("ij,ij->i", n_cam, p_cam - q))
+    dist = np.linalg.norm(p_cam - q, axis=1)
+    pair = np.isfinite(dist) & (dist < inlier_m)
+    rmse = float(np.sqrt(np.mean(r[pair] ** 2))) if pair.any() else inlier_m
+    D = depth_image[view.pixels[:, 1], view.pixels[:, 0]]
+    has = D > 0
+    diff = D - view.depth_m  # > 0: the scene is behind the template surface
+    free = float(np.mean(has & (diff > depth_tol_m)))
+    occl = float(np.mean(has & (diff < -depth_tol_m)))
+    cons = float(np.mean(has & (np.abs(diff) <= depth_tol_m)))
+    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m)
+
+
+class TrustModel:
+    """A logistic regression ``P(success) = sigmoid(w . standardise(x) + b)`` on :data:`FEATURE_NAMES`.
+
+    Parameters are read from JSON (``weights``, ``bias``, ``mean``, ``scale``, ``threshold``); ``trusted`` means
+    ``confidence >= threshold`` (the threshold is chosen on the calibration set for the precision target).
+    """
+
+    def __init__(self, weights, bias: float, mean, scale, threshold: float, meta: Mapping[str, Any] | None = None):
+        self.weights = np.asarray(weights, dtype=np.float64)
+        self.bias = float(bias)
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.scale = np.asarray(scale, dtype=np.float64)
+        self.threshold = float(threshold)
+        self.meta = dict(meta or {})
+        k = len(FEATURE_NAMES)
+        if self.weights.shape != (k,) or self.mean.shape != (k,) or self.scale.shape != (k,):
+            raise CalibrationError(f"trust model must have {k} weights, means and scales (features {FEATURE_NAMES})")
+
+    def confidence(self, f: Features) -> float:
+        z = (f.vector() - self.mean) / self.scale
+        s = float(self.weights @ z + self.bias)
+        return float(1.0 / (1.0 + math.exp(-max(min(s, 50.0), -50.0))))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "features": list(FEATURE_NAMES),
+            "weights": self.weights.tolist(),
+            "bias": self.bias,
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "threshold": self.threshold,
+            "meta": self.meta,
+        }
+
+    @classmethod
+    def heuristic(cls) -> "TrustModel":
+        """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
+        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, 0.0])
+        return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
+
+
+def load_trust_model(path: str | Path | None = None) -> TrustModel:
+    """The shipped calibration (``alignment/calibration.json``) or the given file; heuristic if none ships."""
+    p = Path(path) if path is not None else CALIBRATION_PATH
+    if not p.is_file():
+        if path is not None:
+            raise CalibrationError(f"{p}: calibration file not found")
+        return TrustModel.heuristic()
+    try:
+        d = json.loads(p.read_text())
+        if list(d["features"]) != list(FEATURE_NAMES):
+            raise CalibrationError(f"{p}: calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
+        return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"))
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None
