@@ -1,0 +1,258 @@
+"""Online (causal) monitoring: compare the prefix received so far against every library execution with open-end
+DTW and raise the flag during the motion.
+
+Open-end DTW: the query prefix ``x[0..i]`` must be matched completely, from its first sample, against *some*
+prefix ``r[0..j]`` of a reference; the cost at time ``i`` is ``min_j D[i, j]`` of the usual cumulative DTW_D
+matrix (squared Euclidean costs, band ``|i - j| < window``). Each new sample adds one row of ``D`` per reference,
+so a stream costs ``O(M * window)`` per sample, independent of how long it already is.
+
+Flag rule: the prefix is *unlike every successful execution* when its open-end cost to the nearest successful
+reference, ``D_S(i)``, exceeds the time-varying threshold ``tau(i)``. ``tau`` is calibrated by leave-one-out over
+the successful library executions (each one against all the others): at each sample index ``i`` the
+``quantile`` of their ``D_S`` values, times ``margin``, made non-decreasing in ``i``. A flag also needs
+``persist`` consecutive samples above the threshold, so a single noisy sample does not raise it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from .classifier import NearestMatch
+from .dtw import Normaliser, check_series, check_times
+from .errors import EmptyLibraryError, SeriesError
+
+__all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict"]
+
+
+def _pad(refs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    L = np.array([len(r) for r in refs])
+    C = refs[0].shape[1]
+    P = np.zeros((len(refs), int(L.max()), C))
+    for m, r in enumerate(refs):
+        P[m, : len(r)] = r
+    return P, L
+
+
+class StreamingDTW:
+    """Incremental open-end DTW of one growing query against ``M`` references.
+
+    refs : list of ``(L_m, C)`` float64 series (normalised like the query). ``push(x)`` takes one query sample
+    ``(C,)`` and returns the ``(M,)`` open-end cumulative costs (squared units) of the prefix received so far.
+    """
+
+    def __init__(self, refs: Sequence[np.ndarray], *, window: int | None):
+        if len(refs) == 0:
+            raise EmptyLibraryError("online monitor needs at least one reference execution")
+        self.refs, self.lengths = _pad(refs)
+        Lmax = self.refs.shape[1]
+        self.radius = (Lmax - 1) if window is None else max(int(window) - 1, 0)
+        self.B = 2 * self.radius + 1
+        self.reset()
+
+    def reset(self) -> None:
+        self.i = 0
+        # Row -1 is virtual: the path starts from D[-1, -1] = 0, which sits at band offset ``radius``.
+        self.D = np.full((len(self.refs), self.B), np.inf)
+        self.D[:, self.radius] = 0.0
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        r, B, i = self.radius, self.B, self.i
+        j = i - r + np.arange(B)
+        valid = (j >= 0)[None, :] & (j[None, :] < self.lengths[:, None])
+        jc = np.clip(j, 0, self.refs.shape[1] - 1)
+        diff = self.refs[:, jc, :] - x[None, None, :]
+        cost = np.where(valid, np.einsum("mbc,mbc->mb", diff, diff), np.inf)
+        prev = self.D
+        # D[i-1, j] sits at offset k+1 of the previous row, D[i-1, j-1] at offset k.
+        up = np.concatenate([prev[:, 1:], np.full((len(prev), 1), np.inf)], axis=1)
+        best = np.minimum(up, prev)
+        cur = np.empty_like(prev)
+        cur[:, 0] = cost[:, 0] + best[:, 0]
+        for k in range(1, B):
+            cur[:, k] = cost[:, k] + np.minimum(best[:, k], cur[:, k - 1])
+        self.D = cur
+        self.i += 1
+        return cur.min(axis=1)
+
+
+def open_end_costs(query: np.ndarray, refs: Sequence[np.ndarray], *, window: int | None) -> np.ndarray:
+    """``(M, L)`` open-end costs of every prefix of ``query`` (L, C) against each reference."""
+    s = StreamingDTW(refs, window=window)
+    return np.stack([s.push(x) for x in query], axis=1)
+
+
+@dataclass(frozen=True)
+class OnlineCalibration:
+    """tau : (L,) float64 threshold on ``D_S`` per decimated sample index (last value holds beyond L)."""
+
+    tau: np.ndarray
+    quantile: float
+    margin: float
+    persist: int
+
+    def at(self, i: int) -> float:
+        return float(self.tau[min(i, len(self.tau) - 1)])
+
+
+def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Leave-one-out ``D_S`` curves from a full cost tensor.
+
+    curves : (Q, M, L) open-end costs of query q against reference m (query rows are the same executions as
+    reference rows, ``Q == M``); returns (Q, L): the cost to the nearest successful reference other than itself,
+    NaN past each query's own length.
+    """
+    c = curves.copy()
+    Q = c.shape[0]
+    c[np.arange(Q), np.arange(Q), :] = np.inf
+    c[:, ~is_success, :] = np.inf
+    d = c.min(axis=1)
+    L = c.shape[2]
+    d[np.arange(L)[None, :] >= lengths[:, None]] = np.nan
+    return d
+
+
+def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: float = 1.2, persist: int = 2,
+                     min_count: int = 3) -> OnlineCalibration:
+    """Threshold curve from the leave-one-out ``D_S`` curves of successful executions, ``(S, L)`` with NaN past
+    each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds."""
+    if len(dS_success) == 0:
+        raise EmptyLibraryError("online calibration needs successful executions in the library")
+    L = dS_success.shape[1]
+    tau = np.full(L, np.nan)
+    for i in range(L):
+        col = dS_success[:, i]
+        col = col[np.isfinite(col)]
+        if len(col) >= min_count:
+            tau[i] = np.quantile(col, quantile) * margin
+    last = np.nan
+    for i in range(L):  # hold forward, then make non-decreasing (D_S is cumulative)
+        if np.isnan(tau[i]):
+            tau[i] = last
+        last = tau[i]
+    tau = np.where(np.isnan(tau), np.inf, tau)
+    tau = np.maximum.accumulate(tau)
+    return OnlineCalibration(tau, quantile, margin, persist)
+
+
+def first_flag(dS: np.ndarray, cal: OnlineCalibration) -> int | None:
+    """Index of the first decimated sample at which the rule flags (``persist`` in a row above ``tau``)."""
+    run = 0
+    for i, v in enumerate(dS):
+        if not np.isfinite(v):
+            break
+        run = run + 1 if v > cal.at(i) else 0
+        if run >= cal.persist:
+            return i
+    return None
+
+
+@dataclass(frozen=True)
+class OnlineVerdict:
+    """The monitor's state after the samples received so far.
+
+    status : ``ok`` while the prefix is like a known success, ``failed`` once flagged (it stays flagged).
+    flagged_at_s : stream time of the sample that raised the flag, None while not flagged.
+    n_samples : samples received (before decimation); t_s : time of the last one.
+    cost_to_success : open-end cost to the nearest successful reference (normalised units, squared).
+    threshold : tau at the current sample.
+    nearest : the nearest references by open-end cost, closest first.
+    """
+
+    status: str
+    flagged: bool
+    flagged_at_s: float | None
+    n_samples: int
+    t_s: float | None
+    cost_to_success: float
+    threshold: float
+    nearest: tuple[NearestMatch, ...]
+
+    def to_dict(self) -> dict:
+        def f(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
+        return {
+            "status": self.status,
+            "flagged": self.flagged,
+            "flagged_at_s": self.flagged_at_s,
+            "n_samples": self.n_samples,
+            "t_s": self.t_s,
+            "cost_to_success": f(self.cost_to_success),
+            "threshold": f(self.threshold),
+            "nearest": [{"id": m.id, "label": m.label, "distance": m.distance} for m in self.nearest],
+        }
+
+
+class OnlineMonitor:
+    """Feed samples as they arrive (:meth:`update`); it uses only what has arrived.
+
+    refs : library series ``(L_m, C)`` in *raw* units at the stream's sample rate after ``decimate``;
+    labels, ids : per reference; normaliser : the one the library was fitted with; calibration : from
+    :func:`calibrate_online`; decimate : keep every ``decimate``-th received sample (refs are already decimated).
+    """
+
+    def __init__(
+        self,
+        refs: Sequence[np.ndarray],
+        labels: Sequence[Any],
+        *,
+        window: int | None,
+        normaliser: Normaliser,
+        calibration: OnlineCalibration,
+        ids: Sequence[Any] | None = None,
+        decimate: int = 1,
+        success_label: Any = "success",
+        n_nearest: int = 3,
+    ):
+        self.labels = np.asarray(list(labels), dtype=object)
+        if len(refs) == 0:
+            raise EmptyLibraryError("online monitor needs at least one reference execution")
+        self.is_success = self.labels == success_label
+        if not self.is_success.any():
+            raise EmptyLibraryError("online monitor needs at least one successful reference execution")
+        self.n_channels = refs[0].shape[1]
+        self.normaliser = normaliser
+        self.stream = StreamingDTW([normaliser(r) for r in refs], window=window)
+        self.ids = list(range(len(refs))) if ids is None else list(ids)
+        self.calibration = calibration
+        self.decimate = int(decimate)
+        self.n_nearest = n_nearest
+        self.n_received = 0
+        self.last_t: float | None = None
+        self.flagged_at: float | None = None
+        self.run = 0
+        self.costs = np.zeros(len(refs))
+        self.dS = 0.0
+
+    def update(self, t, q) -> OnlineVerdict:
+        """Take new samples: ``t`` (N,) seconds, non-decreasing and not before the last one received; ``q`` (N, C)
+        in the library's channel order. Returns the verdict after them."""
+        q = check_series(q, n_channels=self.n_channels, min_length=1, what="samples q")
+        t = check_times(t, len(q), what="samples t")
+        if self.last_t is not None and len(t) and t[0] < self.last_t:
+            raise SeriesError(f"samples t: time goes backwards ({self.last_t:.6f} s -> {t[0]:.6f} s)")
+        qn = self.normaliser(q)
+        for ti, x in zip(t, qn):
+            if self.n_received % self.decimate == 0:
+                self.costs = self.stream.push(x)
+                i = self.stream.i - 1
+                self.dS = float(self.costs[self.is_success].min())
+                self.run = self.run + 1 if self.dS > self.calibration.at(i) else 0
+                if self.flagged_at is None and self.run >= self.calibration.persist:
+                    self.flagged_at = float(ti)
+            self.n_received += 1
+            self.last_t = float(ti)
+        return self.verdict()
+
+    def verdict(self) -> OnlineVerdict:
+        i = max(self.stream.i - 1, 0)
+        near = []
+        if self.stream.i > 0:
+            order = np.argsort(self.costs, kind="stable")[: self.n_nearest]
+            near = [NearestMatch(self.ids[m], self.labels[m], float(self.costs[m])) for m in order]
+        flagged = self.flagged_at is not None
+        return OnlineVerdict("failed" if flagged else "ok", flagged, self.flagged_at, self.n_received, self.last_t,
+                             self.dS, self.calibration.at(i), tuple(near))
