@@ -22,6 +22,7 @@ from typing import Iterator
 import httpx
 import yaml
 
+REPO = Path(__file__).resolve().parents[2]
 API_KEY = "test-key-0123456789"
 OTHER_KEY = "second-key-abcdefgh"
 
@@ -127,6 +128,8 @@ def start_server(workdir: Path, *, wait_s: float = 60.0, **service) -> Server:
     log_path = workdir / "server.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
     env["PYTHONUNBUFFERED"] = "1"
+    # The source tree first: a stale editable install can map a package as a namespace (see docs/service.md).
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
             [sys.executable, str(launcher), str(cfg_path)], stdout=log, stderr=subprocess.STDOUT, env=env,

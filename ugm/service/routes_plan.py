@@ -20,7 +20,7 @@ from .errors import ApiError
 from .routes_align import PoseIn, pose_in_to_transform
 from .store import PlanRecord, new_id
 
-__all__ = ["router", "PlanRequest", "plan_valve_task", "execute_plan"]
+__all__ = ["router", "PlanRequest", "ExecuteRequest", "plan_valve_task", "execute_plan"]
 
 router = APIRouter(tags=["planning"])
 
@@ -37,6 +37,7 @@ class PlanRequest(BaseModel):
     T_base_cam: Optional[PoseIn] = Field(None, description="Camera pose in the robot base frame.")
     turn_deg: float = Field(90.0, ge=-360.0, le=360.0, description="Commanded valve turn (right-hand about +z).")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Planner seed (reproducible plans).")
+    budget_s: float = Field(5.0, gt=0.0, le=30.0, description="Planner time budget per segment (s).")
 
     @model_validator(mode="after")
     def _one_pose(self) -> "PlanRequest":
@@ -63,36 +64,76 @@ class ConfirmRequest(BaseModel):
     note: Optional[str] = Field(None, max_length=500, description="Free text for the audit log.")
 
 
-def plan_valve_task(robot_name: str, template_name: str, T_base_valve: Any, turn_rad: float, seed: int) -> Any:
-    """``planning.tasks.valve.plan_valve`` with the ValveSpec built from the template (the ``ugm plan valve``
-    helper). Runs on a heavy worker; returns a ``planning.Plan``."""
+def valve_spec(template_name: str) -> Any:
+    """The planner's ``ValveSpec`` from a template: the ``ugm plan valve`` helper when the planning CLI has it,
+    else the same construction (``ValveSpec.from_frames`` of the template's grasp frames and rim radius)."""
+    from alignment.templates import get_template
+    from planning.tasks.valve import ValveSpec
+
+    try:
+        from ugm.cli.planning import valve_spec_from_template  # type: ignore[attr-defined]
+    except ImportError:
+        valve_spec_from_template = None
+    if valve_spec_from_template is not None:
+        return valve_spec_from_template(template_name)
+    template = get_template(template_name)
+    if "rim_radius_m" not in template.params:
+        raise ApiError(400, "not_a_valve", f"template {template_name!r} has no rim_radius_m; it is not a valve")
+    return ValveSpec.from_frames(template.frames, float(template.params["rim_radius_m"]))
+
+
+def plan_valve_task(
+    robot_name: str, template_name: str, T_base_valve: Any, turn_rad: float, seed: int, budget_s: float
+) -> Any:
+    """``planning.tasks.valve.plan_valve`` for the valve at ``T_base_valve``; runs on a heavy worker and returns
+    a ``planning.Plan``."""
     from planning.robots import load_robot
     from planning.tasks.valve import plan_valve
 
-    from ugm.cli.planning import valve_spec_from_template
-
     robot = load_robot(robot_name)
-    valve = valve_spec_from_template(template_name)
-    return plan_valve(robot, T_base_valve, valve, turn_rad=turn_rad, seed=seed)
+    return plan_valve(robot, T_base_valve, valve_spec(template_name), turn_rad=turn_rad, seed=seed, budget_s=budget_s)
 
 
-def execute_plan(plan: Any, request: dict) -> dict:
-    """Run ``plan`` once in the physics simulation (monitoring) and summarise it. Runs on a heavy worker."""
+class ExecuteRequest(BaseModel):
+    """Simulation conditions of the execution (defaults: the valve exactly where it was snapped)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="Encoder-noise seed.")
+    T_believed_true: Optional[PoseIn] = Field(
+        None, description="True valve pose in the believed (snapped) valve frame; identity when omitted."
+    )
+    valve_friction_nm: float = Field(1.5, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
+    valve_damping_nms: float = Field(0.5, ge=0.0, le=50.0, description="Hinge viscous damping (N m s/rad).")
+    noise_rad: float = Field(0.0005, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
+
+
+def execute_plan(plan: Any, T_base_valve: Any, conditions: dict, seed: int) -> dict:
+    """Run ``plan`` once in the physics simulation (``monitoring.simulation.execute_plan``) against the valve at
+    ``T_base_valve @ T_believed_true`` and summarise the execution. Runs on a heavy worker."""
+    from geometry import Transform
+    from monitoring.simulation import Conditions
     from monitoring.simulation import execute_plan as simulate
 
-    execution = simulate(plan, seed=int(request.get("seed", 0)))
-    summary: dict[str, Any] = {
-        "label": getattr(execution, "label", None),
-        "slip_time_s": getattr(execution, "slip_time", None),
-        "n_samples": int(len(execution.t)) if hasattr(execution, "t") else None,
-        "duration_s": float(execution.t[-1] - execution.t[0]) if hasattr(execution, "t") and len(execution.t) else None,
+    cond = Conditions(
+        conditions.get("T_believed_true") or Transform.identity(),
+        float(conditions["valve_friction_nm"]),
+        float(conditions["valve_damping_nms"]),
+        float(conditions["noise_rad"]),
+    )
+    ex = simulate(plan, T_base_valve, cond, seed=int(seed))
+    return {
+        "label": ex.label,
+        "slip_time_s": ex.slip_time_s,
+        "grasped": bool(ex.grasped),
+        "turned_rad": float(ex.turned_rad),
+        "turn_command_rad": float(ex.turn_command_rad),
+        "n_samples": int(len(ex.t)),
+        "duration_s": float(ex.t[-1] - ex.t[0]) if len(ex.t) else 0.0,
+        "segment_times_s": {k: [float(a), float(b)] for k, (a, b) in ex.segment_times_s.items()},
+        "conditions": cond.to_dict(),
+        "seed": int(seed),
     }
-    if hasattr(execution, "to_dict"):
-        extra = execution.to_dict()
-        for k, v in extra.items():
-            if isinstance(v, (str, int, float, bool)) or v is None:
-                summary.setdefault(k, v)
-    return summary
 
 
 def _state(rec: PlanRecord) -> PlanState:
@@ -115,10 +156,10 @@ async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
         T_base_obj = T_base_cam @ T_cam_obj
     turn_rad = math.radians(body.turn_deg)
     result = await request.app.state.heavy.run(
-        "plan", plan_valve_task, body.robot, body.template, T_base_obj, turn_rad, body.seed
+        "plan", plan_valve_task, body.robot, body.template, T_base_obj, turn_rad, body.seed, body.budget_s
     )
     plan_id = new_id("plan")
-    req = body.model_dump(mode="json", exclude_none=True) | {"T_base_obj_resolved": T_base_obj.to_dict("base", "obj")}
+    req = body.model_dump(mode="json", exclude_none=True) | {"_T_base_obj": T_base_obj}
     from datetime import datetime, timezone
 
     stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
@@ -155,18 +196,24 @@ async def confirm(request: Request, plan_id: str, body: Optional[ConfirmRequest]
     response_model=PlanState,
     summary="Execute a confirmed plan once in the physics simulation",
 )
-async def execute(request: Request, plan_id: str) -> PlanState:
+async def execute(request: Request, plan_id: str, body: Optional[ExecuteRequest] = None) -> PlanState:
+    body = body or ExecuteRequest()
+    conditions = body.model_dump(exclude={"T_believed_true", "seed"})
+    if body.T_believed_true is not None:
+        conditions["T_believed_true"] = pose_in_to_transform(body.T_believed_true, "T_believed_true")
     plans = request.app.state.plans
     rec = plans.transition(plan_id, ("confirmed",), "executing")
-    audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by)
+    audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
+    T_base_valve = rec.request["_T_base_obj"]
     try:
-        summary = await request.app.state.heavy.run("execute", execute_plan, rec.plan, rec.request)
+        summary = await request.app.state.heavy.run("execute", execute_plan, rec.plan, T_base_valve, conditions,
+                                                    body.seed)
     except BaseException as e:
         # A refused (503) job never started: give the confirmation back. Anything else consumed it.
         back = "confirmed" if isinstance(e, ApiError) and e.status == 503 else "failed"
         plans.transition(plan_id, ("executing",), back)
         raise
     rec = plans.transition(plan_id, ("executing",), "executed", execution=summary)
-    audit_event(request, "verdict", plan_id=plan_id, source="execution", label=summary.get("label"),
-                slip_time_s=summary.get("slip_time_s"))
+    audit_event(request, "verdict", plan_id=plan_id, source="execution", label=summary["label"],
+                slip_time_s=summary["slip_time_s"], turned_rad=summary["turned_rad"])
     return _state(rec)
