@@ -118,7 +118,14 @@ def parse_pcd_header(path: Path, blob: bytes) -> PcdHeader:
                 raise CorruptFileError(f"{path}: not a PCD file (no header)")
             raise CorruptFileError(f"{path}: PCD header has no DATA line (truncated or not a PCD file)")
         end = blob.find(b"\n", pos)
-        end = len(blob) if end < 0 else end
+        if end < 0:
+            # The file ends inside the header (a DATA line always ends with a line break before the data).
+            if blob[pos:].strip().upper().startswith(b"DATA"):
+                end = len(blob)
+            elif lines:
+                raise CorruptFileError(f"{path}: PCD header is truncated (no DATA line)")
+            else:
+                end = len(blob)
         try:
             line = blob[pos:end].decode("ascii").strip()
         except UnicodeDecodeError:
