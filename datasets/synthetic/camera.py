@@ -197,12 +197,13 @@ def _dropouts(z, valid, dirs, normals, intrinsics, model: KinectNoise, rng) -> n
     # column is u_p = u - fx * b / z; an occluder of it lies to its right with a smaller u_p. So a point is
     # in shadow when the running minimum of u_p over the pixels to its right is below its own.
     if model.projector_shadow and model.baseline_m > 0:
-        x = dirs[..., 0] * z
+        # Pixel-centre columns (not the jittered rays), so a flat wall's u_p rises by exactly 1 per pixel.
+        u = np.arange(W, dtype=np.float64)[None, :]
         with np.errstate(invalid="ignore", divide="ignore"):
-            u_p = np.where(valid, intrinsics.fx * (x - model.baseline_m) / z, np.inf)
+            u_p = np.where(valid, u - intrinsics.fx * model.baseline_m / z, np.inf)
         right_min = np.minimum.accumulate(u_p[:, ::-1], axis=1)[:, ::-1]
         right_min = np.concatenate([right_min[:, 1:], np.full((H, 1), np.inf)], axis=1)
-        drop |= valid & (right_min < u_p - 0.25)
+        drop |= valid & (right_min < u_p - 0.5)
 
     drop |= r[2] < model.random_drop_prob
     return drop & valid
