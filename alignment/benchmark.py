@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Literal, Sequence
 
 import numpy as np
 
-from datasets import Cloud, Intrinsics
+from datasets.types import Cloud, Intrinsics
 from geometry import Transform, symmetric_pose_error, symmetry_group
 
 from .errors import AlignmentError

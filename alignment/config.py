@@ -1,7 +1,43 @@
-"""Config section of alignment/ (light: pydantic only; defaults carry units in their names)."""
+"""Config section of alignment/ (light: pydantic only; defaults carry units in their names).
 
-from pydantic import BaseModel, ConfigDict
+The CLI resolves this section and passes explicit arguments to :func:`alignment.snap` (through
+:meth:`AlignmentConfig.snap_params`); the core never reads config itself.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
 
 
 class AlignmentConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+    method: Literal["default", "baseline", "kiss"] = Field("default", description="Snap method.")
+    crop_margin_m: float = Field(0.35, gt=0, description="Crop box margin around the template at the hint (m).")
+    voxel_m: float = Field(0.008, gt=0, description="Coarse voxel size of the scene crop (m).")
+    fine_voxel_m: float = Field(0.0025, gt=0, description="Fine voxel size (m).")
+    remove_plane: bool = Field(True, description="Remove the dominant plane (table, wall) from the crop.")
+    plane_distance_m: float = Field(0.012, gt=0, description="Plane inlier distance (m).")
+    min_crop_points: int = Field(50, ge=1, description="Fewer crop points than this: 'object not in view'.")
+    inlier_m: float = Field(0.01, gt=0, description="Fitness / RMSE inlier distance (m).")
+    depth_tol_m: float = Field(0.02, gt=0, description="Free-space check depth tolerance (m).")
+    calibration: Optional[str] = Field(None, description="Trust calibration JSON (default: the shipped one).")
+    executor: Literal["local", "dask"] = Field("local", description="ugm eval align executor.")
+    workers: int = Field(2, ge=1, description="ugm eval align workers (processes or dask workers).")
+
+    def snap_params(self):
+        """The :class:`alignment.SnapParams` these settings describe."""
+        from alignment.snap import SnapParams
+
+        return SnapParams(
+            crop_margin_m=self.crop_margin_m,
+            voxel_m=self.voxel_m,
+            fine_voxel_m=self.fine_voxel_m,
+            remove_plane=self.remove_plane,
+            plane_distance_m=self.plane_distance_m,
+            min_crop_points=self.min_crop_points,
+            inlier_m=self.inlier_m,
+            depth_tol_m=self.depth_tol_m,
+        )

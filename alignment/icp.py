@@ -163,7 +163,7 @@ def fpfh_ransac(
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    o3d.utility.random.seed(seed)
+    o3d.utility.random.seed(int(seed) % (2**31 - 1))
 
     def pcd(p, n):
         c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))

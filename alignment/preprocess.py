@@ -113,7 +113,7 @@ def remove_dominant_plane(
     n = len(points)
     if n < 50:
         return np.ones(n, dtype=bool), None
-    o3d.utility.random.seed(seed)  # RANSAC draws from Open3D's global generator; seed it for reproducibility
+    o3d.utility.random.seed(int(seed) % (2**31 - 1))  # RANSAC draws from Open3D's global generator; seed it for reproducibility
     sub = points[:: max(1, n // 4000)]  # RANSAC on a thinned copy, inliers counted on all points
     for _attempt in range(3):  # the largest plane may be the object's own face: then look for the next one
         if len(sub) < 50:

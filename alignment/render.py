@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from datasets import Intrinsics
+from datasets.types import Intrinsics
 from geometry import Transform
 
 from .templates import Template

@@ -27,7 +27,7 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 
-from datasets import Cloud, Intrinsics
+from datasets.types import Cloud, Intrinsics
 from geometry import Transform, TransformError
 
 from .errors import AlignmentError, HintError

@@ -334,7 +334,7 @@ def _template_from_file(path: Path, *, name: str, units: float, force: str | Non
 def _read_cloud_points(path: Path) -> np.ndarray:
     """(N, 3) float64 points of a cloud file, via datasets.load_cloud when available, else Open3D / numpy."""
     try:
-        from datasets import load_cloud  # type: ignore[attr-defined]
+        from datasets.registry import load_cloud
     except ImportError:
         load_cloud = None
     if load_cloud is not None:

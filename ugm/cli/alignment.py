@@ -1,9 +1,234 @@
-"""CLI commands of the alignment capability (registered by ugm.cli)."""
+"""CLI commands of the alignment capability (registered by ugm.cli):
+``ugm templates list|show``, ``ugm align``, ``ugm eval align``, ``ugm bench align``, ``ugm bench align-calibrate``."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+from ._common import console, err_console, progress, split_list, write_json
+
+templates_app = typer.Typer(help="The template library (shapes to snap, with symmetry and grasp frames).",
+                            no_args_is_help=True)
+eval_app = typer.Typer(help="Offline evaluation on recorded clouds.", no_args_is_help=True)
+
+
+def _align_overrides(**flags) -> dict:
+    return {"alignment": {k: v for k, v in flags.items()}}
+
+
+@templates_app.command("list")
+def templates_list(json_out: bool = typer.Option(False, "--json", help="Print JSON instead of a table.")) -> None:
+    """List the templates of the library folder."""
+    from rich.table import Table
+
+    from alignment.templates import get_template, list_templates
+
+    rows = []
+    for name in list_templates():
+        try:
+            t = get_template(name)
+            rows.append({"name": t.name, "kind": t.kind, "symmetry": [f"{s.order}x{list(s.axis)}" for s in t.symmetry],
+                         "grasps": len(t.grasp_names()), "extents_m": [round(float(x), 4) for x in t.extents_m],
+                         "description": t.description})
+        except ValueError as e:
+            rows.append({"name": name, "kind": "?", "symmetry": [], "grasps": 0, "extents_m": [], "description": f"error: {e}"})
+    if json_out:
+        console.print_json(json.dumps(rows))
+        return
+    tab = Table(title="templates")
+    for c in ("name", "kind", "symmetry", "grasps", "extents (m)", "description"):
+        tab.add_column(c)
+    for r in rows:
+        tab.add_row(r["name"], r["kind"], ", ".join(r["symmetry"]) or "-", str(r["grasps"]),
+                    " x ".join(f"{x:.3f}" for x in r["extents_m"]), r["description"])
+    console.print(tab)
+
+
+@templates_app.command("show")
+def templates_show(name: str = typer.Argument(..., help="A library name or a template / mesh / cloud file.")) -> None:
+    """Show one template: kind, parameters, symmetry, frames (pose-file form, T_obj_frame)."""
+    from alignment.templates import get_template
+
+    console.print_json(json.dumps(get_template(name).summary()))
+
+
+def align_cmd(
+    ctx: typer.Context,
+    cloud: Path = typer.Argument(..., help="The scene cloud (any supported format; bags with --topic)."),
+    template: str = typer.Option(..., "--template", "-t", help="Template name or file (YAML, STL/OBJ/PLY, PCD)."),
+    hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_cam_obj."),
+    method: Optional[str] = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the result JSON here."),
+    png: Optional[Path] = typer.Option(None, "--png", help="Draw the cloud, the hint and the snapped template."),
+    topic: Optional[str] = typer.Option(None, "--topic", help="Bag topic of the cloud."),
+    index: int = typer.Option(0, "--index", help="Message index in the bag topic."),
+    crop_margin_m: Optional[float] = typer.Option(None, "--crop-margin-m", help="Crop margin (m)."),
+    no_plane: bool = typer.Option(False, "--no-plane", help="Do not remove the dominant plane."),
+    seed: int = typer.Option(0, "--seed", help="Seeds template sampling and RANSAC."),
+) -> None:
+    """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON."""
+    from alignment.snap import snap
+    from alignment.templates import get_template
+    from alignment.verify import load_trust_model
+    from datasets.registry import load_cloud
+    from geometry import read_pose_file
+
+    cfg = ctx.obj.config(_align_overrides(method=method, crop_margin_m=crop_margin_m,
+                                          remove_plane=False if no_plane else None)).alignment
+    kw = {"topic": topic, "index": index} if topic else {}
+    c = load_cloud(cloud, **kw)
+    t = get_template(template)
+    T_hint = read_pose_file(hint).T
+    intr = _intrinsics_for(c)
+    r = snap(c, t, T_hint, method=cfg.method, intrinsics=intr, params=cfg.snap_params(),
+             trust=load_trust_model(cfg.calibration), seed=seed)
+    d = r.to_dict()
+    if json_out:
+        write_json(json_out, d)
+    if png:
+        from alignment.draw import draw_alignment
+
+        draw_alignment(png, c.points, t, T_hint, r.T_cam_obj, intrinsics=intr,
+                       title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}")
+    console.print_json(json.dumps(d))
+
+
+def _intrinsics_for(cloud):
+    """The camera of the cloud: the default Kinect-style intrinsics, resized to an organized cloud's shape."""
+    from datasets.types import Intrinsics
+
+    if cloud.organized_shape is not None and tuple(cloud.organized_shape) != (480, 640):
+        h, w = cloud.organized_shape
+        return Intrinsics(cx=(w - 1) / 2.0, cy=(h - 1) / 2.0, width=int(w), height=int(h))
+    return Intrinsics()
+
+
+@eval_app.command("align")
+def eval_align(
+    ctx: typer.Context,
+    manifest: Path = typer.Option(..., "--manifest", help="JSON Lines: cloud, [topic, index], template, hint, [gt]."),
+    out: Path = typer.Option(..., "--out", help="Output folder (results.jsonl, summary.json)."),
+    executor: Optional[str] = typer.Option(None, "--executor", help="local | dask."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask scheduler address (else a LocalCluster)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (local or LocalCluster)."),
+    method: Optional[str] = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
+) -> None:
+    """Snap every manifest item (an item's failure never stops the run); write results and a summary."""
+    import dataclasses
+
+    from alignment.evaluate import evaluate_manifest, read_manifest
+
+    cfg = ctx.obj.config(_align_overrides(executor=executor, workers=workers, method=method)).alignment
+    n = len(read_manifest(manifest))
+    params = dataclasses.asdict(cfg.snap_params())
+    with progress("eval align") as bar:
+        task = bar.add_task("eval align", total=n)
+        summary = evaluate_manifest(manifest, out, executor=cfg.executor, workers=cfg.workers, scheduler=scheduler,
+                                    method=cfg.method, params=params, on_result=lambda r: bar.advance(task))
+    write_json(out / "config.json", cfg.model_dump(mode="json"))
+    console.print_json(json.dumps(summary))
+
+
+def bench_align(
+    ctx: typer.Context,
+    samples: int = typer.Option(300, "--samples", help="Number of scenes (each snapped by every method)."),
+    seed: int = typer.Option(0, "--seed"),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated (default: all)."),
+    objects: Optional[str] = typer.Option(None, "--objects", help="Comma-separated synthetic objects (default: all)."),
+    out: Path = typer.Option(Path("out/bench/align"), "--out"),
+    real: Optional[str] = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="Folder holding pcl_milk_scene (default "
+                                            "../shared/data or UGM_SHARED_DATA)."),
+) -> None:
+    """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
+    import os
+
+    from alignment.benchmark import plot_success, run_benchmark, summarise, write_records
+    from alignment.snap import METHODS
+
+    if samples < 1:
+        raise typer.BadParameter("--samples must be >= 1")
+    cfg = ctx.obj.config().alignment
+    ms = split_list(methods) or list(METHODS)
+    obj = split_list(objects)
+    source = "synthetic"
+    milk_dir = None
+    if real is not None:
+        if real != "milk":
+            raise ValueError(f"--real: only 'milk' is available, got {real!r}")
+        source = "milk"
+        root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
+        milk_dir = Path(root) / "pcl_milk_scene"
+    with progress(f"bench align ({source})") as bar:
+        task = bar.add_task("samples", total=samples)
+        recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source, milk_dir=milk_dir,
+                             params=cfg.snap_params(), on_sample=lambda i: bar.advance(task))
+    doc = summarise(recs, source=source, seed=seed, samples=samples)
+    doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
+        f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "align_bench.json", doc)
+    write_records(recs, out / "align_samples.jsonl")
+    write_json(out / "config.json", cfg.model_dump(mode="json"))
+    plot_success(recs, out / "align_bench.png", title=f"alignment ({source}, seed {seed}, {samples} samples)")
+    _print_table(doc)
+    console.print(f"wrote {out / 'align_bench.json'}, {out / 'align_bench.png'}, {out / 'align_samples.jsonl'}")
+
+
+def _print_table(doc: dict) -> None:
+    from rich.table import Table
+
+    def f(x, fmt="{:.3f}"):
+        return "-" if x is None else fmt.format(x)
+
+    tab = Table(title=f"alignment benchmark ({doc['source']}, seed {doc['seed']}, {doc['samples']} samples)")
+    for c in ("method", "bin", "n", "success", "med E_t cm", "med E_q deg"):
+        tab.add_column(c, justify="right" if c not in ("method", "bin") else "left")
+    for m, d in doc["methods"].items():
+        for b, v in d["bins"].items():
+            tab.add_row(m, f"{b} [{v['lo']}, {v['hi']})", str(v["n"]), f(v["success_rate"]), f(v["median_et_cm"]),
+                        f(v["median_eq_deg"]))
+        tr = d["trust"]
+        tab.add_row(m, "time / trust", "", f"med {f(d['time_s']['median'])} s",
+                    f"p95 {f(d['time_s']['p95'])} s", f"P {f(tr['precision'])} R {f(tr['recall'])}", end_section=True)
+    console.print(tab)
+
+
+def bench_align_calibrate(
+    samples: int = typer.Option(200, "--samples"),
+    seed: int = typer.Option(1000, "--seed", help="Use a seed the benchmark does not (the benchmark uses 0)."),
+    methods: Optional[str] = typer.Option(None, "--methods", help="Methods whose snaps train the model (all)."),
+    out: Path = typer.Option(..., "--out", help="Calibration JSON to write (alignment/calibration.json ships)."),
+    precision: float = typer.Option(0.99, "--precision", help="Precision target for choosing the threshold."),
+    records: Optional[Path] = typer.Option(None, "--records", help="Reuse an align_samples.jsonl instead of running."),
+) -> None:
+    """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set."""
+    from alignment.benchmark import SampleRecord, run_benchmark, write_records
+    from alignment.calibrate import fit_trust_model
+    from alignment.snap import METHODS
+
+    if records is not None:
+        recs = [SampleRecord(**json.loads(l)) for l in records.read_text().splitlines() if l.strip()]
+    else:
+        ms = split_list(methods) or list(METHODS)
+        with progress("calibration set") as bar:
+            task = bar.add_task("samples", total=samples)
+            recs = run_benchmark(samples=samples, seed=seed, methods=ms, on_sample=lambda i: bar.advance(task))
+        write_records(recs, out.with_suffix(".samples.jsonl"))
+    model, report = fit_trust_model(recs, precision_target=precision, seed=seed)
+    model.meta.update(report)
+    write_json(out, model.to_dict())
+    console.print_json(json.dumps(report))
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add this capability's commands to the root app and the `bench` group."""
+    app.add_typer(templates_app, name="templates")
+    app.command("align")(align_cmd)
+    app.add_typer(eval_app, name="eval")
+    bench_app.command("align")(bench_align)
+    bench_app.command("align-calibrate")(bench_align_calibrate)

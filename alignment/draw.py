@@ -1,0 +1,71 @@
+"""The ``ugm align --png`` picture: the cloud projected into the camera image (coloured by depth), the hinted
+template (red) and the snapped template (green)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from datasets.types import Intrinsics
+from geometry import Transform
+
+from .templates import Template
+
+__all__ = ["draw_alignment"]
+
+
+def _project(p: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = p[p[:, 2] > 1e-3]
+    return K.fx * p[:, 0] / p[:, 2] + K.cx, K.fy * p[:, 1] / p[:, 2] + K.cy, p[:, 2]
+
+
+def draw_alignment(
+    path: str | Path,
+    points_cam: np.ndarray,
+    template: Template,
+    T_cam_obj_hint: Transform,
+    T_cam_obj: Transform,
+    *,
+    intrinsics: Intrinsics | None = None,
+    title: str = "",
+    seed: int = 0,
+) -> Path:
+    """Write the picture (PNG, atomically). ``points_cam`` (N, 3) float64 camera frame, metres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    K = intrinsics or Intrinsics()
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(points_cam, dtype=float)
+    if len(pts) > 80000:
+        pts = pts[rng.choice(len(pts), 80000, replace=False)]
+    u, v, z = _project(pts, K)
+    model = template.sample_points(2000, rng)
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=100)
+    ax.scatter(u, v, c=z, s=0.3, cmap="viridis_r", linewidths=0, rasterized=True)
+    for T, colour, label in ((T_cam_obj_hint, "tab:red", "hint"), (T_cam_obj, "lime", "snapped")):
+        mu, mv, _ = _project(T.apply(model), K)
+        ax.scatter(mu, mv, s=0.8, c=colour, linewidths=0, label=label)
+        # the object axes (x red, y green, z blue), 5 cm long
+        o = T.translation
+        for axis, c in zip(np.eye(3), ("r", "g", "b")):
+            e = T.apply(axis * 0.05)
+            (ou, ov, _), (eu, ev, _) = _project(o[None], K), _project(e[None], K)
+            if len(ou) and len(eu):
+                ax.plot([ou[0], eu[0]], [ov[0], ev[0]], c=c, lw=1.5 if label == "snapped" else 0.8)
+    ax.set_xlim(0, K.width)
+    ax.set_ylim(K.height, 0)
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right", markerscale=10)
+    ax.set_title(title or f"{template.name}: hint (red) and snap (green)")
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.stem + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(p)
+    return p

@@ -1,0 +1,232 @@
+"""Offline evaluation on recorded clouds: a JSON Lines manifest in, ``results.jsonl`` + ``summary.json`` out.
+
+Manifest: one JSON object per line::
+
+    {"cloud": "scene.pcd", "template": "valve", "hint": "hint.json", "gt": "gt.json"}
+    {"cloud": "run.bag", "topic": "/camera/points", "index": 3, "template": "parts/bracket.stl",
+     "hint": {"parent": "cam", "child": "obj", "translation_m": [0, 0, 1], "quaternion_xyzw": [0, 0, 0, 1]}}
+
+``cloud`` is any format :func:`datasets.load_cloud` reads (bags included, with ``topic`` / ``index``);
+``template`` a library name or file; ``hint`` and the optional ``gt`` a pose-file path or the same object inline;
+optional ``method`` and ``id``. Relative paths resolve against the manifest's folder. Every item runs on its own;
+a failing item gives an ``error`` line and never stops the run.
+
+Executors: ``local`` (a pool of worker processes) or ``dask`` (a real ``dask.distributed`` cluster: the given
+scheduler, or a ``LocalCluster`` of ``workers`` single-threaded worker processes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Literal, Mapping, Sequence
+
+from .errors import AlignmentError
+
+__all__ = ["ManifestError", "read_manifest", "evaluate_item", "evaluate_manifest"]
+
+
+class ManifestError(AlignmentError):
+    """The manifest file is missing or a line is not a JSON object with the required keys."""
+
+
+_KEYS = {"cloud", "topic", "index", "template", "hint", "gt", "method", "id"}
+
+
+def read_manifest(path: str | Path) -> list[dict[str, Any]]:
+    """The manifest's items (dicts). Malformed lines become items with an ``error`` (reported, not fatal);
+    a missing or unreadable file raises :class:`ManifestError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ManifestError(f"{p}: manifest not found")
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ManifestError(f"{p}: cannot read manifest ({e})") from None
+    items = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            d = json.loads(line)
+        except json.JSONDecodeError as e:
+            items.append({"_line": n, "_error": f"{p}:{n}: not valid JSON ({e.msg})"})
+            continue
+        if not isinstance(d, dict):
+            items.append({"_line": n, "_error": f"{p}:{n}: an item must be a JSON object"})
+            continue
+        missing = [k for k in ("cloud", "template", "hint") if k not in d]
+        extra = sorted(set(d) - _KEYS)
+        if missing or extra:
+            msg = (f"missing {missing}" if missing else "") + ("; " if missing and extra else "")
+            msg += f"unknown keys {extra}" if extra else ""
+            items.append({"_line": n, "_error": f"{p}:{n}: {msg}"})
+            continue
+        d["_line"] = n
+        items.append(d)
+    return items
+
+
+def _pose(v: Any, base: Path, what: str):
+    from geometry import pose_from_dict, read_pose_file
+
+    if isinstance(v, str):
+        q = Path(v)
+        return read_pose_file(q if q.is_absolute() else base / q).T
+    if isinstance(v, Mapping):
+        return pose_from_dict(v, where=what).T
+    raise ManifestError(f"{what} must be a pose-file path or a pose object")
+
+
+def evaluate_item(item: Mapping[str, Any], base_dir: str, method: str, params: Mapping[str, Any] | None) -> dict:
+    """Run one manifest item; returns its ``results.jsonl`` line (the ``ugm align`` JSON or an ``error``).
+    Top-level and picklable, so worker processes and dask workers can run it."""
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {"line": item.get("_line"), "id": item.get("id")}
+    if "_error" in item:
+        return {**out, "error": item["_error"], "error_type": "ManifestError", "wall_s": 0.0}
+    try:
+        from datasets.registry import load_cloud
+        from geometry import symmetric_pose_error
+
+        from .snap import SnapParams, snap
+        from .templates import get_template
+
+        base = Path(base_dir)
+        cp = Path(item["cloud"])
+        cp = cp if cp.is_absolute() else base / cp
+        kw = {k: item[k] for k in ("topic", "index") if item.get(k) is not None}
+        cloud = load_cloud(cp, **kw)
+        tp = str(item["template"])
+        tq = Path(tp)
+        if not tq.is_absolute() and (base / tq).exists():
+            tp = str(base / tq)
+        template = get_template(tp)
+        hint = _pose(item["hint"], base, f"line {item.get('_line')}: hint")
+        m = str(item.get("method") or method)
+        r = snap(cloud, template, hint, method=m, params=SnapParams(**dict(params or {})))  # type: ignore[arg-type]
+        out.update(r.to_dict())
+        if item.get("gt") is not None:
+            gt = _pose(item["gt"], base, f"line {item.get('_line')}: gt")
+            err = symmetric_pose_error(r.T_cam_obj, gt, template.symmetry)
+            out.update(et_cm=err.et_cm, eq_deg=err.eq_deg, e=err.e, success=bool(err.e < 0.3))
+    except (ValueError, FileNotFoundError, KeyError, OSError) as e:  # an item's failure never stops the run
+        out.update(error=str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}",
+                   error_type=type(e).__name__)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def evaluate_manifest(
+    manifest: str | Path,
+    out_dir: str | Path,
+    *,
+    executor: Literal["local", "dask"] = "local",
+    workers: int = 2,
+    scheduler: str | None = None,
+    method: str = "default",
+    params: Mapping[str, Any] | None = None,
+    on_result: Callable[[dict], None] | None = None,
+) -> dict[str, Any]:
+    """Evaluate every manifest item; writes ``out_dir/results.jsonl`` (one line per item, in manifest order; lines
+    are appended as items finish, then the file is rewritten sorted) and ``out_dir/summary.json``. Returns the
+    summary."""
+    if executor not in ("local", "dask"):
+        raise AlignmentError(f"unknown executor {executor!r}; choose local or dask")
+    if workers < 1:
+        raise AlignmentError(f"workers must be >= 1, got {workers}")
+    items = read_manifest(manifest)
+    base = str(Path(manifest).resolve().parent)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "results.jsonl.partial"
+    results: list[dict] = []
+    t0 = time.perf_counter()
+    with partial.open("w") as f:
+
+        def keep(r: dict) -> None:
+            results.append(r)
+            f.write(json.dumps(r) + "\n")
+            f.flush()  # what finished is on disk even if the run is killed
+            if on_result is not None:
+                on_result(r)
+
+        if not items:
+            pass
+        elif executor == "local":
+            _run_local(items, base, method, params, workers, keep)
+        else:
+            _run_dask(items, base, method, params, workers, scheduler, keep)
+    wall = time.perf_counter() - t0
+    results.sort(key=lambda r: (r.get("line") or 0))
+    tmp = out / "results.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in results))
+    tmp.replace(out / "results.jsonl")
+    partial.unlink(missing_ok=True)
+    summary = summarise_results(results, wall_s=wall, executor=executor, workers=workers, scheduler=scheduler)
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "summary.json")
+    return summary
+
+
+def _run_local(items, base, method, params, workers, keep) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    if workers == 1:
+        for it in items:
+            keep(evaluate_item(it, base, method, params))
+        return
+    # spawn: fresh interpreters (Open3D's thread pools do not survive fork well)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = [ex.submit(evaluate_item, it, base, method, params) for it in items]
+        for fu in as_completed(futs):
+            keep(fu.result())
+
+
+def _run_dask(items, base, method, params, workers, scheduler, keep) -> None:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler, timeout="20s")
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futs = client.map(evaluate_item, items, [base] * len(items), [method] * len(items),
+                          [dict(params or {})] * len(items), pure=False)
+        for fu in as_completed(futs):
+            keep(fu.result())
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def summarise_results(results: Sequence[dict], *, wall_s: float, executor: str, workers: int,
+                      scheduler: str | None = None) -> dict[str, Any]:
+    ok = [r for r in results if "error" not in r]
+    with_gt = [r for r in ok if "success" in r]
+    times = sorted(r["time_s"] for r in ok)
+    return {
+        "items": len(results),
+        "ok": len(ok),
+        "errors": len(results) - len(ok),
+        "with_gt": len(with_gt),
+        "successes": sum(bool(r["success"]) for r in with_gt),
+        "success_rate": (sum(bool(r["success"]) for r in with_gt) / len(with_gt)) if with_gt else None,
+        "trusted": sum(bool(r.get("trusted")) for r in ok),
+        "time": {
+            "wall_s": wall_s,
+            "snap_median_s": times[len(times) // 2] if times else None,
+            "snap_total_s": float(sum(times)),
+            "items_per_s": (len(results) / wall_s) if wall_s > 0 else math.nan,
+        },
+        "executor": executor,
+        "workers": workers,
+        "scheduler": scheduler,
+    }
