@@ -164,10 +164,39 @@ class MarkerDetector:
         params.cornerRefinementMethod = _REFINE[corner_refinement]
         self.parameters = params
         self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+        self._tuned_params = cv2.aruco.DetectorParameters()
+        if parameters_file is not None:
+            fs = cv2.FileStorage(str(parameters_file), cv2.FILE_STORAGE_READ)
+            self._tuned_params.readDetectorParameters(fs.root())
+            fs.release()
+        self._tuned_params.cornerRefinementMethod = _REFINE[corner_refinement]
+        self._tuned_det = cv2.aruco.ArucoDetector(self.dictionary, self._tuned_params)
+        self._tuned_key: tuple | None = None
 
-    def detect(self, image: np.ndarray, *, roi: tuple[int, int, int, int] | None = None) -> MarkerDetections:
+    def _tuned(self, side_px: float, roi_size: int):
+        """A detector specialised for markers of about ``side_px`` pixels (tracking): one adaptive-threshold
+        window of about a third of the marker side instead of three, and no candidates under half its perimeter.
+        Halves the detection time in a tracking window."""
+        import cv2
+
+        win = min((7, 13, 23, 33), key=lambda w: abs(w - side_px / 3.0))
+        rate = float(np.clip(0.5 * 4.0 * side_px / max(roi_size, 1), 0.03, 2.0))
+        key = (win, round(rate, 2))
+        if self._tuned_key != key:
+            p = self._tuned_params
+            p.adaptiveThreshWinSizeMin = win
+            p.adaptiveThreshWinSizeMax = win
+            p.minMarkerPerimeterRate = key[1]
+            self._tuned_det.setDetectorParameters(p)
+            self._tuned_key = key
+        return self._tuned_det
+
+    def detect(
+        self, image: np.ndarray, *, roi: tuple[int, int, int, int] | None = None, expected_side_px: float | None = None
+    ) -> MarkerDetections:
         """Markers in ``image`` (grayscale or BGR). ``roi = (x0, y0, x1, y1)`` restricts the search to a window
-        (pixel bounds, clipped to the image); corners are always returned in full-image pixels."""
+        (pixel bounds, clipped to the image); corners are always returned in full-image pixels.
+        ``expected_side_px`` (smallest marker side expected, pixels) switches to a detector tuned for that size."""
         g = to_gray(image)
         x0 = y0 = 0
         if roi is not None:
@@ -177,7 +206,8 @@ class MarkerDetector:
             if x1 - x0 < 16 or y1 - y0 < 16:
                 return MarkerDetections.empty()
             g = g[y0:y1, x0:x1]
-        corners, ids, _ = self._detector.detectMarkers(g)
+        det = self._detector if expected_side_px is None else self._tuned(float(expected_side_px), max(g.shape))
+        corners, ids, _ = det.detectMarkers(g)
         if ids is None or len(ids) == 0:
             return MarkerDetections.empty()
         c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)

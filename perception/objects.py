@@ -374,18 +374,19 @@ class ObjectPoseEstimator:
         """The fused pose, or None when no marker of the object is in ``det``."""
         import cv2
 
-        known = np.isin(det.ids, self._ids)
-        if not known.any():
+        ids = det.ids.tolist()
+        known = [i in self._corner_table for i in ids]
+        if not any(known):
             return None
-        if not known.all():
-            det = det.select(known)
+        if not all(known):
+            det = det.select(np.array(known))
         if len(np.unique(det.ids)) < len(det):
             # duplicates of one id (a misdetection or a reflection): keep the larger one
             order = np.argsort(-det.side_px())
             _, first = np.unique(det.ids[order], return_index=True)
             det = det.select(np.sort(order[first]))
         c = det.corners_px
-        sides = np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2)
+        sides = np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2)
         side = sides.mean(axis=1)
         w_m = (sides.min(axis=1) / np.maximum(sides.max(axis=1), 1e-9)) * np.minimum(1.0, side / 30.0)
         P = np.concatenate([self._corner_table[int(i)] for i in det.ids])
@@ -417,16 +418,17 @@ class ObjectPoseEstimator:
         seeds = [s for s in seeds if s[1] <= self.ambiguity_ratio * seeds[0][1] + 0.5]
         fx, fy = self.camera.fx, self.camera.fy
         cands: list[PoseCandidate] = []
-        # one marker: IPPE_SQUARE is already the optimum of its 4 corners, and Gauss-Newton in that flat valley can
-        # jump to the other planar solution; only evaluate the covariance there
-        iters = 0 if len(P) <= 4 else 4
-        for T0, _ in seeds:
+        for j, (T0, _) in enumerate(seeds):
+            if cands and _angle_between(T0.rotation, cands[0].T.rotation) < np.radians(0.5):
+                continue  # the other seed lies in the basin already refined
+            # one marker: IPPE_SQUARE is already the optimum of its 4 corners, and Gauss-Newton in that flat valley
+            # can jump to the other planar solution; only evaluate the covariance there. Alternative (flip)
+            # hypotheses are kept unrefined: they only serve the tracker's choice.
+            iters = 0 if (len(P) <= 4 or j > 0) else 2
             try:
                 cand = refine_pose(P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px,
                                    iterations=iters)
             except ValueError:
-                continue
-            if any(_angle_between(cand.T.rotation, o.T.rotation) < np.radians(0.5) for o in cands):
                 continue
             cands.append(cand)
         if not cands:

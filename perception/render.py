@@ -146,11 +146,13 @@ class Degradation:
 
 
 def _homography(tex: PlanarTexture, level: int, T_cam_plane: Transform, K: np.ndarray) -> np.ndarray:
-    img = tex.levels[level]
-    h, w = img.shape
-    s = tex.m_per_px * (tex.levels[0].shape[1] / w)
-    W, H = w * s, h * s
-    A = np.array([[s, 0.0, 0.5 * s - W / 2], [0.0, -s, H / 2 - 0.5 * s], [0.0, 0.0, 1.0]])
+    s0 = tex.m_per_px
+    H0, W0 = tex.levels[0].shape
+    W, H = W0 * s0, H0 * s0
+    # cv2.pyrDown keeps even samples: texel i of level L sits on texel 2^L i of level 0, whose centre is at
+    # x = (2^L i + 0.5) s0 - W/2 (not at the centre of the 2^L x 2^L block it summarises)
+    sL = s0 * 2**level
+    A = np.array([[sL, 0.0, 0.5 * s0 - W / 2], [0.0, -sL, H / 2 - 0.5 * s0], [0.0, 0.0, 1.0]])
     R, t = T_cam_plane.rotation, T_cam_plane.translation
     return K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
 

@@ -274,7 +274,7 @@ class ObjectTracker:
         self.filter.reset()
         self._t_last = None
 
-    def _roi(self, t: float) -> tuple[int, int, int, int] | None:
+    def _roi(self, t: float) -> tuple[tuple[int, int, int, int], float] | None:
         f = self.filter
         if not (self.roi_tracking and f.initialized and not f.lost and f.t_fix is not None and t - f.t_fix < 0.2):
             return None
@@ -287,12 +287,14 @@ class ObjectTracker:
         hi = uv.max(axis=0) + self.roi_margin_px
         if hi[0] < 0 or hi[1] < 0 or lo[0] > self.camera.width or lo[1] > self.camera.height:
             return None
-        return int(lo[0]), int(lo[1]), int(np.ceil(hi[0])), int(np.ceil(hi[1]))
+        q = uv.reshape(-1, 4, 2)
+        side = float(np.linalg.norm(q - np.roll(q, -1, axis=1), axis=2).mean(axis=1).min())
+        return (int(lo[0]), int(lo[1]), int(np.ceil(hi[0])), int(np.ceil(hi[1]))), side
 
     def measure(self, image: np.ndarray, t: float | None = None) -> tuple[MarkerDetections, ObjectEstimate | None]:
         """Detections and the fused per-frame estimate (no filtering)."""
         roi = self._roi(t) if t is not None else None
-        det = self.detector.detect(image, roi=roi) if roi is not None else None
+        det = self.detector.detect(image, roi=roi[0], expected_side_px=roi[1]) if roi is not None else None
         if det is not None and len(det):
             self.n_roi += 1
         else:
