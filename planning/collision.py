@@ -13,7 +13,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -350,17 +350,18 @@ class CollisionScene:
                 out.append((self.geometry_names[i], self.geometry_names[j]))
         return out
 
-    def min_distance(self, q) -> float:
-        """Smallest distance (metres) between the robot and the environment or itself at ``q``; 0 when touching."""
+    def min_distance(self, q, *, which: Literal["all", "env", "self"] = "all") -> float:
+        """Smallest distance (metres) at ``q`` between the moving robot links and the environment (``env``),
+        between enabled self-collision pairs (``self``), or both (``all``); 0 when touching, inf when none."""
         import fcl
 
         self._update(np.asarray(q, dtype=np.float64))
         best = np.inf
-        if self._env:
+        if self._env and which in ("all", "env"):
             ddata = fcl.DistanceData(request=self._dreq)
             self._robot_mgr.distance(self._env_mgr, ddata, fcl.defaultDistanceCallback)
             best = min(best, float(ddata.result.min_distance))
-        for i, j in self.self_pairs:
+        for i, j in self.self_pairs if which in ("all", "self") else ():
             res = fcl.DistanceResult()
             best = min(best, float(fcl.distance(self._objs[i], self._objs[j], self._dreq, res)))
         return max(0.0, best) if np.isfinite(best) else float("inf")

@@ -340,11 +340,14 @@ def plan_ompl_projected(
     planner: str = "RRTConnect",
     delta: float = 0.05,
 ) -> np.ndarray:
-    """OMPL's ProjectedStateSpace with our constraint (Python callbacks for F(q) and its Jacobian).
+    """OMPL's ProjectedStateSpace with our constraint set (Python callbacks for F(q) and its Jacobian).
 
-    In OMPL 2.0.1's nanobind bindings this works only with states filled through ``state.copy([...])``;
-    indexing a constrained state from Python is not supported. Kept as an option and measured against
-    continuation and CBiRRT (docs/planning.md); run it in a subprocess if you distrust the bindings.
+    F is the stacked clipped-TSR residual (6 rows per constraint): it is zero on the whole region (the valve's
+    yaw range), so OMPL's tangent space (null space of J, dim n - m) misses the free yaw, and the search moves
+    along the rim only through the projection of its samples. The formulation OMPL expects (state augmented with
+    the free TSR coordinates, a smooth full-rank F) never expanded a state with OMPL 2.0.1's Python bindings
+    (docs/planning.md). In OMPL 2.0.1's nanobind bindings constrained states are written with
+    ``state.copy([...])`` and read by index; item assignment is not supported. Kept as an option and measured.
     """
     from ompl import base as ob
     from ompl import geometric as og
@@ -380,8 +383,8 @@ def plan_ompl_projected(
     buf = np.empty(n)
 
     def ok(state) -> bool:
-        v = css.copyToReals(state) if hasattr(css, "copyToReals") else None
-        buf[:] = v
+        for i in range(n):
+            buf[i] = state[i]  # constrained states can be read by index, not written (use state.copy)
         return bool(validity(buf))
 
     ss.setStateValidityChecker(ok)
@@ -395,4 +398,4 @@ def plan_ompl_projected(
         raise PlanningFailed(f"constrained motion: OMPL ProjectedStateSpace found no path within {budget_s:.1f} s")
     p = ss.getSolutionPath()
     p.interpolate()
-    return np.array([css.copyToReals(p.getState(k)) for k in range(p.getStateCount())])
+    return np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
