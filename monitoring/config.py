@@ -1,7 +1,41 @@
 """Config section of monitoring/ (light: pydantic only; defaults carry units in their names)."""
 
-from pydantic import BaseModel, ConfigDict
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class MonitorSettingsConfig(BaseModel):
+    """How executions are compared (see monitoring.monitor.MonitorSettings)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    decimate: int = Field(5, ge=1, description="Keep every n-th recorded sample (50 Hz -> 10 Hz).")
+    window_samples: int = Field(10, ge=1, description="Sakoe-Chiba window after decimation, samples.")
+    normalisation: Literal["none", "zscore-global", "zscore-series", "minmax-global"] = "none"
+    n_neighbors: int = Field(1, ge=1)
+    threshold_quantile: float = Field(0.99, gt=0.0, le=1.0)
+    threshold_margin: float = Field(1.5, gt=0.0)
+    online_quantile: float = Field(1.0, gt=0.0, le=1.0)
+    online_margin: float = Field(1.2, gt=0.0)
+    online_persist_samples: int = Field(2, ge=1)
 
 
 class MonitoringConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+    db_path: str = Field("ugm_library.db", description="The trajectory library (SQLite file).")
+    robot: str = "panda"
+    task: Literal["valve"] = "valve"
+    workers: int = Field(2, ge=1, description="Parallel simulation processes for `library grow`.")
+    #: The believed valve pose in the robot base frame (what the shared plan is made for).
+    valve_position_m: tuple[float, float, float] = (0.55, 0.0, 0.45)
+    valve_rpy_deg: tuple[float, float, float] = (0.0, -90.0, 0.0)
+    turn_deg: float = Field(60.0, gt=0.0, le=180.0)
+    plan_seed: int = 0
+    max_misalignment_deg: float = Field(10.0, ge=0.0)
+    max_misalignment_cm: float = Field(2.5, ge=0.0)
+    valve_friction_nm: tuple[float, float] = (0.5, 4.0)
+    valve_damping_nms: tuple[float, float] = (0.2, 2.0)
+    encoder_noise_rad: tuple[float, float] = (0.0002, 0.002)
+    monitor: MonitorSettingsConfig = Field(default_factory=MonitorSettingsConfig)

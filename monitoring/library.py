@@ -3,7 +3,8 @@
 One row per execution: the series (``t`` (N,) float64 seconds, ``q`` (N, J) float64 joint positions or recorded
 channels, optional ``ee`` (N, 7) float64 end-effector pose ``[x, y, z, qx, qy, qz, qw]`` of ``T_base_tool`` by FK,
 metres), channel names, label, robot, task, seed, misalignment (degrees and centimetres, as reported), slip time
-(seconds from the start, NULL when the grasp held) and free JSON metadata. Arrays are stored as ``.npy`` bytes
+(seconds from the start, NULL when the grasp held) and free JSON metadata. A second table caches the plans the
+simulated executions share (so a re-run of ``library grow`` executes the same plan). Arrays are stored as ``.npy`` bytes
 (self-describing dtype and shape, no pickles).
 
 Safety: WAL journal, one transaction per execution (a record is either all there or absent), a schema version
@@ -61,6 +62,11 @@ CREATE TABLE IF NOT EXISTS executions (
     UNIQUE (robot, task, grow_index)
 );
 CREATE INDEX IF NOT EXISTS executions_robot_task ON executions (robot, task);
+CREATE TABLE IF NOT EXISTS plans (
+    key TEXT PRIMARY KEY,
+    plan TEXT NOT NULL,
+    created_unix_s REAL NOT NULL
+);
 """
 
 
@@ -333,6 +339,18 @@ class Library:
         (id_, robot, task, grow_index, seed, label, slip, mis_deg, mis_cm, n, c, names, t, q, ee, meta, _) = r
         return LibraryRecord(id_, robot, task, label, _from_blob(t), _from_blob(q), tuple(json.loads(names)),
                              _from_blob(ee), seed, grow_index, slip, mis_deg, mis_cm, json.loads(meta))
+
+    # ------------------------------------------------------------------ plan cache
+    def get_plan(self, key: str) -> dict | None:
+        """A cached plan (``Plan.to_dict()`` form plus its meta) by key, or None."""
+        with self._lock:
+            r = self._conn.execute("SELECT plan FROM plans WHERE key=?", (key,)).fetchone()
+        return None if r is None else json.loads(r[0])
+
+    def put_plan(self, key: str, plan: dict) -> None:
+        with self._tx() as c:
+            c.execute("INSERT OR REPLACE INTO plans (key, plan, created_unix_s) VALUES (?, ?, ?)",
+                      (key, json.dumps(plan, default=_json_default), time.time()))
 
     # ------------------------------------------------------------------ NPZ import / export
     def export_npz(self, out_dir: str | Path, *, robot: str | None = None, task: str | None = None) -> list[Path]:

@@ -189,9 +189,10 @@ class OnlineVerdict:
 class OnlineMonitor:
     """Feed samples as they arrive (:meth:`update`); it uses only what has arrived.
 
-    refs : library series ``(L_m, C)`` in *raw* units at the stream's sample rate after ``decimate``;
+    refs : library representations ``(L_m, C)`` (un-normalised) at the stream's rate after ``decimate``;
     labels, ids : per reference; normaliser : the one the library was fitted with; calibration : from
-    :func:`calibrate_online`; decimate : keep every ``decimate``-th received sample (refs are already decimated).
+    :func:`calibrate_online`; decimate : keep every ``decimate``-th received sample (refs are already decimated);
+    log1p_channels : channels that the representation takes ``log1p`` of (refs already transformed).
     """
 
     def __init__(
@@ -206,6 +207,7 @@ class OnlineMonitor:
         decimate: int = 1,
         success_label: Any = "success",
         n_nearest: int = 3,
+        log1p_channels: Sequence[int] = (),
     ):
         self.labels = np.asarray(list(labels), dtype=object)
         if len(refs) == 0:
@@ -220,6 +222,7 @@ class OnlineMonitor:
         self.calibration = calibration
         self.decimate = int(decimate)
         self.n_nearest = n_nearest
+        self.log1p_channels = list(log1p_channels)
         self.n_received = 0
         self.last_t: float | None = None
         self.flagged_at: float | None = None
@@ -234,6 +237,9 @@ class OnlineMonitor:
         t = check_times(t, len(q), what="samples t")
         if self.last_t is not None and len(t) and t[0] < self.last_t:
             raise SeriesError(f"samples t: time goes backwards ({self.last_t:.6f} s -> {t[0]:.6f} s)")
+        if self.log1p_channels:
+            q = q.copy()
+            q[:, self.log1p_channels] = np.log1p(np.maximum(q[:, self.log1p_channels], 0.0))
         qn = self.normaliser(q)
         for ti, x in zip(t, qn):
             if self.n_received % self.decimate == 0:

@@ -1,9 +1,33 @@
-"""CLI commands of the service capability (registered by ugm.cli)."""
+"""CLI commands of the service capability (registered by ugm.cli): ``ugm serve``."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+from ._common import console
+
+
+def serve(
+    ctx: typer.Context,
+    host: Optional[str] = typer.Option(None, "--host", help="Bind address (config service.host; loopback)."),
+    port: Optional[int] = typer.Option(None, "--port", help="Port (config service.port)."),
+    db: Optional[Path] = typer.Option(None, "--db", help="Trajectory library (config monitoring.db_path)."),
+) -> None:
+    """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json)."""
+    cfg = ctx.obj.config({"service": {"host": host, "port": port},
+                          "monitoring": {"db_path": None if db is None else str(db)}})
+    import uvicorn
+
+    from ugm.service.app import create_app
+
+    app = create_app(cfg)
+    console.print(f"ugm service on http://{cfg.service.host}:{cfg.service.port} (library {cfg.monitoring.db_path})")
+    uvicorn.run(app, host=cfg.service.host, port=cfg.service.port, log_level="warning")
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add this capability's commands to the root app and the `bench` group."""
+    app.command("serve")(serve)

@@ -1,0 +1,313 @@
+"""The monitor benchmark: leave-one-out over a library (simulated) or a Baxter skill (real), the brute-force check,
+the seed's baseline and the online flag, written as ``monitor_bench.json`` plus two pictures.
+
+Definitions (as the seed counted them)
+--------------------------------------
+* ``loo_accuracy``: each execution classified by the monitor fitted on all the others (its outlier threshold
+  calibrated on those others only); an execution beyond the threshold counts as flagged (failure).
+* ``called_success_but_failed``: failed executions among those called successful (a fraction).
+* ``called_failure_but_succeeded``: successful executions among those called failed (a fraction).
+* ``classify_ms``: wall time of :meth:`Monitor.classify` for one raw execution against the rest of the library
+  (representation, normalisation, pruned exact kNN, vote), median and 95th percentile.
+* ``matches_brute_force``: whether, for every query, the pruned search returned the same neighbours and
+  distances as brute-force DTW over the same library (computed in the same run).
+* ``baseline_1nn_accuracy``: plain 1-NN, dependent multivariate DTW on the raw series at the recorded rate,
+  Sakoe-Chiba window 20, each channel z-normalised over the whole set.
+* ``online``: each execution streamed against the others (the threshold calibrated on those others only).
+  ``detected_rate``: failures flagged no later than ``detect_within_s`` after the event (sim: the slip, or the
+  end of the turn when the valve just did not turn far enough; Baxter: at or before the labelled anomaly signal
+  time, so ``detect_within_s = 0``). ``median_delay_s``: flag time minus event time over flagged failures
+  (negative = earlier). ``false_alarm_rate``: successful executions flagged at any time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
+
+from .dtw import Normaliser, distance_matrix
+from .monitor import Monitor, MonitorSettings, represent
+from .online import OnlineCalibration, calibrate_online, first_flag, open_end_costs
+
+__all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
+
+#: The representation used on the simulated library: joint positions decimated 50 -> 10 Hz, raw radians
+#: (every execution shares one plan, so absolute joint values carry the deflection caused by the grasp).
+SIM_SETTINGS = MonitorSettings(decimate=5, window=10, normalisation="none", n_neighbors=1)
+#: The Baxter representation: log1p of the two force/torque norms (they span orders of magnitude), 20 Hz,
+#: channels z-normalised over the set, window 20 (1 s).
+BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
+                                  log1p_channels=(0, 1))
+
+
+def load_sim_set(library, robot: str, task: str) -> dict:
+    recs = library.records(robot, task)
+    times, series, labels, events, ids = [], [], [], [], []
+    for r in recs:
+        times.append(r.t)
+        series.append(r.q)
+        labels.append(r.label)
+        ids.append(r.id)
+        ev = r.slip_time_s
+        if ev is None and r.label != "success":
+            ev = float(r.meta.get("segment_times_s", {}).get("turn", [0, r.t[-1]])[1])
+        events.append(ev)
+    return {"t": times, "q": series, "labels": labels, "events": events, "ids": ids,
+            "channels": recs[0].channel_names if recs else ()}
+
+
+def load_baxter_set(root: str | Path, skill: int) -> dict:
+    from datasets.baxter import load_baxter
+
+    trs = load_baxter(root, skill)
+    return {"t": [tr.t for tr in trs], "q": [tr.q for tr in trs], "labels": [tr.label for tr in trs],
+            "events": [tr.meta.get("anomaly_time_s") if tr.label != "success" else None for tr in trs],
+            "ids": [tr.meta.get("file") for tr in trs], "channels": trs[0].joint_names if trs else ()}
+
+
+def _nn_excluding(D: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row: nearest and second-nearest other column (index and distance)."""
+    Dm = D.copy()
+    np.fill_diagonal(Dm, np.inf)
+    o = np.argsort(Dm, axis=1, kind="stable")[:, :2]
+    r = np.arange(len(D))
+    return o[:, 0], Dm[r, o[:, 0]], o[:, 1], Dm[r, o[:, 1]]
+
+
+def _loo_predictions(D: np.ndarray, y: np.ndarray, s: MonitorSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out labels from a full distance matrix, with the outlier threshold of each fold calibrated on
+    the other executions only (their distance to their nearest other, excluding the held-out one)."""
+    M = len(D)
+    n1, d1, n2, d2 = _nn_excluding(D)
+    pred = np.empty(M, dtype=object)
+    flagged_unknown = np.zeros(M, dtype=bool)
+    classes = np.unique(y)
+    for e in range(M):
+        keep = np.arange(M) != e
+        nn_d = np.where(n1 == e, d2, d1)[keep]
+        thr = np.quantile(nn_d, s.threshold_quantile) * s.threshold_margin
+        row = D[e].copy()
+        row[e] = np.inf
+        order = np.lexsort((np.arange(M), row))[: s.n_neighbors]
+        votes = {c: 0 for c in classes}
+        for j in order:
+            votes[y[j]] += 1
+        lab = max(classes, key=lambda c: (votes[c], -list(classes).index(c)))
+        if row[order[0]] > thr:
+            lab, flagged_unknown[e] = s.outlier_label, True
+        pred[e] = lab
+    return pred, flagged_unknown
+
+
+def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings
+                ) -> list[int | None]:
+    """First flag index per execution (decimated samples), each against all the others, calibrated on the
+    others only. T : (M, M, L) open-end costs, NaN past each query's length."""
+    M, _, L = T.shape
+    Ts = T  # modified in place (the caller's tensor is scratch)
+    Ts[:, ~succ, :] = np.inf
+    Ts[np.arange(M), np.arange(M), :] = np.inf
+    # Nearest and second-nearest successful reference per (query, sample), without sorting the whole axis.
+    a1 = np.argmin(np.where(np.isnan(Ts), np.inf, Ts), axis=1)  # (M, L)
+    b1 = np.take_along_axis(Ts, a1[:, None, :], axis=1)[:, 0, :].astype(np.float64)
+    np.put_along_axis(Ts, a1[:, None, :], np.inf, axis=1)
+    b2 = np.min(Ts, axis=1).astype(np.float64)
+    past = np.arange(L)[None, :] >= lengths[:, None]
+    out: list[int | None] = []
+    sidx = np.where(succ)[0]
+    for e in range(M):
+        # Successful executions other than e, each against successful references other than itself and e.
+        rows = sidx[sidx != e]
+        dS = np.where(a1[rows] == e, b2[rows], b1[rows])
+        dS = np.where(past[rows], np.nan, dS)
+        dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
+        cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist)
+        mine = b1[e, : lengths[e]]  # already excludes e itself
+        out.append(first_flag(mine, cal))
+    return out
+
+
+def run_monitor_bench(
+    data: dict,
+    *,
+    source: Literal["sim", "baxter"],
+    settings: MonitorSettings,
+    out_dir: str | Path,
+    seed: int = 0,
+    skill: int | None = None,
+    detect_within_s: float = 1.0,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Run the benchmark on ``data`` (:func:`load_sim_set` / :func:`load_baxter_set`) and write
+    ``out_dir/monitor_bench.json``, ``confusion.png`` and ``flagged_example.png``. Returns the JSON dict."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = on_progress or (lambda *a: None)
+    y = np.asarray(data["labels"], dtype=object)
+    M = len(y)
+    if M < 3:
+        from .errors import EmptyLibraryError
+
+        raise EmptyLibraryError(f"the benchmark needs at least 3 executions, got {M}")
+    fail = y != settings.success_label
+
+    # ---- the monitor on all executions (for timing, exclude the query's own row).
+    mon = Monitor.fit(data["q"], y, settings=settings, ids=list(range(M)))
+    Xn = mon.classifier.index_.series
+
+    # ---- brute force: every pairwise DTW on the same representation.
+    t0 = time.perf_counter()
+    D = np.zeros((M, M))
+    for i in range(M):
+        for j in range(i + 1, M):
+            from .dtw import dtw_distance
+
+            D[i, j] = D[j, i] = dtw_distance(Xn[i], Xn[j], window=settings.window)
+        prog("brute-force DTW", i + 1, M)
+    brute_s = time.perf_counter() - t0
+
+    # ---- leave-one-out classification and the pruned search against brute force.
+    pred, unknown = _loo_predictions(D, y, settings)
+    called_fail = pred != settings.success_label
+    ms, match = [], []
+    for e in range(M):
+        t1 = time.perf_counter()
+        v = mon.classify(data["q"][e], exclude=e)
+        ms.append((time.perf_counter() - t1) * 1e3)
+        row = D[e].copy()
+        row[e] = np.inf
+        order = np.lexsort((np.arange(M), row))[: settings.n_neighbors]
+        got = [m.id for m in v.nearest]
+        match.append(got == order.tolist() and np.allclose([m.distance for m in v.nearest], row[order], rtol=1e-9,
+                                                            atol=1e-9))
+        prog("classify (pruned)", e + 1, M)
+    correct = (called_fail == fail)
+
+    # ---- baseline: 1-NN, raw series, window 20, z-normalised over the set.
+    raw = [np.asarray(q, dtype=np.float64) for q in data["q"]]
+    nz = Normaliser.fit(raw, "zscore-global")
+    t2 = time.perf_counter()
+    Db = distance_matrix([nz(x) for x in raw], window=20)
+    np.fill_diagonal(Db, np.inf)
+    base_pred_fail = fail[np.argmin(Db, axis=1)]
+    base_acc = float(np.mean(base_pred_fail == fail))
+    baseline_s = time.perf_counter() - t2
+    prog("baseline", 1, 1)
+
+    # ---- online: open-end costs of every prefix against every other execution.
+    lengths = np.array([len(x) for x in Xn])
+    L = int(lengths.max())
+    T = np.full((M, M, L), np.nan, dtype=np.float32)  # 4 bytes: 526 x 526 x 100 is ~110 MB
+    for q in range(M):
+        T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
+        prog("online costs", q + 1, M)
+    flags = _online_loo(T, ~fail, lengths, settings)
+    del T
+    det, delays, fa = [], [], []
+    flag_times: list[float | None] = []
+    for e in range(M):
+        t_dec = np.asarray(data["t"][e])[:: settings.decimate]
+        ft = None if flags[e] is None else float(t_dec[flags[e]])
+        flag_times.append(ft)
+        if fail[e]:
+            ev = data["events"][e]
+            if ev is None:
+                det.append(ft is not None)
+            else:
+                det.append(ft is not None and ft - float(ev) <= detect_within_s)
+                if ft is not None:
+                    delays.append(ft - float(ev))
+        else:
+            fa.append(ft is not None)
+
+    n_called_ok = int((~called_fail).sum())
+    n_called_fail = int(called_fail.sum())
+    res = {
+        "source": source,
+        "skill": skill,
+        "n": M,
+        "loo_accuracy": float(correct.mean()),
+        "called_success_but_failed": float((fail & ~called_fail).sum() / n_called_ok) if n_called_ok else 0.0,
+        "called_failure_but_succeeded": float((~fail & called_fail).sum() / n_called_fail) if n_called_fail else 0.0,
+        "classify_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
+        "matches_brute_force": bool(all(match)),
+        "baseline_1nn_accuracy": base_acc,
+        "online": {
+            "detected_rate": float(np.mean(det)) if det else None,
+            "median_delay_s": float(np.median(delays)) if delays else None,
+            "false_alarm_rate": float(np.mean(fa)) if fa else None,
+        },
+        # Beyond the required keys: counts, so the fractions can be read back.
+        "n_success": int((~fail).sum()),
+        "n_failure": int(fail.sum()),
+        "loo_errors": int((~correct).sum()),
+        "loo_flagged_unknown": int(unknown.sum()),
+        "baseline_1nn_errors": int((base_pred_fail != fail).sum()),
+        "online_detected": int(np.sum(det)),
+        "online_false_alarms": int(np.sum(fa)),
+        "detect_within_s": detect_within_s,
+        "matches_brute_force_fraction": float(np.mean(match)),
+        "brute_force_all_pairs_s": brute_s,
+        "baseline_all_pairs_s": baseline_s,
+        "seed": seed,
+        "settings": asdict(settings),
+    }
+    _plots(out, y, fail, called_fail, data, mon, pred, flag_times, settings)
+    _write_json(out / "monitor_bench.json", res)
+    return res
+
+
+def _write_json(path: Path, data: Any) -> None:
+    """Atomic: write a temp file, then rename over the target."""
+    import json
+
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o)) + "\n")
+    tmp.replace(path)
+
+
+def _plots(out: Path, y, fail, called_fail, data, mon: Monitor, pred, flag_times, s: MonitorSettings) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cm = np.array([[np.sum(~fail & ~called_fail), np.sum(~fail & called_fail)],
+                   [np.sum(fail & ~called_fail), np.sum(fail & called_fail)]])
+    fig, ax = plt.subplots(figsize=(4, 3.6))
+    ax.imshow(cm, cmap="Blues")
+    for (i, j), v in np.ndenumerate(cm):
+        ax.text(j, i, str(v), ha="center", va="center", fontsize=14)
+    ax.set_xticks([0, 1], ["called success", "called failure"])
+    ax.set_yticks([0, 1], ["success", "failure"])
+    ax.set_title("leave-one-out confusion")
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=110)
+    plt.close(fig)
+
+    # One flagged execution (the first failure called failure) against its nearest library match.
+    cand = [e for e in range(len(y)) if fail[e] and called_fail[e]] or list(range(len(y)))
+    e = cand[0]
+    v = mon.classify(data["q"][e], exclude=e)
+    m = int(v.nearest[0].id)
+    C = min(4, np.asarray(data["q"][e]).shape[1])
+    fig, axes = plt.subplots(C, 1, figsize=(7, 1.8 * C), sharex=True)
+    axes = np.atleast_1d(axes)
+    names = list(data.get("channels") or [f"ch{c}" for c in range(C)])
+    for c in range(C):
+        axes[c].plot(data["t"][e], np.asarray(data["q"][e])[:, c], label=f"#{e} ({y[e]}, flagged)")
+        axes[c].plot(data["t"][m], np.asarray(data["q"][m])[:, c], "--", label=f"nearest #{m} ({y[m]})")
+        if data["events"][e] is not None:
+            axes[c].axvline(float(data["events"][e]), color="r", lw=0.8, label="event")
+        if flag_times[e] is not None:
+            axes[c].axvline(flag_times[e], color="k", lw=0.8, ls=":", label="online flag")
+        axes[c].set_ylabel(names[c][:18], fontsize=7)
+    axes[0].legend(fontsize=7, loc="best")
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "flagged_example.png", dpi=110)
+    plt.close(fig)

@@ -1,0 +1,161 @@
+"""The execution monitor: a library of labelled executions, a kNN + threshold classifier for whole executions
+and an online (streaming) flag, behind one object.
+
+``Monitor.fit(series, labels)`` (or :meth:`Monitor.from_library`) takes raw recorded series ``(N_i, C)``
+(joint positions in radians at the recording rate, or any channels); the *representation* compared is each
+series decimated by ``settings.decimate`` with ``log1p`` applied to ``settings.log1p_channels`` (for force norms
+spanning orders of magnitude), then normalised as ``settings.normalisation``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal, Sequence
+
+import numpy as np
+
+from .classifier import DTWKNNClassifier, MonitorVerdict
+from .dtw import Normalisation, check_series
+from .errors import EmptyLibraryError, SeriesError
+from .online import OnlineCalibration, OnlineMonitor, StreamingDTW, calibrate_online
+
+__all__ = ["MonitorSettings", "Monitor", "represent"]
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """How executions are compared. ``window`` is in decimated samples; see :mod:`monitoring.online` for the
+    online rule and :class:`monitoring.classifier.DTWKNNClassifier` for the offline one."""
+
+    decimate: int = 5
+    window: int | None = 10
+    normalisation: Normalisation = "none"
+    n_neighbors: int = 1
+    log1p_channels: tuple[int, ...] = ()
+    threshold_quantile: float = 0.99
+    threshold_margin: float = 1.5
+    online_quantile: float = 1.0
+    online_margin: float = 1.2
+    online_persist: int = 2
+    success_label: str = "success"
+    outlier_label: str = "failure"
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "MonitorSettings":
+        """From a ``MonitorSettingsConfig`` section."""
+        return cls(decimate=cfg.decimate, window=cfg.window_samples, normalisation=cfg.normalisation,
+                   n_neighbors=cfg.n_neighbors, threshold_quantile=cfg.threshold_quantile,
+                   threshold_margin=cfg.threshold_margin, online_quantile=cfg.online_quantile,
+                   online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples)
+
+
+def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
+    """The compared representation of one raw series ``(N, C)``: decimated ``(ceil(N / decimate), C)``."""
+    x = np.asarray(q, dtype=np.float64)[:: settings.decimate]
+    if settings.log1p_channels:
+        x = x.copy()
+        idx = list(settings.log1p_channels)
+        x[:, idx] = np.log1p(np.maximum(x[:, idx], 0.0))
+    return np.ascontiguousarray(x)
+
+
+class Monitor:
+    """Classify finished executions and stream running ones against a fitted library.
+
+    Attributes: ``settings``, ``classifier`` (fitted :class:`DTWKNNClassifier` on the representation),
+    ``refs`` (representations), ``labels``, ``ids``, ``channel_names``, ``online_calibration``.
+    """
+
+    def __init__(self, settings: MonitorSettings, classifier: DTWKNNClassifier, refs: list[np.ndarray],
+                 labels: np.ndarray, ids: list[Any], channel_names: tuple[str, ...] | None,
+                 online_calibration: OnlineCalibration):
+        self.settings = settings
+        self.classifier = classifier
+        self.refs = refs
+        self.labels = labels
+        self.ids = ids
+        self.channel_names = channel_names
+        self.online_calibration = online_calibration
+
+    @property
+    def n_channels(self) -> int:
+        return self.refs[0].shape[1]
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def fit(cls, series: Sequence[np.ndarray], labels: Sequence[Any], *, settings: MonitorSettings = MonitorSettings(),
+            ids: Sequence[Any] | None = None, channel_names: Sequence[str] | None = None) -> "Monitor":
+        """Fit on raw series ``(N_i, C)`` with their labels. Raises :class:`EmptyLibraryError` for no series,
+        no successful execution or a single class, :class:`SeriesError` for unusable series."""
+        if len(series) == 0:
+            raise EmptyLibraryError("the library is empty: record or grow executions first")
+        labels = np.asarray(list(labels), dtype=object)
+        if len(labels) != len(series):
+            raise SeriesError(f"{len(labels)} labels for {len(series)} series")
+        if not np.any(labels == settings.success_label):
+            raise EmptyLibraryError(f"the library has no '{settings.success_label}' execution to compare against")
+        if len(set(labels.tolist())) < 2:
+            raise EmptyLibraryError(f"the library holds only '{labels[0]}' executions; need at least two labels")
+        raw = [check_series(s, what=f"library execution {i}") for i, s in enumerate(series)]
+        refs = [represent(s, settings) for s in raw]
+        ids = list(range(len(refs))) if ids is None else list(ids)
+        clf = DTWKNNClassifier(settings.n_neighbors, window=settings.window, length=None,
+                               normalisation=settings.normalisation, threshold="cv",
+                               threshold_quantile=settings.threshold_quantile, threshold_margin=settings.threshold_margin,
+                               outlier_label=settings.outlier_label, success_label=settings.success_label)
+        clf.fit(refs, labels.astype(str), ids=ids)
+        cal = cls._calibrate_online(clf, labels, settings)
+        return cls(settings, clf, refs, labels, ids, tuple(channel_names) if channel_names else None, cal)
+
+    @staticmethod
+    def _calibrate_online(clf: DTWKNNClassifier, labels: np.ndarray, settings: MonitorSettings) -> OnlineCalibration:
+        refs_n = clf.index_.series  # normalised representations
+        succ = np.where(labels == settings.success_label)[0]
+        L = max(len(r) for r in refs_n)
+        dS = np.full((len(succ), L), np.nan)
+        others = [refs_n[m] for m in succ]
+        stream_all = StreamingDTW(others, window=settings.window) if len(succ) > 1 else None
+        for row, s in enumerate(succ):
+            if stream_all is None:
+                break
+            stream_all.reset()
+            x = refs_n[s]
+            for i in range(len(x)):
+                c = stream_all.push(x[i])
+                c[row] = np.inf  # leave itself out
+                dS[row, i] = c.min()
+        return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
+                                persist=settings.online_persist)
+
+    @classmethod
+    def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":
+        """Fit on every execution of ``robot``/``task`` in a :class:`monitoring.library.Library`."""
+        recs = library.records(robot, task)
+        if not recs:
+            raise EmptyLibraryError(f"{library.path}: no {robot}/{task} executions in the library")
+        names = {r.channel_names for r in recs}
+        if len(names) > 1:
+            raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
+        return cls.fit([r.q for r in recs], [r.label for r in recs], settings=settings, ids=[r.id for r in recs],
+                       channel_names=recs[0].channel_names)
+
+    # ------------------------------------------------------------------ use
+    def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:
+        """Verdict on one finished execution, raw ``(N, C)`` as recorded. ``exclude`` leaves out one library row
+        (leave-one-out evaluation)."""
+        x = represent(check_series(q, n_channels=self.n_channels, what="execution"), self.settings)
+        xn = self.classifier.normaliser_(x)
+        r = self.classifier.index_.knn(xn, self.settings.n_neighbors, exclude=exclude)
+        if len(r.index) == 0:
+            raise EmptyLibraryError("no library execution to compare against")
+        return self.classifier.verdict_from_neighbours(r.distance, r.index)
+
+    def stream(self) -> OnlineMonitor:
+        """A fresh online monitor for one running execution (feed raw samples at the recording rate)."""
+        s = self.settings
+        return OnlineMonitor(self.refs, self.labels, window=s.window, normaliser=self.classifier.normaliser_,
+                             calibration=self.online_calibration, ids=self.ids, decimate=s.decimate,
+                             success_label=s.success_label, log1p_channels=s.log1p_channels)
