@@ -9,8 +9,13 @@ model (:class:`KinectNoise`) follows the structured-light sensor the recorded sc
 - grazing-angle dropouts: the return probability falls from 1 to 0 between ``graze_start_deg`` and
   ``graze_stop_deg`` of incidence;
 - depth-edge dropouts: pixels next to a depth jump drop with probability ``edge_drop_prob``;
-- axial noise: ``sigma_z = a + b (z - z0)^2`` metres (Nguyen et al. 2012: 0.0012 + 0.0019 (z - 0.4)^2);
-- disparity quantisation: depth is quantised in disparity ``d = fx * baseline / z`` to 1/``subpixel`` pixel;
+- axial noise: ``sigma_z = a + b (z - z0)^2 + c / sqrt(z) * theta^2 / (pi/2 - theta)^2`` metres at incidence
+  ``theta`` (the form of Nguyen, Izadi, Lovell 2012; their a = 0.0012, b = 0.0019, z0 = 0.4, c = 0.0001 include the
+  quantisation, so the defaults here are fitted to the recorded Kinect-class tables: a = 0.0010, b = 0.0005,
+  c = 0.00005);
+- disparity quantisation: depth is quantised in disparity ``d = f_ir * baseline / z`` to 1/``subpixel`` pixel
+  (``f_ir`` = 580 px, the IR camera's focal length: the steps then match the recorded scenes' depth steps);
+- depth output in whole millimetres (``depth_unit_m``), as OpenNI delivers it;
 - random dropouts with probability ``random_drop_prob``, and no return outside ``[min_range_m, max_range_m]``.
 """
 
@@ -34,25 +39,33 @@ __all__ = ["KinectNoise", "render_depth", "render_ids", "project_bbox_pixels", "
 class KinectNoise:
     """Parameters of the depth noise model (metres, pixels, degrees, probabilities)."""
 
-    axial_a_m: float = 0.0012
-    axial_b_per_m: float = 0.0019
+    # Calibrated on the recorded mOSD tables (docs/synthetic.md); Nguyen et al. give a, b, c = 0.0012, 0.0019,
+    # 0.0001, but their sigma already contains the quantisation we add separately, so it overshoots by ~40%.
+    axial_a_m: float = 0.0010
+    axial_b_per_m: float = 0.0005
     axial_z0_m: float = 0.4
+    axial_angle_c_m: float = 0.00005
     lateral_px: float = 0.4
     baseline_m: float = 0.075
     subpixel: int = 8
+    disparity_focal_px: float | None = 580.0  # the IR camera's focal length (None: the intrinsics' fx)
     graze_start_deg: float = 72.0
     graze_stop_deg: float = 86.0
     edge_jump_m: float = 0.02
     edge_jump_rel: float = 0.03
     edge_drop_prob: float = 0.5
     random_drop_prob: float = 0.003
+    depth_unit_m: float = 0.001
     projector_shadow: bool = True
     min_range_m: float = 0.4
     max_range_m: float = 4.5
 
-    def sigma_z(self, z: np.ndarray) -> np.ndarray:
-        """Axial standard deviation (metres) at depth ``z`` (metres)."""
-        return self.axial_a_m + self.axial_b_per_m * (np.asarray(z) - self.axial_z0_m) ** 2
+    def sigma_z(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0) -> np.ndarray:
+        """Axial standard deviation (metres) at depth ``z`` (metres) and incidence angle (radians)."""
+        z = np.asarray(z, dtype=np.float64)
+        th = np.clip(np.asarray(incidence_rad, dtype=np.float64), 0.0, np.radians(85.0))
+        angle = self.axial_angle_c_m / np.sqrt(np.maximum(z, 1e-3)) * th**2 / (np.pi / 2 - th) ** 2
+        return self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + angle
 
 
 @lru_cache(maxsize=8)
@@ -152,13 +165,18 @@ def render_depth(
     valid &= (z >= z_min) & (z <= z_max)
 
     if model is not None:
-        valid &= ~_dropouts(z, valid, dirs, hit["primitive_normals"].numpy(), intrinsics, model, rng)
+        normals = hit["primitive_normals"].numpy()
+        cos_inc = np.abs(np.einsum("hwk,hwk->hw", dirs, normals)) / np.sqrt(np.einsum("hwk,hwk->hw", dirs, dirs))
+        valid &= ~_dropouts(z, valid, dirs, cos_inc, intrinsics, model, rng)
         # Axial noise, then quantisation in disparity (what the sensor actually measures).
-        zn = z + rng.normal(0.0, 1.0, z.shape) * model.sigma_z(np.where(valid, z, 1.0))
-        k = intrinsics.fx * model.baseline_m * model.subpixel
+        incidence = np.arccos(np.clip(np.where(valid, cos_inc, 1.0), 0.0, 1.0))
+        zn = z + rng.normal(0.0, 1.0, z.shape) * model.sigma_z(np.where(valid, z, 1.0), incidence)
+        k = (model.disparity_focal_px or intrinsics.fx) * model.baseline_m * model.subpixel
         disp_q = np.round(k / np.where(valid, np.maximum(zn, 1e-3), 1.0))
         valid &= disp_q > 0
         z = np.where(valid, k / np.maximum(disp_q, 1.0), 0.0)
+        if model.depth_unit_m > 0:
+            z = np.round(z / model.depth_unit_m) * model.depth_unit_m
         valid &= (z >= z_min) & (z <= z_max)
 
     depth = np.where(valid, z, 0.0).astype(np.float32)
@@ -167,13 +185,11 @@ def render_depth(
     return depth, labels
 
 
-def _dropouts(z, valid, dirs, normals, intrinsics, model: KinectNoise, rng) -> np.ndarray:
+def _dropouts(z, valid, dirs, cos_inc, intrinsics, model: KinectNoise, rng) -> np.ndarray:
     """(H, W) bool: pixels that return nothing for physical reasons (shadow, grazing, edges) or at random."""
     H, W = z.shape
     r = rng.random((3, H, W), dtype=np.float32)
     # Grazing incidence: compare cos(angle between ray and normal) with the ramp's cosines (no arccos).
-    dn_norm = np.sqrt(np.einsum("hwk,hwk->hw", dirs, dirs))
-    cos_inc = np.abs(np.einsum("hwk,hwk->hw", dirs, normals)) / dn_norm
     c0, c1 = np.cos(np.radians(model.graze_start_deg)), np.cos(np.radians(model.graze_stop_deg))
     p_graze = np.clip((c0 - cos_inc) / max(c0 - c1, 1e-9), 0.0, 1.0)
     drop = r[0] < p_graze

@@ -60,13 +60,13 @@ def test_the_nearer_mesh_occludes_the_farther_one_and_labels_say_which():
 
 
 def test_axial_noise_and_disparity_quantisation_follow_the_model():
-    model = KinectNoise(random_drop_prob=0.0, edge_drop_prob=0.0)
+    model = KinectNoise(random_drop_prob=0.0, edge_drop_prob=0.0, depth_unit_m=0.0)
     z0 = 1.0
     depth, labels = render_depth([_wall(z0)], INTR, rng=np.random.default_rng(3), noise=model)
     z = depth[labels == 0].astype(np.float64)
     assert len(z) > 0.99 * depth.size  # a plain wall: (almost) nothing drops
     # Quantised in disparity to 1/8 pixel: fx * b * 8 / z is an integer.
-    k = INTR.fx * model.baseline_m * model.subpixel
+    k = model.disparity_focal_px * model.baseline_m * model.subpixel
     np.testing.assert_allclose(k / z, np.round(k / z), atol=2e-3)
     # Spread: axial sigma plus the uniform quantisation step's sigma (step / sqrt(12)).
     sigma_model = float(model.sigma_z(z0))
@@ -74,6 +74,20 @@ def test_axial_noise_and_disparity_quantisation_follow_the_model():
     expected = np.hypot(sigma_model, step / np.sqrt(12))
     assert abs(z.mean() - z0) < 3e-4
     assert 0.8 * expected < z.std() < 1.25 * expected
+
+
+def test_default_depth_is_in_whole_millimetres_like_openni():
+    depth, _ = render_depth([_wall(1.3)], INTR, rng=np.random.default_rng(5))
+    mm = depth[depth > 0].astype(np.float64) * 1000.0
+    np.testing.assert_allclose(mm, np.round(mm), atol=1e-3)
+
+
+def test_noise_is_larger_at_oblique_incidence():
+    model = KinectNoise(random_drop_prob=0.0, edge_drop_prob=0.0, depth_unit_m=0.0)
+    assert model.sigma_z(1.0, np.radians(60.0)) > model.sigma_z(1.0, 0.0) + 1.5e-4
+    assert model.sigma_z(1.0, np.radians(80.0)) > model.sigma_z(1.0, np.radians(60.0))
+    assert model.sigma_z(1.0, 0.0) == pytest.approx(model.axial_a_m + model.axial_b_per_m * 0.36)
+    assert model.sigma_z(2.0, 0.0) > model.sigma_z(1.0, 0.0)
 
 
 def test_noise_grows_with_depth():

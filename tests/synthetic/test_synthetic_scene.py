@@ -46,7 +46,7 @@ def test_noisy_object_points_lie_on_the_posed_mesh_within_the_noise(name):
     d = _distance_to_mesh(object_mesh(name), scene.T_cam_obj.inverse().apply(scene.object_points))
     z = scene.distance_m
     model = KinectNoise()
-    sigma = float(model.sigma_z(z)) + z**2 / (525.0 * model.baseline_m * model.subpixel) / np.sqrt(12)
+    sigma = float(model.sigma_z(z)) + z**2 / (model.disparity_focal_px * model.baseline_m * model.subpixel) / np.sqrt(12)
     assert np.median(d) < 1.5 * sigma
     assert np.quantile(d, 0.95) < 4.0 * sigma + 0.004  # plus lateral jitter across slanted parts
 

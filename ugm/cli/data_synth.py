@@ -11,7 +11,11 @@ from ._common import console
 
 
 def register(data_app: typer.Typer) -> None:
-    """Add the command to the ``data`` group."""
+    """Add ``synth`` to the ``data`` group and ``synth`` to the ``bench`` group."""
+    # The root module defines bench_app before it registers the groups, so it is importable here.
+    from . import bench_app
+
+    _register_bench(bench_app)
 
     @data_app.command("synth")
     def synth(
@@ -75,6 +79,59 @@ def register(data_app: typer.Typer) -> None:
         console.print(f"T_cam_obj t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, distance {scene.distance_m:.2f} m, tilt {scene.tilt_deg:.1f} deg")
         for name in ("scene.pcd", "scene.json") + (("scene.png",) if picture else ()):
             console.print(f"  wrote {out / name}")
+
+
+def _register_bench(bench_app: typer.Typer) -> None:
+    @bench_app.command("synth")
+    def bench_synth(
+        n: int = typer.Option(60, "--n", min=1, help="Number of scenes (objects in turn)."),
+        seed: int = typer.Option(0, "--seed", min=0, help="Seed of the run (scene i: SeedSequence([seed, i]))."),
+        out: Path = typer.Option(Path("out/bench/synth"), "--out", help="Folder for synth.json and synth.png."),
+        real: Optional[Path] = typer.Option(
+            None, "--real", help="Folder of the recorded mOSD tabletop scenes (default: ../shared/data/pcl_mosd_tabletop if present)."
+        ),
+        n_table: int = typer.Option(6, "--n-table", min=1, help="Synthetic table scenes for the noise comparison."),
+    ) -> None:
+        """Speed of make_scene, ground-truth consistency, and depth noise against recorded Kinect tables."""
+        from rich.table import Table
+
+        from datasets.synthetic.benchmark import plot_synth_benchmark, run_synth_benchmark
+
+        from ._common import progress, write_json
+
+        if real is None:
+            guess = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pcl_mosd_tabletop"
+            real = guess if guess.is_dir() else None
+        elif not real.is_dir():
+            raise ValueError(f"--real {real}: folder not found")
+        with progress("bench synth") as bar:
+            task = bar.add_task("scenes", total=n + n_table + (1 if real else 0))
+            res = run_synth_benchmark(n, seed, real_dir=real, n_table=n_table, on_step=lambda _m: bar.advance(task))
+        res["command"] = f"ugm bench synth --n {n} --seed {seed} --n-table {n_table}" + (f" --real {real}" if real else "")
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "synth.json", res)
+        plot_synth_benchmark(res, out / "synth.png")
+
+        g = res["generation"]
+        t = Table(title=f"ugm bench synth (n={n}, seed={seed})")
+        for col in ("object", "scenes", "time median (ms)", "object points", "GT median (mm)", "GT p95 (mm)"):
+            t.add_column(col, justify="right" if col != "object" else "left")
+        for name, r in res["per_object"].items():
+            t.add_row(name, str(r["scenes"]), f"{r['time_s_median'] * 1000:.0f}", f"{r['object_points_median']:.0f}",
+                      f"{r['gt_median_mm']:.2f}", f"{r['gt_p95_mm']:.2f}")
+        t.add_row("all", str(n), f"{g['time_s_median'] * 1000:.0f} (p95 {g['time_s_p95'] * 1000:.0f})", "", "", "")
+        console.print(t)
+        nr = res["noise_realism"]
+        t2 = Table(title="table spread about its plane (mm)")
+        t2.add_column("depth (m)")
+        t2.add_column("synthetic", justify="right")
+        t2.add_column("recorded", justify="right")
+        bins = nr["depth_bins_m"]
+        real_v = nr["real_table_spread_mm"] or [None] * (len(bins) - 1)
+        for k, (sv, rv) in enumerate(zip(nr["synthetic_table_spread_mm"], real_v)):
+            t2.add_row(f"{bins[k]:.1f}-{bins[k + 1]:.1f}", "-" if sv is None else f"{sv:.2f}", "-" if rv is None else f"{rv:.2f}")
+        console.print(t2)
+        console.print(f"wrote {out / 'synth.json'} and {out / 'synth.png'}")
 
 
 def _first_error(e: Exception) -> str:
