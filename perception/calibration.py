@@ -145,7 +145,7 @@ def board_pose(image: np.ndarray, board: BoardSpec, camera: CameraModel):
     R, _ = cv2.Rodrigues(rvec)
     from .markers import _ortho
 
-    return refine_pose(P, n, Transform(_ortho(R), tvec.ravel()), fx=camera.fx, fy=camera.fy, huber_px=1e9)
+    return refine_pose(P, n, Transform(_ortho(R), tvec.ravel()), fx=camera.fx, fy=camera.fy, robust_px=1e9)
 
 
 @dataclass(frozen=True, eq=False)

@@ -118,26 +118,28 @@ def read_camera_file(path: str | Path) -> CameraModel:
     p = Path(path)
     if not p.is_file():
         raise CameraFileError(f"{p}: camera file not found")
+    if b"\x00" in p.read_bytes()[:4096]:
+        raise CameraFileError(f"{p}: binary content, not an OpenCV FileStorage YAML file")
     try:
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
+    except (cv2.error, SystemError) as e:
         raise CameraFileError(f"{p}: not an OpenCV FileStorage YAML file ({str(e).strip().splitlines()[-1]})") from None
     if not fs.isOpened():
         raise CameraFileError(f"{p}: cannot open as OpenCV FileStorage YAML")
     try:
-        K = fs.getNode("camera_matrix").mat()
+        K = _mat(fs, "camera_matrix", p)
         if K is None:
             raise CameraFileError(f"{p}: no 'camera_matrix' (an !!opencv-matrix 3x3)")
-        dnode = fs.getNode("distortion_coefficients")
-        d = dnode.mat() if not dnode.empty() else None
-        w = fs.getNode("image_width")
-        h = fs.getNode("image_height")
-        width = int(w.real()) if not w.empty() else int(round(2 * K[0, 2] + 1))
-        height = int(h.real()) if not h.empty() else int(round(2 * K[1, 2] + 1))
-        e = fs.getNode("avg_reprojection_error")
-        rms = float(e.real()) if not e.empty() else None
+        d = _mat(fs, "distortion_coefficients", p)
+        width = _num(fs, "image_width", p)
+        height = _num(fs, "image_height", p)
+        rms = _num(fs, "avg_reprojection_error", p)
     finally:
         fs.release()
+    if K.shape != (3, 3):
+        raise CameraFileError(f"{p}: camera_matrix must be 3x3, got {K.shape[0]}x{K.shape[1]}")
+    width = int(width) if width is not None else int(round(2 * K[0, 2] + 1))
+    height = int(height) if height is not None else int(round(2 * K[1, 2] + 1))
     if K.shape != (3, 3):
         raise CameraFileError(f"{p}: camera_matrix must be 3x3, got {K.shape[0]}x{K.shape[1]}")
     if d is not None and 1 not in d.shape:
@@ -146,6 +148,42 @@ def read_camera_file(path: str | Path) -> CameraModel:
         return CameraModel(K, np.zeros(5) if d is None else d.ravel(), width, height, rms)
     except CameraFileError as err:
         raise CameraFileError(f"{p}: {err}") from None
+
+
+def _node(fs, key: str, p: Path):
+    import cv2
+
+    try:
+        n = fs.getNode(key)
+    except cv2.error:
+        raise CameraFileError(f"{p}: the top level is not a FileStorage mapping (cannot look up '{key}')") from None
+    return None if n.empty() else n
+
+
+def _mat(fs, key: str, p: Path):
+    n = _node(fs, key, p)
+    if n is None:
+        return None
+    import cv2
+
+    m = None
+    if n.isMap():
+        try:
+            m = n.mat()
+        except cv2.error:
+            m = None
+    if m is None:
+        raise CameraFileError(f"{p}: '{key}' must be an !!opencv-matrix (rows, cols, dt, data)")
+    return np.asarray(m, dtype=np.float64)
+
+
+def _num(fs, key: str, p: Path) -> float | None:
+    n = _node(fs, key, p)
+    if n is None:
+        return None
+    if not (n.isReal() or n.isInt()):
+        raise CameraFileError(f"{p}: '{key}' must be a number")
+    return float(n.real())
 
 
 def write_camera_file(path: str | Path, cam: CameraModel, *, info: str = "") -> Path:

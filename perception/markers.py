@@ -301,11 +301,11 @@ def refine_pose(
     fy: float,
     weights: np.ndarray | None = None,
     pixel_noise_px: float = 0.3,
-    huber_px: float = 1.5,
+    robust_px: float = 2.0,
     iterations: int = 4,
-    tol: float = 1e-9,
+    tol: float = 1e-7,
 ) -> PoseCandidate:
-    """Weighted, robust (Huber IRLS) Gauss-Newton on ``T_cam_obj`` from 2D-3D correspondences.
+    """Weighted, robust (Cauchy IRLS, scale ``robust_px``) Gauss-Newton on ``T_cam_obj`` from 2D-3D matches.
 
     points_obj : (N, 3) float64 points in the object frame (metres).
     normalized : (N, 2) float64 undistorted normalised image coordinates of the same points.
@@ -339,7 +339,8 @@ def refine_pose(
         Jy[:, 0], Jy[:, 1], Jy[:, 2] = 0.0, ay, -ay * yn
         Jy[:, 3], Jy[:, 4], Jy[:, 5] = RX[:, 1] * Jy[:, 2] - RX[:, 2] * ay, -RX[:, 0] * Jy[:, 2], RX[:, 0] * ay
         e = np.hypot(r[:N], r[N:])
-        w = w0 * np.minimum(1.0, huber_px / np.maximum(e, 1e-12))
+        # Cauchy weights: ~1 for corner noise, ~(robust_px / e)^2 for a corner that is pixels off
+        w = w0 / (1.0 + (e / robust_px) ** 2)
         w2 = np.concatenate([w, w])
         JtW = J.T * w2
         H = JtW @ J

@@ -424,7 +424,7 @@ class ObjectPoseEstimator:
             # one marker: IPPE_SQUARE is already the optimum of its 4 corners, and Gauss-Newton in that flat valley
             # can jump to the other planar solution; only evaluate the covariance there. Alternative (flip)
             # hypotheses are kept unrefined: they only serve the tracker's choice.
-            iters = 0 if (len(P) <= 4 or j > 0) else 2
+            iters = 0 if (len(P) <= 4 or j > 0) else 8
             try:
                 cand = refine_pose(P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px,
                                    iterations=iters)
