@@ -355,35 +355,23 @@ def _columns(path: Path, pts: np.ndarray, fields: dict[str, np.ndarray]) -> tupl
 
 
 def _ascii_body(rec: np.ndarray, names: list[str]) -> str:
+    """One text line per point. Floats with enough digits to round-trip (%.9g float32, %.17g float64),
+    integers exactly (via Python ints), packed colours as the unsigned integer of their bits (as PCL writes them)."""
     if len(rec) == 0:
         return ""
-    cols = []
-    fmts = []
+    cols: list[list] = []
+    fmts: list[str] = []
     for nm in names:
         a = rec[nm]
-        a2 = a.reshape(len(a), -1)
+        a2 = np.ascontiguousarray(a).reshape(len(a), -1)
         if nm in ("rgb", "rgba") and a.dtype.itemsize == 4:
-            # Packed colours as the unsigned integer of their bits, as PCL writes them.
-            fmts.extend(["%d"] * a2.shape[1])
-            cols.append(np.ascontiguousarray(a2).view(np.uint32).astype(np.int64))
+            a2, fmt = a2.view(np.uint32), "%d"
         elif a.dtype.kind == "f":
-            fmts.extend(["%.9g" if a.dtype.itemsize == 4 else "%.17g"] * a2.shape[1])
-            cols.append(a2.astype(np.float64))
+            fmt = "%.9g" if a.dtype.itemsize == 4 else "%.17g"
         else:
-            fmts.extend(["%d"] * a2.shape[1])
-            cols.append(a2.astype(np.float64) if a.dtype.itemsize < 8 else a2)
-    # Build row strings column by column (fast enough for clouds of ~1e6 points).
-    strs = []
-    for c, block in enumerate(cols):
-        for j in range(block.shape[1]):
-            fmt = fmts[sum(x.shape[1] for x in cols[:c]) + j]
-            col = block[:, j]
-            if fmt == "%d":
-                strs.append(np.char.mod("%d", col.astype(np.int64) if col.dtype.kind == "f" else col))
-            else:
-                strs.append(np.char.mod(fmt, col))
-    rows = strs[0]
-    for s in strs[1:]:
-        rows = np.char.add(np.char.add(rows, " "), s)
-    lines = "\n".join(rows.tolist())
-    return lines + "\n"
+            fmt = "%d"
+        for j in range(a2.shape[1]):
+            cols.append(a2[:, j].tolist())
+            fmts.append(fmt)
+    line = " ".join(fmts) + "\n"
+    return "".join(line % row for row in zip(*cols))

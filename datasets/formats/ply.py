@@ -61,7 +61,8 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         raise CorruptFileError(f"{path}: PLY has no 'vertex' element")
     n_vertex = vertex[0][1]
     check_points_limit(path, n_vertex, max_points)
-    info = {"encoding": fmt.group(1) if fmt else "?", "elements": {e[0]: e[1] for e in elements}}
+    info = {"encoding": fmt.group(1) if fmt else "?", "elements": {e[0]: e[1] for e in elements},
+            "_body_start": body_start, "_vertex_first": elements[0][0] == "vertex", "_vertex_props": vertex[0][2]}
     # For binary files whose elements have only fixed-size properties the body size is known exactly.
     if fmt and fmt.group(1).startswith("binary"):
         total = 0
@@ -97,14 +98,27 @@ class PlyFormat(CloudFormat):
         from plyfile import PlyData
 
         info = _precheck(path, max_points)
+        fast = _read_ascii_vertices(path, info)
+        if fast is not None:
+            v = fast
+            info["faces"] = int(info["elements"].get("face", 0))
+            return self._to_raw(path, v, info)
         try:
-            ply = PlyData.read(str(path), mmap=False)
+            # mmap='c' is plyfile's vectorised path for binary files (the other one loops per vertex in Python);
+            # every array is copied out below, and truncation was checked by _precheck.
+            ply = PlyData.read(str(path), mmap="c")
         except Exception as e:  # plyfile raises several types (PlyParseError, ValueError, struct errors)
             raise CorruptFileError(f"{path}: cannot parse PLY ({type(e).__name__}: {e})") from None
         try:
             v = ply["vertex"].data
         except KeyError:
             raise CorruptFileError(f"{path}: PLY has no 'vertex' element") from None
+        faces = sum(len(ply[e].data) for e in ("face",) if e in [el.name for el in ply.elements])
+        info["faces"] = int(faces)
+        return self._to_raw(path, v, info)
+
+    def _to_raw(self, path: Path, v: np.ndarray, info: dict) -> RawCloud:
+        info = {k: x for k, x in info.items() if not k.startswith("_")}
         names = list(v.dtype.names or ())
         for axis in "xyz":
             if axis not in names:
@@ -129,8 +143,6 @@ class PlyFormat(CloudFormat):
                 fields[k] = np.asarray(col)
             else:
                 fields[_NORMALS.get(k, k)] = np.ascontiguousarray(col).astype(col.dtype.newbyteorder("="))
-        faces = sum(len(ply[e].data) for e in ("face",) if e in [el.name for el in ply.elements])
-        info["faces"] = int(faces)
         return RawCloud(points, fields, None, details=info)
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
@@ -167,6 +179,46 @@ class PlyFormat(CloudFormat):
         text = encoding == "ascii"
         with atomic_write(path, "wb") as f:
             PlyData([el], text=text, byte_order="<").write(f)
+
+
+_PLY_DTYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+    "double": "f8", "float64": "f8",
+}
+
+
+def _read_ascii_vertices(path: Path, info: dict) -> np.ndarray | None:
+    """Vectorised reader for ASCII files whose first element is a vertex list of scalar properties.
+
+    plyfile parses ASCII one value at a time in Python (seconds for a 100k-vertex mesh); this reads the vertex
+    lines in one go. Returns None when the layout needs plyfile (list properties, vertex not first, binary).
+    """
+    if info["encoding"] != "ascii" or not info["_vertex_first"]:
+        return None
+    props = [p.split() for p in info["_vertex_props"]]
+    if any(len(p) != 3 or p[1] not in _PLY_DTYPES for p in props):
+        return None
+    n = info["elements"]["vertex"]
+    with open(path, "rb") as f:
+        f.seek(info["_body_start"])
+        lines = [f.readline() for _ in range(n)]
+    if n and not lines[-1].strip():
+        raise CorruptFileError(f"{path}: PLY ascii data truncated: fewer than the {n} vertex lines declared")
+    try:
+        vals = np.array(b" ".join(lines).split(), dtype=np.float64)
+    except ValueError:
+        raise CorruptFileError(f"{path}: PLY ascii vertex data has a non-numeric value") from None
+    if vals.size != n * len(props):
+        raise CorruptFileError(
+            f"{path}: PLY ascii vertex data holds {vals.size} values, the header declares {n} x {len(props)}"
+        )
+    table = vals.reshape(n, len(props))
+    dt = np.dtype([(p[2], _PLY_DTYPES[p[1]]) for p in props])
+    out = np.empty(n, dtype=dt)
+    for j, p in enumerate(props):
+        out[p[2]] = table[:, j]
+    return out
 
 
 def _to_u8(a: np.ndarray) -> np.ndarray:

@@ -203,8 +203,20 @@ def test_bad_ply(tmp_path, rng):
         load_cloud(_write(tmp_path, "nov.ply", nov))
     short = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n" \
             b"end_header\n1 2 3\n"
-    with pytest.raises(CorruptFileError, match=r"short\.ply: cannot parse PLY"):
+    with pytest.raises(CorruptFileError, match=r"short\.ply: PLY ascii data truncated"):
         load_cloud(_write(tmp_path, "short.ply", short))
+    word = short.replace(b"1 2 3\n", b"1 2 3\n4 x 6\n7 8 9\n")
+    with pytest.raises(CorruptFileError, match=r"word\.ply: PLY ascii vertex data has a non-numeric value"):
+        load_cloud(_write(tmp_path, "word.ply", word))
+    # Binary with a list property (size not known from the header): plyfile detects the truncation.
+    from plyfile import PlyData, PlyElement
+
+    v = np.zeros(4, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    f = np.array([([0, 1, 2],), ([1, 2, 3],)], dtype=[("vertex_indices", "i4", (3,))])
+    PlyData([PlyElement.describe(v, "vertex"), PlyElement.describe(f, "face")]).write(str(tmp_path / "mesh.ply"))
+    cut = (tmp_path / "mesh.ply").read_bytes()[:-6]
+    with pytest.raises(CorruptFileError, match=r"cut\.ply: cannot parse PLY"):
+        load_cloud(_write(tmp_path, "cut.ply", cut))
 
 
 def test_bad_numpy(tmp_path):
