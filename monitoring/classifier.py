@@ -70,16 +70,28 @@ def _plain(v):
     return v.item() if isinstance(v, np.generic) else v
 
 
+def _is_series_list(X) -> bool:
+    return isinstance(X, (list, tuple)) and len(X) > 0 and all(
+        isinstance(x, np.ndarray) and x.ndim == 2 for x in X)
+
+
 def as_series_list(X, *, n_channels: int | None = None, what: str = "X") -> list[np.ndarray]:
     """Read ``X`` as a list of validated ``(L_i, C)`` series (see the module docstring for accepted forms)."""
-    if isinstance(X, np.ndarray) and X.dtype != object:
+    if isinstance(X, np.ndarray) and X.dtype == object:
+        X = list(X)
+    if not _is_series_list(X):
+        from sklearn.utils.validation import check_array
+
+        # Tabular input (what scikit-learn passes): its own checks give the expected messages (sparse input,
+        # 1-D input, zero features, NaN).
+        X = check_array(X, allow_nd=True, ensure_all_finite=True, dtype=np.float64)
         if X.ndim == 2:
             X = X[:, :, None]
         if X.ndim != 3:
             raise SeriesError(f"{what}: expected (n, L) or (n, L, C) array or a list of (L, C) series, got {X.shape}")
     if len(X) == 0:
         raise SeriesError(f"{what}: no series given")
-    out = [check_series(x, n_channels=n_channels, what=f"{what}[{i}]") for i, x in enumerate(X)]
+    out = [check_series(x, n_channels=n_channels, min_length=1, what=f"{what}[{i}]") for i, x in enumerate(X)]
     C = out[0].shape[1]
     for i, s in enumerate(out):
         if s.shape[1] != C:
@@ -135,6 +147,12 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
 
     # ------------------------------------------------------------------ fitting
     def _prepare(self, X, what: str) -> np.ndarray:
+        nf = getattr(self, "n_features_in_", None)
+        if nf is not None and not _is_series_list(X):
+            shape = np.shape(np.asarray(X))
+            if len(shape) == 2 and shape[1] != nf:
+                raise ValueError(f"X has {shape[1]} features, but {type(self).__name__} is expecting {nf} features "
+                                 "as input")
         series = as_series_list(X, n_channels=getattr(self, "n_channels_", None), what=what)
         return [self.normaliser_(self._resample(s)) for s in series]
 
@@ -146,17 +164,25 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError(f"n_neighbors must be >= 1, got {self.n_neighbors}")
         if self.weights not in ("uniform", "distance"):
             raise ValueError(f"weights must be 'uniform' or 'distance', got {self.weights!r}")
-        if isinstance(X, np.ndarray) and X.dtype != object and X.ndim == 2:
-            self.n_features_in_ = X.shape[1]
+        from sklearn.utils.multiclass import check_classification_targets
+        from sklearn.utils.validation import column_or_1d
+
+        if y is None:
+            raise ValueError(f"{type(self).__name__} requires y to be passed, but the target y is None")
         series = as_series_list(X, what="X")
-        y = np.asarray(y)
-        if y.ndim != 1 or len(y) != len(series):
-            raise ValueError(f"y must have shape ({len(series)},), got {y.shape}")
-        if len(series) == 0:
-            raise EmptyLibraryError("cannot fit on an empty library")
+        if not _is_series_list(X) and len(np.shape(np.asarray(X))) == 2:
+            self.n_features_in_ = int(np.shape(np.asarray(X))[1])
+        elif hasattr(self, "n_features_in_"):
+            del self.n_features_in_
+        y = column_or_1d(y, warn=True)
+        check_classification_targets(y)
+        if len(y) != len(series):
+            raise ValueError(f"y has {len(y)} labels for {len(series)} series")
+        if len(series) < 2:
+            raise ValueError(f"need at least 2 series to fit, got {len(series)} sample (n_samples = {len(series)})")
         self.classes_ = np.unique(y)
         if len(self.classes_) < 2:
-            raise ValueError(f"need at least two classes to classify, got only {self.classes_.tolist()}")
+            raise ValueError(f"need at least two classes to classify, got 1 class ({self.classes_.tolist()})")
         self.n_channels_ = series[0].shape[1]
         self.normaliser_ = Normaliser.fit([self._resample(s) for s in series], self.normalisation)
         Xp = [self.normaliser_(self._resample(s)) for s in series]
@@ -180,7 +206,7 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         return float(np.quantile(d1, self.threshold_quantile) * self.threshold_margin)
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "index_"):
+        if not hasattr(self, "index_") or not hasattr(self, "classes_"):
             raise NotFittedMonitorError(f"{type(self).__name__} is not fitted; call fit(X, y) first")
 
     # ------------------------------------------------------------------ prediction
@@ -209,6 +235,7 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         return np.stack([self._vote(d, i) for d, i in zip(dist, idx)])
 
     def predict(self, X) -> np.ndarray:
+        self._check_fitted()
         return self.classes_[np.argmax(self.predict_proba(X), axis=1)]
 
     def verdict(self, series: np.ndarray) -> MonitorVerdict:

@@ -142,6 +142,11 @@ def dtw_distance(a: np.ndarray, b: np.ndarray, *, window: int | None = None, max
     from dtaidistance import dtw_ndim
 
     kw = {}
+    # The C code needs writable C-ordered buffers (unpickled arrays can be read-only).
+    if not (a.flags.writeable and a.flags.c_contiguous):
+        a = np.array(a, dtype=np.float64, order="C")
+    if not (b.flags.writeable and b.flags.c_contiguous):
+        b = np.array(b, dtype=np.float64, order="C")
     if window is not None:
         kw["window"] = int(window)
     if max_dist is not None and np.isfinite(max_dist):

@@ -36,7 +36,13 @@ class UnknownRecordError(MonitoringError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-class NotFittedMonitorError(MonitoringError):
+try:  # scikit-learn's contract: predicting before fit raises its NotFittedError (a ValueError too)
+    from sklearn.exceptions import NotFittedError as _SkNotFitted
+except ImportError:  # pragma: no cover - scikit-learn is a dependency
+    _SkNotFitted = AttributeError
+
+
+class NotFittedMonitorError(MonitoringError, _SkNotFitted):
     """``predict``/``classify`` was called before ``fit``."""
 
 
