@@ -156,15 +156,18 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
             )
         return np.frombuffer(body[:need], dtype=dt).copy()
     # binary_compressed: uint32 compressed size, uint32 uncompressed size, LZF block; fields stored one after
-    # another (each N * count * size bytes), not interleaved.
+    # another (each N * count * size bytes, point-major inside a field), not interleaved. PCL leaves the padding
+    # fields "_" out of this block (PCDWriter::writeBinaryCompressed).
     if n == 0:
         return np.zeros(0, dtype=dt)
+    stored = [name for name in dt.names if not name.startswith("__pad")]
+    rec_size = sum(dt.fields[name][0].itemsize for name in stored)
     if len(body) < 8:
         raise CorruptFileError(f"{path}: PCD binary_compressed data truncated (no size words)")
     csize, usize = struct.unpack("<II", body[:8])
-    if usize != n * dt.itemsize:
+    if usize != n * rec_size:
         raise CorruptFileError(
-            f"{path}: PCD header lies: {n} points x {dt.itemsize} bytes = {n * dt.itemsize} bytes, "
+            f"{path}: PCD header lies: {n} points x {rec_size} bytes = {n * rec_size} bytes, "
             f"but the compressed block says {usize}"
         )
     if len(body) - 8 < csize:
@@ -181,7 +184,7 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
         raise CorruptFileError(f"{path}: PCD compressed data is corrupt (decompressed to the wrong size)")
     out = np.zeros(n, dtype=dt)
     off = 0
-    for name in dt.names:
+    for name in stored:
         fdt = dt.fields[name][0]
         nbytes = n * fdt.itemsize
         out[name] = np.frombuffer(raw, dtype=fdt.base, count=n * max(1, int(np.prod(fdt.shape))), offset=off).reshape(

@@ -281,3 +281,28 @@ def test_registry_lists_and_accepts_new_adapters(tmp_path):
         from datasets.registry import _REGISTRY
 
         _REGISTRY.pop("test_half", None)
+
+
+def test_pcd_padding_fields_as_pcl_writes_them(tmp_path):
+    """PCL's `_` padding fields: present in binary records, left out of the binary_compressed block."""
+    import lzf
+    import struct
+
+    n = 5
+    xyz = np.arange(n * 3, dtype=np.float32).reshape(n, 3)
+    head = ("VERSION 0.7\nFIELDS x y z _ intensity\nSIZE 4 4 4 1 4\nTYPE F F F U F\nCOUNT 1 1 1 4 1\n"
+            f"WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA ")
+    inten = np.linspace(0, 1, n, dtype=np.float32)
+    rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "u1", (4,)), ("i", "<f4")])
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["i"] = inten
+    (tmp_path / "bin.pcd").write_bytes((head + "binary\n").encode() + rec.tobytes())
+    planes = b"".join(np.ascontiguousarray(c).tobytes() for c in (*xyz.T, inten))
+    comp = lzf.compress(planes)
+    (tmp_path / "cmp.pcd").write_bytes((head + "binary_compressed\n").encode()
+                                       + struct.pack("<II", len(comp), len(planes)) + comp)
+    for name in ("bin.pcd", "cmp.pcd"):
+        c = load_cloud(tmp_path / name)
+        np.testing.assert_array_equal(c.points, xyz)
+        np.testing.assert_array_equal(c.fields["intensity"], inten)
+        assert set(c.fields) == {"intensity"}
