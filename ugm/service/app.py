@@ -48,4 +48,8 @@ def create_app(config: Any = None, *, db_path: str | None = None) -> FastAPI:
         return {"status": "ok", "version": __version__}
 
     app.include_router(monitor_router)
+    # Hardening and the operator routes (API key, limits, audit, metrics, align/plan/execute): ugm.service.hardening.
+    from .hardening import install
+
+    install(app, cfg.service)
     return app
