@@ -46,6 +46,9 @@ class ServiceConfig(BaseModel):
     request_timeout_s: float = Field(60.0, gt=0, description="Per-request wall time before 504.")
     heavy_workers: int = Field(1, ge=1, le=64, description="Alignments/plans/executions run at once.")
     heavy_queue: int = Field(4, ge=0, le=1024, description="Heavy jobs waiting for a worker before 503.")
+    heavy_executor: Literal["process", "thread"] = Field(
+        "process", description="Heavy jobs in worker processes (keeps the server's GIL free) or threads."
+    )
     retry_after_s: int = Field(2, ge=1, description="Retry-After header on 503 (seconds).")
     max_connections: int = Field(256, ge=1, description="Open connections before uvicorn answers 503.")
     max_clouds: int = Field(32, ge=1, description="Uploaded clouds kept in memory (oldest dropped first).")

@@ -1,8 +1,7 @@
 """Harness: a real ``ugm serve`` process on loopback for the service tests.
 
-The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus two test-only heavy routes
-(``/test/block`` waits on a gate the test opens with ``/test/release``; ``/test/sleep`` sleeps), added in a
-launcher script so the product carries no test routes.
+The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus one test-only route
+(``/test/sleep`` sleeps on a heavy worker), added in a launcher script so the product carries no test routes.
 """
 
 from __future__ import annotations
@@ -28,44 +27,39 @@ OTHER_KEY = "second-key-abcdefgh"
 
 LAUNCHER = textwrap.dedent(
     """
-    import sys, threading, time
+    import sys, time
     from fastapi import Request
     from ugm.config import load_config
     from ugm.service.server import serve
 
-    cfg = load_config(sys.argv[1])
-    try:
-        from ugm.service.app import create_app
-        app = create_app(cfg)
-    except ImportError:  # before the app module exists: the hardening on a bare app
-        from fastapi import FastAPI
-        from ugm.service.hardening import install
-        app = FastAPI(title="ugm")
-        @app.get("/health")
-        async def health():
-            return {"status": "ok"}
-        install(app, cfg.service)
 
-    GATE = threading.Event()
+    def build(cfg):
+        try:
+            from ugm.service.app import create_app
+            app = create_app(cfg)
+        except ImportError:  # before the app module exists: the hardening on a bare app
+            from fastapi import FastAPI
+            from ugm.service.hardening import install
+            app = FastAPI(title="ugm")
 
-    @app.post("/test/block")
-    async def block(request: Request):
-        return {"released": await request.app.state.heavy.run("test", GATE.wait, 30.0)}
+            @app.get("/health")
+            async def health():
+                return {"status": "ok"}
 
-    @app.post("/test/release")
-    async def release():
-        GATE.set()
-        return {"ok": True}
+            install(app, cfg.service)
 
-    @app.post("/test/sleep")
-    async def sleep(request: Request, s: float = 1.0):
-        def work():
-            time.sleep(s)
+        @app.post("/test/sleep")
+        async def sleep(request: Request, s: float = 1.0):
+            await request.app.state.heavy.run("test", time.sleep, s)  # picklable: works with both executors
             request.app.state.audit.record("test_sleep_done", s=s)
-            return s
-        return {"slept": await request.app.state.heavy.run("test", work)}
+            return {"slept": s}
 
-    serve(cfg, app=app)
+        return app
+
+
+    if __name__ == "__main__":  # worker processes (forkserver) import this file: serve only in the parent
+        cfg = load_config(sys.argv[1])
+        serve(cfg, app=build(cfg))
     """
 )
 
@@ -111,6 +105,8 @@ def write_config(workdir: Path, **service) -> Path:
             "api_keys": [API_KEY, OTHER_KEY],
             "audit_log": str(workdir / "audit.jsonl"),
             "log_format": "json",
+            # Threads start at once; the operator-flow test runs the default (process) executor.
+            "heavy_executor": "thread",
             **service,
         }
     }

@@ -113,9 +113,9 @@ def test_heavywork_admits_workers_plus_queue_then_refuses():
         heavy.submit("t", gate.wait, 10)
     assert e.value.status == 503 and e.value.headers == {"Retry-After": "3"}
     gate.set()
-    assert [f.result(10) for f in futs] == [True, True, True]
+    assert [f.result(10)[0] for f in futs] == [True, True, True]  # (result, run time)
     _wait_for(lambda: heavy.admitted == 0, 5)
-    assert heavy.submit("t", lambda: 42).result(5) == 42
+    assert heavy.submit("t", lambda: 42).result(5)[0] == 42
     assert heavy.drain(5)
 
 

@@ -20,7 +20,10 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def flow_server(tmp_path_factory):
-    with running_server(tmp_path_factory.mktemp("flow"), heavy_workers=1, heavy_queue=4, request_timeout_s=120) as s:
+    with running_server(
+        tmp_path_factory.mktemp("flow"), heavy_workers=1, heavy_queue=4, request_timeout_s=120,
+        heavy_executor="process",
+    ) as s:
         yield s
 
 

@@ -65,6 +65,10 @@ class ApiError(Exception):
         self.detail = detail
         self.headers = headers or {}
 
+    def __reduce__(self):
+        # Heavy jobs may run in worker processes: the error must cross back intact.
+        return (type(self), (self.status, self.error, self.detail), {"headers": self.headers})
+
 
 def error_body(error: str, detail: Any) -> dict[str, Any]:
     return {"error": error, "detail": detail}

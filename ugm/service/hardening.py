@@ -24,7 +24,7 @@ from .errors import ERROR_RESPONSES, install_error_handlers
 from .limits import BodyLimitMiddleware, HeavyWork, TimeoutMiddleware
 from .logs import AccessMiddleware
 from .metrics import CONTENT_TYPE, Registry
-from .security import PUBLIC_PATHS, ApiKeyMiddleware, validate_keys
+from .security import PUBLIC_PATHS, ApiKeyMiddleware, check_bind, validate_keys
 from .store import CloudStore, PlanStore
 
 __all__ = ["install"]
@@ -36,9 +36,12 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
     """Harden ``app`` with the settings of ``cfg`` (a :class:`ugm.config.ServiceConfig`).
 
     ``audit_path`` overrides ``cfg.audit_log`` (``None``: keep audit records in memory only).
-    Raises :class:`ugm.service.security.ServiceSecurityError` (a ValueError) when no valid API key is configured.
+    Raises :class:`ugm.service.security.ServiceSecurityError` (a ValueError) when no valid API key is configured
+    or the host is not loopback without ``allow_public_bind``.
     """
     keys = validate_keys(cfg.api_keys)
+    # Checked here as well as in server.serve, so any runner of this app (uvicorn.run, tests) gets the rule.
+    check_bind(cfg.host, allow_public=cfg.allow_public_bind)
     metrics = Registry()
     app.state.metrics = metrics
     app.state.service_config = cfg
@@ -49,6 +52,7 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
         timeout_s=cfg.request_timeout_s,
         retry_after_s=cfg.retry_after_s,
         metrics=metrics,
+        executor=cfg.heavy_executor,
     )
     app.state.clouds = CloudStore(cfg.max_clouds, cfg.cloud_ttl_s)
     app.state.plans = PlanStore(cfg.max_plans)
@@ -82,6 +86,7 @@ def _wrap_lifespan(app: FastAPI, cfg: Any) -> None:
     @asynccontextmanager
     async def lifespan(a: FastAPI):
         async with inner(a) as state:
+            a.state.heavy.warm_up()
             try:
                 yield state
             finally:

@@ -12,8 +12,8 @@ import json
 import logging
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, Callable, TypeVar
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from typing import Any, Callable, Literal, TypeVar
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -115,12 +115,32 @@ class TimeoutMiddleware:
                 await _send_json(send, 504, {"error": "timeout", "detail": detail})
 
 
+def _timed_call(fn: Callable[..., R], args: tuple, kwargs: dict) -> tuple[R, float]:
+    """Run in the worker (thread or process): the result and the run time, so queueing is not counted."""
+    t0 = time.perf_counter()
+    return fn(*args, **kwargs), time.perf_counter() - t0
+
+
+def _warm() -> bool:
+    """Import the heavy libraries once in a fresh worker process, so the first real job does not pay for it."""
+    import importlib
+
+    for name in ("alignment.snap", "planning.tasks.valve", "monitoring.simulation", "datasets.registry"):
+        try:
+            importlib.import_module(name)
+        except Exception:  # a missing capability shows up on its own route, with its own error
+            pass
+    return True
+
+
 class HeavyWork:
     """A bounded pool for CPU-heavy calls.
 
     Parameters
     ----------
-    workers : jobs that run at once (threads).
+    workers : jobs that run at once.
+    executor : ``process`` (default: separate worker processes, so a long alignment never holds the server's
+        GIL and the light calls keep their latency) or ``thread`` (in-process; arguments need not pickle).
     queue : jobs that may wait for a worker; one more is refused with 503 ``busy`` and ``Retry-After``.
     timeout_s : wall time from admission to answer; past it the caller gets 504 (a job still waiting is
         cancelled; one already running finishes in its thread and keeps its slot until then, so the
@@ -136,16 +156,25 @@ class HeavyWork:
         timeout_s: float = 60.0,
         retry_after_s: int = 2,
         metrics: Registry | None = None,
+        executor: Literal["thread", "process"] = "thread",
     ) -> None:
         self.workers = int(workers)
+        self.executor = executor
         self.queue = int(queue)
         self.timeout_s = float(timeout_s)
         self.retry_after_s = int(retry_after_s)
         self.metrics = metrics or Registry()
-        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ugm-heavy")
+        if executor == "process":
+            import multiprocessing
+
+            # forkserver: workers start from a clean process, not a fork of a threaded server.
+            self._pool: Any = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("forkserver"))
+        elif executor == "thread":
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ugm-heavy")
+        else:
+            raise ValueError(f"executor must be 'thread' or 'process', got {executor!r}")
         self._lock = threading.Lock()
         self._admitted = 0  # running + waiting
-        self._running = 0
         self._closing = False
         self._idle = threading.Condition(self._lock)
 
@@ -153,24 +182,24 @@ class HeavyWork:
     def admitted(self) -> int:
         return self._admitted
 
+    @property
+    def _running(self) -> int:
+        # Jobs go to workers in admission order, so the first ``workers`` admitted ones are the running ones.
+        return min(self._admitted, self.workers)
+
     def _update_gauges(self) -> None:
         self.metrics.heavy_running.set(self._running)
         self.metrics.heavy_queued.set(self._admitted - self._running)
 
-    def _call(self, kind: str, fn: Callable[..., R], args: tuple, kwargs: dict) -> R:
-        with self._lock:
-            self._running += 1
-            self._update_gauges()
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            self.metrics.heavy_duration.observe(time.perf_counter() - t0, kind=kind)
-            with self._lock:
-                self._running -= 1
-                self._update_gauges()
+    def warm_up(self) -> None:
+        """Start the worker processes and import the heavy libraries in them (no-op for threads)."""
+        if self.executor == "process":
+            for _ in range(self.workers):
+                self._pool.submit(_warm)
 
-    def _release(self, _fut: Future) -> None:
+    def _release(self, kind: str, fut: Future) -> None:
+        if not fut.cancelled() and fut.exception() is None:
+            self.metrics.heavy_duration.observe(fut.result()[1], kind=kind)
         with self._lock:
             self._admitted -= 1
             self._update_gauges()
@@ -193,8 +222,8 @@ class HeavyWork:
                 )
             self._admitted += 1
             self._update_gauges()
-        fut = self._pool.submit(self._call, kind, fn, args, kwargs)
-        fut.add_done_callback(self._release)
+        fut = self._pool.submit(_timed_call, fn, args, kwargs)
+        fut.add_done_callback(lambda f: self._release(kind, f))
         return fut
 
     def _retry(self) -> dict[str, str]:
@@ -206,7 +235,8 @@ class HeavyWork:
         limit = self.timeout_s if timeout_s is None else float(timeout_s)
         try:
             # shield: a client that goes away must not cancel the bookkeeping of a running job.
-            return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), limit)
+            result, _ = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), limit)
+            return result
         except TimeoutError:
             fut.cancel()  # only takes effect while it is still waiting
             self.metrics.heavy_timeouts.inc(kind=kind)
