@@ -1,7 +1,7 @@
 """Benchmark of the synthetic scenes (``ugm bench synth``): speed, ground-truth consistency, noise realism.
 
-1. Generation: ``n`` scenes (objects in turn, scene ``i`` seeded by ``SeedSequence([seed, i])``), the wall time
-   of :func:`make_scene` per scene (target: well under 0.5 s, the alignment benchmark makes hundreds).
+1. Generation: ``n`` scenes (objects in turn, scene ``i`` seeded by ``SeedSequence([seed, i])``), the wall and
+   CPU time of :func:`make_scene` per scene (target: well under 0.5 s, the alignment benchmark makes hundreds).
 2. Ground truth: the distance of each scene's object-labelled points to the object mesh placed by ``T_cam_obj``
    (median and 95th percentile, mm), against the noise model's own sigma at that distance.
 3. Noise realism (when the recorded mOSD tabletop scenes are given): the robust spread (1.4826 MAD) of table
@@ -91,9 +91,9 @@ def run_synth_benchmark(
     for i in range(n):
         name = OBJECTS[i % len(OBJECTS)]
         s_i = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scene = make_scene(name, s_i)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         obj = scene.object_points
         d = _mesh_distance(object_mesh(name), scene.T_cam_obj.inverse().apply(obj)) if len(obj) else np.zeros(0)
         z = scene.distance_m
@@ -103,6 +103,7 @@ def run_synth_benchmark(
                 "object": name,
                 "seed": s_i,
                 "time_s": dt,
+                "cpu_s": dc,
                 "distance_m": z,
                 "tilt_deg": scene.tilt_deg,
                 "background": scene.background,
@@ -157,6 +158,8 @@ def run_synth_benchmark(
             "time_s_median": float(np.median(times)),
             "time_s_p95": float(np.quantile(times, 0.95)),
             "time_s_max": float(times.max()),
+            "cpu_s_median": float(np.median([r["cpu_s"] for r in rows])),
+            "cpu_note": "process CPU time (all threads) per scene; wall time depends on the machine's load",
             "target_time_s": 0.5,
             "points_median": float(np.median([r["points"] for r in rows])),
             "no_return_frac_median": float(np.median([r["no_return_frac"] for r in rows])),

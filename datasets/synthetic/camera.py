@@ -92,6 +92,14 @@ def pixel_rays(intrinsics: Intrinsics, du: np.ndarray | None = None, dv: np.ndar
     return d
 
 
+@lru_cache(maxsize=8)
+def _ray_grid(intrinsics: Intrinsics) -> np.ndarray:
+    """(H, W, 3) float32 pixel-centre ray directions (z = 1), cached per camera (read-only)."""
+    d = pixel_rays(intrinsics).astype(np.float32)
+    d.flags.writeable = False
+    return d
+
+
 def _raycasting_scene(meshes_in_cam: Sequence[tuple[trimesh.Trimesh, Transform]]):
     import open3d as o3d
 
@@ -148,14 +156,13 @@ def render_depth(
     scene = _raycasting_scene(meshes_in_cam)
 
     # 1. Cast one ray per pixel (jittered for lateral noise); with z = 1 directions, t_hit is the depth.
-    if model is not None and model.lateral_px > 0:
-        du = rng.normal(0.0, model.lateral_px, (H, W))
-        dv = rng.normal(0.0, model.lateral_px, (H, W))
-        dirs = pixel_rays(intrinsics, du, dv)
-    else:
-        dirs = pixel_rays(intrinsics)
     rays = np.zeros((H, W, 6), np.float32)
-    rays[..., 3:] = dirs
+    rays[..., 3:] = _ray_grid(intrinsics)
+    if model is not None and model.lateral_px > 0:
+        jit = rng.standard_normal((2, H, W), dtype=np.float32) * np.float32(model.lateral_px)
+        rays[..., 3] += jit[0] / np.float32(intrinsics.fx)
+        rays[..., 4] += jit[1] / np.float32(intrinsics.fy)
+    dirs = rays[..., 3:]
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     z = hit["t_hit"].numpy().astype(np.float64)
     gid = hit["geometry_ids"].numpy().astype(np.int64)
@@ -165,12 +172,13 @@ def render_depth(
     valid &= (z >= z_min) & (z <= z_max)
 
     if model is not None:
-        normals = hit["primitive_normals"].numpy()
-        cos_inc = np.abs(np.einsum("hwk,hwk->hw", dirs, normals)) / np.sqrt(np.einsum("hwk,hwk->hw", dirs, dirs))
+        n = hit["primitive_normals"].numpy()
+        dx, dy = dirs[..., 0], dirs[..., 1]
+        cos_inc = np.abs(dx * n[..., 0] + dy * n[..., 1] + n[..., 2]) / np.sqrt(dx * dx + dy * dy + 1.0)
         valid &= ~_dropouts(z, valid, dirs, cos_inc, intrinsics, model, rng)
         # Axial noise, then quantisation in disparity (what the sensor actually measures).
         incidence = np.arccos(np.clip(np.where(valid, cos_inc, 1.0), 0.0, 1.0))
-        zn = z + rng.normal(0.0, 1.0, z.shape) * model.sigma_z(np.where(valid, z, 1.0), incidence)
+        zn = z + rng.standard_normal(z.shape, dtype=np.float32) * model.sigma_z(np.where(valid, z, 1.0), incidence)
         k = (model.disparity_focal_px or intrinsics.fx) * model.baseline_m * model.subpixel
         disp_q = np.round(k / np.where(valid, np.maximum(zn, 1e-3), 1.0))
         valid &= disp_q > 0
@@ -240,7 +248,7 @@ def render_ids(
     import open3d as o3d
 
     scene = _raycasting_scene(meshes_in_cam)
-    dirs = pixel_rays(intrinsics).reshape(-1, 3)[pixel_index]
+    dirs = _ray_grid(intrinsics).reshape(-1, 3)[pixel_index]
     rays = np.zeros((pixel_index.size, 6), np.float32)
     rays[:, 3:] = dirs
     hit = scene.cast_rays(o3d.core.Tensor(rays))

@@ -120,6 +120,7 @@ def _register_bench(bench_app: typer.Typer) -> None:
             t.add_row(name, str(r["scenes"]), f"{r['time_s_median'] * 1000:.0f}", f"{r['object_points_median']:.0f}",
                       f"{r['gt_median_mm']:.2f}", f"{r['gt_p95_mm']:.2f}")
         t.add_row("all", str(n), f"{g['time_s_median'] * 1000:.0f} (p95 {g['time_s_p95'] * 1000:.0f})", "", "", "")
+        t.caption = f"wall time; CPU time per scene (all threads), median {g['cpu_s_median'] * 1000:.0f} ms"
         console.print(t)
         nr = res["noise_realism"]
         t2 = Table(title="table spread about its plane (mm)")
