@@ -21,7 +21,8 @@ from geometry import Transform
 
 from .errors import InputError
 
-__all__ = ["Box", "read_boxes", "write_boxes", "CollisionScene", "disabled_pairs", "voxelize", "cache_dir"]
+__all__ = ["Box", "read_boxes", "write_boxes", "CollisionScene", "FclScene", "CoalScene", "DEFAULT_BACKEND",
+           "disabled_pairs", "voxelize", "cache_dir"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -221,7 +222,36 @@ def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool
     return out
 
 
+#: Default collision backend: ``coal`` (pinocchio's FCL fork, all pairs looped in C++) answered identically to
+#: python-fcl on 2000 random checks and was 2-6x faster per check (Panda 246 vs 873 us, PR2 with a cloud
+#: 1055 vs 5989 us; docs/planning.md). ``fcl`` is python-fcl, the reference and the self-pair sampler.
+DEFAULT_BACKEND = "coal"
+
+
 class CollisionScene:
+    """Robot vs environment (boxes + voxelised cloud) and robot vs itself.
+
+    ``CollisionScene(robot, ..., backend="coal" | "fcl")`` builds a :class:`CoalScene` or an :class:`FclScene`;
+    both take the same arguments and answer the same queries (``in_collision``, ``is_valid``, ``collisions``,
+    ``min_distance``), with the same geometry (convex hulls of the URDF collision meshes, primitives as they
+    are), the same disabled self-collision pairs and the same voxels.
+    """
+
+    def __new__(cls, robot=None, *args, backend: str | None = None, **kwargs):
+        if cls is CollisionScene:
+            b = DEFAULT_BACKEND if backend is None else backend
+            if b not in _BACKENDS:
+                raise InputError(f"unknown collision backend '{b}' (fcl, coal)")
+            cls = _BACKENDS[b]
+        return object.__new__(cls)
+
+    def is_valid(self, q) -> bool:
+        """Within joint limits and collision-free."""
+        q = np.asarray(q, dtype=np.float64)
+        return self.robot.within_limits(q) and not self.in_collision(q)
+
+
+class FclScene(CollisionScene):
     """Robot vs environment (boxes + voxelised cloud) and robot vs itself, with python-fcl.
 
     Parameters
@@ -246,10 +276,12 @@ class CollisionScene:
         self_collision: bool = True,
         padding_m: float = 0.0,
         pair_samples: int = 1000,
+        backend: str | None = None,
     ) -> None:
         import fcl
         import pinocchio as pin
 
+        self.backend = "fcl"
         self.robot = robot
         self._model = robot.model
         self._data = robot.model.createData()
@@ -329,11 +361,6 @@ class CollisionScene:
                 return True
         return False
 
-    def is_valid(self, q) -> bool:
-        """Within joint limits and collision-free."""
-        q = np.asarray(q, dtype=np.float64)
-        return self.robot.within_limits(q) and not self.in_collision(q)
-
     def collisions(self, q) -> list[tuple[str, str]]:
         """All touching pairs at ``q`` as (robot geometry, other geometry or environment name)."""
         import fcl
@@ -365,3 +392,125 @@ class CollisionScene:
             res = fcl.DistanceResult()
             best = min(best, float(fcl.distance(self._objs[i], self._objs[j], self._dreq, res)))
         return max(0.0, best) if np.isfinite(best) else float("inf")
+
+
+def _coal_geometry(geom):
+    """The coal geometry used for collision: meshes become their convex hull (qhull; as in the fcl backend)."""
+    kind = type(geom).__name__
+    if kind.startswith("BVHModel"):
+        g = geom.clone()
+        g.buildConvexHull(True, "Qt")
+        return g.convex
+    return geom
+
+
+class CoalScene(CollisionScene):
+    """The same scene with coal (pinocchio's FCL fork): robot, boxes and an octree of the cloud in one
+    pinocchio GeometryModel; pairs = moving links x environment + enabled self pairs, checked in C++."""
+
+    def __init__(
+        self,
+        robot,
+        *,
+        boxes: Sequence[Box] = (),
+        cloud_points: np.ndarray | None = None,
+        voxel_m: float = 0.02,
+        exclude_spheres: Sequence[tuple[np.ndarray, float]] = (),
+        self_collision: bool = True,
+        padding_m: float = 0.0,
+        pair_samples: int = 1000,
+        backend: str | None = None,
+    ) -> None:
+        import coal
+        import pinocchio as pin
+
+        self.backend = "coal"
+        self.robot = robot
+        self._model = robot.model
+        self._data = robot.model.createData()
+        src = robot.geometry_model
+        gm = pin.GeometryModel()
+        for g in src.geometryObjects:
+            go = pin.GeometryObject(g.name, int(g.parentJoint), int(g.parentFrame), g.placement,
+                                    _coal_geometry(g.geometry))
+            gm.addGeometryObject(go)
+        n_robot = len(src.geometryObjects)
+        self.geometry_names = [g.name for g in src.geometryObjects]
+        moving = [k for k, g in enumerate(src.geometryObjects) if int(g.parentJoint) != 0]
+        self.env_names: list[str] = []
+        env_ids = []
+        for b in boxes:
+            sz = b.size_m + 2 * padding_m
+            M = pin.SE3(np.asarray(b.T_base_box.rotation), np.asarray(b.T_base_box.translation))
+            env_ids.append(gm.addGeometryObject(pin.GeometryObject(f"env:{b.name}", 0, 0, M, coal.Box(*sz))))
+            self.env_names.append(b.name)
+        self.voxels = np.zeros((0, 3))
+        if cloud_points is not None:
+            pts = np.asarray(cloud_points, dtype=np.float64)
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise InputError(f"scene cloud must have shape (N, 3), got {pts.shape}")
+            keep = np.ones(len(pts), dtype=bool)
+            for c, r in exclude_spheres:
+                keep &= np.linalg.norm(pts - np.asarray(c, float)[None], axis=1) > float(r)
+            self.voxels = voxelize(pts[keep], voxel_m)
+            if len(self.voxels):
+                if padding_m > 0:
+                    # Grow the occupied set by the padding: add the voxel centres offset along each axis.
+                    offs = np.array([[sx, sy, sz] for sx in (-1, 0, 1) for sy in (-1, 0, 1) for sz in (-1, 0, 1)])
+                    grown = (self.voxels[:, None, :] + offs[None] * padding_m).reshape(-1, 3)
+                    vox = voxelize(grown, voxel_m)
+                else:
+                    vox = self.voxels
+                tree = coal.makeOctree(np.ascontiguousarray(vox), float(voxel_m))
+                env_ids.append(gm.addGeometryObject(pin.GeometryObject("env:cloud", 0, 0, pin.SE3.Identity(), tree)))
+                self.env_names.append("voxel")
+        self._env_ids = env_ids
+        dis = disabled_pairs(robot, samples=pair_samples) if self_collision else frozenset()
+        self.self_collision = self_collision
+        self.self_pairs = ([(i, j) for i in range(n_robot) for j in range(i + 1, n_robot) if (i, j) not in dis]
+                           if self_collision else [])
+        self._pair_names = []
+        for k in moving:
+            for e, name in zip(env_ids, self.env_names):
+                gm.addCollisionPair(pin.CollisionPair(k, e))
+                self._pair_names.append((self.geometry_names[k], name))
+        self._n_env_pairs = len(self._pair_names)
+        for i, j in self.self_pairs:
+            gm.addCollisionPair(pin.CollisionPair(i, j))
+            self._pair_names.append((self.geometry_names[i], self.geometry_names[j]))
+        self._gm = gm
+        self._gdata = pin.GeometryData(gm)
+        self.n_checks = 0
+
+    def in_collision(self, q) -> bool:
+        """True when the robot at ``q`` (J,) touches the environment or itself (enabled pairs)."""
+        import pinocchio as pin
+
+        self.n_checks += 1
+        if not self._pair_names:
+            return False
+        return bool(pin.computeCollisions(self._model, self._data, self._gm, self._gdata,
+                                          np.asarray(q, dtype=np.float64), True))
+
+    def collisions(self, q) -> list[tuple[str, str]]:
+        import pinocchio as pin
+
+        if not self._pair_names:
+            return []
+        pin.computeCollisions(self._model, self._data, self._gm, self._gdata, np.asarray(q, dtype=np.float64), False)
+        return [self._pair_names[k] for k, r in enumerate(self._gdata.collisionResults) if r.isCollision()]
+
+    def min_distance(self, q, *, which: Literal["all", "env", "self"] = "all") -> float:
+        """As :meth:`FclScene.min_distance` (0 when touching, inf when there is nothing to measure)."""
+        import pinocchio as pin
+
+        if not self._pair_names:
+            return float("inf")
+        pin.computeDistances(self._model, self._data, self._gm, self._gdata, np.asarray(q, dtype=np.float64))
+        ks = {"all": range(len(self._pair_names)), "env": range(self._n_env_pairs),
+              "self": range(self._n_env_pairs, len(self._pair_names))}[which]
+        best = min((float(self._gdata.distanceResults[k].min_distance) for k in ks), default=float("inf"))
+        return max(0.0, best)
+
+
+_BACKENDS = {"fcl": FclScene, "coal": CoalScene}

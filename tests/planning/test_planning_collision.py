@@ -119,3 +119,23 @@ def test_bad_boxes_files(tmp_path):
         read_boxes(p)
     with pytest.raises(InputError, match="not found"):
         read_boxes(tmp_path / "none.json")
+
+
+@pytest.mark.parametrize("name", ["panda", "pr2"])
+def test_fcl_and_coal_backends_agree(name):
+    r = load_robot(name)
+    rng = np.random.default_rng(21)
+    boxes = [Box(Transform.from_translation([0.5, 0.0, 0.6]), np.array([0.1, 0.6, 0.6]), "wall")]
+    pts = rng.uniform([0.2, -0.5, 0.0], [0.9, 0.5, 1.2], (800, 3))
+    a = CollisionScene(r, boxes=boxes, cloud_points=pts, backend="fcl")
+    b = CollisionScene(r, boxes=boxes, cloud_points=pts, backend="coal")
+    assert a.backend == "fcl" and b.backend == "coal"
+    qs = [r.random_configuration(rng) for _ in range(60)]
+    hits = [a.in_collision(q) for q in qs]
+    assert hits == [b.in_collision(q) for q in qs]
+    assert 0 < sum(hits) < len(hits)  # the cases are mixed
+    for q in qs[:10]:
+        assert a.min_distance(q) == pytest.approx(b.min_distance(q), abs=1e-6)
+        assert sorted(set(a.collisions(q))) == sorted(set(b.collisions(q)))  # fcl: one entry per voxel
+    with pytest.raises(InputError, match="backend"):
+        CollisionScene(r, backend="bullet")
