@@ -336,9 +336,10 @@ class ObjectEstimate:
 class ObjectPoseEstimator:
     """Fuse the visible markers of an object into one pose: one weighted robust PnP over all visible corners.
 
-    Initial hypotheses come from the two IPPE_SQUARE solutions of the best-seen marker; each is refined over all
-    corners (Gauss-Newton, Huber, per-marker weights); distinct hypotheses with an RMS within
-    ``ambiguity_ratio`` of the best are kept as candidates for the tracker to choose by temporal consistency.
+    Initial hypotheses: the two planar (IPPE) solutions over all visible corners when they are coplanar, else the
+    two IPPE_SQUARE solutions of the best-seen marker carried to the object frame. The best is refined over all
+    corners (Gauss-Newton, Cauchy-robust, per-marker weights); a distinct second hypothesis whose RMS is within
+    ``ambiguity_ratio`` of the best is kept (unrefined) as a candidate for the tracker's temporal choice.
 
     Marker weight: ``w = (min side / max side) * min(1, side_px / 30)`` -- foreshortened and small markers locate
     their corners worse.

@@ -215,10 +215,13 @@ def degrade(image: np.ndarray, d: Degradation, rng: np.random.Generator) -> np.n
         img[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = d.occluder_value
     H, W = img.shape
     if d.gradient:
-        u, v = np.meshgrid(np.linspace(-1, 1, W, dtype=np.float32), np.linspace(-1, 1, H, dtype=np.float32))
-        g = 1.0 + 0.5 * d.gradient * (np.cos(d.gradient_angle_rad) * u + np.sin(d.gradient_angle_rad) * v)
-        img *= g
-    img = d.gain * img + d.offset
+        u = np.linspace(-1, 1, W, dtype=np.float32)[None, :]
+        v = np.linspace(-1, 1, H, dtype=np.float32)[:, None]
+        g = (1.0 + 0.5 * d.gradient * (np.cos(d.gradient_angle_rad) * u + np.sin(d.gradient_angle_rad) * v)) * d.gain
+        img *= g.astype(np.float32)
+    else:
+        img *= d.gain
+    img += d.offset
     if d.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), d.blur_sigma_px)
     if d.motion_blur_px >= 1.0:
@@ -230,7 +233,7 @@ def degrade(image: np.ndarray, d: Degradation, rng: np.random.Generator) -> np.n
             k[int(round(c + s * dy)), int(round(c + s * dx))] = 1.0
         img = cv2.filter2D(img, -1, k / k.sum())
     if d.noise_std > 0:
-        img += rng.normal(0.0, d.noise_std, img.shape).astype(np.float32)
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(d.noise_std)
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
