@@ -242,32 +242,54 @@ def plan_valve(
             return None
         return prob, turn, pre
 
-    # Phase 1: one IK from home per grasp (cheap), nearest-to-home first. Phase 2: random restarts.
+    # Round 0: one IK per grasp from home, nearest-to-home solutions first; then rounds of one random restart per
+    # grasp (round robin), each new solution tried at once. Continuation gets 60 % of the budget in "auto" mode,
+    # CBiRRT (the fallback) the rest.
+    from ..kinematics import _solve_from
+
     tried: list[tuple[int, np.ndarray]] = []
     method_used = None
-    for phase in (0, 1):
-        if chosen is not None or time.perf_counter() > deadline:
+    cont_deadline = t0 + (0.6 * budget_s if constrained_method == "auto" else budget_s)
+    data = robot.new_data()
+    targets = []
+    for prob in probs:
+        tg = []
+        for f, T in zip(prob.frames, prob.hand_poses(0.0)):
+            import pinocchio as pin
+
+            tg.append((robot.frame_id(f), pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))))
+        targets.append(tg)
+
+    def solve(k, q_seed):
+        q, _, _, _, ok = _solve_from(robot, data, q_seed, targets[k], tol_m=1e-5, tol_rad=1e-5, max_iter=150,
+                                     damping=1e-4, step_limit=0.5)
+        if not ok or not validity(q):
+            return None
+        if any(kk == k and np.abs(qq - q).max() < 0.2 for kk, qq in tried):
+            return None
+        tried.append((k, q))
+        return q
+
+    use_cont = constrained_method in ("continuation", "auto")
+    for rnd in range(1 + ik_restarts):
+        if chosen is not None or time.perf_counter() > (cont_deadline if use_cont else deadline):
             break
         found = []
-        for k, prob in enumerate(probs):
-            if time.perf_counter() > deadline:
-                break
-            sols = ik_solutions(robot, prob.hand_poses(0.0), frames=prob.frames, rng=rng,
-                                restarts=0 if phase == 0 else ik_restarts, max_solutions=1 if phase == 0 else 4,
-                                is_valid=validity)
-            for sol in sols:
-                if not any(kk == k and np.abs(qq - sol.q).max() < 0.2 for kk, qq in tried):
-                    found.append((float(np.linalg.norm(sol.q - robot.home)), k, sol.q))
+        for k in range(len(probs)):
+            q = solve(k, robot.home if rnd == 0 else robot.random_configuration(rng))
+            if q is not None:
+                found.append((float(np.linalg.norm(q - robot.home)), k, q))
         found.sort(key=lambda x: (x[0], x[1]))
-        tried.extend((k, q) for _, k, q in found)
-        if constrained_method in ("continuation", "auto"):
+        if use_cont:
             for _, k, q_s in found:
-                if time.perf_counter() > deadline:
+                if time.perf_counter() > cont_deadline:
                     break
                 chosen = try_continuation(probs[k], q_s)
                 if chosen is not None:
                     method_used = "continuation"
                     break
+        elif len(tried) >= 4:
+            break
     if not tried:
         raise UnreachableError(f"{robot.name}: no collision-free IK solution for any valve grasp "
                                f"({len(cands)} tried) at T_base_valve = {T_base_valve}")
