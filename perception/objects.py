@@ -353,8 +353,10 @@ class ObjectPoseEstimator:
         pixel_noise_px: float = 0.3,
         ambiguity_ratio: float = 3.0,
         use_charuco_corners: bool = True,
+        prior_max_rms_px: float = 1.5,
     ) -> None:
         self.obj = obj
+        self.prior_max_rms_px = float(prior_max_rms_px)
         self.camera = camera
         self.pixel_noise_px = float(pixel_noise_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
@@ -371,8 +373,15 @@ class ObjectPoseEstimator:
             self._charuco = cv2.aruco.CharucoDetector(self._cv_board)
             self._T_obj_board = obj.board.T_board_obj().inverse()
 
-    def estimate(self, det: MarkerDetections, image: np.ndarray | None = None) -> ObjectEstimate | None:
-        """The fused pose, or None when no marker of the object is in ``det``."""
+    def estimate(
+        self, det: MarkerDetections, image: np.ndarray | None = None, *, prior: Transform | None = None
+    ) -> ObjectEstimate | None:
+        """The fused pose, or None when no marker of the object is in ``det``.
+
+        prior : a predicted ``T_cam_obj`` (from the tracker). With two or more markers it seeds the refinement
+            directly (no planar-solution search: the prediction already picks the temporally consistent basin);
+            when the refined RMS exceeds ``prior_max_rms_px`` the full search runs instead.
+        """
         import cv2
 
         ids = det.ids.tolist()
@@ -398,6 +407,15 @@ class ObjectPoseEstimator:
             if pts is not None:
                 P, n, w = pts[0], pts[1], np.ones(len(pts[0]))
         f = 0.5 * (self.camera.fx + self.camera.fy)
+        if prior is not None and len(det) >= 2 and len(P) >= 8:
+            try:
+                cand = refine_pose(P, n, prior, fx=self.camera.fx, fy=self.camera.fy, weights=w,
+                                   pixel_noise_px=self.pixel_noise_px, iterations=3)
+                if cand.rms_px <= self.prior_max_rms_px:
+                    return ObjectEstimate(cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px,
+                                          cand.cov, cand.n_points)
+            except ValueError:
+                pass
         # seeds: both planar solutions when the visible points are coplanar (IPPE over all of them), else both
         # IPPE_SQUARE solutions of the best-seen marker carried to the object frame
         seeds: list[tuple[Transform, float]] = []

@@ -274,13 +274,17 @@ class ObjectTracker:
         self.filter.reset()
         self._t_last = None
 
-    def _roi(self, t: float) -> tuple[tuple[int, int, int, int], float] | None:
+    def _prediction(self, t: float) -> Transform | None:
+        """The predicted pose at ``t`` while the track is good (a fix within the last 0.2 s), else None."""
         f = self.filter
-        if not (self.roi_tracking and f.initialized and not f.lost and f.t_fix is not None and t - f.t_fix < 0.2):
+        if not (f.initialized and not f.lost and f.t_fix is not None and t - f.t_fix < 0.2):
             return None
-        T = f.pose_at(t)
+        return f.pose_at(t)
+
+    def _roi(self, T: Transform) -> tuple[tuple[int, int, int, int], float] | None:
+        """The search window around the markers at the predicted pose and their smallest side (px)."""
         P = T.apply(self._corners)
-        if np.any(P[:, 2] <= 0.05):
+        if P[:, 2].min() <= 0.05:
             return None
         uv = self.camera.project(P)
         lo = uv.min(axis=0) - self.roi_margin_px
@@ -288,19 +292,21 @@ class ObjectTracker:
         if hi[0] < 0 or hi[1] < 0 or lo[0] > self.camera.width or lo[1] > self.camera.height:
             return None
         q = uv.reshape(-1, 4, 2)
-        side = float(np.linalg.norm(q - np.roll(q, -1, axis=1), axis=2).mean(axis=1).min())
+        side = float(np.linalg.norm(q - q[:, [1, 2, 3, 0]], axis=2).mean(axis=1).min())
         return (int(lo[0]), int(lo[1]), int(np.ceil(hi[0])), int(np.ceil(hi[1]))), side
 
     def measure(self, image: np.ndarray, t: float | None = None) -> tuple[MarkerDetections, ObjectEstimate | None]:
-        """Detections and the fused per-frame estimate (no filtering)."""
-        roi = self._roi(t) if t is not None else None
+        """Detections and the fused per-frame estimate (no filtering). With ``t`` and a good track, markers are
+        searched near the prediction first and the prediction seeds the pose refinement."""
+        prior = self._prediction(t) if t is not None else None
+        roi = self._roi(prior) if (prior is not None and self.roi_tracking) else None
         det = self.detector.detect(image, roi=roi[0], expected_side_px=roi[1]) if roi is not None else None
         if det is not None and len(det):
             self.n_roi += 1
         else:
             det = self.detector.detect(image)
             self.n_full += 1
-        return det, self.estimator.estimate(det, image)
+        return det, self.estimator.estimate(det, image, prior=prior)
 
     def process(self, image: np.ndarray, t: float) -> TrackedPose:
         """One frame at timestamp ``t`` (s, non-decreasing)."""
