@@ -15,6 +15,7 @@ import io
 import json
 import os
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Literal
 
@@ -92,7 +93,7 @@ def _load_npz(p: Path) -> Trajectory:
             meta_arr = z["meta"] if "meta" in keys else None
         except ValueError as e:  # object arrays (pickle refused), undecodable members
             raise CorruptFileError(f"{p}: cannot read the arrays ({e})") from None
-        except (zipfile.BadZipFile, OSError, EOFError) as e:
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
             raise CorruptFileError(f"{p}: archive is corrupt ({e})") from None
     if t.size > MAX_SAMPLES:
         raise TooLargeError(f"{p}: {t.size} samples, above the limit of {MAX_SAMPLES}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -154,7 +155,7 @@ class NpzFormat(CloudFormat):
                 try:
                     with zf.open(m) as fh:
                         buf = io.BytesIO(fh.read())
-                except (zipfile.BadZipFile, OSError, EOFError) as e:
+                except (zipfile.BadZipFile, OSError, EOFError, zlib.error, ValueError) as e:
                     raise CorruptFileError(f"{path}: array '{name}' is corrupt ({e})") from None
                 return _load_checked(path, buf, m.file_size, max_points, f"array '{name}'")
 

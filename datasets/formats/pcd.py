@@ -78,7 +78,10 @@ class PcdHeader:
             raise CorruptFileError(
                 f"{path}: PCD header lies: WIDTH {self.width} x HEIGHT {self.height} != POINTS {self.points}"
             )
-        self.viewpoint = [float(v) for v in kv.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+        try:
+            self.viewpoint = [float(v) for v in kv.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
+        except ValueError:
+            raise CorruptFileError(f"{path}: PCD VIEWPOINT must be 7 numbers, got {' '.join(kv['VIEWPOINT'])[:60]}") from None
         self.data = kv["DATA"][0].lower() if kv["DATA"] else ""
         if self.data not in _ENCODINGS:
             raise CorruptFileError(f"{path}: PCD DATA '{self.data}' is not one of {', '.join(_ENCODINGS)}")

@@ -146,8 +146,6 @@ class PlyFormat(CloudFormat):
         return RawCloud(points, fields, None, details=info)
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
-        from plyfile import PlyData, PlyElement
-
         n = len(cloud)
         cols: list[tuple[str, np.ndarray]] = [
             ("x", cloud.points[:, 0].astype(np.float32)),
@@ -171,14 +169,59 @@ class PlyFormat(CloudFormat):
                 cols += [(f"{k}_{j}", a[:, j]) for j in range(a.shape[1])]
             else:
                 raise ShapeError(f"{path}: field '{k}' with shape {a.shape} and dtype {a.dtype} cannot be written to PLY")
-        dt = np.dtype([(nm, a.dtype.newbyteorder("<") if a.dtype.itemsize > 1 else a.dtype) for nm, a in cols])
-        rec = np.empty(n, dtype=dt)
-        for nm, a in cols:
-            rec[nm] = a
-        el = PlyElement.describe(rec, "vertex")
-        text = encoding == "ascii"
+        cols = [(nm, _ply_column(path, nm, a)) for nm, a in cols]
+        names = [nm for nm, _ in cols]
+        if len(set(names)) != len(names):
+            raise ShapeError(f"{path}: PLY property names repeat: {' '.join(names)}")
         with atomic_write(path, "wb") as f:
-            PlyData([el], text=text, byte_order="<").write(f)
+            if encoding == "ascii":
+                # plyfile's ASCII writer calls np.savetxt once per vertex (8 s for 20k points); write rows at once.
+                f.write(_ply_header(n, cols, "ascii").encode("ascii"))
+                f.write(_ascii_rows(cols).encode("ascii"))
+            else:
+                dt = np.dtype([(nm, a.dtype.newbyteorder("<")) for nm, a in cols])
+                rec = np.empty(n, dtype=dt)
+                for nm, a in cols:
+                    rec[nm] = a
+                f.write(_ply_header(n, cols, "binary_little_endian").encode("ascii"))
+                f.write(rec.tobytes())
+
+
+_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+              "f4": "float", "f8": "double"}
+
+
+def _ply_column(path: Path, name: str, a: np.ndarray) -> np.ndarray:
+    """A column in a dtype PLY has; 64-bit integers are narrowed to 32 bits when their values fit."""
+    if not name or any(c.isspace() for c in name):
+        raise ShapeError(f"{path}: field name {name!r} cannot be written to PLY")
+    a = np.asarray(a)
+    if a.dtype == np.bool_:
+        return a.astype(np.uint8)
+    if a.dtype.kind == "f" and a.dtype.itemsize < 4:
+        return a.astype(np.float32)
+    if a.dtype.kind in "iu" and a.dtype.itemsize == 8:
+        small = np.int32 if a.dtype.kind == "i" else np.uint32
+        info = np.iinfo(small)
+        if a.size and (a.min() < info.min or a.max() > info.max):
+            raise ShapeError(f"{path}: field '{name}' holds 64-bit integers beyond 32 bits; PLY has no 64-bit type")
+        return a.astype(small)
+    if a.dtype.kind not in "fiu":
+        raise ShapeError(f"{path}: field '{name}' of dtype {a.dtype} cannot be written to PLY")
+    return a
+
+
+def _ply_header(n: int, cols: list[tuple[str, np.ndarray]], fmt: str) -> str:
+    props = "".join(f"property {_NP_TO_PLY[a.dtype.str[1:]]} {nm}\n" for nm, a in cols)
+    return f"ply\nformat {fmt} 1.0\ncomment written by ugm\nelement vertex {n}\n{props}end_header\n"
+
+
+def _ascii_rows(cols: list[tuple[str, np.ndarray]]) -> str:
+    if not cols or len(cols[0][1]) == 0:
+        return ""
+    fmts = ["%.9g" if a.dtype == np.float32 else "%.17g" if a.dtype.kind == "f" else "%d" for _, a in cols]
+    line = " ".join(fmts) + "\n"
+    return "".join(line % row for row in zip(*(a.tolist() for _, a in cols)))
 
 
 _PLY_DTYPES = {

@@ -12,7 +12,11 @@ from ._common import console
 
 
 def register(data_app: typer.Typer) -> None:
-    """Add the command to the ``data`` group."""
+    """Add ``info`` to the ``data`` group and ``readers`` to the ``bench`` group."""
+    # The root module defines bench_app before it registers the groups, so it is importable here.
+    from . import bench_app
+
+    _register_bench(bench_app)
 
     @data_app.command("info")
     def info(
@@ -74,3 +78,46 @@ def _print_table(d: dict) -> None:
         for tp in d["topics"]:
             tt.add_row(tp["name"], tp["type"], str(tp["count"]))
         console.print(tt)
+
+
+def _register_bench(bench_app: typer.Typer) -> None:
+    @bench_app.command("readers")
+    def bench_readers(
+        points: int = typer.Option(200_000, "--points", min=1, help="Points of the speed/round-trip cloud."),
+        seed: int = typer.Option(0, "--seed", min=0, help="Seed of the clouds and of the corruptions."),
+        repeats: int = typer.Option(3, "--repeats", min=1, help="Timings are the best of this many runs."),
+        fuzz: int = typer.Option(200, "--fuzz", min=0, help="Corrupted files per format."),
+        out: Path = typer.Option(Path("out/bench/readers"), "--out", help="Folder for readers.json and readers.png."),
+    ) -> None:
+        """Write/read speed and round-trip error of every cloud format, and a corruption fuzz (0 untyped errors)."""
+        from rich.table import Table
+
+        from datasets.benchmark import FORMATS, plot_reader_benchmark, run_reader_benchmark
+
+        from ._common import progress, write_json
+
+        with progress("bench readers") as bar:
+            task = bar.add_task("formats", total=2 * len(FORMATS) + 2)
+            res = run_reader_benchmark(n_points=points, seed=seed, repeats=repeats, fuzz_cases=fuzz,
+                                       on_step=lambda _m: bar.advance(task))
+        res["command"] = f"ugm bench readers --points {points} --seed {seed} --repeats {repeats} --fuzz {fuzz}"
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "readers.json", res)
+        plot_reader_benchmark(res, out / "readers.png")
+        t = Table(title=f"ugm bench readers ({points} points, seed {seed}, best of {repeats})")
+        for col in ("format", "write (ms)", "read (ms)", "read Mpt/s", "MB", "max error (m)", "fuzz read/typed/untyped"):
+            t.add_column(col, justify="left" if col == "format" else "right")
+        for r in res["formats"]:
+            f = res["fuzz"][r["format"]]
+            t.add_row(r["format"], f"{r['write_s'] * 1000:.0f}", f"{r['read_s'] * 1000:.0f}",
+                      f"{r['read_mpts_per_s']:.2f}", f"{r['size_mb']:.2f}", f"{r['max_coord_error_m']:.1e}",
+                      f"{f['read']}/{f['typed_error']}/{f['untyped']}")
+        for name in ("trajectory npz", "trajectory csv"):
+            f = res["fuzz"][name]
+            t.add_row(name, "", "", "", "", "", f"{f['read']}/{f['typed_error']}/{f['untyped']}")
+        t.caption = f"untyped exceptions in the fuzz: {res['fuzz_untyped_total']} (target 0)"
+        console.print(t)
+        for name, f in res["fuzz"].items():
+            for ex in f["untyped_examples"]:
+                console.print(f"[red]untyped[/] {name}: {ex}", markup=True, highlight=False)
+        console.print(f"wrote {out / 'readers.json'} and {out / 'readers.png'}")
