@@ -247,7 +247,8 @@ class ObjectModel:
         return ObjectModel(name, board.dictionary, tuple(specs), board)
 
 
-def object_from_dict(d: Mapping[str, Any], *, where: str = "object") -> ObjectModel:
+def object_from_dict(d: Mapping[str, Any], *, where: str = "object", default_dictionary: str | None = None) -> ObjectModel:
+    """Parse an object mapping (see the module docstring); ``default_dictionary`` applies when it names none."""
     if not isinstance(d, Mapping):
         raise ObjectFileError(f"{where}: must be a mapping")
     allowed = {"name", "dictionary", "markers", "board"}
@@ -263,7 +264,9 @@ def object_from_dict(d: Mapping[str, Any], *, where: str = "object") -> ObjectMo
             raise ObjectFileError(f"{where}: 'dictionary' disagrees with board.dictionary")
         return ObjectModel.from_board(b, name)
     if "dictionary" not in d:
-        raise ObjectFileError(f"{where}: missing 'dictionary' (e.g. DICT_6X6_250)")
+        if default_dictionary is None:
+            raise ObjectFileError(f"{where}: missing 'dictionary' (e.g. DICT_6X6_250)")
+        d = {**d, "dictionary": default_dictionary}
     ms = d.get("markers")
     if not isinstance(ms, list) or not ms:
         raise ObjectFileError(f"{where}: 'markers' must be a non-empty list of {{id, size_m, T_obj_marker}}")
@@ -294,9 +297,9 @@ def object_from_dict(d: Mapping[str, Any], *, where: str = "object") -> ObjectMo
         raise type(e)(f"{where}: {e}") from None
 
 
-def load_object_file(path: str | Path) -> ObjectModel:
+def load_object_file(path: str | Path, *, default_dictionary: str | None = None) -> ObjectModel:
     """Read an object YAML (markers list or board); errors name the file and the key."""
-    return object_from_dict(_read_yaml(path, "object"), where=str(path))
+    return object_from_dict(_read_yaml(path, "object"), where=str(path), default_dictionary=default_dictionary)
 
 
 def square_board_object(

@@ -117,6 +117,7 @@ def track_cmd(
     obj: Path = typer.Option(..., "--object", help="Object YAML (markers with T_obj_marker, or a board)."),
     out: Path = typer.Option(..., "--out", help="Output folder: poses.csv, poses.jsonl, config.yaml."),
     fps: Optional[float] = typer.Option(None, "--fps", help="Frame rate of an image folder (default 30)."),
+    dictionary: Optional[str] = typer.Option(None, "--dictionary", help="Dictionary when the object file names none."),
     corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement", help="none | subpix | contour | apriltag."),
     latency_s: Optional[float] = typer.Option(None, "--latency-s", help="Predict each pose this far past its image (s)."),
     annotate: bool = typer.Option(False, "--annotate", help="Write annotated images into OUT/annotated/."),
@@ -135,9 +136,10 @@ def track_cmd(
     if (images is None) == (video is None):
         raise PerceptionError("give exactly one of --images DIR or --video FILE")
     cfg = ctx.obj.config({"perception": {"fps": fps, "corner_refinement": corner_refinement, "latency_s": latency_s,
+                                         "dictionary": dictionary,
                                          "roi_tracking": False if no_roi else None}}).perception
     cam = read_camera_file(camera)
-    model = load_object_file(obj)
+    model = load_object_file(obj, default_dictionary=cfg.dictionary)
     f = cfg.filter
     tracker = ObjectTracker(
         model, cam,
