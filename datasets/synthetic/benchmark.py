@@ -195,8 +195,11 @@ def plot_synth_benchmark(results: dict[str, Any], path: str | Path) -> Path:
     fig, ax = plt.subplots(1, 3, figsize=(16, 4.8), constrained_layout=True)
     names = list(results["per_object"])
     ax[0].boxplot([[r["time_s"] * 1000 for r in rows if r["object"] == nm] for nm in names], tick_labels=names)
+    for k, nm in enumerate(names):
+        cpu = [r["cpu_s"] * 1000 for r in rows if r["object"] == nm]
+        ax[0].scatter(np.full(len(cpu), k + 1.25), cpu, s=8, color="tab:green", label="CPU time" if k == 0 else None)
     ax[0].axhline(results["generation"]["target_time_s"] * 1000, color="red", ls="--", label="target 500 ms")
-    ax[0].set_ylabel("make_scene time (ms)")
+    ax[0].set_ylabel("make_scene wall time (boxes), CPU time (dots), ms")
     ax[0].tick_params(axis="x", rotation=30)
     ax[0].legend()
     for nm in names:
