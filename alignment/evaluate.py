@@ -98,7 +98,7 @@ def evaluate_item(item: Mapping[str, Any], base_dir: str, method: str, params: M
         cp = Path(item["cloud"])
         cp = cp if cp.is_absolute() else base / cp
         kw = {k: item[k] for k in ("topic", "index") if item.get(k) is not None}
-        cloud = load_cloud(cp, **kw)
+        cloud = load_cloud(cp, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
         tp = str(item["template"])
         tq = Path(tp)
         if not tq.is_absolute() and (base / tq).exists():

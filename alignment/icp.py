@@ -47,6 +47,8 @@ def point_to_plane_icp(
     tol_m: float = 1e-5,
     tol_rad: float = 1e-5,
     damping: float = 1e-6,
+    weights: np.ndarray | None = None,
+    point_weight: float = 0.0,
 ) -> IcpOutcome:
     """Gauss-Newton point-to-plane ICP with a Tukey biweight kernel, on the *template's* normals.
 
@@ -64,7 +66,12 @@ def point_to_plane_icp(
     max_iterations : iteration cap; stops earlier when the update is below ``tol_m`` / ``tol_rad``.
     damping : Levenberg-style diagonal term relative to the trace: keeps sliding directions (a flat face) from
         blowing up.
+    weights : (S,) float64 prior weight per template point (normal-space balancing), default 1.
+    point_weight : weight ``beta`` of an added point-to-point term ``beta |p - q|^2``. Point-to-plane alone does not
+        resist sliding along a face (a box seen on two faces slides along their common edge); nearest-neighbour
+        point-to-point pairs at the silhouette pull it back.
     """
+    w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
     it = 0
@@ -76,12 +83,27 @@ def point_to_plane_icp(
             break
         p, q = p[ok], tgt_points[j[ok]]
         n = src_normals_obj[ok] @ R.T
-        r = np.einsum("ij,ij->i", n, p - q)
-        w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+        dv = p - q
+        r = np.einsum("ij,ij->i", n, dv)
+        w = w0[ok] * np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
         J = np.hstack([np.cross(q, n), n])  # (K, 6): d r / d (omega, delta) for a left update, normal rotating too
         JW = J * w[:, None]
         H = JW.T @ J
         g = JW.T @ r
+        if point_weight > 0:
+            # d (p - q) / d omega = -[p]x, / d delta = I; Tukey on the full distance
+            wp = point_weight * w0[ok] * np.clip(1.0 - np.einsum("ij,ij->i", dv, dv) / kernel_m**2, 0.0, None) ** 2
+            sw = wp.sum()
+            P = (p * wp[:, None]).sum(axis=0)
+            # sum_i w_i [p_i]x^T [p_i]x = sum w (|p|^2 I - p p^T)
+            S = np.eye(3) * np.einsum("i,ij,ij->", wp, p, p) - (p * wp[:, None]).T @ p
+            Px = np.array([[0.0, -P[2], P[1]], [P[2], 0.0, -P[0]], [-P[1], P[0], 0.0]])
+            H[:3, :3] += S
+            H[:3, 3:] += Px  # sum w [p]x^T ... : -[p]x^T = [p]x
+            H[3:, :3] += Px.T
+            H[3:, 3:] += sw * np.eye(3)
+            g[:3] += np.cross(p, dv).T @ wp  # (-[p]x)^T d = p x d
+            g[3:] += dv.T @ wp
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
             x = -np.linalg.solve(H, g)
@@ -94,6 +116,17 @@ def point_to_plane_icp(
     U, _, Vt = np.linalg.svd(R)  # re-project: products of many small updates drift off SO(3)
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return IcpOutcome(Transform(R, t), it)
+
+
+def normal_space_weights(normals: np.ndarray, power: float = 0.5) -> np.ndarray:
+    """(S,) weights that balance surface orientations: normals binned into 27 direction cells, each point weighted
+    by ``count(cell) ** -power`` (mean 1). A large flat face (a door panel) then no longer drowns the few points
+    (the handle) that fix the sliding directions."""
+    key = np.rint(np.asarray(normals) * 1.2).clip(-1, 1).astype(np.int64)
+    cell = (key[:, 0] + 1) * 9 + (key[:, 1] + 1) * 3 + (key[:, 2] + 1)
+    cnt = np.bincount(cell, minlength=27).astype(np.float64)
+    w = cnt[cell] ** (-power)
+    return w / w.mean()
 
 
 def open3d_point_to_point(
@@ -200,6 +233,7 @@ def projective_point_to_plane(
     tol_m: float = 1e-5,
     tol_rad: float = 1e-5,
     damping: float = 1e-6,
+    weights: np.ndarray | None = None,
 ) -> IcpOutcome:
     """Point-to-plane ICP with projective data association (as KinectFusion): each template point is paired with
     the scene point seen through the pixel it projects to. O(1) per point instead of a KD-tree query, so the fine
@@ -210,6 +244,7 @@ def projective_point_to_plane(
     """
     K = intrinsics
     W, H = K.width, K.height
+    w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
     it = 0
@@ -231,7 +266,7 @@ def projective_point_to_plane(
         p, q = p[ok], q[ok]
         n = src_normals_obj[ok] @ R.T
         r = np.einsum("ij,ij->i", n, p - q)
-        w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+        w = w0[ok] * np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
         J = np.hstack([np.cross(q, n), n])
         JW = J * w[:, None]
         Hm = JW.T @ J

@@ -41,7 +41,8 @@ class Prepared:
         """Boolean mask (N,) of ``points`` farther than ``distance_m`` from the removed plane (all True if none)."""
         if self.plane is None:
             return np.ones(len(points), dtype=bool)
-        return np.abs(points @ self.plane[:3] + self.plane[3]) > distance_m
+        a, b, c, d = self.plane
+        return np.abs(points[:, 0] * a + points[:, 1] * b + points[:, 2] * c + d) > distance_m
 
 
 def crop_box(points_cam: np.ndarray, T_cam_obj_hint: Transform, half_extent_m: np.ndarray | float) -> np.ndarray:

@@ -170,18 +170,45 @@ def scene_depth_image(points_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndar
     return depth.reshape(K.height, K.width)
 
 
-def scene_xyz_image(points_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """(H * W, 3) float64: the nearest camera-frame point seen through each pixel (NaN where none), row-major."""
+def scene_pixels(points_cam: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """(pixel index v * W + u (M,) int64, row index into ``points_cam`` (M,) int64) of the points in front of the
+    camera that project into the image."""
     K = intrinsics
     p = np.asarray(points_cam, dtype=np.float64)
-    p = p[p[:, 2] > 1e-3]
-    u = np.rint(K.fx * p[:, 0] / p[:, 2] + K.cx).astype(np.int64)
-    v = np.rint(K.fy * p[:, 1] / p[:, 2] + K.cy).astype(np.int64)
+    z = p[:, 2]
+    idx = np.nonzero(z > 1e-3)[0]
+    z = z[idx]
+    u = np.rint(K.fx * p[idx, 0] / z + K.cx).astype(np.int64)
+    v = np.rint(K.fy * p[idx, 1] / z + K.cy).astype(np.int64)
     ok = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-    pix, q = v[ok] * K.width + u[ok], p[ok]
-    order = np.argsort(-q[:, 2], kind="stable")  # the last (nearest) write wins
+    return v[ok] * K.width + u[ok], idx[ok]
+
+
+def scene_xyz_image(
+    points_cam: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    keep: np.ndarray | None = None,
+    pixels: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """(H * W, 3) float64: the nearest camera-frame point seen through each pixel (NaN where none), row-major.
+
+    ``keep`` (N,) bool: only these points (the others are treated as absent). ``pixels``: the output of
+    :func:`scene_pixels` for these points, when already computed.
+    """
+    K = intrinsics
+    pix, idx = pixels if pixels is not None else scene_pixels(points_cam, K)
+    if keep is not None:
+        m = keep[idx]
+        pix, idx = pix[m], idx[m]
     out = np.full((K.height * K.width, 3), np.nan)
-    out[pix[order]] = q[order]
+    counts = np.bincount(pix, minlength=K.height * K.width)
+    if counts.max(initial=0) <= 1:  # a depth camera's cloud: one point per pixel, no z-buffer needed
+        out[pix] = points_cam[idx]
+        return out
+    z = points_cam[idx, 2]
+    order = np.argsort(-z, kind="stable")  # far to near: with repeated indices the last (nearest) write wins
+    out[pix[order]] = points_cam[idx[order]]
     return out
 
 

@@ -31,8 +31,8 @@ from datasets.types import Cloud, Intrinsics
 from geometry import Transform, TransformError
 
 from .errors import AlignmentError, HintError
-from .preprocess import Prepared, prepare_scene
-from .render import Renderer, View, scene_xyz_image
+from .preprocess import Prepared, prepare_scene, voxel_downsample
+from .render import Renderer, View, scene_pixels, scene_xyz_image
 from .templates import Template, get_template
 from .verify import Features, TrustModel, compute_features, load_trust_model
 
@@ -55,13 +55,21 @@ class SnapParams:
     inlier_m: float = 0.01  # fitness / RMSE threshold
     depth_tol_m: float = 0.02  # free-space check tolerance
     coarse_points: int = 600  # visible template points per coarse view
-    fine_points: int = 2500  # ... per fine view
+    fine_points: int = 1500  # ... per fine view
     coarse_stages: tuple[tuple[float, int], ...] = ((0.08, 10), (0.04, 10))
-    fine_stages: tuple[tuple[float, int], ...] = ((0.02, 8), (0.01, 20))
+    # (max correspondence distance m, iterations, pairing): nearest-neighbour pairs with a point-to-point term fix
+    # sliding along faces; pixel (projective) pairs over the full-resolution crop then refine the rotation
+    fine_stages: tuple[tuple[float, int, str], ...] = ((0.02, 8, "projective"), (0.01, 20, "projective"))
+    final_stage: tuple[float, int, str] = (0.01, 15, "projective")  # after the slide search
+    slide_search: bool = True  # line search along poorly constrained (sliding) directions, by the score
+    slide_ratio: float = 0.1  # a direction slides when its normal-space eigenvalue is below this share of the max
+    slide_steps_m: tuple[tuple[float, float], ...] = ((0.004, 0.032), (0.001, 0.004))  # (step, half-span) passes
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
     n_translation_peaks: int = 3
+    normal_balance: float = 0.5  # normal-space weighting power (0 = off), see icp.normal_space_weights
+    point_weight: float = 0.2  # point-to-point term added to point-to-plane (resists sliding along faces)
     baseline_points: int = 2000
     baseline_max_corr_m: float = 0.05
     baseline_iterations: int = 500
@@ -144,17 +152,20 @@ class _Context:
         self.renderer = renderer
         self.params = params
         self.radius = renderer.template.radius_m
+        v = renderer.template.vertices
+        self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
         self.intrinsics = intrinsics
         # the crop as one point per pixel: its depth for the free-space check, and (plane-free) for projective
         # association in the fine stages
-        xyz = scene_xyz_image(prep.crop, intrinsics)
+        pix = scene_pixels(prep.crop, intrinsics)
+        xyz = scene_xyz_image(prep.crop, intrinsics, pixels=pix)
         self.depth = np.nan_to_num(xyz[:, 2], nan=0.0).reshape(intrinsics.height, intrinsics.width)
         self.scene_xyz = xyz
         if prep.plane is not None:
-            self.scene_xyz = xyz.copy()
-            on = ~prep.off_plane(np.nan_to_num(xyz, nan=1e6), params.plane_distance_m)
-            self.scene_xyz[on] = np.nan
+            self.scene_xyz = scene_xyz_image(
+                prep.crop, intrinsics, keep=prep.off_plane(prep.crop, params.plane_distance_m), pixels=pix
+            )
         self.iterations = 0
 
     def view(self, T: Transform, fine: bool = False) -> View:
@@ -164,24 +175,47 @@ class _Context:
         return compute_features(
             self.view(T, fine=True), T, self.tree, self.depth, self.scene_xyz, self.intrinsics,
             inlier_m=self.params.inlier_m, depth_tol_m=self.params.depth_tol_m,
+            scene_points=self.prep.points, box=self.box,
         )
 
-    def _stages(self, T: Transform, stages, fine: bool) -> Transform:
-        from .icp import point_to_plane_icp, projective_point_to_plane
+    def fine_target(self, T: Transform):
+        """(points (F, 3), cKDTree): the crop near pose ``T`` (ball of the template radius + 3 cm) without the
+        plane, downsampled to ``fine_voxel_m``."""
+        from scipy.spatial import cKDTree
 
-        for corr, iters in stages:
+        c = self.prep.crop
+        d = c - T.translation
+        r = self.radius + 0.03
+        near = c[np.einsum("ij,ij->i", d, d) <= r * r]
+        near = near[self.prep.off_plane(near, self.params.plane_distance_m)]
+        pts = voxel_downsample(near, self.params.fine_voxel_m)
+        if len(pts) < 6:
+            return self.prep.points, self.tree
+        return pts, cKDTree(pts)
+
+    def _stages(self, T: Transform, stages, fine: bool) -> Transform:
+        from .icp import normal_space_weights, point_to_plane_icp, projective_point_to_plane
+
+        target = None
+        for stage in stages:
+            corr, iters = stage[0], stage[1]
+            pairing = stage[2] if len(stage) > 2 else "nn"
+            if target is None or (fine and pairing == "nn" and target[0] is self.prep.points):
+                target = self.fine_target(T) if fine else (self.prep.points, self.tree)
             v = self.view(T, fine=fine)
             if len(v.points_obj) < 6:
                 break
-            if fine:
+            w = normal_space_weights(v.normals_obj, self.params.normal_balance) if self.params.normal_balance else None
+            if pairing == "projective":
                 out = projective_point_to_plane(
                     v.points_obj, v.normals_obj, self.scene_xyz, self.intrinsics, T,
-                    max_corr_m=corr, kernel_m=corr, max_iterations=iters,
+                    max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
                 )
             else:
                 out = point_to_plane_icp(
-                    v.points_obj, v.normals_obj, self.tree, self.prep.points, T,
-                    max_corr_m=corr, kernel_m=corr, max_iterations=iters,
+                    v.points_obj, v.normals_obj, target[1], target[0], T,
+                    max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
+                    point_weight=self.params.point_weight if fine else 0.0,
                 )
             self.iterations += out.iterations
             T = out.T_cam_obj
@@ -191,7 +225,86 @@ class _Context:
         """Coarse-to-fine robust point-to-plane ICP, re-casting the visible template at every stage: coarse
         stages on the whole (plane-free) crop, fine stages on the full-resolution points near the pose."""
         T = self._stages(T, self.params.coarse_stages, False)
-        return self._stages(T, self.params.fine_stages, True)
+        T = self._stages(T, self.params.fine_stages, True)
+        if self.params.slide_search:
+            T2 = self.slide(T)
+            if T2 is not T:
+                T = self._stages(T2, (self.params.final_stage,), True)
+        return T
+
+    def slide(self, T: Transform) -> Transform:
+        """Search translations along the weak eigen-directions of the visible normals' scatter ``sum n n^T`` (a
+        box seen on its top face slides freely in that face's plane for point-to-plane ICP), ranked by the
+        verification score, whose free-space and unexplained-surface terms see the silhouette edges. The
+        visible template is cast once; shifted copies are scored by projection (:class:`_ShiftScorer`)."""
+        v = self.view(T, fine=True)
+        if len(v.normals_obj) < 20:
+            return T
+        n = T.apply_vectors(v.normals_obj)
+        evals, evecs = np.linalg.eigh(n.T @ n / len(n))
+        dirs = [evecs[:, k] for k in range(3) if evals[k] < self.params.slide_ratio * evals[-1]]
+        if not dirs:
+            return T
+        scorer = _ShiftScorer(self, T, v)
+        best_off = np.zeros(3)
+        best_s = scorer.score(best_off)
+        for d in dirs:
+            for step, span in self.params.slide_steps_m:
+                centre = best_off.copy()
+                for off in np.arange(-span, span + 1e-9, step):
+                    if abs(off) < 1e-12:
+                        continue
+                    o = centre + off * d
+                    sc = scorer.score(o)
+                    if sc > best_s + 1e-4:
+                        best_off, best_s = o, sc
+        if not best_off.any():
+            return T
+        return Transform(T.rotation, T.translation + best_off)
+
+
+class _ShiftScorer:
+    """The verification score of ``T`` shifted by a camera-frame offset, with the visible template of ``T``
+    (valid for shifts of a few centimetres): projection instead of ray casting, KD-trees built once."""
+
+    def __init__(self, ctx: _Context, T: Transform, v: View):
+        from scipy.spatial import cKDTree
+
+        self.ctx = ctx
+        self.K = ctx.intrinsics
+        self.p_cam = T.apply(v.points_obj)
+        self.R = T.rotation
+        lo, hi = ctx.box
+        grow = 0.03 + 0.04  # the features' box margin plus the largest shift searched
+        s_obj = T.inverse().apply(ctx.prep.points)
+        inside = np.all((s_obj >= lo - grow) & (s_obj <= hi + grow), axis=1)
+        self.s_obj = s_obj[inside]
+        self.lo, self.hi = lo - 0.03, hi + 0.03
+        self.model_tree = cKDTree(v.points_obj)
+        self.p = ctx.params
+
+    def score(self, off_cam: np.ndarray) -> float:
+        K, p = self.K, self.p
+        q = self.p_cam + off_cam
+        z = q[:, 2]
+        u = np.rint(K.fx * q[:, 0] / z + K.cx).astype(np.int64)
+        v = np.rint(K.fy * q[:, 1] / z + K.cy).astype(np.int64)
+        ok = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & (z > 1e-3)
+        D = np.zeros(len(q))
+        D[ok] = self.ctx.depth[v[ok], u[ok]]
+        has = D > 0
+        diff = D - z
+        free = float(np.mean(has & (diff > p.depth_tol_m)))
+        cons = float(np.mean(has & (np.abs(diff) <= p.depth_tol_m)))
+        d, _ = self.ctx.tree.query(q, k=1, distance_upper_bound=p.inlier_m)
+        fit = float(np.isfinite(d).mean())
+        s = self.s_obj - self.R.T @ off_cam  # scene points in the shifted object frame
+        inside = np.all((s >= self.lo) & (s <= self.hi), axis=1)
+        unexpl = 0.0
+        if inside.sum() >= 10:
+            dd, _ = self.model_tree.query(s[inside], k=1, distance_upper_bound=0.015)
+            unexpl = float(np.mean(~np.isfinite(dd)))
+        return cons * fit - 2.0 * free - unexpl
 
 
 _RENDERERS: dict[tuple[int, Intrinsics, int], tuple[Template, Renderer]] = {}
@@ -298,7 +411,13 @@ def snap(
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
-    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
+    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last; then
+    the slide search along weakly constrained directions and a last fine stage."""
+    return _search(ctx, template, hint, seed)
+
+
+def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
+    """Refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
     p = ctx.params
     best_T = ctx.refine(hint)
     best_f = ctx.features(best_T)
@@ -357,19 +476,18 @@ def translation_peaks(
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
     scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop."""
     from scipy.ndimage import maximum_filter
-    from scipy.signal import fftconvolve
 
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
     max_shift_m = ctx.params.crop_margin_m if max_shift_m is None else max_shift_m
     m = T.apply(v.points_obj)  # visible template in the camera frame
-    s = ctx.prep.points
-    lo = s.min(axis=0) - 0.1
-    hi = s.max(axis=0) + 0.1
+    sc = ctx.prep.points
+    lo = sc.min(axis=0) - 0.1
+    hi = sc.max(axis=0) + 0.1
     shape = np.ceil((hi - lo) / cell_m).astype(int) + 1
     grid = np.zeros(shape, dtype=np.float32)
-    idx = np.floor((s - lo) / cell_m).astype(int)
+    idx = np.floor((sc - lo) / cell_m).astype(int)
     grid[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
     grid = maximum_filter(grid, size=2)  # a cell of slack for rotation error
     c = m.mean(axis=0)
@@ -377,14 +495,14 @@ def translation_peaks(
     mi -= mi.min(axis=0)
     ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
     ker[mi[:, 0], mi[:, 1], mi[:, 2]] = 1.0
-    corr = fftconvolve(grid, ker[::-1, ::-1, ::-1], mode="same")
-    # the offset between kernel centre and template centroid (mode='same' centres the kernel)
-    # scipy's 'same' keeps full[i + (K-1)//2]: kernel cell j overlays grid cell i - ceil((K-1)/2) + j
-    a = np.ceil((np.array(ker.shape) - 1) / 2.0)
-    off = (mi.mean(axis=0) + 0.5 - a) * cell_m
-    peaks = []
-    flat = corr.ravel()
-    order = np.argsort(flat)[::-1]
+    # circular cross-correlation by FFT (numpy: scipy.signal costs seconds to import): corr[s] = sum_j
+    # grid[s + j] ker[j], i.e. kernel cell j over grid cell s + j; padding keeps valid shifts from wrapping
+    full = tuple(int(x) for x in np.array(shape) + np.array(ker.shape))
+    corr = np.fft.irfftn(np.fft.rfftn(grid, full) * np.conj(np.fft.rfftn(ker, full)), full)
+    corr = corr[: shape[0], : shape[1], : shape[2]]
+    off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
+    peaks: list[np.ndarray] = []
+    order = np.argsort(corr.ravel())[::-1]
     for k in order[:4000]:
         ijk = np.array(np.unravel_index(k, corr.shape))
         pos = lo + ijk * cell_m + off

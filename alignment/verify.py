@@ -15,9 +15,13 @@ Features (all computed at one pose from the template's visible view and the scen
                  of them mean little evidence).
 ``missing``      share of those pixels with no return at all.
 ``consistent``   share of those pixels whose measured depth agrees with the template's within ``depth_tol_m``.
+``unexplained``  share of the scene points (coarse target, plane removed) inside the template's bounding box at the
+                 pose (grown by ``box_margin_m``) that lie farther than ``explain_m`` from every visible template
+                 point: scene surface the pose leaves unexplained (a box turned by 90 degrees fits its inliers
+                 well but leaves a strip of the real top face uncovered).
 ``n_visible``    how many template points are visible (log10 in the model).
 
-``score = consistent * fitness - 2 * free_space`` ranks hypotheses; the trust model is a logistic regression
+``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model is a logistic regression
 on the features, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
 :mod:`alignment.calibrate`), giving ``confidence`` = P(success | features).
 """
@@ -38,7 +42,9 @@ from .render import View
 __all__ = ["Features", "compute_features", "TrustModel", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
-FEATURE_NAMES: tuple[str, ...] = ("fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "log_visible")
+FEATURE_NAMES: tuple[str, ...] = (
+    "fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "unexplained", "log_visible",
+)
 
 
 @dataclass(frozen=True)
@@ -53,11 +59,12 @@ class Features:
     consistent: float
     n_visible: int
     inlier_m: float
+    unexplained: float = 0.0
 
     @property
     def score(self) -> float:
-        """Hypothesis ranking score in [-2, 1] (higher is better)."""
-        return self.consistent * self.fitness - 2.0 * self.free_space
+        """Hypothesis ranking score in [-3, 1] (higher is better)."""
+        return self.consistent * self.fitness - 2.0 * self.free_space - self.unexplained
 
     def vector(self) -> np.ndarray:
         """(len(FEATURE_NAMES),) float64 in the order of :data:`FEATURE_NAMES`."""
@@ -69,6 +76,7 @@ class Features:
                 self.occluded,
                 self.missing,
                 self.consistent,
+                self.unexplained,
                 math.log10(max(self.n_visible, 1)),
             ]
         )
@@ -81,6 +89,7 @@ class Features:
             "occluded": self.occluded,
             "missing": self.missing,
             "consistent": self.consistent,
+            "unexplained": self.unexplained,
             "n_visible": self.n_visible,
             "score": self.score,
         }
@@ -96,12 +105,17 @@ def compute_features(
     *,
     inlier_m: float,
     depth_tol_m: float,
+    scene_points: np.ndarray | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
+    box_margin_m: float = 0.03,
+    explain_m: float = 0.015,
 ) -> Features:
     """Features of the pose ``T_cam_obj`` whose visible template is ``view``.
 
     ``tree`` is a ``scipy.spatial.cKDTree`` over the coarse registration target (camera frame); ``depth_image``
     (H, W) float64 metres (0 = no return) is the scene crop's depth; ``scene_xyz`` (H * W, 3) its point per pixel
-    with the plane removed (NaN where none).
+    with the plane removed (NaN where none). ``scene_points`` (P, 3) (the coarse target) and ``box`` (the
+    template's object-frame bounds ``(lo (3,), hi (3,))``) enable ``unexplained``.
     """
     n = len(view.points_obj)
     if n == 0:
@@ -121,7 +135,17 @@ def compute_features(
     free = float(np.mean(has & (diff > depth_tol_m)))
     occl = float(np.mean(has & (diff < -depth_tol_m)))
     cons = float(np.mean(has & (np.abs(diff) <= depth_tol_m)))
-    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m)
+    unexplained = 0.0
+    if scene_points is not None and box is not None and len(scene_points):
+        from scipy.spatial import cKDTree
+
+        lo, hi = box[0] - box_margin_m, box[1] + box_margin_m
+        s_obj = T_cam_obj.inverse().apply(scene_points)
+        inside = np.all((s_obj >= lo) & (s_obj <= hi), axis=1)
+        if inside.sum() >= 10:
+            dd, _ = cKDTree(view.points_obj).query(s_obj[inside], k=1, distance_upper_bound=explain_m)
+            unexplained = float(np.mean(~np.isfinite(dd)))
+    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained)
 
 
 class TrustModel:
@@ -161,7 +185,7 @@ class TrustModel:
     @classmethod
     def heuristic(cls) -> "TrustModel":
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
-        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, 0.0])
+        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0])
         return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
 
 

@@ -79,10 +79,11 @@ def align_cmd(
 
     cfg = ctx.obj.config(_align_overrides(method=method, crop_margin_m=crop_margin_m,
                                           remove_plane=False if no_plane else None)).alignment
-    kw = {"topic": topic, "index": index} if topic else {}
-    c = load_cloud(cloud, **kw)
-    t = get_template(template)
+    # the cheap checks first: a bad hint or template fails before a large cloud is read
     T_hint = read_pose_file(hint).T
+    t = get_template(template)
+    kw = {"topic": topic, "index": index} if topic else {}
+    c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
     intr = _intrinsics_for(c)
     r = snap(c, t, T_hint, method=cfg.method, intrinsics=intr, params=cfg.snap_params(),
              trust=load_trust_model(cfg.calibration), seed=seed)

@@ -1,0 +1,139 @@
+"""CLI smoke tests: ugm templates, ugm align (JSON + PNG), ugm bench align (tiny N), ugm eval align with local
+processes and with a real dask LocalCluster, and the one-line error of bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from geometry import Transform, write_pose_file
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return CliRunner()
+
+
+@pytest.fixture(scope="module")
+def app():
+    from ugm.cli import app
+
+    return app
+
+
+@pytest.fixture(scope="module")
+def scene_files(tmp_path_factory):
+    """A synthetic valve scene written as PCD, its true pose and a hint 3 cm + 4 degrees off."""
+    from datasets.registry import save_cloud
+    from datasets.synthetic import make_scene
+
+    d = tmp_path_factory.mktemp("scene")
+    sc = make_scene("valve", 5, n_distractors=0, background="wall")
+    save_cloud(d / "scene.pcd", sc.cloud)
+    write_pose_file(d / "gt.json", sc.T_cam_obj, "cam", "obj")
+    hint = Transform(sc.T_cam_obj.rotation, sc.T_cam_obj.translation + [0.02, 0.0, 0.01]) @ Transform.from_rotvec(
+        [0.0, np.radians(4.0), 0.0])
+    write_pose_file(d / "hint.json", hint, "cam", "obj")
+    return d, sc
+
+
+def test_templates_list_and_show(runner, app):
+    r = runner.invoke(app, ["templates", "list", "--json"])
+    assert r.exit_code == 0, r.output
+    names = {t["name"] for t in json.loads(r.output)}
+    assert {"valve", "box"} <= names
+    r = runner.invoke(app, ["templates", "show", "valve"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.output)
+    assert d["params"]["rim_radius_m"] > 0 and "grasp_0" in d["frames"] and "pregrasp_0" in d["frames"]
+
+
+@pytest.mark.slow
+def test_align_writes_json_and_png(runner, app, scene_files, tmp_path):
+    from geometry import read_pose_file, symmetric_pose_error
+    from alignment.templates import get_template
+
+    d, sc = scene_files
+    out, png = tmp_path / "r.json", tmp_path / "r.png"
+    r = runner.invoke(app, ["align", str(d / "scene.pcd"), "--template", "valve", "--hint", str(d / "hint.json"),
+                            "--json", str(out), "--png", str(png)])
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    for k in ("T_cam_obj", "fitness", "inlier_rmse", "iterations", "time_s", "trusted", "confidence", "method"):
+        assert k in res
+    from geometry import pose_from_dict
+
+    T = pose_from_dict(res["T_cam_obj"]).T
+    assert symmetric_pose_error(T, read_pose_file(d / "gt.json").T, get_template("valve").symmetry).e < 0.5
+    assert png.stat().st_size > 10_000
+
+
+def test_align_bad_hint_is_one_line_exit_2(scene_files, tmp_path):
+    d, _ = scene_files
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 1],
+                                                                          [0, 0, 0, 1]]}))
+    p = subprocess.run([sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template", "valve", "--hint",
+                        str(bad)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert p.returncode == 2, p.stderr
+    # one message (rich may wrap it to the terminal width), no traceback
+    assert p.stderr.lstrip().startswith("error:") and "rigid" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template",
+                        str(tmp_path / "nope.stl"), "--hint", str(d / "hint.json")], capture_output=True, text=True,
+                       cwd=REPO, timeout=120)
+    assert p.returncode == 2 and "not found" in p.stderr
+
+
+@pytest.mark.slow
+def test_bench_align_smoke(runner, app, tmp_path):
+    r = runner.invoke(app, ["bench", "align", "--samples", "2", "--seed", "3", "--methods", "default,baseline",
+                            "--objects", "valve", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "align_bench.json").read_text())
+    assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 2
+    assert set(doc["methods"]) == {"default", "baseline"}
+    for m in doc["methods"].values():
+        assert set(m["bins"]) == {"good", "acceptable", "poor", "very_poor"}
+        assert sum(b["n"] for b in m["bins"].values()) == 2
+        assert {"median", "p95"} <= set(m["time_s"]) and {"precision", "recall"} <= set(m["trust"])
+    assert (tmp_path / "align_bench.png").stat().st_size > 5_000
+
+
+def _manifest(d: Path, sc, tmp_path: Path) -> Path:
+    lines = [
+        {"id": "ok", "cloud": str(d / "scene.pcd"), "template": "valve", "hint": str(d / "hint.json"),
+         "gt": str(d / "gt.json")},
+        {"id": "inline", "cloud": str(d / "scene.pcd"), "template": "valve",
+         "hint": sc.T_cam_obj.to_dict("cam", "obj")},
+        {"id": "missing", "cloud": str(d / "nope.pcd"), "template": "valve", "hint": str(d / "hint.json")},
+    ]
+    m = tmp_path / "manifest.jsonl"
+    m.write_text("\n".join(json.dumps(x) for x in lines) + "\n{not json\n")
+    return m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("executor, workers", [("local", 2), ("dask", 2)])
+def test_eval_align_executors(scene_files, tmp_path, executor, workers):
+    from alignment.evaluate import evaluate_manifest
+
+    d, sc = scene_files
+    m = _manifest(d, sc, tmp_path)
+    s = evaluate_manifest(m, tmp_path / "out", executor=executor, workers=workers)
+    res = [json.loads(l) for l in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
+    assert [r.get("id") for r in res] == ["ok", "inline", "missing", None]
+    assert "error" not in res[0] and res[0]["success"] is True
+    assert "error" not in res[1]
+    assert "error" in res[2] and "nope.pcd" in res[2]["error"]
+    assert "error" in res[3]
+    assert s["items"] == 4 and s["errors"] == 2 and s["with_gt"] == 1 and s["success_rate"] == 1.0
+    assert s["executor"] == executor
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == s

@@ -1,0 +1,144 @@
+"""snap(): known-answer snaps on synthetic scenes (apply a known perturbation, recover the true pose), every
+method runs, and bad inputs give clear typed errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from alignment import AlignmentResult, snap
+from alignment.errors import AlignmentError, HintError, ObjectNotInViewError, TemplateError
+from alignment.templates import get_template
+from geometry import Transform, symmetric_pose_error
+
+
+@pytest.fixture(scope="module")
+def valve_scene():
+    from datasets.synthetic import make_scene
+
+    return make_scene("valve", 11, n_distractors=1, background="wall")
+
+
+def _perturb(T: Transform, t_m, rotvec_rad) -> Transform:
+    return Transform(T.rotation, T.translation + np.asarray(t_m)) @ Transform.from_rotvec(rotvec_rad)
+
+
+@pytest.mark.slow
+def test_default_recovers_a_valve_from_a_known_perturbation(valve_scene):
+    """The hint is 4 cm and 8 degrees off (E = 12 units, the 'poor' bin); the snap must land within the seed's
+    success criterion (symmetry-aware E < 0.3) and be trusted."""
+    sc = valve_scene
+    t = get_template("valve")
+    hint = _perturb(sc.T_cam_obj, [0.03, -0.02, 0.0165], np.radians(8.0) * np.array([0.6, 0.0, 0.8]))
+    before = symmetric_pose_error(hint, sc.T_cam_obj, t.symmetry)
+    assert before.e > 10
+    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
+    assert isinstance(r, AlignmentResult)
+    err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
+    assert err.et_cm < 0.3 and err.eq_deg < 0.5, err
+    assert r.fitness > 0.9 and r.inlier_rmse < 0.005
+    assert 0.0 <= r.confidence <= 1.0 and r.trusted
+    d = r.to_dict()
+    for k in ("T_cam_obj", "fitness", "inlier_rmse", "iterations", "time_s", "trusted", "confidence", "method"):
+        assert k in d
+    assert d["T_cam_obj"]["parent"] == "cam" and d["T_cam_obj"]["child"] == "obj"
+    assert Transform.from_quat(d["T_cam_obj"]["quaternion_xyzw"], d["T_cam_obj"]["translation_m"]).almost_equal(
+        r.T_cam_obj, atol_m=1e-9, atol_rad=1e-9)
+
+
+@pytest.mark.slow
+def test_symmetric_answer_is_accepted_for_the_valve(valve_scene):
+    """Starting 120 degrees (one symmetry step) away is the same valve: the snap stays on a symmetric copy."""
+    sc = valve_scene
+    t = get_template("valve")
+    hint = _perturb(sc.T_cam_obj, [0.01, 0.0, 0.0], [0.0, 0.0, np.radians(120.0 + 3.0)])
+    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics)
+    assert symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e < 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["baseline", "kiss"])
+def test_other_methods_run_and_improve_a_small_guess(valve_scene, method):
+    sc = valve_scene
+    t = get_template("valve")
+    hint = _perturb(sc.T_cam_obj, [0.015, 0.0, 0.0], [0.0, np.radians(3.0), 0.0])
+    r = snap(sc.cloud, t, hint, method=method, intrinsics=sc.intrinsics)
+    assert r.method == method and r.iterations > 0
+    before = symmetric_pose_error(hint, sc.T_cam_obj, t.symmetry).e
+    after = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e
+    assert after < before
+
+
+def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
+    """The verification must catch what fitness alone does not: the valve template pushed 5 cm into the wall
+    behind the real valve still has inliers (the wall is there) but the camera sees the real wheel in front of
+    it; a pose floating in free space in front of the wall has the camera seeing *through* it."""
+    from alignment.snap import SnapParams, _Context, _renderer
+    from alignment.preprocess import prepare_scene
+
+    sc = valve_scene
+    t = get_template("valve")
+    p = SnapParams()
+    prep = prepare_scene(sc.cloud.points, sc.T_cam_obj, template_radius_m=t.radius_m, template_extents_m=t.extents_m,
+                         crop_margin_m=p.crop_margin_m, voxel_m=p.voxel_m, remove_plane=True,
+                         plane_distance_m=p.plane_distance_m, min_crop_points=p.min_crop_points)
+    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
+    good = ctx.features(sc.T_cam_obj)
+    floating = ctx.features(_perturb(sc.T_cam_obj, [0.0, 0.18, 0.0], [0.0, 0.0, 0.0]))  # beside the valve
+    assert good.free_space < 0.05 and good.score > 0.6
+    assert floating.free_space > 0.3 and floating.score < good.score - 0.5
+
+
+def test_empty_crop_is_object_not_in_view(valve_scene):
+    sc = valve_scene
+    far = Transform.from_translation(sc.T_cam_obj.translation + np.array([5.0, 0.0, 0.0]))
+    with pytest.raises(ObjectNotInViewError, match="not in view"):
+        snap(sc.cloud, get_template("valve"), far)
+
+
+@pytest.mark.parametrize(
+    "hint, match",
+    [
+        (np.full((4, 4), np.nan), "NaN"),
+        (np.diag([2.0, 2.0, 2.0, 1.0]), "rigid"),
+        (np.diag([1.0, 1.0, -1.0, 1.0]), "rigid"),
+        (np.eye(3), "4x4"),
+    ],
+)
+def test_bad_hint_is_a_hint_error(valve_scene, hint, match):
+    with pytest.raises(HintError, match=match):
+        snap(valve_scene.cloud, get_template("valve"), hint)
+
+
+def test_hint_behind_camera_and_bad_cloud_and_method(valve_scene):
+    t = get_template("valve")
+    with pytest.raises(HintError, match="behind"):
+        snap(valve_scene.cloud, t, Transform.from_translation([0.0, 0.0, -1.0]))
+    with pytest.raises(AlignmentError, match="no finite"):
+        snap(np.full((10, 3), np.nan), t, valve_scene.T_cam_obj)
+    with pytest.raises(AlignmentError, match="shape"):
+        snap(np.zeros((10, 2)), t, valve_scene.T_cam_obj)
+    with pytest.raises(AlignmentError, match="unknown alignment method"):
+        snap(valve_scene.cloud, t, valve_scene.T_cam_obj, method="magic")  # type: ignore[arg-type]
+    with pytest.raises(TemplateError):
+        snap(valve_scene.cloud, "/nonexistent/part.stl", valve_scene.T_cam_obj)
+
+
+def test_translation_search_finds_a_known_offset(valve_scene):
+    """The FFT occupancy cross-correlation (hypotheses for large guess errors) recovers a 19 cm shift to within
+    the ICP capture range."""
+    from alignment.preprocess import prepare_scene
+    from alignment.snap import SnapParams, _Context, _renderer, translation_peaks
+
+    sc = valve_scene
+    t = get_template("valve")
+    p = SnapParams()
+    off = np.array([0.15, -0.10, 0.05])
+    hint = Transform(sc.T_cam_obj.rotation, sc.T_cam_obj.translation + off)
+    prep = prepare_scene(sc.cloud.points, hint, template_radius_m=t.radius_m, template_extents_m=t.extents_m,
+                         crop_margin_m=p.crop_margin_m, voxel_m=p.voxel_m, remove_plane=True,
+                         plane_distance_m=p.plane_distance_m, min_crop_points=p.min_crop_points)
+    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
+    peaks = translation_peaks(ctx, hint, n_peaks=3)
+    best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
+    assert best < 0.04
