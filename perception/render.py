@@ -21,7 +21,8 @@ from .errors import PerceptionError
 from .markers import get_dictionary
 from .objects import BoardSpec, ObjectModel
 
-__all__ = ["PlanarTexture", "Degradation", "object_texture", "board_texture", "render", "degrade", "marker_visibility"]
+__all__ = ["PlanarTexture", "Degradation", "object_texture", "board_texture", "render", "degrade", "marker_visibility",
+           "render_sequence", "write_sequence"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,3 +265,49 @@ def marker_visibility(obj: ObjectModel, T_cam_obj: Transform, camera: CameraMode
             cov |= (puv[:, 0] >= x0) & (puv[:, 0] < x1) & (puv[:, 1] >= y0) & (puv[:, 1] < y1)
         out.append({"id": m.id, "side_px": side, "view_angle_deg": ang, "in_image": inside, "occluded": float(cov.mean())})
     return out
+
+
+def render_sequence(
+    tex: PlanarTexture,
+    poses: Sequence[Transform],
+    camera: CameraModel,
+    rng: np.random.Generator,
+    *,
+    degradation: Degradation | None = None,
+    background: np.ndarray | int = 128,
+    fps: float = 30.0,
+    motion_blur: bool = True,
+) -> list[np.ndarray]:
+    """Rendered, degraded frames (height, width) uint8 of a plane moving through ``poses`` (``T_cam_plane``, one
+    per frame at ``fps``). Motion blur follows the image-space speed of the plane origin over a third of a frame."""
+    d0 = degradation or Degradation()
+    out = []
+    prev = None
+    for T in poses:
+        mb, ang = 0.0, 0.0
+        if motion_blur and prev is not None:
+            duv = camera.project(T.translation[None])[0] - camera.project(prev.translation[None])[0]
+            mb, ang = float(np.linalg.norm(duv) / 3.0), float(np.arctan2(duv[1], duv[0]))
+        prev = T
+        d = Degradation(**{**d0.__dict__, "motion_blur_px": mb, "motion_angle_rad": ang})
+        out.append(degrade(render(tex, T, camera, background=background), d, rng))
+    return out
+
+
+def write_sequence(folder, frames: Sequence[np.ndarray], poses: Sequence[Transform], *, fps: float = 30.0) -> None:
+    """Write ``frame_NNNNNN.png`` images and ``ground_truth.csv`` (``frame,t,x,y,z,qx,qy,qz,qw``: ``T_cam_obj``)."""
+    import cv2
+    from pathlib import Path
+
+    if len(frames) != len(poses):
+        raise PerceptionError(f"{len(frames)} frames but {len(poses)} poses")
+    f = Path(folder)
+    f.mkdir(parents=True, exist_ok=True)
+    lines = ["frame,t,x,y,z,qx,qy,qz,qw"]
+    for i, (img, T) in enumerate(zip(frames, poses)):
+        cv2.imwrite(str(f / f"frame_{i:06d}.png"), img)
+        q = T.quat_xyzw
+        lines.append(",".join([str(i), f"{i / fps:.9g}"] + [f"{v:.9g}" for v in (*T.translation, *q)]))
+    tmp = f / ".ground_truth.csv.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(f / "ground_truth.csv")

@@ -40,17 +40,18 @@ def _run_main(monkeypatch, capsys, args):
 
 @pytest.fixture
 def track_inputs(tmp_path, cam600, board30_texture):
+    from perception.render import render_sequence, write_sequence
+
     rng = np.random.default_rng(5)
     imgs = tmp_path / "imgs"
-    imgs.mkdir()
-    truth = []
-    for k in range(20):
-        T = view_pose(0.55 + 0.005 * k, 0.01, 0.0, np.radians(25), 0.4, 0.2 + 0.01 * k)
-        truth.append(T)
-        img = degrade(render(board30_texture, T, cam600, background=100), Degradation(blur_sigma_px=0.5, noise_std=2), rng)
-        if k in (8, 9):  # the object leaves the view for two frames
-            img = np.full_like(img, 100)
-        cv2.imwrite(str(imgs / f"f{k:03d}.png"), img)
+    truth = [view_pose(0.55 + 0.005 * k, 0.01, 0.0, np.radians(25), 0.4, 0.2 + 0.01 * k) for k in range(20)]
+    frames = render_sequence(board30_texture, truth, cam600, rng, background=100,
+                             degradation=Degradation(blur_sigma_px=0.5, noise_std=2))
+    frames[8] = frames[9] = np.full_like(frames[0], 100)  # the object leaves the view for two frames
+    write_sequence(imgs, frames, truth, fps=10)
+    gt = list(csv.DictReader((imgs / "ground_truth.csv").open()))
+    (imgs / "ground_truth.csv").unlink()
+    assert len(gt) == 20 and float(gt[5]["x"]) == pytest.approx(truth[5].translation[0], abs=1e-8)
     cam = write_camera_file(tmp_path / "cam.yml", cam600)
     obj = tmp_path / "obj.yml"
     obj.write_text(OBJ_YAML)
@@ -122,7 +123,7 @@ def test_track_video(track_inputs):
     w = cv2.VideoWriter(str(vid), cv2.VideoWriter_fourcc(*"MJPG"), 15.0, (640, 480))
     if not w.isOpened():
         pytest.skip("no video writer in this OpenCV build")
-    for p in sorted(imgs.glob("*.png")):
+    for p in sorted(imgs.glob("frame_*.png")):
         w.write(cv2.imread(str(p)))
     w.release()
     r = runner.invoke(app, ["track", "--video", str(vid), "--camera", str(cam), "--object", str(obj),
