@@ -169,8 +169,11 @@ def _valve() -> tuple[trimesh.Trimesh, ObjectSpec]:
     d = VALVE
     parts = [trimesh.creation.torus(d.rim_radius_m, d.rim_tube_radius_m, major_sections=64, minor_sections=16)]
     parts.append(_cylinder(d.hub_radius_m, (0, 0, -d.hub_length_m / 2), (0, 0, d.hub_length_m / 2), 32))
-    # Spokes start inside the hub and end inside the rim tube, so no gap shows at either joint.
-    r0, r1 = 0.6 * d.hub_radius_m, d.rim_radius_m - 0.5 * d.rim_tube_radius_m
+    # Spokes start just inside the hub and end just inside the rim tube: the whole end cap is inside the solid
+    # (no gap shows), while as little spoke surface as possible is buried (it would be sampled as interior).
+    rs = d.spoke_radius_m
+    r0 = np.sqrt(d.hub_radius_m**2 - rs**2) - 5e-4
+    r1 = d.rim_radius_m - np.sqrt(d.rim_tube_radius_m**2 - rs**2) + 5e-4
     for k in range(d.n_spokes):
         a = 2.0 * np.pi * k / d.n_spokes
         u = np.array([np.cos(a), np.sin(a), 0.0])
