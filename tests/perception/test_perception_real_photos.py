@@ -62,3 +62,17 @@ def test_calibration_within_two_percent_of_supplied_focal_lengths(aruco_tutorial
     assert abs(res.camera.fx / ref.fx - 1) < 0.02
     assert abs(res.camera.fy / ref.fy - 1) < 0.02
     assert abs(res.camera.K[0, 2] - ref.K[0, 2]) < 10 and abs(res.camera.K[1, 2] - ref.K[1, 2]) < 10
+
+
+def test_grid_board_object_with_custom_dictionary(aruco_tutorial):
+    from perception.objects import object_from_dict
+
+    obj = object_from_dict({"name": "gb", "board": {"type": "grid", "markers_x": 5, "markers_y": 7,
+                                                     "marker_length_m": 0.1, "marker_separation_m": 0.01,
+                                                     "dictionary": str(aruco_tutorial / "tutorial_dict.yml")}})
+    assert len(obj.markers) == 35
+    img = read_image(aruco_tutorial / "gboriginal.png")
+    cam = read_camera_file(aruco_tutorial / "tutorial_camera_params.yml")
+    est = ObjectPoseEstimator(obj, cam).estimate(MarkerDetector(obj.dictionary).detect(img), img)
+    # SOURCE.md: the board geometry and these intrinsics are only roughly consistent (3.9 px RMS at l=100, s=10)
+    assert est.n_markers == 35 and est.T_cam_obj.translation[2] > 0 and est.rms_px < 6.0
