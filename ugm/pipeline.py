@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib
 import time
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
@@ -43,6 +44,7 @@ __all__ = [
     "capture_valve",
     "recapture",
     "simulate_hint",
+    "pose_error_dict",
     "snap_valve",
     "valve_spec",
     "plan_turn",
@@ -104,9 +106,11 @@ def _need(stage: str, module: str, *names: str) -> Any:
         raise StageUnavailable(stage, f"cannot import {module} ({e})") from None
     out = []
     for n in names:
-        if not hasattr(mod, n):
+        obj = getattr(mod, n, None)
+        # a submodule of the same name (e.g. alignment.snap before alignment exports snap()) is not the API
+        if obj is None or isinstance(obj, types.ModuleType):
             raise StageUnavailable(stage, f"{module}.{n} does not exist yet")
-        out.append(getattr(mod, n))
+        out.append(obj)
     return out[0] if len(out) == 1 else tuple(out)
 
 
@@ -358,7 +362,7 @@ def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture
     )
     pts, pix = depth_to_points(depth, first.intrinsics)
     labels = (idx.reshape(-1)[pix] == 0).astype(np.int32)  # 1 = the valve, 0 = background
-    from datasets import Cloud
+    from datasets.types import Cloud
 
     cloud = Cloud(pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam",
                   source=f"recapture:valve:{seed}")
@@ -402,24 +406,25 @@ def _valve_symmetry():
         return None
 
 
-def snap_valve(cloud: Any, T_cam_obj_hint: Transform, *, method: str = "default") -> Any:
-    """``alignment.snap`` of the ``valve`` template from the hint; returns its ``AlignmentResult``."""
-    snap = _need("snap", "alignment", "snap")
+def snap_valve(
+    cloud: Any, T_cam_obj_hint: Transform, *, method: str = "default", intrinsics: Any = None, seed: int = 0
+) -> Any:
+    """``alignment.snap`` of the ``valve`` template from the hint; returns its ``AlignmentResult``.
+
+    cloud : datasets.Cloud in frame ``cam``; intrinsics : the camera that took it (visibility, free space)."""
+    snap = _need("snap", "alignment.snap", "snap")
     get_template = _need("snap", "alignment.templates", "get_template")
-    return snap(cloud, get_template("valve"), T_cam_obj_hint, method=method)
+    kwargs: dict[str, Any] = {"method": method, "seed": int(seed)}
+    if intrinsics is not None:
+        kwargs["intrinsics"] = intrinsics
+    return snap(cloud, get_template("valve"), T_cam_obj_hint, **kwargs)
 
 
 def valve_spec() -> Any:
-    """The planner's ``ValveSpec`` built from the ``valve`` template, through the planning CLI's own helper."""
-    mod = importlib.import_module("ugm.cli.planning")
-    for name in ("valve_spec_from_template", "valve_spec_from_template_name", "_valve_spec_from_template"):
-        fn = getattr(mod, name, None)
-        if fn is not None:
-            try:
-                return fn("valve")
-            except TypeError:
-                return fn()
-    raise StageUnavailable("plan", "ugm.cli.planning has no ValveSpec-from-template helper yet")
+    """The planner's ``ValveSpec`` built from the ``valve`` template, through the planning CLI's own helper
+    (``ugm.cli.planning.valve_spec_from_template``; planning itself never imports alignment)."""
+    helper = _need("plan", "ugm.cli.planning", "valve_spec_from_template")
+    return helper("valve")
 
 
 def plan_turn(
@@ -472,8 +477,12 @@ def stage_availability() -> dict[str, str]:
     """For each stage: ``"ok"`` when its package provides what the pipeline calls, else why not (cheap probe)."""
     probes: dict[str, list[tuple[str, str]]] = {
         "capture": [("datasets.synthetic", "make_scene"), ("datasets.synthetic", "render_depth")],
-        "snap": [("alignment", "snap"), ("alignment.templates", "get_template")],
-        "plan": [("planning.robots", "load_robot"), ("planning.tasks.valve", "plan_valve")],
+        "snap": [("alignment.snap", "snap"), ("alignment.templates", "get_template")],
+        "plan": [
+            ("planning.robots", "load_robot"),
+            ("planning.tasks.valve", "plan_valve"),
+            ("ugm.cli.planning", "valve_spec_from_template"),
+        ],
         "library": [("monitoring", "grow_library")],
         "execute": [("monitoring", "execute_plan")],
         "monitor": [("monitoring", "OnlineMonitor")],
@@ -759,7 +768,8 @@ def _run_case(
             # 2. snap with its trust check
             res = clock.run(
                 "snap",
-                lambda: snap_valve(cap.cloud, hint, method=snap_method),
+                lambda: snap_valve(cap.cloud, hint, method=snap_method, intrinsics=cap.intrinsics,
+                                   seed=_derived_seed(seed, 500 + case_index, k)),
                 detail=lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
             )
             a["snap"] = res.to_dict()

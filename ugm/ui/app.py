@@ -110,7 +110,7 @@ class OperatorUI:
         library_path: Path | None = None,
         hint_error_cm: float = 3.0,
         hint_error_deg: float = 8.0,
-        max_points: int = 60_000,
+        max_points: int = 30_000,
         seed: int = 0,
     ) -> None:
         keys = tuple(k for k in api_keys if k)
@@ -160,6 +160,10 @@ class OperatorUI:
 
         self.server = viser.ViserServer(host=self.host, port=self._port_req, verbose=False)
         self.server.gui.configure_theme(control_width="large")
+        # the viewer starts beside the robot, looking at the space between the robot and the valve
+        T_true = self.T_base_cam @ self.capture.T_cam_obj
+        self.server.initial_camera.position = (0.05, -0.95, 0.95)
+        self.server.initial_camera.look_at = tuple(0.6 * T_true.translation + np.array([0.0, 0.0, 0.1]))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(lambda c: self.sessions.pop(c.client_id, None))
         return self.port
@@ -193,6 +197,15 @@ class OperatorUI:
 
     # ------------------------------------------------------------------ per client
     def _on_connect(self, client) -> None:
+        try:
+            self._connect(client)
+        except Exception as e:  # viser swallows callback errors: say what went wrong on the page and the log
+            import logging
+
+            logging.getLogger("ugm.ui").exception("building the operator page failed")
+            client.gui.add_markdown(f"**ugm operator**: the page could not be built: {type(e).__name__}: {e}")
+
+    def _connect(self, client) -> None:
         if not self._keys:
             self._build(client)
             return
@@ -206,8 +219,15 @@ class OperatorUI:
             given = key.value.encode()
             if any(hmac.compare_digest(given, k.encode()) for k in self._keys):
                 for h in (note, key, unlock):
-                    h.remove()
-                self._build(client)
+                    h.visible = False
+                try:
+                    self._build(client)
+                    client.flush()  # send the page now, not at the next batching window
+                except Exception as e:
+                    import logging
+
+                    logging.getLogger("ugm.ui").exception("building the operator page failed")
+                    client.gui.add_markdown(f"**ugm operator**: the page could not be built: {type(e).__name__}: {e}")
             else:
                 note.content = "**ugm operator**: wrong key."
 
@@ -218,10 +238,15 @@ class OperatorUI:
         )
         self.sessions[client.client_id] = session
         scene, gui = client.scene, client.gui
+        gui.add_markdown("### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the "
+                         "ghost, **Confirm**.")
+        status = gui.add_markdown("**status:** ready: hint placed (orange)")
+        b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
+        b_plan = gui.add_button("Plan", disabled=True, hint="plan the valve turn; preview it as a ghost robot")
+        b_confirm = gui.add_button("Confirm", disabled=True, color="green",
+                                   hint="execute the previewed plan (simulation) with the monitor watching")
+        details = gui.add_markdown("")
         scene.set_up_direction("+z")
-        T_true = session.T_base_obj_true
-        client.camera.position = tuple(np.array([-0.55, -1.05, 1.05]))
-        client.camera.look_at = tuple(0.5 * T_true.translation + np.array([0.05, 0.0, 0.0]))
 
         scene.add_frame("/base", axes_length=0.15, axes_radius=0.006)
         scene.add_frame("/camera", axes_length=0.08, axes_radius=0.004, position=self.T_base_cam.translation,
@@ -237,14 +262,6 @@ class OperatorUI:
         if self._robot_meshes is not None:
             self._set_robot(robot_handles, self._robot_meshes.robot.home)
 
-        gui.add_markdown("### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the "
-                         "ghost, **Confirm**.")
-        status = gui.add_markdown("**status:** ready: hint placed (orange)")
-        b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
-        b_plan = gui.add_button("Plan", disabled=True, hint="plan the valve turn; preview it as a ghost robot")
-        b_confirm = gui.add_button("Confirm", disabled=True, color="green",
-                                   hint="execute the previewed plan (simulation) with the monitor watching")
-        details = gui.add_markdown("")
         state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
 
         def set_status(text: str) -> None:
@@ -347,8 +364,10 @@ class OperatorUI:
         if self._robot_meshes is None:
             return []
         return [
+            # toon shading: the standard (PBR) material takes ~30 s to compile under software WebGL (SwiftShader,
+            # measured in headless chromium here) and freezes the page meanwhile; toon3 takes ~1 s
             scene.add_mesh_simple(f"{root}/{lm.name}", lm.vertices, lm.faces, color=colour, opacity=opacity,
-                                  cast_shadow=False, receive_shadow=False)
+                                  material="toon3", cast_shadow=False, receive_shadow=False)
             for lm in self._robot_meshes.links
         ]
 

@@ -118,7 +118,8 @@ class OperatorSession:
             self.plan = None
             T_cam_obj_hint = self.T_base_cam.inverse() @ self.T_base_obj_hint
             t0 = time.perf_counter()
-            res = snap_valve(self.capture.cloud, T_cam_obj_hint, method=self.snap_method)
+            res = snap_valve(self.capture.cloud, T_cam_obj_hint, method=self.snap_method,
+                             intrinsics=self.capture.intrinsics, seed=self.seed)
             dt = time.perf_counter() - t0
             T_base_obj = self.T_base_cam @ res.T_cam_obj
             view = SnapView(
