@@ -101,10 +101,21 @@ def shortcut(validity, path: np.ndarray, rng: np.random.Generator, *, iterations
     return np.asarray(path)
 
 
-def _ompl_quiet():
+_OMPL_SEEDED = False
+#: Wall times of the last OMPL free search (solve_s, simplify_s, shortcut_s): diagnostics for the benchmark notes.
+LAST_FREE_STATS: dict[str, float] = {}
+
+
+def _ompl_quiet(seed: int) -> None:
+    """Quiet OMPL's log and seed its global RNG. OMPL accepts one seed per process (a later setSeed only logs
+    an error), so the first query seeds it; a run of queries in one process is then reproducible in order."""
+    global _OMPL_SEEDED
     from ompl import util as ou
 
     ou.setLogLevel(ou.LOG_ERROR)
+    if not _OMPL_SEEDED:
+        ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+        _OMPL_SEEDED = True
 
 
 def plan_free(
@@ -117,13 +128,19 @@ def plan_free(
     budget_s: float = 5.0,
     seed: int = 0,
     resolution_rad: float = DEFAULT_RESOLUTION_RAD,
+    search_resolution_rad: float = np.deg2rad(2.0),
+    range_rad: float = 1.0,
     simplify: bool = True,
 ) -> np.ndarray:
     """A collision-free joint path q_start -> q_goal, (K, J); raises :class:`PlanningFailed` within ``budget_s``.
 
     The straight motion is tried first (often valid near the task); otherwise OMPL ``planner`` searches in the
-    joint box with motions checked every ``resolution_rad``, then the path is simplified (OMPL's simplifier,
-    then random shortcuts) and re-checked densely.
+    joint box (extension range ``range_rad``, motions checked every ``search_resolution_rad``), the path is
+    simplified (random shortcuts on a bounded share of the budget; OMPL's simplifier overran its limit) and re-checked
+    every ``resolution_rad``; if that dense check fails the search is repeated at ``resolution_rad``.
+    Why: with OMPL's default range (a fifth of the joint box diagonal, ~5 rad on PR2) every failed extension
+    costs hundreds of checks; a 1 rad range and a 2 degree search step cut the PR2 approach from 5-7 s to
+    well under a second on the failing benchmark samples (docs/planning.md).
     """
     q_start = robot.check_q(q_start, "q_start")
     q_goal = robot.check_q(q_goal, "q_goal")
@@ -137,12 +154,22 @@ def plan_free(
     if segment_valid(validity, q_start, q_goal, resolution_rad):
         return np.stack([q_start, q_goal])
 
+    for res in (max(search_resolution_rad, resolution_rad), resolution_rad):
+        path = _ompl_search(robot, validity, q_start, q_goal, planner=planner, t0=t0, budget_s=budget_s, seed=seed,
+                            search_resolution_rad=res, range_rad=range_rad, simplify=simplify)
+        if path_valid(validity, path, resolution_rad):
+            return path
+        if res <= resolution_rad:
+            break
+    raise PlanningFailed("free motion: the simplified path failed the dense re-check")
+
+
+def _ompl_search(robot, validity, q_start, q_goal, *, planner, t0, budget_s, seed, search_resolution_rad, range_rad,
+                 simplify) -> np.ndarray:
     from ompl import base as ob
     from ompl import geometric as og
-    from ompl import util as ou
 
-    _ompl_quiet()
-    ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+    _ompl_quiet(seed)
     n = robot.n_joints
     space = ob.RealVectorStateSpace(n)
     bounds = ob.RealVectorBounds(n)
@@ -160,30 +187,35 @@ def plan_free(
 
     ss.setStateValidityChecker(ok)
     si = ss.getSpaceInformation()
-    # OMPL checks motions by L2 distance; an L2 step of resolution_rad bounds every joint's step by it.
-    si.setStateValidityCheckingResolution(float(resolution_rad / space.getMaximumExtent()))
+    # OMPL checks motions by L2 distance; an L2 step of the resolution bounds every joint's step by it.
+    si.setStateValidityCheckingResolution(float(search_resolution_rad / space.getMaximumExtent()))
     start, goal = space.allocState(), space.allocState()
     for i in range(n):
         start[i] = float(q_start[i])
         goal[i] = float(q_goal[i])
     ss.setStartAndGoalStates(start, goal)
     pl = getattr(og, planner)(si)
+    if hasattr(pl, "setRange"):
+        pl.setRange(float(range_rad))
     ss.setPlanner(pl)
     remaining = budget_s - (time.perf_counter() - t0)
-    if remaining <= 0:
+    if remaining <= 0.05:
         raise PlanningFailed("free motion: no time left in the budget")
-    status = ss.solve(float(remaining) * 0.8)
+    ts = time.perf_counter()
+    status = ss.solve(float(remaining) * 0.7)
+    LAST_FREE_STATS["solve_s"] = time.perf_counter() - ts
     if not ss.haveExactSolutionPath():
         raise PlanningFailed(f"free motion: {planner} found no path within {budget_s:.1f} s ({status})")
-    if simplify:
-        ss.simplifySolution(max(0.01, 0.3 * (budget_s - (time.perf_counter() - t0))))
+    # OMPL's simplifySolution overran its time limit (1-3 s on PR2 for a 0.1-0.2 s search: its smoothing passes
+    # check many motions), so the path is simplified here, within a bounded share of the budget.
     p = ss.getSolutionPath()
     path = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
-    rng = np.random.default_rng(seed)
-    if simplify:
-        path = shortcut(validity, path, rng, deadline=t0 + budget_s)
-    if not path_valid(validity, path, resolution_rad):
-        raise PlanningFailed("free motion: the simplified path failed the dense re-check")
+    left = budget_s - (time.perf_counter() - t0)
+    ts = time.perf_counter()
+    if simplify and left > 0.1:
+        path = shortcut(validity, path, np.random.default_rng(seed), iterations=60,
+                        deadline=time.perf_counter() + min(0.3, 0.3 * left), max_step_rad=search_resolution_rad)
+    LAST_FREE_STATS["shortcut_s"] = time.perf_counter() - ts
     return path
 
 
@@ -353,8 +385,7 @@ def plan_ompl_projected(
     from ompl import geometric as og
     from ompl import util as ou
 
-    _ompl_quiet()
-    ou.RNG.setSeed(int(seed) % (2**31 - 1) + 1)
+    _ompl_quiet(seed)
     n = robot.n_joints
     m = constraints.dim
     cs = constraints
