@@ -31,3 +31,4 @@ def serve(
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add this capability's commands to the root app and the `bench` group."""
     app.command("serve")(serve)
+    __import__("ugm.cli.service_bench", fromlist=["register"]).register(app, bench_app)  # ugm bench service

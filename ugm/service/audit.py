@@ -98,3 +98,67 @@ def read_audit(path: str | Path) -> Iterator[dict]:
                 yield json.loads(raw)
             except json.JSONDecodeError:
                 log.warning("audit log %s: line %d is not valid JSON (torn write?); skipped", path, i)
+
+
+def _small(v: Any, limit: int = 600) -> Any:
+    """``v`` if its JSON is short, else a note (audit records stay small: no arrays)."""
+    try:
+        text = json.dumps(v, default=_default)
+    except (TypeError, ValueError):
+        return "<unserialisable>"
+    return v if len(text) <= limit else f"<{len(text)} bytes omitted>"
+
+
+class AuditRoutesMiddleware:
+    """Audit records for routes of other modules, taken from their JSON answers.
+
+    ``routes`` maps ``(method, route template)`` to an action, e.g. ``("POST",
+    "/v1/monitor/sessions/{session_id}/close") -> "verdict"``. The record holds the path parameters, the status
+    and the answer's small fields. Answers are passed through unchanged.
+    """
+
+    def __init__(self, app, audit: AuditLog, routes: dict[tuple[str, str], str], max_body: int = 65536) -> None:
+        self.app = app
+        self.audit = audit
+        self.routes = routes
+        self.max_body = max_body
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or scope.get("method") != "POST":
+            await self.app(scope, receive, send)
+            return
+        status = 0
+        chunks: list[bytes] = []
+        size = 0
+
+        async def capture(msg) -> None:
+            nonlocal status, size
+            if msg["type"] == "http.response.start":
+                status = msg["status"]
+            elif msg["type"] == "http.response.body" and size <= self.max_body:
+                body = msg.get("body", b"")
+                size += len(body)
+                chunks.append(body)
+            await send(msg)
+
+        await self.app(scope, receive, capture)
+        route = getattr(scope.get("route"), "path", None)
+        action = self.routes.get((scope["method"], route)) if route else None
+        if action is None:
+            return
+        fields: dict[str, Any] = {"route": route, "status": status, **dict(scope.get("path_params") or {})}
+        if size <= self.max_body:
+            try:
+                answer = json.loads(b"".join(chunks) or b"null")
+            except ValueError:
+                answer = None
+            if isinstance(answer, dict):
+                fields.update({k: _small(v) for k, v in answer.items() if k not in fields})
+        client = scope.get("client")
+        self.audit.record(
+            action,
+            key_id=scope.get("ugm.key_id"),
+            request_id=scope.get("ugm.request_id"),
+            client=f"{client[0]}:{client[1]}" if client else None,
+            **fields,
+        )

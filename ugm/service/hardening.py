@@ -19,7 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import PlainTextResponse
 
-from .audit import AuditLog
+from .audit import AuditLog, AuditRoutesMiddleware
 from .errors import ERROR_RESPONSES, install_error_handlers
 from .limits import BodyLimitMiddleware, HeavyWork, TimeoutMiddleware
 from .logs import AccessMiddleware
@@ -30,6 +30,12 @@ from .store import CloudStore, PlanStore
 __all__ = ["install"]
 
 log = logging.getLogger("ugm.service")
+
+#: Operator actions on the monitoring routes, audited from their answers (the operator routes audit themselves).
+AUDITED_ROUTES = {
+    ("POST", "/v1/monitor/sessions"): "session",
+    ("POST", "/v1/monitor/sessions/{session_id}/close"): "verdict",
+}
 
 
 def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) -> FastAPI:
@@ -60,6 +66,7 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
     # Middleware: the last added is the outermost.
     app.add_middleware(TimeoutMiddleware, timeout_s=cfg.request_timeout_s)
     app.add_middleware(BodyLimitMiddleware, max_bytes=cfg.max_body_bytes)
+    app.add_middleware(AuditRoutesMiddleware, audit=app.state.audit, routes=AUDITED_ROUTES)
     app.add_middleware(ApiKeyMiddleware, keys=keys)
     app.add_middleware(AccessMiddleware, metrics=metrics)
     install_error_handlers(app)

@@ -1,0 +1,573 @@
+"""``ugm bench service``: three bounded runs against a real server process on loopback.
+
+1. **load** — ``clients`` concurrent clients for ``duration_s``: most stream monitor samples (a library execution
+   replayed at 50 Hz, ``samples_per_post`` samples per post) and ``align_clients`` make alignment calls on a
+   synthetic valve scene. ``errors`` counts responses other than 2xx and deliberate 503s (the heavy queue
+   refusing, with Retry-After, which align clients honour) plus transport failures. ``monitor_p95_ms`` is the
+   p95 latency of the sample posts sent while at least one alignment was in flight.
+2. **fuzz** — schemathesis over the served OpenAPI schema (seeded, bounded by examples per operation and a time
+   budget). ``server_errors`` = responses with status 500; ``schema_violations`` = failures of the response
+   conformance checks (status code, content type, headers, body schema: schemathesis codes ST103-ST111).
+3. **crash** — writers stream executions into the library (session, samples, close with a label) while the
+   server is killed with SIGKILL at a seeded moment; the server is restarted on the same file and every
+   acknowledged record is looked up; SQLite's ``PRAGMA integrity_check`` must say ``ok``.
+
+Every server binds 127.0.0.1 on a free port; the API key is random per run, passed through the environment and
+never written. Outputs: ``service_bench.json`` and ``service_bench.png`` in ``out_dir`` (+ the fuzz reports).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import os
+import secrets
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+__all__ = ["BenchSettings", "ServerProcess", "run_service_bench", "run_load", "run_fuzz", "run_crash"]
+
+Progress = Callable[[str, float, float], None]  # (phase, done, total)
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """Sizes of the three runs (the defaults are the issue's: 50 clients for 60 s)."""
+
+    clients: int = 50
+    align_clients: int = 5
+    duration_s: float = 60.0
+    sample_period_s: float = 0.2  # 10 samples per post at 50 Hz: 5 posts/s per stream
+    samples_per_post: int = 10
+    library_n: int = 12
+    fuzz_max_examples: int = 15
+    fuzz_max_time_s: float = 60.0
+    crash_writers: int = 4
+    crash_kill_after_s: tuple[float, float] = (4.0, 8.0)
+    seed: int = 0
+    heavy_workers: int = 1
+    heavy_queue: int = 2
+
+
+# ============================================================================ server process
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _repo_root() -> Path:
+    import ugm
+
+    return Path(ugm.__file__).resolve().parents[1]
+
+
+@dataclass
+class ServerProcess:
+    """``python -m ugm.service`` on 127.0.0.1 with a config written into ``workdir``."""
+
+    workdir: Path
+    service: dict[str, Any] = field(default_factory=dict)
+    monitoring: dict[str, Any] = field(default_factory=dict)
+    api_key: str = field(default_factory=lambda: secrets.token_urlsafe(24))
+    port: int = field(default_factory=_free_port)
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return {"X-API-Key": self.api_key}
+
+    def start(self, wait_s: float = 90.0) -> "ServerProcess":
+        import httpx
+
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        cfg = {
+            "service": {
+                "host": "127.0.0.1",
+                "port": self.port,
+                "audit_log": str(self.workdir / "audit.jsonl"),
+                **self.service,
+            }
+        }
+        if self.monitoring:
+            cfg["monitoring"] = dict(self.monitoring)
+        cfg_path = self.workdir / "service.yaml"
+        cfg_path.write_text(yaml.safe_dump(cfg))
+        env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
+        env["UGM_API_KEY"] = self.api_key  # through the environment: never on disk
+        env["PYTHONUNBUFFERED"] = "1"
+        # The source tree first (a stale editable install can map a package as a namespace).
+        env["PYTHONPATH"] = os.pathsep.join([str(_repo_root())] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        log = open(self.workdir / "server.log", "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ugm.service", "--config", str(cfg_path)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=self.workdir,
+        )
+        log.close()
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                tail = (self.workdir / "server.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"the server exited with {self.proc.returncode}:\n{tail}")
+            try:
+                if httpx.get(self.url + "/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.kill()
+        raise RuntimeError(f"the server did not answer /health within {wait_s:g} s")
+
+    def stop(self, timeout_s: float = 60.0) -> int | None:
+        """SIGTERM (graceful), then SIGKILL if it does not exit in time."""
+        if self.proc is None or self.proc.poll() is not None:
+            return None if self.proc is None else self.proc.returncode
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return self.kill()
+
+    def kill(self) -> int | None:
+        """SIGKILL: no shutdown code runs."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.kill()
+        return self.proc.wait(30)
+
+
+# ============================================================================ inputs
+
+
+def _scene_npy(seed: int) -> tuple[bytes, dict]:
+    """A synthetic valve scene as NPY bytes and a hint (truth moved by 1.5 cm / 5 degrees)."""
+    from datasets.synthetic.scene import make_scene
+    from geometry import Transform
+
+    scene = make_scene("valve", seed, n_distractors=1)
+    rng = np.random.default_rng([seed, 1])
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    off = rng.normal(size=3)
+    off *= 0.015 / np.linalg.norm(off)
+    hint = Transform.from_rotvec(axis * np.radians(5.0), off) @ scene.T_cam_obj
+    buf = io.BytesIO()
+    np.save(buf, scene.cloud.points.astype(np.float32))
+    return buf.getvalue(), hint.to_dict("cam", "obj")
+
+
+def _library(db: Path, n: int, seed: int, progress: Progress | None, max_n: int = 80) -> list[dict]:
+    """Grow (or reuse) a small valve library holding both outcomes (the monitor needs a 'success' class) and
+    return its executions as replayable streams."""
+    from monitoring.grow import grow_library
+    from monitoring.library import Library
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with Library(db) as lib:
+        while True:
+            grow_library(
+                lib, robot="panda", task="valve", n=n, seed=seed, workers=1,
+                on_progress=(lambda d, t: progress("library", d, t)) if progress else None,
+            )
+            labels = {r.label for r in lib.list(robot="panda", task="valve")}
+            if {"success", "failure"} <= labels or n >= max_n:
+                break
+            n += 8  # the derived seeds make this deterministic: the same library for the same seed
+        return [
+            {"t": r.t, "q": r.q, "channels": list(r.channel_names), "label": r.label}
+            for r in lib.records(robot="panda", task="valve")
+        ]
+
+
+# ============================================================================ clients
+
+
+def _p95(xs: list[float]) -> float | None:
+    return float(np.percentile(xs, 95)) if xs else None
+
+
+def _session_id(body: Any) -> str:
+    for k in ("session_id", "id"):
+        if isinstance(body, dict) and k in body:
+            return str(body[k])
+    raise RuntimeError(f"no session id in {body!r}")
+
+
+def _record_id(body: Any) -> Any:
+    if not isinstance(body, dict):
+        return None
+    for k in ("record_id", "library_id", "added_id"):
+        if body.get(k) is not None:
+            return body[k]
+    rec = body.get("record") or body.get("library_record")
+    if isinstance(rec, dict) and rec.get("id") is not None:
+        return rec["id"]
+    return None
+
+
+class _Stats:
+    def __init__(self) -> None:
+        self.requests = 0
+        self.errors = 0
+        self.deliberate_503 = 0
+        self.latencies_ms: list[float] = []
+        self.sample_ms_during_align: list[float] = []
+        self.sample_ms: list[float] = []
+        self.align_ms: list[float] = []
+        self.align_in_flight = 0
+        self.error_kinds: dict[str, int] = {}
+        self.timeline: list[tuple[float, str, float]] = []  # (t since start, kind, ms)
+
+    def error(self, kind: str) -> None:
+        self.errors += 1
+        self.error_kinds[kind] = self.error_kinds.get(kind, 0) + 1
+
+
+async def _timed(client, stats: _Stats, kind: str, t0: float, method: str, url: str, **kw):
+    start = time.perf_counter()
+    try:
+        r = await client.request(method, url, **kw)
+    except Exception as e:  # transport failures count as errors
+        stats.requests += 1
+        stats.error(f"{kind}:{type(e).__name__}")
+        return None, (time.perf_counter() - start) * 1000.0
+    ms = (time.perf_counter() - start) * 1000.0
+    stats.requests += 1
+    stats.latencies_ms.append(ms)
+    stats.timeline.append((start - t0, kind, ms))
+    if r.status_code == 503 and "retry-after" in r.headers:
+        stats.deliberate_503 += 1
+    elif not 200 <= r.status_code < 300:
+        stats.error(f"{kind}:{r.status_code}")
+    return r, ms
+
+
+async def _monitor_client(i, server, streams, settings, stats, stop_at, t0, *, close_label=None, acked=None):
+    import httpx
+
+    rng = np.random.default_rng([settings.seed, 100 + i])
+    async with httpx.AsyncClient(base_url=server.url, headers=server.headers, timeout=30.0) as c:
+        while time.monotonic() < stop_at:
+            s = streams[int(rng.integers(len(streams)))]
+            r, _ = await _timed(c, stats, "session", t0, "POST", "/v1/monitor/sessions",
+                                json={"robot": "panda", "task": "valve", "channel_names": s["channels"]})
+            if r is None or r.status_code >= 300:
+                await asyncio.sleep(0.5)
+                continue
+            sid = _session_id(r.json())
+            n = len(s["t"])
+            k = settings.samples_per_post
+            # Start at a random phase so the clients do not post in lock-step.
+            await asyncio.sleep(float(rng.uniform(0, settings.sample_period_s)))
+            for a in range(0, n, k):
+                if time.monotonic() >= stop_at:
+                    break
+                tick = time.monotonic()
+                body = {"t": s["t"][a:a + k].tolist(), "q": s["q"][a:a + k].tolist()}
+                during = stats.align_in_flight > 0
+                r, ms = await _timed(c, stats, "sample", t0, "POST", f"/v1/monitor/sessions/{sid}/samples", json=body)
+                if r is not None and r.status_code < 300:
+                    stats.sample_ms.append(ms)
+                    if during or stats.align_in_flight > 0:
+                        stats.sample_ms_during_align.append(ms)
+                await asyncio.sleep(max(0.0, settings.sample_period_s - (time.monotonic() - tick)))
+            payload = {"label": close_label} if close_label else {}
+            r, _ = await _timed(c, stats, "close", t0, "POST", f"/v1/monitor/sessions/{sid}/close", json=payload)
+            if acked is not None and r is not None and r.status_code < 300:
+                rid = _record_id(r.json())
+                if rid is not None:
+                    acked.append(rid)
+
+
+async def _align_client(i, server, cloud: bytes, hint: dict, settings, stats, stop_at, t0):
+    import httpx
+
+    async with httpx.AsyncClient(base_url=server.url, headers=server.headers, timeout=120.0) as c:
+        cloud_id = None
+        while cloud_id is None and time.monotonic() < stop_at:
+            r, _ = await _timed(c, stats, "cloud", t0, "POST", "/v1/clouds?format=npy", content=cloud)
+            if r is not None and r.status_code == 201:
+                cloud_id = r.json()["cloud_id"]
+            else:
+                await asyncio.sleep(_retry_after(r))
+        while time.monotonic() < stop_at:
+            stats.align_in_flight += 1
+            try:
+                r, ms = await _timed(c, stats, "align", t0, "POST", "/v1/align",
+                                     json={"cloud_id": cloud_id, "template": "valve", "hint": hint})
+            finally:
+                stats.align_in_flight -= 1
+            if r is not None and r.status_code == 200:
+                stats.align_ms.append(ms)
+            elif r is not None and r.status_code == 503:
+                await asyncio.sleep(_retry_after(r))
+
+
+def _retry_after(r) -> float:
+    try:
+        return min(5.0, float(r.headers.get("retry-after", 1.0))) if r is not None else 1.0
+    except ValueError:
+        return 1.0
+
+
+# ============================================================================ the three runs
+
+
+def run_load(
+    workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
+) -> dict:
+    """50 clients for 60 s (by default) against one server; see the module docstring."""
+    cloud, hint = _scene_npy(settings.seed)
+    srv = ServerProcess(
+        workdir,
+        service={"heavy_workers": settings.heavy_workers, "heavy_queue": settings.heavy_queue,
+                 "log_level": "warning", "max_connections": 4 * settings.clients},
+        monitoring={"db_path": str(library_db)},
+    ).start()
+    stats = _Stats()
+    try:
+        async def main() -> None:
+            t0 = time.perf_counter()
+            stop_at = time.monotonic() + settings.duration_s
+            n_align = min(settings.align_clients, settings.clients)
+            tasks = [asyncio.create_task(_align_client(i, srv, cloud, hint, settings, stats, stop_at, t0))
+                     for i in range(n_align)]
+            tasks += [asyncio.create_task(_monitor_client(i, srv, streams, settings, stats, stop_at, t0))
+                      for i in range(settings.clients - n_align)]
+            while not all(t.done() for t in tasks):
+                if progress:
+                    progress("load", min(settings.duration_s, time.perf_counter() - t0), settings.duration_s)
+                await asyncio.sleep(0.5)
+            for t in tasks:
+                t.result()
+
+        wall0 = time.perf_counter()
+        asyncio.run(main())
+        wall = time.perf_counter() - wall0
+    finally:
+        srv.stop()
+    return {
+        "clients": settings.clients,
+        "requests": stats.requests,
+        "errors": stats.errors,
+        "rps": round(stats.requests / wall, 1),
+        "p95_ms": _round(_p95(stats.latencies_ms)),
+        "monitor_p95_ms": _round(_p95(stats.sample_ms_during_align)),
+        "_detail": {
+            "duration_s": round(wall, 2),
+            "align_clients": min(settings.align_clients, settings.clients),
+            "deliberate_503": stats.deliberate_503,
+            "error_kinds": stats.error_kinds,
+            "sample_posts": len(stats.sample_ms),
+            "sample_posts_during_align": len(stats.sample_ms_during_align),
+            "monitor_p95_ms_all": _round(_p95(stats.sample_ms)),
+            "monitor_p50_ms": _round(float(np.median(stats.sample_ms)) if stats.sample_ms else None),
+            "align_completed": len(stats.align_ms),
+            "align_p50_ms": _round(float(np.median(stats.align_ms)) if stats.align_ms else None),
+            "timeline": stats.timeline,
+        },
+    }
+
+
+def _round(x: float | None, nd: int = 2) -> float | None:
+    return None if x is None else round(float(x), nd)
+
+
+#: schemathesis failure codes that mean "the response does not match the schema".
+SCHEMA_CODES = {f"ST{c}" for c in range(103, 112)}
+
+
+def run_fuzz(workdir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
+    """schemathesis over the served OpenAPI schema (seeded; bounded by examples per operation and time)."""
+    srv = ServerProcess(
+        workdir,
+        service={"heavy_workers": 1, "heavy_queue": 2, "request_timeout_s": 20.0, "log_level": "warning"},
+        monitoring={"db_path": str(workdir / "fuzz_library.db")},
+    ).start()
+    report = workdir / "schemathesis"
+    try:
+        st = Path(sys.executable).with_name("schemathesis")
+        cmd = [
+            str(st) if st.exists() else "schemathesis", "run", f"{srv.url}/openapi.json",
+            "--header", f"X-API-Key: {srv.api_key}",
+            "--max-examples", str(settings.fuzz_max_examples),
+            "--seed", str(settings.seed),
+            "--max-time", str(int(settings.fuzz_max_time_s)),
+            "--phases", "examples,coverage,fuzzing",
+            "--workers", "1",
+            "--request-timeout", "60",
+            "--report", "json,har", "--report-dir", str(report),
+            "--no-color",
+        ]
+        if progress:
+            progress("fuzz", 0, 1)
+        env = dict(os.environ, SCHEMATHESIS_HOOKS="", NO_COLOR="1")
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env,
+                             timeout=settings.fuzz_max_time_s * 3 + 120)
+        (workdir / "schemathesis.txt").write_text(out.stdout.replace(srv.api_key, "***") + out.stderr.replace(srv.api_key, "***"))
+        if progress:
+            progress("fuzz", 1, 1)
+    finally:
+        srv.stop()
+    js = sorted(report.glob("json-*.json"))
+    har = sorted(report.glob("har-*.json"))
+    if not js or not har:
+        raise RuntimeError(f"schemathesis wrote no report; see {workdir / 'schemathesis.txt'}")
+    run = json.loads(js[-1].read_text())
+    entries = json.loads(har[-1].read_text())["log"]["entries"]
+    statuses: dict[str, int] = {}
+    for e in entries:
+        s = str(e["response"]["status"])
+        statuses[s] = statuses.get(s, 0) + 1
+    failures = run.get("failures", [])
+    return {
+        "cases": int(run["test_cases"]["generated"]),
+        "server_errors": statuses.get("500", 0),
+        "schema_violations": sum(int(f.get("count", 1)) for f in failures if f.get("code") in SCHEMA_CODES),
+        "_detail": {
+            "operations_tested": run["operations"]["tested"],
+            "responses": len(entries),
+            "statuses": dict(sorted(statuses.items())),
+            "other_failures": [
+                {k: f.get(k) for k in ("code", "title", "count", "operations")}
+                for f in failures if f.get("code") not in SCHEMA_CODES
+            ],
+            "schema_failures": [
+                {k: f.get(k) for k in ("code", "title", "count", "operations")}
+                for f in failures if f.get("code") in SCHEMA_CODES
+            ],
+            "running_time_s": round(float(run.get("running_time", 0.0)), 1),
+        },
+    }
+
+
+def run_crash(
+    workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
+) -> dict:
+    """kill -9 during a stream of library writes, restart, count the acknowledged records that survive."""
+    import httpx
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    db = workdir / "crash_library.db"
+    # Start from a copy of the bench library (both outcomes, so sessions can be classified); the SQLite backup
+    # API gives a consistent copy.
+    if not db.exists():
+        src = sqlite3.connect(library_db)
+        dst = sqlite3.connect(db)
+        try:
+            src.backup(dst)
+        finally:
+            src.close()
+            dst.close()
+    rng = np.random.default_rng([settings.seed, 7])
+    kill_after = float(rng.uniform(*settings.crash_kill_after_s))
+    srv = ServerProcess(
+        workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}
+    ).start()
+    acked: list[Any] = []
+    stats = _Stats()
+    fast = BenchSettings(**{**asdict(settings), "sample_period_s": 0.0, "samples_per_post": 50})
+
+    async def main() -> None:
+        t0 = time.perf_counter()
+        stop_at = time.monotonic() + kill_after + 5.0
+        tasks = [asyncio.create_task(_monitor_client(i, srv, streams, fast, stats, stop_at, t0,
+                                                     close_label="success", acked=acked))
+                 for i in range(settings.crash_writers)]
+        await asyncio.sleep(kill_after)
+        srv.kill()  # SIGKILL mid-stream: no shutdown code runs
+        acked_at_kill = len(acked)
+        if progress:
+            progress("crash", 1, 2)
+        await asyncio.gather(*tasks, return_exceptions=True)
+        assert len(acked) >= acked_at_kill
+
+    asyncio.run(main())
+    restarted = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)},
+                              api_key=srv.api_key).start()
+    try:
+        r = httpx.get(restarted.url + "/v1/library", headers=restarted.headers, timeout=30)
+        r.raise_for_status()
+        body = r.json()
+        items = body.get("executions", []) if isinstance(body, dict) else body
+        ids = {str(x.get("id")) for x in items if isinstance(x, dict)}
+        found = sum(1 for a in acked if str(a) in ids)
+    finally:
+        restarted.stop()
+    con = sqlite3.connect(db)
+    try:
+        integrity = con.execute("PRAGMA integrity_check").fetchone()[0]
+    finally:
+        con.close()
+    if progress:
+        progress("crash", 2, 2)
+    return {
+        "acknowledged": len(acked),
+        "found_after_restart": found,
+        "_detail": {"kill_after_s": round(kill_after, 2), "integrity_check": integrity, "writers": settings.crash_writers},
+    }
+
+
+def run_service_bench(out_dir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
+    """All three runs; returns the ``service_bench.json`` dict (``_detail`` keys carry the extra numbers)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    streams = _library(out_dir / "library.db", settings.library_n, settings.seed, progress)
+    load = run_load(out_dir / "load", settings, streams, out_dir / "library.db", progress)
+    fuzz = run_fuzz(out_dir / "fuzz", settings, progress)
+    crash = run_crash(out_dir / "crash", settings, streams, out_dir / "library.db", progress)
+    return {"load": load, "fuzz": fuzz, "crash": crash}
+
+
+def public(result: dict) -> dict:
+    """The issue's JSON shape (drops the ``_detail`` keys)."""
+    return {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in result.items()}
+
+
+def plot(result: dict, path: Path) -> Path:
+    """Latency over time (sample posts vs alignments) and the latency distribution."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tl = result["load"]["_detail"]["timeline"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for kind, colour in (("sample", "tab:blue"), ("align", "tab:red"), ("session", "tab:green")):
+        pts = [(t, ms) for t, k, ms in tl if k == kind]
+        if pts:
+            ts, ms = zip(*pts)
+            axes[0].scatter(ts, ms, s=2, alpha=0.4, c=colour, label=kind)
+            axes[1].hist(ms, bins=60, alpha=0.5, color=colour, label=kind, log=True)
+    axes[0].set(xlabel="time since start (s)", ylabel="latency (ms)", yscale="log", title="load: latency over time")
+    axes[1].set(xlabel="latency (ms)", ylabel="requests", title="latency distribution")
+    for ax in axes:
+        ax.legend(loc="upper right")
+    load = result["load"]
+    fig.suptitle(f"{load['clients']} clients, {load['rps']} req/s, p95 {load['p95_ms']} ms, "
+                 f"monitor p95 during alignments {load['monitor_p95_ms']} ms")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
