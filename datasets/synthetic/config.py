@@ -1,28 +1,6 @@
-"""Config of the synthetic scenes (pydantic only, light to import).
+"""Config of the synthetic scenes: defined in ``datasets.config`` (light to import, no open3d) as
+``DatasetsConfig.synthetic``; re-exported here."""
 
-Meant as ``datasets.synthetic`` in the root config (``DatasetsConfig.synthetic``); ``ugm data synth`` uses its
-defaults when the root config does not carry the section.
-"""
+from datasets.config import SyntheticConfig
 
-from __future__ import annotations
-
-from typing import Literal
-
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-
-class SyntheticConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    distance_min_m: float = Field(0.6, ge=0.3, le=4.0, description="Nearest camera-to-object distance (m).")
-    distance_max_m: float = Field(1.5, ge=0.3, le=4.0, description="Farthest camera-to-object distance (m).")
-    max_tilt_deg: float = Field(45.0, ge=0.0, le=80.0, description="Camera within this angle of the object's +z (deg).")
-    background: Literal["wall", "table", "random"] = Field("random", description="Scene background.")
-    n_distractors: int | None = Field(None, ge=0, le=10, description="Distractor count (null: 0-3 at random).")
-    noise: bool = Field(True, description="Apply the Kinect-like depth noise model.")
-
-    @model_validator(mode="after")
-    def _ordered(self) -> "SyntheticConfig":
-        if self.distance_min_m > self.distance_max_m:
-            raise ValueError(f"distance_min_m ({self.distance_min_m}) > distance_max_m ({self.distance_max_m})")
-        return self
+__all__ = ["SyntheticConfig"]
