@@ -61,6 +61,9 @@ class SampleRecord:
     success: bool
     features: dict[str, float] = field(default_factory=dict)
     error: str | None = None
+    cpu_s: float = 0.0
+    hypotheses: int = 0
+    fallback_used: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -190,7 +193,7 @@ def _one(case: Case, hint: Transform, e: float, method: str, i: int, group, para
         return SampleRecord(i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc))
     err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
     return SampleRecord(i, case.object, method, e, err.et_cm, err.eq_deg, r.time_s, r.trusted, r.confidence,
-                        bool(err.e < SUCCESS_E), dict(r.features))
+                        bool(err.e < SUCCESS_E), dict(r.features), None, r.cpu_s, r.hypotheses, r.fallback_used)
 
 
 def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, samples: int) -> dict[str, Any]:
@@ -214,12 +217,15 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
                 "median_eq_deg": _median([r.eq_deg for r in ok]),
             }
         times = [r.time_s for r in rs if r.error is None]
+        cpus = [r.cpu_s for r in rs if r.error is None]
         trusted = [r for r in rs if r.trusted]
         succ = [r for r in rs if r.success]
         doc["methods"][m] = {
             "bins": bins,
             "success_rate": _frac(len(succ), len(rs)),
             "time_s": {"median": _median(times), "p95": _pct(times, 95)},
+            "cpu_s": {"median": _median(cpus), "p95": _pct(cpus, 95)},
+            "fallback_rate": _frac(sum(r.fallback_used for r in rs), len(rs)),
             "trust": {
                 "precision": _frac(sum(r.success for r in trusted), len(trusted)),
                 "recall": _frac(sum(r.trusted for r in succ), len(succ)),

@@ -67,6 +67,8 @@ class SnapParams:
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
+    max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
+    max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     n_translation_peaks: int = 3
     normal_balance: float = 0.5  # normal-space weighting power (0 = off), see icp.normal_space_weights
     point_weight: float = 0.2  # point-to-point term added to point-to-plane (resists sliding along faces)
@@ -96,6 +98,8 @@ class AlignmentResult:
     n_crop_points : scene points inside the crop box.
     hypotheses : how many starting poses were refined.
     fallback_used : whether the global FPFH + RANSAC fallback ran.
+    cpu_s : CPU time of this process during the snap, seconds (all threads; a fairer speed measure than
+        ``time_s`` on a shared machine).
     """
 
     T_cam_obj: Transform
@@ -111,6 +115,7 @@ class AlignmentResult:
     n_crop_points: int = 0
     hypotheses: int = 1
     fallback_used: bool = False
+    cpu_s: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ugm align`` JSON."""
@@ -128,6 +133,7 @@ class AlignmentResult:
             "n_crop_points": self.n_crop_points,
             "hypotheses": self.hypotheses,
             "fallback_used": self.fallback_used,
+            "cpu_s": self.cpu_s,
         }
 
 
@@ -356,6 +362,7 @@ def snap(
     AlignmentError : an unknown method, or an empty / malformed cloud.
     """
     t0 = time.perf_counter()
+    c0 = time.process_time()
     if method not in METHODS:
         raise AlignmentError(f"unknown alignment method {method!r}; choose one of {', '.join(METHODS)}")
     params = params or SnapParams()
@@ -374,7 +381,8 @@ def snap(
 
     prep = prepare_scene(
         pts, hint, template_radius_m=template.radius_m, template_extents_m=template.extents_m, crop_margin_m=params.crop_margin_m, voxel_m=params.voxel_m,
-        remove_plane=params.remove_plane, plane_distance_m=params.plane_distance_m,
+        remove_plane=params.remove_plane and bool(template.params.get("remove_plane", True)),
+        plane_distance_m=params.plane_distance_m,
         min_crop_points=params.min_crop_points, seed=seed,
     )
     ctx = _Context(prep, _renderer(template, K, params.coarse_points), K, params)
@@ -404,7 +412,7 @@ def snap(
     conf = model.confidence(f)
     return AlignmentResult(
         T_cam_obj=T, fitness=f.fitness, inlier_rmse=f.inlier_rmse, iterations=ctx.iterations,
-        time_s=time.perf_counter() - t0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
+        time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
         template=template.name, features=f.to_dict(), n_crop_points=len(prep.crop), hypotheses=n_hyp,
         fallback_used=fallback,
     )
@@ -417,31 +425,45 @@ def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> t
 
 
 def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
-    """Refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
+    """Refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last. Candidates farther from the
+    hint than any plausible operator error (``max_shift_from_hint_m``, ``max_turn_from_hint_deg``,
+    symmetry-aware) are not taken: a door panel laid flat on the wall beside the door fits well, but no operator
+    placed it there."""
+    from geometry import symmetry_group
+
     p = ctx.params
-    best_T = ctx.refine(hint)
-    best_f = ctx.features(best_T)
-    n_hyp = 1
+    group = symmetry_group(template.symmetry)
+
+    def plausible(T: Transform) -> bool:
+        if np.linalg.norm(T.translation - hint.translation) > p.max_shift_from_hint_m:
+            return False
+        turn = min((hint @ S).inverse().__matmul__(T).angle for S in group)
+        return math.degrees(turn) <= p.max_turn_from_hint_deg
+
     def good(f: Features) -> bool:
         return f.score >= p.accept_score and f.free_space <= p.accept_free_space
 
+    best_T = ctx.refine(hint)
+    best_f = ctx.features(best_T)
+    if not plausible(best_T):
+        best_f = Features(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, p.inlier_m)  # any plausible candidate beats it
+    n_hyp = 1
     if good(best_f):
         return best_T, n_hyp, False
     for T0 in _hypotheses(ctx, template, hint):
         n_hyp += 1
         T = ctx.refine(T0)
         f = ctx.features(T)
-        if f.score > best_f.score:
+        if f.score > best_f.score and plausible(T):
             best_T, best_f = T, f
         if good(best_f):
             return best_T, n_hyp, False
     fallback = False
     if best_f.score < p.fallback_score:
         from .icp import fpfh_ransac
-
-        fallback = True
         from .preprocess import estimate_normals
 
+        fallback = True
         v = ctx.view(hint)
         if len(v.points_obj) >= 20:
             T_g = fpfh_ransac(v.points_obj, v.normals_obj, ctx.prep.points,
@@ -451,7 +473,7 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
                 n_hyp += 1
                 T = ctx.refine(T_g)
                 f = ctx.features(T)
-                if f.score > best_f.score:
+                if f.score > best_f.score and plausible(T):
                     best_T, best_f = T, f
     return best_T, n_hyp, fallback
 

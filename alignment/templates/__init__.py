@@ -72,7 +72,9 @@ class Template:
     kind : one of ``box``, ``cylinder``, ``disk``, ``mesh``, ``cloud``, ``synthetic``.
     symmetry : discrete rotational symmetries about axes through the origin (object frame).
     frames : named frames ``T_obj_frame`` (``grasp_<i>``, ``pregrasp_<i>``, ...).
-    params : kind parameters in metres (``extents``, ``radius``, ``thickness``; the valve adds ``rim_radius_m``).
+    params : kind parameters in metres (``extents``, ``radius``, ``thickness``; the valve adds ``rim_radius_m``);
+        ``remove_plane: false`` tells :func:`alignment.snap` to keep the scene's dominant plane (a door flush
+        with its wall: the plane is the template's own face).
     mesh : the triangle mesh (``trimesh.Trimesh``, object frame, metres), or None for point-cloud models.
     points : (M, 3) float64 model points (object frame, metres) for ``cloud`` templates, else None.
     source : where it came from (library YAML path, mesh / cloud file, ``synthetic:<object>``).
