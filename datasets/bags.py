@@ -11,6 +11,7 @@ Timestamps are the message header stamps (the bag receive time when a stamp is z
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ._common import check_input_file, check_points_limit, unpack_rgb
-from .errors import CorruptFileError, ShapeError, UnknownFormatError, UnknownTopicError
+from .errors import CorruptFileError, DatasetError, ShapeError, UnknownFormatError, UnknownTopicError
 from .registry import RawCloud, finish_cloud
 from .types import Cloud, Trajectory
 
@@ -143,6 +144,25 @@ class _Bag:
             raise CorruptFileError(f"{self.path}: cannot decode a message ({type(e).__name__}: {e})") from None
 
 
+def _guard(what: str):
+    """Turn errors from a message that does not look like ``what`` (a damaged or foreign definition, odd sizes)
+    into a CorruptFileError naming the source; our own typed errors pass through."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def inner(msg, *args, source: str, **kw):
+            try:
+                return fn(msg, *args, source=source, **kw)
+            except DatasetError:
+                raise
+            except (AttributeError, TypeError, ValueError, IndexError, OverflowError, KeyError) as e:
+                raise CorruptFileError(f"{source}: not a valid {what} message ({type(e).__name__}: {e})") from None
+
+        return inner
+
+    return wrap
+
+
 def _stamp(msg: Any, t_ns: int) -> float:
     st = getattr(getattr(msg, "header", None), "stamp", None)
     if st is not None:
@@ -160,6 +180,7 @@ def list_topics(path: str | os.PathLike) -> list[BagTopic]:
 
 
 # ------------------------------------------------------------------------------------------------ PointCloud2
+@_guard("PointCloud2")
 def pointcloud2_to_raw(msg: Any, *, source: str, max_points: int | None = None) -> RawCloud:
     """Decode a PointCloud2 message (any field layout, padding, endianness) into a RawCloud (NaN rows kept)."""
     h, w = int(msg.height), int(msg.width)
@@ -255,6 +276,15 @@ def iter_clouds(
 
 
 # ------------------------------------------------------------------------------------------------ JointState
+@_guard("JointState")
+def _joint_state_arrays(msg: Any, *, source: str) -> tuple[list[str], np.ndarray]:
+    names = [str(x) for x in msg.name]
+    pos = np.asarray(msg.position, dtype=np.float64).reshape(-1)
+    if len(pos) != len(names):
+        raise CorruptFileError(f"{source}: JointState has {len(names)} names but {len(pos)} positions")
+    return names, pos
+
+
 def read_joint_states(
     path: str | os.PathLike,
     topic: str | None = None,
@@ -276,12 +306,7 @@ def read_joint_states(
         qs: list[np.ndarray] = []
         skipped = 0
         for i, (t_ns, msg) in enumerate(bag.messages(conns)):
-            msg_names = [str(x) for x in msg.name]
-            pos = np.asarray(msg.position, dtype=np.float64)
-            if len(pos) != len(msg_names):
-                raise CorruptFileError(
-                    f"{bag.path}:{name}[{i}]: JointState has {len(msg_names)} names but {len(pos)} positions"
-                )
+            msg_names, pos = _joint_state_arrays(msg, source=f"{bag.path}:{name}[{i}]")
             if names is None:
                 names = msg_names
             where = {n: k for k, n in enumerate(msg_names)}
@@ -310,6 +335,7 @@ _IMG = {
 }
 
 
+@_guard("Image")
 def image_to_array(msg: Any, *, source: str) -> np.ndarray:
     """Decode an Image message into (H, W) or (H, W, C) (bgr/bgra reordered to rgb/rgba)."""
     enc = str(msg.encoding)
@@ -329,6 +355,7 @@ def image_to_array(msg: Any, *, source: str) -> np.ndarray:
     return img
 
 
+@_guard("CompressedImage")
 def _compressed_to_array(msg: Any, *, source: str) -> np.ndarray:
     import cv2
 
@@ -351,7 +378,7 @@ def iter_images(path: str | os.PathLike, topic: str | None = None) -> Iterator[B
                 img, enc = image_to_array(msg, source=src), str(msg.encoding)
             else:
                 img, enc = _compressed_to_array(msg, source=src), str(msg.format)
-            yield BagImage(_stamp(msg, t_ns), img, enc, str(msg.header.frame_id))
+            yield BagImage(_stamp(msg, t_ns), img, enc, str(getattr(getattr(msg, "header", None), "frame_id", "")))
 
 
 def read_image(path: str | os.PathLike, topic: str | None = None, index: int = 0) -> np.ndarray:

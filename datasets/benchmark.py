@@ -106,6 +106,51 @@ def fuzz_file(
     return out
 
 
+def _bag_bytes(path: Path, kind: str, cloud: Cloud) -> tuple[bytes, str]:
+    """A bag with one PointCloud2 (x y z float32 + rgb) and one JointState, written with rosbags' writers;
+    returns the bytes of its storage file (the .bag, .mcap or .db3) and that file's suffix."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    PF = T["sensor_msgs/msg/PointField"]
+    header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="cam")
+    rec = np.zeros(len(cloud), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    rec["x"], rec["y"], rec["z"] = cloud.points.T
+    c = cloud.rgb.astype(np.uint32)
+    rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    pc2 = T["sensor_msgs/msg/PointCloud2"](
+        header=header, height=1, width=len(cloud),
+        fields=[PF(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate(("x", "y", "z", "rgb"))],
+        is_bigendian=False, point_step=16, row_step=16 * len(cloud), data=np.frombuffer(rec.tobytes(), np.uint8),
+        is_dense=True)
+    js = T["sensor_msgs/msg/JointState"](header=header, name=["a", "b"], position=np.array([0.1, 0.2]),
+                                         velocity=np.zeros(0), effort=np.zeros(0))
+    if kind == "ros1":
+        w, ser, target = Writer1(path.with_suffix(".bag")), ts.serialize_ros1, path.with_suffix(".bag")
+    else:
+        plugin = StoragePlugin.MCAP if kind == "ros2_mcap" else StoragePlugin.SQLITE3
+        w, ser, target = Writer2(path, version=9, storage_plugin=plugin), ts.serialize_cdr, path
+    with w:
+        c1 = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        c2 = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
+        w.write(c1, 1_000_000_000, ser(pc2, "sensor_msgs/msg/PointCloud2"))
+        w.write(c2, 1_000_000_000, ser(js, "sensor_msgs/msg/JointState"))
+    f = target if target.is_file() else next(x for x in target.iterdir() if x.suffix in (".mcap", ".db3"))
+    return f.read_bytes(), f.suffix
+
+
+def _read_bag_fully(p: Path) -> None:
+    from .bags import list_topics, read_joint_states
+
+    list_topics(p)
+    load_cloud(p, topic="/points", allow_empty=True)
+    read_joint_states(p, "/joint_states")
+
+
 def run_reader_benchmark(
     *,
     n_points: int = 200_000,
@@ -141,6 +186,10 @@ def run_reader_benchmark(
             fuzz[label] = fuzz_file(small_path.read_bytes(), f"{label.replace(' ', '_')}{Path(fname).suffix}",
                                     lambda q: load_cloud(q, allow_empty=True), fuzz_cases, rng, d)
             step(f"fuzz {label}")
+        for kind in ("ros1", "ros2_mcap", "ros2_sqlite3"):
+            blob, suffix = _bag_bytes(d / f"bag_{kind}", kind, small)
+            fuzz[f"bag {kind}"] = fuzz_file(blob, f"bag_{kind}{suffix}", _read_bag_fully, fuzz_cases, rng, d)
+            step(f"fuzz bag {kind}")
         traj = Trajectory(np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)),
                           "success", {"seed": seed})
         for suffix in (".npz", ".csv"):

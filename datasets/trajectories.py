@@ -14,8 +14,6 @@ import csv
 import io
 import json
 import os
-import zipfile
-import zlib
 from pathlib import Path
 from typing import Literal
 
@@ -75,7 +73,7 @@ def load_trajectory(path: str | os.PathLike, *, format: TrajectoryFormat | None 
 def _load_npz(p: Path) -> Trajectory:
     try:
         z = np.load(p, allow_pickle=False)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+    except Exception as e:  # zipfile raises BadZipFile, OSError, NotImplementedError, ... on damaged archives
         raise CorruptFileError(f"{p}: not a valid .npz archive ({e})") from None
     with z:
         keys = set(z.files)
@@ -93,7 +91,7 @@ def _load_npz(p: Path) -> Trajectory:
             meta_arr = z["meta"] if "meta" in keys else None
         except ValueError as e:  # object arrays (pickle refused), undecodable members
             raise CorruptFileError(f"{p}: cannot read the arrays ({e})") from None
-        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as e:
+        except Exception as e:  # damaged members: BadZipFile, zlib.error, NotImplementedError, EOFError...
             raise CorruptFileError(f"{p}: archive is corrupt ({e})") from None
     if t.size > MAX_SAMPLES:
         raise TooLargeError(f"{p}: {t.size} samples, above the limit of {MAX_SAMPLES}")

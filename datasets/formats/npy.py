@@ -14,7 +14,6 @@ from __future__ import annotations
 import io
 import json
 import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +141,7 @@ class NpzFormat(CloudFormat):
     def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
         try:
             zf = zipfile.ZipFile(path)
-        except (zipfile.BadZipFile, OSError) as e:
+        except Exception as e:  # zipfile raises BadZipFile, OSError, NotImplementedError, ... on damaged archives
             raise CorruptFileError(f"{path}: not a valid .npz archive ({e})") from None
         with zf:
             members = {m.filename[:-4] if m.filename.endswith(".npy") else m.filename: m for m in zf.infolist()}
@@ -155,7 +154,7 @@ class NpzFormat(CloudFormat):
                 try:
                     with zf.open(m) as fh:
                         buf = io.BytesIO(fh.read())
-                except (zipfile.BadZipFile, OSError, EOFError, zlib.error, ValueError) as e:
+                except Exception as e:  # damaged members: BadZipFile, zlib.error, NotImplementedError, EOFError...
                     raise CorruptFileError(f"{path}: array '{name}' is corrupt ({e})") from None
                 return _load_checked(path, buf, m.file_size, max_points, f"array '{name}'")
 

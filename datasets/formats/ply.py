@@ -49,12 +49,20 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         parts = line.split()
         if not parts:
             continue
-        if parts[0] == "element" and len(parts) == 3:
+        if parts[0] == "element":
             try:
+                if len(parts) != 3 or int(parts[2]) < 0:
+                    raise ValueError
                 elements.append((parts[1], int(parts[2]), []))
             except ValueError:
-                raise CorruptFileError(f"{path}: PLY element count is not an integer: {line!r}") from None
-        elif parts[0] == "property" and elements:
+                raise CorruptFileError(f"{path}: PLY element line must be 'element <name> <count>': {line!r}") from None
+        elif parts[0] == "property":
+            ok = elements and (
+                (len(parts) == 3 and parts[1] in _PLY_SIZES)
+                or (len(parts) == 5 and parts[1] == "list" and parts[2] in _PLY_SIZES and parts[3] in _PLY_SIZES)
+            )
+            if not ok:
+                raise CorruptFileError(f"{path}: bad PLY property line {line[:60]!r}")
             elements[-1][2].append(line)
     vertex = [e for e in elements if e[0] == "vertex"]
     if not vertex:

@@ -29,30 +29,13 @@ def test_corrupted_trajectories_give_typed_errors(tmp_path, rng, suffix):
     assert res["untyped"] == 0, res["untyped_examples"]
 
 
-def test_corrupted_bags_give_typed_errors(tmp_path, rng):
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
+@pytest.mark.parametrize("kind", ["ros1", "ros2_mcap", "ros2_sqlite3"])
+def test_corrupted_bags_give_typed_errors(tmp_path, kind):
+    from datasets.benchmark import _bag_bytes, _read_bag_fully
 
-    from datasets.bags import list_topics
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-    PF = T["sensor_msgs/msg/PointField"]
-    pts = rng.normal(size=(20, 3)).astype(np.float32)
-    msg = T["sensor_msgs/msg/PointCloud2"](
-        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="c"),
-        height=1, width=20, fields=[PF(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate("xyz")],
-        is_bigendian=False, point_step=12, row_step=240, data=np.frombuffer(pts.tobytes(), np.uint8), is_dense=True)
-    with Writer(tmp_path / "ok.bag") as w:
-        c = w.add_connection("/c", "sensor_msgs/msg/PointCloud2", typestore=ts)
-        w.write(c, 1, ts.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
-    blob = (tmp_path / "ok.bag").read_bytes()
-
-    def read(p):
-        list_topics(p)
-        return load_cloud(p)
-
-    res = fuzz_file(blob, "x.bag", read, 25, np.random.default_rng(3), tmp_path)
+    blob, suffix = _bag_bytes(tmp_path / "ok", kind, make_benchmark_cloud(20, 1))
+    _read_bag_fully(next(p for p in tmp_path.rglob(f"*{suffix}")))  # the intact bag reads
+    res = fuzz_file(blob, f"x{suffix}", _read_bag_fully, 25, np.random.default_rng(3), tmp_path)
     assert res["untyped"] == 0, res["untyped_examples"]
 
 

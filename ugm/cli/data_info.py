@@ -97,7 +97,7 @@ def _register_bench(bench_app: typer.Typer) -> None:
         from ._common import progress, write_json
 
         with progress("bench readers") as bar:
-            task = bar.add_task("formats", total=2 * len(FORMATS) + 2)
+            task = bar.add_task("formats", total=2 * len(FORMATS) + 5)
             res = run_reader_benchmark(n_points=points, seed=seed, repeats=repeats, fuzz_cases=fuzz,
                                        on_step=lambda _m: bar.advance(task))
         res["command"] = f"ugm bench readers --points {points} --seed {seed} --repeats {repeats} --fuzz {fuzz}"
@@ -112,7 +112,7 @@ def _register_bench(bench_app: typer.Typer) -> None:
             t.add_row(r["format"], f"{r['write_s'] * 1000:.0f}", f"{r['read_s'] * 1000:.0f}",
                       f"{r['read_mpts_per_s']:.2f}", f"{r['size_mb']:.2f}", f"{r['max_coord_error_m']:.1e}",
                       f"{f['read']}/{f['typed_error']}/{f['untyped']}")
-        for name in ("trajectory npz", "trajectory csv"):
+        for name in ("bag ros1", "bag ros2_mcap", "bag ros2_sqlite3", "trajectory npz", "trajectory csv"):
             f = res["fuzz"][name]
             t.add_row(name, "", "", "", "", "", f"{f['read']}/{f['typed_error']}/{f['untyped']}")
         t.caption = f"untyped exceptions in the fuzz: {res['fuzz_untyped_total']} (target 0)"
