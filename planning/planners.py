@@ -231,13 +231,15 @@ def follow_pose_path(
     tol_m: float = 1e-5,
     tol_rad: float = 1e-5,
     max_iter: int = 30,
+    min_fraction: float | None = None,
 ) -> np.ndarray:
     """Continuation: track hand poses ``poses(s)`` (one per frame) for s = 0 .. 1 in ``n_steps`` steps, projecting
     each step from the previous configuration (damped Newton on the pose residual, joint limits enforced).
     Returns (n_steps + 1, J); row 0 is ``q_start``.
 
     Raises :class:`PlanningFailed` when a step does not converge, jumps more than ``max_joint_step_rad`` in a joint
-    (a branch switch) or the straight motion between steps is not valid.
+    (a branch switch) or the straight motion between steps is not valid; with ``min_fraction`` the path so far is
+    returned instead when it reached at least that fraction of s (e.g. a shorter pre-grasp retreat).
     """
     import pinocchio as pin
 
@@ -253,12 +255,17 @@ def follow_pose_path(
         targets = [(fid, pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))) for fid, T in zip(fids, poses(s))]
         qn, _, _, _, ok = _solve_from(robot, data, q, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter,
                                       damping=1e-6, step_limit=0.3)
+        why = None
         if not ok:
-            raise PlanningFailed(f"pose path: projection did not converge at s = {s:.3f}")
-        if np.abs(qn - q).max() > max_joint_step_rad:
-            raise PlanningFailed(f"pose path: joint jump of {np.abs(qn - q).max():.2f} rad at s = {s:.3f}")
-        if not segment_valid(validity, q, qn):
-            raise PlanningFailed(f"pose path: collision or joint limit at s = {s:.3f}")
+            why = f"pose path: projection did not converge at s = {s:.3f}"
+        elif np.abs(qn - q).max() > max_joint_step_rad:
+            why = f"pose path: joint jump of {np.abs(qn - q).max():.2f} rad at s = {s:.3f}"
+        elif not segment_valid(validity, q, qn):
+            why = f"pose path: collision or joint limit at s = {s:.3f}"
+        if why is not None:
+            if min_fraction is not None and (k - 1) / n_steps >= min_fraction:
+                return np.asarray(path)
+            raise PlanningFailed(why)
         path.append(qn)
         q = qn
     return np.asarray(path)

@@ -232,12 +232,16 @@ def plan_valve(
     cands = _candidates(robot, valve, two_hands)
     probs = [ValveProblem(robot, T_base_valve, valve, float(turn_rad), fr, g) for fr, g in cands]
     n_pre = max(2, int(math.ceil(valve.pregrasp_offset_m / 0.005)))  # 5 mm steps along the approach line
+    # Where the full pre-grasp retreat is out of reach (PR2 with a tilted valve close to the body), accept a
+    # shorter straight approach of at least 30 % of it; the offset used is in plan.meta["pregrasp_offset_m"].
+    min_pre_fraction = 0.3
 
     def try_continuation(prob, q_s):
         try:
             turn = follow_pose_path(robot, validity, q_s, lambda s: prob.hand_poses(s * turn_rad),
                                     frames=prob.frames, n_steps=n_turn)
-            pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre)
+            pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre,
+                                   min_fraction=min_pre_fraction)
         except PlanningFailed:
             return None
         return prob, turn, pre
@@ -301,7 +305,8 @@ def plan_valve(
                 break
             prob = probs[k]
             try:
-                pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre)
+                pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre,
+                                       min_fraction=min_pre_fraction)
             except PlanningFailed:
                 continue
             goals = [s.q for s in ik_solutions(robot, prob.hand_poses(turn_rad), frames=prob.frames, q0=q_s, rng=rng,
@@ -385,6 +390,7 @@ def plan_valve(
         "q_grasp": q_grasp.tolist(),
         "q_turned": turn_path[-1].tolist(),
         "q_pregrasp": q_pre.tolist(),
+        "pregrasp_offset_m": float(valve.pregrasp_offset_m * (len(pre_path) - 1) / n_pre),
         "seed": int(seed),
     }
     return Plan(robot.name, tuple(robot.joint_names), segs, (t_approach, t_turn, t_return, t_retreat), meta)
