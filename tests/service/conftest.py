@@ -13,9 +13,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from service_harness import Server, running_server  # noqa: E402
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def server(tmp_path_factory) -> Iterator[Server]:
-    """One server for a test module: small limits so the tests can reach them."""
+    """One server for the service tests (a start costs seconds): small limits so the tests can reach them."""
     with running_server(
         tmp_path_factory.mktemp("srv"),
         max_body_bytes=2_000_000,

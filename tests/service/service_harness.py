@@ -115,7 +115,7 @@ def write_config(workdir: Path, **service) -> Path:
     return path
 
 
-def start_server(workdir: Path, *, wait_s: float = 60.0, **service) -> Server:
+def start_server(workdir: Path, *, wait_s: float = 120.0, **service) -> Server:
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_config(workdir, **service)
     cfg = yaml.safe_load(cfg_path.read_text())["service"]

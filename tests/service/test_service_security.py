@@ -9,7 +9,7 @@ import httpx
 import pytest
 import websockets
 from websockets.exceptions import InvalidStatus
-from service_harness import API_KEY, OTHER_KEY, start_server
+from service_harness import API_KEY, OTHER_KEY
 
 from ugm.config import load_config
 from ugm.service.security import ServiceSecurityError, check_bind, is_loopback, validate_keys
@@ -110,11 +110,25 @@ def test_bind_rules():
     check_bind("0.0.0.0", allow_public=True)
 
 
-def test_server_refuses_to_start_without_a_key(tmp_path):
-    with pytest.raises(RuntimeError, match="no API key"):
-        start_server(tmp_path, api_keys=[], wait_s=30)
+def test_app_refuses_to_build_without_a_key_or_on_a_public_bind():
+    from ugm.service.app import create_app
+
+    with pytest.raises(ServiceSecurityError, match="no API key"):
+        create_app(load_config(env={}))
+    with pytest.raises(ServiceSecurityError, match="allow_public_bind"):
+        create_app(load_config(env={"UGM_API_KEY": API_KEY}, overrides={"service": {"host": "0.0.0.0"}}))
 
 
-def test_server_refuses_public_bind_without_consent(tmp_path):
-    with pytest.raises(RuntimeError, match="allow_public_bind"):
-        start_server(tmp_path, host="0.0.0.0", wait_s=30)
+def test_server_command_exits_2_without_a_key(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from service_harness import REPO
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
+    env["PYTHONPATH"] = str(REPO)
+    out = subprocess.run([sys.executable, "-m", "ugm.service", "--port", "0"], capture_output=True, text=True,
+                         env=env, cwd=tmp_path, timeout=120)
+    assert out.returncode == 2
+    assert "no API key configured" in out.stderr and "Traceback" not in out.stderr

@@ -97,6 +97,7 @@ class ServerProcess:
     def start(self, wait_s: float = 90.0) -> "ServerProcess":
         import httpx
 
+        self.workdir = Path(self.workdir).resolve()  # the server runs in its own cwd
         self.workdir.mkdir(parents=True, exist_ok=True)
         cfg = {
             "service": {
@@ -338,7 +339,9 @@ def run_load(
     workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
 ) -> dict:
     """50 clients for 60 s (by default) against one server; see the module docstring."""
-    cloud, hint = _scene_npy(settings.seed)
+    workdir = Path(workdir).resolve()
+    n_align = min(settings.align_clients, settings.clients)
+    cloud, hint = _scene_npy(settings.seed) if n_align else (b"", {})
     srv = ServerProcess(
         workdir,
         service={"heavy_workers": settings.heavy_workers, "heavy_queue": settings.heavy_queue,
@@ -350,7 +353,6 @@ def run_load(
         async def main() -> None:
             t0 = time.perf_counter()
             stop_at = time.monotonic() + settings.duration_s
-            n_align = min(settings.align_clients, settings.clients)
             tasks = [asyncio.create_task(_align_client(i, srv, cloud, hint, settings, stats, stop_at, t0))
                      for i in range(n_align)]
             tasks += [asyncio.create_task(_monitor_client(i, srv, streams, settings, stats, stop_at, t0))
@@ -400,6 +402,7 @@ SCHEMA_CODES = {f"ST{c}" for c in range(103, 112)}
 
 def run_fuzz(workdir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
     """schemathesis over the served OpenAPI schema (seeded; bounded by examples per operation and time)."""
+    workdir = Path(workdir).resolve()
     srv = ServerProcess(
         workdir,
         service={"heavy_workers": 1, "heavy_queue": 2, "request_timeout_s": 20.0, "log_level": "warning"},
@@ -466,6 +469,7 @@ def run_crash(
     workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
 ) -> dict:
     """kill -9 during a stream of library writes, restart, count the acknowledged records that survive."""
+    workdir = Path(workdir).resolve()
     import httpx
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -531,7 +535,7 @@ def run_crash(
 
 def run_service_bench(out_dir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
     """All three runs; returns the ``service_bench.json`` dict (``_detail`` keys carry the extra numbers)."""
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     streams = _library(out_dir / "library.db", settings.library_n, settings.seed, progress)
     load = run_load(out_dir / "load", settings, streams, out_dir / "library.db", progress)

@@ -1,0 +1,62 @@
+"""Smoke run of ``ugm bench service``'s three runs with tiny sizes (the real run is a benchmark, not a test).
+
+The library is made of synthetic joint trajectories (no physics) so the monitor has both outcomes to compare
+against; the crash run must find every acknowledged record after kill -9 and a clean integrity check.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from datasets import Trajectory
+from ugm.service.bench import BenchSettings, plot, public, run_crash, run_fuzz, run_load
+
+pytestmark = pytest.mark.slow
+
+CHANNELS = tuple(f"panda_joint{i}" for i in range(1, 8))
+
+
+def _library(path, rng) -> list[dict]:
+    from monitoring.library import Library
+
+    t = np.arange(0, 4.0, 0.02)
+    streams = []
+    with Library(path) as lib:
+        for i, label in enumerate(["success", "success", "success", "failure", "failure", "failure"]):
+            amp = 0.3 if label == "success" else 0.6
+            q = amp * np.sin(np.outer(t, np.arange(1, 8)) * 0.5 + i * 0.01) + rng.normal(0, 0.002, (len(t), 7))
+            lib.add(Trajectory(t, q, CHANNELS, label), robot="panda", task="valve")
+            streams.append({"t": t, "q": q, "channels": list(CHANNELS), "label": label})
+    return streams
+
+
+def test_bench_runs_end_to_end_small(tmp_path, rng):
+    db = tmp_path / "library.db"
+    streams = _library(db, rng)
+    settings = BenchSettings(clients=4, align_clients=0, duration_s=3.0, fuzz_max_examples=1, fuzz_max_time_s=20,
+                             crash_writers=2, crash_kill_after_s=(2.0, 2.5), seed=1)
+    load = run_load(tmp_path / "load", settings, streams, db)
+    assert load["clients"] == 4 and load["requests"] > 10
+    assert load["errors"] == 0, load["_detail"]["error_kinds"]
+    assert load["p95_ms"] is not None and load["_detail"]["sample_posts"] > 0
+
+    crash = run_crash(tmp_path / "crash", settings, streams, db)
+    assert crash["acknowledged"] >= 1
+    assert crash["found_after_restart"] == crash["acknowledged"]
+    assert crash["_detail"]["integrity_check"] == "ok"
+
+    fuzz = run_fuzz(tmp_path / "fuzz", settings)
+    assert fuzz["cases"] > 0 and fuzz["_detail"]["responses"] > 0
+    assert fuzz["server_errors"] == 0, fuzz["_detail"]
+
+    result = {"load": load, "fuzz": fuzz, "crash": crash}
+    summary = public(result)
+    assert set(summary["load"]) == {"clients", "requests", "errors", "rps", "p95_ms", "monitor_p95_ms"}
+    assert set(summary["fuzz"]) == {"cases", "server_errors", "schema_violations"}
+    assert set(summary["crash"]) == {"acknowledged", "found_after_restart"}
+    json.dumps(summary)
+    png = plot(result, tmp_path / "service_bench.png")
+    assert png.stat().st_size > 1000
