@@ -41,6 +41,9 @@ class TrackBenchConfig:
     corner_refinement: str = "subpix"
     roi_tracking: bool = True
     occlusion_prob: float = 0.25
+    #: keyword arguments of :class:`perception.tracking.PoseFilter` (the config's ``perception.filter``)
+    filter_params: tuple = ()
+    pixel_noise_px: float = 0.3
 
 
 def bench_camera() -> CameraModel:
@@ -114,6 +117,7 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob,
                                         target_box=(160, 120, 480, 360))
         tracker = ObjectTracker(obj, cam, detector=MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement),
+                                pose_filter=PoseFilter(**dict(cfg.filter_params)), pixel_noise_px=cfg.pixel_noise_px,
                                 roi_tracking=cfg.roi_tracking)
         sdet = tracker.detector
         n = cfg.frames_per_sequence
@@ -174,7 +178,8 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
     frames = [degrade(base, deg, rng) for _ in range(cfg.static_frames)]
     tick(0)
     detector = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
-    tracker = ObjectTracker(obj, cam, detector=detector, roi_tracking=cfg.roi_tracking)
+    tracker = ObjectTracker(obj, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
+                            pixel_noise_px=cfg.pixel_noise_px, roi_tracking=cfg.roi_tracking)
     filt, raw = [], []
     t0 = time.perf_counter()
     for k, img in enumerate(frames):
@@ -188,7 +193,8 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
     t_plain = time.perf_counter() - t0
     tick(cfg.static_frames)
     # the same static frames with a single 5 cm marker: where the planar flip really shows
-    strk = ObjectTracker(single, cam, detector=detector, roi_tracking=cfg.roi_tracking)
+    strk = ObjectTracker(single, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
+                         pixel_noise_px=cfg.pixel_noise_px, roi_tracking=cfg.roi_tracking)
     s_filt, s_raw = [], []
     T_static_m0 = T_static @ T_obj_m0
     for k, img in enumerate(frames):

@@ -196,7 +196,8 @@ def bench_track(
                                         "roi_tracking": False if no_roi else None}}).perception
     bc = TrackBenchConfig(seed=seed, n_sequences=sequences, frames_per_sequence=frames_per_sequence,
                           static_frames=static_frames, corner_refinement=pc.corner_refinement,
-                          roi_tracking=pc.roi_tracking)
+                          roi_tracking=pc.roi_tracking, pixel_noise_px=pc.filter.pixel_noise_px,
+                          filter_params=tuple(pc.filter.model_dump(exclude={"pixel_noise_px"}).items()))
     total = sequences * frames_per_sequence + static_frames
     with progress("bench track") as bar:
         task = bar.add_task("bench track", total=total)
