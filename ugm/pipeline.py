@@ -50,6 +50,7 @@ __all__ = [
     "plan_turn",
     "execute_monitored",
     "ensure_library",
+    "load_monitor",
     "stage_availability",
     "run_demo",
 ]
@@ -83,6 +84,13 @@ def camera_mount(position_m: Sequence[float], pitch_deg: float) -> Transform:
 #: front of the base at ~0.53 m height, ~0.63 m from the shoulder: well inside the panda's 0.855 m reach, with the
 #: hand approaching the valve face from above-behind, where the camera is.
 DEFAULT_T_BASE_CAM = camera_mount((-0.15, 0.0, 0.80), 20.0)
+
+
+#: The demo libraries perturb the true valve by up to these (uniform magnitude, random axis / direction). The
+#: seed's ranges (10 deg, 2.5 cm) give 28 failures in 30 for the demo's valve placement (the grasp tolerance is
+#: 2 cm across, 1.5 cm deep); 5 deg / 1.5 cm gave 12 successes and 18 failures, enough of both to calibrate on.
+LIBRARY_MAX_MISALIGNMENT_DEG = 5.0
+LIBRARY_MAX_MISALIGNMENT_CM = 1.5
 
 
 class PipelineError(ValueError):
@@ -178,6 +186,9 @@ class MonitoredExecution:
     nearest_label: str | None = None
     online_trace: tuple[dict, ...] = ()
     full_duration_s: float = 0.0
+    grasped: bool | None = None
+    turned_rad: float | None = None
+    misalignment: dict | None = None  # the physics' believed->true valve offset (Conditions.to_dict())
 
     def to_dict(self) -> dict:
         return {
@@ -191,6 +202,9 @@ class MonitoredExecution:
             "n_samples": int(len(self.t)),
             "verdict": self.verdict,
             "nearest_label": self.nearest_label,
+            "grasped": self.grasped,
+            "turned_deg": None if self.turned_rad is None else float(np.degrees(self.turned_rad)),
+            "misalignment": self.misalignment,
         }
 
 
@@ -209,6 +223,7 @@ class Attempt:
     hint_error: dict | None = None
     T_base_valve_est: Transform | None = None
     plan: Any = None  # planning.types.Plan
+    library: dict | None = None  # ensure_library's summary
     execution: MonitoredExecution | None = None
     note: str = ""
 
@@ -242,6 +257,8 @@ class Attempt:
                 "duration_s": float(sum(s.t[-1] - s.t[0] for s in self.plan.segments)),
                 "planning_time_s": [float(x) for x in self.plan.planning_time_s],
             }
+        if self.library is not None:
+            d["library"] = self.library
         if self.execution is not None:
             d["execution"] = self.execution.to_dict()
         return d
@@ -443,31 +460,209 @@ def plan_turn(
     return plan_valve(model, T_base_valve, valve_spec(), turn_rad=float(turn_rad), budget_s=budget_s, seed=seed)
 
 
-def ensure_library(
-    path: Path, *, T_base_valve: Transform, robot: str = "panda", n: int = 40, seed: int = 0, turn_rad: float
-) -> dict:
-    """Build the demo's small trajectory library on first use (cached in ``path``); returns a summary dict.
+def _plan_dict(plan: Any) -> dict:
+    d = plan.to_dict()
+    d["meta"] = dict(plan.meta)
+    return d
 
-    The library holds physics executions of the valve turn planned for ``T_base_valve`` with the true valve
-    perturbed as the monitoring library does (so it has both successes and failed grasps). A re-run with the
-    file present adds only what is missing (the monitoring grow function's own contract)."""
-    grow = _need("library", "monitoring", "grow_library")
-    return grow(
-        Path(path), robot=robot, task="valve", n=n, seed=seed, T_base_valve=T_base_valve, turn_rad=float(turn_rad)
-    )
+
+def _plan_pose(plan: Any, fallback: Transform) -> Transform:
+    """The valve pose a plan was made for (``plan.meta["T_base_valve"]``), else ``fallback``."""
+    d = plan.meta.get("T_base_valve") if hasattr(plan, "meta") else None
+    if isinstance(d, dict) and "translation_m" in d:
+        return Transform.from_quat(d["quaternion_xyzw"], d["translation_m"], tol=1e-5)
+    return fallback
+
+
+def ensure_library(
+    library_dir: Path,
+    plan: Any,
+    *,
+    T_base_valve: Transform,
+    robot: str = "panda",
+    n: int = 30,
+    seed: int = 0,
+    match_m: float = 0.005,
+    match_deg: float = 2.0,
+    max_misalignment_deg: float = 10.0,
+    max_misalignment_cm: float = 2.5,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """The demo's trajectory library for ``plan`` (made for ``T_base_valve``), built on first use.
+
+    The monitor compares raw joint trajectories, which is only meaningful against executions of the same
+    motion, so the demo keeps one small library per valve placement it meets: a library whose plan was made for a
+    pose within ``match_m`` / ``match_deg`` of this one (same grasp, same turn) is reused; otherwise a new one is
+    grown: ``n`` physics executions of that plan with the true valve perturbed as the monitoring library does
+    (0-10 deg, 0-2.5 cm, random hinge friction/damping and encoder noise), through ``monitoring.grow``. Files:
+    ``library_dir/index.json`` and ``library_dir/valve-<k>.sqlite``. Returns ``{"path", "n", "labels", "added",
+    "reused", "time_s"}``.
+    """
+    Library = _need("library", "monitoring.library", "Library")
+    grow_library, ValveScenario = _need("library", "monitoring.grow", "grow_library", "ValveScenario")
+    from ugm.report import write_json_atomic
+
+    t0 = time.perf_counter()
+    library_dir = Path(library_dir)
+    library_dir.mkdir(parents=True, exist_ok=True)
+    index_path = library_dir / "index.json"
+    import json
+
+    index = json.loads(index_path.read_text()) if index_path.exists() else {"libraries": []}
+    turn = float(plan.meta.get("turn_rad", float("nan")))
+    grasps = list(plan.meta.get("grasp_ids", []))
+    entry = None
+    for e in index["libraries"]:
+        T_e = Transform.from_quat(e["T_base_valve"]["quaternion_xyzw"], e["T_base_valve"]["translation_m"], tol=1e-5)
+        d = T_e.inverse() @ T_base_valve
+        if (e["robot"] == robot and e["seed"] == seed and abs(e["turn_rad"] - turn) < 1e-9 and e["grasp_ids"] == grasps
+                and np.linalg.norm(d.translation) <= match_m and np.degrees(d.angle) <= match_deg):
+            entry = e
+            break
+    reused = entry is not None
+    if entry is None:
+        entry = {
+            "file": f"valve-{len(index['libraries'])}.sqlite",
+            "robot": robot,
+            "seed": seed,
+            "turn_rad": turn,
+            "grasp_ids": grasps,
+            "T_base_valve": T_base_valve.to_dict("base", "valve"),
+            "max_misalignment_deg": float(max_misalignment_deg),
+            "max_misalignment_cm": float(max_misalignment_cm),
+        }
+    T_entry = Transform.from_quat(entry["T_base_valve"]["quaternion_xyzw"], entry["T_base_valve"]["translation_m"],
+                                  tol=1e-5)
+    scenario = ValveScenario(T_base_valve=T_entry, turn_rad=turn, plan_seed=int(seed),
+                             max_misalignment_deg=float(entry.get("max_misalignment_deg", max_misalignment_deg)),
+                             max_misalignment_cm=float(entry.get("max_misalignment_cm", max_misalignment_cm)))
+    path = library_dir / entry["file"]
+    lib = Library(path)
+    try:
+        key = scenario.plan_key(robot)
+        if lib.get_plan(key) is None:  # the library's executions run exactly this plan
+            lib.put_plan(key, _plan_dict(plan))
+        res = grow_library(lib, robot=robot, task="valve", n=int(n), seed=int(seed), scenario=scenario,
+                           on_progress=on_progress)
+        labels: dict[str, int] = {}
+        for r in lib.list(robot, "valve"):
+            labels[r.label] = labels.get(r.label, 0) + 1
+    finally:
+        lib.close()
+    if not reused:
+        index["libraries"].append(entry)
+        write_json_atomic(index_path, index)
+    return {
+        "path": str(path),
+        "n": int(sum(labels.values())),
+        "labels": labels,
+        "added": len(res.added),
+        "reused": reused,
+        "T_base_valve": entry["T_base_valve"],
+        "time_s": time.perf_counter() - t0,
+    }
+
+
+_MONITORS: dict[str, tuple[float, Any]] = {}
+
+
+def load_monitor(library_path: Path, *, robot: str = "panda") -> Any:
+    """``monitoring.monitor.Monitor.from_library`` for a library file (cached by path and modification time)."""
+    Library = _need("monitor", "monitoring.library", "Library")
+    Monitor = _need("monitor", "monitoring.monitor", "Monitor")
+    p = str(Path(library_path).resolve())
+    mtime = Path(p).stat().st_mtime if Path(p).exists() else -1.0
+    hit = _MONITORS.get(p)
+    if hit is not None and hit[0] == mtime:
+        return hit[1]
+    lib = Library(p, create=False)
+    try:
+        mon = Monitor.from_library(lib, robot, "valve")
+    finally:
+        lib.close()
+    _MONITORS[p] = (mtime, mon)
+    return mon
 
 
 def execute_monitored(
     plan: Any,
+    T_base_valve_plan: Transform,
     T_base_valve_true: Transform,
     *,
     library_path: Path,
     seed: int = 0,
     stop_on_flag: bool = True,
+    chunk: int = 5,
+    valve_friction_nm: float = 2.0,
+    valve_damping_nms: float = 1.0,
+    encoder_noise_rad: float = 0.001,
+    robot: str = "panda",
 ) -> MonitoredExecution:
-    """Execute ``plan`` in physics against the TRUE valve pose while the online monitor is fed the samples as they
-    arrive (50 Hz); on a flag the motion is stopped there (``stop_on_flag``)."""
-    raise StageUnavailable("execute", "monitoring execution is not wired yet")
+    """Execute ``plan`` (made for ``T_base_valve_plan``) in physics against the TRUE valve ``T_base_valve_true``
+    while the online monitor is fed the 50 Hz samples in arrival order, ``chunk`` at a time (0.1 s), using only
+    what has arrived. On a flag the motion is stopped there: the executed record ends at the flag.
+
+    The MuJoCo execution (``monitoring.simulation.execute_plan``) has no stop hook, so it runs the whole plan and
+    the stop is applied to the record: what comes after the flag is reported as not executed. The final verdict
+    is the online one; for a run that completes, the kNN classifier's verdict on the whole execution is added.
+    """
+    execute_plan, Conditions = _need("execute", "monitoring.simulation", "execute_plan", "Conditions")
+    monitor = load_monitor(library_path, robot=robot)
+    cond = Conditions(T_base_valve_plan.inverse() @ T_base_valve_true, float(valve_friction_nm),
+                      float(valve_damping_nms), float(encoder_noise_rad))
+    ex = execute_plan(plan, T_base_valve_plan, cond, seed=int(seed))
+    online = monitor.stream()
+    trace: list[dict] = []
+    v = None
+    n = len(ex.t)
+    stop_at: float | None = None
+    for i in range(0, n, max(1, int(chunk))):
+        v = online.update(ex.t[i : i + chunk], ex.q[i : i + chunk])
+        trace.append({"t": float(ex.t[min(i + chunk, n) - 1]), "status": v.status,
+                      "cost": v.cost_to_success, "threshold": v.threshold})
+        if v.flagged and stop_on_flag:
+            stop_at = float(v.flagged_at_s)
+            break
+    assert v is not None
+    verdict: dict[str, Any] = {"online": v.to_dict(), "status": v.status}
+    nearest = list(v.nearest)
+    if stop_at is None:
+        offline = monitor.classify(ex.q)
+        verdict["offline"] = offline.to_dict()
+        verdict["status"] = "failed" if (v.flagged or offline.flagged) else "ok"
+        verdict["nearest"] = verdict["offline"]["nearest"]
+        nearest = list(offline.nearest)
+    else:
+        verdict["nearest"] = verdict["online"]["nearest"]
+    keep = ex.t <= (stop_at if stop_at is not None else np.inf)
+    near_t = near_q = near_label = None
+    if nearest:
+        Library = _need("monitor", "monitoring.library", "Library")
+        lib = Library(library_path, create=False)
+        try:
+            rec = lib.get(int(nearest[0].id))
+        finally:
+            lib.close()
+        near_t, near_q, near_label = rec.t, rec.q, rec.label
+    return MonitoredExecution(
+        t=ex.t[keep],
+        q=ex.q[keep],
+        joint_names=tuple(ex.joint_names),
+        label=ex.label,
+        slip_time_s=ex.slip_time_s,
+        flagged=bool(v.flagged),
+        flag_time_s=None if v.flagged_at_s is None else float(v.flagged_at_s),
+        stopped_at_s=stop_at,
+        verdict=verdict,
+        nearest_t=near_t,
+        nearest_q=near_q,
+        nearest_label=near_label,
+        online_trace=tuple(trace),
+        full_duration_s=float(ex.t[-1] - ex.t[0]),
+        grasped=bool(ex.grasped),
+        turned_rad=float(ex.turned_rad),
+        misalignment=cond.to_dict(),
+    )
 
 
 # ============================================================================ orchestration
@@ -483,9 +678,9 @@ def stage_availability() -> dict[str, str]:
             ("planning.tasks.valve", "plan_valve"),
             ("ugm.cli.planning", "valve_spec_from_template"),
         ],
-        "library": [("monitoring", "grow_library")],
-        "execute": [("monitoring", "execute_plan")],
-        "monitor": [("monitoring", "OnlineMonitor")],
+        "library": [("monitoring.library", "Library"), ("monitoring.grow", "grow_library")],
+        "execute": [("monitoring.simulation", "execute_plan")],
+        "monitor": [("monitoring.monitor", "Monitor")],
     }
     out = {}
     for stage, needs in probes.items():
@@ -536,8 +731,8 @@ def run_demo(
     turn_deg: float = 45.0,
     snap_method: str = "default",
     T_base_cam: Transform = DEFAULT_T_BASE_CAM,
-    library_path: str | Path | None = None,
-    library_n: int = 40,
+    library_dir: str | Path | None = None,
+    library_n: int = 30,
     plan_budget_s: float = 5.0,
     write_report: bool = True,
     on_event: Callable[[str], None] | None = None,
@@ -551,7 +746,9 @@ def run_demo(
     hint_error_cm, hint_error_deg : the simulated operator's hint error (exact magnitudes, random directions).
     knock_cm, knock_deg : how far the valve moves after the first capture in the ``recovery`` case.
     T_base_cam : the fixed camera mount (see :data:`DEFAULT_T_BASE_CAM`).
-    library_path : the demo library's SQLite file (default ``out_dir/demo_library.sqlite``), built on first use.
+    library_dir : where the demo's trajectory libraries live (default ``out_dir/library``): one small SQLite
+        library per valve placement the demo meets, ``library_n`` physics executions each, built on first use and
+        reused after (see :func:`ensure_library`).
     on_event : called with a short line per step (the CLI prints them / advances its progress bar).
     """
     if max_retries < 0:
@@ -563,7 +760,7 @@ def run_demo(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     emit = on_event or (lambda _msg: None)
-    lib_path = Path(library_path) if library_path is not None else out / "demo_library.sqlite"
+    lib_dir = Path(library_dir) if library_dir is not None else out / "library"
     turn_rad = float(np.deg2rad(turn_deg))
     availability = stage_availability()
     for stage, why in availability.items():
@@ -581,7 +778,7 @@ def run_demo(
         "turn_deg": turn_deg,
         "snap_method": snap_method,
         "T_base_cam": T_base_cam.to_dict("base", "cam"),
-        "library_path": str(lib_path),
+        "library_dir": str(lib_dir),
         "library_n": library_n,
         "plan_budget_s": plan_budget_s,
     }
@@ -599,23 +796,8 @@ def run_demo(
         emit(f"[capture] not available yet: {e.reason}")
     timings["first_capture_s"] = time.perf_counter() - t0
 
-    # ---- the demo library (built on first use, cached in lib_path)
-    library: dict | None = None
     robot_model = None
     if first is not None:
-        T_base_valve_nominal = T_base_cam @ first.T_cam_obj
-        t0 = time.perf_counter()
-        try:
-            emit(f"[library] {lib_path} ({'cached' if lib_path.exists() else 'building on first use'})")
-            library = ensure_library(
-                lib_path, T_base_valve=T_base_valve_nominal, robot=robot, n=library_n, seed=seed, turn_rad=turn_rad
-            )
-            library = dict(library) if isinstance(library, dict) else {"summary": str(library)}
-            library.setdefault("path", str(lib_path))
-        except StageUnavailable as e:
-            library = {"path": str(lib_path), "unavailable": e.reason}
-            emit(f"[library] not available yet: {e.reason}")
-        timings["library_s"] = time.perf_counter() - t0
         try:
             robot_model = _need("plan", "planning.robots", "load_robot")(robot)
         except StageUnavailable:
@@ -652,7 +834,8 @@ def run_demo(
                     turn_rad=turn_rad,
                     snap_method=snap_method,
                     T_base_cam=T_base_cam,
-                    library_path=lib_path,
+                    library_dir=lib_dir,
+                    library_n=library_n,
                     plan_budget_s=plan_budget_s,
                     emit=emit,
                 )
@@ -661,6 +844,19 @@ def run_demo(
         emit(f"== case {name}: {runs[-1].outcome} after {len(runs[-1].attempts)} attempt(s)")
     timings["total_s"] = time.perf_counter() - t_all
 
+    # the libraries used, and how much of the run was growing them (first use only)
+    libs: dict[str, dict] = {}
+    grow_s = 0.0
+    for c in runs:
+        for a in c.attempts:
+            if a.library is not None:
+                libs[a.library["path"]] = {k: a.library[k] for k in ("path", "n", "labels")}
+                if a.library["added"]:
+                    grow_s += float(a.library["time_s"])
+    library = {"dir": str(lib_dir), "libraries": list(libs.values())}
+    timings["library_growth_s"] = grow_s
+    timings["total_s"] = time.perf_counter() - t_all
+    timings["total_without_library_growth_s"] = timings["total_s"] - grow_s
     report = DemoReport(out, seed, tuple(runs), availability, timings, settings, library=library)
     if write_report:
         from ugm.report import write_report as _write
@@ -669,6 +865,7 @@ def run_demo(
         html, js = _write(report, out)
         timings["report_s"] = time.perf_counter() - t0
         timings["total_s"] = time.perf_counter() - t_all
+        timings["total_without_library_growth_s"] = timings["total_s"] - grow_s
         report = DemoReport(out, seed, tuple(runs), availability, timings, settings, html, js, library)
         # the JSON is rewritten so its timings include the report itself
         from ugm.report import write_json_atomic
@@ -727,7 +924,8 @@ def _run_case(
     turn_rad: float,
     snap_method: str,
     T_base_cam: Transform,
-    library_path: Path,
+    library_dir: Path,
+    library_n: int,
     plan_budget_s: float,
     emit: Callable[[str], None],
 ) -> CaseRun:
@@ -806,11 +1004,23 @@ def _run_case(
                 continue
             a["plan"] = plan
 
-            # 4. execute in physics against the TRUE valve, the online monitor watching
+            # 4. the library of executions of this motion (built on first use, then reused)
+            lib = clock.run(
+                "library",
+                lambda: ensure_library(library_dir, plan, T_base_valve=T_base_valve_est, robot=robot, n=library_n,
+                                       seed=seed, max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
+                                       max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM),
+                detail=lambda L: f"{'reused' if L['reused'] else 'new'} {Path(L['path']).name}: {L['labels']}, "
+                f"{L['added']} grown now",
+            )
+            a["library"] = lib
+            emit(f"[{name} #{k}] library {Path(lib['path']).name}: {lib['labels']} ({lib['added']} grown now)")
+
+            # 5. execute in physics against the TRUE valve, the online monitor watching
             exe = clock.run(
                 "execute",
-                lambda: execute_monitored(plan, T_base_valve_true, library_path=library_path,
-                                          seed=_derived_seed(seed, 400 + case_index, k)),
+                lambda: execute_monitored(plan, T_base_valve_est, T_base_valve_true, library_path=Path(lib["path"]),
+                                          seed=_derived_seed(seed, 400 + case_index, k), robot=robot),
                 detail=lambda e: f"physics label {e.label}, flagged={e.flagged}",
             )
             a["execution"] = exe

@@ -67,8 +67,17 @@ def _fig_png(fig) -> bytes:
 # ============================================================================ pictures
 
 
+_TEMPLATE_CACHE: dict[int, np.ndarray | None] = {}
+
+
 def _template_points(n: int = 1500) -> np.ndarray | None:
     """(n, 3) float64 points on the valve template surface in the object frame, or None when unavailable."""
+    if n not in _TEMPLATE_CACHE:
+        _TEMPLATE_CACHE[n] = _sample_template(n)
+    return _TEMPLATE_CACHE[n]
+
+
+def _sample_template(n: int) -> np.ndarray | None:
     rng = np.random.default_rng(0)
     try:
         from alignment.templates import get_template
@@ -106,12 +115,14 @@ def snap_figure(attempt: "Attempt", T_cam_obj_true, *, title: str) -> bytes | No
         return None
     intr = cap.intrinsics
     pts = np.asarray(cap.cloud.points, dtype=float)
+    if len(pts) > 40_000:  # a picture needs no more; drawing 300k points costs tens of seconds
+        pts = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
     uv, z = _project(pts, intr)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     tpl = _template_points()
     # left: the whole view; right: zoom around the valve
     for ax, zoom in zip(axes, (False, True)):
-        ax.scatter(uv[:, 0], uv[:, 1], c=z, s=0.3, cmap="Greys_r", alpha=0.5, rasterized=True)
+        ax.scatter(uv[:, 0], uv[:, 1], c=z, s=0.4, cmap="viridis_r", alpha=0.35, rasterized=True)
         if tpl is not None:
             layers = []
             if attempt.T_cam_obj_hint is not None:

@@ -20,9 +20,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="The one seed of the run."),
         max_retries: int = typer.Option(2, "--max-retries", min=0, help="Retries before handing back to the operator."),
         case: Optional[str] = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
-        library: Optional[Path] = typer.Option(
-            None, "--library", help="Demo library SQLite file (default OUT/demo_library.sqlite; built on first use)."
+        library_dir: Optional[Path] = typer.Option(
+            None, "--library-dir", help="Where the demo's trajectory libraries live (default OUT/library; built on "
+            "first use, reused after)."
         ),
+        library_n: int = typer.Option(30, "--library-n", min=4, help="Physics executions per demo library."),
     ) -> None:
         """Snap a hinted valve template, plan the turn, execute it in physics, monitor it, write report.html."""
         from rich.table import Table
@@ -34,7 +36,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         ctx.obj.config()  # a broken config file is an error here too
         cases = tuple(split_list(case) or ("nominal", "recovery"))
         report = run_demo(
-            out, seed=seed, max_retries=max_retries, cases=cases, library_path=library,  # type: ignore[arg-type]
+            out, seed=seed, max_retries=max_retries, cases=cases, library_dir=library_dir,  # type: ignore[arg-type]
+            library_n=library_n,
             on_event=lambda msg: err_console.print(msg, markup=False, highlight=False),
         )
         table = Table(title=f"ugm demo (seed {seed})")
