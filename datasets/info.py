@@ -35,10 +35,14 @@ def cloud_info(
     ``bounds_min`` / ``bounds_max`` (metres, over the finite points; None when there are none),
     ``organized_shape`` ([H, W] or None), ``frame``, ``details`` (format specifics) and, for bags, ``topics``
     (name, type, count) plus ``topic`` (the PointCloud2 topic described; points are None when the bag has none).
+    Our trajectory files (NPZ with ``t``/``q``/``joint_names``, CSV with a ``t,...`` header) give ``format``
+    ``trajectory`` and a ``trajectory`` entry (samples, joint_names, duration_s, rate_hz, label, meta).
     """
     from .bags import is_bag, list_topics
 
     p = Path(path)
+    if format in ("trajectory", None) and _looks_like_trajectory(p):
+        return _trajectory_info(p)
     bag = format == "rosbag" or (format is None and is_bag(p))
     out: dict[str, Any] = {"path": str(p)}
     if bag:
@@ -75,3 +79,45 @@ def cloud_info(
     if bag:
         out["topic"] = raw.details.get("topic")
     return out
+
+
+def _looks_like_trajectory(p: Path) -> bool:
+    """Our trajectory layout: an NPZ holding t, q and joint_names, or a CSV whose header starts with ``t,``."""
+    if not p.is_file():
+        return False
+    suf = p.suffix.lower()
+    if suf == ".npz":
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(p) as zf:
+                names = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
+        except Exception:  # damaged archives are reported by the cloud reader with its typed error
+            return False
+        return {"t", "q", "joint_names"} <= names
+    if suf == ".csv":
+        with open(p, "rb") as f:
+            for line in f.read(1 << 16).splitlines():
+                s = line.strip()
+                if s and not s.startswith(b"#"):
+                    return s.startswith(b"t,")
+    return False
+
+
+def _trajectory_info(p: Path) -> dict[str, Any]:
+    from .trajectories import load_trajectory
+
+    tr = load_trajectory(p)
+    dt = np.diff(tr.t)
+    return {
+        "path": str(p), "format": "trajectory", "points": None, "finite_points": None, "nonfinite_dropped": None,
+        "fields": [], "field_types": [], "bounds_min": None, "bounds_max": None, "organized_shape": None,
+        "frame": None, "details": {"encoding": p.suffix.lower().lstrip(".")},
+        "trajectory": {
+            "samples": len(tr), "joint_names": list(tr.joint_names), "duration_s": tr.duration,
+            "rate_hz": float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else None,
+            "label": tr.label, "meta": tr.meta,
+            "q_min": tr.q.min(axis=0).tolist() if len(tr) else None,
+            "q_max": tr.q.max(axis=0).tolist() if len(tr) else None,
+        },
+    }

@@ -81,3 +81,20 @@ def test_cli_errors_are_one_line_exit_2(tmp_path):
     bad = _ugm("data", "info", str(tmp_path / "liar.pcd"))
     assert bad.returncode == 2 and "CorruptFileError" in bad.stderr and "liar.pcd" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_info_describes_trajectory_files(tmp_path, rng):
+    from datasets import Trajectory, save_trajectory
+    from ugm.cli import app
+
+    tr = Trajectory(np.arange(11) * 0.1, rng.normal(size=(11, 2)), ("a", "b"), "failure", {"robot": "ur5"})
+    for suffix in (".npz", ".csv"):
+        p = save_trajectory(tmp_path / f"run{suffix}", tr)
+        res = CliRunner().invoke(app, ["data", "info", str(p), "--json"])
+        assert res.exit_code == 0, res.output
+        d = json.loads(res.stdout)["trajectory"]
+        assert d["samples"] == 11 and d["joint_names"] == ["a", "b"] and d["label"] == "failure"
+        assert d["duration_s"] == pytest.approx(1.0) and d["rate_hz"] == pytest.approx(10.0)
+        np.testing.assert_allclose(d["q_min"], tr.q.min(0))
+        table = CliRunner().invoke(app, ["data", "info", str(p)], env={"COLUMNS": "200"})
+        assert table.exit_code == 0 and "samples" in table.stdout and "failure" in table.stdout

@@ -21,7 +21,8 @@ def register(data_app: typer.Typer) -> None:
     @data_app.command("info")
     def info(
         ctx: typer.Context,
-        file: Path = typer.Argument(..., help="A cloud (.pcd .ply .xyz .pts .npy .npz), a BOP depth PNG or a bag."),
+        file: Path = typer.Argument(..., help="A cloud (.pcd .ply .xyz .pts .npy .npz), a BOP depth PNG, a bag, "
+                                    "or one of our trajectory files (.npz / .csv)."),
         as_json: bool = typer.Option(False, "--json", help="Print JSON (keys format, points, finite_points, fields, "
                                      "bounds_min, bounds_max, and topics for bags)."),
         format: Optional[str] = typer.Option(None, "--format", help="Adapter name instead of the suffix "
@@ -48,6 +49,22 @@ def _fmt_vec(v) -> str:
 
 def _print_table(d: dict) -> None:
     from rich.table import Table
+
+    if d.get("format") == "trajectory":
+        tr = d["trajectory"]
+        t = Table(title=d["path"], show_header=False, title_justify="left")
+        t.add_column("key", style="bold")
+        t.add_column("value")
+        t.add_row("format", f"trajectory ({d['details']['encoding']})")
+        t.add_row("samples", str(tr["samples"]))
+        t.add_row("duration (s)", f"{tr['duration_s']:.3f}")
+        t.add_row("rate (Hz)", "-" if tr["rate_hz"] is None else f"{tr['rate_hz']:.1f}")
+        t.add_row("channels", ", ".join(tr["joint_names"]))
+        t.add_row("label", str(tr["label"]))
+        if tr["meta"]:
+            t.add_row("meta keys", ", ".join(sorted(tr["meta"])))
+        console.print(t, markup=False)
+        return
 
     t = Table(title=d["path"], show_header=False, title_justify="left")
     t.add_column("key", style="bold")
