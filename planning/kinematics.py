@@ -200,6 +200,7 @@ def ik_solutions(
                                         damping=damping, step_limit=step_limit_rad)
         if not ok:
             continue
+        q = robot.wrap_near(q, ref)  # the same pose without whole turns of continuous-like joints
         if is_valid is not None and not is_valid(q):
             continue
         if any(np.abs(s.q - q).max() < min_separation_rad for s in sols):

@@ -314,6 +314,17 @@ class RobotModel:
         q = np.asarray(q, dtype=np.float64)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
+    def wrap_near(self, q, ref) -> np.ndarray:
+        """``q`` with every revolute joint whose range spans a full turn moved by multiples of 2π to the angle
+        nearest ``ref`` (same hand pose; avoids whole-turn wrist motions). (J,) float64."""
+        q = np.array(q, dtype=np.float64)
+        ref = np.asarray(ref, dtype=np.float64)
+        full = (self.upper - self.lower) >= 2 * np.pi - 1e-9
+        w = ref + (q - ref + np.pi) % (2 * np.pi) - np.pi
+        w = np.where(w > self.upper, w - 2 * np.pi, w)
+        w = np.where(w < self.lower, w + 2 * np.pi, w)
+        return np.where(full & (w >= self.lower) & (w <= self.upper), w, q)
+
     def random_configuration(self, rng: np.random.Generator) -> np.ndarray:
         """Uniform in the joint limits, (J,) float64."""
         return rng.uniform(self.lower, self.upper)

@@ -220,6 +220,8 @@ def plan_valve(
     if scene is None:
         scene = valve_scene(robot, T_base_valve, valve, scene_cloud=scene_cloud, T_base_cam=T_base_cam, boxes=boxes)
     validity = scene.is_valid
+    import toppra  # noqa: F401  (a 2 s first import; keep it out of the segment timings)
+
     if not validity(robot.home):
         raise PlanningFailed(f"{robot.name}: the home configuration is in collision with the scene")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 5]))
@@ -267,7 +269,10 @@ def plan_valve(
     def solve(k, q_seed):
         q, _, _, _, ok = _solve_from(robot, data, q_seed, targets[k], tol_m=1e-5, tol_rad=1e-5, max_iter=150,
                                      damping=1e-4, step_limit=0.5)
-        if not ok or not validity(q):
+        if not ok:
+            return None
+        q = robot.wrap_near(q, robot.home)
+        if not validity(q):
             return None
         if any(kk == k and np.abs(qq - q).max() < 0.2 for kk, qq in tried):
             return None

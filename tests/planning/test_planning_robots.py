@@ -84,3 +84,18 @@ def test_bad_q_is_rejected():
 
 def test_robot_names_listed():
     assert set(ROBOT_NAMES) == {"panda", "ur5", "xarm7", "pr2"}
+
+
+def test_wrap_near_keeps_the_pose_and_removes_whole_turns():
+    r = load_robot("pr2")
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        q = rng.uniform(r.lower, r.upper)
+        w = r.wrap_near(q, r.home)
+        assert r.within_limits(w)
+        for f in r.tool_frames:
+            assert r.fk(w, f).almost_equal(r.fk(q, f), atol_m=1e-9, atol_rad=1e-9)
+        full = (r.upper - r.lower) >= 2 * np.pi - 1e-9
+        assert full.any()
+        assert np.all(np.abs(w - r.home)[full] <= np.pi + 1e-9)
+        np.testing.assert_array_equal(w[~full], q[~full])  # limited joints are untouched
