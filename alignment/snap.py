@@ -20,6 +20,7 @@ Methods
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 
 from datasets.types import Cloud, Intrinsics
-from geometry import Transform, TransformError
+from geometry import Transform, TransformError, pose_error
 
 from .errors import AlignmentError, HintError
 from .preprocess import Prepared, prepare_scene, voxel_downsample
@@ -408,6 +409,13 @@ def snap(
     else:
         T, n_hyp, fallback = _default(ctx, template, hint, seed)
     f = ctx.features(T)
+    # self-consistency: how far would a short fine refinement still move this pose? (verification only: its
+    # iterations are not the method's and its pose is not returned)
+    it = ctx.iterations
+    T_d = ctx._stages(T, ((0.01, 10, "projective"),), True)
+    ctx.iterations = it
+    e_d = pose_error(T_d, T)
+    f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg)
     model = trust or load_trust_model()
     conf = model.confidence(f)
     return AlignmentResult(

@@ -20,6 +20,11 @@ Features (all computed at one pose from the template's visible view and the scen
                  point: scene surface the pose leaves unexplained (a box turned by 90 degrees fits its inliers
                  well but leaves a strip of the real top face uncovered).
 ``n_visible``    how many template points are visible (log10 in the model).
+``drift``        how far (E units, cm + deg) a short fine refinement (10 iterations, pixel pairs, 1 cm) moves the
+                 pose: a pose the fine ICP would not keep is not converged (the seed-style ICP's full template
+                 leaves poses biased toward the hidden side). log10(drift + 0.01) in the model.
+``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T``: near 0 when the
+                 visible surface is one face, along which the pose can slide unseen by point-to-plane terms.
 
 ``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model is a logistic regression
 on the features, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
@@ -44,6 +49,7 @@ __all__ = ["Features", "compute_features", "TrustModel", "load_trust_model", "CA
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
 FEATURE_NAMES: tuple[str, ...] = (
     "fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "unexplained", "log_visible",
+    "log_drift", "degeneracy",
 )
 
 
@@ -60,6 +66,8 @@ class Features:
     n_visible: int
     inlier_m: float
     unexplained: float = 0.0
+    drift: float = 0.0
+    degeneracy: float = 1.0
 
     @property
     def score(self) -> float:
@@ -78,6 +86,8 @@ class Features:
                 self.consistent,
                 self.unexplained,
                 math.log10(max(self.n_visible, 1)),
+                math.log10(self.drift + 0.01),
+                self.degeneracy,
             ]
         )
 
@@ -91,6 +101,8 @@ class Features:
             "consistent": self.consistent,
             "unexplained": self.unexplained,
             "n_visible": self.n_visible,
+            "drift": self.drift,
+            "degeneracy": self.degeneracy,
             "score": self.score,
         }
 
@@ -145,7 +157,11 @@ def compute_features(
         if inside.sum() >= 10:
             dd, _ = cKDTree(view.points_obj).query(s_obj[inside], k=1, distance_upper_bound=explain_m)
             unexplained = float(np.mean(~np.isfinite(dd)))
-    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained)
+    nc = T_cam_obj.apply_vectors(view.normals_obj)
+    ev = np.linalg.eigvalsh(nc.T @ nc / max(len(nc), 1))
+    degeneracy = float(ev[0] / ev[-1]) if ev[-1] > 1e-12 else 0.0
+    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained, 0.0,
+                    degeneracy)
 
 
 class TrustModel:
@@ -185,7 +201,7 @@ class TrustModel:
     @classmethod
     def heuristic(cls) -> "TrustModel":
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
-        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0])
+        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0])
         return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
 
 

@@ -1,0 +1,74 @@
+"""The trust model: the shipped calibration loads and is a probability, fitting recovers a known separation,
+bad calibration files are clear errors, and the config section feeds snap's parameters."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from alignment.calibrate import fit_trust_model
+from alignment.errors import CalibrationError
+from alignment.verify import FEATURE_NAMES, Features, TrustModel, load_trust_model
+
+
+def _feat(rng, ok: bool) -> dict:
+    # successes: high fitness, no free-space violation; failures: the camera sees through the template
+    return {"fitness": rng.uniform(0.85, 1.0) if ok else rng.uniform(0.4, 0.95),
+            "inlier_rmse": rng.uniform(0.001, 0.003), "free_space": rng.uniform(0, 0.02) if ok else rng.uniform(0.05, 0.4),
+            "occluded": rng.uniform(0, 0.05), "missing": rng.uniform(0, 0.1), "consistent": rng.uniform(0.8, 1.0),
+            "unexplained": rng.uniform(0, 0.05), "n_visible": int(rng.integers(300, 3000))}
+
+
+def test_fit_recovers_a_known_separation_and_meets_its_precision_target():
+    rng = np.random.default_rng(0)
+    recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(400) < 0.6]
+    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0)
+    assert rep["precision_calibration_set"] >= 0.99 and rep["recall_calibration_set"] > 0.9
+    # held-out draws from the same distributions
+    test = [(Features(**{k: v for k, v in _feat(rng, ok).items()}, inlier_m=0.01), ok)
+            for ok in rng.random(200) < 0.5]
+    pred = np.array([model.confidence(f) >= model.threshold for f, _ in test])
+    truth = np.array([ok for _, ok in test])
+    assert (pred == truth).mean() > 0.95
+    # the free-space feature is what separates them: its weight must be negative
+    assert model.weights[FEATURE_NAMES.index("free_space")] < 0
+
+
+def test_fit_needs_both_outcomes():
+    rng = np.random.default_rng(1)
+    recs = [SimpleNamespace(features=_feat(rng, True), success=True, error=None) for _ in range(50)]
+    with pytest.raises(CalibrationError, match="successes and failures"):
+        fit_trust_model(recs)
+
+
+def test_shipped_calibration_loads_and_gives_probabilities():
+    m = load_trust_model()
+    f = Features(0.99, 0.002, 0.0, 0.0, 0.02, 0.97, 1500, 0.01, 0.0)
+    bad = Features(0.6, 0.004, 0.3, 0.0, 0.02, 0.5, 1500, 0.01, 0.3)
+    assert 0.0 <= m.confidence(bad) < m.confidence(f) <= 1.0
+
+
+def test_bad_calibration_files(tmp_path):
+    with pytest.raises(CalibrationError, match="not found"):
+        load_trust_model(tmp_path / "none.json")
+    p = tmp_path / "c.json"
+    p.write_text("{broken")
+    with pytest.raises(CalibrationError, match="malformed"):
+        load_trust_model(p)
+    d = TrustModel.heuristic().to_dict()
+    d["features"] = ["fitness"]
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="do not match"):
+        load_trust_model(p)
+
+
+def test_config_section_feeds_snap_params_and_rejects_unknown_keys():
+    from ugm.config import ConfigError, load_config
+
+    cfg = load_config(env={}, overrides={"alignment": {"crop_margin_m": 0.2, "method": "kiss"}})
+    assert cfg.alignment.snap_params().crop_margin_m == 0.2 and cfg.alignment.method == "kiss"
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_config(env={}, overrides={"alignment": {"crop_margin": 0.2}})
