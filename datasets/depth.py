@@ -9,11 +9,12 @@ millimetre PNGs use 1000. BOP stores ``depth_mm = value * bop_depth_scale``, so 
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
 
-from ._common import check_input_file, drop_nonfinite
+from ._common import check_input_file, check_points_limit, drop_nonfinite
 from .errors import CorruptFileError, EmptyCloudError, ShapeError
 from .types import Cloud, Intrinsics
 
@@ -23,11 +24,24 @@ __all__ = ["depth_to_cloud", "read_depth_png", "read_rgb_png", "TUM_DEPTH_SCALE"
 TUM_DEPTH_SCALE = 5000.0
 
 
-def read_depth_png(path: str | os.PathLike) -> np.ndarray:
-    """A single-channel 16-bit (or 8-bit) depth PNG as an (H, W) array of its raw values (uint16/uint8)."""
+def _check_png_size(p: Path, max_pixels: int | None) -> None:
+    """Refuse a PNG whose header declares more pixels than the point limit, before decoding (no decompression bomb)."""
+    with open(p, "rb") as f:
+        head = f.read(24)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        check_points_limit(p, int(w) * int(h), max_pixels)
+
+
+def read_depth_png(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.ndarray:
+    """A single-channel 16-bit (or 8-bit) depth PNG as an (H, W) array of its raw values (uint16/uint8).
+
+    ``max_pixels`` (default: the 50 million point limit) refuses absurd image sizes from the PNG header.
+    """
     import cv2
 
     p = check_input_file(path)
+    _check_png_size(p, max_pixels)
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CorruptFileError(f"{p}: not a readable image (truncated or not a PNG)")
@@ -43,6 +57,7 @@ def read_rgb_png(path: str | os.PathLike) -> np.ndarray:
     import cv2
 
     p = check_input_file(path)
+    _check_png_size(p, None)
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise CorruptFileError(f"{p}: not a readable image (truncated or not an image file)")

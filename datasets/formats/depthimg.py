@@ -51,7 +51,7 @@ class BopDepthFormat(CloudFormat):
         from ..depth import read_depth_png
         from ..errors import CorruptFileError
 
-        depth = read_depth_png(path)
+        depth = read_depth_png(path, max_pixels=max_points)
         try:
             im_id = int(path.stem)
         except ValueError:
@@ -71,7 +71,7 @@ class TumDepthFormat(CloudFormat):
     def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
         from ..depth import TUM_DEPTH_SCALE, read_depth_png
 
-        depth = read_depth_png(path)
+        depth = read_depth_png(path, max_pixels=max_points)
         h, w = depth.shape
         K = Intrinsics(width=w, height=h) if (w, h) == (640, 480) else None
         if K is None:

@@ -284,3 +284,17 @@ def test_all_errors_are_value_errors():
               datasets.errors.UnknownTopicError):
         assert issubclass(e, ValueError) and issubclass(e, datasets.DatasetError)
     assert issubclass(NonFiniteWarning, UserWarning)
+
+
+def test_png_bomb_refused_from_header(tmp_path):
+    import struct
+    import zlib
+
+    # A valid PNG header declaring 100000 x 100000 16-bit pixels (no pixel data): refused before decoding.
+    ihdr = struct.pack(">IIBBBBB", 100_000, 100_000, 16, 0, 0, 0, 0)
+    chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    p = _write(tmp_path, "bomb.png", b"\x89PNG\r\n\x1a\n" + chunk)
+    with pytest.raises(TooLargeError, match=r"bomb\.png: declares 10000000000 points"):
+        datasets.depth_to_cloud(p, Intrinsics())
+    with pytest.raises(TooLargeError, match="bomb.png"):
+        load_cloud(p, format="tum_depth")
