@@ -98,3 +98,16 @@ def test_info_describes_trajectory_files(tmp_path, rng):
         np.testing.assert_allclose(d["q_min"], tr.q.min(0))
         table = CliRunner().invoke(app, ["data", "info", str(p)], env={"COLUMNS": "200"})
         assert table.exit_code == 0 and "samples" in table.stdout and "failure" in table.stdout
+
+
+def test_info_on_a_bag_lists_topics(tmp_path):
+    from datasets.benchmark import _bag_bytes, make_benchmark_cloud
+    from ugm.cli import app
+
+    _bag_bytes(tmp_path / "rec", "ros1", make_benchmark_cloud(30, 2))
+    bag = tmp_path / "rec.bag"
+    d = json.loads(CliRunner().invoke(app, ["data", "info", str(bag), "--json"]).stdout)
+    assert d["format"] == "rosbag" and d["points"] == 30 and d["topic"] == "/points"
+    assert {t["name"]: t["count"] for t in d["topics"]} == {"/points": 1, "/joint_states": 1}
+    table = CliRunner().invoke(app, ["data", "info", str(bag)], env={"COLUMNS": "200"})
+    assert table.exit_code == 0 and "/joint_states" in table.stdout and "sensor_msgs/msg/JointState" in table.stdout
