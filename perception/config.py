@@ -14,8 +14,8 @@ class TrackingFilterConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    accel_noise_m_s2: float = Field(0.5, gt=0, description="White-noise linear acceleration density.")
-    ang_accel_noise_rad_s2: float = Field(1.0, gt=0, description="White-noise angular acceleration density.")
+    accel_noise_m_s2: float = Field(0.2, gt=0, description="White-noise linear acceleration density.")
+    ang_accel_noise_rad_s2: float = Field(0.5, gt=0, description="White-noise angular acceleration density.")
     pixel_noise_px: float = Field(0.3, gt=0, description="Corner noise used for the measurement covariance.")
     gate_chi2: float = Field(22.46, gt=0, description="Mahalanobis gate on the 6-dof innovation (99.9 %).")
     reinit_after_rejections: int = Field(5, ge=1, description="Consecutive consistent rejections that re-seed.")

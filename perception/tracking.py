@@ -79,8 +79,8 @@ class PoseFilter:
     def __init__(
         self,
         *,
-        accel_noise_m_s2: float = 0.5,
-        ang_accel_noise_rad_s2: float = 1.0,
+        accel_noise_m_s2: float = 0.2,
+        ang_accel_noise_rad_s2: float = 0.5,
         gate_chi2: float = 22.46,
         reinit_after_rejections: int = 5,
         lost_after_s: float = 0.5,
