@@ -306,3 +306,21 @@ def test_pcd_padding_fields_as_pcl_writes_them(tmp_path):
         np.testing.assert_array_equal(c.points, xyz)
         np.testing.assert_array_equal(c.fields["intensity"], inten)
         assert set(c.fields) == {"intensity"}
+
+
+def test_big_endian_ply_from_plyfile(tmp_path, rng):
+    from plyfile import PlyData, PlyElement
+
+    n = 30
+    v = np.zeros(n, dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("quality", ">u2"), ("red", "u1"),
+                           ("green", "u1"), ("blue", "u1")])
+    pts = rng.normal(size=(n, 3)).astype(np.float32)
+    v["x"], v["y"], v["z"] = pts.T
+    v["quality"] = rng.integers(0, 60000, n)
+    v["red"], v["green"], v["blue"] = rng.integers(0, 256, (3, n))
+    PlyData([PlyElement.describe(v, "vertex")], byte_order=">").write(str(tmp_path / "be.ply"))
+    c = load_cloud(tmp_path / "be.ply")
+    np.testing.assert_array_equal(c.points, pts.astype(np.float64))
+    np.testing.assert_array_equal(c.fields["quality"], v["quality"].astype(np.uint16))
+    np.testing.assert_array_equal(c.rgb[:, 1], v["green"])
+    assert c.fields["quality"].dtype == np.uint16 and c.fields["quality"].dtype.isnative
