@@ -31,7 +31,7 @@ def register(data_app: typer.Typer) -> None:
         index: int = typer.Option(0, "--index", help="Bags: which message of the topic."),
         max_points: Optional[int] = typer.Option(None, "--max-points", help="Refuse clouds declaring more points."),
     ) -> None:
-        """Describe a recorded cloud or bag."""
+        """Describe a recorded cloud, bag or trajectory file."""
         from datasets.info import cloud_info
 
         cfg = ctx.obj.config({"datasets": {"max_points": max_points}}).datasets
