@@ -50,6 +50,7 @@ __all__ = [
     "plan_turn",
     "execute_monitored",
     "ensure_library",
+    "plan_distance_rad",
     "load_monitor",
     "stage_availability",
     "run_demo",
@@ -474,6 +475,22 @@ def _plan_pose(plan: Any, fallback: Transform) -> Transform:
     return fallback
 
 
+def plan_distance_rad(a: Any, b: Any, *, samples: int = 50) -> float:
+    """Largest joint difference (rad) between two plans, segment by segment, each resampled to ``samples``
+    points over its own duration; ``inf`` when their segments or joints differ."""
+    if tuple(a.joint_names) != tuple(b.joint_names) or [s.name for s in a.segments] != [s.name for s in b.segments]:
+        return float("inf")
+    worst = 0.0
+    for sa, sb in zip(a.segments, b.segments):
+        u = np.linspace(0.0, 1.0, samples)
+        ua = (sa.t - sa.t[0]) / max(sa.t[-1] - sa.t[0], 1e-9)
+        ub = (sb.t - sb.t[0]) / max(sb.t[-1] - sb.t[0], 1e-9)
+        qa = np.stack([np.interp(u, ua, sa.q[:, j]) for j in range(sa.q.shape[1])], axis=1)
+        qb = np.stack([np.interp(u, ub, sb.q[:, j]) for j in range(sb.q.shape[1])], axis=1)
+        worst = max(worst, float(np.abs(qa - qb).max()))
+    return worst
+
+
 def ensure_library(
     library_dir: Path,
     plan: Any,
@@ -484,6 +501,7 @@ def ensure_library(
     seed: int = 0,
     match_m: float = 0.005,
     match_deg: float = 2.0,
+    match_plan_rad: float = 0.05,
     max_misalignment_deg: float = 10.0,
     max_misalignment_cm: float = 2.5,
     on_progress: Callable[[int, int], None] | None = None,
@@ -492,7 +510,8 @@ def ensure_library(
 
     The monitor compares raw joint trajectories, which is only meaningful against executions of the same
     motion, so the demo keeps one small library per valve placement it meets: a library whose plan was made for a
-    pose within ``match_m`` / ``match_deg`` of this one (same grasp, same turn) is reused; otherwise a new one is
+    pose within ``match_m`` / ``match_deg`` of this one (same grasp, same turn) and whose joint path stays within
+    ``match_plan_rad`` of this plan (:func:`plan_distance_rad`) is reused; otherwise a new one is
     grown: ``n`` physics executions of that plan with the true valve perturbed as the monitoring library does
     (0-10 deg, 0-2.5 cm, random hinge friction/damping and encoder noise), through ``monitoring.grow``. Files:
     ``library_dir/index.json`` and ``library_dir/valve-<k>.sqlite``. Returns ``{"path", "n", "labels", "added",
@@ -515,10 +534,18 @@ def ensure_library(
     for e in index["libraries"]:
         T_e = Transform.from_quat(e["T_base_valve"]["quaternion_xyzw"], e["T_base_valve"]["translation_m"], tol=1e-5)
         d = T_e.inverse() @ T_base_valve
-        if (e["robot"] == robot and e["seed"] == seed and abs(e["turn_rad"] - turn) < 1e-9 and e["grasp_ids"] == grasps
-                and np.linalg.norm(d.translation) <= match_m and np.degrees(d.angle) <= match_deg):
-            entry = e
-            break
+        if not (e["robot"] == robot and e["seed"] == seed and abs(e["turn_rad"] - turn) < 1e-9
+                and e["grasp_ids"] == grasps and np.linalg.norm(d.translation) <= match_m
+                and np.degrees(d.angle) <= match_deg):
+            continue
+        if e.get("plan") is not None:
+            from planning.types import Plan
+
+            stored = Plan.from_dict(e["plan"])
+            if plan_distance_rad(stored, plan) > match_plan_rad:
+                continue
+        entry = e
+        break
     reused = entry is not None
     if entry is None:
         entry = {
@@ -530,6 +557,7 @@ def ensure_library(
             "T_base_valve": T_base_valve.to_dict("base", "valve"),
             "max_misalignment_deg": float(max_misalignment_deg),
             "max_misalignment_cm": float(max_misalignment_cm),
+            "plan": plan.to_dict(),
         }
     T_entry = Transform.from_quat(entry["T_base_valve"]["quaternion_xyzw"], entry["T_base_valve"]["translation_m"],
                                   tol=1e-5)
@@ -990,8 +1018,10 @@ def _run_case(
             try:
                 plan = clock.run(
                     "plan",
+                    # one planner seed for the whole run: nearby valve poses then give near-identical motions,
+                    # which is what lets them share a monitor library
                     lambda: plan_turn(T_base_valve_est, robot=robot, turn_rad=turn_rad, budget_s=plan_budget_s,
-                                      seed=_derived_seed(seed, 300 + case_index, k), robot_model=robot_model),
+                                      seed=seed, robot_model=robot_model),
                     detail=lambda p: f"{len(p.segments)} segments, {sum(p.planning_time_s):.2f} s planning",
                 )
             except StageUnavailable:

@@ -59,7 +59,8 @@ def _fig_png(fig) -> bytes:
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    # no bbox_inches="tight": it draws the figure twice (measured: half the report's time)
+    fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
     return buf.getvalue()
 
@@ -114,15 +115,18 @@ def snap_figure(attempt: "Attempt", T_cam_obj_true, *, title: str) -> bytes | No
     if cap is None:
         return None
     intr = cap.intrinsics
-    pts = np.asarray(cap.cloud.points, dtype=float)
-    if len(pts) > 40_000:  # a picture needs no more; drawing 300k points costs tens of seconds
-        pts = pts[np.random.default_rng(0).choice(len(pts), 40_000, replace=False)]
-    uv, z = _project(pts, intr)
+    # the cloud as a depth image (each point splatted into its pixel): fast to draw, whatever the cloud size
+    uv, z = _project(np.asarray(cap.cloud.points, dtype=float), intr)
+    img = np.full((intr.height, intr.width), np.nan)
+    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, intr.width - 1)
+    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, intr.height - 1)
+    img[iv, iu] = z
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig.subplots_adjust(left=0.05, right=0.98, top=0.88, bottom=0.08, wspace=0.15)
     tpl = _template_points()
     # left: the whole view; right: zoom around the valve
     for ax, zoom in zip(axes, (False, True)):
-        ax.scatter(uv[:, 0], uv[:, 1], c=z, s=0.4, cmap="viridis_r", alpha=0.35, rasterized=True)
+        ax.imshow(img, cmap="Greys", alpha=0.6, interpolation="nearest")
         if tpl is not None:
             layers = []
             if attempt.T_cam_obj_hint is not None:
@@ -161,6 +165,7 @@ def plan_figure(plan: Any, *, title: str) -> bytes:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 3.8))
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.85, bottom=0.14)
     t0 = 0.0
     colours = ["#e8f0fe", "#fde8e8", "#e8fde9", "#fdf6e8"]
     for i, seg in enumerate(plan.segments):
@@ -186,6 +191,7 @@ def execution_figure(exe: Any, *, title: str) -> bytes:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 3.8))
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.9, bottom=0.14)
     t = exe.t - exe.t[0] if len(exe.t) else exe.t
     for j in range(exe.q.shape[1]):
         ax.plot(t, exe.q[:, j], color=f"C{j}", lw=1.3, label=exe.joint_names[j])
@@ -217,6 +223,7 @@ def timings_figure(report: "DemoReport") -> bytes:
 
     rows = [(f"{c.name} #{a.index}", a) for c in report.cases for a in c.attempts]
     fig, ax = plt.subplots(figsize=(9, 0.6 * max(len(rows), 1) + 1.2))
+    fig.subplots_adjust(left=0.16, right=0.98, top=0.85, bottom=0.25)
     seen: set[str] = set()
     for i, (label, a) in enumerate(rows):
         left = 0.0

@@ -21,8 +21,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             None, "--host", help="Bind address (default: service.host, loopback). Non-loopback needs an API key."
         ),
         seed: int = typer.Option(0, "--seed", help="Seed of the synthetic valve scene and the simulated hint."),
-        library: Optional[Path] = typer.Option(
-            None, "--library", help="Trajectory library for the monitor (default: out/demo/demo_library.sqlite)."
+        library_dir: Optional[Path] = typer.Option(
+            None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
         ),
     ) -> None:
         """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
@@ -31,11 +31,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         cfg = ctx.obj.config()
         bind = host if host is not None else cfg.service.host
-        lib = library if library is not None else Path("out/demo/demo_library.sqlite")
+        lib = library_dir if library_dir is not None else Path("out/demo/library")
         capture = capture_valve(seed)
-        page = OperatorUI(capture, host=bind, port=port, api_keys=cfg.service.api_keys, library_path=lib, seed=seed)
+        page = OperatorUI(capture, host=bind, port=port, api_keys=cfg.service.api_keys, library_dir=lib, seed=seed)
         page.start()
         console.print(f"operator page on [bold]{page.url}[/] (Ctrl-C to stop)")
         if not lib.exists():
-            err_console.print(f"note: no library at {lib} yet; run `ugm demo` once so Confirm can monitor")
+            err_console.print(f"note: no library in {lib} yet; the first Confirm grows one (about a minute)")
         page.serve_forever()

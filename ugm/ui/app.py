@@ -92,7 +92,8 @@ class OperatorUI:
     host, port : where to bind (port 0 = any free port; :attr:`port` tells which after :meth:`start`).
     api_keys : accepted keys; required when ``host`` is not loopback.
     T_base_cam : the fixed camera mount. robot : the robot name. turn_rad : the commanded valve turn.
-    library_path : the trajectory library the monitor compares against (Confirm needs it).
+    library_dir : where the monitor's trajectory libraries live (one per valve placement, grown on the first
+        Confirm for that placement; the demo's ``out/demo/library`` is reused when it matches).
     max_points : the cloud is subsampled (seeded) to this many points for the browser.
     """
 
@@ -107,7 +108,7 @@ class OperatorUI:
         robot: str = "panda",
         turn_rad: float = float(np.deg2rad(45.0)),
         snap_method: str = "default",
-        library_path: Path | None = None,
+        library_dir: Path | None = None,
         hint_error_cm: float = 3.0,
         hint_error_deg: float = 8.0,
         max_points: int = 30_000,
@@ -129,7 +130,7 @@ class OperatorUI:
         self.robot = robot
         self.turn_rad = float(turn_rad)
         self.snap_method = snap_method
-        self.library_path = library_path
+        self.library_dir = library_dir
         self.hint_error = (float(hint_error_cm), float(hint_error_deg))
         self.seed = int(seed)
         self.server: Any = None
@@ -234,7 +235,7 @@ class OperatorUI:
     def _build(self, client) -> None:
         session = OperatorSession(
             self.capture, T_base_cam=self.T_base_cam, robot=self.robot, turn_rad=self.turn_rad,
-            snap_method=self.snap_method, library_path=self.library_path, seed=self.seed,
+            snap_method=self.snap_method, library_dir=self.library_dir, seed=self.seed,
         )
         self.sessions[client.client_id] = session
         scene, gui = client.scene, client.gui
@@ -346,7 +347,8 @@ class OperatorUI:
             stop_anim()
             for h in state["ghost"]:
                 h.visible = False
-            set_status("executing (simulation) with the monitor watching…")
+            set_status("executing (simulation) with the monitor watching… (the first time for this valve "
+                       "placement the monitor's library is grown first: about a minute)")
             try:
                 exe = session.confirm()
             except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:

@@ -21,9 +21,12 @@ import numpy as np
 from geometry import Transform
 from ugm.pipeline import (
     DEFAULT_T_BASE_CAM,
+    LIBRARY_MAX_MISALIGNMENT_CM,
+    LIBRARY_MAX_MISALIGNMENT_DEG,
     Capture,
     MonitoredExecution,
     StageUnavailable,
+    ensure_library,
     execute_monitored,
     plan_turn,
     pose_error_dict,
@@ -66,7 +69,8 @@ class OperatorSession:
         robot: str = "panda",
         turn_rad: float = float(np.deg2rad(45.0)),
         snap_method: str = "default",
-        library_path: Path | None = None,
+        library_dir: Path | None = None,
+        library_n: int = 30,
         plan_budget_s: float = 5.0,
         seed: int = 0,
     ) -> None:
@@ -75,7 +79,8 @@ class OperatorSession:
         self.robot_name = robot
         self.turn_rad = float(turn_rad)
         self.snap_method = snap_method
-        self.library_path = library_path
+        self.library_dir = library_dir
+        self.library_n = int(library_n)
         self.plan_budget_s = plan_budget_s
         self.seed = int(seed)
         self._lock = threading.Lock()
@@ -149,13 +154,20 @@ class OperatorSession:
             return self.plan
 
     def confirm(self) -> MonitoredExecution:
-        """The operator confirms the previewed plan: execute it in physics (against the TRUE valve) and monitor."""
+        """The operator confirms the previewed plan: execute it in physics (against the TRUE valve) while the
+        online monitor watches. The monitor's library for this valve placement is grown on first use."""
         with self._lock:
-            if self.plan is None:
+            if self.plan is None or self.snap_view is None:
                 raise OperatorError("nothing to confirm: press Plan and check the preview first")
-            if self.library_path is None:
-                raise StageUnavailable("execute", "no trajectory library configured for the monitor")
-            exe = execute_monitored(self.plan, self.T_base_obj_true, library_path=self.library_path, seed=self.seed)
+            if self.library_dir is None:
+                raise StageUnavailable("execute", "no trajectory library folder configured for the monitor")
+            lib = ensure_library(
+                self.library_dir, self.plan, T_base_valve=self.snap_view.T_base_obj, robot=self.robot_name,
+                n=self.library_n, seed=self.seed, max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
+                max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
+            )
+            exe = execute_monitored(self.plan, self.snap_view.T_base_obj, self.T_base_obj_true,
+                                    library_path=Path(lib["path"]), seed=self.seed, robot=self.robot_name)
             self.execution = exe
             self.plan = None  # one confirm runs one plan once
             self.log.append(f"executed: {exe.label}, monitor {exe.verdict.get('status')}")
