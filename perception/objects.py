@@ -412,8 +412,9 @@ class ObjectPoseEstimator:
         f = 0.5 * (self.camera.fx + self.camera.fy)
         if prior is not None and len(det) >= 2 and len(P) >= 8:
             try:
+                # Gauss-Newton converges quadratically from the prediction: stop at 10 um / 10 urad steps
                 cand = refine_pose(P, n, prior, fx=self.camera.fx, fy=self.camera.fy, weights=w,
-                                   pixel_noise_px=self.pixel_noise_px, iterations=3)
+                                   pixel_noise_px=self.pixel_noise_px, iterations=2, tol=1e-5)
                 if cand.rms_px <= self.prior_max_rms_px:
                     return ObjectEstimate(cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px,
                                           cand.cov, cand.n_points)
