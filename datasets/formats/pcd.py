@@ -49,7 +49,7 @@ class PcdHeader:
             if key in kv:
                 raise CorruptFileError(f"{path}: PCD header repeats {key}")
             kv[key] = parts[1:]
-        for req in ("FIELDS", "SIZE", "TYPE", "WIDTH", "DATA"):
+        for req in ("FIELDS", "SIZE", "TYPE", "DATA"):
             if req not in kv:
                 raise CorruptFileError(f"{path}: PCD header has no {req} line")
         self.version = (kv.get("VERSION") or ["?"])[0]
@@ -71,7 +71,10 @@ class PcdHeader:
         real = [f for f in self.fields if f != "_"]
         if len(set(real)) != len(real):
             raise CorruptFileError(f"{path}: PCD header repeats a field name: {' '.join(self.fields)}")
-        self.width = self._int1(kv["WIDTH"], "WIDTH")
+        if "WIDTH" not in kv and "POINTS" not in kv:
+            raise CorruptFileError(f"{path}: PCD header has neither WIDTH nor POINTS")
+        # Old (v0.5) headers may give only POINTS: an unorganized cloud of that many points.
+        self.width = self._int1(kv["WIDTH"], "WIDTH") if "WIDTH" in kv else self._int1(kv["POINTS"], "POINTS")
         self.height = self._int1(kv["HEIGHT"], "HEIGHT") if "HEIGHT" in kv else 1
         self.points = self._int1(kv["POINTS"], "POINTS") if "POINTS" in kv else self.width * self.height
         if self.width * self.height != self.points:

@@ -110,6 +110,15 @@ def test_bad_pcd(tmp_path, blob, match):
     assert "bad.pcd" in str(e.value)
 
 
+def test_pcd_header_variants(tmp_path):
+    # No WIDTH/HEIGHT (old headers): POINTS alone gives an unorganized cloud; neither is an error.
+    p = _write(tmp_path, "v5.pcd", b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\n4 5 6\n")
+    np.testing.assert_array_equal(load_cloud(p).points, [[1, 2, 3], [4, 5, 6]])
+    q = _write(tmp_path, "none.pcd", b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nDATA ascii\n1 2 3\n")
+    with pytest.raises(CorruptFileError, match="neither WIDTH nor POINTS"):
+        load_cloud(q)
+
+
 def test_pcd_binary_truncated(tmp_path):
     blob, _ = _good_binary(10)
     p = _write(tmp_path, "t.pcd", blob[:-7])

@@ -324,3 +324,36 @@ def test_big_endian_ply_from_plyfile(tmp_path, rng):
     np.testing.assert_array_equal(c.fields["quality"], v["quality"].astype(np.uint16))
     np.testing.assert_array_equal(c.rgb[:, 1], v["green"])
     assert c.fields["quality"].dtype == np.uint16 and c.fields["quality"].dtype.isnative
+
+
+_PLY_DTYPES = st.sampled_from([np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(n=st.integers(0, 30), dtype=_PLY_DTYPES, seed=st.integers(0, 2**31),
+       fmt=st.sampled_from([("ply", "binary_little_endian"), ("ply", "ascii"), ("npz", None), ("npy", None)]))
+def test_ply_and_numpy_roundtrip_property(tmp_path, n, dtype, seed, fmt):
+    rng = np.random.default_rng(seed)
+    if np.dtype(dtype).kind in "iu":
+        info = np.iinfo(dtype)
+        vals = rng.integers(info.min, info.max, size=n, dtype=dtype, endpoint=True)
+    else:
+        vals = (rng.normal(size=n) * 1e4).astype(dtype)
+    c = Cloud(rng.normal(size=(n, 3)), {"value": vals, "rgb": rng.integers(0, 256, (n, 3), dtype=np.uint8)})
+    suffix, enc = fmt
+    p = save_cloud(tmp_path / f"p_{seed}_{enc}.{suffix}", c, encoding=enc)
+    back = load_cloud(p, allow_empty=True)
+    assert back.fields["value"].dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(back.fields["value"], vals)
+    np.testing.assert_array_equal(back.rgb, c.rgb)
+    tol = 0 if suffix in ("npz", "npy") else 1e-6 * max(1.0, float(np.abs(c.points).max(initial=0)))
+    np.testing.assert_allclose(back.points, c.points, atol=tol, rtol=1e-7)
+
+
+def test_ply_narrows_int64_or_refuses(tmp_path):
+    small = Cloud(np.zeros((3, 3)), {"id": np.array([1, -2, 3], dtype=np.int64)})
+    back = load_cloud(save_cloud(tmp_path / "s.ply", small))
+    np.testing.assert_array_equal(back.fields["id"], [1, -2, 3])
+    big = Cloud(np.zeros((2, 3)), {"id": np.array([1, 2**40], dtype=np.int64)})
+    with pytest.raises(datasets.ShapeError, match="64-bit integers beyond 32 bits"):
+        save_cloud(tmp_path / "b.ply", big)
