@@ -155,3 +155,25 @@ def test_ompl_projected_state_space_runs_in_subprocess():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]  # no segfault (-11), no exception
     assert "RESULT" in res.stdout
+
+
+@pytest.mark.parametrize("name", ["ur5", "xarm7"])
+def test_other_arms_plan_the_valve(name):
+    r = load_robot(name)
+    T = NOMINAL_VALVE_POSES[name]
+    boxes = benchmark_boxes(name, T)
+    turn = math.radians(30)
+    plan = plan_valve(r, T, VALVE, turn_rad=turn, boxes=boxes, seed=2)
+    _check_plan(r, plan, T, turn, boxes)
+
+
+@pytest.mark.slow
+def test_benchmark_runs_in_worker_processes():
+    from planning.benchmark import run_benchmark
+
+    s1, r1 = run_benchmark("panda", samples=2, seed=4, budget_s=5.0, workers=2)
+    s0, r0 = run_benchmark("panda", samples=2, seed=4, budget_s=5.0, workers=1)
+    # The same poses, the same feasibility and outcomes whether run in processes or in this one.
+    assert [r.index for r in r1] == [0, 1]
+    assert [r.ik_feasible for r in r1] == [r.ik_feasible for r in r0]
+    assert s1["ik_feasible"] == s0["ik_feasible"] and s1["success_rate"] == s0["success_rate"]
