@@ -1,0 +1,91 @@
+"""The end-to-end demo on the embedded default: the nominal story and the failure -> flag -> stop -> re-snap on a
+fresh cloud -> re-plan -> retry story, with the report written. Real components throughout (synthetic camera,
+alignment, planning, MuJoCo physics, the SQLite library, the DTW monitor); a small library keeps it quick."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ugm.pipeline import PipelineError, run_demo
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    return run_demo(out, seed=0, library_n=20, max_retries=2)
+
+
+def test_every_stage_is_available(demo) -> None:
+    assert demo.complete, demo.availability
+
+
+def test_nominal_case_snaps_plans_and_turns_the_valve(demo) -> None:
+    c = demo.case("nominal")
+    assert c.outcome == "success" and len(c.attempts) == 1
+    a = c.attempts[0]
+    # the simulated operator's hint error is what was asked; the snap removes it
+    assert a.hint_error["et_cm"] == pytest.approx(3.0, abs=1e-6)
+    assert a.hint_error["eq_deg"] == pytest.approx(8.0, abs=1e-3)
+    assert a.snap["trusted"] is True
+    assert a.snap_error["et_cm"] < 0.5 and a.snap_error["eq_deg"] < 2.0
+    assert [s.name for s in a.plan.segments] == ["approach", "turn", "return", "retreat"]
+    exe = a.execution
+    assert exe.label == "success" and not exe.flagged and exe.stopped_at_s is None
+    assert exe.verdict["status"] == "ok" and exe.verdict["nearest"]
+    # 50 Hz samples of the whole motion
+    assert np.allclose(np.diff(exe.t), 0.02, atol=1e-9)
+    assert exe.t[-1] == pytest.approx(exe.full_duration_s, abs=1e-9)
+
+
+def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
+    c = demo.case("recovery")
+    first, last = c.attempts[0], c.attempts[-1]
+    # the snap was right for the stale cloud, so it is off the moved valve by the knock itself
+    assert first.snap_error["et_cm"] == pytest.approx(3.0, abs=0.3)
+    assert first.execution.label == "failure"
+    assert first.outcome == "flagged" and first.execution.flagged
+    # stopped at the flag: nothing after it is in the executed record
+    assert first.execution.stopped_at_s == pytest.approx(first.execution.flag_time_s)
+    assert first.execution.t[-1] <= first.execution.stopped_at_s + 1e-9
+    assert first.execution.t[-1] < first.execution.full_duration_s
+    # the flag comes after the grasp was lost (causal) and within a second of it
+    assert first.execution.slip_time_s <= first.execution.flag_time_s <= first.execution.slip_time_s + 1.0
+    # the retry took a fresh cloud, snapped the valve where it now is, and turned it
+    assert last.capture.source.startswith("recapture:")
+    assert last.snap_error["et_cm"] < 0.5
+    assert c.outcome == "success" and last.outcome == "success"
+    assert 2 <= len(c.attempts) <= 3
+
+
+def test_report_files(demo) -> None:
+    html = demo.report_html.read_text()
+    assert html.count("data:image/png;base64,") >= 7  # snaps, plans, executions, timings
+    for c in ("nominal", "recovery"):
+        assert f"Case <em>{c}</em>" in html
+    d = json.loads(demo.report_json.read_text())
+    assert d["complete"] is True
+    assert {c["name"]: c["outcome"] for c in d["cases"]} == {"nominal": "success", "recovery": "success"}
+    assert d["timings_s"]["total_s"] > 0
+    for png in ("snap_nominal_0.png", "execution_recovery_0.png", "timings.png"):
+        assert (Path(demo.out_dir) / png).stat().st_size > 5000
+
+
+def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
+    again = run_demo(tmp_path, seed=0, library_n=20, cases=("nominal",), library_dir=Path(demo.out_dir) / "library",
+                     write_report=False)
+    a = again.case("nominal").attempts[0]
+    assert a.library["reused"] is True and a.library["added"] == 0
+    assert again.case("nominal").outcome == "success"
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(PipelineError, match="max_retries"):
+        run_demo("/tmp/unused-ugm-demo", max_retries=-1)
+    with pytest.raises(PipelineError, match="cases"):
+        run_demo("/tmp/unused-ugm-demo", cases=("nope",))  # type: ignore[arg-type]
