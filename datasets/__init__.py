@@ -66,7 +66,7 @@ def __getattr__(name: str):
         from . import depth
 
         return getattr(depth, name)
-    if name in ("bags", "baxter", "depth", "bop", "info", "recorded"):
+    if name in ("bags", "baxter", "depth", "bop", "info", "recorded", "tum", "benchmark"):
         import importlib
 
         return importlib.import_module(f".{name}", __name__)
