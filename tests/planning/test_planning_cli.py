@@ -35,9 +35,22 @@ def test_plan_valve_cli_writes_outputs(tmp_path):
     boxes = tmp_path / "boxes.json"
     boxes.write_text(json.dumps({"boxes": [{"name": "table", "size_m": [1.6, 1.6, 0.04],
                                             "translation_m": [0.3, 0, -0.02], "quaternion_xyzw": [0, 0, 0, 1]}]}))
+    # A scene cloud (a wall of points 0.12 m behind the valve face) in a camera frame, with T_base_cam.
+    import numpy as np
+
+    from geometry import Transform
+
+    T_bv = NOMINAL_VALVE_POSES["panda"]
+    rng = np.random.default_rng(0)
+    wall = T_bv.apply(np.column_stack([rng.uniform(-0.3, 0.3, 3000), rng.uniform(-0.3, 0.3, 3000),
+                                       np.full(3000, -0.12)]))
+    T_base_cam = Transform.from_euler("xyz", [-110, 0, -90], [0.0, 0.2, 0.9], degrees=True)
+    np.save(tmp_path / "scene.npy", T_base_cam.inverse().apply(wall))
+    cam = write_pose_file(tmp_path / "T_base_cam.json", T_base_cam, "base", "cam")
     out = tmp_path / "out"
     res = _invoke(["plan", "valve", "--robot", "panda", "--valve-pose", str(pose), "--turn-deg", "30",
-                   "--boxes", str(boxes), "--out", str(out)])
+                   "--boxes", str(boxes), "--scene", str(tmp_path / "scene.npy"), "--T-base-cam", str(cam),
+                   "--out", str(out)])
     assert res.exit_code == 0, (res.output[-3000:], res.exception)
     d = json.loads((out / "plan.json").read_text())
     assert d["robot"] == "panda" and len(d["joint_names"]) == 7

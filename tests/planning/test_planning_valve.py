@@ -177,3 +177,27 @@ def test_benchmark_runs_in_worker_processes():
     assert [r.index for r in r1] == [0, 1]
     assert [r.ik_feasible for r in r1] == [r.ik_feasible for r in r0]
     assert s1["ik_feasible"] == s0["ik_feasible"] and s1["success_rate"] == s0["success_rate"]
+
+
+@pytest.mark.real_data
+@pytest.mark.slow
+def test_valve_plan_with_a_real_scene_cloud(shared_data):
+    """A real stereo tabletop cloud (PCL) placed in front of the Panda, beyond the valve, as obstacles."""
+    import warnings
+
+    from datasets import load_cloud
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the stereo cloud has NaN points (dropped and counted by the reader)
+        cloud = load_cloud(shared_data / "pcl_tabletop" / "table_scene_mug_stereo_textured.pcd")
+    # Camera at (0.3, 0, 0.45) m looking along base +x (optical z = base x, x = -base y, y = -base z).
+    T_base_cam = Transform(np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), [0.3, 0.0, 0.45])
+    r = load_robot("panda")
+    T = NOMINAL_VALVE_POSES["panda"]
+    sc = valve_scene(r, T, VALVE, scene_cloud=cloud, T_base_cam=T_base_cam, boxes=benchmark_boxes("panda", T))
+    assert len(sc.voxels) > 1000
+    near = np.linalg.norm(T_base_cam.apply(cloud.points) - r.fk(r.home).translation, axis=1).min()
+    assert near < 1.0  # the scene is within the arm's neighbourhood, not far away
+    turn = math.radians(45)
+    plan = plan_valve(r, T, VALVE, turn_rad=turn, scene=sc, seed=0)
+    _check_plan(r, plan, T, turn, scene=sc)
