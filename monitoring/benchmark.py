@@ -35,9 +35,9 @@ from .online import OnlineCalibration, calibrate_online, first_flag, open_end_co
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
 
-#: The representation used on the simulated library: joint positions decimated 50 -> 10 Hz, raw radians
+#: The representation used on the simulated library: joint positions decimated 50 -> 5 Hz, raw radians
 #: (every execution shares one plan, so absolute joint values carry the deflection caused by the grasp).
-SIM_SETTINGS = MonitorSettings(decimate=5, window=10, normalisation="none", n_neighbors=1)
+SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
 #: The Baxter representation: log1p of the two force/torque norms (they span orders of magnitude), 20 Hz,
 #: channels z-normalised over the set, window 20 (1 s).
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
@@ -103,11 +103,20 @@ def _loo_predictions(D: np.ndarray, y: np.ndarray, s: MonitorSettings) -> tuple[
     return pred, flagged_unknown
 
 
-def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings
-                ) -> list[int | None]:
+def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings,
+                times: Sequence[np.ndarray], events: Sequence[float | None]) -> list[int | None]:
     """First flag index per execution (decimated samples), each against all the others, calibrated on the
     others only. T : (M, M, L) open-end costs, NaN past each query's length."""
     M, _, L = T.shape
+    ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
+    votes = []
+    k = min(s.online_vote_k, M - 1)
+    for e in range(M):  # the already-failed-neighbours rule, before T is overwritten below
+        Te = np.where(np.isnan(T[e, :, : lengths[e]]), np.inf, T[e, :, : lengths[e]]).astype(np.float64)
+        Te[e] = np.inf
+        near = np.argpartition(Te, k - 1, axis=0)[:k]  # (k, L_e)
+        t_e = np.asarray(times[e])[:: s.decimate][: lengths[e]] - float(np.asarray(times[e])[0])
+        votes.append((ev[near] <= t_e[None, :]).sum(axis=0) >= s.online_vote_need)
     Ts = T  # modified in place (the caller's tensor is scratch)
     Ts[:, ~succ, :] = np.inf
     Ts[np.arange(M), np.arange(M), :] = np.inf
@@ -125,9 +134,10 @@ def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: Monitor
         dS = np.where(a1[rows] == e, b2[rows], b1[rows])
         dS = np.where(past[rows], np.nan, dS)
         dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
-        cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist)
+        cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist,
+                               vote_k=s.online_vote_k, vote_need=s.online_vote_need)
         mine = b1[e, : lengths[e]]  # already excludes e itself
-        out.append(first_flag(mine, cal))
+        out.append(first_flag(mine, cal, votes[e]))
     return out
 
 
@@ -161,23 +171,19 @@ def run_monitor_bench(
 
     # ---- brute force: every pairwise DTW on the same representation.
     t0 = time.perf_counter()
-    D = np.zeros((M, M))
-    for i in range(M):
-        for j in range(i + 1, M):
-            from .dtw import dtw_distance
-
-            D[i, j] = D[j, i] = dtw_distance(Xn[i], Xn[j], window=settings.window)
-        prog("brute-force DTW", i + 1, M)
+    D = distance_matrix(Xn, window=settings.window)
     brute_s = time.perf_counter() - t0
+    prog("brute-force DTW", 1, 1)
 
     # ---- leave-one-out classification and the pruned search against brute force.
     pred, unknown = _loo_predictions(D, y, settings)
     called_fail = pred != settings.success_label
-    ms, match = [], []
+    ms, cpu_ms, match = [], [], []
     for e in range(M):
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         v = mon.classify(data["q"][e], exclude=e)
         ms.append((time.perf_counter() - t1) * 1e3)
+        cpu_ms.append((time.thread_time() - c1) * 1e3)
         row = D[e].copy()
         row[e] = np.inf
         order = np.lexsort((np.arange(M), row))[: settings.n_neighbors]
@@ -205,7 +211,7 @@ def run_monitor_bench(
     for q in range(M):
         T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
         prog("online costs", q + 1, M)
-    flags = _online_loo(T, ~fail, lengths, settings)
+    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"])
     del T
     det, delays, fa = [], [], []
     flag_times: list[float | None] = []
@@ -235,6 +241,8 @@ def run_monitor_bench(
         "called_failure_but_succeeded": float((~fail & called_fail).sum() / n_called_fail) if n_called_fail else 0.0,
         "classify_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
         "matches_brute_force": bool(all(match)),
+        # CPU time of the same calls: the wall time above includes waiting for a core on a shared machine.
+        "classify_cpu_ms": {"median": float(np.median(cpu_ms)), "p95": float(np.percentile(cpu_ms, 95))},
         "baseline_1nn_accuracy": base_acc,
         "online": {
             "detected_rate": float(np.mean(det)) if det else None,

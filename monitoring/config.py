@@ -10,8 +10,8 @@ class MonitorSettingsConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    decimate: int = Field(5, ge=1, description="Keep every n-th recorded sample (50 Hz -> 10 Hz).")
-    window_samples: int = Field(10, ge=1, description="Sakoe-Chiba window after decimation, samples.")
+    decimate: int = Field(10, ge=1, description="Keep every n-th recorded sample (50 Hz -> 5 Hz).")
+    window_samples: int = Field(3, ge=1, description="Sakoe-Chiba window after decimation, samples.")
     normalisation: Literal["none", "zscore-global", "zscore-series", "minmax-global"] = "none"
     n_neighbors: int = Field(1, ge=1)
     threshold_quantile: float = Field(0.99, gt=0.0, le=1.0)
@@ -19,6 +19,8 @@ class MonitorSettingsConfig(BaseModel):
     online_quantile: float = Field(1.0, gt=0.0, le=1.0)
     online_margin: float = Field(1.2, gt=0.0)
     online_persist_samples: int = Field(2, ge=1)
+    online_vote_k: int = Field(3, ge=1, description="Neighbours of the prefix that vote 'already failed'.")
+    online_vote_need: int = Field(2, ge=1)
 
 
 class MonitoringConfig(BaseModel):

@@ -155,15 +155,15 @@ def dtw_distance(a: np.ndarray, b: np.ndarray, *, window: int | None = None, max
 
 
 def distance_matrix(series: Sequence[np.ndarray], *, window: int | None = None) -> np.ndarray:
-    """All pairwise DTW distances, ``(M, M) float64`` symmetric with zero diagonal (brute force, single core)."""
+    """All pairwise DTW distances, ``(M, M) float64`` symmetric with zero diagonal (brute force in C, one core)."""
     from dtaidistance import dtw_ndim
 
     M = len(series)
-    D = np.zeros((M, M))
     kw = {"window": int(window)} if window is not None else {}
-    for i in range(M):
-        for j in range(i + 1, M):
-            D[i, j] = D[j, i] = dtw_ndim.distance(series[i], series[j], use_c=True, **kw)
+    S = [np.ascontiguousarray(s, dtype=np.float64) for s in series]
+    D = np.asarray(dtw_ndim.distance_matrix_fast(S, parallel=False, **kw), dtype=np.float64)
+    D = np.where(np.isfinite(D), D, D.T)  # the C code fills the upper triangle
+    np.fill_diagonal(D, 0.0)
     return D
 
 
@@ -239,6 +239,7 @@ class DTWIndex:
         self.first = np.stack([x[0] for x in S])
         self.last = np.stack([x[-1] for x in S])
         if self.equal_length:
+            self.stack = np.stack(S)
             lo, hi = zip(*(envelope(x, window) for x in S))
             self.lo = np.stack(lo)
             self.hi = np.stack(hi)
@@ -256,33 +257,61 @@ class DTWIndex:
         return np.sqrt(kim)
 
     def knn(self, query: np.ndarray, k: int, *, exclude: int | None = None) -> KnnResult:
-        """The ``k`` nearest series to ``query`` (L, C); ``exclude`` leaves one row out (leave-one-out)."""
+        """The ``k`` nearest series to ``query`` (L, C); ``exclude`` leaves one row out (leave-one-out).
+
+        Exact: (1) lower bounds for every candidate; (2) with equal lengths the Euclidean distance is an upper
+        bound of DTW (the diagonal path lies in the band), so the k-th smallest upper bound caps the answer;
+        (3) only candidates whose lower bound is within the cap are computed, in C, nearest-bound first, with
+        early abandoning at the current k-th best.
+        """
         q = np.ascontiguousarray(query, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != self.first.shape[1]:
             raise SeriesError(f"query has shape {q.shape}, the index holds series with {self.first.shape[1]} channels")
+        M = len(self)
         lb = self.lower_bounds(q)
+        valid = np.ones(M, dtype=bool)
         if exclude is not None:
-            lb[exclude] = np.inf
-        order = np.argsort(lb, kind="stable")
-        best_i: list[int] = []
-        best_d: list[float] = []
+            valid[exclude] = False
+        n_valid = int(valid.sum())
+        k = min(k, n_valid)
+        if k == 0:
+            return KnnResult(np.zeros(0, dtype=int), np.zeros(0), 0, 0)
+        cap = np.inf
+        if self.equal_length and len(q) == self.lengths[0]:
+            diff = self.stack - q[None]
+            ub = np.sqrt(np.einsum("mlc,mlc->m", diff, diff))
+            ub[~valid] = np.inf
+            cap = float(np.partition(ub, k - 1)[k - 1])
+        # A tiny relative slack so a candidate whose DTW equals the cap (diagonal path optimal) is not abandoned.
+        slack = 1e-9
+        cand = np.where(valid & (lb <= cap * (1 + slack)))[0]
+        cand = cand[np.argsort(lb[cand], kind="stable")]
+        dist = np.full(M, np.inf)
         n_dtw = 0
-        for i in order:
-            if not np.isfinite(lb[i]):
-                break
-            kth = best_d[-1] if len(best_d) >= k else np.inf
-            # Candidates are visited in increasing lower bound: once it passes the current k-th best, no
-            # remaining candidate can do better.
-            if lb[i] > kth:
-                break
-            d = dtw_distance(q, self.series[i], window=self.window, max_dist=kth if np.isfinite(kth) else None)
-            n_dtw += 1
-            if d < kth or (len(best_d) < k and np.isfinite(d)):
-                ins = int(np.searchsorted(best_d, d, side="right"))
-                best_d.insert(ins, d)
-                best_i.insert(ins, int(i))
-                del best_d[k:], best_i[k:]
-            elif d == kth and np.isfinite(d) and i < best_i[-1]:
-                best_i[-1] = int(i)  # same tie rule as brute force: the lower index wins
-        n_cand = len(self) - (exclude is not None)
-        return KnnResult(np.array(best_i, dtype=int), np.array(best_d), n_dtw, n_cand - n_dtw)
+        first, rest = cand[: max(4 * k, 16)], cand[max(4 * k, 16):]
+        for chunk in (first, rest):
+            if len(chunk) == 0:
+                continue
+            kth = np.partition(dist, k - 1)[k - 1] if np.isfinite(dist).sum() >= k else cap
+            kth = min(kth, cap)
+            chunk = chunk[lb[chunk] <= kth * (1 + slack)]
+            if len(chunk) == 0:
+                continue
+            dist[chunk] = _dtw_row(q, [self.series[i] for i in chunk], self.window,
+                                   kth * (1 + slack) + 1e-12 if np.isfinite(kth) else None)
+            n_dtw += len(chunk)
+        order = np.lexsort((np.arange(M), dist))[:k]
+        order = order[np.isfinite(dist[order])]
+        return KnnResult(order.astype(int), dist[order], n_dtw, n_valid - n_dtw)
+
+
+def _dtw_row(q: np.ndarray, others: list[np.ndarray], window: int | None, max_dist: float | None) -> np.ndarray:
+    """DTW_D from ``q`` to each of ``others`` in one C call (inf where abandoned beyond ``max_dist``)."""
+    from dtaidistance import dtw_ndim
+
+    kw: dict = {"compact": True, "block": ((0, 1), (1, len(others) + 1))}
+    if window is not None:
+        kw["window"] = int(window)
+    if max_dist is not None:
+        kw["max_dist"] = float(max_dist)
+    return np.asarray(dtw_ndim.distance_matrix_fast([q] + list(others), **kw), dtype=np.float64)

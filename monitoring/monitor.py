@@ -27,8 +27,8 @@ class MonitorSettings:
     """How executions are compared. ``window`` is in decimated samples; see :mod:`monitoring.online` for the
     online rule and :class:`monitoring.classifier.DTWKNNClassifier` for the offline one."""
 
-    decimate: int = 5
-    window: int | None = 10
+    decimate: int = 10
+    window: int | None = 3
     normalisation: Normalisation = "none"
     n_neighbors: int = 1
     log1p_channels: tuple[int, ...] = ()
@@ -37,6 +37,8 @@ class MonitorSettings:
     online_quantile: float = 1.0
     online_margin: float = 1.2
     online_persist: int = 2
+    online_vote_k: int = 3
+    online_vote_need: int = 2
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -46,7 +48,21 @@ class MonitorSettings:
         return cls(decimate=cfg.decimate, window=cfg.window_samples, normalisation=cfg.normalisation,
                    n_neighbors=cfg.n_neighbors, threshold_quantile=cfg.threshold_quantile,
                    threshold_margin=cfg.threshold_margin, online_quantile=cfg.online_quantile,
-                   online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples)
+                   online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples,
+                   online_vote_k=cfg.online_vote_k, online_vote_need=cfg.online_vote_need)
+
+
+def event_time(rec) -> float | None:
+    """When a library failure happened, seconds from its start: the slip time, else the end of the turn segment
+    (the valve did not turn far enough), else the end of the recording. None for successes."""
+    if rec.label == "success":
+        return None
+    if rec.slip_time_s is not None:
+        return float(rec.slip_time_s)
+    turn = rec.meta.get("segment_times_s", {}).get("turn")
+    if turn:
+        return float(turn[1])
+    return float(rec.meta.get("anomaly_time_s", rec.t[-1] - rec.t[0]))
 
 
 def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
@@ -68,7 +84,7 @@ class Monitor:
 
     def __init__(self, settings: MonitorSettings, classifier: DTWKNNClassifier, refs: list[np.ndarray],
                  labels: np.ndarray, ids: list[Any], channel_names: tuple[str, ...] | None,
-                 online_calibration: OnlineCalibration):
+                 online_calibration: OnlineCalibration, event_times: list[float | None] | None = None):
         self.settings = settings
         self.classifier = classifier
         self.refs = refs
@@ -76,6 +92,7 @@ class Monitor:
         self.ids = ids
         self.channel_names = channel_names
         self.online_calibration = online_calibration
+        self.event_times = event_times
 
     @property
     def n_channels(self) -> int:
@@ -87,8 +104,10 @@ class Monitor:
     # ------------------------------------------------------------------ building
     @classmethod
     def fit(cls, series: Sequence[np.ndarray], labels: Sequence[Any], *, settings: MonitorSettings = MonitorSettings(),
-            ids: Sequence[Any] | None = None, channel_names: Sequence[str] | None = None) -> "Monitor":
-        """Fit on raw series ``(N_i, C)`` with their labels. Raises :class:`EmptyLibraryError` for no series,
+            ids: Sequence[Any] | None = None, channel_names: Sequence[str] | None = None,
+            event_times: Sequence[float | None] | None = None) -> "Monitor":
+        """Fit on raw series ``(N_i, C)`` with their labels and, for failures, when they failed (``event_times``,
+        seconds from the start; used by the online rule). Raises :class:`EmptyLibraryError` for no series,
         no successful execution or a single class, :class:`SeriesError` for unusable series."""
         if len(series) == 0:
             raise EmptyLibraryError("the library is empty: record or grow executions first")
@@ -108,7 +127,8 @@ class Monitor:
                                outlier_label=settings.outlier_label, success_label=settings.success_label)
         clf.fit(refs, labels.astype(str), ids=ids)
         cal = cls._calibrate_online(clf, labels, settings)
-        return cls(settings, clf, refs, labels, ids, tuple(channel_names) if channel_names else None, cal)
+        return cls(settings, clf, refs, labels, ids, tuple(channel_names) if channel_names else None, cal,
+                   None if event_times is None else list(event_times))
 
     @staticmethod
     def _calibrate_online(clf: DTWKNNClassifier, labels: np.ndarray, settings: MonitorSettings) -> OnlineCalibration:
@@ -128,7 +148,8 @@ class Monitor:
                 c[row] = np.inf  # leave itself out
                 dS[row, i] = c.min()
         return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
-                                persist=settings.online_persist)
+                                persist=settings.online_persist, vote_k=settings.online_vote_k,
+                                vote_need=settings.online_vote_need)
 
     @classmethod
     def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":
@@ -140,7 +161,7 @@ class Monitor:
         if len(names) > 1:
             raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
         return cls.fit([r.q for r in recs], [r.label for r in recs], settings=settings, ids=[r.id for r in recs],
-                       channel_names=recs[0].channel_names)
+                       channel_names=recs[0].channel_names, event_times=[event_time(r) for r in recs])
 
     # ------------------------------------------------------------------ use
     def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:
@@ -158,4 +179,5 @@ class Monitor:
         s = self.settings
         return OnlineMonitor(self.refs, self.labels, window=s.window, normaliser=self.classifier.normaliser_,
                              calibration=self.online_calibration, ids=self.ids, decimate=s.decimate,
-                             success_label=s.success_label, log1p_channels=s.log1p_channels)
+                             success_label=s.success_label, log1p_channels=s.log1p_channels,
+                             event_times=self.event_times)

@@ -6,11 +6,17 @@ prefix ``r[0..j]`` of a reference; the cost at time ``i`` is ``min_j D[i, j]`` o
 matrix (squared Euclidean costs, band ``|i - j| < window``). Each new sample adds one row of ``D`` per reference,
 so a stream costs ``O(M * window)`` per sample, independent of how long it already is.
 
-Flag rule: the prefix is *unlike every successful execution* when its open-end cost to the nearest successful
-reference, ``D_S(i)``, exceeds the time-varying threshold ``tau(i)``. ``tau`` is calibrated by leave-one-out over
-the successful library executions (each one against all the others): at each sample index ``i`` the
-``quantile`` of their ``D_S`` values, times ``margin``, made non-decreasing in ``i``. A flag also needs
-``persist`` consecutive samples above the threshold, so a single noisy sample does not raise it.
+Flag rules (either raises the flag; each must hold for ``persist`` consecutive samples, so a single noisy sample
+does not raise it):
+
+* *like executions that had already failed*: at least ``vote_need`` of the ``vote_k`` references nearest to the
+  prefix (by open-end cost) are failures whose event (slip, or labelled anomaly time) lies at or before the
+  current time. The library knows when each of its failures happened, so the neighbours say not only "this
+  looks like a failure" but "this looks like a failure that has already happened".
+* *unlike every successful execution*: the open-end cost to the nearest successful reference, ``D_S(i)``,
+  exceeds the time-varying threshold ``tau(i)``, calibrated by leave-one-out over the successful library
+  executions (each against all the others): at each sample index the ``quantile`` of their ``D_S`` values,
+  times ``margin``, made non-decreasing in ``i``.
 """
 
 from __future__ import annotations
@@ -92,6 +98,8 @@ class OnlineCalibration:
     quantile: float
     margin: float
     persist: int
+    vote_k: int = 3
+    vote_need: int = 2
 
     def at(self, i: int) -> float:
         return float(self.tau[min(i, len(self.tau) - 1)])
@@ -115,7 +123,7 @@ def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.
 
 
 def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: float = 1.2, persist: int = 2,
-                     min_count: int = 3) -> OnlineCalibration:
+                     min_count: int = 3, vote_k: int = 3, vote_need: int = 2) -> OnlineCalibration:
     """Threshold curve from the leave-one-out ``D_S`` curves of successful executions, ``(S, L)`` with NaN past
     each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds."""
     if len(dS_success) == 0:
@@ -134,19 +142,28 @@ def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: 
         last = tau[i]
     tau = np.where(np.isnan(tau), np.inf, tau)
     tau = np.maximum.accumulate(tau)
-    return OnlineCalibration(tau, quantile, margin, persist)
+    return OnlineCalibration(tau, quantile, margin, persist, vote_k, vote_need)
 
 
-def first_flag(dS: np.ndarray, cal: OnlineCalibration) -> int | None:
-    """Index of the first decimated sample at which the rule flags (``persist`` in a row above ``tau``)."""
+def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None = None) -> int | None:
+    """Index of the first decimated sample at which a rule flags (``persist`` in a row). ``dS`` (L,) costs to
+    the nearest successful reference; ``vote`` (L,) bool, the already-failed-neighbours rule per sample."""
     run = 0
     for i, v in enumerate(dS):
-        if not np.isfinite(v):
+        if np.isnan(v):
             break
-        run = run + 1 if v > cal.at(i) else 0
+        hit = v > cal.at(i) or (vote is not None and bool(vote[i]))
+        run = run + 1 if hit else 0
         if run >= cal.persist:
             return i
     return None
+
+
+def failed_vote(costs: np.ndarray, event_times: np.ndarray, t_now: float, k: int, need: int) -> bool:
+    """The already-failed-neighbours rule at one sample: costs (M,), event_times (M,) (inf for successes)."""
+    k = min(k, len(costs))
+    nearest = np.argpartition(costs, k - 1)[:k]
+    return int(np.sum(event_times[nearest] <= t_now)) >= need
 
 
 @dataclass(frozen=True)
@@ -208,6 +225,7 @@ class OnlineMonitor:
         success_label: Any = "success",
         n_nearest: int = 3,
         log1p_channels: Sequence[int] = (),
+        event_times: Sequence[float | None] | None = None,
     ):
         self.labels = np.asarray(list(labels), dtype=object)
         if len(refs) == 0:
@@ -223,6 +241,14 @@ class OnlineMonitor:
         self.decimate = int(decimate)
         self.n_nearest = n_nearest
         self.log1p_channels = list(log1p_channels)
+        # When each reference failed (seconds from its start); successes never did.
+        ev = np.full(len(refs), np.inf)
+        if event_times is not None:
+            for m, e in enumerate(event_times):
+                if e is not None and not self.is_success[m]:
+                    ev[m] = float(e)
+        self.event_times = ev
+        self.t0: float | None = None
         self.n_received = 0
         self.last_t: float | None = None
         self.flagged_at: float | None = None
@@ -241,12 +267,17 @@ class OnlineMonitor:
             q = q.copy()
             q[:, self.log1p_channels] = np.log1p(np.maximum(q[:, self.log1p_channels], 0.0))
         qn = self.normaliser(q)
+        if self.t0 is None and len(t):
+            self.t0 = float(t[0])
         for ti, x in zip(t, qn):
             if self.n_received % self.decimate == 0:
                 self.costs = self.stream.push(x)
                 i = self.stream.i - 1
                 self.dS = float(self.costs[self.is_success].min())
-                self.run = self.run + 1 if self.dS > self.calibration.at(i) else 0
+                cal = self.calibration
+                hit = self.dS > cal.at(i) or failed_vote(self.costs, self.event_times, float(ti) - self.t0,
+                                                         cal.vote_k, cal.vote_need)
+                self.run = self.run + 1 if hit else 0
                 if self.flagged_at is None and self.run >= self.calibration.persist:
                     self.flagged_at = float(ti)
             self.n_received += 1

@@ -16,16 +16,16 @@ def serve(
     port: Optional[int] = typer.Option(None, "--port", help="Port (config service.port)."),
     db: Optional[Path] = typer.Option(None, "--db", help="Trajectory library (config monitoring.db_path)."),
 ) -> None:
-    """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json)."""
+    """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json). Needs an API key
+    (config service.api_keys or UGM_API_KEY); binds to loopback unless service.allow_public_bind."""
     cfg = ctx.obj.config({"service": {"host": host, "port": port},
                           "monitoring": {"db_path": None if db is None else str(db)}})
-    import uvicorn
-
     from ugm.service.app import create_app
+    from ugm.service.server import serve as run_server
 
     app = create_app(cfg)
     console.print(f"ugm service on http://{cfg.service.host}:{cfg.service.port} (library {cfg.monitoring.db_path})")
-    uvicorn.run(app, host=cfg.service.host, port=cfg.service.port, log_level="warning")
+    run_server(cfg, app=app)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
