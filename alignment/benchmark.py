@@ -289,6 +289,33 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
     return p
 
 
+def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
+    """The records with ``confidence`` / ``trusted`` recomputed from their features by ``model`` (a
+    :class:`alignment.verify.TrustModel`): the verification features do not depend on the trust model, so this
+    equals re-running the snaps with it."""
+    import dataclasses
+
+    from .verify import Features
+
+    out = []
+    for r in records:
+        if r.error is not None or not r.features:
+            out.append(r)
+            continue
+        f = r.features
+        F = Features(f["fitness"], f["inlier_rmse"], f["free_space"], f["occluded"], f["missing"], f["consistent"],
+                     int(f["n_visible"]), 0.01, f.get("unexplained", 0.0), f.get("drift", 0.0),
+                     f.get("degeneracy", 1.0))
+        c = model.confidence(F)
+        out.append(dataclasses.replace(r, confidence=c, trusted=bool(c >= model.threshold)))
+    return out
+
+
+def read_records(path: str | Path) -> list[SampleRecord]:
+    """Records written by :func:`write_records`."""
+    return [SampleRecord(**json.loads(line)) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
 def write_records(records: Sequence[SampleRecord], path: str | Path) -> Path:
     """All records as JSON Lines (atomically), for calibration and for looking at failures."""
     p = Path(path)

@@ -203,6 +203,8 @@ def fpfh_ransac(
         c.normals = o3d.utility.Vector3dVector(n)
         return c
 
+    # RANSAC's "too few correspondences after mutual filter" warning is expected on weak crops: keep stderr clean
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     src, tgt = pcd(src_obj, src_normals), pcd(tgt_points, tgt_normals)
     param = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel_m, max_nn=100)
     fs, ft = reg.compute_fpfh_feature(src, param), reg.compute_fpfh_feature(tgt, param)

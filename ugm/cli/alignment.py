@@ -144,6 +144,8 @@ def bench_align(
     real: Optional[str] = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="Folder holding pcl_milk_scene (default "
                                             "../shared/data or UGM_SHARED_DATA)."),
+    records: Optional[Path] = typer.Option(None, "--records", help="Summarise an earlier run's align_samples.jsonl "
+                                           "(trust re-scored with the current calibration) instead of running."),
 ) -> None:
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
     import os
@@ -164,10 +166,18 @@ def bench_align(
         source = "milk"
         root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
         milk_dir = Path(root) / "pcl_milk_scene"
-    with progress(f"bench align ({source})") as bar:
-        task = bar.add_task("samples", total=samples)
-        recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source, milk_dir=milk_dir,
-                             params=cfg.snap_params(), on_sample=lambda i: bar.advance(task))
+    if records is not None:
+        from alignment.benchmark import read_records, rescore
+        from alignment.verify import load_trust_model
+
+        recs = rescore(read_records(records), load_trust_model(cfg.calibration))
+        samples = len({r.index for r in recs})
+        ms = list(dict.fromkeys(r.method for r in recs))
+    else:
+        with progress(f"bench align ({source})") as bar:
+            task = bar.add_task("samples", total=samples)
+            recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source,
+                                 milk_dir=milk_dir, params=cfg.snap_params(), on_sample=lambda i: bar.advance(task))
     doc = summarise(recs, source=source, seed=seed, samples=samples)
     doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
         f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "")
@@ -208,12 +218,12 @@ def bench_align_calibrate(
     records: Optional[Path] = typer.Option(None, "--records", help="Reuse an align_samples.jsonl instead of running."),
 ) -> None:
     """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set."""
-    from alignment.benchmark import SampleRecord, run_benchmark, write_records
+    from alignment.benchmark import read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS
 
     if records is not None:
-        recs = [SampleRecord(**json.loads(l)) for l in records.read_text().splitlines() if l.strip()]
+        recs = read_records(records)
     else:
         ms = split_list(methods) or list(METHODS)
         with progress("calibration set") as bar:
