@@ -658,10 +658,15 @@ def execute_monitored(
         offline = monitor.classify(ex.q)
         verdict["offline"] = offline.to_dict()
         verdict["status"] = "failed" if (v.flagged or offline.flagged) else "ok"
-        verdict["nearest"] = verdict["offline"]["nearest"]
+        # the kNN verdict on the whole execution first, then the online monitor's nearest prefixes
+        # (distances are not comparable across the two: DTW of whole series vs open-end cost of the prefix)
+        seen = {m["id"] for m in verdict["offline"]["nearest"]}
+        verdict["nearest"] = [dict(m, by="knn") for m in verdict["offline"]["nearest"]] + [
+            dict(m, by="online") for m in verdict["online"]["nearest"] if m["id"] not in seen
+        ]
         nearest = list(offline.nearest)
     else:
-        verdict["nearest"] = verdict["online"]["nearest"]
+        verdict["nearest"] = [dict(m, by="online") for m in verdict["online"]["nearest"]]
     keep = ex.t <= (stop_at if stop_at is not None else np.inf)
     near_t = near_q = near_label = None
     if nearest:

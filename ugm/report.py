@@ -164,8 +164,8 @@ def plan_figure(plan: Any, *, title: str) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(10, 3.8))
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.85, bottom=0.14)
+    fig, ax = plt.subplots(figsize=(11.5, 3.8))
+    fig.subplots_adjust(left=0.07, right=0.84, top=0.85, bottom=0.14)
     t0 = 0.0
     colours = ["#e8f0fe", "#fde8e8", "#e8fde9", "#fdf6e8"]
     for i, seg in enumerate(plan.segments):
@@ -178,7 +178,7 @@ def plan_figure(plan: Any, *, title: str) -> bytes:
         t0 = float(t[-1])
     ax.set_xlabel("time (s)")
     ax.set_ylabel("joint position (rad)")
-    ax.legend(fontsize=7, ncol=4, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title(title, pad=16)
     return _fig_png(fig)
 
@@ -190,8 +190,8 @@ def execution_figure(exe: Any, *, title: str) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(10, 3.8))
-    fig.subplots_adjust(left=0.08, right=0.98, top=0.9, bottom=0.14)
+    fig, ax = plt.subplots(figsize=(11.5, 3.8))
+    fig.subplots_adjust(left=0.07, right=0.72, top=0.9, bottom=0.14)
     t = exe.t - exe.t[0] if len(exe.t) else exe.t
     for j in range(exe.q.shape[1]):
         ax.plot(t, exe.q[:, j], color=f"C{j}", lw=1.3, label=exe.joint_names[j])
@@ -209,7 +209,7 @@ def execution_figure(exe: Any, *, title: str) -> bytes:
                    label="not executed (stopped)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("joint position (rad)")
-    ax.legend(fontsize=7, ncol=3, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title(title)
     return _fig_png(fig)
 
@@ -295,7 +295,8 @@ def _attempt_rows(case: "CaseRun") -> str:
         verdict = exe.verdict if exe is not None else {}
         nearest = verdict.get("nearest") or []
         near_txt = ", ".join(
-            f"#{m.get('id')} {m.get('label')} ({float(m.get('distance', float('nan'))):.2f})" for m in nearest[:3]
+            f"#{m.get('id')} {m.get('label')} ({m.get('by', '')} {float(m.get('distance', float('nan'))):.4f})"
+            for m in nearest[:3]
         )
         plan_s = sum(a.plan.planning_time_s) if a.plan is not None and a.plan.planning_time_s else None
         rows.append(
@@ -346,7 +347,8 @@ def render_html(report: "DemoReport") -> tuple[str, dict[str, bytes]]:
         f"<style>{_CSS}</style></head><body>",
         "<h1>ugm demo: user-guided valve turn</h1>",
         f"<p class='muted'>seed {report.seed} · robot {_e(report.settings.get('robot'))} · turn "
-        f"{_e(report.settings.get('turn_deg'))}° · total {report.timings_s.get('total_s', 0.0):.1f} s wall</p>",
+        f"{_e(report.settings.get('turn_deg'))}° · pipeline {report.timings_s.get('total_s', 0.0):.1f} s wall, of "
+        f"which {report.timings_s.get('library_growth_s', 0.0):.1f} s growing libraries on first use (see Timings)</p>",
         "<p>synthetic valve scene → simulated operator hint → snap (trust check) → "
         "<code>T_base_valve = T_base_cam @ T_cam_obj</code> → plan the turn → execute in physics against the TRUE "
         "valve pose → online monitor → this report.</p>",

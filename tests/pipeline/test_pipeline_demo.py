@@ -89,3 +89,22 @@ def test_bad_arguments() -> None:
         run_demo("/tmp/unused-ugm-demo", max_retries=-1)
     with pytest.raises(PipelineError, match="cases"):
         run_demo("/tmp/unused-ugm-demo", cases=("nope",))  # type: ignore[arg-type]
+
+
+def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> None:
+    from ugm.pipeline import capture_valve
+    from ugm.ui import OperatorError, OperatorSession
+
+    s = OperatorSession(capture_valve(0), library_dir=Path(demo.out_dir) / "library", library_n=20, seed=0)
+    view = s.snap(s.simulated_hint())
+    assert view.trusted and view.error["et_cm"] < 0.5
+    plan = s.make_plan()
+    assert [seg.name for seg in plan.segments] == ["approach", "turn", "return", "retreat"]
+    exe = s.confirm()
+    assert exe.label == "success" and exe.verdict["status"] == "ok"
+    # one confirm runs one plan once; a new hint invalidates everything downstream
+    with pytest.raises(OperatorError, match="nothing to confirm"):
+        s.confirm()
+    s.set_hint(s.simulated_hint())
+    with pytest.raises(OperatorError, match="Snap before Plan"):
+        s.make_plan()

@@ -4,6 +4,7 @@ The browser test: load the page, press Snap, wait for the snapped result, take a
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 from pathlib import Path
@@ -90,6 +91,19 @@ def test_browser_snap_shows_trusted_result(capture, tmp_path: Path) -> None:
             shot = tmp_path / "ui_snap.png"
             page.screenshot(path=str(shot))
             sessions = list(ui.sessions.values())  # before closing: a disconnect ends the session
+            # Plan previews the motion as a ghost robot; Confirm becomes available only then
+            assert page.get_by_role("button", name="Confirm").is_disabled()
+            page.get_by_role("button", name="Plan").click(timeout=30_000)
+            page.get_by_text("plan ready").wait_for(timeout=90_000)
+            assert page.get_by_role("button", name="Confirm").is_enabled()
+            time.sleep(1.5)
+            page.screenshot(path=str(tmp_path / "ui_plan.png"))
+            assert sessions[0].plan is not None
+            if os.environ.get("UGM_UI_SHOTS"):  # keep the pictures to look at
+                import shutil
+
+                for name in ("ui_snap.png", "ui_plan.png"):
+                    shutil.copy(tmp_path / name, Path(os.environ["UGM_UI_SHOTS"]) / name)
             browser.close()
         # the page says what the server-side session computed
         assert len(sessions) == 1 and sessions[0].snap_view is not None
