@@ -22,6 +22,7 @@ from .errors import InputError, PlanningFailed
 __all__ = [
     "OMPL_PLANNERS",
     "densify",
+    "dedupe",
     "segment_valid",
     "path_valid",
     "plan_free",
@@ -36,6 +37,18 @@ OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "KPIECE1", "BKPIECE1", "
 
 #: Joint-space resolution of motion checks: 1 degree, the benchmark's dense-check step.
 DEFAULT_RESOLUTION_RAD = np.deg2rad(1.0)
+
+
+def dedupe(path: np.ndarray, tol_rad: float = 1e-9) -> np.ndarray:
+    """Drop consecutive repeated waypoints (zero-length steps, e.g. where two CBiRRT trees met)."""
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 2:
+        return path
+    keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > tol_rad])
+    if not keep[-1]:  # keep the exact end point
+        keep[np.flatnonzero(keep)[-1]] = False
+        keep[-1] = True
+    return path[keep]
 
 
 def densify(path: np.ndarray, max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> np.ndarray:
@@ -362,7 +375,7 @@ def plan_cbirrt(
                     pb_path.append(B[ib])
                     ib = PB[ib]
                 first, second = (pa_path[::-1], pb_path) if not swap else (pb_path[::-1], pa_path)
-                return np.asarray(first + second)
+                return dedupe(np.asarray(first + second))
         swap = not swap
     raise PlanningFailed(f"constrained motion: CBiRRT found no path within {budget_s:.1f} s")
 
@@ -436,4 +449,4 @@ def plan_ompl_projected(
         raise PlanningFailed(f"constrained motion: OMPL ProjectedStateSpace found no path within {budget_s:.1f} s")
     p = ss.getSolutionPath()
     p.interpolate()
-    return np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
+    return dedupe(np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())]))

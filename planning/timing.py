@@ -3,7 +3,9 @@
 The output keeps the given waypoints (so a constrained path stays exactly on its constraint at every sample) and
 assigns each a time: toppra's time-optimal path velocity ``s_dot`` at the waypoints (a cubic spline through them
 carries the derivatives), then ``dt_i = 2 ds_i / (s_dot_i + s_dot_{i+1})``, the exact time of a constant path
-acceleration between grid points.
+acceleration between grid points. Finally the intervals are stretched where the piecewise-linear motion a
+controller replays between samples would still exceed a limit (sharp corners), so the samples themselves respect
+the velocity and acceleration limits in finite differences.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ def time_parameterize(
         t = _toppra_times(P, ss, v, a)
     if t is None:
         t = _trapezoid_times(P, v, a)
+    t = _enforce_sampled_limits(P, t, v, a)
     # Put repeated waypoints back at the time of their predecessor (plus a tiny increment: t must increase).
     out = np.empty(len(path))
     j = -1
@@ -90,6 +93,33 @@ def _toppra_times(P: np.ndarray, ss: np.ndarray, v: np.ndarray, a: np.ndarray) -
     # per-step velocity bound on the piecewise-linear motion we actually output.
     d = np.abs(np.diff(P, axis=0))
     dt = np.maximum(dt, (d / v[None]).max(axis=1))
+    return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def _enforce_sampled_limits(P: np.ndarray, t: np.ndarray, v: np.ndarray, a: np.ndarray,
+                            iterations: int = 300) -> np.ndarray:
+    """Stretch sample intervals until the trajectory a controller replays (straight lines between samples)
+    respects the limits: |dq/dt| <= v per interval and |dv/dt| <= a between intervals (rest at both ends).
+
+    toppra bounds the spline through the samples; at sharp corners (CBiRRT paths) the piecewise-linear motion
+    between samples can still ask for more acceleration. Stretching the two intervals around a violation by
+    sqrt(ratio) removes it locally (acceleration scales as 1/dt^2); repeated until none is left.
+    """
+    d = np.diff(P, axis=0)
+    dt = np.maximum(np.diff(t), 1e-9)
+    dt = np.maximum(dt, (np.abs(d) / v[None]).max(axis=1))
+    for _ in range(iterations):
+        vel = np.vstack([np.zeros((1, P.shape[1])), d / dt[:, None], np.zeros((1, P.shape[1]))])
+        span = np.concatenate([[dt[0]], 0.5 * (dt[1:] + dt[:-1]), [dt[-1]]])
+        ratio = (np.abs(np.diff(vel, axis=0)) / span[:, None] / a[None]).max(axis=1)  # (K,) per sample
+        bad = ratio > 1.0 + 1e-6
+        if not np.any(bad):
+            break
+        f = np.sqrt(np.maximum(ratio, 1.0)) * 1.01
+        # Sample i sits between interval i-1 and interval i.
+        grow = np.ones(len(dt))
+        grow[:] = np.maximum(f[:-1], f[1:])
+        dt = dt * np.where(np.maximum(bad[:-1], bad[1:]), grow, 1.0)
     return np.concatenate([[0.0], np.cumsum(dt)])
 
 

@@ -23,7 +23,7 @@ from ..collision import Box, CollisionScene
 from ..constraints import TSR, ClosedChainConstraint, ConstraintSet, TSRConstraint
 from ..errors import InputError, PlanningFailed, UnreachableError
 from ..kinematics import ik_solutions
-from ..planners import follow_pose_path, plan_cbirrt, plan_free, plan_ompl_projected
+from ..planners import densify, follow_pose_path, plan_cbirrt, plan_free, plan_ompl_projected
 from ..timing import time_parameterize
 from ..types import Plan, Segment
 
@@ -356,6 +356,9 @@ def plan_valve(
     free_in = plan_free(robot, validity, robot.home, q_pre, planner=planner, budget_s=budget_s,
                         seed=int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]))
     straight_in = pre_path[::-1]
+    # Free paths come as few waypoints: sample them every 2 degrees so the time law (toppra's velocity profile)
+    # is in the trajectory a controller replays, not only at the corners.
+    free_in = densify(free_in, math.radians(2.0))
     t_app, q_app = concat([(timed(free_in), free_in), (timed(straight_in), straight_in)])
     t_approach = time.perf_counter() - t1
 
@@ -372,6 +375,7 @@ def plan_valve(
     t4 = time.perf_counter()
     free_out = plan_free(robot, validity, q_pre, robot.home, planner=planner, budget_s=budget_s,
                          seed=int(np.random.SeedSequence([seed, 4]).generate_state(1)[0]))
+    free_out = densify(free_out, math.radians(2.0))
     t_ret, q_ret = concat([(timed(pre_path), pre_path), (timed(free_out), free_out)])
     t_retreat = time.perf_counter() - t4
 

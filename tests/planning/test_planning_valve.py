@@ -45,8 +45,12 @@ def _check_plan(robot, plan, T, turn_rad, boxes=(), scene=None):
         # piecewise-linear samples of the spline parameterisation).
         dt = np.diff(s.t)
         assert np.all(dt > 0)
-        v = np.abs(np.diff(s.q, axis=0)) / dt[:, None]
-        assert np.all(v <= 0.5 * robot.velocity_limits * 1.05 + 1e-9), s.name
+        v = np.diff(s.q, axis=0) / dt[:, None]
+        assert np.all(np.abs(v) <= 0.5 * robot.velocity_limits * 1.05 + 1e-9), s.name
+        # Accelerations between consecutive sample intervals within the scaled limits (0.5 by default).
+        a = np.diff(v, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+        assert np.all(np.abs(a) <= 0.5 * robot.accel_limits * 1.10 + 1e-9), s.name
+        assert len(s.t) >= 10, s.name  # the time law is sampled, not only the corners
 
 
 @pytest.mark.parametrize("turn_deg", [45.0, -30.0])
