@@ -181,16 +181,20 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
     tracker = ObjectTracker(obj, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
                             pixel_noise_px=cfg.pixel_noise_px, roi_tracking=cfg.roi_tracking)
     filt, raw = [], []
-    t0 = time.perf_counter()
+    # interleaved timing: on a shared machine the load changes from second to second, so the two costs are
+    # measured frame by frame, alternately, on the same frames
+    t_track = t_plain = 0.0
+    clock = time.perf_counter
     for k, img in enumerate(frames):
+        t0 = clock()
         tp = tracker.process(img, k * dt)
+        t1 = clock()
+        detector.detect_plain(img)
+        t2 = clock()
+        t_track += t1 - t0
+        t_plain += t2 - t1
         filt.append(tp.T_cam_obj)
         raw.append(tp.raw.T_cam_obj if tp.raw is not None else None)
-    t_track = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for img in frames:
-        detector.detect_plain(img)
-    t_plain = time.perf_counter() - t0
     tick(cfg.static_frames)
     # the same static frames with a single 5 cm marker: where the planar flip really shows
     strk = ObjectTracker(single, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
