@@ -769,6 +769,7 @@ def run_demo(
     plan_budget_s: float = 5.0,
     write_report: bool = True,
     on_event: Callable[[str], None] | None = None,
+    on_library_progress: Callable[[int, int], None] | None = None,
 ) -> DemoReport:
     """Run the demo cases and write ``out_dir/report.html`` and ``out_dir/demo_report.json``.
 
@@ -782,7 +783,8 @@ def run_demo(
     library_dir : where the demo's trajectory libraries live (default ``out_dir/library``): one small SQLite
         library per valve placement the demo meets, ``library_n`` physics executions each, built on first use and
         reused after (see :func:`ensure_library`).
-    on_event : called with a short line per step (the CLI prints them / advances its progress bar).
+    on_event : called with a short line per step (the CLI prints them).
+    on_library_progress : ``(done, total)`` while a library is grown on first use (the CLI's progress bar).
     """
     if max_retries < 0:
         raise PipelineError(f"max_retries must be >= 0, got {max_retries}")
@@ -869,6 +871,7 @@ def run_demo(
                     T_base_cam=T_base_cam,
                     library_dir=lib_dir,
                     library_n=library_n,
+                    on_library_progress=on_library_progress,
                     plan_budget_s=plan_budget_s,
                     emit=emit,
                 )
@@ -961,6 +964,7 @@ def _run_case(
     library_n: int,
     plan_budget_s: float,
     emit: Callable[[str], None],
+    on_library_progress: Callable[[int, int], None] | None = None,
 ) -> CaseRun:
     rng = _derived_rng(seed, 100 + case_index)
     T_cam_obj_captured = first.T_cam_obj
@@ -1044,7 +1048,8 @@ def _run_case(
                 "library",
                 lambda: ensure_library(library_dir, plan, T_base_valve=T_base_valve_est, robot=robot, n=library_n,
                                        seed=seed, max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
-                                       max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM),
+                                       max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
+                                       on_progress=on_library_progress),
                 detail=lambda L: f"{'reused' if L['reused'] else 'new'} {Path(L['path']).name}: {L['labels']}, "
                 f"{L['added']} grown now",
             )

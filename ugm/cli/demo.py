@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from ._common import console, err_console
+from ._common import console
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
@@ -24,7 +24,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             None, "--library-dir", help="Where the demo's trajectory libraries live (default OUT/library; built on "
             "first use, reused after)."
         ),
-        library_n: int = typer.Option(30, "--library-n", min=4, help="Physics executions per demo library."),
+        library_n: int = typer.Option(
+            30, "--library-n", min=4,
+            help="Physics executions per demo library (below ~20 the online threshold is poorly calibrated).",
+        ),
     ) -> None:
         """Snap a hinted valve template, plan the turn, execute it in physics, monitor it, write report.html."""
         from rich.table import Table
@@ -33,13 +36,27 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         from ._common import split_list
 
+        from ._common import progress
+
         ctx.obj.config()  # a broken config file is an error here too
         cases = tuple(split_list(case) or ("nominal", "recovery"))
-        report = run_demo(
-            out, seed=seed, max_retries=max_retries, cases=cases, library_dir=library_dir,  # type: ignore[arg-type]
-            library_n=library_n,
-            on_event=lambda msg: err_console.print(msg, markup=False, highlight=False),
-        )
+        with progress("growing a monitor library (first use)", transient=True) as bar:
+            state: dict = {"task": None}
+
+            def lib_progress(done: int, total: int) -> None:
+                if state["task"] is None or done == 1:
+                    state["task"] = bar.add_task("physics executions", total=total)
+                bar.update(state["task"], completed=done)
+                if done == total:
+                    bar.remove_task(state["task"])
+                    state["task"] = None
+
+            report = run_demo(
+                out, seed=seed, max_retries=max_retries, cases=cases, library_dir=library_dir,  # type: ignore[arg-type]
+                library_n=library_n,
+                on_event=lambda msg: bar.console.print(msg, markup=False, highlight=False),
+                on_library_progress=lib_progress,
+            )
         table = Table(title=f"ugm demo (seed {seed})")
         for col in ("case", "outcome", "attempts", "wall s"):
             table.add_column(col)
