@@ -108,3 +108,11 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
     s.set_hint(s.simulated_hint())
     with pytest.raises(OperatorError, match="Snap before Plan"):
         s.make_plan()
+
+
+def test_no_retries_left_hands_back_to_the_operator(demo, tmp_path) -> None:
+    r = run_demo(tmp_path, seed=0, library_n=20, cases=("recovery",), max_retries=0,
+                 library_dir=Path(demo.out_dir) / "library", write_report=False)
+    c = r.case("recovery")
+    assert c.outcome == "handed_back"
+    assert [a.outcome for a in c.attempts] == ["flagged"]
