@@ -126,7 +126,7 @@ def run_sample(robot, index: int, T: Transform, *, turn_rad: float, budget_s: fl
         return res
     res.planned = True
     res.method = plan.meta.get("constrained_method")
-    res.times_s = tuple(min(float(t), budget_s) if t <= budget_s else budget_s for t in plan.planning_time_s)
+    res.times_s = tuple(min(float(t), budget_s) for t in plan.planning_time_s)  # over-budget counts at the budget
     over = any(t > budget_s for t in plan.planning_time_s)
     # Independent check: a fresh scene, the time-parameterised samples, the rim constraint rebuilt from the task.
     check_scene = valve_scene(robot, T, valve, boxes=boxes)

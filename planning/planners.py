@@ -10,7 +10,7 @@ joined by straight joint-space segments. ``validity(q) -> bool`` is a collision 
 from __future__ import annotations
 
 import time
-from typing import Callable, Literal, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -403,7 +403,6 @@ def plan_ompl_projected(
     """
     from ompl import base as ob
     from ompl import geometric as og
-    from ompl import util as ou
 
     _ompl_quiet(seed)
     n = robot.n_joints

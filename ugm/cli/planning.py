@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from ._common import console, err_console, progress, write_json
+from ._common import console, progress, write_json
 
 plan_app = typer.Typer(help="Plan constrained motions on real robot models (the valve task).", no_args_is_help=True)
 
@@ -52,7 +52,6 @@ def plan_valve_cmd(
     """Plan approach, turn, return and retreat for a valve; write plan.json, plan.png and a ROS 2 bag."""
     import math
 
-    import numpy as np
     import yaml
 
     from planning.collision import read_boxes
