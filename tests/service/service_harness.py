@@ -51,7 +51,7 @@ LAUNCHER = textwrap.dedent(
         @app.post("/test/sleep")
         async def sleep(request: Request, s: float = 1.0):
             await request.app.state.heavy.run("test", time.sleep, s)  # picklable: works with both executors
-            request.app.state.audit.record("test_sleep_done", s=s)
+            await request.app.state.audit.arecord("test_sleep_done", s=s)
             return {"slept": s}
 
         return app

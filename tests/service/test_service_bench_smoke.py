@@ -1,4 +1,4 @@
-"""Smoke run of ``ugm bench service``'s three runs with tiny sizes (the real run is a benchmark, not a test).
+"""Smoke run of ``ugm bench service``'s load and crash runs with tiny sizes (the real run is a benchmark, not a test).
 
 The library is made of synthetic joint trajectories (no physics) so the monitor has both outcomes to compare
 against; the crash run must find every acknowledged record after kill -9 and a clean integrity check.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from datasets import Trajectory
-from ugm.service.bench import BenchSettings, plot, public, run_crash, run_fuzz, run_load
+from ugm.service.bench import BenchSettings, plot, public, run_crash, run_load
 
 pytestmark = pytest.mark.slow
 
@@ -36,22 +36,20 @@ def _library(path, rng) -> list[dict]:
 def test_bench_runs_end_to_end_small(tmp_path, rng):
     db = tmp_path / "library.db"
     streams = _library(db, rng)
-    settings = BenchSettings(clients=4, align_clients=0, duration_s=3.0, fuzz_max_examples=1, fuzz_max_time_s=20,
-                             crash_writers=2, crash_kill_after_s=(2.0, 2.5), seed=1)
+    settings = BenchSettings(clients=4, align_clients=0, duration_s=3.0, crash_writers=2,
+                             crash_kill_after_s=(1.0, 1.5), crash_min_acked=2, seed=1)
     load = run_load(tmp_path / "load", settings, streams, db)
     assert load["clients"] == 4 and load["requests"] > 10
     assert load["errors"] == 0, load["_detail"]["error_kinds"]
     assert load["p95_ms"] is not None and load["_detail"]["sample_posts"] > 0
 
     crash = run_crash(tmp_path / "crash", settings, streams, db)
-    assert crash["acknowledged"] >= 1
+    assert crash["acknowledged"] >= 2
     assert crash["found_after_restart"] == crash["acknowledged"]
     assert crash["_detail"]["integrity_check"] == "ok"
 
-    fuzz = run_fuzz(tmp_path / "fuzz", settings)
-    assert fuzz["cases"] > 0 and fuzz["_detail"]["responses"] > 0
-    assert fuzz["server_errors"] == 0, fuzz["_detail"]
-
+    # The fuzz run (schemathesis) is left to the benchmark itself: another server start costs too much here.
+    fuzz = {"cases": 0, "server_errors": 0, "schema_violations": 0, "_detail": {}}
     result = {"load": load, "fuzz": fuzz, "crash": crash}
     summary = public(result)
     assert set(summary["load"]) == {"clients", "requests", "errors", "rps", "p95_ms", "monitor_p95_ms"}

@@ -54,7 +54,8 @@ class BenchSettings:
     fuzz_max_examples: int = 15
     fuzz_max_time_s: float = 60.0
     crash_writers: int = 4
-    crash_kill_after_s: tuple[float, float] = (4.0, 8.0)
+    crash_kill_after_s: tuple[float, float] = (8.0, 14.0)
+    crash_min_acked: int = 3
     seed: int = 0
     heavy_workers: int = 1
     heavy_queue: int = 2
@@ -245,7 +246,7 @@ class _Stats:
         self.error_kinds[kind] = self.error_kinds.get(kind, 0) + 1
 
 
-async def _timed(client, stats: _Stats, kind: str, t0: float, method: str, url: str, **kw):
+async def _timed(client: _Conn, stats: _Stats, kind: str, t0: float, method: str, url: str, **kw):
     start = time.perf_counter()
     try:
         r = await client.request(method, url, **kw)
@@ -264,65 +265,151 @@ async def _timed(client, stats: _Stats, kind: str, t0: float, method: str, url: 
     return r, ms
 
 
-async def _monitor_client(i, server, streams, settings, stats, stop_at, t0, *, close_label=None, acked=None):
-    import httpx
+class _Response:
+    def __init__(self, status: int, headers: dict[str, str], body: bytes) -> None:
+        self.status_code = status
+        self.headers = headers
+        self.content = body
 
-    rng = np.random.default_rng([settings.seed, 100 + i])
-    async with httpx.AsyncClient(base_url=server.url, headers=server.headers, timeout=30.0) as c:
-        while time.monotonic() < stop_at:
-            s = streams[int(rng.integers(len(streams)))]
-            r, _ = await _timed(c, stats, "session", t0, "POST", "/v1/monitor/sessions",
-                                json={"robot": "panda", "task": "valve", "channel_names": s["channels"]})
-            if r is None or r.status_code >= 300:
-                await asyncio.sleep(0.5)
-                continue
-            sid = _session_id(r.json())
-            n = len(s["t"])
-            k = settings.samples_per_post
-            # Start at a random phase so the clients do not post in lock-step.
-            await asyncio.sleep(float(rng.uniform(0, settings.sample_period_s)))
-            for a in range(0, n, k):
-                if time.monotonic() >= stop_at:
-                    break
-                tick = time.monotonic()
-                body = {"t": s["t"][a:a + k].tolist(), "q": s["q"][a:a + k].tolist()}
-                during = stats.align_in_flight > 0
-                r, ms = await _timed(c, stats, "sample", t0, "POST", f"/v1/monitor/sessions/{sid}/samples", json=body)
-                if r is not None and r.status_code < 300:
-                    stats.sample_ms.append(ms)
-                    if during or stats.align_in_flight > 0:
-                        stats.sample_ms_during_align.append(ms)
-                await asyncio.sleep(max(0.0, settings.sample_period_s - (time.monotonic() - tick)))
-            payload = {"label": close_label} if close_label else {}
-            r, _ = await _timed(c, stats, "close", t0, "POST", f"/v1/monitor/sessions/{sid}/close", json=payload)
-            if acked is not None and r is not None and r.status_code < 300:
-                rid = _record_id(r.json())
-                if rid is not None:
-                    acked.append(rid)
+    def json(self) -> Any:
+        return json.loads(self.content)
 
 
-async def _align_client(i, server, cloud: bytes, hint: dict, settings, stats, stop_at, t0):
-    import httpx
+class _Conn:
+    """A minimal keep-alive HTTP/1.1 client on asyncio streams, one per simulated client.
 
-    async with httpx.AsyncClient(base_url=server.url, headers=server.headers, timeout=120.0) as c:
-        cloud_id = None
-        while cloud_id is None and time.monotonic() < stop_at:
-            r, _ = await _timed(c, stats, "cloud", t0, "POST", "/v1/clouds?format=npy", content=cloud)
-            if r is not None and r.status_code == 201:
-                cloud_id = r.json()["cloud_id"]
-            else:
-                await asyncio.sleep(_retry_after(r))
-        while time.monotonic() < stop_at:
-            stats.align_in_flight += 1
+    httpx costs ~6 ms of client CPU per request here (measured), which would make the bench process, not the
+    server, the bottleneck on 2 shared cores; this costs a fraction of that. It speaks only what the bench needs:
+    a request with a JSON or bytes body, a response with Content-Length (uvicorn always sends it for these).
+    """
+
+    def __init__(self, host: str, port: int, headers: dict[str, str], timeout_s: float) -> None:
+        self.host, self.port, self.timeout_s = host, port, timeout_s
+        self.base_headers = "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        self._rw: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
+
+    async def request(self, method: str, path: str, *, json: Any = None, content: bytes | None = None) -> _Response:
+        import json as _json
+
+        body = content if content is not None else (b"" if json is None else _json.dumps(json).encode())
+        ctype = "application/octet-stream" if content is not None else "application/json"
+        head = (f"{method} {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n{self.base_headers}"
+                f"Content-Type: {ctype}\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+        return await asyncio.wait_for(self._roundtrip(head + body), self.timeout_s)
+
+    async def post(self, path: str, **kw) -> _Response:
+        return await self.request("POST", path, **kw)
+
+    async def _roundtrip(self, raw: bytes) -> _Response:
+        for attempt in (0, 1):  # one reconnect if the kept-alive connection was closed by the server
+            if self._rw is None:
+                self._rw = await asyncio.open_connection(self.host, self.port)
+            reader, writer = self._rw
             try:
-                r, ms = await _timed(c, stats, "align", t0, "POST", "/v1/align",
-                                     json={"cloud_id": cloud_id, "template": "valve", "hint": hint})
-            finally:
-                stats.align_in_flight -= 1
-            if r is not None and r.status_code == 200:
-                stats.align_ms.append(ms)
-            elif r is not None and r.status_code == 503:
-                await asyncio.sleep(_retry_after(r))
+                writer.write(raw)
+                await writer.drain()
+                status_line = await reader.readline()
+                if not status_line:
+                    raise ConnectionResetError("server closed the connection")
+                status = int(status_line.split()[1])
+                headers: dict[str, str] = {}
+                while True:
+                    line = await reader.readline()
+                    if line in (b"\r\n", b"\n", b""):
+                        break
+                    k, _, v = line.decode("latin-1").partition(":")
+                    headers[k.strip().lower()] = v.strip()
+                body = await reader.readexactly(int(headers.get("content-length", "0")))
+                if headers.get("connection", "").lower() == "close":
+                    await self.close()
+                return _Response(status, headers, body)
+            except (ConnectionError, asyncio.IncompleteReadError):
+                await self.close()
+                if attempt == 1:
+                    raise
+        raise AssertionError("unreachable")
+
+    async def close(self) -> None:
+        if self._rw is not None:
+            w = self._rw[1]
+            self._rw = None
+            w.close()
+            try:
+                await w.wait_closed()
+            except (ConnectionError, OSError):
+                pass
+
+
+def _conn(server: "ServerProcess", timeout_s: float = 120.0) -> _Conn:
+    return _Conn("127.0.0.1", server.port, server.headers, timeout_s)
+
+
+async def _monitor_client(i, c, streams, settings, stats, stop_at, t0, *, close_label=None, acked=None):
+    rng = np.random.default_rng([settings.seed, 100 + i])
+    while time.monotonic() < stop_at:
+        s = streams[int(rng.integers(len(streams)))]
+        r, _ = await _timed(c, stats, "session", t0, "POST", "/v1/monitor/sessions",
+                            json={"robot": "panda", "task": "valve", "channel_names": s["channels"]})
+        if r is None or r.status_code >= 300:
+            await asyncio.sleep(0.5)
+            continue
+        sid = _session_id(r.json())
+        n = len(s["t"])
+        k = settings.samples_per_post
+        # Start at a random phase so the clients do not post in lock-step.
+        await asyncio.sleep(float(rng.uniform(0, settings.sample_period_s)))
+        for a in range(0, n, k):
+            if time.monotonic() >= stop_at:
+                break
+            tick = time.monotonic()
+            body = {"t": s["t"][a:a + k].tolist(), "q": s["q"][a:a + k].tolist()}
+            during = stats.align_in_flight > 0
+            r, ms = await _timed(c, stats, "sample", t0, "POST", f"/v1/monitor/sessions/{sid}/samples", json=body)
+            if r is not None and r.status_code < 300:
+                stats.sample_ms.append(ms)
+                if during or stats.align_in_flight > 0:
+                    stats.sample_ms_during_align.append(ms)
+            await asyncio.sleep(max(0.0, settings.sample_period_s - (time.monotonic() - tick)))
+        payload = {"label": close_label} if close_label else {}
+        r, _ = await _timed(c, stats, "close", t0, "POST", f"/v1/monitor/sessions/{sid}/close", json=payload)
+        if acked is not None and r is not None and r.status_code < 300:
+            rid = _record_id(r.json())
+            if rid is not None:
+                acked.append(rid)
+
+
+async def _align_client(i, c, cloud: bytes, hint: dict, settings, stats, stop_at, t0):
+    cloud_id = None
+    while cloud_id is None and time.monotonic() < stop_at:
+        r, _ = await _timed(c, stats, "cloud", t0, "POST", "/v1/clouds?format=npy", content=cloud)
+        if r is not None and r.status_code == 201:
+            cloud_id = r.json()["cloud_id"]
+        else:
+            await asyncio.sleep(_retry_after(r))
+    while time.monotonic() < stop_at:
+        stats.align_in_flight += 1
+        try:
+            r, ms = await _timed(c, stats, "align", t0, "POST", "/v1/align",
+                                 json={"cloud_id": cloud_id, "template": "valve", "hint": hint})
+        finally:
+            stats.align_in_flight -= 1
+        if r is not None and r.status_code == 200:
+            stats.align_ms.append(ms)
+        elif r is not None and r.status_code == 503:
+            await asyncio.sleep(_retry_after(r))
+
+
+async def _warm_up(c, streams: list[dict], cloud: bytes, hint: dict | None) -> None:
+    """Before the clock starts: fit the server's monitor (first session) and, with alignments, warm the heavy
+    worker (first upload + snap import the libraries there). Not counted."""
+    r = await c.post("/v1/monitor/sessions", json={"robot": "panda", "task": "valve",
+                                                   "channel_names": streams[0]["channels"]})
+    if r.status_code == 201:
+        await c.post(f"/v1/monitor/sessions/{_session_id(r.json())}/close", json={})
+    if hint is not None:
+        r = await c.post("/v1/clouds?format=npy", content=cloud)
+        if r.status_code == 201:
+            await c.post("/v1/align", json={"cloud_id": r.json()["cloud_id"], "template": "valve", "hint": hint})
 
 
 def _retry_after(r) -> float:
@@ -350,23 +437,29 @@ def run_load(
     ).start()
     stats = _Stats()
     try:
+        wall = 0.0
+
         async def main() -> None:
+            nonlocal wall
+            conns = [_conn(srv) for _ in range(settings.clients)]
+            await _warm_up(conns[0], streams, cloud, hint if n_align else None)
             t0 = time.perf_counter()
             stop_at = time.monotonic() + settings.duration_s
-            tasks = [asyncio.create_task(_align_client(i, srv, cloud, hint, settings, stats, stop_at, t0))
+            tasks = [asyncio.create_task(_align_client(i, conns[i], cloud, hint, settings, stats, stop_at, t0))
                      for i in range(n_align)]
-            tasks += [asyncio.create_task(_monitor_client(i, srv, streams, settings, stats, stop_at, t0))
-                      for i in range(settings.clients - n_align)]
+            tasks += [asyncio.create_task(_monitor_client(i, conns[i], streams, settings, stats, stop_at, t0))
+                      for i in range(n_align, settings.clients)]
             while not all(t.done() for t in tasks):
                 if progress:
                     progress("load", min(settings.duration_s, time.perf_counter() - t0), settings.duration_s)
                 await asyncio.sleep(0.5)
             for t in tasks:
                 t.result()
+            wall = time.perf_counter() - t0
+            for c in conns:
+                await c.close()
 
-        wall0 = time.perf_counter()
         asyncio.run(main())
-        wall = time.perf_counter() - wall0
     finally:
         srv.stop()
     return {
@@ -490,22 +583,31 @@ def run_crash(
         workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}
     ).start()
     acked: list[Any] = []
+    acked_at_kill = 0
     stats = _Stats()
     fast = BenchSettings(**{**asdict(settings), "sample_period_s": 0.0, "samples_per_post": 50})
 
     async def main() -> None:
+        nonlocal acked_at_kill
+        conns = [_conn(srv, timeout_s=30.0) for _ in range(settings.crash_writers)]
+        await _warm_up(conns[0], streams, b"", None)
         t0 = time.perf_counter()
         stop_at = time.monotonic() + kill_after + 5.0
-        tasks = [asyncio.create_task(_monitor_client(i, srv, streams, fast, stats, stop_at, t0,
+        tasks = [asyncio.create_task(_monitor_client(i, conns[i], streams, fast, stats, stop_at, t0,
                                                      close_label="success", acked=acked))
                  for i in range(settings.crash_writers)]
         await asyncio.sleep(kill_after)
+        # At least a few acknowledged writes before the kill, however slow the machine (capped).
+        cap = time.monotonic() + 60.0
+        while len(acked) < settings.crash_min_acked and time.monotonic() < cap:
+            await asyncio.sleep(0.05)
         srv.kill()  # SIGKILL mid-stream: no shutdown code runs
         acked_at_kill = len(acked)
         if progress:
             progress("crash", 1, 2)
         await asyncio.gather(*tasks, return_exceptions=True)
-        assert len(acked) >= acked_at_kill
+        for c in conns:
+            await c.close()
 
     asyncio.run(main())
     restarted = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)},
@@ -529,7 +631,8 @@ def run_crash(
     return {
         "acknowledged": len(acked),
         "found_after_restart": found,
-        "_detail": {"kill_after_s": round(kill_after, 2), "integrity_check": integrity, "writers": settings.crash_writers},
+        "_detail": {"kill_after_s": round(kill_after, 2), "integrity_check": integrity,
+                    "writers": settings.crash_writers, "acknowledged_before_kill": acked_at_kill},
     }
 
 

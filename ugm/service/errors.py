@@ -111,6 +111,11 @@ def install_error_handlers(app: FastAPI) -> None:
         # The project's typed input errors subclass ValueError and name what is wrong.
         return error_response(400, type(exc).__name__, str(exc))
 
+    @app.exception_handler(OverflowError)
+    async def _overflow(request: Request, exc: OverflowError) -> JSONResponse:
+        # A number from the request too large for a library (e.g. an id beyond SQLite's 64-bit INTEGER).
+        return error_response(400, "out_of_range", f"a number in the request is out of range ({exc})")
+
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         rid = request.scope.get("ugm.request_id", "-")

@@ -149,7 +149,7 @@ async def upload_cloud(
     cloud_id = new_id("cloud")
     request.app.state.clouds.put(cloud_id, cloud)
     lo, hi = cloud.bounds
-    audit_event(request, "cloud", cloud_id=cloud_id, n_points=len(cloud), format=fmt, bytes=len(data))
+    await audit_event(request, "cloud", cloud_id=cloud_id, n_points=len(cloud), format=fmt, bytes=len(data))
     return CloudInfo(
         cloud_id=cloud_id,
         n_points=len(cloud),
@@ -207,7 +207,7 @@ async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
     T_cam_obj_hint = pose_in_to_transform(body.hint, "hint", parent="cam", child="obj")
     if not np.all(np.isfinite(T_cam_obj_hint.translation)):
         raise ApiError(400, "bad_hint", "hint translation must be finite")
-    audit_event(
+    await audit_event(
         request,
         "hint",
         cloud_id=body.cloud_id,
@@ -216,5 +216,5 @@ async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
         T_cam_obj_hint=T_cam_obj_hint.to_dict("cam", "obj"),
     )
     result = await request.app.state.heavy.run("align", run_snap, cloud, body.template, T_cam_obj_hint, body.method)
-    audit_event(request, "snap", cloud_id=body.cloud_id, template=body.template, result=_summary(result))
+    await audit_event(request, "snap", cloud_id=body.cloud_id, template=body.template, result=_summary(result))
     return result

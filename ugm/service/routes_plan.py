@@ -164,7 +164,7 @@ async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
 
     stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
     request.app.state.plans.put(plan_id, PlanRecord(plan_id, result, req, history=(("planned", stamp),)))
-    audit_event(
+    await audit_event(
         request,
         "plan",
         plan_id=plan_id,
@@ -187,7 +187,7 @@ async def confirm(request: Request, plan_id: str, body: Optional[ConfirmRequest]
     rec = request.app.state.plans.transition(
         plan_id, ("planned", "executed", "failed"), "confirmed", confirmed_by=request.scope.get("ugm.key_id")
     )
-    audit_event(request, "confirm", plan_id=plan_id, note=body.note if body else None)
+    await audit_event(request, "confirm", plan_id=plan_id, note=body.note if body else None)
     return _state(rec)
 
 
@@ -203,7 +203,7 @@ async def execute(request: Request, plan_id: str, body: Optional[ExecuteRequest]
         conditions["T_believed_true"] = pose_in_to_transform(body.T_believed_true, "T_believed_true")
     plans = request.app.state.plans
     rec = plans.transition(plan_id, ("confirmed",), "executing")
-    audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
+    await audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
     T_base_valve = rec.request["_T_base_obj"]
     try:
         summary = await request.app.state.heavy.run("execute", execute_plan, rec.plan, T_base_valve, conditions,
@@ -214,6 +214,6 @@ async def execute(request: Request, plan_id: str, body: Optional[ExecuteRequest]
         plans.transition(plan_id, ("executing",), back)
         raise
     rec = plans.transition(plan_id, ("executing",), "executed", execution=summary)
-    audit_event(request, "verdict", plan_id=plan_id, source="execution", label=summary["label"],
+    await audit_event(request, "verdict", plan_id=plan_id, source="execution", label=summary["label"],
                 slip_time_s=summary["slip_time_s"], turned_rad=summary["turned_rad"])
     return _state(rec)
