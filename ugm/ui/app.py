@@ -136,6 +136,7 @@ class OperatorUI:
         self.server: Any = None
         self.sessions: dict[int, OperatorSession] = {}
         self._stop = threading.Event()
+        self._anims: dict[int, list[threading.Event]] = {}
         # what every page shows, computed once
         pts = np.asarray(capture.cloud.points, dtype=np.float64)
         if len(pts) > max_points:
@@ -166,7 +167,7 @@ class OperatorUI:
         self.server.initial_camera.position = (0.05, -0.95, 0.95)
         self.server.initial_camera.look_at = tuple(0.6 * T_true.translation + np.array([0.0, 0.0, 0.1]))
         self.server.on_client_connect(self._on_connect)
-        self.server.on_client_disconnect(lambda c: self.sessions.pop(c.client_id, None))
+        self.server.on_client_disconnect(self._on_disconnect)
         return self.port
 
     @property
@@ -197,6 +198,11 @@ class OperatorUI:
             self.stop()
 
     # ------------------------------------------------------------------ per client
+    def _on_disconnect(self, client) -> None:
+        self.sessions.pop(client.client_id, None)
+        for ev in self._anims.pop(client.client_id, []):  # no more updates to a closed page
+            ev.set()
+
     def _on_connect(self, client) -> None:
         try:
             self._connect(client)
@@ -336,6 +342,8 @@ class OperatorUI:
                 h.visible = True
             self._add_tool_path(scene, "/plan_path", q)
             state["anim"] = self._animate(state["ghost"], t, q, loop=True)
+            if state["anim"] is not None:
+                self._anims.setdefault(client.client_id, []).append(state["anim"])
             set_status(f"plan ready ({', '.join(s.name for s in plan.segments)}, {t[-1]:.1f} s): check the ghost, "
                        "then Confirm")
             b_confirm.disabled = False
@@ -356,7 +364,9 @@ class OperatorUI:
                 b_snap.disabled = False
                 return
             b_snap.disabled = False
-            self._animate(robot_handles, exe.t - exe.t[0], exe.q, loop=False)
+            ev = self._animate(robot_handles, exe.t - exe.t[0], exe.q, loop=False)
+            if ev is not None:
+                self._anims.setdefault(client.client_id, []).append(ev)
             verdict = exe.verdict.get("status", "?")
             flag = f", flagged at {exe.flag_time_s:.2f} s and stopped" if exe.flagged else ""
             set_status(f"executed: physics says **{exe.label}**, monitor says **{verdict}**{flag}")
@@ -373,10 +383,12 @@ class OperatorUI:
             for lm in self._robot_meshes.links
         ]
 
-    def _set_robot(self, handles: list, q: np.ndarray) -> None:
+    def _set_robot(self, handles: list, q: np.ndarray, stop: threading.Event | None = None) -> None:
         if not handles or self._robot_meshes is None:
             return
         for h, T in zip(handles, self._robot_meshes.poses(q)):
+            if stop is not None and stop.is_set():  # the page closed meanwhile
+                return
             h.position = T.translation
             h.wxyz = _wxyz(T)
 
@@ -406,9 +418,9 @@ class OperatorUI:
                     if now > t[-1]:
                         break
                     i = int(np.searchsorted(t, now))
-                    self._set_robot(handles, q[min(i, len(q) - 1)])
+                    self._set_robot(handles, q[min(i, len(q) - 1)], stop)
                     time.sleep(1.0 / fps)
-                self._set_robot(handles, q[-1])
+                self._set_robot(handles, q[-1], stop)
                 if not loop:
                     return
                 stop.wait(0.8)
