@@ -66,7 +66,7 @@ AttemptOutcome = Literal[
     "untrusted_snap",  # the trust check refused the snap; nothing was executed
     "plan_failed",  # no plan for the snapped pose
     "missed_failure",  # the physics says the turn failed but the monitor did not flag it
-    "incomplete",  # a stage is not available yet
+    "incomplete",  # a stage is not available yet, or refused its input (the note says which)
 ]
 
 def camera_mount(position_m: Sequence[float], pitch_deg: float) -> Transform:
@@ -1000,13 +1000,24 @@ def _run_case(
             a["hint_error"] = pose_error_dict(hint, cap.T_cam_obj)
             emit(f"[{name} #{k}] hint off by {a['hint_error']['et_cm']:.1f} cm, {a['hint_error']['eq_deg']:.1f} deg")
 
-            # 2. snap with its trust check
-            res = clock.run(
-                "snap",
-                lambda: snap_valve(cap.cloud, hint, method=snap_method, intrinsics=cap.intrinsics,
-                                   seed=_derived_seed(seed, 500 + case_index, k)),
-                detail=lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
-            )
+            # 2. snap with its trust check (a snap that cannot be made, e.g. the object not in view of the hint,
+            #    is a refused snap too: nothing is executed, a fresh cloud is taken)
+            try:
+                res = clock.run(
+                    "snap",
+                    lambda: snap_valve(cap.cloud, hint, method=snap_method, intrinsics=cap.intrinsics,
+                                       seed=_derived_seed(seed, 500 + case_index, k)),
+                    detail=lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
+                )
+            except StageUnavailable:
+                raise
+            except ValueError as e:
+                for s in ("plan", "execute", "monitor"):
+                    clock.skip(s, "no snap")
+                attempts.append(Attempt(outcome="untrusted_snap", stages=tuple(clock.runs),
+                                        note=f"the snap failed ({type(e).__name__}: {e}); a fresh cloud is taken", **a))
+                emit(f"[{name} #{k}] snap failed: {e}")
+                continue
             a["snap"] = res.to_dict()
             a["T_cam_obj_snap"] = res.T_cam_obj
             a["snap_error"] = pose_error_dict(res.T_cam_obj, T_cam_obj_true)
@@ -1068,6 +1079,12 @@ def _run_case(
         except StageUnavailable as e:
             emit(f"[{name} #{k}] stopped: {e}")
             attempts.append(Attempt(outcome="incomplete", stages=tuple(clock.runs), note=str(e), **a))
+            outcome = "incomplete"
+            break
+        except ValueError as e:  # a stage refused its input (e.g. a robot the simulation does not support)
+            emit(f"[{name} #{k}] stopped: {type(e).__name__}: {e}")
+            attempts.append(Attempt(outcome="incomplete", stages=tuple(clock.runs),
+                                    note=f"{type(e).__name__}: {e}", **a))
             outcome = "incomplete"
             break
 
