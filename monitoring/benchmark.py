@@ -39,9 +39,11 @@ __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set
 #: (every execution shares one plan, so absolute joint values carry the deflection caused by the grasp).
 SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
 #: The Baxter representation: log1p of the two force/torque norms (they span orders of magnitude), 20 Hz,
-#: channels z-normalised over the set, window 20 (1 s).
+#: channels z-normalised over the set, window 20 (1 s). Online: all 3 nearest neighbours must be failures
+#: whose labelled anomaly is at most 1 s ahead (anomalies show in the signals before they are labelled).
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
-                                  log1p_channels=(0, 1))
+                                  log1p_channels=(0, 1), online_vote_k=3, online_vote_need=3,
+                                  online_vote_lead_s=1.0)
 
 
 def load_sim_set(library, robot: str, task: str) -> dict:
@@ -116,7 +118,8 @@ def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: Monitor
         Te[e] = np.inf
         near = np.argpartition(Te, k - 1, axis=0)[:k]  # (k, L_e)
         t_e = np.asarray(times[e])[:: s.decimate][: lengths[e]] - float(np.asarray(times[e])[0])
-        votes.append((ev[near] <= t_e[None, :]).sum(axis=0) >= s.online_vote_need)
+        due = np.where(np.isfinite(ev), ev - s.online_vote_lead_s, np.inf)[near]
+        votes.append((due <= t_e[None, :]).sum(axis=0) >= s.online_vote_need)
     Ts = T  # modified in place (the caller's tensor is scratch)
     Ts[:, ~succ, :] = np.inf
     Ts[np.arange(M), np.arange(M), :] = np.inf

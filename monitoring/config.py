@@ -21,6 +21,8 @@ class MonitorSettingsConfig(BaseModel):
     online_persist_samples: int = Field(2, ge=1)
     online_vote_k: int = Field(3, ge=1, description="Neighbours of the prefix that vote 'already failed'.")
     online_vote_need: int = Field(2, ge=1)
+    online_vote_lead_s: float = Field(0.0, ge=0.0, description="Count failure neighbours whose event is at most "
+                                      "this many seconds ahead (0: already happened).")
 
 
 class MonitoringConfig(BaseModel):

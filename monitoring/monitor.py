@@ -39,6 +39,9 @@ class MonitorSettings:
     online_persist: int = 2
     online_vote_k: int = 3
     online_vote_need: int = 2
+    #: The vote counts a neighbour failure whose event is at most this far in the future (0: already happened;
+    #: inf: any failure neighbour votes, for anomalies visible before their labelled time).
+    online_vote_lead_s: float = 0.0
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -49,7 +52,8 @@ class MonitorSettings:
                    n_neighbors=cfg.n_neighbors, threshold_quantile=cfg.threshold_quantile,
                    threshold_margin=cfg.threshold_margin, online_quantile=cfg.online_quantile,
                    online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples,
-                   online_vote_k=cfg.online_vote_k, online_vote_need=cfg.online_vote_need)
+                   online_vote_k=cfg.online_vote_k, online_vote_need=cfg.online_vote_need,
+                   online_vote_lead_s=cfg.online_vote_lead_s)
 
 
 def event_time(rec) -> float | None:
@@ -180,4 +184,4 @@ class Monitor:
         return OnlineMonitor(self.refs, self.labels, window=s.window, normaliser=self.classifier.normaliser_,
                              calibration=self.online_calibration, ids=self.ids, decimate=s.decimate,
                              success_label=s.success_label, log1p_channels=s.log1p_channels,
-                             event_times=self.event_times)
+                             event_times=self.event_times, vote_lead_s=s.online_vote_lead_s)

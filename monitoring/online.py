@@ -226,6 +226,7 @@ class OnlineMonitor:
         n_nearest: int = 3,
         log1p_channels: Sequence[int] = (),
         event_times: Sequence[float | None] | None = None,
+        vote_lead_s: float = 0.0,
     ):
         self.labels = np.asarray(list(labels), dtype=object)
         if len(refs) == 0:
@@ -247,7 +248,7 @@ class OnlineMonitor:
             for m, e in enumerate(event_times):
                 if e is not None and not self.is_success[m]:
                     ev[m] = float(e)
-        self.event_times = ev
+        self.event_times = np.where(np.isfinite(ev), ev - float(vote_lead_s), np.inf)
         self.t0: float | None = None
         self.n_received = 0
         self.last_t: float | None = None

@@ -116,3 +116,21 @@ def test_calibration_keeps_every_success_below_with_quantile_one():
     assert all(first_flag(row, cal) is None for row in dS)
     assert np.all(np.diff(cal.tau) >= 0)
     assert first_flag(dS[0] * 3.0 + 10.0, cal) == 0
+
+
+def test_already_failed_neighbours_vote_flags_no_later_and_never_on_successes():
+    rng = np.random.default_rng(16)
+    t, X, y, slip = synthetic_library(rng, n=36)
+    settings = MonitorSettings(decimate=5, window=10, normalisation="none", n_neighbors=3, online_vote_k=3,
+                               online_vote_need=2)
+    with_vote = Monitor.fit(X, y, settings=settings, event_times=slip)
+    without = Monitor.fit(X, y, settings=settings)  # no event times: only the unlike-every-success rule
+    t_new, X_new, y_new, slip_new = synthetic_library(np.random.default_rng(17), n=12)
+    for x, lab, ts in zip(X_new, y_new, slip_new):
+        a = with_vote.stream().update(t_new, x)
+        b = without.stream().update(t_new, x)
+        if lab == "success":
+            assert a.flagged_at_s == b.flagged_at_s  # the vote adds no false alarm (failures happen after 1 s)
+        else:
+            assert a.flagged and ts - 0.2 <= a.flagged_at_s <= ts + 1.0
+            assert b.flagged_at_s is None or a.flagged_at_s <= b.flagged_at_s

@@ -202,6 +202,10 @@ def bench_monitor(
 
         res = run_monitor_bench(d, source=source, settings=settings, out_dir=out, seed=seed, skill=skill,
                                 detect_within_s=within, on_progress=tick)
+    from ugm.config import dump_config
+
+    # The resolved configuration beside the metrics (the JSON's "settings" holds the monitor settings used).
+    (Path(out) / "config.yaml").write_text(dump_config(ctx.obj.config()))
     table = Table(title=f"monitor benchmark ({source}{'' if skill is None else f' skill {skill}'}, n={res['n']})")
     table.add_column("metric")
     table.add_column("value", justify="right")
