@@ -33,7 +33,15 @@ from .errors import (
     PerceptionError,
     UnknownMarkerError,
 )
-from .markers import MarkerDetections, MarkerDetector, PoseCandidate, get_dictionary, read_image, refine_pose, solve_marker_pose
+from .markers import (
+    MarkerDetections,
+    MarkerDetector,
+    PoseCandidate,
+    get_dictionary,
+    read_image,
+    refine_pose,
+    solve_marker_pose,
+)
 from .objects import (
     BoardSpec,
     MarkerSpec,

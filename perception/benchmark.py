@@ -23,7 +23,7 @@ from geometry import Transform
 
 from .camera import CameraModel
 from .markers import MarkerDetector, solve_marker_pose
-from .objects import ObjectModel, square_board_object
+from .objects import square_board_object
 from .render import Degradation, degrade, marker_visibility, object_texture, render
 from .tracking import ObjectTracker, PoseFilter
 
@@ -50,7 +50,9 @@ def bench_camera() -> CameraModel:
     return CameraModel.pinhole(600.0, 600.0, 319.5, 239.5, 640, 480)
 
 
-def view_pose(distance_m: float, x_m: float, y_m: float, tilt_rad: float, tilt_axis_rad: float, roll_rad: float) -> Transform:
+def view_pose(
+    distance_m: float, x_m: float, y_m: float, tilt_rad: float, tilt_axis_rad: float, roll_rad: float
+) -> Transform:
     """``T_cam_obj`` of a board at ``(x, y, distance)`` facing the camera (+z_obj towards it), tilted by
     ``tilt_rad`` about an in-plane axis at ``tilt_axis_rad``, rolled by ``roll_rad`` about its normal."""
     face = Transform.from_euler("x", np.pi)  # object +z points back at the camera
@@ -116,7 +118,8 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         bg = _background(rng)
         deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob,
                                         target_box=(160, 120, 480, 360))
-        tracker = ObjectTracker(obj, cam, detector=MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement),
+        det_k = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
+        tracker = ObjectTracker(obj, cam, detector=det_k,
                                 pose_filter=PoseFilter(**dict(cfg.filter_params)), pixel_noise_px=cfg.pixel_noise_px,
                                 roi_tracking=cfg.roi_tracking)
         sdet = tracker.detector
@@ -130,7 +133,8 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
             # motion blur from the image-space speed of the board centre over a ~1/3 frame exposure
             mb = 0.0
             if prev is not None:
-                mb = float(np.linalg.norm(cam.project(T.translation[None])[0] - cam.project(prev.translation[None])[0]) / 3)
+                duv = cam.project(T.translation[None])[0] - cam.project(prev.translation[None])[0]
+                mb = float(np.linalg.norm(duv) / 3)
             prev = T
             d_k = Degradation(**{**deg.__dict__, "motion_blur_px": mb})
             img = degrade(render(tex, T, cam, background=bg), d_k, rng)

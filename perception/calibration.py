@@ -120,7 +120,9 @@ def calibrate_camera_charuco(
         used.append(name)
     if len(obj) < min_views:
         why = "; ".join(f"{n}: {r}" for n, r in skipped) or "no images"
-        raise CalibrationError(f"calibration needs >= {min_views} views with >= {min_corners} corners, got {len(obj)} ({why})")
+        raise CalibrationError(
+            f"calibration needs >= {min_views} views with >= {min_corners} corners, got {len(obj)} ({why})"
+        )
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None, flags=flags)
     per = []
     for o, i, r, t in zip(obj, img, rvecs, tvecs):

@@ -25,7 +25,9 @@ class TrackingFilterConfig(BaseModel):
 class PerceptionConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    dictionary: str = Field("DICT_6X6_250", description="Dictionary (predefined name or YAML path) for object files that name none.")
+    dictionary: str = Field(
+        "DICT_6X6_250", description="Dictionary (predefined name or YAML path) for object files that name none."
+    )
     corner_refinement: CornerRefinement = Field("subpix", description="ArucoDetector corner refinement.")
     roi_tracking: bool = Field(True, description="While tracking, detect in a window around the predicted markers.")
     roi_margin_px: int = Field(48, ge=0, description="Margin added around the predicted marker box.")

@@ -117,7 +117,8 @@ def board_from_dict(d: Mapping[str, Any], *, where: str = "board") -> BoardSpec:
         raise ObjectFileError(f"{where}: a board must be a mapping, got {type(d).__name__}")
     t = d.get("type")
     allowed = {
-        "charuco": {"type", "squares_x", "squares_y", "square_length_m", "marker_length_m", "dictionary", "legacy_pattern"},
+        "charuco": {"type", "squares_x", "squares_y", "square_length_m", "marker_length_m", "dictionary",
+                    "legacy_pattern"},
         "grid": {"type", "markers_x", "markers_y", "marker_length_m", "marker_separation_m", "dictionary"},
     }
     if t not in allowed:
@@ -203,7 +204,9 @@ class ObjectModel:
         n = int(d.bytesList.shape[0])
         bad = [i for i in ids if not 0 <= i < n]
         if bad:
-            raise UnknownMarkerError(f"object '{self.name}': marker ids {bad} are not in {self.dictionary} (0..{n - 1})")
+            raise UnknownMarkerError(
+                f"object '{self.name}': marker ids {bad} are not in {self.dictionary} (0..{n - 1})"
+            )
         self._corners.update({m.id: m.corners_obj() for m in self.markers})
 
     @property
@@ -247,7 +250,9 @@ class ObjectModel:
         return ObjectModel(name, board.dictionary, tuple(specs), board)
 
 
-def object_from_dict(d: Mapping[str, Any], *, where: str = "object", default_dictionary: str | None = None) -> ObjectModel:
+def object_from_dict(
+    d: Mapping[str, Any], *, where: str = "object", default_dictionary: str | None = None
+) -> ObjectModel:
     """Parse an object mapping (see the module docstring); ``default_dictionary`` applies when it names none."""
     if not isinstance(d, Mapping):
         raise ObjectFileError(f"{where}: must be a mapping")
@@ -310,7 +315,9 @@ def square_board_object(
     (marker centres ``inset_m + size/2`` from the edges), all facing +z, object origin at the board centre."""
     c = side_m / 2 - inset_m - marker_size_m / 2
     pos = [(-c, c), (c, c), (c, -c), (-c, -c)]
-    specs = tuple(MarkerSpec(int(i), marker_size_m, Transform.from_translation([x, y, 0.0])) for i, (x, y) in zip(ids, pos))
+    specs = tuple(
+        MarkerSpec(int(i), marker_size_m, Transform.from_translation([x, y, 0.0])) for i, (x, y) in zip(ids, pos)
+    )
     return ObjectModel(name, dictionary, specs)
 
 

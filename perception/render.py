@@ -9,7 +9,7 @@ the texel. Textures are mip-mapped (``cv2.pyrDown``) so that distant boards are 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -50,7 +50,9 @@ def _mipmap(img: np.ndarray, n: int = 5) -> tuple[np.ndarray, ...]:
     return tuple(lv)
 
 
-def object_texture(obj: ObjectModel, *, side_m: float | None = None, px_per_m: float = 4000.0, border_bits: int = 1) -> PlanarTexture:
+def object_texture(
+    obj: ObjectModel, *, side_m: float | None = None, px_per_m: float = 4000.0, border_bits: int = 1
+) -> PlanarTexture:
     """A white board carrying the object's markers, for objects whose markers all lie on z = 0 facing +z.
 
     side_m : board side (square, centred on the origin); default: the marker extent plus a 2 cm rim.
@@ -263,7 +265,8 @@ def marker_visibility(obj: ObjectModel, T_cam_obj: Transform, camera: CameraMode
         cov = np.zeros(len(puv), bool)
         for x0, y0, x1, y1 in occlusion:
             cov |= (puv[:, 0] >= x0) & (puv[:, 0] < x1) & (puv[:, 1] >= y0) & (puv[:, 1] < y1)
-        out.append({"id": m.id, "side_px": side, "view_angle_deg": ang, "in_image": inside, "occluded": float(cov.mean())})
+        out.append({"id": m.id, "side_px": side, "view_angle_deg": ang, "in_image": inside,
+                    "occluded": float(cov.mean())})
     return out
 
 

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from geometry import Transform, read_pose_file
 from perception.benchmark import view_pose
-from perception.camera import CameraModel, read_camera_file, write_camera_file
+from perception.camera import read_camera_file, write_camera_file
 from perception.render import Degradation, board_texture, degrade, render
 from ugm.cli import app, main
 

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from ._common import console, err_console, progress, write_json
+from ._common import console, progress, write_json
 
 calibrate_app = typer.Typer(help="Calibrate the camera (ChArUco) and the camera-robot transform (hand-eye).",
                             no_args_is_help=True)
@@ -30,8 +30,10 @@ def _expand_images(paths: List[Path]) -> list[Path]:
 @calibrate_app.command("camera")
 def calibrate_camera(
     images: List[Path] = typer.Argument(..., help="ChArUco images (files or folders)."),
-    charuco: bool = typer.Option(True, "--charuco/--no-charuco", help="The images show a ChArUco board (the only method)."),
-    board: Path = typer.Option(..., "--board", help="Board YAML: {type: charuco, squares_x, squares_y, square_length_m, marker_length_m, dictionary}."),
+    charuco: bool = typer.Option(True, "--charuco/--no-charuco",
+                                 help="The images show a ChArUco board (the only method)."),
+    board: Path = typer.Option(..., "--board", help="Board YAML: {type: charuco, squares_x, squares_y, "
+                               "square_length_m, marker_length_m, dictionary}."),
     out: Path = typer.Option(..., "--out", help="Camera file to write (OpenCV FileStorage YAML)."),
     min_corners: int = typer.Option(6, "--min-corners", help="Skip views with fewer ChArUco corners."),
 ) -> None:
@@ -52,7 +54,8 @@ def calibrate_camera(
         raise CalibrationError("no images given")
     imgs = [read_image(f) for f in files]
     res = calibrate_camera_charuco(imgs, b, names=[str(f) for f in files], min_corners=min_corners)
-    write_camera_file(out, res.camera, info=f"ugm calibrate camera: {len(res.used)} ChArUco views, RMS {res.rms_px:.4f} px")
+    info = f"ugm calibrate camera: {len(res.used)} ChArUco views, RMS {res.rms_px:.4f} px"
+    write_camera_file(out, res.camera, info=info)
     from rich.table import Table
 
     tab = Table(title=f"camera calibration ({len(res.used)} views)")
@@ -72,7 +75,8 @@ def calibrate_camera(
 @calibrate_app.command("handeye")
 def calibrate_handeye_cmd(
     images: List[Path] = typer.Argument(..., help="Board images, one per robot pose, in the same order."),
-    poses: Path = typer.Option(..., "--poses", help="Robot poses T_base_tool: JSON list of pose objects or JSON Lines."),
+    poses: Path = typer.Option(..., "--poses",
+                               help="Robot poses T_base_tool: JSON list of pose objects or JSON Lines."),
     image_flag: bool = typer.Option(True, "--images/--no-images", help="The positional arguments are the images."),
     camera: Path = typer.Option(..., "--camera", help="Camera file (OpenCV FileStorage YAML)."),
     board: Path = typer.Option(..., "--board", help="Board YAML (charuco)."),
@@ -118,8 +122,10 @@ def track_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder: poses.csv, poses.jsonl, config.yaml."),
     fps: Optional[float] = typer.Option(None, "--fps", help="Frame rate of an image folder (default 30)."),
     dictionary: Optional[str] = typer.Option(None, "--dictionary", help="Dictionary when the object file names none."),
-    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement", help="none | subpix | contour | apriltag."),
-    latency_s: Optional[float] = typer.Option(None, "--latency-s", help="Predict each pose this far past its image (s)."),
+    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement",
+                                                    help="none | subpix | contour | apriltag."),
+    latency_s: Optional[float] = typer.Option(None, "--latency-s",
+                                              help="Predict each pose this far past its image (s)."),
     annotate: bool = typer.Option(False, "--annotate", help="Write annotated images into OUT/annotated/."),
     no_roi: bool = typer.Option(False, "--no-roi", help="Always search the whole image."),
 ) -> None:
@@ -183,7 +189,8 @@ def bench_track(
     sequences: int = typer.Option(40, "--sequences", help="Motion sequences."),
     frames_per_sequence: int = typer.Option(60, "--frames-per-sequence", help="Frames per motion sequence (30 fps)."),
     static_frames: int = typer.Option(1000, "--static-frames", help="Frames of the static head-on sequence."),
-    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement", help="none | subpix | contour | apriltag."),
+    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement",
+                                                    help="none | subpix | contour | apriltag."),
     no_roi: bool = typer.Option(False, "--no-roi", help="Disable window search while tracking."),
 ) -> None:
     """Tracking benchmark on synthetic images with ground truth: accuracy, detection rate, flips, jitter, speed."""
@@ -221,11 +228,13 @@ def bench_track(
     tab.add_row("fused filtered rot err median / p95 (deg)",
                 f"{f(summary['rot_err_deg']['median'])} / {f(summary['rot_err_deg']['p95'])}", "<= 0.5 deg")
     sm = summary["single_marker"]
-    tab.add_row("single marker trans / rot median", f"{f(sm['trans_err_mm']['median'])} mm / {f(sm['rot_err_deg']['median'])} deg", "-")
+    tab.add_row("single marker trans / rot median",
+                f"{f(sm['trans_err_mm']['median'])} mm / {f(sm['rot_err_deg']['median'])} deg", "-")
     tab.add_row("flips raw / filtered", f"{summary['flips']['raw']} / {summary['flips']['filtered']}", "filtered 0")
     tab.add_row("jitter ratio (filtered / raw)", f(summary["jitter_ratio"]), "< 1")
     tab.add_row("fps (detect + pose + filter)", f(summary["fps"], 1), ">= 250")
-    tab.add_row("plain detectMarkers fps", f(summary["plain_opencv_fps"], 1), f"fps >= {summary['plain_opencv_fps'] / 1.5:.1f}")
+    tab.add_row("plain detectMarkers fps", f(summary["plain_opencv_fps"], 1),
+                f"fps >= {summary['plain_opencv_fps'] / 1.5:.1f}")
     console.print(tab)
     console.print(f"wrote {out / 'track_bench.json'}, " + ", ".join(str(p) for p in pngs))
 
