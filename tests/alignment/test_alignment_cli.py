@@ -89,7 +89,7 @@ def test_align_bad_hint_is_one_line_exit_2(scene_files, tmp_path):
     p = subprocess.run([sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template",
                         str(tmp_path / "nope.stl"), "--hint", str(d / "hint.json")], capture_output=True, text=True,
                        cwd=REPO, timeout=120)
-    assert p.returncode == 2 and "not found" in p.stderr
+    assert p.returncode == 2 and "not found" in " ".join(p.stderr.split())
 
 
 @pytest.mark.slow
