@@ -197,3 +197,21 @@ def test_bench_track_smoke(tmp_path):
     cfg = TrackBenchConfig(seed=3, n_sequences=1, frames_per_sequence=6, static_frames=5)
     a, b = run_track_bench(cfg)[0], run_track_bench(cfg)[0]
     assert a["trans_err_mm"] == b["trans_err_mm"] and a["single_marker"] == b["single_marker"]
+
+
+def test_track_latency_prediction_lands_on_the_later_pose(track_inputs):
+    """--latency-s 0.1 at 10 frames/s: the pose written for frame k predicts the object at frame k + 1."""
+    tmp, imgs, cam, obj, truth = track_inputs
+    r = runner.invoke(app, ["track", "--images", str(imgs), "--camera", str(cam), "--object", str(obj),
+                            "--out", str(tmp / "lat"), "--fps", "10", "--latency-s", "0.1"])
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader((tmp / "lat" / "poses.csv").open()))
+    recs = [json.loads(line) for line in (tmp / "lat" / "poses.jsonl").open()]
+    gains = []
+    for k in range(14, 19):  # well after the gap at frames 8-9, once the velocity has settled
+        assert rows[k]["state"] == "tracking" and recs[k]["t_pose"] == pytest.approx(recs[k]["t"] + 0.1)
+        p_pred = np.array([float(rows[k][c]) for c in ("x", "y", "z")])
+        p_now = np.array(recs[k]["raw"]["translation_m"])
+        gains.append(np.linalg.norm(p_now - truth[k + 1].translation) - np.linalg.norm(p_pred - truth[k + 1].translation))
+    # the object moves ~5 mm per frame; the prediction removes most of that lag
+    assert np.mean(gains) > 2e-3
