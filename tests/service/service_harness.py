@@ -79,6 +79,10 @@ class Server:
     audit_path: Path
     config_path: Path
 
+    @property
+    def db_path(self) -> Path:
+        return self.workdir / "library.db"
+
     def client(self, key: str | None = API_KEY, **kw) -> httpx.Client:
         headers = {"X-API-Key": key} if key else {}
         return httpx.Client(base_url=self.url, headers=headers, timeout=kw.pop("timeout", 30.0), **kw)
@@ -97,8 +101,30 @@ class Server:
         return self.proc.returncode
 
 
+CHANNELS = tuple(f"panda_joint{i}" for i in range(1, 8))
+
+
+def seed_library(path: Path, seed: int = 0) -> Path:
+    """A small SQLite library of synthetic panda/valve executions (3 successes, 3 failures; no physics)."""
+    import numpy as np
+
+    from datasets import Trajectory
+    from monitoring.library import Library
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 4.0, 0.02)
+    with Library(path) as lib:
+        if lib.count() == 0:
+            for i, label in enumerate(["success"] * 3 + ["failure"] * 3):
+                amp = 0.3 if label == "success" else 0.6
+                q = amp * np.sin(np.outer(t, np.arange(1, 8)) * 0.5 + i * 0.01) + rng.normal(0, 0.002, (len(t), 7))
+                lib.add(Trajectory(t, q, CHANNELS, label), robot="panda", task="valve")
+    return path
+
+
 def write_config(workdir: Path, **service) -> Path:
     cfg = {
+        "monitoring": {"db_path": str(seed_library(workdir / "library.db"))},
         "service": {
             "host": "127.0.0.1",
             "port": free_port(),

@@ -178,6 +178,20 @@ def test_graceful_shutdown_finishes_in_flight_work(tmp_path):
                 r = c.post("/test/sleep?s=2")
                 result["status"], result["body"] = r.status_code, r.json()
 
+        # A labelled execution goes into the library just before the signal.
+        from service_harness import CHANNELS
+
+        import numpy as np
+
+        tt = np.arange(0, 2.0, 0.02)
+        qq = 0.3 * np.sin(np.outer(tt, np.arange(1, 8)) * 0.5)
+        with srv.client() as c:
+            sid = c.post("/v1/monitor/sessions", json={"robot": "panda", "task": "valve",
+                                                       "channel_names": list(CHANNELS)}).json()["session_id"]
+            assert c.post(f"/v1/monitor/sessions/{sid}/samples", json={"t": tt.tolist(), "q": qq.tolist()}).is_success
+            closed = c.post(f"/v1/monitor/sessions/{sid}/close", json={"label": "success"})
+            assert closed.status_code == 200, closed.text
+            library_id = closed.json()["library_id"]
         t = threading.Thread(target=slow)
         t.start()
         with srv.client() as c:
@@ -196,3 +210,14 @@ def test_graceful_shutdown_finishes_in_flight_work(tmp_path):
         log = [json.loads(x) for x in srv.log_text().splitlines() if x.startswith("{")]
         drained = [x for x in log if x["msg"] == "shutdown: heavy jobs drained"]
         assert drained and drained[0]["all_finished"] is True
+        # The library is consistent and holds the acknowledged execution; the audit has its verdict.
+        import sqlite3
+
+        con = sqlite3.connect(srv.db_path)
+        try:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            assert con.execute("SELECT label FROM executions WHERE id = ?", (library_id,)).fetchone() == ("success",)
+        finally:
+            con.close()
+        verdicts = [r for r in read_audit(srv.audit_path) if r["action"] == "verdict"]
+        assert verdicts and verdicts[-1]["library_id"] == library_id and verdicts[-1]["session_id"] == sid

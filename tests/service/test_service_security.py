@@ -33,14 +33,15 @@ def test_health_is_public(server):
 def test_every_other_endpoint_needs_the_key(server):
     paths = _paths(server) + [("GET", "/openapi.json"), ("GET", "/docs"), ("GET", "/no/such/route")]
     assert len(paths) > 5
-    for method, path in paths:
-        if path == "/health":
-            continue
-        for headers in ({}, {"X-API-Key": "wrong-key-123456"}, {"X-API-Key": API_KEY[:-1]}):
-            r = httpx.request(method, server.url + path, headers=headers, timeout=10)
-            assert r.status_code == 401, (method, path, headers, r.status_code)
-            body = r.json()
-            assert body["error"] == "unauthorized" and body["detail"], body
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        for method, path in paths:
+            if path == "/health":
+                continue
+            for headers in ({}, {"X-API-Key": "wrong-key-123456"}, {"X-API-Key": API_KEY[:-1]}):
+                r = c.request(method, path, headers=headers)
+                assert r.status_code == 401, (method, path, headers, r.status_code)
+                body = r.json()
+                assert body["error"] == "unauthorized" and body["detail"], body
 
 
 def test_both_configured_keys_work(server):
@@ -68,6 +69,29 @@ def test_websocket_needs_the_key(server):
     with pytest.raises(InvalidStatus) as e:
         asyncio.run(attempt())
     assert e.value.response.status_code == 403
+
+
+def test_websocket_with_the_key_streams_verdicts(server):
+    import numpy as np
+    from service_harness import CHANNELS
+
+    with server.client() as c:
+        r = c.post("/v1/monitor/sessions", json={"robot": "panda", "task": "valve", "channel_names": list(CHANNELS)})
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+    url = server.url.replace("http://", "ws://") + f"/v1/monitor/sessions/{sid}/stream"
+    t = np.arange(0, 0.2, 0.02)
+    q = 0.3 * np.sin(np.outer(t, np.arange(1, 8)) * 0.5)
+
+    async def stream() -> dict:
+        async with websockets.connect(url, additional_headers={"X-API-Key": API_KEY}, open_timeout=10) as ws:
+            await ws.send(json.dumps({"t": t.tolist(), "q": q.tolist()}))
+            return json.loads(await asyncio.wait_for(ws.recv(), 30))
+
+    answer = asyncio.run(stream())
+    assert answer.get("session_id") == sid and "verdict" in answer, answer
+    with server.client() as c:
+        assert c.post(f"/v1/monitor/sessions/{sid}/close", json={}).status_code == 200
 
 
 def test_keys_never_reach_the_log_or_the_audit(server):
