@@ -32,7 +32,7 @@ def test_sklearn_estimator_checks():
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        results = check_estimator(DTWKNNClassifier(length=16, window=4, threshold=None), on_fail=None)
+        results = check_estimator(DTWKNNClassifier(length=8, window=2, threshold=None), on_fail=None)
     failed = [r["check_name"] for r in results if r["status"] == "failed"]
     assert failed == [], failed
 
