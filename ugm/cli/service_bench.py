@@ -23,6 +23,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         fuzz_time_s: float = typer.Option(60.0, "--fuzz-time-s", min=5.0, max=900.0, help="Fuzz time budget (s)."),
         library_n: int = typer.Option(12, "--library-n", min=2, max=200, help="Executions in the bench library."),
         crash_writers: int = typer.Option(4, "--crash-writers", min=1, max=32, help="Writers of the crash run."),
+        heavy_executor: str = typer.Option("process", "--heavy-executor", help="process | thread (load run)."),
     ) -> None:
         """Three bounded runs: 50 clients x 60 s (monitor streams + alignments), schemathesis over the OpenAPI
         schema, kill -9 during library writes then restart. Writes service_bench.json and service_bench.png."""
@@ -33,7 +34,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         settings = BenchSettings(
             clients=clients, align_clients=align_clients, duration_s=duration_s, fuzz_max_examples=fuzz_examples,
             fuzz_max_time_s=fuzz_time_s, library_n=library_n, crash_writers=crash_writers, seed=seed,
+            heavy_executor=heavy_executor,
         )
+        if heavy_executor not in ("process", "thread"):
+            raise typer.BadParameter("--heavy-executor must be 'process' or 'thread'")
         with progress("service bench") as p:
             tasks: dict[str, int] = {}
 

@@ -1,7 +1,9 @@
 """The audit log: one JSON object per line for each operator action (hint, snap, plan, confirm, execute, verdict).
 
-Each record is appended with ``O_APPEND`` in a single ``write`` and fsynced, so a crash leaves whole lines only
-(a reader skips at most a torn last line). Records name the API key by position (``key#1``), never the key.
+A writer thread appends queued records with ``O_APPEND`` and fsyncs once per batch (group commit); callers that
+acknowledge an action wait until its record is on disk, without blocking the event loop. A crash leaves whole
+lines only but for a possibly torn last one, which the reader skips. Records name the API key by position
+(``key#1``), never the key.
 
 Record fields: ``ts`` (UTC ISO 8601), ``action``, ``key_id``, ``request_id``, ``client``, then action fields.
 """
@@ -68,7 +70,9 @@ class AuditLog:
                     return
             try:
                 assert self._fd is not None
-                os.write(self._fd, b"".join(line for line, _ in batch))
+                data = b"".join(line for line, _ in batch)
+                while data:  # os.write may write less than asked
+                    data = data[os.write(self._fd, data):]
                 if self.fsync:
                     os.fsync(self._fd)
             except OSError as e:  # the disk refused: every waiter learns it

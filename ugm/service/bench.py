@@ -59,6 +59,7 @@ class BenchSettings:
     seed: int = 0
     heavy_workers: int = 1
     heavy_queue: int = 2
+    heavy_executor: str = "process"  # "process" | "thread" (service.heavy_executor), to compare the two
 
 
 # ============================================================================ server process
@@ -432,7 +433,8 @@ def run_load(
     srv = ServerProcess(
         workdir,
         service={"heavy_workers": settings.heavy_workers, "heavy_queue": settings.heavy_queue,
-                 "log_level": "warning", "max_connections": 4 * settings.clients},
+                 "heavy_executor": settings.heavy_executor, "log_level": "warning",
+                 "max_connections": 4 * settings.clients},
         monitoring={"db_path": str(library_db)},
     ).start()
     stats = _Stats()
