@@ -918,7 +918,7 @@ _STORIES: dict[str, str] = {
         "the valve in physics while the online monitor watches."
     ),
     "recovery": (
-        "After the first capture the valve, on a loose mount, is knocked out of place. The snap is right for the "
+        "After the capture the valve, on a loose mount, is knocked out of place. The snap is right for the "
         "cloud it saw but wrong for the world, so the hand misses the rim. The online monitor flags the motion, "
         "the pipeline stops it, takes a fresh cloud, re-snaps from its last estimate, re-plans and retries "
         "(at most max_retries times before handing back to the operator)."
@@ -969,14 +969,14 @@ def _run_case(
     rng = _derived_rng(seed, 100 + case_index)
     T_cam_obj_captured = first.T_cam_obj
     fault = None
+    knock: Transform | None = None
     if name == "recovery":
-        # the valve moves after the first capture: the truth at execution time is no longer what the cloud shows
-        D = _exact_perturbation(rng, cm=knock_cm, deg=knock_deg)
-        T_cam_obj_true = T_cam_obj_captured @ D
+        # the valve is knocked once, after the cloud of the first trusted snap was taken and before the arm moves:
+        # from then on the truth is no longer what that cloud showed (applied below, whatever attempt that is)
+        knock = _exact_perturbation(rng, cm=knock_cm, deg=knock_deg)
         fault = {"kind": "valve_knocked_after_capture", "cm": knock_cm, "deg": knock_deg,
-                 "T_obj_before_obj_after": D.to_dict("obj_before", "obj_after")}
-    else:
-        T_cam_obj_true = T_cam_obj_captured
+                 "T_obj_before_obj_after": knock.to_dict("obj_before", "obj_after")}
+    T_cam_obj_true = T_cam_obj_captured
     T_base_valve_true = T_base_cam @ T_cam_obj_true
     hint = simulate_hint(T_cam_obj_captured, rng, error_cm=hint_error_cm, error_deg=hint_error_deg)
 
@@ -1020,6 +1020,12 @@ def _run_case(
                 continue
             a["snap"] = res.to_dict()
             a["T_cam_obj_snap"] = res.T_cam_obj
+            if knock is not None and bool(res.trusted):
+                T_cam_obj_true = T_cam_obj_captured @ knock  # the knock (recovery case): once, now
+                T_base_valve_true = T_base_cam @ T_cam_obj_true
+                fault["at_attempt"] = k
+                knock = None
+                emit(f"[{name} #{k}] the valve is knocked by {knock_cm} cm, {knock_deg} deg after the capture")
             a["snap_error"] = pose_error_dict(res.T_cam_obj, T_cam_obj_true)
             emit(
                 f"[{name} #{k}] snap trusted={bool(res.trusted)} conf={float(res.confidence):.2f}, "

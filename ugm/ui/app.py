@@ -109,8 +109,8 @@ class OperatorUI:
         turn_rad: float = float(np.deg2rad(45.0)),
         snap_method: str = "default",
         library_dir: Path | None = None,
-        hint_error_cm: float = 3.0,
-        hint_error_deg: float = 8.0,
+        hint_error_cm: float = 2.0,
+        hint_error_deg: float = 5.0,
         max_points: int = 30_000,
         seed: int = 0,
     ) -> None:
@@ -316,7 +316,9 @@ class OperatorUI:
                 position=view.T_base_obj.translation, wxyz=_wxyz(view.T_base_obj),
             )
             word = "trusted" if view.trusted else "NOT trusted"
-            set_status(f"snapped ({word}), confidence {view.confidence:.2f}")
+            state["n_snap"] = state.get("n_snap", 0) + 1
+            hint = "" if view.trusted else ": move the hint and snap again"
+            set_status(f"snap #{state['n_snap']}: snapped ({word}), confidence {view.confidence:.2f}{hint}")
             details.content = (
                 f"snap in {view.time_s:.2f} s · off the (synthetic) truth by {view.error['et_cm']:.2f} cm, "
                 f"{view.error['eq_deg']:.2f}°"
