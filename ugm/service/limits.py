@@ -1,7 +1,8 @@
 """Limits: request body size, per-request time, and a bounded queue for heavy work (then 503 + Retry-After).
 
-Heavy work (alignment, planning, execution in physics) runs on a fixed pool of worker threads so the event loop
-stays free for the light, latency-sensitive calls (monitor samples). At most ``workers`` jobs run and at most
+Heavy work (cloud parsing, alignment, planning, execution in physics) runs on a fixed pool of workers (processes
+by default, threads on request) so the event loop stays free for the light, latency-sensitive calls (monitor
+samples). At most ``workers`` jobs run and at most
 ``queue`` wait; the next one is refused at once with 503 and ``Retry-After`` rather than piling up.
 """
 
