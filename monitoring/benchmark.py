@@ -40,9 +40,11 @@ __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set
 SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
 #: The Baxter representation: log1p of the two force/torque norms (they span orders of magnitude), 20 Hz,
 #: channels z-normalised over the set, window 20 (1 s). Online: all 3 nearest neighbours must be failures
-#: whose labelled anomaly is at most 1 s ahead (anomalies show in the signals before they are labelled).
+#: whose labelled anomaly is at most 1 s ahead (anomalies show in the signals before they are labelled); the
+#: unlike-every-success threshold at 2x the leave-one-out maximum (1.2x gave 3 instead of 2 false alarms on
+#: skill 4 with the same detections).
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
-                                  log1p_channels=(0, 1), online_vote_k=3, online_vote_need=3,
+                                  log1p_channels=(0, 1), online_margin=2.0, online_vote_k=3, online_vote_need=3,
                                   online_vote_lead_s=1.0)
 
 
