@@ -205,11 +205,28 @@ class TrustModel:
         return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
 
 
+_CACHE: dict[tuple[str, float], TrustModel] = {}
+
+
 def load_trust_model(path: str | Path | None = None) -> TrustModel:
-    """The shipped calibration (``alignment/calibration.json``) or the given file; heuristic if none ships."""
+    """The shipped calibration (``alignment/calibration.json``) or the given file; heuristic if none ships.
+    Parsed models are cached by (path, modification time)."""
     p = Path(path) if path is not None else CALIBRATION_PATH
+    try:
+        key = (str(p.resolve()), p.stat().st_mtime)
+    except OSError:
+        key = None
+    if key is not None and key in _CACHE:
+        return _CACHE[key]
+    model = _load_trust_model(p, explicit=path is not None)
+    if key is not None:
+        _CACHE[key] = model
+    return model
+
+
+def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
     if not p.is_file():
-        if path is not None:
+        if explicit:
             raise CalibrationError(f"{p}: calibration file not found")
         return TrustModel.heuristic()
     try:

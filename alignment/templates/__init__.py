@@ -341,7 +341,7 @@ def _read_cloud_points(path: Path) -> np.ndarray:
         load_cloud = None
     if load_cloud is not None:
         try:
-            return np.asarray(load_cloud(path).points, dtype=np.float64)
+            return np.asarray(load_cloud(path, warn_nonfinite=False).points, dtype=np.float64)
         except ValueError as e:
             raise TemplateError(f"{path}: cannot read point-cloud model ({e})") from None
     ext = path.suffix.lower()
