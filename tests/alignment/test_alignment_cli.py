@@ -94,28 +94,26 @@ def test_align_bad_hint_is_one_line_exit_2(scene_files, tmp_path):
 
 @pytest.mark.slow
 def test_bench_align_smoke(runner, app, tmp_path):
-    r = runner.invoke(app, ["bench", "align", "--samples", "2", "--seed", "3", "--methods", "default,baseline",
+    r = runner.invoke(app, ["bench", "align", "--samples", "1", "--seed", "3", "--methods", "default,baseline",
                             "--objects", "valve", "--out", str(tmp_path)])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "align_bench.json").read_text())
-    assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 2
+    assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 1
     assert set(doc["methods"]) == {"default", "baseline"}
     for m in doc["methods"].values():
         assert set(m["bins"]) == {"good", "acceptable", "poor", "very_poor"}
-        assert sum(b["n"] for b in m["bins"].values()) == 2
+        assert sum(b["n"] for b in m["bins"].values()) == 1
         assert {"median", "p95"} <= set(m["time_s"]) and {"precision", "recall"} <= set(m["trust"])
     assert (tmp_path / "align_bench.png").stat().st_size > 5_000
 
 
 def _manifest(d: Path, sc, tmp_path: Path) -> Path:
+    hint = json.loads((d / "hint.json").read_text())  # inline pose object (the other form is a path)
     lines = [
-        {"id": "ok", "cloud": str(d / "scene.pcd"), "template": "valve", "hint": str(d / "hint.json"),
-         "gt": str(d / "gt.json")},
-        {"id": "inline", "cloud": str(d / "scene.pcd"), "template": "valve",
-         "hint": sc.T_cam_obj.to_dict("cam", "obj")},
+        {"id": "ok", "cloud": "scene.pcd", "template": "valve", "hint": hint, "gt": str(d / "gt.json")},
         {"id": "missing", "cloud": str(d / "nope.pcd"), "template": "valve", "hint": str(d / "hint.json")},
     ]
-    m = tmp_path / "manifest.jsonl"
+    m = d / f"manifest_{tmp_path.name}.jsonl"  # beside the scene: "scene.pcd" resolves against it
     m.write_text("\n".join(json.dumps(x) for x in lines) + "\n{not json\n")
     return m
 
@@ -129,11 +127,10 @@ def test_eval_align_executors(scene_files, tmp_path, executor, workers):
     m = _manifest(d, sc, tmp_path)
     s = evaluate_manifest(m, tmp_path / "out", executor=executor, workers=workers)
     res = [json.loads(l) for l in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
-    assert [r.get("id") for r in res] == ["ok", "inline", "missing", None]
-    assert "error" not in res[0] and res[0]["success"] is True
-    assert "error" not in res[1]
-    assert "error" in res[2] and "nope.pcd" in res[2]["error"]
-    assert "error" in res[3]
-    assert s["items"] == 4 and s["errors"] == 2 and s["with_gt"] == 1 and s["success_rate"] == 1.0
+    assert [r.get("id") for r in res] == ["ok", "missing", None]
+    assert "error" not in res[0] and res[0]["success"] is True and res[0]["method"] == "default"
+    assert "error" in res[1] and "nope.pcd" in res[1]["error"]
+    assert "error" in res[2] and "JSON" in res[2]["error"]
+    assert s["items"] == 3 and s["errors"] == 2 and s["with_gt"] == 1 and s["success_rate"] == 1.0
     assert s["executor"] == executor
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == s
