@@ -64,24 +64,6 @@ class ConfirmRequest(BaseModel):
     note: Optional[str] = Field(None, max_length=500, description="Free text for the audit log.")
 
 
-def valve_spec(template_name: str) -> Any:
-    """The planner's ``ValveSpec`` from a template: the ``ugm plan valve`` helper when the planning CLI has it,
-    else the same construction (``ValveSpec.from_frames`` of the template's grasp frames and rim radius)."""
-    from alignment.templates import get_template
-    from planning.tasks.valve import ValveSpec
-
-    try:
-        from ugm.cli.planning import valve_spec_from_template  # type: ignore[attr-defined]
-    except ImportError:
-        valve_spec_from_template = None
-    if valve_spec_from_template is not None:
-        return valve_spec_from_template(template_name)
-    template = get_template(template_name)
-    if "rim_radius_m" not in template.params:
-        raise ApiError(400, "not_a_valve", f"template {template_name!r} has no rim_radius_m; it is not a valve")
-    return ValveSpec.from_frames(template.frames, float(template.params["rim_radius_m"]))
-
-
 def plan_valve_task(
     robot_name: str, template_name: str, T_base_valve: Any, turn_rad: float, seed: int, budget_s: float
 ) -> Any:
@@ -90,8 +72,11 @@ def plan_valve_task(
     from planning.robots import load_robot
     from planning.tasks.valve import plan_valve
 
+    from ugm.cli.planning import valve_spec_from_template  # the `ugm plan valve` helper: one construction
+
     robot = load_robot(robot_name)
-    return plan_valve(robot, T_base_valve, valve_spec(template_name), turn_rad=turn_rad, seed=seed, budget_s=budget_s)
+    valve = valve_spec_from_template(template_name)
+    return plan_valve(robot, T_base_valve, valve, turn_rad=turn_rad, seed=seed, budget_s=budget_s)
 
 
 class ExecuteRequest(BaseModel):
