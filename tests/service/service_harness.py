@@ -1,7 +1,7 @@
 """Harness: a real ``ugm serve`` process on loopback for the service tests.
 
-The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus one test-only route
-(``/test/sleep`` sleeps on a heavy worker), added in a launcher script so the product carries no test routes.
+The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus two test-only routes
+(``/test/sleep`` sleeps on a heavy worker, ``/test/worker_pid`` names the worker process), added in a launcher script so the product carries no test routes.
 """
 
 from __future__ import annotations
@@ -48,6 +48,11 @@ LAUNCHER = textwrap.dedent(
 
             install(app, cfg.service)
 
+        @app.post("/test/worker_pid")
+        async def worker_pid(request: Request):
+            import os
+            return {"pid": await request.app.state.heavy.run("test", os.getpid)}
+
         @app.post("/test/sleep")
         async def sleep(request: Request, s: float = 1.0):
             await request.app.state.heavy.run("test", time.sleep, s)  # picklable: works with both executors
@@ -57,7 +62,7 @@ LAUNCHER = textwrap.dedent(
         return app
 
 
-    if __name__ == "__main__":  # worker processes (forkserver) import this file: serve only in the parent
+    if __name__ == "__main__":  # worker processes (spawn) import this file: serve only in the parent
         cfg = load_config(sys.argv[1])
         serve(cfg, app=build(cfg))
     """

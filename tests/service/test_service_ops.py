@@ -221,3 +221,32 @@ def test_graceful_shutdown_finishes_in_flight_work(tmp_path):
             con.close()
         verdicts = [r for r in read_audit(srv.audit_path) if r["action"] == "verdict"]
         assert verdicts and verdicts[-1]["library_id"] == library_id and verdicts[-1]["session_id"] == sid
+
+
+@pytest.mark.slow
+def test_heavy_workers_die_with_a_killed_server(tmp_path):
+    """kill -9 runs no shutdown code: the worker processes must still not outlive the server."""
+    import os
+
+    with running_server(tmp_path, heavy_executor="process", request_timeout_s=120) as srv:
+        with srv.client(timeout=120) as c:
+            r = c.post("/test/worker_pid")
+            assert r.status_code == 200, r.text
+            pid = r.json()["pid"]
+        assert pid != srv.proc.pid
+        os.kill(pid, 0)  # alive now
+        srv.proc.kill()
+        srv.proc.wait(30)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            try:  # reap it if it became our child's orphan we can see as a zombie
+                os.waitpid(pid, os.WNOHANG)
+            except ChildProcessError:
+                pass
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"worker {pid} outlived the killed server")

@@ -11,6 +11,9 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
+import signal
+import sys
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -122,6 +125,21 @@ def _timed_call(fn: Callable[..., R], args: tuple, kwargs: dict) -> tuple[R, flo
     return fn(*args, **kwargs), time.perf_counter() - t0
 
 
+def _worker_init(parent_pid: int) -> None:
+    """In each worker process: die with the server. A SIGKILLed server runs no shutdown code, so without this its
+    workers would linger (seen with forkserver workers after the crash benchmark)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except OSError:
+            pass
+    if os.getppid() != parent_pid:  # the server died before the line above took effect
+        os._exit(1)
+
+
 def _warm() -> bool:
     """Import the heavy libraries once in a fresh worker process, so the first real job does not pay for it."""
     import importlib
@@ -140,8 +158,9 @@ class HeavyWork:
     Parameters
     ----------
     workers : jobs that run at once.
-    executor : ``process`` (default: separate worker processes, so a long alignment never holds the server's
-        GIL and the light calls keep their latency) or ``thread`` (in-process; arguments need not pickle).
+    executor : ``process`` (separate worker processes, spawned, dying with the server, so a long alignment never
+        holds the server's GIL and the light calls keep their latency) or ``thread`` (in-process; arguments need
+        not pickle).
     queue : jobs that may wait for a worker; one more is refused with 503 ``busy`` and ``Retry-After``.
     timeout_s : wall time from admission to answer; past it the caller gets 504 (a job still waiting is
         cancelled; one already running finishes in its thread and keeps its slot until then, so the
@@ -168,8 +187,14 @@ class HeavyWork:
         if executor == "process":
             import multiprocessing
 
-            # forkserver: workers start from a clean process, not a fork of a threaded server.
-            self._pool: Any = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("forkserver"))
+            # spawn: workers start from a clean interpreter (not a fork of a threaded server) and are children of
+            # the server itself, so they can be tied to its life (see _worker_init).
+            self._pool: Any = ProcessPoolExecutor(
+                self.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
         elif executor == "thread":
             self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="ugm-heavy")
         else:
