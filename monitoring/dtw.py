@@ -309,7 +309,9 @@ def _dtw_row(q: np.ndarray, others: list[np.ndarray], window: int | None, max_di
     """DTW_D from ``q`` to each of ``others`` in one C call (inf where abandoned beyond ``max_dist``)."""
     from dtaidistance import dtw_ndim
 
-    kw: dict = {"compact": True, "block": ((0, 1), (1, len(others) + 1))}
+    # parallel=False: one core (dtaidistance defaults to OpenMP threads, which would also hide CPU time from
+    # the caller's thread clock).
+    kw: dict = {"compact": True, "block": ((0, 1), (1, len(others) + 1)), "parallel": False}
     if window is not None:
         kw["window"] = int(window)
     if max_dist is not None:
