@@ -22,6 +22,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ugm.fileio import atomic_write_bytes as _atomic_write
+from ugm.fileio import write_json as write_json_atomic
+
 if TYPE_CHECKING:  # pragma: no cover
     from ugm.pipeline import Attempt, CaseRun, DemoReport
 
@@ -35,24 +38,6 @@ _STAGE_COLOURS = {
     "monitor": "#17becf",
     "library": "#8c564b",
 }
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write a file atomically (temp file in the same folder, then rename): a crash never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
-def _json_default(o: Any):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _fig_png(fig) -> bytes:
@@ -418,10 +403,3 @@ def write_report(report: "DemoReport", out_dir: str | Path) -> tuple[Path, Path]
     _atomic_write(html_path, page.encode("utf-8"))
     write_json_atomic(json_path, report.to_dict())
     return html_path, json_path
-
-
-def write_json_atomic(path: str | Path, data: Any) -> Path:
-    """JSON (numpy-aware) written atomically."""
-    p = Path(path)
-    _atomic_write(p, (json.dumps(data, indent=2, default=_json_default) + "\n").encode("utf-8"))
-    return p

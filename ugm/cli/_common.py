@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from rich.console import Console
+
+from ugm.fileio import write_json  # noqa: F401  (re-exported for the CLI modules)
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 console = Console()
@@ -58,28 +60,6 @@ def progress(description: str = "working", *, transient: bool = False) -> Iterat
     )
     with p:
         yield p
-
-
-def write_json(path: str | Path, data: Any) -> Path:
-    """Write JSON atomically (temp file, then rename), creating parent folders."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-    tmp.replace(p)
-    return p
-
-
-def _json_default(o: Any):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def split_list(value: str | None) -> list[str] | None:
