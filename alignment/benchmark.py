@@ -280,13 +280,8 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
     ax.legend(loc="lower left")
     ax.set_title(title or "alignment: success vs guess error")
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.stem + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(p)
-    return p
+    from datasets.figures import save_figure
+    return save_figure(fig, path)
 
 
 def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:

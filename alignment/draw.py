@@ -75,10 +75,5 @@ def draw_alignment(
     ax.legend(loc="upper right", markerscale=10)
     ax.set_title(title or f"{template.name}: hint (red) and snap (green)")
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.stem + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(p)
-    return p
+    from datasets.figures import save_figure
+    return save_figure(fig, path)

@@ -241,10 +241,5 @@ def plot_reader_benchmark(result: dict, path: str | Path) -> Path:
     ax2.set_title(f"corruption fuzz: {result['fuzz_untyped_total']} untyped exceptions")
     ax2.legend(loc="lower right")
     fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, p)
-    return p
+    from datasets.figures import save_figure
+    return save_figure(fig, path, dpi=110)

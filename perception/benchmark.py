@@ -276,10 +276,6 @@ def plot_curves(curves: dict, out_dir) -> list:
             ax.grid(True, alpha=0.3)
             ax.legend()
         fig.tight_layout()
-        p = Path(out_dir) / fname
-        tmp = p.with_name("." + p.name)
-        fig.savefig(tmp, dpi=100, format="png")
-        plt.close(fig)
-        tmp.replace(p)
-        out.append(p)
+        from datasets.figures import save_figure
+        out.append(save_figure(fig, Path(out_dir) / fname, dpi=100))
     return out

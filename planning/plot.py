@@ -84,10 +84,5 @@ def plot_plan(plan: Plan, robot, path: str | Path, *, T_base_valve: Transform | 
     ax2.set_title("joint curves (shaded: segments)")
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    from datasets.figures import save_figure
+    return save_figure(fig, path, dpi=100)

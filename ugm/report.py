@@ -16,7 +16,6 @@ import base64
 import html
 import io
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 

@@ -223,12 +223,5 @@ def plot_synth_benchmark(results: dict[str, Any], path: str | Path) -> Path:
     ax[2].set_ylabel("table spread about its plane, 1.4826 MAD (mm)")
     ax[2].legend()
     fig.suptitle(f"ugm bench synth  n={results['n']}  seed={results['seed']}")
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.stem}.tmp.png")
-    try:
-        fig.savefig(tmp, dpi=100)
-    finally:
-        plt.close(fig)
-    tmp.replace(p)
-    return p
+    from datasets.figures import save_figure
+    return save_figure(fig, path, dpi=100)

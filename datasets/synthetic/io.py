@@ -253,11 +253,5 @@ def draw_scene(scene: Scene, path: str | os.PathLike, *, dpi: int = 100) -> Path
         f"tilt {scene.tilt_deg:.1f} deg",
         fontsize=9,
     )
-    p = Path(path)
-    tmp = p.with_name(f".{p.stem}.tmp{os.getpid()}.png")
-    try:
-        fig.savefig(tmp, dpi=dpi)
-    finally:
-        plt.close(fig)
-    os.replace(tmp, p)
-    return p
+    from datasets.figures import save_figure
+    return save_figure(fig, path, dpi=dpi)

@@ -116,11 +116,8 @@ def library_show(
         ax.set_title(f"execution {rec.id}: {rec.robot}/{rec.task} {rec.label}")
         ax.legend(fontsize=6, ncol=2)
         fig.tight_layout()
-        png.parent.mkdir(parents=True, exist_ok=True)
-        tmp = png.with_name(png.stem + ".tmp.png")
-        fig.savefig(tmp, dpi=110)
-        plt.close(fig)
-        tmp.replace(png)
+        from datasets.figures import save_figure
+        save_figure(fig, png, dpi=110)
         console.print(f"wrote {png}")
 
 
