@@ -11,7 +11,8 @@ Methods
               hidden side included), up to 500 iterations.
 ``kiss``      kiss-icp's registration (voxel hash map, robust kernel) from the hint, full template.
 ``default``   visibility-aware template (ray-cast from the camera at the current guess, re-cast at every
-              coarse-to-fine stage), robust (Tukey) point-to-plane ICP with correspondence distances 8 -> 1 cm;
+              coarse-to-fine stage), robust (Tukey) point-to-plane ICP with correspondence distances 8 -> 2 cm,
+              then scene-to-model point-to-plane stages (1 cm, 5 mm) against the template's outer surface;
               when the verification score of the refined hint is low: more hypotheses (a translation search by
               3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
               the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
@@ -58,13 +59,14 @@ class SnapParams:
     coarse_points: int = 600  # visible template points per coarse view
     fine_points: int = 1500  # ... per fine view
     coarse_stages: tuple[tuple[float, int], ...] = ((0.08, 10), (0.04, 10))
-    # (max correspondence distance m, iterations, pairing): nearest-neighbour pairs with a point-to-point term fix
-    # sliding along faces; pixel (projective) pairs over the full-resolution crop then refine the rotation
-    fine_stages: tuple[tuple[float, int, str], ...] = ((0.02, 8, "projective"), (0.01, 20, "projective"))
-    final_stage: tuple[float, int, str] = (0.01, 15, "projective")  # after the slide search
-    slide_search: bool = True  # line search along poorly constrained (sliding) directions, by the score
-    slide_ratio: float = 0.1  # a direction slides when its normal-space eigenvalue is below this share of the max
-    slide_steps_m: tuple[tuple[float, float], ...] = ((0.004, 0.032), (0.001, 0.004))  # (step, half-span) passes
+    # (max correspondence distance m, iterations): template-to-scene nearest-neighbour pairs on the full-resolution
+    # points near the pose, with a point-to-point term that resists sliding along faces
+    fine_stages: tuple[tuple[float, int], ...] = ((0.02, 8),)
+    # (max correspondence distance m = Tukey cut-off, iterations): scene-to-model pairs (icp.scene_to_model_icp)
+    model_stages: tuple[tuple[float, int], ...] = ((0.01, 10), (0.005, 10))
+    model_voxel_m: float = 0.004  # scene points for the scene-to-model stages: the crop near the pose, this voxel
+    model_max_points: int = 4000  # ... thinned evenly to at most this many
+    surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
@@ -163,8 +165,8 @@ class _Context:
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
         self.intrinsics = intrinsics
-        # the crop as one point per pixel: its depth for the free-space check, and (plane-free) for projective
-        # association in the fine stages
+        # the crop as one point per pixel: its depth for the free-space check, and (plane-free) for the
+        # verification's per-pixel residuals
         pix = scene_pixels(prep.crop, intrinsics)
         xyz = scene_xyz_image(prep.crop, intrinsics, pixels=pix)
         self.depth = np.nan_to_num(xyz[:, 2], nan=0.0).reshape(intrinsics.height, intrinsics.width)
@@ -201,117 +203,62 @@ class _Context:
         return pts, cKDTree(pts)
 
     def _stages(self, T: Transform, stages, fine: bool) -> Transform:
-        from .icp import normal_space_weights, point_to_plane_icp, projective_point_to_plane
+        """Template-to-scene robust point-to-plane stages, re-casting the visible template at every stage:
+        on the whole (plane-free, coarse) crop, or (``fine``) on the full-resolution points near the pose."""
+        from .icp import normal_space_weights, point_to_plane_icp
 
         target = None
-        for stage in stages:
-            corr, iters = stage[0], stage[1]
-            pairing = stage[2] if len(stage) > 2 else "nn"
-            if target is None or (fine and pairing == "nn" and target[0] is self.prep.points):
+        for corr, iters in stages:
+            if target is None:
                 target = self.fine_target(T) if fine else (self.prep.points, self.tree)
             v = self.view(T, fine=fine)
             if len(v.points_obj) < 6:
                 break
             w = normal_space_weights(v.normals_obj, self.params.normal_balance) if self.params.normal_balance else None
-            if pairing == "projective":
-                out = projective_point_to_plane(
-                    v.points_obj, v.normals_obj, self.scene_xyz, self.intrinsics, T,
-                    max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
-                )
-            else:
-                out = point_to_plane_icp(
-                    v.points_obj, v.normals_obj, target[1], target[0], T,
-                    max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
-                    point_weight=self.params.point_weight if fine else 0.0,
-                )
+            out = point_to_plane_icp(
+                v.points_obj, v.normals_obj, target[1], target[0], T,
+                max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
+                point_weight=self.params.point_weight if fine else 0.0,
+            )
+            self.iterations += out.iterations
+            T = out.T_cam_obj
+        return T
+
+    def model_target(self, T: Transform) -> np.ndarray:
+        """(S, 3) scene points for the scene-to-model stages: the crop within the template radius + 2 cm of the
+        pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``model_max_points``."""
+        c = self.prep.crop
+        d = c - T.translation
+        r = self.radius + 0.02
+        near = c[np.einsum("ij,ij->i", d, d) <= r * r]
+        near = near[self.prep.off_plane(near, self.params.plane_distance_m)]
+        pts = voxel_downsample(near, self.params.model_voxel_m)
+        if len(pts) > self.params.model_max_points:
+            pts = pts[:: int(np.ceil(len(pts) / self.params.model_max_points))]
+        return pts
+
+    def model_stages(self, T: Transform, stages) -> Transform:
+        """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)."""
+        from .icp import scene_to_model_icp
+        from .surface import outer_surface
+
+        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        for corr, iters in stages:
+            pts = self.model_target(T)
+            if len(pts) < 10:
+                break
+            out = scene_to_model_icp(pts, surf.points, surf.normals, surf.tree, T,
+                                     max_corr_m=corr, kernel_m=corr, max_iterations=iters)
             self.iterations += out.iterations
             T = out.T_cam_obj
         return T
 
     def refine(self, T: Transform) -> Transform:
-        """Coarse-to-fine robust point-to-plane ICP, re-casting the visible template at every stage: coarse
-        stages on the whole (plane-free) crop, fine stages on the full-resolution points near the pose."""
+        """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
+        then on the full-resolution points near the pose, then scene-to-model stages for the last millimetres."""
         T = self._stages(T, self.params.coarse_stages, False)
         T = self._stages(T, self.params.fine_stages, True)
-        if self.params.slide_search:
-            T2 = self.slide(T)
-            if T2 is not T:
-                T = self._stages(T2, (self.params.final_stage,), True)
-        return T
-
-    def slide(self, T: Transform) -> Transform:
-        """Search translations along the weak eigen-directions of the visible normals' scatter ``sum n n^T`` (a
-        box seen on its top face slides freely in that face's plane for point-to-plane ICP), ranked by the
-        verification score, whose free-space and unexplained-surface terms see the silhouette edges. The
-        visible template is cast once; shifted copies are scored by projection (:class:`_ShiftScorer`)."""
-        v = self.view(T, fine=True)
-        if len(v.normals_obj) < 20:
-            return T
-        n = T.apply_vectors(v.normals_obj)
-        evals, evecs = np.linalg.eigh(n.T @ n / len(n))
-        dirs = [evecs[:, k] for k in range(3) if evals[k] < self.params.slide_ratio * evals[-1]]
-        if not dirs:
-            return T
-        scorer = _ShiftScorer(self, T, v)
-        best_off = np.zeros(3)
-        best_s = scorer.score(best_off)
-        for d in dirs:
-            for step, span in self.params.slide_steps_m:
-                centre = best_off.copy()
-                for off in np.arange(-span, span + 1e-9, step):
-                    if abs(off) < 1e-12:
-                        continue
-                    o = centre + off * d
-                    sc = scorer.score(o)
-                    if sc > best_s + 1e-4:
-                        best_off, best_s = o, sc
-        if not best_off.any():
-            return T
-        return Transform(T.rotation, T.translation + best_off)
-
-
-class _ShiftScorer:
-    """The verification score of ``T`` shifted by a camera-frame offset, with the visible template of ``T``
-    (valid for shifts of a few centimetres): projection instead of ray casting, KD-trees built once."""
-
-    def __init__(self, ctx: _Context, T: Transform, v: View):
-        from scipy.spatial import cKDTree
-
-        self.ctx = ctx
-        self.K = ctx.intrinsics
-        self.p_cam = T.apply(v.points_obj)
-        self.R = T.rotation
-        lo, hi = ctx.box
-        grow = 0.03 + 0.04  # the features' box margin plus the largest shift searched
-        s_obj = T.inverse().apply(ctx.prep.points)
-        inside = np.all((s_obj >= lo - grow) & (s_obj <= hi + grow), axis=1)
-        self.s_obj = s_obj[inside]
-        self.lo, self.hi = lo - 0.03, hi + 0.03
-        self.model_tree = cKDTree(v.points_obj)
-        self.p = ctx.params
-
-    def score(self, off_cam: np.ndarray) -> float:
-        K, p = self.K, self.p
-        q = self.p_cam + off_cam
-        z = q[:, 2]
-        u = np.rint(K.fx * q[:, 0] / z + K.cx).astype(np.int64)
-        v = np.rint(K.fy * q[:, 1] / z + K.cy).astype(np.int64)
-        ok = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & (z > 1e-3)
-        D = np.zeros(len(q))
-        D[ok] = self.ctx.depth[v[ok], u[ok]]
-        has = D > 0
-        diff = D - z
-        free = float(np.mean(has & (diff > p.depth_tol_m)))
-        cons = float(np.mean(has & (np.abs(diff) <= p.depth_tol_m)))
-        d, _ = self.ctx.tree.query(q, k=1, distance_upper_bound=p.inlier_m)
-        fit = float(np.isfinite(d).mean())
-        s = self.s_obj - self.R.T @ off_cam  # scene points in the shifted object frame
-        inside = np.all((s >= self.lo) & (s <= self.hi), axis=1)
-        unexpl = 0.0
-        if inside.sum() >= 10:
-            dd, _ = self.model_tree.query(s[inside], k=1, distance_upper_bound=0.015)
-            unexpl = float(np.mean(~np.isfinite(dd)))
-        return cons * fit - 2.0 * free - unexpl
+        return self.model_stages(T, self.params.model_stages)
 
 
 _RENDERERS: dict[tuple[int, Intrinsics, int], tuple[Template, Renderer]] = {}
@@ -412,7 +359,7 @@ def snap(
     # self-consistency: how far would a short fine refinement still move this pose? (verification only: its
     # iterations are not the method's and its pose is not returned)
     it = ctx.iterations
-    T_d = ctx._stages(T, ((0.01, 10, "projective"),), True)
+    T_d = ctx.model_stages(T, ((0.005, 10),))
     ctx.iterations = it
     e_d = pose_error(T_d, T)
     f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg)
@@ -427,8 +374,7 @@ def snap(
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
-    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last; then
-    the slide search along weakly constrained directions and a last fine stage."""
+    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
     return _search(ctx, template, hint, seed)
 
 
@@ -528,7 +474,8 @@ def translation_peaks(
     # circular cross-correlation by FFT (numpy: scipy.signal costs seconds to import): corr[s] = sum_j
     # grid[s + j] ker[j], i.e. kernel cell j over grid cell s + j; padding keeps valid shifts from wrapping
     full = tuple(int(x) for x in np.array(shape) + np.array(ker.shape))
-    corr = np.fft.irfftn(np.fft.rfftn(grid, full) * np.conj(np.fft.rfftn(ker, full)), full)
+    ax = (0, 1, 2)
+    corr = np.fft.irfftn(np.fft.rfftn(grid, full, axes=ax) * np.conj(np.fft.rfftn(ker, full, axes=ax)), full, axes=ax)
     corr = corr[: shape[0], : shape[1], : shape[2]]
     off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
     peaks: list[np.ndarray] = []

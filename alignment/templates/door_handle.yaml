@@ -1,9 +1,9 @@
 # Synthetic task object 'door_handle': mesh, dimensions and symmetry from datasets.synthetic.
-# The door panel is flush with its wall, so the scene's dominant plane is the template's own face: keep it.
+# The 4 cm panel stands proud of its wall, so the wall is removed as the dominant plane like any support
+# (remove_dominant_plane keeps a plane no larger than the template: the panel's own face survives).
 name: door_handle
 kind: synthetic
 object: door_handle
 units: m
 symmetry: object
-params: {remove_plane: false}
 grasps: {pattern: face, count: 1}

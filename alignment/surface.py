@@ -1,0 +1,100 @@
+"""The template's outer surface as a dense point set with normals and a KD-tree: the model side of the
+scene-to-model refinement (:func:`alignment.icp.scene_to_model_icp`).
+
+Meshes of the synthetic objects are unions of overlapping primitives, so a plain area-weighted sample would
+hold faces *inside* the object (where a battery box enters the drill's handle). A sample point is kept when a
+ray from it, along its normal or a few directions in its outer hemisphere, escapes the mesh: the points a
+camera could ever see. Point-cloud templates use their own points with local-PCA normals.
+
+Built once per template object and cached (a few tens of milliseconds; ~0.2 s for the 0.8 m2 door panel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .templates import Template
+
+__all__ = ["OuterSurface", "outer_surface"]
+
+
+@dataclass(frozen=True, eq=False)
+class OuterSurface:
+    """points : (N, 3) float64 object frame, metres; normals : (N, 3) unit (outward for meshes; sign-free for
+    clouds, which point-to-plane does not mind); tree : ``scipy.spatial.cKDTree`` over ``points``."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: Any
+    spacing_m: float
+
+
+_CACHE: dict[int, tuple[Template, OuterSurface]] = {}
+
+
+def outer_surface(template: Template, *, spacing_m: float = 0.003, n_dirs: int = 6, max_points: int = 150_000,
+                  seed: int = 0) -> OuterSurface:
+    """The outer surface of ``template`` sampled about every ``spacing_m`` metres (at most ``max_points``).
+
+    Deterministic for a given ``seed``; cached per template object (identity checked, so a recycled ``id`` does
+    not return another template's surface).
+    """
+    from scipy.spatial import cKDTree
+
+    hit = _CACHE.get(id(template))
+    if hit is not None and hit[0] is template:
+        return hit[1]
+    if template.mesh is None:
+        from .preprocess import estimate_normals
+        from .render import _nn_dist
+
+        P = np.asarray(template.points, dtype=np.float64)
+        spacing = float(np.median(_nn_dist(P)))
+        N = estimate_normals(P, radius_m=max(4.0 * spacing, 1e-3), max_nn=30)
+        surf = OuterSurface(P, N, cKDTree(P), spacing)
+    else:
+        surf = _mesh_outer_surface(template.mesh, spacing_m, n_dirs, max_points, seed)
+    if len(_CACHE) > 32:
+        _CACHE.clear()
+    _CACHE[id(template)] = (template, surf)
+    return surf
+
+
+def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, seed: int) -> OuterSurface:
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    tri = np.asarray(mesh.triangles, dtype=np.float64)
+    area = np.asarray(mesh.area_faces, dtype=np.float64)
+    n = int(min(max(area.sum() / spacing_m**2, 2000), max_points))
+    face = rng.choice(len(tri), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1.0
+    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+    t = tri[face]
+    P = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    N = np.asarray(mesh.face_normals, dtype=np.float64)[face]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    outer = np.zeros(n, dtype=bool)
+    for k in range(n_dirs):
+        todo = np.nonzero(~outer)[0]
+        if len(todo) == 0:
+            break
+        d = N[todo]
+        if k > 0:  # a random direction in the outer hemisphere, tilted toward the normal
+            r = rng.normal(size=(len(todo), 3))
+            r /= np.linalg.norm(r, axis=1, keepdims=True)
+            r = np.where((np.einsum("ij,ij->i", r, d) < 0)[:, None], -r, r)
+            d = 0.5 * r + d
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.hstack([P[todo] + 1e-4 * N[todo], d]).astype(np.float32)
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        outer[todo[~np.isfinite(t_hit)]] = True
+    P, N = P[outer], N[outer]
+    return OuterSurface(P, N, cKDTree(P), spacing_m)

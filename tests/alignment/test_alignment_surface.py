@@ -1,0 +1,59 @@
+"""The outer-surface model and the scene-to-model ICP: known answers."""
+
+import numpy as np
+import pytest
+
+from alignment.icp import scene_to_model_icp
+from alignment.surface import outer_surface
+from alignment.templates import get_template
+from geometry import Transform, pose_error
+
+
+def test_outer_surface_drops_faces_inside_a_union_of_primitives():
+    t = get_template("hand_tool")  # drill body, handle and battery overlap: their meshes have inner faces
+    s = outer_surface(t)
+    assert len(s.points) > 1000
+    # every kept point is on the mesh and its normal points away from the mesh (a short step out is outside)
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(t.mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(t.mesh.faces, np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(s.points.astype(np.float32))).numpy()
+    assert np.max(d) < 1e-4
+    # the area-weighted sample it started from holds inner faces: fewer points survive than were drawn
+    area = float(t.mesh.area)
+    assert len(s.points) < 0.97 * min(area / s.spacing_m**2, 150_000)
+    assert outer_surface(t) is s  # cached per template object
+
+
+def test_scene_to_model_icp_recovers_a_known_offset():
+    t = get_template("box")
+    s = outer_surface(t)
+    rng = np.random.default_rng(3)
+    # a corner toward the camera, so three faces are seen and no direction slides
+    T_true = Transform(Transform.from_rotvec([0.7, 0.7, 0.0]).rotation, np.array([0.05, -0.02, 1.1]))
+    # scene: the faces the camera at the origin sees (normals toward it), with 1 mm noise
+    n_cam = T_true.apply_vectors(s.normals)
+    p_cam = T_true.apply(s.points)
+    seen = np.einsum("ij,ij->i", n_cam, -p_cam) > 0.2 * np.linalg.norm(p_cam, axis=1)
+    faces = np.unique(np.rint(s.normals[seen]), axis=0)
+    assert len(faces) == 3, faces
+    scene = p_cam[seen][::3] + rng.normal(scale=0.001, size=(int(np.ceil(seen.sum() / 3)), 3))
+    T0 = Transform.from_translation([0.006, -0.004, 0.005]) @ T_true @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)])
+    out = scene_to_model_icp(scene, s.points, s.normals, s.tree, T0, max_corr_m=0.02, kernel_m=0.02, max_iterations=30)
+    out = scene_to_model_icp(scene, s.points, s.normals, s.tree, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005,
+                             max_iterations=30)
+    e = pose_error(out.T_cam_obj, T_true)
+    assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
+    e0 = pose_error(T0, T_true)
+    assert e0.et_cm + e0.eq_deg > 2.0  # it did move a long way
+
+
+def test_scene_to_model_icp_gives_up_cleanly_without_pairs():
+    t = get_template("box")
+    s = outer_surface(t)
+    T0 = Transform.from_translation([0.0, 0.0, 1.0])
+    far = np.full((50, 3), 5.0)
+    out = scene_to_model_icp(far, s.points, s.normals, s.tree, T0, max_corr_m=0.01, kernel_m=0.01, max_iterations=5)
+    assert np.allclose(out.T_cam_obj.matrix, T0.matrix)
