@@ -149,10 +149,15 @@ def run_benchmark(
     source: Literal["synthetic", "milk"] = "synthetic",
     milk_dir: str | Path | None = None,
     params: SnapParams | None = None,
+    trust=None,
     on_sample: Callable[[int], None] | None = None,
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
-    each sample (progress bars)."""
+    each sample (progress bars). ``trust`` is the trust model (default: the shipped calibration); the features
+    do not depend on it, so a calibration run may pass :meth:`TrustModel.heuristic`."""
+    from .verify import load_trust_model
+
+    trust = trust or load_trust_model()  # a broken calibration file stops the run here, before any snap
     for m in methods:
         if m not in METHODS:
             raise AlignmentError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
@@ -179,16 +184,21 @@ def run_benchmark(
         hint = perturb_pose(case.T_cam_obj, e, rng)
         group = symmetry_group(case.template.symmetry)
         for m in methods:
-            out.append(_one(case, hint, e, m, i, group, params, seed))
+            out.append(_one(case, hint, e, m, i, group, params, seed, trust))
         if on_sample is not None:
             on_sample(i)
     return out
 
 
-def _one(case: Case, hint: Transform, e: float, method: str, i: int, group, params, seed: int) -> SampleRecord:
+def _one(case: Case, hint: Transform, e: float, method: str, i: int, group, params, seed: int,
+         trust=None) -> SampleRecord:
+    from .errors import CalibrationError
+
     try:
         r = snap(case.cloud, case.template, hint, method=method, intrinsics=case.intrinsics, params=params,
-                 seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]))
+                 trust=trust, seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]))
+    except CalibrationError:
+        raise  # the trust model is broken: that is no failed snap
     except AlignmentError as exc:  # e.g. the crop holds nothing: a failed snap, not a crashed benchmark
         return SampleRecord(i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc))
     err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
@@ -300,7 +310,7 @@ def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
         f = r.features
         F = Features(f["fitness"], f["inlier_rmse"], f["free_space"], f["occluded"], f["missing"], f["consistent"],
                      int(f["n_visible"]), 0.01, f.get("unexplained", 0.0), f.get("drift", 0.0),
-                     f.get("degeneracy", 1.0))
+                     f.get("degeneracy", 1.0), f.get("pose_sd", 0.0))
         c = model.confidence(F)
         out.append(dataclasses.replace(r, confidence=c, trusted=bool(c >= model.threshold)))
     return out

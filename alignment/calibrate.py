@@ -26,7 +26,7 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
             continue
         F = Features(f["fitness"], f["inlier_rmse"], f["free_space"], f["occluded"], f["missing"], f["consistent"],
                      int(f["n_visible"]), 0.01, f.get("unexplained", 0.0), f.get("drift", 0.0),
-                     f.get("degeneracy", 1.0))
+                     f.get("degeneracy", 1.0), f.get("pose_sd", 0.0))
         X.append(F.vector())
         y.append(bool(r.success))
     return np.asarray(X, dtype=np.float64), np.asarray(y, dtype=bool)

@@ -14,8 +14,8 @@ import numpy as np
 from geometry import Transform
 
 __all__ = [
-    "IcpOutcome", "point_to_plane_icp", "projective_point_to_plane", "scene_to_model_icp", "open3d_point_to_point",
-    "kiss_register", "fpfh_ransac",
+    "IcpOutcome", "point_to_plane_icp", "projective_point_to_plane", "scene_to_model_icp", "scene_to_model_pose_sd",
+    "open3d_point_to_point", "kiss_register", "fpfh_ransac",
 ]
 
 
@@ -352,3 +352,34 @@ def scene_to_model_icp(
     U, _, Vt = np.linalg.svd(R)
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return IcpOutcome(Transform(R, t), it)
+
+
+def scene_to_model_pose_sd(
+    scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree, T_cam_obj: Transform,
+    *, kernel_m: float,
+) -> float:
+    """How well the scene pins the pose down: the standard deviation, in E units (cm + deg), of the pose along
+    its least constrained direction, ``sqrt(max eig(D (s^2 H^-1) D))`` with ``H`` the Gauss-Newton information
+    of :func:`scene_to_model_icp`'s residuals at ``T_cam_obj``, ``s^2`` their weighted variance and
+    ``D = diag(deg per rad x3, cm per m x3)``. A drill seen from above can roll about its body a few tenths of
+    a degree at almost no cost: that direction shows here. Returns ``inf`` when fewer than 6 pairs are found."""
+    R = np.array(T_cam_obj.rotation)
+    t = np.array(T_cam_obj.translation)
+    s = (scene_cam - t) @ R
+    d, j = model_tree.query(s, k=1, distance_upper_bound=kernel_m)
+    ok = np.isfinite(d)
+    if ok.sum() < 6:
+        return math.inf
+    s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
+    r = np.einsum("ij,ij->i", n, s - m)
+    w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+    J = np.hstack([np.cross(s, n), n])
+    H = (J * w[:, None]).T @ J
+    s2 = float((w * r * r).sum() / max(w.sum() - 6.0, 1.0))
+    try:
+        C = s2 * np.linalg.inv(H + 1e-12 * np.eye(6) * max(np.trace(H), 1e-12))
+    except np.linalg.LinAlgError:
+        return math.inf
+    D = np.diag([math.degrees(1.0)] * 3 + [100.0] * 3)
+    lam = float(np.linalg.eigvalsh(D @ C @ D)[-1])
+    return math.sqrt(max(lam, 0.0))

@@ -120,7 +120,9 @@ def remove_dominant_plane(
         if len(sub) < 50:
             return np.ones(n, dtype=bool), None
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
-        plane, sub_inl = pc.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
+        # RANSAC at half the removal distance, 1000 draws: at the full distance a plane slanted through two
+        # parallel surfaces (a door face 4 cm proud of its wall) collected strips of both and won 4 draws in 10
+        plane, sub_inl = pc.segment_plane(distance_threshold=0.5 * distance_m, ransac_n=3, num_iterations=1000)
         plane = np.asarray(plane, dtype=np.float64) / np.linalg.norm(plane[:3])
         inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
         if len(inl) < min_fraction * n:

@@ -72,7 +72,15 @@ class SnapParams:
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
-    n_translation_peaks: int = 3
+    polish: bool = True  # local search around the chosen pose (translation peaks <= 8 cm, turns of 3 deg about z)
+    polish_below_score: float = 0.97  # ... unless its score is already this high
+    polish_turn_deg: float = 3.0
+    polish_max_shift_m: float = 0.08
+    polish_stages: tuple[tuple[float, int], ...] = ((0.01, 6), (0.005, 6))  # light scene-to-model refinement
+    polish_points: int = 1500  # ... on this many scene points
+    n_translation_peaks: int = 2  # per rotation hypothesis
+    rotation_step_deg: float = 20.0  # rotation hypotheses: +- this about each object axis
+    max_hypotheses: int = 6  # refined at most, best correlation first
     normal_balance: float = 0.5  # normal-space weighting power (0 = off), see icp.normal_space_weights
     point_weight: float = 0.2  # point-to-point term added to point-to-plane (resists sliding along faces)
     baseline_points: int = 2000
@@ -175,6 +183,10 @@ class _Context:
             self.scene_xyz = scene_xyz_image(
                 prep.crop, intrinsics, keep=prep.off_plane(prep.crop, params.plane_distance_m), pixels=pix
             )
+        # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
+        off = prep.crop[prep.off_plane(prep.crop, params.plane_distance_m)]
+        self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
+        self.model_cloud = voxel_downsample(off, params.model_voxel_m)
         self.iterations = 0
 
     def view(self, T: Transform, fine: bool = False) -> View:
@@ -187,17 +199,18 @@ class _Context:
             scene_points=self.prep.points, box=self.box,
         )
 
+    def _near(self, cloud: np.ndarray, T: Transform, margin_m: float) -> np.ndarray:
+        """The points of ``cloud`` within the template radius + ``margin_m`` of the pose's origin."""
+        d = cloud - T.translation
+        r = self.radius + margin_m
+        return cloud[np.einsum("ij,ij->i", d, d) <= r * r]
+
     def fine_target(self, T: Transform):
         """(points (F, 3), cKDTree): the crop near pose ``T`` (ball of the template radius + 3 cm) without the
-        plane, downsampled to ``fine_voxel_m``."""
+        plane, in ``fine_voxel_m`` voxels."""
         from scipy.spatial import cKDTree
 
-        c = self.prep.crop
-        d = c - T.translation
-        r = self.radius + 0.03
-        near = c[np.einsum("ij,ij->i", d, d) <= r * r]
-        near = near[self.prep.off_plane(near, self.params.plane_distance_m)]
-        pts = voxel_downsample(near, self.params.fine_voxel_m)
+        pts = self._near(self.fine_cloud, T, 0.03)
         if len(pts) < 6:
             return self.prep.points, self.tree
         return pts, cKDTree(pts)
@@ -218,7 +231,7 @@ class _Context:
             out = point_to_plane_icp(
                 v.points_obj, v.normals_obj, target[1], target[0], T,
                 max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
-                point_weight=self.params.point_weight if fine else 0.0,
+                point_weight=self.params.point_weight,
             )
             self.iterations += out.iterations
             T = out.T_cam_obj
@@ -227,12 +240,7 @@ class _Context:
     def model_target(self, T: Transform) -> np.ndarray:
         """(S, 3) scene points for the scene-to-model stages: the crop within the template radius + 2 cm of the
         pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``model_max_points``."""
-        c = self.prep.crop
-        d = c - T.translation
-        r = self.radius + 0.02
-        near = c[np.einsum("ij,ij->i", d, d) <= r * r]
-        near = near[self.prep.off_plane(near, self.params.plane_distance_m)]
-        pts = voxel_downsample(near, self.params.model_voxel_m)
+        pts = self._near(self.model_cloud, T, 0.02)
         if len(pts) > self.params.model_max_points:
             pts = pts[:: int(np.ceil(len(pts) / self.params.model_max_points))]
         return pts
@@ -252,6 +260,16 @@ class _Context:
             self.iterations += out.iterations
             T = out.T_cam_obj
         return T
+
+    def pose_sd(self, T: Transform) -> float:
+        """The pose's standard deviation along its weakest direction (E units), see
+        :func:`alignment.icp.scene_to_model_pose_sd`."""
+        from .icp import scene_to_model_pose_sd
+        from .surface import outer_surface
+
+        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
+        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.tree, T, kernel_m=kernel)
 
     def refine(self, T: Transform) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
@@ -321,9 +339,9 @@ def snap(
     pts = cloud.points if isinstance(cloud, Cloud) else np.asarray(cloud, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise AlignmentError(f"cloud points must have shape (N, 3), got {pts.shape}")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) == 0:
+    if len(pts) == 0 or not np.isfinite(pts).any():
         raise AlignmentError("the cloud has no finite points")
+    # non-finite points need no filtering here: the crop's comparisons are False for NaN, so they never enter it
     if hint.translation[2] <= 0:
         raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
 
@@ -362,7 +380,7 @@ def snap(
     T_d = ctx.model_stages(T, ((0.005, 10),))
     ctx.iterations = it
     e_d = pose_error(T_d, T)
-    f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg)
+    f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
     model = trust or load_trust_model()
     conf = model.confidence(f)
     return AlignmentResult(
@@ -374,8 +392,47 @@ def snap(
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
-    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last."""
-    return _search(ctx, template, hint, seed)
+    """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last; then a
+    local polish of the chosen pose."""
+    T, n_hyp, fallback = _search(ctx, template, hint, seed)
+    if ctx.params.polish:
+        T, n_more = _polish(ctx, T, hint)
+        n_hyp += n_more
+    return T, n_hyp, fallback
+
+
+def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, int]:
+    """Local search around ``T``: the best two translations within ``polish_max_shift_m`` by occupancy
+    cross-correlation (2 cm cells), and turns of +-``polish_turn_deg`` about the object's z axis (the task objects'
+    face normal or symmetry axis), each refined (fine stage, light scene-to-model stages) and ranked by the verification score.
+    Scene-to-model pairs reach about 1 cm: a door panel that ICP left 3 cm off along its face, held only by the
+    handle and the edges, stays there; its score (0.91 against 0.99 at the truth) says so, and the translation
+    search finds the way back. Returns the best pose (after a full scene-to-model refinement if it moved) and
+    how many candidates were refined."""
+    p = ctx.params
+    f0 = ctx.features(T)
+    if f0.score >= p.polish_below_score:
+        return T, 0
+    cands = translation_peaks(ctx, T, n_peaks=2, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
+    a = math.radians(p.polish_turn_deg)
+    for sgn in (1.0, -1.0):
+        cands.append(T @ Transform.from_rotvec(np.array([0.0, 0.0, sgn * a])))
+    light = dataclasses.replace(p, model_max_points=p.polish_points)
+    best_T, best_s = T, f0.score
+    for T0 in cands:
+        ctx.params = light
+        try:
+            T1 = ctx.model_stages(ctx._stages(T0, p.fine_stages, True), p.polish_stages)
+        finally:
+            ctx.params = p
+        if np.linalg.norm(T1.translation - hint.translation) > p.max_shift_from_hint_m:
+            continue
+        s1 = ctx.features(T1).score
+        if s1 > best_s + 1e-3:
+            best_T, best_s = T1, s1
+    if best_T is not T:
+        best_T = ctx.model_stages(best_T, p.model_stages)
+    return best_T, len(cands)
 
 
 def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
@@ -433,24 +490,36 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
 
 
 def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Transform]:
-    """Extra starting poses: the best translations for the hint's rotation found by 3-D cross-correlation of
-    occupancy grids (covers large translation errors), and rotations about the symmetry axis and the
-    viewing axis (cover large rotation errors)."""
-    out = translation_peaks(ctx, hint, n_peaks=ctx.params.n_translation_peaks)
+    """Extra starting poses, best first: for each of a few rotations (the hint's; turns of +-1/4 symmetry period
+    about the symmetry axis; +-``rotation_step_deg`` about the object's axes), the best translations by 3-D
+    cross-correlation of occupancy grids (covers large translation errors); all candidates ranked by their
+    correlation (share of the visible template's cells that land on scene cells), at most ``max_hypotheses``."""
+    p = ctx.params
     axis = np.array(template.symmetry[0].axis, dtype=float) if template.symmetry else np.array([0.0, 0.0, 1.0])
     axis /= np.linalg.norm(axis)
     order = template.symmetry[0].order if template.symmetry else 1
     half = math.pi / order  # halfway to the next symmetric copy: the worst place to start
-    for a in (half * 0.5, -half * 0.5):
-        out.append(hint @ Transform.from_rotvec(axis * a))
-    return out
+    turns = [np.zeros(3), axis * half * 0.5, -axis * half * 0.5]
+    step = math.radians(p.rotation_step_deg)
+    for k in range(3):
+        for sgn in (1.0, -1.0):
+            turns.append(np.eye(3)[k] * sgn * step)
+    cands: list[tuple[float, int, Transform]] = []
+    for j, w in enumerate(turns):
+        R0 = hint @ Transform.from_rotvec(w) if np.any(w) else hint
+        for T, c in translation_peaks(ctx, R0, n_peaks=p.n_translation_peaks, with_scores=True):
+            cands.append((c, j, T))
+    cands.sort(key=lambda x: (-x[0], x[1]))
+    return [T for _, _, T in cands[: p.max_hypotheses]]
 
 
 def translation_peaks(
-    ctx: _Context, T: Transform, *, n_peaks: int, cell_m: float = 0.02, max_shift_m: float | None = None
-) -> list[Transform]:
+    ctx: _Context, T: Transform, *, n_peaks: int, cell_m: float = 0.02, max_shift_m: float | None = None,
+    with_scores: bool = False,
+) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
-    scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop."""
+    scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop. With
+    ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
     from scipy.ndimage import maximum_filter
 
     v = ctx.view(T)
@@ -479,6 +548,8 @@ def translation_peaks(
     corr = corr[: shape[0], : shape[1], : shape[2]]
     off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
     peaks: list[np.ndarray] = []
+    scores: list[float] = []
+    n_ker = max(float(ker.sum()), 1.0)
     order = np.argsort(corr.ravel())[::-1]
     for k in order[:4000]:
         ijk = np.array(np.unravel_index(k, corr.shape))
@@ -488,6 +559,8 @@ def translation_peaks(
         if any(np.linalg.norm(pos - q) < 0.05 for q in peaks):
             continue
         peaks.append(pos)
+        scores.append(float(corr.ravel()[k]) / n_ker)
         if len(peaks) >= n_peaks:
             break
-    return [Transform(T.rotation, T.translation + (q - c)) for q in peaks]
+    out = [Transform(T.rotation, T.translation + (q - c)) for q in peaks]
+    return list(zip(out, scores)) if with_scores else out

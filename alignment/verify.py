@@ -25,6 +25,9 @@ Features (all computed at one pose from the template's visible view and the scen
                  leaves poses biased toward the hidden side). log10(drift + 0.01) in the model.
 ``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T``: near 0 when the
                  visible surface is one face, along which the pose can slide unseen by point-to-plane terms.
+``pose_sd``      standard deviation (E units) of the pose along its least constrained direction, from the
+                 information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
+                 a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
 
 ``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model is a logistic regression
 on the features, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
@@ -49,7 +52,7 @@ __all__ = ["Features", "compute_features", "TrustModel", "load_trust_model", "CA
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
 FEATURE_NAMES: tuple[str, ...] = (
     "fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "unexplained", "log_visible",
-    "log_drift", "degeneracy",
+    "log_drift", "degeneracy", "log_pose_sd",
 )
 
 
@@ -68,6 +71,7 @@ class Features:
     unexplained: float = 0.0
     drift: float = 0.0
     degeneracy: float = 1.0
+    pose_sd: float = 0.0
 
     @property
     def score(self) -> float:
@@ -88,6 +92,7 @@ class Features:
                 math.log10(max(self.n_visible, 1)),
                 math.log10(self.drift + 0.01),
                 self.degeneracy,
+                math.log10(min(self.pose_sd, 1e3) + 0.01),
             ]
         )
 
@@ -103,6 +108,7 @@ class Features:
             "n_visible": self.n_visible,
             "drift": self.drift,
             "degeneracy": self.degeneracy,
+            "pose_sd": self.pose_sd,
             "score": self.score,
         }
 
@@ -201,7 +207,7 @@ class TrustModel:
     @classmethod
     def heuristic(cls) -> "TrustModel":
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
-        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0])
+        w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0, -1.0])
         return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
 
 

@@ -57,3 +57,23 @@ def test_scene_to_model_icp_gives_up_cleanly_without_pairs():
     far = np.full((50, 3), 5.0)
     out = scene_to_model_icp(far, s.points, s.normals, s.tree, T0, max_corr_m=0.01, kernel_m=0.01, max_iterations=5)
     assert np.allclose(out.T_cam_obj.matrix, T0.matrix)
+
+
+def test_pose_sd_sees_a_direction_the_scene_does_not_pin_down():
+    from alignment.icp import scene_to_model_pose_sd
+
+    t = get_template("box")
+    s = outer_surface(t)
+    rng = np.random.default_rng(5)
+    T = Transform(Transform.from_rotvec([0.7, 0.7, 0.0]).rotation, np.array([0.0, 0.0, 1.1]))
+    p_cam, n_cam = T.apply(s.points), T.apply_vectors(s.normals)
+    seen = np.einsum("ij,ij->i", n_cam, -p_cam) > 0.2 * np.linalg.norm(p_cam, axis=1)
+    corner = p_cam[seen] + rng.normal(scale=0.001, size=(int(seen.sum()), 3))
+    # one face only, and only its middle: it slides in its plane and turns about its normal unseen
+    face = seen & (np.rint(s.normals) == np.rint(s.normals[seen][0])).all(axis=1)
+    mid = face & (np.abs(s.points[:, :2]).max(axis=1) < 0.04)
+    flat = p_cam[mid] + rng.normal(scale=0.001, size=(int(mid.sum()), 3))
+    sd_corner = scene_to_model_pose_sd(corner, s.points, s.normals, s.tree, T, kernel_m=0.005)
+    sd_flat = scene_to_model_pose_sd(flat, s.points, s.normals, s.tree, T, kernel_m=0.005)
+    assert sd_corner < 0.05
+    assert sd_flat > 20 * sd_corner

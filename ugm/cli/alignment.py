@@ -174,10 +174,14 @@ def bench_align(
         samples = len({r.index for r in recs})
         ms = list(dict.fromkeys(r.method for r in recs))
     else:
+        from alignment.verify import load_trust_model
+
+        trust = load_trust_model(cfg.calibration)
         with progress(f"bench align ({source})") as bar:
             task = bar.add_task("samples", total=samples)
             recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source,
-                                 milk_dir=milk_dir, params=cfg.snap_params(), on_sample=lambda i: bar.advance(task))
+                                 milk_dir=milk_dir, params=cfg.snap_params(), trust=trust,
+                                 on_sample=lambda i: bar.advance(task))
     doc = summarise(recs, source=source, seed=seed, samples=samples)
     doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
         f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "")
@@ -221,6 +225,7 @@ def bench_align_calibrate(
     from alignment.benchmark import read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS
+    from alignment.verify import TrustModel
 
     if records is not None:
         recs = read_records(records)
@@ -228,7 +233,9 @@ def bench_align_calibrate(
         ms = split_list(methods) or list(METHODS)
         with progress("calibration set") as bar:
             task = bar.add_task("samples", total=samples)
-            recs = run_benchmark(samples=samples, seed=seed, methods=ms, on_sample=lambda i: bar.advance(task))
+            # the features do not depend on the trust model: the calibration never needs a fitted one
+            recs = run_benchmark(samples=samples, seed=seed, methods=ms, trust=TrustModel.heuristic(),
+                                 on_sample=lambda i: bar.advance(task))
         write_records(recs, out.with_suffix(".samples.jsonl"))
     model, report = fit_trust_model(recs, precision_target=precision, seed=seed)
     model.meta.update(report)
