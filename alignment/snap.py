@@ -74,7 +74,7 @@ class SnapParams:
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (translation peaks <= 8 cm, turns of 3 deg about z)
     polish_below_score: float = 0.97  # ... unless its score is already this high
-    polish_turn_deg: float = 3.0
+    polish_turn_deg: float = 3.0  # turns about z among the candidates (0: none)
     polish_max_shift_m: float = 0.08
     polish_stages: tuple[tuple[float, int], ...] = ((0.01, 6), (0.005, 6))  # light scene-to-model refinement
     polish_points: int = 1500  # ... on this many scene points
@@ -187,6 +187,7 @@ class _Context:
         off = prep.crop[prep.off_plane(prep.crop, params.plane_distance_m)]
         self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
         self.model_cloud = voxel_downsample(off, params.model_voxel_m)
+        self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
         self.iterations = 0
 
     def view(self, T: Transform, fine: bool = False) -> View:
@@ -210,10 +211,15 @@ class _Context:
         plane, in ``fine_voxel_m`` voxels."""
         from scipy.spatial import cKDTree
 
+        c = self._fine_cache
+        if c is not None and np.linalg.norm(c[0] - T.translation) <= 0.01:
+            return c[1], c[2]  # a ball 3 cm wider than the template still covers 2 cm around a pose 1 cm away
         pts = self._near(self.fine_cloud, T, 0.03)
         if len(pts) < 6:
             return self.prep.points, self.tree
-        return pts, cKDTree(pts)
+        tree = cKDTree(pts)
+        self._fine_cache = (T.translation.copy(), pts, tree)
+        return pts, tree
 
     def _stages(self, T: Transform, stages, fine: bool) -> Transform:
         """Template-to-scene robust point-to-plane stages, re-casting the visible template at every stage:
@@ -415,8 +421,9 @@ def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, in
         return T, 0
     cands = translation_peaks(ctx, T, n_peaks=2, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
     a = math.radians(p.polish_turn_deg)
-    for sgn in (1.0, -1.0):
-        cands.append(T @ Transform.from_rotvec(np.array([0.0, 0.0, sgn * a])))
+    if a > 0:
+        for sgn in (1.0, -1.0):
+            cands.append(T @ Transform.from_rotvec(np.array([0.0, 0.0, sgn * a])))
     light = dataclasses.replace(p, model_max_points=p.polish_points)
     best_T, best_s = T, f0.score
     for T0 in cands:
