@@ -1,7 +1,9 @@
-"""Registration backends: the robust point-to-plane ICP of ``default``, Open3D point-to-point ICP (``baseline``),
-kiss-icp's voxel-map registration (``kiss``) and FPFH + RANSAC (the global fallback).
+"""Registration backends: the robust point-to-plane ICP of ``default`` (template to scene, then scene to model),
+Open3D point-to-point ICP (``baseline``), kiss-icp's voxel-map registration (``kiss``) and FPFH + RANSAC (the
+global fallback).
 
-All take source points in the object frame and a target in the camera frame and return ``T_cam_obj``.
+All return ``T_cam_obj``; the template-to-scene ones take source points in the object frame and a target in the
+camera frame, the scene-to-model ones scene points in the camera frame and the model's outer surface.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import numpy as np
 from geometry import Transform
 
 __all__ = [
-    "IcpOutcome", "point_to_plane_icp", "projective_point_to_plane", "scene_to_model_icp", "scene_to_model_pose_sd",
-    "open3d_point_to_point", "kiss_register", "fpfh_ransac",
+    "IcpOutcome", "point_to_plane_icp", "scene_to_model_icp", "scene_to_model_pose_sd", "open3d_point_to_point",
+    "kiss_register", "fpfh_ransac",
 ]
 
 
@@ -223,71 +225,6 @@ def fpfh_ransac(
         return Transform.from_matrix(np.asarray(res.transformation), tol=1e-4)
     except ValueError:
         return None
-
-
-def projective_point_to_plane(
-    src_obj: np.ndarray,
-    src_normals_obj: np.ndarray,
-    scene_xyz: np.ndarray,
-    intrinsics,
-    T_cam_obj: Transform,
-    *,
-    max_corr_m: float,
-    kernel_m: float,
-    max_iterations: int,
-    tol_m: float = 1e-5,
-    tol_rad: float = 1e-5,
-    damping: float = 1e-6,
-    weights: np.ndarray | None = None,
-) -> IcpOutcome:
-    """Point-to-plane ICP with projective data association (as KinectFusion): each template point is paired with
-    the scene point seen through the pixel it projects to. O(1) per point instead of a KD-tree query, so the fine
-    stages can use thousands of template points; valid once the pose is within a couple of centimetres.
-
-    ``scene_xyz`` is the (H * W, 3) float64 scene point per pixel (camera frame, metres; NaN where there is none),
-    ``intrinsics`` the camera; the other parameters are those of :func:`point_to_plane_icp`.
-    """
-    K = intrinsics
-    W, H = K.width, K.height
-    w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
-    R = np.array(T_cam_obj.rotation)
-    t = np.array(T_cam_obj.translation)
-    it = 0
-    for it in range(1, max_iterations + 1):
-        p = src_obj @ R.T + t
-        z = p[:, 2]
-        front = z > 1e-3
-        u = np.full(len(p), -1, dtype=np.int64)
-        v = np.full(len(p), -1, dtype=np.int64)
-        u[front] = np.rint(K.fx * p[front, 0] / z[front] + K.cx).astype(np.int64)
-        v[front] = np.rint(K.fy * p[front, 1] / z[front] + K.cy).astype(np.int64)
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        q = np.full_like(p, np.nan)
-        q[inside] = scene_xyz[v[inside] * W + u[inside]]
-        dq = p - q
-        ok = inside & np.isfinite(q[:, 0]) & (np.einsum("ij,ij->i", np.nan_to_num(dq), np.nan_to_num(dq)) < max_corr_m**2)
-        if ok.sum() < 6:
-            break
-        p, q = p[ok], q[ok]
-        n = src_normals_obj[ok] @ R.T
-        r = np.einsum("ij,ij->i", n, p - q)
-        w = w0[ok] * np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
-        J = np.hstack([np.cross(q, n), n])
-        JW = J * w[:, None]
-        Hm = JW.T @ J
-        g = JW.T @ r
-        Hm[np.diag_indices(6)] += damping * max(np.trace(Hm), 1e-12)
-        try:
-            x = -np.linalg.solve(Hm, g)
-        except np.linalg.LinAlgError:
-            break
-        dR = _rodrigues(x[:3])
-        R, t = dR @ R, dR @ t + x[3:]
-        if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
-            break
-    U, _, Vt = np.linalg.svd(R)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return IcpOutcome(Transform(R, t), it)
 
 
 def scene_to_model_icp(
