@@ -30,22 +30,26 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 
 from .dtw import Normaliser, distance_matrix
-from .monitor import Monitor, MonitorSettings, represent
-from .online import OnlineCalibration, calibrate_online, first_flag, open_end_costs
+from .monitor import Monitor, MonitorSettings, breakaway_calibration, represent
+from .online import OnlineCalibration, calibrate_online, channel_changes, first_flag, open_end_costs
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
 
 #: The representation used on the simulated library: joint positions decimated 50 -> 5 Hz, raw radians
 #: (every execution shares one plan, so absolute joint values carry the deflection caused by the grasp).
 SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
-#: The Baxter representation: log1p of the two force/torque norms (they span orders of magnitude), 20 Hz,
-#: channels z-normalised over the set, window 20 (1 s). Online: all 3 nearest neighbours must be failures
-#: whose labelled anomaly is at most 1 s ahead (anomalies show in the signals before they are labelled); the
-#: unlike-every-success threshold at 2x the leave-one-out maximum (1.2x gave 3 instead of 2 false alarms on
-#: skill 4 with the same detections).
+#: The Baxter representation: log1p of all six channels (force/torque norms, speed norms and tactile std span
+#: orders of magnitude; log1p keeps the empty-gripper tactile level apart from low-signal held objects), 20 Hz,
+#: channels z-normalised over the set, window 20 (1 s); offline 1-NN (leave-one-out errors 1 / 1 / 1 on skills
+#: 4 / 5 / 7, as with log1p of the force/torque norms only). Online: the channel break-away rule alone, flagging
+#: on the first sample (its median flag is only about 2 samples before the labelled anomaly time),
+#: change over 2 samples (0.1 s), envelope widened by 10 samples (0.5 s), false-alarm budget 1 % for the inner
+#: leave-one-out that sets its factor. The summed-cost and neighbour-vote rules are off: on these skills they
+#: added false alarms faster than detections (skill 7: +2 detected, +4 false alarms with the vote).
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
-                                  log1p_channels=(0, 1), online_margin=2.0, online_vote_k=3, online_vote_need=3,
-                                  online_vote_lead_s=1.0)
+                                  log1p_channels=(0, 1, 2, 3, 4, 5), online_rules=("channel-breakaway",),
+                                  online_persist=1, online_breakaway_lag=2, online_breakaway_band=10,
+                                  online_breakaway_budget=0.01)
 
 
 def load_sim_set(library, robot: str, task: str) -> dict:
@@ -108,10 +112,24 @@ def _loo_predictions(D: np.ndarray, y: np.ndarray, s: MonitorSettings) -> tuple[
 
 
 def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings,
-                times: Sequence[np.ndarray], events: Sequence[float | None]) -> list[int | None]:
+                times: Sequence[np.ndarray], events: Sequence[float | None],
+                Xn: Sequence[np.ndarray] | None = None) -> list[int | None]:
     """First flag index per execution (decimated samples), each against all the others, calibrated on the
-    others only. T : (M, M, L) open-end costs, NaN past each query's length."""
+    others only. T : (M, M, L) open-end costs, NaN past each query's length; Xn : the normalised
+    representations (needed by the channel break-away rule, whose calibration for execution e is
+    :func:`monitoring.monitor.breakaway_calibration` on the successes other than e -- the product's function)."""
     M, _, L = T.shape
+    sidx_all = np.where(succ)[0]
+    breaks: list[np.ndarray | None] = [None] * M
+    bas: list = [None] * M
+    if "channel-breakaway" in s.online_rules:
+        if Xn is None:
+            raise ValueError("the channel-breakaway rule needs the representations Xn")
+        succ_refs = [Xn[m] for m in sidx_all]
+        for e in range(M):
+            excl = [int(np.where(sidx_all == e)[0][0])] if succ[e] else []
+            bas[e] = ba = breakaway_calibration(succ_refs, s, exclude=excl)
+            breaks[e] = ba.hits(channel_changes(Xn[e], s.online_breakaway_lag))[: lengths[e]]
     ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
     votes = []
     k = min(s.online_vote_k, M - 1)
@@ -140,9 +158,10 @@ def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: Monitor
         dS = np.where(past[rows], np.nan, dS)
         dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
         cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist,
-                               vote_k=s.online_vote_k, vote_need=s.online_vote_need)
+                               vote_k=s.online_vote_k, vote_need=s.online_vote_need, rules=s.online_rules,
+                               breakaway=bas[e])
         mine = b1[e, : lengths[e]]  # already excludes e itself
-        out.append(first_flag(mine, cal, votes[e]))
+        out.append(first_flag(mine, cal, votes[e], breaks[e]))
     return out
 
 
@@ -216,7 +235,7 @@ def run_monitor_bench(
     for q in range(M):
         T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
         prog("online costs", q + 1, M)
-    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"])
+    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"], Xn)
     del T
     det, delays, fa = [], [], []
     flag_times: list[float | None] = []

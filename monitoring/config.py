@@ -2,6 +2,8 @@
 
 from typing import Literal
 
+OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway"]
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -23,6 +25,16 @@ class MonitorSettingsConfig(BaseModel):
     online_vote_need: int = Field(2, ge=1)
     online_vote_lead_s: float = Field(0.0, ge=0.0, description="Count failure neighbours whose event is at most "
                                       "this many seconds ahead (0: already happened).")
+    online_rules: tuple[OnlineRuleName, ...] = Field(("unlike-success", "failed-neighbours"), min_length=1,
+                                                     description="Active online flag rules.")
+    online_breakaway_lag: int = Field(2, ge=1, description="Channel break-away: change over this many decimated "
+                                      "samples.")
+    online_breakaway_band: int = Field(10, ge=0, description="Channel break-away: success envelope widened by this "
+                                       "many decimated samples in time.")
+    online_breakaway_budget: float = Field(0.01, ge=0.0, lt=1.0, description="Channel break-away: false-alarm "
+                                           "budget of the inner leave-one-out that sets the limit factor.")
+    online_breakaway_min_limit: float = Field(0.25, gt=0.0, description="Channel break-away: smallest limit, in "
+                                              "units of the successes' change standard deviation.")
 
 
 class MonitoringConfig(BaseModel):

@@ -17,7 +17,8 @@ import numpy as np
 from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
-from .online import OnlineCalibration, OnlineMonitor, StreamingDTW, calibrate_online
+from .online import (BreakawayCalibration, OnlineCalibration, OnlineMonitor, StreamingDTW, calibrate_breakaway,
+                     calibrate_online, channel_changes)
 
 __all__ = ["MonitorSettings", "Monitor", "represent"]
 
@@ -42,6 +43,14 @@ class MonitorSettings:
     #: The vote counts a neighbour failure whose event is at most this far in the future (0: already happened;
     #: inf: any failure neighbour votes, for anomalies visible before their labelled time).
     online_vote_lead_s: float = 0.0
+    #: Active online rules (see :mod:`monitoring.online`).
+    online_rules: tuple[str, ...] = ("unlike-success", "failed-neighbours")
+    #: Channel break-away rule: change over ``lag`` decimated samples, envelope widened by ``band`` samples in
+    #: time, false-alarm budget of the inner leave-one-out that sets its factor, smallest limit (scale units).
+    online_breakaway_lag: int = 2
+    online_breakaway_band: int = 10
+    online_breakaway_budget: float = 0.01
+    online_breakaway_min_limit: float = 0.25
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -53,7 +62,10 @@ class MonitorSettings:
                    threshold_margin=cfg.threshold_margin, online_quantile=cfg.online_quantile,
                    online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples,
                    online_vote_k=cfg.online_vote_k, online_vote_need=cfg.online_vote_need,
-                   online_vote_lead_s=cfg.online_vote_lead_s)
+                   online_vote_lead_s=cfg.online_vote_lead_s, online_rules=tuple(cfg.online_rules),
+                   online_breakaway_lag=cfg.online_breakaway_lag, online_breakaway_band=cfg.online_breakaway_band,
+                   online_breakaway_budget=cfg.online_breakaway_budget,
+                   online_breakaway_min_limit=cfg.online_breakaway_min_limit)
 
 
 def event_time(rec) -> float | None:
@@ -67,6 +79,18 @@ def event_time(rec) -> float | None:
     if turn:
         return float(turn[1])
     return float(rec.meta.get("anomaly_time_s", rec.t[-1] - rec.t[0]))
+
+
+def breakaway_calibration(success_refs: Sequence[np.ndarray], settings: MonitorSettings, *,
+                          exclude: Sequence[int] = ()) -> BreakawayCalibration | None:
+    """The channel break-away calibration from the successful executions' normalised representations (None when
+    that rule is off). ``exclude``: positions in ``success_refs`` to leave out (the benchmark's held-out one)."""
+    if "channel-breakaway" not in settings.online_rules:
+        return None
+    lag = settings.online_breakaway_lag
+    return calibrate_breakaway([channel_changes(r, lag) for r in success_refs], lag=lag,
+                               band=settings.online_breakaway_band, budget=settings.online_breakaway_budget,
+                               min_limit=settings.online_breakaway_min_limit, exclude=exclude)
 
 
 def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
@@ -153,7 +177,8 @@ class Monitor:
                 dS[row, i] = c.min()
         return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
                                 persist=settings.online_persist, vote_k=settings.online_vote_k,
-                                vote_need=settings.online_vote_need)
+                                vote_need=settings.online_vote_need, rules=settings.online_rules,
+                                breakaway=breakaway_calibration([refs_n[m] for m in succ], settings))
 
     @classmethod
     def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":

@@ -17,12 +17,21 @@ does not raise it):
   exceeds the time-varying threshold ``tau(i)``, calibrated by leave-one-out over the successful library
   executions (each against all the others): at each sample index the ``quantile`` of their ``D_S`` values,
   times ``margin``, made non-decreasing in ``i``.
+* *a channel breaks away* (:class:`BreakawayCalibration`): one channel changes, over the last ``lag`` samples,
+  more than any successful execution's same channel changed within ``band`` samples of the same time. The
+  multivariate cost above sums every channel and grows with time, so one channel leaving (a tactile pad's
+  signal dropping as the object slips, a torque jump at a collision) is swamped by the others' ordinary
+  variation and by the cost already accumulated; the change ``x_c(i) - x_c(i - lag)`` is local in time and
+  level-free. Its limit per channel is calibrated by leave-one-out over the successful executions, times a
+  factor chosen by an inner leave-one-out against a false-alarm budget (see :func:`calibrate_breakaway`).
+
+``rules`` (in :class:`OnlineCalibration`) selects which rules are active.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 
@@ -30,7 +39,14 @@ from .classifier import NearestMatch
 from .dtw import Normaliser, check_series, check_times
 from .errors import EmptyLibraryError, SeriesError
 
-__all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict"]
+__all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict",
+           "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "calibrate_breakaway", "channel_changes"]
+
+#: ``unlike-success``: open-end cost to the nearest success above the calibrated curve; ``failed-neighbours``:
+#: the nearest references are failures that had already failed; ``channel-breakaway``: one channel changes more
+#: than any success's did at that time.
+OnlineRule = Literal["unlike-success", "failed-neighbours", "channel-breakaway"]
+ONLINE_RULES: tuple[str, ...] = ("unlike-success", "failed-neighbours", "channel-breakaway")
 
 
 def _pad(refs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +108,8 @@ def open_end_costs(query: np.ndarray, refs: Sequence[np.ndarray], *, window: int
 
 @dataclass(frozen=True)
 class OnlineCalibration:
-    """tau : (L,) float64 threshold on ``D_S`` per decimated sample index (last value holds beyond L)."""
+    """tau : (L,) float64 threshold on ``D_S`` per decimated sample index (last value holds beyond L);
+    rules : the active rules; breakaway : the channel break-away calibration (needed when that rule is active)."""
 
     tau: np.ndarray
     quantile: float
@@ -100,9 +117,163 @@ class OnlineCalibration:
     persist: int
     vote_k: int = 3
     vote_need: int = 2
+    rules: tuple[str, ...] = ("unlike-success", "failed-neighbours")
+    breakaway: "BreakawayCalibration | None" = None
+
+    def __post_init__(self):
+        bad = [r for r in self.rules if r not in ONLINE_RULES]
+        if bad:
+            raise ValueError(f"unknown online rule(s) {bad}; known: {list(ONLINE_RULES)}")
+        if "channel-breakaway" in self.rules and self.breakaway is None:
+            raise ValueError("the channel-breakaway rule needs a BreakawayCalibration (calibrate_breakaway)")
 
     def at(self, i: int) -> float:
         return float(self.tau[min(i, len(self.tau) - 1)])
+
+
+def channel_changes(x: np.ndarray, lag: int) -> np.ndarray:
+    """Causal per-channel change ``x[i] - x[max(i - lag, 0)]`` of a series ``(L, C)``; returns ``(L, C)``."""
+    x = np.asarray(x, dtype=np.float64)
+    d = np.zeros_like(x)
+    if len(x):
+        idx = np.maximum(np.arange(len(x)) - int(lag), 0)
+        d = x - x[idx]
+    return d
+
+
+def _banded_envelopes(changes: Sequence[np.ndarray], band: int, L: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per success: max / min of its change within ``band`` samples of each index, ``(S, L, C)``; past its end
+    the last value holds (a finished reference is known in full, so looking ``band`` ahead in it is causal)."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    S, C = len(changes), changes[0].shape[1]
+    hi = np.empty((S, L, C))
+    lo = np.empty((S, L, C))
+    for r, d in enumerate(changes):
+        n = min(len(d), L)
+        h = maximum_filter1d(d[:n], 2 * band + 1, axis=0, mode="nearest")
+        w = minimum_filter1d(d[:n], 2 * band + 1, axis=0, mode="nearest")
+        hi[r, :n], lo[r, :n] = h, w
+        hi[r, n:], lo[r, n:] = h[-1], w[-1]
+    return hi, lo
+
+
+def _others_bounds(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each row s of ``v`` (S, L, C): the largest value of the *other* rows (``v1``, whose it is ``id1``) and
+    the second largest of the others (``v2``, NaN if none), each (S, L, C). With these, the largest value over
+    rows other than s and one more row p is ``v2`` where ``id1 == p``, else ``v1`` (nested leave-one-out)."""
+    S = len(v)
+    K = min(3, S)
+    order = np.argsort(-v, axis=0, kind="stable")[:K]  # (K, L, C) the K largest rows
+    vals = np.take_along_axis(v, order, axis=0)
+    other = order[None] != np.arange(S)[:, None, None, None]  # (S, K, L, C)
+    i1 = np.argmax(other, axis=1)[:, None]
+    v1 = np.take_along_axis(np.broadcast_to(vals, other.shape), i1, axis=1)[:, 0]
+    id1 = np.take_along_axis(np.broadcast_to(order, other.shape), i1, axis=1)[:, 0]
+    v1 = np.where(other.any(axis=1), v1, np.nan)
+    np.put_along_axis(other, i1, False, axis=1)
+    i2 = np.argmax(other, axis=1)[:, None]
+    v2 = np.take_along_axis(np.broadcast_to(vals, other.shape), i2, axis=1)[:, 0]
+    v2 = np.where(other.any(axis=1), v2, np.nan)
+    return v1, id1, v2
+
+
+@dataclass(frozen=True)
+class BreakawayCalibration:
+    """The channel break-away rule.
+
+    hi, lo : (L, C) float64, the envelope of the successful executions' changes (:func:`channel_changes`, in the
+    monitor's normalised units) over ``lag`` samples, each widened by ``band`` samples in time; beyond ``L`` the
+    last row holds. scale : (C,) the successes' standard deviation of that change per channel. limit : (C,) the
+    exceedance (in ``scale`` units) above which a channel has broken away: ``factor`` times the largest
+    leave-one-out exceedance of a successful execution on that channel (at least ``min_limit``).
+    """
+
+    hi: np.ndarray
+    lo: np.ndarray
+    scale: np.ndarray
+    limit: np.ndarray
+    lag: int
+    band: int
+    factor: float
+    budget: float
+
+    def exceedance(self, d: np.ndarray, i: int) -> np.ndarray:
+        """(C,) how far the change ``d`` (C,) at decimated sample ``i`` lies outside the envelope, in scale units
+        (0 inside)."""
+        k = min(i, len(self.hi) - 1)
+        return np.maximum(np.maximum(d - self.hi[k], self.lo[k] - d), 0.0) / self.scale
+
+    def hits(self, changes: np.ndarray) -> np.ndarray:
+        """(L,) bool: the rule per sample of a whole change series ``(L, C)`` (same as :meth:`exceedance` per
+        sample)."""
+        n = len(changes)
+        k = np.minimum(np.arange(n), len(self.hi) - 1)
+        ex = np.maximum(np.maximum(changes - self.hi[k], self.lo[k] - changes), 0.0) / self.scale
+        return (ex > self.limit).any(axis=1)
+
+
+def _max_exceedance(D: np.ndarray, n: np.ndarray, hi: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(R, C) largest exceedance over time of each row's changes D (R, L, C) (valid up to n (R,)) against
+    envelopes hi/lo (R, L, C) (NaN = no envelope: counts as inside)."""
+    ex = np.maximum(np.maximum(D - hi, lo - D), 0.0) / scale
+    ex = np.where(np.isnan(ex), 0.0, ex)
+    ex[np.arange(D.shape[1])[None, :] >= n[:, None]] = 0.0
+    return ex.max(axis=1)
+
+
+def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int, band: int, budget: float = 0.01,
+                        min_limit: float = 0.25, exclude: Sequence[int] = (), length: int | None = None
+                        ) -> BreakawayCalibration:
+    """Calibrate the channel break-away rule on the successful executions' change series.
+
+    changes : list of (L_s, C) :func:`channel_changes` of the successful library executions (normalised
+    representation); exclude : positions in that list to leave out entirely (the benchmark's held-out execution);
+    length : envelope length (default: the longest kept success). Steps, all on the kept successes only:
+
+    1. envelope ``hi``/``lo`` (max/min over successes of their change within ``band`` samples) and ``scale``;
+    2. each success against the envelope of the others: its largest exceedance per channel, ``x_s`` (S, C);
+    3. inner leave-one-out: for each success p, the limit the others would give (max over s != p of ``x_s``
+       computed against successes other than s and p) and the ratio ``r(p)`` of its own exceedance to that
+       limit (max over channels); ``factor`` is the smallest value >= 1 that at most ``floor(budget * S)`` of the
+       ``r(p)`` exceed -- the false-alarm budget, met on the library's own successes;
+    4. ``limit = max(factor * max_s x_s, min_limit)`` per channel.
+    """
+    drop = set(int(e) for e in exclude)
+    keep = [k for k in range(len(changes)) if k not in drop]
+    if len(keep) < 3:
+        raise EmptyLibraryError("the channel break-away rule needs at least 3 successful executions")
+    ch = [np.asarray(changes[k], dtype=np.float64) for k in keep]
+    S, C = len(ch), ch[0].shape[1]
+    n = np.array([len(d) for d in ch])
+    L = int(length or n.max())
+    hi, lo = _banded_envelopes(ch, band, L)
+    D = np.zeros((S, L, C))
+    for r, d in enumerate(ch):
+        D[r, : min(len(d), L)] = d[:L]
+    scale = np.concatenate(ch).std(axis=0) + 1e-9
+    hi1, hid, hi2 = _others_bounds(hi)
+    lo1, lod, lo2 = _others_bounds(-lo)
+    lo1, lo2 = -lo1, -lo2
+
+    def against(p: int) -> np.ndarray:  # (S, C): each success vs the successes other than itself and p
+        h = hi1 if p < 0 else np.where(hid == p, hi2, hi1)
+        w = lo1 if p < 0 else np.where(lod == p, lo2, lo1)
+        return _max_exceedance(D, n, h, w, scale)
+
+    x = against(-1)  # step 2
+    r = np.zeros(S)
+    for p in range(S):  # step 3
+        xs = against(p)
+        xs[p] = 0.0
+        lim = np.maximum(xs.max(axis=0), min_limit)
+        r[p] = float(np.max(x[p] / lim))
+    allow = int(np.floor(budget * S))
+    srt = np.sort(r)[::-1]
+    factor = max(1.0, float(srt[allow])) if allow < S else 1.0
+    limit = np.maximum(factor * x.max(axis=0), min_limit)
+    return BreakawayCalibration(hi.max(axis=0), lo.min(axis=0), scale, limit, int(lag), int(band), factor,
+                                float(budget))
 
 
 def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -123,9 +294,12 @@ def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.
 
 
 def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: float = 1.2, persist: int = 2,
-                     min_count: int = 3, vote_k: int = 3, vote_need: int = 2) -> OnlineCalibration:
+                     min_count: int = 3, vote_k: int = 3, vote_need: int = 2,
+                     rules: Sequence[str] = ("unlike-success", "failed-neighbours"),
+                     breakaway: BreakawayCalibration | None = None) -> OnlineCalibration:
     """Threshold curve from the leave-one-out ``D_S`` curves of successful executions, ``(S, L)`` with NaN past
-    each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds."""
+    each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds.
+    ``rules`` and ``breakaway`` (from :func:`calibrate_breakaway`) are carried into the calibration."""
     if len(dS_success) == 0:
         raise EmptyLibraryError("online calibration needs successful executions in the library")
     L = dS_success.shape[1]
@@ -142,17 +316,27 @@ def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: 
         last = tau[i]
     tau = np.where(np.isnan(tau), np.inf, tau)
     tau = np.maximum.accumulate(tau)
-    return OnlineCalibration(tau, quantile, margin, persist, vote_k, vote_need)
+    return OnlineCalibration(tau, quantile, margin, persist, vote_k, vote_need, tuple(rules), breakaway)
 
 
-def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None = None) -> int | None:
+def rule_hit(cal: OnlineCalibration, i: int, dS: float, vote: bool, breakaway: bool) -> bool:
+    """Whether any active rule holds at decimated sample ``i``: ``dS`` the cost to the nearest success, ``vote``
+    the already-failed-neighbours test, ``breakaway`` the channel test (each computed by the caller)."""
+    return (("unlike-success" in cal.rules and dS > cal.at(i))
+            or ("failed-neighbours" in cal.rules and vote)
+            or ("channel-breakaway" in cal.rules and breakaway))
+
+
+def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None = None,
+               breakaway: np.ndarray | None = None) -> int | None:
     """Index of the first decimated sample at which a rule flags (``persist`` in a row). ``dS`` (L,) costs to
-    the nearest successful reference; ``vote`` (L,) bool, the already-failed-neighbours rule per sample."""
+    the nearest successful reference; ``vote`` (L,) bool, the already-failed-neighbours rule per sample;
+    ``breakaway`` (L,) bool, the channel break-away rule per sample (:meth:`BreakawayCalibration.hits`)."""
     run = 0
     for i, v in enumerate(dS):
         if np.isnan(v):
             break
-        hit = v > cal.at(i) or (vote is not None and bool(vote[i]))
+        hit = rule_hit(cal, i, v, vote is not None and bool(vote[i]), breakaway is not None and bool(breakaway[i]))
         run = run + 1 if hit else 0
         if run >= cal.persist:
             return i
@@ -256,6 +440,10 @@ class OnlineMonitor:
         self.run = 0
         self.costs = np.zeros(len(refs))
         self.dS = 0.0
+        # The last ``lag + 1`` decimated (normalised) samples, for the channel break-away rule's change.
+        ba = calibration.breakaway if "channel-breakaway" in calibration.rules else None
+        self.breakaway = ba
+        self._recent: list[np.ndarray] = []
 
     def update(self, t, q) -> OnlineVerdict:
         """Take new samples: ``t`` (N,) seconds, non-decreasing and not before the last one received; ``q`` (N, C)
@@ -276,8 +464,15 @@ class OnlineMonitor:
                 i = self.stream.i - 1
                 self.dS = float(self.costs[self.is_success].min())
                 cal = self.calibration
-                hit = self.dS > cal.at(i) or failed_vote(self.costs, self.event_times, float(ti) - self.t0,
-                                                         cal.vote_k, cal.vote_need)
+                vote = ("failed-neighbours" in cal.rules
+                        and failed_vote(self.costs, self.event_times, float(ti) - self.t0, cal.vote_k, cal.vote_need))
+                broke = False
+                if self.breakaway is not None:
+                    self._recent.append(x)
+                    del self._recent[: -(self.breakaway.lag + 1)]
+                    d = x - self._recent[0]  # x[i] - x[max(i - lag, 0)], as channel_changes
+                    broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
+                hit = rule_hit(cal, i, self.dS, vote, broke)
                 self.run = self.run + 1 if hit else 0
                 if self.flagged_at is None and self.run >= self.calibration.persist:
                     self.flagged_at = float(ti)
