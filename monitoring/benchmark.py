@@ -42,10 +42,11 @@ SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_ne
 #: orders of magnitude; log1p keeps the empty-gripper tactile level apart from low-signal held objects), 20 Hz,
 #: channels z-normalised over the set, window 20 (1 s); offline 1-NN (leave-one-out errors 1 / 1 / 1 on skills
 #: 4 / 5 / 7, as with log1p of the force/torque norms only). Online: the channel break-away rule alone, flagging
-#: on the first sample (its median flag is only about 2 samples before the labelled anomaly time),
-#: change over 2 samples (0.1 s), envelope widened by 10 samples (0.5 s), false-alarm budget 1 % for the inner
-#: leave-one-out that sets its factor. The summed-cost and neighbour-vote rules are off: on these skills they
-#: added false alarms faster than detections (skill 7: +2 detected, +4 false alarms with the vote).
+#: on the first sample (its median flag is only about 2 samples before the labelled anomaly time), change over
+#: 2 samples (0.1 s), envelope widened by 10 samples (0.5 s), false-alarm budget 1 % (half the issue's bound) for
+#: the inner leave-one-out that sets its factor (2 % was measured too: see docs/monitoring.md). The summed-cost and
+#: neighbour-vote rules are off: on these skills they added false alarms faster than detections (skill 7: +2
+#: detected, +4 false alarms with the vote).
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
                                   log1p_channels=(0, 1, 2, 3, 4, 5), online_rules=("channel-breakaway",),
                                   online_persist=1, online_breakaway_lag=2, online_breakaway_band=10,

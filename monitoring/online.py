@@ -6,7 +6,7 @@ prefix ``r[0..j]`` of a reference; the cost at time ``i`` is ``min_j D[i, j]`` o
 matrix (squared Euclidean costs, band ``|i - j| < window``). Each new sample adds one row of ``D`` per reference,
 so a stream costs ``O(M * window)`` per sample, independent of how long it already is.
 
-Flag rules (either raises the flag; each must hold for ``persist`` consecutive samples, so a single noisy sample
+Flag rules (any active one raises the flag; each must hold for ``persist`` consecutive samples, so a single noisy sample
 does not raise it):
 
 * *like executions that had already failed*: at least ``vote_need`` of the ``vote_k`` references nearest to the

@@ -8,8 +8,7 @@ import pytest
 
 from monitoring.benchmark import _online_loo
 from monitoring.monitor import Monitor, MonitorSettings, represent
-from monitoring.online import (OnlineCalibration, calibrate_breakaway, channel_changes, first_flag,
-                               open_end_costs)
+from monitoring.online import OnlineCalibration, calibrate_breakaway, channel_changes, open_end_costs
 
 RATE_HZ = 20.0
 BREAK = MonitorSettings(decimate=1, window=10, normalisation="none", n_neighbors=1, online_rules=("channel-breakaway",),
@@ -125,3 +124,16 @@ def test_benchmark_leave_one_out_equals_the_product_fitted_on_the_others(rules, 
         v = mon.stream().update(t, X[e])
         want = None if flags[e] is None else float(t[flags[e]])
         assert v.flagged_at_s == want, (e, v.flagged_at_s, want)
+
+
+def test_config_section_carries_the_rule_and_rejects_unknown_names():
+    from pydantic import ValidationError
+
+    from monitoring.config import MonitorSettingsConfig
+
+    with pytest.raises(ValidationError):
+        MonitorSettingsConfig(online_rules=["psychic"])
+    s = MonitorSettings.from_config(MonitorSettingsConfig(online_rules=["channel-breakaway"], online_breakaway_lag=3,
+                                                          online_breakaway_budget=0.02))
+    assert s.online_rules == ("channel-breakaway",) and s.online_breakaway_lag == 3
+    assert s.online_breakaway_budget == 0.02
