@@ -243,22 +243,25 @@ class _Context:
             T = out.T_cam_obj
         return T
 
-    def model_target(self, T: Transform) -> np.ndarray:
+    def model_target(self, T: Transform, max_points: int | None = None) -> np.ndarray:
         """(S, 3) scene points for the scene-to-model stages: the crop within the template radius + 2 cm of the
-        pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``model_max_points``."""
+        pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``max_points`` (default
+        ``model_max_points``)."""
+        n = max_points or self.params.model_max_points
         pts = self._near(self.model_cloud, T, 0.02)
-        if len(pts) > self.params.model_max_points:
-            pts = pts[:: int(np.ceil(len(pts) / self.params.model_max_points))]
+        if len(pts) > n:
+            pts = pts[:: int(np.ceil(len(pts) / n))]
         return pts
 
-    def model_stages(self, T: Transform, stages) -> Transform:
-        """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)."""
+    def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
+        """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
+        on at most ``max_points`` scene points (default ``model_max_points``)."""
         from .icp import scene_to_model_icp
         from .surface import outer_surface
 
         surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
         for corr, iters in stages:
-            pts = self.model_target(T)
+            pts = self.model_target(T, max_points)
             if len(pts) < 10:
                 break
             out = scene_to_model_icp(pts, surf.points, surf.normals, surf.tree, T,
@@ -424,14 +427,9 @@ def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, in
     if a > 0:
         for sgn in (1.0, -1.0):
             cands.append(T @ Transform.from_rotvec(np.array([0.0, 0.0, sgn * a])))
-    light = dataclasses.replace(p, model_max_points=p.polish_points)
     best_T, best_s = T, f0.score
     for T0 in cands:
-        ctx.params = light
-        try:
-            T1 = ctx.model_stages(ctx._stages(T0, p.fine_stages, True), p.polish_stages)
-        finally:
-            ctx.params = p
+        T1 = ctx.model_stages(ctx._stages(T0, p.fine_stages, True), p.polish_stages, max_points=p.polish_points)
         if np.linalg.norm(T1.translation - hint.translation) > p.max_shift_from_hint_m:
             continue
         s1 = ctx.features(T1).score
