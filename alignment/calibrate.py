@@ -1,8 +1,8 @@
 """Fitting the trust model: a logistic regression from verification features to P(success), on a seeded
 synthetic calibration set (benchmark records of every method, so wrong snaps of many kinds are in it).
 
-The decision threshold is the smallest one whose precision on the calibration set reaches the target (the
-benchmark, on other seeds, then measures precision and recall honestly).
+The decision threshold is the smallest one whose precision reaches the target on out-of-fold predictions of the
+calibration set (the benchmark, on another seed, then measures precision and recall honestly).
 """
 
 from __future__ import annotations
@@ -33,38 +33,68 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, seed: int = 0,
-                    C: float = 1.0) -> tuple[TrustModel, dict]:
+                    C: float | None = None, expansion: str = "quadratic") -> tuple[TrustModel, dict]:
     """Fit on the records; returns the model and a report (counts, chosen threshold, calibration-set precision /
-    recall at that threshold)."""
-    from sklearn.linear_model import LogisticRegression
+    recall at that threshold, from out-of-fold predictions).
 
+    ``expansion="quadratic"`` (the default) regresses on the standardised features and their pairwise products
+    (``C`` = 0.3 unless given), ``"linear"`` on the features alone (``C`` = 1). The threshold is the lowest whose
+    precision reaches ``precision_target`` on 5-fold out-of-fold predictions: on its own training fit the
+    threshold is optimistic. In 5-fold cross-validation on the shipped 1800-snap set (default snaps scored),
+    linear with the training-fit threshold (session 1's recipe) gave P 0.983 / R 0.827, quadratic with the
+    out-of-fold threshold P 0.988 / R 0.850."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import StratifiedKFold
+
+    from .verify import quadratic_terms
+
+    if expansion not in ("linear", "quadratic"):
+        raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
+    C = C if C is not None else (0.3 if expansion == "quadratic" else 1.0)
     X, y = features_matrix(records)
     if len(y) < 20 or y.all() or not y.any():
         raise CalibrationError(f"calibration needs successes and failures: {int(y.sum())} of {len(y)} succeeded")
     mean = X.mean(axis=0)
     scale = X.std(axis=0)
     scale[scale < 1e-9] = 1.0
-    Z = (X - mean) / scale
-    lr = LogisticRegression(C=C, max_iter=2000, random_state=seed).fit(Z, y)
-    p = lr.predict_proba(Z)[:, 1]
-    thr = 0.5
-    for t in np.unique(np.round(p, 4)):
-        sel = p >= t
+    U = (X - mean) / scale
+    mean2 = scale2 = None
+    if expansion == "quadratic":
+        Q = quadratic_terms(U)
+        mean2, scale2 = Q.mean(axis=0), Q.std(axis=0)
+        scale2[scale2 < 1e-9] = 1.0
+        U = (Q - mean2) / scale2
+
+    def fit(idx):
+        return LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(U[idx], y[idx])
+
+    lr = fit(np.arange(len(y)))
+    oof = np.empty(len(y))
+    folds = StratifiedKFold(n_splits=min(5, int(y.sum()), int((~y).sum())), shuffle=True, random_state=seed)
+    for tr, te in folds.split(U, y):
+        oof[te] = fit(tr).predict_proba(U[te])[:, 1]
+    thr = 1.0
+    for t in np.unique(np.round(oof, 4)):
+        sel = oof >= t
         if sel.sum() >= 1 and y[sel].mean() >= precision_target:
             thr = float(t)
             break
-    sel = p >= thr
+    sel = oof >= thr
     report = {
         "n": int(len(y)),
         "n_success": int(y.sum()),
+        "expansion": expansion,
+        "C": C,
         "threshold": thr,
         "precision_calibration_set": float(y[sel].mean()) if sel.any() else None,
         "recall_calibration_set": float(sel[y].mean()),
+        "threshold_from": "5-fold out-of-fold predictions",
         "fitness_only_auc": _auc(X[:, 0], y),
-        "model_auc": _auc(p, y),
+        "model_auc_out_of_fold": _auc(oof, y),
         "seed": seed,
     }
-    model = TrustModel(lr.coef_[0], float(lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"})
+    model = TrustModel(lr.coef_[0], float(lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"},
+                       expansion=expansion, mean2=mean2, scale2=scale2)
     return model, report
 
 

@@ -30,7 +30,7 @@ Features (all computed at one pose from the template's visible view and the scen
                  a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
 
 ``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model is a logistic regression
-on the features, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
+on the features and their pairwise products, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
 :mod:`alignment.calibrate`), giving ``confidence`` = P(success | features).
 """
 
@@ -47,7 +47,7 @@ import numpy as np
 from .errors import CalibrationError
 from .render import View
 
-__all__ = ["Features", "compute_features", "TrustModel", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
+__all__ = ["Features", "compute_features", "TrustModel", "quadratic_terms", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
 FEATURE_NAMES: tuple[str, ...] = (
@@ -170,32 +170,66 @@ def compute_features(
                     degeneracy)
 
 
-class TrustModel:
-    """A logistic regression ``P(success) = sigmoid(w . standardise(x) + b)`` on :data:`FEATURE_NAMES`.
+def quadratic_terms(z: np.ndarray) -> np.ndarray:
+    """(..., k) -> (..., k + k (k + 1) / 2): the values, then every product ``z_i z_j`` with ``i <= j``, in
+    scikit-learn's ``PolynomialFeatures(2, include_bias=False)`` order."""
+    z = np.asarray(z, dtype=np.float64)
+    i, j = np.triu_indices(z.shape[-1])
+    return np.concatenate([z, z[..., i] * z[..., j]], axis=-1)
 
-    Parameters are read from JSON (``weights``, ``bias``, ``mean``, ``scale``, ``threshold``); ``trusted`` means
-    ``confidence >= threshold`` (the threshold is chosen on the calibration set for the precision target).
+
+class TrustModel:
+    """A logistic regression on :data:`FEATURE_NAMES`: ``P(success) = sigmoid(w . u + b)`` with ``z =
+    standardise(x)`` and ``u = z`` (``expansion="linear"``) or ``u = standardise2(quadratic_terms(z))``
+    (``expansion="quadratic"``: the features and their pairwise products, so "fits well *and* is pinned down"
+    can weigh differently from either alone).
+
+    Parameters are read from JSON (``weights``, ``bias``, ``mean``, ``scale``, ``threshold``, and for the
+    quadratic form ``expansion``, ``mean2``, ``scale2``); ``trusted`` means ``confidence >= threshold`` (chosen
+    for the precision target on out-of-fold predictions of the calibration set, see :mod:`alignment.calibrate`).
     """
 
-    def __init__(self, weights, bias: float, mean, scale, threshold: float, meta: Mapping[str, Any] | None = None):
+    def __init__(self, weights, bias: float, mean, scale, threshold: float, meta: Mapping[str, Any] | None = None,
+                 *, expansion: str = "linear", mean2=None, scale2=None):
         self.weights = np.asarray(weights, dtype=np.float64)
         self.bias = float(bias)
         self.mean = np.asarray(mean, dtype=np.float64)
         self.scale = np.asarray(scale, dtype=np.float64)
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
+        self.expansion = expansion
         k = len(FEATURE_NAMES)
-        if self.weights.shape != (k,) or self.mean.shape != (k,) or self.scale.shape != (k,):
-            raise CalibrationError(f"trust model must have {k} weights, means and scales (features {FEATURE_NAMES})")
+        if self.mean.shape != (k,) or self.scale.shape != (k,):
+            raise CalibrationError(f"trust model must have {k} means and scales (features {FEATURE_NAMES})")
+        if expansion == "linear":
+            n = k
+            self.mean2 = self.scale2 = None
+        elif expansion == "quadratic":
+            n = k + k * (k + 1) // 2
+            self.mean2 = np.asarray(mean2, dtype=np.float64)
+            self.scale2 = np.asarray(scale2, dtype=np.float64)
+            if self.mean2.shape != (n,) or self.scale2.shape != (n,):
+                raise CalibrationError(f"quadratic trust model must have {n} second-stage means and scales")
+        else:
+            raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
+        if self.weights.shape != (n,):
+            raise CalibrationError(f"{expansion} trust model must have {n} weights (features {FEATURE_NAMES})")
+
+    def inputs(self, X: np.ndarray) -> np.ndarray:
+        """(..., k) raw feature vectors -> (..., n) the regression's inputs."""
+        z = (np.asarray(X, dtype=np.float64) - self.mean) / self.scale
+        if self.expansion == "linear":
+            return z
+        return (quadratic_terms(z) - self.mean2) / self.scale2
 
     def confidence(self, f: Features) -> float:
-        z = (f.vector() - self.mean) / self.scale
-        s = float(self.weights @ z + self.bias)
+        s = float(self.weights @ self.inputs(f.vector()) + self.bias)
         return float(1.0 / (1.0 + math.exp(-max(min(s, 50.0), -50.0))))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "features": list(FEATURE_NAMES),
+            "expansion": self.expansion,
             "weights": self.weights.tolist(),
             "bias": self.bias,
             "mean": self.mean.tolist(),
@@ -203,6 +237,9 @@ class TrustModel:
             "threshold": self.threshold,
             "meta": self.meta,
         }
+        if self.expansion == "quadratic":
+            d["mean2"], d["scale2"] = self.mean2.tolist(), self.scale2.tolist()
+        return d
 
     @classmethod
     def heuristic(cls) -> "TrustModel":
@@ -239,6 +276,7 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
         d = json.loads(p.read_text())
         if list(d["features"]) != list(FEATURE_NAMES):
             raise CalibrationError(f"{p}: calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
-        return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"))
+        return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"),
+                          expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"))
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None

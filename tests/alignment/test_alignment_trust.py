@@ -3,6 +3,7 @@ bad calibration files are clear errors, and the config section feeds snap's para
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -11,7 +12,7 @@ import pytest
 
 from alignment.calibrate import fit_trust_model
 from alignment.errors import CalibrationError
-from alignment.verify import FEATURE_NAMES, Features, TrustModel, load_trust_model
+from alignment.verify import Features, TrustModel, load_trust_model
 
 
 def _feat(rng, ok: bool) -> dict:
@@ -33,8 +34,29 @@ def test_fit_recovers_a_known_separation_and_meets_its_precision_target():
     pred = np.array([model.confidence(f) >= model.threshold for f, _ in test])
     truth = np.array([ok for _, ok in test])
     assert (pred == truth).mean() > 0.95
-    # the free-space feature is what separates them: its weight must be negative
-    assert model.weights[FEATURE_NAMES.index("free_space")] < 0
+    # the free-space feature is what separates them: more of it must lower the confidence
+    f0 = test[0][0]
+    lo, hi = (dataclasses.replace(f0, free_space=v) for v in (0.0, 0.3))
+    assert model.confidence(hi) < model.confidence(lo)
+    assert model.expansion == "quadratic"
+
+
+@pytest.mark.parametrize("expansion", ["linear", "quadratic"])
+def test_trust_files_round_trip_in_both_forms(tmp_path, expansion):
+    rng = np.random.default_rng(2)
+    recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
+    model, rep = fit_trust_model(recs, precision_target=0.95, seed=0, expansion=expansion)
+    assert rep["expansion"] == expansion and rep["precision_calibration_set"] >= 0.95
+    p = tmp_path / f"{expansion}.json"
+    p.write_text(json.dumps(model.to_dict()))
+    back = load_trust_model(p)
+    fs = [Features(**_feat(rng, ok), inlier_m=0.01) for ok in (True, False, True)]
+    assert [back.confidence(f) for f in fs] == pytest.approx([model.confidence(f) for f in fs], abs=1e-12)
+    d = model.to_dict()
+    d["weights"] = d["weights"][:-1]
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="weights"):
+        load_trust_model(p)
 
 
 def test_fit_needs_both_outcomes():
