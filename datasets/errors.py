@@ -37,3 +37,12 @@ class NonFiniteWarning(UserWarning):
 
 class UnknownTopicError(DatasetError):
     """A bag has no such topic, or the topic holds another message type; the message lists the topics."""
+
+
+def parse_floats(values, *, where: str, line_no: int, text: str) -> list[float]:
+    """``[float(v) for v in values]``, or a :class:`CorruptFileError` naming the file (``where``), the line and
+    the start of its ``text`` -- the text readers' one way of saying "not a number"."""
+    try:
+        return [float(v) for v in values]
+    except ValueError:
+        raise CorruptFileError(f"{where}: line {line_no}: not a number in {text[:60]!r}") from None

@@ -16,7 +16,7 @@ from typing import Literal, Sequence
 import numpy as np
 
 from ._common import check_input_file
-from .errors import CorruptFileError, DatasetError, MissingFileError
+from .errors import CorruptFileError, DatasetError, MissingFileError, parse_floats
 from .trajectories import validate_trajectory_arrays
 from .types import Trajectory
 
@@ -140,9 +140,6 @@ def load_uci_failures(root: str | os.PathLike, lp: int) -> list[Trajectory]:
             raise CorruptFileError(f"{p}: line {i}: data before the first class label")
         if len(parts) != 6:
             raise CorruptFileError(f"{p}: line {i}: expected 6 values (Fx Fy Fz Tx Ty Tz), got {len(parts)}")
-        try:
-            rows.append([float(x) for x in parts])
-        except ValueError:
-            raise CorruptFileError(f"{p}: line {i}: not a number in {s[:60]!r}") from None
+        rows.append(parse_floats(parts, where=str(p), line_no=i, text=s))
     flush(-1)
     return out

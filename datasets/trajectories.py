@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 
 from ._common import atomic_write, check_input_file
-from .errors import CorruptFileError, ShapeError, TooLargeError, UnknownFormatError
+from .errors import CorruptFileError, ShapeError, TooLargeError, UnknownFormatError, parse_floats
 from .types import Trajectory
 
 __all__ = ["load_trajectory", "save_trajectory", "validate_trajectory_arrays", "TrajectoryFormat"]
@@ -162,10 +162,7 @@ def _load_csv(p: Path) -> Trajectory:
         line_no = body_start + i + 2
         if len(r) != len(header):
             raise CorruptFileError(f"{p}: line {line_no}: {len(r)} values, the header has {len(header)} (truncated?)")
-        try:
-            data[i] = [float(x) for x in r]
-        except ValueError:
-            raise CorruptFileError(f"{p}: line {line_no}: not a number in {','.join(r)[:60]!r}") from None
+        data[i] = parse_floats(r, where=str(p), line_no=line_no, text=",".join(r))
     validate_trajectory_arrays(str(p), data[:, 0], data[:, 1:], names)
     meta = _parse_meta(p, meta_text) if meta_text is not None else {}
     return Trajectory(data[:, 0], data[:, 1:], tuple(names), label, meta)

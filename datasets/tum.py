@@ -19,7 +19,7 @@ from geometry import Transform
 
 from ._common import check_input_file
 from .depth import TUM_DEPTH_SCALE, depth_to_cloud
-from .errors import CorruptFileError, DatasetError
+from .errors import CorruptFileError, DatasetError, parse_floats
 from .types import Cloud, Intrinsics
 
 __all__ = ["read_tum_list", "read_tum_trajectory", "associate", "TumFrame", "load_tum_frame", "tum_frame_count"]
@@ -58,10 +58,7 @@ def read_tum_trajectory(path: str | os.PathLike) -> tuple[np.ndarray, list[Trans
         parts = s.split()
         if len(parts) != 8:
             raise CorruptFileError(f"{p}: line {i}: expected 'timestamp tx ty tz qx qy qz qw', got {len(parts)} values")
-        try:
-            rows.append([float(x) for x in parts])
-        except ValueError:
-            raise CorruptFileError(f"{p}: line {i}: not a number in {s[:60]!r}") from None
+        rows.append(parse_floats(parts, where=str(p), line_no=i, text=s))
     a = np.asarray(rows).reshape(-1, 8)
     if not np.isfinite(a).all():
         raise CorruptFileError(f"{p}: NaN/inf in the trajectory")

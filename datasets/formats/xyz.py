@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .._common import atomic_write, check_points_limit
-from ..errors import CorruptFileError, ShapeError
+from ..errors import CorruptFileError, ShapeError, parse_floats
 from ..registry import CloudFormat, RawCloud, register_cloud_format
 from ..types import Cloud
 
@@ -53,10 +53,7 @@ def parse_text_table(path: Path, text: str, *, max_points: int | None) -> tuple[
         table = np.array(" ".join(rows).split(), dtype=np.float64).reshape(len(rows), ncol)
     except ValueError:
         for r, ln in zip(rows, line_no):
-            try:
-                [float(x) for x in r.split()]
-            except ValueError:
-                raise CorruptFileError(f"{path}: line {ln}: not a number in {r[:60]!r}") from None
+            parse_floats(r.split(), where=str(path), line_no=ln, text=r)
         raise
     return table, declared
 
