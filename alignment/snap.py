@@ -264,7 +264,7 @@ class _Context:
             pts = self.model_target(T, max_points)
             if len(pts) < 10:
                 break
-            out = scene_to_model_icp(pts, surf.points, surf.normals, surf.tree, T,
+            out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T,
                                      max_corr_m=corr, kernel_m=corr, max_iterations=iters)
             self.iterations += out.iterations
             T = out.T_cam_obj
@@ -278,7 +278,7 @@ class _Context:
 
         surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
-        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.tree, T, kernel_m=kernel)
+        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel)
 
     def refine(self, T: Transform) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,

@@ -77,3 +77,34 @@ def test_pose_sd_sees_a_direction_the_scene_does_not_pin_down():
     sd_flat = scene_to_model_pose_sd(flat, s.points, s.normals, s.tree, T, kernel_m=0.005)
     assert sd_corner < 0.05
     assert sd_flat > 20 * sd_corner
+
+
+def test_nearest_grid_answers_like_the_tree_within_its_cell():
+    """The grid's nearest point is the tree's nearest or one at most sqrt(3) cells farther; the return
+    convention (inf, len(points)) where nothing lies within r; radii past its reach go to the tree."""
+    from scipy.spatial import cKDTree
+
+    from alignment.surface import NearestGrid
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.05, 0.05, size=(3000, 3))
+    tree = cKDTree(pts)
+    grid = NearestGrid(pts, tree, cell_m=0.002, reach_m=0.012)
+    x = rng.uniform(-0.07, 0.07, size=(5000, 3))
+    r = 0.008
+    d_t, j_t = tree.query(x, k=1, distance_upper_bound=r)
+    for _ in range(2):  # first call fills the cells, the second reads them
+        d_g, j_g = grid.query(x, k=1, distance_upper_bound=r)
+        found = np.isfinite(d_g)
+        assert np.all(j_g[~found] == len(pts))
+        np.testing.assert_allclose(d_g[found], np.linalg.norm(x[found] - pts[j_g[found]], axis=1))
+        assert np.all(d_g[found] <= r)
+        assert np.all(d_g[found] >= d_t[found] - 1e-12)  # never nearer than the true nearest
+        assert np.all(d_g[found] <= d_t[found] + np.sqrt(3) * grid.cell_m + 1e-12)
+        # Found by the tree well inside r: the grid finds something too.
+        assert np.all(found[d_t < r - np.sqrt(3) * grid.cell_m])
+        assert 0.3 < found.mean() < 1.0  # both outcomes occur
+    # Beyond the grid's guaranteed reach the tree answers exactly.
+    d_far, j_far = grid.query(x[:50], k=1, distance_upper_bound=0.05)
+    d_tf, j_tf = tree.query(x[:50], k=1, distance_upper_bound=0.05)
+    np.testing.assert_array_equal(j_far, j_tf)
