@@ -72,9 +72,10 @@ class SnapParams:
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
-    polish: bool = True  # local search around the chosen pose (translation peaks <= 8 cm, turns of 3 deg about z)
+    polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
     polish_below_score: float = 0.97  # ... unless its score is already this high
-    polish_turn_deg: float = 3.0  # turns about z among the candidates (0: none)
+    polish_peaks: int = 1  # translation peaks among the candidates
+    polish_turn_deg: float = 0.0  # turns about z among the candidates (0: none)
     polish_max_shift_m: float = 0.08
     polish_stages: tuple[tuple[float, int], ...] = ((0.01, 6), (0.005, 6))  # light scene-to-model refinement
     polish_points: int = 1500  # ... on this many scene points
@@ -411,18 +412,22 @@ def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> t
 
 
 def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, int]:
-    """Local search around ``T``: the best two translations within ``polish_max_shift_m`` by occupancy
-    cross-correlation (2 cm cells), and turns of +-``polish_turn_deg`` about the object's z axis (the task objects'
-    face normal or symmetry axis), each refined (fine stage, light scene-to-model stages) and ranked by the verification score.
-    Scene-to-model pairs reach about 1 cm: a door panel that ICP left 3 cm off along its face, held only by the
-    handle and the edges, stays there; its score (0.91 against 0.99 at the truth) says so, and the translation
-    search finds the way back. Returns the best pose (after a full scene-to-model refinement if it moved) and
-    how many candidates were refined."""
+    """Local search around ``T``: ``T`` itself and the best ``polish_peaks`` translations within
+    ``polish_max_shift_m`` by occupancy cross-correlation (2 cm cells), plus (``polish_turn_deg`` > 0) turns
+    about the object's z axis, each refined (fine stage, light scene-to-model stages) and ranked by the
+    verification score.
+
+    Scene-to-model pairs reach about 1 cm: a door panel that ICP left 2-3 cm off along its face, held only by
+    the handle and the edges, stays there; its score (0.91 against 0.99 at the truth) says so. Another fine
+    stage from the pose itself slides it most of the way back (its template-to-scene pairs reach 2 cm); the
+    translation search finds the rest. On 150 benchmark samples the second translation peak and the +-3 degree
+    turns never won over these two (the turns tied with ``T`` itself), so they are off by default. Returns the
+    best pose (after a full scene-to-model refinement if it moved) and how many candidates were refined."""
     p = ctx.params
     f0 = ctx.features(T)
     if f0.score >= p.polish_below_score:
         return T, 0
-    cands = translation_peaks(ctx, T, n_peaks=2, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
+    cands = [T] + translation_peaks(ctx, T, n_peaks=p.polish_peaks, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
     a = math.radians(p.polish_turn_deg)
     if a > 0:
         for sgn in (1.0, -1.0):
