@@ -39,6 +39,23 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
 
 
+def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Row-wise ``a x b`` of (K, 3) arrays into ``out`` (K, >= 3): ``np.cross`` written out, several times
+    cheaper on these small arrays."""
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _jacobian(a: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(K, 6) rows ``(a x n, n)``: the point-to-plane Jacobian."""
+    J = np.empty((len(a), 6))
+    _cross_into(a, n, J)
+    J[:, 3:] = n
+    return J
+
+
 def point_to_plane_icp(
     src_obj: np.ndarray,
     src_normals_obj: np.ndarray,
@@ -91,7 +108,7 @@ def point_to_plane_icp(
         dv = p - q
         r = np.einsum("ij,ij->i", n, dv)
         w = w0[ok] * np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
-        J = np.hstack([np.cross(q, n), n])  # (K, 6): d r / d (omega, delta) for a left update, normal rotating too
+        J = _jacobian(q, n)  # (K, 6): d r / d (omega, delta) for a left update, normal rotating too
         JW = J * w[:, None]
         H = JW.T @ J
         g = JW.T @ r
@@ -107,7 +124,7 @@ def point_to_plane_icp(
             H[:3, 3:] += Px  # sum w [p]x^T ... : -[p]x^T = [p]x
             H[3:, :3] += Px.T
             H[3:, 3:] += sw * np.eye(3)
-            g[:3] += np.cross(p, dv).T @ wp  # (-[p]x)^T d = p x d
+            g[:3] += _cross_into(p, dv, np.empty_like(p)).T @ wp  # (-[p]x)^T d = p x d
             g[3:] += dv.T @ wp
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
@@ -270,7 +287,7 @@ def scene_to_model_icp(
         r = np.einsum("ij,ij->i", n, s - m)
         w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
         # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)
-        J = np.hstack([np.cross(s, n), n])
+        J = _jacobian(s, n)
         JW = J * w[:, None]
         H = JW.T @ J
         g = JW.T @ r
@@ -310,7 +327,7 @@ def scene_to_model_pose_sd(
     s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
     r = np.einsum("ij,ij->i", n, s - m)
     w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
-    J = np.hstack([np.cross(s, n), n])
+    J = _jacobian(s, n)
     H = (J * w[:, None]).T @ J
     s2 = float((w * r * r).sum() / max(w.sum() - 6.0, 1.0))
     try:

@@ -180,12 +180,15 @@ class _Context:
         xyz = scene_xyz_image(prep.crop, intrinsics, pixels=pix)
         self.depth = np.nan_to_num(xyz[:, 2], nan=0.0).reshape(intrinsics.height, intrinsics.width)
         self.scene_xyz = xyz
-        if prep.plane is not None:
-            self.scene_xyz = scene_xyz_image(
-                prep.crop, intrinsics, keep=prep.off_plane(prep.crop, params.plane_distance_m), pixels=pix
-            )
+        keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None
+        if keep is not None:
+            if np.bincount(pix[0]).max(initial=0) <= 1:  # one point per pixel: blank the plane's pixels
+                self.scene_xyz = xyz.copy()
+                self.scene_xyz[pix[0][~keep[pix[1]]]] = np.nan
+            else:
+                self.scene_xyz = scene_xyz_image(prep.crop, intrinsics, keep=keep, pixels=pix)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
-        off = prep.crop[prep.off_plane(prep.crop, params.plane_distance_m)]
+        off = prep.crop if keep is None else prep.crop[keep]
         self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
         self.model_cloud = voxel_downsample(off, params.model_voxel_m)
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None

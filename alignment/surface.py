@@ -48,6 +48,8 @@ class NearestGrid:
         self.shape = tuple(int(x) for x in np.ceil((points.max(axis=0) + reach_m + cell_m - self.lo) / cell_m))
         self.enabled = len(points) > 0 and int(np.prod(self.shape, dtype=np.int64)) <= max_cells
         self._cells: np.ndarray | None = None  # int32 per cell: -2 unknown, -1 nothing within reach, else index
+        self._hi_index = np.array(self.shape, dtype=np.int64) - 1
+        self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
 
     def query(self, x: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         r = float(distance_upper_bound)
@@ -56,9 +58,11 @@ class NearestGrid:
         if self._cells is None:
             self._cells = np.full(self.shape, -2, dtype=np.int32).ravel()
         n = len(self.points)
-        ijk = np.floor((x - self.lo) / self.cell_m).astype(np.int64)
-        inside = np.all((ijk >= 0) & (ijk < np.array(self.shape)), axis=1)
-        flat = np.ravel_multi_index(ijk[inside].T, self.shape)
+        # Queries outside the grid are clamped onto its border cells: they lie more than reach_m from every
+        # point, so the border cell's point (if any) is farther than r and drops out below.
+        ijk = np.floor((x - self.lo) * (1.0 / self.cell_m)).astype(np.int64)
+        np.clip(ijk, 0, self._hi_index, out=ijk)
+        flat = ijk @ self._strides
         got = self._cells[flat]
         unknown = got == -2
         if unknown.any():
@@ -67,16 +71,12 @@ class NearestGrid:
             d, j = self.tree.query(centres, k=1, distance_upper_bound=self.reach_m)
             self._cells[u] = np.where(np.isfinite(d), j, -1).astype(np.int32)
             got = self._cells[flat]
-        j_all = np.full(len(x), n, dtype=np.int64)
-        j_all[np.nonzero(inside)[0]] = np.where(got >= 0, got, n)
-        d_all = np.full(len(x), np.inf)
-        hit = j_all < n
-        dd = np.linalg.norm(x[hit] - self.points[j_all[hit]], axis=1)
-        near = dd <= r
-        hi = np.nonzero(hit)[0]
-        d_all[hi[near]] = dd[near]
-        j_all[hi[~near]] = n
-        return d_all, j_all
+        j_all = got.astype(np.int64)
+        hit = j_all >= 0
+        diff = x - self.points[np.where(hit, j_all, 0)]
+        dd = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        hit &= dd <= r
+        return np.where(hit, dd, np.inf), np.where(hit, j_all, n)
 
 
 @dataclass(frozen=True, eq=False)
