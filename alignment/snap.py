@@ -192,7 +192,29 @@ class _Context:
         self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
         self.model_cloud = voxel_downsample(off, params.model_voxel_m)
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._occ: dict[float, tuple] = {}
         self.iterations = 0
+
+    def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray]:
+        """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
+        :func:`translation_peaks`, once per snap: (grid origin (3,), grid shape (3,), FFT shape, its real FFT).
+        The FFT shape pads the grid by the template's bounding-ball diameter, so any kernel fits."""
+        hit = self._occ.get(cell_m)
+        if hit is None:
+            from scipy import fft as sfft
+            from scipy.ndimage import maximum_filter
+
+            sc = self.prep.points
+            lo = sc.min(axis=0) - 0.1
+            shape = np.ceil((sc.max(axis=0) + 0.1 - lo) / cell_m).astype(int) + 1
+            grid = np.zeros(shape, dtype=np.float32)
+            idx = np.floor((sc - lo) / cell_m).astype(int)
+            grid[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
+            grid = maximum_filter(grid, size=2)
+            pad = int(np.ceil(2.0 * self.radius / cell_m)) + 2
+            full = tuple(sfft.next_fast_len(int(n) + pad, real=True) for n in shape)
+            hit = self._occ[cell_m] = (lo, shape, full, sfft.rfftn(grid, full, workers=1))
+        return hit
 
     def view(self, T: Transform, fine: bool = False) -> View:
         return self.renderer.view(T, target_points=self.params.fine_points if fine else self.params.coarse_points)
@@ -533,46 +555,49 @@ def translation_peaks(
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
     scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop. With
     ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
-    from scipy.ndimage import maximum_filter
-
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
     max_shift_m = ctx.params.crop_margin_m if max_shift_m is None else max_shift_m
     m = T.apply(v.points_obj)  # visible template in the camera frame
-    sc = ctx.prep.points
-    lo = sc.min(axis=0) - 0.1
-    hi = sc.max(axis=0) + 0.1
-    shape = np.ceil((hi - lo) / cell_m).astype(int) + 1
-    grid = np.zeros(shape, dtype=np.float32)
-    idx = np.floor((sc - lo) / cell_m).astype(int)
-    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
-    grid = maximum_filter(grid, size=2)  # a cell of slack for rotation error
+    lo, shape, full, G = ctx.occupancy_fft(cell_m)
     c = m.mean(axis=0)
     mi = np.floor((m - c) / cell_m).astype(int)
     mi -= mi.min(axis=0)
+    if np.any(mi.max(axis=0) + 1 > np.array(full) - np.array(shape)):
+        return []  # a template larger than its bounding ball: cannot happen for a rigid template
     ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
     ker[mi[:, 0], mi[:, 1], mi[:, 2]] = 1.0
-    # circular cross-correlation by FFT (numpy: scipy.signal costs seconds to import): corr[s] = sum_j
-    # grid[s + j] ker[j], i.e. kernel cell j over grid cell s + j; padding keeps valid shifts from wrapping
-    full = tuple(int(x) for x in np.array(shape) + np.array(ker.shape))
-    ax = (0, 1, 2)
-    corr = np.fft.irfftn(np.fft.rfftn(grid, full, axes=ax) * np.conj(np.fft.rfftn(ker, full, axes=ax)), full, axes=ax)
+    # circular cross-correlation by FFT: corr[s] = sum_j grid[s + j] ker[j], i.e. kernel cell j over grid cell
+    # s + j; the padding (the template's bounding-ball diameter) keeps valid shifts from wrapping
+    from scipy import fft as sfft
+
+    corr = sfft.irfftn(G * np.conj(sfft.rfftn(ker, full, workers=1)), full, workers=1)
     corr = corr[: shape[0], : shape[1], : shape[2]]
     off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
+    # candidate cells: those whose pose lies within max_shift_m of the current one (farther than any guess
+    # error the crop was sized for), best correlation first (ties: lower cell index first)
+    pos_of = lambda ijk: lo + ijk * cell_m + off  # noqa: E731
+    a = np.floor((c - max_shift_m - lo - off) / cell_m).astype(int)
+    b = np.ceil((c + max_shift_m - lo - off) / cell_m).astype(int) + 1
+    a, b = np.clip(a, 0, shape), np.clip(b, 0, shape)
+    if np.any(b <= a):
+        return []
+    sub = corr[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+    ijk = np.stack(np.unravel_index(np.arange(sub.size), sub.shape), axis=1) + a
+    vals = sub.ravel()
+    inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
+    ijk, vals = ijk[inside], vals[inside]
+    order = np.lexsort((np.ravel_multi_index(ijk.T, corr.shape), -vals))
     peaks: list[np.ndarray] = []
     scores: list[float] = []
     n_ker = max(float(ker.sum()), 1.0)
-    order = np.argsort(corr.ravel())[::-1]
     for k in order[:4000]:
-        ijk = np.array(np.unravel_index(k, corr.shape))
-        pos = lo + ijk * cell_m + off
-        if np.linalg.norm(pos - c) > max_shift_m:  # farther than any guess error the crop was sized for
-            continue
+        pos = pos_of(ijk[k])
         if any(np.linalg.norm(pos - q) < 0.05 for q in peaks):
             continue
         peaks.append(pos)
-        scores.append(float(corr.ravel()[k]) / n_ker)
+        scores.append(float(vals[k]) / n_ker)
         if len(peaks) >= n_peaks:
             break
     out = [Transform(T.rotation, T.translation + (q - c)) for q in peaks]
