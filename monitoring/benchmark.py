@@ -30,7 +30,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 
 from .dtw import Normaliser, distance_matrix
-from .monitor import Monitor, MonitorSettings, breakaway_calibration, represent
+from .monitor import Monitor, MonitorSettings, breakaway_calibration, event_index, represent
 from .online import OnlineCalibration, calibrate_online, channel_changes, first_flag, open_end_costs
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
@@ -112,25 +112,54 @@ def _loo_predictions(D: np.ndarray, y: np.ndarray, s: MonitorSettings) -> tuple[
     return pred, flagged_unknown
 
 
-def _online_loo(T: np.ndarray, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings,
+def _loo_predictions_refit(R: Sequence[np.ndarray], y: np.ndarray, s: MonitorSettings,
+                           prog: Callable[[str, int, int], None]) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out labels where fold e normalises with a :class:`Normaliser` fitted on the executions other
+    than e (as ``Monitor.fit(others)`` does), then as :func:`_loo_predictions` with that fold's distances."""
+    M = len(R)
+    pred = np.empty(M, dtype=object)
+    unknown = np.zeros(M, dtype=bool)
+    for e in range(M):
+        nz = Normaliser.fit([R[m] for m in range(M) if m != e], s.normalisation)
+        De = distance_matrix([nz(x) for x in R], window=s.window)
+        p, u = _loo_predictions(De, y, s)
+        pred[e], unknown[e] = p[e], u[e]
+        prog("leave-one-out (per-fold normalisation)", e + 1, M)
+    return pred, unknown
+
+
+def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings,
                 times: Sequence[np.ndarray], events: Sequence[float | None],
-                Xn: Sequence[np.ndarray] | None = None) -> list[int | None]:
+                R: Sequence[np.ndarray] | None = None, chosen: list | None = None) -> list[int | None]:
     """First flag index per execution (decimated samples), each against all the others, calibrated on the
-    others only. T : (M, M, L) open-end costs, NaN past each query's length; Xn : the normalised
-    representations (needed by the channel break-away rule, whose calibration for execution e is
-    :func:`monitoring.monitor.breakaway_calibration` on the successes other than e -- the product's function)."""
-    M, _, L = T.shape
+    others only. T : (M, M, L) open-end costs, NaN past each query's length (None when no cost rule is active);
+    R : the un-normalised representations (needed by the channel break-away rule, whose calibration for
+    execution e -- features and factor chosen by leave-one-out too -- is
+    :func:`monitoring.monitor.breakaway_calibration` on the executions other than e: the product's function)."""
+    M = len(lengths)
     sidx_all = np.where(succ)[0]
     breaks: list[np.ndarray | None] = [None] * M
     bas: list = [None] * M
     if "channel-breakaway" in s.online_rules:
-        if Xn is None:
-            raise ValueError("the channel-breakaway rule needs the representations Xn")
-        succ_refs = [Xn[m] for m in sidx_all]
+        if R is None:
+            raise ValueError("the channel-breakaway rule needs the representations R")
+        labels = np.where(succ, s.success_label, s.outlier_label)
+        ev_idx = [None if succ[m] else event_index(times[m], events[m], s.decimate) for m in range(M)]
+        for e in range(M):  # the product's calibration on the executions other than e
+            keep = [m for m in range(M) if m != e]
+            bas[e] = ba = breakaway_calibration([R[m] for m in keep], labels[keep], s,
+                                                event_idx=[ev_idx[m] for m in keep])
+            breaks[e] = ba.hits(ba.features.changes(R[e], s.log1p_channels))[: lengths[e]]
+            if chosen is not None:
+                chosen.append((ba.features.label(), ba.factor))
+    if T is None:  # no cost rule: the break-away rule alone
+        out = []
         for e in range(M):
-            excl = [int(np.where(sidx_all == e)[0][0])] if succ[e] else []
-            bas[e] = ba = breakaway_calibration(succ_refs, s, exclude=excl)
-            breaks[e] = ba.hits(channel_changes(Xn[e], s.online_breakaway_lag))[: lengths[e]]
+            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist, rules=s.online_rules,
+                                   breakaway=bas[e])
+            out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e]))
+        return out
+    L = T.shape[2]
     ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
     votes = []
     k = min(s.online_vote_k, M - 1)
@@ -200,8 +229,14 @@ def run_monitor_bench(
     brute_s = time.perf_counter() - t0
     prog("brute-force DTW", 1, 1)
 
-    # ---- leave-one-out classification and the pruned search against brute force.
-    pred, unknown = _loo_predictions(D, y, settings)
+    # ---- leave-one-out classification (each fold's normaliser fitted on its training executions only) and
+    # the pruned search against brute force (on the monitor fitted on all, whose normaliser is one fixed map).
+    pred_global, _ = _loo_predictions(D, y, settings)
+    if settings.normalisation in ("none", "zscore-series"):
+        pred, unknown = pred_global, _loo_predictions(D, y, settings)[1]
+    else:
+        pred, unknown = _loo_predictions_refit(mon.refs, y, settings, prog)
+    loo_global_errors = int(np.sum((pred_global != settings.success_label) != fail))
     called_fail = pred != settings.success_label
     ms, cpu_ms, match = [], [], []
     for e in range(M):
@@ -232,11 +267,17 @@ def run_monitor_bench(
     # ---- online: open-end costs of every prefix against every other execution.
     lengths = np.array([len(x) for x in Xn])
     L = int(lengths.max())
-    T = np.full((M, M, L), np.nan, dtype=np.float32)  # 4 bytes: 526 x 526 x 100 is ~110 MB
-    for q in range(M):
-        T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
-        prog("online costs", q + 1, M)
-    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"], Xn)
+    T = None
+    if {"unlike-success", "failed-neighbours"} & set(settings.online_rules):
+        if settings.normalisation not in ("none", "zscore-series"):
+            # The cost rules would need every fold's own normaliser (M^3 open-end costs); not written.
+            raise ValueError("the benchmark's online cost rules need a normalisation that is not fitted on the set")
+        T = np.full((M, M, L), np.nan, dtype=np.float32)  # 4 bytes: 526 x 526 x 100 is ~110 MB
+        for q in range(M):
+            T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
+            prog("online costs", q + 1, M)
+    chosen: list = []
+    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"], mon.refs, chosen)
     del T
     det, delays, fa = [], [], []
     flag_times: list[float | None] = []
@@ -278,6 +319,8 @@ def run_monitor_bench(
         "n_success": int((~fail).sum()),
         "n_failure": int(fail.sum()),
         "loo_errors": int((~correct).sum()),
+        # The same leave-one-out with the normalisation fitted on all executions (held-out one included).
+        "loo_errors_normaliser_fitted_on_all": loo_global_errors,
         "loo_flagged_unknown": int(unknown.sum()),
         "baseline_1nn_errors": int((base_pred_fail != fail).sum()),
         "online_detected": int(np.sum(det)),
@@ -288,6 +331,10 @@ def run_monitor_bench(
         "baseline_all_pairs_s": baseline_s,
         "seed": seed,
         "settings": asdict(settings),
+        # Per held-out execution, the break-away candidate the leave-one-out on the others chose: how often each.
+        "online_breakaway_chosen": {k: int(v) for k, v in zip(*np.unique([c[0] for c in chosen], return_counts=True))}
+        if chosen else {},
+        "online_breakaway_factor": {"median": float(np.median([c[1] for c in chosen]))} if chosen else {},
     }
     _plots(out, y, fail, called_fail, data, mon, pred, flag_times, settings)
     _write_json(out / "monitor_bench.json", res)

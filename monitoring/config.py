@@ -7,6 +7,17 @@ OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaw
 from pydantic import BaseModel, ConfigDict, Field
 
 
+class BreakawayCandidateConfig(BaseModel):
+    """One candidate of the channel break-away rule: (space, lag) terms and the envelope band."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    terms: tuple[tuple[Literal["repr", "raw"], int], ...] = Field((("repr", 2),), min_length=1,
+                                                                   description="(space, lag in decimated samples) "
+                                                                   "pairs; space 'repr' (log1p where taken) or 'raw'.")
+    band: int = Field(10, ge=0, description="Envelope widened by this many decimated samples in time.")
+
+
 class MonitorSettingsConfig(BaseModel):
     """How executions are compared (see monitoring.monitor.MonitorSettings)."""
 
@@ -35,6 +46,11 @@ class MonitorSettingsConfig(BaseModel):
                                            "budget of the inner leave-one-out that sets the limit factor.")
     online_breakaway_min_limit: float = Field(0.25, gt=0.0, description="Channel break-away: smallest limit, in "
                                               "units of the successes' change standard deviation.")
+    online_breakaway_margin: float = Field(1.0, ge=1.0, description="Channel break-away: the library successes' "
+                                           "critical factors are multiplied by this before the budget is applied.")
+    online_breakaway_grid: tuple[BreakawayCandidateConfig, ...] = Field((), description="Channel break-away: "
+                                                                        "candidates chosen from by leave-one-out on "
+                                                                        "the library (empty: lag and band above).")
 
 
 class MonitoringConfig(BaseModel):

@@ -17,10 +17,10 @@ import numpy as np
 from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
-from .online import (BreakawayCalibration, OnlineCalibration, OnlineMonitor, StreamingDTW, calibrate_breakaway,
-                     calibrate_online, channel_changes)
+from .online import (BreakawayCalibration, BreakawayFeatures, OnlineCalibration, OnlineMonitor, StreamingDTW,
+                     calibrate_online, select_breakaway)
 
-__all__ = ["MonitorSettings", "Monitor", "represent"]
+__all__ = ["MonitorSettings", "Monitor", "represent", "breakaway_calibration", "event_index"]
 
 
 @dataclass(frozen=True)
@@ -46,11 +46,17 @@ class MonitorSettings:
     #: Active online rules (see :mod:`monitoring.online`).
     online_rules: tuple[str, ...] = ("unlike-success", "failed-neighbours")
     #: Channel break-away rule: change over ``lag`` decimated samples, envelope widened by ``band`` samples in
-    #: time, false-alarm budget of the inner leave-one-out that sets its factor, smallest limit (scale units).
+    #: time (the one candidate when ``online_breakaway_grid`` is empty), false-alarm budget of the leave-one-out
+    #: that chooses the candidate and its factor, smallest limit (scale units).
     online_breakaway_lag: int = 2
     online_breakaway_band: int = 10
     online_breakaway_budget: float = 0.01
     online_breakaway_min_limit: float = 0.25
+    #: Channel break-away: the library successes' critical factors are multiplied by this before the budget is
+    #: applied (a held-out execution is none of them, and 17-111 successes show only the bulk of their spread).
+    online_breakaway_margin: float = 1.0
+    #: Candidates the break-away rule chooses from, by leave-one-out on the library (:func:`select_breakaway`).
+    online_breakaway_grid: tuple[BreakawayFeatures, ...] = ()
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -65,7 +71,16 @@ class MonitorSettings:
                    online_vote_lead_s=cfg.online_vote_lead_s, online_rules=tuple(cfg.online_rules),
                    online_breakaway_lag=cfg.online_breakaway_lag, online_breakaway_band=cfg.online_breakaway_band,
                    online_breakaway_budget=cfg.online_breakaway_budget,
-                   online_breakaway_min_limit=cfg.online_breakaway_min_limit)
+                   online_breakaway_min_limit=cfg.online_breakaway_min_limit,
+                   online_breakaway_margin=cfg.online_breakaway_margin,
+                   online_breakaway_grid=tuple(BreakawayFeatures(tuple((sp, int(lag)) for sp, lag in c.terms),
+                                                                 int(c.band))
+                                               for c in cfg.online_breakaway_grid))
+
+    def breakaway_grid(self) -> tuple[BreakawayFeatures, ...]:
+        """The break-away candidates: the grid, or the single (``lag``, ``band``) one."""
+        return self.online_breakaway_grid or (BreakawayFeatures((("repr", self.online_breakaway_lag),),
+                                                                self.online_breakaway_band),)
 
 
 def event_time(rec) -> float | None:
@@ -81,16 +96,33 @@ def event_time(rec) -> float | None:
     return float(rec.meta.get("anomaly_time_s", rec.t[-1] - rec.t[0]))
 
 
-def breakaway_calibration(success_refs: Sequence[np.ndarray], settings: MonitorSettings, *,
-                          exclude: Sequence[int] = ()) -> BreakawayCalibration | None:
-    """The channel break-away calibration from the successful executions' normalised representations (None when
-    that rule is off). ``exclude``: positions in ``success_refs`` to leave out (the benchmark's held-out one)."""
+def event_index(t: np.ndarray | None, event_s: float | None, decimate: int) -> int | None:
+    """The last decimated sample index at or before an event ``event_s`` seconds from the start of a series
+    with sample times ``t`` (N,); None when the time or the event is unknown (-1 if the event precedes the
+    first sample)."""
+    if t is None or event_s is None:
+        return None
+    td = np.asarray(t, dtype=np.float64)[::decimate]
+    return int(np.searchsorted(td - td[0], float(event_s), side="right")) - 1
+
+
+def breakaway_calibration(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: MonitorSettings, *,
+                          event_idx: Sequence[int | None] | None = None) -> BreakawayCalibration | None:
+    """The channel break-away calibration from the library's (un-normalised) representations ``refs`` and
+    labels: candidate and factor chosen by leave-one-out over the library against the false-alarm budget
+    (:func:`monitoring.online.select_breakaway`). ``event_idx``: per execution, the decimated sample of its
+    event (failures; None = unknown). None when that rule is off."""
     if "channel-breakaway" not in settings.online_rules:
         return None
-    lag = settings.online_breakaway_lag
-    return calibrate_breakaway([channel_changes(r, lag) for r in success_refs], lag=lag,
-                               band=settings.online_breakaway_band, budget=settings.online_breakaway_budget,
-                               min_limit=settings.online_breakaway_min_limit, exclude=exclude)
+    labels = np.asarray(list(labels), dtype=object)
+    ok = labels == settings.success_label
+    ev = list(event_idx) if event_idx is not None else [None] * len(refs)
+    succ = [refs[m] for m in range(len(refs)) if ok[m]]
+    fail = [refs[m] for m in range(len(refs)) if not ok[m]]
+    fev = [ev[m] for m in range(len(refs)) if not ok[m]]
+    return select_breakaway(succ, fail, fev, grid=settings.breakaway_grid(), log1p_channels=settings.log1p_channels,
+                            budget=settings.online_breakaway_budget, min_limit=settings.online_breakaway_min_limit,
+                            margin=settings.online_breakaway_margin)
 
 
 def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
@@ -133,9 +165,12 @@ class Monitor:
     @classmethod
     def fit(cls, series: Sequence[np.ndarray], labels: Sequence[Any], *, settings: MonitorSettings = MonitorSettings(),
             ids: Sequence[Any] | None = None, channel_names: Sequence[str] | None = None,
-            event_times: Sequence[float | None] | None = None) -> "Monitor":
+            event_times: Sequence[float | None] | None = None,
+            times: Sequence[np.ndarray] | None = None) -> "Monitor":
         """Fit on raw series ``(N_i, C)`` with their labels and, for failures, when they failed (``event_times``,
-        seconds from the start; used by the online rule). Raises :class:`EmptyLibraryError` for no series,
+        seconds from the start; used by the online rules; ``times`` (N_i,) the sample times, which place each
+        event on its series for the break-away rule's choice of settings -- without them a failure counts as
+        detected if flagged anywhere). Raises :class:`EmptyLibraryError` for no series,
         no successful execution or a single class, :class:`SeriesError` for unusable series."""
         if len(series) == 0:
             raise EmptyLibraryError("the library is empty: record or grow executions first")
@@ -154,18 +189,25 @@ class Monitor:
                                threshold_quantile=settings.threshold_quantile, threshold_margin=settings.threshold_margin,
                                outlier_label=settings.outlier_label, success_label=settings.success_label)
         clf.fit(refs, labels.astype(str), ids=ids)
-        cal = cls._calibrate_online(clf, labels, settings)
+        ev_idx = None
+        if event_times is not None and times is not None:
+            ev_idx = [None if labels[m] == settings.success_label else event_index(times[m], event_times[m],
+                                                                                    settings.decimate)
+                      for m in range(len(refs))]
+        cal = cls._calibrate_online(clf, refs, labels, settings, ev_idx)
         return cls(settings, clf, refs, labels, ids, tuple(channel_names) if channel_names else None, cal,
                    None if event_times is None else list(event_times))
 
     @staticmethod
-    def _calibrate_online(clf: DTWKNNClassifier, labels: np.ndarray, settings: MonitorSettings) -> OnlineCalibration:
+    def _calibrate_online(clf: DTWKNNClassifier, refs: list[np.ndarray], labels: np.ndarray,
+                          settings: MonitorSettings, event_idx: list[int | None] | None) -> OnlineCalibration:
         refs_n = clf.index_.series  # normalised representations
         succ = np.where(labels == settings.success_label)[0]
         L = max(len(r) for r in refs_n)
         dS = np.full((len(succ), L), np.nan)
         others = [refs_n[m] for m in succ]
-        stream_all = StreamingDTW(others, window=settings.window) if len(succ) > 1 else None
+        cost_rules = {"unlike-success", "failed-neighbours"} & set(settings.online_rules)
+        stream_all = StreamingDTW(others, window=settings.window) if len(succ) > 1 and cost_rules else None
         for row, s in enumerate(succ):
             if stream_all is None:
                 break
@@ -178,7 +220,7 @@ class Monitor:
         return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
                                 persist=settings.online_persist, vote_k=settings.online_vote_k,
                                 vote_need=settings.online_vote_need, rules=settings.online_rules,
-                                breakaway=breakaway_calibration([refs_n[m] for m in succ], settings))
+                                breakaway=breakaway_calibration(refs, labels, settings, event_idx=event_idx))
 
     @classmethod
     def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":
@@ -190,7 +232,8 @@ class Monitor:
         if len(names) > 1:
             raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
         return cls.fit([r.q for r in recs], [r.label for r in recs], settings=settings, ids=[r.id for r in recs],
-                       channel_names=recs[0].channel_names, event_times=[event_time(r) for r in recs])
+                       channel_names=recs[0].channel_names, event_times=[event_time(r) for r in recs],
+                       times=[r.t for r in recs])
 
     # ------------------------------------------------------------------ use
     def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:

@@ -40,7 +40,8 @@ from .dtw import Normaliser, check_series, check_times
 from .errors import EmptyLibraryError, SeriesError
 
 __all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict",
-           "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "calibrate_breakaway", "channel_changes"]
+           "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "BreakawayFeatures", "calibrate_breakaway",
+           "select_breakaway", "channel_changes"]
 
 #: ``unlike-success``: open-end cost to the nearest success above the calibrated curve; ``failed-neighbours``:
 #: the nearest references are failures that had already failed; ``channel-breakaway``: one channel changes more
@@ -178,34 +179,108 @@ def _others_bounds(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return v1, id1, v2
 
 
+#: Spaces a break-away feature is computed in: ``repr`` the monitor's representation (``log1p`` where the
+#: settings take it), ``raw`` the recorded units (``expm1`` of those channels again).
+BREAKAWAY_SPACES: tuple[str, ...] = ("repr", "raw")
+
+
+@dataclass(frozen=True)
+class BreakawayFeatures:
+    """What the channel break-away rule compares: the change over ``lag`` samples of every channel (lag 0: the
+    level itself), in each ``(space, lag)`` of ``terms`` (stacked: ``C * len(terms)`` feature channels), against the successes'
+    envelope widened by ``band`` samples in time. ``space`` is one of :data:`BREAKAWAY_SPACES`; lags and band
+    are in decimated samples. All features are causal (sample ``i`` uses samples ``i - lag .. i`` only)."""
+
+    terms: tuple[tuple[str, int], ...] = (("repr", 2),)
+    band: int = 10
+
+    def __post_init__(self):
+        if not self.terms:
+            raise ValueError("break-away features need at least one (space, lag) term")
+        for sp, lag in self.terms:
+            if sp not in BREAKAWAY_SPACES:
+                raise ValueError(f"unknown break-away space {sp!r}; known: {list(BREAKAWAY_SPACES)}")
+            if int(lag) < 0:
+                raise ValueError(f"break-away lag must be >= 0 samples (0: the level itself), got {lag}")
+        if int(self.band) < 0:
+            raise ValueError(f"break-away band must be >= 0 samples, got {self.band}")
+
+    @property
+    def max_lag(self) -> int:
+        return max(int(lag) for _, lag in self.terms)
+
+    def label(self) -> str:
+        return "+".join(f"{sp}/lag{lag}" for sp, lag in self.terms) + f" band{self.band}"
+
+    def changes(self, x: np.ndarray, log1p_channels: Sequence[int] = ()) -> np.ndarray:
+        """Feature series ``(L, C * len(terms))`` of one representation ``x`` (L, C) (un-normalised; the rule
+        is invariant to a per-channel affine normalisation, so none is needed)."""
+        x = np.asarray(x, dtype=np.float64)
+        raw = None
+        out = []
+        for sp, lag in self.terms:
+            v = x
+            if sp == "raw":
+                if raw is None:
+                    raw = _raw_space(x, log1p_channels)
+                v = raw
+            out.append(v.copy() if int(lag) == 0 else channel_changes(v, lag))
+        return np.concatenate(out, axis=1)
+
+    def change_now(self, recent: Sequence[np.ndarray], log1p_channels: Sequence[int] = ()) -> np.ndarray:
+        """The feature vector at the newest of ``recent`` (the last ``max_lag + 1`` representation samples,
+        oldest first, fewer at the start of a stream): equal to the last row of :meth:`changes`."""
+        r = np.asarray(recent, dtype=np.float64)
+        return self.changes(r, log1p_channels)[-1]
+
+
+def _raw_space(x: np.ndarray, log1p_channels: Sequence[int]) -> np.ndarray:
+    if not len(log1p_channels):
+        return x
+    r = x.copy()
+    idx = list(log1p_channels)
+    r[:, idx] = np.expm1(r[:, idx])
+    return r
+
+
 @dataclass(frozen=True)
 class BreakawayCalibration:
     """The channel break-away rule.
 
-    hi, lo : (L, C) float64, the envelope of the successful executions' changes (:func:`channel_changes`, in the
-    monitor's normalised units) over ``lag`` samples, each widened by ``band`` samples in time; beyond ``L`` the
-    last row holds. scale : (C,) the successes' standard deviation of that change per channel. limit : (C,) the
-    exceedance (in ``scale`` units) above which a channel has broken away: ``factor`` times the largest
-    leave-one-out exceedance of a successful execution on that channel (at least ``min_limit``).
+    hi, lo : (L, F) float64, the envelope of the successful executions' feature changes
+    (:meth:`BreakawayFeatures.changes`, F feature channels), each widened by ``band`` samples in time; beyond
+    ``L`` the last row holds. scale : (F,) the successes' standard deviation of each feature. limit : (F,) the
+    exceedance (in ``scale`` units) above which a feature has broken away: ``factor`` times the largest
+    leave-one-out exceedance of a successful execution on that feature (at least ``min_limit``).
+    features : what is compared; budget : the inner false-alarm budget the factor was chosen against;
+    selection : per candidate of the grid, what the inner leave-one-out measured (empty without a grid).
     """
 
     hi: np.ndarray
     lo: np.ndarray
     scale: np.ndarray
     limit: np.ndarray
-    lag: int
-    band: int
+    features: BreakawayFeatures
     factor: float
     budget: float
+    selection: tuple[dict, ...] = ()
+
+    @property
+    def lag(self) -> int:
+        return self.features.max_lag
+
+    @property
+    def band(self) -> int:
+        return self.features.band
 
     def exceedance(self, d: np.ndarray, i: int) -> np.ndarray:
-        """(C,) how far the change ``d`` (C,) at decimated sample ``i`` lies outside the envelope, in scale units
-        (0 inside)."""
+        """(F,) how far the feature change ``d`` (F,) at decimated sample ``i`` lies outside the envelope, in
+        scale units (0 inside)."""
         k = min(i, len(self.hi) - 1)
         return np.maximum(np.maximum(d - self.hi[k], self.lo[k] - d), 0.0) / self.scale
 
     def hits(self, changes: np.ndarray) -> np.ndarray:
-        """(L,) bool: the rule per sample of a whole change series ``(L, C)`` (same as :meth:`exceedance` per
+        """(L,) bool: the rule per sample of a whole feature series ``(L, F)`` (same as :meth:`exceedance` per
         sample)."""
         n = len(changes)
         k = np.minimum(np.arange(n), len(self.hi) - 1)
@@ -213,67 +288,204 @@ class BreakawayCalibration:
         return (ex > self.limit).any(axis=1)
 
 
-def _max_exceedance(D: np.ndarray, n: np.ndarray, hi: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(R, C) largest exceedance over time of each row's changes D (R, L, C) (valid up to n (R,)) against
-    envelopes hi/lo (R, L, C) (NaN = no envelope: counts as inside)."""
-    ex = np.maximum(np.maximum(D - hi, lo - D), 0.0) / scale
-    ex = np.where(np.isnan(ex), 0.0, ex)
-    ex[np.arange(D.shape[1])[None, :] >= n[:, None]] = 0.0
-    return ex.max(axis=1)
+def _group_max(vals: np.ndarray, ids: np.ndarray, S: int) -> np.ndarray:
+    """vals, ids (S, L, F) -> (S, F, S): per row s and feature f, the largest value over times whose id is q
+    (0 where none)."""
+    Sr, L, F = vals.shape
+    out = np.zeros(Sr * F * S)
+    flat = (np.arange(Sr)[:, None, None] * F + np.arange(F)[None, None, :]) * S + ids
+    np.maximum.at(out, flat.ravel(), vals.ravel())
+    return out.reshape(Sr, F, S)
 
 
-def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int, band: int, budget: float = 0.01,
-                        min_limit: float = 0.25, exclude: Sequence[int] = (), length: int | None = None
-                        ) -> BreakawayCalibration:
-    """Calibrate the channel break-away rule on the successful executions' change series.
+def _without(G: np.ndarray) -> np.ndarray:
+    """G (S, F, Q) -> (S, F, Q): for each q, the largest G over q' != q."""
+    Q = G.shape[2]
+    if Q == 1:
+        return np.zeros_like(G)
+    o = np.argsort(-G, axis=2, kind="stable")[:, :, :2]
+    top = np.take_along_axis(G, o, axis=2)
+    res = np.broadcast_to(top[:, :, :1], G.shape).copy()
+    is_top = o[:, :, :1] == np.arange(Q)[None, None, :]
+    return np.where(is_top, top[:, :, 1:2], res)
 
-    changes : list of (L_s, C) :func:`channel_changes` of the successful library executions (normalised
-    representation); exclude : positions in that list to leave out entirely (the benchmark's held-out execution);
-    length : envelope length (default: the longest kept success). Steps, all on the kept successes only:
 
-    1. envelope ``hi``/``lo`` (max/min over successes of their change within ``band`` samples) and ``scale``;
-    2. each success against the envelope of the others: its largest exceedance per channel, ``x_s`` (S, C);
-    3. inner leave-one-out: for each success p, the limit the others would give (max over s != p of ``x_s``
-       computed against successes other than s and p) and the ratio ``r(p)`` of its own exceedance to that
-       limit (max over channels); ``factor`` is the smallest value >= 1 that at most ``floor(budget * S)`` of the
-       ``r(p)`` exceed -- the false-alarm budget, met on the library's own successes;
-    4. ``limit = max(factor * max_s x_s, min_limit)`` per channel.
-    """
-    drop = set(int(e) for e in exclude)
-    keep = [k for k in range(len(changes)) if k not in drop]
-    if len(keep) < 3:
-        raise EmptyLibraryError("the channel break-away rule needs at least 3 successful executions")
-    ch = [np.asarray(changes[k], dtype=np.float64) for k in keep]
-    S, C = len(ch), ch[0].shape[1]
+@dataclass(frozen=True)
+class _BreakawayFit:
+    """Break-away statistics of one success set (raw feature units, un-scaled): envelope ``hi``/``lo`` (L, F),
+    ``scale`` (F,), ``X`` (F,) the largest exceedance of a success against the others' envelope, ``crit`` (S,)
+    each success's critical factor in the inner leave-one-out (the rule fitted on the other successes flags it
+    for every factor below this, and for none at or above it)."""
+
+    hi: np.ndarray
+    lo: np.ndarray
+    scale: np.ndarray
+    X: np.ndarray
+    crit: np.ndarray
+    min_limit: float
+
+    def critical(self, changes: np.ndarray, upto: int | None = None) -> float:
+        """The critical factor of a new execution's feature series (L, F), using samples ``0..upto`` (all when
+        None): flagged for every factor below the returned value (0 if it never leaves the envelope by more
+        than ``min_limit``)."""
+        c = changes if upto is None else changes[: max(int(upto) + 1, 0)]
+        if len(c) == 0:
+            return 0.0
+        k = np.minimum(np.arange(len(c)), len(self.hi) - 1)
+        E = np.maximum(np.maximum(c - self.hi[k], self.lo[k] - c), 0.0).max(axis=0)
+        return _crit(E, self.X, self.min_limit * self.scale)
+
+
+def _crit(E: np.ndarray, X: np.ndarray, floor: np.ndarray) -> float:
+    over = E > floor
+    if not over.any():
+        return 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(X[over] > 0, E[over] / np.where(X[over] > 0, X[over], 1.0), np.inf)
+    return float(r.max())
+
+
+def _fit_breakaway(ch: Sequence[np.ndarray], band: int, min_limit: float, length: int | None = None) -> _BreakawayFit:
+    """The statistics behind :func:`calibrate_breakaway` for the change series ``ch`` (S of (L_s, F)), exact
+    leave-one-out and nested leave-one-out in O(S L F + S^2 F): the envelope of the successes other than s and p
+    differs from that of the others than s only where p is the envelope's extreme, so each success's exceedance
+    is grouped by which success makes the envelope there."""
+    S, F = len(ch), ch[0].shape[1]
     n = np.array([len(d) for d in ch])
     L = int(length or n.max())
     hi, lo = _banded_envelopes(ch, band, L)
-    D = np.zeros((S, L, C))
+    D = np.zeros((S, L, F))
     for r, d in enumerate(ch):
         D[r, : min(len(d), L)] = d[:L]
-    scale = np.concatenate(ch).std(axis=0) + 1e-9
-    hi1, hid, hi2 = _others_bounds(hi)
-    lo1, lod, lo2 = _others_bounds(-lo)
-    lo1, lo2 = -lo1, -lo2
+    valid = (np.arange(L)[None, :] < n[:, None])[:, :, None]
+    # Per-success sums for the scale with any one success left out.
+    s1 = np.stack([d.sum(axis=0) for d in ch])
+    s2 = np.stack([(d * d).sum(axis=0) for d in ch])
+    N = n.sum()
 
-    def against(p: int) -> np.ndarray:  # (S, C): each success vs the successes other than itself and p
-        h = hi1 if p < 0 else np.where(hid == p, hi2, hi1)
-        w = lo1 if p < 0 else np.where(lod == p, lo2, lo1)
-        return _max_exceedance(D, n, h, w, scale)
+    def sd(excl: int | None) -> np.ndarray:
+        if excl is None:
+            m1, m2, k = s1.sum(0), s2.sum(0), N
+        else:
+            m1, m2, k = s1.sum(0) - s1[excl], s2.sum(0) - s2[excl], N - n[excl]
+        return np.sqrt(np.maximum(m2 / k - (m1 / k) ** 2, 0.0)) + 1e-9
 
-    x = against(-1)  # step 2
-    r = np.zeros(S)
-    for p in range(S):  # step 3
-        xs = against(p)
-        xs[p] = 0.0
-        lim = np.maximum(xs.max(axis=0), min_limit)
-        r[p] = float(np.max(x[p] / lim))
-    allow = int(np.floor(budget * S))
-    srt = np.sort(r)[::-1]
-    factor = max(1.0, float(srt[allow])) if allow < S else 1.0
-    limit = np.maximum(factor * x.max(axis=0), min_limit)
-    return BreakawayCalibration(hi.max(axis=0), lo.min(axis=0), scale, limit, int(lag), int(band), factor,
-                                float(budget))
+    hv1, hid, hv2 = _others_bounds(hi)
+    lv1, lid, lv2 = _others_bounds(-lo)
+    lv1, lv2 = -lv1, -lv2
+
+    def ex(a):
+        return np.where(valid, np.nan_to_num(np.maximum(a, 0.0), nan=0.0), 0.0)
+
+    ah1, ah2 = ex(D - hv1), ex(D - hv2)
+    al1, al2 = ex(lv1 - D), ex(lv2 - D)
+    x = np.maximum(ah1.max(axis=1), al1.max(axis=1))  # (S, F): each success against all the others
+    # xp[s, f, p]: success s against the successes other than s and p.
+    xp = np.maximum(np.maximum(_without(_group_max(ah1, hid, S)), _group_max(ah2, hid, S)),
+                    np.maximum(_without(_group_max(al1, lid, S)), _group_max(al2, lid, S)))
+    xp[np.arange(S), :, np.arange(S)] = 0.0
+    Xp = xp.max(axis=0).T  # (S, F): the largest exceedance among the others when p is left out
+    crit = np.array([_crit(x[p], Xp[p], min_limit * sd(p)) for p in range(S)])
+    return _BreakawayFit(hi.max(axis=0), lo.min(axis=0), sd(None), x.max(axis=0), crit, float(min_limit))
+
+
+def _calibration(fit: _BreakawayFit, features: BreakawayFeatures, factor: float, budget: float,
+                 selection: tuple[dict, ...] = ()) -> BreakawayCalibration:
+    limit = np.maximum(factor * fit.X, fit.min_limit * fit.scale) / fit.scale
+    return BreakawayCalibration(fit.hi, fit.lo, fit.scale, limit, features, float(factor), float(budget), selection)
+
+
+def _budget_factor(crit: np.ndarray, budget: float) -> float:
+    """Smallest factor >= 1 at which at most ``floor(budget * S)`` successes are flagged in the inner
+    leave-one-out (flagged: critical factor above it)."""
+    allow = int(np.floor(budget * len(crit) + 1e-9))
+    srt = np.sort(crit)[::-1]
+    return max(1.0, float(srt[allow])) if allow < len(srt) else 1.0
+
+
+def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None, band: int | None = None,
+                        features: BreakawayFeatures | None = None, budget: float = 0.01, min_limit: float = 0.25,
+                        exclude: Sequence[int] = (), length: int | None = None) -> BreakawayCalibration:
+    """Calibrate the channel break-away rule on the successful executions' feature series alone.
+
+    changes : list of (L_s, F) feature series of the successful library executions (:func:`channel_changes`
+    of the representation, or :meth:`BreakawayFeatures.changes`); ``features`` says what they are (default:
+    the representation's change over ``lag`` samples, envelope band ``band``); exclude : positions in that list
+    to leave out entirely; length : envelope length (default: the longest kept success). Steps, on the kept
+    successes only:
+
+    1. envelope ``hi``/``lo`` (max/min over successes of their change within ``band`` samples) and ``scale``;
+    2. each success against the envelope of the others: its largest exceedance per feature, ``x_s`` (S, F);
+    3. inner leave-one-out: for each success p, the rule fitted on the others (envelope, scale and the largest
+       ``x_s`` computed without p) flags p for every factor below its critical factor; ``factor`` is the
+       smallest value >= 1 above which at most ``floor(budget * S)`` critical factors lie;
+    4. ``limit = max(factor * max_s x_s, min_limit)`` per feature (scale units).
+    """
+    if features is None:
+        features = BreakawayFeatures(((("repr", int(lag if lag is not None else 2)),)), int(band if band is not None else 10))
+    drop = set(int(e) for e in exclude)
+    keep = [np.asarray(changes[k], dtype=np.float64) for k in range(len(changes)) if k not in drop]
+    if len(keep) < 3:
+        raise EmptyLibraryError("the channel break-away rule needs at least 3 successful executions")
+    fit = _fit_breakaway(keep, features.band, min_limit, length)
+    return _calibration(fit, features, _budget_factor(fit.crit, budget), budget)
+
+
+def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarray],
+                     failure_events: Sequence[int | None], *, grid: Sequence[BreakawayFeatures],
+                     log1p_channels: Sequence[int] = (), budget: float = 0.02, min_limit: float = 0.25,
+                     margin: float = 1.0) -> BreakawayCalibration:
+    """Choose the break-away features and factor by leave-one-out over the given executions, and calibrate.
+
+    success, failures : representations (L, C) of the library's successful and failed executions (un-normalised);
+    failure_events : per failure, the decimated sample index of its event (a failure counts as detected when
+    flagged at or before it; None: anywhere in the series). For every candidate of ``grid`` and every factor,
+    the inner leave-one-out is exact and cheap: a held-out success is flagged by the rule fitted on the other
+    successes iff the factor is below its critical factor (:class:`_BreakawayFit`), a held-out failure by the
+    rule fitted on all successes (it is not one of them) iff below its own. Per candidate:
+
+    * the feasible factors are those >= 1 at which at most ``floor(budget * S)`` successes are flagged, each
+      success's critical factor multiplied by ``margin`` first (>= 1: a held-out execution is none of these
+      successes, and a few tens of them show only the bulk of their spread);
+    * among them the ones detecting the most failures, then flagging the fewest successes; that is an interval
+      between two critical values, and the factor is its geometric middle (1.5 x its lower end when it is
+      open above), a margin on both sides.
+
+    The candidate with the most inner detections wins; ties go to fewer inner false alarms, then to the earlier
+    candidate in ``grid``. Nothing outside the given executions is used.
+    """
+    if not grid:
+        raise ValueError("select_breakaway needs at least one candidate in grid")
+    if len(success) < 3:
+        raise EmptyLibraryError("the channel break-away rule needs at least 3 successful executions")
+    if not margin >= 1.0:
+        raise ValueError(f"break-away margin must be >= 1, got {margin}")
+    best = None
+    report = []
+    for ci, feats in enumerate(grid):
+        ch = [feats.changes(x, log1p_channels) for x in success]
+        fit = _fit_breakaway(ch, feats.band, min_limit)
+        g = np.array([fit.critical(feats.changes(x, log1p_channels), ev) for x, ev in zip(failures, failure_events)])
+        crit = margin * fit.crit
+        f0 = _budget_factor(crit, budget)
+        det = int(np.sum(g > f0))
+        # Keep det: stay below the smallest detected critical value; then fewest false alarms below it.
+        up = float(np.min(g[g > f0])) if det else np.inf
+        below = crit[(crit < up)]
+        lo_ = max(f0, float(below.max())) if len(below) else f0
+        lo_ = min(lo_, up)
+        factor = float(np.sqrt(lo_ * up)) if np.isfinite(up) else 1.5 * lo_
+        if not np.isfinite(factor):
+            factor = lo_
+        fa = int(np.sum(crit > factor))
+        rep = {"features": feats.label(), "inner_detected": det, "inner_failures": len(failures),
+               "inner_false_alarms": fa, "inner_successes": len(success), "factor": factor}
+        report.append(rep)
+        key = (det, -fa, -ci)
+        if best is None or key > best[0]:
+            best = (key, fit, feats, factor)
+    _, fit, feats, factor = best
+    return _calibration(fit, feats, factor, budget, tuple(report))
 
 
 def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -458,7 +670,7 @@ class OnlineMonitor:
         qn = self.normaliser(q)
         if self.t0 is None and len(t):
             self.t0 = float(t[0])
-        for ti, x in zip(t, qn):
+        for ti, xr, x in zip(t, q, qn):
             if self.n_received % self.decimate == 0:
                 self.costs = self.stream.push(x)
                 i = self.stream.i - 1
@@ -468,9 +680,11 @@ class OnlineMonitor:
                         and failed_vote(self.costs, self.event_times, float(ti) - self.t0, cal.vote_k, cal.vote_need))
                 broke = False
                 if self.breakaway is not None:
-                    self._recent.append(x)
+                    # The rule works on the un-normalised representation (it is invariant to a per-channel
+                    # affine normalisation), over the last max_lag + 1 decimated samples.
+                    self._recent.append(xr)
                     del self._recent[: -(self.breakaway.lag + 1)]
-                    d = x - self._recent[0]  # x[i] - x[max(i - lag, 0)], as channel_changes
+                    d = self.breakaway.features.change_now(self._recent, self.log1p_channels)
                     broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
                 hit = rule_hit(cal, i, self.dS, vote, broke)
                 self.run = self.run + 1 if hit else 0
