@@ -30,8 +30,8 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 
 from .dtw import Normaliser, distance_matrix
-from .monitor import Monitor, MonitorSettings, breakaway_calibration, event_index, represent
-from .online import OnlineCalibration, calibrate_online, channel_changes, first_flag, open_end_costs
+from .monitor import Monitor, MonitorSettings, breakaway_calibration, event_index
+from .online import BreakawayFeatures, calibrate_online, first_flag, open_end_costs
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
 
@@ -40,17 +40,27 @@ __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set
 SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
 #: The Baxter representation: log1p of all six channels (force/torque norms, speed norms and tactile std span
 #: orders of magnitude; log1p keeps the empty-gripper tactile level apart from low-signal held objects), 20 Hz,
-#: channels z-normalised over the set, window 20 (1 s); offline 1-NN (leave-one-out errors 1 / 1 / 1 on skills
-#: 4 / 5 / 7, as with log1p of the force/torque norms only). Online: the channel break-away rule alone, flagging
-#: on the first sample (its median flag is only about 2 samples before the labelled anomaly time), change over
-#: 2 samples (0.1 s), envelope widened by 10 samples (0.5 s), false-alarm budget 1 % (half the issue's bound) for
-#: the inner leave-one-out that sets its factor (2 % was measured too: see docs/monitoring.md). The summed-cost and
-#: neighbour-vote rules are off: on these skills they added false alarms faster than detections (skill 7: +2
-#: detected, +4 false alarms with the vote).
+#: channels z-normalised (over the training executions of each fold), window 20 (1 s); offline 1-NN
+#: (leave-one-out errors 1 / 1 / 1 on skills 4 / 5 / 7). Online: the channel break-away rule alone, flagging on
+#: the first sample (its median flag is only about 2 samples before the labelled anomaly time). Its features and
+#: factor are chosen per library by leave-one-out (:func:`monitoring.online.select_breakaway`) among
+#: :data:`BAXTER_BREAKAWAY_GRID`, the successes' critical factors doubled (margin 2) before the 2 % false-alarm
+#: budget is applied (see docs/monitoring.md for the configurations measured). The summed-cost and
+#: neighbour-vote rules are off: on these skills they added false alarms faster than detections.
+BAXTER_BREAKAWAY_GRID = (
+    BreakawayFeatures((("repr", 2),), 10),  # change over 0.1 s, envelope +-0.5 s (session 2's rule)
+    BreakawayFeatures((("repr", 1),), 10),  # faster change
+    BreakawayFeatures((("repr", 5),), 10),  # slower change
+    BreakawayFeatures((("repr", 2),), 5),  # tighter / looser envelope in time
+    BreakawayFeatures((("repr", 2),), 20),
+    BreakawayFeatures((("raw", 2),), 10),  # change in recorded units (a force step, not a ratio)
+    BreakawayFeatures((("repr", 2), ("repr", 0)), 10),  # change and level
+    BreakawayFeatures((("repr", 2), ("raw", 2)), 10),  # change in both spaces
+)
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
                                   log1p_channels=(0, 1, 2, 3, 4, 5), online_rules=("channel-breakaway",),
-                                  online_persist=1, online_breakaway_lag=2, online_breakaway_band=10,
-                                  online_breakaway_budget=0.01)
+                                  online_persist=1, online_breakaway_budget=0.02, online_breakaway_margin=2.0,
+                                  online_breakaway_grid=BAXTER_BREAKAWAY_GRID)
 
 
 def load_sim_set(library, robot: str, task: str) -> dict:
@@ -137,7 +147,6 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
     execution e -- features and factor chosen by leave-one-out too -- is
     :func:`monitoring.monitor.breakaway_calibration` on the executions other than e: the product's function)."""
     M = len(lengths)
-    sidx_all = np.where(succ)[0]
     breaks: list[np.ndarray | None] = [None] * M
     bas: list = [None] * M
     if "channel-breakaway" in s.online_rules:

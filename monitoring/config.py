@@ -46,7 +46,7 @@ class MonitorSettingsConfig(BaseModel):
                                            "budget of the inner leave-one-out that sets the limit factor.")
     online_breakaway_min_limit: float = Field(0.25, gt=0.0, description="Channel break-away: smallest limit, in "
                                               "units of the successes' change standard deviation.")
-    online_breakaway_margin: float = Field(1.0, ge=1.0, description="Channel break-away: the library successes' "
+    online_breakaway_margin: float = Field(2.0, ge=1.0, description="Channel break-away: the library successes' "
                                            "critical factors are multiplied by this before the budget is applied.")
     online_breakaway_grid: tuple[BreakawayCandidateConfig, ...] = Field((), description="Channel break-away: "
                                                                         "candidates chosen from by leave-one-out on "

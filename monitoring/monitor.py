@@ -9,8 +9,8 @@ spanning orders of magnitude), then normalised as ``settings.normalisation``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Any, Literal, Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -54,7 +54,7 @@ class MonitorSettings:
     online_breakaway_min_limit: float = 0.25
     #: Channel break-away: the library successes' critical factors are multiplied by this before the budget is
     #: applied (a held-out execution is none of them, and 17-111 successes show only the bulk of their spread).
-    online_breakaway_margin: float = 1.0
+    online_breakaway_margin: float = 2.0
     #: Candidates the break-away rule chooses from, by leave-one-out on the library (:func:`select_breakaway`).
     online_breakaway_grid: tuple[BreakawayFeatures, ...] = ()
     success_label: str = "success"

@@ -3,13 +3,11 @@ force; the choice never sees the held-out execution; the benchmark measures the 
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from monitoring.benchmark import _online_loo
-from monitoring.monitor import Monitor, MonitorSettings, breakaway_calibration, event_index, represent
+from monitoring.monitor import Monitor, MonitorSettings, event_index, represent
 from monitoring.online import BreakawayFeatures, _banded_envelopes, _fit_breakaway, channel_changes, select_breakaway
 
 from .test_monitoring_breakaway import RATE_HZ, gripper_library
