@@ -195,9 +195,10 @@ class _Context:
         self._occ: dict[float, tuple] = {}
         self.iterations = 0
 
-    def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray]:
+    def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
-        :func:`translation_peaks`, once per snap: (grid origin (3,), grid shape (3,), FFT shape, its real FFT).
+        :func:`translation_peaks`, once per snap: (grid origin (3,), grid shape (3,), FFT shape, its real FFT,
+        the grid).
         The FFT shape pads the grid by the template's bounding-ball diameter, so any kernel fits."""
         hit = self._occ.get(cell_m)
         if hit is None:
@@ -213,7 +214,7 @@ class _Context:
             grid = maximum_filter(grid, size=2)
             pad = int(np.ceil(2.0 * self.radius / cell_m)) + 2
             full = tuple(sfft.next_fast_len(int(n) + pad, real=True) for n in shape)
-            hit = self._occ[cell_m] = (lo, shape, full, sfft.rfftn(grid, full, workers=1))
+            hit = self._occ[cell_m] = (lo, shape, full, sfft.rfftn(grid, full, workers=1), grid)
         return hit
 
     def view(self, T: Transform, fine: bool = False) -> View:
@@ -233,14 +234,19 @@ class _Context:
         return cloud[np.einsum("ij,ij->i", d, d) <= r * r]
 
     def fine_target(self, T: Transform):
-        """(points (F, 3), cKDTree): the crop near pose ``T`` (ball of the template radius + 3 cm) without the
-        plane, in ``fine_voxel_m`` voxels."""
+        """(points (F, 3), cKDTree): the crop near pose ``T`` (ball of the template radius + the fine stages'
+        pairing distance + 4 cm) without the plane, in ``fine_voxel_m`` voxels. The fine stages pair within
+        that distance of the template, i.e. within the template radius + that distance of the pose: the ball,
+        built for a pose up to 4 cm away, holds all of those points, so it and its tree are reused (the same
+        pairs; the door's tree costs ~10 ms)."""
         from scipy.spatial import cKDTree
 
+        reuse = 0.04
         c = self._fine_cache
-        if c is not None and np.linalg.norm(c[0] - T.translation) <= 0.01:
-            return c[1], c[2]  # a ball 3 cm wider than the template still covers 2 cm around a pose 1 cm away
-        pts = self._near(self.fine_cloud, T, 0.03)
+        if c is not None and np.linalg.norm(c[0] - T.translation) <= reuse:
+            return c[1], c[2]
+        pair = max((corr for corr, _ in self.params.fine_stages), default=0.02)
+        pts = self._near(self.fine_cloud, T, pair + reuse)
         if len(pts) < 6:
             return self.prep.points, self.tree
         tree = cKDTree(pts)
@@ -560,38 +566,50 @@ def translation_peaks(
         return []
     max_shift_m = ctx.params.crop_margin_m if max_shift_m is None else max_shift_m
     m = T.apply(v.points_obj)  # visible template in the camera frame
-    lo, shape, full, G = ctx.occupancy_fft(cell_m)
+    lo, shape, full, G, grid = ctx.occupancy_fft(cell_m)
     c = m.mean(axis=0)
     mi = np.floor((m - c) / cell_m).astype(int)
     mi -= mi.min(axis=0)
     if np.any(mi.max(axis=0) + 1 > np.array(full) - np.array(shape)):
         return []  # a template larger than its bounding ball: cannot happen for a rigid template
-    ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
-    ker[mi[:, 0], mi[:, 1], mi[:, 2]] = 1.0
-    # circular cross-correlation by FFT: corr[s] = sum_j grid[s + j] ker[j], i.e. kernel cell j over grid cell
-    # s + j; the padding (the template's bounding-ball diameter) keeps valid shifts from wrapping
-    from scipy import fft as sfft
-
-    corr = sfft.irfftn(G * np.conj(sfft.rfftn(ker, full, workers=1)), full, workers=1)
-    corr = corr[: shape[0], : shape[1], : shape[2]]
     off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
-    # candidate cells: those whose pose lies within max_shift_m of the current one (farther than any guess
-    # error the crop was sized for), best correlation first (ties: lower cell index first)
-    pos_of = lambda ijk: lo + ijk * cell_m + off  # noqa: E731
+    # the shifts to score: cells whose pose lies within max_shift_m of the current one (farther than any guess
+    # error the crop was sized for)
     a = np.floor((c - max_shift_m - lo - off) / cell_m).astype(int)
     b = np.ceil((c + max_shift_m - lo - off) / cell_m).astype(int) + 1
     a, b = np.clip(a, 0, shape), np.clip(b, 0, shape)
     if np.any(b <= a):
         return []
-    sub = corr[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+    occ = np.unique(mi, axis=0)  # occupied kernel cells
+    # corr[s] = sum_j grid[s + j] over occupied kernel cells j (grid zero outside): directly over the shift box
+    # when that is small (the polish's 8 cm), else by FFT over the whole crop
+    if int(np.prod(b - a)) * len(occ) <= 4_000_000:
+        e = np.minimum(b + mi.max(axis=0) + 1, shape)  # the grid cells any shift of the box can reach
+        gp = np.zeros(tuple(int(x) for x in b - a + mi.max(axis=0) + 1), dtype=np.float32)
+        gp[: e[0] - a[0], : e[1] - a[1], : e[2] - a[2]] = grid[a[0]:e[0], a[1]:e[1], a[2]:e[2]]
+        sub = np.zeros(tuple(int(x) for x in b - a), dtype=np.float32)
+        n0, n1, n2 = sub.shape
+        for j0, j1, j2 in occ:
+            sub += gp[j0:j0 + n0, j1:j1 + n1, j2:j2 + n2]
+    else:
+        from scipy import fft as sfft
+
+        ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
+        ker[occ[:, 0], occ[:, 1], occ[:, 2]] = 1.0
+        # circular cross-correlation by FFT; the padding (the template's bounding-ball diameter) keeps valid
+        # shifts from wrapping
+        corr = sfft.irfftn(G * np.conj(sfft.rfftn(ker, full, workers=1)), full, workers=1)
+        sub = corr[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+    pos_of = lambda ijk: lo + ijk * cell_m + off  # noqa: E731
     ijk = np.stack(np.unravel_index(np.arange(sub.size), sub.shape), axis=1) + a
     vals = sub.ravel()
     inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
     ijk, vals = ijk[inside], vals[inside]
-    order = np.lexsort((np.ravel_multi_index(ijk.T, corr.shape), -vals))
+    # best correlation first; ties (counts are whole numbers) to the lower cell index
+    order = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -np.round(vals, 3)))
     peaks: list[np.ndarray] = []
     scores: list[float] = []
-    n_ker = max(float(ker.sum()), 1.0)
+    n_ker = float(max(len(occ), 1))
     for k in order[:4000]:
         pos = pos_of(ijk[k])
         if any(np.linalg.norm(pos - q) < 0.05 for q in peaks):
