@@ -192,6 +192,7 @@ class _Context:
         self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
         self.model_cloud = voxel_downsample(off, params.model_voxel_m)
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self._fine_all: tuple[np.ndarray, Any] | None = None  # the whole fine crop and its tree, built once
         self._occ: dict[float, tuple] = {}
         self.iterations = 0
 
@@ -245,10 +246,16 @@ class _Context:
         c = self._fine_cache
         if c is not None and np.linalg.norm(c[0] - T.translation) <= reuse:
             return c[1], c[2]
+        if self._fine_all is not None:
+            return self._fine_all
         pair = max((corr for corr, _ in self.params.fine_stages), default=0.02)
         pts = self._near(self.fine_cloud, T, pair + reuse)
         if len(pts) < 6:
             return self.prep.points, self.tree
+        if len(pts) >= 0.7 * len(self.fine_cloud):  # a large template (a door) holds most of the crop: one tree
+            if self._fine_all is None:
+                self._fine_all = (self.fine_cloud, cKDTree(self.fine_cloud))
+            return self._fine_all
         tree = cKDTree(pts)
         self._fine_cache = (T.translation.copy(), pts, tree)
         return pts, tree
