@@ -66,6 +66,7 @@ class SnapParams:
     model_stages: tuple[tuple[float, int], ...] = ((0.01, 10), (0.005, 10))
     model_voxel_m: float = 0.004  # scene points for the scene-to-model stages: the crop near the pose, this voxel
     model_max_points: int = 4000  # ... thinned evenly to at most this many
+    model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -294,13 +295,16 @@ class _Context:
 
     def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
-        on at most ``max_points`` scene points (default ``model_max_points``)."""
+        on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
+        the last stage (more points average the sensor's depth steps down: from the true pose, 8 of 25 benchmark
+        near misses ended under the criterion with 8000 points against 3 with 4000)."""
         from .icp import scene_to_model_icp
         from .surface import outer_surface
 
         surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
-        for corr, iters in stages:
-            pts = self.model_target(T, max_points)
+        for k, (corr, iters) in enumerate(stages):
+            last = max_points is None and k == len(stages) - 1
+            pts = self.model_target(T, self.params.model_final_points if last else max_points)
             if len(pts) < 10:
                 break
             out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T,
