@@ -59,8 +59,9 @@ class NearestGrid:
             self._cells = np.full(self.shape, -2, dtype=np.int32).ravel()
         n = len(self.points)
         # Queries outside the grid are clamped onto its border cells: they lie more than reach_m from every
-        # point, so the border cell's point (if any) is farther than r and drops out below.
-        ijk = np.floor((x - self.lo) * (1.0 / self.cell_m)).astype(np.int64)
+        # point, so the border cell's point (if any) is farther than r and drops out below. (Truncation equals
+        # floor for the cells inside; the negative ones are clamped to 0 either way.)
+        ijk = ((x - self.lo) * (1.0 / self.cell_m)).astype(np.int64)
         np.clip(ijk, 0, self._hi_index, out=ijk)
         flat = ijk @ self._strides
         got = self._cells[flat]
@@ -71,12 +72,12 @@ class NearestGrid:
             d, j = self.tree.query(centres, k=1, distance_upper_bound=self.reach_m)
             self._cells[u] = np.where(np.isfinite(d), j, -1).astype(np.int32)
             got = self._cells[flat]
-        j_all = got.astype(np.int64)
-        hit = j_all >= 0
-        diff = x - self.points[np.where(hit, j_all, 0)]
+        hit = got >= 0
+        diff = self.points[np.where(hit, got, 0)]
+        np.subtract(x, diff, out=diff)
         dd = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         hit &= dd <= r
-        return np.where(hit, dd, np.inf), np.where(hit, j_all, n)
+        return np.where(hit, dd, np.inf), np.where(hit, got, n)
 
 
 @dataclass(frozen=True, eq=False)
