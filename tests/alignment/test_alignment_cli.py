@@ -134,3 +134,32 @@ def test_eval_align_executors(scene_files, tmp_path, executor, workers):
     assert s["items"] == 3 and s["errors"] == 2 and s["with_gt"] == 1 and s["success_rate"] == 1.0
     assert s["executor"] == executor
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == s
+
+
+def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
+    """Two runs' records pooled by repeating --records: the fit sees all of them; a missing file is a clear error."""
+    from alignment.benchmark import SampleRecord, write_records
+
+    from .test_alignment_trust import _feat
+
+    rng = np.random.default_rng(5)
+    files = []
+    for k, n in enumerate((150, 250)):
+        recs = [SampleRecord(i, "valve", "default", 5.0, 0.1, 0.1, 0.2, False, 0.0, bool(ok), _feat(rng, bool(ok)))
+                for i, ok in enumerate(rng.random(n) < 0.6)]
+        files.append(write_records(recs, tmp_path / f"run{k}.jsonl"))
+    out = tmp_path / "cal.json"
+    r = runner.invoke(app, ["bench", "align-calibrate", "--records", str(files[0]), "--records", str(files[1]),
+                            "--precision", "0.99", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(out.read_text())
+    meta = doc.get("meta", doc)
+    assert meta["n"] == 400 and meta["records"] == [str(f) for f in files]
+    from alignment.verify import load_trust_model
+
+    assert 0.0 < load_trust_model(out).threshold < 1.0
+    p = subprocess.run([sys.executable, "-m", "ugm", "bench", "align-calibrate", "--records", str(files[0]),
+                        "--records", str(tmp_path / "nope.jsonl"), "--out", str(tmp_path / "x.json")],
+                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert p.returncode == 2 and "nope.jsonl" in "".join(p.stderr.split()) and "Traceback" not in p.stderr
+    assert not (tmp_path / "x.json").exists()

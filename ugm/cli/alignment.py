@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -219,16 +219,20 @@ def bench_align_calibrate(
     methods: Optional[str] = typer.Option(None, "--methods", help="Methods whose snaps train the model (all)."),
     out: Path = typer.Option(..., "--out", help="Calibration JSON to write (alignment/calibration.json ships)."),
     precision: float = typer.Option(0.99, "--precision", help="Precision target for choosing the threshold."),
-    records: Optional[Path] = typer.Option(None, "--records", help="Reuse an align_samples.jsonl instead of running."),
+    records: Optional[List[Path]] = typer.Option(None, "--records", help="Reuse align_samples.jsonl files instead "
+                                                 "of running (repeat the option to pool several runs)."),
 ) -> None:
-    """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set."""
+    """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set.
+
+    The shipped model pools two runs: ``--samples 300 --seed 1000`` and ``--samples 600 --seed 2000`` (methods
+    default,kiss), then ``--records A.samples.jsonl --records B.samples.jsonl --precision 0.995``."""
     from alignment.benchmark import read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS
     from alignment.verify import TrustModel
 
-    if records is not None:
-        recs = read_records(records)
+    if records:
+        recs = [r for path in records for r in read_records(path)]
     else:
         ms = split_list(methods) or list(METHODS)
         with progress("calibration set") as bar:
@@ -238,6 +242,8 @@ def bench_align_calibrate(
                                  on_sample=lambda i: bar.advance(task))
         write_records(recs, out.with_suffix(".samples.jsonl"))
     model, report = fit_trust_model(recs, precision_target=precision, seed=seed)
+    if records:
+        report["records"] = [str(p) for p in records]
     model.meta.update(report)
     write_json(out, model.to_dict())
     console.print_json(json.dumps(report))
