@@ -323,12 +323,13 @@ class _Context:
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
         return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel)
 
-    def refine(self, T: Transform) -> Transform:
+    def refine(self, T: Transform, model: bool = True) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
-        then on the full-resolution points near the pose, then scene-to-model stages for the last millimetres."""
+        then on the full-resolution points near the pose, then (``model``) scene-to-model stages for the last
+        millimetres."""
         T = self._stages(T, self.params.coarse_stages, False)
         T = self._stages(T, self.params.fine_stages, True)
-        return self.model_stages(T, self.params.model_stages)
+        return self.model_stages(T, self.params.model_stages) if model else T
 
 
 _RENDERERS: dict[tuple[int, Intrinsics, int], tuple[Template, Renderer]] = {}
@@ -515,7 +516,13 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         return best_T, n_hyp, False
     for T0 in _hypotheses(ctx, template, hint):
         n_hyp += 1
-        T = ctx.refine(T0)
+        # template-to-scene stages first; the scene-to-model stages (the last millimetres, ~40 % of a
+        # refinement) only for a candidate that already scores above the best so far
+        T = ctx.refine(T0, model=False)
+        f = ctx.features(T)
+        if f.score <= best_f.score or not plausible(T):
+            continue
+        T = ctx.model_stages(T, p.model_stages)
         f = ctx.features(T)
         if f.score > best_f.score and plausible(T):
             best_T, best_f = T, f
