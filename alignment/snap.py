@@ -195,6 +195,7 @@ class _Context:
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
         self._fine_all: tuple[np.ndarray, Any] | None = None  # the whole fine crop and its tree, built once
         self._occ: dict[float, tuple] = {}
+        self._features: dict[bytes, Features] = {}
         self.iterations = 0
 
     def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
@@ -223,6 +224,15 @@ class _Context:
         return self.renderer.view(T, target_points=self.params.fine_points if fine else self.params.coarse_points)
 
     def features(self, T: Transform) -> Features:
+        """The verification features of pose ``T`` (memoised per pose: the search, the polish and the final
+        verdict ask about the same pose)."""
+        key = T.as_matrix().tobytes()
+        hit = self._features.get(key)
+        if hit is None:
+            hit = self._features[key] = self._compute_features(T)
+        return hit
+
+    def _compute_features(self, T: Transform) -> Features:
         return compute_features(
             self.view(T, fine=True), T, self.tree, self.depth, self.scene_xyz, self.intrinsics,
             inlier_m=self.params.inlier_m, depth_tol_m=self.params.depth_tol_m,
