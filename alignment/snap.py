@@ -480,7 +480,9 @@ def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, in
     f0 = ctx.features(T)
     if f0.score >= p.polish_below_score:
         return T, 0
-    cands = [T] + translation_peaks(ctx, T, n_peaks=p.polish_peaks, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
+    # a peak within 1.5 cm of T is T itself at the 2 cm cells' resolution: refining it again repeats T's
+    peaks = translation_peaks(ctx, T, n_peaks=p.polish_peaks, cell_m=0.02, max_shift_m=p.polish_max_shift_m)
+    cands = [T] + [P for P in peaks if np.linalg.norm(P.translation - T.translation) > 0.015]
     a = math.radians(p.polish_turn_deg)
     if a > 0:
         for sgn in (1.0, -1.0):
