@@ -306,8 +306,8 @@ class _Context:
     def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
-        the last stage (more points average the sensor's depth steps down: from the true pose, 8 of 25 benchmark
-        near misses ended under the criterion with 8000 points against 3 with 4000)."""
+        the last stage (more points average the sensor's depth steps down: from the true pose, 7 of 25 benchmark
+        near misses ended under the criterion with 8000 points in the last stage against 3 with 4000)."""
         from .icp import scene_to_model_icp
         from .surface import outer_surface
 
@@ -528,8 +528,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         return best_T, n_hyp, False
     for T0 in _hypotheses(ctx, template, hint):
         n_hyp += 1
-        # template-to-scene stages first; the scene-to-model stages (the last millimetres, ~40 % of a
-        # refinement) only for a candidate that already scores above the best so far
+        # template-to-scene stages first; the scene-to-model stages (the last millimetres) only for a
+        # candidate that already scores above the best so far
         T = ctx.refine(T0, model=False)
         f = ctx.features(T)
         if f.score <= best_f.score or not plausible(T):
@@ -589,7 +589,8 @@ def translation_peaks(
     with_scores: bool = False,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
-    scene, by FFT cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the crop. With
+    scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells): direct over a small shift box, by FFT
+    over the whole crop otherwise. With
     ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
     v = ctx.view(T)
     if len(v.points_obj) < 10:

@@ -240,9 +240,9 @@ def run_monitor_bench(
 
     # ---- leave-one-out classification (each fold's normaliser fitted on its training executions only) and
     # the pruned search against brute force (on the monitor fitted on all, whose normaliser is one fixed map).
-    pred_global, _ = _loo_predictions(D, y, settings)
+    pred_global, unknown_global = _loo_predictions(D, y, settings)
     if settings.normalisation in ("none", "zscore-series"):
-        pred, unknown = pred_global, _loo_predictions(D, y, settings)[1]
+        pred, unknown = pred_global, unknown_global
     else:
         pred, unknown = _loo_predictions_refit(mon.refs, y, settings, prog)
     loo_global_errors = int(np.sum((pred_global != settings.success_label) != fail))

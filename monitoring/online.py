@@ -475,8 +475,6 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
         lo_ = max(f0, float(below.max())) if len(below) else f0
         lo_ = min(lo_, up)
         factor = float(np.sqrt(lo_ * up)) if np.isfinite(up) else 1.5 * lo_
-        if not np.isfinite(factor):
-            factor = lo_
         fa = int(np.sum(crit > factor))
         rep = {"features": feats.label(), "inner_detected": det, "inner_failures": len(failures),
                "inner_false_alarms": fa, "inner_successes": len(success), "factor": factor}
@@ -652,7 +650,7 @@ class OnlineMonitor:
         self.run = 0
         self.costs = np.zeros(len(refs))
         self.dS = 0.0
-        # The last ``lag + 1`` decimated (normalised) samples, for the channel break-away rule's change.
+        # The last ``lag + 1`` decimated (un-normalised) representation samples, for the break-away features.
         ba = calibration.breakaway if "channel-breakaway" in calibration.rules else None
         self.breakaway = ba
         self._recent: list[np.ndarray] = []
