@@ -7,12 +7,18 @@ random axis through the object origin), a snap with every method from that same 
 symmetry-aware ``E < 0.3`` units. Bins by ``E``: good [1, 6), acceptable [6, 11), poor [11, 16),
 very poor [16, 31).
 
+``ceiling=True`` also snaps every sample with ``default`` started *at the true pose* (records of method
+``default@truth``, binned by the sample's guess error, summarised under the document's ``"ceiling"`` key): what a
+perfect coarse search would reach on the same scenes, i.e. how much of a shortfall is the local objective on noisy
+depth rather than the search from the guess.
+
 ``source="milk"`` runs the same perturbation protocol on the real PCL milk scene (``../shared/data/
 pcl_milk_scene``): the tutorial milk model as a point-cloud template, the ground truth from its SOURCE.md.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -37,12 +43,15 @@ __all__ = [
     "plot_success",
     "milk_case",
     "SUCCESS_E",
+    "CEILING_SUFFIX",
 ]
 
 #: Guess-error bins (units = cm + deg), as the seed reported them, plus a "very poor" bin.
 BINS: dict[str, tuple[float, float]] = {"good": (1, 6), "acceptable": (6, 11), "poor": (11, 16), "very_poor": (16, 31)}
 SUCCESS_E = 0.3
 E_RANGE = (1.0, 31.0)
+#: Method-name suffix of the ceiling records (snaps started at the true pose).
+CEILING_SUFFIX = "@truth"
 
 
 @dataclass(frozen=True)
@@ -151,9 +160,10 @@ def run_benchmark(
     params: SnapParams | None = None,
     trust=None,
     on_sample: Callable[[int], None] | None = None,
+    ceiling: bool = False,
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
-    each sample (progress bars). ``trust`` is the trust model (default: the shipped calibration); the features
+    each sample (progress bars). ``ceiling``: also snap with ``default`` from the true pose (see the module). ``trust`` is the trust model (default: the shipped calibration); the features
     do not depend on it, so a calibration run may pass :meth:`TrustModel.heuristic`."""
     from .verify import load_trust_model
 
@@ -185,6 +195,9 @@ def run_benchmark(
         group = symmetry_group(case.template.symmetry)
         for m in methods:
             out.append(_one(case, hint, e, m, i, group, params, seed, trust))
+        if ceiling:
+            rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust)
+            out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
         if on_sample is not None:
             on_sample(i)
     return out
@@ -244,6 +257,12 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
             },
             "errors": sum(r.error is not None for r in rs),
         }
+    for m in [m for m in doc["methods"] if m.endswith(CEILING_SUFFIX)]:
+        d = doc["methods"].pop(m)
+        doc.setdefault("ceiling", {})[m] = {
+            "start": "true pose", "bins": d["bins"], "success_rate": d["success_rate"],
+            "cpu_s": d["cpu_s"], "errors": d["errors"],
+        }
     return doc
 
 
@@ -278,7 +297,9 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
             if b:
                 xs.append((lo + hi) / 2)
                 ys.append(np.mean(b))
-        ax.plot(xs, ys, marker="o", ms=3, label=m)
+        ceil = m.endswith(CEILING_SUFFIX)
+        ax.plot(xs, ys, marker="" if ceil else "o", ms=3, ls="--" if ceil else "-",
+                label=f"{m} (ceiling: started at the truth)" if ceil else m)
     for name, (lo, hi) in BINS.items():
         ax.axvline(lo, color="0.85", lw=0.8, zorder=0)
         ax.text((lo + hi) / 2, 0.02, name.replace("_", " "), ha="center", fontsize=8, color="0.4")
@@ -298,8 +319,6 @@ def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
     """The records with ``confidence`` / ``trusted`` recomputed from their features by ``model`` (a
     :class:`alignment.verify.TrustModel`): the verification features do not depend on the trust model, so this
     equals re-running the snaps with it."""
-    import dataclasses
-
     from .verify import Features
 
     out = []

@@ -95,11 +95,18 @@ def test_align_bad_hint_is_one_line_exit_2(scene_files, tmp_path):
 @pytest.mark.slow
 def test_bench_align_smoke(runner, app, tmp_path):
     r = runner.invoke(app, ["bench", "align", "--samples", "1", "--seed", "3", "--methods", "default,baseline",
-                            "--objects", "valve", "--out", str(tmp_path)])
+                            "--objects", "valve", "--out", str(tmp_path), "--ceiling"])
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "align_bench.json").read_text())
     assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 1
     assert set(doc["methods"]) == {"default", "baseline"}
+    # the ceiling: the same scene snapped from its true pose, kept apart from the methods, in the guess's bin
+    (ceil,) = doc["ceiling"].values()
+    assert doc["command"].endswith("--ceiling")
+    for b in ("good", "acceptable", "poor", "very_poor"):
+        assert ceil["bins"][b]["n"] == doc["methods"]["default"]["bins"][b]["n"]
+    got = [b for b in ceil["bins"].values() if b["n"]][0]
+    assert got["median_et_cm"] < 0.3 and got["median_eq_deg"] < 0.3  # started at the truth, the snap stays there
     for m in doc["methods"].values():
         assert set(m["bins"]) == {"good", "acceptable", "poor", "very_poor"}
         assert sum(b["n"] for b in m["bins"].values()) == 1
@@ -147,6 +154,8 @@ def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
     for k, n in enumerate((150, 250)):
         recs = [SampleRecord(i, "valve", "default", 5.0, 0.1, 0.1, 0.2, False, 0.0, bool(ok), _feat(rng, bool(ok)))
                 for i, ok in enumerate(rng.random(n) < 0.6)]
+        # a snap started at the truth (bench align --ceiling) is left out of the fit
+        recs.append(SampleRecord(0, "valve", "default@truth", 5.0, 0.0, 0.0, 0.2, False, 0.0, True, _feat(rng, True)))
         files.append(write_records(recs, tmp_path / f"run{k}.jsonl"))
     out = tmp_path / "cal.json"
     r = runner.invoke(app, ["bench", "align-calibrate", "--records", str(files[0]), "--records", str(files[1]),

@@ -146,11 +146,13 @@ def bench_align(
                                             "../shared/data or UGM_SHARED_DATA)."),
     records: Optional[Path] = typer.Option(None, "--records", help="Summarise an earlier run's align_samples.jsonl "
                                            "(trust re-scored with the current calibration) instead of running."),
+    ceiling: bool = typer.Option(False, "--ceiling", help="Also snap each scene with default started at the true "
+                                 "pose: the success a perfect search would reach (JSON key 'ceiling')."),
 ) -> None:
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
     import os
 
-    from alignment.benchmark import plot_success, run_benchmark, summarise, write_records
+    from alignment.benchmark import CEILING_SUFFIX, plot_success, run_benchmark, summarise, write_records
     from alignment.snap import METHODS
 
     if samples < 1:
@@ -181,10 +183,12 @@ def bench_align(
             task = bar.add_task("samples", total=samples)
             recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source,
                                  milk_dir=milk_dir, params=cfg.snap_params(), trust=trust,
-                                 on_sample=lambda i: bar.advance(task))
+                                 on_sample=lambda i: bar.advance(task), ceiling=ceiling)
     doc = summarise(recs, source=source, seed=seed, samples=samples)
+    ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
     doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
-        f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "")
+        f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "") + (
+        " --ceiling" if "ceiling" in doc else "")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "align_bench.json", doc)
     write_records(recs, out / "align_samples.jsonl")
@@ -210,6 +214,10 @@ def _print_table(doc: dict) -> None:
         tr = d["trust"]
         tab.add_row(m, "time / trust", "", f"med {f(d['time_s']['median'])} s",
                     f"p95 {f(d['time_s']['p95'])} s", f"P {f(tr['precision'])} R {f(tr['recall'])}", end_section=True)
+    for m, d in doc.get("ceiling", {}).items():
+        for b, v in d["bins"].items():
+            tab.add_row(f"{m} (ceiling)", f"{b} [{v['lo']}, {v['hi']})", str(v["n"]), f(v["success_rate"]),
+                        f(v["median_et_cm"]), f(v["median_eq_deg"]))
     console.print(tab)
 
 
@@ -226,13 +234,14 @@ def bench_align_calibrate(
 
     The shipped model pools two runs: ``--samples 300 --seed 1000`` and ``--samples 600 --seed 2000`` (methods
     default,kiss), then ``--records A.samples.jsonl --records B.samples.jsonl --precision 0.995``."""
-    from alignment.benchmark import read_records, run_benchmark, write_records
+    from alignment.benchmark import CEILING_SUFFIX, read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS
     from alignment.verify import TrustModel
 
     if records:
-        recs = [r for path in records for r in read_records(path)]
+        # snaps started at the truth (bench align --ceiling) are no sample of what the trust check will see
+        recs = [r for path in records for r in read_records(path) if not r.method.endswith(CEILING_SUFFIX)]
     else:
         ms = split_list(methods) or list(METHODS)
         with progress("calibration set") as bar:
