@@ -257,6 +257,7 @@ def scene_to_model_icp(
     tol_m: float = 1e-6,
     tol_rad: float = 1e-6,
     damping: float = 1e-6,
+    closest=None,
 ) -> IcpOutcome:
     """Scene-to-model point-to-plane ICP: every scene point near the object is paired with its nearest point on
     the template's outer surface, residual ``r = n_m . (R^T (s - t) - m)`` with the model's exact normal, Tukey
@@ -272,6 +273,8 @@ def scene_to_model_icp(
     scene_cam : (S, 3) float64 scene points, camera frame, metres (the crop near the pose, plane removed).
     model_obj, model_normals_obj : (M, 3) outer-surface points and unit normals, object frame; ``model_tree`` a
         ``scipy.spatial.cKDTree`` over ``model_obj`` (see :func:`alignment.surface.outer_surface`).
+    closest : optional exact pairing (:class:`alignment.surface.ClosestOnMesh`): each scene point pairs with
+        the closest point on the template's faces and that face's normal, instead of the nearest sample.
     The other parameters are those of :func:`point_to_plane_icp`.
     """
     R = np.array(T_cam_obj.rotation)
@@ -279,11 +282,17 @@ def scene_to_model_icp(
     it = 0
     for it in range(1, max_iterations + 1):
         s = (scene_cam - t) @ R  # object frame: R^T (s - t)
-        d, j = model_tree.query(s, k=1, distance_upper_bound=max_corr_m)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
-            break
-        s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
+        if closest is not None:
+            ok, m, n = closest.pairs(s, max_corr_m)
+            if ok.sum() < 6:
+                break
+            s = s[ok]
+        else:
+            d, j = model_tree.query(s, k=1, distance_upper_bound=max_corr_m)
+            ok = np.isfinite(d)
+            if ok.sum() < 6:
+                break
+            s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
         r = np.einsum("ij,ij->i", n, s - m)
         w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
         # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)

@@ -12,7 +12,8 @@ Methods
 ``kiss``      kiss-icp's registration (voxel hash map, robust kernel) from the hint, full template.
 ``default``   visibility-aware template (ray-cast from the camera at the current guess, re-cast at every
               coarse-to-fine stage), robust (Tukey) point-to-plane ICP with correspondence distances 8 -> 2 cm,
-              then scene-to-model point-to-plane stages (1 cm, 5 mm) against the template's outer surface;
+              then scene-to-model point-to-plane stages (1 cm, 5 mm) against the template's outer surface (the
+              chosen pose's last 3 iterations paired exactly with its faces);
               when the verification score of the refined hint is low: more hypotheses (a translation search by
               3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
               the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
@@ -67,6 +68,11 @@ class SnapParams:
     model_voxel_m: float = 0.004  # scene points for the scene-to-model stages: the crop near the pose, this voxel
     model_max_points: int = 4000  # ... thinned evenly to at most this many
     model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
+    # the chosen pose's last iterations pair exactly with the template's faces (alignment.surface.ClosestOnMesh;
+    # mesh templates only): from the true pose, 283 of 300 benchmark scenes then end under the criterion
+    # against 274 with sample pairing only
+    exact_iters: int = 3
+    exact_points: int = 4000
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -197,6 +203,7 @@ class _Context:
         self._occ: dict[float, tuple] = {}
         self._features: dict[bytes, Features] = {}
         self.iterations = 0
+        self.pre_exact: Transform | None = None  # the pose exact_refine started from
 
     def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
@@ -323,6 +330,25 @@ class _Context:
             T = out.T_cam_obj
         return T
 
+    def exact_refine(self, T: Transform) -> Transform:
+        """``exact_iters`` scene-to-model iterations with exact closest-point pairs (kernel: the last model
+        stage's) on at most ``exact_points`` scene points; ``T`` unchanged for point-cloud templates."""
+        from .icp import scene_to_model_icp
+        from .surface import outer_surface
+
+        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        self.pre_exact = T
+        if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
+            return T
+        pts = self.model_target(T, self.params.exact_points)
+        if len(pts) < 10:
+            return T
+        kernel = self.params.model_stages[-1][0]
+        out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T, max_corr_m=kernel, kernel_m=kernel,
+                                 max_iterations=self.params.exact_iters, closest=surf.closest)
+        self.iterations += out.iterations
+        return out.T_cam_obj
+
     def pose_sd(self, T: Transform) -> float:
         """The pose's standard deviation along its weakest direction (E units), see
         :func:`alignment.icp.scene_to_model_pose_sd`."""
@@ -438,11 +464,14 @@ def snap(
         T, n_hyp, fallback = _default(ctx, template, hint, seed)
     f = ctx.features(T)
     # self-consistency: how far would a short fine refinement still move this pose? (verification only: its
-    # iterations are not the method's and its pose is not returned)
+    # iterations are not the method's and its pose is not returned). Asked of the pose before the exact
+    # iterations: a sample-paired refinement of the exactly paired pose would only measure the pairing bias
+    # between the two (on the calibration set that cut recall at 99.5 % precision from 0.83 to 0.73).
+    T_v = ctx.pre_exact if ctx.pre_exact is not None else T
     it = ctx.iterations
-    T_d = ctx.model_stages(T, ((0.005, 10),))
+    T_d = ctx.model_stages(T_v, ((0.005, 10),))
     ctx.iterations = it
-    e_d = pose_error(T_d, T)
+    e_d = pose_error(T_d, T_v)
     f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
     model = trust or load_trust_model()
     conf = model.confidence(f)
@@ -461,7 +490,7 @@ def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> t
     if ctx.params.polish:
         T, n_more = _polish(ctx, T, hint)
         n_hyp += n_more
-    return T, n_hyp, fallback
+    return ctx.exact_refine(T), n_hyp, fallback
 
 
 def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, int]:

@@ -7,6 +7,14 @@ ray from it, along its normal or a few directions in its outer hemisphere, escap
 camera could ever see. Point-cloud templates use their own points with local-PCA normals.
 
 Built once per template object and cached (a few tens of milliseconds; ~0.2 s for the 0.8 m2 door panel).
+
+:class:`ClosestOnMesh` pairs a point with the exact closest point on the template's outer faces (those that hold
+outer samples) and that face's normal. The nearest *sample* is a few millimetres off the closest surface point,
+and near a crease it can lie on the other face: a point on a thin visible strip of a battery top then pairs
+with a sample on the battery's side, with the side's normal. Where grazing dropouts leave such strips as the
+only evidence of a pose direction (the drill's roll, the valve's spin) that mispairing biases the pose by
+tenths of a degree, consistently, noise realisation after noise realisation. Pairing exactly removes that
+bias (see docs/alignment.md); it costs ~2 ms per 4000 points, so only the last iterations of a snap use it.
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ import numpy as np
 
 from .templates import Template
 
-__all__ = ["OuterSurface", "outer_surface", "NearestGrid"]
+__all__ = ["OuterSurface", "outer_surface", "NearestGrid", "ClosestOnMesh"]
 
 
 class NearestGrid:
@@ -80,6 +88,37 @@ class NearestGrid:
         return np.where(hit, dd, np.inf), np.where(hit, got, n)
 
 
+class ClosestOnMesh:
+    """Exact closest points on a triangle set (Open3D ``RaycastingScene.compute_closest_points``, a BVH in C++).
+
+    vertices (V, 3), faces (F, 3) int: the triangles, object frame, metres, wound outward (the returned normals
+    are the faces' own, so they point out of the object).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        import open3d as o3d
+
+        if len(faces) == 0:
+            raise ValueError("ClosestOnMesh: no faces")
+        self.n_faces = int(len(faces))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
+
+    def pairs(self, x: np.ndarray, max_dist_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For (N, 3) points ``x``: (ok (N,) bool: a surface point within ``max_dist_m``, closest points (K, 3),
+        unit normals (K, 3)) for the K points that have one, float64."""
+        import open3d as o3d
+
+        ans = self._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(x, dtype=np.float32)))
+        m = ans["points"].numpy().astype(np.float64)
+        d = x - m
+        ok = np.einsum("ij,ij->i", d, d) <= max_dist_m * max_dist_m
+        n = ans["primitive_normals"].numpy()[ok].astype(np.float64)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return ok, m[ok], n
+
+
 @dataclass(frozen=True, eq=False)
 class OuterSurface:
     """points : (N, 3) float64 object frame, metres; normals : (N, 3) unit (outward for meshes; sign-free for
@@ -91,6 +130,7 @@ class OuterSurface:
     tree: Any
     spacing_m: float
     grid: NearestGrid | None = None
+    closest: ClosestOnMesh | None = None  # exact pairing on the outer faces (mesh templates only)
 
     def __post_init__(self) -> None:
         if self.grid is None:
@@ -161,5 +201,7 @@ def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, se
         rays = np.hstack([P[todo] + 1e-4 * N[todo], d]).astype(np.float32)
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         outer[todo[~np.isfinite(t_hit)]] = True
+    outer_faces = np.unique(face[outer])
     P, N = P[outer], N[outer]
-    return OuterSurface(P, N, cKDTree(P), spacing_m)
+    closest = ClosestOnMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[outer_faces]) if len(outer_faces) else None
+    return OuterSurface(P, N, cKDTree(P), spacing_m, closest=closest)

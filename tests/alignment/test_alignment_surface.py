@@ -108,3 +108,49 @@ def test_nearest_grid_answers_like_the_tree_within_its_cell():
     d_far, j_far = grid.query(x[:50], k=1, distance_upper_bound=0.05)
     d_tf, j_tf = tree.query(x[:50], k=1, distance_upper_bound=0.05)
     np.testing.assert_array_equal(j_far, j_tf)
+
+
+def test_closest_on_mesh_projects_onto_the_box_faces_and_edges():
+    t = get_template("box")
+    s = outer_surface(t)
+    assert s.closest is not None
+    h = 0.5 * np.asarray(t.extents_m)
+    pts = np.array([
+        [0.3 * h[0], -0.2 * h[1], h[2] + 0.002],   # 2 mm above the top face
+        [h[0] + 0.001, 0.1 * h[1], -0.4 * h[2]],   # 1 mm outside the +x face
+        [h[0] + 0.002, 0.0, h[2] + 0.002],         # beyond the top/+x edge: closest is on the edge
+        [0.0, 0.0, h[2] + 0.05],                   # 5 cm above: nothing within 1 cm
+    ])
+    ok, m, n = s.closest.pairs(pts, 0.01)
+    assert ok.tolist() == [True, True, True, False]
+    np.testing.assert_allclose(m[0], [0.3 * h[0], -0.2 * h[1], h[2]], atol=1e-6)
+    np.testing.assert_allclose(n[0], [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(m[1], [h[0], 0.1 * h[1], -0.4 * h[2]], atol=1e-6)
+    np.testing.assert_allclose(n[1], [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(m[2], [h[0], 0.0, h[2]], atol=1e-6)
+
+
+def test_closest_on_mesh_keeps_only_outer_faces():
+    t = get_template("hand_tool")  # a union of overlapping primitives: some faces lie inside the others
+    s = outer_surface(t)
+    assert 0 < s.closest.n_faces < len(t.mesh.faces)
+
+
+def test_exact_pairing_keeps_the_true_pose_where_sample_pairing_slides_at_a_crease():
+    """The mispairing behind the drill's roll bias, in miniature: exact scene points on a box's top face and a
+    thin strip of one side, just below the crease. Sample pairing pairs top points near the crease with side
+    samples (the side's normal), so the true pose is not its optimum; exact pairing stays at the truth."""
+    t = get_template("box")
+    s = outer_surface(t)
+    h = 0.5 * np.asarray(t.extents_m)
+    g = np.linspace(-0.95, 0.95, 40)
+    top = np.array([[x * h[0], y * h[1], h[2]] for x in g for y in g])
+    strip = np.array([[h[0], y * h[1], h[2] - z] for y in g for z in (0.0005, 0.0015)])
+    T_true = Transform(Transform.from_rotvec([0.3, -0.2, 0.1]).rotation, np.array([0.02, 0.01, 1.0]))
+    scene = T_true.apply(np.vstack([top, strip]))
+    kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=20)
+    e_exact = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T_true, closest=s.closest,
+                                            **kw).T_cam_obj, T_true)
+    e_samples = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T_true, **kw).T_cam_obj, T_true)
+    assert e_exact.et_cm + e_exact.eq_deg < 0.005, e_exact
+    assert e_samples.et_cm + e_samples.eq_deg > 5 * (e_exact.et_cm + e_exact.eq_deg), (e_samples, e_exact)
