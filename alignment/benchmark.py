@@ -308,7 +308,7 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
     ax.set_ylim(0, 1.02)
     ax.set_xlim(E_RANGE)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left")
+    ax.legend(loc="center left", framealpha=0.9)  # the middle is empty: the curves sit near 0 and 1
     ax.set_title(title or "alignment: success vs guess error")
     fig.tight_layout()
     from datasets.figures import save_figure
