@@ -168,6 +168,29 @@ def outer_surface(template: Template, *, spacing_m: float = 0.003, n_dirs: int =
     return surf
 
 
+def _escapes(scene, P: np.ndarray, N: np.ndarray, n_dirs: int, rng) -> np.ndarray:
+    """(K,) bool: the points ``P`` from which a ray along the normal ``N``, or one of ``n_dirs - 1`` random
+    directions in the hemisphere of ``N`` (tilted toward it), escapes the mesh."""
+    import open3d as o3d
+
+    out = np.zeros(len(P), dtype=bool)
+    for k in range(n_dirs):
+        todo = np.nonzero(~out)[0]
+        if len(todo) == 0:
+            break
+        d = N[todo]
+        if k > 0:
+            r = rng.normal(size=(len(todo), 3))
+            r /= np.linalg.norm(r, axis=1, keepdims=True)
+            r = np.where((np.einsum("ij,ij->i", r, d) < 0)[:, None], -r, r)
+            d = 0.5 * r + d
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.hstack([P[todo] + 1e-4 * N[todo], d]).astype(np.float32)
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        out[todo[~np.isfinite(t_hit)]] = True
+    return out
+
+
 def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, seed: int) -> OuterSurface:
     import open3d as o3d
     from scipy.spatial import cKDTree
@@ -187,20 +210,20 @@ def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, se
     scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
     outer = np.zeros(n, dtype=bool)
-    for k in range(n_dirs):
+    # a face wound inward (an STL exported that way) has its normal pointing in: its samples escape on the
+    # other side, so try both sides and keep the normal of the side that escapes (the outward one)
+    for side in (1.0, -1.0):
         todo = np.nonzero(~outer)[0]
         if len(todo) == 0:
             break
-        d = N[todo]
-        if k > 0:  # a random direction in the outer hemisphere, tilted toward the normal
-            r = rng.normal(size=(len(todo), 3))
-            r /= np.linalg.norm(r, axis=1, keepdims=True)
-            r = np.where((np.einsum("ij,ij->i", r, d) < 0)[:, None], -r, r)
-            d = 0.5 * r + d
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-        rays = np.hstack([P[todo] + 1e-4 * N[todo], d]).astype(np.float32)
-        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        outer[todo[~np.isfinite(t_hit)]] = True
+        esc = _escapes(scene, P[todo], side * N[todo], n_dirs, rng)
+        N[todo[esc]] *= side
+        outer[todo[esc]] = True
+    if not outer.any():
+        from .errors import TemplateError
+
+        raise TemplateError("template mesh has no outer surface: no sample point sees out of it (is it a closed "
+                            "surface with faces at all?)")
     outer_faces = np.unique(face[outer])
     P, N = P[outer], N[outer]
     closest = ClosestOnMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[outer_faces]) if len(outer_faces) else None

@@ -143,3 +143,32 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     peaks = translation_peaks(ctx, hint, n_peaks=3)
     best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
     assert best < 0.04
+
+
+@pytest.mark.slow
+def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
+    """A user's STL of the box (no symmetry declared) snaps a synthetic box scene from a known perturbation, also
+    when its faces are wound inward (which once left it no outer surface and crashed inside numpy): the outer
+    surface then takes the escaping side's normals, i.e. outward ones."""
+    import trimesh
+
+    from alignment.surface import outer_surface
+    from datasets.synthetic import make_scene
+    from geometry import pose_error
+
+    sc = make_scene("box", 5, n_distractors=0)
+    mesh = get_template("box").mesh
+    out = {}
+    for name, faces in (("outward", mesh.faces), ("inward", mesh.faces[:, ::-1])):
+        p = tmp_path / f"box_{name}.stl"
+        trimesh.Trimesh(mesh.vertices, faces, process=False).export(p)
+        t = get_template(p)
+        surf = outer_surface(t)
+        assert len(surf.points) > 1000
+        assert np.all(np.einsum("ij,ij->i", surf.normals, surf.points) > 0)  # a box about its centre: outward
+        hint = _perturb(sc.T_cam_obj, [0.02, -0.01, 0.01], [0.0, 0.05, 0.08])
+        out[name] = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics).T_cam_obj
+        e = pose_error(out[name], sc.T_cam_obj)
+        assert e.et_cm + e.eq_deg < 0.3, (name, e)
+    d = pose_error(out["outward"], out["inward"])
+    assert d.et_cm + d.eq_deg < 0.1, d  # the two files' surface samples differ (vertex order), not the winding
