@@ -91,6 +91,29 @@ def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> n
     return n
 
 
+def _refit_plane(points: np.ndarray, plane: np.ndarray, distance_m: float, max_rounds: int = 4):
+    """Least-squares refits of ``plane`` on its inliers within ``distance_m`` until the inlier set stops changing:
+    (unit plane (4,), inlier indices). Open3D's multithreaded RANSAC returns slightly different planes for the
+    same seed when the machine is busy (seen with 0.20: snaps then moved by ~1e-4 cm between runs); the refit
+    lands them on the same inlier set, hence the same plane."""
+    plane = plane / np.linalg.norm(plane[:3])
+    inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
+    for _ in range(max_rounds):
+        if len(inl) < 3:
+            break
+        q = points[inl]
+        c = q.mean(axis=0)
+        nv = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        if nv @ plane[:3] < 0:
+            nv = -nv
+        plane = np.append(nv, -nv @ c)
+        new = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    return plane, inl
+
+
 def remove_dominant_plane(
     points: np.ndarray,
     *,
@@ -123,7 +146,7 @@ def remove_dominant_plane(
         # RANSAC at half the removal distance, 1000 draws: at the full distance a plane slanted through two
         # parallel surfaces (a door face 4 cm proud of its wall) collected strips of both and won 4 draws in 10
         plane, sub_inl = pc.segment_plane(distance_threshold=0.5 * distance_m, ransac_n=3, num_iterations=1000)
-        plane = np.asarray(plane, dtype=np.float64) / np.linalg.norm(plane[:3])
+        plane, sub_inl = _refit_plane(sub, np.asarray(plane, dtype=np.float64), 0.5 * distance_m)
         inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
         if len(inl) < min_fraction * n:
             return np.ones(n, dtype=bool), None

@@ -172,3 +172,29 @@ def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
         assert e.et_cm + e.eq_deg < 0.3, (name, e)
     d = pose_error(out["outward"], out["inward"])
     assert d.et_cm + d.eq_deg < 0.1, d  # the two files' surface samples differ (vertex order), not the winding
+
+
+def test_plane_removal_lands_nearby_ransac_planes_on_one_answer():
+    """Open3D's multithreaded RANSAC returns slightly different planes for one seed on a busy machine; the
+    least-squares refit on the inliers must turn such neighbours into the same plane, bit for bit, and that plane
+    must be the true one (a tilted table under 1.5 mm noise, with an object standing on it)."""
+    from alignment.preprocess import _refit_plane
+
+    rng = np.random.default_rng(7)
+    n_true = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    d_true = -1.2
+    u = np.cross(n_true, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n_true, u)
+    xy = rng.uniform(-0.4, 0.4, size=(3000, 2))
+    table = xy[:, :1] * u + xy[:, 1:] * v - d_true * n_true + rng.normal(scale=0.0015, size=(3000, 1)) * n_true
+    box = rng.uniform(-0.05, 0.05, size=(600, 3)) + (-d_true + 0.08) * n_true
+    pts = np.vstack([table, box])
+    out = []
+    for tilt_deg, shift_m in ((0.0, 0.0), (0.05, 0.0001), (-0.08, -0.0002)):
+        n0 = Transform.from_rotvec(u * np.radians(tilt_deg)).rotation @ n_true
+        out.append(_refit_plane(pts, np.append(n0, d_true + shift_m), 0.006))
+    for plane, inl in out[1:]:
+        assert np.array_equal(plane, out[0][0]) and np.array_equal(inl, out[0][1])
+    plane = out[0][0]
+    assert np.degrees(np.arccos(abs(plane[:3] @ n_true))) < 0.1 and abs(abs(plane[3]) - abs(d_true)) < 0.0005
