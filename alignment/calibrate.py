@@ -69,10 +69,14 @@ def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, s
         return LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(U[idx], y[idx])
 
     lr = fit(np.arange(len(y)))
+    gate = success_gate(X, y)
+    inside = TrustModel(np.zeros(U.shape[1]), 0.0, mean, scale, 0.5, expansion=expansion, mean2=mean2,
+                        scale2=scale2, gate=gate).in_gate(X)
     oof = np.empty(len(y))
     folds = StratifiedKFold(n_splits=min(5, int(y.sum()), int((~y).sum())), shuffle=True, random_state=seed)
     for tr, te in folds.split(U, y):
         oof[te] = fit(tr).predict_proba(U[te])[:, 1]
+    oof[~inside] = 0.0  # what the model answers outside the gate
     thr = 1.0
     for t in np.unique(np.round(oof, 4)):
         sel = oof >= t
@@ -92,10 +96,31 @@ def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, s
         "fitness_only_auc": _auc(X[:, 0], y),
         "model_auc_out_of_fold": _auc(oof, y),
         "seed": seed,
+        "outside_gate": int((~inside).sum()),
+        "successes_outside_gate": int((~inside & y).sum()),
     }
     model = TrustModel(lr.coef_[0], float(lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"},
-                       expansion=expansion, mean2=mean2, scale2=scale2)
+                       expansion=expansion, mean2=mean2, scale2=scale2, gate=gate)
     return model, report
+
+
+#: The gate's features and their bad side: never trust a pose that fits worse on one of these than every
+#: calibration success did, by more than half the successes' spread.
+GATE_FEATURES: dict[str, str] = {"fitness": ">=", "free_space": "<=", "unexplained": "<=", "log_drift": "<=",
+                                 "log_pose_sd": "<="}
+
+
+def success_gate(X: np.ndarray, y: np.ndarray, margin: float = 0.5) -> dict[str, list]:
+    """The envelope of the successes ``X[y]`` on :data:`GATE_FEATURES`, widened on the bad side by ``margin``
+    times the successes' range of that feature: ``{name: [op, bound]}`` for :class:`TrustModel`."""
+    S = X[y]
+    gate = {}
+    for name, op in GATE_FEATURES.items():
+        j = FEATURE_NAMES.index(name)
+        lo, hi = float(S[:, j].min()), float(S[:, j].max())
+        w = margin * (hi - lo)
+        gate[name] = [op, lo - w if op == ">=" else hi + w]
+    return gate
 
 
 def _auc(score: np.ndarray, y: np.ndarray) -> float:

@@ -40,7 +40,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -190,7 +190,7 @@ class TrustModel:
     """
 
     def __init__(self, weights, bias: float, mean, scale, threshold: float, meta: Mapping[str, Any] | None = None,
-                 *, expansion: str = "linear", mean2=None, scale2=None):
+                 *, expansion: str = "linear", mean2=None, scale2=None, gate: Mapping[str, Sequence] | None = None):
         self.weights = np.asarray(weights, dtype=np.float64)
         self.bias = float(bias)
         self.mean = np.asarray(mean, dtype=np.float64)
@@ -198,6 +198,12 @@ class TrustModel:
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
         self.expansion = expansion
+        self.gate = {}
+        for name, (op, bound) in dict(gate or {}).items():
+            if name not in FEATURE_NAMES or op not in (">=", "<="):
+                raise CalibrationError(f"trust model gate {name!r} {op!r}: need a feature of {FEATURE_NAMES} and >= or <=")
+            self.gate[name] = (op, float(bound))
+        self._gate_idx = [(FEATURE_NAMES.index(n), op == ">=", b) for n, (op, b) in self.gate.items()]
         k = len(FEATURE_NAMES)
         if self.mean.shape != (k,) or self.scale.shape != (k,):
             raise CalibrationError(f"trust model must have {k} means and scales (features {FEATURE_NAMES})")
@@ -222,8 +228,23 @@ class TrustModel:
             return z
         return (quadratic_terms(z) - self.mean2) / self.scale2
 
+    def in_gate(self, X: np.ndarray) -> np.ndarray:
+        """(...,) bool: raw feature vectors inside the gate (the envelope of the calibration successes, with a
+        margin, on the features whose bad side is clear; all True without a gate)."""
+        X = np.asarray(X, dtype=np.float64)
+        ok = np.ones(X.shape[:-1], dtype=bool)
+        for j, ge, b in self._gate_idx:
+            ok &= (X[..., j] >= b) if ge else (X[..., j] <= b)
+        return ok
+
     def confidence(self, f: Features) -> float:
-        s = float(self.weights @ self.inputs(f.vector()) + self.bias)
+        """The calibrated probability of success; 0 outside the gate: no calibration success ever looked like
+        that, and the quadratic regression extrapolates there (a kiss snap 30 units off, fitness 0.005, scored
+        0.95 without the gate)."""
+        x = f.vector()
+        if not bool(self.in_gate(x)):
+            return 0.0
+        s = float(self.weights @ self.inputs(x) + self.bias)
         return float(1.0 / (1.0 + math.exp(-max(min(s, 50.0), -50.0))))
 
     def to_dict(self) -> dict[str, Any]:
@@ -239,6 +260,8 @@ class TrustModel:
         }
         if self.expansion == "quadratic":
             d["mean2"], d["scale2"] = self.mean2.tolist(), self.scale2.tolist()
+        if self.gate:
+            d["gate"] = {k: [op, b] for k, (op, b) in self.gate.items()}
         return d
 
     @classmethod
@@ -277,6 +300,7 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
         if list(d["features"]) != list(FEATURE_NAMES):
             raise CalibrationError(f"{p}: calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
         return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"),
-                          expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"))
+                          expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"),
+                          gate=d.get("gate"))
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None

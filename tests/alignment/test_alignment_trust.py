@@ -35,9 +35,12 @@ def test_fit_recovers_a_known_separation_and_meets_its_precision_target():
     truth = np.array([ok for _, ok in test])
     assert (pred == truth).mean() > 0.95
     # the free-space feature is what separates them: more of it must lower the confidence
-    f0 = test[0][0]
-    lo, hi = (dataclasses.replace(f0, free_space=v) for v in (0.0, 0.3))
-    assert model.confidence(hi) < model.confidence(lo)
+    # (inside the gate: a fitness like the successes', free space up to the successes' largest)
+    f0 = dataclasses.replace(test[0][0], fitness=0.95)
+    lo, hi = (dataclasses.replace(f0, free_space=v) for v in (0.0, 0.02))
+    assert 0.0 < model.confidence(hi) < model.confidence(lo)
+    # and far beyond any success, the gate answers 0
+    assert model.confidence(dataclasses.replace(f0, free_space=0.3)) == 0.0
     assert model.expansion == "quadratic"
 
 
@@ -94,3 +97,41 @@ def test_config_section_feeds_snap_params_and_rejects_unknown_keys():
     assert cfg.alignment.snap_params().crop_margin_m == 0.2 and cfg.alignment.method == "kiss"
     with pytest.raises(ConfigError, match="unknown key"):
         load_config(env={}, overrides={"alignment": {"crop_margin": 0.2}})
+
+
+def test_gate_zeroes_poses_that_fit_worse_than_every_calibration_success(tmp_path):
+    """The regression only knows the region it was fitted on. A pose that fits worse than every calibration
+    success (here: fitness 0.05, the camera seeing through most of it) gets confidence 0, whatever the
+    regression says; poses inside the envelope keep the regression's answer; the gate survives a round trip."""
+    from alignment.calibrate import GATE_FEATURES, success_gate
+    from alignment.verify import FEATURE_NAMES, TrustModel, load_trust_model
+
+    rng = np.random.default_rng(2)
+    recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(400) < 0.6]
+    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0)
+    assert set(model.gate) == set(GATE_FEATURES) and rep["successes_outside_gate"] == 0
+    # the successes' fitness lies in [0.85, 1]: the bound sits half that range below the lowest one
+    from alignment.calibrate import features_matrix
+
+    X, y = features_matrix(recs)
+    lo = X[y, FEATURE_NAMES.index("fitness")].min()
+    assert model.gate["fitness"] == (">=", pytest.approx(lo - 0.5 * (1.0 - lo), abs=0.01))
+    assert success_gate(X, y)["fitness"][1] == pytest.approx(model.gate["fitness"][1])
+    bad = Features(fitness=0.05, inlier_rmse=0.002, free_space=0.01, occluded=0.0, missing=0.05, consistent=0.9,
+                   n_visible=1000, inlier_m=0.01, unexplained=0.01)
+    ungated = TrustModel(model.weights, model.bias, model.mean, model.scale, model.threshold,
+                         expansion=model.expansion, mean2=model.mean2, scale2=model.scale2)
+    assert model.confidence(bad) == 0.0 and ungated.confidence(bad) > 0.0
+    good = Features(**_feat(rng, True), inlier_m=0.01)
+    assert model.confidence(good) == pytest.approx(ungated.confidence(good))
+    p = tmp_path / "cal.json"
+    p.write_text(json.dumps(model.to_dict()))
+    assert load_trust_model(p).gate == model.gate
+    q = tmp_path / "badgate.json"
+    d = model.to_dict()
+    d["gate"] = {"fitness": ["~", 0.5]}
+    q.write_text(json.dumps(d))
+    from alignment.errors import CalibrationError
+
+    with pytest.raises(CalibrationError, match="gate"):
+        load_trust_model(q)
