@@ -107,6 +107,14 @@ def test_bench_align_smoke(runner, app, tmp_path):
         assert ceil["bins"][b]["n"] == doc["methods"]["default"]["bins"][b]["n"]
     got = [b for b in ceil["bins"].values() if b["n"]][0]
     assert got["median_et_cm"] < 0.3 and got["median_eq_deg"] < 0.3  # started at the truth, the snap stays there
+    # re-scoring the run's records keeps its seed and source (they come from the run's JSON beside them)
+    r = runner.invoke(app, ["bench", "align", "--records", str(tmp_path / "align_samples.jsonl"),
+                            "--out", str(tmp_path / "rescored")])
+    assert r.exit_code == 0, r.output
+    doc2 = json.loads((tmp_path / "rescored" / "align_bench.json").read_text())
+    assert doc2["seed"] == 3 and doc2["source"] == "synthetic" and doc2["samples"] == 1
+    assert doc2["rescored"]["records"].endswith("align_samples.jsonl")
+    assert doc2["methods"]["default"]["bins"] == doc["methods"]["default"]["bins"]
     for m in doc["methods"].values():
         assert set(m["bins"]) == {"good", "acceptable", "poor", "very_poor"}
         assert sum(b["n"] for b in m["bins"].values()) == 1

@@ -175,6 +175,11 @@ def bench_align(
         recs = rescore(read_records(records), load_trust_model(cfg.calibration))
         samples = len({r.index for r in recs})
         ms = list(dict.fromkeys(r.method for r in recs))
+        # the records do not say which run they came from; the run's align_bench.json beside them does
+        run = Path(records).parent / "align_bench.json"
+        if run.is_file():
+            prev = json.loads(run.read_text())
+            source, seed = str(prev.get("source", source)), int(prev.get("seed", seed))
     else:
         from alignment.verify import load_trust_model
 
@@ -187,8 +192,10 @@ def bench_align(
     doc = summarise(recs, source=source, seed=seed, samples=samples)
     ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
     doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
-        f" --objects {','.join(obj)}" if obj else "") + (f" --real {real}" if real else "") + (
+        f" --objects {','.join(obj)}" if obj else "") + (f" --real {source}" if source != "synthetic" else "") + (
         " --ceiling" if "ceiling" in doc else "")
+    if records is not None:
+        doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "align_bench.json", doc)
     write_records(recs, out / "align_samples.jsonl")
