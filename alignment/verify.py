@@ -20,9 +20,10 @@ Features (all computed at one pose from the template's visible view and the scen
                  point: scene surface the pose leaves unexplained (a box turned by 90 degrees fits its inliers
                  well but leaves a strip of the real top face uncovered).
 ``n_visible``    how many template points are visible (log10 in the model).
-``drift``        how far (E units, cm + deg) a short fine refinement (10 iterations, pixel pairs, 1 cm) moves the
-                 pose: a pose the fine ICP would not keep is not converged (the seed-style ICP's full template
-                 leaves poses biased toward the hidden side). log10(drift + 0.01) in the model.
+``drift``        how far (E units, cm + deg) a short scene-to-model refinement (10 iterations, 5 mm kernel, sample
+                 pairs) moves the pose (for ``default``: the pose before its exact iterations): a pose the fine
+                 ICP would not keep is not converged (the seed-style ICP's full template leaves poses biased
+                 toward the hidden side). log10(drift + 0.01) in the model.
 ``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T``: near 0 when the
                  visible surface is one face, along which the pose can slide unseen by point-to-plane terms.
 ``pose_sd``      standard deviation (E units) of the pose along its least constrained direction, from the
@@ -185,7 +186,8 @@ class TrustModel:
     can weigh differently from either alone).
 
     Parameters are read from JSON (``weights``, ``bias``, ``mean``, ``scale``, ``threshold``, and for the
-    quadratic form ``expansion``, ``mean2``, ``scale2``); ``trusted`` means ``confidence >= threshold`` (chosen
+    quadratic form ``expansion``, ``mean2``, ``scale2``; optionally ``gate``, ``{feature: [">=" or "<=",
+    bound]}``, outside which the confidence is 0); ``trusted`` means ``confidence >= threshold`` (chosen
     for the precision target on out-of-fold predictions of the calibration set, see :mod:`alignment.calibrate`).
     """
 
