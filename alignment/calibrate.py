@@ -12,7 +12,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import CalibrationError
-from .verify import FEATURE_NAMES, Features, TrustModel
+from .verify import FEATURE_NAMES, Features, TrustModel, gate_mask
 
 __all__ = ["features_matrix", "fit_trust_model"]
 
@@ -70,8 +70,7 @@ def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, s
 
     lr = fit(np.arange(len(y)))
     gate = success_gate(X, y)
-    inside = TrustModel(np.zeros(U.shape[1]), 0.0, mean, scale, 0.5, expansion=expansion, mean2=mean2,
-                        scale2=scale2, gate=gate).in_gate(X)
+    inside = gate_mask(X, gate)
     oof = np.empty(len(y))
     folds = StratifiedKFold(n_splits=min(5, int(y.sum()), int((~y).sum())), shuffle=True, random_state=seed)
     for tr, te in folds.split(U, y):

@@ -122,12 +122,9 @@ class Renderer:
         prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
         # t along a direction with unit camera-z is exactly the camera depth
         pts = o_obj[hit] + t_hit[hit, None] * d_obj[hit]
-        n = self._face_normals[prim]
+        n = self._face_normals[prim]  # a copy (fancy indexing)
         # a first hit faces the camera: orient its normal so (a mesh wound inward gives the same view)
-        back = np.einsum("ij,ij->i", n, d_obj[hit]) > 0
-        if back.any():
-            n = n.copy()
-            n[back] *= -1.0
+        n[np.einsum("ij,ij->i", n, d_obj[hit]) > 0] *= -1.0
         return View(pts, n, px[hit], t_hit[hit], len(px), stride)
 
     def _view_cloud(self, T_cam_obj: Transform, stride: int | None, target: int) -> View:

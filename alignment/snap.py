@@ -310,15 +310,21 @@ class _Context:
             pts = pts[:: int(np.ceil(len(pts) / n))]
         return pts
 
+    @property
+    def surface(self):
+        """The template's outer surface (:func:`alignment.surface.outer_surface`, cached per template)."""
+        from .surface import outer_surface
+
+        return outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+
     def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
         the last stage (more points average the sensor's depth steps down: from the true pose, 7 of 25 benchmark
         near misses ended under the criterion with 8000 points in the last stage against 3 with 4000)."""
         from .icp import scene_to_model_icp
-        from .surface import outer_surface
 
-        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        surf = self.surface
         for k, (corr, iters) in enumerate(stages):
             last = max_points is None and k == len(stages) - 1
             pts = self.model_target(T, self.params.model_final_points if last else max_points)
@@ -334,9 +340,8 @@ class _Context:
         """``exact_iters`` scene-to-model iterations with exact closest-point pairs (kernel: the last model
         stage's) on at most ``exact_points`` scene points; ``T`` unchanged for point-cloud templates."""
         from .icp import scene_to_model_icp
-        from .surface import outer_surface
 
-        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        surf = self.surface
         self.pre_exact = T
         if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
             return T
@@ -353,9 +358,8 @@ class _Context:
         """The pose's standard deviation along its weakest direction (E units), see
         :func:`alignment.icp.scene_to_model_pose_sd`."""
         from .icp import scene_to_model_pose_sd
-        from .surface import outer_surface
 
-        surf = outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        surf = self.surface
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
         return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel)
 

@@ -91,8 +91,8 @@ class NearestGrid:
 class ClosestOnMesh:
     """Exact closest points on a triangle set (Open3D ``RaycastingScene.compute_closest_points``, a BVH in C++).
 
-    vertices (V, 3), faces (F, 3) int: the triangles, object frame, metres, wound outward (the returned normals
-    are the faces' own, so they point out of the object).
+    vertices (V, 3), faces (F, 3) int: the triangles, object frame, metres. The returned normals are the faces'
+    own, so their sign follows the winding; point-to-plane residuals do not depend on it.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
@@ -226,5 +226,5 @@ def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, se
                             "surface with faces at all?)")
     outer_faces = np.unique(face[outer])
     P, N = P[outer], N[outer]
-    closest = ClosestOnMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[outer_faces]) if len(outer_faces) else None
+    closest = ClosestOnMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[outer_faces])
     return OuterSurface(P, N, cKDTree(P), spacing_m, closest=closest)

@@ -179,6 +179,17 @@ def quadratic_terms(z: np.ndarray) -> np.ndarray:
     return np.concatenate([z, z[..., i] * z[..., j]], axis=-1)
 
 
+def gate_mask(X: np.ndarray, gate: Mapping[str, Sequence]) -> np.ndarray:
+    """(...,) bool: which raw feature vectors ``X`` (..., len(FEATURE_NAMES)) satisfy every ``{feature: (op,
+    bound)}`` of ``gate`` (op ``">="`` or ``"<="``)."""
+    X = np.asarray(X, dtype=np.float64)
+    ok = np.ones(X.shape[:-1], dtype=bool)
+    for name, (op, b) in gate.items():
+        x = X[..., FEATURE_NAMES.index(name)]
+        ok &= (x >= b) if op == ">=" else (x <= b)
+    return ok
+
+
 class TrustModel:
     """A logistic regression on :data:`FEATURE_NAMES`: ``P(success) = sigmoid(w . u + b)`` with ``z =
     standardise(x)`` and ``u = z`` (``expansion="linear"``) or ``u = standardise2(quadratic_terms(z))``
@@ -205,7 +216,6 @@ class TrustModel:
             if name not in FEATURE_NAMES or op not in (">=", "<="):
                 raise CalibrationError(f"trust model gate {name!r} {op!r}: need a feature of {FEATURE_NAMES} and >= or <=")
             self.gate[name] = (op, float(bound))
-        self._gate_idx = [(FEATURE_NAMES.index(n), op == ">=", b) for n, (op, b) in self.gate.items()]
         k = len(FEATURE_NAMES)
         if self.mean.shape != (k,) or self.scale.shape != (k,):
             raise CalibrationError(f"trust model must have {k} means and scales (features {FEATURE_NAMES})")
@@ -233,11 +243,7 @@ class TrustModel:
     def in_gate(self, X: np.ndarray) -> np.ndarray:
         """(...,) bool: raw feature vectors inside the gate (the envelope of the calibration successes, with a
         margin, on the features whose bad side is clear; all True without a gate)."""
-        X = np.asarray(X, dtype=np.float64)
-        ok = np.ones(X.shape[:-1], dtype=bool)
-        for j, ge, b in self._gate_idx:
-            ok &= (X[..., j] >= b) if ge else (X[..., j] <= b)
-        return ok
+        return gate_mask(X, self.gate)
 
     def confidence(self, f: Features) -> float:
         """The calibrated probability of success; 0 outside the gate: no calibration success ever looked like
