@@ -69,8 +69,8 @@ class SnapParams:
     model_max_points: int = 4000  # ... thinned evenly to at most this many
     model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
     # the chosen pose's last iterations pair exactly with the template's faces (alignment.surface.ClosestOnMesh;
-    # mesh templates only): from the true pose, 283 of 300 benchmark scenes then end under the criterion
-    # against 274 with sample pairing only
+    # mesh templates only): from the true pose (bench align --ceiling, seed 0), 280 of 300 scenes then end
+    # under the criterion against 274 with sample pairing only
     exact_iters: int = 3
     exact_points: int = 4000
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
