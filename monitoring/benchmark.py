@@ -23,14 +23,15 @@ Definitions (as the seed counted them)
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
 from .dtw import Normaliser, distance_matrix
-from .monitor import Monitor, MonitorSettings, breakaway_calibration, event_index
+from .monitor import Monitor, MonitorSettings, event_index, local_rules, represent
+from .novelty import NoveltyFeatures, novelty_scale
 from .online import BreakawayFeatures, calibrate_online, first_flag, open_end_costs
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
@@ -57,10 +58,19 @@ BAXTER_BREAKAWAY_GRID = (
     BreakawayFeatures((("repr", 2), ("repr", 0)), 10),  # change and level
     BreakawayFeatures((("repr", 2), ("raw", 2)), 10),  # change in both spaces
 )
+#: Sample-novelty candidates (:mod:`monitoring.novelty`): levels and 1-sample changes of all six channels, of the
+#: force/torque and speed norms alone, of the two tactile channels alone; successes' samples within +-0.5 s.
+BAXTER_NOVELTY_GRID = (
+    NoveltyFeatures(None, (1,), 10),
+    NoveltyFeatures((0, 1, 2, 3), (1,), 10),
+    NoveltyFeatures((4, 5), (1,), 10),
+)
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
-                                  log1p_channels=(0, 1, 2, 3, 4, 5), online_rules=("channel-breakaway",),
+                                  log1p_channels=(0, 1, 2, 3, 4, 5),
+                                  online_rules=("channel-breakaway", "sample-novelty"), online_choose_rules=True,
                                   online_persist=1, online_breakaway_budget=0.02, online_breakaway_margin=2.0,
-                                  online_breakaway_grid=BAXTER_BREAKAWAY_GRID)
+                                  online_breakaway_grid=BAXTER_BREAKAWAY_GRID, online_novelty_grid=BAXTER_NOVELTY_GRID,
+                                  online_novelty_budget=0.02, online_novelty_margin=1.2, online_choice_budget=0.02)
 
 
 def load_sim_set(library, robot: str, task: str) -> dict:
@@ -143,30 +153,40 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
                 R: Sequence[np.ndarray] | None = None, chosen: list | None = None) -> list[int | None]:
     """First flag index per execution (decimated samples), each against all the others, calibrated on the
     others only. T : (M, M, L) open-end costs, NaN past each query's length (None when no cost rule is active);
-    R : the un-normalised representations (needed by the channel break-away rule, whose calibration for
-    execution e -- features and factor chosen by leave-one-out too -- is
-    :func:`monitoring.monitor.breakaway_calibration` on the executions other than e: the product's function)."""
+    R : the un-normalised representations (needed by the local rules -- channel break-away, sample novelty --
+    whose calibration for execution e, features, limits and the choice between them by leave-one-out too, is
+    :func:`monitoring.monitor.local_rules` on the executions other than e: the product's function). ``chosen``
+    collects per execution ``(rules label, break-away label, factor, novelty label)``."""
     M = len(lengths)
     breaks: list[np.ndarray | None] = [None] * M
-    bas: list = [None] * M
-    if "channel-breakaway" in s.online_rules:
+    novel: list[np.ndarray | None] = [None] * M
+    locs: list = [None] * M
+    rules = tuple(s.online_rules)
+    if {"channel-breakaway", "sample-novelty"} & set(rules):
         if R is None:
-            raise ValueError("the channel-breakaway rule needs the representations R")
+            raise ValueError("the local online rules need the representations R")
         labels = np.where(succ, s.success_label, s.outlier_label)
         ev_idx = [None if succ[m] else event_index(times[m], events[m], s.decimate) for m in range(M)]
+        cache: dict = {}
         for e in range(M):  # the product's calibration on the executions other than e
             keep = [m for m in range(M) if m != e]
-            bas[e] = ba = breakaway_calibration([R[m] for m in keep], labels[keep], s,
-                                                event_idx=[ev_idx[m] for m in keep])
-            breaks[e] = ba.hits(ba.features.changes(R[e], s.log1p_channels))[: lengths[e]]
+            locs[e] = loc = local_rules(R, labels, s, event_idx=ev_idx, rows=keep, novelty_cache=cache)
+            if loc.breakaway is not None:
+                breaks[e] = loc.breakaway.hits(loc.breakaway.features.changes(R[e], s.log1p_channels))[: lengths[e]]
+            if loc.novelty is not None:
+                novel[e] = loc.novelty.hits(R[e])[: lengths[e]]
             if chosen is not None:
-                chosen.append((ba.features.label(), ba.factor))
-    if T is None:  # no cost rule: the break-away rule alone
+                chosen.append((loc.label, loc.breakaway.features.label() if loc.breakaway is not None else None,
+                               loc.breakaway.factor if loc.breakaway is not None else None,
+                               loc.novelty.features.label() if loc.novelty is not None else None))
+    if T is None:  # no cost rule: the local rules alone
         out = []
         for e in range(M):
-            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist, rules=s.online_rules,
-                                   breakaway=bas[e])
-            out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e]))
+            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist,
+                                   rules=locs[e].rules if locs[e] is not None else rules,
+                                   breakaway=locs[e].breakaway if locs[e] is not None else None,
+                                   novelty=locs[e].novelty if locs[e] is not None else None)
+            out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e], novel[e]))
         return out
     L = T.shape[2]
     ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
@@ -196,11 +216,14 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
         dS = np.where(a1[rows] == e, b2[rows], b1[rows])
         dS = np.where(past[rows], np.nan, dS)
         dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
+        loc = locs[e]
         cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist,
-                               vote_k=s.online_vote_k, vote_need=s.online_vote_need, rules=s.online_rules,
-                               breakaway=bas[e])
+                               vote_k=s.online_vote_k, vote_need=s.online_vote_need,
+                               rules=loc.rules if loc is not None else rules,
+                               breakaway=loc.breakaway if loc is not None else None,
+                               novelty=loc.novelty if loc is not None else None)
         mine = b1[e, : lengths[e]]  # already excludes e itself
-        out.append(first_flag(mine, cal, votes[e], breaks[e]))
+        out.append(first_flag(mine, cal, votes[e], breaks[e], novel[e]))
     return out
 
 
@@ -227,6 +250,13 @@ def run_monitor_bench(
 
         raise EmptyLibraryError(f"the benchmark needs at least 3 executions, got {M}")
     fail = y != settings.success_label
+    if "sample-novelty" in settings.online_rules:
+        # The novelty features' scale, fitted once on every success of the set (label-aware only in that it uses
+        # the successes; a held-out execution moves it by about 1 / n), so that each fold's rule -- the
+        # product's, on the executions other than the held-out one -- slices one set of distances.
+        reps = [represent(q, settings) for q, ok in zip(data["q"], ~fail) if ok]
+        settings = replace(settings, online_novelty_grid=tuple(
+            f if f.scale is not None else f.with_scale(novelty_scale(f, reps)) for f in settings.online_novelty_grid))
 
     # ---- the monitor on all executions (for timing, exclude the query's own row).
     mon = Monitor.fit(data["q"], y, settings=settings, ids=list(range(M)))
@@ -340,14 +370,20 @@ def run_monitor_bench(
         "baseline_all_pairs_s": baseline_s,
         "seed": seed,
         "settings": asdict(settings),
-        # Per held-out execution, the break-away candidate the leave-one-out on the others chose: how often each.
-        "online_breakaway_chosen": {k: int(v) for k, v in zip(*np.unique([c[0] for c in chosen], return_counts=True))}
-        if chosen else {},
-        "online_breakaway_factor": {"median": float(np.median([c[1] for c in chosen]))} if chosen else {},
+        # Per held-out execution, what the leave-one-out on the others chose: how often each.
+        "online_rules_chosen": _counts([c[0] for c in chosen]),
+        "online_breakaway_chosen": _counts([c[1] for c in chosen if c[1] is not None]),
+        "online_breakaway_factor": {"median": float(np.median([c[2] for c in chosen if c[2] is not None]))}
+        if any(c[2] is not None for c in chosen) else {},
+        "online_novelty_chosen": _counts([c[3] for c in chosen if c[3] is not None]),
     }
     _plots(out, y, fail, called_fail, data, mon, pred, flag_times, settings)
     _write_json(out / "monitor_bench.json", res)
     return res
+
+
+def _counts(items: list) -> dict:
+    return {k: int(v) for k, v in zip(*np.unique(items, return_counts=True))} if items else {}
 
 
 def _write_json(path: Path, data: Any) -> None:

@@ -18,6 +18,18 @@ class BreakawayCandidateConfig(BaseModel):
     band: int = Field(10, ge=0, description="Envelope widened by this many decimated samples in time.")
 
 
+class NoveltyCandidateConfig(BaseModel):
+    """One candidate of the sample-novelty rule: channels (all when omitted), change lags and the time band."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    channels: tuple[int, ...] | None = Field(None, description="Representation channels used; all when omitted.")
+    lags: tuple[int, ...] = Field((1,), description="Changes x[i] - x[i - lag] stacked after the levels (decimated "
+                                  "samples, each >= 1).")
+    band: int = Field(10, ge=0, description="Success samples within this many decimated samples count as the same "
+                      "time.")
+
+
 class MonitorSettingsConfig(BaseModel):
     """How executions are compared (see monitoring.monitor.MonitorSettings)."""
 
@@ -51,6 +63,16 @@ class MonitorSettingsConfig(BaseModel):
     online_breakaway_grid: tuple[BreakawayCandidateConfig, ...] = Field((), description="Channel break-away: "
                                                                         "candidates chosen from by leave-one-out on "
                                                                         "the library (empty: lag and band above).")
+    online_novelty_grid: tuple[NoveltyCandidateConfig, ...] = Field((), description="Sample novelty: candidates "
+                                                                    "chosen from by leave-one-out (empty: all "
+                                                                    "channels, lag 1, band 10).")
+    online_novelty_budget: float = Field(0.02, ge=0.0, lt=1.0, description="Sample novelty: share of successes "
+                                         "whose leave-one-out score may exceed the limit before its margin.")
+    online_novelty_margin: float = Field(1.2, ge=1.0, description="Sample novelty: the limit is this times that "
+                                         "score.")
+    online_choose_rules: bool = Field(False, description="With both local rules active, keep one or both as the "
+                                      "library's leave-one-out says (most detections within the choice budget).")
+    online_choice_budget: float = Field(0.02, ge=0.0, lt=1.0, description="False-alarm budget of that choice.")
 
 
 class MonitoringConfig(BaseModel):

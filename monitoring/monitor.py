@@ -17,10 +17,11 @@ import numpy as np
 from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
+from .novelty import NoveltyCalibration, NoveltyFeatures, select_novelty
 from .online import (BreakawayCalibration, BreakawayFeatures, OnlineCalibration, OnlineMonitor, StreamingDTW,
                      calibrate_online, select_breakaway)
 
-__all__ = ["MonitorSettings", "Monitor", "represent", "breakaway_calibration", "event_index"]
+__all__ = ["MonitorSettings", "Monitor", "represent", "local_rules", "LocalRules", "event_index"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,19 @@ class MonitorSettings:
     online_breakaway_margin: float = 2.0
     #: Candidates the break-away rule chooses from, by leave-one-out on the library (:func:`select_breakaway`).
     online_breakaway_grid: tuple[BreakawayFeatures, ...] = ()
+    #: Sample-novelty rule (:mod:`monitoring.novelty`): candidates chosen from by leave-one-out on the library,
+    #: the false-alarm budget that sets its limit, and the margin on that limit.
+    online_novelty_grid: tuple[NoveltyFeatures, ...] = (NoveltyFeatures(),)
+    online_novelty_budget: float = 0.02
+    online_novelty_margin: float = 1.2
+    online_novelty_safety: float = 1.0
+    #: With both local rules (channel-breakaway, sample-novelty) in ``online_rules``: the library keeps one of
+    #: them or both, whichever detects most of its failures at or before their event in the leave-one-out while
+    #: at most ``floor(online_choice_budget * S)`` of its S successes are flagged (:func:`local_rules`). A library
+    #: with fewer than ``1 / online_choice_budget`` successes cannot resolve that budget (one false alarm is
+    #: already more), so it keeps the first local rule of ``online_rules`` alone.
+    online_choose_rules: bool = False
+    online_choice_budget: float = 0.02
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -75,7 +89,12 @@ class MonitorSettings:
                    online_breakaway_margin=cfg.online_breakaway_margin,
                    online_breakaway_grid=tuple(BreakawayFeatures(tuple((sp, int(lag)) for sp, lag in c.terms),
                                                                  int(c.band))
-                                               for c in cfg.online_breakaway_grid))
+                                               for c in cfg.online_breakaway_grid),
+                   online_novelty_grid=tuple(NoveltyFeatures(None if c.channels is None else tuple(c.channels),
+                                                             tuple(c.lags), int(c.band))
+                                             for c in cfg.online_novelty_grid) or (NoveltyFeatures(),),
+                   online_novelty_budget=cfg.online_novelty_budget, online_novelty_margin=cfg.online_novelty_margin,
+                   online_choose_rules=cfg.online_choose_rules, online_choice_budget=cfg.online_choice_budget)
 
     def breakaway_grid(self) -> tuple[BreakawayFeatures, ...]:
         """The break-away candidates: the grid, or the single (``lag``, ``band``) one."""
@@ -106,23 +125,78 @@ def event_index(t: np.ndarray | None, event_s: float | None, decimate: int) -> i
     return int(np.searchsorted(td - td[0], float(event_s), side="right")) - 1
 
 
-def breakaway_calibration(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: MonitorSettings, *,
-                          event_idx: Sequence[int | None] | None = None) -> BreakawayCalibration | None:
-    """The channel break-away calibration from the library's (un-normalised) representations ``refs`` and
-    labels: candidate and factor chosen by leave-one-out over the library against the false-alarm budget
-    (:func:`monitoring.online.select_breakaway`). ``event_idx``: per execution, the decimated sample of its
-    event (failures; None = unknown). None when that rule is off."""
-    if "channel-breakaway" not in settings.online_rules:
-        return None
+@dataclass(frozen=True)
+class LocalRules:
+    """The local online rules a library keeps: ``rules`` (the settings' rules, less a local rule the choice
+    dropped), their calibrations (None when inactive), and ``choice``: per option the choice measured (empty
+    without a choice)."""
+
+    rules: tuple[str, ...]
+    breakaway: BreakawayCalibration | None
+    novelty: NoveltyCalibration | None
+    choice: tuple[dict, ...] = ()
+
+    @property
+    def label(self) -> str:
+        return "+".join(r for r in self.rules if r in ("channel-breakaway", "sample-novelty")) or "none"
+
+
+def local_rules(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: MonitorSettings, *,
+                event_idx: Sequence[int | None] | None = None, rows: Sequence[int] | None = None,
+                novelty_cache: dict | None = None) -> LocalRules:
+    """Calibrate the local online rules (channel break-away, sample novelty) that ``settings.online_rules`` names
+    on the library executions ``rows`` of ``refs`` (all when None; un-normalised representations), and, with
+    ``online_choose_rules``, keep the option -- one rule or both -- that the leave-one-out over the library
+    says detects most failures at or before their event within the false-alarm budget (ties: fewer false alarms,
+    then fewer rules, break-away first). ``novelty_cache`` keeps the novelty distances of the whole ``refs``
+    between calls on subsets (a benchmark's folds); give the grid a fixed ``scale`` then, so that every subset
+    scales as the whole does."""
     labels = np.asarray(list(labels), dtype=object)
-    ok = labels == settings.success_label
+    rows = np.arange(len(refs)) if rows is None else np.asarray(list(rows), dtype=int)
+    ok = labels[rows] == settings.success_label
     ev = list(event_idx) if event_idx is not None else [None] * len(refs)
-    succ = [refs[m] for m in range(len(refs)) if ok[m]]
-    fail = [refs[m] for m in range(len(refs)) if not ok[m]]
-    fev = [ev[m] for m in range(len(refs)) if not ok[m]]
-    return select_breakaway(succ, fail, fev, grid=settings.breakaway_grid(), log1p_channels=settings.log1p_channels,
-                            budget=settings.online_breakaway_budget, min_limit=settings.online_breakaway_min_limit,
-                            margin=settings.online_breakaway_margin)
+    rules = tuple(settings.online_rules)
+    local = [r for r in rules if r in ("channel-breakaway", "sample-novelty")]
+    choose = settings.online_choose_rules and len(local) == 2
+    if choose and int(ok.sum()) * settings.online_choice_budget < 1.0 - 1e-9:
+        # Too few successes to measure the choice's false alarms against its budget: the first local rule alone.
+        rules = tuple(r for r in rules if r not in local[1:])
+        choose = False
+    ba = nov = None
+    flags: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if "channel-breakaway" in rules:
+        succ = [refs[m] for m, k in zip(rows, ok) if k]
+        fail = [refs[m] for m, k in zip(rows, ok) if not k]
+        fev = [ev[m] for m, k in zip(rows, ok) if not k]
+        ba, sf, fd = select_breakaway(succ, fail, fev, grid=settings.breakaway_grid(),
+                                      log1p_channels=settings.log1p_channels, budget=settings.online_breakaway_budget,
+                                      min_limit=settings.online_breakaway_min_limit,
+                                      margin=settings.online_breakaway_margin, with_flags=True)
+        flags["channel-breakaway"] = (sf, fd)
+    if "sample-novelty" in rules:
+        nov, sf, fd = select_novelty(refs, labels == settings.success_label, ev, grid=settings.online_novelty_grid,
+                                     budget=settings.online_novelty_budget, margin=settings.online_novelty_margin,
+                                     safety=settings.online_novelty_safety,
+                                     rows=rows, cache=novelty_cache)
+        flags["sample-novelty"] = (sf, fd)
+    if not choose:
+        return LocalRules(rules, ba, nov)
+    allow = int(np.floor(settings.online_choice_budget * int(ok.sum()) + 1e-9))
+    options = [("channel-breakaway",), ("sample-novelty",), ("channel-breakaway", "sample-novelty")]
+    best, report = None, []
+    for oi, opt in enumerate(options):
+        sf = np.any([flags[r][0] for r in opt], axis=0)
+        fd = np.any([flags[r][1] for r in opt], axis=0)
+        fa, det = int(sf.sum()), int(fd.sum())
+        report.append({"rules": "+".join(opt), "inner_detected": det, "inner_failures": len(fd),
+                       "inner_false_alarms": fa, "inner_successes": len(sf)})
+        key = (fa <= allow, det if fa <= allow else -fa, -fa, -len(opt), -oi)
+        if best is None or key > best[0]:
+            best = (key, opt)
+    keep = best[1]
+    kept = tuple(r for r in rules if r not in flags or r in keep)
+    return LocalRules(kept, ba if "channel-breakaway" in keep else None, nov if "sample-novelty" in keep else None,
+                      tuple(report))
 
 
 def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
@@ -217,10 +291,11 @@ class Monitor:
                 c = stream_all.push(x[i])
                 c[row] = np.inf  # leave itself out
                 dS[row, i] = c.min()
+        loc = local_rules(refs, labels, settings, event_idx=event_idx)
         return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
                                 persist=settings.online_persist, vote_k=settings.online_vote_k,
-                                vote_need=settings.online_vote_need, rules=settings.online_rules,
-                                breakaway=breakaway_calibration(refs, labels, settings, event_idx=event_idx))
+                                vote_need=settings.online_vote_need, rules=loc.rules, breakaway=loc.breakaway,
+                                novelty=loc.novelty)
 
     @classmethod
     def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":

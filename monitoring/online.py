@@ -38,6 +38,7 @@ import numpy as np
 from .classifier import NearestMatch
 from .dtw import Normaliser, check_series, check_times
 from .errors import EmptyLibraryError, SeriesError
+from .novelty import NoveltyCalibration
 
 __all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict",
            "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "BreakawayFeatures", "calibrate_breakaway",
@@ -45,9 +46,10 @@ __all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_onl
 
 #: ``unlike-success``: open-end cost to the nearest success above the calibrated curve; ``failed-neighbours``:
 #: the nearest references are failures that had already failed; ``channel-breakaway``: one channel changes more
-#: than any success's did at that time.
-OnlineRule = Literal["unlike-success", "failed-neighbours", "channel-breakaway"]
-ONLINE_RULES: tuple[str, ...] = ("unlike-success", "failed-neighbours", "channel-breakaway")
+#: than any success's did at that time; ``sample-novelty``: the sample with its recent change is farther from every
+#: success's samples near that time than successes are from each other (:mod:`monitoring.novelty`).
+OnlineRule = Literal["unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty"]
+ONLINE_RULES: tuple[str, ...] = ("unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty")
 
 
 def _pad(refs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +112,8 @@ def open_end_costs(query: np.ndarray, refs: Sequence[np.ndarray], *, window: int
 @dataclass(frozen=True)
 class OnlineCalibration:
     """tau : (L,) float64 threshold on ``D_S`` per decimated sample index (last value holds beyond L);
-    rules : the active rules; breakaway : the channel break-away calibration (needed when that rule is active)."""
+    rules : the active rules; breakaway : the channel break-away calibration (needed when that rule is active);
+    novelty : the sample-novelty calibration (likewise)."""
 
     tau: np.ndarray
     quantile: float
@@ -120,6 +123,7 @@ class OnlineCalibration:
     vote_need: int = 2
     rules: tuple[str, ...] = ("unlike-success", "failed-neighbours")
     breakaway: "BreakawayCalibration | None" = None
+    novelty: "NoveltyCalibration | None" = None
 
     def __post_init__(self):
         bad = [r for r in self.rules if r not in ONLINE_RULES]
@@ -127,6 +131,8 @@ class OnlineCalibration:
             raise ValueError(f"unknown online rule(s) {bad}; known: {list(ONLINE_RULES)}")
         if "channel-breakaway" in self.rules and self.breakaway is None:
             raise ValueError("the channel-breakaway rule needs a BreakawayCalibration (calibrate_breakaway)")
+        if "sample-novelty" in self.rules and self.novelty is None:
+            raise ValueError("the sample-novelty rule needs a NoveltyCalibration (monitoring.novelty.select_novelty)")
 
     def at(self, i: int) -> float:
         return float(self.tau[min(i, len(self.tau) - 1)])
@@ -434,7 +440,7 @@ def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None
 def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarray],
                      failure_events: Sequence[int | None], *, grid: Sequence[BreakawayFeatures],
                      log1p_channels: Sequence[int] = (), budget: float = 0.02, min_limit: float = 0.25,
-                     margin: float = 1.0) -> BreakawayCalibration:
+                     margin: float = 1.0, with_flags: bool = False):
     """Choose the break-away features and factor by leave-one-out over the given executions, and calibrate.
 
     success, failures : representations (L, C) of the library's successful and failed executions (un-normalised);
@@ -452,7 +458,9 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
       open above), a margin on both sides.
 
     The candidate with the most inner detections wins; ties go to fewer inner false alarms, then to the earlier
-    candidate in ``grid``. Nothing outside the given executions is used.
+    candidate in ``grid``. Nothing outside the given executions is used. With ``with_flags``, returns
+    ``(calibration, success_flagged, failure_detected)``: the chosen candidate's inner leave-one-out flags per
+    given success (critical factor times ``margin`` above the factor) and per failure.
     """
     if not grid:
         raise ValueError("select_breakaway needs at least one candidate in grid")
@@ -476,14 +484,16 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
         lo_ = min(lo_, up)
         factor = float(np.sqrt(lo_ * up)) if np.isfinite(up) else 1.5 * lo_
         fa = int(np.sum(crit > factor))
+        flags = (crit > factor, g > factor)
         rep = {"features": feats.label(), "inner_detected": det, "inner_failures": len(failures),
                "inner_false_alarms": fa, "inner_successes": len(success), "factor": factor}
         report.append(rep)
         key = (det, -fa, -ci)
         if best is None or key > best[0]:
-            best = (key, fit, feats, factor)
-    _, fit, feats, factor = best
-    return _calibration(fit, feats, factor, budget, tuple(report))
+            best = (key, fit, feats, factor, flags)
+    _, fit, feats, factor, flags = best
+    cal = _calibration(fit, feats, factor, budget, tuple(report))
+    return (cal, *flags) if with_flags else cal
 
 
 def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -506,10 +516,12 @@ def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.
 def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: float = 1.2, persist: int = 2,
                      min_count: int = 3, vote_k: int = 3, vote_need: int = 2,
                      rules: Sequence[str] = ("unlike-success", "failed-neighbours"),
-                     breakaway: BreakawayCalibration | None = None) -> OnlineCalibration:
+                     breakaway: BreakawayCalibration | None = None,
+                     novelty: "NoveltyCalibration | None" = None) -> OnlineCalibration:
     """Threshold curve from the leave-one-out ``D_S`` curves of successful executions, ``(S, L)`` with NaN past
     each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds.
-    ``rules`` and ``breakaway`` (from :func:`calibrate_breakaway`) are carried into the calibration."""
+    ``rules``, ``breakaway`` (from :func:`calibrate_breakaway`) and ``novelty`` (from
+    :func:`monitoring.novelty.select_novelty`) are carried into the calibration."""
     if len(dS_success) == 0:
         raise EmptyLibraryError("online calibration needs successful executions in the library")
     L = dS_success.shape[1]
@@ -526,27 +538,31 @@ def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: 
         last = tau[i]
     tau = np.where(np.isnan(tau), np.inf, tau)
     tau = np.maximum.accumulate(tau)
-    return OnlineCalibration(tau, quantile, margin, persist, vote_k, vote_need, tuple(rules), breakaway)
+    return OnlineCalibration(tau, quantile, margin, persist, vote_k, vote_need, tuple(rules), breakaway, novelty)
 
 
-def rule_hit(cal: OnlineCalibration, i: int, dS: float, vote: bool, breakaway: bool) -> bool:
+def rule_hit(cal: OnlineCalibration, i: int, dS: float, vote: bool, breakaway: bool, novel: bool = False) -> bool:
     """Whether any active rule holds at decimated sample ``i``: ``dS`` the cost to the nearest success, ``vote``
-    the already-failed-neighbours test, ``breakaway`` the channel test (each computed by the caller)."""
+    the already-failed-neighbours test, ``breakaway`` the channel test, ``novel`` the sample-novelty test (each
+    computed by the caller)."""
     return (("unlike-success" in cal.rules and dS > cal.at(i))
             or ("failed-neighbours" in cal.rules and vote)
-            or ("channel-breakaway" in cal.rules and breakaway))
+            or ("channel-breakaway" in cal.rules and breakaway)
+            or ("sample-novelty" in cal.rules and novel))
 
 
 def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None = None,
-               breakaway: np.ndarray | None = None) -> int | None:
+               breakaway: np.ndarray | None = None, novel: np.ndarray | None = None) -> int | None:
     """Index of the first decimated sample at which a rule flags (``persist`` in a row). ``dS`` (L,) costs to
     the nearest successful reference; ``vote`` (L,) bool, the already-failed-neighbours rule per sample;
-    ``breakaway`` (L,) bool, the channel break-away rule per sample (:meth:`BreakawayCalibration.hits`)."""
+    ``breakaway`` (L,) bool, the channel break-away rule per sample (:meth:`BreakawayCalibration.hits`);
+    ``novel`` (L,) bool, the sample-novelty rule per sample (:meth:`NoveltyCalibration.hits`)."""
     run = 0
     for i, v in enumerate(dS):
         if np.isnan(v):
             break
-        hit = rule_hit(cal, i, v, vote is not None and bool(vote[i]), breakaway is not None and bool(breakaway[i]))
+        hit = rule_hit(cal, i, v, vote is not None and bool(vote[i]), breakaway is not None and bool(breakaway[i]),
+                       novel is not None and bool(novel[i]))
         run = run + 1 if hit else 0
         if run >= cal.persist:
             return i
@@ -653,6 +669,8 @@ class OnlineMonitor:
         # The last ``lag + 1`` decimated (un-normalised) representation samples, for the break-away features.
         ba = calibration.breakaway if "channel-breakaway" in calibration.rules else None
         self.breakaway = ba
+        self.novelty = calibration.novelty if "sample-novelty" in calibration.rules else None
+        self._keep = 1 + max(ba.lag if ba is not None else 0, self.novelty.max_lag if self.novelty is not None else 0)
         self._recent: list[np.ndarray] = []
 
     def update(self, t, q) -> OnlineVerdict:
@@ -676,15 +694,18 @@ class OnlineMonitor:
                 cal = self.calibration
                 vote = ("failed-neighbours" in cal.rules
                         and failed_vote(self.costs, self.event_times, float(ti) - self.t0, cal.vote_k, cal.vote_need))
-                broke = False
+                broke = novel = False
+                # The local rules work on the un-normalised representation over its last few decimated samples
+                # (break-away is invariant to a per-channel affine normalisation; novelty has its own scale).
+                self._recent.append(xr)
+                del self._recent[: -self._keep]
                 if self.breakaway is not None:
-                    # The rule works on the un-normalised representation (it is invariant to a per-channel
-                    # affine normalisation), over the last max_lag + 1 decimated samples.
-                    self._recent.append(xr)
-                    del self._recent[: -(self.breakaway.lag + 1)]
-                    d = self.breakaway.features.change_now(self._recent, self.log1p_channels)
+                    d = self.breakaway.features.change_now(self._recent[-(self.breakaway.lag + 1):],
+                                                           self.log1p_channels)
                     broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
-                hit = rule_hit(cal, i, self.dS, vote, broke)
+                if self.novelty is not None:
+                    novel = self.novelty.distance_now(self._recent[-(self.novelty.max_lag + 1):], i) > self.novelty.limit
+                hit = rule_hit(cal, i, self.dS, vote, broke, novel)
                 self.run = self.run + 1 if hit else 0
                 if self.flagged_at is None and self.run >= self.calibration.persist:
                     self.flagged_at = float(ti)

@@ -133,13 +133,13 @@ def test_benchmark_selection_equals_the_product_fitted_on_the_others():
     lengths = np.array([len(r) for r in R])
     chosen: list = []
     flags = _online_loo(None, y == "success", lengths, s, [t] * len(X), ev, R, chosen)
-    assert {c[0] for c in chosen} == {LAG20.label()}
+    assert {c[1] for c in chosen} == {LAG20.label()}
     for e in range(len(X)):
         keep = [m for m in range(len(X)) if m != e]
         mon = Monitor.fit([X[m] for m in keep], y[keep], settings=s, event_times=[ev[m] for m in keep],
                           times=[t] * len(keep))
-        assert mon.online_calibration.breakaway.features.label() == chosen[e][0]
-        assert mon.online_calibration.breakaway.factor == pytest.approx(chosen[e][1], rel=1e-12)
+        assert mon.online_calibration.breakaway.features.label() == chosen[e][1]
+        assert mon.online_calibration.breakaway.factor == pytest.approx(chosen[e][2], rel=1e-12)
         v = mon.stream().update(t, X[e])
         want = None if flags[e] is None else float(t[flags[e]])
         assert v.flagged_at_s == want, (e, v.flagged_at_s, want)
