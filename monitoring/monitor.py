@@ -63,6 +63,8 @@ class MonitorSettings:
     online_novelty_grid: tuple[NoveltyFeatures, ...] = (NoveltyFeatures(),)
     online_novelty_budget: float = 0.02
     online_novelty_margin: float = 1.2
+    #: The library successes' critical factors are multiplied by this before the novelty budget is applied (as
+    #: the break-away margin; 1.5 cost skill 4 five detections, docs/monitoring.md).
     online_novelty_safety: float = 1.0
     #: With both local rules (channel-breakaway, sample-novelty) in ``online_rules``: the library keeps one of
     #: them or both, whichever detects most of its failures at or before their event in the leave-one-out while

@@ -24,6 +24,9 @@ does not raise it):
   variation and by the cost already accumulated; the change ``x_c(i) - x_c(i - lag)`` is local in time and
   level-free. Its limit per channel is calibrated by leave-one-out over the successful executions, times a
   factor chosen by an inner leave-one-out against a false-alarm budget (see :func:`calibrate_breakaway`).
+* *a sample is new* (:mod:`monitoring.novelty`): the current sample's levels and recent changes, taken together,
+  are farther from every success's samples near the same time than the successes are from each other. It sees
+  a combination of channels that no success showed while each channel stays inside its own range.
 
 ``rules`` (in :class:`OnlineCalibration`) selects which rules are active.
 """
