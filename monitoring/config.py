@@ -2,7 +2,7 @@
 
 from typing import Literal
 
-OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway"]
+OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty"]
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -28,6 +28,8 @@ class NoveltyCandidateConfig(BaseModel):
                                   "samples, each >= 1).")
     band: int = Field(10, ge=0, description="Success samples within this many decimated samples count as the same "
                       "time.")
+    local: int | None = Field(None, ge=0, description="A limit per sample from the successes' distances within "
+                              "this many samples (omitted: one limit for the whole motion).")
 
 
 class MonitorSettingsConfig(BaseModel):

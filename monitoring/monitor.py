@@ -93,7 +93,7 @@ class MonitorSettings:
                                                                  int(c.band))
                                                for c in cfg.online_breakaway_grid),
                    online_novelty_grid=tuple(NoveltyFeatures(None if c.channels is None else tuple(c.channels),
-                                                             tuple(c.lags), int(c.band))
+                                                             tuple(c.lags), int(c.band), local=c.local)
                                              for c in cfg.online_novelty_grid) or (NoveltyFeatures(),),
                    online_novelty_budget=cfg.online_novelty_budget, online_novelty_margin=cfg.online_novelty_margin,
                    online_choose_rules=cfg.online_choose_rules, online_choice_budget=cfg.online_choice_budget)

@@ -47,6 +47,9 @@ class NoveltyFeatures:
     lags: tuple[int, ...] = (1,)
     band: int = 10
     scale: tuple[float, ...] | None = field(default=None, compare=False)
+    #: None: one limit for the whole motion; w: a limit per sample, from the successes' distances within +-w
+    #: samples of it (a success that has ended holds its last value).
+    local: int | None = None
 
     def __post_init__(self):
         if self.channels is not None and (len(self.channels) == 0 or min(self.channels) < 0):
@@ -55,6 +58,8 @@ class NoveltyFeatures:
             raise ValueError(f"novelty lags must be >= 1 samples, got {self.lags}")
         if int(self.band) < 0:
             raise ValueError(f"novelty band must be >= 0 samples, got {self.band}")
+        if self.local is not None and int(self.local) < 0:
+            raise ValueError(f"novelty local window must be >= 0 samples, got {self.local}")
         if self.scale is not None and not all(np.isfinite(self.scale)) or (self.scale is not None
                                                                            and min(self.scale) <= 0):
             raise ValueError("novelty scale must be positive and finite")
@@ -65,11 +70,12 @@ class NoveltyFeatures:
 
     def label(self) -> str:
         ch = "all" if self.channels is None else ",".join(map(str, self.channels))
-        return f"channels {ch} level+" + "+".join(f"lag{lag}" for lag in self.lags) + f" band{self.band}"
+        loc = "" if self.local is None else f" local{self.local}"
+        return f"channels {ch} level+" + "+".join(f"lag{lag}" for lag in self.lags) + f" band{self.band}" + loc
 
     def with_scale(self, scale: np.ndarray | None) -> "NoveltyFeatures":
         return NoveltyFeatures(self.channels, self.lags, self.band,
-                               None if scale is None else tuple(float(v) for v in scale))
+                               None if scale is None else tuple(float(v) for v in scale), self.local)
 
     def raw(self, x: np.ndarray) -> np.ndarray:
         """Un-scaled feature series ``(L, F)`` of one representation ``x`` (L, C)."""
@@ -138,12 +144,13 @@ def nearest_curve(f: np.ndarray, refs: np.ndarray, lengths: np.ndarray, band: in
 @dataclass(frozen=True)
 class NoveltyCalibration:
     """The fitted sample-novelty rule: ``refs`` (S, Lmax, F) the successes' scaled feature series (padded),
-    ``lengths`` (S,), ``limit`` the distance above which a sample is novel, ``features`` (with the scale),
-    ``margin``, ``budget``, and ``selection`` (what the leave-one-out measured per candidate)."""
+    ``lengths`` (S,), ``limit`` (L,) the distance above which a sample is novel, per decimated sample (the last
+    value holds beyond; one value for a limit over the whole motion), ``features`` (with the scale), ``margin``
+    (the factor applied), ``budget``, and ``selection`` (what the leave-one-out measured per candidate)."""
 
     refs: np.ndarray
     lengths: np.ndarray
-    limit: float
+    limit: np.ndarray
     features: NoveltyFeatures
     margin: float
     budget: float
@@ -157,9 +164,13 @@ class NoveltyCalibration:
         """(L,) the distance of every sample of a representation ``x`` (L, C) to the nearest success sample."""
         return nearest_curve(self.features.features(x), self.refs, self.lengths, self.features.band).min(axis=0)
 
+    def limit_at(self, i: int) -> float:
+        return float(self.limit[min(int(i), len(self.limit) - 1)])
+
     def hits(self, x: np.ndarray) -> np.ndarray:
         """(L,) bool: the rule per sample of a whole representation."""
-        return self.distances(x) > self.limit
+        d = self.distances(x)
+        return d > self.limit[np.minimum(np.arange(len(d)), len(self.limit) - 1)]
 
     def distance_now(self, recent: Sequence[np.ndarray], i: int) -> float:
         """The distance at decimated sample ``i`` from the last ``max_lag + 1`` representation samples (oldest
@@ -236,14 +247,26 @@ class NoveltyDistances:
         not_p = np.where(np.arange(S)[None, :] == top_id[:, None], srt[:, 1:2], srt[:, :1])  # (S, S): k, p
         score_wo = np.maximum(not_p, G2)  # score_wo[k, p]: success k against the successes other than k and p
 
-        def base(scores: np.ndarray) -> float:
-            allow = int(np.floor(budget * len(scores) + 1e-9))
-            s = np.sort(scores)[::-1]
-            return float(s[min(allow, len(s) - 1)])
+        def base(scores: np.ndarray) -> np.ndarray:
+            """Per column (one column: the whole motion), the score at the budget's rank (0-based ``allow``)."""
+            allow = min(int(np.floor(budget * len(scores) + 1e-9)), len(scores) - 1)
+            return np.maximum(-np.partition(-scores, allow, axis=0)[allow], 1e-12)
 
-        b_all = base(score)
-        # Each success's critical factor: the rule fitted on the other successes flags it below this factor.
-        crit = np.array([score[p] / max(base(score_wo[np.arange(S) != p, p]), 1e-12) for p in range(S)]) * safety
+        W = self.features.local
+        n = self.lengths[srows]
+        if W is None:
+            b_all = base(score[:, None])  # (1,)
+            # Each success's critical factor: the rule fitted on the other successes flags it below this factor.
+            crit = np.array([score[p] / base(score_wo[np.arange(S) != p, p][:, None])[0] for p in range(S)])
+        else:
+            b_all = base(_local_scores(m1, n, int(W)))  # (L,)
+            crit = np.empty(S)
+            for p in range(S):
+                keep = np.arange(S) != p
+                mod = np.where(id1[keep] == p, m2[keep], m1[keep])  # the others' curves without p
+                bp = base(_local_scores(mod, n[keep], int(W)))
+                crit[p] = float(np.max(m1[p, : n[p]] / bp[: n[p]]))
+        crit = crit * safety
         allow = int(np.floor(budget * S + 1e-9))
         srt_c = np.sort(crit)[::-1]
         factor = max(float(margin), float(srt_c[allow]) if allow < S else 0.0)
@@ -256,13 +279,23 @@ class NoveltyDistances:
             d = self.C[m][cols].min(axis=0)[: self.lengths[m]]
             if e is not None:
                 d = d[: max(int(e) + 1, 0)]
-            f_det[g] = bool(len(d)) and bool(np.max(d) > limit)
-        cal = NoveltyCalibration(self.refs[cols], self.ref_lengths[cols], float(limit), self.features, float(factor),
+            f_det[g] = bool(len(d)) and bool(np.any(d > limit[np.minimum(np.arange(len(d)), len(limit) - 1)]))
+        cal = NoveltyCalibration(self.refs[cols], self.ref_lengths[cols], limit, self.features, float(factor),
                                  float(budget))
         rep = {"features": self.features.label(), "inner_detected": int(f_det.sum()), "inner_failures": len(frows),
-               "inner_false_alarms": int(s_flag.sum()), "inner_successes": S, "base": b_all, "factor": float(factor),
-               "limit": float(limit)}
+               "inner_false_alarms": int(s_flag.sum()), "inner_successes": S, "base": float(np.max(b_all)),
+               "factor": float(factor), "limit": float(np.max(limit))}
         return cal, s_flag, f_det, rep
+
+
+def _local_scores(m: np.ndarray, n: np.ndarray, w: int) -> np.ndarray:
+    """Per success (row) and sample, its largest distance within +-w samples (rows valid up to ``n``, -inf
+    beyond); past a success's end its last value holds. Returns (K, L)."""
+    from scipy.ndimage import maximum_filter1d
+
+    mx = maximum_filter1d(m, 2 * w + 1, axis=1, mode="nearest")
+    idx = np.minimum(np.arange(m.shape[1])[None, :], n[:, None] - 1)
+    return np.take_along_axis(mx, idx, axis=1)
 
 
 def select_novelty(series: Sequence[np.ndarray], is_success: np.ndarray, events: Sequence[int | None], *,

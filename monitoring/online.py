@@ -707,7 +707,8 @@ class OnlineMonitor:
                                                            self.log1p_channels)
                     broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
                 if self.novelty is not None:
-                    novel = self.novelty.distance_now(self._recent[-(self.novelty.max_lag + 1):], i) > self.novelty.limit
+                    novel = (self.novelty.distance_now(self._recent[-(self.novelty.max_lag + 1):], i)
+                             > self.novelty.limit_at(i))
                 hit = rule_hit(cal, i, self.dS, vote, broke, novel)
                 self.run = self.run + 1 if hit else 0
                 if self.flagged_at is None and self.run >= self.calibration.persist:

@@ -77,12 +77,12 @@ def test_the_channel_breakaway_rule_misses_what_novelty_sees_and_the_choice_keep
     assert loc2.rules == ("channel-breakaway",) and loc2.novelty is None and loc2.breakaway is not None
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_fast_leave_one_out_flags_equal_the_rule_refitted_without_each_execution(seed):
+@pytest.mark.parametrize("seed,local", [(0, None), (1, None), (2, 4)])
+def test_fast_leave_one_out_flags_equal_the_rule_refitted_without_each_execution(seed, local):
     t, X, y, ev = coupled_library(np.random.default_rng(seed), n=28)
     R = [represent(x, NOV) for x in X]
     ok = y == "success"
-    feats = NoveltyFeatures(None, (1,), 5)
+    feats = NoveltyFeatures(None, (1,), 5, local=local)
     feats = feats.with_scale(novelty_scale(feats, [R[m] for m in np.where(ok)[0]]))
     evi = _event_idx(t, y, ev)
     dist = NoveltyDistances(R, ok, feats)
@@ -93,8 +93,12 @@ def test_fast_leave_one_out_flags_equal_the_rule_refitted_without_each_execution
     # them exceeds the library's factor times the refitted rule's base score (its critical factor exceeds it).
     for a, p in enumerate(succ):
         others = rows[rows != p]
-        c_p, _, _, rep = dist.calibrate(others, [evi[m] for m in others], budget=0.05, margin=1.0)
-        assert (c_p.distances(R[p]).max() > cal.margin * rep["base"]) == s_flag[a], p
+        c_p, _, _, _ = dist.calibrate(others, [evi[m] for m in others], budget=0.05, margin=1.0)
+        base_p = c_p.limit / c_p.margin  # the refitted rule's base score (per sample when local)
+        d = c_p.distances(R[p])
+        assert np.any(d > cal.margin * base_p[np.minimum(np.arange(len(d)), len(base_p) - 1)]) == s_flag[a], p
+    if local is not None:
+        assert len(cal.limit) > 1 and np.ptp(cal.limit) > 0  # a limit that does vary over the motion
     for g, m in enumerate(np.where(~ok)[0]):
         hit = cal.hits(R[m])[: evi[m] + 1]
         assert hit.any() == f_det[g], m
@@ -133,6 +137,8 @@ def test_benchmark_novelty_flags_equal_the_product_fitted_on_the_others():
 def test_bad_novelty_settings_give_clear_errors():
     with pytest.raises(ValueError, match="lags must be >= 1"):
         NoveltyFeatures(None, (0,), 5)
+    with pytest.raises(ValueError, match="local window must be >= 0"):
+        NoveltyFeatures(None, (1,), 5, local=-2)
     with pytest.raises(ValueError, match="band must be >= 0"):
         NoveltyFeatures(None, (1,), -1)
     with pytest.raises(ValueError, match="non-empty list of channel indices"):
@@ -148,3 +154,21 @@ def test_bad_novelty_settings_give_clear_errors():
     t, X, y, ev = coupled_library(np.random.default_rng(3), n=8)
     with pytest.raises(Exception, match="at least 3 successful"):
         Monitor.fit([X[m] for m in (0, 1, 2)], y[[0, 1, 2]], settings=NOV, event_times=[ev[m] for m in (0, 1, 2)])
+
+
+def test_the_config_section_sets_the_novelty_rule_and_rejects_unknown_keys():
+    from pydantic import ValidationError
+
+    from monitoring.config import MonitorSettingsConfig
+
+    cfg = MonitorSettingsConfig(online_rules=("channel-breakaway", "sample-novelty"), online_choose_rules=True,
+                                online_novelty_grid=[{"channels": [0, 1], "lags": [1, 2], "band": 4},
+                                                     {"local": 6}], online_novelty_margin=1.5)
+    s = MonitorSettings.from_config(cfg)
+    assert s.online_novelty_grid == (NoveltyFeatures((0, 1), (1, 2), 4), NoveltyFeatures(None, (1,), 10, local=6))
+    assert s.online_choose_rules and s.online_novelty_margin == 1.5
+    assert MonitorSettings.from_config(MonitorSettingsConfig()).online_novelty_grid == (NoveltyFeatures(),)
+    with pytest.raises(ValidationError, match="chanels"):
+        MonitorSettingsConfig(online_novelty_grid=[{"chanels": [0]}])
+    with pytest.raises(ValidationError, match="online_novelty_margin"):
+        MonitorSettingsConfig(online_novelty_margin=0.5)
