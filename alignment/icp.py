@@ -258,6 +258,7 @@ def scene_to_model_icp(
     tol_rad: float = 1e-6,
     damping: float = 1e-6,
     closest=None,
+    closest_occlusion: bool = False,
 ) -> IcpOutcome:
     """Scene-to-model point-to-plane ICP: every scene point near the object is paired with its nearest point on
     the template's outer surface, residual ``r = n_m . (R^T (s - t) - m)`` with the model's exact normal, Tukey
@@ -283,7 +284,7 @@ def scene_to_model_icp(
     for it in range(1, max_iterations + 1):
         s = (scene_cam - t) @ R  # object frame: R^T (s - t)
         if closest is not None:
-            ok, m, n = closest.pairs(s, max_corr_m)
+            ok, m, n = closest.pairs(s, max_corr_m, origin=(-t) @ R if closest_occlusion else None)
             if ok.sum() < 6:
                 break
             s = s[ok]

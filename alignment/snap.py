@@ -69,10 +69,13 @@ class SnapParams:
     model_max_points: int = 4000  # ... thinned evenly to at most this many
     model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
     # the chosen pose's last iterations pair exactly with the template's faces (alignment.surface.ClosestOnMesh;
-    # mesh templates only): from the true pose (bench align --ceiling, seed 0), 280 of 300 scenes then end
-    # under the criterion against 274 with sample pairing only
+    # mesh templates only), a scene point that the template would hide from the camera with the hiding face
+    # along its ray (exact_occlusion), on up to exact_points scene points: from the true pose (bench align
+    # --ceiling) 292 / 285 of 300 scenes end under the criterion on seeds 0 / 1, against 280 / 281 with closest
+    # points on 4000 and 274 with sample pairing only (docs/alignment.md, Decisions)
     exact_iters: int = 3
-    exact_points: int = 4000
+    exact_occlusion: bool = True
+    exact_points: int = 8000
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -350,7 +353,8 @@ class _Context:
             return T
         kernel = self.params.model_stages[-1][0]
         out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T, max_corr_m=kernel, kernel_m=kernel,
-                                 max_iterations=self.params.exact_iters, closest=surf.closest)
+                                 max_iterations=self.params.exact_iters, closest=surf.closest,
+                                 closest_occlusion=self.params.exact_occlusion)
         self.iterations += out.iterations
         return out.T_cam_obj
 

@@ -105,16 +105,31 @@ class ClosestOnMesh:
         self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
                                   o3d.core.Tensor(np.asarray(faces, np.uint32)))
 
-    def pairs(self, x: np.ndarray, max_dist_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pairs(self, x: np.ndarray, max_dist_m: float, origin: np.ndarray | None = None,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For (N, 3) points ``x``: (ok (N,) bool: a surface point within ``max_dist_m``, closest points (K, 3),
-        unit normals (K, 3)) for the K points that have one, float64."""
+        unit normals (K, 3)) for the K points that have one, float64. ``origin`` (3,): the camera, same frame;
+        a point that the triangles hide from it (its ray to the camera hits them within ``max_dist_m``) pairs
+        with that hit instead: seen at all, it must lie on the surface that hides it, displaced along its ray."""
         import open3d as o3d
 
-        ans = self._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(x, dtype=np.float32)))
+        xf = np.ascontiguousarray(x, dtype=np.float32)
+        ans = self._scene.compute_closest_points(o3d.core.Tensor(xf))
         m = ans["points"].numpy().astype(np.float64)
+        nn = ans["primitive_normals"].numpy().astype(np.float64)
+        if origin is not None and len(x):
+            u = np.asarray(origin, dtype=np.float64)[None, :] - x
+            u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+            rays = np.concatenate([x + 1e-5 * u, u], axis=1).astype(np.float32)
+            hit = self._scene.cast_rays(o3d.core.Tensor(rays))
+            th = hit["t_hit"].numpy().astype(np.float64) + 1e-5
+            occ = th <= max_dist_m
+            if occ.any():
+                m[occ] = x[occ] + th[occ, None] * u[occ]
+                nn[occ] = hit["primitive_normals"].numpy()[occ].astype(np.float64)
         d = x - m
         ok = np.einsum("ij,ij->i", d, d) <= max_dist_m * max_dist_m
-        n = ans["primitive_normals"].numpy()[ok].astype(np.float64)
+        n = nn[ok]
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         return ok, m[ok], n
 

@@ -154,3 +154,53 @@ def test_exact_pairing_keeps_the_true_pose_where_sample_pairing_slides_at_a_crea
     e_samples = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T_true, **kw).T_cam_obj, T_true)
     assert e_exact.et_cm + e_exact.eq_deg < 0.005, e_exact
     assert e_samples.et_cm + e_samples.eq_deg > 5 * (e_exact.et_cm + e_exact.eq_deg), (e_samples, e_exact)
+
+
+def test_a_point_the_template_hides_pairs_with_the_hiding_face_along_its_ray():
+    """Depth noise pushes a top-face point near the crease 3 mm along its ray, below the top face and 1 mm from
+    the side face: the closest face is the side, but the camera could not have seen the side there through the
+    top. With the camera given, it pairs with the top face where its ray leaves the box."""
+    t = get_template("box")
+    s = outer_surface(t)
+    h = 0.5 * np.asarray(t.extents_m)
+    cam = np.array([0.0, 0.0, h[2] + 0.8])  # above the box, object frame
+    x = np.array([[h[0] - 0.001, 0.0, h[2] - 0.003],   # hidden: inside, near the top/+x crease
+                  [0.3 * h[0], 0.1 * h[1], h[2] + 0.002],  # in view, 2 mm above the top
+                  [h[0] + 0.002, 0.0, 0.0]])           # the +x side, which this camera does not see
+    ok0, m0, n0 = s.closest.pairs(x, 0.01)
+    np.testing.assert_allclose(np.abs(n0[0]), [1, 0, 0], atol=1e-6)  # closest: the side face
+    ok, m, n = s.closest.pairs(x, 0.01, origin=cam)
+    assert ok.all()
+    u = (cam - x[0]) / np.linalg.norm(cam - x[0])
+    np.testing.assert_allclose(m[0][2], h[2], atol=1e-6)  # on the top face ...
+    np.testing.assert_allclose(np.cross(m[0] - x[0], u), 0.0, atol=1e-9)  # ... along the camera ray
+    np.testing.assert_allclose(np.abs(n[0]), [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(m[1:], m0[1:], atol=1e-9)  # points not hidden keep their closest points
+    np.testing.assert_allclose(n[1:], n0[1:], atol=1e-9)
+
+
+def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_view():
+    """Exact points on the three faces a camera sees, and the snap started 2 mm / 0.5 deg off: with the camera
+    known, no point is hidden at the truth, so the pairing converges to it as closest points do. (Points on a
+    face the camera cannot see would be hidden, and paired with the face in front of them: such scenes do not
+    occur.)"""
+    t = get_template("box")
+    s = outer_surface(t)
+    h = 0.5 * np.asarray(t.extents_m)
+    cam = np.array([h[0] + 0.5, h[1] + 0.4, h[2] + 0.8])
+    g = np.linspace(-0.98, 0.98, 40)
+    z = np.linspace(-0.98, 0.98, 12) * h[2]
+    pts = np.vstack([np.array([[x * h[0], y * h[1], h[2]] for x in g for y in g]),
+                     np.array([[h[0], y * h[1], zz] for y in g for zz in z]),
+                     np.array([[x * h[0], h[1], zz] for x in g for zz in z])])
+    R = Transform.from_rotvec([0.4, -0.3, 0.2]).rotation
+    T_true = Transform(R, -R @ cam)  # the camera at the origin of its frame
+    scene = T_true.apply(pts)
+    ok, _, _ = s.closest.pairs(pts, 0.005, origin=cam)
+    assert ok.all()
+    start = Transform(Transform.from_rotvec([0.0, 0.0087, 0.0]).rotation @ R, T_true.translation + [0.002, 0, 0])
+    kw = dict(max_corr_m=0.01, kernel_m=0.01, max_iterations=30, closest=s.closest)
+    for occl in (False, True):
+        e = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, start, closest_occlusion=occl,
+                                          **kw).T_cam_obj, T_true)
+        assert e.et_cm + e.eq_deg < 1e-3, (occl, e)
