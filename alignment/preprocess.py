@@ -122,6 +122,7 @@ def remove_dominant_plane(
     min_area_m2: float = np.inf,
     voxel_m: float = 0.0,
     min_fraction: float = 0.15,
+    max_face_m: tuple[float, float] | None = None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Find the dominant plane (RANSAC) and return ``(keep_mask (N,), plane (4,) or None)``.
@@ -130,6 +131,10 @@ def remove_dominant_plane(
     template could be: its inliers spread over more than ``min_extent_m`` in both in-plane directions, or (for
     voxel-downsampled ``points`` of size ``voxel_m``) they cover more than ``min_area_m2``. A wall or a table is
     larger than the template, a face of the object itself is not (so a box's or a door's big face survives).
+    ``max_face_m`` (the template's two largest extents, smaller first): the plane is also larger than any face
+    of the template when its larger spread exceeds the larger extent, or its smaller spread the smaller one, by
+    10 %. (A wall seen 0.92 x 0.68 m around a 0.70 x 0.50 m door panel is not the panel; the test on the
+    largest extent alone kept it, and ICP from the true pose pulled the panel 2-5 units towards it.)
     Up to three planes are tried, largest first.
     """
     import open3d as o3d
@@ -156,7 +161,11 @@ def remove_dominant_plane(
         _, _, Vt = np.linalg.svd(c[:: max(1, len(c) // 2000)], full_matrices=False)
         proj = c @ Vt[:2].T
         spread = np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)
-        if np.min(spread) >= min_extent_m or len(inl) * voxel_m**2 >= min_area_m2:
+        big = np.min(spread) >= min_extent_m or len(inl) * voxel_m**2 >= min_area_m2
+        if max_face_m is not None:
+            lo_s, hi_s = np.sort(spread)
+            big = big or hi_s > 1.1 * max_face_m[1] or lo_s > 1.1 * max_face_m[0]
+        if big:
             break
         sub = np.delete(sub, np.asarray(sub_inl, dtype=np.int64), axis=0)
     else:
@@ -200,7 +209,7 @@ def prepare_scene(
         ext = np.sort(np.asarray(template_extents_m if template_extents_m is not None else [2 * template_radius_m] * 3))
         keep, plane = remove_dominant_plane(
             down, distance_m=plane_distance_m, min_extent_m=1.1 * ext[2], min_area_m2=2.0 * ext[1] * ext[2],
-            voxel_m=voxel_m, seed=seed,
+            voxel_m=voxel_m, max_face_m=(float(ext[1]), float(ext[2])), seed=seed,
         )
         if plane is not None:
             plane = plane / np.linalg.norm(plane[:3])

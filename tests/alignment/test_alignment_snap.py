@@ -198,3 +198,30 @@ def test_plane_removal_lands_nearby_ransac_planes_on_one_answer():
         assert np.array_equal(plane, out[0][0]) and np.array_equal(inl, out[0][1])
     plane = out[0][0]
     assert np.degrees(np.arccos(abs(plane[:3] @ n_true))) < 0.1 and abs(abs(plane[3]) - abs(d_true)) < 0.0005
+
+
+def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_is_not():
+    """A 0.70 x 0.50 m door panel 4 cm proud of a wall of which the crop sees 0.95 x 0.70 m: the wall's smaller
+    spread is below the panel's larger extent (the old test), but it exceeds the panel's face in both
+    directions, so it cannot be the panel. A plane the size of the panel's face is kept."""
+    from alignment.preprocess import remove_dominant_plane
+
+    rng = np.random.default_rng(3)
+
+    def grid(w, h, z, n):
+        xy = rng.uniform([-w / 2, -h / 2], [w / 2, h / 2], size=(n, 2))
+        return np.column_stack([xy, np.full(n, z) + rng.normal(scale=0.001, size=n)])
+
+    wall = grid(0.95, 0.70, 2.0, 6000)
+    wall = wall[~((np.abs(wall[:, 0]) < 0.35) & (np.abs(wall[:, 1]) < 0.25))]  # behind the panel: hidden
+    panel = grid(0.70, 0.50, 1.96, 3500)
+    kw = dict(distance_m=0.01, min_extent_m=1.1 * 0.70, min_area_m2=2.0 * 0.50 * 0.70, voxel_m=0.004)
+    pts = np.vstack([wall, panel])
+    keep, plane = remove_dominant_plane(pts, max_face_m=(0.50, 0.70), **kw)
+    assert plane is not None and abs(abs(plane[3]) - 2.0) < 0.005  # the wall, not the panel
+    assert keep[len(wall):].mean() > 0.99 and keep[: len(wall)].mean() < 0.05
+    keep_old, plane_old = remove_dominant_plane(pts, **kw)  # the largest extent alone cannot tell
+    assert plane_old is None and keep_old.all()
+    # The panel alone: its face is the template's own and stays, with or without the face test.
+    keep_p, plane_p = remove_dominant_plane(panel, max_face_m=(0.50, 0.70), **kw)
+    assert plane_p is None and keep_p.all()
