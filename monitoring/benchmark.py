@@ -30,7 +30,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 
 from .dtw import Normaliser, distance_matrix
-from .monitor import Monitor, MonitorSettings, event_index, local_rules, represent
+from .monitor import LocalRules, Monitor, MonitorSettings, event_index, local_rules, represent
 from .novelty import NoveltyFeatures, novelty_scale
 from .online import BreakawayFeatures, calibrate_online, first_flag, open_end_costs
 
@@ -160,9 +160,8 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
     M = len(lengths)
     breaks: list[np.ndarray | None] = [None] * M
     novel: list[np.ndarray | None] = [None] * M
-    locs: list = [None] * M
-    rules = tuple(s.online_rules)
-    if {"channel-breakaway", "sample-novelty"} & set(rules):
+    locs = [LocalRules(tuple(s.online_rules), None, None)] * M  # no local rule active
+    if {"channel-breakaway", "sample-novelty"} & set(s.online_rules):
         if R is None:
             raise ValueError("the local online rules need the representations R")
         labels = np.where(succ, s.success_label, s.outlier_label)
@@ -182,10 +181,8 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
     if T is None:  # no cost rule: the local rules alone
         out = []
         for e in range(M):
-            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist,
-                                   rules=locs[e].rules if locs[e] is not None else rules,
-                                   breakaway=locs[e].breakaway if locs[e] is not None else None,
-                                   novelty=locs[e].novelty if locs[e] is not None else None)
+            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist, rules=locs[e].rules,
+                                   breakaway=locs[e].breakaway, novelty=locs[e].novelty)
             out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e], novel[e]))
         return out
     L = T.shape[2]
@@ -216,12 +213,9 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
         dS = np.where(a1[rows] == e, b2[rows], b1[rows])
         dS = np.where(past[rows], np.nan, dS)
         dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
-        loc = locs[e]
         cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist,
-                               vote_k=s.online_vote_k, vote_need=s.online_vote_need,
-                               rules=loc.rules if loc is not None else rules,
-                               breakaway=loc.breakaway if loc is not None else None,
-                               novelty=loc.novelty if loc is not None else None)
+                               vote_k=s.online_vote_k, vote_need=s.online_vote_need, rules=locs[e].rules,
+                               breakaway=locs[e].breakaway, novelty=locs[e].novelty)
         mine = b1[e, : lengths[e]]  # already excludes e itself
         out.append(first_flag(mine, cal, votes[e], breaks[e], novel[e]))
     return out

@@ -22,6 +22,7 @@ from .errors import SeriesError
 __all__ = [
     "Normalisation",
     "check_series",
+    "pad_series",
     "resample",
     "Normaliser",
     "dtw_distance",
@@ -317,3 +318,13 @@ def _dtw_row(q: np.ndarray, others: list[np.ndarray], window: int | None, max_di
     if max_dist is not None:
         kw["max_dist"] = float(max_dist)
     return np.asarray(dtw_ndim.distance_matrix_fast([q] + list(others), **kw), dtype=np.float64)
+
+
+def pad_series(series: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack series ``(L_m, C)`` into one zero-padded ``(M, max L_m, C)`` float64 array; returns it and the
+    lengths ``(M,)``."""
+    L = np.array([len(s) for s in series])
+    P = np.zeros((len(series), int(L.max()), series[0].shape[1]))
+    for m, s in enumerate(series):
+        P[m, : len(s)] = s
+    return P, L

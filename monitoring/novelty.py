@@ -31,6 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .dtw import pad_series
 from .errors import EmptyLibraryError
 
 __all__ = ["NoveltyFeatures", "NoveltyCalibration", "NoveltyDistances", "select_novelty", "novelty_scale"]
@@ -60,8 +61,7 @@ class NoveltyFeatures:
             raise ValueError(f"novelty band must be >= 0 samples, got {self.band}")
         if self.local is not None and int(self.local) < 0:
             raise ValueError(f"novelty local window must be >= 0 samples, got {self.local}")
-        if self.scale is not None and not all(np.isfinite(self.scale)) or (self.scale is not None
-                                                                           and min(self.scale) <= 0):
+        if self.scale is not None and not (np.all(np.isfinite(self.scale)) and min(self.scale) > 0):
             raise ValueError("novelty scale must be positive and finite")
 
     @property
@@ -115,14 +115,6 @@ def _windows(lengths: np.ndarray, n: int, band: int) -> tuple[np.ndarray, np.nda
     j = c[:, :, None] + np.arange(-band, band + 1)[None, None, :]
     ok = (j >= 0) & (j < lengths[:, None, None])
     return np.clip(j, 0, None), ok
-
-
-def _pad(series: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    L = np.array([len(s) for s in series])
-    P = np.zeros((len(series), int(L.max()), series[0].shape[1]))
-    for m, s in enumerate(series):
-        P[m, : len(s)] = s
-    return P, L
 
 
 def nearest_curve(f: np.ndarray, refs: np.ndarray, lengths: np.ndarray, band: int) -> np.ndarray:
@@ -202,7 +194,7 @@ class NoveltyDistances:
             features = features.with_scale(novelty_scale(features, [series[m] for m in self.succ]))
         self.features = features
         self.f = [features.features(x) for x in series]
-        self.refs, self.ref_lengths = _pad([self.f[m] for m in self.succ])
+        self.refs, self.ref_lengths = pad_series([self.f[m] for m in self.succ])
         self.lengths = np.array([len(x) for x in self.f])
         L = int(self.lengths.max())
         self.C = np.full((len(self.f), len(self.succ), L), np.nan)
@@ -225,27 +217,15 @@ class NoveltyDistances:
         pos = {m: a for a, m in enumerate(self.succ)}
         cols = np.array([pos[m] for m in srows])
         S = len(srows)
-        Css = np.where(np.isnan(self.C[srows][:, cols]), -np.inf, self.C[srows][:, cols])  # (S, S, L); -inf past end
-        past = np.isneginf(Css[:, 0, :])
-        Cm = np.where(np.isneginf(Css), np.inf, Css)
+        Css = self.C[np.ix_(srows, cols)]  # (S, S, L), NaN past each success's end
+        past = np.isnan(Css[:, 0, :])
+        Cm = np.where(np.isnan(Css), np.inf, Css)
         o = np.argsort(Cm, axis=1, kind="stable")[:, :2]  # nearest two successes per (success, sample)
         m1 = np.take_along_axis(Cm, o[:, :1], axis=1)[:, 0]
         m2 = np.take_along_axis(Cm, o[:, 1:2], axis=1)[:, 0] if S > 2 else np.full_like(m1, np.inf)
         id1 = o[:, 0]
         m1 = np.where(past, -np.inf, m1)
         m2 = np.where(past, -np.inf, m2)
-        score = m1.max(axis=1)  # (S,) each success against the others
-        # score without p, for every p: max(max over samples whose nearest is not p of m1, max over those whose
-        # nearest is p of m2).
-        G1 = np.full((S, S), -np.inf)
-        G2 = np.full((S, S), -np.inf)
-        r = np.repeat(np.arange(S), m1.shape[1])
-        np.maximum.at(G1, (r, id1.ravel()), m1.ravel())
-        np.maximum.at(G2, (r, id1.ravel()), m2.ravel())
-        srt = np.sort(G1, axis=1)[:, ::-1]
-        top_id = np.argmax(G1, axis=1)
-        not_p = np.where(np.arange(S)[None, :] == top_id[:, None], srt[:, 1:2], srt[:, :1])  # (S, S): k, p
-        score_wo = np.maximum(not_p, G2)  # score_wo[k, p]: success k against the successes other than k and p
 
         def base(scores: np.ndarray) -> np.ndarray:
             """Per column (one column: the whole motion), the score at the budget's rank (0-based ``allow``)."""
@@ -255,6 +235,7 @@ class NoveltyDistances:
         W = self.features.local
         n = self.lengths[srows]
         if W is None:
+            score, score_wo = _scores_without(m1, m2, id1)
             b_all = base(score[:, None])  # (1,)
             # Each success's critical factor: the rule fitted on the other successes flags it below this factor.
             crit = np.array([score[p] / base(score_wo[np.arange(S) != p, p][:, None])[0] for p in range(S)])
@@ -286,6 +267,23 @@ class NoveltyDistances:
                "inner_false_alarms": int(s_flag.sum()), "inner_successes": S, "base": float(np.max(b_all)),
                "factor": float(factor), "limit": float(np.max(limit))}
         return cal, s_flag, f_det, rep
+
+
+def _scores_without(m1: np.ndarray, m2: np.ndarray, id1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each success's score (its largest distance to the others, ``m1`` (S, L) with -inf past its end) and
+    ``score_wo[k, p]``, success k's score against the successes other than k and p: the larger of its largest
+    ``m1`` over samples whose nearest (``id1``) is not p and its largest second-nearest ``m2`` over those whose
+    nearest is p."""
+    S = len(m1)
+    G1 = np.full((S, S), -np.inf)
+    G2 = np.full((S, S), -np.inf)
+    r = np.repeat(np.arange(S), m1.shape[1])
+    np.maximum.at(G1, (r, id1.ravel()), m1.ravel())
+    np.maximum.at(G2, (r, id1.ravel()), m2.ravel())
+    srt = np.sort(G1, axis=1)[:, ::-1]
+    top_id = np.argmax(G1, axis=1)
+    not_p = np.where(np.arange(S)[None, :] == top_id[:, None], srt[:, 1:2], srt[:, :1])  # (S, S): k, p
+    return m1.max(axis=1), np.maximum(not_p, G2)
 
 
 def _local_scores(m: np.ndarray, n: np.ndarray, w: int) -> np.ndarray:

@@ -39,7 +39,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 
 from .classifier import NearestMatch
-from .dtw import Normaliser, check_series, check_times
+from .dtw import Normaliser, check_series, check_times, pad_series
 from .errors import EmptyLibraryError, SeriesError
 from .novelty import NoveltyCalibration
 
@@ -55,15 +55,6 @@ OnlineRule = Literal["unlike-success", "failed-neighbours", "channel-breakaway",
 ONLINE_RULES: tuple[str, ...] = ("unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty")
 
 
-def _pad(refs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    L = np.array([len(r) for r in refs])
-    C = refs[0].shape[1]
-    P = np.zeros((len(refs), int(L.max()), C))
-    for m, r in enumerate(refs):
-        P[m, : len(r)] = r
-    return P, L
-
-
 class StreamingDTW:
     """Incremental open-end DTW of one growing query against ``M`` references.
 
@@ -74,7 +65,7 @@ class StreamingDTW:
     def __init__(self, refs: Sequence[np.ndarray], *, window: int | None):
         if len(refs) == 0:
             raise EmptyLibraryError("online monitor needs at least one reference execution")
-        self.refs, self.lengths = _pad(refs)
+        self.refs, self.lengths = pad_series(refs)
         Lmax = self.refs.shape[1]
         self.radius = (Lmax - 1) if window is None else max(int(window) - 1, 0)
         self.B = 2 * self.radius + 1
