@@ -276,6 +276,8 @@ def scene_to_model_icp(
         ``scipy.spatial.cKDTree`` over ``model_obj`` (see :func:`alignment.surface.outer_surface`).
     closest : optional exact pairing (:class:`alignment.surface.ClosestOnMesh`): each scene point pairs with
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
+    closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the
+        camera frame) pairs with the hiding face along its ray (:meth:`alignment.surface.ClosestOnMesh.pairs`).
     The other parameters are those of :func:`point_to_plane_icp`.
     """
     R = np.array(T_cam_obj.rotation)
