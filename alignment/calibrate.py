@@ -1,12 +1,21 @@
-"""Fitting the trust model: a logistic regression from verification features to P(success), on a seeded
-synthetic calibration set (benchmark records of every method, so wrong snaps of many kinds are in it).
+"""Fitting the trust model: verification features to P(success), on a seeded synthetic calibration set
+(benchmark records of every method, so wrong snaps of many kinds are in it). Two kinds: gradient-boosted trees
+(``kind="boosted"``, the shipped one: scikit-learn's ``HistGradientBoostingClassifier``, exported to
+:class:`alignment.verify.BoostedTrustModel`) and a logistic regression on the features and their pairwise
+products (``kind="logistic"``, :class:`alignment.verify.TrustModel`).
 
-The decision threshold is the smallest one whose precision reaches the target on out-of-fold predictions of the
-calibration set (the benchmark, on another seed, then measures precision and recall honestly).
+The decision threshold is the median, over ``repeats`` shuffles of 5-fold cross-validation, of the smallest
+threshold whose precision reaches the target on that shuffle's out-of-fold predictions (with one shuffle, the
+fold split alone moved the threshold between 0.955 and 0.968 on the same 1800 snaps). The benchmark, on other
+seeds, then measures precision and recall honestly.
+
+A drift cap in the gate (:data:`GATE_CAPS`) keeps poses that a short refinement would still move by the
+success tolerance from being trusted.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -14,7 +23,7 @@ import numpy as np
 from .errors import CalibrationError
 from .verify import FEATURE_NAMES, Features, TrustModel, gate_mask
 
-__all__ = ["features_matrix", "fit_trust_model"]
+__all__ = ["features_matrix", "fit_trust_model", "export_trees", "BOOSTED_PARAMS", "KINDS"]
 
 
 def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -32,75 +41,157 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(X, dtype=np.float64), np.asarray(y, dtype=bool)
 
 
+#: The boosted trees' settings (scikit-learn ``HistGradientBoostingClassifier``): chosen on the calibration runs
+#: alone, by the recall each fit reached on the *other* run at its own out-of-fold threshold (docs/alignment.md,
+#: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all landed within 0.01 of each other.
+BOOSTED_PARAMS: dict[str, Any] = {"max_iter": 100, "learning_rate": 0.05, "max_leaf_nodes": 15,
+                                  "min_samples_leaf": 20, "l2_regularization": 1.0}
+KINDS = ("boosted", "logistic")
+
+
 def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, seed: int = 0,
-                    C: float | None = None, expansion: str = "quadratic") -> tuple[TrustModel, dict]:
+                    kind: str = "boosted", C: float | None = None, expansion: str = "quadratic",
+                    repeats: int = 20) -> tuple[TrustModel, dict]:
     """Fit on the records; returns the model and a report (counts, chosen threshold, calibration-set precision /
     recall at that threshold, from out-of-fold predictions).
 
-    ``expansion="quadratic"`` (the default) regresses on the standardised features and their pairwise products
-    (``C`` = 0.3 unless given), ``"linear"`` on the features alone (``C`` = 1). The threshold is the lowest whose
-    precision reaches ``precision_target`` on 5-fold out-of-fold predictions: on its own training fit the
-    threshold is optimistic. In 5-fold cross-validation on the shipped 1800-snap set (default snaps scored),
-    linear with the training-fit threshold (session 1's recipe) gave P 0.983 / R 0.827, quadratic with the
-    out-of-fold threshold P 0.988 / R 0.850."""
-    from sklearn.linear_model import LogisticRegression
+    ``kind="boosted"`` (the default) fits gradient-boosted trees (:data:`BOOSTED_PARAMS`, ``random_state`` =
+    ``seed``). ``kind="logistic"`` regresses on the standardised features and their pairwise products
+    (``expansion="quadratic"``, ``C`` = 0.3 unless given) or on the features alone (``"linear"``, ``C`` = 1).
+    The threshold is the median over ``repeats`` shuffles (seeded ``seed``, ``seed + 1``, ...) of the lowest
+    threshold whose precision reaches ``precision_target`` on that shuffle's 5-fold out-of-fold predictions:
+    on its own training fit the threshold is optimistic. Fitted on one calibration run and applied to the other at that threshold
+    (default snaps), the quadratic regression reached recall 0.89 / 0.96 and the trees 0.96 / 0.96, both at
+    precision >= 0.99."""
     from sklearn.model_selection import StratifiedKFold
 
-    from .verify import quadratic_terms
-
-    if expansion not in ("linear", "quadratic"):
+    if kind not in KINDS:
+        raise CalibrationError(f"unknown trust model kind {kind!r} ({' or '.join(KINDS)})")
+    if kind == "logistic" and expansion not in ("linear", "quadratic"):
         raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
-    C = C if C is not None else (0.3 if expansion == "quadratic" else 1.0)
+    if repeats < 1:
+        raise CalibrationError(f"repeats must be at least 1, got {repeats}")
     X, y = features_matrix(records)
     if len(y) < 20 or y.all() or not y.any():
         raise CalibrationError(f"calibration needs successes and failures: {int(y.sum())} of {len(y)} succeeded")
-    mean = X.mean(axis=0)
-    scale = X.std(axis=0)
-    scale[scale < 1e-9] = 1.0
-    U = (X - mean) / scale
-    mean2 = scale2 = None
-    if expansion == "quadratic":
-        Q = quadratic_terms(U)
-        mean2, scale2 = Q.mean(axis=0), Q.std(axis=0)
-        scale2[scale2 < 1e-9] = 1.0
-        U = (Q - mean2) / scale2
-
-    def fit(idx):
-        return LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(U[idx], y[idx])
-
-    lr = fit(np.arange(len(y)))
     gate = success_gate(X, y)
     inside = gate_mask(X, gate)
-    oof = np.empty(len(y))
-    folds = StratifiedKFold(n_splits=min(5, int(y.sum()), int((~y).sum())), shuffle=True, random_state=seed)
-    for tr, te in folds.split(U, y):
-        oof[te] = fit(tr).predict_proba(U[te])[:, 1]
-    oof[~inside] = 0.0  # what the model answers outside the gate
-    thr = 1.0
-    for t in np.unique(np.round(oof, 4)):
-        sel = oof >= t
-        if sel.sum() >= 1 and y[sel].mean() >= precision_target:
-            thr = float(t)
-            break
-    sel = oof >= thr
+    if kind == "boosted":
+        fit, export = _boosted(seed)
+        C = None
+    else:
+        C = C if C is not None else (0.3 if expansion == "quadratic" else 1.0)
+        fit, export = _logistic(X, C, expansion, seed)
+    model_all = fit(X, y)
+    n_splits = min(5, int(y.sum()), int((~y).sum()))
+    thresholds, oofs = [], []
+    for k in range(repeats):
+        oof = np.zeros(len(y))
+        folds = StratifiedKFold(n_splits=n_splits, shuffle=True, random_state=seed + k)
+        for tr, te in folds.split(X, y):
+            oof[te] = fit(X[tr], y[tr]).predict_proba(X[te])[:, 1]
+        oof[~inside] = 0.0  # what the model answers outside the gate
+        thresholds.append(_lowest_threshold(oof, y, precision_target))
+        oofs.append(oof)
+    # one threshold per shuffle, each on single models' answers (as the shipped model gives them), then their median
+    thr = round(float(np.median(thresholds)), 4)
+    sel = np.concatenate(oofs) >= thr
+    y_rep = np.tile(y, repeats)
     report = {
         "n": int(len(y)),
         "n_success": int(y.sum()),
-        "expansion": expansion,
+        "kind": kind,
+        "expansion": expansion if kind == "logistic" else "trees",
         "C": C,
+        "boosted_params": dict(BOOSTED_PARAMS) if kind == "boosted" else None,
         "threshold": thr,
-        "precision_calibration_set": float(y[sel].mean()) if sel.any() else None,
-        "recall_calibration_set": float(sel[y].mean()),
-        "threshold_from": "5-fold out-of-fold predictions",
+        "threshold_per_shuffle": {"min": float(np.min(thresholds)), "max": float(np.max(thresholds))},
+        "precision_calibration_set": float(y_rep[sel].mean()) if sel.any() else None,
+        "recall_calibration_set": float(sel[y_rep].mean()),
+        "threshold_from": f"5-fold out-of-fold predictions, median over {repeats} shuffles",
         "fitness_only_auc": _auc(X[:, 0], y),
-        "model_auc_out_of_fold": _auc(oof, y),
+        "model_auc_out_of_fold": _auc(np.mean(oofs, axis=0), y),
         "seed": seed,
         "outside_gate": int((~inside).sum()),
         "successes_outside_gate": int((~inside & y).sum()),
     }
-    model = TrustModel(lr.coef_[0], float(lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"},
-                       expansion=expansion, mean2=mean2, scale2=scale2, gate=gate)
-    return model, report
+    return export(model_all, thr, gate), report
+
+
+def _lowest_threshold(score: np.ndarray, y: np.ndarray, precision_target: float) -> float:
+    """The lowest threshold (scores rounded to 4 decimals) whose selection ``score >= t`` has precision at
+    least ``precision_target``; 1.0 when none has."""
+    for t in np.unique(np.round(score, 4)):
+        sel = score >= t
+        if sel.sum() >= 1 and y[sel].mean() >= precision_target:
+            return float(t)
+    return 1.0
+
+
+def _boosted(seed: int):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from .verify import BoostedTrustModel
+
+    def fit(X, y):
+        return HistGradientBoostingClassifier(**BOOSTED_PARAMS, early_stopping=False, random_state=seed).fit(X, y)
+
+    def export(clf, thr, gate) -> BoostedTrustModel:
+        return BoostedTrustModel(export_trees(clf), float(np.ravel(clf._baseline_prediction)[0]), thr,
+                                 {"kind": "boosted"}, gate=gate)
+
+    return fit, export
+
+
+def export_trees(clf) -> list[dict[str, list]]:
+    """The node arrays (:data:`alignment.verify.TREE_FIELDS`) of a fitted binary
+    ``HistGradientBoostingClassifier`` (its ``_predictors``: one tree per iteration), numeric splits only."""
+    trees = []
+    for (pred,) in clf._predictors:
+        nd = pred.nodes
+        if np.any(nd["is_categorical"]):
+            raise CalibrationError("trust model export: categorical splits are not supported")
+        trees.append({"feature": nd["feature_idx"].astype(int).tolist(), "threshold": nd["num_threshold"].tolist(),
+                      "left": nd["left"].astype(int).tolist(), "right": nd["right"].astype(int).tolist(),
+                      "leaf": nd["is_leaf"].astype(bool).tolist(),
+                      "nan_left": nd["missing_go_to_left"].astype(bool).tolist(), "value": nd["value"].tolist()})
+    return trees
+
+
+def _logistic(X: np.ndarray, C: float, expansion: str, seed: int):
+    """(fit, export) for the logistic regression; the standardisation is fixed on all of ``X``."""
+    from sklearn.linear_model import LogisticRegression
+
+    from .verify import quadratic_terms
+
+    mean = X.mean(axis=0)
+    scale = X.std(axis=0)
+    scale[scale < 1e-9] = 1.0
+    mean2 = scale2 = None
+    if expansion == "quadratic":
+        Q = quadratic_terms((X - mean) / scale)
+        mean2, scale2 = Q.mean(axis=0), Q.std(axis=0)
+        scale2[scale2 < 1e-9] = 1.0
+
+    def inputs(Xs):
+        U = (Xs - mean) / scale
+        return U if expansion == "linear" else (quadratic_terms(U) - mean2) / scale2
+
+    class _Fitted:
+        def __init__(self, lr):
+            self.lr = lr
+
+        def predict_proba(self, Xs):
+            return self.lr.predict_proba(inputs(Xs))
+
+    def fit(Xs, ys):
+        return _Fitted(LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(inputs(Xs), ys))
+
+    def export(m, thr, gate) -> TrustModel:
+        return TrustModel(m.lr.coef_[0], float(m.lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"},
+                          expansion=expansion, mean2=mean2, scale2=scale2, gate=gate)
+
+    return fit, export
 
 
 #: The gate's features and their bad side: never trust a pose that fits worse on one of these than every
@@ -109,16 +200,28 @@ GATE_FEATURES: dict[str, str] = {"fitness": ">=", "free_space": "<=", "unexplain
                                  "log_pose_sd": "<="}
 
 
+#: Bounds the gate never exceeds, whatever the calibration successes did. ``log_drift``: a pose that a short
+#: refinement of its own would still move by the success tolerance (0.3 units, ``log10(0.3 + 0.01)`` in the
+#: feature's form) is not converged, and its error is about that move. Boosted trees, which have no failure
+#: there to learn from, trusted such baseline and kiss poses on the real milk scene (0.31-0.34 units off, drift
+#: 0.32-0.35: precision 0.53 and 0.85); on the calibration set the cap costs 7 of 888 successes.
+GATE_CAPS: dict[str, float] = {"log_drift": math.log10(0.3 + 0.01)}
+
+
 def success_gate(X: np.ndarray, y: np.ndarray, margin: float = 0.5) -> dict[str, list]:
     """The envelope of the successes ``X[y]`` on :data:`GATE_FEATURES`, widened on the bad side by ``margin``
-    times the successes' range of that feature: ``{name: [op, bound]}`` for :class:`TrustModel`."""
+    times the successes' range of that feature, and held within :data:`GATE_CAPS`: ``{name: [op, bound]}`` for
+    :class:`TrustModel`."""
     S = X[y]
     gate = {}
     for name, op in GATE_FEATURES.items():
         j = FEATURE_NAMES.index(name)
         lo, hi = float(S[:, j].min()), float(S[:, j].max())
         w = margin * (hi - lo)
-        gate[name] = [op, lo - w if op == ">=" else hi + w]
+        bound = lo - w if op == ">=" else hi + w
+        if name in GATE_CAPS:
+            bound = max(bound, GATE_CAPS[name]) if op == ">=" else min(bound, GATE_CAPS[name])
+        gate[name] = [op, bound]
     return gate
 
 

@@ -30,8 +30,9 @@ Features (all computed at one pose from the template's visible view and the scen
                  information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
                  a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
 
-``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model is a logistic regression
-on the features and their pairwise products, fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
+``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model (gradient-boosted
+trees, :class:`BoostedTrustModel`, or a logistic regression on the features and their pairwise products,
+:class:`TrustModel`) is fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
 :mod:`alignment.calibrate`), giving ``confidence`` = P(success | features).
 """
 
@@ -48,7 +49,7 @@ import numpy as np
 from .errors import CalibrationError
 from .render import View
 
-__all__ = ["Features", "compute_features", "TrustModel", "quadratic_terms", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
+__all__ = ["Features", "compute_features", "TrustModel", "BoostedTrustModel", "quadratic_terms", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
 FEATURE_NAMES: tuple[str, ...] = (
@@ -211,11 +212,7 @@ class TrustModel:
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
         self.expansion = expansion
-        self.gate = {}
-        for name, (op, bound) in dict(gate or {}).items():
-            if name not in FEATURE_NAMES or op not in (">=", "<="):
-                raise CalibrationError(f"trust model gate {name!r} {op!r}: need a feature of {FEATURE_NAMES} and >= or <=")
-            self.gate[name] = (op, float(bound))
+        self.gate = _parse_gate(gate)
         k = len(FEATURE_NAMES)
         if self.mean.shape != (k,) or self.scale.shape != (k,):
             raise CalibrationError(f"trust model must have {k} means and scales (features {FEATURE_NAMES})")
@@ -252,12 +249,17 @@ class TrustModel:
         x = f.vector()
         if not bool(self.in_gate(x)):
             return 0.0
-        s = float(self.weights @ self.inputs(x) + self.bias)
+        s = float(self.logit(x[None, :])[0])
         return float(1.0 / (1.0 + math.exp(-max(min(s, 50.0), -50.0))))
+
+    def logit(self, X: np.ndarray) -> np.ndarray:
+        """(n,) the log-odds of success for (n, k) raw feature vectors (no gate)."""
+        return self.inputs(X) @ self.weights + self.bias
 
     def to_dict(self) -> dict[str, Any]:
         d = {
             "features": list(FEATURE_NAMES),
+            "kind": "logistic",
             "expansion": self.expansion,
             "weights": self.weights.tolist(),
             "bias": self.bias,
@@ -277,6 +279,98 @@ class TrustModel:
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
         w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0, -1.0])
         return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
+
+
+def _parse_gate(gate: Mapping[str, Sequence] | None) -> dict[str, tuple[str, float]]:
+    out = {}
+    for name, (op, bound) in dict(gate or {}).items():
+        if name not in FEATURE_NAMES or op not in (">=", "<="):
+            raise CalibrationError(f"trust model gate {name!r} {op!r}: need a feature of {FEATURE_NAMES} and >= or <=")
+        out[name] = (op, float(bound))
+    return out
+
+
+#: The arrays of one regression tree in a calibration file, one entry per node.
+TREE_FIELDS: tuple[str, ...] = ("feature", "threshold", "left", "right", "leaf", "nan_left", "value")
+
+
+class BoostedTrustModel(TrustModel):
+    """Gradient-boosted regression trees on the raw :data:`FEATURE_NAMES` (fitted by scikit-learn's
+    ``HistGradientBoostingClassifier``, see :mod:`alignment.calibrate`): ``P(success) = sigmoid(baseline + sum
+    of the trees' leaf values)``. Trees cut each feature at learned thresholds, so they can trust a cinder block
+    at fitness 0.88 (its holes drop returns) and not a drill at 0.95 whose roll is loose, which one smooth
+    surface in the features cannot. Evaluated here in numpy from the exported node arrays (``TREE_FIELDS``:
+    split feature index, threshold, children, leaf flag, where a NaN goes, leaf value; a sample goes left when
+    ``x <= threshold``), so a calibration file is plain JSON and needs no pickled estimator.
+
+    ``trees`` : list of dicts of equal-length node arrays, node 0 the root; ``baseline`` : the initial log-odds;
+    ``threshold``, ``meta``, ``gate`` as for :class:`TrustModel`."""
+
+    def __init__(self, trees: Sequence[Mapping[str, Sequence]], baseline: float, threshold: float,
+                 meta: Mapping[str, Any] | None = None, *, gate: Mapping[str, Sequence] | None = None):
+        self.baseline = float(baseline)
+        self.threshold = float(threshold)
+        self.meta = dict(meta or {})
+        self.gate = _parse_gate(gate)
+        self.expansion = "trees"
+        k = len(FEATURE_NAMES)
+        self.trees: list[dict[str, np.ndarray]] = []
+        for i, t in enumerate(trees):
+            try:
+                a = {
+                    "feature": np.asarray(t["feature"], dtype=np.int64), "threshold": np.asarray(t["threshold"], dtype=np.float64),
+                    "left": np.asarray(t["left"], dtype=np.int64), "right": np.asarray(t["right"], dtype=np.int64),
+                    "leaf": np.asarray(t["leaf"], dtype=bool), "nan_left": np.asarray(t["nan_left"], dtype=bool),
+                    "value": np.asarray(t["value"], dtype=np.float64),
+                }
+            except (KeyError, TypeError, ValueError) as e:
+                raise CalibrationError(f"trust model tree {i}: needs node arrays {TREE_FIELDS} ({e})") from None
+            n = len(a["value"])
+            inner = ~a["leaf"]
+            if (n == 0 or any(v.shape != (n,) for v in a.values())
+                    or np.any((a["feature"][inner] < 0) | (a["feature"][inner] >= k))
+                    or np.any((a["left"][inner] <= np.flatnonzero(inner)) | (a["left"][inner] >= n))
+                    or np.any((a["right"][inner] <= np.flatnonzero(inner)) | (a["right"][inner] >= n))):
+                raise CalibrationError(f"trust model tree {i}: malformed node arrays (sizes, feature indices "
+                                       f"below {k}, children after their parent)")
+            self.trees.append(a)
+        if not self.trees:
+            raise CalibrationError("boosted trust model has no trees")
+        # all trees as one node table (children offset), walked level by level for every tree at once
+        off = np.cumsum([0] + [len(t["value"]) for t in self.trees])[:-1]
+        cat = {f: np.concatenate([t[f] for t in self.trees]) for f in TREE_FIELDS}
+        for f in ("left", "right"):
+            cat[f] = np.where(cat["leaf"], np.arange(len(cat["leaf"])), cat[f] + np.repeat(off, [len(t["value"]) for t in self.trees]))
+        cat["feature"] = np.where(cat["leaf"], 0, cat["feature"])
+        self._flat, self._roots = cat, off
+
+    def logit(self, X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        f = self._flat
+        node = np.broadcast_to(self._roots, (len(X), len(self._roots))).copy()  # (samples, trees)
+        rows = np.arange(len(X))[:, None]
+        # children come after their parent, and a leaf points at itself: one step per tree level
+        while not f["leaf"][node].all():
+            x = X[rows, f["feature"][node]]
+            go_left = np.where(np.isnan(x), f["nan_left"][node], x <= f["threshold"][node])
+            node = np.where(go_left, f["left"][node], f["right"][node])
+        return self.baseline + f["value"][node].sum(axis=1)
+
+    def inputs(self, X: np.ndarray) -> np.ndarray:
+        return np.asarray(X, dtype=np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {
+            "features": list(FEATURE_NAMES),
+            "kind": "boosted",
+            "baseline": self.baseline,
+            "trees": [{f: t[f].tolist() for f in TREE_FIELDS} for t in self.trees],
+            "threshold": self.threshold,
+            "meta": self.meta,
+        }
+        if self.gate:
+            d["gate"] = {k: [op, b] for k, (op, b) in self.gate.items()}
+        return d
 
 
 _CACHE: dict[tuple[str, float], TrustModel] = {}
@@ -307,8 +401,17 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
         d = json.loads(p.read_text())
         if list(d["features"]) != list(FEATURE_NAMES):
             raise CalibrationError(f"{p}: calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
+        kind = d.get("kind", "logistic")
+        if kind == "boosted":
+            return BoostedTrustModel(d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"))
+        if kind != "logistic":
+            raise CalibrationError(f"{p}: unknown trust model kind {kind!r} (boosted or logistic)")
         return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"),
                           expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"),
                           gate=d.get("gate"))
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None
+    except CalibrationError as e:
+        if str(e).startswith(str(p)):
+            raise
+        raise CalibrationError(f"{p}: {e}") from None

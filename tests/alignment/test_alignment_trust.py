@@ -23,42 +23,76 @@ def _feat(rng, ok: bool) -> dict:
             "unexplained": rng.uniform(0, 0.05), "n_visible": int(rng.integers(300, 3000))}
 
 
-def test_fit_recovers_a_known_separation_and_meets_its_precision_target():
+@pytest.mark.parametrize("kind", ["boosted", "logistic"])
+def test_fit_recovers_a_known_separation_and_meets_its_precision_target(kind):
     rng = np.random.default_rng(0)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(400) < 0.6]
-    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0)
+    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0, kind=kind, repeats=3)
+    assert rep["kind"] == kind
     assert rep["precision_calibration_set"] >= 0.99 and rep["recall_calibration_set"] > 0.9
+    assert rep["threshold_per_shuffle"]["min"] <= model.threshold <= rep["threshold_per_shuffle"]["max"]
     # held-out draws from the same distributions
     test = [(Features(**{k: v for k, v in _feat(rng, ok).items()}, inlier_m=0.01), ok)
             for ok in rng.random(200) < 0.5]
     pred = np.array([model.confidence(f) >= model.threshold for f, _ in test])
     truth = np.array([ok for _, ok in test])
     assert (pred == truth).mean() > 0.95
-    # the free-space feature is what separates them: more of it must lower the confidence
+    # the free-space feature is what separates them: more of it must not raise the confidence, and within
+    # the successes' range the regression's smooth surface must lower it
     # (inside the gate: a fitness like the successes', free space up to the successes' largest)
     f0 = dataclasses.replace(test[0][0], fitness=0.95)
     lo, hi = (dataclasses.replace(f0, free_space=v) for v in (0.0, 0.02))
-    assert 0.0 < model.confidence(hi) < model.confidence(lo)
+    assert 0.0 < model.confidence(hi) <= model.confidence(lo)
+    if kind == "logistic":
+        assert model.confidence(hi) < model.confidence(lo)
+        assert model.expansion == "quadratic"
     # and far beyond any success, the gate answers 0
     assert model.confidence(dataclasses.replace(f0, free_space=0.3)) == 0.0
-    assert model.expansion == "quadratic"
 
 
-@pytest.mark.parametrize("expansion", ["linear", "quadratic"])
-def test_trust_files_round_trip_in_both_forms(tmp_path, expansion):
+def test_boosted_trees_answer_as_scikit_learn_does():
+    """The exported node arrays, walked in numpy, give the fitted estimator's own log-odds."""
+    from alignment.calibrate import BOOSTED_PARAMS, export_trees, features_matrix
+    from alignment.verify import BoostedTrustModel
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    rng = np.random.default_rng(3)
+    recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
+    X, y = features_matrix(recs)
+    clf = HistGradientBoostingClassifier(**BOOSTED_PARAMS, early_stopping=False, random_state=0).fit(X, y)
+    m = BoostedTrustModel(export_trees(clf), float(np.ravel(clf._baseline_prediction)[0]), 0.5)
+    Xq = X + rng.normal(scale=0.02, size=X.shape)  # off the training points too
+    np.testing.assert_allclose(m.logit(Xq), clf.decision_function(Xq), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(m.logit(Xq[:1]), clf.decision_function(Xq[:1]), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind,expansion", [("boosted", "quadratic"), ("logistic", "linear"), ("logistic", "quadratic")])
+def test_trust_files_round_trip_in_every_form(tmp_path, kind, expansion):
     rng = np.random.default_rng(2)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
-    model, rep = fit_trust_model(recs, precision_target=0.95, seed=0, expansion=expansion)
-    assert rep["expansion"] == expansion and rep["precision_calibration_set"] >= 0.95
-    p = tmp_path / f"{expansion}.json"
+    model, rep = fit_trust_model(recs, precision_target=0.95, seed=0, kind=kind, expansion=expansion, repeats=2)
+    assert rep["expansion"] == (expansion if kind == "logistic" else "trees")
+    assert rep["precision_calibration_set"] >= 0.95
+    p = tmp_path / f"{kind}-{expansion}.json"
     p.write_text(json.dumps(model.to_dict()))
     back = load_trust_model(p)
+    assert type(back) is type(model) and back.threshold == model.threshold
     fs = [Features(**_feat(rng, ok), inlier_m=0.01) for ok in (True, False, True)]
     assert [back.confidence(f) for f in fs] == pytest.approx([model.confidence(f) for f in fs], abs=1e-12)
     d = model.to_dict()
-    d["weights"] = d["weights"][:-1]
+    if kind == "logistic":
+        d["weights"] = d["weights"][:-1]
+        match = "weights"
+    else:
+        d["trees"][0]["left"] = d["trees"][0]["left"][:-1]
+        match = "tree 0"
     p.write_text(json.dumps(d))
-    with pytest.raises(CalibrationError, match="weights"):
+    with pytest.raises(CalibrationError, match=match):
+        load_trust_model(p)
+    d = model.to_dict()
+    d["kind"] = "forest"
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="unknown trust model kind"):
         load_trust_model(p)
 
 
@@ -67,10 +101,18 @@ def test_fit_needs_both_outcomes():
     recs = [SimpleNamespace(features=_feat(rng, True), success=True, error=None) for _ in range(50)]
     with pytest.raises(CalibrationError, match="successes and failures"):
         fit_trust_model(recs)
+    recs[0] = SimpleNamespace(features=_feat(rng, False), success=False, error=None)
+    with pytest.raises(CalibrationError, match="kind"):
+        fit_trust_model(recs * 2, kind="forest")
+    with pytest.raises(CalibrationError, match="repeats"):
+        fit_trust_model(recs * 2, repeats=0)
 
 
 def test_shipped_calibration_loads_and_gives_probabilities():
+    from alignment.verify import BoostedTrustModel
+
     m = load_trust_model()
+    assert isinstance(m, BoostedTrustModel) and m.meta["kind"] == "boosted"
     f = Features(0.99, 0.002, 0.0, 0.0, 0.02, 0.97, 1500, 0.01, 0.0)
     bad = Features(0.6, 0.004, 0.3, 0.0, 0.02, 0.5, 1500, 0.01, 0.3)
     assert 0.0 <= m.confidence(bad) < m.confidence(f) <= 1.0
@@ -108,7 +150,7 @@ def test_gate_zeroes_poses_that_fit_worse_than_every_calibration_success(tmp_pat
 
     rng = np.random.default_rng(2)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(400) < 0.6]
-    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0)
+    model, rep = fit_trust_model(recs, precision_target=0.99, seed=0, kind="logistic", repeats=2)
     assert set(model.gate) == set(GATE_FEATURES) and rep["successes_outside_gate"] == 0
     # the successes' fitness lies in [0.85, 1]: the bound sits half that range below the lowest one
     from alignment.calibrate import features_matrix

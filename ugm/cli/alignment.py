@@ -236,6 +236,8 @@ def bench_align_calibrate(
     precision: float = typer.Option(0.99, "--precision", help="Precision target for choosing the threshold."),
     records: Optional[List[Path]] = typer.Option(None, "--records", help="Reuse align_samples.jsonl files instead "
                                                  "of running (repeat the option to pool several runs)."),
+    model_kind: str = typer.Option("boosted", "--model", help="boosted (gradient-boosted trees, shipped) or "
+                                   "logistic (quadratic logistic regression)."),
 ) -> None:
     """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set.
 
@@ -257,7 +259,7 @@ def bench_align_calibrate(
             recs = run_benchmark(samples=samples, seed=seed, methods=ms, trust=TrustModel.heuristic(),
                                  on_sample=lambda i: bar.advance(task))
         write_records(recs, out.with_suffix(".samples.jsonl"))
-    model, report = fit_trust_model(recs, precision_target=precision, seed=seed)
+    model, report = fit_trust_model(recs, precision_target=precision, seed=seed, kind=model_kind)
     if records:
         report["records"] = [str(p) for p in records]
     model.meta.update(report)
