@@ -239,10 +239,13 @@ def bench_align_calibrate(
     model_kind: str = typer.Option("boosted", "--model", help="boosted (gradient-boosted trees, shipped) or "
                                    "logistic (quadratic logistic regression)."),
 ) -> None:
-    """Fit the trust model (logistic regression on the verification features) on a seeded synthetic set.
+    """Fit the trust model (boosted trees, or a logistic regression, on the verification features) on a seeded
+    synthetic set.
 
-    The shipped model pools two runs: ``--samples 300 --seed 1000`` and ``--samples 600 --seed 2000`` (methods
-    default,kiss), then ``--records A.samples.jsonl --records B.samples.jsonl --precision 0.995``."""
+    The shipped model pools four runs (methods default,kiss): ``--samples 300 --seed 1000``, ``--samples 600
+    --seed 2000``, ``--samples 450 --seed 3000`` and ``--samples 450 --seed 4000``, then ``--records
+    A.samples.jsonl --records B.samples.jsonl --records C.samples.jsonl --records D.samples.jsonl --precision
+    0.995``."""
     from alignment.benchmark import CEILING_SUFFIX, read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS
