@@ -43,7 +43,7 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
 
 #: The boosted trees' settings (scikit-learn ``HistGradientBoostingClassifier``): chosen on the calibration runs
 #: alone, by the recall each fit reached on the *other* run at its own out-of-fold threshold (docs/alignment.md,
-#: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all landed within 0.01 of each other.
+#: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all landed within 0.02 of each other.
 BOOSTED_PARAMS: dict[str, Any] = {"max_iter": 100, "learning_rate": 0.05, "max_leaf_nodes": 15,
                                   "min_samples_leaf": 20, "l2_regularization": 1.0}
 KINDS = ("boosted", "logistic")
@@ -60,9 +60,9 @@ def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, s
     (``expansion="quadratic"``, ``C`` = 0.3 unless given) or on the features alone (``"linear"``, ``C`` = 1).
     The threshold is the median over ``repeats`` shuffles (seeded ``seed``, ``seed + 1``, ...) of the lowest
     threshold whose precision reaches ``precision_target`` on that shuffle's 5-fold out-of-fold predictions:
-    on its own training fit the threshold is optimistic. Fitted on one calibration run and applied to the other at that threshold
-    (default snaps), the quadratic regression reached recall 0.89 / 0.96 and the trees 0.96 / 0.96, both at
-    precision >= 0.99."""
+    on its own training fit the threshold is optimistic. Fitted on one calibration run and applied to the
+    other at that threshold (default snaps), the quadratic regression reached recall 0.89 / 0.96 and the trees
+    0.96 / 0.96, both at precision >= 0.99."""
     from sklearn.model_selection import StratifiedKFold
 
     if kind not in KINDS:

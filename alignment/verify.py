@@ -278,7 +278,7 @@ class TrustModel:
     def heuristic(cls) -> "TrustModel":
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
         w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0, -1.0])
-        return cls(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
+        return TrustModel(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
 
 
 def _parse_gate(gate: Mapping[str, Sequence] | None) -> dict[str, tuple[str, float]]:
@@ -318,7 +318,8 @@ class BoostedTrustModel(TrustModel):
         for i, t in enumerate(trees):
             try:
                 a = {
-                    "feature": np.asarray(t["feature"], dtype=np.int64), "threshold": np.asarray(t["threshold"], dtype=np.float64),
+                    "feature": np.asarray(t["feature"], dtype=np.int64),
+                    "threshold": np.asarray(t["threshold"], dtype=np.float64),
                     "left": np.asarray(t["left"], dtype=np.int64), "right": np.asarray(t["right"], dtype=np.int64),
                     "leaf": np.asarray(t["leaf"], dtype=bool), "nan_left": np.asarray(t["nan_left"], dtype=bool),
                     "value": np.asarray(t["value"], dtype=np.float64),
@@ -337,10 +338,11 @@ class BoostedTrustModel(TrustModel):
         if not self.trees:
             raise CalibrationError("boosted trust model has no trees")
         # all trees as one node table (children offset), walked level by level for every tree at once
-        off = np.cumsum([0] + [len(t["value"]) for t in self.trees])[:-1]
+        sizes = [len(t["value"]) for t in self.trees]
+        off = np.cumsum([0] + sizes)[:-1]
         cat = {f: np.concatenate([t[f] for t in self.trees]) for f in TREE_FIELDS}
         for f in ("left", "right"):
-            cat[f] = np.where(cat["leaf"], np.arange(len(cat["leaf"])), cat[f] + np.repeat(off, [len(t["value"]) for t in self.trees]))
+            cat[f] = np.where(cat["leaf"], np.arange(len(cat["leaf"])), cat[f] + np.repeat(off, sizes))
         cat["feature"] = np.where(cat["leaf"], 0, cat["feature"])
         self._flat, self._roots = cat, off
 

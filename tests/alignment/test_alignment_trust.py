@@ -66,7 +66,8 @@ def test_boosted_trees_answer_as_scikit_learn_does():
     np.testing.assert_allclose(m.logit(Xq[:1]), clf.decision_function(Xq[:1]), rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("kind,expansion", [("boosted", "quadratic"), ("logistic", "linear"), ("logistic", "quadratic")])
+@pytest.mark.parametrize("kind,expansion",
+                         [("boosted", "quadratic"), ("logistic", "linear"), ("logistic", "quadratic")])
 def test_trust_files_round_trip_in_every_form(tmp_path, kind, expansion):
     rng = np.random.default_rng(2)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
