@@ -175,6 +175,16 @@ def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
     from alignment.verify import load_trust_model
 
     assert 0.0 < load_trust_model(out).threshold < 1.0
+    assert meta["kind"] == "boosted" and type(load_trust_model(out)).__name__ == "BoostedTrustModel"
+    r = runner.invoke(app, ["bench", "align-calibrate", "--records", str(files[0]), "--model", "logistic",
+                            "--out", str(tmp_path / "lr.json")])
+    assert r.exit_code == 0, r.output
+    assert type(load_trust_model(tmp_path / "lr.json")).__name__ == "TrustModel"
+    p = subprocess.run([sys.executable, "-m", "ugm", "bench", "align-calibrate", "--records", str(files[0]),
+                        "--model", "forest", "--out", str(tmp_path / "f.json")],
+                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert p.returncode == 2 and "forest" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "f.json").exists()
     p = subprocess.run([sys.executable, "-m", "ugm", "bench", "align-calibrate", "--records", str(files[0]),
                         "--records", str(tmp_path / "nope.jsonl"), "--out", str(tmp_path / "x.json")],
                        capture_output=True, text=True, cwd=REPO, timeout=120)

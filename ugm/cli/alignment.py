@@ -233,7 +233,8 @@ def bench_align_calibrate(
     seed: int = typer.Option(1000, "--seed", help="Use a seed the benchmark does not (the benchmark uses 0)."),
     methods: Optional[str] = typer.Option(None, "--methods", help="Methods whose snaps train the model (all)."),
     out: Path = typer.Option(..., "--out", help="Calibration JSON to write (alignment/calibration.json ships)."),
-    precision: float = typer.Option(0.99, "--precision", help="Precision target for choosing the threshold."),
+    precision: float = typer.Option(0.995, "--precision", help="Precision target for choosing the threshold "
+                                    "(the shipped model's)."),
     records: Optional[List[Path]] = typer.Option(None, "--records", help="Reuse align_samples.jsonl files instead "
                                                  "of running (repeat the option to pool several runs)."),
     model_kind: str = typer.Option("boosted", "--model", help="boosted (gradient-boosted trees, shipped) or "
