@@ -21,6 +21,7 @@ model (:class:`KinectNoise`) follows the structured-light sensor the recorded sc
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
@@ -59,6 +60,34 @@ class KinectNoise:
     projector_shadow: bool = True
     min_range_m: float = 0.4
     max_range_m: float = 4.5
+
+    def expected_depth(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0,
+                       span: int = 4) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, slope): the expected *measured* depth of a surface at true depth ``z`` (metres) seen at
+        ``incidence_rad``, and its derivative d mean / d z. The axial noise (:meth:`sigma_z`), then the disparity
+        rounding to 1/``subpixel`` px and the depth's rounding to ``depth_unit_m``, as :func:`render_depth`
+        applies them; the lateral jitter and the dropouts are left out.
+
+        Why: the depth steps (2-6 mm at 0.6-1.5 m) are wider than the noise before them (about 1 mm), so the
+        noise does not dither them away. A face that spans less than a step lands on one level, and a fit to the
+        measured points tilts it by tenths of a degree (docs/alignment.md). Comparing a measurement with this
+        expectation, rather than with the surface itself, removes that bias. ``focal_px`` is the depth camera's
+        focal length, used when ``disparity_focal_px`` is None."""
+        z = np.asarray(z, dtype=np.float64)
+        sig = np.maximum(self.sigma_z(z, incidence_rad), 1e-6)
+        k = (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
+        j = np.maximum(np.round(k / np.maximum(z, 1e-3))[..., None] + np.arange(-span, span + 1), 1.0)
+        a = (k / (j - 0.5) - z[..., None]) / sig[..., None]  # the depth interval that rounds to level j
+        b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
+        from scipy.special import ndtr
+
+        P = ndtr(a) - ndtr(b)
+        dP = (np.exp(-0.5 * b * b) - np.exp(-0.5 * a * a)) / (math.sqrt(2.0 * math.pi) * sig[..., None])
+        lev = k / j
+        if self.depth_unit_m > 0:
+            lev = np.round(lev / self.depth_unit_m) * self.depth_unit_m
+        tot = np.maximum(P.sum(axis=-1), 1e-12)
+        return (P * lev).sum(axis=-1) / tot, (dP * lev).sum(axis=-1) / tot
 
     def sigma_z(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0) -> np.ndarray:
         """Axial standard deviation (metres) at depth ``z`` (metres) and incidence angle (radians)."""

@@ -150,3 +150,23 @@ def test_depth_to_points_known_pixel():
     assert idx.tolist() == [2 * 4 + 3]
     with pytest.raises(ValueError, match="shape"):
         depth_to_points(np.zeros((2, 2)), small)
+
+
+@pytest.mark.parametrize("z", [0.73, 1.0, 1.234, 1.47])
+def test_expected_depth_is_what_the_renderer_measures_on_average(z):
+    """The model's expected measured depth (noise, then disparity and millimetre rounding) against the
+    renderer itself: a fronto-parallel wall at depth z, every pixel one draw. Between two depth steps the
+    mean measurement is not the true depth; the model must say by how much."""
+    model = KinectNoise(random_drop_prob=0.0, edge_drop_prob=0.0, lateral_px=0.0)
+    rng = np.random.default_rng(7)
+    depth, _ = render_depth([_wall(z)], INTR, rng=rng, noise=model)
+    d = depth[depth > 0].astype(np.float64)
+    mean, slope = model.expected_depth(np.array([z]))
+    assert mean[0] == pytest.approx(d.mean(), abs=4 * d.std() / np.sqrt(len(d)) + 2e-6)
+    h = 1e-5
+    fd = (model.expected_depth(np.array([z + h]))[0] - model.expected_depth(np.array([z - h]))[0]) / (2 * h)
+    assert slope[0] == pytest.approx(fd[0], rel=1e-3)
+    # far from the camera the steps flatten the measured depth: it follows the truth at well below slope 1
+    # somewhere in one step
+    zz = np.linspace(1.45, 1.46, 200)
+    assert model.expected_depth(zz)[1].min() < 0.6
