@@ -244,6 +244,31 @@ def fpfh_ransac(
         return None
 
 
+def _quantised_residuals(p_cam, s, m, n, origin, model, focal_px, min_cos: float = 0.2):
+    """(residuals, Jacobian scales) of :func:`scene_to_model_icp` under the sensor's depth quantisation. A scene
+    point ``s`` (object frame; ``p_cam`` the same in the camera frame) lies on its pixel's ray ``u`` from the
+    camera ``origin``. That ray meets the paired face's plane (through ``m``, normal ``n``) at depth ``z_t``.
+    The point-to-plane residual ``n . (s - m) = (z_m - z_t) (rho / z_m) (n . u)`` becomes ``(z_m - E[z_m |
+    z_t]) (rho / z_m) (n . u)``."""
+    r = np.einsum("ij,ij->i", n, s - m)
+    scale = np.ones(len(s))
+    rho = np.linalg.norm(p_cam, axis=1)
+    zm = p_cam[:, 2]
+    u = (s - origin) / np.maximum(rho, 1e-12)[:, None]
+    nu = np.einsum("ij,ij->i", n, u)
+    good = (np.abs(nu) > min_cos) & (zm > 0)
+    if good.any():
+        lam = np.einsum("ij,ij->i", n[good], m[good] - origin) / nu[good]
+        zt = zm[good] * lam / rho[good]
+        ok = zt > 0
+        idx = np.flatnonzero(good)[ok]
+        zt = zt[ok]
+        mean, slope = model.expected_depth(zt, np.arccos(np.clip(np.abs(nu[idx]), 0.0, 1.0)), focal_px=focal_px)
+        r[idx] -= (mean - zt) * (rho[idx] / zm[idx]) * nu[idx]
+        scale[idx] = np.clip(slope, 0.05, 5.0)
+    return r, scale
+
+
 def scene_to_model_icp(
     scene_cam: np.ndarray,
     model_obj: np.ndarray,
@@ -259,6 +284,8 @@ def scene_to_model_icp(
     damping: float = 1e-6,
     closest=None,
     closest_occlusion: bool = False,
+    quantization=None,
+    focal_px: float = 525.0,
 ) -> IcpOutcome:
     """Scene-to-model point-to-plane ICP: every scene point near the object is paired with its nearest point on
     the template's outer surface, residual ``r = n_m . (R^T (s - t) - m)`` with the model's exact normal, Tukey
@@ -278,28 +305,43 @@ def scene_to_model_icp(
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
     closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the
         camera frame) pairs with the hiding face along its ray (:meth:`alignment.surface.ClosestOnMesh.pairs`).
+    quantization : with ``closest``, the depth sensor's model (a :class:`datasets.synthetic.KinectNoise`): each
+        residual compares the measured depth with the *expected measured* depth of the paired face along the
+        point's ray (:meth:`~datasets.synthetic.KinectNoise.expected_depth`: noise, then disparity and
+        millimetre rounding), not with the face itself, and its Jacobian row is scaled by that expectation's
+        slope. Points seen at more than 78 degrees of incidence keep the plain residual. Pass raw measured
+        points, not voxel centroids, whose averages mix the depth levels. ``focal_px``: the camera's focal
+        length, if the model gives no disparity focal length of its own.
     The other parameters are those of :func:`point_to_plane_icp`.
     """
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
+    if quantization is not None and closest is None:
+        raise ValueError("scene_to_model_icp: the quantisation model needs exact pairs (closest)")
     it = 0
     for it in range(1, max_iterations + 1):
         s = (scene_cam - t) @ R  # object frame: R^T (s - t)
+        scale = None
         if closest is not None:
             ok, m, n = closest.pairs(s, max_corr_m, origin=(-t) @ R if closest_occlusion else None)
             if ok.sum() < 6:
                 break
             s = s[ok]
+            if quantization is not None:
+                r, scale = _quantised_residuals(scene_cam[ok], s, m, n, (-t) @ R, quantization, focal_px)
         else:
             d, j = model_tree.query(s, k=1, distance_upper_bound=max_corr_m)
             ok = np.isfinite(d)
             if ok.sum() < 6:
                 break
             s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
-        r = np.einsum("ij,ij->i", n, s - m)
+        if scale is None:
+            r = np.einsum("ij,ij->i", n, s - m)
         w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
         # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)
         J = _jacobian(s, n)
+        if scale is not None:
+            J *= scale[:, None]
         JW = J * w[:, None]
         H = JW.T @ J
         g = JW.T @ r

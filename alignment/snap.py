@@ -76,6 +76,13 @@ class SnapParams:
     exact_iters: int = 3
     exact_occlusion: bool = True
     exact_points: int = 8000
+    # Optional (off: measured, not shipped, docs/alignment.md): the exact iterations on the raw measured points
+    # instead of the 4 mm voxel centroids (exact_raw), each compared with the expected *measured* depth of its
+    # face under the Kinect-class sensor's disparity quantisation (exact_quantization; icp.scene_to_model_icp(
+    # quantization=...)). With 6 iterations, from the true pose: 295 / 293 / 297 of 300 on seeds 0 / 1 / 1000
+    # against 293 / 290 / 296, median error 15-30 % lower, CPU about 25 % higher.
+    exact_raw: bool = False
+    exact_quantization: bool = False
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -199,6 +206,7 @@ class _Context:
                 self.scene_xyz = scene_xyz_image(prep.crop, intrinsics, keep=keep, pixels=pix)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
         off = prep.crop if keep is None else prep.crop[keep]
+        self.raw_cloud = off  # the plane-free crop, every measured point
         self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
         self.model_cloud = voxel_downsample(off, params.model_voxel_m)
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
@@ -348,13 +356,25 @@ class _Context:
         self.pre_exact = T
         if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
             return T
-        pts = self.model_target(T, self.params.exact_points)
+        p = self.params
+        if p.exact_raw:
+            pts = self._near(self.raw_cloud, T, 0.02)
+            if len(pts) > p.exact_points:
+                pts = pts[:: int(np.ceil(len(pts) / p.exact_points))]
+        else:
+            pts = self.model_target(T, p.exact_points)
         if len(pts) < 10:
             return T
-        kernel = self.params.model_stages[-1][0]
+        kernel = p.model_stages[-1][0]
+        quant = None
+        if p.exact_quantization:
+            from datasets.synthetic import KinectNoise
+
+            quant = KinectNoise()
         out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T, max_corr_m=kernel, kernel_m=kernel,
-                                 max_iterations=self.params.exact_iters, closest=surf.closest,
-                                 closest_occlusion=self.params.exact_occlusion)
+                                 max_iterations=p.exact_iters, closest=surf.closest,
+                                 closest_occlusion=p.exact_occlusion, quantization=quant,
+                                 focal_px=self.intrinsics.fx)
         self.iterations += out.iterations
         return out.T_cam_obj
 

@@ -225,3 +225,19 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
     # The panel alone: its face is the template's own and stays, with or without the face test.
     keep_p, plane_p = remove_dominant_plane(panel, max_face_m=(0.50, 0.70), **kw)
     assert plane_p is None and keep_p.all()
+
+
+def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
+    """SnapParams.exact_raw + exact_quantization (off by default): the same snap from a small perturbation
+    lands within the criterion, on raw points compared with their expected measured depth."""
+    import dataclasses
+
+    from alignment import SnapParams
+
+    sc = valve_scene
+    t = get_template("valve")
+    hint = _perturb(sc.T_cam_obj, [0.01, -0.005, 0.0], np.radians(2.0) * np.array([0.6, 0.0, 0.8]))
+    p = dataclasses.replace(SnapParams(), exact_raw=True, exact_quantization=True, exact_iters=6)
+    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, params=p, seed=0)
+    err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
+    assert err.e < 0.3, err

@@ -204,3 +204,35 @@ def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_v
         e = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, start, closest_occlusion=occl,
                                           **kw).T_cam_obj, T_true)
         assert e.et_cm + e.eq_deg < 1e-3, (occl, e)
+
+
+@pytest.mark.parametrize("rotvec,z", [([2.5, 0.4, 0.3], 1.4), ([2.6, -0.5, 0.8], 1.3)])
+def test_quantisation_aware_pairs_keep_the_truth_on_mean_measurements(rotvec, z):
+    """A box seen on three faces from 1.3-1.4 m, every measured point placed at the sensor's *expected*
+    measured depth (datasets.synthetic.KinectNoise.expected_depth: noise, disparity and millimetre rounding):
+    the depth steps there (5-6 mm) bend the mean measurement off the faces. Compared with that expectation, the
+    fit started at the truth stays there; compared with the faces themselves, it moves."""
+    from datasets import Intrinsics
+    from datasets.synthetic import KinectNoise, depth_to_points, render_depth
+
+    t = get_template("box")
+    s = outer_surface(t)
+    K, model = Intrinsics(), KinectNoise()
+    T = Transform(Transform.from_rotvec(rotvec).rotation, [0.02, -0.03, z])
+    depth, _ = render_depth([(t.mesh, T)], K, noise=False)
+    pts, _ = depth_to_points(depth, K)
+    ok, _, n = s.closest.pairs(T.inverse().apply(pts), 0.001)
+    pts = pts[ok]
+    u = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    inc = np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", u, n @ np.asarray(T.rotation).T)), 0.0, 1.0))
+    pts, inc = pts[inc < np.radians(70)], inc[inc < np.radians(70)]
+    mean, _ = model.expected_depth(pts[:, 2], inc, focal_px=K.fx)
+    scene = pts * (mean / pts[:, 2])[:, None]
+    kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=10, closest=s.closest, closest_occlusion=True,
+              focal_px=K.fx)
+    e_q = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T, quantization=model, **kw).T_cam_obj, T)
+    e_p = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T, **kw).T_cam_obj, T)
+    assert e_q.et_cm + e_q.eq_deg < 0.005 < 0.01 < e_p.et_cm + e_p.eq_deg, (e_q, e_p)
+    with pytest.raises(ValueError, match="exact pairs"):
+        scene_to_model_icp(scene, s.points, s.normals, s.grid, T, max_corr_m=0.005, kernel_m=0.005,
+                           max_iterations=1, quantization=model)
