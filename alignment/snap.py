@@ -13,7 +13,8 @@ Methods
 ``default``   visibility-aware template (ray-cast from the camera at the current guess, re-cast at every
               coarse-to-fine stage), robust (Tukey) point-to-plane ICP with correspondence distances 8 -> 2 cm,
               then scene-to-model point-to-plane stages (1 cm, 5 mm) against the template's outer surface (the
-              chosen pose's last 3 iterations paired exactly with its faces);
+              chosen pose's last 3 iterations paired exactly with its faces, on the raw measured points, each
+              compared with the sensor's expected quantised depth of its face);
               when the verification score of the refined hint is low: more hypotheses (a translation search by
               3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
               the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
@@ -76,13 +77,13 @@ class SnapParams:
     exact_iters: int = 3
     exact_occlusion: bool = True
     exact_points: int = 8000
-    # Optional (off: measured, not shipped, docs/alignment.md): the exact iterations on the raw measured points
-    # instead of the 4 mm voxel centroids (exact_raw), each compared with the expected *measured* depth of its
-    # face under the Kinect-class sensor's disparity quantisation (exact_quantization; icp.scene_to_model_icp(
-    # quantization=...)). With 6 iterations, from the true pose: 295 / 293 / 297 of 300 on seeds 0 / 1 / 1000
-    # against 293 / 290 / 296, median error 15-30 % lower, CPU about 25 % higher.
-    exact_raw: bool = False
-    exact_quantization: bool = False
+    # ... on the raw measured points, not the 4 mm voxel centroids (exact_raw), each compared with the
+    # expected *measured* depth of its face under the Kinect-class sensor's disparity quantisation
+    # (exact_quantization; icp.scene_to_model_icp(quantization=...)): from the true pose on calibration seed
+    # 1000, 298 of 300 against 296, median error 0.049 against 0.056 units, the same CPU (docs/alignment.md).
+    # Set exact_quantization False for a sensor without Kinect-style disparity steps.
+    exact_raw: bool = True
+    exact_quantization: bool = True
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
