@@ -204,7 +204,7 @@ GATE_FEATURES: dict[str, str] = {"fitness": ">=", "free_space": "<=", "unexplain
 #: refinement of its own would still move by the success tolerance (0.3 units, ``log10(0.3 + 0.01)`` in the
 #: feature's form) is not converged, and its error is about that move. Boosted trees, which have no failure
 #: there to learn from, trusted such baseline and kiss poses on the real milk scene (0.31-0.34 units off, drift
-#: 0.32-0.35: precision 0.53 and 0.85); on the calibration set the cap costs 7 of 888 successes.
+#: 0.32-0.35: precision 0.53 and 0.85); on the shipped calibration set the cap costs 10 of 1772 successes.
 GATE_CAPS: dict[str, float] = {"log_drift": math.log10(0.3 + 0.01)}
 
 
