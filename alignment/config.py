@@ -23,6 +23,8 @@ class AlignmentConfig(BaseModel):
     min_crop_points: int = Field(50, ge=1, description="Fewer crop points than this: 'object not in view'.")
     inlier_m: float = Field(0.01, gt=0, description="Fitness / RMSE inlier distance (m).")
     depth_tol_m: float = Field(0.02, gt=0, description="Free-space check depth tolerance (m).")
+    exact_quantization: bool = Field(True, description="Model the Kinect-class sensor's disparity quantisation "
+                                     "in the last iterations (turn off for other depth sensors).")
     calibration: Optional[str] = Field(None, description="Trust calibration JSON (default: the shipped one).")
     executor: Literal["local", "dask"] = Field("local", description="ugm eval align executor.")
     workers: int = Field(2, ge=1, description="ugm eval align workers (processes or dask workers).")
@@ -40,4 +42,5 @@ class AlignmentConfig(BaseModel):
             min_crop_points=self.min_crop_points,
             inlier_m=self.inlier_m,
             depth_tol_m=self.depth_tol_m,
+            exact_quantization=self.exact_quantization,
         )

@@ -138,6 +138,9 @@ def test_config_section_feeds_snap_params_and_rejects_unknown_keys():
 
     cfg = load_config(env={}, overrides={"alignment": {"crop_margin_m": 0.2, "method": "kiss"}})
     assert cfg.alignment.snap_params().crop_margin_m == 0.2 and cfg.alignment.method == "kiss"
+    assert cfg.alignment.snap_params().exact_quantization is True
+    cfg = load_config(env={}, overrides={"alignment": {"exact_quantization": False}})
+    assert cfg.alignment.snap_params().exact_quantization is False
     with pytest.raises(ConfigError, match="unknown key"):
         load_config(env={}, overrides={"alignment": {"crop_margin": 0.2}})
 
