@@ -316,8 +316,12 @@ class _Context:
         """(S, 3) scene points for the scene-to-model stages: the crop within the template radius + 2 cm of the
         pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``max_points`` (default
         ``model_max_points``)."""
-        n = max_points or self.params.model_max_points
-        pts = self._near(self.model_cloud, T, 0.02)
+        return self._thinned_near(self.model_cloud, T, max_points or self.params.model_max_points)
+
+    def _thinned_near(self, cloud: np.ndarray, T: Transform, n: int) -> np.ndarray:
+        """The points of ``cloud`` within the template radius + 2 cm of pose ``T``, thinned evenly to at most
+        ``n``."""
+        pts = self._near(cloud, T, 0.02)
         if len(pts) > n:
             pts = pts[:: int(np.ceil(len(pts) / n))]
         return pts
@@ -358,12 +362,7 @@ class _Context:
         if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
             return T
         p = self.params
-        if p.exact_raw:
-            pts = self._near(self.raw_cloud, T, 0.02)
-            if len(pts) > p.exact_points:
-                pts = pts[:: int(np.ceil(len(pts) / p.exact_points))]
-        else:
-            pts = self.model_target(T, p.exact_points)
+        pts = self._thinned_near(self.raw_cloud if p.exact_raw else self.model_cloud, T, p.exact_points)
         if len(pts) < 10:
             return T
         kernel = p.model_stages[-1][0]

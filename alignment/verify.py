@@ -358,9 +358,6 @@ class BoostedTrustModel(TrustModel):
             node = np.where(go_left, f["left"][node], f["right"][node])
         return self.baseline + f["value"][node].sum(axis=1)
 
-    def inputs(self, X: np.ndarray) -> np.ndarray:
-        return np.asarray(X, dtype=np.float64)
-
     def to_dict(self) -> dict[str, Any]:
         d = {
             "features": list(FEATURE_NAMES),
@@ -402,18 +399,16 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
     try:
         d = json.loads(p.read_text())
         if list(d["features"]) != list(FEATURE_NAMES):
-            raise CalibrationError(f"{p}: calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
+            raise CalibrationError(f"calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
         kind = d.get("kind", "logistic")
         if kind == "boosted":
             return BoostedTrustModel(d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"))
         if kind != "logistic":
-            raise CalibrationError(f"{p}: unknown trust model kind {kind!r} (boosted or logistic)")
+            raise CalibrationError(f"unknown trust model kind {kind!r} (boosted or logistic)")
         return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"),
                           expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"),
                           gate=d.get("gate"))
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None
-    except CalibrationError as e:
-        if str(e).startswith(str(p)):
-            raise
+    except CalibrationError as e:  # the model's own checks: name the file
         raise CalibrationError(f"{p}: {e}") from None

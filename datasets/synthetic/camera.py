@@ -61,6 +61,11 @@ class KinectNoise:
     min_range_m: float = 0.4
     max_range_m: float = 4.5
 
+    def disparity_scale(self, focal_px: float) -> float:
+        """``k`` with disparity ``d = k / z`` in 1/``subpixel`` px steps (metres x px): the IR focal length
+        (``disparity_focal_px``, else ``focal_px``) x baseline x subpixel."""
+        return (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
+
     def expected_depth(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0,
                        span: int = 4) -> tuple[np.ndarray, np.ndarray]:
         """(mean, slope): the expected *measured* depth of a surface at true depth ``z`` (metres) seen at
@@ -75,7 +80,7 @@ class KinectNoise:
         focal length, used when ``disparity_focal_px`` is None."""
         z = np.asarray(z, dtype=np.float64)
         sig = np.maximum(self.sigma_z(z, incidence_rad), 1e-6)
-        k = (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
+        k = self.disparity_scale(focal_px)
         j = np.maximum(np.round(k / np.maximum(z, 1e-3))[..., None] + np.arange(-span, span + 1), 1.0)
         a = (k / (j - 0.5) - z[..., None]) / sig[..., None]  # the depth interval that rounds to level j
         b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
@@ -208,7 +213,7 @@ def render_depth(
         # Axial noise, then quantisation in disparity (what the sensor actually measures).
         incidence = np.arccos(np.clip(np.where(valid, cos_inc, 1.0), 0.0, 1.0))
         zn = z + rng.standard_normal(z.shape, dtype=np.float32) * model.sigma_z(np.where(valid, z, 1.0), incidence)
-        k = (model.disparity_focal_px or intrinsics.fx) * model.baseline_m * model.subpixel
+        k = model.disparity_scale(intrinsics.fx)
         disp_q = np.round(k / np.where(valid, np.maximum(zn, 1e-3), 1.0))
         valid &= disp_q > 0
         z = np.where(valid, k / np.maximum(disp_q, 1.0), 0.0)
