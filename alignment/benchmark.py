@@ -73,6 +73,7 @@ class SampleRecord:
     cpu_s: float = 0.0
     hypotheses: int = 0
     fallback_used: bool = False
+    seated: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -216,7 +217,7 @@ def _one(case: Case, hint: Transform, e: float, method: str, i: int, group, para
         return SampleRecord(i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc))
     err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
     return SampleRecord(i, case.object, method, e, err.et_cm, err.eq_deg, r.time_s, r.trusted, r.confidence,
-                        bool(err.e < SUCCESS_E), dict(r.features), None, r.cpu_s, r.hypotheses, r.fallback_used)
+                        bool(err.e < SUCCESS_E), dict(r.features), None, r.cpu_s, r.hypotheses, r.fallback_used, r.seated)
 
 
 def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, samples: int) -> dict[str, Any]:
@@ -249,6 +250,7 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
             "time_s": {"median": _median(times), "p95": _pct(times, 95)},
             "cpu_s": {"median": _median(cpus), "p95": _pct(cpus, 95)},
             "fallback_rate": _frac(sum(r.fallback_used for r in rs), len(rs)),
+            "seated_rate": _frac(sum(r.seated for r in rs), len(rs)),
             "trust": {
                 "precision": _frac(sum(r.success for r in trusted), len(trusted)),
                 "recall": _frac(sum(r.trusted for r in succ), len(succ)),

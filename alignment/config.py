@@ -25,6 +25,11 @@ class AlignmentConfig(BaseModel):
     depth_tol_m: float = Field(0.02, gt=0, description="Free-space check depth tolerance (m).")
     exact_quantization: bool = Field(True, description="Model the Kinect-class sensor's disparity quantisation "
                                      "in the last iterations (turn off for other depth sensors).")
+    support_contact: bool = Field(True, description="Hold a template face found resting on the removed plane "
+                                  "on it (turn off when objects may hover just above a support).")
+    support_max_gap_m: float = Field(0.015, gt=0, description="Largest gap between that face and the plane (m).")
+    support_max_tilt_deg: float = Field(10.0, gt=0, lt=90, description="Largest tilt of that face to the plane "
+                                        "(deg).")
     calibration: Optional[str] = Field(None, description="Trust calibration JSON (default: the shipped one).")
     executor: Literal["local", "dask"] = Field("local", description="ugm eval align executor.")
     workers: int = Field(2, ge=1, description="ugm eval align workers (processes or dask workers).")
@@ -43,4 +48,7 @@ class AlignmentConfig(BaseModel):
             inlier_m=self.inlier_m,
             depth_tol_m=self.depth_tol_m,
             exact_quantization=self.exact_quantization,
+            support_contact=self.support_contact,
+            support_max_gap_m=self.support_max_gap_m,
+            support_max_tilt_deg=self.support_max_tilt_deg,
         )

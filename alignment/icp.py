@@ -269,6 +269,21 @@ def _quantised_residuals(p_cam, s, m, n, origin, model, focal_px, min_cos: float
     return r, scale
 
 
+def _planar_basis(a: np.ndarray) -> np.ndarray:
+    """(6, 3) basis of the updates ``(omega, delta)`` of :func:`scene_to_model_icp` (object frame) that keep a
+    plane with normal ``a`` (object frame) fixed up to sliding along it: a turn about ``a`` and the two
+    translations perpendicular to it."""
+    a = a / np.linalg.norm(a)
+    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    B = np.zeros((6, 3))
+    B[:3, 0] = a
+    B[3:, 1] = e1
+    B[3:, 2] = e2
+    return B
+
+
 def scene_to_model_icp(
     scene_cam: np.ndarray,
     model_obj: np.ndarray,
@@ -286,6 +301,7 @@ def scene_to_model_icp(
     closest_occlusion: bool = False,
     quantization=None,
     focal_px: float = 525.0,
+    support_normal: np.ndarray | None = None,
 ) -> IcpOutcome:
     """Scene-to-model point-to-plane ICP: every scene point near the object is paired with its nearest point on
     the template's outer surface, residual ``r = n_m . (R^T (s - t) - m)`` with the model's exact normal, Tukey
@@ -312,6 +328,9 @@ def scene_to_model_icp(
         slope. Points seen at more than 78 degrees of incidence keep the plain residual. Pass raw measured
         points, not voxel centroids, whose averages mix the depth levels. ``focal_px``: the camera's focal
         length, if the model gives no disparity focal length of its own.
+    support_normal : (3,) unit normal of a plane the object rests on (camera frame; :mod:`alignment.support`):
+        the pose then only turns about that normal and slides along the plane (3 degrees of freedom), so a
+        seated contact face stays on the plane.
     The other parameters are those of :func:`point_to_plane_icp`.
     """
     R = np.array(T_cam_obj.rotation)
@@ -345,11 +364,17 @@ def scene_to_model_icp(
         JW = J * w[:, None]
         H = JW.T @ J
         g = JW.T @ r
-        H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
+        B = None
+        if support_normal is not None:
+            B = _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
+            H, g = B.T @ H @ B, B.T @ g
+        H[np.diag_indices(len(g))] += damping * max(np.trace(H), 1e-12)
         try:
             x = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
             break
+        if B is not None:
+            x = B @ x
         dR = _rodrigues(x[:3])
         # T_obj_cam = (R^T, -R^T t)  ->  (dR R^T, dR (-R^T t) + delta); back to T_cam_obj
         R_oc = dR @ R.T
@@ -364,12 +389,13 @@ def scene_to_model_icp(
 
 def scene_to_model_pose_sd(
     scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree, T_cam_obj: Transform,
-    *, kernel_m: float,
+    *, kernel_m: float, support_normal: np.ndarray | None = None,
 ) -> float:
     """How well the scene pins the pose down: the standard deviation, in E units (cm + deg), of the pose along
     its least constrained direction, ``sqrt(max eig(D (s^2 H^-1) D))`` with ``H`` the Gauss-Newton information
     of :func:`scene_to_model_icp`'s residuals at ``T_cam_obj``, ``s^2`` their weighted variance and
-    ``D = diag(deg per rad x3, cm per m x3)``. A drill seen from above can roll about its body a few tenths of
+    ``D = diag(deg per rad x3, cm per m x3)``; with ``support_normal``, within the 3 degrees of freedom a seated pose
+    keeps (:func:`scene_to_model_icp`). A drill seen from above can roll about its body a few tenths of
     a degree at almost no cost: that direction shows here. Returns ``inf`` when fewer than 6 pairs are found."""
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
@@ -383,9 +409,11 @@ def scene_to_model_pose_sd(
     w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
     J = _jacobian(s, n)
     H = (J * w[:, None]).T @ J
-    s2 = float((w * r * r).sum() / max(w.sum() - 6.0, 1.0))
+    B = np.eye(6) if support_normal is None else _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
+    H = B.T @ H @ B
+    s2 = float((w * r * r).sum() / max(w.sum() - len(H), 1.0))
     try:
-        C = s2 * np.linalg.inv(H + 1e-12 * np.eye(6) * max(np.trace(H), 1e-12))
+        C = B @ (s2 * np.linalg.inv(H + 1e-12 * np.eye(len(H)) * max(np.trace(H), 1e-12))) @ B.T
     except np.linalg.LinAlgError:
         return math.inf
     D = np.diag([math.degrees(1.0)] * 3 + [100.0] * 3)

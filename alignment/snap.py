@@ -18,7 +18,8 @@ Methods
               when the verification score of the refined hint is low: more hypotheses (a translation search by
               3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
               the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
-              local result is wrong.
+              local result is wrong. A template face found resting on the removed plane is seated on it before
+              the last iterations, which then only slide and turn it in the plane (:mod:`alignment.support`).
 """
 
 from __future__ import annotations
@@ -84,6 +85,16 @@ class SnapParams:
     # Set exact_quantization False for a sensor without Kinect-style disparity steps.
     exact_raw: bool = True
     exact_quantization: bool = True
+    # a template face found resting on the removed plane (alignment.support: facing it within
+    # support_max_tilt_deg, the template's lowest part, within support_max_gap_m of it) is seated on the plane
+    # and the last stages only slide and turn it there
+    support_contact: bool = True
+    support_max_gap_m: float = 0.015
+    support_max_tilt_deg: float = 10.0
+    # in-plane scene-to-model stages on the seated pose (the seat moves it by the tilt it removed: millimetres;
+    # the 1 cm stage before this one changed no success in 450 calibration scenes and cost 3 % more CPU)
+    support_stages: tuple[tuple[float, int], ...] = ((0.005, 10),)
+    support_max_cost_rise: float = 500.0  # largest rise of the fit's robust cost when held (see _Context.seat)
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -91,7 +102,9 @@ class SnapParams:
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
-    polish_below_score: float = 0.97  # ... unless its score is already this high
+    # ... unless its score is already this high (0.97 until session 8; from the guesses on 870 calibration scenes
+    # 0.9 kept every success at 14-17 % less CPU, 0.85 lost a door panel, no polish 3 snaps in 550)
+    polish_below_score: float = 0.9
     polish_peaks: int = 1  # translation peaks among the candidates
     polish_turn_deg: float = 0.0  # turns about z among the candidates (0: none)
     polish_max_shift_m: float = 0.08
@@ -128,6 +141,8 @@ class AlignmentResult:
     n_crop_points : scene points inside the crop box.
     hypotheses : how many starting poses were refined.
     fallback_used : whether the global FPFH + RANSAC fallback ran.
+    seated : whether a template face was found resting on the removed plane and the pose held on it
+        (:mod:`alignment.support`).
     cpu_s : CPU time of this process during the snap, seconds (all threads; a fairer speed measure than
         ``time_s`` on a shared machine).
     """
@@ -146,6 +161,7 @@ class AlignmentResult:
     hypotheses: int = 1
     fallback_used: bool = False
     cpu_s: float = 0.0
+    seated: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ugm align`` JSON."""
@@ -163,6 +179,7 @@ class AlignmentResult:
             "n_crop_points": self.n_crop_points,
             "hypotheses": self.hypotheses,
             "fallback_used": self.fallback_used,
+            "seated": self.seated,
             "cpu_s": self.cpu_s,
         }
 
@@ -201,8 +218,7 @@ class _Context:
         keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None
         if keep is not None:
             if np.bincount(pix[0]).max(initial=0) <= 1:  # one point per pixel: blank the plane's pixels
-                self.scene_xyz = xyz.copy()
-                self.scene_xyz[pix[0][~keep[pix[1]]]] = np.nan
+                xyz[pix[0][~keep[pix[1]]]] = np.nan  # in place: self.depth above is its own array
             else:
                 self.scene_xyz = scene_xyz_image(prep.crop, intrinsics, keep=keep, pixels=pix)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
@@ -216,6 +232,9 @@ class _Context:
         self._features: dict[bytes, Features] = {}
         self.iterations = 0
         self.pre_exact: Transform | None = None  # the pose exact_refine started from
+        self.support_normal: np.ndarray | None = None  # set by seat(): the plane the pose rests on (camera frame)
+        self.contact = None  # ... and the alignment.support.Contact found there
+        self.support_cost_rise: float | None = None  # seat()'s test statistic (see _cost_rise)
 
     def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
@@ -333,6 +352,60 @@ class _Context:
 
         return outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
 
+    def seat(self, T: Transform, template: Template) -> Transform:
+        """``T`` seated on the removed plane when a template face rests on it (:mod:`alignment.support`), then
+        refined by the scene-to-model stages within the plane; from here on every scene-to-model stage keeps it
+        there. ``T`` unchanged when no face rests on the plane (or ``support_contact`` is off)."""
+        from .support import find_contact, oriented_plane, seat, support_patches
+
+        p = self.params
+        # a point-cloud model's hull is the hull of the points seen, not of the object: no contact face there
+        if not p.support_contact or self.prep.plane is None or not p.model_stages or template.mesh is None:
+            return T
+        plane = oriented_plane(self.prep.plane)
+        contact = find_contact(support_patches(template), T, plane, max_gap_m=p.support_max_gap_m,
+                               max_tilt_deg=p.support_max_tilt_deg)
+        if contact is None:
+            return T
+        self.support_normal = plane[:3]
+        T_s = self.model_stages(seat(T, contact, plane), p.support_stages)
+        # the data must agree: seated, the fit may cost only what 3 fewer degrees of freedom cost under noise (an
+        # object knocked off its support, or hovering above it, fits far worse held on the plane)
+        pts = self.model_target(T)
+        rise = self._cost_rise(pts, T, T_s)
+        self.support_cost_rise = rise
+        if not rise <= p.support_max_cost_rise:
+            self.support_normal = None
+            return T
+        self.contact = contact
+        return T_s
+
+    def _cost_rise(self, pts: np.ndarray, T_free: Transform, T_held: Transform) -> float:
+        """``2 (C(T_held) - C(T_free)) / s^2``: the rise of the robust scene-to-model cost ``C`` (Tukey, the last
+        model stage's cut-off) of ``pts`` from the free pose to the held one, in units of the free fit's weighted
+        residual variance ``s^2``. Near chi-square with 3 degrees of freedom when the held pose is right."""
+        surf = self.surface
+        c = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
+
+        def residuals(T: Transform) -> np.ndarray:
+            s = (pts - T.translation) @ T.rotation
+            d, j = surf.grid.query(s, k=1, distance_upper_bound=c)
+            r = np.full(len(s), c)  # unpaired points cost the kernel's plateau
+            ok = np.isfinite(d)
+            r[ok] = np.einsum("ij,ij->i", surf.normals[j[ok]], s[ok] - surf.points[j[ok]])
+            return r
+
+        def cost(r: np.ndarray) -> float:
+            u = np.minimum((r / c) ** 2, 1.0)
+            return float((c * c / 6.0 * (1.0 - (1.0 - u) ** 3)).sum())
+
+        r0 = residuals(T_free)
+        w = np.clip(1.0 - (r0 / c) ** 2, 0.0, None) ** 2
+        s2 = float((w * r0 * r0).sum() / max(w.sum(), 1e-12))
+        if s2 <= 0:
+            return math.inf
+        return 2.0 * (cost(residuals(T_held)) - cost(r0)) / s2
+
     def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
@@ -347,7 +420,8 @@ class _Context:
             if len(pts) < 10:
                 break
             out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T,
-                                     max_corr_m=corr, kernel_m=corr, max_iterations=iters)
+                                     max_corr_m=corr, kernel_m=corr, max_iterations=iters,
+                                     support_normal=self.support_normal)
             self.iterations += out.iterations
             T = out.T_cam_obj
         return T
@@ -374,7 +448,7 @@ class _Context:
         out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T, max_corr_m=kernel, kernel_m=kernel,
                                  max_iterations=p.exact_iters, closest=surf.closest,
                                  closest_occlusion=p.exact_occlusion, quantization=quant,
-                                 focal_px=self.intrinsics.fx)
+                                 focal_px=self.intrinsics.fx, support_normal=self.support_normal)
         self.iterations += out.iterations
         return out.T_cam_obj
 
@@ -385,7 +459,8 @@ class _Context:
 
         surf = self.surface
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
-        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel)
+        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel,
+                                      support_normal=self.support_normal)
 
     def refine(self, T: Transform, model: bool = True) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
@@ -507,7 +582,7 @@ def snap(
         T_cam_obj=T, fitness=f.fitness, inlier_rmse=f.inlier_rmse, iterations=ctx.iterations,
         time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
         template=template.name, features=f.to_dict(), n_crop_points=len(prep.crop), hypotheses=n_hyp,
-        fallback_used=fallback,
+        fallback_used=fallback, seated=ctx.contact is not None,
     )
 
 
@@ -518,7 +593,7 @@ def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> t
     if ctx.params.polish:
         T, n_more = _polish(ctx, T, hint)
         n_hyp += n_more
-    return ctx.exact_refine(T), n_hyp, fallback
+    return ctx.exact_refine(ctx.seat(T, template)), n_hyp, fallback
 
 
 def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, int]:

@@ -78,16 +78,25 @@ class KinectNoise:
         measured points tilts it by tenths of a degree (docs/alignment.md). Comparing a measurement with this
         expectation, rather than with the surface itself, removes that bias. ``focal_px`` is the depth camera's
         focal length, used when ``disparity_focal_px`` is None."""
+        from scipy.special import ndtr
+
         z = np.asarray(z, dtype=np.float64)
         sig = np.maximum(self.sigma_z(z, incidence_rad), 1e-6)
         k = self.disparity_scale(focal_px)
-        j = np.maximum(np.round(k / np.maximum(z, 1e-3))[..., None] + np.arange(-span, span + 1), 1.0)
-        a = (k / (j - 0.5) - z[..., None]) / sig[..., None]  # the depth interval that rounds to level j
-        b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
-        from scipy.special import ndtr
-
-        P = ndtr(a) - ndtr(b)
-        dP = (np.exp(-0.5 * b * b) - np.exp(-0.5 * a * a)) / (math.sqrt(2.0 * math.pi) * sig[..., None])
+        j0 = np.round(k / np.maximum(z, 1e-3))[..., None]
+        j = np.maximum(j0 + np.arange(-span, span + 1), 1.0)
+        if np.all(j0 - span >= 1.0):
+            # the levels' interval bounds are shared: level j spans k / (j + 0.5) .. k / (j - 0.5), and j + 0.5 is
+            # (j + 1) - 0.5 exactly, so each bound's normal CDF and density are evaluated once (the same numbers)
+            e = (k / (j0 + np.arange(-span, span + 2) - 0.5) - z[..., None]) / sig[..., None]
+            cdf, pdf = ndtr(e), np.exp(-0.5 * e * e)
+            P = cdf[..., :-1] - cdf[..., 1:]
+            dP = (pdf[..., 1:] - pdf[..., :-1]) / (math.sqrt(2.0 * math.pi) * sig[..., None])
+        else:  # levels clamped at 1 (depths far beyond the sensor's range): bound by bound
+            a = (k / (j - 0.5) - z[..., None]) / sig[..., None]  # the depth interval that rounds to level j
+            b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
+            P = ndtr(a) - ndtr(b)
+            dP = (np.exp(-0.5 * b * b) - np.exp(-0.5 * a * a)) / (math.sqrt(2.0 * math.pi) * sig[..., None])
         lev = k / j
         if self.depth_unit_m > 0:
             lev = np.round(lev / self.depth_unit_m) * self.depth_unit_m

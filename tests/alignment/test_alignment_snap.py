@@ -228,7 +228,7 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
 
 
 def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
-    """SnapParams.exact_raw + exact_quantization (off by default): the same snap from a small perturbation
+    """SnapParams.exact_raw + exact_quantization (on by default) with 6 iterations: the same snap from a small perturbation
     lands within the criterion, on raw points compared with their expected measured depth."""
     import dataclasses
 
@@ -241,3 +241,26 @@ def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, params=p, seed=0)
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
     assert err.e < 0.3, err
+
+
+def test_crop_box_keeps_exactly_the_points_inside_the_turned_box():
+    """Known answer: the crop equals the brute-force test in the hint frame, for a box turned off the camera axes,
+    including points a hair inside and outside its faces."""
+    from alignment.preprocess import crop_box
+
+    rng = np.random.default_rng(7)
+    T = Transform(Transform.from_rotvec([0.4, -0.7, 1.1]).rotation, np.array([0.1, -0.05, 1.2]))
+    h = np.array([0.2, 0.1, 0.05])
+    q = rng.uniform(-0.35, 0.35, size=(200_000, 3))  # hint frame
+    # points just inside / outside each face
+    face = rng.integers(0, 3, size=2000)
+    edge = rng.uniform(-1, 1, size=(2000, 3)) * h
+    edge[np.arange(2000), face] = np.where(rng.random(2000) < 0.5, -1.0, 1.0) * h[face] * (1 + rng.choice([-1e-6, 1e-6], 2000))
+    q = np.vstack([q, edge])
+    pts = T.apply(q)
+    expected = np.all(np.abs(T.inverse().apply(pts)) <= h, axis=1)
+    got = crop_box(pts, T, h)
+    assert got.dtype == bool and got.shape == (len(pts),)
+    assert 0 < expected.sum() < len(pts)
+    assert np.array_equal(got, expected)
+    assert not crop_box(np.full((5, 3), np.nan), T, h).any()  # NaN points are never inside

@@ -141,6 +141,11 @@ def test_config_section_feeds_snap_params_and_rejects_unknown_keys():
     assert cfg.alignment.snap_params().exact_quantization is True
     cfg = load_config(env={}, overrides={"alignment": {"exact_quantization": False}})
     assert cfg.alignment.snap_params().exact_quantization is False
+    cfg = load_config(env={}, overrides={"alignment": {"support_contact": False, "support_max_gap_m": 0.01}})
+    assert cfg.alignment.snap_params().support_contact is False
+    assert cfg.alignment.snap_params().support_max_gap_m == 0.01
+    with pytest.raises(ConfigError, match="support_max_tilt_deg"):
+        load_config(env={}, overrides={"alignment": {"support_max_tilt_deg": 95}})
     with pytest.raises(ConfigError, match="unknown key"):
         load_config(env={}, overrides={"alignment": {"crop_margin": 0.2}})
 
