@@ -13,7 +13,8 @@ from geometry import Transform
 
 from .errors import ObjectNotInViewError
 
-__all__ = ["Prepared", "crop_box", "remove_dominant_plane", "voxel_downsample", "estimate_normals", "prepare_scene"]
+__all__ = ["Prepared", "crop_box", "remove_dominant_plane", "ransac_plane", "voxel_downsample", "estimate_normals",
+           "prepare_scene"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,11 +97,46 @@ def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> n
     return n
 
 
+def ransac_plane(points: np.ndarray, distance_m: float, *, iterations: int, rng: np.random.Generator,
+                 score_points: int = 2000) -> np.ndarray | None:
+    """The plane (4,) ``(n, d)``, unit ``n``, through 3 of ``points`` that has the most points within
+    ``distance_m``, over ``iterations`` random triples (counted on ``score_points`` of them, drawn once); None if
+    every triple is degenerate. Deterministic for a seeded ``rng``. (Open3D's ``segment_plane`` draws its
+    samples from several threads at once, so the same seed gave different planes from run to run: Open3D
+    issues #5647 and #7270. The refit below did not always land them on one answer, and a plane that a pose is
+    held on must not change between runs.)"""
+    n = len(points)
+    idx = rng.integers(0, n, size=(iterations, 3))
+    a = points[idx[:, 0]]
+    nrm = np.cross(points[idx[:, 1]] - a, points[idx[:, 2]] - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    ok = ln > 1e-12
+    if not ok.any():
+        return None
+    nrm, a = nrm[ok] / ln[ok, None], a[ok]
+    d = -np.einsum("ij,ij->i", nrm, a)
+    sc = points[np.sort(rng.choice(n, size=score_points, replace=False))] if n > score_points else points
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread: on 2 shared cores OpenBLAS's pool, woken by this product, spun on after it (a snap's CPU
+    # time rose from 0.17 to 0.33 s); each entry is the same 3-term dot product either way. In blocks of 128
+    # planes, which stay in cache: 3.5 ms instead of 12.5 for 1000 planes x 2000 points.
+    counts = np.empty(len(nrm), dtype=np.int64)
+    with threadpool_limits(1, user_api="blas"):
+        for k in range(0, len(nrm), 128):
+            X = sc @ nrm[k:k + 128].T
+            X += d[k:k + 128]
+            np.abs(X, out=X)
+            counts[k:k + 128] = np.count_nonzero(X <= distance_m, axis=0)
+    best = int(np.argmax(counts))  # the first of equal counts
+    return np.append(nrm[best], d[best])
+
+
 def _refit_plane(points: np.ndarray, plane: np.ndarray, distance_m: float, max_rounds: int = 4):
     """Least-squares refits of ``plane`` on its inliers within ``distance_m`` until the inlier set stops changing:
-    (unit plane (4,), inlier indices). Open3D's multithreaded RANSAC returns slightly different planes for the
-    same seed when the machine is busy (seen with 0.20: snaps then moved by ~1e-4 cm between runs); the refit
-    lands them on the same inlier set, hence the same plane."""
+    (unit plane (4,), inlier indices): the least-squares plane of the support, not of the 3 points RANSAC drew.
+    (It also landed most of the slightly different planes of Open3D's multithreaded RANSAC on one inlier set, but
+    not all of them: :func:`ransac_plane` replaced that.)"""
     plane = plane / np.linalg.norm(plane[:3])
     inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
     for _ in range(max_rounds):
@@ -142,21 +178,20 @@ def remove_dominant_plane(
     largest extent alone kept it, and ICP from the true pose pulled the panel 2-5 units towards it.)
     Up to three planes are tried, largest first.
     """
-    import open3d as o3d
-
     n = len(points)
     if n < 50:
         return np.ones(n, dtype=bool), None
-    o3d.utility.random.seed(int(seed) % (2**31 - 1))  # RANSAC draws from Open3D's global generator; seed it for reproducibility
+    rng = np.random.default_rng(int(seed))
     sub = points[:: max(1, n // 4000)]  # RANSAC on a thinned copy, inliers counted on all points
     for _attempt in range(3):  # the largest plane may be the object's own face: then look for the next one
         if len(sub) < 50:
             return np.ones(n, dtype=bool), None
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
         # RANSAC at half the removal distance, 1000 draws: at the full distance a plane slanted through two
         # parallel surfaces (a door face 4 cm proud of its wall) collected strips of both and won 4 draws in 10
-        plane, sub_inl = pc.segment_plane(distance_threshold=0.5 * distance_m, ransac_n=3, num_iterations=1000)
-        plane, sub_inl = _refit_plane(sub, np.asarray(plane, dtype=np.float64), 0.5 * distance_m)
+        plane = ransac_plane(sub, 0.5 * distance_m, iterations=1000, rng=rng)
+        if plane is None:
+            return np.ones(n, dtype=bool), None
+        plane, sub_inl = _refit_plane(sub, plane, 0.5 * distance_m)
         inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
         if len(inl) < min_fraction * n:
             return np.ones(n, dtype=bool), None

@@ -355,7 +355,8 @@ class _Context:
     def seat(self, T: Transform, template: Template) -> Transform:
         """``T`` seated on the removed plane when a template face rests on it (:mod:`alignment.support`), then
         refined by the scene-to-model stages within the plane; from here on every scene-to-model stage keeps it
-        there. ``T`` unchanged when no face rests on the plane (or ``support_contact`` is off)."""
+        there. ``T`` unchanged when no face rests on the plane, when holding it there raises the fit's robust
+        cost by more than ``support_max_cost_rise`` (:meth:`_cost_rise`), or when ``support_contact`` is off."""
         from .support import find_contact, oriented_plane, seat, support_patches
 
         p = self.params

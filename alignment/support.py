@@ -13,7 +13,10 @@ plane within ``max_tilt_deg``, holds the template's lowest point and lies within
 taken to rest on it (:func:`find_contact`). :func:`seat` then turns the pose about that face's centroid until
 the face is parallel to the plane and moves it onto the plane; the refinement that follows only slides and
 turns it within the plane (``support_normal`` of :func:`alignment.icp.scene_to_model_icp`). An object that
-stands more than ``max_gap_m`` off the plane, or tilted on it by more than ``max_tilt_deg``, is left alone.
+stands more than ``max_gap_m`` off the plane, or tilted on it by more than ``max_tilt_deg``, is left alone;
+one within those limits that does not rest on the plane (knocked off its mount, hovering on a mat) fits far
+worse held there, and :func:`alignment.snap.snap` leaves it free when the held fit's robust cost rises beyond what
+noise explains (``SnapParams.support_max_cost_rise``).
 
 Conventions: a plane is ``(4,)`` ``(n, d)`` with unit ``n`` and ``n . p + d = 0`` (camera frame, metres),
 oriented so that the camera (the origin) is on its positive side, ``d > 0``; heights are ``n . p + d``.

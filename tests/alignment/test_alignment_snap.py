@@ -175,9 +175,10 @@ def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
 
 
 def test_plane_removal_lands_nearby_ransac_planes_on_one_answer():
-    """Open3D's multithreaded RANSAC returns slightly different planes for one seed on a busy machine; the
-    least-squares refit on the inliers must turn such neighbours into the same plane, bit for bit, and that plane
-    must be the true one (a tilted table under 1.5 mm noise, with an object standing on it)."""
+    """RANSAC candidates a little apart (Open3D's multithreaded RANSAC gave such neighbours for one seed, before
+    our own seeded RANSAC replaced it): the least-squares refit on the inliers must turn them into the same
+    plane, bit for bit, and that plane must be the true one (a tilted table under 1.5 mm noise, with an object
+    standing on it)."""
     from alignment.preprocess import _refit_plane
 
     rng = np.random.default_rng(7)
@@ -264,3 +265,29 @@ def test_crop_box_keeps_exactly_the_points_inside_the_turned_box():
     assert 0 < expected.sum() < len(pts)
     assert np.array_equal(got, expected)
     assert not crop_box(np.full((5, 3), np.nan), T, h).any()  # NaN points are never inside
+
+
+def test_ransac_plane_is_seeded_and_finds_the_table_among_outliers():
+    """Known answer: a tilted table (1.5 mm noise) with 40 % of the points off it; the same seed gives the same
+    plane bit for bit (a pose may be held on it), and the whole plane removal repeats exactly."""
+    from alignment.preprocess import ransac_plane, remove_dominant_plane
+
+    rng = np.random.default_rng(11)
+    n_true = np.array([0.2, 0.1, 1.0]) / np.linalg.norm([0.2, 0.1, 1.0])
+    u = np.cross(n_true, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n_true, u)
+    xy = rng.uniform(-0.5, 0.5, size=(3000, 2))
+    table = xy[:, :1] * u + xy[:, 1:] * v + 1.1 * n_true + rng.normal(scale=0.0015, size=(3000, 1)) * n_true
+    clutter = rng.uniform(-0.5, 0.5, size=(2000, 3)) + 1.0 * n_true
+    pts = np.vstack([table, clutter])
+    a = ransac_plane(pts, 0.006, iterations=500, rng=np.random.default_rng(3))
+    b = ransac_plane(pts, 0.006, iterations=500, rng=np.random.default_rng(3))
+    assert a is not None and np.array_equal(a, b)
+    assert np.degrees(np.arccos(abs(a[:3] @ n_true))) < 1.0 and abs(abs(a[3]) - 1.1) < 0.005
+    runs = [remove_dominant_plane(pts, distance_m=0.012, min_extent_m=0.3, seed=5) for _ in range(3)]
+    for keep, plane in runs[1:]:
+        assert np.array_equal(keep, runs[0][0]) and np.array_equal(plane, runs[0][1])
+    assert (~runs[0][0]).sum() > 2800  # the table's points went
+    line = np.outer(np.linspace(0, 1, 100), [1.0, 2.0, 3.0])  # collinear: no plane through any triple
+    assert ransac_plane(line, 0.01, iterations=50, rng=np.random.default_rng(0)) is None
