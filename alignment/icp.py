@@ -16,7 +16,8 @@ import numpy as np
 from geometry import Transform
 
 __all__ = [
-    "IcpOutcome", "point_to_plane_icp", "scene_to_model_icp", "scene_to_model_pose_sd", "open3d_point_to_point",
+    "IcpOutcome", "point_to_plane_icp", "scene_to_model_icp", "scene_to_model_pose_sd", "scene_to_model_cost_rise",
+    "open3d_point_to_point",
     "kiss_register", "fpfh_ransac",
 ]
 
@@ -269,6 +270,22 @@ def _quantised_residuals(p_cam, s, m, n, origin, model, focal_px, min_cos: float
     return r, scale
 
 
+def _tukey_weights(r: np.ndarray, c: float) -> np.ndarray:
+    """Tukey biweight ``(1 - (r/c)^2)^2`` for ``|r| < c``, else 0."""
+    return np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
+
+
+def _sample_pairs(scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree,
+                  T_cam_obj: Transform, max_dist_m: float):
+    """Scene points in the object frame paired with their nearest model sample within ``max_dist_m``: (points
+    (N, 3) object frame, ok (N,) bool, residuals ``n . (s - m)`` (K,) of the paired ones, their normals (K, 3))."""
+    s = (scene_cam - T_cam_obj.translation) @ T_cam_obj.rotation
+    d, j = model_tree.query(s, k=1, distance_upper_bound=max_dist_m)
+    ok = np.isfinite(d)
+    n = model_normals_obj[j[ok]]
+    return s, ok, np.einsum("ij,ij->i", n, s[ok] - model_obj[j[ok]]), n
+
+
 def _planar_basis(a: np.ndarray) -> np.ndarray:
     """(6, 3) basis of the updates ``(omega, delta)`` of :func:`scene_to_model_icp` (object frame) that keep a
     plane with normal ``a`` (object frame) fixed up to sliding along it: a turn about ``a`` and the two
@@ -356,7 +373,7 @@ def scene_to_model_icp(
             s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
         if scale is None:
             r = np.einsum("ij,ij->i", n, s - m)
-        w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
+        w = _tukey_weights(r, kernel_m)
         # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)
         J = _jacobian(s, n)
         if scale is not None:
@@ -398,16 +415,11 @@ def scene_to_model_pose_sd(
     keeps (:func:`scene_to_model_icp`). A drill seen from above can roll about its body a few tenths of
     a degree at almost no cost: that direction shows here. Returns ``inf`` when fewer than 6 pairs are found."""
     R = np.array(T_cam_obj.rotation)
-    t = np.array(T_cam_obj.translation)
-    s = (scene_cam - t) @ R
-    d, j = model_tree.query(s, k=1, distance_upper_bound=kernel_m)
-    ok = np.isfinite(d)
+    s, ok, r, n = _sample_pairs(scene_cam, model_obj, model_normals_obj, model_tree, T_cam_obj, kernel_m)
     if ok.sum() < 6:
         return math.inf
-    s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
-    r = np.einsum("ij,ij->i", n, s - m)
-    w = np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
-    J = _jacobian(s, n)
+    w = _tukey_weights(r, kernel_m)
+    J = _jacobian(s[ok], n)
     H = (J * w[:, None]).T @ J
     B = np.eye(6) if support_normal is None else _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
     H = B.T @ H @ B
@@ -419,3 +431,32 @@ def scene_to_model_pose_sd(
     D = np.diag([math.degrees(1.0)] * 3 + [100.0] * 3)
     lam = float(np.linalg.eigvalsh(D @ C @ D)[-1])
     return math.sqrt(max(lam, 0.0))
+
+
+def scene_to_model_cost_rise(
+    scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree, T_free: Transform,
+    T_held: Transform, *, kernel_m: float,
+) -> float:
+    """``2 (C(T_held) - C(T_free)) / s^2``: how much worse the scene fits the model at ``T_held`` (a pose with
+    fewer degrees of freedom, e.g. seated on a support) than at ``T_free``, in units of the free fit's weighted
+    residual variance ``s^2``. ``C`` is the Tukey cost (cut-off ``kernel_m``) of :func:`scene_to_model_icp`'s
+    sample-paired residuals; unpaired points cost the kernel's plateau. Near a chi-square with as many degrees of
+    freedom as were removed when the held pose is right; ``inf`` when the free fit has no weighted residual."""
+    c = kernel_m
+
+    def residuals(T: Transform) -> np.ndarray:
+        _, ok, r_ok, _ = _sample_pairs(scene_cam, model_obj, model_normals_obj, model_tree, T, c)
+        r = np.full(len(ok), c)
+        r[ok] = r_ok
+        return r
+
+    def cost(r: np.ndarray) -> float:
+        u = np.minimum((r / c) ** 2, 1.0)
+        return float((c * c / 6.0 * (1.0 - (1.0 - u) ** 3)).sum())
+
+    r0 = residuals(T_free)
+    w = _tukey_weights(r0, c)
+    s2 = float((w * r0 * r0).sum() / max(w.sum(), 1e-12))
+    if s2 <= 0:
+        return math.inf
+    return 2.0 * (cost(residuals(T_held)) - cost(r0)) / s2

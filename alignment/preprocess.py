@@ -6,6 +6,7 @@ Each step is public (layered API, as small_gicp does); :func:`prepare_scene` cha
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -97,6 +98,15 @@ def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> n
     return n
 
 
+@lru_cache(maxsize=1)
+def _blas_pool():
+    """threadpoolctl's view of the loaded thread pools, built once (0.5 ms each time ``threadpool_limits``
+    builds it)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
 def ransac_plane(points: np.ndarray, distance_m: float, *, iterations: int, rng: np.random.Generator,
                  score_points: int = 2000) -> np.ndarray | None:
     """The plane (4,) ``(n, d)``, unit ``n``, through 3 of ``points`` that has the most points within
@@ -116,13 +126,11 @@ def ransac_plane(points: np.ndarray, distance_m: float, *, iterations: int, rng:
     nrm, a = nrm[ok] / ln[ok, None], a[ok]
     d = -np.einsum("ij,ij->i", nrm, a)
     sc = points[np.sort(rng.choice(n, size=score_points, replace=False))] if n > score_points else points
-    from threadpoolctl import threadpool_limits
-
     # one BLAS thread: on 2 shared cores OpenBLAS's pool, woken by this product, spun on after it (a snap's CPU
     # time rose from 0.17 to 0.33 s); each entry is the same 3-term dot product either way. In blocks of 128
     # planes, which stay in cache: 3.5 ms instead of 12.5 for 1000 planes x 2000 points.
     counts = np.empty(len(nrm), dtype=np.int64)
-    with threadpool_limits(1, user_api="blas"):
+    with _blas_pool().limit(limits=1, user_api="blas"):
         for k in range(0, len(nrm), 128):
             X = sc @ nrm[k:k + 128].T
             X += d[k:k + 128]

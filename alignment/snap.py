@@ -92,9 +92,10 @@ class SnapParams:
     support_max_gap_m: float = 0.015
     support_max_tilt_deg: float = 10.0
     # in-plane scene-to-model stages on the seated pose (the seat moves it by the tilt it removed: millimetres;
-    # the 1 cm stage before this one changed no success in 450 calibration scenes and cost 3 % more CPU)
+    # a 1 cm stage before this one changed no success in 500 calibration scenes, seeds 2000 and 3000, and cost
+    # about 4 % more CPU, seed 3000)
     support_stages: tuple[tuple[float, int], ...] = ((0.005, 10),)
-    support_max_cost_rise: float = 500.0  # largest rise of the fit's robust cost when held (see _Context.seat)
+    support_max_cost_rise: float = 500.0  # largest rise of the fit's robust cost when held (icp.scene_to_model_cost_rise)
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -102,8 +103,9 @@ class SnapParams:
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
-    # ... unless its score is already this high (0.97 until session 8; from the guesses on 870 calibration scenes
-    # 0.9 kept every success at 14-17 % less CPU, 0.85 lost a door panel, no polish 3 snaps in 550)
+    # ... unless its score is already this high (0.97 until session 8; from the guesses on calibration seeds
+    # 1000-3000, 620 scenes, 0.9 kept every success at 11-14 % less CPU; 0.85 lost a door panel, no polish 3
+    # snaps in 550)
     polish_below_score: float = 0.9
     polish_peaks: int = 1  # translation peaks among the candidates
     polish_turn_deg: float = 0.0  # turns about z among the candidates (0: none)
@@ -233,8 +235,6 @@ class _Context:
         self.iterations = 0
         self.pre_exact: Transform | None = None  # the pose exact_refine started from
         self.support_normal: np.ndarray | None = None  # set by seat(): the plane the pose rests on (camera frame)
-        self.contact = None  # ... and the alignment.support.Contact found there
-        self.support_cost_rise: float | None = None  # seat()'s test statistic (see _cost_rise)
 
     def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
@@ -356,7 +356,8 @@ class _Context:
         """``T`` seated on the removed plane when a template face rests on it (:mod:`alignment.support`), then
         refined by the scene-to-model stages within the plane; from here on every scene-to-model stage keeps it
         there. ``T`` unchanged when no face rests on the plane, when holding it there raises the fit's robust
-        cost by more than ``support_max_cost_rise`` (:meth:`_cost_rise`), or when ``support_contact`` is off."""
+        cost by more than ``support_max_cost_rise`` (:func:`alignment.icp.scene_to_model_cost_rise`), or when
+        ``support_contact`` is off."""
         from .support import find_contact, oriented_plane, seat, support_patches
 
         p = self.params
@@ -368,46 +369,21 @@ class _Context:
                                max_tilt_deg=p.support_max_tilt_deg)
         if contact is None:
             return T
-        self.support_normal = plane[:3]
-        T_s = self.model_stages(seat(T, contact, plane), p.support_stages)
+        T_s = self.model_stages(seat(T, contact, plane), p.support_stages, support_normal=plane[:3])
         # the data must agree: seated, the fit may cost only what 3 fewer degrees of freedom cost under noise (an
         # object knocked off its support, or hovering above it, fits far worse held on the plane)
-        pts = self.model_target(T)
-        rise = self._cost_rise(pts, T, T_s)
-        self.support_cost_rise = rise
+        from .icp import scene_to_model_cost_rise
+
+        surf = self.surface
+        rise = scene_to_model_cost_rise(self.model_target(T), surf.points, surf.normals, surf.grid, T, T_s,
+                                        kernel_m=p.model_stages[-1][0])
         if not rise <= p.support_max_cost_rise:
-            self.support_normal = None
             return T
-        self.contact = contact
+        self.support_normal = plane[:3]
         return T_s
 
-    def _cost_rise(self, pts: np.ndarray, T_free: Transform, T_held: Transform) -> float:
-        """``2 (C(T_held) - C(T_free)) / s^2``: the rise of the robust scene-to-model cost ``C`` (Tukey, the last
-        model stage's cut-off) of ``pts`` from the free pose to the held one, in units of the free fit's weighted
-        residual variance ``s^2``. Near chi-square with 3 degrees of freedom when the held pose is right."""
-        surf = self.surface
-        c = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
-
-        def residuals(T: Transform) -> np.ndarray:
-            s = (pts - T.translation) @ T.rotation
-            d, j = surf.grid.query(s, k=1, distance_upper_bound=c)
-            r = np.full(len(s), c)  # unpaired points cost the kernel's plateau
-            ok = np.isfinite(d)
-            r[ok] = np.einsum("ij,ij->i", surf.normals[j[ok]], s[ok] - surf.points[j[ok]])
-            return r
-
-        def cost(r: np.ndarray) -> float:
-            u = np.minimum((r / c) ** 2, 1.0)
-            return float((c * c / 6.0 * (1.0 - (1.0 - u) ** 3)).sum())
-
-        r0 = residuals(T_free)
-        w = np.clip(1.0 - (r0 / c) ** 2, 0.0, None) ** 2
-        s2 = float((w * r0 * r0).sum() / max(w.sum(), 1e-12))
-        if s2 <= 0:
-            return math.inf
-        return 2.0 * (cost(residuals(T_held)) - cost(r0)) / s2
-
-    def model_stages(self, T: Transform, stages, max_points: int | None = None) -> Transform:
+    def model_stages(self, T: Transform, stages, max_points: int | None = None,
+                     support_normal: np.ndarray | None = None) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
         the last stage (more points average the sensor's depth steps down: from the true pose, 7 of 25 benchmark
@@ -422,7 +398,7 @@ class _Context:
                 break
             out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T,
                                      max_corr_m=corr, kernel_m=corr, max_iterations=iters,
-                                     support_normal=self.support_normal)
+                                     support_normal=self.support_normal if support_normal is None else support_normal)
             self.iterations += out.iterations
             T = out.T_cam_obj
         return T
@@ -583,7 +559,7 @@ def snap(
         T_cam_obj=T, fitness=f.fitness, inlier_rmse=f.inlier_rmse, iterations=ctx.iterations,
         time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
         template=template.name, features=f.to_dict(), n_crop_points=len(prep.crop), hypotheses=n_hyp,
-        fallback_used=fallback, seated=ctx.contact is not None,
+        fallback_used=fallback, seated=ctx.support_normal is not None,
     )
 
 

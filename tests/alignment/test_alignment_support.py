@@ -64,9 +64,9 @@ def test_no_contact_when_the_face_is_off_the_plane_or_tilted_beyond_the_limit(li
     assert find_contact(support_patches(t), T0, PLANE, max_gap_m=0.015, max_tilt_deg=10.0) is None
 
 
-def test_a_face_that_is_not_the_lowest_part_is_no_contact():
-    """A box standing on its corner: no hull face both faces the plane and holds the lowest point within 10
-    deg, so nothing is seated."""
+def test_a_box_standing_on_its_corner_is_no_contact():
+    """A box standing on its corner: its lowest point is a vertex, and no hull face around it faces the plane
+    within 10 deg, so nothing is seated even with a 20 cm gap allowed."""
     t, T_true = _resting_box()
     c0 = T_true.apply(np.zeros((1, 3)))[0]
     T0 = Transform.from_translation(c0) @ Transform.from_rotvec(np.radians([35.0, 30.0, 0.0])) \
