@@ -40,20 +40,39 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
 
 
-def _cross_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Row-wise ``a x b`` of (K, 3) arrays into ``out`` (K, >= 3): ``np.cross`` written out, several times
-    cheaper on these small arrays."""
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+def _to_object_rows(scene_T: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3, S) scene points ``scene_T`` (camera frame, one row per coordinate) in the object frame of the pose
+    ``(R, t)``: ``R^T (s - t)``."""
+    s = R.T @ scene_T
+    s -= (R.T @ t)[:, None]
+    return s
+
+
+def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K,) column-wise dot products of (3, K) arrays."""
+    out = a[0] * b[0]
+    out += a[1] * b[1]
+    out += a[2] * b[2]
     return out
 
 
-def _jacobian(a: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """(K, 6) rows ``(a x n, n)``: the point-to-plane Jacobian."""
-    J = np.empty((len(a), 6))
-    _cross_into(a, n, J)
-    J[:, 3:] = n
+def _cross_rows(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Column-wise ``a x b`` of (3, K) arrays (into the first 3 rows of ``out`` if given)."""
+    out = np.empty((3, a.shape[1])) if out is None else out
+    np.multiply(a[1], b[2], out=out[0])
+    out[0] -= a[2] * b[1]
+    np.multiply(a[2], b[0], out=out[1])
+    out[1] -= a[0] * b[2]
+    np.multiply(a[0], b[1], out=out[2])
+    out[2] -= a[1] * b[0]
+    return out
+
+
+def _jacobian_rows(s: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(6, K) columns ``(s x n, n)`` of (3, K) arrays: the transposed point-to-plane Jacobian."""
+    J = np.empty((6, s.shape[1]))
+    _cross_rows(s, n, J)
+    J[3:] = n
     return J
 
 
@@ -97,36 +116,43 @@ def point_to_plane_icp(
     w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
+    # coordinates in rows ((3, K) arrays), as in scene_to_model_icp: half the time of (K, 3) arrays
+    src_T = np.ascontiguousarray(np.asarray(src_obj, dtype=np.float64).T)
+    nrm_T = np.ascontiguousarray(np.asarray(src_normals_obj, dtype=np.float64).T)
+    tgt_T = np.ascontiguousarray(np.asarray(tgt_points, dtype=np.float64).T)
     it = 0
     for it in range(1, max_iterations + 1):
-        p = src_obj @ R.T + t
-        d, j = tree.query(p, k=1, distance_upper_bound=max_corr_m)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
+        pT = R @ src_T
+        pT += t[:, None]
+        d, j = tree.query(pT.T, k=1, distance_upper_bound=max_corr_m)
+        idx = np.flatnonzero(np.isfinite(d))
+        if len(idx) < 6:
             break
-        p, q = p[ok], tgt_points[j[ok]]
-        n = src_normals_obj[ok] @ R.T
+        p, q = pT.take(idx, axis=1), tgt_T.take(j.take(idx), axis=1)
+        n = R @ nrm_T.take(idx, axis=1)
         dv = p - q
-        r = np.einsum("ij,ij->i", n, dv)
-        w = w0[ok] * np.clip(1.0 - (r / kernel_m) ** 2, 0.0, None) ** 2
-        J = _jacobian(q, n)  # (K, 6): d r / d (omega, delta) for a left update, normal rotating too
-        JW = J * w[:, None]
-        H = JW.T @ J
-        g = JW.T @ r
+        r = _dot_rows(n, dv)
+        wk = w0.take(idx)
+        w = wk * _tukey_weights(r, kernel_m)
+        J = _jacobian_rows(q, n)  # (6, K): d r / d (omega, delta) for a left update, normal rotating too
+        JW = J * w
+        H = JW @ J.T
+        g = JW @ r
         if point_weight > 0:
             # d (p - q) / d omega = -[p]x, / d delta = I; Tukey on the full distance
-            wp = point_weight * w0[ok] * np.clip(1.0 - np.einsum("ij,ij->i", dv, dv) / kernel_m**2, 0.0, None) ** 2
+            wp = point_weight * wk * np.clip(1.0 - _dot_rows(dv, dv) / kernel_m**2, 0.0, None) ** 2
             sw = wp.sum()
-            P = (p * wp[:, None]).sum(axis=0)
+            pw = p * wp
+            P = pw.sum(axis=1)
             # sum_i w_i [p_i]x^T [p_i]x = sum w (|p|^2 I - p p^T)
-            S = np.eye(3) * np.einsum("i,ij,ij->", wp, p, p) - (p * wp[:, None]).T @ p
+            S = np.eye(3) * _dot_rows(pw, p).sum() - pw @ p.T
             Px = np.array([[0.0, -P[2], P[1]], [P[2], 0.0, -P[0]], [-P[1], P[0], 0.0]])
             H[:3, :3] += S
             H[:3, 3:] += Px  # sum w [p]x^T ... : -[p]x^T = [p]x
             H[3:, :3] += Px.T
             H[3:, 3:] += sw * np.eye(3)
-            g[:3] += _cross_into(p, dv, np.empty_like(p)).T @ wp  # (-[p]x)^T d = p x d
-            g[3:] += dv.T @ wp
+            g[:3] += _cross_rows(p, dv) @ wp  # (-[p]x)^T d = p x d
+            g[3:] += dv @ wp
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
             x = -np.linalg.solve(H, g)
@@ -275,15 +301,15 @@ def _tukey_weights(r: np.ndarray, c: float) -> np.ndarray:
     return np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
 
 
-def _sample_pairs(scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree,
-                  T_cam_obj: Transform, max_dist_m: float):
-    """Scene points in the object frame paired with their nearest model sample within ``max_dist_m``: (points
-    (N, 3) object frame, ok (N,) bool, residuals ``n . (s - m)`` (K,) of the paired ones, their normals (K, 3))."""
-    s = (scene_cam - T_cam_obj.translation) @ T_cam_obj.rotation
-    d, j = model_tree.query(s, k=1, distance_upper_bound=max_dist_m)
-    ok = np.isfinite(d)
-    n = model_normals_obj[j[ok]]
-    return s, ok, np.einsum("ij,ij->i", n, s[ok] - model_obj[j[ok]]), n
+def _sample_pairs(scene_cam: np.ndarray, surface, T_cam_obj: Transform, max_dist_m: float):
+    """Scene points in the object frame paired with their nearest outer-surface sample within ``max_dist_m``:
+    (paired points (3, K) object frame, idx (K,): which scene points, residuals ``n . (s - m)`` (K,), their
+    normals (3, K))."""
+    s = _to_object_rows(np.ascontiguousarray(scene_cam.T), T_cam_obj.rotation, T_cam_obj.translation)
+    idx, j = surface.grid.pairs(s, max_dist_m)
+    s = s.take(idx, axis=1)
+    n = surface.normals_T.take(j, axis=1)
+    return s, idx, _dot_rows(n, s - surface.points_T.take(j, axis=1)), n
 
 
 def _planar_basis(a: np.ndarray) -> np.ndarray:
@@ -303,9 +329,7 @@ def _planar_basis(a: np.ndarray) -> np.ndarray:
 
 def scene_to_model_icp(
     scene_cam: np.ndarray,
-    model_obj: np.ndarray,
-    model_normals_obj: np.ndarray,
-    model_tree,
+    surface,
     T_cam_obj: Transform,
     *,
     max_corr_m: float,
@@ -332,8 +356,9 @@ def scene_to_model_icp(
     error from 0.13 to 0.05 units.
 
     scene_cam : (S, 3) float64 scene points, camera frame, metres (the crop near the pose, plane removed).
-    model_obj, model_normals_obj : (M, 3) outer-surface points and unit normals, object frame; ``model_tree`` a
-        ``scipy.spatial.cKDTree`` over ``model_obj`` (see :func:`alignment.surface.outer_surface`).
+    surface : the template's :class:`alignment.surface.OuterSurface` (points, unit normals, object frame; its
+        ``grid`` answers the nearest-sample look-ups). The loop keeps coordinates in rows ((3, K) arrays):
+        half the time of (K, 3) arrays, same numbers.
     closest : optional exact pairing (:class:`alignment.surface.ClosestOnMesh`): each scene point pairs with
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
     closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the
@@ -354,33 +379,35 @@ def scene_to_model_icp(
     t = np.array(T_cam_obj.translation)
     if quantization is not None and closest is None:
         raise ValueError("scene_to_model_icp: the quantisation model needs exact pairs (closest)")
+    scene_T = np.ascontiguousarray(scene_cam.T)
     it = 0
     for it in range(1, max_iterations + 1):
-        s = (scene_cam - t) @ R  # object frame: R^T (s - t)
+        s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
         scale = None
         if closest is not None:
-            ok, m, n = closest.pairs(s, max_corr_m, origin=(-t) @ R if closest_occlusion else None)
-            if ok.sum() < 6:
+            origin = (-t) @ R
+            ok, m, n = closest.pairs(s.T, max_corr_m, origin=origin if closest_occlusion else None)
+            idx = np.flatnonzero(ok)
+            if len(idx) < 6:
                 break
-            s = s[ok]
+            s, m, n = s.take(idx, axis=1), m.T, n.T
             if quantization is not None:
-                r, scale = _quantised_residuals(scene_cam[ok], s, m, n, (-t) @ R, quantization, focal_px)
+                r, scale = _quantised_residuals(scene_cam[idx], s.T, m.T, n.T, origin, quantization, focal_px)
         else:
-            d, j = model_tree.query(s, k=1, distance_upper_bound=max_corr_m)
-            ok = np.isfinite(d)
-            if ok.sum() < 6:
+            idx, j = surface.grid.pairs(s, max_corr_m)
+            if len(idx) < 6:
                 break
-            s, m, n = s[ok], model_obj[j[ok]], model_normals_obj[j[ok]]
+            s, m, n = s.take(idx, axis=1), surface.points_T.take(j, axis=1), surface.normals_T.take(j, axis=1)
         if scale is None:
-            r = np.einsum("ij,ij->i", n, s - m)
+            r = _dot_rows(n, s - m)
         w = _tukey_weights(r, kernel_m)
         # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)
-        J = _jacobian(s, n)
+        J = _jacobian_rows(s, n)
         if scale is not None:
-            J *= scale[:, None]
-        JW = J * w[:, None]
-        H = JW.T @ J
-        g = JW.T @ r
+            J *= scale
+        JW = J * w
+        H = JW @ J.T
+        g = JW @ r
         B = None
         if support_normal is not None:
             B = _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
@@ -405,8 +432,8 @@ def scene_to_model_icp(
 
 
 def scene_to_model_pose_sd(
-    scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree, T_cam_obj: Transform,
-    *, kernel_m: float, support_normal: np.ndarray | None = None,
+    scene_cam: np.ndarray, surface, T_cam_obj: Transform, *, kernel_m: float,
+    support_normal: np.ndarray | None = None,
 ) -> float:
     """How well the scene pins the pose down: the standard deviation, in E units (cm + deg), of the pose along
     its least constrained direction, ``sqrt(max eig(D (s^2 H^-1) D))`` with ``H`` the Gauss-Newton information
@@ -415,12 +442,12 @@ def scene_to_model_pose_sd(
     keeps (:func:`scene_to_model_icp`). A drill seen from above can roll about its body a few tenths of
     a degree at almost no cost: that direction shows here. Returns ``inf`` when fewer than 6 pairs are found."""
     R = np.array(T_cam_obj.rotation)
-    s, ok, r, n = _sample_pairs(scene_cam, model_obj, model_normals_obj, model_tree, T_cam_obj, kernel_m)
-    if ok.sum() < 6:
+    s, idx, r, n = _sample_pairs(scene_cam, surface, T_cam_obj, kernel_m)
+    if len(idx) < 6:
         return math.inf
     w = _tukey_weights(r, kernel_m)
-    J = _jacobian(s[ok], n)
-    H = (J * w[:, None]).T @ J
+    J = _jacobian_rows(s, n)
+    H = (J * w) @ J.T
     B = np.eye(6) if support_normal is None else _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
     H = B.T @ H @ B
     s2 = float((w * r * r).sum() / max(w.sum() - len(H), 1.0))
@@ -434,8 +461,7 @@ def scene_to_model_pose_sd(
 
 
 def scene_to_model_cost_rise(
-    scene_cam: np.ndarray, model_obj: np.ndarray, model_normals_obj: np.ndarray, model_tree, T_free: Transform,
-    T_held: Transform, *, kernel_m: float,
+    scene_cam: np.ndarray, surface, T_free: Transform, T_held: Transform, *, kernel_m: float,
 ) -> float:
     """``2 (C(T_held) - C(T_free)) / s^2``: how much worse the scene fits the model at ``T_held`` (a pose with
     fewer degrees of freedom, e.g. seated on a support) than at ``T_free``, in units of the free fit's weighted
@@ -445,9 +471,9 @@ def scene_to_model_cost_rise(
     c = kernel_m
 
     def residuals(T: Transform) -> np.ndarray:
-        _, ok, r_ok, _ = _sample_pairs(scene_cam, model_obj, model_normals_obj, model_tree, T, c)
-        r = np.full(len(ok), c)
-        r[ok] = r_ok
+        _, idx, r_ok, _ = _sample_pairs(scene_cam, surface, T, c)
+        r = np.full(len(scene_cam), c)
+        r[idx] = r_ok
         return r
 
     def cost(r: np.ndarray) -> float:

@@ -375,7 +375,7 @@ class _Context:
         from .icp import scene_to_model_cost_rise
 
         surf = self.surface
-        rise = scene_to_model_cost_rise(self.model_target(T), surf.points, surf.normals, surf.grid, T, T_s,
+        rise = scene_to_model_cost_rise(self.model_target(T), surf, T, T_s,
                                         kernel_m=p.model_stages[-1][0])
         if not rise <= p.support_max_cost_rise:
             return T
@@ -396,7 +396,7 @@ class _Context:
             pts = self.model_target(T, self.params.model_final_points if last else max_points)
             if len(pts) < 10:
                 break
-            out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T,
+            out = scene_to_model_icp(pts, surf, T,
                                      max_corr_m=corr, kernel_m=corr, max_iterations=iters,
                                      support_normal=self.support_normal if support_normal is None else support_normal)
             self.iterations += out.iterations
@@ -422,7 +422,7 @@ class _Context:
             from datasets.synthetic import KinectNoise
 
             quant = KinectNoise()
-        out = scene_to_model_icp(pts, surf.points, surf.normals, surf.grid, T, max_corr_m=kernel, kernel_m=kernel,
+        out = scene_to_model_icp(pts, surf, T, max_corr_m=kernel, kernel_m=kernel,
                                  max_iterations=p.exact_iters, closest=surf.closest,
                                  closest_occlusion=p.exact_occlusion, quantization=quant,
                                  focal_px=self.intrinsics.fx, support_normal=self.support_normal)
@@ -436,7 +436,7 @@ class _Context:
 
         surf = self.surface
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
-        return scene_to_model_pose_sd(self.model_target(T), surf.points, surf.normals, surf.grid, T, kernel_m=kernel,
+        return scene_to_model_pose_sd(self.model_target(T), surf, T, kernel_m=kernel,
                                       support_normal=self.support_normal)
 
     def refine(self, T: Transform, model: bool = True) -> Transform:

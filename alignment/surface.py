@@ -58,34 +58,63 @@ class NearestGrid:
         self._cells: np.ndarray | None = None  # int32 per cell: -2 unknown, -1 nothing within reach, else index
         self._hi_index = np.array(self.shape, dtype=np.int64) - 1
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
+        self.points_T = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)  # (3, N): see pairs()
 
     def query(self, x: np.ndarray, k: int = 1, distance_upper_bound: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
         r = float(distance_upper_bound)
         if k != 1 or not self.enabled or r > self.max_reach_m:
             return self.tree.query(x, k=k, distance_upper_bound=distance_upper_bound)
+        x = np.asarray(x, dtype=np.float64)
+        idx, j, dd = self._found(np.ascontiguousarray(x.T), r)
+        d = np.full(len(x), np.inf)
+        jj = np.full(len(x), len(self.points), dtype=np.int64)
+        d[idx] = np.sqrt(dd)
+        jj[idx] = j
+        return d, jj
+
+    def pairs(self, xT: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+        """The query points that have a point within ``r``, in the layout the scene-to-model stages keep: ``xT``
+        (3, N) float64 (one row per coordinate). Returns (idx (K,) int64 increasing: which of the N, j (K,)
+        int64: their points). Any ``r`` (beyond ``max_reach_m`` the tree answers)."""
+        r = float(r)
+        if not self.enabled or r > self.max_reach_m:
+            d, j = self.tree.query(xT.T, k=1, distance_upper_bound=r)
+            idx = np.flatnonzero(np.isfinite(d))
+            return idx, j.take(idx).astype(np.int64, copy=False)
+        idx, j, _ = self._found(xT, r)
+        return idx, j
+
+    def _found(self, xT: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(idx, j, squared distances) of the (3, N) queries ``xT`` whose cell's point lies within ``r``.
+        Row by row, with ``take`` gathers: (N, 3) temporaries and boolean-mask indexing cost twice as much."""
         if self._cells is None:
             self._cells = np.full(self.shape, -2, dtype=np.int32).ravel()
-        n = len(self.points)
-        # Queries outside the grid are clamped onto its border cells: they lie more than reach_m from every
-        # point, so the border cell's point (if any) is farther than r and drops out below. (Truncation equals
-        # floor for the cells inside; the negative ones are clamped to 0 either way.)
-        ijk = ((x - self.lo) * (1.0 / self.cell_m)).astype(np.int64)
-        np.clip(ijk, 0, self._hi_index, out=ijk)
-        flat = ijk @ self._strides
-        got = self._cells[flat]
+        inv = 1.0 / self.cell_m
+        flat = np.zeros(xT.shape[1], dtype=np.int64)
+        for a in range(3):
+            # Queries outside the grid are clamped onto its border cells: they lie more than reach_m from every
+            # point, so the border cell's point (if any) is farther than r and drops out below. (Truncation
+            # equals floor for the cells inside; the negative ones are clamped to 0 either way.)
+            c = ((xT[a] - self.lo[a]) * inv).astype(np.int64)
+            np.clip(c, 0, self._hi_index[a], out=c)
+            c *= self._strides[a]
+            flat += c
+        got = self._cells.take(flat)
         unknown = got == -2
         if unknown.any():
             u = np.unique(flat[unknown])
             centres = self.lo + (np.stack(np.unravel_index(u, self.shape), axis=1) + 0.5) * self.cell_m
             d, j = self.tree.query(centres, k=1, distance_upper_bound=self.reach_m)
             self._cells[u] = np.where(np.isfinite(d), j, -1).astype(np.int32)
-            got = self._cells[flat]
-        hit = got >= 0
-        diff = self.points[np.where(hit, got, 0)]
-        np.subtract(x, diff, out=diff)
-        dd = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        hit &= dd <= r
-        return np.where(hit, dd, np.inf), np.where(hit, got, n)
+            got = self._cells.take(flat)
+        idx = np.flatnonzero(got >= 0)
+        j = got.take(idx).astype(np.int64)
+        dd = np.zeros(len(idx))
+        for a in range(3):
+            e = xT[a].take(idx) - self.points_T[a].take(j)
+            dd += e * e
+        keep = dd <= r * r
+        return idx[keep], j[keep], dd[keep]
 
 
 class ClosestOnMesh:
@@ -138,7 +167,8 @@ class ClosestOnMesh:
 class OuterSurface:
     """points : (N, 3) float64 object frame, metres; normals : (N, 3) unit (outward for meshes; sign-free for
     clouds, which point-to-plane does not mind); tree : ``scipy.spatial.cKDTree`` over ``points``; ``grid`` a
-    :class:`NearestGrid` over the same points (the fast path of the scene-to-model stages)."""
+    :class:`NearestGrid` over the same points (the fast path of the scene-to-model stages); ``points_T``,
+    ``normals_T`` (3, N) the same arrays with one row per coordinate."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -150,6 +180,13 @@ class OuterSurface:
     def __post_init__(self) -> None:
         if self.grid is None:
             object.__setattr__(self, "grid", NearestGrid(self.points, self.tree))
+        # (3, N) copies for the scene-to-model stages, which keep coordinates in rows (alignment.icp)
+        object.__setattr__(self, "normals_T", np.ascontiguousarray(np.asarray(self.normals, dtype=np.float64).T))
+
+    @property
+    def points_T(self) -> np.ndarray:
+        """(3, N) the points, one row per coordinate."""
+        return self.grid.points_T
 
 
 _CACHE: dict[int, tuple[Template, OuterSurface]] = {}

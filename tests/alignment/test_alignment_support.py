@@ -90,7 +90,7 @@ def test_in_plane_refinement_recovers_a_slide_and_turn_and_keeps_the_face_on_the
     assert np.allclose(_heights(t, T0, [0, 0, -1]), 0.0, atol=1e-9)
     out = T0
     for corr in (0.02, 0.005):
-        out = scene_to_model_icp(scene, s.points, s.normals, s.tree, out, max_corr_m=corr, kernel_m=corr,
+        out = scene_to_model_icp(scene, s, out, max_corr_m=corr, kernel_m=corr,
                                  max_iterations=30, support_normal=PLANE[:3]).T_cam_obj
     e = pose_error(out, T_true)
     assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
@@ -98,7 +98,7 @@ def test_in_plane_refinement_recovers_a_slide_and_turn_and_keeps_the_face_on_the
     # unconstrained, the same noise moves the face off the plane (the constraint did something)
     free = T0
     for corr in (0.02, 0.005):
-        free = scene_to_model_icp(scene, s.points, s.normals, s.tree, free, max_corr_m=corr, kernel_m=corr,
+        free = scene_to_model_icp(scene, s, free, max_corr_m=corr, kernel_m=corr,
                                   max_iterations=30).T_cam_obj
     assert np.abs(_heights(t, free, [0, 0, -1])).max() > 1e-5
 

@@ -41,8 +41,8 @@ def test_scene_to_model_icp_recovers_a_known_offset():
     assert len(faces) == 3, faces
     scene = p_cam[seen][::3] + rng.normal(scale=0.001, size=(int(np.ceil(seen.sum() / 3)), 3))
     T0 = Transform.from_translation([0.006, -0.004, 0.005]) @ T_true @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)])
-    out = scene_to_model_icp(scene, s.points, s.normals, s.tree, T0, max_corr_m=0.02, kernel_m=0.02, max_iterations=30)
-    out = scene_to_model_icp(scene, s.points, s.normals, s.tree, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005,
+    out = scene_to_model_icp(scene, s, T0, max_corr_m=0.02, kernel_m=0.02, max_iterations=30)
+    out = scene_to_model_icp(scene, s, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005,
                              max_iterations=30)
     e = pose_error(out.T_cam_obj, T_true)
     assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
@@ -55,7 +55,7 @@ def test_scene_to_model_icp_gives_up_cleanly_without_pairs():
     s = outer_surface(t)
     T0 = Transform.from_translation([0.0, 0.0, 1.0])
     far = np.full((50, 3), 5.0)
-    out = scene_to_model_icp(far, s.points, s.normals, s.tree, T0, max_corr_m=0.01, kernel_m=0.01, max_iterations=5)
+    out = scene_to_model_icp(far, s, T0, max_corr_m=0.01, kernel_m=0.01, max_iterations=5)
     assert np.allclose(out.T_cam_obj.matrix, T0.matrix)
 
 
@@ -73,8 +73,8 @@ def test_pose_sd_sees_a_direction_the_scene_does_not_pin_down():
     face = seen & (np.rint(s.normals) == np.rint(s.normals[seen][0])).all(axis=1)
     mid = face & (np.abs(s.points[:, :2]).max(axis=1) < 0.04)
     flat = p_cam[mid] + rng.normal(scale=0.001, size=(int(mid.sum()), 3))
-    sd_corner = scene_to_model_pose_sd(corner, s.points, s.normals, s.tree, T, kernel_m=0.005)
-    sd_flat = scene_to_model_pose_sd(flat, s.points, s.normals, s.tree, T, kernel_m=0.005)
+    sd_corner = scene_to_model_pose_sd(corner, s, T, kernel_m=0.005)
+    sd_flat = scene_to_model_pose_sd(flat, s, T, kernel_m=0.005)
     assert sd_corner < 0.05
     assert sd_flat > 20 * sd_corner
 
@@ -149,9 +149,9 @@ def test_exact_pairing_keeps_the_true_pose_where_sample_pairing_slides_at_a_crea
     T_true = Transform(Transform.from_rotvec([0.3, -0.2, 0.1]).rotation, np.array([0.02, 0.01, 1.0]))
     scene = T_true.apply(np.vstack([top, strip]))
     kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=20)
-    e_exact = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T_true, closest=s.closest,
+    e_exact = pose_error(scene_to_model_icp(scene, s, T_true, closest=s.closest,
                                             **kw).T_cam_obj, T_true)
-    e_samples = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T_true, **kw).T_cam_obj, T_true)
+    e_samples = pose_error(scene_to_model_icp(scene, s, T_true, **kw).T_cam_obj, T_true)
     assert e_exact.et_cm + e_exact.eq_deg < 0.005, e_exact
     assert e_samples.et_cm + e_samples.eq_deg > 5 * (e_exact.et_cm + e_exact.eq_deg), (e_samples, e_exact)
 
@@ -201,7 +201,7 @@ def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_v
     start = Transform(Transform.from_rotvec([0.0, 0.0087, 0.0]).rotation @ R, T_true.translation + [0.002, 0, 0])
     kw = dict(max_corr_m=0.01, kernel_m=0.01, max_iterations=30, closest=s.closest)
     for occl in (False, True):
-        e = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, start, closest_occlusion=occl,
+        e = pose_error(scene_to_model_icp(scene, s, start, closest_occlusion=occl,
                                           **kw).T_cam_obj, T_true)
         assert e.et_cm + e.eq_deg < 1e-3, (occl, e)
 
@@ -230,9 +230,9 @@ def test_quantisation_aware_pairs_keep_the_truth_on_mean_measurements(rotvec, z)
     scene = pts * (mean / pts[:, 2])[:, None]
     kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=10, closest=s.closest, closest_occlusion=True,
               focal_px=K.fx)
-    e_q = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T, quantization=model, **kw).T_cam_obj, T)
-    e_p = pose_error(scene_to_model_icp(scene, s.points, s.normals, s.grid, T, **kw).T_cam_obj, T)
+    e_q = pose_error(scene_to_model_icp(scene, s, T, quantization=model, **kw).T_cam_obj, T)
+    e_p = pose_error(scene_to_model_icp(scene, s, T, **kw).T_cam_obj, T)
     assert e_q.et_cm + e_q.eq_deg < 0.005 < 0.01 < e_p.et_cm + e_p.eq_deg, (e_q, e_p)
     with pytest.raises(ValueError, match="exact pairs"):
-        scene_to_model_icp(scene, s.points, s.normals, s.grid, T, max_corr_m=0.005, kernel_m=0.005,
+        scene_to_model_icp(scene, s, T, max_corr_m=0.005, kernel_m=0.005,
                            max_iterations=1, quantization=model)
