@@ -120,39 +120,19 @@ def point_to_plane_icp(
     src_T = np.ascontiguousarray(np.asarray(src_obj, dtype=np.float64).T)
     nrm_T = np.ascontiguousarray(np.asarray(src_normals_obj, dtype=np.float64).T)
     tgt_T = np.ascontiguousarray(np.asarray(tgt_points, dtype=np.float64).T)
+    from .kernels import t2s_normal_equations
+
     it = 0
     for it in range(1, max_iterations + 1):
         pT = R @ src_T
         pT += t[:, None]
         d, j = tree.query(pT.T, k=1, distance_upper_bound=max_corr_m)
-        idx = np.flatnonzero(np.isfinite(d))
-        if len(idx) < 6:
+        nbr = np.where(np.isfinite(d), j, -1).astype(np.int64)
+        # the normal equations, compiled (alignment.kernels): d r / d (omega, delta) = (q x n, n) for a left
+        # update, the normal rotating too; the point-to-point term: d (p - q) / d (omega, delta) = (-[p]x, I)
+        H, g, k = t2s_normal_equations(src_T, nrm_T, R, t, nbr, tgt_T, w0, kernel_m, float(point_weight))
+        if k < 6:
             break
-        p, q = pT.take(idx, axis=1), tgt_T.take(j.take(idx), axis=1)
-        n = R @ nrm_T.take(idx, axis=1)
-        dv = p - q
-        r = _dot_rows(n, dv)
-        wk = w0.take(idx)
-        w = wk * _tukey_weights(r, kernel_m)
-        J = _jacobian_rows(q, n)  # (6, K): d r / d (omega, delta) for a left update, normal rotating too
-        JW = J * w
-        H = JW @ J.T
-        g = JW @ r
-        if point_weight > 0:
-            # d (p - q) / d omega = -[p]x, / d delta = I; Tukey on the full distance
-            wp = point_weight * wk * np.clip(1.0 - _dot_rows(dv, dv) / kernel_m**2, 0.0, None) ** 2
-            sw = wp.sum()
-            pw = p * wp
-            P = pw.sum(axis=1)
-            # sum_i w_i [p_i]x^T [p_i]x = sum w (|p|^2 I - p p^T)
-            S = np.eye(3) * _dot_rows(pw, p).sum() - pw @ p.T
-            Px = np.array([[0.0, -P[2], P[1]], [P[2], 0.0, -P[0]], [-P[1], P[0], 0.0]])
-            H[:3, :3] += S
-            H[:3, 3:] += Px  # sum w [p]x^T ... : -[p]x^T = [p]x
-            H[3:, :3] += Px.T
-            H[3:, 3:] += sw * np.eye(3)
-            g[:3] += _cross_rows(p, dv) @ wp  # (-[p]x)^T d = p x d
-            g[3:] += dv @ wp
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
             x = -np.linalg.solve(H, g)
@@ -271,29 +251,10 @@ def fpfh_ransac(
         return None
 
 
-def _quantised_residuals(p_cam, s, m, n, origin, model, focal_px, min_cos: float = 0.2):
-    """(residuals, Jacobian scales) of :func:`scene_to_model_icp` under the sensor's depth quantisation. A scene
-    point ``s`` (object frame; ``p_cam`` the same in the camera frame) lies on its pixel's ray ``u`` from the
-    camera ``origin``. That ray meets the paired face's plane (through ``m``, normal ``n``) at depth ``z_t``.
-    The point-to-plane residual ``n . (s - m) = (z_m - z_t) (rho / z_m) (n . u)`` becomes ``(z_m - E[z_m |
-    z_t]) (rho / z_m) (n . u)``."""
-    r = np.einsum("ij,ij->i", n, s - m)
-    scale = np.ones(len(s))
-    rho = np.linalg.norm(p_cam, axis=1)
-    zm = p_cam[:, 2]
-    u = (s - origin) / np.maximum(rho, 1e-12)[:, None]
-    nu = np.einsum("ij,ij->i", n, u)
-    good = (np.abs(nu) > min_cos) & (zm > 0)
-    if good.any():
-        lam = np.einsum("ij,ij->i", n[good], m[good] - origin) / nu[good]
-        zt = zm[good] * lam / rho[good]
-        ok = zt > 0
-        idx = np.flatnonzero(good)[ok]
-        zt = zt[ok]
-        mean, slope = model.expected_depth(zt, np.arccos(np.clip(np.abs(nu[idx]), 0.0, 1.0)), focal_px=focal_px)
-        r[idx] -= (mean - zt) * (rho[idx] / zm[idx]) * nu[idx]
-        scale[idx] = np.clip(slope, 0.05, 5.0)
-    return r, scale
+_NONE1 = np.zeros(0, dtype=np.float32)  # "no occlusion rays" / "no quantisation" for the compiled exact pass
+_NONE2 = np.zeros((0, 3), dtype=np.float32)
+_QUANT_SPAN = 4  # disparity levels each side of the nearest (KinectNoise.expected_depth's span)
+_QUANT_MIN_COS = 0.2  # below this |cos(incidence)| (78 deg) a point keeps the plain residual
 
 
 def _tukey_weights(r: np.ndarray, c: float) -> np.ndarray:
@@ -379,35 +340,26 @@ def scene_to_model_icp(
     t = np.array(T_cam_obj.translation)
     if quantization is not None and closest is None:
         raise ValueError("scene_to_model_icp: the quantisation model needs exact pairs (closest)")
+    from .kernels import exact_normal_equations, occlusion_rays, s2m_normal_equations, sensor_constants
+
+    sensor = _NONE1.astype(np.float64) if quantization is None else sensor_constants(quantization, focal_px)
     scene_T = np.ascontiguousarray(scene_cam.T)
     it = 0
     for it in range(1, max_iterations + 1):
-        s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
-        scale = None
-        if closest is not None:
-            origin = (-t) @ R
-            ok, m, n = closest.pairs(s.T, max_corr_m, origin=origin if closest_occlusion else None)
-            idx = np.flatnonzero(ok)
-            if len(idx) < 6:
+        if closest is not None:  # exact pairs (Open3D), then the normal equations compiled (alignment.kernels)
+            s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
+            m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))
+            th32, hn32 = closest.first_hits(occlusion_rays(s, (-t) @ R)) if closest_occlusion else (_NONE1, _NONE2)
+            H, g, k = exact_normal_equations(scene_T, R, t, m32, n32, th32, hn32, max_corr_m, kernel_m, sensor,
+                                             _QUANT_SPAN, _QUANT_MIN_COS)
+            if k < 6:
                 break
-            s, m, n = s.take(idx, axis=1), m.T, n.T
-            if quantization is not None:
-                r, scale = _quantised_residuals(scene_cam[idx], s.T, m.T, n.T, origin, quantization, focal_px)
-        else:
-            idx, j = surface.grid.pairs(s, max_corr_m)
-            if len(idx) < 6:
+        else:  # the same sums over nearest-sample pairs, compiled (alignment.kernels)
+            nbr = surface.grid.neighbours(scene_T, R, t, max_corr_m)
+            H, g, k = s2m_normal_equations(scene_T, R, t, nbr, surface.points_T, surface.normals_T, max_corr_m,
+                                           kernel_m)
+            if k < 6:
                 break
-            s, m, n = s.take(idx, axis=1), surface.points_T.take(j, axis=1), surface.normals_T.take(j, axis=1)
-        if scale is None:
-            r = _dot_rows(n, s - m)
-        w = _tukey_weights(r, kernel_m)
-        # left update of T_obj_cam, s' = dR s + dt: d r / d (omega, delta) = (s x n, n)
-        J = _jacobian_rows(s, n)
-        if scale is not None:
-            J *= scale
-        JW = J * w
-        H = JW @ J.T
-        g = JW @ r
         B = None
         if support_normal is not None:
             B = _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
@@ -423,7 +375,7 @@ def scene_to_model_icp(
         # T_obj_cam = (R^T, -R^T t)  ->  (dR R^T, dR (-R^T t) + delta); back to T_cam_obj
         R_oc = dR @ R.T
         t_oc = dR @ (-R.T @ t) + x[3:]
-        R, t = R_oc.T, -R_oc.T @ t_oc
+        R, t = np.ascontiguousarray(R_oc.T), -R_oc.T @ t_oc
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
     U, _, Vt = np.linalg.svd(R)

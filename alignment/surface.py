@@ -84,6 +84,32 @@ class NearestGrid:
         idx, j, _ = self._found(xT, r)
         return idx, j
 
+    def neighbours(self, scene_T: np.ndarray, R: np.ndarray, t: np.ndarray, r: float) -> np.ndarray:
+        """(S,) int64 for the camera-frame scene points ``scene_T`` (3, S) seen from the pose ``T_cam_obj = (R,
+        t)``: the index of the point of their grid cell (``-1``: none within reach). Which of those lie within
+        ``r`` the caller checks with the distance it computes anyway (:mod:`alignment.kernels`). Radii beyond
+        ``max_reach_m`` go to the tree (exact nearest within ``r``)."""
+        if not self.enabled or float(r) > self.max_reach_m:
+            from .icp import _to_object_rows
+
+            d, j = self.tree.query(_to_object_rows(scene_T, R, t).T, k=1, distance_upper_bound=float(r))
+            return np.where(np.isfinite(d), j, -1).astype(np.int64)
+        from .kernels import grid_cells
+
+        if self._cells is None:
+            self._cells = np.full(self.shape, -2, dtype=np.int32).ravel()
+        flat = np.empty(scene_T.shape[1], dtype=np.int64)
+        if grid_cells(scene_T, R, t, self.lo, 1.0 / self.cell_m, self._hi_index, self._strides, self._cells, flat):
+            self._fill(flat)
+        return self._cells.take(flat).astype(np.int64)
+
+    def _fill(self, flat: np.ndarray) -> None:
+        """Ask the tree about the cells among ``flat`` not asked yet."""
+        u = np.unique(flat[self._cells.take(flat) == -2])
+        centres = self.lo + (np.stack(np.unravel_index(u, self.shape), axis=1) + 0.5) * self.cell_m
+        d, j = self.tree.query(centres, k=1, distance_upper_bound=self.reach_m)
+        self._cells[u] = np.where(np.isfinite(d), j, -1).astype(np.int32)
+
     def _found(self, xT: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(idx, j, squared distances) of the (3, N) queries ``xT`` whose cell's point lies within ``r``.
         Row by row, with ``take`` gathers: (N, 3) temporaries and boolean-mask indexing cost twice as much."""
@@ -100,12 +126,8 @@ class NearestGrid:
             c *= self._strides[a]
             flat += c
         got = self._cells.take(flat)
-        unknown = got == -2
-        if unknown.any():
-            u = np.unique(flat[unknown])
-            centres = self.lo + (np.stack(np.unravel_index(u, self.shape), axis=1) + 0.5) * self.cell_m
-            d, j = self.tree.query(centres, k=1, distance_upper_bound=self.reach_m)
-            self._cells[u] = np.where(np.isfinite(d), j, -1).astype(np.int32)
+        if (got == -2).any():
+            self._fill(flat)
             got = self._cells.take(flat)
         idx = np.flatnonzero(got >= 0)
         j = got.take(idx).astype(np.int64)
@@ -139,28 +161,41 @@ class ClosestOnMesh:
         """For (N, 3) points ``x``: (ok (N,) bool: a surface point within ``max_dist_m``, closest points (K, 3),
         unit normals (K, 3)) for the K points that have one, float64. ``origin`` (3,): the camera, same frame;
         a point that the triangles hide from it (its ray to the camera hits them within ``max_dist_m``) pairs
-        with that hit instead: seen at all, it must lie on the surface that hides it, displaced along its ray."""
-        import open3d as o3d
-
-        xf = np.ascontiguousarray(x, dtype=np.float32)
-        ans = self._scene.compute_closest_points(o3d.core.Tensor(xf))
-        m = ans["points"].numpy().astype(np.float64)
-        nn = ans["primitive_normals"].numpy().astype(np.float64)
+        with that hit instead: seen at all, it must lie on the surface that hides it, displaced along its ray.
+        (The exact iterations of :func:`alignment.icp.scene_to_model_icp` do the same in one compiled pass over
+        :meth:`closest` and :meth:`first_hits`.)"""
+        m32, nn32 = self.closest(np.ascontiguousarray(x, dtype=np.float32))
+        m, nn = m32.astype(np.float64), nn32.astype(np.float64)
         if origin is not None and len(x):
             u = np.asarray(origin, dtype=np.float64)[None, :] - x
             u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-            rays = np.concatenate([x + 1e-5 * u, u], axis=1).astype(np.float32)
-            hit = self._scene.cast_rays(o3d.core.Tensor(rays))
-            th = hit["t_hit"].numpy().astype(np.float64) + 1e-5
+            t_hit, hit_n = self.first_hits(np.concatenate([x + 1e-5 * u, u], axis=1).astype(np.float32))
+            th = t_hit.astype(np.float64) + 1e-5
             occ = th <= max_dist_m
             if occ.any():
                 m[occ] = x[occ] + th[occ, None] * u[occ]
-                nn[occ] = hit["primitive_normals"].numpy()[occ].astype(np.float64)
+                nn[occ] = hit_n[occ].astype(np.float64)
         d = x - m
         ok = np.einsum("ij,ij->i", d, d) <= max_dist_m * max_dist_m
         n = nn[ok]
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         return ok, m[ok], n
+
+    def closest(self, x32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Open3D's answer for (N, 3) float32 points: (closest points (N, 3), their faces' normals (N, 3)),
+        float32."""
+        import open3d as o3d
+
+        ans = self._scene.compute_closest_points(o3d.core.Tensor(x32))
+        return ans["points"].numpy(), ans["primitive_normals"].numpy()
+
+    def first_hits(self, rays32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Open3D's ray casting for (N, 6) float32 rays (origin, unit direction): (distance to the first hit
+        (N,), ``inf`` for none; the hit face's normal (N, 3)), float32."""
+        import open3d as o3d
+
+        hit = self._scene.cast_rays(o3d.core.Tensor(rays32))
+        return hit["t_hit"].numpy(), hit["primitive_normals"].numpy()
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,368 @@
+"""Compiled inner loops of the ICP stages (numba, compiled once and cached on disk beside this file).
+
+Each ICP iteration pairs a few thousand points and sums the Gauss-Newton normal equations ``H = sum w J J^T``,
+``g = sum w J r`` (6 x 6 and 6). In numpy that is some 40 array operations of a few microseconds each, with
+(K, 6) temporaries; here it is one pass over the points with the sums in registers. The numbers are those of the
+numpy formulas in :mod:`alignment.icp` up to the order of the additions (relative differences ~1e-15; a test
+checks them against each other).
+
+Conventions (those of :mod:`alignment.icp`): points in rows, ``(3, K)`` float64 arrays; ``(R, t)`` is
+``T_cam_obj``; ``nbr`` (K,) int64 the index of a point's nearest model / target point, ``-1`` for none.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+__all__ = ["grid_cells", "s2m_normal_equations", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
+           "expected_depth"]
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@nb.njit(**_JIT)
+def grid_cells(scene_T, R, t, lo, inv_cell, hi, strides, cells, flat):
+    """Write into ``flat`` (S,) the flat index of the :class:`alignment.surface.NearestGrid` cell holding each
+    scene point (camera frame ``scene_T`` (3, S)) in the object frame of ``(R, t)``, clamped onto the grid's
+    border; returns how many of those cells are still unknown (``cells[f] == -2``)."""
+    unknown = 0
+    for i in range(scene_T.shape[1]):
+        x0 = scene_T[0, i] - t[0]
+        x1 = scene_T[1, i] - t[1]
+        x2 = scene_T[2, i] - t[2]
+        f = 0
+        for a in range(3):
+            c = int((R[0, a] * x0 + R[1, a] * x1 + R[2, a] * x2 - lo[a]) * inv_cell)  # truncation, as astype
+            if c < 0:
+                c = 0
+            elif c > hi[a]:
+                c = hi[a]
+            f += c * strides[a]
+        flat[i] = f
+        if cells[f] == -2:
+            unknown += 1
+    return unknown
+
+
+@nb.njit(**_JIT)
+def s2m_normal_equations(scene_T, R, t, nbr, model_T, normals_T, max_dist, kernel):
+    """Scene-to-model point-to-plane normal equations at ``T_cam_obj = (R, t)``: each scene point ``s`` (object
+    frame ``R^T (x - t)``) with a neighbour ``m = model_T[:, nbr]`` within ``max_dist`` gives the residual
+    ``r = n . (s - m)``, Tukey weight ``(1 - (r / kernel)^2)^2`` and Jacobian row ``(s x n, n)``.
+    Returns (H (6, 6), g (6,), number of pairs)."""
+    r2max = max_dist * max_dist
+    c2 = kernel * kernel
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    k = 0
+    for i in range(scene_T.shape[1]):
+        j = nbr[i]
+        if j < 0:
+            continue
+        x0 = scene_T[0, i] - t[0]
+        x1 = scene_T[1, i] - t[1]
+        x2 = scene_T[2, i] - t[2]
+        s0 = R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2
+        s1 = R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2
+        s2 = R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2
+        d0 = s0 - model_T[0, j]
+        d1 = s1 - model_T[1, j]
+        d2 = s2 - model_T[2, j]
+        if d0 * d0 + d1 * d1 + d2 * d2 > r2max:
+            continue
+        k += 1
+        n0 = normals_T[0, j]
+        n1 = normals_T[1, j]
+        n2 = normals_T[2, j]
+        r = n0 * d0 + n1 * d1 + n2 * d2
+        u = 1.0 - r * r / c2
+        if u <= 0.0:
+            continue
+        w = u * u
+        J[0] = s1 * n2 - s2 * n1
+        J[1] = s2 * n0 - s0 * n2
+        J[2] = s0 * n1 - s1 * n0
+        J[3] = n0
+        J[4] = n1
+        J[5] = n2
+        _accumulate(H, g, J, w, r)
+    _symmetrise(H)
+    return H, g, k
+
+
+@nb.njit(**_JIT)
+def t2s_normal_equations(src_T, nrm_T, R, t, nbr, tgt_T, w0, kernel, point_weight):
+    """Template-to-scene normal equations (:func:`alignment.icp.point_to_plane_icp`) at ``T_cam_obj = (R, t)``:
+    template point ``p = R s + t``, normal ``n = R n_s``, its scene neighbour ``q = tgt_T[:, nbr]``; residual
+    ``r = n . (p - q)``, weight ``w0 (1 - (r / kernel)^2)^2``, Jacobian row ``(q x n, n)``; plus
+    ``point_weight`` times the point-to-point term ``|p - q|^2`` (Tukey on the full distance).
+    Returns (H (6, 6), g (6,), number of pairs)."""
+    c2 = kernel * kernel
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    k = 0
+    # point-to-point sums: sum w, sum w p, sum w |p|^2, sum w p p^T, sum w p x d, sum w d
+    sw = 0.0
+    P = np.zeros(3)
+    pp = 0.0
+    S = np.zeros((3, 3))
+    gc = np.zeros(3)
+    gd = np.zeros(3)
+    for i in range(src_T.shape[1]):
+        j = nbr[i]
+        if j < 0:
+            continue
+        k += 1
+        a0 = src_T[0, i]
+        a1 = src_T[1, i]
+        a2 = src_T[2, i]
+        p0 = R[0, 0] * a0 + R[0, 1] * a1 + R[0, 2] * a2 + t[0]
+        p1 = R[1, 0] * a0 + R[1, 1] * a1 + R[1, 2] * a2 + t[1]
+        p2 = R[2, 0] * a0 + R[2, 1] * a1 + R[2, 2] * a2 + t[2]
+        b0 = nrm_T[0, i]
+        b1 = nrm_T[1, i]
+        b2 = nrm_T[2, i]
+        n0 = R[0, 0] * b0 + R[0, 1] * b1 + R[0, 2] * b2
+        n1 = R[1, 0] * b0 + R[1, 1] * b1 + R[1, 2] * b2
+        n2 = R[2, 0] * b0 + R[2, 1] * b1 + R[2, 2] * b2
+        q0 = tgt_T[0, j]
+        q1 = tgt_T[1, j]
+        q2 = tgt_T[2, j]
+        d0 = p0 - q0
+        d1 = p1 - q1
+        d2 = p2 - q2
+        r = n0 * d0 + n1 * d1 + n2 * d2
+        u = 1.0 - r * r / c2
+        if u > 0.0:
+            w = w0[i] * u * u
+            J[0] = q1 * n2 - q2 * n1
+            J[1] = q2 * n0 - q0 * n2
+            J[2] = q0 * n1 - q1 * n0
+            J[3] = n0
+            J[4] = n1
+            J[5] = n2
+            _accumulate(H, g, J, w, r)
+        if point_weight > 0.0:
+            v = 1.0 - (d0 * d0 + d1 * d1 + d2 * d2) / c2
+            if v > 0.0:
+                wp = point_weight * w0[i] * v * v
+                sw += wp
+                P[0] += wp * p0
+                P[1] += wp * p1
+                P[2] += wp * p2
+                pp += wp * (p0 * p0 + p1 * p1 + p2 * p2)
+                pw = (wp * p0, wp * p1, wp * p2)
+                pv = (p0, p1, p2)
+                for a in range(3):
+                    for b in range(a, 3):
+                        S[a, b] += pw[a] * pv[b]
+                gc[0] += wp * (p1 * d2 - p2 * d1)
+                gc[1] += wp * (p2 * d0 - p0 * d2)
+                gc[2] += wp * (p0 * d1 - p1 * d0)
+                gd[0] += wp * d0
+                gd[1] += wp * d1
+                gd[2] += wp * d2
+    _symmetrise(H)
+    if point_weight > 0.0:
+        # sum w [p]x^T [p]x = sum w (|p|^2 I - p p^T); d (p - q) / d (omega, delta) = (-[p]x, I)
+        for a in range(3):
+            for b in range(3):
+                H[a, b] += (pp if a == b else 0.0) - (S[a, b] if a <= b else S[b, a])
+            H[3 + a, 3 + a] += sw
+            g[a] += gc[a]
+            g[3 + a] += gd[a]
+        # the cross blocks: sum w [p]x (H[:3, 3:]) and its transpose
+        H[0, 4] -= P[2]
+        H[0, 5] += P[1]
+        H[1, 3] += P[2]
+        H[1, 5] -= P[0]
+        H[2, 3] -= P[1]
+        H[2, 4] += P[0]
+        H[4, 0] -= P[2]
+        H[5, 0] += P[1]
+        H[3, 1] += P[2]
+        H[5, 1] -= P[0]
+        H[3, 2] -= P[1]
+        H[4, 2] += P[0]
+    return H, g, k
+
+
+@nb.njit(**_JIT)
+def _accumulate(H, g, J, w, r):
+    """``H += w J J^T`` (upper triangle), ``g += w J r``."""
+    for a in range(6):
+        wa = w * J[a]
+        g[a] += wa * r
+        for b in range(a, 6):
+            H[a, b] += wa * J[b]
+
+
+@nb.njit(**_JIT)
+def _symmetrise(H):
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+
+
+@nb.njit(**_JIT)
+def occlusion_rays(s_T, origin):
+    """(S, 6) float32 rays for Open3D's ray casting: from each object-frame point ``s_T`` (3, S) (nudged 1e-5 m
+    towards the camera) towards the camera centre ``origin`` (3,), unit directions (as
+    :meth:`alignment.surface.ClosestOnMesh.pairs` builds them)."""
+    n = s_T.shape[1]
+    out = np.empty((n, 6), dtype=np.float32)
+    for i in range(n):
+        u0 = origin[0] - s_T[0, i]
+        u1 = origin[1] - s_T[1, i]
+        u2 = origin[2] - s_T[2, i]
+        L = max(math.sqrt(u0 * u0 + u1 * u1 + u2 * u2), 1e-12)
+        u0 /= L
+        u1 /= L
+        u2 /= L
+        out[i, 0] = s_T[0, i] + 1e-5 * u0
+        out[i, 1] = s_T[1, i] + 1e-5 * u1
+        out[i, 2] = s_T[2, i] + 1e-5 * u2
+        out[i, 3] = u0
+        out[i, 4] = u1
+        out[i, 5] = u2
+    return out
+
+
+_SQRT_HALF = math.sqrt(0.5)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+@nb.njit(**_JIT)
+def expected_depth(z, incidence, sensor, span):
+    """(mean, slope) of :meth:`datasets.synthetic.KinectNoise.expected_depth` for one depth ``z`` (metres) at
+    ``incidence`` (radians); ``sensor`` = (axial a, axial b, z0, angle c, disparity scale k, depth unit)
+    (:func:`sensor_constants`). The same sums, the normal CDF as ``erfc``."""
+    a, b, z0, c, k, unit = sensor[0], sensor[1], sensor[2], sensor[3], sensor[4], sensor[5]
+    th = min(max(incidence, 0.0), math.radians(85.0))
+    sig = a + b * (z - z0) ** 2 + c / math.sqrt(max(z, 1e-3)) * th * th / (math.pi / 2 - th) ** 2
+    sig = max(sig, 1e-6)
+    j0 = round(k / max(z, 1e-3))
+    num = 0.0
+    dnum = 0.0
+    tot = 0.0
+    # level j spans depths k / (j + 0.5) .. k / (j - 0.5); levels below 1 are clamped to 1, as there
+    e_hi = 0.0
+    cdf_hi = 0.0
+    pdf_hi = 0.0
+    for i in range(-span, span + 1):
+        j = max(j0 + i, 1.0)
+        if i == -span or j0 + i <= 1.0:
+            e_hi = (k / (j - 0.5) - z) / sig
+            cdf_hi = 0.5 * math.erfc(-e_hi * _SQRT_HALF)
+            pdf_hi = math.exp(-0.5 * e_hi * e_hi)
+        e_lo = (k / (j + 0.5) - z) / sig
+        cdf_lo = 0.5 * math.erfc(-e_lo * _SQRT_HALF)
+        pdf_lo = math.exp(-0.5 * e_lo * e_lo)
+        P = cdf_hi - cdf_lo
+        dP = (pdf_lo - pdf_hi) * _INV_SQRT_2PI / sig
+        lev = k / j
+        if unit > 0:
+            lev = round(lev / unit) * unit
+        num += P * lev
+        dnum += dP * lev
+        tot += P
+        e_hi, cdf_hi, pdf_hi = e_lo, cdf_lo, pdf_lo
+    tot = max(tot, 1e-12)
+    return num / tot, dnum / tot
+
+
+@nb.njit(**_JIT)
+def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, kernel, sensor, span, min_cos):
+    """The normal equations of :func:`alignment.icp.scene_to_model_icp`'s exact iterations at ``T_cam_obj =
+    (R, t)``, from Open3D's answers for the object-frame scene points: closest points ``m32`` (S, 3) and their
+    faces' normals ``n32`` (float32); with occlusion (``t_hit`` (S,) float32, ``hit_n32`` (S, 3), else empty
+    arrays) a point whose ray to the camera meets the template within ``max_dist`` pairs with that hit instead.
+    ``sensor`` (6,) the depth model's constants (:func:`expected_depth`; empty: no quantisation): the residual
+    then compares the measured depth with the face's expected measured depth along the ray, rows scaled by its
+    slope. Returns (H (6, 6), g (6,), number of pairs)."""
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    J = np.empty(6)
+    c2 = kernel * kernel
+    r2max = max_dist * max_dist
+    occl = t_hit.shape[0] > 0
+    quant = sensor.shape[0] > 0
+    # the camera centre in the object frame
+    o0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])
+    o1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
+    o2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    k = 0
+    for i in range(scene_T.shape[1]):
+        x0 = scene_T[0, i] - t[0]
+        x1 = scene_T[1, i] - t[1]
+        x2 = scene_T[2, i] - t[2]
+        s0 = R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2
+        s1 = R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2
+        s2 = R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2
+        m0 = float(m32[i, 0])
+        m1 = float(m32[i, 1])
+        m2 = float(m32[i, 2])
+        n0 = float(n32[i, 0])
+        n1 = float(n32[i, 1])
+        n2 = float(n32[i, 2])
+        if occl:
+            th = float(t_hit[i]) + 1e-5
+            if th <= max_dist:
+                u0 = o0 - s0
+                u1 = o1 - s1
+                u2 = o2 - s2
+                L = max(math.sqrt(u0 * u0 + u1 * u1 + u2 * u2), 1e-12)
+                m0 = s0 + th * (u0 / L)
+                m1 = s1 + th * (u1 / L)
+                m2 = s2 + th * (u2 / L)
+                n0 = float(hit_n32[i, 0])
+                n1 = float(hit_n32[i, 1])
+                n2 = float(hit_n32[i, 2])
+        d0 = s0 - m0
+        d1 = s1 - m1
+        d2 = s2 - m2
+        if d0 * d0 + d1 * d1 + d2 * d2 > r2max:
+            continue
+        k += 1
+        L = max(math.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-12)
+        n0 /= L
+        n1 /= L
+        n2 /= L
+        r = n0 * d0 + n1 * d1 + n2 * d2
+        scale = 1.0
+        if quant:
+            rho = math.sqrt(scene_T[0, i] ** 2 + scene_T[1, i] ** 2 + scene_T[2, i] ** 2)
+            zm = scene_T[2, i]
+            rr = max(rho, 1e-12)
+            nu = (n0 * (s0 - o0) + n1 * (s1 - o1) + n2 * (s2 - o2)) / rr
+            if abs(nu) > min_cos and zm > 0:
+                lam = (n0 * (m0 - o0) + n1 * (m1 - o1) + n2 * (m2 - o2)) / nu
+                zt = zm * lam / rho
+                if zt > 0:
+                    mean, slope = expected_depth(zt, math.acos(min(abs(nu), 1.0)), sensor, span)
+                    r -= (mean - zt) * (rho / zm) * nu
+                    scale = min(max(slope, 0.05), 5.0)
+        u = 1.0 - r * r / c2
+        if u <= 0.0:
+            continue
+        w = u * u
+        J[0] = (s1 * n2 - s2 * n1) * scale
+        J[1] = (s2 * n0 - s0 * n2) * scale
+        J[2] = (s0 * n1 - s1 * n0) * scale
+        J[3] = n0 * scale
+        J[4] = n1 * scale
+        J[5] = n2 * scale
+        _accumulate(H, g, J, w, r)
+    _symmetrise(H)
+    return H, g, k
+
+
+def sensor_constants(model, focal_px: float) -> np.ndarray:
+    """(6,) float64 constants of a :class:`datasets.synthetic.KinectNoise` for :func:`expected_depth`."""
+    return np.array([model.axial_a_m, model.axial_b_per_m, model.axial_z0_m, model.axial_angle_c_m,
+                     model.disparity_scale(focal_px), model.depth_unit_m], dtype=np.float64)
