@@ -24,7 +24,7 @@ Features (all computed at one pose from the template's visible view and the scen
                  pairs) moves the pose (for ``default``: the pose before its exact iterations): a pose the fine
                  ICP would not keep is not converged (the seed-style ICP's full template leaves poses biased
                  toward the hidden side). log10(drift + 0.01) in the model.
-``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T``: near 0 when the
+``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T`` (0 below 1e-9): near 0 when the
                  visible surface is one face, along which the pose can slide unseen by point-to-plane terms.
 ``pose_sd``      standard deviation (E units) of the pose along its least constrained direction, from the
                  information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
@@ -165,9 +165,13 @@ def compute_features(
         if inside.sum() >= 10:
             dd, _ = cKDTree(view.points_obj).query(s_obj[inside], k=1, distance_upper_bound=explain_m)
             unexplained = float(np.mean(~np.isfinite(dd)))
-    nc = T_cam_obj.apply_vectors(view.normals_obj)
-    ev = np.linalg.eigvalsh(nc.T @ nc / max(len(nc), 1))
+    # in the object frame (the eigenvalues do not depend on it): a box seen on two faces then has an exactly
+    # singular scatter; ratios below 1e-9 are rounding noise of either sign and read as 0 (the trust model's
+    # trees had split on that noise: the same pose moved 0.04 in confidence with the order of additions)
+    nv = view.normals_obj
+    ev = np.linalg.eigvalsh(nv.T @ nv / max(len(nv), 1))
     degeneracy = float(ev[0] / ev[-1]) if ev[-1] > 1e-12 else 0.0
+    degeneracy = degeneracy if degeneracy >= 1e-9 else 0.0
     return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained, 0.0,
                     degeneracy)
 
