@@ -1,4 +1,5 @@
-"""Compiled inner loops of the ICP stages (numba, compiled once and cached on disk beside this file).
+"""Compiled inner loops of the snap (numba, compiled once and cached on disk beside this file): the ICP
+stages' normal equations, and the passes over the whole frame (the crop, the per-pixel images).
 
 Each ICP iteration pairs a few thousand points and sums the Gauss-Newton normal equations ``H = sum w J J^T``,
 ``g = sum w J r`` (6 x 6 and 6). In numpy that is some 40 array operations of a few microseconds each, with
@@ -18,7 +19,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["grid_cells", "s2m_normal_equations", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
-           "expected_depth"]
+           "expected_depth", "sensor_constants", "crop_mask", "pixel_images"]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -366,3 +367,59 @@ def sensor_constants(model, focal_px: float) -> np.ndarray:
     """(6,) float64 constants of a :class:`datasets.synthetic.KinectNoise` for :func:`expected_depth`."""
     return np.array([model.axial_a_m, model.axial_b_per_m, model.axial_z0_m, model.axial_angle_c_m,
                      model.disparity_scale(focal_px), model.depth_unit_m], dtype=np.float64)
+
+
+@nb.njit(**_JIT)
+def crop_mask(points, c, R, h, e):
+    """(N,) bool: the points (N, 3) inside the box of half-extents ``h`` (3,) centred on ``c`` and aligned with
+    the columns of ``R`` (:func:`alignment.preprocess.crop_box`, the same comparisons in the same order: first
+    the axis-aligned bounds ``e``, then each box axis). NaN points are never inside."""
+    n = points.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        x = points[i, 0] - c[0]
+        if not abs(x) <= e[0]:
+            continue
+        y = points[i, 1] - c[1]
+        if not abs(y) <= e[1]:
+            continue
+        z = points[i, 2] - c[2]
+        if not abs(z) <= e[2]:
+            continue
+        inside = True
+        for j in range(3):
+            if not abs(x * R[0, j] + y * R[1, j] + z * R[2, j]) <= h[j]:
+                inside = False
+                break
+        out[i] = inside
+    return out
+
+
+@nb.njit(**_JIT)
+def pixel_images(points, keep, fx, fy, cx, cy, width, height):
+    """The crop seen through each pixel (nearest point per pixel, row-major, as
+    :func:`alignment.render.scene_xyz_image`): (depth (H * W,) metres of all ``points``, 0 where none; xyz
+    (H * W, 3) of the points with ``keep`` (N,) True, NaN where none). A point projects to pixel
+    ``(rint(fx x / z + cx), rint(fy y / z + cy))`` when ``z > 1 mm``; of points on one pixel the nearest wins,
+    and of equally near ones the last."""
+    npx = width * height
+    depth = np.zeros(npx)
+    xyz = np.full((npx, 3), np.nan)
+    zbest = np.full(npx, np.inf)
+    for i in range(points.shape[0]):
+        z = points[i, 2]
+        if not z > 1e-3:
+            continue
+        u = np.rint(fx * points[i, 0] / z + cx)
+        v = np.rint(fy * points[i, 1] / z + cy)
+        if not (u >= 0 and u < width and v >= 0 and v < height):
+            continue
+        pix = int(v) * width + int(u)
+        if depth[pix] == 0.0 or z <= depth[pix]:
+            depth[pix] = z
+        if keep[i] and z <= zbest[pix]:
+            zbest[pix] = z
+            xyz[pix, 0] = points[i, 0]
+            xyz[pix, 1] = points[i, 1]
+            xyz[pix, 2] = z
+    return depth, xyz

@@ -53,23 +53,13 @@ def crop_box(points_cam: np.ndarray, T_cam_obj_hint: Transform, half_extent_m: n
     h = np.broadcast_to(np.asarray(half_extent_m, dtype=np.float64), (3,))
     c = T_cam_obj_hint.translation
     R = T_cam_obj_hint.rotation
-    # cheap pre-test column by column (no (N, 3) temporaries: twice as fast on a 300k-point frame): the box's
-    # axis-aligned bounds in the camera frame, widened by a hair so that rounding never drops a point
+    # the box's axis-aligned bounds in the camera frame, widened by a hair so that rounding never drops a point,
+    # are a cheap first test; then each box axis (alignment.kernels: one compiled pass over the frame)
+    from .kernels import crop_mask
+
     e = np.abs(R) @ h * (1.0 + 1e-9) + 1e-12
-    x = points_cam[:, 0] - c[0]
-    near = np.abs(x) <= e[0]
-    y = points_cam[:, 1] - c[1]
-    near &= np.abs(y) <= e[1]
-    z = points_cam[:, 2] - c[2]
-    near &= np.abs(z) <= e[2]
-    idx = np.flatnonzero(near)
-    x, y, z = x[idx], y[idx], z[idx]
-    inside = np.ones(len(idx), dtype=bool)
-    for j in range(3):  # coordinate j in the hint frame, column by column (faster than a matmul here)
-        inside &= np.abs(x * R[0, j] + y * R[1, j] + z * R[2, j]) <= h[j]
-    mask = np.zeros(len(points_cam), dtype=bool)
-    mask[idx[inside]] = True
-    return mask
+    return crop_mask(np.ascontiguousarray(points_cam, dtype=np.float64), np.ascontiguousarray(c, dtype=np.float64),
+                     np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(h), e)
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -37,7 +37,7 @@ from geometry import Transform, TransformError, pose_error
 
 from .errors import AlignmentError, HintError
 from .preprocess import Prepared, prepare_scene, voxel_downsample
-from .render import Renderer, View, scene_pixels, scene_xyz_image
+from .render import Renderer, View
 from .templates import Template, get_template
 from .verify import Features, TrustModel, compute_features, load_trust_model
 
@@ -211,18 +211,16 @@ class _Context:
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
         self.intrinsics = intrinsics
-        # the crop as one point per pixel: its depth for the free-space check, and (plane-free) for the
-        # verification's per-pixel residuals
-        pix = scene_pixels(prep.crop, intrinsics)
-        xyz = scene_xyz_image(prep.crop, intrinsics, pixels=pix)
-        self.depth = np.nan_to_num(xyz[:, 2], nan=0.0).reshape(intrinsics.height, intrinsics.width)
-        self.scene_xyz = xyz
+        # the crop as one point per pixel (nearest first; render.scene_xyz_image, in one compiled pass): its depth
+        # for the free-space check, and (plane-free) for the verification's per-pixel residuals
+        from .kernels import pixel_images
+
         keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None
-        if keep is not None:
-            if np.bincount(pix[0]).max(initial=0) <= 1:  # one point per pixel: blank the plane's pixels
-                xyz[pix[0][~keep[pix[1]]]] = np.nan  # in place: self.depth above is its own array
-            else:
-                self.scene_xyz = scene_xyz_image(prep.crop, intrinsics, keep=keep, pixels=pix)
+        K = intrinsics
+        depth, self.scene_xyz = pixel_images(prep.crop, np.ones(len(prep.crop), dtype=bool) if keep is None else keep,
+                                             float(K.fx), float(K.fy), float(K.cx), float(K.cy), int(K.width),
+                                             int(K.height))
+        self.depth = depth.reshape(K.height, K.width)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
         off = prep.crop if keep is None else prep.crop[keep]
         self.raw_cloud = off  # the plane-free crop, every measured point

@@ -159,3 +159,23 @@ def test_exact_sums_equal_the_numpy_pairing_and_sensor_model(occlusion, quantise
     assert k == ok.sum() > 1000
     _close(H, H_ref, 1e-8)
     _close(g, g_ref, 1e-8)
+
+
+def test_pixel_images_equal_the_numpy_z_buffer():
+    """Nearest point per pixel, with several points on some pixels (equal depths included) and a keep mask."""
+    from alignment.render import scene_xyz_image
+    from datasets.types import Intrinsics
+
+    rng = np.random.default_rng(4)
+    cam = Intrinsics()
+    pts = rng.uniform([-0.5, -0.4, 0.6], [0.5, 0.4, 1.6], size=(60_000, 3))
+    pts[:5000] = pts[5000:10000] * np.array([1.0, 1.0, 1.0])  # the same rays ...
+    pts[:2500, :] *= 1.1  # ... some farther along them, some at equal depth
+    pts[-10:] = np.nan
+    pts[-20:-10, 2] = -1.0  # behind the camera
+    keep = rng.random(len(pts)) < 0.7
+    depth, xyz = K.pixel_images(pts, keep, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+    all_xyz = scene_xyz_image(pts, cam)
+    np.testing.assert_array_equal(depth, np.nan_to_num(all_xyz[:, 2], nan=0.0))
+    np.testing.assert_array_equal(xyz, scene_xyz_image(pts, cam, keep=keep))
+    assert 0 < np.isfinite(xyz[:, 0]).sum() < np.isfinite(all_xyz[:, 0]).sum()
