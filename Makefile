@@ -33,6 +33,8 @@ $(VENV)/bin/python:
 
 $(STAMP_RUN): pyproject.toml $(STAMP_SYS)
 	$(PIP) install -q -e .
+	@echo "compiling the alignment's inner loops (numba, cached on disk)"
+	@$(PY) -m alignment.kernels
 	@touch $@
 
 $(STAMP_DEV): pyproject.toml $(STAMP_RUN)

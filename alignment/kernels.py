@@ -19,7 +19,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["grid_cells", "s2m_normal_equations", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
-           "expected_depth", "sensor_constants", "crop_mask", "pixel_images"]
+           "expected_depth", "sensor_constants", "crop_mask", "pixel_images", "voxel_centroids", "compile_all"]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -423,3 +423,85 @@ def pixel_images(points, keep, fx, fy, cx, cy, width, height):
             xyz[pix, 1] = points[i, 1]
             xyz[pix, 2] = z
     return depth, xyz
+
+
+@nb.njit(**_JIT)
+def voxel_centroids(points, voxel_m):
+    """(M, 3): the centroid of the points (N, 3) in each occupied voxel of ``voxel_m``, voxels in the order of
+    :func:`alignment.preprocess.voxel_downsample` (by ``(i, j, k) = floor(p / voxel_m)``, lexicographic), each
+    centroid summed in the points' order as ``np.bincount`` sums (the same numbers). Voxels are found by hashing
+    (one pass) instead of sorting every point."""
+    n = points.shape[0]
+    k = np.empty((n, 3), dtype=np.int64)
+    kmin = np.empty(3, dtype=np.int64)
+    for a in range(3):
+        kmin[a] = np.iinfo(np.int64).max
+    for i in range(n):
+        for a in range(3):
+            v = np.int64(math.floor(points[i, a] / voxel_m))
+            k[i, a] = v
+            if v < kmin[a]:
+                kmin[a] = v
+    bits = 1
+    while (1 << bits) < 2 * n:
+        bits += 1
+    size = 1 << bits
+    slot_key = np.full(size, -1, dtype=np.int64)
+    slot_gid = np.empty(size, dtype=np.int64)
+    gkey = np.empty(n, dtype=np.int64)
+    sums = np.zeros((n, 3))
+    cnt = np.zeros(n, dtype=np.int64)
+    m = 0
+    shift = np.uint64(64 - bits)
+    for i in range(n):
+        key = ((k[i, 0] - kmin[0]) << 42) | ((k[i, 1] - kmin[1]) << 21) | (k[i, 2] - kmin[2])
+        h = np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+        while slot_key[h] != -1 and slot_key[h] != key:
+            h = (h + 1) & (size - 1)
+        if slot_key[h] == -1:
+            slot_key[h] = key
+            slot_gid[h] = m
+            gkey[m] = key
+            m += 1
+        gi = slot_gid[h]
+        cnt[gi] += 1
+        for a in range(3):
+            sums[gi, a] += points[i, a]
+    order = np.argsort(gkey[:m])
+    out = np.empty((m, 3))
+    for r in range(m):
+        gi = order[r]
+        for a in range(3):
+            out[r, a] = sums[gi, a] / cnt[gi]
+    return out
+
+
+def compile_all() -> None:
+    """Compile (or load from the disk cache) every kernel, on tiny inputs: ``python -m alignment.kernels`` (``make
+    setup`` does this, so the first snap does not pay the ~5 s)."""
+    f64, i64 = np.float64, np.int64
+    R, t = np.eye(3), np.array([0.0, 0.0, 1.0])
+    x = np.array([[0.0, 0.1], [0.0, 0.0], [1.0, 1.1]])
+    cells = np.full(8, -2, dtype=np.int32)
+    flat = np.empty(2, dtype=i64)
+    grid_cells(x, R, t, np.zeros(3), 10.0, np.ones(3, dtype=i64), np.array([4, 2, 1], dtype=i64), cells, flat)
+    nbr = np.zeros(2, dtype=i64)
+    s2m_normal_equations(x, R, t, nbr, x, x, 0.01, 0.01)
+    t2s_normal_equations(x, x, R, t, nbr, x, np.ones(2), 0.01, 0.2)
+    m32 = np.ascontiguousarray(x.T, dtype=np.float32)
+    none1, none2 = np.zeros(0, dtype=np.float32), np.zeros((0, 3), dtype=np.float32)
+    for th, hn, sensor in ((none1, none2, np.zeros(0)), (np.zeros(2, dtype=np.float32), m32, np.ones(6))):
+        exact_normal_equations(x, R, t, m32, m32, th, hn, 0.01, 0.01, sensor, 4, 0.2)
+    occlusion_rays(x, np.zeros(3))
+    p = np.ascontiguousarray(x.T, dtype=f64)
+    crop_mask(p, np.zeros(3), R, np.ones(3), np.ones(3))
+    pixel_images(p, np.ones(2, dtype=np.bool_), 525.0, 525.0, 319.5, 239.5, 640, 480)
+    voxel_centroids(p, 0.01)
+
+
+if __name__ == "__main__":
+    import time
+
+    t0 = time.perf_counter()
+    compile_all()
+    print(f"alignment kernels ready ({time.perf_counter() - t0:.1f} s)")

@@ -63,17 +63,13 @@ def crop_box(points_cam: np.ndarray, T_cam_obj_hint: Transform, half_extent_m: n
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """(M, 3) float64: one point per occupied voxel (the centroid of its points), ``voxel_m`` metres."""
+    """(M, 3) float64: one point per occupied voxel (the centroid of its points), ``voxel_m`` metres; voxels in
+    lexicographic order of ``floor(p / voxel_m)`` (compiled: :func:`alignment.kernels.voxel_centroids`)."""
+    from .kernels import voxel_centroids
+
     if len(points) == 0:
-        return points.reshape(0, 3)
-    k = np.floor(points / voxel_m).astype(np.int64)
-    k -= k.min(axis=0)
-    key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    out = np.empty((len(cnt), 3))
-    for j in range(3):
-        out[:, j] = np.bincount(inv, weights=points[:, j], minlength=len(cnt)) / cnt
-    return out
+        return np.asarray(points, dtype=np.float64).reshape(0, 3)
+    return voxel_centroids(np.ascontiguousarray(points, dtype=np.float64), float(voxel_m))
 
 
 def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> np.ndarray:

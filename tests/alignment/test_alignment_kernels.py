@@ -179,3 +179,19 @@ def test_pixel_images_equal_the_numpy_z_buffer():
     np.testing.assert_array_equal(depth, np.nan_to_num(all_xyz[:, 2], nan=0.0))
     np.testing.assert_array_equal(xyz, scene_xyz_image(pts, cam, keep=keep))
     assert 0 < np.isfinite(xyz[:, 0]).sum() < np.isfinite(all_xyz[:, 0]).sum()
+
+
+@pytest.mark.parametrize("voxel", [0.008, 0.0025])
+def test_voxel_centroids_equal_the_sorted_numpy_grouping(voxel):
+    """The voxels in lexicographic order of floor(p / voxel), each the mean of its points (np.unique +
+    np.bincount, the former implementation), bit for bit; negative coordinates included."""
+    rng = np.random.default_rng(5)
+    pts = np.vstack([rng.normal(scale=0.2, size=(20_000, 3)), rng.normal(scale=0.01, size=(5000, 3)) + 0.3])
+    k = np.floor(pts / voxel).astype(np.int64)
+    k -= k.min(axis=0)
+    key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    want = np.stack([np.bincount(inv, weights=pts[:, j], minlength=len(cnt)) / cnt for j in range(3)], axis=1)
+    got = K.voxel_centroids(pts, voxel)
+    assert 1000 < len(got) < len(pts)
+    np.testing.assert_array_equal(got, want)
