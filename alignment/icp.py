@@ -116,7 +116,7 @@ def point_to_plane_icp(
     w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
     t = np.array(T_cam_obj.translation)
-    # coordinates in rows ((3, K) arrays), as in scene_to_model_icp: half the time of (K, 3) arrays
+    # coordinates in rows ((3, K) arrays), the layout of the compiled sums (alignment.kernels)
     src_T = np.ascontiguousarray(np.asarray(src_obj, dtype=np.float64).T)
     nrm_T = np.ascontiguousarray(np.asarray(src_normals_obj, dtype=np.float64).T)
     tgt_T = np.ascontiguousarray(np.asarray(tgt_points, dtype=np.float64).T)
@@ -318,8 +318,8 @@ def scene_to_model_icp(
 
     scene_cam : (S, 3) float64 scene points, camera frame, metres (the crop near the pose, plane removed).
     surface : the template's :class:`alignment.surface.OuterSurface` (points, unit normals, object frame; its
-        ``grid`` answers the nearest-sample look-ups). The loop keeps coordinates in rows ((3, K) arrays):
-        half the time of (K, 3) arrays, same numbers.
+        ``grid`` answers the nearest-sample look-ups). Each iteration's pairing and normal equations are one
+        compiled pass (:mod:`alignment.kernels`), after Open3D's queries for the exact pairs.
     closest : optional exact pairing (:class:`alignment.surface.ClosestOnMesh`): each scene point pairs with
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
     closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the

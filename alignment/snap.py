@@ -234,14 +234,11 @@ class _Context:
         self.pre_exact: Transform | None = None  # the pose exact_refine started from
         self.support_normal: np.ndarray | None = None  # set by seat(): the plane the pose rests on (camera frame)
 
-    def occupancy_fft(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray, np.ndarray]:
+    def occupancy_grid(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
-        :func:`translation_peaks`, once per snap: (grid origin (3,), grid shape (3,), FFT shape, its real FFT,
-        the grid).
-        The FFT shape pads the grid by the template's bounding-ball diameter, so any kernel fits."""
+        :func:`translation_peaks`, once per snap: (grid origin (3,), grid shape (3,), the grid float32)."""
         hit = self._occ.get(cell_m)
         if hit is None:
-            from scipy import fft as sfft
             from scipy.ndimage import maximum_filter
 
             sc = self.prep.points
@@ -251,9 +248,7 @@ class _Context:
             idx = np.floor((sc - lo) / cell_m).astype(int)
             grid[idx[:, 0], idx[:, 1], idx[:, 2]] = 1.0
             grid = maximum_filter(grid, size=2)
-            pad = int(np.ceil(2.0 * self.radius / cell_m)) + 2
-            full = tuple(sfft.next_fast_len(int(n) + pad, real=True) for n in shape)
-            hit = self._occ[cell_m] = (lo, shape, full, sfft.rfftn(grid, full, workers=1), grid)
+            hit = self._occ[cell_m] = (lo, shape, grid)
         return hit
 
     def view(self, T: Transform, fine: bool = False) -> View:
@@ -696,20 +691,18 @@ def translation_peaks(
     with_scores: bool = False,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
-    scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells): direct over a small shift box, by FFT
-    over the whole crop otherwise. With
+    scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the shifts within ``max_shift_m``:
+    direct over a small shift box, by FFT of the grid block those shifts reach otherwise. With
     ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
     max_shift_m = ctx.params.crop_margin_m if max_shift_m is None else max_shift_m
     m = T.apply(v.points_obj)  # visible template in the camera frame
-    lo, shape, full, G, grid = ctx.occupancy_fft(cell_m)
+    lo, shape, grid = ctx.occupancy_grid(cell_m)
     c = m.mean(axis=0)
     mi = np.floor((m - c) / cell_m).astype(int)
     mi -= mi.min(axis=0)
-    if np.any(mi.max(axis=0) + 1 > np.array(full) - np.array(shape)):
-        return []  # a template larger than its bounding ball: cannot happen for a rigid template
     off = (mi.mean(axis=0) + 0.5) * cell_m  # template centroid inside the kernel
     # the shifts to score: cells whose pose lies within max_shift_m of the current one (farther than any guess
     # error the crop was sized for)
@@ -719,12 +712,15 @@ def translation_peaks(
     if np.any(b <= a):
         return []
     occ = np.unique(mi, axis=0)  # occupied kernel cells
-    # corr[s] = sum_j grid[s + j] over occupied kernel cells j (grid zero outside): directly over the shift box
-    # when that is small (the polish's 8 cm), else by FFT over the whole crop
+    # corr[s] = sum_j grid[s + j] over occupied kernel cells j (grid zero outside), for the shifts s in [a, b):
+    # it reads only the grid block [a, b + kernel size - 1). Directly when the box is small (the polish's 8 cm),
+    # else by FFT of that block, whose own size (the shifts plus the kernel) keeps every shift from wrapping
+    ks = mi.max(axis=0) + 1
+    e = np.minimum(b + ks - 1, shape)  # the grid cells any shift of the box can reach
+    blk = grid[a[0]:e[0], a[1]:e[1], a[2]:e[2]]
     if int(np.prod(b - a)) * len(occ) <= 4_000_000:
-        e = np.minimum(b + mi.max(axis=0) + 1, shape)  # the grid cells any shift of the box can reach
-        gp = np.zeros(tuple(int(x) for x in b - a + mi.max(axis=0) + 1), dtype=np.float32)
-        gp[: e[0] - a[0], : e[1] - a[1], : e[2] - a[2]] = grid[a[0]:e[0], a[1]:e[1], a[2]:e[2]]
+        gp = np.zeros(tuple(int(x) for x in b - a + ks - 1), dtype=np.float32)
+        gp[: blk.shape[0], : blk.shape[1], : blk.shape[2]] = blk
         sub = np.zeros(tuple(int(x) for x in b - a), dtype=np.float32)
         n0, n1, n2 = sub.shape
         for j0, j1, j2 in occ:
@@ -732,19 +728,19 @@ def translation_peaks(
     else:
         from scipy import fft as sfft
 
-        ker = np.zeros(mi.max(axis=0) + 1, dtype=np.float32)
+        ker = np.zeros(ks, dtype=np.float32)
         ker[occ[:, 0], occ[:, 1], occ[:, 2]] = 1.0
-        # circular cross-correlation by FFT; the padding (the template's bounding-ball diameter) keeps valid
-        # shifts from wrapping
-        corr = sfft.irfftn(G * np.conj(sfft.rfftn(ker, full, workers=1)), full, workers=1)
-        sub = corr[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+        L = tuple(sfft.next_fast_len(int(n), real=True) for n in b - a + ks - 1)
+        corr = sfft.irfftn(sfft.rfftn(blk, L, workers=1) * np.conj(sfft.rfftn(ker, L, workers=1)), L, workers=1)
+        # counts of cells: whole numbers up to the FFT's rounding (~1e-3 here), which must not break ties
+        sub = np.rint(corr[: b[0] - a[0], : b[1] - a[1], : b[2] - a[2]])
     pos_of = lambda ijk: lo + ijk * cell_m + off  # noqa: E731
     ijk = np.stack(np.unravel_index(np.arange(sub.size), sub.shape), axis=1) + a
     vals = sub.ravel()
     inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
     ijk, vals = ijk[inside], vals[inside]
     # best correlation first; ties (counts are whole numbers) to the lower cell index
-    order = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -np.round(vals, 3)))
+    order = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -vals))
     peaks: list[np.ndarray] = []
     scores: list[float] = []
     n_ker = float(max(len(occ), 1))
