@@ -403,7 +403,7 @@ class OperatorUI:
         p = np.array([robot.fk(q[i], data=data).translation for i in idx])
         if len(p) >= 2:
             seg = np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
-            scene.add_line_segments(name, seg, colors=_GHOST_COLOUR, line_width=3.0)
+            scene.add_line_segments(name, seg, colors=_GHOST_COLOUR, thickness=3.0, thickness_units="screen")
 
     def _animate(self, handles: list, t: np.ndarray, q: np.ndarray, *, loop: bool) -> threading.Event | None:
         """Play ``q`` (N, J) at times ``t`` (N,) s on the robot ``handles`` in a thread; returns its stop event."""
