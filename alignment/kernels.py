@@ -31,12 +31,10 @@ def grid_cells(scene_T, R, t, lo, inv_cell, hi, strides, cells, flat):
     border; returns how many of those cells are still unknown (``cells[f] == -2``)."""
     unknown = 0
     for i in range(scene_T.shape[1]):
-        x0 = scene_T[0, i] - t[0]
-        x1 = scene_T[1, i] - t[1]
-        x2 = scene_T[2, i] - t[2]
+        s = _to_object(scene_T, i, R, t)
         f = 0
         for a in range(3):
-            c = int((R[0, a] * x0 + R[1, a] * x1 + R[2, a] * x2 - lo[a]) * inv_cell)  # truncation, as astype
+            c = int((s[a] - lo[a]) * inv_cell)  # truncation, as astype
             if c < 0:
                 c = 0
             elif c > hi[a]:
@@ -64,12 +62,7 @@ def s2m_normal_equations(scene_T, R, t, nbr, model_T, normals_T, max_dist, kerne
         j = nbr[i]
         if j < 0:
             continue
-        x0 = scene_T[0, i] - t[0]
-        x1 = scene_T[1, i] - t[1]
-        x2 = scene_T[2, i] - t[2]
-        s0 = R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2
-        s1 = R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2
-        s2 = R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2
+        s0, s1, s2 = _to_object(scene_T, i, R, t)
         d0 = s0 - model_T[0, j]
         d1 = s1 - model_T[1, j]
         d2 = s2 - model_T[2, j]
@@ -83,14 +76,7 @@ def s2m_normal_equations(scene_T, R, t, nbr, model_T, normals_T, max_dist, kerne
         u = 1.0 - r * r / c2
         if u <= 0.0:
             continue
-        w = u * u
-        J[0] = s1 * n2 - s2 * n1
-        J[1] = s2 * n0 - s0 * n2
-        J[2] = s0 * n1 - s1 * n0
-        J[3] = n0
-        J[4] = n1
-        J[5] = n2
-        _accumulate(H, g, J, w, r)
+        _add_plane_row(H, g, J, s0, s1, s2, n0, n1, n2, 1.0, u * u, r)
     _symmetrise(H)
     return H, g, k
 
@@ -140,14 +126,7 @@ def t2s_normal_equations(src_T, nrm_T, R, t, nbr, tgt_T, w0, kernel, point_weigh
         r = n0 * d0 + n1 * d1 + n2 * d2
         u = 1.0 - r * r / c2
         if u > 0.0:
-            w = w0[i] * u * u
-            J[0] = q1 * n2 - q2 * n1
-            J[1] = q2 * n0 - q0 * n2
-            J[2] = q0 * n1 - q1 * n0
-            J[3] = n0
-            J[4] = n1
-            J[5] = n2
-            _accumulate(H, g, J, w, r)
+            _add_plane_row(H, g, J, q0, q1, q2, n0, n1, n2, 1.0, w0[i] * u * u, r)
         if point_weight > 0.0:
             v = 1.0 - (d0 * d0 + d1 * d1 + d2 * d2) / c2
             if v > 0.0:
@@ -177,25 +156,37 @@ def t2s_normal_equations(src_T, nrm_T, R, t, nbr, tgt_T, w0, kernel, point_weigh
             H[3 + a, 3 + a] += sw
             g[a] += gc[a]
             g[3 + a] += gd[a]
-        # the cross blocks: sum w [p]x (H[:3, 3:]) and its transpose
-        H[0, 4] -= P[2]
-        H[0, 5] += P[1]
-        H[1, 3] += P[2]
-        H[1, 5] -= P[0]
-        H[2, 3] -= P[1]
-        H[2, 4] += P[0]
-        H[4, 0] -= P[2]
-        H[5, 0] += P[1]
-        H[3, 1] += P[2]
-        H[5, 1] -= P[0]
-        H[3, 2] -= P[1]
-        H[4, 2] += P[0]
+        # the cross blocks: [sum w p]x in H[:3, 3:] and its transpose in H[3:, :3]
+        px = ((0.0, -P[2], P[1]), (P[2], 0.0, -P[0]), (-P[1], P[0], 0.0))
+        for a in range(3):
+            for b in range(3):
+                H[a, 3 + b] += px[a][b]
+                H[3 + b, a] += px[a][b]
     return H, g, k
 
 
 @nb.njit(**_JIT)
-def _accumulate(H, g, J, w, r):
-    """``H += w J J^T`` (upper triangle), ``g += w J r``."""
+def _to_object(scene_T, i, R, t):
+    """Scene point ``i`` of ``scene_T`` (3, S) (camera frame) in the object frame of ``T_cam_obj = (R, t)``:
+    ``R^T (x - t)``."""
+    x0 = scene_T[0, i] - t[0]
+    x1 = scene_T[1, i] - t[1]
+    x2 = scene_T[2, i] - t[2]
+    return (R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2,
+            R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2,
+            R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2)
+
+
+@nb.njit(**_JIT)
+def _add_plane_row(H, g, J, a0, a1, a2, n0, n1, n2, scale, w, r):
+    """One point-to-plane pair: the Jacobian row ``J = scale (a x n, n)`` (written into ``J`` (6,)), then
+    ``H += w J J^T`` (upper triangle) and ``g += w J r``."""
+    J[0] = (a1 * n2 - a2 * n1) * scale
+    J[1] = (a2 * n0 - a0 * n2) * scale
+    J[2] = (a0 * n1 - a1 * n0) * scale
+    J[3] = n0 * scale
+    J[4] = n1 * scale
+    J[5] = n2 * scale
     for a in range(6):
         wa = w * J[a]
         g[a] += wa * r
@@ -299,12 +290,7 @@ def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, ke
     o2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
     k = 0
     for i in range(scene_T.shape[1]):
-        x0 = scene_T[0, i] - t[0]
-        x1 = scene_T[1, i] - t[1]
-        x2 = scene_T[2, i] - t[2]
-        s0 = R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2
-        s1 = R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2
-        s2 = R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2
+        s0, s1, s2 = _to_object(scene_T, i, R, t)
         m0 = float(m32[i, 0])
         m1 = float(m32[i, 1])
         m2 = float(m32[i, 2])
@@ -351,14 +337,7 @@ def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, ke
         u = 1.0 - r * r / c2
         if u <= 0.0:
             continue
-        w = u * u
-        J[0] = (s1 * n2 - s2 * n1) * scale
-        J[1] = (s2 * n0 - s0 * n2) * scale
-        J[2] = (s0 * n1 - s1 * n0) * scale
-        J[3] = n0 * scale
-        J[4] = n1 * scale
-        J[5] = n2 * scale
-        _accumulate(H, g, J, w, r)
+        _add_plane_row(H, g, J, s0, s1, s2, n0, n1, n2, scale, u * u, r)
     _symmetrise(H)
     return H, g, k
 
