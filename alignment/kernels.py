@@ -1,11 +1,11 @@
 """Compiled inner loops of the snap (numba, compiled once and cached on disk beside this file): the ICP
-stages' normal equations, and the passes over the whole frame (the crop, the per-pixel images).
+stages' normal equations, and the passes over the whole frame (the crop, the per-pixel images, the voxel grid).
 
 Each ICP iteration pairs a few thousand points and sums the Gauss-Newton normal equations ``H = sum w J J^T``,
 ``g = sum w J r`` (6 x 6 and 6). In numpy that is some 40 array operations of a few microseconds each, with
 (K, 6) temporaries; here it is one pass over the points with the sums in registers. The numbers are those of the
-numpy formulas in :mod:`alignment.icp` up to the order of the additions (relative differences ~1e-15; a test
-checks them against each other).
+numpy formulas they replaced up to the order of the additions (relative differences ~1e-15;
+``tests/alignment/test_alignment_kernels.py`` checks each kernel against them).
 
 Conventions (those of :mod:`alignment.icp`): points in rows, ``(3, K)`` float64 arrays; ``(R, t)`` is
 ``T_cam_obj``; ``nbr`` (K,) int64 the index of a point's nearest model / target point, ``-1`` for none.
