@@ -376,8 +376,7 @@ def crop_mask(points, c, R, h, e):
 
 @nb.njit(**_JIT)
 def pixel_images(points, keep, fx, fy, cx, cy, width, height):
-    """The crop seen through each pixel (nearest point per pixel, row-major, as
-    :func:`alignment.render.scene_xyz_image`): (depth (H * W,) metres of all ``points``, 0 where none; xyz
+    """The crop seen through each pixel (nearest point per pixel, row-major): (depth (H * W,) metres of all ``points``, 0 where none; xyz
     (H * W, 3) of the points with ``keep`` (N,) True, NaN where none). A point projects to pixel
     ``(rint(fx x / z + cx), rint(fy y / z + cy))`` when ``z > 1 mm``; of points on one pixel the nearest wins,
     and of equally near ones the last."""

@@ -18,7 +18,7 @@ from geometry import Transform
 
 from .templates import Template
 
-__all__ = ["View", "Renderer", "scene_depth_image", "scene_xyz_image"]
+__all__ = ["View", "Renderer"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,63 +156,6 @@ class Renderer:
 def _empty_view(stride: int) -> View:
     z3 = np.zeros((0, 3))
     return View(z3, z3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 0, stride)
-
-
-def scene_depth_image(points_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """(H, W) float64 depth image (metres, 0 = no return) of a camera-frame cloud (N, 3), nearest point per pixel."""
-    K = intrinsics
-    p = np.asarray(points_cam, dtype=np.float64)
-    p = p[p[:, 2] > 1e-3]
-    u = np.round(K.fx * p[:, 0] / p[:, 2] + K.cx).astype(np.int64)
-    v = np.round(K.fy * p[:, 1] / p[:, 2] + K.cy).astype(np.int64)
-    ok = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-    depth = np.zeros(K.height * K.width)
-    pix, z = v[ok] * K.width + u[ok], p[ok, 2]
-    order = np.argsort(-z, kind="stable")  # far to near: with repeated indices the last (nearest) write wins
-    depth[pix[order]] = z[order]
-    return depth.reshape(K.height, K.width)
-
-
-def scene_pixels(points_cam: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """(pixel index v * W + u (M,) int64, row index into ``points_cam`` (M,) int64) of the points in front of the
-    camera that project into the image."""
-    K = intrinsics
-    p = np.asarray(points_cam, dtype=np.float64)
-    z = p[:, 2]
-    idx = np.nonzero(z > 1e-3)[0]
-    z = z[idx]
-    u = np.rint(K.fx * p[idx, 0] / z + K.cx).astype(np.int64)
-    v = np.rint(K.fy * p[idx, 1] / z + K.cy).astype(np.int64)
-    ok = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-    return v[ok] * K.width + u[ok], idx[ok]
-
-
-def scene_xyz_image(
-    points_cam: np.ndarray,
-    intrinsics: Intrinsics,
-    *,
-    keep: np.ndarray | None = None,
-    pixels: tuple[np.ndarray, np.ndarray] | None = None,
-) -> np.ndarray:
-    """(H * W, 3) float64: the nearest camera-frame point seen through each pixel (NaN where none), row-major.
-
-    ``keep`` (N,) bool: only these points (the others are treated as absent). ``pixels``: the output of
-    :func:`scene_pixels` for these points, when already computed.
-    """
-    K = intrinsics
-    pix, idx = pixels if pixels is not None else scene_pixels(points_cam, K)
-    if keep is not None:
-        m = keep[idx]
-        pix, idx = pix[m], idx[m]
-    out = np.full((K.height * K.width, 3), np.nan)
-    counts = np.bincount(pix, minlength=K.height * K.width)
-    if counts.max(initial=0) <= 1:  # a depth camera's cloud: one point per pixel, no z-buffer needed
-        out[pix] = points_cam[idx]
-        return out
-    z = points_cam[idx, 2]
-    order = np.argsort(-z, kind="stable")  # far to near: with repeated indices the last (nearest) write wins
-    out[pix[order]] = points_cam[idx[order]]
-    return out
 
 
 def _nn_dist(points: np.ndarray) -> np.ndarray:

@@ -211,8 +211,8 @@ class _Context:
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
         self.intrinsics = intrinsics
-        # the crop as one point per pixel (nearest first; render.scene_xyz_image, in one compiled pass): its depth
-        # for the free-space check, and (plane-free) for the verification's per-pixel residuals
+        # the crop as one point per pixel (the nearest; alignment.kernels.pixel_images): its depth for the
+        # free-space check, and (plane-free) for the verification's per-pixel residuals
         from .kernels import pixel_images
 
         keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None

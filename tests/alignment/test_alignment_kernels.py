@@ -161,16 +161,33 @@ def test_exact_sums_equal_the_numpy_pairing_and_sensor_model(occlusion, quantise
     _close(g, g_ref, 1e-8)
 
 
+def scene_xyz_image(points, cam, keep=None):
+    """The numpy z-buffer the kernel replaced: (H * W, 3) nearest point per pixel (NaN where none), far to near
+    with a stable sort, so of equally near points the last wins."""
+    z = points[:, 2]
+    idx = np.nonzero(z > 1e-3)[0]
+    if keep is not None:
+        idx = idx[keep[idx]]
+    u = np.rint(cam.fx * points[idx, 0] / z[idx] + cam.cx).astype(np.int64)
+    v = np.rint(cam.fy * points[idx, 1] / z[idx] + cam.cy).astype(np.int64)
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    pix, idx = v[ok] * cam.width + u[ok], idx[ok]
+    out = np.full((cam.height * cam.width, 3), np.nan)
+    order = np.argsort(-points[idx, 2], kind="stable")
+    out[pix[order]] = points[idx[order]]
+    return out
+
+
 def test_pixel_images_equal_the_numpy_z_buffer():
     """Nearest point per pixel, with several points on some pixels (equal depths included) and a keep mask."""
-    from alignment.render import scene_xyz_image
     from datasets.types import Intrinsics
 
     rng = np.random.default_rng(4)
     cam = Intrinsics()
     pts = rng.uniform([-0.5, -0.4, 0.6], [0.5, 0.4, 1.6], size=(60_000, 3))
     pts[:5000] = pts[5000:10000] * np.array([1.0, 1.0, 1.0])  # the same rays ...
-    pts[:2500, :] *= 1.1  # ... some farther along them, some at equal depth
+    pts[:2500, :] *= 1.1  # ... some farther along them, some at equal depth ...
+    pts[2500:5000, 0] += 1e-5 * pts[2500:5000, 2]  # ... and a hair aside (the same pixel): which of a tie wins
     pts[-10:] = np.nan
     pts[-20:-10, 2] = -1.0  # behind the camera
     keep = rng.random(len(pts)) < 0.7
