@@ -456,7 +456,7 @@ def voxel_centroids(points, voxel_m):
 
 def compile_all() -> None:
     """Compile (or load from the disk cache) every kernel, on tiny inputs: ``python -m alignment.kernels`` (``make
-    setup`` does this, so the first snap does not pay the 6-9 s)."""
+    setup`` does this, so the first snap does not pay the 7-12 s)."""
     f64, i64 = np.float64, np.int64
     R, t = np.eye(3), np.array([0.0, 0.0, 1.0])
     x = np.array([[0.0, 0.1], [0.0, 0.0], [1.0, 1.1]])
