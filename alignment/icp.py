@@ -438,3 +438,50 @@ def scene_to_model_cost_rise(
     if s2 <= 0:
         return math.inf
     return 2.0 * (cost(residuals(T_held)) - cost(r0)) / s2
+
+
+def informative_subset(
+    scene_cam: np.ndarray, surface, T_cam_obj: Transform, n: int, *, max_dist_m: float,
+    support_normal: np.ndarray | None = None, share: float = 0.5,
+) -> np.ndarray:
+    """At most ``n`` of the (S, 3) camera-frame ``scene_cam``, chosen for what they say about the pose.
+
+    Each scene point near the surface has a point-to-plane Jacobian row ``j`` (paired with its nearest
+    outer-surface sample at ``T_cam_obj``; with ``support_normal``, within the 3 degrees of freedom a seated pose
+    keeps). Its leverage ``j^T H^-1 j`` (``H`` the sum over all points) is the share of the fit's information it
+    carries: small for one point of a large face, large for the few points on an edge, a side face or a handle
+    that alone fix a direction. The ``share * n`` points of largest leverage are kept, the remaining budget is
+    the other points thinned evenly. Returns the points (at most ``n``, in their input order); all of them
+    when there are no more than ``n``."""
+    S = len(scene_cam)
+    if S <= n:
+        return scene_cam
+    from .kernels import plane_information, plane_leverage
+
+    R = np.array(T_cam_obj.rotation)
+    t = np.array(T_cam_obj.translation)
+    grid = surface.coarse_grid
+    scene_T = np.ascontiguousarray(scene_cam.T)
+    nbr = grid.neighbours(scene_T, R, t, max_dist_m)
+    # H from every step-th point: the leverages only rank the points, so its scale does not matter
+    step = max(1, S // (4 * n))
+    H, _ = plane_information(scene_T, R, t, nbr, grid.points_T, surface.normals_T, max_dist_m, step)
+    # leverage within the free updates: B (6, d) their basis, J^T B (B^T H B)^-1 B^T J
+    B = np.eye(6) if support_normal is None else _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
+    Hb = B.T @ H @ B
+    Hb[np.diag_indices(len(Hb))] += 1e-9 * max(np.trace(Hb), 1e-12)
+    M = np.ascontiguousarray(B @ np.linalg.inv(Hb) @ B.T)
+    lev = plane_leverage(scene_T, R, t, nbr, grid.points_T, surface.normals_T, max_dist_m, M)
+    idx = np.flatnonzero(lev >= 0.0)
+    if len(idx) <= n:  # the points away from the surface carry nothing: keep every paired one
+        return scene_cam[idx]
+    lev = lev.take(idx)
+    k_top = int(round(share * n))
+    part = np.argpartition(-lev, k_top)
+    top = part[:k_top]
+    rest = np.sort(part[k_top:])
+    m = n - k_top
+    if len(rest) > m > 0:
+        rest = rest[:: int(np.ceil(len(rest) / m))]
+    keep = np.sort(np.concatenate([top, rest[: max(m, 0)]]))
+    return scene_cam[idx[keep]]

@@ -18,7 +18,7 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["grid_cells", "s2m_normal_equations", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
+__all__ = ["grid_cells", "s2m_normal_equations", "plane_information", "plane_leverage", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
            "expected_depth", "sensor_constants", "crop_mask", "pixel_images", "voxel_centroids", "compile_all"]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
@@ -79,6 +79,70 @@ def s2m_normal_equations(scene_T, R, t, nbr, model_T, normals_T, max_dist, kerne
         _add_plane_row(H, g, J, s0, s1, s2, n0, n1, n2, 1.0, u * u, r)
     _symmetrise(H)
     return H, g, k
+
+
+@nb.njit(**_JIT)
+def _plane_row(scene_T, i, R, t, nbr, model_T, normals_T, r2max, J):
+    """Scene point ``i``'s point-to-plane Jacobian row ``(s x n, n)`` (into ``J`` (6,)) with its neighbour's
+    normal; False when it has no neighbour within ``sqrt(r2max)``."""
+    j = nbr[i]
+    if j < 0:
+        return False
+    s0, s1, s2 = _to_object(scene_T, i, R, t)
+    d0 = s0 - model_T[0, j]
+    d1 = s1 - model_T[1, j]
+    d2 = s2 - model_T[2, j]
+    if d0 * d0 + d1 * d1 + d2 * d2 > r2max:
+        return False
+    n0 = normals_T[0, j]
+    n1 = normals_T[1, j]
+    n2 = normals_T[2, j]
+    J[0] = s1 * n2 - s2 * n1
+    J[1] = s2 * n0 - s0 * n2
+    J[2] = s0 * n1 - s1 * n0
+    J[3] = n0
+    J[4] = n1
+    J[5] = n2
+    return True
+
+
+@nb.njit(**_JIT)
+def plane_information(scene_T, R, t, nbr, model_T, normals_T, max_dist, step):
+    """The unweighted point-to-plane information ``H = sum_i J_i J_i^T`` (6, 6), ``J_i = (s_i x n_i, n_i)``, of
+    every ``step``-th scene point with a neighbour within ``max_dist``; and how many of them there are."""
+    H = np.zeros((6, 6))
+    J = np.empty(6)
+    k = 0
+    r2max = max_dist * max_dist
+    for i in range(0, scene_T.shape[1], step):
+        if not _plane_row(scene_T, i, R, t, nbr, model_T, normals_T, r2max, J):
+            continue
+        k += 1
+        for a in range(6):
+            for b in range(a, 6):
+                H[a, b] += J[a] * J[b]
+    _symmetrise(H)
+    return H, k
+
+
+@nb.njit(**_JIT)
+def plane_leverage(scene_T, R, t, nbr, model_T, normals_T, max_dist, M):
+    """(S,) each scene point's ``J_i^T M J_i`` (see :func:`plane_information`; with ``M = H^-1``, its leverage);
+    ``-1`` for the points without a neighbour within ``max_dist``."""
+    out = np.full(scene_T.shape[1], -1.0)
+    J = np.empty(6)
+    r2max = max_dist * max_dist
+    for i in range(scene_T.shape[1]):
+        if not _plane_row(scene_T, i, R, t, nbr, model_T, normals_T, r2max, J):
+            continue
+        v = 0.0
+        for a in range(6):
+            u = 0.5 * M[a, a] * J[a]
+            for b in range(a + 1, 6):
+                u += M[a, b] * J[b]
+            v += J[a] * u
+        out[i] = 2.0 * v
+    return out
 
 
 @nb.njit(**_JIT)
@@ -465,6 +529,7 @@ def compile_all() -> None:
     grid_cells(x, R, t, np.zeros(3), 10.0, np.ones(3, dtype=i64), np.array([4, 2, 1], dtype=i64), cells, flat)
     nbr = np.zeros(2, dtype=i64)
     s2m_normal_equations(x, R, t, nbr, x, x, 0.01, 0.01)
+    plane_leverage(x, R, t, nbr, x, x, 0.01, plane_information(x, R, t, nbr, x, x, 0.01, 1)[0])
     t2s_normal_equations(x, x, R, t, nbr, x, np.ones(2), 0.01, 0.2)
     m32 = np.ascontiguousarray(x.T, dtype=np.float32)
     none1, none2 = np.zeros(0, dtype=np.float32), np.zeros((0, 3), dtype=np.float32)

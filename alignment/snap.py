@@ -85,6 +85,12 @@ class SnapParams:
     # Set exact_quantization False for a sensor without Kinect-style disparity steps.
     exact_raw: bool = True
     exact_quantization: bool = True
+    # the exact_points are chosen for their leverage (icp.informative_subset): half of them the points with the
+    # largest share of the fit's information (edges, side faces, handles), half the rest thinned evenly; 0 thins
+    # them all evenly. A door panel's in-plane turn rests on its edges and handle, a few per cent of its points:
+    # from the truth on calibration seed 1000 the doors' median error fell from 0.053 to 0.030 units (p90 0.137
+    # -> 0.059) at the same CPU (docs/alignment.md, Decisions)
+    exact_leverage_share: float = 0.5
     # a template face found resting on the removed plane (alignment.support: facing it within
     # support_max_tilt_deg, the template's lowest part, within support_max_gap_m of it) is seated on the plane
     # and the last stages only slide and turn it there
@@ -406,7 +412,17 @@ class _Context:
         if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
             return T
         p = self.params
-        pts = self._thinned_near(self.raw_cloud if p.exact_raw else self.model_cloud, T, p.exact_points)
+        cloud = self.raw_cloud if p.exact_raw else self.model_cloud
+        if p.exact_leverage_share > 0:
+            from .icp import informative_subset
+
+            # candidates paired within twice the kernel: the coarse grid's sample (the one nearest to its 6 mm
+            # cell's centre) can lie farther than the nearest
+            pts = informative_subset(self._near(cloud, T, 0.02), surf, T, p.exact_points,
+                                     max_dist_m=2 * p.model_stages[-1][0], support_normal=self.support_normal,
+                                     share=p.exact_leverage_share)
+        else:
+            pts = self._thinned_near(cloud, T, p.exact_points)
         if len(pts) < 10:
             return T
         kernel = p.model_stages[-1][0]

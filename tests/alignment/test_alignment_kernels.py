@@ -72,6 +72,31 @@ def test_scene_to_model_sums_equal_the_numpy_formulas(max_dist):
     _close(g, g_ref)
 
 
+@pytest.mark.parametrize("step", [1, 3])
+def test_plane_information_and_leverage_equal_the_numpy_formulas(step):
+    rng = np.random.default_rng(7)
+    surf = outer_surface(get_template("valve"))
+    T = _pose(rng)
+    x = _scene_near(surf, T, rng, noise_m=0.004)
+    R, t = np.array(T.rotation), np.array(T.translation)
+    xT = np.ascontiguousarray(x.T)
+    g = surf.coarse_grid
+    nbr = g.neighbours(xT, R, t, 0.01)
+    H, k = K.plane_information(xT, R, t, nbr, g.points_T, surf.normals_T, 0.01, step)
+    s = (x - t) @ R
+    idx, j = g.pairs(np.ascontiguousarray(s.T), 0.01)
+    J = np.hstack([np.cross(s[idx], surf.normals[j]), surf.normals[j]])
+    every = np.isin(idx, np.arange(0, len(x), step))
+    assert k == int(every.sum()) > 100
+    _close(H, J[every].T @ J[every])
+    M = np.linalg.inv(J.T @ J)
+    lev = K.plane_leverage(xT, R, t, nbr, g.points_T, surf.normals_T, 0.01, M)
+    want = np.full(len(x), -1.0)
+    want[idx] = np.einsum("ij,jk,ik->i", J, M, J)
+    _close(lev, want)
+    assert abs(lev[idx].sum() - 6.0) < 1e-9  # leverages of a full-rank fit sum to its 6 degrees of freedom
+
+
 @pytest.mark.parametrize("point_weight", [0.0, 0.2])
 def test_template_to_scene_sums_equal_the_numpy_formulas(point_weight):
     from scipy.spatial import cKDTree

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from alignment.icp import scene_to_model_icp
+from alignment.icp import _planar_basis, informative_subset, scene_to_model_icp
 from alignment.surface import outer_surface
 from alignment.templates import get_template
 from geometry import Transform, pose_error
@@ -236,3 +236,34 @@ def test_quantisation_aware_pairs_keep_the_truth_on_mean_measurements(rotvec, z)
     with pytest.raises(ValueError, match="exact pairs"):
         scene_to_model_icp(scene, s, T, max_corr_m=0.005, kernel_m=0.005,
                            max_iterations=1, quantization=model)
+
+
+@pytest.mark.parametrize("seated", [False, True])
+def test_informative_subset_keeps_what_fixes_a_door_panels_in_plane_turn(seated):
+    """A door panel seen 20 degrees off its normal, noise-free: its in-plane turn and slide rest on the edges
+    and the handle, a few per cent of the 75 000 points. 2000 points chosen by leverage keep most of the whole
+    cloud's information about the weakest direction; 2000 thinned evenly keep a few per cent of it."""
+    from datasets import Intrinsics
+    from datasets.synthetic import depth_to_points, render_depth
+
+    t = get_template("door_handle")
+    s = outer_surface(t)
+    T = Transform(Transform.from_rotvec([np.pi + 0.35, 0.1, 0.05]).rotation, [0.03, -0.02, 1.1])
+    depth, _ = render_depth([(t.mesh, T)], Intrinsics(), noise=False)
+    pts, _ = depth_to_points(depth, Intrinsics())
+    B = _planar_basis(np.array([0.0, 0.0, 1.0])) if seated else np.eye(6)
+
+    def weakest(P):
+        o = T.inverse().apply(P)
+        ok, _, n = s.closest.pairs(o, 0.002)
+        J = np.hstack([np.cross(o[ok], n), n]) @ B
+        return np.linalg.eigvalsh(J.T @ J)[0]
+
+    n = 2000
+    sub = informative_subset(pts, s, T, n, max_dist_m=0.01,
+                             support_normal=np.asarray(T.rotation)[:, 2] if seated else None)
+    assert len(pts) > 30 * n and n - 10 <= len(sub) <= n
+    assert np.isin(sub.view([("", sub.dtype)] * 3), pts.view([("", pts.dtype)] * 3)).all()  # input points only
+    full, even = weakest(pts), weakest(pts[:: int(np.ceil(len(pts) / n))])
+    assert weakest(sub) > 0.7 * full > 10 * even
+    np.testing.assert_array_equal(informative_subset(pts[:n], s, T, n, max_dist_m=0.01), pts[:n])  # no more: all
