@@ -77,7 +77,7 @@ class SnapParams:
     # points on 4000 and 274 with sample pairing only (docs/alignment.md, Decisions)
     exact_iters: int = 3
     exact_occlusion: bool = True
-    exact_points: int = 8000
+    exact_points: int = 6000  # 8000 until session 10, when they came to be chosen by leverage (below)
     # ... on the raw measured points, not the 4 mm voxel centroids (exact_raw), each compared with the
     # expected *measured* depth of its face under the Kinect-class sensor's disparity quantisation
     # (exact_quantization; icp.scene_to_model_icp(quantization=...)): from the true pose on calibration seed
@@ -89,7 +89,7 @@ class SnapParams:
     # largest share of the fit's information (edges, side faces, handles), half the rest thinned evenly; 0 thins
     # them all evenly. A door panel's in-plane turn rests on its edges and handle, a few per cent of its points:
     # from the truth on calibration seed 1000 the doors' median error fell from 0.053 to 0.030 units (p90 0.137
-    # -> 0.059) at the same CPU (docs/alignment.md, Decisions)
+    # -> 0.060). 6000 chosen points fit as well as 8000 and cost what 8000 even ones did (docs/alignment.md)
     exact_leverage_share: float = 0.5
     # a template face found resting on the removed plane (alignment.support: facing it within
     # support_max_tilt_deg, the template's lowest part, within support_max_gap_m of it) is seated on the plane
