@@ -158,8 +158,13 @@ class OperatorUI:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
         """Start serving (viser runs its own threads); returns the bound port."""
+        import warnings
+
         import viser
 
+        # a page closing while the robot animates: the animation's check for the closed page can lose that race by
+        # one pose update, which viser then drops with a warning; dropping it is right, so that warning is silenced
+        warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
         self.server = viser.ViserServer(host=self.host, port=self._port_req, verbose=False)
         self.server.gui.configure_theme(control_width="large")
         # the viewer starts beside the robot, looking at the space between the robot and the valve
