@@ -22,6 +22,16 @@ def _scene_near(surf, T, rng, n=3000, noise_m=0.002):
     return T.apply(p)
 
 
+def _valve_case(seed):
+    """The valve's outer surface and camera-frame points near it (4 mm noise) at a random pose: (surface, points
+    (S, 3), the same (3, S), R, t)."""
+    rng = np.random.default_rng(seed)
+    surf = outer_surface(get_template("valve"))
+    T = _pose(rng)
+    x = _scene_near(surf, T, rng, noise_m=0.004)
+    return surf, x, np.ascontiguousarray(x.T), np.array(T.rotation), np.array(T.translation)
+
+
 def _sums(J, w, r):
     """H = sum w J J^T, g = sum w J r for (K, 6) rows."""
     return (J * w[:, None]).T @ J, (J * w[:, None]).T @ r
@@ -52,12 +62,7 @@ def test_grid_cells_are_the_numpy_cells_and_count_the_unknown_ones():
 
 @pytest.mark.parametrize("max_dist", [0.005, 0.01, 0.03])  # 0.03: beyond the grid's reach, the tree answers
 def test_scene_to_model_sums_equal_the_numpy_formulas(max_dist):
-    rng = np.random.default_rng(1)
-    surf = outer_surface(get_template("valve"))
-    T = _pose(rng)
-    x = _scene_near(surf, T, rng, noise_m=0.004)
-    R, t = np.array(T.rotation), np.array(T.translation)
-    xT = np.ascontiguousarray(x.T)
+    surf, x, xT, R, t = _valve_case(1)
     nbr = surf.grid.neighbours(xT, R, t, max_dist)
     H, g, k = K.s2m_normal_equations(xT, R, t, nbr, surf.points_T, surf.normals_T, max_dist, 0.005)
     # numpy: the object-frame points paired with their (grid or tree) sample within max_dist
@@ -74,12 +79,7 @@ def test_scene_to_model_sums_equal_the_numpy_formulas(max_dist):
 
 @pytest.mark.parametrize("step", [1, 3])
 def test_plane_information_and_leverage_equal_the_numpy_formulas(step):
-    rng = np.random.default_rng(7)
-    surf = outer_surface(get_template("valve"))
-    T = _pose(rng)
-    x = _scene_near(surf, T, rng, noise_m=0.004)
-    R, t = np.array(T.rotation), np.array(T.translation)
-    xT = np.ascontiguousarray(x.T)
+    surf, x, xT, R, t = _valve_case(7)
     g = surf.coarse_grid
     nbr = g.neighbours(xT, R, t, 0.01)
     H, k = K.plane_information(xT, R, t, nbr, g.points_T, surf.normals_T, 0.01, step)
