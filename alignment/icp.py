@@ -17,7 +17,7 @@ from geometry import Transform
 
 __all__ = [
     "IcpOutcome", "point_to_plane_icp", "scene_to_model_icp", "scene_to_model_pose_sd", "scene_to_model_cost_rise",
-    "open3d_point_to_point",
+    "informative_subset", "open3d_point_to_point",
     "kiss_register", "fpfh_ransac",
 ]
 
@@ -446,13 +446,15 @@ def informative_subset(
 ) -> np.ndarray:
     """At most ``n`` of the (S, 3) camera-frame ``scene_cam``, chosen for what they say about the pose.
 
-    Each scene point near the surface has a point-to-plane Jacobian row ``j`` (paired with its nearest
-    outer-surface sample at ``T_cam_obj``; with ``support_normal``, within the 3 degrees of freedom a seated pose
-    keeps). Its leverage ``j^T H^-1 j`` (``H`` the sum over all points) is the share of the fit's information it
-    carries: small for one point of a large face, large for the few points on an edge, a side face or a handle
-    that alone fix a direction. The ``share * n`` points of largest leverage are kept, the remaining budget is
-    the other points thinned evenly. Returns the points (at most ``n``, in their input order); all of them
-    when there are no more than ``n``."""
+    Each scene point within ``max_dist_m`` of the outer surface at ``T_cam_obj`` (as the surface's
+    ``coarse_grid`` answers) has a point-to-plane Jacobian row ``j`` with that sample's normal; with
+    ``support_normal`` (camera frame), only its part in the 3 degrees of freedom a seated pose keeps. Its
+    leverage ``j^T H^-1 j`` (``H`` the sum of ``j j^T`` over the points) is the share of the fit's information
+    it carries: small for one point of a large face, large for the few points on an edge, a side face or a
+    handle that alone fix a direction. The ``share * n`` points of largest leverage are kept (``share`` in
+    [0, 1]), the rest of the budget goes to the other points thinned evenly. Returns the chosen points in their
+    input order: all of ``scene_cam`` when it has no more than ``n``, else the points within reach when no more
+    than ``n`` are (none: an empty array)."""
     S = len(scene_cam)
     if S <= n:
         return scene_cam
@@ -476,7 +478,7 @@ def informative_subset(
     if len(idx) <= n:  # the points away from the surface carry nothing: keep every paired one
         return scene_cam[idx]
     lev = lev.take(idx)
-    k_top = int(round(share * n))
+    k_top = min(max(int(round(share * n)), 0), n)
     part = np.argpartition(-lev, k_top)
     top = part[:k_top]
     rest = np.sort(part[k_top:])

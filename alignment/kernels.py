@@ -18,8 +18,9 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["grid_cells", "s2m_normal_equations", "plane_information", "plane_leverage", "t2s_normal_equations", "occlusion_rays", "exact_normal_equations",
-           "expected_depth", "sensor_constants", "crop_mask", "pixel_images", "voxel_centroids", "compile_all"]
+__all__ = ["grid_cells", "s2m_normal_equations", "plane_information", "plane_leverage", "t2s_normal_equations",
+           "occlusion_rays", "exact_normal_equations", "expected_depth", "sensor_constants", "crop_mask",
+           "pixel_images", "voxel_centroids", "compile_all"]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 

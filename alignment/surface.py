@@ -221,9 +221,9 @@ class OuterSurface:
     @property
     def coarse_grid(self) -> NearestGrid:
         """A :class:`NearestGrid` of 6 mm cells over the same points (made on first use): the sample it returns
-        is the one nearest to the cell's centre (at most sqrt(3) x 6 mm farther than the nearest), enough to tell
-        which face a scene point lies on (:func:`alignment.icp.informative_subset` asks it about every raw point near the
-        pose, whose 2 mm cells would mostly be new: 27 times fewer cells to fill)."""
+        is the one nearest to the cell's centre (at most sqrt(3) x 6 mm farther than the nearest), enough to
+        tell which face a scene point lies on. :func:`alignment.icp.informative_subset` asks it about every raw
+        point near the pose, whose 2 mm cells in ``grid`` would mostly be new: here 27 times fewer to fill."""
         g = self.__dict__.get("_coarse_grid")
         if g is None:
             g = NearestGrid(self.points, self.tree, cell_m=0.006, reach_m=0.022)

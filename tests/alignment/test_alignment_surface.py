@@ -267,3 +267,4 @@ def test_informative_subset_keeps_what_fixes_a_door_panels_in_plane_turn(seated)
     full, even = weakest(pts), weakest(pts[:: int(np.ceil(len(pts) / n))])
     assert weakest(sub) > 0.7 * full > 10 * even
     np.testing.assert_array_equal(informative_subset(pts[:n], s, T, n, max_dist_m=0.01), pts[:n])  # no more: all
+    assert len(informative_subset(pts + 0.5, s, T, n, max_dist_m=0.01)) == 0  # nothing near the surface
