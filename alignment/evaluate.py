@@ -25,7 +25,7 @@ from typing import Any, Callable, Literal, Mapping, Sequence
 
 from .errors import AlignmentError
 
-__all__ = ["ManifestError", "read_manifest", "evaluate_item", "evaluate_manifest"]
+__all__ = ["ManifestError", "read_manifest", "evaluate_item", "evaluate_manifest", "local_cluster"]
 
 
 class ManifestError(AlignmentError):
@@ -187,14 +187,28 @@ def _run_local(items, base, method, params, workers, keep) -> None:
             keep(fu.result())
 
 
+def local_cluster(workers: int):
+    """A ``dask.distributed.LocalCluster`` of ``workers`` single-threaded worker processes for the snaps.
+
+    dask's nannies start workers with ``MALLOC_TRIM_THRESHOLD_=65536``, to hand freed memory back to the OS. A
+    fixed threshold turns off glibc's adaptive mmap threshold, so every large array a snap makes is a fresh mmap:
+    snaps took 1.5 times as long (docs/alignment.md). Our workers start without it. (Workers of a cluster you
+    start yourself, ``--scheduler ADDR``, follow that cluster's configuration.)"""
+    import dask
+    from dask.distributed import LocalCluster
+
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+
+
 def _run_dask(items, base, method, params, workers, scheduler, keep) -> None:
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import Client, as_completed
 
     cluster = None
     if scheduler:
         client = Client(scheduler, timeout="20s")
     else:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = local_cluster(workers)
         client = Client(cluster)
     try:
         futs = client.map(evaluate_item, items, [base] * len(items), [method] * len(items),

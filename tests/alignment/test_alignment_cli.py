@@ -151,6 +151,22 @@ def test_eval_align_executors(scene_files, tmp_path, executor, workers):
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == s
 
 
+@pytest.mark.slow
+def test_eval_dask_workers_keep_glibcs_adaptive_malloc():
+    """A real LocalCluster: its worker process runs without dask's MALLOC_TRIM_THRESHOLD_ (which made snaps 1.5x
+    slower) and keeps dask's one-thread BLAS settings."""
+    import os
+
+    from dask.distributed import Client
+
+    from alignment.evaluate import local_cluster
+
+    with local_cluster(1) as cluster, Client(cluster) as client:
+        env = client.submit(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")},
+                            pure=False).result()
+    assert env == {"MALLOC_TRIM_THRESHOLD_": os.environ.get("MALLOC_TRIM_THRESHOLD_"), "OMP_NUM_THREADS": "1"}
+
+
 def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
     """Two runs' records pooled by repeating --records: the fit sees all of them; a missing file is a clear error."""
     from alignment.benchmark import SampleRecord, write_records
