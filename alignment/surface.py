@@ -19,6 +19,7 @@ bias (see docs/alignment.md); it costs ~2 ms per 4000 points, so only the last i
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -218,17 +219,13 @@ class OuterSurface:
         # (3, N) copies for the scene-to-model stages, which keep coordinates in rows (alignment.icp)
         object.__setattr__(self, "normals_T", np.ascontiguousarray(np.asarray(self.normals, dtype=np.float64).T))
 
-    @property
+    @functools.cached_property
     def coarse_grid(self) -> NearestGrid:
         """A :class:`NearestGrid` of 6 mm cells over the same points (made on first use): the sample it returns
         is the one nearest to the cell's centre (at most sqrt(3) x 6 mm farther than the nearest), enough to
         tell which face a scene point lies on. :func:`alignment.icp.informative_subset` asks it about every raw
         point near the pose, whose 2 mm cells in ``grid`` would mostly be new: here 27 times fewer to fill."""
-        g = self.__dict__.get("_coarse_grid")
-        if g is None:
-            g = NearestGrid(self.points, self.tree, cell_m=0.006, reach_m=0.022)
-            object.__setattr__(self, "_coarse_grid", g)
-        return g
+        return NearestGrid(self.points, self.tree, cell_m=0.006, reach_m=0.022)
 
     @property
     def points_T(self) -> np.ndarray:
