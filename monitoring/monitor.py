@@ -17,7 +17,7 @@ import numpy as np
 from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
-from .novelty import NoveltyCalibration, NoveltyFeatures, select_novelty
+from .novelty import NoveltyCalibration, NoveltyFeatures, allowed_false_alarms, select_novelty
 from .online import (BreakawayCalibration, BreakawayFeatures, OnlineCalibration, OnlineMonitor, StreamingDTW,
                      calibrate_online, select_breakaway)
 
@@ -68,9 +68,9 @@ class MonitorSettings:
     online_novelty_safety: float = 1.0
     #: With both local rules (channel-breakaway, sample-novelty) in ``online_rules``: the library keeps one of
     #: them or both, whichever detects most of its failures at or before their event in the leave-one-out while
-    #: at most ``floor(online_choice_budget * S)`` of its S successes are flagged (:func:`local_rules`). A library
-    #: with fewer than ``1 / online_choice_budget`` successes cannot resolve that budget (one false alarm is
-    #: already more), so it keeps the first local rule of ``online_rules`` alone.
+    #: at most ``allowed_false_alarms(online_choice_budget, S)`` of its S successes are flagged
+    #: (:func:`local_rules`). A library with fewer than ``1 / online_choice_budget`` successes cannot resolve that
+    #: budget (one false alarm is already more), so it keeps the first local rule of ``online_rules`` alone.
     online_choose_rules: bool = False
     online_choice_budget: float = 0.02
     success_label: str = "success"
@@ -183,7 +183,7 @@ def local_rules(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: Mon
         flags["sample-novelty"] = (sf, fd)
     if not choose:
         return LocalRules(rules, ba, nov)
-    allow = int(np.floor(settings.online_choice_budget * int(ok.sum()) + 1e-9))
+    allow = allowed_false_alarms(settings.online_choice_budget, int(ok.sum()))
     options = [("channel-breakaway",), ("sample-novelty",), ("channel-breakaway", "sample-novelty")]
     best, report = None, []
     for oi, opt in enumerate(options):

@@ -14,8 +14,8 @@ causal.
 Distance: ``d(i) = min over successes s, min over j within band of c_s(i) of || f(i) - f_s(j) ||``, where
 ``c_s(i) = min(i, L_s - 1)`` (a success that has ended is compared through its last ``band`` samples). Each
 success's *score* is ``max_i d(i)`` against the other successes (leave-one-out). The limit is ``margin`` times
-the ``(allow + 1)``-th largest score, ``allow = floor(budget * S)``: at most that many successes would have
-raised the flag against the others, before the margin.
+the ``(allow + 1)``-th largest score, ``allow = allowed_false_alarms(budget, S)`` (``floor(budget * (S + 1)) - 1``,
+split-conformal): at most that many successes would have raised the flag against the others, before the margin.
 
 Choosing the features by leave-one-out (:func:`select_novelty`): per candidate, each library success ``p`` is
 tested against the rule fitted on the successes other than ``p`` (its scores computed without ``p`` as well), each
@@ -34,7 +34,28 @@ import numpy as np
 from .dtw import pad_series
 from .errors import EmptyLibraryError
 
-__all__ = ["NoveltyFeatures", "NoveltyCalibration", "NoveltyDistances", "select_novelty", "novelty_scale"]
+__all__ = ["NoveltyFeatures", "NoveltyCalibration", "NoveltyDistances", "select_novelty", "novelty_scale",
+           "allowed_false_alarms"]
+
+
+
+def allowed_false_alarms(budget: float, n: int) -> int:
+    """How many of ``n`` calibration successes a rule may flag (in their leave-one-out) for a false-alarm
+    ``budget`` on new executions: ``k = max(floor(budget * (n + 1)) - 1, 0)``.
+
+    A limit set just above the ``(k + 1)``-th largest of ``n`` exchangeable success scores flags a new success
+    with probability ``(k + 1) / (n + 1)`` (the new score is equally likely to take any rank among the
+    ``n + 1``); this ``k`` is the largest one keeping that within the budget (split-conformal). The earlier
+    ``floor(budget * n)`` usually admitted one more: 2.7 % expected on a 112-success library at a 2 % budget, as
+    measured on held-out successes (docs/monitoring.md). Below ``1 / budget - 1`` successes no ``k >= 0``
+    meets the budget and 0 is returned: the rule then flags none of its calibration successes, and the
+    expected rate is ``1 / (n + 1)``.
+    """
+    if not 0.0 <= float(budget) < 1.0:
+        raise ValueError(f"false-alarm budget must be in [0, 1), got {budget}")
+    if int(n) < 0:
+        raise ValueError(f"number of successes must be >= 0, got {n}")
+    return max(int(np.floor(float(budget) * (int(n) + 1) + 1e-9)) - 1, 0)
 
 
 @dataclass(frozen=True)
@@ -229,7 +250,7 @@ class NoveltyDistances:
 
         def base(scores: np.ndarray) -> np.ndarray:
             """Per column (one column: the whole motion), the score at the budget's rank (0-based ``allow``)."""
-            allow = min(int(np.floor(budget * len(scores) + 1e-9)), len(scores) - 1)
+            allow = min(allowed_false_alarms(budget, len(scores)), len(scores) - 1)
             return np.maximum(-np.partition(-scores, allow, axis=0)[allow], 1e-12)
 
         W = self.features.local
@@ -248,7 +269,7 @@ class NoveltyDistances:
                 bp = base(_local_scores(mod, n[keep], int(W)))
                 crit[p] = float(np.max(m1[p, : n[p]] / bp[: n[p]]))
         crit = crit * safety
-        allow = int(np.floor(budget * S + 1e-9))
+        allow = allowed_false_alarms(budget, S)
         srt_c = np.sort(crit)[::-1]
         factor = max(float(margin), float(srt_c[allow]) if allow < S else 0.0)
         limit = factor * b_all
@@ -303,7 +324,7 @@ def select_novelty(series: Sequence[np.ndarray], is_success: np.ndarray, events:
     """Choose the novelty candidate by leave-one-out over the executions ``rows`` (all when None) and calibrate.
 
     The candidate with the most failures detected at or before their event whose successes stay within the
-    false-alarm budget (``floor(budget * S)`` flagged in the leave-one-out) wins; ties go to fewer false alarms,
+    false-alarm budget (at most :func:`allowed_false_alarms` flagged in the leave-one-out) wins; ties go to fewer false alarms,
     then to the earlier candidate. When none is within the budget, the one with the fewest false alarms (then
     most detections) is taken: the caller sees its flags and may drop the rule. Returns the calibration and its
     leave-one-out flags per success and per failure among ``rows``. ``cache`` (a dict) keeps the
@@ -324,7 +345,7 @@ def select_novelty(series: Sequence[np.ndarray], is_success: np.ndarray, events:
                 cache[key_c] = dist
         cal, sf, fd, rep = dist.calibrate(rows, ev_rows, budget=budget, margin=margin, safety=safety)
         report.append(rep)
-        allow = int(np.floor(budget * len(sf) + 1e-9))
+        allow = allowed_false_alarms(budget, len(sf))
         fa, det = int(sf.sum()), int(fd.sum())
         key = (fa <= allow, det if fa <= allow else -fa, -fa, -ci)
         if best is None or key > best[0]:

@@ -41,7 +41,7 @@ import numpy as np
 from .classifier import NearestMatch
 from .dtw import Normaliser, check_series, check_times, pad_series
 from .errors import EmptyLibraryError, SeriesError
-from .novelty import NoveltyCalibration
+from .novelty import NoveltyCalibration, allowed_false_alarms
 
 __all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict",
            "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "BreakawayFeatures", "calibrate_breakaway",
@@ -396,9 +396,9 @@ def _calibration(fit: _BreakawayFit, features: BreakawayFeatures, factor: float,
 
 
 def _budget_factor(crit: np.ndarray, budget: float) -> float:
-    """Smallest factor >= 1 at which at most ``floor(budget * S)`` successes are flagged in the inner
-    leave-one-out (flagged: critical factor above it)."""
-    allow = int(np.floor(budget * len(crit) + 1e-9))
+    """Smallest factor >= 1 at which at most ``allowed_false_alarms(budget, S)`` successes are flagged in the
+    inner leave-one-out (flagged: critical factor above it)."""
+    allow = allowed_false_alarms(budget, len(crit))
     srt = np.sort(crit)[::-1]
     return max(1.0, float(srt[allow])) if allow < len(srt) else 1.0
 
@@ -418,7 +418,7 @@ def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None
     2. each success against the envelope of the others: its largest exceedance per feature, ``x_s`` (S, F);
     3. inner leave-one-out: for each success p, the rule fitted on the others (envelope, scale and the largest
        ``x_s`` computed without p) flags p for every factor below its critical factor; ``factor`` is the
-       smallest value >= 1 above which at most ``floor(budget * S)`` critical factors lie;
+       smallest value >= 1 above which at most ``allowed_false_alarms(budget, S)`` critical factors lie;
     4. ``limit = max(factor * max_s x_s, min_limit)`` per feature (scale units).
     """
     if features is None:
@@ -444,8 +444,8 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
     successes iff the factor is below its critical factor (:class:`_BreakawayFit`), a held-out failure by the
     rule fitted on all successes (it is not one of them) iff below its own. Per candidate:
 
-    * the feasible factors are those >= 1 at which at most ``floor(budget * S)`` successes are flagged, each
-      success's critical factor multiplied by ``margin`` first (>= 1: a held-out execution is none of these
+    * the feasible factors are those >= 1 at which at most ``allowed_false_alarms(budget, S)`` successes are
+      flagged, each success's critical factor multiplied by ``margin`` first (>= 1: a held-out execution is none of these
       successes, and a few tens of them show only the bulk of their spread);
     * among them the ones detecting the most failures, then flagging the fewest successes; that is an interval
       between two critical values, and the factor is its geometric middle (1.5 x its lower end when it is

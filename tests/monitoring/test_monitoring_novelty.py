@@ -9,7 +9,7 @@ import pytest
 
 from monitoring.benchmark import _online_loo
 from monitoring.monitor import Monitor, MonitorSettings, event_index, local_rules, represent
-from monitoring.novelty import NoveltyDistances, NoveltyFeatures, novelty_scale, select_novelty
+from monitoring.novelty import NoveltyDistances, NoveltyFeatures, allowed_false_alarms, novelty_scale, select_novelty
 
 from .test_monitoring_breakaway import RATE_HZ
 
@@ -132,6 +132,31 @@ def test_benchmark_novelty_flags_equal_the_product_fitted_on_the_others():
         v = mon.stream().update(t, X[e])
         want = None if flags[e] is None else float(t[flags[e]])
         assert v.flagged_at_s == want, (e, v.flagged_at_s, want)
+
+
+def _held_out_exceed_rate(rng, n: int, allow: int, trials: int = 100_000) -> float:
+    """Monte Carlo: n calibration scores and one new score, all exchangeable; the limit sits at the (allow+1)-th
+    largest calibration score; how often is the new one above it?"""
+    scores = rng.standard_normal((trials, n + 1))
+    limit = -np.partition(-scores[:, :n], allow, axis=1)[:, allow]
+    return float(np.mean(scores[:, n] > limit))
+
+
+@pytest.mark.parametrize("n", [60, 112, 175])
+def test_allowed_false_alarms_keeps_new_successes_within_the_budget(n):
+    rng = np.random.default_rng(n)
+    budget = 0.02
+    k = allowed_false_alarms(budget, n)
+    rate = _held_out_exceed_rate(rng, n, k)
+    # the split-conformal rank: a new success exceeds the limit with probability (k + 1) / (n + 1) <= budget
+    assert abs(rate - (k + 1) / (n + 1)) < 0.002
+    assert rate <= budget + 0.001
+    # one more allowed (the earlier floor(budget * n) rule at n = 112, 175) overshoots the budget
+    assert _held_out_exceed_rate(rng, n, k + 1) > budget
+    assert allowed_false_alarms(budget, 10) == 0  # too few successes to resolve 2 %: flag none of them
+    assert allowed_false_alarms(0.0, n) == 0
+    with pytest.raises(ValueError, match="budget must be in"):
+        allowed_false_alarms(1.5, n)
 
 
 def test_bad_novelty_settings_give_clear_errors():
