@@ -42,12 +42,14 @@ SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_ne
 #: The Baxter representation: log1p of all six channels (force/torque norms, speed norms and tactile std span
 #: orders of magnitude; log1p keeps the empty-gripper tactile level apart from low-signal held objects), 20 Hz,
 #: channels z-normalised (over the training executions of each fold), window 20 (1 s); offline 1-NN
-#: (leave-one-out errors 1 / 1 / 1 on skills 4 / 5 / 7). Online: the channel break-away rule alone, flagging on
-#: the first sample (its median flag is only about 2 samples before the labelled anomaly time). Its features and
-#: factor are chosen per library by leave-one-out (:func:`monitoring.online.select_breakaway`) among
-#: :data:`BAXTER_BREAKAWAY_GRID`, the successes' critical factors doubled (margin 2) before the 2 % false-alarm
-#: budget is applied (see docs/monitoring.md for the configurations measured). The summed-cost and
-#: neighbour-vote rules are off: on these skills they added false alarms faster than detections.
+#: (leave-one-out errors 1 / 1 / 1 on skills 4 / 5 / 7). Online: the channel break-away rule, the sample-novelty
+#: rule or both, chosen per library by leave-one-out (:func:`monitoring.monitor.local_rules`), flagging on the
+#: first sample. Each rule's features and factor are chosen per library as well
+#: (:func:`monitoring.online.select_breakaway` among :data:`BAXTER_BREAKAWAY_GRID`, the successes' critical
+#: factors doubled (margin 2); :func:`monitoring.novelty.select_novelty` among :data:`BAXTER_NOVELTY_GRID`,
+#: margin 1.2), each against a 2 % false-alarm budget (:func:`monitoring.novelty.allowed_false_alarms`); see
+#: docs/monitoring.md for the configurations measured. The summed-cost and neighbour-vote rules are off: on these
+#: skills they added false alarms faster than detections.
 BAXTER_BREAKAWAY_GRID = (
     BreakawayFeatures((("repr", 2),), 10),  # change over 0.1 s, envelope +-0.5 s (session 2's rule)
     BreakawayFeatures((("repr", 1),), 10),  # faster change
@@ -59,11 +61,13 @@ BAXTER_BREAKAWAY_GRID = (
     BreakawayFeatures((("repr", 2), ("raw", 2)), 10),  # change in both spaces
 )
 #: Sample-novelty candidates (:mod:`monitoring.novelty`): levels and 1-sample changes of all six channels, of the
-#: force/torque and speed norms alone, of the two tactile channels alone; successes' samples within +-0.5 s.
+#: force/torque and speed norms alone, of the two tactile channels alone; successes' samples within +-0.5 s; each
+#: sample's distance compared with the successes' largest distance within +-0.5 s of the same time (local 10),
+#: not with their largest over the whole motion: a quiet phase then gets a tight limit of its own.
 BAXTER_NOVELTY_GRID = (
-    NoveltyFeatures(None, (1,), 10),
-    NoveltyFeatures((0, 1, 2, 3), (1,), 10),
-    NoveltyFeatures((4, 5), (1,), 10),
+    NoveltyFeatures(None, (1,), 10, local=10),
+    NoveltyFeatures((0, 1, 2, 3), (1,), 10, local=10),
+    NoveltyFeatures((4, 5), (1,), 10, local=10),
 )
 BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
                                   log1p_channels=(0, 1, 2, 3, 4, 5),
