@@ -77,6 +77,10 @@ BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-g
                                   online_novelty_budget=0.02, online_novelty_margin=1.2, online_choice_budget=0.02)
 
 
+#: The delays after the event (seconds) at which ``online_detected_within_s`` counts the flagged failures.
+DELAYS_REPORTED_S = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)
+
+
 def load_sim_set(library, robot: str, task: str) -> dict:
     recs = library.records(robot, task)
     times, series, labels, events, ids = [], [], [], [], []
@@ -363,6 +367,8 @@ def run_monitor_bench(
         "online_detected": int(np.sum(det)),
         "online_false_alarms": int(np.sum(fa)),
         "detect_within_s": detect_within_s,
+        # Failures with an event flagged no later than each delay after it (how far a miss of "at or before" is).
+        "online_detected_within_s": {f"{w:g}": int(sum(d <= w for d in delays)) for w in DELAYS_REPORTED_S},
         "matches_brute_force_fraction": float(np.mean(match)),
         "brute_force_all_pairs_s": brute_s,
         "baseline_all_pairs_s": baseline_s,

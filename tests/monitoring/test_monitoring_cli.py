@@ -79,6 +79,10 @@ def test_bench_monitor_on_real_baxter_data(shared_data, tmp_path):
     res = json.loads((tmp_path / "bx" / "monitor_bench.json").read_text())
     assert res["source"] == "baxter" and res["skill"] == 7 and res["n"] == 24
     assert res["matches_brute_force"] is True and res["loo_accuracy"] >= 0.9
+    # "at or before the label" (within 0 s) is the first of the delay counts, which grow with the delay
+    by_delay = [res["online_detected_within_s"][k] for k in ("0", "0.05", "0.1", "0.25", "0.5", "1")]
+    assert by_delay[0] == res["online_detected"] and by_delay == sorted(by_delay)
+    assert by_delay[-1] <= res["n_failure"]
 
 
 def test_user_errors_are_one_line_exit_2(small_db, tmp_path):
