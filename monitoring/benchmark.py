@@ -18,6 +18,8 @@ Definitions (as the seed counted them)
   end of the turn when the valve just did not turn far enough; Baxter: at or before the labelled anomaly signal
   time, so ``detect_within_s = 0``). ``median_delay_s``: flag time minus event time over flagged failures
   (negative = earlier). ``false_alarm_rate``: successful executions flagged at any time.
+  ``online_detected_within_s`` (beyond the seed's keys): per delay of :data:`DELAYS_REPORTED_S`, the failures
+  flagged no later than that after their event.
 """
 
 from __future__ import annotations
