@@ -68,8 +68,9 @@ class MonitorSettingsConfig(BaseModel):
     online_novelty_grid: tuple[NoveltyCandidateConfig, ...] = Field((), description="Sample novelty: candidates "
                                                                     "chosen from by leave-one-out (empty: all "
                                                                     "channels, lag 1, band 10).")
-    online_novelty_budget: float = Field(0.02, ge=0.0, lt=1.0, description="Sample novelty: share of successes "
-                                         "whose leave-one-out score may exceed the limit before its margin.")
+    online_novelty_budget: float = Field(0.02, ge=0.0, lt=1.0, description="Sample novelty: false-alarm "
+                                         "budget on new successes; the library's leave-one-out may flag "
+                                         "floor(budget * (S + 1)) - 1 of its S successes (split-conformal).")
     online_novelty_margin: float = Field(1.2, ge=1.0, description="Sample novelty: the limit is this times that "
                                          "score.")
     online_choose_rules: bool = Field(False, description="With both local rules active, keep one or both as the "
