@@ -38,7 +38,6 @@ __all__ = ["NoveltyFeatures", "NoveltyCalibration", "NoveltyDistances", "select_
            "allowed_false_alarms"]
 
 
-
 def allowed_false_alarms(budget: float, n: int) -> int:
     """How many of ``n`` calibration successes a rule may flag (in their leave-one-out) for a false-alarm
     ``budget`` on new executions: ``k = max(floor(budget * (n + 1)) - 1, 0)``.
@@ -46,8 +45,8 @@ def allowed_false_alarms(budget: float, n: int) -> int:
     A limit set just above the ``(k + 1)``-th largest of ``n`` exchangeable success scores flags a new success
     with probability ``(k + 1) / (n + 1)`` (the new score is equally likely to take any rank among the
     ``n + 1``); this ``k`` is the largest one keeping that within the budget (split-conformal). The earlier
-    ``floor(budget * n)`` usually admitted one more: 2.7 % expected on a 112-success library at a 2 % budget, as
-    measured on held-out successes (docs/monitoring.md). Below ``1 / budget - 1`` successes no ``k >= 0``
+    ``floor(budget * n)`` usually admitted one more: 2.7 % expected on a 112-success library at a 2 % budget
+    (held-out skill 3 measured 2.8 %, docs/monitoring.md). Below ``1 / budget - 1`` successes no ``k >= 0``
     meets the budget and 0 is returned: the rule then flags none of its calibration successes, and the
     expected rate is ``1 / (n + 1)``.
     """
@@ -324,11 +323,11 @@ def select_novelty(series: Sequence[np.ndarray], is_success: np.ndarray, events:
     """Choose the novelty candidate by leave-one-out over the executions ``rows`` (all when None) and calibrate.
 
     The candidate with the most failures detected at or before their event whose successes stay within the
-    false-alarm budget (at most :func:`allowed_false_alarms` flagged in the leave-one-out) wins; ties go to fewer false alarms,
-    then to the earlier candidate. When none is within the budget, the one with the fewest false alarms (then
-    most detections) is taken: the caller sees its flags and may drop the rule. Returns the calibration and its
-    leave-one-out flags per success and per failure among ``rows``. ``cache`` (a dict) keeps the
-    :class:`NoveltyDistances` of each candidate for the whole set between calls on subsets of it."""
+    false-alarm budget (at most :func:`allowed_false_alarms` flagged in the leave-one-out) wins; ties go to fewer
+    false alarms, then to the earlier candidate. When none is within the budget, the one with the fewest false
+    alarms (then most detections) is taken: the caller sees its flags and may drop the rule. Returns the
+    calibration and its leave-one-out flags per success and per failure among ``rows``. ``cache`` (a dict) keeps
+    the :class:`NoveltyDistances` of each candidate for the whole set between calls on subsets of it."""
     if not grid:
         raise ValueError("select_novelty needs at least one candidate in grid")
     is_success = np.asarray(is_success, dtype=bool)

@@ -445,8 +445,8 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
     rule fitted on all successes (it is not one of them) iff below its own. Per candidate:
 
     * the feasible factors are those >= 1 at which at most ``allowed_false_alarms(budget, S)`` successes are
-      flagged, each success's critical factor multiplied by ``margin`` first (>= 1: a held-out execution is none of these
-      successes, and a few tens of them show only the bulk of their spread);
+      flagged, each success's critical factor multiplied by ``margin`` first (>= 1: a held-out execution is none
+      of these successes, and a few tens of them show only the bulk of their spread);
     * among them the ones detecting the most failures, then flagging the fewest successes; that is an interval
       between two critical values, and the factor is its geometric middle (1.5 x its lower end when it is
       open above), a margin on both sides.
