@@ -21,9 +21,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -128,7 +129,11 @@ def milk_case(data_dir: str | Path) -> Case:
     """The real milk scene: the organized Kinect scene, the tutorial milk model as a point-cloud template, and the
     ground truth ``T_cam_obj`` = ``milk_model_tutorial_to_scene.txt`` (model -> scene, see its SOURCE.md)."""
     d = Path(data_dir)
-    scene_p, model_p, gt_p = d / "milk_cartoon_all_small_clorox.pcd", d / "milk_model_tutorial.pcd", d / "milk_model_tutorial_to_scene.txt"
+    scene_p, model_p, gt_p = (
+        d / "milk_cartoon_all_small_clorox.pcd",
+        d / "milk_model_tutorial.pcd",
+        d / "milk_model_tutorial_to_scene.txt",
+    )
     for p in (scene_p, model_p, gt_p):
         if not p.is_file():
             raise AlignmentError(f"milk benchmark: {p} not found (expected the pcl_milk_scene folder)")
@@ -141,11 +146,14 @@ def milk_case(data_dir: str | Path) -> Case:
     # rotation errors of the guess are about the object's centre, as for the synthetic objects
     model = _read_cloud_points(model_p)
     c = model.mean(axis=0)
-    tmpl = template_from_dict(
-        {"name": "milk", "kind": "cloud", "file": str(model_p), "units": "m"}, where=str(model_p)
+    tmpl = template_from_dict({"name": "milk", "kind": "cloud", "file": str(model_p), "units": "m"}, where=str(model_p))
+    tmpl = Template(
+        name="milk",
+        kind="cloud",
+        points=tmpl.points - c,
+        source=str(model_p),
+        description="PCL tutorial milk carton model (centred)",
     )
-    tmpl = Template(name="milk", kind="cloud", points=tmpl.points - c, source=str(model_p),
-                    description="PCL tutorial milk carton model (centred)")
     T_cam_obj = T @ Transform.from_translation(c)
     return Case(Cloud(pts, frame="cam", source=str(scene_p)), Intrinsics(), tmpl, T_cam_obj, "milk")
 
@@ -204,28 +212,58 @@ def run_benchmark(
     return out
 
 
-def _one(case: Case, hint: Transform, e: float, method: str, i: int, group, params, seed: int,
-         trust=None) -> SampleRecord:
+def _one(
+    case: Case, hint: Transform, e: float, method: str, i: int, group, params, seed: int, trust=None
+) -> SampleRecord:
     from .errors import CalibrationError
 
     try:
-        r = snap(case.cloud, case.template, hint, method=method, intrinsics=case.intrinsics, params=params,
-                 trust=trust, seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]))
+        r = snap(
+            case.cloud,
+            case.template,
+            hint,
+            method=method,
+            intrinsics=case.intrinsics,
+            params=params,
+            trust=trust,
+            seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]),
+        )
     except CalibrationError:
         raise  # the trust model is broken: that is no failed snap
     except AlignmentError as exc:  # e.g. the crop holds nothing: a failed snap, not a crashed benchmark
         return SampleRecord(i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc))
     err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
-    return SampleRecord(i, case.object, method, e, err.et_cm, err.eq_deg, r.time_s, r.trusted, r.confidence,
-                        bool(err.e < SUCCESS_E), dict(r.features), None, r.cpu_s, r.hypotheses, r.fallback_used, r.seated)
+    return SampleRecord(
+        i,
+        case.object,
+        method,
+        e,
+        err.et_cm,
+        err.eq_deg,
+        r.time_s,
+        r.trusted,
+        r.confidence,
+        bool(err.e < SUCCESS_E),
+        dict(r.features),
+        None,
+        r.cpu_s,
+        r.hypotheses,
+        r.fallback_used,
+        r.seated,
+    )
 
 
 def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, samples: int) -> dict[str, Any]:
     """The ``align_bench.json`` document (see the issue for its keys)."""
     recs = list(records)
     methods = list(dict.fromkeys(r.method for r in recs))
-    doc: dict[str, Any] = {"source": source, "seed": seed, "samples": samples, "success_e_units": SUCCESS_E,
-                           "methods": {}}
+    doc: dict[str, Any] = {
+        "source": source,
+        "seed": seed,
+        "samples": samples,
+        "success_e_units": SUCCESS_E,
+        "methods": {},
+    }
     for m in methods:
         rs = [r for r in recs if r.method == m]
         bins = {}
@@ -262,8 +300,11 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
     for m in [m for m in doc["methods"] if m.endswith(CEILING_SUFFIX)]:
         d = doc["methods"].pop(m)
         doc.setdefault("ceiling", {})[m] = {
-            "start": "true pose", "bins": d["bins"], "success_rate": d["success_rate"],
-            "cpu_s": d["cpu_s"], "errors": d["errors"],
+            "start": "true pose",
+            "bins": d["bins"],
+            "success_rate": d["success_rate"],
+            "cpu_s": d["cpu_s"],
+            "errors": d["errors"],
         }
     return doc
 
@@ -300,8 +341,14 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
                 xs.append((lo + hi) / 2)
                 ys.append(np.mean(b))
         ceil = m.endswith(CEILING_SUFFIX)
-        ax.plot(xs, ys, marker="" if ceil else "o", ms=3, ls="--" if ceil else "-",
-                label=f"{m} (ceiling: started at the truth)" if ceil else m)
+        ax.plot(
+            xs,
+            ys,
+            marker="" if ceil else "o",
+            ms=3,
+            ls="--" if ceil else "-",
+            label=f"{m} (ceiling: started at the truth)" if ceil else m,
+        )
     for name, (lo, hi) in BINS.items():
         ax.axvline(lo, color="0.85", lw=0.8, zorder=0)
         ax.text((lo + hi) / 2, 0.02, name.replace("_", " "), ha="center", fontsize=8, color="0.4")
@@ -314,6 +361,7 @@ def plot_success(records: Sequence[SampleRecord], path: str | Path, *, title: st
     ax.set_title(title or "alignment: success vs guess error")
     fig.tight_layout()
     from datasets.figures import save_figure
+
     return save_figure(fig, path)
 
 
@@ -329,9 +377,20 @@ def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
             out.append(r)
             continue
         f = r.features
-        F = Features(f["fitness"], f["inlier_rmse"], f["free_space"], f["occluded"], f["missing"], f["consistent"],
-                     int(f["n_visible"]), 0.01, f.get("unexplained", 0.0), f.get("drift", 0.0),
-                     f.get("degeneracy", 1.0), f.get("pose_sd", 0.0))
+        F = Features(
+            f["fitness"],
+            f["inlier_rmse"],
+            f["free_space"],
+            f["occluded"],
+            f["missing"],
+            f["consistent"],
+            int(f["n_visible"]),
+            0.01,
+            f.get("unexplained", 0.0),
+            f.get("drift", 0.0),
+            f.get("degeneracy", 1.0),
+            f.get("pose_sd", 0.0),
+        )
         c = model.confidence(F)
         out.append(dataclasses.replace(r, confidence=c, trusted=bool(c >= model.threshold)))
     return out

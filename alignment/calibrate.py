@@ -16,7 +16,8 @@ success tolerance from being trusted.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -33,9 +34,20 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
         f = r.features
         if not f or r.error is not None:
             continue
-        F = Features(f["fitness"], f["inlier_rmse"], f["free_space"], f["occluded"], f["missing"], f["consistent"],
-                     int(f["n_visible"]), 0.01, f.get("unexplained", 0.0), f.get("drift", 0.0),
-                     f.get("degeneracy", 1.0), f.get("pose_sd", 0.0))
+        F = Features(
+            f["fitness"],
+            f["inlier_rmse"],
+            f["free_space"],
+            f["occluded"],
+            f["missing"],
+            f["consistent"],
+            int(f["n_visible"]),
+            0.01,
+            f.get("unexplained", 0.0),
+            f.get("drift", 0.0),
+            f.get("degeneracy", 1.0),
+            f.get("pose_sd", 0.0),
+        )
         X.append(F.vector())
         y.append(bool(r.success))
     return np.asarray(X, dtype=np.float64), np.asarray(y, dtype=bool)
@@ -44,14 +56,26 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
 #: The boosted trees' settings (scikit-learn ``HistGradientBoostingClassifier``): chosen on the calibration runs
 #: alone, by the recall each fit reached on the *other* run at its own out-of-fold threshold (docs/alignment.md,
 #: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all landed within 0.02 of each other.
-BOOSTED_PARAMS: dict[str, Any] = {"max_iter": 100, "learning_rate": 0.05, "max_leaf_nodes": 15,
-                                  "min_samples_leaf": 20, "l2_regularization": 1.0}
+BOOSTED_PARAMS: dict[str, Any] = {
+    "max_iter": 100,
+    "learning_rate": 0.05,
+    "max_leaf_nodes": 15,
+    "min_samples_leaf": 20,
+    "l2_regularization": 1.0,
+}
 KINDS = ("boosted", "logistic")
 
 
-def fit_trust_model(records: Sequence[Any], *, precision_target: float = 0.99, seed: int = 0,
-                    kind: str = "boosted", C: float | None = None, expansion: str = "quadratic",
-                    repeats: int = 20) -> tuple[TrustModel, dict]:
+def fit_trust_model(
+    records: Sequence[Any],
+    *,
+    precision_target: float = 0.99,
+    seed: int = 0,
+    kind: str = "boosted",
+    C: float | None = None,
+    expansion: str = "quadratic",
+    repeats: int = 20,
+) -> tuple[TrustModel, dict]:
     """Fit on the records; returns the model and a report (counts, chosen threshold, calibration-set precision /
     recall at that threshold, from out-of-fold predictions).
 
@@ -137,8 +161,9 @@ def _boosted(seed: int):
         return HistGradientBoostingClassifier(**BOOSTED_PARAMS, early_stopping=False, random_state=seed).fit(X, y)
 
     def export(clf, thr, gate) -> BoostedTrustModel:
-        return BoostedTrustModel(export_trees(clf), float(np.ravel(clf._baseline_prediction)[0]), thr,
-                                 {"kind": "boosted"}, gate=gate)
+        return BoostedTrustModel(
+            export_trees(clf), float(np.ravel(clf._baseline_prediction)[0]), thr, {"kind": "boosted"}, gate=gate
+        )
 
     return fit, export
 
@@ -151,10 +176,17 @@ def export_trees(clf) -> list[dict[str, list]]:
         nd = pred.nodes
         if np.any(nd["is_categorical"]):
             raise CalibrationError("trust model export: categorical splits are not supported")
-        trees.append({"feature": nd["feature_idx"].astype(int).tolist(), "threshold": nd["num_threshold"].tolist(),
-                      "left": nd["left"].astype(int).tolist(), "right": nd["right"].astype(int).tolist(),
-                      "leaf": nd["is_leaf"].astype(bool).tolist(),
-                      "nan_left": nd["missing_go_to_left"].astype(bool).tolist(), "value": nd["value"].tolist()})
+        trees.append(
+            {
+                "feature": nd["feature_idx"].astype(int).tolist(),
+                "threshold": nd["num_threshold"].tolist(),
+                "left": nd["left"].astype(int).tolist(),
+                "right": nd["right"].astype(int).tolist(),
+                "leaf": nd["is_leaf"].astype(bool).tolist(),
+                "nan_left": nd["missing_go_to_left"].astype(bool).tolist(),
+                "value": nd["value"].tolist(),
+            }
+        )
     return trees
 
 
@@ -188,16 +220,31 @@ def _logistic(X: np.ndarray, C: float, expansion: str, seed: int):
         return _Fitted(LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(inputs(Xs), ys))
 
     def export(m, thr, gate) -> TrustModel:
-        return TrustModel(m.lr.coef_[0], float(m.lr.intercept_[0]), mean, scale, thr, {"kind": "logistic"},
-                          expansion=expansion, mean2=mean2, scale2=scale2, gate=gate)
+        return TrustModel(
+            m.lr.coef_[0],
+            float(m.lr.intercept_[0]),
+            mean,
+            scale,
+            thr,
+            {"kind": "logistic"},
+            expansion=expansion,
+            mean2=mean2,
+            scale2=scale2,
+            gate=gate,
+        )
 
     return fit, export
 
 
 #: The gate's features and their bad side: never trust a pose that fits worse on one of these than every
 #: calibration success did, by more than half the successes' spread.
-GATE_FEATURES: dict[str, str] = {"fitness": ">=", "free_space": "<=", "unexplained": "<=", "log_drift": "<=",
-                                 "log_pose_sd": "<="}
+GATE_FEATURES: dict[str, str] = {
+    "fitness": ">=",
+    "free_space": "<=",
+    "unexplained": "<=",
+    "log_drift": "<=",
+    "log_pose_sd": "<=",
+}
 
 
 #: Bounds the gate never exceeds, whatever the calibration successes did. ``log_drift``: a pose that a short

@@ -6,7 +6,7 @@ The CLI resolves this section and passes explicit arguments to :func:`alignment.
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -23,14 +23,19 @@ class AlignmentConfig(BaseModel):
     min_crop_points: int = Field(50, ge=1, description="Fewer crop points than this: 'object not in view'.")
     inlier_m: float = Field(0.01, gt=0, description="Fitness / RMSE inlier distance (m).")
     depth_tol_m: float = Field(0.02, gt=0, description="Free-space check depth tolerance (m).")
-    exact_quantization: bool = Field(True, description="Model the Kinect-class sensor's disparity quantisation "
-                                     "in the last iterations (turn off for other depth sensors).")
-    support_contact: bool = Field(True, description="Hold a template face found resting on the removed plane "
-                                  "on it (turn off when objects may hover just above a support).")
+    exact_quantization: bool = Field(
+        True,
+        description="Model the Kinect-class sensor's disparity quantisation "
+        "in the last iterations (turn off for other depth sensors).",
+    )
+    support_contact: bool = Field(
+        True,
+        description="Hold a template face found resting on the removed plane "
+        "on it (turn off when objects may hover just above a support).",
+    )
     support_max_gap_m: float = Field(0.015, gt=0, description="Largest gap between that face and the plane (m).")
-    support_max_tilt_deg: float = Field(10.0, gt=0, lt=90, description="Largest tilt of that face to the plane "
-                                        "(deg).")
-    calibration: Optional[str] = Field(None, description="Trust calibration JSON (default: the shipped one).")
+    support_max_tilt_deg: float = Field(10.0, gt=0, lt=90, description="Largest tilt of that face to the plane (deg).")
+    calibration: str | None = Field(None, description="Trust calibration JSON (default: the shipped one).")
     executor: Literal["local", "dask"] = Field("local", description="ugm eval align executor.")
     workers: int = Field(2, ge=1, description="ugm eval align workers (processes or dask workers).")
 

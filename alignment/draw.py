@@ -76,4 +76,5 @@ def draw_alignment(
     ax.set_title(title or f"{template.name}: hint (red) and snap (green)")
     fig.tight_layout()
     from datasets.figures import save_figure
+
     return save_figure(fig, path)

@@ -20,8 +20,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence
+from typing import Any, Literal
 
 from .errors import AlignmentError
 
@@ -113,8 +114,9 @@ def evaluate_item(item: Mapping[str, Any], base_dir: str, method: str, params: M
             err = symmetric_pose_error(r.T_cam_obj, gt, template.symmetry)
             out.update(et_cm=err.et_cm, eq_deg=err.eq_deg, e=err.e, success=bool(err.e < 0.3))
     except (ValueError, FileNotFoundError, KeyError, OSError) as e:  # an item's failure never stops the run
-        out.update(error=str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}",
-                   error_type=type(e).__name__)
+        out.update(
+            error=str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}", error_type=type(e).__name__
+        )
     out["wall_s"] = time.perf_counter() - t0
     return out
 
@@ -160,7 +162,7 @@ def evaluate_manifest(
         else:
             _run_dask(items, base, method, params, workers, scheduler, keep)
     wall = time.perf_counter() - t0
-    results.sort(key=lambda r: (r.get("line") or 0))
+    results.sort(key=lambda r: r.get("line") or 0)
     tmp = out / "results.jsonl.tmp"
     tmp.write_text("".join(json.dumps(r) + "\n" for r in results))
     tmp.replace(out / "results.jsonl")
@@ -211,8 +213,14 @@ def _run_dask(items, base, method, params, workers, scheduler, keep) -> None:
         cluster = local_cluster(workers)
         client = Client(cluster)
     try:
-        futs = client.map(evaluate_item, items, [base] * len(items), [method] * len(items),
-                          [dict(params or {})] * len(items), pure=False)
+        futs = client.map(
+            evaluate_item,
+            items,
+            [base] * len(items),
+            [method] * len(items),
+            [dict(params or {})] * len(items),
+            pure=False,
+        )
         for fu in as_completed(futs):
             keep(fu.result())
     finally:
@@ -221,8 +229,9 @@ def _run_dask(items, base, method, params, workers, scheduler, keep) -> None:
             cluster.close()
 
 
-def summarise_results(results: Sequence[dict], *, wall_s: float, executor: str, workers: int,
-                      scheduler: str | None = None) -> dict[str, Any]:
+def summarise_results(
+    results: Sequence[dict], *, wall_s: float, executor: str, workers: int, scheduler: str | None = None
+) -> dict[str, Any]:
     ok = [r for r in results if "error" not in r]
     with_gt = [r for r in ok if "success" in r]
     times = sorted(r["time_s"] for r in ok)

@@ -16,9 +16,15 @@ import numpy as np
 from geometry import Transform
 
 __all__ = [
-    "IcpOutcome", "point_to_plane_icp", "scene_to_model_icp", "scene_to_model_pose_sd", "scene_to_model_cost_rise",
-    "informative_subset", "open3d_point_to_point",
-    "kiss_register", "fpfh_ransac",
+    "IcpOutcome",
+    "point_to_plane_icp",
+    "scene_to_model_icp",
+    "scene_to_model_pose_sd",
+    "scene_to_model_cost_rise",
+    "informative_subset",
+    "open3d_point_to_point",
+    "kiss_register",
+    "fpfh_ransac",
 ]
 
 
@@ -174,7 +180,12 @@ def open3d_point_to_point(
     while done < max_iterations:
         n = min(chunk, max_iterations - done)
         res = reg.registration_icp(
-            src, tgt, max_corr_m, T, reg.TransformationEstimationPointToPoint(), reg.ICPConvergenceCriteria(1e-6, 1e-6, n)
+            src,
+            tgt,
+            max_corr_m,
+            T,
+            reg.TransformationEstimationPointToPoint(),
+            reg.ICPConvergenceCriteria(1e-6, 1e-6, n),
         )
         T_new = np.asarray(res.transformation)
         done += n
@@ -239,7 +250,14 @@ def fpfh_ransac(
     fs, ft = reg.compute_fpfh_feature(src, param), reg.compute_fpfh_feature(tgt, param)
     dist = 2.0 * voxel_m
     res = reg.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, True, dist, reg.TransformationEstimationPointToPoint(False), 3,
+        src,
+        tgt,
+        fs,
+        ft,
+        True,
+        dist,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, 0.999),
     )
@@ -350,14 +368,16 @@ def scene_to_model_icp(
             s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
             m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))
             th32, hn32 = closest.first_hits(occlusion_rays(s, (-t) @ R)) if closest_occlusion else (_NONE1, _NONE2)
-            H, g, k = exact_normal_equations(scene_T, R, t, m32, n32, th32, hn32, max_corr_m, kernel_m, sensor,
-                                             _QUANT_SPAN, _QUANT_MIN_COS)
+            H, g, k = exact_normal_equations(
+                scene_T, R, t, m32, n32, th32, hn32, max_corr_m, kernel_m, sensor, _QUANT_SPAN, _QUANT_MIN_COS
+            )
             if k < 6:
                 break
         else:  # the same sums over nearest-sample pairs, compiled (alignment.kernels)
             nbr = surface.grid.neighbours(scene_T, R, t, max_corr_m)
-            H, g, k = s2m_normal_equations(scene_T, R, t, nbr, surface.points_T, surface.normals_T, max_corr_m,
-                                           kernel_m)
+            H, g, k = s2m_normal_equations(
+                scene_T, R, t, nbr, surface.points_T, surface.normals_T, max_corr_m, kernel_m
+            )
             if k < 6:
                 break
         B = None
@@ -384,7 +404,11 @@ def scene_to_model_icp(
 
 
 def scene_to_model_pose_sd(
-    scene_cam: np.ndarray, surface, T_cam_obj: Transform, *, kernel_m: float,
+    scene_cam: np.ndarray,
+    surface,
+    T_cam_obj: Transform,
+    *,
+    kernel_m: float,
     support_normal: np.ndarray | None = None,
 ) -> float:
     """How well the scene pins the pose down: the standard deviation, in E units (cm + deg), of the pose along
@@ -413,7 +437,12 @@ def scene_to_model_pose_sd(
 
 
 def scene_to_model_cost_rise(
-    scene_cam: np.ndarray, surface, T_free: Transform, T_held: Transform, *, kernel_m: float,
+    scene_cam: np.ndarray,
+    surface,
+    T_free: Transform,
+    T_held: Transform,
+    *,
+    kernel_m: float,
 ) -> float:
     """``2 (C(T_held) - C(T_free)) / s^2``: how much worse the scene fits the model at ``T_held`` (a pose with
     fewer degrees of freedom, e.g. seated on a support) than at ``T_free``, in units of the free fit's weighted
@@ -441,8 +470,14 @@ def scene_to_model_cost_rise(
 
 
 def informative_subset(
-    scene_cam: np.ndarray, surface, T_cam_obj: Transform, n: int, *, max_dist_m: float,
-    support_normal: np.ndarray | None = None, share: float = 0.5,
+    scene_cam: np.ndarray,
+    surface,
+    T_cam_obj: Transform,
+    n: int,
+    *,
+    max_dist_m: float,
+    support_normal: np.ndarray | None = None,
+    share: float = 0.5,
 ) -> np.ndarray:
     """At most ``n`` of the (S, 3) camera-frame ``scene_cam``, chosen for what they say about the pose.
 

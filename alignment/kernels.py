@@ -18,9 +18,21 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["grid_cells", "s2m_normal_equations", "plane_information", "plane_leverage", "t2s_normal_equations",
-           "occlusion_rays", "exact_normal_equations", "expected_depth", "sensor_constants", "crop_mask",
-           "pixel_images", "voxel_centroids", "compile_all"]
+__all__ = [
+    "grid_cells",
+    "s2m_normal_equations",
+    "plane_information",
+    "plane_leverage",
+    "t2s_normal_equations",
+    "occlusion_rays",
+    "exact_normal_equations",
+    "expected_depth",
+    "sensor_constants",
+    "crop_mask",
+    "pixel_images",
+    "voxel_centroids",
+    "compile_all",
+]
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -237,9 +249,11 @@ def _to_object(scene_T, i, R, t):
     x0 = scene_T[0, i] - t[0]
     x1 = scene_T[1, i] - t[1]
     x2 = scene_T[2, i] - t[2]
-    return (R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2,
-            R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2,
-            R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2)
+    return (
+        R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2,
+        R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2,
+        R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2,
+    )
 
 
 @nb.njit(**_JIT)
@@ -409,8 +423,17 @@ def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, ke
 
 def sensor_constants(model, focal_px: float) -> np.ndarray:
     """(6,) float64 constants of a :class:`datasets.synthetic.KinectNoise` for :func:`expected_depth`."""
-    return np.array([model.axial_a_m, model.axial_b_per_m, model.axial_z0_m, model.axial_angle_c_m,
-                     model.disparity_scale(focal_px), model.depth_unit_m], dtype=np.float64)
+    return np.array(
+        [
+            model.axial_a_m,
+            model.axial_b_per_m,
+            model.axial_z0_m,
+            model.axial_angle_c_m,
+            model.disparity_scale(focal_px),
+            model.depth_unit_m,
+        ],
+        dtype=np.float64,
+    )
 
 
 @nb.njit(**_JIT)

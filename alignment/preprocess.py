@@ -14,8 +14,15 @@ from geometry import Transform
 
 from .errors import ObjectNotInViewError
 
-__all__ = ["Prepared", "crop_box", "remove_dominant_plane", "ransac_plane", "voxel_downsample", "estimate_normals",
-           "prepare_scene"]
+__all__ = [
+    "Prepared",
+    "crop_box",
+    "remove_dominant_plane",
+    "ransac_plane",
+    "voxel_downsample",
+    "estimate_normals",
+    "prepare_scene",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,8 +65,13 @@ def crop_box(points_cam: np.ndarray, T_cam_obj_hint: Transform, half_extent_m: n
     from .kernels import crop_mask
 
     e = np.abs(R) @ h * (1.0 + 1e-9) + 1e-12
-    return crop_mask(np.ascontiguousarray(points_cam, dtype=np.float64), np.ascontiguousarray(c, dtype=np.float64),
-                     np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(h), e)
+    return crop_mask(
+        np.ascontiguousarray(points_cam, dtype=np.float64),
+        np.ascontiguousarray(c, dtype=np.float64),
+        np.ascontiguousarray(R, dtype=np.float64),
+        np.ascontiguousarray(h),
+        e,
+    )
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -93,8 +105,9 @@ def _blas_pool():
     return ThreadpoolController()
 
 
-def ransac_plane(points: np.ndarray, distance_m: float, *, iterations: int, rng: np.random.Generator,
-                 score_points: int = 2000) -> np.ndarray | None:
+def ransac_plane(
+    points: np.ndarray, distance_m: float, *, iterations: int, rng: np.random.Generator, score_points: int = 2000
+) -> np.ndarray | None:
     """The plane (4,) ``(n, d)``, unit ``n``, through 3 of ``points`` that has the most points within
     ``distance_m``, over ``iterations`` random triples (counted on ``score_points`` of them, drawn once); None if
     every triple is degenerate. Deterministic for a seeded ``rng``. (Open3D's ``segment_plane`` draws its
@@ -118,10 +131,10 @@ def ransac_plane(points: np.ndarray, distance_m: float, *, iterations: int, rng:
     counts = np.empty(len(nrm), dtype=np.int64)
     with _blas_pool().limit(limits=1, user_api="blas"):
         for k in range(0, len(nrm), 128):
-            X = sc @ nrm[k:k + 128].T
-            X += d[k:k + 128]
+            X = sc @ nrm[k : k + 128].T
+            X += d[k : k + 128]
             np.abs(X, out=X)
-            counts[k:k + 128] = np.count_nonzero(X <= distance_m, axis=0)
+            counts[k : k + 128] = np.count_nonzero(X <= distance_m, axis=0)
     best = int(np.argmax(counts))  # the first of equal counts
     return np.append(nrm[best], d[best])
 
@@ -242,8 +255,13 @@ def prepare_scene(
     if remove_plane:
         ext = np.sort(np.asarray(template_extents_m if template_extents_m is not None else [2 * template_radius_m] * 3))
         keep, plane = remove_dominant_plane(
-            down, distance_m=plane_distance_m, min_extent_m=1.1 * ext[2], min_area_m2=2.0 * ext[1] * ext[2],
-            voxel_m=voxel_m, max_face_m=(float(ext[1]), float(ext[2])), seed=seed,
+            down,
+            distance_m=plane_distance_m,
+            min_extent_m=1.1 * ext[2],
+            min_area_m2=2.0 * ext[1] * ext[2],
+            voxel_m=voxel_m,
+            max_face_m=(float(ext[1]), float(ext[2])),
+            seed=seed,
         )
         if plane is not None:
             plane = plane / np.linalg.norm(plane[:3])

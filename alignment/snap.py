@@ -27,8 +27,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -101,7 +102,9 @@ class SnapParams:
     # a 1 cm stage before this one changed no success in 500 calibration scenes, seeds 2000 and 3000, and cost
     # about 4 % more CPU, seed 3000)
     support_stages: tuple[tuple[float, int], ...] = ((0.005, 10),)
-    support_max_cost_rise: float = 500.0  # largest rise of the fit's robust cost when held (icp.scene_to_model_cost_rise)
+    support_max_cost_rise: float = (
+        500.0  # largest rise of the fit's robust cost when held (icp.scene_to_model_cost_rise)
+    )
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -223,9 +226,16 @@ class _Context:
 
         keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None
         K = intrinsics
-        depth, self.scene_xyz = pixel_images(prep.crop, np.ones(len(prep.crop), dtype=bool) if keep is None else keep,
-                                             float(K.fx), float(K.fy), float(K.cx), float(K.cy), int(K.width),
-                                             int(K.height))
+        depth, self.scene_xyz = pixel_images(
+            prep.crop,
+            np.ones(len(prep.crop), dtype=bool) if keep is None else keep,
+            float(K.fx),
+            float(K.fy),
+            float(K.cx),
+            float(K.cy),
+            int(K.width),
+            int(K.height),
+        )
         self.depth = depth.reshape(K.height, K.width)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
         off = prep.crop if keep is None else prep.crop[keep]
@@ -271,9 +281,16 @@ class _Context:
 
     def _compute_features(self, T: Transform) -> Features:
         return compute_features(
-            self.view(T, fine=True), T, self.tree, self.depth, self.scene_xyz, self.intrinsics,
-            inlier_m=self.params.inlier_m, depth_tol_m=self.params.depth_tol_m,
-            scene_points=self.prep.points, box=self.box,
+            self.view(T, fine=True),
+            T,
+            self.tree,
+            self.depth,
+            self.scene_xyz,
+            self.intrinsics,
+            inlier_m=self.params.inlier_m,
+            depth_tol_m=self.params.depth_tol_m,
+            scene_points=self.prep.points,
+            box=self.box,
         )
 
     def _near(self, cloud: np.ndarray, T: Transform, margin_m: float) -> np.ndarray:
@@ -322,8 +339,15 @@ class _Context:
                 break
             w = normal_space_weights(v.normals_obj, self.params.normal_balance) if self.params.normal_balance else None
             out = point_to_plane_icp(
-                v.points_obj, v.normals_obj, target[1], target[0], T,
-                max_corr_m=corr, kernel_m=corr, max_iterations=iters, weights=w,
+                v.points_obj,
+                v.normals_obj,
+                target[1],
+                target[0],
+                T,
+                max_corr_m=corr,
+                kernel_m=corr,
+                max_iterations=iters,
+                weights=w,
                 point_weight=self.params.point_weight,
             )
             self.iterations += out.iterations
@@ -364,8 +388,9 @@ class _Context:
         if not p.support_contact or self.prep.plane is None or not p.model_stages or template.mesh is None:
             return T
         plane = oriented_plane(self.prep.plane)
-        contact = find_contact(support_patches(template), T, plane, max_gap_m=p.support_max_gap_m,
-                               max_tilt_deg=p.support_max_tilt_deg)
+        contact = find_contact(
+            support_patches(template), T, plane, max_gap_m=p.support_max_gap_m, max_tilt_deg=p.support_max_tilt_deg
+        )
         if contact is None:
             return T
         T_s = self.model_stages(seat(T, contact, plane), p.support_stages, support_normal=plane[:3])
@@ -374,15 +399,15 @@ class _Context:
         from .icp import scene_to_model_cost_rise
 
         surf = self.surface
-        rise = scene_to_model_cost_rise(self.model_target(T), surf, T, T_s,
-                                        kernel_m=p.model_stages[-1][0])
+        rise = scene_to_model_cost_rise(self.model_target(T), surf, T, T_s, kernel_m=p.model_stages[-1][0])
         if not rise <= p.support_max_cost_rise:
             return T
         self.support_normal = plane[:3]
         return T_s
 
-    def model_stages(self, T: Transform, stages, max_points: int | None = None,
-                     support_normal: np.ndarray | None = None) -> Transform:
+    def model_stages(
+        self, T: Transform, stages, max_points: int | None = None, support_normal: np.ndarray | None = None
+    ) -> Transform:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
         the last stage (more points average the sensor's depth steps down: from the true pose, 7 of 25 benchmark
@@ -395,9 +420,15 @@ class _Context:
             pts = self.model_target(T, self.params.model_final_points if last else max_points)
             if len(pts) < 10:
                 break
-            out = scene_to_model_icp(pts, surf, T,
-                                     max_corr_m=corr, kernel_m=corr, max_iterations=iters,
-                                     support_normal=self.support_normal if support_normal is None else support_normal)
+            out = scene_to_model_icp(
+                pts,
+                surf,
+                T,
+                max_corr_m=corr,
+                kernel_m=corr,
+                max_iterations=iters,
+                support_normal=self.support_normal if support_normal is None else support_normal,
+            )
             self.iterations += out.iterations
             T = out.T_cam_obj
         return T
@@ -418,9 +449,15 @@ class _Context:
 
             # candidates paired within twice the kernel: the coarse grid's sample (the one nearest to its 6 mm
             # cell's centre) can lie farther than the nearest
-            pts = informative_subset(self._near(cloud, T, 0.02), surf, T, p.exact_points,
-                                     max_dist_m=2 * p.model_stages[-1][0], support_normal=self.support_normal,
-                                     share=p.exact_leverage_share)
+            pts = informative_subset(
+                self._near(cloud, T, 0.02),
+                surf,
+                T,
+                p.exact_points,
+                max_dist_m=2 * p.model_stages[-1][0],
+                support_normal=self.support_normal,
+                share=p.exact_leverage_share,
+            )
         else:
             pts = self._thinned_near(cloud, T, p.exact_points)
         if len(pts) < 10:
@@ -431,10 +468,19 @@ class _Context:
             from datasets.synthetic import KinectNoise
 
             quant = KinectNoise()
-        out = scene_to_model_icp(pts, surf, T, max_corr_m=kernel, kernel_m=kernel,
-                                 max_iterations=p.exact_iters, closest=surf.closest,
-                                 closest_occlusion=p.exact_occlusion, quantization=quant,
-                                 focal_px=self.intrinsics.fx, support_normal=self.support_normal)
+        out = scene_to_model_icp(
+            pts,
+            surf,
+            T,
+            max_corr_m=kernel,
+            kernel_m=kernel,
+            max_iterations=p.exact_iters,
+            closest=surf.closest,
+            closest_occlusion=p.exact_occlusion,
+            quantization=quant,
+            focal_px=self.intrinsics.fx,
+            support_normal=self.support_normal,
+        )
         self.iterations += out.iterations
         return out.T_cam_obj
 
@@ -445,8 +491,9 @@ class _Context:
 
         surf = self.surface
         kernel = self.params.model_stages[-1][0] if self.params.model_stages else self.params.inlier_m
-        return scene_to_model_pose_sd(self.model_target(T), surf, T, kernel_m=kernel,
-                                      support_normal=self.support_normal)
+        return scene_to_model_pose_sd(
+            self.model_target(T), surf, T, kernel_m=kernel, support_normal=self.support_normal
+        )
 
     def refine(self, T: Transform, model: bool = True) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
@@ -524,10 +571,16 @@ def snap(
         raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
 
     prep = prepare_scene(
-        pts, hint, template_radius_m=template.radius_m, template_extents_m=template.extents_m, crop_margin_m=params.crop_margin_m, voxel_m=params.voxel_m,
+        pts,
+        hint,
+        template_radius_m=template.radius_m,
+        template_extents_m=template.extents_m,
+        crop_margin_m=params.crop_margin_m,
+        voxel_m=params.voxel_m,
         remove_plane=params.remove_plane and bool(template.params.get("remove_plane", True)),
         plane_distance_m=params.plane_distance_m,
-        min_crop_points=params.min_crop_points, seed=seed,
+        min_crop_points=params.min_crop_points,
+        seed=seed,
     )
     ctx = _Context(prep, _renderer(template, K, params.coarse_points), K, params)
     rng = np.random.default_rng(seed)
@@ -545,8 +598,13 @@ def snap(
 
         src = template.sample_points(params.baseline_points, rng)
         out = kiss_register(
-            src, prep.points, hint, voxel_m=params.voxel_m, max_corr_m=params.kiss_max_corr_m,
-            kernel_m=params.kiss_max_corr_m / 3.0, max_iterations=params.kiss_iterations,
+            src,
+            prep.points,
+            hint,
+            voxel_m=params.voxel_m,
+            max_corr_m=params.kiss_max_corr_m,
+            kernel_m=params.kiss_max_corr_m / 3.0,
+            max_iterations=params.kiss_iterations,
         )
         T, ctx.iterations = out.T_cam_obj, out.iterations
     else:
@@ -565,10 +623,21 @@ def snap(
     model = trust or load_trust_model()
     conf = model.confidence(f)
     return AlignmentResult(
-        T_cam_obj=T, fitness=f.fitness, inlier_rmse=f.inlier_rmse, iterations=ctx.iterations,
-        time_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, trusted=bool(conf >= model.threshold), confidence=conf, method=method,
-        template=template.name, features=f.to_dict(), n_crop_points=len(prep.crop), hypotheses=n_hyp,
-        fallback_used=fallback, seated=ctx.support_normal is not None,
+        T_cam_obj=T,
+        fitness=f.fitness,
+        inlier_rmse=f.inlier_rmse,
+        iterations=ctx.iterations,
+        time_s=time.perf_counter() - t0,
+        cpu_s=time.process_time() - c0,
+        trusted=bool(conf >= model.threshold),
+        confidence=conf,
+        method=method,
+        template=template.name,
+        features=f.to_dict(),
+        n_crop_points=len(prep.crop),
+        hypotheses=n_hyp,
+        fallback_used=fallback,
+        seated=ctx.support_normal is not None,
     )
 
 
@@ -666,9 +735,14 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         fallback = True
         v = ctx.view(hint)
         if len(v.points_obj) >= 20:
-            T_g = fpfh_ransac(v.points_obj, v.normals_obj, ctx.prep.points,
-                              estimate_normals(ctx.prep.points, radius_m=3.0 * p.voxel_m),
-                              voxel_m=p.voxel_m, seed=seed)
+            T_g = fpfh_ransac(
+                v.points_obj,
+                v.normals_obj,
+                ctx.prep.points,
+                estimate_normals(ctx.prep.points, radius_m=3.0 * p.voxel_m),
+                voxel_m=p.voxel_m,
+                seed=seed,
+            )
             if T_g is not None:
                 n_hyp += 1
                 T = ctx.refine(T_g)
@@ -703,7 +777,12 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
 
 
 def translation_peaks(
-    ctx: _Context, T: Transform, *, n_peaks: int, cell_m: float = 0.02, max_shift_m: float | None = None,
+    ctx: _Context,
+    T: Transform,
+    *,
+    n_peaks: int,
+    cell_m: float = 0.02,
+    max_shift_m: float | None = None,
     with_scores: bool = False,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
@@ -733,14 +812,14 @@ def translation_peaks(
     # else by FFT of that block, whose own size (the shifts plus the kernel) keeps every shift from wrapping
     ks = mi.max(axis=0) + 1
     e = np.minimum(b + ks - 1, shape)  # the grid cells any shift of the box can reach
-    blk = grid[a[0]:e[0], a[1]:e[1], a[2]:e[2]]
+    blk = grid[a[0] : e[0], a[1] : e[1], a[2] : e[2]]
     if int(np.prod(b - a)) * len(occ) <= 4_000_000:
         gp = np.zeros(tuple(int(x) for x in b - a + ks - 1), dtype=np.float32)
         gp[: blk.shape[0], : blk.shape[1], : blk.shape[2]] = blk
         sub = np.zeros(tuple(int(x) for x in b - a), dtype=np.float32)
         n0, n1, n2 = sub.shape
         for j0, j1, j2 in occ:
-            sub += gp[j0:j0 + n0, j1:j1 + n1, j2:j2 + n2]
+            sub += gp[j0 : j0 + n0, j1 : j1 + n1, j2 : j2 + n2]
     else:
         from scipy import fft as sfft
 

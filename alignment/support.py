@@ -84,8 +84,14 @@ def support_patches(template: Template) -> tuple[Patch, ...]:
         n = (np.asarray(hull.face_normals)[g] * a[:, None]).sum(axis=0)
         if a.sum() <= 0 or np.linalg.norm(n) < 1e-12:
             continue
-        out.append(Patch(n / np.linalg.norm(n), (tri_c[g] * a[:, None]).sum(axis=0) / a.sum(),
-                         verts[np.unique(faces[g])], float(a.sum())))
+        out.append(
+            Patch(
+                n / np.linalg.norm(n),
+                (tri_c[g] * a[:, None]).sum(axis=0) / a.sum(),
+                verts[np.unique(faces[g])],
+                float(a.sum()),
+            )
+        )
     out.sort(key=lambda p: -p.area_m2)
     if len(_CACHE) > 32:
         _CACHE.clear()
@@ -101,8 +107,15 @@ def oriented_plane(plane: np.ndarray) -> np.ndarray:
     return -p if p[3] < 0 else p
 
 
-def find_contact(patches: tuple[Patch, ...], T_cam_obj: Transform, plane: np.ndarray, *, max_gap_m: float,
-                 max_tilt_deg: float, min_area_m2: float = 1e-4) -> Contact | None:
+def find_contact(
+    patches: tuple[Patch, ...],
+    T_cam_obj: Transform,
+    plane: np.ndarray,
+    *,
+    max_gap_m: float,
+    max_tilt_deg: float,
+    min_area_m2: float = 1e-4,
+) -> Contact | None:
     """The patch resting on ``plane`` (oriented, see :func:`oriented_plane`) at pose ``T_cam_obj``, or None: of
     at least ``min_area_m2``, it faces the plane within ``max_tilt_deg``, holds the template's lowest hull point (no other part of the
     template is nearer the plane or below it), and its mean height is within ``max_gap_m`` of the plane. Of

@@ -46,8 +46,15 @@ class NearestGrid:
     ``r`` larger than ``max_reach_m`` goes to the tree.
     """
 
-    def __init__(self, points: np.ndarray, tree: Any, *, cell_m: float = 0.002, reach_m: float = 0.012,
-                 max_cells: int = 40_000_000):
+    def __init__(
+        self,
+        points: np.ndarray,
+        tree: Any,
+        *,
+        cell_m: float = 0.002,
+        reach_m: float = 0.012,
+        max_cells: int = 40_000_000,
+    ):
         self.points = points
         self.tree = tree
         self.cell_m = float(cell_m)
@@ -154,11 +161,16 @@ class ClosestOnMesh:
             raise ValueError("ClosestOnMesh: no faces")
         self.n_faces = int(len(faces))
         self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                                  o3d.core.Tensor(np.asarray(faces, np.uint32)))
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+        )
 
-    def pairs(self, x: np.ndarray, max_dist_m: float, origin: np.ndarray | None = None,
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pairs(
+        self,
+        x: np.ndarray,
+        max_dist_m: float,
+        origin: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For (N, 3) points ``x``: (ok (N,) bool: a surface point within ``max_dist_m``, closest points (K, 3),
         unit normals (K, 3)) for the K points that have one, float64. ``origin`` (3,): the camera, same frame;
         a point that the triangles hide from it (its ray to the camera hits them within ``max_dist_m``) pairs
@@ -236,8 +248,9 @@ class OuterSurface:
 _CACHE: dict[int, tuple[Template, OuterSurface]] = {}
 
 
-def outer_surface(template: Template, *, spacing_m: float = 0.003, n_dirs: int = 6, max_points: int = 150_000,
-                  seed: int = 0) -> OuterSurface:
+def outer_surface(
+    template: Template, *, spacing_m: float = 0.003, n_dirs: int = 6, max_points: int = 150_000, seed: int = 0
+) -> OuterSurface:
     """The outer surface of ``template`` sampled about every ``spacing_m`` metres (at most ``max_points``).
 
     Deterministic for a given ``seed``; cached per template object (identity checked, so a recycled ``id`` does
@@ -303,8 +316,9 @@ def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, se
     P = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
     N = np.asarray(mesh.face_normals, dtype=np.float64)[face]
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
+    )
     outer = np.zeros(n, dtype=bool)
     # a face wound inward (an STL exported that way) has its normal pointing in: its samples escape on the
     # other side, so try both sides and keep the normal of the side that escapes (the outward one)
@@ -318,8 +332,10 @@ def _mesh_outer_surface(mesh, spacing_m: float, n_dirs: int, max_points: int, se
     if not outer.any():
         from .errors import TemplateError
 
-        raise TemplateError("template mesh has no outer surface: no sample point sees out of it (is it a closed "
-                            "surface with faces at all?)")
+        raise TemplateError(
+            "template mesh has no outer surface: no sample point sees out of it (is it a closed "
+            "surface with faces at all?)"
+        )
     outer_faces = np.unique(face[outer])
     P, N = P[outer], N[outer]
     closest = ClosestOnMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)[outer_faces])

@@ -40,21 +40,40 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from .errors import CalibrationError
 from .render import View
 
-__all__ = ["Features", "compute_features", "TrustModel", "BoostedTrustModel", "quadratic_terms", "load_trust_model", "CALIBRATION_PATH", "FEATURE_NAMES"]
+__all__ = [
+    "Features",
+    "compute_features",
+    "TrustModel",
+    "BoostedTrustModel",
+    "quadratic_terms",
+    "load_trust_model",
+    "CALIBRATION_PATH",
+    "FEATURE_NAMES",
+]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
 FEATURE_NAMES: tuple[str, ...] = (
-    "fitness", "rmse_rel", "free_space", "occluded", "missing", "consistent", "unexplained", "log_visible",
-    "log_drift", "degeneracy", "log_pose_sd",
+    "fitness",
+    "rmse_rel",
+    "free_space",
+    "occluded",
+    "missing",
+    "consistent",
+    "unexplained",
+    "log_visible",
+    "log_drift",
+    "degeneracy",
+    "log_pose_sd",
 )
 
 
@@ -172,8 +191,7 @@ def compute_features(
     ev = np.linalg.eigvalsh(nv.T @ nv / max(len(nv), 1))
     degeneracy = float(ev[0] / ev[-1]) if ev[-1] > 1e-12 else 0.0
     degeneracy = degeneracy if degeneracy >= 1e-9 else 0.0
-    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained, 0.0,
-                    degeneracy)
+    return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained, 0.0, degeneracy)
 
 
 def quadratic_terms(z: np.ndarray) -> np.ndarray:
@@ -207,8 +225,20 @@ class TrustModel:
     for the precision target on out-of-fold predictions of the calibration set, see :mod:`alignment.calibrate`).
     """
 
-    def __init__(self, weights, bias: float, mean, scale, threshold: float, meta: Mapping[str, Any] | None = None,
-                 *, expansion: str = "linear", mean2=None, scale2=None, gate: Mapping[str, Sequence] | None = None):
+    def __init__(
+        self,
+        weights,
+        bias: float,
+        mean,
+        scale,
+        threshold: float,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        expansion: str = "linear",
+        mean2=None,
+        scale2=None,
+        gate: Mapping[str, Sequence] | None = None,
+    ):
         self.weights = np.asarray(weights, dtype=np.float64)
         self.bias = float(bias)
         self.mean = np.asarray(mean, dtype=np.float64)
@@ -279,7 +309,7 @@ class TrustModel:
         return d
 
     @classmethod
-    def heuristic(cls) -> "TrustModel":
+    def heuristic(cls) -> TrustModel:
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
         w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0, -1.0])
         return TrustModel(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
@@ -310,8 +340,15 @@ class BoostedTrustModel(TrustModel):
     ``trees`` : list of dicts of equal-length node arrays, node 0 the root; ``baseline`` : the initial log-odds;
     ``threshold``, ``meta``, ``gate`` as for :class:`TrustModel`."""
 
-    def __init__(self, trees: Sequence[Mapping[str, Sequence]], baseline: float, threshold: float,
-                 meta: Mapping[str, Any] | None = None, *, gate: Mapping[str, Sequence] | None = None):
+    def __init__(
+        self,
+        trees: Sequence[Mapping[str, Sequence]],
+        baseline: float,
+        threshold: float,
+        meta: Mapping[str, Any] | None = None,
+        *,
+        gate: Mapping[str, Sequence] | None = None,
+    ):
         self.baseline = float(baseline)
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
@@ -324,20 +361,27 @@ class BoostedTrustModel(TrustModel):
                 a = {
                     "feature": np.asarray(t["feature"], dtype=np.int64),
                     "threshold": np.asarray(t["threshold"], dtype=np.float64),
-                    "left": np.asarray(t["left"], dtype=np.int64), "right": np.asarray(t["right"], dtype=np.int64),
-                    "leaf": np.asarray(t["leaf"], dtype=bool), "nan_left": np.asarray(t["nan_left"], dtype=bool),
+                    "left": np.asarray(t["left"], dtype=np.int64),
+                    "right": np.asarray(t["right"], dtype=np.int64),
+                    "leaf": np.asarray(t["leaf"], dtype=bool),
+                    "nan_left": np.asarray(t["nan_left"], dtype=bool),
                     "value": np.asarray(t["value"], dtype=np.float64),
                 }
             except (KeyError, TypeError, ValueError) as e:
                 raise CalibrationError(f"trust model tree {i}: needs node arrays {TREE_FIELDS} ({e})") from None
             n = len(a["value"])
             inner = ~a["leaf"]
-            if (n == 0 or any(v.shape != (n,) for v in a.values())
-                    or np.any((a["feature"][inner] < 0) | (a["feature"][inner] >= k))
-                    or np.any((a["left"][inner] <= np.flatnonzero(inner)) | (a["left"][inner] >= n))
-                    or np.any((a["right"][inner] <= np.flatnonzero(inner)) | (a["right"][inner] >= n))):
-                raise CalibrationError(f"trust model tree {i}: malformed node arrays (sizes, feature indices "
-                                       f"below {k}, children after their parent)")
+            if (
+                n == 0
+                or any(v.shape != (n,) for v in a.values())
+                or np.any((a["feature"][inner] < 0) | (a["feature"][inner] >= k))
+                or np.any((a["left"][inner] <= np.flatnonzero(inner)) | (a["left"][inner] >= n))
+                or np.any((a["right"][inner] <= np.flatnonzero(inner)) | (a["right"][inner] >= n))
+            ):
+                raise CalibrationError(
+                    f"trust model tree {i}: malformed node arrays (sizes, feature indices "
+                    f"below {k}, children after their parent)"
+                )
             self.trees.append(a)
         if not self.trees:
             raise CalibrationError("boosted trust model has no trees")
@@ -409,9 +453,18 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
             return BoostedTrustModel(d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"))
         if kind != "logistic":
             raise CalibrationError(f"unknown trust model kind {kind!r} (boosted or logistic)")
-        return TrustModel(d["weights"], d["bias"], d["mean"], d["scale"], d["threshold"], d.get("meta"),
-                          expansion=d.get("expansion", "linear"), mean2=d.get("mean2"), scale2=d.get("scale2"),
-                          gate=d.get("gate"))
+        return TrustModel(
+            d["weights"],
+            d["bias"],
+            d["mean"],
+            d["scale"],
+            d["threshold"],
+            d.get("meta"),
+            expansion=d.get("expansion", "linear"),
+            mean2=d.get("mean2"),
+            scale2=d.get("scale2"),
+            gate=d.get("gate"),
+        )
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None
     except CalibrationError as e:  # the model's own checks: name the file

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import functools
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +50,16 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 # sensor_msgs/PointField datatypes.
-_PF_TYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32, 6: np.uint32, 7: np.float32, 8: np.float64}
+_PF_TYPES = {
+    1: np.int8,
+    2: np.uint8,
+    3: np.int16,
+    4: np.uint16,
+    5: np.int32,
+    6: np.uint32,
+    7: np.float32,
+    8: np.float64,
+}
 
 
 @dataclass(frozen=True)
@@ -328,10 +338,21 @@ def read_joint_states(
 
 # ------------------------------------------------------------------------------------------------ Image
 _IMG = {
-    "mono8": (np.uint8, 1), "8UC1": (np.uint8, 1), "mono16": (np.uint16, 1), "16UC1": (np.uint16, 1),
-    "16SC1": (np.int16, 1), "32FC1": (np.float32, 1), "64FC1": (np.float64, 1), "8UC3": (np.uint8, 3),
-    "rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "rgba8": (np.uint8, 4), "bgra8": (np.uint8, 4),
-    "rgb16": (np.uint16, 3), "bgr16": (np.uint16, 3), "8UC4": (np.uint8, 4),
+    "mono8": (np.uint8, 1),
+    "8UC1": (np.uint8, 1),
+    "mono16": (np.uint16, 1),
+    "16UC1": (np.uint16, 1),
+    "16SC1": (np.int16, 1),
+    "32FC1": (np.float32, 1),
+    "64FC1": (np.float64, 1),
+    "8UC3": (np.uint8, 3),
+    "rgb8": (np.uint8, 3),
+    "bgr8": (np.uint8, 3),
+    "rgba8": (np.uint8, 4),
+    "bgra8": (np.uint8, 4),
+    "rgb16": (np.uint16, 3),
+    "bgr16": (np.uint16, 3),
+    "8UC4": (np.uint8, 4),
 }
 
 
@@ -348,7 +369,11 @@ def image_to_array(msg: Any, *, source: str) -> np.ndarray:
     data = np.asarray(msg.data, dtype=np.uint8)
     if h and (step < row or data.size < (h - 1) * step + row):
         raise CorruptFileError(f"{source}: image data truncated ({h}x{w} {enc}, step {step}, {data.size} bytes)")
-    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row), strides=(step, 1)).copy() if h else np.zeros((0, row), np.uint8)
+    rows = (
+        np.lib.stride_tricks.as_strided(data, shape=(h, row), strides=(step, 1)).copy()
+        if h
+        else np.zeros((0, row), np.uint8)
+    )
     img = rows.reshape(-1).view(dt).astype(dt.newbyteorder("=")).reshape((h, w, ch) if ch > 1 else (h, w))
     if enc.startswith("bgr"):
         img = img[..., [2, 1, 0, 3][:ch]]

@@ -102,7 +102,9 @@ def load_baxter_file(
         raise CorruptFileError(f"{p}: empty file")
     names = [h.strip() for h in header[1:]]
     if len(names) != len(BAXTER_CHANNELS):
-        raise CorruptFileError(f"{p}: expected a time column and {len(BAXTER_CHANNELS)} channels, got {len(header)} columns")
+        raise CorruptFileError(
+            f"{p}: expected a time column and {len(BAXTER_CHANNELS)} channels, got {len(header)} columns"
+        )
     try:
         data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
     except ValueError as e:

@@ -18,8 +18,8 @@ import tempfile
 import time
 import traceback
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -123,12 +123,19 @@ def _bag_bytes(path: Path, kind: str, cloud: Cloud) -> tuple[bytes, str]:
     c = cloud.rgb.astype(np.uint32)
     rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
     pc2 = T["sensor_msgs/msg/PointCloud2"](
-        header=header, height=1, width=len(cloud),
+        header=header,
+        height=1,
+        width=len(cloud),
         fields=[PF(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate(("x", "y", "z", "rgb"))],
-        is_bigendian=False, point_step=16, row_step=16 * len(cloud), data=np.frombuffer(rec.tobytes(), np.uint8),
-        is_dense=True)
-    js = T["sensor_msgs/msg/JointState"](header=header, name=["a", "b"], position=np.array([0.1, 0.2]),
-                                         velocity=np.zeros(0), effort=np.zeros(0))
+        is_bigendian=False,
+        point_step=16,
+        row_step=16 * len(cloud),
+        data=np.frombuffer(rec.tobytes(), np.uint8),
+        is_dense=True,
+    )
+    js = T["sensor_msgs/msg/JointState"](
+        header=header, name=["a", "b"], position=np.array([0.1, 0.2]), velocity=np.zeros(0), effort=np.zeros(0)
+    )
     if kind == "ros1":
         w, ser, target = Writer1(path.with_suffix(".bag")), ts.serialize_ros1, path.with_suffix(".bag")
     else:
@@ -175,23 +182,37 @@ def run_reader_benchmark(
             back = load_cloud(p)
             err = float(np.abs(back.points - big.points).max())
             kept = sorted(k for k in big.fields if k in back.fields)
-            rows.append({
-                "format": label, "points": n_points, "write_s": t_write, "read_s": t_read,
-                "read_mpts_per_s": n_points / t_read / 1e6, "size_mb": p.stat().st_size / 1e6,
-                "bytes_per_point": p.stat().st_size / n_points, "max_coord_error_m": err,
-                "fields_kept": kept,
-            })
+            rows.append(
+                {
+                    "format": label,
+                    "points": n_points,
+                    "write_s": t_write,
+                    "read_s": t_read,
+                    "read_mpts_per_s": n_points / t_read / 1e6,
+                    "size_mb": p.stat().st_size / 1e6,
+                    "bytes_per_point": p.stat().st_size / n_points,
+                    "max_coord_error_m": err,
+                    "fields_kept": kept,
+                }
+            )
             step(f"speed {label}")
             small_path = save_cloud(d / f"s_{fname}", small, encoding=enc)
-            fuzz[label] = fuzz_file(small_path.read_bytes(), f"{label.replace(' ', '_')}{Path(fname).suffix}",
-                                    lambda q: load_cloud(q, allow_empty=True), fuzz_cases, rng, d)
+            fuzz[label] = fuzz_file(
+                small_path.read_bytes(),
+                f"{label.replace(' ', '_')}{Path(fname).suffix}",
+                lambda q: load_cloud(q, allow_empty=True),
+                fuzz_cases,
+                rng,
+                d,
+            )
             step(f"fuzz {label}")
         for kind in ("ros1", "ros2_mcap", "ros2_sqlite3"):
             blob, suffix = _bag_bytes(d / f"bag_{kind}", kind, small)
             fuzz[f"bag {kind}"] = fuzz_file(blob, f"bag_{kind}{suffix}", _read_bag_fully, fuzz_cases, rng, d)
             step(f"fuzz bag {kind}")
-        traj = Trajectory(np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)),
-                          "success", {"seed": seed})
+        traj = Trajectory(
+            np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)), "success", {"seed": seed}
+        )
         for suffix in (".npz", ".csv"):
             blob = save_trajectory(d / f"t{suffix}", traj).read_bytes()
             fuzz[f"trajectory {suffix[1:]}"] = fuzz_file(blob, f"t{suffix}", load_trajectory, fuzz_cases, rng, d)
@@ -242,4 +263,5 @@ def plot_reader_benchmark(result: dict, path: str | Path) -> Path:
     ax2.legend(loc="lower right")
     fig.tight_layout()
     from datasets.figures import save_figure
+
     return save_figure(fig, path, dpi=110)

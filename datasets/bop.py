@@ -67,7 +67,9 @@ def read_bop_camera(path: str | os.PathLike) -> tuple[Intrinsics, float]:
     p = Path(path)
     d = _load_json(p)
     try:
-        K = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+        K = Intrinsics(
+            float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"])
+        )
         return K, float(d.get("depth_scale", 1.0))
     except (KeyError, TypeError, ValueError) as e:
         raise CorruptFileError(f"{p}: BOP camera file lacks or has a bad value for {e}") from None
@@ -115,7 +117,11 @@ def load_bop_frame(scene_dir: str | os.PathLike, im_id: int, *, with_rgb: bool =
     gt_path = sd / "scene_gt.json"
     if gt_path.is_file():
         gt = _load_json(gt_path).get(str(int(im_id)), [])
-        info = _load_json(sd / "scene_gt_info.json").get(str(int(im_id)), []) if (sd / "scene_gt_info.json").is_file() else []
+        info = (
+            _load_json(sd / "scene_gt_info.json").get(str(int(im_id)), [])
+            if (sd / "scene_gt_info.json").is_file()
+            else []
+        )
         for i, g in enumerate(gt):
             where = f"{gt_path}: image {im_id} entry {i}"
             try:

@@ -18,7 +18,7 @@ class SyntheticConfig(BaseModel):
     noise: bool = Field(True, description="Apply the Kinect-like depth noise model.")
 
     @model_validator(mode="after")
-    def _ordered(self) -> "SyntheticConfig":
+    def _ordered(self) -> SyntheticConfig:
         if self.distance_min_m > self.distance_max_m:
             raise ValueError(f"distance_min_m ({self.distance_min_m}) > distance_max_m ({self.distance_max_m})")
         return self

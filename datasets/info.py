@@ -49,9 +49,20 @@ def cloud_info(
         topics = list_topics(p)
         out["topics"] = [t.to_dict() for t in topics]
         if not any(t.msgtype == "sensor_msgs/msg/PointCloud2" for t in topics) and topic is None:
-            out.update(format="rosbag", points=None, finite_points=None, nonfinite_dropped=None, fields=[],
-                       field_types=[], bounds_min=None, bounds_max=None, organized_shape=None, frame=None,
-                       details={}, topic=None)
+            out.update(
+                format="rosbag",
+                points=None,
+                finite_points=None,
+                nonfinite_dropped=None,
+                fields=[],
+                field_types=[],
+                bounds_min=None,
+                bounds_max=None,
+                organized_shape=None,
+                frame=None,
+                details={},
+                topic=None,
+            )
             return out
     try:
         adapter, raw = read_raw_cloud(
@@ -110,13 +121,25 @@ def _trajectory_info(p: Path) -> dict[str, Any]:
     tr = load_trajectory(p)
     dt = np.diff(tr.t)
     return {
-        "path": str(p), "format": "trajectory", "points": None, "finite_points": None, "nonfinite_dropped": None,
-        "fields": [], "field_types": [], "bounds_min": None, "bounds_max": None, "organized_shape": None,
-        "frame": None, "details": {"encoding": p.suffix.lower().lstrip(".")},
+        "path": str(p),
+        "format": "trajectory",
+        "points": None,
+        "finite_points": None,
+        "nonfinite_dropped": None,
+        "fields": [],
+        "field_types": [],
+        "bounds_min": None,
+        "bounds_max": None,
+        "organized_shape": None,
+        "frame": None,
+        "details": {"encoding": p.suffix.lower().lstrip(".")},
         "trajectory": {
-            "samples": len(tr), "joint_names": list(tr.joint_names), "duration_s": tr.duration,
+            "samples": len(tr),
+            "joint_names": list(tr.joint_names),
+            "duration_s": tr.duration,
             "rate_hz": float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else None,
-            "label": tr.label, "meta": tr.meta,
+            "label": tr.label,
+            "meta": tr.meta,
             "q_min": tr.q.min(axis=0).tolist() if len(tr) else None,
             "q_max": tr.q.max(axis=0).tolist() if len(tr) else None,
         },

@@ -10,8 +10,9 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -86,9 +87,18 @@ def load_hiro(
             names = [f"{ch}.{c}" for ch in channels for c in HIRO_CHANNELS[ch][1]]
             validate_trajectory_arrays(str(trial), t0, q, names)
             state_file = trial / "R_State.dat"
-            states = np.loadtxt(state_file, ndmin=1).tolist() if state_file.is_file() and state_file.stat().st_size else []
-            meta = {"dataset": "hiro_snap_assembly", "robot": "hiro", "task": "snap_assembly", "trial": trial.name,
-                    "folder": folder, "state_times_s": [float(s) for s in np.atleast_1d(states)], "rate_hz": 200.0}
+            states = (
+                np.loadtxt(state_file, ndmin=1).tolist() if state_file.is_file() and state_file.stat().st_size else []
+            )
+            meta = {
+                "dataset": "hiro_snap_assembly",
+                "robot": "hiro",
+                "task": "snap_assembly",
+                "trial": trial.name,
+                "folder": folder,
+                "state_times_s": [float(s) for s in np.atleast_1d(states)],
+                "rate_hz": 200.0,
+            }
             out.append(Trajectory(t0 - t0[0], q, tuple(names), folder, meta))
     return out
 
@@ -123,8 +133,13 @@ def load_uci_failures(root: str | os.PathLike, lp: int) -> list[Trajectory]:
             raise CorruptFileError(f"{p}: instance at line {start_line} has {len(rows)} samples, expected 15")
         q = np.asarray(rows, dtype=np.float64)
         t = np.arange(15) * UCI_DT_S
-        meta = {"dataset": "uci_robot_execution_failures", "lp": lp, "task": UCI_TASKS[lp], "class": label,
-                "line": start_line}
+        meta = {
+            "dataset": "uci_robot_execution_failures",
+            "lp": lp,
+            "task": UCI_TASKS[lp],
+            "class": label,
+            "line": start_line,
+        }
         out.append(Trajectory(t, q, UCI_CHANNELS, "success" if label in ("normal", "ok") else "failure", meta))
 
     for i, line in enumerate(p.read_text().splitlines(), 1):

@@ -70,9 +70,7 @@ class CloudFormat:
         """Whether this adapter recognises ``path`` beyond its suffix (folders, special layouts)."""
         return False
 
-    def read(
-        self, path: Path, *, topic: str | None = None, index: int = 0, max_points: int | None = None
-    ) -> RawCloud:
+    def read(self, path: Path, *, topic: str | None = None, index: int = 0, max_points: int | None = None) -> RawCloud:
         raise NotImplementedError
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:

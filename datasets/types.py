@@ -6,8 +6,9 @@ Arrays are plain numpy in metres / radians / seconds, with explicit frames (see 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +37,7 @@ class Intrinsics:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Intrinsics":
+    def from_dict(cls, d: Mapping[str, Any]) -> Intrinsics:
         return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
 
 
@@ -95,7 +96,7 @@ class Cloud:
             raise EmptyCloudError(f"{self.source or 'cloud'}: cloud is empty")
         return self.points.min(axis=0), self.points.max(axis=0)
 
-    def transformed(self, T_new_frame: Transform, new_frame: str) -> "Cloud":
+    def transformed(self, T_new_frame: Transform, new_frame: str) -> Cloud:
         """The same cloud expressed in ``new_frame`` (``T_new_frame`` maps this frame into it)."""
         fields = dict(self.fields)
         # Normals are directions: rotate them with the points so they stay consistent.
@@ -114,7 +115,7 @@ class Cloud:
             self.organized_index,
         )
 
-    def select(self, mask_or_index) -> "Cloud":
+    def select(self, mask_or_index) -> Cloud:
         idx = np.asarray(mask_or_index)
         return Cloud(
             self.points[idx],
@@ -139,7 +140,7 @@ class Cloud:
             return None
         return np.stack([np.asarray(self.fields[k], dtype=np.float64).reshape(-1) for k in names], axis=1)
 
-    def require_nonempty(self) -> "Cloud":
+    def require_nonempty(self) -> Cloud:
         if len(self.points) == 0:
             raise EmptyCloudError(f"{self.source or 'cloud'}: cloud has no finite points")
         return self

@@ -18,7 +18,9 @@ for case in report.cases:
     print(f"\n{case.name}: {case.outcome} after {len(case.attempts)} attempt(s)")
     for a in case.attempts:
         exe = a.execution
-        line = f"  #{a.index} {a.outcome:15s} hint off {a.hint_error['et_cm']:.1f} cm / {a.hint_error['eq_deg']:.1f} deg"
+        line = (
+            f"  #{a.index} {a.outcome:15s} hint off {a.hint_error['et_cm']:.1f} cm / {a.hint_error['eq_deg']:.1f} deg"
+        )
         if a.snap_error:
             line += f", snap off the true valve {a.snap_error['et_cm']:.2f} cm / {a.snap_error['eq_deg']:.2f} deg"
         if exe is not None:

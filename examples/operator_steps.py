@@ -24,5 +24,7 @@ plan = session.make_plan()  # refuses an untrusted snap
 print("plan:", [(s.name, round(float(s.t[-1] - s.t[0]), 2)) for s in plan.segments])
 
 execution = session.confirm()  # nothing runs before this call
-print(f"executed: physics says {execution.label}, monitor says {execution.verdict['status']}, "
-      f"nearest library matches {execution.verdict['nearest'][:3]}")
+print(
+    f"executed: physics says {execution.label}, monitor says {execution.verdict['status']}, "
+    f"nearest library matches {execution.verdict['nearest'][:3]}"
+)

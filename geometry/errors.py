@@ -7,9 +7,9 @@ places in ugm where cm and degrees appear; everything else is metres and radians
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Iterable, Sequence
 
 import numpy as np
 

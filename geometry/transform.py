@@ -6,8 +6,8 @@ so ``T_world_obj = T_world_cam @ T_cam_obj``. Quaternions are ``(x, y, z, w)`` a
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -70,11 +70,11 @@ class Transform:
 
     # ---------------------------------------------------------------- constructors
     @classmethod
-    def identity(cls) -> "Transform":
+    def identity(cls) -> Transform:
         return cls()
 
     @classmethod
-    def from_matrix(cls, M, *, tol: float = ROTATION_TOL) -> "Transform":
+    def from_matrix(cls, M, *, tol: float = ROTATION_TOL) -> Transform:
         """From a 4x4 homogeneous matrix; rejects NaN, a bad bottom row and non-rigid blocks."""
         M = np.asarray(M, dtype=float)
         if M.shape != (4, 4):
@@ -93,7 +93,7 @@ class Transform:
         return cls(_orthonormalize(R), M[:3, 3])
 
     @classmethod
-    def from_quat(cls, quat_xyzw, translation=(0.0, 0.0, 0.0), *, tol: float = ROTATION_TOL) -> "Transform":
+    def from_quat(cls, quat_xyzw, translation=(0.0, 0.0, 0.0), *, tol: float = ROTATION_TOL) -> Transform:
         """From a unit quaternion ``(x, y, z, w)``; rejects NaN and non-unit norm beyond ``tol``."""
         q = np.asarray(quat_xyzw, dtype=float)
         if q.shape != (4,):
@@ -106,24 +106,24 @@ class Transform:
         return cls(Rotation.from_quat(q / n).as_matrix(), translation)
 
     @classmethod
-    def from_rotvec(cls, rotvec, translation=(0.0, 0.0, 0.0)) -> "Transform":
+    def from_rotvec(cls, rotvec, translation=(0.0, 0.0, 0.0)) -> Transform:
         """From an axis-angle vector (radians) and a translation (metres)."""
         return cls(Rotation.from_rotvec(_as_vec3(rotvec, "rotvec")).as_matrix(), translation)
 
     @classmethod
-    def from_euler(cls, seq: str, angles, translation=(0.0, 0.0, 0.0), *, degrees: bool = False) -> "Transform":
+    def from_euler(cls, seq: str, angles, translation=(0.0, 0.0, 0.0), *, degrees: bool = False) -> Transform:
         return cls(Rotation.from_euler(seq, angles, degrees=degrees).as_matrix(), translation)
 
     @classmethod
-    def from_translation(cls, translation) -> "Transform":
+    def from_translation(cls, translation) -> Transform:
         return cls(np.eye(3), translation)
 
     @classmethod
-    def from_rotation(cls, rotation: Rotation, translation=(0.0, 0.0, 0.0)) -> "Transform":
+    def from_rotation(cls, rotation: Rotation, translation=(0.0, 0.0, 0.0)) -> Transform:
         return cls(rotation.as_matrix(), translation)
 
     @classmethod
-    def random(cls, rng: np.random.Generator, *, max_translation: float = 1.0) -> "Transform":
+    def random(cls, rng: np.random.Generator, *, max_translation: float = 1.0) -> Transform:
         """A uniformly random rotation and a translation uniform in the cube ±``max_translation``."""
         R = Rotation.random(random_state=rng).as_matrix()
         return cls(R, rng.uniform(-max_translation, max_translation, 3))
@@ -160,7 +160,7 @@ class Transform:
         return float(np.linalg.norm(self.rotvec))
 
     # ---------------------------------------------------------------- algebra
-    def inverse(self) -> "Transform":
+    def inverse(self) -> Transform:
         Rt = self.rotation.T
         return Transform(Rt, -Rt @ self.translation)
 
@@ -187,11 +187,11 @@ class Transform:
             raise TransformError(f"vectors must have shape (N, 3) or (3,), got {v.shape}")
         return v @ self.rotation.T
 
-    def interpolate(self, other: "Transform", s: float) -> "Transform":
+    def interpolate(self, other: Transform, s: float) -> Transform:
         """Geodesic interpolation: slerp on rotation, linear on translation; ``s`` in [0, 1]."""
         return slerp(self, other, [s])[0]
 
-    def almost_equal(self, other: "Transform", *, atol_m: float = 1e-9, atol_rad: float = 1e-9) -> bool:
+    def almost_equal(self, other: Transform, *, atol_m: float = 1e-9, atol_rad: float = 1e-9) -> bool:
         d = self.inverse() @ other
         return bool(np.linalg.norm(d.translation) <= atol_m and d.angle <= atol_rad)
 
@@ -213,7 +213,9 @@ class Transform:
     def __eq__(self, other) -> bool:
         if not isinstance(other, Transform):
             return NotImplemented
-        return bool(np.array_equal(self.rotation, other.rotation) and np.array_equal(self.translation, other.translation))
+        return bool(
+            np.array_equal(self.rotation, other.rotation) and np.array_equal(self.translation, other.translation)
+        )
 
     def __hash__(self) -> int:
         return hash((self.rotation.tobytes(), self.translation.tobytes()))

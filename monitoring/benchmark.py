@@ -25,9 +25,10 @@ Definitions (as the seed counted them)
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -71,12 +72,23 @@ BAXTER_NOVELTY_GRID = (
     NoveltyFeatures((0, 1, 2, 3), (1,), 10, local=10),
     NoveltyFeatures((4, 5), (1,), 10, local=10),
 )
-BAXTER_SETTINGS = MonitorSettings(decimate=1, window=20, normalisation="zscore-global", n_neighbors=1,
-                                  log1p_channels=(0, 1, 2, 3, 4, 5),
-                                  online_rules=("channel-breakaway", "sample-novelty"), online_choose_rules=True,
-                                  online_persist=1, online_breakaway_budget=0.02, online_breakaway_margin=2.0,
-                                  online_breakaway_grid=BAXTER_BREAKAWAY_GRID, online_novelty_grid=BAXTER_NOVELTY_GRID,
-                                  online_novelty_budget=0.02, online_novelty_margin=1.2, online_choice_budget=0.02)
+BAXTER_SETTINGS = MonitorSettings(
+    decimate=1,
+    window=20,
+    normalisation="zscore-global",
+    n_neighbors=1,
+    log1p_channels=(0, 1, 2, 3, 4, 5),
+    online_rules=("channel-breakaway", "sample-novelty"),
+    online_choose_rules=True,
+    online_persist=1,
+    online_breakaway_budget=0.02,
+    online_breakaway_margin=2.0,
+    online_breakaway_grid=BAXTER_BREAKAWAY_GRID,
+    online_novelty_grid=BAXTER_NOVELTY_GRID,
+    online_novelty_budget=0.02,
+    online_novelty_margin=1.2,
+    online_choice_budget=0.02,
+)
 
 
 #: The delays after the event (seconds) at which ``online_detected_within_s`` counts the flagged failures.
@@ -95,17 +107,28 @@ def load_sim_set(library, robot: str, task: str) -> dict:
         if ev is None and r.label != "success":
             ev = float(r.meta.get("segment_times_s", {}).get("turn", [0, r.t[-1]])[1])
         events.append(ev)
-    return {"t": times, "q": series, "labels": labels, "events": events, "ids": ids,
-            "channels": recs[0].channel_names if recs else ()}
+    return {
+        "t": times,
+        "q": series,
+        "labels": labels,
+        "events": events,
+        "ids": ids,
+        "channels": recs[0].channel_names if recs else (),
+    }
 
 
 def load_baxter_set(root: str | Path, skill: int) -> dict:
     from datasets.baxter import load_baxter
 
     trs = load_baxter(root, skill)
-    return {"t": [tr.t for tr in trs], "q": [tr.q for tr in trs], "labels": [tr.label for tr in trs],
-            "events": [tr.meta.get("anomaly_time_s") if tr.label != "success" else None for tr in trs],
-            "ids": [tr.meta.get("file") for tr in trs], "channels": trs[0].joint_names if trs else ()}
+    return {
+        "t": [tr.t for tr in trs],
+        "q": [tr.q for tr in trs],
+        "labels": [tr.label for tr in trs],
+        "events": [tr.meta.get("anomaly_time_s") if tr.label != "success" else None for tr in trs],
+        "ids": [tr.meta.get("file") for tr in trs],
+        "channels": trs[0].joint_names if trs else (),
+    }
 
 
 def _nn_excluding(D: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -142,8 +165,9 @@ def _loo_predictions(D: np.ndarray, y: np.ndarray, s: MonitorSettings) -> tuple[
     return pred, flagged_unknown
 
 
-def _loo_predictions_refit(R: Sequence[np.ndarray], y: np.ndarray, s: MonitorSettings,
-                           prog: Callable[[str, int, int], None]) -> tuple[np.ndarray, np.ndarray]:
+def _loo_predictions_refit(
+    R: Sequence[np.ndarray], y: np.ndarray, s: MonitorSettings, prog: Callable[[str, int, int], None]
+) -> tuple[np.ndarray, np.ndarray]:
     """Leave-one-out labels where fold e normalises with a :class:`Normaliser` fitted on the executions other
     than e (as ``Monitor.fit(others)`` does), then as :func:`_loo_predictions` with that fold's distances."""
     M = len(R)
@@ -158,9 +182,16 @@ def _loo_predictions_refit(R: Sequence[np.ndarray], y: np.ndarray, s: MonitorSet
     return pred, unknown
 
 
-def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: MonitorSettings,
-                times: Sequence[np.ndarray], events: Sequence[float | None],
-                R: Sequence[np.ndarray] | None = None, chosen: list | None = None) -> list[int | None]:
+def _online_loo(
+    T: np.ndarray | None,
+    succ: np.ndarray,
+    lengths: np.ndarray,
+    s: MonitorSettings,
+    times: Sequence[np.ndarray],
+    events: Sequence[float | None],
+    R: Sequence[np.ndarray] | None = None,
+    chosen: list | None = None,
+) -> list[int | None]:
     """First flag index per execution (decimated samples), each against all the others, calibrated on the
     others only. T : (M, M, L) open-end costs, NaN past each query's length (None when no cost rule is active);
     R : the un-normalised representations (needed by the local rules -- channel break-away, sample novelty --
@@ -185,14 +216,24 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
             if loc.novelty is not None:
                 novel[e] = loc.novelty.hits(R[e])[: lengths[e]]
             if chosen is not None:
-                chosen.append((loc.label, loc.breakaway.features.label() if loc.breakaway is not None else None,
-                               loc.breakaway.factor if loc.breakaway is not None else None,
-                               loc.novelty.features.label() if loc.novelty is not None else None))
+                chosen.append(
+                    (
+                        loc.label,
+                        loc.breakaway.features.label() if loc.breakaway is not None else None,
+                        loc.breakaway.factor if loc.breakaway is not None else None,
+                        loc.novelty.features.label() if loc.novelty is not None else None,
+                    )
+                )
     if T is None:  # no cost rule: the local rules alone
         out = []
         for e in range(M):
-            cal = calibrate_online(np.full((1, 1), np.nan), persist=s.online_persist, rules=locs[e].rules,
-                                   breakaway=locs[e].breakaway, novelty=locs[e].novelty)
+            cal = calibrate_online(
+                np.full((1, 1), np.nan),
+                persist=s.online_persist,
+                rules=locs[e].rules,
+                breakaway=locs[e].breakaway,
+                novelty=locs[e].novelty,
+            )
             out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e], novel[e]))
         return out
     L = T.shape[2]
@@ -223,9 +264,17 @@ def _online_loo(T: np.ndarray | None, succ: np.ndarray, lengths: np.ndarray, s: 
         dS = np.where(a1[rows] == e, b2[rows], b1[rows])
         dS = np.where(past[rows], np.nan, dS)
         dS = np.where(np.isfinite(dS) | np.isnan(dS), dS, np.nan)
-        cal = calibrate_online(dS, quantile=s.online_quantile, margin=s.online_margin, persist=s.online_persist,
-                               vote_k=s.online_vote_k, vote_need=s.online_vote_need, rules=locs[e].rules,
-                               breakaway=locs[e].breakaway, novelty=locs[e].novelty)
+        cal = calibrate_online(
+            dS,
+            quantile=s.online_quantile,
+            margin=s.online_margin,
+            persist=s.online_persist,
+            vote_k=s.online_vote_k,
+            vote_need=s.online_vote_need,
+            rules=locs[e].rules,
+            breakaway=locs[e].breakaway,
+            novelty=locs[e].novelty,
+        )
         mine = b1[e, : lengths[e]]  # already excludes e itself
         out.append(first_flag(mine, cal, votes[e], breaks[e], novel[e]))
     return out
@@ -259,8 +308,12 @@ def run_monitor_bench(
         # the successes; a held-out execution moves it by about 1 / n), so that each fold's rule -- the
         # product's, on the executions other than the held-out one -- slices one set of distances.
         reps = [represent(q, settings) for q, ok in zip(data["q"], ~fail) if ok]
-        settings = replace(settings, online_novelty_grid=tuple(
-            f if f.scale is not None else f.with_scale(novelty_scale(f, reps)) for f in settings.online_novelty_grid))
+        settings = replace(
+            settings,
+            online_novelty_grid=tuple(
+                f if f.scale is not None else f.with_scale(novelty_scale(f, reps)) for f in settings.online_novelty_grid
+            ),
+        )
 
     # ---- the monitor on all executions (for timing, exclude the query's own row).
     mon = Monitor.fit(data["q"], y, settings=settings, ids=list(range(M)))
@@ -291,10 +344,11 @@ def run_monitor_bench(
         row[e] = np.inf
         order = np.lexsort((np.arange(M), row))[: settings.n_neighbors]
         got = [m.id for m in v.nearest]
-        match.append(got == order.tolist() and np.allclose([m.distance for m in v.nearest], row[order], rtol=1e-9,
-                                                            atol=1e-9))
+        match.append(
+            got == order.tolist() and np.allclose([m.distance for m in v.nearest], row[order], rtol=1e-9, atol=1e-9)
+        )
         prog("classify (pruned)", e + 1, M)
-    correct = (called_fail == fail)
+    correct = called_fail == fail
 
     # ---- baseline: 1-NN, raw series, window 20, z-normalised over the set.
     raw = [np.asarray(q, dtype=np.float64) for q in data["q"]]
@@ -380,7 +434,8 @@ def run_monitor_bench(
         "online_rules_chosen": _counts([c[0] for c in chosen]),
         "online_breakaway_chosen": _counts([c[1] for c in chosen if c[1] is not None]),
         "online_breakaway_factor": {"median": float(np.median([c[2] for c in chosen if c[2] is not None]))}
-        if any(c[2] is not None for c in chosen) else {},
+        if any(c[2] is not None for c in chosen)
+        else {},
         "online_novelty_chosen": _counts([c[3] for c in chosen if c[3] is not None]),
     }
     _plots(out, y, fail, called_fail, data, mon, pred, flag_times, settings)
@@ -407,8 +462,12 @@ def _plots(out: Path, y, fail, called_fail, data, mon: Monitor, pred, flag_times
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cm = np.array([[np.sum(~fail & ~called_fail), np.sum(~fail & called_fail)],
-                   [np.sum(fail & ~called_fail), np.sum(fail & called_fail)]])
+    cm = np.array(
+        [
+            [np.sum(~fail & ~called_fail), np.sum(~fail & called_fail)],
+            [np.sum(fail & ~called_fail), np.sum(fail & called_fail)],
+        ]
+    )
     fig, ax = plt.subplots(figsize=(4, 3.6))
     ax.imshow(cm, cmap="Blues")
     for (i, j), v in np.ndenumerate(cm):

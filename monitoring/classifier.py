@@ -9,14 +9,15 @@ normalised (see :mod:`monitoring.dtw`) and searched exactly with lower-bound pru
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 
 from .dtw import DTWIndex, Normalisation, Normaliser, check_series, resample
-from .errors import EmptyLibraryError, NotFittedMonitorError, SeriesError
+from .errors import NotFittedMonitorError, SeriesError
 
 __all__ = ["DTWKNNClassifier", "MonitorVerdict", "NearestMatch", "as_series_list"]
 
@@ -71,8 +72,7 @@ def _plain(v):
 
 
 def _is_series_list(X) -> bool:
-    return isinstance(X, (list, tuple)) and len(X) > 0 and all(
-        isinstance(x, np.ndarray) and x.ndim == 2 for x in X)
+    return isinstance(X, (list, tuple)) and len(X) > 0 and all(isinstance(x, np.ndarray) and x.ndim == 2 for x in X)
 
 
 def as_series_list(X, *, n_channels: int | None = None, what: str = "X") -> list[np.ndarray]:
@@ -151,15 +151,16 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         if nf is not None and not _is_series_list(X):
             shape = np.shape(np.asarray(X))
             if len(shape) == 2 and shape[1] != nf:
-                raise ValueError(f"X has {shape[1]} features, but {type(self).__name__} is expecting {nf} features "
-                                 "as input")
+                raise ValueError(
+                    f"X has {shape[1]} features, but {type(self).__name__} is expecting {nf} features as input"
+                )
         series = as_series_list(X, n_channels=getattr(self, "n_channels_", None), what=what)
         return [self.normaliser_(self._resample(s)) for s in series]
 
     def _resample(self, s: np.ndarray) -> np.ndarray:
         return s if self.length is None else resample(s, self.length)
 
-    def fit(self, X, y, ids: Sequence[Any] | None = None) -> "DTWKNNClassifier":
+    def fit(self, X, y, ids: Sequence[Any] | None = None) -> DTWKNNClassifier:
         if self.n_neighbors < 1:
             raise ValueError(f"n_neighbors must be >= 1, got {self.n_neighbors}")
         if self.weights not in ("uniform", "distance"):
@@ -253,8 +254,14 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         else:
             status = "ok" if label == self.success_label else "failed"
         nearest = tuple(NearestMatch(_plain(self.ids_[i]), _plain(self.y_[i]), float(d)) for d, i in zip(dist, idx))
-        return MonitorVerdict(status, _plain(label), tuple(float(p) for p in proba),
-                              tuple(_plain(c) for c in self.classes_), nearest, float(self.threshold_))
+        return MonitorVerdict(
+            status,
+            _plain(label),
+            tuple(float(p) for p in proba),
+            tuple(_plain(c) for c in self.classes_),
+            nearest,
+            float(self.threshold_),
+        )
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()

@@ -12,9 +12,11 @@ class BreakawayCandidateConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    terms: tuple[tuple[Literal["repr", "raw"], int], ...] = Field((("repr", 2),), min_length=1,
-                                                                   description="(space, lag in decimated samples) "
-                                                                   "pairs; space 'repr' (log1p where taken) or 'raw'.")
+    terms: tuple[tuple[Literal["repr", "raw"], int], ...] = Field(
+        (("repr", 2),),
+        min_length=1,
+        description="(space, lag in decimated samples) pairs; space 'repr' (log1p where taken) or 'raw'.",
+    )
     band: int = Field(10, ge=0, description="Envelope widened by this many decimated samples in time.")
 
 
@@ -24,12 +26,18 @@ class NoveltyCandidateConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     channels: tuple[int, ...] | None = Field(None, description="Representation channels used; all when omitted.")
-    lags: tuple[int, ...] = Field((1,), description="Changes x[i] - x[i - lag] stacked after the levels (decimated "
-                                  "samples, each >= 1).")
-    band: int = Field(10, ge=0, description="Success samples within this many decimated samples count as the same "
-                      "time.")
-    local: int | None = Field(None, ge=0, description="A limit per sample from the successes' distances within "
-                              "this many samples (omitted: one limit for the whole motion).")
+    lags: tuple[int, ...] = Field(
+        (1,), description="Changes x[i] - x[i - lag] stacked after the levels (decimated samples, each >= 1)."
+    )
+    band: int = Field(
+        10, ge=0, description="Success samples within this many decimated samples count as the same time."
+    )
+    local: int | None = Field(
+        None,
+        ge=0,
+        description="A limit per sample from the successes' distances within "
+        "this many samples (omitted: one limit for the whole motion).",
+    )
 
 
 class MonitorSettingsConfig(BaseModel):
@@ -48,33 +56,60 @@ class MonitorSettingsConfig(BaseModel):
     online_persist_samples: int = Field(2, ge=1)
     online_vote_k: int = Field(3, ge=1, description="Neighbours of the prefix that vote 'already failed'.")
     online_vote_need: int = Field(2, ge=1)
-    online_vote_lead_s: float = Field(0.0, ge=0.0, description="Count failure neighbours whose event is at most "
-                                      "this many seconds ahead (0: already happened).")
-    online_rules: tuple[OnlineRuleName, ...] = Field(("unlike-success", "failed-neighbours"), min_length=1,
-                                                     description="Active online flag rules.")
-    online_breakaway_lag: int = Field(2, ge=1, description="Channel break-away: change over this many decimated "
-                                      "samples.")
-    online_breakaway_band: int = Field(10, ge=0, description="Channel break-away: success envelope widened by this "
-                                       "many decimated samples in time.")
-    online_breakaway_budget: float = Field(0.01, ge=0.0, lt=1.0, description="Channel break-away: false-alarm "
-                                           "budget of the inner leave-one-out that sets the limit factor.")
-    online_breakaway_min_limit: float = Field(0.25, gt=0.0, description="Channel break-away: smallest limit, in "
-                                              "units of the successes' change standard deviation.")
-    online_breakaway_margin: float = Field(2.0, ge=1.0, description="Channel break-away: the library successes' "
-                                           "critical factors are multiplied by this before the budget is applied.")
-    online_breakaway_grid: tuple[BreakawayCandidateConfig, ...] = Field((), description="Channel break-away: "
-                                                                        "candidates chosen from by leave-one-out on "
-                                                                        "the library (empty: lag and band above).")
-    online_novelty_grid: tuple[NoveltyCandidateConfig, ...] = Field((), description="Sample novelty: candidates "
-                                                                    "chosen from by leave-one-out (empty: all "
-                                                                    "channels, lag 1, band 10).")
-    online_novelty_budget: float = Field(0.02, ge=0.0, lt=1.0, description="Sample novelty: false-alarm "
-                                         "budget on new successes; the library's leave-one-out may flag "
-                                         "floor(budget * (S + 1)) - 1 of its S successes (split-conformal).")
-    online_novelty_margin: float = Field(1.2, ge=1.0, description="Sample novelty: the limit is this times that "
-                                         "score.")
-    online_choose_rules: bool = Field(False, description="With both local rules active, keep one or both as the "
-                                      "library's leave-one-out says (most detections within the choice budget).")
+    online_vote_lead_s: float = Field(
+        0.0,
+        ge=0.0,
+        description="Count failure neighbours whose event is at most this many seconds ahead (0: already happened).",
+    )
+    online_rules: tuple[OnlineRuleName, ...] = Field(
+        ("unlike-success", "failed-neighbours"), min_length=1, description="Active online flag rules."
+    )
+    online_breakaway_lag: int = Field(
+        2, ge=1, description="Channel break-away: change over this many decimated samples."
+    )
+    online_breakaway_band: int = Field(
+        10, ge=0, description="Channel break-away: success envelope widened by this many decimated samples in time."
+    )
+    online_breakaway_budget: float = Field(
+        0.01,
+        ge=0.0,
+        lt=1.0,
+        description="Channel break-away: false-alarm budget of the inner leave-one-out that sets the limit factor.",
+    )
+    online_breakaway_min_limit: float = Field(
+        0.25,
+        gt=0.0,
+        description="Channel break-away: smallest limit, in units of the successes' change standard deviation.",
+    )
+    online_breakaway_margin: float = Field(
+        2.0,
+        ge=1.0,
+        description="Channel break-away: the library successes' "
+        "critical factors are multiplied by this before the budget is applied.",
+    )
+    online_breakaway_grid: tuple[BreakawayCandidateConfig, ...] = Field(
+        (),
+        description="Channel break-away: "
+        "candidates chosen from by leave-one-out on "
+        "the library (empty: lag and band above).",
+    )
+    online_novelty_grid: tuple[NoveltyCandidateConfig, ...] = Field(
+        (), description="Sample novelty: candidates chosen from by leave-one-out (empty: all channels, lag 1, band 10)."
+    )
+    online_novelty_budget: float = Field(
+        0.02,
+        ge=0.0,
+        lt=1.0,
+        description="Sample novelty: false-alarm "
+        "budget on new successes; the library's leave-one-out may flag "
+        "floor(budget * (S + 1)) - 1 of its S successes (split-conformal).",
+    )
+    online_novelty_margin: float = Field(1.2, ge=1.0, description="Sample novelty: the limit is this times that score.")
+    online_choose_rules: bool = Field(
+        False,
+        description="With both local rules active, keep one or both as the "
+        "library's leave-one-out says (most detections within the choice budget).",
+    )
     online_choice_budget: float = Field(0.02, ge=0.0, lt=1.0, description="False-alarm budget of that choice.")
 
 

@@ -12,8 +12,9 @@ exactly what brute force returns (:func:`knn_brute`), only faster.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -103,7 +104,7 @@ class Normaliser:
     scale: np.ndarray = field(default_factory=lambda: np.ones(0))
 
     @classmethod
-    def fit(cls, series: Sequence[np.ndarray], method: Normalisation = "zscore-global") -> "Normaliser":
+    def fit(cls, series: Sequence[np.ndarray], method: Normalisation = "zscore-global") -> Normaliser:
         if method not in NORMALISATIONS:
             raise SeriesError(f"unknown normalisation {method!r}; choose one of {', '.join(NORMALISATIONS)}")
         if len(series) == 0:
@@ -128,7 +129,9 @@ class Normaliser:
         if self.method == "none":
             return np.ascontiguousarray(x)
         if x.shape[1] != self.offset.shape[0]:
-            raise SeriesError(f"series has {x.shape[1]} channels, the normalisation was fitted on {self.offset.shape[0]}")
+            raise SeriesError(
+                f"series has {x.shape[1]} channels, the normalisation was fitted on {self.offset.shape[0]}"
+            )
         return np.ascontiguousarray((x - self.offset) / self.scale)
 
     def to_dict(self) -> dict:
@@ -208,8 +211,9 @@ class KnnResult:
     n_pruned: int
 
 
-def knn_brute(query: np.ndarray, series: Sequence[np.ndarray], k: int, *, window: int | None,
-              exclude: int | None = None) -> KnnResult:
+def knn_brute(
+    query: np.ndarray, series: Sequence[np.ndarray], k: int, *, window: int | None, exclude: int | None = None
+) -> KnnResult:
     """Brute-force kNN: the full DTW to every series, sorted (ties broken by index)."""
     d = np.array([np.inf if i == exclude else dtw_distance(query, s, window=window) for i, s in enumerate(series)])
     order = np.lexsort((np.arange(len(d)), d))[:k]
@@ -289,7 +293,7 @@ class DTWIndex:
         cand = cand[np.argsort(lb[cand], kind="stable")]
         dist = np.full(M, np.inf)
         n_dtw = 0
-        first, rest = cand[: max(4 * k, 16)], cand[max(4 * k, 16):]
+        first, rest = cand[: max(4 * k, 16)], cand[max(4 * k, 16) :]
         for chunk in (first, rest):
             if len(chunk) == 0:
                 continue
@@ -298,8 +302,9 @@ class DTWIndex:
             chunk = chunk[lb[chunk] <= kth * (1 + slack)]
             if len(chunk) == 0:
                 continue
-            dist[chunk] = _dtw_row(q, [self.series[i] for i in chunk], self.window,
-                                   kth * (1 + slack) + 1e-12 if np.isfinite(kth) else None)
+            dist[chunk] = _dtw_row(
+                q, [self.series[i] for i in chunk], self.window, kth * (1 + slack) + 1e-12 if np.isfinite(kth) else None
+            )
             n_dtw += len(chunk)
         order = np.lexsort((np.arange(M), dist))[:k]
         order = order[np.isfinite(dist[order])]

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -40,8 +41,9 @@ def derived_seed(seed: int, i: int) -> int:
 class ValveScenario:
     """The believed valve pose, the commanded turn and the ranges executions are drawn from."""
 
-    T_base_valve: Transform = field(default_factory=lambda: Transform.from_euler("y", -90.0, [0.55, 0.0, 0.45],
-                                                                               degrees=True))
+    T_base_valve: Transform = field(
+        default_factory=lambda: Transform.from_euler("y", -90.0, [0.55, 0.0, 0.45], degrees=True)
+    )
     turn_rad: float = math.radians(60.0)
     plan_seed: int = 0
     max_misalignment_deg: float = 10.0
@@ -51,20 +53,41 @@ class ValveScenario:
     noise_rad: tuple[float, float] = (0.0002, 0.002)
 
     @classmethod
-    def from_config(cls, cfg: Any) -> "ValveScenario":
+    def from_config(cls, cfg: Any) -> ValveScenario:
         """From a ``MonitoringConfig`` section."""
         T = Transform.from_euler("xyz", list(cfg.valve_rpy_deg), list(cfg.valve_position_m), degrees=True)
-        return cls(T, math.radians(cfg.turn_deg), cfg.plan_seed, cfg.max_misalignment_deg, cfg.max_misalignment_cm,
-                   tuple(cfg.valve_friction_nm), tuple(cfg.valve_damping_nms), tuple(cfg.encoder_noise_rad))
+        return cls(
+            T,
+            math.radians(cfg.turn_deg),
+            cfg.plan_seed,
+            cfg.max_misalignment_deg,
+            cfg.max_misalignment_cm,
+            tuple(cfg.valve_friction_nm),
+            tuple(cfg.valve_damping_nms),
+            tuple(cfg.encoder_noise_rad),
+        )
 
     def plan_key(self, robot: str) -> str:
-        return json.dumps({"robot": robot, "task": "valve", "T_base_valve": self.T_base_valve.to_dict("base", "valve"),
-                           "turn_rad": round(self.turn_rad, 12), "plan_seed": self.plan_seed}, sort_keys=True)
+        return json.dumps(
+            {
+                "robot": robot,
+                "task": "valve",
+                "T_base_valve": self.T_base_valve.to_dict("base", "valve"),
+                "turn_rad": round(self.turn_rad, 12),
+                "plan_seed": self.plan_seed,
+            },
+            sort_keys=True,
+        )
 
     def conditions(self, rng: np.random.Generator) -> Conditions:
-        return sample_conditions(rng, max_misalignment_deg=self.max_misalignment_deg,
-                                 max_misalignment_cm=self.max_misalignment_cm, friction_nm=self.friction_nm,
-                                 damping_nms=self.damping_nms, noise_rad=self.noise_rad)
+        return sample_conditions(
+            rng,
+            max_misalignment_deg=self.max_misalignment_deg,
+            max_misalignment_cm=self.max_misalignment_cm,
+            friction_nm=self.friction_nm,
+            damping_nms=self.damping_nms,
+            noise_rad=self.noise_rad,
+        )
 
 
 def _plan_to_dict(plan: Plan) -> dict:
@@ -91,15 +114,21 @@ def valve_plan(robot: str, scenario: ValveScenario, library: Library | None = No
     from planning.robots import load_robot
     from planning.tasks.valve import ValveSpec, plan_valve
 
-    plan = plan_valve(load_robot(robot), scenario.T_base_valve, ValveSpec.rim(VALVE.rim_radius_m),
-                      turn_rad=scenario.turn_rad, seed=scenario.plan_seed)
+    plan = plan_valve(
+        load_robot(robot),
+        scenario.T_base_valve,
+        ValveSpec.rim(VALVE.rim_radius_m),
+        turn_rad=scenario.turn_rad,
+        seed=scenario.plan_seed,
+    )
     if library is not None:
         library.put_plan(key, _plan_to_dict(plan))
     return plan
 
 
-def run_one(plan_dict: dict, scenario: ValveScenario, seed: int, i: int, params: SimParams = SimParams()
-            ) -> tuple[int, int, Execution]:
+def run_one(
+    plan_dict: dict, scenario: ValveScenario, seed: int, i: int, params: SimParams = SimParams()
+) -> tuple[int, int, Execution]:
     """Execution ``i`` of a run seeded ``seed`` (picklable entry point for worker processes)."""
     s = derived_seed(seed, i)
     rng = np.random.default_rng(s)
@@ -111,9 +140,16 @@ def run_one(plan_dict: dict, scenario: ValveScenario, seed: int, i: int, params:
 def store_execution(library: Library, ex: Execution, *, task: str, grow_index: int | None) -> int:
     """Write one execution (one transaction)."""
     return library.add(
-        ex.to_trajectory(), robot=ex.robot, task=task, label=ex.label, seed=ex.seed, grow_index=grow_index,
-        slip_time_s=ex.slip_time_s, misalignment_deg=ex.conditions.misalignment_deg,
-        misalignment_cm=ex.conditions.misalignment_cm, ee=ex.ee,
+        ex.to_trajectory(),
+        robot=ex.robot,
+        task=task,
+        label=ex.label,
+        seed=ex.seed,
+        grow_index=grow_index,
+        slip_time_s=ex.slip_time_s,
+        misalignment_deg=ex.conditions.misalignment_deg,
+        misalignment_cm=ex.conditions.misalignment_cm,
+        ee=ex.ee,
     )
 
 

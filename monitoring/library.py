@@ -23,9 +23,10 @@ import json
 import sqlite3
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -125,16 +126,32 @@ class LibraryRecord:
     def to_trajectory(self) -> Trajectory:
         meta = dict(self.meta)
         meta.update(
-            library_id=self.id, robot=self.robot, task=self.task, seed=self.seed, grow_index=self.grow_index,
-            slip_time=self.slip_time_s, misalignment_deg=self.misalignment_deg,
+            library_id=self.id,
+            robot=self.robot,
+            task=self.task,
+            seed=self.seed,
+            grow_index=self.grow_index,
+            slip_time=self.slip_time_s,
+            misalignment_deg=self.misalignment_deg,
             misalignment_cm=self.misalignment_cm,
         )
         return Trajectory(self.t, self.q, self.channel_names, self.label, meta)
 
     def summary(self) -> RecordSummary:
-        return RecordSummary(self.id, self.robot, self.task, self.label, len(self.t), self.q.shape[1],
-                             float(self.t[-1] - self.t[0]) if len(self.t) else 0.0, self.seed, self.grow_index,
-                             self.slip_time_s, self.misalignment_deg, self.misalignment_cm)
+        return RecordSummary(
+            self.id,
+            self.robot,
+            self.task,
+            self.label,
+            len(self.t),
+            self.q.shape[1],
+            float(self.t[-1] - self.t[0]) if len(self.t) else 0.0,
+            self.seed,
+            self.grow_index,
+            self.slip_time_s,
+            self.misalignment_deg,
+            self.misalignment_cm,
+        )
 
 
 def _opt_float(v) -> float | None:
@@ -185,7 +202,7 @@ class Library:
                 c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     class _Tx:
-        def __init__(self, lib: "Library"):
+        def __init__(self, lib: Library):
             self.lib = lib
 
         def __enter__(self):
@@ -200,14 +217,14 @@ class Library:
                 self.lib._lock.release()
             return False
 
-    def _tx(self) -> "Library._Tx":
+    def _tx(self) -> Library._Tx:
         return Library._Tx(self)
 
     def close(self) -> None:
         with self._lock:
             self._conn.close()
 
-    def __enter__(self) -> "Library":
+    def __enter__(self) -> Library:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -226,8 +243,10 @@ class Library:
                 except ValueError as e:
                     raise LibraryError(f"{self.path}: record {row[0]}: arrays do not decode ({e})") from None
                 if t.shape != (row[1],) or q.shape != (row[1], row[2]):
-                    raise LibraryError(f"{self.path}: record {row[0]}: arrays {t.shape}/{q.shape} do not match "
-                                       f"the stored size ({row[1]} x {row[2]})")
+                    raise LibraryError(
+                        f"{self.path}: record {row[0]}: arrays {t.shape}/{q.shape} do not match "
+                        f"the stored size ({row[1]} x {row[2]})"
+                    )
 
     # ------------------------------------------------------------------ writing
     def add(
@@ -264,9 +283,21 @@ class Library:
         m = dict(traj.meta)
         m.update(meta or {})
         row = (
-            robot, task, grow_index, seed, label, _opt_float(slip_time_s), _opt_float(misalignment_deg),
-            _opt_float(misalignment_cm), len(t), q.shape[1], json.dumps(list(traj.joint_names)),
-            _to_blob(t), _to_blob(q), None if ee is None else _to_blob(ee), json.dumps(m, default=_json_default),
+            robot,
+            task,
+            grow_index,
+            seed,
+            label,
+            _opt_float(slip_time_s),
+            _opt_float(misalignment_deg),
+            _opt_float(misalignment_cm),
+            len(t),
+            q.shape[1],
+            json.dumps(list(traj.joint_names)),
+            _to_blob(t),
+            _to_blob(q),
+            None if ee is None else _to_blob(ee),
+            json.dumps(m, default=_json_default),
             time.time(),
         )
         try:
@@ -282,8 +313,10 @@ class Library:
             raise LibraryError(f"{self.path}: {robot}/{task} execution #{grow_index} is already stored") from None
 
     # ------------------------------------------------------------------ reading
-    _COLS = ("id, robot, task, label, n_samples, n_channels, t, seed, grow_index, slip_time_s, misalignment_deg,"
-             " misalignment_cm")
+    _COLS = (
+        "id, robot, task, label, n_samples, n_channels, t, seed, grow_index, slip_time_s, misalignment_deg,"
+        " misalignment_cm"
+    )
 
     def list(self, robot: str | None = None, task: str | None = None) -> list[RecordSummary]:
         """Summaries of the stored executions (optionally of one robot / task), by id."""
@@ -293,8 +326,22 @@ class Library:
         out = []
         for r in rows:
             t = _from_blob(r[6])
-            out.append(RecordSummary(r[0], r[1], r[2], r[3], r[4], r[5], float(t[-1] - t[0]) if len(t) else 0.0,
-                                     r[7], r[8], r[9], r[10], r[11]))
+            out.append(
+                RecordSummary(
+                    r[0],
+                    r[1],
+                    r[2],
+                    r[3],
+                    r[4],
+                    r[5],
+                    float(t[-1] - t[0]) if len(t) else 0.0,
+                    r[7],
+                    r[8],
+                    r[9],
+                    r[10],
+                    r[11],
+                )
+            )
         return out
 
     def count(self, robot: str | None = None, task: str | None = None) -> int:
@@ -337,8 +384,22 @@ class Library:
 
     def _record(self, r) -> LibraryRecord:
         (id_, robot, task, grow_index, seed, label, slip, mis_deg, mis_cm, n, c, names, t, q, ee, meta, _) = r
-        return LibraryRecord(id_, robot, task, label, _from_blob(t), _from_blob(q), tuple(json.loads(names)),
-                             _from_blob(ee), seed, grow_index, slip, mis_deg, mis_cm, json.loads(meta))
+        return LibraryRecord(
+            id_,
+            robot,
+            task,
+            label,
+            _from_blob(t),
+            _from_blob(q),
+            tuple(json.loads(names)),
+            _from_blob(ee),
+            seed,
+            grow_index,
+            slip,
+            mis_deg,
+            mis_cm,
+            json.loads(meta),
+        )
 
     # ------------------------------------------------------------------ plan cache
     def get_plan(self, key: str) -> dict | None:
@@ -349,8 +410,10 @@ class Library:
 
     def put_plan(self, key: str, plan: dict) -> None:
         with self._tx() as c:
-            c.execute("INSERT OR REPLACE INTO plans (key, plan, created_unix_s) VALUES (?, ?, ?)",
-                      (key, json.dumps(plan, default=_json_default), time.time()))
+            c.execute(
+                "INSERT OR REPLACE INTO plans (key, plan, created_unix_s) VALUES (?, ?, ?)",
+                (key, json.dumps(plan, default=_json_default), time.time()),
+            )
 
     # ------------------------------------------------------------------ NPZ import / export
     def export_npz(self, out_dir: str | Path, *, robot: str | None = None, task: str | None = None) -> list[Path]:
@@ -368,7 +431,9 @@ class Library:
             paths.append(save_trajectory(out / f"{rec.id:06d}_{rec.robot}_{rec.task}_{rec.label}.npz", traj))
         return paths
 
-    def import_npz(self, paths: Iterable[str | Path], *, robot: str | None = None, task: str | None = None) -> list[int]:
+    def import_npz(
+        self, paths: Iterable[str | Path], *, robot: str | None = None, task: str | None = None
+    ) -> list[int]:
         """Add NPZ trajectories (as exported, or any with a label); robot/task from the arguments or ``meta``."""
         from datasets import load_trajectory
 
@@ -383,12 +448,21 @@ class Library:
             ee = m.pop("ee", None)
             for key in ("library_id", "robot", "task"):
                 m.pop(key, None)
-            ids.append(self.add(
-                Trajectory(tr.t, tr.q, tr.joint_names, tr.label, {}), robot=r, task=k, label=tr.label,
-                seed=m.pop("seed", None), grow_index=m.pop("grow_index", None), slip_time_s=m.pop("slip_time", None),
-                misalignment_deg=m.pop("misalignment_deg", None), misalignment_cm=m.pop("misalignment_cm", None),
-                ee=None if ee is None else np.asarray(ee), meta=m,
-            ))
+            ids.append(
+                self.add(
+                    Trajectory(tr.t, tr.q, tr.joint_names, tr.label, {}),
+                    robot=r,
+                    task=k,
+                    label=tr.label,
+                    seed=m.pop("seed", None),
+                    grow_index=m.pop("grow_index", None),
+                    slip_time_s=m.pop("slip_time", None),
+                    misalignment_deg=m.pop("misalignment_deg", None),
+                    misalignment_cm=m.pop("misalignment_cm", None),
+                    ee=None if ee is None else np.asarray(ee),
+                    meta=m,
+                )
+            )
         return ids
 
 

@@ -9,8 +9,9 @@ spanning orders of magnitude), then normalised as ``settings.normalisation``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -18,8 +19,15 @@ from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
 from .novelty import NoveltyCalibration, NoveltyFeatures, allowed_false_alarms, select_novelty
-from .online import (BreakawayCalibration, BreakawayFeatures, OnlineCalibration, OnlineMonitor, StreamingDTW,
-                     calibrate_online, select_breakaway)
+from .online import (
+    BreakawayCalibration,
+    BreakawayFeatures,
+    OnlineCalibration,
+    OnlineMonitor,
+    StreamingDTW,
+    calibrate_online,
+    select_breakaway,
+)
 
 __all__ = ["MonitorSettings", "Monitor", "represent", "local_rules", "LocalRules", "event_index"]
 
@@ -77,31 +85,49 @@ class MonitorSettings:
     outlier_label: str = "failure"
 
     @classmethod
-    def from_config(cls, cfg: Any) -> "MonitorSettings":
+    def from_config(cls, cfg: Any) -> MonitorSettings:
         """From a ``MonitorSettingsConfig`` section."""
-        return cls(decimate=cfg.decimate, window=cfg.window_samples, normalisation=cfg.normalisation,
-                   n_neighbors=cfg.n_neighbors, threshold_quantile=cfg.threshold_quantile,
-                   threshold_margin=cfg.threshold_margin, online_quantile=cfg.online_quantile,
-                   online_margin=cfg.online_margin, online_persist=cfg.online_persist_samples,
-                   online_vote_k=cfg.online_vote_k, online_vote_need=cfg.online_vote_need,
-                   online_vote_lead_s=cfg.online_vote_lead_s, online_rules=tuple(cfg.online_rules),
-                   online_breakaway_lag=cfg.online_breakaway_lag, online_breakaway_band=cfg.online_breakaway_band,
-                   online_breakaway_budget=cfg.online_breakaway_budget,
-                   online_breakaway_min_limit=cfg.online_breakaway_min_limit,
-                   online_breakaway_margin=cfg.online_breakaway_margin,
-                   online_breakaway_grid=tuple(BreakawayFeatures(tuple((sp, int(lag)) for sp, lag in c.terms),
-                                                                 int(c.band))
-                                               for c in cfg.online_breakaway_grid),
-                   online_novelty_grid=tuple(NoveltyFeatures(None if c.channels is None else tuple(c.channels),
-                                                             tuple(c.lags), int(c.band), local=c.local)
-                                             for c in cfg.online_novelty_grid) or (NoveltyFeatures(),),
-                   online_novelty_budget=cfg.online_novelty_budget, online_novelty_margin=cfg.online_novelty_margin,
-                   online_choose_rules=cfg.online_choose_rules, online_choice_budget=cfg.online_choice_budget)
+        return cls(
+            decimate=cfg.decimate,
+            window=cfg.window_samples,
+            normalisation=cfg.normalisation,
+            n_neighbors=cfg.n_neighbors,
+            threshold_quantile=cfg.threshold_quantile,
+            threshold_margin=cfg.threshold_margin,
+            online_quantile=cfg.online_quantile,
+            online_margin=cfg.online_margin,
+            online_persist=cfg.online_persist_samples,
+            online_vote_k=cfg.online_vote_k,
+            online_vote_need=cfg.online_vote_need,
+            online_vote_lead_s=cfg.online_vote_lead_s,
+            online_rules=tuple(cfg.online_rules),
+            online_breakaway_lag=cfg.online_breakaway_lag,
+            online_breakaway_band=cfg.online_breakaway_band,
+            online_breakaway_budget=cfg.online_breakaway_budget,
+            online_breakaway_min_limit=cfg.online_breakaway_min_limit,
+            online_breakaway_margin=cfg.online_breakaway_margin,
+            online_breakaway_grid=tuple(
+                BreakawayFeatures(tuple((sp, int(lag)) for sp, lag in c.terms), int(c.band))
+                for c in cfg.online_breakaway_grid
+            ),
+            online_novelty_grid=tuple(
+                NoveltyFeatures(
+                    None if c.channels is None else tuple(c.channels), tuple(c.lags), int(c.band), local=c.local
+                )
+                for c in cfg.online_novelty_grid
+            )
+            or (NoveltyFeatures(),),
+            online_novelty_budget=cfg.online_novelty_budget,
+            online_novelty_margin=cfg.online_novelty_margin,
+            online_choose_rules=cfg.online_choose_rules,
+            online_choice_budget=cfg.online_choice_budget,
+        )
 
     def breakaway_grid(self) -> tuple[BreakawayFeatures, ...]:
         """The break-away candidates: the grid, or the single (``lag``, ``band``) one."""
-        return self.online_breakaway_grid or (BreakawayFeatures((("repr", self.online_breakaway_lag),),
-                                                                self.online_breakaway_band),)
+        return self.online_breakaway_grid or (
+            BreakawayFeatures((("repr", self.online_breakaway_lag),), self.online_breakaway_band),
+        )
 
 
 def event_time(rec) -> float | None:
@@ -143,9 +169,15 @@ class LocalRules:
         return "+".join(r for r in self.rules if r in ("channel-breakaway", "sample-novelty")) or "none"
 
 
-def local_rules(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: MonitorSettings, *,
-                event_idx: Sequence[int | None] | None = None, rows: Sequence[int] | None = None,
-                novelty_cache: dict | None = None) -> LocalRules:
+def local_rules(
+    refs: Sequence[np.ndarray],
+    labels: Sequence[Any],
+    settings: MonitorSettings,
+    *,
+    event_idx: Sequence[int | None] | None = None,
+    rows: Sequence[int] | None = None,
+    novelty_cache: dict | None = None,
+) -> LocalRules:
     """Calibrate the local online rules (channel break-away, sample novelty) that ``settings.online_rules`` names
     on the library executions ``rows`` of ``refs`` (all when None; un-normalised representations), and, with
     ``online_choose_rules``, keep the option -- one rule or both -- that the leave-one-out over the library
@@ -170,16 +202,30 @@ def local_rules(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: Mon
         succ = [refs[m] for m, k in zip(rows, ok) if k]
         fail = [refs[m] for m, k in zip(rows, ok) if not k]
         fev = [ev[m] for m, k in zip(rows, ok) if not k]
-        ba, sf, fd = select_breakaway(succ, fail, fev, grid=settings.breakaway_grid(),
-                                      log1p_channels=settings.log1p_channels, budget=settings.online_breakaway_budget,
-                                      min_limit=settings.online_breakaway_min_limit,
-                                      margin=settings.online_breakaway_margin, with_flags=True)
+        ba, sf, fd = select_breakaway(
+            succ,
+            fail,
+            fev,
+            grid=settings.breakaway_grid(),
+            log1p_channels=settings.log1p_channels,
+            budget=settings.online_breakaway_budget,
+            min_limit=settings.online_breakaway_min_limit,
+            margin=settings.online_breakaway_margin,
+            with_flags=True,
+        )
         flags["channel-breakaway"] = (sf, fd)
     if "sample-novelty" in rules:
-        nov, sf, fd = select_novelty(refs, labels == settings.success_label, ev, grid=settings.online_novelty_grid,
-                                     budget=settings.online_novelty_budget, margin=settings.online_novelty_margin,
-                                     safety=settings.online_novelty_safety,
-                                     rows=rows, cache=novelty_cache)
+        nov, sf, fd = select_novelty(
+            refs,
+            labels == settings.success_label,
+            ev,
+            grid=settings.online_novelty_grid,
+            budget=settings.online_novelty_budget,
+            margin=settings.online_novelty_margin,
+            safety=settings.online_novelty_safety,
+            rows=rows,
+            cache=novelty_cache,
+        )
         flags["sample-novelty"] = (sf, fd)
     if not choose:
         return LocalRules(rules, ba, nov)
@@ -190,15 +236,23 @@ def local_rules(refs: Sequence[np.ndarray], labels: Sequence[Any], settings: Mon
         sf = np.any([flags[r][0] for r in opt], axis=0)
         fd = np.any([flags[r][1] for r in opt], axis=0)
         fa, det = int(sf.sum()), int(fd.sum())
-        report.append({"rules": "+".join(opt), "inner_detected": det, "inner_failures": len(fd),
-                       "inner_false_alarms": fa, "inner_successes": len(sf)})
+        report.append(
+            {
+                "rules": "+".join(opt),
+                "inner_detected": det,
+                "inner_failures": len(fd),
+                "inner_false_alarms": fa,
+                "inner_successes": len(sf),
+            }
+        )
         key = (fa <= allow, det if fa <= allow else -fa, -fa, -len(opt), -oi)
         if best is None or key > best[0]:
             best = (key, opt)
     keep = best[1]
     kept = tuple(r for r in rules if r not in flags or r in keep)
-    return LocalRules(kept, ba if "channel-breakaway" in keep else None, nov if "sample-novelty" in keep else None,
-                      tuple(report))
+    return LocalRules(
+        kept, ba if "channel-breakaway" in keep else None, nov if "sample-novelty" in keep else None, tuple(report)
+    )
 
 
 def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
@@ -218,9 +272,17 @@ class Monitor:
     ``refs`` (representations), ``labels``, ``ids``, ``channel_names``, ``online_calibration``.
     """
 
-    def __init__(self, settings: MonitorSettings, classifier: DTWKNNClassifier, refs: list[np.ndarray],
-                 labels: np.ndarray, ids: list[Any], channel_names: tuple[str, ...] | None,
-                 online_calibration: OnlineCalibration, event_times: list[float | None] | None = None):
+    def __init__(
+        self,
+        settings: MonitorSettings,
+        classifier: DTWKNNClassifier,
+        refs: list[np.ndarray],
+        labels: np.ndarray,
+        ids: list[Any],
+        channel_names: tuple[str, ...] | None,
+        online_calibration: OnlineCalibration,
+        event_times: list[float | None] | None = None,
+    ):
         self.settings = settings
         self.classifier = classifier
         self.refs = refs
@@ -239,10 +301,17 @@ class Monitor:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def fit(cls, series: Sequence[np.ndarray], labels: Sequence[Any], *, settings: MonitorSettings = MonitorSettings(),
-            ids: Sequence[Any] | None = None, channel_names: Sequence[str] | None = None,
-            event_times: Sequence[float | None] | None = None,
-            times: Sequence[np.ndarray] | None = None) -> "Monitor":
+    def fit(
+        cls,
+        series: Sequence[np.ndarray],
+        labels: Sequence[Any],
+        *,
+        settings: MonitorSettings = MonitorSettings(),
+        ids: Sequence[Any] | None = None,
+        channel_names: Sequence[str] | None = None,
+        event_times: Sequence[float | None] | None = None,
+        times: Sequence[np.ndarray] | None = None,
+    ) -> Monitor:
         """Fit on raw series ``(N_i, C)`` with their labels and, for failures, when they failed (``event_times``,
         seconds from the start; used by the online rules; ``times`` (N_i,) the sample times, which place each
         event on its series for the break-away rule's choice of settings -- without them a failure counts as
@@ -260,23 +329,46 @@ class Monitor:
         raw = [check_series(s, what=f"library execution {i}") for i, s in enumerate(series)]
         refs = [represent(s, settings) for s in raw]
         ids = list(range(len(refs))) if ids is None else list(ids)
-        clf = DTWKNNClassifier(settings.n_neighbors, window=settings.window, length=None,
-                               normalisation=settings.normalisation, threshold="cv",
-                               threshold_quantile=settings.threshold_quantile, threshold_margin=settings.threshold_margin,
-                               outlier_label=settings.outlier_label, success_label=settings.success_label)
+        clf = DTWKNNClassifier(
+            settings.n_neighbors,
+            window=settings.window,
+            length=None,
+            normalisation=settings.normalisation,
+            threshold="cv",
+            threshold_quantile=settings.threshold_quantile,
+            threshold_margin=settings.threshold_margin,
+            outlier_label=settings.outlier_label,
+            success_label=settings.success_label,
+        )
         clf.fit(refs, labels.astype(str), ids=ids)
         ev_idx = None
         if event_times is not None and times is not None:
-            ev_idx = [None if labels[m] == settings.success_label else event_index(times[m], event_times[m],
-                                                                                    settings.decimate)
-                      for m in range(len(refs))]
+            ev_idx = [
+                None
+                if labels[m] == settings.success_label
+                else event_index(times[m], event_times[m], settings.decimate)
+                for m in range(len(refs))
+            ]
         cal = cls._calibrate_online(clf, refs, labels, settings, ev_idx)
-        return cls(settings, clf, refs, labels, ids, tuple(channel_names) if channel_names else None, cal,
-                   None if event_times is None else list(event_times))
+        return cls(
+            settings,
+            clf,
+            refs,
+            labels,
+            ids,
+            tuple(channel_names) if channel_names else None,
+            cal,
+            None if event_times is None else list(event_times),
+        )
 
     @staticmethod
-    def _calibrate_online(clf: DTWKNNClassifier, refs: list[np.ndarray], labels: np.ndarray,
-                          settings: MonitorSettings, event_idx: list[int | None] | None) -> OnlineCalibration:
+    def _calibrate_online(
+        clf: DTWKNNClassifier,
+        refs: list[np.ndarray],
+        labels: np.ndarray,
+        settings: MonitorSettings,
+        event_idx: list[int | None] | None,
+    ) -> OnlineCalibration:
         refs_n = clf.index_.series  # normalised representations
         succ = np.where(labels == settings.success_label)[0]
         L = max(len(r) for r in refs_n)
@@ -294,13 +386,20 @@ class Monitor:
                 c[row] = np.inf  # leave itself out
                 dS[row, i] = c.min()
         loc = local_rules(refs, labels, settings, event_idx=event_idx)
-        return calibrate_online(dS, quantile=settings.online_quantile, margin=settings.online_margin,
-                                persist=settings.online_persist, vote_k=settings.online_vote_k,
-                                vote_need=settings.online_vote_need, rules=loc.rules, breakaway=loc.breakaway,
-                                novelty=loc.novelty)
+        return calibrate_online(
+            dS,
+            quantile=settings.online_quantile,
+            margin=settings.online_margin,
+            persist=settings.online_persist,
+            vote_k=settings.online_vote_k,
+            vote_need=settings.online_vote_need,
+            rules=loc.rules,
+            breakaway=loc.breakaway,
+            novelty=loc.novelty,
+        )
 
     @classmethod
-    def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> "Monitor":
+    def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> Monitor:
         """Fit on every execution of ``robot``/``task`` in a :class:`monitoring.library.Library`."""
         recs = library.records(robot, task)
         if not recs:
@@ -308,9 +407,15 @@ class Monitor:
         names = {r.channel_names for r in recs}
         if len(names) > 1:
             raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
-        return cls.fit([r.q for r in recs], [r.label for r in recs], settings=settings, ids=[r.id for r in recs],
-                       channel_names=recs[0].channel_names, event_times=[event_time(r) for r in recs],
-                       times=[r.t for r in recs])
+        return cls.fit(
+            [r.q for r in recs],
+            [r.label for r in recs],
+            settings=settings,
+            ids=[r.id for r in recs],
+            channel_names=recs[0].channel_names,
+            event_times=[event_time(r) for r in recs],
+            times=[r.t for r in recs],
+        )
 
     # ------------------------------------------------------------------ use
     def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:
@@ -326,7 +431,16 @@ class Monitor:
     def stream(self) -> OnlineMonitor:
         """A fresh online monitor for one running execution (feed raw samples at the recording rate)."""
         s = self.settings
-        return OnlineMonitor(self.refs, self.labels, window=s.window, normaliser=self.classifier.normaliser_,
-                             calibration=self.online_calibration, ids=self.ids, decimate=s.decimate,
-                             success_label=s.success_label, log1p_channels=s.log1p_channels,
-                             event_times=self.event_times, vote_lead_s=s.online_vote_lead_s)
+        return OnlineMonitor(
+            self.refs,
+            self.labels,
+            window=s.window,
+            normaliser=self.classifier.normaliser_,
+            calibration=self.online_calibration,
+            ids=self.ids,
+            decimate=s.decimate,
+            success_label=s.success_label,
+            log1p_channels=s.log1p_channels,
+            event_times=self.event_times,
+            vote_lead_s=s.online_vote_lead_s,
+        )

@@ -26,16 +26,22 @@ before its event. Every distance these need comes from one tensor of per-sample 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
 from .dtw import pad_series
 from .errors import EmptyLibraryError
 
-__all__ = ["NoveltyFeatures", "NoveltyCalibration", "NoveltyDistances", "select_novelty", "novelty_scale",
-           "allowed_false_alarms"]
+__all__ = [
+    "NoveltyFeatures",
+    "NoveltyCalibration",
+    "NoveltyDistances",
+    "select_novelty",
+    "novelty_scale",
+    "allowed_false_alarms",
+]
 
 
 def allowed_false_alarms(budget: float, n: int) -> int:
@@ -93,17 +99,19 @@ class NoveltyFeatures:
         loc = "" if self.local is None else f" local{self.local}"
         return f"channels {ch} level+" + "+".join(f"lag{lag}" for lag in self.lags) + f" band{self.band}" + loc
 
-    def with_scale(self, scale: np.ndarray | None) -> "NoveltyFeatures":
-        return NoveltyFeatures(self.channels, self.lags, self.band,
-                               None if scale is None else tuple(float(v) for v in scale), self.local)
+    def with_scale(self, scale: np.ndarray | None) -> NoveltyFeatures:
+        return NoveltyFeatures(
+            self.channels, self.lags, self.band, None if scale is None else tuple(float(v) for v in scale), self.local
+        )
 
     def raw(self, x: np.ndarray) -> np.ndarray:
         """Un-scaled feature series ``(L, F)`` of one representation ``x`` (L, C)."""
         x = np.asarray(x, dtype=np.float64)
         if self.channels is not None:
             if max(self.channels) >= x.shape[1]:
-                raise ValueError(f"novelty channel {max(self.channels)} does not exist: the series has "
-                                 f"{x.shape[1]} channels")
+                raise ValueError(
+                    f"novelty channel {max(self.channels)} does not exist: the series has {x.shape[1]} channels"
+                )
             x = x[:, list(self.channels)]
         out = [x]
         for lag in self.lags:
@@ -223,8 +231,9 @@ class NoveltyDistances:
         for a, m in enumerate(self.succ):
             self.C[m, a, : self.lengths[m]] = np.inf
 
-    def calibrate(self, rows: Sequence[int], events: Sequence[int | None], *, budget: float, margin: float,
-                  safety: float = 1.0) -> tuple[NoveltyCalibration, np.ndarray, np.ndarray, dict]:
+    def calibrate(
+        self, rows: Sequence[int], events: Sequence[int | None], *, budget: float, margin: float, safety: float = 1.0
+    ) -> tuple[NoveltyCalibration, np.ndarray, np.ndarray, dict]:
         """The rule fitted on the executions ``rows`` (indices into the set) with the leave-one-out statistics:
         returns ``(calibration, success_flagged, failure_detected, report)``, the flags per success / failure
         among ``rows`` (in order), each success tested against the rule fitted on the other successes, each
@@ -281,11 +290,19 @@ class NoveltyDistances:
             if e is not None:
                 d = d[: max(int(e) + 1, 0)]
             f_det[g] = bool(len(d)) and bool(np.any(d > limit[np.minimum(np.arange(len(d)), len(limit) - 1)]))
-        cal = NoveltyCalibration(self.refs[cols], self.ref_lengths[cols], limit, self.features, float(factor),
-                                 float(budget))
-        rep = {"features": self.features.label(), "inner_detected": int(f_det.sum()), "inner_failures": len(frows),
-               "inner_false_alarms": int(s_flag.sum()), "inner_successes": S, "base": float(np.max(b_all)),
-               "factor": float(factor), "limit": float(np.max(limit))}
+        cal = NoveltyCalibration(
+            self.refs[cols], self.ref_lengths[cols], limit, self.features, float(factor), float(budget)
+        )
+        rep = {
+            "features": self.features.label(),
+            "inner_detected": int(f_det.sum()),
+            "inner_failures": len(frows),
+            "inner_false_alarms": int(s_flag.sum()),
+            "inner_successes": S,
+            "base": float(np.max(b_all)),
+            "factor": float(factor),
+            "limit": float(np.max(limit)),
+        }
         return cal, s_flag, f_det, rep
 
 
@@ -316,10 +333,18 @@ def _local_scores(m: np.ndarray, n: np.ndarray, w: int) -> np.ndarray:
     return np.take_along_axis(mx, idx, axis=1)
 
 
-def select_novelty(series: Sequence[np.ndarray], is_success: np.ndarray, events: Sequence[int | None], *,
-                   grid: Sequence[NoveltyFeatures], budget: float = 0.02, margin: float = 1.2, safety: float = 1.0,
-                   rows: Sequence[int] | None = None, cache: dict | None = None,
-                   ) -> tuple[NoveltyCalibration, np.ndarray, np.ndarray]:
+def select_novelty(
+    series: Sequence[np.ndarray],
+    is_success: np.ndarray,
+    events: Sequence[int | None],
+    *,
+    grid: Sequence[NoveltyFeatures],
+    budget: float = 0.02,
+    margin: float = 1.2,
+    safety: float = 1.0,
+    rows: Sequence[int] | None = None,
+    cache: dict | None = None,
+) -> tuple[NoveltyCalibration, np.ndarray, np.ndarray]:
     """Choose the novelty candidate by leave-one-out over the executions ``rows`` (all when None) and calibrate.
 
     The candidate with the most failures detected at or before their event whose successes stay within the

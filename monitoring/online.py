@@ -33,8 +33,9 @@ does not raise it):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -43,9 +44,21 @@ from .dtw import Normaliser, check_series, check_times, pad_series
 from .errors import EmptyLibraryError, SeriesError
 from .novelty import NoveltyCalibration, allowed_false_alarms
 
-__all__ = ["open_end_costs", "StreamingDTW", "OnlineCalibration", "calibrate_online", "OnlineMonitor", "OnlineVerdict",
-           "OnlineRule", "ONLINE_RULES", "BreakawayCalibration", "BreakawayFeatures", "calibrate_breakaway",
-           "select_breakaway", "channel_changes"]
+__all__ = [
+    "open_end_costs",
+    "StreamingDTW",
+    "OnlineCalibration",
+    "calibrate_online",
+    "OnlineMonitor",
+    "OnlineVerdict",
+    "OnlineRule",
+    "ONLINE_RULES",
+    "BreakawayCalibration",
+    "BreakawayFeatures",
+    "calibrate_breakaway",
+    "select_breakaway",
+    "channel_changes",
+]
 
 #: ``unlike-success``: open-end cost to the nearest success above the calibrated curve; ``failed-neighbours``:
 #: the nearest references are failures that had already failed; ``channel-breakaway``: one channel changes more
@@ -116,8 +129,8 @@ class OnlineCalibration:
     vote_k: int = 3
     vote_need: int = 2
     rules: tuple[str, ...] = ("unlike-success", "failed-neighbours")
-    breakaway: "BreakawayCalibration | None" = None
-    novelty: "NoveltyCalibration | None" = None
+    breakaway: BreakawayCalibration | None = None
+    novelty: NoveltyCalibration | None = None
 
     def __post_init__(self):
         bad = [r for r in self.rules if r not in ONLINE_RULES]
@@ -381,16 +394,19 @@ def _fit_breakaway(ch: Sequence[np.ndarray], band: int, min_limit: float, length
     al1, al2 = ex(lv1 - D), ex(lv2 - D)
     x = np.maximum(ah1.max(axis=1), al1.max(axis=1))  # (S, F): each success against all the others
     # xp[s, f, p]: success s against the successes other than s and p.
-    xp = np.maximum(np.maximum(_without(_group_max(ah1, hid, S)), _group_max(ah2, hid, S)),
-                    np.maximum(_without(_group_max(al1, lid, S)), _group_max(al2, lid, S)))
+    xp = np.maximum(
+        np.maximum(_without(_group_max(ah1, hid, S)), _group_max(ah2, hid, S)),
+        np.maximum(_without(_group_max(al1, lid, S)), _group_max(al2, lid, S)),
+    )
     xp[np.arange(S), :, np.arange(S)] = 0.0
     Xp = xp.max(axis=0).T  # (S, F): the largest exceedance among the others when p is left out
     crit = np.array([_crit(x[p], Xp[p], min_limit * sd(p)) for p in range(S)])
     return _BreakawayFit(hi.max(axis=0), lo.min(axis=0), sd(None), x.max(axis=0), crit, float(min_limit))
 
 
-def _calibration(fit: _BreakawayFit, features: BreakawayFeatures, factor: float, budget: float,
-                 selection: tuple[dict, ...] = ()) -> BreakawayCalibration:
+def _calibration(
+    fit: _BreakawayFit, features: BreakawayFeatures, factor: float, budget: float, selection: tuple[dict, ...] = ()
+) -> BreakawayCalibration:
     limit = np.maximum(factor * fit.X, fit.min_limit * fit.scale) / fit.scale
     return BreakawayCalibration(fit.hi, fit.lo, fit.scale, limit, features, float(factor), float(budget), selection)
 
@@ -403,9 +419,17 @@ def _budget_factor(crit: np.ndarray, budget: float) -> float:
     return max(1.0, float(srt[allow])) if allow < len(srt) else 1.0
 
 
-def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None, band: int | None = None,
-                        features: BreakawayFeatures | None = None, budget: float = 0.01, min_limit: float = 0.25,
-                        exclude: Sequence[int] = (), length: int | None = None) -> BreakawayCalibration:
+def calibrate_breakaway(
+    changes: Sequence[np.ndarray],
+    *,
+    lag: int | None = None,
+    band: int | None = None,
+    features: BreakawayFeatures | None = None,
+    budget: float = 0.01,
+    min_limit: float = 0.25,
+    exclude: Sequence[int] = (),
+    length: int | None = None,
+) -> BreakawayCalibration:
     """Calibrate the channel break-away rule on the successful executions' feature series alone.
 
     changes : list of (L_s, F) feature series of the successful library executions (:func:`channel_changes`
@@ -422,7 +446,9 @@ def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None
     4. ``limit = max(factor * max_s x_s, min_limit)`` per feature (scale units).
     """
     if features is None:
-        features = BreakawayFeatures(((("repr", int(lag if lag is not None else 2)),)), int(band if band is not None else 10))
+        features = BreakawayFeatures(
+            ((("repr", int(lag if lag is not None else 2)),)), int(band if band is not None else 10)
+        )
     drop = set(int(e) for e in exclude)
     keep = [np.asarray(changes[k], dtype=np.float64) for k in range(len(changes)) if k not in drop]
     if len(keep) < 3:
@@ -431,10 +457,18 @@ def calibrate_breakaway(changes: Sequence[np.ndarray], *, lag: int | None = None
     return _calibration(fit, features, _budget_factor(fit.crit, budget), budget)
 
 
-def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarray],
-                     failure_events: Sequence[int | None], *, grid: Sequence[BreakawayFeatures],
-                     log1p_channels: Sequence[int] = (), budget: float = 0.02, min_limit: float = 0.25,
-                     margin: float = 1.0, with_flags: bool = False):
+def select_breakaway(
+    success: Sequence[np.ndarray],
+    failures: Sequence[np.ndarray],
+    failure_events: Sequence[int | None],
+    *,
+    grid: Sequence[BreakawayFeatures],
+    log1p_channels: Sequence[int] = (),
+    budget: float = 0.02,
+    min_limit: float = 0.25,
+    margin: float = 1.0,
+    with_flags: bool = False,
+):
     """Choose the break-away features and factor by leave-one-out over the given executions, and calibrate.
 
     success, failures : representations (L, C) of the library's successful and failed executions (un-normalised);
@@ -479,8 +513,14 @@ def select_breakaway(success: Sequence[np.ndarray], failures: Sequence[np.ndarra
         factor = float(np.sqrt(lo_ * up)) if np.isfinite(up) else 1.5 * lo_
         fa = int(np.sum(crit > factor))
         flags = (crit > factor, g > factor)
-        rep = {"features": feats.label(), "inner_detected": det, "inner_failures": len(failures),
-               "inner_false_alarms": fa, "inner_successes": len(success), "factor": factor}
+        rep = {
+            "features": feats.label(),
+            "inner_detected": det,
+            "inner_failures": len(failures),
+            "inner_false_alarms": fa,
+            "inner_successes": len(success),
+            "factor": factor,
+        }
         report.append(rep)
         key = (det, -fa, -ci)
         if best is None or key > best[0]:
@@ -507,11 +547,19 @@ def success_cost_curves(curves: np.ndarray, is_success: np.ndarray, lengths: np.
     return d
 
 
-def calibrate_online(dS_success: np.ndarray, *, quantile: float = 0.99, margin: float = 1.2, persist: int = 2,
-                     min_count: int = 3, vote_k: int = 3, vote_need: int = 2,
-                     rules: Sequence[str] = ("unlike-success", "failed-neighbours"),
-                     breakaway: BreakawayCalibration | None = None,
-                     novelty: "NoveltyCalibration | None" = None) -> OnlineCalibration:
+def calibrate_online(
+    dS_success: np.ndarray,
+    *,
+    quantile: float = 0.99,
+    margin: float = 1.2,
+    persist: int = 2,
+    min_count: int = 3,
+    vote_k: int = 3,
+    vote_need: int = 2,
+    rules: Sequence[str] = ("unlike-success", "failed-neighbours"),
+    breakaway: BreakawayCalibration | None = None,
+    novelty: NoveltyCalibration | None = None,
+) -> OnlineCalibration:
     """Threshold curve from the leave-one-out ``D_S`` curves of successful executions, ``(S, L)`` with NaN past
     each one's end. Where fewer than ``min_count`` successes are still running, the last threshold holds.
     ``rules``, ``breakaway`` (from :func:`calibrate_breakaway`) and ``novelty`` (from
@@ -539,14 +587,21 @@ def rule_hit(cal: OnlineCalibration, i: int, dS: float, vote: bool, breakaway: b
     """Whether any active rule holds at decimated sample ``i``: ``dS`` the cost to the nearest success, ``vote``
     the already-failed-neighbours test, ``breakaway`` the channel test, ``novel`` the sample-novelty test (each
     computed by the caller)."""
-    return (("unlike-success" in cal.rules and dS > cal.at(i))
-            or ("failed-neighbours" in cal.rules and vote)
-            or ("channel-breakaway" in cal.rules and breakaway)
-            or ("sample-novelty" in cal.rules and novel))
+    return (
+        ("unlike-success" in cal.rules and dS > cal.at(i))
+        or ("failed-neighbours" in cal.rules and vote)
+        or ("channel-breakaway" in cal.rules and breakaway)
+        or ("sample-novelty" in cal.rules and novel)
+    )
 
 
-def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None = None,
-               breakaway: np.ndarray | None = None, novel: np.ndarray | None = None) -> int | None:
+def first_flag(
+    dS: np.ndarray,
+    cal: OnlineCalibration,
+    vote: np.ndarray | None = None,
+    breakaway: np.ndarray | None = None,
+    novel: np.ndarray | None = None,
+) -> int | None:
     """Index of the first decimated sample at which a rule flags (``persist`` in a row). ``dS`` (L,) costs to
     the nearest successful reference; ``vote`` (L,) bool, the already-failed-neighbours rule per sample;
     ``breakaway`` (L,) bool, the channel break-away rule per sample (:meth:`BreakawayCalibration.hits`);
@@ -555,8 +610,14 @@ def first_flag(dS: np.ndarray, cal: OnlineCalibration, vote: np.ndarray | None =
     for i, v in enumerate(dS):
         if np.isnan(v):
             break
-        hit = rule_hit(cal, i, v, vote is not None and bool(vote[i]), breakaway is not None and bool(breakaway[i]),
-                       novel is not None and bool(novel[i]))
+        hit = rule_hit(
+            cal,
+            i,
+            v,
+            vote is not None and bool(vote[i]),
+            breakaway is not None and bool(breakaway[i]),
+            novel is not None and bool(novel[i]),
+        )
         run = run + 1 if hit else 0
         if run >= cal.persist:
             return i
@@ -686,20 +747,23 @@ class OnlineMonitor:
                 i = self.stream.i - 1
                 self.dS = float(self.costs[self.is_success].min())
                 cal = self.calibration
-                vote = ("failed-neighbours" in cal.rules
-                        and failed_vote(self.costs, self.event_times, float(ti) - self.t0, cal.vote_k, cal.vote_need))
+                vote = "failed-neighbours" in cal.rules and failed_vote(
+                    self.costs, self.event_times, float(ti) - self.t0, cal.vote_k, cal.vote_need
+                )
                 broke = novel = False
                 # The local rules work on the un-normalised representation over its last few decimated samples
                 # (break-away is invariant to a per-channel affine normalisation; novelty has its own scale).
                 self._recent.append(xr)
                 del self._recent[: -self._keep]
                 if self.breakaway is not None:
-                    d = self.breakaway.features.change_now(self._recent[-(self.breakaway.lag + 1):],
-                                                           self.log1p_channels)
+                    d = self.breakaway.features.change_now(
+                        self._recent[-(self.breakaway.lag + 1) :], self.log1p_channels
+                    )
                     broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
                 if self.novelty is not None:
-                    novel = (self.novelty.distance_now(self._recent[-(self.novelty.max_lag + 1):], i)
-                             > self.novelty.limit_at(i))
+                    novel = self.novelty.distance_now(
+                        self._recent[-(self.novelty.max_lag + 1) :], i
+                    ) > self.novelty.limit_at(i)
                 hit = rule_hit(cal, i, self.dS, vote, broke, novel)
                 self.run = self.run + 1 if hit else 0
                 if self.flagged_at is None and self.run >= self.calibration.persist:
@@ -715,5 +779,13 @@ class OnlineMonitor:
             order = np.argsort(self.costs, kind="stable")[: self.n_nearest]
             near = [NearestMatch(self.ids[m], self.labels[m], float(self.costs[m])) for m in order]
         flagged = self.flagged_at is not None
-        return OnlineVerdict("failed" if flagged else "ok", flagged, self.flagged_at, self.n_received, self.last_t,
-                             self.dS, self.calibration.at(i), tuple(near))
+        return OnlineVerdict(
+            "failed" if flagged else "ok",
+            flagged,
+            self.flagged_at,
+            self.n_received,
+            self.last_t,
+            self.dS,
+            self.calibration.at(i),
+            tuple(near),
+        )

@@ -31,12 +31,11 @@ was made for); the simulated valve sits at ``T_base_true = T_base_valve @ T_beli
 from __future__ import annotations
 
 import math
-import re
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Sequence
 
 import numpy as np
 
@@ -139,8 +138,9 @@ def sample_conditions(
     off = rng.uniform(0.0, max_misalignment_cm) / 100.0
     T = Transform.from_rotvec(_random_unit(rng) * ang) if ang > 0 else Transform.identity()
     T = Transform(T.rotation, _random_unit(rng) * off)
-    return Conditions(T, float(rng.uniform(*friction_nm)), float(rng.uniform(*damping_nms)),
-                      float(rng.uniform(*noise_rad)))
+    return Conditions(
+        T, float(rng.uniform(*friction_nm)), float(rng.uniform(*damping_nms)), float(rng.uniform(*noise_rad))
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,7 +196,7 @@ def _urdf_for_mujoco(urdf_path: Path, package_dirs: Sequence[Path]) -> str:
     for mesh in root.iter("mesh"):
         fn = mesh.get("filename", "")
         if fn.startswith("package://"):
-            rel = fn[len("package://"):]
+            rel = fn[len("package://") :]
             for d in package_dirs:
                 cand = Path(d) / rel
                 if cand.is_file():
@@ -209,8 +209,9 @@ def _urdf_for_mujoco(urdf_path: Path, package_dirs: Sequence[Path]) -> str:
         if mesh.get("filename", "").lower().endswith(".dae"):
             raise SimulationError(f"{urdf_path}: collision mesh {fn} is .dae, which MuJoCo cannot read")
     mj = ET.SubElement(root, "mujoco")
-    ET.SubElement(mj, "compiler", {"discardvisual": "true", "fusestatic": "true", "strippath": "false",
-                                   "balanceinertia": "true"})
+    ET.SubElement(
+        mj, "compiler", {"discardvisual": "true", "fusestatic": "true", "strippath": "false", "balanceinertia": "true"}
+    )
     return ET.tostring(root, encoding="unicode")
 
 
@@ -247,8 +248,10 @@ class ValveWorld:
         self.params = params
         self.robot = load_robot(robot_name)
         if tuple(joint_names) != tuple(self.robot.joint_names):
-            raise SimulationError(f"plan joints {list(joint_names)} do not match robot '{robot_name}' joints "
-                                  f"{list(self.robot.joint_names)}")
+            raise SimulationError(
+                f"plan joints {list(joint_names)} do not match robot '{robot_name}' joints "
+                f"{list(self.robot.joint_names)}"
+            )
         if len(params.kp_nm_per_rad) != len(joint_names):
             raise SimulationError(f"kp has {len(params.kp_nm_per_rad)} gains for {len(joint_names)} joints")
         spec = robot_mjcf_spec(robot_name)
@@ -296,8 +299,14 @@ class ValveWorld:
             g = vb.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
             g.size = [d.rim_tube_radius_m, 0, 0]
-            g.fromto = [d.rim_radius_m * math.cos(a0), d.rim_radius_m * math.sin(a0), 0.0,
-                        d.rim_radius_m * math.cos(a1), d.rim_radius_m * math.sin(a1), 0.0]
+            g.fromto = [
+                d.rim_radius_m * math.cos(a0),
+                d.rim_radius_m * math.sin(a0),
+                0.0,
+                d.rim_radius_m * math.cos(a1),
+                d.rim_radius_m * math.sin(a1),
+                0.0,
+            ]
             g.mass = params.valve_mass_kg * 0.7 / n_seg
             g.contype, g.conaffinity = 0, 1
         for k in range(d.n_spokes):
@@ -305,8 +314,14 @@ class ValveWorld:
             g = vb.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
             g.size = [d.spoke_radius_m, 0, 0]
-            g.fromto = [d.hub_radius_m * math.cos(a), d.hub_radius_m * math.sin(a), 0.0,
-                        d.rim_radius_m * math.cos(a), d.rim_radius_m * math.sin(a), 0.0]
+            g.fromto = [
+                d.hub_radius_m * math.cos(a),
+                d.hub_radius_m * math.sin(a),
+                0.0,
+                d.rim_radius_m * math.cos(a),
+                d.rim_radius_m * math.sin(a),
+                0.0,
+            ]
             g.mass = params.valve_mass_kg * 0.1 / d.n_spokes
             g.contype, g.conaffinity = 0, 1
         g = vb.add_geom()
@@ -334,10 +349,15 @@ class ValveWorld:
         from planning.robots import ROBOTS
 
         locked = dict(ROBOTS[robot_name].locked) if robot_name in ROBOTS else {}
-        self.other_act = [(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{m.joint(j).name}"), j,
-                           float(locked.get(m.joint(j).name, 0.0)))
-                          for j in range(m.njnt) if m.joint(j).name not in arm_joints
-                          and m.joint(j).name != "ugm_valve_hinge"]
+        self.other_act = [
+            (
+                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{m.joint(j).name}"),
+                j,
+                float(locked.get(m.joint(j).name, 0.0)),
+            )
+            for j in range(m.njnt)
+            if m.joint(j).name not in arm_joints and m.joint(j).name != "ugm_valve_hinge"
+        ]
         self.valve_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ugm_valve")
         self.hinge_q = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ugm_valve_hinge")]
         self.hinge_dof = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ugm_valve_hinge")]
@@ -372,8 +392,9 @@ def _world(robot_name: str, joint_names: tuple[str, ...], params: SimParams) -> 
     return ValveWorld(robot_name, joint_names, params)
 
 
-def plan_signal(plan: Plan, *, hold_after: dict[str, float] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[float, float]]]:
+def plan_signal(
+    plan: Plan, *, hold_after: dict[str, float] | None = None
+) -> tuple[np.ndarray, np.ndarray, dict[str, tuple[float, float]]]:
     """The plan's segments concatenated in time: ``t`` (N,) seconds, ``q`` (N, J), and each segment's
     ``(start, end)`` time in seconds. ``hold_after`` inserts a still hold of the given seconds after the named
     segments (the hand closing / opening); the hold is reported as the span ``<name>_hold``."""
@@ -399,7 +420,9 @@ def plan_signal(plan: Plan, *, hold_after: dict[str, float] | None = None
     return np.concatenate(ts), np.concatenate(qs), spans
 
 
-def _grasp_check(T_base_tool: Transform, T_base_valve: Transform, rim_r: float, p: SimParams) -> tuple[bool, np.ndarray]:
+def _grasp_check(
+    T_base_tool: Transform, T_base_valve: Transform, rim_r: float, p: SimParams
+) -> tuple[bool, np.ndarray]:
     """Whether the hand closing at ``T_base_tool`` catches the rim; also the rim point (valve frame)."""
     T_valve_tool = T_base_valve.inverse() @ T_base_tool
     pt = T_valve_tool.translation
@@ -409,8 +432,11 @@ def _grasp_check(T_base_tool: Transform, T_base_valve: Transform, rim_r: float, 
     off_tool = T_valve_tool.rotation.T @ (rim - pt)  # rim point in the tool frame
     tool_x_valve = T_valve_tool.rotation[:, 0]
     tilt = math.degrees(math.acos(min(1.0, abs(float(tool_x_valve @ tangent)))))
-    ok = abs(off_tool[1]) <= p.grasp_tol_across_m and abs(off_tool[2]) <= p.grasp_tol_depth_m \
+    ok = (
+        abs(off_tool[1]) <= p.grasp_tol_across_m
+        and abs(off_tool[2]) <= p.grasp_tol_depth_m
         and tilt <= p.grasp_tol_angle_deg
+    )
     return ok, rim
 
 
@@ -507,7 +533,10 @@ def execute_plan(
             held = False
         if held and efc_rows is not None:
             f = d.efc_force[efc_rows]
-            if float(np.linalg.norm(f[:3])) > params.slip_force_n or float(np.linalg.norm(f[3:6])) > params.slip_torque_nm:
+            if (
+                float(np.linalg.norm(f[:3])) > params.slip_force_n
+                or float(np.linalg.norm(f[3:6])) > params.slip_torque_nm
+            ):
                 over += 1
             else:
                 over = 0

@@ -14,8 +14,8 @@ angle 0-60 deg, blur / noise / lighting / occlusion of an indoor camera (:class:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -57,8 +57,12 @@ def view_pose(
     ``tilt_rad`` about an in-plane axis at ``tilt_axis_rad``, rolled by ``roll_rad`` about its normal."""
     face = Transform.from_euler("x", np.pi)  # object +z points back at the camera
     axis = np.array([np.cos(tilt_axis_rad), np.sin(tilt_axis_rad), 0.0])
-    return (Transform.from_translation([x_m, y_m, distance_m]) @ face @ Transform.from_rotvec(axis * tilt_rad)
-            @ Transform.from_euler("z", roll_rad))
+    return (
+        Transform.from_translation([x_m, y_m, distance_m])
+        @ face
+        @ Transform.from_rotvec(axis * tilt_rad)
+        @ Transform.from_euler("z", roll_rad)
+    )
 
 
 def _rot_err_deg(A: Transform, B: Transform) -> float:
@@ -72,8 +76,16 @@ def _trans_err_mm(A: Transform, B: Transform) -> float:
 def _random_params(rng: np.random.Generator) -> np.ndarray:
     d = rng.uniform(0.4, 1.2)
     lim = 0.12 * d  # keep the board centre well inside the view
-    return np.array([d, rng.uniform(-lim, lim), rng.uniform(-0.8 * lim, 0.8 * lim), np.radians(rng.uniform(0, 60)),
-                     rng.uniform(0, 2 * np.pi), rng.uniform(0, 2 * np.pi)])
+    return np.array(
+        [
+            d,
+            rng.uniform(-lim, lim),
+            rng.uniform(-0.8 * lim, 0.8 * lim),
+            np.radians(rng.uniform(0, 60)),
+            rng.uniform(0, 2 * np.pi),
+            rng.uniform(0, 2 * np.pi),
+        ]
+    )
 
 
 def _stats(x) -> dict:
@@ -91,8 +103,13 @@ def _background(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndar
     bg = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
     for _ in range(4):
         x0, y0 = rng.integers(0, w), rng.integers(0, h)
-        cv2.rectangle(bg, (int(x0), int(y0)), (int(x0 + rng.integers(20, 200)), int(y0 + rng.integers(20, 200))),
-                      float(rng.uniform(30, 220)), -1)
+        cv2.rectangle(
+            bg,
+            (int(x0), int(y0)),
+            (int(x0 + rng.integers(20, 200)), int(y0 + rng.integers(20, 200))),
+            float(rng.uniform(30, 220)),
+            -1,
+        )
     return np.clip(bg, 0, 255).astype(np.uint8)
 
 
@@ -116,12 +133,16 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         b[0] = np.clip(b[0], 0.4, 1.2)
         b[3] = np.clip(b[3], 0.0, np.radians(60))
         bg = _background(rng)
-        deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob,
-                                        target_box=(160, 120, 480, 360))
+        deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob, target_box=(160, 120, 480, 360))
         det_k = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
-        tracker = ObjectTracker(obj, cam, detector=det_k,
-                                pose_filter=PoseFilter(**dict(cfg.filter_params)), pixel_noise_px=cfg.pixel_noise_px,
-                                roi_tracking=cfg.roi_tracking)
+        tracker = ObjectTracker(
+            obj,
+            cam,
+            detector=det_k,
+            pose_filter=PoseFilter(**dict(cfg.filter_params)),
+            pixel_noise_px=cfg.pixel_noise_px,
+            roi_tracking=cfg.roi_tracking,
+        )
         sdet = tracker.detector
         n = cfg.frames_per_sequence
         prev = None
@@ -140,13 +161,25 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
             img = degrade(render(tex, T, cam, background=bg), d_k, rng)
             tp = tracker.process(img, k * dt)
             vis = marker_visibility(obj, T, cam, deg.occlusion)
-            eligible = any(v["in_image"] and v["side_px"] >= 30 and v["view_angle_deg"] <= 60 and v["occluded"] < 0.25
-                           for v in vis)
+            eligible = any(
+                v["in_image"] and v["side_px"] >= 30 and v["view_angle_deg"] <= 60 and v["occluded"] < 0.25 for v in vis
+            )
             los = -T.translation / np.linalg.norm(T.translation)
             view = float(np.degrees(np.arccos(np.clip(T.rotation[:, 2] @ los, -1, 1))))
-            row = {"seq": s, "k": k, "dist": float(T.translation[2]), "view_deg": view, "eligible": eligible,
-                   "found": tp.raw is not None, "filt_t": np.nan, "filt_r": np.nan, "raw_t": np.nan, "raw_r": np.nan,
-                   "single_t": np.nan, "single_r": np.nan}
+            row = {
+                "seq": s,
+                "k": k,
+                "dist": float(T.translation[2]),
+                "view_deg": view,
+                "eligible": eligible,
+                "found": tp.raw is not None,
+                "filt_t": np.nan,
+                "filt_r": np.nan,
+                "raw_t": np.nan,
+                "raw_r": np.nan,
+                "single_t": np.nan,
+                "single_r": np.nan,
+            }
             if tp.T_cam_obj is not None:
                 row["filt_t"], row["filt_r"] = _trans_err_mm(tp.T_cam_obj, T), _rot_err_deg(tp.T_cam_obj, T)
             if tp.raw is not None:
@@ -182,8 +215,14 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
     frames = [degrade(base, deg, rng) for _ in range(cfg.static_frames)]
     tick(0)
     detector = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
-    tracker = ObjectTracker(obj, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
-                            pixel_noise_px=cfg.pixel_noise_px, roi_tracking=cfg.roi_tracking)
+    tracker = ObjectTracker(
+        obj,
+        cam,
+        detector=detector,
+        pose_filter=PoseFilter(**dict(cfg.filter_params)),
+        pixel_noise_px=cfg.pixel_noise_px,
+        roi_tracking=cfg.roi_tracking,
+    )
     filt, raw = [], []
     # interleaved timing: on a shared machine the load changes from second to second, so the two costs are
     # measured frame by frame, alternately, on the same frames
@@ -201,8 +240,14 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         raw.append(tp.raw.T_cam_obj if tp.raw is not None else None)
     tick(cfg.static_frames)
     # the same static frames with a single 5 cm marker: where the planar flip really shows
-    strk = ObjectTracker(single, cam, detector=detector, pose_filter=PoseFilter(**dict(cfg.filter_params)),
-                         pixel_noise_px=cfg.pixel_noise_px, roi_tracking=cfg.roi_tracking)
+    strk = ObjectTracker(
+        single,
+        cam,
+        detector=detector,
+        pose_filter=PoseFilter(**dict(cfg.filter_params)),
+        pixel_noise_px=cfg.pixel_noise_px,
+        roi_tracking=cfg.roi_tracking,
+    )
     s_filt, s_raw = [], []
     T_static_m0 = T_static @ T_obj_m0
     for k, img in enumerate(frames):
@@ -230,17 +275,32 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         "flips": {"raw": flips(raw, T_static), "filtered": flips(filt, T_static)},
         "jitter_ratio": jr,
         # extras beyond the issue's keys
-        "raw_fused": {"trans_err_mm": _stats(col("raw_t", near)[np.isfinite(col("raw_t", near))]),
-                      "rot_err_deg": _stats(col("raw_r", near)[np.isfinite(col("raw_r", near))])},
-        "single_marker_static": {"flips": {"raw": flips(s_raw, T_static_m0), "filtered": flips(s_filt, T_static_m0)},
-                                 "jitter_ratio": tstd(s_filt[warm:]) / tstd(s_raw[warm:])},
-        "frames": {"motion": len(rows), "eligible": int(elig.sum()), "at_0.5m": int(near.sum()),
-                   "static": cfg.static_frames},
+        "raw_fused": {
+            "trans_err_mm": _stats(col("raw_t", near)[np.isfinite(col("raw_t", near))]),
+            "rot_err_deg": _stats(col("raw_r", near)[np.isfinite(col("raw_r", near))]),
+        },
+        "single_marker_static": {
+            "flips": {"raw": flips(s_raw, T_static_m0), "filtered": flips(s_filt, T_static_m0)},
+            "jitter_ratio": tstd(s_filt[warm:]) / tstd(s_raw[warm:]),
+        },
+        "frames": {
+            "motion": len(rows),
+            "eligible": int(elig.sum()),
+            "at_0.5m": int(near.sum()),
+            "static": cfg.static_frames,
+        },
         "roi_share_static": tracker.n_roi / max(1, tracker.n_roi + tracker.n_full),
-        "conditions": {"camera": "640x480 fx=fy=600", "object": "30 cm board, four 5 cm DICT_6X6_250 markers",
-                       "distance_m": [0.4, 1.2], "view_deg": [0, 60], "static_distance_m": cfg.static_distance_m,
-                       "corner_refinement": cfg.corner_refinement, "roi_tracking": cfg.roi_tracking,
-                       "sequences": cfg.n_sequences, "frames_per_sequence": cfg.frames_per_sequence},
+        "conditions": {
+            "camera": "640x480 fx=fy=600",
+            "object": "30 cm board, four 5 cm DICT_6X6_250 markers",
+            "distance_m": [0.4, 1.2],
+            "view_deg": [0, 60],
+            "static_distance_m": cfg.static_distance_m,
+            "corner_refinement": cfg.corner_refinement,
+            "roi_tracking": cfg.roi_tracking,
+            "sequences": cfg.n_sequences,
+            "frames_per_sequence": cfg.frames_per_sequence,
+        },
     }
     curves = {k: col(k) for k in ("dist", "view_deg", "filt_t", "filt_r", "raw_t", "raw_r", "single_t", "single_r")}
     return summary, curves
@@ -251,8 +311,9 @@ def plot_curves(curves: dict, out_dir) -> list:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from pathlib import Path
+
+    import matplotlib.pyplot as plt
 
     out = []
     for xkey, bins, label, fname in (
@@ -277,5 +338,6 @@ def plot_curves(curves: dict, out_dir) -> list:
             ax.legend()
         fig.tight_layout()
         from datasets.figures import save_figure
+
         out.append(save_figure(fig, Path(out_dir) / fname, dpi=100))
     return out

@@ -11,9 +11,10 @@ Hand-eye setups:
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -63,8 +64,12 @@ def detect_charuco(image: np.ndarray, board: BoardSpec, *, detector=None) -> Cha
     if ci is None or len(ci) < 4:
         raise NoMarkersError(f"only {0 if ci is None else len(ci)} ChArUco corners found ({n_m} markers); need >= 4")
     op, ip = cvb.matchImagePoints(cc, ci)
-    return CharucoView(np.asarray(ci).ravel().astype(np.int64), np.asarray(op, np.float64).reshape(-1, 3),
-                       np.asarray(ip, np.float64).reshape(-1, 2), n_m)
+    return CharucoView(
+        np.asarray(ci).ravel().astype(np.int64),
+        np.asarray(op, np.float64).reshape(-1, 3),
+        np.asarray(ip, np.float64).reshape(-1, 2),
+        n_m,
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,8 +172,13 @@ class HandEyeResult:
     spread_deg: float
 
 
-_METHODS = {"tsai": "CALIB_HAND_EYE_TSAI", "park": "CALIB_HAND_EYE_PARK", "horaud": "CALIB_HAND_EYE_HORAUD",
-            "andreff": "CALIB_HAND_EYE_ANDREFF", "daniilidis": "CALIB_HAND_EYE_DANIILIDIS"}
+_METHODS = {
+    "tsai": "CALIB_HAND_EYE_TSAI",
+    "park": "CALIB_HAND_EYE_PARK",
+    "horaud": "CALIB_HAND_EYE_HORAUD",
+    "andreff": "CALIB_HAND_EYE_ANDREFF",
+    "daniilidis": "CALIB_HAND_EYE_DANIILIDIS",
+}
 
 
 def calibrate_handeye(

@@ -61,11 +61,11 @@ class CameraModel:
 
     # ------------------------------------------------------------------ constructors / views
     @classmethod
-    def from_intrinsics(cls, intr: Intrinsics, dist=None) -> "CameraModel":
+    def from_intrinsics(cls, intr: Intrinsics, dist=None) -> CameraModel:
         return cls(intr.K(), np.zeros(5) if dist is None else dist, intr.width, intr.height)
 
     @classmethod
-    def pinhole(cls, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> "CameraModel":
+    def pinhole(cls, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> CameraModel:
         return cls(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), np.zeros(5), width, height)
 
     @property

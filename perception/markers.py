@@ -8,9 +8,10 @@ top-left, top-right, bottom-right, bottom-left, i.e. marker-frame points ``(-s/2
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -119,7 +120,7 @@ class MarkerDetections:
         return int(self.ids.shape[0])
 
     @staticmethod
-    def empty() -> "MarkerDetections":
+    def empty() -> MarkerDetections:
         return MarkerDetections(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 2)))
 
     def side_px(self) -> np.ndarray:
@@ -127,7 +128,7 @@ class MarkerDetections:
         c = self.corners_px
         return np.linalg.norm(c - np.roll(c, -1, axis=1), axis=2).mean(axis=1)
 
-    def select(self, mask) -> "MarkerDetections":
+    def select(self, mask) -> MarkerDetections:
         return MarkerDetections(self.ids[mask], self.corners_px[mask])
 
 
@@ -177,7 +178,6 @@ class MarkerDetector:
         """A detector specialised for markers of about ``side_px`` pixels (tracking): one adaptive-threshold
         window of about a third of the marker side instead of three, and no candidates under half its perimeter.
         Halves the detection time in a tracking window."""
-        import cv2
 
         win = min((7, 13, 23, 33), key=lambda w: abs(w - side_px / 3.0))
         rate = float(np.clip(0.5 * 4.0 * side_px / max(roi_size, 1), 0.03, 2.0))

@@ -19,9 +19,10 @@ board; ``T_board_obj`` = rotation diag(1, -1, -1) about the centre).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -117,8 +118,15 @@ def board_from_dict(d: Mapping[str, Any], *, where: str = "board") -> BoardSpec:
         raise ObjectFileError(f"{where}: a board must be a mapping, got {type(d).__name__}")
     t = d.get("type")
     allowed = {
-        "charuco": {"type", "squares_x", "squares_y", "square_length_m", "marker_length_m", "dictionary",
-                    "legacy_pattern"},
+        "charuco": {
+            "type",
+            "squares_x",
+            "squares_y",
+            "square_length_m",
+            "marker_length_m",
+            "dictionary",
+            "legacy_pattern",
+        },
         "grid": {"type", "markers_x", "markers_y", "marker_length_m", "marker_separation_m", "dictionary"},
     }
     if t not in allowed:
@@ -142,14 +150,27 @@ def board_from_dict(d: Mapping[str, Any], *, where: str = "board") -> BoardSpec:
         sq, ml = num("square_length_m"), num("marker_length_m")
         if ml >= sq:
             raise ObjectFileError(f"{where}: marker_length_m ({ml}) must be smaller than square_length_m ({sq})")
-        b = BoardSpec("charuco", num("squares_x", True), num("squares_y", True), ml, dic, square_length_m=sq,
-                      legacy_pattern=bool(d.get("legacy_pattern", False)))
+        b = BoardSpec(
+            "charuco",
+            num("squares_x", True),
+            num("squares_y", True),
+            ml,
+            dic,
+            square_length_m=sq,
+            legacy_pattern=bool(d.get("legacy_pattern", False)),
+        )
     else:
         sep = d.get("marker_separation_m")
         if isinstance(sep, bool) or not isinstance(sep, (int, float)) or sep < 0:
             raise ObjectFileError(f"{where}: 'marker_separation_m' must be a number >= 0, got {sep!r}")
-        b = BoardSpec("grid", num("markers_x", True), num("markers_y", True), num("marker_length_m"), dic,
-                      marker_separation_m=float(sep))
+        b = BoardSpec(
+            "grid",
+            num("markers_x", True),
+            num("markers_y", True),
+            num("marker_length_m"),
+            dic,
+            marker_separation_m=float(sep),
+        )
     get_dictionary(dic)  # fail early on an unknown dictionary
     return b
 
@@ -229,13 +250,13 @@ class ObjectModel:
         """(4 M, 3) corners of all markers."""
         return np.concatenate([self._corners[i] for i in self.ids])
 
-    def only(self, ids: Sequence[int]) -> "ObjectModel":
+    def only(self, ids: Sequence[int]) -> ObjectModel:
         """The same object keeping only the given markers (e.g. a single-marker baseline)."""
         keep = tuple(self.marker(i) for i in ids)
         return ObjectModel(f"{self.name}[{','.join(map(str, ids))}]", self.dictionary, keep, None)
 
     @staticmethod
-    def from_board(board: BoardSpec, name: str = "board") -> "ObjectModel":
+    def from_board(board: BoardSpec, name: str = "board") -> ObjectModel:
         cvb = board.cv_board()
         T_obj_board = board.T_board_obj().inverse()
         specs = []
@@ -308,8 +329,13 @@ def load_object_file(path: str | Path, *, default_dictionary: str | None = None)
 
 
 def square_board_object(
-    *, side_m: float = 0.30, marker_size_m: float = 0.05, ids: Sequence[int] = (0, 1, 2, 3),
-    inset_m: float = 0.04, dictionary: str = "DICT_6X6_250", name: str = "board30",
+    *,
+    side_m: float = 0.30,
+    marker_size_m: float = 0.05,
+    ids: Sequence[int] = (0, 1, 2, 3),
+    inset_m: float = 0.04,
+    dictionary: str = "DICT_6X6_250",
+    name: str = "board30",
 ) -> ObjectModel:
     """The benchmark object: a square board of side ``side_m`` with four markers near its corners
     (marker centres ``inset_m + size/2`` from the edges), all facing +z, object origin at the board centre."""
@@ -420,11 +446,21 @@ class ObjectPoseEstimator:
         if prior is not None and len(det) >= 2 and len(P) >= 8:
             try:
                 # Gauss-Newton converges quadratically from the prediction: stop at 10 um / 10 urad steps
-                cand = refine_pose(P, n, prior, fx=self.camera.fx, fy=self.camera.fy, weights=w,
-                                   pixel_noise_px=self.pixel_noise_px, iterations=2, tol=1e-5)
+                cand = refine_pose(
+                    P,
+                    n,
+                    prior,
+                    fx=self.camera.fx,
+                    fy=self.camera.fy,
+                    weights=w,
+                    pixel_noise_px=self.pixel_noise_px,
+                    iterations=2,
+                    tol=1e-5,
+                )
                 if cand.rms_px <= self.prior_max_rms_px:
-                    return ObjectEstimate(cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px,
-                                          cand.cov, cand.n_points)
+                    return ObjectEstimate(
+                        cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px, cand.cov, cand.n_points
+                    )
             except ValueError:
                 pass
         # seeds: both planar solutions when the visible points are coplanar (IPPE over all of them), else both
@@ -456,8 +492,9 @@ class ObjectPoseEstimator:
             # hypotheses are kept unrefined: they only serve the tracker's choice.
             iters = 0 if (len(P) <= 4 or j > 0) else 8
             try:
-                cand = refine_pose(P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px,
-                                   iterations=iters)
+                cand = refine_pose(
+                    P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px, iterations=iters
+                )
             except ValueError:
                 continue
             cands.append(cand)

@@ -9,8 +9,8 @@ the texel. Textures are mip-mapped (``cv2.pyrDown``) so that distant boards are 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -21,8 +21,17 @@ from .errors import PerceptionError
 from .markers import get_dictionary
 from .objects import BoardSpec, ObjectModel
 
-__all__ = ["PlanarTexture", "Degradation", "object_texture", "board_texture", "render", "degrade", "marker_visibility",
-           "render_sequence", "write_sequence"]
+__all__ = [
+    "PlanarTexture",
+    "Degradation",
+    "object_texture",
+    "board_texture",
+    "render",
+    "degrade",
+    "marker_visibility",
+    "render_sequence",
+    "write_sequence",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,8 +129,14 @@ class Degradation:
     occluder_value: int = 60
 
     @staticmethod
-    def random_indoor(rng: np.random.Generator, *, occlusion_prob: float = 0.2, width: int = 640, height: int = 480,
-                      target_box: Sequence[float] | None = None) -> "Degradation":
+    def random_indoor(
+        rng: np.random.Generator,
+        *,
+        occlusion_prob: float = 0.2,
+        width: int = 640,
+        height: int = 480,
+        target_box: Sequence[float] | None = None,
+    ) -> Degradation:
         """Draws of blur, noise, lighting (and sometimes an occluder over part of ``target_box``)."""
         occ: list[tuple[int, int, int, int]] = []
         if target_box is not None and rng.random() < occlusion_prob:
@@ -240,8 +255,9 @@ def degrade(image: np.ndarray, d: Degradation, rng: np.random.Generator) -> np.n
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
-def marker_visibility(obj: ObjectModel, T_cam_obj: Transform, camera: CameraModel,
-                      occlusion: Sequence[tuple[int, int, int, int]] = ()) -> list[dict]:
+def marker_visibility(
+    obj: ObjectModel, T_cam_obj: Transform, camera: CameraModel, occlusion: Sequence[tuple[int, int, int, int]] = ()
+) -> list[dict]:
     """Per marker: ``id``, ``side_px`` (mean projected side), ``view_angle_deg`` (between the marker normal and
     the line of sight), ``in_image`` (all corners at least 2 px inside), ``occluded`` (fraction of its corners
     covered by an occluder)."""
@@ -265,8 +281,9 @@ def marker_visibility(obj: ObjectModel, T_cam_obj: Transform, camera: CameraMode
         cov = np.zeros(len(puv), bool)
         for x0, y0, x1, y1 in occlusion:
             cov |= (puv[:, 0] >= x0) & (puv[:, 0] < x1) & (puv[:, 1] >= y0) & (puv[:, 1] < y1)
-        out.append({"id": m.id, "side_px": side, "view_angle_deg": ang, "in_image": inside,
-                    "occluded": float(cov.mean())})
+        out.append(
+            {"id": m.id, "side_px": side, "view_angle_deg": ang, "in_image": inside, "occluded": float(cov.mean())}
+        )
     return out
 
 
@@ -299,8 +316,9 @@ def render_sequence(
 
 def write_sequence(folder, frames: Sequence[np.ndarray], poses: Sequence[Transform], *, fps: float = 30.0) -> None:
     """Write ``frame_NNNNNN.png`` images and ``ground_truth.csv`` (``frame,t,x,y,z,qx,qy,qz,qw``: ``T_cam_obj``)."""
-    import cv2
     from pathlib import Path
+
+    import cv2
 
     if len(frames) != len(poses):
         raise PerceptionError(f"{len(frames)} frames but {len(poses)} poses")

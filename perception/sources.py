@@ -7,9 +7,9 @@ import csv
 import io
 import json
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 
@@ -18,8 +18,16 @@ from .errors import ImageReadError, PerceptionError
 from .markers import read_image
 from .tracking import ObjectTracker, TrackedPose
 
-__all__ = ["Frame", "image_folder_frames", "video_frames", "count_frames", "track_rows", "write_track_outputs",
-           "CSV_COLUMNS", "IMAGE_SUFFIXES"]
+__all__ = [
+    "Frame",
+    "image_folder_frames",
+    "video_frames",
+    "count_frames",
+    "track_rows",
+    "write_track_outputs",
+    "CSV_COLUMNS",
+    "IMAGE_SUFFIXES",
+]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 CSV_COLUMNS = ["frame", "t", "state", "x", "y", "z", "qx", "qy", "qz", "qw", "n_markers"]
@@ -96,8 +104,17 @@ def _row(frame: Frame, tp: TrackedPose, latency_s: float) -> dict:
         row.update({k: None for k in ("x", "y", "z", "qx", "qy", "qz", "qw")})
     else:
         q = T.quat_xyzw
-        row.update({"x": float(T.translation[0]), "y": float(T.translation[1]), "z": float(T.translation[2]),
-                    "qx": float(q[0]), "qy": float(q[1]), "qz": float(q[2]), "qw": float(q[3])})
+        row.update(
+            {
+                "x": float(T.translation[0]),
+                "y": float(T.translation[1]),
+                "z": float(T.translation[2]),
+                "qx": float(q[0]),
+                "qy": float(q[1]),
+                "qz": float(q[2]),
+                "qw": float(q[3]),
+            }
+        )
     return row
 
 
@@ -120,16 +137,18 @@ def track_rows(
         tp = tracker.update(fr.t, est)
         row = _row(fr, tp, latency_s)
         rec = dict(row)
-        rec.update({
-            "image": fr.name,
-            "t_pose": fr.t + latency_s,
-            "measured": tp.measured,
-            "rejected": tp.rejected,
-            "marker_ids": [int(i) for i in det.ids],
-            "rms_px": None if est is None else est.rms_px,
-            "velocity": [float(v) for v in tp.velocity],
-            "raw": None if est is None else est.T_cam_obj.to_dict("cam", tracker.obj.name),
-        })
+        rec.update(
+            {
+                "image": fr.name,
+                "t_pose": fr.t + latency_s,
+                "measured": tp.measured,
+                "rejected": tp.rejected,
+                "marker_ids": [int(i) for i in det.ids],
+                "rms_px": None if est is None else est.rms_px,
+                "velocity": [float(v) for v in tp.velocity],
+                "raw": None if est is None else est.T_cam_obj.to_dict("cam", tracker.obj.name),
+            }
+        )
         if annotate_dir is not None:
             _annotate(annotate_dir, fr, det, tp, cam)
         if on_frame:
@@ -142,8 +161,11 @@ def _annotate(folder: Path, fr: Frame, det, tp: TrackedPose, cam: CameraModel) -
 
     img = fr.image.copy() if fr.image.ndim == 3 else cv2.cvtColor(fr.image, cv2.COLOR_GRAY2BGR)
     if len(det):
-        cv2.aruco.drawDetectedMarkers(img, [c.reshape(1, 4, 2).astype(np.float32) for c in det.corners_px],
-                                      det.ids.reshape(-1, 1).astype(np.int32))
+        cv2.aruco.drawDetectedMarkers(
+            img,
+            [c.reshape(1, 4, 2).astype(np.float32) for c in det.corners_px],
+            det.ids.reshape(-1, 1).astype(np.int32),
+        )
     if tp.T_cam_obj is not None:
         rvec = cv2.Rodrigues(np.ascontiguousarray(tp.T_cam_obj.rotation))[0]
         cv2.drawFrameAxes(img, cam.K, cam.dist, rvec, tp.T_cam_obj.translation.reshape(3, 1), 0.05, 2)
@@ -160,11 +182,11 @@ def write_track_outputs(out_dir: str | Path, rows: list[dict], records: list[dic
     wr = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
     wr.writeheader()
     for r in rows:
-        wr.writerow({k: ("" if r.get(k) is None else (f"{r[k]:.9g}" if isinstance(r[k], float) else r[k]))
-                     for k in CSV_COLUMNS})
+        wr.writerow(
+            {k: ("" if r.get(k) is None else (f"{r[k]:.9g}" if isinstance(r[k], float) else r[k])) for k in CSV_COLUMNS}
+        )
     paths = []
-    for name, text in (("poses.csv", buf.getvalue()),
-                       ("poses.jsonl", "".join(json.dumps(r) + "\n" for r in records))):
+    for name, text in (("poses.csv", buf.getvalue()), ("poses.jsonl", "".join(json.dumps(r) + "\n" for r in records))):
         p = out / name
         tmp = out / f".{name}.{os.getpid()}.tmp"
         tmp.write_text(text)

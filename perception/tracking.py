@@ -9,8 +9,9 @@ covariance, so PnP covariances are the measurement noise directly).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -213,8 +214,12 @@ class PoseFilter:
             return ("lost" if self.lost else "coasting"), False, None
         scored = sorted(((self._innovation(c), c) for c in cands), key=lambda s: s[0][2])
         (y, S, d2), c = scored[0]
-        if (len(scored) > 1 and scored[1][0][2] <= self.gate_chi2 and d2 <= self.gate_chi2
-                and (c.T.inverse() @ scored[1][1].T).angle < np.radians(self.merge_deg)):
+        if (
+            len(scored) > 1
+            and scored[1][0][2] <= self.gate_chi2
+            and d2 <= self.gate_chi2
+            and (c.T.inverse() @ scored[1][1].T).angle < np.radians(self.merge_deg)
+        ):
             c = self.merge(c, scored[1][1])
             y, S, d2 = self._innovation(c)
         if d2 > self.gate_chi2:
@@ -324,6 +329,13 @@ class ObjectTracker:
         if state in ("searching", "lost"):
             return TrackedPose(t, state, None, np.zeros(6), 0, est is not None, rejected, est, None)
         return TrackedPose(
-            t, state, f.pose(), np.concatenate([f.v, f.w]), est.n_markers if used is not None and est else 0,
-            est is not None, rejected, est, f.P.copy(),
+            t,
+            state,
+            f.pose(),
+            np.concatenate([f.v, f.w]),
+            est.n_markers if used is not None and est else 0,
+            est is not None,
+            rejected,
+            est,
+            f.P.copy(),
         )

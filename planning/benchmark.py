@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -33,8 +33,7 @@ from geometry import Transform
 from .collision import Box
 from .errors import PlanningError
 
-__all__ = ["NOMINAL_VALVE_POSES", "perturbed_poses", "benchmark_boxes", "run_sample", "run_benchmark",
-           "plot_benchmark"]
+__all__ = ["NOMINAL_VALVE_POSES", "perturbed_poses", "benchmark_boxes", "run_sample", "run_benchmark", "plot_benchmark"]
 
 #: Valve face towards the robot: valve +z = base -x, valve x = base +y.
 _R_FACE = np.column_stack([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
@@ -48,8 +47,9 @@ NOMINAL_VALVE_POSES: dict[str, Transform] = {
 }
 
 
-def perturbed_poses(T0: Transform, n: int, seed: int, *, max_rotation_deg: float = 85.0,
-                    max_translation_m: float = 0.10) -> list[Transform]:
+def perturbed_poses(
+    T0: Transform, n: int, seed: int, *, max_rotation_deg: float = 85.0, max_translation_m: float = 0.10
+) -> list[Transform]:
     """Pose i drawn from ``SeedSequence([seed, i])``: ``T0`` rotated (valve frame) and translated (base frame)."""
     out = []
     for i in range(n):
@@ -95,16 +95,26 @@ def _ik_feasible(robot, T, valve, turn_rad, two_hands, validity, seed) -> bool:
     rng = np.random.default_rng(np.random.SeedSequence([seed, 77]))
     for frames, gids in _candidates(robot, valve, two_hands):
         prob = ValveProblem(robot, T, valve, turn_rad, frames, gids)
-        if ik_solutions(robot, prob.hand_poses(0.0), frames=frames, rng=rng, restarts=8, max_solutions=1,
-                        is_valid=validity) and \
-           ik_solutions(robot, prob.hand_poses(turn_rad), frames=frames, rng=rng, restarts=8, max_solutions=1,
-                        is_valid=validity):
+        if ik_solutions(
+            robot, prob.hand_poses(0.0), frames=frames, rng=rng, restarts=8, max_solutions=1, is_valid=validity
+        ) and ik_solutions(
+            robot, prob.hand_poses(turn_rad), frames=frames, rng=rng, restarts=8, max_solutions=1, is_valid=validity
+        ):
             return True
     return False
 
 
-def run_sample(robot, index: int, T: Transform, *, turn_rad: float, budget_s: float, two_hands: bool, seed: int,
-               method: str = "auto") -> SampleResult:
+def run_sample(
+    robot,
+    index: int,
+    T: Transform,
+    *,
+    turn_rad: float,
+    budget_s: float,
+    two_hands: bool,
+    seed: int,
+    method: str = "auto",
+) -> SampleResult:
     """IK-feasibility test, planning and the independent dense check for one perturbed valve pose."""
     from .tasks.valve import ValveSpec, plan_valve, valve_constraints, valve_scene
     from .validate import dense_check
@@ -112,14 +122,24 @@ def run_sample(robot, index: int, T: Transform, *, turn_rad: float, budget_s: fl
     valve = ValveSpec.rim(0.12, 6)
     boxes = benchmark_boxes(robot.name, T)
     scene = valve_scene(robot, T, valve, boxes=boxes)
-    if not scene.is_valid(robot.home) or not _ik_feasible(robot, T, valve, turn_rad, two_hands, scene.is_valid,
-                                                          seed + index):
+    if not scene.is_valid(robot.home) or not _ik_feasible(
+        robot, T, valve, turn_rad, two_hands, scene.is_valid, seed + index
+    ):
         return SampleResult(index, False)
     res = SampleResult(index, True)
     try:
-        plan = plan_valve(robot, T, valve, turn_rad=turn_rad, boxes=boxes, two_hands=two_hands, budget_s=budget_s,
-                          seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]), scene=scene,
-                          constrained_method=method)
+        plan = plan_valve(
+            robot,
+            T,
+            valve,
+            turn_rad=turn_rad,
+            boxes=boxes,
+            two_hands=two_hands,
+            budget_s=budget_s,
+            seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
+            scene=scene,
+            constrained_method=method,
+        )
     except PlanningError as e:
         res.times_s = (budget_s,) * 4
         res.error = str(e)[:200]
@@ -151,8 +171,9 @@ def _worker(args):
     from .robots import load_robot
 
     robot = load_robot(robot_name)
-    return run_sample(robot, index, T, turn_rad=turn_rad, budget_s=budget_s, two_hands=two_hands, seed=seed,
-                      method=method)
+    return run_sample(
+        robot, index, T, turn_rad=turn_rad, budget_s=budget_s, two_hands=two_hands, seed=seed, method=method
+    )
 
 
 def _warm_up(robot) -> None:
@@ -161,8 +182,9 @@ def _warm_up(robot) -> None:
     from .timing import time_parameterize
 
     disabled_pairs(robot)
-    time_parameterize(np.stack([robot.home, robot.home + 0.01, robot.home + 0.02]), robot.velocity_limits,
-                      robot.accel_limits)
+    time_parameterize(
+        np.stack([robot.home, robot.home + 0.01, robot.home + 0.02]), robot.velocity_limits, robot.accel_limits
+    )
     import ompl.geometric  # noqa: F401
 
 
@@ -189,15 +211,21 @@ def run_benchmark(
     if two_hands and len(robot.tool_frames) < 2:
         raise PlanningError(f"--two-hands needs a two-armed robot; {robot_name} has one hand")
     _warm_up(robot)
-    poses = perturbed_poses(NOMINAL_VALVE_POSES[robot_name], samples, seed, max_rotation_deg=max_rotation_deg,
-                            max_translation_m=max_translation_m)
+    poses = perturbed_poses(
+        NOMINAL_VALVE_POSES[robot_name],
+        samples,
+        seed,
+        max_rotation_deg=max_rotation_deg,
+        max_translation_m=max_translation_m,
+    )
     turn_rad = math.radians(turn_deg)
     results: list[SampleResult] = []
     t0 = time.perf_counter()
     if workers <= 1:
         for i, T in enumerate(poses):
-            r = run_sample(robot, i, T, turn_rad=turn_rad, budget_s=budget_s, two_hands=two_hands, seed=seed,
-                           method=method)
+            r = run_sample(
+                robot, i, T, turn_rad=turn_rad, budget_s=budget_s, two_hands=two_hands, seed=seed, method=method
+            )
             results.append(r)
             if on_result:
                 on_result(r)
@@ -209,12 +237,31 @@ def run_benchmark(
                 if on_result:
                     on_result(r)
     wall = time.perf_counter() - t0
-    return summarize(results, robot=robot_name, seed=seed, samples=samples, budget_s=budget_s, two_hands=two_hands,
-                     turn_deg=turn_deg, wall_s=wall, method=method), results
+    return summarize(
+        results,
+        robot=robot_name,
+        seed=seed,
+        samples=samples,
+        budget_s=budget_s,
+        two_hands=two_hands,
+        turn_deg=turn_deg,
+        wall_s=wall,
+        method=method,
+    ), results
 
 
-def summarize(results: list[SampleResult], *, robot: str, seed: int, samples: int, budget_s: float,
-              two_hands: bool, turn_deg: float, wall_s: float, method: str) -> dict:
+def summarize(
+    results: list[SampleResult],
+    *,
+    robot: str,
+    seed: int,
+    samples: int,
+    budget_s: float,
+    two_hands: bool,
+    turn_deg: float,
+    wall_s: float,
+    method: str,
+) -> dict:
     feas = [r for r in results if r.ik_feasible]
     planned = [r for r in feas if r.planned]
     succ = [r for r in feas if r.success]
@@ -226,18 +273,24 @@ def summarize(results: list[SampleResult], *, robot: str, seed: int, samples: in
     per_seg = {}
     for k, nm in enumerate(seg_names):
         ts = np.array([r.times_s[k] for r in feas if len(r.times_s) == 4])
-        per_seg[nm] = {"median": float(np.median(ts)) if len(ts) else None,
-                       "p95": float(np.percentile(ts, 95)) if len(ts) else None}
+        per_seg[nm] = {
+            "median": float(np.median(ts)) if len(ts) else None,
+            "p95": float(np.percentile(ts, 95)) if len(ts) else None,
+        }
     return {
         "robot": robot,
         "seed": seed,
         "samples": samples,
         "ik_feasible": len(feas),
         "success_rate": (len(succ) / len(feas)) if feas else None,
-        "time_s": {"median": float(np.median(times)) if len(times) else None,
-                   "p95": float(np.percentile(times, 95)) if len(times) else None},
-        "constraint_err": {"max_mm": max((r.err_mm for r in succ), default=None),
-                           "max_deg": max((r.err_deg for r in succ), default=None)},
+        "time_s": {
+            "median": float(np.median(times)) if len(times) else None,
+            "p95": float(np.percentile(times, 95)) if len(times) else None,
+        },
+        "constraint_err": {
+            "max_mm": max((r.err_mm for r in succ), default=None),
+            "max_deg": max((r.err_deg for r in succ), default=None),
+        },
         "collision_free_rate": (sum(r.collision_free for r in planned) / len(planned)) if planned else None,
         "two_hands": two_hands,
         "budget_s": budget_s,
@@ -271,8 +324,10 @@ def plot_benchmark(summary: dict, results: list[SampleResult], path) -> None:
     axes[0].set_xlabel("planning time per trajectory [s]")
     axes[0].set_ylabel("count")
     axes[0].legend()
-    axes[0].set_title(f"{summary['robot']}{' two hands' if summary['two_hands'] else ''}: "
-                      f"success {100 * (summary['success_rate'] or 0):.1f}% of {summary['ik_feasible']}")
+    axes[0].set_title(
+        f"{summary['robot']}{' two hands' if summary['two_hands'] else ''}: "
+        f"success {100 * (summary['success_rate'] or 0):.1f}% of {summary['ik_feasible']}"
+    )
     allt = np.sort(np.concatenate([np.asarray(d) for d in data if d])) if any(data) else np.zeros(0)
     if len(allt):
         axes[1].plot(allt, np.arange(1, len(allt) + 1) / len(allt))

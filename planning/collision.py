@@ -11,9 +11,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -21,8 +22,18 @@ from geometry import Transform
 
 from .errors import InputError
 
-__all__ = ["Box", "read_boxes", "write_boxes", "CollisionScene", "FclScene", "CoalScene", "DEFAULT_BACKEND",
-           "disabled_pairs", "voxelize", "cache_dir"]
+__all__ = [
+    "Box",
+    "read_boxes",
+    "write_boxes",
+    "CollisionScene",
+    "FclScene",
+    "CoalScene",
+    "DEFAULT_BACKEND",
+    "disabled_pairs",
+    "voxelize",
+    "cache_dir",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,8 +52,12 @@ class Box:
 
     def to_dict(self) -> dict:
         d = self.T_base_box.to_dict("base", self.name)
-        return {"name": self.name, "size_m": self.size_m.tolist(), "translation_m": d["translation_m"],
-                "quaternion_xyzw": d["quaternion_xyzw"]}
+        return {
+            "name": self.name,
+            "size_m": self.size_m.tolist(),
+            "translation_m": d["translation_m"],
+            "quaternion_xyzw": d["quaternion_xyzw"],
+        }
 
 
 def read_boxes(path: str | Path) -> list[Box]:
@@ -214,8 +229,11 @@ def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"robot": robot.name, "samples": samples, "seed": seed,
-                                       "disabled": sorted(list(p) for p in out)}))
+            tmp.write_text(
+                json.dumps(
+                    {"robot": robot.name, "samples": samples, "seed": seed, "disabled": sorted(list(p) for p in out)}
+                )
+            )
             tmp.replace(path)
         except OSError:
             pass  # caching is an optimisation; a read-only home still works
@@ -302,8 +320,11 @@ class FclScene(CollisionScene):
         env = []
         self.env_names: list[str] = []
         for b in boxes:
-            env.append(fcl.CollisionObject(fcl.Box(*(b.size_m + 2 * padding_m)),
-                                           _fcl_tf(b.T_base_box.rotation, b.T_base_box.translation)))
+            env.append(
+                fcl.CollisionObject(
+                    fcl.Box(*(b.size_m + 2 * padding_m)), _fcl_tf(b.T_base_box.rotation, b.T_base_box.translation)
+                )
+            )
             self.env_names.append(b.name)
         self.voxels = np.zeros((0, 3))
         if cloud_points is not None:
@@ -431,8 +452,9 @@ class CoalScene(CollisionScene):
         src = robot.geometry_model
         gm = pin.GeometryModel()
         for g in src.geometryObjects:
-            go = pin.GeometryObject(g.name, int(g.parentJoint), int(g.parentFrame), g.placement,
-                                    _coal_geometry(g.geometry))
+            go = pin.GeometryObject(
+                g.name, int(g.parentJoint), int(g.parentFrame), g.placement, _coal_geometry(g.geometry)
+            )
             gm.addGeometryObject(go)
         n_robot = len(src.geometryObjects)
         self.geometry_names = [g.name for g in src.geometryObjects]
@@ -467,8 +489,11 @@ class CoalScene(CollisionScene):
         self._env_ids = env_ids
         dis = disabled_pairs(robot, samples=pair_samples) if self_collision else frozenset()
         self.self_collision = self_collision
-        self.self_pairs = ([(i, j) for i in range(n_robot) for j in range(i + 1, n_robot) if (i, j) not in dis]
-                           if self_collision else [])
+        self.self_pairs = (
+            [(i, j) for i in range(n_robot) for j in range(i + 1, n_robot) if (i, j) not in dis]
+            if self_collision
+            else []
+        )
         self._pair_names = []
         for k in moving:
             for e, name in zip(env_ids, self.env_names):
@@ -489,8 +514,9 @@ class CoalScene(CollisionScene):
         self.n_checks += 1
         if not self._pair_names:
             return False
-        return bool(pin.computeCollisions(self._model, self._data, self._gm, self._gdata,
-                                          np.asarray(q, dtype=np.float64), True))
+        return bool(
+            pin.computeCollisions(self._model, self._data, self._gm, self._gdata, np.asarray(q, dtype=np.float64), True)
+        )
 
     def collisions(self, q) -> list[tuple[str, str]]:
         import pinocchio as pin
@@ -507,8 +533,11 @@ class CoalScene(CollisionScene):
         if not self._pair_names:
             return float("inf")
         pin.computeDistances(self._model, self._data, self._gm, self._gdata, np.asarray(q, dtype=np.float64))
-        ks = {"all": range(len(self._pair_names)), "env": range(self._n_env_pairs),
-              "self": range(self._n_env_pairs, len(self._pair_names))}[which]
+        ks = {
+            "all": range(len(self._pair_names)),
+            "env": range(self._n_env_pairs),
+            "self": range(self._n_env_pairs, len(self._pair_names)),
+        }[which]
         best = min((float(self._gdata.distanceResults[k].min_distance) for k in ks), default=float("inf"))
         return max(0.0, best)
 

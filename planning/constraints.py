@@ -12,8 +12,8 @@ Residuals are pinocchio twists ``log6(T_nearest^-1 T_hand)`` (vx, vy, vz, wx, wy
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -33,7 +33,9 @@ def displacement_transform(x: np.ndarray) -> Transform:
 def _check_bounds(b, what: str) -> np.ndarray:
     b = np.asarray(b, dtype=np.float64)
     if b.shape != (6, 2):
-        raise InputError(f"{what}: bounds must have shape (6, 2) (x, y, z, roll, pitch, yaw) x (min, max), got {b.shape}")
+        raise InputError(
+            f"{what}: bounds must have shape (6, 2) (x, y, z, roll, pitch, yaw) x (min, max), got {b.shape}"
+        )
     if not np.all(np.isfinite(b)) or np.any(b[:, 1] < b[:, 0]):
         raise InputError(f"{what}: bounds must be finite with min <= max, got {b.tolist()}")
     return b
@@ -91,11 +93,12 @@ class TSRChain:
     def __post_init__(self) -> None:
         if not self.links:
             raise InputError("TSRChain needs at least one link")
-        object.__setattr__(self, "links", tuple((T, _check_bounds(b, f"TSRChain link {i}"))
-                                                for i, (T, b) in enumerate(self.links)))
+        object.__setattr__(
+            self, "links", tuple((T, _check_bounds(b, f"TSRChain link {i}")) for i, (T, b) in enumerate(self.links))
+        )
 
     @classmethod
-    def single(cls, tsr: TSR) -> "TSRChain":
+    def single(cls, tsr: TSR) -> TSRChain:
         return cls(((tsr.T_base_w, tsr.bounds),), tsr.T_w_e)
 
     def pose(self, xs: np.ndarray) -> Transform:
@@ -154,7 +157,7 @@ class TSRConstraint:
         self.region = region
         self.frame = frame
 
-    def bind(self, robot) -> "TSRConstraint":
+    def bind(self, robot) -> TSRConstraint:
         self._fid = robot.frame_id(self.frame)
         if isinstance(self.region, TSR):
             self._Tw = _se3(self.region.T_base_w)
@@ -204,7 +207,7 @@ class ClosedChainConstraint:
     def __init__(self, frame_a: str, frame_b: str, T_a_b: Transform) -> None:
         self.frame_a, self.frame_b, self.T_a_b = frame_a, frame_b, T_a_b
 
-    def bind(self, robot) -> "ClosedChainConstraint":
+    def bind(self, robot) -> ClosedChainConstraint:
         self._fa, self._fb = robot.frame_id(self.frame_a), robot.frame_id(self.frame_b)
         self._Tab = _se3(self.T_a_b)
         return self
@@ -239,8 +242,16 @@ class ConstraintSet:
     converge to ``tol_m`` / ``tol_rad`` within ``max_iter``. One set per worker (it owns a pinocchio Data).
     """
 
-    def __init__(self, robot, constraints: Sequence, *, tol_m: float = 1e-5, tol_rad: float = 1e-5,
-                 max_iter: int = 50, damping: float = 1e-6) -> None:
+    def __init__(
+        self,
+        robot,
+        constraints: Sequence,
+        *,
+        tol_m: float = 1e-5,
+        tol_rad: float = 1e-5,
+        max_iter: int = 50,
+        damping: float = 1e-6,
+    ) -> None:
         self.robot = robot
         self.constraints = [c.bind(robot) for c in constraints]
         self.dim = sum(c.dim for c in self.constraints)

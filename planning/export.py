@@ -60,8 +60,14 @@ def _typestore():
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-def write_plan_bag(path: str | Path, plan: Plan, *, storage: Literal["mcap", "sqlite3"] = "mcap",
-                   frame_id: str = "base", start_time_ns: int = 0) -> Path:
+def write_plan_bag(
+    path: str | Path,
+    plan: Plan,
+    *,
+    storage: Literal["mcap", "sqlite3"] = "mcap",
+    frame_id: str = "base",
+    start_time_ns: int = 0,
+) -> Path:
     """A ROS 2 bag folder at ``path`` with one JointTrajectory per segment (stamped at the segment's start)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -89,9 +95,15 @@ def write_plan_bag(path: str | Path, plan: Plan, *, storage: Literal["mcap", "sq
             vel = np.gradient(seg.q, seg.t, axis=0) if len(seg.t) > 1 else np.zeros_like(seg.q)
             for t, q, v in zip(seg.t, seg.q, vel):
                 sec = int(np.floor(t))
-                pts.append(JTP(positions=np.asarray(q, np.float64), velocities=np.asarray(v, np.float64),
-                               accelerations=np.zeros(0), effort=np.zeros(0),
-                               time_from_start=Duration(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)))
+                pts.append(
+                    JTP(
+                        positions=np.asarray(q, np.float64),
+                        velocities=np.asarray(v, np.float64),
+                        accelerations=np.zeros(0),
+                        effort=np.zeros(0),
+                        time_from_start=Duration(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000),
+                    )
+                )
             stamp = Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
             msg = JT(header=Header(stamp=stamp, frame_id=frame_id), joint_names=list(plan.joint_names)[:n], points=pts)
             raw = ts.serialize_cdr(msg, JT.__msgtype__)

@@ -6,8 +6,9 @@ Twists and Jacobian rows follow pinocchio: (vx, vy, vz, wx, wy, wz), linear firs
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -48,7 +49,11 @@ def forward_kinematics(robot, q, frame: str | int | None = None, *, data=None) -
 
 
 def frame_jacobian(
-    robot, q, frame: str | int | None = None, *, reference: Literal["local", "world", "local_world_aligned"] = "local",
+    robot,
+    q,
+    frame: str | int | None = None,
+    *,
+    reference: Literal["local", "world", "local_world_aligned"] = "local",
     data=None,
 ) -> np.ndarray:
     """The (6, J) frame Jacobian (rows vx, vy, vz, wx, wy, wz) in ``reference`` (``local`` = the frame's axes)."""
@@ -159,8 +164,20 @@ def solve_ik(
     PR2 solve both hands at once). ``is_valid(q) -> bool`` (e.g. collision-free) filters solutions.
     """
     sols = ik_solutions(
-        robot, T_base_target, q0=q0, frames=frames, rng=rng, restarts=restarts, max_solutions=1, tol_m=tol_m,
-        tol_rad=tol_rad, max_iter=max_iter, damping=damping, step_limit_rad=step_limit_rad, is_valid=is_valid, data=data,
+        robot,
+        T_base_target,
+        q0=q0,
+        frames=frames,
+        rng=rng,
+        restarts=restarts,
+        max_solutions=1,
+        tol_m=tol_m,
+        tol_rad=tol_rad,
+        max_iter=max_iter,
+        damping=damping,
+        step_limit_rad=step_limit_rad,
+        is_valid=is_valid,
+        data=data,
     )
     return sols[0] if sols else None
 
@@ -196,8 +213,17 @@ def ik_solutions(
     sols: list[IKResult] = []
     for k in range(len(starts) + restarts):
         qs = starts[k] if k < len(starts) else robot.random_configuration(rng)
-        q, em, er, it, ok = _solve_from(robot, data, qs, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter,
-                                        damping=damping, step_limit=step_limit_rad)
+        q, em, er, it, ok = _solve_from(
+            robot,
+            data,
+            qs,
+            targets,
+            tol_m=tol_m,
+            tol_rad=tol_rad,
+            max_iter=max_iter,
+            damping=damping,
+            step_limit=step_limit_rad,
+        )
         if not ok:
             continue
         q = robot.wrap_near(q, ref)  # the same pose without whole turns of continuous-like joints
@@ -213,7 +239,9 @@ def ik_solutions(
     return sols
 
 
-def reach_radius_m(robot, frame: str | int | None = None, *, samples: int = 300, seed: int = 0) -> tuple[np.ndarray, float]:
+def reach_radius_m(
+    robot, frame: str | int | None = None, *, samples: int = 300, seed: int = 0
+) -> tuple[np.ndarray, float]:
     """(centre (3,), radius m) of a sphere holding every reachable position of ``frame`` (sampled, +5 % margin).
 
     The centre is the origin of the first planning joint; used for a fast "cannot reach" answer.
@@ -240,8 +268,13 @@ _REACH_CACHE: dict[tuple[str, int], tuple[np.ndarray, float]] = {}
 
 
 def reachable(
-    robot, T_base_target: Transform | Sequence[Transform], *, frames: Sequence[str] | None = None,
-    restarts: int = 6, is_valid=None, seed: int = 0,
+    robot,
+    T_base_target: Transform | Sequence[Transform],
+    *,
+    frames: Sequence[str] | None = None,
+    restarts: int = 6,
+    is_valid=None,
+    seed: int = 0,
 ) -> bool:
     """Fast "can the hand get there?": a reach-sphere test, then a short IK with few restarts."""
     targets = [T_base_target] if isinstance(T_base_target, Transform) else list(T_base_target)
@@ -253,8 +286,10 @@ def reachable(
         c, r = _REACH_CACHE[key]
         if np.linalg.norm(T.translation - c) > r:
             return False
-    return solve_ik(robot, targets, frames=frs, restarts=restarts, rng=np.random.default_rng(seed),
-                    is_valid=is_valid) is not None
+    return (
+        solve_ik(robot, targets, frames=frs, restarts=restarts, rng=np.random.default_rng(seed), is_valid=is_valid)
+        is not None
+    )
 
 
 def require_ik(robot, T_base_target, **kw) -> IKResult:

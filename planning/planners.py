@@ -10,7 +10,7 @@ joined by straight joint-space segments. ``validity(q) -> bool`` is a collision 
 from __future__ import annotations
 
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -32,8 +32,24 @@ __all__ = [
     "shortcut",
 ]
 
-OMPL_PLANNERS = ("RRTConnect", "RRT", "RRTstar", "PRM", "KPIECE1", "BKPIECE1", "LBKPIECE1", "EST", "BiEST", "SBL",
-                 "LazyRRT", "BITstar", "InformedRRTstar", "STRIDE", "PDST", "FMT")
+OMPL_PLANNERS = (
+    "RRTConnect",
+    "RRT",
+    "RRTstar",
+    "PRM",
+    "KPIECE1",
+    "BKPIECE1",
+    "LBKPIECE1",
+    "EST",
+    "BiEST",
+    "SBL",
+    "LazyRRT",
+    "BITstar",
+    "InformedRRTstar",
+    "STRIDE",
+    "PDST",
+    "FMT",
+)
 
 #: Joint-space resolution of motion checks: 1 degree, the benchmark's dense-check step.
 DEFAULT_RESOLUTION_RAD = np.deg2rad(1.0)
@@ -62,8 +78,9 @@ def densify(path: np.ndarray, max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> n
     return np.asarray(out)
 
 
-def segment_valid(validity: Callable[[np.ndarray], bool], a: np.ndarray, b: np.ndarray,
-                  max_step_rad: float = DEFAULT_RESOLUTION_RAD) -> bool:
+def segment_valid(
+    validity: Callable[[np.ndarray], bool], a: np.ndarray, b: np.ndarray, max_step_rad: float = DEFAULT_RESOLUTION_RAD
+) -> bool:
     """Check the straight joint-space motion a -> b every ``max_step_rad`` (end point included, start excluded).
 
     Points are visited in bisection order, so a blocked motion is usually found early.
@@ -99,8 +116,15 @@ def path_valid(validity, path: np.ndarray, max_step_rad: float = DEFAULT_RESOLUT
     return validity(path[0]) and all(segment_valid(validity, a, b, max_step_rad) for a, b in zip(path[:-1], path[1:]))
 
 
-def shortcut(validity, path: np.ndarray, rng: np.random.Generator, *, iterations: int = 60,
-             max_step_rad: float = DEFAULT_RESOLUTION_RAD, deadline: float | None = None) -> np.ndarray:
+def shortcut(
+    validity,
+    path: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    iterations: int = 60,
+    max_step_rad: float = DEFAULT_RESOLUTION_RAD,
+    deadline: float | None = None,
+) -> np.ndarray:
     """Random shortcutting: replace a sub-path by a straight motion when that motion is valid."""
     path = [np.asarray(p, float) for p in path]
     for _ in range(iterations):
@@ -168,8 +192,19 @@ def plan_free(
         return np.stack([q_start, q_goal])
 
     for res in (max(search_resolution_rad, resolution_rad), resolution_rad):
-        path = _ompl_search(robot, validity, q_start, q_goal, planner=planner, t0=t0, budget_s=budget_s, seed=seed,
-                            search_resolution_rad=res, range_rad=range_rad, simplify=simplify)
+        path = _ompl_search(
+            robot,
+            validity,
+            q_start,
+            q_goal,
+            planner=planner,
+            t0=t0,
+            budget_s=budget_s,
+            seed=seed,
+            search_resolution_rad=res,
+            range_rad=range_rad,
+            simplify=simplify,
+        )
         if path_valid(validity, path, resolution_rad):
             return path
         if res <= resolution_rad:
@@ -177,8 +212,9 @@ def plan_free(
     raise PlanningFailed("free motion: the simplified path failed the dense re-check")
 
 
-def _ompl_search(robot, validity, q_start, q_goal, *, planner, t0, budget_s, seed, search_resolution_rad, range_rad,
-                 simplify) -> np.ndarray:
+def _ompl_search(
+    robot, validity, q_start, q_goal, *, planner, t0, budget_s, seed, search_resolution_rad, range_rad, simplify
+) -> np.ndarray:
     from ompl import base as ob
     from ompl import geometric as og
 
@@ -226,8 +262,14 @@ def _ompl_search(robot, validity, q_start, q_goal, *, planner, t0, budget_s, see
     left = budget_s - (time.perf_counter() - t0)
     ts = time.perf_counter()
     if simplify and left > 0.1:
-        path = shortcut(validity, path, np.random.default_rng(seed), iterations=60,
-                        deadline=time.perf_counter() + min(0.3, 0.3 * left), max_step_rad=search_resolution_rad)
+        path = shortcut(
+            validity,
+            path,
+            np.random.default_rng(seed),
+            iterations=60,
+            deadline=time.perf_counter() + min(0.3, 0.3 * left),
+            max_step_rad=search_resolution_rad,
+        )
     LAST_FREE_STATS["shortcut_s"] = time.perf_counter() - ts
     return path
 
@@ -266,8 +308,9 @@ def follow_pose_path(
     for k in range(1, n_steps + 1):
         s = k / n_steps
         targets = [(fid, pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))) for fid, T in zip(fids, poses(s))]
-        qn, _, _, _, ok = _solve_from(robot, data, q, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter,
-                                      damping=1e-6, step_limit=0.3)
+        qn, _, _, _, ok = _solve_from(
+            robot, data, q, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter, damping=1e-6, step_limit=0.3
+        )
         why = None
         if not ok:
             why = f"pose path: projection did not converge at s = {s:.3f}"
@@ -363,8 +406,11 @@ def plan_cbirrt(
                 PB.append(parent_b)
                 parent_b = len(B) - 1
             end_b = B[parent_b]
-            if np.abs(end_b - q_new).max() < 1e-3 or (conn and _constrained_segment_ok(constraints, validity, end_b, q_new)
-                                                    and np.abs(end_b - q_new).max() < 2 * step_rad):
+            if np.abs(end_b - q_new).max() < 1e-3 or (
+                conn
+                and _constrained_segment_ok(constraints, validity, end_b, q_new)
+                and np.abs(end_b - q_new).max() < 2 * step_rad
+            ):
                 # Joined: walk both trees back to their roots.
                 ia, ib = len(A) - 1, parent_b
                 pa_path, pb_path = [], []

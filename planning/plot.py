@@ -27,8 +27,16 @@ def _box_edges(T: Transform, size: np.ndarray) -> list[np.ndarray]:
     return edges
 
 
-def plot_plan(plan: Plan, robot, path: str | Path, *, T_base_valve: Transform | None = None,
-              rim_radius_m: float | None = None, scene=None, boxes=()) -> Path:
+def plot_plan(
+    plan: Plan,
+    robot,
+    path: str | Path,
+    *,
+    T_base_valve: Transform | None = None,
+    rim_radius_m: float | None = None,
+    scene=None,
+    boxes=(),
+) -> Path:
     """Write the picture; ``scene`` (a CollisionScene) contributes its voxels, ``boxes`` their edges."""
     import matplotlib
 
@@ -42,8 +50,14 @@ def plot_plan(plan: Plan, robot, path: str | Path, *, T_base_valve: Transform | 
     for seg in plan.segments:
         for k, f in enumerate(frames):
             P = np.array([robot.fk(q, f, data=data).translation for q in seg.q])
-            ax.plot(P[:, 0], P[:, 1], P[:, 2], color=_COLORS.get(seg.name, "k"), lw=2 if seg.constrained else 1.2,
-                    label=seg.name if k == 0 else None)
+            ax.plot(
+                P[:, 0],
+                P[:, 1],
+                P[:, 2],
+                color=_COLORS.get(seg.name, "k"),
+                lw=2 if seg.constrained else 1.2,
+                label=seg.name if k == 0 else None,
+            )
     if T_base_valve is not None and rim_radius_m:
         a = np.linspace(0, 2 * np.pi, 90)
         rim = T_base_valve.apply(np.column_stack([rim_radius_m * np.cos(a), rim_radius_m * np.sin(a), 0 * a]))
@@ -85,4 +99,5 @@ def plot_plan(plan: Plan, robot, path: str | Path, *, T_base_valve: Transform | 
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
     from datasets.figures import save_figure
+
     return save_figure(fig, path, dpi=100)

@@ -19,10 +19,11 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -82,8 +83,14 @@ ROBOTS: dict[str, RobotSpec] = {
     ),
     "ur5": RobotSpec(
         urdf="ur_description/urdf/ur5_robot.urdf",
-        joints=("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
-                "wrist_3_joint"),
+        joints=(
+            "shoulder_pan_joint",
+            "shoulder_lift_joint",
+            "elbow_joint",
+            "wrist_1_joint",
+            "wrist_2_joint",
+            "wrist_3_joint",
+        ),
         tools=(("ugm_tool", "tool0", Transform.identity()),),
         home=(0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0),
         srdf="ur_description/srdf/ur5.srdf",
@@ -192,11 +199,16 @@ class RobotModel:
         import pinocchio as pin
 
         self._init_args = dict(
-            name=name, urdf_text=urdf_text, package_dirs=[Path(p) for p in package_dirs],
-            joints=None if joints is None else list(joints), tools=None if tools is None else list(tools),
-            home=None if home is None else list(home), locked=dict(locked or {}),
+            name=name,
+            urdf_text=urdf_text,
+            package_dirs=[Path(p) for p in package_dirs],
+            joints=None if joints is None else list(joints),
+            tools=None if tools is None else list(tools),
+            home=None if home is None else list(home),
+            locked=dict(locked or {}),
             accel_limits_rad_s2=None if accel_limits_rad_s2 is None else list(accel_limits_rad_s2),
-            srdf_text=srdf_text, source=source,
+            srdf_text=srdf_text,
+            source=source,
         )
         self.name = name
         self.source = source
@@ -228,7 +240,16 @@ class RobotModel:
                 continue
             lock_ids.append(i)
             if full.joints[i].nq == 1:
-                q_ref[full.joints[i].idx_q] = float(locked.get(nm, np.clip(0.0, full.lowerPositionLimit[full.joints[i].idx_q], full.upperPositionLimit[full.joints[i].idx_q])))
+                q_ref[full.joints[i].idx_q] = float(
+                    locked.get(
+                        nm,
+                        np.clip(
+                            0.0,
+                            full.lowerPositionLimit[full.joints[i].idx_q],
+                            full.upperPositionLimit[full.joints[i].idx_q],
+                        ),
+                    )
+                )
         model, gmodel = pin.buildReducedModel(full, geom, lock_ids, q_ref) if lock_ids else (full, geom)
         order = [model.names[i] for i in range(1, model.njoints)]
         if order != list(joints):
@@ -250,7 +271,9 @@ class RobotModel:
                 raise RobotLoadError(f"{source}: tool parent frame '{parent}' not in the model")
             fid = model.getFrameId(parent)
             pf = model.frames[fid]
-            placement = pf.placement * pin.SE3(np.asarray(T_parent_tool.rotation), np.asarray(T_parent_tool.translation))
+            placement = pf.placement * pin.SE3(
+                np.asarray(T_parent_tool.rotation), np.asarray(T_parent_tool.translation)
+            )
             model.addFrame(pin.Frame(tname, pf.parentJoint, fid, placement, pin.FrameType.OP_FRAME))
             tool_names.append(tname)
 
@@ -260,11 +283,19 @@ class RobotModel:
         self.joint_names: tuple[str, ...] = tuple(joints)
         self.lower = np.array(model.lowerPositionLimit, dtype=np.float64)
         self.upper = np.array(model.upperPositionLimit, dtype=np.float64)
-        if not np.all(np.isfinite(self.lower)) or not np.all(np.isfinite(self.upper)) or np.any(self.upper <= self.lower):
+        if (
+            not np.all(np.isfinite(self.lower))
+            or not np.all(np.isfinite(self.upper))
+            or np.any(self.upper <= self.lower)
+        ):
             raise RobotLoadError(f"{source}: joint limits missing or empty for some planning joint")
         vel = np.array(model.velocityLimit, dtype=np.float64)
         self.velocity_limits = np.where((vel > 0) & np.isfinite(vel), vel, 1.0)
-        acc = np.full(n, DEFAULT_ACCEL_LIMIT_RAD_S2) if accel_limits_rad_s2 is None else np.asarray(accel_limits_rad_s2, float)
+        acc = (
+            np.full(n, DEFAULT_ACCEL_LIMIT_RAD_S2)
+            if accel_limits_rad_s2 is None
+            else np.asarray(accel_limits_rad_s2, float)
+        )
         if acc.shape != (n,):
             raise RobotLoadError(f"{source}: {acc.shape[0]} acceleration limits for {n} joints")
         self.accel_limits = acc
@@ -382,8 +413,16 @@ def _load_named(name: str) -> RobotModel:
         sp = pkgs[0] / "example-robot-data" / "robots" / spec.srdf
         srdf = sp.read_text() if sp.is_file() else None
     return RobotModel(
-        name, path.read_text(), pkgs, joints=spec.joints, tools=spec.tools, home=spec.home, locked=spec.locked,
-        accel_limits_rad_s2=spec.accel_limits_rad_s2, srdf_text=srdf, source=str(path),
+        name,
+        path.read_text(),
+        pkgs,
+        joints=spec.joints,
+        tools=spec.tools,
+        home=spec.home,
+        locked=spec.locked,
+        accel_limits_rad_s2=spec.accel_limits_rad_s2,
+        srdf_text=srdf,
+        source=str(path),
     )
 
 
@@ -403,8 +442,14 @@ def load_robot(
     cached (the model is immutable).
     """
     s = str(name_or_urdf)
-    if isinstance(name_or_urdf, str) and s in ROBOTS and package_dirs is None and joints is None and tool_frame is None \
-            and home is None:
+    if (
+        isinstance(name_or_urdf, str)
+        and s in ROBOTS
+        and package_dirs is None
+        and joints is None
+        and tool_frame is None
+        and home is None
+    ):
         return _load_named(s)
     p = Path(s)
     if not s.endswith(".urdf") and not p.is_file():

@@ -96,8 +96,9 @@ def _toppra_times(P: np.ndarray, ss: np.ndarray, v: np.ndarray, a: np.ndarray) -
     return np.concatenate([[0.0], np.cumsum(dt)])
 
 
-def _enforce_sampled_limits(P: np.ndarray, t: np.ndarray, v: np.ndarray, a: np.ndarray,
-                            iterations: int = 300) -> np.ndarray:
+def _enforce_sampled_limits(
+    P: np.ndarray, t: np.ndarray, v: np.ndarray, a: np.ndarray, iterations: int = 300
+) -> np.ndarray:
     """Stretch sample intervals until the trajectory a controller replays (straight lines between samples)
     respects the limits: |dq/dt| <= v per interval and |dv/dt| <= a between intervals (rest at both ends).
 

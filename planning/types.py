@@ -57,6 +57,6 @@ class Plan:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Plan":
+    def from_dict(cls, d: dict) -> Plan:
         segs = tuple(Segment(s["name"], s["t"], s["q"], bool(s.get("constrained", False))) for s in d["segments"])
         return cls(d["robot"], tuple(d["joint_names"]), segs, tuple(d.get("planning_time_s", ())))

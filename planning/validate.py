@@ -7,8 +7,8 @@ each step asks a fresh collision scene and (for constrained segments) the constr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -71,8 +71,11 @@ def dense_check(
     h_prev = hands(q[0])
     for a, b in zip(q[:-1], q[1:]):
         h_b = hands(b)
-        steps = max(1, int(np.ceil(np.abs(b - a).max() / max_joint_step_rad)),
-                    int(np.ceil(np.linalg.norm(h_b - h_prev, axis=1).max() / max_hand_step_m)))
+        steps = max(
+            1,
+            int(np.ceil(np.abs(b - a).max() / max_joint_step_rad)),
+            int(np.ceil(np.linalg.norm(h_b - h_prev, axis=1).max() / max_hand_step_m)),
+        )
         # Hand motion is not linear in joint space: refine where a sub-step still moves a hand too far.
         k = 1
         h_last = h_prev

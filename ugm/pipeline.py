@@ -22,9 +22,10 @@ from __future__ import annotations
 import importlib
 import time
 import types
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -68,6 +69,7 @@ AttemptOutcome = Literal[
     "missed_failure",  # the physics says the turn failed but the monitor did not flag it
     "incomplete",  # a stage is not available yet, or refused its input (the note says which)
 ]
+
 
 def camera_mount(position_m: Sequence[float], pitch_deg: float) -> Transform:
     """``T_base_cam`` of a camera at ``position_m`` (base frame) looking along the base's +x, pitched down by
@@ -348,10 +350,12 @@ def capture_valve(
     wall behind and no distractors, the valve 0.80-0.85 m from the camera and facing it within 15 deg (so that,
     through :data:`DEFAULT_T_BASE_CAM`, it lies in the panda's reach)."""
     make_scene = _need("capture", "datasets.synthetic", "make_scene")
-    scene = make_scene("valve", int(seed), distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0,
-                       background="wall")
-    return Capture(scene.cloud, scene.T_cam_obj, scene.intrinsics, scene.cloud.source or f"synthetic:valve:{seed}",
-                   scene)
+    scene = make_scene(
+        "valve", int(seed), distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0, background="wall"
+    )
+    return Capture(
+        scene.cloud, scene.T_cam_obj, scene.intrinsics, scene.cloud.source or f"synthetic:valve:{seed}", scene
+    )
 
 
 def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture:
@@ -382,8 +386,9 @@ def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture
     labels = (idx.reshape(-1)[pix] == 0).astype(np.int32)  # 1 = the valve, 0 = background
     from datasets.types import Cloud
 
-    cloud = Cloud(pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam",
-                  source=f"recapture:valve:{seed}")
+    cloud = Cloud(
+        pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam", source=f"recapture:valve:{seed}"
+    )
     return Capture(cloud, T_cam_obj_now, first.intrinsics, cloud.source, None)
 
 
@@ -534,9 +539,14 @@ def ensure_library(
     for e in index["libraries"]:
         T_e = Transform.from_quat(e["T_base_valve"]["quaternion_xyzw"], e["T_base_valve"]["translation_m"], tol=1e-5)
         d = T_e.inverse() @ T_base_valve
-        if not (e["robot"] == robot and e["seed"] == seed and abs(e["turn_rad"] - turn) < 1e-9
-                and e["grasp_ids"] == grasps and np.linalg.norm(d.translation) <= match_m
-                and np.degrees(d.angle) <= match_deg):
+        if not (
+            e["robot"] == robot
+            and e["seed"] == seed
+            and abs(e["turn_rad"] - turn) < 1e-9
+            and e["grasp_ids"] == grasps
+            and np.linalg.norm(d.translation) <= match_m
+            and np.degrees(d.angle) <= match_deg
+        ):
             continue
         if e.get("plan") is not None:
             from planning.types import Plan
@@ -559,19 +569,25 @@ def ensure_library(
             "max_misalignment_cm": float(max_misalignment_cm),
             "plan": plan.to_dict(),
         }
-    T_entry = Transform.from_quat(entry["T_base_valve"]["quaternion_xyzw"], entry["T_base_valve"]["translation_m"],
-                                  tol=1e-5)
-    scenario = ValveScenario(T_base_valve=T_entry, turn_rad=turn, plan_seed=int(seed),
-                             max_misalignment_deg=float(entry.get("max_misalignment_deg", max_misalignment_deg)),
-                             max_misalignment_cm=float(entry.get("max_misalignment_cm", max_misalignment_cm)))
+    T_entry = Transform.from_quat(
+        entry["T_base_valve"]["quaternion_xyzw"], entry["T_base_valve"]["translation_m"], tol=1e-5
+    )
+    scenario = ValveScenario(
+        T_base_valve=T_entry,
+        turn_rad=turn,
+        plan_seed=int(seed),
+        max_misalignment_deg=float(entry.get("max_misalignment_deg", max_misalignment_deg)),
+        max_misalignment_cm=float(entry.get("max_misalignment_cm", max_misalignment_cm)),
+    )
     path = library_dir / entry["file"]
     lib = Library(path)
     try:
         key = scenario.plan_key(robot)
         if lib.get_plan(key) is None:  # the library's executions run exactly this plan
             lib.put_plan(key, _plan_dict(plan))
-        res = grow_library(lib, robot=robot, task="valve", n=int(n), seed=int(seed), scenario=scenario,
-                           on_progress=on_progress)
+        res = grow_library(
+            lib, robot=robot, task="valve", n=int(n), seed=int(seed), scenario=scenario, on_progress=on_progress
+        )
         labels: dict[str, int] = {}
         for r in lib.list(robot, "valve"):
             labels[r.label] = labels.get(r.label, 0) + 1
@@ -636,8 +652,12 @@ def execute_monitored(
     """
     execute_plan, Conditions = _need("execute", "monitoring.simulation", "execute_plan", "Conditions")
     monitor = load_monitor(library_path, robot=robot)
-    cond = Conditions(T_base_valve_plan.inverse() @ T_base_valve_true, float(valve_friction_nm),
-                      float(valve_damping_nms), float(encoder_noise_rad))
+    cond = Conditions(
+        T_base_valve_plan.inverse() @ T_base_valve_true,
+        float(valve_friction_nm),
+        float(valve_damping_nms),
+        float(encoder_noise_rad),
+    )
     ex = execute_plan(plan, T_base_valve_plan, cond, seed=int(seed))
     online = monitor.stream()
     trace: list[dict] = []
@@ -646,8 +666,14 @@ def execute_monitored(
     stop_at: float | None = None
     for i in range(0, n, max(1, int(chunk))):
         v = online.update(ex.t[i : i + chunk], ex.q[i : i + chunk])
-        trace.append({"t": float(ex.t[min(i + chunk, n) - 1]), "status": v.status,
-                      "cost": v.cost_to_success, "threshold": v.threshold})
+        trace.append(
+            {
+                "t": float(ex.t[min(i + chunk, n) - 1]),
+                "status": v.status,
+                "cost": v.cost_to_success,
+                "threshold": v.threshold,
+            }
+        )
         if v.flagged and stop_on_flag:
             stop_at = float(v.flagged_at_s)
             break
@@ -974,8 +1000,12 @@ def _run_case(
         # the valve is knocked once, after the cloud of the first trusted snap was taken and before the arm moves:
         # from then on the truth is no longer what that cloud showed (applied below, whatever attempt that is)
         knock = _exact_perturbation(rng, cm=knock_cm, deg=knock_deg)
-        fault = {"kind": "valve_knocked_after_capture", "cm": knock_cm, "deg": knock_deg,
-                 "T_obj_before_obj_after": knock.to_dict("obj_before", "obj_after")}
+        fault = {
+            "kind": "valve_knocked_after_capture",
+            "cm": knock_cm,
+            "deg": knock_deg,
+            "T_obj_before_obj_after": knock.to_dict("obj_before", "obj_after"),
+        }
     T_cam_obj_true = T_cam_obj_captured
     T_base_valve_true = T_base_cam @ T_cam_obj_true
     hint = simulate_hint(T_cam_obj_captured, rng, error_cm=hint_error_cm, error_deg=hint_error_deg)
@@ -1005,8 +1035,13 @@ def _run_case(
             try:
                 res = clock.run(
                     "snap",
-                    lambda: snap_valve(cap.cloud, hint, method=snap_method, intrinsics=cap.intrinsics,
-                                       seed=_derived_seed(seed, 500 + case_index, k)),
+                    lambda: snap_valve(
+                        cap.cloud,
+                        hint,
+                        method=snap_method,
+                        intrinsics=cap.intrinsics,
+                        seed=_derived_seed(seed, 500 + case_index, k),
+                    ),
                     detail=lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
                 )
             except StageUnavailable:
@@ -1014,8 +1049,14 @@ def _run_case(
             except ValueError as e:
                 for s in ("plan", "execute", "monitor"):
                     clock.skip(s, "no snap")
-                attempts.append(Attempt(outcome="untrusted_snap", stages=tuple(clock.runs),
-                                        note=f"the snap failed ({type(e).__name__}: {e}); a fresh cloud is taken", **a))
+                attempts.append(
+                    Attempt(
+                        outcome="untrusted_snap",
+                        stages=tuple(clock.runs),
+                        note=f"the snap failed ({type(e).__name__}: {e}); a fresh cloud is taken",
+                        **a,
+                    )
+                )
                 emit(f"[{name} #{k}] snap failed: {e}")
                 continue
             a["snap"] = res.to_dict()
@@ -1034,8 +1075,14 @@ def _run_case(
             if not bool(res.trusted):
                 for s in ("plan", "execute", "monitor"):
                     clock.skip(s, "snap not trusted")
-                attempts.append(Attempt(outcome="untrusted_snap", stages=tuple(clock.runs), note="the trust check "
-                                        "refused the snap; a fresh cloud is taken", **a))
+                attempts.append(
+                    Attempt(
+                        outcome="untrusted_snap",
+                        stages=tuple(clock.runs),
+                        note="the trust check refused the snap; a fresh cloud is taken",
+                        **a,
+                    )
+                )
                 continue
             T_base_valve_est = T_base_cam @ res.T_cam_obj
             a["T_base_valve_est"] = T_base_valve_est
@@ -1046,8 +1093,14 @@ def _run_case(
                     "plan",
                     # one planner seed for the whole run: nearby valve poses then give near-identical motions,
                     # which is what lets them share a monitor library
-                    lambda: plan_turn(T_base_valve_est, robot=robot, turn_rad=turn_rad, budget_s=plan_budget_s,
-                                      seed=seed, robot_model=robot_model),
+                    lambda: plan_turn(
+                        T_base_valve_est,
+                        robot=robot,
+                        turn_rad=turn_rad,
+                        budget_s=plan_budget_s,
+                        seed=seed,
+                        robot_model=robot_model,
+                    ),
                     detail=lambda p: f"{len(p.segments)} segments, {sum(p.planning_time_s):.2f} s planning",
                 )
             except StageUnavailable:
@@ -1063,12 +1116,21 @@ def _run_case(
             # 4. the library of executions of this motion (built on first use, then reused)
             lib = clock.run(
                 "library",
-                lambda: ensure_library(library_dir, plan, T_base_valve=T_base_valve_est, robot=robot, n=library_n,
-                                       seed=seed, max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
-                                       max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
-                                       on_progress=on_library_progress),
-                detail=lambda L: f"{'reused' if L['reused'] else 'new'} {Path(L['path']).name}: {L['labels']}, "
-                f"{L['added']} grown now",
+                lambda: ensure_library(
+                    library_dir,
+                    plan,
+                    T_base_valve=T_base_valve_est,
+                    robot=robot,
+                    n=library_n,
+                    seed=seed,
+                    max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
+                    max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
+                    on_progress=on_library_progress,
+                ),
+                detail=lambda L: (
+                    f"{'reused' if L['reused'] else 'new'} {Path(L['path']).name}: {L['labels']}, "
+                    f"{L['added']} grown now"
+                ),
             )
             a["library"] = lib
             emit(f"[{name} #{k}] library {Path(lib['path']).name}: {lib['labels']} ({lib['added']} grown now)")
@@ -1076,8 +1138,14 @@ def _run_case(
             # 5. execute in physics against the TRUE valve, the online monitor watching
             exe = clock.run(
                 "execute",
-                lambda: execute_monitored(plan, T_base_valve_est, T_base_valve_true, library_path=Path(lib["path"]),
-                                          seed=_derived_seed(seed, 400 + case_index, k), robot=robot),
+                lambda: execute_monitored(
+                    plan,
+                    T_base_valve_est,
+                    T_base_valve_true,
+                    library_path=Path(lib["path"]),
+                    seed=_derived_seed(seed, 400 + case_index, k),
+                    robot=robot,
+                ),
                 detail=lambda e: f"physics label {e.label}, flagged={e.flagged}",
             )
             a["execution"] = exe
@@ -1089,23 +1157,36 @@ def _run_case(
             break
         except ValueError as e:  # a stage refused its input (e.g. a robot the simulation does not support)
             emit(f"[{name} #{k}] stopped: {type(e).__name__}: {e}")
-            attempts.append(Attempt(outcome="incomplete", stages=tuple(clock.runs),
-                                    note=f"{type(e).__name__}: {e}", **a))
+            attempts.append(
+                Attempt(outcome="incomplete", stages=tuple(clock.runs), note=f"{type(e).__name__}: {e}", **a)
+            )
             outcome = "incomplete"
             break
 
         if exe.flagged:
             emit(f"[{name} #{k}] monitor flagged at t={exe.flag_time_s:.2f} s: motion stopped")
-            attempts.append(Attempt(outcome="flagged", stages=tuple(clock.runs),
-                                    note="the online monitor flagged the motion; it was stopped", **a))
+            attempts.append(
+                Attempt(
+                    outcome="flagged",
+                    stages=tuple(clock.runs),
+                    note="the online monitor flagged the motion; it was stopped",
+                    **a,
+                )
+            )
             hint = res.T_cam_obj  # re-snap from the last estimate on a fresh cloud
             continue
         if exe.label == "success":
             attempts.append(Attempt(outcome="success", stages=tuple(clock.runs), note="valve turned", **a))
             outcome = "success"
         else:
-            attempts.append(Attempt(outcome="missed_failure", stages=tuple(clock.runs),
-                                    note=f"the physics says {exe.label} but the monitor did not flag it", **a))
+            attempts.append(
+                Attempt(
+                    outcome="missed_failure",
+                    stages=tuple(clock.runs),
+                    note=f"the physics says {exe.label} but the monitor did not flag it",
+                    **a,
+                )
+            )
             outcome = "missed_failure"
         break
     else:

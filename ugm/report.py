@@ -88,7 +88,7 @@ def _project(points_cam: np.ndarray, intr: Any) -> tuple[np.ndarray, np.ndarray]
     return np.stack([u, v], axis=1), p[:, 2]
 
 
-def snap_figure(attempt: "Attempt", T_cam_obj_true, *, title: str) -> bytes | None:
+def snap_figure(attempt: Attempt, T_cam_obj_true, *, title: str) -> bytes | None:
     """The snap picture of one attempt (PNG bytes), or None when the attempt has no cloud."""
     import matplotlib
 
@@ -119,8 +119,13 @@ def snap_figure(attempt: "Attempt", T_cam_obj_true, *, title: str) -> bytes | No
                 layers.append((T_cam_obj_true, "black", "true valve (at execution)"))
             if attempt.T_cam_obj_snap is not None:
                 ok = bool(attempt.snap and attempt.snap.get("trusted"))
-                layers.append((attempt.T_cam_obj_snap, "#2ca02c" if ok else "#d62728",
-                               "snap (trusted)" if ok else "snap (NOT trusted)"))
+                layers.append(
+                    (
+                        attempt.T_cam_obj_snap,
+                        "#2ca02c" if ok else "#d62728",
+                        "snap (trusted)" if ok else "snap (NOT trusted)",
+                    )
+                )
             for T, colour, label in layers:
                 tuv, _ = _project(T.apply(tpl), intr)
                 ax.scatter(tuv[:, 0], tuv[:, 1], s=1.2 if zoom else 0.5, c=colour, label=label, alpha=0.8)
@@ -155,8 +160,15 @@ def plan_figure(plan: Any, *, title: str) -> bytes:
     for i, seg in enumerate(plan.segments):
         t = seg.t - seg.t[0] + t0
         ax.axvspan(t[0], t[-1], color=colours[i % 4], alpha=1.0, zorder=0)
-        ax.text((t[0] + t[-1]) / 2, 1.01, seg.name + (" (on rim)" if seg.constrained else ""), ha="center",
-                va="bottom", transform=ax.get_xaxis_transform(), fontsize=8)
+        ax.text(
+            (t[0] + t[-1]) / 2,
+            1.01,
+            seg.name + (" (on rim)" if seg.constrained else ""),
+            ha="center",
+            va="bottom",
+            transform=ax.get_xaxis_transform(),
+            fontsize=8,
+        )
         for j in range(seg.q.shape[1]):
             ax.plot(t, seg.q[:, j], color=f"C{j}", lw=1.2, label=plan.joint_names[j] if i == 0 else None)
         t0 = float(t[-1])
@@ -185,12 +197,19 @@ def execution_figure(exe: Any, *, title: str) -> bytes:
             ax.plot(nt, exe.nearest_q[:, j], color=f"C{j}", lw=0.9, ls="--", alpha=0.7)
         ax.plot([], [], "k--", lw=0.9, label=f"nearest library match ({exe.nearest_label})")
     if exe.slip_time_s is not None:
-        ax.axvline(exe.slip_time_s, color="#d62728", lw=1.5, ls=":", label=f"grasp lost (physics) {exe.slip_time_s:.2f} s")
+        ax.axvline(
+            exe.slip_time_s, color="#d62728", lw=1.5, ls=":", label=f"grasp lost (physics) {exe.slip_time_s:.2f} s"
+        )
     if exe.flag_time_s is not None:
         ax.axvline(exe.flag_time_s, color="#d62728", lw=2.0, label=f"monitor flag {exe.flag_time_s:.2f} s")
     if exe.stopped_at_s is not None:
-        ax.axvspan(exe.stopped_at_s, max(exe.full_duration_s, exe.stopped_at_s + 1e-3), color="0.85", alpha=0.6,
-                   label="not executed (stopped)")
+        ax.axvspan(
+            exe.stopped_at_s,
+            max(exe.full_duration_s, exe.stopped_at_s + 1e-3),
+            color="0.85",
+            alpha=0.6,
+            label="not executed (stopped)",
+        )
     ax.set_xlabel("time (s)")
     ax.set_ylabel("joint position (rad)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -198,7 +217,7 @@ def execution_figure(exe: Any, *, title: str) -> bytes:
     return _fig_png(fig)
 
 
-def timings_figure(report: "DemoReport") -> bytes:
+def timings_figure(report: DemoReport) -> bytes:
     """Horizontal stacked bars: wall seconds per stage, one bar per attempt."""
     import matplotlib
 
@@ -271,7 +290,7 @@ def _img(name: str, png: bytes | None, images: dict[str, bytes], alt: str) -> st
     return f'<img alt="{_e(alt)}" title="{_e(name)}" src="data:image/png;base64,{b64}">'
 
 
-def _attempt_rows(case: "CaseRun") -> str:
+def _attempt_rows(case: CaseRun) -> str:
     rows = []
     for a in case.attempts:
         snap = a.snap or {}
@@ -308,7 +327,7 @@ def _attempt_rows(case: "CaseRun") -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
-def _stage_table(case: "CaseRun") -> str:
+def _stage_table(case: CaseRun) -> str:
     rows = []
     for a in case.attempts:
         for s in a.stages:
@@ -323,7 +342,7 @@ def _stage_table(case: "CaseRun") -> str:
     )
 
 
-def render_html(report: "DemoReport") -> tuple[str, dict[str, bytes]]:
+def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
     """The report page and the pictures it embeds (name -> PNG bytes)."""
     images: dict[str, bytes] = {}
     parts: list[str] = [
@@ -348,36 +367,56 @@ def render_html(report: "DemoReport") -> tuple[str, dict[str, bytes]]:
     parts.append("<table><tr><th>stage</th><th>available</th></tr>")
     for stage, why in report.availability.items():
         cls = "ok" if why == "ok" else "bad"
-        parts.append(f"<tr><td>{_e(stage)}</td><td class='{cls}'>{_e('yes' if why == 'ok' else 'not yet: ' + why)}</td></tr>")
+        parts.append(
+            f"<tr><td>{_e(stage)}</td><td class='{cls}'>{_e('yes' if why == 'ok' else 'not yet: ' + why)}</td></tr>"
+        )
     parts.append("</table>")
     if report.library:
         parts.append(f"<p>Trajectory library: <code>{_e(json.dumps(report.library, default=str))}</code></p>")
 
     # ---- cases
     for c in report.cases:
-        parts.append(f"<h2>Case <em>{_e(c.name)}</em>: <span class='{_OUTCOME_CLASS.get(c.outcome, '')}'>"
-                     f"{_e(c.outcome)}</span></h2><p class='story'>{_e(c.story)}</p>")
+        parts.append(
+            f"<h2>Case <em>{_e(c.name)}</em>: <span class='{_OUTCOME_CLASS.get(c.outcome, '')}'>"
+            f"{_e(c.outcome)}</span></h2><p class='story'>{_e(c.story)}</p>"
+        )
         if c.fault:
-            parts.append(f"<p>Fault injected: valve moved by {c.fault['cm']} cm and {c.fault['deg']}° after the "
-                         "first capture.</p>")
+            parts.append(
+                f"<p>Fault injected: valve moved by {c.fault['cm']} cm and {c.fault['deg']}° after the "
+                "first capture.</p>"
+            )
         if c.outcome == "handed_back":
             parts.append("<p class='warn'>All attempts used: the pipeline handed back to the operator.</p>")
         parts.append(_attempt_rows(c))
         parts.append(_stage_table(c))
         for a in c.attempts:
             tag = f"{c.name}_{a.index}"
-            parts.append(f"<h3>{_e(c.name)} · attempt {a.index}: <span class='{_OUTCOME_CLASS.get(a.outcome, '')}'>"
-                         f"{_e(a.outcome)}</span></h3><p>{_e(a.note)}</p>")
+            parts.append(
+                f"<h3>{_e(c.name)} · attempt {a.index}: <span class='{_OUTCOME_CLASS.get(a.outcome, '')}'>"
+                f"{_e(a.outcome)}</span></h3><p>{_e(a.note)}</p>"
+            )
             if a.capture is not None:
-                parts.append(_img(f"snap_{tag}.png", snap_figure(a, c.T_cam_obj_true, title=f"{c.name} #{a.index}: the snap"),
-                                  images, "snap"))
+                parts.append(
+                    _img(
+                        f"snap_{tag}.png",
+                        snap_figure(a, c.T_cam_obj_true, title=f"{c.name} #{a.index}: the snap"),
+                        images,
+                        "snap",
+                    )
+                )
             if a.plan is not None:
-                parts.append(_img(f"plan_{tag}.png", plan_figure(a.plan, title=f"{c.name} #{a.index}: the plan"),
-                                  images, "plan"))
+                parts.append(
+                    _img(f"plan_{tag}.png", plan_figure(a.plan, title=f"{c.name} #{a.index}: the plan"), images, "plan")
+                )
             if a.execution is not None:
-                parts.append(_img(f"execution_{tag}.png",
-                                  execution_figure(a.execution, title=f"{c.name} #{a.index}: executed vs nearest library match"),
-                                  images, "execution"))
+                parts.append(
+                    _img(
+                        f"execution_{tag}.png",
+                        execution_figure(a.execution, title=f"{c.name} #{a.index}: executed vs nearest library match"),
+                        images,
+                        "execution",
+                    )
+                )
 
     # ---- timings
     parts.append("<h2>Timings</h2><table><tr><th>what</th><th>wall s</th></tr>")
@@ -391,7 +430,7 @@ def render_html(report: "DemoReport") -> tuple[str, dict[str, bytes]]:
     return "".join(parts), images
 
 
-def write_report(report: "DemoReport", out_dir: str | Path) -> tuple[Path, Path]:
+def write_report(report: DemoReport, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``report.html`` (+ its PNGs beside it) and ``demo_report.json`` into ``out_dir``; return both paths."""
     out = Path(out_dir)
     page, images = render_html(report)

@@ -29,9 +29,10 @@ added for every ``grasp_*`` frame that has none.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -147,7 +148,9 @@ class Template:
             "radius_m": self.radius_m,
             "mesh": None if self.mesh is None else {"vertices": len(self.mesh.vertices), "faces": len(self.mesh.faces)},
             "points": None if self.points is None else len(self.points),
-            "frames": {k: T.to_dict("obj", k) for k, T in sorted(self.frames.items(), key=lambda kv: _natural_key(kv[0]))},
+            "frames": {
+                k: T.to_dict("obj", k) for k, T in sorted(self.frames.items(), key=lambda kv: _natural_key(kv[0]))
+            },
         }
 
 
@@ -190,7 +193,9 @@ def get_template(name_or_path: str | Path, *, library: str | Path | None = None)
             continue
         if isinstance(d, dict) and d.get("name") == s:
             return load_template_yaml(q)
-    raise UnknownTemplateError(f"unknown template '{s}': not a file and not in the library ({', '.join(list_templates(folder))})")
+    raise UnknownTemplateError(
+        f"unknown template '{s}': not a file and not in the library ({', '.join(list_templates(folder))})"
+    )
 
 
 def load_template_yaml(path: str | Path) -> Template:
@@ -267,7 +272,12 @@ def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_di
         mesh = synthetic.object_mesh(obj)
         spec = synthetic.object_spec(obj)
         object_symmetry = tuple(spec.symmetry)
-        params.update({str(k): (v if isinstance(v, int) and not isinstance(v, bool) else float(v)) for k, v in dict(spec.dims).items()})
+        params.update(
+            {
+                str(k): (v if isinstance(v, int) and not isinstance(v, bool) else float(v))
+                for k, v in dict(spec.dims).items()
+            }
+        )
         params["object"] = obj
         if obj == "valve" and hasattr(synthetic, "VALVE"):
             # the valve's dimensions are owned by datasets.synthetic.VALVE: read, never copy
@@ -283,15 +293,32 @@ def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_di
             params[k] = v * scale if (k.endswith("_m") and isinstance(v, (int, float))) else v
 
     symmetry = _parse_symmetry(d.get("symmetry", []), where, object_symmetry)
-    tmpl = Template(name=name, kind=kind, symmetry=symmetry, params=params, mesh=mesh, points=points,
-                    source=where, description=description)
+    tmpl = Template(
+        name=name,
+        kind=kind,
+        symmetry=symmetry,
+        params=params,
+        mesh=mesh,
+        points=points,
+        source=where,
+        description=description,
+    )
     frames: dict[str, Transform] = {}
     if d.get("grasps") is not None:
         frames.update(_generate_grasps(tmpl, d["grasps"], where))
     frames.update(_parse_frames(d.get("frames") or {}, where))
     frames = _add_pregrasps(frames)
-    return Template(name=name, kind=kind, symmetry=symmetry, frames=frames, params=params, mesh=mesh,
-                    points=points, source=where, description=description)
+    return Template(
+        name=name,
+        kind=kind,
+        symmetry=symmetry,
+        frames=frames,
+        params=params,
+        mesh=mesh,
+        points=points,
+        source=where,
+        description=description,
+    )
 
 
 # ---------------------------------------------------------------------- files
@@ -329,8 +356,9 @@ def _template_from_file(path: Path, *, name: str, units: float, force: str | Non
         raise TemplateError(f"{path}: mesh has non-finite vertices or zero area")
     t = Template(name=name, kind="mesh" if mesh is not None else "cloud", mesh=mesh, points=points, source=str(path))
     frames = _add_pregrasps(_generate_grasps(t, {"pattern": "face", "count": 1}, str(path)))
-    return Template(name=t.name, kind=t.kind, frames=frames, mesh=mesh, points=points, source=str(path),
-                    params={"file": str(path)})
+    return Template(
+        name=t.name, kind=t.kind, frames=frames, mesh=mesh, points=points, source=str(path), params={"file": str(path)}
+    )
 
 
 def _read_cloud_points(path: Path) -> np.ndarray:

@@ -17,7 +17,9 @@ from ..registry import CloudFormat, RawCloud, register_cloud_format
 from ..types import Intrinsics
 
 
-def _raw_from_depth(path: Path, depth: np.ndarray, K: Intrinsics, units_per_m: float, rgb_path: Path | None) -> RawCloud:
+def _raw_from_depth(
+    path: Path, depth: np.ndarray, K: Intrinsics, units_per_m: float, rgb_path: Path | None
+) -> RawCloud:
     from ..depth import depth_to_cloud
 
     c = depth_to_cloud(depth, K, units_per_m, rgb=rgb_path, source=str(path), allow_empty=True)
@@ -30,8 +32,12 @@ def _raw_from_depth(path: Path, depth: np.ndarray, K: Intrinsics, units_per_m: f
         full = np.zeros((h * w,) + v.shape[1:], v.dtype)
         full[c.organized_index] = v
         fields[k] = full
-    details = {"encoding": f"png {depth.dtype}", "intrinsics": K.to_dict(), "depth_units_per_m": units_per_m,
-               "no_reading_pixels": int(h * w - len(c))}
+    details = {
+        "encoding": f"png {depth.dtype}",
+        "intrinsics": K.to_dict(),
+        "depth_units_per_m": units_per_m,
+        "no_reading_pixels": int(h * w - len(c)),
+    }
     return RawCloud(pts, fields, (h, w), details=details)
 
 
@@ -42,9 +48,11 @@ class BopDepthFormat(CloudFormat):
     description = "BOP depth PNG (intrinsics + depth_scale from scene_camera.json)"
 
     def sniff(self, path: Path) -> bool:
-        return path.suffix.lower() == ".png" and path.parent.name == "depth" and (
-            path.parent.parent / "scene_camera.json"
-        ).is_file()
+        return (
+            path.suffix.lower() == ".png"
+            and path.parent.name == "depth"
+            and (path.parent.parent / "scene_camera.json").is_file()
+        )
 
     def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
         from ..bop import bop_scene_camera, bop_units_per_metre
@@ -77,6 +85,8 @@ class TumDepthFormat(CloudFormat):
         if K is None:
             from ..errors import ShapeError
 
-            raise ShapeError(f"{path}: tum_depth assumes 640x480 Kinect intrinsics, image is {w}x{h}; "
-                             "use datasets.depth_to_cloud with the camera's intrinsics")
+            raise ShapeError(
+                f"{path}: tum_depth assumes 640x480 Kinect intrinsics, image is {w}x{h}; "
+                "use datasets.depth_to_cloud with the camera's intrinsics"
+            )
         return _raw_from_depth(path, depth, K, TUM_DEPTH_SCALE, None)

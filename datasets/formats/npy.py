@@ -114,7 +114,11 @@ class NpyFormat(CloudFormat):
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
         # A structured array keeps the fields (each field one column; multi-valued fields as sub-arrays).
-        cols: list[tuple[str, np.ndarray]] = [("x", cloud.points[:, 0]), ("y", cloud.points[:, 1]), ("z", cloud.points[:, 2])]
+        cols: list[tuple[str, np.ndarray]] = [
+            ("x", cloud.points[:, 0]),
+            ("y", cloud.points[:, 1]),
+            ("z", cloud.points[:, 2]),
+        ]
         for k, v in cloud.fields.items():
             v = np.asarray(v)
             if v.dtype.hasobject:

@@ -84,7 +84,9 @@ class PcdHeader:
         try:
             self.viewpoint = [float(v) for v in kv.get("VIEWPOINT", ["0", "0", "0", "1", "0", "0", "0"])]
         except ValueError:
-            raise CorruptFileError(f"{path}: PCD VIEWPOINT must be 7 numbers, got {' '.join(kv['VIEWPOINT'])[:60]}") from None
+            raise CorruptFileError(
+                f"{path}: PCD VIEWPOINT must be 7 numbers, got {' '.join(kv['VIEWPOINT'])[:60]}"
+            ) from None
         self.data = kv["DATA"][0].lower() if kv["DATA"] else ""
         if self.data not in _ENCODINGS:
             raise CorruptFileError(f"{path}: PCD DATA '{self.data}' is not one of {', '.join(_ENCODINGS)}")
@@ -264,8 +266,13 @@ def _to_raw(path: Path, rec: np.ndarray, h: PcdHeader) -> RawCloud:
         points,
         fields,
         organized,
-        details={"encoding": h.data, "version": h.version, "viewpoint": h.viewpoint, "width": h.width,
-                 "height": h.height},
+        details={
+            "encoding": h.data,
+            "version": h.version,
+            "viewpoint": h.viewpoint,
+            "width": h.width,
+            "height": h.height,
+        },
     )
 
 
@@ -351,7 +358,11 @@ def _columns(path: Path, pts: np.ndarray, fields: dict[str, np.ndarray]) -> tupl
         a = np.asarray(v)
         if a.dtype == np.bool_:
             a = a.astype(np.uint8)
-        if a.dtype.kind not in "fui" or a.dtype.itemsize not in (1, 2, 4, 8) or (a.dtype.kind == "f" and a.dtype.itemsize < 4):
+        if (
+            a.dtype.kind not in "fui"
+            or a.dtype.itemsize not in (1, 2, 4, 8)
+            or (a.dtype.kind == "f" and a.dtype.itemsize < 4)
+        ):
             if a.dtype.kind == "f":
                 a = a.astype(np.float32)
             else:

@@ -22,8 +22,22 @@ __all__ = ["PlyFormat"]
 _COLOUR_SETS = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 _NORMALS = {"nx": "normal_x", "ny": "normal_y", "nz": "normal_z"}
 _PLY_SIZES = {
-    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-    "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
 }
 
 
@@ -69,8 +83,13 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         raise CorruptFileError(f"{path}: PLY has no 'vertex' element")
     n_vertex = vertex[0][1]
     check_points_limit(path, n_vertex, max_points)
-    info = {"encoding": fmt.group(1) if fmt else "?", "elements": {e[0]: e[1] for e in elements},
-            "_body_start": body_start, "_vertex_first": elements[0][0] == "vertex", "_vertex_props": vertex[0][2]}
+    info = {
+        "encoding": fmt.group(1) if fmt else "?",
+        "elements": {e[0]: e[1] for e in elements},
+        "_body_start": body_start,
+        "_vertex_first": elements[0][0] == "vertex",
+        "_vertex_props": vertex[0][2],
+    }
     # For binary files whose elements have only fixed-size properties the body size is known exactly.
     if fmt and fmt.group(1).startswith("binary"):
         total = 0
@@ -176,7 +195,9 @@ class PlyFormat(CloudFormat):
                 # Multi-valued fields (e.g. descriptors) become name_0, name_1, ...
                 cols += [(f"{k}_{j}", a[:, j]) for j in range(a.shape[1])]
             else:
-                raise ShapeError(f"{path}: field '{k}' with shape {a.shape} and dtype {a.dtype} cannot be written to PLY")
+                raise ShapeError(
+                    f"{path}: field '{k}' with shape {a.shape} and dtype {a.dtype} cannot be written to PLY"
+                )
         cols = [(nm, _ply_column(path, nm, a)) for nm, a in cols]
         names = [nm for nm, _ in cols]
         if len(set(names)) != len(names):
@@ -195,8 +216,16 @@ class PlyFormat(CloudFormat):
                 f.write(rec.tobytes())
 
 
-_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
-              "f4": "float", "f8": "double"}
+_NP_TO_PLY = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 
 
 def _ply_column(path: Path, name: str, a: np.ndarray) -> np.ndarray:
@@ -233,9 +262,22 @@ def _ascii_rows(cols: list[tuple[str, np.ndarray]]) -> str:
 
 
 _PLY_DTYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
-    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
-    "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -282,5 +324,9 @@ def _to_u8(a: np.ndarray) -> np.ndarray:
         return np.clip(np.round(a * scale), 0, 255).astype(np.uint8)
     if a.dtype.itemsize > 1:
         # 16-bit colours: keep the top byte.
-        return (a.astype(np.uint32) >> (8 * (a.dtype.itemsize - 1))).astype(np.uint8) if a.max(initial=0) > 255 else a.astype(np.uint8)
+        return (
+            (a.astype(np.uint32) >> (8 * (a.dtype.itemsize - 1))).astype(np.uint8)
+            if a.max(initial=0) > 255
+            else a.astype(np.uint8)
+        )
     return a.astype(np.uint8)

@@ -74,7 +74,9 @@ class XyzFormat(CloudFormat):
     def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
         table, declared = parse_text_table(path, _read_text(path), max_points=max_points)
         if declared is not None:
-            raise CorruptFileError(f"{path}: the first line holds one value; XYZ files start with x y z (PTS has a count)")
+            raise CorruptFileError(
+                f"{path}: the first line holds one value; XYZ files start with x y z (PTS has a count)"
+            )
         suf = path.suffix.lower()
         pts = table[:, :3]
         extra = table[:, 3:]
@@ -90,7 +92,9 @@ class XyzFormat(CloudFormat):
         else:
             # Unnamed extra columns keep their position as name.
             fields = {f"col{j + 3}": extra[:, j].copy() for j in range(extra.shape[1])}
-        return RawCloud(np.ascontiguousarray(pts), fields, None, details={"encoding": "ascii", "columns": table.shape[1]})
+        return RawCloud(
+            np.ascontiguousarray(pts), fields, None, details={"encoding": "ascii", "columns": table.shape[1]}
+        )
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
         suf = path.suffix.lower()
@@ -130,7 +134,9 @@ class PtsFormat(CloudFormat):
             fields["rgb"] = _colour(table[:, 4:7])
         elif nc != 3:
             raise CorruptFileError(f"{path}: PTS rows have {nc} values; expected 3, 4, 6 or 7")
-        return RawCloud(np.ascontiguousarray(table[:, :3]), fields, None, details={"encoding": "ascii", "declared": declared})
+        return RawCloud(
+            np.ascontiguousarray(table[:, :3]), fields, None, details={"encoding": "ascii", "declared": declared}
+        )
 
     def write(self, path: Path, cloud: Cloud, *, encoding: str | None = None) -> None:
         cols = [cloud.points]

@@ -9,6 +9,7 @@ See ``docs/synthetic.md``.
 """
 
 from .camera import KinectNoise, depth_to_points, pixel_rays, render_depth
+from .io import SceneFileError, draw_scene, load_scene, save_scene, scene_to_dict
 from .objects import (
     OBJECTS,
     VALVE,
@@ -20,7 +21,6 @@ from .objects import (
     object_mesh,
     object_spec,
 )
-from .io import SceneFileError, draw_scene, load_scene, save_scene, scene_to_dict
 from .scene import (
     LABEL_BACKGROUND,
     LABEL_OBJECT,

@@ -12,8 +12,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -32,7 +33,9 @@ def _mesh_distance(mesh, points: np.ndarray) -> np.ndarray:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
 
 
@@ -213,7 +216,10 @@ def plot_synth_benchmark(results: dict[str, Any], path: str | Path) -> Path:
     nr = results["noise_realism"]
     bins = np.asarray(nr["depth_bins_m"])
     mid = (bins[:-1] + bins[1:]) / 2
-    for key, lab, style in (("synthetic_table_spread_mm", "synthetic table", "o-"), ("real_table_spread_mm", "recorded mOSD tables", "s-")):
+    for key, lab, style in (
+        ("synthetic_table_spread_mm", "synthetic table", "o-"),
+        ("real_table_spread_mm", "recorded mOSD tables", "s-"),
+    ):
         vals = nr.get(key)
         if vals is None:
             continue
@@ -224,4 +230,5 @@ def plot_synth_benchmark(results: dict[str, Any], path: str | Path) -> Path:
     ax[2].legend()
     fig.suptitle(f"ugm bench synth  n={results['n']}  seed={results['seed']}")
     from datasets.figures import save_figure
+
     return save_figure(fig, path, dpi=100)

@@ -22,9 +22,9 @@ model (:class:`KinectNoise`) follows the structured-light sensor the recorded sc
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Sequence
 
 import numpy as np
 import trimesh
@@ -66,8 +66,9 @@ class KinectNoise:
         (``disparity_focal_px``, else ``focal_px``) x baseline x subpixel."""
         return (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
 
-    def expected_depth(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0,
-                       span: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    def expected_depth(
+        self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0, span: int = 4
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(mean, slope): the expected *measured* depth of a surface at true depth ``z`` (metres) seen at
         ``incidence_rad``, and its derivative d mean / d z. The axial noise (:meth:`sigma_z`), then the disparity
         rounding to 1/``subpixel`` px and the depth's rounding to ``depth_unit_m``, as :func:`render_depth`

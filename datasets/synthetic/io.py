@@ -121,7 +121,9 @@ def load_scene(directory: str | os.PathLike) -> Scene:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise SceneFileError(f"{jp}: not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format", SCENE_FORMAT) != SCENE_FORMAT:
-        raise SceneFileError(f"{jp}: not a ugm synthetic scene (format {meta.get('format') if isinstance(meta, dict) else None!r})")
+        raise SceneFileError(
+            f"{jp}: not a ugm synthetic scene (format {meta.get('format') if isinstance(meta, dict) else None!r})"
+        )
     for key in ("object", "seed", "T_cam_obj", "intrinsics"):
         if key not in meta:
             raise SceneFileError(f"{jp}: missing key '{key}'")
@@ -218,10 +220,14 @@ def draw_scene(scene: Scene, path: str | os.PathLike, *, dpi: int = 100) -> Path
     if obj_mask.any():
         axes[0].contour(obj_mask, levels=[0.5], colors="white", linewidths=0.8)
     n_d = len(scene.distractors)
-    colours = ["#000000", "#bdbdbd", "#ff7f0e"] + [plt.cm.tab10(i % 10) for i in (0, 2, 4, 6, 8, 9, 1, 3, 5, 7)][: max(n_d, 1)]
+    colours = ["#000000", "#bdbdbd", "#ff7f0e"] + [plt.cm.tab10(i % 10) for i in (0, 2, 4, 6, 8, 9, 1, 3, 5, 7)][
+        : max(n_d, 1)
+    ]
     cmap = ListedColormap(colours[: 3 + n_d])
     axes[1].imshow(lab, cmap=cmap, vmin=-1.5, vmax=1.5 + n_d, interpolation="nearest")
-    names = ["no return", "background", scene.object] + [f"{k} ({LABEL_OBJECT + 1 + i})" for i, k in enumerate(scene.distractors)]
+    names = ["no return", "background", scene.object] + [
+        f"{k} ({LABEL_OBJECT + 1 + i})" for i, k in enumerate(scene.distractors)
+    ]
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours[: 3 + n_d]]
     axes[1].legend(handles, names, loc="lower right", fontsize=7, framealpha=0.8)
 
@@ -254,4 +260,5 @@ def draw_scene(scene: Scene, path: str | os.PathLike, *, dpi: int = 100) -> Path
         fontsize=9,
     )
     from datasets.figures import save_figure
+
     return save_figure(fig, path, dpi=dpi)

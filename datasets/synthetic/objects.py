@@ -14,7 +14,7 @@ not merged into one shell.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from typing import Literal, get_args
 
 import numpy as np
@@ -254,10 +254,17 @@ def _door_handle() -> tuple[trimesh.Trimesh, ObjectSpec]:
     # Origin: the handle's turning axis on the door face; +z out of the door; the lever points along +x.
     x0 = -d["edge_offset_m"]
     parts = [
-        _box((x0, -d["door_height_m"] / 2, -d["door_thickness_m"]), (x0 + d["door_width_m"], d["door_height_m"] / 2, 0)),
+        _box(
+            (x0, -d["door_height_m"] / 2, -d["door_thickness_m"]), (x0 + d["door_width_m"], d["door_height_m"] / 2, 0)
+        ),
         _cylinder(d["rose_radius_m"], (0, 0, 0), (0, 0, d["rose_length_m"]), 32),
         _cylinder(d["neck_radius_m"], (0, 0, 0), (0, 0, d["lever_height_m"] + d["lever_radius_m"] * 0.5), 16),
-        _cylinder(d["lever_radius_m"], (-d["neck_radius_m"], 0, d["lever_height_m"]), (d["lever_length_m"], 0, d["lever_height_m"]), 16),
+        _cylinder(
+            d["lever_radius_m"],
+            (-d["neck_radius_m"], 0, d["lever_height_m"]),
+            (d["lever_length_m"], 0, d["lever_height_m"]),
+            16,
+        ),
     ]
     spec = ObjectSpec(
         "door_handle",
@@ -290,11 +297,19 @@ def _hand_tool() -> tuple[trimesh.Trimesh, ObjectSpec]:
     zc = zg + d["body_radius_m"] - 0.01  # body axis height; the grip reaches 1 cm into the body
     xb = -0.5 * d["body_length_m"]
     parts = [
-        _box((-0.02 - d["battery_length_m"] / 2, -d["battery_width_m"] / 2, 0), (-0.02 + d["battery_length_m"] / 2, d["battery_width_m"] / 2, zb)),
+        _box(
+            (-0.02 - d["battery_length_m"] / 2, -d["battery_width_m"] / 2, 0),
+            (-0.02 + d["battery_length_m"] / 2, d["battery_width_m"] / 2, zb),
+        ),
         _box((-0.03 - d["grip_size_m"] / 2, -0.0175, zb), (-0.03 + d["grip_size_m"] / 2, 0.0175, zg)),
         _cylinder(d["body_radius_m"], (xb, 0, zc), (-xb, 0, zc), 32),
         _cylinder(d["chuck_radius_m"], (-xb, 0, zc), (-xb + d["chuck_length_m"], 0, zc), 24),
-        _cylinder(d["bit_radius_m"], (-xb + d["chuck_length_m"], 0, zc), (-xb + d["chuck_length_m"] + d["bit_length_m"], 0, zc), 12),
+        _cylinder(
+            d["bit_radius_m"],
+            (-xb + d["chuck_length_m"], 0, zc),
+            (-xb + d["chuck_length_m"] + d["bit_length_m"], 0, zc),
+            12,
+        ),
     ]
     mesh = _union(parts)
     lo, hi = mesh.bounds
@@ -335,7 +350,7 @@ _BUILDERS = {
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def _build(name: str) -> tuple[trimesh.Trimesh, ObjectSpec]:
     mesh, spec = _BUILDERS[check_object_name(name)]()
     mesh.vertices.flags.writeable = False  # the cached copy is shared; callers get copies

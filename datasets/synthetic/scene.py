@@ -30,7 +30,16 @@ from ..types import Cloud, Intrinsics
 from .camera import KinectNoise, depth_to_points, project_bbox_pixels, render_depth, render_ids
 from .objects import OBJECTS, ObjectSpec, _build, check_object_name, object_spec
 
-__all__ = ["Scene", "SceneError", "make_scene", "distractor_mesh", "Background", "LABEL_BACKGROUND", "LABEL_OBJECT", "PRIMITIVES"]
+__all__ = [
+    "Scene",
+    "SceneError",
+    "make_scene",
+    "distractor_mesh",
+    "Background",
+    "LABEL_BACKGROUND",
+    "LABEL_OBJECT",
+    "PRIMITIVES",
+]
 
 Background = Literal["wall", "table"]
 LABEL_NONE = -1  # pixel with no return (label image only)
@@ -190,7 +199,9 @@ def _check_args(name, distance_m, max_tilt_deg, n_distractors, background, intri
         raise SceneError(f"distance_m must satisfy 0.3 <= min <= max <= 4.0 metres, got ({lo}, {hi})")
     if not (np.isfinite(max_tilt_deg) and 0.0 <= max_tilt_deg <= 80.0):
         raise SceneError(f"max_tilt_deg must be within [0, 80] degrees, got {max_tilt_deg}")
-    if n_distractors is not None and (int(n_distractors) != n_distractors or not 0 <= n_distractors <= _MAX_DISTRACTORS):
+    if n_distractors is not None and (
+        int(n_distractors) != n_distractors or not 0 <= n_distractors <= _MAX_DISTRACTORS
+    ):
         raise SceneError(f"n_distractors must be an integer in [0, {_MAX_DISTRACTORS}] or None, got {n_distractors!r}")
     if background not in (None, "wall", "table"):
         raise SceneError(f"background must be 'wall', 'table' or None (random), got {background!r}")

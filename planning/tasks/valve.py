@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Literal
 
 import numpy as np
 
@@ -62,8 +63,9 @@ class ValveSpec:
         object.__setattr__(self, "grasp_names", names)
 
     @classmethod
-    def rim(cls, rim_radius_m: float = 0.12, count: int = 6, *, phase_rad: float = 0.0,
-            pregrasp_offset_m: float = 0.10) -> "ValveSpec":
+    def rim(
+        cls, rim_radius_m: float = 0.12, count: int = 6, *, phase_rad: float = 0.0, pregrasp_offset_m: float = 0.10
+    ) -> ValveSpec:
         """``count`` grasps evenly on the rim, approaching along the valve's -z, tool x tangent to the rim
         (the convention of the ``valve`` template)."""
         gs = []
@@ -71,16 +73,22 @@ class ValveSpec:
             a = phase_rad + 2.0 * math.pi * i / count
             x = np.array([-math.sin(a), math.cos(a), 0.0])
             z = np.array([0.0, 0.0, -1.0])
-            gs.append(Transform(np.column_stack([x, np.cross(z, x), z]),
-                                [rim_radius_m * math.cos(a), rim_radius_m * math.sin(a), 0.0]))
+            gs.append(
+                Transform(
+                    np.column_stack([x, np.cross(z, x), z]),
+                    [rim_radius_m * math.cos(a), rim_radius_m * math.sin(a), 0.0],
+                )
+            )
         return cls(rim_radius_m, tuple(gs), pregrasp_offset_m)
 
     @classmethod
-    def from_frames(cls, frames: Mapping[str, Transform], rim_radius_m: float, *,
-                    pregrasp_offset_m: float = 0.10) -> "ValveSpec":
+    def from_frames(
+        cls, frames: Mapping[str, Transform], rim_radius_m: float, *, pregrasp_offset_m: float = 0.10
+    ) -> ValveSpec:
         """From template frames ``{"grasp_<i>": T_valve_grasp, ...}`` (other names are ignored)."""
-        names = sorted((k for k in frames if k.startswith("grasp_")),
-                       key=lambda k: (int(k[6:]) if k[6:].isdigit() else 10**9, k))
+        names = sorted(
+            (k for k in frames if k.startswith("grasp_")), key=lambda k: (int(k[6:]) if k[6:].isdigit() else 10**9, k)
+        )
         if not names:
             raise InputError("the valve template has no grasp_<i> frames")
         return cls(float(rim_radius_m), tuple(frames[k] for k in names), pregrasp_offset_m, tuple(names))
@@ -120,8 +128,9 @@ def valve_scene(
                 raise InputError(f"the scene cloud is in frame '{frame}': give T_base_cam to place it")
             pts = T_base_cam.apply(pts) if len(pts) else pts
     ex = [(T_base_valve.translation, valve.rim_radius_m + exclude_margin_m)]
-    return CollisionScene(robot, boxes=boxes, cloud_points=pts, voxel_m=voxel_m, exclude_spheres=ex,
-                          padding_m=padding_m)
+    return CollisionScene(
+        robot, boxes=boxes, cloud_points=pts, voxel_m=voxel_m, exclude_spheres=ex, padding_m=padding_m
+    )
 
 
 @dataclass
@@ -156,8 +165,9 @@ class ValveProblem:
         return ConstraintSet(self.robot, cons)
 
 
-def valve_constraints(robot, T_base_valve: Transform, valve: ValveSpec, turn_rad: float, grasp_ids: Sequence[int],
-                      frames: Sequence[str]) -> ConstraintSet:
+def valve_constraints(
+    robot, T_base_valve: Transform, valve: ValveSpec, turn_rad: float, grasp_ids: Sequence[int], frames: Sequence[str]
+) -> ConstraintSet:
     """The constraint set that holds along ``turn`` and ``return`` (for independent checks)."""
     return ValveProblem(robot, T_base_valve, valve, turn_rad, tuple(frames), tuple(grasp_ids)).turn_constraints()
 
@@ -240,10 +250,12 @@ def plan_valve(
 
     def try_continuation(prob, q_s):
         try:
-            turn = follow_pose_path(robot, validity, q_s, lambda s: prob.hand_poses(s * turn_rad),
-                                    frames=prob.frames, n_steps=n_turn)
-            pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre,
-                                   min_fraction=min_pre_fraction)
+            turn = follow_pose_path(
+                robot, validity, q_s, lambda s: prob.hand_poses(s * turn_rad), frames=prob.frames, n_steps=n_turn
+            )
+            pre = follow_pose_path(
+                robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre, min_fraction=min_pre_fraction
+            )
         except PlanningFailed:
             return None
         return prob, turn, pre
@@ -267,8 +279,9 @@ def plan_valve(
         targets.append(tg)
 
     def solve(k, q_seed):
-        q, _, _, _, ok = _solve_from(robot, data, q_seed, targets[k], tol_m=1e-5, tol_rad=1e-5, max_iter=150,
-                                     damping=1e-4, step_limit=0.5)
+        q, _, _, _, ok = _solve_from(
+            robot, data, q_seed, targets[k], tol_m=1e-5, tol_rad=1e-5, max_iter=150, damping=1e-4, step_limit=0.5
+        )
         if not ok:
             return None
         q = robot.wrap_near(q, robot.home)
@@ -300,8 +313,10 @@ def plan_valve(
         elif len(tried) >= 4:
             break
     if not tried:
-        raise UnreachableError(f"{robot.name}: no collision-free IK solution for any valve grasp "
-                               f"({len(cands)} tried) at T_base_valve = {T_base_valve}")
+        raise UnreachableError(
+            f"{robot.name}: no collision-free IK solution for any valve grasp "
+            f"({len(cands)} tried) at T_base_valve = {T_base_valve}"
+        )
     order = sorted(((float(np.linalg.norm(q - robot.home)), k, q) for k, q in tried), key=lambda x: (x[0], x[1]))
     if chosen is None and constrained_method in ("cbirrt", "ompl_projected", "auto"):
         for _, k, q_s in order:
@@ -310,12 +325,30 @@ def plan_valve(
                 break
             prob = probs[k]
             try:
-                pre = follow_pose_path(robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre,
-                                       min_fraction=min_pre_fraction)
+                pre = follow_pose_path(
+                    robot,
+                    validity,
+                    q_s,
+                    prob.pre_poses,
+                    frames=prob.frames,
+                    n_steps=n_pre,
+                    min_fraction=min_pre_fraction,
+                )
             except PlanningFailed:
                 continue
-            goals = [s.q for s in ik_solutions(robot, prob.hand_poses(turn_rad), frames=prob.frames, q0=q_s, rng=rng,
-                                               restarts=ik_restarts, max_solutions=4, is_valid=validity)]
+            goals = [
+                s.q
+                for s in ik_solutions(
+                    robot,
+                    prob.hand_poses(turn_rad),
+                    frames=prob.frames,
+                    q0=q_s,
+                    rng=rng,
+                    restarts=ik_restarts,
+                    max_solutions=4,
+                    is_valid=validity,
+                )
+            ]
             if not goals:
                 continue
             cs = prob.turn_constraints()
@@ -326,19 +359,24 @@ def plan_valve(
                     turn = plan_cbirrt(robot, validity, cs, q_s, goals, budget_s=remaining, seed=seed)
             except PlanningFailed:
                 continue
-            chosen, method_used = (prob, turn, pre), ("ompl_projected" if constrained_method == "ompl_projected"
-                                                      else "cbirrt")
+            chosen, method_used = (
+                (prob, turn, pre),
+                ("ompl_projected" if constrained_method == "ompl_projected" else "cbirrt"),
+            )
             break
     t_turn = time.perf_counter() - t0
     if chosen is None:
-        raise PlanningFailed(f"turn: no grasp could be turned by {math.degrees(turn_rad):.1f} deg within "
-                             f"{budget_s:.1f} s ({len(order)} start configurations tried)")
+        raise PlanningFailed(
+            f"turn: no grasp could be turned by {math.degrees(turn_rad):.1f} deg within "
+            f"{budget_s:.1f} s ({len(order)} start configurations tried)"
+        )
     prob, turn_path, pre_path = chosen  # pre_path: grasp -> pre-grasp
     q_grasp, q_pre = turn_path[0], pre_path[-1]
 
     def timed(path):
-        return time_parameterize(path, robot.velocity_limits, robot.accel_limits, velocity_scale=velocity_scale,
-                                 accel_scale=accel_scale)
+        return time_parameterize(
+            path, robot.velocity_limits, robot.accel_limits, velocity_scale=velocity_scale, accel_scale=accel_scale
+        )
 
     def concat(parts):
         ts, qs = [], []
@@ -353,8 +391,15 @@ def plan_valve(
 
     # ---- approach: home -> pre-grasp (free), then straight in to the grasp.
     t1 = time.perf_counter()
-    free_in = plan_free(robot, validity, robot.home, q_pre, planner=planner, budget_s=budget_s,
-                        seed=int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]))
+    free_in = plan_free(
+        robot,
+        validity,
+        robot.home,
+        q_pre,
+        planner=planner,
+        budget_s=budget_s,
+        seed=int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]),
+    )
     straight_in = pre_path[::-1]
     # Free paths come as few waypoints: sample them every 2 degrees so the time law (toppra's velocity profile)
     # is in the trajectory a controller replays, not only at the corners.
@@ -373,8 +418,15 @@ def plan_valve(
 
     # ---- retreat: straight out to the pre-grasp, then a fresh free motion home.
     t4 = time.perf_counter()
-    free_out = plan_free(robot, validity, q_pre, robot.home, planner=planner, budget_s=budget_s,
-                         seed=int(np.random.SeedSequence([seed, 4]).generate_state(1)[0]))
+    free_out = plan_free(
+        robot,
+        validity,
+        q_pre,
+        robot.home,
+        planner=planner,
+        budget_s=budget_s,
+        seed=int(np.random.SeedSequence([seed, 4]).generate_state(1)[0]),
+    )
     free_out = densify(free_out, math.radians(2.0))
     t_ret, q_ret = concat([(timed(pre_path), pre_path), (timed(free_out), free_out)])
     t_retreat = time.perf_counter() - t4

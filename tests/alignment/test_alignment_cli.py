@@ -40,7 +40,8 @@ def scene_files(tmp_path_factory):
     save_cloud(d / "scene.pcd", sc.cloud)
     write_pose_file(d / "gt.json", sc.T_cam_obj, "cam", "obj")
     hint = Transform(sc.T_cam_obj.rotation, sc.T_cam_obj.translation + [0.02, 0.0, 0.01]) @ Transform.from_rotvec(
-        [0.0, np.radians(4.0), 0.0])
+        [0.0, np.radians(4.0), 0.0]
+    )
     write_pose_file(d / "hint.json", hint, "cam", "obj")
     return d, sc
 
@@ -58,13 +59,26 @@ def test_templates_list_and_show(runner, app):
 
 @pytest.mark.slow
 def test_align_writes_json_and_png(runner, app, scene_files, tmp_path):
-    from geometry import read_pose_file, symmetric_pose_error
     from alignment.templates import get_template
+    from geometry import read_pose_file, symmetric_pose_error
 
     d, sc = scene_files
     out, png = tmp_path / "r.json", tmp_path / "r.png"
-    r = runner.invoke(app, ["align", str(d / "scene.pcd"), "--template", "valve", "--hint", str(d / "hint.json"),
-                            "--json", str(out), "--png", str(png)])
+    r = runner.invoke(
+        app,
+        [
+            "align",
+            str(d / "scene.pcd"),
+            "--template",
+            "valve",
+            "--hint",
+            str(d / "hint.json"),
+            "--json",
+            str(out),
+            "--png",
+            str(png),
+        ],
+    )
     assert r.exit_code == 0, r.output
     res = json.loads(out.read_text())
     for k in ("T_cam_obj", "fitness", "inlier_rmse", "iterations", "time_s", "trusted", "confidence", "method"):
@@ -79,23 +93,61 @@ def test_align_writes_json_and_png(runner, app, scene_files, tmp_path):
 def test_align_bad_hint_is_one_line_exit_2(scene_files, tmp_path):
     d, _ = scene_files
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 1],
-                                                                          [0, 0, 0, 1]]}))
-    p = subprocess.run([sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template", "valve", "--hint",
-                        str(bad)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    bad.write_text(
+        json.dumps(
+            {"parent": "cam", "child": "obj", "matrix": [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 1], [0, 0, 0, 1]]}
+        )
+    )
+    p = subprocess.run(
+        [sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template", "valve", "--hint", str(bad)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert p.returncode == 2, p.stderr
     # one message (rich may wrap it to the terminal width), no traceback
     assert p.stderr.lstrip().startswith("error:") and "rigid" in p.stderr and "Traceback" not in p.stderr
-    p = subprocess.run([sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template",
-                        str(tmp_path / "nope.stl"), "--hint", str(d / "hint.json")], capture_output=True, text=True,
-                       cwd=REPO, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ugm",
+            "align",
+            str(d / "scene.pcd"),
+            "--template",
+            str(tmp_path / "nope.stl"),
+            "--hint",
+            str(d / "hint.json"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert p.returncode == 2 and "not found" in " ".join(p.stderr.split())
 
 
 @pytest.mark.slow
 def test_bench_align_smoke(runner, app, tmp_path):
-    r = runner.invoke(app, ["bench", "align", "--samples", "1", "--seed", "3", "--methods", "default,baseline",
-                            "--objects", "valve", "--out", str(tmp_path), "--ceiling"])
+    r = runner.invoke(
+        app,
+        [
+            "bench",
+            "align",
+            "--samples",
+            "1",
+            "--seed",
+            "3",
+            "--methods",
+            "default,baseline",
+            "--objects",
+            "valve",
+            "--out",
+            str(tmp_path),
+            "--ceiling",
+        ],
+    )
     assert r.exit_code == 0, r.output
     doc = json.loads((tmp_path / "align_bench.json").read_text())
     assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 1
@@ -108,8 +160,9 @@ def test_bench_align_smoke(runner, app, tmp_path):
     got = [b for b in ceil["bins"].values() if b["n"]][0]
     assert got["median_et_cm"] < 0.3 and got["median_eq_deg"] < 0.3  # started at the truth, the snap stays there
     # re-scoring the run's records keeps its seed and source (they come from the run's JSON beside them)
-    r = runner.invoke(app, ["bench", "align", "--records", str(tmp_path / "align_samples.jsonl"),
-                            "--out", str(tmp_path / "rescored")])
+    r = runner.invoke(
+        app, ["bench", "align", "--records", str(tmp_path / "align_samples.jsonl"), "--out", str(tmp_path / "rescored")]
+    )
     assert r.exit_code == 0, r.output
     doc2 = json.loads((tmp_path / "rescored" / "align_bench.json").read_text())
     assert doc2["seed"] == 3 and doc2["source"] == "synthetic" and doc2["samples"] == 1
@@ -162,8 +215,9 @@ def test_eval_dask_workers_keep_glibcs_adaptive_malloc():
     from alignment.evaluate import local_cluster
 
     with local_cluster(1) as cluster, Client(cluster) as client:
-        env = client.submit(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")},
-                            pure=False).result()
+        env = client.submit(
+            lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}, pure=False
+        ).result()
     assert env == {"MALLOC_TRIM_THRESHOLD_": os.environ.get("MALLOC_TRIM_THRESHOLD_"), "OMP_NUM_THREADS": "1"}
 
 
@@ -176,14 +230,29 @@ def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
     rng = np.random.default_rng(5)
     files = []
     for k, n in enumerate((150, 250)):
-        recs = [SampleRecord(i, "valve", "default", 5.0, 0.1, 0.1, 0.2, False, 0.0, bool(ok), _feat(rng, bool(ok)))
-                for i, ok in enumerate(rng.random(n) < 0.6)]
+        recs = [
+            SampleRecord(i, "valve", "default", 5.0, 0.1, 0.1, 0.2, False, 0.0, bool(ok), _feat(rng, bool(ok)))
+            for i, ok in enumerate(rng.random(n) < 0.6)
+        ]
         # a snap started at the truth (bench align --ceiling) is left out of the fit
         recs.append(SampleRecord(0, "valve", "default@truth", 5.0, 0.0, 0.0, 0.2, False, 0.0, True, _feat(rng, True)))
         files.append(write_records(recs, tmp_path / f"run{k}.jsonl"))
     out = tmp_path / "cal.json"
-    r = runner.invoke(app, ["bench", "align-calibrate", "--records", str(files[0]), "--records", str(files[1]),
-                            "--precision", "0.99", "--out", str(out)])
+    r = runner.invoke(
+        app,
+        [
+            "bench",
+            "align-calibrate",
+            "--records",
+            str(files[0]),
+            "--records",
+            str(files[1]),
+            "--precision",
+            "0.99",
+            "--out",
+            str(out),
+        ],
+    )
     assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     meta = doc.get("meta", doc)
@@ -192,17 +261,60 @@ def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
 
     assert 0.0 < load_trust_model(out).threshold < 1.0
     assert meta["kind"] == "boosted" and type(load_trust_model(out)).__name__ == "BoostedTrustModel"
-    r = runner.invoke(app, ["bench", "align-calibrate", "--records", str(files[0]), "--model", "logistic",
-                            "--out", str(tmp_path / "lr.json")])
+    r = runner.invoke(
+        app,
+        [
+            "bench",
+            "align-calibrate",
+            "--records",
+            str(files[0]),
+            "--model",
+            "logistic",
+            "--out",
+            str(tmp_path / "lr.json"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert type(load_trust_model(tmp_path / "lr.json")).__name__ == "TrustModel"
-    p = subprocess.run([sys.executable, "-m", "ugm", "bench", "align-calibrate", "--records", str(files[0]),
-                        "--model", "forest", "--out", str(tmp_path / "f.json")],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ugm",
+            "bench",
+            "align-calibrate",
+            "--records",
+            str(files[0]),
+            "--model",
+            "forest",
+            "--out",
+            str(tmp_path / "f.json"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert p.returncode == 2 and "forest" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "f.json").exists()
-    p = subprocess.run([sys.executable, "-m", "ugm", "bench", "align-calibrate", "--records", str(files[0]),
-                        "--records", str(tmp_path / "nope.jsonl"), "--out", str(tmp_path / "x.json")],
-                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ugm",
+            "bench",
+            "align-calibrate",
+            "--records",
+            str(files[0]),
+            "--records",
+            str(tmp_path / "nope.jsonl"),
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert p.returncode == 2 and "nope.jsonl" in "".join(p.stderr.split()) and "Traceback" not in p.stderr
     assert not (tmp_path / "x.json").exists()

@@ -113,8 +113,17 @@ def test_template_to_scene_sums_equal_the_numpy_formulas(point_weight):
     p = src @ R.T + t
     d, j = cKDTree(tgt).query(p, k=1, distance_upper_bound=0.02)
     nbr = np.where(np.isfinite(d), j, -1).astype(np.int64)
-    H, g, k = K.t2s_normal_equations(np.ascontiguousarray(src.T), np.ascontiguousarray(nrm.T), R, t, nbr,
-                                     np.ascontiguousarray(tgt.T), w0, 0.02, point_weight)
+    H, g, k = K.t2s_normal_equations(
+        np.ascontiguousarray(src.T),
+        np.ascontiguousarray(nrm.T),
+        R,
+        t,
+        nbr,
+        np.ascontiguousarray(tgt.T),
+        w0,
+        0.02,
+        point_weight,
+    )
     ok = nbr >= 0
     pk, q, n, wk = p[ok], tgt[nbr[ok]], nrm[ok] @ R.T, w0[ok]
     dv = pk - q
@@ -161,8 +170,7 @@ def test_exact_sums_equal_the_numpy_pairing_and_sensor_model(occlusion, quantise
     else:
         th, hn = np.zeros(0, np.float32), np.zeros((0, 3), np.float32)
     sensor = K.sensor_constants(model, 525.0) if quantised else np.zeros(0)
-    H, g, k = K.exact_normal_equations(np.ascontiguousarray(x.T), R, t, m32, n32, th, hn, 0.005, 0.005, sensor, 4,
-                                       0.2)
+    H, g, k = K.exact_normal_equations(np.ascontiguousarray(x.T), R, t, m32, n32, th, hn, 0.005, 0.005, sensor, 4, 0.2)
     # numpy: ClosestOnMesh.pairs, then the residual against the expected measured depth along the ray
     ok, m, n = surf.closest.pairs(s, 0.005, origin=origin if occlusion else None)
     sp, xc = s[ok], x[ok]

@@ -44,7 +44,8 @@ def test_default_recovers_a_valve_from_a_known_perturbation(valve_scene):
         assert k in d
     assert d["T_cam_obj"]["parent"] == "cam" and d["T_cam_obj"]["child"] == "obj"
     assert Transform.from_quat(d["T_cam_obj"]["quaternion_xyzw"], d["T_cam_obj"]["translation_m"]).almost_equal(
-        r.T_cam_obj, atol_m=1e-9, atol_rad=1e-9)
+        r.T_cam_obj, atol_m=1e-9, atol_rad=1e-9
+    )
 
 
 @pytest.mark.slow
@@ -74,15 +75,23 @@ def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
     """The verification must catch what fitness alone does not: the valve template pushed 5 cm into the wall
     behind the real valve still has inliers (the wall is there) but the camera sees the real wheel in front of
     it; a pose floating in free space in front of the wall has the camera seeing *through* it."""
-    from alignment.snap import SnapParams, _Context, _renderer
     from alignment.preprocess import prepare_scene
+    from alignment.snap import SnapParams, _Context, _renderer
 
     sc = valve_scene
     t = get_template("valve")
     p = SnapParams()
-    prep = prepare_scene(sc.cloud.points, sc.T_cam_obj, template_radius_m=t.radius_m, template_extents_m=t.extents_m,
-                         crop_margin_m=p.crop_margin_m, voxel_m=p.voxel_m, remove_plane=True,
-                         plane_distance_m=p.plane_distance_m, min_crop_points=p.min_crop_points)
+    prep = prepare_scene(
+        sc.cloud.points,
+        sc.T_cam_obj,
+        template_radius_m=t.radius_m,
+        template_extents_m=t.extents_m,
+        crop_margin_m=p.crop_margin_m,
+        voxel_m=p.voxel_m,
+        remove_plane=True,
+        plane_distance_m=p.plane_distance_m,
+        min_crop_points=p.min_crop_points,
+    )
     ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
     good = ctx.features(sc.T_cam_obj)
     floating = ctx.features(_perturb(sc.T_cam_obj, [0.0, 0.18, 0.0], [0.0, 0.0, 0.0]))  # beside the valve
@@ -136,9 +145,17 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     p = SnapParams()
     off = np.array([0.15, -0.10, 0.05])
     hint = Transform(sc.T_cam_obj.rotation, sc.T_cam_obj.translation + off)
-    prep = prepare_scene(sc.cloud.points, hint, template_radius_m=t.radius_m, template_extents_m=t.extents_m,
-                         crop_margin_m=p.crop_margin_m, voxel_m=p.voxel_m, remove_plane=True,
-                         plane_distance_m=p.plane_distance_m, min_crop_points=p.min_crop_points)
+    prep = prepare_scene(
+        sc.cloud.points,
+        hint,
+        template_radius_m=t.radius_m,
+        template_extents_m=t.extents_m,
+        crop_margin_m=p.crop_margin_m,
+        voxel_m=p.voxel_m,
+        remove_plane=True,
+        plane_distance_m=p.plane_distance_m,
+        min_crop_points=p.min_crop_points,
+    )
     ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
     peaks = translation_peaks(ctx, hint, n_peaks=3)
     best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
@@ -220,7 +237,7 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
     pts = np.vstack([wall, panel])
     keep, plane = remove_dominant_plane(pts, max_face_m=(0.50, 0.70), **kw)
     assert plane is not None and abs(abs(plane[3]) - 2.0) < 0.005  # the wall, not the panel
-    assert keep[len(wall):].mean() > 0.99 and keep[: len(wall)].mean() < 0.05
+    assert keep[len(wall) :].mean() > 0.99 and keep[: len(wall)].mean() < 0.05
     keep_old, plane_old = remove_dominant_plane(pts, **kw)  # the largest extent alone cannot tell
     assert plane_old is None and keep_old.all()
     # The panel alone: its face is the template's own and stays, with or without the face test.
@@ -256,7 +273,9 @@ def test_crop_box_keeps_exactly_the_points_inside_the_turned_box():
     # points just inside / outside each face
     face = rng.integers(0, 3, size=2000)
     edge = rng.uniform(-1, 1, size=(2000, 3)) * h
-    edge[np.arange(2000), face] = np.where(rng.random(2000) < 0.5, -1.0, 1.0) * h[face] * (1 + rng.choice([-1e-6, 1e-6], 2000))
+    edge[np.arange(2000), face] = (
+        np.where(rng.random(2000) < 0.5, -1.0, 1.0) * h[face] * (1 + rng.choice([-1e-6, 1e-6], 2000))
+    )
     q = np.vstack([q, edge])
     pts = T.apply(q)
     expected = np.all(np.abs(T.inverse().apply(pts)) <= h, axis=1)

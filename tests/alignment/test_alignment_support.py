@@ -39,8 +39,11 @@ def test_a_tilted_raised_box_is_found_resting_and_seated_exactly_on_the_plane():
     assert np.allclose(_heights(t, T_true, [0, 0, -1]), 0.0, atol=1e-9)
     # tilt 4 deg about an in-plane axis through a point 5 cm beside the box's centre, and lift 6 mm
     pivot = T_true.apply(np.zeros((1, 3)))[0] + [0.05, 0.0, 0.0]
-    tilt = Transform.from_translation(pivot) @ Transform.from_rotvec(np.radians(4.0) * np.array([0.6, 0.8, 0.0])) \
+    tilt = (
+        Transform.from_translation(pivot)
+        @ Transform.from_rotvec(np.radians(4.0) * np.array([0.6, 0.8, 0.0]))
         @ Transform.from_translation(-pivot)
+    )
     T0 = Transform.from_translation([0.0, 0.0, -0.006]) @ tilt @ T_true
     c = find_contact(support_patches(t), T0, PLANE, max_gap_m=0.015, max_tilt_deg=10.0)
     assert c is not None and c.patch.normal @ [0, 0, -1] > 0.999
@@ -58,8 +61,12 @@ def test_a_tilted_raised_box_is_found_resting_and_seated_exactly_on_the_plane():
 def test_no_contact_when_the_face_is_off_the_plane_or_tilted_beyond_the_limit(lift_m, tilt_deg):
     t, T_true = _resting_box()
     c0 = T_true.apply(np.zeros((1, 3)))[0]
-    T0 = Transform.from_translation(c0) @ Transform.from_rotvec([np.radians(tilt_deg), 0.0, 0.0]) \
-        @ Transform.from_translation(-c0) @ T_true
+    T0 = (
+        Transform.from_translation(c0)
+        @ Transform.from_rotvec([np.radians(tilt_deg), 0.0, 0.0])
+        @ Transform.from_translation(-c0)
+        @ T_true
+    )
     T0 = Transform.from_translation([0.0, 0.0, -lift_m]) @ T0
     assert find_contact(support_patches(t), T0, PLANE, max_gap_m=0.015, max_tilt_deg=10.0) is None
 
@@ -69,8 +76,12 @@ def test_a_box_standing_on_its_corner_is_no_contact():
     within 10 deg, so nothing is seated even with a 20 cm gap allowed."""
     t, T_true = _resting_box()
     c0 = T_true.apply(np.zeros((1, 3)))[0]
-    T0 = Transform.from_translation(c0) @ Transform.from_rotvec(np.radians([35.0, 30.0, 0.0])) \
-        @ Transform.from_translation(-c0) @ T_true
+    T0 = (
+        Transform.from_translation(c0)
+        @ Transform.from_rotvec(np.radians([35.0, 30.0, 0.0]))
+        @ Transform.from_translation(-c0)
+        @ T_true
+    )
     assert find_contact(support_patches(t), T0, PLANE, max_gap_m=0.2, max_tilt_deg=10.0) is None
 
 
@@ -85,21 +96,26 @@ def test_in_plane_refinement_recovers_a_slide_and_turn_and_keeps_the_face_on_the
     scene = p_cam[seen][::2] + rng.normal(scale=0.001, size=(int(np.ceil(seen.sum() / 2)), 3))
     c0 = T_true.apply(np.zeros((1, 3)))[0]
     # a seated pose slid 6 mm and turned 2 deg about the plane normal
-    T0 = Transform.from_translation([0.006, -0.004, 0.0]) @ Transform.from_translation(c0) \
-        @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)]) @ Transform.from_translation(-c0) @ T_true
+    T0 = (
+        Transform.from_translation([0.006, -0.004, 0.0])
+        @ Transform.from_translation(c0)
+        @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)])
+        @ Transform.from_translation(-c0)
+        @ T_true
+    )
     assert np.allclose(_heights(t, T0, [0, 0, -1]), 0.0, atol=1e-9)
     out = T0
     for corr in (0.02, 0.005):
-        out = scene_to_model_icp(scene, s, out, max_corr_m=corr, kernel_m=corr,
-                                 max_iterations=30, support_normal=PLANE[:3]).T_cam_obj
+        out = scene_to_model_icp(
+            scene, s, out, max_corr_m=corr, kernel_m=corr, max_iterations=30, support_normal=PLANE[:3]
+        ).T_cam_obj
     e = pose_error(out, T_true)
     assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
     assert np.allclose(_heights(t, out, [0, 0, -1]), 0.0, atol=1e-7)  # it never left the plane
     # unconstrained, the same noise moves the face off the plane (the constraint did something)
     free = T0
     for corr in (0.02, 0.005):
-        free = scene_to_model_icp(scene, s, free, max_corr_m=corr, kernel_m=corr,
-                                  max_iterations=30).T_cam_obj
+        free = scene_to_model_icp(scene, s, free, max_corr_m=corr, kernel_m=corr, max_iterations=30).T_cam_obj
     assert np.abs(_heights(t, free, [0, 0, -1])).max() > 1e-5
 
 
@@ -112,7 +128,11 @@ def test_snap_seats_a_drill_standing_on_a_table_and_not_a_point_cloud_model():
 
     sc = make_scene("hand_tool", 4, n_distractors=0, background="table")
     t = get_template("hand_tool")
-    hint = Transform.from_translation([0.01, 0.008, -0.005]) @ sc.T_cam_obj @ Transform.from_rotvec(np.radians([3.0, -2.0, 4.0]))
+    hint = (
+        Transform.from_translation([0.01, 0.008, -0.005])
+        @ sc.T_cam_obj
+        @ Transform.from_rotvec(np.radians([3.0, -2.0, 4.0]))
+    )
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
     assert r.seated and r.to_dict()["seated"] is True
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
@@ -143,18 +163,32 @@ def test_an_object_off_its_support_is_not_held_on_it(lift_m, tilt_deg):
     T_S = sc.T_cam_support
     T_S_obj = T_S.inverse() @ sc.T_cam_obj
     pivot = np.array([0.05, 0.0, 0.0]) + T_S_obj.translation * [1, 1, 0]  # a bottom edge, in the table frame
-    move = Transform.from_translation([0.0, 0.0, lift_m]) @ Transform.from_translation(pivot) \
-        @ Transform.from_rotvec([0.0, np.radians(tilt_deg), 0.0]) @ Transform.from_translation(-pivot)
+    move = (
+        Transform.from_translation([0.0, 0.0, lift_m])
+        @ Transform.from_translation(pivot)
+        @ Transform.from_rotvec([0.0, np.radians(tilt_deg), 0.0])
+        @ Transform.from_translation(-pivot)
+    )
     T_true = T_S @ move @ T_S_obj
     top = trimesh.creation.box(bounds=[(-0.6, -0.6, -0.03), (0.6, 0.6, 0.0)])
     depth, _ = render_depth([(object_mesh("box"), T_true), (top, T_S)], sc.intrinsics, rng=np.random.default_rng(1))
     pts, _ = depth_to_points(depth, sc.intrinsics)
     t = get_template("box")
-    hint = Transform.from_translation([0.004, -0.003, 0.002]) @ T_true @ Transform.from_rotvec(np.radians([1.0, -1.0, 2.0]))
+    hint = (
+        Transform.from_translation([0.004, -0.003, 0.002])
+        @ T_true
+        @ Transform.from_rotvec(np.radians([1.0, -1.0, 2.0]))
+    )
     r = snap(pts, t, hint, intrinsics=sc.intrinsics, seed=0)
     assert not r.seated
     assert symmetric_pose_error(r.T_cam_obj, T_true, t.symmetry).e < 0.3
-    forced = snap(pts, t, hint, intrinsics=sc.intrinsics, seed=0,
-                  params=dataclasses.replace(SnapParams(), support_max_cost_rise=float("inf")))
+    forced = snap(
+        pts,
+        t,
+        hint,
+        intrinsics=sc.intrinsics,
+        seed=0,
+        params=dataclasses.replace(SnapParams(), support_max_cost_rise=float("inf")),
+    )
     assert forced.seated
     assert symmetric_pose_error(forced.T_cam_obj, T_true, t.symmetry).e > 0.3

@@ -17,8 +17,9 @@ def test_outer_surface_drops_faces_inside_a_union_of_primitives():
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(t.mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(t.mesh.faces, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(t.mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(t.mesh.faces, np.uint32))
+    )
     d = scene.compute_distance(o3d.core.Tensor(s.points.astype(np.float32))).numpy()
     assert np.max(d) < 1e-4
     # the area-weighted sample it started from holds inner faces: fewer points survive than were drawn
@@ -40,10 +41,11 @@ def test_scene_to_model_icp_recovers_a_known_offset():
     faces = np.unique(np.rint(s.normals[seen]), axis=0)
     assert len(faces) == 3, faces
     scene = p_cam[seen][::3] + rng.normal(scale=0.001, size=(int(np.ceil(seen.sum() / 3)), 3))
-    T0 = Transform.from_translation([0.006, -0.004, 0.005]) @ T_true @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)])
+    T0 = (
+        Transform.from_translation([0.006, -0.004, 0.005]) @ T_true @ Transform.from_rotvec([0.0, 0.0, np.radians(2.0)])
+    )
     out = scene_to_model_icp(scene, s, T0, max_corr_m=0.02, kernel_m=0.02, max_iterations=30)
-    out = scene_to_model_icp(scene, s, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005,
-                             max_iterations=30)
+    out = scene_to_model_icp(scene, s, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005, max_iterations=30)
     e = pose_error(out.T_cam_obj, T_true)
     assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
     e0 = pose_error(T0, T_true)
@@ -115,12 +117,14 @@ def test_closest_on_mesh_projects_onto_the_box_faces_and_edges():
     s = outer_surface(t)
     assert s.closest is not None
     h = 0.5 * np.asarray(t.extents_m)
-    pts = np.array([
-        [0.3 * h[0], -0.2 * h[1], h[2] + 0.002],   # 2 mm above the top face
-        [h[0] + 0.001, 0.1 * h[1], -0.4 * h[2]],   # 1 mm outside the +x face
-        [h[0] + 0.002, 0.0, h[2] + 0.002],         # beyond the top/+x edge: closest is on the edge
-        [0.0, 0.0, h[2] + 0.05],                   # 5 cm above: nothing within 1 cm
-    ])
+    pts = np.array(
+        [
+            [0.3 * h[0], -0.2 * h[1], h[2] + 0.002],  # 2 mm above the top face
+            [h[0] + 0.001, 0.1 * h[1], -0.4 * h[2]],  # 1 mm outside the +x face
+            [h[0] + 0.002, 0.0, h[2] + 0.002],  # beyond the top/+x edge: closest is on the edge
+            [0.0, 0.0, h[2] + 0.05],  # 5 cm above: nothing within 1 cm
+        ]
+    )
     ok, m, n = s.closest.pairs(pts, 0.01)
     assert ok.tolist() == [True, True, True, False]
     np.testing.assert_allclose(m[0], [0.3 * h[0], -0.2 * h[1], h[2]], atol=1e-6)
@@ -149,8 +153,7 @@ def test_exact_pairing_keeps_the_true_pose_where_sample_pairing_slides_at_a_crea
     T_true = Transform(Transform.from_rotvec([0.3, -0.2, 0.1]).rotation, np.array([0.02, 0.01, 1.0]))
     scene = T_true.apply(np.vstack([top, strip]))
     kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=20)
-    e_exact = pose_error(scene_to_model_icp(scene, s, T_true, closest=s.closest,
-                                            **kw).T_cam_obj, T_true)
+    e_exact = pose_error(scene_to_model_icp(scene, s, T_true, closest=s.closest, **kw).T_cam_obj, T_true)
     e_samples = pose_error(scene_to_model_icp(scene, s, T_true, **kw).T_cam_obj, T_true)
     assert e_exact.et_cm + e_exact.eq_deg < 0.005, e_exact
     assert e_samples.et_cm + e_samples.eq_deg > 5 * (e_exact.et_cm + e_exact.eq_deg), (e_samples, e_exact)
@@ -164,9 +167,13 @@ def test_a_point_the_template_hides_pairs_with_the_hiding_face_along_its_ray():
     s = outer_surface(t)
     h = 0.5 * np.asarray(t.extents_m)
     cam = np.array([0.0, 0.0, h[2] + 0.8])  # above the box, object frame
-    x = np.array([[h[0] - 0.001, 0.0, h[2] - 0.003],   # hidden: inside, near the top/+x crease
-                  [0.3 * h[0], 0.1 * h[1], h[2] + 0.002],  # in view, 2 mm above the top
-                  [h[0] + 0.002, 0.0, 0.0]])           # the +x side, which this camera does not see
+    x = np.array(
+        [
+            [h[0] - 0.001, 0.0, h[2] - 0.003],  # hidden: inside, near the top/+x crease
+            [0.3 * h[0], 0.1 * h[1], h[2] + 0.002],  # in view, 2 mm above the top
+            [h[0] + 0.002, 0.0, 0.0],
+        ]
+    )  # the +x side, which this camera does not see
     ok0, m0, n0 = s.closest.pairs(x, 0.01)
     np.testing.assert_allclose(np.abs(n0[0]), [1, 0, 0], atol=1e-6)  # closest: the side face
     ok, m, n = s.closest.pairs(x, 0.01, origin=cam)
@@ -190,9 +197,13 @@ def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_v
     cam = np.array([h[0] + 0.5, h[1] + 0.4, h[2] + 0.8])
     g = np.linspace(-0.98, 0.98, 40)
     z = np.linspace(-0.98, 0.98, 12) * h[2]
-    pts = np.vstack([np.array([[x * h[0], y * h[1], h[2]] for x in g for y in g]),
-                     np.array([[h[0], y * h[1], zz] for y in g for zz in z]),
-                     np.array([[x * h[0], h[1], zz] for x in g for zz in z])])
+    pts = np.vstack(
+        [
+            np.array([[x * h[0], y * h[1], h[2]] for x in g for y in g]),
+            np.array([[h[0], y * h[1], zz] for y in g for zz in z]),
+            np.array([[x * h[0], h[1], zz] for x in g for zz in z]),
+        ]
+    )
     R = Transform.from_rotvec([0.4, -0.3, 0.2]).rotation
     T_true = Transform(R, -R @ cam)  # the camera at the origin of its frame
     scene = T_true.apply(pts)
@@ -201,8 +212,7 @@ def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_v
     start = Transform(Transform.from_rotvec([0.0, 0.0087, 0.0]).rotation @ R, T_true.translation + [0.002, 0, 0])
     kw = dict(max_corr_m=0.01, kernel_m=0.01, max_iterations=30, closest=s.closest)
     for occl in (False, True):
-        e = pose_error(scene_to_model_icp(scene, s, start, closest_occlusion=occl,
-                                          **kw).T_cam_obj, T_true)
+        e = pose_error(scene_to_model_icp(scene, s, start, closest_occlusion=occl, **kw).T_cam_obj, T_true)
         assert e.et_cm + e.eq_deg < 1e-3, (occl, e)
 
 
@@ -228,14 +238,14 @@ def test_quantisation_aware_pairs_keep_the_truth_on_mean_measurements(rotvec, z)
     pts, inc = pts[inc < np.radians(70)], inc[inc < np.radians(70)]
     mean, _ = model.expected_depth(pts[:, 2], inc, focal_px=K.fx)
     scene = pts * (mean / pts[:, 2])[:, None]
-    kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=10, closest=s.closest, closest_occlusion=True,
-              focal_px=K.fx)
+    kw = dict(
+        max_corr_m=0.005, kernel_m=0.005, max_iterations=10, closest=s.closest, closest_occlusion=True, focal_px=K.fx
+    )
     e_q = pose_error(scene_to_model_icp(scene, s, T, quantization=model, **kw).T_cam_obj, T)
     e_p = pose_error(scene_to_model_icp(scene, s, T, **kw).T_cam_obj, T)
     assert e_q.et_cm + e_q.eq_deg < 0.005 < 0.01 < e_p.et_cm + e_p.eq_deg, (e_q, e_p)
     with pytest.raises(ValueError, match="exact pairs"):
-        scene_to_model_icp(scene, s, T, max_corr_m=0.005, kernel_m=0.005,
-                           max_iterations=1, quantization=model)
+        scene_to_model_icp(scene, s, T, max_corr_m=0.005, kernel_m=0.005, max_iterations=1, quantization=model)
 
 
 @pytest.mark.parametrize("seated", [False, True])
@@ -260,8 +270,9 @@ def test_informative_subset_keeps_what_fixes_a_door_panels_in_plane_turn(seated)
         return np.linalg.eigvalsh(J.T @ J)[0]
 
     n = 2000
-    sub = informative_subset(pts, s, T, n, max_dist_m=0.01,
-                             support_normal=np.asarray(T.rotation)[:, 2] if seated else None)
+    sub = informative_subset(
+        pts, s, T, n, max_dist_m=0.01, support_normal=np.asarray(T.rotation)[:, 2] if seated else None
+    )
     assert len(pts) > 30 * n and n - 10 <= len(sub) <= n
     assert np.isin(sub.view([("", sub.dtype)] * 3), pts.view([("", pts.dtype)] * 3)).all()  # input points only
     full, even = weakest(pts), weakest(pts[:: int(np.ceil(len(pts) / n))])

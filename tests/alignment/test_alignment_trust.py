@@ -17,10 +17,16 @@ from alignment.verify import Features, TrustModel, load_trust_model
 
 def _feat(rng, ok: bool) -> dict:
     # successes: high fitness, no free-space violation; failures: the camera sees through the template
-    return {"fitness": rng.uniform(0.85, 1.0) if ok else rng.uniform(0.4, 0.95),
-            "inlier_rmse": rng.uniform(0.001, 0.003), "free_space": rng.uniform(0, 0.02) if ok else rng.uniform(0.05, 0.4),
-            "occluded": rng.uniform(0, 0.05), "missing": rng.uniform(0, 0.1), "consistent": rng.uniform(0.8, 1.0),
-            "unexplained": rng.uniform(0, 0.05), "n_visible": int(rng.integers(300, 3000))}
+    return {
+        "fitness": rng.uniform(0.85, 1.0) if ok else rng.uniform(0.4, 0.95),
+        "inlier_rmse": rng.uniform(0.001, 0.003),
+        "free_space": rng.uniform(0, 0.02) if ok else rng.uniform(0.05, 0.4),
+        "occluded": rng.uniform(0, 0.05),
+        "missing": rng.uniform(0, 0.1),
+        "consistent": rng.uniform(0.8, 1.0),
+        "unexplained": rng.uniform(0, 0.05),
+        "n_visible": int(rng.integers(300, 3000)),
+    }
 
 
 @pytest.mark.parametrize("kind", ["boosted", "logistic"])
@@ -32,8 +38,7 @@ def test_fit_recovers_a_known_separation_and_meets_its_precision_target(kind):
     assert rep["precision_calibration_set"] >= 0.99 and rep["recall_calibration_set"] > 0.9
     assert rep["threshold_per_shuffle"]["min"] <= model.threshold <= rep["threshold_per_shuffle"]["max"]
     # held-out draws from the same distributions
-    test = [(Features(**{k: v for k, v in _feat(rng, ok).items()}, inlier_m=0.01), ok)
-            for ok in rng.random(200) < 0.5]
+    test = [(Features(**{k: v for k, v in _feat(rng, ok).items()}, inlier_m=0.01), ok) for ok in rng.random(200) < 0.5]
     pred = np.array([model.confidence(f) >= model.threshold for f, _ in test])
     truth = np.array([ok for _, ok in test])
     assert (pred == truth).mean() > 0.95
@@ -52,9 +57,10 @@ def test_fit_recovers_a_known_separation_and_meets_its_precision_target(kind):
 
 def test_boosted_trees_answer_as_scikit_learn_does():
     """The exported node arrays, walked in numpy, give the fitted estimator's own log-odds."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
     from alignment.calibrate import BOOSTED_PARAMS, export_trees, features_matrix
     from alignment.verify import BoostedTrustModel
-    from sklearn.ensemble import HistGradientBoostingClassifier
 
     rng = np.random.default_rng(3)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
@@ -66,8 +72,9 @@ def test_boosted_trees_answer_as_scikit_learn_does():
     np.testing.assert_allclose(m.logit(Xq[:1]), clf.decision_function(Xq[:1]), rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("kind,expansion",
-                         [("boosted", "quadratic"), ("logistic", "linear"), ("logistic", "quadratic")])
+@pytest.mark.parametrize(
+    "kind,expansion", [("boosted", "quadratic"), ("logistic", "linear"), ("logistic", "quadratic")]
+)
 def test_trust_files_round_trip_in_every_form(tmp_path, kind, expansion):
     rng = np.random.default_rng(2)
     recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
@@ -168,10 +175,27 @@ def test_gate_zeroes_poses_that_fit_worse_than_every_calibration_success(tmp_pat
     lo = X[y, FEATURE_NAMES.index("fitness")].min()
     assert model.gate["fitness"] == (">=", pytest.approx(lo - 0.5 * (1.0 - lo), abs=0.01))
     assert success_gate(X, y)["fitness"][1] == pytest.approx(model.gate["fitness"][1])
-    bad = Features(fitness=0.05, inlier_rmse=0.002, free_space=0.01, occluded=0.0, missing=0.05, consistent=0.9,
-                   n_visible=1000, inlier_m=0.01, unexplained=0.01)
-    ungated = TrustModel(model.weights, model.bias, model.mean, model.scale, model.threshold,
-                         expansion=model.expansion, mean2=model.mean2, scale2=model.scale2)
+    bad = Features(
+        fitness=0.05,
+        inlier_rmse=0.002,
+        free_space=0.01,
+        occluded=0.0,
+        missing=0.05,
+        consistent=0.9,
+        n_visible=1000,
+        inlier_m=0.01,
+        unexplained=0.01,
+    )
+    ungated = TrustModel(
+        model.weights,
+        model.bias,
+        model.mean,
+        model.scale,
+        model.threshold,
+        expansion=model.expansion,
+        mean2=model.mean2,
+        scale2=model.scale2,
+    )
     assert model.confidence(bad) == 0.0 and ungated.confidence(bad) > 0.0
     good = Features(**_feat(rng, True), inlier_m=0.01)
     assert model.confidence(good) == pytest.approx(ungated.confidence(good))

@@ -26,12 +26,15 @@ from datasets import (
 )
 
 
-def _pcd_header(n=3, data="ascii", fields="x y z", size="4 4 4", type_="F F F", count="1 1 1", width=None,
-                height=1, points=None) -> bytes:
+def _pcd_header(
+    n=3, data="ascii", fields="x y z", size="4 4 4", type_="F F F", count="1 1 1", width=None, height=1, points=None
+) -> bytes:
     width = n if width is None else width
     points = n if points is None else points
-    return (f"VERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\nWIDTH {width}\n"
-            f"HEIGHT {height}\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n").encode()
+    return (
+        f"VERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\nWIDTH {width}\n"
+        f"HEIGHT {height}\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n"
+    ).encode()
 
 
 def _good_binary(n=10) -> tuple[bytes, np.ndarray]:
@@ -155,8 +158,10 @@ def test_absurd_sizes_refused_before_reading(tmp_path):
         load_cloud(_write(tmp_path, "ten.pcd", small), max_points=5)
     with pytest.raises(TooLargeError, match="MB, above the limit"):
         load_cloud(_write(tmp_path, "big.pcd", small), max_file_mb=1e-6)
-    ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\nproperty float x\nproperty float y\n" \
-          b"property float z\nend_header\n"
+    ply = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 99999999999\nproperty float x\nproperty float y\n"
+        b"property float z\nend_header\n"
+    )
     with pytest.raises(TooLargeError, match="huge.ply: declares 99999999999 points"):
         load_cloud(_write(tmp_path, "huge.ply", ply))
     import io
@@ -183,8 +188,11 @@ def test_empty_and_all_nan_clouds(tmp_path):
 
 def test_nonfinite_points_dropped_counted_and_warned(tmp_path):
     body = b"1 2 3 7\nnan 0 0 8\n4 5 6 9\n0 -inf 0 10\n"
-    p = _write(tmp_path, "holes.pcd", _pcd_header(4, fields="x y z label", size="4 4 4 4", type_="F F F U",
-                                                  count="1 1 1 1") + body)
+    p = _write(
+        tmp_path,
+        "holes.pcd",
+        _pcd_header(4, fields="x y z label", size="4 4 4 4", type_="F F F U", count="1 1 1 1") + body,
+    )
     with pytest.warns(NonFiniteWarning, match=r"holes\.pcd: dropped 2 of 4 points with NaN/inf"):
         c = load_cloud(p)
     assert c.dropped_nonfinite == 2
@@ -210,8 +218,10 @@ def test_bad_ply(tmp_path, rng):
     nov = b"ply\nformat ascii 1.0\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
     with pytest.raises(CorruptFileError, match="no 'vertex' element"):
         load_cloud(_write(tmp_path, "nov.ply", nov))
-    short = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n" \
-            b"end_header\n1 2 3\n"
+    short = (
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        b"end_header\n1 2 3\n"
+    )
     with pytest.raises(CorruptFileError, match=r"short\.ply: PLY ascii data truncated"):
         load_cloud(_write(tmp_path, "short.ply", short))
     word = short.replace(b"1 2 3\n", b"1 2 3\n4 x 6\n7 8 9\n")
@@ -230,7 +240,9 @@ def test_bad_ply(tmp_path, rng):
 
 def test_bad_numpy(tmp_path):
     np.save(tmp_path / "two.npy", np.zeros((5, 2)))
-    with pytest.raises(ShapeError, match=r"two\.npy: expected an \(N, 3\) or \(H, W, 3\) point array, got shape \(5, 2\)"):
+    with pytest.raises(
+        ShapeError, match=r"two\.npy: expected an \(N, 3\) or \(H, W, 3\) point array, got shape \(5, 2\)"
+    ):
         load_cloud(tmp_path / "two.npy")
     np.save(tmp_path / "ok.npy", np.zeros((100, 3)))
     with pytest.raises(CorruptFileError, match=r"trunc\.npy: array truncated"):
@@ -289,8 +301,15 @@ def test_bad_depth_inputs(tmp_path):
 
 # ------------------------------------------------------------------------------------------------ every error type
 def test_all_errors_are_value_errors():
-    for e in (MissingFileError, UnknownFormatError, CorruptFileError, EmptyCloudError, ShapeError, TooLargeError,
-              datasets.errors.UnknownTopicError):
+    for e in (
+        MissingFileError,
+        UnknownFormatError,
+        CorruptFileError,
+        EmptyCloudError,
+        ShapeError,
+        TooLargeError,
+        datasets.errors.UnknownTopicError,
+    ):
         assert issubclass(e, ValueError) and issubclass(e, datasets.DatasetError)
     assert issubclass(NonFiniteWarning, UserWarning)
 

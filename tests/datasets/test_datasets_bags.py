@@ -26,8 +26,9 @@ def typestore():
 
 def _header(ts, sec, frame="camera_optical"):
     T = ts.types
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=250_000_000),
-                                    frame_id=frame)
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=250_000_000), frame_id=frame
+    )
 
 
 def _pc2(ts, pts, *, intensity=None, rgb=None, height=1, bigendian=False, row_pad=0, sec=10):
@@ -53,16 +54,29 @@ def _pc2(ts, pts, *, intensity=None, rgb=None, height=1, bigendian=False, row_pa
         rec["rgb"] = (rgb[:, 0].astype(np.uint32) << 16) | (rgb[:, 1].astype(np.uint32) << 8) | rgb[:, 2]
     rows = rec.tobytes()
     row_len = width * 32
-    data = b"".join(rows[r * row_len:(r + 1) * row_len] + b"\xee" * row_pad for r in range(height))
+    data = b"".join(rows[r * row_len : (r + 1) * row_len] + b"\xee" * row_pad for r in range(height))
     return T["sensor_msgs/msg/PointCloud2"](
-        header=_header(ts, sec), height=height, width=width, fields=fields, is_bigendian=bigendian, point_step=32,
-        row_step=row_len + row_pad, data=np.frombuffer(data, np.uint8), is_dense=False)
+        header=_header(ts, sec),
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=bigendian,
+        point_step=32,
+        row_step=row_len + row_pad,
+        data=np.frombuffer(data, np.uint8),
+        is_dense=False,
+    )
 
 
 def _joint_state(ts, sec, names, pos):
     T = ts.types
-    return T["sensor_msgs/msg/JointState"](header=_header(ts, sec, ""), name=list(names),
-                                           position=np.ascontiguousarray(pos, dtype=float), velocity=np.zeros(0), effort=np.zeros(0))
+    return T["sensor_msgs/msg/JointState"](
+        header=_header(ts, sec, ""),
+        name=list(names),
+        position=np.ascontiguousarray(pos, dtype=float),
+        velocity=np.zeros(0),
+        effort=np.zeros(0),
+    )
 
 
 def _image(ts, img, encoding, pad=0):
@@ -70,8 +84,9 @@ def _image(ts, img, encoding, pad=0):
     h, w = img.shape[:2]
     row = img.reshape(h, -1).view(np.uint8).reshape(h, -1)
     data = np.concatenate([row, np.full((h, pad), 7, np.uint8)], axis=1).reshape(-1)
-    return T["sensor_msgs/msg/Image"](header=_header(ts, 3), height=h, width=w, encoding=encoding, is_bigendian=0,
-                                      step=row.shape[1] + pad, data=data)
+    return T["sensor_msgs/msg/Image"](
+        header=_header(ts, 3), height=h, width=w, encoding=encoding, is_bigendian=0, step=row.shape[1] + pad, data=data
+    )
 
 
 def write_bag(path, kind, ts, messages):
@@ -122,12 +137,15 @@ def recorded(request, tmp_path_factory, typestore):
     for i in range(5):
         msgs.append(("/joint_states", "sensor_msgs/msg/JointState", 10 + i, _joint_state(ts, 20 + i, joints, q[i])))
         # A second publisher on the same topic (gripper) with other joints: skipped by the reader.
-        msgs.append(("/joint_states", "sensor_msgs/msg/JointState", 10 + i, _joint_state(ts, 20 + i, ["finger"], [0.1])))
+        msgs.append(
+            ("/joint_states", "sensor_msgs/msg/JointState", 10 + i, _joint_state(ts, 20 + i, ["finger"], [0.1]))
+        )
     # Reversed joint order in one message must be re-ordered by name.
     msgs.append(("/joint_states", "sensor_msgs/msg/JointState", 30, _joint_state(ts, 26, joints[::-1], q[0][::-1])))
     path = write_bag(_bag_path(tmp_path_factory.mktemp(kind), kind), kind, ts, msgs)
-    return dict(kind=kind, path=path, pts=pts, inten=inten, rgb=rgb, grid=grid, q=q, joints=joints, depth=depth,
-                colour=colour)
+    return dict(
+        kind=kind, path=path, pts=pts, inten=inten, rgb=rgb, grid=grid, q=q, joints=joints, depth=depth, colour=colour
+    )
 
 
 def test_list_topics(recorded):
@@ -198,11 +216,16 @@ def test_bag_info_and_topic_errors(recorded):
 
 
 def test_bag_without_clouds_info(tmp_path, typestore):
-    p = write_bag(tmp_path / "js.bag", "ros1", typestore,
-                  [("/joint_states", "sensor_msgs/msg/JointState", 1, _joint_state(typestore, 1, ["a"], [0.5]))])
+    p = write_bag(
+        tmp_path / "js.bag",
+        "ros1",
+        typestore,
+        [("/joint_states", "sensor_msgs/msg/JointState", 1, _joint_state(typestore, 1, ["a"], [0.5]))],
+    )
     info = datasets.cloud_info(p)
     assert info["points"] is None and info["topics"] == [
-        {"name": "/joint_states", "type": "sensor_msgs/msg/JointState", "count": 1}]
+        {"name": "/joint_states", "type": "sensor_msgs/msg/JointState", "count": 1}
+    ]
     with pytest.raises(UnknownTopicError, match="no PointCloud2 topic"):
         load_cloud(p)
 

@@ -20,8 +20,9 @@ REPO = Path(__file__).resolve().parents[2]
 def _ugm(*args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, COLUMNS="200")
     env.pop("UGM_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "ugm", *args], cwd=REPO, env=env, capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "ugm", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 @pytest.fixture
@@ -29,9 +30,12 @@ def cloud_file(tmp_path, rng):
     pts = rng.uniform(-1, 1, size=(30, 3))
     pts[:5] = np.nan
     keep = np.isfinite(pts).all(1)
-    c = Cloud(pts[keep], {"rgb": rng.integers(0, 256, (25, 3), dtype=np.uint8),
-                          "intensity": rng.uniform(size=25).astype(np.float32)},
-              organized_shape=(5, 6), organized_index=np.flatnonzero(keep))
+    c = Cloud(
+        pts[keep],
+        {"rgb": rng.integers(0, 256, (25, 3), dtype=np.uint8), "intensity": rng.uniform(size=25).astype(np.float32)},
+        organized_shape=(5, 6),
+        organized_index=np.flatnonzero(keep),
+    )
     return save_cloud(tmp_path / "c.pcd", c), pts[keep]
 
 
@@ -77,7 +81,9 @@ def test_cli_errors_are_one_line_exit_2(tmp_path):
     missing = _ugm("data", "info", str(tmp_path / "gone.pcd"))
     assert missing.returncode == 2
     assert missing.stderr.strip().count("\n") == 0 and "gone.pcd: no such file" in missing.stderr
-    (tmp_path / "liar.pcd").write_text("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 5\nPOINTS 4\nDATA ascii\n")
+    (tmp_path / "liar.pcd").write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 5\nPOINTS 4\nDATA ascii\n"
+    )
     bad = _ugm("data", "info", str(tmp_path / "liar.pcd"))
     assert bad.returncode == 2 and "CorruptFileError" in bad.stderr and "liar.pcd" in bad.stderr
     assert "Traceback" not in bad.stderr

@@ -105,8 +105,13 @@ def test_bop_layout_in_tmp(tmp_path):
 # ------------------------------------------------------------------------------------------------ trajectories
 def _traj(rng, n=50, j=4, label="object_slip") -> Trajectory:
     t = np.cumsum(rng.uniform(0.001, 0.1, n))
-    return Trajectory(t, rng.normal(size=(n, j)), tuple(f"joint_{i}" for i in range(j)), label,
-                      {"robot": "ur5", "seed": 3, "slip_time": float(t[n // 2]), "nested": {"a": [1, 2]}})
+    return Trajectory(
+        t,
+        rng.normal(size=(n, j)),
+        tuple(f"joint_{i}" for i in range(j)),
+        label,
+        {"robot": "ur5", "seed": 3, "slip_time": float(t[n // 2]), "nested": {"a": [1, 2]}},
+    )
 
 
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])
@@ -142,17 +147,29 @@ def test_trajectory_bad_inputs(tmp_path, rng):
     q = rng.normal(size=(4, 2))
     names = np.array(["a", "b"])
     cases = [
-        (npz("back.npz", t=np.array([0, 1, 0.5, 2]), q=q, joint_names=names), CorruptFileError,
-         r"back\.npz: time goes backwards at sample 2 \(1\.000000 -> 0\.500000 s\)"),
-        (npz("nan.npz", t=t, q=np.where(np.eye(4, 2) > 0, np.nan, q), joint_names=names), CorruptFileError,
-         "'q' has 2 NaN/inf values"),
-        (npz("shape.npz", t=t, q=rng.normal(size=(3, 2)), joint_names=names), ShapeError,
-         r"'q' must have shape \(N=4, J\), got \(3, 2\)"),
+        (
+            npz("back.npz", t=np.array([0, 1, 0.5, 2]), q=q, joint_names=names),
+            CorruptFileError,
+            r"back\.npz: time goes backwards at sample 2 \(1\.000000 -> 0\.500000 s\)",
+        ),
+        (
+            npz("nan.npz", t=t, q=np.where(np.eye(4, 2) > 0, np.nan, q), joint_names=names),
+            CorruptFileError,
+            "'q' has 2 NaN/inf values",
+        ),
+        (
+            npz("shape.npz", t=t, q=rng.normal(size=(3, 2)), joint_names=names),
+            ShapeError,
+            r"'q' must have shape \(N=4, J\), got \(3, 2\)",
+        ),
         (npz("names.npz", t=t, q=q, joint_names=np.array(["a"])), ShapeError, "2 columns but there are 1 joint"),
         (npz("extra.npz", t=t, q=q, joint_names=names, foo=t), ShapeError, "unknown keys \\['foo'\\]"),
         (npz("missing.npz", t=t, q=q), ShapeError, "lacks \\['joint_names'\\]"),
-        (npz("meta.npz", t=t, q=q, joint_names=names, meta=np.array("{not json")), CorruptFileError,
-         "'meta' is not valid JSON"),
+        (
+            npz("meta.npz", t=t, q=q, joint_names=names, meta=np.array("{not json")),
+            CorruptFileError,
+            "'meta' is not valid JSON",
+        ),
     ]
     np.savez(tmp_path / "pickle.npz", t=t, q=q, joint_names=np.array([object(), object()], dtype=object))
     cases.append((tmp_path / "pickle.npz", CorruptFileError, "cannot read the arrays"))

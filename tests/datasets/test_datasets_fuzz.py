@@ -45,8 +45,10 @@ def test_bench_readers_smoke(tmp_path):
 
     from ugm.cli import app
 
-    res = CliRunner().invoke(app, ["bench", "readers", "--points", "500", "--fuzz", "5", "--repeats", "1",
-                                   "--seed", "3", "--out", str(tmp_path)])
+    res = CliRunner().invoke(
+        app,
+        ["bench", "readers", "--points", "500", "--fuzz", "5", "--repeats", "1", "--seed", "3", "--out", str(tmp_path)],
+    )
     assert res.exit_code == 0, res.output
     d = json.loads((tmp_path / "readers.json").read_text())
     assert d["seed"] == 3 and len(d["formats"]) == len(FORMATS) and d["fuzz_untyped_total"] == 0

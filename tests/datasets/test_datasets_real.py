@@ -157,8 +157,15 @@ def test_baxter_counts_labels_and_channels(shared_data):
                 assert t.meta["anomaly_time_s"] == pytest.approx(t.meta["anomaly_unix_s"] - t.meta["start_unix_s"])
             else:
                 assert t.label == "success" and "anomaly" not in t.meta
-    assert anomalies == Counter(object_slip=44, human_collision=18, human_collision_with_object=19,
-                                wall_collision=18, tool_collision=17, no_object=14, false_positive=6)
+    assert anomalies == Counter(
+        object_slip=44,
+        human_collision=18,
+        human_collision_with_object=19,
+        wall_collision=18,
+        tool_collision=17,
+        no_object=14,
+        false_positive=6,
+    )
 
 
 def test_baxter_file_matches_raw_csv(shared_data):

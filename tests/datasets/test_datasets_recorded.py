@@ -61,6 +61,7 @@ def test_hiro_trials(shared_data):
     assert len(full) == 24 and full[0].q.shape[1] == 18
     with pytest.raises(datasets.MissingFileError, match="missing R_CartPos.dat"):
         load_hiro(root, channels=("cartpos",), outcome="failure", skip_incomplete=False)
-    e02 = next(t for t in load_hiro(root, channels=("torques", "angles"), outcome="failure")
-               if t.meta["trial"].endswith("02"))
+    e02 = next(
+        t for t in load_hiro(root, channels=("torques", "angles"), outcome="failure") if t.meta["trial"].endswith("02")
+    )
     assert len(e02) == 2060  # Torques 3354 vs Angles 2060 samples: joined on the common stamps

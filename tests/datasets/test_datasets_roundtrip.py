@@ -49,9 +49,14 @@ def test_pcd_roundtrip_all_encodings(tmp_path, rng, encoding):
 
 def test_pcd_multicount_field_and_alpha(tmp_path, rng):
     n = 50
-    c = Cloud(rng.normal(size=(n, 3)), {"fpfh": rng.uniform(size=(n, 33)).astype(np.float32),
-                                        "rgb": rng.integers(0, 256, (n, 3), dtype=np.uint8),
-                                        "alpha": rng.integers(0, 256, n, dtype=np.uint8)})
+    c = Cloud(
+        rng.normal(size=(n, 3)),
+        {
+            "fpfh": rng.uniform(size=(n, 33)).astype(np.float32),
+            "rgb": rng.integers(0, 256, (n, 3), dtype=np.uint8),
+            "alpha": rng.integers(0, 256, n, dtype=np.uint8),
+        },
+    )
     for enc in ("ascii", "binary", "binary_compressed"):
         back = load_cloud(save_cloud(tmp_path / f"{enc}.pcd", c, encoding=enc))
         _same_fields(c, back)
@@ -82,9 +87,11 @@ def test_pcd_written_by_pypcd4_is_read_by_us(tmp_path, rng):
     rgb = rng.integers(0, 256, (n, 3)).astype(np.uint32)
     packed = pypcd4.PointCloud.encode_rgb(rgb)
     intensity = rng.uniform(size=n).astype(np.float32)
-    pc = pypcd4.PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, packed],
-                                       ("x", "y", "z", "intensity", "rgb"),
-                                       (np.float32, np.float32, np.float32, np.float32, np.float32))
+    pc = pypcd4.PointCloud.from_points(
+        [xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity, packed],
+        ("x", "y", "z", "intensity", "rgb"),
+        (np.float32, np.float32, np.float32, np.float32, np.float32),
+    )
     for enc in ("ascii", "binary", "binary_compressed"):
         p = tmp_path / f"pypcd4_{enc}.pcd"
         pc.save(p, encoding=pypcd4.Encoding(enc))
@@ -106,8 +113,14 @@ def test_open3d_written_files_are_read_by_us(tmp_path, rng):
     o = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     o.colors = o3d.utility.Vector3dVector(cols)
     o.normals = o3d.utility.Vector3dVector(nrm)
-    for name, ascii_ in (("o3d_bin.pcd", False), ("o3d_ascii.pcd", True), ("o3d.ply", False), ("o3d_a.ply", True),
-                         ("o3d.xyzn", True), ("o3d.xyzrgb", True)):
+    for name, ascii_ in (
+        ("o3d_bin.pcd", False),
+        ("o3d_ascii.pcd", True),
+        ("o3d.ply", False),
+        ("o3d_a.ply", True),
+        ("o3d.xyzn", True),
+        ("o3d.xyzrgb", True),
+    ):
         p = tmp_path / name
         assert o3d.io.write_point_cloud(str(p), o, write_ascii=ascii_)
         c = load_cloud(p)
@@ -226,13 +239,19 @@ def test_transformed_cloud_known_answer(rng):
     np.testing.assert_array_equal(back.rgb, c.rgb)
 
 
-_DTYPES = st.sampled_from([np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64,
-                           np.int64, np.uint64])
+_DTYPES = st.sampled_from(
+    [np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64, np.int64, np.uint64]
+)
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(n=st.integers(0, 40), dtype=_DTYPES, count=st.integers(1, 3), seed=st.integers(0, 2**31),
-       encoding=st.sampled_from(["ascii", "binary", "binary_compressed"]))
+@given(
+    n=st.integers(0, 40),
+    dtype=_DTYPES,
+    count=st.integers(1, 3),
+    seed=st.integers(0, 2**31),
+    encoding=st.sampled_from(["ascii", "binary", "binary_compressed"]),
+)
 def test_pcd_roundtrip_property(tmp_path, n, dtype, count, seed, encoding):
     rng = np.random.default_rng(seed)
     info = np.iinfo(dtype) if np.dtype(dtype).kind in "iu" else None
@@ -285,13 +304,16 @@ def test_registry_lists_and_accepts_new_adapters(tmp_path):
 
 def test_pcd_padding_fields_as_pcl_writes_them(tmp_path):
     """PCL's `_` padding fields: present in binary records, left out of the binary_compressed block."""
-    import lzf
     import struct
+
+    import lzf
 
     n = 5
     xyz = np.arange(n * 3, dtype=np.float32).reshape(n, 3)
-    head = ("VERSION 0.7\nFIELDS x y z _ intensity\nSIZE 4 4 4 1 4\nTYPE F F F U F\nCOUNT 1 1 1 4 1\n"
-            f"WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA ")
+    head = (
+        "VERSION 0.7\nFIELDS x y z _ intensity\nSIZE 4 4 4 1 4\nTYPE F F F U F\nCOUNT 1 1 1 4 1\n"
+        f"WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA "
+    )
     inten = np.linspace(0, 1, n, dtype=np.float32)
     rec = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "u1", (4,)), ("i", "<f4")])
     rec["x"], rec["y"], rec["z"] = xyz.T
@@ -299,8 +321,9 @@ def test_pcd_padding_fields_as_pcl_writes_them(tmp_path):
     (tmp_path / "bin.pcd").write_bytes((head + "binary\n").encode() + rec.tobytes())
     planes = b"".join(np.ascontiguousarray(c).tobytes() for c in (*xyz.T, inten))
     comp = lzf.compress(planes)
-    (tmp_path / "cmp.pcd").write_bytes((head + "binary_compressed\n").encode()
-                                       + struct.pack("<II", len(comp), len(planes)) + comp)
+    (tmp_path / "cmp.pcd").write_bytes(
+        (head + "binary_compressed\n").encode() + struct.pack("<II", len(comp), len(planes)) + comp
+    )
     for name in ("bin.pcd", "cmp.pcd"):
         c = load_cloud(tmp_path / name)
         np.testing.assert_array_equal(c.points, xyz)
@@ -312,8 +335,18 @@ def test_big_endian_ply_from_plyfile(tmp_path, rng):
     from plyfile import PlyData, PlyElement
 
     n = 30
-    v = np.zeros(n, dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("quality", ">u2"), ("red", "u1"),
-                           ("green", "u1"), ("blue", "u1")])
+    v = np.zeros(
+        n,
+        dtype=[
+            ("x", ">f4"),
+            ("y", ">f4"),
+            ("z", ">f4"),
+            ("quality", ">u2"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+        ],
+    )
     pts = rng.normal(size=(n, 3)).astype(np.float32)
     v["x"], v["y"], v["z"] = pts.T
     v["quality"] = rng.integers(0, 60000, n)
@@ -330,8 +363,12 @@ _PLY_DTYPES = st.sampled_from([np.uint8, np.int8, np.uint16, np.int16, np.uint32
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(n=st.integers(0, 30), dtype=_PLY_DTYPES, seed=st.integers(0, 2**31),
-       fmt=st.sampled_from([("ply", "binary_little_endian"), ("ply", "ascii"), ("npz", None), ("npy", None)]))
+@given(
+    n=st.integers(0, 30),
+    dtype=_PLY_DTYPES,
+    seed=st.integers(0, 2**31),
+    fmt=st.sampled_from([("ply", "binary_little_endian"), ("ply", "ascii"), ("npz", None), ("npy", None)]),
+)
 def test_ply_and_numpy_roundtrip_property(tmp_path, n, dtype, seed, fmt):
     rng = np.random.default_rng(seed)
     if np.dtype(dtype).kind in "iu":

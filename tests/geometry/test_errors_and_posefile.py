@@ -83,7 +83,9 @@ def test_pose_file_rejects(tmp_path, obj, words):
 
 def test_pose_file_accepts_tiny_quaternion_error(tmp_path):
     p = tmp_path / "ok.json"
-    p.write_text(json.dumps({"parent": "a", "child": "b", "translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1 + 5e-7]}))
+    p.write_text(
+        json.dumps({"parent": "a", "child": "b", "translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1 + 5e-7]})
+    )
     assert read_pose_file(p).T.angle < 1e-9
 
 

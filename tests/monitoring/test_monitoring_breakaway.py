@@ -11,9 +11,17 @@ from monitoring.monitor import Monitor, MonitorSettings, represent
 from monitoring.online import OnlineCalibration, calibrate_breakaway, channel_changes, open_end_costs
 
 RATE_HZ = 20.0
-BREAK = MonitorSettings(decimate=1, window=10, normalisation="none", n_neighbors=1, online_rules=("channel-breakaway",),
-                        online_persist=1, online_breakaway_lag=2, online_breakaway_band=5,
-                        online_breakaway_budget=0.0)
+BREAK = MonitorSettings(
+    decimate=1,
+    window=10,
+    normalisation="none",
+    n_neighbors=1,
+    online_rules=("channel-breakaway",),
+    online_persist=1,
+    online_breakaway_lag=2,
+    online_breakaway_band=5,
+    online_breakaway_budget=0.0,
+)
 
 
 def gripper_library(rng, n=40, L=120, jump=1.5):
@@ -60,8 +68,13 @@ def test_the_summed_cost_rule_misses_what_the_channel_rule_sees():
     """Why the rule exists: a 0.3 drop in one of four channels is lost in the summed open-end cost."""
     rng = np.random.default_rng(23)
     t, X, y, ev = gripper_library(rng, jump=0.3)
-    summed = Monitor.fit(X, y, settings=MonitorSettings(decimate=1, window=10, normalisation="none",
-                                                        online_rules=("unlike-success",), online_persist=1))
+    summed = Monitor.fit(
+        X,
+        y,
+        settings=MonitorSettings(
+            decimate=1, window=10, normalisation="none", online_rules=("unlike-success",), online_persist=1
+        ),
+    )
     channel = Monitor.fit(X, y, settings=BREAK)
     t_new, X_new, y_new, ev_new = gripper_library(np.random.default_rng(24), n=24, jump=0.3)
     got_sum = got_ch = 0
@@ -97,7 +110,7 @@ def test_stream_is_causal_and_chunking_does_not_matter_with_the_channel_rule():
     x = X[0]  # a failure
     a, b = mon.stream(), mon.stream()
     for k in range(0, len(t), 5):
-        va = a.update(t[k:k + 5], x[k:k + 5])
+        va = a.update(t[k : k + 5], x[k : k + 5])
     vb = b.update(t, x)
     assert va.flagged and va.flagged_at_s == vb.flagged_at_s
     cut = int(np.searchsorted(t, vb.flagged_at_s, side="right"))
@@ -108,9 +121,17 @@ def test_stream_is_causal_and_chunking_does_not_matter_with_the_channel_rule():
 def test_benchmark_leave_one_out_equals_the_product_fitted_on_the_others(rules, persist):
     """_online_loo for execution e must give the flag that Monitor.fit(all but e).stream() gives."""
     t, X, y, ev = gripper_library(np.random.default_rng(27), n=20, L=100)
-    s = MonitorSettings(decimate=1, window=10, normalisation="none", n_neighbors=1, online_rules=rules,
-                        online_persist=persist, online_breakaway_lag=2, online_breakaway_band=5,
-                        online_breakaway_budget=0.0)
+    s = MonitorSettings(
+        decimate=1,
+        window=10,
+        normalisation="none",
+        n_neighbors=1,
+        online_rules=rules,
+        online_persist=persist,
+        online_breakaway_lag=2,
+        online_breakaway_band=5,
+        online_breakaway_budget=0.0,
+    )
     Xn = [represent(x, s) for x in X]
     M, L = len(Xn), max(len(x) for x in Xn)
     lengths = np.array([len(x) for x in Xn])
@@ -133,7 +154,8 @@ def test_config_section_carries_the_rule_and_rejects_unknown_names():
 
     with pytest.raises(ValidationError):
         MonitorSettingsConfig(online_rules=["psychic"])
-    s = MonitorSettings.from_config(MonitorSettingsConfig(online_rules=["channel-breakaway"], online_breakaway_lag=3,
-                                                          online_breakaway_budget=0.02))
+    s = MonitorSettings.from_config(
+        MonitorSettingsConfig(online_rules=["channel-breakaway"], online_breakaway_lag=3, online_breakaway_budget=0.02)
+    )
     assert s.online_rules == ("channel-breakaway",) and s.online_breakaway_lag == 3
     assert s.online_breakaway_budget == 0.02

@@ -32,8 +32,14 @@ def small_db(tmp_path):
             if i % 3 == 0:
                 slip = float(rng.uniform(0.8, 2.0))
                 q[t >= slip, 1] += 0.5
-            lib.add(Trajectory(t, q, ("a", "b", "c"), "failure" if slip else "success"), robot="testbot",
-                    task="valve", grow_index=i, seed=i, slip_time_s=slip)
+            lib.add(
+                Trajectory(t, q, ("a", "b", "c"), "failure" if slip else "success"),
+                robot="testbot",
+                task="valve",
+                grow_index=i,
+                seed=i,
+                slip_time_s=slip,
+            )
     return db
 
 
@@ -62,8 +68,18 @@ def test_bench_monitor_on_a_small_library(small_db, tmp_path):
     out_dir = tmp_path / "bench"
     invoke("bench", "monitor", "--db", str(small_db), "--robot", "testbot", "--task", "valve", "--out", str(out_dir))
     res = json.loads((out_dir / "monitor_bench.json").read_text())
-    for key in ("source", "skill", "n", "loo_accuracy", "called_success_but_failed", "called_failure_but_succeeded",
-                "classify_ms", "matches_brute_force", "baseline_1nn_accuracy", "online"):
+    for key in (
+        "source",
+        "skill",
+        "n",
+        "loo_accuracy",
+        "called_success_but_failed",
+        "called_failure_but_succeeded",
+        "classify_ms",
+        "matches_brute_force",
+        "baseline_1nn_accuracy",
+        "online",
+    ):
         assert key in res
     assert res["source"] == "sim" and res["n"] == 18 and res["matches_brute_force"] is True
     assert res["loo_accuracy"] == 1.0
@@ -74,8 +90,20 @@ def test_bench_monitor_on_a_small_library(small_db, tmp_path):
 @pytest.mark.real_data
 def test_bench_monitor_on_real_baxter_data(shared_data, tmp_path):
     root = shared_data / "baxter_kitting_introspection"
-    invoke("bench", "monitor", "--real", "baxter", "--skill", "7", "--data", str(root), "--limit", "24",
-           "--out", str(tmp_path / "bx"))
+    invoke(
+        "bench",
+        "monitor",
+        "--real",
+        "baxter",
+        "--skill",
+        "7",
+        "--data",
+        str(root),
+        "--limit",
+        "24",
+        "--out",
+        str(tmp_path / "bx"),
+    )
     res = json.loads((tmp_path / "bx" / "monitor_bench.json").read_text())
     assert res["source"] == "baxter" and res["skill"] == 7 and res["n"] == 24
     assert res["matches_brute_force"] is True and res["loo_accuracy"] >= 0.9
@@ -86,14 +114,17 @@ def test_bench_monitor_on_real_baxter_data(shared_data, tmp_path):
 
 
 def test_user_errors_are_one_line_exit_2(small_db, tmp_path):
-    r = subprocess.run(UGM + ["library", "show", "999", "--db", str(small_db)], capture_output=True, text=True,
-                       cwd=tmp_path)
+    r = subprocess.run(
+        UGM + ["library", "show", "999", "--db", str(small_db)], capture_output=True, text=True, cwd=tmp_path
+    )
     err = " ".join(r.stderr.split())
     assert r.returncode == 2 and "no execution with id 999" in err and "Traceback" not in err
     # The same path for other user errors: a ValueError the entry point turns into one line and exit 2.
-    for args, msg in ((["library", "list", "--db", str(tmp_path / "missing.db")], "no such library"),
-                      (["bench", "monitor", "--real", "baxter", "--out", str(tmp_path / "o")], "--skill"),
-                      (["library", "grow", "--n", "1", "--task", "pick", "--db", str(tmp_path / "n.db")], "task")):
+    for args, msg in (
+        (["library", "list", "--db", str(tmp_path / "missing.db")], "no such library"),
+        (["bench", "monitor", "--real", "baxter", "--out", str(tmp_path / "o")], "--skill"),
+        (["library", "grow", "--n", "1", "--task", "pick", "--db", str(tmp_path / "n.db")], "task"),
+    ):
         res = CliRunner().invoke(app, args)
         assert isinstance(res.exception, ValueError) and msg in str(res.exception)
 

@@ -23,8 +23,17 @@ def test_round_trip_exact_and_persistent(tmp_path, rng):
     tr = traj(rng)
     ee = rng.normal(size=(50, 7))
     with Library(db) as lib:
-        i = lib.add(tr, robot="panda", task="valve", seed=42, grow_index=0, slip_time_s=0.5,
-                    misalignment_deg=3.0, misalignment_cm=1.2, ee=ee)
+        i = lib.add(
+            tr,
+            robot="panda",
+            task="valve",
+            seed=42,
+            grow_index=0,
+            slip_time_s=0.5,
+            misalignment_deg=3.0,
+            misalignment_cm=1.2,
+            ee=ee,
+        )
         j = lib.add(traj(rng, 30, "failure"), robot="panda", task="valve", grow_index=1)
         lib.add(traj(rng, 10), robot="ur5", task="valve")
     with Library(db, create=False) as lib:
@@ -93,9 +102,18 @@ def test_integrity_check_catches_a_corrupted_array(tmp_path, rng):
 
 def test_npz_export_import_round_trip(tmp_path, rng):
     with Library(tmp_path / "a.db") as a:
-        ids = [a.add(traj(rng, label=lab), robot="panda", task="valve", seed=s, grow_index=s, slip_time_s=st,
-                     ee=rng.normal(size=(50, 7)))
-               for s, (lab, st) in enumerate([("success", None), ("failure", 0.7)])]
+        ids = [
+            a.add(
+                traj(rng, label=lab),
+                robot="panda",
+                task="valve",
+                seed=s,
+                grow_index=s,
+                slip_time_s=st,
+                ee=rng.normal(size=(50, 7)),
+            )
+            for s, (lab, st) in enumerate([("success", None), ("failure", 0.7)])
+        ]
         paths = a.export_npz(tmp_path / "npz")
         recs_a = [a.get(i) for i in ids]
     assert len(paths) == 2 and all(p.suffix == ".npz" for p in paths)
@@ -105,5 +123,10 @@ def test_npz_export_import_round_trip(tmp_path, rng):
             rb = b.get(i)
             np.testing.assert_array_equal(rb.q, ra.q)
             np.testing.assert_array_equal(rb.ee, ra.ee)
-            assert (rb.label, rb.robot, rb.task, rb.seed, rb.slip_time_s) == (ra.label, ra.robot, ra.task, ra.seed,
-                                                                              ra.slip_time_s)
+            assert (rb.label, rb.robot, rb.task, rb.seed, rb.slip_time_s) == (
+                ra.label,
+                ra.robot,
+                ra.task,
+                ra.seed,
+                ra.slip_time_s,
+            )

@@ -33,9 +33,16 @@ def coupled_library(rng, n=60, L=100):
     return t, X, np.array(y), ev
 
 
-NOV = MonitorSettings(decimate=1, window=10, normalisation="zscore-global", n_neighbors=1,
-                      online_rules=("sample-novelty",), online_persist=1, online_novelty_budget=0.05,
-                      online_novelty_margin=1.2)
+NOV = MonitorSettings(
+    decimate=1,
+    window=10,
+    normalisation="zscore-global",
+    n_neighbors=1,
+    online_rules=("sample-novelty",),
+    online_persist=1,
+    online_novelty_budget=0.05,
+    online_novelty_margin=1.2,
+)
 
 
 def _event_idx(t, y, ev):
@@ -63,9 +70,15 @@ def test_a_new_combination_of_channels_is_flagged_before_its_event_and_successes
 
 def test_the_channel_breakaway_rule_misses_what_novelty_sees_and_the_choice_keeps_novelty():
     t, X, y, ev = coupled_library(np.random.default_rng(7))
-    both = MonitorSettings(**{**NOV.__dict__, "online_rules": ("channel-breakaway", "sample-novelty"),
-                              "online_choose_rules": True, "online_choice_budget": 0.05,
-                              "online_breakaway_budget": 0.05})
+    both = MonitorSettings(
+        **{
+            **NOV.__dict__,
+            "online_rules": ("channel-breakaway", "sample-novelty"),
+            "online_choose_rules": True,
+            "online_choice_budget": 0.05,
+            "online_breakaway_budget": 0.05,
+        }
+    )
     R = [represent(x, both) for x in X]
     loc = local_rules(R, y, both, event_idx=_event_idx(t, y, ev))
     rep = {c["rules"]: c for c in loc.choice}
@@ -107,7 +120,7 @@ def test_fast_leave_one_out_flags_equal_the_rule_refitted_without_each_execution
     x = R[int(np.where(~ok)[0][0])]
     d = cal.distances(x)
     for i in range(len(x)):
-        assert cal.distance_now(x[max(0, i - 1): i + 1], i) == pytest.approx(d[i], rel=1e-12, abs=1e-12)
+        assert cal.distance_now(x[max(0, i - 1) : i + 1], i) == pytest.approx(d[i], rel=1e-12, abs=1e-12)
 
 
 def test_benchmark_novelty_flags_equal_the_product_fitted_on_the_others():
@@ -117,8 +130,12 @@ def test_benchmark_novelty_flags_equal_the_product_fitted_on_the_others():
     R = [represent(x, s) for x in X]
     ok = y == "success"
     # The benchmark fixes each candidate's scale on all successes; the product then scales every fold alike.
-    s = MonitorSettings(**{**s.__dict__, "online_novelty_grid": tuple(
-        f.with_scale(novelty_scale(f, [R[m] for m in np.where(ok)[0]])) for f in grid)})
+    s = MonitorSettings(
+        **{
+            **s.__dict__,
+            "online_novelty_grid": tuple(f.with_scale(novelty_scale(f, [R[m] for m in np.where(ok)[0]])) for f in grid),
+        }
+    )
     lengths = np.array([len(r) for r in R])
     chosen: list = []
     flags = _online_loo(None, ok, lengths, s, [t] * len(X), ev, R, chosen)
@@ -126,8 +143,9 @@ def test_benchmark_novelty_flags_equal_the_product_fitted_on_the_others():
     assert sum(f is not None for f, lab in zip(flags, y) if lab == "failure") >= 4
     for e in range(len(X)):
         keep = [m for m in range(len(X)) if m != e]
-        mon = Monitor.fit([X[m] for m in keep], y[keep], settings=s, event_times=[ev[m] for m in keep],
-                          times=[t] * len(keep))
+        mon = Monitor.fit(
+            [X[m] for m in keep], y[keep], settings=s, event_times=[ev[m] for m in keep], times=[t] * len(keep)
+        )
         assert mon.online_calibration.novelty.features.label() == chosen[e][3]
         v = mon.stream().update(t, X[e])
         want = None if flags[e] is None else float(t[flags[e]])
@@ -186,9 +204,12 @@ def test_the_config_section_sets_the_novelty_rule_and_rejects_unknown_keys():
 
     from monitoring.config import MonitorSettingsConfig
 
-    cfg = MonitorSettingsConfig(online_rules=("channel-breakaway", "sample-novelty"), online_choose_rules=True,
-                                online_novelty_grid=[{"channels": [0, 1], "lags": [1, 2], "band": 4},
-                                                     {"local": 6}], online_novelty_margin=1.5)
+    cfg = MonitorSettingsConfig(
+        online_rules=("channel-breakaway", "sample-novelty"),
+        online_choose_rules=True,
+        online_novelty_grid=[{"channels": [0, 1], "lags": [1, 2], "band": 4}, {"local": 6}],
+        online_novelty_margin=1.5,
+    )
     s = MonitorSettings.from_config(cfg)
     assert s.online_novelty_grid == (NoveltyFeatures((0, 1), (1, 2), 4), NoveltyFeatures(None, (1,), 10, local=6))
     assert s.online_choose_rules and s.online_novelty_margin == 1.5

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from monitoring.dtw import Normaliser
 from monitoring.errors import EmptyLibraryError, SeriesError
 from monitoring.monitor import Monitor, MonitorSettings
 from monitoring.online import StreamingDTW, calibrate_online, first_flag, open_end_costs
@@ -68,7 +67,7 @@ def test_online_flags_failures_after_the_slip_and_not_successes():
     for x, lab, ts in zip(X_new, y_new, slip_new):
         s = lib.stream()
         for k in range(0, len(t_new), 7):  # arrive in chunks
-            v = s.update(t_new[k:k + 7], x[k:k + 7])
+            v = s.update(t_new[k : k + 7], x[k : k + 7])
         if lab == "success":
             assert not v.flagged
         else:
@@ -83,7 +82,7 @@ def test_online_is_causal_and_chunking_does_not_matter():
     x = X[0] if y[0] == "failure" else X[3]
     a, b = mon.stream(), mon.stream()
     for k in range(len(t)):
-        va = a.update(t[k:k + 1], x[k:k + 1])
+        va = a.update(t[k : k + 1], x[k : k + 1])
     vb = b.update(t, x)
     assert va.flagged_at_s == vb.flagged_at_s and va.cost_to_success == pytest.approx(vb.cost_to_success)
     # A stream cut at the flag time already carries the flag: later samples could not have raised it.
@@ -121,8 +120,9 @@ def test_calibration_keeps_every_success_below_with_quantile_one():
 def test_already_failed_neighbours_vote_flags_no_later_and_never_on_successes():
     rng = np.random.default_rng(16)
     t, X, y, slip = synthetic_library(rng, n=36)
-    settings = MonitorSettings(decimate=5, window=10, normalisation="none", n_neighbors=3, online_vote_k=3,
-                               online_vote_need=2)
+    settings = MonitorSettings(
+        decimate=5, window=10, normalisation="none", n_neighbors=3, online_vote_k=3, online_vote_need=2
+    )
     with_vote = Monitor.fit(X, y, settings=settings, event_times=slip)
     without = Monitor.fit(X, y, settings=settings)  # no event times: only the unlike-every-success rule
     t_new, X_new, y_new, slip_new = synthetic_library(np.random.default_rng(17), n=12)

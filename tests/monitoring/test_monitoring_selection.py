@@ -53,7 +53,7 @@ def test_fast_leave_one_out_statistics_equal_brute_force(seed):
     assert np.sum(crit > 0) >= 3  # the comparison is not between zeros
     # A held-out success's critical factor is the one a new execution gets against the others' rule.
     for p in range(3):
-        others = _fit_breakaway(ch[:p] + ch[p + 1:], 3, 0.25)
+        others = _fit_breakaway(ch[:p] + ch[p + 1 :], 3, 0.25)
         assert others.critical(ch[p]) == pytest.approx(crit[p], rel=1e-9)
 
 
@@ -89,9 +89,16 @@ def test_selection_picks_the_candidate_that_sees_a_slow_drift():
     assert rep[LAG20.label()]["inner_detected"] > rep[LAG2.label()]["inner_detected"]
     assert rep[LAG20.label()]["inner_false_alarms"] == 0
     # The chosen rule, fitted on this library, sees new drifting failures and passes new successes.
-    s = MonitorSettings(decimate=1, window=10, normalisation="none", online_rules=("channel-breakaway",),
-                        online_persist=1, online_breakaway_budget=0.0, online_breakaway_margin=1.5,
-                        online_breakaway_grid=(LAG2, LAG20))
+    s = MonitorSettings(
+        decimate=1,
+        window=10,
+        normalisation="none",
+        online_rules=("channel-breakaway",),
+        online_persist=1,
+        online_breakaway_budget=0.0,
+        online_breakaway_margin=1.5,
+        online_breakaway_grid=(LAG2, LAG20),
+    )
     mon = Monitor.fit(X, y, settings=s, event_times=ev, times=[t] * len(X))
     assert mon.online_calibration.breakaway.features == LAG20
     t2, X2, y2, ev2 = drift_library(np.random.default_rng(32), n=24)
@@ -114,8 +121,10 @@ def test_margin_keeps_every_inflated_success_below_the_factor_and_is_checked():
         ba = select_breakaway(succ, fail, evi, grid=(LAG2,), budget=0.0, margin=margin)
         fit = _fit_breakaway([LAG2.changes(x) for x in succ], LAG2.band, 0.25)
         assert np.all(margin * fit.crit <= ba.factor)
-    assert select_breakaway(succ, fail, evi, grid=(LAG2,), budget=0.0, margin=2.0).factor >= \
-        select_breakaway(succ, fail, evi, grid=(LAG2,), budget=0.0, margin=1.0).factor
+    assert (
+        select_breakaway(succ, fail, evi, grid=(LAG2,), budget=0.0, margin=2.0).factor
+        >= select_breakaway(succ, fail, evi, grid=(LAG2,), budget=0.0, margin=1.0).factor
+    )
     with pytest.raises(ValueError, match="margin must be >= 1"):
         select_breakaway(succ, fail, evi, grid=(LAG2,), margin=0.5)
     with pytest.raises(ValueError, match="at least one candidate"):
@@ -126,9 +135,17 @@ def test_benchmark_selection_equals_the_product_fitted_on_the_others():
     """With a grid, a margin and event times, _online_loo's flag for execution e is the flag of
     Monitor.fit(all but e, times=...).stream(): the choice is made without the held-out execution."""
     t, X, y, ev = drift_library(np.random.default_rng(34), n=24, L=100)
-    s = MonitorSettings(decimate=1, window=10, normalisation="zscore-global", n_neighbors=1,
-                        online_rules=("channel-breakaway",), online_persist=1, online_breakaway_budget=0.05,
-                        online_breakaway_margin=1.5, online_breakaway_grid=(LAG2, LAG20))
+    s = MonitorSettings(
+        decimate=1,
+        window=10,
+        normalisation="zscore-global",
+        n_neighbors=1,
+        online_rules=("channel-breakaway",),
+        online_persist=1,
+        online_breakaway_budget=0.05,
+        online_breakaway_margin=1.5,
+        online_breakaway_grid=(LAG2, LAG20),
+    )
     R = [represent(x, s) for x in X]
     lengths = np.array([len(r) for r in R])
     chosen: list = []
@@ -136,8 +153,9 @@ def test_benchmark_selection_equals_the_product_fitted_on_the_others():
     assert {c[1] for c in chosen} == {LAG20.label()}
     for e in range(len(X)):
         keep = [m for m in range(len(X)) if m != e]
-        mon = Monitor.fit([X[m] for m in keep], y[keep], settings=s, event_times=[ev[m] for m in keep],
-                          times=[t] * len(keep))
+        mon = Monitor.fit(
+            [X[m] for m in keep], y[keep], settings=s, event_times=[ev[m] for m in keep], times=[t] * len(keep)
+        )
         assert mon.online_calibration.breakaway.features.label() == chosen[e][1]
         assert mon.online_calibration.breakaway.factor == pytest.approx(chosen[e][2], rel=1e-12)
         v = mon.stream().update(t, X[e])

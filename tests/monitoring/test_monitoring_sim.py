@@ -73,8 +73,9 @@ def test_same_seed_same_execution_and_bad_plans_are_refused(plan):
     a, b, c = run(plan, seed=3), run(plan, seed=3), run(plan, seed=4)
     np.testing.assert_array_equal(a.q, b.q)
     assert not np.array_equal(a.q, c.q)
-    bad = Plan(plan.robot, plan.joint_names, (Segment("approach", plan.segments[0].t, plan.segments[0].q),),
-               meta=plan.meta)
+    bad = Plan(
+        plan.robot, plan.joint_names, (Segment("approach", plan.segments[0].t, plan.segments[0].q),), meta=plan.meta
+    )
     with pytest.raises(SimulationError, match="no 'turn' segment"):
         execute_plan(bad, SCENARIO.T_base_valve, Conditions(Transform.identity(), 1.0, 0.5, 0.0), seed=0)
 

@@ -29,8 +29,16 @@ def board30_texture(board30):
 
 @pytest.fixture(scope="session")
 def tutorial_board():
-    return board_from_dict({"type": "charuco", "squares_x": 5, "squares_y": 7, "square_length_m": 0.04,
-                            "marker_length_m": 0.02, "dictionary": "DICT_6X6_250"})
+    return board_from_dict(
+        {
+            "type": "charuco",
+            "squares_x": 5,
+            "squares_y": 7,
+            "square_length_m": 0.04,
+            "marker_length_m": 0.02,
+            "dictionary": "DICT_6X6_250",
+        }
+    )
 
 
 @pytest.fixture(scope="session")

@@ -22,9 +22,17 @@ T_BASE_BOARD = Transform.from_euler("z", 0.3, translation=[0.7, 0.1, 0.0])
 
 
 def _views(rng, n):
-    return [view_pose(rng.uniform(0.3, 0.45), rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03),
-                      np.radians(rng.uniform(15, 40)), rng.uniform(0, 2 * np.pi), rng.uniform(-0.5, 0.5))
-            for _ in range(n)]
+    return [
+        view_pose(
+            rng.uniform(0.3, 0.45),
+            rng.uniform(-0.03, 0.03),
+            rng.uniform(-0.03, 0.03),
+            np.radians(rng.uniform(15, 40)),
+            rng.uniform(0, 2 * np.pi),
+            rng.uniform(-0.5, 0.5),
+        )
+        for _ in range(n)
+    ]
 
 
 def _robot_poses(setup, T_cam_board):
@@ -46,8 +54,12 @@ def test_handeye_exact_views(setup, truth, method):
 def test_handeye_noisy_views_are_close_and_report_spread():
     rng = np.random.default_rng(1)
     views = _views(rng, 15)
-    noisy = [Transform(Transform.from_rotvec(rng.normal(0, 1e-3, 3)).rotation @ T.rotation,
-                       T.translation + rng.normal(0, 5e-4, 3)) for T in views]
+    noisy = [
+        Transform(
+            Transform.from_rotvec(rng.normal(0, 1e-3, 3)).rotation @ T.rotation, T.translation + rng.normal(0, 5e-4, 3)
+        )
+        for T in views
+    ]
     res = calibrate_handeye(_robot_poses("eye_to_hand", views), noisy, setup="eye_to_hand")
     assert np.linalg.norm(res.T.translation - T_BASE_CAM.translation) < 5e-3
     assert np.degrees((T_BASE_CAM.inverse() @ res.T).angle) < 0.5
@@ -71,8 +83,10 @@ def test_intrinsics_from_rendered_charuco_images(tutorial_board):
     truth = CameraModel(np.array([[610.0, 0, 322.0], [0, 605.0, 236.0], [0, 0, 1]]), [0.08, -0.2, 0, 0, 0.1], 640, 480)
     tex = board_texture(tutorial_board)
     rng = np.random.default_rng(3)
-    imgs = [degrade(render(tex, T, truth, background=110), Degradation(blur_sigma_px=0.5, noise_std=2.0), rng)
-            for T in _views(rng, 10)]
+    imgs = [
+        degrade(render(tex, T, truth, background=110), Degradation(blur_sigma_px=0.5, noise_std=2.0), rng)
+        for T in _views(rng, 10)
+    ]
     res = calibrate_camera_charuco(imgs, tutorial_board)
     assert res.rms_px < 0.3
     assert abs(res.camera.fx / truth.fx - 1) < 0.01 and abs(res.camera.fy / truth.fy - 1) < 0.01

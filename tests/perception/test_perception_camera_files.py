@@ -21,8 +21,13 @@ def test_reads_tutorial_files_with_row_and_column_distortion(aruco_tutorial):
 
 
 def test_round_trip_is_exact(tmp_path):
-    cam = CameraModel(np.array([[500.5, 0, 320.25], [0, 501.5, 240.75], [0, 0, 1]]),
-                      np.array([0.1, -0.2, 0.001, -0.002, 0.05]), 640, 480, 0.21)
+    cam = CameraModel(
+        np.array([[500.5, 0, 320.25], [0, 501.5, 240.75], [0, 0, 1]]),
+        np.array([0.1, -0.2, 0.001, -0.002, 0.05]),
+        640,
+        480,
+        0.21,
+    )
     p = write_camera_file(tmp_path / "c.yml", cam, info="test")
     back = read_camera_file(p)
     np.testing.assert_array_equal(back.K, cam.K)
@@ -45,9 +50,15 @@ def test_normalize_inverts_project_with_distortion():
         ("camera_matrix: [1, 2, 3]\n", "FileStorage|camera_matrix"),
         ("%YAML:1.0\nfoo: 1\n", "camera_matrix"),
         ("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 2\n  cols: 2\n  dt: d\n  data: [1, 0, 0, 1]\n", "3x3"),
-        ("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [0, 0, 1, 0, 1, 1, 0, 0, 1]\n", "fx"),
-        ("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
-         "distortion_coefficients: !!opencv-matrix\n  rows: 1\n  cols: 3\n  dt: d\n  data: [0.1, 0.2, 0.3]\n", "distortion"),
+        (
+            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [0, 0, 1, 0, 1, 1, 0, 0, 1]\n",
+            "fx",
+        ),
+        (
+            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
+            "distortion_coefficients: !!opencv-matrix\n  rows: 1\n  cols: 3\n  dt: d\n  data: [0.1, 0.2, 0.3]\n",
+            "distortion",
+        ),
         ("\x00\x01garbage", "binary|FileStorage"),
     ],
 )

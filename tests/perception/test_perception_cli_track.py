@@ -45,8 +45,9 @@ def track_inputs(tmp_path, cam600, board30_texture):
     rng = np.random.default_rng(5)
     imgs = tmp_path / "imgs"
     truth = [view_pose(0.55 + 0.005 * k, 0.01, 0.0, np.radians(25), 0.4, 0.2 + 0.01 * k) for k in range(20)]
-    frames = render_sequence(board30_texture, truth, cam600, rng, background=100,
-                             degradation=Degradation(blur_sigma_px=0.5, noise_std=2))
+    frames = render_sequence(
+        board30_texture, truth, cam600, rng, background=100, degradation=Degradation(blur_sigma_px=0.5, noise_std=2)
+    )
     frames[8] = frames[9] = np.full_like(frames[0], 100)  # the object leaves the view for two frames
     write_sequence(imgs, frames, truth, fps=10)
     gt = list(csv.DictReader((imgs / "ground_truth.csv").open()))
@@ -61,8 +62,23 @@ def track_inputs(tmp_path, cam600, board30_texture):
 def test_track_images_known_answer(track_inputs):
     tmp, imgs, cam, obj, truth = track_inputs
     out = tmp / "out"
-    r = runner.invoke(app, ["track", "--images", str(imgs), "--camera", str(cam), "--object", str(obj),
-                            "--out", str(out), "--fps", "10", "--annotate"])
+    r = runner.invoke(
+        app,
+        [
+            "track",
+            "--images",
+            str(imgs),
+            "--camera",
+            str(cam),
+            "--object",
+            str(obj),
+            "--out",
+            str(out),
+            "--fps",
+            "10",
+            "--annotate",
+        ],
+    )
     assert r.exit_code == 0, r.output
     rows = list(csv.DictReader((out / "poses.csv").open()))
     assert list(rows[0]) == ["frame", "t", "state", "x", "y", "z", "qx", "qy", "qz", "qw", "n_markers"]
@@ -94,8 +110,11 @@ def test_track_bad_inputs_exit_2_with_one_line(track_inputs, monkeypatch, capsys
     # no markers anywhere (wrong dictionary)
     wrong = tmp / "wrong.yml"
     wrong.write_text(OBJ_YAML.replace("DICT_6X6_250", "DICT_4X4_50"))
-    code, err = _run_main(monkeypatch, capsys, ["track", "--camera", str(cam), "--object", str(wrong), "--out",
-                                                str(tmp / "o2"), "--images", str(imgs)])
+    code, err = _run_main(
+        monkeypatch,
+        capsys,
+        ["track", "--camera", str(cam), "--object", str(wrong), "--out", str(tmp / "o2"), "--images", str(imgs)],
+    )
     assert code == 2 and "NoMarkersError" in err
     assert (tmp / "o2" / "poses.csv").is_file()  # what was tracked is still written
     # zero-size marker, bad YAML, missing camera, both sources
@@ -112,7 +131,7 @@ def test_track_bad_inputs_exit_2_with_one_line(track_inputs, monkeypatch, capsys
             if args[i] in a:
                 a[a.index(args[i]) + 1] = args[i + 1]
             else:
-                a += args[i:i + 2]
+                a += args[i : i + 2]
         code, err = _run_main(monkeypatch, capsys, a)
         assert code == 2 and needle in err, (args, err)
 
@@ -126,8 +145,9 @@ def test_track_video(track_inputs):
     for p in sorted(imgs.glob("frame_*.png")):
         w.write(cv2.imread(str(p)))
     w.release()
-    r = runner.invoke(app, ["track", "--video", str(vid), "--camera", str(cam), "--object", str(obj),
-                            "--out", str(tmp / "vo")])
+    r = runner.invoke(
+        app, ["track", "--video", str(vid), "--camera", str(cam), "--object", str(obj), "--out", str(tmp / "vo")]
+    )
     assert r.exit_code == 0, r.output
     rows = list(csv.DictReader((tmp / "vo" / "poses.csv").open()))
     assert len(rows) == 20 and float(rows[15]["t"]) == pytest.approx(1.0)
@@ -145,19 +165,41 @@ def test_calibrate_handeye_cli_eye_to_hand_known_answer(tmp_path, tutorial_board
     rng = np.random.default_rng(6)
     poses, files = [], []
     for k in range(8):
-        T_cam_board = view_pose(rng.uniform(0.32, 0.42), rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02),
-                                np.radians(rng.uniform(15, 35)), rng.uniform(0, 2 * np.pi), rng.uniform(-0.5, 0.5))
+        T_cam_board = view_pose(
+            rng.uniform(0.32, 0.42),
+            rng.uniform(-0.02, 0.02),
+            rng.uniform(-0.02, 0.02),
+            np.radians(rng.uniform(15, 35)),
+            rng.uniform(0, 2 * np.pi),
+            rng.uniform(-0.5, 0.5),
+        )
         poses.append((T_base_cam @ T_cam_board @ T_tool_board.inverse()).to_dict("base", "tool"))
-        img = degrade(render(tex, T_cam_board, cam600, background=110), Degradation(blur_sigma_px=0.5, noise_std=2), rng)
+        img = degrade(
+            render(tex, T_cam_board, cam600, background=110), Degradation(blur_sigma_px=0.5, noise_std=2), rng
+        )
         f = tmp_path / f"v{k}.png"
         cv2.imwrite(str(f), img)
         files.append(str(f))
     (tmp_path / "poses.json").write_text(json.dumps(poses))
     (tmp_path / "board.yml").write_text(BOARD_YAML)
     write_camera_file(tmp_path / "cam.yml", cam600)
-    r = runner.invoke(app, ["calibrate", "handeye", "--poses", str(tmp_path / "poses.json"), "--images", *files,
-                            "--camera", str(tmp_path / "cam.yml"), "--board", str(tmp_path / "board.yml"),
-                            "--out", str(tmp_path / "T.json")])
+    r = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "handeye",
+            "--poses",
+            str(tmp_path / "poses.json"),
+            "--images",
+            *files,
+            "--camera",
+            str(tmp_path / "cam.yml"),
+            "--board",
+            str(tmp_path / "board.yml"),
+            "--out",
+            str(tmp_path / "T.json"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     fp = read_pose_file(tmp_path / "T.json")
     assert (fp.parent, fp.child) == ("base", "cam")
@@ -169,8 +211,19 @@ def test_calibrate_handeye_cli_eye_to_hand_known_answer(tmp_path, tutorial_board
 def test_calibrate_camera_cli_on_tutorial_images(tmp_path, aruco_tutorial):
     (tmp_path / "board.yml").write_text(BOARD_YAML)
     imgs = [str(aruco_tutorial / f"img_0{i}.jpg") for i in range(4)]
-    r = runner.invoke(app, ["calibrate", "camera", "--charuco", *imgs, "--board", str(tmp_path / "board.yml"),
-                            "--out", str(tmp_path / "cam.yml")])
+    r = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "camera",
+            "--charuco",
+            *imgs,
+            "--board",
+            str(tmp_path / "board.yml"),
+            "--out",
+            str(tmp_path / "cam.yml"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "RMS reprojection error" in r.output
     cam = read_camera_file(tmp_path / "cam.yml")
@@ -181,12 +234,36 @@ def test_calibrate_camera_cli_on_tutorial_images(tmp_path, aruco_tutorial):
 
 @pytest.mark.slow
 def test_bench_track_smoke(tmp_path):
-    r = runner.invoke(app, ["bench", "track", "--seed", "3", "--out", str(tmp_path / "b"), "--sequences", "1",
-                            "--frames-per-sequence", "8", "--static-frames", "20"])
+    r = runner.invoke(
+        app,
+        [
+            "bench",
+            "track",
+            "--seed",
+            "3",
+            "--out",
+            str(tmp_path / "b"),
+            "--sequences",
+            "1",
+            "--frames-per-sequence",
+            "8",
+            "--static-frames",
+            "20",
+        ],
+    )
     assert r.exit_code == 0, r.output
     s = json.loads((tmp_path / "b" / "track_bench.json").read_text())
-    for k in ("seed", "detection_rate", "trans_err_mm", "rot_err_deg", "single_marker", "fps", "plain_opencv_fps",
-              "flips", "jitter_ratio"):
+    for k in (
+        "seed",
+        "detection_rate",
+        "trans_err_mm",
+        "rot_err_deg",
+        "single_marker",
+        "fps",
+        "plain_opencv_fps",
+        "flips",
+        "jitter_ratio",
+    ):
         assert k in s
     assert s["seed"] == 3 and s["flips"]["filtered"] == 0 and s["fps"] > 0
     assert (tmp_path / "b" / "track_error_vs_distance.png").stat().st_size > 1000
@@ -202,8 +279,24 @@ def test_bench_track_smoke(tmp_path):
 def test_track_latency_prediction_lands_on_the_later_pose(track_inputs):
     """--latency-s 0.1 at 10 frames/s: the pose written for frame k predicts the object at frame k + 1."""
     tmp, imgs, cam, obj, truth = track_inputs
-    r = runner.invoke(app, ["track", "--images", str(imgs), "--camera", str(cam), "--object", str(obj),
-                            "--out", str(tmp / "lat"), "--fps", "10", "--latency-s", "0.1"])
+    r = runner.invoke(
+        app,
+        [
+            "track",
+            "--images",
+            str(imgs),
+            "--camera",
+            str(cam),
+            "--object",
+            str(obj),
+            "--out",
+            str(tmp / "lat"),
+            "--fps",
+            "10",
+            "--latency-s",
+            "0.1",
+        ],
+    )
     assert r.exit_code == 0, r.output
     rows = list(csv.DictReader((tmp / "lat" / "poses.csv").open()))
     recs = [json.loads(line) for line in (tmp / "lat" / "poses.jsonl").open()]
@@ -212,6 +305,8 @@ def test_track_latency_prediction_lands_on_the_later_pose(track_inputs):
         assert rows[k]["state"] == "tracking" and recs[k]["t_pose"] == pytest.approx(recs[k]["t"] + 0.1)
         p_pred = np.array([float(rows[k][c]) for c in ("x", "y", "z")])
         p_now = np.array(recs[k]["raw"]["translation_m"])
-        gains.append(np.linalg.norm(p_now - truth[k + 1].translation) - np.linalg.norm(p_pred - truth[k + 1].translation))
+        gains.append(
+            np.linalg.norm(p_now - truth[k + 1].translation) - np.linalg.norm(p_pred - truth[k + 1].translation)
+        )
     # the object moves ~5 mm per frame; the prediction removes most of that lag
     assert np.mean(gains) > 2e-3

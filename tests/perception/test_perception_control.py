@@ -45,9 +45,11 @@ LADDER = 2.0  # m, along the object's x axis, origin at its centre
 
 @pytest.mark.parametrize(
     "pivot_x, angle_deg, radius",
-    [(-1.0, 35.0, 0.0),  # about the held end: the tool only turns
-     (0.0, 35.0, 1.0),  # about the centre
-     (1.0, 20.0, 2.0)],  # about the far end
+    [
+        (-1.0, 35.0, 0.0),  # about the held end: the tool only turns
+        (0.0, 35.0, 1.0),  # about the centre
+        (1.0, 20.0, 2.0),
+    ],  # about the far end
 )
 def test_ladder_pivots_keep_the_point_fixed_and_move_the_tool_on_the_arc(pivot_x, angle_deg, radius):
     T_w_obj = Transform.from_euler("xyz", [0.1, -0.2, 0.3], translation=[0.8, 0.1, 0.9])
@@ -68,13 +70,13 @@ def test_ladder_pivots_keep_the_point_fixed_and_move_the_tool_on_the_arc(pivot_x
         # the tool is on the arc: rotated by theta about the axis through the pivot
         R = Transform.from_rotvec(axis_w * theta).rotation
         np.testing.assert_allclose(T_w_A.translation, p_w_M0 + R @ (p_w_A0 - p_w_M0), atol=1e-9)
-        assert abs(np.linalg.norm((T_w_A.translation - p_w_M0)[:2]) -
-                   np.linalg.norm((p_w_A0 - p_w_M0)[:2])) < 1e-9
+        assert abs(np.linalg.norm((T_w_A.translation - p_w_M0)[:2]) - np.linalg.norm((p_w_A0 - p_w_M0)[:2])) < 1e-9
         # and turns with the object
         np.testing.assert_allclose(T_w_A.rotation, R @ path[0].rotation, atol=1e-12)
     # the arc radius is the held end's distance from the pivot (projected on the turning plane)
     assert np.linalg.norm(np.cross(p_w_A0 - p_w_M0, axis_w)) == pytest.approx(
-        radius * np.linalg.norm(np.cross(T_w_obj.rotation[:, 0], axis_w)), abs=1e-9)
+        radius * np.linalg.norm(np.cross(T_w_obj.rotation[:, 0], axis_w)), abs=1e-9
+    )
     chord = np.linalg.norm(path[-1].translation - p_w_A0)
     r_plane = np.linalg.norm(np.cross(p_w_A0 - p_w_M0, axis_w))
     assert chord == pytest.approx(2 * r_plane * np.sin(np.radians(angle_deg) / 2), abs=1e-9)

@@ -66,7 +66,9 @@ def test_outlier_corner_is_downweighted(cam600, board30):
 def test_single_marker_gives_both_planar_solutions(cam600, board30):
     T_cam_m = Transform.from_euler("x", np.pi) @ Transform.from_rotvec([0.25, 0.0, 0.0])
     T_cam_m = Transform(T_cam_m.rotation, [0.0, 0.0, 0.5])
-    c = cam600.project(T_cam_m.apply(np.array([[-0.025, 0.025, 0], [0.025, 0.025, 0], [0.025, -0.025, 0], [-0.025, -0.025, 0]])))
+    c = cam600.project(
+        T_cam_m.apply(np.array([[-0.025, 0.025, 0], [0.025, 0.025, 0], [0.025, -0.025, 0], [-0.025, -0.025, 0]]))
+    )
     sols = solve_marker_pose(c, 0.05, cam600)
     assert len(sols) == 2
     errs = sorted(np.degrees((T_cam_m.inverse() @ s.T).angle) for s in sols)
@@ -79,10 +81,19 @@ def test_rendered_board_pose_within_a_millimetre(cam600, board30, board30_textur
     est = ObjectPoseEstimator(board30, cam600)
     et, er = [], []
     for k in range(12):
-        T = view_pose(rng.uniform(0.4, 0.6), rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03),
-                      np.radians(rng.uniform(0, 55)), rng.uniform(0, 6.3), rng.uniform(0, 6.3))
-        img = degrade(render(board30_texture, T, cam600, background=90),
-                      Degradation(blur_sigma_px=0.7, noise_std=3.0, gain=0.8, offset=10, gradient=0.3), rng)
+        T = view_pose(
+            rng.uniform(0.4, 0.6),
+            rng.uniform(-0.03, 0.03),
+            rng.uniform(-0.03, 0.03),
+            np.radians(rng.uniform(0, 55)),
+            rng.uniform(0, 6.3),
+            rng.uniform(0, 6.3),
+        )
+        img = degrade(
+            render(board30_texture, T, cam600, background=90),
+            Degradation(blur_sigma_px=0.7, noise_std=3.0, gain=0.8, offset=10, gradient=0.3),
+            rng,
+        )
         e = est.estimate(det.detect(img))
         assert e is not None
         et.append(np.linalg.norm(e.T_cam_obj.translation - T.translation))
@@ -105,19 +116,48 @@ def test_object_file_round_trip_and_errors(tmp_path):
     good.write_text(
         "name: ladder\ndictionary: DICT_4X4_50\nmarkers:\n"
         "  - {id: 3, size_m: 0.08, T_obj_marker: {translation_m: [-0.9, 0, 0.02], quaternion_xyzw: [0, 0, 0, 1]}}\n"
-        "  - {id: 7, size_m: 0.08, T_obj_marker: {matrix: [[1,0,0,0.9],[0,1,0,0],[0,0,1,0.02],[0,0,0,1]]}}\n")
+        "  - {id: 7, size_m: 0.08, T_obj_marker: {matrix: [[1,0,0,0.9],[0,1,0,0],[0,0,1,0.02],[0,0,0,1]]}}\n"
+    )
     obj = load_object_file(good)
     assert obj.name == "ladder" and obj.ids == [3, 7]
     np.testing.assert_allclose(obj.corners_obj(7).mean(axis=0), [0.9, 0, 0.02], atol=1e-12)
     cases = {
-        "zero.yml": ("name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0}]\n", ObjectFileError, "zero-size|> 0"),
-        "id.yml": ("name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 60, size_m: 0.05}]\n", UnknownMarkerError, "not in DICT_4X4_50"),
-        "dict.yml": ("name: a\ndictionary: DICT_9X9\nmarkers: [{id: 1, size_m: 0.05}]\n", UnknownMarkerError, "unknown dictionary"),
+        "zero.yml": (
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0}]\n",
+            ObjectFileError,
+            "zero-size|> 0",
+        ),
+        "id.yml": (
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 60, size_m: 0.05}]\n",
+            UnknownMarkerError,
+            "not in DICT_4X4_50",
+        ),
+        "dict.yml": (
+            "name: a\ndictionary: DICT_9X9\nmarkers: [{id: 1, size_m: 0.05}]\n",
+            UnknownMarkerError,
+            "unknown dictionary",
+        ),
         "yaml.yml": ("name: [unclosed\n", ObjectFileError, "not valid YAML"),
-        "dup.yml": ("name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05}, {id: 1, size_m: 0.05}]\n", ObjectFileError, "duplicate"),
-        "key.yml": ("name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, colour: red}]\n", ObjectFileError, "unknown keys"),
-        "pose.yml": ("name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n", ObjectFileError, "unit"),
-        "board.yml": ("board: {type: charuco, squares_x: 5, squares_y: 7, square_length_m: 0.02, marker_length_m: 0.04}\n", ObjectFileError, "smaller"),
+        "dup.yml": (
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05}, {id: 1, size_m: 0.05}]\n",
+            ObjectFileError,
+            "duplicate",
+        ),
+        "key.yml": (
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, colour: red}]\n",
+            ObjectFileError,
+            "unknown keys",
+        ),
+        "pose.yml": (
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n",
+            ObjectFileError,
+            "unit",
+        ),
+        "board.yml": (
+            "board: {type: charuco, squares_x: 5, squares_y: 7, square_length_m: 0.02, marker_length_m: 0.04}\n",
+            ObjectFileError,
+            "smaller",
+        ),
     }
     for name, (text, err, match) in cases.items():
         p = tmp_path / name
@@ -129,8 +169,18 @@ def test_object_file_round_trip_and_errors(tmp_path):
 
 
 def test_board_object_frame_is_centred_with_z_out_of_the_face(tutorial_board):
-    obj = object_from_dict({"name": "b", "board": {"type": "charuco", "squares_x": 5, "squares_y": 7,
-                                                    "square_length_m": 0.04, "marker_length_m": 0.02}})
+    obj = object_from_dict(
+        {
+            "name": "b",
+            "board": {
+                "type": "charuco",
+                "squares_x": 5,
+                "squares_y": 7,
+                "square_length_m": 0.04,
+                "marker_length_m": 0.02,
+            },
+        }
+    )
     C = obj.all_corners_obj()
     np.testing.assert_allclose(C[:, 2], 0.0, atol=1e-12)
     assert abs(C[:, 0].mean()) < 0.02 and abs(C[:, 1].mean()) < 0.02

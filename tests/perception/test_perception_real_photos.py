@@ -42,7 +42,8 @@ def test_charuco_board_poses_under_half_a_pixel(aruco_tutorial, tutorial_board, 
     assert 0.3 < pose.T.translation[2] < 0.45  # the board is ~0.33-0.41 m away
     # the object tracker's estimator on the same image agrees (it uses the ChArUco corners of a board object)
     est = ObjectPoseEstimator(ObjectModel.from_board(tutorial_board), cam).estimate(
-        MarkerDetector("DICT_6X6_250").detect(img), img)
+        MarkerDetector("DICT_6X6_250").detect(img), img
+    )
     assert est.rms_px < 0.5
     assert np.linalg.norm(est.T_cam_obj.translation - pose.T.translation) < 1e-4
     # an independent check: reproject the board corners with OpenCV's own projectPoints
@@ -67,9 +68,19 @@ def test_calibration_within_two_percent_of_supplied_focal_lengths(aruco_tutorial
 def test_grid_board_object_with_custom_dictionary(aruco_tutorial):
     from perception.objects import object_from_dict
 
-    obj = object_from_dict({"name": "gb", "board": {"type": "grid", "markers_x": 5, "markers_y": 7,
-                                                     "marker_length_m": 0.1, "marker_separation_m": 0.01,
-                                                     "dictionary": str(aruco_tutorial / "tutorial_dict.yml")}})
+    obj = object_from_dict(
+        {
+            "name": "gb",
+            "board": {
+                "type": "grid",
+                "markers_x": 5,
+                "markers_y": 7,
+                "marker_length_m": 0.1,
+                "marker_separation_m": 0.01,
+                "dictionary": str(aruco_tutorial / "tutorial_dict.yml"),
+            },
+        }
+    )
     assert len(obj.markers) == 35
     img = read_image(aruco_tutorial / "gboriginal.png")
     cam = read_camera_file(aruco_tutorial / "tutorial_camera_params.yml")

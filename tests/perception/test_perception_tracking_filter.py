@@ -13,8 +13,9 @@ from perception.tracking import ObjectTracker, PoseFilter
 def _truth(t: float) -> Transform:
     """Constant velocity: 0.1 m/s along x, 0.3 rad/s about a tilted axis."""
     w = np.array([0.1, 0.3, 0.2])
-    return Transform(Transform.from_rotvec(w * t).rotation @ Transform.from_euler("x", np.pi).rotation,
-                     [0.1 * t - 0.05, 0.02, 0.7])
+    return Transform(
+        Transform.from_rotvec(w * t).rotation @ Transform.from_euler("x", np.pi).rotation, [0.1 * t - 0.05, 0.02, 0.7]
+    )
 
 
 def _noisy(T: Transform, rng, s_m=1e-3, s_rad=5e-3) -> PoseCandidate:
@@ -50,8 +51,12 @@ def test_outlier_is_rejected_then_consistent_jump_reseeds():
     f = PoseFilter(reinit_after_rejections=3)
     for k in range(30):
         f.step(k / 30, [_noisy(_truth(k / 30), rng)])
-    bad = PoseCandidate(Transform(_truth(1.0).rotation, _truth(1.0).translation + [0.2, 0, 0]), 0.3,
-                        np.diag([1e-6] * 3 + [2.5e-5] * 3), 16)
+    bad = PoseCandidate(
+        Transform(_truth(1.0).rotation, _truth(1.0).translation + [0.2, 0, 0]),
+        0.3,
+        np.diag([1e-6] * 3 + [2.5e-5] * 3),
+        16,
+    )
     state, rejected, _ = f.step(1.0, [bad])
     assert rejected and state == "coasting"
     assert np.linalg.norm(f.pose().translation - _truth(1.0).translation) < 5e-3
@@ -107,7 +112,9 @@ def test_tracker_on_rendered_motion(cam600, board30, board30_texture):
     for k in range(30):
         t = k / 30
         T = view_pose(0.6 + 0.1 * t, 0.02 * t, 0.0, np.radians(20 + 10 * t), 0.5, 0.3)
-        img = degrade(render(board30_texture, T, cam600, background=100), Degradation(blur_sigma_px=0.6, noise_std=2), rng)
+        img = degrade(
+            render(board30_texture, T, cam600, background=100), Degradation(blur_sigma_px=0.6, noise_std=2), rng
+        )
         tp = tr.process(img, t)
         assert tp.state in ("tracking",) and tp.n_markers == 4
         errs.append(np.linalg.norm(tp.T_cam_obj.translation - T.translation))

@@ -84,8 +84,14 @@ def test_report_files(demo) -> None:
 
 
 def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
-    again = run_demo(tmp_path, seed=0, library_n=20, cases=("nominal",), library_dir=Path(demo.out_dir) / "library",
-                     write_report=False)
+    again = run_demo(
+        tmp_path,
+        seed=0,
+        library_n=20,
+        cases=("nominal",),
+        library_dir=Path(demo.out_dir) / "library",
+        write_report=False,
+    )
     a = again.case("nominal").attempts[-1]
     assert a.library["reused"] is True and a.library["added"] == 0
     assert again.case("nominal").outcome == "success"
@@ -122,8 +128,15 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
 
 
 def test_no_retries_left_hands_back_to_the_operator(demo, tmp_path) -> None:
-    r = run_demo(tmp_path, seed=0, library_n=20, cases=("recovery",), max_retries=0,
-                 library_dir=Path(demo.out_dir) / "library", write_report=False)
+    r = run_demo(
+        tmp_path,
+        seed=0,
+        library_n=20,
+        cases=("recovery",),
+        max_retries=0,
+        library_dir=Path(demo.out_dir) / "library",
+        write_report=False,
+    )
     c = r.case("recovery")
     assert c.outcome == "handed_back"
     assert len(c.attempts) == 1 and c.attempts[0].outcome in ("flagged", "untrusted_snap")

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+
 import pytest
 
 from geometry import write_pose_file
@@ -33,8 +34,20 @@ def _invoke(args):
 def test_plan_valve_cli_writes_outputs(tmp_path):
     pose = write_pose_file(tmp_path / "valve.json", NOMINAL_VALVE_POSES["panda"], "base", "valve")
     boxes = tmp_path / "boxes.json"
-    boxes.write_text(json.dumps({"boxes": [{"name": "table", "size_m": [1.6, 1.6, 0.04],
-                                            "translation_m": [0.3, 0, -0.02], "quaternion_xyzw": [0, 0, 0, 1]}]}))
+    boxes.write_text(
+        json.dumps(
+            {
+                "boxes": [
+                    {
+                        "name": "table",
+                        "size_m": [1.6, 1.6, 0.04],
+                        "translation_m": [0.3, 0, -0.02],
+                        "quaternion_xyzw": [0, 0, 0, 1],
+                    }
+                ]
+            }
+        )
+    )
     # A scene cloud (a wall of points 0.12 m behind the valve face) in a camera frame, with T_base_cam.
     import numpy as np
 
@@ -42,15 +55,33 @@ def test_plan_valve_cli_writes_outputs(tmp_path):
 
     T_bv = NOMINAL_VALVE_POSES["panda"]
     rng = np.random.default_rng(0)
-    wall = T_bv.apply(np.column_stack([rng.uniform(-0.3, 0.3, 3000), rng.uniform(-0.3, 0.3, 3000),
-                                       np.full(3000, -0.12)]))
+    wall = T_bv.apply(
+        np.column_stack([rng.uniform(-0.3, 0.3, 3000), rng.uniform(-0.3, 0.3, 3000), np.full(3000, -0.12)])
+    )
     T_base_cam = Transform.from_euler("xyz", [-110, 0, -90], [0.0, 0.2, 0.9], degrees=True)
     np.save(tmp_path / "scene.npy", T_base_cam.inverse().apply(wall))
     cam = write_pose_file(tmp_path / "T_base_cam.json", T_base_cam, "base", "cam")
     out = tmp_path / "out"
-    res = _invoke(["plan", "valve", "--robot", "panda", "--valve-pose", str(pose), "--turn-deg", "30",
-                   "--boxes", str(boxes), "--scene", str(tmp_path / "scene.npy"), "--T-base-cam", str(cam),
-                   "--out", str(out)])
+    res = _invoke(
+        [
+            "plan",
+            "valve",
+            "--robot",
+            "panda",
+            "--valve-pose",
+            str(pose),
+            "--turn-deg",
+            "30",
+            "--boxes",
+            str(boxes),
+            "--scene",
+            str(tmp_path / "scene.npy"),
+            "--T-base-cam",
+            str(cam),
+            "--out",
+            str(out),
+        ]
+    )
     assert res.exit_code == 0, (res.output[-3000:], res.exception)
     d = json.loads((out / "plan.json").read_text())
     assert d["robot"] == "panda" and len(d["joint_names"]) == 7
@@ -66,8 +97,9 @@ def test_plan_valve_cli_writes_outputs(tmp_path):
 
 def test_plan_valve_cli_bad_inputs(tmp_path):
     bad = tmp_path / "nan.json"
-    bad.write_text('{"parent": "base", "child": "valve", "translation_m": [NaN, 0, 0], '
-                   '"quaternion_xyzw": [0, 0, 0, 1]}')
+    bad.write_text(
+        '{"parent": "base", "child": "valve", "translation_m": [NaN, 0, 0], "quaternion_xyzw": [0, 0, 0, 1]}'
+    )
     res = _run(["plan", "valve", "--valve-pose", str(bad), "--out", str(tmp_path / "o")], tmp_path)
     assert res.returncode == 2
     assert "nan.json" in res.stderr and "Traceback" not in res.stderr
@@ -75,15 +107,26 @@ def test_plan_valve_cli_bad_inputs(tmp_path):
     good = write_pose_file(tmp_path / "v.json", NOMINAL_VALVE_POSES["panda"], "base", "valve")
     res = _invoke(["plan", "valve", "--robot", "nosuchbot", "--valve-pose", str(good), "--out", str(tmp_path / "o")])
     assert isinstance(res.exception, ValueError) and "unknown robot 'nosuchbot'" in str(res.exception)
-    far = write_pose_file(tmp_path / "far.json", NOMINAL_VALVE_POSES["panda"].__class__.from_translation([4, 0, 0]),
-                          "base", "valve")
+    far = write_pose_file(
+        tmp_path / "far.json", NOMINAL_VALVE_POSES["panda"].__class__.from_translation([4, 0, 0]), "base", "valve"
+    )
     res = _invoke(["plan", "valve", "--valve-pose", str(far), "--out", str(tmp_path / "o")])
     assert type(res.exception).__name__ == "UnreachableError" and isinstance(res.exception, ValueError)
     cam = write_pose_file(tmp_path / "cam.json", NOMINAL_VALVE_POSES["panda"], "cam", "valve")
     res = _invoke(["plan", "valve", "--valve-pose", str(cam), "--out", str(tmp_path / "o")])
     assert isinstance(res.exception, ValueError) and "--T-base-cam" in str(res.exception)
-    res = _invoke(["plan", "valve", "--valve-pose", str(good), "--boxes", str(tmp_path / "none.json"),
-                   "--out", str(tmp_path / "o")])
+    res = _invoke(
+        [
+            "plan",
+            "valve",
+            "--valve-pose",
+            str(good),
+            "--boxes",
+            str(tmp_path / "none.json"),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert isinstance(res.exception, ValueError) and "none.json" in str(res.exception)
     assert not (tmp_path / "o" / "plan.json").exists()
 
@@ -91,12 +134,21 @@ def test_plan_valve_cli_bad_inputs(tmp_path):
 @pytest.mark.slow
 def test_bench_plan_smoke(tmp_path):
     out = tmp_path / "bench"
-    res = _invoke(["bench", "plan", "--robot", "panda", "--samples", "2", "--seed", "3", "--budget-s", "5",
-                   "--out", str(out)])
+    res = _invoke(
+        ["bench", "plan", "--robot", "panda", "--samples", "2", "--seed", "3", "--budget-s", "5", "--out", str(out)]
+    )
     assert res.exit_code == 0, (res.output[-3000:], res.exception)
     d = json.loads((out / "plan_bench.json").read_text())
-    for k in ("robot", "seed", "samples", "ik_feasible", "success_rate", "time_s", "constraint_err",
-              "collision_free_rate"):
+    for k in (
+        "robot",
+        "seed",
+        "samples",
+        "ik_feasible",
+        "success_rate",
+        "time_s",
+        "constraint_err",
+        "collision_free_rate",
+    ):
         assert k in d
     assert d["samples"] == 2 and d["seed"] == 3 and 0 <= d["ik_feasible"] <= 2
     assert set(d["time_s"]) == {"median", "p95"}

@@ -25,8 +25,9 @@ def test_ur5_fk_known_value_at_zero():
     # UR5 stretched along x at q = 0: x = a2 + a3, y = shoulder/elbow/wrist offsets, z = d1 - d5.
     r = load_robot("ur5")
     T = r.fk(np.zeros(6), "tool0")
-    np.testing.assert_allclose(T.translation, [0.425 + 0.39225, 0.13585 - 0.1197 + 0.093 + 0.0823,
-                                               0.089159 - 0.09465], atol=1e-5)
+    np.testing.assert_allclose(
+        T.translation, [0.425 + 0.39225, 0.13585 - 0.1197 + 0.093 + 0.0823, 0.089159 - 0.09465], atol=1e-5
+    )
 
 
 def test_pr2_tool_frames_point_along_gripper():

@@ -51,7 +51,8 @@ def test_malformed_urdf_files(tmp_path):
         "<robot name='m'><link name='base'/><link name='l1'><collision><geometry>"
         "<mesh filename='package://nowhere/x.stl'/></geometry></collision></link>"
         "<joint name='j1' type='revolute'><parent link='base'/><child link='l1'/><axis xyz='0 0 1'/>"
-        "<limit lower='-1' upper='1' effort='1' velocity='1'/></joint></robot>")
+        "<limit lower='-1' upper='1' effort='1' velocity='1'/></joint></robot>"
+    )
     with pytest.raises(RobotLoadError):
         load_robot(mesh, package_dirs=[tmp_path])
 

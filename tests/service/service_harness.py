@@ -13,10 +13,10 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import httpx
 import yaml
@@ -139,7 +139,7 @@ def write_config(workdir: Path, **service) -> Path:
             # Threads start at once; the operator-flow test runs the default (process) executor.
             "heavy_executor": "thread",
             **service,
-        }
+        },
     }
     path = workdir / "service.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -159,7 +159,10 @@ def start_server(workdir: Path, *, wait_s: float = 120.0, **service) -> Server:
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, str(launcher), str(cfg_path)], stdout=log, stderr=subprocess.STDOUT, env=env,
+            [sys.executable, str(launcher), str(cfg_path)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
             cwd=workdir,
         )
     url = f"http://127.0.0.1:{cfg['port']}"

@@ -36,8 +36,15 @@ def _library(path, rng) -> list[dict]:
 def test_bench_runs_end_to_end_small(tmp_path, rng):
     db = tmp_path / "library.db"
     streams = _library(db, rng)
-    settings = BenchSettings(clients=4, align_clients=0, duration_s=3.0, crash_writers=2,
-                             crash_kill_after_s=(1.0, 1.5), crash_min_acked=2, seed=1)
+    settings = BenchSettings(
+        clients=4,
+        align_clients=0,
+        duration_s=3.0,
+        crash_writers=2,
+        crash_kill_after_s=(1.0, 1.5),
+        crash_min_acked=2,
+        seed=1,
+    )
     load = run_load(tmp_path / "load", settings, streams, db)
     assert load["clients"] == 4 and load["requests"] > 10
     assert load["errors"] == 0, load["_detail"]["error_kinds"]

@@ -21,7 +21,10 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def flow_server(tmp_path_factory):
     with running_server(
-        tmp_path_factory.mktemp("flow"), heavy_workers=1, heavy_queue=4, request_timeout_s=120,
+        tmp_path_factory.mktemp("flow"),
+        heavy_workers=1,
+        heavy_queue=4,
+        request_timeout_s=120,
         heavy_executor="process",
     ) as s:
         yield s
@@ -52,8 +55,9 @@ def test_snap_plan_confirm_execute(flow_server, scene):
         assert up.json()["n_points"] == len(scene.cloud) and up.json()["format"] == "npy"
         cloud_id = up.json()["cloud_id"]
 
-        r = c.post("/v1/align", json={"cloud_id": cloud_id, "template": "valve",
-                                      "hint": T_cam_obj_hint.to_dict("cam", "obj")})
+        r = c.post(
+            "/v1/align", json={"cloud_id": cloud_id, "template": "valve", "hint": T_cam_obj_hint.to_dict("cam", "obj")}
+        )
         assert r.status_code == 200, r.text
         snapped = pose_from_dict(r.json()["T_cam_obj"]).T
         group = symmetry_group(get_template("valve").symmetry)
@@ -65,9 +69,15 @@ def test_snap_plan_confirm_execute(flow_server, scene):
         # Plan from the snapped pose and a camera pose: valve ~0.5 m in front of the robot, facing it.
         T_base_obj = Transform.from_euler("y", [-90.0], [0.55, 0.0, 0.45], degrees=True)
         T_base_cam = T_base_obj @ snapped.inverse()
-        p = c.post("/v1/plan", json={"robot": "panda", "turn_deg": 45.0,
-                                     "T_cam_obj": snapped.to_dict("cam", "obj"),
-                                     "T_base_cam": T_base_cam.to_dict("base", "cam")})
+        p = c.post(
+            "/v1/plan",
+            json={
+                "robot": "panda",
+                "turn_deg": 45.0,
+                "T_cam_obj": snapped.to_dict("cam", "obj"),
+                "T_base_cam": T_base_cam.to_dict("base", "cam"),
+            },
+        )
         assert p.status_code == 200, p.text
         plan = p.json()
         assert plan["status"] == "planned" and plan["robot"] == "panda"
@@ -90,8 +100,14 @@ def test_snap_plan_confirm_execute(flow_server, scene):
         assert r.status_code == 409
 
     actions = [rec["action"] for rec in read_audit(flow_server.audit_path)]
-    for a, b in [("cloud", "hint"), ("hint", "snap"), ("snap", "plan"), ("plan", "confirm"), ("confirm", "execute"),
-                 ("execute", "verdict")]:
+    for a, b in [
+        ("cloud", "hint"),
+        ("hint", "snap"),
+        ("snap", "plan"),
+        ("plan", "confirm"),
+        ("confirm", "execute"),
+        ("execute", "verdict"),
+    ]:
         assert actions.index(a) < actions.index(b), actions
     verdict = [rec for rec in read_audit(flow_server.audit_path) if rec["action"] == "verdict"][-1]
     assert verdict["plan_id"] == plan_id and verdict["label"] == ex["label"]
@@ -105,6 +121,8 @@ def test_hint_out_of_view_is_a_clear_4xx(flow_server, scene):
         far = Transform.from_translation([5.0, 5.0, 20.0])
         r = c.post("/v1/align", json={"cloud_id": cloud_id, "template": "valve", "hint": far.to_dict("cam", "obj")})
         assert 400 <= r.status_code < 500 and set(r.json()) == {"error", "detail"}, r.text
-        r = c.post("/v1/align", json={"cloud_id": cloud_id, "template": "no_such_template",
-                                      "hint": scene.T_cam_obj.to_dict("cam", "obj")})
+        r = c.post(
+            "/v1/align",
+            json={"cloud_id": cloud_id, "template": "no_such_template", "hint": scene.T_cam_obj.to_dict("cam", "obj")},
+        )
         assert r.status_code in (400, 404) and "no_such_template" in r.json()["detail"]

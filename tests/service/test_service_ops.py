@@ -93,8 +93,11 @@ def test_metrics_count_requests_in_prometheus_format(server):
     # Histogram: cumulative buckets, +Inf equals _count.
     h = "ugm_http_request_duration_seconds"
     buckets = sorted(
-        ((float(k.split('le="')[1].split('"')[0].replace("+Inf", "inf")), v) for k, v in after.items()
-         if k.startswith(h + "_bucket") and 'route="/health"' in k)
+        (
+            (float(k.split('le="')[1].split('"')[0].replace("+Inf", "inf")), v)
+            for k, v in after.items()
+            if k.startswith(h + "_bucket") and 'route="/health"' in k
+        )
     )
     counts = [v for _, v in buckets]
     assert counts == sorted(counts) and buckets[-1][0] == float("inf")
@@ -179,15 +182,15 @@ def test_graceful_shutdown_finishes_in_flight_work(tmp_path):
                 result["status"], result["body"] = r.status_code, r.json()
 
         # A labelled execution goes into the library just before the signal.
-        from service_harness import CHANNELS
-
         import numpy as np
+        from service_harness import CHANNELS
 
         tt = np.arange(0, 2.0, 0.02)
         qq = 0.3 * np.sin(np.outer(tt, np.arange(1, 8)) * 0.5)
         with srv.client() as c:
-            sid = c.post("/v1/monitor/sessions", json={"robot": "panda", "task": "valve",
-                                                       "channel_names": list(CHANNELS)}).json()["session_id"]
+            sid = c.post(
+                "/v1/monitor/sessions", json={"robot": "panda", "task": "valve", "channel_names": list(CHANNELS)}
+            ).json()["session_id"]
             assert c.post(f"/v1/monitor/sessions/{sid}/samples", json={"t": tt.tolist(), "q": qq.tolist()}).is_success
             closed = c.post(f"/v1/monitor/sessions/{sid}/close", json={"label": "success"})
             assert closed.status_code == 200, closed.text

@@ -8,8 +8,8 @@ import json
 import httpx
 import pytest
 import websockets
-from websockets.exceptions import InvalidStatus
 from service_harness import API_KEY, OTHER_KEY
+from websockets.exceptions import InvalidStatus
 
 from ugm.config import load_config
 from ugm.service.security import ServiceSecurityError, check_bind, is_loopback, validate_keys
@@ -97,8 +97,14 @@ def test_websocket_with_the_key_streams_verdicts(server):
 def test_keys_never_reach_the_log_or_the_audit(server):
     with server.client() as c:
         c.get("/metrics")
-        c.post("/v1/align", json={"cloud_id": "nope", "template": "valve", "hint": {"translation_m": [0, 0, 1],
-                                                                                 "quaternion_xyzw": [0, 0, 0, 1]}})
+        c.post(
+            "/v1/align",
+            json={
+                "cloud_id": "nope",
+                "template": "valve",
+                "hint": {"translation_m": [0, 0, 1], "quaternion_xyzw": [0, 0, 0, 1]},
+            },
+        )
     httpx.get(server.url + "/metrics", headers={"X-API-Key": "attacker-guess-1"})
     log = server.log_text()
     assert '"route": "/metrics"' in log  # the access log is there...
@@ -152,7 +158,13 @@ def test_server_command_exits_2_without_a_key(tmp_path):
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
     env["PYTHONPATH"] = str(REPO)
-    out = subprocess.run([sys.executable, "-m", "ugm.service", "--port", "0"], capture_output=True, text=True,
-                         env=env, cwd=tmp_path, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "ugm.service", "--port", "0"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert out.returncode == 2
     assert "no API key configured" in out.stderr and "Traceback" not in out.stderr

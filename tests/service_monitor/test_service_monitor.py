@@ -42,14 +42,23 @@ def server(tmp_path_factory):
         for i in range(24):
             fail = rng.uniform(1.0, 3.0) if i % 3 == 0 else None
             t, q = motion(rng, fail)
-            lib.add(Trajectory(t, q, CHANNELS, "failure" if fail else "success"), robot="testbot", task="valve",
-                    slip_time_s=fail, grow_index=i)
+            lib.add(
+                Trajectory(t, q, CHANNELS, "failure" if fail else "success"),
+                robot="testbot",
+                task="valve",
+                slip_time_s=fail,
+                grow_index=i,
+            )
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    cfg = load_config(env={}, overrides={"monitoring": {"db_path": str(db)},
-                                         "service": {"api_keys": [KEY], "audit_log": str(db.parent / "audit.jsonl"),
-                                                     "log_level": "warning"}})
+    cfg = load_config(
+        env={},
+        overrides={
+            "monitoring": {"db_path": str(db)},
+            "service": {"api_keys": [KEY], "audit_log": str(db.parent / "audit.jsonl"), "log_level": "warning"},
+        },
+    )
     app = create_app(cfg)
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on"))
     th = threading.Thread(target=srv.run, daemon=True)
@@ -68,8 +77,11 @@ def server(tmp_path_factory):
 
 def open_session(server) -> str:
     base = server["base"]
-    r = server["client"].post(base + "/v1/monitor/sessions", json={"robot": "testbot", "task": "valve",
-                                                      "channel_names": list(CHANNELS)}, timeout=30)
+    r = server["client"].post(
+        base + "/v1/monitor/sessions",
+        json={"robot": "testbot", "task": "valve", "channel_names": list(CHANNELS)},
+        timeout=30,
+    )
     assert r.status_code == 201, r.text
     assert r.json()["library_size"] >= 24
     return r.json()["session_id"]
@@ -78,8 +90,13 @@ def open_session(server) -> str:
 def test_health_and_openapi(server):
     assert server["client"].get(server["base"] + "/health").json()["status"] == "ok"
     paths = server["client"].get(server["base"] + "/openapi.json").json()["paths"]
-    for p in ("/v1/monitor/sessions", "/v1/monitor/sessions/{session_id}/samples", "/v1/library",
-              "/v1/library/{execution_id}", "/v1/monitor/sessions/{session_id}/close"):
+    for p in (
+        "/v1/monitor/sessions",
+        "/v1/monitor/sessions/{session_id}/samples",
+        "/v1/library",
+        "/v1/library/{execution_id}",
+        "/v1/monitor/sessions/{session_id}/close",
+    ):
         assert p in paths
 
 
@@ -89,8 +106,11 @@ def test_http_stream_flags_a_failure_during_the_motion_and_close_stores_it(serve
     t, q = motion(np.random.default_rng(99), failure_at=2.0)
     flagged_at = None
     for k in range(0, len(t), 10):
-        r = server["client"].post(f"{base}/v1/monitor/sessions/{sid}/samples",
-                       json={"t": t[k:k + 10].tolist(), "q": q[k:k + 10].tolist()}, timeout=30)
+        r = server["client"].post(
+            f"{base}/v1/monitor/sessions/{sid}/samples",
+            json={"t": t[k : k + 10].tolist(), "q": q[k : k + 10].tolist()},
+            timeout=30,
+        )
         assert r.status_code == 200, r.text
         v = r.json()["verdict"]
         if v["flagged"] and flagged_at is None:
@@ -121,7 +141,7 @@ def test_websocket_stream_success_stays_ok(server):
     t, q = motion(np.random.default_rng(7), failure_at=None)
     with connect(f"ws://127.0.0.1:{server['port']}/v1/monitor/sessions/{sid}/stream", additional_headers=H) as ws:
         for k in range(0, len(t), 20):
-            ws.send(json.dumps({"t": t[k:k + 20].tolist(), "q": q[k:k + 20].tolist()}))
+            ws.send(json.dumps({"t": t[k : k + 20].tolist(), "q": q[k : k + 20].tolist()}))
             v = json.loads(ws.recv())["verdict"]
             assert v["status"] == "ok"
         ws.send(json.dumps({"t": [0.0], "q": [[1.0, 2.0]]}))  # bad message: an error, the stream stays open
@@ -146,19 +166,29 @@ def test_bad_inputs_give_clear_errors(server):
     url = f"{base}/v1/monitor/sessions/{sid}/samples"
     r = server["client"].post(url, json={"t": [0.0], "q": [[0.0, 1.0]]})
     assert r.status_code == 422 and "3 values per sample" in r.json()["detail"]
-    r = server["client"].post(url, content=b'{"t": [0.0], "q": [[0.0, NaN, 1.0]]}', headers={"content-type": "application/json"})
+    r = server["client"].post(
+        url, content=b'{"t": [0.0], "q": [[0.0, NaN, 1.0]]}', headers={"content-type": "application/json"}
+    )
     assert r.status_code == 422 and "NaN" in r.text
     assert server["client"].post(url, json={"t": [0.0, 0.02], "q": [[0, 1, 0], [0, 1, 0]]}).status_code == 200
     r = server["client"].post(url, json={"t": [0.01], "q": [[0, 1, 0]]})
     assert r.status_code == 422 and "backwards" in r.json()["detail"]
     r = server["client"].post(url, json={"t": [0.1, 0.2], "q": [[0, 1, 0]]})
     assert r.status_code == 422
-    assert server["client"].post(f"{base}/v1/monitor/sessions/unknown/samples", json={"t": [0.0], "q": [[0, 0, 0]]}
-                      ).status_code == 404
+    assert (
+        server["client"]
+        .post(f"{base}/v1/monitor/sessions/unknown/samples", json={"t": [0.0], "q": [[0, 0, 0]]})
+        .status_code
+        == 404
+    )
     assert server["client"].get(f"{base}/v1/monitor/sessions/unknown").status_code == 404
-    r = server["client"].post(base + "/v1/monitor/sessions", json={"robot": "nobot", "task": "valve", "channel_names": ["a"]})
+    r = server["client"].post(
+        base + "/v1/monitor/sessions", json={"robot": "nobot", "task": "valve", "channel_names": ["a"]}
+    )
     assert r.status_code == 409 and r.json()["error"] == "empty_library"
-    r = server["client"].post(base + "/v1/monitor/sessions", json={"robot": "testbot", "task": "valve", "channel_names": ["a"]})
+    r = server["client"].post(
+        base + "/v1/monitor/sessions", json={"robot": "testbot", "task": "valve", "channel_names": ["a"]}
+    )
     assert r.status_code == 422 and "do not match" in r.json()["detail"]
     assert server["client"].get(base + "/v1/library/123456").status_code == 404
     server["client"].post(f"{base}/v1/monitor/sessions/{sid}/close")

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import sys
+
 import numpy as np
 import pytest
 
 from datasets.synthetic import SceneFileError, load_scene, make_scene, save_scene
 from geometry import pose_from_dict, read_pose_file
-
 
 
 def _assert_same_scene(a, b) -> None:

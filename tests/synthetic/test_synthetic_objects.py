@@ -83,7 +83,11 @@ def test_an_undeclared_rotation_does_not_map_the_shape_onto_itself(name):
     # The test above can fail: a rotation outside the group moves part of the surface away.
     mesh = object_mesh(name)
     group = symmetry_group(object_spec(name).symmetry)
-    R = Transform.from_rotvec([0.0, 0.0, np.pi / 2]) if name != "valve" else Transform.from_rotvec([0.0, 0.0, np.pi / 3])
+    R = (
+        Transform.from_rotvec([0.0, 0.0, np.pi / 2])
+        if name != "valve"
+        else Transform.from_rotvec([0.0, 0.0, np.pi / 3])
+    )
     assert not any(R.almost_equal(S, atol_rad=1e-6) for S in group)
     pts = _surface_samples(mesh, 5000, 1)
     d = cKDTree(_surface_samples(mesh, N_REF, 2)).query(R.apply(pts))[0]

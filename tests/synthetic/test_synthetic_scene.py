@@ -23,7 +23,9 @@ def _distance_to_mesh(mesh, points: np.ndarray) -> np.ndarray:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
 
 
@@ -46,7 +48,9 @@ def test_noisy_object_points_lie_on_the_posed_mesh_within_the_noise(name):
     d = _distance_to_mesh(object_mesh(name), scene.T_cam_obj.inverse().apply(scene.object_points))
     z = scene.distance_m
     model = KinectNoise()
-    sigma = float(model.sigma_z(z)) + z**2 / (model.disparity_focal_px * model.baseline_m * model.subpixel) / np.sqrt(12)
+    sigma = float(model.sigma_z(z)) + z**2 / (model.disparity_focal_px * model.baseline_m * model.subpixel) / np.sqrt(
+        12
+    )
     assert np.median(d) < 1.5 * sigma
     assert np.quantile(d, 0.95) < 4.0 * sigma + 0.004  # plus lateral jitter across slanted parts
 
@@ -93,7 +97,9 @@ def test_layout_obeys_distance_tilt_and_counts(name):
 
 
 def test_arguments_are_honoured():
-    s = make_scene("valve", 3, distance_m=(1.0, 1.0), max_tilt_deg=0.0, n_distractors=2, background="table", noise=False)
+    s = make_scene(
+        "valve", 3, distance_m=(1.0, 1.0), max_tilt_deg=0.0, n_distractors=2, background="table", noise=False
+    )
     assert s.distance_m == pytest.approx(1.0, abs=1e-9) and s.tilt_deg == pytest.approx(0.0, abs=1e-4)
     assert s.background == "table" and len(s.distractors) <= 2
     small = Intrinsics(fx=262.5, fy=262.5, cx=159.5, cy=119.5, width=320, height=240)

@@ -36,7 +36,7 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(
     ctx: typer.Context,
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML config file (defaults < YAML < env < flags)."),
+    config: Path | None = typer.Option(None, "--config", help="YAML config file (defaults < YAML < env < flags)."),
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
     ctx.obj = CliState(config_path=config)

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
-from ._common import console, err_console, progress, split_list, write_json
+from ._common import console, progress, split_list, write_json
 
-templates_app = typer.Typer(help="The template library (shapes to snap, with symmetry and grasp frames).",
-                            no_args_is_help=True)
+templates_app = typer.Typer(
+    help="The template library (shapes to snap, with symmetry and grasp frames).", no_args_is_help=True
+)
 eval_app = typer.Typer(help="Offline evaluation on recorded clouds.", no_args_is_help=True)
 
 
@@ -31,11 +31,20 @@ def templates_list(json_out: bool = typer.Option(False, "--json", help="Print JS
     for name in list_templates():
         try:
             t = get_template(name)
-            rows.append({"name": t.name, "kind": t.kind, "symmetry": [f"{s.order}x{list(s.axis)}" for s in t.symmetry],
-                         "grasps": len(t.grasp_names()), "extents_m": [round(float(x), 4) for x in t.extents_m],
-                         "description": t.description})
+            rows.append(
+                {
+                    "name": t.name,
+                    "kind": t.kind,
+                    "symmetry": [f"{s.order}x{list(s.axis)}" for s in t.symmetry],
+                    "grasps": len(t.grasp_names()),
+                    "extents_m": [round(float(x), 4) for x in t.extents_m],
+                    "description": t.description,
+                }
+            )
         except ValueError as e:
-            rows.append({"name": name, "kind": "?", "symmetry": [], "grasps": 0, "extents_m": [], "description": f"error: {e}"})
+            rows.append(
+                {"name": name, "kind": "?", "symmetry": [], "grasps": 0, "extents_m": [], "description": f"error: {e}"}
+            )
     if json_out:
         console.print_json(json.dumps(rows))
         return
@@ -43,8 +52,14 @@ def templates_list(json_out: bool = typer.Option(False, "--json", help="Print JS
     for c in ("name", "kind", "symmetry", "grasps", "extents (m)", "description"):
         tab.add_column(c)
     for r in rows:
-        tab.add_row(r["name"], r["kind"], ", ".join(r["symmetry"]) or "-", str(r["grasps"]),
-                    " x ".join(f"{x:.3f}" for x in r["extents_m"]), r["description"])
+        tab.add_row(
+            r["name"],
+            r["kind"],
+            ", ".join(r["symmetry"]) or "-",
+            str(r["grasps"]),
+            " x ".join(f"{x:.3f}" for x in r["extents_m"]),
+            r["description"],
+        )
     console.print(tab)
 
 
@@ -61,12 +76,12 @@ def align_cmd(
     cloud: Path = typer.Argument(..., help="The scene cloud (any supported format; bags with --topic)."),
     template: str = typer.Option(..., "--template", "-t", help="Template name or file (YAML, STL/OBJ/PLY, PCD)."),
     hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_cam_obj."),
-    method: Optional[str] = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the result JSON here."),
-    png: Optional[Path] = typer.Option(None, "--png", help="Draw the cloud, the hint and the snapped template."),
-    topic: Optional[str] = typer.Option(None, "--topic", help="Bag topic of the cloud."),
+    method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the result JSON here."),
+    png: Path | None = typer.Option(None, "--png", help="Draw the cloud, the hint and the snapped template."),
+    topic: str | None = typer.Option(None, "--topic", help="Bag topic of the cloud."),
     index: int = typer.Option(0, "--index", help="Message index in the bag topic."),
-    crop_margin_m: Optional[float] = typer.Option(None, "--crop-margin-m", help="Crop margin (m)."),
+    crop_margin_m: float | None = typer.Option(None, "--crop-margin-m", help="Crop margin (m)."),
     no_plane: bool = typer.Option(False, "--no-plane", help="Do not remove the dominant plane."),
     seed: int = typer.Option(0, "--seed", help="Seeds template sampling and RANSAC."),
 ) -> None:
@@ -77,24 +92,40 @@ def align_cmd(
     from datasets.registry import load_cloud
     from geometry import read_pose_file
 
-    cfg = ctx.obj.config(_align_overrides(method=method, crop_margin_m=crop_margin_m,
-                                          remove_plane=False if no_plane else None)).alignment
+    cfg = ctx.obj.config(
+        _align_overrides(method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None)
+    ).alignment
     # the cheap checks first: a bad hint or template fails before a large cloud is read
     T_hint = read_pose_file(hint).T
     t = get_template(template)
     kw = {"topic": topic, "index": index} if topic else {}
     c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
     intr = _intrinsics_for(c)
-    r = snap(c, t, T_hint, method=cfg.method, intrinsics=intr, params=cfg.snap_params(),
-             trust=load_trust_model(cfg.calibration), seed=seed)
+    r = snap(
+        c,
+        t,
+        T_hint,
+        method=cfg.method,
+        intrinsics=intr,
+        params=cfg.snap_params(),
+        trust=load_trust_model(cfg.calibration),
+        seed=seed,
+    )
     d = r.to_dict()
     if json_out:
         write_json(json_out, d)
     if png:
         from alignment.draw import draw_alignment
 
-        draw_alignment(png, c.points, t, T_hint, r.T_cam_obj, intrinsics=intr,
-                       title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}")
+        draw_alignment(
+            png,
+            c.points,
+            t,
+            T_hint,
+            r.T_cam_obj,
+            intrinsics=intr,
+            title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}",
+        )
     console.print_json(json.dumps(d))
 
 
@@ -113,10 +144,10 @@ def eval_align(
     ctx: typer.Context,
     manifest: Path = typer.Option(..., "--manifest", help="JSON Lines: cloud, [topic, index], template, hint, [gt]."),
     out: Path = typer.Option(..., "--out", help="Output folder (results.jsonl, summary.json)."),
-    executor: Optional[str] = typer.Option(None, "--executor", help="local | dask."),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask scheduler address (else a LocalCluster)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (local or LocalCluster)."),
-    method: Optional[str] = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
+    executor: str | None = typer.Option(None, "--executor", help="local | dask."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help="dask scheduler address (else a LocalCluster)."),
+    workers: int | None = typer.Option(None, "--workers", help="Worker processes (local or LocalCluster)."),
+    method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
 ) -> None:
     """Snap every manifest item (an item's failure never stops the run); write results and a summary."""
     import dataclasses
@@ -128,8 +159,16 @@ def eval_align(
     params = dataclasses.asdict(cfg.snap_params())
     with progress("eval align") as bar:
         task = bar.add_task("eval align", total=n)
-        summary = evaluate_manifest(manifest, out, executor=cfg.executor, workers=cfg.workers, scheduler=scheduler,
-                                    method=cfg.method, params=params, on_result=lambda r: bar.advance(task))
+        summary = evaluate_manifest(
+            manifest,
+            out,
+            executor=cfg.executor,
+            workers=cfg.workers,
+            scheduler=scheduler,
+            method=cfg.method,
+            params=params,
+            on_result=lambda r: bar.advance(task),
+        )
     write_json(out / "config.json", cfg.model_dump(mode="json"))
     console.print_json(json.dumps(summary))
 
@@ -138,16 +177,25 @@ def bench_align(
     ctx: typer.Context,
     samples: int = typer.Option(300, "--samples", help="Number of scenes (each snapped by every method)."),
     seed: int = typer.Option(0, "--seed"),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Comma-separated (default: all)."),
-    objects: Optional[str] = typer.Option(None, "--objects", help="Comma-separated synthetic objects (default: all)."),
+    methods: str | None = typer.Option(None, "--methods", help="Comma-separated (default: all)."),
+    objects: str | None = typer.Option(None, "--objects", help="Comma-separated synthetic objects (default: all)."),
     out: Path = typer.Option(Path("out/bench/align"), "--out"),
-    real: Optional[str] = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
-    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="Folder holding pcl_milk_scene (default "
-                                            "../shared/data or UGM_SHARED_DATA)."),
-    records: Optional[Path] = typer.Option(None, "--records", help="Summarise an earlier run's align_samples.jsonl "
-                                           "(trust re-scored with the current calibration) instead of running."),
-    ceiling: bool = typer.Option(False, "--ceiling", help="Also snap each scene with default started at the true "
-                                 "pose: the success a perfect search would reach (JSON key 'ceiling')."),
+    real: str | None = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
+    data_dir: Path | None = typer.Option(
+        None, "--data-dir", help="Folder holding pcl_milk_scene (default ../shared/data or UGM_SHARED_DATA)."
+    ),
+    records: Path | None = typer.Option(
+        None,
+        "--records",
+        help="Summarise an earlier run's align_samples.jsonl "
+        "(trust re-scored with the current calibration) instead of running.",
+    ),
+    ceiling: bool = typer.Option(
+        False,
+        "--ceiling",
+        help="Also snap each scene with default started at the true "
+        "pose: the success a perfect search would reach (JSON key 'ceiling').",
+    ),
 ) -> None:
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
     import os
@@ -186,14 +234,26 @@ def bench_align(
         trust = load_trust_model(cfg.calibration)
         with progress(f"bench align ({source})") as bar:
             task = bar.add_task("samples", total=samples)
-            recs = run_benchmark(samples=samples, seed=seed, methods=ms, objects=obj, source=source,
-                                 milk_dir=milk_dir, params=cfg.snap_params(), trust=trust,
-                                 on_sample=lambda i: bar.advance(task), ceiling=ceiling)
+            recs = run_benchmark(
+                samples=samples,
+                seed=seed,
+                methods=ms,
+                objects=obj,
+                source=source,
+                milk_dir=milk_dir,
+                params=cfg.snap_params(),
+                trust=trust,
+                on_sample=lambda i: bar.advance(task),
+                ceiling=ceiling,
+            )
     doc = summarise(recs, source=source, seed=seed, samples=samples)
     ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
-    doc["command"] = f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}" + (
-        f" --objects {','.join(obj)}" if obj else "") + (f" --real {source}" if source != "synthetic" else "") + (
-        " --ceiling" if "ceiling" in doc else "")
+    doc["command"] = (
+        f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}"
+        + (f" --objects {','.join(obj)}" if obj else "")
+        + (f" --real {source}" if source != "synthetic" else "")
+        + (" --ceiling" if "ceiling" in doc else "")
+    )
     if records is not None:
         doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
     out.mkdir(parents=True, exist_ok=True)
@@ -216,29 +276,55 @@ def _print_table(doc: dict) -> None:
         tab.add_column(c, justify="right" if c not in ("method", "bin") else "left")
     for m, d in doc["methods"].items():
         for b, v in d["bins"].items():
-            tab.add_row(m, f"{b} [{v['lo']}, {v['hi']})", str(v["n"]), f(v["success_rate"]), f(v["median_et_cm"]),
-                        f(v["median_eq_deg"]))
+            tab.add_row(
+                m,
+                f"{b} [{v['lo']}, {v['hi']})",
+                str(v["n"]),
+                f(v["success_rate"]),
+                f(v["median_et_cm"]),
+                f(v["median_eq_deg"]),
+            )
         tr = d["trust"]
-        tab.add_row(m, "time / trust", "", f"med {f(d['time_s']['median'])} s",
-                    f"p95 {f(d['time_s']['p95'])} s", f"P {f(tr['precision'])} R {f(tr['recall'])}", end_section=True)
+        tab.add_row(
+            m,
+            "time / trust",
+            "",
+            f"med {f(d['time_s']['median'])} s",
+            f"p95 {f(d['time_s']['p95'])} s",
+            f"P {f(tr['precision'])} R {f(tr['recall'])}",
+            end_section=True,
+        )
     for m, d in doc.get("ceiling", {}).items():
         for b, v in d["bins"].items():
-            tab.add_row(f"{m} (ceiling)", f"{b} [{v['lo']}, {v['hi']})", str(v["n"]), f(v["success_rate"]),
-                        f(v["median_et_cm"]), f(v["median_eq_deg"]))
+            tab.add_row(
+                f"{m} (ceiling)",
+                f"{b} [{v['lo']}, {v['hi']})",
+                str(v["n"]),
+                f(v["success_rate"]),
+                f(v["median_et_cm"]),
+                f(v["median_eq_deg"]),
+            )
     console.print(tab)
 
 
 def bench_align_calibrate(
     samples: int = typer.Option(200, "--samples"),
     seed: int = typer.Option(1000, "--seed", help="Use a seed the benchmark does not (the benchmark uses 0)."),
-    methods: Optional[str] = typer.Option(None, "--methods", help="Methods whose snaps train the model (all)."),
+    methods: str | None = typer.Option(None, "--methods", help="Methods whose snaps train the model (all)."),
     out: Path = typer.Option(..., "--out", help="Calibration JSON to write (alignment/calibration.json ships)."),
-    precision: float = typer.Option(0.995, "--precision", help="Precision target for choosing the threshold "
-                                    "(the shipped model's)."),
-    records: Optional[List[Path]] = typer.Option(None, "--records", help="Reuse align_samples.jsonl files instead "
-                                                 "of running (repeat the option to pool several runs)."),
-    model_kind: str = typer.Option("boosted", "--model", help="boosted (gradient-boosted trees, shipped) or "
-                                   "logistic (quadratic logistic regression)."),
+    precision: float = typer.Option(
+        0.995, "--precision", help="Precision target for choosing the threshold (the shipped model's)."
+    ),
+    records: list[Path] | None = typer.Option(
+        None,
+        "--records",
+        help="Reuse align_samples.jsonl files instead of running (repeat the option to pool several runs).",
+    ),
+    model_kind: str = typer.Option(
+        "boosted",
+        "--model",
+        help="boosted (gradient-boosted trees, shipped) or logistic (quadratic logistic regression).",
+    ),
 ) -> None:
     """Fit the trust model (boosted trees, or a logistic regression, on the verification features) on a seeded
     synthetic set.
@@ -260,8 +346,13 @@ def bench_align_calibrate(
         with progress("calibration set") as bar:
             task = bar.add_task("samples", total=samples)
             # the features do not depend on the trust model: the calibration never needs a fitted one
-            recs = run_benchmark(samples=samples, seed=seed, methods=ms, trust=TrustModel.heuristic(),
-                                 on_sample=lambda i: bar.advance(task))
+            recs = run_benchmark(
+                samples=samples,
+                seed=seed,
+                methods=ms,
+                trust=TrustModel.heuristic(),
+                on_sample=lambda i: bar.advance(task),
+            )
         write_records(recs, out.with_suffix(".samples.jsonl"))
     model, report = fit_trust_model(recs, precision_target=precision, seed=seed, kind=model_kind)
     if records:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -21,22 +20,31 @@ def register(data_app: typer.Typer) -> None:
     @data_app.command("info")
     def info(
         ctx: typer.Context,
-        file: Path = typer.Argument(..., help="A cloud (.pcd .ply .xyz .pts .npy .npz), a BOP depth PNG, a bag, "
-                                    "or one of our trajectory files (.npz / .csv)."),
-        as_json: bool = typer.Option(False, "--json", help="Print JSON (keys format, points, finite_points, fields, "
-                                     "bounds_min, bounds_max, and topics for bags)."),
-        format: Optional[str] = typer.Option(None, "--format", help="Adapter name instead of the suffix "
-                                             "(see the list in the error for an unknown one)."),
-        topic: Optional[str] = typer.Option(None, "--topic", help="Bags: the PointCloud2 topic to describe."),
+        file: Path = typer.Argument(
+            ...,
+            help="A cloud (.pcd .ply .xyz .pts .npy .npz), a BOP depth PNG, a bag, "
+            "or one of our trajectory files (.npz / .csv).",
+        ),
+        as_json: bool = typer.Option(
+            False,
+            "--json",
+            help="Print JSON (keys format, points, finite_points, fields, "
+            "bounds_min, bounds_max, and topics for bags).",
+        ),
+        format: str | None = typer.Option(
+            None, "--format", help="Adapter name instead of the suffix (see the list in the error for an unknown one)."
+        ),
+        topic: str | None = typer.Option(None, "--topic", help="Bags: the PointCloud2 topic to describe."),
         index: int = typer.Option(0, "--index", help="Bags: which message of the topic."),
-        max_points: Optional[int] = typer.Option(None, "--max-points", help="Refuse clouds declaring more points."),
+        max_points: int | None = typer.Option(None, "--max-points", help="Refuse clouds declaring more points."),
     ) -> None:
         """Describe a recorded cloud, bag or trajectory file."""
         from datasets.info import cloud_info
 
         cfg = ctx.obj.config({"datasets": {"max_points": max_points}}).datasets
-        d = cloud_info(file, format=format, topic=topic, index=index, max_points=cfg.max_points,
-                       max_file_mb=cfg.max_file_mb)
+        d = cloud_info(
+            file, format=format, topic=topic, index=index, max_points=cfg.max_points, max_file_mb=cfg.max_file_mb
+        )
         if as_json:
             typer.echo(json.dumps(d, indent=2))
             return
@@ -115,20 +123,35 @@ def _register_bench(bench_app: typer.Typer) -> None:
 
         with progress("bench readers") as bar:
             task = bar.add_task("formats", total=2 * len(FORMATS) + 5)
-            res = run_reader_benchmark(n_points=points, seed=seed, repeats=repeats, fuzz_cases=fuzz,
-                                       on_step=lambda _m: bar.advance(task))
+            res = run_reader_benchmark(
+                n_points=points, seed=seed, repeats=repeats, fuzz_cases=fuzz, on_step=lambda _m: bar.advance(task)
+            )
         res["command"] = f"ugm bench readers --points {points} --seed {seed} --repeats {repeats} --fuzz {fuzz}"
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "readers.json", res)
         plot_reader_benchmark(res, out / "readers.png")
         t = Table(title=f"ugm bench readers ({points} points, seed {seed}, best of {repeats})")
-        for col in ("format", "write (ms)", "read (ms)", "read Mpt/s", "MB", "max error (m)", "fuzz read/typed/untyped"):
+        for col in (
+            "format",
+            "write (ms)",
+            "read (ms)",
+            "read Mpt/s",
+            "MB",
+            "max error (m)",
+            "fuzz read/typed/untyped",
+        ):
             t.add_column(col, justify="left" if col == "format" else "right")
         for r in res["formats"]:
             f = res["fuzz"][r["format"]]
-            t.add_row(r["format"], f"{r['write_s'] * 1000:.0f}", f"{r['read_s'] * 1000:.0f}",
-                      f"{r['read_mpts_per_s']:.2f}", f"{r['size_mb']:.2f}", f"{r['max_coord_error_m']:.1e}",
-                      f"{f['read']}/{f['typed_error']}/{f['untyped']}")
+            t.add_row(
+                r["format"],
+                f"{r['write_s'] * 1000:.0f}",
+                f"{r['read_s'] * 1000:.0f}",
+                f"{r['read_mpts_per_s']:.2f}",
+                f"{r['size_mb']:.2f}",
+                f"{r['max_coord_error_m']:.1e}",
+                f"{f['read']}/{f['typed_error']}/{f['untyped']}",
+            )
         for name in ("bag ros1", "bag ros2_mcap", "bag ros2_sqlite3", "trajectory npz", "trajectory csv"):
             f = res["fuzz"][name]
             t.add_row(name, "", "", "", "", "", f"{f['read']}/{f['typed_error']}/{f['untyped']}")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,15 +19,21 @@ def register(data_app: typer.Typer) -> None:
     @data_app.command("synth")
     def synth(
         ctx: typer.Context,
-        object: str = typer.Option(..., "--object", help="valve | ladder_rung | cinder_block | door_handle | hand_tool | box"),
+        object: str = typer.Option(
+            ..., "--object", help="valve | ladder_rung | cinder_block | door_handle | hand_tool | box"
+        ),
         seed: int = typer.Option(0, "--seed", min=0, help="Random seed; the same seed gives the same scene."),
         out: Path = typer.Option(..., "--out", help="Output folder (scene.pcd, scene.json, scene.png)."),
-        background: Optional[str] = typer.Option(None, "--background", help="wall | table | random (config default)."),
-        distractors: Optional[int] = typer.Option(None, "--distractors", min=0, max=10, help="Distractor count (default 0-3 at random)."),
-        distance_min_m: Optional[float] = typer.Option(None, "--distance-min-m", help="Nearest object distance (m)."),
-        distance_max_m: Optional[float] = typer.Option(None, "--distance-max-m", help="Farthest object distance (m)."),
-        max_tilt_deg: Optional[float] = typer.Option(None, "--max-tilt-deg", help="Max viewing angle off the object's +z (deg)."),
-        noise: Optional[bool] = typer.Option(None, "--noise/--no-noise", help="Kinect-like depth noise (default on)."),
+        background: str | None = typer.Option(None, "--background", help="wall | table | random (config default)."),
+        distractors: int | None = typer.Option(
+            None, "--distractors", min=0, max=10, help="Distractor count (default 0-3 at random)."
+        ),
+        distance_min_m: float | None = typer.Option(None, "--distance-min-m", help="Nearest object distance (m)."),
+        distance_max_m: float | None = typer.Option(None, "--distance-max-m", help="Farthest object distance (m)."),
+        max_tilt_deg: float | None = typer.Option(
+            None, "--max-tilt-deg", help="Max viewing angle off the object's +z (deg)."
+        ),
+        noise: bool | None = typer.Option(None, "--noise/--no-noise", help="Kinect-like depth noise (default on)."),
         picture: bool = typer.Option(True, "--picture/--no-picture", help="Write scene.png."),
         as_json: bool = typer.Option(False, "--json", help="Print the scene summary as JSON."),
     ) -> None:
@@ -51,7 +56,9 @@ def register(data_app: typer.Typer) -> None:
             "noise": noise,
         }
         try:
-            sc = SyntheticConfig.model_validate({**base.model_dump(), **{k: v for k, v in flags.items() if v is not None}})
+            sc = SyntheticConfig.model_validate(
+                {**base.model_dump(), **{k: v for k, v in flags.items() if v is not None}}
+            )
         except Exception as e:  # pydantic ValidationError: one clear line
             raise ValueError(f"ugm data synth: invalid option ({_first_error(e)})") from None
 
@@ -76,7 +83,9 @@ def register(data_app: typer.Typer) -> None:
             f"[bold]{object}[/] seed {seed}: {summary['points']} points ({summary['object_points']} on the object), "
             f"{scene.background}, distractors: {', '.join(scene.distractors) or 'none'}"
         )
-        console.print(f"T_cam_obj t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, distance {scene.distance_m:.2f} m, tilt {scene.tilt_deg:.1f} deg")
+        console.print(
+            f"T_cam_obj t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, distance {scene.distance_m:.2f} m, tilt {scene.tilt_deg:.1f} deg"
+        )
         for name in ("scene.pcd", "scene.json") + (("scene.png",) if picture else ()):
             console.print(f"  wrote {out / name}")
 
@@ -87,8 +96,10 @@ def _register_bench(bench_app: typer.Typer) -> None:
         n: int = typer.Option(60, "--n", min=1, help="Number of scenes (objects in turn)."),
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of the run (scene i: SeedSequence([seed, i]))."),
         out: Path = typer.Option(Path("out/bench/synth"), "--out", help="Folder for synth.json and synth.png."),
-        real: Optional[Path] = typer.Option(
-            None, "--real", help="Folder of the recorded mOSD tabletop scenes (default: ../shared/data/pcl_mosd_tabletop if present)."
+        real: Path | None = typer.Option(
+            None,
+            "--real",
+            help="Folder of the recorded mOSD tabletop scenes (default: ../shared/data/pcl_mosd_tabletop if present).",
         ),
         n_table: int = typer.Option(6, "--n-table", min=1, help="Synthetic table scenes for the noise comparison."),
     ) -> None:
@@ -107,7 +118,9 @@ def _register_bench(bench_app: typer.Typer) -> None:
         with progress("bench synth") as bar:
             task = bar.add_task("scenes", total=n + n_table + (1 if real else 0))
             res = run_synth_benchmark(n, seed, real_dir=real, n_table=n_table, on_step=lambda _m: bar.advance(task))
-        res["command"] = f"ugm bench synth --n {n} --seed {seed} --n-table {n_table}" + (f" --real {real}" if real else "")
+        res["command"] = f"ugm bench synth --n {n} --seed {seed} --n-table {n_table}" + (
+            f" --real {real}" if real else ""
+        )
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "synth.json", res)
         plot_synth_benchmark(res, out / "synth.png")
@@ -117,8 +130,14 @@ def _register_bench(bench_app: typer.Typer) -> None:
         for col in ("object", "scenes", "time median (ms)", "object points", "GT median (mm)", "GT p95 (mm)"):
             t.add_column(col, justify="right" if col != "object" else "left")
         for name, r in res["per_object"].items():
-            t.add_row(name, str(r["scenes"]), f"{r['time_s_median'] * 1000:.0f}", f"{r['object_points_median']:.0f}",
-                      f"{r['gt_median_mm']:.2f}", f"{r['gt_p95_mm']:.2f}")
+            t.add_row(
+                name,
+                str(r["scenes"]),
+                f"{r['time_s_median'] * 1000:.0f}",
+                f"{r['object_points_median']:.0f}",
+                f"{r['gt_median_mm']:.2f}",
+                f"{r['gt_p95_mm']:.2f}",
+            )
         t.add_row("all", str(n), f"{g['time_s_median'] * 1000:.0f} (p95 {g['time_s_p95'] * 1000:.0f})", "", "", "")
         t.caption = f"wall time; CPU time per scene (all threads), median {g['cpu_s_median'] * 1000:.0f} ms"
         console.print(t)
@@ -130,7 +149,11 @@ def _register_bench(bench_app: typer.Typer) -> None:
         bins = nr["depth_bins_m"]
         real_v = nr["real_table_spread_mm"] or [None] * (len(bins) - 1)
         for k, (sv, rv) in enumerate(zip(nr["synthetic_table_spread_mm"], real_v)):
-            t2.add_row(f"{bins[k]:.1f}-{bins[k + 1]:.1f}", "-" if sv is None else f"{sv:.2f}", "-" if rv is None else f"{rv:.2f}")
+            t2.add_row(
+                f"{bins[k]:.1f}-{bins[k + 1]:.1f}",
+                "-" if sv is None else f"{sv:.2f}",
+                "-" if rv is None else f"{rv:.2f}",
+            )
         console.print(t2)
         console.print(f"wrote {out / 'synth.json'} and {out / 'synth.png'}")
 

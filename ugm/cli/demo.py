@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -19,13 +18,16 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         out: Path = typer.Option(Path("out/demo"), "--out", help="Output folder (report.html, demo_report.json)."),
         seed: int = typer.Option(0, "--seed", help="The one seed of the run."),
         max_retries: int = typer.Option(2, "--max-retries", min=0, help="Retries before handing back to the operator."),
-        case: Optional[str] = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
-        library_dir: Optional[Path] = typer.Option(
-            None, "--library-dir", help="Where the demo's trajectory libraries live (default OUT/library; built on "
-            "first use, reused after)."
+        case: str | None = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
+        library_dir: Path | None = typer.Option(
+            None,
+            "--library-dir",
+            help="Where the demo's trajectory libraries live (default OUT/library; built on first use, reused after).",
         ),
         library_n: int = typer.Option(
-            30, "--library-n", min=4,
+            30,
+            "--library-n",
+            min=4,
             help="Physics executions per demo library (below ~20 the online threshold is poorly calibrated).",
         ),
     ) -> None:
@@ -34,9 +36,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         from ugm.pipeline import run_demo
 
-        from ._common import split_list
-
-        from ._common import progress
+        from ._common import progress, split_list
 
         ctx.obj.config()  # a broken config file is an error here too
         cases = tuple(split_list(case) or ("nominal", "recovery"))
@@ -52,7 +52,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                     state["task"] = None
 
             report = run_demo(
-                out, seed=seed, max_retries=max_retries, cases=cases, library_dir=library_dir,  # type: ignore[arg-type]
+                out,
+                seed=seed,
+                max_retries=max_retries,
+                cases=cases,
+                library_dir=library_dir,  # type: ignore[arg-type]
                 library_n=library_n,
                 on_event=lambda msg: bar.console.print(msg, markup=False, highlight=False),
                 on_library_progress=lib_progress,

@@ -4,14 +4,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
 from ._common import console, progress, write_json
 
-library_app = typer.Typer(help="The trajectory library (one SQLite file of labelled executions).",
-                          no_args_is_help=True)
+library_app = typer.Typer(help="The trajectory library (one SQLite file of labelled executions).", no_args_is_help=True)
 
 
 def _cfg(ctx: typer.Context, **flags):
@@ -23,10 +21,10 @@ def library_grow(
     ctx: typer.Context,
     n: int = typer.Option(..., "--n", help="Total executions wanted for this robot and task (adds only the missing)."),
     seed: int = typer.Option(0, "--seed", help="Execution i uses the seed SeedSequence([seed, i])."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Library file (config monitoring.db_path)."),
-    robot: Optional[str] = typer.Option(None, "--robot", help="Robot (config monitoring.robot; panda)."),
-    task: Optional[str] = typer.Option(None, "--task", help="Task (config monitoring.task; valve)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Parallel simulation processes."),
+    db: Path | None = typer.Option(None, "--db", help="Library file (config monitoring.db_path)."),
+    robot: str | None = typer.Option(None, "--robot", help="Robot (config monitoring.robot; panda)."),
+    task: str | None = typer.Option(None, "--task", help="Task (config monitoring.task; valve)."),
+    workers: int | None = typer.Option(None, "--workers", help="Parallel simulation processes."),
 ) -> None:
     """Simulate valve turns in MuJoCo, label them from the physics and store them."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db), robot=robot, task=task, workers=workers).monitoring
@@ -41,21 +39,31 @@ def library_grow(
             def tick(done: int, total: int) -> None:
                 p.update(task_id, completed=done, total=total)
 
-            res = grow_library(lib, robot=cfg.robot, task=cfg.task, n=n, seed=seed, workers=cfg.workers,
-                               scenario=scenario, on_progress=tick)
+            res = grow_library(
+                lib,
+                robot=cfg.robot,
+                task=cfg.task,
+                n=n,
+                seed=seed,
+                workers=cfg.workers,
+                scenario=scenario,
+                on_progress=tick,
+            )
         summ = lib.list(cfg.robot, cfg.task)
     n_ok = sum(1 for s in summ if s.label == "success")
-    console.print(f"{cfg.db_path}: {cfg.robot}/{cfg.task} had {res.existing}, added {len(res.added)}, "
-                  f"now {len(summ)} ({n_ok} success, {len(summ) - n_ok} failure)")
+    console.print(
+        f"{cfg.db_path}: {cfg.robot}/{cfg.task} had {res.existing}, added {len(res.added)}, "
+        f"now {len(summ)} ({n_ok} success, {len(summ) - n_ok} failure)"
+    )
 
 
 @library_app.command("list")
 def library_list(
     ctx: typer.Context,
-    db: Optional[Path] = typer.Option(None, "--db", help="Library file."),
-    robot: Optional[str] = typer.Option(None, "--robot"),
-    task: Optional[str] = typer.Option(None, "--task"),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the summaries as JSON."),
+    db: Path | None = typer.Option(None, "--db", help="Library file."),
+    robot: str | None = typer.Option(None, "--robot"),
+    task: str | None = typer.Option(None, "--task"),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the summaries as JSON."),
 ) -> None:
     """One line per stored execution."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db)).monitoring
@@ -66,16 +74,38 @@ def library_list(
     with Library(cfg.db_path, create=False) as lib:
         rows = lib.list(robot, task)
     table = Table(title=f"{cfg.db_path}: {len(rows)} executions")
-    for col in ("id", "robot", "task", "label", "samples", "channels", "duration s", "slip s", "mis deg", "mis cm",
-                "seed"):
+    for col in (
+        "id",
+        "robot",
+        "task",
+        "label",
+        "samples",
+        "channels",
+        "duration s",
+        "slip s",
+        "mis deg",
+        "mis cm",
+        "seed",
+    ):
         table.add_column(col, justify="right" if col not in ("robot", "task", "label") else "left")
 
     def f(v, fmt="{:.2f}"):
         return "" if v is None else fmt.format(v)
 
     for r in rows:
-        table.add_row(str(r.id), r.robot, r.task, r.label, str(r.n_samples), str(r.n_channels), f(r.duration_s),
-                      f(r.slip_time_s), f(r.misalignment_deg), f(r.misalignment_cm), f(r.seed, "{}"))
+        table.add_row(
+            str(r.id),
+            r.robot,
+            r.task,
+            r.label,
+            str(r.n_samples),
+            str(r.n_channels),
+            f(r.duration_s),
+            f(r.slip_time_s),
+            f(r.misalignment_deg),
+            f(r.misalignment_cm),
+            f(r.seed, "{}"),
+        )
     console.print(table)
     if json_out:
         write_json(json_out, [r.to_dict() for r in rows])
@@ -85,8 +115,8 @@ def library_list(
 def library_show(
     ctx: typer.Context,
     id: int = typer.Argument(..., help="Execution id (see `ugm library list`)."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Library file."),
-    png: Optional[Path] = typer.Option(None, "--png", help="Plot the channels over time into this PNG."),
+    db: Path | None = typer.Option(None, "--db", help="Library file."),
+    png: Path | None = typer.Option(None, "--png", help="Plot the channels over time into this PNG."),
 ) -> None:
     """Details of one execution (and optionally a plot)."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db)).monitoring
@@ -117,6 +147,7 @@ def library_show(
         ax.legend(fontsize=6, ncol=2)
         fig.tight_layout()
         from datasets.figures import save_figure
+
         save_figure(fig, png, dpi=110)
         console.print(f"wrote {png}")
 
@@ -125,9 +156,9 @@ def library_show(
 def library_export(
     ctx: typer.Context,
     out: Path = typer.Option(..., "--out", help="Folder for one NPZ per execution."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Library file."),
-    robot: Optional[str] = typer.Option(None, "--robot"),
-    task: Optional[str] = typer.Option(None, "--task"),
+    db: Path | None = typer.Option(None, "--db", help="Library file."),
+    robot: str | None = typer.Option(None, "--robot"),
+    task: str | None = typer.Option(None, "--task"),
 ) -> None:
     """Write every execution as an NPZ trajectory (the foundation format)."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db)).monitoring
@@ -141,10 +172,10 @@ def library_export(
 @library_app.command("import")
 def library_import(
     ctx: typer.Context,
-    files: List[Path] = typer.Argument(..., help="NPZ trajectories (with a label)."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Library file."),
-    robot: Optional[str] = typer.Option(None, "--robot", help="Robot when the files' meta has none."),
-    task: Optional[str] = typer.Option(None, "--task", help="Task when the files' meta has none."),
+    files: list[Path] = typer.Argument(..., help="NPZ trajectories (with a label)."),
+    db: Path | None = typer.Option(None, "--db", help="Library file."),
+    robot: str | None = typer.Option(None, "--robot", help="Robot when the files' meta has none."),
+    task: str | None = typer.Option(None, "--task", help="Task when the files' meta has none."),
 ) -> None:
     """Add NPZ trajectories to the library (one transaction each)."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db)).monitoring
@@ -158,14 +189,15 @@ def library_import(
 def bench_monitor(
     ctx: typer.Context,
     out: Path = typer.Option(..., "--out", help="Folder for monitor_bench.json and the PNGs."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Simulated library to evaluate."),
-    real: Optional[str] = typer.Option(None, "--real", help="Real data set instead of a library: 'baxter'."),
-    skill: Optional[int] = typer.Option(None, "--skill", help="Baxter skill tag (4, 5, 7, ...)."),
-    data: Path = typer.Option(Path("../shared/data/baxter_kitting_introspection"), "--data",
-                              help="The Baxter kitting folder."),
-    robot: Optional[str] = typer.Option(None, "--robot"),
-    task: Optional[str] = typer.Option(None, "--task"),
-    limit: Optional[int] = typer.Option(None, "--limit", help="Use only the first N executions (smoke runs)."),
+    db: Path | None = typer.Option(None, "--db", help="Simulated library to evaluate."),
+    real: str | None = typer.Option(None, "--real", help="Real data set instead of a library: 'baxter'."),
+    skill: int | None = typer.Option(None, "--skill", help="Baxter skill tag (4, 5, 7, ...)."),
+    data: Path = typer.Option(
+        Path("../shared/data/baxter_kitting_introspection"), "--data", help="The Baxter kitting folder."
+    ),
+    robot: str | None = typer.Option(None, "--robot"),
+    task: str | None = typer.Option(None, "--task"),
+    limit: int | None = typer.Option(None, "--limit", help="Use only the first N executions (smoke runs)."),
     seed: int = typer.Option(0, "--seed", help="Recorded in the JSON (the evaluation itself is deterministic)."),
 ) -> None:
     """Leave-one-out accuracy, speed, brute-force check, baseline and online flag of the DTW monitor."""
@@ -197,8 +229,16 @@ def bench_monitor(
                 tasks[stage] = p.add_task(stage, total=total)
             p.update(tasks[stage], completed=done)
 
-        res = run_monitor_bench(d, source=source, settings=settings, out_dir=out, seed=seed, skill=skill,
-                                detect_within_s=within, on_progress=tick)
+        res = run_monitor_bench(
+            d,
+            source=source,
+            settings=settings,
+            out_dir=out,
+            seed=seed,
+            skill=skill,
+            detect_within_s=within,
+            on_progress=tick,
+        )
     from ugm.config import dump_config
 
     # The resolved configuration beside the metrics (the JSON's "settings" holds the monitor settings used).

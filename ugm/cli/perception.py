@@ -4,19 +4,19 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
 from ._common import console, progress, write_json
 
-calibrate_app = typer.Typer(help="Calibrate the camera (ChArUco) and the camera-robot transform (hand-eye).",
-                            no_args_is_help=True)
+calibrate_app = typer.Typer(
+    help="Calibrate the camera (ChArUco) and the camera-robot transform (hand-eye).", no_args_is_help=True
+)
 
 _IMG_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
 
-def _expand_images(paths: List[Path]) -> list[Path]:
+def _expand_images(paths: list[Path]) -> list[Path]:
     """Files as given; a folder contributes its images in name order."""
     out: list[Path] = []
     for p in paths:
@@ -29,11 +29,15 @@ def _expand_images(paths: List[Path]) -> list[Path]:
 
 @calibrate_app.command("camera")
 def calibrate_camera(
-    images: List[Path] = typer.Argument(..., help="ChArUco images (files or folders)."),
-    charuco: bool = typer.Option(True, "--charuco/--no-charuco",
-                                 help="The images show a ChArUco board (the only method)."),
-    board: Path = typer.Option(..., "--board", help="Board YAML: {type: charuco, squares_x, squares_y, "
-                               "square_length_m, marker_length_m, dictionary}."),
+    images: list[Path] = typer.Argument(..., help="ChArUco images (files or folders)."),
+    charuco: bool = typer.Option(
+        True, "--charuco/--no-charuco", help="The images show a ChArUco board (the only method)."
+    ),
+    board: Path = typer.Option(
+        ...,
+        "--board",
+        help="Board YAML: {type: charuco, squares_x, squares_y, square_length_m, marker_length_m, dictionary}.",
+    ),
     out: Path = typer.Option(..., "--out", help="Camera file to write (OpenCV FileStorage YAML)."),
     min_corners: int = typer.Option(6, "--min-corners", help="Skip views with fewer ChArUco corners."),
 ) -> None:
@@ -67,16 +71,19 @@ def calibrate_camera(
         tab.add_row(n, f"skipped: {why}")
     console.print(tab)
     K = res.camera.K
-    console.print(f"fx={K[0, 0]:.3f} fy={K[1, 1]:.3f} cx={K[0, 2]:.3f} cy={K[1, 2]:.3f} "
-                  f"dist={[round(float(x), 6) for x in res.camera.dist]}")
+    console.print(
+        f"fx={K[0, 0]:.3f} fy={K[1, 1]:.3f} cx={K[0, 2]:.3f} cy={K[1, 2]:.3f} "
+        f"dist={[round(float(x), 6) for x in res.camera.dist]}"
+    )
     console.print(f"RMS reprojection error: {res.rms_px:.4f} px -> {out}")
 
 
 @calibrate_app.command("handeye")
 def calibrate_handeye_cmd(
-    images: List[Path] = typer.Argument(..., help="Board images, one per robot pose, in the same order."),
-    poses: Path = typer.Option(..., "--poses",
-                               help="Robot poses T_base_tool: JSON list of pose objects or JSON Lines."),
+    images: list[Path] = typer.Argument(..., help="Board images, one per robot pose, in the same order."),
+    poses: Path = typer.Option(
+        ..., "--poses", help="Robot poses T_base_tool: JSON list of pose objects or JSON Lines."
+    ),
     image_flag: bool = typer.Option(True, "--images/--no-images", help="The positional arguments are the images."),
     camera: Path = typer.Option(..., "--camera", help="Camera file (OpenCV FileStorage YAML)."),
     board: Path = typer.Option(..., "--board", help="Board YAML (charuco)."),
@@ -115,17 +122,17 @@ def calibrate_handeye_cmd(
 
 def track_cmd(
     ctx: typer.Context,
-    images: Optional[Path] = typer.Option(None, "--images", help="Folder of images (name order, timed by --fps)."),
-    video: Optional[Path] = typer.Option(None, "--video", help="Video file."),
+    images: Path | None = typer.Option(None, "--images", help="Folder of images (name order, timed by --fps)."),
+    video: Path | None = typer.Option(None, "--video", help="Video file."),
     camera: Path = typer.Option(..., "--camera", help="Camera file (OpenCV FileStorage YAML)."),
     obj: Path = typer.Option(..., "--object", help="Object YAML (markers with T_obj_marker, or a board)."),
     out: Path = typer.Option(..., "--out", help="Output folder: poses.csv, poses.jsonl, config.yaml."),
-    fps: Optional[float] = typer.Option(None, "--fps", help="Frame rate of an image folder (default 30)."),
-    dictionary: Optional[str] = typer.Option(None, "--dictionary", help="Dictionary when the object file names none."),
-    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement",
-                                                    help="none | subpix | contour | apriltag."),
-    latency_s: Optional[float] = typer.Option(None, "--latency-s",
-                                              help="Predict each pose this far past its image (s)."),
+    fps: float | None = typer.Option(None, "--fps", help="Frame rate of an image folder (default 30)."),
+    dictionary: str | None = typer.Option(None, "--dictionary", help="Dictionary when the object file names none."),
+    corner_refinement: str | None = typer.Option(
+        None, "--corner-refinement", help="none | subpix | contour | apriltag."
+    ),
+    latency_s: float | None = typer.Option(None, "--latency-s", help="Predict each pose this far past its image (s)."),
     annotate: bool = typer.Option(False, "--annotate", help="Write annotated images into OUT/annotated/."),
     no_roi: bool = typer.Option(False, "--no-roi", help="Always search the whole image."),
 ) -> None:
@@ -141,34 +148,62 @@ def track_cmd(
 
     if (images is None) == (video is None):
         raise PerceptionError("give exactly one of --images DIR or --video FILE")
-    cfg = ctx.obj.config({"perception": {"fps": fps, "corner_refinement": corner_refinement, "latency_s": latency_s,
-                                         "dictionary": dictionary,
-                                         "roi_tracking": False if no_roi else None}}).perception
+    cfg = ctx.obj.config(
+        {
+            "perception": {
+                "fps": fps,
+                "corner_refinement": corner_refinement,
+                "latency_s": latency_s,
+                "dictionary": dictionary,
+                "roi_tracking": False if no_roi else None,
+            }
+        }
+    ).perception
     cam = read_camera_file(camera)
     model = load_object_file(obj, default_dictionary=cfg.dictionary)
     f = cfg.filter
     tracker = ObjectTracker(
-        model, cam,
+        model,
+        cam,
         detector=MarkerDetector(model.dictionary, corner_refinement=cfg.corner_refinement),
-        pose_filter=PoseFilter(accel_noise_m_s2=f.accel_noise_m_s2, ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
-                               gate_chi2=f.gate_chi2, reinit_after_rejections=f.reinit_after_rejections,
-                               lost_after_s=f.lost_after_s),
-        pixel_noise_px=f.pixel_noise_px, roi_tracking=cfg.roi_tracking, roi_margin_px=cfg.roi_margin_px,
+        pose_filter=PoseFilter(
+            accel_noise_m_s2=f.accel_noise_m_s2,
+            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
+            gate_chi2=f.gate_chi2,
+            reinit_after_rejections=f.reinit_after_rejections,
+            lost_after_s=f.lost_after_s,
+        ),
+        pixel_noise_px=f.pixel_noise_px,
+        roi_tracking=cfg.roi_tracking,
+        roi_margin_px=cfg.roi_margin_px,
     )
     frames = image_folder_frames(images, fps=cfg.fps) if images is not None else video_frames(video, fps=fps)
     total = count_frames(images=images, video=video)
     rows, recs = [], []
     with progress("tracking") as bar:
         task = bar.add_task("tracking", total=total)
-        for row, rec in track_rows(frames, tracker, latency_s=cfg.latency_s,
-                                   annotate_dir=(out / "annotated") if annotate else None,
-                                   on_frame=lambda: bar.advance(task)):
+        for row, rec in track_rows(
+            frames,
+            tracker,
+            latency_s=cfg.latency_s,
+            annotate_dir=(out / "annotated") if annotate else None,
+            on_frame=lambda: bar.advance(task),
+        ):
             rows.append(row)
             recs.append(rec)
     csv_p, jsonl_p = write_track_outputs(out, rows, recs)
     tmp = out / ".config.yaml.tmp"
-    tmp.write_text(yaml.safe_dump({"perception": cfg.model_dump(mode="json"), "camera": str(camera), "object": str(obj),
-                                   "source": str(images or video)}, sort_keys=False))
+    tmp.write_text(
+        yaml.safe_dump(
+            {
+                "perception": cfg.model_dump(mode="json"),
+                "camera": str(camera),
+                "object": str(obj),
+                "source": str(images or video),
+            },
+            sort_keys=False,
+        )
+    )
     tmp.replace(out / "config.yaml")
     states: dict[str, int] = {}
     for r in rows:
@@ -178,8 +213,10 @@ def track_cmd(
     if not any(r["marker_ids"] for r in recs):
         from perception.errors import NoMarkersError
 
-        raise NoMarkersError(f"no {model.dictionary} marker found in any of the {len(rows)} frames "
-                             f"(object '{model.name}' has ids {model.ids}); check the dictionary and the images")
+        raise NoMarkersError(
+            f"no {model.dictionary} marker found in any of the {len(rows)} frames "
+            f"(object '{model.name}' has ids {model.ids}); check the dictionary and the images"
+        )
 
 
 def bench_track(
@@ -189,8 +226,9 @@ def bench_track(
     sequences: int = typer.Option(40, "--sequences", help="Motion sequences."),
     frames_per_sequence: int = typer.Option(60, "--frames-per-sequence", help="Frames per motion sequence (30 fps)."),
     static_frames: int = typer.Option(1000, "--static-frames", help="Frames of the static head-on sequence."),
-    corner_refinement: Optional[str] = typer.Option(None, "--corner-refinement",
-                                                    help="none | subpix | contour | apriltag."),
+    corner_refinement: str | None = typer.Option(
+        None, "--corner-refinement", help="none | subpix | contour | apriltag."
+    ),
     no_roi: bool = typer.Option(False, "--no-roi", help="Disable window search while tracking."),
 ) -> None:
     """Tracking benchmark on synthetic images with ground truth: accuracy, detection rate, flips, jitter, speed."""
@@ -199,12 +237,19 @@ def bench_track(
 
     from perception.benchmark import TrackBenchConfig, plot_curves, run_track_bench
 
-    pc = ctx.obj.config({"perception": {"corner_refinement": corner_refinement,
-                                        "roi_tracking": False if no_roi else None}}).perception
-    bc = TrackBenchConfig(seed=seed, n_sequences=sequences, frames_per_sequence=frames_per_sequence,
-                          static_frames=static_frames, corner_refinement=pc.corner_refinement,
-                          roi_tracking=pc.roi_tracking, pixel_noise_px=pc.filter.pixel_noise_px,
-                          filter_params=tuple(pc.filter.model_dump(exclude={"pixel_noise_px"}).items()))
+    pc = ctx.obj.config(
+        {"perception": {"corner_refinement": corner_refinement, "roi_tracking": False if no_roi else None}}
+    ).perception
+    bc = TrackBenchConfig(
+        seed=seed,
+        n_sequences=sequences,
+        frames_per_sequence=frames_per_sequence,
+        static_frames=static_frames,
+        corner_refinement=pc.corner_refinement,
+        roi_tracking=pc.roi_tracking,
+        pixel_noise_px=pc.filter.pixel_noise_px,
+        filter_params=tuple(pc.filter.model_dump(exclude={"pixel_noise_px"}).items()),
+    )
     total = sequences * frames_per_sequence + static_frames
     with progress("bench track") as bar:
         task = bar.add_task("bench track", total=total)
@@ -212,8 +257,9 @@ def bench_track(
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "track_bench.json", summary)
     pngs = plot_curves(curves, out)
-    (out / "config.yaml").write_text(yaml.safe_dump({"bench": bc.__dict__, "perception": pc.model_dump(mode="json")},
-                                                    sort_keys=False))
+    (out / "config.yaml").write_text(
+        yaml.safe_dump({"bench": bc.__dict__, "perception": pc.model_dump(mode="json")}, sort_keys=False)
+    )
     tab = Table(title=f"ugm bench track (seed {seed})")
     tab.add_column("metric")
     tab.add_column("value")
@@ -223,18 +269,28 @@ def bench_track(
         return "-" if x is None else f"{x:.{nd}f}"
 
     tab.add_row("detection rate", f(summary["detection_rate"], 4), ">= 0.99")
-    tab.add_row("fused filtered trans err median / p95 (mm)",
-                f"{f(summary['trans_err_mm']['median'])} / {f(summary['trans_err_mm']['p95'])}", "<= 2 mm")
-    tab.add_row("fused filtered rot err median / p95 (deg)",
-                f"{f(summary['rot_err_deg']['median'])} / {f(summary['rot_err_deg']['p95'])}", "<= 0.5 deg")
+    tab.add_row(
+        "fused filtered trans err median / p95 (mm)",
+        f"{f(summary['trans_err_mm']['median'])} / {f(summary['trans_err_mm']['p95'])}",
+        "<= 2 mm",
+    )
+    tab.add_row(
+        "fused filtered rot err median / p95 (deg)",
+        f"{f(summary['rot_err_deg']['median'])} / {f(summary['rot_err_deg']['p95'])}",
+        "<= 0.5 deg",
+    )
     sm = summary["single_marker"]
-    tab.add_row("single marker trans / rot median",
-                f"{f(sm['trans_err_mm']['median'])} mm / {f(sm['rot_err_deg']['median'])} deg", "-")
+    tab.add_row(
+        "single marker trans / rot median",
+        f"{f(sm['trans_err_mm']['median'])} mm / {f(sm['rot_err_deg']['median'])} deg",
+        "-",
+    )
     tab.add_row("flips raw / filtered", f"{summary['flips']['raw']} / {summary['flips']['filtered']}", "filtered 0")
     tab.add_row("jitter ratio (filtered / raw)", f(summary["jitter_ratio"]), "< 1")
     tab.add_row("fps (detect + pose + filter)", f(summary["fps"], 1), ">= 250")
-    tab.add_row("plain detectMarkers fps", f(summary["plain_opencv_fps"], 1),
-                f"fps >= {summary['plain_opencv_fps'] / 1.5:.1f}")
+    tab.add_row(
+        "plain detectMarkers fps", f(summary["plain_opencv_fps"], 1), f"fps >= {summary['plain_opencv_fps'] / 1.5:.1f}"
+    )
     console.print(tab)
     console.print(f"wrote {out / 'track_bench.json'}, " + ", ".join(str(p) for p in pngs))
 

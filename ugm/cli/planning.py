@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -16,7 +15,6 @@ def valve_spec_from_template(template_name: str = "valve", *, pregrasp_offset_m:
     """The :class:`planning.tasks.valve.ValveSpec` of an alignment template (its ``grasp_<i>`` frames and
     ``params["rim_radius_m"]``). Planning itself never imports alignment; this is the bridge."""
     from alignment.templates import get_template
-
     from planning.tasks.valve import ValveSpec
 
     t = get_template(template_name)
@@ -34,19 +32,20 @@ def _read_pose(path: Path, what: str):
 @plan_app.command("valve")
 def plan_valve_cmd(
     ctx: typer.Context,
-    valve_pose: Path = typer.Option(..., "--valve-pose", help="Pose file of T_base_valve (or T_cam_valve with "
-                                    "--T-base-cam)."),
+    valve_pose: Path = typer.Option(
+        ..., "--valve-pose", help="Pose file of T_base_valve (or T_cam_valve with --T-base-cam)."
+    ),
     out: Path = typer.Option(..., "--out", help="Output folder (plan.json, plan.png, plan_bag/, config.yaml)."),
-    robot: Optional[str] = typer.Option(None, "--robot", help="panda | ur5 | xarm7 | pr2 | a URDF path."),
-    turn_deg: Optional[float] = typer.Option(None, "--turn-deg", help="Turn about the valve +z (right-hand rule)."),
-    scene: Optional[Path] = typer.Option(None, "--scene", help="Scene cloud file (any format ugm reads)."),
-    T_base_cam: Optional[Path] = typer.Option(None, "--T-base-cam", help="Pose file of T_base_cam (for --scene)."),
-    boxes: Optional[Path] = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame)."),
+    robot: str | None = typer.Option(None, "--robot", help="panda | ur5 | xarm7 | pr2 | a URDF path."),
+    turn_deg: float | None = typer.Option(None, "--turn-deg", help="Turn about the valve +z (right-hand rule)."),
+    scene: Path | None = typer.Option(None, "--scene", help="Scene cloud file (any format ugm reads)."),
+    T_base_cam: Path | None = typer.Option(None, "--T-base-cam", help="Pose file of T_base_cam (for --scene)."),
+    boxes: Path | None = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame)."),
     two_hands: bool = typer.Option(False, "--two-hands", help="Both hands on the rim (closed chain; PR2)."),
-    budget_s: Optional[float] = typer.Option(None, "--budget-s", help="Planning budget per trajectory (s)."),
+    budget_s: float | None = typer.Option(None, "--budget-s", help="Planning budget per trajectory (s)."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random draw."),
-    planner: Optional[str] = typer.Option(None, "--planner", help="OMPL planner for free motions."),
-    method: Optional[str] = typer.Option(None, "--method", help="auto | continuation | cbirrt | ompl_projected."),
+    planner: str | None = typer.Option(None, "--planner", help="OMPL planner for free motions."),
+    method: str | None = typer.Option(None, "--method", help="auto | continuation | cbirrt | ompl_projected."),
     template: str = typer.Option("valve", "--template", help="Alignment template giving rim radius and grasps."),
 ) -> None:
     """Plan approach, turn, return and retreat for a valve; write plan.json, plan.png and a ROS 2 bag."""
@@ -61,8 +60,17 @@ def plan_valve_cmd(
     from planning.tasks.valve import plan_valve, valve_constraints, valve_scene
     from planning.validate import dense_check
 
-    cfg = ctx.obj.config({"planning": {"robot": robot, "turn_deg": turn_deg, "budget_s": budget_s,
-                                        "planner": planner, "constrained_method": method}})
+    cfg = ctx.obj.config(
+        {
+            "planning": {
+                "robot": robot,
+                "turn_deg": turn_deg,
+                "budget_s": budget_s,
+                "planner": planner,
+                "constrained_method": method,
+            }
+        }
+    )
     pc = cfg.planning
     if not math.isfinite(pc.turn_deg):
         raise ValueError(f"--turn-deg must be finite, got {pc.turn_deg}")
@@ -83,19 +91,39 @@ def plan_valve_cmd(
     box_list = read_boxes(boxes) if boxes is not None else []
     rm = load_robot(pc.robot)
     valve = valve_spec_from_template(template, pregrasp_offset_m=pc.pregrasp_offset_m)
-    sc = valve_scene(rm, T_base_valve, valve, scene_cloud=cloud, T_base_cam=T_bc, boxes=box_list,
-                     voxel_m=pc.voxel_m, exclude_margin_m=pc.exclude_margin_m)
+    sc = valve_scene(
+        rm,
+        T_base_valve,
+        valve,
+        scene_cloud=cloud,
+        T_base_cam=T_bc,
+        boxes=box_list,
+        voxel_m=pc.voxel_m,
+        exclude_margin_m=pc.exclude_margin_m,
+    )
     turn_rad = math.radians(pc.turn_deg)
     with console.status(f"planning the valve turn for {rm.name}..."):
-        plan = plan_valve(rm, T_base_valve, valve, turn_rad=turn_rad, two_hands=two_hands, budget_s=pc.budget_s,
-                          seed=seed, planner=pc.planner, constrained_method=pc.constrained_method,
-                          velocity_scale=pc.velocity_scale, accel_scale=pc.accel_scale, ik_restarts=pc.ik_restarts,
-                          scene=sc)
+        plan = plan_valve(
+            rm,
+            T_base_valve,
+            valve,
+            turn_rad=turn_rad,
+            two_hands=two_hands,
+            budget_s=pc.budget_s,
+            seed=seed,
+            planner=pc.planner,
+            constrained_method=pc.constrained_method,
+            velocity_scale=pc.velocity_scale,
+            accel_scale=pc.accel_scale,
+            ik_restarts=pc.ik_restarts,
+            scene=sc,
+        )
     out.mkdir(parents=True, exist_ok=True)
     write_plan_json(out / "plan.json", plan)
     write_plan_bag(out / "plan_bag", plan, storage=pc.bag_storage)
-    plot_plan(plan, rm, out / "plan.png", T_base_valve=T_base_valve, rim_radius_m=valve.rim_radius_m, scene=sc,
-              boxes=box_list)
+    plot_plan(
+        plan, rm, out / "plan.png", T_base_valve=T_base_valve, rim_radius_m=valve.rim_radius_m, scene=sc, boxes=box_list
+    )
     cfg_path = out / "config.yaml"
     tmp = cfg_path.with_suffix(".yaml.tmp")
     tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
@@ -104,17 +132,30 @@ def plan_valve_cmd(
     cs = valve_constraints(rm, T_base_valve, valve, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
     from rich.table import Table
 
-    tab = Table(title=f"valve plan: {rm.name}, turn {pc.turn_deg:g} deg, grasp {', '.join(plan.meta['grasp_names'])}"
-                f" ({plan.meta['constrained_method']})")
+    tab = Table(
+        title=f"valve plan: {rm.name}, turn {pc.turn_deg:g} deg, grasp {', '.join(plan.meta['grasp_names'])}"
+        f" ({plan.meta['constrained_method']})"
+    )
     for c in ("segment", "samples", "duration s", "planning s", "collision-free", "max err mm", "max err deg"):
         tab.add_column(c, justify="right")
     check = {}
     for seg, tp in zip(plan.segments, plan.planning_time_s):
         d = dense_check(rm, sc, seg.q, constraints=cs if seg.constrained else None)
-        check[seg.name] = {"collision_free": d.collision_free, "max_err_mm": d.max_err_mm,
-                           "max_err_deg": d.max_err_deg, "n_checked": d.n_checked}
-        tab.add_row(seg.name, str(len(seg.t)), f"{seg.t[-1]:.2f}", f"{tp:.3f}", str(d.collision_free),
-                    f"{d.max_err_mm:.3f}", f"{d.max_err_deg:.3f}")
+        check[seg.name] = {
+            "collision_free": d.collision_free,
+            "max_err_mm": d.max_err_mm,
+            "max_err_deg": d.max_err_deg,
+            "n_checked": d.n_checked,
+        }
+        tab.add_row(
+            seg.name,
+            str(len(seg.t)),
+            f"{seg.t[-1]:.2f}",
+            f"{tp:.3f}",
+            str(d.collision_free),
+            f"{d.max_err_mm:.3f}",
+            f"{d.max_err_deg:.3f}",
+        )
     console.print(tab)
     write_json(out / "check.json", check)
     console.print(f"wrote {out}/plan.json, plan.png, plan_bag/, check.json, config.yaml")
@@ -123,14 +164,14 @@ def plan_valve_cmd(
 def bench_plan_cmd(
     ctx: typer.Context,
     out: Path = typer.Option(..., "--out", help="Output folder (plan_bench.json, plan_bench.png)."),
-    robot: Optional[str] = typer.Option(None, "--robot", help="panda | ur5 | xarm7 | pr2."),
-    samples: Optional[int] = typer.Option(None, "--samples", help="Perturbed valve poses to draw."),
+    robot: str | None = typer.Option(None, "--robot", help="panda | ur5 | xarm7 | pr2."),
+    samples: int | None = typer.Option(None, "--samples", help="Perturbed valve poses to draw."),
     seed: int = typer.Option(0, "--seed", help="Seed of the draws and the planners."),
-    budget_s: Optional[float] = typer.Option(None, "--budget-s", help="Planning budget per trajectory (s)."),
+    budget_s: float | None = typer.Option(None, "--budget-s", help="Planning budget per trajectory (s)."),
     two_hands: bool = typer.Option(False, "--two-hands", help="Both hands on the rim (PR2)."),
-    turn_deg: Optional[float] = typer.Option(None, "--turn-deg", help="Valve turn (degrees)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default 1: the machine is shared)."),
-    method: Optional[str] = typer.Option(None, "--method", help="auto | continuation | cbirrt | ompl_projected."),
+    turn_deg: float | None = typer.Option(None, "--turn-deg", help="Valve turn (degrees)."),
+    workers: int | None = typer.Option(None, "--workers", help="Processes (default 1: the machine is shared)."),
+    method: str | None = typer.Option(None, "--method", help="auto | continuation | cbirrt | ompl_projected."),
 ) -> None:
     """The seed's valve benchmark: N perturbed valve poses, IK-feasible ones planned, densely checked."""
     import yaml
@@ -138,17 +179,33 @@ def bench_plan_cmd(
 
     from planning.benchmark import plot_benchmark, run_benchmark
 
-    cfg = ctx.obj.config({"planning": {"robot": robot, "bench_samples": samples, "budget_s": budget_s,
-                                        "turn_deg": turn_deg, "bench_workers": workers,
-                                        "constrained_method": method}})
+    cfg = ctx.obj.config(
+        {
+            "planning": {
+                "robot": robot,
+                "bench_samples": samples,
+                "budget_s": budget_s,
+                "turn_deg": turn_deg,
+                "bench_workers": workers,
+                "constrained_method": method,
+            }
+        }
+    )
     pc = cfg.planning
     out.mkdir(parents=True, exist_ok=True)
     with progress(f"bench plan {pc.robot}{' two hands' if two_hands else ''}") as p:
         task = p.add_task(f"bench plan {pc.robot}", total=pc.bench_samples)
         summary, results = run_benchmark(
-            pc.robot, samples=pc.bench_samples, seed=seed, budget_s=pc.budget_s, two_hands=two_hands,
-            turn_deg=pc.turn_deg, workers=pc.bench_workers, method=pc.constrained_method,
-            max_rotation_deg=pc.bench_max_rotation_deg, max_translation_m=pc.bench_max_translation_m,
+            pc.robot,
+            samples=pc.bench_samples,
+            seed=seed,
+            budget_s=pc.budget_s,
+            two_hands=two_hands,
+            turn_deg=pc.turn_deg,
+            workers=pc.bench_workers,
+            method=pc.constrained_method,
+            max_rotation_deg=pc.bench_max_rotation_deg,
+            max_translation_m=pc.bench_max_translation_m,
             on_result=lambda r: p.advance(task),
         )
     write_json(out / "plan_bench.json", summary)
@@ -157,8 +214,9 @@ def bench_plan_cmd(
     tmp = out / "config.yaml.tmp"
     tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
     tmp.replace(out / "config.yaml")
-    tab = Table(title=f"ugm bench plan: {pc.robot}{' two hands' if two_hands else ''}, seed {seed}, "
-                f"budget {pc.budget_s:g} s")
+    tab = Table(
+        title=f"ugm bench plan: {pc.robot}{' two hands' if two_hands else ''}, seed {seed}, budget {pc.budget_s:g} s"
+    )
     tab.add_column("metric")
     tab.add_column("value", justify="right")
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -12,14 +11,15 @@ from ._common import console
 
 def serve(
     ctx: typer.Context,
-    host: Optional[str] = typer.Option(None, "--host", help="Bind address (config service.host; loopback)."),
-    port: Optional[int] = typer.Option(None, "--port", help="Port (config service.port)."),
-    db: Optional[Path] = typer.Option(None, "--db", help="Trajectory library (config monitoring.db_path)."),
+    host: str | None = typer.Option(None, "--host", help="Bind address (config service.host; loopback)."),
+    port: int | None = typer.Option(None, "--port", help="Port (config service.port)."),
+    db: Path | None = typer.Option(None, "--db", help="Trajectory library (config monitoring.db_path)."),
 ) -> None:
     """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json). Needs an API key
     (config service.api_keys or UGM_API_KEY); binds to loopback unless service.allow_public_bind."""
-    cfg = ctx.obj.config({"service": {"host": host, "port": port},
-                          "monitoring": {"db_path": None if db is None else str(db)}})
+    cfg = ctx.obj.config(
+        {"service": {"host": host, "port": port}, "monitoring": {"db_path": None if db is None else str(db)}}
+    )
     from ugm.service.app import create_app
     from ugm.service.server import serve as run_server
 

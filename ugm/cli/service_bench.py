@@ -32,8 +32,14 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         from ugm.service.bench import BenchSettings, plot, public, run_service_bench
 
         settings = BenchSettings(
-            clients=clients, align_clients=align_clients, duration_s=duration_s, fuzz_max_examples=fuzz_examples,
-            fuzz_max_time_s=fuzz_time_s, library_n=library_n, crash_writers=crash_writers, seed=seed,
+            clients=clients,
+            align_clients=align_clients,
+            duration_s=duration_s,
+            fuzz_max_examples=fuzz_examples,
+            fuzz_max_time_s=fuzz_time_s,
+            library_n=library_n,
+            crash_writers=crash_writers,
+            seed=seed,
             heavy_executor=heavy_executor,
         )
         if heavy_executor not in ("process", "thread"):

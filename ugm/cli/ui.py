@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -17,11 +16,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     def ui(
         ctx: typer.Context,
         port: int = typer.Option(8080, "--port", help="Port to serve the page on (0: any free port)."),
-        host: Optional[str] = typer.Option(
+        host: str | None = typer.Option(
             None, "--host", help="Bind address (default: service.host, loopback). Non-loopback needs an API key."
         ),
         seed: int = typer.Option(0, "--seed", help="Seed of the synthetic valve scene and the simulated hint."),
-        library_dir: Optional[Path] = typer.Option(
+        library_dir: Path | None = typer.Option(
             None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
         ),
     ) -> None:

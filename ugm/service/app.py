@@ -23,7 +23,8 @@ def create_app(config: Any = None, *, db_path: str | None = None) -> FastAPI:
     from ugm.config import UgmConfig
 
     from .errors import install_error_handlers
-    from .routes_monitor import MonitorService, router as monitor_router
+    from .routes_monitor import MonitorService
+    from .routes_monitor import router as monitor_router
 
     cfg = config if config is not None else UgmConfig()
     mcfg = cfg.monitoring
@@ -36,9 +37,12 @@ def create_app(config: Any = None, *, db_path: str | None = None) -> FastAPI:
         if svc is not None:
             svc.close()
 
-    app = FastAPI(title="ugm", version=__version__, lifespan=lifespan,
-                  description="User-guided manipulation service: execution monitor (and, when added, alignment "
-                              "and planning).")
+    app = FastAPI(
+        title="ugm",
+        version=__version__,
+        lifespan=lifespan,
+        description="User-guided manipulation service: execution monitor (and, when added, alignment and planning).",
+    )
     app.state.config = cfg
     app.state.monitor = MonitorService(path, settings=MonitorSettings.from_config(mcfg.monitor))
     install_error_handlers(app)

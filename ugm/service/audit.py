@@ -14,10 +14,11 @@ import json
 import logging
 import os
 import threading
+from collections.abc import Iterator
 from concurrent.futures import Future
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 __all__ = ["AuditLog", "read_audit", "audit_event", "audit_event_sync", "AuditRoutesMiddleware", "ACTIONS"]
 
@@ -72,7 +73,7 @@ class AuditLog:
                 assert self._fd is not None
                 data = b"".join(line for line, _ in batch)
                 while data:  # os.write may write less than asked
-                    data = data[os.write(self._fd, data):]
+                    data = data[os.write(self._fd, data) :]
                 if self.fsync:
                     os.fsync(self._fd)
             except OSError as e:  # the disk refused: every waiter learns it
@@ -85,7 +86,7 @@ class AuditLog:
 
     def submit(self, action: str, **fields: Any) -> tuple[dict, Future]:
         """Queue one record; returns it and a future that completes once it is on disk."""
-        rec = {"ts": datetime.now(timezone.utc).isoformat(timespec="milliseconds"), "action": action, **fields}
+        rec = {"ts": datetime.now(UTC).isoformat(timespec="milliseconds"), "action": action, **fields}
         fut: Future = Future()
         if self._fd is None:
             self.memory.append(rec)
@@ -217,8 +218,11 @@ class AuditRoutesMiddleware:
         await self.app(scope, receive, capture)
         action = self._action(scope)
         if action is not None:
-            fields: dict[str, Any] = {"route": scope["route"].path, "status": status,
-                                      **dict(scope.get("path_params") or {})}
+            fields: dict[str, Any] = {
+                "route": scope["route"].path,
+                "status": status,
+                **dict(scope.get("path_params") or {}),
+            }
             body = b"".join(chunks)
             if len(body) <= self.max_body:
                 try:

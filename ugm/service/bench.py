@@ -29,9 +29,10 @@ import sqlite3
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import yaml
@@ -96,7 +97,7 @@ class ServerProcess:
     def headers(self) -> dict[str, str]:
         return {"X-API-Key": self.api_key}
 
-    def start(self, wait_s: float = 90.0) -> "ServerProcess":
+    def start(self, wait_s: float = 90.0) -> ServerProcess:
         import httpx
 
         self.workdir = Path(self.workdir).resolve()  # the server runs in its own cwd
@@ -117,7 +118,9 @@ class ServerProcess:
         env["UGM_API_KEY"] = self.api_key  # through the environment: never on disk
         env["PYTHONUNBUFFERED"] = "1"
         # The source tree first (a stale editable install can map a package as a namespace).
-        env["PYTHONPATH"] = os.pathsep.join([str(_repo_root())] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(_repo_root())] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+        )
         log = open(self.workdir / "server.log", "ab")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ugm.service", "--config", str(cfg_path)],
@@ -190,7 +193,12 @@ def _library(db: Path, n: int, seed: int, progress: Progress | None, max_n: int 
     with Library(db) as lib:
         while True:
             grow_library(
-                lib, robot="panda", task="valve", n=n, seed=seed, workers=1,
+                lib,
+                robot="panda",
+                task="valve",
+                n=n,
+                seed=seed,
+                workers=1,
                 on_progress=(lambda d, t: progress("library", d, t)) if progress else None,
             )
             labels = {r.label for r in lib.list(robot="panda", task="valve")}
@@ -294,8 +302,10 @@ class _Conn:
 
         body = content if content is not None else (b"" if json is None else _json.dumps(json).encode())
         ctype = "application/octet-stream" if content is not None else "application/json"
-        head = (f"{method} {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n{self.base_headers}"
-                f"Content-Type: {ctype}\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+        head = (
+            f"{method} {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n{self.base_headers}"
+            f"Content-Type: {ctype}\r\nContent-Length: {len(body)}\r\n\r\n"
+        ).encode()
         return await asyncio.wait_for(self._roundtrip(head + body), self.timeout_s)
 
     async def post(self, path: str, **kw) -> _Response:
@@ -341,7 +351,7 @@ class _Conn:
                 pass
 
 
-def _conn(server: "ServerProcess", timeout_s: float = 120.0) -> _Conn:
+def _conn(server: ServerProcess, timeout_s: float = 120.0) -> _Conn:
     return _Conn("127.0.0.1", server.port, server.headers, timeout_s)
 
 
@@ -349,8 +359,15 @@ async def _monitor_client(i, c, streams, settings, stats, stop_at, t0, *, close_
     rng = np.random.default_rng([settings.seed, 100 + i])
     while time.monotonic() < stop_at:
         s = streams[int(rng.integers(len(streams)))]
-        r, _ = await _timed(c, stats, "session", t0, "POST", "/v1/monitor/sessions",
-                            json={"robot": "panda", "task": "valve", "channel_names": s["channels"]})
+        r, _ = await _timed(
+            c,
+            stats,
+            "session",
+            t0,
+            "POST",
+            "/v1/monitor/sessions",
+            json={"robot": "panda", "task": "valve", "channel_names": s["channels"]},
+        )
         if r is None or r.status_code >= 300:
             await asyncio.sleep(0.5)
             continue
@@ -363,7 +380,7 @@ async def _monitor_client(i, c, streams, settings, stats, stop_at, t0, *, close_
             if time.monotonic() >= stop_at:
                 break
             tick = time.monotonic()
-            body = {"t": s["t"][a:a + k].tolist(), "q": s["q"][a:a + k].tolist()}
+            body = {"t": s["t"][a : a + k].tolist(), "q": s["q"][a : a + k].tolist()}
             during = stats.align_in_flight > 0
             r, ms = await _timed(c, stats, "sample", t0, "POST", f"/v1/monitor/sessions/{sid}/samples", json=body)
             if r is not None and r.status_code < 300:
@@ -390,8 +407,15 @@ async def _align_client(i, c, cloud: bytes, hint: dict, settings, stats, stop_at
     while time.monotonic() < stop_at:
         stats.align_in_flight += 1
         try:
-            r, ms = await _timed(c, stats, "align", t0, "POST", "/v1/align",
-                                 json={"cloud_id": cloud_id, "template": "valve", "hint": hint})
+            r, ms = await _timed(
+                c,
+                stats,
+                "align",
+                t0,
+                "POST",
+                "/v1/align",
+                json={"cloud_id": cloud_id, "template": "valve", "hint": hint},
+            )
         finally:
             stats.align_in_flight -= 1
         if r is not None and r.status_code == 200:
@@ -403,8 +427,9 @@ async def _align_client(i, c, cloud: bytes, hint: dict, settings, stats, stop_at
 async def _warm_up(c, streams: list[dict], cloud: bytes, hint: dict | None) -> None:
     """Before the clock starts: fit the server's monitor (first session) and, with alignments, warm the heavy
     worker (first upload + snap import the libraries there). Not counted."""
-    r = await c.post("/v1/monitor/sessions", json={"robot": "panda", "task": "valve",
-                                                   "channel_names": streams[0]["channels"]})
+    r = await c.post(
+        "/v1/monitor/sessions", json={"robot": "panda", "task": "valve", "channel_names": streams[0]["channels"]}
+    )
     if r.status_code == 201:
         await c.post(f"/v1/monitor/sessions/{_session_id(r.json())}/close", json={})
     if hint is not None:
@@ -432,9 +457,13 @@ def run_load(
     cloud, hint = _scene_npy(settings.seed) if n_align else (b"", {})
     srv = ServerProcess(
         workdir,
-        service={"heavy_workers": settings.heavy_workers, "heavy_queue": settings.heavy_queue,
-                 "heavy_executor": settings.heavy_executor, "log_level": "warning",
-                 "max_connections": 4 * settings.clients},
+        service={
+            "heavy_workers": settings.heavy_workers,
+            "heavy_queue": settings.heavy_queue,
+            "heavy_executor": settings.heavy_executor,
+            "log_level": "warning",
+            "max_connections": 4 * settings.clients,
+        },
         monitoring={"db_path": str(library_db)},
     ).start()
     stats = _Stats()
@@ -447,10 +476,14 @@ def run_load(
             await _warm_up(conns[0], streams, cloud, hint if n_align else None)
             t0 = time.perf_counter()
             stop_at = time.monotonic() + settings.duration_s
-            tasks = [asyncio.create_task(_align_client(i, conns[i], cloud, hint, settings, stats, stop_at, t0))
-                     for i in range(n_align)]
-            tasks += [asyncio.create_task(_monitor_client(i, conns[i], streams, settings, stats, stop_at, t0))
-                      for i in range(n_align, settings.clients)]
+            tasks = [
+                asyncio.create_task(_align_client(i, conns[i], cloud, hint, settings, stats, stop_at, t0))
+                for i in range(n_align)
+            ]
+            tasks += [
+                asyncio.create_task(_monitor_client(i, conns[i], streams, settings, stats, stop_at, t0))
+                for i in range(n_align, settings.clients)
+            ]
             while not all(t.done() for t in tasks):
                 if progress:
                     progress("load", min(settings.duration_s, time.perf_counter() - t0), settings.duration_s)
@@ -507,23 +540,36 @@ def run_fuzz(workdir: Path, settings: BenchSettings, progress: Progress | None =
     try:
         st = Path(sys.executable).with_name("schemathesis")
         cmd = [
-            str(st) if st.exists() else "schemathesis", "run", f"{srv.url}/openapi.json",
-            "--header", f"X-API-Key: {srv.api_key}",
-            "--max-examples", str(settings.fuzz_max_examples),
-            "--seed", str(settings.seed),
-            "--max-time", str(int(settings.fuzz_max_time_s)),
-            "--phases", "examples,coverage,fuzzing",
-            "--workers", "1",
-            "--request-timeout", "60",
-            "--report", "json,har", "--report-dir", str(report),
+            str(st) if st.exists() else "schemathesis",
+            "run",
+            f"{srv.url}/openapi.json",
+            "--header",
+            f"X-API-Key: {srv.api_key}",
+            "--max-examples",
+            str(settings.fuzz_max_examples),
+            "--seed",
+            str(settings.seed),
+            "--max-time",
+            str(int(settings.fuzz_max_time_s)),
+            "--phases",
+            "examples,coverage,fuzzing",
+            "--workers",
+            "1",
+            "--request-timeout",
+            "60",
+            "--report",
+            "json,har",
+            "--report-dir",
+            str(report),
             "--no-color",
         ]
         if progress:
             progress("fuzz", 0, 1)
         env = dict(os.environ, SCHEMATHESIS_HOOKS="", NO_COLOR="1")
-        out = subprocess.run(cmd, capture_output=True, text=True, env=env,
-                             timeout=settings.fuzz_max_time_s * 3 + 120)
-        (workdir / "schemathesis.txt").write_text(out.stdout.replace(srv.api_key, "***") + out.stderr.replace(srv.api_key, "***"))
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=settings.fuzz_max_time_s * 3 + 120)
+        (workdir / "schemathesis.txt").write_text(
+            out.stdout.replace(srv.api_key, "***") + out.stderr.replace(srv.api_key, "***")
+        )
         if progress:
             progress("fuzz", 1, 1)
     finally:
@@ -549,11 +595,13 @@ def run_fuzz(workdir: Path, settings: BenchSettings, progress: Progress | None =
             "statuses": dict(sorted(statuses.items())),
             "other_failures": [
                 {k: f.get(k) for k in ("code", "title", "count", "operations")}
-                for f in failures if f.get("code") not in SCHEMA_CODES
+                for f in failures
+                if f.get("code") not in SCHEMA_CODES
             ],
             "schema_failures": [
                 {k: f.get(k) for k in ("code", "title", "count", "operations")}
-                for f in failures if f.get("code") in SCHEMA_CODES
+                for f in failures
+                if f.get("code") in SCHEMA_CODES
             ],
             "running_time_s": round(float(run.get("running_time", 0.0)), 1),
         },
@@ -581,9 +629,7 @@ def run_crash(
             dst.close()
     rng = np.random.default_rng([settings.seed, 7])
     kill_after = float(rng.uniform(*settings.crash_kill_after_s))
-    srv = ServerProcess(
-        workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}
-    ).start()
+    srv = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}).start()
     acked: list[Any] = []
     acked_at_kill = 0
     stats = _Stats()
@@ -595,9 +641,12 @@ def run_crash(
         await _warm_up(conns[0], streams, b"", None)
         t0 = time.perf_counter()
         stop_at = time.monotonic() + kill_after + 5.0
-        tasks = [asyncio.create_task(_monitor_client(i, conns[i], streams, fast, stats, stop_at, t0,
-                                                     close_label="success", acked=acked))
-                 for i in range(settings.crash_writers)]
+        tasks = [
+            asyncio.create_task(
+                _monitor_client(i, conns[i], streams, fast, stats, stop_at, t0, close_label="success", acked=acked)
+            )
+            for i in range(settings.crash_writers)
+        ]
         await asyncio.sleep(kill_after)
         # At least a few acknowledged writes before the kill, however slow the machine (capped).
         cap = time.monotonic() + 60.0
@@ -612,8 +661,9 @@ def run_crash(
             await c.close()
 
     asyncio.run(main())
-    restarted = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)},
-                              api_key=srv.api_key).start()
+    restarted = ServerProcess(
+        workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}, api_key=srv.api_key
+    ).start()
     try:
         r = httpx.get(restarted.url + "/v1/library", headers=restarted.headers, timeout=30)
         r.raise_for_status()
@@ -633,8 +683,12 @@ def run_crash(
     return {
         "acknowledged": len(acked),
         "found_after_restart": found,
-        "_detail": {"kill_after_s": round(kill_after, 2), "integrity_check": integrity,
-                    "writers": settings.crash_writers, "acknowledged_before_kill": acked_at_kill},
+        "_detail": {
+            "kill_after_s": round(kill_after, 2),
+            "integrity_check": integrity,
+            "writers": settings.crash_writers,
+            "acknowledged_before_kill": acked_at_kill,
+        },
     }
 
 
@@ -674,8 +728,10 @@ def plot(result: dict, path: Path) -> Path:
     for ax in axes:
         ax.legend(loc="upper right")
     load = result["load"]
-    fig.suptitle(f"{load['clients']} clients, {load['rps']} req/s, p95 {load['p95_ms']} ms, "
-                 f"monitor p95 during alignments {load['monitor_p95_ms']} ms")
+    fig.suptitle(
+        f"{load['clients']} clients, {load['rps']} req/s, p95 {load['p95_ms']} ms, "
+        f"monitor p95 during alignments {load['monitor_p95_ms']} ms"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -16,8 +16,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
-from typing import Any, Callable, Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -255,7 +256,9 @@ class HeavyWork:
     def _retry(self) -> dict[str, str]:
         return {"Retry-After": str(self.retry_after_s)}
 
-    async def run(self, kind: str, fn: Callable[..., R], *args: Any, timeout_s: float | None = None, **kwargs: Any) -> R:
+    async def run(
+        self, kind: str, fn: Callable[..., R], *args: Any, timeout_s: float | None = None, **kwargs: Any
+    ) -> R:
         """Run ``fn(*args, **kwargs)`` on a worker and await it (503 when full, 504 past the time limit)."""
         fut = self.submit(kind, fn, *args, **kwargs)
         limit = self.timeout_s if timeout_s is None else float(timeout_s)
@@ -266,9 +269,7 @@ class HeavyWork:
         except TimeoutError:
             fut.cancel()  # only takes effect while it is still waiting
             self.metrics.heavy_timeouts.inc(kind=kind)
-            raise ApiError(
-                504, "timeout", f"{kind} took longer than {limit:g} s (service.request_timeout_s)"
-            ) from None
+            raise ApiError(504, "timeout", f"{kind} took longer than {limit:g} s (service.request_timeout_s)") from None
 
     def drain(self, timeout_s: float) -> bool:
         """Refuse new jobs, wait up to ``timeout_s`` for admitted ones to finish. True when all finished."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 __all__ = ["Registry", "Counter", "Gauge", "Histogram", "CONTENT_TYPE", "DEFAULT_BUCKETS_S"]
 
@@ -140,7 +140,9 @@ class Registry:
     def __init__(self) -> None:
         self._metrics: list[_Metric] = []
         self.requests = self.add(
-            Counter("ugm_http_requests_total", "HTTP requests by method, route and status.", ("method", "route", "status"))
+            Counter(
+                "ugm_http_requests_total", "HTTP requests by method, route and status.", ("method", "route", "status")
+            )
         )
         self.latency = self.add(
             Histogram("ugm_http_request_duration_seconds", "HTTP request wall time by route.", ("method", "route"))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from typing import Any, Literal, Optional
+from typing import Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
@@ -33,9 +33,9 @@ class PoseIn(BaseModel):
 
     parent: str = Field("cam", max_length=64)
     child: str = Field("obj", max_length=64)
-    translation_m: Optional[list[float]] = Field(None, min_length=3, max_length=3)
-    quaternion_xyzw: Optional[list[float]] = Field(None, min_length=4, max_length=4)
-    matrix: Optional[list[list[float]]] = Field(None, min_length=4, max_length=4)
+    translation_m: list[float] | None = Field(None, min_length=3, max_length=3)
+    quaternion_xyzw: list[float] | None = Field(None, min_length=4, max_length=4)
+    matrix: list[list[float]] | None = Field(None, min_length=4, max_length=4)
 
 
 def pose_in_to_transform(pose: PoseIn, where: str, *, parent: str | None = None, child: str | None = None):
@@ -66,7 +66,7 @@ class AlignRequest(BaseModel):
     cloud_id: str = Field(..., max_length=64, description="Id returned by POST /v1/clouds.")
     template: str = Field(..., max_length=128, description="Template name (alignment.templates), e.g. 'valve'.")
     hint: PoseIn = Field(..., description="The operator's hint T_cam_obj (parent 'cam', child 'obj').")
-    method: Optional[Literal["default", "baseline", "kiss"]] = Field(
+    method: Literal["default", "baseline", "kiss"] | None = Field(
         None, description="Snap method (alignment.snap); its default when omitted."
     )
 
@@ -136,7 +136,7 @@ def _upload_msg(e: Exception, tmp: str, fmt: str) -> str:
 )
 async def upload_cloud(
     request: Request,
-    format: Optional[CloudFormatName] = Query(None, description="Cloud format; sniffed from the bytes if omitted."),
+    format: CloudFormatName | None = Query(None, description="Cloud format; sniffed from the bytes if omitted."),
     frame: Literal["cam"] = Query("cam", description="Frame of the points (the camera optical frame)."),
 ) -> CloudInfo:
     cfg = request.app.state.service_config

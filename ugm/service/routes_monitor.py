@@ -16,7 +16,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
@@ -46,8 +46,12 @@ class Samples(BaseModel):
 class CloseRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    label: Optional[str] = Field(None, min_length=1, max_length=64,
-                                 description="Ground-truth outcome (e.g. success / failure): stores the execution.")
+    label: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="Ground-truth outcome (e.g. success / failure): stores the execution.",
+    )
 
 
 # ---------------------------------------------------------------------------------------------- state
@@ -67,8 +71,14 @@ class Session:
 
     def state(self) -> dict:
         v = self.online.verdict().to_dict()
-        return {"session_id": self.id, "robot": self.robot, "task": self.task, "closed": self.closed,
-                "channel_names": list(self.channel_names), "verdict": v}
+        return {
+            "session_id": self.id,
+            "robot": self.robot,
+            "task": self.task,
+            "closed": self.closed,
+            "channel_names": list(self.channel_names),
+            "verdict": v,
+        }
 
 
 class MonitorService:
@@ -99,8 +109,11 @@ class MonitorService:
             if cached and cached[0] == n:
                 return cached[1]
         if n == 0:
-            raise ApiError(409, "empty_library", f"the library has no {robot}/{task} executions to compare against; "
-                                                 "grow or add executions first")
+            raise ApiError(
+                409,
+                "empty_library",
+                f"the library has no {robot}/{task} executions to compare against; grow or add executions first",
+            )
         try:
             mon = Monitor.from_library(self.library, robot, task, settings=self.settings)
         except ValueError as e:
@@ -113,8 +126,12 @@ class MonitorService:
         mon = self.monitor_for(body.robot, body.task)
         names = tuple(body.channel_names)
         if mon.channel_names is not None and names != tuple(mon.channel_names):
-            raise ApiError(422, "wrong_channels", f"channel_names {list(names)} do not match the library's "
-                                                  f"{body.robot}/{body.task} channels {list(mon.channel_names)}")
+            raise ApiError(
+                422,
+                "wrong_channels",
+                f"channel_names {list(names)} do not match the library's "
+                f"{body.robot}/{body.task} channels {list(mon.channel_names)}",
+            )
         with self._lock:
             if len([s for s in self.sessions.values() if not s.closed]) >= self.max_sessions:
                 raise ApiError(429, "too_many_sessions", f"at most {self.max_sessions} open sessions; close one")
@@ -140,8 +157,12 @@ class MonitorService:
                 raise ApiError(422, "no_samples", "t and q are empty")
             q = np.asarray(body.q, dtype=np.float64) if body.q else np.zeros((0, len(s.channel_names)))
             if q.ndim != 2 or q.shape[1] != len(s.channel_names):
-                raise ApiError(422, "wrong_channel_count", f"q must have {len(s.channel_names)} values per sample "
-                                                           f"({', '.join(s.channel_names)}); got shape {list(q.shape)}")
+                raise ApiError(
+                    422,
+                    "wrong_channel_count",
+                    f"q must have {len(s.channel_names)} values per sample "
+                    f"({', '.join(s.channel_names)}); got shape {list(q.shape)}",
+                )
             if sum(len(x) for x in s.t) + len(q) > self.max_samples:
                 raise ApiError(413, "too_many_samples", f"a session holds at most {self.max_samples} samples")
             try:
@@ -160,8 +181,12 @@ class MonitorService:
             if s.closed:
                 raise ApiError(409, "session_closed", f"session '{sid}' is already closed")
             s.closed = True
-            out: dict[str, Any] = {"session_id": s.id, "online": s.online.verdict().to_dict(), "final": None,
-                                   "library_id": None}
+            out: dict[str, Any] = {
+                "session_id": s.id,
+                "online": s.online.verdict().to_dict(),
+                "final": None,
+                "library_id": None,
+            }
             if s.t:
                 t, q = np.concatenate(s.t), np.concatenate(s.q)
                 if len(q) >= 2 * s.monitor.settings.decimate:
@@ -169,7 +194,10 @@ class MonitorService:
                 if body.label is not None:
                     out["library_id"] = self.library.add(
                         Trajectory(t - t[0], q, s.channel_names, body.label, {"source": "service", "session": s.id}),
-                        robot=s.robot, task=s.task, label=body.label)
+                        robot=s.robot,
+                        task=s.task,
+                        label=body.label,
+                    )
             elif body.label is not None:
                 raise ApiError(422, "no_samples", "cannot store a labelled execution without samples")
         with self._lock:
@@ -191,8 +219,13 @@ router = APIRouter(tags=["monitor"], responses={k: ERROR_RESPONSES[k] for k in (
 @router.post("/v1/monitor/sessions", status_code=201, summary="Open a monitor session")
 def create_session(body: SessionCreate, request: Request) -> dict:
     s = service(request).open(body)
-    return {"session_id": s.id, "robot": s.robot, "task": s.task, "channel_names": list(s.channel_names),
-            "library_size": len(s.monitor)}
+    return {
+        "session_id": s.id,
+        "robot": s.robot,
+        "task": s.task,
+        "channel_names": list(s.channel_names),
+        "library_size": len(s.monitor),
+    }
 
 
 @router.post("/v1/monitor/sessions/{session_id}/samples", summary="Feed samples; returns the current verdict")
@@ -251,7 +284,7 @@ def _val_detail(e) -> str:
 
 
 @router.get("/v1/library", summary="List library executions")
-def list_library(request: Request, robot: Optional[str] = Query(None), task: Optional[str] = Query(None)) -> dict:
+def list_library(request: Request, robot: str | None = Query(None), task: str | None = Query(None)) -> dict:
     rows = service(request).library.list(robot, task)
     return {"count": len(rows), "executions": [r.to_dict() for r in rows]}
 
@@ -265,6 +298,11 @@ def get_library(execution_id: int, request: Request) -> dict:
     except UnknownRecordError:
         raise ApiError(404, "unknown_execution", f"no library execution with id {execution_id}") from None
     d = rec.summary().to_dict()
-    d.update(channel_names=list(rec.channel_names), t=rec.t.tolist(), q=rec.q.tolist(),
-             ee=None if rec.ee is None else rec.ee.tolist(), meta=rec.meta)
+    d.update(
+        channel_names=list(rec.channel_names),
+        t=rec.t.tolist(),
+        q=rec.q.tolist(),
+        ee=None if rec.ee is None else rec.ee.tolist(),
+        meta=rec.meta,
+    )
     return d

@@ -10,7 +10,8 @@ a second execute on one confirmation, is 409.
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from datetime import UTC
+from typing import Any
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -32,15 +33,15 @@ class PlanRequest(BaseModel):
 
     robot: str = Field("panda", max_length=64, description="Robot name (planning.robots).")
     template: str = Field("valve", max_length=128, description="The valve template (its rim radius, grasps).")
-    T_base_obj: Optional[PoseIn] = Field(None, description="Valve pose in the robot base frame.")
-    T_cam_obj: Optional[PoseIn] = Field(None, description="Snapped valve pose in the camera frame.")
-    T_base_cam: Optional[PoseIn] = Field(None, description="Camera pose in the robot base frame.")
+    T_base_obj: PoseIn | None = Field(None, description="Valve pose in the robot base frame.")
+    T_cam_obj: PoseIn | None = Field(None, description="Snapped valve pose in the camera frame.")
+    T_base_cam: PoseIn | None = Field(None, description="Camera pose in the robot base frame.")
     turn_deg: float = Field(90.0, ge=-360.0, le=360.0, description="Commanded valve turn (right-hand about +z).")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Planner seed (reproducible plans).")
     budget_s: float = Field(5.0, gt=0.0, le=30.0, description="Planner time budget per segment (s).")
 
     @model_validator(mode="after")
-    def _one_pose(self) -> "PlanRequest":
+    def _one_pose(self) -> PlanRequest:
         direct = self.T_base_obj is not None
         chained = self.T_cam_obj is not None or self.T_base_cam is not None
         if direct == chained:
@@ -55,13 +56,13 @@ class PlanState(BaseModel):
     status: str
     robot: str
     history: list[tuple[str, str]]
-    execution: Optional[dict[str, Any]] = None
+    execution: dict[str, Any] | None = None
 
 
 class ConfirmRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    note: Optional[str] = Field(None, max_length=500, description="Free text for the audit log.")
+    note: str | None = Field(None, max_length=500, description="Free text for the audit log.")
 
 
 def plan_valve_task(
@@ -71,7 +72,6 @@ def plan_valve_task(
     a ``planning.Plan``."""
     from planning.robots import load_robot
     from planning.tasks.valve import plan_valve
-
     from ugm.cli.planning import valve_spec_from_template  # the `ugm plan valve` helper: one construction
 
     robot = load_robot(robot_name)
@@ -85,7 +85,7 @@ class ExecuteRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Encoder-noise seed.")
-    T_believed_true: Optional[PoseIn] = Field(
+    T_believed_true: PoseIn | None = Field(
         None, description="True valve pose in the believed (snapped) valve frame; identity when omitted."
     )
     valve_friction_nm: float = Field(1.5, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
@@ -145,9 +145,9 @@ async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
     )
     plan_id = new_id("plan")
     req = body.model_dump(mode="json", exclude_none=True) | {"_T_base_obj": T_base_obj}
-    from datetime import datetime, timezone
+    from datetime import datetime
 
-    stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+    stamp = datetime.now(UTC).isoformat(timespec="milliseconds")
     request.app.state.plans.put(plan_id, PlanRecord(plan_id, result, req, history=(("planned", stamp),)))
     await audit_event(
         request,
@@ -168,7 +168,7 @@ async def get_plan(request: Request, plan_id: str) -> PlanState:
 
 
 @router.post("/v1/plans/{plan_id}/confirm", response_model=PlanState, summary="The operator confirms this plan")
-async def confirm(request: Request, plan_id: str, body: Optional[ConfirmRequest] = None) -> PlanState:
+async def confirm(request: Request, plan_id: str, body: ConfirmRequest | None = None) -> PlanState:
     rec = request.app.state.plans.transition(
         plan_id, ("planned", "executed", "failed"), "confirmed", confirmed_by=request.scope.get("ugm.key_id")
     )
@@ -181,7 +181,7 @@ async def confirm(request: Request, plan_id: str, body: Optional[ConfirmRequest]
     response_model=PlanState,
     summary="Execute a confirmed plan once in the physics simulation",
 )
-async def execute(request: Request, plan_id: str, body: Optional[ExecuteRequest] = None) -> PlanState:
+async def execute(request: Request, plan_id: str, body: ExecuteRequest | None = None) -> PlanState:
     body = body or ExecuteRequest()
     conditions = body.model_dump(exclude={"T_believed_true", "seed"})
     if body.T_believed_true is not None:
@@ -191,14 +191,22 @@ async def execute(request: Request, plan_id: str, body: Optional[ExecuteRequest]
     await audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
     T_base_valve = rec.request["_T_base_obj"]
     try:
-        summary = await request.app.state.heavy.run("execute", execute_plan, rec.plan, T_base_valve, conditions,
-                                                    body.seed)
+        summary = await request.app.state.heavy.run(
+            "execute", execute_plan, rec.plan, T_base_valve, conditions, body.seed
+        )
     except BaseException as e:
         # A refused (503) job never started: give the confirmation back. Anything else consumed it.
         back = "confirmed" if isinstance(e, ApiError) and e.status == 503 else "failed"
         plans.transition(plan_id, ("executing",), back)
         raise
     rec = plans.transition(plan_id, ("executing",), "executed", execution=summary)
-    await audit_event(request, "verdict", plan_id=plan_id, source="execution", label=summary["label"],
-                slip_time_s=summary["slip_time_s"], turned_rad=summary["turned_rad"])
+    await audit_event(
+        request,
+        "verdict",
+        plan_id=plan_id,
+        source="execution",
+        label=summary["label"],
+        slip_time_s=summary["slip_time_s"],
+        turned_rad=summary["turned_rad"],
+    )
     return _state(rec)

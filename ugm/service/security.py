@@ -11,7 +11,7 @@ import hmac
 import ipaddress
 import json
 import socket
-from typing import Sequence
+from collections.abc import Sequence
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 

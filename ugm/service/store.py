@@ -12,6 +12,7 @@ import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
+from datetime import UTC
 from typing import Any, Generic, Literal, TypeVar
 
 from .errors import ApiError
@@ -97,7 +98,7 @@ class PlanStore(_Bounded[PlanRecord]):
 
     def transition(self, plan_id: str, allowed_from: tuple[PlanStatus, ...], to: PlanStatus, **changes) -> PlanRecord:
         """Move a plan to ``to`` if its status is in ``allowed_from``, else 409 saying what is needed."""
-        from datetime import datetime, timezone
+        from datetime import datetime
 
         with self._lock:
             hit = self._items.get(plan_id)
@@ -108,7 +109,7 @@ class PlanStore(_Bounded[PlanRecord]):
                 need = " or ".join(allowed_from)
                 hint = " (POST /v1/plans/{id}/confirm first)" if to == "executing" else ""
                 raise ApiError(409, "wrong_state", f"plan {plan_id} is {rec.status}; this needs {need}{hint}")
-            stamp = datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+            stamp = datetime.now(UTC).isoformat(timespec="milliseconds")
             new = replace(rec, status=to, history=rec.history + ((to, stamp),), **changes)
             self._items[plan_id] = (hit[0], new)
             return new

@@ -15,8 +15,9 @@ import hmac
 import ipaddress
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -245,31 +246,44 @@ class OperatorUI:
 
     def _build(self, client) -> None:
         session = OperatorSession(
-            self.capture, T_base_cam=self.T_base_cam, robot=self.robot, turn_rad=self.turn_rad,
-            snap_method=self.snap_method, library_dir=self.library_dir, seed=self.seed,
+            self.capture,
+            T_base_cam=self.T_base_cam,
+            robot=self.robot,
+            turn_rad=self.turn_rad,
+            snap_method=self.snap_method,
+            library_dir=self.library_dir,
+            seed=self.seed,
         )
         self.sessions[client.client_id] = session
         scene, gui = client.scene, client.gui
-        gui.add_markdown("### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the "
-                         "ghost, **Confirm**.")
+        gui.add_markdown(
+            "### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the ghost, **Confirm**."
+        )
         status = gui.add_markdown("**status:** ready: hint placed (orange)")
         b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
         b_plan = gui.add_button("Plan", disabled=True, hint="plan the valve turn; preview it as a ghost robot")
-        b_confirm = gui.add_button("Confirm", disabled=True, color="green",
-                                   hint="execute the previewed plan (simulation) with the monitor watching")
+        b_confirm = gui.add_button(
+            "Confirm",
+            disabled=True,
+            color="green",
+            hint="execute the previewed plan (simulation) with the monitor watching",
+        )
         details = gui.add_markdown("")
         scene.set_up_direction("+z")
 
         scene.add_frame("/base", axes_length=0.15, axes_radius=0.006)
-        scene.add_frame("/camera", axes_length=0.08, axes_radius=0.004, position=self.T_base_cam.translation,
-                        wxyz=_wxyz(self.T_base_cam))
-        scene.add_point_cloud("/cloud", self._cloud_base, self._cloud_colours, point_size=0.004,
-                              point_shape="square")
+        scene.add_frame(
+            "/camera",
+            axes_length=0.08,
+            axes_radius=0.004,
+            position=self.T_base_cam.translation,
+            wxyz=_wxyz(self.T_base_cam),
+        )
+        scene.add_point_cloud("/cloud", self._cloud_base, self._cloud_colours, point_size=0.004, point_shape="square")
         hint0 = session.simulated_hint(error_cm=self.hint_error[0], error_deg=self.hint_error[1])
         session.set_hint(hint0)
         gizmo = scene.add_transform_controls("/hint", scale=0.22, position=hint0.translation, wxyz=_wxyz(hint0))
-        scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005,
-                              point_shape="circle")
+        scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
         robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
         if self._robot_meshes is not None:
             self._set_robot(robot_handles, self._robot_meshes.robot.home)
@@ -317,8 +331,13 @@ class OperatorUI:
                 b_snap.disabled = False
             colour = _TRUSTED_COLOUR if view.trusted else _UNTRUSTED_COLOUR
             state["snap"] = scene.add_point_cloud(
-                "/snap", self._template, colour, point_size=0.006, point_shape="circle",
-                position=view.T_base_obj.translation, wxyz=_wxyz(view.T_base_obj),
+                "/snap",
+                self._template,
+                colour,
+                point_size=0.006,
+                point_shape="circle",
+                position=view.T_base_obj.translation,
+                wxyz=_wxyz(view.T_base_obj),
             )
             word = "trusted" if view.trusted else "NOT trusted"
             state["n_snap"] = state.get("n_snap", 0) + 1
@@ -341,8 +360,9 @@ class OperatorUI:
                 b_plan.disabled = False
                 return
             q = np.concatenate([s.q for s in plan.segments], axis=0)
-            t = np.concatenate([s.t - s.t[0] + sum(p.t[-1] - p.t[0] for p in plan.segments[:i])
-                                for i, s in enumerate(plan.segments)])
+            t = np.concatenate(
+                [s.t - s.t[0] + sum(p.t[-1] - p.t[0] for p in plan.segments[:i]) for i, s in enumerate(plan.segments)]
+            )
             if not state["ghost"]:
                 state["ghost"] = self._add_robot(scene, "/ghost", _GHOST_COLOUR, 0.35)
             for h in state["ghost"]:
@@ -351,8 +371,9 @@ class OperatorUI:
             state["anim"] = self._animate(state["ghost"], t, q, loop=True)
             if state["anim"] is not None:
                 self._anims.setdefault(client.client_id, []).append(state["anim"])
-            set_status(f"plan ready ({', '.join(s.name for s in plan.segments)}, {t[-1]:.1f} s): check the ghost, "
-                       "then Confirm")
+            set_status(
+                f"plan ready ({', '.join(s.name for s in plan.segments)}, {t[-1]:.1f} s): check the ghost, then Confirm"
+            )
             b_confirm.disabled = False
 
         @b_confirm.on_click
@@ -362,8 +383,10 @@ class OperatorUI:
             stop_anim()
             for h in state["ghost"]:
                 h.visible = False
-            set_status("executing (simulation) with the monitor watching… (the first time for this valve "
-                       "placement the monitor's library is grown first: about a minute)")
+            set_status(
+                "executing (simulation) with the monitor watching… (the first time for this valve "
+                "placement the monitor's library is grown first: about a minute)"
+            )
             try:
                 exe = session.confirm()
             except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
@@ -385,8 +408,16 @@ class OperatorUI:
         return [
             # toon shading: the standard (PBR) material takes ~30 s to compile under software WebGL (SwiftShader,
             # measured in headless chromium here) and freezes the page meanwhile; toon3 takes ~1 s
-            scene.add_mesh_simple(f"{root}/{lm.name}", lm.vertices, lm.faces, color=colour, opacity=opacity,
-                                  material="toon3", cast_shadow=False, receive_shadow=False)
+            scene.add_mesh_simple(
+                f"{root}/{lm.name}",
+                lm.vertices,
+                lm.faces,
+                color=colour,
+                opacity=opacity,
+                material="toon3",
+                cast_shadow=False,
+                receive_shadow=False,
+            )
             for lm in self._robot_meshes.links
         ]
 

@@ -7,9 +7,8 @@ that draws: what the operator previews is exactly what the planner checked.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,5 +61,7 @@ class RobotMeshes:
         with self._lock:
             pin.forwardKinematics(self.robot.model, self._data, q)
             pin.updateGeometryPlacements(self.robot.model, self._data, self.robot.geometry_model, self._gdata)
-            mats = [(np.array(self._gdata.oMg[i].rotation), np.array(self._gdata.oMg[i].translation)) for i in self._ids]
+            mats = [
+                (np.array(self._gdata.oMg[i].rotation), np.array(self._gdata.oMg[i].translation)) for i in self._ids
+            ]
         return [Transform(R, t) for R, t in mats]

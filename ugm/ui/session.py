@@ -123,8 +123,13 @@ class OperatorSession:
             self.plan = None
             T_cam_obj_hint = self.T_base_cam.inverse() @ self.T_base_obj_hint
             t0 = time.perf_counter()
-            res = snap_valve(self.capture.cloud, T_cam_obj_hint, method=self.snap_method,
-                             intrinsics=self.capture.intrinsics, seed=self.seed)
+            res = snap_valve(
+                self.capture.cloud,
+                T_cam_obj_hint,
+                method=self.snap_method,
+                intrinsics=self.capture.intrinsics,
+                seed=self.seed,
+            )
             dt = time.perf_counter() - t0
             T_base_obj = self.T_base_cam @ res.T_cam_obj
             view = SnapView(
@@ -147,8 +152,11 @@ class OperatorSession:
             if not self.snap_view.trusted:
                 raise OperatorError("the snap is not trusted: move the hint and snap again before planning")
             self.plan = plan_turn(
-                self.snap_view.T_base_obj, robot=self.robot_name, turn_rad=self.turn_rad,
-                budget_s=self.plan_budget_s, seed=self.seed,
+                self.snap_view.T_base_obj,
+                robot=self.robot_name,
+                turn_rad=self.turn_rad,
+                budget_s=self.plan_budget_s,
+                seed=self.seed,
             )
             self.log.append(f"plan: {len(self.plan.segments)} segments")
             return self.plan
@@ -162,12 +170,23 @@ class OperatorSession:
             if self.library_dir is None:
                 raise StageUnavailable("execute", "no trajectory library folder configured for the monitor")
             lib = ensure_library(
-                self.library_dir, self.plan, T_base_valve=self.snap_view.T_base_obj, robot=self.robot_name,
-                n=self.library_n, seed=self.seed, max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
+                self.library_dir,
+                self.plan,
+                T_base_valve=self.snap_view.T_base_obj,
+                robot=self.robot_name,
+                n=self.library_n,
+                seed=self.seed,
+                max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
                 max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
             )
-            exe = execute_monitored(self.plan, self.snap_view.T_base_obj, self.T_base_obj_true,
-                                    library_path=Path(lib["path"]), seed=self.seed, robot=self.robot_name)
+            exe = execute_monitored(
+                self.plan,
+                self.snap_view.T_base_obj,
+                self.T_base_obj_true,
+                library_path=Path(lib["path"]),
+                seed=self.seed,
+                robot=self.robot_name,
+            )
             self.execution = exe
             self.plan = None  # one confirm runs one plan once
             self.log.append(f"executed: {exe.label}, monitor {exe.verdict.get('status')}")
