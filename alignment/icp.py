@@ -129,7 +129,7 @@ def point_to_plane_icp(
     from .kernels import t2s_normal_equations
 
     it = 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007  (the count of iterations run is returned)
         pT = R @ src_T
         pT += t[:, None]
         d, j = tree.query(pT.T, k=1, distance_upper_bound=max_corr_m)
@@ -363,7 +363,7 @@ def scene_to_model_icp(
     sensor = _NONE1.astype(np.float64) if quantization is None else sensor_constants(quantization, focal_px)
     scene_T = np.ascontiguousarray(scene_cam.T)
     it = 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007  (the count of iterations run is returned)
         if closest is not None:  # exact pairs (Open3D), then the normal equations compiled (alignment.kernels)
             s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
             m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))

@@ -177,8 +177,8 @@ def run_reader_benchmark(
         d = Path(tmp)
         for label, fname, enc in FORMATS:
             p = d / fname
-            t_write = _best(lambda: save_cloud(p, big, encoding=enc), repeats)
-            t_read = _best(lambda: load_cloud(p), repeats)
+            t_write = _best(lambda p=p, enc=enc: save_cloud(p, big, encoding=enc), repeats)
+            t_read = _best(lambda p=p: load_cloud(p), repeats)
             back = load_cloud(p)
             err = float(np.abs(back.points - big.points).max())
             kept = sorted(k for k in big.fields if k in back.fields)

@@ -2,9 +2,9 @@
 
 from typing import Literal
 
-OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty"]
-
 from pydantic import BaseModel, ConfigDict, Field
+
+OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty"]
 
 
 class BreakawayCandidateConfig(BaseModel):

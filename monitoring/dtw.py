@@ -162,7 +162,6 @@ def distance_matrix(series: Sequence[np.ndarray], *, window: int | None = None) 
     """All pairwise DTW distances, ``(M, M) float64`` symmetric with zero diagonal (brute force in C, one core)."""
     from dtaidistance import dtw_ndim
 
-    M = len(series)
     kw = {"window": int(window)} if window is not None else {}
     S = [np.ascontiguousarray(s, dtype=np.float64) for s in series]
     D = np.asarray(dtw_ndim.distance_matrix_fast(S, parallel=False, **kw), dtype=np.float64)

@@ -350,7 +350,10 @@ def _constrained_extend(cs: ConstraintSet, validity, q_from, q_to, step_rad):
     return out
 
 
-def _constrained_segment_ok(cs, validity, a, b, step=DEFAULT_RESOLUTION_RAD, tol_m=1e-3, tol_rad=np.deg2rad(0.5)):
+_HALF_DEGREE_RAD = float(np.deg2rad(0.5))
+
+
+def _constrained_segment_ok(cs, validity, a, b, step=DEFAULT_RESOLUTION_RAD, tol_m=1e-3, tol_rad=_HALF_DEGREE_RAD):
     """The straight motion a -> b stays valid and close to the constraint (checked every ``step``)."""
     n = max(1, int(np.ceil(np.abs(b - a).max() / step)))
     for k in range(1, n + 1):

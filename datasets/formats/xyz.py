@@ -35,7 +35,9 @@ def parse_text_table(path: Path, text: str, *, max_points: int | None) -> tuple[
         try:
             declared = int(rows[0])
         except ValueError:
-            raise CorruptFileError(f"{path}: line {line_no[0]}: expected a point count or x y z, got {rows[0]!r}")
+            raise CorruptFileError(
+                f"{path}: line {line_no[0]}: expected a point count or x y z, got {rows[0]!r}"
+            ) from None
         check_points_limit(path, declared, max_points)
         rows, line_no = rows[1:], line_no[1:]
     check_points_limit(path, len(rows), max_points)
