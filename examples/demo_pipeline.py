@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import sys
 
-from ugm.pipeline import run_demo
+from ugm.config import load_config
+from ugm.pipeline import DemoPipeline
 
 out = sys.argv[1] if len(sys.argv) > 1 else "out/demo"
-report = run_demo(out, seed=0, max_retries=2, on_event=print)
+config = load_config(overrides={"demo": {"seed": 0, "max_retries": 2}})  # defaults < UGM_CONFIG < env < these
+report = DemoPipeline(config, out, on_event=print).run()
 
 for case in report.cases:
     print(f"\n{case.name}: {case.outcome} after {len(case.attempts)} attempt(s)")
@@ -24,7 +26,7 @@ for case in report.cases:
         if a.snap_error:
             line += f", snap off the true valve {a.snap_error['et_cm']:.2f} cm / {a.snap_error['eq_deg']:.2f} deg"
         if exe is not None:
-            line += f", physics {exe.label}, monitor {exe.verdict['status']}"
+            line += f", physics {exe.label}, monitor {exe.status}"
             if exe.flagged:
                 line += f" (flag at {exe.flag_time_s:.2f} s, grasp lost at {exe.slip_time_s:.2f} s)"
         print(line)

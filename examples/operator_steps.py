@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ugm.pipeline import capture_valve
+from ugm.tasks import capture_valve
 from ugm.ui import OperatorSession
 
 capture = capture_valve(0)  # a synthetic depth capture with its ground truth
@@ -25,6 +25,6 @@ print("plan:", [(s.name, round(float(s.t[-1] - s.t[0]), 2)) for s in plan.segmen
 
 execution = session.confirm()  # nothing runs before this call
 print(
-    f"executed: physics says {execution.label}, monitor says {execution.verdict['status']}, "
+    f"executed: physics says {execution.label}, monitor says {execution.status}, "
     f"nearest library matches {execution.verdict['nearest'][:3]}"
 )

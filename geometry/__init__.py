@@ -1,10 +1,13 @@
 """geometry: the one rigid-transform type, pose errors and the pose file. Used by every other package."""
 
-from .errors import PoseError, Symmetry, pose_error, symmetric_pose_error, symmetry_group
+from .errors import GeometryError, UgmError
+from .pose_error import PoseError, Symmetry, pose_error, symmetric_pose_error, symmetry_group
 from .posefile import FramedPose, PoseFileError, pose_from_dict, pose_to_dict, read_pose_file, write_pose_file
 from .transform import Transform, TransformError, is_rotation_matrix, slerp, stack_matrices
 
 __all__ = [
+    "UgmError",
+    "GeometryError",
     "Transform",
     "TransformError",
     "is_rotation_matrix",

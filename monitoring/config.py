@@ -113,6 +113,19 @@ class MonitorSettingsConfig(BaseModel):
     online_choice_budget: float = Field(0.02, ge=0.0, lt=1.0, description="False-alarm budget of that choice.")
 
 
+class ExecutionConfig(BaseModel):
+    """How a plan is executed in physics when a front end asks for one execution (``ugm execute``, ``POST
+    /v1/plans/{id}/execute``, the page's Confirm, the demo): the valve hinge and the encoders of that run."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    valve_friction_nm: float = Field(2.0, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
+    valve_damping_nms: float = Field(1.0, ge=0.0, le=50.0, description="Hinge viscous damping (N m s/rad).")
+    encoder_noise_rad: float = Field(0.001, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
+    stop_on_flag: bool = Field(True, description="Stop the motion where the online monitor raises its flag.")
+    chunk_samples: int = Field(5, ge=1, le=500, description="Samples fed to the online monitor at a time (50 Hz).")
+
+
 class MonitoringConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -131,3 +144,4 @@ class MonitoringConfig(BaseModel):
     valve_damping_nms: tuple[float, float] = (0.2, 2.0)
     encoder_noise_rad: tuple[float, float] = (0.0002, 0.002)
     monitor: MonitorSettingsConfig = Field(default_factory=MonitorSettingsConfig)
+    execution: ExecutionConfig = Field(default_factory=ExecutionConfig)

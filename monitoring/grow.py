@@ -90,17 +90,6 @@ class ValveScenario:
         )
 
 
-def _plan_to_dict(plan: Plan) -> dict:
-    d = plan.to_dict()
-    d["meta"] = plan.meta
-    return d
-
-
-def _plan_from_dict(d: dict) -> Plan:
-    p = Plan.from_dict(d)
-    return Plan(p.robot, p.joint_names, p.segments, p.planning_time_s, dict(d.get("meta", {})))
-
-
 def valve_plan(robot: str, scenario: ValveScenario, library: Library | None = None) -> Plan:
     """The plan for the believed valve pose: from the library's cache, else planned (and cached)."""
     if robot not in SUPPORTED_ROBOTS:
@@ -109,7 +98,7 @@ def valve_plan(robot: str, scenario: ValveScenario, library: Library | None = No
     if library is not None:
         cached = library.get_plan(key)
         if cached is not None:
-            return _plan_from_dict(cached)
+            return Plan.from_dict(cached)
     from datasets.synthetic import VALVE
     from planning.robots import load_robot
     from planning.tasks.valve import ValveSpec, plan_valve
@@ -122,7 +111,7 @@ def valve_plan(robot: str, scenario: ValveScenario, library: Library | None = No
         seed=scenario.plan_seed,
     )
     if library is not None:
-        library.put_plan(key, _plan_to_dict(plan))
+        library.put_plan(key, plan.to_dict())
     return plan
 
 
@@ -133,7 +122,7 @@ def run_one(
     s = derived_seed(seed, i)
     rng = np.random.default_rng(s)
     cond = scenario.conditions(rng)
-    ex = execute_plan(_plan_from_dict(plan_dict), scenario.T_base_valve, cond, seed=s, params=params)
+    ex = execute_plan(Plan.from_dict(plan_dict), scenario.T_base_valve, cond, seed=s, params=params)
     return i, s, ex
 
 
@@ -186,7 +175,7 @@ def grow_library(
     if not missing:
         return GrowResult(n, existing, ())
     plan = valve_plan(robot, scenario, library)
-    pd = _plan_to_dict(plan)
+    pd = plan.to_dict()
     added: list[int] = []
     if workers <= 1:
         for k, i in enumerate(missing):

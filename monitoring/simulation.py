@@ -462,10 +462,10 @@ def execute_plan(
             raise SimulationError(f"the plan has no '{need}' segment (segments: {names}); not a valve plan")
     w = _world(plan.robot, tuple(plan.joint_names), params)
     m, d = w.model, w.data
-    turn_cmd = float(plan.meta.get("turn_rad", np.nan))
+    turn_cmd = float(plan.info.turn_rad) if plan.info is not None else np.nan
     t_plan, q_plan, spans = plan_signal(plan, hold_after={"approach": params.close_s, "return": params.open_s})
     if not np.isfinite(turn_cmd):
-        raise SimulationError("the plan's meta has no 'turn_rad' (the commanded valve turn)")
+        raise SimulationError("the plan says nothing of the valve it was made for (no info, so no commanded turn)")
 
     # ---- per-execution fields: valve pose and hinge parameters.
     T_true = T_base_valve @ conditions.T_believed_true

@@ -145,12 +145,12 @@ def run_sample(
         res.error = str(e)[:200]
         return res
     res.planned = True
-    res.method = plan.meta.get("constrained_method")
+    res.method = plan.info.constrained_method
     res.times_s = tuple(min(float(t), budget_s) for t in plan.planning_time_s)  # over-budget counts at the budget
     over = any(t > budget_s for t in plan.planning_time_s)
     # Independent check: a fresh scene, the time-parameterised samples, the rim constraint rebuilt from the task.
     check_scene = valve_scene(robot, T, valve, boxes=boxes)
-    cs = valve_constraints(robot, T, valve, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
+    cs = valve_constraints(robot, T, valve, turn_rad, plan.info.grasp_ids, plan.info.tool_frames)
     ok_all, free_all = True, True
     for seg in plan.segments:
         d = dense_check(robot, check_scene, seg.q, constraints=cs if seg.constrained else None)

@@ -19,12 +19,11 @@ __all__ = ["write_plan_json", "read_plan_json", "write_plan_bag", "read_plan_bag
 
 
 def write_plan_json(path: str | Path, plan: Plan, *, include_meta: bool = True) -> Path:
-    """``plan.json`` (the issue's keys; plus ``meta`` when asked)."""
+    """``plan.json``: robot, joint names, segments, planning times, and (when asked) ``meta``, the plan's
+    :class:`~planning.types.PlanInfo`."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    d = plan.to_dict()
-    if include_meta and plan.meta:
-        d["meta"] = plan.meta
+    d = plan.to_dict(include_info=include_meta)
     tmp = p.with_name(p.name + f".tmp{os.getpid()}")
     tmp.write_text(json.dumps(d, indent=1, default=_default) + "\n")
     tmp.replace(p)
@@ -49,8 +48,6 @@ def read_plan_json(path: str | Path) -> Plan:
         plan = Plan.from_dict(d)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise InputError(f"{p}: not a valid plan.json ({type(e).__name__}: {e})") from None
-    if d.get("meta"):
-        object.__setattr__(plan, "meta", dict(d["meta"]))
     return plan
 
 

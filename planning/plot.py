@@ -34,10 +34,11 @@ def plot_plan(
     *,
     T_base_valve: Transform | None = None,
     rim_radius_m: float | None = None,
-    scene=None,
+    voxels: np.ndarray | None = None,
     boxes=(),
 ) -> Path:
-    """Write the picture; ``scene`` (a CollisionScene) contributes its voxels, ``boxes`` their edges."""
+    """Write the picture; ``voxels`` (M, 3) are the scene cloud's obstacle voxel centres (base frame, metres, e.g.
+    ``CollisionScene.voxels``), ``boxes`` are drawn by their edges."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -46,7 +47,7 @@ def plot_plan(
     fig = plt.figure(figsize=(13, 5.5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     data = robot.new_data()
-    frames = plan.meta.get("tool_frames") or [robot.tool_frame]
+    frames = list(plan.info.tool_frames) if plan.info is not None else [robot.tool_frame]
     for seg in plan.segments:
         for k, f in enumerate(frames):
             P = np.array([robot.fk(q, f, data=data).translation for q in seg.q])
@@ -63,8 +64,8 @@ def plot_plan(
         rim = T_base_valve.apply(np.column_stack([rim_radius_m * np.cos(a), rim_radius_m * np.sin(a), 0 * a]))
         ax.plot(rim[:, 0], rim[:, 1], rim[:, 2], color="0.3", lw=3, label="valve rim")
         ax.quiver(*T_base_valve.translation, *(0.1 * T_base_valve.rotation[:, 2]), color="0.3")
-    if scene is not None and len(getattr(scene, "voxels", ())):
-        v = scene.voxels
+    if voxels is not None and len(voxels):
+        v = np.asarray(voxels, dtype=np.float64)
         if len(v) > 4000:
             v = v[np.random.default_rng(0).choice(len(v), 4000, replace=False)]
         ax.scatter(v[:, 0], v[:, 1], v[:, 2], s=1, c="0.6", alpha=0.4)

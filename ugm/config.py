@@ -21,7 +21,7 @@ from monitoring.config import MonitoringConfig
 from perception.config import PerceptionConfig
 from planning.config import PlanningConfig
 
-__all__ = ["UgmConfig", "ServiceConfig", "ConfigError", "load_config", "dump_config"]
+__all__ = ["UgmConfig", "ServiceConfig", "DemoConfig", "ConfigError", "load_config", "dump_config", "write_config"]
 
 ENV_PREFIX = "UGM_"
 #: Environment variables that are not config keys.
@@ -62,6 +62,31 @@ class ServiceConfig(BaseModel):
     shutdown_grace_s: float = Field(30.0, gt=0, description="Wait this long for in-flight work on SIGTERM.")
 
 
+class DemoConfig(BaseModel):
+    """``ugm demo``: the embedded end-to-end job (docs/demo.md). The robot, the turn, the planner, the snap and the
+    execution come from their own sections (planning, alignment, monitoring.execution)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="The one seed; every draw of the run derives from it.")
+    cases: tuple[Literal["nominal", "recovery"], ...] = Field(
+        ("nominal", "recovery"), min_length=1, description="The stories to run (docs/demo.md)."
+    )
+    max_retries: int = Field(2, ge=0, le=10, description="Retries after a flagged or refused attempt.")
+    hint_error_cm: float = Field(3.0, ge=0.0, le=30.0, description="The simulated operator's hint error (cm).")
+    hint_error_deg: float = Field(8.0, ge=0.0, le=45.0, description="... and its rotation error (deg).")
+    knock_cm: float = Field(3.0, ge=0.0, le=30.0, description="How far the valve is knocked in the recovery case (cm).")
+    knock_deg: float = Field(10.0, ge=0.0, le=45.0, description="... and how far it is turned (deg).")
+    camera_position_m: tuple[float, float, float] = Field(
+        (-0.15, 0.0, 0.80), description="The fixed camera's position in the robot base frame (m)."
+    )
+    camera_pitch_deg: float = Field(20.0, ge=-89.0, le=89.0, description="... looking along base +x, pitched down.")
+    plan_around_cloud: bool = Field(True, description="Plan around the captured cloud (its voxels are obstacles).")
+    boxes: str | None = Field(None, description="Obstacle boxes JSON (base frame) to plan around, if any.")
+    library_dir: str | None = Field(None, description="The monitor's libraries (default OUT/library).")
+    library_n: int = Field(30, ge=4, le=2000, description="Physics executions per library grown on first use.")
+
+
 class UgmConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -71,6 +96,7 @@ class UgmConfig(BaseModel):
     planning: PlanningConfig = Field(default_factory=PlanningConfig)
     monitoring: MonitoringConfig = Field(default_factory=MonitoringConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
+    demo: DemoConfig = Field(default_factory=DemoConfig)
 
 
 def _deep_merge(base: dict, over: Mapping) -> dict:
@@ -160,3 +186,10 @@ def dump_config(cfg: UgmConfig | None = None, *, hide_secrets: bool = True) -> s
     if hide_secrets and data.get("service", {}).get("api_keys"):
         data["service"]["api_keys"] = ["***"] * len(data["service"]["api_keys"])
     return yaml.safe_dump(data, sort_keys=False)
+
+
+def write_config(path: str | Path, cfg: UgmConfig) -> Path:
+    """The resolved config as YAML beside a run's results (API keys masked), written atomically."""
+    from ugm.fileio import atomic_write_bytes
+
+    return atomic_write_bytes(path, dump_config(cfg).encode("utf-8"))

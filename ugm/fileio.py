@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "write_json", "json_default"]
+__all__ = ["atomic_write_bytes", "write_json", "write_yaml", "json_default"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -36,3 +36,10 @@ def json_default(o: Any):
 def write_json(path: str | Path, data: Any) -> Path:
     """Pretty JSON (numpy-aware), written atomically."""
     return atomic_write_bytes(path, (json.dumps(data, indent=2, default=json_default) + "\n").encode("utf-8"))
+
+
+def write_yaml(path: str | Path, data: Any) -> Path:
+    """YAML (block style, keys in insertion order), written atomically."""
+    import yaml
+
+    return atomic_write_bytes(path, yaml.safe_dump(data, sort_keys=False).encode("utf-8"))

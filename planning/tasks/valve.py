@@ -26,7 +26,7 @@ from ..errors import InputError, PlanningFailed, UnreachableError
 from ..kinematics import ik_solutions
 from ..planners import densify, follow_pose_path, plan_cbirrt, plan_free, plan_ompl_projected
 from ..timing import time_parameterize
-from ..types import Plan, Segment
+from ..types import Plan, PlanInfo, Segment
 
 __all__ = ["ValveSpec", "ValveProblem", "plan_valve", "valve_scene", "valve_constraints", "SEGMENT_NAMES"]
 
@@ -245,7 +245,7 @@ def plan_valve(
     probs = [ValveProblem(robot, T_base_valve, valve, float(turn_rad), fr, g) for fr, g in cands]
     n_pre = max(2, int(math.ceil(valve.pregrasp_offset_m / 0.005)))  # 5 mm steps along the approach line
     # Where the full pre-grasp retreat is out of reach (PR2 with a tilted valve close to the body), accept a
-    # shorter straight approach of at least 30 % of it; the offset used is in plan.meta["pregrasp_offset_m"].
+    # shorter straight approach of at least 30 % of it; the offset used is in plan.info.pregrasp_offset_m.
     min_pre_fraction = 0.3
 
     def try_continuation(prob, q_s):
@@ -437,21 +437,20 @@ def plan_valve(
         Segment("return", t_re, ret_path, True),
         Segment("retreat", t_ret, q_ret, False),
     )
-    meta = {
-        "task": "valve",
-        "T_base_valve": T_base_valve.to_dict("base", "valve"),
-        "turn_rad": float(turn_rad),
-        "rim_radius_m": float(valve.rim_radius_m),
-        "tool_frames": list(prob.frames),
-        "grasp_ids": [int(g) for g in prob.grasp_ids],
-        "grasp_names": [valve.grasp_names[g] for g in prob.grasp_ids],
-        "T_valve_grasp": [valve.grasps[g].to_dict("valve", valve.grasp_names[g]) for g in prob.grasp_ids],
-        "constrained_method": method_used,
-        "two_hands": bool(two_hands),
-        "q_grasp": q_grasp.tolist(),
-        "q_turned": turn_path[-1].tolist(),
-        "q_pregrasp": q_pre.tolist(),
-        "pregrasp_offset_m": float(valve.pregrasp_offset_m * (len(pre_path) - 1) / n_pre),
-        "seed": int(seed),
-    }
-    return Plan(robot.name, tuple(robot.joint_names), segs, (t_approach, t_turn, t_return, t_retreat), meta)
+    info = PlanInfo(
+        T_base_valve=T_base_valve,
+        turn_rad=float(turn_rad),
+        rim_radius_m=float(valve.rim_radius_m),
+        tool_frames=tuple(prob.frames),
+        grasp_ids=tuple(int(g) for g in prob.grasp_ids),
+        grasp_names=tuple(valve.grasp_names[g] for g in prob.grasp_ids),
+        T_valve_grasp=tuple(valve.grasps[g] for g in prob.grasp_ids),
+        constrained_method=method_used,
+        two_hands=bool(two_hands),
+        q_grasp=q_grasp,
+        q_turned=turn_path[-1],
+        q_pregrasp=q_pre,
+        pregrasp_offset_m=float(valve.pregrasp_offset_m * (len(pre_path) - 1) / n_pre),
+        seed=int(seed),
+    )
+    return Plan(robot.name, tuple(robot.joint_names), segs, (t_approach, t_turn, t_return, t_retreat), info)

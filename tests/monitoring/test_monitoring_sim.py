@@ -74,18 +74,18 @@ def test_same_seed_same_execution_and_bad_plans_are_refused(plan):
     np.testing.assert_array_equal(a.q, b.q)
     assert not np.array_equal(a.q, c.q)
     bad = Plan(
-        plan.robot, plan.joint_names, (Segment("approach", plan.segments[0].t, plan.segments[0].q),), meta=plan.meta
+        plan.robot, plan.joint_names, (Segment("approach", plan.segments[0].t, plan.segments[0].q),), info=plan.info
     )
     with pytest.raises(SimulationError, match="no 'turn' segment"):
         execute_plan(bad, SCENARIO.T_base_valve, Conditions(Transform.identity(), 1.0, 0.5, 0.0), seed=0)
 
 
 def test_grow_adds_only_what_is_missing_with_derived_seeds(tmp_path, plan):
-    from monitoring.grow import _plan_to_dict, run_one
+    from monitoring.grow import run_one
 
     db = tmp_path / "lib.db"
     with Library(db) as lib:
-        lib.put_plan(SCENARIO.plan_key("panda"), _plan_to_dict(plan))  # the cached plan: no re-planning
+        lib.put_plan(SCENARIO.plan_key("panda"), plan.to_dict())  # the cached plan: no re-planning
         r1 = grow_library(lib, robot="panda", task="valve", n=3, seed=5)
         assert len(r1.added) == 3
         assert grow_library(lib, robot="panda", task="valve", n=3, seed=5).added == ()
@@ -97,7 +97,7 @@ def test_grow_adds_only_what_is_missing_with_derived_seeds(tmp_path, plan):
         assert all(r.label in ("success", "failure") and r.ee is not None for r in recs)
         lib.integrity_check()
     # Running item 4 here reproduces what the worker process stored.
-    _, s4, ex4 = run_one(_plan_to_dict(plan), SCENARIO, 5, 4)
+    _, s4, ex4 = run_one(plan.to_dict(), SCENARIO, 5, 4)
     stored = {r.grow_index: r for r in Library(db).records()}[4]
     assert s4 == stored.seed and ex4.label == stored.label
     np.testing.assert_array_equal(ex4.q, stored.q)

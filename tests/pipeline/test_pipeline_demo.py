@@ -10,19 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ugm.pipeline import PipelineError, run_demo
+from ugm.config import ConfigError, load_config
+from ugm.pipeline import DemoPipeline
 
 pytestmark = pytest.mark.slow
+
+
+def _config(**demo):
+    return load_config(env={}, overrides={"demo": {"library_n": 20, **demo}})
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    return run_demo(out, seed=0, library_n=20, max_retries=2)
-
-
-def test_every_stage_is_available(demo) -> None:
-    assert demo.complete, demo.availability
+    return DemoPipeline(_config(max_retries=2), out).run()
 
 
 def test_nominal_case_snaps_plans_and_turns_the_valve(demo) -> None:
@@ -36,11 +37,13 @@ def test_nominal_case_snaps_plans_and_turns_the_valve(demo) -> None:
     assert a.hint_error["eq_deg"] == pytest.approx(8.0, abs=1e-3)
     assert a.snap_error["et_cm"] < 0.5 and a.snap_error["eq_deg"] < 2.0
     a = c_ok[0]
-    assert a.snap["trusted"] is True
+    assert a.snap.trusted is True
     assert [s.name for s in a.plan.segments] == ["approach", "turn", "return", "retreat"]
+    # the plan was made for the snapped valve, around the captured cloud (the wall behind the valve)
+    assert a.plan.info.T_base_valve.almost_equal(a.T_base_valve_est)
     exe = a.execution
     assert exe.label == "success" and not exe.flagged and exe.stopped_at_s is None
-    assert exe.verdict["status"] == "ok" and exe.verdict["nearest"]
+    assert exe.status == "ok" and exe.verdict["nearest"]
     # 50 Hz samples of the whole motion
     assert np.allclose(np.diff(exe.t), 0.02, atol=1e-9)
     assert exe.t[-1] == pytest.approx(exe.full_duration_s, abs=1e-9)
@@ -76,36 +79,32 @@ def test_report_files(demo) -> None:
     for c in ("nominal", "recovery"):
         assert f"Case <em>{c}</em>" in html
     d = json.loads(demo.report_json.read_text())
-    assert d["complete"] is True
     assert {c["name"]: c["outcome"] for c in d["cases"]} == {"nominal": "success", "recovery": "success"}
-    assert d["timings_s"]["total_s"] > 0
+    assert d["timings_s"]["total_s"] > 0 and d["settings"]["seed"] == 0 and d["settings"]["library_n"] == 20
     for png in ("snap_nominal_0.png", "execution_recovery_0.png", "timings.png"):
         assert (Path(demo.out_dir) / png).stat().st_size > 5000
 
 
 def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
-    again = run_demo(
-        tmp_path,
-        seed=0,
-        library_n=20,
-        cases=("nominal",),
-        library_dir=Path(demo.out_dir) / "library",
-        write_report=False,
-    )
+    cfg = _config(cases=["nominal"], library_dir=str(Path(demo.out_dir) / "library"))
+    again = DemoPipeline(cfg, tmp_path).run()
     a = again.case("nominal").attempts[-1]
-    assert a.library["reused"] is True and a.library["added"] == 0
+    assert a.library.reused is True and a.library.added == 0
     assert again.case("nominal").outcome == "success"
 
 
-def test_bad_arguments() -> None:
-    with pytest.raises(PipelineError, match="max_retries"):
-        run_demo("/tmp/unused-ugm-demo", max_retries=-1)
-    with pytest.raises(PipelineError, match="cases"):
-        run_demo("/tmp/unused-ugm-demo", cases=("nope",))  # type: ignore[arg-type]
+def test_the_demo_follows_its_config() -> None:
+    """Bad demo settings are refused by the config, naming the key; unknown keys too."""
+    with pytest.raises(ConfigError, match="demo.max_retries"):
+        load_config(env={}, overrides={"demo": {"max_retries": -1}})
+    with pytest.raises(ConfigError, match="demo.cases"):
+        load_config(env={}, overrides={"demo": {"cases": ["nope"]}})
+    with pytest.raises(ConfigError, match="demo.nope: unknown key"):
+        load_config(env={}, overrides={"demo": {"nope": 1}})
 
 
 def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> None:
-    from ugm.pipeline import capture_valve
+    from ugm.tasks import capture_valve
     from ugm.ui import OperatorError, OperatorSession
 
     s = OperatorSession(capture_valve(0), library_dir=Path(demo.out_dir) / "library", library_n=20, seed=0)
@@ -118,7 +117,7 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
     plan = s.make_plan()
     assert [seg.name for seg in plan.segments] == ["approach", "turn", "return", "retreat"]
     exe = s.confirm()
-    assert exe.label == "success" and exe.verdict["status"] == "ok"
+    assert exe.label == "success" and exe.status == "ok"
     # one confirm runs one plan once; a new hint invalidates everything downstream
     with pytest.raises(OperatorError, match="nothing to confirm"):
         s.confirm()
@@ -128,15 +127,7 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
 
 
 def test_no_retries_left_hands_back_to_the_operator(demo, tmp_path) -> None:
-    r = run_demo(
-        tmp_path,
-        seed=0,
-        library_n=20,
-        cases=("recovery",),
-        max_retries=0,
-        library_dir=Path(demo.out_dir) / "library",
-        write_report=False,
-    )
-    c = r.case("recovery")
+    cfg = _config(cases=["recovery"], max_retries=0, library_dir=str(Path(demo.out_dir) / "library"))
+    c = DemoPipeline(cfg, tmp_path).run().case("recovery")
     assert c.outcome == "handed_back"
     assert len(c.attempts) == 1 and c.attempts[0].outcome in ("flagged", "untrusted_snap")

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from geometry import write_pose_file
+from geometry import UgmError, write_pose_file
 from planning.benchmark import NOMINAL_VALVE_POSES
 
 UGM = [sys.executable, "-m", "ugm"]
@@ -114,7 +114,7 @@ def test_plan_valve_cli_bad_inputs(tmp_path):
     assert type(res.exception).__name__ == "UnreachableError" and isinstance(res.exception, ValueError)
     cam = write_pose_file(tmp_path / "cam.json", NOMINAL_VALVE_POSES["panda"], "cam", "valve")
     res = _invoke(["plan", "valve", "--valve-pose", str(cam), "--out", str(tmp_path / "o")])
-    assert isinstance(res.exception, ValueError) and "--T-base-cam" in str(res.exception)
+    assert isinstance(res.exception, UgmError) and "--T-base-cam" in str(res.exception)
     res = _invoke(
         [
             "plan",

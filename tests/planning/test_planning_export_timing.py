@@ -10,7 +10,29 @@ import pytest
 from planning.errors import InputError
 from planning.export import read_plan_bag, read_plan_json, write_plan_bag, write_plan_json
 from planning.timing import time_parameterize
-from planning.types import Plan, Segment
+from geometry import Transform
+from planning.types import Plan, PlanInfo, Segment
+
+LEGACY = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "legacy"
+
+
+def _info(turn_rad: float = 0.5) -> PlanInfo:
+    return PlanInfo(
+        T_base_valve=Transform.from_rotvec([0.0, -1.2, 0.1], [0.5, 0.1, 0.4]),
+        turn_rad=turn_rad,
+        rim_radius_m=0.15,
+        tool_frames=("hand",),
+        grasp_ids=(2,),
+        grasp_names=("grasp_2",),
+        T_valve_grasp=(Transform.from_rotvec([0.0, 0.0, 0.3], [0.15, 0.0, 0.0]),),
+        constrained_method="continuation",
+        two_hands=False,
+        q_grasp=[0.1, 0.2, 0.3],
+        q_turned=[0.2, 0.3, 0.4],
+        q_pregrasp=[0.0, 0.1, 0.2],
+        pregrasp_offset_m=0.1,
+        seed=3,
+    )
 
 
 def _plan():
@@ -20,7 +42,7 @@ def _plan():
         q = np.cumsum(rng.normal(0, 0.05, (12, 3)), axis=0)
         t = np.cumsum(np.r_[0.0, rng.uniform(0.05, 0.2, 11)])
         segs.append(Segment(name, t, q, c))
-    return Plan("toy", ("a", "b", "c"), tuple(segs), (0.1, 0.2, 0.01, 0.1), {"task": "valve", "turn_rad": 0.5})
+    return Plan("toy", ("a", "b", "c"), tuple(segs), (0.1, 0.2, 0.01, 0.1), _info())
 
 
 def test_plan_json_round_trip(tmp_path):
@@ -34,7 +56,10 @@ def test_plan_json_round_trip(tmp_path):
         np.testing.assert_array_equal(a.q, b.q)
         np.testing.assert_array_equal(a.t, b.t)
         assert a.constrained == b.constrained
-    assert back.meta["turn_rad"] == 0.5
+    assert back.info.turn_rad == 0.5 and back.info.grasp_names == ("grasp_2",)
+    assert back.info.T_base_valve.almost_equal(p.info.T_base_valve, atol_m=1e-12, atol_rad=1e-12)
+    np.testing.assert_array_equal(back.info.q_grasp, p.info.q_grasp)
+    assert back.info.to_dict() == p.info.to_dict()
     (tmp_path / "bad.json").write_text('{"robot": "x"}')
     with pytest.raises(InputError, match="bad.json: not a valid plan.json"):
         read_plan_json(tmp_path / "bad.json")
@@ -79,3 +104,21 @@ def test_time_parameterisation_respects_limits():
     assert t2[-1] >= 2 * np.sqrt(1.0 / 3.0) - 1e-9
     with pytest.raises(InputError):
         time_parameterize(np.full((3, 4), np.nan), v, a)
+
+
+def test_a_plan_json_written_by_ugm_0_1_still_loads():
+    """tests/data/legacy/plan_v1.json was written by `ugm plan valve` before plans carried typed info: its meta
+    block reads into PlanInfo, and writing it again gives the same block back."""
+    plan = read_plan_json(LEGACY / "plan_v1.json")
+    raw = json.loads((LEGACY / "plan_v1.json").read_text())
+    assert plan.info is not None and plan.info.task == "valve"
+    assert abs(plan.info.turn_rad - np.radians(30.0)) < 1e-12
+    tb = raw["meta"]["T_base_valve"]
+    assert plan.info.T_base_valve.almost_equal(Transform.from_quat(tb["quaternion_xyzw"], tb["translation_m"]))
+    assert [s.name for s in plan.segments] == ["approach", "turn", "return", "retreat"]
+    again = plan.to_dict()["meta"]
+    assert again["grasp_ids"] == raw["meta"]["grasp_ids"] and again["tool_frames"] == raw["meta"]["tool_frames"]
+    np.testing.assert_allclose(again["q_grasp"], raw["meta"]["q_grasp"], atol=0)
+    bad = dict(raw, meta={**raw["meta"], "T_base_valve": {"parent": "base"}})
+    with pytest.raises((KeyError, ValueError)):
+        Plan.from_dict(bad)

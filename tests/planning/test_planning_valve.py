@@ -29,13 +29,13 @@ def _check_plan(robot, plan, T, turn_rad, boxes=(), scene=None):
     np.testing.assert_allclose(turn.q[-1], ret.q[0], atol=1e-12)
     np.testing.assert_allclose(ret.q[-1], retr.q[0], atol=1e-12)
     # The hand ends the turn on the turned grasp: T_base_valve @ Rz(turn) @ T_valve_grasp.
-    for f, g in zip(plan.meta["tool_frames"], plan.meta["grasp_ids"]):
+    for f, g in zip(plan.info.tool_frames, plan.info.grasp_ids):
         want = T @ Transform.from_rotvec([0, 0, turn_rad]) @ VALVE.grasps[g]
         assert robot.fk(turn.q[-1], f).almost_equal(want, atol_m=1e-4, atol_rad=1e-4)
         assert robot.fk(turn.q[0], f).almost_equal(T @ VALVE.grasps[g], atol_m=1e-4, atol_rad=1e-4)
     # Independent dense check on a fresh scene: no collision, the rim constraint within 2 mm / 1 deg.
     sc = scene if scene is not None else valve_scene(robot, T, VALVE, boxes=boxes)
-    cs = valve_constraints(robot, T, VALVE, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
+    cs = valve_constraints(robot, T, VALVE, turn_rad, plan.info.grasp_ids, plan.info.tool_frames)
     for s in plan.segments:
         d = dense_check(robot, sc, s.q, constraints=cs if s.constrained else None)
         assert d.collision_free, s.name
@@ -61,7 +61,7 @@ def test_panda_valve_plan(turn_deg):
     turn = math.radians(turn_deg)
     plan = plan_valve(r, T, VALVE, turn_rad=turn, boxes=boxes, seed=0)
     _check_plan(r, plan, T, turn, boxes)
-    assert plan.meta["constrained_method"] == "continuation"
+    assert plan.info.constrained_method == "continuation"
     assert len(plan.planning_time_s) == 4
 
 
@@ -70,7 +70,7 @@ def test_panda_valve_plan_cbirrt():
     T = NOMINAL_VALVE_POSES["panda"]
     turn = math.radians(45)
     plan = plan_valve(r, T, VALVE, turn_rad=turn, seed=1, constrained_method="cbirrt")
-    assert plan.meta["constrained_method"] == "cbirrt"
+    assert plan.info.constrained_method == "cbirrt"
     _check_plan(r, plan, T, turn)
 
 
@@ -102,12 +102,12 @@ def test_pr2_two_hands_closed_chain():
     turn = math.radians(45)
     plan = plan_valve(r, T, VALVE, turn_rad=turn, two_hands=True, boxes=benchmark_boxes("pr2", T), seed=0)
     _check_plan(r, plan, T, turn, benchmark_boxes("pr2", T))
-    fr, fl = plan.meta["tool_frames"]
+    fr, fl = plan.info.tool_frames
     rel0 = r.fk(plan.segments[1].q[0], fr).inverse() @ r.fk(plan.segments[1].q[0], fl)
     for q in plan.segments[1].q:
         assert (r.fk(q, fr).inverse() @ r.fk(q, fl)).almost_equal(rel0, atol_m=1e-4, atol_rad=1e-4)
     # The hands hold opposite rim grasps.
-    gi, gj = plan.meta["grasp_ids"]
+    gi, gj = plan.info.grasp_ids
     assert np.linalg.norm(VALVE.grasps[gi].translation + VALVE.grasps[gj].translation) < 1e-9
 
 
@@ -152,7 +152,7 @@ def test_ompl_projected_state_space_runs_in_subprocess():
         "try:\n"
         "    p = plan_valve(r, NOMINAL_VALVE_POSES['panda'], ValveSpec.rim(0.12, 6), turn_rad=math.radians(20),\n"
         "                   constrained_method='ompl_projected', budget_s=3.0)\n"
-        "    print('RESULT ok', p.meta['constrained_method'])\n"
+        "    print('RESULT ok', p.info.constrained_method)\n"
         "except PlanningFailed as e:\n"
         "    print('RESULT failed', e)\n"
     )

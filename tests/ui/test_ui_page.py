@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from geometry import pose_error
-from ugm.pipeline import DEFAULT_T_BASE_CAM, capture_valve
+from ugm.tasks import DEFAULT_T_BASE_CAM, capture_valve
 from ugm.ui import OperatorError, OperatorSession, OperatorUI, UiError, is_loopback
 
 CHROMIUM = Path("/usr/bin/chromium")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -64,8 +63,12 @@ def main() -> None:
     """Console entry point: user errors print one clear line and exit 2 (``UGM_DEBUG=1`` shows tracebacks)."""
     try:
         app()
-    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, KeyError) as e:
-        if os.environ.get("UGM_DEBUG"):
+    except Exception as e:
+        # geometry (numpy, scipy) is imported only once something failed: `ugm --help` stays fast
+        from geometry import UgmError
+
+        user_error = (UgmError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError, KeyError)
+        if not isinstance(e, user_error) or os.environ.get("UGM_DEBUG"):
             raise
         msg = str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}"
         err_console.print(f"[bold red]error:[/] {type(e).__name__}: {msg}", markup=True, highlight=False)

@@ -12,7 +12,7 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from ugm.fileio import write_json  # noqa: F401  (re-exported for the CLI modules)
+from ugm.fileio import write_json, write_yaml  # noqa: F401  (re-exported for the CLI modules)
 
 console = Console()
 err_console = Console(stderr=True)

@@ -239,10 +239,10 @@ def bench_monitor(
             detect_within_s=within,
             on_progress=tick,
         )
-    from ugm.config import dump_config
+    from ugm.config import write_config
 
     # The resolved configuration beside the metrics (the JSON's "settings" holds the monitor settings used).
-    (Path(out) / "config.yaml").write_text(dump_config(ctx.obj.config()))
+    write_config(Path(out) / "config.yaml", ctx.obj.config())
     table = Table(title=f"monitor benchmark ({source}{'' if skill is None else f' skill {skill}'}, n={res['n']})")
     table.add_column("metric")
     table.add_column("value", justify="right")

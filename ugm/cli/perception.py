@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, progress, write_json
+from ._common import console, progress, write_json, write_yaml
 
 calibrate_app = typer.Typer(
     help="Calibrate the camera (ChArUco) and the camera-robot transform (hand-eye).", no_args_is_help=True
@@ -137,7 +137,6 @@ def track_cmd(
     no_roi: bool = typer.Option(False, "--no-roi", help="Always search the whole image."),
 ) -> None:
     """Track the object's pose T_cam_obj over a folder of images or a video."""
-    import yaml
 
     from perception.camera import read_camera_file
     from perception.errors import PerceptionError
@@ -192,19 +191,15 @@ def track_cmd(
             rows.append(row)
             recs.append(rec)
     csv_p, jsonl_p = write_track_outputs(out, rows, recs)
-    tmp = out / ".config.yaml.tmp"
-    tmp.write_text(
-        yaml.safe_dump(
-            {
-                "perception": cfg.model_dump(mode="json"),
-                "camera": str(camera),
-                "object": str(obj),
-                "source": str(images or video),
-            },
-            sort_keys=False,
-        )
+    write_yaml(
+        out / "config.yaml",
+        {
+            "perception": cfg.model_dump(mode="json"),
+            "camera": str(camera),
+            "object": str(obj),
+            "source": str(images or video),
+        },
     )
-    tmp.replace(out / "config.yaml")
     states: dict[str, int] = {}
     for r in rows:
         states[r["state"]] = states.get(r["state"], 0) + 1
@@ -232,7 +227,6 @@ def bench_track(
     no_roi: bool = typer.Option(False, "--no-roi", help="Disable window search while tracking."),
 ) -> None:
     """Tracking benchmark on synthetic images with ground truth: accuracy, detection rate, flips, jitter, speed."""
-    import yaml
     from rich.table import Table
 
     from perception.benchmark import TrackBenchConfig, plot_curves, run_track_bench
@@ -257,9 +251,7 @@ def bench_track(
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "track_bench.json", summary)
     pngs = plot_curves(curves, out)
-    (out / "config.yaml").write_text(
-        yaml.safe_dump({"bench": bc.__dict__, "perception": pc.model_dump(mode="json")}, sort_keys=False)
-    )
+    write_yaml(out / "config.yaml", {"bench": bc.__dict__, "perception": pc.model_dump(mode="json")})
     tab = Table(title=f"ugm bench track (seed {seed})")
     tab.add_column("metric")
     tab.add_column("value")

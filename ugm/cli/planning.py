@@ -11,19 +11,7 @@ from ._common import console, progress, write_json
 plan_app = typer.Typer(help="Plan constrained motions on real robot models (the valve task).", no_args_is_help=True)
 
 
-def valve_spec_from_template(template_name: str = "valve", *, pregrasp_offset_m: float = 0.10):
-    """The :class:`planning.tasks.valve.ValveSpec` of an alignment template (its ``grasp_<i>`` frames and
-    ``params["rim_radius_m"]``). Planning itself never imports alignment; this is the bridge."""
-    from alignment.templates import get_template
-    from planning.tasks.valve import ValveSpec
-
-    t = get_template(template_name)
-    if "rim_radius_m" not in t.params:
-        raise ValueError(f"template '{template_name}' has no rim_radius_m parameter: not a valve")
-    return ValveSpec.from_frames(t.frames, float(t.params["rim_radius_m"]), pregrasp_offset_m=pregrasp_offset_m)
-
-
-def _read_pose(path: Path, what: str):
+def _read_pose(path: Path):
     from geometry import read_pose_file
 
     return read_pose_file(path)
@@ -49,16 +37,15 @@ def plan_valve_cmd(
     template: str = typer.Option("valve", "--template", help="Alignment template giving rim radius and grasps."),
 ) -> None:
     """Plan approach, turn, return and retreat for a valve; write plan.json, plan.png and a ROS 2 bag."""
-    import math
+    from rich.table import Table
 
-    import yaml
-
+    from alignment.templates import get_template
     from planning.collision import read_boxes
     from planning.export import write_plan_bag, write_plan_json
     from planning.plot import plot_plan
     from planning.robots import load_robot
-    from planning.tasks.valve import plan_valve, valve_constraints, valve_scene
-    from planning.validate import dense_check
+    from ugm.config import write_config
+    from ugm.tasks import TaskInputError, plan_valve_turn
 
     cfg = ctx.obj.config(
         {
@@ -72,14 +59,14 @@ def plan_valve_cmd(
         }
     )
     pc = cfg.planning
-    if not math.isfinite(pc.turn_deg):
-        raise ValueError(f"--turn-deg must be finite, got {pc.turn_deg}")
-    pose = _read_pose(valve_pose, "valve pose")
-    T_bc = _read_pose(T_base_cam, "T_base_cam").T if T_base_cam is not None else None
+    pose = _read_pose(valve_pose)
+    T_bc = _read_pose(T_base_cam).T if T_base_cam is not None else None
     T_base_valve = pose.T
     if pose.parent == "cam":
         if T_bc is None:
-            raise ValueError(f"{valve_pose}: the pose is T_cam_{pose.child}; give --T-base-cam to place it in the base")
+            raise TaskInputError(
+                f"{valve_pose}: the pose is T_cam_{pose.child}; give --T-base-cam to place it in the base"
+            )
         T_base_valve = T_bc @ pose.T
     cloud = None
     if scene is not None:
@@ -87,66 +74,44 @@ def plan_valve_cmd(
 
         cloud = load_cloud(scene)
         if T_bc is None and cloud.frame != "base":
-            raise ValueError(f"{scene}: the cloud is in frame '{cloud.frame}'; give --T-base-cam")
+            raise TaskInputError(f"{scene}: the cloud is in frame '{cloud.frame}'; give --T-base-cam")
     box_list = read_boxes(boxes) if boxes is not None else []
     rm = load_robot(pc.robot)
-    valve = valve_spec_from_template(template, pregrasp_offset_m=pc.pregrasp_offset_m)
-    sc = valve_scene(
-        rm,
-        T_base_valve,
-        valve,
-        scene_cloud=cloud,
-        T_base_cam=T_bc,
-        boxes=box_list,
-        voxel_m=pc.voxel_m,
-        exclude_margin_m=pc.exclude_margin_m,
-    )
-    turn_rad = math.radians(pc.turn_deg)
+    tpl = get_template(template)
     with console.status(f"planning the valve turn for {rm.name}..."):
-        plan = plan_valve(
-            rm,
+        vp = plan_valve_turn(
             T_base_valve,
-            valve,
-            turn_rad=turn_rad,
+            settings=pc,
+            template=tpl,
+            robot=rm,
+            scene_cloud=cloud,
+            T_base_cam=T_bc,
+            boxes=box_list,
             two_hands=two_hands,
-            budget_s=pc.budget_s,
             seed=seed,
-            planner=pc.planner,
-            constrained_method=pc.constrained_method,
-            velocity_scale=pc.velocity_scale,
-            accel_scale=pc.accel_scale,
-            ik_restarts=pc.ik_restarts,
-            scene=sc,
         )
+    plan = vp.plan
     out.mkdir(parents=True, exist_ok=True)
     write_plan_json(out / "plan.json", plan)
     write_plan_bag(out / "plan_bag", plan, storage=pc.bag_storage)
     plot_plan(
-        plan, rm, out / "plan.png", T_base_valve=T_base_valve, rim_radius_m=valve.rim_radius_m, scene=sc, boxes=box_list
+        plan,
+        rm,
+        out / "plan.png",
+        T_base_valve=T_base_valve,
+        rim_radius_m=vp.rim_radius_m,
+        voxels=vp.voxels,
+        boxes=box_list,
     )
-    cfg_path = out / "config.yaml"
-    tmp = cfg_path.with_suffix(".yaml.tmp")
-    tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
-    tmp.replace(cfg_path)
-    # Report the independent dense check next to the plan.
-    cs = valve_constraints(rm, T_base_valve, valve, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
-    from rich.table import Table
-
+    write_config(out / "config.yaml", cfg)
     tab = Table(
-        title=f"valve plan: {rm.name}, turn {pc.turn_deg:g} deg, grasp {', '.join(plan.meta['grasp_names'])}"
-        f" ({plan.meta['constrained_method']})"
+        title=f"valve plan: {rm.name}, turn {pc.turn_deg:g} deg, grasp {', '.join(plan.info.grasp_names)}"
+        f" ({plan.info.constrained_method})"
     )
     for c in ("segment", "samples", "duration s", "planning s", "collision-free", "max err mm", "max err deg"):
         tab.add_column(c, justify="right")
-    check = {}
     for seg, tp in zip(plan.segments, plan.planning_time_s):
-        d = dense_check(rm, sc, seg.q, constraints=cs if seg.constrained else None)
-        check[seg.name] = {
-            "collision_free": d.collision_free,
-            "max_err_mm": d.max_err_mm,
-            "max_err_deg": d.max_err_deg,
-            "n_checked": d.n_checked,
-        }
+        d = vp.check[seg.name]
         tab.add_row(
             seg.name,
             str(len(seg.t)),
@@ -157,7 +122,7 @@ def plan_valve_cmd(
             f"{d.max_err_deg:.3f}",
         )
     console.print(tab)
-    write_json(out / "check.json", check)
+    write_json(out / "check.json", vp.check_dict())
     console.print(f"wrote {out}/plan.json, plan.png, plan_bag/, check.json, config.yaml")
 
 
@@ -174,10 +139,10 @@ def bench_plan_cmd(
     method: str | None = typer.Option(None, "--method", help="auto | continuation | cbirrt | ompl_projected."),
 ) -> None:
     """The seed's valve benchmark: N perturbed valve poses, IK-feasible ones planned, densely checked."""
-    import yaml
     from rich.table import Table
 
     from planning.benchmark import plot_benchmark, run_benchmark
+    from ugm.config import write_config
 
     cfg = ctx.obj.config(
         {
@@ -211,9 +176,7 @@ def bench_plan_cmd(
     write_json(out / "plan_bench.json", summary)
     write_json(out / "plan_bench_samples.json", [r.__dict__ for r in results])
     plot_benchmark(summary, results, out / "plan_bench.png")
-    tmp = out / "config.yaml.tmp"
-    tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
-    tmp.replace(out / "config.yaml")
+    write_config(out / "config.yaml", cfg)
     tab = Table(
         title=f"ugm bench plan: {pc.robot}{' two hands' if two_hands else ''}, seed {seed}, budget {pc.budget_s:g} s"
     )

@@ -23,16 +23,28 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         library_dir: Path | None = typer.Option(
             None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
         ),
+        boxes: Path | None = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame) to plan around."),
     ) -> None:
         """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
-        from ugm.pipeline import capture_valve
+        from planning.collision import read_boxes
+        from ugm.tasks import camera_mount, capture_valve
         from ugm.ui import OperatorUI
 
         cfg = ctx.obj.config()
         bind = host if host is not None else cfg.service.host
         lib = library_dir if library_dir is not None else Path("out/demo/library")
         capture = capture_valve(seed)
-        page = OperatorUI(capture, host=bind, port=port, api_keys=cfg.service.api_keys, library_dir=lib, seed=seed)
+        page = OperatorUI(
+            capture,
+            config=cfg,
+            host=bind,
+            port=port,
+            api_keys=cfg.service.api_keys,
+            T_base_cam=camera_mount(cfg.demo.camera_position_m, cfg.demo.camera_pitch_deg),
+            library_dir=lib,
+            boxes=read_boxes(boxes) if boxes is not None else (),
+            seed=seed,
+        )
         page.start()
         console.print(f"operator page on [bold]{page.url}[/] (Ctrl-C to stop)")
         if not lib.exists():

@@ -72,10 +72,10 @@ def plan_valve_task(
     a ``planning.Plan``."""
     from planning.robots import load_robot
     from planning.tasks.valve import plan_valve
-    from ugm.cli.planning import valve_spec_from_template  # the `ugm plan valve` helper: one construction
+    from ugm.tasks import valve_spec
 
     robot = load_robot(robot_name)
-    valve = valve_spec_from_template(template_name)
+    valve = valve_spec(template_name)
     return plan_valve(robot, T_base_valve, valve, turn_rad=turn_rad, seed=seed, budget_s=budget_s)
 
 

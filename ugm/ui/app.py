@@ -22,9 +22,15 @@ from typing import Any
 import numpy as np
 
 from geometry import Transform
-from ugm.pipeline import DEFAULT_T_BASE_CAM, Capture, PipelineError, StageUnavailable
+from geometry import UgmError
+from ugm.config import UgmConfig
+from ugm.tasks import DEFAULT_T_BASE_CAM, Capture, template_points
 
-from .session import OperatorError, OperatorSession
+from planning.collision import Box
+from planning.robots import load_robot
+
+from .robot_view import RobotMeshes
+from .session import OperatorSession
 
 __all__ = ["UiError", "OperatorUI", "is_loopback"]
 
@@ -69,21 +75,6 @@ def _depth_colours(z: np.ndarray) -> np.ndarray:
     return (matplotlib.colormaps["viridis"](1.0 - s)[:, :3] * 255).astype(np.uint8)
 
 
-def _template_points(n: int = 2500) -> np.ndarray:
-    """(n, 3) valve template points in the object frame (metres)."""
-    rng = np.random.default_rng(0)
-    try:
-        from alignment.templates import get_template
-
-        return np.asarray(get_template("valve").sample_points(n, rng), dtype=float)
-    except Exception:  # alignment not built yet: the synthetic mesh is the same shape
-        import trimesh
-
-        from datasets.synthetic import object_mesh
-
-        return np.asarray(trimesh.sample.sample_surface(object_mesh("valve"), n, seed=0)[0], dtype=float)
-
-
 class OperatorUI:
     """Serve the operator page for one capture.
 
@@ -105,11 +96,10 @@ class OperatorUI:
         host: str = "127.0.0.1",
         port: int = 8080,
         api_keys: Sequence[str] = (),
+        config: UgmConfig | None = None,
         T_base_cam: Transform = DEFAULT_T_BASE_CAM,
-        robot: str = "panda",
-        turn_rad: float = float(np.deg2rad(45.0)),
-        snap_method: str = "default",
         library_dir: Path | None = None,
+        boxes: Sequence[Box] = (),
         hint_error_cm: float = 2.0,
         hint_error_deg: float = 5.0,
         max_points: int = 30_000,
@@ -127,11 +117,10 @@ class OperatorUI:
         self.host = host
         self._port_req = int(port)
         self._keys = keys
+        self.config = config if config is not None else UgmConfig()
         self.T_base_cam = T_base_cam
-        self.robot = robot
-        self.turn_rad = float(turn_rad)
-        self.snap_method = snap_method
         self.library_dir = library_dir
+        self.boxes = tuple(boxes)
         self.hint_error = (float(hint_error_cm), float(hint_error_deg))
         self.seed = int(seed)
         self.server: Any = None
@@ -145,16 +134,8 @@ class OperatorUI:
             pts = pts[np.sort(idx)]
         self._cloud_base = T_base_cam.apply(pts).astype(np.float32)
         self._cloud_colours = _depth_colours(pts[:, 2])
-        self._template = _template_points().astype(np.float32)
-        self._robot_meshes = None
-        try:
-            from planning.robots import load_robot
-
-            from .robot_view import RobotMeshes
-
-            self._robot_meshes = RobotMeshes(load_robot(robot))
-        except Exception as e:  # planning not built (yet): the page works without the robot
-            self._robot_error = f"{type(e).__name__}: {e}"
+        self._template = template_points("valve", 2500).astype(np.float32)
+        self._robot_meshes = RobotMeshes(load_robot(self.config.planning.robot))
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
@@ -247,11 +228,10 @@ class OperatorUI:
     def _build(self, client) -> None:
         session = OperatorSession(
             self.capture,
+            config=self.config,
             T_base_cam=self.T_base_cam,
-            robot=self.robot,
-            turn_rad=self.turn_rad,
-            snap_method=self.snap_method,
             library_dir=self.library_dir,
+            boxes=self.boxes,
             seed=self.seed,
         )
         self.sessions[client.client_id] = session
@@ -285,8 +265,7 @@ class OperatorUI:
         gizmo = scene.add_transform_controls("/hint", scale=0.22, position=hint0.translation, wxyz=_wxyz(hint0))
         scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
         robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
-        if self._robot_meshes is not None:
-            self._set_robot(robot_handles, self._robot_meshes.robot.home)
+        self._set_robot(robot_handles, self._robot_meshes.robot.home)
 
         state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
 
@@ -323,7 +302,7 @@ class OperatorUI:
             set_status("snapping…")
             try:
                 view = session.snap(_from_wxyz(gizmo.position, gizmo.wxyz))
-            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+            except UgmError as e:
                 set_status(f"snap failed: {e}")
                 return
             finally:
@@ -355,7 +334,7 @@ class OperatorUI:
             set_status("planning…")
             try:
                 plan = session.make_plan()
-            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+            except UgmError as e:
                 set_status(f"plan failed: {e}")
                 b_plan.disabled = False
                 return
@@ -389,7 +368,7 @@ class OperatorUI:
             )
             try:
                 exe = session.confirm()
-            except (StageUnavailable, OperatorError, PipelineError, ValueError) as e:
+            except UgmError as e:
                 set_status(f"execute failed: {e}")
                 b_snap.disabled = False
                 return
@@ -397,14 +376,12 @@ class OperatorUI:
             ev = self._animate(robot_handles, exe.t - exe.t[0], exe.q, loop=False)
             if ev is not None:
                 self._anims.setdefault(client.client_id, []).append(ev)
-            verdict = exe.verdict.get("status", "?")
+            verdict = exe.status or "not monitored"
             flag = f", flagged at {exe.flag_time_s:.2f} s and stopped" if exe.flagged else ""
             set_status(f"executed: physics says **{exe.label}**, monitor says **{verdict}**{flag}")
 
     # ------------------------------------------------------------------ robot drawing
     def _add_robot(self, scene, root: str, colour, opacity: float | None) -> list:
-        if self._robot_meshes is None:
-            return []
         return [
             # toon shading: the standard (PBR) material takes ~30 s to compile under software WebGL (SwiftShader,
             # measured in headless chromium here) and freezes the page meanwhile; toon3 takes ~1 s
@@ -422,7 +399,7 @@ class OperatorUI:
         ]
 
     def _set_robot(self, handles: list, q: np.ndarray, stop: threading.Event | None = None) -> None:
-        if not handles or self._robot_meshes is None:
+        if not handles:
             return
         for h, T in zip(handles, self._robot_meshes.poses(q)):
             if stop is not None and stop.is_set():  # the page closed meanwhile
@@ -431,8 +408,6 @@ class OperatorUI:
             h.wxyz = _wxyz(T)
 
     def _add_tool_path(self, scene, name: str, q: np.ndarray) -> None:
-        if self._robot_meshes is None:
-            return
         robot = self._robot_meshes.robot
         data = robot.new_data()
         idx = np.linspace(0, len(q) - 1, min(len(q), 200)).astype(int)

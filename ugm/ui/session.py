@@ -1,5 +1,6 @@
 """The operator's workflow behind the web page, without any GUI: hint -> Snap -> Plan (preview) -> Confirm ->
-execute. The page (``ugm.ui.app``) only draws this state and calls these methods; tests can drive it directly.
+execute. The page (``ugm.ui.app``) only draws this state and calls these methods; tests drive it directly. Each
+step is one application-layer task (:mod:`ugm.tasks`), as in the CLI and the service.
 
 Preview-then-confirm: :meth:`OperatorSession.confirm` refuses to run anything unless a plan exists for the current
 trusted snap, and a new hint or snap invalidates the plan.
@@ -12,32 +13,35 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from alignment.snap import AlignmentResult
+from alignment.templates import get_template
 from geometry import Transform
-from ugm.pipeline import (
+from planning.collision import Box
+from planning.types import Plan
+from ugm.config import UgmConfig
+from ugm.tasks import (
     DEFAULT_T_BASE_CAM,
-    LIBRARY_MAX_MISALIGNMENT_CM,
-    LIBRARY_MAX_MISALIGNMENT_DEG,
     Capture,
-    MonitoredExecution,
-    StageUnavailable,
+    ExecutionOutcome,
+    TaskStateError,
     ensure_library,
-    execute_monitored,
-    plan_turn,
-    pose_error_dict,
+    execute_valve_plan,
+    plan_valve_turn,
     simulate_hint,
-    snap_valve,
+    snap_template,
+    valve_pose_error,
 )
 
 __all__ = ["OperatorError", "SnapView", "OperatorSession"]
 
 
-class OperatorError(ValueError):
+class OperatorError(TaskStateError):
     """The operator asked for a step whose preconditions do not hold (e.g. Confirm without a plan)."""
 
 
@@ -55,40 +59,52 @@ class SnapView:
     confidence: float
     error: dict
     time_s: float
-    result: Any
+    result: AlignmentResult
 
 
 class OperatorSession:
-    """One operator's state. Thread-safe: every step holds the session lock (viser runs callbacks in threads)."""
+    """One operator's state. Thread-safe: every step holds the session lock (viser runs callbacks in threads).
+
+    config : the resolved config (``alignment``, ``planning``, ``monitoring.execution`` say how each step runs).
+    library_dir : the monitor's libraries (one per valve placement, grown on the first Confirm for it); None:
+        Confirm executes without the monitor.
+    boxes : obstacle boxes (base frame) to plan around; plan_around_cloud : the capture's cloud is an obstacle
+        too (its valve points excepted); two_hands : both hands on the rim (PR2).
+    """
 
     def __init__(
         self,
         capture: Capture,
         *,
+        config: UgmConfig | None = None,
         T_base_cam: Transform = DEFAULT_T_BASE_CAM,
-        robot: str = "panda",
-        turn_rad: float = float(np.deg2rad(45.0)),
-        snap_method: str = "default",
         library_dir: Path | None = None,
         library_n: int = 30,
-        plan_budget_s: float = 5.0,
+        boxes: Sequence[Box] = (),
+        plan_around_cloud: bool = True,
+        two_hands: bool = False,
         seed: int = 0,
     ) -> None:
         self.capture = capture
+        self.config = config if config is not None else UgmConfig()
         self.T_base_cam = T_base_cam
-        self.robot_name = robot
-        self.turn_rad = float(turn_rad)
-        self.snap_method = snap_method
         self.library_dir = library_dir
         self.library_n = int(library_n)
-        self.plan_budget_s = plan_budget_s
+        self.boxes = tuple(boxes)
+        self.plan_around_cloud = bool(plan_around_cloud)
+        self.two_hands = bool(two_hands)
         self.seed = int(seed)
+        self.template = get_template("valve")
         self._lock = threading.Lock()
         self.T_base_obj_hint: Transform | None = None
         self.snap_view: SnapView | None = None
-        self.plan: Any = None
-        self.execution: MonitoredExecution | None = None
+        self.plan: Plan | None = None
+        self.execution: ExecutionOutcome | None = None
         self.log: list[str] = []
+
+    @property
+    def robot_name(self) -> str:
+        return self.config.planning.robot
 
     # ------------------------------------------------------------------ frames
     @property
@@ -123,20 +139,20 @@ class OperatorSession:
             self.plan = None
             T_cam_obj_hint = self.T_base_cam.inverse() @ self.T_base_obj_hint
             t0 = time.perf_counter()
-            res = snap_valve(
+            res = snap_template(
                 self.capture.cloud,
+                self.template,
                 T_cam_obj_hint,
-                method=self.snap_method,
+                settings=self.config.alignment,
                 intrinsics=self.capture.intrinsics,
                 seed=self.seed,
             )
             dt = time.perf_counter() - t0
-            T_base_obj = self.T_base_cam @ res.T_cam_obj
             view = SnapView(
-                T_base_obj,
+                self.T_base_cam @ res.T_cam_obj,
                 bool(res.trusted),
                 float(res.confidence),
-                pose_error_dict(res.T_cam_obj, self.capture.T_cam_obj),
+                valve_pose_error(res.T_cam_obj, self.capture.T_cam_obj),
                 dt,
                 res,
             )
@@ -144,50 +160,45 @@ class OperatorSession:
             self.log.append(f"snap: trusted={view.trusted} confidence={view.confidence:.3f} in {dt:.2f} s")
             return view
 
-    def make_plan(self) -> Any:
-        """Plan the valve turn for the snapped pose (requires a trusted snap)."""
+    def make_plan(self) -> Plan:
+        """Plan the valve turn for the snapped pose (requires a trusted snap), around the scene."""
         with self._lock:
             if self.snap_view is None:
                 raise OperatorError("press Snap before Plan")
             if not self.snap_view.trusted:
                 raise OperatorError("the snap is not trusted: move the hint and snap again before planning")
-            self.plan = plan_turn(
+            vp = plan_valve_turn(
                 self.snap_view.T_base_obj,
-                robot=self.robot_name,
-                turn_rad=self.turn_rad,
-                budget_s=self.plan_budget_s,
+                settings=self.config.planning,
+                template=self.template,
+                scene_cloud=self.capture.cloud if self.plan_around_cloud else None,
+                T_base_cam=self.T_base_cam,
+                boxes=self.boxes,
+                two_hands=self.two_hands,
                 seed=self.seed,
             )
+            self.plan = vp.plan
             self.log.append(f"plan: {len(self.plan.segments)} segments")
             return self.plan
 
-    def confirm(self) -> MonitoredExecution:
-        """The operator confirms the previewed plan: execute it in physics (against the TRUE valve) while the
-        online monitor watches. The monitor's library for this valve placement is grown on first use."""
+    def confirm(self) -> ExecutionOutcome:
+        """The operator confirms the previewed plan: execute it in physics (against the TRUE valve), the online
+        monitor watching when a library folder is configured (its library for this valve placement is grown on
+        first use)."""
         with self._lock:
             if self.plan is None or self.snap_view is None:
                 raise OperatorError("nothing to confirm: press Plan and check the preview first")
-            if self.library_dir is None:
-                raise StageUnavailable("execute", "no trajectory library folder configured for the monitor")
-            lib = ensure_library(
-                self.library_dir,
+            library = None
+            if self.library_dir is not None:
+                library = ensure_library(self.library_dir, self.plan, n=self.library_n, seed=self.seed).path
+            exe = execute_valve_plan(
                 self.plan,
-                T_base_valve=self.snap_view.T_base_obj,
-                robot=self.robot_name,
-                n=self.library_n,
+                settings=self.config.monitoring.execution,
+                T_base_valve_true=self.T_base_obj_true,
+                library_path=library,
                 seed=self.seed,
-                max_misalignment_deg=LIBRARY_MAX_MISALIGNMENT_DEG,
-                max_misalignment_cm=LIBRARY_MAX_MISALIGNMENT_CM,
-            )
-            exe = execute_monitored(
-                self.plan,
-                self.snap_view.T_base_obj,
-                self.T_base_obj_true,
-                library_path=Path(lib["path"]),
-                seed=self.seed,
-                robot=self.robot_name,
             )
             self.execution = exe
             self.plan = None  # one confirm runs one plan once
-            self.log.append(f"executed: {exe.label}, monitor {exe.verdict.get('status')}")
+            self.log.append(f"executed: {exe.label}, monitor {exe.status}")
             return exe

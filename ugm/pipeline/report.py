@@ -17,15 +17,16 @@ import html
 import io
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from ugm.fileio import atomic_write_bytes as _atomic_write
-from ugm.fileio import write_json as write_json_atomic
+from datasets.types import Intrinsics
+from planning.types import Plan
+from ugm.fileio import atomic_write_bytes, write_json
+from ugm.tasks import ExecutionOutcome, template_points
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ugm.pipeline import Attempt, CaseRun, DemoReport
+from .records import Attempt, CaseRun, DemoReport
 
 __all__ = ["write_report", "render_html"]
 
@@ -52,35 +53,7 @@ def _fig_png(fig) -> bytes:
 # ============================================================================ pictures
 
 
-_TEMPLATE_CACHE: dict[int, np.ndarray | None] = {}
-
-
-def _template_points(n: int = 1500) -> np.ndarray | None:
-    """(n, 3) float64 points on the valve template surface in the object frame, or None when unavailable."""
-    if n not in _TEMPLATE_CACHE:
-        _TEMPLATE_CACHE[n] = _sample_template(n)
-    return _TEMPLATE_CACHE[n]
-
-
-def _sample_template(n: int) -> np.ndarray | None:
-    rng = np.random.default_rng(0)
-    try:
-        from alignment.templates import get_template
-
-        return np.asarray(get_template("valve").sample_points(n, rng), dtype=float)
-    except Exception:  # alignment not built yet: fall back to the synthetic mesh
-        pass
-    try:
-        import trimesh
-
-        from datasets.synthetic import object_mesh
-
-        return np.asarray(trimesh.sample.sample_surface(object_mesh("valve"), n, seed=0)[0], dtype=float)
-    except Exception:
-        return None
-
-
-def _project(points_cam: np.ndarray, intr: Any) -> tuple[np.ndarray, np.ndarray]:
+def _project(points_cam: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole projection of (N, 3) camera-frame points (metres) to pixels (u, v); points behind dropped."""
     p = points_cam[points_cam[:, 2] > 1e-6]
     u = intr.fx * p[:, 0] / p[:, 2] + intr.cx
@@ -107,28 +80,21 @@ def snap_figure(attempt: Attempt, T_cam_obj_true, *, title: str) -> bytes | None
     img[iv, iu] = z
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     fig.subplots_adjust(left=0.05, right=0.98, top=0.88, bottom=0.08, wspace=0.15)
-    tpl = _template_points()
+    tpl = template_points("valve", 1500)
+    layers = []
+    if attempt.T_cam_obj_hint is not None:
+        layers.append((attempt.T_cam_obj_hint, "#ff7f0e", "hint"))
+    if T_cam_obj_true is not None:
+        layers.append((T_cam_obj_true, "black", "true valve (at execution)"))
+    if attempt.snap is not None:
+        ok = bool(attempt.snap.trusted)
+        layers.append((attempt.snap.T_cam_obj, "#2ca02c" if ok else "#d62728", f"snap ({'' if ok else 'NOT '}trusted)"))
     # left: the whole view; right: zoom around the valve
     for ax, zoom in zip(axes, (False, True)):
         ax.imshow(img, cmap="Greys", alpha=0.6, interpolation="nearest")
-        if tpl is not None:
-            layers = []
-            if attempt.T_cam_obj_hint is not None:
-                layers.append((attempt.T_cam_obj_hint, "#ff7f0e", "hint"))
-            if T_cam_obj_true is not None:
-                layers.append((T_cam_obj_true, "black", "true valve (at execution)"))
-            if attempt.T_cam_obj_snap is not None:
-                ok = bool(attempt.snap and attempt.snap.get("trusted"))
-                layers.append(
-                    (
-                        attempt.T_cam_obj_snap,
-                        "#2ca02c" if ok else "#d62728",
-                        "snap (trusted)" if ok else "snap (NOT trusted)",
-                    )
-                )
-            for T, colour, label in layers:
-                tuv, _ = _project(T.apply(tpl), intr)
-                ax.scatter(tuv[:, 0], tuv[:, 1], s=1.2 if zoom else 0.5, c=colour, label=label, alpha=0.8)
+        for T, colour, label in layers:
+            tuv, _ = _project(T.apply(tpl), intr)
+            ax.scatter(tuv[:, 0], tuv[:, 1], s=1.2 if zoom else 0.5, c=colour, label=label, alpha=0.8)
         ax.set_xlim(0, intr.width)
         ax.set_ylim(intr.height, 0)
         ax.set_aspect("equal")
@@ -140,13 +106,13 @@ def snap_figure(attempt: Attempt, T_cam_obj_true, *, title: str) -> bytes | None
             ax.set_title("zoom on the valve")
         else:
             ax.set_title("camera view (u, v pixels)")
-    if tpl is not None:
+    if layers:
         axes[1].legend(loc="lower right", fontsize=8, markerscale=6)
     fig.suptitle(title)
     return _fig_png(fig)
 
 
-def plan_figure(plan: Any, *, title: str) -> bytes:
+def plan_figure(plan: Plan, *, title: str) -> bytes:
     """Planned joint positions (rad) against time, segments back to back, one shaded band per segment."""
     import matplotlib
 
@@ -179,7 +145,7 @@ def plan_figure(plan: Any, *, title: str) -> bytes:
     return _fig_png(fig)
 
 
-def execution_figure(exe: Any, *, title: str) -> bytes:
+def execution_figure(exe: ExecutionOutcome, *, title: str) -> bytes:
     """Executed joints (solid) vs the nearest library match (dashed), with slip / flag / stop times."""
     import matplotlib
 
@@ -263,7 +229,6 @@ _OUTCOME_CLASS = {
     "untrusted_snap": "warn",
     "plan_failed": "bad",
     "missed_failure": "bad",
-    "incomplete": "muted",
     "handed_back": "warn",
 }
 
@@ -293,9 +258,8 @@ def _img(name: str, png: bytes | None, images: dict[str, bytes], alt: str) -> st
 def _attempt_rows(case: CaseRun) -> str:
     rows = []
     for a in case.attempts:
-        snap = a.snap or {}
         exe = a.execution
-        verdict = exe.verdict if exe is not None else {}
+        verdict = (exe.verdict if exe is not None else None) or {}
         nearest = verdict.get("nearest") or []
         near_txt = ", ".join(
             f"#{m.get('id')} {m.get('label')} ({m.get('by', '')} {float(m.get('distance', float('nan'))):.4f})"
@@ -308,7 +272,7 @@ def _attempt_rows(case: CaseRun) -> str:
             f"<td>{_e(a.capture.source) if a.capture else '–'}</td>"
             f"<td>{_fmt(a.hint_error and a.hint_error['et_cm'])} cm / {_fmt(a.hint_error and a.hint_error['eq_deg'])}°</td>"
             f"<td>{_fmt(a.snap_error and a.snap_error['et_cm'])} cm / {_fmt(a.snap_error and a.snap_error['eq_deg'])}°</td>"
-            f"<td>{_fmt(snap.get('trusted'))} ({_fmt(snap.get('confidence'), 3)})</td>"
+            f"<td>{_fmt(a.snap and a.snap.trusted)} ({_fmt(a.snap and a.snap.confidence, 3)})</td>"
             f"<td>{_fmt(plan_s)}</td>"
             f"<td>{_e(exe.label) if exe else '–'}</td>"
             f"<td>{_fmt(exe.slip_time_s) if exe else '–'}</td>"
@@ -331,7 +295,7 @@ def _stage_table(case: CaseRun) -> str:
     rows = []
     for a in case.attempts:
         for s in a.stages:
-            cls = {"ok": "ok", "failed": "bad", "unavailable": "muted", "skipped": "muted"}[s.status]
+            cls = {"ok": "ok", "failed": "bad", "skipped": "muted"}[s.status]
             rows.append(
                 f"<tr><td>{a.index}</td><td>{_e(s.stage)}</td><td class='{cls}'>{_e(s.status)}</td>"
                 f"<td>{s.time_s:.3f}</td><td>{_e(s.detail)}</td></tr>"
@@ -364,15 +328,11 @@ def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
             f"<td>{len(c.attempts)}</td><td>{c.time_s:.2f}</td></tr>"
         )
     parts.append("</table>")
-    parts.append("<table><tr><th>stage</th><th>available</th></tr>")
-    for stage, why in report.availability.items():
-        cls = "ok" if why == "ok" else "bad"
-        parts.append(
-            f"<tr><td>{_e(stage)}</td><td class='{cls}'>{_e('yes' if why == 'ok' else 'not yet: ' + why)}</td></tr>"
-        )
-    parts.append("</table>")
-    if report.library:
-        parts.append(f"<p>Trajectory library: <code>{_e(json.dumps(report.library, default=str))}</code></p>")
+    if report.libraries:
+        parts.append("<p>Trajectory libraries:</p><ul>")
+        for lib in report.libraries:
+            parts.append(f"<li><code>{_e(lib['path'])}</code>: {_e(lib['n'])} executions {_e(lib['labels'])}</li>")
+        parts.append("</ul>")
 
     # ---- cases
     for c in report.cases:
@@ -435,9 +395,9 @@ def write_report(report: DemoReport, out_dir: str | Path) -> tuple[Path, Path]:
     out = Path(out_dir)
     page, images = render_html(report)
     for name, png in images.items():
-        _atomic_write(out / name, png)
+        atomic_write_bytes(out / name, png)
     html_path = out / "report.html"
     json_path = out / "demo_report.json"
-    _atomic_write(html_path, page.encode("utf-8"))
-    write_json_atomic(json_path, report.to_dict())
+    atomic_write_bytes(html_path, page.encode("utf-8"))
+    write_json(json_path, report.to_dict())
     return html_path, json_path

@@ -1,4 +1,4 @@
-"""Known-answer tests of the pipeline's own pieces: the simulated hint, the camera mount, the fresh cloud."""
+"""Known-answer tests of the capture tasks: the simulated hint, the camera mount, the fresh cloud."""
 
 from __future__ import annotations
 
@@ -6,14 +6,12 @@ import numpy as np
 import pytest
 
 from geometry import Transform, pose_error
-from ugm.pipeline import (
+from ugm.tasks import (
     DEFAULT_T_BASE_CAM,
-    PipelineError,
-    StageUnavailable,
-    _exact_perturbation,
-    _need,
+    TaskInputError,
     camera_mount,
     capture_valve,
+    exact_perturbation,
     recapture,
     simulate_hint,
 )
@@ -31,14 +29,14 @@ def test_simulated_hint_has_exactly_the_asked_error(cm: float, deg: float) -> No
 
 
 def test_simulated_hint_rejects_bad_error() -> None:
-    with pytest.raises(PipelineError, match="hint error"):
+    with pytest.raises(TaskInputError, match="hint error"):
         simulate_hint(Transform.identity(), np.random.default_rng(0), error_cm=float("nan"), error_deg=1.0)
-    with pytest.raises(PipelineError):
+    with pytest.raises(TaskInputError):
         simulate_hint(Transform.identity(), np.random.default_rng(0), error_cm=-1.0, error_deg=1.0)
 
 
 def test_exact_perturbation_magnitudes() -> None:
-    D = _exact_perturbation(np.random.default_rng(5), cm=3.0, deg=10.0)
+    D = exact_perturbation(np.random.default_rng(5), cm=3.0, deg=10.0)
     assert np.linalg.norm(D.translation) == pytest.approx(0.03)
     assert np.degrees(D.angle) == pytest.approx(10.0)
 
@@ -90,8 +88,14 @@ def test_recapture_sees_the_valve_where_it_is_now() -> None:
     assert len(other.cloud.points) != len(fresh.cloud.points) or not np.allclose(other.cloud.points, fresh.cloud.points)
 
 
-def test_missing_stage_is_reported_not_raised_as_import_error() -> None:
-    with pytest.raises(StageUnavailable, match="cannot import"):
-        _need("execute", "monitoring.no_such_module_xyz", "run")
-    with pytest.raises(StageUnavailable, match="does not exist yet"):
-        _need("execute", "geometry", "no_such_function_xyz")
+def test_exact_perturbation_rejects_bad_sizes() -> None:
+    with pytest.raises(TaskInputError, match="perturbation"):
+        exact_perturbation(np.random.default_rng(0), cm=-1.0, deg=2.0)
+
+
+def test_recapture_needs_the_first_synthetic_scene() -> None:
+    from dataclasses import replace
+
+    first = capture_valve(0)
+    with pytest.raises(TaskInputError, match="synthetic scene"):
+        recapture(replace(first, scene=None), first.T_cam_obj, seed=1)

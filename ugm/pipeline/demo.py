@@ -1,0 +1,360 @@
+"""The end-to-end demo: capture -> operator hint -> snap (trust check) -> plan -> execute in physics -> monitor.
+
+``DemoPipeline(config, out_dir).run()`` runs it on the embedded default (a synthetic valve scene, no data, no
+network) and writes ``report.html`` + ``demo_report.json``. It calls the application layer's tasks
+(:mod:`ugm.tasks`) exactly as the other front ends do. Two cases:
+
+- ``nominal``: the operator's hint is a few cm / degrees off; the snap fixes it and the turn succeeds.
+- ``recovery``: the valve (on a loose mount) is knocked after the first capture, so the snap that was right for
+  that cloud is wrong for the world; the grasp fails in physics, the online monitor flags it, the pipeline stops
+  the motion, takes a fresh cloud, re-snaps (the last estimate as hint), re-plans and retries, at most
+  ``demo.max_retries`` times, then hands back to the operator.
+
+Every random draw derives from ``demo.seed`` through :func:`derived_seed` keys, one per case, attempt and use.
+Frames: ``cam`` (camera optical frame), ``obj`` = ``valve`` (the valve template frame), ``base`` (the robot base):
+``T_base_valve = T_base_cam @ T_cam_obj``. Metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from alignment.errors import HintError, ObjectNotInViewError
+from alignment.templates import get_template
+from geometry import Transform
+from planning.collision import read_boxes
+from planning.errors import PlanningFailed, UnreachableError
+from planning.robots import load_robot
+from ugm.config import UgmConfig
+from ugm.fileio import write_json
+from ugm.tasks import (
+    Capture,
+    camera_mount,
+    capture_valve,
+    ensure_library,
+    exact_perturbation,
+    execute_valve_plan,
+    plan_valve_turn,
+    recapture,
+    simulate_hint,
+    snap_template,
+    valve_pose_error,
+)
+
+from .records import Attempt, CaseName, CaseOutcome, CaseRun, DemoReport, StageName, StageRun
+from .report import write_report
+
+__all__ = ["DemoPipeline", "derived_seed", "STORIES"]
+
+STORIES: dict[str, str] = {
+    "nominal": (
+        "The operator drops the valve template a few centimetres and degrees off; the snap pulls it onto the "
+        "cloud, the trust check accepts it, the planner plans the turn for the snapped pose and the arm turns "
+        "the valve in physics while the online monitor watches."
+    ),
+    "recovery": (
+        "After the capture the valve, on a loose mount, is knocked out of place. The snap is right for the "
+        "cloud it saw but wrong for the world, so the hand misses the rim. The online monitor flags the motion, "
+        "the pipeline stops it, takes a fresh cloud, re-snaps from its last estimate, re-plans and retries "
+        "(at most max_retries times before handing back to the operator)."
+    ),
+}
+
+# the derived-seed keys of the random draws: one stream per case, then one seed per attempt and use
+_CASE_RNG, _RECAPTURE, _EXECUTE, _SNAP = 100, 200, 400, 500
+
+
+def derived_seed(*keys: int) -> int:
+    """A 31-bit seed derived from ``keys`` (numpy's SeedSequence: independent streams for distinct keys)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+class _Stages:
+    """Times the stages of one attempt and records how each went."""
+
+    def __init__(self) -> None:
+        self.runs: list[StageRun] = []
+
+    def run(self, stage: StageName, fn: Callable[[], Any], detail: Callable[[Any], str]) -> Any:
+        t0 = time.perf_counter()
+        try:
+            out = fn()
+        except Exception as e:
+            self.runs.append(StageRun(stage, "failed", time.perf_counter() - t0, f"{type(e).__name__}: {e}"))
+            raise
+        self.runs.append(StageRun(stage, "ok", time.perf_counter() - t0, detail(out)))
+        return out
+
+    def done(self, stage: StageName, detail: str) -> None:
+        self.runs.append(StageRun(stage, "ok", 0.0, detail))
+
+    def skip(self, why: str, *stages: StageName) -> None:
+        self.runs.extend(StageRun(s, "skipped", 0.0, why) for s in stages)
+
+
+@dataclass
+class _CaseState:
+    """What one case carries from attempt to attempt: the truth (which the recovery case's knock changes once)
+    and the operator's hint (after a flag: the last snap)."""
+
+    name: CaseName
+    index: int
+    T_cam_obj_true: Transform
+    hint: Transform
+    knock: Transform | None = None
+    fault: dict | None = None
+
+
+class DemoPipeline:
+    """The demo as one object: its config, its output folder, and its steps (:meth:`run` calls them).
+
+    config : the resolved :class:`~ugm.config.UgmConfig`; its ``demo`` section says which cases, retries, hint and
+        knock sizes, camera mount and libraries; ``planning``, ``alignment`` and ``monitoring.execution`` say how
+        each task runs.
+    on_event : called with a short line per step (the CLI prints them).
+    on_library_progress : ``(done, total)`` while a library is grown on first use (the CLI's progress bar).
+    """
+
+    def __init__(
+        self,
+        config: UgmConfig,
+        out_dir: str | Path,
+        *,
+        on_event: Callable[[str], None] | None = None,
+        on_library_progress: Callable[[int, int], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.demo = config.demo
+        self.out_dir = Path(out_dir)
+        self.library_dir = Path(self.demo.library_dir) if self.demo.library_dir else self.out_dir / "library"
+        self.T_base_cam = camera_mount(self.demo.camera_position_m, self.demo.camera_pitch_deg)
+        self.boxes = tuple(read_boxes(self.demo.boxes)) if self.demo.boxes else ()
+        self.emit = on_event or (lambda _msg: None)
+        self.on_library_progress = on_library_progress
+
+    @property
+    def seed(self) -> int:
+        return int(self.demo.seed)
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> DemoReport:
+        """Run the cases and write the report; returns what happened."""
+        t_all = time.perf_counter()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        # both cases look at the same valve mount through the same first cloud
+        first = capture_valve(self.seed)
+        self.emit(f"[capture] {len(first.cloud)} points from {first.source}")
+        self.robot = load_robot(self.config.planning.robot)
+        self.template = get_template("valve")
+        timings["first_capture_s"] = time.perf_counter() - t0
+        runs = []
+        for ci, name in enumerate(self.demo.cases):
+            t0 = time.perf_counter()
+            self.emit(f"== case {name}")
+            runs.append(self.run_case(name, ci, first))
+            timings[f"case_{name}_s"] = time.perf_counter() - t0
+            self.emit(f"== case {name}: {runs[-1].outcome} after {len(runs[-1].attempts)} attempt(s)")
+        libraries: dict[str, dict] = {}
+        grow_s = 0.0
+        for a in (a for c in runs for a in c.attempts if a.library is not None):
+            libraries[str(a.library.path)] = {"path": str(a.library.path), "n": a.library.n, "labels": a.library.labels}
+            grow_s += a.library.time_s if a.library.added else 0.0
+        timings["library_growth_s"] = grow_s
+        report = DemoReport(self.out_dir, self.seed, tuple(runs), timings, self.settings(), tuple(libraries.values()))
+        t0 = time.perf_counter()
+        html, js = write_report(report, self.out_dir)
+        timings["report_s"] = time.perf_counter() - t0
+        timings["total_s"] = time.perf_counter() - t_all
+        timings["total_without_library_growth_s"] = timings["total_s"] - grow_s
+        report = DemoReport(
+            report.out_dir, report.seed, report.cases, timings, report.settings, report.libraries, html, js
+        )
+        write_json(js, report.to_dict())  # again, so its timings include the report itself
+        self.emit(f"[report] {html}")
+        return report
+
+    def settings(self) -> dict[str, Any]:
+        """The settings the run used, for the report."""
+        pc = self.config.planning
+        return {
+            **self.demo.model_dump(mode="json"),
+            "robot": pc.robot,
+            "turn_deg": pc.turn_deg,
+            "plan_budget_s": pc.budget_s,
+            "snap_method": self.config.alignment.method,
+            "execution": self.config.monitoring.execution.model_dump(mode="json"),
+            "T_base_cam": self.T_base_cam.to_dict("base", "cam"),
+            "library_dir": str(self.library_dir),
+        }
+
+    # ------------------------------------------------------------------ one case
+    def run_case(self, name: CaseName, index: int, first: Capture) -> CaseRun:
+        """One story: attempts until one succeeds, a failure is missed, or the retries are used up."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, _CASE_RNG + index]))
+        state = _CaseState(name, index, first.T_cam_obj, first.T_cam_obj)
+        if name == "recovery":
+            # the valve is knocked once, after the cloud of the first trusted snap was taken and before the arm
+            # moves: from then on the truth is no longer what that cloud showed
+            state.knock = exact_perturbation(rng, cm=self.demo.knock_cm, deg=self.demo.knock_deg)
+            state.fault = {
+                "kind": "valve_knocked_after_capture",
+                "cm": self.demo.knock_cm,
+                "deg": self.demo.knock_deg,
+                "T_obj_before_obj_after": state.knock.to_dict("obj_before", "obj_after"),
+            }
+        state.hint = simulate_hint(
+            first.T_cam_obj, rng, error_cm=self.demo.hint_error_cm, error_deg=self.demo.hint_error_deg
+        )
+        attempts: list[Attempt] = []
+        outcome: CaseOutcome = "handed_back"
+        for k in range(1 + self.demo.max_retries):
+            a = self.attempt(state, k, first)
+            attempts.append(a)
+            if a.outcome in ("success", "missed_failure"):
+                outcome = a.outcome
+                break
+        else:
+            self.emit(f"[{name}] {1 + self.demo.max_retries} attempts used: handing back to the operator")
+        T_base_true = self.T_base_cam @ state.T_cam_obj_true
+        return CaseRun(name, STORIES[name], outcome, tuple(attempts), state.T_cam_obj_true, T_base_true, state.fault)
+
+    # ------------------------------------------------------------------ one attempt
+    def attempt(self, state: _CaseState, k: int, first: Capture) -> Attempt:
+        """Capture (the first cloud, or a fresh one), snap, plan, library, execute with the monitor watching."""
+        tag, ci = f"[{state.name} #{k}]", state.index
+        stages = _Stages()
+        hint = state.hint
+        if k == 0:
+            cap = first
+            stages.done("capture", f"first capture {cap.source}")
+        else:
+            seed = derived_seed(self.seed, _RECAPTURE + ci, k)
+            cap = stages.run("capture", lambda: recapture(first, state.T_cam_obj_true, seed=seed), lambda c: c.source)
+        rec: dict[str, Any] = {"index": k, "capture": cap, "T_cam_obj_hint": hint}
+        rec["hint_error"] = valve_pose_error(hint, cap.T_cam_obj)
+        self.emit(f"{tag} hint off by {rec['hint_error']['et_cm']:.1f} cm, {rec['hint_error']['eq_deg']:.1f} deg")
+
+        # 1. the snap with its trust check: a snap that cannot be made (the valve not in view of the hint) is a
+        #    refused snap too: nothing is executed, a fresh cloud is taken
+        snap_seed = derived_seed(self.seed, _SNAP + ci, k)
+        try:
+            res = stages.run(
+                "snap",
+                lambda: snap_template(
+                    cap.cloud,
+                    self.template,
+                    hint,
+                    settings=self.config.alignment,
+                    intrinsics=cap.intrinsics,
+                    seed=snap_seed,
+                ),
+                lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
+            )
+        except (HintError, ObjectNotInViewError) as e:
+            stages.skip("no snap", "plan", "library", "execute", "monitor")
+            self.emit(f"{tag} snap failed: {e}")
+            return Attempt(
+                outcome="untrusted_snap",
+                stages=tuple(stages.runs),
+                note=f"the snap failed ({e}); a fresh cloud is taken",
+                **rec,
+            )
+        rec["snap"] = res
+        if state.knock is not None and res.trusted:
+            state.T_cam_obj_true = first.T_cam_obj @ state.knock  # the recovery case's knock: once, now
+            state.fault["at_attempt"] = k
+            state.knock = None
+            self.emit(
+                f"{tag} the valve is knocked by {self.demo.knock_cm} cm, {self.demo.knock_deg} deg after the capture"
+            )
+        rec["snap_error"] = valve_pose_error(res.T_cam_obj, state.T_cam_obj_true)
+        self.emit(
+            f"{tag} snap trusted={bool(res.trusted)} conf={float(res.confidence):.2f}, off the true valve by "
+            f"{rec['snap_error']['et_cm']:.2f} cm, {rec['snap_error']['eq_deg']:.2f} deg"
+        )
+        if not res.trusted:
+            stages.skip("snap not trusted", "plan", "library", "execute", "monitor")
+            return Attempt(
+                outcome="untrusted_snap",
+                stages=tuple(stages.runs),
+                note="the trust check refused the snap; a fresh cloud is taken",
+                **rec,
+            )
+        T_base_valve_est = self.T_base_cam @ res.T_cam_obj
+        rec["T_base_valve_est"] = T_base_valve_est
+
+        # 2. plan the turn for the snapped pose, around the cloud; one planner seed for the whole run: nearby
+        #    valve poses then give near-identical motions, which is what lets them share a monitor library
+        try:
+            vp = stages.run(
+                "plan",
+                lambda: plan_valve_turn(
+                    T_base_valve_est,
+                    settings=self.config.planning,
+                    template=self.template,
+                    robot=self.robot,
+                    scene_cloud=cap.cloud if self.demo.plan_around_cloud else None,
+                    T_base_cam=self.T_base_cam,
+                    boxes=self.boxes,
+                    seed=self.seed,
+                ),
+                lambda p: f"{len(p.plan.segments)} segments, {sum(p.plan.planning_time_s):.2f} s planning",
+            )
+        except (UnreachableError, PlanningFailed) as e:
+            stages.skip("no plan", "library", "execute", "monitor")
+            self.emit(f"{tag} planning failed: {e}")
+            return Attempt(outcome="plan_failed", stages=tuple(stages.runs), note=str(e), **rec)
+        rec["plan"] = plan = vp.plan
+
+        # 3. the library of executions of this motion (grown on first use, then reused)
+        lib = stages.run(
+            "library",
+            lambda: ensure_library(
+                self.library_dir, plan, n=self.demo.library_n, seed=self.seed, on_progress=self.on_library_progress
+            ),
+            lambda u: f"{'reused' if u.reused else 'new'} {u.path.name}: {u.labels}, {u.added} grown now",
+        )
+        rec["library"] = lib
+        self.emit(f"{tag} library {lib.path.name}: {lib.labels} ({lib.added} grown now)")
+
+        # 4. execute in physics against the TRUE valve, the online monitor watching
+        T_base_true = self.T_base_cam @ state.T_cam_obj_true
+        ex_seed = derived_seed(self.seed, _EXECUTE + ci, k)
+        exe = stages.run(
+            "execute",
+            lambda: execute_valve_plan(
+                plan,
+                settings=self.config.monitoring.execution,
+                T_base_valve_true=T_base_true,
+                library_path=lib.path,
+                seed=ex_seed,
+            ),
+            lambda e: f"physics label {e.label}, flagged={e.flagged}",
+        )
+        rec["execution"] = exe
+        stages.done("monitor", f"verdict {exe.status}")
+        if exe.flagged:
+            self.emit(f"{tag} monitor flagged at t={exe.flag_time_s:.2f} s: motion stopped")
+            state.hint = res.T_cam_obj  # re-snap from the last estimate on a fresh cloud
+            return Attempt(
+                outcome="flagged",
+                stages=tuple(stages.runs),
+                note="the online monitor flagged the motion; it was stopped",
+                **rec,
+            )
+        if exe.label == "success":
+            return Attempt(outcome="success", stages=tuple(stages.runs), note="valve turned", **rec)
+        return Attempt(
+            outcome="missed_failure",
+            stages=tuple(stages.runs),
+            note=f"the physics says {exe.label} but the monitor did not flag it",
+            **rec,
+        )

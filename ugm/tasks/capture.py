@@ -1,0 +1,133 @@
+"""Capture: the cloud the operator works on, and the simulated operator's hint.
+
+The embedded default is a synthetic depth capture of the valve (:func:`capture_valve`, no data needed);
+:func:`recapture` takes a fresh cloud of the same place after the valve may have moved. Frames: ``cam`` (the
+camera's optical frame, OpenCV axes), ``obj`` = ``valve`` (the valve template frame, +z its turning axis, towards
+the camera), ``base`` (the robot base). Metres and radians.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from datasets.synthetic import Scene, depth_to_points, make_scene, object_mesh, render_depth
+from datasets.types import Cloud, Intrinsics
+from geometry import Transform
+
+from .errors import TaskInputError
+
+__all__ = [
+    "Capture",
+    "DEFAULT_T_BASE_CAM",
+    "camera_mount",
+    "capture_valve",
+    "recapture",
+    "simulate_hint",
+    "exact_perturbation",
+]
+
+
+def camera_mount(position_m: Sequence[float], pitch_deg: float) -> Transform:
+    """``T_base_cam`` of a camera at ``position_m`` (base frame) looking along the base's +x, pitched down by
+    ``pitch_deg`` (camera z forward, x = base -y, y down-ish; OpenCV axes)."""
+    a = np.deg2rad(pitch_deg)
+    z = np.array([np.cos(a), 0.0, -np.sin(a)])
+    x = np.array([0.0, -1.0, 0.0])
+    y = np.cross(z, x)
+    return Transform(np.stack([x, y, z], axis=1), np.asarray(position_m, dtype=float))
+
+
+#: The demo's fixed camera mount, ``T_base_cam``: a head camera 0.15 m behind and 0.80 m above the panda's base
+#: origin, looking forward (base +x) and 20 deg down. The demo scene puts the valve 0.80-0.85 m in front of the
+#: camera, facing it within 15 deg, so the valve centre lies ~0.60 m in front of the base at ~0.53 m height,
+#: ~0.63 m from the shoulder: inside the panda's 0.855 m reach, the hand approaching the valve face from
+#: above-behind, where the camera is.
+DEFAULT_T_BASE_CAM = camera_mount((-0.15, 0.0, 0.80), 20.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """One depth capture of the valve.
+
+    cloud : the scene cloud in frame ``cam`` (points (N, 3) float64 metres; ``label`` field 1 = valve points).
+    T_cam_obj : the TRUE valve pose at capture time (the synthetic camera's ground truth).
+    intrinsics : the camera's pinhole intrinsics (pixels).
+    source : ``synthetic:valve:<seed>`` or ``recapture:valve:<seed>``.
+    scene : the synthetic scene of a first capture (its support frame, for :func:`recapture`), else None.
+    """
+
+    cloud: Cloud
+    T_cam_obj: Transform
+    intrinsics: Intrinsics
+    source: str
+    scene: Scene | None = None
+
+
+def capture_valve(seed: int, *, distance_m: tuple[float, float] = (0.80, 0.85), max_tilt_deg: float = 15.0) -> Capture:
+    """The first synthetic depth capture of the valve: a wall behind, no distractors, the valve 0.80-0.85 m from
+    the camera and facing it within 15 deg (so that, through :data:`DEFAULT_T_BASE_CAM`, it is in the panda's
+    reach)."""
+    scene = make_scene(
+        "valve", int(seed), distance_m=distance_m, max_tilt_deg=max_tilt_deg, n_distractors=0, background="wall"
+    )
+    return Capture(
+        scene.cloud, scene.T_cam_obj, scene.intrinsics, scene.cloud.source or f"synthetic:valve:{seed}", scene
+    )
+
+
+def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture:
+    """A fresh cloud of the same place with the valve at ``T_cam_obj_now`` (it may have moved since ``first``) and
+    fresh sensor noise from ``seed``: the valve mesh, the wall and the floor of ``first`` ray-cast again through
+    the same camera model."""
+    scene = first.scene
+    if scene is None or scene.T_cam_support is None:
+        raise TaskInputError("recapture needs the first capture's synthetic scene (with its support frame)")
+    T_cam_S = scene.T_cam_support
+    # the floor height below the wall frame, from the first capture's background points off the wall plane
+    bg = first.cloud.points[first.cloud.fields["label"] == 0]
+    p_S = T_cam_S.inverse().apply(bg) if len(bg) else np.zeros((0, 3))
+    off_wall = p_S[p_S[:, 2] > 0.02]
+    floor_y = float(np.median(off_wall[:, 1])) if len(off_wall) > 50 else -1.0
+    wall = trimesh.creation.box(bounds=[(-5.0, floor_y - 0.2, -0.1), (5.0, 4.0, 0.0)])
+    floor = trimesh.creation.box(bounds=[(-5.0, floor_y - 0.1, 0.0), (5.0, floor_y, 6.0)])
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0FFEE]))
+    depth, idx = render_depth(
+        [(object_mesh("valve"), T_cam_obj_now), (wall, T_cam_S), (floor, T_cam_S)], first.intrinsics, rng=rng
+    )
+    pts, pix = depth_to_points(depth, first.intrinsics)
+    labels = (idx.reshape(-1)[pix] == 0).astype(np.int32)  # 1 = the valve, 0 = background
+    cloud = Cloud(
+        pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam", source=f"recapture:valve:{seed}"
+    )
+    return Capture(cloud, T_cam_obj_now, first.intrinsics, cloud.source, None)
+
+
+def exact_perturbation(rng: np.random.Generator, *, cm: float, deg: float) -> Transform:
+    """A rigid motion of exactly ``cm`` along a random direction and ``deg`` about a random axis, meant to be
+    applied in the object frame (``T_cam_obj_new = T_cam_obj @ D``)."""
+    if not (np.isfinite(cm) and np.isfinite(deg)) or cm < 0 or deg < 0:
+        raise TaskInputError(f"a perturbation must be finite and >= 0, got {cm} cm, {deg} deg")
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    return Transform.from_rotvec(a * np.deg2rad(deg), d * cm / 100.0)
+
+
+def simulate_hint(
+    T_cam_obj_true: Transform, rng: np.random.Generator, *, error_cm: float, error_deg: float
+) -> Transform:
+    """A simulated operator hint: the true pose rotated by exactly ``error_deg`` about a random axis through the
+    object centre, then moved by exactly ``error_cm`` along a random direction (camera frame)."""
+    if not (np.isfinite(error_cm) and np.isfinite(error_deg)) or error_cm < 0 or error_deg < 0:
+        raise TaskInputError(f"hint error must be finite and >= 0, got {error_cm} cm, {error_deg} deg")
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    T = T_cam_obj_true @ Transform.from_rotvec(a * np.deg2rad(error_deg))
+    return Transform(T.rotation, T.translation + d * error_cm / 100.0)
