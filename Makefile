@@ -13,11 +13,12 @@ STAMP_DEV  := $(VENV)/.ugm-dev
 STAMP_SYS  := $(VENV)/.ugm-sys
 OUT ?= out/demo
 
-.PHONY: demo test setup setup-dev sysdeps bench clean help
+.PHONY: demo test lint setup setup-dev sysdeps bench clean help
 
 help:
 	@echo "make demo   - set up, then run the end-to-end demo into $(OUT)"
 	@echo "make test   - set up, then run the tests"
+	@echo "make lint   - ruff (lint, format) and the import-layer contracts"
 	@echo "make bench  - run the benchmarks into out/bench"
 
 # System libraries: open3d needs libusb-1.0; the browser test needs chromium.
@@ -50,6 +51,12 @@ demo: $(STAMP_RUN)
 
 test: $(STAMP_DEV)
 	$(VENV)/bin/pytest
+
+# Style and layering: ruff (lint + format) and the import contracts of pyproject.toml (import-linter).
+lint: $(STAMP_DEV)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 bench: $(STAMP_RUN)
 	$(VENV)/bin/ugm bench align --samples 300 --seed 0 --out out/bench/align
