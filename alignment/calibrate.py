@@ -55,7 +55,7 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
 
 #: The boosted trees' settings (scikit-learn ``HistGradientBoostingClassifier``): chosen on the calibration runs
 #: alone, by the recall each fit reached on the *other* run at its own out-of-fold threshold (docs/alignment.md,
-#: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all landed within 0.02 of each other.
+#: Trust); 100 to 300 trees, 7 to 31 leaves, learning rate 0.05 or 0.1 all land within 0.02 of each other.
 BOOSTED_PARAMS: dict[str, Any] = {
     "max_iter": 100,
     "learning_rate": 0.05,
@@ -250,8 +250,9 @@ GATE_FEATURES: dict[str, str] = {
 #: Bounds the gate never exceeds, whatever the calibration successes did. ``log_drift``: a pose that a short
 #: refinement of its own would still move by the success tolerance (0.3 units, ``log10(0.3 + 0.01)`` in the
 #: feature's form) is not converged, and its error is about that move. Boosted trees, which have no failure
-#: there to learn from, trusted such baseline and kiss poses on the real milk scene (0.31-0.34 units off, drift
-#: 0.32-0.35: precision 0.53 and 0.85); on the shipped calibration set the cap costs 10 of 1772 successes.
+#: there to learn from, trust such baseline and kiss poses on the real milk scene without the cap (0.31-0.34
+#: units off, drift 0.32-0.35: precision 0.53 and 0.85); on a four-run calibration set the cap costs 10 of 1772
+#: successes (docs/alignment.md, "Drift cap in the gate").
 GATE_CAPS: dict[str, float] = {"log_drift": math.log10(0.3 + 0.01)}
 
 

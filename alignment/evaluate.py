@@ -194,7 +194,7 @@ def local_cluster(workers: int):
 
     dask's nannies start workers with ``MALLOC_TRIM_THRESHOLD_=65536``, to hand freed memory back to the OS. A
     fixed threshold turns off glibc's adaptive mmap threshold, so every large array a snap makes is a fresh mmap:
-    snaps took 1.5 times as long (docs/alignment.md). Our workers start without it. (Workers of a cluster you
+    snaps take 1.5 times as long (docs/alignment.md). Our workers start without it. (Workers of a cluster you
     start yourself, ``--scheduler ADDR``, follow that cluster's configuration.)"""
     import dask
     from dask.distributed import LocalCluster

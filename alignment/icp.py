@@ -331,8 +331,8 @@ def scene_to_model_icp(
     the camera returned nothing (projector shadow, grazing dropouts, frayed silhouettes): those points pair with
     whatever is near and bias the pose by millimetres, which is the whole success budget (0.3 units). Scene
     points, by contrast, are all real samples of some surface; the ones that are not the object's lie far from
-    the model and fall out of the kernel. Started from the true pose on noisy synthetic scenes this cut the median
-    error from 0.13 to 0.05 units.
+    the model and fall out of the kernel. Started from the true pose on 60 noisy synthetic scenes, the median error
+    is 0.05 units this way against 0.13 with template-to-scene pairs.
 
     scene_cam : (S, 3) float64 scene points, camera frame, metres (the crop near the pose, plane removed).
     surface : the template's :class:`alignment.surface.OuterSurface` (points, unit normals, object frame; its

@@ -4,8 +4,8 @@ stages' normal equations, and the passes over the whole frame (the crop, the per
 Each ICP iteration pairs a few thousand points and sums the Gauss-Newton normal equations ``H = sum w J J^T``,
 ``g = sum w J r`` (6 x 6 and 6). In numpy that is some 40 array operations of a few microseconds each, with
 (K, 6) temporaries; here it is one pass over the points with the sums in registers. The numbers are those of the
-numpy formulas they replaced up to the order of the additions (relative differences ~1e-15;
-``tests/alignment/test_alignment_kernels.py`` checks each kernel against them).
+numpy formulas up to the order of the additions (relative differences ~1e-15; the formulas stay in
+``tests/alignment/test_alignment_kernels.py`` as the reference each kernel is checked against).
 
 Conventions (those of :mod:`alignment.icp`): points in rows, ``(3, K)`` float64 arrays; ``(R, t)`` is
 ``T_cam_obj``; ``nbr`` (K,) int64 the index of a point's nearest model / target point, ``-1`` for none.
@@ -464,8 +464,9 @@ def crop_mask(points, c, R, h, e):
 
 @nb.njit(**_JIT)
 def pixel_images(points, keep, fx, fy, cx, cy, width, height):
-    """The crop seen through each pixel (nearest point per pixel, row-major): (depth (H * W,) metres of all ``points``, 0 where none; xyz
-    (H * W, 3) of the points with ``keep`` (N,) True, NaN where none). A point projects to pixel
+    """The crop seen through each pixel (nearest point per pixel, row-major): (depth (H * W,) metres of all
+    ``points``, 0 where none; xyz (H * W, 3) of the points with ``keep`` (N,) True, NaN where none). A point
+    projects to pixel
     ``(rint(fx x / z + cx), rint(fy y / z + cy))`` when ``z > 1 mm``; of points on one pixel the nearest wins,
     and of equally near ones the last."""
     npx = width * height

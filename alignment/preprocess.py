@@ -111,9 +111,9 @@ def ransac_plane(
     """The plane (4,) ``(n, d)``, unit ``n``, through 3 of ``points`` that has the most points within
     ``distance_m``, over ``iterations`` random triples (counted on ``score_points`` of them, drawn once); None if
     every triple is degenerate. Deterministic for a seeded ``rng``. (Open3D's ``segment_plane`` draws its
-    samples from several threads at once, so the same seed gave different planes from run to run: Open3D
-    issues #5647 and #7270. The refit below did not always land them on one answer, and a plane that a pose is
-    held on must not change between runs.)"""
+    samples from several threads at once, so the same seed gives different planes from run to run: Open3D
+    issues #5647 and #7270. A least-squares refit does not always land them on one answer, and a plane that a
+    pose is held on must not change between runs.)"""
     n = len(points)
     idx = rng.integers(0, n, size=(iterations, 3))
     a = points[idx[:, 0]]
@@ -125,8 +125,8 @@ def ransac_plane(
     nrm, a = nrm[ok] / ln[ok, None], a[ok]
     d = -np.einsum("ij,ij->i", nrm, a)
     sc = points[np.sort(rng.choice(n, size=score_points, replace=False))] if n > score_points else points
-    # one BLAS thread: on 2 shared cores OpenBLAS's pool, woken by this product, spun on after it (a snap's CPU
-    # time rose from 0.17 to 0.33 s); each entry is the same 3-term dot product either way. In blocks of 128
+    # one BLAS thread: on 2 shared cores OpenBLAS's pool, woken by this product, spins on after it (a snap's CPU
+    # time 0.33 s against 0.17 s); each entry is the same 3-term dot product either way. In blocks of 128
     # planes, which stay in cache: 3.5 ms instead of 12.5 for 1000 planes x 2000 points.
     counts = np.empty(len(nrm), dtype=np.int64)
     with _blas_pool().limit(limits=1, user_api="blas"):
@@ -141,9 +141,7 @@ def ransac_plane(
 
 def _refit_plane(points: np.ndarray, plane: np.ndarray, distance_m: float, max_rounds: int = 4):
     """Least-squares refits of ``plane`` on its inliers within ``distance_m`` until the inlier set stops changing:
-    (unit plane (4,), inlier indices): the least-squares plane of the support, not of the 3 points RANSAC drew.
-    (It also landed most of the slightly different planes of Open3D's multithreaded RANSAC on one inlier set, but
-    not all of them: :func:`ransac_plane` replaced that.)"""
+    (unit plane (4,), inlier indices): the least-squares plane of the support, not of the 3 points RANSAC drew."""
     plane = plane / np.linalg.norm(plane[:3])
     inl = np.nonzero(np.abs(points @ plane[:3] + plane[3]) <= distance_m)[0]
     for _ in range(max_rounds):
@@ -181,8 +179,8 @@ def remove_dominant_plane(
     larger than the template, a face of the object itself is not (so a box's or a door's big face survives).
     ``max_face_m`` (the template's two largest extents, smaller first): the plane is also larger than any face
     of the template when its larger spread exceeds the larger extent, or its smaller spread the smaller one, by
-    10 %. (A wall seen 0.92 x 0.68 m around a 0.70 x 0.50 m door panel is not the panel; the test on the
-    largest extent alone kept it, and ICP from the true pose pulled the panel 2-5 units towards it.)
+    10 %. (A wall seen 0.92 x 0.68 m around a 0.70 x 0.50 m door panel is not the panel; a test on the
+    largest extent alone keeps it, and ICP from the true pose then pulls the panel 2-5 units towards it.)
     Up to three planes are tried, largest first.
     """
     n = len(points)
@@ -194,7 +192,7 @@ def remove_dominant_plane(
         if len(sub) < 50:
             return np.ones(n, dtype=bool), None
         # RANSAC at half the removal distance, 1000 draws: at the full distance a plane slanted through two
-        # parallel surfaces (a door face 4 cm proud of its wall) collected strips of both and won 4 draws in 10
+        # parallel surfaces (a door face 4 cm proud of its wall) collects strips of both and wins 4 draws in 10
         plane = ransac_plane(sub, 0.5 * distance_m, iterations=1000, rng=rng)
         if plane is None:
             return np.ones(n, dtype=bool), None

@@ -72,25 +72,28 @@ class SnapParams:
     model_max_points: int = 4000  # ... thinned evenly to at most this many
     model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
     # the chosen pose's last iterations pair exactly with the template's faces (alignment.surface.ClosestOnMesh;
-    # mesh templates only), a scene point that the template would hide from the camera with the hiding face
-    # along its ray (exact_occlusion), on up to exact_points scene points: from the true pose (bench align
-    # --ceiling) 292 / 285 of 300 scenes end under the criterion on seeds 0 / 1, against 280 / 281 with closest
-    # points on 4000 and 274 with sample pairing only (docs/alignment.md, Decisions)
+    # mesh templates only): the nearest outer-surface *sample* near a crease lies on the other face and biases
+    # the pose by tenths of a degree. A scene point that the template would hide from the camera pairs with the
+    # hiding face along its ray (exact_occlusion): it can only have been seen there, pushed by the depth noise.
+    # docs/alignment.md, Decisions, "The last iterations" has the from-the-truth counts behind both.
     exact_iters: int = 3
     exact_occlusion: bool = True
-    exact_points: int = 6000  # 8000 until session 10, when they came to be chosen by leverage (below)
-    # ... on the raw measured points, not the 4 mm voxel centroids (exact_raw), each compared with the
-    # expected *measured* depth of its face under the Kinect-class sensor's disparity quantisation
-    # (exact_quantization; icp.scene_to_model_icp(quantization=...)): from the true pose on calibration seed
-    # 1000, 298 of 300 against 296, median error 0.049 against 0.056 units, the same CPU (docs/alignment.md).
-    # Set exact_quantization False for a sensor without Kinect-style disparity steps.
+    # scene points for those iterations. 6000 leverage-chosen points (below) fit as well as 8000 and cost what
+    # 8000 evenly thinned ones do; 8000 chosen ones put the benchmark's median at the 0.15 s target
+    # (docs/alignment.md, "The exact iterations' points are chosen by leverage")
+    exact_points: int = 6000
+    # ... the raw measured points, not the 4 mm voxel centroids (exact_raw: centroids average over depth
+    # levels), each compared with the expected *measured* depth of its face under the Kinect-class sensor's
+    # disparity quantisation (exact_quantization; icp.scene_to_model_icp(quantization=...)): a face narrower
+    # than one depth step is flattened onto one level, and its tilt is lost otherwise (docs/alignment.md, "Raw
+    # points against the sensor's expected quantised depth"). Set exact_quantization False for a sensor without
+    # Kinect-style disparity steps.
     exact_raw: bool = True
     exact_quantization: bool = True
     # the exact_points are chosen for their leverage (icp.informative_subset): half of them the points with the
     # largest share of the fit's information (edges, side faces, handles), half the rest thinned evenly; 0 thins
-    # them all evenly. A door panel's in-plane turn rests on its edges and handle, a few per cent of its points:
-    # from the truth on calibration seed 1000 the doors' median error fell from 0.053 to 0.030 units (p90 0.137
-    # -> 0.060). 6000 chosen points fit as well as 8000 and cost what 8000 even ones did (docs/alignment.md)
+    # them all evenly. A door panel's in-plane turn rests on its edges and handle, a few per cent of its points,
+    # which even thinning mostly drops. Shares of 0.25 and 0.75 fit like 0.5 (docs/alignment.md)
     exact_leverage_share: float = 0.5
     # a template face found resting on the removed plane (alignment.support: facing it within
     # support_max_tilt_deg, the template's lowest part, within support_max_gap_m of it) is seated on the plane
@@ -98,13 +101,14 @@ class SnapParams:
     support_contact: bool = True
     support_max_gap_m: float = 0.015
     support_max_tilt_deg: float = 10.0
-    # in-plane scene-to-model stages on the seated pose (the seat moves it by the tilt it removed: millimetres;
-    # a 1 cm stage before this one changed no success in 500 calibration scenes, seeds 2000 and 3000, and cost
-    # about 4 % more CPU, seed 3000)
+    # in-plane scene-to-model stages on the seated pose. The seat moves it by the tilt it removed, millimetres,
+    # so one 5 mm stage is enough: a 1 cm stage before it changes no success in 500 calibration scenes (seeds
+    # 2000 and 3000) and costs about 4 % more CPU (docs/alignment.md, "Resting contact")
     support_stages: tuple[tuple[float, int], ...] = ((0.005, 10),)
-    support_max_cost_rise: float = (
-        500.0  # largest rise of the fit's robust cost when held (icp.scene_to_model_cost_rise)
-    )
+    # largest rise of the fit's robust cost when held (icp.scene_to_model_cost_rise), in residual variances:
+    # resting successes rise by 131 at most on calibration seeds 1000 and 2000, a valve knocked off its wall by
+    # 10 800 (docs/alignment.md, "The data must agree")
+    support_max_cost_rise: float = 500.0
     surface_spacing_m: float = 0.003  # outer-surface sample spacing of the template (alignment.surface)
     accept_score: float = 0.7  # refined hint good enough (and free space below accept_free_space): stop there
     accept_free_space: float = 0.03
@@ -112,9 +116,9 @@ class SnapParams:
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
-    # ... unless its score is already this high (0.97 until session 8; from the guesses on calibration seeds
-    # 1000-3000, 620 scenes, 0.9 kept every success at 11-14 % less CPU; 0.85 lost a door panel, no polish 3
-    # snaps in 550)
+    # ... unless its score is already this high: from the guesses on calibration seeds 1000-3000 (620 scenes),
+    # 0.9 keeps every success of 0.97 at 11-14 % less CPU, while 0.85 loses a door panel and no polish 3 snaps
+    # in 550 (docs/alignment.md, "Polish below a score of 0.9")
     polish_below_score: float = 0.9
     polish_peaks: int = 1  # translation peaks among the candidates
     polish_turn_deg: float = 0.0  # turns about z among the candidates (0: none)
@@ -411,7 +415,7 @@ class _Context:
         """Scene-to-model point-to-plane stages against the template's outer surface (:mod:`alignment.surface`)
         on at most ``max_points`` scene points; by default ``model_max_points``, and ``model_final_points`` for
         the last stage (more points average the sensor's depth steps down: from the true pose, 7 of 25 benchmark
-        near misses ended under the criterion with 8000 points in the last stage against 3 with 4000)."""
+        near misses end under the criterion with 8000 points in the last stage against 3 with 4000)."""
         from .icp import scene_to_model_icp
 
         surf = self.surface
@@ -613,7 +617,7 @@ def snap(
     # self-consistency: how far would a short fine refinement still move this pose? (verification only: its
     # iterations are not the method's and its pose is not returned). Asked of the pose before the exact
     # iterations: a sample-paired refinement of the exactly paired pose would only measure the pairing bias
-    # between the two (on the calibration set that cut recall at 99.5 % precision from 0.83 to 0.73).
+    # between the two (asked of that pose, the calibration set's recall at 99.5 % precision is 0.73, not 0.83).
     T_v = ctx.pre_exact if ctx.pre_exact is not None else T
     it = ctx.iterations
     T_d = ctx.model_stages(T_v, ((0.005, 10),))

@@ -40,7 +40,7 @@ class NearestGrid:
     its centre, asked of the k-d tree the first time a query lands in it. The scene-to-model stages ask about the
     same few thousand cells again and again (the scene hardly moves between iterations, hypotheses and snaps of
     one template), so after the first iterations a query is an array look-up (0.18 ms for 4000 points against
-    1.95 ms for the tree, valve surface, measured). The answer is the point nearest to the cell centre, not to the query: at most
+    1.95 ms for the tree, valve surface). The answer is the point nearest to the cell centre, not to the query: at most
     ``sqrt(3) cell_m`` farther than the true nearest, less than the 3 mm sample spacing of the outer surface;
     the returned distance is the true distance to the returned point. Queries outside the grid find nothing;
     ``r`` larger than ``max_reach_m`` goes to the tree.

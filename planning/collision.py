@@ -240,8 +240,8 @@ def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool
     return out
 
 
-#: Default collision backend: ``coal`` (pinocchio's FCL fork, all pairs looped in C++) answered identically to
-#: python-fcl on 2000 random checks and was 2-6x faster per check (Panda 246 vs 873 us, PR2 with a cloud
+#: Default collision backend: ``coal`` (pinocchio's FCL fork, all pairs looped in C++) answers identically to
+#: python-fcl on 2000 random checks and is 2-6x faster per check (Panda 246 vs 873 us, PR2 with a cloud
 #: 1055 vs 5989 us; docs/planning.md). ``fcl`` is python-fcl, the reference and the self-pair sampler.
 DEFAULT_BACKEND = "coal"
 

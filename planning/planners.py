@@ -173,11 +173,11 @@ def plan_free(
 
     The straight motion is tried first (often valid near the task); otherwise OMPL ``planner`` searches in the
     joint box (extension range ``range_rad``, motions checked every ``search_resolution_rad``), the path is
-    simplified (random shortcuts on a bounded share of the budget; OMPL's simplifier overran its limit) and re-checked
+    simplified (random shortcuts on a bounded share of the budget; OMPL's simplifier overruns its limit) and re-checked
     every ``resolution_rad``; if that dense check fails the search is repeated at ``resolution_rad``.
     Why: with OMPL's default range (a fifth of the joint box diagonal, ~5 rad on PR2) every failed extension
-    costs hundreds of checks; a 1 rad range and a 2 degree search step cut the PR2 approach from 5-7 s to
-    well under a second on the failing benchmark samples (docs/planning.md).
+    costs hundreds of checks; a 1 rad range and a 2 degree search step bring the PR2 approach to well under a
+    second on the benchmark samples where the default takes 5-7 s (docs/planning.md).
     """
     q_start = robot.check_q(q_start, "q_start")
     q_goal = robot.check_q(q_goal, "q_goal")
@@ -255,7 +255,7 @@ def _ompl_search(
     LAST_FREE_STATS["solve_s"] = time.perf_counter() - ts
     if not ss.haveExactSolutionPath():
         raise PlanningFailed(f"free motion: {planner} found no path within {budget_s:.1f} s ({status})")
-    # OMPL's simplifySolution overran its time limit (1-3 s on PR2 for a 0.1-0.2 s search: its smoothing passes
+    # OMPL's simplifySolution overruns its time limit (1-3 s on PR2 for a 0.1-0.2 s search: its smoothing passes
     # check many motions), so the path is simplified here, within a bounded share of the budget.
     p = ss.getSolutionPath()
     path = np.array([[p.getState(k)[i] for i in range(n)] for k in range(p.getStateCount())])
