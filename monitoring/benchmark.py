@@ -54,7 +54,7 @@ SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_ne
 #: docs/monitoring.md for the configurations measured. The summed-cost and neighbour-vote rules are off: on these
 #: skills they added false alarms faster than detections.
 BAXTER_BREAKAWAY_GRID = (
-    BreakawayFeatures((("repr", 2),), 10),  # change over 0.1 s, envelope +-0.5 s (session 2's rule)
+    BreakawayFeatures((("repr", 2),), 10),  # change over 0.1 s, envelope +-0.5 s (the fixed rule's setting)
     BreakawayFeatures((("repr", 1),), 10),  # faster change
     BreakawayFeatures((("repr", 5),), 10),  # slower change
     BreakawayFeatures((("repr", 2),), 5),  # tighter / looser envelope in time

@@ -50,8 +50,8 @@ def allowed_false_alarms(budget: float, n: int) -> int:
 
     A limit set just above the ``(k + 1)``-th largest of ``n`` exchangeable success scores flags a new success
     with probability ``(k + 1) / (n + 1)`` (the new score is equally likely to take any rank among the
-    ``n + 1``); this ``k`` is the largest one keeping that within the budget (split-conformal). The earlier
-    ``floor(budget * n)`` usually admitted one more: 2.7 % expected on a 112-success library at a 2 % budget
+    ``n + 1``); this ``k`` is the largest one keeping that within the budget (split-conformal).
+    ``floor(budget * n)`` usually admits one more: 2.7 % expected on a 112-success library at a 2 % budget
     (held-out skill 3 measured 2.8 %, docs/monitoring.md). Below ``1 / budget - 1`` successes no ``k >= 0``
     meets the budget and 0 is returned: the rule then flags none of its calibration successes, and the
     expected rate is ``1 / (n + 1)``.
