@@ -11,10 +11,26 @@ from ._common import console, progress, write_json
 plan_app = typer.Typer(help="Plan constrained motions on real robot models (the valve task).", no_args_is_help=True)
 
 
-def _read_pose(path: Path):
+def _valve_and_scene(valve_pose: Path, T_base_cam: Path | None, scene: Path | None):
+    """``(T_base_valve, T_base_cam or None, scene cloud or None)`` from the pose files and the cloud file; a camera-
+    frame valve pose or cloud needs ``--T-base-cam``."""
+    from datasets import load_cloud
     from geometry import read_pose_file
+    from ugm.tasks import TaskInputError
 
-    return read_pose_file(path)
+    pose = read_pose_file(valve_pose)
+    T_bc = read_pose_file(T_base_cam).T if T_base_cam is not None else None
+    T_base_valve = pose.T
+    if pose.parent == "cam":
+        if T_bc is None:
+            raise TaskInputError(
+                f"{valve_pose}: the pose is T_cam_{pose.child}; give --T-base-cam to place it in the base"
+            )
+        T_base_valve = T_bc @ pose.T
+    cloud = load_cloud(scene) if scene is not None else None
+    if cloud is not None and T_bc is None and cloud.frame != "base":
+        raise TaskInputError(f"{scene}: the cloud is in frame '{cloud.frame}'; give --T-base-cam")
+    return T_base_valve, T_bc, cloud
 
 
 @plan_app.command("valve")
@@ -37,15 +53,13 @@ def plan_valve_cmd(
     template: str = typer.Option("valve", "--template", help="Alignment template giving rim radius and grasps."),
 ) -> None:
     """Plan approach, turn, return and retreat for a valve; write plan.json, plan.png and a ROS 2 bag."""
-    from rich.table import Table
-
     from alignment.templates import get_template
     from planning.collision import read_boxes
     from planning.export import write_plan_bag, write_plan_json
     from planning.plot import plot_plan
     from planning.robots import load_robot
     from ugm.config import write_config
-    from ugm.tasks import TaskInputError, plan_valve_turn
+    from ugm.tasks import plan_valve_turn
 
     cfg = ctx.obj.config(
         {
@@ -59,22 +73,7 @@ def plan_valve_cmd(
         }
     )
     pc = cfg.planning
-    pose = _read_pose(valve_pose)
-    T_bc = _read_pose(T_base_cam).T if T_base_cam is not None else None
-    T_base_valve = pose.T
-    if pose.parent == "cam":
-        if T_bc is None:
-            raise TaskInputError(
-                f"{valve_pose}: the pose is T_cam_{pose.child}; give --T-base-cam to place it in the base"
-            )
-        T_base_valve = T_bc @ pose.T
-    cloud = None
-    if scene is not None:
-        from datasets import load_cloud
-
-        cloud = load_cloud(scene)
-        if T_bc is None and cloud.frame != "base":
-            raise TaskInputError(f"{scene}: the cloud is in frame '{cloud.frame}'; give --T-base-cam")
+    T_base_valve, T_bc, cloud = _valve_and_scene(valve_pose, T_base_cam, scene)
     box_list = read_boxes(boxes) if boxes is not None else []
     rm = load_robot(pc.robot)
     tpl = get_template(template)
@@ -104,8 +103,18 @@ def plan_valve_cmd(
         boxes=box_list,
     )
     write_config(out / "config.yaml", cfg)
+    _print_plan_table(vp, rm.name, pc.turn_deg)
+    write_json(out / "check.json", vp.check_dict())
+    console.print(f"wrote {out}/plan.json, plan.png, plan_bag/, check.json, config.yaml")
+
+
+def _print_plan_table(vp, robot_name: str, turn_deg: float) -> None:
+    """Per segment: samples, duration, planning time, and the dense check's verdict."""
+    from rich.table import Table
+
+    plan = vp.plan
     tab = Table(
-        title=f"valve plan: {rm.name}, turn {pc.turn_deg:g} deg, grasp {', '.join(plan.info.grasp_names)}"
+        title=f"valve plan: {robot_name}, turn {turn_deg:g} deg, grasp {', '.join(plan.info.grasp_names)}"
         f" ({plan.info.constrained_method})"
     )
     for c in ("segment", "samples", "duration s", "planning s", "collision-free", "max err mm", "max err deg"):
@@ -122,8 +131,6 @@ def plan_valve_cmd(
             f"{d.max_err_deg:.3f}",
         )
     console.print(tab)
-    write_json(out / "check.json", vp.check_dict())
-    console.print(f"wrote {out}/plan.json, plan.png, plan_bag/, check.json, config.yaml")
 
 
 def bench_plan_cmd(

@@ -228,133 +228,159 @@ class DemoPipeline:
 
     # ------------------------------------------------------------------ one attempt
     def attempt(self, state: _CaseState, k: int, first: Capture) -> Attempt:
-        """Capture (the first cloud, or a fresh one), snap, plan, library, execute with the monitor watching."""
-        tag, ci = f"[{state.name} #{k}]", state.index
-        stages = _Stages()
-        hint = state.hint
-        if k == 0:
-            cap = first
-            stages.done("capture", f"first capture {cap.source}")
-        else:
-            seed = derived_seed(self.seed, _RECAPTURE + ci, k)
-            cap = stages.run("capture", lambda: recapture(first, state.T_cam_obj_true, seed=seed), lambda c: c.source)
-        rec: dict[str, Any] = {"index": k, "capture": cap, "T_cam_obj_hint": hint}
-        rec["hint_error"] = valve_pose_error(hint, cap.T_cam_obj)
-        self.emit(f"{tag} hint off by {rec['hint_error']['et_cm']:.1f} cm, {rec['hint_error']['eq_deg']:.1f} deg")
-
-        # 1. the snap with its trust check: a snap that cannot be made (the valve not in view of the hint) is a
-        #    refused snap too: nothing is executed, a fresh cloud is taken
-        snap_seed = derived_seed(self.seed, _SNAP + ci, k)
+        """Capture (the first cloud, or a fresh one), snap, plan, library, execute with the monitor watching. Each
+        step records what it made; a step that ends the attempt early says why (:class:`_AttemptEnds`)."""
+        step = _Attempt(self, state, k)
         try:
-            res = stages.run(
+            step.capture(first)
+            step.snap(first)
+            step.plan()
+            step.execute()
+        except _AttemptEnds as end:
+            step.stages.skip(end.skip_why, *end.skipped)
+            return Attempt(outcome=end.outcome, stages=tuple(step.stages.runs), note=end.note, **step.rec)
+        exe = step.rec["execution"]
+        if exe.flagged:
+            self.emit(f"{step.tag} monitor flagged at t={exe.flag_time_s:.2f} s: motion stopped")
+            state.hint = step.rec["snap"].T_cam_obj  # re-snap from the last estimate on a fresh cloud
+            outcome, note = "flagged", "the online monitor flagged the motion; it was stopped"
+        elif exe.label == "success":
+            outcome, note = "success", "valve turned"
+        else:
+            outcome, note = "missed_failure", f"the physics says {exe.label} but the monitor did not flag it"
+        return Attempt(outcome=outcome, stages=tuple(step.stages.runs), note=note, **step.rec)
+
+
+class _AttemptEnds(Exception):
+    """An attempt ends before execution: its outcome, the note for the report, and the stages it skips."""
+
+    def __init__(self, outcome: str, note: str, skip_why: str, *skipped: StageName) -> None:
+        super().__init__(note)
+        self.outcome, self.note, self.skip_why, self.skipped = outcome, note, skip_why, skipped
+
+
+class _Attempt:
+    """The steps of one attempt; ``rec`` collects the :class:`Attempt` fields as they are made."""
+
+    def __init__(self, pipe: DemoPipeline, state: _CaseState, k: int) -> None:
+        self.pipe, self.state, self.k = pipe, state, k
+        self.tag = f"[{state.name} #{k}]"
+        self.stages = _Stages()
+        self.rec: dict[str, Any] = {"index": k, "T_cam_obj_hint": state.hint}
+
+    def _seed(self, use: int) -> int:
+        return derived_seed(self.pipe.seed, use + self.state.index, self.k)
+
+    def capture(self, first: Capture) -> None:
+        """The first capture, or a fresh cloud of the valve where it is now; the hint's error against it."""
+        if self.k == 0:
+            cap = first
+            self.stages.done("capture", f"first capture {cap.source}")
+        else:
+            seed = self._seed(_RECAPTURE)
+            cap = self.stages.run(
+                "capture", lambda: recapture(first, self.state.T_cam_obj_true, seed=seed), lambda c: c.source
+            )
+        self.rec["capture"] = cap
+        err = self.rec["hint_error"] = valve_pose_error(self.state.hint, cap.T_cam_obj)
+        self.pipe.emit(f"{self.tag} hint off by {err['et_cm']:.1f} cm, {err['eq_deg']:.1f} deg")
+
+    def snap(self, first: Capture) -> None:
+        """The snap with its trust check. A snap that cannot be made (the valve not in view of the hint) is a
+        refused snap too: nothing is executed, a fresh cloud is taken. The recovery case's knock happens here,
+        once, after the first trusted snap."""
+        pipe, state, cap = self.pipe, self.state, self.rec["capture"]
+        seed = self._seed(_SNAP)
+        try:
+            res = self.stages.run(
                 "snap",
                 lambda: snap_template(
                     cap.cloud,
-                    self.template,
-                    hint,
-                    settings=self.config.alignment,
+                    pipe.template,
+                    state.hint,
+                    settings=pipe.config.alignment,
                     intrinsics=cap.intrinsics,
-                    seed=snap_seed,
+                    seed=seed,
                 ),
                 lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",
             )
         except (HintError, ObjectNotInViewError) as e:
-            stages.skip("no snap", "plan", "library", "execute", "monitor")
-            self.emit(f"{tag} snap failed: {e}")
-            return Attempt(
-                outcome="untrusted_snap",
-                stages=tuple(stages.runs),
-                note=f"the snap failed ({e}); a fresh cloud is taken",
-                **rec,
-            )
-        rec["snap"] = res
+            pipe.emit(f"{self.tag} snap failed: {e}")
+            raise _AttemptEnds(
+                "untrusted_snap", f"the snap failed ({e}); a fresh cloud is taken", "no snap", *_AFTER_SNAP
+            ) from None
+        self.rec["snap"] = res
         if state.knock is not None and res.trusted:
-            state.T_cam_obj_true = first.T_cam_obj @ state.knock  # the recovery case's knock: once, now
-            state.fault["at_attempt"] = k
+            state.T_cam_obj_true = first.T_cam_obj @ state.knock
+            state.fault["at_attempt"] = self.k
             state.knock = None
-            self.emit(
-                f"{tag} the valve is knocked by {self.demo.knock_cm} cm, {self.demo.knock_deg} deg after the capture"
-            )
-        rec["snap_error"] = valve_pose_error(res.T_cam_obj, state.T_cam_obj_true)
-        self.emit(
-            f"{tag} snap trusted={bool(res.trusted)} conf={float(res.confidence):.2f}, off the true valve by "
-            f"{rec['snap_error']['et_cm']:.2f} cm, {rec['snap_error']['eq_deg']:.2f} deg"
+            pipe.emit(f"{self.tag} the valve is knocked by {pipe.demo.knock_cm} cm, {pipe.demo.knock_deg} deg")
+        err = self.rec["snap_error"] = valve_pose_error(res.T_cam_obj, state.T_cam_obj_true)
+        pipe.emit(
+            f"{self.tag} snap trusted={bool(res.trusted)} conf={float(res.confidence):.2f}, off the true valve by "
+            f"{err['et_cm']:.2f} cm, {err['eq_deg']:.2f} deg"
         )
         if not res.trusted:
-            stages.skip("snap not trusted", "plan", "library", "execute", "monitor")
-            return Attempt(
-                outcome="untrusted_snap",
-                stages=tuple(stages.runs),
-                note="the trust check refused the snap; a fresh cloud is taken",
-                **rec,
+            raise _AttemptEnds(
+                "untrusted_snap",
+                "the trust check refused the snap; a fresh cloud is taken",
+                "snap not trusted",
+                *_AFTER_SNAP,
             )
-        T_base_valve_est = self.T_base_cam @ res.T_cam_obj
-        rec["T_base_valve_est"] = T_base_valve_est
+        self.rec["T_base_valve_est"] = pipe.T_base_cam @ res.T_cam_obj
 
-        # 2. plan the turn for the snapped pose, around the cloud; one planner seed for the whole run: nearby
-        #    valve poses then give near-identical motions, which is what lets them share a monitor library
+    def plan(self) -> None:
+        """The turn for the snapped pose, around the cloud. One planner seed for the whole run: nearby valve poses
+        then give near-identical motions, which is what lets them share a monitor library."""
+        pipe, cap = self.pipe, self.rec["capture"]
         try:
-            vp = stages.run(
+            vp = self.stages.run(
                 "plan",
                 lambda: plan_valve_turn(
-                    T_base_valve_est,
-                    settings=self.config.planning,
-                    template=self.template,
-                    robot=self.robot,
-                    scene_cloud=cap.cloud if self.demo.plan_around_cloud else None,
-                    T_base_cam=self.T_base_cam,
-                    boxes=self.boxes,
-                    seed=self.seed,
+                    self.rec["T_base_valve_est"],
+                    settings=pipe.config.planning,
+                    template=pipe.template,
+                    robot=pipe.robot,
+                    scene_cloud=cap.cloud if pipe.demo.plan_around_cloud else None,
+                    T_base_cam=pipe.T_base_cam,
+                    boxes=pipe.boxes,
+                    seed=pipe.seed,
                 ),
                 lambda p: f"{len(p.plan.segments)} segments, {sum(p.plan.planning_time_s):.2f} s planning",
             )
         except (UnreachableError, PlanningFailed) as e:
-            stages.skip("no plan", "library", "execute", "monitor")
-            self.emit(f"{tag} planning failed: {e}")
-            return Attempt(outcome="plan_failed", stages=tuple(stages.runs), note=str(e), **rec)
-        rec["plan"] = plan = vp.plan
+            pipe.emit(f"{self.tag} planning failed: {e}")
+            raise _AttemptEnds("plan_failed", str(e), "no plan", "library", "execute", "monitor") from None
+        self.rec["plan"] = vp.plan
 
-        # 3. the library of executions of this motion (grown on first use, then reused)
-        lib = stages.run(
+    def execute(self) -> None:
+        """The library of executions of this motion (grown on first use), then the plan in physics against the
+        TRUE valve, the online monitor watching."""
+        pipe, plan = self.pipe, self.rec["plan"]
+        lib = self.stages.run(
             "library",
             lambda: ensure_library(
-                self.library_dir, plan, n=self.demo.library_n, seed=self.seed, on_progress=self.on_library_progress
+                pipe.library_dir, plan, n=pipe.demo.library_n, seed=pipe.seed, on_progress=pipe.on_library_progress
             ),
             lambda u: f"{'reused' if u.reused else 'new'} {u.path.name}: {u.labels}, {u.added} grown now",
         )
-        rec["library"] = lib
-        self.emit(f"{tag} library {lib.path.name}: {lib.labels} ({lib.added} grown now)")
-
-        # 4. execute in physics against the TRUE valve, the online monitor watching
-        T_base_true = self.T_base_cam @ state.T_cam_obj_true
-        ex_seed = derived_seed(self.seed, _EXECUTE + ci, k)
-        exe = stages.run(
+        self.rec["library"] = lib
+        pipe.emit(f"{self.tag} library {lib.path.name}: {lib.labels} ({lib.added} grown now)")
+        T_base_true = pipe.T_base_cam @ self.state.T_cam_obj_true
+        seed = self._seed(_EXECUTE)
+        exe = self.stages.run(
             "execute",
             lambda: execute_valve_plan(
                 plan,
-                settings=self.config.monitoring.execution,
+                settings=pipe.config.monitoring.execution,
                 T_base_valve_true=T_base_true,
                 library_path=lib.path,
-                seed=ex_seed,
+                seed=seed,
             ),
             lambda e: f"physics label {e.label}, flagged={e.flagged}",
         )
-        rec["execution"] = exe
-        stages.done("monitor", f"verdict {exe.status}")
-        if exe.flagged:
-            self.emit(f"{tag} monitor flagged at t={exe.flag_time_s:.2f} s: motion stopped")
-            state.hint = res.T_cam_obj  # re-snap from the last estimate on a fresh cloud
-            return Attempt(
-                outcome="flagged",
-                stages=tuple(stages.runs),
-                note="the online monitor flagged the motion; it was stopped",
-                **rec,
-            )
-        if exe.label == "success":
-            return Attempt(outcome="success", stages=tuple(stages.runs), note="valve turned", **rec)
-        return Attempt(
-            outcome="missed_failure",
-            stages=tuple(stages.runs),
-            note=f"the physics says {exe.label} but the monitor did not flag it",
-            **rec,
-        )
+        self.rec["execution"] = exe
+        self.stages.done("monitor", f"verdict {exe.status}")
+
+
+_AFTER_SNAP: tuple[StageName, ...] = ("plan", "library", "execute", "monitor")

@@ -194,7 +194,7 @@ def timings_figure(report: DemoReport) -> bytes:
     fig, ax = plt.subplots(figsize=(9, 0.6 * max(len(rows), 1) + 1.2))
     fig.subplots_adjust(left=0.16, right=0.98, top=0.85, bottom=0.25)
     seen: set[str] = set()
-    for i, (label, a) in enumerate(rows):
+    for i, (_, a) in enumerate(rows):
         left = 0.0
         for s in a.stages:
             if s.time_s <= 0:
@@ -215,9 +215,11 @@ def timings_figure(report: DemoReport) -> bytes:
 # ============================================================================ HTML
 
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;max-width:1180px;margin:24px auto;padding:0 16px;color:#222}
+body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;max-width:1180px;margin:24px auto;padding:0 16px;
+color:#222}
 h1{margin-bottom:4px} h2{border-bottom:2px solid #ddd;padding-bottom:4px;margin-top:36px}
-table{border-collapse:collapse;margin:10px 0;font-size:14px} td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}
+table{border-collapse:collapse;margin:10px 0;font-size:14px}
+td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}
 th{background:#f4f4f4} .ok{color:#1a7f37;font-weight:600} .bad{color:#cf222e;font-weight:600}
 .warn{color:#9a6700;font-weight:600} .muted{color:#666} img{max-width:100%;border:1px solid #eee;margin:6px 0}
 .story{background:#f6f8fa;padding:10px 14px;border-left:4px solid #0969da} code{background:#f4f4f4;padding:1px 4px}
@@ -247,6 +249,11 @@ def _fmt(x: Any, nd: int = 2) -> str:
     return _e(x)
 
 
+def _err(e: dict | None) -> str:
+    """A pose error dict as "x cm / y°" (dashes when there is none)."""
+    return f"{_fmt(e and e['et_cm'])} cm / {_fmt(e and e['eq_deg'])}°"
+
+
 def _img(name: str, png: bytes | None, images: dict[str, bytes], alt: str) -> str:
     if png is None:
         return f'<p class="muted">({_e(alt)}: not available)</p>'
@@ -270,8 +277,8 @@ def _attempt_rows(case: CaseRun) -> str:
             "<tr>"
             f"<td>{a.index}</td>"
             f"<td>{_e(a.capture.source) if a.capture else '–'}</td>"
-            f"<td>{_fmt(a.hint_error and a.hint_error['et_cm'])} cm / {_fmt(a.hint_error and a.hint_error['eq_deg'])}°</td>"
-            f"<td>{_fmt(a.snap_error and a.snap_error['et_cm'])} cm / {_fmt(a.snap_error and a.snap_error['eq_deg'])}°</td>"
+            f"<td>{_err(a.hint_error)}</td>"
+            f"<td>{_err(a.snap_error)}</td>"
             f"<td>{_fmt(a.snap and a.snap.trusted)} ({_fmt(a.snap and a.snap.confidence, 3)})</td>"
             f"<td>{_fmt(plan_s)}</td>"
             f"<td>{_e(exe.label) if exe else '–'}</td>"
@@ -306,6 +313,52 @@ def _stage_table(case: CaseRun) -> str:
     )
 
 
+def _case_section(c: CaseRun, images: dict[str, bytes]) -> list[str]:
+    """One case: its story, the fault, the attempts table, the stages, and each attempt's pictures."""
+    parts: list[str] = []
+    parts.append(
+        f"<h2>Case <em>{_e(c.name)}</em>: <span class='{_OUTCOME_CLASS.get(c.outcome, '')}'>"
+        f"{_e(c.outcome)}</span></h2><p class='story'>{_e(c.story)}</p>"
+    )
+    if c.fault:
+        parts.append(
+            f"<p>Fault injected: valve moved by {c.fault['cm']} cm and {c.fault['deg']}° after the first capture.</p>"
+        )
+    if c.outcome == "handed_back":
+        parts.append("<p class='warn'>All attempts used: the pipeline handed back to the operator.</p>")
+    parts.append(_attempt_rows(c))
+    parts.append(_stage_table(c))
+    for a in c.attempts:
+        tag = f"{c.name}_{a.index}"
+        parts.append(
+            f"<h3>{_e(c.name)} · attempt {a.index}: <span class='{_OUTCOME_CLASS.get(a.outcome, '')}'>"
+            f"{_e(a.outcome)}</span></h3><p>{_e(a.note)}</p>"
+        )
+        if a.capture is not None:
+            parts.append(
+                _img(
+                    f"snap_{tag}.png",
+                    snap_figure(a, c.T_cam_obj_true, title=f"{c.name} #{a.index}: the snap"),
+                    images,
+                    "snap",
+                )
+            )
+        if a.plan is not None:
+            parts.append(
+                _img(f"plan_{tag}.png", plan_figure(a.plan, title=f"{c.name} #{a.index}: the plan"), images, "plan")
+            )
+        if a.execution is not None:
+            parts.append(
+                _img(
+                    f"execution_{tag}.png",
+                    execution_figure(a.execution, title=f"{c.name} #{a.index}: executed vs nearest library match"),
+                    images,
+                    "execution",
+                )
+            )
+    return parts
+
+
 def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
     """The report page and the pictures it embeds (name -> PNG bytes)."""
     images: dict[str, bytes] = {}
@@ -334,49 +387,8 @@ def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
             parts.append(f"<li><code>{_e(lib['path'])}</code>: {_e(lib['n'])} executions {_e(lib['labels'])}</li>")
         parts.append("</ul>")
 
-    # ---- cases
     for c in report.cases:
-        parts.append(
-            f"<h2>Case <em>{_e(c.name)}</em>: <span class='{_OUTCOME_CLASS.get(c.outcome, '')}'>"
-            f"{_e(c.outcome)}</span></h2><p class='story'>{_e(c.story)}</p>"
-        )
-        if c.fault:
-            parts.append(
-                f"<p>Fault injected: valve moved by {c.fault['cm']} cm and {c.fault['deg']}° after the "
-                "first capture.</p>"
-            )
-        if c.outcome == "handed_back":
-            parts.append("<p class='warn'>All attempts used: the pipeline handed back to the operator.</p>")
-        parts.append(_attempt_rows(c))
-        parts.append(_stage_table(c))
-        for a in c.attempts:
-            tag = f"{c.name}_{a.index}"
-            parts.append(
-                f"<h3>{_e(c.name)} · attempt {a.index}: <span class='{_OUTCOME_CLASS.get(a.outcome, '')}'>"
-                f"{_e(a.outcome)}</span></h3><p>{_e(a.note)}</p>"
-            )
-            if a.capture is not None:
-                parts.append(
-                    _img(
-                        f"snap_{tag}.png",
-                        snap_figure(a, c.T_cam_obj_true, title=f"{c.name} #{a.index}: the snap"),
-                        images,
-                        "snap",
-                    )
-                )
-            if a.plan is not None:
-                parts.append(
-                    _img(f"plan_{tag}.png", plan_figure(a.plan, title=f"{c.name} #{a.index}: the plan"), images, "plan")
-                )
-            if a.execution is not None:
-                parts.append(
-                    _img(
-                        f"execution_{tag}.png",
-                        execution_figure(a.execution, title=f"{c.name} #{a.index}: executed vs nearest library match"),
-                        images,
-                        "execution",
-                    )
-                )
+        parts.extend(_case_section(c, images))
 
     # ---- timings
     parts.append("<h2>Timings</h2><table><tr><th>what</th><th>wall s</th></tr>")
