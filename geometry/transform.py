@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from .so3 import project_to_so3
+
 __all__ = ["Transform", "TransformError", "is_rotation_matrix", "slerp", "stack_matrices"]
 
 #: Tolerance on ``R^T R - I`` and ``det(R) - 1`` for accepting a matrix as a rotation.
@@ -90,7 +92,7 @@ class Transform:
                 "matrix is not rigid: its 3x3 block is not a rotation "
                 f"(|R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.6f}); scale or shear is not allowed"
             )
-        return cls(_orthonormalize(R), M[:3, 3])
+        return cls(project_to_so3(R), M[:3, 3])
 
     @classmethod
     def from_quat(cls, quat_xyzw, translation=(0.0, 0.0, 0.0), *, tol: float = ROTATION_TOL) -> Transform:
@@ -231,16 +233,6 @@ def slerp(a: Transform, b: Transform, s: Sequence[float] | np.ndarray) -> list[T
     Rs = sl(np.clip(s, 0.0, 1.0)).as_matrix()
     ts = a.translation[None] + s[:, None] * (b.translation - a.translation)[None]
     return [Transform(R, t) for R, t in zip(Rs, ts)]
-
-
-def _orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Project a near-rotation onto SO(3) (keeps products from drifting)."""
-    U, _, Vt = np.linalg.svd(R)
-    Q = U @ Vt
-    if np.linalg.det(Q) < 0:
-        U[:, -1] *= -1
-        Q = U @ Vt
-    return Q
 
 
 def stack_matrices(transforms: Iterable[Transform]) -> np.ndarray:
