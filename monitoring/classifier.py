@@ -117,7 +117,9 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
     success_label : the label whose prediction means status ``ok``.
 
     Attributes (after ``fit``): ``classes_``, ``normaliser_``, ``index_``, ``y_`` (training labels),
-    ``ids_`` (library ids or row numbers), ``threshold_`` (float, ``inf`` when disabled), ``n_channels_``.
+    ``ids_`` (library ids or row numbers), ``threshold_`` (float, ``inf`` when disabled), ``n_channels_``,
+    ``n_calibration_skipped_`` (training series left out of the ``"cv"`` threshold because no distance from them
+    to another series is finite; ``inf`` when that is all of them).
     """
 
     def __init__(
@@ -196,15 +198,24 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         return self
 
     def _calibrate(self) -> float:
+        self.n_calibration_skipped_ = 0
         if self.threshold is None:
             return float("inf")
         if self.threshold != "cv":
             return float(self.threshold)
         if len(self.index_) < 2:
             return float("inf")
-        # Leave-one-out: how far a typical execution is from its nearest *other* known execution.
-        d1 = np.array([self.index_.knn(x, 1, exclude=i).distance[0] for i, x in enumerate(self.index_.series)])
-        return float(np.quantile(d1, self.threshold_quantile) * self.threshold_margin)
+        # Leave-one-out: how far a typical execution is from its nearest *other* known execution. A row with no
+        # finite distance to any other (values so large that DTW overflows) is skipped and counted, not fatal.
+        d1 = []
+        for i, x in enumerate(self.index_.series):
+            r = self.index_.knn(x, 1, exclude=i)
+            if len(r.distance) and np.isfinite(r.distance[0]):
+                d1.append(r.distance[0])
+        self.n_calibration_skipped_ = len(self.index_) - len(d1)
+        if not d1:
+            return float("inf")
+        return float(np.quantile(np.array(d1), self.threshold_quantile) * self.threshold_margin)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "index_") or not hasattr(self, "classes_"):
@@ -247,6 +258,8 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         return self.verdict_from_neighbours(r.distance, r.index)
 
     def verdict_from_neighbours(self, dist: np.ndarray, idx: np.ndarray) -> MonitorVerdict:
+        if len(dist) == 0:
+            raise SeriesError("no finite DTW distance from this series to any training series (values too large?)")
         proba = self._vote(dist, idx)
         label = self.classes_[int(np.argmax(proba))]
         if dist[0] > self.threshold_:

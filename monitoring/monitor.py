@@ -269,7 +269,8 @@ class Monitor:
     """Classify finished executions and stream running ones against a fitted library.
 
     Attributes: ``settings``, ``classifier`` (fitted :class:`DTWKNNClassifier` on the representation),
-    ``refs`` (representations), ``labels``, ``ids``, ``channel_names``, ``online_calibration``.
+    ``refs`` (representations), ``labels``, ``ids``, ``channel_names``, ``online_calibration``, ``skipped``
+    (the library records :meth:`from_library` left out, empty otherwise).
     """
 
     def __init__(
@@ -291,6 +292,7 @@ class Monitor:
         self.channel_names = channel_names
         self.online_calibration = online_calibration
         self.event_times = event_times
+        self.skipped: tuple = ()
 
     @property
     def n_channels(self) -> int:
@@ -400,14 +402,33 @@ class Monitor:
 
     @classmethod
     def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> Monitor:
-        """Fit on every execution of ``robot``/``task`` in a :class:`monitoring.library.Library`."""
-        recs = library.records(robot, task)
+        """Fit on every usable execution of ``robot``/``task`` in a :class:`monitoring.library.Library`.
+
+        A record that cannot be read back (corrupt) or whose samples the limits refuse
+        (:mod:`monitoring.limits`: stored by other software or an older ugm) is left out and listed in the
+        monitor's ``skipped`` (:class:`monitoring.library.SkippedRecord`), so one bad record never blocks the
+        monitor. Raises :class:`EmptyLibraryError` when nothing usable is left."""
+        from .library import SkippedRecord
+        from .limits import sample_limits
+
+        scan = library.scan(robot, task, arrays=True)
+        skipped = list(scan.skipped)
+        recs = []
+        for r in scan.items:
+            try:
+                sample_limits(robot, r.channel_names).check(r.q, r.t, what=f"record {r.id}")
+            except SeriesError as e:
+                skipped.append(SkippedRecord(r.id, r.robot, r.task, str(e)))
+                continue
+            recs.append(r)
+        skipped.sort(key=lambda k: k.id)
         if not recs:
-            raise EmptyLibraryError(f"{library.path}: no {robot}/{task} executions in the library")
+            why = f" ({len(skipped)} unusable records skipped)" if skipped else ""
+            raise EmptyLibraryError(f"{library.path}: no {robot}/{task} executions in the library{why}")
         names = {r.channel_names for r in recs}
         if len(names) > 1:
             raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
-        return cls.fit(
+        mon = cls.fit(
             [r.q for r in recs],
             [r.label for r in recs],
             settings=settings,
@@ -416,6 +437,8 @@ class Monitor:
             event_times=[event_time(r) for r in recs],
             times=[r.t for r in recs],
         )
+        mon.skipped = tuple(skipped)
+        return mon
 
     # ------------------------------------------------------------------ use
     def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:
