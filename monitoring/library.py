@@ -3,27 +3,37 @@
 One row per execution: the series (``t`` (N,) float64 seconds, ``q`` (N, J) float64 joint positions or recorded
 channels, optional ``ee`` (N, 7) float64 end-effector pose ``[x, y, z, qx, qy, qz, qw]`` of ``T_base_tool`` by FK,
 metres), channel names, label, robot, task, seed, misalignment (degrees and centimetres, as reported), slip time
-(seconds from the start, NULL when the grasp held) and free JSON metadata. A second table caches the plans the
-simulated executions share (so a re-run of ``library grow`` executes the same plan). Arrays are stored as ``.npy`` bytes
-(self-describing dtype and shape, no pickles).
+(seconds from the start, NULL when the grasp held), free JSON metadata and a content hash (:func:`content_hash`,
+unique: one execution is stored once). A second table caches the plans the simulated executions share (so a
+re-run of ``library grow`` executes the same plan). Arrays are stored as ``.npy`` bytes (self-describing dtype and
+shape, no pickles).
 
-Safety: WAL journal, one transaction per execution (a record is either all there or absent), a schema version
-(``PRAGMA user_version``) and an application id checked on open, ``PRAGMA quick_check`` on open and
-:meth:`Library.integrity_check` on demand. One connection per Library object, guarded by a lock, so the service's
-threads can share it.
+Safety: WAL journal with ``synchronous=FULL`` (a returned ``add`` is on disk, also across a power loss), one
+transaction per execution (a record is either all there or absent), a schema version (``PRAGMA user_version``)
+and an application id checked on open, ``PRAGMA quick_check`` on open and :meth:`Library.integrity_check` on
+demand. Only a path that does not exist is made into a library (built under a temporary name, then linked into
+place); an existing file must already be one (a 0-byte or foreign file is refused, never initialised). A
+version-1 library is migrated in place in one transaction. A record that cannot be read back (undecodable array,
+sizes that disagree with the stored ones, bad JSON) is skipped and counted by every read that lists records
+(:meth:`Library.scan`), and refused by :meth:`Library.get`. Samples are checked by :mod:`monitoring.limits`
+before they are stored. One connection per Library object, guarded by a lock, so the service's threads can share
+it.
 
 Import/export: the foundation's NPZ trajectory format (:func:`datasets.save_trajectory`), one file per record,
-the record fields in ``meta``.
+the record fields in ``meta``; importing a file whose execution is already stored skips it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import io
 import json
+import os
 import sqlite3
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,16 +43,35 @@ import numpy as np
 from datasets import Trajectory
 
 from .dtw import check_series, check_times
-from .errors import LibraryError, SeriesError, UnknownRecordError
+from .errors import (
+    CorruptRecordError,
+    DuplicateRecordError,
+    LibraryError,
+    SeriesError,
+    UnknownRecordError,
+)
+from .limits import sample_limits
 
-__all__ = ["Library", "LibraryRecord", "RecordSummary", "SCHEMA_VERSION"]
+__all__ = [
+    "Library",
+    "LibraryRecord",
+    "RecordSummary",
+    "SkippedRecord",
+    "LibraryScan",
+    "ImportResult",
+    "content_hash",
+    "SCHEMA_VERSION",
+]
 
-SCHEMA_VERSION = 1
+#: 2: ``executions.content_hash`` with a UNIQUE index (version 1 had none; it is migrated on open).
+SCHEMA_VERSION = 2
 #: "UGML" as a 32-bit integer: marks the file as a ugm library.
 APPLICATION_ID = 0x55474D4C
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_TABLES = ("executions", "plans")
 
 _SCHEMA = """
-CREATE TABLE IF NOT EXISTS executions (
+CREATE TABLE executions (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     robot TEXT NOT NULL,
     task TEXT NOT NULL,
@@ -60,10 +89,12 @@ CREATE TABLE IF NOT EXISTS executions (
     ee BLOB,
     meta TEXT NOT NULL,
     created_unix_s REAL NOT NULL,
+    content_hash TEXT,
     UNIQUE (robot, task, grow_index)
 );
-CREATE INDEX IF NOT EXISTS executions_robot_task ON executions (robot, task);
-CREATE TABLE IF NOT EXISTS plans (
+CREATE INDEX executions_robot_task ON executions (robot, task);
+CREATE UNIQUE INDEX executions_content_hash ON executions (content_hash);
+CREATE TABLE plans (
     key TEXT PRIMARY KEY,
     plan TEXT NOT NULL,
     created_unix_s REAL NOT NULL
@@ -77,10 +108,96 @@ def _to_blob(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _from_blob(b: bytes | None) -> np.ndarray | None:
-    if b is None:
-        return None
-    return np.load(io.BytesIO(b), allow_pickle=False)
+class _Corrupt(Exception):
+    """A stored field that does not decode (internal: becomes a skip or a CorruptRecordError)."""
+
+
+def _npy_header(b, what: str) -> tuple[tuple[int, ...], int]:
+    """The shape of a stored ``.npy`` blob and the offset of its data, after checking that it is float64 and
+    that the data length matches the shape (no decoding of the data)."""
+    if not isinstance(b, bytes | bytearray | memoryview):
+        raise _Corrupt(f"{what} is not a blob ({type(b).__name__})")
+    f = io.BytesIO(b)
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise _Corrupt(f"{what}: unsupported .npy version {version}")
+    except _Corrupt:
+        raise
+    except Exception as e:  # numpy raises ValueError / SyntaxError / EOFError on damaged headers
+        raise _Corrupt(f"{what} does not decode ({type(e).__name__}: {e})") from None
+    if dtype != np.float64:
+        raise _Corrupt(f"{what} has dtype {dtype}, expected float64")
+    n = 1
+    for d in shape:
+        n *= int(d)
+    if len(b) - f.tell() != n * 8:
+        raise _Corrupt(f"{what}: {len(b) - f.tell()} data bytes for shape {tuple(shape)} (expected {n * 8})")
+    return tuple(int(d) for d in shape), f.tell()
+
+
+def _decode(b, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """A stored ``.npy`` blob as a float64 array of exactly ``shape`` (else :class:`_Corrupt`)."""
+    got, _ = _npy_header(b, what)
+    if got != shape:
+        raise _Corrupt(f"{what} has shape {got}, the record says {shape}")
+    try:
+        return np.load(io.BytesIO(bytes(b)), allow_pickle=False)
+    except Exception as e:
+        raise _Corrupt(f"{what} does not decode ({type(e).__name__}: {e})") from None
+
+
+def _check_shape(b, shape: tuple[int, ...], what: str) -> None:
+    got, _ = _npy_header(b, what)
+    if got != shape:
+        raise _Corrupt(f"{what} has shape {got}, the record says {shape}")
+
+
+def _names(raw, n_channels) -> tuple[str, ...]:
+    try:
+        names = json.loads(raw)
+    except (TypeError, ValueError) as e:
+        raise _Corrupt(f"channel_names is not JSON ({e})") from None
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        raise _Corrupt("channel_names is not a list of strings")
+    if len(names) != n_channels:
+        raise _Corrupt(f"{len(names)} channel names for {n_channels} channels")
+    return tuple(names)
+
+
+def _meta(raw) -> dict:
+    try:
+        m = json.loads(raw)
+    except (TypeError, ValueError) as e:
+        raise _Corrupt(f"meta is not JSON ({e})") from None
+    if not isinstance(m, dict):
+        raise _Corrupt(f"meta is a JSON {type(m).__name__}, expected an object")
+    return m
+
+
+def _sizes(n, c) -> tuple[int, int]:
+    if not isinstance(n, int) or not isinstance(c, int) or n < 1 or c < 1:
+        raise _Corrupt(f"stored sizes {n!r} x {c!r} are not positive integers")
+    return n, c
+
+
+def content_hash(robot: str, task: str, label: str, channel_names, t: np.ndarray, q: np.ndarray) -> str:
+    """sha256 (hex) of what makes an execution itself: robot, task, label, channel names and the float64
+    little-endian bytes and shapes of ``t`` (N,) and ``q`` (N, C). Seeds, meta and ``ee`` are not part of it."""
+    h = hashlib.sha256(b"ugm-execution/1")
+    t = np.ascontiguousarray(t, dtype="<f8")
+    q = np.ascontiguousarray(q, dtype="<f8")
+    for part in (robot, task, label, json.dumps([str(n) for n in channel_names]), repr(t.shape), repr(q.shape)):
+        b = str(part).encode()
+        h.update(len(b).to_bytes(8, "little"))
+        h.update(b)
+    h.update(t.tobytes())
+    h.update(q.tobytes())
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -154,52 +271,185 @@ class LibraryRecord:
         )
 
 
+@dataclass(frozen=True)
+class SkippedRecord:
+    """A record a read left out (corrupt, or refused by the monitor's sample check): its id, robot, task and why."""
+
+    id: int
+    robot: str | None
+    task: str | None
+    reason: str
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class LibraryScan:
+    """What one read returned: ``items`` (summaries or records, by id) and the ``skipped`` corrupt records."""
+
+    items: tuple
+    skipped: tuple[SkippedRecord, ...]
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """What :meth:`Library.import_npz` did: ``added`` (path, new id) and ``already_stored`` (path, id of the
+    stored execution) pairs, and ``ids``: every file's library id, new or already stored, in file order."""
+
+    added: tuple[tuple[Path, int], ...]
+    already_stored: tuple[tuple[Path, int], ...]
+    ids: tuple[int, ...]
+
+
 def _opt_float(v) -> float | None:
     return None if v is None else float(v)
 
 
 class Library:
-    """A trajectory library in one SQLite file (created when missing unless ``create=False``)."""
+    """A trajectory library in one SQLite file (created when the path does not exist, unless ``create=False``).
+
+    ``skipped``: the corrupt records the last :meth:`list`, :meth:`records` or :meth:`export_npz` call left out
+    (for single-threaded callers; threads sharing the object read :meth:`scan`'s result instead).
+    """
 
     def __init__(self, path: str | Path, *, create: bool = True):
         self.path = Path(path)
+        self.skipped: tuple[SkippedRecord, ...] = ()
         if self.path.is_dir():
             raise LibraryError(f"{self.path}: is a folder, not a library file")
-        if not self.path.exists() and not create:
-            raise LibraryError(f"{self.path}: no such library file")
         if not self.path.parent.is_dir():
             raise LibraryError(f"{self.path}: the folder {self.path.parent} does not exist")
+        if not self.path.exists():
+            if not create:
+                raise LibraryError(f"{self.path}: no such library file")
+            self._create()
+        self._check_file()
         self._lock = threading.RLock()
         try:
-            self._conn = sqlite3.connect(self.path, check_same_thread=False, timeout=30.0, isolation_level=None)
+            uri = self.path.resolve().as_uri() + "?mode=rw"  # never creates: the file was checked above
+            self._conn = sqlite3.connect(uri, uri=True, check_same_thread=False, timeout=30.0, isolation_level=None)
+        except sqlite3.Error as e:
+            raise LibraryError(f"{self.path}: cannot open the library ({e})") from None
+        try:
             self._init()
         except sqlite3.DatabaseError as e:
+            self._conn.close()
             raise LibraryError(f"{self.path}: not a usable library ({e})") from None
+        except BaseException:
+            self._conn.close()
+            raise
 
     # ------------------------------------------------------------------ setup
+    def _create(self) -> None:
+        """Build an empty library under a temporary name in the same folder, then link it to ``path``: the path
+        is either absent or a complete library, and a file another process created meanwhile is never replaced."""
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.{threading.get_ident()}.creating")
+        for suffix in ("", "-wal", "-shm", "-journal"):
+            Path(str(tmp) + suffix).unlink(missing_ok=True)
+        try:
+            conn = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                conn.execute("PRAGMA journal_mode=WAL")
+                conn.execute("PRAGMA synchronous=FULL")
+                conn.execute("BEGIN IMMEDIATE")
+                for stmt in filter(str.strip, _SCHEMA.split(";")):
+                    conn.execute(stmt)
+                conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+                conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                conn.execute("COMMIT")
+            finally:
+                conn.close()  # the last connection checkpoints the WAL into the file
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                pass  # another process created it first: open theirs (checked like any existing file)
+            _fsync_dir(self.path.parent)
+        except (OSError, sqlite3.Error) as e:
+            raise LibraryError(f"{self.path}: cannot create the library ({e})") from None
+        finally:
+            for suffix in ("", "-wal", "-shm", "-journal"):
+                Path(str(tmp) + suffix).unlink(missing_ok=True)
+
+    def _check_file(self) -> None:
+        """An existing file must be an SQLite database; anything else is refused before SQLite touches it."""
+        try:
+            with open(self.path, "rb") as f:
+                head = f.read(len(_SQLITE_MAGIC))
+        except OSError as e:
+            raise LibraryError(f"{self.path}: cannot read the library file ({e.strerror})") from None
+        if not head:
+            raise LibraryError(
+                f"{self.path}: an empty (0-byte) file, not a ugm library; it is left as it is "
+                "(delete it, or give a path that does not exist, to start a new library)"
+            )
+        if head != _SQLITE_MAGIC:
+            raise LibraryError(f"{self.path}: not an SQLite file, so not a ugm trajectory library; it is left as it is")
+
     def _init(self) -> None:
         c = self._conn
         app_id = c.execute("PRAGMA application_id").fetchone()[0]
-        version = c.execute("PRAGMA user_version").fetchone()[0]
-        tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        if tables and app_id != APPLICATION_ID:
-            raise LibraryError(f"{self.path}: an SQLite file, but not a ugm trajectory library")
-        if app_id == APPLICATION_ID and version != SCHEMA_VERSION:
+        if app_id != APPLICATION_ID:
             raise LibraryError(
-                f"{self.path}: library schema version {version}; this ugm reads version {SCHEMA_VERSION}"
+                f"{self.path}: an SQLite file, but not a ugm trajectory library (application id {app_id:#x}); "
+                "it is left as it is"
+            )
+        version = c.execute("PRAGMA user_version").fetchone()[0]
+        if version not in (1, SCHEMA_VERSION):
+            raise LibraryError(
+                f"{self.path}: library schema version {version}; this ugm reads versions 1 and {SCHEMA_VERSION}"
             )
         c.execute("PRAGMA journal_mode=WAL")
-        c.execute("PRAGMA synchronous=NORMAL")
+        # FULL: a committed transaction is synced to disk before COMMIT returns (NORMAL may lose the last ones on
+        # a power loss in WAL mode); its cost is measured in docs/monitoring.md.
+        c.execute("PRAGMA synchronous=FULL")
         c.execute("PRAGMA foreign_keys=ON")
         ok = c.execute("PRAGMA quick_check").fetchone()[0]
         if ok != "ok":
             raise LibraryError(f"{self.path}: failed the SQLite integrity check ({ok})")
-        if not tables:
-            with self._tx():
-                for stmt in filter(str.strip, _SCHEMA.split(";")):
-                    c.execute(stmt)
-                c.execute(f"PRAGMA application_id={APPLICATION_ID}")
-                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        self._check_tables()
+        if version == 1:
+            self._migrate_v1()
+        cols = {r[1] for r in c.execute("PRAGMA table_info(executions)")}
+        if "content_hash" not in cols:
+            raise LibraryError(f"{self.path}: schema version {SCHEMA_VERSION} but no executions.content_hash column")
+
+    def _check_tables(self) -> None:
+        tables = {r[0] for r in self._conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        missing = [t for t in _TABLES if t not in tables]
+        if missing:
+            raise LibraryError(
+                f"{self.path}: a ugm library without its {' and '.join(repr(t) for t in missing)} "
+                f"table{'s' if len(missing) > 1 else ''} (damaged); restore it from a backup"
+            )
+
+    def _migrate_v1(self) -> None:
+        """Version 1 -> 2 in one transaction: add ``content_hash``, fill it for every readable row (a later
+        duplicate of an earlier row keeps NULL: both stay stored), then the UNIQUE index and the version."""
+        with self._tx() as c:
+            if c.execute("PRAGMA user_version").fetchone()[0] != 1:
+                return  # another process migrated it while we waited for the write lock
+            c.execute("ALTER TABLE executions ADD COLUMN content_hash TEXT")
+            seen: set[str] = set()
+            rows = c.execute(
+                "SELECT id, robot, task, label, n_samples, n_channels, channel_names, t, q FROM executions ORDER BY id"
+            ).fetchall()
+            for id_, robot, task, label, n, ch, names, t, q in rows:
+                try:
+                    n, ch = _sizes(n, ch)
+                    h = content_hash(
+                        robot, task, label, _names(names, ch), _decode(t, (n,), "t"), _decode(q, (n, ch), "q")
+                    )
+                except _Corrupt:
+                    continue  # unreadable: no hash; reads skip it as corrupt
+                if h in seen:
+                    continue
+                seen.add(h)
+                c.execute("UPDATE executions SET content_hash=? WHERE id=?", (h, id_))
+            c.execute("CREATE UNIQUE INDEX executions_content_hash ON executions (content_hash)")
+            c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     class _Tx:
         def __init__(self, lib: Library):
@@ -207,7 +457,11 @@ class Library:
 
         def __enter__(self):
             self.lib._lock.acquire()
-            self.lib._conn.execute("BEGIN IMMEDIATE")
+            try:
+                self.lib._conn.execute("BEGIN IMMEDIATE")
+            except BaseException:
+                self.lib._lock.release()
+                raise
             return self.lib._conn
 
         def __exit__(self, et, ev, tb):
@@ -220,6 +474,27 @@ class Library:
     def _tx(self) -> Library._Tx:
         return Library._Tx(self)
 
+    @contextlib.contextmanager
+    def _sql(self) -> Iterator[sqlite3.Connection]:
+        """The connection under the lock; SQLite errors (a table dropped under us, a damaged page) become a
+        :class:`LibraryError` naming the file."""
+        with self._lock:
+            try:
+                yield self._conn
+            except sqlite3.IntegrityError:
+                raise
+            except sqlite3.Error as e:
+                raise self._sql_error(e) from None
+
+    def _sql_error(self, e: sqlite3.Error) -> LibraryError:
+        msg = str(e)
+        if msg.startswith("no such table"):
+            return LibraryError(
+                f"{self.path}: a ugm library without its '{msg.split(':')[-1].strip()}' table (damaged); "
+                "restore it from a backup"
+            )
+        return LibraryError(f"{self.path}: the library cannot be read ({type(e).__name__}: {msg})")
+
     def close(self) -> None:
         with self._lock:
             self._conn.close()
@@ -231,22 +506,15 @@ class Library:
         self.close()
 
     def integrity_check(self) -> None:
-        """Full ``PRAGMA integrity_check`` plus a check that every record's arrays decode with the stored
-        shapes. Raises :class:`LibraryError` naming the first problem."""
-        with self._lock:
-            res = [r[0] for r in self._conn.execute("PRAGMA integrity_check")]
+        """Full ``PRAGMA integrity_check`` plus a check that every record's arrays and JSON decode with the stored
+        sizes. Raises :class:`LibraryError` naming the first problem."""
+        with self._sql() as c:
+            res = [r[0] for r in c.execute("PRAGMA integrity_check")]
             if res != ["ok"]:
                 raise LibraryError(f"{self.path}: integrity check failed: {'; '.join(res[:5])}")
-            for row in self._conn.execute("SELECT id, n_samples, n_channels, t, q FROM executions"):
-                try:
-                    t, q = _from_blob(row[3]), _from_blob(row[4])
-                except ValueError as e:
-                    raise LibraryError(f"{self.path}: record {row[0]}: arrays do not decode ({e})") from None
-                if t.shape != (row[1],) or q.shape != (row[1], row[2]):
-                    raise LibraryError(
-                        f"{self.path}: record {row[0]}: arrays {t.shape}/{q.shape} do not match "
-                        f"the stored size ({row[1]} x {row[2]})"
-                    )
+            rows = c.execute(f"SELECT {self._FULL} FROM executions ORDER BY id").fetchall()
+        for row in rows:
+            self._record(row)  # CorruptRecordError (a LibraryError) names the record
 
     # ------------------------------------------------------------------ writing
     def add(
@@ -266,22 +534,27 @@ class Library:
     ) -> int:
         """Store one execution in one transaction and return its id. ``label`` defaults to ``traj.label``.
 
-        Raises :class:`SeriesError` for unusable arrays and :class:`LibraryError` when ``(robot, task,
-        grow_index)`` is already stored.
+        Raises :class:`monitoring.errors.SampleError` for a sample the limits refuse (:mod:`monitoring.limits`:
+        non-finite, a joint 0.5 rad beyond its URDF limits...), :class:`SeriesError` for other unusable arrays,
+        :class:`DuplicateRecordError` (with ``existing_id``) when the same execution (:func:`content_hash`) is
+        already stored, and :class:`LibraryError` when ``(robot, task, grow_index)`` is taken by another one.
         """
         label = label if label is not None else traj.label
         if not label:
             raise SeriesError("a library execution needs a label (e.g. success or failure)")
         if not robot or not task:
             raise SeriesError("a library execution needs a robot and a task name")
-        q = check_series(traj.q, min_length=1, what="execution q")
-        t = check_times(traj.t, len(q), what="execution t")
+        what = f"execution {robot}/{task}"
+        sample_limits(robot, traj.joint_names).check(traj.q, traj.t, what=what)
+        q = check_series(traj.q, min_length=1, what=f"{what} q")
+        t = check_times(traj.t, len(q), what=f"{what} t")
         if ee is not None:
             ee = np.asarray(ee, dtype=np.float64)
             if ee.shape != (len(t), 7) or not np.all(np.isfinite(ee)):
                 raise SeriesError(f"execution ee must be a finite ({len(t)}, 7) array, got {ee.shape}")
         m = dict(traj.meta)
         m.update(meta or {})
+        h = content_hash(robot, task, label, traj.joint_names, t, q)
         row = (
             robot,
             task,
@@ -299,77 +572,93 @@ class Library:
             None if ee is None else _to_blob(ee),
             json.dumps(m, default=_json_default),
             time.time(),
+            h,
         )
         try:
-            with self._tx() as c:
+            with self._sql(), self._tx() as c:
+                old = c.execute("SELECT id FROM executions WHERE content_hash=?", (h,)).fetchone()
+                if old is not None:
+                    raise DuplicateRecordError(
+                        f"{self.path}: this {robot}/{task} '{label}' execution is already stored as record {old[0]}",
+                        int(old[0]),
+                    )
                 cur = c.execute(
                     "INSERT INTO executions (robot, task, grow_index, seed, label, slip_time_s, misalignment_deg,"
-                    " misalignment_cm, n_samples, n_channels, channel_names, t, q, ee, meta, created_unix_s)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    " misalignment_cm, n_samples, n_channels, channel_names, t, q, ee, meta, created_unix_s,"
+                    " content_hash) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     row,
                 )
                 return int(cur.lastrowid)
         except sqlite3.IntegrityError:
-            raise LibraryError(f"{self.path}: {robot}/{task} execution #{grow_index} is already stored") from None
+            with self._sql() as c:
+                old = c.execute(
+                    "SELECT id FROM executions WHERE robot=? AND task=? AND grow_index=?", (robot, task, grow_index)
+                ).fetchone()
+            other = f" by record {old[0]}" if old else ""
+            raise LibraryError(
+                f"{self.path}: {robot}/{task} execution #{grow_index} is already stored{other} (other content)"
+            ) from None
 
     # ------------------------------------------------------------------ reading
-    _COLS = (
+    _SUMMARY = (
         "id, robot, task, label, n_samples, n_channels, t, seed, grow_index, slip_time_s, misalignment_deg,"
-        " misalignment_cm"
+        " misalignment_cm, channel_names, q, ee, meta"
+    )
+    _FULL = (
+        "id, robot, task, grow_index, seed, label, slip_time_s, misalignment_deg, misalignment_cm, n_samples,"
+        " n_channels, channel_names, t, q, ee, meta"
     )
 
-    def list(self, robot: str | None = None, task: str | None = None) -> list[RecordSummary]:
-        """Summaries of the stored executions (optionally of one robot / task), by id."""
+    def scan(self, robot: str | None = None, task: str | None = None, *, arrays: bool = False) -> LibraryScan:
+        """The readable executions (optionally of one robot / task), by id: :class:`RecordSummary` items, or
+        :class:`LibraryRecord` with ``arrays=True``; every corrupt record is left out and listed in ``skipped``.
+        A summary checks the same things as a full read (array headers, data lengths, JSON) without decoding
+        ``q``, so both skip the same records."""
         where, args = self._where(robot, task)
-        with self._lock:
-            rows = self._conn.execute(f"SELECT {self._COLS} FROM executions{where} ORDER BY id", args).fetchall()
-        out = []
+        cols = self._FULL if arrays else self._SUMMARY
+        with self._sql() as c:
+            rows = c.execute(f"SELECT {cols} FROM executions{where} ORDER BY id", args).fetchall()
+        items, skipped = [], []
         for r in rows:
-            t = _from_blob(r[6])
-            out.append(
-                RecordSummary(
-                    r[0],
-                    r[1],
-                    r[2],
-                    r[3],
-                    r[4],
-                    r[5],
-                    float(t[-1] - t[0]) if len(t) else 0.0,
-                    r[7],
-                    r[8],
-                    r[9],
-                    r[10],
-                    r[11],
-                )
-            )
-        return out
+            try:
+                items.append(self._record(r) if arrays else self._summary(r))
+            except CorruptRecordError as e:
+                skipped.append(SkippedRecord(int(r[0]), _opt_str(r[1]), _opt_str(r[2]), e.reason))
+        return LibraryScan(tuple(items), tuple(skipped))
+
+    def list(self, robot: str | None = None, task: str | None = None) -> list[RecordSummary]:
+        """Summaries of the readable executions (optionally of one robot / task), by id (see :meth:`scan`)."""
+        s = self.scan(robot, task)
+        self.skipped = s.skipped
+        return list(s.items)
+
+    def records(self, robot: str | None = None, task: str | None = None) -> list[LibraryRecord]:
+        """All readable executions with their arrays (optionally of one robot / task), by id (see :meth:`scan`)."""
+        s = self.scan(robot, task, arrays=True)
+        self.skipped = s.skipped
+        return list(s.items)
 
     def count(self, robot: str | None = None, task: str | None = None) -> int:
+        """Stored rows (corrupt ones included) of one robot / task or all."""
         where, args = self._where(robot, task)
-        with self._lock:
-            return int(self._conn.execute(f"SELECT COUNT(*) FROM executions{where}", args).fetchone()[0])
+        with self._sql() as c:
+            return int(c.execute(f"SELECT COUNT(*) FROM executions{where}", args).fetchone()[0])
 
     def grow_indices(self, robot: str, task: str) -> set[int]:
         """The ``grow_index`` values already stored for this robot and task."""
-        with self._lock:
-            rows = self._conn.execute(
+        with self._sql() as c:
+            rows = c.execute(
                 "SELECT grow_index FROM executions WHERE robot=? AND task=? AND grow_index IS NOT NULL", (robot, task)
             ).fetchall()
         return {int(r[0]) for r in rows}
 
     def get(self, id: int) -> LibraryRecord:
-        with self._lock:
-            r = self._conn.execute("SELECT * FROM executions WHERE id=?", (int(id),)).fetchone()
+        """One execution; :class:`UnknownRecordError` when absent, :class:`CorruptRecordError` when unreadable."""
+        with self._sql() as c:
+            r = c.execute(f"SELECT {self._FULL} FROM executions WHERE id=?", (int(id),)).fetchone()
         if r is None:
             raise UnknownRecordError(f"{self.path}: no execution with id {id}")
         return self._record(r)
-
-    def records(self, robot: str | None = None, task: str | None = None) -> list[LibraryRecord]:
-        """All executions with their arrays (optionally of one robot / task), by id."""
-        where, args = self._where(robot, task)
-        with self._lock:
-            rows = self._conn.execute(f"SELECT * FROM executions{where} ORDER BY id", args).fetchall()
-        return [self._record(r) for r in rows]
 
     @staticmethod
     def _where(robot, task) -> tuple[str, tuple]:
@@ -382,34 +671,56 @@ class Library:
             args.append(task)
         return (" WHERE " + " AND ".join(conds) if conds else ""), tuple(args)
 
-    def _record(self, r) -> LibraryRecord:
-        (id_, robot, task, grow_index, seed, label, slip, mis_deg, mis_cm, n, c, names, t, q, ee, meta, _) = r
-        return LibraryRecord(
-            id_,
-            robot,
-            task,
-            label,
-            _from_blob(t),
-            _from_blob(q),
-            tuple(json.loads(names)),
-            _from_blob(ee),
-            seed,
-            grow_index,
-            slip,
-            mis_deg,
-            mis_cm,
-            json.loads(meta),
+    def _corrupt(self, id_, reason: str) -> CorruptRecordError:
+        return CorruptRecordError(f"{self.path}: record {id_} is corrupt: {reason}", reason=reason)
+
+    def _summary(self, r) -> RecordSummary:
+        (id_, robot, task, label, n, c, t, seed, grow_index, slip, mis_deg, mis_cm, names, q, ee, meta) = r
+        try:
+            _text(robot, task, label)
+            n, c = _sizes(n, c)
+            _names(names, c)
+            _meta(meta)
+            t = _decode(t, (n,), "t")
+            _check_shape(q, (n, c), "q")
+            if ee is not None:
+                _check_shape(ee, (n, 7), "ee")
+        except _Corrupt as e:
+            raise self._corrupt(id_, str(e)) from None
+        return RecordSummary(
+            id_, robot, task, label, n, c, float(t[-1] - t[0]), seed, grow_index, slip, mis_deg, mis_cm
         )
+
+    def _record(self, r) -> LibraryRecord:
+        (id_, robot, task, grow_index, seed, label, slip, mis_deg, mis_cm, n, c, names, t, q, ee, meta) = r
+        try:
+            _text(robot, task, label)
+            n, c = _sizes(n, c)
+            names = _names(names, c)
+            meta = _meta(meta)
+            t = _decode(t, (n,), "t")
+            q = _decode(q, (n, c), "q")
+            ee = None if ee is None else _decode(ee, (n, 7), "ee")
+        except _Corrupt as e:
+            raise self._corrupt(id_, str(e)) from None
+        return LibraryRecord(id_, robot, task, label, t, q, names, ee, seed, grow_index, slip, mis_deg, mis_cm, meta)
 
     # ------------------------------------------------------------------ plan cache
     def get_plan(self, key: str) -> dict | None:
-        """A cached plan (``Plan.to_dict()`` form plus its meta) by key, or None."""
-        with self._lock:
-            r = self._conn.execute("SELECT plan FROM plans WHERE key=?", (key,)).fetchone()
-        return None if r is None else json.loads(r[0])
+        """A cached plan (``Plan.to_dict()`` form plus its meta) by key, or None (also when it does not decode:
+        the caller plans again and overwrites it)."""
+        with self._sql() as c:
+            r = c.execute("SELECT plan FROM plans WHERE key=?", (key,)).fetchone()
+        if r is None:
+            return None
+        try:
+            plan = json.loads(r[0])
+        except (TypeError, ValueError):
+            return None
+        return plan if isinstance(plan, dict) else None
 
     def put_plan(self, key: str, plan: dict) -> None:
-        with self._tx() as c:
+        with self._sql(), self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO plans (key, plan, created_unix_s) VALUES (?, ?, ?)",
                 (key, json.dumps(plan, default=_json_default), time.time()),
@@ -417,14 +728,17 @@ class Library:
 
     # ------------------------------------------------------------------ NPZ import / export
     def export_npz(self, out_dir: str | Path, *, robot: str | None = None, task: str | None = None) -> list[Path]:
-        """Write every record as ``<out_dir>/<id>_<robot>_<task>_<label>.npz`` (our NPZ trajectory format,
-        atomic writes; the end-effector poses, when stored, go in ``meta["ee"]``). Returns the paths."""
+        """Write every readable record as ``<out_dir>/<id>_<robot>_<task>_<label>.npz`` (our NPZ trajectory
+        format, atomic writes; the end-effector poses, when stored, go in ``meta["ee"]``). Returns the paths;
+        corrupt records are left out (``self.skipped``)."""
         from datasets import save_trajectory
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
+        s = self.scan(robot, task, arrays=True)
+        self.skipped = s.skipped
         paths = []
-        for rec in self.records(robot, task):
+        for rec in s.items:
             traj = rec.to_trajectory()
             if rec.ee is not None:
                 traj = Trajectory(traj.t, traj.q, traj.joint_names, traj.label, {**traj.meta, "ee": rec.ee.tolist()})
@@ -433,26 +747,35 @@ class Library:
 
     def import_npz(
         self, paths: Iterable[str | Path], *, robot: str | None = None, task: str | None = None
-    ) -> list[int]:
-        """Add NPZ trajectories (as exported, or any with a label); robot/task from the arguments or ``meta``."""
+    ) -> ImportResult:
+        """Add NPZ trajectories (as exported, or any with a label); robot/task from the arguments or ``meta``.
+
+        Idempotent: a file whose execution is already stored (same :func:`content_hash`) is skipped and reported
+        in ``already_stored``, so an import interrupted part-way can be re-run. Each file is one transaction; a
+        file that cannot be stored (unreadable, a sample the limits refuse, a grow index taken by another
+        execution) stops the import with an error naming it, after the files before it.
+        """
         from datasets import load_trajectory
 
-        ids = []
+        added: list[tuple[Path, int]] = []
+        already: list[tuple[Path, int]] = []
+        ids: list[int] = []
         for p in paths:
-            tr = load_trajectory(p)
-            m = dict(tr.meta)
-            r = robot or m.pop("robot", None)
-            k = task or m.pop("task", None)
-            if not r or not k:
-                raise SeriesError(f"{p}: no robot/task in its meta; pass robot= and task=")
-            ee = m.pop("ee", None)
-            for key in ("library_id", "robot", "task"):
-                m.pop(key, None)
-            ids.append(
-                self.add(
+            p = Path(p)
+            try:
+                tr = load_trajectory(p)
+                m = dict(tr.meta)
+                r = robot or m.pop("robot", None)
+                k = task or m.pop("task", None)
+                if not r or not k:
+                    raise SeriesError("no robot/task in its meta; pass robot= and task=")
+                ee = m.pop("ee", None)
+                for key in ("library_id", "robot", "task"):
+                    m.pop(key, None)
+                i = self.add(
                     Trajectory(tr.t, tr.q, tr.joint_names, tr.label, {}),
-                    robot=r,
-                    task=k,
+                    robot=str(r),
+                    task=str(k),
                     label=tr.label,
                     seed=m.pop("seed", None),
                     grow_index=m.pop("grow_index", None),
@@ -462,8 +785,48 @@ class Library:
                     ee=None if ee is None else np.asarray(ee),
                     meta=m,
                 )
-            )
-        return ids
+                added.append((p, i))
+                ids.append(i)
+            except DuplicateRecordError as e:
+                already.append((p, e.existing_id))
+                ids.append(e.existing_id)
+            except ValueError as e:
+                msg = str(e) if str(e).startswith(str(p)) else f"{p}: {e}"
+                if added or already:
+                    msg += f" (import stopped here; {len(added)} added and {len(already)} already stored before it)"
+                raise _with_message(e, msg) from None
+        return ImportResult(tuple(added), tuple(already), tuple(ids))
+
+
+def _with_message(e: ValueError, msg: str) -> ValueError:
+    """The same error type with a message that names the file (a LibraryError when the type cannot be rebuilt)."""
+    try:
+        return type(e)(msg)
+    except Exception:
+        return LibraryError(msg)
+
+
+def _text(*vals) -> None:
+    for v in vals:
+        if not isinstance(v, str):
+            raise _Corrupt(f"a text field holds {type(v).__name__}")
+
+
+def _opt_str(v) -> str | None:
+    return v if isinstance(v, str) else None
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems cannot sync a directory; the file itself is synced
+    finally:
+        os.close(fd)
 
 
 def _json_default(o):

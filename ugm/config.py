@@ -55,6 +55,7 @@ class ServiceConfig(BaseModel):
     max_clouds: int = Field(32, ge=1, description="Uploaded clouds kept in memory (oldest dropped first).")
     cloud_ttl_s: float = Field(3600.0, gt=0, description="Uploaded clouds expire after this (seconds).")
     max_plans: int = Field(64, ge=1, description="Plans kept for confirm/execute (oldest dropped first).")
+    session_idle_s: float = Field(300.0, gt=0, description="A monitor session without samples for this long expires.")
     # Operations.
     audit_log: str = Field("out/service/audit.jsonl", description="JSON Lines audit log of operator actions.")
     log_format: Literal["json", "text"] = Field("json", description="Structured (JSON) or plain log lines.")

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import json
 import socket
+import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 
 import httpx
 import numpy as np
@@ -29,26 +32,27 @@ def motion(rng, failure_at: float | None, L: int = 200) -> tuple[np.ndarray, np.
     return t, q
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
+PANDA = tuple(f"panda_joint{i}" for i in range(1, 8))
+PANDA_HOME = np.array([0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398])
+
+
+def panda_motion(rng, failure_at: float | None, L: int = 150) -> tuple[np.ndarray, np.ndarray]:
+    """A Panda execution around its home configuration (inside the joint limits)."""
+    t = np.arange(L) / RATE_HZ
+    q = PANDA_HOME + 0.2 * np.sin(np.outer(t, np.arange(1, 8)) * 0.5) + rng.normal(scale=0.003, size=(L, 7))
+    if failure_at is not None:
+        q[t >= failure_at, 0] += 0.4
+    return t, q
+
+
+@contextmanager
+def serve(db, **service):
+    """A real uvicorn server on loopback for the library file ``db`` (service config overrides in ``service``)."""
     import uvicorn
 
     from ugm.config import load_config
     from ugm.service.app import create_app
 
-    db = tmp_path_factory.mktemp("svc") / "library.db"
-    rng = np.random.default_rng(21)
-    with Library(db) as lib:
-        for i in range(24):
-            fail = rng.uniform(1.0, 3.0) if i % 3 == 0 else None
-            t, q = motion(rng, fail)
-            lib.add(
-                Trajectory(t, q, CHANNELS, "failure" if fail else "success"),
-                robot="testbot",
-                task="valve",
-                slip_time_s=fail,
-                grow_index=i,
-            )
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -56,7 +60,12 @@ def server(tmp_path_factory):
         env={},
         overrides={
             "monitoring": {"db_path": str(db)},
-            "service": {"api_keys": [KEY], "audit_log": str(db.parent / "audit.jsonl"), "log_level": "warning"},
+            "service": {
+                "api_keys": [KEY],
+                "audit_log": str(db.parent / "audit.jsonl"),
+                "log_level": "warning",
+                **service,
+            },
         },
     )
     app = create_app(cfg)
@@ -70,9 +79,36 @@ def server(tmp_path_factory):
                 break
         except httpx.HTTPError:
             time.sleep(0.05)
-    yield {"base": base, "port": port, "db": db, "client": httpx.Client(headers=H, timeout=30)}
-    srv.should_exit = True
-    th.join(timeout=10)
+    client = httpx.Client(headers=H, timeout=30)
+    try:
+        yield {"base": base, "port": port, "db": db, "client": client}
+    finally:
+        client.close()
+        srv.should_exit = True
+        th.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    db = tmp_path_factory.mktemp("svc") / "library.db"
+    rng = np.random.default_rng(21)
+    with Library(db) as lib:
+        for i in range(24):
+            fail = rng.uniform(1.0, 3.0) if i % 3 == 0 else None
+            t, q = motion(rng, fail)
+            lib.add(
+                Trajectory(t, q, CHANNELS, "failure" if fail else "success"),
+                robot="testbot",
+                task="valve",
+                slip_time_s=fail,
+                grow_index=i,
+            )
+        for i in range(9):
+            fail = 1.5 if i % 3 == 0 else None
+            t, q = panda_motion(rng, fail)
+            lib.add(Trajectory(t, q, PANDA, "failure" if fail else "success"), robot="panda", task="valve")
+    with serve(db) as srv:
+        yield srv
 
 
 def open_session(server) -> str:
@@ -192,3 +228,165 @@ def test_bad_inputs_give_clear_errors(server):
     assert r.status_code == 422 and "do not match" in r.json()["detail"]
     assert server["client"].get(base + "/v1/library/123456").status_code == 404
     server["client"].post(f"{base}/v1/monitor/sessions/{sid}/close")
+
+
+def test_extreme_samples_get_422_naming_the_sample_channel_and_limit_and_are_never_stored(server):
+    """The defect: 1e308 accepted and stored on a labelled close, then every new session answered 500."""
+    base, c = server["base"], server["client"]
+    n_before = c.get(base + "/v1/library", params={"robot": "testbot"}).json()["count"]
+    sid = open_session(server)
+    url = f"{base}/v1/monitor/sessions/{sid}/samples"
+    t, q = motion(np.random.default_rng(5), failure_at=None)
+    assert c.post(url, json={"t": t[:10].tolist(), "q": q[:10].tolist()}).status_code == 200
+    for v in (1e308, -1e308):
+        bad = q[10:20].copy()
+        bad[4, 1] = v
+        r = c.post(url, json={"t": t[10:20].tolist(), "q": bad.tolist()})
+        assert r.status_code == 422, r.text
+        d = r.json()["detail"]
+        assert "q[4]" in d and "sample 14" in d and "'j2'" in d and "1e+09" in d, d
+    assert c.post(url, json={"t": t[10:].tolist(), "q": q[10:].tolist()}).status_code == 200
+    r = c.post(f"{base}/v1/monitor/sessions/{sid}/close", json={"label": "success"})
+    assert r.status_code == 200, r.text
+    rec = c.get(f"{base}/v1/library/{r.json()['library_id']}").json()
+    assert np.all(np.abs(rec["q"]) < 10)  # only the accepted samples
+    assert c.get(base + "/v1/library", params={"robot": "testbot"}).json()["count"] == n_before + 1
+    open_session(server)  # the monitor still opens
+
+
+def test_panda_joints_beyond_their_urdf_limits_get_422(server):
+    base, c = server["base"], server["client"]
+    r = c.post(base + "/v1/monitor/sessions", json={"robot": "panda", "task": "valve", "channel_names": list(PANDA)})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    t, q = panda_motion(np.random.default_rng(6), None)
+    q = q[:5].copy()
+    q[2, 3] = -0.0698 + 0.6  # panda_joint4: 0.6 rad above its upper limit
+    r = c.post(f"{base}/v1/monitor/sessions/{sid}/samples", json={"t": t[:5].tolist(), "q": q.tolist()})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert "q[2]" in d and "panda_joint4" in d and "URDF limits" in d and "-0.0698" in d, d
+    q[2, 3] = -0.0698 + 0.4  # within the margin
+    r = c.post(f"{base}/v1/monitor/sessions/{sid}/samples", json={"t": t[:5].tolist(), "q": q.tolist()})
+    assert r.status_code == 200, r.text
+    c.post(f"{base}/v1/monitor/sessions/{sid}/close")
+
+
+def _blob(a) -> bytes:
+    b = io.BytesIO()
+    np.save(b, a)
+    return b.getvalue()
+
+
+def test_a_bad_record_that_slipped_in_never_breaks_the_monitor_or_the_listing(server, tmp_path):
+    """Records stored by other software or an older ugm (unchecked) are skipped and counted: sessions open,
+    GET /v1/library lists the rest and names the skipped ones."""
+    base, c = server["base"], server["client"]
+    rng = np.random.default_rng(8)
+    with Library(server["db"]) as lib:
+        for i in range(6):
+            t, q = motion(rng, 1.5 if i % 3 == 0 else None)
+            lib.add(Trajectory(t, q, CHANNELS, "failure" if i % 3 == 0 else "success"), robot="testbot", task="slip")
+    t, q = motion(rng, None)
+    q[30:40, 0] = 1e308
+    con = sqlite3.connect(server["db"])
+    rows = [
+        ("success", len(t), _blob(t), _blob(q), "{}"),  # extreme values
+        ("success", len(t), _blob(t), b"\x93NUMPY garbage", "{}"),  # undecodable q
+        ("failure", len(t) - 1, _blob(t), _blob(q[:, :]), "{}"),  # sizes disagree with the arrays
+        ("success", len(t), _blob(t), _blob(np.zeros_like(q)), "{broken"),  # meta is not JSON
+    ]
+    ids = []
+    for label, n, tb, qb, meta in rows:
+        cur = con.execute(
+            "INSERT INTO executions (robot, task, label, n_samples, n_channels, channel_names, t, q, meta,"
+            " created_unix_s) VALUES ('testbot', 'slip', ?, ?, 3, ?, ?, ?, ?, 0)",
+            (label, n, json.dumps(list(CHANNELS)), tb, qb, meta),
+        )
+        ids.append(cur.lastrowid)
+    con.commit()
+    con.close()
+    r = c.post(
+        base + "/v1/monitor/sessions", json={"robot": "testbot", "task": "slip", "channel_names": list(CHANNELS)}
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["library_size"] == 6 and r.json()["library_skipped"] == 4
+    sid = r.json()["session_id"]
+    t2, q2 = motion(rng, None)
+    assert c.post(f"{base}/v1/monitor/sessions/{sid}/samples", json={"t": t2.tolist(), "q": q2.tolist()}).is_success
+    assert c.post(f"{base}/v1/monitor/sessions/{sid}/close").json()["final"]["status"] == "ok"
+    lst = c.get(base + "/v1/library", params={"task": "slip"})
+    assert lst.status_code == 200, lst.text
+    body = lst.json()
+    assert body["count"] == 7 and sorted(k["id"] for k in body["skipped"]) == ids[1:]  # 1e308 is readable
+    for i in ids[1:]:
+        r = c.get(f"{base}/v1/library/{i}")
+        assert r.status_code == 409 and r.json()["error"] == "corrupt_execution", r.text
+
+
+@pytest.mark.parametrize("damage", ["missing-table", "zero-byte", "foreign"])
+def test_an_unusable_library_file_gives_503_not_500_and_is_left_untouched(tmp_path, damage):
+    db = tmp_path / "library.db"
+    if damage == "missing-table":
+        with Library(db) as lib:
+            lib.add(Trajectory(*motion(np.random.default_rng(1), None), CHANNELS, "success"), robot="r", task="k")
+        con = sqlite3.connect(db)
+        con.execute("DROP TABLE executions")
+        con.commit()
+        con.close()
+        expect = "'executions' table"
+    elif damage == "zero-byte":
+        db.write_bytes(b"")
+        expect = "0-byte"
+    else:
+        db.write_text("password: hunter2\n")
+        expect = "not an SQLite file"
+    before = db.read_bytes()
+    with serve(db) as srv:
+        base, c = srv["base"], srv["client"]
+        for r in (
+            c.get(base + "/v1/library"),
+            c.get(base + "/v1/library/1"),
+            c.post(base + "/v1/monitor/sessions", json={"robot": "r", "task": "k", "channel_names": ["a"]}),
+        ):
+            assert r.status_code == 503, r.text
+            assert r.json()["error"] == "library_unavailable" and expect in r.json()["detail"], r.text
+            assert "hunter2" not in r.text
+        assert c.get(base + "/health").status_code == 200
+    assert db.read_bytes() == before
+
+
+def test_idle_sessions_expire_and_free_their_slot(tmp_path):
+    """64 abandoned sessions locked everyone out with 429; with service.session_idle_s they expire."""
+    db = tmp_path / "library.db"
+    rng = np.random.default_rng(3)
+    with Library(db) as lib:
+        for i in range(6):
+            t, q = motion(rng, 1.5 if i % 3 == 0 else None)
+            lib.add(Trajectory(t, q, CHANNELS, "failure" if i % 3 == 0 else "success"), robot="testbot", task="valve")
+    idle_s = 2.0
+    with serve(db, session_idle_s=idle_s) as srv:
+        base, c = srv["base"], srv["client"]
+        body = {"robot": "testbot", "task": "valve", "channel_names": list(CHANNELS)}
+        t, q = motion(rng, None)
+        keep = c.post(base + "/v1/monitor/sessions", json=body).json()["session_id"]
+        abandoned = []
+        for _ in range(63):
+            r = c.post(base + "/v1/monitor/sessions", json=body)
+            assert r.status_code == 201, r.text
+            abandoned.append(r.json()["session_id"])
+        r = c.post(base + "/v1/monitor/sessions", json=body)
+        assert r.status_code == 429 and "expire" in r.json()["detail"]
+        # One session keeps streaming (a sample every 0.25 s), the others send nothing.
+        start = time.monotonic()
+        k = 0
+        while time.monotonic() - start < idle_s * 1.5:
+            r = c.post(f"{base}/v1/monitor/sessions/{keep}/samples", json={"t": [t[k]], "q": [q[k].tolist()]})
+            assert r.status_code == 200, r.text
+            k += 1
+            time.sleep(0.25)
+        r = c.post(base + "/v1/monitor/sessions", json=body)
+        assert r.status_code == 201, r.text  # the abandoned ones expired
+        r = c.post(f"{base}/v1/monitor/sessions/{abandoned[0]}/samples", json={"t": [0.0], "q": [[0, 1, 0]]})
+        assert r.status_code == 404 and r.json()["error"] == "session_expired", r.text
+        assert c.get(f"{base}/v1/monitor/sessions/{keep}").status_code == 200

@@ -72,7 +72,8 @@ def library_list(
     from monitoring.library import Library
 
     with Library(cfg.db_path, create=False) as lib:
-        rows = lib.list(robot, task)
+        scan = lib.scan(robot, task)
+    rows = scan.items
     table = Table(title=f"{cfg.db_path}: {len(rows)} executions")
     for col in (
         "id",
@@ -107,8 +108,19 @@ def library_list(
             f(r.seed, "{}"),
         )
     console.print(table)
+    _report_skipped(scan.skipped)
     if json_out:
         write_json(json_out, [r.to_dict() for r in rows])
+
+
+def _report_skipped(skipped) -> None:
+    """One line for the corrupt records a read left out (their ids and the first reason)."""
+    if skipped:
+        ids = ", ".join(str(s.id) for s in skipped[:20]) + (" ..." if len(skipped) > 20 else "")
+        console.print(
+            f"skipped {len(skipped)} corrupt record{'s' if len(skipped) > 1 else ''} (ids {ids}; "
+            f"record {skipped[0].id}: {skipped[0].reason})"
+        )
 
 
 @library_app.command("show")
@@ -166,7 +178,9 @@ def library_export(
 
     with Library(cfg.db_path, create=False) as lib:
         paths = lib.export_npz(out, robot=robot, task=task)
+        skipped = lib.skipped
     console.print(f"wrote {len(paths)} NPZ files into {out}")
+    _report_skipped(skipped)
 
 
 @library_app.command("import")
@@ -177,13 +191,16 @@ def library_import(
     robot: str | None = typer.Option(None, "--robot", help="Robot when the files' meta has none."),
     task: str | None = typer.Option(None, "--task", help="Task when the files' meta has none."),
 ) -> None:
-    """Add NPZ trajectories to the library (one transaction each)."""
+    """Add NPZ trajectories to the library (one transaction each; files already stored are skipped, so an
+    interrupted import can be re-run)."""
     cfg = _cfg(ctx, db_path=None if db is None else str(db)).monitoring
     from monitoring.library import Library
 
     with Library(cfg.db_path) as lib:
-        ids = lib.import_npz(files, robot=robot, task=task)
-    console.print(f"added {len(ids)} executions to {cfg.db_path}")
+        res = lib.import_npz(files, robot=robot, task=task)
+    console.print(
+        f"added {len(res.added)} executions to {cfg.db_path}; {len(res.already_stored)} already stored (skipped)"
+    )
 
 
 def bench_monitor(

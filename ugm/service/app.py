@@ -44,7 +44,9 @@ def create_app(config: Any = None, *, db_path: str | None = None) -> FastAPI:
         description="User-guided manipulation service: execution monitor (and, when added, alignment and planning).",
     )
     app.state.config = cfg
-    app.state.monitor = MonitorService(path, settings=MonitorSettings.from_config(mcfg.monitor))
+    app.state.monitor = MonitorService(
+        path, settings=MonitorSettings.from_config(mcfg.monitor), session_idle_s=cfg.service.session_idle_s
+    )
     install_error_handlers(app)
 
     @app.get("/health", tags=["operations"], summary="Liveness")

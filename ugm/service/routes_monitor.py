@@ -12,9 +12,11 @@ robot/task, refitted when the library changes, and the open sessions).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +27,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from .errors import ERROR_RESPONSES, ApiError
 
 __all__ = ["router", "MonitorService"]
+
+log = logging.getLogger("ugm.service")
 
 
 # ---------------------------------------------------------------------------------------------- request bodies
@@ -63,11 +67,18 @@ class Session:
     channel_names: tuple[str, ...]
     monitor: Any  # monitoring.monitor.Monitor
     online: Any  # monitoring.online.OnlineMonitor
+    limits: Any  # monitoring.limits.SampleLimits of the session's channels
     t: list[np.ndarray] = field(default_factory=list)
     q: list[np.ndarray] = field(default_factory=list)
     closed: bool = False
     created_unix_s: float = field(default_factory=time.time)
+    #: time.monotonic() of the opening or the last accepted samples: the session expires session_idle_s after it.
+    last_sample_s: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def n_samples(self) -> int:
+        return sum(len(x) for x in self.t)
 
     def state(self) -> dict:
         v = self.online.verdict().to_dict()
@@ -82,28 +93,71 @@ class Session:
 
 
 class MonitorService:
-    """The library, the fitted monitors and the open sessions (thread-safe)."""
+    """The library, the fitted monitors and the open sessions (thread-safe).
 
-    def __init__(self, db_path: str, *, settings=None, max_sessions: int = 64, max_samples: int = 200_000):
-        from monitoring.library import Library
+    A library that cannot be opened (damaged, missing its table, not a ugm library) does not stop the server:
+    the monitor and library routes answer 503 ``library_unavailable`` naming the problem, and every request
+    tries to open it again. Sessions without samples for ``session_idle_s`` seconds expire and free their slot.
+    """
+
+    def __init__(
+        self,
+        db_path: str,
+        *,
+        settings=None,
+        max_sessions: int = 64,
+        max_samples: int = 200_000,
+        session_idle_s: float = 300.0,
+    ):
         from monitoring.monitor import MonitorSettings
 
-        self.library = Library(db_path)
+        self.db_path = db_path
         self.settings = settings or MonitorSettings()
         self.max_sessions = max_sessions
         self.max_samples = max_samples
+        self.session_idle_s = float(session_idle_s)
         self.sessions: dict[str, Session] = {}
+        self._expired: OrderedDict[str, float] = OrderedDict()  # recently expired ids -> idle seconds
         self._monitors: dict[tuple[str, str], tuple[int, Any]] = {}
         self._lock = threading.Lock()
+        self._library = None
+        self._open_lock = threading.Lock()
+        try:
+            self._open_library()
+        except ApiError as e:
+            log.warning("library unavailable at start-up: %s", e.detail)
+
+    def _open_library(self):
+        from monitoring.errors import LibraryError
+        from monitoring.library import Library
+
+        with self._open_lock:
+            if self._library is None:
+                try:
+                    self._library = Library(self.db_path)
+                except LibraryError as e:
+                    raise ApiError(503, "library_unavailable", str(e)) from None
+            return self._library
+
+    @property
+    def library(self):
+        """The open :class:`monitoring.library.Library` (opened on demand; 503 when it cannot be)."""
+        lib = self._library
+        return lib if lib is not None else self._open_library()
 
     def close(self) -> None:
-        self.library.close()
+        if self._library is not None:
+            self._library.close()
 
     def monitor_for(self, robot: str, task: str):
         """The monitor fitted on the library's ``robot``/``task`` executions (refit when their count changed)."""
+        from monitoring.errors import LibraryError
         from monitoring.monitor import Monitor
 
-        n = self.library.count(robot, task)
+        try:
+            n = self.library.count(robot, task)
+        except LibraryError as e:
+            raise ApiError(503, "library_unavailable", str(e)) from None
         with self._lock:
             cached = self._monitors.get((robot, task))
             if cached and cached[0] == n:
@@ -116,13 +170,37 @@ class MonitorService:
             )
         try:
             mon = Monitor.from_library(self.library, robot, task, settings=self.settings)
+        except LibraryError as e:
+            raise ApiError(503, "library_unavailable", str(e)) from None
         except ValueError as e:
             raise ApiError(409, "library_unusable", str(e)) from None
+        if mon.skipped:
+            log.warning(
+                "%s/%s: %d library records skipped (first: record %d: %s)",
+                robot,
+                task,
+                len(mon.skipped),
+                mon.skipped[0].id,
+                mon.skipped[0].reason,
+            )
         with self._lock:
             self._monitors[(robot, task)] = (n, mon)
         return mon
 
+    def _expire(self) -> None:
+        """Drop sessions idle for longer than ``session_idle_s`` (call with ``self._lock`` held)."""
+        now = time.monotonic()
+        for sid, s in list(self.sessions.items()):
+            idle = now - s.last_sample_s
+            if idle > self.session_idle_s and not s.closed:
+                del self.sessions[sid]
+                self._expired[sid] = idle
+                while len(self._expired) > 4 * self.max_sessions:
+                    self._expired.popitem(last=False)
+
     def open(self, body: SessionCreate) -> Session:
+        from monitoring.limits import sample_limits
+
         mon = self.monitor_for(body.robot, body.task)
         names = tuple(body.channel_names)
         if mon.channel_names is not None and names != tuple(mon.channel_names):
@@ -132,16 +210,31 @@ class MonitorService:
                 f"channel_names {list(names)} do not match the library's "
                 f"{body.robot}/{body.task} channels {list(mon.channel_names)}",
             )
+        limits = sample_limits(body.robot, names)
         with self._lock:
+            self._expire()
             if len([s for s in self.sessions.values() if not s.closed]) >= self.max_sessions:
-                raise ApiError(429, "too_many_sessions", f"at most {self.max_sessions} open sessions; close one")
-            s = Session(uuid.uuid4().hex, body.robot, body.task, names, mon, mon.stream())
+                raise ApiError(
+                    429,
+                    "too_many_sessions",
+                    f"at most {self.max_sessions} open sessions; close one (sessions without samples for "
+                    f"{self.session_idle_s:g} s expire)",
+                )
+            s = Session(uuid.uuid4().hex, body.robot, body.task, names, mon, mon.stream(), limits)
             self.sessions[s.id] = s
         return s
 
     def get(self, sid: str) -> Session:
         with self._lock:
+            self._expire()
             s = self.sessions.get(sid)
+            idle = self._expired.get(sid)
+        if s is None and idle is not None:
+            raise ApiError(
+                404,
+                "session_expired",
+                f"monitor session '{sid}' expired: no samples for {self.session_idle_s:g} s (service.session_idle_s)",
+            )
         if s is None:
             raise ApiError(404, "unknown_session", f"no monitor session '{sid}'")
         return s
@@ -163,24 +256,29 @@ class MonitorService:
                     f"q must have {len(s.channel_names)} values per sample "
                     f"({', '.join(s.channel_names)}); got shape {list(q.shape)}",
                 )
-            if sum(len(x) for x in s.t) + len(q) > self.max_samples:
+            n_before = s.n_samples
+            if n_before + len(q) > self.max_samples:
                 raise ApiError(413, "too_many_samples", f"a session holds at most {self.max_samples} samples")
+            t = np.asarray(body.t, dtype=np.float64)
             try:
-                v = s.online.update(np.asarray(body.t, dtype=np.float64), q)
+                # Before the online monitor sees them, and so before anything can store them.
+                s.limits.check(q, t if len(t) == len(q) else None, what="samples", first=n_before)
+                v = s.online.update(t, q)
             except SeriesError as e:
                 raise ApiError(422, "bad_samples", str(e)) from None
-            s.t.append(np.asarray(body.t, dtype=np.float64))
+            s.t.append(t)
             s.q.append(q)
+            s.last_sample_s = time.monotonic()
         return {"session_id": s.id, "verdict": v.to_dict()}
 
     def finish(self, sid: str, body: CloseRequest) -> dict:
         from datasets import Trajectory
+        from monitoring.errors import DuplicateRecordError, LibraryError
 
         s = self.get(sid)
         with s.lock:
             if s.closed:
                 raise ApiError(409, "session_closed", f"session '{sid}' is already closed")
-            s.closed = True
             out: dict[str, Any] = {
                 "session_id": s.id,
                 "online": s.online.verdict().to_dict(),
@@ -192,14 +290,25 @@ class MonitorService:
                 if len(q) >= 2 * s.monitor.settings.decimate:
                     out["final"] = s.monitor.classify(q).to_dict()
                 if body.label is not None:
-                    out["library_id"] = self.library.add(
-                        Trajectory(t - t[0], q, s.channel_names, body.label, {"source": "service", "session": s.id}),
-                        robot=s.robot,
-                        task=s.task,
-                        label=body.label,
-                    )
+                    try:
+                        out["library_id"] = self.library.add(
+                            Trajectory(
+                                t - t[0], q, s.channel_names, body.label, {"source": "service", "session": s.id}
+                            ),
+                            robot=s.robot,
+                            task=s.task,
+                            label=body.label,
+                        )
+                        out["already_stored"] = False
+                    except DuplicateRecordError as e:
+                        # The same samples with the same label (a replayed execution) are stored once.
+                        out["library_id"], out["already_stored"] = e.existing_id, True
+                    except LibraryError as e:
+                        # Not stored: the session stays open so that the client can close it again.
+                        raise ApiError(503, "library_unavailable", str(e)) from None
             elif body.label is not None:
                 raise ApiError(422, "no_samples", "cannot store a labelled execution without samples")
+            s.closed = True
         with self._lock:
             self.sessions.pop(sid, None)
         return out
@@ -225,6 +334,7 @@ def create_session(body: SessionCreate, request: Request) -> dict:
         "task": s.task,
         "channel_names": list(s.channel_names),
         "library_size": len(s.monitor),
+        "library_skipped": len(s.monitor.skipped),
     }
 
 
@@ -285,18 +395,32 @@ def _val_detail(e) -> str:
 
 @router.get("/v1/library", summary="List library executions")
 def list_library(request: Request, robot: str | None = Query(None), task: str | None = Query(None)) -> dict:
-    rows = service(request).library.list(robot, task)
-    return {"count": len(rows), "executions": [r.to_dict() for r in rows]}
+    """The readable executions; ``skipped`` lists the corrupt records left out (id, robot, task, reason)."""
+    from monitoring.errors import LibraryError
+
+    try:
+        scan = service(request).library.scan(robot, task)
+    except LibraryError as e:
+        raise ApiError(503, "library_unavailable", str(e)) from None
+    return {
+        "count": len(scan.items),
+        "executions": [r.to_dict() for r in scan.items],
+        "skipped": [k.to_dict() for k in scan.skipped],
+    }
 
 
 @router.get("/v1/library/{execution_id}", summary="One library execution with its series")
 def get_library(execution_id: int, request: Request) -> dict:
-    from monitoring.errors import UnknownRecordError
+    from monitoring.errors import CorruptRecordError, LibraryError, UnknownRecordError
 
     try:
         rec = service(request).library.get(execution_id)
     except UnknownRecordError:
         raise ApiError(404, "unknown_execution", f"no library execution with id {execution_id}") from None
+    except CorruptRecordError as e:
+        raise ApiError(409, "corrupt_execution", f"library execution {execution_id} is corrupt: {e.reason}") from None
+    except LibraryError as e:
+        raise ApiError(503, "library_unavailable", str(e)) from None
     d = rec.summary().to_dict()
     d.update(
         channel_names=list(rec.channel_names),
