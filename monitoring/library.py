@@ -26,6 +26,7 @@ the record fields in ``meta``; importing a file whose execution is already store
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import io
 import json
@@ -366,6 +367,12 @@ class Library:
                 os.link(tmp, self.path)
             except FileExistsError:
                 pass  # another process created it first: open theirs (checked like any existing file)
+            except OSError as e:
+                if e.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+                    raise
+                # A filesystem without hard links: a rename, checked just before (a narrow race, not a lost file).
+                if not self.path.exists():
+                    os.replace(tmp, self.path)
             _fsync_dir(self.path.parent)
         except (OSError, sqlite3.Error) as e:
             raise LibraryError(f"{self.path}: cannot create the library ({e})") from None

@@ -121,7 +121,7 @@ def seed_library(path: Path, seed: int = 0) -> Path:
     with Library(path) as lib:
         if lib.count() == 0:
             for i, label in enumerate(["success"] * 3 + ["failure"] * 3):
-                amp = 0.3 if label == "success" else 0.6
+                amp = 0.3 if label == "success" else 0.4  # the library refuses 0.5 rad beyond a joint limit
                 q = amp * np.sin(np.outer(t, np.arange(1, 8)) * 0.5 + i * 0.01) + rng.normal(0, 0.002, (len(t), 7))
                 lib.add(Trajectory(t, q, CHANNELS, label), robot="panda", task="valve")
     return path

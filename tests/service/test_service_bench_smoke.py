@@ -26,7 +26,7 @@ def _library(path, rng) -> list[dict]:
     streams = []
     with Library(path) as lib:
         for i, label in enumerate(["success", "success", "success", "failure", "failure", "failure"]):
-            amp = 0.3 if label == "success" else 0.6
+            amp = 0.3 if label == "success" else 0.4  # the library refuses 0.5 rad beyond a joint limit
             q = amp * np.sin(np.outer(t, np.arange(1, 8)) * 0.5 + i * 0.01) + rng.normal(0, 0.002, (len(t), 7))
             lib.add(Trajectory(t, q, CHANNELS, label), robot="panda", task="valve")
             streams.append({"t": t, "q": q, "channels": list(CHANNELS), "label": label})

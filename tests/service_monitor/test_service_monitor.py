@@ -390,3 +390,15 @@ def test_idle_sessions_expire_and_free_their_slot(tmp_path):
         r = c.post(f"{base}/v1/monitor/sessions/{abandoned[0]}/samples", json={"t": [0.0], "q": [[0, 1, 0]]})
         assert r.status_code == 404 and r.json()["error"] == "session_expired", r.text
         assert c.get(f"{base}/v1/monitor/sessions/{keep}").status_code == 200
+
+
+def test_a_replayed_execution_is_stored_once(server):
+    base, c = server["base"], server["client"]
+    rec = c.get(f"{base}/v1/library/3").json()
+    n_before = c.get(base + "/v1/library").json()["count"]
+    sid = open_session(server)
+    r = c.post(f"{base}/v1/monitor/sessions/{sid}/samples", json={"t": rec["t"], "q": rec["q"]})
+    assert r.status_code == 200, r.text
+    out = c.post(f"{base}/v1/monitor/sessions/{sid}/close", json={"label": rec["label"]}).json()
+    assert out["library_id"] == 3 and out["already_stored"] is True
+    assert c.get(base + "/v1/library").json()["count"] == n_before
