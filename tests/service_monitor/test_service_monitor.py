@@ -364,23 +364,24 @@ def test_idle_sessions_expire_and_free_their_slot(tmp_path):
         for i in range(6):
             t, q = motion(rng, 1.5 if i % 3 == 0 else None)
             lib.add(Trajectory(t, q, CHANNELS, "failure" if i % 3 == 0 else "success"), robot="testbot", task="valve")
-    idle_s = 2.0
+    idle_s = 4.0  # 64 opens took 1.1 s here at load 7
     with serve(db, session_idle_s=idle_s) as srv:
         base, c = srv["base"], srv["client"]
         body = {"robot": "testbot", "task": "valve", "channel_names": list(CHANNELS)}
         t, q = motion(rng, None)
-        keep = c.post(base + "/v1/monitor/sessions", json=body).json()["session_id"]
+        first = time.monotonic()
         abandoned = []
         for _ in range(63):
             r = c.post(base + "/v1/monitor/sessions", json=body)
             assert r.status_code == 201, r.text
             abandoned.append(r.json()["session_id"])
+        keep = c.post(base + "/v1/monitor/sessions", json=body).json()["session_id"]
         r = c.post(base + "/v1/monitor/sessions", json=body)
+        assert time.monotonic() - first < idle_s, "64 session opens took longer than the idle time"
         assert r.status_code == 429 and "expire" in r.json()["detail"]
         # One session keeps streaming (a sample every 0.25 s), the others send nothing.
-        start = time.monotonic()
         k = 0
-        while time.monotonic() - start < idle_s * 1.5:
+        while time.monotonic() - first < idle_s + 1.5:
             r = c.post(f"{base}/v1/monitor/sessions/{keep}/samples", json={"t": [t[k]], "q": [q[k].tolist()]})
             assert r.status_code == 200, r.text
             k += 1

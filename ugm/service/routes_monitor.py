@@ -7,7 +7,9 @@ receive one verdict per message, or ``{"error", "detail"}`` for a bad message); 
 ``POST /v1/monitor/sessions/{id}/close``; ``GET /v1/library``; ``GET /v1/library/{id}``.
 
 State lives in a :class:`MonitorService` on ``app.state.monitor`` (the library file, one fitted monitor per
-robot/task, refitted when the library changes, and the open sessions).
+robot/task, refitted when the library changes, and the open sessions). Samples go through
+:mod:`monitoring.limits` before the online monitor sees them (422 ``bad_samples``); sessions without samples for
+``service.session_idle_s`` expire; an unusable library file gives 503 ``library_unavailable``.
 """
 
 from __future__ import annotations
