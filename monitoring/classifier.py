@@ -119,7 +119,7 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
     Attributes (after ``fit``): ``classes_``, ``normaliser_``, ``index_``, ``y_`` (training labels),
     ``ids_`` (library ids or row numbers), ``threshold_`` (float, ``inf`` when disabled), ``n_channels_``,
     ``n_calibration_skipped_`` (training series left out of the ``"cv"`` threshold because no distance from them
-    to another series is finite; ``inf`` when that is all of them).
+    to another series is finite; the threshold is ``inf`` when that is all of them).
     """
 
     def __init__(
