@@ -25,7 +25,7 @@ __all__ = ["UgmConfig", "ServiceConfig", "DemoConfig", "ConfigError", "load_conf
 
 ENV_PREFIX = "UGM_"
 #: Environment variables that are not config keys.
-ENV_RESERVED = {"UGM_CONFIG", "UGM_DEBUG", "UGM_API_KEY"}
+ENV_RESERVED = {"UGM_CONFIG", "UGM_DEBUG", "UGM_API_KEY", "UGM_SHARED_DATA"}
 
 
 class ConfigError(ValueError):
