@@ -90,10 +90,10 @@ class SampleResult:
 
 def _ik_feasible(robot, T, valve, turn_rad, two_hands, validity, seed) -> bool:
     from .kinematics import ik_solutions
-    from .tasks.valve import ValveProblem, _candidates
+    from .tasks.valve import ValveProblem, grasp_candidates
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 77]))
-    for frames, gids in _candidates(robot, valve, two_hands):
+    for frames, gids in grasp_candidates(robot, valve, two_hands):
         prob = ValveProblem(robot, T, valve, turn_rad, frames, gids)
         if ik_solutions(
             robot, prob.hand_poses(0.0), frames=frames, rng=rng, restarts=8, max_solutions=1, is_valid=validity

@@ -22,6 +22,7 @@ __all__ = [
     "pose_residual",
     "IKResult",
     "solve_ik",
+    "solve_ik_from",
     "ik_solutions",
     "reachable",
 ]
@@ -140,6 +141,43 @@ def _targets(robot, T_targets, frames):
             raise InputError(f"IK target must be a geometry.Transform, got {type(T).__name__}")
         out.append((robot.frame_id(fr), _se3(T)))
     return out
+
+
+def solve_ik_from(
+    robot,
+    q_seed,
+    T_base_target: Transform | Sequence[Transform],
+    *,
+    frames: Sequence[str | int] | None = None,
+    tol_m: float = 1e-5,
+    tol_rad: float = 1e-5,
+    max_iter: int = 150,
+    damping: float = 1e-4,
+    step_limit_rad: float = 0.5,
+    data=None,
+) -> IKResult:
+    """One damped least-squares solve from ``q_seed`` (J,) towards ``T_base_target`` (one pose, or one per frame of
+    ``frames``, solved at once), joint limits enforced: no restarts, no wrapping, no validity filter.
+
+    For callers that control their own seeds: a continuation step from the previous configuration, or a search
+    that tries its own restarts. ``success`` says whether both tolerances (m, rad) were met within ``max_iter``;
+    ``q`` is where the iterations stopped either way. ``data``: a pinocchio Data to reuse (one per thread).
+    """
+    targets = _targets(robot, T_base_target, frames)
+    q0 = robot.check_q(q_seed, "q_seed")
+    data = robot.new_data() if data is None else data
+    q, em, er, it, ok = _solve_from(
+        robot,
+        data,
+        q0,
+        targets,
+        tol_m=tol_m,
+        tol_rad=tol_rad,
+        max_iter=max_iter,
+        damping=damping,
+        step_limit=step_limit_rad,
+    )
+    return IKResult(q, em, er, it, ok)
 
 
 def solve_ik(

@@ -296,9 +296,7 @@ def follow_pose_path(
     (a branch switch) or the straight motion between steps is not valid; with ``min_fraction`` the path so far is
     returned instead when it reached at least that fraction of s (e.g. a shorter pre-grasp retreat).
     """
-    import pinocchio as pin
-
-    from .kinematics import _solve_from
+    from .kinematics import solve_ik_from
 
     frames = list(robot.tool_frames[: len(poses(0.0))]) if frames is None else list(frames)
     fids = [robot.frame_id(f) for f in frames]
@@ -307,12 +305,21 @@ def follow_pose_path(
     path = [q]
     for k in range(1, n_steps + 1):
         s = k / n_steps
-        targets = [(fid, pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))) for fid, T in zip(fids, poses(s))]
-        qn, _, _, _, ok = _solve_from(
-            robot, data, q, targets, tol_m=tol_m, tol_rad=tol_rad, max_iter=max_iter, damping=1e-6, step_limit=0.3
+        step = solve_ik_from(
+            robot,
+            q,
+            list(poses(s)),
+            frames=fids,
+            tol_m=tol_m,
+            tol_rad=tol_rad,
+            max_iter=max_iter,
+            damping=1e-6,
+            step_limit_rad=0.3,
+            data=data,
         )
+        qn = step.q
         why = None
-        if not ok:
+        if not step.success:
             why = f"pose path: projection did not converge at s = {s:.3f}"
         elif np.abs(qn - q).max() > max_joint_step_rad:
             why = f"pose path: joint jump of {np.abs(qn - q).max():.2f} rad at s = {s:.3f}"

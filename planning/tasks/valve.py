@@ -23,12 +23,20 @@ from geometry import Transform
 from ..collision import Box, CollisionScene
 from ..constraints import TSR, ClosedChainConstraint, ConstraintSet, TSRConstraint
 from ..errors import InputError, PlanningFailed, UnreachableError
-from ..kinematics import ik_solutions
+from ..kinematics import ik_solutions, solve_ik_from
 from ..planners import densify, follow_pose_path, plan_cbirrt, plan_free, plan_ompl_projected
 from ..timing import time_parameterize
 from ..types import Plan, PlanInfo, Segment
 
-__all__ = ["ValveSpec", "ValveProblem", "plan_valve", "valve_scene", "valve_constraints", "SEGMENT_NAMES"]
+__all__ = [
+    "ValveSpec",
+    "ValveProblem",
+    "plan_valve",
+    "valve_scene",
+    "valve_constraints",
+    "grasp_candidates",
+    "SEGMENT_NAMES",
+]
 
 SEGMENT_NAMES = ("approach", "turn", "return", "retreat")
 ConstrainedMethod = Literal["continuation", "cbirrt", "ompl_projected", "auto"]
@@ -148,6 +156,10 @@ class ValveProblem:
         """Hand targets ``T_base_valve @ Rz(theta) @ T_valve_grasp`` for each hand."""
         return [self.T_base_valve @ _rz(theta) @ self.valve.grasps[g] for g in self.grasp_ids]
 
+    def turn_poses(self, s: float) -> list[Transform]:
+        """Hand targets a fraction ``s`` (0 .. 1) of the way through the turn."""
+        return self.hand_poses(s * self.turn_rad)
+
     def pre_poses(self, s: float, theta: float = 0.0) -> list[Transform]:
         """Hand poses a fraction ``s`` of the way back from the grasp to the pre-grasp."""
         back = Transform.from_translation([0.0, 0.0, -self.valve.pregrasp_offset_m * s])
@@ -172,7 +184,10 @@ def valve_constraints(
     return ValveProblem(robot, T_base_valve, valve, turn_rad, tuple(frames), tuple(grasp_ids)).turn_constraints()
 
 
-def _candidates(robot, valve: ValveSpec, two_hands: bool) -> list[tuple[tuple[str, ...], tuple[int, ...]]]:
+def grasp_candidates(robot, valve: ValveSpec, two_hands: bool) -> list[tuple[tuple[str, ...], tuple[int, ...]]]:
+    """The (tool frames, grasp ids) pairs a valve query may use: every grasp with the first tool frame, or with
+    ``two_hands`` every grasp with its most nearly opposite grasp for the second hand (grasps with no distinct
+    opposite are skipped). Raises :class:`InputError` for two hands on a one-armed robot."""
     n = len(valve.grasps)
     if not two_hands:
         return [((robot.tool_frame,), (i,)) for i in range(n)]
@@ -188,6 +203,294 @@ def _candidates(robot, valve: ValveSpec, two_hands: bool) -> list[tuple[tuple[st
 
 def _turn_steps(turn_rad: float) -> int:
     return max(4, int(math.ceil(abs(turn_rad) / math.radians(1.0))))
+
+
+def _check_query(T_base_valve, valve, turn_rad: float, budget_s: float, constrained_method: str) -> None:
+    if not isinstance(T_base_valve, Transform):
+        raise InputError(f"T_base_valve must be a geometry.Transform, got {type(T_base_valve).__name__}")
+    if not isinstance(valve, ValveSpec):
+        raise InputError(f"valve must be a ValveSpec, got {type(valve).__name__}")
+    if not math.isfinite(turn_rad):
+        raise InputError(f"turn_rad must be finite, got {turn_rad}")
+    if not (math.isfinite(budget_s) and budget_s > 0):
+        raise InputError(f"budget_s must be positive, got {budget_s}")
+    if constrained_method not in ("continuation", "cbirrt", "ompl_projected", "auto"):
+        raise InputError(f"unknown constrained_method '{constrained_method}'")
+
+
+@dataclass(frozen=True)
+class _Turn:
+    """The chosen grasp(s) with the turn path (grasp -> turned, (T, J)), the straight pre-grasp path (grasp ->
+    pre-grasp, (P, J)) and the constrained method that found the turn."""
+
+    prob: ValveProblem
+    turn: np.ndarray
+    pre: np.ndarray
+    method: str
+
+
+#: Where the full pre-grasp retreat is out of reach (PR2 with a tilted valve close to the body), a shorter
+#: straight approach of at least this fraction of it is accepted; the offset used is in plan.info.pregrasp_offset_m.
+_MIN_PRE_FRACTION = 0.3
+
+
+class _TurnSearch:
+    """Choose the grasp(s) and a start configuration from which the turn can be planned.
+
+    Round 0 solves one IK per grasp from home and tries the solutions nearest to home first; each later round
+    solves one random restart per grasp (round robin) and tries each new solution at once. Continuation (track
+    the rim pose 1 degree per step) gets 60 % of the budget in ``auto`` mode; the projected planners (CBiRRT, or
+    OMPL's ProjectedStateSpace) then get the rest, from the start configurations found, nearest to home first.
+    """
+
+    def __init__(
+        self, robot, validity, T_base_valve, valve, *, turn_rad, two_hands, budget_s, seed, method, ik_restarts
+    ):
+        self.robot, self.validity, self.T_base_valve, self.valve = robot, validity, T_base_valve, valve
+        self.turn_rad, self.budget_s, self.seed, self.method = turn_rad, budget_s, seed, method
+        self.ik_restarts = ik_restarts
+        self.rng = np.random.default_rng(np.random.SeedSequence([seed, 5]))
+        self.t0 = time.perf_counter()
+        self.deadline = self.t0 + budget_s
+        self.cont_deadline = self.t0 + (0.6 * budget_s if method == "auto" else budget_s)
+        self.n_turn = _turn_steps(turn_rad)
+        self.cands = grasp_candidates(robot, valve, two_hands)
+        self.probs = [ValveProblem(robot, T_base_valve, valve, float(turn_rad), fr, g) for fr, g in self.cands]
+        self.n_pre = max(2, int(math.ceil(valve.pregrasp_offset_m / 0.005)))  # 5 mm steps along the approach line
+        self.tried: list[tuple[int, np.ndarray]] = []
+        self.data = robot.new_data()
+        self.grasp_poses = [prob.hand_poses(0.0) for prob in self.probs]
+
+    def run(self) -> _Turn:
+        """The turn; raises :class:`UnreachableError` (no start configuration) or :class:`PlanningFailed`."""
+        found = self._continuation_rounds()
+        if not self.tried:
+            raise UnreachableError(
+                f"{self.robot.name}: no collision-free IK solution for any valve grasp "
+                f"({len(self.cands)} tried) at T_base_valve = {self.T_base_valve}"
+            )
+        order = self._by_distance_to_home([(k, q) for k, q in self.tried])
+        if found is None and self.method in ("cbirrt", "ompl_projected", "auto"):
+            found = self._projected(order)
+        if found is None:
+            raise PlanningFailed(
+                f"turn: no grasp could be turned by {math.degrees(self.turn_rad):.1f} deg within "
+                f"{self.budget_s:.1f} s ({len(order)} start configurations tried)"
+            )
+        return found
+
+    def _by_distance_to_home(self, kq: list[tuple[int, np.ndarray]]) -> list[tuple[float, int, np.ndarray]]:
+        out = [(float(np.linalg.norm(q - self.robot.home)), k, q) for k, q in kq]
+        return sorted(out, key=lambda x: (x[0], x[1]))
+
+    def _start(self, k: int, q_seed: np.ndarray) -> np.ndarray | None:
+        """A new collision-free IK solution of grasp candidate ``k`` from ``q_seed`` (recorded in ``tried``), or
+        None when the solve fails, the solution collides or lies within 0.2 rad of one already tried."""
+        r = solve_ik_from(
+            self.robot,
+            q_seed,
+            self.grasp_poses[k],
+            frames=self.probs[k].frames,
+            tol_m=1e-5,
+            tol_rad=1e-5,
+            max_iter=150,
+            damping=1e-4,
+            step_limit_rad=0.5,
+            data=self.data,
+        )
+        if not r.success:
+            return None
+        q = self.robot.wrap_near(r.q, self.robot.home)
+        if not self.validity(q):
+            return None
+        if any(kk == k and np.abs(qq - q).max() < 0.2 for kk, qq in self.tried):
+            return None
+        self.tried.append((k, q))
+        return q
+
+    def _continuation_rounds(self) -> _Turn | None:
+        use_cont = self.method in ("continuation", "auto")
+        robot = self.robot
+        for rnd in range(1 + self.ik_restarts):
+            if time.perf_counter() > (self.cont_deadline if use_cont else self.deadline):
+                break
+            new = []
+            for k in range(len(self.probs)):
+                q = self._start(k, robot.home if rnd == 0 else robot.random_configuration(self.rng))
+                if q is not None:
+                    new.append((k, q))
+            if use_cont:
+                for _, k, q_s in self._by_distance_to_home(new):
+                    if time.perf_counter() > self.cont_deadline:
+                        break
+                    found = self._continuation(self.probs[k], q_s)
+                    if found is not None:
+                        return found
+            elif len(self.tried) >= 4:
+                break
+        return None
+
+    def _pregrasp_path(self, prob: ValveProblem, q_s: np.ndarray) -> np.ndarray:
+        return follow_pose_path(
+            self.robot,
+            self.validity,
+            q_s,
+            prob.pre_poses,
+            frames=prob.frames,
+            n_steps=self.n_pre,
+            min_fraction=_MIN_PRE_FRACTION,
+        )
+
+    def _continuation(self, prob: ValveProblem, q_s: np.ndarray) -> _Turn | None:
+        try:
+            turn = follow_pose_path(
+                self.robot, self.validity, q_s, prob.turn_poses, frames=prob.frames, n_steps=self.n_turn
+            )
+            pre = self._pregrasp_path(prob, q_s)
+        except PlanningFailed:
+            return None
+        return _Turn(prob, turn, pre, "continuation")
+
+    def _projected(self, order: list[tuple[float, int, np.ndarray]]) -> _Turn | None:
+        for _, k, q_s in order:
+            remaining = self.deadline - time.perf_counter()
+            if remaining <= 0:
+                break
+            prob = self.probs[k]
+            try:
+                pre = self._pregrasp_path(prob, q_s)
+            except PlanningFailed:
+                continue
+            goals = self._turned_goals(prob, q_s)
+            if not goals:
+                continue
+            try:
+                turn = self._projected_turn(prob, q_s, goals, remaining)
+            except PlanningFailed:
+                continue
+            return _Turn(prob, turn, pre, "ompl_projected" if self.method == "ompl_projected" else "cbirrt")
+        return None
+
+    def _turned_goals(self, prob: ValveProblem, q_s: np.ndarray) -> list[np.ndarray]:
+        sols = ik_solutions(
+            self.robot,
+            prob.hand_poses(self.turn_rad),
+            frames=prob.frames,
+            q0=q_s,
+            rng=self.rng,
+            restarts=self.ik_restarts,
+            max_solutions=4,
+            is_valid=self.validity,
+        )
+        return [s.q for s in sols]
+
+    def _projected_turn(self, prob: ValveProblem, q_s, goals, remaining: float) -> np.ndarray:
+        cs = prob.turn_constraints()
+        if self.method == "ompl_projected":
+            return plan_ompl_projected(self.robot, self.validity, cs, q_s, goals[0], budget_s=remaining, seed=self.seed)
+        return plan_cbirrt(self.robot, self.validity, cs, q_s, goals, budget_s=remaining, seed=self.seed)
+
+
+def _concat(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Join timed paths ``[(t (N,), q (N, J)), ...]`` end to end; each junction sample is kept once."""
+    ts, qs = [], []
+    t_off = 0.0
+    for t, q in parts:
+        if qs:
+            t, q = t[1:], q[1:]
+        ts.append(t + t_off)
+        qs.append(q)
+        t_off = float(ts[-1][-1]) if len(ts[-1]) else t_off
+    return np.concatenate(ts), np.concatenate(qs)
+
+
+@dataclass(frozen=True)
+class _Timing:
+    """The time law of every segment: toppra within the robot's limits scaled by ``velocity_scale`` and
+    ``accel_scale``; free motions come from ``planner`` with ``budget_s`` seconds each."""
+
+    robot: Any
+    validity: Any
+    velocity_scale: float
+    accel_scale: float
+    planner: str
+    budget_s: float
+    seed: int
+
+    def timed(self, path: np.ndarray) -> np.ndarray:
+        r = self.robot
+        return time_parameterize(
+            path, r.velocity_limits, r.accel_limits, velocity_scale=self.velocity_scale, accel_scale=self.accel_scale
+        )
+
+    def free(self, q_from: np.ndarray, q_to: np.ndarray, stream: int) -> np.ndarray:
+        """A free motion, sampled every 2 degrees so that the time law (toppra's velocity profile) is in the
+        trajectory a controller replays, not only at the corners. ``stream`` picks the planner's seed."""
+        path = plan_free(
+            self.robot,
+            self.validity,
+            q_from,
+            q_to,
+            planner=self.planner,
+            budget_s=self.budget_s,
+            seed=int(np.random.SeedSequence([self.seed, stream]).generate_state(1)[0]),
+        )
+        return densify(path, math.radians(2.0))
+
+    def joined(self, *paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return _concat([(self.timed(p), p) for p in paths])
+
+
+def _segments(turn: _Turn, law: _Timing, home: np.ndarray, t_turn: float) -> tuple[tuple[Segment, ...], tuple]:
+    """The four segments and their planning times (s): approach (home -> pre-grasp free, then straight in),
+    turn and return (the tracked rim path and its reverse: the same constraint holds both ways), retreat
+    (straight out to the pre-grasp, then a fresh free motion home)."""
+    q_pre = turn.pre[-1]
+    t1 = time.perf_counter()
+    free_in = law.free(home, q_pre, 1)
+    t_app, q_app = law.joined(free_in, turn.pre[::-1])
+    t_approach = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    t_tu = law.timed(turn.turn)
+    t_turn += time.perf_counter() - t2
+    t3 = time.perf_counter()
+    ret_path = turn.turn[::-1]
+    t_re = law.timed(ret_path)
+    t_return = time.perf_counter() - t3
+
+    t4 = time.perf_counter()
+    free_out = law.free(q_pre, home, 4)
+    t_ret, q_ret = law.joined(turn.pre, free_out)
+    t_retreat = time.perf_counter() - t4
+
+    segs = (
+        Segment("approach", t_app, q_app, False),
+        Segment("turn", t_tu, turn.turn, True),
+        Segment("return", t_re, ret_path, True),
+        Segment("retreat", t_ret, q_ret, False),
+    )
+    return segs, (t_approach, t_turn, t_return, t_retreat)
+
+
+def _plan_info(turn: _Turn, valve: ValveSpec, *, turn_rad: float, two_hands: bool, n_pre: int, seed: int) -> PlanInfo:
+    prob = turn.prob
+    return PlanInfo(
+        T_base_valve=prob.T_base_valve,
+        turn_rad=float(turn_rad),
+        rim_radius_m=float(valve.rim_radius_m),
+        tool_frames=tuple(prob.frames),
+        grasp_ids=tuple(int(g) for g in prob.grasp_ids),
+        grasp_names=tuple(valve.grasp_names[g] for g in prob.grasp_ids),
+        T_valve_grasp=tuple(valve.grasps[g] for g in prob.grasp_ids),
+        constrained_method=turn.method,
+        two_hands=bool(two_hands),
+        q_grasp=turn.turn[0],
+        q_turned=turn.turn[-1],
+        q_pregrasp=turn.pre[-1],
+        pregrasp_offset_m=float(valve.pregrasp_offset_m * (len(turn.pre) - 1) / n_pre),
+        seed=int(seed),
+    )
 
 
 def plan_valve(
@@ -217,16 +520,7 @@ def plan_valve(
     solutions), ``ompl_projected`` (OMPL ProjectedStateSpace), or ``auto`` (continuation, CBiRRT if it fails).
     ``scene`` replaces the scene built from ``scene_cloud``/``boxes`` (reuse one across queries).
     """
-    if not isinstance(T_base_valve, Transform):
-        raise InputError(f"T_base_valve must be a geometry.Transform, got {type(T_base_valve).__name__}")
-    if not isinstance(valve, ValveSpec):
-        raise InputError(f"valve must be a ValveSpec, got {type(valve).__name__}")
-    if not math.isfinite(turn_rad):
-        raise InputError(f"turn_rad must be finite, got {turn_rad}")
-    if not (math.isfinite(budget_s) and budget_s > 0):
-        raise InputError(f"budget_s must be positive, got {budget_s}")
-    if constrained_method not in ("continuation", "cbirrt", "ompl_projected", "auto"):
-        raise InputError(f"unknown constrained_method '{constrained_method}'")
+    _check_query(T_base_valve, valve, turn_rad, budget_s, constrained_method)
     if scene is None:
         scene = valve_scene(robot, T_base_valve, valve, scene_cloud=scene_cloud, T_base_cam=T_base_cam, boxes=boxes)
     validity = scene.is_valid
@@ -234,223 +528,21 @@ def plan_valve(
 
     if not validity(robot.home):
         raise PlanningFailed(f"{robot.name}: the home configuration is in collision with the scene")
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 5]))
-
-    # ---- turn: choose grasp(s) and a start configuration from which the turn can be tracked.
-    t0 = time.perf_counter()
-    deadline = t0 + budget_s
-    chosen = None
-    n_turn = _turn_steps(turn_rad)
-    cands = _candidates(robot, valve, two_hands)
-    probs = [ValveProblem(robot, T_base_valve, valve, float(turn_rad), fr, g) for fr, g in cands]
-    n_pre = max(2, int(math.ceil(valve.pregrasp_offset_m / 0.005)))  # 5 mm steps along the approach line
-    # Where the full pre-grasp retreat is out of reach (PR2 with a tilted valve close to the body), accept a
-    # shorter straight approach of at least 30 % of it; the offset used is in plan.info.pregrasp_offset_m.
-    min_pre_fraction = 0.3
-
-    def try_continuation(prob, q_s):
-        try:
-            turn = follow_pose_path(
-                robot, validity, q_s, lambda s: prob.hand_poses(s * turn_rad), frames=prob.frames, n_steps=n_turn
-            )
-            pre = follow_pose_path(
-                robot, validity, q_s, prob.pre_poses, frames=prob.frames, n_steps=n_pre, min_fraction=min_pre_fraction
-            )
-        except PlanningFailed:
-            return None
-        return prob, turn, pre
-
-    # Round 0: one IK per grasp from home, nearest-to-home solutions first; then rounds of one random restart per
-    # grasp (round robin), each new solution tried at once. Continuation gets 60 % of the budget in "auto" mode,
-    # CBiRRT (the fallback) the rest.
-    from ..kinematics import _solve_from
-
-    tried: list[tuple[int, np.ndarray]] = []
-    method_used = None
-    cont_deadline = t0 + (0.6 * budget_s if constrained_method == "auto" else budget_s)
-    data = robot.new_data()
-    targets = []
-    for prob in probs:
-        tg = []
-        for f, T in zip(prob.frames, prob.hand_poses(0.0)):
-            import pinocchio as pin
-
-            tg.append((robot.frame_id(f), pin.SE3(np.asarray(T.rotation), np.asarray(T.translation))))
-        targets.append(tg)
-
-    def solve(k, q_seed):
-        q, _, _, _, ok = _solve_from(
-            robot, data, q_seed, targets[k], tol_m=1e-5, tol_rad=1e-5, max_iter=150, damping=1e-4, step_limit=0.5
-        )
-        if not ok:
-            return None
-        q = robot.wrap_near(q, robot.home)
-        if not validity(q):
-            return None
-        if any(kk == k and np.abs(qq - q).max() < 0.2 for kk, qq in tried):
-            return None
-        tried.append((k, q))
-        return q
-
-    use_cont = constrained_method in ("continuation", "auto")
-    for rnd in range(1 + ik_restarts):
-        if chosen is not None or time.perf_counter() > (cont_deadline if use_cont else deadline):
-            break
-        found = []
-        for k in range(len(probs)):
-            q = solve(k, robot.home if rnd == 0 else robot.random_configuration(rng))
-            if q is not None:
-                found.append((float(np.linalg.norm(q - robot.home)), k, q))
-        found.sort(key=lambda x: (x[0], x[1]))
-        if use_cont:
-            for _, k, q_s in found:
-                if time.perf_counter() > cont_deadline:
-                    break
-                chosen = try_continuation(probs[k], q_s)
-                if chosen is not None:
-                    method_used = "continuation"
-                    break
-        elif len(tried) >= 4:
-            break
-    if not tried:
-        raise UnreachableError(
-            f"{robot.name}: no collision-free IK solution for any valve grasp "
-            f"({len(cands)} tried) at T_base_valve = {T_base_valve}"
-        )
-    order = sorted(((float(np.linalg.norm(q - robot.home)), k, q) for k, q in tried), key=lambda x: (x[0], x[1]))
-    if chosen is None and constrained_method in ("cbirrt", "ompl_projected", "auto"):
-        for _, k, q_s in order:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
-                break
-            prob = probs[k]
-            try:
-                pre = follow_pose_path(
-                    robot,
-                    validity,
-                    q_s,
-                    prob.pre_poses,
-                    frames=prob.frames,
-                    n_steps=n_pre,
-                    min_fraction=min_pre_fraction,
-                )
-            except PlanningFailed:
-                continue
-            goals = [
-                s.q
-                for s in ik_solutions(
-                    robot,
-                    prob.hand_poses(turn_rad),
-                    frames=prob.frames,
-                    q0=q_s,
-                    rng=rng,
-                    restarts=ik_restarts,
-                    max_solutions=4,
-                    is_valid=validity,
-                )
-            ]
-            if not goals:
-                continue
-            cs = prob.turn_constraints()
-            try:
-                if constrained_method == "ompl_projected":
-                    turn = plan_ompl_projected(robot, validity, cs, q_s, goals[0], budget_s=remaining, seed=seed)
-                else:
-                    turn = plan_cbirrt(robot, validity, cs, q_s, goals, budget_s=remaining, seed=seed)
-            except PlanningFailed:
-                continue
-            chosen, method_used = (
-                (prob, turn, pre),
-                ("ompl_projected" if constrained_method == "ompl_projected" else "cbirrt"),
-            )
-            break
-    t_turn = time.perf_counter() - t0
-    if chosen is None:
-        raise PlanningFailed(
-            f"turn: no grasp could be turned by {math.degrees(turn_rad):.1f} deg within "
-            f"{budget_s:.1f} s ({len(order)} start configurations tried)"
-        )
-    prob, turn_path, pre_path = chosen  # pre_path: grasp -> pre-grasp
-    q_grasp, q_pre = turn_path[0], pre_path[-1]
-
-    def timed(path):
-        return time_parameterize(
-            path, robot.velocity_limits, robot.accel_limits, velocity_scale=velocity_scale, accel_scale=accel_scale
-        )
-
-    def concat(parts):
-        ts, qs = [], []
-        t_off = 0.0
-        for t, q in parts:
-            if qs:
-                t, q = t[1:], q[1:]  # the junction sample is shared
-            ts.append(t + t_off)
-            qs.append(q)
-            t_off = float(ts[-1][-1]) if len(ts[-1]) else t_off
-        return np.concatenate(ts), np.concatenate(qs)
-
-    # ---- approach: home -> pre-grasp (free), then straight in to the grasp.
-    t1 = time.perf_counter()
-    free_in = plan_free(
+    search = _TurnSearch(
         robot,
         validity,
-        robot.home,
-        q_pre,
-        planner=planner,
+        T_base_valve,
+        valve,
+        turn_rad=turn_rad,
+        two_hands=two_hands,
         budget_s=budget_s,
-        seed=int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]),
+        seed=seed,
+        method=constrained_method,
+        ik_restarts=ik_restarts,
     )
-    straight_in = pre_path[::-1]
-    # Free paths come as few waypoints: sample them every 2 degrees so the time law (toppra's velocity profile)
-    # is in the trajectory a controller replays, not only at the corners.
-    free_in = densify(free_in, math.radians(2.0))
-    t_app, q_app = concat([(timed(free_in), free_in), (timed(straight_in), straight_in)])
-    t_approach = time.perf_counter() - t1
-
-    # ---- turn / return: the tracked rim path and its reverse (the same constraint holds both ways).
-    t2 = time.perf_counter()
-    t_tu = timed(turn_path)
-    t_turn += time.perf_counter() - t2
-    t3 = time.perf_counter()
-    ret_path = turn_path[::-1]
-    t_re = timed(ret_path)
-    t_return = time.perf_counter() - t3
-
-    # ---- retreat: straight out to the pre-grasp, then a fresh free motion home.
-    t4 = time.perf_counter()
-    free_out = plan_free(
-        robot,
-        validity,
-        q_pre,
-        robot.home,
-        planner=planner,
-        budget_s=budget_s,
-        seed=int(np.random.SeedSequence([seed, 4]).generate_state(1)[0]),
-    )
-    free_out = densify(free_out, math.radians(2.0))
-    t_ret, q_ret = concat([(timed(pre_path), pre_path), (timed(free_out), free_out)])
-    t_retreat = time.perf_counter() - t4
-
-    segs = (
-        Segment("approach", t_app, q_app, False),
-        Segment("turn", t_tu, turn_path, True),
-        Segment("return", t_re, ret_path, True),
-        Segment("retreat", t_ret, q_ret, False),
-    )
-    info = PlanInfo(
-        T_base_valve=T_base_valve,
-        turn_rad=float(turn_rad),
-        rim_radius_m=float(valve.rim_radius_m),
-        tool_frames=tuple(prob.frames),
-        grasp_ids=tuple(int(g) for g in prob.grasp_ids),
-        grasp_names=tuple(valve.grasp_names[g] for g in prob.grasp_ids),
-        T_valve_grasp=tuple(valve.grasps[g] for g in prob.grasp_ids),
-        constrained_method=method_used,
-        two_hands=bool(two_hands),
-        q_grasp=q_grasp,
-        q_turned=turn_path[-1],
-        q_pregrasp=q_pre,
-        pregrasp_offset_m=float(valve.pregrasp_offset_m * (len(pre_path) - 1) / n_pre),
-        seed=int(seed),
-    )
-    return Plan(robot.name, tuple(robot.joint_names), segs, (t_approach, t_turn, t_return, t_retreat), info)
+    turn = search.run()
+    t_turn = time.perf_counter() - search.t0
+    law = _Timing(robot, validity, velocity_scale, accel_scale, planner, budget_s, seed)
+    segs, times = _segments(turn, law, robot.home, t_turn)
+    info = _plan_info(turn, valve, turn_rad=turn_rad, two_hands=two_hands, n_pre=search.n_pre, seed=seed)
+    return Plan(robot.name, tuple(robot.joint_names), segs, times, info)

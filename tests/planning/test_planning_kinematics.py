@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 
 from geometry import Transform
-from planning.errors import UnreachableError
-from planning.kinematics import frame_jacobian, ik_solutions, pose_residual, reachable, require_ik, solve_ik
+from planning.errors import InputError, UnreachableError
+from planning.kinematics import (
+    frame_jacobian,
+    ik_solutions,
+    pose_residual,
+    reachable,
+    require_ik,
+    solve_ik,
+    solve_ik_from,
+)
 from planning.robots import load_robot
 
 
@@ -77,6 +85,28 @@ def test_ik_round_trip_two_hands_pr2():
     assert sol is not None
     for f, T in zip(r.tool_frames, targets):
         assert r.fk(sol.q, f).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+
+
+def test_solve_ik_from_converges_from_a_nearby_seed_and_reports_a_failed_solve():
+    # One damped solve, no restarts: from a seed 0.1 rad off it reaches the pose; one iteration from a far seed
+    # does not, and says so (success False, q where it stopped, within the limits).
+    r = load_robot("pr2")
+    rng = np.random.default_rng(4)
+    q_true = rng.uniform(r.lower + 0.2, r.upper - 0.2)
+    targets = [r.fk(q_true, f) for f in r.tool_frames]
+    seed = q_true + rng.uniform(-0.1, 0.1, r.n_joints)
+    res = solve_ik_from(r, seed, targets, frames=r.tool_frames)
+    assert res.success and res.err_m <= 1e-5 and res.err_rad <= 1e-5 and res.iterations > 0
+    for f, T in zip(r.tool_frames, targets):
+        assert r.fk(res.q, f).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+    far = solve_ik_from(r, r.home, targets, frames=r.tool_frames, max_iter=1)
+    assert not far.success and far.err_m > 1e-3 and r.within_limits(far.q)
+    one = solve_ik_from(r, seed, targets[0])  # one pose: the first tool frame
+    assert one.success and r.fk(one.q).almost_equal(targets[0], atol_m=2e-5, atol_rad=2e-5)
+    with pytest.raises(ValueError, match="q_seed"):
+        solve_ik_from(r, seed[:3], targets[0])
+    with pytest.raises(InputError, match="2 IK targets for 1 frames"):
+        solve_ik_from(r, seed, targets, frames=r.tool_frames[:1])
 
 
 def test_ik_gives_several_distinct_solutions():
