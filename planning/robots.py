@@ -196,8 +196,6 @@ class RobotModel:
         srdf_text: str | None = None,
         source: str = "<urdf>",
     ) -> None:
-        import pinocchio as pin
-
         self._init_args = dict(
             name=name,
             urdf_text=urdf_text,
@@ -214,43 +212,9 @@ class RobotModel:
         self.source = source
         self.package_dirs = tuple(Path(p) for p in package_dirs)
         xml = _normalise_urdf(urdf_text, source)
-        try:
-            full = pin.buildModelFromXML(xml)
-        except Exception as e:  # pinocchio raises plain RuntimeError/ValueError from C++
-            raise RobotLoadError(f"{source}: pinocchio cannot build a model ({e})") from None
-        try:
-            geom = pin.buildGeomFromUrdfString(full, xml, pin.COLLISION, package_dirs=[str(p) for p in package_dirs])
-        except Exception as e:
-            raise RobotLoadError(f"{source}: cannot load the collision geometry ({e}); check package_dirs") from None
-
-        movable = [full.names[i] for i in range(1, full.njoints) if full.joints[i].nq == 1]
-        if joints is None:
-            joints = movable
-        missing = [j for j in joints if j not in movable]
-        if missing:
-            raise RobotLoadError(f"{source}: planning joints not found (or not 1-dof): {missing}")
-        if not joints:
-            raise RobotLoadError(f"{source}: the robot has no movable joint")
-        locked = dict(locked or {})
-        q_ref = pin.neutral(full)
-        lock_ids = []
-        for i in range(1, full.njoints):
-            nm = full.names[i]
-            if nm in joints:
-                continue
-            lock_ids.append(i)
-            if full.joints[i].nq == 1:
-                q_ref[full.joints[i].idx_q] = float(
-                    locked.get(
-                        nm,
-                        np.clip(
-                            0.0,
-                            full.lowerPositionLimit[full.joints[i].idx_q],
-                            full.upperPositionLimit[full.joints[i].idx_q],
-                        ),
-                    )
-                )
-        model, gmodel = pin.buildReducedModel(full, geom, lock_ids, q_ref) if lock_ids else (full, geom)
+        full, geom = _build_models(xml, package_dirs, source)
+        joints = _planning_joints(full, joints, source)
+        model, gmodel = _reduce(full, geom, joints, dict(locked or {}))
         order = [model.names[i] for i in range(1, model.njoints)]
         if order != list(joints):
             # buildReducedModel keeps the URDF tree order: permute per-joint values given in the caller's order.
@@ -260,50 +224,17 @@ class RobotModel:
             if accel_limits_rad_s2 is not None:
                 accel_limits_rad_s2 = [list(accel_limits_rad_s2)[i] for i in perm]
             joints = order
+        tool_names = _add_tool_frames(model, tools, source)
 
-        # Tool frames (z = approach).
-        if tools is None:
-            last = model.frames[len(model.frames) - 1].name
-            tools = [("ugm_tool", last, Transform.identity())]
-        tool_names = []
-        for tname, parent, T_parent_tool in tools:
-            if not model.existFrame(parent):
-                raise RobotLoadError(f"{source}: tool parent frame '{parent}' not in the model")
-            fid = model.getFrameId(parent)
-            pf = model.frames[fid]
-            placement = pf.placement * pin.SE3(
-                np.asarray(T_parent_tool.rotation), np.asarray(T_parent_tool.translation)
-            )
-            model.addFrame(pin.Frame(tname, pf.parentJoint, fid, placement, pin.FrameType.OP_FRAME))
-            tool_names.append(tname)
-
-        n = model.nq
         self.model = model
         self.geometry_model = gmodel
         self.joint_names: tuple[str, ...] = tuple(joints)
-        self.lower = np.array(model.lowerPositionLimit, dtype=np.float64)
-        self.upper = np.array(model.upperPositionLimit, dtype=np.float64)
-        if (
-            not np.all(np.isfinite(self.lower))
-            or not np.all(np.isfinite(self.upper))
-            or np.any(self.upper <= self.lower)
-        ):
-            raise RobotLoadError(f"{source}: joint limits missing or empty for some planning joint")
-        vel = np.array(model.velocityLimit, dtype=np.float64)
-        self.velocity_limits = np.where((vel > 0) & np.isfinite(vel), vel, 1.0)
-        acc = (
-            np.full(n, DEFAULT_ACCEL_LIMIT_RAD_S2)
-            if accel_limits_rad_s2 is None
-            else np.asarray(accel_limits_rad_s2, float)
-        )
-        if acc.shape != (n,):
-            raise RobotLoadError(f"{source}: {acc.shape[0]} acceleration limits for {n} joints")
-        self.accel_limits = acc
+        self.lower, self.upper, self.velocity_limits, self.accel_limits = _limits(model, accel_limits_rad_s2, source)
         self.tool_frames: tuple[str, ...] = tuple(tool_names)
         self.tool_frame_ids: tuple[int, ...] = tuple(model.getFrameId(t) for t in tool_names)
-        h = np.clip(np.zeros(n) if home is None else np.asarray(home, dtype=np.float64), self.lower, self.upper)
-        if h.shape != (n,):
-            raise RobotLoadError(f"{source}: home has {h.shape[0]} values for {n} joints")
+        h = np.clip(np.zeros(model.nq) if home is None else np.asarray(home, dtype=np.float64), self.lower, self.upper)
+        if h.shape != (model.nq,):
+            raise RobotLoadError(f"{source}: home has {h.shape[0]} values for {model.nq} joints")
         self.home = h
         self.named_configurations: dict[str, np.ndarray] = {"home": h}
         for a in (self.lower, self.upper, self.velocity_limits, self.accel_limits, self.home):
@@ -382,6 +313,93 @@ class RobotModel:
 
     def __repr__(self) -> str:
         return f"RobotModel({self.name!r}, joints={self.n_joints}, tools={list(self.tool_frames)})"
+
+
+def _build_models(xml: str, package_dirs: Sequence[Path], source: str):
+    """The full pinocchio Model and its collision GeometryModel from normalised URDF text."""
+    import pinocchio as pin
+
+    try:
+        full = pin.buildModelFromXML(xml)
+    except Exception as e:  # pinocchio raises plain RuntimeError/ValueError from C++
+        raise RobotLoadError(f"{source}: pinocchio cannot build a model ({e})") from None
+    try:
+        geom = pin.buildGeomFromUrdfString(full, xml, pin.COLLISION, package_dirs=[str(p) for p in package_dirs])
+    except Exception as e:
+        raise RobotLoadError(f"{source}: cannot load the collision geometry ({e}); check package_dirs") from None
+    return full, geom
+
+
+def _planning_joints(full, joints: Sequence[str] | None, source: str) -> Sequence[str]:
+    """The planning joints as given (default: every 1-dof joint); each must be a 1-dof joint of the model."""
+    movable = [full.names[i] for i in range(1, full.njoints) if full.joints[i].nq == 1]
+    if joints is None:
+        joints = movable
+    missing = [j for j in joints if j not in movable]
+    if missing:
+        raise RobotLoadError(f"{source}: planning joints not found (or not 1-dof): {missing}")
+    if not joints:
+        raise RobotLoadError(f"{source}: the robot has no movable joint")
+    return joints
+
+
+def _reduce(full, geom, joints: Sequence[str], locked: Mapping[str, float]):
+    """(model, geometry model) reduced to ``joints``; every other 1-dof joint is locked at ``locked[name]`` (default
+    0 clipped to its limits), others at pinocchio's neutral value."""
+    import pinocchio as pin
+
+    q_ref = pin.neutral(full)
+    lock_ids = []
+    for i in range(1, full.njoints):
+        nm = full.names[i]
+        if nm in joints:
+            continue
+        lock_ids.append(i)
+        if full.joints[i].nq == 1:
+            iq = full.joints[i].idx_q
+            q_ref[iq] = float(locked.get(nm, np.clip(0.0, full.lowerPositionLimit[iq], full.upperPositionLimit[iq])))
+    return pin.buildReducedModel(full, geom, lock_ids, q_ref) if lock_ids else (full, geom)
+
+
+def _add_tool_frames(model, tools: Sequence[tuple[str, str, Transform]] | None, source: str) -> list[str]:
+    """Add the tool frames (z = approach) to ``model``, each at ``T_parent_tool`` from its parent frame
+    (default: one ``ugm_tool`` on the model's last frame); returns their names."""
+    import pinocchio as pin
+
+    if tools is None:
+        last = model.frames[len(model.frames) - 1].name
+        tools = [("ugm_tool", last, Transform.identity())]
+    names = []
+    for tname, parent, T_parent_tool in tools:
+        if not model.existFrame(parent):
+            raise RobotLoadError(f"{source}: tool parent frame '{parent}' not in the model")
+        fid = model.getFrameId(parent)
+        pf = model.frames[fid]
+        placement = pf.placement * pin.SE3(np.asarray(T_parent_tool.rotation), np.asarray(T_parent_tool.translation))
+        model.addFrame(pin.Frame(tname, pf.parentJoint, fid, placement, pin.FrameType.OP_FRAME))
+        names.append(tname)
+    return names
+
+
+def _limits(model, accel_limits_rad_s2: Sequence[float] | None, source: str):
+    """(lower, upper, velocity, acceleration) (J,) float64 limits of the reduced model: position limits must be
+    finite and non-empty; a missing or zero velocity limit becomes 1; acceleration limits default to
+    :data:`DEFAULT_ACCEL_LIMIT_RAD_S2`."""
+    n = model.nq
+    lower = np.array(model.lowerPositionLimit, dtype=np.float64)
+    upper = np.array(model.upperPositionLimit, dtype=np.float64)
+    if not np.all(np.isfinite(lower)) or not np.all(np.isfinite(upper)) or np.any(upper <= lower):
+        raise RobotLoadError(f"{source}: joint limits missing or empty for some planning joint")
+    vel = np.array(model.velocityLimit, dtype=np.float64)
+    vel = np.where((vel > 0) & np.isfinite(vel), vel, 1.0)
+    acc = (
+        np.full(n, DEFAULT_ACCEL_LIMIT_RAD_S2)
+        if accel_limits_rad_s2 is None
+        else np.asarray(accel_limits_rad_s2, float)
+    )
+    if acc.shape != (n,):
+        raise RobotLoadError(f"{source}: {acc.shape[0]} acceleration limits for {n} joints")
+    return lower, upper, vel, acc
 
 
 def _srdf_disabled(text: str | None, source: str) -> frozenset[tuple[str, str]]:
