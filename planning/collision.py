@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from cachetools import LRUCache, cached
 
 from geometry import Transform
 
@@ -130,30 +131,36 @@ def _fcl_geometry(geom):
     return _convex(verts)
 
 
-_HULLS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-
 def _convex(verts: np.ndarray):
-    """fcl.Convex of the convex hull of ``verts`` (V, 3); hulls are memoised by vertex content."""
+    """fcl.Convex of the convex hull of ``verts`` (V, 3)."""
     import fcl
+
+    v, faces = _hull(verts)
+    return fcl.Convex(v, len(faces) // 4, faces)
+
+
+def _vertex_key(verts: np.ndarray) -> bytes:
+    return hashlib.sha1(np.ascontiguousarray(verts).tobytes()).digest()
+
+
+@cached(LRUCache(maxsize=1024), key=_vertex_key)
+def _hull(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(hull vertices (H, 3) float64, fcl face list (4F,) int32 of ``3, i, j, k`` rows, faces outward) of the convex
+    hull of ``verts`` (V, 3); memoised by vertex content (every scene of a robot loads the same meshes)."""
     from scipy.spatial import ConvexHull
 
-    key = hashlib.sha1(np.ascontiguousarray(verts).tobytes()).digest()
-    if key not in _HULLS:
-        hull = ConvexHull(verts)
-        v = verts[hull.vertices]
-        remap = np.full(len(verts), -1, dtype=np.int64)
-        remap[hull.vertices] = np.arange(len(hull.vertices))
-        tri = remap[hull.simplices]
-        # Orient faces outward (normal away from the centroid).
-        c = v.mean(axis=0)
-        n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
-        flip = np.einsum("ij,ij->i", n, v[tri[:, 0]] - c) < 0
-        tri[flip] = tri[flip][:, [0, 2, 1]]
-        faces = np.column_stack([np.full(len(tri), 3), tri]).astype(np.int32).ravel()
-        _HULLS[key] = (v, faces)
-    v, faces = _HULLS[key]
-    return fcl.Convex(v, len(faces) // 4, faces)
+    hull = ConvexHull(verts)
+    v = verts[hull.vertices]
+    remap = np.full(len(verts), -1, dtype=np.int64)
+    remap[hull.vertices] = np.arange(len(hull.vertices))
+    tri = remap[hull.simplices]
+    # Orient faces outward (normal away from the centroid).
+    c = v.mean(axis=0)
+    n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    flip = np.einsum("ij,ij->i", n, v[tri[:, 0]] - c) < 0
+    tri[flip] = tri[flip][:, [0, 2, 1]]
+    faces = np.column_stack([np.full(len(tri), 3), tri]).astype(np.int32).ravel()
+    return v, faces
 
 
 def _fcl_tf(R: np.ndarray, t: np.ndarray):
@@ -162,28 +169,49 @@ def _fcl_tf(R: np.ndarray, t: np.ndarray):
     return fcl.Transform(np.asarray(R, dtype=float), np.asarray(t, dtype=float))
 
 
-_PAIRS_MEMO: dict[tuple[str, int, int], frozenset[tuple[int, int]]] = {}
-
-
 def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool = True) -> frozenset[tuple[int, int]]:
     """Self-collision pairs (i, j) of geometry indices (i < j) never checked.
 
     Disabled: pairs on the same or adjacent joints (parent/child), pairs the robot's SRDF disables (when it has
     one: MoveIt sampled them on the real meshes), pairs that never collide over ``samples``
     random configurations (they cannot meet within the limits) and pairs that collide in every sample (they
-    touch by design). Computed once per robot and cached in :func:`cache_dir` (and in memory).
+    touch by design). Computed once per robot and cached in :func:`cache_dir` (``use_cache=False``: not on disk)
+    and in memory.
     """
-    key = (robot.urdf_hash, samples, seed)
-    if key in _PAIRS_MEMO:
-        return _PAIRS_MEMO[key]
+    return _disabled_pairs(robot, samples, seed, use_cache)
+
+
+def _pairs_key(robot, samples: int, seed: int, use_cache: bool) -> tuple[str, int, int]:
+    return (robot.urdf_hash, samples, seed)
+
+
+@cached(LRUCache(maxsize=64), key=_pairs_key)
+def _disabled_pairs(robot, samples: int, seed: int, use_cache: bool) -> frozenset[tuple[int, int]]:
+    """:func:`disabled_pairs`, memoised by what it depends on: the robot's ``urdf_hash`` (URDF, planning joints,
+    SRDF), ``samples`` and ``seed``."""
     path = cache_dir() / f"disabled_pairs_{robot.name}_{robot.urdf_hash}_{samples}_{seed}.json"
     if use_cache and path.is_file():
         try:
-            out = frozenset(tuple(p) for p in json.loads(path.read_text())["disabled"])
-            _PAIRS_MEMO[key] = out
-            return out
+            return frozenset(tuple(p) for p in json.loads(path.read_text())["disabled"])
         except (json.JSONDecodeError, KeyError, TypeError):
             pass  # a broken cache is recomputed
+    out = _sample_disabled_pairs(robot, samples, seed)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_text(
+                json.dumps(
+                    {"robot": robot.name, "samples": samples, "seed": seed, "disabled": sorted(list(p) for p in out)}
+                )
+            )
+            tmp.replace(path)
+        except OSError:
+            pass  # caching is an optimisation; a read-only home still works
+    return out
+
+
+def _sample_disabled_pairs(robot, samples: int, seed: int) -> frozenset[tuple[int, int]]:
     import fcl
     import pinocchio as pin
 
@@ -223,21 +251,7 @@ def disabled_pairs(robot, *, samples: int = 1000, seed: int = 0, use_cache: bool
     for c, pair in enumerate(candidates):
         if hits[c] == 0 or hits[c] == samples:
             disabled.add(pair)
-    out = frozenset(disabled)
-    _PAIRS_MEMO[key] = out
-    if use_cache:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(
-                json.dumps(
-                    {"robot": robot.name, "samples": samples, "seed": seed, "disabled": sorted(list(p) for p in out)}
-                )
-            )
-            tmp.replace(path)
-        except OSError:
-            pass  # caching is an optimisation; a read-only home still works
-    return out
+    return frozenset(disabled)
 
 
 #: Default collision backend: ``coal`` (pinocchio's FCL fork, all pairs looped in C++) answers identically to

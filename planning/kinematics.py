@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -302,7 +303,14 @@ def reach_radius_m(
     return centre, 1.05 * r
 
 
-_REACH_CACHE: dict[tuple[str, int], tuple[np.ndarray, float]] = {}
+@lru_cache(maxsize=32)
+def _reach_sphere(robot, frame_id: int) -> tuple[np.ndarray, float]:
+    """:func:`reach_radius_m` of one frame of one robot. Keyed by the robot object itself (held by the cache, so
+    never confused with another): a RobotModel is immutable, and the sphere depends on all of it (limits, locked
+    joints, tool offsets), not only on what ``urdf_hash`` covers."""
+    centre, radius = reach_radius_m(robot, frame_id)
+    centre.flags.writeable = False
+    return centre, radius
 
 
 def reachable(
@@ -318,10 +326,7 @@ def reachable(
     targets = [T_base_target] if isinstance(T_base_target, Transform) else list(T_base_target)
     frs = list(robot.tool_frames[: len(targets)]) if frames is None else list(frames)
     for fr, T in zip(frs, targets):
-        key = (robot.urdf_hash, robot.frame_id(fr))
-        if key not in _REACH_CACHE:
-            _REACH_CACHE[key] = reach_radius_m(robot, fr)
-        c, r = _REACH_CACHE[key]
+        c, r = _reach_sphere(robot, robot.frame_id(fr))
         if np.linalg.norm(T.translation - c) > r:
             return False
     return (

@@ -16,7 +16,7 @@ from planning.kinematics import (
     solve_ik,
     solve_ik_from,
 )
-from planning.robots import load_robot
+from planning.robots import load_robot, robot_urdf
 
 
 def test_panda_fk_known_value_at_zero():
@@ -129,6 +129,19 @@ def test_unreachable_pose():
     with pytest.raises(UnreachableError, match="no IK solution"):
         require_ik(r, far, restarts=3)
     assert reachable(r, r.fk(r.home))
+
+
+def test_reach_sphere_belongs_to_its_robot_not_to_a_robot_with_the_same_urdf():
+    # Two robots from the same URDF and joints (same urdf_hash) with different tool frames: the short-arm tool
+    # (panda_link1, on the first joint's axis) reaches almost nothing, the hand reaches its own home pose.
+    named = load_robot("panda")
+    urdf, pkgs = robot_urdf("panda")
+    stub = load_robot(urdf, package_dirs=pkgs, joints=named.joint_names, tool_frame="panda_link1")
+    hand = load_robot(urdf, package_dirs=pkgs, joints=named.joint_names, tool_frame="panda_hand_tcp")
+    assert stub.urdf_hash == hand.urdf_hash and stub.tool_frame_ids == hand.tool_frame_ids
+    T_home = hand.fk(hand.home)
+    assert not reachable(stub, T_home)
+    assert reachable(hand, T_home)
 
 
 def test_nan_pose_is_rejected_before_planning():
