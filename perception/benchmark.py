@@ -23,8 +23,8 @@ from geometry import Transform
 
 from .camera import CameraModel
 from .markers import MarkerDetector, solve_marker_pose
-from .objects import square_board_object
-from .render import Degradation, degrade, marker_visibility, object_texture, render
+from .objects import ObjectModel, square_board_object
+from .render import Degradation, PlanarTexture, degrade, marker_visibility, object_texture, render
 from .tracking import ObjectTracker, PoseFilter
 
 __all__ = ["TrackBenchConfig", "run_track_bench", "bench_camera", "view_pose"]
@@ -113,109 +113,27 @@ def _background(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndar
     return np.clip(bg, 0, 255).astype(np.uint8)
 
 
-def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | None = None) -> tuple[dict, dict]:
-    """Run the benchmark. Returns ``(summary, curves)``: the JSON summary of the issue and per-frame arrays for
-    the plots. ``progress(n)`` is called with the number of frames done since the last call."""
-    tick = progress or (lambda n: None)
-    cam = bench_camera()
-    obj = square_board_object()
-    single = obj.only([0])
-    tex = object_texture(obj, side_m=0.30)
-    T_obj_m0 = obj.marker(0).T_obj_marker
-    dt = 1.0 / cfg.fps_camera
+@dataclass(frozen=True)
+class _BenchScene:
+    """What every frame of the benchmark shares: the camera, the 30 cm board, its texture, the single-marker
+    object (marker 0 alone) and ``T_obj_m0``, the frame period (s)."""
 
-    rows = []  # per frame of the motion sequences
-    for s in range(cfg.n_sequences):
-        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, s]))
-        a, b = _random_params(rng), _random_params(rng)
-        # slow co-manipulation motion: move a fraction of the way from a to b, in at most ~0.25 m and 25 deg
-        b = a + np.clip(b - a, [-0.25, -0.08, -0.08, -0.44, -0.6, -0.44], [0.25, 0.08, 0.08, 0.44, 0.6, 0.44])
-        b[0] = np.clip(b[0], 0.4, 1.2)
-        b[3] = np.clip(b[3], 0.0, np.radians(60))
-        bg = _background(rng)
-        deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob, target_box=(160, 120, 480, 360))
-        det_k = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
-        tracker = ObjectTracker(
-            obj,
-            cam,
-            detector=det_k,
-            pose_filter=PoseFilter(**dict(cfg.filter_params)),
-            pixel_noise_px=cfg.pixel_noise_px,
-            roi_tracking=cfg.roi_tracking,
-        )
-        sdet = tracker.detector
-        n = cfg.frames_per_sequence
-        prev = None
-        for k in range(n):
-            u = k / max(n - 1, 1)
-            sm = u * u * (3 - 2 * u)  # smoothstep: starts and stops at rest
-            prm = a + sm * (b - a)
-            T = view_pose(*prm)
-            # motion blur from the image-space speed of the board centre over a ~1/3 frame exposure
-            mb = 0.0
-            if prev is not None:
-                duv = cam.project(T.translation[None])[0] - cam.project(prev.translation[None])[0]
-                mb = float(np.linalg.norm(duv) / 3)
-            prev = T
-            d_k = Degradation(**{**deg.__dict__, "motion_blur_px": mb})
-            img = degrade(render(tex, T, cam, background=bg), d_k, rng)
-            tp = tracker.process(img, k * dt)
-            vis = marker_visibility(obj, T, cam, deg.occlusion)
-            eligible = any(
-                v["in_image"] and v["side_px"] >= 30 and v["view_angle_deg"] <= 60 and v["occluded"] < 0.25 for v in vis
-            )
-            los = -T.translation / np.linalg.norm(T.translation)
-            view = float(np.degrees(np.arccos(np.clip(T.rotation[:, 2] @ los, -1, 1))))
-            row = {
-                "seq": s,
-                "k": k,
-                "dist": float(T.translation[2]),
-                "view_deg": view,
-                "eligible": eligible,
-                "found": tp.raw is not None,
-                "filt_t": np.nan,
-                "filt_r": np.nan,
-                "raw_t": np.nan,
-                "raw_r": np.nan,
-                "single_t": np.nan,
-                "single_r": np.nan,
-            }
-            if tp.T_cam_obj is not None:
-                row["filt_t"], row["filt_r"] = _trans_err_mm(tp.T_cam_obj, T), _rot_err_deg(tp.T_cam_obj, T)
-            if tp.raw is not None:
-                row["raw_t"], row["raw_r"] = _trans_err_mm(tp.raw.T_cam_obj, T), _rot_err_deg(tp.raw.T_cam_obj, T)
-            # the single-marker baseline: marker 0 alone, raw IPPE_SQUARE (best reprojection), same image
-            det = sdet.detect(img)
-            i0 = np.flatnonzero(det.ids == 0)
-            if i0.size:
-                T_cam_m0 = solve_marker_pose(det.corners_px[i0[0]], 0.05, cam)[0].T
-                T_gt_m0 = T @ T_obj_m0
-                row["single_t"], row["single_r"] = _trans_err_mm(T_cam_m0, T_gt_m0), _rot_err_deg(T_cam_m0, T_gt_m0)
-            rows.append(row)
-            tick(1)
+    cam: CameraModel
+    obj: ObjectModel
+    single: ObjectModel
+    tex: PlanarTexture
+    T_obj_m0: Transform
+    dt: float
 
-    def col(key, mask=None):
-        v = np.array([r[key] for r in rows], dtype=float)
-        return v if mask is None else v[mask]
+    @classmethod
+    def make(cls, cfg: TrackBenchConfig) -> _BenchScene:
+        obj = square_board_object()
+        tex = object_texture(obj, side_m=0.30)
+        return cls(bench_camera(), obj, obj.only([0]), tex, obj.marker(0).T_obj_marker, 1.0 / cfg.fps_camera)
 
-    dist = col("dist")
-    near = (dist >= 0.4) & (dist <= 0.6)
-    elig = np.array([r["eligible"] for r in rows])
-    found = np.array([r["found"] for r in rows])
-    # first frames of a sequence have no filter history yet: they still count (the filter passes the first fix)
-    ft, fr = col("filt_t", near), col("filt_r", near)
-    st, sr = col("single_t", near), col("single_r", near)
 
-    # ------------------------------------------------------------------ static head-on sequence
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 10_000]))
-    T_static = view_pose(cfg.static_distance_m, 0.0, 0.0, 0.0, 0.0, np.radians(10.0))
-    bg = _background(rng)
-    deg = Degradation.random_indoor(rng, occlusion_prob=0.0)
-    base = render(tex, T_static, cam, background=bg)
-    frames = [degrade(base, deg, rng) for _ in range(cfg.static_frames)]
-    tick(0)
-    detector = MarkerDetector(obj.dictionary, corner_refinement=cfg.corner_refinement)
-    tracker = ObjectTracker(
+def _tracker(obj: ObjectModel, cam: CameraModel, detector: MarkerDetector, cfg: TrackBenchConfig) -> ObjectTracker:
+    return ObjectTracker(
         obj,
         cam,
         detector=detector,
@@ -223,6 +141,108 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         pixel_noise_px=cfg.pixel_noise_px,
         roi_tracking=cfg.roi_tracking,
     )
+
+
+def _motion_endpoints(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end view parameters of a sequence: slow co-manipulation motion, a fraction of the way from one
+    random view to another, in at most ~0.25 m and 25 deg."""
+    a, b = _random_params(rng), _random_params(rng)
+    b = a + np.clip(b - a, [-0.25, -0.08, -0.08, -0.44, -0.6, -0.44], [0.25, 0.08, 0.08, 0.44, 0.6, 0.44])
+    b[0] = np.clip(b[0], 0.4, 1.2)
+    b[3] = np.clip(b[3], 0.0, np.radians(60))
+    return a, b
+
+
+def _motion_sequence(cfg: TrackBenchConfig, s: int, sc: _BenchScene, tick: Callable[[int], None]) -> list[dict]:
+    """The per-frame rows of motion sequence ``s`` (seeded by ``(cfg.seed, s)``)."""
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, s]))
+    a, b = _motion_endpoints(rng)
+    bg = _background(rng)
+    deg = Degradation.random_indoor(rng, occlusion_prob=cfg.occlusion_prob, target_box=(160, 120, 480, 360))
+    tracker = _tracker(sc.obj, sc.cam, MarkerDetector(sc.obj.dictionary, corner_refinement=cfg.corner_refinement), cfg)
+    n = cfg.frames_per_sequence
+    rows = []
+    prev = None
+    for k in range(n):
+        u = k / max(n - 1, 1)
+        sm = u * u * (3 - 2 * u)  # smoothstep: starts and stops at rest
+        T = view_pose(*(a + sm * (b - a)))
+        # motion blur from the image-space speed of the board centre over a ~1/3 frame exposure
+        mb = 0.0
+        if prev is not None:
+            duv = sc.cam.project(T.translation[None])[0] - sc.cam.project(prev.translation[None])[0]
+            mb = float(np.linalg.norm(duv) / 3)
+        prev = T
+        img = degrade(
+            render(sc.tex, T, sc.cam, background=bg), Degradation(**{**deg.__dict__, "motion_blur_px": mb}), rng
+        )
+        tp = tracker.process(img, k * sc.dt)
+        row = _frame_row(s, k, T, tp, marker_visibility(sc.obj, T, sc.cam, deg.occlusion))
+        # the single-marker baseline: marker 0 alone, raw IPPE_SQUARE (best reprojection), same image
+        det = tracker.detector.detect(img)
+        i0 = np.flatnonzero(det.ids == 0)
+        if i0.size:
+            T_cam_m0 = solve_marker_pose(det.corners_px[i0[0]], 0.05, sc.cam)[0].T
+            T_gt_m0 = T @ sc.T_obj_m0
+            row["single_t"], row["single_r"] = _trans_err_mm(T_cam_m0, T_gt_m0), _rot_err_deg(T_cam_m0, T_gt_m0)
+        rows.append(row)
+        tick(1)
+    return rows
+
+
+def _frame_row(s: int, k: int, T: Transform, tp, vis: list[dict]) -> dict:
+    """Frame ``k`` of sequence ``s`` with ground truth ``T``: distance, viewing angle, whether a marker is
+    eligible (in the image, >= 30 px, <= 60 deg, < 25 % occluded), found, fused errors (mm, deg; NaN when none)."""
+    eligible = any(
+        v["in_image"] and v["side_px"] >= 30 and v["view_angle_deg"] <= 60 and v["occluded"] < 0.25 for v in vis
+    )
+    los = -T.translation / np.linalg.norm(T.translation)
+    row = {
+        "seq": s,
+        "k": k,
+        "dist": float(T.translation[2]),
+        "view_deg": float(np.degrees(np.arccos(np.clip(T.rotation[:, 2] @ los, -1, 1)))),
+        "eligible": eligible,
+        "found": tp.raw is not None,
+        "filt_t": np.nan,
+        "filt_r": np.nan,
+        "raw_t": np.nan,
+        "raw_r": np.nan,
+        "single_t": np.nan,
+        "single_r": np.nan,
+    }
+    if tp.T_cam_obj is not None:
+        row["filt_t"], row["filt_r"] = _trans_err_mm(tp.T_cam_obj, T), _rot_err_deg(tp.T_cam_obj, T)
+    if tp.raw is not None:
+        row["raw_t"], row["raw_r"] = _trans_err_mm(tp.raw.T_cam_obj, T), _rot_err_deg(tp.raw.T_cam_obj, T)
+    return row
+
+
+@dataclass
+class _StaticRun:
+    """The static head-on sequence: ground truth, fused filtered and raw poses per frame (None when lost), the
+    same for marker 0 alone, the interleaved per-frame costs (s) and the board tracker's window-search share."""
+
+    T_static: Transform
+    filt: list
+    raw: list
+    s_filt: list
+    s_raw: list
+    t_track: float
+    t_plain: float
+    roi_share: float
+
+
+def _static_run(cfg: TrackBenchConfig, sc: _BenchScene, tick: Callable[[int], None]) -> _StaticRun:
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 10_000]))
+    T_static = view_pose(cfg.static_distance_m, 0.0, 0.0, 0.0, 0.0, np.radians(10.0))
+    bg = _background(rng)
+    deg = Degradation.random_indoor(rng, occlusion_prob=0.0)
+    base = render(sc.tex, T_static, sc.cam, background=bg)
+    frames = [degrade(base, deg, rng) for _ in range(cfg.static_frames)]
+    tick(0)
+    detector = MarkerDetector(sc.obj.dictionary, corner_refinement=cfg.corner_refinement)
+    tracker = _tracker(sc.obj, sc.cam, detector, cfg)
     filt, raw = [], []
     # interleaved timing: on a shared machine the load changes from second to second, so the two costs are
     # measured frame by frame, alternately, on the same frames
@@ -230,7 +250,7 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
     clock = time.perf_counter
     for k, img in enumerate(frames):
         t0 = clock()
-        tp = tracker.process(img, k * dt)
+        tp = tracker.process(img, k * sc.dt)
         t1 = clock()
         detector.detect_plain(img)
         t2 = clock()
@@ -240,48 +260,67 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
         raw.append(tp.raw.T_cam_obj if tp.raw is not None else None)
     tick(cfg.static_frames)
     # the same static frames with a single 5 cm marker: where the planar flip really shows
-    strk = ObjectTracker(
-        single,
-        cam,
-        detector=detector,
-        pose_filter=PoseFilter(**dict(cfg.filter_params)),
-        pixel_noise_px=cfg.pixel_noise_px,
-        roi_tracking=cfg.roi_tracking,
-    )
+    strk = _tracker(sc.single, sc.cam, detector, cfg)
     s_filt, s_raw = [], []
-    T_static_m0 = T_static @ T_obj_m0
     for k, img in enumerate(frames):
-        tp = strk.process(img, k * dt)
+        tp = strk.process(img, k * sc.dt)
         s_filt.append(tp.T_cam_obj)
         s_raw.append(tp.raw.T_cam_obj if tp.raw is not None else None)
+    roi_share = tracker.n_roi / max(1, tracker.n_roi + tracker.n_full)
+    return _StaticRun(T_static, filt, raw, s_filt, s_raw, t_track, t_plain, roi_share)
 
-    def flips(seq, T_gt):
-        return int(sum(1 for T in seq if T is not None and _rot_err_deg(T, T_gt) > 10.0))
 
-    def tstd(seq):
-        P = np.array([T.translation for T in seq if T is not None])
-        return float(np.sqrt(np.sum(P.var(axis=0)))) if len(P) > 1 else float("nan")
+def _column(rows: list[dict], key: str, mask: np.ndarray | None = None) -> np.ndarray:
+    v = np.array([r[key] for r in rows], dtype=float)
+    return v if mask is None else v[mask]
 
+
+def _finite_stats(x: np.ndarray) -> dict:
+    return _stats(x[np.isfinite(x)])
+
+
+def _flips(seq: list, T_gt: Transform) -> int:
+    """Frames whose rotation error exceeds 10 deg (a planar flip)."""
+    return int(sum(1 for T in seq if T is not None and _rot_err_deg(T, T_gt) > 10.0))
+
+
+def _translation_std(seq: list) -> float:
+    """sqrt of the summed per-axis variance of the translations (m); NaN with fewer than two poses."""
+    P = np.array([T.translation for T in seq if T is not None])
+    return float(np.sqrt(np.sum(P.var(axis=0)))) if len(P) > 1 else float("nan")
+
+
+def _summary(cfg: TrackBenchConfig, rows: list[dict], st: _StaticRun, T_obj_m0: Transform) -> dict:
+    """The JSON summary: motion accuracy at 0.5 +- 0.1 m (fused filtered, fused raw, single marker), detection
+    rate over eligible frames, static flips, jitter and speed."""
+    dist = _column(rows, "dist")
+    near = (dist >= 0.4) & (dist <= 0.6)
+    elig = np.array([r["eligible"] for r in rows])
+    found = np.array([r["found"] for r in rows])
+    # first frames of a sequence have no filter history yet: they still count (the filter passes the first fix)
     warm = min(30, cfg.static_frames // 10)  # the filter's settling time is not jitter
-    jr = tstd(filt[warm:]) / tstd(raw[warm:])
-    summary = {
+    T_static_m0 = st.T_static @ T_obj_m0
+    return {
         "seed": cfg.seed,
         "detection_rate": float(found[elig].mean()) if elig.any() else None,
-        "trans_err_mm": _stats(ft[np.isfinite(ft)]),
-        "rot_err_deg": _stats(fr[np.isfinite(fr)]),
-        "single_marker": {"trans_err_mm": _stats(st[np.isfinite(st)]), "rot_err_deg": _stats(sr[np.isfinite(sr)])},
-        "fps": cfg.static_frames / t_track,
-        "plain_opencv_fps": cfg.static_frames / t_plain,
-        "flips": {"raw": flips(raw, T_static), "filtered": flips(filt, T_static)},
-        "jitter_ratio": jr,
+        "trans_err_mm": _finite_stats(_column(rows, "filt_t", near)),
+        "rot_err_deg": _finite_stats(_column(rows, "filt_r", near)),
+        "single_marker": {
+            "trans_err_mm": _finite_stats(_column(rows, "single_t", near)),
+            "rot_err_deg": _finite_stats(_column(rows, "single_r", near)),
+        },
+        "fps": cfg.static_frames / st.t_track,
+        "plain_opencv_fps": cfg.static_frames / st.t_plain,
+        "flips": {"raw": _flips(st.raw, st.T_static), "filtered": _flips(st.filt, st.T_static)},
+        "jitter_ratio": _translation_std(st.filt[warm:]) / _translation_std(st.raw[warm:]),
         # extras beyond the issue's keys
         "raw_fused": {
-            "trans_err_mm": _stats(col("raw_t", near)[np.isfinite(col("raw_t", near))]),
-            "rot_err_deg": _stats(col("raw_r", near)[np.isfinite(col("raw_r", near))]),
+            "trans_err_mm": _finite_stats(_column(rows, "raw_t", near)),
+            "rot_err_deg": _finite_stats(_column(rows, "raw_r", near)),
         },
         "single_marker_static": {
-            "flips": {"raw": flips(s_raw, T_static_m0), "filtered": flips(s_filt, T_static_m0)},
-            "jitter_ratio": tstd(s_filt[warm:]) / tstd(s_raw[warm:]),
+            "flips": {"raw": _flips(st.s_raw, T_static_m0), "filtered": _flips(st.s_filt, T_static_m0)},
+            "jitter_ratio": _translation_std(st.s_filt[warm:]) / _translation_std(st.s_raw[warm:]),
         },
         "frames": {
             "motion": len(rows),
@@ -289,7 +328,7 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
             "at_0.5m": int(near.sum()),
             "static": cfg.static_frames,
         },
-        "roi_share_static": tracker.n_roi / max(1, tracker.n_roi + tracker.n_full),
+        "roi_share_static": st.roi_share,
         "conditions": {
             "camera": "640x480 fx=fy=600",
             "object": "30 cm board, four 5 cm DICT_6X6_250 markers",
@@ -302,8 +341,26 @@ def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | Non
             "frames_per_sequence": cfg.frames_per_sequence,
         },
     }
-    curves = {k: col(k) for k in ("dist", "view_deg", "filt_t", "filt_r", "raw_t", "raw_r", "single_t", "single_r")}
+
+
+def run_track_bench(cfg: TrackBenchConfig, progress: Callable[[int], None] | None = None) -> tuple[dict, dict]:
+    """Run the benchmark. Returns ``(summary, curves)``: the JSON summary of the issue and per-frame arrays for
+    the plots. ``progress(n)`` is called with the number of frames done since the last call."""
+    tick = progress or _no_progress
+    sc = _BenchScene.make(cfg)
+    rows = []  # per frame of the motion sequences
+    for s in range(cfg.n_sequences):
+        rows.extend(_motion_sequence(cfg, s, sc, tick))
+    static = _static_run(cfg, sc, tick)
+    summary = _summary(cfg, rows, static, sc.T_obj_m0)
+    curves = {
+        k: _column(rows, k) for k in ("dist", "view_deg", "filt_t", "filt_r", "raw_t", "raw_r", "single_t", "single_r")
+    }
     return summary, curves
+
+
+def _no_progress(n: int) -> None:
+    pass
 
 
 def plot_curves(curves: dict, out_dir) -> list:
