@@ -28,6 +28,10 @@ __all__ = [
     "marker_object_points",
     "solve_marker_pose",
     "refine_pose",
+    "nearest_rotation",
+    "fast_transform",
+    "exp_so3",
+    "log_so3",
     "to_gray",
     "read_image",
 ]
@@ -254,18 +258,19 @@ def solve_marker_pose(corners_px: np.ndarray, size_m: float, camera: CameraModel
     out = []
     for i in range(int(k)):
         R, _ = cv2.Rodrigues(rvecs[i])
-        out.append(PoseCandidate(_fast_transform(R, tvecs[i]), float(errs[i][0]) * f, None, 4))
+        out.append(PoseCandidate(fast_transform(R, tvecs[i]), float(errs[i][0]) * f, None, 4))
     out.sort(key=lambda c: c.rms_px)
     return out
 
 
-def _ortho(R: np.ndarray) -> np.ndarray:
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) nearest ``R`` (3, 3) in the Frobenius norm (SVD projection, det = +1)."""
     U, _, Vt = np.linalg.svd(R)
     Q = U @ Vt
     return Q if np.linalg.det(Q) > 0 else U @ np.diag([1.0, 1.0, -1.0]) @ Vt
 
 
-def _fast_transform(R: np.ndarray, t: np.ndarray) -> Transform:
+def fast_transform(R: np.ndarray, t: np.ndarray) -> Transform:
     """A :class:`Transform` from a rotation that is orthonormal by construction (Rodrigues / SVD output),
     skipping the validation (it costs more than the whole pose step on a loaded machine)."""
     T = object.__new__(Transform)
@@ -278,14 +283,14 @@ def _fast_transform(R: np.ndarray, t: np.ndarray) -> Transform:
     return T
 
 
-def _exp_so3(w: np.ndarray) -> np.ndarray:
+def exp_so3(w: np.ndarray) -> np.ndarray:
     """Rotation matrix (3, 3) of a rotation vector (3,) in radians."""
     import cv2
 
     return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
 
 
-def _log_so3(R: np.ndarray) -> np.ndarray:
+def log_so3(R: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) of a rotation matrix."""
     import cv2
 
@@ -351,7 +356,7 @@ def refine_pose(
         except np.linalg.LinAlgError:
             raise PerceptionError("pose refinement is degenerate (points collinear?)") from None
         p = p + dx[:3]
-        R = _exp_so3(dx[3:]) @ R
+        R = exp_so3(dx[3:]) @ R
         if np.abs(dx).max() < tol:
             break
     rms = float(np.sqrt(np.mean(r[:N] ** 2 + r[N:] ** 2)))
@@ -359,7 +364,7 @@ def refine_pose(
         cov = pixel_noise_px**2 * np.linalg.inv(H)
     except np.linalg.LinAlgError:
         cov = None
-    return PoseCandidate(_fast_transform(R, p), rms, cov, N)
+    return PoseCandidate(fast_transform(R, p), rms, cov, N)
 
 
 def detections_for_ids(det: MarkerDetections, ids: Sequence[int]) -> MarkerDetections:

@@ -33,7 +33,7 @@ from .errors import NoMarkersError, ObjectFileError, UnknownMarkerError
 from .markers import (
     MarkerDetections,
     PoseCandidate,
-    _fast_transform,
+    fast_transform,
     get_dictionary,
     marker_object_points,
     refine_pose,
@@ -369,6 +369,18 @@ class ObjectEstimate:
         return len(self.candidates) > 1
 
 
+@dataclass(frozen=True)
+class _Measurements:
+    """The 2D-3D matches of one image: object points P (N, 3) m, normalised image points n (N, 2), weights w (N,);
+    per marker, mean side (px) and weight (M,)."""
+
+    P: np.ndarray
+    n: np.ndarray
+    w: np.ndarray
+    side: np.ndarray
+    w_m: np.ndarray
+
+
 class ObjectPoseEstimator:
     """Fuse the visible markers of an object into one pose: one weighted robust PnP over all visible corners.
 
@@ -418,19 +430,37 @@ class ObjectPoseEstimator:
             directly (no planar-solution search: the prediction already picks the temporally consistent basin);
             when the refined RMS exceeds ``prior_max_rms_px`` the full search runs instead.
         """
-        import cv2
+        det = self._own_markers(det)
+        if det is None:
+            return None
+        m = self._measurements(det, image)
+        if prior is not None and len(det) >= 2 and len(m.P) >= 8:
+            est = self._from_prior(det, m, prior)
+            if est is not None:
+                return est
+        cands = self._refine_seeds(self._seeds(det, m), m)
+        if not cands:
+            return None
+        cands.sort(key=lambda k: k.rms_px)
+        keep = tuple(k for k in cands if k.rms_px <= self.ambiguity_ratio * cands[0].rms_px + 0.3)
+        b = keep[0]
+        return ObjectEstimate(b.T, keep, len(det), tuple(int(i) for i in det.ids), b.rms_px, b.cov, b.n_points)
 
-        ids = det.ids.tolist()
-        known = [i in self._corner_table for i in ids]
+    def _own_markers(self, det: MarkerDetections) -> MarkerDetections | None:
+        """The detections of this object's markers, one per id (of duplicates, a misdetection or a reflection,
+        the larger is kept); None when there is none."""
+        known = [i in self._corner_table for i in det.ids.tolist()]
         if not any(known):
             return None
         if not all(known):
             det = det.select(np.array(known))
         if len(np.unique(det.ids)) < len(det):
-            # duplicates of one id (a misdetection or a reflection): keep the larger one
             order = np.argsort(-det.side_px())
             _, first = np.unique(det.ids[order], return_index=True)
             det = det.select(np.sort(order[first]))
+        return det
+
+    def _measurements(self, det: MarkerDetections, image: np.ndarray | None) -> _Measurements:
         c = det.corners_px
         sides = np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2)
         side = sides.mean(axis=1)
@@ -442,47 +472,60 @@ class ObjectPoseEstimator:
             pts = self._charuco_points(image)
             if pts is not None:
                 P, n, w = pts[0], pts[1], np.ones(len(pts[0]))
+        return _Measurements(P, n, w, side, w_m)
+
+    def _from_prior(self, det: MarkerDetections, m: _Measurements, prior: Transform) -> ObjectEstimate | None:
+        """The refinement from the predicted pose, or None when it fails or its RMS exceeds ``prior_max_rms_px``."""
+        try:
+            # Gauss-Newton converges quadratically from the prediction: stop at 10 um / 10 urad steps
+            cand = refine_pose(
+                m.P,
+                m.n,
+                prior,
+                fx=self.camera.fx,
+                fy=self.camera.fy,
+                weights=m.w,
+                pixel_noise_px=self.pixel_noise_px,
+                iterations=2,
+                tol=1e-5,
+            )
+        except ValueError:
+            return None
+        if cand.rms_px > self.prior_max_rms_px:
+            return None
+        return ObjectEstimate(
+            cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px, cand.cov, cand.n_points
+        )
+
+    def _seeds(self, det: MarkerDetections, m: _Measurements) -> list[tuple[Transform, float]]:
+        """Initial hypotheses with their reprojection RMS (px), best first, within ``ambiguity_ratio`` of the best:
+        both planar solutions when the visible points are coplanar (IPPE over all of them), else both IPPE_SQUARE
+        solutions of the best-seen marker carried to the object frame."""
+        import cv2
+
         f = 0.5 * (self.camera.fx + self.camera.fy)
-        if prior is not None and len(det) >= 2 and len(P) >= 8:
-            try:
-                # Gauss-Newton converges quadratically from the prediction: stop at 10 um / 10 urad steps
-                cand = refine_pose(
-                    P,
-                    n,
-                    prior,
-                    fx=self.camera.fx,
-                    fy=self.camera.fy,
-                    weights=w,
-                    pixel_noise_px=self.pixel_noise_px,
-                    iterations=2,
-                    tol=1e-5,
-                )
-                if cand.rms_px <= self.prior_max_rms_px:
-                    return ObjectEstimate(
-                        cand.T, (cand,), len(det), tuple(int(i) for i in det.ids), cand.rms_px, cand.cov, cand.n_points
-                    )
-            except ValueError:
-                pass
-        # seeds: both planar solutions when the visible points are coplanar (IPPE over all of them), else both
-        # IPPE_SQUARE solutions of the best-seen marker carried to the object frame
         seeds: list[tuple[Transform, float]] = []
         if len(det) == 1 or self._planar:
             try:
-                k, rv, tv, err = cv2.solvePnPGeneric(P, n.reshape(-1, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+                k, rv, tv, err = cv2.solvePnPGeneric(
+                    m.P, m.n.reshape(-1, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE
+                )
             except cv2.error:
                 k = 0
             for i in range(int(k)):
-                seeds.append((_fast_transform(cv2.Rodrigues(rv[i])[0], tv[i]), float(err[i][0]) * f))
+                seeds.append((fast_transform(cv2.Rodrigues(rv[i])[0], tv[i]), float(err[i][0]) * f))
         if not seeds:
-            best = int(np.argmax(side * w_m))
+            best = int(np.argmax(m.side * m.w_m))
             spec = self.obj.marker(int(det.ids[best]))
             T_marker_obj = spec.T_obj_marker.inverse()
-            for cand in solve_marker_pose(c[best], spec.size_m, self.camera):
+            for cand in solve_marker_pose(det.corners_px[best], spec.size_m, self.camera):
                 T = cand.T @ T_marker_obj
-                seeds.append((T, _reproj_rms(P, n, T, f)))
+                seeds.append((T, _reproj_rms(m.P, m.n, T, f)))
         seeds.sort(key=lambda s: s[1])
-        seeds = [s for s in seeds if s[1] <= self.ambiguity_ratio * seeds[0][1] + 0.5]
-        fx, fy = self.camera.fx, self.camera.fy
+        return [s for s in seeds if s[1] <= self.ambiguity_ratio * seeds[0][1] + 0.5]
+
+    def _refine_seeds(self, seeds: list[tuple[Transform, float]], m: _Measurements) -> list[PoseCandidate]:
+        """The best seed refined over all points; the other seeds (distinct basins only) kept unrefined."""
         cands: list[PoseCandidate] = []
         for j, (T0, _) in enumerate(seeds):
             if cands and _angle_between(T0.rotation, cands[0].T.rotation) < np.radians(0.5):
@@ -490,20 +533,22 @@ class ObjectPoseEstimator:
             # one marker: IPPE_SQUARE is already the optimum of its 4 corners, and Gauss-Newton in that flat valley
             # can jump to the other planar solution; only evaluate the covariance there. Alternative (flip)
             # hypotheses are kept unrefined: they only serve the tracker's choice.
-            iters = 0 if (len(P) <= 4 or j > 0) else 8
+            iters = 0 if (len(m.P) <= 4 or j > 0) else 8
             try:
                 cand = refine_pose(
-                    P, n, T0, fx=fx, fy=fy, weights=w, pixel_noise_px=self.pixel_noise_px, iterations=iters
+                    m.P,
+                    m.n,
+                    T0,
+                    fx=self.camera.fx,
+                    fy=self.camera.fy,
+                    weights=m.w,
+                    pixel_noise_px=self.pixel_noise_px,
+                    iterations=iters,
                 )
             except ValueError:
                 continue
             cands.append(cand)
-        if not cands:
-            return None
-        cands.sort(key=lambda k: k.rms_px)
-        keep = tuple(k for k in cands if k.rms_px <= self.ambiguity_ratio * cands[0].rms_px + 0.3)
-        b = keep[0]
-        return ObjectEstimate(b.T, keep, len(det), tuple(int(i) for i in det.ids), b.rms_px, b.cov, b.n_points)
+        return cands
 
     def _charuco_points(self, image: np.ndarray):
         from .markers import to_gray

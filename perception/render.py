@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -175,21 +176,24 @@ def _homography(tex: PlanarTexture, level: int, T_cam_plane: Transform, K: np.nd
     return K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
 
 
-_DIST_MAPS: dict = {}
+def _distortion_maps(camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """For each distorted output pixel, the ideal (undistorted) pixel it samples: (height, width) float32 x and y
+    maps for ``cv2.remap`` (read-only; cached per camera matrix, distortion and image size)."""
+    return _distortion_maps_for(tuple(camera.K.ravel()), tuple(camera.dist), camera.width, camera.height)
 
 
-def _distortion_maps(camera: CameraModel):
-    """For each distorted output pixel, the ideal (undistorted) pixel it samples (cached per camera)."""
+@lru_cache(maxsize=4)
+def _distortion_maps_for(K: tuple[float, ...], dist: tuple[float, ...], width: int, height: int):
     import cv2
 
-    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.width, camera.height)
-    if key not in _DIST_MAPS:
-        u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
-        pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-        und = cv2.undistortPoints(pts, camera.K, camera.dist, P=camera.K).reshape(camera.height, camera.width, 2)
-        _DIST_MAPS.clear()
-        _DIST_MAPS[key] = (und[..., 0].astype(np.float32), und[..., 1].astype(np.float32))
-    return _DIST_MAPS[key]
+    K_, dist_ = np.array(K).reshape(3, 3), np.array(dist)
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    und = cv2.undistortPoints(pts, K_, dist_, P=K_).reshape(height, width, 2)
+    maps = (und[..., 0].astype(np.float32), und[..., 1].astype(np.float32))
+    for m in maps:
+        m.flags.writeable = False
+    return maps
 
 
 def render(

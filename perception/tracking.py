@@ -18,17 +18,12 @@ import numpy as np
 from geometry import Transform
 
 from .camera import CameraModel
-from .markers import MarkerDetections, MarkerDetector, PoseCandidate, _exp_so3, _fast_transform, _log_so3
+from .markers import MarkerDetections, MarkerDetector, PoseCandidate, exp_so3, fast_transform, log_so3
 from .objects import ObjectEstimate, ObjectModel, ObjectPoseEstimator
 
 __all__ = ["TrackState", "TrackedPose", "PoseFilter", "ObjectTracker", "log_so3"]
 
 TrackState = Literal["searching", "tracking", "coasting", "lost", "reacquired"]
-
-
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of a rotation matrix (radians)."""
-    return _log_so3(R)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,8 +53,8 @@ class TrackedPose:
         if self.T_cam_obj is None:
             return None
         dt = float(t) - self.t
-        R = _exp_so3(self.velocity[3:] * dt) @ self.T_cam_obj.rotation
-        return _fast_transform(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
+        R = exp_so3(self.velocity[3:] * dt) @ self.T_cam_obj.rotation
+        return fast_transform(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
 
 
 class PoseFilter:
@@ -138,18 +133,18 @@ class PoseFilter:
         if dt == 0:
             return
         self.p = self.p + self.v * dt
-        self.R = _exp_so3(self.w * dt) @ self.R
+        self.R = exp_so3(self.w * dt) @ self.R
         F, Q = self._FQ(dt)
         self.P = F @ self.P @ F.T + Q
         self.t = float(t)
 
     def pose(self) -> Transform:
-        return _fast_transform(self.R, self.p)
+        return fast_transform(self.R, self.p)
 
     def pose_at(self, t: float) -> Transform:
         """Constant-velocity prediction at ``t`` without changing the filter."""
         dt = float(t) - float(self.t)
-        return _fast_transform(_exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
+        return fast_transform(exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
 
     def _meas_cov(self, c: PoseCandidate) -> np.ndarray:
         if c.cov is not None:
@@ -157,7 +152,7 @@ class PoseFilter:
         return self.floor
 
     def _innovation(self, c: PoseCandidate) -> tuple[np.ndarray, np.ndarray, float]:
-        y = np.concatenate([c.T.translation - self.p, _log_so3(c.T.rotation @ self.R.T)])
+        y = np.concatenate([c.T.translation - self.p, log_so3(c.T.rotation @ self.R.T)])
         S = self.P[:6, :6] + self._meas_cov(c)
         d2 = float(y @ np.linalg.solve(S, y))
         return y, S, d2
@@ -179,9 +174,9 @@ class PoseFilter:
     def merge(a: PoseCandidate, b: PoseCandidate) -> PoseCandidate:
         """Moment-matched merge of two planar-ambiguity candidates that the measurement cannot tell apart:
         the geodesic midpoint, with the covariance widened by their spread."""
-        d = np.concatenate([b.T.translation - a.T.translation, _log_so3(b.T.rotation @ a.T.rotation.T)])
-        R = _exp_so3(0.5 * d[3:]) @ a.T.rotation
-        T = _fast_transform(R, a.T.translation + 0.5 * d[:3])
+        d = np.concatenate([b.T.translation - a.T.translation, log_so3(b.T.rotation @ a.T.rotation.T)])
+        R = exp_so3(0.5 * d[3:]) @ a.T.rotation
+        T = fast_transform(R, a.T.translation + 0.5 * d[:3])
         ca = a.cov if a.cov is not None else np.zeros((6, 6))
         cb = b.cov if b.cov is not None else np.zeros((6, 6))
         return PoseCandidate(T, max(a.rms_px, b.rms_px), 0.5 * (ca + cb) + 0.25 * np.outer(d, d), a.n_points)
@@ -236,7 +231,7 @@ class PoseFilter:
         K = self.P[:, :6] @ np.linalg.inv(S)
         dx = K @ y
         self.p = self.p + dx[0:3]
-        self.R = _exp_so3(dx[3:6]) @ self.R
+        self.R = exp_so3(dx[3:6]) @ self.R
         self.v = self.v + dx[6:9]
         self.w = self.w + dx[9:12]
         P = self.P - K @ self.P[:6, :]
