@@ -30,6 +30,7 @@ __all__ = [
     "ObjectSpec",
     "UnknownObjectError",
     "object_mesh",
+    "shared_object_mesh",
     "object_spec",
     "check_object_name",
 ]
@@ -353,7 +354,7 @@ _BUILDERS = {
 @cache
 def _build(name: str) -> tuple[trimesh.Trimesh, ObjectSpec]:
     mesh, spec = _BUILDERS[check_object_name(name)]()
-    mesh.vertices.flags.writeable = False  # the cached copy is shared; callers get copies
+    mesh.vertices.flags.writeable = False  # shared: object_mesh hands out copies, shared_object_mesh this one
     return mesh, spec
 
 
@@ -362,12 +363,12 @@ def object_mesh(name: str) -> trimesh.Trimesh:
     return _build(name)[0].copy()
 
 
+def shared_object_mesh(name: str) -> trimesh.Trimesh:
+    """The object's cached mesh itself, shared by every caller (read-only vertices): for code that only reads it
+    (rendering, placing distractors); :func:`object_mesh` gives a copy to modify."""
+    return _build(name)[0]
+
+
 def object_spec(name: str) -> ObjectSpec:
     """The object's :class:`ObjectSpec` (symmetry, dimensions, support plane)."""
     return _build(name)[1]
-
-
-def _cached_mesh_arrays(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 3) float64 vertices and (F, 3) int faces of the cached mesh (read-only; internal fast path)."""
-    m = _build(name)[0]
-    return m.vertices, m.faces

@@ -28,7 +28,7 @@ from geometry import Transform
 
 from ..types import Cloud, Intrinsics
 from .camera import KinectNoise, depth_to_points, project_bbox_pixels, render_depth, render_ids
-from .objects import OBJECTS, ObjectSpec, _build, check_object_name, object_spec
+from .objects import OBJECTS, ObjectSpec, check_object_name, object_spec, shared_object_mesh
 
 __all__ = [
     "Scene",
@@ -151,7 +151,7 @@ def distractor_mesh(kind: str, dims: dict[str, float] | None = None) -> tuple[tr
     """
     if kind in OBJECTS:
         spec = object_spec(kind)
-        return _build(kind)[0], spec.support_z_m, spec.footprint_radius_m
+        return shared_object_mesh(kind), spec.support_z_m, spec.footprint_radius_m
     dims = dims or {}
     try:
         if kind == "block":
@@ -254,19 +254,51 @@ def make_scene(
     dmin, dmax = _check_args(name, distance_m, max_tilt_deg, n_distractors, background, intrinsics)
     rng = scene_rng(name, seed)
     spec = object_spec(name)
-    obj_mesh = _build(name)[0]
+    obj_mesh = shared_object_mesh(name)
 
     # Draw everything in a fixed order, whatever the arguments, so one seed means one layout.
     bg: str = background or ("wall" if rng.random() < 0.5 else "table")
     n_req = int(rng.integers(0, 4)) if n_distractors is None else int(n_distractors)
     up_S = np.array([0.0, 1.0, 0.0]) if bg == "wall" else np.array([0.0, 0.0, 1.0])
+    T_S_obj = _object_on_support(name, bg, spec, rng)
+    T_S_cam = _camera_pose(T_S_obj, up_S, dmin, dmax, max_tilt_deg, rng)
+    T_cam_S = T_S_cam.inverse()
+    dis = _place_distractors(name, spec, n_req, rng)
+    bg_meshes = _background(bg, rng, T_S_cam.translation, dis.footprints, spec)
+    layout = _Layout(obj_mesh, T_cam_S @ T_S_obj, dis, T_cam_S, bg_meshes)
+    keep = _distractors_not_hiding_the_object(layout, intrinsics)
 
-    # 1. The object on its support.
+    # The measurement.
+    depth, idx_img = render_depth(layout.items(keep), intrinsics, rng=rng, noise=noise)
+    label_img = _label_image(idx_img, len(keep))
+    return Scene(
+        cloud=_cloud(depth, label_img, intrinsics, f"synthetic:{name}:{int(seed)}"),
+        T_cam_obj=T_cam_S @ T_S_obj,
+        intrinsics=intrinsics,
+        object=name,
+        seed=int(seed),
+        template=name,
+        depth=depth,
+        T_cam_distractors=tuple(T_cam_S @ dis.poses_S[i] for i in keep),
+        distractors=tuple(dis.kinds[i] for i in keep),
+        background=bg,
+        label_image=label_img,
+        T_cam_support=T_cam_S,
+        noise=bool(noise),
+        distractor_dims=tuple(dis.dims[i] for i in keep),
+    )
+
+
+def _object_on_support(name: str, bg: str, spec: ObjectSpec, rng: np.random.Generator) -> Transform:
+    """``T_S_obj``: the object standing on the support at a random yaw (near upright for some objects on a wall)."""
     yaw_lim = _UPRIGHT_ON_WALL.get(name) if bg == "wall" else None
     yaw = rng.uniform(-yaw_lim, yaw_lim) if yaw_lim is not None else rng.uniform(0.0, 2.0 * np.pi)
-    T_S_obj = Transform(_rz(yaw), (0.0, 0.0, -spec.support_z_m))
+    return Transform(_rz(yaw), (0.0, 0.0, -spec.support_z_m))
 
-    # 2. The camera, on the cap within max_tilt of the object's +z (uniform in area: cos(theta) uniform).
+
+def _camera_pose(T_S_obj: Transform, up_S, dmin: float, dmax: float, max_tilt_deg: float, rng) -> Transform:
+    """``T_S_cam``: on the cap within ``max_tilt_deg`` of the object's +z (uniform in area: cos(theta) uniform),
+    looking at the object, then rolled and jittered."""
     d = rng.uniform(dmin, dmax)
     cos_t = rng.uniform(np.cos(np.radians(max_tilt_deg)), 1.0)
     theta, phi = np.arccos(cos_t), rng.uniform(0.0, 2.0 * np.pi)
@@ -275,16 +307,26 @@ def make_scene(
     R_S_cam = _look_at(p_S, T_S_obj.translation, up_S)
     roll, jx, jy = rng.uniform(-np.radians(8.0), np.radians(8.0)), *rng.uniform(-np.radians(5.0), np.radians(5.0), 2)
     R_jit = Transform.from_euler("zxy", [roll, jx, jy]).rotation
-    T_S_cam = Transform(R_S_cam @ R_jit, p_S)
-    T_cam_S = T_S_cam.inverse()
+    return Transform(R_S_cam @ R_jit, p_S)
 
-    # 3. Distractors beside the object on the same support, not overlapping anything placed so far.
+
+@dataclass
+class _Distractors:
+    """Distractors placed on the support: meshes, kinds, primitive dims, poses in the support frame, and the
+    footprints (centre (2,), radius m) of everything placed, the object first."""
+
+    meshes: list[trimesh.Trimesh]
+    kinds: list[str]
+    dims: list[dict[str, float]]
+    poses_S: list[Transform]
+    footprints: list[tuple[np.ndarray, float]]
+
+
+def _place_distractors(name: str, spec: ObjectSpec, n_req: int, rng: np.random.Generator) -> _Distractors:
+    """Up to ``n_req`` distractors beside the object on the same support, none overlapping anything placed so far
+    (20 tries each; one that finds no room is left out)."""
     kinds_all = tuple(o for o in OBJECTS if o != name) + PRIMITIVES
-    placed: list[tuple[np.ndarray, float]] = [(np.zeros(2), spec.footprint_radius_m)]
-    d_meshes: list[trimesh.Trimesh] = []
-    d_kinds: list[str] = []
-    d_dims: list[dict[str, float]] = []
-    d_poses_S: list[Transform] = []
+    out = _Distractors([], [], [], [], [(np.zeros(2), spec.footprint_radius_m)])
     for _ in range(n_req):
         kind = str(kinds_all[int(rng.integers(len(kinds_all)))])
         dims = _primitive_dims(kind, rng) if kind in PRIMITIVES else {}
@@ -294,74 +336,76 @@ def make_scene(
         for a, g in tries:
             rho = spec.footprint_radius_m + r + 0.03 + 0.35 * g
             c = rho * np.array([np.cos(2 * np.pi * a), np.sin(2 * np.pi * a)])
-            if all(np.linalg.norm(c - c2) >= r + r2 + 0.02 for c2, r2 in placed):
-                placed.append((c, r))
-                d_meshes.append(mesh)
-                d_kinds.append(kind)
-                d_dims.append(dims)
-                d_poses_S.append(Transform(_rz(yaw_d), (c[0], c[1], -sz)))
+            if all(np.linalg.norm(c - c2) >= r + r2 + 0.02 for c2, r2 in out.footprints):
+                out.footprints.append((c, r))
+                out.meshes.append(mesh)
+                out.kinds.append(kind)
+                out.dims.append(dims)
+                out.poses_S.append(Transform(_rz(yaw_d), (c[0], c[1], -sz)))
                 break
+    return out
 
-    # 4. Background (label 0): depends on where the camera and distractors are.
-    bg_meshes = _background(bg, rng, p_S, placed, spec)
 
-    # Drop distractors that hide too much of the object (exact render, no noise).
-    def layout(keep: list[int]):
-        items = [(obj_mesh, T_cam_S @ T_S_obj)]
-        items += [(d_meshes[i], T_cam_S @ d_poses_S[i]) for i in keep]
-        items += [(m, T_cam_S) for m in bg_meshes]
-        return items
+@dataclass(frozen=True)
+class _Layout:
+    """What the camera sees, in the camera frame: the object (index 0), the distractors, the background."""
 
-    keep = list(range(len(d_meshes)))
-    if keep:
-        T_cam_obj = T_cam_S @ T_S_obj
-        pix = project_bbox_pixels(T_cam_obj.apply(obj_mesh.vertices), intrinsics)
-        alone = render_ids([(obj_mesh, T_cam_obj)], intrinsics, pix) == 0
-        n_alone = int(alone.sum())
-        while keep and n_alone:
-            ids = render_ids(layout(keep), intrinsics, pix[alone])
-            if (ids == 0).sum() >= 0.5 * n_alone:
-                break
-            hidden = [int((ids == 1 + k).sum()) for k in range(len(keep))]
-            keep.pop(int(np.argmax(hidden)))
+    obj_mesh: trimesh.Trimesh
+    T_cam_obj: Transform
+    distractors: _Distractors
+    T_cam_S: Transform
+    bg_meshes: list[trimesh.Trimesh]
 
-    # 5. The measurement.
-    items = layout(keep)
-    depth, idx_img = render_depth(items, intrinsics, rng=rng, noise=noise)
-    n_d = len(keep)
-    label_img = np.full(idx_img.shape, LABEL_NONE, np.int32)
-    label_img[idx_img == 0] = LABEL_OBJECT
-    for k in range(n_d):
-        label_img[idx_img == 1 + k] = LABEL_OBJECT + 1 + k
-    label_img[idx_img > n_d] = LABEL_BACKGROUND
+    def items(self, keep: list[int]) -> list[tuple[trimesh.Trimesh, Transform]]:
+        """(mesh, T_cam_mesh) of the object, the kept distractors (in order) and the background."""
+        d = self.distractors
+        out = [(self.obj_mesh, self.T_cam_obj)]
+        out += [(d.meshes[i], self.T_cam_S @ d.poses_S[i]) for i in keep]
+        out += [(m, self.T_cam_S) for m in self.bg_meshes]
+        return out
 
+
+def _distractors_not_hiding_the_object(layout: _Layout, intrinsics: Intrinsics) -> list[int]:
+    """Indices of the distractors kept: while the object shows less than half of the pixels it shows alone
+    (exact render, no noise), the distractor hiding most of it is removed."""
+    keep = list(range(len(layout.distractors.meshes)))
+    if not keep:
+        return keep
+    pix = project_bbox_pixels(layout.T_cam_obj.apply(layout.obj_mesh.vertices), intrinsics)
+    alone = render_ids([(layout.obj_mesh, layout.T_cam_obj)], intrinsics, pix) == 0
+    n_alone = int(alone.sum())
+    while keep and n_alone:
+        ids = render_ids(layout.items(keep), intrinsics, pix[alone])
+        if (ids == 0).sum() >= 0.5 * n_alone:
+            break
+        hidden = [int((ids == 1 + k).sum()) for k in range(len(keep))]
+        keep.pop(int(np.argmax(hidden)))
+    return keep
+
+
+def _cloud(depth: np.ndarray, label_img: np.ndarray, intrinsics: Intrinsics, source: str) -> Cloud:
+    """The organized cloud (frame ``cam``) of the depth image, with each point's ``label``."""
     pts, pix = depth_to_points(depth, intrinsics)
     pts = pts.astype(np.float32).astype(np.float64)  # float32-exact: a PCD round trip loses nothing
-    labels = label_img.reshape(-1)[pix].astype(np.int32)
-    cloud = Cloud(
+    return Cloud(
         pts,
-        {"label": labels},
+        {"label": label_img.reshape(-1)[pix].astype(np.int32)},
         frame="cam",
-        source=f"synthetic:{name}:{int(seed)}",
+        source=source,
         organized_shape=(intrinsics.height, intrinsics.width),
         organized_index=pix,
     )
-    return Scene(
-        cloud=cloud,
-        T_cam_obj=T_cam_S @ T_S_obj,
-        intrinsics=intrinsics,
-        object=name,
-        seed=int(seed),
-        template=name,
-        depth=depth,
-        T_cam_distractors=tuple(T_cam_S @ d_poses_S[i] for i in keep),
-        distractors=tuple(d_kinds[i] for i in keep),
-        background=bg,
-        label_image=label_img,
-        T_cam_support=T_cam_S,
-        noise=bool(noise),
-        distractor_dims=tuple(d_dims[i] for i in keep),
-    )
+
+
+def _label_image(idx_img: np.ndarray, n_distractors: int) -> np.ndarray:
+    """(H, W) int32 labels from the renderer's item index per pixel (-1 none, 0 the object, then the distractors,
+    then the background)."""
+    label_img = np.full(idx_img.shape, LABEL_NONE, np.int32)
+    label_img[idx_img == 0] = LABEL_OBJECT
+    for k in range(n_distractors):
+        label_img[idx_img == 1 + k] = LABEL_OBJECT + 1 + k
+    label_img[idx_img > n_distractors] = LABEL_BACKGROUND
+    return label_img
 
 
 def _background(bg: str, rng, p_S: np.ndarray, placed, spec: ObjectSpec) -> list[trimesh.Trimesh]:
