@@ -87,87 +87,27 @@ def run_synth_benchmark(
     """Run the benchmark; returns the JSON-ready results (see the module docstring)."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
-    step = on_step or (lambda _msg: None)
+    step = on_step or _no_step
     model = KinectNoise()
     make_scene(OBJECTS[0], 0)  # warm-up: imports and caches are not scene time
     rows = []
     for i in range(n):
         name = OBJECTS[i % len(OBJECTS)]
-        s_i = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        t0, c0 = time.perf_counter(), time.process_time()
-        scene = make_scene(name, s_i)
-        dt, dc = time.perf_counter() - t0, time.process_time() - c0
-        obj = scene.object_points
-        d = _mesh_distance(object_mesh(name), scene.T_cam_obj.inverse().apply(obj)) if len(obj) else np.zeros(0)
-        z = scene.distance_m
-        sigma = float(model.sigma_z(z))
-        rows.append(
-            {
-                "object": name,
-                "seed": s_i,
-                "time_s": dt,
-                "cpu_s": dc,
-                "distance_m": z,
-                "tilt_deg": scene.tilt_deg,
-                "background": scene.background,
-                "distractors": len(scene.distractors),
-                "points": len(scene.cloud),
-                "object_points": int(len(obj)),
-                "no_return_frac": float((scene.depth == 0).mean()),
-                "gt_median_mm": float(np.median(d) * 1000) if len(d) else None,
-                "gt_p95_mm": float(np.quantile(d, 0.95) * 1000) if len(d) else None,
-                "sigma_model_mm": sigma * 1000,
-            }
-        )
+        rows.append(_scene_row(name, int(np.random.SeedSequence([seed, i]).generate_state(1)[0]), model))
         step(f"scene {i + 1}/{n}")
-
-    times = np.array([r["time_s"] for r in rows])
-    per_object = {}
-    for name in OBJECTS:
-        rs = [r for r in rows if r["object"] == name]
-        if not rs:
-            continue
-        per_object[name] = {
-            "scenes": len(rs),
-            "time_s_median": float(np.median([r["time_s"] for r in rs])),
-            "object_points_median": float(np.median([r["object_points"] for r in rs])),
-            "gt_median_mm": float(np.median([r["gt_median_mm"] for r in rs if r["gt_median_mm"] is not None])),
-            "gt_p95_mm": float(np.median([r["gt_p95_mm"] for r in rs if r["gt_p95_mm"] is not None])),
-        }
-
-    # Noise realism: synthetic table tops vs the recorded tables, same estimator.
-    synth_tables = []
-    for j in range(n_table):
-        s_j = int(np.random.SeedSequence([seed, 10_000 + j]).generate_state(1)[0])
-        sc = make_scene("box", s_j, background="table", n_distractors=0, max_tilt_deg=60.0, distance_m=(0.9, 1.3))
-        lab = sc.cloud.fields["label"]
-        bg = sc.cloud.points[lab == LABEL_BACKGROUND]
-        z_S = sc.T_cam_support.inverse().apply(bg)[:, 2]
-        synth_tables.append(bg[np.abs(z_S) < 0.03])  # the table top (not the floor or the back wall)
-        step(f"table {j + 1}/{n_table}")
-    synth_spread = _median_over_scenes([_plane_spread_by_depth(p) for p in synth_tables])
+    synth_spread = _median_over_scenes([_plane_spread_by_depth(p) for p in _synthetic_tables(seed, n_table, step)])
     real = None
     if real_dir is not None and Path(real_dir).is_dir():
         real_tables = _real_table_points(Path(real_dir))
         if real_tables:
             real = _median_over_scenes([_plane_spread_by_depth(p) for p in real_tables])
             step("real tables")
-
     return {
         "benchmark": "synth",
         "seed": seed,
         "n": n,
-        "generation": {
-            "time_s_median": float(np.median(times)),
-            "time_s_p95": float(np.quantile(times, 0.95)),
-            "time_s_max": float(times.max()),
-            "cpu_s_median": float(np.median([r["cpu_s"] for r in rows])),
-            "cpu_note": "process CPU time (all threads) per scene; wall time depends on the machine's load",
-            "target_time_s": 0.5,
-            "points_median": float(np.median([r["points"] for r in rows])),
-            "no_return_frac_median": float(np.median([r["no_return_frac"] for r in rows])),
-        },
-        "per_object": per_object,
+        "generation": _generation(rows),
+        "per_object": _per_object(rows),
         "noise_realism": {
             "depth_bins_m": list(DEPTH_BINS_M),
             "synthetic_table_spread_mm": [None if v is None else v * 1000 for v in synth_spread],
@@ -177,6 +117,82 @@ def run_synth_benchmark(
         },
         "scenes": rows,
     }
+
+
+def _no_step(_msg: str) -> None:
+    pass
+
+
+def _scene_row(name: str, s_i: int, model: KinectNoise) -> dict[str, Any]:
+    """One scene: wall and CPU time of :func:`make_scene` (s), its layout, and the distance (mm) of its object
+    points to the placed object mesh against the noise model's sigma at that distance."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    scene = make_scene(name, s_i)
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    obj = scene.object_points
+    d = _mesh_distance(object_mesh(name), scene.T_cam_obj.inverse().apply(obj)) if len(obj) else np.zeros(0)
+    z = scene.distance_m
+    return {
+        "object": name,
+        "seed": s_i,
+        "time_s": dt,
+        "cpu_s": dc,
+        "distance_m": z,
+        "tilt_deg": scene.tilt_deg,
+        "background": scene.background,
+        "distractors": len(scene.distractors),
+        "points": len(scene.cloud),
+        "object_points": int(len(obj)),
+        "no_return_frac": float((scene.depth == 0).mean()),
+        "gt_median_mm": float(np.median(d) * 1000) if len(d) else None,
+        "gt_p95_mm": float(np.quantile(d, 0.95) * 1000) if len(d) else None,
+        "sigma_model_mm": float(model.sigma_z(z)) * 1000,
+    }
+
+
+def _generation(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    times = np.array([r["time_s"] for r in rows])
+    return {
+        "time_s_median": float(np.median(times)),
+        "time_s_p95": float(np.quantile(times, 0.95)),
+        "time_s_max": float(times.max()),
+        "cpu_s_median": float(np.median([r["cpu_s"] for r in rows])),
+        "cpu_note": "process CPU time (all threads) per scene; wall time depends on the machine's load",
+        "target_time_s": 0.5,
+        "points_median": float(np.median([r["points"] for r in rows])),
+        "no_return_frac_median": float(np.median([r["no_return_frac"] for r in rows])),
+    }
+
+
+def _per_object(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    out = {}
+    for name in OBJECTS:
+        rs = [r for r in rows if r["object"] == name]
+        if not rs:
+            continue
+        out[name] = {
+            "scenes": len(rs),
+            "time_s_median": float(np.median([r["time_s"] for r in rs])),
+            "object_points_median": float(np.median([r["object_points"] for r in rs])),
+            "gt_median_mm": float(np.median([r["gt_median_mm"] for r in rs if r["gt_median_mm"] is not None])),
+            "gt_p95_mm": float(np.median([r["gt_p95_mm"] for r in rs if r["gt_p95_mm"] is not None])),
+        }
+    return out
+
+
+def _synthetic_tables(seed: int, n_table: int, step: Callable[[str], None]) -> list[np.ndarray]:
+    """The table-top points (camera frame, m) of ``n_table`` synthetic table scenes, measured like the recorded
+    ones: the background points within 3 cm of the support plane (not the floor or the back wall)."""
+    tables = []
+    for j in range(n_table):
+        s_j = int(np.random.SeedSequence([seed, 10_000 + j]).generate_state(1)[0])
+        sc = make_scene("box", s_j, background="table", n_distractors=0, max_tilt_deg=60.0, distance_m=(0.9, 1.3))
+        lab = sc.cloud.fields["label"]
+        bg = sc.cloud.points[lab == LABEL_BACKGROUND]
+        z_S = sc.T_cam_support.inverse().apply(bg)[:, 2]
+        tables.append(bg[np.abs(z_S) < 0.03])
+        step(f"table {j + 1}/{n_table}")
+    return tables
 
 
 def _median_over_scenes(per_scene: list[list[float | None]]) -> list[float | None]:
