@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import typer
@@ -137,13 +138,10 @@ def track_cmd(
     no_roi: bool = typer.Option(False, "--no-roi", help="Always search the whole image."),
 ) -> None:
     """Track the object's pose T_cam_obj over a folder of images or a video."""
-
     from perception.camera import read_camera_file
     from perception.errors import PerceptionError
-    from perception.markers import MarkerDetector
     from perception.objects import load_object_file
-    from perception.sources import count_frames, image_folder_frames, track_rows, video_frames, write_track_outputs
-    from perception.tracking import ObjectTracker, PoseFilter
+    from perception.sources import count_frames, image_folder_frames, video_frames, write_track_outputs
 
     if (images is None) == (video is None):
         raise PerceptionError("give exactly one of --images DIR or --video FILE")
@@ -160,36 +158,15 @@ def track_cmd(
     ).perception
     cam = read_camera_file(camera)
     model = load_object_file(obj, default_dictionary=cfg.dictionary)
-    f = cfg.filter
-    tracker = ObjectTracker(
-        model,
-        cam,
-        detector=MarkerDetector(model.dictionary, corner_refinement=cfg.corner_refinement),
-        pose_filter=PoseFilter(
-            accel_noise_m_s2=f.accel_noise_m_s2,
-            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
-            gate_chi2=f.gate_chi2,
-            reinit_after_rejections=f.reinit_after_rejections,
-            lost_after_s=f.lost_after_s,
-        ),
-        pixel_noise_px=f.pixel_noise_px,
-        roi_tracking=cfg.roi_tracking,
-        roi_margin_px=cfg.roi_margin_px,
-    )
+    tracker = _object_tracker(model, cam, cfg)
     frames = image_folder_frames(images, fps=cfg.fps) if images is not None else video_frames(video, fps=fps)
-    total = count_frames(images=images, video=video)
-    rows, recs = [], []
-    with progress("tracking") as bar:
-        task = bar.add_task("tracking", total=total)
-        for row, rec in track_rows(
-            frames,
-            tracker,
-            latency_s=cfg.latency_s,
-            annotate_dir=(out / "annotated") if annotate else None,
-            on_frame=lambda: bar.advance(task),
-        ):
-            rows.append(row)
-            recs.append(rec)
+    rows, recs = _track_frames(
+        frames,
+        tracker,
+        total=count_frames(images=images, video=video),
+        latency_s=cfg.latency_s,
+        annotate_dir=(out / "annotated") if annotate else None,
+    )
     csv_p, jsonl_p = write_track_outputs(out, rows, recs)
     write_yaml(
         out / "config.yaml",
@@ -212,6 +189,48 @@ def track_cmd(
             f"no {model.dictionary} marker found in any of the {len(rows)} frames "
             f"(object '{model.name}' has ids {model.ids}); check the dictionary and the images"
         )
+
+
+def _object_tracker(model, cam, cfg):
+    """The tracker of ``ugm track``: detector, pose filter and window search from the ``perception`` settings."""
+    from perception.markers import MarkerDetector
+    from perception.tracking import ObjectTracker, PoseFilter
+
+    f = cfg.filter
+    return ObjectTracker(
+        model,
+        cam,
+        detector=MarkerDetector(model.dictionary, corner_refinement=cfg.corner_refinement),
+        pose_filter=PoseFilter(
+            accel_noise_m_s2=f.accel_noise_m_s2,
+            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
+            gate_chi2=f.gate_chi2,
+            reinit_after_rejections=f.reinit_after_rejections,
+            lost_after_s=f.lost_after_s,
+        ),
+        pixel_noise_px=f.pixel_noise_px,
+        roi_tracking=cfg.roi_tracking,
+        roi_margin_px=cfg.roi_margin_px,
+    )
+
+
+def _track_frames(frames, tracker, *, total, latency_s, annotate_dir) -> tuple[list[dict], list[dict]]:
+    """(CSV rows, JSON Lines records) of every frame, with a progress bar of ``total`` frames."""
+    from perception.sources import track_rows
+
+    rows, recs = [], []
+    with progress("tracking") as bar:
+        task = bar.add_task("tracking", total=total)
+        for row, rec in track_rows(
+            frames,
+            tracker,
+            latency_s=latency_s,
+            annotate_dir=annotate_dir,
+            on_frame=partial(bar.advance, task),
+        ):
+            rows.append(row)
+            recs.append(rec)
+    return rows, recs
 
 
 def bench_track(
