@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -22,6 +23,7 @@ __all__ = [
     "pose_residual",
     "IKResult",
     "solve_ik",
+    "solve_ik_from",
     "ik_solutions",
     "reachable",
 ]
@@ -140,6 +142,43 @@ def _targets(robot, T_targets, frames):
             raise InputError(f"IK target must be a geometry.Transform, got {type(T).__name__}")
         out.append((robot.frame_id(fr), _se3(T)))
     return out
+
+
+def solve_ik_from(
+    robot,
+    q_seed,
+    T_base_target: Transform | Sequence[Transform],
+    *,
+    frames: Sequence[str | int] | None = None,
+    tol_m: float = 1e-5,
+    tol_rad: float = 1e-5,
+    max_iter: int = 150,
+    damping: float = 1e-4,
+    step_limit_rad: float = 0.5,
+    data=None,
+) -> IKResult:
+    """One damped least-squares solve from ``q_seed`` (J,) towards ``T_base_target`` (one pose, or one per frame of
+    ``frames``, solved at once), joint limits enforced: no restarts, no wrapping, no validity filter.
+
+    For callers that control their own seeds: a continuation step from the previous configuration, or a search
+    that tries its own restarts. ``success`` says whether both tolerances (m, rad) were met within ``max_iter``;
+    ``q`` is where the iterations stopped either way. ``data``: a pinocchio Data to reuse (one per thread).
+    """
+    targets = _targets(robot, T_base_target, frames)
+    q0 = robot.check_q(q_seed, "q_seed")
+    data = robot.new_data() if data is None else data
+    q, em, er, it, ok = _solve_from(
+        robot,
+        data,
+        q0,
+        targets,
+        tol_m=tol_m,
+        tol_rad=tol_rad,
+        max_iter=max_iter,
+        damping=damping,
+        step_limit=step_limit_rad,
+    )
+    return IKResult(q, em, er, it, ok)
 
 
 def solve_ik(
@@ -264,7 +303,14 @@ def reach_radius_m(
     return centre, 1.05 * r
 
 
-_REACH_CACHE: dict[tuple[str, int], tuple[np.ndarray, float]] = {}
+@lru_cache(maxsize=32)
+def _reach_sphere(robot, frame_id: int) -> tuple[np.ndarray, float]:
+    """:func:`reach_radius_m` of one frame of one robot. Keyed by the robot object itself (held by the cache, so
+    never confused with another): a RobotModel is immutable, and the sphere depends on all of it (limits, locked
+    joints, tool offsets), not only on what ``urdf_hash`` covers."""
+    centre, radius = reach_radius_m(robot, frame_id)
+    centre.flags.writeable = False
+    return centre, radius
 
 
 def reachable(
@@ -280,10 +326,7 @@ def reachable(
     targets = [T_base_target] if isinstance(T_base_target, Transform) else list(T_base_target)
     frs = list(robot.tool_frames[: len(targets)]) if frames is None else list(frames)
     for fr, T in zip(frs, targets):
-        key = (robot.urdf_hash, robot.frame_id(fr))
-        if key not in _REACH_CACHE:
-            _REACH_CACHE[key] = reach_radius_m(robot, fr)
-        c, r = _REACH_CACHE[key]
+        c, r = _reach_sphere(robot, robot.frame_id(fr))
         if np.linalg.norm(T.translation - c) > r:
             return False
     return (

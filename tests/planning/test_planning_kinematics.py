@@ -6,9 +6,17 @@ import numpy as np
 import pytest
 
 from geometry import Transform
-from planning.errors import UnreachableError
-from planning.kinematics import frame_jacobian, ik_solutions, pose_residual, reachable, require_ik, solve_ik
-from planning.robots import load_robot
+from planning.errors import InputError, UnreachableError
+from planning.kinematics import (
+    frame_jacobian,
+    ik_solutions,
+    pose_residual,
+    reachable,
+    require_ik,
+    solve_ik,
+    solve_ik_from,
+)
+from planning.robots import load_robot, robot_urdf
 
 
 def test_panda_fk_known_value_at_zero():
@@ -79,6 +87,28 @@ def test_ik_round_trip_two_hands_pr2():
         assert r.fk(sol.q, f).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
 
 
+def test_solve_ik_from_converges_from_a_nearby_seed_and_reports_a_failed_solve():
+    # One damped solve, no restarts: from a seed 0.1 rad off it reaches the pose; one iteration from a far seed
+    # does not, and says so (success False, q where it stopped, within the limits).
+    r = load_robot("pr2")
+    rng = np.random.default_rng(4)
+    q_true = rng.uniform(r.lower + 0.2, r.upper - 0.2)
+    targets = [r.fk(q_true, f) for f in r.tool_frames]
+    seed = q_true + rng.uniform(-0.1, 0.1, r.n_joints)
+    res = solve_ik_from(r, seed, targets, frames=r.tool_frames)
+    assert res.success and res.err_m <= 1e-5 and res.err_rad <= 1e-5 and res.iterations > 0
+    for f, T in zip(r.tool_frames, targets):
+        assert r.fk(res.q, f).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+    far = solve_ik_from(r, r.home, targets, frames=r.tool_frames, max_iter=1)
+    assert not far.success and far.err_m > 1e-3 and r.within_limits(far.q)
+    one = solve_ik_from(r, seed, targets[0])  # one pose: the first tool frame
+    assert one.success and r.fk(one.q).almost_equal(targets[0], atol_m=2e-5, atol_rad=2e-5)
+    with pytest.raises(ValueError, match="q_seed"):
+        solve_ik_from(r, seed[:3], targets[0])
+    with pytest.raises(InputError, match="2 IK targets for 1 frames"):
+        solve_ik_from(r, seed, targets, frames=r.tool_frames[:1])
+
+
 def test_ik_gives_several_distinct_solutions():
     r = load_robot("panda")
     rng = np.random.default_rng(2)
@@ -99,6 +129,19 @@ def test_unreachable_pose():
     with pytest.raises(UnreachableError, match="no IK solution"):
         require_ik(r, far, restarts=3)
     assert reachable(r, r.fk(r.home))
+
+
+def test_reach_sphere_belongs_to_its_robot_not_to_a_robot_with_the_same_urdf():
+    # Two robots from the same URDF and joints (same urdf_hash) with different tool frames: the short-arm tool
+    # (panda_link1, on the first joint's axis) reaches almost nothing, the hand reaches its own home pose.
+    named = load_robot("panda")
+    urdf, pkgs = robot_urdf("panda")
+    stub = load_robot(urdf, package_dirs=pkgs, joints=named.joint_names, tool_frame="panda_link1")
+    hand = load_robot(urdf, package_dirs=pkgs, joints=named.joint_names, tool_frame="panda_hand_tcp")
+    assert stub.urdf_hash == hand.urdf_hash and stub.tool_frame_ids == hand.tool_frame_ids
+    T_home = hand.fk(hand.home)
+    assert not reachable(stub, T_home)
+    assert reachable(hand, T_home)
 
 
 def test_nan_pose_is_rejected_before_planning():
