@@ -24,30 +24,40 @@ def hat(w: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of the rotation vector ``w`` (3,) in radians (Rodrigues' formula)."""
-    w = np.asarray(w, dtype=np.float64).reshape(3)
-    th = float(np.linalg.norm(w))
+    """(3, 3) rotation of the rotation vector ``w`` (3,) in radians (Rodrigues' formula). Written on scalars:
+    the trackers call it per frame, where numpy's per-call overhead would dominate."""
+    x, y, z = (float(v) for v in np.asarray(w, dtype=np.float64).reshape(3))
+    th = math.sqrt(x * x + y * y + z * z)
     if th < _SMALL:
-        return np.eye(3) + hat(w)  # first order; exact to rounding at these angles
-    K = hat(w / th)
-    return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])  # first order; exact to rounding here
+    kx, ky, kz = x / th, y / th, z / th
+    s, c = math.sin(th), math.cos(th)
+    v = 1.0 - c
+    return np.array(
+        [
+            [c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s],
+            [ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s],
+            [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v],
+        ]
+    )
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """(3,) rotation vector of a rotation matrix ``R`` (3, 3); its norm is the angle in [0, pi]."""
     R = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    c = max(-1.0, min(1.0, (r00 + r11 + r22 - 1.0) / 2.0))
     th = math.acos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    vx, vy, vz = r21 - r12, r02 - r20, r10 - r01
     if th < 1e-6:
-        return v / 2.0  # sin(th) ~ th
+        return np.array([vx / 2.0, vy / 2.0, vz / 2.0])  # sin(th) ~ th
     if math.pi - th < 1e-6:
         # near pi the antisymmetric part vanishes: the axis is the column of R + I with the largest norm
         M = R + np.eye(3)
         k = M[:, int(np.argmax(np.linalg.norm(M, axis=0)))]
-        k = k / np.linalg.norm(k)
-        return k * th
-    return v * (th / (2.0 * math.sin(th)))
+        return k * (th / np.linalg.norm(k))
+    f = th / (2.0 * math.sin(th))
+    return np.array([vx * f, vy * f, vz * f])
 
 
 def project_to_so3(M: np.ndarray) -> np.ndarray:

@@ -76,6 +76,20 @@ class Transform:
         return cls()
 
     @classmethod
+    def from_orthonormal(cls, R: np.ndarray, t: np.ndarray) -> Transform:
+        """From a rotation that is orthonormal by construction (an exponential map, an SVD projection, a
+        Rodrigues output), without the validation: per-frame trackers call this, where the check costs more
+        than the pose step itself. Anything else goes through the validating constructors."""
+        T = object.__new__(cls)
+        R = np.array(R, dtype=np.float64).reshape(3, 3)
+        t = np.array(t, dtype=np.float64).reshape(3)
+        R.flags.writeable = False
+        t.flags.writeable = False
+        object.__setattr__(T, "rotation", R)
+        object.__setattr__(T, "translation", t)
+        return T
+
+    @classmethod
     def from_matrix(cls, M, *, tol: float = ROTATION_TOL) -> Transform:
         """From a 4x4 homogeneous matrix; rejects NaN, a bad bottom row and non-rigid blocks."""
         M = np.asarray(M, dtype=float)

@@ -150,9 +150,9 @@ def board_pose(image: np.ndarray, board: BoardSpec, camera: CameraModel):
     if not ok:
         raise PerceptionError("board pose: solvePnP failed")
     R, _ = cv2.Rodrigues(rvec)
-    from .markers import nearest_rotation
+    from geometry import project_to_so3
 
-    return refine_pose(P, n, Transform(nearest_rotation(R), tvec.ravel()), fx=camera.fx, fy=camera.fy, robust_px=1e9)
+    return refine_pose(P, n, Transform(project_to_so3(R), tvec.ravel()), fx=camera.fx, fy=camera.fy, robust_px=1e9)
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,9 +212,9 @@ def calibrate_handeye(
     if len(axes) < 2 or np.linalg.matrix_rank(np.array(axes), tol=0.05) < 2:
         raise CalibrationError("robot poses rotate about fewer than two distinct axes; hand-eye is not observable")
     R, t = cv2.calibrateHandEye(R_g, t_g, R_t, t_t, method=getattr(cv2, _METHODS[method]))
-    from .markers import nearest_rotation
+    from geometry import project_to_so3
 
-    X = Transform(nearest_rotation(R), t.ravel())
+    X = Transform(project_to_so3(R), t.ravel())
     C = [a @ X @ b for a, b in zip(A, T_cam_board)]  # the per-view constant
     tm = np.mean([c.translation for c in C], axis=0)
     spread_m = float(np.sqrt(np.mean([np.sum((c.translation - tm) ** 2) for c in C])))

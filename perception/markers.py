@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from geometry import Transform
+from geometry import Transform, exp_so3
 
 from .camera import CameraModel
 from .errors import ImageReadError, NoMarkersError, PerceptionError, UnknownMarkerError
@@ -28,10 +28,6 @@ __all__ = [
     "marker_object_points",
     "solve_marker_pose",
     "refine_pose",
-    "nearest_rotation",
-    "fast_transform",
-    "exp_so3",
-    "log_so3",
     "to_gray",
     "read_image",
 ]
@@ -258,43 +254,9 @@ def solve_marker_pose(corners_px: np.ndarray, size_m: float, camera: CameraModel
     out = []
     for i in range(int(k)):
         R, _ = cv2.Rodrigues(rvecs[i])
-        out.append(PoseCandidate(fast_transform(R, tvecs[i]), float(errs[i][0]) * f, None, 4))
+        out.append(PoseCandidate(Transform.from_orthonormal(R, tvecs[i]), float(errs[i][0]) * f, None, 4))
     out.sort(key=lambda c: c.rms_px)
     return out
-
-
-def nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """The rotation (3, 3) nearest ``R`` (3, 3) in the Frobenius norm (SVD projection, det = +1)."""
-    U, _, Vt = np.linalg.svd(R)
-    Q = U @ Vt
-    return Q if np.linalg.det(Q) > 0 else U @ np.diag([1.0, 1.0, -1.0]) @ Vt
-
-
-def fast_transform(R: np.ndarray, t: np.ndarray) -> Transform:
-    """A :class:`Transform` from a rotation that is orthonormal by construction (Rodrigues / SVD output),
-    skipping the validation (it costs more than the whole pose step on a loaded machine)."""
-    T = object.__new__(Transform)
-    R = np.array(R, dtype=np.float64)
-    t = np.array(t, dtype=np.float64).reshape(3)
-    R.flags.writeable = False
-    t.flags.writeable = False
-    object.__setattr__(T, "rotation", R)
-    object.__setattr__(T, "translation", t)
-    return T
-
-
-def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a rotation vector (3,) in radians."""
-    import cv2
-
-    return cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))[0]
-
-
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of a rotation matrix."""
-    import cv2
-
-    return cv2.Rodrigues(np.ascontiguousarray(R, dtype=np.float64))[0].ravel()
 
 
 def refine_pose(
@@ -364,7 +326,7 @@ def refine_pose(
         cov = pixel_noise_px**2 * np.linalg.inv(H)
     except np.linalg.LinAlgError:
         cov = None
-    return PoseCandidate(fast_transform(R, p), rms, cov, N)
+    return PoseCandidate(Transform.from_orthonormal(R, p), rms, cov, N)
 
 
 def detections_for_ids(det: MarkerDetections, ids: Sequence[int]) -> MarkerDetections:

@@ -33,7 +33,6 @@ from .errors import NoMarkersError, ObjectFileError, UnknownMarkerError
 from .markers import (
     MarkerDetections,
     PoseCandidate,
-    fast_transform,
     get_dictionary,
     marker_object_points,
     refine_pose,
@@ -513,7 +512,7 @@ class ObjectPoseEstimator:
             except cv2.error:
                 k = 0
             for i in range(int(k)):
-                seeds.append((fast_transform(cv2.Rodrigues(rv[i])[0], tv[i]), float(err[i][0]) * f))
+                seeds.append((Transform.from_orthonormal(cv2.Rodrigues(rv[i])[0], tv[i]), float(err[i][0]) * f))
         if not seeds:
             best = int(np.argmax(m.side * m.w_m))
             spec = self.obj.marker(int(det.ids[best]))

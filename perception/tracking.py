@@ -15,13 +15,13 @@ from typing import Literal
 
 import numpy as np
 
-from geometry import Transform
+from geometry import Transform, exp_so3, log_so3
 
 from .camera import CameraModel
-from .markers import MarkerDetections, MarkerDetector, PoseCandidate, exp_so3, fast_transform, log_so3
+from .markers import MarkerDetections, MarkerDetector, PoseCandidate
 from .objects import ObjectEstimate, ObjectModel, ObjectPoseEstimator
 
-__all__ = ["TrackState", "TrackedPose", "PoseFilter", "ObjectTracker", "log_so3"]
+__all__ = ["TrackState", "TrackedPose", "PoseFilter", "ObjectTracker"]
 
 TrackState = Literal["searching", "tracking", "coasting", "lost", "reacquired"]
 
@@ -54,7 +54,7 @@ class TrackedPose:
             return None
         dt = float(t) - self.t
         R = exp_so3(self.velocity[3:] * dt) @ self.T_cam_obj.rotation
-        return fast_transform(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
+        return Transform.from_orthonormal(R, self.T_cam_obj.translation + self.velocity[:3] * dt)
 
 
 class PoseFilter:
@@ -139,12 +139,12 @@ class PoseFilter:
         self.t = float(t)
 
     def pose(self) -> Transform:
-        return fast_transform(self.R, self.p)
+        return Transform.from_orthonormal(self.R, self.p)
 
     def pose_at(self, t: float) -> Transform:
         """Constant-velocity prediction at ``t`` without changing the filter."""
         dt = float(t) - float(self.t)
-        return fast_transform(exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
+        return Transform.from_orthonormal(exp_so3(self.w * dt) @ self.R, self.p + self.v * dt)
 
     def _meas_cov(self, c: PoseCandidate) -> np.ndarray:
         if c.cov is not None:
@@ -176,7 +176,7 @@ class PoseFilter:
         the geodesic midpoint, with the covariance widened by their spread."""
         d = np.concatenate([b.T.translation - a.T.translation, log_so3(b.T.rotation @ a.T.rotation.T)])
         R = exp_so3(0.5 * d[3:]) @ a.T.rotation
-        T = fast_transform(R, a.T.translation + 0.5 * d[:3])
+        T = Transform.from_orthonormal(R, a.T.translation + 0.5 * d[:3])
         ca = a.cov if a.cov is not None else np.zeros((6, 6))
         cb = b.cov if b.cov is not None else np.zeros((6, 6))
         return PoseCandidate(T, max(a.rms_px, b.rms_px), 0.5 * (ca + cb) + 0.25 * np.outer(d, d), a.n_points)
