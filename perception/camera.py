@@ -6,13 +6,13 @@ OpenCV's ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, ...]]])``, stored 1xN or Nx1.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from datasets.types import Intrinsics
+from geometry.fileio import atomic_path
 
 from .errors import CameraFileError
 
@@ -191,19 +191,17 @@ def write_camera_file(path: str | Path, cam: CameraModel, *, info: str = "") -> 
     import cv2
 
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp.yml")  # FileStorage picks the format from the suffix
-    fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
-    try:
-        fs.write("image_width", cam.width)
-        fs.write("image_height", cam.height)
-        fs.write("camera_matrix", np.asarray(cam.K))
-        fs.write("distortion_coefficients", np.asarray(cam.dist).reshape(1, -1))
-        if cam.rms_px is not None:
-            fs.write("avg_reprojection_error", float(cam.rms_px))
-        if info:
-            fs.write("info", info)
-    finally:
-        fs.release()
-    tmp.replace(p)
+    with atomic_path(p, suffix=".yml") as tmp:  # FileStorage picks the format from the suffix
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("image_width", cam.width)
+            fs.write("image_height", cam.height)
+            fs.write("camera_matrix", np.asarray(cam.K))
+            fs.write("distortion_coefficients", np.asarray(cam.dist).reshape(1, -1))
+            if cam.rms_px is not None:
+                fs.write("avg_reprojection_error", float(cam.rms_px))
+            if info:
+                fs.write("info", info)
+        finally:
+            fs.release()
     return p

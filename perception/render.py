@@ -16,6 +16,7 @@ from functools import lru_cache
 import numpy as np
 
 from geometry import Transform
+from geometry.fileio import atomic_write_text
 
 from .camera import CameraModel
 from .errors import PerceptionError
@@ -333,6 +334,4 @@ def write_sequence(folder, frames: Sequence[np.ndarray], poses: Sequence[Transfo
         cv2.imwrite(str(f / f"frame_{i:06d}.png"), img)
         q = T.quat_xyzw
         lines.append(",".join([str(i), f"{i / fps:.9g}"] + [f"{v:.9g}" for v in (*T.translation, *q)]))
-    tmp = f / ".ground_truth.csv.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(f / "ground_truth.csv")
+    atomic_write_text(f / "ground_truth.csv", "\n".join(lines) + "\n")

@@ -6,12 +6,13 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from geometry.fileio import atomic_write_text
 
 from .camera import CameraModel
 from .errors import ImageReadError, PerceptionError
@@ -187,9 +188,5 @@ def write_track_outputs(out_dir: str | Path, rows: list[dict], records: list[dic
         )
     paths = []
     for name, text in (("poses.csv", buf.getvalue()), ("poses.jsonl", "".join(json.dumps(r) + "\n" for r in records))):
-        p = out / name
-        tmp = out / f".{name}.{os.getpid()}.tmp"
-        tmp.write_text(text)
-        tmp.replace(p)
-        paths.append(p)
+        paths.append(atomic_write_text(out / name, text))
     return paths[0], paths[1]

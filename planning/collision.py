@@ -20,6 +20,7 @@ import numpy as np
 from cachetools import LRUCache, cached
 
 from geometry import Transform
+from geometry.fileio import write_json
 
 from .errors import InputError
 
@@ -87,12 +88,7 @@ def read_boxes(path: str | Path) -> list[Box]:
 
 
 def write_boxes(path: str | Path, boxes: Sequence[Box]) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps({"boxes": [b.to_dict() for b in boxes]}, indent=2) + "\n")
-    tmp.replace(p)
-    return p
+    return write_json(path, {"boxes": [b.to_dict() for b in boxes]})
 
 
 def voxelize(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -198,14 +194,8 @@ def _disabled_pairs(robot, samples: int, seed: int, use_cache: bool) -> frozense
     out = _sample_disabled_pairs(robot, samples, seed)
     if use_cache:
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(
-                json.dumps(
-                    {"robot": robot.name, "samples": samples, "seed": seed, "disabled": sorted(list(p) for p in out)}
-                )
-            )
-            tmp.replace(path)
+            disabled = sorted(list(p) for p in out)
+            write_json(path, {"robot": robot.name, "samples": samples, "seed": seed, "disabled": disabled}, indent=None)
         except OSError:
             pass  # caching is an optimisation; a read-only home still works
     return out

@@ -5,12 +5,12 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
+
+from geometry.fileio import atomic_path, write_json
 
 from .errors import InputError
 from .types import Plan
@@ -21,21 +21,7 @@ __all__ = ["write_plan_json", "read_plan_json", "write_plan_bag", "read_plan_bag
 def write_plan_json(path: str | Path, plan: Plan, *, include_meta: bool = True) -> Path:
     """``plan.json``: robot, joint names, segments, planning times, and (when asked) ``meta``, the plan's
     :class:`~planning.types.PlanInfo`."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    d = plan.to_dict(include_info=include_meta)
-    tmp = p.with_name(p.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(d, indent=1, default=_default) + "\n")
-    tmp.replace(p)
-    return p
-
-
-def _default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    return write_json(path, plan.to_dict(include_info=include_meta), indent=1)
 
 
 def read_plan_json(path: str | Path) -> Plan:
@@ -66,21 +52,22 @@ def write_plan_bag(
     start_time_ns: int = 0,
 ) -> Path:
     """A ROS 2 bag folder at ``path`` with one JointTrajectory per segment (stamped at the segment's start)."""
+    ts = _typestore()
+    out = Path(path)
+    # the bag's files are named after its folder: write it under its final name in a private folder, then move it
+    with atomic_path(out) as tmp:
+        _write_bag(tmp, plan, storage, frame_id, start_time_ns, ts)
+    return out
+
+
+def _write_bag(tmp: Path, plan: Plan, storage: str, frame_id: str, start_time_ns: int, ts) -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    ts = _typestore()
     JT = ts.types["trajectory_msgs/msg/JointTrajectory"]
     JTP = ts.types["trajectory_msgs/msg/JointTrajectoryPoint"]
     Header = ts.types["std_msgs/msg/Header"]
     Time = ts.types["builtin_interfaces/msg/Time"]
     Duration = ts.types["builtin_interfaces/msg/Duration"]
-    out = Path(path)
-    # Write into a private folder under the final name (the bag's files are named after it), then move it.
-    work = out.parent / f".{out.name}.tmp{os.getpid()}"
-    if work.exists():
-        shutil.rmtree(work)
-    work.mkdir(parents=True)
-    tmp = work / out.name
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     t_ns = int(start_time_ns)
     with Writer(tmp, version=8, storage_plugin=plugin) as w:
@@ -107,11 +94,6 @@ def write_plan_bag(
             w.write(conn, t_ns, raw)
             w.write(conn_all, t_ns, raw)
             t_ns += int(round(float(seg.t[-1]) * 1e9)) + 1
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    work.rmdir()
-    return out
 
 
 def read_plan_bag(path: str | Path) -> list[tuple[str, np.ndarray, np.ndarray, list[str]]]:

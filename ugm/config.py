@@ -191,6 +191,6 @@ def dump_config(cfg: UgmConfig | None = None, *, hide_secrets: bool = True) -> s
 
 def write_config(path: str | Path, cfg: UgmConfig) -> Path:
     """The resolved config as YAML beside a run's results (API keys masked), written atomically."""
-    from ugm.fileio import atomic_write_bytes
+    from geometry.fileio import atomic_write_text
 
-    return atomic_write_bytes(path, dump_config(cfg).encode("utf-8"))
+    return atomic_write_text(path, dump_config(cfg))

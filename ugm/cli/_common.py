@@ -12,7 +12,6 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from ugm.fileio import write_json, write_yaml  # noqa: F401  (re-exported for the CLI modules)
 
 console = Console()
 err_console = Console(stderr=True)
@@ -68,3 +67,19 @@ def split_list(value: str | None) -> list[str] | None:
     if value is None:
         return None
     return [v.strip() for v in value.split(",") if v.strip()]
+
+
+# The CLI's writers are geometry.fileio's, imported on first use: importing geometry pulls in numpy and scipy,
+# which `ugm --help` must not wait for.
+def write_json(path: Path | str, data: Any) -> Path:
+    """JSON (numpy-aware), written atomically (geometry.fileio.write_json)."""
+    from geometry.fileio import write_json as _write
+
+    return _write(path, data)
+
+
+def write_yaml(path: Path | str, data: Any) -> Path:
+    """YAML, written atomically (geometry.fileio.write_yaml)."""
+    from geometry.fileio import write_yaml as _write
+
+    return _write(path, data)

@@ -49,7 +49,7 @@ def execute_cmd(
     out.mkdir(parents=True, exist_ok=True)
     d = ex.to_dict()
     write_json(out / "execution.json", d)
-    from ugm.fileio import atomic_write_bytes
+    from geometry.fileio import atomic_write_bytes
 
     atomic_write_bytes(out / "execution.png", execution_figure(ex, title=f"{p.robot}: executed valve plan"))
     write_config(out / "config.yaml", cfg)

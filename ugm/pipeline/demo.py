@@ -32,7 +32,7 @@ from planning.collision import read_boxes
 from planning.errors import PlanningFailed, UnreachableError
 from planning.robots import load_robot
 from ugm.config import UgmConfig
-from ugm.fileio import write_json
+from geometry.fileio import write_json
 from ugm.tasks import (
     Capture,
     camera_mount,

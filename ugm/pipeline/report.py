@@ -23,7 +23,7 @@ import numpy as np
 
 from datasets.types import Intrinsics
 from planning.types import Plan
-from ugm.fileio import atomic_write_bytes, write_json
+from geometry.fileio import atomic_write_bytes, write_json
 from ugm.tasks import ExecutionOutcome, template_points
 
 from .records import Attempt, CaseRun, DemoReport

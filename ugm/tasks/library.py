@@ -22,7 +22,7 @@ from geometry import Transform, pose_from_dict
 from monitoring.grow import ValveScenario, grow_library
 from monitoring.library import Library
 from planning.types import Plan
-from ugm.fileio import write_json
+from geometry.fileio import write_json
 
 from .errors import TaskInputError
 from .plan import plan_distance_rad
