@@ -19,6 +19,7 @@ pcl_milk_scene``): the tutorial milk model as a point-cloud template, the ground
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -33,7 +34,7 @@ from geometry import Transform, symmetric_pose_error, symmetry_group
 
 from .errors import AlignmentError
 from .snap import METHODS, SnapParams, snap
-from .templates import Template, get_template, template_from_dict
+from .templates import Template, get_template, read_cloud_points, template_from_dict
 
 __all__ = [
     "BINS",
@@ -116,13 +117,11 @@ def synthetic_case(objects: Sequence[str], seed: int, index: int) -> tuple[Case,
     return Case(sc.cloud, sc.intrinsics, _template(obj), sc.T_cam_obj, obj), rng
 
 
-_TEMPLATE_CACHE: dict[str, Template] = {}
-
-
+@functools.lru_cache(maxsize=32)
 def _template(name: str) -> Template:
-    if name not in _TEMPLATE_CACHE:
-        _TEMPLATE_CACHE[name] = get_template(name)
-    return _TEMPLATE_CACHE[name]
+    """The library template ``name``, read once per run: each sample of an object snaps the same template object
+    (reading the YAML and building the mesh again for every sample would cost more than some snaps)."""
+    return get_template(name)
 
 
 def milk_case(data_dir: str | Path) -> Case:
@@ -137,14 +136,12 @@ def milk_case(data_dir: str | Path) -> Case:
     for p in (scene_p, model_p, gt_p):
         if not p.is_file():
             raise AlignmentError(f"milk benchmark: {p} not found (expected the pcl_milk_scene folder)")
-    from .templates import _read_cloud_points
-
-    pts = _read_cloud_points(scene_p)
+    pts = read_cloud_points(scene_p)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     T = Transform.from_matrix(np.loadtxt(gt_p).reshape(4, 4), tol=1e-4)
     # the model's frame is arbitrary: put the template origin at the model's centroid (+z unchanged) so that
     # rotation errors of the guess are about the object's centre, as for the synthetic objects
-    model = _read_cloud_points(model_p)
+    model = read_cloud_points(model_p)
     c = model.mean(axis=0)
     tmpl = template_from_dict({"name": "milk", "kind": "cloud", "file": str(model_p), "units": "m"}, where=str(model_p))
     tmpl = Template(
@@ -172,8 +169,9 @@ def run_benchmark(
     ceiling: bool = False,
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
-    each sample (progress bars). ``ceiling``: also snap with ``default`` from the true pose (see the module). ``trust`` is the trust model (default: the shipped calibration); the features
-    do not depend on it, so a calibration run may pass :meth:`TrustModel.heuristic`."""
+    each sample (progress bars). ``ceiling``: also snap with ``default`` from the true pose (see the module).
+    ``trust`` is the trust model (default: the shipped calibration); the features do not depend on it, so a
+    calibration run may pass :meth:`TrustModel.heuristic`."""
     from .verify import load_trust_model
 
     trust = trust or load_trust_model()  # a broken calibration file stops the run here, before any snap

@@ -15,6 +15,8 @@ import numpy as np
 
 from geometry import Transform
 
+from .surface import to_object_rows
+
 __all__ = [
     "IcpOutcome",
     "point_to_plane_icp",
@@ -44,14 +46,6 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     k = w / th
     Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
-
-
-def _to_object_rows(scene_T: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(3, S) scene points ``scene_T`` (camera frame, one row per coordinate) in the object frame of the pose
-    ``(R, t)``: ``R^T (s - t)``."""
-    s = R.T @ scene_T
-    s -= (R.T @ t)[:, None]
-    return s
 
 
 def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -284,7 +278,7 @@ def _sample_pairs(scene_cam: np.ndarray, surface, T_cam_obj: Transform, max_dist
     """Scene points in the object frame paired with their nearest outer-surface sample within ``max_dist_m``:
     (paired points (3, K) object frame, idx (K,): which scene points, residuals ``n . (s - m)`` (K,), their
     normals (3, K))."""
-    s = _to_object_rows(np.ascontiguousarray(scene_cam.T), T_cam_obj.rotation, T_cam_obj.translation)
+    s = to_object_rows(np.ascontiguousarray(scene_cam.T), T_cam_obj.rotation, T_cam_obj.translation)
     idx, j = surface.grid.pairs(s, max_dist_m)
     s = s.take(idx, axis=1)
     n = surface.normals_T.take(j, axis=1)
@@ -365,7 +359,7 @@ def scene_to_model_icp(
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007  (the count of iterations run is returned)
         if closest is not None:  # exact pairs (Open3D), then the normal equations compiled (alignment.kernels)
-            s = _to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
+            s = to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
             m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))
             th32, hn32 = closest.first_hits(occlusion_rays(s, (-t) @ R)) if closest_occlusion else (_NONE1, _NONE2)
             H, g, k = exact_normal_equations(

@@ -21,6 +21,7 @@ __all__ = [
     "ransac_plane",
     "voxel_downsample",
     "estimate_normals",
+    "median_spacing",
     "prepare_scene",
 ]
 
@@ -94,6 +95,16 @@ def estimate_normals(points: np.ndarray, radius_m: float, max_nn: int = 20) -> n
     flip = np.einsum("ij,ij->i", n, points) > 0  # camera at the origin: normals point back at it
     n[flip] *= -1.0
     return n
+
+
+def median_spacing(points: np.ndarray) -> float:
+    """Median distance (metres) from a point of ``points`` (N, 3) to its nearest other point, over a sample of at
+    most 2000 of them: the sample spacing of a point-cloud model."""
+    from scipy.spatial import cKDTree
+
+    sub = points[:: max(1, len(points) // 2000)]
+    d, _ = cKDTree(points).query(sub, k=2)
+    return float(np.median(d[:, 1]))
 
 
 @lru_cache(maxsize=1)

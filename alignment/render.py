@@ -69,11 +69,11 @@ class Renderer:
             self._scene.add_triangles(m)
             self._face_normals = np.asarray(template.mesh.face_normals, dtype=np.float64)
         else:
-            from .preprocess import estimate_normals
+            from .preprocess import estimate_normals, median_spacing
 
             self._model = np.asarray(template.points, dtype=np.float64)
             # a point-cloud model has no faces: local-PCA normals (their sign does not matter to point-to-plane)
-            spacing = float(np.median(_nn_dist(self._model)))
+            spacing = median_spacing(self._model)
             self._model_normals = estimate_normals(self._model, radius_m=max(4.0 * spacing, 1e-3), max_nn=30)
 
     # ------------------------------------------------------------------ pixel grid
@@ -156,12 +156,3 @@ class Renderer:
 def _empty_view(stride: int) -> View:
     z3 = np.zeros((0, 3))
     return View(z3, z3, np.zeros((0, 2), dtype=np.int64), np.zeros(0), 0, stride)
-
-
-def _nn_dist(points: np.ndarray) -> np.ndarray:
-    """(N,) distance of each point to its nearest other point (a sample of at most 2000 points)."""
-    from scipy.spatial import cKDTree
-
-    sub = points[:: max(1, len(points) // 2000)]
-    d, _ = cKDTree(points).query(sub, k=2)
-    return d[:, 1]

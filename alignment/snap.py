@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from cachetools import LRUCache, cached
 
 from datasets.types import Cloud, Intrinsics
 from geometry import Transform, TransformError, pose_error
@@ -39,7 +41,7 @@ from geometry import Transform, TransformError, pose_error
 from .errors import AlignmentError, HintError
 from .preprocess import Prepared, prepare_scene, voxel_downsample
 from .render import Renderer, View
-from .templates import Template, get_template
+from .templates import Template, geometry_key, get_template
 from .verify import Features, TrustModel, compute_features, load_trust_model
 
 __all__ = ["AlignmentResult", "snap", "Method", "METHODS", "SnapParams", "as_hint"]
@@ -508,20 +510,12 @@ class _Context:
         return self.model_stages(T, self.params.model_stages) if model else T
 
 
-_RENDERERS: dict[tuple[int, Intrinsics, int], tuple[Template, Renderer]] = {}
-
-
+@cached(LRUCache(maxsize=32), key=geometry_key, lock=threading.Lock())
 def _renderer(template: Template, intrinsics: Intrinsics, target_points: int) -> Renderer:
-    """Renderers are cached per (template object, camera): building the ray-casting scene costs a few ms."""
-    key = (id(template), intrinsics, target_points)
-    hit = _RENDERERS.get(key)
-    if hit is not None and hit[0] is template:
-        return hit[1]
-    if len(_RENDERERS) > 32:
-        _RENDERERS.clear()
-    r = Renderer(template, intrinsics, target_points=target_points)
-    _RENDERERS[key] = (template, r)
-    return r
+    """Renderers are cached per (template geometry, camera, target points): building the ray-casting scene costs
+    a few ms. The renderer's ``template`` is the first one of that shape it was built for; the snap reads only
+    its geometry."""
+    return Renderer(template, intrinsics, target_points=target_points)
 
 
 # ------------------------------------------------------------------------------ snap

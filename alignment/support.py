@@ -25,13 +25,15 @@ oriented so that the camera (the origin) is on its positive side, ``d > 0``; hei
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
+from cachetools import LRUCache, cached
 
 from geometry import Transform
 
-from .templates import Template
+from .templates import Template, geometry_key
 
 __all__ = ["Patch", "Contact", "support_patches", "oriented_plane", "find_contact", "seat"]
 
@@ -57,15 +59,10 @@ class Contact:
     tilt_deg: float
 
 
-_CACHE: dict[int, tuple[Template, tuple[Patch, ...]]] = {}
-
-
+@cached(LRUCache(maxsize=32), key=geometry_key, lock=threading.Lock())
 def support_patches(template: Template) -> tuple[Patch, ...]:
-    """The flat faces of the template's convex hull (coplanar hull triangles merged), largest first; cached per
-    template object (identity checked)."""
-    hit = _CACHE.get(id(template))
-    if hit is not None and hit[0] is template:
-        return hit[1]
+    """The flat faces of the template's convex hull (coplanar hull triangles merged), largest first; cached by the
+    template's geometry (:attr:`alignment.templates.Template.geometry_digest`)."""
     import trimesh
 
     hull = trimesh.convex.convex_hull(np.asarray(template.vertices, dtype=np.float64))
@@ -93,9 +90,6 @@ def support_patches(template: Template) -> tuple[Patch, ...]:
             )
         )
     out.sort(key=lambda p: -p.area_m2)
-    if len(_CACHE) > 32:
-        _CACHE.clear()
-    _CACHE[id(template)] = (template, tuple(out))
     return tuple(out)
 
 
@@ -117,9 +111,9 @@ def find_contact(
     min_area_m2: float = 1e-4,
 ) -> Contact | None:
     """The patch resting on ``plane`` (oriented, see :func:`oriented_plane`) at pose ``T_cam_obj``, or None: of
-    at least ``min_area_m2``, it faces the plane within ``max_tilt_deg``, holds the template's lowest hull point (no other part of the
-    template is nearer the plane or below it), and its mean height is within ``max_gap_m`` of the plane. Of
-    several such patches, the least tilted."""
+    at least ``min_area_m2``, it faces the plane within ``max_tilt_deg``, holds the template's lowest hull point
+    (no other part of the template is nearer the plane or below it), and its mean height is within ``max_gap_m``
+    of the plane. Of several such patches, the least tilted."""
     if not patches:
         return None
     n, d = plane[:3], float(plane[3])

@@ -6,7 +6,8 @@ hold faces *inside* the object (where a battery box enters the drill's handle). 
 ray from it, along its normal or a few directions in its outer hemisphere, escapes the mesh: the points a
 camera could ever see. Point-cloud templates use their own points with local-PCA normals.
 
-Built once per template object and cached (a few tens of milliseconds; ~0.2 s for the 0.8 m2 door panel).
+Built once per shape and sampling (a few tens of milliseconds; ~0.2 s for the 0.8 m2 door panel) and cached by
+the template's geometry digest and the sampling parameters (:func:`alignment.templates.geometry_key`).
 
 :class:`ClosestOnMesh` pairs a point with the exact closest point on the template's outer faces (those that hold
 outer samples) and that face's normal. The nearest *sample* is a few millimetres off the closest surface point,
@@ -21,14 +22,25 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from cachetools import LRUCache, cached
 
-from .templates import Template
+from .templates import Template, geometry_key
 
-__all__ = ["OuterSurface", "outer_surface", "NearestGrid", "ClosestOnMesh"]
+__all__ = ["OuterSurface", "outer_surface", "NearestGrid", "ClosestOnMesh", "to_object_rows"]
+
+
+def to_object_rows(scene_T: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3, S) scene points ``scene_T`` (camera frame, one row per coordinate) in the object frame of the pose
+    ``(R, t)``: ``R^T (s - t)``. The row layout is the one the scene-to-model stages keep (:class:`NearestGrid`,
+    :mod:`alignment.icp`)."""
+    s = R.T @ scene_T
+    s -= (R.T @ t)[:, None]
+    return s
 
 
 class NearestGrid:
@@ -98,9 +110,7 @@ class NearestGrid:
         ``r`` the caller checks with the distance it computes anyway (:mod:`alignment.kernels`). Radii beyond
         ``max_reach_m`` go to the tree (exact nearest within ``r``)."""
         if not self.enabled or float(r) > self.max_reach_m:
-            from .icp import _to_object_rows
-
-            d, j = self.tree.query(_to_object_rows(scene_T, R, t).T, k=1, distance_upper_bound=float(r))
+            d, j = self.tree.query(to_object_rows(scene_T, R, t).T, k=1, distance_upper_bound=float(r))
             return np.where(np.isfinite(d), j, -1).astype(np.int64)
         from .kernels import grid_cells
 
@@ -245,36 +255,35 @@ class OuterSurface:
         return self.grid.points_T
 
 
-_CACHE: dict[int, tuple[Template, OuterSurface]] = {}
-
-
 def outer_surface(
     template: Template, *, spacing_m: float = 0.003, n_dirs: int = 6, max_points: int = 150_000, seed: int = 0
 ) -> OuterSurface:
     """The outer surface of ``template`` sampled about every ``spacing_m`` metres (at most ``max_points``).
 
-    Deterministic for a given ``seed``; cached per template object (identity checked, so a recycled ``id`` does
-    not return another template's surface).
+    Deterministic for a given ``seed``. Cached by the template's geometry (:attr:`Template.geometry_digest`) and,
+    for a mesh, all four parameters; a point-cloud model's surface is its own points and depends on none of them.
     """
+    if template.mesh is None:
+        return _cloud_surface(template)
+    return _mesh_surface(template, spacing_m, n_dirs, max_points, seed)
+
+
+# Bounded: a door panel's surface holds 150 000 samples and their trees; a run snaps a handful of shapes.
+@cached(LRUCache(maxsize=32), key=geometry_key, lock=threading.Lock())
+def _cloud_surface(template: Template) -> OuterSurface:
     from scipy.spatial import cKDTree
 
-    hit = _CACHE.get(id(template))
-    if hit is not None and hit[0] is template:
-        return hit[1]
-    if template.mesh is None:
-        from .preprocess import estimate_normals
-        from .render import _nn_dist
+    from .preprocess import estimate_normals, median_spacing
 
-        P = np.asarray(template.points, dtype=np.float64)
-        spacing = float(np.median(_nn_dist(P)))
-        N = estimate_normals(P, radius_m=max(4.0 * spacing, 1e-3), max_nn=30)
-        surf = OuterSurface(P, N, cKDTree(P), spacing)
-    else:
-        surf = _mesh_outer_surface(template.mesh, spacing_m, n_dirs, max_points, seed)
-    if len(_CACHE) > 32:
-        _CACHE.clear()
-    _CACHE[id(template)] = (template, surf)
-    return surf
+    P = np.asarray(template.points, dtype=np.float64)
+    spacing = median_spacing(P)
+    N = estimate_normals(P, radius_m=max(4.0 * spacing, 1e-3), max_nn=30)
+    return OuterSurface(P, N, cKDTree(P), spacing)
+
+
+@cached(LRUCache(maxsize=32), key=geometry_key, lock=threading.Lock())
+def _mesh_surface(template: Template, spacing_m: float, n_dirs: int, max_points: int, seed: int) -> OuterSurface:
+    return _mesh_outer_surface(template.mesh, spacing_m, n_dirs, max_points, seed)
 
 
 def _escapes(scene, P: np.ndarray, N: np.ndarray, n_dirs: int, rng) -> np.ndarray:

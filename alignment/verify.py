@@ -24,8 +24,9 @@ Features (all computed at one pose from the template's visible view and the scen
                  pairs) moves the pose (for ``default``: the pose before its exact iterations): a pose the fine
                  ICP would not keep is not converged (the seed-style ICP's full template leaves poses biased
                  toward the hidden side). log10(drift + 0.01) in the model.
-``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T`` (0 below 1e-9): near 0 when the
-                 visible surface is one face, along which the pose can slide unseen by point-to-plane terms.
+``degeneracy``   smallest / largest eigenvalue of the visible normals' scatter ``sum n n^T`` (0 below 1e-9): near 0
+                 when the visible surface is one face, along which the pose can slide unseen by point-to-plane
+                 terms.
 ``pose_sd``      standard deviation (E units) of the pose along its least constrained direction, from the
                  information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
                  a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
@@ -38,6 +39,7 @@ trees, :class:`BoostedTrustModel`, or a logistic regression on the features and 
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -420,23 +422,24 @@ class BoostedTrustModel(TrustModel):
         return d
 
 
-_CACHE: dict[tuple[str, float], TrustModel] = {}
-
-
 def load_trust_model(path: str | Path | None = None) -> TrustModel:
     """The shipped calibration (``alignment/calibration.json``) or the given file; heuristic if none ships.
-    Parsed models are cached by (path, modification time)."""
+    Parsed models are cached by the file's resolved path, modification time and size (a rewritten file is read
+    again) and by whether the path was given."""
     p = Path(path) if path is not None else CALIBRATION_PATH
+    explicit = path is not None
     try:
-        key = (str(p.resolve()), p.stat().st_mtime)
-    except OSError:
-        key = None
-    if key is not None and key in _CACHE:
-        return _CACHE[key]
-    model = _load_trust_model(p, explicit=path is not None)
-    if key is not None:
-        _CACHE[key] = model
-    return model
+        st = p.stat()
+        resolved = str(p.resolve())
+    except OSError:  # no file to cache by: the heuristic, or the error naming the file
+        return _load_trust_model(p, explicit=explicit)
+    return _cached_trust_model(resolved, st.st_mtime_ns, st.st_size, p, explicit)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_trust_model(resolved: str, mtime_ns: int, size: int, p: Path, explicit: bool) -> TrustModel:
+    """:func:`_load_trust_model`, cached by every argument (the first three stand for the file's content)."""
+    return _load_trust_model(p, explicit=explicit)
 
 
 def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:

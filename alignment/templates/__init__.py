@@ -28,8 +28,10 @@ added for every ``grasp_*`` frame that has none.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
-from collections.abc import Mapping
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -49,6 +51,8 @@ __all__ = [
     "list_templates",
     "load_template_yaml",
     "template_from_dict",
+    "read_cloud_points",
+    "geometry_key",
     "LIBRARY_DIR",
     "PREGRASP_OFFSET_M",
 ]
@@ -93,6 +97,25 @@ class Template:
     description: str = ""
 
     # ------------------------------------------------------------------ geometry
+    @functools.cached_property
+    def geometry_digest(self) -> str:
+        """The shape's content identity, 32 hex digits: BLAKE2b over the mesh's vertices, faces and face normals
+        (or the model points), each with its dtype and shape. Everything derived from the shape alone (outer
+        surface, hull patches, renderers) is cached under it (:func:`geometry_key`), so two templates of one
+        shape share those and a template of another shape never gets them, whatever its name or object id.
+        Computed on first use, once per template (0.5 ms for the valve's 1242 vertices): a template's mesh and
+        points are not changed in place once it is built."""
+        h = hashlib.blake2b(digest_size=16)
+        if self.mesh is not None:
+            arrays = (self.mesh.vertices, self.mesh.faces, self.mesh.face_normals)
+        else:
+            arrays = (self.points,)
+        for a in arrays:
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype.str}{a.shape};".encode())
+            h.update(a.data)
+        return h.hexdigest()
+
     @property
     def vertices(self) -> np.ndarray:
         """(V, 3) float64 mesh vertices or model points, object frame, metres."""
@@ -152,6 +175,12 @@ class Template:
                 k: T.to_dict("obj", k) for k, T in sorted(self.frames.items(), key=lambda kv: _natural_key(kv[0]))
             },
         }
+
+
+def geometry_key(template: Template, *params: Hashable) -> tuple:
+    """The cache key of a value computed from ``template``'s shape and ``params`` (the rest of the arguments, in
+    call order): ``(template.geometry_digest, *params)``. For ``cachetools.cached(..., key=geometry_key)``."""
+    return (template.geometry_digest, *params)
 
 
 # ---------------------------------------------------------------------- public lookups
@@ -347,7 +376,7 @@ def _template_from_file(path: Path, *, name: str, units: float, force: str | Non
         elif force == "mesh" or ext in _MESH_EXT - {".ply"}:
             raise TemplateError(f"{path}: not a triangle mesh (no faces)")
     if mesh is None and points is None:
-        points = _read_cloud_points(path) * units
+        points = read_cloud_points(path) * units
     if points is not None:
         points = points[np.all(np.isfinite(points), axis=1)]
         if len(points) < 10:
@@ -361,7 +390,7 @@ def _template_from_file(path: Path, *, name: str, units: float, force: str | Non
     )
 
 
-def _read_cloud_points(path: Path) -> np.ndarray:
+def read_cloud_points(path: Path) -> np.ndarray:
     """(N, 3) float64 points of a cloud file, via datasets.load_cloud when available, else Open3D / numpy."""
     try:
         from datasets.registry import load_cloud

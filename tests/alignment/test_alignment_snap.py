@@ -246,8 +246,8 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
 
 
 def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
-    """SnapParams.exact_raw + exact_quantization (on by default) with 6 iterations: the same snap from a small perturbation
-    lands within the criterion, on raw points compared with their expected measured depth."""
+    """SnapParams.exact_raw + exact_quantization (on by default) with 6 iterations: the same snap from a small
+    perturbation lands within the criterion, on raw points compared with their expected measured depth."""
     import dataclasses
 
     from alignment import SnapParams
@@ -310,3 +310,24 @@ def test_ransac_plane_is_seeded_and_finds_the_table_among_outliers():
     assert (~runs[0][0]).sum() > 2800  # the table's points went
     line = np.outer(np.linspace(0, 1, 100), [1.0, 2.0, 3.0])  # collinear: no plane through any triple
     assert ransac_plane(line, 0.01, iterations=50, rng=np.random.default_rng(0)) is None
+
+
+def test_renderers_are_cached_by_shape_camera_and_target_points():
+    import dataclasses
+
+    from alignment.snap import _renderer
+    from alignment.templates import template_from_dict
+    from datasets.types import Intrinsics
+
+    def box(ext, name):
+        return template_from_dict({"kind": "box", "params": {"extents": ext}}, where=name)
+
+    a, same, other = box([0.2, 0.1, 0.1], "a"), box([0.2, 0.1, 0.1], "b"), box([0.3, 0.1, 0.1], "a")
+    K = Intrinsics()
+    r = _renderer(a, K, 600)
+    assert _renderer(same, K, 600) is r
+    assert _renderer(a, K, 1500) is not r and _renderer(a, K, 1500).target_points == 1500
+    wide = dataclasses.replace(K, fx=K.fx / 2, fy=K.fy / 2)
+    assert _renderer(a, wide, 600).intrinsics == wide
+    T = Transform.from_translation([0.0, 0.0, 1.0])
+    assert np.ptp(_renderer(other, K, 600).view(T).points_obj[:, 0]) > 0.29 > np.ptp(r.view(T).points_obj[:, 0])

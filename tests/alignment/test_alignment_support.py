@@ -15,7 +15,8 @@ PLANE = oriented_plane(np.array([0.0, 0.0, 2.0, -2.0]))
 
 
 def _resting_box():
-    """The box template resting on PLANE on its -z face, turned 100 deg about the plane normal (the camera sees its top and two sides)."""
+    """The box template resting on PLANE on its -z face, turned 100 deg about the plane normal (the camera sees its
+    top and two sides)."""
     t = get_template("box")
     hz = 0.5 * float(t.extents_m[2])
     flip = Transform.from_rotvec([np.pi, 0.0, 0.0])  # object -z (its bottom) -> camera +z (toward the plane)
@@ -192,3 +193,14 @@ def test_an_object_off_its_support_is_not_held_on_it(lift_m, tilt_deg):
     )
     assert forced.seated
     assert symmetric_pose_error(forced.T_cam_obj, T_true, t.symmetry).e > 0.3
+
+
+def test_support_patches_are_cached_by_the_templates_shape():
+    from alignment.templates import template_from_dict
+
+    a = template_from_dict({"kind": "box", "params": {"extents": [0.2, 0.1, 0.1]}}, where="box")
+    same = template_from_dict({"kind": "box", "params": {"extents": [0.2, 0.1, 0.1]}}, where="another name")
+    longer = template_from_dict({"kind": "box", "params": {"extents": [0.3, 0.1, 0.1]}}, where="box")
+    assert support_patches(same) is support_patches(a)
+    assert [p.area_m2 for p in support_patches(a)[:4]] == pytest.approx([0.02] * 4)
+    assert [p.area_m2 for p in support_patches(longer)[:4]] == pytest.approx([0.03] * 4)

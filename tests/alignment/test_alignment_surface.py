@@ -279,3 +279,28 @@ def test_informative_subset_keeps_what_fixes_a_door_panels_in_plane_turn(seated)
     assert weakest(sub) > 0.7 * full > 10 * even
     np.testing.assert_array_equal(informative_subset(pts[:n], s, T, n, max_dist_m=0.01), pts[:n])  # no more: all
     assert len(informative_subset(pts + 0.5, s, T, n, max_dist_m=0.01)) == 0  # nothing near the surface
+
+
+def test_outer_surface_follows_every_parameter_it_is_called_with():
+    t = get_template("box_20x15x10cm")  # 0.13 m2: 14,444 samples at 3 mm, 3,611 at 6 mm (all outer)
+    fine = outer_surface(t, spacing_m=0.003)
+    coarse = outer_surface(t, spacing_m=0.006)
+    assert coarse.spacing_m == 0.006
+    assert len(fine.points) == pytest.approx(4 * len(coarse.points), rel=0.01)
+    capped = outer_surface(t, spacing_m=0.003, max_points=5000)
+    assert len(capped.points) == 5000
+    other_seed = outer_surface(t, spacing_m=0.003, seed=1)
+    assert len(other_seed.points) == len(fine.points) and not np.array_equal(other_seed.points, fine.points)
+    assert outer_surface(t, spacing_m=0.003) is fine  # each call's own surface stays cached
+
+
+def test_outer_surface_is_cached_by_the_templates_geometry_not_its_object():
+    from alignment.templates import template_from_dict
+
+    a = template_from_dict({"kind": "box", "params": {"extents": [0.2, 0.1, 0.1]}}, where="a")
+    same = template_from_dict({"kind": "box", "params": {"extents": [0.2, 0.1, 0.1]}}, where="b")
+    other = template_from_dict({"kind": "box", "params": {"extents": [0.3, 0.1, 0.1]}}, where="a")
+    s = outer_surface(a)
+    assert outer_surface(same) is s
+    s_other = outer_surface(other)
+    assert s_other is not s and np.ptp(s_other.points[:, 0]) > 0.29

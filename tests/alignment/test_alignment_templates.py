@@ -120,3 +120,21 @@ def test_unknown_name_and_unreadable_files(tmp_path):
     np.save(empty, np.zeros((3, 3)))
     with pytest.raises(TemplateError, match="only 3"):
         get_template(empty)
+
+
+def test_geometry_digest_follows_the_shape_not_the_name_or_the_object():
+    from alignment.templates import geometry_key, template_from_dict
+
+    def box(ext, name):
+        return template_from_dict({"kind": "box", "params": {"extents": ext}}, where=name)
+
+    a, b, c = box([0.2, 0.1, 0.1], "a"), box([0.2, 0.1, 0.1], "b"), box([0.2, 0.1, 0.11], "a")
+    assert a.geometry_digest == b.geometry_digest != c.geometry_digest
+    assert len(a.geometry_digest) == 32
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    from alignment.templates import Template
+
+    cloud = Template("m", "cloud", points=pts)
+    moved = Template("m", "cloud", points=pts + [0.0, 0.0, 1e-9])
+    assert cloud.geometry_digest != moved.geometry_digest
+    assert geometry_key(a, 0.003, 6) == (a.geometry_digest, 0.003, 6)

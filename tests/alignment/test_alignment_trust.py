@@ -210,3 +210,19 @@ def test_gate_zeroes_poses_that_fit_worse_than_every_calibration_success(tmp_pat
 
     with pytest.raises(CalibrationError, match="gate"):
         load_trust_model(q)
+
+
+def test_a_rewritten_calibration_file_is_read_again(tmp_path):
+    import os
+
+    p = tmp_path / "c.json"
+    d = TrustModel.heuristic().to_dict()
+    p.write_text(json.dumps(d))
+    first = load_trust_model(p)
+    assert load_trust_model(p) is first  # parsed once while the file stays as it is
+    d["threshold"] = 0.25
+    p.write_text(json.dumps(d))
+    st = p.stat()
+    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a later write (mtime resolution may be coarse)
+    again = load_trust_model(p)
+    assert again is not first and again.threshold == 0.25 and first.threshold != 0.25
