@@ -348,53 +348,83 @@ def scene_to_model_icp(
         seated contact face stays on the plane.
     The other parameters are those of :func:`point_to_plane_icp`.
     """
-    R = np.array(T_cam_obj.rotation)
-    t = np.array(T_cam_obj.translation)
     if quantization is not None and closest is None:
         raise ValueError("scene_to_model_icp: the quantisation model needs exact pairs (closest)")
-    from .kernels import exact_normal_equations, occlusion_rays, s2m_normal_equations, sensor_constants
+    from .kernels import sensor_constants
 
+    R, t = np.array(T_cam_obj.rotation), np.array(T_cam_obj.translation)
     sensor = _NONE1.astype(np.float64) if quantization is None else sensor_constants(quantization, focal_px)
     scene_T = np.ascontiguousarray(scene_cam.T)
     it = 0
     for it in range(1, max_iterations + 1):  # noqa: B007  (the count of iterations run is returned)
-        if closest is not None:  # exact pairs (Open3D), then the normal equations compiled (alignment.kernels)
-            s = to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
-            m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))
-            th32, hn32 = closest.first_hits(occlusion_rays(s, (-t) @ R)) if closest_occlusion else (_NONE1, _NONE2)
-            H, g, k = exact_normal_equations(
-                scene_T, R, t, m32, n32, th32, hn32, max_corr_m, kernel_m, sensor, _QUANT_SPAN, _QUANT_MIN_COS
-            )
-            if k < 6:
-                break
-        else:  # the same sums over nearest-sample pairs, compiled (alignment.kernels)
-            nbr = surface.grid.neighbours(scene_T, R, t, max_corr_m)
-            H, g, k = s2m_normal_equations(
-                scene_T, R, t, nbr, surface.points_T, surface.normals_T, max_corr_m, kernel_m
-            )
-            if k < 6:
-                break
-        B = None
-        if support_normal is not None:
-            B = _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
-            H, g = B.T @ H @ B, B.T @ g
-        H[np.diag_indices(len(g))] += damping * max(np.trace(H), 1e-12)
-        try:
-            x = -np.linalg.solve(H, g)
-        except np.linalg.LinAlgError:
+        H, g, k = _s2m_normal_equations(
+            scene_T, R, t, surface, closest, closest_occlusion, max_corr_m, kernel_m, sensor
+        )
+        if k < 6:
             break
-        if B is not None:
-            x = B @ x
-        dR = _rodrigues(x[:3])
-        # T_obj_cam = (R^T, -R^T t)  ->  (dR R^T, dR (-R^T t) + delta); back to T_cam_obj
-        R_oc = dR @ R.T
-        t_oc = dR @ (-R.T @ t) + x[3:]
-        R, t = np.ascontiguousarray(R_oc.T), -R_oc.T @ t_oc
+        x = _s2m_update(H, g, R, support_normal, damping)
+        if x is None:
+            break
+        R, t = _s2m_step(R, t, x)
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
     U, _, Vt = np.linalg.svd(R)
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return IcpOutcome(Transform(R, t), it)
+
+
+def _s2m_normal_equations(
+    scene_T: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    surface,
+    closest,
+    closest_occlusion: bool,
+    max_corr_m: float,
+    kernel_m: float,
+    sensor: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """One iteration of :func:`scene_to_model_icp` at the pose ``(R, t)``: the scene points ``scene_T`` (3, S)
+    paired (exactly with ``closest``'s faces, else with the surface's nearest samples) and the Gauss-Newton sums
+    ``(H (6, 6), g (6,), number of pairs)`` over them, in one compiled pass (:mod:`alignment.kernels`)."""
+    from .kernels import exact_normal_equations, occlusion_rays, s2m_normal_equations
+
+    if closest is not None:  # exact pairs (Open3D), then the normal equations compiled
+        s = to_object_rows(scene_T, R, t)  # object frame: R^T (s - t)
+        m32, n32 = closest.closest(np.ascontiguousarray(s.T, dtype=np.float32))
+        th32, hn32 = closest.first_hits(occlusion_rays(s, (-t) @ R)) if closest_occlusion else (_NONE1, _NONE2)
+        return exact_normal_equations(
+            scene_T, R, t, m32, n32, th32, hn32, max_corr_m, kernel_m, sensor, _QUANT_SPAN, _QUANT_MIN_COS
+        )
+    nbr = surface.grid.neighbours(scene_T, R, t, max_corr_m)
+    return s2m_normal_equations(scene_T, R, t, nbr, surface.points_T, surface.normals_T, max_corr_m, kernel_m)
+
+
+def _s2m_update(
+    H: np.ndarray, g: np.ndarray, R: np.ndarray, support_normal: np.ndarray | None, damping: float
+) -> np.ndarray | None:
+    """The damped Gauss-Newton update ``(omega, delta)`` (6,) of :func:`scene_to_model_icp` (object frame) from
+    its sums ``H``, ``g`` (``H`` is damped in place), kept within the plane of ``support_normal`` (camera frame)
+    when given; None when the system is singular."""
+    B = None
+    if support_normal is not None:
+        B = _planar_basis(R.T @ np.asarray(support_normal, dtype=np.float64))
+        H, g = B.T @ H @ B, B.T @ g
+    H[np.diag_indices(len(g))] += damping * max(np.trace(H), 1e-12)
+    try:
+        x = -np.linalg.solve(H, g)
+    except np.linalg.LinAlgError:
+        return None
+    return x if B is None else B @ x
+
+
+def _s2m_step(R: np.ndarray, t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pose ``T_cam_obj = (R, t)`` after the object-frame update ``x = (omega, delta)``: ``T_obj_cam = (R^T,
+    -R^T t)`` becomes ``(dR R^T, dR (-R^T t) + delta)``, returned as ``T_cam_obj`` (R contiguous)."""
+    dR = _rodrigues(x[:3])
+    R_oc = dR @ R.T
+    t_oc = dR @ (-R.T @ t) + x[3:]
+    return np.ascontiguousarray(R_oc.T), -R_oc.T @ t_oc
 
 
 def scene_to_model_pose_sd(

@@ -226,20 +226,28 @@ def t2s_normal_equations(src_T, nrm_T, R, t, nbr, tgt_T, w0, kernel, point_weigh
                 gd[2] += wp * d2
     _symmetrise(H)
     if point_weight > 0.0:
-        # sum w [p]x^T [p]x = sum w (|p|^2 I - p p^T); d (p - q) / d (omega, delta) = (-[p]x, I)
-        for a in range(3):
-            for b in range(3):
-                H[a, b] += (pp if a == b else 0.0) - (S[a, b] if a <= b else S[b, a])
-            H[3 + a, 3 + a] += sw
-            g[a] += gc[a]
-            g[3 + a] += gd[a]
-        # the cross blocks: [sum w p]x in H[:3, 3:] and its transpose in H[3:, :3]
-        px = ((0.0, -P[2], P[1]), (P[2], 0.0, -P[0]), (-P[1], P[0], 0.0))
-        for a in range(3):
-            for b in range(3):
-                H[a, 3 + b] += px[a][b]
-                H[3 + b, a] += px[a][b]
+        _add_point_sums(H, g, sw, P, pp, S, gc, gd)
     return H, g, k
+
+
+@nb.njit(**_JIT)
+def _add_point_sums(H, g, sw, P, pp, S, gc, gd):
+    """Add the point-to-point term of :func:`t2s_normal_equations` to its ``H`` (6, 6) and ``g`` (6,), from the
+    sums over its pairs: ``sw = sum w``, ``P = sum w p``, ``pp = sum w |p|^2``, ``S = sum w p p^T`` (upper
+    triangle), ``gc = sum w p x d``, ``gd = sum w d``."""
+    # sum w [p]x^T [p]x = sum w (|p|^2 I - p p^T); d (p - q) / d (omega, delta) = (-[p]x, I)
+    for a in range(3):
+        for b in range(3):
+            H[a, b] += (pp if a == b else 0.0) - (S[a, b] if a <= b else S[b, a])
+        H[3 + a, 3 + a] += sw
+        g[a] += gc[a]
+        g[3 + a] += gd[a]
+    # the cross blocks: [sum w p]x in H[:3, 3:] and its transpose in H[3:, :3]
+    px = ((0.0, -P[2], P[1]), (P[2], 0.0, -P[0]), (-P[1], P[0], 0.0))
+    for a in range(3):
+        for b in range(3):
+            H[a, 3 + b] += px[a][b]
+            H[3 + b, a] += px[a][b]
 
 
 @nb.njit(**_JIT)

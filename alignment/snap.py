@@ -376,7 +376,7 @@ class _Context:
 
     @property
     def surface(self):
-        """The template's outer surface (:func:`alignment.surface.outer_surface`, cached per template)."""
+        """The template's outer surface (:func:`alignment.surface.outer_surface`, cached per shape and spacing)."""
         from .surface import outer_surface
 
         return outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
@@ -559,65 +559,10 @@ def snap(
     hint = as_hint(T_cam_obj_hint)
     if not isinstance(template, Template):
         template = get_template(template)
-    pts = cloud.points if isinstance(cloud, Cloud) else np.asarray(cloud, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise AlignmentError(f"cloud points must have shape (N, 3), got {pts.shape}")
-    if len(pts) == 0 or not np.isfinite(pts).any():
-        raise AlignmentError("the cloud has no finite points")
-    # non-finite points need no filtering here: the crop's comparisons are False for NaN, so they never enter it
-    if hint.translation[2] <= 0:
-        raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
-
-    prep = prepare_scene(
-        pts,
-        hint,
-        template_radius_m=template.radius_m,
-        template_extents_m=template.extents_m,
-        crop_margin_m=params.crop_margin_m,
-        voxel_m=params.voxel_m,
-        remove_plane=params.remove_plane and bool(template.params.get("remove_plane", True)),
-        plane_distance_m=params.plane_distance_m,
-        min_crop_points=params.min_crop_points,
-        seed=seed,
-    )
+    prep = _prepare(_scene_points(cloud, hint), hint, template, params, seed)
     ctx = _Context(prep, _renderer(template, K, params.coarse_points), K, params)
-    rng = np.random.default_rng(seed)
-    n_hyp, fallback = 1, False
-    if method == "baseline":
-        from .icp import open3d_point_to_point
-
-        src = template.sample_points(params.baseline_points, rng)
-        out = open3d_point_to_point(
-            src, prep.points, hint, max_corr_m=params.baseline_max_corr_m, max_iterations=params.baseline_iterations
-        )
-        T, ctx.iterations = out.T_cam_obj, out.iterations
-    elif method == "kiss":
-        from .icp import kiss_register
-
-        src = template.sample_points(params.baseline_points, rng)
-        out = kiss_register(
-            src,
-            prep.points,
-            hint,
-            voxel_m=params.voxel_m,
-            max_corr_m=params.kiss_max_corr_m,
-            kernel_m=params.kiss_max_corr_m / 3.0,
-            max_iterations=params.kiss_iterations,
-        )
-        T, ctx.iterations = out.T_cam_obj, out.iterations
-    else:
-        T, n_hyp, fallback = _default(ctx, template, hint, seed)
-    f = ctx.features(T)
-    # self-consistency: how far would a short fine refinement still move this pose? (verification only: its
-    # iterations are not the method's and its pose is not returned). Asked of the pose before the exact
-    # iterations: a sample-paired refinement of the exactly paired pose would only measure the pairing bias
-    # between the two (asked of that pose, the calibration set's recall at 99.5 % precision is 0.73, not 0.83).
-    T_v = ctx.pre_exact if ctx.pre_exact is not None else T
-    it = ctx.iterations
-    T_d = ctx.model_stages(T_v, ((0.005, 10),))
-    ctx.iterations = it
-    e_d = pose_error(T_d, T_v)
-    f = dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
+    T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
+    f = _verify(ctx, T)
     model = trust or load_trust_model()
     conf = model.confidence(f)
     return AlignmentResult(
@@ -637,6 +582,83 @@ def snap(
         fallback_used=fallback,
         seated=ctx.support_normal is not None,
     )
+
+
+def _scene_points(cloud: Cloud | np.ndarray, hint: Transform) -> np.ndarray:
+    """The scene as (N, 3) float64 camera-frame points, checked: a bad shape, no finite point or a hint behind
+    the camera is an error naming it."""
+    pts = cloud.points if isinstance(cloud, Cloud) else np.asarray(cloud, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise AlignmentError(f"cloud points must have shape (N, 3), got {pts.shape}")
+    if len(pts) == 0 or not np.isfinite(pts).any():
+        raise AlignmentError("the cloud has no finite points")
+    # non-finite points need no filtering here: the crop's comparisons are False for NaN, so they never enter it
+    if hint.translation[2] <= 0:
+        raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
+    return pts
+
+
+def _prepare(pts: np.ndarray, hint: Transform, template: Template, params: SnapParams, seed: int) -> Prepared:
+    """The crop around the hint, its dominant plane removed (unless the template keeps it), downsampled."""
+    return prepare_scene(
+        pts,
+        hint,
+        template_radius_m=template.radius_m,
+        template_extents_m=template.extents_m,
+        crop_margin_m=params.crop_margin_m,
+        voxel_m=params.voxel_m,
+        remove_plane=params.remove_plane and bool(template.params.get("remove_plane", True)),
+        plane_distance_m=params.plane_distance_m,
+        min_crop_points=params.min_crop_points,
+        seed=seed,
+    )
+
+
+def _register(
+    ctx: _Context, template: Template, hint: Transform, method: str, seed: int
+) -> tuple[Transform, int, bool]:
+    """The pose by ``method`` from the hint: (T_cam_obj, hypotheses refined, whether the global fallback ran).
+    ``baseline`` and ``kiss`` register the full template (sampled with ``seed``) and refine one hypothesis."""
+    if method == "default":
+        return _default(ctx, template, hint, seed)
+    params = ctx.params
+    src = template.sample_points(params.baseline_points, np.random.default_rng(seed))
+    if method == "baseline":
+        from .icp import open3d_point_to_point
+
+        out = open3d_point_to_point(
+            src, ctx.prep.points, hint, max_corr_m=params.baseline_max_corr_m, max_iterations=params.baseline_iterations
+        )
+    else:
+        from .icp import kiss_register
+
+        out = kiss_register(
+            src,
+            ctx.prep.points,
+            hint,
+            voxel_m=params.voxel_m,
+            max_corr_m=params.kiss_max_corr_m,
+            kernel_m=params.kiss_max_corr_m / 3.0,
+            max_iterations=params.kiss_iterations,
+        )
+    ctx.iterations = out.iterations
+    return out.T_cam_obj, 1, False
+
+
+def _verify(ctx: _Context, T: Transform) -> Features:
+    """The verification features of pose ``T``, with its self-consistency: how far a short fine refinement still
+    moves it (``drift``) and its weakest direction's standard deviation (``pose_sd``)."""
+    f = ctx.features(T)
+    # The drift refinement is verification only: its iterations are not the method's and its pose is not
+    # returned. It starts from the pose before the exact iterations: a sample-paired refinement of the exactly
+    # paired pose would only measure the pairing bias between the two (asked of that pose, the calibration set's
+    # recall at 99.5 % precision is 0.73, not 0.83).
+    T_v = ctx.pre_exact if ctx.pre_exact is not None else T
+    it = ctx.iterations
+    T_d = ctx.model_stages(T_v, ((0.005, 10),))
+    ctx.iterations = it
+    e_d = pose_error(T_d, T_v)
+    return dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:

@@ -260,94 +260,96 @@ def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_di
     raw = d.get("params") or {}
     if not isinstance(raw, dict):
         raise TemplateError(f"{where}: 'params' must be a mapping")
-    params: dict[str, Any] = {}
-    mesh = None
-    points = None
-    object_symmetry: tuple[Symmetry, ...] = ()
-    description = str(d.get("description", ""))
+    shape = _shape(kind, d, raw, scale, name, where, base_dir)
+    _add_free_params(shape.params, raw, scale)
+    symmetry = _parse_symmetry(d.get("symmetry", []), where, shape.symmetry)
+    description = str(d.get("description", "")) or shape.description
+    parts = dict(symmetry=symmetry, params=shape.params, mesh=shape.mesh, points=shape.points, description=description)
+    # the generated grasps read the shape (its top face, its rim parameter): a template without frames first
+    bare = Template(name=name, kind=kind, source=where, **parts)
+    frames: dict[str, Transform] = {}
+    if d.get("grasps") is not None:
+        frames.update(_generate_grasps(bare, d["grasps"], where))
+    frames.update(_parse_frames(d.get("frames") or {}, where))
+    return Template(name=name, kind=kind, frames=_add_pregrasps(frames), source=where, **parts)
 
+
+@dataclass
+class _Shape:
+    """What a template's kind gives: its parameters (metres), its mesh or model points, the symmetry a synthetic
+    object brings (``symmetry: object``) and its description (for a synthetic object, its own)."""
+
+    params: dict[str, Any] = field(default_factory=dict)
+    mesh: Any = None
+    points: np.ndarray | None = None
+    symmetry: tuple[Symmetry, ...] = ()
+    description: str = ""
+
+
+def _shape(
+    kind: str, d: Mapping[str, Any], raw: dict, scale: float, name: str, where: str, base_dir: Path | None
+) -> _Shape:
+    """The geometry of a template mapping ``d`` of ``kind``, its lengths scaled by ``scale`` (units to metres)."""
     import trimesh
 
     if kind == "box":
         ext = _vec(raw.get("extents"), 3, "params.extents", where, positive=True) * scale
-        params["extents"] = ext.tolist()
-        mesh = trimesh.creation.box(extents=ext)
-    elif kind in ("cylinder", "disk"):
+        return _Shape({"extents": ext.tolist()}, trimesh.creation.box(extents=ext))
+    if kind in ("cylinder", "disk"):
         r = _pos(raw.get("radius"), "params.radius", where) * scale
         h = _pos(raw.get("thickness", raw.get("height")), "params.thickness", where) * scale
-        params.update(radius=r, thickness=h)
-        mesh = trimesh.creation.cylinder(radius=r, height=h, sections=64)  # axis +z, centred
-    elif kind in ("mesh", "cloud"):
-        f = d.get("file")
-        if not isinstance(f, str) or not f:
-            raise TemplateError(f"{where}: kind '{kind}' needs 'file'")
-        fp = Path(f)
-        if not fp.is_absolute() and base_dir is not None:
-            fp = base_dir / fp
-        if not fp.is_file():
-            raise TemplateFileNotFoundError(f"{where}: template file {fp} not found")
-        t = _template_from_file(fp, name=name, units=scale, force=kind)
-        mesh, points = t.mesh, t.points
-        params["file"] = str(fp)
-    elif kind == "synthetic":
-        obj = d.get("object", name)
-        try:
-            from datasets import synthetic
-        except ImportError as e:  # pragma: no cover - datasets always ships synthetic
-            raise TemplateError(f"{where}: datasets.synthetic is not available ({e})") from None
-        objects = getattr(synthetic, "OBJECTS", ())
-        if obj not in objects:
-            raise TemplateError(f"{where}: unknown synthetic object {obj!r}; known: {list(objects)}")
-        mesh = synthetic.object_mesh(obj)
-        spec = synthetic.object_spec(obj)
-        object_symmetry = tuple(spec.symmetry)
-        params.update(
-            {
-                str(k): (v if isinstance(v, int) and not isinstance(v, bool) else float(v))
-                for k, v in dict(spec.dims).items()
-            }
-        )
-        params["object"] = obj
-        if obj == "valve" and hasattr(synthetic, "VALVE"):
-            # the valve's dimensions are owned by datasets.synthetic.VALVE: read, never copy
-            from dataclasses import asdict, is_dataclass
+        # axis +z, centred
+        return _Shape({"radius": r, "thickness": h}, trimesh.creation.cylinder(radius=r, height=h, sections=64))
+    if kind in ("mesh", "cloud"):
+        return _file_shape(kind, d.get("file"), scale, name, where, base_dir)
+    return _synthetic_shape(d.get("object", name), where)
 
-            V = synthetic.VALVE
-            vd = asdict(V) if is_dataclass(V) else dict(vars(V))
-            params.update({k: (float(v) if isinstance(v, float) else v) for k, v in vd.items()})
-        description = description or str(getattr(spec, "description", ""))
-    # free-form extra params are kept (scaled when they are lengths named *_m)
+
+def _file_shape(kind: str, f: Any, scale: float, name: str, where: str, base_dir: Path | None) -> _Shape:
+    """A ``mesh`` / ``cloud`` template's geometry from its ``file`` (relative to ``base_dir``)."""
+    if not isinstance(f, str) or not f:
+        raise TemplateError(f"{where}: kind '{kind}' needs 'file'")
+    fp = Path(f)
+    if not fp.is_absolute() and base_dir is not None:
+        fp = base_dir / fp
+    if not fp.is_file():
+        raise TemplateFileNotFoundError(f"{where}: template file {fp} not found")
+    t = _template_from_file(fp, name=name, units=scale, force=kind)
+    return _Shape({"file": str(fp)}, t.mesh, t.points)
+
+
+def _synthetic_shape(obj: Any, where: str) -> _Shape:
+    """A ``synthetic`` template's geometry: the task object's mesh, dimensions, symmetry and description."""
+    try:
+        from datasets import synthetic
+    except ImportError as e:  # pragma: no cover - datasets always ships synthetic
+        raise TemplateError(f"{where}: datasets.synthetic is not available ({e})") from None
+    objects = getattr(synthetic, "OBJECTS", ())
+    if obj not in objects:
+        raise TemplateError(f"{where}: unknown synthetic object {obj!r}; known: {list(objects)}")
+    mesh = synthetic.object_mesh(obj)
+    spec = synthetic.object_spec(obj)
+    params: dict[str, Any] = {
+        str(k): (v if isinstance(v, int) and not isinstance(v, bool) else float(v)) for k, v in dict(spec.dims).items()
+    }
+    params["object"] = obj
+    if obj == "valve" and hasattr(synthetic, "VALVE"):
+        # the valve's dimensions are owned by datasets.synthetic.VALVE: read, never copy
+        from dataclasses import asdict, is_dataclass
+
+        V = synthetic.VALVE
+        vd = asdict(V) if is_dataclass(V) else dict(vars(V))
+        params.update({k: (float(v) if isinstance(v, float) else v) for k, v in vd.items()})
+    description = str(getattr(spec, "description", ""))
+    return _Shape(params, mesh, None, tuple(spec.symmetry), description)
+
+
+def _add_free_params(params: dict[str, Any], raw: Mapping[str, Any], scale: float) -> None:
+    """Keep the mapping's free-form extra ``params`` in ``params`` (scaled when they are lengths named ``*_m``);
+    the kind's own keys are already there."""
     for k, v in raw.items():
         if k not in params and k not in ("extents", "radius", "thickness", "height"):
             params[k] = v * scale if (k.endswith("_m") and isinstance(v, (int, float))) else v
-
-    symmetry = _parse_symmetry(d.get("symmetry", []), where, object_symmetry)
-    tmpl = Template(
-        name=name,
-        kind=kind,
-        symmetry=symmetry,
-        params=params,
-        mesh=mesh,
-        points=points,
-        source=where,
-        description=description,
-    )
-    frames: dict[str, Transform] = {}
-    if d.get("grasps") is not None:
-        frames.update(_generate_grasps(tmpl, d["grasps"], where))
-    frames.update(_parse_frames(d.get("frames") or {}, where))
-    frames = _add_pregrasps(frames)
-    return Template(
-        name=name,
-        kind=kind,
-        symmetry=symmetry,
-        frames=frames,
-        params=params,
-        mesh=mesh,
-        points=points,
-        source=where,
-        description=description,
-    )
 
 
 # ---------------------------------------------------------------------- files
