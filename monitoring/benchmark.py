@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -199,31 +199,13 @@ def _online_loo(
     :func:`monitoring.monitor.local_rules` on the executions other than e: the product's function). ``chosen``
     collects per execution ``(rules label, break-away label, factor, novelty label)``."""
     M = len(lengths)
+    locs = [LocalRules(tuple(s.online_rules), None, None)] * M  # no local rule active
     breaks: list[np.ndarray | None] = [None] * M
     novel: list[np.ndarray | None] = [None] * M
-    locs = [LocalRules(tuple(s.online_rules), None, None)] * M  # no local rule active
     if {"channel-breakaway", "sample-novelty"} & set(s.online_rules):
         if R is None:
             raise ValueError("the local online rules need the representations R")
-        labels = np.where(succ, s.success_label, s.outlier_label)
-        ev_idx = [None if succ[m] else event_index(times[m], events[m], s.decimate) for m in range(M)]
-        cache: dict = {}
-        for e in range(M):  # the product's calibration on the executions other than e
-            keep = [m for m in range(M) if m != e]
-            locs[e] = loc = local_rules(R, labels, s, event_idx=ev_idx, rows=keep, novelty_cache=cache)
-            if loc.breakaway is not None:
-                breaks[e] = loc.breakaway.hits(loc.breakaway.features.changes(R[e], s.log1p_channels))[: lengths[e]]
-            if loc.novelty is not None:
-                novel[e] = loc.novelty.hits(R[e])[: lengths[e]]
-            if chosen is not None:
-                chosen.append(
-                    (
-                        loc.label,
-                        loc.breakaway.features.label() if loc.breakaway is not None else None,
-                        loc.breakaway.factor if loc.breakaway is not None else None,
-                        loc.novelty.features.label() if loc.novelty is not None else None,
-                    )
-                )
+        locs, breaks, novel = _local_rules_loo(R, succ, lengths, s, times, events, chosen)
     if T is None:  # no cost rule: the local rules alone
         out = []
         for e in range(M):
@@ -236,26 +218,9 @@ def _online_loo(
             )
             out.append(first_flag(np.zeros(lengths[e]), cal, None, breaks[e], novel[e]))
         return out
-    L = T.shape[2]
-    ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
-    votes = []
-    k = min(s.online_vote_k, M - 1)
-    for e in range(M):  # the already-failed-neighbours rule, before T is overwritten below
-        Te = np.where(np.isnan(T[e, :, : lengths[e]]), np.inf, T[e, :, : lengths[e]]).astype(np.float64)
-        Te[e] = np.inf
-        near = np.argpartition(Te, k - 1, axis=0)[:k]  # (k, L_e)
-        t_e = np.asarray(times[e])[:: s.decimate][: lengths[e]] - float(np.asarray(times[e])[0])
-        due = np.where(np.isfinite(ev), ev - s.online_vote_lead_s, np.inf)[near]
-        votes.append((due <= t_e[None, :]).sum(axis=0) >= s.online_vote_need)
-    Ts = T  # modified in place (the caller's tensor is scratch)
-    Ts[:, ~succ, :] = np.inf
-    Ts[np.arange(M), np.arange(M), :] = np.inf
-    # Nearest and second-nearest successful reference per (query, sample), without sorting the whole axis.
-    a1 = np.argmin(np.where(np.isnan(Ts), np.inf, Ts), axis=1)  # (M, L)
-    b1 = np.take_along_axis(Ts, a1[:, None, :], axis=1)[:, 0, :].astype(np.float64)
-    np.put_along_axis(Ts, a1[:, None, :], np.inf, axis=1)
-    b2 = np.min(Ts, axis=1).astype(np.float64)
-    past = np.arange(L)[None, :] >= lengths[:, None]
+    votes = _failed_neighbour_votes(T, succ, lengths, s, times, events)  # before T is overwritten below
+    a1, b1, b2 = _nearest_successes(T, succ)
+    past = np.arange(T.shape[2])[None, :] >= lengths[:, None]
     out: list[int | None] = []
     sidx = np.where(succ)[0]
     for e in range(M):
@@ -278,6 +243,111 @@ def _online_loo(
         mine = b1[e, : lengths[e]]  # already excludes e itself
         out.append(first_flag(mine, cal, votes[e], breaks[e], novel[e]))
     return out
+
+
+def _local_rules_loo(
+    R: Sequence[np.ndarray],
+    succ: np.ndarray,
+    lengths: np.ndarray,
+    s: MonitorSettings,
+    times: Sequence[np.ndarray],
+    events: Sequence[float | None],
+    chosen: list | None,
+) -> tuple[list[LocalRules], list[np.ndarray | None], list[np.ndarray | None]]:
+    """Per execution e, the local rules calibrated on the others (:func:`monitoring.monitor.local_rules`) and
+    where e's samples break them: (rules, break-away hits (L_e,) bool or None, novelty hits or None). Appends
+    e's choice to ``chosen`` (see :func:`_online_loo`)."""
+    M = len(lengths)
+    labels = np.where(succ, s.success_label, s.outlier_label)
+    ev_idx = [None if succ[m] else event_index(times[m], events[m], s.decimate) for m in range(M)]
+    locs: list[LocalRules] = []
+    breaks: list[np.ndarray | None] = [None] * M
+    novel: list[np.ndarray | None] = [None] * M
+    cache: dict = {}
+    for e in range(M):  # the product's calibration on the executions other than e
+        keep = [m for m in range(M) if m != e]
+        loc = local_rules(R, labels, s, event_idx=ev_idx, rows=keep, novelty_cache=cache)
+        locs.append(loc)
+        if loc.breakaway is not None:
+            breaks[e] = loc.breakaway.hits(loc.breakaway.features.changes(R[e], s.log1p_channels))[: lengths[e]]
+        if loc.novelty is not None:
+            novel[e] = loc.novelty.hits(R[e])[: lengths[e]]
+        if chosen is not None:
+            chosen.append(
+                (
+                    loc.label,
+                    loc.breakaway.features.label() if loc.breakaway is not None else None,
+                    loc.breakaway.factor if loc.breakaway is not None else None,
+                    loc.novelty.features.label() if loc.novelty is not None else None,
+                )
+            )
+    return locs, breaks, novel
+
+
+def _failed_neighbour_votes(
+    T: np.ndarray,
+    succ: np.ndarray,
+    lengths: np.ndarray,
+    s: MonitorSettings,
+    times: Sequence[np.ndarray],
+    events: Sequence[float | None],
+) -> list[np.ndarray]:
+    """The already-failed-neighbours rule per execution e: (L_e,) bool, whether at least ``online_vote_need`` of
+    e's ``online_vote_k`` nearest others (by open-end cost ``T``, e excluded) had failed ``online_vote_lead_s``
+    before each of e's samples."""
+    M = len(lengths)
+    ev = np.array([np.inf if (succ[m] or events[m] is None) else float(events[m]) for m in range(M)])
+    votes = []
+    k = min(s.online_vote_k, M - 1)
+    for e in range(M):
+        Te = np.where(np.isnan(T[e, :, : lengths[e]]), np.inf, T[e, :, : lengths[e]]).astype(np.float64)
+        Te[e] = np.inf
+        near = np.argpartition(Te, k - 1, axis=0)[:k]  # (k, L_e)
+        t_e = np.asarray(times[e])[:: s.decimate][: lengths[e]] - float(np.asarray(times[e])[0])
+        due = np.where(np.isfinite(ev), ev - s.online_vote_lead_s, np.inf)[near]
+        votes.append((due <= t_e[None, :]).sum(axis=0) >= s.online_vote_need)
+    return votes
+
+
+def _nearest_successes(T: np.ndarray, succ: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per (query, sample), the nearest and second-nearest successful reference other than the query itself,
+    without sorting the whole axis: (a1 (M, L) the nearest's index, b1 (M, L) its cost, b2 (M, L) the second's,
+    float64). Overwrites ``T`` (M, M, L) (the caller's tensor is scratch)."""
+    M = len(T)
+    T[:, ~succ, :] = np.inf
+    T[np.arange(M), np.arange(M), :] = np.inf
+    a1 = np.argmin(np.where(np.isnan(T), np.inf, T), axis=1)  # (M, L)
+    b1 = np.take_along_axis(T, a1[:, None, :], axis=1)[:, 0, :].astype(np.float64)
+    np.put_along_axis(T, a1[:, None, :], np.inf, axis=1)
+    b2 = np.min(T, axis=1).astype(np.float64)
+    return a1, b1, b2
+
+
+@dataclass
+class _Offline:
+    """The leave-one-out classification: predictions, flagged-unknown mask, the errors with the normaliser fitted
+    on all, and the pruned classify's timings (ms, CPU ms) and agreement with brute force per execution."""
+
+    pred: np.ndarray
+    unknown: np.ndarray
+    loo_global_errors: int
+    ms: list[float]
+    cpu_ms: list[float]
+    match: list[bool]
+    brute_s: float
+
+
+@dataclass
+class _Online:
+    """The online flag per execution: failures detected within ``detect_within_s`` of their event (and the delays
+    of those flagged, s), successes flagged, flag times (s), and the local rules each fold chose."""
+
+    detect_within_s: float
+    det: list[bool] = field(default_factory=list)
+    delays: list[float] = field(default_factory=list)
+    fa: list[bool] = field(default_factory=list)
+    flag_times: list[float | None] = field(default_factory=list)
+    chosen: list = field(default_factory=list)
 
 
 def run_monitor_bench(
@@ -303,37 +373,50 @@ def run_monitor_bench(
 
         raise EmptyLibraryError(f"the benchmark needs at least 3 executions, got {M}")
     fail = y != settings.success_label
-    if "sample-novelty" in settings.online_rules:
-        # The novelty features' scale, fitted once on every success of the set (label-aware only in that it uses
-        # the successes; a held-out execution moves it by about 1 / n), so that each fold's rule -- the
-        # product's, on the executions other than the held-out one -- slices one set of distances.
-        reps = [represent(q, settings) for q, ok in zip(data["q"], ~fail) if ok]
-        settings = replace(
-            settings,
-            online_novelty_grid=tuple(
-                f if f.scale is not None else f.with_scale(novelty_scale(f, reps)) for f in settings.online_novelty_grid
-            ),
-        )
-
-    # ---- the monitor on all executions (for timing, exclude the query's own row).
+    settings = _with_novelty_scales(settings, data["q"], fail)
+    # the monitor on all executions (for timing, exclude the query's own row)
     mon = Monitor.fit(data["q"], y, settings=settings, ids=list(range(M)))
-    Xn = mon.classifier.index_.series
+    off = _offline(mon, data, y, fail, settings, prog)
+    called_fail = off.pred != settings.success_label
+    base_pred_fail, base_acc, baseline_s = _baseline_1nn(data["q"], fail)
+    prog("baseline", 1, 1)
+    onl = _online(mon, data, fail, settings, detect_within_s, prog)
+    res = _summary(source, skill, seed, settings, fail, called_fail, off, (base_pred_fail, base_acc, baseline_s), onl)
+    _plots(out, y, fail, called_fail, data, mon, off.pred, onl.flag_times, settings)
+    _write_json(out / "monitor_bench.json", res)
+    return res
 
-    # ---- brute force: every pairwise DTW on the same representation.
+
+def _with_novelty_scales(settings: MonitorSettings, q: Sequence[np.ndarray], fail: np.ndarray) -> MonitorSettings:
+    """``settings`` with every sample-novelty candidate that has no scale given one fitted on the set's successes
+    (when the sample-novelty rule is on)."""
+    if "sample-novelty" not in settings.online_rules:
+        return settings
+    # The novelty features' scale, fitted once on every success of the set (label-aware only in that it uses the
+    # successes; a held-out execution moves it by about 1 / n), so that each fold's rule -- the product's, on the
+    # executions other than the held-out one -- slices one set of distances.
+    reps = [represent(x, settings) for x, ok in zip(q, ~fail) if ok]
+    grid = tuple(
+        f if f.scale is not None else f.with_scale(novelty_scale(f, reps)) for f in settings.online_novelty_grid
+    )
+    return replace(settings, online_novelty_grid=grid)
+
+
+def _offline(mon: Monitor, data: dict, y: np.ndarray, fail: np.ndarray, s: MonitorSettings, prog) -> _Offline:
+    """Brute-force DTW over every pair, the leave-one-out classification (each fold's normaliser fitted on its
+    training executions only) and the pruned search timed and checked against brute force (on the monitor fitted
+    on all, whose normaliser is one fixed map)."""
+    M = len(y)
     t0 = time.perf_counter()
-    D = distance_matrix(Xn, window=settings.window)
+    D = distance_matrix(mon.classifier.index_.series, window=s.window)
     brute_s = time.perf_counter() - t0
     prog("brute-force DTW", 1, 1)
-
-    # ---- leave-one-out classification (each fold's normaliser fitted on its training executions only) and
-    # the pruned search against brute force (on the monitor fitted on all, whose normaliser is one fixed map).
-    pred_global, unknown_global = _loo_predictions(D, y, settings)
-    if settings.normalisation in ("none", "zscore-series"):
+    pred_global, unknown_global = _loo_predictions(D, y, s)
+    if s.normalisation in ("none", "zscore-series"):
         pred, unknown = pred_global, unknown_global
     else:
-        pred, unknown = _loo_predictions_refit(mon.refs, y, settings, prog)
-    loo_global_errors = int(np.sum((pred_global != settings.success_label) != fail))
-    called_fail = pred != settings.success_label
+        pred, unknown = _loo_predictions_refit(mon.refs, y, s, prog)
+    loo_global_errors = int(np.sum((pred_global != s.success_label) != fail))
     ms, cpu_ms, match = [], [], []
     for e in range(M):
         t1, c1 = time.perf_counter(), time.thread_time()
@@ -342,105 +425,124 @@ def run_monitor_bench(
         cpu_ms.append((time.thread_time() - c1) * 1e3)
         row = D[e].copy()
         row[e] = np.inf
-        order = np.lexsort((np.arange(M), row))[: settings.n_neighbors]
+        order = np.lexsort((np.arange(M), row))[: s.n_neighbors]
         got = [m.id for m in v.nearest]
         match.append(
             got == order.tolist() and np.allclose([m.distance for m in v.nearest], row[order], rtol=1e-9, atol=1e-9)
         )
         prog("classify (pruned)", e + 1, M)
-    correct = called_fail == fail
+    return _Offline(pred, unknown, loo_global_errors, ms, cpu_ms, match, brute_s)
 
-    # ---- baseline: 1-NN, raw series, window 20, z-normalised over the set.
-    raw = [np.asarray(q, dtype=np.float64) for q in data["q"]]
+
+def _baseline_1nn(q: Sequence[np.ndarray], fail: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The seed's baseline: 1-NN, raw series, window 20, z-normalised over the set. Returns (called failed (M,)
+    bool, accuracy, seconds for its distance matrix and vote)."""
+    raw = [np.asarray(x, dtype=np.float64) for x in q]
     nz = Normaliser.fit(raw, "zscore-global")
     t2 = time.perf_counter()
     Db = distance_matrix([nz(x) for x in raw], window=20)
     np.fill_diagonal(Db, np.inf)
     base_pred_fail = fail[np.argmin(Db, axis=1)]
     base_acc = float(np.mean(base_pred_fail == fail))
-    baseline_s = time.perf_counter() - t2
-    prog("baseline", 1, 1)
+    return base_pred_fail, base_acc, time.perf_counter() - t2
 
-    # ---- online: open-end costs of every prefix against every other execution.
+
+def _online(mon: Monitor, data: dict, fail: np.ndarray, s: MonitorSettings, detect_within_s: float, prog) -> _Online:
+    """Each execution streamed against the others (:func:`_online_loo`, with the open-end costs of every prefix
+    against every other execution when a cost rule is on), and what its first flag means: a failure detected no
+    later than ``detect_within_s`` after its event, or a false alarm on a success."""
+    Xn = mon.classifier.index_.series
+    M = len(fail)
     lengths = np.array([len(x) for x in Xn])
     L = int(lengths.max())
     T = None
-    if {"unlike-success", "failed-neighbours"} & set(settings.online_rules):
-        if settings.normalisation not in ("none", "zscore-series"):
+    if {"unlike-success", "failed-neighbours"} & set(s.online_rules):
+        if s.normalisation not in ("none", "zscore-series"):
             # The cost rules would need every fold's own normaliser (M^3 open-end costs); not written.
             raise ValueError("the benchmark's online cost rules need a normalisation that is not fitted on the set")
         T = np.full((M, M, L), np.nan, dtype=np.float32)  # 4 bytes: 526 x 526 x 100 is ~110 MB
         for q in range(M):
-            T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=settings.window)
+            T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=s.window)
             prog("online costs", q + 1, M)
-    chosen: list = []
-    flags = _online_loo(T, ~fail, lengths, settings, data["t"], data["events"], mon.refs, chosen)
+    onl = _Online(detect_within_s)
+    flags = _online_loo(T, ~fail, lengths, s, data["t"], data["events"], mon.refs, onl.chosen)
     del T
-    det, delays, fa = [], [], []
-    flag_times: list[float | None] = []
     for e in range(M):
-        t_dec = np.asarray(data["t"][e])[:: settings.decimate]
+        t_dec = np.asarray(data["t"][e])[:: s.decimate]
         ft = None if flags[e] is None else float(t_dec[flags[e]])
-        flag_times.append(ft)
+        onl.flag_times.append(ft)
         if fail[e]:
             ev = data["events"][e]
             if ev is None:
-                det.append(ft is not None)
+                onl.det.append(ft is not None)
             else:
-                det.append(ft is not None and ft - float(ev) <= detect_within_s)
+                onl.det.append(ft is not None and ft - float(ev) <= detect_within_s)
                 if ft is not None:
-                    delays.append(ft - float(ev))
+                    onl.delays.append(ft - float(ev))
         else:
-            fa.append(ft is not None)
+            onl.fa.append(ft is not None)
+    return onl
 
+
+def _summary(
+    source: str,
+    skill: int | None,
+    seed: int,
+    settings: MonitorSettings,
+    fail: np.ndarray,
+    called_fail: np.ndarray,
+    off: _Offline,
+    baseline: tuple[np.ndarray, float, float],
+    onl: _Online,
+) -> dict:
+    """The ``monitor_bench.json`` document (see the module for its keys)."""
+    base_pred_fail, base_acc, baseline_s = baseline
+    correct = called_fail == fail
     n_called_ok = int((~called_fail).sum())
     n_called_fail = int(called_fail.sum())
-    res = {
+    ms, cpu_ms, chosen, delays = off.ms, off.cpu_ms, onl.chosen, onl.delays
+    factors = [c[2] for c in chosen if c[2] is not None]
+    return {
         "source": source,
         "skill": skill,
-        "n": M,
+        "n": len(fail),
         "loo_accuracy": float(correct.mean()),
         "called_success_but_failed": float((fail & ~called_fail).sum() / n_called_ok) if n_called_ok else 0.0,
         "called_failure_but_succeeded": float((~fail & called_fail).sum() / n_called_fail) if n_called_fail else 0.0,
         "classify_ms": {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95))},
-        "matches_brute_force": bool(all(match)),
+        "matches_brute_force": bool(all(off.match)),
         # CPU time of the same calls: the wall time above includes waiting for a core on a shared machine.
         "classify_cpu_ms": {"median": float(np.median(cpu_ms)), "p95": float(np.percentile(cpu_ms, 95))},
         "baseline_1nn_accuracy": base_acc,
         "online": {
-            "detected_rate": float(np.mean(det)) if det else None,
+            "detected_rate": float(np.mean(onl.det)) if onl.det else None,
             "median_delay_s": float(np.median(delays)) if delays else None,
-            "false_alarm_rate": float(np.mean(fa)) if fa else None,
+            "false_alarm_rate": float(np.mean(onl.fa)) if onl.fa else None,
         },
         # Beyond the required keys: counts, so the fractions can be read back.
         "n_success": int((~fail).sum()),
         "n_failure": int(fail.sum()),
         "loo_errors": int((~correct).sum()),
         # The same leave-one-out with the normalisation fitted on all executions (held-out one included).
-        "loo_errors_normaliser_fitted_on_all": loo_global_errors,
-        "loo_flagged_unknown": int(unknown.sum()),
+        "loo_errors_normaliser_fitted_on_all": off.loo_global_errors,
+        "loo_flagged_unknown": int(off.unknown.sum()),
         "baseline_1nn_errors": int((base_pred_fail != fail).sum()),
-        "online_detected": int(np.sum(det)),
-        "online_false_alarms": int(np.sum(fa)),
-        "detect_within_s": detect_within_s,
+        "online_detected": int(np.sum(onl.det)),
+        "online_false_alarms": int(np.sum(onl.fa)),
+        "detect_within_s": onl.detect_within_s,
         # Failures with an event flagged no later than each delay after it (how far a miss of "at or before" is).
         "online_detected_within_s": {f"{w:g}": int(sum(d <= w for d in delays)) for w in DELAYS_REPORTED_S},
-        "matches_brute_force_fraction": float(np.mean(match)),
-        "brute_force_all_pairs_s": brute_s,
+        "matches_brute_force_fraction": float(np.mean(off.match)),
+        "brute_force_all_pairs_s": off.brute_s,
         "baseline_all_pairs_s": baseline_s,
         "seed": seed,
         "settings": asdict(settings),
         # Per held-out execution, what the leave-one-out on the others chose: how often each.
         "online_rules_chosen": _counts([c[0] for c in chosen]),
         "online_breakaway_chosen": _counts([c[1] for c in chosen if c[1] is not None]),
-        "online_breakaway_factor": {"median": float(np.median([c[2] for c in chosen if c[2] is not None]))}
-        if any(c[2] is not None for c in chosen)
-        else {},
+        "online_breakaway_factor": {"median": float(np.median(factors))} if factors else {},
         "online_novelty_chosen": _counts([c[3] for c in chosen if c[3] is not None]),
     }
-    _plots(out, y, fail, called_fail, data, mon, pred, flag_times, settings)
-    _write_json(out / "monitor_bench.json", res)
-    return res
 
 
 def _counts(items: list) -> dict:

@@ -254,119 +254,54 @@ class ValveWorld:
             )
         if len(params.kp_nm_per_rad) != len(joint_names):
             raise SimulationError(f"kp has {len(params.kp_nm_per_rad)} gains for {len(joint_names)} joints")
-        spec = robot_mjcf_spec(robot_name)
-        spec.option.timestep = params.timestep_s
-        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-        arm_joints = set(joint_names)
-        # Hand and fingers belong to the grasp: they do not collide with the valve.
         tool_parent = self._tool_parent_body(robot_name)
-        hand_bodies = set()
-        for b in spec.bodies:
-            if b.name == "world":
-                continue
-            b.gravcomp = 1.0
-        for b in spec.bodies:
-            if b.name and (b.name == tool_parent or "finger" in b.name or "hand" in b.name or "gripper" in b.name):
-                hand_bodies.add(b.name)
-        for g in spec.geoms:
-            body = g.parent.name if g.parent is not None else ""
-            g.contype = 0 if body in hand_bodies else 1
-            g.conaffinity = 0
-        # Position actuators: finite gains on the arm, fingers held at their home opening.
-        for j in list(spec.joints):
-            a = spec.add_actuator()
-            a.name = f"act_{j.name}"
-            a.target = j.name
-            a.trntype = mujoco.mjtTrn.mjTRN_JOINT
-            if j.name in arm_joints:
-                k = params.kp_nm_per_rad[list(joint_names).index(j.name)]
-                a.set_to_position(kp=k, dampratio=params.damping_ratio)
-                j.armature = 0.1
-            else:
-                a.set_to_position(kp=200.0, dampratio=1.0)
-        # The valve: hinge about +z with friction and damping.
-        d = VALVE
-        self.rim_radius_m = d.rim_radius_m
-        vb = spec.worldbody.add_body()
-        vb.name = "ugm_valve"
-        hinge = vb.add_joint()
-        hinge.name = "ugm_valve_hinge"
-        hinge.type = mujoco.mjtJoint.mjJNT_HINGE
-        hinge.axis = [0.0, 0.0, 1.0]
-        n_seg = 24
-        for k in range(n_seg):
-            a0, a1 = 2 * math.pi * k / n_seg, 2 * math.pi * (k + 1) / n_seg
-            g = vb.add_geom()
-            g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-            g.size = [d.rim_tube_radius_m, 0, 0]
-            g.fromto = [
-                d.rim_radius_m * math.cos(a0),
-                d.rim_radius_m * math.sin(a0),
-                0.0,
-                d.rim_radius_m * math.cos(a1),
-                d.rim_radius_m * math.sin(a1),
-                0.0,
-            ]
-            g.mass = params.valve_mass_kg * 0.7 / n_seg
-            g.contype, g.conaffinity = 0, 1
-        for k in range(d.n_spokes):
-            a = 2 * math.pi * k / d.n_spokes
-            g = vb.add_geom()
-            g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-            g.size = [d.spoke_radius_m, 0, 0]
-            g.fromto = [
-                d.hub_radius_m * math.cos(a),
-                d.hub_radius_m * math.sin(a),
-                0.0,
-                d.rim_radius_m * math.cos(a),
-                d.rim_radius_m * math.sin(a),
-                0.0,
-            ]
-            g.mass = params.valve_mass_kg * 0.1 / d.n_spokes
-            g.contype, g.conaffinity = 0, 1
-        g = vb.add_geom()
-        g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
-        g.size = [d.hub_radius_m, d.hub_length_m / 2, 0]
-        g.mass = params.valve_mass_kg * 0.2
-        g.contype, g.conaffinity = 0, 1
-        eq = spec.add_equality()
-        eq.name = "ugm_grasp"
-        eq.type = mujoco.mjtEq.mjEQ_WELD
-        eq.objtype = mujoco.mjtObj.mjOBJ_BODY
-        eq.name1 = tool_parent
-        eq.name2 = "ugm_valve"
-        eq.active = False
+        spec = _arm_spec(robot_name, joint_names, params, tool_parent)
+        self.rim_radius_m = VALVE.rim_radius_m
+        _add_valve(spec, VALVE, params.valve_mass_kg)
+        _add_grasp_weld(spec, tool_parent)
         try:
             self.model = spec.compile()
         except ValueError as e:
             raise SimulationError(f"MuJoCo cannot compile the valve world of '{robot_name}': {e}") from None
+        self.data = mujoco.MjData(self.model)
+        self._find_addresses(robot_name, joint_names, tool_parent)
+        # The tool point in the hand body's frame (from pinocchio, at any configuration).
+        q0 = self.robot.home
+        self.T_hand_tool = self.robot.fk(q0, tool_parent).inverse() @ self.robot.fk(q0)
+
+    def _find_addresses(self, robot_name: str, joint_names: Sequence[str], tool_parent: str) -> None:
+        """Where the compiled model keeps what an execution reads and drives: the arm's joint positions,
+        velocities and actuators, the fingers' actuators with their open values, the valve's body and hinge, the
+        hand body and the grasp weld."""
+        import mujoco
+
         m = self.model
-        self.data = mujoco.MjData(m)
-        self.qadr = np.array([m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in joint_names])
-        self.dadr = np.array([m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in joint_names])
-        self.act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{n}") for n in joint_names])
+        obj = mujoco.mjtObj
+        joint = [mujoco.mj_name2id(m, obj.mjOBJ_JOINT, n) for n in joint_names]
+        self.qadr = np.array([m.jnt_qposadr[j] for j in joint])
+        self.dadr = np.array([m.jnt_dofadr[j] for j in joint])
+        self.act = np.array([mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, f"act_{n}") for n in joint_names])
         # Other joints (fingers) are held at the value planning locks them at (open hand).
         from planning.robots import ROBOTS
 
         locked = dict(ROBOTS[robot_name].locked) if robot_name in ROBOTS else {}
+        arm_joints = set(joint_names)
         self.other_act = [
             (
-                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{m.joint(j).name}"),
+                mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, f"act_{m.joint(j).name}"),
                 j,
                 float(locked.get(m.joint(j).name, 0.0)),
             )
             for j in range(m.njnt)
             if m.joint(j).name not in arm_joints and m.joint(j).name != "ugm_valve_hinge"
         ]
-        self.valve_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ugm_valve")
-        self.hinge_q = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ugm_valve_hinge")]
-        self.hinge_dof = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ugm_valve_hinge")]
+        self.valve_body = mujoco.mj_name2id(m, obj.mjOBJ_BODY, "ugm_valve")
+        hinge = mujoco.mj_name2id(m, obj.mjOBJ_JOINT, "ugm_valve_hinge")
+        self.hinge_q = m.jnt_qposadr[hinge]
+        self.hinge_dof = m.jnt_dofadr[hinge]
         self.kv = -m.actuator_biasprm[self.act, 2].copy()  # position actuators: bias = -kp q - kv qdot
-        self.hand_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, tool_parent)
-        self.eq_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "ugm_grasp")
-        # The tool point in the hand body's frame (from pinocchio, at any configuration).
-        q0 = self.robot.home
-        self.T_hand_tool = self.robot.fk(q0, tool_parent).inverse() @ self.robot.fk(q0)
+        self.hand_body = mujoco.mj_name2id(m, obj.mjOBJ_BODY, tool_parent)
+        self.eq_id = mujoco.mj_name2id(m, obj.mjOBJ_EQUALITY, "ugm_grasp")
 
     @staticmethod
     def _tool_parent_body(robot_name: str) -> str:
@@ -375,6 +310,92 @@ class ValveWorld:
     def body_pose(self, body: int) -> Transform:
         R = self.data.xmat[body].reshape(3, 3)
         return Transform(_orthonormal(R), self.data.xpos[body].copy())
+
+
+def _arm_spec(robot_name: str, joint_names: Sequence[str], params: SimParams, tool_parent: str):
+    """The robot's ``MjSpec`` set up for the valve turn: implicit-fast integration at ``timestep_s``, every body
+    gravity-compensated, the hand and fingers (``tool_parent``'s body and those named finger / hand / gripper)
+    colliding with nothing (they belong to the grasp), the arm's geoms with the valve only; a position actuator
+    per joint, with finite gains on the arm and the fingers held at their opening."""
+    import mujoco
+
+    spec = robot_mjcf_spec(robot_name)
+    spec.option.timestep = params.timestep_s
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    for b in spec.bodies:
+        if b.name == "world":
+            continue
+        b.gravcomp = 1.0
+    hand_bodies = set()
+    for b in spec.bodies:
+        if b.name and (b.name == tool_parent or "finger" in b.name or "hand" in b.name or "gripper" in b.name):
+            hand_bodies.add(b.name)
+    for g in spec.geoms:
+        body = g.parent.name if g.parent is not None else ""
+        g.contype = 0 if body in hand_bodies else 1
+        g.conaffinity = 0
+    arm_joints = list(joint_names)
+    for j in list(spec.joints):
+        a = spec.add_actuator()
+        a.name = f"act_{j.name}"
+        a.target = j.name
+        a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        if j.name in arm_joints:
+            k = params.kp_nm_per_rad[arm_joints.index(j.name)]
+            a.set_to_position(kp=k, dampratio=params.damping_ratio)
+            j.armature = 0.1
+        else:
+            a.set_to_position(kp=200.0, dampratio=1.0)
+    return spec
+
+
+def _add_valve(spec, d, mass_kg: float, n_seg: int = 24) -> None:
+    """The valve body ``ugm_valve`` on the hinge ``ugm_valve_hinge`` about its +z axis: its rim (``n_seg``
+    capsules, 70 % of ``mass_kg``), spokes (10 %) and hub (20 %) from the dimensions ``d``
+    (``datasets.synthetic.VALVE``), colliding with the arm only."""
+    import mujoco
+
+    vb = spec.worldbody.add_body()
+    vb.name = "ugm_valve"
+    hinge = vb.add_joint()
+    hinge.name = "ugm_valve_hinge"
+    hinge.type = mujoco.mjtJoint.mjJNT_HINGE
+    hinge.axis = [0.0, 0.0, 1.0]
+    r = d.rim_radius_m
+    for k in range(n_seg):
+        a0, a1 = 2 * math.pi * k / n_seg, 2 * math.pi * (k + 1) / n_seg
+        ends = [r * math.cos(a0), r * math.sin(a0), 0.0, r * math.cos(a1), r * math.sin(a1), 0.0]
+        _add_valve_geom(vb, mujoco.mjtGeom.mjGEOM_CAPSULE, [d.rim_tube_radius_m, 0, 0], mass_kg * 0.7 / n_seg, ends)
+    for k in range(d.n_spokes):
+        a = 2 * math.pi * k / d.n_spokes
+        ends = [d.hub_radius_m * math.cos(a), d.hub_radius_m * math.sin(a), 0.0, r * math.cos(a), r * math.sin(a), 0.0]
+        _add_valve_geom(vb, mujoco.mjtGeom.mjGEOM_CAPSULE, [d.spoke_radius_m, 0, 0], mass_kg * 0.1 / d.n_spokes, ends)
+    _add_valve_geom(vb, mujoco.mjtGeom.mjGEOM_CYLINDER, [d.hub_radius_m, d.hub_length_m / 2, 0], mass_kg * 0.2)
+
+
+def _add_valve_geom(body, kind, size: list, mass_kg: float, fromto: list | None = None) -> None:
+    """One geom of the valve: it collides with the arm (contype 0, conaffinity 1), not with itself."""
+    g = body.add_geom()
+    g.type = kind
+    g.size = size
+    if fromto is not None:
+        g.fromto = fromto
+    g.mass = mass_kg
+    g.contype, g.conaffinity = 0, 1
+
+
+def _add_grasp_weld(spec, tool_parent: str) -> None:
+    """The grasp: a weld ``ugm_grasp`` between the hand body and the valve, inactive until the hand closes on the
+    rim (:func:`execute_plan` sets its anchor then)."""
+    import mujoco
+
+    eq = spec.add_equality()
+    eq.name = "ugm_grasp"
+    eq.type = mujoco.mjtEq.mjEQ_WELD
+    eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+    eq.name1 = tool_parent
+    eq.name2 = "ugm_valve"
+    eq.active = False
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:
@@ -454,125 +475,177 @@ def execute_plan(
     ``seed`` drives the encoder noise. Raises :class:`SimulationError` when the plan has no ``approach`` /
     ``turn`` / ``return`` segments or its joints do not match the robot.
     """
-    import mujoco
-
     names = [s.name for s in plan.segments]
     for need in ("approach", "turn", "return"):
         if need not in names:
             raise SimulationError(f"the plan has no '{need}' segment (segments: {names}); not a valve plan")
     w = _world(plan.robot, tuple(plan.joint_names), params)
-    m, d = w.model, w.data
     turn_cmd = float(plan.info.turn_rad) if plan.info is not None else np.nan
     t_plan, q_plan, spans = plan_signal(plan, hold_after={"approach": params.close_s, "return": params.open_s})
     if not np.isfinite(turn_cmd):
         raise SimulationError("the plan says nothing of the valve it was made for (no info, so no commanded turn)")
-
-    # ---- per-execution fields: valve pose and hinge parameters.
-    T_true = T_base_valve @ conditions.T_believed_true
-    m.body_pos[w.valve_body] = T_true.translation
-    m.body_quat[w.valve_body] = _quat_wxyz(T_true)
-    m.dof_frictionloss[w.hinge_dof] = conditions.valve_friction_nm
-    m.dof_damping[w.hinge_dof] = conditions.valve_damping_nms
-    mujoco.mj_resetData(m, d)
-    d.qpos[w.qadr] = q_plan[0]
-    for a, j, q_open in w.other_act:
-        d.qpos[m.jnt_qposadr[j]] = d.ctrl[a] = q_open
-    d.eq_active[w.eq_id] = 0
-    mujoco.mj_forward(m, d)
-
-    dt = params.timestep_s
-    t_end = float(t_plan[-1]) + params.settle_s
-    n_steps = int(round(t_end / dt))
-    rec_every = max(1, int(round(1.0 / (params.record_hz * dt))))
-    t_close = spans["approach_hold"][1]
-    t_turn_end = spans["turn"][1]
-    t_return_end = spans["return"][1]
-    tt = np.arange(n_steps + 1) * dt
-    q_cmd_all = np.stack([np.interp(tt, t_plan, q_plan[:, j]) for j in range(q_plan.shape[1])], axis=1)
-    # Velocity feed-forward: the actuators damp the *tracking-error* velocity (tau = kp e + kv de/dt), as a
-    # joint PD controller does, instead of braking every motion.
-    qd_cmd_all = np.gradient(q_cmd_all, dt, axis=0)
-
-    held = False
-    grasped = False
-    slip_time: float | None = None
-    over = 0
-    persist = max(1, int(round(params.slip_persist_s / dt)))
-    turned = 0.0
-    rec_t, rec_q, rec_cmd, rec_valve = [], [], [], []
-    efc_rows = None
-    for k in range(n_steps + 1):
-        t = k * dt
-        if k % rec_every == 0:
-            rec_t.append(t)
-            rec_q.append(d.qpos[w.qadr].copy())
-            rec_cmd.append(q_cmd_all[k])
-            rec_valve.append(float(d.qpos[w.hinge_q]))
-        if k == n_steps:
-            break
-        # ---- the hand closes at the end of the approach: grasp if the rim is within tolerance.
-        if not grasped and slip_time is None and t >= t_close:
-            T_base_hand = w.body_pose(w.hand_body)
-            ok, rim_v = _grasp_check(T_base_hand @ w.T_hand_tool, w.body_pose(w.valve_body), w.rim_radius_m, params)
-            if ok:
-                T_hand_valve = T_base_hand.inverse() @ w.body_pose(w.valve_body)
-                eqd = m.eq_data[w.eq_id]
-                eqd[0:3] = rim_v  # anchor: the grasped rim point, valve frame
-                # MuJoCo's weld pins the point relpose.pos (hand frame) onto the anchor (valve frame).
-                eqd[3:6] = T_hand_valve.apply(rim_v[None, :])[0]
-                eqd[6:10] = _quat_wxyz(T_hand_valve)
-                eqd[10] = 1.0
-                d.eq_active[w.eq_id] = 1
-                held = grasped = True
-                efc_rows = None
-            else:
-                slip_time = t
-        # ---- release at the end of the constrained motion; watch for slip while held.
-        if held and t >= t_return_end:
-            d.eq_active[w.eq_id] = 0
-            held = False
-        if held and efc_rows is not None:
-            f = d.efc_force[efc_rows]
-            if (
-                float(np.linalg.norm(f[:3])) > params.slip_force_n
-                or float(np.linalg.norm(f[3:6])) > params.slip_torque_nm
-            ):
-                over += 1
-            else:
-                over = 0
-            if over >= persist:
-                d.eq_active[w.eq_id] = 0
-                held = False
-                slip_time = t
-        if t <= t_turn_end:
-            turned = float(d.qpos[w.hinge_q])
-        d.ctrl[w.act] = q_cmd_all[k]
-        d.qfrc_applied[w.dadr] = w.kv * qd_cmd_all[k]
-        mujoco.mj_step(m, d)
-        if held:
-            rows = np.where((d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == w.eq_id))[0]
-            efc_rows = rows if len(rows) >= 6 else None
-
+    _reset(w, T_base_valve @ conditions.T_believed_true, conditions, q_plan[0])
+    rec, grasp, turned = _simulate(w, _Command.of(t_plan, q_plan, params), spans, params)
     turned_signed = turned * np.sign(turn_cmd) if turn_cmd != 0 else turned
-    ok = grasped and slip_time is None and turned_signed >= params.success_fraction * abs(turn_cmd)
+    ok = grasp.grasped and grasp.slip_time is None and turned_signed >= params.success_fraction * abs(turn_cmd)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
-    q_rec = np.asarray(rec_q)
+    q_rec = np.asarray(rec.q)
     q_rec = q_rec + rng.normal(scale=conditions.noise_rad, size=q_rec.shape)
     ee = np.stack([np.concatenate([T.translation, T.quat_xyzw]) for T in (w.robot.fk(q) for q in q_rec)])
     return Execution(
         robot=plan.robot,
         joint_names=tuple(plan.joint_names),
-        t=np.asarray(rec_t),
+        t=np.asarray(rec.t),
         q=q_rec,
-        q_cmd=np.asarray(rec_cmd),
+        q_cmd=np.asarray(rec.q_cmd),
         ee=ee,
-        valve_angle_rad=np.asarray(rec_valve),
+        valve_angle_rad=np.asarray(rec.valve),
         label="success" if ok else "failure",
-        slip_time_s=slip_time,
-        grasped=grasped,
+        slip_time_s=grasp.slip_time,
+        grasped=grasp.grasped,
         turned_rad=float(turned),
         turn_command_rad=turn_cmd,
         conditions=conditions,
         seed=int(seed),
         segment_times_s=spans,
     )
+
+
+def _reset(w: ValveWorld, T_true: Transform, conditions: Conditions, q_start: np.ndarray) -> None:
+    """Set one execution's fields (the valve at ``T_true`` in the base frame, its hinge friction and damping),
+    then the state: the arm at ``q_start``, the fingers open, the grasp weld off."""
+    import mujoco
+
+    m, d = w.model, w.data
+    m.body_pos[w.valve_body] = T_true.translation
+    m.body_quat[w.valve_body] = _quat_wxyz(T_true)
+    m.dof_frictionloss[w.hinge_dof] = conditions.valve_friction_nm
+    m.dof_damping[w.hinge_dof] = conditions.valve_damping_nms
+    mujoco.mj_resetData(m, d)
+    d.qpos[w.qadr] = q_start
+    for a, j, q_open in w.other_act:
+        d.qpos[m.jnt_qposadr[j]] = d.ctrl[a] = q_open
+    d.eq_active[w.eq_id] = 0
+    mujoco.mj_forward(m, d)
+
+
+@dataclass(frozen=True, eq=False)
+class _Command:
+    """The plan's signal at the physics rate: ``q`` (K + 1, J) positions (rad) and ``qd`` (K + 1, J) their
+    velocities (rad/s) at the ``n_steps + 1`` step times, a sample recorded every ``rec_every`` steps."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    n_steps: int
+    rec_every: int
+
+    @classmethod
+    def of(cls, t_plan: np.ndarray, q_plan: np.ndarray, params: SimParams) -> _Command:
+        dt = params.timestep_s
+        t_end = float(t_plan[-1]) + params.settle_s
+        n_steps = int(round(t_end / dt))
+        rec_every = max(1, int(round(1.0 / (params.record_hz * dt))))
+        tt = np.arange(n_steps + 1) * dt
+        q = np.stack([np.interp(tt, t_plan, q_plan[:, j]) for j in range(q_plan.shape[1])], axis=1)
+        # Velocity feed-forward: the actuators damp the *tracking-error* velocity (tau = kp e + kv de/dt), as a
+        # joint PD controller does, instead of braking every motion.
+        return cls(q, np.gradient(q, dt, axis=0), n_steps, rec_every)
+
+
+@dataclass
+class _Grasp:
+    """The hand during one execution: ``grasped`` once it closed on the rim, ``held`` while the weld holds,
+    ``slip_time`` (s) when it was lost (or missed the rim), ``over`` consecutive steps beyond the slip limits,
+    ``efc_rows`` the weld's constraint rows after the last step (None until they are known)."""
+
+    held: bool = False
+    grasped: bool = False
+    slip_time: float | None = None
+    over: int = 0
+    efc_rows: np.ndarray | None = None
+
+
+@dataclass
+class _Record:
+    """What an execution records every ``rec_every`` steps: times (s), joint positions and commands (rad) and
+    the hinge angle (rad)."""
+
+    t: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    q_cmd: list = field(default_factory=list)
+    valve: list = field(default_factory=list)
+
+
+def _simulate(
+    w: ValveWorld, cmd: _Command, spans: dict[str, tuple[float, float]], params: SimParams
+) -> tuple[_Record, _Grasp, float]:
+    """Step the world along the command: the hand closes at the end of the approach hold, the weld is released at
+    the end of the return and watched for slip while it holds. Returns the record, the grasp's outcome and the
+    valve turn reached by the end of the turn segment (rad)."""
+    import mujoco
+
+    m, d = w.model, w.data
+    dt = params.timestep_s
+    t_close, t_turn_end, t_return_end = spans["approach_hold"][1], spans["turn"][1], spans["return"][1]
+    persist = max(1, int(round(params.slip_persist_s / dt)))
+    grasp, rec = _Grasp(), _Record()
+    turned = 0.0
+    for k in range(cmd.n_steps + 1):
+        t = k * dt
+        if k % cmd.rec_every == 0:
+            rec.t.append(t)
+            rec.q.append(d.qpos[w.qadr].copy())
+            rec.q_cmd.append(cmd.q[k])
+            rec.valve.append(float(d.qpos[w.hinge_q]))
+        if k == cmd.n_steps:
+            break
+        if not grasp.grasped and grasp.slip_time is None and t >= t_close:
+            _close_hand(w, grasp, t, params)
+        if grasp.held and t >= t_return_end:  # release at the end of the constrained motion
+            d.eq_active[w.eq_id] = 0
+            grasp.held = False
+        if grasp.held and grasp.efc_rows is not None:
+            _watch_slip(w, grasp, t, persist, params)
+        if t <= t_turn_end:
+            turned = float(d.qpos[w.hinge_q])
+        d.ctrl[w.act] = cmd.q[k]
+        d.qfrc_applied[w.dadr] = w.kv * cmd.qd[k]
+        mujoco.mj_step(m, d)
+        if grasp.held:
+            rows = np.where((d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == w.eq_id))[0]
+            grasp.efc_rows = rows if len(rows) >= 6 else None
+    return rec, grasp, turned
+
+
+def _close_hand(w: ValveWorld, grasp: _Grasp, t: float, params: SimParams) -> None:
+    """The hand closes at time ``t``: a weld at the grasped rim point when the rim is within tolerance
+    (:func:`_grasp_check`), else the grasp is missed (``slip_time = t``)."""
+    T_base_hand = w.body_pose(w.hand_body)
+    ok, rim_v = _grasp_check(T_base_hand @ w.T_hand_tool, w.body_pose(w.valve_body), w.rim_radius_m, params)
+    if not ok:
+        grasp.slip_time = t
+        return
+    T_hand_valve = T_base_hand.inverse() @ w.body_pose(w.valve_body)
+    eqd = w.model.eq_data[w.eq_id]
+    eqd[0:3] = rim_v  # anchor: the grasped rim point, valve frame
+    # MuJoCo's weld pins the point relpose.pos (hand frame) onto the anchor (valve frame).
+    eqd[3:6] = T_hand_valve.apply(rim_v[None, :])[0]
+    eqd[6:10] = _quat_wxyz(T_hand_valve)
+    eqd[10] = 1.0
+    w.data.eq_active[w.eq_id] = 1
+    grasp.held = grasp.grasped = True
+    grasp.efc_rows = None
+
+
+def _watch_slip(w: ValveWorld, grasp: _Grasp, t: float, persist: int, params: SimParams) -> None:
+    """The weld slips (is released, ``slip_time = t``) once its constraint force or torque has exceeded
+    ``slip_force_n`` / ``slip_torque_nm`` for ``persist`` steps in a row."""
+    f = w.data.efc_force[grasp.efc_rows]
+    if float(np.linalg.norm(f[:3])) > params.slip_force_n or float(np.linalg.norm(f[3:6])) > params.slip_torque_nm:
+        grasp.over += 1
+    else:
+        grasp.over = 0
+    if grasp.over >= persist:
+        w.data.eq_active[w.eq_id] = 0
+        grasp.held = False
+        grasp.slip_time = t
