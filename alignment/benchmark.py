@@ -119,8 +119,8 @@ def synthetic_case(objects: Sequence[str], seed: int, index: int) -> tuple[Case,
 
 @functools.lru_cache(maxsize=32)
 def _template(name: str) -> Template:
-    """The library template ``name``, read once per run: each sample of an object snaps the same template object
-    (reading the YAML and building the mesh again for every sample would cost more than some snaps)."""
+    """The library template ``name``, read once per process: every sample of an object snaps the same template
+    object, its YAML read and its mesh built once."""
     return get_template(name)
 
 
