@@ -1,12 +1,16 @@
-"""Harness: a real ``ugm serve`` process on loopback for the service tests.
+"""Harness: a real ``ugm serve`` process on loopback for the service tests, and the same app under uvicorn in a
+thread of the test process (:func:`inprocess_server`), where an audit hook (:class:`OpenWatch`) sees every file
+the server opens.
 
-The server runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus two test-only routes
-(``/test/sleep`` sleeps on a heavy worker, ``/test/worker_pid`` names the worker process), added in a launcher script so the product carries no test routes.
+The server process runs :func:`ugm.service.server.serve` on the real app (``create_app``) plus two test-only
+routes (``/test/sleep`` sleeps on a heavy worker, ``/test/worker_pid`` names the worker process), added in a
+launcher script so the product carries no test routes.
 """
 
 from __future__ import annotations
 
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -22,8 +26,10 @@ import httpx
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-API_KEY = "test-key-0123456789"
-OTHER_KEY = "second-key-abcdefgh"
+# Made per run: a key written in the repository is public, so the key rule refuses every literal one that
+# appears in it (ugm/key_denylist.txt).
+API_KEY = secrets.token_urlsafe(24)
+OTHER_KEY = secrets.token_urlsafe(24)
 
 LAUNCHER = textwrap.dedent(
     """
@@ -187,3 +193,91 @@ def running_server(workdir: Path, **service) -> Iterator[Server]:
         yield srv
     finally:
         srv.stop()
+
+
+class OpenWatch:
+    """Every ``open`` audit event of this process (builtins.open, os.open, io.open) while :meth:`watch` is active.
+
+    ``sys.addaudithook`` cannot be removed, so one hook is installed per process and switched on and off.
+    """
+
+    _instance: OpenWatch | None = None
+
+    def __init__(self) -> None:
+        self.active = False
+        self.opened: list[str] = []
+
+    @classmethod
+    def get(cls) -> OpenWatch:
+        if cls._instance is None:
+            w = cls()
+
+            def hook(event: str, args: tuple) -> None:
+                if event == "open" and w.active and args and not isinstance(args[0], int):
+                    try:
+                        w.opened.append(os.path.realpath(os.fsdecode(args[0])))
+                    except (TypeError, ValueError):
+                        pass
+
+            sys.addaudithook(hook)
+            cls._instance = w
+        return cls._instance
+
+    @contextmanager
+    def watch(self) -> Iterator[list[str]]:
+        self.opened = []
+        self.active = True
+        try:
+            yield self.opened
+        finally:
+            self.active = False
+
+
+@dataclass
+class InProcess:
+    url: str
+    app: object
+
+
+@contextmanager
+def inprocess_server(workdir: Path, **service) -> Iterator[InProcess]:
+    """The app (``create_app``) under a real uvicorn on 127.0.0.1 in a thread of this process, heavy work on
+    threads (so every file it opens is opened by this process)."""
+    import threading
+
+    import uvicorn
+
+    from ugm.config import load_config
+    from ugm.service.app import create_app
+    from ugm.service.server import uvicorn_config
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    over = {
+        "host": "127.0.0.1",
+        "port": free_port(),
+        "api_keys": [API_KEY],
+        "audit_log": str(workdir / "audit.jsonl"),
+        "heavy_executor": "thread",
+        **service,
+    }
+    cfg = load_config(env={}, overrides={"service": over, "monitoring": {"db_path": str(workdir / "library.db")}})
+    app = create_app(cfg)
+    server = uvicorn.Server(uvicorn_config(app, cfg.service))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{over['port']}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(url + "/health", timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("the in-process server did not come up")
+            time.sleep(0.05)
+        yield InProcess(url, app)
+    finally:
+        server.should_exit = True
+        thread.join(30)

@@ -121,14 +121,14 @@ def test_keys_never_reach_the_log_or_the_audit(server):
 def test_key_rules():
     with pytest.raises(ServiceSecurityError, match="no API key"):
         validate_keys([])
-    with pytest.raises(ServiceSecurityError, match="at least"):
+    with pytest.raises(ServiceSecurityError, match="shorter than 16"):
         validate_keys(["short"])
-    assert validate_keys(["long-enough-key"]) == ("long-enough-key",)
+    assert validate_keys([API_KEY]) == (API_KEY,)
 
 
 def test_key_from_environment():
-    cfg = load_config(env={"UGM_API_KEY": "env-key-987654321"})
-    assert cfg.service.api_keys == ["env-key-987654321"]
+    cfg = load_config(env={"UGM_API_KEY": OTHER_KEY})
+    assert cfg.service.api_keys == [OTHER_KEY]
 
 
 def test_bind_rules():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import secrets
 import socket
 import threading
 import time
@@ -15,7 +16,7 @@ from datasets import Trajectory
 from monitoring.library import Library
 
 CHANNELS = ("j1", "j2", "j3")
-KEY = "monitor-test-key-0123456789"
+KEY = secrets.token_urlsafe(24)  # made per run: a key written in the repository is on ugm/key_denylist.txt
 H = {"X-API-Key": KEY}
 RATE_HZ = 50.0
 

@@ -14,7 +14,8 @@ import pytest
 
 from geometry import pose_error
 from ugm.pipeline import DEFAULT_T_BASE_CAM, capture_valve
-from ugm.ui import OperatorError, OperatorSession, OperatorUI, UiError, is_loopback
+from ugm.security import SecurityError, generate_key, is_loopback
+from ugm.ui import OperatorError, OperatorSession, OperatorUI
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = [
@@ -48,13 +49,107 @@ def _dismiss_software_gl_notice(page) -> None:
 
 
 def test_loopback_rule() -> None:
+    import ugm.service.security
+    import ugm.ui.app
+
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.4")
+    # one rule: the page and the service use ugm.security's, not copies of their own
+    assert ugm.ui.app.is_loopback is ugm.security.is_loopback is ugm.service.security.is_loopback
+    assert ugm.ui.app.match_key is ugm.security.match_key
 
 
 def test_refuses_non_loopback_without_key(capture) -> None:
-    with pytest.raises(UiError, match="API key"):
+    with pytest.raises(SecurityError, match="API key"):
         OperatorUI(capture, host="0.0.0.0", port=0)
+
+
+@pytest.mark.parametrize("key", ["abc", "change-me-please", "Password", "x" * 15])
+@pytest.mark.parametrize("host", ["0.0.0.0", "127.0.0.1"])
+def test_refuses_a_weak_key_by_the_service_rule(capture, key, host) -> None:
+    from ugm.service.security import validate_keys
+
+    with pytest.raises(SecurityError) as page:
+        OperatorUI(capture, host=host, port=0, api_keys=[key])
+    with pytest.raises(SecurityError) as service:
+        validate_keys([key])
+    assert str(page.value) == str(service.value)  # the same rule, the same words
+    assert "ugm serve --generate-key" in str(page.value) and key not in str(page.value)
+    OperatorUI(capture, host=host, port=0, api_keys=[generate_key()])  # a strong key is accepted
+
+
+def test_ui_command_refuses_a_weak_key_on_a_public_bind(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}
+    env.update(UGM_API_KEY="abc", PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    try:
+        p = subprocess.run(
+            [sys.executable, "-m", "ugm", "ui", "--host", "0.0.0.0", "--port", "0"],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+            timeout=120,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("ugm ui --host 0.0.0.0 with the key 'abc' served the page instead of refusing")
+    assert p.returncode == 2, p.stderr
+    assert "shorter than 16" in p.stderr and "Traceback" not in p.stderr
+
+
+def _handshake_status(port: int, host_header: str, origin: str | None) -> int:
+    """Status of a raw WebSocket opening handshake to the page's server (101 accepted, 403 refused)."""
+    import base64
+
+    import viser
+
+    lines = [
+        "GET / HTTP/1.1",
+        f"Host: {host_header}",
+        "Upgrade: websocket",
+        "Connection: Upgrade",
+        f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}",
+        "Sec-WebSocket-Version: 13",
+        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}",
+    ]
+    if origin is not None:
+        lines.append(f"Origin: {origin}")
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        head = s.recv(4096).decode("latin-1")
+    return int(head.split()[1])
+
+
+def test_page_websocket_refuses_a_foreign_origin(capture) -> None:
+    ui = OperatorUI(capture, port=0, seed=0)  # loopback, no key
+    ui.start()
+    try:
+        here = f"127.0.0.1:{ui.port}"
+        assert _handshake_status(ui.port, here, f"http://{here}") == 101  # the page itself
+        assert _handshake_status(ui.port, here, None) == 101  # no Origin: not a browser page
+        assert _handshake_status(ui.port, f"localhost:{ui.port}", f"http://localhost:{ui.port}") == 101
+        for origin in (
+            "http://evil.example",
+            f"http://evil.example:{ui.port}",
+            "null",
+            f"http://127.0.0.1:{ui.port + 1}",
+        ):
+            assert _handshake_status(ui.port, here, origin) == 403, origin
+        # a DNS-rebinding name: the browser thinks it is on evil.example (Origin and Host agree), the socket is ours
+        rebound = f"evil.example:{ui.port}"
+        assert _handshake_status(ui.port, rebound, f"http://{rebound}") == 403
+    finally:
+        ui.stop()
+    keyed = OperatorUI(capture, port=0, seed=0, api_keys=[generate_key()])
+    keyed.start()
+    try:
+        here = f"127.0.0.1:{keyed.port}"
+        assert _handshake_status(keyed.port, here, "http://evil.example") == 403
+        assert _handshake_status(keyed.port, here, f"http://{here}") == 101
+    finally:
+        keyed.stop()
 
 
 def test_session_enforces_preview_then_confirm(capture) -> None:
@@ -130,7 +225,8 @@ def test_browser_key_gate(capture) -> None:
     from playwright.sync_api import sync_playwright
 
     port = _free_port()
-    ui = OperatorUI(capture, host="127.0.0.1", port=port, api_keys=["s3cret-key"])
+    key = generate_key()
+    ui = OperatorUI(capture, host="127.0.0.1", port=port, api_keys=[key])
     ui.start()
     try:
         with sync_playwright() as p:
@@ -143,7 +239,7 @@ def test_browser_key_gate(capture) -> None:
             page.get_by_role("button", name="Unlock").click()
             page.get_by_text("wrong key").wait_for(timeout=30_000)
             assert not ui.sessions
-            page.get_by_role("textbox").first.fill("s3cret-key")
+            page.get_by_role("textbox").first.fill(key)
             page.get_by_role("button", name="Unlock").click()
             page.get_by_role("button", name="Snap").wait_for(timeout=30_000)
             assert len(ui.sessions) == 1

@@ -14,9 +14,18 @@ def serve(
     host: str | None = typer.Option(None, "--host", help="Bind address (config service.host; loopback)."),
     port: int | None = typer.Option(None, "--port", help="Port (config service.port)."),
     db: Path | None = typer.Option(None, "--db", help="Trajectory library (config monitoring.db_path)."),
+    generate_key: bool = typer.Option(
+        False, "--generate-key", help="Print a strong API key (32 random bytes, base64url) and exit."
+    ),
 ) -> None:
-    """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json). Needs an API key
-    (config service.api_keys or UGM_API_KEY); binds to loopback unless service.allow_public_bind."""
+    """Serve the HTTP API (FastAPI under uvicorn; OpenAPI at /docs and /openapi.json). Needs an API key of at least
+    16 characters, not a published example (config service.api_keys or UGM_API_KEY; make one with
+    --generate-key); binds to loopback unless service.allow_public_bind."""
+    if generate_key:
+        from ugm.security import generate_key as make_key
+
+        print(make_key())  # plain stdout, no markup: meant for $(ugm serve --generate-key)
+        raise typer.Exit(0)
     cfg = ctx.obj.config(
         {"service": {"host": host, "port": port}, "monitoring": {"db_path": None if db is None else str(db)}}
     )

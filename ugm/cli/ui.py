@@ -17,7 +17,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         ctx: typer.Context,
         port: int = typer.Option(8080, "--port", help="Port to serve the page on (0: any free port)."),
         host: str | None = typer.Option(
-            None, "--host", help="Bind address (default: service.host, loopback). Non-loopback needs an API key."
+            None,
+            "--host",
+            help="Bind address (default: service.host, loopback). Non-loopback needs an API key (16+ characters; "
+            "`ugm serve --generate-key` makes one).",
         ),
         seed: int = typer.Option(0, "--seed", help="Seed of the synthetic valve scene and the simulated hint."),
         library_dir: Path | None = typer.Option(
@@ -27,9 +30,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
         from ugm.pipeline import capture_valve
         from ugm.ui import OperatorUI
+        from ugm.ui.app import check_page_bind
 
         cfg = ctx.obj.config()
         bind = host if host is not None else cfg.service.host
+        check_page_bind(bind, cfg.service.api_keys)  # before the scene is built: a refused bind fails at once
         lib = library_dir if library_dir is not None else Path("out/demo/library")
         capture = capture_valve(seed)
         page = OperatorUI(capture, host=bind, port=port, api_keys=cfg.service.api_keys, library_dir=lib, seed=seed)

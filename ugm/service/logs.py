@@ -2,7 +2,9 @@
 
 Every request gets a request id (``X-Request-ID``: the client's if it is short and plain, else a new one), an
 access-log line (method, route template, status, duration, key id, client) and metrics updates. Headers are
-never logged, so API keys cannot leak into the log.
+never logged, and every formatted line passes through :func:`ugm.security.redact`, which blanks ``key=``,
+``api_key=`` and ``token=`` values: uvicorn's own WebSocket lines quote the path with its query string, where a
+client may have put its key.
 """
 
 from __future__ import annotations
@@ -18,9 +20,11 @@ from typing import Literal
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from ugm.security import redact
+
 from .metrics import Registry
 
-__all__ = ["JsonFormatter", "setup_logging", "AccessMiddleware"]
+__all__ = ["JsonFormatter", "TextFormatter", "setup_logging", "AccessMiddleware"]
 
 log = logging.getLogger("ugm.service")
 access_log = logging.getLogger("ugm.service.access")
@@ -45,15 +49,24 @@ class JsonFormatter(logging.Formatter):
                 out[k] = v
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
+        # Redact the values before encoding (an escaped quote in the JSON text would end a value early).
+        return json.dumps({k: redact(v) if isinstance(v, str) else v for k, v in out.items()}, default=str)
+
+
+class TextFormatter(logging.Formatter):
+    """``asctime level logger: message``, redacted like :class:`JsonFormatter`."""
+
+    def __init__(self) -> None:
+        super().__init__("%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    def format(self, record: logging.LogRecord) -> str:
+        return redact(super().format(record))
 
 
 def setup_logging(fmt: Literal["json", "text"] = "json", level: str = "info") -> None:
     """Route ``ugm.*`` and ``uvicorn.*`` logs to stderr in the chosen format (idempotent)."""
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(
-        JsonFormatter() if fmt == "json" else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
-    )
+    handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
     for name in ("ugm", "uvicorn", "uvicorn.error"):
         lg = logging.getLogger(name)
         lg.handlers[:] = [handler]

@@ -2,20 +2,24 @@
 Snap button, the snapped result coloured by its trust check (green trusted, red not), a Plan button that previews
 the motion as a ghost robot, and a Confirm button before anything executes.
 
-Security: the page binds to loopback unless an API key is configured (``service.api_keys`` or ``UGM_API_KEY``).
-With a key, every browser first sees only a key prompt; the scene and the controls are sent to that browser only
-after it enters a valid key (everything is client-scoped, nothing is broadcast).
+Security (the key rule and the loopback rule are :mod:`ugm.security`'s, shared with the service): the page binds
+to loopback unless an API key is configured (``service.api_keys`` or ``UGM_API_KEY``), and any configured key must
+pass the key rule. With a key, every browser first sees only a key prompt; the scene and the controls are sent to
+that browser only after it enters a valid key (everything is client-scoped, nothing is broadcast). The WebSocket
+handshake is refused (403) when its ``Origin`` is not the page's own, and, without a key, when the ``Host`` it was
+addressed to is not a loopback name (a foreign web page open in the operator's browser, or a DNS-rebinding name,
+cannot drive the page).
 
 Everything is drawn in the robot ``base`` frame (metres); the cloud is moved there by the fixed ``T_base_cam``.
 """
 
 from __future__ import annotations
 
-import hmac
-import ipaddress
+import http
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +27,11 @@ import numpy as np
 
 from geometry import Transform
 from ugm.pipeline import DEFAULT_T_BASE_CAM, Capture, PipelineError, StageUnavailable
+from ugm.security import HOW_TO_MAKE_A_KEY, SecurityError, is_loopback, match_key, validate_keys
 
 from .session import OperatorError, OperatorSession
 
-__all__ = ["UiError", "OperatorUI", "is_loopback"]
+__all__ = ["UiError", "OperatorUI", "check_page_bind"]
 
 _HINT_COLOUR = (255, 140, 0)
 _TRUSTED_COLOUR = (40, 190, 70)
@@ -36,17 +41,82 @@ _ROBOT_COLOUR = (200, 200, 205)
 
 
 class UiError(ValueError):
-    """The page cannot be served as asked (e.g. a non-loopback bind without an API key)."""
+    """The page cannot be served as asked (e.g. a port out of range). Key and bind problems raise
+    :class:`ugm.security.SecurityError`, the service's error for the same rule."""
 
 
-def is_loopback(host: str) -> bool:
-    """True for 127.0.0.0/8, ::1 and ``localhost``."""
-    if host == "localhost":
-        return True
+def _same_origin(origin: str, host: str | None) -> bool:
+    """True when the ``Origin`` header names the page the request was addressed to (``Host``)."""
+    from urllib.parse import urlsplit
+
+    if host is None:
+        return False
     try:
-        return ipaddress.ip_address(host).is_loopback
+        u = urlsplit(origin)
     except ValueError:
         return False
+    return u.scheme in ("http", "https") and u.netloc.lower() == host.strip().lower()
+
+
+def _host_name(host: str) -> str:
+    """The name part of a ``Host`` header (``[::1]:8080`` -> ``::1``, ``127.0.0.1:8080`` -> ``127.0.0.1``)."""
+    h = host.strip()
+    if h.startswith("["):
+        return h[1 : h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+def check_page_bind(host: str, api_keys: Sequence[str]) -> tuple[str, ...]:
+    """The page's keys, checked by the shared key rule; a non-loopback ``host`` needs at least one. Raises
+    :class:`ugm.security.SecurityError`."""
+    keys = validate_keys(api_keys, source="service.api_keys", required=False)
+    if not is_loopback(host) and not keys:
+        raise SecurityError(
+            f"refusing to serve the operator page on {host}: not loopback and no API key configured "
+            f"(set service.api_keys in the config or UGM_API_KEY; {HOW_TO_MAKE_A_KEY})"
+        )
+    return keys
+
+
+_PATCH_LOCK = threading.Lock()
+
+
+@contextmanager
+def _guarded_handshakes(refusal: Callable[[Any], str | None]) -> Iterator[list[bool]]:
+    """While active, a websockets server started by viser answers 403 to every request for which
+    ``refusal(request.headers)`` gives a reason, before viser sees it.
+
+    Why a patch: viser starts its websockets server inside its own background thread with its own
+    ``process_request`` (the static-file server) and no ``origins`` (nor any hook to pass one), and the bound port is
+    not known before it binds (port 0, or the next free one), so a static ``origins`` list could not name it
+    anyway. The narrowest point is that one ``websockets.asyncio.server.serve`` call: this wraps the
+    ``process_request`` viser passes, and only for the duration of ``ViserServer(...)``, which returns only after
+    its server is bound (it waits for a ready signal). The yielded list is non-empty once the wrapper was used, so
+    the caller can refuse to serve when a viser version no longer goes through it (fail closed).
+    """
+    import websockets.asyncio.server as wss
+
+    used: list[bool] = []
+    original = wss.serve
+
+    def serve(handler, *args, process_request=None, **kwargs):
+        inner = process_request
+
+        def guarded(connection, request):
+            why = refusal(request.headers)
+            if why is not None:
+                return connection.respond(http.HTTPStatus.FORBIDDEN, f"{why}\n")
+            return inner(connection, request) if inner is not None else None
+
+        used.append(True)
+        return original(handler, *args, process_request=guarded, **kwargs)
+
+    with _PATCH_LOCK:
+        wss.serve = serve
+        try:
+            yield used
+        finally:
+            wss.serve = original
 
 
 def _wxyz(T: Transform) -> np.ndarray:
@@ -91,7 +161,8 @@ class OperatorUI:
     ----------
     capture : the cloud the operator works on (``ugm.pipeline.capture_valve``) with its synthetic ground truth.
     host, port : where to bind (port 0 = any free port; :attr:`port` tells which after :meth:`start`).
-    api_keys : accepted keys; required when ``host`` is not loopback.
+    api_keys : accepted keys (each must pass :func:`ugm.security.validate_keys`); required when ``host`` is not
+        loopback.
     T_base_cam : the fixed camera mount. robot : the robot name. turn_rad : the commanded valve turn.
     library_dir : where the monitor's trajectory libraries live (one per valve placement, grown on the first
         Confirm for that placement; the demo's ``out/demo/library`` is reused when it matches).
@@ -115,12 +186,7 @@ class OperatorUI:
         max_points: int = 30_000,
         seed: int = 0,
     ) -> None:
-        keys = tuple(k for k in api_keys if k)
-        if not is_loopback(host) and not keys:
-            raise UiError(
-                f"refusing to serve the operator page on {host}: not loopback and no API key configured "
-                "(set service.api_keys in the config or UGM_API_KEY)"
-            )
+        keys = check_page_bind(host, api_keys)
         if not (0 <= int(port) <= 65535):
             raise UiError(f"port must be in 0..65535, got {port}")
         self.capture = capture
@@ -166,7 +232,15 @@ class OperatorUI:
         # a page closing while the robot animates: the animation's check for the closed page can lose that race by
         # one pose update, which viser then drops with a warning; dropping it is right, so that warning is silenced
         warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
-        self.server = viser.ViserServer(host=self.host, port=self._port_req, verbose=False)
+        with _guarded_handshakes(self._handshake_refusal) as guarded:
+            self.server = viser.ViserServer(host=self.host, port=self._port_req, verbose=False)
+        if not guarded:
+            self.server.stop()
+            self.server = None
+            raise UiError(
+                f"viser {viser.__version__} did not start its server through websockets.asyncio.server.serve: "
+                "the page's Origin check cannot be installed, so the page is not served"
+            )
         self.server.gui.configure_theme(control_width="large")
         # the viewer starts beside the robot, looking at the space between the robot and the valve
         T_true = self.T_base_cam @ self.capture.T_cam_obj
@@ -204,6 +278,20 @@ class OperatorUI:
             self.stop()
 
     # ------------------------------------------------------------------ per client
+    def _handshake_refusal(self, headers) -> str | None:
+        """Why a request to viser's server is refused (403), or None. Without a key, only requests addressed to a
+        loopback name (never resolved: a DNS-rebinding name resolves to 127.0.0.1 on purpose); a WebSocket
+        upgrade whose ``Origin`` is not the page it was addressed to, always. Requests without ``Origin`` (not from
+        a browser page) are left to the key gate."""
+        host = headers.get("Host")
+        if not self._keys and (host is None or not is_loopback(_host_name(host), resolve=False)):
+            return "the operator page without an API key answers only on a loopback address"
+        upgrade = (headers.get("Upgrade") or "").lower() == "websocket"
+        origin = headers.get("Origin")
+        if upgrade and origin is not None and not _same_origin(origin, host):
+            return "the WebSocket's Origin is not this page"
+        return None
+
     def _on_disconnect(self, client) -> None:
         self.sessions.pop(client.client_id, None)
         for ev in self._anims.pop(client.client_id, []):  # no more updates to a closed page
@@ -229,8 +317,7 @@ class OperatorUI:
 
         @unlock.on_click
         def _(_ev) -> None:
-            given = key.value.encode()
-            if any(hmac.compare_digest(given, k.encode()) for k in self._keys):
+            if match_key(key.value, self._keys) is not None:
                 for h in (note, key, unlock):
                     h.visible = False
                 try:
