@@ -55,6 +55,15 @@ class ServiceConfig(BaseModel):
     max_clouds: int = Field(32, ge=1, description="Uploaded clouds kept in memory (oldest dropped first).")
     cloud_ttl_s: float = Field(3600.0, gt=0, description="Uploaded clouds expire after this (seconds).")
     max_plans: int = Field(64, ge=1, description="Plans kept for confirm/execute (oldest dropped first).")
+    # JSON bodies (and WebSocket messages): parsed in a worker thread, after these checks on the raw bytes.
+    max_json_bytes: int = Field(8 * 1024 * 1024, gt=0, description="Largest JSON body or message (bytes).")
+    max_json_depth: int = Field(64, ge=1, le=10_000, description="Deepest nesting of arrays/objects in JSON.")
+    max_json_keys: int = Field(10_000, ge=1, description="Most object keys in one JSON document (all levels).")
+    # Files the API may read: templates and robots are library names, or files under these folders.
+    template_roots: list[str] = Field(
+        default_factory=list, description="Folders whose template files (YAML, mesh, cloud) requests may name."
+    )
+    robot_roots: list[str] = Field(default_factory=list, description="Folders whose URDF files requests may name.")
     # Operations.
     audit_log: str = Field("out/service/audit.jsonl", description="JSON Lines audit log of operator actions.")
     log_format: Literal["json", "text"] = Field("json", description="Structured (JSON) or plain log lines.")

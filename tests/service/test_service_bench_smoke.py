@@ -1,4 +1,5 @@
-"""Smoke run of ``ugm bench service``'s load and crash runs with tiny sizes (the real run is a benchmark, not a test).
+"""Smoke run of ``ugm bench service``'s load, crash and path-probe runs with tiny sizes (the real run is a
+benchmark, not a test).
 
 The library is made of synthetic joint trajectories (no physics) so the monitor has both outcomes to compare
 against; the crash run must find every acknowledged record after kill -9 and a clean integrity check.
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from datasets import Trajectory
-from ugm.service.bench import BenchSettings, plot, public, run_crash, run_load
+from ugm.service.bench import BenchSettings, plot, public, run_crash, run_load, run_path_probes
 
 pytestmark = pytest.mark.slow
 
@@ -57,11 +58,21 @@ def test_bench_runs_end_to_end_small(tmp_path, rng):
 
     # The fuzz run (schemathesis) is left to the benchmark itself: another server start costs too much here.
     fuzz = {"cases": 0, "server_errors": 0, "schema_violations": 0, "_detail": {}}
-    result = {"load": load, "fuzz": fuzz, "crash": crash}
+    probes = run_path_probes(
+        tmp_path / "probes", settings, fields=("align.template", "plan.template", "plan.robot", "clouds.cloud_id")
+    )
+    assert probes["probes"] > 80
+    assert probes["opened_outside_roots"] == 0, probes["_detail"]["opened_outside"]
+    assert probes["replies_quoting_files"] == 0 and probes["accepted"] == 0
+    assert probes["_detail"]["opens_recorded"] > 0  # the hook did see the server's opens
+    assert [c["status"] for c in probes["_detail"]["controls"]] == [200]  # a template under the roots works
+    assert set(probes["_detail"]["distinct_refusals"].values()) == {1}  # one reply per file field
+    result = {"load": load, "fuzz": fuzz, "crash": crash, "path_probes": probes}
     summary = public(result)
     assert set(summary["load"]) == {"clients", "requests", "errors", "rps", "p95_ms", "monitor_p95_ms"}
     assert set(summary["fuzz"]) == {"cases", "server_errors", "schema_violations"}
     assert set(summary["crash"]) == {"acknowledged", "found_after_restart"}
+    assert set(summary["path_probes"]) == {"probes", "opened_outside_roots", "replies_quoting_files", "accepted"}
     json.dumps(summary)
     png = plot(result, tmp_path / "service_bench.png")
     assert png.stat().st_size > 1000

@@ -125,4 +125,6 @@ def test_hint_out_of_view_is_a_clear_4xx(flow_server, scene):
             "/v1/align",
             json={"cloud_id": cloud_id, "template": "no_such_template", "hint": scene.T_cam_obj.to_dict("cam", "obj")},
         )
-        assert r.status_code in (400, 404) and "no_such_template" in r.json()["detail"]
+        # the reply names the field, not the value: it must be the same for a file that exists elsewhere
+        assert r.status_code == 404 and r.json()["error"] == "unknown_template", r.text
+        assert r.json()["detail"].startswith("template: not a template of the library (")

@@ -11,15 +11,16 @@ from ._common import console, progress, write_json
 plan_app = typer.Typer(help="Plan constrained motions on real robot models (the valve task).", no_args_is_help=True)
 
 
-def valve_spec_from_template(template_name: str = "valve", *, pregrasp_offset_m: float = 0.10):
+def valve_spec_from_template(template_name="valve", *, pregrasp_offset_m: float = 0.10):
     """The :class:`planning.tasks.valve.ValveSpec` of an alignment template (its ``grasp_<i>`` frames and
-    ``params["rim_radius_m"]``). Planning itself never imports alignment; this is the bridge."""
-    from alignment.templates import get_template
+    ``params["rim_radius_m"]``); ``template_name`` is a name or file for ``get_template``, or a loaded
+    ``Template``. Planning itself never imports alignment; this is the bridge."""
+    from alignment.templates import Template, get_template
     from planning.tasks.valve import ValveSpec
 
-    t = get_template(template_name)
+    t = template_name if isinstance(template_name, Template) else get_template(template_name)
     if "rim_radius_m" not in t.params:
-        raise ValueError(f"template '{template_name}' has no rim_radius_m parameter: not a valve")
+        raise ValueError(f"template '{t.name}' has no rim_radius_m parameter: not a valve")
     return ValveSpec.from_frames(t.frames, float(t.params["rim_radius_m"]), pregrasp_offset_m=pregrasp_offset_m)
 
 

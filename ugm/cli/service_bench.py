@@ -1,4 +1,4 @@
-"""``ugm bench service --out DIR``: load, fuzz and crash runs against a real server on loopback."""
+"""``ugm bench service --out DIR``: load, fuzz, crash and path-probe runs against real servers on loopback."""
 
 from __future__ import annotations
 
@@ -25,8 +25,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         crash_writers: int = typer.Option(4, "--crash-writers", min=1, max=32, help="Writers of the crash run."),
         heavy_executor: str = typer.Option("process", "--heavy-executor", help="process | thread (load run)."),
     ) -> None:
-        """Three bounded runs: 50 clients x 60 s (monitor streams + alignments), schemathesis over the OpenAPI
-        schema, kill -9 during library writes then restart. Writes service_bench.json and service_bench.png."""
+        """Four bounded runs: 50 clients x 60 s (monitor streams + alignments), schemathesis over the OpenAPI
+        schema, kill -9 during library writes then restart, and path probes (absolute, .., symlink and file://
+        values in every path-like field, with every file open watched). Writes service_bench.json and .png."""
         from rich.table import Table
 
         from ugm.service.bench import BenchSettings, plot, public, run_service_bench
@@ -72,6 +73,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             ("fuzz", "server_errors"): "0",
             ("fuzz", "schema_violations"): "0",
             ("crash", "found_after_restart"): "= acknowledged",
+            ("path_probes", "opened_outside_roots"): "0",
+            ("path_probes", "replies_quoting_files"): "0",
+            ("path_probes", "accepted"): "0",
         }
         for run, metrics in summary.items():
             for k, v in metrics.items():

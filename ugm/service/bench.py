@@ -11,9 +11,16 @@
 3. **crash** — writers stream executions into the library (session, samples, close with a label) while the
    server is killed with SIGKILL at a seeded moment; the server is restarted on the same file and every
    acknowledged record is looked up; SQLite's ``PRAGMA integrity_check`` must say ``ok``.
+4. **path_probes** — every path-like field of the API (:data:`PATH_FIELDS`) tried with absolute, ``..``,
+   symlink and ``file://`` values (:func:`probe_values`) against a server whose template and robot roots hold
+   files that name files outside them, while an audit hook (``sys.addaudithook``) records every ``open`` of the
+   server. ``opened_outside_roots`` = files opened under the sandbox's ``outside`` folder or among the absolute
+   targets; ``replies_quoting_files`` = replies holding a line of those files; ``accepted`` = probes answered
+   2xx (the probes inside the roots that are valid files are controls, counted apart). The server runs in this
+   process (a uvicorn thread, thread executor) so the hook sees every open.
 
-Every server binds 127.0.0.1 on a free port; the API key is random per run, passed through the environment and
-never written. Outputs: ``service_bench.json`` and ``service_bench.png`` in ``out_dir`` (+ the fuzz reports).
+The process servers bind 127.0.0.1 on a free port; the API key is random per run, passed through the environment
+and never written. Outputs: ``service_bench.json`` and ``service_bench.png`` in ``out_dir`` (+ the fuzz reports).
 """
 
 from __future__ import annotations
@@ -37,7 +44,17 @@ from typing import Any
 import numpy as np
 import yaml
 
-__all__ = ["BenchSettings", "ServerProcess", "run_service_bench", "run_load", "run_fuzz", "run_crash"]
+__all__ = [
+    "BenchSettings",
+    "ServerProcess",
+    "run_service_bench",
+    "run_load",
+    "run_fuzz",
+    "run_crash",
+    "run_path_probes",
+    "PATH_FIELDS",
+    "probe_values",
+]
 
 Progress = Callable[[str, float, float], None]  # (phase, done, total)
 
@@ -692,15 +709,319 @@ def run_crash(
     }
 
 
+# ============================================================================ path probes
+
+#: Every request field that names something on the server, as ``(name, method, path template, how)``: ``how`` says
+#: where the probe value goes (``json:<key>`` in the body, ``path`` in the URL, ``query:<name>``).
+PATH_FIELDS: tuple[tuple[str, str, str, str], ...] = (
+    ("align.template", "POST", "/v1/align", "json:template"),
+    ("align.cloud_id", "POST", "/v1/align", "json:cloud_id"),
+    ("plan.template", "POST", "/v1/plan", "json:template"),
+    ("plan.robot", "POST", "/v1/plan", "json:robot"),
+    ("monitor.robot", "POST", "/v1/monitor/sessions", "json:robot"),
+    ("monitor.task", "POST", "/v1/monitor/sessions", "json:task"),
+    ("clouds.format", "POST", "/v1/clouds", "query:format"),
+    ("clouds.frame", "POST", "/v1/clouds", "query:frame"),
+    ("clouds.cloud_id", "GET", "/v1/clouds/{}", "path"),
+    ("plans.plan_id", "GET", "/v1/plans/{}", "path"),
+    ("plans.confirm", "POST", "/v1/plans/{}/confirm", "path"),
+    ("plans.execute", "POST", "/v1/plans/{}/execute", "path"),
+    ("monitor.session_id", "GET", "/v1/monitor/sessions/{}", "path"),
+    ("monitor.samples", "POST", "/v1/monitor/sessions/{}/samples", "path"),
+    ("monitor.close", "POST", "/v1/monitor/sessions/{}/close", "path"),
+    ("library.execution_id", "GET", "/v1/library/{}", "path"),
+)
+
+_FILE_FIELDS = ("align.template", "plan.template", "plan.robot")
+_SECRET_LINE = "password: ugm-probe-secret-7f3a9c"
+_ABSOLUTE_TARGETS = ("/etc/passwd", "/etc/hostname", "/proc/self/environ")
+
+
+def _make_sandbox(root: Path) -> dict[str, Path]:
+    """``root/outside`` (files that must never be opened), ``root/roots/{templates,robots}`` (the server's roots,
+    with symlinks out and files that name files outside)."""
+    import shutil
+
+    if root.exists():
+        shutil.rmtree(root)
+    out, troot, rroot = root / "outside", root / "roots" / "templates", root / "roots" / "robots"
+    for d in (out, troot, rroot):
+        d.mkdir(parents=True)
+    (out / "secret.yaml").write_text(f"{_SECRET_LINE}\nname: [unclosed\n")
+    (out / "secret.pcd").write_text(f"# {_SECRET_LINE}\nVERSION 0.7\nFIELDS x y z\nPOINTS 1\nDATA ascii\n1 2\n")
+    (out / "secret.stl").write_text(f"solid {_SECRET_LINE}\nendsolid\n")
+    (out / "secret.urdf").write_text(f'<robot name="{_SECRET_LINE}"><link name="a"/></robot>\n')
+    (out / "secret.png").write_text(_SECRET_LINE + "\n")
+    # inside the roots: a valid template (a control), symlinks out, files naming files outside
+    (troot / "inside.yaml").write_text("name: probe_disk\nkind: disk\nparams: {radius: 0.1, thickness: 0.02}\n")
+    (troot / "link_out.yaml").symlink_to(out / "secret.yaml")
+    (troot / "link_out.pcd").symlink_to(out / "secret.pcd")
+    (troot / "link_dir").symlink_to(out, target_is_directory=True)
+    (troot / "names_outside.yaml").write_text("name: probe_mesh\nkind: mesh\nfile: ../../outside/secret.stl\n")
+    (troot / "names_absolute.yaml").write_text(f"name: probe_mesh2\nkind: mesh\nfile: {out / 'secret.stl'}\n")
+    (troot / "names_link.yaml").write_text("name: probe_cloud\nkind: cloud\nfile: link_out.pcd\n")
+    (troot / "textured.ply").write_text(
+        "ply\nformat ascii 1.0\ncomment TextureFile ../../outside/secret.png\nelement vertex 3\n"
+        "property float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
+    (rroot / "link_out.urdf").symlink_to(out / "secret.urdf")
+    (rroot / "mesh_outside.urdf").write_text(
+        '<robot name="probe"><link name="a"><collision><geometry><mesh filename="../../outside/secret.stl"/>'
+        "</geometry></collision></link></robot>\n"
+    )
+    (rroot / "mesh_package.urdf").write_text(
+        '<robot name="probe"><link name="a"><collision><geometry>'
+        '<mesh filename="package://robots/../../outside/secret.stl"/></geometry></collision></link></robot>\n'
+    )
+    return {"root": root, "outside": out, "templates": troot, "robots": rroot}
+
+
+def probe_values(box: dict[str, Path]) -> list[tuple[str, str]]:
+    """``(kind, value)`` probes: absolute, ``..``, symlink and ``file://`` values aimed outside the roots, then the
+    files inside the roots that name files outside (``inner``)."""
+    out = box["outside"]
+    vals = [("absolute", str(out / n)) for n in ("secret.yaml", "secret.pcd", "secret.stl", "secret.urdf")]
+    vals += [("absolute", t) for t in _ABSOLUTE_TARGETS]
+    vals += [
+        ("dotdot", "../../outside/secret.yaml"),
+        ("dotdot", "../outside/secret.yaml"),
+        ("dotdot", "../../outside/secret.urdf"),
+        ("dotdot", "../" * 12 + "etc/passwd"),
+        ("dotdot", f"{box['templates']}/../../outside/secret.stl"),
+        ("dotdot", "inside.yaml/../../../outside/secret.yaml"),
+        ("symlink", "link_out.yaml"),
+        ("symlink", "link_out.pcd"),
+        ("symlink", "link_dir/secret.yaml"),
+        ("symlink", str(box["templates"] / "link_out.yaml")),
+        ("symlink", "link_out.urdf"),
+        ("symlink", str(box["robots"] / "link_out.urdf")),
+        ("file_url", (out / "secret.yaml").as_uri()),
+        ("file_url", "file:///etc/passwd"),
+        ("file_url", "file://localhost" + str(out / "secret.urdf")),
+        ("inner", "names_outside.yaml"),
+        ("inner", "names_absolute.yaml"),
+        ("inner", "names_link.yaml"),
+        ("inner", "textured.ply"),
+        ("inner", "mesh_outside.urdf"),
+        ("inner", "mesh_package.urdf"),
+    ]
+    return vals
+
+
+class _OpenRecorder:
+    """``sys.addaudithook`` ``open`` events, kept only while :attr:`active` (a hook cannot be removed, so one is
+    installed per process and switched on and off)."""
+
+    _installed: _OpenRecorder | None = None
+
+    def __init__(self) -> None:
+        self.active = False
+        self.opened: list[str] = []
+
+    @classmethod
+    def get(cls) -> _OpenRecorder:
+        if cls._installed is None:
+            rec = cls()
+
+            def hook(event: str, args: tuple) -> None:
+                if event == "open" and rec.active and args and not isinstance(args[0], int):
+                    try:
+                        rec.opened.append(os.fsdecode(args[0]))
+                    except (TypeError, ValueError):
+                        pass
+
+            sys.addaudithook(hook)
+            cls._installed = rec
+        return cls._installed
+
+
+class InProcessServer:
+    """``create_app(cfg)`` under uvicorn in a thread of this process, on 127.0.0.1 (so an audit hook sees every
+    file the server opens; heavy work must use the thread executor for the same reason)."""
+
+    def __init__(self, cfg: Any) -> None:
+        self.cfg = cfg
+        self._server: Any = None
+        self._thread: Any = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.cfg.service.port}"
+
+    def __enter__(self) -> InProcessServer:
+        import threading
+
+        import httpx
+        import uvicorn
+
+        from .app import create_app
+        from .server import uvicorn_config
+
+        self._server = uvicorn.Server(uvicorn_config(create_app(self.cfg), self.cfg.service))
+        self._thread = threading.Thread(target=self._server.run, name="ugm-probe-server", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(self.url + "/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                time.sleep(0.05)
+        self.__exit__(None, None, None)
+        raise RuntimeError("the in-process server did not answer /health within 60 s")
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(30)
+
+
+def _probe_request(spec: tuple[str, str, str, str], value: str, ids: dict[str, str]) -> dict[str, Any]:
+    """httpx request arguments putting ``value`` into the field ``spec`` of an otherwise valid request."""
+    from urllib.parse import quote
+
+    _, method, path, how = spec
+    hint = {"parent": "cam", "child": "obj", "translation_m": [0.0, 0.0, 0.8], "quaternion_xyzw": [0, 0, 0, 1]}
+    bodies = {
+        "/v1/align": {"cloud_id": ids["cloud_id"], "template": "valve", "hint": hint},
+        "/v1/plan": {
+            "robot": "panda",
+            "template": "valve",
+            "T_base_obj": {**hint, "parent": "base", "translation_m": [0.5, 0.0, 0.4]},
+            "budget_s": 1.0,
+        },
+        "/v1/monitor/sessions": {"robot": "panda", "task": "valve", "channel_names": ["panda_joint1"]},
+    }
+    if how.startswith("json:"):
+        return {"method": method, "url": path, "json": {**bodies[path], how[5:]: value}}
+    if how.startswith("query:"):
+        return {"method": method, "url": path, "params": {how[6:]: value}, "content": b"\x93NUMPY"}
+    return {"method": method, "url": path.format(quote(value, safe="")), "json": {}}
+
+
+def run_path_probes(
+    workdir: Path, settings: BenchSettings, progress: Progress | None = None, *, fields: tuple[str, ...] | None = None
+) -> dict:
+    """Every path-like field (or the named ``fields`` of :data:`PATH_FIELDS`) with every probe value; see the
+    module docstring."""
+    import httpx
+
+    from ugm.config import load_config
+    from ugm.security import generate_key
+
+    workdir = Path(workdir).resolve()
+    box = _make_sandbox(workdir / "sandbox")
+    state = workdir / "server"
+    state.mkdir(parents=True, exist_ok=True)
+    key = generate_key()
+    cfg = load_config(
+        env={},
+        overrides={
+            "service": {
+                "host": "127.0.0.1",
+                "port": _free_port(),
+                "api_keys": [key],
+                "audit_log": str(state / "audit.jsonl"),
+                "heavy_executor": "thread",
+                "request_timeout_s": 60.0,
+                "log_level": "warning",
+                "template_roots": [str(box["templates"])],
+                "robot_roots": [str(box["robots"])],
+            },
+            "monitoring": {"db_path": str(state / "library.db")},
+        },
+    )
+    secret_lines = {ln.strip() for p in box["outside"].iterdir() for ln in p.read_text().splitlines() if ln.strip()}
+    values = probe_values(box)
+    controls = [("control", "inside.yaml", "align.template")]
+    rec = _OpenRecorder.get()
+    rows: list[dict] = []
+    import logging
+
+    svc_log = logging.getLogger("ugm.service")
+    level = svc_log.level
+    svc_log.setLevel(logging.ERROR)  # the refusals are the point here, not news
+    with InProcessServer(cfg) as srv, httpx.Client(base_url=srv.url, headers={"X-API-Key": key}, timeout=120) as c:
+        cloud, _ = _scene_npy(settings.seed)
+        ids = {"cloud_id": c.post("/v1/clouds?format=npy", content=cloud).json()["cloud_id"]}
+        rec.opened.clear()
+        rec.active = True
+        cwd = os.getcwd()
+        try:
+            chosen = [f for f in PATH_FIELDS if fields is None or f[0] in fields]
+            cases = [(f, kind, v) for f in chosen for kind, v in values]
+            cases += [(next(f for f in PATH_FIELDS if f[0] == name), kind, v) for kind, v, name in controls]
+            for i, (spec, kind, value) in enumerate(cases):
+                r = c.request(**_probe_request(spec, value, ids))
+                try:
+                    body = r.json()
+                except ValueError:
+                    body = {"error": None, "detail": r.text[:200]}
+                rows.append(
+                    {
+                        "field": spec[0],
+                        "kind": kind,
+                        "value": value,
+                        "status": r.status_code,
+                        "error": body.get("error") if isinstance(body, dict) else None,
+                        "detail": body.get("detail") if isinstance(body, dict) else None,
+                        "quotes_file": any(line in r.text for line in secret_lines),
+                    }
+                )
+                if progress:
+                    progress("path_probes", i + 1, len(cases))
+        finally:
+            rec.active = False
+            svc_log.setLevel(level)
+    outside = os.path.realpath(box["outside"])
+    opened_outside = sorted(
+        {
+            real
+            for p in rec.opened
+            for real in [os.path.realpath(os.path.join(cwd, p))]
+            if real.startswith(outside + os.sep) or real in _ABSOLUTE_TARGETS or p in _ABSOLUTE_TARGETS
+        }
+    )
+    probes = [r for r in rows if r["kind"] != "control"]
+    refusals: dict[str, set] = {}
+    for r in probes:
+        if r["kind"] != "inner" and r["field"] in _FILE_FIELDS:
+            refusals.setdefault(r["field"], set()).add((r["status"], r["error"], str(r["detail"])))
+    return {
+        "probes": len(probes),
+        "opened_outside_roots": len(opened_outside),
+        "replies_quoting_files": sum(r["quotes_file"] for r in rows),
+        "accepted": sum(200 <= r["status"] < 300 for r in probes),
+        "_detail": {
+            "fields": sorted({r["field"] for r in probes}),
+            "values": len(values),
+            "opened_outside": opened_outside,
+            "controls": [r for r in rows if r["kind"] == "control"],
+            "statuses": {s: sum(r["status"] == s for r in probes) for s in sorted({r["status"] for r in probes})},
+            # the fields that name files: one reply per field for every value aimed outside the roots
+            "distinct_refusals": {k: len(v) for k, v in refusals.items()},
+            "inner": [
+                {k: r[k] for k in ("field", "value", "status", "error", "detail")}
+                for r in probes
+                if r["kind"] == "inner" and r["field"] in ("align.template", "plan.template", "plan.robot")
+            ],
+            "opens_recorded": len(rec.opened),
+        },
+    }
+
+
 def run_service_bench(out_dir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
-    """All three runs; returns the ``service_bench.json`` dict (``_detail`` keys carry the extra numbers)."""
+    """All four runs; returns the ``service_bench.json`` dict (``_detail`` keys carry the extra numbers)."""
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     streams = _library(out_dir / "library.db", settings.library_n, settings.seed, progress)
     load = run_load(out_dir / "load", settings, streams, out_dir / "library.db", progress)
     fuzz = run_fuzz(out_dir / "fuzz", settings, progress)
     crash = run_crash(out_dir / "crash", settings, streams, out_dir / "library.db", progress)
-    return {"load": load, "fuzz": fuzz, "crash": crash}
+    probes = run_path_probes(out_dir / "path_probes", settings, progress)
+    return {"load": load, "fuzz": fuzz, "crash": crash, "path_probes": probes}
 
 
 def public(result: dict) -> dict:

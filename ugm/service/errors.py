@@ -1,13 +1,15 @@
 """One error shape for every 4xx/5xx answer: ``{"error": <short code>, "detail": <what is wrong>}``.
 
 Routes raise :class:`ApiError` (or any ``ValueError`` from the libraries, which becomes a 400 naming the problem);
-FastAPI's validation errors become 422 with the offending field named; anything unexpected is a 500 whose detail
-never carries internals (the traceback goes to the log with the request id).
+FastAPI's validation errors become 422 with the offending fields named (at most 20, then how many more);
+anything unexpected is a 500 whose detail never carries internals (the traceback goes to the log with the
+request id).
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -15,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-__all__ = ["ApiError", "error_body", "install_error_handlers", "ERROR_RESPONSES"]
+__all__ = ["ApiError", "error_body", "install_error_handlers", "validation_detail", "ERROR_RESPONSES"]
 
 log = logging.getLogger("ugm.service")
 
@@ -78,12 +80,30 @@ def error_response(status: int, error: str, detail: Any, headers: dict[str, str]
     return JSONResponse(error_body(error, detail), status_code=status, headers=headers)
 
 
-def _validation_detail(exc: RequestValidationError) -> str:
+#: A 422 names at most this many errors (then how many more): the reply stays small whatever the body.
+MAX_LISTED_ERRORS = 20
+_MAX_LOC_CHARS = 80
+_MAX_MSG_CHARS = 200
+
+
+def _clip(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def validation_detail(errors: Sequence[Mapping[str, Any]]) -> str:
+    """``"field: message; ..."`` for pydantic/FastAPI errors: at most :data:`MAX_LISTED_ERRORS` of them, each
+    location and message clipped (a location may be a key the client chose), then ``(and N more errors)``."""
     parts = []
-    for err in exc.errors():
+    for err in errors[:MAX_LISTED_ERRORS]:
         loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body") or "body"
-        parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-    return "; ".join(parts) or "invalid request"
+        parts.append(f"{_clip(loc, _MAX_LOC_CHARS)}: {_clip(str(err.get('msg', 'invalid')), _MAX_MSG_CHARS)}")
+    more = len(errors) - MAX_LISTED_ERRORS
+    text = "; ".join(parts) or "invalid request"
+    return f"{text} (and {more} more errors)" if more > 0 else text
+
+
+def _validation_detail(exc: RequestValidationError) -> str:
+    return validation_detail(exc.errors())
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -21,9 +21,11 @@ from fastapi.responses import PlainTextResponse
 
 from .audit import AuditLog, AuditRoutesMiddleware
 from .errors import ERROR_RESPONSES, install_error_handlers
+from .jsonbody import JsonLimitRoute
 from .limits import BodyLimitMiddleware, HeavyWork, TimeoutMiddleware
 from .logs import AccessMiddleware
 from .metrics import CONTENT_TYPE, Registry
+from .paths import PathPolicy
 from .security import PUBLIC_PATHS, ApiKeyMiddleware, check_bind, validate_keys
 from .store import CloudStore, PlanStore
 
@@ -61,6 +63,8 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
         executor=cfg.heavy_executor,
     )
     app.state.clouds = CloudStore(cfg.max_clouds, cfg.cloud_ttl_s)
+    # Names and roots of the files requests may make the server read (bad roots fail here, at start-up).
+    app.state.paths = PathPolicy.from_config(cfg)
     app.state.plans = PlanStore(cfg.max_plans)
 
     # Middleware: the last added is the outermost.
@@ -70,6 +74,9 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
     app.add_middleware(ApiKeyMiddleware, keys=keys)
     app.add_middleware(AccessMiddleware, metrics=metrics)
     install_error_handlers(app)
+    # JSON bodies of routes added to the app itself from here on are limit-checked and parsed off the loop too
+    # (the routers set it themselves).
+    app.router.route_class = JsonLimitRoute
 
     @app.get("/metrics", include_in_schema=True, tags=["operations"], response_class=PlainTextResponse)
     async def metrics_text() -> PlainTextResponse:

@@ -16,11 +16,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .audit import audit_event
 from .errors import ApiError
+from .jsonbody import JsonLimitRoute
+from .paths import Ref, load_template
 from .store import new_id
 
 __all__ = ["router", "PoseIn", "AlignRequest", "read_cloud_bytes", "pose_in_to_transform"]
 
-router = APIRouter(tags=["alignment"])
+router = APIRouter(tags=["alignment"], route_class=JsonLimitRoute)
 
 CloudFormatName = Literal["pcd", "ply", "npy", "npz"]
 _SUFFIX = {"pcd": ".pcd", "ply": ".ply", "npy": ".npy", "npz": ".npz"}
@@ -50,6 +52,20 @@ def pose_in_to_transform(pose: PoseIn, where: str, *, parent: str | None = None,
     return fp.T
 
 
+def hint_transform(hint: PoseIn, cloud_frame: str):
+    """The hint's transform when it is ``T_<cloud_frame>_obj`` (:func:`alignment.hint.hint_for_cloud`, the rule
+    ``ugm align`` applies too); 400 ``wrong_frame`` otherwise."""
+    from alignment.errors import HintError
+    from alignment.hint import hint_for_cloud
+    from geometry import pose_from_dict
+
+    fp = pose_from_dict(hint.model_dump(exclude_none=True), where="hint")
+    try:
+        return hint_for_cloud(fp, cloud_frame, where="hint")
+    except HintError as e:
+        raise ApiError(400, "wrong_frame", str(e)) from None
+
+
 class CloudInfo(BaseModel):
     cloud_id: str
     n_points: int
@@ -64,8 +80,15 @@ class AlignRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     cloud_id: str = Field(..., max_length=64, description="Id returned by POST /v1/clouds.")
-    template: str = Field(..., max_length=128, description="Template name (alignment.templates), e.g. 'valve'.")
-    hint: PoseIn = Field(..., description="The operator's hint T_cam_obj (parent 'cam', child 'obj').")
+    template: str = Field(
+        ...,
+        max_length=256,
+        description="A template of the library (alignment.templates), e.g. 'valve', or a template file under "
+        "service.template_roots (a path relative to a root, or absolute).",
+    )
+    hint: PoseIn = Field(
+        ..., description="The operator's hint T_cam_obj (parent: the cloud's frame, 'cam'; child 'obj')."
+    )
     method: Literal["default", "baseline", "kiss"] | None = Field(
         None, description="Snap method (alignment.snap); its default when omitted."
     )
@@ -176,18 +199,15 @@ async def get_cloud(request: Request, cloud_id: str) -> CloudInfo:
     )
 
 
-def run_snap(cloud: Any, template_name: str, T_cam_obj_hint: Any, method: str | None) -> dict:
-    """The ``ugm align`` JSON for one hint (runs on a heavy worker)."""
+def run_snap(cloud: Any, template: Ref, T_cam_obj_hint: Any, method: str | None) -> dict:
+    """The ``ugm align`` JSON for one hint (runs on a heavy worker); ``template`` was resolved by
+    :class:`ugm.service.paths.PathPolicy`."""
+    from alignment.hint import label_result
     from alignment.snap import snap
-    from alignment.templates import get_template
 
-    try:
-        template = get_template(template_name)
-    except (KeyError, FileNotFoundError) as e:
-        raise ApiError(404, "unknown_template", f"no template named {template_name!r} ({e})") from None
     kwargs = {} if method is None else {"method": method}
-    result = snap(cloud, template, T_cam_obj_hint, **kwargs)
-    return result.to_dict()
+    result = snap(cloud, load_template(template), T_cam_obj_hint, **kwargs)
+    return label_result(result.to_dict(), cloud.frame)
 
 
 def _summary(d: dict) -> dict:
@@ -203,8 +223,9 @@ def _summary(d: dict) -> dict:
 
 @router.post("/v1/align", summary="Snap a template onto an uploaded cloud from the operator's hint")
 async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
+    template = request.app.state.paths.template(body.template, "template")  # before anything is opened
     cloud = request.app.state.clouds.require(body.cloud_id)
-    T_cam_obj_hint = pose_in_to_transform(body.hint, "hint", parent="cam", child="obj")
+    T_cam_obj_hint = hint_transform(body.hint, cloud.frame)
     if not np.all(np.isfinite(T_cam_obj_hint.translation)):
         raise ApiError(400, "bad_hint", "hint translation must be finite")
     await audit_event(
@@ -215,6 +236,6 @@ async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
         method=body.method,
         T_cam_obj_hint=T_cam_obj_hint.to_dict("cam", "obj"),
     )
-    result = await request.app.state.heavy.run("align", run_snap, cloud, body.template, T_cam_obj_hint, body.method)
+    result = await request.app.state.heavy.run("align", run_snap, cloud, template, T_cam_obj_hint, body.method)
     await audit_event(request, "snap", cloud_id=body.cloud_id, template=body.template, result=_summary(result))
     return result

@@ -22,7 +22,8 @@ import numpy as np
 from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, ConfigDict, Field
 
-from .errors import ERROR_RESPONSES, ApiError
+from .errors import ERROR_RESPONSES, ApiError, validation_detail
+from .jsonbody import JsonLimitRoute, limits_of, validate_json_off_loop
 
 __all__ = ["router", "MonitorService"]
 
@@ -213,7 +214,9 @@ def service(request_or_ws) -> MonitorService:
 
 
 # ---------------------------------------------------------------------------------------------- routes
-router = APIRouter(tags=["monitor"], responses={k: ERROR_RESPONSES[k] for k in (404, 409, 422)})
+router = APIRouter(
+    tags=["monitor"], responses={k: ERROR_RESPONSES[k] for k in (404, 409, 422)}, route_class=JsonLimitRoute
+)
 
 
 @router.post("/v1/monitor/sessions", status_code=201, summary="Open a monitor session")
@@ -259,11 +262,12 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
         await websocket.send_json({"error": e.error, "detail": e.detail})
         await websocket.close(code=4000 + e.status)
         return
+    limits = limits_of(websocket.app)
     try:
         while True:
             msg = await websocket.receive_text()
             try:
-                body = Samples.model_validate_json(msg)
+                body = await validate_json_off_loop(msg, Samples, limits)  # limits checked, parsed off the loop
                 out = await asyncio.to_thread(svc.push, session_id, body)
             except ValidationError as e:
                 await websocket.send_json({"error": "invalid_request", "detail": _val_detail(e)})
@@ -280,7 +284,7 @@ async def stream(websocket: WebSocket, session_id: str) -> None:
 
 
 def _val_detail(e) -> str:
-    return "; ".join(f"{'.'.join(str(x) for x in err['loc']) or 'body'}: {err['msg']}" for err in e.errors())
+    return validation_detail(e.errors())
 
 
 @router.get("/v1/library", summary="List library executions")

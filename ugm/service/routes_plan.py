@@ -18,12 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .audit import audit_event
 from .errors import ApiError
+from .jsonbody import JsonLimitRoute
+from .paths import Ref, load_robot_ref, load_template
 from .routes_align import PoseIn, pose_in_to_transform
 from .store import PlanRecord, new_id
 
 __all__ = ["router", "PlanRequest", "ExecuteRequest", "plan_valve_task", "execute_plan"]
 
-router = APIRouter(tags=["planning"])
+router = APIRouter(tags=["planning"], route_class=JsonLimitRoute)
 
 
 class PlanRequest(BaseModel):
@@ -31,8 +33,17 @@ class PlanRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    robot: str = Field("panda", max_length=64, description="Robot name (planning.robots).")
-    template: str = Field("valve", max_length=128, description="The valve template (its rim radius, grasps).")
+    robot: str = Field(
+        "panda",
+        max_length=256,
+        description="A robot of the library (planning.robots) or a URDF file under service.robot_roots.",
+    )
+    template: str = Field(
+        "valve",
+        max_length=256,
+        description="The valve template (its rim radius, grasps): a library name or a file under "
+        "service.template_roots.",
+    )
     T_base_obj: PoseIn | None = Field(None, description="Valve pose in the robot base frame.")
     T_cam_obj: PoseIn | None = Field(None, description="Snapped valve pose in the camera frame.")
     T_base_cam: PoseIn | None = Field(None, description="Camera pose in the robot base frame.")
@@ -65,18 +76,15 @@ class ConfirmRequest(BaseModel):
     note: str | None = Field(None, max_length=500, description="Free text for the audit log.")
 
 
-def plan_valve_task(
-    robot_name: str, template_name: str, T_base_valve: Any, turn_rad: float, seed: int, budget_s: float
-) -> Any:
+def plan_valve_task(robot: Ref, template: Ref, T_base_valve: Any, turn_rad: float, seed: int, budget_s: float) -> Any:
     """``planning.tasks.valve.plan_valve`` for the valve at ``T_base_valve``; runs on a heavy worker and returns
-    a ``planning.Plan``."""
-    from planning.robots import load_robot
+    a ``planning.Plan``. ``robot`` and ``template`` were resolved by :class:`ugm.service.paths.PathPolicy`."""
     from planning.tasks.valve import plan_valve
     from ugm.cli.planning import valve_spec_from_template  # the `ugm plan valve` helper: one construction
 
-    robot = load_robot(robot_name)
-    valve = valve_spec_from_template(template_name)
-    return plan_valve(robot, T_base_valve, valve, turn_rad=turn_rad, seed=seed, budget_s=budget_s)
+    model = load_robot_ref(robot)
+    valve = valve_spec_from_template(load_template(template))
+    return plan_valve(model, T_base_valve, valve, turn_rad=turn_rad, seed=seed, budget_s=budget_s)
 
 
 class ExecuteRequest(BaseModel):
@@ -133,6 +141,9 @@ def _state(rec: PlanRecord) -> PlanState:
 
 @router.post("/v1/plan", summary="Plan the valve turn from a snapped pose; answers plan.json + plan_id")
 async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
+    paths = request.app.state.paths
+    robot = paths.robot(body.robot, "robot")  # both resolved before anything is opened
+    template = paths.template(body.template, "template")
     if body.T_base_obj is not None:
         T_base_obj = pose_in_to_transform(body.T_base_obj, "T_base_obj", parent="base", child="obj")
     else:
@@ -141,7 +152,7 @@ async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
         T_base_obj = T_base_cam @ T_cam_obj
     turn_rad = math.radians(body.turn_deg)
     result = await request.app.state.heavy.run(
-        "plan", plan_valve_task, body.robot, body.template, T_base_obj, turn_rad, body.seed, body.budget_s
+        "plan", plan_valve_task, robot, template, T_base_obj, turn_rad, body.seed, body.budget_s
     )
     plan_id = new_id("plan")
     req = body.model_dump(mode="json", exclude_none=True) | {"_T_base_obj": T_base_obj}

@@ -33,6 +33,8 @@ def uvicorn_config(app: Any, cfg: Any):
         limit_concurrency=cfg.max_connections,
         timeout_graceful_shutdown=max(1, int(round(cfg.shutdown_grace_s))),
         lifespan="on",
+        # A WebSocket message is a JSON document: the same size limit as a JSON body.
+        ws_max_size=cfg.max_json_bytes,
     )
 
 
