@@ -194,7 +194,7 @@ def test_eval_align_executors(scene_files, tmp_path, executor, workers):
     d, sc = scene_files
     m = _manifest(d, sc, tmp_path)
     s = evaluate_manifest(m, tmp_path / "out", executor=executor, workers=workers)
-    res = [json.loads(l) for l in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
+    res = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
     assert [r.get("id") for r in res] == ["ok", "missing", None]
     assert "error" not in res[0] and res[0]["success"] is True and res[0]["method"] == "default"
     assert "error" in res[1] and "nope.pcd" in res[1]["error"]
@@ -318,3 +318,98 @@ def test_align_calibrate_pools_several_record_files(runner, app, tmp_path):
     )
     assert p.returncode == 2 and "nope.jsonl" in "".join(p.stderr.split()) and "Traceback" not in p.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def _clean_env() -> dict[str, str]:
+    import os
+
+    return {k: v for k, v in os.environ.items() if not k.startswith("UGM_")}  # no stray config layer
+
+
+def test_align_refuses_a_hint_in_another_frame_than_the_cloud(scene_files, tmp_path):
+    """The hint must be T_<cloud frame>_obj: a `base` hint on a camera cloud is exit 2 naming both frames."""
+    d, sc = scene_files
+    for parent, child in (("base", "obj"), ("cam", "valve")):
+        bad = tmp_path / f"hint_{parent}_{child}.json"
+        write_pose_file(bad, sc.T_cam_obj, parent, child)
+        p = subprocess.run(
+            [sys.executable, "-m", "ugm", "align", str(d / "scene.pcd"), "--template", "valve", "--hint", str(bad)],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            env=_clean_env(),
+            timeout=120,
+        )
+        err = " ".join(p.stderr.split())
+        assert p.returncode == 2, (p.stdout[-500:], err)
+        assert err.startswith("error:") and "Traceback" not in err
+        assert f"'{parent if parent != 'cam' else child}'" in err and "T_cam_obj" in err, err
+
+
+def test_the_service_and_the_cli_share_the_frame_rule():
+    import inspect
+
+    import ugm.cli.alignment
+    import ugm.service.routes_align
+
+    for mod in (ugm.cli.alignment, ugm.service.routes_align):
+        assert "hint_for_cloud" in inspect.getsource(mod), mod.__name__
+
+
+def _bag_of(cloud_points, frame: str, path: Path) -> Path:
+    """A ROS 1 bag with one PointCloud2 (x, y, z float32) in ``frame`` on /points."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    pts = np.ascontiguousarray(cloud_points, dtype="<f4")
+    PF = T["sensor_msgs/msg/PointField"]
+    msg = T["sensor_msgs/msg/PointCloud2"](
+        header=T["std_msgs/msg/Header"](
+            seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id=frame
+        ),
+        height=1,
+        width=len(pts),
+        fields=[PF(name=a, offset=4 * i, datatype=7, count=1) for i, a in enumerate("xyz")],
+        is_bigendian=False,
+        point_step=12,
+        row_step=12 * len(pts),
+        data=np.frombuffer(pts.tobytes(), np.uint8),
+        is_dense=True,
+    )
+    with Writer(path) as w:
+        conn = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        w.write(conn, 1_000_000_000, ts.serialize_ros1(msg, "sensor_msgs/msg/PointCloud2"))
+    return path
+
+
+@pytest.mark.slow
+def test_align_labels_the_result_with_the_cloud_frame(scene_files, tmp_path):
+    """A cloud recorded in `head_camera`: a hint T_head_camera_obj is used and the result is labelled with that
+    frame; a hint in `cam` is refused (the points are not in `cam`)."""
+    d, sc = scene_files
+    bag = _bag_of(sc.cloud.points, "head_camera", tmp_path / "scene.bag")
+    hint = json.loads((d / "hint.json").read_text())
+    good, wrong = tmp_path / "hint_head.json", tmp_path / "hint_cam.json"
+    good.write_text(json.dumps({**hint, "parent": "head_camera"}))
+    wrong.write_text(json.dumps(hint))
+    out = tmp_path / "r.json"
+
+    def run(h: Path) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "ugm", "align", str(bag), "--topic", "/points", "--template", "valve"]
+        return subprocess.run(
+            [*cmd, "--hint", str(h), "--json", str(out)],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            env=_clean_env(),
+            timeout=300,
+        )
+
+    p = run(wrong)
+    assert p.returncode == 2 and "'head_camera'" in " ".join(p.stderr.split()), p.stderr
+    p = run(good)
+    assert p.returncode == 0, p.stderr
+    res = json.loads(out.read_text())
+    assert res["T_cam_obj"]["parent"] == "head_camera" and res["T_cam_obj"]["child"] == "obj"

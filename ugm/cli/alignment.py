@@ -85,7 +85,9 @@ def align_cmd(
     no_plane: bool = typer.Option(False, "--no-plane", help="Do not remove the dominant plane."),
     seed: int = typer.Option(0, "--seed", help="Seeds template sampling and RANSAC."),
 ) -> None:
-    """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON."""
+    """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON. The hint must be
+    T_<cloud frame>_obj (parent = the cloud's frame, `cam` for camera clouds); the result is labelled with it."""
+    from alignment.hint import hint_for_cloud, label_result
     from alignment.snap import snap
     from alignment.templates import get_template
     from alignment.verify import load_trust_model
@@ -96,10 +98,11 @@ def align_cmd(
         _align_overrides(method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None)
     ).alignment
     # the cheap checks first: a bad hint or template fails before a large cloud is read
-    T_hint = read_pose_file(hint).T
+    hint_pose = read_pose_file(hint)
     t = get_template(template)
     kw = {"topic": topic, "index": index} if topic else {}
     c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
+    T_hint = hint_for_cloud(hint_pose, c.frame, where=str(hint))  # the same rule as POST /v1/align
     intr = _intrinsics_for(c)
     r = snap(
         c,
@@ -111,7 +114,7 @@ def align_cmd(
         trust=load_trust_model(cfg.calibration),
         seed=seed,
     )
-    d = r.to_dict()
+    d = label_result(r.to_dict(), c.frame)
     if json_out:
         write_json(json_out, d)
     if png:
