@@ -54,7 +54,7 @@ def test_keys_with_surrounding_spaces_are_refused():
 
 def _literal_keys(text: str) -> list[str]:
     """Key values written in a document: after UGM_API_KEY=, in an X-API-Key header, in an api_keys list."""
-    out = re.findall(r"UGM_API_KEY=(\S+)", text)
+    out = re.findall(r"UGM_API_KEY=([^\s\"'`]+)", text)
     out += re.findall(r"X-API-Key:\s*([^\s\"'`]+)", text)
     for group in re.findall(r"api_keys:\s*\[([^\]]*)\]", text):
         out += [v.strip().strip("'\"") for v in group.split(",") if v.strip()]
@@ -63,6 +63,11 @@ def _literal_keys(text: str) -> list[str]:
 
 def test_every_example_key_in_the_docs_is_refused():
     """A reader who copies an example gets a refusal, not a server with a public key."""
+    assert _literal_keys("UGM_API_KEY=change-me-please ugm serve; api_keys: [a-key, 'b']") == [
+        "change-me-please",
+        "a-key",
+        "b",
+    ]
     docs = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), *sorted((REPO / "examples").glob("*.py"))]
     seen = []
     for path in docs:
@@ -70,7 +75,7 @@ def test_every_example_key_in_the_docs_is_refused():
             if value.startswith("$") or value in ("***", "<key>"):  # a shell expansion or a mask
                 continue
             seen.append(value)
-            assert value.lower() in denylist(), f"{path.name}: example key {value!r} is not on the denylist"
+            assert key_problem(value) is not None, f"{path.name}: example key {value!r} would be accepted"
     for old in ("change-me-please", "s3cret-key", "test-key-0123456789", "second-key-abcdefgh", "env-key-987654321"):
         assert old in denylist()  # the examples the repository has printed
 

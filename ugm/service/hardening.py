@@ -2,8 +2,10 @@
 
 Called once by :func:`ugm.service.app.create_app`. It adds, outermost first: the access log / metrics /
 request id, the API-key check, the body-size limit and the per-request time limit; the ``{"error", "detail"}``
-error handlers; ``/metrics``; the operator routes (clouds, align, plan, confirm, execute); the heavy-work pool,
-the audit log and the stores on ``app.state``; a lifespan step that, on shutdown, refuses new heavy jobs and
+error handlers; ``/metrics``; the operator routes (clouds, align, plan, confirm, execute; their JSON bodies are
+limit-checked and parsed off the event loop by :class:`ugm.service.jsonbody.JsonLimitRoute`); the heavy-work pool,
+the audit log, the stores and the file policy (:class:`ugm.service.paths.PathPolicy`: the library names and the
+roots requests may name) on ``app.state``; a lifespan step that, on shutdown, refuses new heavy jobs and
 waits for the admitted ones before the app's own shutdown (which closes the library) runs; and the API-key
 scheme plus the error responses in the OpenAPI schema.
 """
