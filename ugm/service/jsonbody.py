@@ -148,11 +148,15 @@ class _Unparsed:
         self.error = error
 
 
+async def _no_send(message: Any) -> None:  # pragma: no cover - Starlette's default when a request has no send
+    raise RuntimeError("send is not available on this request")
+
+
 class _ParsedRequest(Request):
     """The request with its body already read and parsed (FastAPI calls ``body()`` and ``json()``)."""
 
     def __init__(self, request: Request, body: bytes, parsed: Any) -> None:
-        super().__init__(request.scope, request.receive)
+        super().__init__(request.scope, request.receive, getattr(request, "_send", None) or _no_send)
         self._ugm_body = body
         self._ugm_parsed = parsed
 
