@@ -28,11 +28,11 @@ import numpy as np
 from alignment.errors import HintError, ObjectNotInViewError
 from alignment.templates import get_template
 from geometry import Transform
+from geometry.fileio import write_json
 from planning.collision import read_boxes
 from planning.errors import PlanningFailed, UnreachableError
 from planning.robots import load_robot
 from ugm.config import UgmConfig
-from geometry.fileio import write_json
 from ugm.tasks import (
     Capture,
     camera_mount,

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 
 from datasets.types import Intrinsics
-from planning.types import Plan
 from geometry.fileio import atomic_write_bytes, write_json
+from planning.types import Plan
 from ugm.tasks import ExecutionOutcome, template_points
 
 from .records import Attempt, CaseRun, DemoReport

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from geometry import Transform, pose_from_dict
+from geometry.fileio import write_json
 from monitoring.grow import ValveScenario, grow_library
 from monitoring.library import Library
 from planning.types import Plan
-from geometry.fileio import write_json
 
 from .errors import TaskInputError
 from .plan import plan_distance_rad
