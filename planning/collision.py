@@ -14,7 +14,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from cachetools import LRUCache, cached
@@ -72,18 +72,23 @@ def read_boxes(path: str | Path) -> list[Box]:
         data = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"{p}: not valid JSON ({e})") from None
-    items = data.get("boxes") if isinstance(data, dict) else data
+    return boxes_from_list(data.get("boxes") if isinstance(data, dict) else data, where=str(p))
+
+
+def boxes_from_list(items: Any, *, where: str = "boxes") -> list[Box]:
+    """Boxes from their JSON form (a list of ``{"name", "size_m", "translation_m", "quaternion_xyzw"}``, base
+    frame); names ``where`` and the entry on any problem."""
     if not isinstance(items, list):
-        raise InputError(f"{p}: expected a list of boxes or {{'boxes': [...]}}")
+        raise InputError(f"{where}: expected a list of boxes or {{'boxes': [...]}}")
     out = []
     for i, b in enumerate(items):
         try:
             T = Transform.from_quat(b.get("quaternion_xyzw", [0, 0, 0, 1]), b["translation_m"])
             out.append(Box(T, b["size_m"], str(b.get("name", f"box_{i}"))))
         except (KeyError, TypeError, AttributeError) as e:
-            raise InputError(f"{p}: box {i}: missing or malformed field ({e})") from None
+            raise InputError(f"{where}: box {i}: missing or malformed field ({e})") from None
         except ValueError as e:
-            raise InputError(f"{p}: box {i}: {e}") from None
+            raise InputError(f"{where}: box {i}: {e}") from None
     return out
 
 

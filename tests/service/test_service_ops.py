@@ -71,7 +71,7 @@ def test_plan_request_needs_exactly_one_pose_form(server):
         r = c.post("/v1/plan", json={"robot": "panda"})
         assert r.status_code == 422 and "T_base_obj" in r.json()["detail"]
         r = c.post("/v1/plan", json={"T_cam_obj": HINT})
-        assert r.status_code == 422 and "together" in r.json()["detail"]
+        assert r.status_code == 422 and "needs T_base_cam" in r.json()["detail"]
         bad = {"parent": "base", "child": "obj", "translation_m": [0, 0, 1], "quaternion_xyzw": [0, 0, 0, 2]}
         r = c.post("/v1/plan", json={"T_base_obj": bad})
         assert r.status_code == 400 and "quaternion" in r.json()["detail"].lower()

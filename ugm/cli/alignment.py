@@ -88,11 +88,10 @@ def align_cmd(
     """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON. The hint must be
     T_<cloud frame>_obj (parent = the cloud's frame, `cam` for camera clouds); the result is labelled with it."""
     from alignment.hint import hint_for_cloud, label_result
-    from alignment.snap import snap
     from alignment.templates import get_template
-    from alignment.verify import load_trust_model
     from datasets.registry import load_cloud
     from geometry import read_pose_file
+    from ugm.tasks import intrinsics_for, snap_template
 
     cfg = ctx.obj.config(
         _align_overrides(method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None)
@@ -103,17 +102,8 @@ def align_cmd(
     kw = {"topic": topic, "index": index} if topic else {}
     c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
     T_hint = hint_for_cloud(hint_pose, c.frame, where=str(hint))  # the same rule as POST /v1/align
-    intr = _intrinsics_for(c)
-    r = snap(
-        c,
-        t,
-        T_hint,
-        method=cfg.method,
-        intrinsics=intr,
-        params=cfg.snap_params(),
-        trust=load_trust_model(cfg.calibration),
-        seed=seed,
-    )
+    intr = intrinsics_for(c)
+    r = snap_template(c, t, T_hint, settings=cfg, intrinsics=intr, seed=seed)
     d = label_result(r.to_dict(), c.frame)
     if json_out:
         write_json(json_out, d)
@@ -130,16 +120,6 @@ def align_cmd(
             title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}",
         )
     console.print_json(json.dumps(d))
-
-
-def _intrinsics_for(cloud):
-    """The camera of the cloud: the default Kinect-style intrinsics, resized to an organized cloud's shape."""
-    from datasets.types import Intrinsics
-
-    if cloud.organized_shape is not None and tuple(cloud.organized_shape) != (480, 640):
-        h, w = cloud.organized_shape
-        return Intrinsics(cx=(w - 1) / 2.0, cy=(h - 1) / 2.0, width=int(w), height=int(h))
-    return Intrinsics()
 
 
 @eval_app.command("align")

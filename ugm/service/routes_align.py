@@ -199,14 +199,14 @@ async def get_cloud(request: Request, cloud_id: str) -> CloudInfo:
     )
 
 
-def run_snap(cloud: Any, template: Ref, T_cam_obj_hint: Any, method: str | None) -> dict:
-    """The ``ugm align`` JSON for one hint (runs on a heavy worker); ``template`` was resolved by
+def run_snap(cloud: Any, template: Ref, T_cam_obj_hint: Any, settings: Any) -> dict:
+    """The ``ugm align`` JSON for one hint: the application layer's snap (``ugm.tasks.snap_template``) with the
+    server's ``alignment`` settings, on a heavy worker. ``template`` was resolved by
     :class:`ugm.service.paths.PathPolicy`."""
     from alignment.hint import label_result
-    from alignment.snap import snap
+    from ugm.tasks import snap_template
 
-    kwargs = {} if method is None else {"method": method}
-    result = snap(cloud, load_template(template), T_cam_obj_hint, **kwargs)
+    result = snap_template(cloud, load_template(template), T_cam_obj_hint, settings=settings)
     return label_result(result.to_dict(), cloud.frame)
 
 
@@ -236,6 +236,9 @@ async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
         method=body.method,
         T_cam_obj_hint=T_cam_obj_hint.to_dict("cam", "obj"),
     )
-    result = await request.app.state.heavy.run("align", run_snap, cloud, template, T_cam_obj_hint, body.method)
+    settings = request.app.state.config.alignment
+    if body.method is not None:
+        settings = settings.model_copy(update={"method": body.method})
+    result = await request.app.state.heavy.run("align", run_snap, cloud, template, T_cam_obj_hint, settings)
     await audit_event(request, "snap", cloud_id=body.cloud_id, template=body.template, result=_summary(result))
     return result

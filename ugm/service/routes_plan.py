@@ -1,10 +1,12 @@
-"""Planning and the guarded execute step.
+"""Planning and the guarded execute step: the application layer's ``plan_valve_turn`` and
+``execute_valve_plan`` (``ugm.tasks``), as ``ugm plan valve`` and ``ugm execute`` call them.
 
-``POST /v1/plan`` plans the valve task from a snapped pose and answers ``plan.json`` (``Plan.to_dict()``) with a
+``POST /v1/plan`` plans the valve task from a snapped pose, around an uploaded scene cloud and obstacle boxes if
+given, for one hand or two, and answers ``plan.json`` (``Plan.to_dict()``) with the dense ``check``, a
 ``plan_id`` and ``status``. Nothing moves until the operator confirms that very plan
 (``POST /v1/plans/{plan_id}/confirm``); ``POST /v1/plans/{plan_id}/execute`` then runs it once in the physics
-simulation and answers the execution summary (label, slip time, samples). Execute without a confirmation, or
-a second execute on one confirmation, is 409.
+simulation (optionally watched by the online monitor) and answers the execution summary (label, slip time,
+samples, the verdict). Execute without a confirmation, or a second execute on one confirmation, is 409.
 """
 
 from __future__ import annotations
@@ -23,20 +25,34 @@ from .paths import Ref, load_robot_ref, load_template
 from .routes_align import PoseIn, pose_in_to_transform
 from .store import PlanRecord, new_id
 
-__all__ = ["router", "PlanRequest", "ExecuteRequest", "plan_valve_task", "execute_plan"]
+__all__ = ["router", "BoxIn", "PlanRequest", "ExecuteRequest", "plan_valve_task", "execute_plan"]
 
 router = APIRouter(tags=["planning"], route_class=JsonLimitRoute)
 
 
-class PlanRequest(BaseModel):
-    """Where the valve is: ``T_base_obj`` directly, or the snapped ``T_cam_obj`` with the camera's ``T_base_cam``."""
+class BoxIn(BaseModel):
+    """An obstacle box in the robot base frame: full side lengths and its centre's pose."""
 
     model_config = ConfigDict(extra="forbid")
 
-    robot: str = Field(
-        "panda",
+    name: str = Field("box", max_length=64)
+    size_m: list[float] = Field(..., min_length=3, max_length=3, description="Full side lengths (m).")
+    translation_m: list[float] = Field(..., min_length=3, max_length=3)
+    quaternion_xyzw: list[float] = Field([0.0, 0.0, 0.0, 1.0], min_length=4, max_length=4)
+
+
+class PlanRequest(BaseModel):
+    """Where the valve is (``T_base_obj`` directly, or the snapped ``T_cam_obj`` with the camera's ``T_base_cam``),
+    and what to plan around: an uploaded cloud (``scene_cloud_id``; a camera-frame cloud needs ``T_base_cam``)
+    and obstacle boxes. Omitted settings come from the server's ``planning`` config, as for ``ugm plan valve``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    robot: str | None = Field(
+        None,
         max_length=256,
-        description="A robot of the library (planning.robots) or a URDF file under service.robot_roots.",
+        description="A robot of the library (planning.robots) or a URDF file under service.robot_roots "
+        "(default: planning.robot).",
     )
     template: str = Field(
         "valve",
@@ -47,18 +63,25 @@ class PlanRequest(BaseModel):
     T_base_obj: PoseIn | None = Field(None, description="Valve pose in the robot base frame.")
     T_cam_obj: PoseIn | None = Field(None, description="Snapped valve pose in the camera frame.")
     T_base_cam: PoseIn | None = Field(None, description="Camera pose in the robot base frame.")
-    turn_deg: float = Field(90.0, ge=-360.0, le=360.0, description="Commanded valve turn (right-hand about +z).")
+    scene_cloud_id: str | None = Field(
+        None, max_length=64, description="An uploaded cloud (POST /v1/clouds) to plan around; its valve is left out."
+    )
+    boxes: list[BoxIn] = Field(default_factory=list, max_length=64, description="Obstacle boxes (base frame).")
+    two_hands: bool = Field(False, description="Both hands on the rim (a closed chain; the PR2).")
+    turn_deg: float | None = Field(
+        None, ge=-360.0, le=360.0, description="Commanded valve turn, right-hand about +z (default: planning.turn_deg)."
+    )
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Planner seed (reproducible plans).")
-    budget_s: float = Field(5.0, gt=0.0, le=30.0, description="Planner time budget per segment (s).")
+    budget_s: float | None = Field(
+        None, gt=0.0, le=30.0, description="Planner time budget per segment (s; default: planning.budget_s)."
+    )
 
     @model_validator(mode="after")
     def _one_pose(self) -> PlanRequest:
-        direct = self.T_base_obj is not None
-        chained = self.T_cam_obj is not None or self.T_base_cam is not None
-        if direct == chained:
-            raise ValueError("give either T_base_obj, or both T_cam_obj and T_base_cam")
-        if chained and (self.T_cam_obj is None or self.T_base_cam is None):
-            raise ValueError("T_cam_obj and T_base_cam go together")
+        if (self.T_base_obj is None) == (self.T_cam_obj is None):
+            raise ValueError("give either T_base_obj, or T_cam_obj with T_base_cam")
+        if self.T_cam_obj is not None and self.T_base_cam is None:
+            raise ValueError("T_cam_obj needs T_base_cam to place it in the robot base")
         return self
 
 
@@ -76,57 +99,75 @@ class ConfirmRequest(BaseModel):
     note: str | None = Field(None, max_length=500, description="Free text for the audit log.")
 
 
-def plan_valve_task(robot: Ref, template: Ref, T_base_valve: Any, turn_rad: float, seed: int, budget_s: float) -> Any:
-    """``planning.tasks.valve.plan_valve`` for the valve at ``T_base_valve``; runs on a heavy worker and returns
-    a ``planning.Plan``. ``robot`` and ``template`` were resolved by :class:`ugm.service.paths.PathPolicy`."""
-    from planning.tasks.valve import plan_valve
-    from ugm.tasks import valve_spec
+def plan_valve_task(
+    robot: Ref,
+    template: Ref,
+    T_base_valve: Any,
+    settings: Any,
+    *,
+    turn_rad: float | None,
+    scene_cloud: Any,
+    T_base_cam: Any,
+    boxes: list,
+    two_hands: bool,
+    seed: int,
+) -> Any:
+    """The application layer's valve plan (``ugm.tasks.plan_valve_turn``) on a heavy worker: the same function
+    as ``ugm plan valve`` and the page's Plan. ``robot`` and ``template`` were resolved by
+    :class:`ugm.service.paths.PathPolicy`; returns a ``ugm.tasks.ValvePlan``."""
+    from ugm.tasks import plan_valve_turn
 
-    model = load_robot_ref(robot)
-    valve = valve_spec(load_template(template))
-    return plan_valve(model, T_base_valve, valve, turn_rad=turn_rad, seed=seed, budget_s=budget_s)
+    return plan_valve_turn(
+        T_base_valve,
+        settings=settings,
+        template=load_template(template),
+        robot=load_robot_ref(robot),
+        turn_rad=turn_rad,
+        scene_cloud=scene_cloud,
+        T_base_cam=T_base_cam,
+        boxes=boxes,
+        two_hands=two_hands,
+        seed=seed,
+    )
 
 
 class ExecuteRequest(BaseModel):
-    """Simulation conditions of the execution (defaults: the valve exactly where it was snapped)."""
+    """Simulation conditions of the execution. The valve is exactly where it was planned for unless
+    ``T_believed_true`` says otherwise; omitted hinge and encoder settings come from the server's
+    ``monitoring.execution`` config, as for ``ugm execute``."""
 
     model_config = ConfigDict(extra="forbid")
 
     seed: int = Field(0, ge=0, le=2**31 - 1, description="Encoder-noise seed.")
     T_believed_true: PoseIn | None = Field(
-        None, description="True valve pose in the believed (snapped) valve frame; identity when omitted."
+        None, description="True valve pose in the believed (planned-for) valve frame; identity when omitted."
     )
-    valve_friction_nm: float = Field(1.5, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
-    valve_damping_nms: float = Field(0.5, ge=0.0, le=50.0, description="Hinge viscous damping (N m s/rad).")
-    noise_rad: float = Field(0.0005, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
-
-
-def execute_plan(plan: Any, T_base_valve: Any, conditions: dict, seed: int) -> dict:
-    """Run ``plan`` once in the physics simulation (``monitoring.simulation.execute_plan``) against the valve at
-    ``T_base_valve @ T_believed_true`` and summarise the execution. Runs on a heavy worker."""
-    from geometry import Transform
-    from monitoring.simulation import Conditions
-    from monitoring.simulation import execute_plan as simulate
-
-    cond = Conditions(
-        conditions.get("T_believed_true") or Transform.identity(),
-        float(conditions["valve_friction_nm"]),
-        float(conditions["valve_damping_nms"]),
-        float(conditions["noise_rad"]),
+    valve_friction_nm: float | None = Field(None, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
+    valve_damping_nms: float | None = Field(None, ge=0.0, le=50.0, description="Hinge viscous damping (N m s/rad).")
+    noise_rad: float | None = Field(None, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
+    monitor: bool = Field(
+        False,
+        description="Watch the execution with the online monitor on the server's library (monitoring.db_path), "
+        "stopping the motion on a flag.",
     )
-    ex = simulate(plan, T_base_valve, cond, seed=int(seed))
-    return {
-        "label": ex.label,
-        "slip_time_s": ex.slip_time_s,
-        "grasped": bool(ex.grasped),
-        "turned_rad": float(ex.turned_rad),
-        "turn_command_rad": float(ex.turn_command_rad),
-        "n_samples": int(len(ex.t)),
-        "duration_s": float(ex.t[-1] - ex.t[0]) if len(ex.t) else 0.0,
-        "segment_times_s": {k: [float(a), float(b)] for k, (a, b) in ex.segment_times_s.items()},
-        "conditions": cond.to_dict(),
-        "seed": int(seed),
-    }
+
+
+def execute_plan(plan: Any, settings: Any, T_believed_true: Any, library_path: str | None, seed: int) -> dict:
+    """The application layer's execution (``ugm.tasks.execute_valve_plan``) on a heavy worker: ``plan`` in
+    physics against the valve at ``plan.info.T_base_valve @ T_believed_true``; answers its summary."""
+    from pathlib import Path
+
+    from ugm.tasks import execute_valve_plan
+
+    T_true = plan.info.T_base_valve @ T_believed_true if T_believed_true is not None else None
+    out = execute_valve_plan(
+        plan,
+        settings=settings,
+        T_base_valve_true=T_true,
+        library_path=Path(library_path) if library_path else None,
+        seed=seed,
+    )
+    return out.to_dict()
 
 
 def _state(rec: PlanRecord) -> PlanState:
@@ -139,23 +180,46 @@ def _state(rec: PlanRecord) -> PlanState:
     )
 
 
-@router.post("/v1/plan", summary="Plan the valve turn from a snapped pose; answers plan.json + plan_id")
+@router.post("/v1/plan", summary="Plan the valve turn from a snapped pose; answers plan.json + check + plan_id")
 async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
+    from planning.collision import boxes_from_list
+
+    cfg = request.app.state.config
     paths = request.app.state.paths
-    robot = paths.robot(body.robot, "robot")  # both resolved before anything is opened
+    robot = paths.robot(body.robot or cfg.planning.robot, "robot")  # both resolved before anything is opened
     template = paths.template(body.template, "template")
+    T_base_cam = None
+    if body.T_base_cam is not None:
+        T_base_cam = pose_in_to_transform(body.T_base_cam, "T_base_cam", parent="base", child="cam")
     if body.T_base_obj is not None:
         T_base_obj = pose_in_to_transform(body.T_base_obj, "T_base_obj", parent="base", child="obj")
     else:
-        T_cam_obj = pose_in_to_transform(body.T_cam_obj, "T_cam_obj", parent="cam", child="obj")
-        T_base_cam = pose_in_to_transform(body.T_base_cam, "T_base_cam", parent="base", child="cam")
-        T_base_obj = T_base_cam @ T_cam_obj
-    turn_rad = math.radians(body.turn_deg)
-    result = await request.app.state.heavy.run(
-        "plan", plan_valve_task, robot, template, T_base_obj, turn_rad, body.seed, body.budget_s
+        T_base_obj = T_base_cam @ pose_in_to_transform(body.T_cam_obj, "T_cam_obj", parent="cam", child="obj")
+    scene_cloud = request.app.state.clouds.require(body.scene_cloud_id) if body.scene_cloud_id else None
+    if scene_cloud is not None and scene_cloud.frame != "base" and T_base_cam is None:
+        raise ApiError(
+            400, "wrong_frame", f"scene_cloud_id: the cloud is in frame {scene_cloud.frame!r}; give T_base_cam"
+        )
+    boxes = boxes_from_list([b.model_dump() for b in body.boxes], where="boxes")
+    settings = cfg.planning if body.budget_s is None else cfg.planning.model_copy(update={"budget_s": body.budget_s})
+    turn_rad = None if body.turn_deg is None else math.radians(body.turn_deg)
+    vp = await request.app.state.heavy.run(
+        "plan",
+        plan_valve_task,
+        robot,
+        template,
+        T_base_obj,
+        settings,
+        turn_rad=turn_rad,
+        scene_cloud=scene_cloud,
+        T_base_cam=T_base_cam,
+        boxes=boxes,
+        two_hands=body.two_hands,
+        seed=body.seed,
     )
+    result = vp.plan
     plan_id = new_id("plan")
-    req = body.model_dump(mode="json", exclude_none=True) | {"_T_base_obj": T_base_obj}
+    req = body.model_dump(mode="json", exclude_none=True)
     from datetime import datetime
 
     stamp = datetime.now(UTC).isoformat(timespec="milliseconds")
@@ -164,13 +228,15 @@ async def plan(request: Request, body: PlanRequest) -> dict[str, Any]:
         request,
         "plan",
         plan_id=plan_id,
-        robot=body.robot,
+        robot=result.robot,
         template=body.template,
-        turn_deg=body.turn_deg,
+        turn_deg=math.degrees(result.info.turn_rad),
         T_base_obj=T_base_obj.to_dict("base", "obj"),
         segments=[s.name for s in result.segments],
+        scene_cloud_id=body.scene_cloud_id,
+        boxes=len(boxes),
     )
-    return result.to_dict() | {"plan_id": plan_id, "status": "planned"}
+    return result.to_dict() | {"check": vp.check_dict(), "plan_id": plan_id, "status": "planned"}
 
 
 @router.get("/v1/plans/{plan_id}", response_model=PlanState, summary="A plan's state (planned/confirmed/...)")
@@ -194,16 +260,27 @@ async def confirm(request: Request, plan_id: str, body: ConfirmRequest | None = 
 )
 async def execute(request: Request, plan_id: str, body: ExecuteRequest | None = None) -> PlanState:
     body = body or ExecuteRequest()
-    conditions = body.model_dump(exclude={"T_believed_true", "seed"})
+    cfg = request.app.state.config
+    overrides = {
+        k: v
+        for k, v in (
+            ("valve_friction_nm", body.valve_friction_nm),
+            ("valve_damping_nms", body.valve_damping_nms),
+            ("encoder_noise_rad", body.noise_rad),
+        )
+        if v is not None
+    }
+    settings = cfg.monitoring.execution.model_copy(update=overrides)
+    T_believed_true = None
     if body.T_believed_true is not None:
-        conditions["T_believed_true"] = pose_in_to_transform(body.T_believed_true, "T_believed_true")
+        T_believed_true = pose_in_to_transform(body.T_believed_true, "T_believed_true")
+    library = str(cfg.monitoring.db_path) if body.monitor else None
     plans = request.app.state.plans
     rec = plans.transition(plan_id, ("confirmed",), "executing")
     await audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
-    T_base_valve = rec.request["_T_base_obj"]
     try:
         summary = await request.app.state.heavy.run(
-            "execute", execute_plan, rec.plan, T_base_valve, conditions, body.seed
+            "execute", execute_plan, rec.plan, settings, T_believed_true, library, body.seed
         )
     except BaseException as e:
         # A refused (503) job never started: give the confirmation back. Anything else consumed it.
