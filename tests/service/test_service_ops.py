@@ -106,7 +106,7 @@ def test_metrics_count_requests_in_prometheus_format(server):
 
 def test_registry_renders_labels_escaped():
     reg = Registry()
-    reg.requests.inc(method="GET", route='/a"b\\c', status="200")
+    reg.requests.labels(method="GET", route='/a"b\\c', status="200").inc()
     text = reg.render()
     assert 'route="/a\\"b\\\\c"' in text
     _parse_prometheus(text)

@@ -99,7 +99,7 @@ class AuditLog:
                 self._queue.append((line, fut))
                 self._cv.notify()
         if self.metrics is not None:
-            self.metrics.audit_events.inc(action=action)
+            self.metrics.audit_events.labels(action=action).inc()
         return rec, fut
 
     def record(self, action: str, **fields: Any) -> dict:

@@ -226,7 +226,7 @@ class HeavyWork:
 
     def _release(self, kind: str, fut: Future) -> None:
         if not fut.cancelled() and fut.exception() is None:
-            self.metrics.heavy_duration.observe(fut.result()[1], kind=kind)
+            self.metrics.heavy_duration.labels(kind=kind).observe(fut.result()[1])
         with self._lock:
             self._admitted -= 1
             self._update_gauges()
@@ -238,7 +238,7 @@ class HeavyWork:
             if self._closing:
                 raise ApiError(503, "shutting_down", "the service is shutting down", headers=self._retry())
             if self._admitted >= self.workers + self.queue:
-                self.metrics.heavy_rejected.inc(kind=kind)
+                self.metrics.heavy_rejected.labels(kind=kind).inc()
                 raise ApiError(
                     503,
                     "busy",
@@ -268,7 +268,7 @@ class HeavyWork:
             return result
         except TimeoutError:
             fut.cancel()  # only takes effect while it is still waiting
-            self.metrics.heavy_timeouts.inc(kind=kind)
+            self.metrics.heavy_timeouts.labels(kind=kind).inc()
             raise ApiError(504, "timeout", f"{kind} took longer than {limit:g} s (service.request_timeout_s)") from None
 
     def drain(self, timeout_s: float) -> bool:

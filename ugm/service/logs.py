@@ -121,8 +121,8 @@ class AccessMiddleware:
             method = scope.get("method", "WS")
             if status == 401:
                 self.metrics.auth_failures.inc()
-            self.metrics.requests.inc(method=method, route=route_path, status=str(status))
-            self.metrics.latency.observe(dt, method=method, route=route_path)
+            self.metrics.requests.labels(method=method, route=route_path, status=str(status)).inc()
+            self.metrics.latency.labels(method=method, route=route_path).observe(dt)
             client = scope.get("client")
             access_log.info(
                 "request",

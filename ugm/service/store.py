@@ -10,10 +10,11 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from datetime import UTC
 from typing import Any, Generic, Literal, TypeVar
+
+from cachetools import LRUCache, TTLCache
 
 from .errors import ApiError
 
@@ -28,40 +29,32 @@ def new_id(prefix: str) -> str:
 
 
 class _Bounded(Generic[T]):
-    """A thread-safe LRU map with a size bound and an optional time-to-live."""
+    """A thread-safe map with a size bound (least recently used dropped first) and an optional time-to-live:
+    ``cachetools``' LRU and TTL caches behind one lock."""
 
     def __init__(self, max_items: int, ttl_s: float | None = None) -> None:
         self.max_items = int(max_items)
         self.ttl_s = ttl_s
         self._lock = threading.Lock()
-        self._items: OrderedDict[str, tuple[float, T]] = OrderedDict()
-
-    def _expire(self, now: float) -> None:
-        if self.ttl_s is None:
-            return
-        for k in [k for k, (t, _) in self._items.items() if now - t > self.ttl_s]:
-            del self._items[k]
+        self._items: LRUCache = (
+            TTLCache(self.max_items, float(ttl_s), timer=time.monotonic)
+            if ttl_s is not None
+            else LRUCache(self.max_items)
+        )
 
     def put(self, key: str, value: T) -> None:
         with self._lock:
-            now = time.monotonic()
-            self._expire(now)
-            self._items[key] = (now, value)
-            self._items.move_to_end(key)
-            while len(self._items) > self.max_items:
-                self._items.popitem(last=False)
+            self._items[key] = value
 
     def get(self, key: str) -> T | None:
         with self._lock:
-            self._expire(time.monotonic())
-            hit = self._items.get(key)
-            if hit is None:
-                return None
-            self._items.move_to_end(key)
-            return hit[1]
+            return self._items.get(key)
 
     def __len__(self) -> int:
-        return len(self._items)
+        with self._lock:
+            if isinstance(self._items, TTLCache):
+                self._items.expire()
+            return len(self._items)
 
 
 class CloudStore(_Bounded[Any]):
@@ -101,15 +94,14 @@ class PlanStore(_Bounded[PlanRecord]):
         from datetime import datetime
 
         with self._lock:
-            hit = self._items.get(plan_id)
-            if hit is None:
+            rec = self._items.get(plan_id)
+            if rec is None:
                 raise ApiError(404, "unknown_plan", f"no plan with id {plan_id!r}")
-            rec = hit[1]
             if rec.status not in allowed_from:
                 need = " or ".join(allowed_from)
                 hint = " (POST /v1/plans/{id}/confirm first)" if to == "executing" else ""
                 raise ApiError(409, "wrong_state", f"plan {plan_id} is {rec.status}; this needs {need}{hint}")
             stamp = datetime.now(UTC).isoformat(timespec="milliseconds")
             new = replace(rec, status=to, history=rec.history + ((to, stamp),), **changes)
-            self._items[plan_id] = (hit[0], new)
+            self._items[plan_id] = new
             return new
