@@ -7,17 +7,22 @@ import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from .errors import MissingFileError, NonFiniteWarning, ShapeError, TooLargeError
+from .errors import CorruptFileError, MissingFileError, NonFiniteWarning, ShapeError, TooLargeError
 
 __all__ = [
     "DEFAULT_MAX_POINTS",
     "DEFAULT_MAX_FILE_MB",
+    "DEFAULT_MAX_DECODED_MB",
     "check_input_file",
+    "check_decoded_bytes",
+    "check_text_values",
+    "decoded_limit",
     "atomic_write",
     "drop_nonfinite",
     "unpack_rgb",
@@ -29,6 +34,11 @@ __all__ = [
 #: Same defaults as :class:`datasets.config.DatasetsConfig` (kept here so the core works without config).
 DEFAULT_MAX_POINTS = 50_000_000
 DEFAULT_MAX_FILE_MB = 4096.0
+DEFAULT_MAX_DECODED_MB = 4096.0
+
+# The decoded-bytes limit of the load_cloud call in progress: adapters keep their signature
+# (read(path, *, topic, index, max_points)) and still see the caller's datasets.max_decoded_mb.
+_MAX_DECODED_MB: ContextVar[float | None] = ContextVar("ugm_datasets_max_decoded_mb", default=None)
 
 
 def check_input_file(path: str | os.PathLike, *, max_file_mb: float | None = None, allow_dir: bool = False) -> Path:
@@ -50,11 +60,54 @@ def check_input_file(path: str | os.PathLike, *, max_file_mb: float | None = Non
     return p
 
 
-def check_points_limit(path: str | os.PathLike, n: int, max_points: int | None) -> None:
+def check_points_limit(
+    path: str | os.PathLike, n: int, max_points: int | None, *, unit: str = "points", setting: str = "datasets.max_points"
+) -> None:
     """Refuse a header/array that declares more than ``max_points`` points (absurd sizes), before allocating."""
     limit = DEFAULT_MAX_POINTS if max_points is None else max_points
     if n > limit:
-        raise TooLargeError(f"{path}: declares {n} points, above the limit of {limit} (datasets.max_points)")
+        raise TooLargeError(f"{path}: declares {n} {unit}, above the limit of {limit} ({setting})")
+
+
+@contextmanager
+def decoded_limit(max_decoded_mb: float | None) -> Iterator[None]:
+    """Within the block, :func:`check_decoded_bytes` calls without an explicit limit use ``max_decoded_mb``
+    (None: keep the enclosing limit, by default :data:`DEFAULT_MAX_DECODED_MB`)."""
+    if max_decoded_mb is None:
+        yield
+        return
+    token = _MAX_DECODED_MB.set(float(max_decoded_mb))
+    try:
+        yield
+    finally:
+        _MAX_DECODED_MB.reset(token)
+
+
+def check_decoded_bytes(path: str | os.PathLike, nbytes: int, what: str, max_decoded_mb: float | None = None) -> None:
+    """Refuse compressed data whose declared decoded size is above the limit, before decompressing it.
+
+    ``what`` names the data (e.g. ``array 'points'``); the limit is ``max_decoded_mb``, else the one of the
+    enclosing :func:`decoded_limit` block, else :data:`DEFAULT_MAX_DECODED_MB` (``datasets.max_decoded_mb``).
+    """
+    limit = max_decoded_mb if max_decoded_mb is not None else _MAX_DECODED_MB.get()
+    limit = DEFAULT_MAX_DECODED_MB if limit is None else limit
+    if nbytes > limit * 2**20:
+        raise TooLargeError(
+            f"{path}: {what} declares {nbytes} decoded bytes ({nbytes / 2**20:.1f} MB), above the limit of "
+            f"{limit:g} MB (datasets.max_decoded_mb)"
+        )
+
+
+def check_text_values(path: str | os.PathLike, n_values: int, have_bytes: int, what: str) -> None:
+    """A text body declared to hold ``n_values`` numbers needs at least ``2 n - 1`` bytes (a digit and a
+    separator each, the last one without): refuse a header declaring more than the file can hold, before
+    reading or allocating anything for it."""
+    need = 2 * n_values - 1
+    if n_values > 0 and have_bytes < need:
+        raise CorruptFileError(
+            f"{path}: {what}: {n_values} values need at least {need} bytes of text, the file holds {have_bytes} "
+            "(truncated, or a header that lies)"
+        )
 
 
 @contextmanager

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import os
+import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ._common import check_input_file, check_points_limit, unpack_rgb
+from ._common import check_decoded_bytes, check_input_file, check_points_limit, unpack_rgb
 from .errors import CorruptFileError, DatasetError, ShapeError, UnknownFormatError, UnknownTopicError
 from .registry import RawCloud, finish_cloud
 from .types import Cloud, Trajectory
@@ -92,6 +93,88 @@ def is_bag(path: str | os.PathLike) -> bool:
     return p.suffix.lower() in BAG_SUFFIXES
 
 
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
+
+
+def _check_mcap(f: Path, fh, size: int) -> None:
+    """Walk the top-level records of an MCAP file (opcode u8, length u64): every length must fit in the file
+    and every chunk's declared uncompressed size within the decoded-bytes limit."""
+    pos = len(_MCAP_MAGIC)
+    while pos < size:
+        fh.seek(pos)
+        head = fh.read(9)
+        if len(head) < 9:
+            if head == _MCAP_MAGIC[: len(head)]:
+                return  # the closing magic (the footer record is its own record just before it)
+            raise CorruptFileError(f"{f}: MCAP record at byte {pos} is truncated")
+        op, length = head[0], struct.unpack_from("<Q", head, 1)[0]
+        if head[:8] == _MCAP_MAGIC:
+            return
+        left = size - pos - 9
+        if length > left:
+            raise CorruptFileError(
+                f"{f}: MCAP record at byte {pos} (opcode 0x{op:02x}) declares {length} bytes, the file has {left} left"
+            )
+        if op == 0x06 and length >= 24:  # chunk: start time u64, end time u64, uncompressed size u64, ...
+            (usize,) = struct.unpack("<Q", fh.read(24)[16:24])
+            check_decoded_bytes(f, usize, f"MCAP chunk at byte {pos}")
+        pos += 9 + length
+
+
+def _check_ros1(f: Path, fh, size: int) -> None:
+    """Walk the records of a ROS 1 bag (header length u32, header, data length u32, data): every length must
+    fit in the file and every chunk's declared uncompressed ``size`` within the decoded-bytes limit."""
+    pos = len(_ROS1_MAGIC)
+    while pos < size:
+        fh.seek(pos)
+        raw = fh.read(4)
+        if len(raw) < 4:
+            raise CorruptFileError(f"{f}: ROS 1 bag record at byte {pos} is truncated")
+        (hlen,) = struct.unpack("<I", raw)
+        if hlen > size - pos - 8:
+            raise CorruptFileError(
+                f"{f}: ROS 1 bag record at byte {pos} declares a {hlen}-byte header, the file has {size - pos - 4} left"
+            )
+        header = fh.read(hlen)
+        fields: dict[bytes, bytes] = {}
+        i = 0
+        while i + 4 <= len(header):
+            (flen,) = struct.unpack_from("<I", header, i)
+            if flen > len(header) - i - 4:
+                raise CorruptFileError(f"{f}: ROS 1 bag record at byte {pos}: a header field runs past its header")
+            name, _, value = header[i + 4 : i + 4 + flen].partition(b"=")
+            fields[name] = value
+            i += 4 + flen
+        (dlen,) = struct.unpack("<I", fh.read(4))
+        left = size - pos - 8 - hlen
+        if dlen > left:
+            raise CorruptFileError(
+                f"{f}: ROS 1 bag record at byte {pos} declares {dlen} bytes of data, the file has {left} left"
+            )
+        if fields.get(b"op") == b"\x05" and len(fields.get(b"size", b"")) == 4:  # a chunk
+            (usize,) = struct.unpack("<I", fields[b"size"])
+            check_decoded_bytes(f, usize, f"ROS 1 bag chunk at byte {pos}")
+        pos += 8 + hlen + dlen
+
+
+def _check_declared_lengths(path: Path) -> None:
+    """Check the lengths an MCAP or ROS 1 bag declares before rosbags reads (and allocates) by them.
+
+    SQLite storage declares no lengths of its own (SQLite checks its pages); a CDR message's sequence lengths are
+    bounded by the message's bytes, which this check bounds by the file.
+    """
+    files = [path] if path.is_file() else sorted(f for f in path.iterdir() if f.suffix.lower() == ".mcap")
+    for f in files:
+        size = f.stat().st_size
+        with open(f, "rb") as fh:
+            magic = fh.read(len(_ROS1_MAGIC))
+            if magic.startswith(_MCAP_MAGIC):
+                _check_mcap(f, fh, size)
+            elif magic == _ROS1_MAGIC:
+                _check_ros1(f, fh, size)
+
+
 class _Bag:
     """An open AnyReader with errors translated to our typed errors."""
 
@@ -101,6 +184,7 @@ class _Bag:
             raise UnknownFormatError(
                 f"{self.path}: not a bag (expected {' '.join(BAG_SUFFIXES)} or a ROS 2 bag folder with metadata.yaml)"
             )
+        _check_declared_lengths(self.path)
 
     def __enter__(self):
         from rosbags.highlevel import AnyReader

@@ -29,5 +29,12 @@ class DatasetsConfig(BaseModel):
 
     max_points: int = Field(50_000_000, gt=0, description="Refuse clouds declaring more points than this.")
     max_file_mb: float = Field(4096.0, gt=0, description="Refuse recordings larger than this (MB).")
+    max_decoded_mb: float = Field(
+        4096.0,
+        gt=0,
+        description="Refuse compressed data (NPZ members, PCD binary_compressed, PNG, bag chunks) declaring more "
+        "decoded bytes than this (MB), checked before decompressing; the same as max_file_mb so that compression "
+        "never lets a file decode beyond what an uncompressed file may hold.",
+    )
     depth_scale_tum: float = Field(5000.0, gt=0, description="TUM RGB-D depth PNG units per metre.")
     synthetic: SyntheticConfig = Field(default_factory=SyntheticConfig, description="Synthetic scenes.")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import check_input_file, check_points_limit, drop_nonfinite
+from ._common import check_decoded_bytes, check_input_file, check_points_limit, drop_nonfinite
 from .errors import CorruptFileError, EmptyCloudError, ShapeError
 from .types import Cloud, Intrinsics
 
@@ -24,40 +24,75 @@ __all__ = ["depth_to_cloud", "read_depth_png", "read_rgb_png", "TUM_DEPTH_SCALE"
 TUM_DEPTH_SCALE = 5000.0
 
 
-def _check_png_size(p: Path, max_pixels: int | None) -> None:
-    """Refuse a PNG whose header declares more pixels than the point limit, before decoding (no decompression bomb)."""
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: Samples per pixel of each PNG colour type (grey, RGB, palette, grey + alpha, RGBA).
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+
+
+def _png_header(p: Path) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, samples per pixel) from a PNG's IHDR chunk; None when the file is not a PNG."""
     with open(p, "rb") as f:
-        head = f.read(24)
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        w, h = struct.unpack(">II", head[16:24])
-        check_points_limit(p, int(w) * int(h), max_pixels)
+        head = f.read(29)
+    if head[:8] != _PNG_MAGIC:
+        return None
+    if len(head) < 29 or head[12:16] != b"IHDR":
+        raise CorruptFileError(f"{p}: PNG without an IHDR header chunk (truncated or damaged)")
+    w, h, depth, colour = struct.unpack(">IIBB", head[16:26])
+    if colour not in _PNG_CHANNELS or depth not in (1, 2, 4, 8, 16):
+        raise CorruptFileError(f"{p}: PNG header has colour type {colour} and bit depth {depth}, not a valid pair")
+    return int(w), int(h), int(depth), _PNG_CHANNELS[colour]
 
 
-def read_depth_png(path: str | os.PathLike, *, max_pixels: int | None = None) -> np.ndarray:
+def _check_png_size(
+    p: Path, max_pixels: int | None, max_decoded_mb: float | None, *, channels_out: int | None = None
+) -> bool:
+    """Refuse a PNG whose header declares more pixels than the point limit or more decoded bytes than the
+    decoded-bytes limit, before decoding it (no decompression bomb). ``channels_out`` is the number of
+    channels the decoder will produce (3 for colour), else the PNG's own. Returns whether ``p`` is a PNG."""
+    hdr = _png_header(p)
+    if hdr is None:
+        return False
+    w, h, depth, channels = hdr
+    check_points_limit(p, w * h, max_pixels)
+    nbytes = w * h * (channels_out or channels) * (2 if depth == 16 else 1)
+    check_decoded_bytes(p, nbytes, f"PNG image of {w}x{h} pixels", max_decoded_mb)
+    return True
+
+
+def read_depth_png(
+    path: str | os.PathLike, *, max_pixels: int | None = None, max_decoded_mb: float | None = None
+) -> np.ndarray:
     """A single-channel 16-bit (or 8-bit) depth PNG as an (H, W) array of its raw values (uint16/uint8).
 
-    ``max_pixels`` (default: the 50 million point limit) refuses absurd image sizes from the PNG header.
+    ``max_pixels`` (default: the 50 million point limit) and ``max_decoded_mb`` (default 4096 MB,
+    ``datasets.max_decoded_mb``) refuse absurd image sizes from the PNG header, before decoding.
     """
     import cv2
 
     p = check_input_file(path)
-    _check_png_size(p, max_pixels)
+    if not _check_png_size(p, max_pixels, max_decoded_mb):
+        # Only a PNG's header can be checked before decoding; other image formats are not depth PNGs.
+        raise CorruptFileError(f"{p}: not a PNG file (no PNG signature); depth images are 16-bit PNGs")
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CorruptFileError(f"{p}: not a readable image (truncated or not a PNG)")
     if img.ndim != 2:
         raise ShapeError(f"{p}: a depth image must have one channel, got shape {img.shape} (is this the colour image?)")
-    if img.dtype not in (np.uint16, np.uint8, np.float32):
+    if img.dtype not in (np.uint16, np.uint8):
         raise ShapeError(f"{p}: unexpected depth dtype {img.dtype}")
     return img
 
 
-def read_rgb_png(path: str | os.PathLike) -> np.ndarray:
-    """A colour image as (H, W, 3) uint8 RGB (OpenCV reads BGR; we convert)."""
+def read_rgb_png(path: str | os.PathLike, *, max_decoded_mb: float | None = None) -> np.ndarray:
+    """A colour image as (H, W, 3) uint8 RGB (OpenCV reads BGR; we convert).
+
+    A PNG's declared size is checked before decoding; other formats (BOP ships JPEG colour images in some
+    datasets) rely on OpenCV's own limit of 2^30 pixels.
+    """
     import cv2
 
     p = check_input_file(path)
-    _check_png_size(p, None)
+    _check_png_size(p, None, max_decoded_mb, channels_out=3)
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise CorruptFileError(f"{p}: not a readable image (truncated or not an image file)")

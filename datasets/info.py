@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from ._common import decoded_limit
 from .errors import NonFiniteWarning, UnknownTopicError
 from .registry import finish_cloud, read_raw_cloud
 
@@ -27,6 +28,7 @@ def cloud_info(
     index: int = 0,
     max_points: int | None = None,
     max_file_mb: float | None = None,
+    max_decoded_mb: float | None = None,
 ) -> dict[str, Any]:
     """Describe a recording without failing on empty or all-NaN clouds.
 
@@ -42,11 +44,12 @@ def cloud_info(
 
     p = Path(path)
     if format in ("trajectory", None) and _looks_like_trajectory(p):
-        return _trajectory_info(p)
+        return _trajectory_info(p, max_decoded_mb)
     bag = format == "rosbag" or (format is None and is_bag(p))
     out: dict[str, Any] = {"path": str(p)}
     if bag:
-        topics = list_topics(p)
+        with decoded_limit(max_decoded_mb):
+            topics = list_topics(p)
         out["topics"] = [t.to_dict() for t in topics]
         if not any(t.msgtype == "sensor_msgs/msg/PointCloud2" for t in topics) and topic is None:
             out.update(
@@ -66,7 +69,13 @@ def cloud_info(
             return out
     try:
         adapter, raw = read_raw_cloud(
-            p, format=format, topic=topic, index=index, max_points=max_points, max_file_mb=max_file_mb
+            p,
+            format=format,
+            topic=topic,
+            index=index,
+            max_points=max_points,
+            max_file_mb=max_file_mb,
+            max_decoded_mb=max_decoded_mb,
         )
     except UnknownTopicError:
         raise
@@ -115,10 +124,10 @@ def _looks_like_trajectory(p: Path) -> bool:
     return False
 
 
-def _trajectory_info(p: Path) -> dict[str, Any]:
+def _trajectory_info(p: Path, max_decoded_mb: float | None) -> dict[str, Any]:
     from .trajectories import load_trajectory
 
-    tr = load_trajectory(p)
+    tr = load_trajectory(p, max_decoded_mb=max_decoded_mb)
     dt = np.diff(tr.t)
     return {
         "path": str(p),

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ._common import check_input_file, drop_nonfinite
+from ._common import check_input_file, decoded_limit, drop_nonfinite
 from .errors import EmptyCloudError, ShapeError, UnknownFormatError
 from .types import Cloud
 
@@ -56,7 +56,9 @@ class CloudFormat:
     """Base class of a cloud format adapter. Subclasses set ``name``/``suffixes`` and implement :meth:`read`.
 
     ``write_encodings`` lists the encodings :meth:`write` accepts (empty: the format is read-only);
-    the first one is the default.
+    the first one is the default. :meth:`read` checks every size its file declares before allocating for it:
+    point counts against ``max_points``, plain data against the file's length, and compressed data against the
+    decoded-bytes limit of the calling :func:`load_cloud` (``datasets._common.check_decoded_bytes`` sees it).
     """
 
     name: ClassVar[str] = ""
@@ -153,13 +155,15 @@ def read_raw_cloud(
     index: int = 0,
     max_points: int | None = None,
     max_file_mb: float | None = None,
+    max_decoded_mb: float | None = None,
 ) -> tuple[CloudFormat, RawCloud]:
     """Check the file, pick the adapter, read every stored point (no filtering). Used by load_cloud and cloud_info."""
     p = check_input_file(path, max_file_mb=max_file_mb, allow_dir=True)
     adapter = get_cloud_format(format) if format else detect_cloud_format(p)
     if p.is_dir() and not adapter.reads_dirs:
         raise UnknownFormatError(f"{p}: is a folder; the '{adapter.name}' format reads files")
-    raw = adapter.read(p, topic=topic, index=index, max_points=max_points)
+    with decoded_limit(max_decoded_mb):
+        raw = adapter.read(p, topic=topic, index=index, max_points=max_points)
     pts = np.asarray(raw.points)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ShapeError(f"{p}: adapter '{adapter.name}' returned points of shape {pts.shape}, expected (N, 3)")
@@ -174,6 +178,7 @@ def load_cloud(
     index: int = 0,
     max_points: int | None = None,
     max_file_mb: float | None = None,
+    max_decoded_mb: float | None = None,
     allow_empty: bool = False,
     warn_nonfinite: bool = True,
 ) -> Cloud:
@@ -187,6 +192,8 @@ def load_cloud(
     topic, index : for bags, the PointCloud2 topic (optional when there is only one) and the message index.
     max_points : refuse files declaring more points than this (default: 50 million, ``datasets.max_points``).
     max_file_mb : refuse files larger than this (default 4096 MB, ``datasets.max_file_mb``).
+    max_decoded_mb : refuse compressed data (NPZ members, PCD binary_compressed, depth PNGs, bag chunks)
+        declaring more decoded bytes than this, before decompressing (default 4096 MB, ``datasets.max_decoded_mb``).
     allow_empty : return an empty cloud instead of raising :class:`EmptyCloudError`.
     warn_nonfinite : emit a :class:`NonFiniteWarning` when NaN/inf points are dropped.
 
@@ -202,7 +209,13 @@ def load_cloud(
         (all ValueError), each naming the file and the problem.
     """
     adapter, raw = read_raw_cloud(
-        path, format=format, topic=topic, index=index, max_points=max_points, max_file_mb=max_file_mb
+        path,
+        format=format,
+        topic=topic,
+        index=index,
+        max_points=max_points,
+        max_file_mb=max_file_mb,
+        max_decoded_mb=max_decoded_mb,
     )
     return finish_cloud(raw, source=str(path), allow_empty=allow_empty, warn_nonfinite=warn_nonfinite)
 

@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 
 from ._common import atomic_write, check_input_file
+from ._npyio import NpzArchive
 from .errors import CorruptFileError, ShapeError, TooLargeError, UnknownFormatError, parse_floats
 from .types import Trajectory
 
@@ -60,41 +61,43 @@ def validate_trajectory_arrays(where: str, t: np.ndarray, q: np.ndarray, names: 
             raise CorruptFileError(f"{where}: time goes backwards at sample {i + 1} ({t[i]:.6f} -> {t[i + 1]:.6f} s)")
 
 
-def load_trajectory(path: str | os.PathLike, *, format: TrajectoryFormat | None = None) -> Trajectory:
+def load_trajectory(
+    path: str | os.PathLike,
+    *,
+    format: TrajectoryFormat | None = None,
+    max_file_mb: float | None = None,
+    max_decoded_mb: float | None = None,
+) -> Trajectory:
     """Read a trajectory in our NPZ or CSV format (by suffix, or ``format``).
 
+    ``max_file_mb`` / ``max_decoded_mb`` (defaults 4096 MB, ``datasets.max_file_mb`` / ``max_decoded_mb``) bound
+    the file and, for NPZ, the declared decoded size of its arrays, checked before decompressing.
     Returns a Trajectory with t (N,) float64 seconds, q (N, J) float64, J joint names, label and meta.
     """
-    p = check_input_file(path)
+    p = check_input_file(path, max_file_mb=max_file_mb)
     fmt = _format_of(p, format)
-    return _load_npz(p) if fmt == "npz" else _load_csv(p)
+    return _load_npz(p, max_decoded_mb) if fmt == "npz" else _load_csv(p)
 
 
-def _load_npz(p: Path) -> Trajectory:
-    try:
-        z = np.load(p, allow_pickle=False)
-    except Exception as e:  # zipfile raises BadZipFile, OSError, NotImplementedError, ... on damaged archives
-        raise CorruptFileError(f"{p}: not a valid .npz archive ({e})") from None
-    with z:
-        keys = set(z.files)
+def _load_npz(p: Path, max_decoded_mb: float | None) -> Trajectory:
+    with NpzArchive(p, max_decoded_mb=max_decoded_mb) as z:
+        keys = set(z.names)
         missing = {"t", "q", "joint_names"} - keys
         if missing:
             raise ShapeError(f"{p}: trajectory .npz lacks {sorted(missing)}; has {sorted(keys)}")
         extra = keys - {"t", "q", "joint_names", "label", "meta"}
         if extra:
             raise ShapeError(f"{p}: trajectory .npz has unknown keys {sorted(extra)}")
-        try:
-            t = np.asarray(z["t"], dtype=np.float64)
-            q = np.asarray(z["q"], dtype=np.float64)
-            names_arr = z["joint_names"]
-            label_arr = z["label"] if "label" in keys else None
-            meta_arr = z["meta"] if "meta" in keys else None
-        except ValueError as e:  # object arrays (pickle refused), undecodable members
-            raise CorruptFileError(f"{p}: cannot read the arrays ({e})") from None
-        except Exception as e:  # damaged members: BadZipFile, zlib.error, NotImplementedError, EOFError...
-            raise CorruptFileError(f"{p}: archive is corrupt ({e})") from None
-    if t.size > MAX_SAMPLES:
-        raise TooLargeError(f"{p}: {t.size} samples, above the limit of {MAX_SAMPLES}")
+        limit = {"max_points": MAX_SAMPLES, "unit": "samples", "setting": "datasets.trajectories.MAX_SAMPLES"}
+        t = z.load("t", **limit)
+        q = z.load("q", **limit)
+        names_arr = z.load("joint_names", points=False)
+        label_arr = z.load("label", points=False) if "label" in keys else None
+        meta_arr = z.load("meta", points=False) if "meta" in keys else None
+    if t.dtype.kind not in "fiu" or q.dtype.kind not in "fiu":
+        raise ShapeError(f"{p}: 't' and 'q' must be numeric, got {t.dtype} and {q.dtype}")
+    t = t.astype(np.float64, copy=False)
+    q = q.astype(np.float64, copy=False)
     if names_arr.dtype.kind not in "US" or names_arr.ndim != 1:
         raise ShapeError(f"{p}: 'joint_names' must be a (J,) string array, got {names_arr.dtype} {names_arr.shape}")
     names = [str(n) for n in names_arr.tolist()]
@@ -103,6 +106,8 @@ def _load_npz(p: Path) -> Trajectory:
     validate_trajectory_arrays(str(p), t, q, names)
     label = None
     if label_arr is not None:
+        if label_arr.dtype.kind not in "US":
+            raise ShapeError(f"{p}: 'label' must be a string, got {label_arr.dtype}")
         label = str(label_arr.item()) if label_arr.ndim == 0 else None
         if label_arr.ndim != 0:
             raise ShapeError(f"{p}: 'label' must be a single string, got shape {label_arr.shape}")
@@ -123,6 +128,8 @@ def _parse_meta(p: Path, text: str | None) -> dict:
         meta = json.loads(text)
     except json.JSONDecodeError as e:
         raise CorruptFileError(f"{p}: 'meta' is not valid JSON ({e})") from None
+    except RecursionError:
+        raise CorruptFileError(f"{p}: 'meta' is nested too deeply to be a metadata object") from None
     if not isinstance(meta, dict):
         raise ShapeError(f"{p}: 'meta' must be a JSON object, got {type(meta).__name__}")
     return meta
@@ -157,12 +164,15 @@ def _load_csv(p: Path) -> Trajectory:
         raise CorruptFileError(f"{p}: trajectory CSV header has an empty joint name")
     if len(rows) - 1 > MAX_SAMPLES:
         raise TooLargeError(f"{p}: {len(rows) - 1} samples, above the limit of {MAX_SAMPLES}")
+    # Every row's length is checked before the table is allocated: rows x header columns then never exceeds
+    # the values the file holds.
+    for i, r in enumerate(rows[1:]):
+        if len(r) != len(header):
+            line_no = body_start + i + 2
+            raise CorruptFileError(f"{p}: line {line_no}: {len(r)} values, the header has {len(header)} (truncated?)")
     data = np.empty((len(rows) - 1, len(header)))
     for i, r in enumerate(rows[1:]):
-        line_no = body_start + i + 2
-        if len(r) != len(header):
-            raise CorruptFileError(f"{p}: line {line_no}: {len(r)} values, the header has {len(header)} (truncated?)")
-        data[i] = parse_floats(r, where=str(p), line_no=line_no, text=",".join(r))
+        data[i] = parse_floats(r, where=str(p), line_no=body_start + i + 2, text=",".join(r))
     validate_trajectory_arrays(str(p), data[:, 0], data[:, 1:], names)
     meta = _parse_meta(p, meta_text) if meta_text is not None else {}
     return Trajectory(data[:, 0], data[:, 1:], tuple(names), label, meta)

@@ -11,14 +11,13 @@ Arrays are read without pickle (``allow_pickle=False``); the header is checked b
 
 from __future__ import annotations
 
-import io
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from .._common import atomic_write, check_points_limit, unpack_rgb
+from .._common import atomic_write, unpack_rgb
+from .._npyio import NpzArchive, check_npy, npy_header
 from ..errors import CorruptFileError, ShapeError
 from ..registry import CloudFormat, RawCloud, full_grid, register_cloud_format
 from ..types import Cloud
@@ -28,32 +27,11 @@ __all__ = ["NpyFormat", "NpzFormat"]
 META_KEY = "_ugm_meta"
 
 
-def _npy_header(path: Path, f) -> tuple[tuple[int, ...], np.dtype]:
-    try:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, _, dtype = np.lib.format.read_array_header_1_0(f)
-        else:
-            shape, _, dtype = np.lib.format.read_array_header_2_0(f)
-    except Exception as e:
-        raise CorruptFileError(f"{path}: not a valid .npy array ({e})") from None
-    return tuple(shape), dtype
-
-
 def _load_checked(path: Path, f, size_left: int, max_points: int | None, what: str) -> np.ndarray:
-    """Read one .npy stream after checking its declared shape against the limit and the bytes available."""
+    """Read one .npy file after checking its declared shape against the limit and the bytes it holds."""
     start = f.tell()
-    shape, dtype = _npy_header(path, f)
-    if dtype.hasobject:
-        raise CorruptFileError(f"{path}: {what} holds Python objects (pickled data is refused)")
-    n = shape[0] if shape else 1
-    if len(shape) == 3:
-        n = shape[0] * shape[1]
-    check_points_limit(path, n, max_points)
-    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    have = size_left - (f.tell() - start)
-    if have < need:
-        raise CorruptFileError(f"{path}: {what} truncated: shape {shape} needs {need} bytes, found {have}")
+    shape, _, dtype = npy_header(path, f, what)
+    check_npy(path, shape, dtype, size_left - (f.tell() - start), what, max_points=max_points)
     f.seek(start)
     try:
         return np.lib.format.read_array(f, allow_pickle=False)
@@ -143,38 +121,26 @@ class NpzFormat(CloudFormat):
     write_encodings = ("compressed", "uncompressed")
 
     def read(self, path: Path, *, topic=None, index=0, max_points=None) -> RawCloud:
-        try:
-            zf = zipfile.ZipFile(path)
-        except Exception as e:  # zipfile raises BadZipFile, OSError, NotImplementedError, ... on damaged archives
-            raise CorruptFileError(f"{path}: not a valid .npz archive ({e})") from None
-        with zf:
-            members = {m.filename[:-4] if m.filename.endswith(".npy") else m.filename: m for m in zf.infolist()}
+        with NpzArchive(path) as zf:
+            members = zf.names
             key = "points" if "points" in members else ("xyz" if "xyz" in members else None)
             if key is None:
                 raise ShapeError(f"{path}: .npz has no 'points' (or 'xyz') array; keys: {', '.join(sorted(members))}")
-
-            def load(name: str) -> np.ndarray:
-                m = members[name]
-                try:
-                    with zf.open(m) as fh:
-                        buf = io.BytesIO(fh.read())
-                except Exception as e:  # damaged members: BadZipFile, zlib.error, NotImplementedError, EOFError...
-                    raise CorruptFileError(f"{path}: array '{name}' is corrupt ({e})") from None
-                return _load_checked(path, buf, m.file_size, max_points, f"array '{name}'")
-
-            pts = load(key)
+            pts = zf.load(key, max_points=max_points)
             meta: dict = {}
             if META_KEY in members:
                 try:
-                    meta = json.loads(str(load(META_KEY)))
-                except json.JSONDecodeError as e:
-                    raise CorruptFileError(f"{path}: '{META_KEY}' is not valid JSON ({e})") from None
+                    meta = json.loads(str(zf.load(META_KEY, points=False)))
+                except (json.JSONDecodeError, RecursionError) as e:
+                    raise CorruptFileError(f"{path}: '{META_KEY}' is not valid JSON ({type(e).__name__})") from None
+                if not isinstance(meta, dict):
+                    raise CorruptFileError(f"{path}: '{META_KEY}' must be a JSON object, got {type(meta).__name__}")
             raw = _table_to_raw(path, pts)
             n = len(raw.points)
             for name in members:
                 if name in (key, META_KEY):
                     continue
-                a = load(name)
+                a = zf.load(name, max_points=max_points)
                 if a.ndim == 0 or len(a) != n:
                     if a.ndim >= 2 and raw.organized_shape and a.shape[:2] == raw.organized_shape:
                         a = a.reshape((n,) + a.shape[2:])
@@ -183,7 +149,10 @@ class NpzFormat(CloudFormat):
                 raw.fields[name] = a
         org = meta.get("organized_shape")
         if org is not None:
-            h, w = int(org[0]), int(org[1])
+            try:
+                h, w = (int(v) for v in org)
+            except (TypeError, ValueError):
+                raise CorruptFileError(f"{path}: organized_shape must be [height, width], got {str(org)[:40]}") from None
             if h * w != n:
                 raise CorruptFileError(f"{path}: organized_shape {h}x{w} does not match {n} points")
             raw.organized_shape = (h, w)

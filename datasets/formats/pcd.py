@@ -12,7 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .._common import atomic_write, check_points_limit, pack_rgb_float, pack_rgba_uint, unpack_rgb
+from .._common import (
+    atomic_write,
+    check_decoded_bytes,
+    check_points_limit,
+    check_text_values,
+    pack_rgb_float,
+    pack_rgba_uint,
+    unpack_rgb,
+)
 from ..errors import CorruptFileError, ShapeError
 from ..registry import CloudFormat, RawCloud, full_grid, register_cloud_format
 from ..types import Cloud
@@ -34,6 +42,8 @@ _TYPES = {
 _ENCODINGS = ("binary_compressed", "binary", "ascii")
 #: A PCD header is ~11 short lines; anything beyond this without DATA is not a PCD header.
 _MAX_HEADER_BYTES = 1 << 16
+#: LZF's longest token, a 3-byte back reference, writes 264 bytes: no block decodes to more than 88x its size.
+_LZF_MAX_RATIO = 88
 
 
 class PcdHeader:
@@ -162,7 +172,15 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
                 f"{path}: PCD binary data truncated: {n} points x {dt.itemsize} bytes need {need} bytes, "
                 f"found {len(body)}"
             )
-        return np.frombuffer(body[:need], dtype=dt).copy()
+        if len(body) > need:
+            # More data than declared is a header that lies as surely as less: reading the first N points
+            # would silently drop the rest.
+            held = len(body) / dt.itemsize if dt.itemsize else 0
+            raise CorruptFileError(
+                f"{path}: PCD header lies: it declares {n} points ({need} bytes of {dt.itemsize}-byte points), "
+                f"the binary data holds {len(body)} bytes ({held:g} points)"
+            )
+        return np.frombuffer(body, dtype=dt).copy()
     # binary_compressed: uint32 compressed size, uint32 uncompressed size, LZF block; fields stored one after
     # another (each N * count * size bytes, point-major inside a field), not interleaved. PCL leaves the padding
     # fields "_" out of this block (PCDWriter::writeBinaryCompressed).
@@ -173,6 +191,7 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
     if len(body) < 8:
         raise CorruptFileError(f"{path}: PCD binary_compressed data truncated (no size words)")
     csize, usize = struct.unpack("<II", body[:8])
+    check_decoded_bytes(path, usize, "PCD binary_compressed block")
     if usize != n * rec_size:
         raise CorruptFileError(
             f"{path}: PCD header lies: {n} points x {rec_size} bytes = {n * rec_size} bytes, "
@@ -181,6 +200,11 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
     if len(body) - 8 < csize:
         raise CorruptFileError(
             f"{path}: PCD binary_compressed data truncated: block of {csize} bytes, found {len(body) - 8}"
+        )
+    if usize > _LZF_MAX_RATIO * csize:
+        raise CorruptFileError(
+            f"{path}: PCD binary_compressed block of {csize} bytes cannot decode to the {usize} bytes it declares "
+            f"(LZF expands at most {_LZF_MAX_RATIO}x)"
         )
     import lzf
 
@@ -204,6 +228,7 @@ def _decode(path: Path, blob: bytes, h: PcdHeader) -> np.ndarray:
 
 def _decode_ascii(path: Path, body: bytes, h: PcdHeader, dt: np.dtype) -> np.ndarray:
     ncol = sum(h.count)
+    check_text_values(path, h.points * ncol, len(body), f"PCD ascii header declares {h.points} points of {ncol}")
     tokens = body.split()
     if len(tokens) != h.points * ncol:
         rows = len(tokens) / ncol

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._common import atomic_write, check_points_limit
+from .._common import atomic_write, check_points_limit, check_text_values
 from ..errors import CorruptFileError, ShapeError
 from ..registry import CloudFormat, RawCloud, register_cloud_format
 from ..types import Cloud
@@ -90,27 +90,37 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         "_vertex_first": elements[0][0] == "vertex",
         "_vertex_props": vertex[0][2],
     }
-    # For binary files whose elements have only fixed-size properties the body size is known exactly.
-    if fmt and fmt.group(1).startswith("binary"):
-        total = 0
-        fixed = True
+    have = path.stat().st_size - body_start
+    encoding = info["encoding"]
+    if encoding == "ascii":
+        # Each value is at least a digit and a separator, and a list at least its length: a header may not
+        # declare more than the text holds (a 115-byte file declaring 49 million vertices is refused here,
+        # before anything is read or allocated for them).
+        values = sum(count * len(props) for _, count, props in elements)
+        check_text_values(
+            path, values, have, "PLY ascii header declares " + ", ".join(f"{c} {e}" for e, c, _ in elements)
+        )
+    elif encoding.startswith("binary"):
+        # Fixed-size properties give the exact body size; a list property adds at least its length field.
+        total, exact = 0, True
         for _, count, props in elements:
             rec = 0
-            for p in props:
-                pp = p.split()
-                if pp[1] == "list" or pp[1] not in _PLY_SIZES:
-                    fixed = False
-                    break
-                rec += _PLY_SIZES[pp[1]]
-            if not fixed:
-                break
+            for prop in props:
+                pp = prop.split()
+                if pp[1] == "list":
+                    exact = False
+                    rec += _PLY_SIZES[pp[2]]
+                else:
+                    rec += _PLY_SIZES[pp[1]]
             total += rec * count
-        if fixed:
-            have = path.stat().st_size - body_start
-            if have < total:
-                raise CorruptFileError(
-                    f"{path}: PLY binary data truncated: the header declares {total} bytes, found {have}"
-                )
+        if have < total:
+            what = "declares" if exact else "needs at least"
+            raise CorruptFileError(f"{path}: PLY binary data truncated: the header {what} {total} bytes, found {have}")
+        if exact and have > total:
+            raise CorruptFileError(
+                f"{path}: PLY header lies: it declares {n_vertex} vertices ({total} bytes of data), "
+                f"the file holds {have} bytes after the header"
+            )
     return info
 
 

@@ -96,7 +96,8 @@ def test_unknown_format(tmp_path):
         (b"\x89\x00\x01garbage" * 10, "not a PCD file"),
         (_pcd_header(3)[:60], "no DATA line"),
         (_pcd_header(3, width=4) + b"0 0 0\n" * 3, r"lies: WIDTH 4 x HEIGHT 1 != POINTS 3"),
-        (_pcd_header(3) + b"0 0 0\n" * 2, "holds 6 values.*declares 3 points"),
+        (_pcd_header(3) + b"0 0 0\n" * 2, "declares 3 points of 3: 9 values need at least 17 bytes.*holds 12"),
+        (_pcd_header(3) + b"0.5 0.5 0.5\n" * 2 + b"0.5 0.5\n", "holds 8 values.*declares 3 points"),
         (_pcd_header(2) + b"0 0 zero\n1 1 1\n", "non-numeric"),
         (_pcd_header(2, fields="x y w") + b"0 0 0\n" * 2, "no 'z' field"),
         (_pcd_header(2, type_="F F Q") + b"0 0 0\n" * 2, "unsupported TYPE Q"),
@@ -222,7 +223,7 @@ def test_bad_ply(tmp_path, rng):
         b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
         b"end_header\n1 2 3\n"
     )
-    with pytest.raises(CorruptFileError, match=r"short\.ply: PLY ascii data truncated"):
+    with pytest.raises(CorruptFileError, match=r"short\.ply: PLY ascii header declares 3 vertex: 9 values.*truncated"):
         load_cloud(_write(tmp_path, "short.ply", short))
     word = short.replace(b"1 2 3\n", b"1 2 3\n4 x 6\n7 8 9\n")
     with pytest.raises(CorruptFileError, match=r"word\.ply: PLY ascii vertex data has a non-numeric value"):
@@ -291,7 +292,7 @@ def test_bad_depth_inputs(tmp_path):
     cv2.imwrite(str(tmp_path / "colour.png"), np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(ShapeError, match="colour.png: a depth image must have one channel"):
         datasets.depth_to_cloud(tmp_path / "colour.png", Intrinsics(width=8, height=8))
-    with pytest.raises(CorruptFileError, match="broken.png: not a readable image"):
+    with pytest.raises(CorruptFileError, match="broken.png: PNG without an IHDR"):
         datasets.depth_to_cloud(_write(tmp_path, "broken.png", b"\x89PNG\r\n\x1a\n broken"), Intrinsics())
     with pytest.raises(EmptyCloudError, match="no pixel has a valid depth"):
         datasets.depth_to_cloud(np.zeros((480, 640), np.uint16), Intrinsics())

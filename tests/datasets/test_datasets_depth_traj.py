@@ -172,7 +172,7 @@ def test_trajectory_bad_inputs(tmp_path, rng):
         ),
     ]
     np.savez(tmp_path / "pickle.npz", t=t, q=q, joint_names=np.array([object(), object()], dtype=object))
-    cases.append((tmp_path / "pickle.npz", CorruptFileError, "cannot read the arrays"))
+    cases.append((tmp_path / "pickle.npz", CorruptFileError, "Python objects \\(pickled data is refused\\)"))
     (tmp_path / "hdr.csv").write_text("time,a\n0,1\n")
     cases.append((tmp_path / "hdr.csv", CorruptFileError, "header must be 't,<joint names>'"))
     (tmp_path / "short.csv").write_text("t,a,b\n0,1,2\n1,2\n")
