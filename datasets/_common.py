@@ -61,7 +61,12 @@ def check_input_file(path: str | os.PathLike, *, max_file_mb: float | None = Non
 
 
 def check_points_limit(
-    path: str | os.PathLike, n: int, max_points: int | None, *, unit: str = "points", setting: str = "datasets.max_points"
+    path: str | os.PathLike,
+    n: int,
+    max_points: int | None,
+    *,
+    unit: str = "points",
+    setting: str = "datasets.max_points",
 ) -> None:
     """Refuse a header/array that declares more than ``max_points`` points (absurd sizes), before allocating."""
     limit = DEFAULT_MAX_POINTS if max_points is None else max_points

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
@@ -97,15 +98,26 @@ class NpzArchive:
     def __exit__(self, *exc) -> None:
         self._zf.close()
 
-    def load(self, name: str, *, max_points: int | None = None, points: bool = True, **limit_names: str) -> np.ndarray:
+    def load(
+        self,
+        name: str,
+        *,
+        max_points: int | None = None,
+        points: bool = True,
+        expect: Callable[[tuple[int, ...], np.dtype], None] | None = None,
+        **limit_names: str,
+    ) -> np.ndarray:
         """The array ``name``, after checking its zip entry's decoded size and its ``.npy`` header
-        (``points``, ``max_points`` and ``limit_names`` (``unit``, ``setting``) as in :func:`check_npy`)."""
+        (``points``, ``max_points`` and ``limit_names`` (``unit``, ``setting``) as in :func:`check_npy`).
+        ``expect(shape, dtype)`` may refuse the declared shape too, before any data is decompressed."""
         m = self.names[name]
         what = f"array '{name}'"
         check_decoded_bytes(self.path, m.file_size, what, self.max_decoded_mb)
         try:
             with self._zf.open(m) as fh:
                 shape, fortran, dtype = npy_header(self.path, fh, what)
+                if expect is not None:
+                    expect(shape, dtype)
                 need = check_npy(
                     self.path,
                     shape,

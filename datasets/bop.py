@@ -57,9 +57,14 @@ def bop_units_per_metre(bop_depth_scale: float) -> float:
 def _load_json(path: Path) -> dict:
     check_input_file(path)
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        d = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError, integers beyond Python's digit limit
         raise CorruptFileError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:  # json's C decoder stops at the interpreter's recursion limit
+        raise CorruptFileError(f"{path}: JSON nested too deeply to be a BOP file") from None
+    if not isinstance(d, dict):
+        raise CorruptFileError(f"{path}: a BOP JSON file holds an object, got {type(d).__name__}")
+    return d
 
 
 def read_bop_camera(path: str | os.PathLike) -> tuple[Intrinsics, float]:

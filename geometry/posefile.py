@@ -1,24 +1,49 @@
-"""The pose file: the one JSON form every CLI option that takes a pose reads and writes.
+"""The pose file: the one form every CLI option that takes a pose reads and writes, as JSON or YAML.
 
 Either ``{"parent": "cam", "child": "obj", "translation_m": [x, y, z], "quaternion_xyzw": [x, y, z, w]}``
-or ``{"parent": .., "child": .., "matrix": [[4 rows of 4]]}``. The pose is ``T_parent_child``.
+or ``{"parent": .., "child": .., "matrix": [[4 rows of 4]]}``. The pose is ``T_parent_child``. Files ending in
+``.yaml`` / ``.yml`` hold the same object in YAML; any other suffix is JSON.
+
+A pose object is a few hundred bytes nested three deep (object, matrix, row). Before parsing, a file larger than
+:data:`MAX_POSE_FILE_BYTES` or nested deeper than :data:`MAX_POSE_DEPTH` is refused with a :class:`PoseFileError`
+(the parsers recurse per level: a file nested 100 000 deep would otherwise end in a RecursionError).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .transform import Transform, TransformError
 
-__all__ = ["PoseFileError", "FramedPose", "pose_from_dict", "pose_to_dict", "read_pose_file", "write_pose_file"]
+__all__ = [
+    "PoseFileError",
+    "FramedPose",
+    "pose_from_dict",
+    "pose_to_dict",
+    "read_pose_file",
+    "write_pose_file",
+    "MAX_POSE_FILE_BYTES",
+    "MAX_POSE_DEPTH",
+]
 
 #: Allowed deviation of a quaternion's norm from 1 and of a matrix block from a rotation.
 POSE_TOL = 1e-6
+#: Largest pose file read (bytes); a pose object with comments is well under 1 KB.
+MAX_POSE_FILE_BYTES = 256 * 1024
+#: Deepest nesting of lists/objects accepted in a pose file (a pose object needs 3).
+MAX_POSE_DEPTH = 32
+_YAML_SUFFIXES = (".yaml", ".yml")
+# A string runs to its closing quote or, unterminated, to the end of the text: the match never fails, so the
+# scan stays linear whatever the quotes and backslashes.
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*(?:"|\\?\Z)', re.S)
 
 
 class PoseFileError(ValueError):
@@ -39,14 +64,18 @@ class FramedPose:
 
 def _numbers(value: Any, n: int, what: str, where: str) -> list[float]:
     if not isinstance(value, (list, tuple)) or len(value) != n:
-        raise PoseFileError(f"{where}: '{what}' must be a list of {n} numbers, got {value!r}")
+        raise PoseFileError(f"{where}: '{what}' must be a list of {n} numbers, got {str(value)[:60]!r}")
     out = []
     for v in value:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise PoseFileError(f"{where}: '{what}' must hold numbers, got {v!r}")
-        if not math.isfinite(float(v)):
+            raise PoseFileError(f"{where}: '{what}' must hold numbers, got {str(v)[:40]!r}")
+        try:
+            f = float(v)
+        except OverflowError:  # an integer beyond the float range
+            raise PoseFileError(f"{where}: '{what}' holds a number beyond the float range") from None
+        if not math.isfinite(f):
             raise PoseFileError(f"{where}: '{what}' contains NaN or inf")
-        out.append(float(v))
+        out.append(f)
     return out
 
 
@@ -90,23 +119,78 @@ def pose_to_dict(T: Transform, parent: str, child: str) -> dict:
     return T.to_dict(parent, child)
 
 
+def _json_depth(data: bytes) -> int:
+    """Deepest nesting of ``[`` / ``{`` in JSON text (brackets inside strings do not count), without parsing."""
+    skeleton = np.frombuffer(_JSON_STRING.sub(b'""', data), np.uint8)
+    step = np.zeros(256, np.int64)
+    step[[ord("["), ord("{")]] = 1
+    step[[ord("]"), ord("}")]] = -1
+    depth = np.cumsum(step[skeleton])
+    return int(depth.max(initial=0))
+
+
+def _yaml_load(p: Path, text: str) -> Any:
+    import yaml
+
+    try:
+        # PyYAML's parser is iterative, its composer recursive: walk the events first to bound the depth.
+        depth = 0
+        for ev in yaml.parse(text, Loader=yaml.SafeLoader):
+            if isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_POSE_DEPTH:
+                    raise PoseFileError(f"{p}: nested deeper than {MAX_POSE_DEPTH} levels; a pose object needs 3")
+            elif isinstance(ev, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise PoseFileError(f"{p}: not valid YAML ({str(e).splitlines()[0][:120]})") from None
+
+
 def read_pose_file(path: str | Path) -> FramedPose:
-    """Read a pose file; raises :class:`PoseFileError` naming the file on any problem."""
+    """Read a pose file (YAML for ``.yaml`` / ``.yml``, else JSON); raises :class:`PoseFileError` naming the file
+    on any problem, including a file above :data:`MAX_POSE_FILE_BYTES` or nested deeper than :data:`MAX_POSE_DEPTH`
+    (both checked before parsing)."""
     p = Path(path)
     if not p.is_file():
         raise PoseFileError(f"{p}: pose file not found")
+    size = p.stat().st_size
+    if size > MAX_POSE_FILE_BYTES:
+        raise PoseFileError(f"{p}: {size} bytes, above the {MAX_POSE_FILE_BYTES} bytes a pose file may have")
+    with open(p, "rb") as f:
+        data = f.read(MAX_POSE_FILE_BYTES + 1)
+    if len(data) > MAX_POSE_FILE_BYTES:  # grew since stat
+        raise PoseFileError(f"{p}: above the {MAX_POSE_FILE_BYTES} bytes a pose file may have")
     try:
-        d = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise PoseFileError(f"{p}: not valid JSON ({e})") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise PoseFileError(f"{p}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    if p.suffix.lower() in _YAML_SUFFIXES:
+        d = _yaml_load(p, text)
+    else:
+        if _json_depth(data) > MAX_POSE_DEPTH:
+            raise PoseFileError(f"{p}: nested deeper than {MAX_POSE_DEPTH} levels; a pose object needs 3")
+        try:
+            d = json.loads(text)
+        except ValueError as e:  # JSONDecodeError, and integers beyond Python's digit limit
+            raise PoseFileError(f"{p}: not valid JSON ({e})") from None
+        except RecursionError:  # unreachable after the depth check; kept so no parser limit leaks out
+            raise PoseFileError(f"{p}: nested too deeply") from None
     return pose_from_dict(d, where=str(p))
 
 
 def write_pose_file(path: str | Path, T: Transform, parent: str, child: str) -> Path:
-    """Write ``T_parent_child`` in the quaternion form (atomically: temp file then rename)."""
+    """Write ``T_parent_child`` in the quaternion form, YAML for ``.yaml`` / ``.yml`` and JSON otherwise
+    (atomically: temp file then rename)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(pose_to_dict(T, parent, child), indent=2) + "\n")
+    d = pose_to_dict(T, parent, child)
+    if p.suffix.lower() in _YAML_SUFFIXES:
+        import yaml
+
+        tmp.write_text(yaml.safe_dump(d, sort_keys=False))
+    else:
+        tmp.write_text(json.dumps(d, indent=2) + "\n")
     tmp.replace(p)
     return p

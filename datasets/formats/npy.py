@@ -39,6 +39,19 @@ def _load_checked(path: Path, f, size_left: int, max_points: int | None, what: s
         raise CorruptFileError(f"{path}: cannot read {what} ({e})") from None
 
 
+def _check_point_header(path: Path, name: str, shape: tuple[int, ...], dtype: np.dtype) -> None:
+    """The layouts :func:`_table_to_raw` accepts, checked on a declared shape/dtype before the data is read."""
+    if dtype.names:
+        missing = [a for a in "xyz" if a not in dtype.names]
+        if missing:
+            raise ShapeError(f"{path}: structured array '{name}' has no '{missing[0]}' field")
+        return
+    if dtype.kind not in "fiu":
+        raise ShapeError(f"{path}: array '{name}' of dtype {dtype} is not a point array")
+    if not (len(shape) in (2, 3) and shape[-1] >= 3):
+        raise ShapeError(f"{path}: expected an (N, 3) or (H, W, 3) point array '{name}', got shape {shape}")
+
+
 def _table_to_raw(path: Path, a: np.ndarray) -> RawCloud:
     if a.dtype.names:
         names = a.dtype.names
@@ -126,7 +139,7 @@ class NpzFormat(CloudFormat):
             key = "points" if "points" in members else ("xyz" if "xyz" in members else None)
             if key is None:
                 raise ShapeError(f"{path}: .npz has no 'points' (or 'xyz') array; keys: {', '.join(sorted(members))}")
-            pts = zf.load(key, max_points=max_points)
+            pts = zf.load(key, max_points=max_points, expect=lambda sh, dt: _check_point_header(path, key, sh, dt))
             meta: dict = {}
             if META_KEY in members:
                 try:
@@ -137,10 +150,16 @@ class NpzFormat(CloudFormat):
                     raise CorruptFileError(f"{path}: '{META_KEY}' must be a JSON object, got {type(meta).__name__}")
             raw = _table_to_raw(path, pts)
             n = len(raw.points)
+
+            def field_header(name: str, shape: tuple[int, ...], _dtype: np.dtype) -> None:
+                grid = raw.organized_shape and len(shape) >= 2 and shape[:2] == raw.organized_shape
+                if not shape or (shape[0] != n and not grid):
+                    raise ShapeError(f"{path}: array '{name}' has shape {shape}, expected first dimension {n}")
+
             for name in members:
                 if name in (key, META_KEY):
                     continue
-                a = zf.load(name, max_points=max_points)
+                a = zf.load(name, max_points=max_points, expect=lambda sh, dt, name=name: field_header(name, sh, dt))
                 if a.ndim == 0 or len(a) != n:
                     if a.ndim >= 2 and raw.organized_shape and a.shape[:2] == raw.organized_shape:
                         a = a.reshape((n,) + a.shape[2:])
@@ -152,7 +171,9 @@ class NpzFormat(CloudFormat):
             try:
                 h, w = (int(v) for v in org)
             except (TypeError, ValueError):
-                raise CorruptFileError(f"{path}: organized_shape must be [height, width], got {str(org)[:40]}") from None
+                raise CorruptFileError(
+                    f"{path}: organized_shape must be [height, width], got {str(org)[:40]}"
+                ) from None
             if h * w != n:
                 raise CorruptFileError(f"{path}: organized_shape {h}x{w} does not match {n} points")
             raw.organized_shape = (h, w)

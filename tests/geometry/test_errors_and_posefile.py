@@ -95,3 +95,60 @@ def test_pose_file_missing_and_garbage(tmp_path):
     (tmp_path / "g.json").write_text("{not json")
     with pytest.raises(PoseFileError, match="not valid JSON"):
         read_pose_file(tmp_path / "g.json")
+
+
+# ------------------------------------------------------------------------------------------------ bounded parsing
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_pose_file_nested_100000_deep_is_one_clear_error(tmp_path, suffix):
+    p = tmp_path / f"deep{suffix}"
+    p.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(PoseFileError, match=rf"deep\{suffix}: nested deeper than 32 levels"):
+        read_pose_file(p)
+
+
+def test_yaml_block_nesting_is_bounded_too(tmp_path):
+    p = tmp_path / "block.yaml"
+    p.write_text("".join(" " * i + "- \n" for i in range(600)))  # 600 levels: within the size limit
+    with pytest.raises(PoseFileError, match="nested deeper than 32 levels"):
+        read_pose_file(p)
+
+
+def test_pose_file_size_is_checked_before_reading(tmp_path):
+    from geometry.posefile import MAX_POSE_FILE_BYTES
+
+    p = tmp_path / "big.json"
+    p.write_text(
+        json.dumps({"parent": "a", "child": "b", "matrix": np.eye(4).tolist(), "x": " " * MAX_POSE_FILE_BYTES})
+    )
+    with pytest.raises(PoseFileError, match=rf"big\.json: \d+ bytes, above the {MAX_POSE_FILE_BYTES} bytes"):
+        read_pose_file(p)
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ('{"translation_m": [1' + "0" * 5000 + ', 0, 0], "quaternion_xyzw": [0, 0, 0, 1]}', "not valid JSON"),
+        ('{"translation_m": [1' + "0" * 400 + ', 0, 0], "quaternion_xyzw": [0, 0, 0, 1]}', "beyond the float range"),
+        ('"[[[["', "must be a JSON object"),
+        ("\xff\xfe", "not UTF-8"),
+    ],
+)
+def test_pose_file_odd_json_gives_pose_errors(tmp_path, text, words):
+    p = tmp_path / "odd.json"
+    p.write_bytes(text.encode("latin-1") if text.startswith("\xff") else text.encode())
+    with pytest.raises(PoseFileError, match=words):
+        read_pose_file(p)
+
+
+def test_yaml_pose_file_round_trip_and_errors(tmp_path):
+    T = Transform.from_euler("xyz", [0.3, -0.2, 1.1], [0.5, 0.1, 0.9])
+    p = write_pose_file(tmp_path / "p.yaml", T, "cam", "obj")
+    assert "translation_m" in p.read_text() and not p.read_text().lstrip().startswith("{")
+    fp = read_pose_file(p)
+    assert (fp.parent, fp.child) == ("cam", "obj") and fp.T.almost_equal(T, atol_m=1e-12, atol_rad=1e-12)
+    (tmp_path / "bad.yml").write_text("parent: [unclosed\n")
+    with pytest.raises(PoseFileError, match=r"bad\.yml: not valid YAML"):
+        read_pose_file(tmp_path / "bad.yml")
+    (tmp_path / "nan.yaml").write_text("translation_m: [0, .nan, 0]\nquaternion_xyzw: [0, 0, 0, 1]\n")
+    with pytest.raises(PoseFileError, match="NaN"):
+        read_pose_file(tmp_path / "nan.yaml")

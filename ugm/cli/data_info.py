@@ -43,7 +43,13 @@ def register(data_app: typer.Typer) -> None:
 
         cfg = ctx.obj.config({"datasets": {"max_points": max_points}}).datasets
         d = cloud_info(
-            file, format=format, topic=topic, index=index, max_points=cfg.max_points, max_file_mb=cfg.max_file_mb
+            file,
+            format=format,
+            topic=topic,
+            index=index,
+            max_points=cfg.max_points,
+            max_file_mb=cfg.max_file_mb,
+            max_decoded_mb=cfg.max_decoded_mb,
         )
         if as_json:
             typer.echo(json.dumps(d, indent=2))
