@@ -13,22 +13,31 @@ No recorded data is needed. Times depend on the machine and its load; the fuzz c
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 import time
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .errors import DatasetError
+from .fuzz import ALLOWANCE_FACTOR, ALLOWANCE_MB, GENERIC, FuzzTarget, run_fuzz
 from .registry import load_cloud, save_cloud
 from .trajectories import load_trajectory, save_trajectory
 from .types import Cloud, Trajectory
 
-__all__ = ["FORMATS", "make_benchmark_cloud", "run_reader_benchmark", "plot_reader_benchmark", "fuzz_file"]
+__all__ = [
+    "FORMATS",
+    "make_benchmark_cloud",
+    "reader_fuzz_targets",
+    "run_reader_benchmark",
+    "plot_reader_benchmark",
+    "fuzz_file",
+]
 
 #: (label, file name, encoding) of every writable cloud format.
 FORMATS: tuple[tuple[str, str, str | None], ...] = (
@@ -158,6 +167,110 @@ def _read_bag_fully(p: Path) -> None:
     read_joint_states(p, "/joint_states")
 
 
+#: Corruption kinds per cloud format (beyond the random damage of GENERIC).
+_CLOUD_LIES = {
+    "pcd ascii": ("declared number",),
+    "pcd binary": ("declared number", "binary length word"),
+    "pcd binary_compressed": ("declared number", "pcd lzf block size", "binary length word"),
+    "ply binary": ("declared number", "binary length word"),
+    "ply ascii": ("declared number",),
+    "npy": ("declared number", "binary length word"),
+    "npz": ("npz member shape", "npz member bomb", "zip member size"),
+    "xyz": ("declared number",),
+    "pts": ("declared number",),
+}
+
+
+def _decoded_bytes(cloud: Cloud) -> int:
+    """Bytes of the arrays a read of ``cloud`` returns (points as float64 plus every field)."""
+    return int(cloud.points.size * 8 + sum(np.asarray(v).nbytes for v in cloud.fields.values()))
+
+
+def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarget]:
+    """The fuzz targets of the datasets layer: every writable cloud format, a TUM depth PNG, the three bag
+    kinds, our trajectory NPZ / CSV and the JSON / YAML pose files, each a small valid file made here."""
+    from geometry import PoseFileError, Transform, read_pose_file, write_pose_file
+
+    d = Path(folder)
+    targets = []
+    cloud_reader = functools.partial(load_cloud, allow_empty=True)
+    for label, fname, enc in FORMATS:
+        blob = save_cloud(d / f"s_{label.replace(' ', '_')}{Path(fname).suffix}", small, encoding=enc).read_bytes()
+        targets.append(
+            FuzzTarget(
+                label, fname, blob, cloud_reader, (DatasetError,), GENERIC + _CLOUD_LIES[label], _decoded_bytes(small)
+            )
+        )
+    import cv2
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
+    depth = (rng.integers(0, 8, (480, 640)) + 5000).astype(np.uint16)
+    ok, png = cv2.imencode(".png", depth)
+    targets.append(
+        FuzzTarget(
+            "depth png",
+            "d.png",
+            png.tobytes(),
+            functools.partial(load_cloud, format="tum_depth", allow_empty=True),
+            (DatasetError,),
+            GENERIC + ("png ihdr size", "binary length word"),
+            480 * 640 * (2 + 24 + 8),
+        )
+    )
+    bag_lies = {
+        "ros1": ("ros1 length", "binary length word"),
+        "ros2_mcap": ("mcap length", "binary length word"),
+        "ros2_sqlite3": ("sqlite header field", "binary length word"),
+    }
+    for kind, lies in bag_lies.items():
+        blob, suffix = _bag_bytes(d / f"bag_{kind}", kind, small)
+        targets.append(
+            FuzzTarget(
+                f"bag {kind}",
+                f"b{suffix}",
+                blob,
+                _read_bag_fully,
+                (DatasetError,),
+                GENERIC + lies,
+                _decoded_bytes(small),
+            )
+        )
+    traj = Trajectory(
+        np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)), "success", {"seed": seed}
+    )
+    for suffix, lies in (
+        (".npz", ("npz member shape", "npz member bomb", "zip member size")),
+        (".csv", ("long number",)),
+    ):
+        blob = save_trajectory(d / f"t{suffix}", traj).read_bytes()
+        targets.append(
+            FuzzTarget(
+                f"trajectory {suffix[1:]}",
+                f"t{suffix}",
+                blob,
+                load_trajectory,
+                (DatasetError,),
+                GENERIC + lies,
+                50 * 8 * 8,
+            )
+        )
+    T = Transform.from_euler("xyz", [0.3, -0.2, 1.1], [0.5, 0.1, 0.9])
+    for suffix in (".json", ".yaml"):
+        blob = write_pose_file(d / f"p{suffix}", T, "cam", "obj").read_bytes()
+        targets.append(
+            FuzzTarget(
+                f"pose {suffix[1:]}",
+                f"p{suffix}",
+                blob,
+                read_pose_file,
+                (PoseFileError,),
+                GENERIC + ("nesting", "long number"),
+                0,
+            )
+        )
+    return targets
+
+
 def run_reader_benchmark(
     *,
     n_points: int = 200_000,
@@ -165,13 +278,19 @@ def run_reader_benchmark(
     repeats: int = 3,
     fuzz_cases: int = 200,
     fuzz_points: int = 200,
+    extra_targets: Sequence[FuzzTarget] | Callable[[Path], Sequence[FuzzTarget]] = (),
+    workers: int = 2,
+    start_method: str = "fork",
     on_step: Callable[[str], None] | None = None,
 ) -> dict:
-    """Run both parts; returns a JSON-ready dict (``formats``: one row per format, ``fuzz``: per format)."""
+    """Run both parts; returns a JSON-ready dict (``formats``: one row per format, ``fuzz``: per fuzz target).
+
+    ``extra_targets`` adds fuzz targets of higher layers (the ugm CLI adds the trajectory library), or a function
+    of the working folder returning them. Each fuzz case runs in a child process (:func:`datasets.fuzz.run_fuzz`).
+    """
     step = on_step or (lambda _msg: None)
     big = make_benchmark_cloud(n_points, seed)
     small = make_benchmark_cloud(fuzz_points, seed + 1)
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
     rows, fuzz = [], {}
     with tempfile.TemporaryDirectory(prefix="ugm-bench-readers-") as tmp:
         d = Path(tmp)
@@ -195,39 +314,41 @@ def run_reader_benchmark(
                     "fields_kept": kept,
                 }
             )
+            p.unlink()
             step(f"speed {label}")
-            small_path = save_cloud(d / f"s_{fname}", small, encoding=enc)
-            fuzz[label] = fuzz_file(
-                small_path.read_bytes(),
-                f"{label.replace(' ', '_')}{Path(fname).suffix}",
-                lambda q: load_cloud(q, allow_empty=True),
-                fuzz_cases,
-                rng,
-                d,
-            )
-            step(f"fuzz {label}")
-        for kind in ("ros1", "ros2_mcap", "ros2_sqlite3"):
-            blob, suffix = _bag_bytes(d / f"bag_{kind}", kind, small)
-            fuzz[f"bag {kind}"] = fuzz_file(blob, f"bag_{kind}{suffix}", _read_bag_fully, fuzz_cases, rng, d)
-            step(f"fuzz bag {kind}")
-        traj = Trajectory(
-            np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)), "success", {"seed": seed}
-        )
-        for suffix in (".npz", ".csv"):
-            blob = save_trajectory(d / f"t{suffix}", traj).read_bytes()
-            fuzz[f"trajectory {suffix[1:]}"] = fuzz_file(blob, f"t{suffix}", load_trajectory, fuzz_cases, rng, d)
-            step(f"fuzz trajectory {suffix[1:]}")
-    total_untyped = sum(f["untyped"] for f in fuzz.values())
+        targets = reader_fuzz_targets(small, d, seed)
+        targets += list(extra_targets(d) if callable(extra_targets) else extra_targets)
+        t0 = time.perf_counter()
+        if fuzz_cases:
+            for i, target in enumerate(targets):
+                fuzz[target.name] = run_fuzz(
+                    target, fuzz_cases, seed, d, format_index=i, workers=workers, start_method=start_method
+                )
+                step(f"fuzz {target.name}")
+        fuzz_wall = time.perf_counter() - t0
+    worst = max(fuzz.items(), key=lambda kv: kv[1]["worst_allowance_fraction"] or 0.0, default=(None, None))
     return {
         "benchmark": "readers",
         "seed": seed,
         "n_points": n_points,
         "repeats": repeats,
         "fuzz_cases_per_format": fuzz_cases,
+        "fuzz_workers": workers,
+        "fuzz_start_method": start_method,
         "formats": rows,
         "fuzz": fuzz,
-        "fuzz_untyped_total": total_untyped,
-        "target": {"fuzz_untyped_total": 0},
+        "fuzz_cases_total": sum(f["cases"] for f in fuzz.values()),
+        "fuzz_untyped_total": sum(f["failures"] for f in fuzz.values()),
+        "fuzz_over_memory_total": sum(f["over_memory_target"] for f in fuzz.values()),
+        "fuzz_worst_allowance_fraction": worst[1]["worst_allowance_fraction"] if worst[1] else None,
+        "fuzz_worst_format": worst[0],
+        "fuzz_peak_mb_max": max((f["peak_mb_max"] or 0.0 for f in fuzz.values()), default=None),
+        "fuzz_wall_s": fuzz_wall,
+        "target": {
+            "fuzz_untyped_total": 0,
+            "fuzz_over_memory_total": 0,
+            "memory": f"peak <= {ALLOWANCE_FACTOR:g} x max(file, decoded) + {ALLOWANCE_MB:g} MB",
+        },
         "cpu_count": os.cpu_count(),
     }
 
@@ -241,7 +362,7 @@ def plot_reader_benchmark(result: dict, path: str | Path) -> Path:
 
     rows = result["formats"]
     labels = [r["format"] for r in rows]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.8))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(19, 5.2))
     x = np.arange(len(rows))
     ax1.bar(x - 0.2, [r["points"] / r["read_s"] / 1e6 for r in rows], 0.4, label="read")
     ax1.bar(x + 0.2, [r["points"] / r["write_s"] / 1e6 for r in rows], 0.4, label="write")
@@ -253,14 +374,19 @@ def plot_reader_benchmark(result: dict, path: str | Path) -> Path:
     names = list(result["fuzz"])
     fz = result["fuzz"]
     bottom = np.zeros(len(names))
-    for key, colour in (("read", "tab:green"), ("typed_error", "tab:blue"), ("untyped", "tab:red")):
-        vals = np.array([fz[n][key] / fz[n]["cases"] for n in names])
+    for key, colour in (("read", "tab:green"), ("typed_error", "tab:blue"), ("failures", "tab:red")):
+        vals = np.array([fz[n][key] / max(fz[n]["cases"], 1) for n in names])
         ax2.bar(names, vals, bottom=bottom, color=colour, label=key)
         bottom += vals
     ax2.set_xticks(range(len(names)), names, rotation=45, ha="right")
     ax2.set_ylabel("share of corrupted files")
-    ax2.set_title(f"corruption fuzz: {result['fuzz_untyped_total']} untyped exceptions")
+    ax2.set_title(f"corruption fuzz: {result['fuzz_untyped_total']} untyped / timeouts / crashes")
     ax2.legend(loc="lower right")
+    ax3.bar(names, [fz[n]["worst_allowance_fraction"] or 0.0 for n in names], color="tab:purple")
+    ax3.axhline(1.0, color="tab:red", lw=1)
+    ax3.set_xticks(range(len(names)), names, rotation=45, ha="right")
+    ax3.set_ylabel("worst case peak / allowance")
+    ax3.set_title(f"peak memory per case; allowance {result['target']['memory']}", fontsize=9)
     fig.tight_layout()
     from datasets.figures import save_figure
 

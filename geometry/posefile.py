@@ -145,6 +145,8 @@ def _yaml_load(p: Path, text: str) -> Any:
         return yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise PoseFileError(f"{p}: not valid YAML ({str(e).splitlines()[0][:120]})") from None
+    except ValueError as e:  # PyYAML's int() of a scalar beyond Python's digit limit
+        raise PoseFileError(f"{p}: not a valid YAML value ({str(e)[:80]})") from None
 
 
 def read_pose_file(path: str | Path) -> FramedPose:

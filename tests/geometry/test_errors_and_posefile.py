@@ -152,3 +152,10 @@ def test_yaml_pose_file_round_trip_and_errors(tmp_path):
     (tmp_path / "nan.yaml").write_text("translation_m: [0, .nan, 0]\nquaternion_xyzw: [0, 0, 0, 1]\n")
     with pytest.raises(PoseFileError, match="NaN"):
         read_pose_file(tmp_path / "nan.yaml")
+
+
+def test_yaml_integer_beyond_the_digit_limit_is_a_pose_error(tmp_path):
+    p = tmp_path / "long.yaml"
+    p.write_text("translation_m: [1" + "0" * 5000 + ", 0, 0]\nquaternion_xyzw: [0, 0, 0, 1]\n")
+    with pytest.raises(PoseFileError, match=r"long\.yaml: not a valid YAML value"):
+        read_pose_file(p)

@@ -1,4 +1,6 @@
-"""CLI: ``ugm data info FILE [--json]``: format, point count, finite points, fields, bounds, NaNs dropped; bag topics."""
+"""CLI: ``ugm data info FILE [--json]`` (format, point count, finite points, fields, bounds, NaNs dropped, bag
+topics) and ``ugm bench readers`` (read/write speed of every cloud format and the corruption fuzz of every reader,
+the trajectory library's included)."""
 
 from __future__ import annotations
 
@@ -111,44 +113,99 @@ def _print_table(d: dict) -> None:
         console.print(tt)
 
 
+def read_library_file(path: Path) -> int:
+    """Open, list and export a library file, as ``ugm library list`` / ``export`` do: the library's fuzz reader.
+    Returns the number of records listed."""
+    from monitoring.library import Library
+
+    with Library(path, create=False) as lib:
+        n = len(lib.list())
+        lib.export_npz(path.parent / "export")
+    return n
+
+
+def library_fuzz_targets(folder: Path) -> list:
+    """The fuzz target of the trajectory library (monitoring sits above datasets, so the CLI adds it): a small
+    valid library file of three 7-joint executions, read by :func:`read_library_file`; monitoring's and the
+    datasets' errors count as typed."""
+    import numpy as np
+
+    from datasets import DatasetError, Trajectory
+    from datasets.fuzz import GENERIC, FuzzTarget
+    from monitoring.errors import MonitoringError
+    from monitoring.library import Library
+
+    p = folder / "library_valid.sqlite"
+    rng = np.random.default_rng(np.random.SeedSequence([0, 3]))
+    names = tuple(f"j{i}" for i in range(7))
+    with Library(p) as lib:
+        for i, label in enumerate(("success", "failure", "success")):
+            tr = Trajectory(np.arange(40) * 0.05, rng.normal(size=(40, 7)), names, label, {})
+            lib.add(tr, robot="panda", task="valve", label=label, seed=i)
+    blob = p.read_bytes()  # closing the last connection checkpoints the WAL into the file
+    return [
+        FuzzTarget(
+            "library sqlite",
+            "lib.sqlite",
+            blob,
+            read_library_file,
+            (MonitoringError, DatasetError),
+            GENERIC + ("sqlite header field", "binary length word"),
+            3 * 40 * 8 * 8,
+        )
+    ]
+
+
 def _register_bench(bench_app: typer.Typer) -> None:
     @bench_app.command("readers")
     def bench_readers(
         points: int = typer.Option(200_000, "--points", min=1, help="Points of the speed/round-trip cloud."),
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of the clouds and of the corruptions."),
         repeats: int = typer.Option(3, "--repeats", min=1, help="Timings are the best of this many runs."),
-        fuzz: int = typer.Option(200, "--fuzz", min=0, help="Corrupted files per format."),
+        fuzz: int = typer.Option(200, "--fuzz", min=0, help="Corrupted files per format (each read in a child)."),
+        workers: int = typer.Option(2, "--workers", min=1, help="Fuzz cases run at once (child processes)."),
+        start_method: str = typer.Option(
+            "fork", "--start-method", help="fork (children share the warm parent's imports) or forkserver."
+        ),
         out: Path = typer.Option(Path("out/bench/readers"), "--out", help="Folder for readers.json and readers.png."),
     ) -> None:
-        """Write/read speed and round-trip error of every cloud format, and a corruption fuzz (0 untyped errors)."""
+        """Write/read speed and round-trip error of every cloud format, and a corruption fuzz of every reader
+        (clouds, depth PNG, bags, trajectories, pose files, the library): 0 untyped errors, bounded memory."""
+        import time
+
         from rich.table import Table
 
         from datasets.benchmark import FORMATS, plot_reader_benchmark, run_reader_benchmark
 
         from ._common import progress, write_json
 
+        if start_method not in ("fork", "forkserver"):
+            raise typer.BadParameter("--start-method must be fork or forkserver")
+        t0 = time.perf_counter()
         with progress("bench readers") as bar:
-            task = bar.add_task("formats", total=2 * len(FORMATS) + 5)
+            task = bar.add_task("formats", total=len(FORMATS) + (20 if fuzz else 0))
             res = run_reader_benchmark(
-                n_points=points, seed=seed, repeats=repeats, fuzz_cases=fuzz, on_step=lambda _m: bar.advance(task)
+                n_points=points,
+                seed=seed,
+                repeats=repeats,
+                fuzz_cases=fuzz,
+                extra_targets=library_fuzz_targets,
+                workers=workers,
+                start_method=start_method,
+                on_step=lambda _m: bar.advance(task),
             )
-        res["command"] = f"ugm bench readers --points {points} --seed {seed} --repeats {repeats} --fuzz {fuzz}"
+        res["wall_s"] = time.perf_counter() - t0
+        res["command"] = (
+            f"ugm bench readers --points {points} --seed {seed} --repeats {repeats} --fuzz {fuzz} "
+            f"--workers {workers} --start-method {start_method}"
+        )
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "readers.json", res)
         plot_reader_benchmark(res, out / "readers.png")
         t = Table(title=f"ugm bench readers ({points} points, seed {seed}, best of {repeats})")
-        for col in (
-            "format",
-            "write (ms)",
-            "read (ms)",
-            "read Mpt/s",
-            "MB",
-            "max error (m)",
-            "fuzz read/typed/untyped",
-        ):
+        for col in ("format", "write (ms)", "read (ms)", "read Mpt/s", "MB", "max error (m)"):
             t.add_column(col, justify="left" if col == "format" else "right")
         for r in res["formats"]:
-            f = res["fuzz"][r["format"]]
             t.add_row(
                 r["format"],
                 f"{r['write_s'] * 1000:.0f}",
@@ -156,14 +213,43 @@ def _register_bench(bench_app: typer.Typer) -> None:
                 f"{r['read_mpts_per_s']:.2f}",
                 f"{r['size_mb']:.2f}",
                 f"{r['max_coord_error_m']:.1e}",
-                f"{f['read']}/{f['typed_error']}/{f['untyped']}",
             )
-        for name in ("bag ros1", "bag ros2_mcap", "bag ros2_sqlite3", "trajectory npz", "trajectory csv"):
-            f = res["fuzz"][name]
-            t.add_row(name, "", "", "", "", "", f"{f['read']}/{f['typed_error']}/{f['untyped']}")
-        t.caption = f"untyped exceptions in the fuzz: {res['fuzz_untyped_total']} (target 0)"
         console.print(t)
-        for name, f in res["fuzz"].items():
-            for ex in f["untyped_examples"]:
-                console.print(f"[red]untyped[/] {name}: {ex}", markup=True, highlight=False)
-        console.print(f"wrote {out / 'readers.json'} and {out / 'readers.png'}")
+        if not res["fuzz"]:
+            console.print(f"wrote {out / 'readers.json'} and {out / 'readers.png'}")
+            return
+        f = Table(title=f"corruption fuzz: {fuzz} cases per format, each in a child process ({workers} at a time)")
+        for col in (
+            "format",
+            "read",
+            "typed",
+            "untyped",
+            "peak MB (max)",
+            "worst / allowance",
+            "over",
+            "ms (median)",
+            "ms (max)",
+        ):
+            f.add_column(col, justify="left" if col == "format" else "right")
+        for name, fz in res["fuzz"].items():
+            f.add_row(
+                name,
+                str(fz["read"]),
+                str(fz["typed_error"]),
+                str(fz["failures"]),
+                f"{fz['peak_mb_max']:.1f}",
+                f"{fz['worst_allowance_fraction']:.3f}",
+                str(fz["over_memory_target"]),
+                f"{fz['time_ms_median']:.1f}",
+                f"{fz['time_ms_max']:.0f}",
+            )
+        f.caption = (
+            f"{res['fuzz_cases_total']} cases in {res['fuzz_wall_s']:.0f} s: {res['fuzz_untyped_total']} untyped "
+            f"(target 0), {res['fuzz_over_memory_total']} over the memory target ({res['target']['memory']}; "
+            f"worst {res['fuzz_worst_allowance_fraction']:.3f} of it, {res['fuzz_worst_format']})"
+        )
+        console.print(f)
+        for name, fz in res["fuzz"].items():
+            for ex in fz["failure_examples"] + fz["over_memory_examples"]:
+                console.print(f"[red]{name}[/]: {ex}", markup=True, highlight=False)
+        console.print(f"wrote {out / 'readers.json'} and {out / 'readers.png'} ({res['wall_s']:.0f} s)")
