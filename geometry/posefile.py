@@ -143,6 +143,8 @@ def _yaml_load(p: Path, text: str) -> Any:
             elif isinstance(ev, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
                 depth -= 1
         return yaml.safe_load(text)
+    except PoseFileError:
+        raise
     except yaml.YAMLError as e:
         raise PoseFileError(f"{p}: not valid YAML ({str(e).splitlines()[0][:120]})") from None
     except ValueError as e:  # PyYAML's int() of a scalar beyond Python's digit limit

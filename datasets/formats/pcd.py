@@ -123,7 +123,12 @@ class PcdHeader:
             name = f if f != "_" else f"__pad{i}"
             base = np.dtype(_TYPES[(t, s)]).newbyteorder("<")
             parts.append((name, base, (c,)) if c > 1 else (name, base))
-        return np.dtype(parts)
+        try:
+            return np.dtype(parts)
+        except (ValueError, OverflowError, TypeError):  # numpy's limits on sub-array sizes
+            raise CorruptFileError(
+                f"{self.path}: PCD COUNT {' '.join(map(str, self.count))} declares points too large to hold"
+            ) from None
 
 
 def parse_pcd_header(path: Path, blob: bytes) -> PcdHeader:

@@ -104,6 +104,7 @@ def test_unknown_format(tmp_path):
         (_pcd_header(2, size="4 4") + b"0 0 0\n" * 2, "3 FIELDS but 2 SIZE"),
         (_pcd_header(2, fields="x y x") + b"0 0 0\n" * 2, "repeats a field"),
         (_pcd_header(2, data="zip") + b"0 0 0\n" * 2, "DATA 'zip'"),
+        (_pcd_header(2, count="1 1 3000000000") + b"0 0 0\n" * 2, "COUNT 1 1 3000000000 declares points too large"),
         (_pcd_header(2).replace(b"WIDTH 2", b"WIDTH two") + b"0 0 0\n" * 2, "WIDTH must be integers"),
     ],
 )
