@@ -386,7 +386,9 @@ def run_fuzz(
     shutil.rmtree(warm.parent, ignore_errors=True)
     ctx = mp.get_context(start_method)
     if start_method == "forkserver":
-        ctx.set_forkserver_preload([target.reader.__module__ if hasattr(target.reader, "__module__") else "datasets"])
+        # The server imports the reader's module once (it takes effect when the server starts, on first use).
+        fn = getattr(target.reader, "func", target.reader)
+        ctx.set_forkserver_preload(["datasets.formats", "datasets.bags", getattr(fn, "__module__", "datasets")])
 
     results: list[dict] = []
     running: list[_Running] = []

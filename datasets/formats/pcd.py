@@ -256,11 +256,11 @@ def _decode_ascii(path: Path, body: bytes, h: PcdHeader, dt: np.dtype) -> np.nda
                 # Parse integers as integers: 64-bit values do not survive a trip through float64.
                 try:
                     out[name] = block.astype(fdt).reshape(shape)
-                except ValueError:
+                except ValueError:  # "1.0" or "1e3": integers written as floats
                     out[name] = block.astype(np.float64).astype(fdt).reshape(shape)
             else:
                 out[name] = block.astype(fdt).reshape(shape)
-        except ValueError as e:
+        except (ValueError, OverflowError) as e:  # OverflowError: an integer beyond its TYPE and SIZE
             raise CorruptFileError(f"{path}: PCD ascii field '{name}' has a non-numeric value ({e})") from None
         col += c
     return out

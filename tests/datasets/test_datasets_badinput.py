@@ -105,6 +105,11 @@ def test_unknown_format(tmp_path):
         (_pcd_header(2, fields="x y x") + b"0 0 0\n" * 2, "repeats a field"),
         (_pcd_header(2, data="zip") + b"0 0 0\n" * 2, "DATA 'zip'"),
         (_pcd_header(2, count="1 1 3000000000") + b"0 0 0\n" * 2, "COUNT 1 1 3000000000 declares points too large"),
+        (
+            _pcd_header(1, fields="x y z label", size="4 4 4 2", type_="F F F U", count="1 1 1 1")
+            + b"0 0 0 1099511627776\n",
+            "field 'label' has a non-numeric value",
+        ),
         (_pcd_header(2).replace(b"WIDTH 2", b"WIDTH two") + b"0 0 0\n" * 2, "WIDTH must be integers"),
     ],
 )
