@@ -17,7 +17,7 @@ from typing import IO
 import numpy as np
 
 from ._common import check_decoded_bytes, check_points_limit
-from .errors import CorruptFileError, ShapeError
+from .errors import CorruptFileError, ShapeError, TooLargeError
 
 __all__ = ["npy_header", "check_npy", "NpzArchive"]
 
@@ -90,7 +90,11 @@ class NpzArchive:
             raise CorruptFileError(f"{path}: not a valid .npz archive ({e})") from None
         self.names = {m.filename[:-4] if m.filename.endswith(".npy") else m.filename: m for m in infos}
         # Several members may decode to one large total: the limit holds for their sum as for each one.
-        check_decoded_bytes(path, sum(m.file_size for m in infos), "the archive", max_decoded_mb)
+        try:
+            check_decoded_bytes(path, sum(m.file_size for m in infos), "the archive", max_decoded_mb)
+        except TooLargeError:
+            self._zf.close()
+            raise
 
     def __enter__(self) -> NpzArchive:
         return self

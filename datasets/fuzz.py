@@ -378,7 +378,7 @@ def run_fuzz(
     root = Path(folder) / f"fuzz_{re.sub(r'[^A-Za-z0-9]+', '_', target.name)}"
     root.mkdir(parents=True, exist_ok=True)
     warm = root / "valid" / target.filename
-    warm.parent.mkdir()
+    warm.parent.mkdir(exist_ok=True)
     warm.write_bytes(target.blob)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -398,7 +398,7 @@ def run_fuzz(
         while next_case < cases and len(running) < workers:
             kind, data, legit = mutate(target, seed, next_case, format_index)
             d = root / str(next_case)
-            d.mkdir()
+            d.mkdir(exist_ok=True)
             (d / target.filename).write_bytes(data)
             rx, tx = ctx.Pipe(duplex=False)
             proc = ctx.Process(target=_child, args=(tx, str(d / target.filename), target.reader, target.typed))
