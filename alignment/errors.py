@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from geometry.errors import UgmError
+
 __all__ = [
     "AlignmentError",
     "TemplateError",
@@ -13,7 +15,7 @@ __all__ = [
 ]
 
 
-class AlignmentError(ValueError):
+class AlignmentError(UgmError):
     """Base class: an alignment cannot be done as asked (the message says what is wrong)."""
 
 
@@ -21,7 +23,7 @@ class TemplateError(AlignmentError):
     """A template name is unknown, or its YAML / mesh / cloud file is unreadable or malformed."""
 
 
-class UnknownTemplateError(TemplateError, KeyError):
+class UnknownTemplateError(TemplateError):
     """No template of that name in the library (also a KeyError, for callers that look names up)."""
 
     def __str__(self) -> str:  # KeyError would quote the message

@@ -24,6 +24,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
+from geometry import UgmError
+
 from .errors import AlignmentError
 
 __all__ = ["ManifestError", "read_manifest", "evaluate_item", "evaluate_manifest", "local_cluster"]
@@ -113,7 +115,7 @@ def evaluate_item(item: Mapping[str, Any], base_dir: str, method: str, params: M
             gt = _pose(item["gt"], base, f"line {item.get('_line')}: gt")
             err = symmetric_pose_error(r.T_cam_obj, gt, template.symmetry)
             out.update(et_cm=err.et_cm, eq_deg=err.eq_deg, e=err.e, success=bool(err.e < 0.3))
-    except (ValueError, FileNotFoundError, KeyError, OSError) as e:  # an item's failure never stops the run
+    except (UgmError, OSError) as e:  # an item's failure (bad input, missing file) never stops the run
         out.update(
             error=str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}", error_type=type(e).__name__
         )

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry import Transform
+from geometry import Transform, TransformError
 
 from .surface import to_object_rows
 
@@ -259,7 +259,7 @@ def fpfh_ransac(
         return None
     try:
         return Transform.from_matrix(np.asarray(res.transformation), tol=1e-4)
-    except ValueError:
+    except TransformError:  # the registration's matrix drifted off SO(3): no answer from this method
         return None
 
 

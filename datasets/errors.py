@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from geometry.errors import UgmError
 
-class DatasetError(ValueError):
+
+class DatasetError(UgmError):
     """Base class: a recording cannot be read as asked."""
 
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import GeometryError
 from .transform import Transform, TransformError
 
 __all__ = [
@@ -46,7 +47,7 @@ _YAML_SUFFIXES = (".yaml", ".yml")
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*(?:"|\\?\Z)', re.S)
 
 
-class PoseFileError(ValueError):
+class PoseFileError(GeometryError):
     """A pose file or pose object is malformed; the message names the source and the problem."""
 
 

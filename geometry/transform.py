@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from .errors import GeometryError
 from .so3 import project_to_so3
 
 __all__ = ["Transform", "TransformError", "is_rotation_matrix", "slerp", "stack_matrices"]
@@ -20,7 +21,7 @@ __all__ = ["Transform", "TransformError", "is_rotation_matrix", "slerp", "stack_
 ROTATION_TOL = 1e-6
 
 
-class TransformError(ValueError):
+class TransformError(GeometryError):
     """A matrix, quaternion or vector cannot be a rigid transform (names what is wrong)."""
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from geometry.errors import UgmError
+
 __all__ = [
     "MonitoringError",
     "SeriesError",
@@ -16,7 +18,7 @@ __all__ = [
 ]
 
 
-class MonitoringError(ValueError):
+class MonitoringError(UgmError):
     """Base class of every monitoring error."""
 
 
@@ -63,7 +65,7 @@ class DuplicateRecordError(LibraryError):
         return (type(self), (str(self), self.existing_id))
 
 
-class UnknownRecordError(MonitoringError, KeyError):
+class UnknownRecordError(MonitoringError):
     """No library record with this id."""
 
     def __str__(self) -> str:  # KeyError would quote the message

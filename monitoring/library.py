@@ -48,6 +48,7 @@ from .errors import (
     CorruptRecordError,
     DuplicateRecordError,
     LibraryError,
+    MonitoringError,
     SeriesError,
     UnknownRecordError,
 )
@@ -797,7 +798,7 @@ class Library:
             except DuplicateRecordError as e:
                 already.append((p, e.existing_id))
                 ids.append(e.existing_id)
-            except ValueError as e:
+            except MonitoringError as e:
                 msg = str(e) if str(e).startswith(str(p)) else f"{p}: {e}"
                 if added or already:
                     msg += f" (import stopped here; {len(added)} added and {len(already)} already stored before it)"

@@ -200,8 +200,8 @@ BREAKAWAY_SPACES: tuple[str, ...] = ("repr", "raw")
 @dataclass(frozen=True)
 class BreakawayFeatures:
     """What the channel break-away rule compares: the change over ``lag`` samples of every channel (lag 0: the
-    level itself), in each ``(space, lag)`` of ``terms`` (stacked: ``C * len(terms)`` feature channels), against the successes'
-    envelope widened by ``band`` samples in time. ``space`` is one of :data:`BREAKAWAY_SPACES`; lags and band
+    level itself), in each ``(space, lag)`` of ``terms`` (stacked: ``C * len(terms)`` feature channels), against the
+    successes' envelope widened by ``band`` samples in time. ``space`` is one of :data:`BREAKAWAY_SPACES`; lags and band
     are in decimated samples. All features are causal (sample ``i`` uses samples ``i - lag .. i`` only)."""
 
     terms: tuple[tuple[str, int], ...] = (("repr", 2),)

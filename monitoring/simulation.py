@@ -41,6 +41,7 @@ import numpy as np
 
 from datasets import Trajectory
 from geometry import Transform
+from planning.errors import PlanningError
 from planning.types import Plan
 
 from .errors import SimulationError
@@ -223,7 +224,7 @@ def robot_mjcf_spec(robot_name: str):
 
     try:
         path, dirs = robot_urdf(robot_name)
-    except (KeyError, ValueError) as e:
+    except PlanningError as e:
         raise SimulationError(f"cannot simulate robot '{robot_name}': {e}") from None
     try:
         return mujoco.MjSpec.from_string(_urdf_for_mujoco(Path(path), dirs))

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from geometry.errors import UgmError
 
-class PerceptionError(ValueError):
+
+class PerceptionError(UgmError):
     """Base class: an input to perception cannot be used as asked (the message names it)."""
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from geometry import PoseFileError, Transform, pose_from_dict
 
 from .camera import CameraModel
-from .errors import NoMarkersError, ObjectFileError, UnknownMarkerError
+from .errors import NoMarkersError, ObjectFileError, PerceptionError, UnknownMarkerError
 from .markers import (
     MarkerDetections,
     PoseCandidate,
@@ -544,7 +544,7 @@ class ObjectPoseEstimator:
                     pixel_noise_px=self.pixel_noise_px,
                     iterations=iters,
                 )
-            except ValueError:
+            except PerceptionError:  # too few points, divergence or a degenerate layout: the next seed
                 continue
             cands.append(cand)
         return cands

@@ -19,7 +19,7 @@ from typing import Any, Literal
 import numpy as np
 from cachetools import LRUCache, cached
 
-from geometry import Transform
+from geometry import Transform, UgmError
 from geometry.fileio import write_json
 
 from .errors import InputError
@@ -87,7 +87,7 @@ def boxes_from_list(items: Any, *, where: str = "boxes") -> list[Box]:
             out.append(Box(T, b["size_m"], str(b.get("name", f"box_{i}"))))
         except (KeyError, TypeError, AttributeError) as e:
             raise InputError(f"{where}: box {i}: missing or malformed field ({e})") from None
-        except ValueError as e:
+        except (ValueError, UgmError) as e:
             raise InputError(f"{where}: box {i}: {e}") from None
     return out
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from geometry.errors import UgmError
 
-class PlanningError(ValueError):
+
+class PlanningError(UgmError):
     """Base class of planning errors."""
 
 
-class UnknownRobotError(PlanningError, KeyError):
+class UnknownRobotError(PlanningError):
     """A robot name that is not one of the known robots."""
 
     def __str__(self) -> str:  # KeyError would quote the message

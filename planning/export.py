@@ -10,6 +10,7 @@ from typing import Literal
 
 import numpy as np
 
+from geometry import UgmError
 from geometry.fileio import atomic_path, write_json
 
 from .errors import InputError
@@ -32,7 +33,7 @@ def read_plan_json(path: str | Path) -> Plan:
     try:
         d = json.loads(p.read_text())
         plan = Plan.from_dict(d)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, UgmError) as e:
         raise InputError(f"{p}: not a valid plan.json ({type(e).__name__}: {e})") from None
     return plan
 

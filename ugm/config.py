@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from alignment.config import AlignmentConfig
 from datasets.config import DatasetsConfig
+from geometry.errors import UgmError
 from monitoring.config import MonitoringConfig
 from perception.config import PerceptionConfig
 from planning.config import PlanningConfig
@@ -28,7 +29,7 @@ ENV_PREFIX = "UGM_"
 ENV_RESERVED = {"UGM_CONFIG", "UGM_DEBUG", "UGM_API_KEY", "UGM_SHARED_DATA"}
 
 
-class ConfigError(ValueError):
+class ConfigError(UgmError):
     """The configuration cannot be used; the message names the source and key."""
 
 

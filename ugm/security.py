@@ -29,6 +29,8 @@ from collections.abc import Sequence
 from functools import lru_cache
 from importlib import resources
 
+from geometry.errors import UgmError
+
 __all__ = [
     "MIN_KEY_LEN",
     "HOW_TO_MAKE_A_KEY",
@@ -47,7 +49,7 @@ MIN_KEY_LEN = 16
 HOW_TO_MAKE_A_KEY = "make a strong one with `ugm serve --generate-key`"
 
 
-class SecurityError(ValueError):
+class SecurityError(UgmError):
     """A key or a bind address breaks the rule (the message says which entry and why, never the key)."""
 
 

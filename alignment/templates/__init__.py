@@ -39,6 +39,7 @@ from typing import Any, Literal
 import numpy as np
 import yaml
 
+from datasets.errors import DatasetError
 from geometry import Symmetry, Transform, TransformError, pose_from_dict
 from geometry.posefile import PoseFileError
 
@@ -401,7 +402,7 @@ def read_cloud_points(path: Path) -> np.ndarray:
     if load_cloud is not None:
         try:
             return np.asarray(load_cloud(path, warn_nonfinite=False).points, dtype=np.float64)
-        except ValueError as e:
+        except DatasetError as e:
             raise TemplateError(f"{path}: cannot read point-cloud model ({e})") from None
     ext = path.suffix.lower()
     try:

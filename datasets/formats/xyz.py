@@ -49,7 +49,8 @@ def parse_text_table(path: Path, text: str, *, max_points: int | None) -> tuple[
     for r, ln in zip(rows, line_no):
         if len(r.split()) != ncol:
             raise CorruptFileError(
-                f"{path}: line {ln}: {len(r.split())} values, but the first data line has {ncol} (truncated or mixed file)"
+                f"{path}: line {ln}: {len(r.split())} values, but the first data line has {ncol} "
+                "(truncated or mixed file)"
             )
     try:
         table = np.array(" ".join(rows).split(), dtype=np.float64).reshape(len(rows), ncol)

@@ -19,6 +19,7 @@ import numpy as np
 from geometry import Transform, pose_from_dict
 from geometry.posefile import PoseFileError
 
+from ..errors import DatasetError
 from ..types import Cloud, Intrinsics
 from .objects import check_object_name, object_spec
 from .scene import LABEL_BACKGROUND, LABEL_OBJECT, Scene
@@ -29,7 +30,7 @@ SCENE_FORMAT = "ugm.synthetic_scene"
 SCENE_VERSION = 1
 
 
-class SceneFileError(ValueError):
+class SceneFileError(DatasetError):
     """A scene folder is missing a file or holds something inconsistent (names the file and the problem)."""
 
 

@@ -22,6 +22,8 @@ import trimesh
 
 from geometry import Symmetry
 
+from ..errors import DatasetError
+
 __all__ = [
     "OBJECTS",
     "ObjectName",
@@ -40,7 +42,7 @@ ObjectName = Literal["valve", "ladder_rung", "cinder_block", "door_handle", "han
 OBJECTS: tuple[str, ...] = get_args(ObjectName)
 
 
-class UnknownObjectError(ValueError):
+class UnknownObjectError(DatasetError):
     """The object name is not one of :data:`OBJECTS`."""
 
 

@@ -26,6 +26,7 @@ import trimesh
 
 from geometry import Transform
 
+from ..errors import DatasetError
 from ..types import Cloud, Intrinsics
 from .camera import KinectNoise, depth_to_points, project_bbox_pixels, render_depth, render_ids
 from .objects import OBJECTS, ObjectSpec, check_object_name, object_spec, shared_object_mesh
@@ -52,7 +53,7 @@ _UPRIGHT_ON_WALL = {"door_handle": np.radians(4.0), "ladder_rung": np.radians(4.
 _MAX_DISTRACTORS = 10
 
 
-class SceneError(ValueError):
+class SceneError(DatasetError):
     """Scene parameters are out of range (names the parameter and the allowed values)."""
 
 

@@ -24,6 +24,7 @@ from datasets import (
     load_cloud,
     save_cloud,
 )
+from geometry import UgmError
 
 
 def _pcd_header(
@@ -63,7 +64,7 @@ def test_missing_file_everywhere(tmp_path):
     for call in calls:
         with pytest.raises(MissingFileError, match="nope.*no such file"):
             call()
-    assert issubclass(MissingFileError, ValueError) and issubclass(MissingFileError, FileNotFoundError)
+    assert issubclass(MissingFileError, UgmError) and issubclass(MissingFileError, FileNotFoundError)
 
 
 def test_folder_instead_of_file(tmp_path):
@@ -307,7 +308,7 @@ def test_bad_depth_inputs(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ every error type
-def test_all_errors_are_value_errors():
+def test_all_errors_are_typed_ugm_errors():
     for e in (
         MissingFileError,
         UnknownFormatError,
@@ -317,7 +318,7 @@ def test_all_errors_are_value_errors():
         TooLargeError,
         datasets.errors.UnknownTopicError,
     ):
-        assert issubclass(e, ValueError) and issubclass(e, datasets.DatasetError)
+        assert issubclass(e, UgmError) and issubclass(e, datasets.DatasetError) and not issubclass(e, ValueError)
     assert issubclass(NonFiniteWarning, UserWarning)
 
 

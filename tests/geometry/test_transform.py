@@ -24,10 +24,10 @@ def close(a: Transform, b: Transform, tol=1e-9):
 @settings(max_examples=200, deadline=None)
 @given(transforms(), transforms(), transforms())
 def test_group_laws(a, b, c):
-    I = Transform.identity()
+    eye = Transform.identity()
     assert close((a @ b) @ c, a @ (b @ c))
-    assert close(a @ I, a) and close(I @ a, a)
-    assert close(a @ a.inverse(), I) and close(a.inverse() @ a, I)
+    assert close(a @ eye, a) and close(eye @ a, a)
+    assert close(a @ a.inverse(), eye) and close(a.inverse() @ a, eye)
     assert close((a @ b).inverse(), b.inverse() @ a.inverse())
 
 
@@ -70,9 +70,9 @@ def test_slerp_endpoints_and_midpoint(a, b):
 
 def test_frozen_and_readonly():
     T = Transform.from_translation([1, 2, 3])
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError, match="read-only"):
         T.translation[0] = 5
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError):  # dataclasses.FrozenInstanceError
         T.rotation = np.eye(3)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from monitoring.classifier import DTWKNNClassifier
-from monitoring.errors import NotFittedMonitorError
+from monitoring.errors import NotFittedMonitorError, SeriesError
 
 
 def make_set(rng, n_per_class=20, L=60):
@@ -83,9 +83,9 @@ def test_errors_before_fit_and_on_bad_input():
     with pytest.raises(NotFittedMonitorError):
         DTWKNNClassifier().verdict(X[0])
     clf = DTWKNNClassifier(window=4, length=16).fit(X, y)
-    with pytest.raises(ValueError, match="channels"):
+    with pytest.raises(SeriesError, match="channels"):
         clf.verdict(np.zeros((30, 5)))
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(SeriesError, match="NaN"):
         clf.verdict(np.full((30, 2), np.nan))
     with pytest.raises(ValueError, match="1 class"):
         DTWKNNClassifier().fit(X[:3], ["success"] * 3)

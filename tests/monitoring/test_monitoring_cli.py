@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from datasets import Trajectory
+from geometry import UgmError
 from monitoring.library import Library
 from ugm.cli import app
 
@@ -119,14 +120,16 @@ def test_user_errors_are_one_line_exit_2(small_db, tmp_path):
     )
     err = " ".join(r.stderr.split())
     assert r.returncode == 2 and "no execution with id 999" in err and "Traceback" not in err
-    # The same path for other user errors: a ValueError the entry point turns into one line and exit 2.
+    # The same path for other user errors: a typed UgmError the entry point turns into one line and exit 2.
     for args, msg in (
         (["library", "list", "--db", str(tmp_path / "missing.db")], "no such library"),
-        (["bench", "monitor", "--real", "baxter", "--out", str(tmp_path / "o")], "--skill"),
         (["library", "grow", "--n", "1", "--task", "pick", "--db", str(tmp_path / "n.db")], "task"),
     ):
         res = CliRunner().invoke(app, args)
-        assert isinstance(res.exception, ValueError) and msg in str(res.exception)
+        assert isinstance(res.exception, UgmError) and msg in str(res.exception)
+    # options that do not go together are a usage error (exit 2) naming the option
+    res = CliRunner().invoke(app, ["bench", "monitor", "--real", "baxter", "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2 and "--skill" in " ".join(res.output.split())
 
 
 @pytest.mark.slow

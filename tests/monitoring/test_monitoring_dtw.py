@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from geometry import UgmError
 from monitoring.dtw import (
     DTWIndex,
     Normaliser,
@@ -122,4 +123,4 @@ def test_bad_series_and_times_are_named():
         check_series(np.zeros((1, 2)))
     with pytest.raises(SeriesError, match="backwards at sample 2"):
         check_times([0.0, 0.1, 0.05])
-    assert isinstance(SeriesError("x"), ValueError)
+    assert isinstance(SeriesError("x"), UgmError) and not isinstance(SeriesError("x"), ValueError)

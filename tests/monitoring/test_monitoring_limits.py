@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from datasets import Trajectory
+from monitoring.errors import SampleError
 from monitoring.library import Library
 
 NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
@@ -100,12 +101,12 @@ def test_library_add_refuses_extreme_and_out_of_limit_samples_and_stores_nothing
         for c, v in ((1, 1e308), (1, -1e308), (3, 1.0)):
             tr = motion(rng, "success")
             tr.q[7, c] = v
-            with pytest.raises(ValueError, match=rf"q\[7\].*{NAMES[c]}") as e:
+            with pytest.raises(SampleError, match=rf"q\[7\].*{NAMES[c]}") as e:
                 lib.add(tr, robot="panda", task="valve")
             assert type(e.value).__name__ == "SampleError"
         tr = motion(rng, "success")
         q3 = np.stack([np.zeros(60), np.zeros(60), np.full(60, 1e308)], axis=1)
-        with pytest.raises(ValueError, match="no robot model"):
+        with pytest.raises(SampleError, match="no robot model"):
             lib.add(Trajectory(tr.t, q3, ("a", "b", "c"), "success"), robot="testbot", task="valve")
         assert lib.count() == 1
 
@@ -118,7 +119,7 @@ def test_import_refuses_a_file_with_refused_samples_naming_it(tmp_path, rng):
     tr.q[5, 3] = 1e308
     bad = save_trajectory(tmp_path / "bad.npz", Trajectory(tr.t, tr.q, NAMES, "success", _meta()))
     with Library(tmp_path / "lib.db") as lib:
-        with pytest.raises(ValueError) as e:
+        with pytest.raises(SampleError) as e:
             lib.import_npz([good, bad])
         assert "bad.npz" in str(e.value) and "panda_joint4" in str(e.value) and "1 added" in str(e.value)
         assert lib.count() == 1

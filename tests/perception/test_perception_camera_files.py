@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from geometry import UgmError
 from perception.camera import CameraModel, read_camera_file, write_camera_file
 from perception.errors import CameraFileError
 
@@ -51,11 +52,13 @@ def test_normalize_inverts_project_with_distortion():
         ("%YAML:1.0\nfoo: 1\n", "camera_matrix"),
         ("%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 2\n  cols: 2\n  dt: d\n  data: [1, 0, 0, 1]\n", "3x3"),
         (
-            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [0, 0, 1, 0, 1, 1, 0, 0, 1]\n",
+            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n"
+            "  data: [0, 0, 1, 0, 1, 1, 0, 0, 1]\n",
             "fx",
         ),
         (
-            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
+            "%YAML:1.0\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n  dt: d\n"
+            "  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
             "distortion_coefficients: !!opencv-matrix\n  rows: 1\n  cols: 3\n  dt: d\n  data: [0.1, 0.2, 0.3]\n",
             "distortion",
         ),
@@ -72,4 +75,4 @@ def test_bad_camera_files_raise_clear_errors(tmp_path, text, match):
 def test_missing_camera_file(tmp_path):
     with pytest.raises(CameraFileError, match="not found"):
         read_camera_file(tmp_path / "nope.yml")
-    assert issubclass(CameraFileError, ValueError)
+    assert issubclass(CameraFileError, UgmError)

@@ -27,7 +27,10 @@ markers:
   - {id: 2, size_m: 0.05, T_obj_marker: {translation_m: [0.085, -0.085, 0], quaternion_xyzw: [0, 0, 0, 1]}}
   - {id: 3, size_m: 0.05, T_obj_marker: {translation_m: [-0.085, -0.085, 0], quaternion_xyzw: [0, 0, 0, 1]}}
 """
-BOARD_YAML = "type: charuco\nsquares_x: 5\nsquares_y: 7\nsquare_length_m: 0.04\nmarker_length_m: 0.02\ndictionary: DICT_6X6_250\n"
+BOARD_YAML = (
+    "type: charuco\nsquares_x: 5\nsquares_y: 7\nsquare_length_m: 0.04\nmarker_length_m: 0.02\n"
+    "dictionary: DICT_6X6_250\n"
+)
 
 
 def _run_main(monkeypatch, capsys, args):

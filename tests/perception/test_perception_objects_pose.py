@@ -41,7 +41,7 @@ def test_refine_pose_recovers_a_known_pose_and_its_covariance_scales(cam600, boa
 def test_fusion_beats_a_single_marker_under_noise(cam600, board30):
     rng = np.random.default_rng(3)
     e_fused, e_single = [], []
-    for k in range(30):
+    for _ in range(30):
         T = view_pose(rng.uniform(0.5, 1.0), 0, 0, np.radians(rng.uniform(5, 50)), rng.uniform(0, 6), rng.uniform(0, 6))
         det = _exact_detections(board30, T, cam600)
         det = MarkerDetections(det.ids, det.corners_px + rng.normal(0, 0.3, det.corners_px.shape))
@@ -80,7 +80,7 @@ def test_rendered_board_pose_within_a_millimetre(cam600, board30, board30_textur
     det = MarkerDetector("DICT_6X6_250", corner_refinement="subpix")
     est = ObjectPoseEstimator(board30, cam600)
     et, er = [], []
-    for k in range(12):
+    for _ in range(12):
         T = view_pose(
             rng.uniform(0.4, 0.6),
             rng.uniform(-0.03, 0.03),
@@ -149,7 +149,8 @@ def test_object_file_round_trip_and_errors(tmp_path):
             "unknown keys",
         ),
         "pose.yml": (
-            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n",
+            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, "
+            "T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n",
             ObjectFileError,
             "unit",
         ),

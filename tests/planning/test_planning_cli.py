@@ -103,15 +103,15 @@ def test_plan_valve_cli_bad_inputs(tmp_path):
     res = _run(["plan", "valve", "--valve-pose", str(bad), "--out", str(tmp_path / "o")], tmp_path)
     assert res.returncode == 2
     assert "nan.json" in res.stderr and "Traceback" not in res.stderr
-    # The rest in-process: each raises a ValueError subclass (what main() turns into one line and exit 2).
+    # The rest in-process: each raises a typed UgmError (what main() turns into one line and exit 2).
     good = write_pose_file(tmp_path / "v.json", NOMINAL_VALVE_POSES["panda"], "base", "valve")
     res = _invoke(["plan", "valve", "--robot", "nosuchbot", "--valve-pose", str(good), "--out", str(tmp_path / "o")])
-    assert isinstance(res.exception, ValueError) and "unknown robot 'nosuchbot'" in str(res.exception)
+    assert isinstance(res.exception, UgmError) and "unknown robot 'nosuchbot'" in str(res.exception)
     far = write_pose_file(
         tmp_path / "far.json", NOMINAL_VALVE_POSES["panda"].__class__.from_translation([4, 0, 0]), "base", "valve"
     )
     res = _invoke(["plan", "valve", "--valve-pose", str(far), "--out", str(tmp_path / "o")])
-    assert type(res.exception).__name__ == "UnreachableError" and isinstance(res.exception, ValueError)
+    assert type(res.exception).__name__ == "UnreachableError" and isinstance(res.exception, UgmError)
     cam = write_pose_file(tmp_path / "cam.json", NOMINAL_VALVE_POSES["panda"], "cam", "valve")
     res = _invoke(["plan", "valve", "--valve-pose", str(cam), "--out", str(tmp_path / "o")])
     assert isinstance(res.exception, UgmError) and "--T-base-cam" in str(res.exception)
@@ -127,7 +127,7 @@ def test_plan_valve_cli_bad_inputs(tmp_path):
             str(tmp_path / "o"),
         ]
     )
-    assert isinstance(res.exception, ValueError) and "none.json" in str(res.exception)
+    assert isinstance(res.exception, UgmError) and "none.json" in str(res.exception)
     assert not (tmp_path / "o" / "plan.json").exists()
 
 

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from geometry import PoseFileError, Transform
 from planning.errors import InputError
 from planning.export import read_plan_bag, read_plan_json, write_plan_bag, write_plan_json
 from planning.timing import time_parameterize
-from geometry import Transform
 from planning.types import Plan, PlanInfo, Segment
 
 LEGACY = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "legacy"
@@ -72,7 +72,7 @@ def test_ros2_bag_round_trip(tmp_path, storage):
     assert (out / "metadata.yaml").is_file()
     back = read_plan_bag(out)
     assert [b[0] for b in back] == [s.name for s in p.segments]
-    for (name, t, q, names), s in zip(back, p.segments):
+    for (_, t, q, names), s in zip(back, p.segments):
         assert names == list(p.joint_names)
         np.testing.assert_allclose(q, s.q)
         np.testing.assert_allclose(t, s.t, atol=1e-9)
@@ -120,5 +120,5 @@ def test_a_plan_json_written_by_ugm_0_1_still_loads():
     assert again["grasp_ids"] == raw["meta"]["grasp_ids"] and again["tool_frames"] == raw["meta"]["tool_frames"]
     np.testing.assert_allclose(again["q_grasp"], raw["meta"]["q_grasp"], atol=0)
     bad = dict(raw, meta={**raw["meta"], "T_base_valve": {"parent": "base"}})
-    with pytest.raises((KeyError, ValueError)):
+    with pytest.raises(PoseFileError, match="T_base_valve"):
         Plan.from_dict(bad)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geometry import Transform
+from geometry import Transform, TransformError
 from planning.errors import InputError, UnreachableError
 from planning.kinematics import (
     frame_jacobian,
@@ -145,5 +145,5 @@ def test_reach_sphere_belongs_to_its_robot_not_to_a_robot_with_the_same_urdf():
 
 
 def test_nan_pose_is_rejected_before_planning():
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(TransformError, match="NaN"):
         Transform.from_translation([np.nan, 0.0, 0.0])

@@ -7,6 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
+from geometry import UgmError
 from planning.errors import RobotLoadError, UnknownRobotError
 from planning.robots import ROBOT_NAMES, load_robot, robot_urdf
 
@@ -28,10 +29,10 @@ def test_named_robots_load_with_home_and_tool(name):
         r.home[0] = 1.0  # read-only
 
 
-def test_unknown_robot_is_a_clear_value_error():
+def test_unknown_robot_is_a_clear_typed_error():
     with pytest.raises(UnknownRobotError, match="unknown robot 'baxterr'.*panda"):
         load_robot("baxterr")
-    assert issubclass(UnknownRobotError, ValueError)
+    assert issubclass(UnknownRobotError, UgmError)
 
 
 def test_malformed_urdf_files(tmp_path):

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from service_harness import API_KEY, OpenWatch, inprocess_server
 
+from ugm.config import ConfigError
+
 SECRET = "password: hunter2-ugm-test"
 HINT = {"parent": "cam", "child": "obj", "translation_m": [0.0, 0.0, 0.8], "quaternion_xyzw": [0, 0, 0, 1]}
 T_BASE_OBJ = {"parent": "base", "child": "obj", "translation_m": [0.5, 0.0, 0.4], "quaternion_xyzw": [0, 0, 0, 1]}
@@ -181,5 +183,5 @@ def test_a_root_that_is_not_a_folder_fails_at_start(tmp_path):
             "monitoring": {"db_path": str(tmp_path / "l.db")},
         },
     )
-    with pytest.raises(ValueError, match=r"service.template_roots entry 1 .*folder not found"):
+    with pytest.raises(ConfigError, match=r"service.template_roots entry 1 .*folder not found"):
         create_app(cfg)

@@ -97,5 +97,5 @@ def test_an_undeclared_rotation_does_not_map_the_shape_onto_itself(name):
 def test_unknown_object_is_a_clear_value_error():
     with pytest.raises(UnknownObjectError, match="unknown object 'drill'.*valve"):
         object_mesh("drill")
-    with pytest.raises(ValueError):
+    with pytest.raises(UnknownObjectError):
         object_spec("")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from datasets import Cloud, Intrinsics
+from datasets.errors import DatasetError
 from datasets.synthetic import (
     LABEL_OBJECT,
     OBJECTS,
@@ -145,6 +146,6 @@ def test_scene_records_are_consistent():
 )
 def test_bad_arguments_are_clear_value_errors(kwargs, match):
     args = {"name": "valve", "seed": 0, **kwargs}
-    with pytest.raises(ValueError, match=match) as e:
+    with pytest.raises(DatasetError, match=match) as e:
         make_scene(args.pop("name"), args.pop("seed"), **args)
     assert isinstance(e.value, (SceneError, UnknownObjectError))

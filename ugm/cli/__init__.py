@@ -67,9 +67,11 @@ def main() -> None:
         # geometry (numpy, scipy) is imported only once something failed: `ugm --help` stays fast
         from geometry import UgmError
 
-        user_error = (UgmError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError, KeyError)
+        # the packages' typed errors, and the operating system refusing a path the user gave; anything else is a
+        # programming error and keeps its traceback
+        user_error = (UgmError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
         if not isinstance(e, user_error) or os.environ.get("UGM_DEBUG"):
             raise
-        msg = str(e) if not isinstance(e, KeyError) else f"not found: {e.args[0]}"
+        msg = str(e)
         err_console.print(f"[bold red]error:[/] {type(e).__name__}: {msg}", markup=True, highlight=False)
         sys.exit(2)

@@ -26,6 +26,7 @@ def templates_list(json_out: bool = typer.Option(False, "--json", help="Print JS
     from rich.table import Table
 
     from alignment.templates import get_template, list_templates
+    from geometry import UgmError
 
     rows = []
     for name in list_templates():
@@ -41,7 +42,7 @@ def templates_list(json_out: bool = typer.Option(False, "--json", help="Print JS
                     "description": t.description,
                 }
             )
-        except ValueError as e:
+        except UgmError as e:
             rows.append(
                 {"name": name, "kind": "?", "symmetry": [], "grasps": 0, "extents_m": [], "description": f"error: {e}"}
             )
@@ -195,7 +196,7 @@ def bench_align(
     milk_dir = None
     if real is not None:
         if real != "milk":
-            raise ValueError(f"--real: only 'milk' is available, got {real!r}")
+            raise typer.BadParameter(f"only 'milk' is available, got {real!r}", param_hint="--real")
         source = "milk"
         root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
         milk_dir = Path(root) / "pcl_milk_scene"

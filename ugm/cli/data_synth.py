@@ -60,7 +60,7 @@ def register(data_app: typer.Typer) -> None:
                 {**base.model_dump(), **{k: v for k, v in flags.items() if v is not None}}
             )
         except Exception as e:  # pydantic ValidationError: one clear line
-            raise ValueError(f"ugm data synth: invalid option ({_first_error(e)})") from None
+            raise typer.BadParameter(f"invalid option ({_first_error(e)})") from None
 
         with console.status(f"making {object} scene (seed {seed})", spinner="dots"):
             scene = make_scene(
@@ -84,7 +84,8 @@ def register(data_app: typer.Typer) -> None:
             f"{scene.background}, distractors: {', '.join(scene.distractors) or 'none'}"
         )
         console.print(
-            f"T_cam_obj t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, distance {scene.distance_m:.2f} m, tilt {scene.tilt_deg:.1f} deg"
+            f"T_cam_obj t = [{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m, distance {scene.distance_m:.2f} m, "
+            f"tilt {scene.tilt_deg:.1f} deg"
         )
         for name in ("scene.pcd", "scene.json") + (("scene.png",) if picture else ()):
             console.print(f"  wrote {out / name}")
@@ -114,7 +115,7 @@ def _register_bench(bench_app: typer.Typer) -> None:
             guess = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "pcl_mosd_tabletop"
             real = guess if guess.is_dir() else None
         elif not real.is_dir():
-            raise ValueError(f"--real {real}: folder not found")
+            raise typer.BadParameter(f"{real}: folder not found", param_hint="--real")
         with progress("bench synth") as bar:
             task = bar.add_task("scenes", total=n + n_table + (1 if real else 0))
             res = run_synth_benchmark(n, seed, real_dir=real, n_table=n_table, on_step=lambda _m: bar.advance(task))

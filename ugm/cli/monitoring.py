@@ -226,9 +226,9 @@ def bench_monitor(
 
     if real is not None:
         if real != "baxter":
-            raise ValueError(f"--real: unknown data set '{real}' (known: baxter)")
+            raise typer.BadParameter(f"unknown data set '{real}' (known: baxter)", param_hint="--real")
         if skill is None:
-            raise ValueError("--real baxter needs --skill K (one skill per run)")
+            raise typer.BadParameter("--real baxter needs --skill K (one skill per run)", param_hint="--skill")
         d = load_baxter_set(data, skill)
         source, settings, within = "baxter", BAXTER_SETTINGS, 0.0
     else:

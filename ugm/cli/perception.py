@@ -96,7 +96,7 @@ def calibrate_handeye_cmd(
     from geometry import write_pose_file
     from perception.calibration import board_pose, calibrate_handeye, read_robot_poses
     from perception.camera import read_camera_file
-    from perception.errors import CalibrationError
+    from perception.errors import CalibrationError, PerceptionError
     from perception.markers import read_image
     from perception.objects import load_board_file
 
@@ -112,7 +112,7 @@ def calibrate_handeye_cmd(
         for f in files:
             try:
                 T_cam_board.append(board_pose(read_image(f), b, cam).T)
-            except ValueError as e:
+            except PerceptionError as e:
                 raise CalibrationError(f"{f}: {e}") from None
             bar.advance(task)
     res = calibrate_handeye(T_base_tool, T_cam_board, setup=setup, method=method)  # type: ignore[arg-type]

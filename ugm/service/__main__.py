@@ -15,6 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default=None)
     ap.add_argument("--port", type=int, default=None)
     args = ap.parse_args(argv)
+    from geometry import UgmError
     from ugm.config import load_config
 
     from .server import serve
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, overrides={"service": overrides} if overrides else None)
         serve(cfg)
-    except ValueError as e:
+    except UgmError as e:
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
     return 0

@@ -1,6 +1,7 @@
 """One error shape for every 4xx/5xx answer: ``{"error": <short code>, "detail": <what is wrong>}``.
 
-Routes raise :class:`ApiError` (or any ``ValueError`` from the libraries, which becomes a 400 naming the problem);
+Routes raise :class:`ApiError` (or a typed error of the packages, a ``geometry.UgmError``, which becomes a 400 naming
+the problem);
 FastAPI's validation errors become 422 with the offending fields named (at most 20, then how many more);
 anything unexpected is a 500 whose detail never carries internals (the traceback goes to the log with the
 request id).
@@ -16,6 +17,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from geometry.errors import UgmError
 
 __all__ = ["ApiError", "error_body", "install_error_handlers", "validation_detail", "ERROR_RESPONSES"]
 
@@ -126,9 +129,9 @@ def install_error_handlers(app: FastAPI) -> None:
             body = error_body(_CODES.get(exc.status_code, f"http_{exc.status_code}"), exc.detail)
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
-    @app.exception_handler(ValueError)
-    async def _value(request: Request, exc: ValueError) -> JSONResponse:
-        # The project's typed input errors subclass ValueError and name what is wrong.
+    @app.exception_handler(UgmError)
+    async def _value(request: Request, exc: UgmError) -> JSONResponse:
+        # The packages' typed errors (geometry.UgmError) name what is wrong with the input.
         return error_response(400, type(exc).__name__, str(exc))
 
     @app.exception_handler(OverflowError)

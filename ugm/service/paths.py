@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from ugm.config import ConfigError
+
 from .errors import ApiError
 
 __all__ = ["Ref", "PathPolicy", "load_template", "load_robot_ref", "TEMPLATE_SUFFIXES", "ROBOT_SUFFIXES"]
@@ -63,9 +65,9 @@ def _real_roots(roots: Sequence[str], key: str) -> tuple[str, ...]:
         try:
             real = os.path.realpath(os.path.expanduser(str(r)), strict=True)
         except (OSError, ValueError):
-            raise ValueError(f"{key} entry {i} ({r}): folder not found") from None
+            raise ConfigError(f"{key} entry {i} ({r}): folder not found") from None
         if not os.path.isdir(real):
-            raise ValueError(f"{key} entry {i} ({r}): not a folder")
+            raise ConfigError(f"{key} entry {i} ({r}): not a folder")
         out.append(real)
     return tuple(out)
 

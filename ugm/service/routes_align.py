@@ -127,7 +127,7 @@ def read_cloud_bytes(data: bytes, fmt: str | None, *, max_points: int, frame: st
             cloud = load_cloud(tmp, format=fmt, max_points=max_points, warn_nonfinite=False)
         except derr.TooLargeError as e:
             raise ApiError(413, "too_many_points", _upload_msg(e, tmp, fmt)) from None
-        except ValueError as e:
+        except derr.DatasetError as e:
             raise ApiError(400, type(e).__name__, _upload_msg(e, tmp, fmt)) from None
     finally:
         os.unlink(tmp)

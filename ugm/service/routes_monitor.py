@@ -154,7 +154,7 @@ class MonitorService:
 
     def monitor_for(self, robot: str, task: str):
         """The monitor fitted on the library's ``robot``/``task`` executions (refit when their count changed)."""
-        from monitoring.errors import LibraryError
+        from monitoring.errors import LibraryError, MonitoringError
         from monitoring.monitor import Monitor
 
         try:
@@ -175,7 +175,7 @@ class MonitorService:
             mon = Monitor.from_library(self.library, robot, task, settings=self.settings)
         except LibraryError as e:
             raise ApiError(503, "library_unavailable", str(e)) from None
-        except ValueError as e:
+        except MonitoringError as e:
             raise ApiError(409, "library_unusable", str(e)) from None
         if mon.skipped:
             log.warning(

@@ -44,7 +44,7 @@ _GHOST_COLOUR = (80, 150, 255)
 _ROBOT_COLOUR = (200, 200, 205)
 
 
-class UiError(ValueError):
+class UiError(UgmError):
     """The page cannot be served as asked (e.g. a port out of range). Key and bind problems raise
     :class:`ugm.security.SecurityError`, the service's error for the same rule."""
 
