@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
-from typing import IO
 
 import numpy as np
+
+from geometry.fileio import atomic_write  # the one atomic writer, for the format adapters
 
 from .errors import CorruptFileError, MissingFileError, NonFiniteWarning, ShapeError, TooLargeError
 
@@ -113,29 +113,6 @@ def check_text_values(path: str | os.PathLike, n_values: int, have_bytes: int, w
             f"{path}: {what}: {n_values} values need at least {need} bytes of text, the file holds {have_bytes} "
             "(truncated, or a header that lies)"
         )
-
-
-@contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
-    """Open a temporary file beside ``path``; on success fsync and rename it over ``path``.
-
-    A failure half-way leaves any existing file at ``path`` untouched (nothing saved is lost).
-    """
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def drop_nonfinite(

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from geometry import Transform, pose_from_dict
+from geometry.fileio import write_json
 from geometry.posefile import PoseFileError
 
 from ..errors import DatasetError
@@ -73,12 +74,6 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     }
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def save_scene(directory: str | os.PathLike, scene: Scene, *, picture: bool = True) -> Path:
     """Write ``scene.pcd``, ``scene.png`` (when ``picture``) and ``scene.json`` into ``directory`` (created).
 
@@ -93,7 +88,7 @@ def save_scene(directory: str | os.PathLike, scene: Scene, *, picture: bool = Tr
     save_cloud(d / "scene.pcd", scene.cloud)
     if picture:
         draw_scene(scene, d / "scene.png")
-    _atomic_write_text(d / "scene.json", json.dumps(scene_to_dict(scene), indent=2) + "\n")
+    write_json(d / "scene.json", scene_to_dict(scene))
     return d
 
 
