@@ -106,15 +106,19 @@ def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture
     return Capture(cloud, T_cam_obj_now, first.intrinsics, cloud.source, None)
 
 
+def _direction_and_axis(rng: np.random.Generator, cm: float, deg: float, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """A random unit direction, then a random unit axis (in that order of draws), after checking the sizes."""
+    if not (np.isfinite(cm) and np.isfinite(deg)) or cm < 0 or deg < 0:
+        raise TaskInputError(f"{what} must be finite and >= 0, got {cm} cm, {deg} deg")
+    d = rng.normal(size=3)
+    a = rng.normal(size=3)
+    return d / np.linalg.norm(d), a / np.linalg.norm(a)
+
+
 def exact_perturbation(rng: np.random.Generator, *, cm: float, deg: float) -> Transform:
     """A rigid motion of exactly ``cm`` along a random direction and ``deg`` about a random axis, meant to be
     applied in the object frame (``T_cam_obj_new = T_cam_obj @ D``)."""
-    if not (np.isfinite(cm) and np.isfinite(deg)) or cm < 0 or deg < 0:
-        raise TaskInputError(f"a perturbation must be finite and >= 0, got {cm} cm, {deg} deg")
-    d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
-    a = rng.normal(size=3)
-    a /= np.linalg.norm(a)
+    d, a = _direction_and_axis(rng, cm, deg, "a perturbation")
     return Transform.from_rotvec(a * np.deg2rad(deg), d * cm / 100.0)
 
 
@@ -123,11 +127,6 @@ def simulate_hint(
 ) -> Transform:
     """A simulated operator hint: the true pose rotated by exactly ``error_deg`` about a random axis through the
     object centre, then moved by exactly ``error_cm`` along a random direction (camera frame)."""
-    if not (np.isfinite(error_cm) and np.isfinite(error_deg)) or error_cm < 0 or error_deg < 0:
-        raise TaskInputError(f"hint error must be finite and >= 0, got {error_cm} cm, {error_deg} deg")
-    d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
-    a = rng.normal(size=3)
-    a /= np.linalg.norm(a)
+    d, a = _direction_and_axis(rng, error_cm, error_deg, "hint error")
     T = T_cam_obj_true @ Transform.from_rotvec(a * np.deg2rad(error_deg))
     return Transform(T.rotation, T.translation + d * error_cm / 100.0)
