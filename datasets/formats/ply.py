@@ -41,8 +41,8 @@ _PLY_SIZES = {
 }
 
 
-def _precheck(path: Path, max_points: int | None) -> dict:
-    """Read the header ourselves: refuse absurd element counts and truncated binary bodies before plyfile runs."""
+def _read_header(path: Path) -> tuple[str, int]:
+    """The header text before ``end_header`` and the byte offset where the body starts."""
     with open(path, "rb") as f:
         head = f.read(1 << 16)
     if not head.startswith(b"ply"):
@@ -57,7 +57,12 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         body_start += 1
         if head[body_start - 1 : body_start] == b"\n":
             break
-    fmt = re.search(r"^format\s+(\S+)", text, re.M)
+    return text, body_start
+
+
+def _parse_elements(path: Path, text: str) -> list[tuple[str, int, list[str]]]:
+    """``(name, count, property lines)`` of every ``element`` of the header, in file order; a malformed element
+    or property line is refused."""
     elements: list[tuple[str, int, list[str]]] = []
     for line in text.splitlines():
         parts = line.split()
@@ -78,6 +83,56 @@ def _precheck(path: Path, max_points: int | None) -> dict:
             if not ok:
                 raise CorruptFileError(f"{path}: bad PLY property line {line[:60]!r}")
             elements[-1][2].append(line)
+    return elements
+
+
+def _binary_body_bytes(elements: list[tuple[str, int, list[str]]]) -> tuple[int, bool]:
+    """Bytes the binary body of ``elements`` takes, and whether that is exact: fixed-size properties give the
+    exact size; a list property adds at least its length field (then the size is a lower bound)."""
+    total, exact = 0, True
+    for _, count, props in elements:
+        rec = 0
+        for prop in props:
+            pp = prop.split()
+            if pp[1] == "list":
+                exact = False
+                rec += _PLY_SIZES[pp[2]]
+            else:
+                rec += _PLY_SIZES[pp[1]]
+        total += rec * count
+    return total, exact
+
+
+def _check_body_size(
+    path: Path, encoding: str, elements: list[tuple[str, int, list[str]]], n_vertex: int, have: int
+) -> None:
+    """Refuse a header that declares more data than the ``have`` bytes after it hold (or, binary with only
+    fixed-size properties, a different amount)."""
+    if encoding == "ascii":
+        # Each value is at least a digit and a separator, and a list at least its length: a header may not
+        # declare more than the text holds (a 115-byte file declaring 49 million vertices is refused here,
+        # before anything is read or allocated for them).
+        values = sum(count * len(props) for _, count, props in elements)
+        check_text_values(
+            path, values, have, "PLY ascii header declares " + ", ".join(f"{c} {e}" for e, c, _ in elements)
+        )
+    elif encoding.startswith("binary"):
+        total, exact = _binary_body_bytes(elements)
+        if have < total:
+            what = "declares" if exact else "needs at least"
+            raise CorruptFileError(f"{path}: PLY binary data truncated: the header {what} {total} bytes, found {have}")
+        if exact and have > total:
+            raise CorruptFileError(
+                f"{path}: PLY header lies: it declares {n_vertex} vertices ({total} bytes of data), "
+                f"the file holds {have} bytes after the header"
+            )
+
+
+def _precheck(path: Path, max_points: int | None) -> dict:
+    """Read the header ourselves: refuse absurd element counts and truncated binary bodies before plyfile runs."""
+    text, body_start = _read_header(path)
+    fmt = re.search(r"^format\s+(\S+)", text, re.M)
+    elements = _parse_elements(path, text)
     vertex = [e for e in elements if e[0] == "vertex"]
     if not vertex:
         raise CorruptFileError(f"{path}: PLY has no 'vertex' element")
@@ -90,37 +145,7 @@ def _precheck(path: Path, max_points: int | None) -> dict:
         "_vertex_first": elements[0][0] == "vertex",
         "_vertex_props": vertex[0][2],
     }
-    have = path.stat().st_size - body_start
-    encoding = info["encoding"]
-    if encoding == "ascii":
-        # Each value is at least a digit and a separator, and a list at least its length: a header may not
-        # declare more than the text holds (a 115-byte file declaring 49 million vertices is refused here,
-        # before anything is read or allocated for them).
-        values = sum(count * len(props) for _, count, props in elements)
-        check_text_values(
-            path, values, have, "PLY ascii header declares " + ", ".join(f"{c} {e}" for e, c, _ in elements)
-        )
-    elif encoding.startswith("binary"):
-        # Fixed-size properties give the exact body size; a list property adds at least its length field.
-        total, exact = 0, True
-        for _, count, props in elements:
-            rec = 0
-            for prop in props:
-                pp = prop.split()
-                if pp[1] == "list":
-                    exact = False
-                    rec += _PLY_SIZES[pp[2]]
-                else:
-                    rec += _PLY_SIZES[pp[1]]
-            total += rec * count
-        if have < total:
-            what = "declares" if exact else "needs at least"
-            raise CorruptFileError(f"{path}: PLY binary data truncated: the header {what} {total} bytes, found {have}")
-        if exact and have > total:
-            raise CorruptFileError(
-                f"{path}: PLY header lies: it declares {n_vertex} vertices ({total} bytes of data), "
-                f"the file holds {have} bytes after the header"
-            )
+    _check_body_size(path, info["encoding"], elements, n_vertex, path.stat().st_size - body_start)
     return info
 
 
