@@ -358,6 +358,80 @@ class _Running:
     started: float = field(default_factory=time.perf_counter)
 
 
+def _warm_parent(target: FuzzTarget, root: Path) -> None:
+    """Read the valid file once in this process: every module the reader needs is imported before the first
+    fork (so no child re-imports anything and its peak memory is the reader's own)."""
+    warm = root / "valid" / target.filename
+    warm.parent.mkdir(exist_ok=True)
+    warm.write_bytes(target.blob)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        target.reader(warm)
+    shutil.rmtree(warm.parent, ignore_errors=True)
+
+
+def _mp_context(target: FuzzTarget, start_method: str):
+    """The multiprocessing context of ``start_method``; a forkserver preloads the reader's module."""
+    ctx = mp.get_context(start_method)
+    if start_method == "forkserver":
+        # The server imports the reader's module once (it takes effect when the server starts, on first use).
+        fn = getattr(target.reader, "func", target.reader)
+        ctx.set_forkserver_preload(["datasets.formats", "datasets.bags", getattr(fn, "__module__", "datasets")])
+    return ctx
+
+
+def _start_case(ctx, target: FuzzTarget, seed: int, index: int, format_index: int, root: Path) -> _Running:
+    """Write corrupted copy ``index`` into its own folder under ``root`` and start a child reading it."""
+    kind, data, legit = mutate(target, seed, index, format_index)
+    d = root / str(index)
+    d.mkdir(exist_ok=True)
+    (d / target.filename).write_bytes(data)
+    rx, tx = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(tx, str(d / target.filename), target.reader, target.typed))
+    proc.start()
+    tx.close()
+    return _Running(proc, rx, index, kind, len(data), legit, d)
+
+
+def _poll_case(r: _Running, ready: list, timeout_s: float) -> dict | None:
+    """The child's report once case ``r`` is over (``ready`` is what :func:`wait` returned): its own report, or
+    a ``timeout`` (the child is killed) or ``crashed`` outcome; None while it is still running."""
+    res = None
+    if r.conn in ready or r.proc.sentinel in ready:
+        try:
+            res = r.conn.recv() if r.conn.poll() else None
+        except (EOFError, OSError):
+            res = None
+        if res is None and r.proc.is_alive() and time.perf_counter() - r.started <= timeout_s:
+            return None  # the pipe closed a moment before the exit: wait for it
+    elif time.perf_counter() - r.started <= timeout_s:
+        return None
+    if res is None:
+        if r.proc.is_alive():
+            r.proc.kill()  # a case of ours past its timeout
+            res = {"outcome": "timeout", "detail": f"no result after {timeout_s:g} s", "time_s": timeout_s}
+        else:
+            r.proc.join()
+            res = {"outcome": "crashed", "detail": f"exit code {r.proc.exitcode}", "time_s": float("nan")}
+        res["peak_bytes"] = None
+    return res
+
+
+def _finish_case(r: _Running, res: dict) -> dict:
+    """Reap the child of case ``r``, remove its folder and return its report with the case's facts added."""
+    r.proc.join()
+    r.conn.close()
+    shutil.rmtree(r.folder, ignore_errors=True)
+    res.update(
+        index=r.index,
+        kind=r.kind,
+        file_bytes=r.file_bytes,
+        legit_bytes=r.legit_bytes,
+        wall_s=time.perf_counter() - r.started,
+    )
+    return res
+
+
 def run_fuzz(
     target: FuzzTarget,
     cases: int,
@@ -377,67 +451,22 @@ def run_fuzz(
     """
     root = Path(folder) / f"fuzz_{re.sub(r'[^A-Za-z0-9]+', '_', target.name)}"
     root.mkdir(parents=True, exist_ok=True)
-    warm = root / "valid" / target.filename
-    warm.parent.mkdir(exist_ok=True)
-    warm.write_bytes(target.blob)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        target.reader(warm)  # imports everything the reader needs before the first fork; the valid file reads
-    shutil.rmtree(warm.parent, ignore_errors=True)
-    ctx = mp.get_context(start_method)
-    if start_method == "forkserver":
-        # The server imports the reader's module once (it takes effect when the server starts, on first use).
-        fn = getattr(target.reader, "func", target.reader)
-        ctx.set_forkserver_preload(["datasets.formats", "datasets.bags", getattr(fn, "__module__", "datasets")])
-
+    _warm_parent(target, root)
+    ctx = _mp_context(target, start_method)
     results: list[dict] = []
     running: list[_Running] = []
     next_case = 0
     t_start = time.perf_counter()
     while next_case < cases or running:
         while next_case < cases and len(running) < workers:
-            kind, data, legit = mutate(target, seed, next_case, format_index)
-            d = root / str(next_case)
-            d.mkdir(exist_ok=True)
-            (d / target.filename).write_bytes(data)
-            rx, tx = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_child, args=(tx, str(d / target.filename), target.reader, target.typed))
-            proc.start()
-            tx.close()
-            running.append(_Running(proc, rx, next_case, kind, len(data), legit, d))
+            running.append(_start_case(ctx, target, seed, next_case, format_index, root))
             next_case += 1
         ready = wait([r.conn for r in running] + [r.proc.sentinel for r in running], timeout=1.0)
         for r in list(running):
-            res = None
-            if r.conn in ready or r.proc.sentinel in ready:
-                try:
-                    res = r.conn.recv() if r.conn.poll() else None
-                except (EOFError, OSError):
-                    res = None
-                if res is None and r.proc.is_alive() and time.perf_counter() - r.started <= timeout_s:
-                    continue  # the pipe closed a moment before the exit: wait for it
-            elif time.perf_counter() - r.started <= timeout_s:
-                continue
-            if res is None:
-                if r.proc.is_alive():
-                    r.proc.kill()  # a case of ours past its timeout
-                    res = {"outcome": "timeout", "detail": f"no result after {timeout_s:g} s", "time_s": timeout_s}
-                else:
-                    r.proc.join()
-                    res = {"outcome": "crashed", "detail": f"exit code {r.proc.exitcode}", "time_s": float("nan")}
-                res["peak_bytes"] = None
-            r.proc.join()
-            r.conn.close()
-            shutil.rmtree(r.folder, ignore_errors=True)
-            res.update(
-                index=r.index,
-                kind=r.kind,
-                file_bytes=r.file_bytes,
-                legit_bytes=r.legit_bytes,
-                wall_s=time.perf_counter() - r.started,
-            )
-            results.append(res)
-            running.remove(r)
+            res = _poll_case(r, ready, timeout_s)
+            if res is not None:
+                results.append(_finish_case(r, res))
+                running.remove(r)
     shutil.rmtree(root, ignore_errors=True)
     return _summary(target, results, time.perf_counter() - t_start, seed)
 
