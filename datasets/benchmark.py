@@ -186,44 +186,51 @@ def _decoded_bytes(cloud: Cloud) -> int:
     return int(cloud.points.size * 8 + sum(np.asarray(v).nbytes for v in cloud.fields.values()))
 
 
-def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarget]:
-    """The fuzz targets of the datasets layer: every writable cloud format, a TUM depth PNG, the three bag
-    kinds, our trajectory NPZ / CSV and the JSON / YAML pose files, each a small valid file made here."""
-    from geometry import PoseFileError, Transform, read_pose_file, write_pose_file
-
-    d = Path(folder)
-    targets = []
+def _cloud_targets(small: Cloud, folder: Path) -> list[FuzzTarget]:
+    """One target per writable cloud format (:data:`FORMATS`): ``small`` saved in it, read by ``load_cloud``."""
     cloud_reader = functools.partial(load_cloud, allow_empty=True)
+    targets = []
     for label, fname, enc in FORMATS:
-        blob = save_cloud(d / f"s_{label.replace(' ', '_')}{Path(fname).suffix}", small, encoding=enc).read_bytes()
+        path = folder / f"s_{label.replace(' ', '_')}{Path(fname).suffix}"
+        blob = save_cloud(path, small, encoding=enc).read_bytes()
         targets.append(
             FuzzTarget(
                 label, fname, blob, cloud_reader, (DatasetError,), GENERIC + _CLOUD_LIES[label], _decoded_bytes(small)
             )
         )
+    return targets
+
+
+def _depth_png_target(rng: np.random.Generator) -> FuzzTarget:
+    """A 640x480 uint16 TUM depth PNG (depths 5000-5007, drawn from ``rng``), read as a cloud."""
     import cv2
 
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
     depth = (rng.integers(0, 8, (480, 640)) + 5000).astype(np.uint16)
     ok, png = cv2.imencode(".png", depth)
-    targets.append(
-        FuzzTarget(
-            "depth png",
-            "d.png",
-            png.tobytes(),
-            functools.partial(load_cloud, format="tum_depth", allow_empty=True),
-            (DatasetError,),
-            GENERIC + ("png ihdr size", "binary length word"),
-            480 * 640 * (2 + 24 + 8),
-        )
+    return FuzzTarget(
+        "depth png",
+        "d.png",
+        png.tobytes(),
+        functools.partial(load_cloud, format="tum_depth", allow_empty=True),
+        (DatasetError,),
+        GENERIC + ("png ihdr size", "binary length word"),
+        480 * 640 * (2 + 24 + 8),
     )
-    bag_lies = {
-        "ros1": ("ros1 length", "binary length word"),
-        "ros2_mcap": ("mcap length", "binary length word"),
-        "ros2_sqlite3": ("sqlite header field", "binary length word"),
-    }
-    for kind, lies in bag_lies.items():
-        blob, suffix = _bag_bytes(d / f"bag_{kind}", kind, small)
+
+
+#: Corruption kinds per bag kind (beyond the random damage of GENERIC).
+_BAG_LIES = {
+    "ros1": ("ros1 length", "binary length word"),
+    "ros2_mcap": ("mcap length", "binary length word"),
+    "ros2_sqlite3": ("sqlite header field", "binary length word"),
+}
+
+
+def _bag_targets(small: Cloud, folder: Path) -> list[FuzzTarget]:
+    """One target per bag kind: ``small`` as a PointCloud2 message plus a JointState, read by every bag reader."""
+    targets = []
+    for kind, lies in _BAG_LIES.items():
+        blob, suffix = _bag_bytes(folder / f"bag_{kind}", kind, small)
         targets.append(
             FuzzTarget(
                 f"bag {kind}",
@@ -235,14 +242,20 @@ def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarge
                 _decoded_bytes(small),
             )
         )
+    return targets
+
+
+def _trajectory_targets(folder: Path, rng: np.random.Generator, seed: int) -> list[FuzzTarget]:
+    """Our trajectory NPZ and CSV files: 50 samples of 7 joints (drawn from ``rng``), read by ``load_trajectory``."""
     traj = Trajectory(
         np.arange(50) * 0.02, rng.normal(size=(50, 7)), tuple(f"j{i}" for i in range(7)), "success", {"seed": seed}
     )
+    targets = []
     for suffix, lies in (
         (".npz", ("npz member shape", "npz member bomb", "zip member size")),
         (".csv", ("long number",)),
     ):
-        blob = save_trajectory(d / f"t{suffix}", traj).read_bytes()
+        blob = save_trajectory(folder / f"t{suffix}", traj).read_bytes()
         targets.append(
             FuzzTarget(
                 f"trajectory {suffix[1:]}",
@@ -254,9 +267,17 @@ def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarge
                 50 * 8 * 8,
             )
         )
+    return targets
+
+
+def _pose_targets(folder: Path) -> list[FuzzTarget]:
+    """The JSON and YAML pose files of geometry, read by ``read_pose_file``."""
+    from geometry import PoseFileError, Transform, read_pose_file, write_pose_file
+
     T = Transform.from_euler("xyz", [0.3, -0.2, 1.1], [0.5, 0.1, 0.9])
+    targets = []
     for suffix in (".json", ".yaml"):
-        blob = write_pose_file(d / f"p{suffix}", T, "cam", "obj").read_bytes()
+        blob = write_pose_file(folder / f"p{suffix}", T, "cam", "obj").read_bytes()
         targets.append(
             FuzzTarget(
                 f"pose {suffix[1:]}",
@@ -268,6 +289,20 @@ def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarge
                 0,
             )
         )
+    return targets
+
+
+def reader_fuzz_targets(small: Cloud, folder: Path, seed: int) -> list[FuzzTarget]:
+    """The fuzz targets of the datasets layer: every writable cloud format, a TUM depth PNG, the three bag
+    kinds, our trajectory NPZ / CSV and the JSON / YAML pose files, each a small valid file made here."""
+    d = Path(folder)
+    # one generator for the depth image and then the trajectory, in this order (the files are fixed by the seed)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 2]))
+    targets = _cloud_targets(small, d)
+    targets.append(_depth_png_target(rng))
+    targets += _bag_targets(small, d)
+    targets += _trajectory_targets(d, rng, seed)
+    targets += _pose_targets(d)
     return targets
 
 
