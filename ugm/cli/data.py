@@ -11,6 +11,6 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add the ``data`` group: ``info`` lives in data_info.py, ``synth`` in data_synth.py."""
     from . import data_info, data_synth
 
-    data_info.register(data_app)
+    data_info.register(data_app, bench_app)
     data_synth.register(data_app)
     app.add_typer(data_app, name="data")
