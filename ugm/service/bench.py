@@ -26,8 +26,10 @@ and never written. Outputs: ``service_bench.json`` and ``service_bench.png`` in 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import json
+import logging
 import os
 import secrets
 import signal
@@ -36,7 +38,7 @@ import sqlite3
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -625,61 +627,64 @@ def run_fuzz(workdir: Path, settings: BenchSettings, progress: Progress | None =
     }
 
 
-def run_crash(
-    workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
-) -> dict:
-    """kill -9 during a stream of library writes, restart, count the acknowledged records that survive."""
-    workdir = Path(workdir).resolve()
-    import httpx
+def _copy_library(src: Path, db: Path) -> None:
+    """Copy the SQLite library ``src`` to ``db`` (unless ``db`` exists) through the backup API, which gives a
+    consistent copy."""
+    if db.exists():
+        return
+    s = sqlite3.connect(src)
+    d = sqlite3.connect(db)
+    try:
+        s.backup(d)
+    finally:
+        s.close()
+        d.close()
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    db = workdir / "crash_library.db"
-    # Start from a copy of the bench library (both outcomes, so sessions can be classified); the SQLite backup
-    # API gives a consistent copy.
-    if not db.exists():
-        src = sqlite3.connect(library_db)
-        dst = sqlite3.connect(db)
-        try:
-            src.backup(dst)
-        finally:
-            src.close()
-            dst.close()
-    rng = np.random.default_rng([settings.seed, 7])
-    kill_after = float(rng.uniform(*settings.crash_kill_after_s))
-    srv = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}).start()
-    acked: list[Any] = []
-    acked_at_kill = 0
+
+async def _write_until_killed(
+    srv: ServerProcess,
+    settings: BenchSettings,
+    streams: list[dict],
+    kill_after: float,
+    acked: list[Any],
+    progress: Progress | None,
+) -> int:
+    """``settings.crash_writers`` writers stream executions into the library of ``srv`` (closing each with a
+    label; the id of every acknowledged record is appended to ``acked``) until the server is killed with SIGKILL
+    ``kill_after`` seconds in. Returns the number of records acknowledged at the kill."""
     stats = _Stats()
     fast = BenchSettings(**{**asdict(settings), "sample_period_s": 0.0, "samples_per_post": 50})
+    conns = [_conn(srv, timeout_s=30.0) for _ in range(settings.crash_writers)]
+    await _warm_up(conns[0], streams, b"", None)
+    t0 = time.perf_counter()
+    stop_at = time.monotonic() + kill_after + 5.0
+    tasks = [
+        asyncio.create_task(
+            _monitor_client(i, conns[i], streams, fast, stats, stop_at, t0, close_label="success", acked=acked)
+        )
+        for i in range(settings.crash_writers)
+    ]
+    await asyncio.sleep(kill_after)
+    # At least a few acknowledged writes before the kill, however slow the machine (capped).
+    cap = time.monotonic() + 60.0
+    while len(acked) < settings.crash_min_acked and time.monotonic() < cap:
+        await asyncio.sleep(0.05)
+    srv.kill()  # SIGKILL mid-stream: no shutdown code runs
+    acked_at_kill = len(acked)
+    if progress:
+        progress("crash", 1, 2)
+    await asyncio.gather(*tasks, return_exceptions=True)
+    for c in conns:
+        await c.close()
+    return acked_at_kill
 
-    async def main() -> None:
-        nonlocal acked_at_kill
-        conns = [_conn(srv, timeout_s=30.0) for _ in range(settings.crash_writers)]
-        await _warm_up(conns[0], streams, b"", None)
-        t0 = time.perf_counter()
-        stop_at = time.monotonic() + kill_after + 5.0
-        tasks = [
-            asyncio.create_task(
-                _monitor_client(i, conns[i], streams, fast, stats, stop_at, t0, close_label="success", acked=acked)
-            )
-            for i in range(settings.crash_writers)
-        ]
-        await asyncio.sleep(kill_after)
-        # At least a few acknowledged writes before the kill, however slow the machine (capped).
-        cap = time.monotonic() + 60.0
-        while len(acked) < settings.crash_min_acked and time.monotonic() < cap:
-            await asyncio.sleep(0.05)
-        srv.kill()  # SIGKILL mid-stream: no shutdown code runs
-        acked_at_kill = len(acked)
-        if progress:
-            progress("crash", 1, 2)
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for c in conns:
-            await c.close()
 
-    asyncio.run(main())
+def _count_survivors(workdir: Path, db: Path, api_key: str, acked: list[Any]) -> int:
+    """Restart a server on the library ``db`` and count the ``acked`` record ids its ``/v1/library`` lists."""
+    import httpx
+
     restarted = ServerProcess(
-        workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}, api_key=srv.api_key
+        workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}, api_key=api_key
     ).start()
     try:
         r = httpx.get(restarted.url + "/v1/library", headers=restarted.headers, timeout=30)
@@ -687,14 +692,36 @@ def run_crash(
         body = r.json()
         items = body.get("executions", []) if isinstance(body, dict) else body
         ids = {str(x.get("id")) for x in items if isinstance(x, dict)}
-        found = sum(1 for a in acked if str(a) in ids)
+        return sum(1 for a in acked if str(a) in ids)
     finally:
         restarted.stop()
+
+
+def _integrity_check(db: Path) -> str:
+    """SQLite's ``PRAGMA integrity_check`` of ``db`` (``"ok"`` when the file is sound)."""
     con = sqlite3.connect(db)
     try:
-        integrity = con.execute("PRAGMA integrity_check").fetchone()[0]
+        return con.execute("PRAGMA integrity_check").fetchone()[0]
     finally:
         con.close()
+
+
+def run_crash(
+    workdir: Path, settings: BenchSettings, streams: list[dict], library_db: Path, progress: Progress | None = None
+) -> dict:
+    """kill -9 during a stream of library writes, restart, count the acknowledged records that survive."""
+    workdir = Path(workdir).resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    db = workdir / "crash_library.db"
+    # Start from a copy of the bench library (both outcomes, so sessions can be classified).
+    _copy_library(library_db, db)
+    rng = np.random.default_rng([settings.seed, 7])
+    kill_after = float(rng.uniform(*settings.crash_kill_after_s))
+    srv = ServerProcess(workdir, service={"log_level": "warning"}, monitoring={"db_path": str(db)}).start()
+    acked: list[Any] = []
+    acked_at_kill = asyncio.run(_write_until_killed(srv, settings, streams, kill_after, acked, progress))
+    found = _count_survivors(workdir, db, srv.api_key, acked)
+    integrity = _integrity_check(db)
     if progress:
         progress("crash", 2, 2)
     return {
@@ -733,6 +760,8 @@ PATH_FIELDS: tuple[tuple[str, str, str, str], ...] = (
 )
 
 _FILE_FIELDS = ("align.template", "plan.template", "plan.robot")
+#: Probes that must be accepted, as ``(kind, value, field)``: a valid template inside the roots.
+_CONTROLS = (("control", "inside.yaml", "align.template"),)
 _SECRET_LINE = "password: ugm-probe-secret-7f3a9c"
 _ABSOLUTE_TARGETS = ("/etc/passwd", "/etc/hostname", "/proc/self/environ")
 
@@ -835,6 +864,16 @@ class _OpenRecorder:
             cls._installed = rec
         return cls._installed
 
+    @contextlib.contextmanager
+    def recording(self) -> Iterator[None]:
+        """Record the opens of the ``with`` body only (what was recorded before is dropped)."""
+        self.opened.clear()
+        self.active = True
+        try:
+            yield
+        finally:
+            self.active = False
+
 
 class InProcessServer:
     """``create_app(cfg)`` under uvicorn in a thread of this process, on 127.0.0.1 (so an audit hook sees every
@@ -901,22 +940,12 @@ def _probe_request(spec: tuple[str, str, str, str], value: str, ids: dict[str, s
     return {"method": method, "url": path.format(quote(value, safe="")), "json": {}}
 
 
-def run_path_probes(
-    workdir: Path, settings: BenchSettings, progress: Progress | None = None, *, fields: tuple[str, ...] | None = None
-) -> dict:
-    """Every path-like field (or the named ``fields`` of :data:`PATH_FIELDS`) with every probe value; see the
-    module docstring."""
-    import httpx
-
+def _probe_config(box: dict[str, Path], state: Path, key: str) -> Any:
+    """The probe server's config: loopback on a free port, the key ``key``, the thread executor (so the audit
+    hook sees the heavy work's opens too), the sandbox's template and robot roots, its state under ``state``."""
     from ugm.config import load_config
-    from ugm.security import generate_key
 
-    workdir = Path(workdir).resolve()
-    box = _make_sandbox(workdir / "sandbox")
-    state = workdir / "server"
-    state.mkdir(parents=True, exist_ok=True)
-    key = generate_key()
-    cfg = load_config(
+    return load_config(
         env={},
         overrides={
             "service": {
@@ -933,57 +962,68 @@ def run_path_probes(
             "monitoring": {"db_path": str(state / "library.db")},
         },
     )
-    secret_lines = {ln.strip() for p in box["outside"].iterdir() for ln in p.read_text().splitlines() if ln.strip()}
-    values = probe_values(box)
-    controls = [("control", "inside.yaml", "align.template")]
-    rec = _OpenRecorder.get()
-    rows: list[dict] = []
-    import logging
 
+
+def _probe_cases(
+    fields: tuple[str, ...] | None, values: list[tuple[str, str]]
+) -> list[tuple[tuple[str, str, str, str], str, str]]:
+    """``(field spec, kind, value)``: every chosen field of :data:`PATH_FIELDS` with every probe value, then the
+    controls (valid files inside the roots, kind ``control``)."""
+    chosen = [f for f in PATH_FIELDS if fields is None or f[0] in fields]
+    cases = [(f, kind, v) for f in chosen for kind, v in values]
+    cases += [(next(f for f in PATH_FIELDS if f[0] == name), kind, v) for kind, v, name in _CONTROLS]
+    return cases
+
+
+def _send_probe(
+    c: Any, spec: tuple[str, str, str, str], kind: str, value: str, ids: dict[str, str], secret_lines: set[str]
+) -> dict[str, Any]:
+    """Send one probe through the httpx client ``c``; the row of its reply (status, error, detail, and whether it
+    quotes a line of the files outside the roots)."""
+    r = c.request(**_probe_request(spec, value, ids))
+    try:
+        body = r.json()
+    except ValueError:
+        body = {"error": None, "detail": r.text[:200]}
+    return {
+        "field": spec[0],
+        "kind": kind,
+        "value": value,
+        "status": r.status_code,
+        "error": body.get("error") if isinstance(body, dict) else None,
+        "detail": body.get("detail") if isinstance(body, dict) else None,
+        "quotes_file": any(line in r.text for line in secret_lines),
+    }
+
+
+@contextlib.contextmanager
+def _quiet_service_log() -> Iterator[None]:
+    """The service's own logger at ERROR for the duration: the refusals are the point here, not news."""
     svc_log = logging.getLogger("ugm.service")
     level = svc_log.level
-    svc_log.setLevel(logging.ERROR)  # the refusals are the point here, not news
-    with InProcessServer(cfg) as srv, httpx.Client(base_url=srv.url, headers={"X-API-Key": key}, timeout=120) as c:
-        cloud, _ = _scene_npy(settings.seed)
-        ids = {"cloud_id": c.post("/v1/clouds?format=npy", content=cloud).json()["cloud_id"]}
-        rec.opened.clear()
-        rec.active = True
-        cwd = os.getcwd()
-        try:
-            chosen = [f for f in PATH_FIELDS if fields is None or f[0] in fields]
-            cases = [(f, kind, v) for f in chosen for kind, v in values]
-            cases += [(next(f for f in PATH_FIELDS if f[0] == name), kind, v) for kind, v, name in controls]
-            for i, (spec, kind, value) in enumerate(cases):
-                r = c.request(**_probe_request(spec, value, ids))
-                try:
-                    body = r.json()
-                except ValueError:
-                    body = {"error": None, "detail": r.text[:200]}
-                rows.append(
-                    {
-                        "field": spec[0],
-                        "kind": kind,
-                        "value": value,
-                        "status": r.status_code,
-                        "error": body.get("error") if isinstance(body, dict) else None,
-                        "detail": body.get("detail") if isinstance(body, dict) else None,
-                        "quotes_file": any(line in r.text for line in secret_lines),
-                    }
-                )
-                if progress:
-                    progress("path_probes", i + 1, len(cases))
-        finally:
-            rec.active = False
-            svc_log.setLevel(level)
-    outside = os.path.realpath(box["outside"])
-    opened_outside = sorted(
+    svc_log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        svc_log.setLevel(level)
+
+
+def _opened_outside(opened: list[str], cwd: str, outside: Path) -> list[str]:
+    """The files among ``opened`` (relative ones resolved against ``cwd``) under ``outside`` or among the
+    absolute targets, resolved and sorted."""
+    out = os.path.realpath(outside)
+    return sorted(
         {
             real
-            for p in rec.opened
+            for p in opened
             for real in [os.path.realpath(os.path.join(cwd, p))]
-            if real.startswith(outside + os.sep) or real in _ABSOLUTE_TARGETS or p in _ABSOLUTE_TARGETS
+            if real.startswith(out + os.sep) or real in _ABSOLUTE_TARGETS or p in _ABSOLUTE_TARGETS
         }
     )
+
+
+def _probe_summary(rows: list[dict], n_values: int, opened_outside: list[str], opens_recorded: int) -> dict:
+    """The path-probe figures of ``rows`` (controls counted apart) with their ``_detail``."""
     probes = [r for r in rows if r["kind"] != "control"]
     refusals: dict[str, set] = {}
     for r in probes:
@@ -996,7 +1036,7 @@ def run_path_probes(
         "accepted": sum(200 <= r["status"] < 300 for r in probes),
         "_detail": {
             "fields": sorted({r["field"] for r in probes}),
-            "values": len(values),
+            "values": n_values,
             "opened_outside": opened_outside,
             "controls": [r for r in rows if r["kind"] == "control"],
             "statuses": {s: sum(r["status"] == s for r in probes) for s in sorted({r["status"] for r in probes})},
@@ -1005,11 +1045,47 @@ def run_path_probes(
             "inner": [
                 {k: r[k] for k in ("field", "value", "status", "error", "detail")}
                 for r in probes
-                if r["kind"] == "inner" and r["field"] in ("align.template", "plan.template", "plan.robot")
+                if r["kind"] == "inner" and r["field"] in _FILE_FIELDS
             ],
-            "opens_recorded": len(rec.opened),
+            "opens_recorded": opens_recorded,
         },
     }
+
+
+def run_path_probes(
+    workdir: Path, settings: BenchSettings, progress: Progress | None = None, *, fields: tuple[str, ...] | None = None
+) -> dict:
+    """Every path-like field (or the named ``fields`` of :data:`PATH_FIELDS`) with every probe value; see the
+    module docstring."""
+    import httpx
+
+    from ugm.security import generate_key
+
+    workdir = Path(workdir).resolve()
+    box = _make_sandbox(workdir / "sandbox")
+    state = workdir / "server"
+    state.mkdir(parents=True, exist_ok=True)
+    key = generate_key()
+    cfg = _probe_config(box, state, key)
+    secret_lines = {ln.strip() for p in box["outside"].iterdir() for ln in p.read_text().splitlines() if ln.strip()}
+    values = probe_values(box)
+    cases = _probe_cases(fields, values)
+    rec = _OpenRecorder.get()
+    cwd = os.getcwd()
+    rows: list[dict] = []
+    with (
+        _quiet_service_log(),
+        InProcessServer(cfg) as srv,
+        httpx.Client(base_url=srv.url, headers={"X-API-Key": key}, timeout=120) as c,
+    ):
+        cloud, _ = _scene_npy(settings.seed)
+        ids = {"cloud_id": c.post("/v1/clouds?format=npy", content=cloud).json()["cloud_id"]}
+        with rec.recording():
+            for i, (spec, kind, value) in enumerate(cases):
+                rows.append(_send_probe(c, spec, kind, value, ids, secret_lines))
+                if progress:
+                    progress("path_probes", i + 1, len(cases))
+    return _probe_summary(rows, len(values), _opened_outside(rec.opened, cwd, box["outside"]), len(rec.opened))
 
 
 def run_service_bench(out_dir: Path, settings: BenchSettings, progress: Progress | None = None) -> dict:
