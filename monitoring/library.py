@@ -335,9 +335,9 @@ class Library:
             raise LibraryError(f"{self.path}: cannot open the library ({e})") from None
         try:
             self._init()
-        except sqlite3.DatabaseError as e:
+        except (sqlite3.DatabaseError, UnicodeDecodeError) as e:  # a damaged file's text does not decode either
             self._conn.close()
-            raise LibraryError(f"{self.path}: not a usable library ({e})") from None
+            raise LibraryError(f"{self.path}: not a usable library ({type(e).__name__}: {e})") from None
         except BaseException:
             self._conn.close()
             raise

@@ -345,3 +345,25 @@ def test_a_failed_migration_leaves_the_version_1_file_as_it_was(tmp_path, monkey
     monkeypatch.undo()
     with Library(db) as lib:
         assert lib.count() == 5
+
+
+
+def test_a_library_whose_text_does_not_decode_is_a_typed_error(tmp_path):
+    """Cases 83, 137 and 149 of `ugm bench readers`' library target (seed 0, a lying binary length word): the
+    damaged file opens as SQLite but its text does not decode, which once escaped as a UnicodeDecodeError. Each
+    case is rebuilt alone (datasets.fuzz.mutate) and must give a LibraryError; a valid file still reads."""
+    from datasets.fuzz import mutate
+    from ugm.cli.data_info import library_fuzz_targets, read_library_file
+
+    target = library_fuzz_targets(tmp_path)[0]
+    for index in (83, 137, 149):
+        kind, blob, _ = mutate(target, 0, index)
+        p = tmp_path / f"case{index}" / "lib.sqlite"
+        p.parent.mkdir()
+        p.write_bytes(blob)
+        with pytest.raises(LibraryError, match="UnicodeDecodeError|not a usable library|integrity"):
+            read_library_file(p)
+    ok = tmp_path / "valid" / "lib.sqlite"
+    ok.parent.mkdir()
+    ok.write_bytes(target.blob)
+    assert read_library_file(ok) == 3
