@@ -20,7 +20,9 @@ from .control import (
     box_mesh,
     closest_point_on_mesh,
     pivot_tool_path,
+    ray_mesh_hit,
     select_control_point,
+    select_control_point_by_ray,
     tool_position_same_orientation,
     tool_target,
 )
@@ -88,6 +90,8 @@ __all__ = [
     "ObjectController",
     "ControlPointSelection",
     "select_control_point",
+    "select_control_point_by_ray",
+    "ray_mesh_hit",
     "closest_point_on_mesh",
     "box_mesh",
     "pivot_tool_path",

@@ -24,7 +24,7 @@ from geometry import Transform
 from .camera import CameraModel
 from .markers import MarkerDetector, solve_marker_pose
 from .objects import ObjectModel, square_board_object
-from .render import Degradation, PlanarTexture, degrade, marker_visibility, object_texture, render
+from .render import Degradation, PlanarTexture, clutter_background, degrade, marker_visibility, object_texture, render
 from .tracking import ObjectTracker, PoseFilter
 
 __all__ = ["TrackBenchConfig", "run_track_bench", "bench_camera", "view_pose"]
@@ -96,21 +96,8 @@ def _stats(x) -> dict:
 
 
 def _background(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
-    """Low-frequency clutter: smooth noise plus a few rectangles (a lab wall, furniture)."""
-    import cv2
-
-    small = rng.uniform(40, 200, (6, 8)).astype(np.float32)
-    bg = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-    for _ in range(4):
-        x0, y0 = rng.integers(0, w), rng.integers(0, h)
-        cv2.rectangle(
-            bg,
-            (int(x0), int(y0)),
-            (int(x0 + rng.integers(20, 200)), int(y0 + rng.integers(20, 200))),
-            float(rng.uniform(30, 220)),
-            -1,
-        )
-    return np.clip(bg, 0, 255).astype(np.uint8)
+    """Low-frequency clutter (:func:`perception.render.clutter_background`)."""
+    return clutter_background(rng, w, h)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ point A follows.
 With a rigid grasp the offset ``T_A_M`` (M seen from the tool) is fixed, so a desired ``T_w_M`` gives the tool
 target ``T_w_A = T_w_M (T_A_M)^-1`` (:func:`tool_target`). When A and M have the same orientation R, this is
 ``p_A = p_M - R p_AM`` with ``p_AM`` the offset from A to M in that frame (:func:`tool_position_same_orientation`).
-M is chosen by projecting a pointer position onto the object's surface (:func:`select_control_point`).
+M is chosen by projecting a pointer position onto the object's surface (:func:`select_control_point`) or by the
+first surface point a ray meets (:func:`select_control_point_by_ray`: a click in the camera image, a laser pointer).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ __all__ = [
     "ControlPointSelection",
     "closest_point_on_mesh",
     "select_control_point",
+    "ray_mesh_hit",
+    "select_control_point_by_ray",
     "box_mesh",
     "pivot_tool_path",
 ]
@@ -205,3 +208,59 @@ def select_control_point(
     if d > threshold_m:
         return None
     return ControlPointSelection(q, d, f)
+
+
+def ray_mesh_hit(
+    origin: np.ndarray, direction: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, float, int] | None:
+    """The first point where the ray ``origin + s direction`` (s > 0) meets a triangle mesh (Moller-Trumbore,
+    vectorised over triangles, both faces of each triangle).
+
+    origin, direction : (3,) in the mesh's frame (m; the direction need not be unit). vertices : (V, 3) float64,
+    faces : (F, 3) int. Returns (point (3,), distance along the unit ray (m), face index), or None on a miss.
+    """
+    o = _vec3(origin, "ray origin")
+    d = _vec3(direction, "ray direction")
+    n = float(np.linalg.norm(d))
+    if n < 1e-12:
+        raise PerceptionError("ray direction must be non-zero")
+    d = d / n
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise PerceptionError(f"mesh must be vertices (V, 3) and faces (F, 3), got {V.shape} and {F.shape}")
+    if F.min() < 0 or F.max() >= len(V):
+        raise PerceptionError("mesh faces index vertices that do not exist")
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    e1, e2 = b - a, c - a
+    p = np.cross(d, e2)
+    det = (e1 * p).sum(1)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = o - a
+    u = (s * p).sum(1) * inv
+    q = np.cross(s, e1)
+    v = (q * d).sum(1) * inv
+    dist = (q * e2).sum(1) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (dist > 1e-12)
+    if not hit.any():
+        return None
+    k = int(np.flatnonzero(hit)[np.argmin(dist[hit])])
+    return o + dist[k] * d, float(dist[k]), k
+
+
+def select_control_point_by_ray(
+    origin_w: np.ndarray, direction_w: np.ndarray, T_w_obj: Transform, vertices_obj: np.ndarray, faces: np.ndarray
+) -> ControlPointSelection | None:
+    """M where a ray (world: origin (3,) m, direction (3,)) first meets the object's surface, the object at
+    ``T_w_obj``; None when the ray misses it. ``distance_m`` is the distance along the ray."""
+    T_obj_w = T_w_obj.inverse()
+    hit = ray_mesh_hit(
+        T_obj_w.apply(_vec3(origin_w, "ray origin")[None])[0],
+        T_obj_w.rotation @ _vec3(direction_w, "ray direction"),
+        vertices_obj,
+        faces,
+    )
+    if hit is None:
+        return None
+    return ControlPointSelection(hit[0], hit[1], hit[2])

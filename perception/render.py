@@ -27,6 +27,7 @@ __all__ = [
     "Degradation",
     "object_texture",
     "board_texture",
+    "clutter_background",
     "render",
     "degrade",
     "marker_visibility",
@@ -61,11 +62,17 @@ def _mipmap(img: np.ndarray, n: int = 5) -> tuple[np.ndarray, ...]:
 
 
 def object_texture(
-    obj: ObjectModel, *, side_m: float | None = None, px_per_m: float = 4000.0, border_bits: int = 1
+    obj: ObjectModel,
+    *,
+    side_m: float | None = None,
+    px_per_m: float = 4000.0,
+    border_bits: int = 1,
+    size_m: tuple[float, float] | None = None,
 ) -> PlanarTexture:
     """A white board carrying the object's markers, for objects whose markers all lie on z = 0 facing +z.
 
     side_m : board side (square, centred on the origin); default: the marker extent plus a 2 cm rim.
+    size_m : (width along x, height along y) of a rectangular board instead (m), centred on the origin.
     """
     import cv2
 
@@ -73,20 +80,29 @@ def object_texture(
     for m in obj.markers:
         if abs(m.T_obj_marker.translation[2]) > 1e-9 or np.abs(m.T_obj_marker.rotation[:, 2] - [0, 0, 1]).max() > 1e-9:
             raise PerceptionError(f"object_texture needs planar markers on z = 0 facing +z (marker {m.id} is not)")
-    if side_m is None:
-        side_m = 2 * (np.abs(obj.all_corners_obj()[:, :2]).max() + 0.02)
-    n = int(np.ceil(side_m * px_per_m / 16.0)) * 16  # divisible by 16 for exact mip levels
-    s = side_m / n
-    tex = np.full((n, n), 255, np.uint8)
+    if size_m is None:
+        if side_m is None:
+            side_m = 2 * (np.abs(obj.all_corners_obj()[:, :2]).max() + 0.02)
+        size_m = (side_m, side_m)
+    w_m, h_m = (float(v) for v in size_m)
+    if not (w_m > 0 and h_m > 0):
+        raise PerceptionError(f"texture size must be positive, got {size_m}")
+    nx = int(np.ceil(w_m * px_per_m / 16.0)) * 16  # divisible by 16 for exact mip levels
+    s = w_m / nx
+    ny = int(round(h_m / s / 16.0)) * 16
+    if ny < 16 or abs(ny * s - h_m) > 16 * s:
+        raise PerceptionError(f"cannot texture a {w_m} x {h_m} m board at {px_per_m} px/m")
+    h_m = ny * s
+    tex = np.full((ny, nx), 255, np.uint8)
     for m in obj.markers:
         k = int(round(m.size_m / s))
         im = cv2.aruco.generateImageMarker(dic, int(m.id), k, borderBits=border_bits)
         c = m.corners_obj()  # TL, TR, BR, BL in plane coordinates
         src = np.array([[0, 0], [k, 0], [k, k], [0, k]], np.float32) - 0.5
-        dst = np.stack([(c[:, 0] + side_m / 2) / s - 0.5, (side_m / 2 - c[:, 1]) / s - 0.5], axis=1).astype(np.float32)
+        dst = np.stack([(c[:, 0] + w_m / 2) / s - 0.5, (h_m / 2 - c[:, 1]) / s - 0.5], axis=1).astype(np.float32)
         Hm = cv2.getPerspectiveTransform(src, dst)
-        warped = cv2.warpPerspective(im, Hm, (n, n), flags=cv2.INTER_NEAREST, borderValue=255)
-        mask = cv2.warpPerspective(np.full_like(im, 255), Hm, (n, n), flags=cv2.INTER_NEAREST, borderValue=0)
+        warped = cv2.warpPerspective(im, Hm, (nx, ny), flags=cv2.INTER_NEAREST, borderValue=255)
+        mask = cv2.warpPerspective(np.full_like(im, 255), Hm, (nx, ny), flags=cv2.INTER_NEAREST, borderValue=0)
         tex = np.where(mask > 0, warped, tex)
     return PlanarTexture(_mipmap(tex), s)
 
@@ -106,6 +122,25 @@ def board_texture(board: BoardSpec, *, px_per_m: float = 8000.0, margin_m: float
     if (H - bh) % 2 or (W - bw) % 2:
         raise PerceptionError("board texture size must keep the board centred; change px_per_m")
     return PlanarTexture(_mipmap(tex), s)
+
+
+def clutter_background(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
+    """A (h, w) uint8 background of low-frequency clutter: smooth noise plus a few rectangles (a lab wall,
+    furniture)."""
+    import cv2
+
+    small = rng.uniform(40, 200, (6, 8)).astype(np.float32)
+    bg = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+    for _ in range(4):
+        x0, y0 = rng.integers(0, w), rng.integers(0, h)
+        cv2.rectangle(
+            bg,
+            (int(x0), int(y0)),
+            (int(x0 + rng.integers(20, 200)), int(y0 + rng.integers(20, 200))),
+            float(rng.uniform(30, 220)),
+            -1,
+        )
+    return np.clip(bg, 0, 255).astype(np.uint8)
 
 
 @dataclass(frozen=True)

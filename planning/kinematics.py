@@ -20,6 +20,7 @@ from .errors import InputError, UnreachableError
 __all__ = [
     "forward_kinematics",
     "frame_jacobian",
+    "pose_and_jacobian",
     "pose_residual",
     "IKResult",
     "solve_ik",
@@ -65,6 +66,22 @@ def frame_jacobian(
     data = robot.new_data() if data is None else data
     ref = {"local": pin.LOCAL, "world": pin.WORLD, "local_world_aligned": pin.LOCAL_WORLD_ALIGNED}[reference]
     return np.array(pin.computeFrameJacobian(robot.model, data, q, robot.frame_id(frame), ref))
+
+
+def pose_and_jacobian(
+    robot, q, frame: str | int | None = None, *, data=None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(R (3, 3), p (3,), J (6, J))``: the frame's rotation and position in the base (m) and its Jacobian in the
+    base-aligned frame at the frame's origin (rows vx, vy, vz, wx, wy, wz), from ONE forward-kinematics pass and
+    as plain arrays (no :class:`~geometry.Transform` validation): for control loops that need both every tick."""
+    import pinocchio as pin
+
+    q = robot.check_q(q)
+    data = robot.new_data() if data is None else data
+    fid = robot.frame_id(frame)
+    J = pin.computeFrameJacobian(robot.model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+    M = pin.updateFramePlacement(robot.model, data, fid)
+    return np.array(M.rotation), np.array(M.translation), np.array(J)
 
 
 def pose_residual(T_base_frame: Transform, T_base_target: Transform) -> np.ndarray:

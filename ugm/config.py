@@ -21,7 +21,17 @@ from monitoring.config import MonitoringConfig
 from perception.config import PerceptionConfig
 from planning.config import PlanningConfig
 
-__all__ = ["UgmConfig", "ServiceConfig", "DemoConfig", "ConfigError", "load_config", "dump_config", "write_config"]
+__all__ = [
+    "UgmConfig",
+    "ServiceConfig",
+    "DemoConfig",
+    "ComanipConfig",
+    "ComanipPartnerConfig",
+    "ConfigError",
+    "load_config",
+    "dump_config",
+    "write_config",
+]
 
 ENV_PREFIX = "UGM_"
 #: Environment variables that are not config keys.
@@ -63,6 +73,85 @@ class ServiceConfig(BaseModel):
     shutdown_grace_s: float = Field(30.0, gt=0, description="Wait this long for in-flight work on SIGTERM.")
 
 
+class ComanipPartnerConfig(BaseModel):
+    """The simulated partner at the board's far end: a compliant hand (monitoring.physics.comanip)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    stiffness_n_m: tuple[float, float, float] = Field(
+        (200.0, 200.0, 600.0), description="Hand stiffness along base x, y, z (N/m)."
+    )
+    damping_ns_m: float = Field(10.0, ge=0.0, description="Hand damping (N·s/m).")
+    lift_share: float = Field(0.5, ge=0.0, le=1.0, description="Share of the board's weight the partner lifts.")
+    follow_s: float = Field(0.15, gt=0.0, description="Time constant of the hand following the board sideways (s).")
+    bias_m: float = Field(0.025, ge=0.0, le=0.5, description="The bias variant's slow pull (rest-point offset, m).")
+    bias_rise_s: float = Field(2.0, gt=0.0, description="... ramping in over this long from the motion's start (s).")
+    tremor_m: float = Field(3e-4, ge=0.0, le=0.01, description="RMS tremor of the hand's rest point (m).")
+    tremor_hz: tuple[float, float] = Field((6.0, 10.0), description="Tremor frequency band (Hz).")
+
+
+class ComanipConfig(BaseModel):
+    """``ugm comanip``, ``ugm bench comanip``, the demo's comanip case: the carried board, the partner, the camera
+    and the loop (docs/comanip.md). The tracker's own settings come from the perception section."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # the board and its markers
+    mass_kg: float = Field(4.0, gt=0.0, le=50.0, description="The board's mass (kg).")
+    length_m: float = Field(1.2, gt=0.1, le=3.0, description="Its length, from the robot's end to the partner's (m).")
+    width_m: float = Field(0.3, gt=0.05, le=1.0, description="Its width (m).")
+    thickness_m: float = Field(0.02, gt=0.001, le=0.2, description="Its thickness (m).")
+    marker_size_m: float = Field(0.12, gt=0.01, le=0.5, description="Side of each ArUco marker (m).")
+    marker_x_m: tuple[float, ...] = Field(
+        (-0.42, -0.14, 0.14, 0.42), min_length=1, description="Marker columns along the board (object x, m)."
+    )
+    marker_y_m: tuple[float, ...] = Field(
+        (0.075, -0.075), min_length=1, description="Marker rows across the board (object y, m)."
+    )
+    dictionary: str = Field("DICT_6X6_250", description="ArUco dictionary of the board's markers (ids from 0).")
+    grasp_x_m: float = Field(-0.55, description="Where the robot holds the board (object x, m).")
+    partner_x_m: float = Field(0.55, description="Where the partner holds it (object x, m).")
+    start_tool_m: tuple[float, float, float] = Field(
+        (0.42, 0.0, 0.45), description="The tool point at the start (base frame, m), pointing down."
+    )
+    partner: ComanipPartnerConfig = Field(default_factory=ComanipPartnerConfig)
+    # the camera
+    camera_position_m: tuple[float, float, float] = Field(
+        (0.95, 0.11, 1.97), description="Overhead camera (base frame, m), looking down, image x along base x."
+    )
+    camera_f_px: float = Field(600.0, gt=0.0, description="Focal length (px) of the 640x480 pinhole camera.")
+    fps: float = Field(30.0, gt=0.0, le=240.0, description="Camera frame rate (frames per simulated second).")
+    latency_s: float = Field(0.06, ge=0.0, le=1.0, description="Exposure to image arrival (s).")
+    compute_s: float | None = Field(
+        None, ge=0.0, le=1.0, description="Charge per processed image (s); unset: the measured wall time."
+    )
+    # the loop
+    deadman_s: float = Field(0.1, gt=0.0, le=2.0, description="Stop after this long without commands or fixes (s).")
+    command_hz: float = Field(60.0, gt=0.0, le=1000.0, description="The operator's command rate (Hz).")
+    command_rate_tolerance: float = Field(0.1, ge=0.0, lt=1.0, description="Allowed jitter of the command rate.")
+    control_hz: float = Field(240.0, gt=0.0, le=2000.0, description="Differential IK rate (Hz).")
+    physics_dt_s: float = Field(1.0 / 480.0, gt=0.0, le=0.01, description="Physics step (s).")
+    gain_per_s: float = Field(8.0, gt=0.0, le=100.0, description="Tool pose error feedback gain (1/s).")
+    posture_gain_per_s: float = Field(1.0, ge=0.0, le=100.0, description="Null-space pull to the start posture.")
+    joint_speed_fraction: float = Field(0.5, gt=0.0, le=1.0, description="Of the URDF joint speed limits.")
+    joint_limit_margin_rad: float = Field(0.05, ge=0.0, le=0.5, description="Kept from every joint limit (rad).")
+    offset_smoothing_s: float = Field(0.2, ge=0.0, le=5.0, description="Low-pass of the tracked tool-to-M offset.")
+    acquire_frames: int = Field(5, ge=1, le=100, description="Accepted fixes before the loop engages.")
+    stopped_rad_s: float = Field(0.01, gt=0.0, description="'Stopped': every joint slower than this (rad/s).")
+    vcp_tol_m: float = Field(0.01, gt=0.0, le=0.1, description="A control point this close to the surface is on it.")
+    layout_tol_m: float = Field(0.001, gt=0.0, le=0.05, description="Object file vs the board's markers (m).")
+    # the motions
+    peak_speed_deg_s: float = Field(8.0, gt=0.0, le=90.0, description="Peak turn rate of the seed's motions.")
+    warmup_s: float = Field(1.0, ge=0.2, le=10.0, description="Hold before a motion starts (s).")
+    settle_s: float = Field(1.5, ge=0.0, le=10.0, description="Hold of the final pose before reading it (s).")
+    # the arm and grasp in physics
+    arm_kp_nm_per_rad: tuple[float, ...] = Field(
+        (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0), description="Joint servo stiffness (N·m/rad)."
+    )
+    arm_damping_ratio: float = Field(2.0, gt=0.0, le=5.0, description="Joint servo damping ratio, board held.")
+    weld_timeconst_s: float = Field(0.01, gt=0.0, le=0.5, description="Softness of the grasp weld (s).")
+
+
 class DemoConfig(BaseModel):
     """``ugm demo``: the embedded end-to-end job (docs/demo.md). The robot, the turn, the planner, the snap and the
     execution come from their own sections (planning, alignment, monitoring.execution)."""
@@ -98,6 +187,7 @@ class UgmConfig(BaseModel):
     monitoring: MonitoringConfig = Field(default_factory=MonitoringConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
     demo: DemoConfig = Field(default_factory=DemoConfig)
+    comanip: ComanipConfig = Field(default_factory=ComanipConfig)
 
 
 def _deep_merge(base: dict, over: Mapping) -> dict:

@@ -1,0 +1,1136 @@
+"""Co-manipulation in the loop: the robot and a partner carry a board, ArUco markers track it, and the operator
+drives a virtual control point M on it.
+
+All in simulated time, one control tick (``control_hz``) at a time:
+
+1. **Camera.** At ``fps`` an image of the board's markers is rendered from the true camera and board poses
+   (:func:`perception.render.render`, then blur, noise, lighting and motion blur). It arrives ``latency_s``
+   after its exposure.
+2. **Perception.** The newest image that has arrived goes through detection, fused PnP and the SE(3) filter
+   (:class:`perception.ObjectTracker`, timed at the exposure). Its cost is charged to simulated time: the
+   measured wall time, or ``compute_s`` when that is set. While the loop is busy, newer images wait and older ones
+   are dropped. An accepted fix gives the object in the tool frame at the exposure,
+   ``T_A_obj = FK(q(t_exp))^-1 T_base_cam T_cam_obj``, from the encoders of that same instant, so the latency
+   does not enter it. It is low-passed with ``offset_smoothing_s``, which is how the loop learns the grasp.
+3. **Command.** The operator commands the pose of M (or a twist of M). The tool target is
+   ``T_base_A = T_base_M (T_A_M)^-1`` with the TRACKED offset ``T_A_M = T_A_obj T_obj_M``
+   (:func:`perception.control.tool_target`; for equal orientations ``p_A = p_M - R p_AM``).
+4. **Differential IK** (:mod:`planning.kinematics` Jacobians). The tool twist is the command's feed-forward plus
+   ``gain_per_s`` times the pose error measured by forward kinematics of the measured joints. It is solved by
+   damped least squares with a null-space pull to the start posture, scaled to the joint speed and acceleration
+   limits, integrated into the joint command and kept ``joint_limit_margin_rad`` inside the joint limits.
+5. **Physics** (:class:`monitoring.physics.comanip.ComanipWorld`): the arm's joint servos, the welded board and
+   the partner's compliant hand.
+
+Stops. The loop stops the arm when no command has arrived for ``deadman_s`` (the dead-man), when no accepted fix
+has come in for ``deadman_s`` (tracking lost), on :meth:`ComanipLoop.abort`, and on a refused command. Stopping
+brakes the joint command to rest at the joint acceleration limits and then holds it. "Stopped" means every
+joint slower than ``stopped_rad_s`` (0.01 rad/s), and staying so for 50 ms.
+
+Refusals (:class:`ComanipRefused`, the arm left still): a command for M whose tool target is out of reach or
+outside the joint limits, a control point off the object, a command stream faster than ``command_hz``, and an
+object file whose markers disagree with the board's by more than ``layout_tol_m``.
+
+Frames: ``base`` (the robot base, the physics world), ``cam`` (OpenCV optical frame of the fixed overhead
+camera), ``obj`` (the board's top face centre: x along the board towards the partner, y across, z up out of
+the printed face), ``A`` (the tool point), ``M`` (the control point, with the object's orientation). Units are
+metres, radians and seconds inside; the results report cm, mm, degrees and ms where the issue asks for them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from geometry import Transform
+from geometry.so3 import exp_so3, log_so3
+from monitoring.physics.comanip import ArmParams, CarriedBoard, ComanipWorld, PartnerParams
+from perception.camera import CameraModel
+from perception.config import PerceptionConfig
+from perception.control import box_mesh, closest_point_on_mesh, select_control_point_by_ray, tool_target
+from perception.markers import MarkerDetector
+from perception.objects import MarkerSpec, ObjectModel
+from perception.render import Degradation, clutter_background, degrade, object_texture, render
+from perception.tracking import ObjectTracker, PoseFilter, TrackedPose
+from planning.kinematics import forward_kinematics, pose_and_jacobian, solve_ik_from
+from planning.robots import load_robot
+
+from .errors import TaskInputError
+
+__all__ = [
+    "MotionId",
+    "Variant",
+    "StopKind",
+    "SEED_MOTIONS",
+    "ComanipRefused",
+    "MCommand",
+    "ControlPoint",
+    "StopEvent",
+    "ComanipRun",
+    "ComanipLoop",
+    "board_object",
+    "carried_board",
+    "board_mesh",
+    "check_layout",
+    "comanip_camera",
+    "control_point_at",
+    "control_point_by_ray",
+    "control_point_by_pixel",
+    "seed_motion",
+    "run_comanip",
+    "yaw_of",
+]
+
+MotionId = Literal[1, 2, 3]
+Variant = Literal["plain", "bias", "occluded"]
+StopKind = Literal["deadman", "abort", "blank"]
+LoopState = Literal["acquiring", "holding", "moving", "stopping", "stopped"]
+StopReason = Literal["deadman", "tracking_lost", "abort", "refused"]
+
+#: The seed's three turns about the vertical: (angle in degrees, pivot). ``grasp``: the robot's end of the board,
+#: ``middle``: its centre, where the markers are, ``partner``: the partner's end.
+SEED_MOTIONS: dict[int, tuple[float, str]] = {1: (35.0, "grasp"), 2: (35.0, "middle"), 3: (20.0, "partner")}
+
+#: A joint speed must stay under ``stopped_rad_s`` this long for the arm to count as stopped (s).
+STOPPED_HOLD_S = 0.05
+
+
+class ComanipRefused(TaskInputError):
+    """The loop refuses a command, a control point, a command stream or an object file; the arm is left still.
+    The message names what was refused and why."""
+
+
+# ====================================================================================== the board and the camera
+def board_object(settings, *, name: str = "comanip_board") -> ObjectModel:
+    """The markers really on the board: a grid of ``marker_x_m`` columns by ``marker_y_m`` rows on the top face,
+    ids from 0 in row order, all facing +z (``settings``: :class:`ugm.config.ComanipConfig`)."""
+    specs = []
+    for y in settings.marker_y_m:
+        for x in settings.marker_x_m:
+            specs.append(MarkerSpec(len(specs), float(settings.marker_size_m), Transform.from_translation([x, y, 0.0])))
+    half = np.array([settings.length_m, settings.width_m]) / 2
+    for m in specs:
+        c = np.abs(m.corners_obj()[:, :2])
+        if np.any(c > half + 1e-9):
+            raise TaskInputError(
+                f"comanip: marker {m.id} at {m.T_obj_marker.translation[:2].tolist()} (size {m.size_m} m) does not fit "
+                f"on the {settings.length_m} x {settings.width_m} m board"
+            )
+    return ObjectModel(name, settings.dictionary, tuple(specs))
+
+
+def carried_board(settings, markers: ObjectModel) -> CarriedBoard:
+    """The physics' board: size and mass from the settings, the marker layout as data (ids, corners in obj)."""
+    return CarriedBoard(
+        float(settings.length_m),
+        float(settings.width_m),
+        float(settings.thickness_m),
+        float(settings.mass_kg),
+        tuple(int(i) for i in markers.ids),
+        np.stack([markers.corners_obj(i) for i in markers.ids]),
+    )
+
+
+def board_mesh(settings) -> tuple[np.ndarray, np.ndarray]:
+    """The board's surface in ``obj``: vertices (8, 3) float64 m (the top face at z = 0) and faces (12, 3)."""
+    V, F = box_mesh((settings.length_m, settings.width_m, settings.thickness_m))
+    return V - [0.0, 0.0, 0.5 * settings.thickness_m], F
+
+
+def check_layout(obj: ObjectModel, board: CarriedBoard, tol_m: float) -> None:
+    """Refuse an object file whose markers disagree with the board's: a marker the board does not carry, or a
+    corner more than ``tol_m`` from where the board has it."""
+    truth = dict(zip(board.marker_ids, board.marker_corners_obj))
+    for m in obj.markers:
+        if m.id not in truth:
+            raise ComanipRefused(
+                f"object '{obj.name}': marker {m.id} is not on the board (the board carries {sorted(truth)})"
+            )
+        err = float(np.linalg.norm(m.corners_obj() - truth[m.id], axis=1).max())
+        if err > tol_m:
+            raise ComanipRefused(
+                f"object '{obj.name}': marker {m.id} is {err * 1000:.1f} mm from where the board has it "
+                f"(more than {tol_m * 1000:.1f} mm): the tracked pose would be wrong"
+            )
+
+
+def comanip_camera(settings) -> tuple[CameraModel, Transform]:
+    """The 640x480 pinhole camera and its pose ``T_base_cam``: overhead, looking down (camera z = -base z), image x
+    along base x."""
+    f = float(settings.camera_f_px)
+    cam = CameraModel.pinhole(f, f, 319.5, 239.5, 640, 480)
+    return cam, Transform(np.diag([1.0, -1.0, -1.0]), settings.camera_position_m)
+
+
+def yaw_of(T: Transform) -> float:
+    """The heading (rad) of the object's x axis in the base's horizontal plane."""
+    x = T.rotation[:, 0]
+    return float(math.atan2(x[1], x[0]))
+
+
+# ====================================================================================== the control point
+@dataclass(frozen=True)
+class ControlPoint:
+    """The virtual control point M: ``p_obj_M`` (3,) in ``obj`` (m), how it was chosen (``point`` in the object
+    frame, or ``ray`` to the surface), and ``distance_m`` (from the surface for a point, along the ray for a ray)."""
+
+    p_obj_M: np.ndarray
+    source: Literal["point", "ray"]
+    distance_m: float
+    name: str = ""
+
+    def to_dict(self) -> dict:
+        return {
+            "p_obj_M": [float(v) for v in self.p_obj_M],
+            "source": self.source,
+            "distance_m": self.distance_m,
+            "name": self.name,
+        }
+
+
+def control_point_at(p_obj_M: Sequence[float], settings, *, name: str = "") -> ControlPoint:
+    """M at a point of the object frame; refused when it is more than ``vcp_tol_m`` from the board's surface."""
+    p = np.asarray(p_obj_M, dtype=np.float64)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ComanipRefused(f"control point must be a finite (3,) point in the object frame, got {p_obj_M!r}")
+    V, F = board_mesh(settings)
+    _, d, _ = closest_point_on_mesh(p, V, F)
+    inside = bool(np.all(np.abs(p) <= [settings.length_m / 2, settings.width_m / 2, np.inf])) and (
+        -settings.thickness_m <= p[2] <= 0.0
+    )
+    if d > settings.vcp_tol_m and not inside:
+        raise ComanipRefused(
+            f"control point {np.round(p, 4).tolist()} (object frame) is {d * 100:.1f} cm off the board "
+            f"(more than vcp_tol_m = {settings.vcp_tol_m * 100:.1f} cm)"
+        )
+    return ControlPoint(p, "point", 0.0 if inside else float(d), name)
+
+
+def control_point_by_ray(
+    origin_base: Sequence[float], direction_base: Sequence[float], T_base_obj: Transform, settings, *, name: str = ""
+) -> ControlPoint:
+    """M where a ray (base frame) first meets the board at ``T_base_obj`` (the tracked pose); refused on a miss."""
+    V, F = board_mesh(settings)
+    sel = select_control_point_by_ray(
+        np.asarray(origin_base, float), np.asarray(direction_base, float), T_base_obj, V, F
+    )
+    if sel is None:
+        raise ComanipRefused(
+            f"the ray from {np.round(origin_base, 3).tolist()} along {np.round(direction_base, 3).tolist()} "
+            "misses the board: no control point"
+        )
+    return ControlPoint(sel.p_obj_M, "ray", sel.distance_m, name)
+
+
+def control_point_by_pixel(
+    u: float, v: float, camera: CameraModel, T_base_cam: Transform, T_base_obj: Transform, settings
+) -> ControlPoint:
+    """M where the camera ray through pixel ``(u, v)`` meets the board (a click in the camera image)."""
+    if not (0 <= u < camera.width and 0 <= v < camera.height):
+        raise ComanipRefused(f"pixel ({u}, {v}) is outside the {camera.width}x{camera.height} image")
+    n = camera.normalize(np.array([[u, v]], dtype=np.float64))[0]
+    d_cam = np.array([n[0], n[1], 1.0])
+    return control_point_by_ray(
+        T_base_cam.translation, T_base_cam.rotation @ d_cam, T_base_obj, settings, name=f"pixel ({u:g}, {v:g})"
+    )
+
+
+def _seed_pivot(pivot: str, settings) -> np.ndarray:
+    return {
+        "grasp": np.array([settings.grasp_x_m, 0.0, 0.0]),
+        "middle": np.zeros(3),
+        "partner": np.array([settings.partner_x_m, 0.0, 0.0]),
+    }[pivot]
+
+
+# ====================================================================================== commands and motions
+@dataclass(frozen=True, eq=False)
+class MCommand:
+    """One operator command for M at time ``t`` (s): a pose ``T_base_M``, or a ``twist`` (6,) ``(v [m/s],
+    w [rad/s])`` of M in the base frame."""
+
+    t: float
+    T_base_M: Transform | None = None
+    twist: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if (self.T_base_M is None) == (self.twist is None):
+            raise ComanipRefused("a command for M is a pose or a twist (exactly one)")
+        if not math.isfinite(self.t):
+            raise ComanipRefused(f"command time must be finite, got {self.t}")
+        if self.twist is not None:
+            w = np.asarray(self.twist, dtype=np.float64)
+            if w.shape != (6,) or not np.all(np.isfinite(w)):
+                raise ComanipRefused(f"a twist command must be a finite (6,) (v, w), got {self.twist!r}")
+            object.__setattr__(self, "twist", w)
+
+
+def _min_jerk(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u**3 * (10 - 15 * u + 6 * u * u)
+
+
+def seed_motion(
+    angle_deg: float, T_base_M0: Transform, *, t0: float, settings, hold_s: float | None = None
+) -> tuple[list[MCommand], float]:
+    """The commands of a turn of M by ``angle_deg`` about the vertical through M, from ``T_base_M0`` at ``t0``:
+    a minimum-jerk profile peaking at ``peak_speed_deg_s``, streamed at ``command_hz``, then the final pose held for
+    ``hold_s`` (default ``settle_s``). Returns the commands and the motion's duration (s)."""
+    a = math.radians(float(angle_deg))
+    dur = max(1.0, 1.875 * abs(angle_deg) / settings.peak_speed_deg_s)
+    hold = settings.settle_s if hold_s is None else float(hold_s)
+    n = int(math.floor((dur + hold) * settings.command_hz + 1e-9)) + 1
+    ts = t0 + np.arange(n) / settings.command_hz
+    theta = a * _min_jerk((ts - t0) / dur)
+    R0, p0 = T_base_M0.rotation, T_base_M0.translation
+    cmds = [MCommand(float(t), Transform(exp_so3(np.array([0.0, 0.0, th])) @ R0, p0)) for t, th in zip(ts, theta)]
+    return cmds, dur
+
+
+# ====================================================================================== records
+@dataclass
+class StopEvent:
+    """One stop: ``reason``, when the rule called for it (``t_trigger``, s), when the loop saw it (``t_detected``),
+    and when the arm was stopped (``t_stopped``: every joint under ``stopped_rad_s`` from then on for 50 ms; None if
+    not within the run). ``moving``: the arm was under way when it came."""
+
+    reason: StopReason
+    t_trigger: float
+    t_detected: float
+    moving: bool
+    t_stopped: float | None = None
+    detail: str = ""
+
+    @property
+    def stop_ms(self) -> float | None:
+        return None if self.t_stopped is None else 1000.0 * (self.t_stopped - self.t_trigger)
+
+    def to_dict(self) -> dict:
+        return {
+            "reason": self.reason,
+            "t_trigger": self.t_trigger,
+            "t_detected": self.t_detected,
+            "t_stopped": self.t_stopped,
+            "stop_ms": self.stop_ms,
+            "moving": self.moving,
+            "detail": self.detail,
+        }
+
+
+@dataclass
+class _Frame:
+    t_exp: float
+    t_arrive: float
+    image: np.ndarray
+    T_cam_obj_true: Transform
+
+
+@dataclass
+class _Pending:
+    frame: _Frame
+    tp: TrackedPose
+    T_A_obj: Transform | None
+    t_start: float
+    t_eff: float
+    wall_s: float
+
+
+def _stats(x) -> dict:
+    a = np.asarray(x, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"median": None, "p95": None}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95))}
+
+
+@dataclass(frozen=True, eq=False)
+class ComanipRun:
+    """One run of the loop and what it measured.
+
+    motion, variant, seed : what ran. control_point : M. commanded_deg : the commanded turn; achieved_deg : the
+    turn of the TRUE board from the motion's start to the end of the run (after ``settle_s`` of holding);
+    tracked_deg : the same turn as tracked. settled : the true board turned slower than 0.5 deg/s over the last
+    0.2 s. pivot_drift_cm : the largest distance of the true M from the commanded M during the motion and the hold
+    (until a stop). partner_load_share : the mean of the partner's vertical force over the board's weight from the
+    motion's start. track_err_mm / track_err_deg : median and p95 of the filtered pose against the truth at each
+    processed image's exposure. loop_hz : processed images per simulated second. latency_ms : image arrival to the
+    command that uses it (median, p95), beside the camera latency. compute_ms : measured wall time per processed
+    image. stops : every stop. lost_tracking_events : episodes under way with no accepted fix for more than
+    ``deadman_s``; lost_tracking_stops : those that ended with the arm stopped. sim_s / wall_s : simulated time
+    of the run and the wall time it took (building the scene included).
+
+    series : per control tick, ``t`` (N,) s and ``state`` (N,) str; ``q``, ``qd``, ``q_cmd`` (N, J) rad, rad/s;
+    ``obj_true``, ``obj_cmd``, ``obj_tracked`` (N, 4) ``[x, y, z, yaw]`` of the board (m, rad; NaN where there is
+    none); ``M_true``, ``M_cmd`` (N, 3) m; ``partner_force`` (N, 3) N. frames : per processed image, ``t_exp``,
+    ``t_arrive``, ``t_eff``, ``wall_s`` (K,) s, ``n_markers`` (K,), ``state`` (K,) str, ``err_mm``, ``err_deg``
+    (K,). t_motion : (start, end of the profile) s.
+    """
+
+    motion: int | None
+    variant: str
+    seed: int
+    control_point: ControlPoint | None
+    commanded_deg: float
+    achieved_deg: float | None
+    tracked_deg: float | None
+    settled: bool
+    pivot_drift_cm: float | None
+    partner_load_share: float
+    track_err_mm: dict
+    track_err_deg: dict
+    loop_hz: float
+    latency_ms: dict
+    compute_ms: dict
+    stops: tuple[StopEvent, ...]
+    lost_tracking_events: int
+    lost_tracking_stops: int
+    sim_s: float
+    wall_s: float
+    t_motion: tuple[float, float]
+    series: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    frames: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
+    stop_kind: str | None = None
+
+    @property
+    def sim_s_per_wall_s(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    @property
+    def pivot(self) -> str:
+        return self.control_point.name if self.control_point is not None else ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "motion": self.motion,
+            "variant": self.variant,
+            "seed": self.seed,
+            "pivot": self.pivot,
+            "control_point": None if self.control_point is None else self.control_point.to_dict(),
+            "commanded_deg": self.commanded_deg,
+            "achieved_deg": self.achieved_deg,
+            "tracked_deg": self.tracked_deg,
+            "settled": self.settled,
+            "pivot_drift_cm": self.pivot_drift_cm,
+            "partner_load_share": self.partner_load_share,
+            "track_err_mm": self.track_err_mm,
+            "track_err_deg": self.track_err_deg,
+            "loop_hz": self.loop_hz,
+            "latency_ms": self.latency_ms,
+            "compute_ms": self.compute_ms,
+            "stops": [s.to_dict() for s in self.stops],
+            "stop_kind": self.stop_kind,
+            "lost_tracking_events": self.lost_tracking_events,
+            "lost_tracking_stops": self.lost_tracking_stops,
+            "t_motion": list(self.t_motion),
+            "sim_s": self.sim_s,
+            "wall_s": self.wall_s,
+            "sim_s_per_wall_s": self.sim_s_per_wall_s,
+            "n_frames": int(len(self.frames.get("t_exp", ()))),
+        }
+
+
+# ====================================================================================== the loop
+def _advance(T: Transform, v: np.ndarray, w: np.ndarray, tau: float) -> Transform:
+    """``T`` carried on for ``tau`` seconds by the twist ``(v, w)`` (base frame, about its own origin)."""
+    if tau <= 0:
+        return T
+    return Transform(exp_so3(np.asarray(w) * tau) @ T.rotation, T.translation + np.asarray(v) * tau)
+
+
+class ComanipLoop:
+    """The scene, the camera, the tracker and the controller, advanced together in simulated time.
+
+    settings : :class:`ugm.config.ComanipConfig`. perception : :class:`perception.config.PerceptionConfig` (the
+    tracker's detector and filter). seed : every random draw of the run (partner, background, image noise).
+    variant : ``plain``, ``bias`` (the partner's slow bias ramps in from ``bias_start_s``), ``occluded`` (a third
+    of the markers, those nearest the partner, covered). object_model : the tracker's object file (default: the
+    board's own layout), checked against the board (:func:`check_layout`).
+    """
+
+    def __init__(
+        self,
+        settings,
+        perception: PerceptionConfig,
+        *,
+        seed: int = 0,
+        variant: Variant = "plain",
+        object_model: ObjectModel | None = None,
+        bias_start_s: float | None = None,
+        robot=None,
+    ) -> None:
+        s = settings
+        if variant not in ("plain", "bias", "occluded"):
+            raise TaskInputError(f"comanip variant must be plain, bias or occluded, got {variant!r}")
+        n_sub = s.control_hz * s.physics_dt_s
+        if abs(1.0 / n_sub - round(1.0 / n_sub)) > 1e-6 or round(1.0 / n_sub) < 1:
+            raise TaskInputError(
+                f"comanip: control_hz {s.control_hz} must divide the physics rate {1.0 / s.physics_dt_s:g} Hz"
+            )
+        self.s = s
+        self.seed = int(seed)
+        self.variant = variant
+        self.robot = robot if robot is not None else load_robot("panda")
+        self._pin = self.robot.new_data()
+        # the board as it is, and as the tracker is told it is
+        self.truth = board_object(s)
+        self.obj = object_model if object_model is not None else self.truth
+        self.board = carried_board(s, self.truth)
+        check_layout(self.obj, self.board, s.layout_tol_m)
+        self.camera, self.T_base_cam = comanip_camera(s)
+        self.T_cam_base = self.T_base_cam.inverse()
+        # the start: the tool pointing down at start_tool_m, holding the board's end
+        T_A0 = Transform(np.diag([1.0, -1.0, -1.0]), s.start_tool_m)
+        ik = solve_ik_from(self.robot, self.robot.home, T_A0, data=self._pin)
+        if not ik.success:
+            raise TaskInputError(f"comanip: the start tool pose {list(s.start_tool_m)} is out of the arm's reach")
+        self.q_start = ik.q.copy()
+        self.T_obj_A = Transform(np.diag([1.0, -1.0, -1.0]), [s.grasp_x_m, 0.0, 0.0])
+        p = s.partner
+        partner = PartnerParams(
+            grip_obj=(float(s.partner_x_m), 0.0, 0.0),
+            stiffness_n_m=tuple(p.stiffness_n_m),
+            damping_ns_m=p.damping_ns_m,
+            lift_share=p.lift_share,
+            follow_s=p.follow_s,
+            bias_m=p.bias_m if variant == "bias" else 0.0,
+            bias_start_s=s.warmup_s if bias_start_s is None else float(bias_start_s),
+            bias_rise_s=p.bias_rise_s,
+            tremor_m=p.tremor_m,
+            tremor_hz=tuple(p.tremor_hz),
+            seed=int(np.random.SeedSequence([self.seed, 1]).generate_state(1)[0]),
+        )
+        arm = ArmParams(
+            kp_nm_per_rad=tuple(s.arm_kp_nm_per_rad),
+            damping_ratio=s.arm_damping_ratio,
+            timestep_s=s.physics_dt_s,
+            weld_timeconst_s=s.weld_timeconst_s,
+        )
+        self.world = ComanipWorld(self.robot, self.board, partner, arm, q0=self.q_start, T_obj_A=self.T_obj_A)
+        self._windup = self.world.torque_limits / self.world.kp
+        self.n_sub = int(round(1.0 / n_sub))
+        self.dt = self.n_sub * s.physics_dt_s
+        # perception
+        pc = perception
+        f = pc.filter
+        self.tracker = ObjectTracker(
+            self.obj,
+            self.camera,
+            detector=MarkerDetector(self.obj.dictionary, corner_refinement=pc.corner_refinement),
+            pose_filter=PoseFilter(
+                accel_noise_m_s2=f.accel_noise_m_s2,
+                ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
+                gate_chi2=f.gate_chi2,
+                reinit_after_rejections=f.reinit_after_rejections,
+                lost_after_s=f.lost_after_s,
+            ),
+            pixel_noise_px=f.pixel_noise_px,
+            roi_tracking=pc.roi_tracking,
+            roi_margin_px=pc.roi_margin_px,
+        )
+        self.texture = object_texture(self.truth, size_m=(s.length_m, s.width_m), px_per_m=2000.0)
+        rng_img = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
+        self.background = clutter_background(rng_img)
+        self.degradation = Degradation.random_indoor(rng_img, occlusion_prob=0.0)
+        self._rng_img = rng_img
+        self._noise = np.round(
+            rng_img.normal(0.0, self.degradation.noise_std, (8, self.camera.height, self.camera.width))
+        ).astype(np.int16)
+        # a third of the markers, those nearest the partner, under the partner's hands and arms
+        n_hide = int(round(len(self.truth.markers) / 3)) if variant == "occluded" else 0
+        order = sorted(self.truth.markers, key=lambda m: -m.T_obj_marker.translation[0])
+        self.hidden_ids = tuple(sorted(m.id for m in order[:n_hide]))
+        self._blank_from: float | None = None
+        self._board_corners = np.array(
+            [[sx * s.length_m / 2, sy * s.width_m / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)]
+        )
+        self._prev_uv: np.ndarray | None = None
+        # limits
+        r = self.robot
+        self.v_max = np.asarray(r.velocity_limits) * s.joint_speed_fraction
+        self.a_max = np.asarray(r.accel_limits, dtype=np.float64)
+        self.q_lo = np.asarray(r.lower) + s.joint_limit_margin_rad
+        self.q_hi = np.asarray(r.upper) - s.joint_limit_margin_rad
+        # loop state
+        self.state: LoopState = "acquiring"
+        self.q_cmd = self.q_start.copy()
+        self.qd_cmd = np.zeros(r.n_joints)
+        self._queue: deque[_Frame] = deque()
+        self._pending: _Pending | None = None
+        self._next_exposure = 0.0
+        self._q_hist: dict[int, np.ndarray] = {}
+        self.T_A_obj: Transform | None = None
+        self._t_offset: float | None = None
+        self.T_base_obj_tracked: Transform | None = None
+        self.t_fix_exposure: float | None = None
+        self.t_fix_eff: float | None = None
+        self.n_fixes = 0
+        self.control_point: ControlPoint | None = None
+        self._T_obj_M = Transform.identity()
+        self._last_cmd: MCommand | None = None
+        self._t_last_cmd_arrival: float | None = None
+        self._cmd_v = np.zeros(3)
+        self._cmd_w = np.zeros(3)
+        self._T_M_des: Transform | None = None
+        self._q_reach = self.q_start.copy()
+        self.stops: list[StopEvent] = []
+        self._brake: tuple[float, np.ndarray, float] | None = None
+        self._still_since: float | None = None
+        self.n_dropped = 0
+        self.wall_s = 0.0
+        self._rec: dict[str, list] = {
+            k: []
+            for k in ("t", "state", "q", "qd", "q_cmd", "obj_true", "obj_cmd", "obj_tracked", "M_true", "M_cmd", "F")
+        }
+        self._frames: dict[str, list] = {
+            k: [] for k in ("t_exp", "t_arrive", "t_eff", "wall_s", "n_markers", "state", "err_mm", "err_deg")
+        }
+        self._tick_index = 0
+        self.n_ignored = 0
+
+    # ------------------------------------------------------------------ public
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    def set_control_point(self, cp: ControlPoint) -> None:
+        """Use ``cp`` as M (refused while under way: M must not jump during a motion)."""
+        if self.state == "moving":
+            raise ComanipRefused("the control point cannot change while the board is under way; stop first")
+        self.control_point = cp
+        self._T_obj_M = Transform.from_translation(cp.p_obj_M)
+        self._update_AM()
+
+    def _update_AM(self) -> None:
+        """The tracked offset from the tool to M, ``T_A_M = T_A_obj T_obj_M``, as arrays for the control tick."""
+        if self.T_A_obj is not None:
+            T = self.T_A_obj @ self._T_obj_M
+            self._AM = (T.rotation, T.translation)
+
+    def T_base_M_tracked(self) -> Transform:
+        """Where tracking puts M now (from the latest fix)."""
+        if self.T_base_obj_tracked is None:
+            raise ComanipRefused("the loop is not tracking the board (no accepted fix yet)")
+        return self.T_base_obj_tracked @ self._T_obj_M
+
+    def blank_images_from(self, t: float) -> None:
+        """Every image exposed from ``t`` on is blank (the camera covered): the loop must stop on lost tracking."""
+        self._blank_from = float(t)
+
+    def abort(self) -> None:
+        """Stop from any state."""
+        self._stop("abort", self.t, "operator abort")
+
+    def resume(self) -> None:
+        """Back to holding after a stop (the arm must be still and the board tracked)."""
+        if self.state not in ("stopped", "stopping"):
+            return
+        self.state = "holding" if self.n_fixes >= self.s.acquire_frames else "acquiring"
+        self._last_cmd = None
+        self._T_M_des = None
+        self._brake = None
+
+    def command(self, c: MCommand) -> None:
+        """Take one operator command for M (at the current tick). Refused (and the arm stopped and left still) when
+        the loop is not ready, the stream is faster than ``command_hz``, or the tool target is out of reach."""
+        s = self.s
+        if self.state in ("stopped", "stopping"):
+            raise ComanipRefused(f"the loop is stopped ({self.stops[-1].reason}); resume before commanding")
+        if self.state == "acquiring" or self.T_A_obj is None:
+            raise ComanipRefused("the loop is not tracking the board yet: no command until it is")
+        if self.control_point is None:
+            raise ComanipRefused("no control point M chosen: pick one on the board first")
+        last = self._last_cmd
+        if last is not None:
+            gap = c.t - last.t
+            if gap <= 0:
+                self._stop("refused", self.t, "command time not increasing")
+                raise ComanipRefused(f"command at t={c.t:.4f} s does not come after the last one (t={last.t:.4f} s)")
+            if gap < (1.0 - s.command_rate_tolerance) / s.command_hz:
+                self._stop("refused", self.t, "command stream too fast")
+                raise ComanipRefused(
+                    f"command stream too fast: {1.0 / gap:.1f} Hz between t={last.t:.4f} and {c.t:.4f} s, the "
+                    f"configured rate is {s.command_hz:g} Hz (tolerance {s.command_rate_tolerance:.0%})"
+                )
+        T_M = self._pose_of(c)
+        why, q_sol = self._reach_problem(T_M, self._q_reach)
+        if why is not None:
+            self._stop("refused", self.t, "command out of reach")
+            raise ComanipRefused(f"command for M at t={c.t:.3f} s: {why}")
+        self._q_reach = q_sol
+        # accepted: its feed-forward twist from the previous pose (first-order hold) or its own twist
+        if c.twist is not None:
+            self._cmd_v, self._cmd_w = c.twist[:3].copy(), c.twist[3:].copy()
+        elif last is not None and self._T_M_des is not None and last.T_base_M is not None:
+            g = c.t - last.t
+            self._cmd_v = (T_M.translation - last.T_base_M.translation) / g
+            self._cmd_w = log_so3(T_M.rotation @ last.T_base_M.rotation.T) / g
+        else:
+            self._cmd_v, self._cmd_w = np.zeros(3), np.zeros(3)
+        self._last_cmd = MCommand(c.t, T_M)
+        self._T_M_des = T_M
+        self._t_last_cmd_arrival = self.t
+        if self.state == "holding":
+            self.state = "moving"
+
+    def check_commands(self, cmds: Sequence[MCommand]) -> None:
+        """Check a whole command stream before it plays (rate, reach and joint limits along it): refused with the
+        first command at fault; the arm is not moved."""
+        s = self.s
+        if self.T_A_obj is None or self.control_point is None:
+            raise ComanipRefused("no tracked board or no control point: cannot check the commands")
+        for a, b in zip(cmds, cmds[1:]):
+            gap = b.t - a.t
+            if gap <= 0 or gap < (1.0 - s.command_rate_tolerance) / s.command_hz:
+                raise ComanipRefused(
+                    f"command stream too fast at t={b.t:.4f} s: {1.0 / gap if gap > 0 else float('inf'):.1f} Hz, the "
+                    f"configured rate is {s.command_hz:g} Hz (tolerance {s.command_rate_tolerance:.0%})"
+                )
+        q = self.q_cmd.copy()
+        T_prev, c_prev = None, None
+        for c in cmds:
+            if c.T_base_M is not None:
+                T = c.T_base_M
+            else:
+                T0 = T_prev if T_prev is not None else self.T_base_M_tracked()
+                tau = 0.0 if c_prev is None else min(c.t - c_prev.t, 1.0 / s.command_hz)
+                w = c_prev.twist if c_prev is not None and c_prev.twist is not None else np.zeros(6)
+                T = _advance(T0, w[:3], w[3:], tau)
+            T_prev, c_prev = T, c
+            why, q = self._reach_problem(T, q)
+            if why is not None:
+                raise ComanipRefused(f"command for M at t={c.t:.3f} s: {why}")
+
+    def advance(self, duration_s: float, *, commands: Sequence[MCommand] = (), on_tick: Callable | None = None) -> None:
+        """Run the loop for ``duration_s`` of simulated time, delivering ``commands`` (sorted by ``t``) as their
+        times come. A refused command stops the arm and raises :class:`ComanipRefused`."""
+        pending = deque(sorted(commands, key=lambda c: c.t))
+        t_end = self.t + float(duration_s)
+        w0 = time.perf_counter()
+        try:
+            while self.t < t_end - 1e-9:
+                while pending and pending[0].t <= self.t + 1e-9:
+                    c = pending.popleft()
+                    if self.state in ("stopping", "stopped"):
+                        self.n_ignored += 1  # the operator sees the stop: commands after it are not sent
+                        continue
+                    self.command(c)
+                self._tick()
+                if on_tick is not None:
+                    on_tick(self)
+        finally:
+            self.wall_s += time.perf_counter() - w0
+
+    # ------------------------------------------------------------------ internals
+    def _pose_of(self, c: MCommand) -> Transform:
+        """The desired pose of M a command stands for: its pose, or for a twist the desired pose carried on to
+        the command's time with the previous twist."""
+        if c.T_base_M is not None:
+            return c.T_base_M
+        if self._T_M_des is None or self._last_cmd is None:
+            return self.T_base_M_tracked()
+        tau = min(max(c.t - self._last_cmd.t, 0.0), 1.0 / self.s.command_hz)
+        return _advance(self._T_M_des, self._cmd_v, self._cmd_w, tau)
+
+    def _reach_problem(self, T_base_M: Transform, q_seed: np.ndarray) -> tuple[str | None, np.ndarray]:
+        """(why the tool target for ``T_base_M`` cannot be reached from near ``q_seed``, or None; the IK solution)."""
+        T_A = tool_target(T_base_M, self.T_A_obj @ self._T_obj_M)
+        r = solve_ik_from(self.robot, q_seed, T_A, tol_m=1e-4, tol_rad=1e-3, max_iter=60, data=self._pin)
+        p = np.round(T_A.translation, 3).tolist()
+        if not r.success:
+            return (
+                f"the tool target {p} m is outside the arm's reach or joint limits (IK left {r.err_m * 100:.1f} cm, "
+                f"{math.degrees(r.err_rad):.1f} deg)"
+            ), r.q
+        bad = np.flatnonzero((r.q < self.q_lo) | (r.q > self.q_hi))
+        if bad.size:
+            j = int(bad[0])
+            return (
+                f"the tool target {p} m needs {self.robot.joint_names[j]} at {r.q[j]:.3f} rad, within "
+                f"{self.s.joint_limit_margin_rad} rad of its limits [{self.robot.lower[j]:.3f}, "
+                f"{self.robot.upper[j]:.3f}]"
+            ), r.q
+        return None, r.q
+
+    def _stop(self, reason: StopReason, t_trigger: float, detail: str = "") -> None:
+        """Brake to rest (or, already stopping, record the further reason; :meth:`_watch` closes every open
+        event once the arm is still)."""
+        moving = self.state == "moving"
+        self.stops.append(StopEvent(reason, float(t_trigger), self.t, moving, None, detail))
+        if self.state in ("stopping", "stopped"):
+            return
+        T_b = float(np.max(np.abs(self.qd_cmd) / self.a_max)) if np.any(self.qd_cmd) else 0.0
+        self._brake = (self.t, self.qd_cmd.copy(), T_b)
+        self.state = "stopping"
+        self._still_since = None
+
+    def _expose(self, t: float) -> None:
+        T_cam_obj = self.T_cam_base @ self.world.T_base_obj()
+        if self._blank_from is not None and t >= self._blank_from - 1e-9:
+            img = np.full((self.camera.height, self.camera.width), 128, np.uint8)
+        else:
+            import cv2
+
+            img = render(self.texture, T_cam_obj, self.camera, background=self.background)
+            for i in self.hidden_ids:
+                c = self.truth.corners_obj(i)
+                c = c.mean(axis=0) + 1.25 * (c - c.mean(axis=0))
+                uv = self.camera.project(T_cam_obj.apply(c))
+                cv2.fillConvexPoly(img, np.round(uv).astype(np.int32), 70)
+            uv = self.camera.project(T_cam_obj.apply(self._board_corners))
+            mb, ang = 0.0, 0.0
+            if self._prev_uv is not None:
+                duv = uv - self._prev_uv
+                k = int(np.argmax(np.linalg.norm(duv, axis=1)))
+                mb, ang = float(np.linalg.norm(duv[k]) / 3.0), float(np.arctan2(duv[k, 1], duv[k, 0]))
+            self._prev_uv = uv
+            d = Degradation(
+                **{**self.degradation.__dict__, "motion_blur_px": mb, "motion_angle_rad": ang, "noise_std": 0.0}
+            )
+            img = degrade(img, d, self._rng_img)
+            # sensor noise from a bank drawn once per run: drawing a 640x480 normal field per frame cost more
+            # than the rest of the image (measured: 2.1 of 11 s of a run)
+            noise = self._noise[int(self._rng_img.integers(len(self._noise)))]
+            img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        self._queue.append(_Frame(t, t + self.s.latency_s, img, T_cam_obj))
+
+    def _q_at(self, t: float) -> np.ndarray:
+        return self._q_hist[int(round(t / self.dt))]
+
+    def _process(self, fr: _Frame, t: float) -> _Pending:
+        w0 = time.perf_counter()
+        tp = self.tracker.process(fr.image, fr.t_exp)
+        T_A_obj = None
+        if tp.T_cam_obj is not None and tp.n_markers > 0 and tp.state in ("tracking", "reacquired"):
+            T_base_A = forward_kinematics(self.robot, self._q_at(fr.t_exp), data=self._pin)
+            T_A_obj = T_base_A.inverse() @ self.T_base_cam @ tp.T_cam_obj
+        wall = time.perf_counter() - w0
+        charge = wall if self.s.compute_s is None else float(self.s.compute_s)
+        return _Pending(fr, tp, T_A_obj, t, t + charge, wall)
+
+    def _apply(self, p: _Pending) -> None:
+        tp, fr = p.tp, p.frame
+        fx = self._frames
+        fx["t_exp"].append(fr.t_exp)
+        fx["t_arrive"].append(fr.t_arrive)
+        fx["t_eff"].append(p.t_eff)
+        fx["wall_s"].append(p.wall_s)
+        fx["n_markers"].append(tp.n_markers)
+        fx["state"].append(tp.state)
+        if tp.T_cam_obj is not None:
+            d = fr.T_cam_obj_true.inverse() @ tp.T_cam_obj
+            fx["err_mm"].append(
+                1000.0 * float(np.linalg.norm(tp.T_cam_obj.translation - fr.T_cam_obj_true.translation))
+            )
+            fx["err_deg"].append(math.degrees(d.angle))
+        else:
+            fx["err_mm"].append(np.nan)
+            fx["err_deg"].append(np.nan)
+        if p.T_A_obj is None:
+            return
+        if self.T_A_obj is None or self.s.offset_smoothing_s <= 0:
+            self.T_A_obj = p.T_A_obj
+        else:
+            a = 1.0 - math.exp(-(fr.t_exp - self._t_offset) / self.s.offset_smoothing_s)
+            self.T_A_obj = self.T_A_obj.interpolate(p.T_A_obj, a)
+        self._t_offset = fr.t_exp
+        self._update_AM()
+        self.T_base_obj_tracked = self.T_base_cam @ tp.T_cam_obj
+        self.t_fix_exposure = fr.t_exp
+        self.t_fix_eff = p.t_eff
+        self.n_fixes += 1
+        if self.state == "acquiring" and self.n_fixes >= self.s.acquire_frames:
+            self.state = "holding"
+
+    def _control(self, t: float, q: np.ndarray) -> None:
+        s = self.s
+        dt = self.dt
+        if self.state == "moving":
+            # the desired M now (first-order hold of the last command), and from it the tool target with the
+            # tracked offset: R_A = R_M R_AM^T, p_A = p_M - R_A p_AM (tool_target, as arrays: this runs every tick)
+            tau = min(max(t - self._last_cmd.t, 0.0), 1.0 / s.command_hz)
+            R_M = exp_so3(self._cmd_w * tau) @ self._T_M_des.rotation
+            p_M = self._T_M_des.translation + self._cmd_v * tau
+            R_AM, p_AM = self._AM
+            R_Ad = R_M @ R_AM.T
+            p_Ad = p_M - R_Ad @ p_AM
+            w_, r_ = self._cmd_w, p_Ad - p_M
+            v_A = self._cmd_v + np.array(
+                [w_[1] * r_[2] - w_[2] * r_[1], w_[2] * r_[0] - w_[0] * r_[2], w_[0] * r_[1] - w_[1] * r_[0]]
+            )
+            R_A, p_A, J = pose_and_jacobian(self.robot, q, data=self._pin)
+            e = np.concatenate([p_Ad - p_A, log_so3(R_Ad @ R_A.T)])
+            twist = np.concatenate([v_A, self._cmd_w]) + s.gain_per_s * e
+            JJt = J @ J.T + 1e-4 * np.eye(6)
+            Jp = J.T @ np.linalg.inv(JJt)
+            dq = Jp @ twist + (np.eye(len(q)) - Jp @ J) @ (s.posture_gain_per_s * (self.q_start - q))
+            k = float(np.max(np.abs(dq) / self.v_max))
+            if k > 1.0:
+                dq = dq / k
+            ddq = (dq - self.qd_cmd) / dt
+            k = float(np.max(np.abs(ddq) / self.a_max))
+            if k > 1.0:
+                dq = self.qd_cmd + ddq / k * dt
+            q_new = np.clip(self.q_cmd + dq * dt, self.q_lo, self.q_hi)
+            # no wind-up: a joint held at its torque limit does not run its command away from where it is
+            q_new = np.clip(q_new, q - self._windup, q + self._windup)
+            self.qd_cmd = (q_new - self.q_cmd) / dt
+            self.q_cmd = q_new
+            self._M_cmd_now = (R_M, p_M)
+        elif self.state == "stopping":
+            t0, qd0, T_b = self._brake
+            u = 1.0 - (t - t0 + dt) / T_b if T_b > 0 else 0.0
+            self.qd_cmd = qd0 * max(u, 0.0)
+            self.q_cmd = np.clip(self.q_cmd + self.qd_cmd * dt, self.q_lo, self.q_hi)
+            if u <= 0:
+                self.state = "stopped"
+                self.qd_cmd = np.zeros_like(q)
+        else:
+            self.qd_cmd = np.zeros_like(q)
+
+    def _watch(self, t: float, qd: np.ndarray) -> None:
+        """The dead-man and tracking rules, and whether a stop has been reached."""
+        s = self.s
+        if self.state == "moving":
+            if t - self._t_last_cmd_arrival > s.deadman_s + 1e-9:
+                self._stop("deadman", self._t_last_cmd_arrival + s.deadman_s, "no command for deadman_s")
+            elif self.t_fix_eff is None or t - self.t_fix_eff > s.deadman_s + 1e-9:
+                self._stop("tracking_lost", self.t_fix_eff + s.deadman_s, "no accepted fix for deadman_s")
+        open_ev = [e for e in self.stops if e.t_stopped is None]
+        if open_ev:
+            if float(np.max(np.abs(qd))) < s.stopped_rad_s:
+                if self._still_since is None:
+                    self._still_since = t
+                if t - self._still_since >= STOPPED_HOLD_S - 1e-9:
+                    for e in open_ev:
+                        e.t_stopped = max(self._still_since, e.t_detected)
+            else:
+                self._still_since = None
+
+    def _tick(self) -> None:
+        t = self.t
+        w = self.world
+        q, qd = w.q, w.qd
+        self._q_hist[self._tick_index] = q
+        self._q_hist.pop(self._tick_index - int(2.0 / self.dt), None)  # exposures are never older than 2 s
+        # camera, then perception results coming due, then the next image if the loop is free
+        if t >= self._next_exposure - 1e-9:
+            self._expose(t)
+            self._next_exposure += 1.0 / self.s.fps
+        if self._pending is not None and t >= self._pending.t_eff - 1e-9:
+            self._apply(self._pending)
+            self._pending = None
+        if self._pending is None:
+            arrived = 0
+            while arrived < len(self._queue) and self._queue[arrived].t_arrive <= t + 1e-9:
+                arrived += 1
+            if arrived:
+                for _ in range(arrived - 1):
+                    self._queue.popleft()
+                    self.n_dropped += 1
+                self._pending = self._process(self._queue.popleft(), t)
+        self._watch(t, qd)
+        self._control(t, q)
+        self._record(t, q, qd)
+        w.step(self.q_cmd, self.qd_cmd, self.n_sub)
+        self._tick_index += 1
+
+    def _record(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
+        r = self._rec
+        R, p = self.world.obj_pose_arrays()
+        r["t"].append(t)
+        r["state"].append(self.state)
+        r["q"].append(q)
+        r["qd"].append(qd)
+        r["q_cmd"].append(self.q_cmd.copy())
+        r["obj_true"].append([*p, math.atan2(R[1, 0], R[0, 0])])
+        r["M_true"].append(R @ self._T_obj_M.translation + p)
+        if self.state == "moving":
+            R_M, p_M = self._M_cmd_now  # M has the object's orientation: the object is at p_M - R_M p_obj_M
+            p_o = p_M - R_M @ self._T_obj_M.translation
+            r["obj_cmd"].append([*p_o, math.atan2(R_M[1, 0], R_M[0, 0])])
+            r["M_cmd"].append(p_M)
+        else:
+            r["obj_cmd"].append([np.nan] * 4)
+            r["M_cmd"].append([np.nan] * 3)
+        Tt = self.T_base_obj_tracked
+        r["obj_tracked"].append([np.nan] * 4 if Tt is None else [*Tt.translation, yaw_of(Tt)])
+        r["F"].append(self.world.partner_force.copy())
+
+    # ------------------------------------------------------------------ results
+    def series(self) -> dict[str, np.ndarray]:
+        r = self._rec
+        out = {k: np.asarray(v, dtype=np.float64) for k, v in r.items() if k not in ("state",)}
+        out["partner_force"] = out.pop("F")
+        out["state"] = np.asarray(r["state"])
+        return out
+
+    def frames(self) -> dict[str, np.ndarray]:
+        f = self._frames
+        out = {k: np.asarray(v, dtype=np.float64) for k, v in f.items() if k != "state"}
+        out["state"] = np.asarray(f["state"])
+        return out
+
+
+# ====================================================================================== one run
+def _lost_tracking(frames: dict, series: dict, deadman_s: float, stops: Sequence[StopEvent], t_end: float):
+    """(events, stops): episodes under way with no accepted fix for more than ``deadman_s`` (from the times fixes
+    came into effect), and how many of them ended with the arm stopped."""
+    ok = np.isin(frames["state"], ["tracking", "reacquired"]) & (frames["n_markers"] > 0)
+    t_fix = np.concatenate([frames["t_eff"][ok], [t_end]])
+    t, st = series["t"], series["state"]
+    moving_t = t[st == "moving"]
+    events = n_stops = 0
+    for a, b in zip(t_fix[:-1], t_fix[1:]):
+        if b - a <= deadman_s + 1e-9:
+            continue
+        if not np.any((moving_t >= a) & (moving_t <= a + deadman_s + 1e-9)):
+            continue
+        events += 1
+        if any(e.reason == "tracking_lost" and a <= e.t_trigger <= b + 1e-9 and e.t_stopped is not None for e in stops):
+            n_stops += 1
+    return events, n_stops
+
+
+def run_comanip(
+    motion: MotionId | None,
+    *,
+    settings,
+    perception: PerceptionConfig,
+    seed: int = 0,
+    variant: Variant = "plain",
+    control_point: ControlPoint | None = None,
+    vcp_obj: Sequence[float] | None = None,
+    vcp_pixel: tuple[float, float] | None = None,
+    object_model: ObjectModel | None = None,
+    stop: StopKind | None = None,
+    stop_at: float = 0.5,
+    robot=None,
+    on_progress: Callable[[float, float], None] | None = None,
+) -> ComanipRun:
+    """One of the seed's motions through the whole loop: hold while tracking acquires and the board settles
+    (``warmup_s``), choose M (the motion's pivot, or ``vcp_obj`` in the object frame, or the camera ray through
+    ``vcp_pixel``, on the TRACKED pose), check the command stream, play it, hold the end for ``settle_s``.
+
+    stop : ``deadman`` (the stream stops), ``abort`` or ``blank`` (the images go blank) at ``stop_at`` of the way
+    through the motion's profile; the run then goes on for 0.6 s to see the arm stop. Refusals raise
+    :class:`ComanipRefused` with the arm still (the stream is checked before it plays).
+    """
+    s = settings
+    w_start = time.perf_counter()
+    if motion not in SEED_MOTIONS:
+        raise TaskInputError(f"motion must be 1, 2 or 3 (the seed's turns), got {motion!r}")
+    if stop not in (None, "deadman", "abort", "blank"):
+        raise TaskInputError(f"stop must be deadman, abort or blank, got {stop!r}")
+    angle, pivot = SEED_MOTIONS[int(motion)]
+    loop = ComanipLoop(s, perception, seed=seed, variant=variant, object_model=object_model, robot=robot)
+    total_est = s.warmup_s + 1.875 * angle / s.peak_speed_deg_s + s.settle_s
+
+    def progress(lp: ComanipLoop) -> None:
+        if on_progress is not None and lp._tick_index % 24 == 0:
+            on_progress(lp.t, total_est)
+
+    loop.advance(s.warmup_s, on_tick=progress)
+    if loop.state != "holding":
+        raise ComanipRefused(
+            f"the board was not tracked within warmup_s = {s.warmup_s} s ({loop.n_fixes} fixes): the loop does not "
+            "start"
+        )
+    if control_point is None:
+        if vcp_pixel is not None:
+            control_point = control_point_by_pixel(
+                vcp_pixel[0], vcp_pixel[1], loop.camera, loop.T_base_cam, loop.T_base_obj_tracked, s
+            )
+        elif vcp_obj is not None:
+            control_point = control_point_at(vcp_obj, s, name="point")
+        else:
+            control_point = control_point_at(_seed_pivot(pivot, s), s, name=pivot)
+    loop.set_control_point(control_point)
+    t0 = loop.t
+    T_M0 = loop.T_base_M_tracked()
+    yaw0_tracked = yaw_of(loop.T_base_obj_tracked)
+    yaw0_true = yaw_of(loop.world.T_base_obj())
+    cmds, dur = seed_motion(angle, T_M0, t0=t0 + loop.dt, settings=s)
+    loop.check_commands(cmds)
+    t_stop = t0 + stop_at * dur
+    if stop == "deadman":
+        cmds = [c for c in cmds if c.t <= t_stop]
+    if stop is None:
+        loop.advance(cmds[-1].t - t0 + loop.dt, commands=cmds, on_tick=progress)
+    else:
+        loop.advance(t_stop - t0, commands=[c for c in cmds if c.t <= t_stop], on_tick=progress)
+        if stop == "abort":
+            loop.abort()
+        elif stop == "blank":
+            loop.blank_images_from(loop.t)
+        loop.advance(0.6, commands=[c for c in cmds if c.t > t_stop and c.t <= loop.t + 0.6], on_tick=progress)
+    return _summarise(loop, int(motion), angle, t0, dur, yaw0_true, yaw0_tracked, stop, time.perf_counter() - w_start)
+
+
+def _summarise(
+    loop: ComanipLoop,
+    motion: int,
+    angle: float,
+    t0: float,
+    dur: float,
+    yaw0_true: float,
+    yaw0_tracked: float,
+    stop,
+    wall_s: float,
+) -> ComanipRun:
+    s = loop.s
+    ser, fr = loop.series(), loop.frames()
+    t = ser["t"]
+    after = t >= t0
+    until = t[-1] if not loop.stops else min(e.t_trigger for e in loop.stops)
+    drift_mask = after & (t <= until) & np.all(np.isfinite(ser["M_cmd"]), axis=1)
+    drift = (
+        float(np.max(np.linalg.norm(ser["M_true"][drift_mask] - ser["M_cmd"][drift_mask], axis=1)) * 100)
+        if drift_mask.any()
+        else None
+    )
+    yaw_true = np.unwrap(ser["obj_true"][:, 3])
+    achieved = math.degrees(yaw_true[-1] - yaw0_true) if stop is None else None
+    last = t >= t[-1] - 0.2
+    rate = np.abs(np.gradient(yaw_true[last], t[last])).max() if last.sum() > 2 else np.inf
+    tracked = None
+    if stop is None and loop.T_base_obj_tracked is not None:
+        tracked = math.degrees(math.remainder(yaw_of(loop.T_base_obj_tracked) - yaw0_tracked, 2 * math.pi))
+    Fz = ser["partner_force"][after, 2]
+    share = float(np.mean(Fz) / (s.mass_kg * 9.81)) if Fz.size else float("nan")
+    ok = np.isin(fr["state"], ["tracking", "reacquired", "coasting"]) if len(fr["t_exp"]) else np.zeros(0, bool)
+    tt = fr["t_eff"]
+    loop_hz = float((len(tt) - 1) / (tt[-1] - tt[0])) if len(tt) > 1 else 0.0
+    lat = 1000.0 * (fr["t_eff"] - fr["t_arrive"]) if len(tt) else np.zeros(0)
+    events, n_lost_stops = _lost_tracking(fr, ser, s.deadman_s, loop.stops, float(t[-1]))
+    return ComanipRun(
+        motion=motion,
+        variant=loop.variant,
+        seed=loop.seed,
+        control_point=loop.control_point,
+        commanded_deg=float(angle),
+        achieved_deg=achieved,
+        tracked_deg=tracked,
+        settled=bool(rate < math.radians(0.5)),
+        pivot_drift_cm=drift,
+        partner_load_share=share,
+        track_err_mm=_stats(fr["err_mm"][ok]) if ok.size else _stats([]),
+        track_err_deg=_stats(fr["err_deg"][ok]) if ok.size else _stats([]),
+        loop_hz=loop_hz,
+        latency_ms=_stats(lat),
+        compute_ms=_stats(1000.0 * fr["wall_s"]) if len(tt) else _stats([]),
+        stops=tuple(loop.stops),
+        lost_tracking_events=events,
+        lost_tracking_stops=n_lost_stops,
+        sim_s=float(loop.t),
+        wall_s=float(wall_s),
+        t_motion=(float(t0), float(t0 + dur)),
+        series=ser,
+        frames=fr,
+        stop_kind=stop,
+    )
