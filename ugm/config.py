@@ -123,7 +123,10 @@ class ComanipConfig(BaseModel):
     fps: float = Field(30.0, gt=0.0, le=240.0, description="Camera frame rate (frames per simulated second).")
     latency_s: float = Field(0.06, ge=0.0, le=1.0, description="Exposure to image arrival (s).")
     compute_s: float | None = Field(
-        None, ge=0.0, le=1.0, description="Charge per processed image (s); unset: the measured wall time."
+        None, ge=0.0, le=1.0, description="Fixed charge per processed image (s); unset: the measured compute_clock."
+    )
+    compute_clock: Literal["process", "wall"] = Field(
+        "process", description="What is charged per image: the process's CPU time, or the wall time (with load)."
     )
     # the loop
     deadman_s: float = Field(0.1, gt=0.0, le=2.0, description="Stop after this long without commands or fixes (s).")
@@ -159,9 +162,10 @@ class DemoConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     seed: int = Field(0, ge=0, le=2**31 - 1, description="The one seed; every draw of the run derives from it.")
-    cases: tuple[Literal["nominal", "recovery"], ...] = Field(
-        ("nominal", "recovery"), min_length=1, description="The stories to run (docs/demo.md)."
+    cases: tuple[Literal["nominal", "recovery", "comanip"], ...] = Field(
+        ("nominal", "recovery", "comanip"), min_length=1, description="The stories to run (docs/demo.md)."
     )
+    comanip_motion: int = Field(2, ge=1, le=3, description="The seed's motion the comanip case carries out.")
     max_retries: int = Field(2, ge=0, le=10, description="Retries after a flagged or refused attempt.")
     hint_error_cm: float = Field(3.0, ge=0.0, le=30.0, description="The simulated operator's hint error (cm).")
     hint_error_deg: float = Field(8.0, ge=0.0, le=45.0, description="... and its rotation error (deg).")

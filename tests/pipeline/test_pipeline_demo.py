@@ -85,6 +85,20 @@ def test_report_files(demo) -> None:
         assert (Path(demo.out_dir) / png).stat().st_size > 5000
 
 
+def test_the_comanip_case_turns_the_board_and_is_in_the_report(demo) -> None:
+    c = demo.comanip
+    assert c is not None and c.outcome == "success", c.note
+    r = c.run
+    assert r.motion == 2 and r.pivot == "middle" and not r.stops
+    assert abs(r.achieved_deg - r.commanded_deg) <= 0.02 * r.commanded_deg
+    html = demo.report_html.read_text()
+    assert "Case <em>comanip</em>" in html and 'title="comanip.png"' in html
+    assert (Path(demo.out_dir) / "comanip.png").stat().st_size > 5000
+    d = json.loads(demo.report_json.read_text())
+    assert d["comanip"]["outcome"] == "success" and d["comanip"]["run"]["motion"] == 2
+    assert d["timings_s"]["case_comanip_s"] > 0
+
+
 def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
     cfg = _config(cases=["nominal"], library_dir=str(Path(demo.out_dir) / "library"))
     again = DemoPipeline(cfg, tmp_path).run()

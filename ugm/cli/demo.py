@@ -16,7 +16,9 @@ def demo(
     max_retries: int | None = typer.Option(
         None, "--max-retries", min=0, help="Retries before handing back to the operator (config demo.max_retries)."
     ),
-    case: str | None = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
+    case: str | None = typer.Option(
+        None, "--case", help="Run only these cases (comma list: nominal,recovery,comanip)."
+    ),
     library_dir: Path | None = typer.Option(
         None, "--library-dir", help="The demo's trajectory libraries (default OUT/library; grown on first use)."
     ),
@@ -27,7 +29,8 @@ def demo(
         help="Physics executions per demo library (below ~20 the online threshold is poorly calibrated).",
     ),
 ) -> None:
-    """Snap a hinted valve template, plan the turn, execute it in physics, monitor it, write report.html."""
+    """Snap a hinted valve template, plan the turn, execute it in physics, monitor it; carry a board with a partner
+    through the co-manipulation loop; write report.html."""
     from rich.table import Table
 
     from ugm.pipeline import DemoPipeline
@@ -65,6 +68,8 @@ def demo(
         table.add_column(col)
     for c in report.cases:
         table.add_row(c.name, c.outcome, str(len(c.attempts)), f"{c.time_s:.2f}")
+    if report.comanip is not None:
+        table.add_row("comanip", report.comanip.outcome, "1", f"{report.comanip.time_s:.2f}")
     console.print(table)
     console.print(f"total {report.timings_s.get('total_s', 0.0):.1f} s · report: [bold]{report.report_html}[/]")
 

@@ -2,13 +2,16 @@
 
 ``DemoPipeline(config, out_dir).run()`` runs it on the embedded default (a synthetic valve scene, no data, no
 network) and writes ``report.html`` + ``demo_report.json``. It calls the application layer's tasks
-(:mod:`ugm.tasks`) exactly as the other front ends do. Two cases:
+(:mod:`ugm.tasks`) exactly as the other front ends do. Three cases:
 
 - ``nominal``: the operator's hint is a few cm / degrees off; the snap fixes it and the turn succeeds.
 - ``recovery``: the valve (on a loose mount) is knocked after the first capture, so the snap that was right for
   that cloud is wrong for the world; the grasp fails in physics, the online monitor flags it, the pipeline stops
   the motion, takes a fresh cloud, re-snaps (the last estimate as hint), re-plans and retries, at most
   ``demo.max_retries`` times, then hands back to the operator.
+- ``comanip``: the robot and a simulated partner carry a board; ArUco markers track it, and the operator turns it
+  about a point on it (one of the seed's three turns, ``demo.comanip_motion``) through the loop of
+  :func:`ugm.tasks.comanip.run_comanip`.
 
 Every random draw derives from ``demo.seed`` through :func:`derived_seed` keys, one per case, attempt and use.
 Frames: ``cam`` (camera optical frame), ``obj`` = ``valve`` (the valve template frame), ``base`` (the robot base):
@@ -47,7 +50,7 @@ from ugm.tasks import (
     valve_pose_error,
 )
 
-from .records import Attempt, CaseName, CaseOutcome, CaseRun, DemoReport, StageName, StageRun
+from .records import Attempt, CaseName, CaseOutcome, CaseRun, ComanipCase, DemoReport, StageName, StageRun
 from .report import write_report
 
 __all__ = ["DemoPipeline", "derived_seed", "STORIES"]
@@ -64,10 +67,16 @@ STORIES: dict[str, str] = {
         "the pipeline stops it, takes a fresh cloud, re-snaps from its last estimate, re-plans and retries "
         "(at most max_retries times before handing back to the operator)."
     ),
+    "comanip": (
+        "The robot holds one end of a long board (4 kg, 1.2 m by default), a simulated partner the other. A camera "
+        "tracks the "
+        "board's ArUco markers; the operator turns the board about a point on it, and the robot's tool target "
+        "follows from the tracked pose (p_A = p_M - R p_AM), all in simulated time with the camera's latency."
+    ),
 }
 
 # the derived-seed keys of the random draws: one stream per case, then one seed per attempt and use
-_CASE_RNG, _RECAPTURE, _EXECUTE, _SNAP = 100, 200, 400, 500
+_CASE_RNG, _RECAPTURE, _EXECUTE, _SNAP, _COMANIP = 100, 200, 400, 500, 600
 
 
 def derived_seed(*keys: int) -> int:
@@ -148,34 +157,44 @@ class DemoPipeline:
         t_all = time.perf_counter()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        # both cases look at the same valve mount through the same first cloud
-        first = capture_valve(self.seed)
-        self.emit(f"[capture] {len(first.cloud)} points from {first.source}")
-        self.robot = load_robot(self.config.planning.robot)
-        self.template = get_template("valve")
-        timings["first_capture_s"] = time.perf_counter() - t0
+        valve_cases = [c for c in self.demo.cases if c != "comanip"]
         runs = []
-        for ci, name in enumerate(self.demo.cases):
+        if valve_cases:
+            t0 = time.perf_counter()
+            # the valve cases look at the same valve mount through the same first cloud
+            first = capture_valve(self.seed)
+            self.emit(f"[capture] {len(first.cloud)} points from {first.source}")
+            self.robot = load_robot(self.config.planning.robot)
+            self.template = get_template("valve")
+            timings["first_capture_s"] = time.perf_counter() - t0
+        for ci, name in enumerate(valve_cases):
             t0 = time.perf_counter()
             self.emit(f"== case {name}")
             runs.append(self.run_case(name, ci, first))
             timings[f"case_{name}_s"] = time.perf_counter() - t0
             self.emit(f"== case {name}: {runs[-1].outcome} after {len(runs[-1].attempts)} attempt(s)")
+        comanip = None
+        if "comanip" in self.demo.cases:
+            self.emit("== case comanip")
+            comanip = self.run_comanip_case()
+            timings["case_comanip_s"] = comanip.time_s
+            self.emit(f"== case comanip: {comanip.outcome} ({comanip.note})")
         libraries: dict[str, dict] = {}
         grow_s = 0.0
         for a in (a for c in runs for a in c.attempts if a.library is not None):
             libraries[str(a.library.path)] = {"path": str(a.library.path), "n": a.library.n, "labels": a.library.labels}
             grow_s += a.library.time_s if a.library.added else 0.0
         timings["library_growth_s"] = grow_s
-        report = DemoReport(self.out_dir, self.seed, tuple(runs), timings, self.settings(), tuple(libraries.values()))
+        report = DemoReport(
+            self.out_dir, self.seed, tuple(runs), timings, self.settings(), tuple(libraries.values()), comanip=comanip
+        )
         t0 = time.perf_counter()
         html, js = write_report(report, self.out_dir)
         timings["report_s"] = time.perf_counter() - t0
         timings["total_s"] = time.perf_counter() - t_all
         timings["total_without_library_growth_s"] = timings["total_s"] - grow_s
         report = DemoReport(
-            report.out_dir, report.seed, report.cases, timings, report.settings, report.libraries, html, js
+            report.out_dir, report.seed, report.cases, timings, report.settings, report.libraries, html, js, comanip
         )
         write_json(js, report.to_dict())  # again, so its timings include the report itself
         self.emit(f"[report] {html}")
@@ -193,7 +212,33 @@ class DemoPipeline:
             "execution": self.config.monitoring.execution.model_dump(mode="json"),
             "T_base_cam": self.T_base_cam.to_dict("base", "cam"),
             "library_dir": str(self.library_dir),
+            "comanip": self.config.comanip.model_dump(mode="json"),
         }
+
+    # ------------------------------------------------------------------ the co-manipulation case
+    def run_comanip_case(self) -> ComanipCase:
+        """One of the seed's turns in the co-manipulation loop; a refusal is an outcome, not a crash."""
+        from ugm.tasks.comanip import ComanipRefused, run_comanip
+
+        t0 = time.perf_counter()
+        motion = int(self.demo.comanip_motion)
+        try:
+            run = run_comanip(
+                motion,
+                settings=self.config.comanip,
+                perception=self.config.perception,
+                seed=derived_seed(self.seed, _COMANIP),
+            )
+        except ComanipRefused as e:
+            return ComanipCase(STORIES["comanip"], "refused", str(e), time.perf_counter() - t0)
+        err = abs(run.achieved_deg - run.commanded_deg)
+        ok = err <= 0.02 * run.commanded_deg and not run.stops
+        note = (
+            f"motion {motion}: commanded {run.commanded_deg:g} deg about the {run.pivot}, achieved "
+            f"{run.achieved_deg:.2f} deg on the truth, pivot drift {run.pivot_drift_cm:.2f} cm"
+        )
+        self.emit(f"[comanip] {note}")
+        return ComanipCase(STORIES["comanip"], "success" if ok else "off_target", note, time.perf_counter() - t0, run)
 
     # ------------------------------------------------------------------ one case
     def run_case(self, name: CaseName, index: int, first: Capture) -> CaseRun:

@@ -12,6 +12,7 @@ from alignment.snap import AlignmentResult
 from geometry import Transform
 from planning.types import Plan
 from ugm.tasks import Capture, ExecutionOutcome, LibraryUse
+from ugm.tasks.comanip import ComanipRun
 
 __all__ = [
     "StageName",
@@ -23,6 +24,7 @@ __all__ = [
     "Attempt",
     "CaseRun",
     "DemoReport",
+    "ComanipCase",
     "CASE_NAMES",
 ]
 
@@ -146,6 +148,29 @@ class CaseRun:
 
 
 @dataclass(frozen=True, eq=False)
+class ComanipCase:
+    """The co-manipulation story: one of the seed's turns carried out in the loop (``run``), or why it was
+    refused (``note``). outcome: ``success`` (turned within 2 % of the command, no stop), ``off_target``, or
+    ``refused``. time_s: wall seconds."""
+
+    story: str
+    outcome: Literal["success", "off_target", "refused"]
+    note: str
+    time_s: float
+    run: ComanipRun | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "name": "comanip",
+            "story": self.story,
+            "outcome": self.outcome,
+            "note": self.note,
+            "time_s": round(self.time_s, 4),
+            "run": None if self.run is None else self.run.to_dict(),
+        }
+
+
+@dataclass(frozen=True, eq=False)
 class DemoReport:
     """What the demo did: the cases, the timings (wall seconds), the settings it ran with, the libraries it used,
     and where its files are."""
@@ -158,6 +183,7 @@ class DemoReport:
     libraries: tuple[dict, ...] = ()
     report_html: Path | None = None
     report_json: Path | None = None
+    comanip: ComanipCase | None = None
 
     def case(self, name: CaseName) -> CaseRun:
         for c in self.cases:
@@ -172,5 +198,6 @@ class DemoReport:
             "settings": self.settings,
             "libraries": list(self.libraries),
             "cases": [c.to_dict() for c in self.cases],
+            "comanip": None if self.comanip is None else self.comanip.to_dict(),
             "report_html": str(self.report_html) if self.report_html else None,
         }

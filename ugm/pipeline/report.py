@@ -8,6 +8,8 @@ Pictures (matplotlib, Agg):
 - ``execution_<case>_<k>.png``: the executed joint trajectory against its nearest library match, with the slip
   time (physics ground truth), the monitor's flag and where the motion was stopped.
 - ``timings.png``: wall time per stage for every attempt.
+- ``comanip.png``: the co-manipulation case like the seed's Fig. 13 (the board's XY path; its position and heading
+  over time, commanded vs tracked vs true; :func:`ugm.tasks.comanip_plots.run_figure`).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from planning.types import Plan
 from ugm.fileio import atomic_write_bytes, write_json
 from ugm.tasks import ExecutionOutcome, template_points
 
-from .records import Attempt, CaseRun, DemoReport
+from .records import Attempt, CaseRun, ComanipCase, DemoReport
 
 __all__ = ["write_report", "render_html"]
 
@@ -232,6 +234,8 @@ _OUTCOME_CLASS = {
     "plan_failed": "bad",
     "missed_failure": "bad",
     "handed_back": "warn",
+    "off_target": "bad",
+    "refused": "warn",
 }
 
 
@@ -359,6 +363,40 @@ def _case_section(c: CaseRun, images: dict[str, bytes]) -> list[str]:
     return parts
 
 
+def _comanip_section(c: ComanipCase, settings: dict, images: dict[str, bytes]) -> list[str]:
+    """The co-manipulation case: its story, what it measured, and its Fig. 13."""
+    from ugm.tasks.comanip_plots import run_figure
+
+    parts = [
+        f"<h2>Case <em>comanip</em>: <span class='{_OUTCOME_CLASS.get(c.outcome, '')}'>{_e(c.outcome)}</span></h2>"
+        f"<p class='story'>{_e(c.story)}</p><p>{_e(c.note)}</p>"
+    ]
+    r = c.run
+    if r is None:
+        return parts
+    rows = [
+        ("control point M (object frame, m)", f"{r.pivot} {[round(float(v), 3) for v in r.control_point.p_obj_M]}"),
+        (
+            "commanded / achieved (truth) / tracked turn",
+            f"{r.commanded_deg:g}° / {_fmt(r.achieved_deg, 3)}° / {_fmt(r.tracked_deg, 3)}°",
+        ),
+        ("largest pivot drift", f"{_fmt(r.pivot_drift_cm, 3)} cm"),
+        ("partner's share of the weight", _fmt(r.partner_load_share, 2)),
+        (
+            "tracking error median / p95",
+            f"{_fmt(r.track_err_mm['median'])} / {_fmt(r.track_err_mm['p95'])} mm, "
+            f"{_fmt(r.track_err_deg['median'], 3)} / {_fmt(r.track_err_deg['p95'], 3)}°",
+        ),
+        ("loop rate, detection to command (median)", f"{_fmt(r.loop_hz)} Hz, {_fmt(r.latency_ms['median'], 1)} ms"),
+        ("simulated s per wall s", _fmt(r.sim_s_per_wall_s)),
+    ]
+    parts.append("<table>" + "".join(f"<tr><th>{_e(k)}</th><td>{v}</td></tr>" for k, v in rows) + "</table>")
+    cm = settings.get("comanip", {})
+    png = run_figure(r, length_m=float(cm.get("length_m", 1.2)), width_m=float(cm.get("width_m", 0.3)))
+    parts.append(_img("comanip.png", png, images, "co-manipulation"))
+    return parts
+
+
 def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
     """The report page and the pictures it embeds (name -> PNG bytes)."""
     images: dict[str, bytes] = {}
@@ -380,6 +418,12 @@ def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
             f"<tr><td>{_e(c.name)}</td><td class='{_OUTCOME_CLASS.get(c.outcome, '')}'>{_e(c.outcome)}</td>"
             f"<td>{len(c.attempts)}</td><td>{c.time_s:.2f}</td></tr>"
         )
+    if report.comanip is not None:
+        cc = report.comanip
+        parts.append(
+            f"<tr><td>comanip</td><td class='{_OUTCOME_CLASS.get(cc.outcome, '')}'>{_e(cc.outcome)}</td>"
+            f"<td>1</td><td>{cc.time_s:.2f}</td></tr>"
+        )
     parts.append("</table>")
     if report.libraries:
         parts.append("<p>Trajectory libraries:</p><ul>")
@@ -389,6 +433,8 @@ def render_html(report: DemoReport) -> tuple[str, dict[str, bytes]]:
 
     for c in report.cases:
         parts.extend(_case_section(c, images))
+    if report.comanip is not None:
+        parts.extend(_comanip_section(report.comanip, report.settings, images))
 
     # ---- timings
     parts.append("<h2>Timings</h2><table><tr><th>what</th><th>wall s</th></tr>")

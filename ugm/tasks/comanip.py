@@ -8,7 +8,8 @@ All in simulated time, one control tick (``control_hz``) at a time:
    after its exposure.
 2. **Perception.** The newest image that has arrived goes through detection, fused PnP and the SE(3) filter
    (:class:`perception.ObjectTracker`, timed at the exposure). Its cost is charged to simulated time: the
-   measured wall time, or ``compute_s`` when that is set. While the loop is busy, newer images wait and older ones
+   process's CPU time for it (``compute_clock = "process"``; other jobs on a shared machine do not count), its
+   wall time (``"wall"``), or a fixed ``compute_s``. While the loop is busy, newer images wait and older ones
    are dropped. An accepted fix gives the object in the tool frame at the exposure,
    ``T_A_obj = FK(q(t_exp))^-1 T_base_cam T_cam_obj``, from the encoders of that same instant, so the latency
    does not enter it. It is low-passed with ``offset_smoothing_s``, which is how the loop learns the grasp.
@@ -85,6 +86,7 @@ __all__ = [
     "seed_motion",
     "run_comanip",
     "yaw_of",
+    "tool_target_arrays",
 ]
 
 MotionId = Literal[1, 2, 3]
@@ -339,6 +341,7 @@ class _Pending:
     t_start: float
     t_eff: float
     wall_s: float
+    cpu_s: float
 
 
 def _stats(x) -> dict:
@@ -353,23 +356,28 @@ def _stats(x) -> dict:
 class ComanipRun:
     """One run of the loop and what it measured.
 
-    motion, variant, seed : what ran. control_point : M. commanded_deg : the commanded turn; achieved_deg : the
-    turn of the TRUE board from the motion's start to the end of the run (after ``settle_s`` of holding);
-    tracked_deg : the same turn as tracked. settled : the true board turned slower than 0.5 deg/s over the last
-    0.2 s. pivot_drift_cm : the largest distance of the true M from the commanded M during the motion and the hold
-    (until a stop). partner_load_share : the mean of the partner's vertical force over the board's weight from the
-    motion's start. track_err_mm / track_err_deg : median and p95 of the filtered pose against the truth at each
-    processed image's exposure. loop_hz : processed images per simulated second. latency_ms : image arrival to the
-    command that uses it (median, p95), beside the camera latency. compute_ms : measured wall time per processed
-    image. stops : every stop. lost_tracking_events : episodes under way with no accepted fix for more than
-    ``deadman_s``; lost_tracking_stops : those that ended with the arm stopped. sim_s / wall_s : simulated time
-    of the run and the wall time it took (building the scene included).
-
-    series : per control tick, ``t`` (N,) s and ``state`` (N,) str; ``q``, ``qd``, ``q_cmd`` (N, J) rad, rad/s;
-    ``obj_true``, ``obj_cmd``, ``obj_tracked`` (N, 4) ``[x, y, z, yaw]`` of the board (m, rad; NaN where there is
-    none); ``M_true``, ``M_cmd`` (N, 3) m; ``partner_force`` (N, 3) N. frames : per processed image, ``t_exp``,
-    ``t_arrive``, ``t_eff``, ``wall_s`` (K,) s, ``n_markers`` (K,), ``state`` (K,) str, ``err_mm``, ``err_deg``
-    (K,). t_motion : (start, end of the profile) s.
+    - motion, variant, seed: what ran; control_point: M; stop_kind: the stop the run was made for, if any.
+    - commanded_deg: the commanded turn. achieved_deg: the turn of the TRUE board from the motion's start to the
+      end of the run (after ``settle_s`` of holding; None for a stop run). tracked_deg: the same turn as tracked.
+      settled: the true board turned slower than 0.5 deg/s over the last 0.2 s.
+    - pivot_drift_cm: the largest distance of the true M from the commanded M during the motion and the hold
+      (until a stop).
+    - partner_load_share: the mean of the partner's vertical force over the board's weight, from the motion's start.
+    - track_err_mm, track_err_deg: median and p95 of the filtered pose against the truth at each processed
+      image's exposure.
+    - loop_hz: processed images per simulated second (``K - 1`` over the span of their exposure times: the camera
+      rate when none is dropped). latency_ms: from an image's arrival to the command that uses it (median, p95),
+      beside the camera latency. compute_ms: ``wall`` and ``cpu`` (the process's CPU time) per processed image.
+    - stops: every stop. lost_tracking_events: episodes under way with no accepted fix for more than
+      ``deadman_s``; lost_tracking_stops: those that ended with the arm stopped.
+    - sim_s, wall_s: the simulated time of the run and the wall time it took (building the scene included).
+    - series, per control tick: ``t`` (N,) s, ``state`` (N,) str; ``q``, ``qd``, ``q_cmd`` (N, J) rad, rad/s;
+      ``obj_true``, ``obj_cmd``, ``obj_tracked`` (N, 4) ``[x, y, z, yaw]`` of the board (m, rad; NaN where there
+      is none); ``M_true``, ``M_cmd`` (N, 3) m; ``partner_force`` (N, 3) N.
+    - frames, per processed image: ``t_exp``, ``t_arrive``, ``t_eff``, ``wall_s``, ``cpu_s`` (K,) s;
+      ``n_markers`` (K,); ``state`` (K,) str; ``err_mm``, ``err_deg`` (K,); ``obj_tracked`` (K, 4) the filtered
+      pose at the exposure as ``[x, y, z, yaw]``.
+    - t_motion: (start, end of the profile) s.
     """
 
     motion: int | None
@@ -436,6 +444,16 @@ class ComanipRun:
 
 
 # ====================================================================================== the loop
+def tool_target_arrays(
+    R_M: np.ndarray, p_M: np.ndarray, R_AM: np.ndarray, p_AM: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`perception.control.tool_target` on plain arrays (the control tick's form, no validation):
+    ``R_A = R_M R_AM^T`` (3, 3) and ``p_A = p_M - R_A p_AM`` (3,), from M's pose in the base ``(R_M, p_M)`` and the
+    offset ``T_A_M = (R_AM, p_AM)`` (m)."""
+    R_A = R_M @ R_AM.T
+    return R_A, p_M - R_A @ p_AM
+
+
 def _advance(T: Transform, v: np.ndarray, w: np.ndarray, tau: float) -> Transform:
     """``T`` carried on for ``tau`` seconds by the twist ``(v, w)`` (base frame, about its own origin)."""
     if tau <= 0:
@@ -588,7 +606,19 @@ class ComanipLoop:
             for k in ("t", "state", "q", "qd", "q_cmd", "obj_true", "obj_cmd", "obj_tracked", "M_true", "M_cmd", "F")
         }
         self._frames: dict[str, list] = {
-            k: [] for k in ("t_exp", "t_arrive", "t_eff", "wall_s", "n_markers", "state", "err_mm", "err_deg")
+            k: []
+            for k in (
+                "t_exp",
+                "t_arrive",
+                "t_eff",
+                "wall_s",
+                "cpu_s",
+                "n_markers",
+                "state",
+                "err_mm",
+                "err_deg",
+                "obj_tracked",
+            )
         }
         self._tick_index = 0
         self.n_ignored = 0
@@ -803,15 +833,18 @@ class ComanipLoop:
         return self._q_hist[int(round(t / self.dt))]
 
     def _process(self, fr: _Frame, t: float) -> _Pending:
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         tp = self.tracker.process(fr.image, fr.t_exp)
         T_A_obj = None
         if tp.T_cam_obj is not None and tp.n_markers > 0 and tp.state in ("tracking", "reacquired"):
             T_base_A = forward_kinematics(self.robot, self._q_at(fr.t_exp), data=self._pin)
             T_A_obj = T_base_A.inverse() @ self.T_base_cam @ tp.T_cam_obj
-        wall = time.perf_counter() - w0
-        charge = wall if self.s.compute_s is None else float(self.s.compute_s)
-        return _Pending(fr, tp, T_A_obj, t, t + charge, wall)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if self.s.compute_s is not None:
+            charge = float(self.s.compute_s)
+        else:
+            charge = cpu if self.s.compute_clock == "process" else wall
+        return _Pending(fr, tp, T_A_obj, t, t + charge, wall, cpu)
 
     def _apply(self, p: _Pending) -> None:
         tp, fr = p.tp, p.frame
@@ -820,9 +853,12 @@ class ComanipLoop:
         fx["t_arrive"].append(fr.t_arrive)
         fx["t_eff"].append(p.t_eff)
         fx["wall_s"].append(p.wall_s)
+        fx["cpu_s"].append(p.cpu_s)
         fx["n_markers"].append(tp.n_markers)
         fx["state"].append(tp.state)
         if tp.T_cam_obj is not None:
+            Tb = self.T_base_cam @ tp.T_cam_obj
+            fx["obj_tracked"].append([*Tb.translation, yaw_of(Tb)])
             d = fr.T_cam_obj_true.inverse() @ tp.T_cam_obj
             fx["err_mm"].append(
                 1000.0 * float(np.linalg.norm(tp.T_cam_obj.translation - fr.T_cam_obj_true.translation))
@@ -831,6 +867,7 @@ class ComanipLoop:
         else:
             fx["err_mm"].append(np.nan)
             fx["err_deg"].append(np.nan)
+            fx["obj_tracked"].append([np.nan] * 4)
         if p.T_A_obj is None:
             return
         if self.T_A_obj is None or self.s.offset_smoothing_s <= 0:
@@ -856,9 +893,7 @@ class ComanipLoop:
             tau = min(max(t - self._last_cmd.t, 0.0), 1.0 / s.command_hz)
             R_M = exp_so3(self._cmd_w * tau) @ self._T_M_des.rotation
             p_M = self._T_M_des.translation + self._cmd_v * tau
-            R_AM, p_AM = self._AM
-            R_Ad = R_M @ R_AM.T
-            p_Ad = p_M - R_Ad @ p_AM
+            R_Ad, p_Ad = tool_target_arrays(R_M, p_M, *self._AM)
             w_, r_ = self._cmd_w, p_Ad - p_M
             v_A = self._cmd_v + np.array(
                 [w_[1] * r_[2] - w_[2] * r_[1], w_[2] * r_[0] - w_[0] * r_[2], w_[0] * r_[1] - w_[1] * r_[0]]
@@ -1105,7 +1140,8 @@ def _summarise(
     share = float(np.mean(Fz) / (s.mass_kg * 9.81)) if Fz.size else float("nan")
     ok = np.isin(fr["state"], ["tracking", "reacquired", "coasting"]) if len(fr["t_exp"]) else np.zeros(0, bool)
     tt = fr["t_eff"]
-    loop_hz = float((len(tt) - 1) / (tt[-1] - tt[0])) if len(tt) > 1 else 0.0
+    te = fr["t_exp"]
+    loop_hz = float((len(te) - 1) / (te[-1] - te[0])) if len(te) > 1 else 0.0
     lat = 1000.0 * (fr["t_eff"] - fr["t_arrive"]) if len(tt) else np.zeros(0)
     events, n_lost_stops = _lost_tracking(fr, ser, s.deadman_s, loop.stops, float(t[-1]))
     return ComanipRun(
@@ -1123,7 +1159,10 @@ def _summarise(
         track_err_deg=_stats(fr["err_deg"][ok]) if ok.size else _stats([]),
         loop_hz=loop_hz,
         latency_ms=_stats(lat),
-        compute_ms=_stats(1000.0 * fr["wall_s"]) if len(tt) else _stats([]),
+        compute_ms={
+            "wall": _stats(1000.0 * fr["wall_s"]) if len(tt) else _stats([]),
+            "cpu": _stats(1000.0 * fr["cpu_s"]) if len(tt) else _stats([]),
+        },
         stops=tuple(loop.stops),
         lost_tracking_events=events,
         lost_tracking_stops=n_lost_stops,
