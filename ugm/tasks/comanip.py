@@ -773,9 +773,11 @@ class ComanipLoop:
         r = solve_ik_from(self.robot, q_seed, T_A, tol_m=1e-4, tol_rad=1e-3, max_iter=60, data=self._pin)
         p = np.round(T_A.translation, 3).tolist()
         if not r.success:
+            at = [self.robot.joint_names[j] for j in np.flatnonzero((r.q < self.q_lo) | (r.q > self.q_hi))]
+            why = f", with {', '.join(at)} at its limit" if at else ""
             return (
                 f"the tool target {p} m is outside the arm's reach or joint limits (IK left {r.err_m * 100:.1f} cm, "
-                f"{math.degrees(r.err_rad):.1f} deg)"
+                f"{math.degrees(r.err_rad):.1f} deg{why})"
             ), r.q
         bad = np.flatnonzero((r.q < self.q_lo) | (r.q > self.q_hi))
         if bad.size:
