@@ -76,7 +76,9 @@ def test_a_turn_about_the_partner_end_is_recovered_on_the_truth(turn):
     assert np.ptp(M[moving, :2], axis=0).max() < 0.005
     a = turn.series["obj_true"]
     robot_end = a[:, :2] - 0.6 * np.stack([np.cos(a[:, 3]), np.sin(a[:, 3])], axis=1)
-    assert np.linalg.norm(robot_end[-1] - robot_end[0]) == pytest.approx(2 * 1.15 * math.sin(math.radians(10)), abs=0.01)
+    assert np.linalg.norm(robot_end[-1] - robot_end[0]) == pytest.approx(
+        2 * 1.15 * math.sin(math.radians(10)), abs=0.01
+    )
 
 
 def test_the_grasp_is_learned_from_tracking():
