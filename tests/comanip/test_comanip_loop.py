@@ -213,4 +213,7 @@ def test_the_benchmark_summary_has_the_issues_keys(turn, stops):
     assert set(s["motions"][0]["track_err_mm"]) == {"median", "p95"}
     assert s["stop_ms"]["max"] == max(e.stop_ms for r in stops.values() for e in r.stops)
     assert s["lost_tracking_events"] == s["lost_tracking_stops"] == 1
-    assert all(ok for _, _, ok in bench_targets(s))
+    # every target but the wall-clock one (speed belongs to the benchmark, not to a test)
+    verdicts = {name: ok for name, _, ok in bench_targets(s)}
+    assert verdicts.pop("sim_s_per_wall_s >= 0.5", None) is not None
+    assert all(verdicts.values()), verdicts

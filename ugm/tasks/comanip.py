@@ -87,6 +87,9 @@ __all__ = [
     "run_comanip",
     "yaw_of",
     "tool_target_arrays",
+    "partner_params",
+    "arm_params",
+    "board_tracker",
 ]
 
 MotionId = Literal[1, 2, 3]
@@ -444,6 +447,55 @@ class ComanipRun:
 
 
 # ====================================================================================== the loop
+def partner_params(settings, *, variant: Variant = "plain", seed: int = 0, bias_start_s: float | None = None):
+    """The physics' partner from the comanip settings: the bias only in the ``bias`` variant, from
+    ``bias_start_s`` (default ``warmup_s``: the motion's start); the tremor and bias direction drawn from ``seed``."""
+    s, p = settings, settings.partner
+    return PartnerParams(
+        grip_obj=(float(s.partner_x_m), 0.0, 0.0),
+        stiffness_n_m=tuple(p.stiffness_n_m),
+        damping_ns_m=p.damping_ns_m,
+        lift_share=p.lift_share,
+        follow_s=p.follow_s,
+        bias_m=p.bias_m if variant == "bias" else 0.0,
+        bias_start_s=s.warmup_s if bias_start_s is None else float(bias_start_s),
+        bias_rise_s=p.bias_rise_s,
+        tremor_m=p.tremor_m,
+        tremor_hz=tuple(p.tremor_hz),
+        seed=int(np.random.SeedSequence([int(seed), 1]).generate_state(1)[0]),
+    )
+
+
+def arm_params(settings) -> ArmParams:
+    """The physics' joint servos and step from the comanip settings."""
+    return ArmParams(
+        kp_nm_per_rad=tuple(settings.arm_kp_nm_per_rad),
+        damping_ratio=settings.arm_damping_ratio,
+        timestep_s=settings.physics_dt_s,
+        weld_timeconst_s=settings.weld_timeconst_s,
+    )
+
+
+def board_tracker(obj: ObjectModel, camera: CameraModel, perception: PerceptionConfig) -> ObjectTracker:
+    """Detect -> fuse -> filter for the board, with the perception section's detector and filter settings."""
+    f = perception.filter
+    return ObjectTracker(
+        obj,
+        camera,
+        detector=MarkerDetector(obj.dictionary, corner_refinement=perception.corner_refinement),
+        pose_filter=PoseFilter(
+            accel_noise_m_s2=f.accel_noise_m_s2,
+            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
+            gate_chi2=f.gate_chi2,
+            reinit_after_rejections=f.reinit_after_rejections,
+            lost_after_s=f.lost_after_s,
+        ),
+        pixel_noise_px=f.pixel_noise_px,
+        roi_tracking=perception.roi_tracking,
+        roi_margin_px=perception.roi_margin_px,
+    )
+
+
 def tool_target_arrays(
     R_M: np.ndarray, p_M: np.ndarray, R_AM: np.ndarray, p_AM: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -508,49 +560,20 @@ class ComanipLoop:
         if not ik.success:
             raise TaskInputError(f"comanip: the start tool pose {list(s.start_tool_m)} is out of the arm's reach")
         self.q_start = ik.q.copy()
+        # the nominal grasp the scene is built with; the loop itself learns the grasp from tracking
         self.T_obj_A = Transform(np.diag([1.0, -1.0, -1.0]), [s.grasp_x_m, 0.0, 0.0])
-        p = s.partner
-        partner = PartnerParams(
-            grip_obj=(float(s.partner_x_m), 0.0, 0.0),
-            stiffness_n_m=tuple(p.stiffness_n_m),
-            damping_ns_m=p.damping_ns_m,
-            lift_share=p.lift_share,
-            follow_s=p.follow_s,
-            bias_m=p.bias_m if variant == "bias" else 0.0,
-            bias_start_s=s.warmup_s if bias_start_s is None else float(bias_start_s),
-            bias_rise_s=p.bias_rise_s,
-            tremor_m=p.tremor_m,
-            tremor_hz=tuple(p.tremor_hz),
-            seed=int(np.random.SeedSequence([self.seed, 1]).generate_state(1)[0]),
+        self.world = ComanipWorld(
+            self.robot,
+            self.board,
+            partner_params(s, variant=variant, seed=self.seed, bias_start_s=bias_start_s),
+            arm_params(s),
+            q0=self.q_start,
+            T_obj_A=self.T_obj_A,
         )
-        arm = ArmParams(
-            kp_nm_per_rad=tuple(s.arm_kp_nm_per_rad),
-            damping_ratio=s.arm_damping_ratio,
-            timestep_s=s.physics_dt_s,
-            weld_timeconst_s=s.weld_timeconst_s,
-        )
-        self.world = ComanipWorld(self.robot, self.board, partner, arm, q0=self.q_start, T_obj_A=self.T_obj_A)
         self._windup = self.world.torque_limits / self.world.kp
         self.n_sub = int(round(1.0 / n_sub))
         self.dt = self.n_sub * s.physics_dt_s
-        # perception
-        pc = perception
-        f = pc.filter
-        self.tracker = ObjectTracker(
-            self.obj,
-            self.camera,
-            detector=MarkerDetector(self.obj.dictionary, corner_refinement=pc.corner_refinement),
-            pose_filter=PoseFilter(
-                accel_noise_m_s2=f.accel_noise_m_s2,
-                ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
-                gate_chi2=f.gate_chi2,
-                reinit_after_rejections=f.reinit_after_rejections,
-                lost_after_s=f.lost_after_s,
-            ),
-            pixel_noise_px=f.pixel_noise_px,
-            roi_tracking=pc.roi_tracking,
-            roi_margin_px=pc.roi_margin_px,
-        )
+        self.tracker = board_tracker(self.obj, self.camera, perception)
         self.texture = object_texture(self.truth, size_m=(s.length_m, s.width_m), px_per_m=2000.0)
         rng_img = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
         self.background = clutter_background(rng_img)
@@ -657,8 +680,10 @@ class ComanipLoop:
         self._stop("abort", self.t, "operator abort")
 
     def resume(self) -> None:
-        """Back to holding after a stop (the arm must be still and the board tracked)."""
-        if self.state not in ("stopped", "stopping"):
+        """Back to holding after a stop, once the brake is done (tracking decides holding or acquiring)."""
+        if self.state == "stopping":
+            raise ComanipRefused("the arm is still braking: resume once it has stopped")
+        if self.state != "stopped":
             return
         self.state = "holding" if self.n_fixes >= self.s.acquire_frames else "acquiring"
         self._last_cmd = None
