@@ -198,6 +198,12 @@ def bench_comanip(
     for name, val, ok in bench_targets(summary):
         t2.add_row(name, val, "[green]met[/]" if ok else "[red]not met[/]")
     console.print(t2)
+    allr = runs + stop_runs
+    sim, cpu = sum(r.sim_s for r in allr), sum(r.cpu_s for r in allr)
+    console.print(
+        f"{sim:.1f} simulated s in {sum(r.wall_s for r in allr):.1f} wall s and {cpu:.1f} CPU s "
+        f"({sim / max(cpu, 1e-9):.2f} simulated s per CPU s, about the speed with nothing else running)"
+    )
     console.print(f"-> {out / 'comanip_bench.json'}, {out / 'comanip_bench.png'}")
 
 

@@ -373,7 +373,8 @@ class ComanipRun:
       beside the camera latency. compute_ms: ``wall`` and ``cpu`` (the process's CPU time) per processed image.
     - stops: every stop. lost_tracking_events: episodes under way with no accepted fix for more than
       ``deadman_s``; lost_tracking_stops: those that ended with the arm stopped.
-    - sim_s, wall_s: the simulated time of the run and the wall time it took (building the scene included).
+    - sim_s, wall_s, cpu_s: the simulated time of the run, and the wall and CPU time it took (building the scene
+      included).
     - series, per control tick: ``t`` (N,) s, ``state`` (N,) str; ``q``, ``qd``, ``q_cmd`` (N, J) rad, rad/s;
       ``obj_true``, ``obj_cmd``, ``obj_tracked`` (N, 4) ``[x, y, z, yaw]`` of the board (m, rad; NaN where there
       is none); ``M_true``, ``M_cmd`` (N, 3) m; ``partner_force`` (N, 3) N.
@@ -404,6 +405,7 @@ class ComanipRun:
     sim_s: float
     wall_s: float
     t_motion: tuple[float, float]
+    cpu_s: float = float("nan")
     series: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
     frames: dict[str, np.ndarray] = field(repr=False, default_factory=dict)
     stop_kind: str | None = None
@@ -441,6 +443,7 @@ class ComanipRun:
             "t_motion": list(self.t_motion),
             "sim_s": self.sim_s,
             "wall_s": self.wall_s,
+            "cpu_s": self.cpu_s,
             "sim_s_per_wall_s": self.sim_s_per_wall_s,
             "n_frames": int(len(self.frames.get("t_exp", ()))),
         }
@@ -1084,7 +1087,7 @@ def run_comanip(
     :class:`ComanipRefused` with the arm still (the stream is checked before it plays).
     """
     s = settings
-    w_start = time.perf_counter()
+    w_start, c_start = time.perf_counter(), time.process_time()
     if motion not in SEED_MOTIONS:
         raise TaskInputError(f"motion must be 1, 2 or 3 (the seed's turns), got {motion!r}")
     if stop not in (None, "deadman", "abort", "blank"):
@@ -1131,7 +1134,18 @@ def run_comanip(
         elif stop == "blank":
             loop.blank_images_from(loop.t)
         loop.advance(0.6, commands=[c for c in cmds if c.t > t_stop and c.t <= loop.t + 0.6], on_tick=progress)
-    return _summarise(loop, int(motion), angle, t0, dur, yaw0_true, yaw0_tracked, stop, time.perf_counter() - w_start)
+    return _summarise(
+        loop,
+        int(motion),
+        angle,
+        t0,
+        dur,
+        yaw0_true,
+        yaw0_tracked,
+        stop,
+        time.perf_counter() - w_start,
+        time.process_time() - c_start,
+    )
 
 
 def _summarise(
@@ -1144,6 +1158,7 @@ def _summarise(
     yaw0_tracked: float,
     stop,
     wall_s: float,
+    cpu_s: float,
 ) -> ComanipRun:
     s = loop.s
     ser, fr = loop.series(), loop.frames()
@@ -1195,6 +1210,7 @@ def _summarise(
         lost_tracking_stops=n_lost_stops,
         sim_s=float(loop.t),
         wall_s=float(wall_s),
+        cpu_s=float(cpu_s),
         t_motion=(float(t0), float(t0 + dur)),
         series=ser,
         frames=fr,
