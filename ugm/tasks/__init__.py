@@ -14,7 +14,10 @@ task                               does                                         
 :func:`plan_valve_turn`            the valve turn around the scene, densely checked     :class:`ValvePlan`
 :func:`execute_valve_plan`         the plan in physics, optionally monitored online     :class:`ExecutionOutcome`
 :func:`ensure_library`             the monitor library for a plan, grown on first use   :class:`LibraryUse`
+:func:`run_comanip`                a co-manipulation turn through the tracking loop     :class:`ComanipRun`
 =================================  ===================================================  ==========================
+
+:class:`ComanipLoop` drives the same loop command by command (docs/comanip.md).
 """
 
 from .capture import (
@@ -26,6 +29,7 @@ from .capture import (
     recapture,
     simulate_hint,
 )
+from .comanip import ComanipLoop, ComanipRefused, ComanipRun, MCommand, run_comanip
 from .errors import TaskError, TaskInputError, TaskStateError
 from .execute import ExecutionOutcome, execute_valve_plan, load_monitor
 from .library import LIBRARY_MAX_MISALIGNMENT_CM, LIBRARY_MAX_MISALIGNMENT_DEG, LibraryUse, ensure_library
@@ -55,6 +59,11 @@ __all__ = [
     "ensure_library",
     "LIBRARY_MAX_MISALIGNMENT_DEG",
     "LIBRARY_MAX_MISALIGNMENT_CM",
+    "ComanipLoop",
+    "ComanipRun",
+    "ComanipRefused",
+    "MCommand",
+    "run_comanip",
     "TaskError",
     "TaskInputError",
     "TaskStateError",
