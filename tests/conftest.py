@@ -1,7 +1,9 @@
-"""Shared fixtures: where ../shared/data is, seeded generators, temp output folders."""
+"""Shared fixtures: where ../shared/data is, seeded generators, temp output folders; the tolerance recorder
+(tests/_tolerance.py) when ``TOLERANCE_LOG`` is set."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -25,3 +27,12 @@ def shared_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def pytest_configure(config):
+    if not os.environ.get("TOLERANCE_LOG"):
+        return
+    spec = importlib.util.spec_from_file_location("ugm_tests_tolerance", Path(__file__).with_name("_tolerance.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    config.pluginmanager.register(mod.plugin_from_environment(), "ugm-tolerance")
