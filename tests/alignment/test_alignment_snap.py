@@ -23,6 +23,23 @@ def _perturb(T: Transform, t_m, rotvec_rad) -> Transform:
     return Transform(T.rotation, T.translation + np.asarray(t_m)) @ Transform.from_rotvec(rotvec_rad)
 
 
+# The limits below are at most 3x the worst value measured over OpenBLAS's Prescott, Haswell, Zen and SkylakeX
+# kernels and numba's generic target (docs/testing.md); "measured" gives that range. Each test also runs its
+# check once on a known wrong answer (the truth moved 1 mm, or a plane tilted) to show the check can fail.
+OFF_1MM = ([0.001, 0.0, 0.0], [0.0, 0.0, 0.0])
+
+
+def _plane_error(plane, n_true, d_true) -> tuple[float, float]:
+    """(angle between the normals in degrees, |distance to the origin| error in metres) of a plane n.x + d = 0."""
+    return float(np.degrees(np.arccos(min(1.0, abs(plane[:3] @ n_true))))), float(abs(abs(plane[3]) - abs(d_true)))
+
+
+def _tilted(plane, axis, deg: float, shift_m: float):
+    """The plane turned ``deg`` about ``axis`` and moved ``shift_m`` along its normal: a known wrong plane."""
+    n = Transform.from_rotvec(np.asarray(axis) * np.radians(deg)).rotation @ plane[:3]
+    return np.append(n, plane[3] - shift_m)
+
+
 @pytest.mark.slow
 def test_default_recovers_a_valve_from_a_known_perturbation(valve_scene):
     """The hint is 4 cm and 8 degrees off (E = 12 units, the 'poor' bin); the snap must land within the seed's
@@ -35,8 +52,11 @@ def test_default_recovers_a_valve_from_a_known_perturbation(valve_scene):
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
     assert isinstance(r, AlignmentResult)
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
-    assert err.et_cm < 0.3 and err.eq_deg < 0.5, err
-    assert r.fitness > 0.9 and r.inlier_rmse < 0.005
+    lim_cm, lim_deg = 0.05, 0.2  # measured 0.017 cm, 0.077 deg (well inside the seed's criterion E < 0.3)
+    assert err.et_cm < lim_cm and err.eq_deg < lim_deg, err
+    wrong = symmetric_pose_error(r.T_cam_obj, _perturb(sc.T_cam_obj, *OFF_1MM), t.symmetry)
+    assert wrong.et_cm >= lim_cm or wrong.eq_deg >= lim_deg, wrong  # against a truth 1 mm off it fails
+    assert r.fitness > 0.9 and r.inlier_rmse < 0.004  # measured 0.997, 0.0015 m
     # a clear success: well above even odds (the trusted threshold is set for 99 % precision, so it is higher)
     assert 0.5 < r.confidence <= 1.0
     d = r.to_dict()
@@ -55,7 +75,9 @@ def test_symmetric_answer_is_accepted_for_the_valve(valve_scene):
     t = get_template("valve")
     hint = _perturb(sc.T_cam_obj, [0.01, 0.0, 0.0], [0.0, 0.0, np.radians(120.0 + 3.0)])
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics)
-    assert symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e < 0.5
+    assert symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e < 0.4  # measured 0.15
+    off_6mm = _perturb(sc.T_cam_obj, [0.006, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert symmetric_pose_error(r.T_cam_obj, off_6mm, t.symmetry).e >= 0.4  # against a truth 6 mm off it fails
 
 
 @pytest.mark.slow
@@ -68,7 +90,9 @@ def test_other_methods_run_and_improve_a_small_guess(valve_scene, method):
     assert r.method == method and r.iterations > 0
     before = symmetric_pose_error(hint, sc.T_cam_obj, t.symmetry).e
     after = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e
-    assert after < before
+    assert after < 0.5 * before  # measured 1.2 (baseline), 1.4 (kiss) from 4.5
+    off_4cm = _perturb(sc.T_cam_obj, [0.04, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert symmetric_pose_error(r.T_cam_obj, off_4cm, t.symmetry).e >= 0.5 * before  # against a truth 4 cm off
 
 
 def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
@@ -95,7 +119,8 @@ def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
     ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
     good = ctx.features(sc.T_cam_obj)
     floating = ctx.features(_perturb(sc.T_cam_obj, [0.0, 0.18, 0.0], [0.0, 0.0, 0.0]))  # beside the valve
-    assert good.free_space < 0.05 and good.score > 0.6
+    assert good.free_space < 0.012 and good.score > 0.6  # measured 0.0045, 0.87
+    # the wrong pose fails the same check: measured free space 0.85, score 2.7 below the good one's
     assert floating.free_space > 0.3 and floating.score < good.score - 0.5
 
 
@@ -159,14 +184,19 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
     peaks = translation_peaks(ctx, hint, n_peaks=3)
     best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
-    assert best < 0.04
+    assert best < 0.015  # measured 0.0064 m
+    off_3cm = sc.T_cam_obj.translation + [0.03, 0.0, 0.0]
+    assert min(np.linalg.norm(T.translation - off_3cm) for T in peaks) >= 0.015  # against a truth 3 cm off
 
 
 @pytest.mark.slow
 def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
     """A user's STL of the box (no symmetry declared) snaps a synthetic box scene from a known perturbation, also
     when its faces are wound inward (which once left it no outer surface and crashed inside numpy): the outer
-    surface then takes the escaping side's normals, i.e. outward ones."""
+    surface then takes the escaping side's normals, i.e. outward ones. Each winding is compared with the truth:
+    the two answers differ by about 1 mm + 0.004 deg (their surface samples differ with the vertex order), and by
+    how much depends on the BLAS kernels (0.097 on Haswell, 0.101 on SkylakeX), so comparing them with each
+    other would test floating-point noise."""
     import trimesh
 
     from alignment.surface import outer_surface
@@ -186,9 +216,9 @@ def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
         hint = _perturb(sc.T_cam_obj, [0.02, -0.01, 0.01], [0.0, 0.05, 0.08])
         out[name] = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics).T_cam_obj
         e = pose_error(out[name], sc.T_cam_obj)
-        assert e.et_cm + e.eq_deg < 0.3, (name, e)
-    d = pose_error(out["outward"], out["inward"])
-    assert d.et_cm + d.eq_deg < 0.1, d  # the two files' surface samples differ (vertex order), not the winding
+        assert e.et_cm + e.eq_deg < 0.3, (name, e)  # measured 0.086-0.087 outward, 0.136-0.144 inward
+        wrong = pose_error(out[name], _perturb(sc.T_cam_obj, [0.0, 0.005, 0.0], [0.0, 0.0, 0.0]))
+        assert wrong.et_cm + wrong.eq_deg >= 0.3, (name, wrong)  # against a truth 5 mm off it fails
 
 
 def test_plane_removal_lands_nearby_ransac_planes_on_one_answer():
@@ -215,7 +245,10 @@ def test_plane_removal_lands_nearby_ransac_planes_on_one_answer():
     for plane, inl in out[1:]:
         assert np.array_equal(plane, out[0][0]) and np.array_equal(inl, out[0][1])
     plane = out[0][0]
-    assert np.degrees(np.arccos(abs(plane[:3] @ n_true))) < 0.1 and abs(abs(plane[3]) - abs(d_true)) < 0.0005
+    deg, dist = _plane_error(plane, n_true, d_true)
+    assert deg < 0.03 and dist < 0.0001  # measured 0.010 deg, 3.6e-05 m
+    deg, dist = _plane_error(_tilted(plane, u, 0.05, 0.0002), n_true, d_true)
+    assert deg >= 0.03 and dist >= 0.0001  # a plane 0.05 deg and 0.2 mm off fails both
 
 
 def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_is_not():
@@ -236,8 +269,8 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
     kw = dict(distance_m=0.01, min_extent_m=1.1 * 0.70, min_area_m2=2.0 * 0.50 * 0.70, voxel_m=0.004)
     pts = np.vstack([wall, panel])
     keep, plane = remove_dominant_plane(pts, max_face_m=(0.50, 0.70), **kw)
-    assert plane is not None and abs(abs(plane[3]) - 2.0) < 0.005  # the wall, not the panel
-    assert keep[len(wall) :].mean() > 0.99 and keep[: len(wall)].mean() < 0.05
+    assert plane is not None and abs(abs(plane[3]) - 2.0) < 3e-5  # the wall (measured 1.2e-05 m), not the panel (0.04)
+    assert keep[len(wall) :].mean() > 0.99 and keep[: len(wall)].mean() == 0.0  # measured 1 and 0
     keep_old, plane_old = remove_dominant_plane(pts, **kw)  # the largest extent alone cannot tell
     assert plane_old is None and keep_old.all()
     # The panel alone: its face is the template's own and stays, with or without the face test.
@@ -246,8 +279,8 @@ def test_a_wall_larger_than_every_face_of_the_template_is_removed_and_its_face_i
 
 
 def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
-    """SnapParams.exact_raw + exact_quantization (on by default) with 6 iterations: the same snap from a small perturbation
-    lands within the criterion, on raw points compared with their expected measured depth."""
+    """SnapParams.exact_raw + exact_quantization (on by default) with 6 iterations: the same snap from a small
+    perturbation lands within the criterion, on raw points compared with their expected measured depth."""
     import dataclasses
 
     from alignment import SnapParams
@@ -258,7 +291,9 @@ def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
     p = dataclasses.replace(SnapParams(), exact_raw=True, exact_quantization=True, exact_iters=6)
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, params=p, seed=0)
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
-    assert err.e < 0.3, err
+    assert err.e < 0.25, err  # measured 0.086
+    wrong = symmetric_pose_error(r.T_cam_obj, _perturb(sc.T_cam_obj, [0.005, 0.0, 0.0], [0, 0, 0]), t.symmetry)
+    assert wrong.e >= 0.25, wrong  # against a truth 5 mm off it fails
 
 
 def test_crop_box_keeps_exactly_the_points_inside_the_turned_box():
@@ -303,7 +338,10 @@ def test_ransac_plane_is_seeded_and_finds_the_table_among_outliers():
     a = ransac_plane(pts, 0.006, iterations=500, rng=np.random.default_rng(3))
     b = ransac_plane(pts, 0.006, iterations=500, rng=np.random.default_rng(3))
     assert a is not None and np.array_equal(a, b)
-    assert np.degrees(np.arccos(abs(a[:3] @ n_true))) < 1.0 and abs(abs(a[3]) - 1.1) < 0.005
+    deg, dist = _plane_error(a, n_true, 1.1)
+    assert deg < 0.3 and dist < 0.0009  # measured 0.11 deg, 0.00033 m
+    deg, dist = _plane_error(_tilted(a, u, 0.5, 0.002), n_true, 1.1)
+    assert deg >= 0.3 and dist >= 0.0009  # a plane 0.5 deg and 2 mm off fails both
     runs = [remove_dominant_plane(pts, distance_m=0.012, min_extent_m=0.3, seed=5) for _ in range(3)]
     for keep, plane in runs[1:]:
         assert np.array_equal(keep, runs[0][0]) and np.array_equal(plane, runs[0][1])

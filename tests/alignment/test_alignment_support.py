@@ -13,9 +13,14 @@ from geometry import Transform, pose_error
 # a table 1 m in front of the camera, its top facing the camera: -z + 1 = 0, the camera on the positive side
 PLANE = oriented_plane(np.array([0.0, 0.0, 2.0, -2.0]))
 
+# Limits on estimated poses are at most 3x the worst value measured over OpenBLAS's Prescott, Haswell, Zen and
+# SkylakeX kernels and numba's generic target ("measured", docs/testing.md); each such check also runs once on a
+# known wrong answer (the truth moved a little) to show it can fail. Checks of exact geometry keep round-off limits.
+
 
 def _resting_box():
-    """The box template resting on PLANE on its -z face, turned 100 deg about the plane normal (the camera sees its top and two sides)."""
+    """The box template resting on PLANE on its -z face, turned 100 deg about the plane normal (the camera sees its
+    top and two sides)."""
     t = get_template("box")
     hz = 0.5 * float(t.extents_m[2])
     flip = Transform.from_rotvec([np.pi, 0.0, 0.0])  # object -z (its bottom) -> camera +z (toward the plane)
@@ -53,8 +58,9 @@ def test_a_tilted_raised_box_is_found_resting_and_seated_exactly_on_the_plane():
     assert np.isclose(T1.apply_vectors(np.array([[0.0, 0.0, -1.0]]))[0] @ PLANE[:3], -1.0)
     # only the tilt and the lift were undone: the pose is back within the in-plane error the tilt caused
     e = pose_error(T1, T_true)
-    assert e.eq_deg < 0.01, e
-    assert e.et_cm < 4.0 * np.radians(4.0) * 100.0 * 0.2, e
+    assert e.eq_deg < 0.01, e  # measured 0: exact geometry
+    assert e.et_cm < 1.5, e  # measured 0.53 cm (the 5 cm pivot offset turned 4 deg), the same on every kernel set
+    assert pose_error(T0, T_true).eq_deg >= 0.01  # the pose before seating fails the same check
 
 
 @pytest.mark.parametrize("lift_m, tilt_deg", [(0.03, 0.0), (0.0, 15.0), (-0.03, 0.0)])
@@ -110,13 +116,15 @@ def test_in_plane_refinement_recovers_a_slide_and_turn_and_keeps_the_face_on_the
             scene, s, out, max_corr_m=corr, kernel_m=corr, max_iterations=30, support_normal=PLANE[:3]
         ).T_cam_obj
     e = pose_error(out, T_true)
-    assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
+    assert e.et_cm < 0.006 and e.eq_deg < 0.02, e  # measured 0.0021 cm, 0.0070 deg
+    wrong = pose_error(out, Transform.from_translation([0.0002, 0.0, 0.0]) @ T_true)
+    assert wrong.et_cm >= 0.006 or wrong.eq_deg >= 0.02, wrong  # against a truth 0.2 mm off it fails
     assert np.allclose(_heights(t, out, [0, 0, -1]), 0.0, atol=1e-7)  # it never left the plane
     # unconstrained, the same noise moves the face off the plane (the constraint did something)
     free = T0
     for corr in (0.02, 0.005):
         free = scene_to_model_icp(scene, s, free, max_corr_m=corr, kernel_m=corr, max_iterations=30).T_cam_obj
-    assert np.abs(_heights(t, free, [0, 0, -1])).max() > 1e-5
+    assert np.abs(_heights(t, free, [0, 0, -1])).max() > 4e-5  # measured 1.1e-4 m
 
 
 def test_snap_seats_a_drill_standing_on_a_table_and_not_a_point_cloud_model():
@@ -136,7 +144,9 @@ def test_snap_seats_a_drill_standing_on_a_table_and_not_a_point_cloud_model():
     r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
     assert r.seated and r.to_dict()["seated"] is True
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
-    assert err.e < 0.3, err
+    assert err.e < 0.06, err  # measured 0.022 (the criterion is 0.3)
+    wrong = symmetric_pose_error(r.T_cam_obj, Transform.from_translation([0.001, 0.0, 0.0]) @ sc.T_cam_obj, t.symmetry)
+    assert wrong.e >= 0.06, wrong  # against a truth 1 mm off it fails
     off = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0, params=SnapParams(support_contact=False))
     assert not off.seated
 
@@ -181,7 +191,7 @@ def test_an_object_off_its_support_is_not_held_on_it(lift_m, tilt_deg):
     )
     r = snap(pts, t, hint, intrinsics=sc.intrinsics, seed=0)
     assert not r.seated
-    assert symmetric_pose_error(r.T_cam_obj, T_true, t.symmetry).e < 0.3
+    assert symmetric_pose_error(r.T_cam_obj, T_true, t.symmetry).e < 0.1  # measured 0.023 and 0.040
     forced = snap(
         pts,
         t,
@@ -191,4 +201,4 @@ def test_an_object_off_its_support_is_not_held_on_it(lift_m, tilt_deg):
         params=dataclasses.replace(SnapParams(), support_max_cost_rise=float("inf")),
     )
     assert forced.seated
-    assert symmetric_pose_error(forced.T_cam_obj, T_true, t.symmetry).e > 0.3
+    assert symmetric_pose_error(forced.T_cam_obj, T_true, t.symmetry).e > 0.35  # the wrong answer: measured 1.03, 6.9

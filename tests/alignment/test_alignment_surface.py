@@ -8,6 +8,13 @@ from alignment.surface import outer_surface
 from alignment.templates import get_template
 from geometry import Transform, pose_error
 
+# Limits on estimated poses are at most 3x the worst value measured over OpenBLAS's Prescott, Haswell, Zen and
+# SkylakeX kernels and numba's generic target ("measured", docs/testing.md), and each such check also runs once on
+# a known wrong answer to show it can fail. Where the answer is exact (noise-free points), what an ICP leaves is
+# its stopping rule (steps under 1e-6 m and 1e-6 rad: 1.6e-4 in cm + deg), not a measurable error: those checks
+# use NOISE_FLOOR, 6x that rule, and the measured residue is given beside them.
+NOISE_FLOOR = 1e-3  # cm + deg
+
 
 def test_outer_surface_drops_faces_inside_a_union_of_primitives():
     t = get_template("hand_tool")  # drill body, handle and battery overlap: their meshes have inner faces
@@ -47,7 +54,9 @@ def test_scene_to_model_icp_recovers_a_known_offset():
     out = scene_to_model_icp(scene, s, T0, max_corr_m=0.02, kernel_m=0.02, max_iterations=30)
     out = scene_to_model_icp(scene, s, out.T_cam_obj, max_corr_m=0.005, kernel_m=0.005, max_iterations=30)
     e = pose_error(out.T_cam_obj, T_true)
-    assert e.et_cm < 0.05 and e.eq_deg < 0.1, e
+    assert e.et_cm < 0.006 and e.eq_deg < 0.08, e  # measured 0.0021 cm, 0.029 deg
+    wrong = pose_error(out.T_cam_obj, Transform.from_translation([0.0002, 0.0, 0.0]) @ T_true)
+    assert wrong.et_cm >= 0.006 or wrong.eq_deg >= 0.08, wrong  # against a truth 0.2 mm off it fails
     e0 = pose_error(T0, T_true)
     assert e0.et_cm + e0.eq_deg > 2.0  # it did move a long way
 
@@ -77,8 +86,8 @@ def test_pose_sd_sees_a_direction_the_scene_does_not_pin_down():
     flat = p_cam[mid] + rng.normal(scale=0.001, size=(int(mid.sum()), 3))
     sd_corner = scene_to_model_pose_sd(corner, s, T, kernel_m=0.005)
     sd_flat = scene_to_model_pose_sd(flat, s, T, kernel_m=0.005)
-    assert sd_corner < 0.05
-    assert sd_flat > 20 * sd_corner
+    assert sd_corner < 0.025  # measured 0.0099
+    assert sd_flat > 1e5 * sd_corner  # measured 3.5e5 times: the flat face's unseen directions
 
 
 def test_nearest_grid_answers_like_the_tree_within_its_cell():
@@ -155,8 +164,8 @@ def test_exact_pairing_keeps_the_true_pose_where_sample_pairing_slides_at_a_crea
     kw = dict(max_corr_m=0.005, kernel_m=0.005, max_iterations=20)
     e_exact = pose_error(scene_to_model_icp(scene, s, T_true, closest=s.closest, **kw).T_cam_obj, T_true)
     e_samples = pose_error(scene_to_model_icp(scene, s, T_true, **kw).T_cam_obj, T_true)
-    assert e_exact.et_cm + e_exact.eq_deg < 0.005, e_exact
-    assert e_samples.et_cm + e_samples.eq_deg > 5 * (e_exact.et_cm + e_exact.eq_deg), (e_samples, e_exact)
+    assert e_exact.et_cm + e_exact.eq_deg < NOISE_FLOOR, e_exact  # measured 6.7e-7
+    assert e_samples.et_cm + e_samples.eq_deg > 0.006, e_samples  # measured 0.016: sample pairing slides
 
 
 def test_a_point_the_template_hides_pairs_with_the_hiding_face_along_its_ray():
@@ -212,8 +221,11 @@ def test_occlusion_pairing_keeps_the_true_pose_on_exact_points_of_the_faces_in_v
     start = Transform(Transform.from_rotvec([0.0, 0.0087, 0.0]).rotation @ R, T_true.translation + [0.002, 0, 0])
     kw = dict(max_corr_m=0.01, kernel_m=0.01, max_iterations=30, closest=s.closest)
     for occl in (False, True):
-        e = pose_error(scene_to_model_icp(scene, s, start, closest_occlusion=occl, **kw).T_cam_obj, T_true)
-        assert e.et_cm + e.eq_deg < 1e-3, (occl, e)
+        T_out = scene_to_model_icp(scene, s, start, closest_occlusion=occl, **kw).T_cam_obj
+        e = pose_error(T_out, T_true)
+        assert e.et_cm + e.eq_deg < NOISE_FLOOR, (occl, e)  # measured 6.8e-7 to 2.4e-6
+        wrong = pose_error(T_out, Transform.from_translation([2e-5, 0.0, 0.0]) @ T_true)
+        assert wrong.et_cm + wrong.eq_deg >= NOISE_FLOOR, (occl, wrong)  # against a truth 0.02 mm off it fails
 
 
 @pytest.mark.parametrize("rotvec,z", [([2.5, 0.4, 0.3], 1.4), ([2.6, -0.5, 0.8], 1.3)])
@@ -243,7 +255,8 @@ def test_quantisation_aware_pairs_keep_the_truth_on_mean_measurements(rotvec, z)
     )
     e_q = pose_error(scene_to_model_icp(scene, s, T, quantization=model, **kw).T_cam_obj, T)
     e_p = pose_error(scene_to_model_icp(scene, s, T, **kw).T_cam_obj, T)
-    assert e_q.et_cm + e_q.eq_deg < 0.005 < 0.01 < e_p.et_cm + e_p.eq_deg, (e_q, e_p)
+    assert e_q.et_cm + e_q.eq_deg < 0.003, e_q  # measured 7.8e-5 and 0.0012
+    assert e_p.et_cm + e_p.eq_deg > 0.01, e_p  # measured 0.015 and 0.048: compared with the faces, it moves
     with pytest.raises(ValueError, match="exact pairs"):
         scene_to_model_icp(scene, s, T, max_corr_m=0.005, kernel_m=0.005, max_iterations=1, quantization=model)
 
@@ -276,6 +289,7 @@ def test_informative_subset_keeps_what_fixes_a_door_panels_in_plane_turn(seated)
     assert len(pts) > 30 * n and n - 10 <= len(sub) <= n
     assert np.isin(sub.view([("", sub.dtype)] * 3), pts.view([("", pts.dtype)] * 3)).all()  # input points only
     full, even = weakest(pts), weakest(pts[:: int(np.ceil(len(pts) / n))])
-    assert weakest(sub) > 0.7 * full > 10 * even
+    assert weakest(sub) > 0.7 * full
+    assert full > 20 * even  # measured 46 times
     np.testing.assert_array_equal(informative_subset(pts[:n], s, T, n, max_dist_m=0.01), pts[:n])  # no more: all
     assert len(informative_subset(pts + 0.5, s, T, n, max_dist_m=0.01)) == 0  # nothing near the surface
