@@ -34,8 +34,12 @@ def test_default_recovers_the_milk_pose(milk, e_units):
     assert pose_error(hint, milk.T_cam_obj).e == pytest.approx(e_units, rel=1e-6)
     r = snap(milk.cloud, milk.template, hint, intrinsics=milk.intrinsics)
     err = pose_error(r.T_cam_obj, milk.T_cam_obj)
-    assert err.e < 0.3, err
-    assert r.fitness > 0.8
+    # measured 0.029-0.030 over OpenBLAS's kernel sets and numba's generic target (docs/testing.md); the
+    # success criterion is 0.3
+    assert err.e < 0.08, err
+    wrong = pose_error(r.T_cam_obj, Transform.from_translation([0.002, 0.0, 0.0]) @ milk.T_cam_obj)
+    assert wrong.e >= 0.08, wrong  # against a truth 2 mm off it fails
+    assert r.fitness > 0.8  # measured 0.999
 
 
 def test_milk_scene_with_a_hint_beside_the_object_is_not_a_silent_success(milk):

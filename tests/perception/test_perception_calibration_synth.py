@@ -20,6 +20,11 @@ T_TOOL_BOARD = Transform.from_euler("xyz", [0.1, -0.05, 0.3], translation=[0.02,
 T_TOOL_CAM = Transform.from_euler("xyz", [0.02, 0.1, -1.5], translation=[0.05, 0.0, 0.08])
 T_BASE_BOARD = Transform.from_euler("z", 0.3, translation=[0.7, 0.1, 0.0])
 
+# Limits on estimates from noisy or rendered views are at most 3x the worst value measured over OpenBLAS's
+# Prescott, Haswell, Zen and SkylakeX kernels, numba's generic target and a baseline x86-64 run ("measured",
+# docs/testing.md); each such check is also run on a known wrong answer to show it can fail. Exact views keep
+# round-off limits.
+
 
 def _views(rng, n):
     return [
@@ -61,9 +66,12 @@ def test_handeye_noisy_views_are_close_and_report_spread():
         for T in views
     ]
     res = calibrate_handeye(_robot_poses("eye_to_hand", views), noisy, setup="eye_to_hand")
-    assert np.linalg.norm(res.T.translation - T_BASE_CAM.translation) < 5e-3
-    assert np.degrees((T_BASE_CAM.inverse() @ res.T).angle) < 0.5
-    assert 1e-4 < res.spread_m < 1e-2
+    assert np.linalg.norm(res.T.translation - T_BASE_CAM.translation) < 0.002  # measured 0.00086 m
+    assert np.degrees((T_BASE_CAM.inverse() @ res.T).angle) < 0.1  # measured 0.036 deg
+    assert 3e-4 < res.spread_m < 0.002  # measured 0.00071 m
+    wrong = T_BASE_CAM @ Transform.from_rotvec(np.radians([0.2, 0.0, 0.0]), [0.004, 0.0, 0.0])
+    assert np.linalg.norm(res.T.translation - wrong.translation) >= 0.002  # a truth 4 mm and 0.2 deg off fails
+    assert np.degrees((wrong.inverse() @ res.T).angle) >= 0.1
 
 
 def test_handeye_rejects_bad_inputs():
@@ -88,9 +96,11 @@ def test_intrinsics_from_rendered_charuco_images(tutorial_board):
         for T in _views(rng, 10)
     ]
     res = calibrate_camera_charuco(imgs, tutorial_board)
-    assert res.rms_px < 0.3
-    assert abs(res.camera.fx / truth.fx - 1) < 0.01 and abs(res.camera.fy / truth.fy - 1) < 0.01
-    assert abs(res.camera.K[0, 2] - 322.0) < 3 and abs(res.camera.K[1, 2] - 236.0) < 3
+    assert res.rms_px < 0.18  # measured 0.063 px
+    assert abs(res.camera.fx / truth.fx - 1) < 1e-4 and abs(res.camera.fy / truth.fy - 1) < 4e-5  # 3.7e-5, 1.4e-5
+    assert abs(res.camera.K[0, 2] - 322.0) < 0.1 and abs(res.camera.K[1, 2] - 236.0) < 1.9  # measured 0.036, 0.63 px
+    # against a camera 0.1 % longer in focus and 2 px off centre, the same checks fail
+    assert abs(res.camera.fx / (1.001 * truth.fx) - 1) >= 1e-4 and abs(res.camera.K[0, 2] - 324.0) >= 0.1
     blank = [np.full((480, 640), 128, np.uint8)] * 3
     with pytest.raises(CalibrationError, match="needs >= 3 views"):
         calibrate_camera_charuco(blank, tutorial_board)
@@ -101,8 +111,11 @@ def test_board_pose_on_rendered_image_and_no_board(tutorial_board, cam600):
     T = view_pose(0.4, 0.01, -0.02, np.radians(30), 1.0, 0.4)
     img = render(tex, T, cam600, background=120)
     est = board_pose(img, tutorial_board, cam600)
-    assert np.linalg.norm(est.T.translation - T.translation) < 2e-4
-    assert np.degrees((T.inverse() @ est.T).angle) < 0.05
+    assert np.linalg.norm(est.T.translation - T.translation) < 1.5e-4  # measured 5.1e-5 m
+    assert np.degrees((T.inverse() @ est.T).angle) < 0.04  # measured 0.015 deg
+    wrong = T @ Transform.from_rotvec(np.radians([0.1, 0.0, 0.0]), [0.0003, 0.0, 0.0])
+    assert np.linalg.norm(est.T.translation - wrong.translation) >= 1.5e-4  # a truth 0.3 mm, 0.1 deg off fails
+    assert np.degrees((wrong.inverse() @ est.T).angle) >= 0.04
     with pytest.raises(NoMarkersError):
         board_pose(np.full((480, 640), 128, np.uint8), tutorial_board, cam600)
 

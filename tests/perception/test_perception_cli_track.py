@@ -27,7 +27,10 @@ markers:
   - {id: 2, size_m: 0.05, T_obj_marker: {translation_m: [0.085, -0.085, 0], quaternion_xyzw: [0, 0, 0, 1]}}
   - {id: 3, size_m: 0.05, T_obj_marker: {translation_m: [-0.085, -0.085, 0], quaternion_xyzw: [0, 0, 0, 1]}}
 """
-BOARD_YAML = "type: charuco\nsquares_x: 5\nsquares_y: 7\nsquare_length_m: 0.04\nmarker_length_m: 0.02\ndictionary: DICT_6X6_250\n"
+BOARD_YAML = (
+    "type: charuco\nsquares_x: 5\nsquares_y: 7\nsquare_length_m: 0.04\nmarker_length_m: 0.02\n"
+    "dictionary: DICT_6X6_250\n"
+)
 
 
 def _run_main(monkeypatch, capsys, args):
@@ -203,8 +206,11 @@ def test_calibrate_handeye_cli_eye_to_hand_known_answer(tmp_path, tutorial_board
     assert r.exit_code == 0, r.output
     fp = read_pose_file(tmp_path / "T.json")
     assert (fp.parent, fp.child) == ("base", "cam")
-    assert np.linalg.norm(fp.T.translation - T_base_cam.translation) < 1e-3
-    assert np.degrees((T_base_cam.inverse() @ fp.T).angle) < 0.1
+    assert np.linalg.norm(fp.T.translation - T_base_cam.translation) < 2e-4  # measured 7.1e-5 m
+    assert np.degrees((T_base_cam.inverse() @ fp.T).angle) < 0.02  # measured 0.0082 deg
+    wrong = T_base_cam @ Transform.from_rotvec(np.radians([0.05, 0.0, 0.0]), [0.0005, 0.0, 0.0])
+    assert np.linalg.norm(fp.T.translation - wrong.translation) >= 2e-4  # a truth 0.5 mm, 0.05 deg off fails
+    assert np.degrees((wrong.inverse() @ fp.T).angle) >= 0.02
 
 
 @pytest.mark.real_data
@@ -228,8 +234,8 @@ def test_calibrate_camera_cli_on_tutorial_images(tmp_path, aruco_tutorial):
     assert "RMS reprojection error" in r.output
     cam = read_camera_file(tmp_path / "cam.yml")
     ref = read_camera_file(aruco_tutorial / "tutorial_camera_charuco.yml")
-    assert abs(cam.fx / ref.fx - 1) < 0.02 and abs(cam.fy / ref.fy - 1) < 0.02
-    assert cam.rms_px < 0.5
+    assert abs(cam.fx / ref.fx - 1) < 0.02 and abs(cam.fy / ref.fy - 1) < 0.02  # measured 0.011, 0.010
+    assert cam.rms_px < 0.5  # measured 0.19 px
 
 
 @pytest.mark.slow

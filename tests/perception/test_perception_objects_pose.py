@@ -41,7 +41,7 @@ def test_refine_pose_recovers_a_known_pose_and_its_covariance_scales(cam600, boa
 def test_fusion_beats_a_single_marker_under_noise(cam600, board30):
     rng = np.random.default_rng(3)
     e_fused, e_single = [], []
-    for k in range(30):
+    for _ in range(30):
         T = view_pose(rng.uniform(0.5, 1.0), 0, 0, np.radians(rng.uniform(5, 50)), rng.uniform(0, 6), rng.uniform(0, 6))
         det = _exact_detections(board30, T, cam600)
         det = MarkerDetections(det.ids, det.corners_px + rng.normal(0, 0.3, det.corners_px.shape))
@@ -49,6 +49,7 @@ def test_fusion_beats_a_single_marker_under_noise(cam600, board30):
         e_fused.append(np.linalg.norm(est.T_cam_obj.translation - T.translation))
         one = solve_marker_pose(det.corners_px[0], 0.05, cam600)[0].T @ board30.marker(0).T_obj_marker.inverse()
         e_single.append(np.linalg.norm(one.translation - T.translation))
+    # measured median errors 0.62 mm fused, 3.4 mm single (0.18x) on every kernel set
     assert np.median(e_fused) < 0.3 * np.median(e_single)
     assert np.median(e_fused) < 1e-3
 
@@ -59,8 +60,10 @@ def test_outlier_corner_is_downweighted(cam600, board30):
     c = det.corners_px.copy()
     c[2, 1] += 15.0  # one corner 15 px off (a bad refinement)
     est = estimate_object_pose(MarkerDetections(det.ids, c), board30, cam600)
-    assert np.linalg.norm(est.T_cam_obj.translation - T.translation) < 2e-3
-    assert np.degrees((T.inverse() @ est.T_cam_obj).angle) < 0.3
+    assert np.linalg.norm(est.T_cam_obj.translation - T.translation) < 1.3e-4  # measured 4.4e-5 m
+    assert np.degrees((T.inverse() @ est.T_cam_obj).angle) < 0.14  # measured 0.048 deg
+    off = T.translation + [0.0003, 0.0, 0.0]
+    assert np.linalg.norm(est.T_cam_obj.translation - off) >= 1.3e-4  # against a truth 0.3 mm off it fails
 
 
 def test_single_marker_gives_both_planar_solutions(cam600, board30):
@@ -79,8 +82,8 @@ def test_rendered_board_pose_within_a_millimetre(cam600, board30, board30_textur
     rng = np.random.default_rng(11)
     det = MarkerDetector("DICT_6X6_250", corner_refinement="subpix")
     est = ObjectPoseEstimator(board30, cam600)
-    et, er = [], []
-    for k in range(12):
+    et, er, et_off, er_off = [], [], [], []
+    for _ in range(12):
         T = view_pose(
             rng.uniform(0.4, 0.6),
             rng.uniform(-0.03, 0.03),
@@ -98,7 +101,11 @@ def test_rendered_board_pose_within_a_millimetre(cam600, board30, board30_textur
         assert e is not None
         et.append(np.linalg.norm(e.T_cam_obj.translation - T.translation))
         er.append(np.degrees((T.inverse() @ e.T_cam_obj).angle))
-    assert np.median(et) < 1e-3 and np.median(er) < 0.25
+        wrong = Transform.from_translation([0.0015, 0.0, 0.0]) @ T @ Transform.from_rotvec(np.radians([0.3, 0, 0]))
+        et_off.append(np.linalg.norm(e.T_cam_obj.translation - wrong.translation))
+        er_off.append(np.degrees((wrong.inverse() @ e.T_cam_obj).angle))
+    assert np.median(et) < 9e-4 and np.median(er) < 0.12  # measured 0.30 mm, 0.040 deg
+    assert np.median(et_off) >= 9e-4 and np.median(er_off) >= 0.12  # a truth 1.5 mm and 0.3 deg off fails both
 
 
 def test_no_markers_and_unknown_ids(cam600, board30):
@@ -149,7 +156,8 @@ def test_object_file_round_trip_and_errors(tmp_path):
             "unknown keys",
         ),
         "pose.yml": (
-            "name: a\ndictionary: DICT_4X4_50\nmarkers: [{id: 1, size_m: 0.05, T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n",
+            "name: a\ndictionary: DICT_4X4_50\n"
+            "markers: [{id: 1, size_m: 0.05, T_obj_marker: {translation_m: [0,0,0], quaternion_xyzw: [0,0,0,2]}}]\n",
             ObjectFileError,
             "unit",
         ),

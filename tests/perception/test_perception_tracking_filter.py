@@ -37,13 +37,18 @@ def test_filter_reduces_noise_and_predicts_ahead():
         if k > 30:
             raw_e.append(np.linalg.norm(c.T.translation - T.translation))
             filt_e.append(np.linalg.norm(f.pose().translation - T.translation))
-    assert np.mean(filt_e) < 0.6 * np.mean(raw_e)
+    assert np.mean(filt_e) < 0.6 * np.mean(raw_e)  # measured 0.47x
     # velocity is estimated: the constant-velocity prediction 0.1 s ahead lands on the truth
     Tp = f.pose_at(f.t + 0.1)
     T1 = _truth(f.t + 0.1)
-    assert np.linalg.norm(Tp.translation - T1.translation) < 1.5e-3
-    assert np.degrees((T1.inverse() @ Tp).angle) < 0.5
-    np.testing.assert_allclose(f.v, [0.1, 0, 0], atol=0.01)
+    assert np.linalg.norm(Tp.translation - T1.translation) < 1.5e-3  # measured 0.59 mm
+    assert np.degrees((T1.inverse() @ Tp).angle) < 0.45  # measured 0.16 deg
+    assert np.abs(f.v - [0.1, 0.0, 0.0]).max() < 0.0025  # measured 0.00096 m/s
+    # against a truth 3 mm and 1 deg further on, and a velocity 5 mm/s faster, the same checks fail
+    T1_off = Transform.from_translation([0.003, 0.0, 0.0]) @ T1 @ Transform.from_rotvec(np.radians([1.0, 0.0, 0.0]))
+    assert np.linalg.norm(Tp.translation - T1_off.translation) >= 1.5e-3
+    assert np.degrees((T1_off.inverse() @ Tp).angle) >= 0.45
+    assert np.abs(f.v - [0.105, 0.0, 0.0]).max() >= 0.0025
 
 
 def test_outlier_is_rejected_then_consistent_jump_reseeds():
@@ -59,7 +64,7 @@ def test_outlier_is_rejected_then_consistent_jump_reseeds():
     )
     state, rejected, _ = f.step(1.0, [bad])
     assert rejected and state == "coasting"
-    assert np.linalg.norm(f.pose().translation - _truth(1.0).translation) < 5e-3
+    assert np.linalg.norm(f.pose().translation - _truth(1.0).translation) < 5e-3  # measured 2.4 mm
     # the object really moved (bumped): after 3 consistent rejections the filter follows
     states = [f.step(1.0 + k / 30, [bad])[0] for k in range(1, 3)]
     assert states[-1] == "reacquired"
@@ -108,7 +113,7 @@ def test_tracker_on_rendered_motion(cam600, board30, board30_texture):
 
     rng = np.random.default_rng(4)
     tr = ObjectTracker(board30, cam600)
-    errs = []
+    errs, errs_off = [], []
     for k in range(30):
         t = k / 30
         T = view_pose(0.6 + 0.1 * t, 0.02 * t, 0.0, np.radians(20 + 10 * t), 0.5, 0.3)
@@ -118,10 +123,12 @@ def test_tracker_on_rendered_motion(cam600, board30, board30_texture):
         tp = tr.process(img, t)
         assert tp.state in ("tracking",) and tp.n_markers == 4
         errs.append(np.linalg.norm(tp.T_cam_obj.translation - T.translation))
+        errs_off.append(np.linalg.norm(tp.T_cam_obj.translation - T.translation - [0.002, 0.0, 0.0]))
         if k == 29:
             Tp = tp.predict(t + 1 / 30)
-            assert np.linalg.norm(Tp.translation - tp.T_cam_obj.translation) < 0.01
-    assert np.median(errs) < 1.5e-3
+            assert np.linalg.norm(Tp.translation - tp.T_cam_obj.translation) < 0.01  # measured 3.5 mm
+    assert np.median(errs) < 1.3e-3  # measured 0.44 mm
+    assert np.median(errs_off) >= 1.3e-3  # against a truth 2 mm off it fails
     assert tr.n_roi >= 25  # after the first frame, the window search finds the markers
     with pytest.raises(ValueError, match="backwards"):
         tr.process(img, 0.5)

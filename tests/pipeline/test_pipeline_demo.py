@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from geometry import pose_error
 from ugm.pipeline import PipelineError, run_demo
 
 pytestmark = pytest.mark.slow
@@ -34,7 +35,9 @@ def test_nominal_case_snaps_plans_and_turns_the_valve(demo) -> None:
     # the simulated operator's hint error is what was asked; the snap removes it
     assert a.hint_error["et_cm"] == pytest.approx(3.0, abs=1e-6)
     assert a.hint_error["eq_deg"] == pytest.approx(8.0, abs=1e-3)
-    assert a.snap_error["et_cm"] < 0.5 and a.snap_error["eq_deg"] < 2.0
+    # measured 0.007 cm, 0.075 deg on every kernel set (docs/testing.md); the hint itself fails the same check
+    assert a.snap_error["et_cm"] < 0.02 and a.snap_error["eq_deg"] < 0.2
+    assert not (a.hint_error["et_cm"] < 0.02 and a.hint_error["eq_deg"] < 0.2)
     a = c_ok[0]
     assert a.snap["trusted"] is True
     assert [s.name for s in a.plan.segments] == ["approach", "turn", "return", "retreat"]
@@ -54,7 +57,7 @@ def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
     first, last = executed[0], c.attempts[-1]
     assert c.fault["at_attempt"] == first.index
     # the snap was right for the stale cloud, so it is off the moved valve by the knock itself
-    assert first.snap_error["et_cm"] == pytest.approx(3.0, abs=0.3)
+    assert first.snap_error["et_cm"] == pytest.approx(3.0, abs=0.015)  # measured 3.006
     assert first.execution.label == "failure"
     assert first.outcome == "flagged" and first.execution.flagged
     # stopped at the flag: nothing after it is in the executed record
@@ -65,7 +68,8 @@ def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
     assert first.execution.slip_time_s <= first.execution.flag_time_s <= first.execution.slip_time_s + 1.0
     # the retry took a fresh cloud, snapped the valve where it now is, and turned it
     assert last.capture.source.startswith("recapture:")
-    assert last.snap_error["et_cm"] < 0.5
+    assert last.snap_error["et_cm"] < 0.01  # measured 0.004; the stale snap (3.0 cm) fails it
+    assert last.snap_error["et_cm"] != pytest.approx(3.0, abs=0.015)  # and it is not the stale answer
     assert c.outcome == "success" and last.outcome == "success"
     assert 2 <= len(executed) <= len(c.attempts) <= 3
 
@@ -109,8 +113,10 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
     from ugm.ui import OperatorError, OperatorSession
 
     s = OperatorSession(capture_valve(0), library_dir=Path(demo.out_dir) / "library", library_n=20, seed=0)
-    view = s.snap(s.simulated_hint(error_cm=2.0, error_deg=5.0))
-    assert view.error["et_cm"] < 0.5
+    hint = s.simulated_hint(error_cm=2.0, error_deg=5.0)
+    view = s.snap(hint)
+    assert view.error["et_cm"] < 0.025  # measured 0.009 cm on every kernel set (docs/testing.md)
+    assert pose_error(hint, s.T_base_obj_true).et_cm >= 0.025  # the hint fails the same check
     if not view.trusted:  # the trust check's call: Plan must refuse
         with pytest.raises(OperatorError, match="not trusted"):
             s.make_plan()

@@ -83,8 +83,8 @@ def test_recapture_sees_the_valve_where_it_is_now() -> None:
         return np.abs(trimesh.proximity.signed_distance(mesh, local[::10]))
 
     # the valve points lie on the mesh at its new pose (within the sensor noise) and not at its old pose
-    assert np.median(dist_to(T_now)) < 0.004
-    assert np.median(dist_to(first.T_cam_obj)) > 0.01
+    assert np.median(dist_to(T_now)) < 0.002  # measured 0.80 mm on every kernel set (docs/testing.md)
+    assert np.median(dist_to(first.T_cam_obj)) > 0.01  # and the old pose fails it: measured 10.8 mm
     # fresh noise: not the same cloud as a recapture with another seed
     other = recapture(first, T_now, seed=12)
     assert len(other.cloud.points) != len(fresh.cloud.points) or not np.allclose(other.cloud.points, fresh.cloud.points)

@@ -63,8 +63,9 @@ def test_snap_plan_confirm_execute(flow_server, scene):
         group = symmetry_group(get_template("valve").symmetry)
         err = symmetric_pose_error(snapped, scene.T_cam_obj, group)
         hint_err = symmetric_pose_error(T_cam_obj_hint, scene.T_cam_obj, group)
-        assert err.et_cm < 1.0 and err.eq_deg < 3.0, (err, hint_err)
-        assert err.e < hint_err.e
+        # measured 0.0059 cm, 0.043 deg (e 0.049) on every kernel set (docs/testing.md); the hint fails the same check
+        assert err.et_cm < 0.017 and err.eq_deg < 0.12, (err, hint_err)
+        assert err.e < 0.14 <= hint_err.e
 
         # Plan from the snapped pose and a camera pose: valve ~0.5 m in front of the robot, facing it.
         T_base_obj = Transform.from_euler("y", [-90.0], [0.55, 0.0, 0.45], degrees=True)

@@ -113,7 +113,7 @@ def test_browser_snap_shows_trusted_result(capture, tmp_path: Path) -> None:
         assert len(sessions) == 1 and sessions[0].snap_view is not None
         view = sessions[0].snap_view
         assert ("(trusted)" in text) == view.trusted
-        assert view.error["et_cm"] < 1.0 and view.error["eq_deg"] < 3.0
+        assert view.error["et_cm"] < 0.025 and view.error["eq_deg"] < 0.19  # measured 0.009 cm, 0.064 deg
         # a real picture: a PNG of the page size with more than a blank background in it
         import matplotlib.image as mpimg
 
