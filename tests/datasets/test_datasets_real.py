@@ -117,7 +117,7 @@ def test_bop_depth_frame_and_ground_truth(shared_data):
     pts = can.T_cam_obj.apply(model.points / 1000.0)
     front = pts[pts[:, 2] < np.median(pts[:, 2])]  # the half facing the camera
     d, _ = cKDTree(f.cloud.points).query(front)
-    assert np.median(d) < 0.01
+    assert np.median(d) < 0.01  # measured 5.3 mm on every kernel set (docs/testing.md)
     # The same frame through load_cloud (BOP layout recognised by the path).
     with pytest.warns(NonFiniteWarning):
         c = load_cloud(sd / "depth" / "000003.png")

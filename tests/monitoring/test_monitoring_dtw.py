@@ -49,7 +49,7 @@ def test_dtw_of_a_time_shifted_copy_is_small_but_euclidean_is_not():
     b = np.stack([np.sin(t - 0.3), np.cos(t - 0.3)], axis=1)  # shifted by ~4 samples
     d_warp = dtw_distance(a, b, window=10)
     d_euclid = float(np.sqrt(((a - b) ** 2).sum()))
-    assert d_warp < 0.35 * d_euclid
+    assert d_warp < 0.35 * d_euclid  # measured 0.22x
 
 
 def test_early_abandoning_returns_inf_only_above_the_bound(rng):

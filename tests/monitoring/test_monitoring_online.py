@@ -70,8 +70,10 @@ def test_online_flags_failures_after_the_slip_and_not_successes():
             v = s.update(t_new[k : k + 7], x[k : k + 7])
         if lab == "success":
             assert not v.flagged
-        else:
-            assert v.flagged and ts - 0.2 <= v.flagged_at_s <= ts + 1.0
+        else:  # measured 0.15-0.18 s after the slip on every kernel set (docs/testing.md)
+            assert v.flagged and ts - 0.2 <= v.flagged_at_s <= ts + 0.5
+            early = ts - 0.5  # against a slip 0.5 s earlier, the same flag is too late
+            assert not early - 0.2 <= v.flagged_at_s <= early + 0.5
         assert lib.classify(x).label == lab
 
 
@@ -131,6 +133,8 @@ def test_already_failed_neighbours_vote_flags_no_later_and_never_on_successes():
         b = without.stream().update(t_new, x)
         if lab == "success":
             assert a.flagged_at_s == b.flagged_at_s  # the vote adds no false alarm (failures happen after 1 s)
-        else:
-            assert a.flagged and ts - 0.2 <= a.flagged_at_s <= ts + 1.0
+        else:  # measured 0.11-0.20 s after the slip on every kernel set
+            assert a.flagged and ts - 0.2 <= a.flagged_at_s <= ts + 0.5
+            early = ts - 0.5  # against a slip 0.5 s earlier, the same flag is too late
+            assert not early - 0.2 <= a.flagged_at_s <= early + 0.5
             assert b.flagged_at_s is None or a.flagged_at_s <= b.flagged_at_s

@@ -31,7 +31,7 @@ def run(plan, T=Transform.identity(), friction=1.0, seed=0, noise=0.0005):
 def test_aligned_valve_turns_and_is_labelled_success(plan):
     ex = run(plan)
     assert ex.label == "success" and ex.grasped and ex.slip_time_s is None
-    assert ex.turned_rad >= 0.9 * ex.turn_command_rad
+    assert ex.turned_rad >= 0.9 * ex.turn_command_rad  # measured 1.045 rad of 1.047
     np.testing.assert_allclose(np.diff(ex.t), 0.02, atol=1e-9)  # 50 Hz encoders
     assert ex.q.shape == (len(ex.t), 7) and ex.ee.shape == (len(ex.t), 7)
     # The recorded tool pose is FK of the recorded joints.
@@ -40,14 +40,18 @@ def test_aligned_valve_turns_and_is_labelled_success(plan):
     robot = load_robot("panda")
     k = len(ex.t) // 2
     np.testing.assert_allclose(ex.ee[k, :3], robot.fk(ex.q[k]).translation, atol=1e-9)
-    # The valve came back with the return segment (the hand held it both ways).
-    assert abs(ex.valve_angle_rad[-1]) < 0.1 * ex.turn_command_rad
+    # The valve came back with the return segment (the hand held it both ways): measured 0.0022 rad left, the
+    # same on every kernel set (docs/testing.md); a valve left where the turn took it fails the same check.
+    assert abs(ex.valve_angle_rad[-1]) < 0.006 * ex.turn_command_rad
+    assert abs(ex.turned_rad) >= 0.006 * ex.turn_command_rad
 
 
 def test_hand_closing_off_the_rim_misses_the_grasp(plan):
     ex = run(plan, Transform.from_translation([0.0, 0.0, 0.03]))  # rim 3 cm off the fingers along the approach
     assert ex.label == "failure" and not ex.grasped
-    assert ex.slip_time_s == pytest.approx(ex.segment_times_s["approach_hold"][1], abs=0.005)
+    # measured 0.69 ms after the hold ends; against a hold ending 4 ms later the same check fails
+    assert ex.slip_time_s == pytest.approx(ex.segment_times_s["approach_hold"][1], abs=0.002)
+    assert ex.slip_time_s != pytest.approx(ex.segment_times_s["approach_hold"][1] + 0.004, abs=0.002)
     assert abs(ex.turned_rad) < math.radians(2.0)
 
 
@@ -66,7 +70,7 @@ def test_a_stiffer_valve_bends_the_compliant_arm_more(plan):
 
     soft, stiff = run(plan, friction=0.5, noise=0.0), run(plan, friction=3.0, noise=0.0)
     assert soft.label == stiff.label == "success"
-    assert deflection(stiff) > 1.5 * deflection(soft)
+    assert deflection(stiff) > 1.5 * deflection(soft)  # measured 1.87x
 
 
 def test_same_seed_same_execution_and_bad_plans_are_refused(plan):

@@ -55,6 +55,12 @@ def test_jacobian_matches_finite_differences(name):
         np.testing.assert_allclose(J[:, j], num, atol=1e-5)
 
 
+# solve_ik stops at 1e-5 m and 1e-5 rad; its answers are checked at twice that (measured up to 3.5e-6 m and
+# 9.0e-6 rad over the cases below, on OpenBLAS's Prescott, Haswell, Zen and SkylakeX kernels and numba's generic
+# target: docs/testing.md), and a target 0.1 mm off fails the same check.
+IK_TOL = 2e-5
+
+
 @pytest.mark.parametrize("name", ["panda", "ur5", "xarm7"])
 def test_ik_round_trip_single_arm(name):
     r = load_robot(name)
@@ -65,7 +71,9 @@ def test_ik_round_trip_single_arm(name):
         sol = solve_ik(r, T, rng=rng, restarts=30)
         assert sol is not None
         assert r.within_limits(sol.q)
-        assert r.fk(sol.q).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+        assert r.fk(sol.q).almost_equal(T, atol_m=IK_TOL, atol_rad=IK_TOL)
+        off = Transform.from_translation([1e-4, 0.0, 0.0]) @ T
+        assert not r.fk(sol.q).almost_equal(off, atol_m=IK_TOL, atol_rad=IK_TOL)
 
 
 def test_ik_round_trip_two_hands_pr2():
@@ -76,7 +84,7 @@ def test_ik_round_trip_two_hands_pr2():
     sol = solve_ik(r, targets, rng=rng, restarts=30)
     assert sol is not None
     for f, T in zip(r.tool_frames, targets):
-        assert r.fk(sol.q, f).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+        assert r.fk(sol.q, f).almost_equal(T, atol_m=IK_TOL, atol_rad=IK_TOL)
 
 
 def test_ik_gives_several_distinct_solutions():
@@ -86,7 +94,7 @@ def test_ik_gives_several_distinct_solutions():
     sols = ik_solutions(r, T, rng=rng, restarts=30, max_solutions=4, min_separation_rad=0.2)
     assert len(sols) >= 2
     for i in range(len(sols)):
-        assert r.fk(sols[i].q).almost_equal(T, atol_m=2e-5, atol_rad=2e-5)
+        assert r.fk(sols[i].q).almost_equal(T, atol_m=IK_TOL, atol_rad=IK_TOL)
         for j in range(i):
             assert np.abs(sols[i].q - sols[j].q).max() > 0.2
 

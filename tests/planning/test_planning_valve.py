@@ -18,6 +18,11 @@ from planning.validate import dense_check
 
 VALVE = ValveSpec.rim(0.12, 6)
 
+# The IK and the constrained planner stop at 1e-5 m / 1e-5 rad; hand poses are checked at 2e-5 (measured up to
+# 6.7e-6 m and 8.9e-6 rad over every plan here, on OpenBLAS's Prescott, Haswell, Zen and SkylakeX kernels and
+# numba's generic target: docs/testing.md). Each check also runs once against a target 0.1 mm off, which fails.
+POSE_TOL = 2e-5
+
 
 def _check_plan(robot, plan, T, turn_rad, boxes=(), scene=None):
     assert [s.name for s in plan.segments] == ["approach", "turn", "return", "retreat"]
@@ -31,16 +36,19 @@ def _check_plan(robot, plan, T, turn_rad, boxes=(), scene=None):
     # The hand ends the turn on the turned grasp: T_base_valve @ Rz(turn) @ T_valve_grasp.
     for f, g in zip(plan.meta["tool_frames"], plan.meta["grasp_ids"]):
         want = T @ Transform.from_rotvec([0, 0, turn_rad]) @ VALVE.grasps[g]
-        assert robot.fk(turn.q[-1], f).almost_equal(want, atol_m=1e-4, atol_rad=1e-4)
-        assert robot.fk(turn.q[0], f).almost_equal(T @ VALVE.grasps[g], atol_m=1e-4, atol_rad=1e-4)
-    # Independent dense check on a fresh scene: no collision, the rim constraint within 2 mm / 1 deg.
+        assert robot.fk(turn.q[-1], f).almost_equal(want, atol_m=POSE_TOL, atol_rad=POSE_TOL)
+        assert robot.fk(turn.q[0], f).almost_equal(T @ VALVE.grasps[g], atol_m=POSE_TOL, atol_rad=POSE_TOL)
+        off = Transform.from_translation([1e-4, 0.0, 0.0]) @ want
+        assert not robot.fk(turn.q[-1], f).almost_equal(off, atol_m=POSE_TOL, atol_rad=POSE_TOL)
+    # Independent dense check on a fresh scene: no collision, the rim constraint within 0.3 mm / 0.02 deg
+    # (the planner's target is 2 mm / 1 deg; measured up to 0.11 mm / 0.0070 deg over every plan here).
     sc = scene if scene is not None else valve_scene(robot, T, VALVE, boxes=boxes)
     cs = valve_constraints(robot, T, VALVE, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
     for s in plan.segments:
         d = dense_check(robot, sc, s.q, constraints=cs if s.constrained else None)
         assert d.collision_free, s.name
         if s.constrained:
-            assert d.max_err_mm <= 2.0 and d.max_err_deg <= 1.0, (s.name, d)
+            assert d.max_err_mm <= 0.3 and d.max_err_deg <= 0.02, (s.name, d)
         # Time increases and joint speeds stay within the scaled limits (0.5 by default; small slack for the
         # piecewise-linear samples of the spline parameterisation).
         dt = np.diff(s.t)
@@ -51,6 +59,11 @@ def _check_plan(robot, plan, T, turn_rad, boxes=(), scene=None):
         a = np.diff(v, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
         assert np.all(np.abs(a) <= 0.5 * robot.accel_limits * 1.10 + 1e-9), s.name
         assert len(s.t) >= 10, s.name  # the time law is sampled, not only the corners
+    # against the rim of a valve 1 mm further along x, the same check fails
+    T_off = Transform.from_translation([0.001, 0.0, 0.0]) @ T
+    cs_off = valve_constraints(robot, T_off, VALVE, turn_rad, plan.meta["grasp_ids"], plan.meta["tool_frames"])
+    d = dense_check(robot, sc, plan.segments[1].q, constraints=cs_off)
+    assert d.max_err_mm > 0.3, d
 
 
 @pytest.mark.parametrize("turn_deg", [45.0, -30.0])
@@ -105,7 +118,7 @@ def test_pr2_two_hands_closed_chain():
     fr, fl = plan.meta["tool_frames"]
     rel0 = r.fk(plan.segments[1].q[0], fr).inverse() @ r.fk(plan.segments[1].q[0], fl)
     for q in plan.segments[1].q:
-        assert (r.fk(q, fr).inverse() @ r.fk(q, fl)).almost_equal(rel0, atol_m=1e-4, atol_rad=1e-4)
+        assert (r.fk(q, fr).inverse() @ r.fk(q, fl)).almost_equal(rel0, atol_m=POSE_TOL, atol_rad=POSE_TOL)
     # The hands hold opposite rim grasps.
     gi, gj = plan.meta["grasp_ids"]
     assert np.linalg.norm(VALVE.grasps[gi].translation + VALVE.grasps[gj].translation) < 1e-9

@@ -72,7 +72,10 @@ def test_axial_noise_and_disparity_quantisation_follow_the_model():
     sigma_model = float(model.sigma_z(z0))
     step = z0**2 / k
     expected = np.hypot(sigma_model, step / np.sqrt(12))
-    assert abs(z.mean() - z0) < 3e-4
+    # measured mean 2.3e-6 m off and std 0.95x the model's, identical on every kernel set (docs/testing.md); a
+    # wall 20 um further fails the mean check
+    assert abs(z.mean() - z0) < 6e-6
+    assert abs(z.mean() - (z0 + 2e-5)) >= 6e-6
     assert 0.8 * expected < z.std() < 1.25 * expected
 
 

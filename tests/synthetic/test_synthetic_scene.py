@@ -16,6 +16,7 @@ from datasets.synthetic import (
     make_scene,
     object_mesh,
 )
+from geometry import Transform
 
 
 def _distance_to_mesh(mesh, points: np.ndarray) -> np.ndarray:
@@ -51,8 +52,13 @@ def test_noisy_object_points_lie_on_the_posed_mesh_within_the_noise(name):
     sigma = float(model.sigma_z(z)) + z**2 / (model.disparity_focal_px * model.baseline_m * model.subpixel) / np.sqrt(
         12
     )
-    assert np.median(d) < 1.5 * sigma
-    assert np.quantile(d, 0.95) < 4.0 * sigma + 0.004  # plus lateral jitter across slanted parts
+    # measured median 0.38-0.41 sigma and 95th percentile 1.12-1.19 sigma over the three objects, identical on
+    # every kernel set (docs/testing.md); at a pose 1 cm further from the camera the same check fails
+    assert np.median(d) < 1.2 * sigma
+    assert np.quantile(d, 0.95) < 3.0 * sigma
+    off = Transform.from_translation([0.0, 0.0, 0.01]) @ scene.T_cam_obj
+    d_off = _distance_to_mesh(object_mesh(name), off.inverse().apply(scene.object_points[::10]))
+    assert np.median(d_off) >= 1.2 * sigma
 
 
 def test_distractor_points_lie_on_their_meshes_at_their_poses():
