@@ -47,7 +47,7 @@ def test_ros2_bag_round_trip(tmp_path, storage):
     assert (out / "metadata.yaml").is_file()
     back = read_plan_bag(out)
     assert [b[0] for b in back] == [s.name for s in p.segments]
-    for (name, t, q, names), s in zip(back, p.segments):
+    for (_name, t, q, names), s in zip(back, p.segments):
         assert names == list(p.joint_names)
         np.testing.assert_allclose(q, s.q)
         np.testing.assert_allclose(t, s.t, atol=1e-9)
