@@ -485,11 +485,77 @@ def summarise(paths: list[str], only_varying: bool = False, out=sys.stdout) -> d
     return tab
 
 
+ORDER = ("Prescott", "Haswell", "Zen", "SkylakeX", "numba-generic", "baseline")
+
+
+def _says_measured(where: str) -> bool:
+    """The check's line, or one of the four lines above it within its block, gives a measured figure
+    ("measured ...", a comment); a module-level limit named in the check counts when its comment does."""
+    path, line = where.rsplit(":", 1)
+    try:
+        lines = (REPO / path).read_text().splitlines()
+    except OSError:
+        return False
+    i = int(line) - 1
+    for j in range(i, max(-1, i - 5), -1):
+        text = lines[j].strip()
+        if j < i and (not text or text.startswith(("def ", "@"))):
+            break
+        if "measured" in text:
+            return True
+    names = set(re.findall(r"\b[A-Z][A-Z0-9_]{2,}\b", lines[i]))
+    return any(
+        re.match(rf"{n}\s*=", ln) and any("measured" in c for c in lines[max(0, k - 4) : k + 1])
+        for n in names
+        for k, ln in enumerate(lines)
+    )
+
+
+def measured_table(paths: list[str], out=sys.stdout) -> None:
+    """Markdown: one row per check whose limit comes from a measured spread (a "measured" comment beside it),
+    with min-max per config, the limit and the margin (limit / worst, or worst / limit for lower bounds)."""
+    recs, _ = load(paths)
+    tab = table(recs)
+    seen = {r["config"] for r in recs}
+    configs = [c for c in ORDER if c in seen] + sorted(seen - set(ORDER))
+    print("| check | quantity | " + " | ".join(configs) + " | limit | margin |", file=out)
+    print("|---|---|" + "---|" * len(configs) + "---|---|", file=out)
+    for key in sorted(tab, key=lambda k: (k[0].rsplit(":", 1)[0], int(k[0].rsplit(":", 1)[1]), k[1])):
+        row = tab[key]
+        if row["sense"] not in ("small", "large") or not _says_measured(row["where"]):
+            continue
+        if row["margin"] is None or not math.isfinite(row["margin"]):
+            continue  # a range's open side, or a bound no value approaches
+        if re.search(r"\bwrong\b|_off\b|\boff\b|\bearly\b|fails|^assert not", _source_line(row["where"])):
+            continue  # the known wrong answer each measured check is also run on
+        cells = []
+        for c in configs:
+            v = row["per_config"].get(c)
+            cells.append("-" if not v else f"{v[0]:.3g}" if v[0] == v[1] else f"{v[0]:.3g}-{v[1]:.3g}")
+        lim = ", ".join(f"{x:.3g}" for x in row["limits"][:2]) + (" ..." if len(row["limits"]) > 2 else "")
+        m = row["margin"]
+        where = row["where"].replace("tests/", "", 1)
+        src = " ".join(row["src"].split())[:70].replace("|", "\\|")
+        name = row["q"] if row["q"] != "[0]" else ""
+        print(
+            f"| {where} `{src}` | {name} | "
+            + " | ".join(cells)
+            + f" | {lim or '-'} | "
+            + ("-" if m is None else f"{m:.2g}x")
+            + " |",
+            file=out,
+        )
+
+
 if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0])
     ap.add_argument("logs", nargs="+", help="JSONL files written with TOLERANCE_LOG")
     ap.add_argument("--varying", action="store_true", help="only the checks whose value differs between configs")
+    ap.add_argument("--measured", action="store_true", help="Markdown table of the checks with a measured limit")
     a = ap.parse_args()
-    summarise(a.logs, only_varying=a.varying)
+    if a.measured:
+        measured_table(a.logs)
+    else:
+        summarise(a.logs, only_varying=a.varying)

@@ -87,7 +87,7 @@ def test_pose_sd_sees_a_direction_the_scene_does_not_pin_down():
     sd_corner = scene_to_model_pose_sd(corner, s, T, kernel_m=0.005)
     sd_flat = scene_to_model_pose_sd(flat, s, T, kernel_m=0.005)
     assert sd_corner < 0.025  # measured 0.0099
-    assert sd_flat > 1e5 * sd_corner  # measured 3.5e5 times: the flat face's unseen directions
+    assert sd_flat > 1.5e5 * sd_corner  # measured 3.5e5 times: the flat face's unseen directions
 
 
 def test_nearest_grid_answers_like_the_tree_within_its_cell():

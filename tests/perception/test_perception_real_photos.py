@@ -23,7 +23,7 @@ def test_six_single_markers_found(aruco_tutorial):
         sols = solve_marker_pose(c, 0.1, cam)
         assert len(sols) == 2 and sols[0].rms_px <= sols[1].rms_px
         assert sols[0].rms_px < 0.3 and 0.1 < sols[0].T.translation[2] < 3.0  # measured 0.055-0.10 px
-        assert sols[1].rms_px >= 0.3  # the planar flip fails the same check: measured 0.54-0.64 px
+        assert sols[1].rms_px >= 0.3  # the planar flip fails the same check: measured 0.54-0.68 px
 
 
 def test_custom_dictionary_file_finds_the_grid_board(aruco_tutorial):
