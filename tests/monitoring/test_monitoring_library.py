@@ -347,7 +347,6 @@ def test_a_failed_migration_leaves_the_version_1_file_as_it_was(tmp_path, monkey
         assert lib.count() == 5
 
 
-
 def test_a_library_whose_text_does_not_decode_is_a_typed_error(tmp_path):
     """Cases 83, 137 and 149 of `ugm bench readers`' library target (seed 0, a lying binary length word): the
     damaged file opens as SQLite but its text does not decode, which once escaped as a UnicodeDecodeError. Each
