@@ -66,7 +66,17 @@ BOOSTED_PARAMS: dict[str, Any] = {
 KINDS = ("boosted", "logistic")
 
 
-def fit_trust_model(
+def fit_trust_model(records: Sequence[Any], **kwargs: Any) -> tuple[TrustModel, dict]:
+    """:func:`_fit_trust_model` with scikit-learn's OpenMP pool held to one thread: the calibration is hundreds of
+    small fits, where a thread team only spins (400 records, the CLI test's: 22 s of CPU on one thread against
+    101 s on two threads with the other core busy). The trees are the same whatever the thread count."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="openmp"):
+        return _fit_trust_model(records, **kwargs)
+
+
+def _fit_trust_model(
     records: Sequence[Any],
     *,
     precision_target: float = 0.99,
