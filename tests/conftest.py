@@ -1,5 +1,5 @@
-"""Shared fixtures: where ../shared/data is, seeded generators, temp output folders; the tolerance recorder
-(tests/_tolerance.py) when ``TOLERANCE_LOG`` is set."""
+"""Shared fixtures: where ../shared/data is, seeded generators, temp output folders; the derandomized Hypothesis
+profile; the tolerance recorder (tests/_tolerance.py) when ``TOLERANCE_LOG`` is set."""
 
 from __future__ import annotations
 
@@ -9,8 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# Property tests draw the same examples on every run and every machine (a seeded suite); set
+# HYPOTHESIS_PROFILE=explore to search with fresh random examples instead.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("UGM_SHARED_DATA", REPO.parent / "shared" / "data"))
