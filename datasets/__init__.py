@@ -6,6 +6,7 @@ Executions: :func:`load_trajectory` / :func:`save_trajectory` (our NPZ / CSV) an
 Heavy readers (rosbags, OpenCV, plyfile) are imported only when used.
 """
 
+from .camera import Camera, CameraError, estimate_camera, read_camera
 from .errors import (
     CorruptFileError,
     DatasetError,
@@ -32,6 +33,10 @@ from .types import Cloud, Intrinsics, Trajectory
 __all__ = [
     "Cloud",
     "Intrinsics",
+    "Camera",
+    "CameraError",
+    "read_camera",
+    "estimate_camera",
     "Trajectory",
     "DatasetError",
     "MissingFileError",

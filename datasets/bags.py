@@ -3,6 +3,8 @@ as a bare storage file) through ``rosbags``: list the topics and read by topic.
 
 - ``sensor_msgs/PointCloud2`` -> :class:`Cloud` (every field; packed ``rgb``/``rgba`` unpacked; organized clouds
   keep their shape; the frame is the message ``frame_id``).
+- ``sensor_msgs/CameraInfo`` -> :class:`datasets.Camera` (source ``camerainfo``; the message nearest in time to a
+  cloud with :func:`read_cloud_camera`).
 - ``sensor_msgs/JointState`` -> :class:`Trajectory` (t in seconds from the first message, one column per joint).
 - ``sensor_msgs/Image`` (and ``CompressedImage``) -> (H, W) or (H, W, C) ndarray (colour as RGB).
 
@@ -36,18 +38,22 @@ __all__ = [
     "read_joint_states",
     "read_image",
     "iter_images",
+    "read_camera_info",
+    "read_cloud_camera",
     "pointcloud2_to_raw",
     "image_to_array",
     "POINTCLOUD2",
     "JOINT_STATE",
     "IMAGE",
     "COMPRESSED_IMAGE",
+    "CAMERA_INFO",
 ]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 # sensor_msgs/PointField datatypes.
@@ -496,3 +502,54 @@ def read_image(path: str | os.PathLike, topic: str | None = None, index: int = 0
         if i == index:
             return im.image
     raise UnknownTopicError(f"{path}: image topic has no message {index}")
+
+
+# ------------------------------------------------------------------------------------------------ CameraInfo
+def _camera_info(msg: Any, source: str):
+    from .camera import CameraError, camera_from_camerainfo
+
+    try:
+        return camera_from_camerainfo(msg, where=source)
+    except CameraError:
+        raise
+    except (AttributeError, TypeError, ValueError, IndexError) as e:
+        raise CorruptFileError(f"{source}: not a valid CameraInfo message ({type(e).__name__}: {e})") from None
+
+
+def read_camera_info(path: str | os.PathLike, topic: str | None = None, *, near_s: float | None = None):
+    """A CameraInfo ``topic`` (optional when the bag has one) as ``(t seconds, Camera (source camerainfo),
+    frame_id)``: the message nearest in time to ``near_s`` (header stamps), else the first. A message that is not a
+    usable camera (an uncalibrated all-zero ``K``, an unsupported ``distortion_model``) is a :class:`CameraError`
+    naming the topic and the field."""
+    best = None
+    with _Bag(path) as bag:
+        conns = bag.connections(topic, (CAMERA_INFO,), "CameraInfo")
+        name = conns[0].topic
+        for i, (t_ns, msg) in enumerate(bag.messages(conns)):
+            t = _stamp(msg, t_ns)
+            if best is None or (near_s is not None and abs(t - near_s) < abs(best[0] - near_s)):
+                best = (t, msg, i)
+            if near_s is None:
+                break
+        if best is None:
+            raise UnknownTopicError(f"{bag.path}: topic '{name}' has no CameraInfo message")
+        t, msg, i = best
+        cam = _camera_info(msg, f"{bag.path}:{name}[{i}]")
+        frame = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
+    return t, cam, frame
+
+
+def read_cloud_camera(path: str | os.PathLike, camera_topic: str | None, *, topic: str | None = None, index: int = 0):
+    """The camera of PointCloud2 message ``index`` of ``topic``: the CameraInfo on ``camera_topic`` nearest in time
+    to it. Its ``frame_id`` must be the cloud's (else :class:`CameraError` naming both): a camera in another frame
+    did not take these points as they are."""
+    from .camera import CameraError
+
+    raw, _, name, t = _read_raw_cloud(path, topic, index, None)
+    tc, cam, frame = read_camera_info(path, camera_topic, near_s=t)
+    if frame and frame != raw.frame:
+        raise CameraError(
+            f"{path}: the CameraInfo on {camera_topic or 'the camera topic'} is in frame {frame!r} but the cloud "
+            f"{name}[{index}] is in {raw.frame!r}"
+        )
+    return cam

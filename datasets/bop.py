@@ -4,6 +4,10 @@
 BOP units are millimetres; everything returned here is in metres (poses ``T_cam_obj`` as :class:`Transform`).
 BOP's ``depth_scale`` multiplies the PNG values into millimetres, so the units per metre passed to
 :func:`datasets.depth_to_cloud` are ``1000 / depth_scale``.
+
+Ground-truth rotations are printed with a few digits; they are projected onto the nearest rotation within the one
+pose tolerance of ugm (:data:`geometry.POSE_TOL`, ``max|R^T R - I| <= 1e-3``), and refused beyond it.
+``models_info.json`` gives each model's diameter and its declared symmetries (:func:`read_bop_models_info`).
 """
 
 from __future__ import annotations
@@ -15,17 +19,26 @@ from pathlib import Path
 
 import numpy as np
 
-from geometry import Transform
+from geometry import POSE_TOL, Transform
+from geometry.so3 import project_to_so3, rotation_error
 
 from ._common import check_input_file
+from .camera import Camera, CameraError, bop_entry_camera
 from .depth import depth_to_cloud, read_depth_png
 from .errors import CorruptFileError, DatasetError, MissingFileError
-from .types import Cloud, Intrinsics
+from .types import Cloud
 
-__all__ = ["BopObjectPose", "BopFrame", "read_bop_camera", "load_bop_frame", "bop_scene_camera", "bop_units_per_metre"]
-
-#: Largest |R^T R - I| accepted in a BOP rotation before it is re-orthonormalised (LM-O GT deviates up to 3e-4).
-_ROT_TOL = 1e-2
+__all__ = [
+    "BopObjectPose",
+    "BopFrame",
+    "BopModelInfo",
+    "read_bop_camera",
+    "load_bop_frame",
+    "bop_scene_camera",
+    "bop_units_per_metre",
+    "read_bop_models_info",
+    "bop_frames",
+]
 
 
 @dataclass(frozen=True)
@@ -42,7 +55,7 @@ class BopFrame:
     """One frame: the cloud (metres, camera frame), its intrinsics, the depth units per metre and the GT poses."""
 
     cloud: Cloud
-    intrinsics: Intrinsics
+    intrinsics: Camera
     depth_units_per_m: float
     objects: tuple[BopObjectPose, ...]
     scene_dir: Path
@@ -67,40 +80,37 @@ def _load_json(path: Path) -> dict:
     return d
 
 
-def read_bop_camera(path: str | os.PathLike) -> tuple[Intrinsics, float]:
-    """A dataset-level ``camera.json`` (fx fy cx cy width height depth_scale) -> (Intrinsics, BOP depth_scale)."""
+def read_bop_camera(path: str | os.PathLike) -> tuple[Camera, float]:
+    """A dataset-level ``camera.json`` (fx fy cx cy width height depth_scale) -> (Camera (source ``bop``), BOP
+    depth_scale)."""
+    from .camera import camera_from_dict
+
     p = Path(path)
     d = _load_json(p)
-    try:
-        K = Intrinsics(
-            float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"])
-        )
-        return K, float(d.get("depth_scale", 1.0))
-    except (KeyError, TypeError, ValueError) as e:
-        raise CorruptFileError(f"{p}: BOP camera file lacks or has a bad value for {e}") from None
+    scale = d.get("depth_scale", 1.0)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (np.isfinite(scale) and scale > 0):
+        raise CameraError(f"{p}: 'depth_scale' must be a positive number, got {scale!r}")
+    cam = camera_from_dict({k: v for k, v in d.items() if k != "depth_scale"}, where=str(p), source="bop")
+    return cam, float(scale)
 
 
-def bop_scene_camera(scene_dir: str | os.PathLike, im_id: int, *, width: int, height: int) -> tuple[Intrinsics, float]:
-    """Intrinsics and BOP depth_scale of image ``im_id`` from ``scene_camera.json``."""
+def bop_scene_camera(scene_dir: str | os.PathLike, im_id: int, *, width: int, height: int) -> tuple[Camera, float]:
+    """The camera (source ``bop``) and BOP depth_scale of image ``im_id`` from ``scene_camera.json``."""
     p = Path(scene_dir) / "scene_camera.json"
     d = _load_json(p)
-    entry = d.get(str(int(im_id)))
-    if entry is None:
+    if str(int(im_id)) not in d:
         raise DatasetError(f"{p}: no camera entry for image {im_id}")
-    try:
-        K = np.asarray(entry["cam_K"], dtype=float).reshape(3, 3)
-        scale = float(entry.get("depth_scale", 1.0))
-    except (KeyError, ValueError) as e:
-        raise CorruptFileError(f"{p}: image {im_id}: bad cam_K ({e})") from None
-    return Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height), scale
+    return bop_entry_camera(d, im_id, width=width, height=height, where=str(p))
 
 
 def _rotation(where: str, R: np.ndarray) -> np.ndarray:
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if not np.isfinite(err) or err > _ROT_TOL or np.linalg.det(R) <= 0:
-        raise CorruptFileError(f"{where}: cam_R_m2c is not a rotation (|R^T R - I| = {err:.2e})")
-    U, _, Vt = np.linalg.svd(R)
-    return U @ Vt
+    err = rotation_error(R)
+    if not np.isfinite(err) or err > POSE_TOL or np.linalg.det(R) <= 0:
+        raise CorruptFileError(
+            f"{where}: cam_R_m2c is not a rotation (max|R^T R - I| = {err:.2e}, det {np.linalg.det(R):.4f}; "
+            f"up to {POSE_TOL:g} is projected)"
+        )
+    return project_to_so3(R)
 
 
 def load_bop_frame(scene_dir: str | os.PathLike, im_id: int, *, with_rgb: bool = True) -> BopFrame:
@@ -138,3 +148,75 @@ def load_bop_frame(scene_dir: str | os.PathLike, im_id: int, *, with_rgb: bool =
             vis = float(info[i]["visib_fract"]) if i < len(info) and "visib_fract" in info[i] else None
             objects.append(BopObjectPose(obj_id, Transform(_rotation(where, R), t_mm / 1000.0), vis))
     return BopFrame(cloud, K, upm, tuple(objects), sd, int(im_id))
+
+
+@dataclass(frozen=True)
+class BopModelInfo:
+    """One model of ``models_info.json`` (metres): ``diameter_m``; ``symmetries_discrete``: the transforms
+    ``T_obj_obj'`` that map the model onto itself (BOP's 4x4 matrices, translation mm -> m, rotation projected
+    within :data:`geometry.POSE_TOL`); ``symmetries_continuous``: ``(axis (3,), offset_m (3,))`` pairs, a
+    rotation by any angle about ``axis`` through ``offset_m``."""
+
+    obj_id: int
+    diameter_m: float
+    symmetries_discrete: tuple[Transform, ...] = ()
+    symmetries_continuous: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+
+
+def read_bop_models_info(path: str | os.PathLike) -> dict[int, BopModelInfo]:
+    """``models_info.json`` -> ``{obj_id: BopModelInfo}``; a bad entry is a :class:`CorruptFileError` naming the
+    object and the field."""
+    p = Path(path)
+    d = _load_json(p)
+    out: dict[int, BopModelInfo] = {}
+    for k, v in d.items():
+        where = f"{p}: object {k}"
+        try:
+            obj_id = int(k)
+        except ValueError:
+            raise CorruptFileError(f"{where}: object ids are numbers") from None
+        if not isinstance(v, dict):
+            raise CorruptFileError(f"{where}: an entry is an object with 'diameter'")
+        dia = v.get("diameter")
+        if isinstance(dia, bool) or not isinstance(dia, (int, float)) or not (np.isfinite(dia) and dia > 0):
+            raise CorruptFileError(f"{where}: 'diameter' must be a positive number of millimetres, got {dia!r}")
+        disc = []
+        for i, m in enumerate(v.get("symmetries_discrete", []) or []):
+            try:
+                M = np.asarray(m, dtype=float).reshape(4, 4)
+            except (TypeError, ValueError):
+                raise CorruptFileError(f"{where}: symmetries_discrete[{i}] must be 16 numbers (a 4x4 matrix)") from None
+            disc.append(Transform(_rotation(f"{where}: symmetries_discrete[{i}]", M[:3, :3]), M[:3, 3] / 1000.0))
+        cont = []
+        for i, c in enumerate(v.get("symmetries_continuous", []) or []):
+            try:
+                axis = np.asarray(c["axis"], dtype=float).reshape(3)
+                off = np.asarray(c.get("offset", [0.0, 0.0, 0.0]), dtype=float).reshape(3) / 1000.0
+            except (KeyError, TypeError, ValueError):
+                raise CorruptFileError(
+                    f"{where}: symmetries_continuous[{i}] needs 'axis' (3) and 'offset' (3)"
+                ) from None
+            if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(off)) and np.linalg.norm(axis) > 1e-9):
+                raise CorruptFileError(f"{where}: symmetries_continuous[{i}]: axis must be a finite non-zero vector")
+            a = axis / np.linalg.norm(axis)
+            cont.append((tuple(float(x) for x in a), tuple(float(x) for x in off)))
+        out[obj_id] = BopModelInfo(obj_id, float(dia) / 1000.0, tuple(disc), tuple(cont))
+    return out
+
+
+def bop_frames(dataset_dir: str | os.PathLike, split: str | None = None) -> list[tuple[Path, int]]:
+    """Every ``(scene folder, image id)`` with a depth image under a BOP dataset folder (``<split>/<scene>/
+    depth/<im>.png`` beside ``scene_camera.json``; ``split`` e.g. ``test``, default every split), sorted."""
+    root = Path(dataset_dir)
+    if not root.is_dir():
+        raise MissingFileError(f"{root}: no such BOP dataset folder")
+    out = []
+    for sc in sorted(
+        root.glob("*/*/scene_camera.json") if split is None else root.glob(f"{split}/*/scene_camera.json")
+    ):
+        for png in sorted((sc.parent / "depth").glob("*.png")):
+            try:
+                out.append((sc.parent, int(png.stem)))
+            except ValueError:
+                continue
+    return out

@@ -115,7 +115,8 @@ def depth_to_cloud(
     Parameters
     ----------
     depth : (H, W) array of raw depth values (any numeric dtype) or the path of a single-channel PNG.
-    intrinsics : pinhole intrinsics in pixels; width/height must match the image.
+    intrinsics : the camera (:class:`datasets.Camera`, pixels); width/height must match the image. With distortion,
+        each pixel's ray goes through its undistorted image point. It becomes the cloud's ``camera``.
     depth_scale : depth units per metre (TUM 5000, millimetres 1000, metres 1).
     rgb : optional (H, W, 3) uint8 RGB image (or its path) giving the ``rgb`` field.
     max_depth_m : leave out points farther than this (metres).
@@ -156,7 +157,11 @@ def depth_to_cloud(
     u = (idx % w).astype(np.float64)
     v = (idx // w).astype(np.float64)
     zz = z[idx]
-    pts = np.stack([(u - intrinsics.cx) * zz / intrinsics.fx, (v - intrinsics.cy) * zz / intrinsics.fy, zz], axis=1)
+    if intrinsics.has_distortion:  # each pixel's ray through the undistorted image point
+        xy = intrinsics.normalize(np.stack([u, v], axis=1))
+        pts = np.stack([xy[:, 0] * zz, xy[:, 1] * zz, zz], axis=1)
+    else:
+        pts = np.stack([(u - intrinsics.cx) * zz / intrinsics.fx, (v - intrinsics.cy) * zz / intrinsics.fy, zz], axis=1)
     fields: dict[str, np.ndarray] = {"organized_index__": idx.astype(np.int64)}
     if colour is not None:
         fields["rgb"] = colour.reshape(-1, 3)[idx]
@@ -164,4 +169,4 @@ def depth_to_cloud(
     org_index = fields.pop("organized_index__")
     if len(pts) == 0 and not allow_empty:
         raise EmptyCloudError(f"{src}: no pixel has a valid depth")
-    return Cloud(pts, fields, frame, src, n_bad, (h, w), org_index)
+    return Cloud(pts, fields, frame, src, n_bad, (h, w), org_index, intrinsics)

@@ -43,6 +43,7 @@ class RawCloud:
     organized_shape : (height, width) for organized data, else None (then N == height * width).
     frame : frame name of the points (``cam`` unless the file names one, e.g. a ROS ``frame_id``).
     details : format-specific facts for ``cloud_info`` (encoding, version, bag topics, faces, ...).
+    camera : the camera that took the points, when the format knows it (depth images), else None.
     """
 
     points: np.ndarray
@@ -50,6 +51,7 @@ class RawCloud:
     organized_shape: tuple[int, int] | None = None
     frame: str = "cam"
     details: dict[str, Any] = field(default_factory=dict)
+    camera: Any = None
 
 
 class CloudFormat:
@@ -244,6 +246,7 @@ def finish_cloud(raw: RawCloud, *, source: str, allow_empty: bool = False, warn_
         dropped_nonfinite=n_bad,
         organized_shape=raw.organized_shape,
         organized_index=org_index,
+        camera=raw.camera,
     )
 
 

@@ -6,7 +6,6 @@ Arrays are plain numpy in metres / radians / seconds, with explicit frames (see 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -14,31 +13,13 @@ import numpy as np
 
 from geometry import Transform
 
+from .camera import Camera
 from .errors import EmptyCloudError, ShapeError
 
-__all__ = ["Cloud", "Trajectory", "Intrinsics"]
+#: The camera type (:class:`Camera`) under the name the readers and the synthetic scenes use for it.
+Intrinsics = Camera
 
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels (OpenCV convention: x right, y down, z forward)."""
-
-    fx: float = 525.0
-    fy: float = 525.0
-    cx: float = 319.5
-    cy: float = 239.5
-    width: int = 640
-    height: int = 480
-
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def to_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> Intrinsics:
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
+__all__ = ["Cloud", "Trajectory", "Intrinsics", "Camera"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +37,8 @@ class Cloud:
     organized_shape : (height, width) when read from an organized cloud (or a depth image), else None.
     organized_index : (N,) int64 row-major index ``v * width + u`` of each kept point in the organized grid
         (None for unorganized clouds). Lets writers restore the full grid and maps points back to pixels.
+    camera : the camera that took the cloud when the reader knows it (a BOP or TUM depth image, a bag with a
+        CameraInfo topic), in the cloud's frame; None otherwise.
     """
 
     points: np.ndarray
@@ -65,6 +48,7 @@ class Cloud:
     dropped_nonfinite: int = 0
     organized_shape: tuple[int, int] | None = None
     organized_index: np.ndarray | None = None
+    camera: Camera | None = None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.points, dtype=np.float64)
@@ -86,6 +70,10 @@ class Cloud:
             if self.organized_shape is None:
                 raise ShapeError(f"{self.source or 'cloud'}: organized_index given without organized_shape")
             object.__setattr__(self, "organized_index", idx)
+        if self.camera is not None and not isinstance(self.camera, Camera):
+            raise ShapeError(
+                f"{self.source or 'cloud'}: camera must be a datasets.Camera, got {type(self.camera).__name__}"
+            )
 
     def __len__(self) -> int:
         return len(self.points)
@@ -97,7 +85,8 @@ class Cloud:
         return self.points.min(axis=0), self.points.max(axis=0)
 
     def transformed(self, T_new_frame: Transform, new_frame: str) -> Cloud:
-        """The same cloud expressed in ``new_frame`` (``T_new_frame`` maps this frame into it)."""
+        """The same cloud expressed in ``new_frame`` (``T_new_frame`` maps this frame into it). Its camera, which
+        looked from the old frame's origin, is not carried over."""
         fields = dict(self.fields)
         # Normals are directions: rotate them with the points so they stay consistent.
         n = self.normals
@@ -125,6 +114,7 @@ class Cloud:
             self.dropped_nonfinite,
             self.organized_shape,
             None if self.organized_index is None else self.organized_index[idx],
+            self.camera,
         )
 
     @property

@@ -4,6 +4,13 @@ Either ``{"parent": "cam", "child": "obj", "translation_m": [x, y, z], "quaterni
 or ``{"parent": .., "child": .., "matrix": [[4 rows of 4]]}``. The pose is ``T_parent_child``. Files ending in
 ``.yaml`` / ``.yml`` hold the same object in YAML; any other suffix is JSON.
 
+Rotations written by hand, printed with a few digits or annotated by a fit are not exactly orthonormal: a matrix
+block with ``max|R^T R - I| <=`` :data:`POSE_TOL` (1e-2), or a quaternion with ``| |q| - 1 | <= POSE_TOL``, is
+projected to
+the nearest rotation and the pose says so (``FramedPose.projected``). Beyond that it is scale or shear, and a
+negative determinant is a reflection: both are refused, naming which. One tolerance for every reader of poses
+(pose files, BOP ground truth, the service's pose objects; docs/conventions.md).
+
 A pose object is a few hundred bytes nested three deep (object, matrix, row). Before parsing, a file larger than
 :data:`MAX_POSE_FILE_BYTES` or nested deeper than :data:`MAX_POSE_DEPTH` is refused with a :class:`PoseFileError`
 (the parsers recurse per level: a file nested 100 000 deep would otherwise end in a RecursionError).
@@ -21,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from .so3 import project_to_so3, rotation_error
 from .transform import Transform, TransformError
 
 __all__ = [
+    "POSE_TOL",
     "PoseFileError",
     "FramedPose",
     "pose_from_dict",
@@ -34,8 +43,13 @@ __all__ = [
     "MAX_POSE_DEPTH",
 ]
 
-#: Allowed deviation of a quaternion's norm from 1 and of a matrix block from a rotation.
-POSE_TOL = 1e-6
+#: Largest deviation of a quaternion's norm from 1, and of a matrix block from a rotation (``max|R^T R - I|``),
+#: that is projected to the nearest rotation instead of refused. A rotation printed with 7 digits deviates by ~1e-6,
+#: with 4 digits by ~1e-4; the ground truth of a public RGB-D benchmark by more (LM-O scene 2, 1517 rotations
+#: printed with 8 digits: median 2.3e-4, 23 % above 1e-3, largest 9.4e-3). A scale of 1.01 deviates by 2e-2.
+POSE_TOL = 1e-2
+#: A pose whose rotation deviates by more than this is reported as projected (below: rounding of a written float).
+PROJECTED_ABOVE = 1e-9
 #: Largest pose file read (bytes); a pose object with comments is well under 1 KB.
 MAX_POSE_FILE_BYTES = 256 * 1024
 #: Deepest nesting of lists/objects accepted in a pose file (a pose object needs 3).
@@ -52,11 +66,13 @@ class PoseFileError(ValueError):
 
 @dataclass(frozen=True)
 class FramedPose:
-    """A transform with the names of its frames: ``T_<parent>_<child>``."""
+    """A transform with the names of its frames: ``T_<parent>_<child>``. ``projected``: its rotation, as written,
+    was off a rotation by more than rounding (up to :data:`POSE_TOL`) and was projected onto the nearest one."""
 
     T: Transform
     parent: str
     child: str
+    projected: bool = False
 
     def to_dict(self) -> dict:
         return pose_to_dict(self.T, self.parent, self.child)
@@ -100,19 +116,40 @@ def pose_from_dict(d: Mapping[str, Any], *, where: str = "pose") -> FramedPose:
             rows = d["matrix"]
             if not isinstance(rows, (list, tuple)) or len(rows) != 4:
                 raise PoseFileError(f"{where}: 'matrix' must be 4 rows of 4 numbers")
-            M = [_numbers(r, 4, "matrix row", where) for r in rows]
-            T = Transform.from_matrix(M, tol=POSE_TOL)
+            M = np.array([_numbers(r, 4, "matrix row", where) for r in rows])
+            dev = rotation_error(M[:3, :3])
+            if np.linalg.det(M[:3, :3]) < 0:
+                raise PoseFileError(
+                    f"{where}: 'matrix' is a reflection (its 3x3 block has determinant "
+                    f"{np.linalg.det(M[:3, :3]):.6f}), not a rotation"
+                )
+            if dev > POSE_TOL:
+                raise PoseFileError(
+                    f"{where}: 'matrix' is not rigid: its 3x3 block has max|R^T R - I| = {dev:.2e}, above the "
+                    f"{POSE_TOL:g} a rounded rotation may have (scale or shear)"
+                )
+            if np.abs(M[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > POSE_TOL:
+                raise PoseFileError(f"{where}: 'matrix' bottom row must be [0, 0, 0, 1], got {M[3].tolist()}")
+            T = Transform(project_to_so3(M[:3, :3]), M[:3, 3])
+            projected = dev > PROJECTED_ABOVE
         elif has_q:
             if "translation_m" not in d or "quaternion_xyzw" not in d:
                 raise PoseFileError(f"{where}: needs both 'translation_m' and 'quaternion_xyzw'")
             t = _numbers(d["translation_m"], 3, "translation_m", where)
             q = _numbers(d["quaternion_xyzw"], 4, "quaternion_xyzw", where)
+            off = abs(float(np.linalg.norm(q)) - 1.0)
+            if off > POSE_TOL:
+                raise PoseFileError(
+                    f"{where}: 'quaternion_xyzw' is not a unit quaternion (norm {np.linalg.norm(q):.6f}, "
+                    f"tolerance {POSE_TOL:g})"
+                )
             T = Transform.from_quat(q, t, tol=POSE_TOL)
+            projected = off > PROJECTED_ABOVE
         else:
             raise PoseFileError(f"{where}: needs 'matrix' or 'translation_m' + 'quaternion_xyzw'")
     except TransformError as e:
         raise PoseFileError(f"{where}: {e}") from None
-    return FramedPose(T, parent, child)
+    return FramedPose(T, parent, child, bool(projected))
 
 
 def pose_to_dict(T: Transform, parent: str, child: str) -> dict:

@@ -1,7 +1,9 @@
-"""Camera model and camera files (OpenCV FileStorage YAML, as written by ``cv2.FileStorage``).
+"""Camera model and camera files: perception's :class:`CameraModel` is the one camera type of ugm,
+:class:`datasets.Camera` (pinhole + OpenCV ``plumb_bob`` distortion), with the calibration's reprojection RMS.
 
-Plain YAML parsers fail on ``!!opencv-matrix`` tags, so files are read with ``cv2.FileStorage``. Distortion is
-OpenCV's ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, ...]]])``, stored 1xN or Nx1.
+Camera files are read by :func:`datasets.read_camera` (OpenCV FileStorage YAML as ``ugm calibrate camera`` writes
+it, ROS calibration and CameraInfo YAML, our YAML / JSON); they are written as OpenCV FileStorage YAML. Distortion
+is OpenCV's ``(k1, k2, p1, p2, k3)``, stored 1xN or Nx1; other models are refused by name.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datasets.camera import Camera, CameraError, is_opencv_yaml, read_camera
 from datasets.types import Intrinsics
 from geometry.fileio import atomic_path
 
@@ -18,19 +21,19 @@ from .errors import CameraFileError
 
 __all__ = ["CameraModel", "read_camera_file", "write_camera_file"]
 
-_VALID_DIST_LEN = (4, 5, 8, 12, 14)
-
 
 @dataclass(frozen=True, eq=False)
 class CameraModel:
-    """A pinhole camera with OpenCV distortion (x right, y down, z forward; pixels).
+    """A :class:`datasets.Camera` (x right, y down, z forward; pixels) with the RMS of the calibration that made it,
+    in the array form OpenCV's calls take.
 
     Attributes
     ----------
-    K : (3, 3) float64 camera matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
-    dist : (D,) float64 distortion ``(k1, k2, p1, p2, k3, ...)``, D in {4, 5, 8, 12, 14}; zeros when absent.
+    K : (3, 3) float64 camera matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels (read-only).
+    dist : (5,) float64 distortion ``(k1, k2, p1, p2, k3)``; zeros when absent (read-only).
     width, height : image size in pixels.
     rms_px : reprojection RMS of the calibration that produced it (pixels), when known.
+    camera : the :class:`datasets.Camera` itself (what the other packages take).
     """
 
     K: np.ndarray
@@ -38,31 +41,40 @@ class CameraModel:
     width: int = 640
     height: int = 480
     rms_px: float | None = None
+    camera: Camera = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         K = np.array(self.K, dtype=np.float64)
-        d = np.array(self.dist, dtype=np.float64).ravel()
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise CameraFileError(f"camera matrix must be a finite 3x3 array, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1.0) > 1e-9 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
-            raise CameraFileError(f"camera matrix is not [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0: {K.tolist()}")
-        if d.size == 0:
-            d = np.zeros(5)
-        if d.size not in _VALID_DIST_LEN or not np.all(np.isfinite(d)):
-            raise CameraFileError(f"distortion must hold {_VALID_DIST_LEN} finite values, got {d.size}: {d.tolist()}")
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise CameraFileError(f"image size must be positive, got {self.width}x{self.height}")
+            raise CameraFileError(f"camera matrix is not [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0: {K.tolist()}")
+        if K[0, 1] != 0:
+            raise CameraFileError(f"camera matrix has skew {K[0, 1]}; cameras with skew are not supported")
+        try:
+            cam = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], self.width, self.height, tuple(np.ravel(self.dist)))
+        except CameraError as e:
+            raise CameraFileError(str(e).removeprefix("camera: ")) from None
+        self._set(cam)
+
+    def _set(self, cam: Camera) -> None:
+        K, d = cam.K(), cam.dist
         K.flags.writeable = False
         d.flags.writeable = False
+        object.__setattr__(self, "camera", cam)
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", d)
-        object.__setattr__(self, "width", int(self.width))
-        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "width", cam.width)
+        object.__setattr__(self, "height", cam.height)
 
     # ------------------------------------------------------------------ constructors / views
     @classmethod
+    def from_camera(cls, camera: Camera, rms_px: float | None = None) -> CameraModel:
+        return cls(camera.K(), camera.dist, camera.width, camera.height, rms_px)
+
+    @classmethod
     def from_intrinsics(cls, intr: Intrinsics, dist=None) -> CameraModel:
-        return cls(intr.K(), np.zeros(5) if dist is None else dist, intr.width, intr.height)
+        return cls(intr.K(), intr.dist if dist is None else dist, intr.width, intr.height)
 
     @classmethod
     def pinhole(cls, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> CameraModel:
@@ -81,7 +93,8 @@ class CameraModel:
         return bool(np.any(self.dist != 0))
 
     def intrinsics(self) -> Intrinsics:
-        return Intrinsics(self.fx, self.fy, float(self.K[0, 2]), float(self.K[1, 2]), self.width, self.height)
+        """The :class:`datasets.Camera` (``datasets.Intrinsics`` is the same type)."""
+        return self.camera
 
     # ------------------------------------------------------------------ geometry
     def normalize(self, pixels: np.ndarray) -> np.ndarray:
@@ -109,81 +122,36 @@ class CameraModel:
 
 
 def read_camera_file(path: str | Path) -> CameraModel:
-    """Read ``camera_matrix``, ``distortion_coefficients`` (1x5 or 5x1, ...), ``image_width/height``.
+    """A camera file (any form :func:`datasets.read_camera` reads: OpenCV FileStorage YAML with
+    ``camera_matrix``, ``distortion_coefficients`` 1xN or Nx1, ``image_width/height``; ROS calibration or
+    CameraInfo YAML; our YAML / JSON), with OpenCV's ``avg_reprojection_error`` as ``rms_px`` when present.
 
-    Raises :class:`CameraFileError` naming the file when it is missing, not FileStorage YAML, or incomplete.
+    Raises :class:`CameraFileError` naming the file when it is missing, unreadable, or incomplete.
     """
+    p = Path(path)
+    try:
+        cam = read_camera(p)
+    except CameraError as e:
+        raise CameraFileError(str(e)) from None
+    return CameraModel.from_camera(cam, _rms(p))
+
+
+def _rms(p: Path) -> float | None:
+    """``avg_reprojection_error`` of an OpenCV FileStorage camera file (None when absent or another form)."""
     import cv2
 
-    p = Path(path)
-    if not p.is_file():
-        raise CameraFileError(f"{p}: camera file not found")
-    if b"\x00" in p.read_bytes()[:4096]:
-        raise CameraFileError(f"{p}: binary content, not an OpenCV FileStorage YAML file")
+    if not is_opencv_yaml(p.read_text(errors="replace")):
+        return None
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
     try:
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as e:
-        raise CameraFileError(f"{p}: not an OpenCV FileStorage YAML file ({str(e).strip().splitlines()[-1]})") from None
-    if not fs.isOpened():
-        raise CameraFileError(f"{p}: cannot open as OpenCV FileStorage YAML")
-    try:
-        K = _mat(fs, "camera_matrix", p)
-        if K is None:
-            raise CameraFileError(f"{p}: no 'camera_matrix' (an !!opencv-matrix 3x3)")
-        d = _mat(fs, "distortion_coefficients", p)
-        width = _num(fs, "image_width", p)
-        height = _num(fs, "image_height", p)
-        rms = _num(fs, "avg_reprojection_error", p)
+        n = fs.getNode("avg_reprojection_error")
+        if n.empty():
+            return None
+        if not (n.isReal() or n.isInt()):
+            raise CameraFileError(f"{p}: 'avg_reprojection_error' must be a number")
+        return float(n.real())
     finally:
         fs.release()
-    if K.shape != (3, 3):
-        raise CameraFileError(f"{p}: camera_matrix must be 3x3, got {K.shape[0]}x{K.shape[1]}")
-    width = int(width) if width is not None else int(round(2 * K[0, 2] + 1))
-    height = int(height) if height is not None else int(round(2 * K[1, 2] + 1))
-    if K.shape != (3, 3):
-        raise CameraFileError(f"{p}: camera_matrix must be 3x3, got {K.shape[0]}x{K.shape[1]}")
-    if d is not None and 1 not in d.shape:
-        raise CameraFileError(f"{p}: distortion_coefficients must be 1xN or Nx1, got {d.shape[0]}x{d.shape[1]}")
-    try:
-        return CameraModel(K, np.zeros(5) if d is None else d.ravel(), width, height, rms)
-    except CameraFileError as err:
-        raise CameraFileError(f"{p}: {err}") from None
-
-
-def _node(fs, key: str, p: Path):
-    import cv2
-
-    try:
-        n = fs.getNode(key)
-    except cv2.error:
-        raise CameraFileError(f"{p}: the top level is not a FileStorage mapping (cannot look up '{key}')") from None
-    return None if n.empty() else n
-
-
-def _mat(fs, key: str, p: Path):
-    n = _node(fs, key, p)
-    if n is None:
-        return None
-    import cv2
-
-    m = None
-    if n.isMap():
-        try:
-            m = n.mat()
-        except cv2.error:
-            m = None
-    if m is None:
-        raise CameraFileError(f"{p}: '{key}' must be an !!opencv-matrix (rows, cols, dt, data)")
-    return np.asarray(m, dtype=np.float64)
-
-
-def _num(fs, key: str, p: Path) -> float | None:
-    n = _node(fs, key, p)
-    if n is None:
-        return None
-    if not (n.isReal() or n.isInt()):
-        raise CameraFileError(f"{p}: '{key}' must be a number")
-    return float(n.real())
 
 
 def write_camera_file(path: str | Path, cam: CameraModel, *, info: str = "") -> Path:

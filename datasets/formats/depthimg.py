@@ -38,7 +38,7 @@ def _raw_from_depth(
         "depth_units_per_m": units_per_m,
         "no_reading_pixels": int(h * w - len(c)),
     }
-    return RawCloud(pts, fields, (h, w), details=details)
+    return RawCloud(pts, fields, (h, w), details=details, camera=K)
 
 
 @register_cloud_format

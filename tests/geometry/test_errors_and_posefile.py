@@ -66,7 +66,10 @@ def test_pose_file_round_trip(tmp_path):
         ({"matrix": np.diag([1.0, 1, 2, 1]).tolist()}, "not rigid"),
         ({"matrix": [[1, 0, 0]]}, "4 rows"),
         ({"translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 2]}, "unit"),
-        ({"translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1.0 + 2e-6]}, "unit"),
+        ({"translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1.0 + 2e-2]}, "unit"),
+        ({"matrix": np.diag([1.01, 1.01, 1.01, 1]).tolist()}, "scale or shear"),
+        ({"matrix": [[1, 0.03, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "scale or shear"),
+        ({"matrix": np.diag([1.0, 1, -1, 1]).tolist()}, "reflection"),
         ({"translation_m": [0, float("nan"), 0], "quaternion_xyzw": [0, 0, 0, 1]}, "NaN"),
         ({"translation_m": [0, 0, 0]}, "both"),
         ({"foo": 1}, "unknown keys"),
@@ -86,7 +89,29 @@ def test_pose_file_accepts_tiny_quaternion_error(tmp_path):
     p.write_text(
         json.dumps({"parent": "a", "child": "b", "translation_m": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1 + 5e-7]})
     )
-    assert read_pose_file(p).T.angle < 1e-9
+    fp = read_pose_file(p)
+    assert fp.T.angle < 1e-9 and fp.projected
+
+
+@pytest.mark.parametrize("digits", [7, 4, 3, 2])
+def test_rounded_rotations_are_projected_and_said_so(tmp_path, digits):
+    """A rotation printed with few digits is projected to the nearest rotation, within the written precision, and
+    flagged; an exactly written one is not."""
+    from geometry import POSE_TOL
+    from geometry.so3 import rotation_error
+
+    T = Transform.from_rotvec([0.3, -1.1, 0.7], [0.1, -0.2, 1.3])
+    M = T.matrix
+    M[:3, :3] = np.round(M[:3, :3], digits)
+    assert 1e-9 < rotation_error(M[:3, :3]) <= POSE_TOL
+    p = tmp_path / "r.yaml"
+    p.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": M.tolist()}))
+    fp = read_pose_file(p)
+    assert fp.projected and rotation_error(fp.T.rotation) < 1e-12
+    assert fp.T.almost_equal(T, atol_m=1e-12, atol_rad=2 * 10.0**-digits)
+    exact = tmp_path / "e.json"
+    exact.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": T.matrix.tolist()}))
+    assert not read_pose_file(exact).projected  # 17 digits: rounding, not projection
 
 
 def test_pose_file_missing_and_garbage(tmp_path):
