@@ -221,7 +221,7 @@ def _one(
             case.template,
             hint,
             method=method,
-            intrinsics=case.intrinsics,
+            camera=case.intrinsics,
             params=params,
             trust=trust,
             seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]),
@@ -374,7 +374,7 @@ def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
         if r.error is not None or not r.features:
             out.append(r)
             continue
-        f = r.features
+        f = {k: (math.nan if v is None else v) for k, v in r.features.items()}  # None: not computable (NaN)
         F = Features(
             f["fitness"],
             f["inlier_rmse"],

@@ -23,10 +23,16 @@ class AlignmentConfig(BaseModel):
     min_crop_points: int = Field(50, ge=1, description="Fewer crop points than this: 'object not in view'.")
     inlier_m: float = Field(0.01, gt=0, description="Fitness / RMSE inlier distance (m).")
     depth_tol_m: float = Field(0.02, gt=0, description="Free-space check depth tolerance (m).")
+    sensor: Literal["auto", "kinect", "depth", "lidar", "none"] = Field(
+        "auto",
+        description="The sensor that took the clouds (alignment.sensor): kinect (disparity steps), depth, lidar, "
+        "none, or auto (kinect when the depths sit on its steps, else depth with a camera, lidar with a sensor "
+        "position only, none without a viewpoint).",
+    )
     exact_quantization: bool = Field(
         True,
-        description="Model the Kinect-class sensor's disparity quantisation "
-        "in the last iterations (turn off for other depth sensors).",
+        description="Model a Kinect-class sensor's disparity quantisation "
+        "in the last iterations (only where the sensor is kinect).",
     )
     support_contact: bool = Field(
         True,

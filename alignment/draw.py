@@ -1,5 +1,6 @@
 """The ``ugm align --png`` picture: the cloud projected into the camera image (coloured by depth), the hinted
-template (red) and the snapped template (green)."""
+template (red) and the snapped template (green). A cloud without a camera in its frame is drawn through a
+640x480 pinhole 1 m in front of the hint, looking along the frame's +z."""
 
 from __future__ import annotations
 
@@ -31,15 +32,21 @@ def draw_alignment(
     title: str = "",
     seed: int = 0,
 ) -> Path:
-    """Write the picture (PNG, atomically). ``points_cam`` (N, 3) float64 camera frame, metres."""
+    """Write the picture (PNG, atomically). ``points_cam`` (N, 3) float64 metres, in the frame of the poses;
+    ``intrinsics`` the camera at that frame's origin (None: the 640x480 pinhole 1 m in front of the hint)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    K = intrinsics or Intrinsics()
-    rng = np.random.default_rng(seed)
     pts = np.asarray(points_cam, dtype=float)
+    K = intrinsics
+    if K is None:
+        K = Intrinsics()
+        T_cam_frame = Transform.from_translation(-(T_cam_obj_hint.translation - np.array([0.0, 0.0, 1.0])))
+        pts = T_cam_frame.apply(pts)
+        T_cam_obj_hint, T_cam_obj = T_cam_frame @ T_cam_obj_hint, T_cam_frame @ T_cam_obj
+    rng = np.random.default_rng(seed)
     model = template.sample_points(2000, rng)
     # zoom on the hint and the snap (both projected), with a margin; all cloud points in that window
     uv = [np.stack(_project(T.apply(model), K)[:2], axis=1) for T in (T_cam_obj_hint, T_cam_obj)]

@@ -35,12 +35,14 @@ from typing import Any, Literal
 import numpy as np
 from cachetools import LRUCache, cached
 
-from datasets.types import Cloud, Intrinsics
+from datasets.camera import Camera
+from datasets.types import Cloud
 from geometry import Transform, TransformError, pose_error
 
-from .errors import AlignmentError, HintError
+from .errors import AlignmentError, HintError, ObjectNotInViewError
 from .preprocess import Prepared, prepare_scene, voxel_downsample
 from .render import Renderer, View
+from .sensor import SensorModel, detect_kinect_steps, sensor_model
 from .templates import Template, geometry_key, get_template
 from .verify import Features, TrustModel, compute_features, load_trust_model
 
@@ -70,6 +72,9 @@ class SnapParams:
     fine_stages: tuple[tuple[float, int], ...] = ((0.02, 8),)
     # (max correspondence distance m = Tukey cut-off, iterations): scene-to-model pairs (icp.scene_to_model_icp)
     model_stages: tuple[tuple[float, int], ...] = ((0.01, 10), (0.005, 10))
+    # without a viewpoint there is no visible template to pair from: scene-to-model stages at these distances take
+    # the place of the coarse and fine template-to-scene stages (alignment.viewpoint)
+    viewless_stages: tuple[tuple[float, int], ...] = ((0.04, 10), (0.02, 10))
     model_voxel_m: float = 0.004  # scene points for the scene-to-model stages: the crop near the pose, this voxel
     model_max_points: int = 4000  # ... thinned evenly to at most this many
     model_final_points: int = 8000  # ... except the last stage of a full refinement (the last millimetres)
@@ -162,6 +167,12 @@ class AlignmentResult:
         (:mod:`alignment.support`).
     cpu_s : CPU time of this process during the snap, seconds (all threads; a fairer speed measure than
         ``time_s`` on a shared machine).
+    camera_source : where the camera came from: ``file`` (given), ``bop``, ``camerainfo``, ``estimated`` (from an
+        organized grid) or ``none`` (:mod:`alignment.viewpoint`).
+    view : ``camera``, ``virtual`` (a sensor position without a camera) or ``none`` (no viewpoint).
+    sensor : the sensor model the snap used (:mod:`alignment.sensor`; ``auto`` resolved).
+    hint_projected : the hint's rotation, as written, was off a rotation (within the pose tolerance) and was
+        projected onto the nearest one (set by the caller that read it).
     """
 
     T_cam_obj: Transform
@@ -179,6 +190,10 @@ class AlignmentResult:
     fallback_used: bool = False
     cpu_s: float = 0.0
     seated: bool = False
+    camera_source: str = "none"
+    view: str = "camera"
+    sensor: str = "none"
+    hint_projected: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ugm align`` JSON."""
@@ -198,6 +213,10 @@ class AlignmentResult:
             "fallback_used": self.fallback_used,
             "seated": self.seated,
             "cpu_s": self.cpu_s,
+            "camera_source": self.camera_source,
+            "view": self.view,
+            "sensor": self.sensor,
+            "hint_projected": self.hint_projected,
         }
 
 
@@ -213,36 +232,59 @@ def as_hint(T: Transform | np.ndarray | Sequence) -> Transform:
 
 # ------------------------------------------------------------------------------ the shared context
 class _Context:
-    """Everything one snap reuses: the prepared scene, its KD-trees and depth image, the renderer."""
+    """Everything one snap reuses: the prepared scene, its KD-trees and depth image, the renderer.
 
-    def __init__(self, prep: Prepared, renderer: Renderer, intrinsics: Intrinsics, params: SnapParams):
+    ``camera`` is the pinhole camera of the view frame (:mod:`alignment.viewpoint`), None without a viewpoint:
+    then nothing here casts rays or reads pixels (the visible template is the whole outer surface, the stages pair
+    scene points with it, and the view-aware features are NaN). ``sensor`` the sensor model
+    (:mod:`alignment.sensor`)."""
+
+    def __init__(
+        self,
+        prep: Prepared,
+        renderer: Renderer | None,
+        camera: Camera | None,
+        params: SnapParams,
+        template: Template,
+        sensor: SensorModel,
+        range_m: float,
+    ):
         from scipy.spatial import cKDTree
 
         self.prep = prep
         self.renderer = renderer
+        self.template = template
+        self.sensor = sensor
+        # the sensor's noise at the hint's range widens the tolerances it would break (a LiDAR's centimetre)
+        sig = float(sensor.sigma_z(range_m)) if range_m > 0 else 0.0
+        params = dataclasses.replace(
+            params, inlier_m=max(params.inlier_m, 3.0 * sig), depth_tol_m=max(params.depth_tol_m, 5.0 * sig)
+        )
         self.params = params
-        self.radius = renderer.template.radius_m
-        v = renderer.template.vertices
+        self.radius = template.radius_m
+        v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
-        self.intrinsics = intrinsics
-        # the crop as one point per pixel (the nearest; alignment.kernels.pixel_images): its depth for the
-        # free-space check, and (plane-free) for the verification's per-pixel residuals
-        from .kernels import pixel_images
-
+        self.intrinsics = camera
         keep = prep.off_plane(prep.crop, params.plane_distance_m) if prep.plane is not None else None
-        K = intrinsics
-        depth, self.scene_xyz = pixel_images(
-            prep.crop,
-            np.ones(len(prep.crop), dtype=bool) if keep is None else keep,
-            float(K.fx),
-            float(K.fy),
-            float(K.cx),
-            float(K.cy),
-            int(K.width),
-            int(K.height),
-        )
-        self.depth = depth.reshape(K.height, K.width)
+        self.depth = self.scene_xyz = None
+        if camera is not None:
+            # the crop as one point per pixel (the nearest; alignment.kernels.pixel_images): its depth for the
+            # free-space check, and (plane-free) for the verification's per-pixel residuals
+            from .kernels import pixel_images
+
+            K = camera
+            depth, self.scene_xyz = pixel_images(
+                prep.crop,
+                np.ones(len(prep.crop), dtype=bool) if keep is None else keep,
+                float(K.fx),
+                float(K.fy),
+                float(K.cx),
+                float(K.cy),
+                int(K.width),
+                int(K.height),
+            )
+            self.depth = depth.reshape(K.height, K.width)
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
         off = prep.crop if keep is None else prep.crop[keep]
         self.raw_cloud = off  # the plane-free crop, every measured point
@@ -252,9 +294,14 @@ class _Context:
         self._fine_all: tuple[np.ndarray, Any] | None = None  # the whole fine crop and its tree, built once
         self._occ: dict[float, tuple] = {}
         self._features: dict[bytes, Features] = {}
+        self._all_sides: View | None = None
         self.iterations = 0
         self.pre_exact: Transform | None = None  # the pose exact_refine started from
         self.support_normal: np.ndarray | None = None  # set by seat(): the plane the pose rests on (camera frame)
+
+    @property
+    def viewless(self) -> bool:
+        return self.renderer is None
 
     def occupancy_grid(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
@@ -274,7 +321,21 @@ class _Context:
         return hit
 
     def view(self, T: Transform, fine: bool = False) -> View:
+        """The template as the camera would see it at ``T`` (without a viewpoint: its whole outer surface)."""
+        if self.renderer is None:
+            return self.all_sides()
         return self.renderer.view(T, target_points=self.params.fine_points if fine else self.params.coarse_points)
+
+    def all_sides(self) -> View:
+        """The template's outer surface, evenly thinned to ``fine_points``, as a View without pixels: what stands in
+        for the visible template where there is no viewpoint."""
+        if self._all_sides is None:
+            surf = self.surface
+            step = max(1, len(surf.points) // max(self.params.fine_points, 1))
+            pts, nrm = surf.points[::step], surf.normals[::step]
+            z = np.zeros(0)
+            self._all_sides = View(pts, nrm, np.zeros((0, 2), dtype=np.int64), z, 0, 1)
+        return self._all_sides
 
     def features(self, T: Transform) -> Features:
         """The verification features of pose ``T`` (memoised per pose: the search, the polish and the final
@@ -286,6 +347,12 @@ class _Context:
         return hit
 
     def _compute_features(self, T: Transform) -> Features:
+        if self.viewless:
+            from .verify import compute_viewless_features
+
+            return compute_viewless_features(
+                self.all_sides(), T, self.tree, self.prep.points, inlier_m=self.params.inlier_m, box=self.box
+            )
         return compute_features(
             self.view(T, fine=True),
             T,
@@ -336,6 +403,8 @@ class _Context:
         on the whole (plane-free, coarse) crop, or (``fine``) on the full-resolution points near the pose."""
         from .icp import normal_space_weights, point_to_plane_icp
 
+        if self.viewless:  # no visible side to pair from the template: the scene's points pair with its surface
+            return self.model_stages(T, stages)
         target = None
         for corr, iters in stages:
             if target is None:
@@ -379,7 +448,7 @@ class _Context:
         """The template's outer surface (:func:`alignment.surface.outer_surface`, cached per shape and spacing)."""
         from .surface import outer_surface
 
-        return outer_surface(self.renderer.template, spacing_m=self.params.surface_spacing_m)
+        return outer_surface(self.template, spacing_m=self.params.surface_spacing_m)
 
     def seat(self, T: Transform, template: Template) -> Transform:
         """``T`` seated on the removed plane when a template face rests on it (:mod:`alignment.support`), then
@@ -469,11 +538,8 @@ class _Context:
         if len(pts) < 10:
             return T
         kernel = p.model_stages[-1][0]
-        quant = None
-        if p.exact_quantization:
-            from datasets.synthetic import KinectNoise
-
-            quant = KinectNoise()
+        # the sensor's expected quantised depth and the occlusion rays both look from the camera: not without one
+        quant = self.sensor if (p.exact_quantization and self.sensor.quantized and not self.viewless) else None
         out = scene_to_model_icp(
             pts,
             surf,
@@ -482,9 +548,9 @@ class _Context:
             kernel_m=kernel,
             max_iterations=p.exact_iters,
             closest=surf.closest,
-            closest_occlusion=p.exact_occlusion,
+            closest_occlusion=p.exact_occlusion and not self.viewless,
             quantization=quant,
-            focal_px=self.intrinsics.fx,
+            focal_px=self.intrinsics.fx if self.intrinsics is not None else 525.0,
             support_normal=self.support_normal,
         )
         self.iterations += out.iterations
@@ -504,14 +570,17 @@ class _Context:
     def refine(self, T: Transform, model: bool = True) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
         then on the full-resolution points near the pose, then (``model``) scene-to-model stages for the last
-        millimetres."""
+        millimetres. Without a viewpoint: scene-to-model stages only (``viewless_stages``, then ``model``)."""
+        if self.viewless:
+            T = self.model_stages(T, self.params.viewless_stages)
+            return self.model_stages(T, self.params.model_stages) if model else T
         T = self._stages(T, self.params.coarse_stages, False)
         T = self._stages(T, self.params.fine_stages, True)
         return self.model_stages(T, self.params.model_stages) if model else T
 
 
 @cached(LRUCache(maxsize=32), key=geometry_key, lock=threading.Lock())
-def _renderer(template: Template, intrinsics: Intrinsics, target_points: int) -> Renderer:
+def _renderer(template: Template, intrinsics: Camera, target_points: int) -> Renderer:
     """Renderers are cached per (template geometry, camera, target points): building the ray-casting scene costs
     a few ms. The renderer's ``template`` is the first one of that shape it was built for; the snap reads only
     its geometry."""
@@ -525,7 +594,9 @@ def snap(
     T_cam_obj_hint: Transform | np.ndarray,
     *,
     method: Method = "default",
-    intrinsics: Intrinsics | None = None,
+    camera: Camera | None = None,
+    sensor: str | SensorModel = "auto",
+    T_frame_sensor: Transform | None = None,
     params: SnapParams | None = None,
     trust: TrustModel | None = None,
     seed: int = 0,
@@ -534,45 +605,72 @@ def snap(
 
     Parameters
     ----------
-    cloud : the scene, a :class:`datasets.Cloud` in frame ``cam`` or an (N, 3) float64 array (camera frame, m).
+    cloud : the scene: a :class:`datasets.Cloud` in any frame, or an (N, 3) float64 array (camera frame ``cam``,
+        metres).
     template : a :class:`Template` or a name / file for :func:`get_template`.
-    T_cam_obj_hint : the operator's rough pose of the template in the camera frame (Transform or 4x4 array).
+    T_cam_obj_hint : the operator's rough pose of the template in the cloud's frame, ``T_<frame>_obj``
+        (Transform or 4x4 array); the result's ``T_cam_obj`` is in the same frame.
     method : ``"default"``, ``"baseline"`` or ``"kiss"`` (see the module docstring).
-    intrinsics : the camera that took the cloud (default: the 640x480 Kinect-style camera); used to cast the
-        visible template and for the free-space check.
+    camera : the camera that took the cloud (default: the cloud's own, else estimated from an organized grid, else
+        none; :func:`alignment.viewpoint.resolve_view`); an organized cloud must fit it (``CameraError``).
+    sensor : ``auto``, ``kinect``, ``depth``, ``lidar``, ``none`` or a :class:`alignment.sensor.SensorModel`.
+    T_frame_sensor : the sensor's pose in the cloud's frame; default: the origin when the cloud is in its camera's
+        frame (frame ``cam``, or a camera known), else unknown (no viewpoint).
     params : tuning (:class:`SnapParams`); trust : the trust model (default: the shipped calibration).
     seed : seeds every random draw (template sampling, RANSAC).
 
     Raises
     ------
-    HintError : the hint is not a finite rigid transform.
+    HintError : the hint is not a finite rigid transform, or lies behind the camera.
     ObjectNotInViewError : the crop around the hint holds too few points.
     TemplateError : the template cannot be found or read.
-    AlignmentError : an unknown method, or an empty / malformed cloud.
+    AlignmentError : an unknown method or sensor, or an empty / malformed cloud.
+    datasets.camera.CameraError : the camera does not match the organized cloud's grid.
     """
     t0 = time.perf_counter()
     c0 = time.process_time()
     if method not in METHODS:
         raise AlignmentError(f"unknown alignment method {method!r}; choose one of {', '.join(METHODS)}")
     params = params or SnapParams()
-    K = intrinsics or Intrinsics()
-    hint = as_hint(T_cam_obj_hint)
+    hint_F = as_hint(T_cam_obj_hint)
     if not isinstance(template, Template):
         template = get_template(template)
-    prep = _prepare(_scene_points(cloud, hint), hint, template, params, seed)
-    ctx = _Context(prep, _renderer(template, K, params.coarse_points), K, params)
+    if not isinstance(sensor, SensorModel) and sensor != "auto":
+        sensor = sensor_model(sensor)  # an unknown name fails before any work
+    from .viewpoint import resolve_view
+
+    pts = _scene_points(cloud)
+    view = resolve_view(cloud, camera=camera, T_frame_sensor=T_frame_sensor)
+    if view.kind == "camera":
+        z = (view.T_frame_sensor.inverse() @ hint_F).translation[2]
+        if z <= 0:
+            raise HintError(f"hint places the template behind the camera (z = {z:.3f} m)")
+    crop_F = _crop(pts, hint_F, template, params)
+    T_F_V, K, z_sensor = _view_frame(view, crop_F, hint_F)
+    crop_V = crop_F if T_F_V is None else T_F_V.inverse().apply(crop_F)
+    hint = hint_F if T_F_V is None else T_F_V.inverse() @ hint_F
+    if not isinstance(sensor, SensorModel):  # auto
+        if z_sensor is not None and detect_kinect_steps(z_sensor):
+            sensor = sensor_model("kinect")
+        else:
+            sensor = sensor_model({"camera": "depth", "virtual": "lidar", "none": "none"}[view.kind])
+    prep = _prepare(crop_V, hint, template, params, seed)
+    renderer = None if K is None else _renderer(template, K, params.coarse_points)
+    rng_m = float(np.linalg.norm(hint.translation)) if view.kind != "none" else 0.0
+    ctx = _Context(prep, renderer, K, params, template, sensor, rng_m)
     T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
     f = _verify(ctx, T)
     model = trust or load_trust_model()
-    conf = model.confidence(f)
+    conf = 0.0 if ctx.viewless else model.confidence(f)
+    T_out = T if T_F_V is None else T_F_V @ T
     return AlignmentResult(
-        T_cam_obj=T,
+        T_cam_obj=T_out,
         fitness=f.fitness,
         inlier_rmse=f.inlier_rmse,
         iterations=ctx.iterations,
         time_s=time.perf_counter() - t0,
         cpu_s=time.process_time() - c0,
-        trusted=bool(conf >= model.threshold),
+        trusted=bool(conf >= model.threshold) and not ctx.viewless,
         confidence=conf,
         method=method,
         template=template.name,
@@ -581,21 +679,53 @@ def snap(
         hypotheses=n_hyp,
         fallback_used=fallback,
         seated=ctx.support_normal is not None,
+        camera_source=view.camera_source,
+        view=view.kind,
+        sensor=sensor.name,
     )
 
 
-def _scene_points(cloud: Cloud | np.ndarray, hint: Transform) -> np.ndarray:
-    """The scene as (N, 3) float64 camera-frame points, checked: a bad shape, no finite point or a hint behind
-    the camera is an error naming it."""
+def _scene_points(cloud: Cloud | np.ndarray) -> np.ndarray:
+    """The scene as (N, 3) float64 points, checked: a bad shape or no finite point is an error naming it."""
     pts = cloud.points if isinstance(cloud, Cloud) else np.asarray(cloud, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise AlignmentError(f"cloud points must have shape (N, 3), got {pts.shape}")
     if len(pts) == 0 or not np.isfinite(pts).any():
         raise AlignmentError("the cloud has no finite points")
     # non-finite points need no filtering here: the crop's comparisons are False for NaN, so they never enter it
-    if hint.translation[2] <= 0:
-        raise HintError(f"hint places the template behind the camera (z = {hint.translation[2]:.3f} m)")
     return pts
+
+
+def _crop(pts: np.ndarray, hint: Transform, template: Template, params: SnapParams) -> np.ndarray:
+    """The points inside the crop box around the hint (the cloud's frame): the one pass over the whole cloud."""
+    from .preprocess import crop_box
+
+    half = template.radius_m + params.crop_margin_m
+    crop = pts[crop_box(pts, hint, half)]
+    if len(crop) < params.min_crop_points:
+        raise ObjectNotInViewError(
+            f"object not in view of the hint: the crop around it holds {len(crop)} scene points "
+            f"(need >= {params.min_crop_points}; crop half-size {half:.3f} m around "
+            f"t = {np.round(hint.translation, 3).tolist()} m)"
+        )
+    return crop
+
+
+def _view_frame(view, crop_F: np.ndarray, hint_F: Transform):
+    """``(T_F_V or None, the view frame's pinhole camera or None, the crop's depths along the sensor's axis or
+    None)`` for a :class:`alignment.viewpoint.View`: the camera's optical frame, a virtual camera's, or (no
+    viewpoint) the cloud's own frame (None)."""
+    from .viewpoint import virtual_camera
+
+    if view.kind == "none":
+        return None, None, None
+    T_F_S = view.T_frame_sensor
+    ident = T_F_S.angle == 0.0 and not np.any(T_F_S.translation)
+    crop_S = crop_F if ident else T_F_S.inverse().apply(crop_F)
+    if view.kind == "camera":
+        return (None if ident else T_F_S), view.camera.pinhole(), crop_S[:, 2]
+    K, T_S_V = virtual_camera(crop_S, T_F_S.inverse().apply(hint_F.translation))
+    return T_F_S @ T_S_V, K, crop_S[:, 2]
 
 
 def _prepare(pts: np.ndarray, hint: Transform, template: Template, params: SnapParams, seed: int) -> Prepared:
@@ -723,8 +853,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         turn = min((hint @ S).inverse().__matmul__(T).angle for S in group)
         return math.degrees(turn) <= p.max_turn_from_hint_deg
 
-    def good(f: Features) -> bool:
-        return f.score >= p.accept_score and f.free_space <= p.accept_free_space
+    def good(f: Features) -> bool:  # free space is NaN without a viewpoint: nothing to refuse on
+        return f.score >= p.accept_score and not f.free_space > p.accept_free_space
 
     best_T = ctx.refine(hint)
     best_f = ctx.features(best_T)

@@ -31,6 +31,11 @@ Features (all computed at one pose from the template's visible view and the scen
                  information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
                  a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
 
+Without a viewpoint (:mod:`alignment.viewpoint`) there are no pixels: :func:`compute_viewless_features` gives
+``fitness`` as the share of the template's *whole* outer surface with a scene point within ``inlier_m``, ``inlier_rmse``
+and ``unexplained`` as above, and NaN for the features that compare depths along rays (``free_space``,
+``occluded``, ``missing``, ``consistent``); the score is then ``fitness - unexplained``.
+
 ``score = consistent * fitness - 2 * free_space - unexplained`` ranks hypotheses; the trust model (gradient-boosted
 trees, :class:`BoostedTrustModel`, or a logistic regression on the features and their pairwise products,
 :class:`TrustModel`) is fitted on a seeded synthetic calibration set (``alignment/calibration.json``, see
@@ -55,6 +60,7 @@ from .render import View
 __all__ = [
     "Features",
     "compute_features",
+    "compute_viewless_features",
     "TrustModel",
     "BoostedTrustModel",
     "quadratic_terms",
@@ -98,7 +104,10 @@ class Features:
 
     @property
     def score(self) -> float:
-        """Hypothesis ranking score in [-3, 1] (higher is better)."""
+        """Hypothesis ranking score in [-3, 1] (higher is better); ``fitness - unexplained`` without a viewpoint
+        (the depth features NaN)."""
+        if math.isnan(self.consistent):
+            return self.fitness - self.unexplained
         return self.consistent * self.fitness - 2.0 * self.free_space - self.unexplained
 
     def vector(self) -> np.ndarray:
@@ -119,8 +128,9 @@ class Features:
             ]
         )
 
-    def to_dict(self) -> dict[str, float]:
-        return {
+    def to_dict(self) -> dict[str, float | None]:
+        """The features by name (JSON-ready: a feature that cannot be computed, NaN, is None)."""
+        d = {
             "fitness": self.fitness,
             "inlier_rmse": self.inlier_rmse,
             "free_space": self.free_space,
@@ -134,6 +144,7 @@ class Features:
             "pose_sd": self.pose_sd,
             "score": self.score,
         }
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
 
 
 def compute_features(
@@ -194,6 +205,51 @@ def compute_features(
     degeneracy = float(ev[0] / ev[-1]) if ev[-1] > 1e-12 else 0.0
     degeneracy = degeneracy if degeneracy >= 1e-9 else 0.0
     return Features(fitness, rmse, free, occl, float(np.mean(~has)), cons, n, inlier_m, unexplained, 0.0, degeneracy)
+
+
+def compute_viewless_features(
+    surface_view: View,
+    T_cam_obj,
+    tree,
+    scene_points: np.ndarray,
+    *,
+    inlier_m: float,
+    box: tuple[np.ndarray, np.ndarray],
+    box_margin_m: float = 0.03,
+    explain_m: float = 0.015,
+) -> Features:
+    """Features of the pose ``T_cam_obj`` without a viewpoint: ``surface_view`` holds the template's whole outer
+    surface (object frame); ``tree`` / ``scene_points`` (P, 3) the coarse target. ``fitness`` is the share of the
+    surface with a scene point within ``inlier_m`` (a one-sided scan covers about half of it), ``inlier_rmse`` the
+    RMS point-to-plane distance of those pairs, ``unexplained`` as :func:`compute_features`; the depth features are
+    NaN."""
+    from scipy.spatial import cKDTree
+
+    n = len(surface_view.points_obj)
+    nan = math.nan
+    if n == 0:
+        return Features(0.0, inlier_m, nan, nan, nan, nan, 0, inlier_m)
+    p_cam = T_cam_obj.apply(surface_view.points_obj)
+    d, j = tree.query(p_cam, k=1, distance_upper_bound=inlier_m)
+    hit = np.isfinite(d)
+    fitness = float(hit.mean())
+    rmse = inlier_m
+    if hit.any():
+        n_cam = T_cam_obj.apply_vectors(surface_view.normals_obj[hit])
+        r = np.einsum("ij,ij->i", n_cam, p_cam[hit] - scene_points[j[hit]])
+        rmse = float(np.sqrt(np.mean(r * r)))
+    lo, hi = box[0] - box_margin_m, box[1] + box_margin_m
+    s_obj = T_cam_obj.inverse().apply(scene_points)
+    inside = np.all((s_obj >= lo) & (s_obj <= hi), axis=1)
+    unexplained = 0.0
+    if inside.sum() >= 10:
+        dd, _ = cKDTree(surface_view.points_obj).query(s_obj[inside], k=1, distance_upper_bound=explain_m)
+        unexplained = float(np.mean(~np.isfinite(dd)))
+    nv = surface_view.normals_obj[hit]
+    ev = np.linalg.eigvalsh(nv.T @ nv / max(len(nv), 1))
+    degeneracy = float(ev[0] / ev[-1]) if ev[-1] > 1e-12 else 0.0
+    degeneracy = degeneracy if degeneracy >= 1e-9 else 0.0
+    return Features(fitness, rmse, nan, nan, nan, nan, int(hit.sum()), inlier_m, unexplained, 0.0, degeneracy)
 
 
 def quadratic_terms(z: np.ndarray) -> np.ndarray:

@@ -193,7 +193,12 @@ def test_eval_align_executors(scene_files, tmp_path, executor, workers):
 
     d, sc = scene_files
     m = _manifest(d, sc, tmp_path)
-    s = evaluate_manifest(m, tmp_path / "out", executor=executor, workers=workers)
+    from alignment.config import AlignmentConfig
+    from ugm.tasks import snap_template
+
+    s = evaluate_manifest(
+        m, tmp_path / "out", executor=executor, workers=workers, settings=AlignmentConfig(), snap_fn=snap_template
+    )
     res = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
     assert [r.get("id") for r in res] == ["ok", "missing", None]
     assert "error" not in res[0] and res[0]["success"] is True and res[0]["method"] == "default"
@@ -347,13 +352,17 @@ def test_align_refuses_a_hint_in_another_frame_than_the_cloud(scene_files, tmp_p
 
 
 def test_the_service_and_the_cli_share_the_frame_rule():
+    """One rule: the task checks the hint's frames (alignment.hint.hint_for_cloud) and both front ends go through
+    the task with the hint as read (its frames still attached)."""
     import inspect
 
     import ugm.cli.alignment
     import ugm.service.routes_align
+    import ugm.tasks.snap
 
+    assert "hint_for_cloud" in inspect.getsource(ugm.tasks.snap.snap_template)
     for mod in (ugm.cli.alignment, ugm.service.routes_align):
-        assert "hint_for_cloud" in inspect.getsource(mod), mod.__name__
+        assert "snap_template" in inspect.getsource(mod), mod.__name__
 
 
 def _bag_of(cloud_points, frame: str, path: Path) -> Path:

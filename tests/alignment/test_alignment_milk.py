@@ -32,7 +32,7 @@ def test_default_recovers_the_milk_pose(milk, e_units):
     rng = np.random.default_rng(int(e_units))
     hint = perturb_pose(milk.T_cam_obj, e_units, rng)
     assert pose_error(hint, milk.T_cam_obj).e == pytest.approx(e_units, rel=1e-6)
-    r = snap(milk.cloud, milk.template, hint, intrinsics=milk.intrinsics)
+    r = snap(milk.cloud, milk.template, hint, camera=milk.intrinsics)
     err = pose_error(r.T_cam_obj, milk.T_cam_obj)
     assert err.e < 0.3, err
     assert r.fitness > 0.8
@@ -45,4 +45,4 @@ def test_milk_scene_with_a_hint_beside_the_object_is_not_a_silent_success(milk):
 
     hint = Transform(milk.T_cam_obj.rotation, milk.T_cam_obj.translation + np.array([0.0, 0.0, 3.0]))
     with pytest.raises(ObjectNotInViewError):
-        snap(milk.cloud, milk.template, hint, intrinsics=milk.intrinsics)
+        snap(milk.cloud, milk.template, hint, camera=milk.intrinsics)

@@ -32,7 +32,7 @@ def test_default_recovers_a_valve_from_a_known_perturbation(valve_scene):
     hint = _perturb(sc.T_cam_obj, [0.03, -0.02, 0.0165], np.radians(8.0) * np.array([0.6, 0.0, 0.8]))
     before = symmetric_pose_error(hint, sc.T_cam_obj, t.symmetry)
     assert before.e > 10
-    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
+    r = snap(sc.cloud, t, hint, camera=sc.intrinsics, seed=0)
     assert isinstance(r, AlignmentResult)
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
     assert err.et_cm < 0.3 and err.eq_deg < 0.5, err
@@ -54,7 +54,7 @@ def test_symmetric_answer_is_accepted_for_the_valve(valve_scene):
     sc = valve_scene
     t = get_template("valve")
     hint = _perturb(sc.T_cam_obj, [0.01, 0.0, 0.0], [0.0, 0.0, np.radians(120.0 + 3.0)])
-    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics)
+    r = snap(sc.cloud, t, hint, camera=sc.intrinsics)
     assert symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e < 0.5
 
 
@@ -64,7 +64,7 @@ def test_other_methods_run_and_improve_a_small_guess(valve_scene, method):
     sc = valve_scene
     t = get_template("valve")
     hint = _perturb(sc.T_cam_obj, [0.015, 0.0, 0.0], [0.0, np.radians(3.0), 0.0])
-    r = snap(sc.cloud, t, hint, method=method, intrinsics=sc.intrinsics)
+    r = snap(sc.cloud, t, hint, method=method, camera=sc.intrinsics)
     assert r.method == method and r.iterations > 0
     before = symmetric_pose_error(hint, sc.T_cam_obj, t.symmetry).e
     after = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry).e
@@ -76,6 +76,7 @@ def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
     behind the real valve still has inliers (the wall is there) but the camera sees the real wheel in front of
     it; a pose floating in free space in front of the wall has the camera seeing *through* it."""
     from alignment.preprocess import prepare_scene
+    from alignment.sensor import KinectSensor
     from alignment.snap import SnapParams, _Context, _renderer
 
     sc = valve_scene
@@ -92,7 +93,7 @@ def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
         plane_distance_m=p.plane_distance_m,
         min_crop_points=p.min_crop_points,
     )
-    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
+    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
     good = ctx.features(sc.T_cam_obj)
     floating = ctx.features(_perturb(sc.T_cam_obj, [0.0, 0.18, 0.0], [0.0, 0.0, 0.0]))  # beside the valve
     assert good.free_space < 0.05 and good.score > 0.6
@@ -138,6 +139,7 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     """The FFT occupancy cross-correlation (hypotheses for large guess errors) recovers a 19 cm shift to within
     the ICP capture range."""
     from alignment.preprocess import prepare_scene
+    from alignment.sensor import KinectSensor
     from alignment.snap import SnapParams, _Context, _renderer, translation_peaks
 
     sc = valve_scene
@@ -156,7 +158,7 @@ def test_translation_search_finds_a_known_offset(valve_scene):
         plane_distance_m=p.plane_distance_m,
         min_crop_points=p.min_crop_points,
     )
-    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p)
+    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
     peaks = translation_peaks(ctx, hint, n_peaks=3)
     best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
     assert best < 0.04
@@ -184,7 +186,7 @@ def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
         assert len(surf.points) > 1000
         assert np.all(np.einsum("ij,ij->i", surf.normals, surf.points) > 0)  # a box about its centre: outward
         hint = _perturb(sc.T_cam_obj, [0.02, -0.01, 0.01], [0.0, 0.05, 0.08])
-        out[name] = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics).T_cam_obj
+        out[name] = snap(sc.cloud, t, hint, camera=sc.intrinsics).T_cam_obj
         e = pose_error(out[name], sc.T_cam_obj)
         assert e.et_cm + e.eq_deg < 0.3, (name, e)
     d = pose_error(out["outward"], out["inward"])
@@ -256,7 +258,7 @@ def test_the_quantisation_aware_exact_iterations_snap_a_valve(valve_scene):
     t = get_template("valve")
     hint = _perturb(sc.T_cam_obj, [0.01, -0.005, 0.0], np.radians(2.0) * np.array([0.6, 0.0, 0.8]))
     p = dataclasses.replace(SnapParams(), exact_raw=True, exact_quantization=True, exact_iters=6)
-    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, params=p, seed=0)
+    r = snap(sc.cloud, t, hint, camera=sc.intrinsics, params=p, seed=0)
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
     assert err.e < 0.3, err
 

@@ -134,17 +134,17 @@ def test_snap_seats_a_drill_standing_on_a_table_and_not_a_point_cloud_model():
         @ sc.T_cam_obj
         @ Transform.from_rotvec(np.radians([3.0, -2.0, 4.0]))
     )
-    r = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0)
+    r = snap(sc.cloud, t, hint, camera=sc.intrinsics, seed=0)
     assert r.seated and r.to_dict()["seated"] is True
     err = symmetric_pose_error(r.T_cam_obj, sc.T_cam_obj, t.symmetry)
     assert err.e < 0.3, err
-    off = snap(sc.cloud, t, hint, intrinsics=sc.intrinsics, seed=0, params=SnapParams(support_contact=False))
+    off = snap(sc.cloud, t, hint, camera=sc.intrinsics, seed=0, params=SnapParams(support_contact=False))
     assert not off.seated
 
     from alignment.templates import Template
 
     cloud_t = Template("drill_points", "cloud", points=t.sample_points(3000, np.random.default_rng(0)))
-    assert not snap(sc.cloud, cloud_t, hint, intrinsics=sc.intrinsics, seed=0).seated
+    assert not snap(sc.cloud, cloud_t, hint, camera=sc.intrinsics, seed=0).seated
 
 
 @pytest.mark.parametrize("lift_m, tilt_deg", [(0.010, 0.0), (0.004, 6.0)])
@@ -180,14 +180,14 @@ def test_an_object_off_its_support_is_not_held_on_it(lift_m, tilt_deg):
         @ T_true
         @ Transform.from_rotvec(np.radians([1.0, -1.0, 2.0]))
     )
-    r = snap(pts, t, hint, intrinsics=sc.intrinsics, seed=0)
+    r = snap(pts, t, hint, camera=sc.intrinsics, seed=0)
     assert not r.seated
     assert symmetric_pose_error(r.T_cam_obj, T_true, t.symmetry).e < 0.3
     forced = snap(
         pts,
         t,
         hint,
-        intrinsics=sc.intrinsics,
+        camera=sc.intrinsics,
         seed=0,
         params=dataclasses.replace(SnapParams(), support_max_cost_rise=float("inf")),
     )

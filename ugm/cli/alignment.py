@@ -75,51 +75,93 @@ def align_cmd(
     ctx: typer.Context,
     cloud: Path = typer.Argument(..., help="The scene cloud (any supported format; bags with --topic)."),
     template: str = typer.Option(..., "--template", "-t", help="Template name or file (YAML, STL/OBJ/PLY, PCD)."),
-    hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_cam_obj."),
+    hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_<frame>_obj."),
     method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the result JSON here."),
     png: Path | None = typer.Option(None, "--png", help="Draw the cloud, the hint and the snapped template."),
     topic: str | None = typer.Option(None, "--topic", help="Bag topic of the cloud."),
     index: int = typer.Option(0, "--index", help="Message index in the bag topic."),
+    camera: str | None = typer.Option(
+        None,
+        "--camera",
+        help="Camera file: YAML/JSON (fx fy cx cy width height [distortion]), OpenCV or ROS calibration YAML, "
+        "a CameraInfo YAML, or a BOP scene_camera.json as FILE#IMAGE_ID. Default: the cloud's own, else "
+        "estimated from an organized grid, else none.",
+    ),
+    camera_topic: str | None = typer.Option(
+        None, "--camera-topic", help="Bag topic of the CameraInfo beside the cloud (the message nearest in time)."
+    ),
+    sensor: str | None = typer.Option(
+        None, "--sensor", help="auto | kinect | depth | lidar | none (default: the config's alignment.sensor)."
+    ),
+    frame: str | None = typer.Option(
+        None, "--frame", help="The cloud's frame (default: the file's, else cam). The hint's parent must be it."
+    ),
+    sensor_pose: Path | None = typer.Option(
+        None, "--sensor-pose", help="Pose file of the sensor in the cloud's frame, T_<frame>_<sensor>."
+    ),
     crop_margin_m: float | None = typer.Option(None, "--crop-margin-m", help="Crop margin (m)."),
     no_plane: bool = typer.Option(False, "--no-plane", help="Do not remove the dominant plane."),
     seed: int = typer.Option(0, "--seed", help="Seeds template sampling and RANSAC."),
 ) -> None:
     """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON. The hint must be
     T_<cloud frame>_obj (parent = the cloud's frame, `cam` for camera clouds); the result is labelled with it."""
-    from alignment.hint import hint_for_cloud, label_result
+    from alignment.hint import label_result
     from alignment.templates import get_template
-    from datasets.registry import load_cloud
     from geometry import read_pose_file
-    from ugm.tasks import intrinsics_for, snap_template
+    from ugm.tasks import snap_template
 
     cfg = ctx.obj.config(
-        _align_overrides(method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None)
+        _align_overrides(
+            method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None, sensor=sensor
+        )
     ).alignment
-    # the cheap checks first: a bad hint or template fails before a large cloud is read
+    # the cheap checks first: a bad hint, camera or template fails before a large cloud is read
     hint_pose = read_pose_file(hint)
+    T_sensor = read_pose_file(sensor_pose) if sensor_pose is not None else None
+    cam = read_camera_arg(camera) if camera is not None else None
     t = get_template(template)
-    kw = {"topic": topic, "index": index} if topic else {}
-    c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
-    T_hint = hint_for_cloud(hint_pose, c.frame, where=str(hint))  # the same rule as POST /v1/align
-    intr = intrinsics_for(c)
-    r = snap_template(c, t, T_hint, settings=cfg, intrinsics=intr, seed=seed)
+    c = load_scene_cloud(cloud, topic=topic, index=index, camera_topic=camera_topic, frame=frame)
+    r = snap_template(c, t, hint_pose, settings=cfg, camera=cam, sensor_pose=T_sensor, seed=seed)
     d = label_result(r.to_dict(), c.frame)
     if json_out:
         write_json(json_out, d)
     if png:
         from alignment.draw import draw_alignment
 
+        # the picture looks through the camera when the cloud is in its frame
+        draw_cam = (cam or c.camera) if (T_sensor is None and r.view == "camera") else None
+        if draw_cam is None and r.camera_source == "estimated":
+            from datasets.camera import estimate_camera
+
+            draw_cam = estimate_camera(c)
         draw_alignment(
             png,
             c.points,
             t,
-            T_hint,
+            hint_pose.T,
             r.T_cam_obj,
-            intrinsics=intr,
+            intrinsics=draw_cam,
             title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}",
         )
     console.print_json(json.dumps(d))
+
+
+def read_camera_arg(spec: str):
+    """A camera from ``--camera``: a camera file, or ``scene_camera.json#IMAGE_ID`` for a BOP entry."""
+    from alignment.evaluate import item_camera
+
+    return item_camera(spec, Path.cwd())
+
+
+def load_scene_cloud(path: Path, *, topic=None, index: int = 0, camera_topic=None, frame: str | None = None):
+    """The cloud to snap onto, as ``ugm align`` and ``ugm eval align`` read it
+    (:func:`alignment.evaluate.load_item_cloud`)."""
+    from alignment.evaluate import load_item_cloud
+
+    item = {"cloud": str(path), "topic": topic, "index": index if topic else None}
+    item.update(camera_topic=camera_topic, frame=frame)
+    return load_item_cloud(item, Path.cwd())
 
 
 @eval_app.command("align")
@@ -132,14 +174,13 @@ def eval_align(
     workers: int | None = typer.Option(None, "--workers", help="Worker processes (local or LocalCluster)."),
     method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
 ) -> None:
-    """Snap every manifest item (an item's failure never stops the run); write results and a summary."""
-    import dataclasses
-
+    """Snap every manifest item (an item's failure never stops the run); write results and a summary. Items may
+    name their camera, camera_topic, sensor, frame and sensor_pose (docs/alignment.md)."""
     from alignment.evaluate import evaluate_manifest, read_manifest
+    from ugm.tasks import snap_template
 
     cfg = ctx.obj.config(_align_overrides(executor=executor, workers=workers, method=method)).alignment
     n = len(read_manifest(manifest))
-    params = dataclasses.asdict(cfg.snap_params())
     with progress("eval align") as bar:
         task = bar.add_task("eval align", total=n)
         summary = evaluate_manifest(
@@ -148,8 +189,8 @@ def eval_align(
             executor=cfg.executor,
             workers=cfg.workers,
             scheduler=scheduler,
-            method=cfg.method,
-            params=params,
+            settings=cfg,
+            snap_fn=snap_template,
             on_result=lambda r: bar.advance(task),
         )
     write_json(out / "config.json", cfg.model_dump(mode="json"))

@@ -299,7 +299,7 @@ class _Attempt:
                     pipe.template,
                     state.hint,
                     settings=pipe.config.alignment,
-                    intrinsics=cap.intrinsics,
+                    camera=cap.intrinsics,
                     seed=seed,
                 ),
                 lambda r: f"trusted={bool(r.trusted)} confidence={float(r.confidence):.3f}",

@@ -1,7 +1,13 @@
 """Operator alignment calls: upload a cloud (``POST /v1/clouds``), snap a hinted template (``POST /v1/align``).
 
-``/v1/align`` answers the ``ugm align`` JSON (``AlignmentResult.to_dict()``): the same function as the CLI.
-Reading and snapping run on the heavy-work pool (bounded, 503 when full, 504 past the time limit).
+``/v1/align`` answers the ``ugm align`` JSON (``AlignmentResult.to_dict()``): the same function as the CLI
+(``ugm.tasks.snap_template``). Reading and snapping run on the heavy-work pool (bounded, 503 when full, 504 past the
+time limit).
+
+Where the cloud came from travels with it: the upload names its ``frame`` (default ``cam``) and may carry its
+``camera`` (a camera object as JSON in the query); ``/v1/align`` may give a ``camera`` (it wins over the upload's),
+the ``sensor`` and the ``sensor_pose`` (``T_<frame>_<sensor>``). Without a camera, an organized upload has its camera
+estimated from its grid (``camera_source: estimated``), an unorganized one has none.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from .jsonbody import JsonLimitRoute
 from .paths import Ref, load_template
 from .store import new_id
 
-__all__ = ["router", "PoseIn", "AlignRequest", "read_cloud_bytes", "pose_in_to_transform"]
+__all__ = ["router", "PoseIn", "CameraIn", "AlignRequest", "read_cloud_bytes", "pose_in_to_transform"]
 
 router = APIRouter(tags=["alignment"], route_class=JsonLimitRoute)
 
@@ -55,15 +61,50 @@ def pose_in_to_transform(pose: PoseIn, where: str, *, parent: str | None = None,
 def hint_transform(hint: PoseIn, cloud_frame: str):
     """The hint's transform when it is ``T_<cloud_frame>_obj`` (:func:`alignment.hint.hint_for_cloud`, the rule
     ``ugm align`` applies too); 400 ``wrong_frame`` otherwise."""
+    return hint_pose(hint, cloud_frame).T
+
+
+def hint_pose(hint: PoseIn, cloud_frame: str):
+    """The hint as a :class:`geometry.FramedPose` (frames and the projected flag kept, for the task) when it is
+    ``T_<cloud_frame>_obj``; 400 ``wrong_frame`` otherwise."""
     from alignment.errors import HintError
     from alignment.hint import hint_for_cloud
     from geometry import pose_from_dict
 
     fp = pose_from_dict(hint.model_dump(exclude_none=True), where="hint")
     try:
-        return hint_for_cloud(fp, cloud_frame, where="hint")
+        hint_for_cloud(fp, cloud_frame, where="hint")
     except HintError as e:
         raise ApiError(400, "wrong_frame", str(e)) from None
+    return fp
+
+
+class CameraIn(BaseModel):
+    """A camera (datasets.Camera): pinhole intrinsics in pixels, optional OpenCV ``plumb_bob`` distortion
+    ``(k1, k2, p1, p2[, k3])``. Other distortion models are refused by name (400)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion_model: str | None = Field(None, max_length=64, description="none or plumb_bob.")
+    distortion: list[float] | None = Field(None, max_length=16)
+
+
+def camera_in(cam: CameraIn | None, where: str = "camera"):
+    """The :class:`datasets.Camera` of a request's camera object (400 naming the field when it is unusable)."""
+    if cam is None:
+        return None
+    from datasets.camera import CameraError, camera_from_dict
+
+    try:
+        return camera_from_dict(cam.model_dump(exclude_none=True), where=where)
+    except CameraError as e:
+        raise ApiError(400, "bad_camera", str(e)) from None
 
 
 class CloudInfo(BaseModel):
@@ -74,6 +115,8 @@ class CloudInfo(BaseModel):
     dropped_nonfinite: int
     bounds_min_m: list[float]
     bounds_max_m: list[float]
+    organized_shape: list[int] | None = None
+    camera: dict[str, Any] | None = None
 
 
 class AlignRequest(BaseModel):
@@ -87,10 +130,21 @@ class AlignRequest(BaseModel):
         "service.template_roots (a path relative to a root, or absolute).",
     )
     hint: PoseIn = Field(
-        ..., description="The operator's hint T_cam_obj (parent: the cloud's frame, 'cam'; child 'obj')."
+        ..., description="The operator's hint T_<frame>_obj (parent: the cloud's frame, 'cam' by default; child 'obj')."
     )
     method: Literal["default", "baseline", "kiss"] | None = Field(
         None, description="Snap method (alignment.snap); its default when omitted."
+    )
+    camera: CameraIn | None = Field(
+        None, description="The camera that took the cloud (default: the upload's, else estimated, else none)."
+    )
+    sensor: Literal["auto", "kinect", "depth", "lidar", "none"] | None = Field(
+        None, description="The sensor model (alignment.sensor); the server's alignment.sensor when omitted."
+    )
+    sensor_pose: PoseIn | None = Field(
+        None,
+        description="The sensor's pose in the cloud's frame, T_<frame>_<sensor> (default: the origin of a "
+        "camera frame, else unknown).",
     )
 
 
@@ -107,7 +161,7 @@ def _sniff(data: bytes) -> str | None:
     return None
 
 
-def read_cloud_bytes(data: bytes, fmt: str | None, *, max_points: int, frame: str = "cam"):
+def read_cloud_bytes(data: bytes, fmt: str | None, *, max_points: int, frame: str = "cam", camera=None):
     """Parse uploaded bytes with the project's readers. Returns ``(Cloud, format)``; 400/413 on bad input."""
     from datasets import errors as derr
     from datasets.registry import load_cloud
@@ -135,8 +189,10 @@ def read_cloud_bytes(data: bytes, fmt: str | None, *, max_points: int, frame: st
         raise ApiError(
             413, "too_many_points", f"the cloud has {len(cloud)} points; the limit is {max_points} (service.max_points)"
         )
-    if frame != "cam":
-        cloud = type(cloud)(cloud.points, dict(cloud.fields), frame, cloud.source, cloud.dropped_nonfinite)
+    if frame != cloud.frame or camera is not None:
+        import dataclasses
+
+        cloud = dataclasses.replace(cloud, frame=frame, camera=camera if camera is not None else cloud.camera)
     return cloud, fmt
 
 
@@ -160,12 +216,25 @@ def _upload_msg(e: Exception, tmp: str, fmt: str) -> str:
 async def upload_cloud(
     request: Request,
     format: CloudFormatName | None = Query(None, description="Cloud format; sniffed from the bytes if omitted."),
-    frame: Literal["cam"] = Query("cam", description="Frame of the points (the camera optical frame)."),
+    frame: str = Query(
+        "cam",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_./-]+$",
+        description="Frame of the points: 'cam' (a camera's optical frame), or any other (a robot base, a map).",
+    ),
+    camera: str | None = Query(
+        None,
+        max_length=2048,
+        description='The camera that took the cloud, a camera object as JSON: {"fx":..,"fy":..,"cx":..,"cy":..,'
+        '"width":..,"height":..[,"distortion_model":"plumb_bob","distortion":[k1,k2,p1,p2,k3]]}.',
+    ),
 ) -> CloudInfo:
     cfg = request.app.state.service_config
+    cam = _camera_query(camera)
     data = await request.body()
     cloud, fmt = await request.app.state.heavy.run(
-        "cloud", read_cloud_bytes, data, format, max_points=cfg.max_points, frame=frame
+        "cloud", read_cloud_bytes, data, format, max_points=cfg.max_points, frame=frame, camera=cam
     )
     if len(cloud) == 0:
         raise ApiError(400, "empty_cloud", "the uploaded cloud has no finite points")
@@ -173,6 +242,11 @@ async def upload_cloud(
     request.app.state.clouds.put(cloud_id, cloud)
     lo, hi = cloud.bounds
     await audit_event(request, "cloud", cloud_id=cloud_id, n_points=len(cloud), format=fmt, bytes=len(data))
+    return _cloud_info(cloud_id, cloud, fmt)
+
+
+def _cloud_info(cloud_id: str, cloud: Any, fmt: str) -> CloudInfo:
+    lo, hi = cloud.bounds
     return CloudInfo(
         cloud_id=cloud_id,
         n_points=len(cloud),
@@ -181,32 +255,47 @@ async def upload_cloud(
         dropped_nonfinite=int(cloud.dropped_nonfinite),
         bounds_min_m=[float(x) for x in lo],
         bounds_max_m=[float(x) for x in hi],
+        organized_shape=None if cloud.organized_shape is None else list(cloud.organized_shape),
+        camera=None if cloud.camera is None else {**cloud.camera.to_dict(), "source": cloud.camera.source},
     )
+
+
+def _camera_query(text: str | None):
+    """The upload's ``camera`` query (a camera object as JSON), 400 naming the problem."""
+    if text is None:
+        return None
+    import json
+
+    from pydantic import ValidationError
+
+    try:
+        return camera_in(CameraIn.model_validate(json.loads(text)), where="camera (query)")
+    except (ValueError, ValidationError) as e:  # JSONDecodeError is a ValueError
+        if isinstance(e, ApiError):
+            raise
+        raise ApiError(
+            400, "bad_camera", f"camera (query): not a camera object ({str(e).splitlines()[0][:200]})"
+        ) from None
 
 
 @router.get("/v1/clouds/{cloud_id}", response_model=CloudInfo, summary="An uploaded cloud's summary")
 async def get_cloud(request: Request, cloud_id: str) -> CloudInfo:
     cloud = request.app.state.clouds.require(cloud_id)
-    lo, hi = cloud.bounds
-    return CloudInfo(
-        cloud_id=cloud_id,
-        n_points=len(cloud),
-        frame=cloud.frame,
-        format=str(cloud.source).rsplit(".", 1)[-1] if cloud.source else "unknown",
-        dropped_nonfinite=int(cloud.dropped_nonfinite),
-        bounds_min_m=[float(x) for x in lo],
-        bounds_max_m=[float(x) for x in hi],
-    )
+    return _cloud_info(cloud_id, cloud, str(cloud.source).rsplit(".", 1)[-1] if cloud.source else "unknown")
 
 
-def run_snap(cloud: Any, template: Ref, T_cam_obj_hint: Any, settings: Any) -> dict:
+def run_snap(
+    cloud: Any, template: Ref, hint: Any, settings: Any, camera: Any = None, sensor: Any = None, sensor_pose: Any = None
+) -> dict:
     """The ``ugm align`` JSON for one hint: the application layer's snap (``ugm.tasks.snap_template``) with the
     server's ``alignment`` settings, on a heavy worker. ``template`` was resolved by
-    :class:`ugm.service.paths.PathPolicy`."""
+    :class:`ugm.service.paths.PathPolicy`; ``hint`` (and ``sensor_pose``) are FramedPoses in the cloud's frame."""
     from alignment.hint import label_result
     from ugm.tasks import snap_template
 
-    result = snap_template(cloud, load_template(template), T_cam_obj_hint, settings=settings)
+    result = snap_template(
+        cloud, load_template(template), hint, settings=settings, camera=camera, sensor=sensor, sensor_pose=sensor_pose
+    )
     return label_result(result.to_dict(), cloud.frame)
 
 
@@ -225,20 +314,35 @@ def _summary(d: dict) -> dict:
 async def align(request: Request, body: AlignRequest) -> dict[str, Any]:
     template = request.app.state.paths.template(body.template, "template")  # before anything is opened
     cloud = request.app.state.clouds.require(body.cloud_id)
-    T_cam_obj_hint = hint_transform(body.hint, cloud.frame)
-    if not np.all(np.isfinite(T_cam_obj_hint.translation)):
+    hint = hint_pose(body.hint, cloud.frame)
+    if not np.all(np.isfinite(hint.T.translation)):
         raise ApiError(400, "bad_hint", "hint translation must be finite")
+    camera = camera_in(body.camera)
+    sensor_pose = None
+    if body.sensor_pose is not None:
+        from geometry import pose_from_dict
+
+        sensor_pose = pose_from_dict(body.sensor_pose.model_dump(exclude_none=True), where="sensor_pose")
+        if sensor_pose.parent != cloud.frame:
+            raise ApiError(
+                400,
+                "wrong_frame",
+                f"sensor_pose: its parent frame is {sensor_pose.parent!r} but the cloud's points are in "
+                f"{cloud.frame!r}; give it as T_{cloud.frame}_<sensor>",
+            )
     await audit_event(
         request,
         "hint",
         cloud_id=body.cloud_id,
         template=body.template,
         method=body.method,
-        T_cam_obj_hint=T_cam_obj_hint.to_dict("cam", "obj"),
+        T_cam_obj_hint=hint.T.to_dict(cloud.frame, "obj"),
     )
     settings = request.app.state.config.alignment
     if body.method is not None:
         settings = settings.model_copy(update={"method": body.method})
-    result = await request.app.state.heavy.run("align", run_snap, cloud, template, T_cam_obj_hint, settings)
+    result = await request.app.state.heavy.run(
+        "align", run_snap, cloud, template, hint, settings, camera, body.sensor, sensor_pose
+    )
     await audit_event(request, "snap", cloud_id=body.cloud_id, template=body.template, result=_summary(result))
     return result

@@ -30,7 +30,7 @@ from .errors import TaskError, TaskInputError, TaskStateError
 from .execute import ExecutionOutcome, execute_valve_plan, load_monitor
 from .library import LIBRARY_MAX_MISALIGNMENT_CM, LIBRARY_MAX_MISALIGNMENT_DEG, LibraryUse, ensure_library
 from .plan import ValvePlan, plan_distance_rad, plan_valve_turn, valve_spec
-from .snap import intrinsics_for, snap_template, template_points, valve_pose_error
+from .snap import sensor_pose_for_cloud, snap_template, template_points, valve_pose_error
 
 __all__ = [
     "Capture",
@@ -41,7 +41,7 @@ __all__ = [
     "simulate_hint",
     "exact_perturbation",
     "snap_template",
-    "intrinsics_for",
+    "sensor_pose_for_cloud",
     "valve_pose_error",
     "template_points",
     "ValvePlan",

@@ -1,60 +1,87 @@
 """Snap: the hinted template onto the cloud, with the trust check (``alignment.snap``), as every front end asks it.
 
-The settings come from the config's ``alignment`` section (method, tuning, trust calibration); the camera from
-the caller, or, for a cloud without one, the default Kinect-style camera resized to an organized cloud's grid.
+The settings come from the config's ``alignment`` section (method, tuning, the sensor model, trust calibration).
+The camera comes from the caller (a camera file, a request's camera object, a bag's CameraInfo), or from the cloud
+(its reader's camera, else an estimate from an organized grid, else none). The hint and the sensor's pose are poses
+in the cloud's frame: ``T_<frame>_obj`` and ``T_<frame>_<sensor>``; a pose in any other frame is refused, naming
+both frames (it would otherwise be applied as if it were in the cloud's frame).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 
 import numpy as np
 
 from alignment.config import AlignmentConfig
+from alignment.errors import HintError
+from alignment.hint import hint_for_cloud
 from alignment.snap import AlignmentResult, snap
 from alignment.templates import Template, get_template
 from alignment.verify import load_trust_model
+from datasets.camera import Camera
 from datasets.synthetic import object_spec
-from datasets.types import Cloud, Intrinsics
-from geometry import Transform, symmetric_pose_error
+from datasets.types import Cloud
+from geometry import FramedPose, Transform, symmetric_pose_error
 
-__all__ = ["snap_template", "intrinsics_for", "valve_pose_error", "template_points"]
+__all__ = ["snap_template", "sensor_pose_for_cloud", "valve_pose_error", "template_points"]
 
 
-def intrinsics_for(cloud: Cloud) -> Intrinsics:
-    """The camera of a cloud that came without one: the default Kinect-style intrinsics, resized to an organized
-    cloud's grid (an unorganized cloud keeps the 640x480 default)."""
-    if cloud.organized_shape is not None and tuple(cloud.organized_shape) != (480, 640):
-        h, w = cloud.organized_shape
-        return Intrinsics(cx=(w - 1) / 2.0, cy=(h - 1) / 2.0, width=int(w), height=int(h))
-    return Intrinsics()
+def sensor_pose_for_cloud(pose: FramedPose, cloud_frame: str, *, where: str = "sensor pose") -> Transform:
+    """``pose.T`` when ``pose`` is ``T_<cloud_frame>_<sensor>``, the sensor's pose in the cloud's frame; else a
+    :class:`alignment.errors.HintError` naming ``where`` and both frames."""
+    if pose.parent != cloud_frame:
+        raise HintError(
+            f"{where}: its parent frame is {pose.parent!r} but the cloud's points are in {cloud_frame!r}; give the "
+            f"sensor's pose as T_{cloud_frame}_<sensor> (parent {cloud_frame!r})"
+        )
+    return pose.T
 
 
 def snap_template(
     cloud: Cloud,
     template: Template,
-    T_cam_obj_hint: Transform,
+    hint: FramedPose | Transform,
     *,
     settings: AlignmentConfig,
-    intrinsics: Intrinsics | None = None,
+    camera: Camera | None = None,
+    sensor: str | None = None,
+    sensor_pose: FramedPose | Transform | None = None,
     seed: int = 0,
 ) -> AlignmentResult:
-    """Snap ``template`` onto ``cloud`` from the hint ``T_cam_obj_hint`` (the cloud's frame to the template's).
+    """Snap ``template`` onto ``cloud`` from the operator's ``hint`` in the cloud's frame.
 
-    settings : the config's ``alignment`` section (method, :meth:`~AlignmentConfig.snap_params`, calibration).
-    intrinsics : the camera that took the cloud (default :func:`intrinsics_for`).
-    Raises the alignment package's errors (a hint out of view, a template it cannot use).
+    hint : ``T_<frame>_obj``: a :class:`geometry.FramedPose` (its frames are checked against the cloud's, and
+        ``hint_projected`` says whether its rotation was projected) or a Transform (taken as in the cloud's frame).
+    settings : the config's ``alignment`` section (method, :meth:`~AlignmentConfig.snap_params`, ``sensor``,
+        calibration).
+    camera : the camera that took the cloud (default: the cloud's own, an estimate from its grid, or none).
+    sensor : ``auto | kinect | depth | lidar | none`` (default ``settings.sensor``).
+    sensor_pose : the sensor's pose in the cloud's frame, ``T_<frame>_<sensor>`` (default: the origin of a camera
+        frame, else unknown).
+    Raises the alignment package's errors (a hint out of view, a template it cannot use, a frame mismatch) and
+    ``datasets.camera.CameraError`` (a camera that does not fit the cloud's grid).
     """
-    return snap(
+    projected = False
+    if isinstance(hint, FramedPose):
+        projected = hint.projected
+        hint = hint_for_cloud(hint, cloud.frame)
+    if isinstance(sensor_pose, FramedPose):
+        sensor_pose = sensor_pose_for_cloud(sensor_pose, cloud.frame)
+    r = snap(
         cloud,
         template,
-        T_cam_obj_hint,
+        hint,
         method=settings.method,
-        intrinsics=intrinsics if intrinsics is not None else intrinsics_for(cloud),
+        camera=camera,
+        sensor=sensor if sensor is not None else settings.sensor,
+        T_frame_sensor=sensor_pose,
         params=settings.snap_params(),
         trust=load_trust_model(settings.calibration),
         seed=int(seed),
     )
+    return dataclasses.replace(r, hint_projected=bool(projected)) if projected else r
 
 
 def valve_pose_error(T_est: Transform, T_true: Transform) -> dict[str, float]:

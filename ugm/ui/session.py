@@ -144,7 +144,7 @@ class OperatorSession:
                 self.template,
                 T_cam_obj_hint,
                 settings=self.config.alignment,
-                intrinsics=self.capture.intrinsics,
+                camera=self.capture.intrinsics,
                 seed=self.seed,
             )
             dt = time.perf_counter() - t0
