@@ -14,6 +14,27 @@ depth rather than the search from the guess.
 
 ``source="milk"`` runs the same perturbation protocol on the real PCL milk scene (``../shared/data/
 pcl_milk_scene``): the tutorial milk model as a point-cloud template, the ground truth from its SOURCE.md.
+
+Per-object sources (recorded frames, scans, synthetic clutter) snap every object of every frame from hints drawn
+*per bin*: hint ``j`` of an object falls in bin ``j mod 4`` (good, acceptable, poor, very poor) with ``E`` uniform
+in it, split and directed as above (draws from ``SeedSequence([seed, case, j])``):
+
+``bop``      every frame of a BOP-layout folder (``<split>/<scene>/depth/*.png`` with ``scene_camera.json``,
+             ``scene_gt.json``, ``scene_gt_info.json``; models in ``models/``, ADD points from ``models_eval/``) and
+             every object at least 50 % visible; ``samples`` hints per object. Success: ADD below 10 % of the
+             model's diameter, minimised over the declared discrete symmetries (ADD-S, the mean closest-point
+             distance, for continuous ones); also ``success_e``: E < 1 unit.
+``scans``    pairs of scans in their own frame (no viewpoint): ``<A>_to_<B>_reference.txt`` (``p_B = T p_A``) beside
+             ``A`` and ``B`` point files; ``A`` is the template (centred on its centroid), ``B`` the scene;
+             ``samples`` hints per pair; success E < 0.3.
+``clutter``  synthetic cluttered tabletop frames (:mod:`alignment.scenes`; objects of a BOP models folder and the
+             table-top synthetic objects); ``samples`` frames, 4 hints (one per bin) per object at least 50 %
+             visible; success as ``bop`` (and E < 0.3 for calibration: the exact ground truth allows it).
+
+The ``plain`` method (per-object sources) is what a user would try first: Open3D point-to-plane ICP from the hint
+on a ball crop of radius 0.75 x the template's extent (its largest side), at voxels of 1/20, 1/40 and 1/80 of the
+extent, a Tukey kernel of 2 voxels, 4 voxels of correspondence distance and 50 iterations per level
+(:func:`alignment.icp.plain_icp`); it has no trust check.
 """
 
 from __future__ import annotations
@@ -25,12 +46,12 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from datasets.types import Cloud, Intrinsics
-from geometry import Transform, symmetric_pose_error, symmetry_group
+from geometry import Transform, TransformError, symmetric_pose_error, symmetry_group
 
 from .errors import AlignmentError
 from .snap import METHODS, SnapParams, snap
@@ -38,6 +59,10 @@ from .templates import Template, get_template, read_cloud_points, template_from_
 
 __all__ = [
     "BINS",
+    "SOURCES",
+    "bop_cases",
+    "scan_cases",
+    "add_error",
     "SampleRecord",
     "perturb_pose",
     "run_benchmark",
@@ -54,6 +79,13 @@ SUCCESS_E = 0.3
 E_RANGE = (1.0, 31.0)
 #: Method-name suffix of the ceiling records (snaps started at the true pose).
 CEILING_SUFFIX = "@truth"
+#: Benchmark sources (``ugm bench align --real milk|bop|scans``, ``--clutter``).
+SOURCES: tuple[str, ...] = ("synthetic", "milk", "bop", "scans", "clutter")
+#: The methods of the per-object sources: the snap's, and ``plain`` (no trust check).
+PLAIN = "plain"
+#: Success of the per-object sources: ADD(-S) below this share of the diameter, and E below SUCCESS_E_REAL units.
+ADD_SHARE = 0.1
+SUCCESS_E_REAL = 1.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +108,10 @@ class SampleRecord:
     hypotheses: int = 0
     fallback_used: bool = False
     seated: bool = False
+    add_rel: float | None = None  # ADD(-S) / diameter (per-object sources)
+    success_add: bool | None = None
+    success_e: bool | None = None
+    case: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -94,15 +130,22 @@ def perturb_pose(T_gt: Transform, e_units: float, rng: np.random.Generator) -> T
     return Transform(T_gt.rotation, T_gt.translation + et_m * d) @ Transform.from_rotvec(a * eq_rad)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Case:
-    """One scene to snap: the cloud, its camera, the template and the true pose."""
+    """One object to snap: the cloud, its camera (None: the cloud's own, or none), the template, the true pose;
+    for the per-object sources the model's diameter (metres), its ADD points (object frame), the exact symmetry
+    transforms the ADD is minimised over (identity first) and whether it has a continuous symmetry (ADD-S)."""
 
     cloud: Cloud
-    intrinsics: Intrinsics
+    intrinsics: Intrinsics | None
     template: Template
     T_cam_obj: Transform
     object: str
+    diameter_m: float | None = None
+    add_points: np.ndarray | None = None
+    add_symmetries: tuple[Transform, ...] = ()
+    continuous: bool = False
+    case_id: str = ""
 
 
 def synthetic_case(objects: Sequence[str], seed: int, index: int) -> tuple[Case, np.random.Generator]:
@@ -155,29 +198,215 @@ def milk_case(data_dir: str | Path) -> Case:
     return Case(Cloud(pts, frame="cam", source=str(scene_p)), Intrinsics(), tmpl, T_cam_obj, "milk")
 
 
+def _mesh_add_points(template: Template, n: int = 3000) -> np.ndarray:
+    """(n, 3) points on a template's surface (seeded) for the ADD error."""
+    return template.sample_points(n, np.random.default_rng(0))
+
+
+def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5) -> list[Case]:
+    """Every object at least ``min_visible`` visible in every frame of a BOP-layout folder (see the module), in
+    frame order."""
+    from datasets.bop import bop_frames, load_bop_frame, read_bop_models_info
+
+    root = Path(data_dir)
+    models = root / "models"
+    info_p = models / "models_info.json"
+    if not info_p.is_file():
+        raise AlignmentError(f"BOP benchmark: {info_p} not found (expected a BOP dataset folder: models/, test/...)")
+    info = read_bop_models_info(info_p)
+    frames = bop_frames(root)
+    if not frames:
+        raise AlignmentError(f"BOP benchmark: no frame with a depth image under {root}")
+    templates: dict[int, Template] = {}
+    add_pts: dict[int, np.ndarray] = {}
+    cases: list[Case] = []
+    for scene_dir, im_id in frames:
+        fr = load_bop_frame(scene_dir, im_id, with_rgb=False)
+        for k, o in enumerate(fr.objects):
+            if o.visib_fract is None or o.visib_fract < min_visible or o.obj_id not in info:
+                continue
+            if o.obj_id not in templates:
+                p = models / f"obj_{o.obj_id:06d}.ply"
+                if not p.is_file():
+                    raise AlignmentError(f"BOP benchmark: model {p} not found")
+                templates[o.obj_id] = get_template(p)
+                ev = root / "models_eval" / p.name
+                add_pts[o.obj_id] = (
+                    read_cloud_points(ev) / 1000.0 if ev.is_file() else _mesh_add_points(templates[o.obj_id])
+                )
+            mi = info[o.obj_id]
+            cases.append(
+                Case(
+                    fr.cloud,
+                    fr.intrinsics,
+                    templates[o.obj_id],
+                    o.T_cam_obj,
+                    str(o.obj_id),
+                    mi.diameter_m,
+                    add_pts[o.obj_id],
+                    (Transform.identity(), *mi.symmetries_discrete),
+                    bool(mi.symmetries_continuous),
+                    f"{scene_dir.name}/{im_id}/{k}",
+                )
+            )
+    return cases
+
+
+def scan_cases(data_dir: str | Path) -> list[Case]:
+    """Scan pairs of a folder (see the module): for each ``<A>_to_<B>_reference.txt``, the scan ``A`` as a
+    point-cloud template centred on its centroid, the scan ``B`` as the scene in its own frame (``scan``: no
+    viewpoint), the truth ``T_B_A`` moved to the centroid."""
+    import re
+
+    root = Path(data_dir)
+    refs = sorted(root.glob("*_to_*_reference.txt"))
+    if not refs:
+        raise AlignmentError(f"scans benchmark: no <A>_to_<B>_reference.txt under {root}")
+    out = []
+    for ref in refs:
+        m = re.fullmatch(r"(.+)_to_(.+)_reference", ref.stem)
+        a, b = m.group(1), m.group(2)
+        files = {n: next((q for q in sorted(root.glob(f"{n}.*")) if q.suffix.lower() != ".txt"), None) for n in (a, b)}
+        if None in files.values():
+            raise AlignmentError(f"scans benchmark: {ref.name} names {a} and {b}, but their scans are not in {root}")
+        try:
+            T = Transform.from_matrix(project_rows(np.loadtxt(ref).reshape(4, 4)))
+        except (ValueError, TransformError) as e:
+            raise AlignmentError(f"scans benchmark: {ref}: not a rigid 4x4 transform ({e})") from None
+        model = read_cloud_points(files[a])
+        model = model[np.all(np.isfinite(model), axis=1)]
+        c = model.mean(axis=0)
+        tmpl = Template(name=a, kind="cloud", points=model - c, source=str(files[a]), description=f"scan {a} (centred)")
+        scene = read_cloud_points(files[b])
+        scene = scene[np.all(np.isfinite(scene), axis=1)]
+        v = tmpl.points[:: max(1, len(tmpl.points) // 1500)]
+        dia = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=2)))
+        out.append(
+            Case(
+                Cloud(scene, frame="scan", source=str(files[b])),
+                None,
+                tmpl,
+                T @ Transform.from_translation(c),
+                a,
+                dia,
+                tmpl.points[:: max(1, len(tmpl.points) // 3000)],
+                (Transform.identity(),),
+                False,
+                ref.stem,
+            )
+        )
+    return out
+
+
+def project_rows(M: np.ndarray) -> np.ndarray:
+    """A 4x4 matrix with its rotation block projected onto the rotations within :data:`geometry.POSE_TOL` (a
+    reference transform printed with a few digits), else unchanged (the caller's check refuses it)."""
+    from geometry import POSE_TOL
+    from geometry.so3 import project_to_so3, rotation_error
+
+    M = np.array(M, dtype=np.float64)
+    if rotation_error(M[:3, :3]) <= POSE_TOL and np.linalg.det(M[:3, :3]) > 0:
+        M[:3, :3] = project_to_so3(M[:3, :3])
+    return M
+
+
+def clutter_cases(seed: int, frame: int, models_dir: str | None, *, min_visible: float = 0.5) -> list[Case]:
+    """The objects at least ``min_visible`` visible in clutter frame ``frame`` of a run seeded ``seed``
+    (:func:`alignment.scenes.clutter_frame`)."""
+    from .scenes import clutter_frame, object_pool
+
+    pool = object_pool(None if models_dir is None else str(models_dir))
+    fr = clutter_frame(pool, seed, frame)
+    out = []
+    for k, (j, T, vis) in enumerate(fr.objects):
+        if vis < min_visible:
+            continue
+        ob = pool[j]
+        out.append(
+            Case(
+                fr.cloud,
+                fr.camera,
+                ob.template,
+                T,
+                ob.name,
+                ob.diameter_m,
+                _add_points_of(ob),
+                ob.add_symmetries,
+                ob.continuous,
+                f"{frame}/{k}",
+            )
+        )
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _add_points_cached(template: Template) -> np.ndarray:
+    return _mesh_add_points(template)
+
+
+def _add_points_of(ob) -> np.ndarray:
+    return _add_points_cached(ob.template)
+
+
+def add_error(case: Case, T_est: Transform) -> float:
+    """ADD (metres) of ``T_est``: the mean distance of the model points under ``T_est`` and under the truth,
+    minimised over the case's symmetry transforms; ADD-S (mean closest-point distance) for a continuous
+    symmetry."""
+    P = case.add_points if case.add_points is not None else _mesh_add_points(case.template)
+    est = T_est.apply(P)
+    if case.continuous:
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(case.T_cam_obj.apply(P)).query(est, k=1)
+        return float(d.mean())
+    syms = case.add_symmetries or (Transform.identity(),)
+    return min(float(np.linalg.norm(est - (case.T_cam_obj @ S).apply(P), axis=1).mean()) for S in syms)
+
+
+def perturb_in_bin(T_gt: Transform, j: int, rng: np.random.Generator) -> tuple[Transform, float]:
+    """Hint ``j`` of a per-object case: ``E`` uniform in bin ``j mod 4`` (good, acceptable, poor, very poor), then
+    :func:`perturb_pose`."""
+    lo, hi = list(BINS.values())[j % len(BINS)]
+    e = float(rng.uniform(lo, hi))
+    return perturb_pose(T_gt, e, rng), e
+
+
 def run_benchmark(
     *,
     samples: int,
     seed: int,
     methods: Sequence[str] = METHODS,
     objects: Sequence[str] | None = None,
-    source: Literal["synthetic", "milk"] = "synthetic",
+    source: str = "synthetic",
     milk_dir: str | Path | None = None,
+    data_dir: str | Path | None = None,
+    models_dir: str | Path | None = None,
     params: SnapParams | None = None,
     trust=None,
     on_sample: Callable[[int], None] | None = None,
+    on_total: Callable[[int], None] | None = None,
     ceiling: bool = False,
+    sensor: str = "auto",
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
-    each sample (progress bars). ``ceiling``: also snap with ``default`` from the true pose (see the module).
-    ``trust`` is the trust model (default: the shipped calibration); the features do not depend on it, so a
-    calibration run may pass :meth:`TrustModel.heuristic`."""
+    each sample (progress bars), ``on_total(n)`` once the number of samples is known (per-object sources).
+    ``ceiling``: also snap with ``default`` from the true pose (see the module). ``trust`` is the trust model
+    (default: the shipped calibration); the features do not depend on it, so a calibration run may pass
+    :meth:`TrustModel.heuristic`. ``source`` is one of :data:`SOURCES`; ``data_dir`` the milk, BOP or scans folder,
+    ``models_dir`` the BOP models folder the clutter frames draw objects from (default: the synthetic objects only).
+    """
     from .verify import load_trust_model
 
     trust = trust or load_trust_model()  # a broken calibration file stops the run here, before any snap
     for m in methods:
-        if m not in METHODS:
-            raise AlignmentError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+        if m not in METHODS + (PLAIN,):
+            raise AlignmentError(f"unknown method {m!r}; choose from {', '.join(METHODS + (PLAIN,))}")
+    if source not in SOURCES:
+        raise AlignmentError(f"unknown benchmark source {source!r}; choose one of {', '.join(SOURCES)}")
+    if source in ("bop", "scans", "clutter"):
+        return _run_per_object(
+            samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor
+        )
     if source == "synthetic":
         from datasets.synthetic import OBJECTS
 
@@ -185,12 +414,13 @@ def run_benchmark(
         bad = [o for o in objects if o not in OBJECTS]
         if bad:
             raise AlignmentError(f"unknown objects {bad}; choose from {', '.join(OBJECTS)}")
-    elif source == "milk":
+    else:
+        milk_dir = milk_dir if milk_dir is not None else data_dir
         if milk_dir is None:
             raise AlignmentError("the milk benchmark needs the pcl_milk_scene folder")
         milk = milk_case(milk_dir)
-    else:
-        raise AlignmentError(f"unknown benchmark source {source!r}")
+    if on_total is not None:
+        on_total(samples)
     out: list[SampleRecord] = []
     for i in range(samples):
         if source == "synthetic":
@@ -201,36 +431,105 @@ def run_benchmark(
         hint = perturb_pose(case.T_cam_obj, e, rng)
         group = symmetry_group(case.template.symmetry)
         for m in methods:
-            out.append(_one(case, hint, e, m, i, group, params, seed, trust))
+            out.append(_one(case, hint, e, m, i, group, params, seed, trust, sensor))
         if ceiling:
-            rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust)
+            rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor)
             out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
         if on_sample is not None:
             on_sample(i)
     return out
 
 
+def _run_per_object(
+    samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor
+) -> list[SampleRecord]:
+    """The per-object sources (see the module): ``samples`` hints per object (bop, scans) or ``samples`` frames
+    with one hint per bin and object (clutter)."""
+    if source == "clutter":
+        frames = range(samples)
+        per_case = len(BINS)
+    else:
+        if data_dir is None:
+            raise AlignmentError(f"the {source} benchmark needs --data-dir")
+        all_cases = bop_cases(data_dir) if source == "bop" else scan_cases(data_dir)
+        frames = [None]
+        per_case = samples
+    criterion = "add" if source == "bop" else "e"
+    out: list[SampleRecord] = []
+    i = 0
+    n_case = 0
+    for f in frames:
+        cases = clutter_cases(seed, f, models_dir) if source == "clutter" else all_cases
+        if on_total is not None and source != "clutter":
+            on_total(len(cases) * per_case)
+        for case in cases:
+            group = symmetry_group(case.template.symmetry)
+            for j in range(per_case):
+                rng = np.random.default_rng(np.random.SeedSequence([seed, n_case, j]))
+                hint, e = perturb_in_bin(case.T_cam_obj, j, rng)
+                for m in methods:
+                    out.append(_one(case, hint, e, m, i, group, params, seed, trust, sensor, criterion))
+                if ceiling:
+                    rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor, criterion)
+                    out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
+                i += 1
+                if on_sample is not None and source != "clutter":
+                    on_sample(i - 1)
+            n_case += 1
+        if on_sample is not None and source == "clutter":
+            on_sample(int(f))
+    return out
+
+
 def _one(
-    case: Case, hint: Transform, e: float, method: str, i: int, group, params, seed: int, trust=None
+    case: Case,
+    hint: Transform,
+    e: float,
+    method: str,
+    i: int,
+    group,
+    params,
+    seed: int,
+    trust=None,
+    sensor="auto",
+    criterion: str = "e",
 ) -> SampleRecord:
+    """One snap of ``case`` from ``hint``; ``criterion`` ``e`` (success: E < 0.3) or ``add`` (ADD(-S) < 0.1 d, for
+    recorded ground truth, which is a few millimetres off itself)."""
     from .errors import CalibrationError
 
     try:
-        r = snap(
-            case.cloud,
-            case.template,
-            hint,
-            method=method,
-            camera=case.intrinsics,
-            params=params,
-            trust=trust,
-            seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]),
-        )
+        if method == PLAIN:
+            from .icp import plain_icp
+
+            r = plain_icp(case.cloud.points, case.template, hint)
+        else:
+            r = snap(
+                case.cloud,
+                case.template,
+                hint,
+                method=method,
+                camera=case.intrinsics,
+                sensor=sensor,
+                params=params,
+                trust=trust,
+                seed=int(np.random.SeedSequence([seed, i, 1]).generate_state(1)[0]),
+            )
     except CalibrationError:
         raise  # the trust model is broken: that is no failed snap
     except AlignmentError as exc:  # e.g. the crop holds nothing: a failed snap, not a crashed benchmark
-        return SampleRecord(i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc))
+        return SampleRecord(
+            i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc), case=case.case_id
+        )
     err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
+    add_rel = s_add = s_e = None
+    success = bool(err.e < SUCCESS_E)
+    if case.diameter_m is not None:
+        add_rel = add_error(case, r.T_cam_obj) / case.diameter_m
+        s_add = bool(add_rel < ADD_SHARE)
+        s_e = bool(err.e < SUCCESS_E_REAL)
+        if criterion == "add":
+            success = s_add  # recorded ground truth: the field's criterion
     return SampleRecord(
         i,
         case.object,
@@ -241,13 +540,17 @@ def _one(
         r.time_s,
         r.trusted,
         r.confidence,
-        bool(err.e < SUCCESS_E),
+        success,
         dict(r.features),
         None,
         r.cpu_s,
         r.hypotheses,
         r.fallback_used,
         r.seated,
+        add_rel,
+        s_add,
+        s_e,
+        case.case_id,
     )
 
 
@@ -295,6 +598,8 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
             },
             "errors": sum(r.error is not None for r in rs),
         }
+        if any(r.success_add is not None for r in rs):
+            doc["methods"][m].update(_per_object_summary(rs))
     for m in [m for m in doc["methods"] if m.endswith(CEILING_SUFFIX)]:
         d = doc["methods"].pop(m)
         doc.setdefault("ceiling", {})[m] = {
@@ -305,6 +610,38 @@ def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, sample
             "errors": d["errors"],
         }
     return doc
+
+
+def _per_object_summary(rs: Sequence[SampleRecord]) -> dict[str, Any]:
+    """For the per-object sources: ``bins_add`` / ``bins_e`` (success by ADD(-S) < 0.1 d and by E < 1 per bin),
+    ``success_add`` / ``success_e`` overall and over the good, acceptable and poor bins (the targets' bins), and
+    ``by_object.{id}.{n, success_add, success_e, median_e}`` (``success_add`` over the target bins, ``*_all`` over
+    every bin)."""
+    target = [r for r in rs if r.e_guess < BINS["very_poor"][0]]
+
+    def rate(xs, key):
+        return _frac(sum(bool(getattr(r, key)) for r in xs), len(xs))
+
+    out: dict[str, Any] = {
+        "bins_add": {k: rate([r for r in rs if lo <= r.e_guess < hi], "success_add") for k, (lo, hi) in BINS.items()},
+        "bins_e": {k: rate([r for r in rs if lo <= r.e_guess < hi], "success_e") for k, (lo, hi) in BINS.items()},
+        "success_add": rate(rs, "success_add"),
+        "success_e": rate(rs, "success_e"),
+        "success_add_target_bins": rate(target, "success_add"),
+        "by_object": {},
+    }
+    for obj in sorted({r.object for r in rs}, key=lambda o: (len(o), o)):
+        ro = [r for r in rs if r.object == obj]
+        to = [r for r in ro if r.e_guess < BINS["very_poor"][0]]
+        out["by_object"][obj] = {
+            "n": len(to),
+            "success_add": rate(to, "success_add"),
+            "success_e": rate(to, "success_e"),
+            "median_e": _median([r.et_cm + r.eq_deg for r in to if r.error is None]),
+            "n_all": len(ro),
+            "success_add_all": rate(ro, "success_add"),
+        }
+    return out
 
 
 def _frac(a: int, b: int) -> float | None:

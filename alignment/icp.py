@@ -25,6 +25,8 @@ __all__ = [
     "scene_to_model_cost_rise",
     "informative_subset",
     "open3d_point_to_point",
+    "plain_icp",
+    "PlainResult",
     "kiss_register",
     "fpfh_ransac",
 ]
@@ -91,6 +93,7 @@ def point_to_plane_icp(
     damping: float = 1e-6,
     weights: np.ndarray | None = None,
     point_weight: float = 0.0,
+    translation_only: bool = False,
 ) -> IcpOutcome:
     """Gauss-Newton point-to-plane ICP with a Tukey biweight kernel, on the *template's* normals.
 
@@ -112,6 +115,8 @@ def point_to_plane_icp(
     point_weight : weight ``beta`` of an added point-to-point term ``beta |p - q|^2``. Point-to-plane alone does not
         resist sliding along a face (a box seen on two faces slides along their common edge); nearest-neighbour
         point-to-point pairs at the silhouette pull it back.
+    translation_only : keep the rotation, solve for the translation alone (the first, widest stage: pairs reaching
+        8 cm into clutter turn a flat object onto its neighbours before it has moved onto its own points).
     """
     w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
@@ -135,7 +140,12 @@ def point_to_plane_icp(
             break
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
-            x = -np.linalg.solve(H, g)
+            if translation_only:
+                x = np.zeros(6)
+                # a left update about the camera origin: with no turn, the translation step is the point shift
+                x[3:] = -np.linalg.solve(H[3:, 3:], g[3:])
+            else:
+                x = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
             break
         dR = _rodrigues(x[:3])
@@ -188,6 +198,84 @@ def open3d_point_to_point(
         if moved < 1e-6:
             break
     return IcpOutcome(Transform.from_matrix(T, tol=1e-4), done)
+
+
+@dataclass(frozen=True)
+class PlainResult:
+    """The outcome of :func:`plain_icp`, with the fields the benchmark reads of a snap's result (no trust check:
+    ``trusted`` False, ``confidence`` 0, no features)."""
+
+    T_cam_obj: Transform
+    time_s: float
+    cpu_s: float
+    iterations: int
+    fitness: float
+    trusted: bool = False
+    confidence: float = 0.0
+    features: dict = None  # type: ignore[assignment]
+    hypotheses: int = 1
+    fallback_used: bool = False
+    seated: bool = False
+
+    def __post_init__(self) -> None:
+        if self.features is None:
+            object.__setattr__(self, "features", {})
+
+
+def plain_icp(
+    scene: np.ndarray,
+    template,
+    T_hint: Transform,
+    *,
+    ball: float = 0.75,
+    levels: tuple[int, ...] = (20, 40, 80),
+    kernel_voxels: float = 2.0,
+    corr_voxels: float = 4.0,
+    iterations: int = 50,
+    n_model: int = 20000,
+) -> PlainResult:
+    """What a user would try first: Open3D point-to-plane ICP from the hint on the scene points within a ball of
+    ``ball`` x the template's extent (its largest side) around the hint, coarse to fine at voxels of extent /
+    ``levels``, with a Tukey kernel of ``kernel_voxels`` voxels, ``corr_voxels`` voxels of correspondence distance
+    and ``iterations`` iterations per level. The whole template (``n_model`` points sampled on it, seeded) against
+    the scene's normals (estimated per level, 2 voxels and 30 neighbours). ``scene`` (N, 3) float64 metres, the
+    hint's frame."""
+    import time
+
+    import open3d as o3d
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    reg = o3d.pipelines.registration
+    ext = float(np.max(template.extents_m))
+    pts = np.asarray(scene, dtype=np.float64)
+    d = pts - T_hint.translation
+    crop = pts[np.einsum("ij,ij->i", d, d) <= (ball * ext) ** 2]
+    model = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(template.sample_points(n_model, np.random.default_rng(0)))
+    )
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(crop))
+    T = T_hint.matrix
+    it = 0
+    fit = 0.0
+    for n in levels:
+        v = ext / n
+        src = model.voxel_down_sample(v)
+        tgt = target.voxel_down_sample(v)
+        if len(tgt.points) < 6:
+            break
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * v, max_nn=30))
+        res = reg.registration_icp(
+            src,
+            tgt,
+            corr_voxels * v,
+            T,
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel_voxels * v)),
+            reg.ICPConvergenceCriteria(max_iteration=iterations),
+        )
+        T = np.asarray(res.transformation)
+        fit = float(res.fitness)
+        it += iterations
+    return PlainResult(Transform.from_matrix(T, tol=1e-4), time.perf_counter() - t0, time.process_time() - c0, it, fit)
 
 
 def kiss_register(

@@ -30,6 +30,7 @@ __all__ = [
     "sensor_constants",
     "crop_mask",
     "pixel_images",
+    "window_min_depth",
     "voxel_centroids",
     "compile_all",
 ]
@@ -501,6 +502,26 @@ def pixel_images(points, keep, fx, fy, cx, cy, width, height):
 
 
 @nb.njit(**_JIT)
+def window_min_depth(depth, pixels, r):
+    """(K,) the nearest return (smallest depth > 0; ``inf`` where none) of the depth image ``depth`` (H, W) within
+    the ``(2 r + 1)^2`` pixels around each of ``pixels`` (K, 2) ``(u, v)`` int64 (clipped at the image border):
+    what the free-space check compares with, so a silhouette misregistered by up to ``r`` pixels is not free
+    space."""
+    H, W = depth.shape
+    out = np.empty(pixels.shape[0])
+    for k in range(pixels.shape[0]):
+        u, v = pixels[k, 0], pixels[k, 1]
+        best = np.inf
+        for y in range(max(v - r, 0), min(v + r + 1, H)):
+            for x in range(max(u - r, 0), min(u + r + 1, W)):
+                d = depth[y, x]
+                if d > 0.0 and d < best:
+                    best = d
+        out[k] = best
+    return out
+
+
+@nb.njit(**_JIT)
 def voxel_centroids(points, voxel_m):
     """(M, 3): the centroid of the points (N, 3) in each occupied voxel of ``voxel_m``, voxels in the order of
     :func:`alignment.preprocess.voxel_downsample` (by ``(i, j, k) = floor(p / voxel_m)``, lexicographic), each
@@ -572,6 +593,7 @@ def compile_all() -> None:
     p = np.ascontiguousarray(x.T, dtype=f64)
     crop_mask(p, np.zeros(3), R, np.ones(3), np.ones(3))
     pixel_images(p, np.ones(2, dtype=np.bool_), 525.0, 525.0, 319.5, 239.5, 640, 480)
+    window_min_depth(np.ones((4, 4)), np.zeros((2, 2), dtype=i64), 2)
     voxel_centroids(p, 0.01)
 
 

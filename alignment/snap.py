@@ -64,9 +64,17 @@ class SnapParams:
     min_crop_points: int = 50
     inlier_m: float = 0.01  # fitness / RMSE threshold
     depth_tol_m: float = 0.02  # free-space check tolerance
+    # the free-space check looks for a return this many pixels around each template pixel before calling it free
+    # space, and fitness and depth agreement leave out the template points something in front hides
+    # (alignment.verify.compute_features)
+    free_space_window_px: int = 2
+    occlusion_aware: bool = True
+    occlusion_min_seen: float = 0.3  # ... unless fewer than this share of them is in view (a pose far behind)
     coarse_points: int = 600  # visible template points per coarse view
     fine_points: int = 1500  # ... per fine view
     coarse_stages: tuple[tuple[float, int], ...] = ((0.08, 10), (0.04, 10))
+    # the first coarse stage moves the template without turning it (icp.point_to_plane_icp(translation_only=))
+    coarse_translation_first: bool = True
     # (max correspondence distance m, iterations): template-to-scene nearest-neighbour pairs on the full-resolution
     # points near the pose, with a point-to-point term that resists sliding along faces
     fine_stages: tuple[tuple[float, int], ...] = ((0.02, 8),)
@@ -295,6 +303,7 @@ class _Context:
         self._occ: dict[float, tuple] = {}
         self._features: dict[bytes, Features] = {}
         self._all_sides: View | None = None
+        self._coarse_nearest = None
         self.iterations = 0
         self.pre_exact: Transform | None = None  # the pose exact_refine started from
         self.support_normal: np.ndarray | None = None  # set by seat(): the plane the pose rests on (camera frame)
@@ -302,6 +311,19 @@ class _Context:
     @property
     def viewless(self) -> bool:
         return self.renderer is None
+
+    @property
+    def coarse_nearest(self):
+        """Nearest coarse-target points through a lazily filled 8 mm grid (:class:`alignment.surface.NearestGrid`,
+        the same answers as the k-d tree up to the target's own voxel size): the coarse stages ask about the same
+        cells iteration after iteration, and a look-up is a gather where a k-d query in a dense crop costs
+        milliseconds."""
+        if self._coarse_nearest is None:
+            from .surface import NearestGrid
+
+            reach = max((c for c, _ in self.params.coarse_stages), default=0.08) + 0.01
+            self._coarse_nearest = NearestGrid(self.prep.points, self.tree, cell_m=self.params.voxel_m, reach_m=reach)
+        return self._coarse_nearest
 
     def occupancy_grid(self, cell_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The crop's 3-D occupancy grid (``cell_m`` cells, a cell of slack for rotation error) for
@@ -364,6 +386,8 @@ class _Context:
             depth_tol_m=self.params.depth_tol_m,
             scene_points=self.prep.points,
             box=self.box,
+            window_px=self.params.free_space_window_px,
+            occlusion_aware=self.params.occlusion_aware,
         )
 
     def _near(self, cloud: np.ndarray, T: Transform, margin_m: float) -> np.ndarray:
@@ -398,24 +422,34 @@ class _Context:
         self._fine_cache = (T.translation.copy(), pts, tree)
         return pts, tree
 
-    def _stages(self, T: Transform, stages, fine: bool) -> Transform:
+    def _stages(self, T: Transform, stages, fine: bool, translation_first: bool = False) -> Transform:
         """Template-to-scene robust point-to-plane stages, re-casting the visible template at every stage:
-        on the whole (plane-free, coarse) crop, or (``fine``) on the full-resolution points near the pose."""
+        on the whole (plane-free, coarse) crop, or (``fine``) on the full-resolution points near the pose; with
+        ``translation_first`` the first stage only moves the template."""
         from .icp import normal_space_weights, point_to_plane_icp
 
         if self.viewless:  # no visible side to pair from the template: the scene's points pair with its surface
             return self.model_stages(T, stages)
         target = None
-        for corr, iters in stages:
+        for k, (corr, iters) in enumerate(stages):
             if target is None:
-                target = self.fine_target(T) if fine else (self.prep.points, self.tree)
+                target = self.fine_target(T) if fine else (self.prep.points, self.coarse_nearest)
             v = self.view(T, fine=fine)
-            if len(v.points_obj) < 6:
+            pts, nrm = v.points_obj, v.normals_obj
+            if self.params.occlusion_aware and len(pts):
+                # a template point behind something the camera saw in front of it is hidden: paired, it would pull
+                # the pose onto the occluder (an object half behind another). A pose far behind the object sees
+                # almost all of its points "hidden" by the object itself; then they all stay (they pull it forward)
+                D = self.depth[v.pixels[:, 1], v.pixels[:, 0]]
+                seen = ~((D > 0) & (D < v.depth_m - self.params.depth_tol_m))
+                if seen.sum() >= max(6, self.params.occlusion_min_seen * len(seen)):
+                    pts, nrm = pts[seen], nrm[seen]
+            if len(pts) < 6:
                 break
-            w = normal_space_weights(v.normals_obj, self.params.normal_balance) if self.params.normal_balance else None
+            w = normal_space_weights(nrm, self.params.normal_balance) if self.params.normal_balance else None
             out = point_to_plane_icp(
-                v.points_obj,
-                v.normals_obj,
+                pts,
+                nrm,
                 target[1],
                 target[0],
                 T,
@@ -424,6 +458,7 @@ class _Context:
                 max_iterations=iters,
                 weights=w,
                 point_weight=self.params.point_weight,
+                translation_only=translation_first and k == 0,
             )
             self.iterations += out.iterations
             T = out.T_cam_obj
@@ -574,7 +609,7 @@ class _Context:
         if self.viewless:
             T = self.model_stages(T, self.params.viewless_stages)
             return self.model_stages(T, self.params.model_stages) if model else T
-        T = self._stages(T, self.params.coarse_stages, False)
+        T = self._stages(T, self.params.coarse_stages, False, self.params.coarse_translation_first)
         T = self._stages(T, self.params.fine_stages, True)
         return self.model_stages(T, self.params.model_stages) if model else T
 

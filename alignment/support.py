@@ -118,13 +118,15 @@ def find_contact(
         return None
     n, d = plane[:3], float(plane[3])
     R, t = T_cam_obj.rotation, T_cam_obj.translation
-    lowest = min(float(((p.vertices @ R.T + t) @ n).min()) + d for p in patches)
+    normals, areas, hull = _patch_arrays(patches)
+    nR = R.T @ n  # the plane's normal in the object frame: heights and tilts without moving every vertex
+    lowest = float((hull @ nR).min() + t @ n + d)
+    cos_all = -(normals @ nR)
     cos_max = math.cos(math.radians(max_tilt_deg))
     best: Contact | None = None
-    for p in patches:
-        c = float(-(R @ p.normal) @ n)
-        if c < cos_max or p.area_m2 < min_area_m2:
-            continue
+    for k in np.flatnonzero((cos_all >= cos_max) & (areas >= min_area_m2)):
+        p = patches[int(k)]
+        c = float(cos_all[k])
         h = (p.vertices @ R.T + t) @ n + d
         if h.min() > lowest + 1e-6 or abs(float(h.mean())) > max_gap_m:
             continue
@@ -132,6 +134,28 @@ def find_contact(
         if best is None or tilt < best.tilt_deg:
             best = Contact(p, float(h.mean()), tilt)
     return best
+
+
+_ARRAYS: LRUCache = LRUCache(maxsize=32)
+_ARRAYS_LOCK = threading.Lock()
+
+
+def _patch_arrays(patches: tuple[Patch, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(normals (P, 3), areas (P,), every hull vertex (V, 3)) of a patch tuple, built once per tuple (the tuples
+    are cached per template by :func:`support_patches`)."""
+    key = id(patches)
+    with _ARRAYS_LOCK:
+        hit = _ARRAYS.get(key)
+        if hit is not None and hit[0] is patches:
+            return hit[1]
+    arrays = (
+        np.array([p.normal for p in patches]),
+        np.array([p.area_m2 for p in patches]),
+        np.unique(np.concatenate([p.vertices for p in patches]), axis=0),
+    )
+    with _ARRAYS_LOCK:
+        _ARRAYS[key] = (patches, arrays)  # the tuple itself is kept, so its id is not reused meanwhile
+    return arrays
 
 
 def seat(T_cam_obj: Transform, contact: Contact, plane: np.ndarray) -> Transform:

@@ -70,6 +70,9 @@ __all__ = [
 ]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
+#: Weight of ``unexplained`` in the ranking score: scene surface beside the pose that it leaves unexplained is
+#: evidence against it, but in clutter it is mostly the neighbours' (docs/alignment.md, "The score in clutter").
+UNEXPLAINED_WEIGHT = 0.5
 FEATURE_NAMES: tuple[str, ...] = (
     "fitness",
     "rmse_rel",
@@ -107,8 +110,8 @@ class Features:
         """Hypothesis ranking score in [-3, 1] (higher is better); ``fitness - unexplained`` without a viewpoint
         (the depth features NaN)."""
         if math.isnan(self.consistent):
-            return self.fitness - self.unexplained
-        return self.consistent * self.fitness - 2.0 * self.free_space - self.unexplained
+            return self.fitness - UNEXPLAINED_WEIGHT * self.unexplained
+        return self.consistent * self.fitness - 2.0 * self.free_space - UNEXPLAINED_WEIGHT * self.unexplained
 
     def vector(self) -> np.ndarray:
         """(len(FEATURE_NAMES),) float64 in the order of :data:`FEATURE_NAMES`."""
@@ -161,6 +164,8 @@ def compute_features(
     box: tuple[np.ndarray, np.ndarray] | None = None,
     box_margin_m: float = 0.03,
     explain_m: float = 0.015,
+    window_px: int = 2,
+    occlusion_aware: bool = True,
 ) -> Features:
     """Features of the pose ``T_cam_obj`` whose visible template is ``view``.
 
@@ -174,7 +179,7 @@ def compute_features(
         return Features(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, inlier_m)
     p_cam = T_cam_obj.apply(view.points_obj)
     d, _ = tree.query(p_cam, k=1, distance_upper_bound=inlier_m)
-    fitness = float(np.isfinite(d).mean())
+    near = np.isfinite(d)
     q = scene_xyz[view.pixels[:, 1] * intrinsics.width + view.pixels[:, 0]]
     n_cam = T_cam_obj.apply_vectors(view.normals_obj)
     r = np.abs(np.einsum("ij,ij->i", n_cam, p_cam - q))
@@ -184,9 +189,28 @@ def compute_features(
     D = depth_image[view.pixels[:, 1], view.pixels[:, 0]]
     has = D > 0
     diff = D - view.depth_m  # > 0: the scene is behind the template surface
-    free = float(np.mean(has & (diff > depth_tol_m)))
-    occl = float(np.mean(has & (diff < -depth_tol_m)))
-    cons = float(np.mean(has & (np.abs(diff) <= depth_tol_m)))
+    occl_px = has & (diff < -depth_tol_m)
+    if window_px > 0:
+        # behind only if no return within window_px pixels comes up to the template: a silhouette the sensor and
+        # the model place a pixel or two apart is no evidence against the pose
+        from .kernels import window_min_depth
+
+        Dmin = window_min_depth(depth_image, np.ascontiguousarray(view.pixels, dtype=np.int64), int(window_px))
+        free_px = has & (Dmin - view.depth_m > depth_tol_m)
+    else:
+        free_px = has & (diff > depth_tol_m)
+    free = float(np.mean(free_px))
+    occl = float(np.mean(occl_px))
+    if occlusion_aware:
+        # template points hidden behind something else cannot be expected to be seen: fitness over the others,
+        # and the depth agreement over the pixels where the camera saw the template's depth or beyond
+        vis = ~occl_px
+        fitness = float(near[vis].mean()) if vis.any() else 0.0
+        seen = has & ~occl_px
+        cons = float(np.sum(seen & ~free_px) / max(np.sum(seen), 1)) if seen.any() else 0.0
+    else:
+        fitness = float(near.mean())
+        cons = float(np.mean(has & (np.abs(diff) <= depth_tol_m)))
     unexplained = 0.0
     if scene_points is not None and box is not None and len(scene_points):
         from scipy.spatial import cKDTree

@@ -18,7 +18,15 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_write", "atomic_path", "atomic_write_bytes", "atomic_write_text", "write_json", "write_yaml", "json_default"]
+__all__ = [
+    "atomic_write",
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "write_json",
+    "write_yaml",
+    "json_default",
+]
 
 
 @contextmanager

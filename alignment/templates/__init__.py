@@ -16,7 +16,8 @@ The library folder (this package's ``*.yaml``) holds one YAML file per template:
     kind: box
     units: m                     # m | cm | mm: scales params and the file geometry (frames are always metres)
     params: {extents: [0.2, 0.15, 0.1]}
-    symmetry: [{axis: [0, 0, 1], order: 2}]      # or "object" for a synthetic object's own symmetry
+    symmetry: [{axis: [0, 0, 1], order: 2}]      # or "object" for a synthetic object's own symmetry; an axis may
+                                                 # pass through offset: [x, y, z] (in units); order 0: continuous
     grasps: {pattern: face, count: 1}            # generated grasps (see _generate_grasps), optional
     frames:                                      # explicit frames in the pose-file form, optional
       grasp_top: {translation_m: [0, 0, 0.05], quaternion_xyzw: [1, 0, 0, 0]}
@@ -24,6 +25,11 @@ The library folder (this package's ``*.yaml``) holds one YAML file per template:
 A grasp tool frame has ``z`` = the approach direction, pointing into the object; its pre-grasp sits 10 cm back
 along the palm normal: ``pregrasp_<i> = grasp_<i> @ Transform.from_translation([0, 0, -0.10])``. Pre-grasps are
 added for every ``grasp_*`` frame that has none.
+
+A mesh file in a BOP ``models`` folder (``obj_<id>.ply`` beside ``models_info.json``) is read as BOP defines it:
+millimetres, with the model's declared ``symmetries_discrete`` (each as its axis, order and axis point,
+:meth:`geometry.Symmetry.from_transform`) and ``symmetries_continuous`` (order 0) and its ``diameter``
+(``params.diameter_m``).
 """
 
 from __future__ import annotations
@@ -211,6 +217,20 @@ def get_template(name_or_path: str | Path, *, library: str | Path | None = None)
             raise TemplateFileNotFoundError(f"template file {p} not found")
         if p.suffix.lower() in {".yaml", ".yml"}:
             return load_template_yaml(p)
+        info = bop_model_info(p)
+        if info is not None:  # a BOP model: millimetres, with its declared symmetries and diameter
+            t = _template_from_file(p, name=p.stem, units=0.001)
+            return Template(
+                name=t.name,
+                kind=t.kind,
+                symmetry=bop_symmetry(info),
+                frames=t.frames,
+                params={**t.params, "diameter_m": info.diameter_m, "bop_obj_id": info.obj_id},
+                mesh=t.mesh,
+                points=t.points,
+                source=t.source,
+                description=f"BOP object {info.obj_id} (diameter {1000 * info.diameter_m:.1f} mm)",
+            )
         return _template_from_file(p, name=p.stem, units=1.0)
     lib = folder / f"{s}.yaml"
     if lib.is_file():
@@ -262,7 +282,7 @@ def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_di
         raise TemplateError(f"{where}: 'params' must be a mapping")
     shape = _shape(kind, d, raw, scale, name, where, base_dir)
     _add_free_params(shape.params, raw, scale)
-    symmetry = _parse_symmetry(d.get("symmetry", []), where, shape.symmetry)
+    symmetry = _parse_symmetry(d.get("symmetry", []), where, shape.symmetry, scale)
     description = str(d.get("description", "")) or shape.description
     parts = dict(symmetry=symmetry, params=shape.params, mesh=shape.mesh, points=shape.points, description=description)
     # the generated grasps read the shape (its top face, its rim parameter): a template without frames first
@@ -437,23 +457,64 @@ def _pos(v: Any, what: str, where: str) -> float:
     return float(v)
 
 
-def _parse_symmetry(v: Any, where: str, object_symmetry: tuple[Symmetry, ...]) -> tuple[Symmetry, ...]:
+def _parse_symmetry(
+    v: Any, where: str, object_symmetry: tuple[Symmetry, ...], scale: float = 1.0
+) -> tuple[Symmetry, ...]:
     if v == "object":
         return object_symmetry
     if v is None:
         return ()
     if not isinstance(v, list):
-        raise TemplateError(f"{where}: 'symmetry' must be a list of {{axis, order}} or 'object'")
+        raise TemplateError(f"{where}: 'symmetry' must be a list of {{axis, order[, offset]}} or 'object'")
     out = []
     for i, s in enumerate(v):
-        if not isinstance(s, dict) or set(s) - {"axis", "order"}:
-            raise TemplateError(f"{where}: symmetry[{i}] must be {{axis: [x, y, z], order: n}}")
+        if not isinstance(s, dict) or set(s) - {"axis", "order", "offset"}:
+            raise TemplateError(f"{where}: symmetry[{i}] must be {{axis: [x, y, z], order: n, offset: [x, y, z]}}")
         axis = _vec(s.get("axis"), 3, f"symmetry[{i}].axis", where)
+        off = _vec(s.get("offset", [0.0, 0.0, 0.0]), 3, f"symmetry[{i}].offset", where) * scale
         try:
-            out.append(Symmetry(tuple(float(x) for x in axis), s.get("order")))
+            out.append(Symmetry(tuple(float(x) for x in axis), s.get("order"), tuple(float(x) for x in off)))
         except (TransformError, TypeError) as e:
             raise TemplateError(f"{where}: symmetry[{i}]: {e}") from None
     return tuple(out)
+
+
+def bop_model_info(path: Path):
+    """The ``datasets.bop.BopModelInfo`` of a mesh in a BOP ``models`` folder (``obj_<id>.*`` beside
+    ``models_info.json``), else None."""
+    import re
+
+    m = re.fullmatch(r"obj_(\d+)", path.stem)
+    info_p = path.parent / "models_info.json"
+    if m is None or not info_p.is_file():
+        return None
+    from datasets.bop import read_bop_models_info
+    from datasets.errors import DatasetError
+
+    try:
+        info = read_bop_models_info(info_p).get(int(m.group(1)))
+    except DatasetError as e:
+        raise TemplateError(f"{path}: {e}") from None
+    if info is None:
+        raise TemplateError(f"{path}: {info_p} has no entry for object {int(m.group(1))}")
+    return info
+
+
+def bop_symmetry(info) -> tuple[Symmetry, ...]:
+    """A BOP model's declared symmetries as :class:`geometry.Symmetry` (discrete: axis, order and axis point of
+    each listed transform; continuous: order 0)."""
+    out = []
+    for S in info.symmetries_discrete:
+        try:
+            out.append(Symmetry.from_transform(S))
+        except TransformError as e:
+            raise TemplateError(f"BOP object {info.obj_id}: symmetries_discrete: {e}") from None
+    for axis, offset in info.symmetries_continuous:
+        out.append(Symmetry(axis, 0, offset))
+    # a discrete turn about a continuous axis is already in the continuous symmetry
+    cont = [np.asarray(s.axis) for s in out if s.continuous]
+    keep = [s for s in out if s.continuous or not any(abs(abs(float(np.dot(s.axis, c))) - 1.0) < 1e-3 for c in cont)]
+    return tuple(keep)
 
 
 def _parse_frames(v: Any, where: str) -> dict[str, Transform]:

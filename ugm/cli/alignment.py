@@ -204,10 +204,28 @@ def bench_align(
     methods: str | None = typer.Option(None, "--methods", help="Comma-separated (default: all)."),
     objects: str | None = typer.Option(None, "--objects", help="Comma-separated synthetic objects (default: all)."),
     out: Path = typer.Option(Path("out/bench/align"), "--out"),
-    real: str | None = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
-    data_dir: Path | None = typer.Option(
-        None, "--data-dir", help="Folder holding pcl_milk_scene (default ../shared/data or UGM_SHARED_DATA)."
+    real: str | None = typer.Option(
+        None,
+        "--real",
+        help="Recorded data instead of synthetic: 'milk' (the PCL milk scene), 'bop' (every frame and object >= 50 % "
+        "visible of a BOP-layout folder, --data-dir), 'scans' (scan pairs with a reference transform, --data-dir).",
     ),
+    data_dir: Path | None = typer.Option(
+        None,
+        "--data-dir",
+        help="milk: the folder holding pcl_milk_scene (default ../shared/data); bop: the BOP dataset folder "
+        "(models/, test/...); scans: the folder of scans and <A>_to_<B>_reference.txt files.",
+    ),
+    clutter: bool = typer.Option(
+        False,
+        "--clutter",
+        help="Synthetic cluttered tabletop frames like real RGB-D test frames (alignment.scenes): --samples "
+        "frames, one hint per bin and object.",
+    ),
+    meshes: Path | None = typer.Option(
+        None, "--meshes", help="With --clutter: a BOP models folder to draw objects from (besides ours)."
+    ),
+    sensor: str | None = typer.Option(None, "--sensor", help="auto | kinect | depth | lidar | none."),
     records: Path | None = typer.Option(
         None,
         "--records",
@@ -224,22 +242,30 @@ def bench_align(
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
     import os
 
-    from alignment.benchmark import CEILING_SUFFIX, plot_success, run_benchmark, summarise, write_records
+    from alignment.benchmark import CEILING_SUFFIX, PLAIN, plot_success, run_benchmark, summarise, write_records
     from alignment.snap import METHODS
 
     if samples < 1:
         raise typer.BadParameter("--samples must be >= 1")
-    cfg = ctx.obj.config().alignment
-    ms = split_list(methods) or list(METHODS)
+    cfg = ctx.obj.config(_align_overrides(sensor=sensor)).alignment
     obj = split_list(objects)
     source = "synthetic"
     milk_dir = None
+    if real is not None and clutter:
+        raise typer.BadParameter("--real and --clutter are two sources: give one")
     if real is not None:
-        if real != "milk":
-            raise ValueError(f"--real: only 'milk' is available, got {real!r}")
-        source = "milk"
-        root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
-        milk_dir = Path(root) / "pcl_milk_scene"
+        if real not in ("milk", "bop", "scans"):
+            raise typer.BadParameter(f"--real: one of milk, bop, scans, got {real!r}")
+        source = real
+        if real == "milk":
+            root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
+            milk_dir = Path(root) / "pcl_milk_scene"
+        elif data_dir is None:
+            raise typer.BadParameter(f"--real {real} needs --data-dir")
+    elif clutter:
+        source = "clutter"
+    per_object = source in ("bop", "scans", "clutter")
+    ms = split_list(methods) or (list(METHODS) + ([PLAIN] if per_object else []))
     if records is not None:
         from alignment.benchmark import read_records, rescore
         from alignment.verify import load_trust_model
@@ -265,17 +291,24 @@ def bench_align(
                 objects=obj,
                 source=source,
                 milk_dir=milk_dir,
+                data_dir=data_dir,
+                models_dir=meshes,
                 params=cfg.snap_params(),
                 trust=trust,
-                on_sample=lambda i: bar.advance(task),
+                on_sample=lambda i: bar.update(task, completed=i + 1),
+                on_total=lambda n: bar.update(task, total=n),
                 ceiling=ceiling,
+                sensor=cfg.sensor,
             )
     doc = summarise(recs, source=source, seed=seed, samples=samples)
     ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
     doc["command"] = (
         f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}"
         + (f" --objects {','.join(obj)}" if obj else "")
-        + (f" --real {source}" if source != "synthetic" else "")
+        + (f" --real {source}" if source in ("milk", "bop", "scans") else "")
+        + (f" --data-dir {data_dir}" if data_dir is not None else "")
+        + (" --clutter" if source == "clutter" else "")
+        + (f" --meshes {meshes}" if meshes is not None and source == "clutter" else "")
         + (" --ceiling" if "ceiling" in doc else "")
     )
     if records is not None:
@@ -318,6 +351,22 @@ def _print_table(doc: dict) -> None:
             f"P {f(tr['precision'])} R {f(tr['recall'])}",
             end_section=True,
         )
+    for m, d in doc["methods"].items():
+        if "by_object" not in d:
+            continue
+        bins = d["bins_add"]
+        tab.add_row(
+            m,
+            "ADD<0.1d by bin",
+            "",
+            " / ".join(f(bins[b]) for b in ("good", "acceptable", "poor", "very_poor")),
+            f"target bins {f(d['success_add_target_bins'])}",
+            f"E<1: {f(d['success_e'])}",
+        )
+        for o, v in d["by_object"].items():
+            tab.add_row(
+                m, f"object {o}", str(v["n"]), f(v["success_add"]), f"E<1 {f(v['success_e'])}", f(v["median_e"])
+            )
     for m, d in doc.get("ceiling", {}).items():
         for b, v in d["bins"].items():
             tab.add_row(
