@@ -28,11 +28,14 @@ __all__ = ["features_matrix", "fit_trust_model", "export_trees", "BOOSTED_PARAMS
 
 
 def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(X (n, k) float64 in the order of FEATURE_NAMES, y (n,) bool) from benchmark records with features."""
+    """(X (n, k) float64 in the order of FEATURE_NAMES, y (n,) bool) from benchmark records with features. The label
+    is the record's ADD(-S) < 0.1 d success where it has one (the per-object sources: objects of every size, for
+    which the field's criterion is what "right" means), else its E < 0.3 success; snaps without a viewpoint (their
+    depth features are None) are left out: they are never trusted."""
     X, y = [], []
     for r in records:
         f = r.features
-        if not f or r.error is not None:
+        if not f or r.error is not None or any(f.get(k) is None for k in ("free_space", "consistent")):
             continue
         F = Features(
             f["fitness"],
@@ -49,7 +52,8 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
             f.get("pose_sd", 0.0),
         )
         X.append(F.vector())
-        y.append(bool(r.success))
+        add = getattr(r, "success_add", None)
+        y.append(bool(add) if add is not None else bool(r.success))
     return np.asarray(X, dtype=np.float64), np.asarray(y, dtype=bool)
 
 

@@ -398,6 +398,10 @@ def bench_align_calibrate(
         "--model",
         help="boosted (gradient-boosted trees, shipped) or logistic (quadratic logistic regression).",
     ),
+    clutter: bool = typer.Option(
+        False, "--clutter", help="Snaps of synthetic cluttered tabletop frames (--samples frames) instead."
+    ),
+    meshes: Path | None = typer.Option(None, "--meshes", help="With --clutter: a BOP models folder to draw from."),
 ) -> None:
     """Fit the trust model (boosted trees, or a logistic regression, on the verification features) on a seeded
     synthetic set.
@@ -422,9 +426,11 @@ def bench_align_calibrate(
             recs = run_benchmark(
                 samples=samples,
                 seed=seed,
-                methods=ms,
+                methods=[m for m in ms if m != "plain"],
+                source="clutter" if clutter else "synthetic",
+                models_dir=meshes,
                 trust=TrustModel.heuristic(),
-                on_sample=lambda i: bar.advance(task),
+                on_sample=lambda i: bar.update(task, completed=i + 1),
             )
         write_records(recs, out.with_suffix(".samples.jsonl"))
     model, report = fit_trust_model(recs, precision_target=precision, seed=seed, kind=model_kind)
