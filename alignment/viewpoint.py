@@ -5,9 +5,10 @@ of the snap (the visible side of the template, the free-space check, the sensor'
 position and a pixel grid to look through. :func:`resolve_view` finds them:
 
 ``camera``   the sensor pose is known (``T_frame_sensor``, or the cloud is in its camera's frame: frame ``cam``, or
-             a camera came with the cloud or the call) and so is the camera (given, attached by the reader, or
+             a bag's CameraInfo in the cloud's own frame) and so is the camera (given, attached by the reader, or
              estimated from an organized grid): the snap looks through that camera, without its distortion (rays
-             are rays; only the image's own sampling is distorted).
+             are rays; only the image's own sampling is distorted). A camera given for a cloud in another frame
+             without the sensor's pose is an error: where it looked from is not known.
 ``virtual``  the sensor pose is known, the camera is not (an unorganized cloud, a LiDAR scan): a pinhole camera at
              the sensor, looking at the hint, whose pixel matches the point spacing near the hint
              (:func:`virtual_camera`).
@@ -72,8 +73,14 @@ def resolve_view(
     frame = cloud.frame if is_cloud else CAMERA_FRAME
     cam = camera if camera is not None else (cloud.camera if is_cloud else None)
     T_fs = T_frame_sensor
-    if T_fs is None and (frame == CAMERA_FRAME or cam is not None):
+    if T_fs is None and (frame == CAMERA_FRAME or (cam is not None and cam.source == "camerainfo")):
         T_fs = Transform.identity()
+    if T_fs is None and cam is not None:
+        raise AlignmentError(
+            f"a camera is given for a cloud in frame {frame!r} but not where it looked from: give the sensor's pose "
+            f"T_{frame}_<sensor> (--sensor-pose, manifest sensor_pose) or the cloud in the camera's frame (frame "
+            f"{CAMERA_FRAME!r})"
+        )
     if T_fs is None:
         return View("none", None, cam, cam.source if cam is not None else "none")
     in_sensor_frame = T_fs.angle == 0.0 and not np.any(T_fs.translation)

@@ -15,6 +15,7 @@ The library folder (this package's ``*.yaml``) holds one YAML file per template:
     name: box_small
     kind: box
     units: m                     # m | cm | mm: scales params and the file geometry (frames are always metres)
+    origin: file                 # mesh / cloud: file (the file's frame) | centroid (moved to the points' centroid)
     params: {extents: [0.2, 0.15, 0.1]}
     symmetry: [{axis: [0, 0, 1], order: 2}]      # or "object" for a synthetic object's own symmetry; an axis may
                                                  # pass through offset: [x, y, z] (in units); order 0: continuous
@@ -261,7 +262,19 @@ def load_template_yaml(path: str | Path) -> Template:
     return template_from_dict(d, where=str(p), base_dir=p.parent)
 
 
-_KEYS = {"name", "kind", "params", "file", "object", "units", "symmetry", "frames", "grasps", "description"}
+_KEYS = {
+    "name",
+    "kind",
+    "params",
+    "file",
+    "object",
+    "units",
+    "symmetry",
+    "frames",
+    "grasps",
+    "description",
+    "origin",
+}
 
 
 def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_dir: Path | None = None) -> Template:
@@ -281,6 +294,13 @@ def template_from_dict(d: Mapping[str, Any], *, where: str = "template", base_di
     if not isinstance(raw, dict):
         raise TemplateError(f"{where}: 'params' must be a mapping")
     shape = _shape(kind, d, raw, scale, name, where, base_dir)
+    origin = d.get("origin", "file")
+    if origin not in ("file", "centroid"):
+        raise TemplateError(f"{where}: 'origin' must be 'file' or 'centroid', got {origin!r}")
+    if origin == "centroid":
+        if kind not in ("mesh", "cloud"):
+            raise TemplateError(f"{where}: 'origin: centroid' applies to mesh and cloud templates, not {kind!r}")
+        shape = _centred(shape)
     _add_free_params(shape.params, raw, scale)
     symmetry = _parse_symmetry(d.get("symmetry", []), where, shape.symmetry, scale)
     description = str(d.get("description", "")) or shape.description
@@ -304,6 +324,21 @@ class _Shape:
     points: np.ndarray | None = None
     symmetry: tuple[Symmetry, ...] = ()
     description: str = ""
+
+
+def _centred(shape: _Shape) -> _Shape:
+    """The shape moved so that its points' (or vertices') centroid is the origin, axes kept;
+    ``params.origin_offset_m`` is that centroid in the file's frame (``T_frame_obj = T_frame_file @
+    translate(origin_offset_m)``)."""
+    pts = shape.points if shape.points is not None else np.asarray(shape.mesh.vertices, dtype=np.float64)
+    c = np.asarray(pts, dtype=np.float64).mean(axis=0)
+    mesh = None
+    if shape.mesh is not None:
+        mesh = shape.mesh.copy()
+        mesh.apply_translation(-c)
+    points = None if shape.points is None else shape.points - c
+    params = {**shape.params, "origin_offset_m": [float(x) for x in c]}
+    return _Shape(params, mesh, points, shape.symmetry, shape.description)
 
 
 def _shape(

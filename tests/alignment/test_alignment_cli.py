@@ -422,3 +422,105 @@ def test_align_labels_the_result_with_the_cloud_frame(scene_files, tmp_path):
     assert p.returncode == 0, p.stderr
     res = json.loads(out.read_text())
     assert res["T_cam_obj"]["parent"] == "head_camera" and res["T_cam_obj"]["child"] == "obj"
+
+
+@pytest.mark.slow
+def test_align_and_eval_take_camera_frame_sensor_and_sensor_pose(runner, app, scene_files, tmp_path):
+    """The cloud moved into a robot base and written unorganized (a PLY): `ugm align` with --frame, --camera and
+    --sensor-pose lands on the truth, labelled in `base`; a manifest line says the same with camera, frame, sensor
+    and sensor_pose; a pose file in another frame, a camera file with an unsupported distortion model and a cloud
+    with nothing near the hint are one line each, naming what is wrong."""
+    import yaml
+
+    from alignment.templates import get_template
+    from datasets import Cloud, save_cloud
+    from geometry import read_pose_file, symmetric_pose_error
+
+    d, sc = scene_files
+    T_base_cam = Transform.from_rotvec([0.2, -1.1, 0.3], [0.4, -0.1, 0.9])
+    save_cloud(tmp_path / "scene_base.ply", Cloud(T_base_cam.apply(sc.cloud.points)))
+    hint = read_pose_file(d / "hint.json").T
+    write_pose_file(tmp_path / "hint_base.json", T_base_cam @ hint, "base", "obj")
+    write_pose_file(tmp_path / "gt_base.json", T_base_cam @ sc.T_cam_obj, "base", "obj")
+    write_pose_file(tmp_path / "sensor.yaml", T_base_cam, "base", "head_camera")
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump(sc.intrinsics.to_dict()))
+    args = [
+        "align",
+        str(tmp_path / "scene_base.ply"),
+        "--template",
+        "valve",
+        "--hint",
+        str(tmp_path / "hint_base.json"),
+    ]
+    out = tmp_path / "r.json"
+    r = runner.invoke(
+        app,
+        [
+            *args,
+            "--frame",
+            "base",
+            "--camera",
+            str(tmp_path / "camera.yaml"),
+            "--sensor-pose",
+            str(tmp_path / "sensor.yaml"),
+            "--sensor",
+            "kinect",
+            "--json",
+            str(out),
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    assert res["T_cam_obj"]["parent"] == "base" and (res["view"], res["camera_source"], res["sensor"]) == (
+        "camera",
+        "file",
+        "kinect",
+    )
+    group = get_template("valve").symmetry
+    T = Transform.from_quat(res["T_cam_obj"]["quaternion_xyzw"], res["T_cam_obj"]["translation_m"])
+    assert symmetric_pose_error(T, T_base_cam @ sc.T_cam_obj, group).e < 0.3
+    # the manifest's keys
+    line = {
+        "id": "base",
+        "cloud": "scene_base.ply",
+        "frame": "base",
+        "camera": "camera.yaml",
+        "sensor": "kinect",
+        "sensor_pose": "sensor.yaml",
+        "template": "valve",
+        "hint": "hint_base.json",
+        "gt": "gt_base.json",
+    }
+    (tmp_path / "m.jsonl").write_text(
+        json.dumps(line) + "\n" + json.dumps({**line, "id": "nopose", "sensor_pose": None}) + "\n"
+    )
+    r = runner.invoke(
+        app, ["eval", "align", "--manifest", str(tmp_path / "m.jsonl"), "--out", str(tmp_path / "ev"), "--workers", "1"]
+    )
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(x) for x in (tmp_path / "ev" / "results.jsonl").read_text().splitlines()]
+    assert rows[0]["success"] and rows[0]["view"] == "camera" and rows[0]["T_cam_obj"]["parent"] == "base"
+    # a camera for a cloud in a base frame, without the sensor's pose: where it looked from is unknown
+    assert "error" in rows[1] and "sensor's pose" in rows[1]["error"] and "T_base_<sensor>" in rows[1]["error"]
+    # bad inputs: one line, exit 2
+    (tmp_path / "fisheye.yaml").write_text(
+        yaml.safe_dump({**sc.intrinsics.to_dict(), "distortion_model": "equidistant", "distortion": [0.1, 0, 0, 0]})
+    )
+    far = Transform.from_translation((T_base_cam @ hint).translation + [3.0, 0.0, 0.0])
+    write_pose_file(tmp_path / "far.json", far, "base", "obj")
+    cases = [
+        ([*args, "--frame", "map"], "'base'"),
+        ([*args, "--frame", "base", "--camera", str(tmp_path / "fisheye.yaml")], "distortion_model"),
+        ([*args[:4], "--hint", str(tmp_path / "far.json"), "--frame", "base"], "not in view"),
+    ]
+    for argv, words in cases:
+        p = subprocess.run(
+            [sys.executable, "-m", "ugm", *argv],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=300,
+            env=_clean_env(),
+        )
+        err = " ".join(p.stderr.split())
+        assert p.returncode == 2 and words in err and "Traceback" not in err, (argv, err)

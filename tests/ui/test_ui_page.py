@@ -252,3 +252,151 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+# ---------------------------------------------------------------------------------------------- a recorded cloud
+@pytest.fixture(scope="module")
+def milk(shared_data, tmp_path_factory):
+    """The PCL milk scene as a user opens it: the scene PCD, the tutorial model as a point-cloud template centred on
+    its points (a template YAML, `origin: centroid`), the ground truth from the model-to-scene matrix moved to that
+    centre, and a hint 4 cm / 6 deg off it (pose files)."""
+    import yaml
+
+    from geometry import POSE_TOL, write_pose_file
+    from geometry.so3 import project_to_so3, rotation_error
+
+    d = shared_data / "pcl_milk_scene"
+    out = tmp_path_factory.mktemp("milk_ui")
+    (out / "milk.yaml").write_text(
+        yaml.safe_dump(
+            {"name": "milk", "kind": "cloud", "file": str(d / "milk_model_tutorial.pcd"), "origin": "centroid"}
+        )
+    )
+    from alignment.templates import get_template
+
+    t = get_template(out / "milk.yaml")
+    M = np.loadtxt(d / "milk_model_tutorial_to_scene.txt").reshape(4, 4)
+    assert rotation_error(M[:3, :3]) <= POSE_TOL
+    from geometry import Transform
+
+    T_file = Transform(project_to_so3(M[:3, :3]), M[:3, 3])
+    gt = T_file @ Transform.from_translation(t.params["origin_offset_m"])
+    hint = gt @ Transform.from_rotvec(np.radians(6.0) * np.array([0.6, -0.8, 0.0]), [0.03, -0.02, 0.0177])
+    write_pose_file(out / "gt.json", gt, "cam", "obj")
+    write_pose_file(out / "hint.json", hint, "cam", "obj")
+    return {"scene": d / "milk_cartoon_all_small_clorox.pcd", "template": str(out / "milk.yaml"), "dir": out, "gt": gt}
+
+
+def _milk_page(milk, **kw):
+    from ugm.cli.ui import recorded_page_inputs
+
+    cap, mount = recorded_page_inputs(
+        milk["scene"], None, milk["template"], milk["dir"] / "hint.json", milk["dir"] / "gt.json", None
+    )
+    return cap, OperatorUI(cap, port=0, seed=0, T_base_cam=mount, template=milk["template"], **kw)
+
+
+@pytest.mark.real_data
+def test_recorded_cloud_session_snaps_against_its_ground_truth(milk) -> None:
+    """A recording on its own: the gizmo starts at the given hint (in the cloud's frame, no mount), Snap reports
+    its error against the given ground truth, Plan is refused for want of a camera mount."""
+    cap, _ = _milk_page(milk)
+    assert cap.intrinsics is None and cap.cloud.frame == "cam"  # the organized grid gives the camera in the snap
+    s = OperatorSession(cap, T_base_cam=None, template=milk["template"])
+    assert not s.can_plan
+    hint = s.initial_hint()
+    assert pose_error(hint, milk["gt"]).et_cm == pytest.approx(np.linalg.norm([3.0, 2.0, 1.77]), abs=1e-6)
+    view = s.snap(hint)
+    assert view.result.camera_source == "estimated" and view.result.view == "camera"
+    assert view.error is not None and view.error["et_cm"] < 0.5 and view.error["eq_deg"] < 1.0
+    with pytest.raises(OperatorError, match="camera-mount"):
+        s.make_plan()
+    # without a hint the gizmo starts at the crop's centre: among the scene's points, in front of the camera
+    from ugm.tasks import recorded_capture
+
+    bare = OperatorSession(recorded_capture(cap.cloud), T_base_cam=None, template=milk["template"])
+    c = bare.initial_hint().translation
+    assert 0.5 < c[2] < 2.1 and np.min(np.linalg.norm(cap.cloud.points - c, axis=1)) < 0.05
+
+
+@pytest.mark.real_data
+def test_ui_command_refuses_poses_in_another_frame(milk, tmp_path) -> None:
+    from alignment.errors import HintError
+    from geometry import write_pose_file
+    from ugm.cli.ui import recorded_page_inputs
+
+    write_pose_file(tmp_path / "base_hint.json", milk["gt"], "base", "obj")
+    with pytest.raises(HintError, match="'base'.*'cam'"):
+        recorded_page_inputs(milk["scene"], None, milk["template"], tmp_path / "base_hint.json", None, None)
+    write_pose_file(tmp_path / "mount.json", milk["gt"], "world", "cam")
+    with pytest.raises(HintError, match="T_base_cam"):
+        recorded_page_inputs(milk["scene"], None, milk["template"], None, None, tmp_path / "mount.json")
+
+
+def _screen(client, p: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
+    """Where the browser draws the world point ``p``: the page's own camera (viser reports it), a pinhole with
+    viser's vertical field of view, OpenGL axes (the camera looks along its -z, y up)."""
+    from geometry import Transform
+
+    cam = client.camera
+    w, x, y, z = cam.wxyz
+    T_world_cam = Transform.from_quat([x, y, z, w], cam.position)
+    q = T_world_cam.inverse().apply(np.asarray(p, dtype=float))
+    f = 0.5 * size[1] / np.tan(0.5 * cam.fov)
+    return size[0] / 2 + f * q[0] / -q[2], size[1] / 2 - f * q[1] / -q[2]
+
+
+@pytest.mark.browser
+@pytest.mark.slow
+@pytest.mark.real_data
+def test_browser_on_a_recorded_cloud_drag_snap_and_error(milk, tmp_path: Path) -> None:
+    """The milk scene in headless chromium: the gizmo starts at the hint; dragging its x arrow moves the hint (the
+    page says so); Snap reports trusted or not and the error against the ground truth, as the session computed."""
+    from playwright.sync_api import sync_playwright
+
+    cap, ui = _milk_page(milk)
+    ui.start()
+    size = (1280, 800)
+    try:
+        with sync_playwright() as p:
+            browser = _browser(p)
+            page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+            page.goto(ui.url)
+            page.get_by_role("button", name="Snap").wait_for(timeout=60_000)
+            _dismiss_software_gl_notice(page)
+            deadline = time.time() + 30
+            while not ui.sessions and time.time() < deadline:
+                time.sleep(0.2)
+            session = next(iter(ui.sessions.values()))
+            client = ui.server.get_clients()[next(iter(ui.sessions))]
+            time.sleep(2.0)  # the page reports its camera once it has drawn
+            start = session.T_base_obj_hint
+            # the x arrow of the gizmo (drawn along the hint's x axis, a third of its scale out): press, drag, release
+            scale = max(2.0 * session.template.radius_m, 0.1)
+            a = start.apply(np.array([0.35 * scale, 0.0, 0.0]))
+            b = start.apply(np.array([0.35 * scale + 0.04, 0.0, 0.0]))
+            (ua, va), (ub, vb) = _screen(client, a, size), _screen(client, b, size)
+            page.mouse.move(ua, va)
+            page.mouse.down()
+            for k in range(1, 11):
+                page.mouse.move(ua + (ub - ua) * k / 10, va + (vb - va) * k / 10)
+                time.sleep(0.05)
+            page.mouse.up()
+            page.get_by_text("hint moved: press Snap").wait_for(timeout=30_000)
+            moved = session.T_base_obj_hint
+            assert moved is not start and pose_error(moved, start).et_cm > 0.5
+            page.get_by_role("button", name="Snap").click(timeout=60_000)
+            status = page.get_by_text("snap #1: snapped (")
+            status.wait_for(timeout=120_000)
+            text = status.inner_text()
+            details = page.get_by_text("off the ground truth by")
+            details.wait_for(timeout=30_000)
+            shown = details.inner_text()
+            page.screenshot(path=str(tmp_path / "ui_milk.png"))
+            assert page.get_by_role("button", name="Plan").is_disabled()  # no camera mount
+            browser.close()
+        view = session.snap_view
+        assert view is not None and ("(trusted)" in text) == view.trusted
+        assert f"{view.error['et_cm']:.2f} cm" in shown and view.error["et_cm"] < 0.5
+    finally:
+        ui.stop()

@@ -1,4 +1,4 @@
-"""``ugm ui``: the operator's web page (viser) on the embedded synthetic valve scene."""
+"""``ugm ui``: the operator's web page (viser) on the embedded synthetic valve scene, or on a recorded cloud."""
 
 from __future__ import annotations
 
@@ -27,6 +27,26 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
         ),
         boxes: Path | None = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame) to plan around."),
+        cloud: Path | None = typer.Option(
+            None, "--cloud", help="A recorded cloud (any supported format) instead of the synthetic valve scene."
+        ),
+        camera: str | None = typer.Option(
+            None, "--camera", help="With --cloud: its camera file (as `ugm align --camera`); default: its own."
+        ),
+        template: str | None = typer.Option(
+            None, "--template", help="The template to snap: a library name or a mesh / cloud file (default: valve)."
+        ),
+        hint: Path | None = typer.Option(
+            None, "--hint", help="With --cloud: where the gizmo starts, T_<frame>_obj (default: the crop's centre)."
+        ),
+        gt: Path | None = typer.Option(
+            None, "--gt", help="With --cloud: the ground truth T_<frame>_obj; the snap's error against it is shown."
+        ),
+        camera_mount_pose: Path | None = typer.Option(
+            None,
+            "--camera-mount",
+            help="With --cloud: the cloud's frame on the robot, T_base_<frame>; Plan is offered only with it.",
+        ),
     ) -> None:
         """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
         from planning.collision import read_boxes
@@ -38,14 +58,27 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         bind = host if host is not None else cfg.service.host
         check_page_bind(bind, cfg.service.api_keys)  # before the scene is built: a refused bind fails at once
         lib = library_dir if library_dir is not None else Path("out/demo/library")
-        capture = capture_valve(seed)
+        if cloud is None:
+            for name, v in (
+                ("--camera", camera),
+                ("--hint", hint),
+                ("--gt", gt),
+                ("--camera-mount", camera_mount_pose),
+            ):
+                if v is not None:
+                    raise typer.BadParameter(f"{name} goes with --cloud (a recorded cloud)")
+            capture = capture_valve(seed)
+            T_base_cam = camera_mount(cfg.demo.camera_position_m, cfg.demo.camera_pitch_deg)
+        else:
+            capture, T_base_cam = recorded_page_inputs(cloud, camera, template, hint, gt, camera_mount_pose)
         page = OperatorUI(
             capture,
             config=cfg,
             host=bind,
             port=port,
             api_keys=cfg.service.api_keys,
-            T_base_cam=camera_mount(cfg.demo.camera_position_m, cfg.demo.camera_pitch_deg),
+            T_base_cam=T_base_cam,
+            template=template or "valve",
             library_dir=lib,
             boxes=read_boxes(boxes) if boxes is not None else (),
             seed=seed,
@@ -55,3 +88,33 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         if not lib.exists():
             err_console.print(f"note: no library in {lib} yet; the first Confirm grows one (about a minute)")
         page.serve_forever()
+
+
+def recorded_page_inputs(cloud: Path, camera: str | None, template: str | None, hint, gt, mount):
+    """``(Capture, T_base_cam or None)`` for ``ugm ui --cloud``: the cloud (any format), its camera, the template
+    checked, the hint and ground truth as ``T_<frame>_obj`` and the mount as ``T_base_<frame>`` (frames checked
+    against the cloud's: a pose in another frame is refused, naming both)."""
+    from alignment.errors import HintError
+    from alignment.hint import hint_for_cloud
+    from alignment.templates import get_template
+    from geometry import read_pose_file
+    from ugm.tasks import recorded_capture
+
+    from .alignment import load_scene_cloud, read_camera_arg
+
+    poses = {k: read_pose_file(v) for k, v in (("hint", hint), ("gt", gt), ("mount", mount)) if v is not None}
+    cam = read_camera_arg(camera) if camera is not None else None
+    get_template(template or "valve")  # a bad template fails before the cloud is read
+    c = load_scene_cloud(cloud)
+    T = {k: hint_for_cloud(p, c.frame, where=f"--{k}") for k, p in poses.items() if k != "mount"}
+    T_base_cam = None
+    if "mount" in poses:
+        m = poses["mount"]
+        if m.parent != "base" or m.child != c.frame:
+            raise HintError(
+                f"--camera-mount: the pose is T_{m.parent}_{m.child}; it must be T_base_{c.frame} (parent 'base', "
+                f"child the cloud's frame {c.frame!r})"
+            )
+        T_base_cam = m.T
+    cap = recorded_capture(c, camera=cam, T_cam_obj_true=T.get("gt"), T_cam_obj_hint=T.get("hint"))
+    return cap, T_base_cam

@@ -22,15 +22,17 @@ from .capture import (
     Capture,
     camera_mount,
     capture_valve,
+    crop_centre,
     exact_perturbation,
     recapture,
+    recorded_capture,
     simulate_hint,
 )
 from .errors import TaskError, TaskInputError, TaskStateError
 from .execute import ExecutionOutcome, execute_valve_plan, load_monitor
 from .library import LIBRARY_MAX_MISALIGNMENT_CM, LIBRARY_MAX_MISALIGNMENT_DEG, LibraryUse, ensure_library
 from .plan import ValvePlan, plan_distance_rad, plan_valve_turn, valve_spec
-from .snap import sensor_pose_for_cloud, snap_template, template_points, valve_pose_error
+from .snap import sensor_pose_for_cloud, snap_template, template_points, template_pose_error, valve_pose_error
 
 __all__ = [
     "Capture",
@@ -38,11 +40,14 @@ __all__ = [
     "camera_mount",
     "capture_valve",
     "recapture",
+    "recorded_capture",
+    "crop_centre",
     "simulate_hint",
     "exact_perturbation",
     "snap_template",
     "sensor_pose_for_cloud",
     "valve_pose_error",
+    "template_pose_error",
     "template_points",
     "ValvePlan",
     "valve_spec",

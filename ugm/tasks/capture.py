@@ -1,9 +1,10 @@
 """Capture: the cloud the operator works on, and the simulated operator's hint.
 
 The embedded default is a synthetic depth capture of the valve (:func:`capture_valve`, no data needed);
-:func:`recapture` takes a fresh cloud of the same place after the valve may have moved. Frames: ``cam`` (the
-camera's optical frame, OpenCV axes), ``obj`` = ``valve`` (the valve template frame, +z its turning axis, towards
-the camera), ``base`` (the robot base). Metres and radians.
+:func:`recapture` takes a fresh cloud of the same place after the valve may have moved;
+:func:`recorded_capture` wraps a recorded cloud (any format, its camera, an optional ground truth and hint) for
+the operator page. Frames: ``cam`` (the camera's optical frame, OpenCV axes), ``obj`` = ``valve`` (the valve
+template frame, +z its turning axis, towards the camera), ``base`` (the robot base). Metres and radians.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ __all__ = [
     "camera_mount",
     "capture_valve",
     "recapture",
+    "recorded_capture",
+    "crop_centre",
     "simulate_hint",
     "exact_perturbation",
 ]
@@ -53,18 +56,22 @@ DEFAULT_T_BASE_CAM = camera_mount((-0.15, 0.0, 0.80), 20.0)
 class Capture:
     """One depth capture of the valve.
 
-    cloud : the scene cloud in frame ``cam`` (points (N, 3) float64 metres; ``label`` field 1 = valve points).
-    T_cam_obj : the TRUE valve pose at capture time (the synthetic camera's ground truth).
-    intrinsics : the camera's pinhole intrinsics (pixels).
-    source : ``synthetic:valve:<seed>`` or ``recapture:valve:<seed>``.
+    cloud : the scene cloud (points (N, 3) float64 metres; for the synthetic captures frame ``cam`` and a ``label``
+        field, 1 = valve points).
+    T_cam_obj : the TRUE object pose at capture time (the synthetic camera's ground truth, a recording's given
+        ground truth ``T_<frame>_obj``), or None when unknown.
+    intrinsics : the camera (pixels), or None (a recording without one: the snap estimates it or looks without).
+    source : ``synthetic:valve:<seed>``, ``recapture:valve:<seed>`` or the recording's path.
     scene : the synthetic scene of a first capture (its support frame, for :func:`recapture`), else None.
+    T_cam_obj_hint : a recording's given hint (``T_<frame>_obj``), else None.
     """
 
     cloud: Cloud
-    T_cam_obj: Transform
-    intrinsics: Intrinsics
+    T_cam_obj: Transform | None
+    intrinsics: Intrinsics | None
     source: str
     scene: Scene | None = None
+    T_cam_obj_hint: Transform | None = None
 
 
 def capture_valve(seed: int, *, distance_m: tuple[float, float] = (0.80, 0.85), max_tilt_deg: float = 15.0) -> Capture:
@@ -104,6 +111,37 @@ def recapture(first: Capture, T_cam_obj_now: Transform, *, seed: int) -> Capture
         pts.astype(np.float32).astype(np.float64), {"label": labels}, frame="cam", source=f"recapture:valve:{seed}"
     )
     return Capture(cloud, T_cam_obj_now, first.intrinsics, cloud.source, None)
+
+
+def recorded_capture(
+    cloud: Cloud,
+    *,
+    camera: Intrinsics | None = None,
+    T_cam_obj_true: Transform | None = None,
+    T_cam_obj_hint: Transform | None = None,
+) -> Capture:
+    """A recorded cloud as the operator page works on it: its camera (given, else the cloud's own), the given
+    ground truth and hint, all in the cloud's frame."""
+    if len(cloud) == 0:
+        raise TaskInputError(f"{cloud.source or 'the cloud'}: no points to work on")
+    cam = camera if camera is not None else cloud.camera
+    return Capture(cloud, T_cam_obj_true, cam, cloud.source or "recorded", None, T_cam_obj_hint)
+
+
+def crop_centre(cloud: Cloud, camera: Intrinsics | None = None) -> np.ndarray:
+    """(3,) float64 where the page drops the template when no hint is given: the median of the points seen through
+    the middle fifth of the image (a camera-frame cloud with its camera), else the median of all points."""
+    pts = np.asarray(cloud.points, dtype=np.float64)
+    cam = camera if camera is not None else cloud.camera
+    if cam is not None and cloud.frame == "cam":
+        z = pts[:, 2]
+        front = pts[z > 1e-3]
+        if len(front):
+            uv = cam.pinhole().project(front)
+            mid = (np.abs(uv[:, 0] - cam.cx) < 0.1 * cam.width) & (np.abs(uv[:, 1] - cam.cy) < 0.1 * cam.height)
+            if mid.sum() >= 10:
+                return np.median(front[mid], axis=0)
+    return np.median(pts, axis=0)
 
 
 def exact_perturbation(rng: np.random.Generator, *, cm: float, deg: float) -> Transform:

@@ -25,7 +25,7 @@ from datasets.synthetic import object_spec
 from datasets.types import Cloud
 from geometry import FramedPose, Transform, symmetric_pose_error
 
-__all__ = ["snap_template", "sensor_pose_for_cloud", "valve_pose_error", "template_points"]
+__all__ = ["snap_template", "sensor_pose_for_cloud", "valve_pose_error", "template_pose_error", "template_points"]
 
 
 def sensor_pose_for_cloud(pose: FramedPose, cloud_frame: str, *, where: str = "sensor pose") -> Transform:
@@ -88,6 +88,14 @@ def valve_pose_error(T_est: Transform, T_true: Transform) -> dict[str, float]:
     """Symmetry-aware error of a valve pose estimate (the synthetic valve's declared symmetry): ``et_cm``,
     ``eq_deg`` and ``e`` = et_cm + eq_deg, rounded to 1e-3."""
     e = symmetric_pose_error(T_est, T_true, object_spec("valve").symmetry)
+    et, eq = float(e.et_cm), float(e.eq_deg)
+    return {"et_cm": round(et, 3), "eq_deg": round(eq, 3), "e": round(et + eq, 3)}
+
+
+def template_pose_error(template: Template, T_est: Transform, T_true: Transform) -> dict[str, float]:
+    """Symmetry-aware error of a pose of ``template`` (its declared symmetry): ``et_cm``, ``eq_deg`` and ``e`` =
+    et_cm + eq_deg, rounded to 1e-3."""
+    e = symmetric_pose_error(T_est, T_true, template.symmetry)
     et, eq = float(e.et_cm), float(e.eq_deg)
     return {"et_cm": round(et, 3), "eq_deg": round(eq, 3), "e": round(et + eq, 3)}
 

@@ -1,6 +1,8 @@
-"""The operator's web page (viser): the scene cloud and the valve template, a transform gizmo for the hint, a
-Snap button, the snapped result coloured by its trust check (green trusted, red not), a Plan button that previews
-the motion as a ghost robot, and a Confirm button before anything executes.
+"""The operator's web page (viser): the scene cloud and the template, a transform gizmo for the hint, a Snap button,
+the snapped result coloured by its trust check (green trusted, red not), its error against the ground truth when
+one is known, a Plan button that previews the motion as a ghost robot (only with a camera mount), and a Confirm
+button before anything executes. The embedded synthetic valve scene is the default; any recorded cloud and any
+template (a library name or a mesh / cloud file) can be opened instead (``ugm ui --cloud``).
 
 Security (the key rule and the loopback rule are :mod:`ugm.security`'s, shared with the service): the page binds
 to loopback unless an API key is configured (``service.api_keys`` or ``UGM_API_KEY``), and any configured key must
@@ -10,7 +12,8 @@ handshake is refused (403) when its ``Origin`` is not the page's own, and, witho
 addressed to is not a loopback name (a foreign web page open in the operator's browser, or a DNS-rebinding name,
 cannot drive the page).
 
-Everything is drawn in the robot ``base`` frame (metres); the cloud is moved there by the fixed ``T_base_cam``.
+With a camera mount everything is drawn in the robot ``base`` frame (metres), the cloud moved there by the fixed
+``T_base_cam``; without one, in the cloud's own frame, with no robot.
 """
 
 from __future__ import annotations
@@ -148,12 +151,15 @@ class OperatorUI:
 
     Parameters
     ----------
-    capture : the cloud the operator works on (``ugm.tasks.capture_valve``) with its synthetic ground truth.
+    capture : the cloud the operator works on (``ugm.tasks.capture_valve``, or ``ugm.tasks.recorded_capture`` for a
+        recording) with its ground truth when known.
+    template : the template to snap (a library name or a mesh / cloud file).
     host, port : where to bind (port 0 = any free port; :attr:`port` tells which after :meth:`start`).
     api_keys : accepted keys (each must pass :func:`ugm.security.validate_keys`); required when ``host`` is not
         loopback.
     config : the resolved config (the robot and the turn from ``planning``, the snap from ``alignment``, the
-        execution from ``monitoring.execution``). T_base_cam : the fixed camera mount.
+        execution from ``monitoring.execution``). T_base_cam : the fixed camera mount; None: the page shows the
+        cloud's frame, without the robot, and Plan is not offered.
     boxes : obstacle boxes (base frame) the Plan button plans around, beside the cloud.
     library_dir : where the monitor's trajectory libraries live (one per valve placement, grown on the first
         Confirm for that placement; the demo's ``out/demo/library`` is reused when it matches).
@@ -168,7 +174,8 @@ class OperatorUI:
         port: int = 8080,
         api_keys: Sequence[str] = (),
         config: UgmConfig | None = None,
-        T_base_cam: Transform = DEFAULT_T_BASE_CAM,
+        T_base_cam: Transform | None = DEFAULT_T_BASE_CAM,
+        template: str = "valve",
         library_dir: Path | None = None,
         boxes: Sequence[Box] = (),
         hint_error_cm: float = 2.0,
@@ -185,6 +192,8 @@ class OperatorUI:
         self._keys = keys
         self.config = config if config is not None else UgmConfig()
         self.T_base_cam = T_base_cam
+        self.T_view_cam = T_base_cam if T_base_cam is not None else Transform.identity()
+        self.template_spec = str(template)
         self.library_dir = library_dir
         self.boxes = tuple(boxes)
         self.hint_error = (float(hint_error_cm), float(hint_error_deg))
@@ -198,10 +207,10 @@ class OperatorUI:
         if len(pts) > max_points:
             idx = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
             pts = pts[np.sort(idx)]
-        self._cloud_base = T_base_cam.apply(pts).astype(np.float32)
+        self._cloud_base = self.T_view_cam.apply(pts).astype(np.float32)
         self._cloud_colours = _depth_colours(pts[:, 2])
-        self._template = template_points("valve", 2500).astype(np.float32)
-        self._robot_meshes = RobotMeshes(load_robot(self.config.planning.robot))
+        self._template = template_points(self.template_spec, 2500).astype(np.float32)
+        self._robot_meshes = RobotMeshes(load_robot(self.config.planning.robot)) if T_base_cam is not None else None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
@@ -223,10 +232,17 @@ class OperatorUI:
                 "the page's Origin check cannot be installed, so the page is not served"
             )
         self.server.gui.configure_theme(control_width="large")
-        # the viewer starts beside the robot, looking at the space between the robot and the valve
-        T_true = self.T_base_cam @ self.capture.T_cam_obj
-        self.server.initial_camera.position = (0.05, -0.95, 0.95)
-        self.server.initial_camera.look_at = tuple(0.6 * T_true.translation + np.array([0.0, 0.0, 0.1]))
+        if self.T_base_cam is not None and self.capture.T_cam_obj is not None:
+            # the viewer starts beside the robot, looking at the space between the robot and the valve
+            T_true = self.T_base_cam @ self.capture.T_cam_obj
+            self.server.initial_camera.position = (0.05, -0.95, 0.95)
+            self.server.initial_camera.look_at = tuple(0.6 * T_true.translation + np.array([0.0, 0.0, 0.1]))
+        else:
+            # a recording: from behind the sensor (the frame's origin side), looking at the middle of the cloud
+            c = np.median(self._cloud_base, axis=0).astype(np.float64)
+            self.server.initial_camera.position = tuple(c + np.array([0.0, -0.4, -0.6]))
+            self.server.initial_camera.look_at = tuple(c)
+            self.server.initial_camera.up_direction = (0.0, -1.0, 0.0)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         return self.port
@@ -317,18 +333,25 @@ class OperatorUI:
             self.capture,
             config=self.config,
             T_base_cam=self.T_base_cam,
+            template=self.template_spec,
             library_dir=self.library_dir,
             boxes=self.boxes,
             seed=self.seed,
         )
         self.sessions[client.client_id] = session
         scene, gui = client.scene, client.gui
-        gui.add_markdown(
-            "### ugm operator\nDrag the gizmo onto the valve, then **Snap**, **Plan**, check the ghost, **Confirm**."
-        )
+        name = session.template.name
+        steps = "**Snap**, **Plan**, check the ghost, **Confirm**" if session.can_plan else "**Snap**"
+        gui.add_markdown(f"### ugm operator\nDrag the gizmo onto the {name}, then {steps}.")
         status = gui.add_markdown("**status:** ready: hint placed (orange)")
         b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
-        b_plan = gui.add_button("Plan", disabled=True, hint="plan the valve turn; preview it as a ghost robot")
+        b_plan = gui.add_button(
+            "Plan",
+            disabled=True,
+            hint="plan the valve turn; preview it as a ghost robot"
+            if session.can_plan
+            else "Plan needs the camera's mount on the robot (ugm ui --camera-mount POSE)",
+        )
         b_confirm = gui.add_button(
             "Confirm",
             disabled=True,
@@ -343,16 +366,18 @@ class OperatorUI:
             "/camera",
             axes_length=0.08,
             axes_radius=0.004,
-            position=self.T_base_cam.translation,
-            wxyz=_wxyz(self.T_base_cam),
+            position=self.T_view_cam.translation,
+            wxyz=_wxyz(self.T_view_cam),
         )
         scene.add_point_cloud("/cloud", self._cloud_base, self._cloud_colours, point_size=0.004, point_shape="square")
-        hint0 = session.simulated_hint(error_cm=self.hint_error[0], error_deg=self.hint_error[1])
+        hint0 = session.initial_hint(error_cm=self.hint_error[0], error_deg=self.hint_error[1])
         session.set_hint(hint0)
-        gizmo = scene.add_transform_controls("/hint", scale=0.22, position=hint0.translation, wxyz=_wxyz(hint0))
+        size = float(max(2.0 * session.template.radius_m, 0.1))
+        gizmo = scene.add_transform_controls("/hint", scale=size, position=hint0.translation, wxyz=_wxyz(hint0))
         scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
         robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
-        self._set_robot(robot_handles, self._robot_meshes.robot.home)
+        if self._robot_meshes is not None:
+            self._set_robot(robot_handles, self._robot_meshes.robot.home)
 
         state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
 
@@ -409,11 +434,13 @@ class OperatorUI:
             state["n_snap"] = state.get("n_snap", 0) + 1
             hint = "" if view.trusted else ": move the hint and snap again"
             set_status(f"snap #{state['n_snap']}: snapped ({word}), confidence {view.confidence:.2f}{hint}")
-            details.content = (
-                f"snap in {view.time_s:.2f} s · off the (synthetic) truth by {view.error['et_cm']:.2f} cm, "
-                f"{view.error['eq_deg']:.2f}°"
+            truth = "synthetic truth" if self.capture.scene is not None else "ground truth"
+            details.content = f"snap in {view.time_s:.2f} s" + (
+                f" · off the {truth} by {view.error['et_cm']:.2f} cm, {view.error['eq_deg']:.2f}°"
+                if view.error is not None
+                else " · no ground truth given"
             )
-            b_plan.disabled = not view.trusted
+            b_plan.disabled = not (view.trusted and session.can_plan)
 
         @b_plan.on_click
         def _(_ev) -> None:
@@ -469,6 +496,8 @@ class OperatorUI:
 
     # ------------------------------------------------------------------ robot drawing
     def _add_robot(self, scene, root: str, colour, opacity: float | None) -> list:
+        if self._robot_meshes is None:
+            return []
         return [
             # toon shading: the standard (PBR) material takes ~30 s to compile under software WebGL (SwiftShader,
             # measured in headless chromium here) and freezes the page meanwhile; toon3 takes ~1 s

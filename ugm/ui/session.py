@@ -5,8 +5,9 @@ step is one application-layer task (:mod:`ugm.tasks`), as in the CLI and the ser
 Preview-then-confirm: :meth:`OperatorSession.confirm` refuses to run anything unless a plan exists for the current
 trusted snap, and a new hint or snap invalidates the plan.
 
-Frames: the page shows everything in the robot ``base`` frame; the cloud is measured in ``cam`` and moved by the
-fixed ``T_base_cam``. Poses are ``geometry.Transform``; metres, radians.
+Frames: with a camera mount (``T_base_cam``) the page shows everything in the robot ``base`` frame, the cloud
+moved there from its own frame; without one (a recording on its own) it shows the cloud's frame, and Plan is not
+offered. Poses are ``geometry.Transform``; metres, radians.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from alignment.snap import AlignmentResult
-from alignment.templates import get_template
+from alignment.templates import Template, get_template
 from geometry import Transform
 from planning.collision import Box
 from planning.types import Plan
@@ -30,12 +31,13 @@ from ugm.tasks import (
     Capture,
     ExecutionOutcome,
     TaskStateError,
+    crop_centre,
     ensure_library,
     execute_valve_plan,
     plan_valve_turn,
     simulate_hint,
     snap_template,
-    valve_pose_error,
+    template_pose_error,
 )
 
 __all__ = ["OperatorError", "SnapView", "OperatorSession"]
@@ -49,15 +51,17 @@ class OperatorError(TaskStateError):
 class SnapView:
     """What the page shows after Snap.
 
-    T_base_obj : the snapped valve pose in the base frame. trusted / confidence : the trust check.
-    error : {"et_cm", "eq_deg", "e"} against the synthetic ground truth (shown because this is a simulation).
+    T_base_obj : the snapped pose in the page's frame (``base`` with a camera mount, else the cloud's).
+    trusted / confidence : the trust check.
+    error : {"et_cm", "eq_deg", "e"} against the ground truth (the synthetic scene's, or a recording's given one;
+        symmetry-aware), None without one.
     time_s : wall time of the snap. result : the AlignmentResult (``to_dict()`` = the ``ugm align`` JSON).
     """
 
     T_base_obj: Transform
     trusted: bool
     confidence: float
-    error: dict
+    error: dict | None
     time_s: float
     result: AlignmentResult
 
@@ -66,6 +70,8 @@ class OperatorSession:
     """One operator's state. Thread-safe: every step holds the session lock (viser runs callbacks in threads).
 
     config : the resolved config (``alignment``, ``planning``, ``monitoring.execution`` say how each step runs).
+    T_base_cam : the camera mount (the cloud's frame in the robot base), or None: no robot, no Plan.
+    template : the template to snap (a Template, or a library name / file); the valve by default.
     library_dir : the monitor's libraries (one per valve placement, grown on the first Confirm for it); None:
         Confirm executes without the monitor.
     boxes : obstacle boxes (base frame) to plan around; plan_around_cloud : the capture's cloud is an obstacle
@@ -77,7 +83,8 @@ class OperatorSession:
         capture: Capture,
         *,
         config: UgmConfig | None = None,
-        T_base_cam: Transform = DEFAULT_T_BASE_CAM,
+        T_base_cam: Transform | None = DEFAULT_T_BASE_CAM,
+        template: Template | str = "valve",
         library_dir: Path | None = None,
         library_n: int = 30,
         boxes: Sequence[Box] = (),
@@ -94,7 +101,9 @@ class OperatorSession:
         self.plan_around_cloud = bool(plan_around_cloud)
         self.two_hands = bool(two_hands)
         self.seed = int(seed)
-        self.template = get_template("valve")
+        self.template = template if isinstance(template, Template) else get_template(template)
+        # the page's frame: the robot base with a mount, else the cloud's own
+        self.T_view_cam = T_base_cam if T_base_cam is not None else Transform.identity()
         self._lock = threading.Lock()
         self.T_base_obj_hint: Transform | None = None
         self.snap_view: SnapView | None = None
@@ -108,18 +117,37 @@ class OperatorSession:
 
     # ------------------------------------------------------------------ frames
     @property
-    def T_base_obj_true(self) -> Transform:
-        return self.T_base_cam @ self.capture.T_cam_obj
+    def can_plan(self) -> bool:
+        """Plan needs the camera's mount on the robot."""
+        return self.T_base_cam is not None
+
+    @property
+    def T_base_obj_true(self) -> Transform | None:
+        """The true pose in the page's frame, None when unknown."""
+        return None if self.capture.T_cam_obj is None else self.T_view_cam @ self.capture.T_cam_obj
 
     def cloud_in_base(self) -> np.ndarray:
-        """(N, 3) float64 cloud points in the base frame (metres)."""
-        return self.T_base_cam.apply(np.asarray(self.capture.cloud.points, dtype=np.float64))
+        """(N, 3) float64 cloud points in the page's frame (metres)."""
+        return self.T_view_cam.apply(np.asarray(self.capture.cloud.points, dtype=np.float64))
 
     def simulated_hint(self, *, error_cm: float = 3.0, error_deg: float = 8.0) -> Transform:
-        """Where the page first drops the template: the truth moved by a realistic operator error (base frame)."""
+        """Where the page first drops the template on the synthetic scene: the truth moved by a realistic operator
+        error (page frame)."""
+        if self.capture.T_cam_obj is None:
+            raise OperatorError("no ground truth to simulate an operator's hint from")
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, 7]))
         T_cam = simulate_hint(self.capture.T_cam_obj, rng, error_cm=error_cm, error_deg=error_deg)
-        return self.T_base_cam @ T_cam
+        return self.T_view_cam @ T_cam
+
+    def initial_hint(self, *, error_cm: float = 3.0, error_deg: float = 8.0) -> Transform:
+        """Where the gizmo starts (page frame): a recording's given hint; on the synthetic scene a simulated
+        operator's; else the crop's centre (:func:`ugm.tasks.crop_centre`), unturned."""
+        if self.capture.T_cam_obj_hint is not None:
+            return self.T_view_cam @ self.capture.T_cam_obj_hint
+        if self.capture.scene is not None and self.capture.T_cam_obj is not None:
+            return self.simulated_hint(error_cm=error_cm, error_deg=error_deg)
+        c = crop_centre(self.capture.cloud, self.capture.intrinsics)
+        return self.T_view_cam @ Transform.from_translation(c)
 
     # ------------------------------------------------------------------ steps
     def set_hint(self, T_base_obj_hint: Transform) -> None:
@@ -130,14 +158,14 @@ class OperatorSession:
             self.plan = None
 
     def snap(self, T_base_obj_hint: Transform | None = None) -> SnapView:
-        """Snap the valve template from the hint (base frame) onto the cloud."""
+        """Snap the template from the hint (page frame) onto the cloud."""
         with self._lock:
             if T_base_obj_hint is not None:
                 self.T_base_obj_hint = T_base_obj_hint
             if self.T_base_obj_hint is None:
                 raise OperatorError("place the template (the hint) before pressing Snap")
             self.plan = None
-            T_cam_obj_hint = self.T_base_cam.inverse() @ self.T_base_obj_hint
+            T_cam_obj_hint = self.T_view_cam.inverse() @ self.T_base_obj_hint
             t0 = time.perf_counter()
             res = snap_template(
                 self.capture.cloud,
@@ -148,11 +176,12 @@ class OperatorSession:
                 seed=self.seed,
             )
             dt = time.perf_counter() - t0
+            truth = self.capture.T_cam_obj
             view = SnapView(
-                self.T_base_cam @ res.T_cam_obj,
+                self.T_view_cam @ res.T_cam_obj,
                 bool(res.trusted),
                 float(res.confidence),
-                valve_pose_error(res.T_cam_obj, self.capture.T_cam_obj),
+                None if truth is None else template_pose_error(self.template, res.T_cam_obj, truth),
                 dt,
                 res,
             )
@@ -163,6 +192,10 @@ class OperatorSession:
     def make_plan(self) -> Plan:
         """Plan the valve turn for the snapped pose (requires a trusted snap), around the scene."""
         with self._lock:
+            if self.T_base_cam is None:
+                raise OperatorError(
+                    "Plan needs the camera's mount on the robot (T_base_cam): open the page with --camera-mount POSE"
+                )
             if self.snap_view is None:
                 raise OperatorError("press Snap before Plan")
             if not self.snap_view.trusted:
@@ -191,10 +224,12 @@ class OperatorSession:
             library = None
             if self.library_dir is not None:
                 library = ensure_library(self.library_dir, self.plan, n=self.library_n, seed=self.seed).path
+            truth = self.T_base_obj_true
             exe = execute_valve_plan(
                 self.plan,
                 settings=self.config.monitoring.execution,
-                T_base_valve_true=self.T_base_obj_true,
+                # a recording without ground truth: the physics places the object where the trusted snap put it
+                T_base_valve_true=truth if truth is not None else self.snap_view.T_base_obj,
                 library_path=library,
                 seed=self.seed,
             )
