@@ -243,13 +243,14 @@ def prepare_scene(
     plane_distance_m: float,
     min_crop_points: int,
     seed: int = 0,
+    cropped: bool = False,
 ) -> Prepared:
-    """Crop (a cube of half-size ``template_radius_m + crop_margin_m`` in the hint frame), downsample to
-    ``voxel_m``, optionally remove the dominant plane. Raises :class:`ObjectNotInViewError` when fewer than
-    ``min_crop_points`` points are in the crop, or almost none are left beside the plane."""
+    """Crop (a cube of half-size ``template_radius_m + crop_margin_m`` in the hint frame; ``cropped``: the points
+    are that crop already), downsample to ``voxel_m``, optionally remove the dominant plane. Raises
+    :class:`ObjectNotInViewError` when fewer than ``min_crop_points`` points are in the crop, or almost none are
+    left beside the plane."""
     half = template_radius_m + crop_margin_m
-    mask = crop_box(points_cam, T_cam_obj_hint, half)
-    crop = points_cam[mask]
+    crop = points_cam if cropped else points_cam[crop_box(points_cam, T_cam_obj_hint, half)]
     if len(crop) < min_crop_points:
         raise ObjectNotInViewError(
             f"object not in view of the hint: the crop around it holds {len(crop)} scene points "

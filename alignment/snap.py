@@ -296,10 +296,8 @@ class _Context:
         # the plane-free crop at the two fine resolutions, once: stages cut balls around their pose from these
         off = prep.crop if keep is None else prep.crop[keep]
         self.raw_cloud = off  # the plane-free crop, every measured point
-        self.fine_cloud = voxel_downsample(off, params.fine_voxel_m)
-        self.model_cloud = voxel_downsample(off, params.model_voxel_m)
+        self._region: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (centre, fine, model) voxels
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
-        self._fine_all: tuple[np.ndarray, Any] | None = None  # the whole fine crop and its tree, built once
         self._occ: dict[float, tuple] = {}
         self._features: dict[bytes, Features] = {}
         self._all_sides: View | None = None
@@ -396,6 +394,24 @@ class _Context:
         r = self.radius + margin_m
         return cloud[np.einsum("ij,ij->i", d, d) <= r * r]
 
+    _REGION_SLACK_M = 0.05  # a region serves the poses this close to its centre
+
+    def voxels_near(self, T: Transform) -> tuple[np.ndarray, np.ndarray]:
+        """(fine (F, 3), model (M, 3)): the plane-free crop in ``fine_voxel_m`` and ``model_voxel_m`` voxels, over
+        a ball around the pose wide enough for every stage asked about a pose within 5 cm of it (its radius + 6 cm
+        of the fine stages + the slack + two voxel diagonals). Voxelising the ball instead of the whole crop (a
+        cluttered table in a real frame, 10^5 points) gives the same voxels there: a voxel's points are summed in
+        the crop's order either way, and the voxels the ball cuts lie beyond every stage's reach."""
+        c = self._region
+        if c is not None and np.linalg.norm(c[0] - T.translation) <= self._REGION_SLACK_M:
+            return c[1], c[2]
+        p = self.params
+        diag = math.sqrt(3.0) * max(p.fine_voxel_m, p.model_voxel_m)
+        raw = self._near(self.raw_cloud, T, 0.06 + self._REGION_SLACK_M + 2.0 * diag)
+        fine, model = voxel_downsample(raw, p.fine_voxel_m), voxel_downsample(raw, p.model_voxel_m)
+        self._region = (T.translation.copy(), fine, model)
+        return fine, model
+
     def fine_target(self, T: Transform):
         """(points (F, 3), cKDTree): the crop near pose ``T`` (ball of the template radius + the fine stages'
         pairing distance + 4 cm) without the plane, in ``fine_voxel_m`` voxels. The fine stages pair within
@@ -408,16 +424,10 @@ class _Context:
         c = self._fine_cache
         if c is not None and np.linalg.norm(c[0] - T.translation) <= reuse:
             return c[1], c[2]
-        if self._fine_all is not None:
-            return self._fine_all
         pair = max((corr for corr, _ in self.params.fine_stages), default=0.02)
-        pts = self._near(self.fine_cloud, T, pair + reuse)
+        pts = self._near(self.voxels_near(T)[0], T, pair + reuse)
         if len(pts) < 6:
             return self.prep.points, self.tree
-        if len(pts) >= 0.7 * len(self.fine_cloud):  # a large template (a door) holds most of the crop: one tree
-            if self._fine_all is None:
-                self._fine_all = (self.fine_cloud, cKDTree(self.fine_cloud))
-            return self._fine_all
         tree = cKDTree(pts)
         self._fine_cache = (T.translation.copy(), pts, tree)
         return pts, tree
@@ -468,7 +478,7 @@ class _Context:
         """(S, 3) scene points for the scene-to-model stages: the crop within the template radius + 2 cm of the
         pose, plane removed, ``model_voxel_m`` voxels, thinned evenly to ``max_points`` (default
         ``model_max_points``)."""
-        return self._thinned_near(self.model_cloud, T, max_points or self.params.model_max_points)
+        return self._thinned_near(self.voxels_near(T)[1], T, max_points or self.params.model_max_points)
 
     def _thinned_near(self, cloud: np.ndarray, T: Transform, n: int) -> np.ndarray:
         """The points of ``cloud`` within the template radius + 2 cm of pose ``T``, thinned evenly to at most
@@ -553,7 +563,7 @@ class _Context:
         if surf.closest is None or self.params.exact_iters <= 0 or not self.params.model_stages:
             return T
         p = self.params
-        cloud = self.raw_cloud if p.exact_raw else self.model_cloud
+        cloud = self.raw_cloud if p.exact_raw else self.voxels_near(T)[1]
         if p.exact_leverage_share > 0:
             from .icp import informative_subset
 
@@ -764,7 +774,8 @@ def _view_frame(view, crop_F: np.ndarray, hint_F: Transform):
 
 
 def _prepare(pts: np.ndarray, hint: Transform, template: Template, params: SnapParams, seed: int) -> Prepared:
-    """The crop around the hint, its dominant plane removed (unless the template keeps it), downsampled."""
+    """The crop (``pts``, already cut around the hint by :func:`_crop`), its dominant plane removed (unless the
+    template keeps it), downsampled."""
     return prepare_scene(
         pts,
         hint,
@@ -776,6 +787,7 @@ def _prepare(pts: np.ndarray, hint: Transform, template: Template, params: SnapP
         plane_distance_m=params.plane_distance_m,
         min_crop_points=params.min_crop_points,
         seed=seed,
+        cropped=True,
     )
 
 
