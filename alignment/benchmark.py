@@ -203,9 +203,10 @@ def _mesh_add_points(template: Template, n: int = 3000) -> np.ndarray:
     return template.sample_points(n, np.random.default_rng(0))
 
 
-def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5) -> list[Case]:
+def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5, refused: list[str] | None = None) -> list[Case]:
     """Every object at least ``min_visible`` visible in every frame of a BOP-layout folder (see the module), in
-    frame order."""
+    frame order. An object whose ground-truth rotation the reader refuses (``BopFrame.refused``: beyond the one
+    pose tolerance) is left out, and its reason appended to ``refused``."""
     from datasets.bop import bop_frames, load_bop_frame, read_bop_models_info
 
     root = Path(data_dir)
@@ -222,6 +223,8 @@ def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5) -> list[Case]:
     cases: list[Case] = []
     for scene_dir, im_id in frames:
         fr = load_bop_frame(scene_dir, im_id, with_rgb=False)
+        if refused is not None:
+            refused.extend(reason for _, reason in fr.refused)
         for k, o in enumerate(fr.objects):
             if o.visib_fract is None or o.visib_fract < min_visible or o.obj_id not in info:
                 continue
@@ -387,6 +390,7 @@ def run_benchmark(
     on_total: Callable[[int], None] | None = None,
     ceiling: bool = False,
     sensor: str = "auto",
+    refused: list[str] | None = None,
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
     each sample (progress bars), ``on_total(n)`` once the number of samples is known (per-object sources).
@@ -394,6 +398,7 @@ def run_benchmark(
     (default: the shipped calibration); the features do not depend on it, so a calibration run may pass
     :meth:`TrustModel.heuristic`. ``source`` is one of :data:`SOURCES`; ``data_dir`` the milk, BOP or scans folder,
     ``models_dir`` the BOP models folder the clutter frames draw objects from (default: the synthetic objects only).
+    ``refused`` collects why annotated objects were left out (BOP ground truth the reader refuses).
     """
     from .verify import load_trust_model
 
@@ -405,7 +410,19 @@ def run_benchmark(
         raise AlignmentError(f"unknown benchmark source {source!r}; choose one of {', '.join(SOURCES)}")
     if source in ("bop", "scans", "clutter"):
         return _run_per_object(
-            samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor
+            samples,
+            seed,
+            methods,
+            source,
+            data_dir,
+            models_dir,
+            params,
+            trust,
+            on_sample,
+            on_total,
+            ceiling,
+            sensor,
+            refused,
         )
     if source == "synthetic":
         from datasets.synthetic import OBJECTS
@@ -441,7 +458,7 @@ def run_benchmark(
 
 
 def _run_per_object(
-    samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor
+    samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor, refused
 ) -> list[SampleRecord]:
     """The per-object sources (see the module): ``samples`` hints per object (bop, scans) or ``samples`` frames
     with one hint per bin and object (clutter)."""
@@ -451,7 +468,7 @@ def _run_per_object(
     else:
         if data_dir is None:
             raise AlignmentError(f"the {source} benchmark needs --data-dir")
-        all_cases = bop_cases(data_dir) if source == "bop" else scan_cases(data_dir)
+        all_cases = bop_cases(data_dir, refused=refused) if source == "bop" else scan_cases(data_dir)
         frames = [None]
         per_case = samples
     criterion = "add" if source == "bop" else "e"

@@ -6,7 +6,9 @@ BOP's ``depth_scale`` multiplies the PNG values into millimetres, so the units p
 :func:`datasets.depth_to_cloud` are ``1000 / depth_scale``.
 
 Ground-truth rotations are printed with a few digits; they are projected onto the nearest rotation within the one
-pose tolerance of ugm (:data:`geometry.POSE_TOL`, ``max|R^T R - I| <= 1e-3``), and refused beyond it.
+pose tolerance of ugm (:data:`geometry.POSE_TOL`, ``max|R^T R - I| <= 1e-3``). An entry beyond it (LM-O scene 2
+image 3: the driller, 1.9e-3) is not a pose ugm accepts: the frame lists it in ``BopFrame.refused`` with the
+reason, and keeps the other objects; a reflection or a malformed entry makes the whole file corrupt.
 ``models_info.json`` gives each model's diameter and its declared symmetries (:func:`read_bop_models_info`).
 """
 
@@ -60,6 +62,8 @@ class BopFrame:
     objects: tuple[BopObjectPose, ...]
     scene_dir: Path
     im_id: int
+    #: ``(obj_id, reason)`` of the annotated objects whose rotation is off a rotation by more than ``POSE_TOL``.
+    refused: tuple[tuple[int, str], ...] = ()
 
 
 def bop_units_per_metre(bop_depth_scale: float) -> float:
@@ -103,12 +107,18 @@ def bop_scene_camera(scene_dir: str | os.PathLike, im_id: int, *, width: int, he
     return bop_entry_camera(d, im_id, width=width, height=height, where=str(p))
 
 
+class _OffRotation(CorruptFileError):
+    """A finite, right-handed matrix further from a rotation than ``POSE_TOL`` (scale, shear or a loose fit)."""
+
+
 def _rotation(where: str, R: np.ndarray) -> np.ndarray:
     err = rotation_error(R)
-    if not np.isfinite(err) or err > POSE_TOL or np.linalg.det(R) <= 0:
-        raise CorruptFileError(
-            f"{where}: cam_R_m2c is not a rotation (max|R^T R - I| = {err:.2e}, det {np.linalg.det(R):.4f}; "
-            f"up to {POSE_TOL:g} is projected)"
+    det = float(np.linalg.det(R)) if np.all(np.isfinite(R)) else float("nan")
+    if not np.isfinite(err) or not det > 0:
+        raise CorruptFileError(f"{where}: cam_R_m2c is not a rotation (det {det:.4f}: a reflection or degenerate)")
+    if err > POSE_TOL:
+        raise _OffRotation(
+            f"{where}: cam_R_m2c is not a rotation (max|R^T R - I| = {err:.2e}; up to {POSE_TOL:g} is projected)"
         )
     return project_to_so3(R)
 
@@ -129,6 +139,7 @@ def load_bop_frame(scene_dir: str | os.PathLike, im_id: int, *, with_rgb: bool =
     upm = bop_units_per_metre(bop_scale)
     cloud = depth_to_cloud(depth, K, upm, rgb=rgb, source=str(depth_path))
     objects: list[BopObjectPose] = []
+    refused: list[tuple[int, str]] = []
     gt_path = sd / "scene_gt.json"
     if gt_path.is_file():
         gt = _load_json(gt_path).get(str(int(im_id)), [])
@@ -146,8 +157,13 @@ def load_bop_frame(scene_dir: str | os.PathLike, im_id: int, *, with_rgb: bool =
             except (KeyError, ValueError, TypeError) as e:
                 raise CorruptFileError(f"{where}: bad pose ({e})") from None
             vis = float(info[i]["visib_fract"]) if i < len(info) and "visib_fract" in info[i] else None
-            objects.append(BopObjectPose(obj_id, Transform(_rotation(where, R), t_mm / 1000.0), vis))
-    return BopFrame(cloud, K, upm, tuple(objects), sd, int(im_id))
+            try:
+                R = _rotation(f"{where} (obj_id {obj_id})", R)
+            except _OffRotation as e:
+                refused.append((obj_id, str(e)))
+                continue
+            objects.append(BopObjectPose(obj_id, Transform(R, t_mm / 1000.0), vis))
+    return BopFrame(cloud, K, upm, tuple(objects), sd, int(im_id), tuple(refused))
 
 
 @dataclass(frozen=True)

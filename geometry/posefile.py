@@ -5,7 +5,7 @@ or ``{"parent": .., "child": .., "matrix": [[4 rows of 4]]}``. The pose is ``T_p
 ``.yaml`` / ``.yml`` hold the same object in YAML; any other suffix is JSON.
 
 Rotations written by hand, printed with a few digits or annotated by a fit are not exactly orthonormal: a matrix
-block with ``max|R^T R - I| <=`` :data:`POSE_TOL` (1e-2), or a quaternion with ``| |q| - 1 | <= POSE_TOL``, is
+block with ``max|R^T R - I| <=`` :data:`POSE_TOL` (1e-3), or a quaternion with ``| |q| - 1 | <= POSE_TOL``, is
 projected to
 the nearest rotation and the pose says so (``FramedPose.projected``). Beyond that it is scale or shear, and a
 negative determinant is a reflection: both are refused, naming which. One tolerance for every reader of poses
@@ -45,9 +45,10 @@ __all__ = [
 
 #: Largest deviation of a quaternion's norm from 1, and of a matrix block from a rotation (``max|R^T R - I|``),
 #: that is projected to the nearest rotation instead of refused. A rotation printed with 7 digits deviates by ~1e-6,
-#: with 4 digits by ~1e-4; the ground truth of a public RGB-D benchmark by more (LM-O scene 2, 1517 rotations
-#: printed with 8 digits: median 2.3e-4, 23 % above 1e-3, largest 9.4e-3). A scale of 1.01 deviates by 2e-2.
-POSE_TOL = 1e-2
+#: with 4 digits by ~1e-4 (a ground truth printed with 7 digits in the issue: 7e-5); a scale of 1.0005 or a shear
+#: of 1e-3 reaches it, a scale of 1.01 deviates by 2e-2. One tolerance for pose files, BOP ground truth and BOP
+#: symmetry matrices.
+POSE_TOL = 1e-3
 #: A pose whose rotation deviates by more than this is reported as projected (below: rounding of a written float).
 PROJECTED_ABOVE = 1e-9
 #: Largest pose file read (bytes); a pose object with comments is well under 1 KB.

@@ -508,7 +508,10 @@ def test_align_and_eval_take_camera_frame_sensor_and_sensor_pose(runner, app, sc
     )
     far = Transform.from_translation((T_base_cam @ hint).translation + [3.0, 0.0, 0.0])
     write_pose_file(tmp_path / "far.json", far, "base", "obj")
+    (tmp_path / "wide.yaml").write_text(yaml.safe_dump({**sc.intrinsics.to_dict(), "fx": 600.0, "fy": 600.0}))
+    cam_args = ["align", str(d / "scene.pcd"), "--template", "valve", "--hint", str(d / "hint.json")]
     cases = [
+        ([*cam_args, "--camera", str(tmp_path / "wide.yaml")], "fx, fy, cx, cy (and distortion) do not match"),
         ([*args, "--frame", "map"], "'base'"),
         ([*args, "--frame", "base", "--camera", str(tmp_path / "fisheye.yaml")], "distortion_model"),
         ([*args[:4], "--hint", str(tmp_path / "far.json"), "--frame", "base"], "not in view"),

@@ -96,9 +96,23 @@ def test_bop_layout_in_tmp(tmp_path):
     np.testing.assert_allclose(obj.T_cam_obj.rotation, R)
     c = load_cloud(sd / "depth" / "000007.png")
     np.testing.assert_allclose(c.points, f.cloud.points)
-    gt["7"][0]["cam_R_m2c"] = (2 * R).ravel().tolist()
+    # The one pose tolerance (1e-3): a rotation printed with few digits (7e-5 off) is projected; a shear of 5e-3
+    # or a scale is refused for that object alone, with the reason; a reflection makes the file corrupt.
+    S = np.eye(3)
+    S[0, 1] = 7e-5
+    gt["7"].append({"cam_R_m2c": (R @ S).ravel().tolist(), "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 4})
+    S[0, 1] = 5e-3
+    gt["7"].append({"cam_R_m2c": (R @ S).ravel().tolist(), "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 5})
+    gt["7"].append({"cam_R_m2c": (2 * R).ravel().tolist(), "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 6})
     (sd / "scene_gt.json").write_text(json.dumps(gt))
-    with pytest.raises(CorruptFileError, match="cam_R_m2c is not a rotation"):
+    f = load_bop_frame(sd, 7)
+    assert [o.obj_id for o in f.objects] == [3, 4]
+    np.testing.assert_allclose(f.objects[1].T_cam_obj.rotation, R, atol=1e-4)
+    assert [j for j, _ in f.refused] == [5, 6]
+    assert "entry 2 (obj_id 5): cam_R_m2c is not a rotation (max|R^T R - I| = 5.00e-03" in f.refused[0][1]
+    gt["7"][0]["cam_R_m2c"] = (-R).ravel().tolist()
+    (sd / "scene_gt.json").write_text(json.dumps(gt))
+    with pytest.raises(CorruptFileError, match=r"entry 0 \(obj_id 3\): cam_R_m2c is not a rotation \(det -1"):
         load_bop_frame(sd, 7)
 
 

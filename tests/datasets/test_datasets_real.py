@@ -109,7 +109,9 @@ def test_bop_depth_frame_and_ground_truth(shared_data):
     assert f.cloud.points[:, 2].min() == pytest.approx(0.878) and f.cloud.points[:, 2].max() == pytest.approx(1.804)
     assert f.intrinsics.fx == pytest.approx(572.4114) and f.depth_units_per_m == 1000.0
     assert f.cloud.rgb is not None and f.cloud.rgb.shape == (291323, 3)
-    assert sorted(o.obj_id for o in f.objects) == [1, 5, 6, 8, 9, 10, 11, 12]
+    # The driller's rotation is 1.9e-3 off orthonormal: beyond the one pose tolerance (1e-3), so refused, by name.
+    assert sorted(o.obj_id for o in f.objects) == [1, 5, 6, 9, 10, 11, 12]
+    assert [j for j, _ in f.refused] == [8] and "max|R^T R - I| = 1.94e-03" in f.refused[0][1]
     can = next(o for o in f.objects if o.obj_id == 5)
     np.testing.assert_allclose(can.T_cam_obj.translation, [0.1344, 0.0458, 0.9648], atol=1e-4)
     # The GT model (mm -> m) lies on the measured surface: median NN distance of visible vertices a few mm.

@@ -93,7 +93,7 @@ def test_pose_file_accepts_tiny_quaternion_error(tmp_path):
     assert fp.T.angle < 1e-9 and fp.projected
 
 
-@pytest.mark.parametrize("digits", [7, 4, 3, 2])
+@pytest.mark.parametrize("digits", [7, 4, 3])
 def test_rounded_rotations_are_projected_and_said_so(tmp_path, digits):
     """A rotation printed with few digits is projected to the nearest rotation, within the written precision, and
     flagged; an exactly written one is not."""
@@ -112,6 +112,50 @@ def test_rounded_rotations_are_projected_and_said_so(tmp_path, digits):
     exact = tmp_path / "e.json"
     exact.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": T.matrix.tolist()}))
     assert not read_pose_file(exact).projected  # 17 digits: rounding, not projection
+
+
+def _sheared(dev: float) -> np.ndarray:
+    """A rigid 4x4 pose whose rotation block carries a shear with ``max|R^T R - I|`` = ``dev``."""
+    T = Transform.from_rotvec([0.3, -1.1, 0.7], [0.1, -0.2, 1.3])
+    M = T.matrix
+    S = np.eye(3)
+    S[0, 1] = dev
+    M[:3, :3] = M[:3, :3] @ S
+    return M
+
+
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_one_pose_tolerance_projects_7e5_and_refuses_5e3_shear(tmp_path, suffix):
+    """POSE_TOL is 1e-3 for matrices and quaternions: a rotation off by 7e-5 (a ground truth printed with seven
+    digits) is projected and flagged; a shear or a quaternion norm off by 5e-3 is refused, naming the problem."""
+    from geometry import POSE_TOL
+    from geometry.so3 import rotation_error
+
+    assert POSE_TOL == 1e-3
+    ok = _sheared(7e-5)
+    assert rotation_error(ok[:3, :3]) == pytest.approx(7e-5, rel=0.01)
+    p = tmp_path / f"ok{suffix}"
+    p.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": ok.tolist()}))
+    fp = read_pose_file(p)
+    assert fp.projected and rotation_error(fp.T.rotation) < 1e-12
+    bad = tmp_path / f"shear{suffix}"
+    bad.write_text(json.dumps({"parent": "cam", "child": "obj", "matrix": _sheared(5e-3).tolist()}))
+    with pytest.raises(PoseFileError, match=r"'matrix' is not rigid: .* = 5\.00e-03, above the 0\.001"):
+        read_pose_file(bad)
+    q = Transform.from_rotvec([0.3, -1.1, 0.7]).quat_xyzw
+    for off, good in ((7e-5, True), (5e-3, False)):
+        qp = tmp_path / f"q{off}{suffix}"
+        qp.write_text(
+            json.dumps(
+                {"parent": "a", "child": "b", "translation_m": [0, 0, 1], "quaternion_xyzw": list(q * (1 + off))}
+            )
+        )
+        if good:
+            r = read_pose_file(qp)
+            assert r.projected and r.T.almost_equal(Transform.from_quat(q, [0, 0, 1]), atol_m=1e-12, atol_rad=1e-9)
+        else:
+            with pytest.raises(PoseFileError, match="'quaternion_xyzw' is not a unit quaternion"):
+                read_pose_file(qp)
 
 
 def test_pose_file_missing_and_garbage(tmp_path):

@@ -74,6 +74,10 @@ def test_camera_with_the_upload_or_the_request(srv, scene):
         assert r.status_code == 400 and r.json()["error"] == "bad_camera" and "distortion_model" in r.text
         r = c.post("/v1/clouds", params={"camera": '{"fx": 1}'}, content=_organized(scene))
         assert r.status_code == 400 and r.json()["error"] == "bad_camera", r.text
+        # a cloud with no points near the hint: 400 saying so, with the hint's position
+        far = (Transform.from_translation([3.0, 0.0, 0.0]) @ _hint(scene)).to_dict("cam", "obj")
+        r = c.post("/v1/align", json={"cloud_id": bare["cloud_id"], "template": "box", "hint": far})
+        assert r.status_code == 400 and "not in view of the hint" in r.json()["detail"], r.text
 
 
 def test_a_cloud_in_a_robot_base_with_the_sensor_pose(srv, scene):

@@ -240,69 +240,100 @@ def bench_align(
     ),
 ) -> None:
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
-    import os
-
-    from alignment.benchmark import CEILING_SUFFIX, PLAIN, plot_success, run_benchmark, summarise, write_records
+    from alignment.benchmark import PLAIN, summarise
     from alignment.snap import METHODS
 
     if samples < 1:
         raise typer.BadParameter("--samples must be >= 1")
     cfg = ctx.obj.config(_align_overrides(sensor=sensor)).alignment
     obj = split_list(objects)
-    source = "synthetic"
-    milk_dir = None
-    if real is not None and clutter:
-        raise typer.BadParameter("--real and --clutter are two sources: give one")
-    if real is not None:
-        if real not in ("milk", "bop", "scans"):
-            raise typer.BadParameter(f"--real: one of milk, bop, scans, got {real!r}")
-        source = real
-        if real == "milk":
-            root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
-            milk_dir = Path(root) / "pcl_milk_scene"
-        elif data_dir is None:
-            raise typer.BadParameter(f"--real {real} needs --data-dir")
-    elif clutter:
-        source = "clutter"
+    source, milk_dir = _bench_source(real, clutter, data_dir)
     per_object = source in ("bop", "scans", "clutter")
     ms = split_list(methods) or (list(METHODS) + ([PLAIN] if per_object else []))
+    refused: list[str] = []
     if records is not None:
-        from alignment.benchmark import read_records, rescore
-        from alignment.verify import load_trust_model
-
-        recs = rescore(read_records(records), load_trust_model(cfg.calibration))
-        samples = len({r.index for r in recs})
-        ms = list(dict.fromkeys(r.method for r in recs))
-        # the records do not say which run they came from; the run's align_bench.json beside them does
-        run = Path(records).parent / "align_bench.json"
-        if run.is_file():
-            prev = json.loads(run.read_text())
-            source, seed = str(prev.get("source", source)), int(prev.get("seed", seed))
+        recs, samples, ms, source, seed = _bench_rescore(records, cfg, samples, source, seed)
     else:
-        from alignment.verify import load_trust_model
-
-        trust = load_trust_model(cfg.calibration)
-        with progress(f"bench align ({source})") as bar:
-            task = bar.add_task("samples", total=samples)
-            recs = run_benchmark(
-                samples=samples,
-                seed=seed,
-                methods=ms,
-                objects=obj,
-                source=source,
-                milk_dir=milk_dir,
-                data_dir=data_dir,
-                models_dir=meshes,
-                params=cfg.snap_params(),
-                trust=trust,
-                on_sample=lambda i: bar.update(task, completed=i + 1),
-                on_total=lambda n: bar.update(task, total=n),
-                ceiling=ceiling,
-                sensor=cfg.sensor,
-            )
+        recs = _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused)
     doc = summarise(recs, source=source, seed=seed, samples=samples)
+    doc["command"] = _bench_command(doc, samples, seed, ms, obj, source, data_dir, meshes)
+    if refused:
+        doc["refused_ground_truth"] = refused
+        for r in refused:
+            console.print(f"[yellow]left out: {r}[/]")
+    if records is not None:
+        doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
+    _bench_write(doc, recs, cfg, out, source, seed, samples)
+
+
+def _bench_source(real: str | None, clutter: bool, data_dir: Path | None) -> tuple[str, Path | None]:
+    """The benchmark's source (synthetic, milk, bop, scans or clutter) and the milk scene's folder."""
+    import os
+
+    if real is not None and clutter:
+        raise typer.BadParameter("--real and --clutter are two sources: give one")
+    if real is None:
+        return ("clutter" if clutter else "synthetic"), None
+    if real not in ("milk", "bop", "scans"):
+        raise typer.BadParameter(f"--real: one of milk, bop, scans, got {real!r}")
+    if real == "milk":
+        root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
+        return real, Path(root) / "pcl_milk_scene"
+    if data_dir is None:
+        raise typer.BadParameter(f"--real {real} needs --data-dir")
+    return real, None
+
+
+def _bench_rescore(records: Path, cfg, samples: int, source: str, seed: int):
+    """An earlier run's records, trust re-scored with the current calibration: (records, samples, methods,
+    source, seed), the last two from the run's align_bench.json beside the records when there is one."""
+    from alignment.benchmark import read_records, rescore
+    from alignment.verify import load_trust_model
+
+    recs = rescore(read_records(records), load_trust_model(cfg.calibration))
+    samples = len({r.index for r in recs})
+    ms = list(dict.fromkeys(r.method for r in recs))
+    # the records do not say which run they came from; the run's align_bench.json beside them does
+    run = Path(records).parent / "align_bench.json"
+    if run.is_file():
+        prev = json.loads(run.read_text())
+        source, seed = str(prev.get("source", source)), int(prev.get("seed", seed))
+    return recs, samples, ms, source, seed
+
+
+def _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused):
+    """Run the protocol with a progress bar; the records (``refused`` collects objects left out)."""
+    from alignment.benchmark import run_benchmark
+    from alignment.verify import load_trust_model
+
+    trust = load_trust_model(cfg.calibration)
+    with progress(f"bench align ({source})") as bar:
+        task = bar.add_task("samples", total=samples)
+        return run_benchmark(
+            samples=samples,
+            seed=seed,
+            methods=ms,
+            objects=obj,
+            source=source,
+            milk_dir=milk_dir,
+            data_dir=data_dir,
+            models_dir=meshes,
+            params=cfg.snap_params(),
+            trust=trust,
+            on_sample=lambda i: bar.update(task, completed=i + 1),
+            on_total=lambda n: bar.update(task, total=n),
+            ceiling=ceiling,
+            sensor=cfg.sensor,
+            refused=refused,
+        )
+
+
+def _bench_command(doc, samples, seed, ms, obj, source, data_dir, meshes) -> str:
+    """The ``ugm bench align`` command line that reproduces the run."""
+    from alignment.benchmark import CEILING_SUFFIX
+
     ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
-    doc["command"] = (
+    return (
         f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}"
         + (f" --objects {','.join(obj)}" if obj else "")
         + (f" --real {source}" if source in ("milk", "bop", "scans") else "")
@@ -311,8 +342,12 @@ def bench_align(
         + (f" --meshes {meshes}" if meshes is not None and source == "clutter" else "")
         + (" --ceiling" if "ceiling" in doc else "")
     )
-    if records is not None:
-        doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
+
+
+def _bench_write(doc, recs, cfg, out: Path, source: str, seed: int, samples: int) -> None:
+    """align_bench.json, align_samples.jsonl, config.json and align_bench.png in ``out``; prints the table."""
+    from alignment.benchmark import plot_success, write_records
+
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "align_bench.json", doc)
     write_records(recs, out / "align_samples.jsonl")
