@@ -52,6 +52,7 @@ import numpy as np
 
 from datasets.types import Cloud, Intrinsics
 from geometry import Transform, TransformError, symmetric_pose_error, symmetry_group
+from geometry.fileio import atomic_write_text
 
 from .errors import AlignmentError
 from .snap import METHODS, SnapParams, snap
@@ -755,11 +756,4 @@ def read_records(path: str | Path) -> list[SampleRecord]:
 
 def write_records(records: Sequence[SampleRecord], path: str | Path) -> Path:
     """All records as JSON Lines (atomically), for calibration and for looking at failures."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    with tmp.open("w") as f:
-        for r in records:
-            f.write(json.dumps(r.to_dict(), default=float) + "\n")
-    tmp.replace(p)
-    return p
+    return atomic_write_text(path, "".join(json.dumps(r.to_dict(), default=float) + "\n" for r in records))

@@ -32,6 +32,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
+from geometry.fileio import atomic_write_text, write_json
+
 from .errors import AlignmentError
 
 __all__ = ["ManifestError", "read_manifest", "evaluate_item", "evaluate_manifest", "local_cluster"]
@@ -242,14 +244,10 @@ def evaluate_manifest(
             _run_dask(items, base, settings, snap_fn, workers, scheduler, keep)
     wall = time.perf_counter() - t0
     results.sort(key=lambda r: r.get("line") or 0)
-    tmp = out / "results.jsonl.tmp"
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in results))
-    tmp.replace(out / "results.jsonl")
+    atomic_write_text(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in results))
     partial.unlink(missing_ok=True)
     summary = summarise_results(results, wall_s=wall, executor=executor, workers=workers, scheduler=scheduler)
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    tmp.replace(out / "summary.json")
+    write_json(out / "summary.json", summary)
     return summary
 
 

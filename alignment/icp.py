@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geometry import Transform
+from geometry.so3 import project_to_so3
 
 from .surface import to_object_rows
 
@@ -152,9 +153,8 @@ def point_to_plane_icp(
         R, t = dR @ R, dR @ t + x[3:]
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
-    U, _, Vt = np.linalg.svd(R)  # re-project: products of many small updates drift off SO(3)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return IcpOutcome(Transform(R, t), it)
+    # re-project: products of many small updates drift off SO(3)
+    return IcpOutcome(Transform(project_to_so3(R), t), it)
 
 
 def normal_space_weights(normals: np.ndarray, power: float = 0.5) -> np.ndarray:
@@ -456,9 +456,7 @@ def scene_to_model_icp(
         R, t = _s2m_step(R, t, x)
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
-    U, _, Vt = np.linalg.svd(R)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return IcpOutcome(Transform(R, t), it)
+    return IcpOutcome(Transform(project_to_so3(R), t), it)  # products of small updates drift off SO(3)
 
 
 def _s2m_normal_equations(

@@ -34,6 +34,7 @@ __all__ = [
     "list_topics",
     "is_bag",
     "read_cloud",
+    "read_raw_cloud",
     "iter_clouds",
     "read_joint_states",
     "read_image",
@@ -47,6 +48,7 @@ __all__ = [
     "IMAGE",
     "COMPRESSED_IMAGE",
     "CAMERA_INFO",
+    "BAG_SUFFIXES",
 ]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -54,6 +56,7 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+#: File suffixes of bags (ROS 1 ``.bag``, ROS 2 ``.mcap`` / ``.db3`` storage files); also the cloud format's.
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 # sensor_msgs/PointField datatypes.
@@ -334,7 +337,9 @@ def pointcloud2_to_raw(msg: Any, *, source: str, max_points: int | None = None) 
     return RawCloud(pts, fields, (h, w) if h > 1 else None, frame, {"frame_id": frame, "width": w, "height": h})
 
 
-def _read_raw_cloud(path, topic, index, max_points) -> tuple[RawCloud, list[BagTopic], str, float]:
+def read_raw_cloud(path, topic, index, max_points) -> tuple[RawCloud, list[BagTopic], str, float]:
+    """Message ``index`` of a PointCloud2 ``topic`` (optional when the bag has one) as the reader's
+    :class:`RawCloud` (for the ``rosbag`` cloud format), with the bag's topics, the topic read and the stamp (s)."""
     with _Bag(path) as bag:
         topics = bag.topics()
         conns = bag.connections(topic, (POINTCLOUD2,), "PointCloud2")
@@ -359,7 +364,7 @@ def read_cloud(
     allow_empty: bool = False,
 ) -> Cloud:
     """Message ``index`` of a PointCloud2 ``topic`` (optional when the bag has one) as a Cloud (NaN rows dropped)."""
-    raw, _, name, t = _read_raw_cloud(path, topic, index, max_points)
+    raw, _, name, t = read_raw_cloud(path, topic, index, max_points)
     return finish_cloud(raw, source=f"{path}:{name}[{index}]", allow_empty=allow_empty)
 
 
@@ -545,7 +550,7 @@ def read_cloud_camera(path: str | os.PathLike, camera_topic: str | None, *, topi
     did not take these points as they are."""
     from .camera import CameraError
 
-    raw, _, name, t = _read_raw_cloud(path, topic, index, None)
+    raw, _, name, t = read_raw_cloud(path, topic, index, None)
     tc, cam, frame = read_camera_info(path, camera_topic, near_s=t)
     if frame and frame != raw.frame:
         raise CameraError(
