@@ -74,6 +74,16 @@ def test_camera_with_the_upload_or_the_request(srv, scene):
         assert r.status_code == 400 and r.json()["error"] == "bad_camera" and "distortion_model" in r.text
         r = c.post("/v1/clouds", params={"camera": '{"fx": 1}'}, content=_organized(scene))
         assert r.status_code == 400 and r.json()["error"] == "bad_camera", r.text
+        # the one pose tolerance (1e-3): a rotation 7e-5 off is projected and said so; a 5e-3 shear is a 400
+        for dev, ok in ((7e-5, True), (5e-3, False)):
+            M = _hint(scene).matrix
+            M[:3, :3] = M[:3, :3] @ np.array([[1.0, dev, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+            h = {"parent": "cam", "child": "obj", "matrix": M.tolist()}
+            r = c.post("/v1/align", json={"cloud_id": bare["cloud_id"], "template": "box", "hint": h})
+            if ok:
+                assert r.status_code == 200 and r.json()["hint_projected"] is True, r.text
+            else:
+                assert r.status_code == 400 and "not rigid" in r.json()["detail"], r.text
         # a cloud with no points near the hint: 400 saying so, with the hint's position
         far = (Transform.from_translation([3.0, 0.0, 0.0]) @ _hint(scene)).to_dict("cam", "obj")
         r = c.post("/v1/align", json={"cloud_id": bare["cloud_id"], "template": "box", "hint": far})
