@@ -425,18 +425,7 @@ def run_benchmark(
             sensor,
             refused,
         )
-    if source == "synthetic":
-        from datasets.synthetic import OBJECTS
-
-        objects = list(objects or OBJECTS)
-        bad = [o for o in objects if o not in OBJECTS]
-        if bad:
-            raise AlignmentError(f"unknown objects {bad}; choose from {', '.join(OBJECTS)}")
-    else:
-        milk_dir = milk_dir if milk_dir is not None else data_dir
-        if milk_dir is None:
-            raise AlignmentError("the milk benchmark needs the pcl_milk_scene folder")
-        milk = milk_case(milk_dir)
+    objects, milk = _synthetic_or_milk(source, objects, milk_dir if milk_dir is not None else data_dir)
     if on_total is not None:
         on_total(samples)
     out: list[SampleRecord] = []
@@ -456,6 +445,21 @@ def run_benchmark(
         if on_sample is not None:
             on_sample(i)
     return out
+
+
+def _synthetic_or_milk(source: str, objects: Sequence[str] | None, milk_dir) -> tuple[list[str], Case | None]:
+    """The synthetic objects to draw from (checked) or the milk scene's case."""
+    if source != "synthetic":
+        if milk_dir is None:
+            raise AlignmentError("the milk benchmark needs the pcl_milk_scene folder")
+        return [], milk_case(milk_dir)
+    from datasets.synthetic import OBJECTS
+
+    objects = list(objects or OBJECTS)
+    bad = [o for o in objects if o not in OBJECTS]
+    if bad:
+        raise AlignmentError(f"unknown objects {bad}; choose from {', '.join(OBJECTS)}")
+    return objects, None
 
 
 def _run_per_object(

@@ -135,7 +135,6 @@ def clutter_frame(
     import trimesh
 
     from datasets.synthetic import depth_to_points, render_depth
-    from datasets.synthetic.camera import render_ids
 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
     cam = CAMERAS[int(rng.integers(len(CAMERAS)))]
@@ -181,8 +180,26 @@ def clutter_frame(
     # the table (a large slab, top at z = 0) and a floor far below
     table = trimesh.creation.box(extents=(1.6, 1.6, 0.04))
     T_table = Transform.from_translation([0.0, 0.0, -0.02])
-    # the camera: on a sphere around the layout's centre, above the table, looking at it
     centre = np.mean([T.translation for _, T, _ in items], axis=0) * np.array([1.0, 1.0, 0.0])
+    T_cam_table = _look_at(centre, rng, distance_m, elevation_deg).inverse()
+    scene = [(m, T_cam_table @ T) for m, T, _ in items] + [(table, T_cam_table @ T_table)]
+    depth, idx = render_depth(scene, cam, rng=rng, noise=noise)
+    pts, pix = depth_to_points(depth, cam)
+    cloud = Cloud(
+        pts.astype(np.float32).astype(np.float64),
+        {"label": idx.reshape(-1)[pix].astype(np.int32)},
+        frame="cam",
+        source=f"clutter:{seed}:{index}",
+        organized_shape=(cam.height, cam.width),
+        organized_index=pix,
+        camera=cam,
+    )
+    return ClutterFrame(cloud, cam, _visible_shares(scene, kinds, idx, cam))
+
+
+def _look_at(centre: np.ndarray, rng: np.random.Generator, distance_m, elevation_deg) -> Transform:
+    """``T_table_cam``: a camera on a sphere of radius ``distance_m`` around ``centre`` (table frame, metres),
+    ``elevation_deg`` above the table, looking at it with a few centimetres of jitter and up to 0.1 rad of roll."""
     d = rng.uniform(*distance_m)
     el = math.radians(rng.uniform(*elevation_deg))
     az = rng.uniform(0.0, 2.0 * np.pi)
@@ -194,22 +211,14 @@ def clutter_frame(
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R_tc = np.stack([x, y, z], axis=1) @ Transform.from_rotvec([0.0, 0.0, rng.uniform(-0.1, 0.1)]).rotation
-    T_table_cam = Transform(R_tc, p)
-    T_cam_table = T_table_cam.inverse()
-    scene = [(m, T_cam_table @ T) for m, T, _ in items] + [(table, T_cam_table @ T_table)]
-    depth, idx = render_depth(scene, cam, rng=rng, noise=noise)
-    pts, pix = depth_to_points(depth, cam)
-    pts = pts.astype(np.float32).astype(np.float64)
-    label = idx.reshape(-1)[pix].astype(np.int32)
-    cloud = Cloud(
-        pts,
-        {"label": label},
-        frame="cam",
-        source=f"clutter:{seed}:{index}",
-        organized_shape=(cam.height, cam.width),
-        organized_index=pix,
-        camera=cam,
-    )
+    return Transform(R_tc, p)
+
+
+def _visible_shares(scene, kinds: list[int], idx: np.ndarray, cam) -> tuple[tuple[int, Transform, float], ...]:
+    """``(pool index, T_cam_obj, visible share)`` of each placed object: the pixels it covers in the frame over
+    those it would cover alone. ``idx``: (H, W) id image of the frame (the index into ``scene``)."""
+    from datasets.synthetic.camera import render_ids
+
     objects = []
     for i, j in enumerate(kinds):
         mesh, T_cam_obj = scene[i]
@@ -217,4 +226,4 @@ def clutter_frame(
         n_alone = int((alone == 0).sum())
         seen = int((idx.reshape(-1)[alone == 0] == i).sum()) if n_alone else 0
         objects.append((j, T_cam_obj, seen / n_alone if n_alone else 0.0))
-    return ClutterFrame(cloud, cam, tuple(objects))
+    return tuple(objects)

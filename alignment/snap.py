@@ -682,23 +682,8 @@ def snap(
         template = get_template(template)
     if not isinstance(sensor, SensorModel) and sensor != "auto":
         sensor = sensor_model(sensor)  # an unknown name fails before any work
-    from .viewpoint import resolve_view
-
-    pts = _scene_points(cloud)
-    view = resolve_view(cloud, camera=camera, T_frame_sensor=T_frame_sensor)
-    if view.kind == "camera":
-        z = (view.T_frame_sensor.inverse() @ hint_F).translation[2]
-        if z <= 0:
-            raise HintError(f"hint places the template behind the camera (z = {z:.3f} m)")
-    crop_F = _crop(pts, hint_F, template, params)
-    T_F_V, K, z_sensor = _view_frame(view, crop_F, hint_F)
-    crop_V = crop_F if T_F_V is None else T_F_V.inverse().apply(crop_F)
-    hint = hint_F if T_F_V is None else T_F_V.inverse() @ hint_F
-    if not isinstance(sensor, SensorModel):  # auto
-        if z_sensor is not None and detect_kinect_steps(z_sensor):
-            sensor = sensor_model("kinect")
-        else:
-            sensor = sensor_model({"camera": "depth", "virtual": "lidar", "none": "none"}[view.kind])
+    view, crop_V, hint, T_F_V, K, z_sensor = _view_and_crop(cloud, camera, T_frame_sensor, hint_F, template, params)
+    sensor = _auto_sensor(view, z_sensor) if not isinstance(sensor, SensorModel) else sensor
     prep = _prepare(crop_V, hint, template, params, seed)
     renderer = None if K is None else _renderer(template, K, params.coarse_points)
     rng_m = float(np.linalg.norm(hint.translation)) if view.kind != "none" else 0.0
@@ -728,6 +713,32 @@ def snap(
         view=view.kind,
         sensor=sensor.name,
     )
+
+
+def _view_and_crop(cloud, camera, T_frame_sensor, hint_F: Transform, template: Template, params: SnapParams):
+    """The view (:func:`alignment.viewpoint.resolve_view`), the crop around the hint and the hint in the view
+    frame ``V``, ``T_F_V`` (None: ``V`` is the cloud's frame), the camera ``K`` the snap looks through (None
+    without a viewpoint) and the crop's depths along the sensor's axis (None without a camera)."""
+    from .viewpoint import resolve_view
+
+    pts = _scene_points(cloud)
+    view = resolve_view(cloud, camera=camera, T_frame_sensor=T_frame_sensor)
+    if view.kind == "camera":
+        z = (view.T_frame_sensor.inverse() @ hint_F).translation[2]
+        if z <= 0:
+            raise HintError(f"hint places the template behind the camera (z = {z:.3f} m)")
+    crop_F = _crop(pts, hint_F, template, params)
+    T_F_V, K, z_sensor = _view_frame(view, crop_F, hint_F)
+    crop_V = crop_F if T_F_V is None else T_F_V.inverse().apply(crop_F)
+    hint = hint_F if T_F_V is None else T_F_V.inverse() @ hint_F
+    return view, crop_V, hint, T_F_V, K, z_sensor
+
+
+def _auto_sensor(view, z_sensor: np.ndarray | None) -> SensorModel:
+    """``sensor="auto"``: Kinect when the crop's depths sit on its disparity steps, else by the kind of view."""
+    if z_sensor is not None and detect_kinect_steps(z_sensor):
+        return sensor_model("kinect")
+    return sensor_model({"camera": "depth", "virtual": "lidar", "none": "none"}[view.kind])
 
 
 def _scene_points(cloud: Cloud | np.ndarray) -> np.ndarray:
