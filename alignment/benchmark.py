@@ -206,16 +206,29 @@ def _mesh_add_points(template: Template, n: int = 3000) -> np.ndarray:
 
 def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5, refused: list[str] | None = None) -> list[Case]:
     """Every object at least ``min_visible`` visible in every frame of a BOP-layout folder (see the module), in
-    frame order. An object whose ground-truth rotation the reader refuses (``BopFrame.refused``: beyond the one
-    pose tolerance) is left out, and its reason appended to ``refused``."""
+    frame order. ``data_dir`` is a BOP dataset (``models/``, ``test/``...) or a folder of them (e.g. ``bop_sample``
+    holding ``lmo/``): then every dataset in name order, the objects named ``<dataset>/<obj_id>`` when there are
+    several. An object whose ground-truth rotation the reader refuses (``BopFrame.refused``: beyond the one pose
+    tolerance) is left out, and its reason appended to ``refused``."""
+    root = Path(data_dir)
+    if (root / "models" / "models_info.json").is_file():
+        return _bop_dataset_cases(root, min_visible, refused, "")
+    found = sorted(d for d in root.glob("*") if (d / "models" / "models_info.json").is_file()) if root.is_dir() else []
+    if not found:
+        raise AlignmentError(
+            f"BOP benchmark: {root / 'models' / 'models_info.json'} not found, nor in a subfolder (expected a BOP "
+            "dataset folder: models/, test/..., or a folder of them)"
+        )
+    prefix = len(found) > 1
+    return [c for d in found for c in _bop_dataset_cases(d, min_visible, refused, f"{d.name}/" if prefix else "")]
+
+
+def _bop_dataset_cases(root: Path, min_visible: float, refused: list[str] | None, prefix: str) -> list[Case]:
+    """:func:`bop_cases` of one BOP dataset folder; object names ``prefix + obj_id``."""
     from datasets.bop import bop_frames, load_bop_frame, read_bop_models_info
 
-    root = Path(data_dir)
     models = root / "models"
-    info_p = models / "models_info.json"
-    if not info_p.is_file():
-        raise AlignmentError(f"BOP benchmark: {info_p} not found (expected a BOP dataset folder: models/, test/...)")
-    info = read_bop_models_info(info_p)
+    info = read_bop_models_info(models / "models_info.json")
     frames = bop_frames(root)
     if not frames:
         raise AlignmentError(f"BOP benchmark: no frame with a depth image under {root}")
@@ -245,7 +258,7 @@ def bop_cases(data_dir: str | Path, *, min_visible: float = 0.5, refused: list[s
                     fr.intrinsics,
                     templates[o.obj_id],
                     o.T_cam_obj,
-                    str(o.obj_id),
+                    f"{prefix}{o.obj_id}",
                     mi.diameter_m,
                     add_pts[o.obj_id],
                     (Transform.identity(), *mi.symmetries_discrete),
