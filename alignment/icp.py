@@ -353,7 +353,7 @@ def fpfh_ransac(
 
 _NONE1 = np.zeros(0, dtype=np.float32)  # "no occlusion rays" / "no quantisation" for the compiled exact pass
 _NONE2 = np.zeros((0, 3), dtype=np.float32)
-_QUANT_SPAN = 4  # disparity levels each side of the nearest (KinectNoise.expected_depth's span)
+_QUANT_SPAN = 4  # disparity levels each side of the nearest (KinectSensor.expected_depth's span)
 _QUANT_MIN_COS = 0.2  # below this |cos(incidence)| (78 deg) a point keeps the plain residual
 
 
@@ -424,9 +424,9 @@ def scene_to_model_icp(
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
     closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the
         camera frame) pairs with the hiding face along its ray (:meth:`alignment.surface.ClosestOnMesh.pairs`).
-    quantization : with ``closest``, the depth sensor's model (a :class:`datasets.synthetic.KinectNoise`): each
+    quantization : with ``closest``, the depth sensor's model (a :class:`alignment.sensor.KinectSensor`): each
         residual compares the measured depth with the *expected measured* depth of the paired face along the
-        point's ray (:meth:`~datasets.synthetic.KinectNoise.expected_depth`: noise, then disparity and
+        point's ray (:meth:`~alignment.sensor.KinectSensor.expected_depth`: noise, then disparity and
         millimetre rounding), not with the face itself, and its Jacobian row is scaled by that expectation's
         slope. Points seen at more than 78 degrees of incidence keep the plain residual. Pass raw measured
         points, not voxel centroids, whose averages mix the depth levels. ``focal_px``: the camera's focal

@@ -319,7 +319,7 @@ _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 @nb.njit(**_JIT)
 def expected_depth(z, incidence, sensor, span):
-    """(mean, slope) of :meth:`datasets.synthetic.KinectNoise.expected_depth` for one depth ``z`` (metres) at
+    """(mean, slope) of :meth:`alignment.sensor.KinectSensor.expected_depth` for one depth ``z`` (metres) at
     ``incidence`` (radians); ``sensor`` = (axial a, axial b, z0, angle c, disparity scale k, depth unit)
     (:func:`sensor_constants`). The same sums, the normal CDF as ``erfc``."""
     a, b, z0, c, k, unit = sensor[0], sensor[1], sensor[2], sensor[3], sensor[4], sensor[5]
@@ -431,7 +431,7 @@ def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, ke
 
 
 def sensor_constants(model, focal_px: float) -> np.ndarray:
-    """(6,) float64 constants of a :class:`datasets.synthetic.KinectNoise` for :func:`expected_depth`."""
+    """(6,) float64 constants of a :class:`alignment.sensor.KinectSensor` for :func:`expected_depth`."""
     return np.array(
         [
             model.axial_a_m,
