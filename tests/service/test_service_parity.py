@@ -19,6 +19,7 @@ from service_harness import API_KEY, running_server
 
 from datasets import save_cloud
 from geometry import Transform, write_pose_file
+from geometry.fileio import write_json
 from planning.export import read_plan_json
 from ugm.config import load_config
 from ugm.tasks import DEFAULT_T_BASE_CAM, capture_valve, simulate_hint
@@ -55,6 +56,8 @@ def world(tmp_path_factory):
     hint = simulate_hint(cap.T_cam_obj, np.random.default_rng(7), error_cm=2.0, error_deg=5.0)
     save_cloud(d / "cloud.npy", cap.cloud)  # float64: every front end reads the same points
     write_pose_file(d / "hint.json", hint, "cam", "obj")
+    # the camera is an input: the page's session has the capture's, the CLI and the service get the same one
+    write_json(d / "camera.json", cap.intrinsics.to_dict())
     write_pose_file(d / "T_base_cam.json", DEFAULT_T_BASE_CAM, "base", "cam")
     cfg = load_config(env={}, overrides={"planning": {"budget_s": BUDGET_S}})
     session = OperatorSession(cap, config=cfg, T_base_cam=DEFAULT_T_BASE_CAM, library_dir=None, seed=0)
@@ -86,6 +89,8 @@ def snaps(world):
         "valve",
         "--hint",
         str(d / "hint.json"),
+        "--camera",
+        str(d / "camera.json"),
         "--json",
         str(d / "snap.json"),
     )
@@ -97,6 +102,7 @@ def snaps(world):
             "cloud_id": world["cloud_id"],
             "template": "valve",
             "hint": hint.to_dict("cam", "obj"),
+            "camera": world["cap"].intrinsics.to_dict(),
         },
     )
     assert r.status_code == 200, r.text
@@ -112,7 +118,8 @@ def test_snap_is_the_same_through_the_cli_the_service_and_the_page(snaps):
     T = {k: _pose(v["T_cam_obj"]) for k, v in snaps.items()}
     for name in ("service", "page"):
         assert T[name].almost_equal(T["cli"], atol_m=POSE_TOL_M, atol_rad=POSE_TOL_RAD), (name, T[name], T["cli"])
-    for key in ("trusted", "confidence", "fitness", "hypotheses", "seated", "method", "template"):
+    keys = ("trusted", "confidence", "fitness", "hypotheses", "seated", "method", "template", "camera_source", "view")
+    for key in (*keys, "sensor"):
         assert snaps["service"][key] == snaps["cli"][key] == snaps["page"][key], key
     # a different hint gives a different answer: the comparison above can fail
     assert snaps["cli"]["confidence"] > 0 and T["cli"].almost_equal(_pose(snaps["cli"]["T_cam_obj"]))
