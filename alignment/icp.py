@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geometry import Transform, TransformError
+from geometry.so3 import project_to_so3
 
 from .surface import to_object_rows
 
@@ -25,6 +26,8 @@ __all__ = [
     "scene_to_model_cost_rise",
     "informative_subset",
     "open3d_point_to_point",
+    "plain_icp",
+    "PlainResult",
     "kiss_register",
     "fpfh_ransac",
 ]
@@ -91,6 +94,7 @@ def point_to_plane_icp(
     damping: float = 1e-6,
     weights: np.ndarray | None = None,
     point_weight: float = 0.0,
+    translation_only: bool = False,
 ) -> IcpOutcome:
     """Gauss-Newton point-to-plane ICP with a Tukey biweight kernel, on the *template's* normals.
 
@@ -112,6 +116,8 @@ def point_to_plane_icp(
     point_weight : weight ``beta`` of an added point-to-point term ``beta |p - q|^2``. Point-to-plane alone does not
         resist sliding along a face (a box seen on two faces slides along their common edge); nearest-neighbour
         point-to-point pairs at the silhouette pull it back.
+    translation_only : keep the rotation, solve for the translation alone (the first, widest stage: pairs reaching
+        8 cm into clutter turn a flat object onto its neighbours before it has moved onto its own points).
     """
     w0 = np.ones(len(src_obj)) if weights is None else np.asarray(weights, dtype=np.float64)
     R = np.array(T_cam_obj.rotation)
@@ -135,16 +141,20 @@ def point_to_plane_icp(
             break
         H[np.diag_indices(6)] += damping * max(np.trace(H), 1e-12)
         try:
-            x = -np.linalg.solve(H, g)
+            if translation_only:
+                x = np.zeros(6)
+                # a left update about the camera origin: with no turn, the translation step is the point shift
+                x[3:] = -np.linalg.solve(H[3:, 3:], g[3:])
+            else:
+                x = -np.linalg.solve(H, g)
         except np.linalg.LinAlgError:
             break
         dR = _rodrigues(x[:3])
         R, t = dR @ R, dR @ t + x[3:]
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
-    U, _, Vt = np.linalg.svd(R)  # re-project: products of many small updates drift off SO(3)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return IcpOutcome(Transform(R, t), it)
+    # re-project: products of many small updates drift off SO(3)
+    return IcpOutcome(Transform(project_to_so3(R), t), it)
 
 
 def normal_space_weights(normals: np.ndarray, power: float = 0.5) -> np.ndarray:
@@ -188,6 +198,84 @@ def open3d_point_to_point(
         if moved < 1e-6:
             break
     return IcpOutcome(Transform.from_matrix(T, tol=1e-4), done)
+
+
+@dataclass(frozen=True)
+class PlainResult:
+    """The outcome of :func:`plain_icp`, with the fields the benchmark reads of a snap's result (no trust check:
+    ``trusted`` False, ``confidence`` 0, no features)."""
+
+    T_cam_obj: Transform
+    time_s: float
+    cpu_s: float
+    iterations: int
+    fitness: float
+    trusted: bool = False
+    confidence: float = 0.0
+    features: dict = None  # type: ignore[assignment]
+    hypotheses: int = 1
+    fallback_used: bool = False
+    seated: bool = False
+
+    def __post_init__(self) -> None:
+        if self.features is None:
+            object.__setattr__(self, "features", {})
+
+
+def plain_icp(
+    scene: np.ndarray,
+    template,
+    T_hint: Transform,
+    *,
+    ball: float = 0.75,
+    levels: tuple[int, ...] = (20, 40, 80),
+    kernel_voxels: float = 2.0,
+    corr_voxels: float = 4.0,
+    iterations: int = 50,
+    n_model: int = 20000,
+) -> PlainResult:
+    """What a user would try first: Open3D point-to-plane ICP from the hint on the scene points within a ball of
+    ``ball`` x the template's extent (its largest side) around the hint, coarse to fine at voxels of extent /
+    ``levels``, with a Tukey kernel of ``kernel_voxels`` voxels, ``corr_voxels`` voxels of correspondence distance
+    and ``iterations`` iterations per level. The whole template (``n_model`` points sampled on it, seeded) against
+    the scene's normals (estimated per level, 2 voxels and 30 neighbours). ``scene`` (N, 3) float64 metres, the
+    hint's frame."""
+    import time
+
+    import open3d as o3d
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    reg = o3d.pipelines.registration
+    ext = float(np.max(template.extents_m))
+    pts = np.asarray(scene, dtype=np.float64)
+    d = pts - T_hint.translation
+    crop = pts[np.einsum("ij,ij->i", d, d) <= (ball * ext) ** 2]
+    model = o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(template.sample_points(n_model, np.random.default_rng(0)))
+    )
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(crop))
+    T = T_hint.matrix
+    it = 0
+    fit = 0.0
+    for n in levels:
+        v = ext / n
+        src = model.voxel_down_sample(v)
+        tgt = target.voxel_down_sample(v)
+        if len(tgt.points) < 6:
+            break
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * v, max_nn=30))
+        res = reg.registration_icp(
+            src,
+            tgt,
+            corr_voxels * v,
+            T,
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel_voxels * v)),
+            reg.ICPConvergenceCriteria(max_iteration=iterations),
+        )
+        T = np.asarray(res.transformation)
+        fit = float(res.fitness)
+        it += iterations
+    return PlainResult(Transform.from_matrix(T, tol=1e-4), time.perf_counter() - t0, time.process_time() - c0, it, fit)
 
 
 def kiss_register(
@@ -265,7 +353,7 @@ def fpfh_ransac(
 
 _NONE1 = np.zeros(0, dtype=np.float32)  # "no occlusion rays" / "no quantisation" for the compiled exact pass
 _NONE2 = np.zeros((0, 3), dtype=np.float32)
-_QUANT_SPAN = 4  # disparity levels each side of the nearest (KinectNoise.expected_depth's span)
+_QUANT_SPAN = 4  # disparity levels each side of the nearest (KinectSensor.expected_depth's span)
 _QUANT_MIN_COS = 0.2  # below this |cos(incidence)| (78 deg) a point keeps the plain residual
 
 
@@ -336,9 +424,9 @@ def scene_to_model_icp(
         the closest point on the template's faces and that face's normal, instead of the nearest sample.
     closest_occlusion : with ``closest``, a scene point the template hides from the camera (the origin of the
         camera frame) pairs with the hiding face along its ray (:meth:`alignment.surface.ClosestOnMesh.pairs`).
-    quantization : with ``closest``, the depth sensor's model (a :class:`datasets.synthetic.KinectNoise`): each
+    quantization : with ``closest``, the depth sensor's model (a :class:`alignment.sensor.KinectSensor`): each
         residual compares the measured depth with the *expected measured* depth of the paired face along the
-        point's ray (:meth:`~datasets.synthetic.KinectNoise.expected_depth`: noise, then disparity and
+        point's ray (:meth:`~alignment.sensor.KinectSensor.expected_depth`: noise, then disparity and
         millimetre rounding), not with the face itself, and its Jacobian row is scaled by that expectation's
         slope. Points seen at more than 78 degrees of incidence keep the plain residual. Pass raw measured
         points, not voxel centroids, whose averages mix the depth levels. ``focal_px``: the camera's focal
@@ -368,9 +456,7 @@ def scene_to_model_icp(
         R, t = _s2m_step(R, t, x)
         if np.linalg.norm(x[3:]) < tol_m and np.linalg.norm(x[:3]) < tol_rad:
             break
-    U, _, Vt = np.linalg.svd(R)
-    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return IcpOutcome(Transform(R, t), it)
+    return IcpOutcome(Transform(project_to_so3(R), t), it)  # products of small updates drift off SO(3)
 
 
 def _s2m_normal_equations(

@@ -30,6 +30,7 @@ __all__ = [
     "sensor_constants",
     "crop_mask",
     "pixel_images",
+    "window_min_depth",
     "voxel_centroids",
     "compile_all",
 ]
@@ -318,7 +319,7 @@ _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 @nb.njit(**_JIT)
 def expected_depth(z, incidence, sensor, span):
-    """(mean, slope) of :meth:`datasets.synthetic.KinectNoise.expected_depth` for one depth ``z`` (metres) at
+    """(mean, slope) of :meth:`alignment.sensor.KinectSensor.expected_depth` for one depth ``z`` (metres) at
     ``incidence`` (radians); ``sensor`` = (axial a, axial b, z0, angle c, disparity scale k, depth unit)
     (:func:`sensor_constants`). The same sums, the normal CDF as ``erfc``."""
     a, b, z0, c, k, unit = sensor[0], sensor[1], sensor[2], sensor[3], sensor[4], sensor[5]
@@ -430,7 +431,7 @@ def exact_normal_equations(scene_T, R, t, m32, n32, t_hit, hit_n32, max_dist, ke
 
 
 def sensor_constants(model, focal_px: float) -> np.ndarray:
-    """(6,) float64 constants of a :class:`datasets.synthetic.KinectNoise` for :func:`expected_depth`."""
+    """(6,) float64 constants of a :class:`alignment.sensor.KinectSensor` for :func:`expected_depth`."""
     return np.array(
         [
             model.axial_a_m,
@@ -498,6 +499,26 @@ def pixel_images(points, keep, fx, fy, cx, cy, width, height):
             xyz[pix, 1] = points[i, 1]
             xyz[pix, 2] = z
     return depth, xyz
+
+
+@nb.njit(**_JIT)
+def window_min_depth(depth, pixels, r):
+    """(K,) the nearest return (smallest depth > 0; ``inf`` where none) of the depth image ``depth`` (H, W) within
+    the ``(2 r + 1)^2`` pixels around each of ``pixels`` (K, 2) ``(u, v)`` int64 (clipped at the image border):
+    what the free-space check compares with, so a silhouette misregistered by up to ``r`` pixels is not free
+    space."""
+    H, W = depth.shape
+    out = np.empty(pixels.shape[0])
+    for k in range(pixels.shape[0]):
+        u, v = pixels[k, 0], pixels[k, 1]
+        best = np.inf
+        for y in range(max(v - r, 0), min(v + r + 1, H)):
+            for x in range(max(u - r, 0), min(u + r + 1, W)):
+                d = depth[y, x]
+                if d > 0.0 and d < best:
+                    best = d
+        out[k] = best
+    return out
 
 
 @nb.njit(**_JIT)
@@ -572,6 +593,7 @@ def compile_all() -> None:
     p = np.ascontiguousarray(x.T, dtype=f64)
     crop_mask(p, np.zeros(3), R, np.ones(3), np.ones(3))
     pixel_images(p, np.ones(2, dtype=np.bool_), 525.0, 525.0, 319.5, 239.5, 640, 480)
+    window_min_depth(np.ones((4, 4)), np.zeros((2, 2), dtype=i64), 2)
     voxel_centroids(p, 0.01)
 
 

@@ -3,6 +3,8 @@ as a bare storage file) through ``rosbags``: list the topics and read by topic.
 
 - ``sensor_msgs/PointCloud2`` -> :class:`Cloud` (every field; packed ``rgb``/``rgba`` unpacked; organized clouds
   keep their shape; the frame is the message ``frame_id``).
+- ``sensor_msgs/CameraInfo`` -> :class:`datasets.Camera` (source ``camerainfo``; the message nearest in time to a
+  cloud with :func:`read_cloud_camera`).
 - ``sensor_msgs/JointState`` -> :class:`Trajectory` (t in seconds from the first message, one column per joint).
 - ``sensor_msgs/Image`` (and ``CompressedImage``) -> (H, W) or (H, W, C) ndarray (colour as RGB).
 
@@ -32,22 +34,29 @@ __all__ = [
     "list_topics",
     "is_bag",
     "read_cloud",
+    "read_raw_cloud",
     "iter_clouds",
     "read_joint_states",
     "read_image",
     "iter_images",
+    "read_camera_info",
+    "read_cloud_camera",
     "pointcloud2_to_raw",
     "image_to_array",
     "POINTCLOUD2",
     "JOINT_STATE",
     "IMAGE",
     "COMPRESSED_IMAGE",
+    "CAMERA_INFO",
+    "BAG_SUFFIXES",
 ]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+#: File suffixes of bags (ROS 1 ``.bag``, ROS 2 ``.mcap`` / ``.db3`` storage files); also the cloud format's.
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 # sensor_msgs/PointField datatypes.
@@ -328,7 +337,9 @@ def pointcloud2_to_raw(msg: Any, *, source: str, max_points: int | None = None) 
     return RawCloud(pts, fields, (h, w) if h > 1 else None, frame, {"frame_id": frame, "width": w, "height": h})
 
 
-def _read_raw_cloud(path, topic, index, max_points) -> tuple[RawCloud, list[BagTopic], str, float]:
+def read_raw_cloud(path, topic, index, max_points) -> tuple[RawCloud, list[BagTopic], str, float]:
+    """Message ``index`` of a PointCloud2 ``topic`` (optional when the bag has one) as the reader's
+    :class:`RawCloud` (for the ``rosbag`` cloud format), with the bag's topics, the topic read and the stamp (s)."""
     with _Bag(path) as bag:
         topics = bag.topics()
         conns = bag.connections(topic, (POINTCLOUD2,), "PointCloud2")
@@ -353,7 +364,7 @@ def read_cloud(
     allow_empty: bool = False,
 ) -> Cloud:
     """Message ``index`` of a PointCloud2 ``topic`` (optional when the bag has one) as a Cloud (NaN rows dropped)."""
-    raw, _, name, t = _read_raw_cloud(path, topic, index, max_points)
+    raw, _, name, t = read_raw_cloud(path, topic, index, max_points)
     return finish_cloud(raw, source=f"{path}:{name}[{index}]", allow_empty=allow_empty)
 
 
@@ -496,3 +507,54 @@ def read_image(path: str | os.PathLike, topic: str | None = None, index: int = 0
         if i == index:
             return im.image
     raise UnknownTopicError(f"{path}: image topic has no message {index}")
+
+
+# ------------------------------------------------------------------------------------------------ CameraInfo
+def _camera_info(msg: Any, source: str):
+    from .camera import CameraError, camera_from_camerainfo
+
+    try:
+        return camera_from_camerainfo(msg, where=source)
+    except CameraError:
+        raise
+    except (AttributeError, TypeError, ValueError, IndexError) as e:
+        raise CorruptFileError(f"{source}: not a valid CameraInfo message ({type(e).__name__}: {e})") from None
+
+
+def read_camera_info(path: str | os.PathLike, topic: str | None = None, *, near_s: float | None = None):
+    """A CameraInfo ``topic`` (optional when the bag has one) as ``(t seconds, Camera (source camerainfo),
+    frame_id)``: the message nearest in time to ``near_s`` (header stamps), else the first. A message that is not a
+    usable camera (an uncalibrated all-zero ``K``, an unsupported ``distortion_model``) is a :class:`CameraError`
+    naming the topic and the field."""
+    best = None
+    with _Bag(path) as bag:
+        conns = bag.connections(topic, (CAMERA_INFO,), "CameraInfo")
+        name = conns[0].topic
+        for i, (t_ns, msg) in enumerate(bag.messages(conns)):
+            t = _stamp(msg, t_ns)
+            if best is None or (near_s is not None and abs(t - near_s) < abs(best[0] - near_s)):
+                best = (t, msg, i)
+            if near_s is None:
+                break
+        if best is None:
+            raise UnknownTopicError(f"{bag.path}: topic '{name}' has no CameraInfo message")
+        t, msg, i = best
+        cam = _camera_info(msg, f"{bag.path}:{name}[{i}]")
+        frame = str(getattr(getattr(msg, "header", None), "frame_id", "") or "")
+    return t, cam, frame
+
+
+def read_cloud_camera(path: str | os.PathLike, camera_topic: str | None, *, topic: str | None = None, index: int = 0):
+    """The camera of PointCloud2 message ``index`` of ``topic``: the CameraInfo on ``camera_topic`` nearest in time
+    to it. Its ``frame_id`` must be the cloud's (else :class:`CameraError` naming both): a camera in another frame
+    did not take these points as they are."""
+    from .camera import CameraError
+
+    raw, _, name, t = read_raw_cloud(path, topic, index, None)
+    tc, cam, frame = read_camera_info(path, camera_topic, near_s=t)
+    if frame and frame != raw.frame:
+        raise CameraError(
+            f"{path}: the CameraInfo on {camera_topic or 'the camera topic'} is in frame {frame!r} but the cloud "
+            f"{name}[{index}] is in {raw.frame!r}"
+        )
+    return cam

@@ -76,51 +76,93 @@ def align_cmd(
     ctx: typer.Context,
     cloud: Path = typer.Argument(..., help="The scene cloud (any supported format; bags with --topic)."),
     template: str = typer.Option(..., "--template", "-t", help="Template name or file (YAML, STL/OBJ/PLY, PCD)."),
-    hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_cam_obj."),
+    hint: Path = typer.Option(..., "--hint", help="Pose file of the operator's hint T_<frame>_obj."),
     method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the result JSON here."),
     png: Path | None = typer.Option(None, "--png", help="Draw the cloud, the hint and the snapped template."),
     topic: str | None = typer.Option(None, "--topic", help="Bag topic of the cloud."),
     index: int = typer.Option(0, "--index", help="Message index in the bag topic."),
+    camera: str | None = typer.Option(
+        None,
+        "--camera",
+        help="Camera file: YAML/JSON (fx fy cx cy width height [distortion]), OpenCV or ROS calibration YAML, "
+        "a CameraInfo YAML, or a BOP scene_camera.json as FILE#IMAGE_ID. Default: the cloud's own, else "
+        "estimated from an organized grid, else none.",
+    ),
+    camera_topic: str | None = typer.Option(
+        None, "--camera-topic", help="Bag topic of the CameraInfo beside the cloud (the message nearest in time)."
+    ),
+    sensor: str | None = typer.Option(
+        None, "--sensor", help="auto | kinect | depth | lidar | none (default: the config's alignment.sensor)."
+    ),
+    frame: str | None = typer.Option(
+        None, "--frame", help="The cloud's frame (default: the file's, else cam). The hint's parent must be it."
+    ),
+    sensor_pose: Path | None = typer.Option(
+        None, "--sensor-pose", help="Pose file of the sensor in the cloud's frame, T_<frame>_<sensor>."
+    ),
     crop_margin_m: float | None = typer.Option(None, "--crop-margin-m", help="Crop margin (m)."),
     no_plane: bool = typer.Option(False, "--no-plane", help="Do not remove the dominant plane."),
     seed: int = typer.Option(0, "--seed", help="Seeds template sampling and RANSAC."),
 ) -> None:
     """Snap a template onto a cloud from the operator's hint; print (and write) the result JSON. The hint must be
     T_<cloud frame>_obj (parent = the cloud's frame, `cam` for camera clouds); the result is labelled with it."""
-    from alignment.hint import hint_for_cloud, label_result
+    from alignment.hint import label_result
     from alignment.templates import get_template
-    from datasets.registry import load_cloud
     from geometry import read_pose_file
-    from ugm.tasks import intrinsics_for, snap_template
+    from ugm.tasks import snap_template
 
     cfg = ctx.obj.config(
-        _align_overrides(method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None)
+        _align_overrides(
+            method=method, crop_margin_m=crop_margin_m, remove_plane=False if no_plane else None, sensor=sensor
+        )
     ).alignment
-    # the cheap checks first: a bad hint or template fails before a large cloud is read
+    # the cheap checks first: a bad hint, camera or template fails before a large cloud is read
     hint_pose = read_pose_file(hint)
+    T_sensor = read_pose_file(sensor_pose) if sensor_pose is not None else None
+    cam = read_camera_arg(camera) if camera is not None else None
     t = get_template(template)
-    kw = {"topic": topic, "index": index} if topic else {}
-    c = load_cloud(cloud, warn_nonfinite=False, **kw)  # organized clouds hold NaN by design
-    T_hint = hint_for_cloud(hint_pose, c.frame, where=str(hint))  # the same rule as POST /v1/align
-    intr = intrinsics_for(c)
-    r = snap_template(c, t, T_hint, settings=cfg, intrinsics=intr, seed=seed)
+    c = load_scene_cloud(cloud, topic=topic, index=index, camera_topic=camera_topic, frame=frame)
+    r = snap_template(c, t, hint_pose, settings=cfg, camera=cam, sensor_pose=T_sensor, seed=seed)
     d = label_result(r.to_dict(), c.frame)
     if json_out:
         write_json(json_out, d)
     if png:
         from alignment.draw import draw_alignment
 
+        # the picture looks through the camera when the cloud is in its frame
+        draw_cam = (cam or c.camera) if (T_sensor is None and r.view == "camera") else None
+        if draw_cam is None and r.camera_source == "estimated":
+            from datasets.camera import estimate_camera
+
+            draw_cam = estimate_camera(c)
         draw_alignment(
             png,
             c.points,
             t,
-            T_hint,
+            hint_pose.T,
             r.T_cam_obj,
-            intrinsics=intr,
+            intrinsics=draw_cam,
             title=f"{t.name} ({cfg.method}): fitness {r.fitness:.2f}, confidence {r.confidence:.2f}",
         )
     console.print_json(json.dumps(d))
+
+
+def read_camera_arg(spec: str):
+    """A camera from ``--camera``: a camera file, or ``scene_camera.json#IMAGE_ID`` for a BOP entry."""
+    from alignment.evaluate import item_camera
+
+    return item_camera(spec, Path.cwd())
+
+
+def load_scene_cloud(path: Path, *, topic=None, index: int = 0, camera_topic=None, frame: str | None = None):
+    """The cloud to snap onto, as ``ugm align`` and ``ugm eval align`` read it
+    (:func:`alignment.evaluate.load_item_cloud`)."""
+    from alignment.evaluate import load_item_cloud
+
+    item = {"cloud": str(path), "topic": topic, "index": index if topic else None}
+    item.update(camera_topic=camera_topic, frame=frame)
+    return load_item_cloud(item, Path.cwd())
 
 
 @eval_app.command("align")
@@ -133,14 +175,13 @@ def eval_align(
     workers: int | None = typer.Option(None, "--workers", help="Worker processes (local or LocalCluster)."),
     method: str | None = typer.Option(None, "--method", "-m", help="default | baseline | kiss."),
 ) -> None:
-    """Snap every manifest item (an item's failure never stops the run); write results and a summary."""
-    import dataclasses
-
+    """Snap every manifest item (an item's failure never stops the run); write results and a summary. Items may
+    name their camera, camera_topic, sensor, frame and sensor_pose (docs/alignment.md)."""
     from alignment.evaluate import evaluate_manifest, read_manifest
+    from ugm.tasks import snap_template
 
     cfg = ctx.obj.config(_align_overrides(executor=executor, workers=workers, method=method)).alignment
     n = len(read_manifest(manifest))
-    params = dataclasses.asdict(cfg.snap_params())
     with progress("eval align") as bar:
         task = bar.add_task("eval align", total=n)
         summary = evaluate_manifest(
@@ -149,8 +190,8 @@ def eval_align(
             executor=cfg.executor,
             workers=cfg.workers,
             scheduler=scheduler,
-            method=cfg.method,
-            params=params,
+            settings=cfg,
+            snap_fn=snap_template,
             on_result=lambda r: bar.advance(task),
         )
     write_json(out / "config.json", cfg.model_dump(mode="json"))
@@ -164,10 +205,28 @@ def bench_align(
     methods: str | None = typer.Option(None, "--methods", help="Comma-separated (default: all)."),
     objects: str | None = typer.Option(None, "--objects", help="Comma-separated synthetic objects (default: all)."),
     out: Path = typer.Option(Path("out/bench/align"), "--out"),
-    real: str | None = typer.Option(None, "--real", help="'milk': the real PCL milk scene instead of synthetic."),
-    data_dir: Path | None = typer.Option(
-        None, "--data-dir", help="Folder holding pcl_milk_scene (default ../shared/data or UGM_SHARED_DATA)."
+    real: str | None = typer.Option(
+        None,
+        "--real",
+        help="Recorded data instead of synthetic: 'milk' (the PCL milk scene), 'bop' (every frame and object >= 50 % "
+        "visible of a BOP-layout folder, --data-dir), 'scans' (scan pairs with a reference transform, --data-dir).",
     ),
+    data_dir: Path | None = typer.Option(
+        None,
+        "--data-dir",
+        help="milk: the folder holding pcl_milk_scene (default ../shared/data); bop: the BOP dataset folder "
+        "(models/, test/...); scans: the folder of scans and <A>_to_<B>_reference.txt files.",
+    ),
+    clutter: bool = typer.Option(
+        False,
+        "--clutter",
+        help="Synthetic cluttered tabletop frames like real RGB-D test frames (alignment.scenes): --samples "
+        "frames, one hint per bin and object.",
+    ),
+    meshes: Path | None = typer.Option(
+        None, "--meshes", help="With --clutter: a BOP models folder to draw objects from (besides ours)."
+    ),
+    sensor: str | None = typer.Option(None, "--sensor", help="auto | kinect | depth | lidar | none."),
     records: Path | None = typer.Option(
         None,
         "--records",
@@ -182,64 +241,114 @@ def bench_align(
     ),
 ) -> None:
     """Success rate vs guess error (the seed's protocol). Prints a table; writes align_bench.json + .png."""
-    import os
-
-    from alignment.benchmark import CEILING_SUFFIX, plot_success, run_benchmark, summarise, write_records
+    from alignment.benchmark import PLAIN, summarise
     from alignment.snap import METHODS
 
     if samples < 1:
         raise typer.BadParameter("--samples must be >= 1")
-    cfg = ctx.obj.config().alignment
-    ms = split_list(methods) or list(METHODS)
+    cfg = ctx.obj.config(_align_overrides(sensor=sensor)).alignment
     obj = split_list(objects)
-    source = "synthetic"
-    milk_dir = None
-    if real is not None:
-        if real != "milk":
-            raise typer.BadParameter(f"only 'milk' is available, got {real!r}", param_hint="--real")
-        source = "milk"
-        root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
-        milk_dir = Path(root) / "pcl_milk_scene"
+    source, milk_dir = _bench_source(real, clutter, data_dir)
+    per_object = source in ("bop", "scans", "clutter")
+    ms = split_list(methods) or (list(METHODS) + ([PLAIN] if per_object else []))
+    refused: list[str] = []
     if records is not None:
-        from alignment.benchmark import read_records, rescore
-        from alignment.verify import load_trust_model
-
-        recs = rescore(read_records(records), load_trust_model(cfg.calibration))
-        samples = len({r.index for r in recs})
-        ms = list(dict.fromkeys(r.method for r in recs))
-        # the records do not say which run they came from; the run's align_bench.json beside them does
-        run = Path(records).parent / "align_bench.json"
-        if run.is_file():
-            prev = json.loads(run.read_text())
-            source, seed = str(prev.get("source", source)), int(prev.get("seed", seed))
+        recs, samples, ms, source, seed = _bench_rescore(records, cfg, samples, source, seed)
     else:
-        from alignment.verify import load_trust_model
-
-        trust = load_trust_model(cfg.calibration)
-        with progress(f"bench align ({source})") as bar:
-            task = bar.add_task("samples", total=samples)
-            recs = run_benchmark(
-                samples=samples,
-                seed=seed,
-                methods=ms,
-                objects=obj,
-                source=source,
-                milk_dir=milk_dir,
-                params=cfg.snap_params(),
-                trust=trust,
-                on_sample=lambda i: bar.advance(task),
-                ceiling=ceiling,
-            )
+        recs = _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused)
     doc = summarise(recs, source=source, seed=seed, samples=samples)
-    ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
-    doc["command"] = (
-        f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}"
-        + (f" --objects {','.join(obj)}" if obj else "")
-        + (f" --real {source}" if source != "synthetic" else "")
-        + (" --ceiling" if "ceiling" in doc else "")
-    )
+    doc["command"] = _bench_command(doc, samples, seed, ms, obj, source, data_dir, meshes)
+    if refused:
+        doc["refused_ground_truth"] = refused
+        for r in refused:
+            console.print(f"[yellow]left out: {r}[/]")
     if records is not None:
         doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
+    _bench_write(doc, recs, cfg, out, source, seed, samples)
+
+
+def _bench_source(real: str | None, clutter: bool, data_dir: Path | None) -> tuple[str, Path | None]:
+    """The benchmark's source (synthetic, milk, bop, scans or clutter) and the milk scene's folder."""
+    import os
+
+    if real is not None and clutter:
+        raise typer.BadParameter("--real and --clutter are two sources: give one")
+    if real is None:
+        return ("clutter" if clutter else "synthetic"), None
+    if real not in ("milk", "bop", "scans"):
+        raise typer.BadParameter(f"--real: one of milk, bop, scans, got {real!r}")
+    if real == "milk":
+        root = data_dir or Path(os.environ.get("UGM_SHARED_DATA", Path.cwd().parent / "shared" / "data"))
+        return real, Path(root) / "pcl_milk_scene"
+    if data_dir is None:
+        raise typer.BadParameter(f"--real {real} needs --data-dir")
+    return real, None
+
+
+def _bench_rescore(records: Path, cfg, samples: int, source: str, seed: int):
+    """An earlier run's records, trust re-scored with the current calibration: (records, samples, methods,
+    source, seed), the last two from the run's align_bench.json beside the records when there is one."""
+    from alignment.benchmark import read_records, rescore
+    from alignment.verify import load_trust_model
+
+    recs = rescore(read_records(records), load_trust_model(cfg.calibration))
+    samples = len({r.index for r in recs})
+    ms = list(dict.fromkeys(r.method for r in recs))
+    # the records do not say which run they came from; the run's align_bench.json beside them does
+    run = Path(records).parent / "align_bench.json"
+    if run.is_file():
+        prev = json.loads(run.read_text())
+        source, seed = str(prev.get("source", source)), int(prev.get("seed", seed))
+    return recs, samples, ms, source, seed
+
+
+def _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused):
+    """Run the protocol with a progress bar; the records (``refused`` collects objects left out)."""
+    from alignment.benchmark import run_benchmark
+    from alignment.verify import load_trust_model
+
+    trust = load_trust_model(cfg.calibration)
+    with progress(f"bench align ({source})") as bar:
+        task = bar.add_task("samples", total=samples)
+        return run_benchmark(
+            samples=samples,
+            seed=seed,
+            methods=ms,
+            objects=obj,
+            source=source,
+            milk_dir=milk_dir,
+            data_dir=data_dir,
+            models_dir=meshes,
+            params=cfg.snap_params(),
+            trust=trust,
+            on_sample=lambda i: bar.update(task, completed=i + 1),
+            on_total=lambda n: bar.update(task, total=n),
+            ceiling=ceiling,
+            sensor=cfg.sensor,
+            refused=refused,
+        )
+
+
+def _bench_command(doc, samples, seed, ms, obj, source, data_dir, meshes) -> str:
+    """The ``ugm bench align`` command line that reproduces the run."""
+    from alignment.benchmark import CEILING_SUFFIX
+
+    ms = [m for m in ms if not m.endswith(CEILING_SUFFIX)]
+    return (
+        f"ugm bench align --samples {samples} --seed {seed} --methods {','.join(ms)}"
+        + (f" --objects {','.join(obj)}" if obj else "")
+        + (f" --real {source}" if source in ("milk", "bop", "scans") else "")
+        + (f" --data-dir {data_dir}" if data_dir is not None else "")
+        + (" --clutter" if source == "clutter" else "")
+        + (f" --meshes {meshes}" if meshes is not None and source == "clutter" else "")
+        + (" --ceiling" if "ceiling" in doc else "")
+    )
+
+
+def _bench_write(doc, recs, cfg, out: Path, source: str, seed: int, samples: int) -> None:
+    """align_bench.json, align_samples.jsonl, config.json and align_bench.png in ``out``; prints the table."""
+    from alignment.benchmark import plot_success, write_records
+
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "align_bench.json", doc)
     write_records(recs, out / "align_samples.jsonl")
@@ -278,6 +387,22 @@ def _print_table(doc: dict) -> None:
             f"P {f(tr['precision'])} R {f(tr['recall'])}",
             end_section=True,
         )
+    for m, d in doc["methods"].items():
+        if "by_object" not in d:
+            continue
+        bins = d["bins_add"]
+        tab.add_row(
+            m,
+            "ADD<0.1d by bin",
+            "",
+            " / ".join(f(bins[b]) for b in ("good", "acceptable", "poor", "very_poor")),
+            f"target bins {f(d['success_add_target_bins'])}",
+            f"E<1: {f(d['success_e'])}",
+        )
+        for o, v in d["by_object"].items():
+            tab.add_row(
+                m, f"object {o}", str(v["n"]), f(v["success_add"]), f"E<1 {f(v['success_e'])}", f(v["median_e"])
+            )
     for m, d in doc.get("ceiling", {}).items():
         for b, v in d["bins"].items():
             tab.add_row(
@@ -309,6 +434,10 @@ def bench_align_calibrate(
         "--model",
         help="boosted (gradient-boosted trees, shipped) or logistic (quadratic logistic regression).",
     ),
+    clutter: bool = typer.Option(
+        False, "--clutter", help="Snaps of synthetic cluttered tabletop frames (--samples frames) instead."
+    ),
+    meshes: Path | None = typer.Option(None, "--meshes", help="With --clutter: a BOP models folder to draw from."),
 ) -> None:
     """Fit the trust model (boosted trees, or a logistic regression, on the verification features) on a seeded
     synthetic set.
@@ -333,9 +462,11 @@ def bench_align_calibrate(
             recs = run_benchmark(
                 samples=samples,
                 seed=seed,
-                methods=ms,
+                methods=[m for m in ms if m != "plain"],
+                source="clutter" if clutter else "synthetic",
+                models_dir=meshes,
                 trust=TrustModel.heuristic(),
-                on_sample=lambda i: bar.advance(task),
+                on_sample=lambda i: bar.update(task, completed=i + 1),
             )
         write_records(recs, out.with_suffix(".samples.jsonl"))
     model, report = fit_trust_model(recs, precision_target=precision, seed=seed, kind=model_kind)
