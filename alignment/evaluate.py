@@ -32,7 +32,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from geometry import UgmError
 from geometry.fileio import atomic_write_text, write_json
 
 from .errors import AlignmentError
