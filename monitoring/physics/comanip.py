@@ -148,35 +148,73 @@ class ComanipWorld:
     def __init__(
         self,
         robot,
-        board: CarriedBoard,
-        partner: PartnerParams,
+        board: CarriedBoard | None,
+        partner: PartnerParams | None,
         arm: ArmParams,
         *,
         q0: Sequence[float],
-        T_obj_A: Transform,
+        T_obj_A: Transform | None = None,
+        T_base_obj0: Transform | None = None,
+        q_damping: Sequence[float] | None = None,
     ) -> None:
-        import mujoco
-
-        from ..simulation import robot_mjcf_spec
-
         self.robot = robot
         self.board = board
-        self.partner = partner
+        self.partner = partner if partner is not None else PartnerParams()
         self.arm = arm
         self.q0 = robot.check_q(q0, "q0")
+        self._check(T_obj_A, T_base_obj0)
+        self.T_obj_A = T_obj_A
+        self.T_base_obj0 = T_base_obj0
+        names = list(robot.joint_names)
+        tool_parent = self._tool_parent()
+        spec = self._arm_spec(names)
+        if board is not None:
+            self._add_board(spec, board)
+            self._add_welds(spec, tool_parent)
+        self._compile(spec, names, tool_parent)
+        self.kp = np.asarray(arm.kp_nm_per_rad, dtype=np.float64)
+        self._draw_partner()
+        self.reset()
+        self.kv = self._critical_damping(None if q_damping is None else robot.check_q(q_damping, "q_damping"))
+        m = self.model
+        m.actuator_gainprm[self.act, 0] = self.kp
+        m.actuator_biasprm[self.act, 1] = -self.kp
+        m.actuator_biasprm[self.act, 2] = -self.kv
+
+    # ------------------------------------------------------------------ building
+    def _check(self, T_obj_A: Transform | None, T_base_obj0: Transform | None) -> None:
+        robot, arm = self.robot, self.arm
         if not robot.within_limits(self.q0):
             raise SimulationError(f"start configuration {np.round(self.q0, 3).tolist()} is outside the joint limits")
-        names = list(robot.joint_names)
-        if len(arm.kp_nm_per_rad) != len(names):
-            raise SimulationError(f"{len(arm.kp_nm_per_rad)} joint gains for {len(names)} joints of {robot.name}")
+        if len(arm.kp_nm_per_rad) != len(robot.joint_names):
+            raise SimulationError(
+                f"{len(arm.kp_nm_per_rad)} joint gains for {len(robot.joint_names)} joints of {robot.name}"
+            )
         if arm.weld_timeconst_s < 2 * arm.timestep_s:
             raise SimulationError(
                 f"weld_timeconst_s {arm.weld_timeconst_s} must be at least twice the step {arm.timestep_s} s"
             )
-        tool_parent = {"panda": "panda_hand"}.get(robot.name)
+        if self.board is not None and (T_obj_A is None) == (T_base_obj0 is None):
+            raise SimulationError(
+                "place the board either in the hand (T_obj_A) or on its fixture (T_base_obj0), exactly one"
+            )
+
+    def _tool_parent(self) -> str:
+        tool_parent = {"panda": "panda_hand"}.get(self.robot.name)
         if tool_parent is None:
-            raise SimulationError(f"the co-manipulation scene knows the hand of the panda only, not '{robot.name}'")
-        spec = robot_mjcf_spec(robot.name)
+            raise SimulationError(
+                f"the co-manipulation scene knows the hand of the panda only, not '{self.robot.name}'"
+            )
+        return tool_parent
+
+    def _arm_spec(self, names: list[str]):
+        """The arm from its URDF: gravity-compensated bodies, no contacts, a position servo per joint."""
+        import mujoco
+
+        from ..simulation import robot_mjcf_spec
+
+        arm = self.arm
+        spec = robot_mjcf_spec(self.robot.name)
         spec.option.timestep = arm.timestep_s
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         for b in spec.bodies:
@@ -194,7 +232,13 @@ class ComanipWorld:
                 j.armature = arm.armature_kgm2
             else:
                 a.set_to_position(kp=200.0, dampratio=1.0)
-        # the board: a free box, its markers as massless visual plates on the top face
+        return spec
+
+    @staticmethod
+    def _add_board(spec, board: CarriedBoard) -> None:
+        """The board: a free box, its markers as massless visual plates on the top face."""
+        import mujoco
+
         bb = spec.worldbody.add_body()
         bb.name = "ugm_board"
         fj = bb.add_freejoint()
@@ -205,29 +249,43 @@ class ComanipWorld:
         g.mass = board.mass_kg
         g.rgba = [0.85, 0.7, 0.45, 1.0]
         g.contype = g.conaffinity = 0
-        if board.marker_corners_obj is not None:
-            for mid, c in zip(board.marker_ids, board.marker_corners_obj):
-                centre = c.mean(axis=0) + [0.0, 0.0, 0.5 * board.thickness_m + 5e-4]
-                half = 0.5 * float(np.linalg.norm(c[1] - c[0]))
-                x = (c[1] - c[0]) / max(np.linalg.norm(c[1] - c[0]), 1e-12)
-                mg = bb.add_geom()
-                mg.name = f"ugm_marker_{int(mid)}"
-                mg.type = mujoco.mjtGeom.mjGEOM_BOX
-                mg.size = [half, half, 5e-4]
-                mg.pos = centre
-                ang = float(np.arctan2(x[1], x[0]))
-                mg.quat = [np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]
-                mg.rgba = [0.05, 0.05, 0.05, 1.0]
-                mg.contype = mg.conaffinity = 0
-                mg.mass = 0.0
-                mg.density = 0.0
-        eq = spec.add_equality()
-        eq.name = "ugm_grasp"
-        eq.type = mujoco.mjtEq.mjEQ_WELD
-        eq.objtype = mujoco.mjtObj.mjOBJ_BODY
-        eq.name1 = tool_parent
-        eq.name2 = "ugm_board"
-        eq.solref = [arm.weld_timeconst_s, 1.0]
+        if board.marker_corners_obj is None:
+            return
+        for mid, c in zip(board.marker_ids, board.marker_corners_obj):
+            centre = c.mean(axis=0) + [0.0, 0.0, 0.5 * board.thickness_m + 5e-4]
+            half = 0.5 * float(np.linalg.norm(c[1] - c[0]))
+            x = (c[1] - c[0]) / max(np.linalg.norm(c[1] - c[0]), 1e-12)
+            mg = bb.add_geom()
+            mg.name = f"ugm_marker_{int(mid)}"
+            mg.type = mujoco.mjtGeom.mjGEOM_BOX
+            mg.size = [half, half, 5e-4]
+            mg.pos = centre
+            ang = float(np.arctan2(x[1], x[0]))
+            mg.quat = [np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]
+            mg.rgba = [0.05, 0.05, 0.05, 1.0]
+            mg.contype = mg.conaffinity = 0
+            mg.mass = 0.0
+            mg.density = 0.0
+
+    def _add_welds(self, spec, tool_parent: str) -> None:
+        """The grasp (hand to board) and the fixture (world to board) that holds the board before the grasp."""
+        import mujoco
+
+        for name, body1 in (("ugm_grasp", tool_parent), ("ugm_fixture", "world")):
+            eq = spec.add_equality()
+            eq.name = name
+            eq.type = mujoco.mjtEq.mjEQ_WELD
+            eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+            eq.name1 = body1
+            eq.name2 = "ugm_board"
+            eq.solref = [self.arm.weld_timeconst_s, 1.0]
+
+    def _compile(self, spec, names: list[str], tool_parent: str) -> None:
+        """Compile the scene and find the joints, actuators, bodies and welds in it."""
+        import mujoco
+
+        from planning.robots import ROBOTS
+
         try:
             self.model = spec.compile()
         except ValueError as e:
@@ -238,9 +296,7 @@ class ComanipWorld:
         self.qadr = np.array([m.jnt_qposadr[j] for j in jid])
         self.dadr = np.array([m.jnt_dofadr[j] for j in jid])
         self.act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{n}") for n in names])
-        from planning.robots import ROBOTS
-
-        locked = dict(ROBOTS[robot.name].locked) if robot.name in ROBOTS else {}
+        locked = dict(ROBOTS[self.robot.name].locked) if self.robot.name in ROBOTS else {}
         self._other = [
             (
                 mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_{m.joint(j).name}"),
@@ -251,23 +307,18 @@ class ComanipWorld:
             if m.joint(j).name not in names and m.joint(j).name != "ugm_board_free"
         ]
         self.hand_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, tool_parent)
+        self.T_hand_tool = self.robot.fk(self.q0, tool_parent).inverse() @ self.robot.fk(self.q0)
+        if self.board is None:
+            return
         self.board_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "ugm_board")
         bj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "ugm_board_free")
         self.board_qadr = int(m.jnt_qposadr[bj])
         self.board_dadr = int(m.jnt_dofadr[bj])
         self.eq_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "ugm_grasp")
-        self.T_hand_tool = robot.fk(self.q0, tool_parent).inverse() @ robot.fk(self.q0)
-        self.T_obj_A = T_obj_A
-        self._T_body_obj = board.T_body_obj
+        self.fixture_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "ugm_fixture")
+        self._T_body_obj = self.board.T_body_obj
         self._T_obj_body = self._T_body_obj.inverse()
-        self._grip_body = self._T_body_obj.apply(np.asarray(partner.grip_obj, dtype=np.float64)[None])[0]
-        self.kp = np.asarray(arm.kp_nm_per_rad, dtype=np.float64)
-        self._draw_partner()
-        self.reset()
-        self.kv = self._critical_damping()
-        m.actuator_gainprm[self.act, 0] = self.kp
-        m.actuator_biasprm[self.act, 1] = -self.kp
-        m.actuator_biasprm[self.act, 2] = -self.kv
+        self._grip_body = self._T_body_obj.apply(np.asarray(self.partner.grip_obj, dtype=np.float64)[None])[0]
 
     # ------------------------------------------------------------------ setup
     def _draw_partner(self) -> None:
@@ -282,10 +333,11 @@ class ComanipWorld:
         self._tremor_dir = u / np.linalg.norm(u, axis=1, keepdims=True)
         self._tremor_amp = float(p.tremor_m) * np.sqrt(2.0 / k)
         self._K = np.asarray(p.stiffness_n_m, dtype=np.float64)
-        self._lift = float(p.lift_share) * self.board.mass_kg * _G
+        self._lift = float(p.lift_share) * self.board.mass_kg * _G if self.board is not None else 0.0
 
     def reset(self) -> None:
-        """Back to the start: the arm at ``q0``, the board in the hand, the partner at rest holding it."""
+        """Back to the start: the arm at ``q0``; the board in the hand (or on its fixture), the partner at rest
+        holding it."""
         import mujoco
 
         m, d = self.model, self.data
@@ -295,47 +347,85 @@ class ComanipWorld:
             lo, hi = m.jnt_range[j]
             v = float(np.clip(0.0 if q_open is None else q_open, lo, hi)) if m.jnt_limited[j] else 0.0
             d.qpos[m.jnt_qposadr[j]] = d.ctrl[a] = v
-        T_base_A = self.robot.fk(self.q0)
-        T_base_body = T_base_A @ self.T_obj_A.inverse() @ self._T_body_obj
+        d.ctrl[self.act] = self.q0
+        if self.board is None:
+            mujoco.mj_forward(m, d)
+            return
+        if self.T_obj_A is not None:
+            T_base_body = self.robot.fk(self.q0) @ self.T_obj_A.inverse() @ self._T_body_obj
+        else:
+            T_base_body = self.T_base_obj0 @ self._T_obj_body
         d.qpos[self.board_qadr : self.board_qadr + 3] = T_base_body.translation
         d.qpos[self.board_qadr + 3 : self.board_qadr + 7] = _quat_wxyz(T_base_body)
-        d.ctrl[self.act] = self.q0
+        d.eq_active[self.fixture_id] = 0
+        d.eq_active[self.eq_id] = 0
         mujoco.mj_forward(m, d)
-        # the weld holds the board where the hand is now: anchor at the board origin, hand-frame relative pose
-        T_hand_body = self._body_pose(self.hand_body).inverse() @ self._body_pose(self.board_body)
-        eqd = m.eq_data[self.eq_id]
-        eqd[0:3] = 0.0
-        eqd[3:6] = T_hand_body.translation
-        eqd[6:10] = _quat_wxyz(T_hand_body)
-        eqd[10] = 1.0
-        d.eq_active[self.eq_id] = 1
-        mujoco.mj_forward(m, d)
+        if self.T_obj_A is not None:
+            self._weld(self.eq_id, self._body_pose(self.hand_body))
+        else:
+            self._weld(self.fixture_id, Transform.identity())
         p_g = self.grip_position()
         self._p_eq = p_g.copy()
         self._z_eq = float(p_g[2])
         self.partner_force = np.array([0.0, 0.0, self._lift])
 
-    def _critical_damping(self) -> np.ndarray:
-        """kv per arm joint for ``damping_ratio`` at the start, with the board as a rigid payload of the hand:
-        ``kv = 2 zeta sqrt(kp I)``, ``I`` the joint's diagonal inertia plus the board's reflected inertia."""
+    def _weld(self, eq_id: int, T_base_body1: Transform) -> None:
+        """Turn on weld ``eq_id`` where the board is now relative to its first body (at ``T_base_body1``): anchor
+        at the board origin, the board's pose in body 1's frame."""
         import mujoco
 
         m, d = self.model, self.data
+        T_1_board = T_base_body1.inverse() @ self._body_pose(self.board_body)
+        eqd = m.eq_data[eq_id]
+        eqd[0:3] = 0.0
+        eqd[3:6] = T_1_board.translation
+        eqd[6:10] = _quat_wxyz(T_1_board)
+        eqd[10] = 1.0
+        d.eq_active[eq_id] = 1
+        mujoco.mj_forward(m, d)
+
+    @property
+    def grasped(self) -> bool:
+        """The hand holds the board (its weld is on)."""
+        return self.board is not None and bool(self.data.eq_active[self.eq_id])
+
+    def grasp(self) -> None:
+        """Close the hand on the board where it is now: the grasp weld on, the fixture off."""
+        if self.board is None:
+            raise SimulationError("there is no board in this scene to grasp")
+        self._weld(self.eq_id, self._body_pose(self.hand_body))
+        self.data.eq_active[self.fixture_id] = 0
+
+    def _critical_damping(self, q_held: np.ndarray | None = None) -> np.ndarray:
+        """kv per arm joint for ``damping_ratio``, with the board as a rigid payload of the hand:
+        ``kv = 2 zeta sqrt(kp I)``, ``I`` the joint's diagonal inertia plus the board's reflected inertia. Counted
+        at the start, or with the arm at ``q_held`` (J,) rad, where it will hold the board as it lies (the scene
+        is then reset)."""
+        import mujoco
+
+        m, d = self.model, self.data
+        if q_held is not None:
+            d.qpos[self.qadr] = q_held
+            mujoco.mj_forward(m, d)
         M = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, M)
-        jacp = np.zeros((3, m.nv))
-        jacr = np.zeros((3, m.nv))
-        com = d.xipos[self.board_body].copy()
-        mujoco.mj_jac(m, d, jacp, jacr, com, self.hand_body)
-        R = d.xmat[self.board_body].reshape(3, 3)
-        I_w = R @ np.diag(m.body_inertia[self.board_body]) @ R.T
-        mass = float(m.body_mass[self.board_body])
-        inertia = np.array(
-            [
-                M[i, i] + mass * jacp[:, i] @ jacp[:, i] + jacr[:, i] @ I_w @ jacr[:, i]
-                for i in (int(k) for k in self.dadr)
-            ]
-        )
+        inertia = np.array([M[i, i] for i in (int(k) for k in self.dadr)])
+        if self.board is not None:
+            jacp = np.zeros((3, m.nv))
+            jacr = np.zeros((3, m.nv))
+            com = d.xipos[self.board_body].copy()
+            mujoco.mj_jac(m, d, jacp, jacr, com, self.hand_body)
+            R = d.xmat[self.board_body].reshape(3, 3)
+            I_w = R @ np.diag(m.body_inertia[self.board_body]) @ R.T
+            mass = float(m.body_mass[self.board_body])
+            inertia = np.array(
+                [
+                    M[i, i] + mass * jacp[:, i] @ jacp[:, i] + jacr[:, i] @ I_w @ jacr[:, i]
+                    for i in (int(k) for k in self.dadr)
+                ]
+            )
+        if q_held is not None:
+            self.reset()
         return 2.0 * float(self.arm.damping_ratio) * np.sqrt(self.kp * inertia)
 
     # ------------------------------------------------------------------ state
@@ -438,5 +528,6 @@ class ComanipWorld:
         m, d = self.model, self.data
         d.ctrl[self.act] = np.asarray(q_cmd, dtype=np.float64) + self.kv / self.kp * np.asarray(qd_cmd, np.float64)
         for _ in range(int(n)):
-            self._partner_step()
+            if self.board is not None:
+                self._partner_step()
             mujoco.mj_step(m, d)

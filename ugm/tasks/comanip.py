@@ -50,18 +50,28 @@ from typing import Any, Literal
 import numpy as np
 
 from geometry import Transform
-from geometry.so3 import exp_so3, log_so3
+from geometry.so3 import exp_so3
 from monitoring.physics.comanip import ArmParams, CarriedBoard, ComanipWorld, PartnerParams
 from perception.camera import CameraModel
 from perception.config import PerceptionConfig
-from perception.control import box_mesh, closest_point_on_mesh, select_control_point_by_ray, tool_target
+from perception.control import box_mesh, closest_point_on_mesh, select_control_point_by_ray
 from perception.markers import MarkerDetector
 from perception.objects import MarkerSpec, ObjectModel
 from perception.render import Degradation, clutter_background, degrade, object_texture, render
 from perception.tracking import ObjectTracker, PoseFilter, TrackedPose
-from planning.kinematics import forward_kinematics, pose_and_jacobian, solve_ik_from
+from planning.kinematics import forward_kinematics, solve_ik_from
 from planning.robots import load_robot
 
+from .armloop import (
+    STOPPED_HOLD_S,
+    ArmLoop,
+    CommandRefused,
+    LoopState,
+    MCommand,
+    StopEvent,
+    StopReason,
+    tool_target_arrays,
+)
 from .errors import TaskInputError
 
 __all__ = [
@@ -95,18 +105,15 @@ __all__ = [
 MotionId = Literal[1, 2, 3]
 Variant = Literal["plain", "bias", "occluded"]
 StopKind = Literal["deadman", "abort", "blank"]
-LoopState = Literal["acquiring", "holding", "moving", "stopping", "stopped"]
-StopReason = Literal["deadman", "tracking_lost", "abort", "refused"]
 
 #: The seed's three turns about the vertical: (angle in degrees, pivot). ``grasp``: the robot's end of the board,
 #: ``middle``: its centre, where the markers are, ``partner``: the partner's end.
 SEED_MOTIONS: dict[int, tuple[float, str]] = {1: (35.0, "grasp"), 2: (35.0, "middle"), 3: (20.0, "partner")}
 
-#: A joint speed must stay under ``stopped_rad_s`` this long for the arm to count as stopped (s).
-STOPPED_HOLD_S = 0.05
+__all__ += ["STOPPED_HOLD_S", "LoopState", "StopReason"]
 
 
-class ComanipRefused(TaskInputError):
+class ComanipRefused(CommandRefused):
     """The loop refuses a command, a control point, a command stream or an object file; the arm is left still.
     The message names what was refused and why."""
 
@@ -255,27 +262,6 @@ def _seed_pivot(pivot: str, settings) -> np.ndarray:
 
 
 # ====================================================================================== commands and motions
-@dataclass(frozen=True, eq=False)
-class MCommand:
-    """One operator command for M at time ``t`` (s): a pose ``T_base_M``, or a ``twist`` (6,) ``(v [m/s],
-    w [rad/s])`` of M in the base frame."""
-
-    t: float
-    T_base_M: Transform | None = None
-    twist: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if (self.T_base_M is None) == (self.twist is None):
-            raise ComanipRefused("a command for M is a pose or a twist (exactly one)")
-        if not math.isfinite(self.t):
-            raise ComanipRefused(f"command time must be finite, got {self.t}")
-        if self.twist is not None:
-            w = np.asarray(self.twist, dtype=np.float64)
-            if w.shape != (6,) or not np.all(np.isfinite(w)):
-                raise ComanipRefused(f"a twist command must be a finite (6,) (v, w), got {self.twist!r}")
-            object.__setattr__(self, "twist", w)
-
-
 def _min_jerk(u: np.ndarray) -> np.ndarray:
     u = np.clip(u, 0.0, 1.0)
     return u**3 * (10 - 15 * u + 6 * u * u)
@@ -299,35 +285,6 @@ def seed_motion(
 
 
 # ====================================================================================== records
-@dataclass
-class StopEvent:
-    """One stop: ``reason``, when the rule called for it (``t_trigger``, s), when the loop saw it (``t_detected``),
-    and when the arm was stopped (``t_stopped``: every joint under ``stopped_rad_s`` from then on for 50 ms; None if
-    not within the run). ``moving``: the arm was under way when it came."""
-
-    reason: StopReason
-    t_trigger: float
-    t_detected: float
-    moving: bool
-    t_stopped: float | None = None
-    detail: str = ""
-
-    @property
-    def stop_ms(self) -> float | None:
-        return None if self.t_stopped is None else 1000.0 * (self.t_stopped - self.t_trigger)
-
-    def to_dict(self) -> dict:
-        return {
-            "reason": self.reason,
-            "t_trigger": self.t_trigger,
-            "t_detected": self.t_detected,
-            "t_stopped": self.t_stopped,
-            "stop_ms": self.stop_ms,
-            "moving": self.moving,
-            "detail": self.detail,
-        }
-
-
 @dataclass
 class _Frame:
     t_exp: float
@@ -499,32 +456,45 @@ def board_tracker(obj: ObjectModel, camera: CameraModel, perception: PerceptionC
     )
 
 
-def tool_target_arrays(
-    R_M: np.ndarray, p_M: np.ndarray, R_AM: np.ndarray, p_AM: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`perception.control.tool_target` on plain arrays (the control tick's form, no validation):
-    ``R_A = R_M R_AM^T`` (3, 3) and ``p_A = p_M - R_A p_AM`` (3,), from M's pose in the base ``(R_M, p_M)`` and the
-    offset ``T_A_M = (R_AM, p_AM)`` (m)."""
-    R_A = R_M @ R_AM.T
-    return R_A, p_M - R_A @ p_AM
+_SERIES_KEYS = ("t", "state", "q", "qd", "q_cmd", "obj_true", "obj_cmd", "obj_tracked", "M_true", "M_cmd", "F")
+_FRAME_KEYS = (
+    "t_exp",
+    "t_arrive",
+    "t_eff",
+    "wall_s",
+    "cpu_s",
+    "n_markers",
+    "state",
+    "err_mm",
+    "err_deg",
+    "obj_tracked",
+)
 
 
-def _advance(T: Transform, v: np.ndarray, w: np.ndarray, tau: float) -> Transform:
-    """``T`` carried on for ``tau`` seconds by the twist ``(v, w)`` (base frame, about its own origin)."""
-    if tau <= 0:
-        return T
-    return Transform(exp_so3(np.asarray(w) * tau) @ T.rotation, T.translation + np.asarray(v) * tau)
+def _tool_down(robot, p_tool: Sequence[float], pin, what: str) -> np.ndarray:
+    """The joints (J,) that put the tool at ``p_tool`` (base frame, m) pointing down, by IK from home."""
+    ik = solve_ik_from(robot, robot.home, Transform(np.diag([1.0, -1.0, -1.0]), p_tool), data=pin)
+    if not ik.success:
+        raise TaskInputError(f"comanip: the {what} tool pose {list(p_tool)} is out of the arm's reach")
+    return ik.q.copy()
 
 
-class ComanipLoop:
-    """The scene, the camera, the tracker and the controller, advanced together in simulated time.
+class ComanipLoop(ArmLoop):
+    """The scene, the camera, the tracker and the controller, advanced together in simulated time: an
+    :class:`~ugm.tasks.armloop.ArmLoop` whose control point M lies on the tracked board.
 
     settings : :class:`ugm.config.ComanipConfig`. perception : :class:`perception.config.PerceptionConfig` (the
     tracker's detector and filter). seed : every random draw of the run (partner, background, image noise).
     variant : ``plain``, ``bias`` (the partner's slow bias ramps in from ``bias_start_s``), ``occluded`` (a third
     of the markers, those nearest the partner, covered). object_model : the tracker's object file (default: the
     board's own layout), checked against the board (:func:`check_layout`).
+    ready_tool_m : None, the arm starts holding the board's end. Given (base frame, m), the board lies on a
+    fixture where the hand would hold it, the arm starts with its tool pointing down there, and :meth:`grasp`
+    closes the hand once it has come to the board. record_s : keep only the last ``record_s`` seconds of the
+    records (a long interactive session); None keeps them all.
     """
+
+    refusal = ComanipRefused
 
     def __init__(
         self,
@@ -536,46 +506,62 @@ class ComanipLoop:
         object_model: ObjectModel | None = None,
         bias_start_s: float | None = None,
         robot=None,
+        ready_tool_m: Sequence[float] | None = None,
+        record_s: float | None = None,
     ) -> None:
-        s = settings
         if variant not in ("plain", "bias", "occluded"):
             raise TaskInputError(f"comanip variant must be plain, bias or occluded, got {variant!r}")
-        n_sub = s.control_hz * s.physics_dt_s
-        if abs(1.0 / n_sub - round(1.0 / n_sub)) > 1e-6 or round(1.0 / n_sub) < 1:
-            raise TaskInputError(
-                f"comanip: control_hz {s.control_hz} must divide the physics rate {1.0 / s.physics_dt_s:g} Hz"
-            )
-        self.s = s
         self.seed = int(seed)
         self.variant = variant
-        self.robot = robot if robot is not None else load_robot("panda")
-        self._pin = self.robot.new_data()
-        # the board as it is, and as the tracker is told it is
+        robot = robot if robot is not None else load_robot("panda")
+        self._pin = robot.new_data()
+        self._build_board(settings, object_model)
+        self._build_world(settings, robot, bias_start_s, ready_tool_m)
+        self._init_loop(
+            settings,
+            robot,
+            self.q_start,
+            state="acquiring",
+            record_keys=_SERIES_KEYS,
+            record_s=record_s,
+        )
+        self._build_camera(settings, perception)
+        self._init_tracking(record_s)
+
+    # ------------------------------------------------------------------ building
+    def _build_board(self, s, object_model: ObjectModel | None) -> None:
+        """The board as it is, and as the tracker is told it is (checked against each other)."""
         self.truth = board_object(s)
         self.obj = object_model if object_model is not None else self.truth
         self.board = carried_board(s, self.truth)
         check_layout(self.obj, self.board, s.layout_tol_m)
-        self.camera, self.T_base_cam = comanip_camera(s)
-        self.T_cam_base = self.T_base_cam.inverse()
-        # the start: the tool pointing down at start_tool_m, holding the board's end
-        T_A0 = Transform(np.diag([1.0, -1.0, -1.0]), s.start_tool_m)
-        ik = solve_ik_from(self.robot, self.robot.home, T_A0, data=self._pin)
-        if not ik.success:
-            raise TaskInputError(f"comanip: the start tool pose {list(s.start_tool_m)} is out of the arm's reach")
-        self.q_start = ik.q.copy()
+
+    def _build_world(self, s, robot, bias_start_s: float | None, ready_tool_m: Sequence[float] | None) -> None:
+        """The start: the tool pointing down at ``start_tool_m``, holding the board's end (or ready beside it)."""
+        self.q_start = _tool_down(robot, s.start_tool_m, self._pin, "start")
         # the nominal grasp the scene is built with; the loop itself learns the grasp from tracking
         self.T_obj_A = Transform(np.diag([1.0, -1.0, -1.0]), [s.grasp_x_m, 0.0, 0.0])
-        self.world = ComanipWorld(
-            self.robot,
-            self.board,
-            partner_params(s, variant=variant, seed=self.seed, bias_start_s=bias_start_s),
-            arm_params(s),
-            q0=self.q_start,
-            T_obj_A=self.T_obj_A,
+        partner = partner_params(s, variant=self.variant, seed=self.seed, bias_start_s=bias_start_s)
+        if ready_tool_m is None:
+            self.world = ComanipWorld(robot, self.board, partner, arm_params(s), q0=self.q_start, T_obj_A=self.T_obj_A)
+        else:
+            # the board where the hand holds it at q_start (the same placement as the scene in the hand)
+            T_body_obj = self.board.T_body_obj
+            T_base_obj0 = robot.fk(self.q_start) @ self.T_obj_A.inverse() @ T_body_obj @ T_body_obj
+            q_ready = _tool_down(robot, ready_tool_m, self._pin, "ready")
+            self.world = ComanipWorld(
+                robot, self.board, partner, arm_params(s), q0=q_ready, T_base_obj0=T_base_obj0, q_damping=self.q_start
+            )
+        #: where the hand holds the board in this scene (obj frame): the target of an approach
+        T_base_obj_held = (
+            robot.fk(self.q_start) @ self.T_obj_A.inverse() @ self.board.T_body_obj @ self.board.T_body_obj
         )
-        self._windup = self.world.torque_limits / self.world.kp
-        self.n_sub = int(round(1.0 / n_sub))
-        self.dt = self.n_sub * s.physics_dt_s
+        self.T_obj_A_held = T_base_obj_held.inverse() @ robot.fk(self.q_start)
+
+    def _build_camera(self, s, perception: PerceptionConfig) -> None:
+        """The overhead camera, its images (texture, background, degradation, noise bank) and the tracker."""
+        self.camera, self.T_base_cam = comanip_camera(s)
+        self.T_cam_base = self.T_base_cam.inverse()
         self.tracker = board_tracker(self.obj, self.camera, perception)
         self.texture = object_texture(self.truth, size_m=(s.length_m, s.width_m), px_per_m=2000.0)
         rng_img = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
@@ -586,7 +572,7 @@ class ComanipLoop:
             rng_img.normal(0.0, self.degradation.noise_std, (8, self.camera.height, self.camera.width))
         ).astype(np.int16)
         # a third of the markers, those nearest the partner, under the partner's hands and arms
-        n_hide = int(round(len(self.truth.markers) / 3)) if variant == "occluded" else 0
+        n_hide = int(round(len(self.truth.markers) / 3)) if self.variant == "occluded" else 0
         order = sorted(self.truth.markers, key=lambda m: -m.T_obj_marker.translation[0])
         self.hidden_ids = tuple(sorted(m.id for m in order[:n_hide]))
         self._blank_from: float | None = None
@@ -594,16 +580,10 @@ class ComanipLoop:
             [[sx * s.length_m / 2, sy * s.width_m / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)]
         )
         self._prev_uv: np.ndarray | None = None
-        # limits
-        r = self.robot
-        self.v_max = np.asarray(r.velocity_limits) * s.joint_speed_fraction
-        self.a_max = np.asarray(r.accel_limits, dtype=np.float64)
-        self.q_lo = np.asarray(r.lower) + s.joint_limit_margin_rad
-        self.q_hi = np.asarray(r.upper) - s.joint_limit_margin_rad
-        # loop state
-        self.state: LoopState = "acquiring"
-        self.q_cmd = self.q_start.copy()
-        self.qd_cmd = np.zeros(r.n_joints)
+        #: drawn into every image before the board (e.g. obstacle boxes' markers): ``f(T_cam_base) -> (H, W)``
+        self.scenery: Callable[[Transform], np.ndarray] | None = None
+
+    def _init_tracking(self, record_s: float | None) -> None:
         self._queue: deque[_Frame] = deque()
         self._pending: _Pending | None = None
         self._next_exposure = 0.0
@@ -615,56 +595,46 @@ class ComanipLoop:
         self.t_fix_eff: float | None = None
         self.n_fixes = 0
         self.control_point: ControlPoint | None = None
+        self.m_frame: Literal["object", "tool"] = "object"
         self._T_obj_M = Transform.identity()
-        self._last_cmd: MCommand | None = None
-        self._t_last_cmd_arrival: float | None = None
-        self._cmd_v = np.zeros(3)
-        self._cmd_w = np.zeros(3)
-        self._T_M_des: Transform | None = None
-        self._q_reach = self.q_start.copy()
-        self.stops: list[StopEvent] = []
-        self._brake: tuple[float, np.ndarray, float] | None = None
-        self._still_since: float | None = None
         self.n_dropped = 0
-        self.wall_s = 0.0
-        self._rec: dict[str, list] = {
-            k: []
-            for k in ("t", "state", "q", "qd", "q_cmd", "obj_true", "obj_cmd", "obj_tracked", "M_true", "M_cmd", "F")
-        }
-        self._frames: dict[str, list] = {
-            k: []
-            for k in (
-                "t_exp",
-                "t_arrive",
-                "t_eff",
-                "wall_s",
-                "cpu_s",
-                "n_markers",
-                "state",
-                "err_mm",
-                "err_deg",
-                "obj_tracked",
-            )
-        }
-        self._tick_index = 0
-        self.n_ignored = 0
+        maxlen = None if record_s is None else max(2, int(round(float(record_s) * self.s.fps)))
+        self._frames: dict = {k: ([] if maxlen is None else deque(maxlen=maxlen)) for k in _FRAME_KEYS}
 
     # ------------------------------------------------------------------ public
     @property
-    def t(self) -> float:
-        return self.world.t
+    def grasped(self) -> bool:
+        """The hand holds the board."""
+        return self.world.grasped
+
+    def grasp(self) -> None:
+        """Close the hand on the board where it is (from rest); the loop then learns the grasp afresh from
+        tracking before it takes commands for M on the board."""
+        if self.state not in ("holding", "acquiring"):
+            raise ComanipRefused(f"the arm is {self.state}: the hand closes only at rest")
+        self.world.grasp()
+        self.T_A_obj = None
+        self._t_offset = None
+        self.n_fixes = 0
+        self.state = "acquiring"
 
     def set_control_point(self, cp: ControlPoint) -> None:
         """Use ``cp`` as M (refused while under way: M must not jump during a motion)."""
         if self.state == "moving":
             raise ComanipRefused("the control point cannot change while the board is under way; stop first")
         self.control_point = cp
+        self.m_frame = "object"
         self._T_obj_M = Transform.from_translation(cp.p_obj_M)
         self._update_AM()
 
+    def set_tool_control(self) -> None:
+        """Put M at the tool point (the operator drives the tool itself); refused while under way."""
+        self.set_offset(Transform.identity())
+        self.m_frame = "tool"
+
     def _update_AM(self) -> None:
         """The tracked offset from the tool to M, ``T_A_M = T_A_obj T_obj_M``, as arrays for the control tick."""
-        if self.T_A_obj is not None:
+        if self.T_A_obj is not None and self.m_frame == "object":
             T = self.T_A_obj @ self._T_obj_M
             self._AM = (T.rotation, T.translation)
 
@@ -674,189 +644,92 @@ class ComanipLoop:
             raise ComanipRefused("the loop is not tracking the board (no accepted fix yet)")
         return self.T_base_obj_tracked @ self._T_obj_M
 
+    def T_base_M_now(self) -> Transform:
+        return self.T_base_M_tracked() if self.m_frame == "object" else super().T_base_M_now()
+
     def blank_images_from(self, t: float) -> None:
         """Every image exposed from ``t`` on is blank (the camera covered): the loop must stop on lost tracking."""
         self._blank_from = float(t)
 
-    def abort(self) -> None:
-        """Stop from any state."""
-        self._stop("abort", self.t, "operator abort")
+    # ------------------------------------------------------------------ hooks of the arm loop
+    def _rest_state(self) -> LoopState:
+        return "holding" if self.n_fixes >= self.s.acquire_frames else "acquiring"
 
-    def resume(self) -> None:
-        """Back to holding after a stop, once the brake is done (tracking decides holding or acquiring)."""
-        if self.state == "stopping":
-            raise ComanipRefused("the arm is still braking: resume once it has stopped")
-        if self.state != "stopped":
-            return
-        self.state = "holding" if self.n_fixes >= self.s.acquire_frames else "acquiring"
-        self._last_cmd = None
-        self._T_M_des = None
-        self._brake = None
-
-    def command(self, c: MCommand) -> None:
-        """Take one operator command for M (at the current tick). Refused (and the arm stopped and left still) when
-        the loop is not ready, the stream is faster than ``command_hz``, or the tool target is out of reach."""
-        s = self.s
-        if self.state in ("stopped", "stopping"):
-            raise ComanipRefused(f"the loop is stopped ({self.stops[-1].reason}); resume before commanding")
+    def _not_ready(self) -> str | None:
+        if self.m_frame == "tool":
+            return None
         if self.state == "acquiring" or self.T_A_obj is None:
-            raise ComanipRefused("the loop is not tracking the board yet: no command until it is")
+            return "the loop is not tracking the board yet: no command until it is"
         if self.control_point is None:
-            raise ComanipRefused("no control point M chosen: pick one on the board first")
-        last = self._last_cmd
-        if last is not None:
-            gap = c.t - last.t
-            if gap <= 0:
-                self._stop("refused", self.t, "command time not increasing")
-                raise ComanipRefused(f"command at t={c.t:.4f} s does not come after the last one (t={last.t:.4f} s)")
-            if gap < (1.0 - s.command_rate_tolerance) / s.command_hz:
-                self._stop("refused", self.t, "command stream too fast")
-                raise ComanipRefused(
-                    f"command stream too fast: {1.0 / gap:.1f} Hz between t={last.t:.4f} and {c.t:.4f} s, the "
-                    f"configured rate is {s.command_hz:g} Hz (tolerance {s.command_rate_tolerance:.0%})"
-                )
-        T_M = self._pose_of(c)
-        why, q_sol = self._reach_problem(T_M, self._q_reach)
-        if why is not None:
-            self._stop("refused", self.t, "command out of reach")
-            raise ComanipRefused(f"command for M at t={c.t:.3f} s: {why}")
-        self._q_reach = q_sol
-        # accepted: its feed-forward twist from the previous pose (first-order hold) or its own twist
-        if c.twist is not None:
-            self._cmd_v, self._cmd_w = c.twist[:3].copy(), c.twist[3:].copy()
-        elif last is not None and self._T_M_des is not None and last.T_base_M is not None:
-            g = c.t - last.t
-            self._cmd_v = (T_M.translation - last.T_base_M.translation) / g
-            self._cmd_w = log_so3(T_M.rotation @ last.T_base_M.rotation.T) / g
-        else:
-            self._cmd_v, self._cmd_w = np.zeros(3), np.zeros(3)
-        self._last_cmd = MCommand(c.t, T_M)
-        self._T_M_des = T_M
-        self._t_last_cmd_arrival = self.t
-        if self.state == "holding":
-            self.state = "moving"
+            return "no control point M chosen: pick one on the board first"
+        return None
 
-    def check_commands(self, cmds: Sequence[MCommand]) -> None:
-        """Check a whole command stream before it plays (rate, reach and joint limits along it): refused with the
-        first command at fault; the arm is not moved."""
-        s = self.s
-        if self.T_A_obj is None or self.control_point is None:
-            raise ComanipRefused("no tracked board or no control point: cannot check the commands")
-        for a, b in zip(cmds, cmds[1:]):
-            gap = b.t - a.t
-            if gap <= 0 or gap < (1.0 - s.command_rate_tolerance) / s.command_hz:
-                raise ComanipRefused(
-                    f"command stream too fast at t={b.t:.4f} s: {1.0 / gap if gap > 0 else float('inf'):.1f} Hz, the "
-                    f"configured rate is {s.command_hz:g} Hz (tolerance {s.command_rate_tolerance:.0%})"
-                )
-        q = self.q_cmd.copy()
-        T_prev, c_prev = None, None
-        for c in cmds:
-            if c.T_base_M is not None:
-                T = c.T_base_M
-            else:
-                T0 = T_prev if T_prev is not None else self.T_base_M_tracked()
-                tau = 0.0 if c_prev is None else min(c.t - c_prev.t, 1.0 / s.command_hz)
-                w = c_prev.twist if c_prev is not None and c_prev.twist is not None else np.zeros(6)
-                T = _advance(T0, w[:3], w[3:], tau)
-            T_prev, c_prev = T, c
-            why, q = self._reach_problem(T, q)
-            if why is not None:
-                raise ComanipRefused(f"command for M at t={c.t:.3f} s: {why}")
+    def _offset(self) -> Transform:
+        return self.T_A_obj @ self._T_obj_M if self.m_frame == "object" else self._T_A_M
 
-    def advance(self, duration_s: float, *, commands: Sequence[MCommand] = (), on_tick: Callable | None = None) -> None:
-        """Run the loop for ``duration_s`` of simulated time, delivering ``commands`` (sorted by ``t``) as their
-        times come. A refused command stops the arm and raises :class:`ComanipRefused`."""
-        pending = deque(sorted(commands, key=lambda c: c.t))
-        t_end = self.t + float(duration_s)
-        w0 = time.perf_counter()
-        try:
-            while self.t < t_end - 1e-9:
-                while pending and pending[0].t <= self.t + 1e-9:
-                    c = pending.popleft()
-                    if self.state in ("stopping", "stopped"):
-                        self.n_ignored += 1  # the operator sees the stop: commands after it are not sent
-                        continue
-                    self.command(c)
-                self._tick()
-                if on_tick is not None:
-                    on_tick(self)
-        finally:
-            self.wall_s += time.perf_counter() - w0
+    def _stop_rule(self, t: float) -> tuple[StopReason, float, str] | None:
+        due = super()._stop_rule(t)
+        if due is not None or self.m_frame != "object" or self.drive != "m":
+            return due
+        if self.t_fix_eff is None or t - self.t_fix_eff > self.s.deadman_s + 1e-9:
+            return "tracking_lost", self.t_fix_eff + self.s.deadman_s, "no accepted fix for deadman_s"
+        return None
+
+    def _sense(self, t: float, q: np.ndarray) -> None:
+        """The joint history (for the grasp at each exposure), the camera, then perception results coming due,
+        then the next image if the loop is free."""
+        self._q_hist[self._tick_index] = q
+        self._q_hist.pop(self._tick_index - int(2.0 / self.dt), None)  # exposures are never older than 2 s
+        if t >= self._next_exposure - 1e-9:
+            self._expose(t)
+            self._next_exposure += 1.0 / self.s.fps
+        if self._pending is not None and t >= self._pending.t_eff - 1e-9:
+            self._apply(self._pending)
+            self._pending = None
+        if self._pending is None:
+            arrived = 0
+            while arrived < len(self._queue) and self._queue[arrived].t_arrive <= t + 1e-9:
+                arrived += 1
+            if arrived:
+                for _ in range(arrived - 1):
+                    self._queue.popleft()
+                    self.n_dropped += 1
+                self._pending = self._process(self._queue.popleft(), t)
 
     # ------------------------------------------------------------------ internals
-    def _pose_of(self, c: MCommand) -> Transform:
-        """The desired pose of M a command stands for: its pose, or for a twist the desired pose carried on to
-        the command's time with the previous twist."""
-        if c.T_base_M is not None:
-            return c.T_base_M
-        if self._T_M_des is None or self._last_cmd is None:
-            return self.T_base_M_tracked()
-        tau = min(max(c.t - self._last_cmd.t, 0.0), 1.0 / self.s.command_hz)
-        return _advance(self._T_M_des, self._cmd_v, self._cmd_w, tau)
+    def _image(self, T_cam_obj: Transform) -> np.ndarray:
+        """The rendered, degraded image of the board at ``T_cam_obj`` (and the scenery behind it)."""
+        import cv2
 
-    def _reach_problem(self, T_base_M: Transform, q_seed: np.ndarray) -> tuple[str | None, np.ndarray]:
-        """(why the tool target for ``T_base_M`` cannot be reached from near ``q_seed``, or None; the IK solution)."""
-        T_A = tool_target(T_base_M, self.T_A_obj @ self._T_obj_M)
-        r = solve_ik_from(self.robot, q_seed, T_A, tol_m=1e-4, tol_rad=1e-3, max_iter=60, data=self._pin)
-        p = np.round(T_A.translation, 3).tolist()
-        if not r.success:
-            at = [self.robot.joint_names[j] for j in np.flatnonzero((r.q < self.q_lo) | (r.q > self.q_hi))]
-            why = f", with {', '.join(at)} at its limit" if at else ""
-            return (
-                f"the tool target {p} m is outside the arm's reach or joint limits (IK left {r.err_m * 100:.1f} cm, "
-                f"{math.degrees(r.err_rad):.1f} deg{why})"
-            ), r.q
-        bad = np.flatnonzero((r.q < self.q_lo) | (r.q > self.q_hi))
-        if bad.size:
-            j = int(bad[0])
-            return (
-                f"the tool target {p} m needs {self.robot.joint_names[j]} at {r.q[j]:.3f} rad, within "
-                f"{self.s.joint_limit_margin_rad} rad of its limits [{self.robot.lower[j]:.3f}, "
-                f"{self.robot.upper[j]:.3f}]"
-            ), r.q
-        return None, r.q
-
-    def _stop(self, reason: StopReason, t_trigger: float, detail: str = "") -> None:
-        """Brake to rest (or, already stopping, record the further reason; :meth:`_watch` closes every open
-        event once the arm is still)."""
-        moving = self.state == "moving"
-        self.stops.append(StopEvent(reason, float(t_trigger), self.t, moving, None, detail))
-        if self.state in ("stopping", "stopped"):
-            return
-        T_b = float(np.max(np.abs(self.qd_cmd) / self.a_max)) if np.any(self.qd_cmd) else 0.0
-        self._brake = (self.t, self.qd_cmd.copy(), T_b)
-        self.state = "stopping"
-        self._still_since = None
+        bg = self.background if self.scenery is None else self.scenery(self.T_cam_base)
+        img = render(self.texture, T_cam_obj, self.camera, background=bg)
+        for i in self.hidden_ids:
+            c = self.truth.corners_obj(i)
+            c = c.mean(axis=0) + 1.25 * (c - c.mean(axis=0))
+            uv = self.camera.project(T_cam_obj.apply(c))
+            cv2.fillConvexPoly(img, np.round(uv).astype(np.int32), 70)
+        uv = self.camera.project(T_cam_obj.apply(self._board_corners))
+        mb, ang = 0.0, 0.0
+        if self._prev_uv is not None:
+            duv = uv - self._prev_uv
+            k = int(np.argmax(np.linalg.norm(duv, axis=1)))
+            mb, ang = float(np.linalg.norm(duv[k]) / 3.0), float(np.arctan2(duv[k, 1], duv[k, 0]))
+        self._prev_uv = uv
+        d = Degradation(
+            **{**self.degradation.__dict__, "motion_blur_px": mb, "motion_angle_rad": ang, "noise_std": 0.0}
+        )
+        img = degrade(img, d, self._rng_img)
+        # sensor noise from a bank drawn once per run: drawing a 640x480 normal field per frame cost more
+        # than the rest of the image (measured: 2.1 of 11 s of a run)
+        noise = self._noise[int(self._rng_img.integers(len(self._noise)))]
+        return np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
 
     def _expose(self, t: float) -> None:
         T_cam_obj = self.T_cam_base @ self.world.T_base_obj()
         if self._blank_from is not None and t >= self._blank_from - 1e-9:
             img = np.full((self.camera.height, self.camera.width), 128, np.uint8)
         else:
-            import cv2
-
-            img = render(self.texture, T_cam_obj, self.camera, background=self.background)
-            for i in self.hidden_ids:
-                c = self.truth.corners_obj(i)
-                c = c.mean(axis=0) + 1.25 * (c - c.mean(axis=0))
-                uv = self.camera.project(T_cam_obj.apply(c))
-                cv2.fillConvexPoly(img, np.round(uv).astype(np.int32), 70)
-            uv = self.camera.project(T_cam_obj.apply(self._board_corners))
-            mb, ang = 0.0, 0.0
-            if self._prev_uv is not None:
-                duv = uv - self._prev_uv
-                k = int(np.argmax(np.linalg.norm(duv, axis=1)))
-                mb, ang = float(np.linalg.norm(duv[k]) / 3.0), float(np.arctan2(duv[k, 1], duv[k, 0]))
-            self._prev_uv = uv
-            d = Degradation(
-                **{**self.degradation.__dict__, "motion_blur_px": mb, "motion_angle_rad": ang, "noise_std": 0.0}
-            )
-            img = degrade(img, d, self._rng_img)
-            # sensor noise from a bank drawn once per run: drawing a 640x480 normal field per frame cost more
-            # than the rest of the image (measured: 2.1 of 11 s of a run)
-            noise = self._noise[int(self._rng_img.integers(len(self._noise)))]
-            img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+            img = self._image(T_cam_obj)
         self._queue.append(_Frame(t, t + self.s.latency_s, img, T_cam_obj))
 
     def _q_at(self, t: float) -> np.ndarray:
@@ -876,7 +749,7 @@ class ComanipLoop:
             charge = cpu if self.s.compute_clock == "process" else wall
         return _Pending(fr, tp, T_A_obj, t, t + charge, wall, cpu)
 
-    def _apply(self, p: _Pending) -> None:
+    def _record_frame(self, p: _Pending) -> None:
         tp, fr = p.tp, p.frame
         fx = self._frames
         fx["t_exp"].append(fr.t_exp)
@@ -898,112 +771,28 @@ class ComanipLoop:
             fx["err_mm"].append(np.nan)
             fx["err_deg"].append(np.nan)
             fx["obj_tracked"].append([np.nan] * 4)
+
+    def _apply(self, p: _Pending) -> None:
+        """A perception result comes into effect: the grasp offset (low-passed, only while the hand holds the
+        board) and the tracked pose."""
+        self._record_frame(p)
         if p.T_A_obj is None:
             return
-        if self.T_A_obj is None or self.s.offset_smoothing_s <= 0:
-            self.T_A_obj = p.T_A_obj
-        else:
-            a = 1.0 - math.exp(-(fr.t_exp - self._t_offset) / self.s.offset_smoothing_s)
-            self.T_A_obj = self.T_A_obj.interpolate(p.T_A_obj, a)
-        self._t_offset = fr.t_exp
-        self._update_AM()
-        self.T_base_obj_tracked = self.T_base_cam @ tp.T_cam_obj
+        fr = p.frame
+        if self.world.grasped:
+            if self.T_A_obj is None or self.s.offset_smoothing_s <= 0:
+                self.T_A_obj = p.T_A_obj
+            else:
+                a = 1.0 - math.exp(-(fr.t_exp - self._t_offset) / self.s.offset_smoothing_s)
+                self.T_A_obj = self.T_A_obj.interpolate(p.T_A_obj, a)
+            self._t_offset = fr.t_exp
+            self._update_AM()
+        self.T_base_obj_tracked = self.T_base_cam @ p.tp.T_cam_obj
         self.t_fix_exposure = fr.t_exp
         self.t_fix_eff = p.t_eff
         self.n_fixes += 1
         if self.state == "acquiring" and self.n_fixes >= self.s.acquire_frames:
             self.state = "holding"
-
-    def _control(self, t: float, q: np.ndarray) -> None:
-        s = self.s
-        dt = self.dt
-        if self.state == "moving":
-            # the desired M now (first-order hold of the last command), and from it the tool target with the
-            # tracked offset: R_A = R_M R_AM^T, p_A = p_M - R_A p_AM (tool_target, as arrays: this runs every tick)
-            tau = min(max(t - self._last_cmd.t, 0.0), 1.0 / s.command_hz)
-            R_M = exp_so3(self._cmd_w * tau) @ self._T_M_des.rotation
-            p_M = self._T_M_des.translation + self._cmd_v * tau
-            R_Ad, p_Ad = tool_target_arrays(R_M, p_M, *self._AM)
-            w_, r_ = self._cmd_w, p_Ad - p_M
-            v_A = self._cmd_v + np.array(
-                [w_[1] * r_[2] - w_[2] * r_[1], w_[2] * r_[0] - w_[0] * r_[2], w_[0] * r_[1] - w_[1] * r_[0]]
-            )
-            R_A, p_A, J = pose_and_jacobian(self.robot, q, data=self._pin)
-            e = np.concatenate([p_Ad - p_A, log_so3(R_Ad @ R_A.T)])
-            twist = np.concatenate([v_A, self._cmd_w]) + s.gain_per_s * e
-            JJt = J @ J.T + 1e-4 * np.eye(6)
-            Jp = J.T @ np.linalg.inv(JJt)
-            dq = Jp @ twist + (np.eye(len(q)) - Jp @ J) @ (s.posture_gain_per_s * (self.q_start - q))
-            k = float(np.max(np.abs(dq) / self.v_max))
-            if k > 1.0:
-                dq = dq / k
-            ddq = (dq - self.qd_cmd) / dt
-            k = float(np.max(np.abs(ddq) / self.a_max))
-            if k > 1.0:
-                dq = self.qd_cmd + ddq / k * dt
-            q_new = np.clip(self.q_cmd + dq * dt, self.q_lo, self.q_hi)
-            # no wind-up: a joint held at its torque limit does not run its command away from where it is
-            q_new = np.clip(q_new, q - self._windup, q + self._windup)
-            self.qd_cmd = (q_new - self.q_cmd) / dt
-            self.q_cmd = q_new
-            self._M_cmd_now = (R_M, p_M)
-        elif self.state == "stopping":
-            t0, qd0, T_b = self._brake
-            u = 1.0 - (t - t0 + dt) / T_b if T_b > 0 else 0.0
-            self.qd_cmd = qd0 * max(u, 0.0)
-            self.q_cmd = np.clip(self.q_cmd + self.qd_cmd * dt, self.q_lo, self.q_hi)
-            if u <= 0:
-                self.state = "stopped"
-                self.qd_cmd = np.zeros_like(q)
-        else:
-            self.qd_cmd = np.zeros_like(q)
-
-    def _watch(self, t: float, qd: np.ndarray) -> None:
-        """The dead-man and tracking rules, and whether a stop has been reached."""
-        s = self.s
-        if self.state == "moving":
-            if t - self._t_last_cmd_arrival > s.deadman_s + 1e-9:
-                self._stop("deadman", self._t_last_cmd_arrival + s.deadman_s, "no command for deadman_s")
-            elif self.t_fix_eff is None or t - self.t_fix_eff > s.deadman_s + 1e-9:
-                self._stop("tracking_lost", self.t_fix_eff + s.deadman_s, "no accepted fix for deadman_s")
-        open_ev = [e for e in self.stops if e.t_stopped is None]
-        if open_ev:
-            if float(np.max(np.abs(qd))) < s.stopped_rad_s:
-                if self._still_since is None:
-                    self._still_since = t
-                if t - self._still_since >= STOPPED_HOLD_S - 1e-9:
-                    for e in open_ev:
-                        e.t_stopped = max(self._still_since, e.t_detected)
-            else:
-                self._still_since = None
-
-    def _tick(self) -> None:
-        t = self.t
-        w = self.world
-        q, qd = w.q, w.qd
-        self._q_hist[self._tick_index] = q
-        self._q_hist.pop(self._tick_index - int(2.0 / self.dt), None)  # exposures are never older than 2 s
-        # camera, then perception results coming due, then the next image if the loop is free
-        if t >= self._next_exposure - 1e-9:
-            self._expose(t)
-            self._next_exposure += 1.0 / self.s.fps
-        if self._pending is not None and t >= self._pending.t_eff - 1e-9:
-            self._apply(self._pending)
-            self._pending = None
-        if self._pending is None:
-            arrived = 0
-            while arrived < len(self._queue) and self._queue[arrived].t_arrive <= t + 1e-9:
-                arrived += 1
-            if arrived:
-                for _ in range(arrived - 1):
-                    self._queue.popleft()
-                    self.n_dropped += 1
-                self._pending = self._process(self._queue.popleft(), t)
-        self._watch(t, qd)
-        self._control(t, q)
-        self._record(t, q, qd)
-        w.step(self.q_cmd, self.qd_cmd, self.n_sub)
-        self._tick_index += 1
 
     def _record(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
         r = self._rec
@@ -1015,7 +804,7 @@ class ComanipLoop:
         r["q_cmd"].append(self.q_cmd.copy())
         r["obj_true"].append([*p, math.atan2(R[1, 0], R[0, 0])])
         r["M_true"].append(R @ self._T_obj_M.translation + p)
-        if self.state == "moving":
+        if self.state == "moving" and self.drive == "m" and self.m_frame == "object":
             R_M, p_M = self._M_cmd_now  # M has the object's orientation: the object is at p_M - R_M p_obj_M
             p_o = p_M - R_M @ self._T_obj_M.translation
             r["obj_cmd"].append([*p_o, math.atan2(R_M[1, 0], R_M[0, 0])])
@@ -1029,10 +818,8 @@ class ComanipLoop:
 
     # ------------------------------------------------------------------ results
     def series(self) -> dict[str, np.ndarray]:
-        r = self._rec
-        out = {k: np.asarray(v, dtype=np.float64) for k, v in r.items() if k not in ("state",)}
+        out = super().series()
         out["partner_force"] = out.pop("F")
-        out["state"] = np.asarray(r["state"])
         return out
 
     def frames(self) -> dict[str, np.ndarray]:
