@@ -57,12 +57,8 @@ def comanip_cmd(
 ) -> None:
     """One of the seed's co-manipulation turns in the loop: rendered images -> tracking -> the control point's
     command -> differential IK -> the arm in physics. Writes comanip.json and the seed's Fig. 13 (comanip.png)."""
-    from rich.table import Table
-
     from perception.objects import load_object_file
-    from ugm.config import write_config
     from ugm.tasks.comanip import run_comanip
-    from ugm.tasks.comanip_plots import run_figure
 
     if variant not in ("plain", "bias", "occluded"):
         raise typer.BadParameter(f"--variant must be plain, bias or occluded, got {variant!r}")
@@ -93,11 +89,27 @@ def comanip_cmd(
             stop=stop,  # type: ignore[arg-type]
             on_progress=tick,
         )
+    _write_run(out, run, cfg)
+    _print_run(run, motion, variant, seed)
+    console.print(f"-> {out / 'comanip.json'}, {out / 'comanip.png'}")
+
+
+def _write_run(out: Path, run, cfg) -> None:
+    """comanip.png (the seed's Fig. 13), comanip.json (the figures and the 30 Hz series) and config.yaml."""
+    from ugm.config import write_config
+    from ugm.tasks.comanip_plots import run_figure
+
     out.mkdir(parents=True, exist_ok=True)
-    png = run_figure(run, length_m=s.length_m, width_m=s.width_m)
+    png = run_figure(run, length_m=cfg.comanip.length_m, width_m=cfg.comanip.width_m)
     (out / "comanip.png").write_bytes(png)
     write_json(out / "comanip.json", {**run.to_dict(), "series_30hz": _decimated(run)})
     write_config(out / "config.yaml", cfg)
+
+
+def _print_run(run, motion: int, variant: str, seed: int) -> None:
+    """The run's table: M, the turn, drift, load share, tracking, loop rate, stops and speed."""
+    from rich.table import Table
+
     tab = Table(title=f"ugm comanip --motion {motion} --variant {variant} --seed {seed}")
     tab.add_column("metric")
     tab.add_column("value")
@@ -123,7 +135,6 @@ def comanip_cmd(
         tab.add_row(f"stop: {e.reason}", f"{f(e.stop_ms, 1)} ms to stopped")
     tab.add_row("simulated s per wall s", f"{run.sim_s_per_wall_s:.2f}")
     console.print(tab)
-    console.print(f"-> {out / 'comanip.json'}, {out / 'comanip.png'}")
 
 
 def bench_comanip(

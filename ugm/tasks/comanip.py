@@ -881,46 +881,16 @@ def run_comanip(
         raise TaskInputError(f"stop must be deadman, abort or blank, got {stop!r}")
     angle, pivot = SEED_MOTIONS[int(motion)]
     loop = ComanipLoop(s, perception, seed=seed, variant=variant, object_model=object_model, robot=robot)
-    total_est = s.warmup_s + 1.875 * angle / s.peak_speed_deg_s + s.settle_s
-
-    def progress(lp: ComanipLoop) -> None:
-        if on_progress is not None and lp._tick_index % 24 == 0:
-            on_progress(lp.t, total_est)
-
-    loop.advance(s.warmup_s, on_tick=progress)
-    if loop.state != "holding":
-        raise ComanipRefused(
-            f"the board was not tracked within warmup_s = {s.warmup_s} s ({loop.n_fixes} fixes): the loop does not "
-            "start"
-        )
-    if control_point is None:
-        if vcp_pixel is not None:
-            control_point = control_point_by_pixel(
-                vcp_pixel[0], vcp_pixel[1], loop.camera, loop.T_base_cam, loop.T_base_obj_tracked, s
-            )
-        elif vcp_obj is not None:
-            control_point = control_point_at(vcp_obj, s, name="point")
-        else:
-            control_point = control_point_at(_seed_pivot(pivot, s), s, name=pivot)
-    loop.set_control_point(control_point)
+    progress = _progress(on_progress, s.warmup_s + 1.875 * angle / s.peak_speed_deg_s + s.settle_s)
+    _warm_up(loop, progress)
+    loop.set_control_point(control_point or _choose_m(loop, pivot, vcp_obj, vcp_pixel))
     t0 = loop.t
     T_M0 = loop.T_base_M_tracked()
     yaw0_tracked = yaw_of(loop.T_base_obj_tracked)
     yaw0_true = yaw_of(loop.world.T_base_obj())
     cmds, dur = seed_motion(angle, T_M0, t0=t0 + loop.dt, settings=s)
     loop.check_commands(cmds)
-    t_stop = t0 + stop_at * dur
-    if stop == "deadman":
-        cmds = [c for c in cmds if c.t <= t_stop]
-    if stop is None:
-        loop.advance(cmds[-1].t - t0 + loop.dt, commands=cmds, on_tick=progress)
-    else:
-        loop.advance(t_stop - t0, commands=[c for c in cmds if c.t <= t_stop], on_tick=progress)
-        if stop == "abort":
-            loop.abort()
-        elif stop == "blank":
-            loop.blank_images_from(loop.t)
-        loop.advance(0.6, commands=[c for c in cmds if c.t > t_stop and c.t <= loop.t + 0.6], on_tick=progress)
+    _play(loop, cmds, t0, dur, stop, stop_at, progress)
     return _summarise(
         loop,
         int(motion),
@@ -933,6 +903,65 @@ def run_comanip(
         time.perf_counter() - w_start,
         time.process_time() - c_start,
     )
+
+
+def _progress(on_progress: Callable[[float, float], None] | None, total_est: float) -> Callable[[ComanipLoop], None]:
+    """The per-tick callback that reports ``(simulated s, estimated total s)`` every 24 ticks."""
+
+    def progress(lp: ComanipLoop) -> None:
+        if on_progress is not None and lp._tick_index % 24 == 0:
+            on_progress(lp.t, total_est)
+
+    return progress
+
+
+def _warm_up(loop: ComanipLoop, progress: Callable[[ComanipLoop], None]) -> None:
+    """Hold for ``warmup_s`` while tracking acquires and the board settles; refused when it did not acquire."""
+    s = loop.s
+    loop.advance(s.warmup_s, on_tick=progress)
+    if loop.state != "holding":
+        raise ComanipRefused(
+            f"the board was not tracked within warmup_s = {s.warmup_s} s ({loop.n_fixes} fixes): the loop does not "
+            "start"
+        )
+
+
+def _choose_m(
+    loop: ComanipLoop, pivot: str, vcp_obj: Sequence[float] | None, vcp_pixel: tuple[float, float] | None
+) -> ControlPoint:
+    """M by the camera ray through ``vcp_pixel`` (on the tracked pose), at ``vcp_obj``, or at the motion's pivot."""
+    s = loop.s
+    if vcp_pixel is not None:
+        return control_point_by_pixel(
+            vcp_pixel[0], vcp_pixel[1], loop.camera, loop.T_base_cam, loop.T_base_obj_tracked, s
+        )
+    if vcp_obj is not None:
+        return control_point_at(vcp_obj, s, name="point")
+    return control_point_at(_seed_pivot(pivot, s), s, name=pivot)
+
+
+def _play(
+    loop: ComanipLoop,
+    cmds: list[MCommand],
+    t0: float,
+    dur: float,
+    stop: StopKind | None,
+    stop_at: float,
+    progress: Callable[[ComanipLoop], None],
+) -> None:
+    """Play the checked stream; for a stop run, stop it at ``stop_at`` of the profile and go on for 0.6 s."""
+    t_stop = t0 + stop_at * dur
+    if stop == "deadman":
+        cmds = [c for c in cmds if c.t <= t_stop]
+    if stop is None:
+        loop.advance(cmds[-1].t - t0 + loop.dt, commands=cmds, on_tick=progress)
+        return
+    loop.advance(t_stop - t0, commands=[c for c in cmds if c.t <= t_stop], on_tick=progress)
+    if stop == "abort":
+        loop.abort()
+    elif stop == "blank":
+        loop.blank_images_from(loop.t)
+    loop.advance(0.6, commands=[c for c in cmds if c.t > t_stop and c.t <= loop.t + 0.6], on_tick=progress)
 
 
 def _summarise(

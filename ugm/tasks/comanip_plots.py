@@ -43,12 +43,27 @@ def run_figure(run: ComanipRun, *, length_m: float, width_m: float, title: str |
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s, f = run.series, run.frames
-    t = s["t"]
     fig = plt.figure(figsize=(12, 5.2))
     gs = fig.add_gridspec(2, 2, width_ratios=[1.15, 1.0], left=0.06, right=0.98, top=0.88, bottom=0.1, hspace=0.35)
-    ax = fig.add_subplot(gs[:, 0])
-    # the board's outline, true pose, every second
+    _xy_panel(fig.add_subplot(gs[:, 0]), run, length_m, width_m)
+    ax1 = fig.add_subplot(gs[0, 1])
+    ax2 = fig.add_subplot(gs[1, 1], sharex=ax1)
+    _position_panel(ax1, run)
+    _heading_panel(ax2, run)
+    ach = "-" if run.achieved_deg is None else f"{run.achieved_deg:.2f}"
+    fig.suptitle(
+        title
+        or f"motion {run.motion} ({run.variant}, seed {run.seed}): commanded {run.commanded_deg:g} deg about "
+        f"{run.pivot}, achieved {ach} deg",
+        fontsize=11,
+    )
+    return _png(fig)
+
+
+def _xy_panel(ax, run: ComanipRun, length_m: float, width_m: float) -> None:
+    """The board from above: its outline every second, the paths of its centre and ends, and M."""
+    s, f = run.series, run.frames
+    t = s["t"]
     for k in range(0, len(t), max(1, int(round(1.0 / max(t[1] - t[0], 1e-9))))):
         x, y, _, a = s["obj_true"][k]
         c, sn = math.cos(a), math.sin(a)
@@ -83,9 +98,13 @@ def run_figure(run: ComanipRun, *, length_m: float, width_m: float, title: str |
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     ax.set_title("the board from above (outline every second)", fontsize=10)
-    # position and heading over time
-    ax1 = fig.add_subplot(gs[0, 1])
-    ax2 = fig.add_subplot(gs[1, 1], sharex=ax1)
+
+
+def _position_panel(ax1, run: ComanipRun) -> None:
+    """The board centre's x and y over time, commanded vs tracked vs true."""
+    s, f = run.series, run.frames
+    t = s["t"]
+    trk = f.get("obj_tracked")
     te = f.get("t_exp", np.zeros(0))
     for i, nm in ((0, "x"), (1, "y")):
         ax1.plot(t, s["obj_true"][:, i], "-", color=_C["true"], lw=1.4 if i == 0 else 1.0, label=f"{nm} true")
@@ -95,6 +114,14 @@ def run_figure(run: ComanipRun, *, length_m: float, width_m: float, title: str |
     ax1.set_ylabel("board centre (m)")
     ax1.grid(alpha=0.3)
     ax1.legend(fontsize=6, ncol=3, loc="best")
+
+
+def _heading_panel(ax2, run: ComanipRun) -> None:
+    """The board's heading over time with the stops, and the true-minus-commanded heading magnified."""
+    s, f = run.series, run.frames
+    t = s["t"]
+    trk = f.get("obj_tracked")
+    te = f.get("t_exp", np.zeros(0))
     ax2.plot(t, np.degrees(np.unwrap(s["obj_true"][:, 3])), "-", color=_C["true"], lw=1.4, label="true")
     ax2.plot(t, np.degrees(s["obj_cmd"][:, 3]), ":", color=_C["cmd"], lw=1.8, label="commanded")
     if trk is not None and len(trk):
@@ -117,14 +144,6 @@ def run_figure(run: ComanipRun, *, length_m: float, width_m: float, title: str |
     ax3.set_ylabel("true - commanded (deg)", color="#ff7f0e", fontsize=8)
     ax3.tick_params(axis="y", labelcolor="#ff7f0e", labelsize=7)
     ax3.legend(fontsize=7, loc="lower right")
-    ach = "-" if run.achieved_deg is None else f"{run.achieved_deg:.2f}"
-    fig.suptitle(
-        title
-        or f"motion {run.motion} ({run.variant}, seed {run.seed}): commanded {run.commanded_deg:g} deg about "
-        f"{run.pivot}, achieved {ach} deg",
-        fontsize=11,
-    )
-    return _png(fig)
 
 
 def bench_figure(runs: list[ComanipRun], stop_runs: list[ComanipRun]) -> bytes:
