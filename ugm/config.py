@@ -28,6 +28,7 @@ __all__ = [
     "DemoConfig",
     "ComanipConfig",
     "ComanipPartnerConfig",
+    "ModesConfig",
     "ConfigError",
     "load_config",
     "dump_config",
@@ -165,6 +166,37 @@ class ComanipConfig(BaseModel):
     weld_timeconst_s: float = Field(0.01, gt=0.0, le=0.5, description="Softness of the grasp weld (s).")
 
 
+class ModesConfig(BaseModel):
+    """The operator's guarded modes (docs/modes.md): Idle, Approach, Co-manipulate, Telemanip, for the valve and the
+    co-manipulation tasks. The arm's loop rates, gains and the dead-man come from the comanip section."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    telemanip_max_speed_m_s: float = Field(0.10, gt=0.0, le=1.0, description="Fastest tool speed a twist may ask.")
+    telemanip_max_rate_rad_s: float = Field(0.5, gt=0.0, le=3.0, description="Fastest tool turn a twist may ask.")
+    workspace_lo_m: tuple[float, float, float] = Field(
+        (0.15, -0.60, 0.10), description="Telemanip keeps the tool inside this box (base frame, low corner, m)."
+    )
+    workspace_hi_m: tuple[float, float, float] = Field((0.85, 0.60, 0.90), description="... its high corner (m).")
+    approach_brake_s: float = Field(
+        0.05, gt=0.0, le=1.0, description="An approach is timed so that every joint brakes to rest within this (s)."
+    )
+    approach_accel_scale: float = Field(0.5, gt=0.0, le=1.0, description="Of the joint accelerations, approaching.")
+    box_margin_m: float = Field(0.03, ge=0.0, le=0.2, description="Boxes are planned around grown by this (m).")
+    stale_tol_m: float = Field(0.01, gt=0.0, le=0.2, description="A box or target moved this far: preview stale.")
+    stale_tol_rad: float = Field(0.01, gt=0.0, le=0.5, description="The arm moved this far (any joint): stale.")
+    preview_max_age_s: float = Field(120.0, gt=0.0, description="A preview older than this (simulated s) is stale.")
+    grasp_tol_m: float = Field(0.02, gt=0.0, le=0.1, description="The hand closes only this close to the grasp (m).")
+    grasp_tol_deg: float = Field(10.0, gt=0.0, le=45.0, description="... and within this angle of it (deg).")
+    comanip_ready_tool_m: tuple[float, float, float] = Field(
+        (0.30, 0.35, 0.62), description="Where the co-manipulation task's arm starts, beside the board (base, m)."
+    )
+    valve_hint_error_cm: float = Field(2.0, ge=0.0, le=30.0, description="The valve task's simulated hint (cm).")
+    valve_hint_error_deg: float = Field(5.0, ge=0.0, le=45.0, description="... and its rotation (deg).")
+    boxes: tuple[str, ...] = Field((), description="Box files (markers and size) of a live session's obstacles.")
+    record_s: float = Field(20.0, gt=0.0, le=600.0, description="A live session keeps this much of its record (s).")
+
+
 class DemoConfig(BaseModel):
     """``ugm demo``: the embedded end-to-end job (docs/demo.md). The robot, the turn, the planner, the snap and the
     execution come from their own sections (planning, alignment, monitoring.execution)."""
@@ -202,6 +234,7 @@ class UgmConfig(BaseModel):
     service: ServiceConfig = Field(default_factory=ServiceConfig)
     demo: DemoConfig = Field(default_factory=DemoConfig)
     comanip: ComanipConfig = Field(default_factory=ComanipConfig)
+    modes: ModesConfig = Field(default_factory=ModesConfig)
 
 
 def _deep_merge(base: dict, over: Mapping) -> dict:

@@ -580,6 +580,8 @@ class ComanipLoop(ArmLoop):
             [[sx * s.length_m / 2, sy * s.width_m / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)]
         )
         self._prev_uv: np.ndarray | None = None
+        #: the newest image the camera took (H, W) uint8, None before the first
+        self.last_image: np.ndarray | None = None
         #: drawn into every image before the board (e.g. obstacle boxes' markers): ``f(T_cam_base) -> (H, W)``
         self.scenery: Callable[[Transform], np.ndarray] | None = None
 
@@ -730,6 +732,7 @@ class ComanipLoop(ArmLoop):
             img = np.full((self.camera.height, self.camera.width), 128, np.uint8)
         else:
             img = self._image(T_cam_obj)
+        self.last_image = img
         self._queue.append(_Frame(t, t + self.s.latency_s, img, T_cam_obj))
 
     def _q_at(self, t: float) -> np.ndarray:
