@@ -182,7 +182,12 @@ class ModesConfig(BaseModel):
         0.05, gt=0.0, le=1.0, description="An approach is timed so that every joint brakes to rest within this (s)."
     )
     approach_accel_scale: float = Field(0.5, gt=0.0, le=1.0, description="Of the joint accelerations, approaching.")
-    box_margin_m: float = Field(0.03, ge=0.0, le=0.2, description="Boxes are planned around grown by this (m).")
+    box_margin_m: float = Field(
+        0.03, ge=0.0, le=0.2, description="Boxes are planned around grown by this plus 3 std of their centre (m)."
+    )
+    box_max_std_m: float = Field(
+        0.02, gt=0.0, le=0.2, description="A box placed less surely than this (std of its centre, m) is refused."
+    )
     stale_tol_m: float = Field(0.01, gt=0.0, le=0.2, description="A box or target moved this far: preview stale.")
     stale_tol_rad: float = Field(0.01, gt=0.0, le=0.5, description="The arm moved this far (any joint): stale.")
     preview_max_age_s: float = Field(120.0, gt=0.0, description="A preview older than this (simulated s) is stale.")

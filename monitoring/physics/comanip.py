@@ -175,11 +175,15 @@ class ComanipWorld:
         self.kp = np.asarray(arm.kp_nm_per_rad, dtype=np.float64)
         self._draw_partner()
         self.reset()
-        self.kv = self._critical_damping(None if q_damping is None else robot.check_q(q_damping, "q_damping"))
+        #: the servo damping with the board held (counted at the start, or at ``q_damping`` for a board on its
+        #: fixture) and, for a board not yet held, without it: an arm damped for a payload it does not carry is
+        #: overdamped, and creeps to rest slowly after a stop
+        self.kv_held = self._critical_damping(None if q_damping is None else robot.check_q(q_damping, "q_damping"))
+        self.kv_free = self._critical_damping(payload=False) if T_base_obj0 is not None else self.kv_held
         m = self.model
         m.actuator_gainprm[self.act, 0] = self.kp
         m.actuator_biasprm[self.act, 1] = -self.kp
-        m.actuator_biasprm[self.act, 2] = -self.kv
+        self._set_kv(self.kv_held if self.grasped or board is None else self.kv_free)
 
     # ------------------------------------------------------------------ building
     def _check(self, T_obj_A: Transform | None, T_base_obj0: Transform | None) -> None:
@@ -395,8 +399,13 @@ class ComanipWorld:
             raise SimulationError("there is no board in this scene to grasp")
         self._weld(self.eq_id, self._body_pose(self.hand_body))
         self.data.eq_active[self.fixture_id] = 0
+        self._set_kv(self.kv_held)
 
-    def _critical_damping(self, q_held: np.ndarray | None = None) -> np.ndarray:
+    def _set_kv(self, kv: np.ndarray) -> None:
+        self.kv = kv
+        self.model.actuator_biasprm[self.act, 2] = -kv
+
+    def _critical_damping(self, q_held: np.ndarray | None = None, *, payload: bool = True) -> np.ndarray:
         """kv per arm joint for ``damping_ratio``, with the board as a rigid payload of the hand:
         ``kv = 2 zeta sqrt(kp I)``, ``I`` the joint's diagonal inertia plus the board's reflected inertia. Counted
         at the start, or with the arm at ``q_held`` (J,) rad, where it will hold the board as it lies (the scene
@@ -410,7 +419,7 @@ class ComanipWorld:
         M = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, d, M)
         inertia = np.array([M[i, i] for i in (int(k) for k in self.dadr)])
-        if self.board is not None:
+        if self.board is not None and payload:
             jacp = np.zeros((3, m.nv))
             jacr = np.zeros((3, m.nv))
             com = d.xipos[self.board_body].copy()
@@ -519,14 +528,38 @@ class ComanipWorld:
         lim = np.abs(m.jnt_actfrcrange[j]).max(axis=1)
         return np.where(m.jnt_actfrclimited[j].astype(bool) & (lim > 0), lim, np.inf)
 
-    def step(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, n: int = 1) -> None:
-        """Hold the joint command ``q_cmd`` (J,) rad with the velocity ``qd_cmd`` (J,) rad/s fed forward, for
-        ``n`` physics steps. The feed-forward rides on the position target (``ctrl = q_cmd + kv/kp qd_cmd``), so
-        the servo's torque ``kp (q_cmd - q) + kv (qd_cmd - qd)`` stays within the joint's torque limit."""
+    def joint_inertia(self) -> np.ndarray:
+        """(J, J) the arm joints' mass matrix now (kg·m², with the armature), plus the board's reflected inertia
+        while the hand holds it."""
         import mujoco
 
         m, d = self.model, self.data
-        d.ctrl[self.act] = np.asarray(q_cmd, dtype=np.float64) + self.kv / self.kp * np.asarray(qd_cmd, np.float64)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        idx = np.asarray(self.dadr, dtype=int)
+        out = M[np.ix_(idx, idx)]
+        if self.grasped:
+            jacp = np.zeros((3, m.nv))
+            jacr = np.zeros((3, m.nv))
+            mujoco.mj_jac(m, d, jacp, jacr, d.xipos[self.board_body].copy(), self.hand_body)
+            R = d.xmat[self.board_body].reshape(3, 3)
+            I_w = R @ np.diag(m.body_inertia[self.board_body]) @ R.T
+            Jp, Jr = jacp[:, idx], jacr[:, idx]
+            out = out + float(m.body_mass[self.board_body]) * Jp.T @ Jp + Jr.T @ I_w @ Jr
+        return out
+
+    def step(self, q_cmd: np.ndarray, qd_cmd: np.ndarray, n: int = 1, *, torque_ff: np.ndarray | None = None) -> None:
+        """Hold the joint command ``q_cmd`` (J,) rad with the velocity ``qd_cmd`` (J,) rad/s fed forward, for
+        ``n`` physics steps. The feed-forward rides on the position target (``ctrl = q_cmd + kv/kp qd_cmd``, and
+        ``+ torque_ff / kp`` for a torque feed-forward (J,) N·m), so the servo's torque stays within the joint's
+        torque limit."""
+        import mujoco
+
+        m, d = self.model, self.data
+        ctrl = np.asarray(q_cmd, dtype=np.float64) + self.kv / self.kp * np.asarray(qd_cmd, np.float64)
+        if torque_ff is not None:
+            ctrl = ctrl + np.asarray(torque_ff, dtype=np.float64) / self.kp
+        d.ctrl[self.act] = ctrl
         for _ in range(int(n)):
             if self.board is not None:
                 self._partner_step()

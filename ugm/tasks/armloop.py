@@ -191,6 +191,8 @@ class ArmLoop:
         self._path: tuple[float, np.ndarray, np.ndarray] | None = None
         self.stops: list[StopEvent] = []
         self._brake: tuple[float, np.ndarray, float] | None = None
+        self._brake_inertia = np.zeros((robot.n_joints, robot.n_joints))
+        self._torque_ff: np.ndarray | None = None
         self._still_since: float | None = None
         self.wall_s = 0.0
         self.n_ignored = 0
@@ -438,6 +440,7 @@ class ArmLoop:
             return
         T_b = float(np.max(np.abs(self.qd_cmd) / self.a_max)) if np.any(self.qd_cmd) else 0.0
         self._brake = (self.t, self.qd_cmd.copy(), T_b)
+        self._brake_inertia = self.world.joint_inertia()
         self.state = "stopping"
         self.drive = "m"
         self._path = None
@@ -505,8 +508,11 @@ class ArmLoop:
         elif self.state == "stopping":
             t0, qd0, T_b = self._brake
             u = 1.0 - (t - t0 + dt) / T_b if T_b > 0 else 0.0
+            qd_prev = self.qd_cmd
             self.qd_cmd = qd0 * max(u, 0.0)
-            self.q_cmd = np.clip(self.q_cmd + self.qd_cmd * dt, self.q_lo, self.q_hi)
+            self.q_cmd = np.clip(self.q_cmd + 0.5 * (qd_prev + self.qd_cmd) * dt, self.q_lo, self.q_hi)
+            # the deceleration's torque fed forward: without it the servo lags the brake and springs back after
+            self._torque_ff = self._brake_inertia @ (-qd0 / T_b) if u > 0 else None
             if u <= 0:
                 self.state = "stopped"
                 self.qd_cmd = np.zeros_like(q)
@@ -539,5 +545,6 @@ class ArmLoop:
         self._watch(t, qd)
         self._control(t, q)
         self._record(t, q, qd)
-        w.step(self.q_cmd, self.qd_cmd, self.n_sub)
+        w.step(self.q_cmd, self.qd_cmd, self.n_sub, torque_ff=self._torque_ff)
+        self._torque_ff = None
         self._tick_index += 1

@@ -69,7 +69,9 @@ class ModeTask(Protocol):
 
     def target_now(self) -> Transform | None: ...
 
-    def plan_approach(self, preview_id: str, *, seed: int) -> ApproachPreview: ...
+    def plan_approach(
+        self, preview_id: str, *, seed: int, placed: list[PlacedBox] | None = None, margin_m: float | None = None
+    ) -> ApproachPreview: ...
 
     def grasp_error(self) -> tuple[float, float]: ...
 
@@ -230,16 +232,20 @@ class ValveModeTask:
             self.camera,
             self.T_base_cam,
             corner_refinement=self.cfg.perception.corner_refinement,
+            max_std_m=self.cfg.modes.box_max_std_m,
         )
 
     def target_now(self) -> Transform:
         return self.T_base_valve
 
-    def plan_approach(self, preview_id: str, *, seed: int) -> ApproachPreview:
-        """The valve plan around the cloud and the placed boxes; its approach, from where the arm is."""
+    def plan_approach(
+        self, preview_id: str, *, seed: int, placed: list[PlacedBox] | None = None, margin_m: float | None = None
+    ) -> ApproachPreview:
+        """The valve plan around the cloud and the boxes (placed from the image unless given, grown by
+        ``margin_m``, default ``modes.box_margin_m``); its approach, from where the arm is."""
         w0 = time.perf_counter()
-        placed = self.place_boxes()
-        boxes = planner_boxes(placed, self.cfg.modes.box_margin_m)
+        placed = self.place_boxes() if placed is None else list(placed)
+        boxes = planner_boxes(placed, self.cfg.modes.box_margin_m if margin_m is None else margin_m)
         pcfg = self.cfg.planning
         try:
             vp = plan_valve_turn(
@@ -401,6 +407,7 @@ class ComanipModeTask:
             self.loop.camera,
             self.loop.T_base_cam,
             corner_refinement=self.cfg.perception.corner_refinement,
+            max_std_m=self.cfg.modes.box_max_std_m,
         )
 
     def target_now(self) -> Transform | None:
@@ -411,16 +418,19 @@ class ComanipModeTask:
         size = np.array([s.length_m, s.width_m, s.thickness_m]) + 2 * margin
         return Box(T_base_obj @ Transform.from_translation([0.0, 0.0, -0.5 * s.thickness_m]), size, "board")
 
-    def plan_approach(self, preview_id: str, *, seed: int) -> ApproachPreview:
-        """To the board's end where tracking puts it: around the boxes and the board, then straight down."""
+    def plan_approach(
+        self, preview_id: str, *, seed: int, placed: list[PlacedBox] | None = None, margin_m: float | None = None
+    ) -> ApproachPreview:
+        """To the board's end where tracking puts it: around the boxes (as for the valve) and the board, then
+        straight down."""
         w0 = time.perf_counter()
         loop = self.loop
         T_obj = loop.T_base_obj_tracked
         if T_obj is None:
             raise ApproachFailed("the board is not tracked yet: nothing to approach")
-        placed = self.place_boxes()
+        placed = self.place_boxes() if placed is None else list(placed)
         m, pcfg = self.cfg.modes, self.cfg.planning
-        boxes = planner_boxes(placed, m.box_margin_m)
+        boxes = planner_boxes(placed, m.box_margin_m if margin_m is None else margin_m)
         T_grasp = T_obj @ loop.T_obj_A_held
         ik = solve_ik_from(self.robot, loop.q_start, T_grasp, data=loop._pin)
         if not ik.success or not self.robot.within_limits(ik.q):
@@ -429,7 +439,7 @@ class ComanipModeTask:
             q_in = straight_in(
                 self.robot, CollisionScene(self.robot, boxes=boxes), ik.q, T_grasp, pcfg.pregrasp_offset_m
             )
-            free = CollisionScene(self.robot, boxes=[*boxes, self._board_box(T_obj, m.box_margin_m)])
+            free = CollisionScene(self.robot, boxes=[*boxes, self._board_box(T_obj, 0.03)])
             path = approach_path(
                 self.robot, free, loop.q_cmd.copy(), q_in, planner=pcfg.planner, budget_s=pcfg.budget_s, seed=seed
             )

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from geometry import Transform
+from geometry.so3 import hat
 from perception.camera import CameraModel
 from perception.errors import PerceptionError
 from perception.markers import MarkerDetector
@@ -86,12 +87,14 @@ class BoxObject:
 
 @dataclass(frozen=True, eq=False)
 class PlacedBox:
-    """A box where its markers put it: ``T_base_box`` (its centre), the markers used, the fused pose's RMS (px)."""
+    """A box where its markers put it: ``T_base_box`` (its centre), the markers used, the fused pose's RMS (px),
+    and ``std_m``, the largest standard deviation of its centre (m) from the fused pose's covariance."""
 
     box: BoxObject
     T_base_box: Transform
     marker_ids: tuple[int, ...]
     rms_px: float
+    std_m: float = 0.0
 
     def to_dict(self) -> dict:
         d = self.T_base_box.to_dict("base", self.box.name)
@@ -102,6 +105,7 @@ class PlacedBox:
             "quaternion_xyzw": d["quaternion_xyzw"],
             "marker_ids": list(self.marker_ids),
             "rms_px": self.rms_px,
+            "std_m": self.std_m,
         }
 
 
@@ -219,9 +223,11 @@ def place_boxes(
     *,
     corner_refinement: str = "subpix",
     pixel_noise_px: float = 0.3,
+    max_std_m: float | None = None,
 ) -> list[PlacedBox]:
     """Each box where its markers put it in ``image`` (one detection pass, one fused PnP per box, moved into the
-    base by ``T_base_cam``). Raises :class:`BoxNotSeen` naming the first box none of whose markers is seen."""
+    base by ``T_base_cam``). Raises :class:`BoxNotSeen` naming the first box none of whose markers is seen, or
+    whose centre is more uncertain than ``max_std_m``."""
     placed = []
     detectors: dict[str, MarkerDetector] = {}
     dets = {}
@@ -240,10 +246,28 @@ def place_boxes(
                 "it cannot be placed, so nothing is planned"
             )
         T_base_box = T_base_cam @ est.T_cam_obj @ b.T_obj_box
-        placed.append(PlacedBox(b, T_base_box, tuple(int(i) for i in est.marker_ids), float(est.rms_px)))
+        std = _centre_std(est, b)
+        ids = tuple(int(i) for i in est.marker_ids)
+        if max_std_m is not None and std > max_std_m:
+            raise BoxNotSeen(
+                f"box '{b.name}': seen by markers {list(ids)} only, its centre is uncertain by {std * 100:.1f} cm "
+                f"(more than {max_std_m * 100:.1f} cm): it cannot be placed well enough, so nothing is planned"
+            )
+        placed.append(PlacedBox(b, T_base_box, ids, float(est.rms_px), std))
     return placed
 
 
-def planner_boxes(placed: Sequence[PlacedBox], margin_m: float) -> list[Box]:
-    """The planner's boxes: each placed box grown by ``margin_m`` on every side (tracking error, servo lag)."""
-    return [Box(p.T_base_box, p.box.size_m + 2.0 * float(margin_m), p.box.name) for p in placed]
+def _centre_std(est, b: BoxObject) -> float:
+    """The largest standard deviation (m) of the box centre, from the fused pose's covariance of ``(dp, dtheta)``
+    in the camera frame (the centre lies ``size_z / 2`` below the face: rotation error moves it too)."""
+    if est.cov is None:
+        return 0.0
+    r = est.T_cam_obj.rotation @ b.T_obj_box.translation
+    J = np.hstack([np.eye(3), -hat(r)])
+    return float(np.sqrt(max(np.linalg.eigvalsh(J @ est.cov @ J.T).max(), 0.0)))
+
+
+def planner_boxes(placed: Sequence[PlacedBox], margin_m: float, *, sigmas: float = 3.0) -> list[Box]:
+    """The planner's boxes: each placed box grown on every side by ``margin_m`` (servo lag, the fused pose's bias)
+    plus ``sigmas`` standard deviations of its centre."""
+    return [Box(p.T_base_box, p.box.size_m + 2.0 * (float(margin_m) + sigmas * p.std_m), p.box.name) for p in placed]
