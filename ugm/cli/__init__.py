@@ -50,9 +50,9 @@ def config_dump(ctx: typer.Context) -> None:
 
 
 def _register_all() -> None:
-    from . import alignment, comanip, data, demo, execute, monitoring, perception, planning, service, ui
+    from . import alignment, comanip, data, demo, execute, modes, monitoring, perception, planning, service, ui
 
-    for mod in (data, alignment, perception, comanip, planning, execute, monitoring, service, demo, ui):
+    for mod in (data, alignment, perception, comanip, modes, planning, execute, monitoring, service, demo, ui):
         mod.register(app, bench_app)
 
 
