@@ -183,7 +183,7 @@ class ModesConfig(BaseModel):
     )
     approach_accel_scale: float = Field(0.5, gt=0.0, le=1.0, description="Of the joint accelerations, approaching.")
     box_margin_m: float = Field(
-        0.03, ge=0.0, le=0.2, description="Boxes are planned around grown by this plus 3 std of their centre (m)."
+        0.04, ge=0.0, le=0.2, description="Boxes are planned around grown by this plus 3 std of their centre (m)."
     )
     box_max_std_m: float = Field(
         0.02, gt=0.0, le=0.2, description="A box placed less surely than this (std of its centre, m) is refused."

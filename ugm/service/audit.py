@@ -24,7 +24,28 @@ __all__ = ["AuditLog", "read_audit", "audit_event", "audit_event_sync", "AuditRo
 
 log = logging.getLogger("ugm.service")
 
-ACTIONS = ("cloud", "hint", "snap", "plan", "confirm", "execute", "verdict", "session", "label")
+ACTIONS = (
+    "cloud",
+    "hint",
+    "snap",
+    "plan",
+    "confirm",
+    "execute",
+    "verdict",
+    "session",
+    "label",
+    # the operator's modes (ugm.service.routes_modes)
+    "modes_session",
+    "mode",
+    "mode_refused",
+    "command_refused",
+    "abort",
+    "stop",
+    "stopped",
+    "preview",
+    "grasp",
+    "pick",
+)
 
 
 def _default(o: Any):

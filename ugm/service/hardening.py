@@ -86,10 +86,14 @@ def install(app: FastAPI, cfg: Any, *, audit_path: str | None | object = ...) ->
         return PlainTextResponse(metrics.render(), media_type=CONTENT_TYPE)
 
     from .routes_align import router as align_router
+    from .routes_modes import ModesHost
+    from .routes_modes import router as modes_router
     from .routes_plan import router as plan_router
 
     app.include_router(align_router)
     app.include_router(plan_router)
+    app.include_router(modes_router)
+    app.state.modes = ModesHost()
 
     _wrap_lifespan(app, cfg)
     _secure_openapi(app)
@@ -112,6 +116,7 @@ def _wrap_lifespan(app: FastAPI, cfg: Any) -> None:
                 busy = heavy.admitted
                 done = await asyncio.to_thread(heavy.drain, cfg.shutdown_grace_s)
                 log.info("shutdown: heavy jobs drained", extra={"jobs_waited": busy, "all_finished": done})
+                await asyncio.to_thread(a.state.modes.close)  # the live session's arm stopped, its thread ended
                 a.state.audit.close()
 
     app.router.lifespan_context = lifespan

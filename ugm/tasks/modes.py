@@ -137,7 +137,7 @@ class ModeMachine:
         """Change to ``mode``; :class:`ModeRefused` (audited) when a guard says no."""
         why = self.why_not(mode)
         if why is not None:
-            self._refuse("mode_refused", why, by, requested=str(mode)[:64])
+            self.refuse("mode_refused", why, by, requested=str(mode)[:64])
         old = self.mode
         self._leave(old)
         if self.loop.state == "stopped":
@@ -152,33 +152,48 @@ class ModeMachine:
         """One command of ``mode`` (see the module table); refused (audited) when ``mode`` is not the active one,
         the command is not that mode's, or its own checks fail."""
         payload = dict(payload or {})
+        self.precheck(mode, kind, payload, by=by)
+        return getattr(self, f"_{mode}_{kind}")(payload, by)
+
+    def precheck(self, mode: str, kind: str, payload: dict, *, by: dict | None = None) -> None:
+        """The checks of a command that need no simulation step: the mode exists and is active, the command is
+        that mode's, and a Telemanip twist is within the limits (refused, audited; a refused twist under way
+        stops the arm)."""
+        k = str(kind)[:32]
         if mode not in MODES:
-            self._refuse(
+            self.refuse(
                 "command_refused",
                 ("unknown_mode", f"unknown mode {mode!r}: the modes are {', '.join(MODES)}"),
                 by,
-                kind=str(kind)[:32],
+                kind=k,
             )
         if mode != self.mode:
-            self._refuse(
-                "command_refused",
-                (
-                    "not_active",
-                    f"a {MODE_TITLES[mode]} command ({kind!r}) while in {MODE_TITLES[self.mode]}: change mode first",
-                ),
-                by,
-                kind=str(kind)[:32],
-                for_mode=mode,
-            )
+            why = f"a {MODE_TITLES[mode]} command ({kind!r}) while in {MODE_TITLES[self.mode]}: change mode first"
+            self.refuse("command_refused", ("not_active", why), by, kind=k, for_mode=mode)
         if kind not in COMMANDS[mode]:
             allowed = ", ".join(COMMANDS[mode]) or "no commands"
-            self._refuse(
-                "command_refused",
-                ("bad_command", f"{MODE_TITLES[mode]} takes {allowed}, not {kind!r}"),
-                by,
-                kind=str(kind)[:32],
+            self.refuse(
+                "command_refused", ("bad_command", f"{MODE_TITLES[mode]} takes {allowed}, not {kind!r}"), by, kind=k
             )
-        return getattr(self, f"_{mode}_{kind}")(payload, by)
+        if mode == "telemanip":
+            self._twist_limits(payload, by)
+
+    def _twist_limits(self, payload: dict, by) -> np.ndarray:
+        try:
+            tw = _twist(payload)
+        except CommandRefused as e:
+            self.refuse("command_refused", ("bad_command", str(e)), by, kind="twist")
+        speed, rate = float(np.linalg.norm(tw[:3])), float(np.linalg.norm(tw[3:]))
+        vmax, wmax = self.s.telemanip_max_speed_m_s, self.s.telemanip_max_rate_rad_s
+        if speed > vmax + 1e-12 or rate > wmax + 1e-12:
+            if self.loop.state == "moving":
+                self.loop._stop("refused", self.t, "twist beyond the limits")
+            why = (
+                f"twist beyond the limits: {speed:.3f} m/s (limit {vmax:g} m/s), {rate:.3f} rad/s (limit {wmax:g} "
+                "rad/s); the arm does not take it"
+            )
+            self.refuse("command_refused", ("beyond_limits", why), by, kind="twist")
+        return tw
 
     def abort(self, *, by: dict | None = None) -> dict:
         """Stop the arm from any state and go to Idle (the preview and any path are dropped)."""
@@ -196,7 +211,7 @@ class ModeMachine:
         try:
             self.placed = tuple(self.task.place_boxes())
         except BoxNotSeen as e:
-            self._refuse("command_refused", ("boxes_not_seen", str(e)), by, kind="place")
+            self.refuse("command_refused", ("boxes_not_seen", str(e)), by, kind="place")
         return self.placed
 
     # ------------------------------------------------------------------ time
@@ -223,16 +238,16 @@ class ModeMachine:
     # ------------------------------------------------------------------ approach
     def _approach_plan(self, payload: dict, by) -> dict:
         if self.moving():
-            self._refuse("command_refused", self._moving_why(), by, kind="plan")
+            self.refuse("command_refused", self._moving_why(), by, kind="plan")
         if self.task.grasped:
-            self._refuse("command_refused", ("grasped", "the hand already holds the object"), by, kind="plan")
+            self.refuse("command_refused", ("grasped", "the hand already holds the object"), by, kind="plan")
         self.n_plans += 1
         try:
             pv = self.task.plan_approach(new_preview_id(), seed=self.seed + self.n_plans)
         except BoxNotSeen as e:
-            self._refuse("command_refused", ("boxes_not_seen", str(e)), by, kind="plan")
+            self.refuse("command_refused", ("boxes_not_seen", str(e)), by, kind="plan")
         except ApproachFailed as e:
-            self._refuse("command_refused", ("no_approach", str(e)), by, kind="plan")
+            self.refuse("command_refused", ("no_approach", str(e)), by, kind="plan")
         self.preview = pv
         self.placed = pv.boxes
         self._audit(
@@ -249,25 +264,25 @@ class ModeMachine:
         pid = payload.get("preview_id")
         pv = self.preview
         if pv is None:
-            self._refuse(
+            self.refuse(
                 "command_refused",
                 ("no_preview", "nothing to confirm: plan an approach and check its preview"),
                 by,
                 kind="confirm",
             )
         if pid != pv.id:
-            self._refuse(
+            self.refuse(
                 "command_refused",
                 ("stale_preview", f"preview {pid!r} is not the one shown ({pv.id}): confirm what is previewed"),
                 by,
                 kind="confirm",
             )
         if self.moving():
-            self._refuse("command_refused", self._moving_why(), by, kind="confirm")
+            self.refuse("command_refused", self._moving_why(), by, kind="confirm")
         try:
             boxes_now = self.task.place_boxes()
         except BoxNotSeen as e:
-            self._refuse(
+            self.refuse(
                 "command_refused", ("stale_preview", f"preview {pv.id} cannot be checked: {e}"), by, kind="confirm"
             )
         why = stale_reason(
@@ -279,13 +294,13 @@ class ModeMachine:
             settings=self.s,
         )
         if why is not None:
-            self._refuse(
+            self.refuse(
                 "command_refused", ("stale_preview", f"{why}: plan again"), by, kind="confirm", preview_id=pv.id
             )
         try:
             self.loop.follow_path(pv.t, pv.q)
         except CommandRefused as e:
-            self._refuse("command_refused", ("command_refused", str(e)), by, kind="confirm")
+            self.refuse("command_refused", ("command_refused", str(e)), by, kind="confirm")
         self.executing, self.preview = pv, None
         self.placed = tuple(boxes_now)
         self._audit("confirm", by, preview_id=pv.id, duration_s=pv.duration_s)
@@ -303,20 +318,20 @@ class ModeMachine:
         """One stream command: refused while the arm brakes; after a stop, the stream starts afresh."""
         lp = self.loop
         if lp.state == "stopping":
-            self._refuse(
+            self.refuse(
                 "command_refused",
                 ("stopping", f"the arm is stopping ({lp.stops[-1].reason}): wait until it has stopped"),
                 by,
                 kind=kind,
             )
         if lp.drive == "path" and lp.state == "moving":
-            self._refuse("command_refused", ("arm_moving", "the arm is playing an approach"), by, kind=kind)
+            self.refuse("command_refused", ("arm_moving", "the arm is playing an approach"), by, kind=kind)
         if lp.state == "stopped":
             lp.resume()
         try:
             return send(lp.t)
         except CommandRefused as e:
-            self._refuse("command_refused", ("command_refused", str(e)), by, kind=kind)
+            self.refuse("command_refused", ("command_refused", str(e)), by, kind=kind)
 
     def _workspace(self, v: np.ndarray) -> np.ndarray:
         """Cut the velocity that would carry the tool out of the workspace box within one command period."""
@@ -329,26 +344,8 @@ class ModeMachine:
         return np.maximum(v, np.minimum(0.0, (lo - p) / dt))
 
     def _telemanip_twist(self, payload: dict, by) -> dict:
-        try:
-            tw = _twist(payload)
-        except CommandRefused as e:
-            self._refuse("command_refused", ("bad_command", str(e)), by, kind="twist")
+        tw = self._twist_limits(payload, by)
         v, w = tw[:3], tw[3:]
-        speed, rate = float(np.linalg.norm(v)), float(np.linalg.norm(w))
-        vmax, wmax = self.s.telemanip_max_speed_m_s, self.s.telemanip_max_rate_rad_s
-        if speed > vmax + 1e-12 or rate > wmax + 1e-12:
-            if self.loop.state == "moving":
-                self.loop._stop("refused", self.t, "twist beyond the limits")
-            self._refuse(
-                "command_refused",
-                (
-                    "beyond_limits",
-                    f"twist beyond the limits: {speed:.3f} m/s (limit {vmax:g} m/s), {rate:.3f} rad/s (limit {wmax:g} "
-                    "rad/s); the arm does not take it",
-                ),
-                by,
-                kind="twist",
-            )
         v_ws = self._workspace(v)
         self._stream("twist", by, lambda t: self.loop.command(MCommand(t, twist=np.concatenate([v_ws, w]))))
         return {"v": v_ws.tolist(), "w": w.tolist(), "clipped": bool(np.abs(v_ws - v).max() > 1e-12)}
@@ -358,7 +355,7 @@ class ModeMachine:
         try:
             out = self.task.comanip_command("pick", payload, self.t)
         except CommandRefused as e:
-            self._refuse("command_refused", ("command_refused", str(e)), by, kind="pick")
+            self.refuse("command_refused", ("command_refused", str(e)), by, kind="pick")
         self._audit("pick", by, **out)
         return out
 
@@ -384,7 +381,8 @@ class ModeMachine:
         if self.sink is not None:
             self.sink(action, **{k: v for k, v in rec.items() if k != "action"})
 
-    def _refuse(self, action: str, why: tuple[str, str], by: dict | None, **fields):
+    def refuse(self, action: str, why: tuple[str, str], by: dict | None, **fields):
+        """Audit a refusal (``why`` = ``(code, reason)``) and raise it as :class:`ModeRefused`."""
         code, reason = why
         self.n_refused += 1
         self._audit(action, by, code=code, reason=reason, **fields)

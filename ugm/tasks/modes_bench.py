@@ -303,11 +303,11 @@ def run_sequence(m: ModeMachine, rng: np.random.Generator, n_actions: int, t: Ta
 
 
 # ====================================================================================== boxes and approaches
-#: Where the boxes go (base frame, m): centre x and y ranges, top height range and side range, per task; in view of
-#: its camera, clear of the valve and the wall (valve) or of the board in the image (comanip).
+#: Where the boxes go (base frame, m): centre x and y ranges, top height, side and marker size, per task; in view
+#: of its camera (the valve's sees less: smaller boxes), clear of the valve and the wall or of the board.
 REGIONS = {
-    "valve": {"x": (0.42, 0.52), "y": (-0.40, 0.40), "top": (0.28, 0.42), "side": (0.20, 0.26)},
-    "comanip": {"x": (0.20, 0.50), "y": (0.20, 0.55), "top": (0.15, 0.45), "side": (0.22, 0.32)},
+    "valve": {"x": (0.36, 0.58), "y": (-0.40, 0.40), "top": (0.26, 0.44), "side": (0.12, 0.18), "marker": 0.05},
+    "comanip": {"x": (0.10, 0.60), "y": (-0.65, 0.65), "top": (0.15, 0.45), "side": (0.18, 0.26), "marker": 0.08},
 }
 
 
@@ -321,26 +321,70 @@ def _overlap(a: Box, b: Box, gap: float = 0.0) -> bool:
     return bool(np.all(np.abs(ca - cb) < ha + hb + gap))
 
 
-def random_boxes(task: str, n: int, rng: np.random.Generator, robot, q_start: np.ndarray, *, avoid: list[Box]) -> list:
+def _in_view(boxes: list[Box], view, others: list[Box] = ()) -> bool:
+    """Every box's top face inside the image (10 px from its edges), behind nothing: not the occluder (the board,
+    nearer the camera; ``view`` = ``(camera, T_cam_base, occluder corners (4, 3) in base or None)``) and no other
+    box (their silhouettes in the image apart)."""
+    import cv2
+
+    camera, T_cam_base, occ = view
+
+    def hull(P_base: np.ndarray) -> np.ndarray:
+        return cv2.convexHull(camera.project(T_cam_base.apply(P_base)).astype(np.float32))
+
+    blockers = [] if occ is None else [hull(occ)]
+    blockers += [hull(_corners(o)) for o in others]
+    for b in boxes:
+        P = T_cam_base.apply(_corners(b)[4:])
+        if np.any(P[:, 2] <= 0.05):
+            return False
+        uv = camera.project(P)
+        if np.any(uv < 10) or np.any(uv[:, 0] > camera.width - 10) or np.any(uv[:, 1] > camera.height - 10):
+            return False
+        mine = cv2.convexHull(camera.project(T_cam_base.apply(_corners(b))).astype(np.float32))
+        for h in blockers:
+            area, _ = cv2.intersectConvexConvex(mine, h)
+            if area > 0.0:
+                return False
+    return True
+
+
+def _corners(b: Box) -> np.ndarray:
+    """(8, 3) corners of a box in base (the bottom four, then the top four)."""
+    h = 0.5 * b.size_m
+    c = [[sx * h[0], sy * h[1], sz * h[2]] for sz in (-1, 1) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    return b.T_base_box.apply(np.array(c))
+
+
+def random_boxes(
+    task: str, n: int, rng: np.random.Generator, robot, q_start: np.ndarray, *, avoid: list[Box], view=None
+) -> list:
     """``n`` true boxes ``[(BoxObject, T_base_box)]`` standing on the base plane in the task's region, at a random
-    yaw, 2 cm or more apart, none touching ``avoid`` or the arm at ``q_start``."""
+    yaw, 2 cm or more apart, none touching ``avoid`` or the arm at ``q_start``, and all in ``view`` (see
+    :func:`_in_view`) when given. Placed one at a time (up to 300 draws each, then afresh)."""
     reg = REGIONS[task]
-    for _ in range(500):
+    for _ in range(20):
         out: list = []
+        placed: list[Box] = []
         for k in range(n):
-            sx, sy = rng.uniform(*reg["side"], 2)
-            top = rng.uniform(*reg["top"])
-            c = [rng.uniform(*reg["x"]), rng.uniform(*reg["y"]), top / 2]
-            T = Transform.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)], c)
-            out.append((box_object(f"box{k + 1}", [sx, sy, top], [20 + 4 * k + j for j in range(4)]), T))
-        boxes = [Box(T, b.size_m, b.name) for b, T in out]
-        if any(_overlap(a, b, 0.02) for i, a in enumerate(boxes) for b in boxes[i + 1 :]):
-            continue
-        if any(_overlap(a, b) for a in boxes for b in avoid):
-            continue
-        if CollisionScene(robot, boxes=boxes, self_collision=False).in_collision(q_start):
-            continue
-        return out
+            for _ in range(300):
+                sx, sy = rng.uniform(*reg["side"], 2)
+                top = rng.uniform(*reg["top"])
+                c = [rng.uniform(*reg["x"]), rng.uniform(*reg["y"]), top / 2]
+                T = Transform.from_rotvec([0, 0, rng.uniform(-np.pi, np.pi)], c)
+                box = Box(T, np.array([sx, sy, top]), f"box{k + 1}")
+                if any(_overlap(box, p, 0.02) for p in placed) or any(_overlap(box, a) for a in avoid):
+                    continue
+                if view is not None and not _in_view([box], view, placed):
+                    continue
+                if CollisionScene(robot, boxes=[box], self_collision=False).in_collision(q_start):
+                    continue
+                placed.append(box)
+                ids = [20 + 4 * k + j for j in range(4)]
+                out.append((box_object(box.name, box.size_m, ids, marker_size_m=reg["marker"]), T))
+                break
+        if len(out) == n:
+            return out
     raise PlanningError(f"could not place {n} boxes for the {task} task")
 
 
@@ -355,7 +399,7 @@ def approach_trial(cfg, task_name: str, n_boxes: int, seed: int, *, valve: dict)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 31, n_boxes]))
     task = _fresh_task(cfg, task_name, seed, [], valve)
     avoid = _avoid(task)
-    true = random_boxes(task_name, n_boxes, rng, task.robot, task.loop.q_cmd, avoid=avoid)
+    true = random_boxes(task_name, n_boxes, rng, task.robot, task.loop.q_cmd, avoid=avoid, view=_view(task))
     task.boxes.true = list(true)
     m = ModeMachine(task, cfg.modes, seed=seed)
     m.step(0.5)
@@ -390,6 +434,17 @@ def _placement_err(placed, true) -> list[float]:
     return [
         round(1000 * float(np.linalg.norm(p.T_base_box.translation - by[p.box.name].translation)), 1) for p in placed
     ]
+
+
+def _view(task):
+    """The task camera's view for :func:`_in_view`: the valve task's capture camera, or the overhead camera with
+    the board as the occluder."""
+    if task.name == "valve":
+        return task.camera, task.T_base_cam.inverse(), None
+    s = task.cfg.comanip
+    c = np.array([[sx * s.length_m / 2, sy * s.width_m / 2, 0.0] for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    lp = task.loop
+    return lp.camera, lp.T_cam_base, lp.world.T_base_obj().apply(c)
 
 
 def _avoid(task) -> list[Box]:
@@ -443,7 +498,7 @@ def run_modes_bench(
         name = ("valve", "comanip")[k % 2]
         rng = np.random.default_rng(np.random.SeedSequence([seed, 24, k]))
         task = _fresh_task(cfg, name, seed + k, [], valve)
-        task.boxes.true = random_boxes(name, 1, rng, task.robot, task.loop.q_cmd, avoid=_avoid(task))
+        task.boxes.true = random_boxes(name, 1, rng, task.robot, task.loop.q_cmd, avoid=_avoid(task), view=_view(task))
         m = ModeMachine(task, cfg.modes, seed=seed + k)
         rec = run_sequence(m, rng, n_actions, t)
         t.sequences.append(rec)
