@@ -13,9 +13,9 @@ def bench_modes(
     ctx: typer.Context,
     seed: int = typer.Option(0, "--seed", help="The seed of every sequence and approach."),
     out: Path = typer.Option(Path("out/bench/modes"), "--out", help="Output folder."),
-    sequences: int = typer.Option(8, "--sequences", min=1, max=200, help="Random sequences (valve, comanip, ...)."),
-    actions: int = typer.Option(16, "--actions", min=1, max=500, help="Actions per sequence."),
-    approaches: int = typer.Option(16, "--approaches", min=0, max=400, help="Approaches among 1-4 boxes."),
+    sequences: int = typer.Option(10, "--sequences", min=1, max=200, help="Random sequences (valve, comanip, ...)."),
+    actions: int = typer.Option(24, "--actions", min=1, max=500, help="Actions per sequence."),
+    approaches: int = typer.Option(20, "--approaches", min=0, max=400, help="Approaches among 1-4 boxes."),
 ) -> None:
     """The modes benchmark: seeded random sequences of mode changes, commands, aborts and dropped streams, and
     approaches among 1-4 marker-placed boxes; writes modes_bench.json (the issue's keys), modes_runs.json and

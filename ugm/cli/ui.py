@@ -27,6 +27,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
         ),
         boxes: Path | None = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame) to plan around."),
+        modes: str | None = typer.Option(
+            None, "--modes", help="Add the mode panel over a live simulated session: valve or comanip (docs/modes.md)."
+        ),
     ) -> None:
         """Serve the operator page: the cloud and template, a hint gizmo, Snap, Plan (ghost preview), Confirm."""
         from planning.collision import read_boxes
@@ -34,6 +37,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         from ugm.ui import OperatorUI
         from ugm.ui.app import check_page_bind
 
+        if modes not in (None, "valve", "comanip"):
+            raise typer.BadParameter(f"--modes must be valve or comanip, got {modes!r}")
         cfg = ctx.obj.config()
         bind = host if host is not None else cfg.service.host
         check_page_bind(bind, cfg.service.api_keys)  # before the scene is built: a refused bind fails at once
@@ -49,6 +54,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             library_dir=lib,
             boxes=read_boxes(boxes) if boxes is not None else (),
             seed=seed,
+            modes_task=modes,
         )
         page.start()
         console.print(f"operator page on [bold]{page.url}[/] (Ctrl-C to stop)")

@@ -9,9 +9,9 @@ Front ends call it from any thread:
 - :meth:`stream` posts a stream command (a twist or a pose of M) into a one-slot mailbox. At each step the newest
   command that has arrived since the last one is delivered, at that step's simulated time, so the arm's loop sees
   a stream on the command grid whatever the network's jitter. When none arrives, none is delivered, and the
-  loop's dead-man stops the arm ``comanip.deadman_s`` after the last. Messages closer together than the command
-  rate allows (``(1 - command_rate_tolerance) / command_hz`` of wall time) are refused, as the loop refuses a
-  stream faster than its rate;
+  loop's dead-man stops the arm ``comanip.deadman_s`` after the last. A stream faster than the command rate
+  allows (the mean interval of its last five messages under ``(1 - command_rate_tolerance) / command_hz`` of wall
+  time) is refused message by message, as the loop refuses a stream faster than its rate;
 - :meth:`snapshot` reads the state of the last step (without waiting for the lock).
 
 Planning runs under the lock: the simulation pauses while an approach is planned (nothing moves in Approach
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -53,7 +54,7 @@ class LiveModes:
         self._min_gap_s = (1.0 - float(s.command_rate_tolerance)) * self.period_s
         self.lock = threading.RLock()
         self._mail: tuple[str, str, dict, dict | None] | None = None
-        self._last_arrival: float | None = None
+        self._arrivals: deque[float] = deque(maxlen=6)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.lag_s = 0.0
@@ -130,9 +131,12 @@ class LiveModes:
         command rate."""
         now = time.monotonic()
         with self.lock:
-            last, self._last_arrival = self._last_arrival, now
-            if last is not None and now - last < self._min_gap_s:
-                hz = 1.0 / max(now - last, 1e-9)
+            a = self._arrivals
+            a.append(now)
+            gap = (a[-1] - a[0]) / (len(a) - 1) if len(a) == a.maxlen else None
+            if gap is not None and gap < self._min_gap_s:
+                a.pop()
+                hz = 1.0 / max(gap, 1e-9)
                 s = self.machine.loop.s
                 self.machine.refuse(
                     "command_refused",
@@ -213,10 +217,14 @@ def open_live_session(
     audit: AuditSink | None = None,
     rate: float = 1.0,
     start: bool = True,
+    snap: bool = True,
+    capture=None,
 ) -> LiveModes:
     """Build the task (``valve`` or ``comanip``) with its boxes (default :func:`default_boxes` of
     ``modes.boxes``), its mode machine wired to ``audit``, and the live runner (started unless ``start`` is
-    False). Refused when a box stands where the arm starts."""
+    False). The valve task without ``T_base_valve`` snaps the template from a simulated hint, unless ``snap`` is
+    False (then it plans only once it is given a pose, e.g. the page's snap). Refused when a box stands where the
+    arm starts. capture : the valve task's capture (default ``capture_valve(seed)``)."""
     from .mode_tasks import ComanipModeTask, ValveModeTask
 
     if task not in TASKS:
@@ -224,7 +232,9 @@ def open_live_session(
     boxes = default_boxes(task, tuple(config.modes.boxes)) if boxes is None else list(boxes)
     rec = config.modes.record_s
     if task == "valve":
-        t = ValveModeTask(config, seed=seed, T_base_valve=T_base_valve, boxes=boxes, record_s=rec)
+        t = ValveModeTask(
+            config, seed=seed, capture=capture, T_base_valve=T_base_valve, boxes=boxes, record_s=rec, snap=snap
+        )
     else:
         t = ComanipModeTask(config, seed=seed, boxes=boxes, record_s=rec)
     scene = CollisionScene(t.robot, boxes=[Box(T, b.size_m, b.name) for b, T in boxes], self_collision=False)

@@ -182,13 +182,16 @@ class ValveModeTask:
         boxes: Sequence[tuple[BoxObject, Transform]] = (),
         robot=None,
         record_s: float | None = None,
+        snap: bool = True,
     ) -> None:
         self.cfg = config
         self.seed = int(seed)
         self.capture = capture if capture is not None else capture_valve(self.seed)
         self.T_base_cam = DEFAULT_T_BASE_CAM
         self.T_base_valve_true = self.T_base_cam @ self.capture.T_cam_obj
-        self.T_base_valve = T_base_valve if T_base_valve is not None else self._snap()
+        self.T_base_valve: Transform | None = T_base_valve
+        if T_base_valve is None and snap:
+            self.T_base_valve = self._snap()
         self.robot = robot if robot is not None else load_robot(config.planning.robot)
         self.loop = ArmOnlyLoop(config.comanip, self.robot, self.robot.home, record_s=record_s)
         self.camera = CameraModel.from_intrinsics(self.capture.intrinsics)
@@ -222,6 +225,12 @@ class ValveModeTask:
     def grasped(self) -> bool:
         return self._grasp is not None
 
+    def set_target(self, T_base_valve: Transform) -> None:
+        """Plan for the valve at ``T_base_valve`` (e.g. the page's trusted snap); refused once the hand holds it."""
+        if self.grasped:
+            raise CommandRefused("the hand holds the valve: its pose does not change now")
+        self.T_base_valve = T_base_valve
+
     def camera_image(self) -> np.ndarray:
         return _noisy(self.boxes.image(self.camera, self.T_base_cam.inverse(), self.background), self._rng)
 
@@ -244,6 +253,8 @@ class ValveModeTask:
         """The valve plan around the cloud and the boxes (placed from the image unless given, grown by
         ``margin_m``, default ``modes.box_margin_m``); its approach, from where the arm is."""
         w0 = time.perf_counter()
+        if self.T_base_valve is None:
+            raise ApproachFailed("no valve pose to plan for: snap the valve template first")
         placed = self.place_boxes() if placed is None else list(placed)
         boxes = planner_boxes(placed, self.cfg.modes.box_margin_m if margin_m is None else margin_m)
         pcfg = self.cfg.planning
@@ -353,9 +364,10 @@ class ValveModeTask:
         return {"turn_rate_rad_s": float(z @ w)}
 
     def view(self) -> dict:
+        T = self.T_base_valve
         return {
             "object": "valve",
-            "T_base_object": self.T_base_valve.to_dict("base", "valve"),
+            "T_base_object": None if T is None else T.to_dict("base", "valve"),
             "valve_angle_deg": self.valve_angle_deg(),
         }
 

@@ -221,6 +221,7 @@ def _approach(t: Tally, o: _Oracle, rng: np.random.Generator) -> None:
     hide = exp is None and rng.random() < 0.15 and m.task.boxes.true
     if hide:
         m.task.boxes.hide(m.task.boxes.true[0][0].name)
+        m.step(0.05)  # the camera's next image no longer shows its markers
         exp = "boxes_not_seen"
     out: dict = {}
     code = _act(t, o, "approach plan", exp, lambda: out.update(m.command("approach", "plan")))
@@ -258,6 +259,25 @@ def _play_approach(t: Tally, o: _Oracle, rng: np.random.Generator, since: int) -
     _collect_stops(t, m, since)
 
 
+#: What a sequence does next, by the mode the oracle follows: (action, weight).
+_CHOICES = {
+    "idle": (("request", 6), ("stream", 1), ("beyond", 1), ("approach", 1), ("abort", 1), ("wait", 1)),
+    "approach": (("approach", 5), ("request", 2), ("stream", 1), ("abort", 1), ("wait", 1)),
+    "telemanip": (("stream", 7), ("beyond", 1), ("request", 2), ("approach", 1), ("abort", 1), ("wait", 1)),
+    "comanip": (("stream", 6), ("pick", 2), ("request", 2), ("beyond", 1), ("abort", 1), ("wait", 1)),
+}
+
+
+def _next_action(o: _Oracle, rng: np.random.Generator) -> str:
+    acts, w = zip(*_CHOICES[o.mode])
+    return str(rng.choice(acts, p=np.asarray(w, float) / sum(w)))
+
+
+def _request_random(t: Tally, o: _Oracle, rng: np.random.Generator) -> None:
+    """Mostly a mode that does something (Telemanip, Co-manipulate, Approach), sometimes Idle or an unknown one."""
+    _request(t, o, str(rng.choice([*MODES, "warp"], p=[0.12, 0.22, 0.22, 0.32, 0.12])))
+
+
 def run_sequence(m: ModeMachine, rng: np.random.Generator, n_actions: int, t: Tally) -> dict:
     """One seeded random sequence on machine ``m`` (its task fresh); returns what it did."""
     o = _Oracle(m)
@@ -266,17 +286,11 @@ def run_sequence(m: ModeMachine, rng: np.random.Generator, n_actions: int, t: Ta
     n0 = (t.transitions, t.refused_as_expected, len(t.unexpected))
     forced = ["request approach", "approach"] if rng.random() < 0.6 else []
     for _ in range(n_actions):
-        a = (
-            forced.pop(0)
-            if forced
-            else str(
-                rng.choice(["request", "request", "stream", "stream", "beyond", "approach", "abort", "wait", "pick"])
-            )
-        )
+        a = forced.pop(0) if forced else _next_action(o, rng)
         if a == "request approach":
             _request(t, o, "approach")
         elif a == "request":
-            _request(t, o, str(rng.choice([*MODES, "warp"])))
+            _request_random(t, o, rng)
         elif a == "stream":
             _stream(t, o, rng, home)
         elif a == "beyond":
@@ -306,8 +320,8 @@ def run_sequence(m: ModeMachine, rng: np.random.Generator, n_actions: int, t: Ta
 #: Where the boxes go (base frame, m): centre x and y ranges, top height, side and marker size, per task; in view
 #: of its camera (the valve's sees less: smaller boxes), clear of the valve and the wall or of the board.
 REGIONS = {
-    "valve": {"x": (0.36, 0.58), "y": (-0.40, 0.40), "top": (0.26, 0.44), "side": (0.12, 0.18), "marker": 0.05},
-    "comanip": {"x": (0.10, 0.60), "y": (-0.65, 0.65), "top": (0.15, 0.45), "side": (0.18, 0.26), "marker": 0.08},
+    "valve": {"x": (0.36, 0.58), "y": (-0.40, 0.40), "top": (0.26, 0.55), "side": (0.12, 0.18), "marker": 0.05},
+    "comanip": {"x": (0.10, 0.60), "y": (-0.45, 0.65), "top": (0.15, 0.75), "side": (0.18, 0.26), "marker": 0.08},
 }
 
 
@@ -480,9 +494,9 @@ def run_modes_bench(
     cfg,
     *,
     seed: int = 0,
-    n_sequences: int = 8,
-    n_actions: int = 16,
-    n_approaches: int = 16,
+    n_sequences: int = 10,
+    n_actions: int = 24,
+    n_approaches: int = 20,
     on_step: Callable[[str, dict], None] | None = None,
 ) -> tuple[dict, Tally]:
     """(summary with the issue's keys, the tally behind it). Sequences alternate valve / comanip."""

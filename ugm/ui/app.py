@@ -16,6 +16,7 @@ Everything is drawn in the robot ``base`` frame (metres); the cloud is moved the
 from __future__ import annotations
 
 import http
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -175,6 +176,7 @@ class OperatorUI:
         hint_error_deg: float = 5.0,
         max_points: int = 30_000,
         seed: int = 0,
+        modes_task: str | None = None,
     ) -> None:
         keys = check_page_bind(host, api_keys)
         if not (0 <= int(port) <= 65535):
@@ -202,6 +204,10 @@ class OperatorUI:
         self._cloud_colours = _depth_colours(pts[:, 2])
         self._template = template_points("valve", 2500).astype(np.float32)
         self._robot_meshes = RobotMeshes(load_robot(self.config.planning.robot))
+        # the mode panel (ugm.ui.modes_panel): one live session of the page, a panel per browser
+        self.modes_task = modes_task
+        self.modes_live: Any = None
+        self._panels: dict[int, Any] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
@@ -229,6 +235,7 @@ class OperatorUI:
         self.server.initial_camera.look_at = tuple(0.6 * T_true.translation + np.array([0.0, 0.0, 0.1]))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+        self._start_modes()
         return self.port
 
     @property
@@ -242,6 +249,7 @@ class OperatorUI:
 
     def stop(self) -> None:
         self._stop.set()
+        self._stop_modes()
         if self.server is not None:
             self.server.stop()
             self.server = None
@@ -275,6 +283,9 @@ class OperatorUI:
 
     def _on_disconnect(self, client) -> None:
         self.sessions.pop(client.client_id, None)
+        panel = self._panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.close()
         for ev in self._anims.pop(client.client_id, []):  # no more updates to a closed page
             ev.set()
 
@@ -312,7 +323,61 @@ class OperatorUI:
             else:
                 note.content = "**ugm operator**: wrong key."
 
+    # ------------------------------------------------------------------ the mode panel
+    def _start_modes(self) -> None:
+        """The page's live modes session (valve: it plans for the page's trusted snap; comanip: the board)."""
+        if self.modes_task is None or self.modes_live is not None:
+            return
+        from ugm.tasks.mode_session import open_live_session
+
+        log = logging.getLogger("ugm.ui.audit")
+        self.modes_records: list[dict] = []
+
+        def sink(action: str, **fields) -> None:
+            self.modes_records.append({"action": action, **fields})
+            log.info("%s %s", action, fields)
+
+        self.modes_live = open_live_session(
+            self.config, self.modes_task, seed=self.seed, capture=self.capture, snap=False, audit=sink
+        )
+
+    def _stop_modes(self) -> None:
+        for p in self._panels.values():
+            p.close()
+        self._panels.clear()
+        if self.modes_live is not None:
+            self.modes_live.close()
+            self.modes_live = None
+
+    def _modes_panel(self, client):
+        """The panel of this client, its Stop first on the page; None without a modes task."""
+        if self.modes_live is None:
+            return None
+        from .modes_panel import ModesPanel
+
+        panel = ModesPanel(self, client, self.modes_live)
+        self._panels[client.client_id] = panel
+        return panel
+
+    def _modes_target(self, view) -> None:
+        """A trusted snap is what the valve task plans for."""
+        task = None if self.modes_live is None else self.modes_live.machine.task
+        if task is not None and task.name == "valve" and view.trusted and not task.grasped:
+            with self.modes_live.lock:
+                task.set_target(view.T_base_obj)
+
+    def _attach_panel(self, panel, robot_handles: list) -> None:
+        """Build the panel below the valve page; it draws the live arm, so the page's own robot is hidden."""
+        if panel is None:
+            return
+        for h in robot_handles:
+            h.visible = False
+        panel.build()
+
     def _build(self, client) -> None:
+        panel = self._modes_panel(client)
+        if panel is not None and self.modes_task == "comanip":  # the board's page: the mode panel alone
+            return panel.build()
         session = OperatorSession(
             self.capture,
             config=self.config,
@@ -353,6 +418,7 @@ class OperatorUI:
         scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
         robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
         self._set_robot(robot_handles, self._robot_meshes.robot.home)
+        self._attach_panel(panel, robot_handles)
 
         state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
 
@@ -414,6 +480,7 @@ class OperatorUI:
                 f"{view.error['eq_deg']:.2f}°"
             )
             b_plan.disabled = not view.trusted
+            self._modes_target(view)
 
         @b_plan.on_click
         def _(_ev) -> None:
