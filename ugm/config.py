@@ -177,7 +177,7 @@ class ModesConfig(BaseModel):
     workspace_lo_m: tuple[float, float, float] = Field(
         (0.15, -0.60, 0.10), description="Telemanip keeps the tool inside this box (base frame, low corner, m)."
     )
-    workspace_hi_m: tuple[float, float, float] = Field((0.85, 0.60, 0.90), description="... its high corner (m).")
+    workspace_hi_m: tuple[float, float, float] = Field((0.85, 0.60, 0.70), description="... its high corner (m).")
     approach_brake_s: float = Field(
         0.05, gt=0.0, le=1.0, description="An approach is timed so that every joint brakes to rest within this (s)."
     )

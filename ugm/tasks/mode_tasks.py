@@ -41,7 +41,7 @@ from .capture import DEFAULT_T_BASE_CAM, Capture, capture_valve, simulate_hint
 from .comanip import ComanipLoop, ControlPoint, arm_params, control_point_at, control_point_by_ray
 from .errors import TaskInputError
 from .plan import plan_valve_turn, valve_spec
-from .scene_boxes import BoxObject, PlacedBox, place_boxes, planner_boxes, render_boxes
+from .scene_boxes import BoxObject, PlacedBox, check_distinct, place_boxes, planner_boxes, render_boxes
 from .snap import snap_template
 
 __all__ = ["ModeTask", "ArmOnlyLoop", "ValveModeTask", "ComanipModeTask", "ApproachFailed", "rotation_angle_deg"]
@@ -105,6 +105,7 @@ class _BoxesInView:
     covered (:meth:`hide`)."""
 
     def __init__(self, boxes: Sequence[tuple[BoxObject, Transform]]) -> None:
+        check_distinct([b for b, _ in boxes])
         self.true: list[tuple[BoxObject, Transform]] = list(boxes)
         self.hidden: set[str] = set()
         self._cache: tuple[Any, np.ndarray] | None = None

@@ -53,6 +53,7 @@ __all__ = [
     "render_boxes",
     "place_boxes",
     "planner_boxes",
+    "check_distinct",
 ]
 
 
@@ -228,6 +229,7 @@ def place_boxes(
     """Each box where its markers put it in ``image`` (one detection pass, one fused PnP per box, moved into the
     base by ``T_base_cam``). Raises :class:`BoxNotSeen` naming the first box none of whose markers is seen, or
     whose centre is more uncertain than ``max_std_m``."""
+    check_distinct(boxes)
     placed = []
     detectors: dict[str, MarkerDetector] = {}
     dets = {}
@@ -265,6 +267,23 @@ def _centre_std(est, b: BoxObject) -> float:
     r = est.T_cam_obj.rotation @ b.T_obj_box.translation
     J = np.hstack([np.eye(3), -hat(r)])
     return float(np.sqrt(max(np.linalg.eigvalsh(J @ est.cov @ J.T).max(), 0.0)))
+
+
+def check_distinct(boxes: Sequence[BoxObject]) -> None:
+    """Refuse boxes that share a name, or a marker of one dictionary: each box needs markers of its own."""
+    seen: dict[tuple[str, int], str] = {}
+    names: set[str] = set()
+    for b in boxes:
+        if b.name in names:
+            raise BoxFileError(f"two boxes are named '{b.name}': each box needs a name of its own")
+        names.add(b.name)
+        shared = sorted(i for i in b.markers.ids if (b.markers.dictionary, i) in seen)
+        if shared:
+            other = seen[(b.markers.dictionary, shared[0])]
+            raise BoxFileError(
+                f"boxes '{other}' and '{b.name}' share markers {shared}: each box needs markers of its own"
+            )
+        seen.update({(b.markers.dictionary, i): b.name for i in b.markers.ids})
 
 
 def planner_boxes(placed: Sequence[PlacedBox], margin_m: float, *, sigmas: float = 3.0) -> list[Box]:
