@@ -10,8 +10,10 @@ Front ends call it from any thread:
   command that has arrived since the last one is delivered, at that step's simulated time, so the arm's loop sees
   a stream on the command grid whatever the network's jitter. When none arrives, none is delivered, and the
   loop's dead-man stops the arm ``comanip.deadman_s`` after the last. A stream faster than the command rate
-  allows (the mean interval of its last five messages under ``(1 - command_rate_tolerance) / command_hz`` of wall
-  time) is refused message by message, as the loop refuses a stream faster than its rate;
+  allows (the mean interval of its messages over the last half second, ``command_hz / 2`` intervals, under
+  ``(1 - command_rate_tolerance) / command_hz`` of wall time) is refused message by message, as the loop refuses a
+  stream faster than its rate. Half a second, not a few messages: a fair client's messages reach the session with
+  the network's and the server's jitter, which a short window takes for a burst;
 - :meth:`snapshot` reads the state of the last step (without waiting for the lock).
 
 Planning runs under the lock: the simulation pauses while an approach is planned (nothing moves in Approach
@@ -54,7 +56,7 @@ class LiveModes:
         self._min_gap_s = (1.0 - float(s.command_rate_tolerance)) * self.period_s
         self.lock = threading.RLock()
         self._mail: tuple[str, str, dict, dict | None] | None = None
-        self._arrivals: deque[float] = deque(maxlen=6)
+        self._arrivals: deque[float] = deque(maxlen=max(6, int(float(s.command_hz) / 2) + 1))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.lag_s = 0.0

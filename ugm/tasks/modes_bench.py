@@ -320,7 +320,7 @@ def run_sequence(m: ModeMachine, rng: np.random.Generator, n_actions: int, t: Ta
 #: Where the boxes go (base frame, m): centre x and y ranges, top height, side and marker size, per task; in view
 #: of its camera (the valve's sees less: smaller boxes), clear of the valve and the wall or of the board.
 REGIONS = {
-    "valve": {"x": (0.36, 0.58), "y": (-0.40, 0.40), "top": (0.26, 0.55), "side": (0.12, 0.18), "marker": 0.05},
+    "valve": {"x": (0.33, 0.58), "y": (-0.40, 0.40), "top": (0.18, 0.40), "side": (0.12, 0.18), "marker": 0.05},
     "comanip": {"x": (0.10, 0.60), "y": (-0.45, 0.65), "top": (0.15, 0.75), "side": (0.18, 0.26), "marker": 0.08},
 }
 
