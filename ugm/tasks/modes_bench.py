@@ -227,13 +227,16 @@ def _approach(t: Tally, o: _Oracle, rng: np.random.Generator) -> None:
     code = _act(t, o, "approach plan", exp, lambda: out.update(m.command("approach", "plan")))
     if hide:
         m.task.boxes.hide(m.task.boxes.true[0][0].name, False)
+        m.step(0.05)  # the camera's next image shows them again
     if code is not None or exp is not None:
         return
     how = str(rng.choice(["confirm", "confirm", "confirm", "wrong", "moved"]))
     pid = out["preview_id"] if how != "wrong" else "p0"
-    if how == "moved":
+    if how == "moved":  # 3 cm along the floor, then the camera's next image
         b, T = m.task.boxes.true[0]
-        m.task.boxes.move(b.name, Transform(T.rotation, T.translation + [0.0, 0.0, 0.03]))
+        a = rng.uniform(-np.pi, np.pi)
+        m.task.boxes.move(b.name, Transform(T.rotation, T.translation + 0.03 * np.array([np.cos(a), np.sin(a), 0.0])))
+        m.step(0.05)
     exp = "stale_preview" if how in ("wrong", "moved") else None
     since = len(m.loop.stops)
     if _act(t, o, f"approach confirm ({how})", exp, lambda: m.command("approach", "confirm", {"preview_id": pid})):
