@@ -2,7 +2,9 @@
 
 :class:`LiveModes` owns a :class:`~ugm.tasks.modes.ModeMachine` and a thread that advances its simulation one
 command period (``1 / comanip.command_hz``) at a time, paced to the wall clock (``rate`` simulated seconds per
-wall second; a machine too slow to keep up runs as fast as it can and :attr:`LiveModes.lag_s` says by how much).
+wall second). A machine too slow to keep up slips behind the clock (:attr:`LiveModes.lag_s`, s in all) and never
+runs faster than it to catch up: a stream at the command rate would then leave steps without a command, and the
+dead-man would stop the arm.
 Front ends call it from any thread:
 
 - :meth:`request`, :meth:`command`, :meth:`abort` run between two steps, under the session's lock;
@@ -39,6 +41,9 @@ from .scene_boxes import BoxObject, box_object, load_box_file
 __all__ = ["LiveModes", "STREAM_KINDS", "TASKS", "default_boxes", "open_live_session"]
 
 TASKS = ("valve", "comanip")
+
+#: The shortest pause between two steps (s), so that front ends waiting for the lock get it.
+_YIELD_S = 0.0005
 
 #: The commands that are streams (the dead-man watches them); everything else is a single command.
 STREAM_KINDS = ("twist", "pose")
@@ -97,11 +102,14 @@ class LiveModes:
                 m.step(self.period_s)
                 self.n_steps += 1
                 self._snap = m.snapshot()
-            due = t_wall0 + (m.t - t_sim0) / self.rate
-            wait = due - time.monotonic()
-            self.lag_s = max(0.0, -wait)
-            if wait > 0:
-                self._stop.wait(wait)
+            now = time.monotonic()
+            wait = t_wall0 + (m.t - t_sim0) / self.rate - now
+            if wait < 0.0:  # behind the clock: it slips, never sprints to catch up
+                self.lag_s += -wait
+                t_wall0, t_sim0 = now, m.t
+            # a pause outside the lock even when behind: a lock released and taken straight back starves the
+            # front ends' threads waiting for it
+            self._stop.wait(max(wait, _YIELD_S))
 
     def _deliver(self, mode: str, kind: str, payload: dict, by: dict | None) -> None:
         try:

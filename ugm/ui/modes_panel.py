@@ -164,15 +164,15 @@ class ModesPanel:
         def run() -> None:
             period = self.live.period_s
             t0 = time.monotonic()
-            k = 0
             while not stop.is_set() and time.monotonic() - t0 < JOG_S and not self._closed.is_set():
+                sent = time.monotonic()
                 try:
                     self.live.stream(mode, "twist", payload, by=self.by)
                 except ModeRefused as e:
                     self._status(f"{MODE_TITLES.get(mode, mode)} refused: {e}")
                     return
-                k += 1
-                stop.wait(max(0.0, t0 + k * period - time.monotonic()))
+                # a period after the last message, never catching up after a delay: a burst is refused as too fast
+                stop.wait(max(0.0, sent + period - time.monotonic()))
 
         threading.Thread(target=run, name="ugm-ui-stream", daemon=True).start()
 
