@@ -74,7 +74,7 @@ def test_browser_mode_panel_refuses_and_stop_stops_the_arm(tmp_path: Path, monke
                 n_stops = len(live.machine.loop.stops)
                 button("Stop").click()
                 page.get_by_text("stopped (abort)").wait_for(timeout=30_000)
-                _until(lambda: any(e.reason == "abort" and e.t_stopped for e in live.machine.loop.stops[n_stops:]))
+                _until(lambda k=n_stops: any(e.reason == "abort" and e.t_stopped for e in live.machine.loop.stops[k:]))
                 stops = live.machine.loop.stops[n_stops:]
                 if [e.reason for e in stops] == ["abort"]:
                     break
