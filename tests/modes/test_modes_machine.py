@@ -184,3 +184,15 @@ def test_abort_during_an_approach_stops_within_100_ms(capture) -> None:
     assert e.reason == "abort" and e.moving and e.stop_ms <= 100.0
     assert m.executing is None and not m.task.grasped and m.mode == "idle"
     assert set(m.availability()) == set(MODES)
+
+
+def test_a_plan_from_inside_a_boxs_safety_margin_is_refused_by_name(capture) -> None:
+    # a box 2 cm under the tool at home: clear of the arm, but not of the planner's margin around the box
+    p = _machine(capture, boxes=[])[0].loop.T_base_tool().translation
+    h = p[2] - 0.02
+    box = box_object("crate", [0.16, 0.16, h], [20, 21, 22, 23], marker_size_m=0.05)
+    m, _ = _machine(capture, boxes=[(box, Transform.from_translation([p[0], p[1], h / 2]))])
+    m.request("approach")
+    e = _refused("no_approach", m.command, "approach", "plan")
+    assert "within the safety margin of box 'crate'" in str(e) and "Telemanip" in str(e)
+    assert m.preview is None and m.loop.max_joint_speed < STILL

@@ -90,6 +90,20 @@ def test_modes_routes_guards_stream_deadman_abort_and_audit(tmp_path) -> None:
         assert httpx.post(f"{c.base_url}/v1/modes/session", json={"task": "valve"}).status_code == 401  # no key
         assert c.get("/v1/modes/session").status_code == 404
         body = {"task": "valve", "seed": 0, "T_base_obj": T.to_dict("base", "obj")}
+        box = {
+            "name": "crate",
+            "size_m": [0.2, 0.2, -0.3],
+            "markers": [{"id": 20, "size_m": 0.05}],
+            "T_base_box": Transform.from_translation([0.3, 0.3, 0.15]).to_dict("base", "box"),
+        }
+        r = c.post("/v1/modes/session", json=body | {"boxes": [box]})
+        assert r.status_code == 400 and "boxes[0]" in r.json()["detail"] and "size_m" in r.json()["detail"]
+        on_arm = box | {
+            "size_m": [0.3, 0.3, 0.3],
+            "T_base_box": Transform.from_translation([0.3, 0.0, 0.6]).to_dict("base", "box"),
+        }
+        r = c.post("/v1/modes/session", json=body | {"boxes": [on_arm]})
+        assert r.status_code == 400 and "a box stands where the arm starts" in r.json()["detail"], r.text
         r = c.post("/v1/modes/session", json=body)
         assert r.status_code == 201, r.text
         assert r.json()["mode"] == "idle" and r.json()["live"]["running"]

@@ -161,6 +161,17 @@ def _noisy(img: np.ndarray, rng: np.random.Generator, std: float = 2.0) -> np.nd
     return np.clip(img.astype(np.float32) + rng.normal(0.0, std, img.shape), 0, 255).astype(np.uint8)
 
 
+def _start_clear(robot, boxes: list[Box], q: np.ndarray) -> None:
+    """Refuse (ApproachFailed, naming the boxes) when the arm at ``q`` is inside a planner box: the planner would
+    only say its start is in collision."""
+    hit = sorted({env for _, env in CollisionScene(robot, boxes=boxes, self_collision=False).collisions(q)})
+    if hit:
+        raise ApproachFailed(
+            f"the arm is within the safety margin of box {', '.join(map(repr, hit))} (modes.box_margin_m plus 3 std "
+            "of its placement): move the arm away (Telemanip) or the box, then plan again"
+        )
+
+
 # ====================================================================================== the valve
 class ValveModeTask:
     """The valve task: the arm alone at home, the valve where the capture has it (its snapped pose is what plans),
@@ -258,6 +269,7 @@ class ValveModeTask:
             raise ApproachFailed("no valve pose to plan for: snap the valve template first")
         placed = self.place_boxes() if placed is None else list(placed)
         boxes = planner_boxes(placed, self.cfg.modes.box_margin_m if margin_m is None else margin_m)
+        _start_clear(self.robot, boxes, self.loop.q_cmd)
         pcfg = self.cfg.planning
         try:
             vp = plan_valve_turn(
@@ -444,6 +456,7 @@ class ComanipModeTask:
         placed = self.place_boxes() if placed is None else list(placed)
         m, pcfg = self.cfg.modes, self.cfg.planning
         boxes = planner_boxes(placed, m.box_margin_m if margin_m is None else margin_m)
+        _start_clear(self.robot, boxes, loop.q_cmd)
         T_grasp = T_obj @ loop.T_obj_A_held
         ik = solve_ik_from(self.robot, loop.q_start, T_grasp, data=loop._pin)
         if not ik.success or not self.robot.within_limits(ik.q):

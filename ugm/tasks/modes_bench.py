@@ -374,10 +374,19 @@ def _corners(b: Box) -> np.ndarray:
 
 
 def random_boxes(
-    task: str, n: int, rng: np.random.Generator, robot, q_start: np.ndarray, *, avoid: list[Box], view=None
+    task: str,
+    n: int,
+    rng: np.random.Generator,
+    robot,
+    q_start: np.ndarray,
+    *,
+    avoid: list[Box],
+    view=None,
+    clear_m: float = 0.10,
 ) -> list:
     """``n`` true boxes ``[(BoxObject, T_base_box)]`` standing on the base plane in the task's region, at a random
-    yaw, 2 cm or more apart, none touching ``avoid`` or the arm at ``q_start``, and all in ``view`` (see
+    yaw, 2 cm or more apart, none touching ``avoid``, none within ``clear_m`` of the arm at ``q_start`` (the
+    planner's margin and placement spread: an arm inside them cannot start a plan), and all in ``view`` (see
     :func:`_in_view`) when given. Placed one at a time (up to 300 draws each, then afresh)."""
     reg = REGIONS[task]
     for _ in range(20):
@@ -394,7 +403,8 @@ def random_boxes(
                     continue
                 if view is not None and not _in_view([box], view, placed):
                     continue
-                if CollisionScene(robot, boxes=[box], self_collision=False).in_collision(q_start):
+                grown = Box(T, box.size_m + 2 * clear_m, box.name)
+                if CollisionScene(robot, boxes=[grown], self_collision=False).in_collision(q_start):
                     continue
                 placed.append(box)
                 ids = [20 + 4 * k + j for j in range(4)]
