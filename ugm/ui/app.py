@@ -359,13 +359,6 @@ class OperatorUI:
         self._panels[client.client_id] = panel
         return panel
 
-    def _modes_target(self, view) -> None:
-        """A trusted snap is what the valve task plans for."""
-        task = None if self.modes_live is None else self.modes_live.machine.task
-        if task is not None and task.name == "valve" and view.trusted and not task.grasped:
-            with self.modes_live.lock:
-                task.set_target(view.T_base_obj)
-
     def _attach_panel(self, panel, robot_handles: list) -> None:
         """Build the panel below the valve page; it draws the live arm, so the page's own robot is hidden."""
         if panel is None:
@@ -375,9 +368,13 @@ class OperatorUI:
         panel.build()
 
     def _build(self, client) -> None:
+        """The page of one client: the board's mode panel alone, or the valve page (with its mode panel)."""
         panel = self._modes_panel(client)
-        if panel is not None and self.modes_task == "comanip":  # the board's page: the mode panel alone
+        if panel is not None and self.modes_task == "comanip":
             return panel.build()
+        self._build_valve(client, panel)
+
+    def _build_valve(self, client, panel) -> None:
         session = OperatorSession(
             self.capture,
             config=self.config,
@@ -480,7 +477,6 @@ class OperatorUI:
                 f"{view.error['eq_deg']:.2f}°"
             )
             b_plan.disabled = not view.trusted
-            self._modes_target(view)
 
         @b_plan.on_click
         def _(_ev) -> None:

@@ -197,9 +197,22 @@ class ModesPanel:
         for h in self.ghost:
             h.visible = False
 
+    def _follow_snap(self) -> None:
+        """The valve task plans for the page's trusted snap of this client (until the hand holds the valve)."""
+        task = self.live.machine.task
+        session = self.ui.sessions.get(self.client.client_id)
+        view = None if session is None else session.snap_view
+        if task.name != "valve" or view is None or not view.trusted or task.grasped:
+            return
+        if task.T_base_valve is None or np.abs(task.T_base_valve.matrix - view.T_base_obj.matrix).max() > 1e-12:
+            with self.live.lock:
+                if not task.grasped:
+                    task.set_target(view.T_base_obj)
+
     def _refresh_loop(self) -> None:
         while not self._closed.wait(0.2):
             try:
+                self._follow_snap()
                 self.refresh(self.live.snapshot())
             except Exception:  # a closing page can drop an update mid-way; the next one redraws everything
                 if self._closed.is_set():
