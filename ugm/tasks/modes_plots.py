@@ -50,7 +50,13 @@ def bench_figure(t: Tally, *, seed: int) -> bytes:
         if a.get("collision"):
             ax.text(k, a["n_boxes"] + 0.1, "hit", ha="center", fontsize=7, color="#d62728")
     ax.set_xticks(x, [f"{a['task'][0]}{k + 1}" for k, a in enumerate(ap)], fontsize=8)
-    ax.set_ylabel("boxes (green: grasped, no collision; red: failed; grey: no plan exists)")
+    ax.set_xlabel("trial (v: valve, c: board)", fontsize=8)
+    ax.set_ylabel("boxes")
+    from matplotlib.patches import Patch
+
+    keys = (("#2ca02c", "grasped, no collision"), ("#d62728", "failed"), ("#bbbbbb", "no plan exists"))
+    ax.legend(handles=[Patch(color=c, label=lab) for c, lab in keys], fontsize=7, loc="upper left")
+    ax.set_ylim(0, 5.2)
     ax.set_title("approaches among marker-placed boxes", fontsize=10)
     fig.suptitle(f"ugm bench modes (seed {seed}), simulated time", fontsize=12)
     buf = io.BytesIO()
