@@ -8,6 +8,7 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ugm.config import load_config
@@ -54,6 +55,11 @@ def test_browser_mode_panel_refuses_and_stop_stops_the_arm(tmp_path: Path, monke
             assert button("Co-manipulate").is_disabled()
             assert page.get_by_text("Co-manipulate needs a grasp").count() == 1
             assert button("Idle").is_disabled()  # the current mode
+            # the boxes are drawn where their markers put them (within 2 cm of where they truly stand)
+            panel = ui._panels[next(iter(ui._panels))]
+            _until(lambda: len(panel._box_handles) == len(live.machine.task.boxes.true), what="the boxes drawn")
+            for b, T in live.machine.task.boxes.true:
+                assert np.linalg.norm(np.asarray(panel._box_handles[b.name].position) - T.translation) < 0.02
             # switch modes
             button("Telemanip").click()
             page.get_by_text("mode: Telemanip").wait_for(timeout=30_000)
