@@ -387,9 +387,9 @@ def random_boxes(
     """``n`` true boxes ``[(BoxObject, T_base_box)]`` standing on the base plane in the task's region, at a random
     yaw, 2 cm or more apart, none touching ``avoid``, none within ``clear_m`` of the arm at ``q_start`` (the
     planner's margin and placement spread: an arm inside them cannot start a plan), and all in ``view`` (see
-    :func:`_in_view`) when given. Placed one at a time (up to 300 draws each, then afresh)."""
+    :func:`_in_view`) when given. Placed one at a time (up to 300 draws each, then afresh, 60 times)."""
     reg = REGIONS[task]
-    for _ in range(20):
+    for _ in range(60):
         out: list = []
         placed: list[Box] = []
         for k in range(n):
