@@ -19,6 +19,7 @@ With a camera mount everything is drawn in the robot ``base`` frame (metres), th
 from __future__ import annotations
 
 import http
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -182,6 +183,7 @@ class OperatorUI:
         hint_error_deg: float = 5.0,
         max_points: int = 30_000,
         seed: int = 0,
+        modes_task: str | None = None,
     ) -> None:
         keys = check_page_bind(host, api_keys)
         if not (0 <= int(port) <= 65535):
@@ -211,6 +213,10 @@ class OperatorUI:
         self._cloud_colours = _depth_colours(pts[:, 2])
         self._template = template_points(self.template_spec, 2500).astype(np.float32)
         self._robot_meshes = RobotMeshes(load_robot(self.config.planning.robot)) if T_base_cam is not None else None
+        # the mode panel (ugm.ui.modes_panel): one live session of the page, a panel per browser
+        self.modes_task = modes_task
+        self.modes_live: Any = None
+        self._panels: dict[int, Any] = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> int:
@@ -245,6 +251,7 @@ class OperatorUI:
             self.server.initial_camera.up_direction = (0.0, -1.0, 0.0)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+        self._start_modes()
         return self.port
 
     @property
@@ -258,6 +265,7 @@ class OperatorUI:
 
     def stop(self) -> None:
         self._stop.set()
+        self._stop_modes()
         if self.server is not None:
             self.server.stop()
             self.server = None
@@ -291,6 +299,9 @@ class OperatorUI:
 
     def _on_disconnect(self, client) -> None:
         self.sessions.pop(client.client_id, None)
+        panel = self._panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.close()
         for ev in self._anims.pop(client.client_id, []):  # no more updates to a closed page
             ev.set()
 
@@ -328,7 +339,58 @@ class OperatorUI:
             else:
                 note.content = "**ugm operator**: wrong key."
 
+    # ------------------------------------------------------------------ the mode panel
+    def _start_modes(self) -> None:
+        """The page's live modes session (valve: it plans for the page's trusted snap; comanip: the board)."""
+        if self.modes_task is None or self.modes_live is not None:
+            return
+        from ugm.tasks.mode_session import open_live_session
+
+        log = logging.getLogger("ugm.ui.audit")
+        self.modes_records: list[dict] = []
+
+        def sink(action: str, **fields) -> None:
+            self.modes_records.append({"action": action, **fields})
+            log.info("%s %s", action, fields)
+
+        self.modes_live = open_live_session(
+            self.config, self.modes_task, seed=self.seed, capture=self.capture, snap=False, audit=sink
+        )
+
+    def _stop_modes(self) -> None:
+        for p in self._panels.values():
+            p.close()
+        self._panels.clear()
+        if self.modes_live is not None:
+            self.modes_live.close()
+            self.modes_live = None
+
+    def _modes_panel(self, client):
+        """The panel of this client, its Stop first on the page; None without a modes task."""
+        if self.modes_live is None:
+            return None
+        from .modes_panel import ModesPanel
+
+        panel = ModesPanel(self, client, self.modes_live)
+        self._panels[client.client_id] = panel
+        return panel
+
+    def _attach_panel(self, panel, robot_handles: list) -> None:
+        """Build the panel below the valve page; it draws the live arm, so the page's own robot is hidden."""
+        if panel is None:
+            return
+        for h in robot_handles:
+            h.visible = False
+        panel.build()
+
     def _build(self, client) -> None:
+        """The page of one client: the board's mode panel alone, or the valve page (with its mode panel)."""
+        panel = self._modes_panel(client)
+        if panel is not None and self.modes_task == "comanip":
+            return panel.build()
+        self._build_valve(client, panel)
+
+    def _build_valve(self, client, panel) -> None:
         session = OperatorSession(
             self.capture,
             config=self.config,
@@ -378,6 +440,7 @@ class OperatorUI:
         robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
         if self._robot_meshes is not None:
             self._set_robot(robot_handles, self._robot_meshes.robot.home)
+        self._attach_panel(panel, robot_handles)
 
         state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
 
