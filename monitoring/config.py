@@ -46,8 +46,13 @@ class MonitorSettingsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     decimate: int = Field(10, ge=1, description="Keep every n-th recorded sample (50 Hz -> 5 Hz).")
-    window_samples: int = Field(3, ge=1, description="Sakoe-Chiba window after decimation, samples.")
-    normalisation: Literal["none", "zscore-global", "zscore-series", "minmax-global"] = "none"
+    tune: bool = Field(
+        True,
+        description="Choose n_neighbors, window, normalisation and channels by cross-validation on the library "
+        "(the values below are used when false).",
+    )
+    window_samples: int = Field(2, ge=1, description="Sakoe-Chiba window after decimation, samples.")
+    normalisation: Literal["none", "zscore-global", "zscore-series", "minmax-global"] = "zscore-global"
     n_neighbors: int = Field(1, ge=1)
     threshold_quantile: float = Field(0.99, gt=0.0, le=1.0)
     threshold_margin: float = Field(1.5, gt=0.0)
@@ -120,10 +125,48 @@ class ExecutionConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     valve_friction_nm: float = Field(2.0, ge=0.0, le=50.0, description="Hinge Coulomb friction (N m).")
+    valve_stiffness_nm_per_rad: float = Field(0.0, ge=0.0, le=50.0, description="Hinge return spring (N m/rad).")
     valve_damping_nms: float = Field(1.0, ge=0.0, le=50.0, description="Hinge viscous damping (N m s/rad).")
+    grip_friction: float = Field(0.8, gt=0.0, le=3.0, description="Static friction coefficient of pads on the rim.")
     encoder_noise_rad: float = Field(0.001, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
-    stop_on_flag: bool = Field(True, description="Stop the motion where the online monitor raises its flag.")
+    effort_noise_nm: float = Field(0.1, ge=0.0, le=10.0, description="Joint torque noise standard deviation (N m).")
+    width_noise_m: float = Field(0.0002, ge=0.0, le=0.01, description="Gripper width noise standard deviation (m).")
+    force_noise_n: float = Field(0.5, ge=0.0, le=50.0, description="Wrist force noise standard deviation (N).")
+    torque_noise_nm: float = Field(0.03, ge=0.0, le=5.0, description="Wrist torque noise standard deviation (N m).")
+    stop_on_flag: bool = Field(
+        True, description="Stop the arm (it holds where it is) when the online monitor raises its flag."
+    )
     chunk_samples: int = Field(5, ge=1, le=500, description="Samples fed to the online monitor at a time (50 Hz).")
+
+
+class SensorRangeConfig(BaseModel):
+    """The wrist force/torque sensor's range: samples beyond it are refused (monitoring.limits)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    force_n: float = Field(2000.0, gt=0.0, description="|force| per axis at most (N).")
+    torque_nm: float = Field(200.0, gt=0.0, description="|torque| per axis at most (N m).")
+
+
+class GrowConfig(BaseModel):
+    """How `ugm library grow` varies the world (monitoring.grow.PlacementRanges / ConditionRanges)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    placements: int = Field(24, ge=1, description="Valve placements the executions are spread over.")
+    centre_min_m: tuple[float, float, float] = Field((0.50, -0.15, 0.30), description="Valve centre box (base, m).")
+    centre_max_m: tuple[float, float, float] = (0.80, 0.15, 0.50)
+    max_axis_tilt_deg: float = Field(30.0, ge=0.0, le=90.0, description="Valve axis within this of facing the robot.")
+    rim_radius_m: tuple[float, float] = (0.10, 0.20)
+    turn_deg: tuple[float, float] = (40.0, 75.0)
+    max_misalignment_deg: float = Field(10.0, ge=0.0, description="Believed pose off by up to this (deg).")
+    max_misalignment_cm: float = Field(2.5, ge=0.0, description="... and up to this (cm).")
+    valve_friction_nm: tuple[float, float] = (0.3, 5.0)
+    stuck_share: float = Field(0.15, ge=0.0, le=1.0, description="Share of stuck valves (friction below).")
+    stuck_friction_nm: tuple[float, float] = (15.0, 40.0)
+    valve_stiffness_nm_per_rad: tuple[float, float] = (0.0, 1.0)
+    valve_damping_nms: tuple[float, float] = (0.2, 2.0)
+    grip_friction: tuple[float, float] = (0.5, 1.2)
 
 
 class MonitoringConfig(BaseModel):
@@ -132,16 +175,11 @@ class MonitoringConfig(BaseModel):
     db_path: str = Field("ugm_library.db", description="The trajectory library (SQLite file).")
     robot: str = "panda"
     task: Literal["valve"] = "valve"
+    representation: Literal["joint", "task"] = Field(
+        "task", description="What the monitor compares (monitoring.representation); grown libraries are 'task'."
+    )
     workers: int = Field(2, ge=1, description="Parallel simulation processes for `library grow`.")
-    #: The believed valve pose in the robot base frame (what the shared plan is made for).
-    valve_position_m: tuple[float, float, float] = (0.55, 0.0, 0.45)
-    valve_rpy_deg: tuple[float, float, float] = (0.0, -90.0, 0.0)
-    turn_deg: float = Field(60.0, gt=0.0, le=180.0)
-    plan_seed: int = 0
-    max_misalignment_deg: float = Field(10.0, ge=0.0)
-    max_misalignment_cm: float = Field(2.5, ge=0.0)
-    valve_friction_nm: tuple[float, float] = (0.5, 4.0)
-    valve_damping_nms: tuple[float, float] = (0.2, 2.0)
-    encoder_noise_rad: tuple[float, float] = (0.0002, 0.002)
+    grow: GrowConfig = Field(default_factory=GrowConfig)
+    sensor_range: SensorRangeConfig = Field(default_factory=SensorRangeConfig)
     monitor: MonitorSettingsConfig = Field(default_factory=MonitorSettingsConfig)
     execution: ExecutionConfig = Field(default_factory=ExecutionConfig)

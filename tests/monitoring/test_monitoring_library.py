@@ -33,7 +33,7 @@ def test_round_trip_exact_and_persistent(tmp_path, rng):
             task="valve",
             seed=42,
             grow_index=0,
-            slip_time_s=0.5,
+            event_time_s=0.5,
             misalignment_deg=3.0,
             misalignment_cm=1.2,
             ee=ee,
@@ -46,7 +46,7 @@ def test_round_trip_exact_and_persistent(tmp_path, rng):
         np.testing.assert_array_equal(rec.q, tr.q)
         np.testing.assert_array_equal(rec.ee, ee)
         assert rec.channel_names == NAMES and rec.label == "success" and rec.seed == 42
-        assert rec.slip_time_s == 0.5 and rec.misalignment_cm == 1.2 and rec.meta == {"note": "x"}
+        assert rec.event_time_s == 0.5 and rec.misalignment_cm == 1.2 and rec.meta == {"note": "x"}
         assert [s.id for s in lib.list("panda", "valve")] == [i, j]
         assert lib.count() == 3 and lib.grow_indices("panda", "valve") == {0, 1}
         lib.integrity_check()
@@ -113,7 +113,7 @@ def test_npz_export_import_round_trip(tmp_path, rng):
                 task="valve",
                 seed=s,
                 grow_index=s,
-                slip_time_s=st,
+                event_time_s=st,
                 ee=rng.normal(size=(50, 7)),
             )
             for s, (lab, st) in enumerate([("success", None), ("failure", 0.7)])
@@ -127,12 +127,12 @@ def test_npz_export_import_round_trip(tmp_path, rng):
             rb = b.get(i)
             np.testing.assert_array_equal(rb.q, ra.q)
             np.testing.assert_array_equal(rb.ee, ra.ee)
-            assert (rb.label, rb.robot, rb.task, rb.seed, rb.slip_time_s) == (
+            assert (rb.label, rb.robot, rb.task, rb.seed, rb.event_time_s) == (
                 ra.label,
                 ra.robot,
                 ra.task,
                 ra.seed,
-                ra.slip_time_s,
+                ra.event_time_s,
             )
 
 
@@ -345,3 +345,84 @@ def test_a_failed_migration_leaves_the_version_1_file_as_it_was(tmp_path, monkey
     monkeypatch.undo()
     with Library(db) as lib:
         assert lib.count() == 5
+
+
+V2 = Path(__file__).parent / "data" / "library_v2.db"
+_V2_COLS = "id, robot, task, label, t, q, ee, meta, grow_index, seed, misalignment_deg, misalignment_cm, content_hash"
+
+
+def test_a_version_2_library_is_migrated_in_place_as_joint_executions(tmp_path, rng):
+    from datasets import Trajectory
+    from monitoring.monitor import Monitor, MonitorSettings
+
+    db = tmp_path / "v2.db"
+    shutil.copy(V2, db)  # written by the schema-2 code (data/make_library_v2.py); opening migrates the copy
+    c = sqlite3.connect(db)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == 2
+    before = c.execute(f"SELECT {_V2_COLS}, slip_time_s FROM executions ORDER BY id").fetchall()
+    c.close()
+    with Library(db) as lib:
+        recs = lib.records()
+        assert [r.id for r in recs] == [1, 2, 3, 4]
+        assert {r.representation for r in recs} == {"joint"}
+        assert [r.event_time_s for r in recs] == [row[-1] for row in before] == [None, 0.3, None, 0.3]
+        assert all(r.outcome is None and r.placement is None and r.raw is None for r in recs)
+        assert lib.representations("panda", "valve") == {"joint": 4}
+        assert lib.get_plan("plan-key") == {"robot": "panda", "segments": []}
+        # today's joint-space libraries still load, as representation joint
+        mon = Monitor.from_library(
+            lib, "panda", "valve", representation="joint", settings=MonitorSettings(decimate=1, window=3)
+        )
+        assert len(mon) == 4 and mon.representation == "joint"
+        # the id sequence is kept: id 5 (deleted under version 2) is not reused
+        names = recs[0].channel_names
+        new = lib.add(Trajectory(recs[0].t, recs[0].q + 0.01, names, "success", {}), robot="panda", task="valve")
+        assert new == 6
+        # the grow-index key includes the representation: a task row may reuse grow index 0
+        q_task = rng.normal(size=(len(recs[0].t), 3))
+        lib.add(
+            Trajectory(recs[0].t, q_task, ("a", "b", "c"), "success", {}),
+            robot="panda",
+            task="valve",
+            grow_index=0,
+            representation="task",
+        )
+        with pytest.raises(LibraryError, match="already stored"):
+            lib.add(
+                Trajectory(recs[0].t, q_task + 1, ("a", "b", "c"), "failure", {}),
+                robot="panda",
+                task="valve",
+                grow_index=0,
+                representation="task",
+            )
+        lib.put_fit("panda", "valve", "joint", "d1", {"chosen": 1})
+        assert lib.get_fit("panda", "valve", "joint", "d1") == {"chosen": 1}
+    c = sqlite3.connect(db)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+    after = c.execute(f"SELECT {_V2_COLS}, event_time_s FROM executions WHERE id <= 4 ORDER BY id").fetchall()
+    assert after == before
+    c.close()
+
+
+def test_a_failed_version_2_migration_leaves_the_file_as_it_was(tmp_path, monkeypatch):
+    import monitoring.library as library
+
+    db = tmp_path / "v2.db"
+    shutil.copy(V2, db)
+    original = V2.read_bytes()
+    # the rows are copied and the old table dropped before this statement fails: the transaction rolls it back
+    monkeypatch.setattr(library, "_V3_TABLES", library._V3_TABLES + ";\nCREATE TABLE executions (x)")
+    with pytest.raises(LibraryError):
+        Library(db)
+    c = sqlite3.connect(db)
+    assert c.execute("PRAGMA user_version").fetchone()[0] == 2
+    cols = {r[1] for r in c.execute("PRAGMA table_info(executions)")}
+    assert "slip_time_s" in cols and "representation" not in cols
+    tables = {r[0] for r in c.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert "executions_v3" not in tables and "fits" not in tables
+    assert c.execute("SELECT COUNT(*) FROM executions").fetchone()[0] == 4
+    c.close()
+    assert len(original) > 0
+    monkeypatch.undo()
+    with Library(db) as lib:
+        assert lib.count() == 4
