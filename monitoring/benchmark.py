@@ -32,15 +32,19 @@ from typing import Any, Literal
 
 import numpy as np
 
+from geometry.fileio import write_json
+
 from .dtw import Normaliser, distance_matrix
+from .errors import SeriesError
 from .monitor import LocalRules, Monitor, MonitorSettings, event_index, local_rules, represent
 from .novelty import NoveltyFeatures, novelty_scale
 from .online import BreakawayFeatures, calibrate_online, first_flag, open_end_costs
 
 __all__ = ["run_monitor_bench", "BAXTER_SETTINGS", "SIM_SETTINGS", "load_sim_set", "load_baxter_set"]
 
-#: The representation used on the simulated library: joint positions decimated 50 -> 5 Hz, raw radians
-#: (every execution shares one plan, so absolute joint values carry the deflection caused by the grasp).
+#: The settings of a ``joint``-representation library (one placement, one plan): joint positions decimated
+#: 50 -> 5 Hz, raw radians (every execution shares one plan, so absolute joint values carry the deflection caused by
+#: the grasp); ``ugm bench monitor --split loo`` uses them on such a library.
 SIM_SETTINGS = MonitorSettings(decimate=10, window=3, normalisation="none", n_neighbors=1)
 #: The Baxter representation: log1p of all six channels (force/torque norms, speed norms and tactile std span
 #: orders of magnitude; log1p keeps the empty-gripper tactile level apart from low-signal held objects), 20 Hz,
@@ -96,25 +100,9 @@ DELAYS_REPORTED_S = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)
 
 
 def load_sim_set(library, robot: str, task: str) -> dict:
-    recs = library.records(robot, task)
-    times, series, labels, events, ids = [], [], [], [], []
-    for r in recs:
-        times.append(r.t)
-        series.append(r.q)
-        labels.append(r.label)
-        ids.append(r.id)
-        ev = r.slip_time_s
-        if ev is None and r.label != "success":
-            ev = float(r.meta.get("segment_times_s", {}).get("turn", [0, r.t[-1]])[1])
-        events.append(ev)
-    return {
-        "t": times,
-        "q": series,
-        "labels": labels,
-        "events": events,
-        "ids": ids,
-        "channels": recs[0].channel_names if recs else (),
-    }
+    """A library's ``joint``-representation executions of ``robot``/``task`` as the benchmark takes them: ``t``,
+    ``q``, ``labels``, ``events`` (:func:`monitoring.monitor.event_time`), ``ids`` and ``channels``."""
+    return _set_of(library.records(robot, task, representation="joint"))
 
 
 def load_baxter_set(root: str | Path, skill: int) -> dict:
@@ -383,7 +371,7 @@ def run_monitor_bench(
     onl = _online(mon, data, fail, settings, detect_within_s, prog)
     res = _summary(source, skill, seed, settings, fail, called_fail, off, (base_pred_fail, base_acc, baseline_s), onl)
     _plots(out, y, fail, called_fail, data, mon, off.pred, onl.flag_times, settings)
-    _write_json(out / "monitor_bench.json", res)
+    write_json(out / "monitor_bench.json", res)
     return res
 
 
@@ -459,7 +447,7 @@ def _online(mon: Monitor, data: dict, fail: np.ndarray, s: MonitorSettings, dete
     if {"unlike-success", "failed-neighbours"} & set(s.online_rules):
         if s.normalisation not in ("none", "zscore-series"):
             # The cost rules would need every fold's own normaliser (M^3 open-end costs); not written.
-            raise ValueError("the benchmark's online cost rules need a normalisation that is not fitted on the set")
+            raise SeriesError("the benchmark's online cost rules need a normalisation that is not fitted on the set")
         T = np.full((M, M, L), np.nan, dtype=np.float32)  # 4 bytes: 526 x 526 x 100 is ~110 MB
         for q in range(M):
             T[q, :, : lengths[q]] = open_end_costs(Xn[q], Xn, window=s.window)
@@ -549,15 +537,6 @@ def _counts(items: list) -> dict:
     return {k: int(v) for k, v in zip(*np.unique(items, return_counts=True))} if items else {}
 
 
-def _write_json(path: Path, data: Any) -> None:
-    """Atomic: write a temp file, then rename over the target."""
-    import json
-
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o)) + "\n")
-    tmp.replace(path)
-
-
 def _plots(out: Path, y, fail, called_fail, data, mon: Monitor, pred, flag_times, s: MonitorSettings) -> None:
     import matplotlib
 
@@ -603,3 +582,382 @@ def _plots(out: Path, y, fail, called_fail, data, mon: Monitor, pred, flag_times
     fig.tight_layout()
     fig.savefig(out / "flagged_example.png", dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------- split benchmark
+#: The settings of the grown library's monitor (task representation, 50 Hz): the config's defaults
+#: (``monitoring.monitor``): decimated to 5 Hz, the classifier tuned on the library it is given (k, window,
+#: normalisation, channels).
+TASK_SETTINGS = MonitorSettings(decimate=10, window=2, normalisation="zscore-global", n_neighbors=1, tune=True)
+
+
+def load_task_set(library, robot: str, task: str) -> dict:
+    """A grown library's ``task`` executions as the benchmark takes them: :func:`load_sim_set`'s keys plus
+    ``groups`` (placement per execution), ``outcomes`` and ``joint`` (the recorded joint positions, the seed's
+    representation, for its baseline)."""
+    recs = library.records(robot, task, representation="task")
+    d = _set_of(recs)
+    joint_names = [n for n in (recs[0].raw_channel_names or ()) if not n.startswith("effort_")][:7] if recs else []
+    d["joint"] = [r.raw_channels(joint_names) for r in recs]
+    d["groups"] = [r.placement for r in recs]
+    d["outcomes"] = [r.outcome for r in recs]
+    return d
+
+
+def _set_of(recs) -> dict:
+    from .monitor import event_time
+
+    return {
+        "t": [r.t for r in recs],
+        "q": [r.q for r in recs],
+        "labels": [r.label for r in recs],
+        "events": [event_time(r) for r in recs],
+        "ids": [r.id for r in recs],
+        "channels": recs[0].channel_names if recs else (),
+    }
+
+
+def _folds(data: dict, split: str) -> list[np.ndarray]:
+    """The held-out sets: one per placement (``placement``) or one per execution (``loo``)."""
+    M = len(data["labels"])
+    if split == "loo":
+        return [np.array([e]) for e in range(M)]
+    g = np.asarray(data.get("groups") or [None] * M, dtype=object)
+    if any(v is None for v in g):
+        raise SeriesError("--split placement needs executions that name their placement (a grown library)")
+    return [np.where(g == v)[0] for v in sorted(set(g.tolist()))]
+
+
+def _baseline_split(series: Sequence[np.ndarray], fail: np.ndarray, folds, window: int | None = 20) -> tuple:
+    """Plain 1-NN (z-normalised over the set, ``window`` samples) with each fold's executions classified against
+    the others. Returns (called failed (M,) bool, accuracy)."""
+    raw = [np.asarray(x, dtype=np.float64) for x in series]
+    nz = Normaliser.fit(raw, "zscore-global")
+    D = distance_matrix([nz(x) for x in raw], window=window, parallel=True)
+    for f in folds:
+        D[np.ix_(f, f)] = np.inf
+    called = fail[np.argmin(D, axis=1)]
+    return called, float(np.mean(called == fail))
+
+
+@dataclass
+class _SplitRun:
+    """What the held-out folds of :func:`run_split_bench` found, per execution (M,) and per classification."""
+
+    called: np.ndarray
+    unknown: np.ndarray
+    flag_t: list
+    ms: list = field(default_factory=list)
+    cpu_ms: list = field(default_factory=list)
+    match: list = field(default_factory=list)
+    choices: list = field(default_factory=list)
+    inner: list = field(default_factory=list)
+
+
+def run_split_bench(
+    data: dict,
+    *,
+    split: Literal["placement", "loo"],
+    settings: MonitorSettings,
+    out_dir: str | Path,
+    seed: int = 0,
+    source: str = "sim",
+    detect_within_s: float = 0.5,
+    baseline_window: int | None = 20,
+    online: bool = True,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Each held-out fold (a placement, or one execution) classified and streamed by the monitor fitted -- and,
+    with ``settings.tune``, tuned -- on every other fold (:meth:`Monitor.fit`, the product's path), against the
+    plain 1-NN baselines on joint positions and on the task channels; writes ``monitor_bench.json`` (keys in
+    docs/monitoring.md) and the pictures. ``data``: :func:`load_task_set` (or any set with ``groups``)."""
+    from .tuning import MatrixCache, default_grid
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = on_progress or (lambda *a: None)
+    y = np.asarray(data["labels"], dtype=object)
+    M = len(y)
+    fail = y != settings.success_label
+    folds = _folds(data, split)
+    full = [represent(x, settings, select=False) for x in data["q"]]
+    grid = settings.tuning_grid or default_grid(data.get("channels"), full[0].shape[1])
+    cache = MatrixCache(full)
+    run = _SplitRun(np.zeros(M, dtype=bool), np.zeros(M, dtype=bool), [None] * M)
+    for fi, test in enumerate(folds):
+        _held_out_fold(data, y, test, settings, grid, cache, full, run, online)
+        prog(f"held-out {split}", fi + 1, len(folds))
+    base_joint = None
+    if data.get("joint") is not None:
+        base_joint = _baseline_split(data["joint"], fail, folds, baseline_window)
+    base_task = _baseline_split(data["q"], fail, folds, baseline_window)
+    prog("baselines", 1, 1)
+    res = _split_summary(data, split, source, seed, settings, fail, run, base_joint, base_task, detect_within_s, online)
+    _split_plots(out, data, fail, run.called, run.flag_t)
+    write_json(out / "monitor_bench.json", res)
+    return res
+
+
+def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, online: bool) -> None:
+    """Fit (and tune) the monitor on every execution outside ``test`` and classify and stream each of ``test``
+    with it, into ``run``."""
+    M = len(y)
+    groups = data.get("groups")
+    train = np.setdiff1d(np.arange(M), test)
+    g_train = None if groups is None else [groups[i] for i in train]
+    tuning = None
+    if settings.tune:
+        from .tuning import tune
+
+        tuning = tune([full[i] for i in train], y[train], grid=grid, groups=g_train, cache=cache, rows=train)
+        run.choices.append(tuning.chosen.label())
+        run.inner.append(tuning.inner_accuracy)
+    mon = Monitor.fit(
+        [data["q"][i] for i in train],
+        y[train],
+        settings=settings,
+        ids=[int(i) for i in train],
+        channel_names=data.get("channels"),
+        event_times=[data["events"][i] for i in train],
+        times=[data["t"][i] for i in train],
+        groups=g_train,
+        tuning=tuning,
+    )
+    for e in test:
+        t1, c1 = time.perf_counter(), time.thread_time()
+        v = mon.classify(data["q"][e])
+        run.ms.append((time.perf_counter() - t1) * 1e3)
+        run.cpu_ms.append((time.thread_time() - c1) * 1e3)
+        run.called[e] = v.status != "ok"
+        run.unknown[e] = v.status == "unknown"
+        run.match.append(_matches_brute(mon, data["q"][e], v))
+        if online:
+            run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e])
+
+
+def _matches_brute(mon: Monitor, q: np.ndarray, v) -> bool:
+    """Whether the pruned search's neighbours equal brute-force DTW over the monitor's library."""
+    from .dtw import knn_brute
+
+    x = mon.classifier.normaliser_(represent(q, mon.settings))
+    b = knn_brute(x, mon.classifier.index_.series, mon.settings.n_neighbors, window=mon.settings.window)
+    got = [m.id for m in v.nearest]
+    want = [mon.ids[i] for i in b.index]
+    return got == want and np.allclose([m.distance for m in v.nearest], b.distance, rtol=1e-9, atol=1e-9)
+
+
+def _stream_flag(mon: Monitor, t: np.ndarray, q: np.ndarray, chunk: int = 5) -> float | None:
+    """Stream one execution through the monitor's online rules, ``chunk`` samples at a time (as the simulation's
+    step monitor feeds it); the time of the first flag (seconds from the start) or None."""
+    s = mon.stream()
+    t = np.asarray(t, dtype=np.float64)
+    for i in range(0, len(t), chunk):
+        v = s.update(t[i : i + chunk], q[i : i + chunk])
+        if v.flagged:
+            return float(v.flagged_at_s - t[0])
+    return None
+
+
+def _by_failure_kind(outcomes, fail, called, det, flag_t, events, online: bool) -> dict:
+    """Per failure kind: its count and share, the offline detection rate, the online rate within the budget and
+    the online median delay from the physical event."""
+    M = len(fail)
+    out = {}
+    for k in sorted({o for o, f in zip(outcomes, fail) if f}):
+        idx = [e for e in range(M) if outcomes[e] == k]
+        delays = [flag_t[e] - float(events[e]) for e in idx if flag_t[e] is not None and events[e] is not None]
+        out[k] = {
+            "count": len(idx),
+            "share": len(idx) / M,
+            "detected_rate": float(np.mean(called[idx])),
+            "online_detected_rate": float(sum(det[e] for e in idx) / len(idx)) if online else None,
+            "online_median_delay_s": float(np.median(delays)) if online and delays else None,
+        }
+    return out
+
+
+def _split_summary(
+    data, split, source, seed, settings, fail, run: _SplitRun, base_joint, base_task, within, online
+) -> dict:
+    """The ``monitor_bench.json`` document of a split run."""
+    M = len(fail)
+    called, flag_t = run.called, run.flag_t
+    correct = called == fail
+    outcomes = data.get("outcomes") or [("failure" if f else "success") for f in fail]
+    events = data["events"]
+    known = [e for e in range(M) if fail[e] and flag_t[e] is not None and events[e] is not None]
+    delays = [flag_t[e] - float(events[e]) for e in known]
+    det = [e in known and flag_t[e] - float(events[e]) <= within for e in range(M)]
+    fa = [(not fail[e]) and flag_t[e] is not None for e in range(M)]
+    n_called_ok, n_called_fail, n_fail = int((~called).sum()), int(called.sum()), int(fail.sum())
+
+    def base(b, i):
+        return None if b is None else (b[1] if i else int((b[0] != fail).sum()))
+
+    return {
+        "source": source,
+        "skill": None,
+        "n": M,
+        "split": split,
+        "accuracy": float(correct.mean()),
+        "loo_accuracy": float(correct.mean()),
+        "missed_failure_rate": float((fail & ~called).sum() / n_fail) if n_fail else 0.0,
+        "called_success_but_failed": float((fail & ~called).sum() / n_called_ok) if n_called_ok else 0.0,
+        "called_failure_but_succeeded": float((~fail & called).sum() / n_called_fail) if n_called_fail else 0.0,
+        "classify_ms": {"median": float(np.median(run.ms)), "p95": float(np.percentile(run.ms, 95))},
+        "matches_brute_force": bool(all(run.match)),
+        "classify_cpu_ms": {"median": float(np.median(run.cpu_ms)), "p95": float(np.percentile(run.cpu_ms, 95))},
+        "baseline_1nn_accuracy": {"joint": base(base_joint, 1), "task": base(base_task, 1)},
+        "online": {
+            "detected_rate": float(np.sum(det) / n_fail) if online and n_fail else None,
+            "median_delay_s": float(np.median(delays)) if delays else None,
+            "false_alarm_rate": float(np.sum(fa) / max(1, int((~fail).sum()))) if online else None,
+        },
+        "n_success": int((~fail).sum()),
+        "n_failure": n_fail,
+        "outcomes": {k: int(v) for k, v in zip(*np.unique(outcomes, return_counts=True))},
+        "success_share": float((~fail).mean()),
+        "by_failure_kind": _by_failure_kind(outcomes, fail, called, det, flag_t, events, online),
+        "loo_errors": int((~correct).sum()),
+        "loo_flagged_unknown": int(run.unknown.sum()),
+        "baseline_1nn_errors": {"joint": base(base_joint, 0), "task": base(base_task, 0)},
+        "online_detected": int(np.sum(det)),
+        "online_false_alarms": int(np.sum(fa)),
+        "detect_within_s": within,
+        "online_detected_within_s": {f"{w:g}": int(sum(d <= w for d in delays)) for w in DELAYS_REPORTED_S},
+        "matches_brute_force_fraction": float(np.mean(run.match)),
+        "n_placements": len({g for g in (data.get("groups") or []) if g is not None}) or None,
+        "tuned_choice": _counts(run.choices),
+        "tuned_inner_accuracy": {"median": float(np.median(run.inner))} if run.inner else {},
+        "seed": seed,
+        "settings": asdict(settings),
+    }
+
+
+def _split_plots(out: Path, data: dict, fail: np.ndarray, called: np.ndarray, flag_t) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cm = np.array([[np.sum(~fail & ~called), np.sum(~fail & called)], [np.sum(fail & ~called), np.sum(fail & called)]])
+    fig, ax = plt.subplots(figsize=(4, 3.6))
+    ax.imshow(cm, cmap="Blues")
+    for (i, j), v in np.ndenumerate(cm):
+        ax.text(j, i, str(v), ha="center", va="center", fontsize=14)
+    ax.set_xticks([0, 1], ["called success", "called failure"])
+    ax.set_yticks([0, 1], ["success", "failure"])
+    ax.set_title("held-out confusion")
+    fig.tight_layout()
+    fig.savefig(out / "confusion.png", dpi=110)
+    plt.close(fig)
+    cand = [e for e in range(len(fail)) if fail[e] and flag_t[e] is not None] or list(range(len(fail)))
+    e = cand[0]
+    names = list(data.get("channels") or [])
+    x = np.asarray(data["q"][e])
+    show = [
+        c
+        for c in (names.index(n) for n in ("gripper_width_m", "force_x_n", "track_x_m", "turn_progress") if n in names)
+    ] or list(range(min(4, x.shape[1])))
+    fig, axes = plt.subplots(len(show), 1, figsize=(7, 1.8 * len(show)), sharex=True)
+    axes = np.atleast_1d(axes)
+    t = np.asarray(data["t"][e]) - data["t"][e][0]
+    for a, c in zip(axes, show):
+        a.plot(t, x[:, c], label=f"#{e} ({(data.get('outcomes') or data['labels'])[e]})")
+        if data["events"][e] is not None:
+            a.axvline(float(data["events"][e]), color="r", lw=0.8, label="physical event")
+        if flag_t[e] is not None:
+            a.axvline(flag_t[e], color="k", lw=0.8, ls=":", label="online flag")
+        a.set_ylabel(names[c][:18] if c < len(names) else f"ch{c}", fontsize=7)
+    axes[0].legend(fontsize=7, loc="best")
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "flagged_example.png", dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------- held-out real recordings
+def load_uci_set(root: str | Path, lp: int) -> dict:
+    """One UCI "Robot Execution Failures" task (LP1-LP5): 15 wrist force/torque samples per instance, the label
+    ``success`` (classes normal / ok) or ``failure``, and the original class in ``classes``."""
+    from datasets.recorded import load_uci_failures
+
+    trs = load_uci_failures(root, lp)
+    return {
+        "t": [tr.t for tr in trs],
+        "q": [tr.q for tr in trs],
+        "labels": [tr.label for tr in trs],
+        "classes": [tr.meta["class"] for tr in trs],
+        "events": [None] * len(trs),
+        "ids": [tr.meta["line"] for tr in trs],
+        "channels": trs[0].joint_names if trs else (),
+    }
+
+
+def _nn_votes(D: np.ndarray, y: np.ndarray, k: int) -> np.ndarray:
+    from .tuning import cv_predictions
+
+    return cv_predictions(D, y, [k])[k]
+
+
+def run_uci_bench(
+    data: dict,
+    *,
+    lp: int,
+    out_dir: str | Path,
+    seed: int = 0,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Nested leave-one-out on one held-out UCI task: each instance classified by the classifier tuned
+    (:func:`monitoring.tuning.tune`, inner leave-one-out) on the other instances, against plain DTW 1-NN (raw
+    values, unconstrained window) and the classifier's defaults (``DTWKNNClassifier()``), on the binary label and
+    on the original classes. Nothing here chooses any setting of the product: these recordings only check it."""
+    from .classifier import DTWKNNClassifier
+    from .tuning import MatrixCache, default_grid, tune
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = on_progress or (lambda *a: None)
+    X = [np.ascontiguousarray(x, dtype=np.float64) for x in data["q"]]
+    M = len(X)
+    res: dict[str, Any] = {"source": "uci", "skill": None, "lp": lp, "n": M, "split": "loo", "seed": seed}
+    for target in ("binary", "classes"):
+        y = np.asarray(data["labels"] if target == "binary" else data["classes"], dtype=object)
+        grid = default_grid(data.get("channels"), X[0].shape[1])
+        cache = MatrixCache(X)
+        pred = np.empty(M, dtype=object)
+        choices = []
+        for e in range(M):
+            train = np.setdiff1d(np.arange(M), [e])
+            r = tune([X[i] for i in train], y[train], grid=grid, cache=cache, rows=train)
+            c = r.chosen
+            choices.append(c.label())
+            sub = [X[i] if c.channels is None else np.ascontiguousarray(X[i][:, list(c.channels)]) for i in range(M)]
+            nz = Normaliser.fit([sub[i] for i in train], c.normalisation)
+            from .dtw import dtw_distance
+
+            d = np.array([dtw_distance(nz(sub[e]), nz(sub[i]), window=c.window) for i in train])
+            order = np.lexsort((np.arange(len(d)), d))[: c.n_neighbors]
+            classes = np.unique(y[train])
+            votes = np.zeros(len(classes))
+            for j in order:
+                votes[np.searchsorted(classes, y[train][j])] += 1
+            pred[e] = classes[int(np.argmax(votes))]
+            prog(f"nested leave-one-out ({target})", e + 1, M)
+        Dplain = distance_matrix(X, window=None, parallel=True)
+        plain = _nn_votes(Dplain, y, 1)
+        default = np.empty(M, dtype=object)
+        for e in range(M):
+            train = np.setdiff1d(np.arange(M), [e])
+            clf = DTWKNNClassifier().fit([X[i] for i in train], y[train])
+            default[e] = clf.predict([X[e]])[0]
+        res[target] = {
+            "accuracy": float(np.mean(pred == y)),
+            "plain_dtw_1nn_accuracy": float(np.mean(plain == y)),
+            "defaults_accuracy": float(np.mean(default == y)),
+            "never_worse_than_plain": bool(np.mean(pred == y) >= np.mean(plain == y)),
+            "n_classes": int(len(np.unique(y))),
+            "tuned_choice": _counts(choices),
+        }
+    write_json(out / "monitor_bench.json", res)
+    return res

@@ -162,7 +162,10 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
     def _resample(self, s: np.ndarray) -> np.ndarray:
         return s if self.length is None else resample(s, self.length)
 
-    def fit(self, X, y, ids: Sequence[Any] | None = None) -> DTWKNNClassifier:
+    def fit(self, X, y, ids: Sequence[Any] | None = None, groups: Sequence[Any] | None = None) -> DTWKNNClassifier:
+        """Fit on series ``X`` with labels ``y``; ``ids`` name the rows in verdicts; ``groups`` (one per series,
+        e.g. the valve placement) make the ``"cv"`` threshold leave-one-group-out: each execution's distance to its
+        nearest execution of *another* group, what a new group's executions will show."""
         if self.n_neighbors < 1:
             raise ValueError(f"n_neighbors must be >= 1, got {self.n_neighbors}")
         if self.weights not in ("uniform", "distance"):
@@ -194,6 +197,9 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         self.ids_ = np.arange(len(y)) if ids is None else np.asarray(list(ids), dtype=object)
         if len(self.ids_) != len(y):
             raise ValueError(f"ids has {len(self.ids_)} entries for {len(y)} series")
+        self.groups_ = None if groups is None else np.asarray(list(groups), dtype=object)
+        if self.groups_ is not None and (len(self.groups_) != len(y) or len(set(self.groups_.tolist())) < 2):
+            self.groups_ = None  # one group (or a mismatch caught above): leave-one-out
         self.threshold_ = self._calibrate()
         return self
 
@@ -209,7 +215,8 @@ class DTWKNNClassifier(ClassifierMixin, BaseEstimator):
         # finite distance to any other (values so large that DTW overflows) is skipped and counted, not fatal.
         d1 = []
         for i, x in enumerate(self.index_.series):
-            r = self.index_.knn(x, 1, exclude=i)
+            ex = i if self.groups_ is None else np.where(self.groups_ == self.groups_[i])[0]
+            r = self.index_.knn(x, 1, exclude=ex)
             if len(r.distance) and np.isfinite(r.distance[0]):
                 d1.append(r.distance[0])
         self.n_calibration_skipped_ = len(self.index_) - len(d1)

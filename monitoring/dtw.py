@@ -158,13 +158,14 @@ def dtw_distance(a: np.ndarray, b: np.ndarray, *, window: int | None = None, max
     return float(dtw_ndim.distance(a, b, use_c=True, **kw))
 
 
-def distance_matrix(series: Sequence[np.ndarray], *, window: int | None = None) -> np.ndarray:
-    """All pairwise DTW distances, ``(M, M) float64`` symmetric with zero diagonal (brute force in C, one core)."""
+def distance_matrix(series: Sequence[np.ndarray], *, window: int | None = None, parallel: bool = False) -> np.ndarray:
+    """All pairwise DTW distances, ``(M, M) float64`` symmetric with zero diagonal (brute force in C; one core,
+    or every core with ``parallel``: OpenMP threads, for whole matrices such as the classifier's tuning)."""
     from dtaidistance import dtw_ndim
 
     kw = {"window": int(window)} if window is not None else {}
     S = [np.ascontiguousarray(s, dtype=np.float64) for s in series]
-    D = np.asarray(dtw_ndim.distance_matrix_fast(S, parallel=False, **kw), dtype=np.float64)
+    D = np.asarray(dtw_ndim.distance_matrix_fast(S, parallel=bool(parallel), **kw), dtype=np.float64)
     D = np.where(np.isfinite(D), D, D.T)  # the C code fills the upper triangle
     np.fill_diagonal(D, 0.0)
     return D
@@ -210,14 +211,23 @@ class KnnResult:
     n_pruned: int
 
 
+def _excluded(M: int, exclude) -> np.ndarray:
+    """(M,) bool: the rows ``exclude`` (None, one row or several) leaves out."""
+    out = np.zeros(M, dtype=bool)
+    if exclude is not None:
+        out[np.asarray(exclude, dtype=int)] = True
+    return out
+
+
 def knn_brute(
-    query: np.ndarray, series: Sequence[np.ndarray], k: int, *, window: int | None, exclude: int | None = None
+    query: np.ndarray, series: Sequence[np.ndarray], k: int, *, window: int | None, exclude=None
 ) -> KnnResult:
-    """Brute-force kNN: the full DTW to every series, sorted (ties broken by index)."""
-    d = np.array([np.inf if i == exclude else dtw_distance(query, s, window=window) for i, s in enumerate(series)])
+    """Brute-force kNN: the full DTW to every series, sorted (ties broken by index); ``exclude``: rows left out."""
+    ex = _excluded(len(series), exclude)
+    d = np.array([np.inf if ex[i] else dtw_distance(query, s, window=window) for i, s in enumerate(series)])
     order = np.lexsort((np.arange(len(d)), d))[:k]
     order = order[np.isfinite(d[order])]
-    return KnnResult(order, d[order], len(series) - (exclude is not None), 0)
+    return KnnResult(order, d[order], int((~ex).sum()), 0)
 
 
 class DTWIndex:
@@ -260,8 +270,9 @@ class DTWIndex:
         kim = kim + np.where(both, ((self.last - q[-1]) ** 2).sum(axis=1), 0.0)
         return np.sqrt(kim)
 
-    def knn(self, query: np.ndarray, k: int, *, exclude: int | None = None) -> KnnResult:
-        """The ``k`` nearest series to ``query`` (L, C); ``exclude`` leaves one row out (leave-one-out).
+    def knn(self, query: np.ndarray, k: int, *, exclude=None) -> KnnResult:
+        """The ``k`` nearest series to ``query`` (L, C); ``exclude`` leaves rows out (one row: leave-one-out;
+        several: a held-out group).
 
         Exact: (1) lower bounds for every candidate; (2) with equal lengths the Euclidean distance is an upper
         bound of DTW (the diagonal path lies in the band), so the k-th smallest upper bound caps the answer;
@@ -273,9 +284,7 @@ class DTWIndex:
             raise SeriesError(f"query has shape {q.shape}, the index holds series with {self.first.shape[1]} channels")
         M = len(self)
         lb = self.lower_bounds(q)
-        valid = np.ones(M, dtype=bool)
-        if exclude is not None:
-            valid[exclude] = False
+        valid = ~_excluded(M, exclude)
         n_valid = int(valid.sum())
         k = min(k, n_valid)
         if k == 0:

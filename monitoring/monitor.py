@@ -1,10 +1,13 @@
 """The execution monitor: a library of labelled executions, a kNN + threshold classifier for whole executions
 and an online (streaming) flag, behind one object.
 
-``Monitor.fit(series, labels)`` (or :meth:`Monitor.from_library`) takes raw recorded series ``(N_i, C)``
-(joint positions in radians at the recording rate, or any channels); the *representation* compared is each
-series decimated by ``settings.decimate`` with ``log1p`` applied to ``settings.log1p_channels`` (for force norms
-spanning orders of magnitude), then normalised as ``settings.normalisation``.
+``Monitor.fit(series, labels)`` (or :meth:`Monitor.from_library`) takes recorded series ``(N_i, C)`` (the
+library's representation, :mod:`monitoring.representation`: joint positions in radians, the task channels, or
+any recorded channels) at the recording rate; what is compared is each series decimated by
+``settings.decimate`` with ``log1p`` applied to ``settings.log1p_channels`` (for force norms spanning orders of
+magnitude), restricted to ``settings.channels``, then normalised as ``settings.normalisation``. With
+``settings.tune`` the classifier's k, window, normalisation and channels are chosen on the library itself
+(:mod:`monitoring.tuning`) before it is fitted.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from .online import (
     calibrate_online,
     select_breakaway,
 )
+from .tuning import TuningGrid, TuningResult, default_grid, grid_key, tune
 
 __all__ = ["MonitorSettings", "Monitor", "represent", "local_rules", "LocalRules", "event_index"]
 
@@ -42,6 +46,12 @@ class MonitorSettings:
     normalisation: Normalisation = "none"
     n_neighbors: int = 1
     log1p_channels: tuple[int, ...] = ()
+    #: The channels compared (indices into the recorded channels, after log1p); None: all.
+    channels: tuple[int, ...] | None = None
+    #: Choose n_neighbors, window, normalisation and channels on the library (:func:`monitoring.tuning.tune`)
+    #: from ``tuning_grid`` (None: :func:`monitoring.tuning.default_grid` for the library's channels).
+    tune: bool = False
+    tuning_grid: TuningGrid | None = None
     threshold_quantile: float = 0.99
     threshold_margin: float = 1.5
     online_quantile: float = 1.0
@@ -89,6 +99,7 @@ class MonitorSettings:
         """From a ``MonitorSettingsConfig`` section."""
         return cls(
             decimate=cfg.decimate,
+            tune=cfg.tune,
             window=cfg.window_samples,
             normalisation=cfg.normalisation,
             n_neighbors=cfg.n_neighbors,
@@ -123,6 +134,20 @@ class MonitorSettings:
             online_choice_budget=cfg.online_choice_budget,
         )
 
+    def log1p_compared(self) -> tuple[int, ...]:
+        """``log1p_channels`` as indices into the compared channels (after the ``channels`` selection)."""
+        if self.channels is None:
+            return tuple(self.log1p_channels)
+        return tuple(i for i, c in enumerate(self.channels) if c in set(self.log1p_channels))
+
+    def with_choice(self, c) -> MonitorSettings:
+        """These settings with a :class:`monitoring.tuning.Candidate`'s choice."""
+        from dataclasses import replace
+
+        return replace(
+            self, n_neighbors=c.n_neighbors, window=c.window, normalisation=c.normalisation, channels=c.channels
+        )
+
     def breakaway_grid(self) -> tuple[BreakawayFeatures, ...]:
         """The break-away candidates: the grid, or the single (``lag``, ``band``) one."""
         return self.online_breakaway_grid or (
@@ -130,13 +155,22 @@ class MonitorSettings:
         )
 
 
+def _fit_key(digest: str, ids: Sequence[int], grid: TuningGrid, settings: MonitorSettings) -> str:
+    """The fit cache key: the library version, the records used (corrupt or refused ones are left out) and what
+    the choice depends on (the grid, the decimation and log1p channels)."""
+    import hashlib
+
+    extra = {"ids": list(ids), "decimate": settings.decimate, "log1p": list(settings.log1p_channels)}
+    return hashlib.sha256((digest + grid_key(grid, extra)).encode()).hexdigest()
+
+
 def event_time(rec) -> float | None:
-    """When a library failure happened, seconds from its start: the slip time, else the end of the turn segment
-    (the valve did not turn far enough), else the end of the recording. None for successes."""
+    """When a library failure happened, seconds from its start: the recorded physical event, else the end of the
+    turn segment (the valve did not turn far enough), else the end of the recording. None for successes."""
     if rec.label == "success":
         return None
-    if rec.slip_time_s is not None:
-        return float(rec.slip_time_s)
+    if rec.event_time_s is not None:
+        return float(rec.event_time_s)
     turn = rec.meta.get("segment_times_s", {}).get("turn")
     if turn:
         return float(turn[1])
@@ -207,7 +241,7 @@ def local_rules(
             fail,
             fev,
             grid=settings.breakaway_grid(),
-            log1p_channels=settings.log1p_channels,
+            log1p_channels=settings.log1p_compared(),
             budget=settings.online_breakaway_budget,
             min_limit=settings.online_breakaway_min_limit,
             margin=settings.online_breakaway_margin,
@@ -229,7 +263,17 @@ def local_rules(
         flags["sample-novelty"] = (sf, fd)
     if not choose:
         return LocalRules(rules, ba, nov)
-    allow = allowed_false_alarms(settings.online_choice_budget, int(ok.sum()))
+    keep, report = _choose_local(flags, allowed_false_alarms(settings.online_choice_budget, int(ok.sum())))
+    kept = tuple(r for r in rules if r not in flags or r in keep)
+    return LocalRules(
+        kept, ba if "channel-breakaway" in keep else None, nov if "sample-novelty" in keep else None, tuple(report)
+    )
+
+
+def _choose_local(flags: dict[str, tuple[np.ndarray, np.ndarray]], allow: int) -> tuple[tuple[str, ...], list]:
+    """The local rules to keep -- one or both -- from each rule's leave-one-out flags ``(success flagged (S,),
+    failure detected (F,))`` and the false alarms allowed: most detections within the budget (ties: fewer false
+    alarms, fewer rules, break-away first); and per option what it measured."""
     options = [("channel-breakaway",), ("sample-novelty",), ("channel-breakaway", "sample-novelty")]
     best, report = None, []
     for oi, opt in enumerate(options):
@@ -248,29 +292,31 @@ def local_rules(
         key = (fa <= allow, det if fa <= allow else -fa, -fa, -len(opt), -oi)
         if best is None or key > best[0]:
             best = (key, opt)
-    keep = best[1]
-    kept = tuple(r for r in rules if r not in flags or r in keep)
-    return LocalRules(
-        kept, ba if "channel-breakaway" in keep else None, nov if "sample-novelty" in keep else None, tuple(report)
-    )
+    return best[1], report
 
 
-def represent(q: np.ndarray, settings: MonitorSettings) -> np.ndarray:
-    """The compared representation of one raw series ``(N, C)``: decimated ``(ceil(N / decimate), C)``."""
+def represent(q: np.ndarray, settings: MonitorSettings, *, select: bool = True) -> np.ndarray:
+    """The compared representation of one recorded series ``(N, C)``: decimated, ``log1p`` where the settings
+    take it and (``select``) restricted to ``settings.channels``: ``(ceil(N / decimate), C')``."""
     x = np.asarray(q, dtype=np.float64)[:: settings.decimate]
     if settings.log1p_channels:
         x = x.copy()
         idx = list(settings.log1p_channels)
         x[:, idx] = np.log1p(np.maximum(x[:, idx], 0.0))
+    if select and settings.channels is not None:
+        x = x[:, list(settings.channels)]
     return np.ascontiguousarray(x)
 
 
 class Monitor:
     """Classify finished executions and stream running ones against a fitted library.
 
-    Attributes: ``settings``, ``classifier`` (fitted :class:`DTWKNNClassifier` on the representation),
-    ``refs`` (representations), ``labels``, ``ids``, ``channel_names``, ``online_calibration``, ``skipped``
-    (the library records :meth:`from_library` left out, empty otherwise).
+    Attributes: ``settings`` (with the tuned choice when it tuned), ``classifier`` (fitted
+    :class:`DTWKNNClassifier` on the representation), ``refs`` (representations), ``labels``, ``ids``,
+    ``channel_names`` (of the recorded series it takes), ``representation`` (``joint``, ``task`` or None),
+    ``rate_hz`` (the library's recording rate, None when not known), ``tuning`` (the
+    :class:`~monitoring.tuning.TuningResult`, None without tuning), ``online_calibration``, ``skipped`` (the library
+    records :meth:`from_library` left out, empty otherwise).
     """
 
     def __init__(
@@ -293,10 +339,50 @@ class Monitor:
         self.online_calibration = online_calibration
         self.event_times = event_times
         self.skipped: tuple = ()
+        self.representation: str | None = None
+        self.rate_hz: float | None = None
+        self.tuning: TuningResult | None = None
+        self.n_input_channels = refs[0].shape[1] if settings.channels is None else None
 
     @property
     def n_channels(self) -> int:
-        return self.refs[0].shape[1]
+        """Channels of the recorded series it takes (before the ``channels`` selection)."""
+        if self.n_input_channels is not None:
+            return self.n_input_channels
+        return len(self.channel_names) if self.channel_names else self.refs[0].shape[1]
+
+    def check_query(
+        self,
+        *,
+        representation: str | None = None,
+        channel_names: Sequence[str] | None = None,
+        rate_hz: float | None = None,
+        rate_tolerance: float = 0.2,
+    ) -> None:
+        """Refuse (:class:`SeriesError` naming the difference) a query in another representation, with other
+        channels, or recorded at another rate (more than ``rate_tolerance`` relative) than the library."""
+        if representation is not None and self.representation is not None and representation != self.representation:
+            raise SeriesError(
+                f"the query is in the '{representation}' representation, the library's executions in "
+                f"'{self.representation}'"
+            )
+        if channel_names is not None and self.channel_names is not None:
+            got, have = tuple(channel_names), tuple(self.channel_names)
+            if got != have:
+                extra = [c for c in got if c not in have]
+                missing = [c for c in have if c not in got]
+                why = (f"missing {missing}" if missing else "") + (
+                    f"{'; ' if missing else ''}not in the library {extra}" if extra else ""
+                )
+                raise SeriesError(
+                    f"the query's channels {list(got)} differ from the library's {list(have)}"
+                    + (f" ({why})" if why else " (other order)")
+                )
+        if rate_hz is not None and self.rate_hz is not None:
+            if abs(rate_hz - self.rate_hz) > rate_tolerance * self.rate_hz:
+                raise SeriesError(
+                    f"the query is sampled at {rate_hz:.3g} Hz, the library's executions at {self.rate_hz:.3g} Hz"
+                )
 
     def __len__(self) -> int:
         return len(self.refs)
@@ -313,12 +399,17 @@ class Monitor:
         channel_names: Sequence[str] | None = None,
         event_times: Sequence[float | None] | None = None,
         times: Sequence[np.ndarray] | None = None,
+        groups: Sequence[Any] | None = None,
+        tuning: TuningResult | None = None,
     ) -> Monitor:
         """Fit on raw series ``(N_i, C)`` with their labels and, for failures, when they failed (``event_times``,
         seconds from the start; used by the online rules; ``times`` (N_i,) the sample times, which place each
         event on its series for the break-away rule's choice of settings -- without them a failure counts as
-        detected if flagged anywhere). Raises :class:`EmptyLibraryError` for no series,
-        no successful execution or a single class, :class:`SeriesError` for unusable series."""
+        detected if flagged anywhere). ``groups`` (one per series, e.g. the valve placement) make the tuning and
+        the outlier threshold leave-one-group-out. With ``settings.tune`` the classifier's settings are chosen
+        first (:func:`monitoring.tuning.tune`), or taken from ``tuning`` (a cached choice). Raises
+        :class:`EmptyLibraryError` for no series, no successful execution or a single class, :class:`SeriesError`
+        for unusable series."""
         if len(series) == 0:
             raise EmptyLibraryError("the library is empty: record or grow executions first")
         labels = np.asarray(list(labels), dtype=object)
@@ -329,6 +420,13 @@ class Monitor:
         if len(set(labels.tolist())) < 2:
             raise EmptyLibraryError(f"the library holds only '{labels[0]}' executions; need at least two labels")
         raw = [check_series(s, what=f"library execution {i}") for i, s in enumerate(series)]
+        C = raw[0].shape[1]
+        if settings.tune:
+            if tuning is None:
+                full = [represent(s, settings, select=False) for s in raw]
+                grid = settings.tuning_grid or default_grid(channel_names, C)
+                tuning = tune(full, labels, grid=grid, groups=groups)
+            settings = settings.with_choice(tuning.chosen)
         refs = [represent(s, settings) for s in raw]
         ids = list(range(len(refs))) if ids is None else list(ids)
         clf = DTWKNNClassifier(
@@ -342,7 +440,7 @@ class Monitor:
             outlier_label=settings.outlier_label,
             success_label=settings.success_label,
         )
-        clf.fit(refs, labels.astype(str), ids=ids)
+        clf.fit(refs, labels.astype(str), ids=ids, groups=groups)
         ev_idx = None
         if event_times is not None and times is not None:
             ev_idx = [
@@ -352,7 +450,7 @@ class Monitor:
                 for m in range(len(refs))
             ]
         cal = cls._calibrate_online(clf, refs, labels, settings, ev_idx)
-        return cls(
+        mon = cls(
             settings,
             clf,
             refs,
@@ -362,6 +460,9 @@ class Monitor:
             cal,
             None if event_times is None else list(event_times),
         )
+        mon.n_input_channels = C
+        mon.tuning = tuning if settings.tune else None
+        return mon
 
     @staticmethod
     def _calibrate_online(
@@ -378,14 +479,20 @@ class Monitor:
         others = [refs_n[m] for m in succ]
         cost_rules = {"unlike-success", "failed-neighbours"} & set(settings.online_rules)
         stream_all = StreamingDTW(others, window=settings.window) if len(succ) > 1 and cost_rules else None
+        groups = getattr(clf, "groups_", None)
         for row, s in enumerate(succ):
             if stream_all is None:
                 break
             stream_all.reset()
             x = refs_n[s]
+            # leave itself out, and with groups (placements) every success of its own group: a new placement's
+            # success is compared with other placements only
+            out = np.array([row]) if groups is None else np.where(groups[succ] == groups[s])[0]
+            if len(out) == len(succ):
+                out = np.array([row])
             for i in range(len(x)):
                 c = stream_all.push(x[i])
-                c[row] = np.inf  # leave itself out
+                c[out] = np.inf
                 dS[row, i] = c.min()
         loc = local_rules(refs, labels, settings, event_idx=event_idx)
         return calibrate_online(
@@ -401,17 +508,32 @@ class Monitor:
         )
 
     @classmethod
-    def from_library(cls, library, robot: str, task: str, *, settings: MonitorSettings = MonitorSettings()) -> Monitor:
-        """Fit on every usable execution of ``robot``/``task`` in a :class:`monitoring.library.Library`.
+    def from_library(
+        cls,
+        library,
+        robot: str,
+        task: str,
+        *,
+        representation: str = "joint",
+        settings: MonitorSettings = MonitorSettings(),
+    ) -> Monitor:
+        """Fit on every usable ``robot``/``task`` execution of ``representation`` in a
+        :class:`monitoring.library.Library`.
 
         A record that cannot be read back (corrupt) or whose samples the limits refuse
         (:mod:`monitoring.limits`: stored by other software or an older ugm) is left out and listed in the
         monitor's ``skipped`` (:class:`monitoring.library.SkippedRecord`), so one bad record never blocks the
-        monitor. Raises :class:`EmptyLibraryError` when nothing usable is left."""
+        monitor. Records that all name a placement are grouped by it (leave-one-placement-out tuning and
+        threshold). With ``settings.tune`` the choice is cached in the library per library version
+        (:meth:`~monitoring.library.Library.digest`) and settings, so it is made once. Raises
+        :class:`EmptyLibraryError` when nothing usable is left (naming the representations the library does
+        hold)."""
         from .library import SkippedRecord
         from .limits import sample_limits
+        from .representation import check_representation
 
-        scan = library.scan(robot, task, arrays=True)
+        check_representation(representation)
+        scan = library.scan(robot, task, arrays=True, representation=representation)
         skipped = list(scan.skipped)
         recs = []
         for r in scan.items:
@@ -424,10 +546,27 @@ class Monitor:
         skipped.sort(key=lambda k: k.id)
         if not recs:
             why = f" ({len(skipped)} unusable records skipped)" if skipped else ""
-            raise EmptyLibraryError(f"{library.path}: no {robot}/{task} executions in the library{why}")
+            others = {k: v for k, v in library.representations(robot, task).items() if k != representation}
+            held = f"; it holds {', '.join(f'{v} in {k}' for k, v in sorted(others.items()))}" if others else ""
+            raise EmptyLibraryError(
+                f"{library.path}: no {robot}/{task} executions in the '{representation}' representation{why}{held}"
+            )
         names = {r.channel_names for r in recs}
         if len(names) > 1:
             raise SeriesError(f"{library.path}: {robot}/{task} executions disagree on channel names: {sorted(names)}")
+        rates = [r.rate_hz for r in recs if r.rate_hz is not None]
+        groups = [r.placement for r in recs] if all(r.placement is not None for r in recs) else None
+        tuning = None
+        key = None
+        if settings.tune:
+            grid = settings.tuning_grid or default_grid(recs[0].channel_names, recs[0].q.shape[1])
+            key = _fit_key(library.digest(robot, task, representation), [r.id for r in recs], grid, settings)
+            cached = library.get_fit(robot, task, representation, key)
+            if cached is not None:
+                try:
+                    tuning = TuningResult.from_dict(cached)
+                except (KeyError, TypeError, ValueError):  # a cache entry of another shape: tune again
+                    tuning = None
         mon = cls.fit(
             [r.q for r in recs],
             [r.label for r in recs],
@@ -436,8 +575,14 @@ class Monitor:
             channel_names=recs[0].channel_names,
             event_times=[event_time(r) for r in recs],
             times=[r.t for r in recs],
+            groups=groups,
+            tuning=tuning,
         )
+        if settings.tune and tuning is None and mon.tuning is not None:
+            library.put_fit(robot, task, representation, key, mon.tuning.to_dict())
         mon.skipped = tuple(skipped)
+        mon.representation = representation
+        mon.rate_hz = float(np.median(rates)) if rates else None
         return mon
 
     # ------------------------------------------------------------------ use
@@ -466,4 +611,6 @@ class Monitor:
             log1p_channels=s.log1p_channels,
             event_times=self.event_times,
             vote_lead_s=s.online_vote_lead_s,
+            channels=s.channels,
+            n_input_channels=self.n_channels,
         )

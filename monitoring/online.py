@@ -200,9 +200,9 @@ BREAKAWAY_SPACES: tuple[str, ...] = ("repr", "raw")
 @dataclass(frozen=True)
 class BreakawayFeatures:
     """What the channel break-away rule compares: the change over ``lag`` samples of every channel (lag 0: the
-    level itself), in each ``(space, lag)`` of ``terms`` (stacked: ``C * len(terms)`` feature channels), against the successes'
-    envelope widened by ``band`` samples in time. ``space`` is one of :data:`BREAKAWAY_SPACES`; lags and band
-    are in decimated samples. All features are causal (sample ``i`` uses samples ``i - lag .. i`` only)."""
+    level itself), in each ``(space, lag)`` of ``terms`` (stacked: ``C * len(terms)`` feature channels), against
+    the successes' envelope widened by ``band`` samples in time. ``space`` is one of :data:`BREAKAWAY_SPACES`; lags
+    and band are in decimated samples. All features are causal (sample ``i`` uses samples ``i - lag .. i`` only)."""
 
     terms: tuple[tuple[str, int], ...] = (("repr", 2),)
     band: int = 10
@@ -674,7 +674,9 @@ class OnlineMonitor:
     refs : library representations ``(L_m, C)`` (un-normalised) at the stream's rate after ``decimate``;
     labels, ids : per reference; normaliser : the one the library was fitted with; calibration : from
     :func:`calibrate_online`; decimate : keep every ``decimate``-th received sample (refs are already decimated);
-    log1p_channels : channels that the representation takes ``log1p`` of (refs already transformed).
+    log1p_channels : channels (of the received samples) that the representation takes ``log1p`` of (refs
+    already transformed); channels : the received channels compared, in order (None: all; refs already
+    restricted); n_input_channels : how many channels each received sample has (default: the refs').
     """
 
     def __init__(
@@ -692,6 +694,8 @@ class OnlineMonitor:
         log1p_channels: Sequence[int] = (),
         event_times: Sequence[float | None] | None = None,
         vote_lead_s: float = 0.0,
+        channels: Sequence[int] | None = None,
+        n_input_channels: int | None = None,
     ):
         self.labels = np.asarray(list(labels), dtype=object)
         if len(refs) == 0:
@@ -699,7 +703,8 @@ class OnlineMonitor:
         self.is_success = self.labels == success_label
         if not self.is_success.any():
             raise EmptyLibraryError("online monitor needs at least one successful reference execution")
-        self.n_channels = refs[0].shape[1]
+        self.channels = None if channels is None else [int(c) for c in channels]
+        self.n_channels = int(n_input_channels) if n_input_channels is not None else refs[0].shape[1]
         self.normaliser = normaliser
         self.stream = StreamingDTW([normaliser(r) for r in refs], window=window)
         self.ids = list(range(len(refs))) if ids is None else list(ids)
@@ -707,6 +712,12 @@ class OnlineMonitor:
         self.decimate = int(decimate)
         self.n_nearest = n_nearest
         self.log1p_channels = list(log1p_channels)
+        # the log1p channels among the compared ones (the break-away features' raw space)
+        self.log1p_compared = (
+            self.log1p_channels
+            if self.channels is None
+            else [i for i, c in enumerate(self.channels) if c in set(self.log1p_channels)]
+        )
         # When each reference failed (seconds from its start); successes never did.
         ev = np.full(len(refs), np.inf)
         if event_times is not None:
@@ -738,6 +749,8 @@ class OnlineMonitor:
         if self.log1p_channels:
             q = q.copy()
             q[:, self.log1p_channels] = np.log1p(np.maximum(q[:, self.log1p_channels], 0.0))
+        if self.channels is not None:
+            q = np.ascontiguousarray(q[:, self.channels])
         qn = self.normaliser(q)
         if self.t0 is None and len(t):
             self.t0 = float(t[0])
@@ -757,7 +770,7 @@ class OnlineMonitor:
                 del self._recent[: -self._keep]
                 if self.breakaway is not None:
                     d = self.breakaway.features.change_now(
-                        self._recent[-(self.breakaway.lag + 1) :], self.log1p_channels
+                        self._recent[-(self.breakaway.lag + 1) :], self.log1p_compared
                     )
                     broke = bool(np.any(self.breakaway.exceedance(d, i) > self.breakaway.limit))
                 if self.novelty is not None:

@@ -38,7 +38,7 @@ def small_db(tmp_path):
                 task="valve",
                 grow_index=i,
                 seed=i,
-                slip_time_s=slip,
+                event_time_s=slip,
             )
     return db
 
@@ -66,7 +66,10 @@ def test_library_list_show_export_import(small_db, tmp_path):
 
 def test_bench_monitor_on_a_small_library(small_db, tmp_path):
     out_dir = tmp_path / "bench"
-    invoke("bench", "monitor", "--db", str(small_db), "--robot", "testbot", "--task", "valve", "--out", str(out_dir))
+    args = ("bench", "monitor", "--db", str(small_db), "--robot", "testbot", "--task", "valve", "--out", str(out_dir))
+    r = CliRunner().invoke(app, list(args))
+    assert r.exit_code != 0 and "--split loo" in " ".join(str(r.exception).split())  # no placements to leave out
+    invoke(*args, "--split", "loo")
     res = json.loads((out_dir / "monitor_bench.json").read_text())
     for key in (
         "source",

@@ -1,0 +1,81 @@
+"""The classifier chooses its own settings by cross-validation on the library it is given (monitoring.tuning),
+and a library's choice is made once per library version (the fits cache)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from datasets import Trajectory
+from monitoring.errors import SeriesError
+from monitoring.library import Library
+from monitoring.monitor import Monitor, MonitorSettings
+from monitoring.tuning import TuningGrid, cv_predictions, default_grid, tune
+
+NAMES = ("signal", "noise")
+
+
+def two_class_set(rng, n=24, length=40):
+    """Failures carry a bump on channel 0 (amplitude 1); channel 1 is a random walk of step 3 in both classes, so
+    plain DTW on both channels is ruled by the noise and DTW on channel 0 alone separates the classes."""
+    series, labels, groups = [], [], []
+    for i in range(n):
+        fail = i % 2 == 1
+        x = np.zeros((length, 2))
+        x[:, 0] = 0.05 * rng.normal(size=length)
+        if fail:
+            x[15:25, 0] += 1.0
+        x[:, 1] = np.cumsum(3.0 * rng.normal(size=length))
+        series.append(x)
+        labels.append("failure" if fail else "success")
+        groups.append(i // 4)  # six "placements" of four executions
+    return series, labels, groups
+
+
+def test_tune_drops_the_channel_that_only_adds_noise_and_beats_the_plain_setting(rng):
+    series, labels, groups = two_class_set(rng)
+    grid = TuningGrid(n_neighbors=(1, 3), normalisations=("none",), channel_sets=default_grid(NAMES, 2).channel_sets)
+    res = tune(series, labels, grid=grid, groups=groups)
+    assert res.folds == "leave-one-group-out"
+    assert res.chosen.channels == (0,) and res.chosen.channels_label == "without noise"
+    assert res.inner_accuracy == 1.0
+    plain = [acc for lab, acc, _ in res.scores if lab.endswith("channels=all") and "k=1 " in lab]
+    assert plain and max(plain) < 0.8  # what the choice was made against: the noise rules both channels
+    # every candidate was scored: 2 k x windows x 1 normalisation x 3 channel sets
+    assert len(res.scores) == 2 * len(grid.windows(40)) * 3
+
+
+def test_leave_one_group_out_never_votes_with_the_own_group(rng):
+    D = np.array([[0.0, 0.1, 5.0, 5.0], [0.1, 0.0, 5.0, 5.0], [5.0, 5.0, 0.0, 0.1], [5.0, 5.0, 0.1, 0.0]])
+    y = np.array(["a", "a", "b", "b"], dtype=object)
+    assert list(cv_predictions(D, y, [1])[1]) == ["a", "a", "b", "b"]
+    # each pair is a group: its twin is out of reach, so the nearest other is of the other class
+    assert list(cv_predictions(D, y, [1], groups=np.array([0, 0, 1, 1]))[1]) == ["b", "b", "a", "a"]
+
+
+def test_tune_refuses_what_it_cannot_choose_on(rng):
+    series, labels, _ = two_class_set(rng, n=6)
+    with pytest.raises(SeriesError, match="at least 3"):
+        tune(series[:2], labels[:2], grid=TuningGrid())
+    with pytest.raises(SeriesError, match="two labels"):
+        tune(series[::2], labels[::2], grid=TuningGrid())  # the successes alone
+
+
+def test_a_library_is_tuned_once_per_version(tmp_path, rng):
+    series, labels, _ = two_class_set(rng, n=12)
+    grid = TuningGrid(n_neighbors=(1, 3), normalisations=("none",), channel_sets=default_grid(NAMES, 2).channel_sets)
+    settings = MonitorSettings(decimate=1, tune=True, tuning_grid=grid, online_rules=())
+    with Library(tmp_path / "lib.db") as lib:
+        for i, (x, lab) in enumerate(zip(series, labels)):
+            lib.add(Trajectory(np.arange(len(x)) * 0.02, x, NAMES, lab, {}), robot="testbot", task="valve", seed=i)
+        first = Monitor.from_library(lib, "testbot", "valve", settings=settings)
+        again = Monitor.from_library(lib, "testbot", "valve", settings=settings)
+        assert first.tuning is not None and first.tuning.chosen.channels == (0,)
+        # the second fit read the first one's choice (a new choice would have taken its own time)
+        assert again.tuning.to_dict() == first.tuning.to_dict()
+        assert again.settings.channels == (0,)
+        x, lab = two_class_set(np.random.default_rng(7), n=2)[:2]
+        lib.add(Trajectory(np.arange(40) * 0.02, x[1], NAMES, lab[1], {}), robot="testbot", task="valve", seed=99)
+        grown = Monitor.from_library(lib, "testbot", "valve", settings=settings)
+        assert grown.tuning.seconds != first.tuning.seconds  # a new library version is tuned again
+        assert len(grown) == 13
