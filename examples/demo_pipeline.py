@@ -28,6 +28,7 @@ for case in report.cases:
         if exe is not None:
             line += f", physics {exe.label}, monitor {exe.status}"
             if exe.flagged:
-                line += f" (flag at {exe.flag_time_s:.2f} s, grasp lost at {exe.slip_time_s:.2f} s)"
+                event = "-" if exe.event_time_s is None else f"{exe.event_time_s:.2f} s"
+                line += f" (flag at {exe.flag_time_s:.2f} s, {exe.outcome} at {event})"
         print(line)
 print(f"\nreport: {report.report_html}  ({report.timings_s['total_s']:.1f} s)")

@@ -14,7 +14,7 @@ from ugm.tasks import capture_valve
 from ugm.ui import OperatorSession
 
 capture = capture_valve(0)  # a synthetic depth capture with its ground truth
-session = OperatorSession(capture, library_dir=Path("out/demo/library"), seed=0)
+session = OperatorSession(capture, library_path=Path("out/demo/library/valve.sqlite"), seed=0)
 
 hint = session.simulated_hint(error_cm=3.0, error_deg=8.0)  # T_base_obj: where an operator would drop it
 view = session.snap(hint)

@@ -93,8 +93,12 @@ class DemoConfig(BaseModel):
     camera_pitch_deg: float = Field(20.0, ge=-89.0, le=89.0, description="... looking along base +x, pitched down.")
     plan_around_cloud: bool = Field(True, description="Plan around the captured cloud (its voxels are obstacles).")
     boxes: str | None = Field(None, description="Obstacle boxes JSON (base frame) to plan around, if any.")
-    library_dir: str | None = Field(None, description="The monitor's libraries (default OUT/library).")
-    library_n: int = Field(30, ge=4, le=2000, description="Physics executions per library grown on first use.")
+    library_path: str | None = Field(
+        None,
+        description="The monitor's cross-placement library (default OUT/library/valve.sqlite; grown on first use).",
+    )
+    library_n: int = Field(48, ge=4, le=5000, description="Physics executions in that library.")
+    library_placements: int = Field(12, ge=1, le=500, description="... spread over this many valve placements.")
 
 
 class UgmConfig(BaseModel):

@@ -65,7 +65,7 @@ def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
     assert first.execution.t[-1] <= first.execution.stopped_at_s + 1e-9
     assert first.execution.t[-1] < first.execution.full_duration_s
     # the flag comes after the grasp was lost (causal) and within a second of it
-    assert first.execution.slip_time_s <= first.execution.flag_time_s <= first.execution.slip_time_s + 1.0
+    assert first.execution.event_time_s <= first.execution.flag_time_s <= first.execution.event_time_s + 1.0
     # the retry took a fresh cloud, snapped the valve where it now is, and turned it
     assert last.capture.source.startswith("recapture:")
     assert last.snap_error["et_cm"] < 0.5
@@ -86,7 +86,7 @@ def test_report_files(demo) -> None:
 
 
 def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
-    cfg = _config(cases=["nominal"], library_dir=str(Path(demo.out_dir) / "library"))
+    cfg = _config(cases=["nominal"], library_path=str(Path(demo.out_dir) / "library" / "valve.sqlite"))
     again = DemoPipeline(cfg, tmp_path).run()
     a = again.case("nominal").attempts[-1]
     assert a.library.reused is True and a.library.added == 0
@@ -107,7 +107,8 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
     from ugm.tasks import capture_valve
     from ugm.ui import OperatorError, OperatorSession
 
-    s = OperatorSession(capture_valve(0), library_dir=Path(demo.out_dir) / "library", library_n=20, seed=0)
+    lib = Path(demo.out_dir) / "library" / "valve.sqlite"
+    s = OperatorSession(capture_valve(0), config=_config(), library_path=lib, seed=0)
     view = s.snap(s.simulated_hint(error_cm=2.0, error_deg=5.0))
     assert view.error["et_cm"] < 0.5
     if not view.trusted:  # the trust check's call: Plan must refuse
@@ -127,7 +128,7 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
 
 
 def test_no_retries_left_hands_back_to_the_operator(demo, tmp_path) -> None:
-    cfg = _config(cases=["recovery"], max_retries=0, library_dir=str(Path(demo.out_dir) / "library"))
+    cfg = _config(cases=["recovery"], max_retries=0, library_path=str(Path(demo.out_dir) / "library" / "valve.sqlite"))
     c = DemoPipeline(cfg, tmp_path).run().case("recovery")
     assert c.outcome == "handed_back"
     assert len(c.attempts) == 1 and c.attempts[0].outcome in ("flagged", "untrusted_snap")

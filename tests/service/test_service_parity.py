@@ -57,7 +57,7 @@ def world(tmp_path_factory):
     write_pose_file(d / "hint.json", hint, "cam", "obj")
     write_pose_file(d / "T_base_cam.json", DEFAULT_T_BASE_CAM, "base", "cam")
     cfg = load_config(env={}, overrides={"planning": {"budget_s": BUDGET_S}})
-    session = OperatorSession(cap, config=cfg, T_base_cam=DEFAULT_T_BASE_CAM, library_dir=None, seed=0)
+    session = OperatorSession(cap, config=cfg, T_base_cam=DEFAULT_T_BASE_CAM, library_path=None, seed=0)
     with running_server(d / "srv", heavy_executor="process", max_points=2_000_000) as srv:
         with srv.client(API_KEY, timeout=300.0) as c:
             up = c.post(
@@ -208,7 +208,7 @@ def test_execution_is_the_same_through_the_cli_the_service_and_the_page(world, p
     for key in ("label", "grasped", "n_samples"):
         assert cli_d[key] == srv_d[key] == page[key], key
     for other in (srv_d, page):
-        assert (other["slip_time_s"] is None) == (cli_d["slip_time_s"] is None)
+        assert (other["event_time_s"] is None) == (cli_d["event_time_s"] is None)
         assert other["turned_rad"] == pytest.approx(cli_d["turned_rad"], abs=1e-9)
         for seg, span in cli_d["segment_times_s"].items():
             assert other["segment_times_s"][seg] == pytest.approx(span, abs=1e-9), seg

@@ -82,7 +82,7 @@ def serve(db, **service):
             time.sleep(0.05)
     client = httpx.Client(headers=H, timeout=30)
     try:
-        yield {"base": base, "port": port, "db": db, "client": client}
+        yield {"base": base, "port": port, "db": db, "client": client, "app": app}
     finally:
         client.close()
         srv.should_exit = True
@@ -101,7 +101,7 @@ def server(tmp_path_factory):
                 Trajectory(t, q, CHANNELS, "failure" if fail else "success"),
                 robot="testbot",
                 task="valve",
-                slip_time_s=fail,
+                event_time_s=fail,
                 grow_index=i,
             )
         for i in range(9):
@@ -226,7 +226,9 @@ def test_bad_inputs_give_clear_errors(server):
     r = server["client"].post(
         base + "/v1/monitor/sessions", json={"robot": "testbot", "task": "valve", "channel_names": ["a"]}
     )
-    assert r.status_code == 422 and "do not match" in r.json()["detail"]
+    assert (
+        r.status_code == 422 and "differ from the library's" in r.json()["detail"] and "missing" in r.json()["detail"]
+    )
     assert server["client"].get(base + "/v1/library/123456").status_code == 404
     server["client"].post(f"{base}/v1/monitor/sessions/{sid}/close")
 

@@ -17,14 +17,16 @@ def demo(
         None, "--max-retries", min=0, help="Retries before handing back to the operator (config demo.max_retries)."
     ),
     case: str | None = typer.Option(None, "--case", help="Run only these cases (comma list: nominal,recovery)."),
-    library_dir: Path | None = typer.Option(
-        None, "--library-dir", help="The demo's trajectory libraries (default OUT/library; grown on first use)."
+    library: Path | None = typer.Option(
+        None,
+        "--library",
+        help="The monitor's cross-placement library (default OUT/library/valve.sqlite; grown on first use).",
     ),
     library_n: int | None = typer.Option(
-        None,
-        "--library-n",
-        min=4,
-        help="Physics executions per demo library (below ~20 the online threshold is poorly calibrated).",
+        None, "--library-n", min=4, help="Physics executions in that library (config demo.library_n)."
+    ),
+    library_placements: int | None = typer.Option(
+        None, "--library-placements", min=1, help="... over this many valve placements (demo.library_placements)."
     ),
 ) -> None:
     """Snap a hinted valve template, plan the turn, execute it in physics, monitor it, write report.html."""
@@ -38,8 +40,9 @@ def demo(
                 "seed": seed,
                 "max_retries": max_retries,
                 "cases": split_list(case),
-                "library_dir": None if library_dir is None else str(library_dir),
+                "library_path": None if library is None else str(library),
                 "library_n": library_n,
+                "library_placements": library_placements,
             }
         }
     )

@@ -53,7 +53,9 @@ def execute_cmd(
 
     atomic_write_bytes(out / "execution.png", execution_figure(ex, title=f"{p.robot}: executed valve plan"))
     write_config(out / "config.yaml", cfg)
-    console.print_json(json.dumps({k: d[k] for k in ("label", "slip_time_s", "turned_deg", "flagged", "flag_time_s")}))
+    console.print_json(
+        json.dumps({k: d[k] for k in ("label", "outcome", "event_time_s", "turned_deg", "flagged", "flag_time_s")})
+    )
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -23,8 +23,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             "`ugm serve --generate-key` makes one).",
         ),
         seed: int = typer.Option(0, "--seed", help="Seed of the synthetic valve scene and the simulated hint."),
-        library_dir: Path | None = typer.Option(
-            None, "--library-dir", help="The monitor's trajectory libraries (default: out/demo/library, as the demo)."
+        library: Path | None = typer.Option(
+            None,
+            "--library",
+            help="The monitor's cross-placement library (default: out/demo/library/valve.sqlite, as the demo).",
         ),
         boxes: Path | None = typer.Option(None, "--boxes", help="Obstacle boxes JSON (base frame) to plan around."),
     ) -> None:
@@ -37,7 +39,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         cfg = ctx.obj.config()
         bind = host if host is not None else cfg.service.host
         check_page_bind(bind, cfg.service.api_keys)  # before the scene is built: a refused bind fails at once
-        lib = library_dir if library_dir is not None else Path("out/demo/library")
+        lib = library if library is not None else Path("out/demo/library/valve.sqlite")
         capture = capture_valve(seed)
         page = OperatorUI(
             capture,
@@ -46,12 +48,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             port=port,
             api_keys=cfg.service.api_keys,
             T_base_cam=camera_mount(cfg.demo.camera_position_m, cfg.demo.camera_pitch_deg),
-            library_dir=lib,
+            library_path=lib,
             boxes=read_boxes(boxes) if boxes is not None else (),
             seed=seed,
         )
         page.start()
         console.print(f"operator page on [bold]{page.url}[/] (Ctrl-C to stop)")
         if not lib.exists():
-            err_console.print(f"note: no library in {lib} yet; the first Confirm grows one (about a minute)")
+            err_console.print(f"note: no library at {lib} yet; the first Confirm grows one (about a minute)")
         page.serve_forever()

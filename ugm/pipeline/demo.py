@@ -29,6 +29,7 @@ from alignment.errors import HintError, ObjectNotInViewError
 from alignment.templates import get_template
 from geometry import Transform
 from geometry.fileio import write_json
+from monitoring.monitor import MonitorSettings
 from planning.collision import read_boxes
 from planning.errors import PlanningFailed, UnreachableError
 from planning.robots import load_robot
@@ -132,7 +133,9 @@ class DemoPipeline:
         self.config = config
         self.demo = config.demo
         self.out_dir = Path(out_dir)
-        self.library_dir = Path(self.demo.library_dir) if self.demo.library_dir else self.out_dir / "library"
+        self.library_path = (
+            Path(self.demo.library_path) if self.demo.library_path else self.out_dir / "library" / "valve.sqlite"
+        )
         self.T_base_cam = camera_mount(self.demo.camera_position_m, self.demo.camera_pitch_deg)
         self.boxes = tuple(read_boxes(self.demo.boxes)) if self.demo.boxes else ()
         self.emit = on_event or (lambda _msg: None)
@@ -192,7 +195,7 @@ class DemoPipeline:
             "snap_method": self.config.alignment.method,
             "execution": self.config.monitoring.execution.model_dump(mode="json"),
             "T_base_cam": self.T_base_cam.to_dict("base", "cam"),
-            "library_dir": str(self.library_dir),
+            "library_path": str(self.library_path),
         }
 
     # ------------------------------------------------------------------ one case
@@ -330,8 +333,7 @@ class _Attempt:
         self.rec["T_base_valve_est"] = pipe.T_base_cam @ res.T_cam_obj
 
     def plan(self) -> None:
-        """The turn for the snapped pose, around the cloud. One planner seed for the whole run: nearby valve poses
-        then give near-identical motions, which is what lets them share a monitor library."""
+        """The turn for the snapped pose, around the cloud (one planner seed for the whole run)."""
         pipe, cap = self.pipe, self.rec["capture"]
         try:
             vp = self.stages.run(
@@ -354,13 +356,20 @@ class _Attempt:
         self.rec["plan"] = vp.plan
 
     def execute(self) -> None:
-        """The library of executions of this motion (grown on first use), then the plan in physics against the
-        TRUE valve, the online monitor watching."""
+        """The cross-placement library (grown on first use), then the plan in physics against the TRUE valve, the
+        online monitor watching from inside the simulation."""
         pipe, plan = self.pipe, self.rec["plan"]
+        mcfg = pipe.config.monitoring
         lib = self.stages.run(
             "library",
             lambda: ensure_library(
-                pipe.library_dir, plan, n=pipe.demo.library_n, seed=pipe.seed, on_progress=pipe.on_library_progress
+                pipe.library_path,
+                n=pipe.demo.library_n,
+                placements=pipe.demo.library_placements,
+                seed=pipe.seed,
+                grow=mcfg.grow,
+                workers=mcfg.workers,
+                on_progress=pipe.on_library_progress,
             ),
             lambda u: f"{'reused' if u.reused else 'new'} {u.path.name}: {u.labels}, {u.added} grown now",
         )
@@ -372,10 +381,11 @@ class _Attempt:
             "execute",
             lambda: execute_valve_plan(
                 plan,
-                settings=pipe.config.monitoring.execution,
+                settings=mcfg.execution,
                 T_base_valve_true=T_base_true,
                 library_path=lib.path,
                 seed=seed,
+                monitor_settings=MonitorSettings.from_config(mcfg.monitor),
             ),
             lambda e: f"physics label {e.label}, flagged={e.flagged}",
         )

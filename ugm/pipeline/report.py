@@ -5,8 +5,8 @@ Pictures (matplotlib, Agg):
 - ``snap_<case>_<k>.png``: the cloud projected into the camera image (coloured by depth), the template at the
   operator's hint (orange), at the snap (green when trusted, red when not) and at the true valve pose (black).
 - ``plan_<case>_<k>.png``: the planned joint trajectories, one band per segment (approach, turn, return, retreat).
-- ``execution_<case>_<k>.png``: the executed joint trajectory against its nearest library match, with the slip
-  time (physics ground truth), the monitor's flag and where the motion was stopped.
+- ``execution_<case>_<k>.png``: the executed joint trajectory against its nearest library match, with the physical
+  event time (physics ground truth), the monitor's flag and where the arm was stopped.
 - ``timings.png``: wall time per stage for every attempt.
 """
 
@@ -146,7 +146,7 @@ def plan_figure(plan: Plan, *, title: str) -> bytes:
 
 
 def execution_figure(exe: ExecutionOutcome, *, title: str) -> bytes:
-    """Executed joints (solid) vs the nearest library match (dashed), with slip / flag / stop times."""
+    """Executed joints (solid) vs the nearest library match (dashed), with event / flag / stop times."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -162,9 +162,13 @@ def execution_figure(exe: ExecutionOutcome, *, title: str) -> bytes:
         for j in range(min(exe.nearest_q.shape[1], exe.q.shape[1])):
             ax.plot(nt, exe.nearest_q[:, j], color=f"C{j}", lw=0.9, ls="--", alpha=0.7)
         ax.plot([], [], "k--", lw=0.9, label=f"nearest library match ({exe.nearest_label})")
-    if exe.slip_time_s is not None:
+    if exe.event_time_s is not None:
         ax.axvline(
-            exe.slip_time_s, color="#d62728", lw=1.5, ls=":", label=f"grasp lost (physics) {exe.slip_time_s:.2f} s"
+            exe.event_time_s,
+            color="#d62728",
+            lw=1.5,
+            ls=":",
+            label=f"{exe.outcome} (physics) {exe.event_time_s:.2f} s",
         )
     if exe.flag_time_s is not None:
         ax.axvline(exe.flag_time_s, color="#d62728", lw=2.0, label=f"monitor flag {exe.flag_time_s:.2f} s")
@@ -281,8 +285,8 @@ def _attempt_rows(case: CaseRun) -> str:
             f"<td>{_err(a.snap_error)}</td>"
             f"<td>{_fmt(a.snap and a.snap.trusted)} ({_fmt(a.snap and a.snap.confidence, 3)})</td>"
             f"<td>{_fmt(plan_s)}</td>"
-            f"<td>{_e(exe.label) if exe else '–'}</td>"
-            f"<td>{_fmt(exe.slip_time_s) if exe else '–'}</td>"
+            f"<td>{_e(exe.outcome) if exe else '–'}</td>"
+            f"<td>{_fmt(exe.event_time_s) if exe else '–'}</td>"
             f"<td>{_fmt(exe.flag_time_s) if exe else '–'}</td>"
             f"<td>{_e(verdict.get('status', '–'))}</td>"
             f"<td>{_e(near_txt) or '–'}</td>"
@@ -292,7 +296,7 @@ def _attempt_rows(case: CaseRun) -> str:
         )
     head = (
         "<tr><th>#</th><th>cloud</th><th>hint error</th><th>snap error (vs truth)</th><th>trusted (conf.)</th>"
-        "<th>planning s</th><th>physics label</th><th>grasp lost s</th><th>flag s</th><th>verdict</th>"
+        "<th>planning s</th><th>physics outcome</th><th>event s</th><th>flag s</th><th>verdict</th>"
         "<th>nearest library matches (distance)</th><th>outcome</th><th>wall s</th></tr>"
     )
     return f"<table>{head}{''.join(rows)}</table>"

@@ -44,8 +44,13 @@ def create_app(config: Any = None, *, db_path: str | None = None) -> FastAPI:
         description="User-guided manipulation service: execution monitor (and, when added, alignment and planning).",
     )
     app.state.config = cfg
+    from monitoring.limits import SensorRange
+
     app.state.monitor = MonitorService(
-        path, settings=MonitorSettings.from_config(mcfg.monitor), session_idle_s=cfg.service.session_idle_s
+        path,
+        settings=MonitorSettings.from_config(mcfg.monitor),
+        session_idle_s=cfg.service.session_idle_s,
+        sensor_range=SensorRange(mcfg.sensor_range.force_n, mcfg.sensor_range.torque_nm),
     )
     install_error_handlers(app)
 

@@ -201,8 +201,11 @@ def _scene_npy(seed: int) -> tuple[bytes, dict]:
 
 
 def _library(db: Path, n: int, seed: int, progress: Progress | None, max_n: int = 80) -> list[dict]:
-    """Grow (or reuse) a small valve library holding both outcomes (the monitor needs a 'success' class) and
-    return its executions as replayable streams."""
+    """Grow (or reuse) a small valve library holding both outcomes (the monitor needs a 'success' class), keep
+    each execution's recorded joint positions as a ``joint``-representation record too (what the replayed
+    sessions stream), and return those as replayable streams."""
+    from datasets import Trajectory
+    from monitoring.errors import DuplicateRecordError
     from monitoring.grow import grow_library
     from monitoring.library import Library
 
@@ -214,17 +217,30 @@ def _library(db: Path, n: int, seed: int, progress: Progress | None, max_n: int 
                 robot="panda",
                 task="valve",
                 n=n,
+                placements=4,
                 seed=seed,
                 workers=1,
                 on_progress=(lambda d, t: progress("library", d, t)) if progress else None,
             )
-            labels = {r.label for r in lib.list(robot="panda", task="valve")}
+            labels = {r.label for r in lib.list(robot="panda", task="valve", representation="task")}
             if {"success", "failure"} <= labels or n >= max_n:
                 break
             n += 8  # the derived seeds make this deterministic: the same library for the same seed
+        for r in lib.records(robot="panda", task="valve", representation="task"):
+            names = [c for c in r.raw_channel_names if c.startswith("panda_joint")]
+            try:
+                lib.add(
+                    Trajectory(r.t, r.raw_channels(names), names, r.label, {}),
+                    robot="panda",
+                    task="valve",
+                    grow_index=r.grow_index,
+                    event_time_s=r.event_time_s,
+                )
+            except DuplicateRecordError:
+                pass  # kept on an earlier run
         return [
             {"t": r.t, "q": r.q, "channels": list(r.channel_names), "label": r.label}
-            for r in lib.records(robot="panda", task="valve")
+            for r in lib.records(robot="panda", task="valve", representation="joint")
         ]
 
 

@@ -145,7 +145,7 @@ def _warm() -> bool:
     """Import the heavy libraries once in a fresh worker process, so the first real job does not pay for it."""
     import importlib
 
-    for name in ("alignment.snap", "planning.tasks.valve", "monitoring.simulation", "datasets.registry"):
+    for name in ("alignment.snap", "planning.tasks.valve", "monitoring.physics.valve", "datasets.registry"):
         try:
             importlib.import_module(name)
         except Exception:  # a missing capability shows up on its own route, with its own error

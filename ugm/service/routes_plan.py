@@ -147,12 +147,14 @@ class ExecuteRequest(BaseModel):
     noise_rad: float | None = Field(None, ge=0.0, le=0.05, description="Encoder noise standard deviation (rad).")
     monitor: bool = Field(
         False,
-        description="Watch the execution with the online monitor on the server's library (monitoring.db_path), "
-        "stopping the motion on a flag.",
+        description="Watch the execution with the online monitor on the server's library (monitoring.db_path, "
+        "its task representation), stopping the arm on a flag.",
     )
 
 
-def execute_plan(plan: Any, settings: Any, T_believed_true: Any, library_path: str | None, seed: int) -> dict:
+def execute_plan(
+    plan: Any, settings: Any, T_believed_true: Any, library_path: str | None, seed: int, monitor_settings: Any = None
+) -> dict:
     """The application layer's execution (``ugm.tasks.execute_valve_plan``) on a heavy worker: ``plan`` in
     physics against the valve at ``plan.info.T_base_valve @ T_believed_true``; answers its summary."""
     from pathlib import Path
@@ -166,6 +168,7 @@ def execute_plan(plan: Any, settings: Any, T_believed_true: Any, library_path: s
         T_base_valve_true=T_true,
         library_path=Path(library_path) if library_path else None,
         seed=seed,
+        monitor_settings=monitor_settings,
     )
     return out.to_dict()
 
@@ -279,8 +282,17 @@ async def execute(request: Request, plan_id: str, body: ExecuteRequest | None = 
     rec = plans.transition(plan_id, ("confirmed",), "executing")
     await audit_event(request, "execute", plan_id=plan_id, confirmed_by=rec.confirmed_by, seed=body.seed)
     try:
+        from monitoring.monitor import MonitorSettings
+
         summary = await request.app.state.heavy.run(
-            "execute", execute_plan, rec.plan, settings, T_believed_true, library, body.seed
+            "execute",
+            execute_plan,
+            rec.plan,
+            settings,
+            T_believed_true,
+            library,
+            body.seed,
+            MonitorSettings.from_config(cfg.monitoring.monitor),
         )
     except BaseException as e:
         # A refused (503) job never started: give the confirmation back. Anything else consumed it.
@@ -294,7 +306,8 @@ async def execute(request: Request, plan_id: str, body: ExecuteRequest | None = 
         plan_id=plan_id,
         source="execution",
         label=summary["label"],
-        slip_time_s=summary["slip_time_s"],
+        outcome=summary["outcome"],
+        event_time_s=summary["event_time_s"],
         turned_rad=summary["turned_rad"],
     )
     return _state(rec)

@@ -13,7 +13,7 @@ task                               does                                         
 :func:`snap_template`              the hinted template onto a cloud, with trust         ``AlignmentResult``
 :func:`plan_valve_turn`            the valve turn around the scene, densely checked     :class:`ValvePlan`
 :func:`execute_valve_plan`         the plan in physics, optionally monitored online     :class:`ExecutionOutcome`
-:func:`ensure_library`             the monitor library for a plan, grown on first use   :class:`LibraryUse`
+:func:`ensure_library`             the cross-placement monitor library, grown once      :class:`LibraryUse`
 =================================  ===================================================  ==========================
 """
 
@@ -27,8 +27,8 @@ from .capture import (
     simulate_hint,
 )
 from .errors import TaskError, TaskInputError, TaskStateError
-from .execute import ExecutionOutcome, execute_valve_plan, load_monitor
-from .library import LIBRARY_MAX_MISALIGNMENT_CM, LIBRARY_MAX_MISALIGNMENT_DEG, LibraryUse, ensure_library
+from .execute import ExecutionOutcome, conditions_of, execute_valve_plan, load_monitor
+from .library import LibraryUse, ensure_library
 from .plan import ValvePlan, plan_distance_rad, plan_valve_turn, valve_spec
 from .snap import intrinsics_for, snap_template, template_points, valve_pose_error
 
@@ -53,8 +53,7 @@ __all__ = [
     "load_monitor",
     "LibraryUse",
     "ensure_library",
-    "LIBRARY_MAX_MISALIGNMENT_DEG",
-    "LIBRARY_MAX_MISALIGNMENT_CM",
+    "conditions_of",
     "TaskError",
     "TaskInputError",
     "TaskStateError",

@@ -1,10 +1,11 @@
 """Execute: a valve plan in physics (MuJoCo) against the true valve, optionally watched by the online monitor.
 
 :func:`execute_valve_plan` is what ``ugm execute``, ``POST /v1/plans/{id}/execute``, the page's Confirm and the demo
-call. With a trajectory library the online monitor is fed the 50 Hz samples in arrival order, ``chunk_samples``
-at a time, using only what has arrived; on a flag the motion is stopped there and the record ends at the flag.
-The MuJoCo execution has no stop hook, so the whole plan is simulated and the stop is applied to the record:
-what comes after the flag is reported as not executed.
+call. With a trajectory library the online monitor runs inside the simulation loop: every ``chunk_samples``
+recorded samples (50 Hz) go to it as they are recorded -- in the library's representation, for a ``task``
+library the channels relative to the valve and grasp the plan was made for -- and when it flags, the simulated
+arm holds where it is (``monitoring.physics.valve.execute_plan``'s step monitor), so the record shows the stop and
+the hold after it.
 """
 
 from __future__ import annotations
@@ -18,39 +19,45 @@ import numpy as np
 
 from geometry import Transform
 from monitoring.config import ExecutionConfig
+from monitoring.errors import MonitoringError
 from monitoring.library import Library
-from monitoring.monitor import Monitor
-from monitoring.simulation import Conditions, execute_plan
+from monitoring.monitor import Monitor, MonitorSettings
+from monitoring.physics.valve import Conditions, SensorNoise, execute_plan
+from monitoring.representation import TaskFrame
 from planning.types import Plan
 
 from .errors import TaskInputError
 
-__all__ = ["ExecutionOutcome", "execute_valve_plan", "load_monitor"]
+__all__ = ["ExecutionOutcome", "execute_valve_plan", "load_monitor", "conditions_of"]
 
 
 @dataclass(frozen=True, eq=False)
 class ExecutionOutcome:
     """A plan executed in physics, and what the monitor said while it ran.
 
-    t : (N,) float64 seconds from the start, 50 Hz; only what was executed (cut at a stop).
-    q : (N, J) float64 joint positions (rad) in ``joint_names`` order.
-    label : the physics' own label of the FULL run (``success`` or ``failure``), ground truth.
-    slip_time_s : when the grasp was lost (seconds from the start) or None.
+    t : (N,) float64 seconds from the start, 50 Hz: everything the simulated arm did (up to the end of the hold
+    after a stop). q : (N, J) float64 joint positions (rad) in ``joint_names`` order; effort : (N, J) joint
+    torques (N·m); gripper_width_m : (N,) finger gap (m); wrench : (N, 6) wrist force (N) / torque (N·m), tool
+    frame.
+    label : the physics' label of what was executed: ``success``, ``failure``, or ``stopped`` (the monitor stopped
+    the arm before any failure happened). outcome : the physics' kind (``monitoring.physics.valve.OUTCOMES``);
+    event_time_s : when its failure happened (seconds from the start) or None.
     monitored : whether the online monitor watched. flagged / flag_time_s : it raised its flag, and when.
-    stopped_at_s : where the motion was stopped (the flag time) or None when it ran to the end.
+    stopped_at_s : where the arm was stopped (the flag) or None when it ran to the end.
     verdict : the final verdict (``status`` ok | failed | unknown, ``nearest``: library matches ``{"id", "label",
         "distance", "by"}``, the ``online`` and, for a run that completed, the whole-run ``offline`` verdict);
         None when not monitored.
-    nearest_t, nearest_q, nearest_label : the nearest library execution's series (M,), (M, J) and label, or None.
+    nearest_t, nearest_q, nearest_label : the nearest library execution's joint series (M,), (M, J) and label.
     online_trace : ``{"t", "status", "cost", "threshold"}`` snapshots of the online verdict over time.
-    conditions : the physics conditions (believed -> true valve offset, hinge friction/damping, encoder noise).
+    conditions : the physics conditions (believed -> true valve offset, hinge, pad friction, sensor noise).
     """
 
     t: np.ndarray
     q: np.ndarray
     joint_names: tuple[str, ...]
     label: str
-    slip_time_s: float | None
+    outcome: str
+    event_time_s: float | None
     grasped: bool
     turned_rad: float
     turn_command_rad: float
@@ -58,6 +65,9 @@ class ExecutionOutcome:
     segment_times_s: dict[str, tuple[float, float]]
     conditions: Conditions
     seed: int
+    effort: np.ndarray | None = None
+    gripper_width_m: np.ndarray | None = None
+    wrench: np.ndarray | None = None
     monitored: bool = False
     flagged: bool = False
     flag_time_s: float | None = None
@@ -76,7 +86,8 @@ class ExecutionOutcome:
     def to_dict(self) -> dict[str, Any]:
         return {
             "label": self.label,
-            "slip_time_s": self.slip_time_s,
+            "outcome": self.outcome,
+            "event_time_s": self.event_time_s,
             "grasped": bool(self.grasped),
             "turned_rad": float(self.turned_rad),
             "turned_deg": float(np.degrees(self.turned_rad)),
@@ -97,21 +108,51 @@ class ExecutionOutcome:
 
 
 @lru_cache(maxsize=8)
-def _monitor(path: str, mtime_ns: int, robot: str, task: str) -> Monitor:
+def _monitor(
+    path: str, mtime_ns: int, robot: str, task: str, representation: str, settings: MonitorSettings
+) -> Monitor:
     lib = Library(path, create=False)
     try:
-        return Monitor.from_library(lib, robot, task)
+        return Monitor.from_library(lib, robot, task, representation=representation, settings=settings)
     finally:
         lib.close()
 
 
-def load_monitor(library_path: Path, *, robot: str = "panda", task: str = "valve") -> Monitor:
-    """The monitor fitted on a library file's ``robot``/``task`` executions (cached by the file's path and
-    modification time, so a grown library is refitted)."""
+def load_monitor(
+    library_path: Path,
+    *,
+    robot: str = "panda",
+    task: str = "valve",
+    representation: str = "task",
+    settings: MonitorSettings | None = None,
+) -> Monitor:
+    """The monitor fitted on a library file's ``robot``/``task`` executions of ``representation`` (cached by the
+    file's path and modification time, so a grown library is refitted; the tuned choice itself is cached in the
+    library file). ``settings`` default: :data:`monitoring.benchmark.TASK_SETTINGS`."""
+    from monitoring.benchmark import TASK_SETTINGS
+
     p = Path(library_path).resolve()
     if not p.is_file():
         raise TaskInputError(f"{library_path}: no trajectory library there")
-    return _monitor(str(p), p.stat().st_mtime_ns, robot, task)
+    return _monitor(str(p), p.stat().st_mtime_ns, robot, task, representation, settings or TASK_SETTINGS)
+
+
+def conditions_of(settings: ExecutionConfig, T_believed_true: Transform) -> Conditions:
+    """The physics conditions of one execution from the config's ``monitoring.execution`` section."""
+    return Conditions(
+        T_believed_true,
+        valve_friction_nm=float(settings.valve_friction_nm),
+        valve_stiffness_nm_per_rad=float(settings.valve_stiffness_nm_per_rad),
+        valve_damping_nms=float(settings.valve_damping_nms),
+        grip_friction=float(settings.grip_friction),
+        noise=SensorNoise(
+            float(settings.encoder_noise_rad),
+            float(settings.effort_noise_nm),
+            float(settings.width_noise_m),
+            float(settings.force_noise_n),
+            float(settings.torque_noise_nm),
+        ),
+    )
 
 
 def execute_valve_plan(
@@ -121,98 +162,114 @@ def execute_valve_plan(
     T_base_valve_true: Transform | None = None,
     library_path: Path | None = None,
     seed: int = 0,
+    monitor_settings: MonitorSettings | None = None,
 ) -> ExecutionOutcome:
     """Execute ``plan`` once in physics. The plan was made for ``plan.info.T_base_valve``; the valve really is at
-    ``T_base_valve_true`` (default: exactly there). With ``library_path`` the online monitor watches (and stops
-    the motion on a flag when ``settings.stop_on_flag``).
+    ``T_base_valve_true`` (default: exactly there). With ``library_path`` the online monitor watches from inside
+    the simulation and, when ``settings.stop_on_flag``, stops the arm at its flag.
 
-    settings : the config's ``monitoring.execution`` section (hinge friction and damping, encoder noise, the
-        monitor's stop rule and chunk size).
+    settings : the config's ``monitoring.execution`` section (hinge, pad friction, sensor noise, the stop rule
+        and the chunk the monitor is fed).
     """
     if plan.info is None:
         raise TaskInputError("the plan says nothing of the valve it was made for (no plan info): not a valve plan")
     T_plan = plan.info.T_base_valve
     T_true = T_plan if T_base_valve_true is None else T_base_valve_true
-    cond = Conditions(
-        T_plan.inverse() @ T_true,
-        float(settings.valve_friction_nm),
-        float(settings.valve_damping_nms),
-        float(settings.encoder_noise_rad),
-    )
-    ex = execute_plan(plan, T_plan, cond, seed=int(seed))
+    cond = conditions_of(settings, T_plan.inverse() @ T_true)
+    watch = None
+    if library_path is not None:
+        watch = _Watch(load_monitor(library_path, robot=plan.robot, settings=monitor_settings), plan, settings)
+    ex = execute_plan(plan, T_plan, cond, seed=int(seed), monitor=watch, chunk=int(settings.chunk_samples))
     base = {
+        "t": ex.t,
+        "q": ex.q,
+        "effort": ex.effort,
+        "gripper_width_m": ex.gripper_width_m,
+        "wrench": ex.wrench,
         "joint_names": tuple(ex.joint_names),
         "label": ex.label,
-        "slip_time_s": ex.slip_time_s,
+        "outcome": ex.outcome,
+        "event_time_s": ex.event_time_s,
         "grasped": bool(ex.grasped),
         "turned_rad": float(ex.turned_rad),
         "turn_command_rad": float(ex.turn_command_rad),
-        "full_duration_s": float(ex.t[-1] - ex.t[0]),
+        "full_duration_s": float(_planned_duration(ex)),
         "segment_times_s": dict(ex.segment_times_s),
         "conditions": cond,
         "seed": int(seed),
+        "stopped_at_s": ex.stopped_at_s,
     }
-    if library_path is None:
-        return ExecutionOutcome(t=ex.t, q=ex.q, **base)
-    return _monitored(ex, base, library_path, plan.robot, settings)
+    if watch is None:
+        return ExecutionOutcome(**base)
+    return watch.outcome(ex, base, library_path)
 
 
-def _monitored(ex, base: dict, library_path: Path, robot: str, settings: ExecutionConfig) -> ExecutionOutcome:
-    """Feed the execution to the online monitor in arrival order; stop at a flag (see the module docstring)."""
-    monitor = load_monitor(library_path, robot=robot)
-    online = monitor.stream()
-    chunk = int(settings.chunk_samples)
-    trace: list[dict] = []
-    v = None
-    stop_at: float | None = None
-    n = len(ex.t)
-    for i in range(0, n, chunk):
-        v = online.update(ex.t[i : i + chunk], ex.q[i : i + chunk])
-        trace.append(
-            {
-                "t": float(ex.t[min(i + chunk, n) - 1]),
-                "status": v.status,
-                "cost": v.cost_to_success,
-                "threshold": v.threshold,
-            }
+def _planned_duration(ex) -> float:
+    spans = ex.segment_times_s
+    return float(max(b for _, b in spans.values())) if spans else float(ex.t[-1] - ex.t[0])
+
+
+class _Watch:
+    """The online monitor inside the simulation loop: the recorded samples in the library's representation, the
+    verdicts over time, the stop."""
+
+    def __init__(self, monitor: Monitor, plan: Plan, settings: ExecutionConfig):
+        self.monitor = monitor
+        self.online = monitor.stream()
+        self.frame = TaskFrame.of(plan).stream() if monitor.representation == "task" else None
+        self.stop_on_flag = bool(settings.stop_on_flag)
+        self.trace: list[dict] = []
+        self.verdict = None
+        self.series: list[np.ndarray] = []
+
+    def __call__(self, t: np.ndarray, samples: dict) -> bool:
+        if self.frame is not None:
+            x = self.frame.push(t, samples["q"], samples["gripper_width_m"], samples["wrench"])
+        else:
+            x = samples["q"]
+        self.series.append(x)
+        try:
+            v = self.online.update(t, x)
+        except MonitoringError as e:
+            raise TaskInputError(f"the online monitor refused the execution's samples: {e}") from None
+        self.verdict = v
+        self.trace.append({"t": float(t[-1]), "status": v.status, "cost": v.cost_to_success, "threshold": v.threshold})
+        return bool(v.flagged and self.stop_on_flag)
+
+    def outcome(self, ex, base: dict, library_path: Path) -> ExecutionOutcome:
+        v = self.verdict
+        if v is None:
+            raise TaskInputError("the execution recorded no samples to monitor")
+        verdict: dict[str, Any] = {"online": v.to_dict(), "status": v.status}
+        nearest = list(v.nearest)
+        if ex.stopped_at_s is None:
+            whole = np.concatenate(self.series) if self.series else None
+            offline = self.monitor.classify(whole)
+            verdict["offline"] = offline.to_dict()
+            verdict["status"] = "failed" if (v.flagged or offline.flagged) else "ok"
+            # the kNN verdict on the whole execution first, then the online monitor's nearest prefixes (their
+            # distances are not comparable: DTW of whole series vs the open-end cost of a prefix)
+            seen = {m["id"] for m in verdict["offline"]["nearest"]}
+            verdict["nearest"] = [dict(m, by="knn") for m in verdict["offline"]["nearest"]] + [
+                dict(m, by="online") for m in verdict["online"]["nearest"] if m["id"] not in seen
+            ]
+            nearest = list(offline.nearest)
+        else:
+            verdict["nearest"] = [dict(m, by="online") for m in verdict["online"]["nearest"]]
+        near_t = near_q = near_label = None
+        if nearest:
+            with Library(library_path, create=False) as lib:
+                rec = lib.get(int(nearest[0].id))
+            near_t, near_label = rec.t, rec.label
+            near_q = rec.q if rec.raw is None else rec.raw_channels(ex.joint_names)
+        return ExecutionOutcome(
+            **base,
+            monitored=True,
+            flagged=bool(v.flagged),
+            flag_time_s=None if v.flagged_at_s is None else float(v.flagged_at_s),
+            verdict=verdict,
+            nearest_t=near_t,
+            nearest_q=near_q,
+            nearest_label=near_label,
+            online_trace=tuple(self.trace),
         )
-        if v.flagged and settings.stop_on_flag:
-            stop_at = float(v.flagged_at_s)
-            break
-    if v is None:
-        raise TaskInputError("the execution recorded no samples to monitor")
-    verdict: dict[str, Any] = {"online": v.to_dict(), "status": v.status}
-    nearest = list(v.nearest)
-    if stop_at is None:
-        offline = monitor.classify(ex.q)
-        verdict["offline"] = offline.to_dict()
-        verdict["status"] = "failed" if (v.flagged or offline.flagged) else "ok"
-        # the kNN verdict on the whole execution first, then the online monitor's nearest prefixes (their
-        # distances are not comparable: DTW of whole series vs the open-end cost of a prefix)
-        seen = {m["id"] for m in verdict["offline"]["nearest"]}
-        verdict["nearest"] = [dict(m, by="knn") for m in verdict["offline"]["nearest"]] + [
-            dict(m, by="online") for m in verdict["online"]["nearest"] if m["id"] not in seen
-        ]
-        nearest = list(offline.nearest)
-    else:
-        verdict["nearest"] = [dict(m, by="online") for m in verdict["online"]["nearest"]]
-    keep = ex.t <= (stop_at if stop_at is not None else np.inf)
-    near_t = near_q = near_label = None
-    if nearest:
-        with Library(library_path, create=False) as lib:
-            rec = lib.get(int(nearest[0].id))
-        near_t, near_q, near_label = rec.t, rec.q, rec.label
-    return ExecutionOutcome(
-        t=ex.t[keep],
-        q=ex.q[keep],
-        **base,
-        monitored=True,
-        flagged=bool(v.flagged),
-        flag_time_s=None if v.flagged_at_s is None else float(v.flagged_at_s),
-        stopped_at_s=stop_at,
-        verdict=verdict,
-        nearest_t=near_t,
-        nearest_q=near_q,
-        nearest_label=near_label,
-        online_trace=tuple(trace),
-    )

@@ -155,8 +155,8 @@ class OperatorUI:
     config : the resolved config (the robot and the turn from ``planning``, the snap from ``alignment``, the
         execution from ``monitoring.execution``). T_base_cam : the fixed camera mount.
     boxes : obstacle boxes (base frame) the Plan button plans around, beside the cloud.
-    library_dir : where the monitor's trajectory libraries live (one per valve placement, grown on the first
-        Confirm for that placement; the demo's ``out/demo/library`` is reused when it matches).
+    library_path : the monitor's cross-placement library (grown on the first Confirm when missing; the demo's
+        ``out/demo/library/valve.sqlite`` is the same library).
     max_points : the cloud is subsampled (seeded) to this many points for the browser.
     """
 
@@ -169,7 +169,7 @@ class OperatorUI:
         api_keys: Sequence[str] = (),
         config: UgmConfig | None = None,
         T_base_cam: Transform = DEFAULT_T_BASE_CAM,
-        library_dir: Path | None = None,
+        library_path: Path | None = None,
         boxes: Sequence[Box] = (),
         hint_error_cm: float = 2.0,
         hint_error_deg: float = 5.0,
@@ -185,7 +185,7 @@ class OperatorUI:
         self._keys = keys
         self.config = config if config is not None else UgmConfig()
         self.T_base_cam = T_base_cam
-        self.library_dir = library_dir
+        self.library_path = library_path
         self.boxes = tuple(boxes)
         self.hint_error = (float(hint_error_cm), float(hint_error_deg))
         self.seed = int(seed)
@@ -317,7 +317,7 @@ class OperatorUI:
             self.capture,
             config=self.config,
             T_base_cam=self.T_base_cam,
-            library_dir=self.library_dir,
+            library_path=self.library_path,
             boxes=self.boxes,
             seed=self.seed,
         )
@@ -450,8 +450,8 @@ class OperatorUI:
             for h in state["ghost"]:
                 h.visible = False
             set_status(
-                "executing (simulation) with the monitor watching… (the first time for this valve "
-                "placement the monitor's library is grown first: about a minute)"
+                "executing (simulation) with the monitor watching… (the first time, the monitor's "
+                "library is grown first: about a minute)"
             )
             try:
                 exe = session.confirm()

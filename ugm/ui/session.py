@@ -22,6 +22,7 @@ import numpy as np
 from alignment.snap import AlignmentResult
 from alignment.templates import get_template
 from geometry import Transform
+from monitoring.monitor import MonitorSettings
 from planning.collision import Box
 from planning.types import Plan
 from ugm.config import UgmConfig
@@ -66,7 +67,8 @@ class OperatorSession:
     """One operator's state. Thread-safe: every step holds the session lock (viser runs callbacks in threads).
 
     config : the resolved config (``alignment``, ``planning``, ``monitoring.execution`` say how each step runs).
-    library_dir : the monitor's libraries (one per valve placement, grown on the first Confirm for it); None:
+    library_path : the monitor's cross-placement library (grown on the first Confirm when missing, as the demo's:
+        ``demo.library_n`` executions over ``demo.library_placements`` placements, seeded ``demo.seed``); None:
         Confirm executes without the monitor.
     boxes : obstacle boxes (base frame) to plan around; plan_around_cloud : the capture's cloud is an obstacle
         too (its valve points excepted); two_hands : both hands on the rim (PR2).
@@ -78,8 +80,7 @@ class OperatorSession:
         *,
         config: UgmConfig | None = None,
         T_base_cam: Transform = DEFAULT_T_BASE_CAM,
-        library_dir: Path | None = None,
-        library_n: int = 30,
+        library_path: Path | None = None,
         boxes: Sequence[Box] = (),
         plan_around_cloud: bool = True,
         two_hands: bool = False,
@@ -88,8 +89,7 @@ class OperatorSession:
         self.capture = capture
         self.config = config if config is not None else UgmConfig()
         self.T_base_cam = T_base_cam
-        self.library_dir = library_dir
-        self.library_n = int(library_n)
+        self.library_path = library_path
         self.boxes = tuple(boxes)
         self.plan_around_cloud = bool(plan_around_cloud)
         self.two_hands = bool(two_hands)
@@ -183,20 +183,28 @@ class OperatorSession:
 
     def confirm(self) -> ExecutionOutcome:
         """The operator confirms the previewed plan: execute it in physics (against the TRUE valve), the online
-        monitor watching when a library folder is configured (its library for this valve placement is grown on
-        first use)."""
+        monitor watching when a library is configured (grown on first use)."""
         with self._lock:
             if self.plan is None or self.snap_view is None:
                 raise OperatorError("nothing to confirm: press Plan and check the preview first")
             library = None
-            if self.library_dir is not None:
-                library = ensure_library(self.library_dir, self.plan, n=self.library_n, seed=self.seed).path
+            cfg = self.config
+            if self.library_path is not None:
+                library = ensure_library(
+                    self.library_path,
+                    n=cfg.demo.library_n,
+                    placements=cfg.demo.library_placements,
+                    seed=cfg.demo.seed,
+                    grow=cfg.monitoring.grow,
+                    workers=cfg.monitoring.workers,
+                ).path
             exe = execute_valve_plan(
                 self.plan,
-                settings=self.config.monitoring.execution,
+                settings=cfg.monitoring.execution,
                 T_base_valve_true=self.T_base_obj_true,
                 library_path=library,
                 seed=self.seed,
+                monitor_settings=MonitorSettings.from_config(cfg.monitoring.monitor),
             )
             self.execution = exe
             self.plan = None  # one confirm runs one plan once
