@@ -77,6 +77,7 @@ __all__ = [
     "StepMonitor",
     "execute_plan",
     "plan_signal",
+    "recording_end_s",
     "recorded_channel_names",
     "HAND_STROKE_M",
     "WRENCH_CHANNELS",
@@ -553,6 +554,21 @@ def valve_plan_signal(plan: Plan, params: ValveParams = ValveParams()):
     )
 
 
+def recording_end_s(plan: Plan, params: ValveParams = ValveParams()) -> float:
+    """When the recording of a run of ``plan`` that is not stopped ends (s): the last recorded sample at or
+    before the end of the command and its ``settle_s``."""
+    t_plan, _, _ = valve_plan_signal(plan, params)
+    n_steps, rec_every = _steps(float(t_plan[-1]), params)
+    return (n_steps - n_steps % rec_every) * params.timestep_s
+
+
+def _steps(t_end_s: float, params: ValveParams) -> tuple[int, int]:
+    """Physics steps of a command ending at ``t_end_s`` (its ``settle_s`` included) and steps per recorded
+    sample."""
+    n_steps = int(round((t_end_s + params.settle_s) / params.timestep_s))
+    return n_steps, max(1, int(round(1.0 / (params.record_hz * params.timestep_s))))
+
+
 # ---------------------------------------------------------------------------------------------------- execution
 def execute_plan(
     plan: Plan,
@@ -636,8 +652,7 @@ class _Command:
     @classmethod
     def of(cls, t_plan: np.ndarray, q_plan: np.ndarray, params: ValveParams) -> _Command:
         dt = params.timestep_s
-        n_steps = int(round((float(t_plan[-1]) + params.settle_s) / dt))
-        rec_every = max(1, int(round(1.0 / (params.record_hz * dt))))
+        n_steps, rec_every = _steps(float(t_plan[-1]), params)
         tt = np.arange(n_steps + 1) * dt
         q = np.stack([np.interp(tt, t_plan, q_plan[:, j]) for j in range(q_plan.shape[1])], axis=1)
         # Velocity feed-forward: the controller damps the *tracking-error* velocity, as a joint PD controller

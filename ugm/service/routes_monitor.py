@@ -233,9 +233,11 @@ class MonitorService:
         return mon
 
     def _held(self, robot: str, task: str) -> str:
+        from monitoring.errors import LibraryError
+
         try:
             reps = self.library.representations(robot, task)
-        except Exception:  # the message is a hint only
+        except (LibraryError, ApiError):  # the message is a hint only
             return ""
         return f" (it holds {', '.join(f'{v} in {k}' for k, v in sorted(reps.items()))})" if reps else ""
 

@@ -22,7 +22,7 @@ from monitoring.config import ExecutionConfig
 from monitoring.errors import MonitoringError
 from monitoring.library import Library
 from monitoring.monitor import Monitor, MonitorSettings
-from monitoring.physics.valve import Conditions, SensorNoise, execute_plan
+from monitoring.physics.valve import Conditions, SensorNoise, execute_plan, recording_end_s
 from monitoring.representation import TaskFrame
 from planning.types import Plan
 
@@ -193,7 +193,7 @@ def execute_valve_plan(
         "grasped": bool(ex.grasped),
         "turned_rad": float(ex.turned_rad),
         "turn_command_rad": float(ex.turn_command_rad),
-        "full_duration_s": float(_planned_duration(ex)),
+        "full_duration_s": _planned_duration(plan),
         "segment_times_s": dict(ex.segment_times_s),
         "conditions": cond,
         "seed": int(seed),
@@ -204,9 +204,9 @@ def execute_valve_plan(
     return watch.outcome(ex, base, library_path)
 
 
-def _planned_duration(ex) -> float:
-    spans = ex.segment_times_s
-    return float(max(b for _, b in spans.values())) if spans else float(ex.t[-1] - ex.t[0])
+def _planned_duration(plan: Plan) -> float:
+    """When the recording of the whole plan ends (s from its start): the plan, its holds and the settling."""
+    return float(recording_end_s(plan))
 
 
 class _Watch:
