@@ -60,10 +60,13 @@ def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
     assert first.snap_error["et_cm"] == pytest.approx(3.0, abs=0.3)
     assert first.execution.label == "failure"
     assert first.outcome == "flagged" and first.execution.flagged
-    # stopped at the flag: nothing after it is in the executed record
-    assert first.execution.stopped_at_s == pytest.approx(first.execution.flag_time_s)
-    assert first.execution.t[-1] <= first.execution.stopped_at_s + 1e-9
-    assert first.execution.t[-1] < first.execution.full_duration_s
+    # the simulated arm stopped at the flag (the end of the chunk of samples that raised it, 5 at 50 Hz) and held
+    # where it was; the record shows the hold (0.5 s), then ends before the plan would have
+    exe = first.execution
+    assert exe.flag_time_s <= exe.stopped_at_s <= exe.flag_time_s + 0.1 + 1e-9
+    after = exe.t > exe.stopped_at_s
+    assert exe.t[-1] == pytest.approx(exe.stopped_at_s + 0.5, abs=0.021) and exe.t[-1] < exe.full_duration_s
+    assert np.abs(np.diff(exe.q[after], axis=0)).max() < 0.01
     # the flag comes after the grasp was lost (causal) and within a second of it
     assert first.execution.event_time_s <= first.execution.flag_time_s <= first.execution.event_time_s + 1.0
     # the retry took a fresh cloud, snapped the valve where it now is, and turned it

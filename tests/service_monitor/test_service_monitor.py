@@ -372,6 +372,9 @@ def test_idle_sessions_expire_and_free_their_slot(tmp_path):
         base, c = srv["base"], srv["client"]
         body = {"robot": "testbot", "task": "valve", "channel_names": list(CHANNELS)}
         t, q = motion(rng, None)
+        # the first open fits (and tunes) the monitor: done before the clock starts, its session closed
+        warm = c.post(base + "/v1/monitor/sessions", json=body).json()["session_id"]
+        assert c.post(f"{base}/v1/monitor/sessions/{warm}/close", json={}).status_code == 200
         first = time.monotonic()
         abandoned = []
         for _ in range(63):
