@@ -133,7 +133,8 @@ def test_valve_spec_matches_template_convention():
     t = templates.get_template("valve")
     v = ValveSpec.from_frames(t.frames, t.params["rim_radius_m"])
     assert v.rim_radius_m == pytest.approx(0.12)
-    for a, b in zip(v.grasps, ValveSpec.rim(v.rim_radius_m, len(v.grasps)).grasps):
+    # six rim grasps from 30 deg, midway between the three spokes (alignment/templates/valve.yaml)
+    for a, b in zip(v.grasps, ValveSpec.rim(v.rim_radius_m, len(v.grasps), phase_rad=np.radians(30.0)).grasps):
         assert a.almost_equal(b, atol_m=1e-9, atol_rad=1e-9)
     # Pre-grasps sit 0.10 m back along the grasp z.
     assert np.allclose(v.pregrasp(0).translation - v.grasps[0].translation, -0.10 * v.grasps[0].rotation[:, 2])
