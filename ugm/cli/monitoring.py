@@ -355,6 +355,14 @@ def _print_bench(res: dict, Table) -> None:
         table.add_row(f"online {k}", "-" if v is None else f"{v:.3f}")
     for k, v in (res.get("by_failure_kind") or {}).items():
         table.add_row(f"{k} (n={v['count']})", f"{v['detected_rate']:.3f}")
+    for what, r in [("", res), *((f"{t} ", res[t]) for t in ("binary", "classes") if t in res)]:
+        if what:
+            table.add_row(
+                f"{what}accuracy / plain DTW 1-NN", f"{r['accuracy']:.4f} / {r['plain_dtw_1nn_accuracy']:.4f}"
+            )
+        if r.get("tuned_choice"):  # the classifier's own choice, in most folds
+            choice, n = max(r["tuned_choice"].items(), key=lambda kv: kv[1])
+            table.add_row(f"{what}tuned choice", f"{choice} ({n} folds)")
     console.print(table)
 
 
