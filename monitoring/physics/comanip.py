@@ -2,7 +2,7 @@
 
 The scene
 ---------
-* **The arm** comes from its URDF (:func:`monitoring.simulation.robot_mjcf_spec`). Its bodies are
+* **The arm** comes from its URDF (:func:`monitoring.physics.robot.robot_mjcf_spec`). Its bodies are
   gravity-compensated (as a real arm's controller does), and each of the seven joints is driven by a position
   actuator with finite stiffness ``kp`` (N·m/rad) and damping ``kv`` (N·m·s/rad). The damping is chosen for the
   damping ratio asked for, using each joint's inertia at the start *with the board held*. The commanded joint
@@ -215,7 +215,7 @@ class ComanipWorld:
         """The arm from its URDF: gravity-compensated bodies, no contacts, a position servo per joint."""
         import mujoco
 
-        from ..simulation import robot_mjcf_spec
+        from .robot import robot_mjcf_spec
 
         arm = self.arm
         spec = robot_mjcf_spec(self.robot.name)

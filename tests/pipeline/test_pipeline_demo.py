@@ -63,12 +63,15 @@ def test_recovery_case_flags_stops_resnaps_and_succeeds(demo) -> None:
     assert first.snap_error["et_cm"] == pytest.approx(3.0, abs=0.015)  # measured 3.006
     assert first.execution.label == "failure"
     assert first.outcome == "flagged" and first.execution.flagged
-    # stopped at the flag: nothing after it is in the executed record
-    assert first.execution.stopped_at_s == pytest.approx(first.execution.flag_time_s)
-    assert first.execution.t[-1] <= first.execution.stopped_at_s + 1e-9
-    assert first.execution.t[-1] < first.execution.full_duration_s
+    # the simulated arm stopped at the flag (the end of the chunk of samples that raised it, 5 at 50 Hz) and held
+    # where it was; the record shows the hold (0.5 s), then ends before the plan would have
+    exe = first.execution
+    assert exe.flag_time_s <= exe.stopped_at_s <= exe.flag_time_s + 0.1 + 1e-9
+    after = exe.t > exe.stopped_at_s
+    assert exe.t[-1] == pytest.approx(exe.stopped_at_s + 0.5, abs=0.021) and exe.t[-1] < exe.full_duration_s
+    assert np.abs(np.diff(exe.q[after], axis=0)).max() < 0.01
     # the flag comes after the grasp was lost (causal) and within a second of it
-    assert first.execution.slip_time_s <= first.execution.flag_time_s <= first.execution.slip_time_s + 1.0
+    assert first.execution.event_time_s <= first.execution.flag_time_s <= first.execution.event_time_s + 1.0
     # the retry took a fresh cloud, snapped the valve where it now is, and turned it
     assert last.capture.source.startswith("recapture:")
     assert last.snap_error["et_cm"] < 0.01  # measured 0.004; the stale snap (3.0 cm) fails it
@@ -104,7 +107,7 @@ def test_the_comanip_case_turns_the_board_and_is_in_the_report(demo) -> None:
 
 
 def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
-    cfg = _config(cases=["nominal"], library_dir=str(Path(demo.out_dir) / "library"))
+    cfg = _config(cases=["nominal"], library_path=str(Path(demo.out_dir) / "library" / "valve.sqlite"))
     again = DemoPipeline(cfg, tmp_path).run()
     a = again.case("nominal").attempts[-1]
     assert a.library.reused is True and a.library.added == 0
@@ -125,7 +128,8 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
     from ugm.tasks import capture_valve
     from ugm.ui import OperatorError, OperatorSession
 
-    s = OperatorSession(capture_valve(0), library_dir=Path(demo.out_dir) / "library", library_n=20, seed=0)
+    lib = Path(demo.out_dir) / "library" / "valve.sqlite"
+    s = OperatorSession(capture_valve(0), config=_config(), library_path=lib, seed=0)
     hint = s.simulated_hint(error_cm=2.0, error_deg=5.0)
     view = s.snap(hint)
     assert view.error["et_cm"] < 0.025  # measured 0.009 cm on every kernel set (docs/testing.md)
@@ -147,7 +151,7 @@ def test_operator_session_preview_then_confirm_reuses_the_demo_library(demo) -> 
 
 
 def test_no_retries_left_hands_back_to_the_operator(demo, tmp_path) -> None:
-    cfg = _config(cases=["recovery"], max_retries=0, library_dir=str(Path(demo.out_dir) / "library"))
+    cfg = _config(cases=["recovery"], max_retries=0, library_path=str(Path(demo.out_dir) / "library" / "valve.sqlite"))
     c = DemoPipeline(cfg, tmp_path).run().case("recovery")
     assert c.outcome == "handed_back"
     assert len(c.attempts) == 1 and c.attempts[0].outcome in ("flagged", "untrusted_snap")

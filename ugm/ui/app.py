@@ -162,8 +162,8 @@ class OperatorUI:
         execution from ``monitoring.execution``). T_base_cam : the fixed camera mount; None: the page shows the
         cloud's frame, without the robot, and Plan is not offered.
     boxes : obstacle boxes (base frame) the Plan button plans around, beside the cloud.
-    library_dir : where the monitor's trajectory libraries live (one per valve placement, grown on the first
-        Confirm for that placement; the demo's ``out/demo/library`` is reused when it matches).
+    library_path : the monitor's cross-placement library (grown on the first Confirm when missing; the demo's
+        ``out/demo/library/valve.sqlite`` is the same library).
     max_points : the cloud is subsampled (seeded) to this many points for the browser.
     """
 
@@ -177,7 +177,7 @@ class OperatorUI:
         config: UgmConfig | None = None,
         T_base_cam: Transform | None = DEFAULT_T_BASE_CAM,
         template: str = "valve",
-        library_dir: Path | None = None,
+        library_path: Path | None = None,
         boxes: Sequence[Box] = (),
         hint_error_cm: float = 2.0,
         hint_error_deg: float = 5.0,
@@ -196,7 +196,7 @@ class OperatorUI:
         self.T_base_cam = T_base_cam
         self.T_view_cam = T_base_cam if T_base_cam is not None else Transform.identity()
         self.template_spec = str(template)
-        self.library_dir = library_dir
+        self.library_path = library_path
         self.boxes = tuple(boxes)
         self.hint_error = (float(hint_error_cm), float(hint_error_deg))
         self.seed = int(seed)
@@ -396,7 +396,7 @@ class OperatorUI:
             config=self.config,
             T_base_cam=self.T_base_cam,
             template=self.template_spec,
-            library_dir=self.library_dir,
+            library_path=self.library_path,
             boxes=self.boxes,
             seed=self.seed,
         )
@@ -540,8 +540,8 @@ class OperatorUI:
             for h in state["ghost"]:
                 h.visible = False
             set_status(
-                "executing (simulation) with the monitor watching… (the first time for this valve "
-                "placement the monitor's library is grown first: about a minute)"
+                "executing (simulation) with the monitor watching… (the first time, the monitor's "
+                "library is grown first: about a minute)"
             )
             try:
                 exe = session.confirm()
