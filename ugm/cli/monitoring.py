@@ -253,10 +253,8 @@ def bench_monitor(
     DTW monitor (the classifier tuned on each training set: nested)."""
     from rich.table import Table
 
-    from monitoring.errors import SeriesError
-
     if split not in ("placement", "loo"):
-        raise SeriesError(f"--split: unknown split '{split}' (known: placement, loo)")
+        raise typer.BadParameter(f"unknown split '{split}' (known: placement, loo)", param_hint="--split")
     with progress("bench monitor") as p:
         tasks: dict[str, int] = {}
 
@@ -281,11 +279,10 @@ def bench_monitor(
 def _bench_real(real: str, skill, lp, data, limit, out: Path, seed: int, tick) -> dict:
     """``bench monitor --real baxter|uci``: the held-out real recordings."""
     from monitoring.benchmark import BAXTER_SETTINGS, load_baxter_set, load_uci_set, run_monitor_bench, run_uci_bench
-    from monitoring.errors import SeriesError
 
     if real == "baxter":
         if skill is None:
-            raise SeriesError("--real baxter needs --skill K (one skill per run)")
+            raise typer.BadParameter("--real baxter needs --skill K (one skill per run)", param_hint="--skill")
         d = _limit(load_baxter_set(data or Path("../shared/data/baxter_kitting_introspection"), skill), limit)
         return run_monitor_bench(
             d,
@@ -299,10 +296,10 @@ def _bench_real(real: str, skill, lp, data, limit, out: Path, seed: int, tick) -
         )
     if real == "uci":
         if lp is None:
-            raise SeriesError("--real uci needs --lp K (1-5)")
+            raise typer.BadParameter("--real uci needs --lp K (1-5)", param_hint="--lp")
         d = _limit(load_uci_set(data or Path("../shared/data/uci_robot_execution_failures"), lp), limit)
         return run_uci_bench(d, lp=lp, out_dir=out, seed=seed, on_progress=tick)
-    raise SeriesError(f"--real: unknown data set '{real}' (known: baxter, uci)")
+    raise typer.BadParameter(f"unknown data set '{real}' (known: baxter, uci)", param_hint="--real")
 
 
 def _bench_library(cfg, split: str, limit, out: Path, seed: int, tick) -> dict:

@@ -226,7 +226,7 @@ class ValveModeTask:
             "valve",
             hint,
             settings=self.cfg.alignment,
-            intrinsics=self.capture.intrinsics,
+            camera=self.capture.intrinsics,
             seed=self.seed,
         )
         if not res.trusted:
