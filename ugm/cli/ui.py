@@ -12,6 +12,8 @@ from ._common import console, err_console
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add ``ugm ui`` to the root app."""
 
+    # Over 80 lines, as the command is: 13 flags, one typer.Option each (55 lines), and a 25-line body that checks
+    # which flags go together and starts the page; recorded_page_inputs holds the --cloud part.
     @app.command("ui")
     def ui(
         ctx: typer.Context,

@@ -391,6 +391,7 @@ class OperatorUI:
         self._build_valve(client, panel)
 
     def _build_valve(self, client, panel) -> None:
+        """The valve page of one client (its own :class:`OperatorSession`): controls, scene, callbacks."""
         session = OperatorSession(
             self.capture,
             config=self.config,
@@ -401,161 +402,7 @@ class OperatorUI:
             seed=self.seed,
         )
         self.sessions[client.client_id] = session
-        scene, gui = client.scene, client.gui
-        name = session.template.name
-        steps = "**Snap**, **Plan**, check the ghost, **Confirm**" if session.can_plan else "**Snap**"
-        gui.add_markdown(f"### ugm operator\nDrag the gizmo onto the {name}, then {steps}.")
-        status = gui.add_markdown("**status:** ready: hint placed (orange)")
-        b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
-        b_plan = gui.add_button(
-            "Plan",
-            disabled=True,
-            hint="plan the valve turn; preview it as a ghost robot"
-            if session.can_plan
-            else "Plan needs the camera's mount on the robot (ugm ui --camera-mount POSE)",
-        )
-        b_confirm = gui.add_button(
-            "Confirm",
-            disabled=True,
-            color="green",
-            hint="execute the previewed plan (simulation) with the monitor watching",
-        )
-        details = gui.add_markdown("")
-        scene.set_up_direction("+z")
-
-        scene.add_frame("/base", axes_length=0.15, axes_radius=0.006)
-        scene.add_frame(
-            "/camera",
-            axes_length=0.08,
-            axes_radius=0.004,
-            position=self.T_view_cam.translation,
-            wxyz=_wxyz(self.T_view_cam),
-        )
-        scene.add_point_cloud("/cloud", self._cloud_base, self._cloud_colours, point_size=0.004, point_shape="square")
-        hint0 = session.initial_hint(error_cm=self.hint_error[0], error_deg=self.hint_error[1])
-        session.set_hint(hint0)
-        size = float(max(2.0 * session.template.radius_m, 0.1))
-        gizmo = scene.add_transform_controls("/hint", scale=size, position=hint0.translation, wxyz=_wxyz(hint0))
-        scene.add_point_cloud("/hint/template", self._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
-        robot_handles = self._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
-        if self._robot_meshes is not None:
-            self._set_robot(robot_handles, self._robot_meshes.robot.home)
-        self._attach_panel(panel, robot_handles)
-
-        state: dict[str, Any] = {"snap": None, "ghost": [], "anim": None, "busy": False}
-
-        def set_status(text: str) -> None:
-            status.content = f"**status:** {text}"
-
-        def stop_anim() -> None:
-            ev = state.get("anim")
-            if ev is not None:
-                ev.set()
-                state["anim"] = None
-
-        @gizmo.on_update
-        def _(_ev) -> None:
-            if state["busy"]:
-                return
-            session.set_hint(_from_wxyz(gizmo.position, gizmo.wxyz))
-            b_plan.disabled = True
-            b_confirm.disabled = True
-            stop_anim()
-            for h in state["ghost"]:
-                h.visible = False
-            if state["snap"] is not None:
-                state["snap"].visible = False
-            set_status("hint moved: press Snap")
-
-        @b_snap.on_click
-        def _(_ev) -> None:
-            state["busy"] = True
-            b_snap.disabled = True
-            b_plan.disabled = True
-            b_confirm.disabled = True
-            stop_anim()
-            set_status("snapping…")
-            try:
-                view = session.snap(_from_wxyz(gizmo.position, gizmo.wxyz))
-            except UgmError as e:
-                set_status(f"snap failed: {e}")
-                return
-            finally:
-                state["busy"] = False
-                b_snap.disabled = False
-            colour = _TRUSTED_COLOUR if view.trusted else _UNTRUSTED_COLOUR
-            state["snap"] = scene.add_point_cloud(
-                "/snap",
-                self._template,
-                colour,
-                point_size=0.006,
-                point_shape="circle",
-                position=view.T_base_obj.translation,
-                wxyz=_wxyz(view.T_base_obj),
-            )
-            word = "trusted" if view.trusted else "NOT trusted"
-            state["n_snap"] = state.get("n_snap", 0) + 1
-            hint = "" if view.trusted else ": move the hint and snap again"
-            set_status(f"snap #{state['n_snap']}: snapped ({word}), confidence {view.confidence:.2f}{hint}")
-            truth = "synthetic truth" if self.capture.scene is not None else "ground truth"
-            details.content = f"snap in {view.time_s:.2f} s" + (
-                f" · off the {truth} by {view.error['et_cm']:.2f} cm, {view.error['eq_deg']:.2f}°"
-                if view.error is not None
-                else " · no ground truth given"
-            )
-            b_plan.disabled = not (view.trusted and session.can_plan)
-
-        @b_plan.on_click
-        def _(_ev) -> None:
-            b_plan.disabled = True
-            set_status("planning…")
-            try:
-                plan = session.make_plan()
-            except UgmError as e:
-                set_status(f"plan failed: {e}")
-                b_plan.disabled = False
-                return
-            q = np.concatenate([s.q for s in plan.segments], axis=0)
-            t = np.concatenate(
-                [s.t - s.t[0] + sum(p.t[-1] - p.t[0] for p in plan.segments[:i]) for i, s in enumerate(plan.segments)]
-            )
-            if not state["ghost"]:
-                state["ghost"] = self._add_robot(scene, "/ghost", _GHOST_COLOUR, 0.35)
-            for h in state["ghost"]:
-                h.visible = True
-            self._add_tool_path(scene, "/plan_path", q)
-            state["anim"] = self._animate(state["ghost"], t, q, loop=True)
-            if state["anim"] is not None:
-                self._anims.setdefault(client.client_id, []).append(state["anim"])
-            set_status(
-                f"plan ready ({', '.join(s.name for s in plan.segments)}, {t[-1]:.1f} s): check the ghost, then Confirm"
-            )
-            b_confirm.disabled = False
-
-        @b_confirm.on_click
-        def _(_ev) -> None:
-            b_confirm.disabled = True
-            b_snap.disabled = True
-            stop_anim()
-            for h in state["ghost"]:
-                h.visible = False
-            set_status(
-                "executing (simulation) with the monitor watching… (the first time, the monitor's "
-                "library is grown first: about a minute)"
-            )
-            try:
-                exe = session.confirm()
-            except UgmError as e:
-                set_status(f"execute failed: {e}")
-                b_snap.disabled = False
-                return
-            b_snap.disabled = False
-            ev = self._animate(robot_handles, exe.t - exe.t[0], exe.q, loop=False)
-            if ev is not None:
-                self._anims.setdefault(client.client_id, []).append(ev)
-            verdict = exe.status or "not monitored"
-            flag = f", flagged at {exe.flag_time_s:.2f} s and stopped" if exe.flagged else ""
-            set_status(f"executed: physics says **{exe.label}**, monitor says **{verdict}**{flag}")
+        _ValvePage(self, client, session, panel)
 
     # ------------------------------------------------------------------ robot drawing
     def _add_robot(self, scene, root: str, colour, opacity: float | None) -> list:
@@ -619,3 +466,174 @@ class OperatorUI:
 
         threading.Thread(target=run, daemon=True, name="ugm-ui-anim").start()
         return stop
+
+
+class _ValvePage:
+    """One client's valve page: the controls (Snap, Plan, Confirm), the scene (cloud, camera, hint gizmo, robot),
+    and the callbacks that call the client's :class:`OperatorSession` and draw what it returns."""
+
+    def __init__(self, ui: OperatorUI, client, session: OperatorSession, panel) -> None:
+        self.ui, self.client, self.session = ui, client, session
+        self.snap_handle: Any = None
+        self.ghost: list = []
+        self.anim: threading.Event | None = None
+        self.busy = False
+        self.n_snap = 0
+        self._add_controls()
+        self._add_scene(panel)
+        self.gizmo.on_update(self.on_hint_moved)
+        self.b_snap.on_click(self.on_snap)
+        self.b_plan.on_click(self.on_plan)
+        self.b_confirm.on_click(self.on_confirm)
+
+    # ------------------------------------------------------------------ building
+    def _add_controls(self) -> None:
+        gui, session = self.client.gui, self.session
+        steps = "**Snap**, **Plan**, check the ghost, **Confirm**" if session.can_plan else "**Snap**"
+        gui.add_markdown(f"### ugm operator\nDrag the gizmo onto the {session.template.name}, then {steps}.")
+        self.status = gui.add_markdown("**status:** ready: hint placed (orange)")
+        self.b_snap = gui.add_button("Snap", color="blue", hint="snap the template from the hint onto the cloud")
+        self.b_plan = gui.add_button(
+            "Plan",
+            disabled=True,
+            hint="plan the valve turn; preview it as a ghost robot"
+            if session.can_plan
+            else "Plan needs the camera's mount on the robot (ugm ui --camera-mount POSE)",
+        )
+        self.b_confirm = gui.add_button(
+            "Confirm",
+            disabled=True,
+            color="green",
+            hint="execute the previewed plan (simulation) with the monitor watching",
+        )
+        self.details = gui.add_markdown("")
+
+    def _add_scene(self, panel) -> None:
+        ui, scene, session = self.ui, self.client.scene, self.session
+        scene.set_up_direction("+z")
+        scene.add_frame("/base", axes_length=0.15, axes_radius=0.006)
+        T = ui.T_view_cam
+        scene.add_frame("/camera", axes_length=0.08, axes_radius=0.004, position=T.translation, wxyz=_wxyz(T))
+        scene.add_point_cloud("/cloud", ui._cloud_base, ui._cloud_colours, point_size=0.004, point_shape="square")
+        hint0 = session.initial_hint(error_cm=ui.hint_error[0], error_deg=ui.hint_error[1])
+        session.set_hint(hint0)
+        size = float(max(2.0 * session.template.radius_m, 0.1))
+        self.gizmo = scene.add_transform_controls("/hint", scale=size, position=hint0.translation, wxyz=_wxyz(hint0))
+        scene.add_point_cloud("/hint/template", ui._template, _HINT_COLOUR, point_size=0.005, point_shape="circle")
+        self.robot = ui._add_robot(scene, "/robot", _ROBOT_COLOUR, None)
+        if ui._robot_meshes is not None:
+            ui._set_robot(self.robot, ui._robot_meshes.robot.home)
+        ui._attach_panel(panel, self.robot)
+
+    # ------------------------------------------------------------------ helpers
+    def set_status(self, text: str) -> None:
+        self.status.content = f"**status:** {text}"
+
+    def stop_anim(self) -> None:
+        if self.anim is not None:
+            self.anim.set()
+            self.anim = None
+
+    def _keep_anim(self, ev: threading.Event | None) -> None:
+        if ev is not None:
+            self.ui._anims.setdefault(self.client.client_id, []).append(ev)
+
+    def _hint(self) -> Transform:
+        return _from_wxyz(self.gizmo.position, self.gizmo.wxyz)
+
+    # ------------------------------------------------------------------ callbacks
+    def on_hint_moved(self, _ev) -> None:
+        if self.busy:
+            return
+        self.session.set_hint(self._hint())
+        self.b_plan.disabled = True
+        self.b_confirm.disabled = True
+        self.stop_anim()
+        for h in self.ghost:
+            h.visible = False
+        if self.snap_handle is not None:
+            self.snap_handle.visible = False
+        self.set_status("hint moved: press Snap")
+
+    def on_snap(self, _ev) -> None:
+        self.busy = True
+        self.b_snap.disabled = self.b_plan.disabled = self.b_confirm.disabled = True
+        self.stop_anim()
+        self.set_status("snapping…")
+        try:
+            view = self.session.snap(self._hint())
+        except UgmError as e:
+            self.set_status(f"snap failed: {e}")
+            return
+        finally:
+            self.busy = False
+            self.b_snap.disabled = False
+        self._show_snap(view)
+        self.b_plan.disabled = not (view.trusted and self.session.can_plan)
+
+    def _show_snap(self, view) -> None:
+        colour = _TRUSTED_COLOUR if view.trusted else _UNTRUSTED_COLOUR
+        self.snap_handle = self.client.scene.add_point_cloud(
+            "/snap",
+            self.ui._template,
+            colour,
+            point_size=0.006,
+            point_shape="circle",
+            position=view.T_base_obj.translation,
+            wxyz=_wxyz(view.T_base_obj),
+        )
+        word = "trusted" if view.trusted else "NOT trusted"
+        self.n_snap += 1
+        hint = "" if view.trusted else ": move the hint and snap again"
+        self.set_status(f"snap #{self.n_snap}: snapped ({word}), confidence {view.confidence:.2f}{hint}")
+        truth = "synthetic truth" if self.ui.capture.scene is not None else "ground truth"
+        self.details.content = f"snap in {view.time_s:.2f} s" + (
+            f" · off the {truth} by {view.error['et_cm']:.2f} cm, {view.error['eq_deg']:.2f}°"
+            if view.error is not None
+            else " · no ground truth given"
+        )
+
+    def on_plan(self, _ev) -> None:
+        self.b_plan.disabled = True
+        self.set_status("planning…")
+        try:
+            plan = self.session.make_plan()
+        except UgmError as e:
+            self.set_status(f"plan failed: {e}")
+            self.b_plan.disabled = False
+            return
+        q = np.concatenate([s.q for s in plan.segments], axis=0)
+        t = np.concatenate(
+            [s.t - s.t[0] + sum(p.t[-1] - p.t[0] for p in plan.segments[:i]) for i, s in enumerate(plan.segments)]
+        )
+        if not self.ghost:
+            self.ghost = self.ui._add_robot(self.client.scene, "/ghost", _GHOST_COLOUR, 0.35)
+        for h in self.ghost:
+            h.visible = True
+        self.ui._add_tool_path(self.client.scene, "/plan_path", q)
+        self.anim = self.ui._animate(self.ghost, t, q, loop=True)
+        self._keep_anim(self.anim)
+        names = ", ".join(s.name for s in plan.segments)
+        self.set_status(f"plan ready ({names}, {t[-1]:.1f} s): check the ghost, then Confirm")
+        self.b_confirm.disabled = False
+
+    def on_confirm(self, _ev) -> None:
+        self.b_confirm.disabled = self.b_snap.disabled = True
+        self.stop_anim()
+        for h in self.ghost:
+            h.visible = False
+        self.set_status(
+            "executing (simulation) with the monitor watching… (the first time, the monitor's "
+            "library is grown first: about a minute)"
+        )
+        try:
+            exe = self.session.confirm()
+        except UgmError as e:
+            self.set_status(f"execute failed: {e}")
+            self.b_snap.disabled = False
+            return
+        self.b_snap.disabled = False
+        self._keep_anim(self.ui._animate(self.robot, exe.t - exe.t[0], exe.q, loop=False))
+        verdict = exe.status or "not monitored"
+        flag = f", flagged at {exe.flag_time_s:.2f} s and stopped" if exe.flagged else ""
+        self.set_status(f"executed: physics says **{exe.label}**, monitor says **{verdict}**{flag}")
