@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from .errors import GeometryError
+from .fileio import atomic_write_text
 from .so3 import project_to_so3, rotation_error
 from .transform import Transform, TransformError
 
@@ -224,16 +225,12 @@ def read_pose_file(path: str | Path) -> FramedPose:
 
 def write_pose_file(path: str | Path, T: Transform, parent: str, child: str) -> Path:
     """Write ``T_parent_child`` in the quaternion form, YAML for ``.yaml`` / ``.yml`` and JSON otherwise
-    (atomically: temp file then rename)."""
+    (atomically, through :mod:`geometry.fileio`)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_suffix(p.suffix + ".tmp")
     d = pose_to_dict(T, parent, child)
     if p.suffix.lower() in _YAML_SUFFIXES:
         import yaml
 
-        tmp.write_text(yaml.safe_dump(d, sort_keys=False))
-    else:
-        tmp.write_text(json.dumps(d, indent=2) + "\n")
-    tmp.replace(p)
-    return p
+        return atomic_write_text(p, yaml.safe_dump(d, sort_keys=False))
+    return atomic_write_text(p, json.dumps(d, indent=2) + "\n")

@@ -141,7 +141,7 @@ class _BoxesInView:
         return self._cache[1]
 
 
-def _twist(payload: dict) -> np.ndarray:
+def twist_of(payload: dict) -> np.ndarray:
     """(6,) ``(v, w)`` from ``{"v": [3], "w": [3]}`` (refused when malformed)."""
     try:
         tw = np.concatenate(
@@ -537,7 +537,7 @@ class ComanipModeTask:
             loop.command(MCommand(t, T))
             return {}
         if kind == "twist":
-            loop.command(MCommand(t, twist=_twist(payload)))
+            loop.command(MCommand(t, twist=twist_of(payload)))
             return {}
         raise CommandRefused(f"Co-manipulate takes pick, pose or twist commands, not {kind!r}")
 

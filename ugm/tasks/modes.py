@@ -37,7 +37,7 @@ import numpy as np
 from .approach import ApproachPreview, new_preview_id, stale_reason
 from .armloop import CommandRefused, MCommand
 from .errors import TaskStateError
-from .mode_tasks import ApproachFailed, ModeTask, _twist
+from .mode_tasks import ApproachFailed, ModeTask, twist_of
 from .scene_boxes import BoxNotSeen, PlacedBox
 
 __all__ = ["MODES", "MODE_TITLES", "COMMANDS", "ModeRefused", "AuditSink", "ModeMachine"]
@@ -180,7 +180,7 @@ class ModeMachine:
 
     def _twist_limits(self, payload: dict, by) -> np.ndarray:
         try:
-            tw = _twist(payload)
+            tw = twist_of(payload)
         except CommandRefused as e:
             self.refuse("command_refused", ("bad_command", str(e)), by, kind="twist")
         speed, rate = float(np.linalg.norm(tw[:3])), float(np.linalg.norm(tw[3:]))
