@@ -129,6 +129,14 @@ class SnapParams:
     accept_free_space: float = 0.03
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
+    # the hint's translation uncertainty (1 sigma, m): the hypotheses are ranked by their overlay times a Gaussian
+    # prior on their distance from the hint, so in clutter a neighbour that overlays better but lies far from where
+    # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
+    hint_sigma_m: float = 0.15
+    hint_sigma_deg: float = 20.0  # ... and its rotation uncertainty (1 sigma, deg): a turned hypothesis's prior
+    # a hypothesis starts where the template overlays the scene (within a 2 cm cell): its coarse stages pair no
+    # farther than this share of the template's radius, since farther pairs in clutter are the neighbours'
+    local_corr_share: float = 0.5
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
     # ... unless its score is already this high: from the guesses on calibration seeds 1000-3000 (620 scenes),
@@ -612,14 +620,18 @@ class _Context:
             self.model_target(T), surf, T, kernel_m=kernel, support_normal=self.support_normal
         )
 
-    def refine(self, T: Transform, model: bool = True) -> Transform:
+    def refine(self, T: Transform, model: bool = True, local: bool = False) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
         then on the full-resolution points near the pose, then (``model``) scene-to-model stages for the last
         millimetres. Without a viewpoint: scene-to-model stages only (``viewless_stages``, then ``model``)."""
         if self.viewless:
             T = self.model_stages(T, self.params.viewless_stages)
             return self.model_stages(T, self.params.model_stages) if model else T
-        T = self._stages(T, self.params.coarse_stages, False, self.params.coarse_translation_first)
+        stages = self.params.coarse_stages
+        if local:
+            cap = self.params.local_corr_share * self.template.radius_m
+            stages = tuple((min(c, cap), n) for c, n in stages)
+        T = self._stages(T, stages, False, self.params.coarse_translation_first)
         T = self._stages(T, self.params.fine_stages, True)
         return self.model_stages(T, self.params.model_stages) if model else T
 
@@ -925,7 +937,7 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         n_hyp += 1
         # template-to-scene stages first; the scene-to-model stages (the last millimetres) only for a
         # candidate that already scores above the best so far
-        T = ctx.refine(T0, model=False)
+        T = ctx.refine(T0, model=False, local=True)
         f = ctx.features(T)
         if f.score <= best_f.score or not plausible(T):
             continue
@@ -978,8 +990,14 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
     cands: list[tuple[float, int, Transform]] = []
     for j, w in enumerate(turns):
         R0 = hint @ Transform.from_rotvec(w) if np.any(w) else hint
-        for T, c in translation_peaks(ctx, R0, n_peaks=p.n_translation_peaks, with_scores=True):
-            cands.append((c, j, T))
+        # the turn's prior: its angle from the hint (a turn about the symmetry axis by a quarter period is that far
+        # from the nearest symmetric copy too)
+        turn_deg = math.degrees(float(np.linalg.norm(w)))
+        w_rot = math.exp(-0.5 * (turn_deg / p.hint_sigma_deg) ** 2) if p.hint_sigma_deg > 0 else 1.0
+        for T, c in translation_peaks(
+            ctx, R0, n_peaks=p.n_translation_peaks, with_scores=True, prior_sigma_m=p.hint_sigma_m
+        ):
+            cands.append((c * w_rot, j, T))
     cands.sort(key=lambda x: (-x[0], x[1]))
     return [T for _, _, T in cands[: p.max_hypotheses]]
 
@@ -992,11 +1010,14 @@ def translation_peaks(
     cell_m: float = 0.02,
     max_shift_m: float | None = None,
     with_scores: bool = False,
+    prior_sigma_m: float = 0.0,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
     scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the shifts within ``max_shift_m``:
     direct over a small shift box, by FFT of the grid block those shifts reach otherwise. With
-    ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
+    ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs. With ``prior_sigma_m`` > 0
+    the shares are weighted by ``exp(-d^2 / (2 prior_sigma_m^2))``, ``d`` the shift from ``T`` (the hint's
+    uncertainty), before the peaks are picked, and the weighted shares are returned."""
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
@@ -1042,6 +1063,9 @@ def translation_peaks(
     vals = sub.ravel()
     inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
     ijk, vals = ijk[inside], vals[inside]
+    if prior_sigma_m > 0:
+        d2 = np.sum((pos_of(ijk) - c) ** 2, axis=1)
+        vals = vals * np.exp(-0.5 * d2 / prior_sigma_m**2)
     # best correlation first; ties (counts are whole numbers) to the lower cell index
     order = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -vals))
     peaks: list[np.ndarray] = []
