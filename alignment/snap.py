@@ -133,6 +133,7 @@ class SnapParams:
     # prior on their distance from the hint, so in clutter a neighbour that overlays better but lies far from where
     # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
     hint_sigma_m: float = 0.15
+    stop_when_trusted: bool = True  # the hypotheses stop at the first pose the trust model trusts
     hint_sigma_deg: float = 20.0  # ... and its rotation uncertainty (1 sigma, deg): a turned hypothesis's prior
     # a hypothesis starts where the template overlays the scene (within a 2 cm cell): its coarse stages pair no
     # farther than this share of the template's radius, since farther pairs in clutter are the neighbours'
@@ -278,6 +279,7 @@ class _Context:
         )
         self.params = params
         self.radius = template.radius_m
+        self.trust: TrustModel | None = None  # the snap's trust model: the search stops at a pose it trusts
         v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
@@ -700,9 +702,10 @@ def snap(
     renderer = None if K is None else _renderer(template, K, params.coarse_points)
     rng_m = float(np.linalg.norm(hint.translation)) if view.kind != "none" else 0.0
     ctx = _Context(prep, renderer, K, params, template, sensor, rng_m)
+    model = trust or load_trust_model()
+    ctx.trust = model
     T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
     f = _verify(ctx, T)
-    model = trust or load_trust_model()
     conf = 0.0 if ctx.viewless else model.confidence(f)
     T_out = T if T_F_V is None else T_F_V @ T
     return AlignmentResult(
@@ -926,12 +929,19 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     def good(f: Features) -> bool:  # free space is NaN without a viewpoint: nothing to refuse on
         return f.score >= p.accept_score and not f.free_space > p.accept_free_space
 
+    def verified(T: Transform) -> bool:
+        # the trust model vouches for the pose as it stands: in clutter a right pose often scores below
+        # accept_score (the neighbours hide part of it), and the other hypotheses would only cost time
+        if not p.stop_when_trusted or ctx.trust is None or ctx.viewless:
+            return False
+        return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.threshold
+
     best_T = ctx.refine(hint)
     best_f = ctx.features(best_T)
     if not plausible(best_T):
         best_f = Features(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, p.inlier_m)  # any plausible candidate beats it
     n_hyp = 1
-    if good(best_f):
+    if good(best_f) or (best_f.score > 0 and verified(best_T)):
         return best_T, n_hyp, False
     for T0 in _hypotheses(ctx, template, hint):
         n_hyp += 1
@@ -945,8 +955,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         f = ctx.features(T)
         if f.score > best_f.score and plausible(T):
             best_T, best_f = T, f
-        if good(best_f):
-            return best_T, n_hyp, False
+            if good(best_f) or verified(best_T):
+                return best_T, n_hyp, False
     fallback = False
     if best_f.score < p.fallback_score:
         from .icp import fpfh_ransac

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -448,7 +449,7 @@ def bench_align_calibrate(
     0.995``."""
     from alignment.benchmark import CEILING_SUFFIX, read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
-    from alignment.snap import METHODS
+    from alignment.snap import METHODS, SnapParams
     from alignment.verify import TrustModel
 
     if records:
@@ -458,8 +459,10 @@ def bench_align_calibrate(
         ms = split_list(methods) or list(METHODS)
         with progress("calibration set") as bar:
             task = bar.add_task("samples", total=samples)
-            # the features do not depend on the trust model: the calibration never needs a fitted one
+            # the snaps run the whole search (no stop at a trusted pose): the features then do not depend on the
+            # trust model, and the calibration never needs a fitted one
             recs = run_benchmark(
+                params=dataclasses.replace(SnapParams(), stop_when_trusted=False),
                 samples=samples,
                 seed=seed,
                 methods=[m for m in ms if m != "plain"],
