@@ -149,7 +149,7 @@ class SnapParams:
     polish_max_shift_m: float = 0.08
     polish_stages: tuple[tuple[float, int], ...] = ((0.01, 6), (0.005, 6))  # light scene-to-model refinement
     polish_points: int = 1500  # ... on this many scene points
-    n_translation_peaks: int = 2  # per rotation hypothesis
+    n_translation_peaks: int = 4  # per rotation hypothesis
     rotation_step_deg: float = 20.0  # rotation hypotheses: +- this about each object axis
     max_hypotheses: int = 6  # refined at most, best correlation first
     normal_balance: float = 0.5  # normal-space weighting power (0 = off), see icp.normal_space_weights
