@@ -191,6 +191,44 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     assert min(np.linalg.norm(T.translation - off_3cm) for T in peaks) >= 0.015  # against a truth 3 cm off
 
 
+def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbour(valve_scene):
+    """Clutter: a whole copy of the valve 25 cm to the side overlays the template better than the true valve, of
+    which half is hidden. By overlay alone the translation search ranks the copy first; with the hint's prior
+    (``prior_sigma_m``, the snap's ``hint_sigma_m``) the true valve, 2 cm from the hint, comes first."""
+    from alignment.preprocess import prepare_scene
+    from alignment.sensor import KinectSensor
+    from alignment.snap import SnapParams, _Context, _renderer, translation_peaks
+
+    sc = valve_scene
+    t = get_template("valve")
+    p = SnapParams()
+    pts = sc.cloud.points.reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    c = sc.T_cam_obj.translation
+    near = np.linalg.norm(pts - c, axis=1) < t.radius_m
+    obj = pts[near]
+    shift = np.array([0.25, 0.0, 0.0])
+    half = obj[obj[:, 1] < c[1]]  # the true valve with its upper half hidden
+    scene = np.vstack([pts[~near], half, obj + shift])
+    hint = Transform(sc.T_cam_obj.rotation, c + np.array([0.0, 0.02, 0.0]))
+    prep = prepare_scene(
+        scene,
+        hint,
+        template_radius_m=t.radius_m,
+        template_extents_m=t.extents_m,
+        crop_margin_m=p.crop_margin_m,
+        voxel_m=p.voxel_m,
+        remove_plane=True,
+        plane_distance_m=p.plane_distance_m,
+        min_crop_points=p.min_crop_points,
+    )
+    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+    (flat,) = translation_peaks(ctx, hint, n_peaks=1)
+    (prior,) = translation_peaks(ctx, hint, n_peaks=1, prior_sigma_m=p.hint_sigma_m)
+    assert np.linalg.norm(flat.translation - (c + shift)) < 0.03  # the neighbour overlays better
+    assert np.linalg.norm(prior.translation - c) < 0.03  # the prior puts the true valve first
+
+
 @pytest.mark.slow
 def test_a_mesh_file_template_snaps_whatever_its_winding(tmp_path):
     """A user's STL of the box (no symmetry declared) snaps a synthetic box scene from a known perturbation, also
