@@ -191,6 +191,19 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     assert min(np.linalg.norm(T.translation - off_3cm) for T in peaks) >= 0.015  # against a truth 3 cm off
 
 
+def _half_hidden_beside_a_copy(sc) -> tuple[np.ndarray, np.ndarray]:
+    """The valve scene's points (N, 3) in cam with the valve's upper half removed (hidden) and a whole copy of it
+    25 cm to the side; and that shift (3,)."""
+    t = get_template("valve")
+    pts = sc.cloud.points.reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    c = sc.T_cam_obj.translation
+    near = np.linalg.norm(pts - c, axis=1) < t.radius_m
+    obj = pts[near]
+    shift = np.array([0.25, 0.0, 0.0])
+    return np.vstack([pts[~near], obj[obj[:, 1] < c[1]], obj + shift]), shift
+
+
 def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbour(valve_scene):
     """Clutter: a whole copy of the valve 25 cm to the side overlays the template better than the true valve, of
     which half is hidden. By overlay alone the translation search ranks the copy first; with the hint's prior
@@ -202,14 +215,8 @@ def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbo
     sc = valve_scene
     t = get_template("valve")
     p = SnapParams()
-    pts = sc.cloud.points.reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    scene, shift = _half_hidden_beside_a_copy(valve_scene)
     c = sc.T_cam_obj.translation
-    near = np.linalg.norm(pts - c, axis=1) < t.radius_m
-    obj = pts[near]
-    shift = np.array([0.25, 0.0, 0.0])
-    half = obj[obj[:, 1] < c[1]]  # the true valve with its upper half hidden
-    scene = np.vstack([pts[~near], half, obj + shift])
     hint = Transform(sc.T_cam_obj.rotation, c + np.array([0.0, 0.02, 0.0]))
     prep = prepare_scene(
         scene,
@@ -227,6 +234,30 @@ def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbo
     (prior,) = translation_peaks(ctx, hint, n_peaks=1, prior_sigma_m=p.hint_sigma_m)
     assert np.linalg.norm(flat.translation - (c + shift)) < 0.03  # the neighbour overlays better
     assert np.linalg.norm(prior.translation - c) < 0.03  # the prior puts the true valve first
+
+
+def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
+    """The half-hidden valve beside a whole copy, from a hint 2 cm off: the hint's refinement is right but scores
+    low (0.60: half of it is missing), so hypotheses run. A trust model that trusts every pose stops the search
+    there; with ``stop_when_trusted`` off, or a model that trusts none, the other hypotheses are refined too."""
+    import dataclasses
+
+    from alignment.snap import SnapParams
+    from alignment.verify import TrustModel
+
+    sc = valve_scene
+    scene, _ = _half_hidden_beside_a_copy(sc)
+    hint = _perturb(sc.T_cam_obj, [0.0, 0.02, 0.0], [0.0, 0.0, 0.0])
+    every, none = TrustModel.heuristic(), TrustModel.heuristic()
+    every.threshold, none.threshold = 0.0, 1.1  # confidences lie in [0, 1]
+    p = SnapParams()
+    off = dataclasses.replace(p, stop_when_trusted=False)
+    r_every = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every, params=p)
+    r_off = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every, params=off)
+    r_none = snap(scene, "valve", hint, camera=sc.intrinsics, trust=none, params=p)
+    assert r_every.hypotheses < r_off.hypotheses == r_none.hypotheses  # measured 2 against 8
+    for r in (r_every, r_off, r_none):  # the same right answer
+        assert np.linalg.norm(r.T_cam_obj.translation - sc.T_cam_obj.translation) < 0.01
 
 
 @pytest.mark.slow
