@@ -41,6 +41,15 @@ class AlignmentConfig(BaseModel):
     )
     support_max_gap_m: float = Field(0.015, gt=0, description="Largest gap between that face and the plane (m).")
     support_max_tilt_deg: float = Field(10.0, gt=0, lt=90, description="Largest tilt of that face to the plane (deg).")
+    hint_sigma_m: float = Field(
+        0.15,
+        ge=0,
+        description="How far the operator's hint may be off, 1 sigma (m): the search ranks its hypotheses by overlay "
+        "times a Gaussian prior on their distance from the hint (0: overlay only).",
+    )
+    hint_sigma_deg: float = Field(
+        20.0, ge=0, description="... and how far it may be turned, 1 sigma (deg) (0: no prior on the turn)."
+    )
     calibration: str | None = Field(None, description="Trust calibration JSON (default: the shipped one).")
     executor: Literal["local", "dask"] = Field("local", description="ugm eval align executor.")
     workers: int = Field(2, ge=1, description="ugm eval align workers (processes or dask workers).")
@@ -62,4 +71,6 @@ class AlignmentConfig(BaseModel):
             support_contact=self.support_contact,
             support_max_gap_m=self.support_max_gap_m,
             support_max_tilt_deg=self.support_max_tilt_deg,
+            hint_sigma_m=self.hint_sigma_m,
+            hint_sigma_deg=self.hint_sigma_deg,
         )
