@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from alignment import get_template, snap
+from alignment.errors import AlignmentError
 from alignment.sensor import KinectSensor, detect_kinect_steps, sensor_model
 from alignment.viewpoint import resolve_view, virtual_camera
 from datasets import Camera, CameraError, Cloud
@@ -57,7 +58,7 @@ def test_sensor_auto_finds_the_kinect_steps(box_scene):
     rng = np.random.default_rng(0)
     mm = np.round(rng.uniform(0.7, 1.8, 50000), 3)  # a depth camera rounding to millimetres, no disparity steps
     assert not detect_kinect_steps(mm)
-    with pytest.raises(ValueError, match="unknown sensor 'sonar'"):
+    with pytest.raises(AlignmentError, match="unknown sensor 'sonar'"):
         sensor_model("sonar")
     assert sensor_model("lidar").sigma_z(30.0) == pytest.approx(0.01)
 
