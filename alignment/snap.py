@@ -16,10 +16,13 @@ Methods
               chosen pose's last 3 iterations paired exactly with its faces, on the raw measured points, each
               compared with the sensor's expected quantised depth of its face);
               when the verification score of the refined hint is low: more hypotheses (a translation search by
-              3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
-              the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
-              local result is wrong. A template face found resting on the removed plane is seated on it before
-              the last iterations, which then only slide and turn it in the plane (:mod:`alignment.support`).
+              3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes), tried in
+              the order of their overlay times a prior on their distance and turn from the hint
+              (``hint_sigma_m``, ``hint_sigma_deg``), kept by the score, stopped at the first pose the trust
+              model trusts (``stop_when_trusted``); and a global FPFH + RANSAC fallback in the crop only when
+              the score still says the local result is wrong. A template face found resting on the removed
+              plane is seated on it before the last iterations, which then only slide and turn it in the plane
+              (:mod:`alignment.support`).
 """
 
 from __future__ import annotations
@@ -986,7 +989,8 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
     """Extra starting poses, best first: for each of a few rotations (the hint's; turns of +-1/4 symmetry period
     about the symmetry axis; +-``rotation_step_deg`` about the object's axes), the best translations by 3-D
     cross-correlation of occupancy grids (covers large translation errors); all candidates ranked by their
-    correlation (share of the visible template's cells that land on scene cells), at most ``max_hypotheses``."""
+    correlation (share of the visible template's cells that land on scene cells) times the hint's prior on
+    their shift (``hint_sigma_m``) and turn (``hint_sigma_deg``), at most ``max_hypotheses``."""
     p = ctx.params
     axis = np.array(template.symmetry[0].axis, dtype=float) if template.symmetry else np.array([0.0, 0.0, 1.0])
     axis /= np.linalg.norm(axis)
