@@ -1002,6 +1002,7 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
         for sgn in (1.0, -1.0):
             turns.append(np.eye(3)[k] * sgn * step)
     cands: list[tuple[float, int, Transform]] = []
+    far: list[Transform] = []  # the hint rotation's best overlay without the prior (translation_peaks fills it)
     for j, w in enumerate(turns):
         R0 = hint @ Transform.from_rotvec(w) if np.any(w) else hint
         # the turn's prior: its angle from the hint (a turn about the symmetry axis by a quarter period is that far
@@ -1009,11 +1010,22 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
         turn_deg = math.degrees(float(np.linalg.norm(w)))
         w_rot = math.exp(-0.5 * (turn_deg / p.hint_sigma_deg) ** 2) if p.hint_sigma_deg > 0 else 1.0
         for T, c in translation_peaks(
-            ctx, R0, n_peaks=p.n_translation_peaks, with_scores=True, prior_sigma_m=p.hint_sigma_m
+            ctx,
+            R0,
+            n_peaks=p.n_translation_peaks,
+            with_scores=True,
+            prior_sigma_m=p.hint_sigma_m,
+            unweighted_best=far if j == 0 else None,
         ):
             cands.append((c * w_rot, j, T))
     cands.sort(key=lambda x: (-x[0], x[1]))
-    return [T for _, _, T in cands[: p.max_hypotheses]]
+    out = [T for _, _, T in cands[: p.max_hypotheses]]
+    if p.hint_sigma_m > 0 and out:
+        # the hint's rotation at its best overlay whatever its distance keeps the last place: a hint far off on an
+        # uncluttered scene has no nearer candidate that is right
+        if far and min(np.linalg.norm(far[0].translation - T.translation) for T in out) > 0.05:
+            out = out[: p.max_hypotheses - 1] + far
+    return out
 
 
 def translation_peaks(
@@ -1025,13 +1037,15 @@ def translation_peaks(
     max_shift_m: float | None = None,
     with_scores: bool = False,
     prior_sigma_m: float = 0.0,
+    unweighted_best: list | None = None,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
     scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the shifts within ``max_shift_m``:
     direct over a small shift box, by FFT of the grid block those shifts reach otherwise. With
     ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs. With ``prior_sigma_m`` > 0
     the shares are weighted by ``exp(-d^2 / (2 prior_sigma_m^2))``, ``d`` the shift from ``T`` (the hint's
-    uncertainty), before the peaks are picked, and the weighted shares are returned."""
+    uncertainty), before the peaks are picked, and the weighted shares are returned; ``unweighted_best`` (a list)
+    then gets the pose of the best unweighted share appended."""
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
@@ -1078,6 +1092,10 @@ def translation_peaks(
     inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
     ijk, vals = ijk[inside], vals[inside]
     if prior_sigma_m > 0:
+        if unweighted_best is not None and len(vals):
+            # best first, ties to the lower cell index, as below
+            k0 = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -vals))[0]
+            unweighted_best.append(Transform(T.rotation, T.translation + (pos_of(ijk[k0]) - c)))
         d2 = np.sum((pos_of(ijk) - c) ** 2, axis=1)
         vals = vals * np.exp(-0.5 * d2 / prior_sigma_m**2)
     # best correlation first; ties (counts are whole numbers) to the lower cell index
