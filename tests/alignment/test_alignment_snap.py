@@ -239,7 +239,8 @@ def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbo
 def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
     """The half-hidden valve beside a whole copy, from a hint 2 cm off: the hint's refinement is right but scores
     low (0.60: half of it is missing), so hypotheses run. A trust model that trusts every pose stops the search
-    there; with ``stop_when_trusted`` off, or a model that trusts none, the other hypotheses are refined too."""
+    there; with ``stop_when_trusted`` off, or a model that trusts none, the other hypotheses are refined too, and the
+    same way."""
     import dataclasses
 
     from alignment.snap import SnapParams
@@ -256,8 +257,10 @@ def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
     r_off = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every, params=off)
     r_none = snap(scene, "valve", hint, camera=sc.intrinsics, trust=none, params=p)
     assert r_every.hypotheses < r_off.hypotheses == r_none.hypotheses  # measured 2 against 8
-    for r in (r_every, r_off, r_none):  # the same right answer
-        assert np.linalg.norm(r.T_cam_obj.translation - sc.T_cam_obj.translation) < 0.01
+    assert np.linalg.norm(r_every.T_cam_obj.translation - sc.T_cam_obj.translation) < 0.01  # stopped on the valve
+    # the whole search is the same with either model (the model only stops it); on this scene it ends on the whole
+    # copy, which scores 0.88 against the half valve's 0.60 (a half missing with nothing in front of it)
+    assert np.allclose(r_off.T_cam_obj.matrix, r_none.T_cam_obj.matrix)
 
 
 @pytest.mark.slow
