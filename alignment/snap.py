@@ -16,10 +16,13 @@ Methods
               chosen pose's last 3 iterations paired exactly with its faces, on the raw measured points, each
               compared with the sensor's expected quantised depth of its face);
               when the verification score of the refined hint is low: more hypotheses (a translation search by
-              3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes) ranked by
-              the score; and a global FPFH + RANSAC fallback in the crop only when the score still says the
-              local result is wrong. A template face found resting on the removed plane is seated on it before
-              the last iterations, which then only slide and turn it in the plane (:mod:`alignment.support`).
+              3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes), tried in
+              the order of their overlay times a prior on their distance and turn from the hint
+              (``hint_sigma_m``, ``hint_sigma_deg``), kept by the score, stopped at the first pose the trust
+              model trusts (``stop_when_trusted``); and a global FPFH + RANSAC fallback in the crop only when
+              the score still says the local result is wrong. A template face found resting on the removed
+              plane is seated on it before the last iterations, which then only slide and turn it in the plane
+              (:mod:`alignment.support`).
 """
 
 from __future__ import annotations
@@ -129,6 +132,15 @@ class SnapParams:
     accept_free_space: float = 0.03
     fallback_score: float = 0.35  # below this after the hypotheses: run FPFH + RANSAC
     max_shift_from_hint_m: float = 0.40  # candidates farther from the hint are implausible (guesses: <= 31 cm)
+    # the hint's translation uncertainty (1 sigma, m): the hypotheses are ranked by their overlay times a Gaussian
+    # prior on their distance from the hint, so in clutter a neighbour that overlays better but lies far from where
+    # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
+    hint_sigma_m: float = 0.15
+    stop_when_trusted: bool = True  # the hypotheses stop at the first pose the trust model trusts
+    hint_sigma_deg: float = 20.0  # ... and its rotation uncertainty (1 sigma, deg): a turned hypothesis's prior
+    # a hypothesis starts where the template overlays the scene (within a 2 cm cell): its coarse stages pair no
+    # farther than this share of the template's radius, since farther pairs in clutter are the neighbours'
+    local_corr_share: float = 0.5
     max_turn_from_hint_deg: float = 45.0  # ... and turned farther (guesses: <= 31 deg), symmetry-aware
     polish: bool = True  # local search around the chosen pose (itself and the best translation peak <= 8 cm)
     # ... unless its score is already this high: from the guesses on calibration seeds 1000-3000 (620 scenes),
@@ -140,7 +152,7 @@ class SnapParams:
     polish_max_shift_m: float = 0.08
     polish_stages: tuple[tuple[float, int], ...] = ((0.01, 6), (0.005, 6))  # light scene-to-model refinement
     polish_points: int = 1500  # ... on this many scene points
-    n_translation_peaks: int = 2  # per rotation hypothesis
+    n_translation_peaks: int = 4  # per rotation hypothesis
     rotation_step_deg: float = 20.0  # rotation hypotheses: +- this about each object axis
     max_hypotheses: int = 6  # refined at most, best correlation first
     normal_balance: float = 0.5  # normal-space weighting power (0 = off), see icp.normal_space_weights
@@ -270,6 +282,7 @@ class _Context:
         )
         self.params = params
         self.radius = template.radius_m
+        self.trust: TrustModel | None = None  # the snap's trust model: the search stops at a pose it trusts
         v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
@@ -612,14 +625,18 @@ class _Context:
             self.model_target(T), surf, T, kernel_m=kernel, support_normal=self.support_normal
         )
 
-    def refine(self, T: Transform, model: bool = True) -> Transform:
+    def refine(self, T: Transform, model: bool = True, local: bool = False) -> Transform:
         """Coarse-to-fine: template-to-scene stages with the visible template on the whole (plane-free) crop,
         then on the full-resolution points near the pose, then (``model``) scene-to-model stages for the last
         millimetres. Without a viewpoint: scene-to-model stages only (``viewless_stages``, then ``model``)."""
         if self.viewless:
             T = self.model_stages(T, self.params.viewless_stages)
             return self.model_stages(T, self.params.model_stages) if model else T
-        T = self._stages(T, self.params.coarse_stages, False, self.params.coarse_translation_first)
+        stages = self.params.coarse_stages
+        if local:
+            cap = self.params.local_corr_share * self.template.radius_m
+            stages = tuple((min(c, cap), n) for c, n in stages)
+        T = self._stages(T, stages, False, self.params.coarse_translation_first)
         T = self._stages(T, self.params.fine_stages, True)
         return self.model_stages(T, self.params.model_stages) if model else T
 
@@ -688,9 +705,10 @@ def snap(
     renderer = None if K is None else _renderer(template, K, params.coarse_points)
     rng_m = float(np.linalg.norm(hint.translation)) if view.kind != "none" else 0.0
     ctx = _Context(prep, renderer, K, params, template, sensor, rng_m)
+    model = trust or load_trust_model()
+    ctx.trust = model
     T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
     f = _verify(ctx, T)
-    model = trust or load_trust_model()
     conf = 0.0 if ctx.viewless else model.confidence(f)
     T_out = T if T_F_V is None else T_F_V @ T
     return AlignmentResult(
@@ -914,18 +932,25 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     def good(f: Features) -> bool:  # free space is NaN without a viewpoint: nothing to refuse on
         return f.score >= p.accept_score and not f.free_space > p.accept_free_space
 
+    def verified(T: Transform) -> bool:
+        # the trust model vouches for the pose as it stands: in clutter a right pose often scores below
+        # accept_score (the neighbours hide part of it), and the other hypotheses would only cost time
+        if not p.stop_when_trusted or ctx.trust is None or ctx.viewless:
+            return False
+        return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.threshold
+
     best_T = ctx.refine(hint)
     best_f = ctx.features(best_T)
     if not plausible(best_T):
         best_f = Features(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0, p.inlier_m)  # any plausible candidate beats it
     n_hyp = 1
-    if good(best_f):
+    if good(best_f) or (best_f.score > 0 and verified(best_T)):
         return best_T, n_hyp, False
     for T0 in _hypotheses(ctx, template, hint):
         n_hyp += 1
         # template-to-scene stages first; the scene-to-model stages (the last millimetres) only for a
         # candidate that already scores above the best so far
-        T = ctx.refine(T0, model=False)
+        T = ctx.refine(T0, model=False, local=True)
         f = ctx.features(T)
         if f.score <= best_f.score or not plausible(T):
             continue
@@ -933,8 +958,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
         f = ctx.features(T)
         if f.score > best_f.score and plausible(T):
             best_T, best_f = T, f
-        if good(best_f):
-            return best_T, n_hyp, False
+            if good(best_f) or verified(best_T):
+                return best_T, n_hyp, False
     fallback = False
     if best_f.score < p.fallback_score:
         from .icp import fpfh_ransac
@@ -964,7 +989,8 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
     """Extra starting poses, best first: for each of a few rotations (the hint's; turns of +-1/4 symmetry period
     about the symmetry axis; +-``rotation_step_deg`` about the object's axes), the best translations by 3-D
     cross-correlation of occupancy grids (covers large translation errors); all candidates ranked by their
-    correlation (share of the visible template's cells that land on scene cells), at most ``max_hypotheses``."""
+    correlation (share of the visible template's cells that land on scene cells) times the hint's prior on
+    their shift (``hint_sigma_m``) and turn (``hint_sigma_deg``), at most ``max_hypotheses``."""
     p = ctx.params
     axis = np.array(template.symmetry[0].axis, dtype=float) if template.symmetry else np.array([0.0, 0.0, 1.0])
     axis /= np.linalg.norm(axis)
@@ -976,12 +1002,30 @@ def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Tran
         for sgn in (1.0, -1.0):
             turns.append(np.eye(3)[k] * sgn * step)
     cands: list[tuple[float, int, Transform]] = []
+    far: list[Transform] = []  # the hint rotation's best overlay without the prior (translation_peaks fills it)
     for j, w in enumerate(turns):
         R0 = hint @ Transform.from_rotvec(w) if np.any(w) else hint
-        for T, c in translation_peaks(ctx, R0, n_peaks=p.n_translation_peaks, with_scores=True):
-            cands.append((c, j, T))
+        # the turn's prior: its angle from the hint (a turn about the symmetry axis by a quarter period is that far
+        # from the nearest symmetric copy too)
+        turn_deg = math.degrees(float(np.linalg.norm(w)))
+        w_rot = math.exp(-0.5 * (turn_deg / p.hint_sigma_deg) ** 2) if p.hint_sigma_deg > 0 else 1.0
+        for T, c in translation_peaks(
+            ctx,
+            R0,
+            n_peaks=p.n_translation_peaks,
+            with_scores=True,
+            prior_sigma_m=p.hint_sigma_m,
+            unweighted_best=far if j == 0 else None,
+        ):
+            cands.append((c * w_rot, j, T))
     cands.sort(key=lambda x: (-x[0], x[1]))
-    return [T for _, _, T in cands[: p.max_hypotheses]]
+    out = [T for _, _, T in cands[: p.max_hypotheses]]
+    if p.hint_sigma_m > 0 and out:
+        # the hint's rotation at its best overlay whatever its distance keeps the last place: a hint far off on an
+        # uncluttered scene has no nearer candidate that is right
+        if far and min(np.linalg.norm(far[0].translation - T.translation) for T in out) > 0.05:
+            out = out[: p.max_hypotheses - 1] + far
+    return out
 
 
 def translation_peaks(
@@ -992,11 +1036,16 @@ def translation_peaks(
     cell_m: float = 0.02,
     max_shift_m: float | None = None,
     with_scores: bool = False,
+    prior_sigma_m: float = 0.0,
+    unweighted_best: list | None = None,
 ) -> list:
     """Up to ``n_peaks`` translations of pose ``T`` (rotation kept) that best overlay the visible template on the
     scene, by cross-correlation of 3-D occupancy grids (``cell_m`` cells) over the shifts within ``max_shift_m``:
     direct over a small shift box, by FFT of the grid block those shifts reach otherwise. With
-    ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs."""
+    ``with_scores``, ``(pose, share of the template's cells on scene cells)`` pairs. With ``prior_sigma_m`` > 0
+    the shares are weighted by ``exp(-d^2 / (2 prior_sigma_m^2))``, ``d`` the shift from ``T`` (the hint's
+    uncertainty), before the peaks are picked, and the weighted shares are returned; ``unweighted_best`` (a list)
+    then gets the pose of the best unweighted share appended."""
     v = ctx.view(T)
     if len(v.points_obj) < 10:
         return []
@@ -1042,6 +1091,13 @@ def translation_peaks(
     vals = sub.ravel()
     inside = np.linalg.norm(pos_of(ijk) - c, axis=1) <= max_shift_m
     ijk, vals = ijk[inside], vals[inside]
+    if prior_sigma_m > 0:
+        if unweighted_best is not None and len(vals):
+            # best first, ties to the lower cell index, as below
+            k0 = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -vals))[0]
+            unweighted_best.append(Transform(T.rotation, T.translation + (pos_of(ijk[k0]) - c)))
+        d2 = np.sum((pos_of(ijk) - c) ** 2, axis=1)
+        vals = vals * np.exp(-0.5 * d2 / prior_sigma_m**2)
     # best correlation first; ties (counts are whole numbers) to the lower cell index
     order = np.lexsort((np.ravel_multi_index(ijk.T, tuple(shape)), -vals))
     peaks: list[np.ndarray] = []
