@@ -650,6 +650,8 @@ def _renderer(template: Template, intrinsics: Camera, target_points: int) -> Ren
 
 
 # ------------------------------------------------------------------------------ snap
+# Over 80 lines by its signature and docstring (the public entry point's keyword arguments, each documented);
+# the body is a sequence of named steps.
 def snap(
     cloud: Cloud | np.ndarray,
     template: Template | str,
@@ -1064,28 +1066,7 @@ def translation_peaks(
     if np.any(b <= a):
         return []
     occ = np.unique(mi, axis=0)  # occupied kernel cells
-    # corr[s] = sum_j grid[s + j] over occupied kernel cells j (grid zero outside), for the shifts s in [a, b):
-    # it reads only the grid block [a, b + kernel size - 1). Directly when the box is small (the polish's 8 cm),
-    # else by FFT of that block, whose own size (the shifts plus the kernel) keeps every shift from wrapping
-    ks = mi.max(axis=0) + 1
-    e = np.minimum(b + ks - 1, shape)  # the grid cells any shift of the box can reach
-    blk = grid[a[0] : e[0], a[1] : e[1], a[2] : e[2]]
-    if int(np.prod(b - a)) * len(occ) <= 4_000_000:
-        gp = np.zeros(tuple(int(x) for x in b - a + ks - 1), dtype=np.float32)
-        gp[: blk.shape[0], : blk.shape[1], : blk.shape[2]] = blk
-        sub = np.zeros(tuple(int(x) for x in b - a), dtype=np.float32)
-        n0, n1, n2 = sub.shape
-        for j0, j1, j2 in occ:
-            sub += gp[j0 : j0 + n0, j1 : j1 + n1, j2 : j2 + n2]
-    else:
-        from scipy import fft as sfft
-
-        ker = np.zeros(ks, dtype=np.float32)
-        ker[occ[:, 0], occ[:, 1], occ[:, 2]] = 1.0
-        L = tuple(sfft.next_fast_len(int(n), real=True) for n in b - a + ks - 1)
-        corr = sfft.irfftn(sfft.rfftn(blk, L, workers=1) * np.conj(sfft.rfftn(ker, L, workers=1)), L, workers=1)
-        # counts of cells: whole numbers up to the FFT's rounding (~1e-3 here), which must not break ties
-        sub = np.rint(corr[: b[0] - a[0], : b[1] - a[1], : b[2] - a[2]])
+    sub = _shift_correlation(grid, shape, a, b, mi, occ)
     pos_of = lambda ijk: lo + ijk * cell_m + off  # noqa: E731
     ijk = np.stack(np.unravel_index(np.arange(sub.size), sub.shape), axis=1) + a
     vals = sub.ravel()
@@ -1113,3 +1094,31 @@ def translation_peaks(
             break
     out = [Transform(T.rotation, T.translation + (q - c)) for q in peaks]
     return list(zip(out, scores)) if with_scores else out
+
+
+def _shift_correlation(grid: np.ndarray, shape, a: np.ndarray, b: np.ndarray, mi: np.ndarray, occ: np.ndarray):
+    """``(b - a)`` float32 array: for each shift ``s`` in the box ``[a, b)`` (grid cells), the number of the
+    template kernel's occupied cells ``occ`` (kernel indices ``mi``) that land on occupied ``grid`` cells."""
+    # corr[s] = sum_j grid[s + j] over occupied kernel cells j (grid zero outside), for the shifts s in [a, b):
+    # it reads only the grid block [a, b + kernel size - 1). Directly when the box is small (the polish's 8 cm),
+    # else by FFT of that block, whose own size (the shifts plus the kernel) keeps every shift from wrapping
+    ks = mi.max(axis=0) + 1
+    e = np.minimum(b + ks - 1, shape)  # the grid cells any shift of the box can reach
+    blk = grid[a[0] : e[0], a[1] : e[1], a[2] : e[2]]
+    if int(np.prod(b - a)) * len(occ) <= 4_000_000:
+        gp = np.zeros(tuple(int(x) for x in b - a + ks - 1), dtype=np.float32)
+        gp[: blk.shape[0], : blk.shape[1], : blk.shape[2]] = blk
+        sub = np.zeros(tuple(int(x) for x in b - a), dtype=np.float32)
+        n0, n1, n2 = sub.shape
+        for j0, j1, j2 in occ:
+            sub += gp[j0 : j0 + n0, j1 : j1 + n1, j2 : j2 + n2]
+    else:
+        from scipy import fft as sfft
+
+        ker = np.zeros(ks, dtype=np.float32)
+        ker[occ[:, 0], occ[:, 1], occ[:, 2]] = 1.0
+        L = tuple(sfft.next_fast_len(int(n), real=True) for n in b - a + ks - 1)
+        corr = sfft.irfftn(sfft.rfftn(blk, L, workers=1) * np.conj(sfft.rfftn(ker, L, workers=1)), L, workers=1)
+        # counts of cells: whole numbers up to the FFT's rounding (~1e-3 here), which must not break ties
+        sub = np.rint(corr[: b[0] - a[0], : b[1] - a[1], : b[2] - a[2]])
+    return sub
