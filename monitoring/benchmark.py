@@ -601,6 +601,7 @@ def load_task_set(library, robot: str, task: str) -> dict:
     d["joint"] = [r.raw_channels(joint_names) for r in recs]
     d["groups"] = [r.placement for r in recs]
     d["outcomes"] = [r.outcome for r in recs]
+    d["spans"] = [r.meta.get("segment_times_s") if isinstance(r.meta, dict) else None for r in recs]
     return d
 
 
@@ -652,6 +653,7 @@ class _SplitRun:
     match: list = field(default_factory=list)
     choices: list = field(default_factory=list)
     inner: list = field(default_factory=list)
+    phase_choices: list = field(default_factory=list)
 
 
 def run_split_bench(
@@ -722,7 +724,10 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
         times=[data["t"][i] for i in train],
         groups=g_train,
         tuning=tuning,
+        spans=None if data.get("spans") is None else [data["spans"][i] for i in train],
     )
+    if mon.phase_rule is not None:
+        run.phase_choices.append(mon.phase_rule.label)
     for e in test:
         t1, c1 = time.perf_counter(), time.thread_time()
         v = mon.classify(data["q"][e])
@@ -732,7 +737,7 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
         run.unknown[e] = v.status == "unknown"
         run.match.append(_matches_brute(mon, data["q"][e], v))
         if online:
-            run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e])
+            run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e], (data.get("spans") or [None] * M)[e])
 
 
 def _matches_brute(mon: Monitor, q: np.ndarray, v) -> bool:
@@ -746,10 +751,11 @@ def _matches_brute(mon: Monitor, q: np.ndarray, v) -> bool:
     return got == want and np.allclose([m.distance for m in v.nearest], b.distance, rtol=1e-9, atol=1e-9)
 
 
-def _stream_flag(mon: Monitor, t: np.ndarray, q: np.ndarray, chunk: int = 5) -> float | None:
+def _stream_flag(mon: Monitor, t: np.ndarray, q: np.ndarray, spans=None, chunk: int = 5) -> float | None:
     """Stream one execution through the monitor's online rules, ``chunk`` samples at a time (as the simulation's
-    step monitor feeds it); the time of the first flag (seconds from the start) or None."""
-    s = mon.stream()
+    step monitor feeds it), with its plan's phase ``spans`` when known (the phase-envelope rule); the time of
+    the first flag (seconds from the start) or None."""
+    s = mon.stream(spans)
     t = np.asarray(t, dtype=np.float64)
     for i in range(0, len(t), chunk):
         v = s.update(t[i : i + chunk], q[i : i + chunk])
@@ -829,6 +835,7 @@ def _split_summary(
         "n_placements": len({g for g in (data.get("groups") or []) if g is not None}) or None,
         "tuned_choice": _counts(run.choices),
         "tuned_inner_accuracy": {"median": float(np.median(run.inner))} if run.inner else {},
+        "online_phase_chosen": _counts(run.phase_choices),
         "seed": seed,
         "settings": asdict(settings),
     }

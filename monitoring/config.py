@@ -116,6 +116,22 @@ class MonitorSettingsConfig(BaseModel):
         "library's leave-one-out says (most detections within the choice budget).",
     )
     online_choice_budget: float = Field(0.02, ge=0.0, lt=1.0, description="False-alarm budget of that choice.")
+    online_phase: bool = Field(
+        True,
+        description="A task-representation library whose executions carry their phases calibrates the "
+        "phase-envelope rule (monitoring.phase); a stream given its plan's phases flags with it instead of the "
+        "cost rules (unlike-success, failed-neighbours).",
+    )
+    online_phase_budget: float = Field(
+        0.01,
+        ge=0.0,
+        lt=1.0,
+        description="Phase envelope: false-alarm budget on new successes (at most max(1, floor(budget * (S + 1))) "
+        "terms, each flagging none of the S successes leave-one-placement-out).",
+    )
+    online_phase_within_s: float = Field(
+        0.5, gt=0.0, description="Phase envelope: a failure counts as detected when flagged this soon after its event."
+    )
 
 
 class ExecutionConfig(BaseModel):

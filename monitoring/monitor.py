@@ -22,6 +22,7 @@ from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
 from .novelty import NoveltyCalibration, NoveltyFeatures, allowed_false_alarms, select_novelty
+from .phase import PhaseRule, default_phase_grid, select_phase_rule
 from .online import (
     BreakawayCalibration,
     BreakawayFeatures,
@@ -91,6 +92,12 @@ class MonitorSettings:
     #: budget (one false alarm is already more), so it keeps the first local rule of ``online_rules`` alone.
     online_choose_rules: bool = False
     online_choice_budget: float = 0.02
+    #: The phase-envelope rule (:mod:`monitoring.phase`): calibrated when the library's executions carry their
+    #: phase spans and task channels; a stream given its plan's spans (:meth:`Monitor.stream`) then flags with it
+    #: instead of the cost rules. Budget on new successes' false alarms; detection counted within ``within_s``.
+    online_phase: bool = False
+    online_phase_budget: float = 0.01
+    online_phase_within_s: float = 0.5
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -132,6 +139,9 @@ class MonitorSettings:
             online_novelty_margin=cfg.online_novelty_margin,
             online_choose_rules=cfg.online_choose_rules,
             online_choice_budget=cfg.online_choice_budget,
+            online_phase=cfg.online_phase,
+            online_phase_budget=cfg.online_phase_budget,
+            online_phase_within_s=cfg.online_phase_within_s,
         )
 
     def log1p_compared(self) -> tuple[int, ...]:
@@ -315,8 +325,9 @@ class Monitor:
     :class:`DTWKNNClassifier` on the representation), ``refs`` (representations), ``labels``, ``ids``,
     ``channel_names`` (of the recorded series it takes), ``representation`` (``joint``, ``task`` or None),
     ``rate_hz`` (the library's recording rate, None when not known), ``tuning`` (the
-    :class:`~monitoring.tuning.TuningResult`, None without tuning), ``online_calibration``, ``skipped`` (the library
-    records :meth:`from_library` left out, empty otherwise).
+    :class:`~monitoring.tuning.TuningResult`, None without tuning), ``online_calibration``, ``phase_rule`` (the
+    calibrated :class:`~monitoring.phase.PhaseRule`, None when not calibrated), ``skipped`` (the library records
+    :meth:`from_library` left out, empty otherwise).
     """
 
     def __init__(
@@ -342,6 +353,7 @@ class Monitor:
         self.representation: str | None = None
         self.rate_hz: float | None = None
         self.tuning: TuningResult | None = None
+        self.phase_rule: PhaseRule | None = None
         self.n_input_channels = refs[0].shape[1] if settings.channels is None else None
 
     @property
@@ -401,13 +413,16 @@ class Monitor:
         times: Sequence[np.ndarray] | None = None,
         groups: Sequence[Any] | None = None,
         tuning: TuningResult | None = None,
+        spans: Sequence[dict | None] | None = None,
     ) -> Monitor:
         """Fit on raw series ``(N_i, C)`` with their labels and, for failures, when they failed (``event_times``,
         seconds from the start; used by the online rules; ``times`` (N_i,) the sample times, which place each
         event on its series for the break-away rule's choice of settings -- without them a failure counts as
         detected if flagged anywhere). ``groups`` (one per series, e.g. the valve placement) make the tuning and
         the outlier threshold leave-one-group-out. With ``settings.tune`` the classifier's settings are chosen
-        first (:func:`monitoring.tuning.tune`), or taken from ``tuning`` (a cached choice). Raises
+        first (:func:`monitoring.tuning.tune`), or taken from ``tuning`` (a cached choice). ``spans`` (one per
+        series: phase name -> (start, end) s, the recording's ``segment_times_s``) with ``settings.online_phase``
+        calibrate the phase-envelope rule when every series has them and the channels are the task ones. Raises
         :class:`EmptyLibraryError` for no series, no successful execution or a single class, :class:`SeriesError`
         for unusable series."""
         if len(series) == 0:
@@ -462,7 +477,33 @@ class Monitor:
         )
         mon.n_input_channels = C
         mon.tuning = tuning if settings.tune else None
+        mon.phase_rule = cls._calibrate_phase(raw, labels, settings, channel_names, times, spans, groups, event_times)
         return mon
+
+    @staticmethod
+    def _calibrate_phase(raw, labels, settings, channel_names, times, spans, groups, event_times) -> PhaseRule | None:
+        """The phase-envelope rule on the raw series, or None when it does not apply (off, no spans or times,
+        not the task channels, successes in fewer than two placements)."""
+        if not settings.online_phase or spans is None or times is None or any(s is None for s in spans):
+            return None
+        grid = default_phase_grid(channel_names)
+        if not grid:
+            return None
+        ok = labels == settings.success_label
+        g = list(groups) if groups is not None else list(range(len(raw)))
+        if len({g[m] for m in np.flatnonzero(ok)}) < 2:
+            return None
+        return select_phase_rule(
+            raw,
+            times,
+            spans,
+            ok,
+            list(groups) if groups is not None else [None] * len(raw),
+            list(event_times) if event_times is not None else [None] * len(raw),
+            grid=grid,
+            budget=settings.online_phase_budget,
+            within_s=settings.online_phase_within_s,
+        )
 
     @staticmethod
     def _calibrate_online(
@@ -577,6 +618,7 @@ class Monitor:
             times=[r.t for r in recs],
             groups=groups,
             tuning=tuning,
+            spans=[r.meta.get("segment_times_s") if isinstance(r.meta, dict) else None for r in recs],
         )
         if settings.tune and tuning is None and mon.tuning is not None:
             library.put_fit(robot, task, representation, key, mon.tuning.to_dict())
@@ -596,15 +638,24 @@ class Monitor:
             raise EmptyLibraryError("no library execution to compare against")
         return self.classifier.verdict_from_neighbours(r.distance, r.index)
 
-    def stream(self) -> OnlineMonitor:
-        """A fresh online monitor for one running execution (feed raw samples at the recording rate)."""
+    def stream(self, spans: dict | None = None) -> OnlineMonitor:
+        """A fresh online monitor for one running execution (feed raw samples at the recording rate, times from
+        its start). With the execution's phase ``spans`` (its plan's, ``TaskFrame.spans``: phase name ->
+        (start, end) s) and a calibrated phase rule, the phase-envelope rule flags instead of the cost rules
+        (unlike-success, failed-neighbours); the local rules stay."""
+        from dataclasses import replace
+
         s = self.settings
+        cal, phase = self.online_calibration, None
+        if spans is not None and self.phase_rule is not None:
+            phase = self.phase_rule.stream(spans)
+            cal = replace(cal, rules=tuple(r for r in cal.rules if r not in ("unlike-success", "failed-neighbours")))
         return OnlineMonitor(
             self.refs,
             self.labels,
             window=s.window,
             normaliser=self.classifier.normaliser_,
-            calibration=self.online_calibration,
+            calibration=cal,
             ids=self.ids,
             decimate=s.decimate,
             success_label=s.success_label,
@@ -613,4 +664,5 @@ class Monitor:
             vote_lead_s=s.online_vote_lead_s,
             channels=s.channels,
             n_input_channels=self.n_channels,
+            phase=phase,
         )

@@ -676,7 +676,9 @@ class OnlineMonitor:
     :func:`calibrate_online`; decimate : keep every ``decimate``-th received sample (refs are already decimated);
     log1p_channels : channels (of the received samples) that the representation takes ``log1p`` of (refs
     already transformed); channels : the received channels compared, in order (None: all; refs already
-    restricted); n_input_channels : how many channels each received sample has (default: the refs').
+    restricted); n_input_channels : how many channels each received sample has (default: the refs'); phase : a
+    :class:`monitoring.phase.PhaseStream` judging every received sample (not only the decimated ones) on the
+    received channels, times from the first sample; its hit flags at once (its terms carry their own persistence).
     """
 
     def __init__(
@@ -696,7 +698,9 @@ class OnlineMonitor:
         vote_lead_s: float = 0.0,
         channels: Sequence[int] | None = None,
         n_input_channels: int | None = None,
+        phase=None,
     ):
+        self.phase = phase  # a monitoring.phase.PhaseStream: judged on every received sample, as received
         self.labels = np.asarray(list(labels), dtype=object)
         if len(refs) == 0:
             raise EmptyLibraryError("online monitor needs at least one reference execution")
@@ -746,6 +750,7 @@ class OnlineMonitor:
         t = check_times(t, len(q), what="samples t")
         if self.last_t is not None and len(t) and t[0] < self.last_t:
             raise SeriesError(f"samples t: time goes backwards ({self.last_t:.6f} s -> {t[0]:.6f} s)")
+        q_in = q
         if self.log1p_channels:
             q = q.copy()
             q[:, self.log1p_channels] = np.log1p(np.maximum(q[:, self.log1p_channels], 0.0))
@@ -754,7 +759,9 @@ class OnlineMonitor:
         qn = self.normaliser(q)
         if self.t0 is None and len(t):
             self.t0 = float(t[0])
-        for ti, xr, x in zip(t, q, qn):
+        for ti, xr, x, xin in zip(t, q, qn, q_in):
+            if self.phase is not None and self.phase.push(float(ti) - self.t0, xin) and self.flagged_at is None:
+                self.flagged_at = float(ti)
             if self.n_received % self.decimate == 0:
                 self.costs = self.stream.push(x)
                 i = self.stream.i - 1

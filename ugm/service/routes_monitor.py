@@ -356,7 +356,7 @@ class MonitorService:
                 body.task,
                 names,
                 mon,
-                mon.stream(),
+                mon.stream(frame.frame.spans if frame is not None else None),
                 limits,
                 representation=body.representation,
                 plan_id=body.plan_id,

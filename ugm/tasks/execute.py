@@ -215,8 +215,8 @@ class _Watch:
 
     def __init__(self, monitor: Monitor, plan: Plan, settings: ExecutionConfig):
         self.monitor = monitor
-        self.online = monitor.stream()
         self.frame = TaskFrame.of(plan).stream() if monitor.representation == "task" else None
+        self.online = monitor.stream(self.frame.frame.spans if self.frame is not None else None)
         self.stop_on_flag = bool(settings.stop_on_flag)
         self.trace: list[dict] = []
         self.verdict = None

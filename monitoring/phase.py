@@ -1,0 +1,319 @@
+"""The phase-envelope online rule: a physical channel leaves the band the successes showed at the same point of
+the plan.
+
+A valve turn has phases known from its plan (approach, the hand closing, turn, hold, return, hold, retreat;
+:func:`monitoring.physics.valve.valve_plan_signal`). The same physical event shows on the same channel at the
+same point of every plan: the fingers closing on air or on a spoke collapse the gripper width where every success
+stops at the tube; a rim sliding through the pads or leaving them changes the width during the turn; a collision
+raises the wrench on the approach. Each sample's *phase coordinate* ``u = k + (t - a_k) / (b_k - a_k)`` in phase
+``k = [a_k, b_k)`` maps plans of other durations onto one timeline, cut into ``bins_per_phase`` bins a phase.
+
+A *term* (:class:`PhaseTerm`) is a set of channels, taken as levels and, with ``lag``, also their change over the
+last ``lag`` samples (recording rate), each divided by its standard deviation over the successes' samples. Its
+exceedance at a sample is the largest amount by which a feature lies outside the successes' range (min / max) in
+the same bin widened by ``band`` bins; it *hits* when the exceedance stays above the term's limit for ``persist``
+samples in a row. The rule flags when any of its terms hits.
+
+Calibration (:func:`select_phase_rule`), all leave-one-group-out (a group is a valve placement: a new placement's
+success is judged against the envelope of the other placements): each success's *score* for a term is its
+largest ``persist``-sample exceedance against the other groups' successes. A term's limit is ``margin`` times
+the largest success score, so it flags none of the S calibration successes and, the scores being exchangeable, a
+new success with probability at most ``1 / (S + 1)``. Terms are chosen greedily from a grid -- each time the one
+adding most failures detected within ``within_s`` of their physical event (each failure scored against the other
+groups' successes) -- up to ``max(1, floor(budget * (S + 1)))`` terms, which keeps the union bound on a new
+success's false-alarm probability, ``terms / (S + 1)``, within ``budget``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import EmptyLibraryError, SeriesError
+
+__all__ = [
+    "PHASES",
+    "PhaseTerm",
+    "PhaseRule",
+    "PhaseStream",
+    "phase_bins",
+    "select_phase_rule",
+    "default_phase_grid",
+]
+
+#: The valve run's phases in order (the keys of ``Execution.segment_times_s`` / ``TaskFrame.spans``).
+PHASES: tuple[str, ...] = ("approach", "approach_hold", "turn", "turn_hold", "return", "return_hold", "retreat")
+
+
+def phase_bins(t_rel: np.ndarray, spans: Mapping[str, Sequence[float]], bins_per_phase: int) -> np.ndarray:
+    """Bin index ``(N,)`` int of samples at ``t_rel`` (N,) seconds from the start, in ``[0, 7 * bins_per_phase)``;
+    samples before the first phase fall in bin 0, after the last in the last bin. ``spans``: phase name ->
+    ``(start, end)`` seconds; every name of :data:`PHASES` is needed."""
+    missing = [p for p in PHASES if p not in spans]
+    if missing:
+        raise SeriesError(f"phase spans miss {missing}; the phase-envelope rule needs every phase of {list(PHASES)}")
+    t_rel = np.asarray(t_rel, dtype=np.float64).reshape(-1)
+    starts = np.array([float(spans[p][0]) for p in PHASES])
+    ends = np.array([float(spans[p][1]) for p in PHASES])
+    k = np.clip(np.searchsorted(starts, t_rel, side="right") - 1, 0, len(PHASES) - 1)
+    frac = np.clip((t_rel - starts[k]) / np.maximum(ends[k] - starts[k], 1e-9), 0.0, 1.0 - 1e-9)
+    return (k * bins_per_phase + np.floor(frac * bins_per_phase)).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class PhaseTerm:
+    """One term of the rule: ``channels`` (indices into the series' channels), ``lag`` (0: levels only; else
+    the change over ``lag`` recorded samples stacked after the levels), ``persist`` (samples in a row)."""
+
+    channels: tuple[int, ...]
+    lag: int = 0
+    persist: int = 1
+    name: str = ""
+
+    def __post_init__(self):
+        if len(self.channels) == 0 or min(self.channels) < 0:
+            raise ValueError(f"phase term channels must be non-empty channel indices, got {self.channels}")
+        if int(self.lag) < 0 or int(self.persist) < 1:
+            raise ValueError(f"phase term lag must be >= 0 and persist >= 1, got {self.lag}, {self.persist}")
+
+    def label(self) -> str:
+        return f"{self.name or ','.join(map(str, self.channels))} lag{self.lag} persist{self.persist}"
+
+    def features(self, x: np.ndarray) -> np.ndarray:
+        """Un-scaled features ``(N, F)`` of a series ``x`` (N, C), causal (the change from the first sample
+        while fewer than ``lag`` have arrived)."""
+        x = np.asarray(x, dtype=np.float64)
+        if max(self.channels) >= x.shape[1]:
+            raise SeriesError(f"phase term channel {max(self.channels)} does not exist: {x.shape[1]} channels")
+        f = x[:, list(self.channels)]
+        if self.lag:
+            idx = np.maximum(np.arange(len(x)) - int(self.lag), 0)
+            f = np.concatenate([f, f - f[idx]], axis=1)
+        return f
+
+
+def default_phase_grid(channel_names: Sequence[str] | None) -> tuple[PhaseTerm, ...]:
+    """The candidate terms for the task representation's channels (empty for other channels): the gripper
+    width, the wrist force, the wrist torque, the tracking error, the turn lag, the approach's peak force and
+    tracking error (memory channels), the contact channels together, the width with the approach peaks; each
+    as levels and with the change over 5 samples (0.1 s at 50 Hz), flagging on 1 or 3 samples in a row."""
+    names = list(channel_names or ())
+    groups = {
+        "width": ("gripper_width_m",),
+        "force": ("force_x_n", "force_y_n", "force_z_n"),
+        "torque": ("torque_x_nm", "torque_y_nm", "torque_z_nm"),
+        "tracking": ("track_x_m", "track_y_m", "track_z_m"),
+        "lag": ("turn_lag",),
+        "approach": ("approach_force_peak_ln", "approach_track_peak_ln"),
+    }
+    if not all(n in names for g in groups.values() for n in g):
+        return ()
+    groups["contact"] = tuple(n for g in ("width", "force", "torque", "tracking") for n in groups[g])
+    groups["width+approach"] = groups["width"] + groups["approach"]
+    out = []
+    for gname, chans in groups.items():
+        for lag in (0, 5):
+            for persist in (1, 3):
+                out.append(PhaseTerm(tuple(names.index(n) for n in chans), lag, persist, gname))
+    return tuple(out)
+
+
+def _bin_extremes(F: Sequence[np.ndarray], bins: Sequence[np.ndarray], n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bin min and max ``(n_bins, F)`` of the features of several series (inf / -inf in empty bins)."""
+    d = F[0].shape[1]
+    lo = np.full((n_bins, d), np.inf)
+    hi = np.full((n_bins, d), -np.inf)
+    for f, b in zip(F, bins):
+        np.minimum.at(lo, b, f)
+        np.maximum.at(hi, b, f)
+    return lo, hi
+
+
+def _widen(lo: np.ndarray, hi: np.ndarray, band: int) -> tuple[np.ndarray, np.ndarray]:
+    lo2, hi2 = lo.copy(), hi.copy()
+    for s in range(1, band + 1):
+        lo2[s:] = np.minimum(lo2[s:], lo[:-s])
+        lo2[:-s] = np.minimum(lo2[:-s], lo[s:])
+        hi2[s:] = np.maximum(hi2[s:], hi[:-s])
+        hi2[:-s] = np.maximum(hi2[:-s], hi[s:])
+    return lo2, hi2
+
+
+def _exceedance(f: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Largest scaled amount ``(N,)`` by which a sample's features lie outside the bin's range (0 inside; a bin
+    no success reached counts as inside: nothing is known there)."""
+    e = np.maximum(np.maximum(f - hi[b], lo[b] - f), 0.0) / scale
+    e = np.where(np.isfinite(e), e, 0.0)
+    return e.max(axis=1)
+
+
+def _run_min(e: np.ndarray, persist: int) -> np.ndarray:
+    """``min(e[i - persist + 1 .. i])`` (0 for the first ``persist - 1`` samples)."""
+    if persist <= 1:
+        return e
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    return sliding_window_view(np.concatenate([np.zeros(persist - 1), e]), persist).min(axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class _FittedTerm:
+    term: PhaseTerm
+    scale: np.ndarray  # (F,)
+    lo: np.ndarray  # (n_bins, F), widened
+    hi: np.ndarray
+    limit: float
+
+
+@dataclass(frozen=True, eq=False)
+class PhaseRule:
+    """A calibrated phase-envelope rule: its terms (envelope, scale, limit each), the bins per phase, and what
+    the calibration measured (``report``: per chosen term its inner detections and the successes' largest
+    score)."""
+
+    terms: tuple[_FittedTerm, ...]
+    bins_per_phase: int
+    report: tuple[dict, ...] = ()
+
+    @property
+    def label(self) -> str:
+        return " | ".join(t.term.label() for t in self.terms) or "none"
+
+    def first_hit(self, x: np.ndarray, t_rel: np.ndarray, spans) -> int | None:
+        """Index of the first sample of a whole series ``x`` (N, C) at ``t_rel`` (N,) s at which a term hits."""
+        b = phase_bins(t_rel, spans, self.bins_per_phase)
+        first = None
+        for ft in self.terms:
+            e = _run_min(_exceedance(ft.term.features(x), b, ft.lo, ft.hi, ft.scale), ft.term.persist)
+            hit = np.flatnonzero(e > ft.limit)
+            if len(hit) and (first is None or hit[0] < first):
+                first = int(hit[0])
+        return first
+
+    def stream(self, spans) -> PhaseStream:
+        return PhaseStream(self, spans)
+
+
+class PhaseStream:
+    """The rule over one running execution: :meth:`push` one sample at a time (seconds from the start)."""
+
+    def __init__(self, rule: PhaseRule, spans):
+        phase_bins(np.zeros(1), spans, rule.bins_per_phase)  # checks the spans
+        self.rule = rule
+        self.spans = {p: tuple(spans[p]) for p in PHASES}
+        self.keep = 1 + max((ft.term.lag for ft in rule.terms), default=0)
+        self.recent: list[np.ndarray] = []
+        self.runs = [0] * len(rule.terms)
+
+    def push(self, t_rel: float, x: np.ndarray) -> bool:
+        """Whether a term hits at this sample ``x`` (C,)."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        self.recent.append(x)
+        del self.recent[: -self.keep]
+        b = int(phase_bins(np.array([t_rel]), self.spans, self.rule.bins_per_phase)[0])
+        hit = False
+        for j, ft in enumerate(self.rule.terms):
+            ch = list(ft.term.channels)
+            f = x[ch]
+            if ft.term.lag:
+                prev = self.recent[max(len(self.recent) - 1 - ft.term.lag, 0)][ch]
+                f = np.concatenate([f, f - prev])
+            e = np.maximum(np.maximum(f - ft.hi[b], ft.lo[b] - f), 0.0) / ft.scale
+            e = float(np.max(np.where(np.isfinite(e), e, 0.0)))
+            self.runs[j] = self.runs[j] + 1 if e > ft.limit else 0
+            hit = hit or self.runs[j] >= ft.term.persist
+        return hit
+
+
+def select_phase_rule(
+    series: Sequence[np.ndarray],
+    times: Sequence[np.ndarray],
+    spans: Sequence[Mapping[str, Sequence[float]]],
+    is_success: Sequence[bool],
+    groups: Sequence,
+    events_s: Sequence[float | None],
+    *,
+    grid: Sequence[PhaseTerm],
+    budget: float = 0.01,
+    margin: float = 1.0,
+    within_s: float = 0.5,
+    bins_per_phase: int = 20,
+    band: int = 1,
+) -> PhaseRule:
+    """Calibrate the rule on library executions (module docstring): ``series`` (N_i, C) at the recording rate
+    with sample ``times`` (N_i,) s, their phase ``spans``, ``is_success``, ``groups`` (placements; every
+    execution its own group when they are all None) and ``events_s`` (a failure's physical event, seconds from
+    its start; None: counted detected if flagged at all). Raises :class:`EmptyLibraryError` without at least two
+    groups holding successes (nothing to judge a placement's successes against)."""
+    if not grid:
+        raise SeriesError("the phase-envelope rule needs candidate terms (the task representation's channels)")
+    ok = np.asarray(list(is_success), dtype=bool)
+    M = len(series)
+    g = np.asarray([m if v is None else v for m, v in enumerate(groups)], dtype=object)
+    ug = sorted(set(g.tolist()), key=str)
+    gi = np.array([ug.index(v) for v in g])
+    if len(set(gi[ok].tolist())) < 2:
+        raise EmptyLibraryError("the phase-envelope rule needs successes in at least two placements")
+    t_rel = [np.asarray(t, dtype=np.float64) - float(t[0]) for t in times]
+    bins = [phase_bins(t_rel[m], spans[m], bins_per_phase) for m in range(M)]
+    n_bins = len(PHASES) * bins_per_phase
+    succ = np.flatnonzero(ok)
+    fail = np.flatnonzero(~ok)
+    S = len(succ)
+    max_terms = max(1, int(np.floor(budget * (S + 1) + 1e-9)))
+    cands = []
+    for term in grid:
+        F = [term.features(x) for x in series]
+        scale = np.std(np.concatenate([F[m] for m in succ]), axis=0)
+        scale = np.where(scale > 1e-12, scale, 1.0)
+        # per-group extremes of the successes, then each group's envelope from the others
+        G = len(ug)
+        glo = np.full((G, n_bins, F[0].shape[1]), np.inf)
+        ghi = np.full_like(glo, -np.inf)
+        for k in range(G):
+            mem = [m for m in succ if gi[m] == k]
+            if mem:
+                glo[k], ghi[k] = _bin_extremes([F[m] for m in mem], [bins[m] for m in mem], n_bins)
+        score = np.zeros(M)
+        first = [None] * M
+        curves = {}
+        for k in range(G):
+            lo, hi = _widen(np.delete(glo, k, axis=0).min(axis=0), np.delete(ghi, k, axis=0).max(axis=0), band)
+            for m in np.flatnonzero(gi == k):
+                curves[m] = _run_min(_exceedance(F[m], bins[m], lo, hi, scale), term.persist)
+                score[m] = curves[m].max() if len(curves[m]) else 0.0
+        limit = float(margin * score[succ].max())
+        det = np.zeros(len(fail), dtype=bool)
+        for j, m in enumerate(fail):
+            hit = np.flatnonzero(curves[m] > limit)
+            if len(hit):
+                first[m] = float(t_rel[m][hit[0]])
+                ev = events_s[m]
+                det[j] = ev is None or first[m] - float(ev) <= within_s
+        lo, hi = _widen(glo.min(axis=0), ghi.max(axis=0), band)
+        cands.append((_FittedTerm(term, scale, lo, hi, limit), det))
+    chosen, report = [], []
+    covered = np.zeros(len(fail), dtype=bool)
+    while len(chosen) < max_terms:
+        gains = [int((d & ~covered).sum()) for _, d in cands]
+        j = int(np.argmax(gains))
+        if gains[j] == 0 and chosen:
+            break
+        ft, d = cands.pop(j)
+        covered |= d
+        chosen.append(ft)
+        report.append(
+            {
+                "term": ft.term.label(),
+                "limit": ft.limit,
+                "inner_detected": int(d.sum()),
+                "inner_detected_cumulative": int(covered.sum()),
+                "inner_failures": len(fail),
+                "inner_successes": S,
+            }
+        )
+        if not cands:
+            break
+    return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
