@@ -728,16 +728,17 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
     )
     if mon.phase_rule is not None:
         run.phase_choices.append(mon.phase_rule.label)
+    spans = data.get("spans") or [None] * M
     for e in test:
         t1, c1 = time.perf_counter(), time.thread_time()
-        v = mon.classify(data["q"][e])
+        v = mon.classify(data["q"][e], times=data["t"][e], spans=spans[e])
         run.ms.append((time.perf_counter() - t1) * 1e3)
         run.cpu_ms.append((time.thread_time() - c1) * 1e3)
         run.called[e] = v.status != "ok"
         run.unknown[e] = v.status == "unknown"
         run.match.append(_matches_brute(mon, data["q"][e], v))
         if online:
-            run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e], (data.get("spans") or [None] * M)[e])
+            run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e], spans[e])
 
 
 def _matches_brute(mon: Monitor, q: np.ndarray, v) -> bool:

@@ -22,7 +22,6 @@ from .classifier import DTWKNNClassifier, MonitorVerdict
 from .dtw import Normalisation, check_series
 from .errors import EmptyLibraryError, SeriesError
 from .novelty import NoveltyCalibration, NoveltyFeatures, allowed_false_alarms, select_novelty
-from .phase import PhaseRule, default_phase_grid, select_phase_rule
 from .online import (
     BreakawayCalibration,
     BreakawayFeatures,
@@ -32,6 +31,7 @@ from .online import (
     calibrate_online,
     select_breakaway,
 )
+from .phase import PhaseRule, default_phase_grid, select_phase_rule
 from .tuning import TuningGrid, TuningResult, default_grid, grid_key, tune
 
 __all__ = ["MonitorSettings", "Monitor", "represent", "local_rules", "LocalRules", "event_index"]
@@ -628,15 +628,34 @@ class Monitor:
         return mon
 
     # ------------------------------------------------------------------ use
-    def classify(self, q: np.ndarray, *, exclude: int | None = None) -> MonitorVerdict:
+    def classify(
+        self,
+        q: np.ndarray,
+        *,
+        exclude: int | None = None,
+        times: np.ndarray | None = None,
+        spans: dict | None = None,
+    ) -> MonitorVerdict:
         """Verdict on one finished execution, raw ``(N, C)`` as recorded. ``exclude`` leaves out one library row
-        (leave-one-out evaluation)."""
-        x = represent(check_series(q, n_channels=self.n_channels, what="execution"), self.settings)
+        (leave-one-out evaluation). With its sample ``times`` (N,) s and its plan's phase ``spans`` and a
+        calibrated phase rule, an execution the kNN calls a success is called failed when the phase-envelope
+        rule hits anywhere on it (a physical channel left every success's band at that point of the plan)."""
+        q = check_series(q, n_channels=self.n_channels, what="execution")
+        x = represent(q, self.settings)
         xn = self.classifier.normaliser_(x)
         r = self.classifier.index_.knn(xn, self.settings.n_neighbors, exclude=exclude)
         if len(r.index) == 0:
             raise EmptyLibraryError("no library execution to compare against")
-        return self.classifier.verdict_from_neighbours(r.distance, r.index)
+        v = self.classifier.verdict_from_neighbours(r.distance, r.index)
+        if v.status == "ok" and self.phase_rule is not None and times is not None and spans is not None:
+            t = np.asarray(times, dtype=np.float64).reshape(-1)
+            if len(t) != len(q):
+                raise SeriesError(f"execution: {len(t)} sample times for {len(q)} samples")
+            if self.phase_rule.first_hit(q, t - t[0], spans) is not None:
+                from dataclasses import replace
+
+                v = replace(v, status="failed", label=self.settings.outlier_label)
+        return v
 
     def stream(self, spans: dict | None = None) -> OnlineMonitor:
         """A fresh online monitor for one running execution (feed raw samples at the recording rate, times from

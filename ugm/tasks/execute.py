@@ -221,6 +221,7 @@ class _Watch:
         self.trace: list[dict] = []
         self.verdict = None
         self.series: list[np.ndarray] = []
+        self.times: list[np.ndarray] = []
 
     def __call__(self, t: np.ndarray, samples: dict) -> bool:
         if self.frame is not None:
@@ -228,6 +229,7 @@ class _Watch:
         else:
             x = samples["q"]
         self.series.append(x)
+        self.times.append(np.asarray(t, dtype=np.float64).reshape(-1))
         try:
             v = self.online.update(t, x)
         except MonitoringError as e:
@@ -244,7 +246,11 @@ class _Watch:
         nearest = list(v.nearest)
         if ex.stopped_at_s is None:
             whole = np.concatenate(self.series) if self.series else None
-            offline = self.monitor.classify(whole)
+            offline = self.monitor.classify(
+                whole,
+                times=np.concatenate(self.times) if self.times else None,
+                spans=self.frame.frame.spans if self.frame is not None else None,
+            )
             verdict["offline"] = offline.to_dict()
             verdict["status"] = "failed" if (v.flagged or offline.flagged) else "ok"
             # the kNN verdict on the whole execution first, then the online monitor's nearest prefixes (their
