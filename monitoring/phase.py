@@ -71,15 +71,20 @@ class PhaseTerm:
     lag: int = 0
     persist: int = 1
     name: str = ""
+    #: which way a feature may leave the band: ``both``, ``below`` (under the successes' minimum) or ``above``
+    side: str = "both"
 
     def __post_init__(self):
         if len(self.channels) == 0 or min(self.channels) < 0:
             raise ValueError(f"phase term channels must be non-empty channel indices, got {self.channels}")
         if int(self.lag) < 0 or int(self.persist) < 1:
             raise ValueError(f"phase term lag must be >= 0 and persist >= 1, got {self.lag}, {self.persist}")
+        if self.side not in ("both", "below", "above"):
+            raise ValueError(f"phase term side must be both, below or above, got {self.side!r}")
 
     def label(self) -> str:
-        return f"{self.name or ','.join(map(str, self.channels))} lag{self.lag} persist{self.persist}"
+        side = "" if self.side == "both" else f" {self.side}"
+        return f"{self.name or ','.join(map(str, self.channels))}{side} lag{self.lag} persist{self.persist}"
 
     def features(self, x: np.ndarray) -> np.ndarray:
         """Un-scaled features ``(N, F)`` of a series ``x`` (N, C), causal (the change from the first sample
@@ -98,7 +103,8 @@ def default_phase_grid(channel_names: Sequence[str] | None) -> tuple[PhaseTerm, 
     """The candidate terms for the task representation's channels (empty for other channels): the gripper
     width, the wrist force, the wrist torque, the tracking error, the turn lag, the approach's peak force and
     tracking error (memory channels), the contact channels together, the width with the approach peaks; each
-    as levels and with the change over 5 samples (0.1 s at 50 Hz), flagging on 1 or 3 samples in a row."""
+    as levels and with the change over 5 samples (0.1 s at 50 Hz), flagging on 1 or 3 samples in a row, on
+    leaving the band either way, below it only or above it only."""
     names = list(channel_names or ())
     groups = {
         "width": ("gripper_width_m",),
@@ -116,18 +122,24 @@ def default_phase_grid(channel_names: Sequence[str] | None) -> tuple[PhaseTerm, 
     for gname, chans in groups.items():
         for lag in (0, 5):
             for persist in (1, 3):
-                out.append(PhaseTerm(tuple(names.index(n) for n in chans), lag, persist, gname))
+                for side in ("both", "below", "above"):
+                    out.append(PhaseTerm(tuple(names.index(n) for n in chans), lag, persist, gname, side))
     return tuple(out)
 
 
 def _bin_extremes(F: Sequence[np.ndarray], bins: Sequence[np.ndarray], n_bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-bin min and max ``(n_bins, F)`` of the features of several series (inf / -inf in empty bins)."""
+    """Per-bin min and max ``(n_bins, F)`` of the features of several series (inf / -inf in empty bins). A
+    series' bins never decrease (time runs forward), so each series is reduced over its runs of equal bins."""
     d = F[0].shape[1]
     lo = np.full((n_bins, d), np.inf)
     hi = np.full((n_bins, d), -np.inf)
     for f, b in zip(F, bins):
-        np.minimum.at(lo, b, f)
-        np.maximum.at(hi, b, f)
+        if len(b) == 0:
+            continue
+        starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+        ub = b[starts]
+        lo[ub] = np.minimum(lo[ub], np.minimum.reduceat(f, starts, axis=0))
+        hi[ub] = np.maximum(hi[ub], np.maximum.reduceat(f, starts, axis=0))
     return lo, hi
 
 
@@ -141,12 +153,41 @@ def _widen(lo: np.ndarray, hi: np.ndarray, band: int) -> tuple[np.ndarray, np.nd
     return lo2, hi2
 
 
-def _exceedance(f: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Largest scaled amount ``(N,)`` by which a sample's features lie outside the bin's range (0 inside; a bin
-    no success reached counts as inside: nothing is known there)."""
-    e = np.maximum(np.maximum(f - hi[b], lo[b] - f), 0.0) / scale
+def _outside(f: np.ndarray, lo: np.ndarray, hi: np.ndarray, side: str) -> np.ndarray:
+    if side == "below":
+        return np.maximum(lo - f, 0.0)
+    if side == "above":
+        return np.maximum(f - hi, 0.0)
+    return np.maximum(np.maximum(f - hi, lo - f), 0.0)
+
+
+def _exceedance(
+    f: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray, side: str = "both"
+) -> np.ndarray:
+    """Largest scaled amount ``(N,)`` by which a sample's features lie outside the bin's range on ``side`` (0
+    inside; a bin no success reached counts as inside: nothing is known there)."""
+    e = _outside(f, lo[b], hi[b], side) / (scale[b] if scale.ndim == 2 else scale)
     e = np.where(np.isfinite(e), e, 0.0)
     return e.max(axis=1)
+
+
+def _band_sum(a: np.ndarray, band: int) -> np.ndarray:
+    """``sum(a[b - band .. b + band])`` along the first axis (bins)."""
+    out = a.copy()
+    for s in range(1, band + 1):
+        out[s:] += a[:-s]
+        out[:-s] += a[s:]
+    return out
+
+
+def _scale(keep: np.ndarray, sums, gscale: np.ndarray, band: int, how: str, floor: float) -> np.ndarray:
+    """The features' scale: ``gscale`` (F,) (``global``) or per bin (``bin``: the standard deviation of the kept
+    groups' success samples in the bin widened by ``band``, at least ``floor`` times ``gscale``) ``(n_bins, F)``."""
+    if how == "global":
+        return gscale
+    n, s1, s2 = (_band_sum(a[keep].sum(axis=0), band) for a in sums)
+    var = np.maximum(s2 / np.maximum(n, 1.0) - (s1 / np.maximum(n, 1.0)) ** 2, 0.0)
+    return np.maximum(np.sqrt(var), floor * gscale)
 
 
 def _run_min(e: np.ndarray, persist: int) -> np.ndarray:
@@ -186,7 +227,7 @@ class PhaseRule:
         b = phase_bins(t_rel, spans, self.bins_per_phase)
         first = None
         for ft in self.terms:
-            e = _run_min(_exceedance(ft.term.features(x), b, ft.lo, ft.hi, ft.scale), ft.term.persist)
+            e = _run_min(_exceedance(ft.term.features(x), b, ft.lo, ft.hi, ft.scale, ft.term.side), ft.term.persist)
             hit = np.flatnonzero(e > ft.limit)
             if len(hit) and (first is None or hit[0] < first):
                 first = int(hit[0])
@@ -220,7 +261,9 @@ class PhaseStream:
             if ft.term.lag:
                 prev = self.recent[max(len(self.recent) - 1 - ft.term.lag, 0)][ch]
                 f = np.concatenate([f, f - prev])
-            e = np.maximum(np.maximum(f - ft.hi[b], ft.lo[b] - f), 0.0) / ft.scale
+            e = _outside(f, ft.lo[b], ft.hi[b], ft.term.side) / (
+                ft.scale[b] if ft.scale.ndim == 2 else ft.scale
+            )
             e = float(np.max(np.where(np.isfinite(e), e, 0.0)))
             self.runs[j] = self.runs[j] + 1 if e > ft.limit else 0
             hit = hit or self.runs[j] >= ft.term.persist
@@ -241,6 +284,8 @@ def select_phase_rule(
     within_s: float = 0.5,
     bins_per_phase: int = 20,
     band: int = 1,
+    scale: str = "bin",
+    scale_floor: float = 0.05,
 ) -> PhaseRule:
     """Calibrate the rule on library executions (module docstring): ``series`` (N_i, C) at the recording rate
     with sample ``times`` (N_i,) s, their phase ``spans``, ``is_success``, ``groups`` (placements; every
@@ -262,58 +307,83 @@ def select_phase_rule(
     succ = np.flatnonzero(ok)
     fail = np.flatnonzero(~ok)
     S = len(succ)
-    max_terms = max(1, int(np.floor(budget * (S + 1) + 1e-9)))
+    allowance = max(1, int(np.floor(budget * (S + 1) + 1e-9)))
     cands = []
-    for term in grid:
+    for ti, term in enumerate(grid):
         F = [term.features(x) for x in series]
-        scale = np.std(np.concatenate([F[m] for m in succ]), axis=0)
-        scale = np.where(scale > 1e-12, scale, 1.0)
+        gscale = np.std(np.concatenate([F[m] for m in succ]), axis=0)
+        gscale = np.where(gscale > 1e-12, gscale, 1.0)
+        d = F[0].shape[1]
         # per-group extremes of the successes, then each group's envelope from the others
         G = len(ug)
-        glo = np.full((G, n_bins, F[0].shape[1]), np.inf)
+        glo = np.full((G, n_bins, d), np.inf)
         ghi = np.full_like(glo, -np.inf)
+        gn = np.zeros((G, n_bins, 1))
+        g1 = np.zeros((G, n_bins, d))
+        g2 = np.zeros((G, n_bins, d))
         for k in range(G):
             mem = [m for m in succ if gi[m] == k]
             if mem:
                 glo[k], ghi[k] = _bin_extremes([F[m] for m in mem], [bins[m] for m in mem], n_bins)
+                for m in mem:
+                    np.add.at(gn[k], bins[m], 1.0)
+                    np.add.at(g1[k], bins[m], F[m])
+                    np.add.at(g2[k], bins[m], F[m] ** 2)
+
+        def scale_of(keep: np.ndarray, sums=(gn, g1, g2), gscale=gscale) -> np.ndarray:
+            return _scale(keep, sums, gscale, band, scale, scale_floor)
+
         score = np.zeros(M)
-        first = [None] * M
         curves = {}
         for k in range(G):
             lo, hi = _widen(np.delete(glo, k, axis=0).min(axis=0), np.delete(ghi, k, axis=0).max(axis=0), band)
+            sc = scale_of(np.arange(G) != k)
             for m in np.flatnonzero(gi == k):
-                curves[m] = _run_min(_exceedance(F[m], bins[m], lo, hi, scale), term.persist)
+                curves[m] = _run_min(_exceedance(F[m], bins[m], lo, hi, sc, term.side), term.persist)
                 score[m] = curves[m].max() if len(curves[m]) else 0.0
-        limit = float(margin * score[succ].max())
-        det = np.zeros(len(fail), dtype=bool)
-        for j, m in enumerate(fail):
-            hit = np.flatnonzero(curves[m] > limit)
-            if len(hit):
-                first[m] = float(t_rel[m][hit[0]])
-                ev = events_s[m]
-                det[j] = ev is None or first[m] - float(ev) <= within_s
+        top = np.sort(score[succ])[::-1]
         lo, hi = _widen(glo.min(axis=0), ghi.max(axis=0), band)
-        cands.append((_FittedTerm(term, scale, lo, hi, limit), det))
+        full_scale = scale_of(np.ones(G, dtype=bool))
+        for k in range(min(allowance, S)):
+            # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
+            # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
+            limit = float(margin * top[k])
+            det = np.zeros(len(fail), dtype=bool)
+            for j, m in enumerate(fail):
+                hit = np.flatnonzero(curves[m] > limit)
+                if len(hit):
+                    ev = events_s[m]
+                    det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
+            cands.append((ti, k + 1, _FittedTerm(term, full_scale, lo, hi, limit), det))
     chosen, report = [], []
     covered = np.zeros(len(fail), dtype=bool)
-    while len(chosen) < max_terms:
-        gains = [int((d & ~covered).sum()) for _, d in cands]
-        j = int(np.argmax(gains))
-        if gains[j] == 0 and chosen:
+    left = allowance
+    while left > 0:
+        best = None
+        for c in cands:
+            ti, cost, ft, d = c
+            if cost > left:
+                continue
+            gain = int((d & ~covered).sum())
+            key = (gain / cost, gain, -cost)
+            if best is None or key > best[0]:
+                best = (key, c)
+        if best is None or (best[0][1] == 0 and chosen):
             break
-        ft, d = cands.pop(j)
+        ti, cost, ft, d = best[1]
+        cands = [c for c in cands if c[0] != ti]
         covered |= d
+        left -= cost
         chosen.append(ft)
         report.append(
             {
                 "term": ft.term.label(),
                 "limit": ft.limit,
+                "successes_flagged": cost - 1,
                 "inner_detected": int(d.sum()),
                 "inner_detected_cumulative": int(covered.sum()),
                 "inner_failures": len(fail),
                 "inner_successes": S,
             }
         )
-        if not cands:
-            break
     return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
