@@ -9,19 +9,22 @@ raises the wrench on the approach. Each sample's *phase coordinate* ``u = k + (t
 ``k = [a_k, b_k)`` maps plans of other durations onto one timeline, cut into ``bins_per_phase`` bins a phase.
 
 A *term* (:class:`PhaseTerm`) is a set of channels, taken as levels and, with ``lag``, also their change over the
-last ``lag`` samples (recording rate), each divided by its standard deviation over the successes' samples. Its
-exceedance at a sample is the largest amount by which a feature lies outside the successes' range (min / max) in
-the same bin widened by ``band`` bins; it *hits* when the exceedance stays above the term's limit for ``persist``
-samples in a row. The rule flags when any of its terms hits.
+last ``lag`` samples (recording rate). Its exceedance at a sample is the largest amount by which a feature lies
+outside the successes' range (min / max) in the same bin widened by ``band`` bins -- on either side, or only
+below (a width collapsing) or only above (a force rising) -- divided by the successes' spread there (the standard
+deviation of their samples in those bins, at least ``scale_floor`` times its spread over the whole motion); it
+*hits* when the exceedance stays above the term's limit for ``persist`` samples in a row. The rule flags when any
+of its terms hits.
 
 Calibration (:func:`select_phase_rule`), all leave-one-group-out (a group is a valve placement: a new placement's
 success is judged against the envelope of the other placements): each success's *score* for a term is its
-largest ``persist``-sample exceedance against the other groups' successes. A term's limit is ``margin`` times
-the largest success score, so it flags none of the S calibration successes and, the scores being exchangeable, a
-new success with probability at most ``1 / (S + 1)``. Terms are chosen greedily from a grid -- each time the one
-adding most failures detected within ``within_s`` of their physical event (each failure scored against the other
-groups' successes) -- up to ``max(1, floor(budget * (S + 1)))`` terms, which keeps the union bound on a new
-success's false-alarm probability, ``terms / (S + 1)``, within ``budget``.
+largest ``persist``-sample exceedance against the other groups' successes. A term whose limit is ``margin``
+times the ``(k + 1)``-th largest success score flags k of the S calibration successes and, the scores being
+exchangeable, a new success with probability at most ``(k + 1) / (S + 1)``. The rule gets an allowance of
+``A = max(1, floor(budget * (S + 1)))``; terms are chosen greedily from a grid, each time the (term, k) adding most
+failures detected within ``within_s`` of their physical event per unit of allowance spent (``k + 1``; each failure
+scored against the other groups' successes), until the allowance is spent. The union bound on a new success's
+false-alarm probability, ``A / (S + 1)``, then stays within ``budget`` (above ``1 / budget - 1`` successes).
 """
 
 from __future__ import annotations
@@ -261,9 +264,7 @@ class PhaseStream:
             if ft.term.lag:
                 prev = self.recent[max(len(self.recent) - 1 - ft.term.lag, 0)][ch]
                 f = np.concatenate([f, f - prev])
-            e = _outside(f, ft.lo[b], ft.hi[b], ft.term.side) / (
-                ft.scale[b] if ft.scale.ndim == 2 else ft.scale
-            )
+            e = _outside(f, ft.lo[b], ft.hi[b], ft.term.side) / (ft.scale[b] if ft.scale.ndim == 2 else ft.scale)
             e = float(np.max(np.where(np.isfinite(e), e, 0.0)))
             self.runs[j] = self.runs[j] + 1 if e > ft.limit else 0
             hit = hit or self.runs[j] >= ft.term.persist
