@@ -285,7 +285,7 @@ def _bench_real(real: str, skill, lp, data, limit, out: Path, seed: int, tick) -
 
     if real == "baxter":
         if skill is None:
-            raise SeriesError("--real baxter needs --skill K (one skill per run)")
+            raise typer.BadParameter("--real baxter needs --skill K (one skill per run)")
         d = _limit(load_baxter_set(data or Path("../shared/data/baxter_kitting_introspection"), skill), limit)
         return run_monitor_bench(
             d,
@@ -299,7 +299,7 @@ def _bench_real(real: str, skill, lp, data, limit, out: Path, seed: int, tick) -
         )
     if real == "uci":
         if lp is None:
-            raise SeriesError("--real uci needs --lp K (1-5)")
+            raise typer.BadParameter("--real uci needs --lp K (1-5)")
         d = _limit(load_uci_set(data or Path("../shared/data/uci_robot_execution_failures"), lp), limit)
         return run_uci_bench(d, lp=lp, out_dir=out, seed=seed, on_progress=tick)
     raise SeriesError(f"--real: unknown data set '{real}' (known: baxter, uci)")
