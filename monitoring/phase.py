@@ -317,19 +317,7 @@ def select_phase_rule(
         d = F[0].shape[1]
         # per-group extremes of the successes, then each group's envelope from the others
         G = len(ug)
-        glo = np.full((G, n_bins, d), np.inf)
-        ghi = np.full_like(glo, -np.inf)
-        gn = np.zeros((G, n_bins, 1))
-        g1 = np.zeros((G, n_bins, d))
-        g2 = np.zeros((G, n_bins, d))
-        for k in range(G):
-            mem = [m for m in succ if gi[m] == k]
-            if mem:
-                glo[k], ghi[k] = _bin_extremes([F[m] for m in mem], [bins[m] for m in mem], n_bins)
-                for m in mem:
-                    np.add.at(gn[k], bins[m], 1.0)
-                    np.add.at(g1[k], bins[m], F[m])
-                    np.add.at(g2[k], bins[m], F[m] ** 2)
+        glo, ghi, gn, g1, g2 = _group_stats(F, bins, succ, gi, G, n_bins, d)
 
         def scale_of(keep: np.ndarray, sums=(gn, g1, g2), gscale=gscale) -> np.ndarray:
             return _scale(keep, sums, gscale, band, scale, scale_floor)
@@ -356,6 +344,34 @@ def select_phase_rule(
                     ev = events_s[m]
                     det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
             cands.append((ti, k + 1, _FittedTerm(term, full_scale, lo, hi, limit), det))
+    chosen, report = _choose_terms(cands, len(fail), allowance, S)
+    return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
+
+
+def _group_stats(F, bins, succ, gi, G: int, n_bins: int, d: int):
+    """Per placement group ``k`` and phase bin: the successes' feature extremes ``glo, ghi`` (G, n_bins, d) and
+    their count, sum and sum of squares ``gn`` (G, n_bins, 1), ``g1``, ``g2`` (G, n_bins, d)."""
+    glo = np.full((G, n_bins, d), np.inf)
+    ghi = np.full_like(glo, -np.inf)
+    gn = np.zeros((G, n_bins, 1))
+    g1 = np.zeros((G, n_bins, d))
+    g2 = np.zeros((G, n_bins, d))
+    for k in range(G):
+        mem = [m for m in succ if gi[m] == k]
+        if mem:
+            glo[k], ghi[k] = _bin_extremes([F[m] for m in mem], [bins[m] for m in mem], n_bins)
+            for m in mem:
+                np.add.at(gn[k], bins[m], 1.0)
+                np.add.at(g1[k], bins[m], F[m])
+                np.add.at(g2[k], bins[m], F[m] ** 2)
+    return glo, ghi, gn, g1, g2
+
+
+def _choose_terms(cands: list, n_fail: int, allowance: int, S: int) -> tuple[list, list]:
+    """Greedy choice among the candidate ``(term index, cost, fitted term, detected (n_fail,) bool)``: each step
+    takes the term adding the most newly detected failures per unit of the allowance it costs, one limit per term,
+    until the allowance is spent or nothing more is detected. Returns the fitted terms and their report rows."""
+    fail = range(n_fail)
     chosen, report = [], []
     covered = np.zeros(len(fail), dtype=bool)
     left = allowance
@@ -387,4 +403,4 @@ def select_phase_rule(
                 "inner_successes": S,
             }
         )
-    return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
+    return chosen, report
