@@ -18,6 +18,7 @@ import numpy as np
 from geometry import Transform, exp_so3, log_so3
 
 from .camera import CameraModel
+from .config import PerceptionConfig
 from .markers import MarkerDetections, MarkerDetector, PoseCandidate
 from .objects import ObjectEstimate, ObjectModel, ObjectPoseEstimator
 
@@ -334,3 +335,24 @@ class ObjectTracker:
             est,
             f.P.copy(),
         )
+
+
+def tracker_from_config(obj: ObjectModel, camera: CameraModel, settings: PerceptionConfig) -> ObjectTracker:
+    """Detect -> fuse -> filter for ``obj`` with the ``perception`` section's detector, pose-filter and window
+    search settings (``ugm track`` and the co-manipulation loop)."""
+    f = settings.filter
+    return ObjectTracker(
+        obj,
+        camera,
+        detector=MarkerDetector(obj.dictionary, corner_refinement=settings.corner_refinement),
+        pose_filter=PoseFilter(
+            accel_noise_m_s2=f.accel_noise_m_s2,
+            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
+            gate_chi2=f.gate_chi2,
+            reinit_after_rejections=f.reinit_after_rejections,
+            lost_after_s=f.lost_after_s,
+        ),
+        pixel_noise_px=f.pixel_noise_px,
+        roi_tracking=settings.roi_tracking,
+        roi_margin_px=settings.roi_margin_px,
+    )

@@ -158,7 +158,9 @@ def track_cmd(
     ).perception
     cam = read_camera_file(camera)
     model = load_object_file(obj, default_dictionary=cfg.dictionary)
-    tracker = _object_tracker(model, cam, cfg)
+    from perception.tracking import tracker_from_config
+
+    tracker = tracker_from_config(model, cam, cfg)
     frames = image_folder_frames(images, fps=cfg.fps) if images is not None else video_frames(video, fps=fps)
     rows, recs = _track_frames(
         frames,
@@ -189,29 +191,6 @@ def track_cmd(
             f"no {model.dictionary} marker found in any of the {len(rows)} frames "
             f"(object '{model.name}' has ids {model.ids}); check the dictionary and the images"
         )
-
-
-def _object_tracker(model, cam, cfg):
-    """The tracker of ``ugm track``: detector, pose filter and window search from the ``perception`` settings."""
-    from perception.markers import MarkerDetector
-    from perception.tracking import ObjectTracker, PoseFilter
-
-    f = cfg.filter
-    return ObjectTracker(
-        model,
-        cam,
-        detector=MarkerDetector(model.dictionary, corner_refinement=cfg.corner_refinement),
-        pose_filter=PoseFilter(
-            accel_noise_m_s2=f.accel_noise_m_s2,
-            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
-            gate_chi2=f.gate_chi2,
-            reinit_after_rejections=f.reinit_after_rejections,
-            lost_after_s=f.lost_after_s,
-        ),
-        pixel_noise_px=f.pixel_noise_px,
-        roi_tracking=cfg.roi_tracking,
-        roi_margin_px=cfg.roi_margin_px,
-    )
 
 
 def _track_frames(frames, tracker, *, total, latency_s, annotate_dir) -> tuple[list[dict], list[dict]]:

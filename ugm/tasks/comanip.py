@@ -55,10 +55,9 @@ from monitoring.physics.comanip import ArmParams, CarriedBoard, ComanipWorld, Pa
 from perception.camera import CameraModel
 from perception.config import PerceptionConfig
 from perception.control import box_mesh, closest_point_on_mesh, select_control_point_by_ray
-from perception.markers import MarkerDetector
 from perception.objects import MarkerSpec, ObjectModel
 from perception.render import Degradation, clutter_background, degrade, object_texture, render
-from perception.tracking import ObjectTracker, PoseFilter, TrackedPose
+from perception.tracking import TrackedPose, tracker_from_config
 from planning.kinematics import forward_kinematics, solve_ik_from
 from planning.robots import load_robot
 
@@ -99,7 +98,6 @@ __all__ = [
     "tool_target_arrays",
     "partner_params",
     "arm_params",
-    "board_tracker",
 ]
 
 MotionId = Literal[1, 2, 3]
@@ -436,26 +434,6 @@ def arm_params(settings) -> ArmParams:
     )
 
 
-def board_tracker(obj: ObjectModel, camera: CameraModel, perception: PerceptionConfig) -> ObjectTracker:
-    """Detect -> fuse -> filter for the board, with the perception section's detector and filter settings."""
-    f = perception.filter
-    return ObjectTracker(
-        obj,
-        camera,
-        detector=MarkerDetector(obj.dictionary, corner_refinement=perception.corner_refinement),
-        pose_filter=PoseFilter(
-            accel_noise_m_s2=f.accel_noise_m_s2,
-            ang_accel_noise_rad_s2=f.ang_accel_noise_rad_s2,
-            gate_chi2=f.gate_chi2,
-            reinit_after_rejections=f.reinit_after_rejections,
-            lost_after_s=f.lost_after_s,
-        ),
-        pixel_noise_px=f.pixel_noise_px,
-        roi_tracking=perception.roi_tracking,
-        roi_margin_px=perception.roi_margin_px,
-    )
-
-
 _SERIES_KEYS = ("t", "state", "q", "qd", "q_cmd", "obj_true", "obj_cmd", "obj_tracked", "M_true", "M_cmd", "F")
 _FRAME_KEYS = (
     "t_exp",
@@ -562,7 +540,7 @@ class ComanipLoop(ArmLoop):
         """The overhead camera, its images (texture, background, degradation, noise bank) and the tracker."""
         self.camera, self.T_base_cam = comanip_camera(s)
         self.T_cam_base = self.T_base_cam.inverse()
-        self.tracker = board_tracker(self.obj, self.camera, perception)
+        self.tracker = tracker_from_config(self.obj, self.camera, perception)
         self.texture = object_texture(self.truth, size_m=(s.length_m, s.width_m), px_per_m=2000.0)
         rng_img = np.random.default_rng(np.random.SeedSequence([self.seed, 2]))
         self.background = clutter_background(rng_img)
