@@ -174,7 +174,9 @@ def board_from_dict(d: Mapping[str, Any], *, where: str = "board") -> BoardSpec:
     return b
 
 
-def _read_yaml(path: str | Path, what: str) -> dict:
+def read_yaml_mapping(path: str | Path, what: str) -> dict:
+    """The top-level mapping of a YAML ``what`` file (object, board, box); a missing file, bad YAML, a binary
+    file or another top level is an :class:`ObjectFileError` naming the file."""
     import yaml
 
     p = Path(path)
@@ -193,7 +195,7 @@ def _read_yaml(path: str | Path, what: str) -> dict:
 
 def load_board_file(path: str | Path) -> BoardSpec:
     """A board YAML: the board mapping itself, or ``{board: {...}}``."""
-    data = _read_yaml(path, "board")
+    data = read_yaml_mapping(path, "board")
     if "board" in data and isinstance(data["board"], Mapping):
         data = data["board"]
     return board_from_dict(data, where=str(path))
@@ -324,7 +326,7 @@ def object_from_dict(
 
 def load_object_file(path: str | Path, *, default_dictionary: str | None = None) -> ObjectModel:
     """Read an object YAML (markers list or board); errors name the file and the key."""
-    return object_from_dict(_read_yaml(path, "object"), where=str(path), default_dictionary=default_dictionary)
+    return object_from_dict(read_yaml_mapping(path, "object"), where=str(path), default_dictionary=default_dictionary)
 
 
 def square_board_object(

@@ -36,7 +36,7 @@ from geometry.so3 import hat
 from perception.camera import CameraModel
 from perception.errors import PerceptionError
 from perception.markers import MarkerDetector
-from perception.objects import MarkerSpec, ObjectModel, ObjectPoseEstimator, object_from_dict
+from perception.objects import MarkerSpec, ObjectModel, ObjectPoseEstimator, object_from_dict, read_yaml_mapping
 from perception.render import PlanarTexture, object_texture, render
 from planning.collision import Box
 
@@ -146,18 +146,11 @@ def box_from_dict(d: Mapping[str, Any], *, where: str = "box") -> BoxObject:
 
 def load_box_file(path: str | Path) -> BoxObject:
     """Read a box file (YAML); errors name the file and the key."""
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise BoxFileError(f"{p}: box file not found")
     try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise BoxFileError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-    except UnicodeDecodeError:
-        raise BoxFileError(f"{p}: not a text YAML file") from None
-    return box_from_dict(data, where=str(p))
+        data = read_yaml_mapping(path, "box")
+    except PerceptionError as e:
+        raise BoxFileError(str(e)) from None
+    return box_from_dict(data, where=str(path))
 
 
 def box_object(
