@@ -6,10 +6,21 @@ Every candidate (window, normalisation, channel set) gets one full DTW distance 
 every k is read off the same matrix. Each execution is then classified by its k nearest others -- leaving out its
 whole *group* when groups are given (the valve placement of a grown library: the inner folds then ask what the
 outer benchmark asks, how the monitor does on a placement it has not seen), else only itself -- with the vote of
-:class:`monitoring.classifier.DTWKNNClassifier` (uniform, ties to the first class in sorted order). The candidate
-with the highest accuracy wins; ties go to the balanced accuracy, then to fewer neighbours, a narrower window, no
-normalisation and more channels, in that order. Run inside an outer split (``ugm bench monitor``), this is nested
-cross-validation: the outer held-out executions never enter the choice.
+:class:`monitoring.classifier.DTWKNNClassifier` (uniform, ties to the first class in sorted order). Run inside an
+outer split (``ugm bench monitor``), this is nested cross-validation: the outer held-out executions never enter the
+choice.
+
+The choice starts from the *plain* setting (:meth:`TuningGrid.reference`: 1-NN, the widest window, the first
+normalisation, all channels; on raw series with an unconstrained window in the grid, that is plain DTW 1-NN). Another
+candidate replaces it only when its advantage over the plain setting in the same folds, in standard errors of
+the paired difference (:func:`paired_advantage`, the groups as clusters), clears a one-sided test at
+``reference_alpha`` (5 %) with Bonferroni's correction for the number of candidates (about 3.4 standard errors for
+a hundred candidates): the best inner accuracy of a hundred candidates is partly luck (on labels no setting can
+predict, the best of 128 candidates is 10-30 points ahead of the plain setting and up to 3.4 standard errors:
+docs/monitoring.md, "Choosing against the plain setting"), and a candidate chosen for luck does worse than the
+plain setting on the executions it has not seen. Among the candidates that clear the bar, the highest accuracy
+wins; ties go to the balanced accuracy, then to fewer neighbours, a narrower window, no normalisation and more
+channels, in that order.
 
 The candidates (:func:`default_grid`): k in 1, 3, 5, 7; windows at 5, 10 and 20 % of the median length (and
 unconstrained for series of at most 30 samples, where it is cheap); ``none`` and ``zscore-global``; the channel
@@ -40,6 +51,7 @@ __all__ = [
     "cv_predictions",
     "MatrixCache",
     "grid_key",
+    "paired_advantage",
 ]
 
 #: The task representation's candidate channel sets (by group, :data:`monitoring.representation.TASK_CHANNEL_GROUPS`).
@@ -102,10 +114,21 @@ class TuningGrid:
     full_window_max_len: int = 30
     normalisations: tuple[str, ...] = ("none", "zscore-global")
     channel_sets: tuple[tuple[str, tuple[int, ...] | None], ...] = ()
+    #: a candidate replaces the plain setting only when its paired advantage passes a one-sided test at this
+    #: level, Bonferroni-corrected for the number of candidates; None chooses the highest inner accuracy
+    reference_alpha: float | None = 0.05
 
     def windows(self, median_len: int) -> tuple[int | None, ...]:
         ws = sorted({max(1, int(round(f * median_len))) for f in self.window_fractions})
         return (*ws, None) if median_len <= self.full_window_max_len else tuple(ws)
+
+    def reference(self, median_len: int, channel_sets) -> Candidate:
+        """The plain setting: 1-NN (or the fewest neighbours in the grid), the widest window (unconstrained when
+        the grid has it), the first normalisation and the first channel set (all channels)."""
+        ws = self.windows(median_len)
+        window = None if None in ws else max(ws)
+        label, ch = channel_sets[0]
+        return Candidate(min(self.n_neighbors), window, self.normalisations[0], ch, label)
 
     def to_dict(self) -> dict:
         return {
@@ -114,6 +137,7 @@ class TuningGrid:
             "full_window_max_len": self.full_window_max_len,
             "normalisations": list(self.normalisations),
             "channel_sets": [[lab, None if ix is None else list(ix)] for lab, ix in self.channel_sets],
+            "reference_alpha": self.reference_alpha,
         }
 
 
@@ -149,13 +173,20 @@ def default_grid(channel_names: Sequence[str] | None, n_channels: int) -> Tuning
 class TuningResult:
     """What :func:`tune` chose (``chosen``), its inner cross-validated accuracy, how the folds were made
     (``folds``: ``leave-one-group-out`` or ``leave-one-out``), every candidate's ``(label, accuracy, balanced)``,
-    and the seconds it took."""
+    the seconds it took, the plain setting's label and inner accuracy (``reference``, ``reference_accuracy``),
+    the chosen candidate's advantage over it in standard errors (``advantage_z``: 0 when the plain setting is
+    chosen, inf when it is ahead by the same count in every cluster) and the bar it had to clear
+    (``required_z``)."""
 
     chosen: Candidate
     inner_accuracy: float
     folds: str
     scores: tuple[tuple[str, float, float], ...] = field(default=())
     seconds: float = 0.0
+    reference: str = ""
+    reference_accuracy: float = float("nan")
+    advantage_z: float = 0.0
+    required_z: float = float("nan")
 
     def to_dict(self) -> dict:
         return {
@@ -165,6 +196,10 @@ class TuningResult:
             "folds": self.folds,
             "scores": [list(s) for s in self.scores],
             "seconds": self.seconds,
+            "reference": self.reference,
+            "reference_accuracy": self.reference_accuracy,
+            "advantage_z": self.advantage_z,
+            "required_z": self.required_z,
         }
 
     @classmethod
@@ -175,6 +210,10 @@ class TuningResult:
             str(d["folds"]),
             tuple((str(a), float(b), float(c)) for a, b, c in d.get("scores", ())),
             float(d.get("seconds", 0.0)),
+            str(d.get("reference", "")),
+            float(d.get("reference_accuracy", float("nan"))),
+            float(d.get("advantage_z", 0.0)),
+            float(d.get("required_z", float("nan"))),
         )
 
 
@@ -209,6 +248,28 @@ def cv_predictions(
 
 def _balanced(y: np.ndarray, pred: np.ndarray) -> float:
     return float(np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)]))
+
+
+def paired_advantage(right: np.ndarray, right_ref: np.ndarray, clusters: np.ndarray | None = None) -> float:
+    """How far a candidate is ahead of the reference, in standard errors: the mean over clusters of (its correct
+    calls - the reference's) divided by that mean's standard error (``right``, ``right_ref``: (M,) bool, the two
+    settings' cross-validated calls being right; ``clusters``: (M,) the groups, None = each execution its own).
+    Executions of one group are alike, so the group, not the execution, is the unit of the paired comparison;
+    with single executions this is McNemar's statistic. 0 when they never differ; +inf (-inf) when the candidate
+    is ahead (behind) in every cluster and by the same count."""
+    a = np.asarray(right, dtype=float) - np.asarray(right_ref, dtype=float)
+    if clusters is None:
+        d = a
+    else:
+        _, inv = np.unique(np.asarray(clusters), return_inverse=True)
+        d = np.bincount(inv, weights=a)
+    if len(d) < 2 or not np.any(d):
+        return 0.0
+    se = float(np.std(d, ddof=1)) / np.sqrt(len(d))
+    m = float(np.mean(d))
+    if se == 0.0:
+        return float(np.sign(m)) * float("inf")
+    return m / se
 
 
 class MatrixCache:
@@ -262,7 +323,7 @@ def tune(
     median_len = int(np.median([len(s) for s in series]))
     sets = grid.channel_sets or default_channel_sets(None, C)
     idx = None if rows is None else np.asarray(list(rows), dtype=int)
-    best, scores = None, []
+    ranked, scores, right = [], [], {}
     for window in grid.windows(median_len):
         for norm in grid.normalisations:
             for ch_label, ch in sets:
@@ -277,12 +338,27 @@ def tune(
                     acc, bal = float(np.mean(p == y)), _balanced(y, p)
                     cand = Candidate(k, window, norm, ch, ch_label)
                     scores.append((cand.label(), acc, bal))
+                    right[cand] = p == y
                     n_ch = C if ch is None else len(ch)
-                    key = (acc, bal, -k, -(window if window is not None else 10**9), norm == "none", n_ch)
-                    if best is None or key > best[0]:
-                        best = (key, cand)
+                    ranked.append(
+                        ((acc, bal, -k, -(window if window is not None else 10**9), norm == "none", n_ch), cand)
+                    )
+    ranked.sort(key=lambda kc: kc[0], reverse=True)
     folds = "leave-one-group-out" if g is not None else "leave-one-out"
-    return TuningResult(best[1], best[0][0], folds, tuple(scores), time.perf_counter() - t0)
+    ref = grid.reference(median_len, sets)
+    if grid.reference_alpha is None or ref not in right:
+        (key, chosen), nan = ranked[0], float("nan")
+        return TuningResult(chosen, key[0], folds, tuple(scores), time.perf_counter() - t0, ref.label(), nan, nan)
+    from scipy.stats import norm
+
+    ref_acc = float(np.mean(right[ref]))
+    bar = float(norm.isf(grid.reference_alpha / max(len(ranked) - 1, 1)))
+    for key, cand in ranked:
+        z = 0.0 if cand == ref else paired_advantage(right[cand], right[ref], g)
+        if cand == ref or z >= bar:
+            dt = time.perf_counter() - t0
+            return TuningResult(cand, key[0], folds, tuple(scores), dt, ref.label(), ref_acc, z, bar)
+    raise AssertionError("the plain setting is among the ranked candidates")  # unreachable: ref in right
 
 
 def grid_key(grid: TuningGrid, extra: dict) -> str:

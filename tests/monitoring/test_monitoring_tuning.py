@@ -79,3 +79,51 @@ def test_a_library_is_tuned_once_per_version(tmp_path, rng):
         grown = Monitor.from_library(lib, "testbot", "valve", settings=settings)
         assert grown.tuning.seconds != first.tuning.seconds  # a new library version is tuned again
         assert len(grown) == 13
+
+
+def test_paired_advantage_is_mcnemars_statistic_on_single_executions_and_counts_groups_as_units():
+    from monitoring.tuning import paired_advantage
+
+    # 1000 executions: the candidate right where the reference is wrong 30 times, the converse 10 times
+    ref = np.ones(1000, dtype=bool)
+    cand = ref.copy()
+    ref[:30] = False
+    cand[30:40] = False
+    assert paired_advantage(cand, ref) == pytest.approx(20 / np.sqrt(40), rel=0.02)
+    assert paired_advantage(ref, cand) == pytest.approx(-20 / np.sqrt(40), rel=0.02)
+    assert paired_advantage(ref, ref) == 0.0
+    # the same 40 differences packed into 4 groups of 250: 4 units, not 1000; two groups gain 15 each and two
+    # lose 5 each (mean 5, sd 11.55, se 5.77)
+    groups = np.repeat(np.arange(4), 250)
+    ref2, cand2 = np.ones(1000, dtype=bool), np.ones(1000, dtype=bool)
+    ref2[0:15], ref2[250:265] = False, False
+    cand2[500:505], cand2[750:755] = False, False
+    assert paired_advantage(cand2, ref2, groups) == pytest.approx(5 / (np.std([15, 15, -5, -5], ddof=1) / 2))
+    # ahead by the same count in every group: no spread to doubt it
+    ref3 = np.ones(1000, dtype=bool)
+    ref3[groups * 250 + 0] = False
+    assert paired_advantage(np.ones(1000, dtype=bool), ref3, groups) == np.inf
+
+
+def test_tune_keeps_the_plain_setting_when_no_candidate_is_clearly_better(rng):
+    """Labels that no setting can predict: the best of the candidates' inner accuracies is luck, and the choice
+    stays with the plain setting; choosing by the highest inner accuracy alone takes a lucky other one."""
+    series = [np.cumsum(rng.normal(size=(30, 3)), axis=0) for _ in range(40)]
+    labels = ["failure" if rng.random() < 0.5 else "success" for _ in range(40)]
+    names = ("a", "b", "c")
+    grid = TuningGrid(channel_sets=default_grid(names, 3).channel_sets)
+    plain = grid.reference(30, grid.channel_sets)
+    assert (plain.n_neighbors, plain.window, plain.normalisation, plain.channels) == (1, None, "none", None)
+    res = tune(series, labels, grid=grid)
+    assert res.chosen == plain and res.advantage_z == 0.0
+    assert res.reference == plain.label() and res.inner_accuracy == res.reference_accuracy
+    lucky = tune(series, labels, grid=TuningGrid(channel_sets=grid.channel_sets, reference_alpha=None))
+    assert lucky.chosen != plain and lucky.inner_accuracy > res.reference_accuracy
+
+
+def test_tune_takes_a_candidate_that_is_clearly_better_than_the_plain_setting(rng):
+    series, labels, groups = two_class_set(rng, n=48)
+    grid = TuningGrid(n_neighbors=(1, 3), normalisations=("none",), channel_sets=default_grid(NAMES, 2).channel_sets)
+    res = tune(series, labels, grid=grid, groups=groups)
+    assert res.chosen.channels == (0,) and res.advantage_z >= res.required_z > 2.0
+    assert res.inner_accuracy - res.reference_accuracy > 0.2
