@@ -537,6 +537,27 @@ def _counts(items: list) -> dict:
     return {k: int(v) for k, v in zip(*np.unique(items, return_counts=True))} if items else {}
 
 
+def _against_plain(rows: Sequence[tuple[float, float, float]]) -> dict[str, Any]:
+    """How the tuned choices stood against the plain setting over the folds (:func:`monitoring.tuning.tune`):
+    the folds that kept it, and the medians of its inner accuracy, of the chosen candidate's advantage and of the
+    bar (standard errors)."""
+    if not rows:
+        return {}
+    a = np.asarray(rows, dtype=float)
+
+    def med(c: int) -> float | None:
+        x = a[:, c][~np.isnan(a[:, c])]
+        return float(np.median(x)) if len(x) else None
+
+    return {
+        "folds": len(rows),
+        "kept_plain": int(np.sum(a[:, 1] == 0.0)),
+        "plain_inner_accuracy_median": med(0),
+        "advantage_z_median": med(1),
+        "required_z_median": med(2),
+    }
+
+
 def _plots(out: Path, y, fail, called_fail, data, mon: Monitor, pred, flag_times, s: MonitorSettings) -> None:
     import matplotlib
 
@@ -653,6 +674,7 @@ class _SplitRun:
     match: list = field(default_factory=list)
     choices: list = field(default_factory=list)
     inner: list = field(default_factory=list)
+    against_plain: list = field(default_factory=list)  # (plain inner accuracy, advantage z, required z) per fold
     phase_choices: list = field(default_factory=list)
 
 
@@ -714,6 +736,7 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
         tuning = tune([full[i] for i in train], y[train], grid=grid, groups=g_train, cache=cache, rows=train)
         run.choices.append(tuning.chosen.label())
         run.inner.append(tuning.inner_accuracy)
+        run.against_plain.append((tuning.reference_accuracy, tuning.advantage_z, tuning.required_z))
     mon = Monitor.fit(
         [data["q"][i] for i in train],
         y[train],
@@ -836,6 +859,7 @@ def _split_summary(
         "n_placements": len({g for g in (data.get("groups") or []) if g is not None}) or None,
         "tuned_choice": _counts(run.choices),
         "tuned_inner_accuracy": {"median": float(np.median(run.inner))} if run.inner else {},
+        "tuned_against_plain": _against_plain(run.against_plain),
         "online_phase_chosen": _counts(run.phase_choices),
         "seed": seed,
         "settings": asdict(settings),
@@ -934,12 +958,13 @@ def run_uci_bench(
         grid = default_grid(data.get("channels"), X[0].shape[1])
         cache = MatrixCache(X)
         pred = np.empty(M, dtype=object)
-        choices = []
+        choices, against = [], []
         for e in range(M):
             train = np.setdiff1d(np.arange(M), [e])
             r = tune([X[i] for i in train], y[train], grid=grid, cache=cache, rows=train)
             c = r.chosen
             choices.append(c.label())
+            against.append((r.reference_accuracy, r.advantage_z, r.required_z))
             sub = [X[i] if c.channels is None else np.ascontiguousarray(X[i][:, list(c.channels)]) for i in range(M)]
             nz = Normaliser.fit([sub[i] for i in train], c.normalisation)
             from .dtw import dtw_distance
@@ -966,6 +991,7 @@ def run_uci_bench(
             "never_worse_than_plain": bool(np.mean(pred == y) >= np.mean(plain == y)),
             "n_classes": int(len(np.unique(y))),
             "tuned_choice": _counts(choices),
+            "tuned_against_plain": _against_plain(against),
         }
     write_json(out / "monitor_bench.json", res)
     return res

@@ -13,12 +13,13 @@ choice.
 The choice starts from the *plain* setting (:meth:`TuningGrid.reference`: 1-NN, the widest window, the first
 normalisation, all channels; on raw series with an unconstrained window in the grid, that is plain DTW 1-NN). Another
 candidate replaces it only when its advantage over the plain setting in the same folds, in standard errors of
-the paired difference (:func:`paired_advantage`, the groups as clusters), clears a one-sided test at
-``reference_alpha`` (5 %) with Bonferroni's correction for the number of candidates (about 3.4 standard errors for
-a hundred candidates): the best inner accuracy of a hundred candidates is partly luck (on labels no setting can
-predict, the best of 128 candidates is 10-30 points ahead of the plain setting and up to 3.4 standard errors:
-docs/monitoring.md, "Choosing against the plain setting"), and a candidate chosen for luck does worse than the
-plain setting on the executions it has not seen. Among the candidates that clear the bar, the highest accuracy
+the paired difference (:func:`paired_advantage`, the groups as clusters), passes a one-sided Student t test at
+``reference_alpha`` (5 %) with Bonferroni's correction for the number of candidates (:func:`advantage_bar`: 3.5
+standard errors for 55 candidates over 24 placements or 223 over 164 executions): the best inner accuracy of a
+hundred candidates is partly luck (on labels no setting can predict, the best of 128 candidates is 10-30 points
+ahead of the plain setting, and 2 of 40 such libraries pass the bar: docs/monitoring.md, "Choosing against the
+plain setting"), and a candidate chosen for luck does worse than the plain setting on the executions it has not
+seen. Among the candidates that clear the bar, the highest accuracy
 wins; ties go to the balanced accuracy, then to fewer neighbours, a narrower window, no normalisation and more
 channels, in that order.
 
@@ -52,6 +53,7 @@ __all__ = [
     "MatrixCache",
     "grid_key",
     "paired_advantage",
+    "advantage_bar",
 ]
 
 #: The task representation's candidate channel sets (by group, :data:`monitoring.representation.TASK_CHANNEL_GROUPS`).
@@ -250,6 +252,29 @@ def _balanced(y: np.ndarray, pred: np.ndarray) -> float:
     return float(np.mean([np.mean(pred[y == c] == c) for c in np.unique(y)]))
 
 
+def _cluster_differences(right: np.ndarray, right_ref: np.ndarray, clusters: np.ndarray | None) -> np.ndarray:
+    """(..., G): per cluster, a setting's correct calls minus the reference's (``right`` (..., M) bool)."""
+    a = np.asarray(right, dtype=float) - np.asarray(right_ref, dtype=float)
+    if clusters is None:
+        return a
+    _, inv = np.unique(np.asarray(clusters), return_inverse=True)
+    out = np.zeros(a.shape[:-1] + (int(inv.max()) + 1,))
+    np.add.at(out, (..., inv), a)
+    return out
+
+
+def _studentised(d: np.ndarray) -> np.ndarray:
+    """Mean over the last axis of ``d`` (..., G) divided by its standard error: 0 where all are 0, +-inf where
+    they are equal and not 0."""
+    G = d.shape[-1]
+    m = d.mean(axis=-1)
+    var = np.maximum((np.square(d).sum(axis=-1) - G * m * m) / max(G - 1, 1), 0.0)
+    se = np.sqrt(var / G)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(se > 1e-12 * np.maximum(np.abs(m), 1.0), m / np.where(se > 0, se, 1.0), np.sign(m) * np.inf)
+    return np.where(m == 0.0, 0.0, z)
+
+
 def paired_advantage(right: np.ndarray, right_ref: np.ndarray, clusters: np.ndarray | None = None) -> float:
     """How far a candidate is ahead of the reference, in standard errors: the mean over clusters of (its correct
     calls - the reference's) divided by that mean's standard error (``right``, ``right_ref``: (M,) bool, the two
@@ -257,19 +282,20 @@ def paired_advantage(right: np.ndarray, right_ref: np.ndarray, clusters: np.ndar
     Executions of one group are alike, so the group, not the execution, is the unit of the paired comparison;
     with single executions this is McNemar's statistic. 0 when they never differ; +inf (-inf) when the candidate
     is ahead (behind) in every cluster and by the same count."""
-    a = np.asarray(right, dtype=float) - np.asarray(right_ref, dtype=float)
-    if clusters is None:
-        d = a
-    else:
-        _, inv = np.unique(np.asarray(clusters), return_inverse=True)
-        d = np.bincount(inv, weights=a)
-    if len(d) < 2 or not np.any(d):
-        return 0.0
-    se = float(np.std(d, ddof=1)) / np.sqrt(len(d))
-    m = float(np.mean(d))
-    if se == 0.0:
-        return float(np.sign(m)) * float("inf")
-    return m / se
+    d = _cluster_differences(right, right_ref, clusters)
+    return float(_studentised(d)) if len(d) >= 2 else 0.0
+
+
+def advantage_bar(n_candidates: int, n_clusters: int, alpha: float) -> float:
+    """The bar a candidate's :func:`paired_advantage` must pass (strictly) to replace the reference: a one-sided
+    Student t test with ``n_clusters - 1`` degrees of freedom at ``alpha``, Bonferroni-corrected for
+    ``n_candidates`` (+inf with fewer than 2 clusters). Student's t, not the normal, because a library of a dozen
+    placements is a dozen units."""
+    from scipy.stats import t
+
+    if n_clusters < 2:
+        return float("inf")
+    return float(t.isf(alpha / max(n_candidates, 1), n_clusters - 1))
 
 
 class MatrixCache:
@@ -349,13 +375,14 @@ def tune(
     if grid.reference_alpha is None or ref not in right:
         (key, chosen), nan = ranked[0], float("nan")
         return TuningResult(chosen, key[0], folds, tuple(scores), time.perf_counter() - t0, ref.label(), nan, nan)
-    from scipy.stats import norm
-
     ref_acc = float(np.mean(right[ref]))
-    bar = float(norm.isf(grid.reference_alpha / max(len(ranked) - 1, 1)))
+    others = [c for _, c in ranked if c != ref]
+    diffs = _cluster_differences(np.array([right[c] for c in others]), right[ref], g)
+    zs = dict(zip(others, _studentised(diffs).tolist(), strict=True))
+    bar = advantage_bar(len(others), diffs.shape[-1], grid.reference_alpha)
     for key, cand in ranked:
-        z = 0.0 if cand == ref else paired_advantage(right[cand], right[ref], g)
-        if cand == ref or z >= bar:
+        z = 0.0 if cand == ref else zs[cand]
+        if cand == ref or z > bar:
             dt = time.perf_counter() - t0
             return TuningResult(cand, key[0], folds, tuple(scores), dt, ref.label(), ref_acc, z, bar)
     raise AssertionError("the plain setting is among the ranked candidates")  # unreachable: ref in right

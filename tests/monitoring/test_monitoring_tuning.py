@@ -105,6 +105,33 @@ def test_paired_advantage_is_mcnemars_statistic_on_single_executions_and_counts_
     assert paired_advantage(np.ones(1000, dtype=bool), ref3, groups) == np.inf
 
 
+def test_the_bar_is_a_bonferroni_corrected_student_t_test():
+    from scipy.stats import t
+
+    from monitoring.tuning import advantage_bar
+
+    assert advantage_bar(1, 101, 0.05) == pytest.approx(t.isf(0.05, 100))  # one candidate: a plain t test
+    assert advantage_bar(55, 24, 0.05) == pytest.approx(t.isf(0.05 / 55, 23))
+    assert advantage_bar(55, 12, 0.05) > advantage_bar(55, 24, 0.05) > advantage_bar(10, 24, 0.05)
+    assert advantage_bar(5, 1, 0.05) == np.inf  # one placement: nothing to compare across
+
+
+def test_on_labels_no_setting_can_predict_the_plain_setting_is_kept_in_all_but_about_alpha():
+    """20 seeded libraries of random walks with random labels: the highest inner accuracy is nearly always some
+    other candidate's (luck), the rule keeps the plain setting in all but about 5 % of them (measured: 2 of 40 pass
+    the bar; allowed here: 3 of 20, the binomial's 98th percentile at 5 %)."""
+    grid = TuningGrid(channel_sets=default_grid(("a", "b", "c"), 3).channel_sets)
+    kept, lucky = 0, 0
+    for seed in range(20):
+        r = np.random.default_rng(seed)
+        X = [np.cumsum(r.normal(size=(30, 3)), axis=0) for _ in range(40)]
+        y = ["failure" if r.random() < 0.5 else "success" for _ in range(40)]
+        res = tune(X, y, grid=grid)
+        kept += res.chosen == grid.reference(30, grid.channel_sets)
+        lucky += max(acc for _, acc, _ in res.scores) > res.reference_accuracy
+    assert lucky >= 18 and kept >= 17  # the highest inner accuracy is some other candidate's in 19 of the 20
+
+
 def test_tune_keeps_the_plain_setting_when_no_candidate_is_clearly_better(rng):
     """Labels that no setting can predict: the best of the candidates' inner accuracies is luck, and the choice
     stays with the plain setting; choosing by the highest inner accuracy alone takes a lucky other one."""
@@ -125,5 +152,5 @@ def test_tune_takes_a_candidate_that_is_clearly_better_than_the_plain_setting(rn
     series, labels, groups = two_class_set(rng, n=48)
     grid = TuningGrid(n_neighbors=(1, 3), normalisations=("none",), channel_sets=default_grid(NAMES, 2).channel_sets)
     res = tune(series, labels, grid=grid, groups=groups)
-    assert res.chosen.channels == (0,) and res.advantage_z >= res.required_z > 2.0
+    assert res.chosen.channels == (0,) and res.advantage_z > res.required_z > 3.0
     assert res.inner_accuracy - res.reference_accuracy > 0.2
