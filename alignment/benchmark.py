@@ -739,28 +739,22 @@ def rescore(records: Sequence[SampleRecord], model) -> list[SampleRecord]:
     """The records with ``confidence`` / ``trusted`` recomputed from their features by ``model`` (a
     :class:`alignment.verify.TrustModel`): the verification features do not depend on the trust model, so this
     equals re-running the snaps with it."""
-    from .verify import Features
+    from .errors import CalibrationError
+    from .verify import Features, missing_features
 
     out = []
     for r in records:
         if r.error is not None or not r.features:
             out.append(r)
             continue
-        f = {k: (math.nan if v is None else v) for k, v in r.features.items()}  # None: not computable (NaN)
-        F = Features(
-            f["fitness"],
-            f["inlier_rmse"],
-            f["free_space"],
-            f["occluded"],
-            f["missing"],
-            f["consistent"],
-            int(f["n_visible"]),
-            0.01,
-            f.get("unexplained", 0.0),
-            f.get("drift", 0.0),
-            f.get("degeneracy", 1.0),
-            f.get("pose_sd", 0.0),
-        )
+        F = Features.from_dict(r.features)
+        lack = missing_features(model, F)
+        if lack:
+            raise CalibrationError(
+                f"record {r.index} ({r.method}, {r.object}) has no {', '.join(lack)}, which the trust model reads: "
+                "the records predate that feature; re-run the benchmark, or re-score with a calibration file "
+                "that does not use it"
+            )
         c = model.confidence(F)
         out.append(dataclasses.replace(r, confidence=c, trusted=bool(c >= model.threshold)))
     return out

@@ -37,20 +37,7 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
         f = r.features
         if not f or r.error is not None or any(f.get(k) is None for k in ("free_space", "consistent")):
             continue
-        F = Features(
-            f["fitness"],
-            f["inlier_rmse"],
-            f["free_space"],
-            f["occluded"],
-            f["missing"],
-            f["consistent"],
-            int(f["n_visible"]),
-            0.01,
-            f.get("unexplained", 0.0),
-            f.get("drift", 0.0),
-            f.get("degeneracy", 1.0),
-            f.get("pose_sd", 0.0),
-        )
+        F = Features.from_dict(f)
         X.append(F.vector())
         add = getattr(r, "success_add", None)
         y.append(bool(add) if add is not None else bool(r.success))
@@ -89,6 +76,7 @@ def _fit_trust_model(
     C: float | None = None,
     expansion: str = "quadratic",
     repeats: int = 20,
+    features: Sequence[str] | None = None,
 ) -> tuple[TrustModel, dict]:
     """Fit on the records; returns the model and a report (counts, chosen threshold, calibration-set precision /
     recall at that threshold, from out-of-fold predictions).
@@ -100,7 +88,10 @@ def _fit_trust_model(
     threshold whose precision reaches ``precision_target`` on that shuffle's 5-fold out-of-fold predictions:
     on its own training fit the threshold is optimistic. Fitted on one calibration run and applied to the
     other at that threshold (default snaps), the quadratic regression reached recall 0.89 / 0.96 and the trees
-    0.96 / 0.96, both at precision >= 0.99."""
+    0.96 / 0.96, both at precision >= 0.99.
+
+    ``features`` (default: all of :data:`FEATURE_NAMES`) are the ones the model reads; every record must have
+    them (a record written before ``hint_prior`` existed lacks it: an error naming it)."""
     from sklearn.model_selection import StratifiedKFold
 
     if kind not in KINDS:
@@ -109,17 +100,31 @@ def _fit_trust_model(
         raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
     if repeats < 1:
         raise CalibrationError(f"repeats must be at least 1, got {repeats}")
-    X, y = features_matrix(records)
+    from .verify import model_features
+
+    names = model_features(features)
+    cols = [FEATURE_NAMES.index(n) for n in names]
+    X_all, y = features_matrix(records)
+    X = X_all[:, cols] if len(X_all) else X_all.reshape(0, len(cols))
+    depth = [j for j, n in enumerate(names) if n not in ("free_space", "occluded", "missing", "consistent")]
+    lack = np.isnan(X[:, depth]).any(axis=0) if len(X) else np.zeros(len(depth), dtype=bool)
+    if lack.any():
+        bad = [names[depth[j]] for j in np.flatnonzero(lack)]
+        n_bad = int(np.isnan(X[:, depth]).any(axis=1).sum())
+        raise CalibrationError(
+            f"{n_bad} of {len(X)} calibration records have no {', '.join(bad)} (written before the feature "
+            "existed): re-run the calibration snaps, or fit on the features they have (features=...)"
+        )
     if len(y) < 20 or y.all() or not y.any():
         raise CalibrationError(f"calibration needs successes and failures: {int(y.sum())} of {len(y)} succeeded")
-    gate = success_gate(X, y)
-    inside = gate_mask(X, gate)
+    gate = success_gate(X, y, names)
+    inside = gate_mask(X_all, gate)
     if kind == "boosted":
-        fit, export = _boosted(seed)
+        fit, export = _boosted(seed, names)
         C = None
     else:
         C = C if C is not None else (0.3 if expansion == "quadratic" else 1.0)
-        fit, export = _logistic(X, C, expansion, seed)
+        fit, export = _logistic(X, C, expansion, seed, names)
     model_all = fit(X, y)
     n_splits = min(5, int(y.sum()), int((~y).sum()))
     thresholds, oofs = [], []
@@ -139,6 +144,7 @@ def _fit_trust_model(
         "n": int(len(y)),
         "n_success": int(y.sum()),
         "kind": kind,
+        "features": list(names),
         "expansion": expansion if kind == "logistic" else "trees",
         "C": C,
         "boosted_params": dict(BOOSTED_PARAMS) if kind == "boosted" else None,
@@ -166,7 +172,7 @@ def _lowest_threshold(score: np.ndarray, y: np.ndarray, precision_target: float)
     return 1.0
 
 
-def _boosted(seed: int):
+def _boosted(seed: int, names: Sequence[str]):
     from sklearn.ensemble import HistGradientBoostingClassifier
 
     from .verify import BoostedTrustModel
@@ -176,7 +182,12 @@ def _boosted(seed: int):
 
     def export(clf, thr, gate) -> BoostedTrustModel:
         return BoostedTrustModel(
-            export_trees(clf), float(np.ravel(clf._baseline_prediction)[0]), thr, {"kind": "boosted"}, gate=gate
+            export_trees(clf),
+            float(np.ravel(clf._baseline_prediction)[0]),
+            thr,
+            {"kind": "boosted"},
+            gate=gate,
+            features=names,
         )
 
     return fit, export
@@ -204,7 +215,7 @@ def export_trees(clf) -> list[dict[str, list]]:
     return trees
 
 
-def _logistic(X: np.ndarray, C: float, expansion: str, seed: int):
+def _logistic(X: np.ndarray, C: float, expansion: str, seed: int, names: Sequence[str]):
     """(fit, export) for the logistic regression; the standardisation is fixed on all of ``X``."""
     from sklearn.linear_model import LogisticRegression
 
@@ -245,6 +256,7 @@ def _logistic(X: np.ndarray, C: float, expansion: str, seed: int):
             mean2=mean2,
             scale2=scale2,
             gate=gate,
+            features=names,
         )
 
     return fit, export
@@ -270,14 +282,18 @@ GATE_FEATURES: dict[str, str] = {
 GATE_CAPS: dict[str, float] = {"log_drift": math.log10(0.3 + 0.01)}
 
 
-def success_gate(X: np.ndarray, y: np.ndarray, margin: float = 0.5) -> dict[str, list]:
-    """The envelope of the successes ``X[y]`` on :data:`GATE_FEATURES`, widened on the bad side by ``margin``
-    times the successes' range of that feature, and held within :data:`GATE_CAPS`: ``{name: [op, bound]}`` for
-    :class:`TrustModel`."""
+def success_gate(
+    X: np.ndarray, y: np.ndarray, names: Sequence[str] = FEATURE_NAMES, margin: float = 0.5
+) -> dict[str, list]:
+    """The envelope of the successes ``X[y]`` (columns ``names``) on those of :data:`GATE_FEATURES` among
+    ``names``, widened on the bad side by ``margin`` times the successes' range of that feature, and held within
+    :data:`GATE_CAPS`: ``{name: [op, bound]}`` for :class:`TrustModel`."""
     S = X[y]
     gate = {}
     for name, op in GATE_FEATURES.items():
-        j = FEATURE_NAMES.index(name)
+        if name not in names:
+            continue
+        j = list(names).index(name)
         lo, hi = float(S[:, j].min()), float(S[:, j].max())
         w = margin * (hi - lo)
         bound = lo - w if op == ">=" else hi + w

@@ -47,7 +47,7 @@ from .preprocess import Prepared, prepare_scene, voxel_downsample
 from .render import Renderer, View
 from .sensor import SensorModel, detect_kinect_steps, sensor_model
 from .templates import Template, geometry_key, get_template
-from .verify import Features, TrustModel, compute_features, load_trust_model
+from .verify import Features, TrustModel, compute_features, hint_move, load_trust_model
 
 __all__ = ["AlignmentResult", "snap", "Method", "METHODS", "SnapParams", "as_hint"]
 
@@ -283,6 +283,8 @@ class _Context:
         self.params = params
         self.radius = template.radius_m
         self.trust: TrustModel | None = None  # the snap's trust model: the search stops at a pose it trusts
+        self.hint: Transform | None = None  # the operator's hint (view frame): the verification's hint prior
+        self.group: list[Transform] = []  # the template's symmetry group (geometry.symmetry_group)
         v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
@@ -709,6 +711,8 @@ def snap(
     ctx = _Context(prep, renderer, K, params, template, sensor, rng_m)
     model = trust or load_trust_model()
     ctx.trust = model
+    ctx.hint = hint
+    ctx.group = _symmetry_group(template)
     T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
     f = _verify(ctx, T)
     conf = 0.0 if ctx.viewless else model.confidence(f)
@@ -853,9 +857,16 @@ def _register(
     return out.T_cam_obj, 1, False
 
 
+def _symmetry_group(template: Template) -> list[Transform]:
+    from geometry import symmetry_group
+
+    return symmetry_group(template.symmetry)
+
+
 def _verify(ctx: _Context, T: Transform) -> Features:
     """The verification features of pose ``T``, with its self-consistency: how far a short fine refinement still
-    moves it (``drift``) and its weakest direction's standard deviation (``pose_sd``)."""
+    moves it (``drift``) and its weakest direction's standard deviation (``pose_sd``), and how far it lies from
+    the hint in the hint's own uncertainty (``hint_shift``, ``hint_turn``: :func:`alignment.verify.hint_move`)."""
     f = ctx.features(T)
     # The drift refinement is verification only: its iterations are not the method's and its pose is not
     # returned. It starts from the pose before the exact iterations: a sample-paired refinement of the exactly
@@ -866,7 +877,9 @@ def _verify(ctx: _Context, T: Transform) -> Features:
     T_d = ctx.model_stages(T_v, ((0.005, 10),))
     ctx.iterations = it
     e_d = pose_error(T_d, T_v)
-    return dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
+    p = ctx.params
+    h_t, h_q = (0.0, 0.0) if ctx.hint is None else hint_move(T, ctx.hint, ctx.group, p.hint_sigma_m, p.hint_sigma_deg)
+    return dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T), hint_shift=h_t, hint_turn=h_q)
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
@@ -920,10 +933,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     hint than any plausible operator error (``max_shift_from_hint_m``, ``max_turn_from_hint_deg``,
     symmetry-aware) are not taken: a door panel laid flat on the wall beside the door fits well, but no operator
     placed it there."""
-    from geometry import symmetry_group
-
     p = ctx.params
-    group = symmetry_group(template.symmetry)
+    group = ctx.group or _symmetry_group(template)
 
     def plausible(T: Transform) -> bool:
         if np.linalg.norm(T.translation - hint.translation) > p.max_shift_from_hint_m:

@@ -30,6 +30,15 @@ Features (all computed at one pose from the template's visible view and the scen
 ``pose_sd``      standard deviation (E units) of the pose along its least constrained direction, from the
                  information matrix of the scene-to-model residuals (:func:`alignment.icp.scene_to_model_pose_sd`):
                  a drill seen from above rolls about its body almost for free. log10(pose_sd + 0.01) in the model.
+``hint_prior``   how implausible the pose is as the operator's hint plus its error: ``(d / sigma_m)^2 + (a /
+                 sigma_deg)^2``, ``d`` the pose's distance and ``a`` its turn (deg) from the hint, minimised over the
+                 template's symmetry group (the move to the nearest symmetric copy of the hint), with the hint's
+                 own uncertainty (``SnapParams.hint_sigma_m``, ``hint_sigma_deg``, the prior the search ranks its
+                 hypotheses by): -2 log of that Gaussian prior up to a constant. The other features compare the
+                 pose with what the sensor saw; this one compares it with where the operator put it, so a good fit
+                 to a look-alike neighbour far from the hint is told from the object meant. The parts
+                 ``hint_shift`` (``d / sigma_m``) and ``hint_turn`` (``a / sigma_deg``) of the minimising copy
+                 are recorded beside it.
 
 Without a viewpoint (:mod:`alignment.viewpoint`) there are no pixels: :func:`compute_viewless_features` gives
 ``fitness`` as the share of the template's *whole* outer surface with a scene point within ``inlier_m``, ``inlier_rmse``
@@ -67,6 +76,9 @@ __all__ = [
     "load_trust_model",
     "CALIBRATION_PATH",
     "FEATURE_NAMES",
+    "FEATURE_NAMES_NO_HINT",
+    "hint_move",
+    "missing_features",
 ]
 
 CALIBRATION_PATH = Path(__file__).resolve().parent / "calibration.json"
@@ -85,7 +97,10 @@ FEATURE_NAMES: tuple[str, ...] = (
     "log_drift",
     "degeneracy",
     "log_pose_sd",
+    "hint_prior",
 )
+#: The features of calibration files that predate ``hint_prior``: such a model reads these columns.
+FEATURE_NAMES_NO_HINT: tuple[str, ...] = FEATURE_NAMES[:-1]
 
 
 @dataclass(frozen=True)
@@ -104,6 +119,40 @@ class Features:
     drift: float = 0.0
     degeneracy: float = 1.0
     pose_sd: float = 0.0
+    hint_shift: float = 0.0  # the pose's distance from the hint, in hint_sigma_m (symmetry-aware, see hint_prior)
+    hint_turn: float = 0.0  # ... and its turn from the hint, in hint_sigma_deg
+
+    @property
+    def hint_prior(self) -> float:
+        """``hint_shift^2 + hint_turn^2``: -2 log of the hint's Gaussian prior at the pose, up to a constant."""
+        return self.hint_shift * self.hint_shift + self.hint_turn * self.hint_turn
+
+    @classmethod
+    def from_dict(cls, f: Mapping[str, Any], inlier_m: float = 0.01) -> Features:
+        """The features of a record's ``features`` dict (:meth:`to_dict`; None, a feature that could not be
+        computed, is NaN). A record written before a feature existed lacks it: ``hint_shift`` / ``hint_turn``
+        are then NaN, and :func:`missing_features` names what a model would need of it."""
+
+        def g(k: str, default: float = math.nan) -> float:
+            v = f.get(k, default)
+            return math.nan if v is None else float(v)
+
+        return cls(
+            g("fitness"),
+            g("inlier_rmse"),
+            g("free_space"),
+            g("occluded"),
+            g("missing"),
+            g("consistent"),
+            int(f["n_visible"]),
+            inlier_m,
+            g("unexplained", 0.0),
+            g("drift", 0.0),
+            g("degeneracy", 1.0),
+            g("pose_sd", 0.0),
+            g("hint_shift"),
+            g("hint_turn"),
+        )
 
     @property
     def score(self) -> float:
@@ -128,6 +177,7 @@ class Features:
                 math.log10(self.drift + 0.01),
                 self.degeneracy,
                 math.log10(min(self.pose_sd, 1e3) + 0.01),
+                self.hint_prior,
             ]
         )
 
@@ -145,6 +195,9 @@ class Features:
             "drift": self.drift,
             "degeneracy": self.degeneracy,
             "pose_sd": self.pose_sd,
+            "hint_shift": self.hint_shift,
+            "hint_turn": self.hint_turn,
+            "hint_prior": self.hint_prior,
             "score": self.score,
         }
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
@@ -276,6 +329,25 @@ def compute_viewless_features(
     return Features(fitness, rmse, nan, nan, nan, nan, int(hit.sum()), inlier_m, unexplained, 0.0, degeneracy)
 
 
+def hint_move(T_cam_obj, T_cam_hint, group: Sequence, sigma_m: float, sigma_deg: float) -> tuple[float, float]:
+    """``(hint_shift, hint_turn)``: the distance (in ``sigma_m``) and turn (in ``sigma_deg``) from the hint to the
+    pose ``T_cam_obj``, to the copy ``T_cam_hint @ S`` of the hint (``S`` in ``group``, the template's
+    :func:`geometry.symmetry_group`; identity alone when empty) that minimises ``shift^2 + turn^2``. A sigma <= 0
+    leaves its part out (0): no prior on it."""
+    from geometry import Transform
+
+    shifts, turns = [], []
+    for S in list(group) or [Transform.identity()]:
+        H = T_cam_hint @ S
+        d = float(np.linalg.norm(T_cam_obj.translation - H.translation))
+        a = math.degrees(float((H.inverse() @ T_cam_obj).angle))
+        shifts.append(d / sigma_m if sigma_m > 0 else 0.0)
+        turns.append(a / sigma_deg if sigma_deg > 0 else 0.0)
+    q = np.square(shifts) + np.square(turns)
+    j = int(np.argmin(q))
+    return shifts[j], turns[j]
+
+
 def quadratic_terms(z: np.ndarray) -> np.ndarray:
     """(..., k) -> (..., k + k (k + 1) / 2): the values, then every product ``z_i z_j`` with ``i <= j``, in
     scikit-learn's ``PolynomialFeatures(2, include_bias=False)`` order."""
@@ -295,8 +367,31 @@ def gate_mask(X: np.ndarray, gate: Mapping[str, Sequence]) -> np.ndarray:
     return ok
 
 
+def model_features(features: Sequence[str] | None) -> tuple[str, ...]:
+    """The features a model reads (default: all of :data:`FEATURE_NAMES`), checked: each one this code computes,
+    none twice."""
+    names = tuple(FEATURE_NAMES if features is None else features)
+    unknown = [n for n in names if n not in FEATURE_NAMES]
+    if unknown or len(set(names)) != len(names) or not names:
+        raise CalibrationError(
+            f"trust model features {list(names)}: need distinct names of {list(FEATURE_NAMES)}"
+            + (f" (unknown: {unknown})" if unknown else "")
+        )
+    return names
+
+
+def missing_features(model: TrustModel, f: Features) -> list[str]:
+    """The features ``model`` reads that ``f`` lacks (NaN where the model needs a value: a record written before
+    that feature existed). The depth features, NaN without a viewpoint, are not counted: such snaps are never
+    trusted anyway."""
+    x = f.vector()
+    depth = {"free_space", "occluded", "missing", "consistent"}
+    return [n for n, j in zip(model.features, model.columns, strict=True) if n not in depth and math.isnan(x[j])]
+
+
 class TrustModel:
-    """A logistic regression on :data:`FEATURE_NAMES`: ``P(success) = sigmoid(w . u + b)`` with ``z =
+    """A logistic regression on its ``features`` (default :data:`FEATURE_NAMES`; a calibration file names them,
+    so a file fitted before a feature existed reads the ones it names): ``P(success) = sigmoid(w . u + b)`` with ``z =
     standardise(x)`` and ``u = z`` (``expansion="linear"``) or ``u = standardise2(quadratic_terms(z))``
     (``expansion="quadratic"``: the features and their pairwise products, so "fits well *and* is pinned down"
     can weigh differently from either alone).
@@ -320,7 +415,9 @@ class TrustModel:
         mean2=None,
         scale2=None,
         gate: Mapping[str, Sequence] | None = None,
+        features: Sequence[str] | None = None,
     ):
+        self._set_features(features)
         self.weights = np.asarray(weights, dtype=np.float64)
         self.bias = float(bias)
         self.mean = np.asarray(mean, dtype=np.float64)
@@ -328,10 +425,10 @@ class TrustModel:
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
         self.expansion = expansion
-        self.gate = _parse_gate(gate)
-        k = len(FEATURE_NAMES)
+        self.gate = _parse_gate(gate, self.features)
+        k = len(self.features)
         if self.mean.shape != (k,) or self.scale.shape != (k,):
-            raise CalibrationError(f"trust model must have {k} means and scales (features {FEATURE_NAMES})")
+            raise CalibrationError(f"trust model must have {k} means and scales (features {list(self.features)})")
         if expansion == "linear":
             n = k
             self.mean2 = self.scale2 = None
@@ -344,11 +441,16 @@ class TrustModel:
         else:
             raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
         if self.weights.shape != (n,):
-            raise CalibrationError(f"{expansion} trust model must have {n} weights (features {FEATURE_NAMES})")
+            raise CalibrationError(f"{expansion} trust model must have {n} weights (features {list(self.features)})")
+
+    def _set_features(self, features: Sequence[str] | None) -> None:
+        self.features = model_features(features)
+        #: where the model's features sit in a full :data:`FEATURE_NAMES` vector
+        self.columns = np.array([FEATURE_NAMES.index(n) for n in self.features], dtype=np.int64)
 
     def inputs(self, X: np.ndarray) -> np.ndarray:
-        """(..., k) raw feature vectors -> (..., n) the regression's inputs."""
-        z = (np.asarray(X, dtype=np.float64) - self.mean) / self.scale
+        """(..., len(FEATURE_NAMES)) raw feature vectors -> (..., n) the regression's inputs."""
+        z = (np.asarray(X, dtype=np.float64)[..., self.columns] - self.mean) / self.scale
         if self.expansion == "linear":
             return z
         return (quadratic_terms(z) - self.mean2) / self.scale2
@@ -369,12 +471,12 @@ class TrustModel:
         return float(1.0 / (1.0 + math.exp(-max(min(s, 50.0), -50.0))))
 
     def logit(self, X: np.ndarray) -> np.ndarray:
-        """(n,) the log-odds of success for (n, k) raw feature vectors (no gate)."""
+        """(n,) the log-odds of success for (n, len(FEATURE_NAMES)) raw feature vectors (no gate)."""
         return self.inputs(X) @ self.weights + self.bias
 
     def to_dict(self) -> dict[str, Any]:
         d = {
-            "features": list(FEATURE_NAMES),
+            "features": list(self.features),
             "kind": "logistic",
             "expansion": self.expansion,
             "weights": self.weights.tolist(),
@@ -394,14 +496,18 @@ class TrustModel:
     def heuristic(cls) -> TrustModel:
         """A hand-set fallback used only when no calibration file ships (fitness high, free space low)."""
         w = np.array([8.0, -2.0, -30.0, 0.0, 0.0, 4.0, -10.0, 0.0, -2.0, 0.0, -1.0])
-        return TrustModel(w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"})
+        return TrustModel(
+            w, -7.0, np.zeros(len(w)), np.ones(len(w)), 0.5, {"kind": "heuristic"}, features=FEATURE_NAMES_NO_HINT
+        )
 
 
-def _parse_gate(gate: Mapping[str, Sequence] | None) -> dict[str, tuple[str, float]]:
+def _parse_gate(gate: Mapping[str, Sequence] | None, features: Sequence[str]) -> dict[str, tuple[str, float]]:
     out = {}
     for name, (op, bound) in dict(gate or {}).items():
-        if name not in FEATURE_NAMES or op not in (">=", "<="):
-            raise CalibrationError(f"trust model gate {name!r} {op!r}: need a feature of {FEATURE_NAMES} and >= or <=")
+        if name not in features or op not in (">=", "<="):
+            raise CalibrationError(
+                f"trust model gate {name!r} {op!r}: need one of the model's features {list(features)} and >= or <="
+            )
         out[name] = (op, float(bound))
     return out
 
@@ -411,7 +517,7 @@ TREE_FIELDS: tuple[str, ...] = ("feature", "threshold", "left", "right", "leaf",
 
 
 class BoostedTrustModel(TrustModel):
-    """Gradient-boosted regression trees on the raw :data:`FEATURE_NAMES` (fitted by scikit-learn's
+    """Gradient-boosted regression trees on the raw ``features`` (default :data:`FEATURE_NAMES`; fitted by scikit-learn's
     ``HistGradientBoostingClassifier``, see :mod:`alignment.calibrate`): ``P(success) = sigmoid(baseline + sum
     of the trees' leaf values)``. Trees cut each feature at learned thresholds, so they can trust a cinder block
     at fitness 0.88 (its holes drop returns) and not a drill at 0.95 whose roll is loose, which one smooth
@@ -420,7 +526,8 @@ class BoostedTrustModel(TrustModel):
     ``x <= threshold``), so a calibration file is plain JSON and needs no pickled estimator.
 
     ``trees`` : list of dicts of equal-length node arrays, node 0 the root; ``baseline`` : the initial log-odds;
-    ``threshold``, ``meta``, ``gate`` as for :class:`TrustModel`."""
+    ``threshold``, ``meta``, ``gate``, ``features`` as for :class:`TrustModel` (a node's split feature indexes
+    ``features``)."""
 
     def __init__(
         self,
@@ -430,13 +537,15 @@ class BoostedTrustModel(TrustModel):
         meta: Mapping[str, Any] | None = None,
         *,
         gate: Mapping[str, Sequence] | None = None,
+        features: Sequence[str] | None = None,
     ):
+        self._set_features(features)
         self.baseline = float(baseline)
         self.threshold = float(threshold)
         self.meta = dict(meta or {})
-        self.gate = _parse_gate(gate)
+        self.gate = _parse_gate(gate, self.features)
         self.expansion = "trees"
-        k = len(FEATURE_NAMES)
+        k = len(self.features)
         self.trees: list[dict[str, np.ndarray]] = []
         for i, t in enumerate(trees):
             try:
@@ -477,7 +586,7 @@ class BoostedTrustModel(TrustModel):
         self._flat, self._roots = cat, off
 
     def logit(self, X: np.ndarray) -> np.ndarray:
-        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))[:, self.columns]
         f = self._flat
         node = np.broadcast_to(self._roots, (len(X), len(self._roots))).copy()  # (samples, trees)
         rows = np.arange(len(X))[:, None]
@@ -490,7 +599,7 @@ class BoostedTrustModel(TrustModel):
 
     def to_dict(self) -> dict[str, Any]:
         d = {
-            "features": list(FEATURE_NAMES),
+            "features": list(self.features),
             "kind": "boosted",
             "baseline": self.baseline,
             "trees": [{f: t[f].tolist() for f in TREE_FIELDS} for t in self.trees],
@@ -529,11 +638,14 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
         return TrustModel.heuristic()
     try:
         d = json.loads(p.read_text())
-        if list(d["features"]) != list(FEATURE_NAMES):
-            raise CalibrationError(f"calibration features {d['features']} do not match {list(FEATURE_NAMES)}")
+        features = d["features"]
+        if not isinstance(features, list) or not all(isinstance(n, str) for n in features):
+            raise CalibrationError(f"'features' must be a list of feature names, got {features!r}")
         kind = d.get("kind", "logistic")
         if kind == "boosted":
-            return BoostedTrustModel(d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"))
+            return BoostedTrustModel(
+                d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"), features=features
+            )
         if kind != "logistic":
             raise CalibrationError(f"unknown trust model kind {kind!r} (boosted or logistic)")
         return TrustModel(
@@ -547,6 +659,7 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
             mean2=d.get("mean2"),
             scale2=d.get("scale2"),
             gate=d.get("gate"),
+            features=features,
         )
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None
