@@ -517,13 +517,14 @@ TREE_FIELDS: tuple[str, ...] = ("feature", "threshold", "left", "right", "leaf",
 
 
 class BoostedTrustModel(TrustModel):
-    """Gradient-boosted regression trees on the raw ``features`` (default :data:`FEATURE_NAMES`; fitted by scikit-learn's
-    ``HistGradientBoostingClassifier``, see :mod:`alignment.calibrate`): ``P(success) = sigmoid(baseline + sum
-    of the trees' leaf values)``. Trees cut each feature at learned thresholds, so they can trust a cinder block
-    at fitness 0.88 (its holes drop returns) and not a drill at 0.95 whose roll is loose, which one smooth
-    surface in the features cannot. Evaluated here in numpy from the exported node arrays (``TREE_FIELDS``:
-    split feature index, threshold, children, leaf flag, where a NaN goes, leaf value; a sample goes left when
-    ``x <= threshold``), so a calibration file is plain JSON and needs no pickled estimator.
+    """Gradient-boosted regression trees on the raw ``features`` (default :data:`FEATURE_NAMES`; fitted by
+    scikit-learn's ``HistGradientBoostingClassifier``, see :mod:`alignment.calibrate`): ``P(success) =
+    sigmoid(baseline + sum of the trees' leaf values)``. Trees cut each feature at learned thresholds, so they
+    can trust a cinder block at fitness 0.88 (its holes drop returns) and not a drill at 0.95 whose roll is
+    loose, which one smooth surface in the features cannot. Evaluated here in numpy from the exported node
+    arrays (``TREE_FIELDS``: split feature index, threshold, children, leaf flag, where a NaN goes, leaf value;
+    a sample goes left when ``x <= threshold``), so a calibration file is plain JSON and needs no pickled
+    estimator.
 
     ``trees`` : list of dicts of equal-length node arrays, node 0 the root; ``baseline`` : the initial log-odds;
     ``threshold``, ``meta``, ``gate``, ``features`` as for :class:`TrustModel` (a node's split feature indexes

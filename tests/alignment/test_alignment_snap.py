@@ -261,6 +261,13 @@ def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
     # the whole search is the same with either model (the model only stops it); on this scene it ends on the whole
     # copy, which scores 0.88 against the half valve's 0.60 (a half missing with nothing in front of it)
     assert np.allclose(r_off.T_cam_obj.matrix, r_none.T_cam_obj.matrix)
+    # the hint prior tells them apart: the valve 2 cm from the hint, the copy 25 cm from it (valve: no rotation
+    # moved, so the turn stays near 0 and the shift is the distance over hint_sigma_m)
+    for r in (r_every, r_off):
+        d = np.linalg.norm(r.T_cam_obj.translation - hint.translation)
+        assert r.features["hint_shift"] == pytest.approx(d / p.hint_sigma_m, rel=1e-9)
+        assert r.features["hint_prior"] == pytest.approx(r.features["hint_shift"] ** 2 + r.features["hint_turn"] ** 2)
+    assert r_every.features["hint_prior"] < 0.1 < 2.0 < r_off.features["hint_prior"]
 
 
 @pytest.mark.slow

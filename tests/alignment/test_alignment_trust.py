@@ -26,6 +26,8 @@ def _feat(rng, ok: bool) -> dict:
         "consistent": rng.uniform(0.8, 1.0),
         "unexplained": rng.uniform(0, 0.05),
         "n_visible": int(rng.integers(300, 3000)),
+        "hint_shift": rng.uniform(0.0, 2.0),  # the same spread either way: these records separate on free space
+        "hint_turn": rng.uniform(0.0, 1.5),
     }
 
 
@@ -135,9 +137,17 @@ def test_bad_calibration_files(tmp_path):
     with pytest.raises(CalibrationError, match="malformed"):
         load_trust_model(p)
     d = TrustModel.heuristic().to_dict()
-    d["features"] = ["fitness"]
+    d["features"] = ["fitness"]  # 11 means, scales and weights for one feature
     p.write_text(json.dumps(d))
-    with pytest.raises(CalibrationError, match="do not match"):
+    with pytest.raises(CalibrationError, match="1 means and scales"):
+        load_trust_model(p)
+    d["features"] = [*TrustModel.heuristic().features[:-1], "luck"]
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="unknown: \\['luck'\\]"):
+        load_trust_model(p)
+    d["features"] = "fitness"
+    p.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError, match="list of feature names"):
         load_trust_model(p)
 
 
@@ -227,3 +237,72 @@ def test_a_rewritten_calibration_file_is_read_again(tmp_path):
     os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a later write (mtime resolution may be coarse)
     again = load_trust_model(p)
     assert again is not first and again.threshold == 0.25 and first.threshold != 0.25
+
+
+def test_hint_move_is_zero_at_the_hint_and_grows_with_a_known_move():
+    """Known answers: at the hint 0; 30 cm off is 2 sigmas (0.15 m), a 40 deg turn 2 sigmas (20 deg), the prior
+    their sum of squares; a turn onto a declared symmetric copy is no move, also about an axis off the origin."""
+    from alignment.verify import hint_move
+    from geometry import Symmetry, Transform, symmetry_group
+
+    hint = Transform.from_rotvec([0.3, -0.2, 0.5], [0.1, -0.05, 0.9])
+    ident = symmetry_group(())
+    assert hint_move(hint, hint, ident, 0.15, 20.0) == pytest.approx((0.0, 0.0), abs=1e-9)
+    moved = Transform(hint.rotation, hint.translation + np.array([0.0, 0.18, -0.24]))  # 0.30 m
+    assert hint_move(moved, hint, ident, 0.15, 20.0) == pytest.approx((2.0, 0.0), abs=1e-9)
+    turned = hint @ Transform.from_rotvec(np.radians([0.0, 0.0, 40.0]))
+    assert hint_move(turned, hint, ident, 0.15, 20.0) == pytest.approx((0.0, 2.0), abs=1e-6)
+    both = Transform(turned.rotation, moved.translation)
+    f = Features(
+        0.9, 0.002, 0.0, 0.0, 0.0, 0.9, 1000, 0.01, *(0.0, 0.0, 1.0, 0.0), *hint_move(both, hint, ident, 0.15, 20)
+    )
+    assert f.hint_prior == pytest.approx(8.0, abs=1e-5) and f.to_dict()["hint_prior"] == f.hint_prior
+    from alignment.verify import FEATURE_NAMES
+
+    assert f.vector()[FEATURE_NAMES.index("hint_prior")] == pytest.approx(8.0, abs=1e-5)
+    assert hint_move(moved, hint, ident, 0.0, 20.0) == (0.0, 0.0)  # sigma 0: no prior on that part
+    # a square's quarter turn is its own copy; 80 deg is 10 deg from the copy at 90
+    square = symmetry_group([Symmetry((0.0, 0.0, 1.0), 4)])
+    quarter = hint @ Transform.from_rotvec(np.radians([0.0, 0.0, 90.0]))
+    assert hint_move(quarter, hint, ident, 0.15, 20.0)[1] == pytest.approx(4.5, abs=1e-6)
+    assert hint_move(quarter, hint, square, 0.15, 20.0) == pytest.approx((0.0, 0.0), abs=1e-6)
+    near = hint @ Transform.from_rotvec(np.radians([0.0, 0.0, 80.0]))
+    assert hint_move(near, hint, square, 0.15, 20.0) == pytest.approx((0.0, 0.5), abs=1e-6)
+    # about an axis through (5 cm, 0, 0): the symmetric copy's origin is elsewhere, and so the move is measured
+    off = symmetry_group([Symmetry((0.0, 0.0, 1.0), 2, (0.05, 0.0, 0.0))])
+    half = hint @ off[1]
+    assert np.linalg.norm(half.translation - hint.translation) == pytest.approx(0.10, abs=1e-9)
+    assert hint_move(half, hint, off, 0.15, 20.0) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert hint_move(half, hint, ident, 0.15, 20.0) == pytest.approx((0.10 / 0.15, 9.0), abs=1e-6)
+
+
+def test_a_calibration_file_without_the_hint_prior_reads_the_features_it_names(tmp_path):
+    """A model fitted before ``hint_prior`` existed names the features it read: it loads, reads those columns
+    (whatever the hint prior says), round-trips, and re-scores records that lack the hint prior; a model that
+    reads it refuses such records, naming the feature, and so does a fit on them."""
+    from alignment.benchmark import SampleRecord, rescore
+    from alignment.verify import FEATURE_NAMES, FEATURE_NAMES_NO_HINT, BoostedTrustModel
+
+    rng = np.random.default_rng(7)
+    recs = [SimpleNamespace(features=_feat(rng, ok), success=ok, error=None) for ok in rng.random(300) < 0.5]
+    old, _ = fit_trust_model(recs, precision_target=0.95, seed=0, features=FEATURE_NAMES_NO_HINT, repeats=2)
+    new, rep = fit_trust_model(recs, precision_target=0.95, seed=0, repeats=2)
+    assert rep["features"] == list(FEATURE_NAMES) and "hint_prior" in FEATURE_NAMES
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(old.to_dict()))
+    assert json.loads(p.read_text())["features"] == list(FEATURE_NAMES_NO_HINT)
+    back = load_trust_model(p)
+    assert isinstance(back, BoostedTrustModel) and back.features == FEATURE_NAMES_NO_HINT
+    f = Features(**_feat(rng, True), inlier_m=0.01)
+    far = dataclasses.replace(f, hint_shift=5.0, hint_turn=5.0)
+    assert back.confidence(f) == back.confidence(far) == pytest.approx(old.confidence(f), abs=1e-12)
+    # records written before the feature: the old model re-scores them, the new one names what they lack
+    lacking = {k: v for k, v in _feat(rng, True).items() if not k.startswith("hint_")}
+    stale = [SampleRecord(0, "valve", "default", 5.0, 0.1, 0.1, 0.2, False, 0.0, True, lacking)]
+    assert rescore(stale, back)[0].confidence == pytest.approx(
+        back.confidence(Features(**lacking, inlier_m=0.01)), abs=1e-12
+    )
+    with pytest.raises(CalibrationError, match="record 0 .*has no hint_prior"):
+        rescore(stale, new)
+    with pytest.raises(CalibrationError, match="300 of 600 calibration records have no hint_prior"):
+        fit_trust_model(recs + [SimpleNamespace(features=lacking, success=r.success, error=None) for r in recs])
