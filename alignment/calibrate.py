@@ -263,13 +263,18 @@ def _logistic(X: np.ndarray, C: float, expansion: str, seed: int, names: Sequenc
 
 
 #: The gate's features and their bad side: never trust a pose that fits worse on one of these than every
-#: calibration success did, by more than half the successes' spread.
+#: calibration success did, by more than half the successes' spread. ``hint_prior``: a pose farther from the
+#: hint (in the hint's sigmas) than any calibration success ended is a fit to something else: the trees alone
+#: keep trusting a neighbour 33 cm from the hint that fits well (too few such failures for a leaf of their own);
+#: with the gate the out-of-fold precision of the pooled calibration set is 0.998 against 0.995, at the same
+#: recall (docs/alignment.md, "Hint prior").
 GATE_FEATURES: dict[str, str] = {
     "fitness": ">=",
     "free_space": "<=",
     "unexplained": "<=",
     "log_drift": "<=",
     "log_pose_sd": "<=",
+    "hint_prior": "<=",
 }
 
 
