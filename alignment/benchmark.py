@@ -80,6 +80,9 @@ SUCCESS_E = 0.3
 E_RANGE = (1.0, 31.0)
 #: Method-name suffix of the ceiling records (snaps started at the true pose).
 CEILING_SUFFIX = "@truth"
+#: Records of the snap finished where its search could have stopped (``SnapParams.record_stops``, calibration runs):
+#: method ``default@stop``.
+STOP_SUFFIX = "@stop"
 #: Benchmark sources (``ugm bench align --real milk|bop|scans``, ``--clutter``).
 SOURCES: tuple[str, ...] = ("synthetic", "milk", "bop", "scans", "clutter")
 #: The methods of the per-object sources: the snap's, and ``plain`` (no trust check).
@@ -451,9 +454,9 @@ def run_benchmark(
         hint = perturb_pose(case.T_cam_obj, e, rng)
         group = symmetry_group(case.template.symmetry)
         for m in methods:
-            out.append(_one(case, hint, e, m, i, group, params, seed, trust, sensor))
+            out.extend(_one(case, hint, e, m, i, group, params, seed, trust, sensor))
         if ceiling:
-            rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor)
+            rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor)[0]
             out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
         if on_sample is not None:
             on_sample(i)
@@ -503,9 +506,9 @@ def _run_per_object(
                 rng = np.random.default_rng(np.random.SeedSequence([seed, n_case, j]))
                 hint, e = perturb_in_bin(case.T_cam_obj, j, rng)
                 for m in methods:
-                    out.append(_one(case, hint, e, m, i, group, params, seed, trust, sensor, criterion))
+                    out.extend(_one(case, hint, e, m, i, group, params, seed, trust, sensor, criterion))
                 if ceiling:
-                    rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor, criterion)
+                    rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor, criterion)[0]
                     out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
                 i += 1
                 if on_sample is not None and source != "clutter":
@@ -528,9 +531,11 @@ def _one(
     trust=None,
     sensor="auto",
     criterion: str = "e",
-) -> SampleRecord:
+) -> list[SampleRecord]:
     """One snap of ``case`` from ``hint``; ``criterion`` ``e`` (success: E < 0.3) or ``add`` (ADD(-S) < 0.1 d, for
-    recorded ground truth, which is a few millimetres off itself)."""
+    recorded ground truth, which is a few millimetres off itself). The snap's record, then (``record_stops``
+    params) one ``<method>@stop`` record per pose where its search could have stopped, finished from there (those
+    that differ from the snap's own pose)."""
     from .errors import CalibrationError
 
     try:
@@ -553,40 +558,75 @@ def _one(
     except CalibrationError:
         raise  # the trust model is broken: that is no failed snap
     except AlignmentError as exc:  # e.g. the crop holds nothing: a failed snap, not a crashed benchmark
-        return SampleRecord(
-            i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc), case=case.case_id
+        return [
+            SampleRecord(
+                i, case.object, method, e, math.nan, math.nan, 0.0, False, 0.0, False, {}, str(exc), case=case.case_id
+            )
+        ]
+    err, success, add_rel, s_add, s_e = _judge(case, r.T_cam_obj, group, criterion)
+    out = [
+        SampleRecord(
+            i,
+            case.object,
+            method,
+            e,
+            err.et_cm,
+            err.eq_deg,
+            r.time_s,
+            r.trusted,
+            r.confidence,
+            success,
+            dict(r.features),
+            None,
+            r.cpu_s,
+            r.hypotheses,
+            r.fallback_used,
+            r.seated,
+            add_rel,
+            s_add,
+            s_e,
+            case.case_id,
         )
-    err = symmetric_pose_error(r.T_cam_obj, case.T_cam_obj, group)
+    ]
+    for T_s, f_s in getattr(r, "stops", ()):
+        if T_s.almost_equal(r.T_cam_obj, atol_m=1e-6, atol_rad=1e-6):
+            continue
+        err, success, add_rel, s_add, s_e = _judge(case, T_s, group, criterion)
+        out.append(
+            SampleRecord(
+                i,
+                case.object,
+                method + STOP_SUFFIX,
+                e,
+                err.et_cm,
+                err.eq_deg,
+                0.0,
+                False,
+                0.0,
+                success,
+                dict(f_s),
+                add_rel=add_rel,
+                success_add=s_add,
+                success_e=s_e,
+                case=case.case_id,
+            )
+        )
+    return out
+
+
+def _judge(case: Case, T: Transform, group, criterion: str):
+    """``(symmetric pose error, success, ADD / d, ADD success, E < 1 success)`` of pose ``T`` (the last three None
+    without a diameter)."""
+    err = symmetric_pose_error(T, case.T_cam_obj, group)
     add_rel = s_add = s_e = None
     success = bool(err.e < SUCCESS_E)
     if case.diameter_m is not None:
-        add_rel = add_error(case, r.T_cam_obj) / case.diameter_m
+        add_rel = add_error(case, T) / case.diameter_m
         s_add = bool(add_rel < ADD_SHARE)
         s_e = bool(err.e < SUCCESS_E_REAL)
         if criterion == "add":
             success = s_add  # recorded ground truth: the field's criterion
-    return SampleRecord(
-        i,
-        case.object,
-        method,
-        e,
-        err.et_cm,
-        err.eq_deg,
-        r.time_s,
-        r.trusted,
-        r.confidence,
-        success,
-        dict(r.features),
-        None,
-        r.cpu_s,
-        r.hypotheses,
-        r.fallback_used,
-        r.seated,
-        add_rel,
-        s_add,
-        s_e,
-        case.case_id,
-    )
+    return err, success, add_rel, s_add, s_e
 
 
 def summarise(records: Iterable[SampleRecord], *, source: str, seed: int, samples: int) -> dict[str, Any]:

@@ -137,6 +137,10 @@ class SnapParams:
     # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
     hint_sigma_m: float = 0.15
     stop_when_trusted: bool = True  # the hypotheses stop at the first pose the trust model trusts
+    # calibration only: at every pose the stop rule asks the trust model about, also finish the snap from there
+    # (polish, seat, exact iterations) and keep that pose with its features (AlignmentResult.stops): the poses a
+    # stopped search returns, which a whole search (stop_when_trusted off) never returns itself
+    record_stops: bool = False
     hint_sigma_deg: float = 20.0  # ... and its rotation uncertainty (1 sigma, deg): a turned hypothesis's prior
     # a hypothesis starts where the template overlays the scene (within a 2 cm cell): its coarse stages pair no
     # farther than this share of the template's radius, since farther pairs in clutter are the neighbours'
@@ -214,6 +218,9 @@ class AlignmentResult:
     view: str = "camera"
     sensor: str = "none"
     hint_projected: bool = False
+    #: with ``SnapParams.record_stops``: ``(T_cam_obj, features)`` of the snap finished at each pose the stop rule
+    #: asked about (calibration records; not in the JSON)
+    stops: tuple[tuple[Transform, dict[str, float]], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ugm align`` JSON."""
@@ -285,6 +292,7 @@ class _Context:
         self.trust: TrustModel | None = None  # the snap's trust model: the search stops at a pose it trusts
         self.hint: Transform | None = None  # the operator's hint (view frame): the verification's hint prior
         self.group: list[Transform] = []  # the template's symmetry group (geometry.symmetry_group)
+        self.stops: list[tuple[Transform, Features]] | None = [] if params.record_stops else None
         v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
@@ -717,6 +725,7 @@ def snap(
     f = _verify(ctx, T)
     conf = 0.0 if ctx.viewless else model.confidence(f)
     T_out = T if T_F_V is None else T_F_V @ T
+    stops = tuple(((S if T_F_V is None else T_F_V @ S), g.to_dict()) for S, g in (ctx.stops or ()))
     return AlignmentResult(
         T_cam_obj=T_out,
         fitness=f.fitness,
@@ -736,6 +745,7 @@ def snap(
         camera_source=view.camera_source,
         view=view.kind,
         sensor=sensor.name,
+        stops=stops,
     )
 
 
@@ -948,6 +958,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     def verified(T: Transform) -> bool:
         # the trust model vouches for the pose as it stands: in clutter a right pose often scores below
         # accept_score (the neighbours hide part of it), and the other hypotheses would only cost time
+        if ctx.stops is not None and not ctx.viewless:
+            ctx.stops.append(_finished_at(ctx, template, hint, T))
         if not p.stop_when_trusted or ctx.trust is None or ctx.viewless:
             return False
         return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.threshold
@@ -996,6 +1008,19 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
                 if f.score > best_f.score and plausible(T):
                     best_T, best_f = T, f
     return best_T, n_hyp, fallback
+
+
+def _finished_at(ctx: _Context, template: Template, hint: Transform, T: Transform) -> tuple[Transform, Features]:
+    """The pose and features the snap returns when its search stops at ``T`` (:func:`_default`'s polish, seat and
+    exact iterations, then :func:`_verify`), with the context's state (iterations, seat, the exact iterations'
+    start) left as it was, so the search goes on unchanged."""
+    saved = (ctx.iterations, ctx.pre_exact, ctx.support_normal)
+    try:
+        T1 = _polish(ctx, T, hint)[0] if ctx.params.polish else T
+        T1 = ctx.exact_refine(ctx.seat(T1, template))
+        return T1, _verify(ctx, T1)
+    finally:
+        ctx.iterations, ctx.pre_exact, ctx.support_normal = saved
 
 
 def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Transform]:

@@ -462,7 +462,7 @@ def bench_align_calibrate(
             # the snaps run the whole search (no stop at a trusted pose): the features then do not depend on the
             # trust model, and the calibration never needs a fitted one
             recs = run_benchmark(
-                params=dataclasses.replace(SnapParams(), stop_when_trusted=False),
+                params=dataclasses.replace(SnapParams(), stop_when_trusted=False, record_stops=True),
                 samples=samples,
                 seed=seed,
                 methods=[m for m in ms if m != "plain"],
