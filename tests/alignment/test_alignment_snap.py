@@ -268,6 +268,16 @@ def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
         assert r.features["hint_shift"] == pytest.approx(d / p.hint_sigma_m, rel=1e-9)
         assert r.features["hint_prior"] == pytest.approx(r.features["hint_shift"] ** 2 + r.features["hint_turn"] ** 2)
     assert r_every.features["hint_prior"] < 0.1 < 2.0 < r_off.features["hint_prior"]
+    # the calibration's stop records: the whole search, with the snap finished at each pose the stop rule asked
+    # about; recording them leaves the search as it was, and the first is the valve where r_every stopped
+    rec = snap(
+        scene, "valve", hint, camera=sc.intrinsics, trust=every, params=dataclasses.replace(off, record_stops=True)
+    )
+    assert np.allclose(rec.T_cam_obj.matrix, r_off.T_cam_obj.matrix) and rec.hypotheses == r_off.hypotheses
+    assert r_off.stops == () and len(rec.stops) >= 1
+    T_stop, f_stop = rec.stops[0]
+    assert np.allclose(T_stop.matrix, r_every.T_cam_obj.matrix, atol=1e-9)
+    assert f_stop["hint_prior"] == pytest.approx(r_every.features["hint_prior"], abs=1e-9)
 
 
 @pytest.mark.slow
