@@ -443,10 +443,11 @@ def bench_align_calibrate(
     """Fit the trust model (boosted trees, or a logistic regression, on the verification features) on a seeded
     synthetic set.
 
-    The shipped model pools four runs (methods default,kiss): ``--samples 300 --seed 1000``, ``--samples 600
-    --seed 2000``, ``--samples 450 --seed 3000`` and ``--samples 450 --seed 4000``, then ``--records
-    A.samples.jsonl --records B.samples.jsonl --records C.samples.jsonl --records D.samples.jsonl --precision
-    0.995``."""
+    The shipped model pools three runs (methods default,kiss; docs/alignment.md, "Trust calibration"):
+    ``--samples 200 --seed 1000``, ``--clutter --samples 20 --seed 5000`` and ``--clutter --samples 15 --seed
+    6000``, then ``--records A.samples.jsonl --records B.samples.jsonl --records C.samples.jsonl --precision 0.995
+    --seed 1000``. A run's records hold its final snaps and, for every pose where its search could have stopped,
+    the snap finished from there (``default@stop``)."""
     from alignment.benchmark import CEILING_SUFFIX, read_records, run_benchmark, write_records
     from alignment.calibrate import fit_trust_model
     from alignment.snap import METHODS, SnapParams
