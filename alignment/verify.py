@@ -38,7 +38,8 @@ Features (all computed at one pose from the template's visible view and the scen
                  pose with what the sensor saw; this one compares it with where the operator put it, so a good fit
                  to a look-alike neighbour far from the hint is told from the object meant. The parts
                  ``hint_shift`` (``d / sigma_m``) and ``hint_turn`` (``a / sigma_deg``) of the minimising copy
-                 are recorded beside it.
+                 are recorded beside it. The fitted gate (:mod:`alignment.calibrate`) also bounds it: a pose
+                 farther from the hint than every calibration success is never trusted.
 
 Without a viewpoint (:mod:`alignment.viewpoint`) there are no pixels: :func:`compute_viewless_features` gives
 ``fitness`` as the share of the template's *whole* outer surface with a scene point within ``inlier_m``, ``inlier_rmse``
