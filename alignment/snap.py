@@ -47,7 +47,7 @@ from .preprocess import Prepared, prepare_scene, voxel_downsample
 from .render import Renderer, View
 from .sensor import SensorModel, detect_kinect_steps, sensor_model
 from .templates import Template, geometry_key, get_template
-from .verify import Features, TrustModel, compute_features, load_trust_model
+from .verify import Features, TrustModel, compute_features, hint_move, load_trust_model
 
 __all__ = ["AlignmentResult", "snap", "Method", "METHODS", "SnapParams", "as_hint"]
 
@@ -137,6 +137,10 @@ class SnapParams:
     # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
     hint_sigma_m: float = 0.15
     stop_when_trusted: bool = True  # the hypotheses stop at the first pose the trust model trusts
+    # calibration only: at every pose the stop rule asks the trust model about, also finish the snap from there
+    # (polish, seat, exact iterations) and keep that pose with its features (AlignmentResult.stops): the poses a
+    # stopped search returns, which a whole search (stop_when_trusted off) never returns itself
+    record_stops: bool = False
     hint_sigma_deg: float = 20.0  # ... and its rotation uncertainty (1 sigma, deg): a turned hypothesis's prior
     # a hypothesis starts where the template overlays the scene (within a 2 cm cell): its coarse stages pair no
     # farther than this share of the template's radius, since farther pairs in clutter are the neighbours'
@@ -214,6 +218,9 @@ class AlignmentResult:
     view: str = "camera"
     sensor: str = "none"
     hint_projected: bool = False
+    #: with ``SnapParams.record_stops``: ``(T_cam_obj, features)`` of the snap finished at each pose the stop rule
+    #: asked about (calibration records; not in the JSON)
+    stops: tuple[tuple[Transform, dict[str, float]], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """The ``ugm align`` JSON."""
@@ -283,6 +290,9 @@ class _Context:
         self.params = params
         self.radius = template.radius_m
         self.trust: TrustModel | None = None  # the snap's trust model: the search stops at a pose it trusts
+        self.hint: Transform | None = None  # the operator's hint (view frame): the verification's hint prior
+        self.group: list[Transform] = []  # the template's symmetry group (geometry.symmetry_group)
+        self.stops: list[tuple[Transform, Features]] | None = [] if params.record_stops else None
         v = template.vertices
         self.box = (v.min(axis=0), v.max(axis=0))
         self.tree = cKDTree(prep.points)
@@ -709,10 +719,13 @@ def snap(
     ctx = _Context(prep, renderer, K, params, template, sensor, rng_m)
     model = trust or load_trust_model()
     ctx.trust = model
+    ctx.hint = hint
+    ctx.group = _symmetry_group(template)
     T, n_hyp, fallback = _register(ctx, template, hint, method, seed)
     f = _verify(ctx, T)
     conf = 0.0 if ctx.viewless else model.confidence(f)
     T_out = T if T_F_V is None else T_F_V @ T
+    stops = tuple(((S if T_F_V is None else T_F_V @ S), g.to_dict()) for S, g in (ctx.stops or ()))
     return AlignmentResult(
         T_cam_obj=T_out,
         fitness=f.fitness,
@@ -732,6 +745,7 @@ def snap(
         camera_source=view.camera_source,
         view=view.kind,
         sensor=sensor.name,
+        stops=stops,
     )
 
 
@@ -853,9 +867,16 @@ def _register(
     return out.T_cam_obj, 1, False
 
 
+def _symmetry_group(template: Template) -> list[Transform]:
+    from geometry import symmetry_group
+
+    return symmetry_group(template.symmetry)
+
+
 def _verify(ctx: _Context, T: Transform) -> Features:
     """The verification features of pose ``T``, with its self-consistency: how far a short fine refinement still
-    moves it (``drift``) and its weakest direction's standard deviation (``pose_sd``)."""
+    moves it (``drift``) and its weakest direction's standard deviation (``pose_sd``), and how far it lies from
+    the hint in the hint's own uncertainty (``hint_shift``, ``hint_turn``: :func:`alignment.verify.hint_move`)."""
     f = ctx.features(T)
     # The drift refinement is verification only: its iterations are not the method's and its pose is not
     # returned. It starts from the pose before the exact iterations: a sample-paired refinement of the exactly
@@ -866,7 +887,9 @@ def _verify(ctx: _Context, T: Transform) -> Features:
     T_d = ctx.model_stages(T_v, ((0.005, 10),))
     ctx.iterations = it
     e_d = pose_error(T_d, T_v)
-    return dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T))
+    p = ctx.params
+    h_t, h_q = (0.0, 0.0) if ctx.hint is None else hint_move(T, ctx.hint, ctx.group, p.hint_sigma_m, p.hint_sigma_deg)
+    return dataclasses.replace(f, drift=e_d.et_cm + e_d.eq_deg, pose_sd=ctx.pose_sd(T), hint_shift=h_t, hint_turn=h_q)
 
 
 def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> tuple[Transform, int, bool]:
@@ -920,10 +943,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     hint than any plausible operator error (``max_shift_from_hint_m``, ``max_turn_from_hint_deg``,
     symmetry-aware) are not taken: a door panel laid flat on the wall beside the door fits well, but no operator
     placed it there."""
-    from geometry import symmetry_group
-
     p = ctx.params
-    group = symmetry_group(template.symmetry)
+    group = ctx.group or _symmetry_group(template)
 
     def plausible(T: Transform) -> bool:
         if np.linalg.norm(T.translation - hint.translation) > p.max_shift_from_hint_m:
@@ -937,6 +958,8 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
     def verified(T: Transform) -> bool:
         # the trust model vouches for the pose as it stands: in clutter a right pose often scores below
         # accept_score (the neighbours hide part of it), and the other hypotheses would only cost time
+        if ctx.stops is not None and not ctx.viewless:
+            ctx.stops.append(_finished_at(ctx, template, hint, T))
         if not p.stop_when_trusted or ctx.trust is None or ctx.viewless:
             return False
         return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.threshold
@@ -985,6 +1008,19 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
                 if f.score > best_f.score and plausible(T):
                     best_T, best_f = T, f
     return best_T, n_hyp, fallback
+
+
+def _finished_at(ctx: _Context, template: Template, hint: Transform, T: Transform) -> tuple[Transform, Features]:
+    """The pose and features the snap returns when its search stops at ``T`` (:func:`_default`'s polish, seat and
+    exact iterations, then :func:`_verify`), with the context's state (iterations, seat, the exact iterations'
+    start) left as it was, so the search goes on unchanged."""
+    saved = (ctx.iterations, ctx.pre_exact, ctx.support_normal)
+    try:
+        T1 = _polish(ctx, T, hint)[0] if ctx.params.polish else T
+        T1 = ctx.exact_refine(ctx.seat(T1, template))
+        return T1, _verify(ctx, T1)
+    finally:
+        ctx.iterations, ctx.pre_exact, ctx.support_normal = saved
 
 
 def _hypotheses(ctx: _Context, template: Template, hint: Transform) -> list[Transform]:
