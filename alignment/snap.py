@@ -896,10 +896,17 @@ def _default(ctx: _Context, template: Template, hint: Transform, seed: int) -> t
     """The ``default`` method: refine the hint; if its score is low, more hypotheses; FPFH + RANSAC last; then a
     local polish of the chosen pose."""
     T, n_hyp, fallback = _search(ctx, template, hint, seed)
+    T, n_more = _finish(ctx, template, hint, T)
+    return T, n_hyp + n_more, fallback
+
+
+def _finish(ctx: _Context, template: Template, hint: Transform, T: Transform) -> tuple[Transform, int]:
+    """The chosen pose's last steps: the local polish, the seat on its support and the exact iterations; returns
+    the pose and the polish's extra hypotheses."""
+    n_more = 0
     if ctx.params.polish:
         T, n_more = _polish(ctx, T, hint)
-        n_hyp += n_more
-    return ctx.exact_refine(ctx.seat(T, template)), n_hyp, fallback
+    return ctx.exact_refine(ctx.seat(T, template)), n_more
 
 
 def _polish(ctx: _Context, T: Transform, hint: Transform) -> tuple[Transform, int]:
@@ -1016,8 +1023,7 @@ def _finished_at(ctx: _Context, template: Template, hint: Transform, T: Transfor
     start) left as it was, so the search goes on unchanged."""
     saved = (ctx.iterations, ctx.pre_exact, ctx.support_normal)
     try:
-        T1 = _polish(ctx, T, hint)[0] if ctx.params.polish else T
-        T1 = ctx.exact_refine(ctx.seat(T1, template))
+        T1 = _finish(ctx, template, hint, T)[0]
         return T1, _verify(ctx, T1)
     finally:
         ctx.iterations, ctx.pre_exact, ctx.support_normal = saved
