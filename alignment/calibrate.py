@@ -100,13 +100,13 @@ def _fit_trust_model(
         raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
     if repeats < 1:
         raise CalibrationError(f"repeats must be at least 1, got {repeats}")
-    from .verify import model_features
+    from .verify import DEPTH_FEATURES, model_features
 
     names = model_features(features)
     cols = [FEATURE_NAMES.index(n) for n in names]
     X_all, y = features_matrix(records)
     X = X_all[:, cols] if len(X_all) else X_all.reshape(0, len(cols))
-    depth = [j for j, n in enumerate(names) if n not in ("free_space", "occluded", "missing", "consistent")]
+    depth = [j for j, n in enumerate(names) if n not in DEPTH_FEATURES]
     lack = np.isnan(X[:, depth]).any(axis=0) if len(X) else np.zeros(len(depth), dtype=bool)
     if lack.any():
         bad = [names[depth[j]] for j in np.flatnonzero(lack)]

@@ -78,6 +78,7 @@ __all__ = [
     "CALIBRATION_PATH",
     "FEATURE_NAMES",
     "FEATURE_NAMES_NO_HINT",
+    "DEPTH_FEATURES",
     "hint_move",
     "missing_features",
 ]
@@ -102,6 +103,8 @@ FEATURE_NAMES: tuple[str, ...] = (
 )
 #: The features of calibration files that predate ``hint_prior``: such a model reads these columns.
 FEATURE_NAMES_NO_HINT: tuple[str, ...] = FEATURE_NAMES[:-1]
+#: The features that need a viewpoint (NaN without one: :func:`compute_viewless_features`).
+DEPTH_FEATURES: frozenset[str] = frozenset({"free_space", "occluded", "missing", "consistent"})
 
 
 @dataclass(frozen=True)
@@ -386,8 +389,8 @@ def missing_features(model: TrustModel, f: Features) -> list[str]:
     that feature existed). The depth features, NaN without a viewpoint, are not counted: such snaps are never
     trusted anyway."""
     x = f.vector()
-    depth = {"free_space", "occluded", "missing", "consistent"}
-    return [n for n, j in zip(model.features, model.columns, strict=True) if n not in depth and math.isnan(x[j])]
+    cols = zip(model.features, model.columns, strict=True)
+    return [n for n, j in cols if n not in DEPTH_FEATURES and math.isnan(x[j])]
 
 
 class TrustModel:
