@@ -15,13 +15,12 @@ normalisation, all channels; on raw series with an unconstrained window in the g
 candidate replaces it only when its advantage over the plain setting in the same folds, in standard errors of
 the paired difference (:func:`paired_advantage`, the groups as clusters), passes a one-sided Student t test at
 ``reference_alpha`` (5 %) with Bonferroni's correction for the number of candidates (:func:`advantage_bar`: 3.5
-standard errors for 55 candidates over 24 placements or 223 over 164 executions): the best inner accuracy of a
-hundred candidates is partly luck (on labels no setting can predict, the best of 128 candidates is 10-30 points
-ahead of the plain setting, and 2 of 40 such libraries pass the bar: docs/monitoring.md, "Choosing against the
-plain setting"), and a candidate chosen for luck does worse than the plain setting on the executions it has not
-seen. Among the candidates that clear the bar, the highest accuracy
-wins; ties go to the balanced accuracy, then to fewer neighbours, a narrower window, no normalisation and more
-channels, in that order.
+standard errors for 55 candidates over 24 placements, 3.6 for 223 over 164 executions): the best inner accuracy of a
+hundred candidates is partly luck (on labels no setting can predict, the best of 128 candidates is up to 32.5
+points ahead of the plain setting, and 2 of 40 such libraries pass the bar: docs/monitoring.md, "Choosing against
+the plain setting"), and a candidate chosen for luck does worse than the plain setting on the executions it has
+not seen. Among the candidates that clear the bar, the highest accuracy wins; ties go to the balanced accuracy,
+then to fewer neighbours, a narrower window, no normalisation and more channels, in that order.
 
 The candidates (:func:`default_grid`): k in 1, 3, 5, 7; windows at 5, 10 and 20 % of the median length (and
 unconstrained for series of at most 30 samples, where it is cheap); ``none`` and ``zscore-global``; the channel
@@ -371,21 +370,19 @@ def tune(
                     )
     ranked.sort(key=lambda kc: kc[0], reverse=True)
     folds = "leave-one-group-out" if g is not None else "leave-one-out"
-    ref = grid.reference(median_len, sets)
-    if grid.reference_alpha is None or ref not in right:
+    ref = grid.reference(median_len, sets)  # one of the candidates: built from the same grid and sets
+    if grid.reference_alpha is None:
         (key, chosen), nan = ranked[0], float("nan")
         return TuningResult(chosen, key[0], folds, tuple(scores), time.perf_counter() - t0, ref.label(), nan, nan)
-    ref_acc = float(np.mean(right[ref]))
     others = [c for _, c in ranked if c != ref]
     diffs = _cluster_differences(np.array([right[c] for c in others]), right[ref], g)
     zs = dict(zip(others, _studentised(diffs).tolist(), strict=True))
+    zs[ref] = 0.0
     bar = advantage_bar(len(others), diffs.shape[-1], grid.reference_alpha)
-    for key, cand in ranked:
-        z = 0.0 if cand == ref else zs[cand]
-        if cand == ref or z > bar:
-            dt = time.perf_counter() - t0
-            return TuningResult(cand, key[0], folds, tuple(scores), dt, ref.label(), ref_acc, z, bar)
-    raise AssertionError("the plain setting is among the ranked candidates")  # unreachable: ref in right
+    # the best-ranked candidate that passes the bar; the plain setting itself always qualifies
+    key, cand = next((k, c) for k, c in ranked if c == ref or zs[c] > bar)
+    dt = time.perf_counter() - t0
+    return TuningResult(cand, key[0], folds, tuple(scores), dt, ref.label(), float(np.mean(right[ref])), zs[cand], bar)
 
 
 def grid_key(grid: TuningGrid, extra: dict) -> str:
