@@ -191,6 +191,54 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     assert min(np.linalg.norm(T.translation - off_3cm) for T in peaks) >= 0.015  # against a truth 3 cm off
 
 
+def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone(valve_scene):
+    """Once the search leaves its first region the snap voxelises the whole crop once and cuts every later region
+    (and the fine stages' tree) from it. Within every stage's reach that gives the voxels, and the pairs, that
+    voxelising the region's ball alone gives: a voxel's points are summed in the crop's order either way."""
+    from alignment.preprocess import prepare_scene
+    from alignment.sensor import KinectSensor
+    from alignment.snap import SnapParams, _Context, _renderer
+
+    sc = valve_scene
+    t = get_template("valve")
+    p = SnapParams()
+    prep = prepare_scene(
+        sc.cloud.points,
+        sc.T_cam_obj,
+        template_radius_m=t.radius_m,
+        template_extents_m=t.extents_m,
+        crop_margin_m=p.crop_margin_m,
+        voxel_m=p.voxel_m,
+        remove_plane=True,
+        plane_distance_m=p.plane_distance_m,
+        min_crop_points=p.min_crop_points,
+    )
+
+    def context():
+        return _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+
+    far = _perturb(sc.T_cam_obj, [0.12, -0.05, 0.0], [0.0, 0.0, 0.2])  # a hypothesis 13 cm from the first region
+    moved = context()
+    moved.voxels_near(sc.T_cam_obj)
+    moved.fine_target(sc.T_cam_obj)
+    cut, fresh = moved.voxels_near(far), context().voxels_near(far)
+    assert moved._crop_voxels is not None  # the second region came from the whole crop
+    reach = t.radius_m + 0.06 + _Context._REGION_SLACK_M
+    for a, b in zip(cut, fresh, strict=True):
+        ka = np.linalg.norm(a - far.translation, axis=1) <= reach
+        kb = np.linalg.norm(b - far.translation, axis=1) <= reach
+        assert ka.sum() > 500 and np.array_equal(a[ka], b[kb])  # the same voxels, bit for bit, in the same order
+    # the fine stages' pairs: the whole crop's tree finds the nearest points the ball's tree finds
+    (pa, ta), (pb, tb) = moved.fine_target(far), context().fine_target(far)
+    assert len(pa) > len(pb)  # the whole crop's fine voxels against the ball's
+    q = far.apply(moved.view(far, fine=True).points_obj)
+    da, ja = ta.query(q, k=1, distance_upper_bound=0.06)  # the ball holds every point this near the template
+    db, jb = tb.query(q, k=1, distance_upper_bound=0.06)
+    hit = np.isfinite(db)
+    assert hit.sum() > 100 and np.array_equal(np.isfinite(da), hit)
+    assert np.array_equal(pa[ja[hit]], pb[jb[hit]])
+
+
 def _half_hidden_beside_a_copy(sc) -> tuple[np.ndarray, np.ndarray]:
     """The valve scene's points (N, 3) in cam with the valve's upper half removed (hidden) and a whole copy of it
     25 cm to the side; and that shift (3,)."""
