@@ -328,10 +328,11 @@ class _Context:
         self.raw_cloud = off  # the plane-free crop, every measured point
         self._region: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (centre, fine, model) voxels
         self._fine_cache: tuple[np.ndarray, np.ndarray, Any] | None = None
-        # once the search leaves its first region: the whole crop in both voxel sizes and a tree over its fine
-        # voxels, built once (voxels_near, fine_target)
+        # where it pays, once the search leaves its first region: the whole crop in both voxel sizes and a tree
+        # over its fine voxels, built once (voxels_near, fine_target)
         self._crop_voxels: tuple[np.ndarray, np.ndarray] | None = None
         self._crop_fine_tree = None
+        self._first_ball_share = 0.0  # the share of the crop's points in the first region's ball
         self._occ: dict[float, tuple] = {}
         self._features: dict[bytes, Features] = {}
         self._all_sides: View | None = None
@@ -435,11 +436,11 @@ class _Context:
         a ball around the pose wide enough for every stage asked about a pose within 5 cm of it (its radius + 6 cm
         of the fine stages + the slack + two voxel diagonals).
 
-        The first region voxelises its ball alone: a snap that stays near its hint (most do) never pays for the
-        rest of the crop (a cluttered table in a real frame, 10^5 points). Once the search needs a second region
-        (hypotheses spread over the crop) the whole crop is voxelised once and every region is cut from it: a
-        door's ball holds its whole crop, 1.6 10^5 points, 40 ms to voxelise at the two sizes, which each
-        hypothesis paid again. Both give the same voxels within every stage's reach: a voxel's points are summed
+        Each region voxelises its ball alone, so a snap never pays for the rest of a large crop (a cluttered table
+        in a real frame, 10^5 points, around a 10 cm object). Where the ball holds most of the crop
+        (:meth:`_whole_crop_pays`: a door's holds all of it, 1.6 10^5 points, 40 ms to voxelise at the two
+        sizes), the whole crop is voxelised once and every later region is cut from it instead of paying that
+        again per hypothesis. Both give the same voxels within every stage's reach: a voxel's points are summed
         in the crop's order either way, and the voxels the ball cuts lie two voxel diagonals beyond that reach."""
         c = self._region
         if c is not None and np.linalg.norm(c[0] - T.translation) <= self._REGION_SLACK_M:
@@ -447,14 +448,23 @@ class _Context:
         p = self.params
         diag = math.sqrt(3.0) * max(p.fine_voxel_m, p.model_voxel_m)
         margin = 0.06 + self._REGION_SLACK_M + 2.0 * diag
-        if c is None:
-            raw = self._near(self.raw_cloud, T, margin)
-            fine, model = voxel_downsample(raw, p.fine_voxel_m), voxel_downsample(raw, p.model_voxel_m)
-        else:
+        if c is not None and self._whole_crop_pays():
             whole = self.crop_voxels()
             fine, model = self._near(whole[0], T, margin), self._near(whole[1], T, margin)
+        else:
+            raw = self._near(self.raw_cloud, T, margin)
+            if c is None:
+                self._first_ball_share = len(raw) / max(len(self.raw_cloud), 1)
+            fine, model = voxel_downsample(raw, p.fine_voxel_m), voxel_downsample(raw, p.model_voxel_m)
         self._region = (T.translation.copy(), fine, model)
         return fine, model
+
+    def _whole_crop_pays(self) -> bool:
+        """Whether a search leaving its first region should work on the whole crop (voxels, the fine tree): when
+        the first region's ball held at least half the crop's points, the whole crop costs at most two balls and
+        the hypotheses of a spread search ask for more. Around a small object in a large cluttered crop (a real
+        frame) the ball holds a tenth of it, and balls stay cheaper."""
+        return self._first_ball_share >= 0.5
 
     def crop_voxels(self) -> tuple[np.ndarray, np.ndarray]:
         """(fine, model): the whole plane-free crop in ``fine_voxel_m`` and ``model_voxel_m`` voxels, once."""
@@ -469,15 +479,15 @@ class _Context:
     def fine_target(self, T: Transform):
         """(points (F, 3), cKDTree): the crop without the plane, in ``fine_voxel_m`` voxels, for the fine stages at
         pose ``T``. They pair within their distance of the template, i.e. within the template radius + that
-        distance of the pose. The first target is the ball holding those points for every pose up to 4 cm away
-        (reused there with its tree); after that, the search has moved on and the target is the whole crop's fine
-        voxels with one tree for the rest of the snap (a door's ball holds 8 10^4 fine voxels, the whole crop's).
-        The nearest neighbours within reach, hence the pairs, are the same either way."""
+        distance of the pose: a target is the ball holding those points for every pose up to 4 cm away (reused
+        there with its tree). Where the whole crop pays (:meth:`_whole_crop_pays`), a search that has moved on
+        gets the whole crop's fine voxels with one tree for the rest of the snap (a door's ball holds 8 10^4 fine
+        voxels, the whole crop's). The nearest neighbours within reach, hence the pairs, are the same either way."""
         reuse = 0.04
         c = self._fine_cache
         if c is not None and np.linalg.norm(c[0] - T.translation) <= reuse:
             return c[1], c[2]
-        if c is not None:
+        if c is not None and self._whole_crop_pays():
             if self._crop_fine_tree is None:
                 pts = self.crop_voxels()[0]
                 if len(pts) < 6:

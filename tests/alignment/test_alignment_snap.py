@@ -191,37 +191,38 @@ def test_translation_search_finds_a_known_offset(valve_scene):
     assert min(np.linalg.norm(T.translation - off_3cm) for T in peaks) >= 0.015  # against a truth 3 cm off
 
 
-def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone(valve_scene):
-    """Once the search leaves its first region the snap voxelises the whole crop once and cuts every later region
-    (and the fine stages' tree) from it. Within every stage's reach that gives the voxels, and the pairs, that
-    voxelising the region's ball alone gives: a voxel's points are summed in the crop's order either way."""
+def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone():
+    """Where the first region's ball holds most of the crop (a door panel), a search that leaves it voxelises the
+    whole crop once and cuts every later region (and the fine stages' tree) from it. Within every stage's reach
+    that gives the voxels, and the pairs, that voxelising the region's ball alone gives: a voxel's points are
+    summed in the crop's order either way. Around a small object the balls stay (the valve's holds a fraction)."""
     from alignment.preprocess import prepare_scene
     from alignment.sensor import KinectSensor
     from alignment.snap import SnapParams, _Context, _renderer
+    from datasets.synthetic import make_scene
 
-    sc = valve_scene
-    t = get_template("valve")
     p = SnapParams()
-    prep = prepare_scene(
-        sc.cloud.points,
-        sc.T_cam_obj,
-        template_radius_m=t.radius_m,
-        template_extents_m=t.extents_m,
-        crop_margin_m=p.crop_margin_m,
-        voxel_m=p.voxel_m,
-        remove_plane=True,
-        plane_distance_m=p.plane_distance_m,
-        min_crop_points=p.min_crop_points,
-    )
 
-    def context():
+    def context(sc, t):
+        prep = prepare_scene(
+            sc.cloud.points,
+            sc.T_cam_obj,
+            template_radius_m=t.radius_m,
+            template_extents_m=t.extents_m,
+            crop_margin_m=p.crop_margin_m,
+            voxel_m=p.voxel_m,
+            remove_plane=True,
+            plane_distance_m=p.plane_distance_m,
+            min_crop_points=p.min_crop_points,
+        )
         return _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
 
-    far = _perturb(sc.T_cam_obj, [0.12, -0.05, 0.0], [0.0, 0.0, 0.2])  # a hypothesis 13 cm from the first region
-    moved = context()
+    sc, t = make_scene("door_handle", 3), get_template("door_handle")
+    far = _perturb(sc.T_cam_obj, [0.12, -0.05, 0.0], [0.0, 0.0, 0.1])  # a hypothesis 13 cm from the first region
+    moved = context(sc, t)
     moved.voxels_near(sc.T_cam_obj)
     moved.fine_target(sc.T_cam_obj)
-    cut, fresh = moved.voxels_near(far), context().voxels_near(far)
+    cut, fresh = moved.voxels_near(far), context(sc, t).voxels_near(far)
     assert moved._crop_voxels is not None  # the second region came from the whole crop
     reach = t.radius_m + 0.06 + _Context._REGION_SLACK_M
     for a, b in zip(cut, fresh, strict=True):
@@ -229,7 +230,7 @@ def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone(valve_sc
         kb = np.linalg.norm(b - far.translation, axis=1) <= reach
         assert ka.sum() > 500 and np.array_equal(a[ka], b[kb])  # the same voxels, bit for bit, in the same order
     # the fine stages' pairs: the whole crop's tree finds the nearest points the ball's tree finds
-    (pa, ta), (pb, tb) = moved.fine_target(far), context().fine_target(far)
+    (pa, ta), (pb, tb) = moved.fine_target(far), context(sc, t).fine_target(far)
     assert len(pa) > len(pb)  # the whole crop's fine voxels against the ball's
     q = far.apply(moved.view(far, fine=True).points_obj)
     da, ja = ta.query(q, k=1, distance_upper_bound=0.06)  # the ball holds every point this near the template
@@ -237,6 +238,12 @@ def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone(valve_sc
     hit = np.isfinite(db)
     assert hit.sum() > 100 and np.array_equal(np.isfinite(da), hit)
     assert np.array_equal(pa[ja[hit]], pb[jb[hit]])
+    # a valve in front of a wall: its ball holds a fraction of the crop, so later regions are balls too
+    vs = make_scene("valve", 11, n_distractors=1, background="wall")
+    small = context(vs, get_template("valve"))
+    small.voxels_near(vs.T_cam_obj)
+    small.voxels_near(_perturb(vs.T_cam_obj, [0.12, 0.0, 0.0], [0.0, 0.0, 0.0]))
+    assert small._crop_voxels is None
 
 
 def _half_hidden_beside_a_copy(sc) -> tuple[np.ndarray, np.ndarray]:
