@@ -32,7 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geometry.fileio import write_json
+from geometry.fileio import atomic_write_text, json_default, write_json
 
 from .dtw import Normaliser, distance_matrix
 from .errors import SeriesError
@@ -676,6 +676,7 @@ class _SplitRun:
     inner: list = field(default_factory=list)
     against_plain: list = field(default_factory=list)  # (plain inner accuracy, advantage z, required z) per fold
     phase_choices: list = field(default_factory=list)
+    records: list = field(default_factory=list)  # one monitor_executions.jsonl row per held-out execution
 
 
 def run_split_bench(
@@ -719,7 +720,15 @@ def run_split_bench(
     res = _split_summary(data, split, source, seed, settings, fail, run, base_joint, base_task, detect_within_s, online)
     _split_plots(out, data, fail, run.called, run.flag_t)
     write_json(out / "monitor_bench.json", res)
+    _write_jsonl(out / "monitor_executions.jsonl", sorted(run.records, key=lambda r: r["index"]))
     return res
+
+
+def _write_jsonl(path: Path, rows: Sequence[dict]) -> None:
+    """One JSON document per line, atomically."""
+    import json
+
+    atomic_write_text(path, "".join(json.dumps(r, default=json_default) + "\n" for r in rows))
 
 
 def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, online: bool) -> None:
@@ -762,6 +771,24 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
         run.match.append(_matches_brute(mon, data["q"][e], v))
         if online:
             run.flag_t[e] = _stream_flag(mon, data["t"][e], data["q"][e], spans[e])
+        run.records.append(_execution_record(data, y, e, v, run.flag_t[e]))
+
+
+def _execution_record(data: dict, y: np.ndarray, e: int, v, flag_s: float | None) -> dict:
+    """One held-out execution's row of ``monitor_executions.jsonl``: who it is (index in the library's load
+    order, placement, label, failure kind and physical event), the offline verdict with its nearest library
+    executions, and the online flag's time (seconds from its start, None: never flagged)."""
+    groups, outcomes, events = data.get("groups"), data.get("outcomes"), data.get("events")
+    ev = None if events is None else events[e]
+    return {
+        "index": int(e),
+        "placement": None if groups is None else groups[e],
+        "label": str(y[e]),
+        "outcome": None if outcomes is None else outcomes[e],
+        "event_s": None if ev is None else float(ev),
+        "verdict": v.to_dict(),
+        "online_flag_s": flag_s,
+    }
 
 
 def _matches_brute(mon: Monitor, q: np.ndarray, v) -> bool:

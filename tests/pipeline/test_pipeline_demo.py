@@ -114,6 +114,34 @@ def test_second_run_reuses_the_libraries(demo, tmp_path) -> None:
     assert again.case("nominal").outcome == "success"
 
 
+def test_leave_one_placement_out_bench_on_the_demo_library(demo, tmp_path) -> None:
+    """`ugm bench monitor --split placement` on the demo's cross-placement library (the product's fit per fold):
+    the summary keys of the split run, and one row per held-out execution that adds up to the summary."""
+    from typer.testing import CliRunner
+
+    from ugm.cli import app
+
+    db = Path(demo.out_dir) / "library" / "valve.sqlite"
+    out = tmp_path / "bench"
+    args = ["bench", "monitor", "--db", str(db), "--robot", "panda", "--task", "valve", "--split", "placement"]
+    r = CliRunner().invoke(app, [*args, "--out", str(out)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "monitor_bench.json").read_text())
+    assert res["split"] == "placement" and res["n_placements"] >= 2
+    for key in ("missed_failure_rate", "by_failure_kind", "baseline_1nn_accuracy", "online_detected_within_s"):
+        assert key in res
+    rows = [json.loads(line) for line in (out / "monitor_executions.jsonl").read_text().splitlines()]
+    assert [row["index"] for row in rows] == list(range(res["n"]))
+    assert len({row["placement"] for row in rows}) == res["n_placements"]
+    fail = [row["label"] != "success" for row in rows]
+    called = [row["verdict"]["status"] != "ok" for row in rows]
+    assert np.mean([c == f for c, f in zip(called, fail)]) == pytest.approx(res["accuracy"])
+    assert sum(f and not c for c, f in zip(called, fail)) == round(res["missed_failure_rate"] * sum(fail))
+    assert sum(not f and row["online_flag_s"] is not None for f, row in zip(fail, rows)) == res["online_false_alarms"]
+    kinds = {row["outcome"] for row, f in zip(rows, fail) if f}
+    assert kinds == set(res["by_failure_kind"])
+
+
 def test_the_demo_follows_its_config() -> None:
     """Bad demo settings are refused by the config, naming the key; unknown keys too."""
     with pytest.raises(ConfigError, match="demo.max_retries"):
