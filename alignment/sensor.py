@@ -24,11 +24,12 @@ range when that is larger than the configured ones (a LiDAR's 1 cm; a Kinect's 1
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
+from datasets.kinect import KinectDepthModel
 
 from .errors import AlignmentError
 
@@ -85,57 +86,17 @@ class LidarSensor(SensorModel):
 
 
 @dataclass(frozen=True)
-class KinectSensor(SensorModel):
+class KinectSensor(KinectDepthModel, SensorModel):
     """A Kinect-v1-class structured-light camera: disparity quantised to 1/``subpixel`` px with the IR camera's
     focal length ``disparity_focal_px`` and the projector ``baseline_m``, depth rounded to ``depth_unit_m``, axial
-    noise ``a + b (z - z0)^2 + c / sqrt(z) theta^2 / (pi/2 - theta)^2`` at incidence ``theta`` (the form of Nguyen,
-    Izadi, Lovell 2012, without the quantisation they fold in: a = 1.0 mm, b = 0.5 mm/m^2, z0 = 0.4 m, c = 0.05 mm).
-    Its depth steps are ``z^2 / k`` with ``k = disparity_focal_px * baseline_m * subpixel`` = 348 px m: 2.9 mm at
-    1 m, 6.0 mm at 1.45 m, the steps of the recorded Kinect scenes (PCL milk scene, LM-O)."""
+    noise ``a + b (z - z0)^2 + c / sqrt(z) theta^2 / (pi/2 - theta)^2`` at incidence ``theta``: the depth formation
+    of :class:`datasets.kinect.KinectDepthModel` (its ``sigma_z``, ``disparity_scale`` and ``expected_depth``, the
+    model the synthetic camera draws its noise from). Its depth steps are ``z^2 / k`` with ``k =
+    disparity_focal_px * baseline_m * subpixel`` = 348 px m: 2.9 mm at 1 m, 6.0 mm at 1.45 m, the steps of the
+    recorded Kinect scenes (PCL milk scene, LM-O)."""
 
     name: str = "kinect"
     quantized: bool = True
-    axial_a_m: float = 0.0010
-    axial_b_per_m: float = 0.0005
-    axial_z0_m: float = 0.4
-    axial_angle_c_m: float = 0.00005
-    baseline_m: float = 0.075
-    subpixel: int = 8
-    disparity_focal_px: float | None = 580.0  # the IR camera's (None: the depth camera's own fx)
-    depth_unit_m: float = 0.001
-
-    def disparity_scale(self, focal_px: float) -> float:
-        """``k`` (px m) with depth ``k / j`` on disparity step ``j``."""
-        return (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
-
-    def sigma_z(self, z, incidence_rad=0.0):
-        z = np.asarray(z, dtype=np.float64)
-        th = np.clip(np.asarray(incidence_rad, dtype=np.float64), 0.0, np.radians(85.0))
-        angle = self.axial_angle_c_m / np.sqrt(np.maximum(z, 1e-3)) * th**2 / (np.pi / 2 - th) ** 2
-        return self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + angle
-
-    def expected_depth(
-        self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0, span: int = 4
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, slope): the expected *measured* depth of a surface at true depth ``z`` (metres) seen at
-        ``incidence_rad``, and d mean / d z: the axial noise, then the rounding to a disparity step and to
-        ``depth_unit_m``, summed over the ``2 span + 1`` steps nearest to ``z`` (the compiled exact iterations
-        evaluate the same sums: :func:`alignment.kernels.expected_depth`)."""
-        from scipy.special import ndtr
-
-        z = np.asarray(z, dtype=np.float64)
-        sig = np.maximum(self.sigma_z(z, incidence_rad), 1e-6)
-        k = self.disparity_scale(focal_px)
-        j = np.maximum(np.round(k / np.maximum(z, 1e-3))[..., None] + np.arange(-span, span + 1), 1.0)
-        a = (k / (j - 0.5) - z[..., None]) / sig[..., None]
-        b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
-        P = ndtr(a) - ndtr(b)
-        dP = (np.exp(-0.5 * b * b) - np.exp(-0.5 * a * a)) / (math.sqrt(2.0 * math.pi) * sig[..., None])
-        lev = k / j
-        if self.depth_unit_m > 0:
-            lev = np.round(lev / self.depth_unit_m) * self.depth_unit_m
-        tot = np.maximum(P.sum(axis=-1), 1e-12)
-        return (P * lev).sum(axis=-1) / tot, (dP * lev).sum(axis=-1) / tot
 
 
 _MODELS: dict[str, SensorModel] = {

@@ -21,7 +21,6 @@ model (:class:`KinectNoise`) follows the structured-light sensor the recorded sc
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -31,85 +30,31 @@ import trimesh
 
 from geometry import Transform
 
+from ..kinect import KinectDepthModel
 from ..types import Intrinsics
 
 __all__ = ["KinectNoise", "render_depth", "render_ids", "project_bbox_pixels", "depth_to_points", "pixel_rays"]
 
 
 @dataclass(frozen=True)
-class KinectNoise:
-    """Parameters of the depth noise model (metres, pixels, degrees, probabilities)."""
+class KinectNoise(KinectDepthModel):
+    """Parameters of the depth noise model (metres, pixels, degrees, probabilities): the depth formation of
+    :class:`datasets.kinect.KinectDepthModel` (axial noise, disparity steps, millimetres; its ``sigma_z``,
+    ``disparity_scale`` and ``expected_depth``) plus what only a rendered frame has (module docstring)."""
 
-    # Calibrated on the recorded mOSD tables (docs/synthetic.md); Nguyen et al. give a, b, c = 0.0012, 0.0019,
-    # 0.0001, but their sigma already contains the quantisation we add separately, so it overshoots by ~40%.
-    axial_a_m: float = 0.0010
-    axial_b_per_m: float = 0.0005
-    axial_z0_m: float = 0.4
-    axial_angle_c_m: float = 0.00005
+    # The axial terms are calibrated on the recorded mOSD tables (docs/synthetic.md); Nguyen et al. give a, b, c =
+    # 0.0012, 0.0019, 0.0001, but their sigma already contains the quantisation we add separately, so it
+    # overshoots by ~40%.
     lateral_px: float = 0.4
-    baseline_m: float = 0.075
-    subpixel: int = 8
-    disparity_focal_px: float | None = 580.0  # the IR camera's focal length (None: the intrinsics' fx)
     graze_start_deg: float = 72.0
     graze_stop_deg: float = 86.0
     edge_jump_m: float = 0.02
     edge_jump_rel: float = 0.03
     edge_drop_prob: float = 0.5
     random_drop_prob: float = 0.003
-    depth_unit_m: float = 0.001
     projector_shadow: bool = True
     min_range_m: float = 0.4
     max_range_m: float = 4.5
-
-    def disparity_scale(self, focal_px: float) -> float:
-        """``k`` with disparity ``d = k / z`` in 1/``subpixel`` px steps (metres x px): the IR focal length
-        (``disparity_focal_px``, else ``focal_px``) x baseline x subpixel."""
-        return (self.disparity_focal_px or focal_px) * self.baseline_m * self.subpixel
-
-    def expected_depth(
-        self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0, *, focal_px: float = 525.0, span: int = 4
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, slope): the expected *measured* depth of a surface at true depth ``z`` (metres) seen at
-        ``incidence_rad``, and its derivative d mean / d z. The axial noise (:meth:`sigma_z`), then the disparity
-        rounding to 1/``subpixel`` px and the depth's rounding to ``depth_unit_m``, as :func:`render_depth`
-        applies them; the lateral jitter and the dropouts are left out.
-
-        Why: the depth steps (2-6 mm at 0.6-1.5 m) are wider than the noise before them (about 1 mm), so the
-        noise does not dither them away. A face that spans less than a step lands on one level, and a fit to the
-        measured points tilts it by tenths of a degree (docs/alignment.md). Comparing a measurement with this
-        expectation, rather than with the surface itself, removes that bias. ``focal_px`` is the depth camera's
-        focal length, used when ``disparity_focal_px`` is None."""
-        from scipy.special import ndtr
-
-        z = np.asarray(z, dtype=np.float64)
-        sig = np.maximum(self.sigma_z(z, incidence_rad), 1e-6)
-        k = self.disparity_scale(focal_px)
-        j0 = np.round(k / np.maximum(z, 1e-3))[..., None]
-        j = np.maximum(j0 + np.arange(-span, span + 1), 1.0)
-        if np.all(j0 - span >= 1.0):
-            # the levels' interval bounds are shared: level j spans k / (j + 0.5) .. k / (j - 0.5), and j + 0.5 is
-            # (j + 1) - 0.5 exactly, so each bound's normal CDF and density are evaluated once (the same numbers)
-            e = (k / (j0 + np.arange(-span, span + 2) - 0.5) - z[..., None]) / sig[..., None]
-            cdf, pdf = ndtr(e), np.exp(-0.5 * e * e)
-            P = cdf[..., :-1] - cdf[..., 1:]
-            dP = (pdf[..., 1:] - pdf[..., :-1]) / (math.sqrt(2.0 * math.pi) * sig[..., None])
-        else:  # levels clamped at 1 (depths far beyond the sensor's range): bound by bound
-            a = (k / (j - 0.5) - z[..., None]) / sig[..., None]  # the depth interval that rounds to level j
-            b = (k / (j + 0.5) - z[..., None]) / sig[..., None]
-            P = ndtr(a) - ndtr(b)
-            dP = (np.exp(-0.5 * b * b) - np.exp(-0.5 * a * a)) / (math.sqrt(2.0 * math.pi) * sig[..., None])
-        lev = k / j
-        if self.depth_unit_m > 0:
-            lev = np.round(lev / self.depth_unit_m) * self.depth_unit_m
-        tot = np.maximum(P.sum(axis=-1), 1e-12)
-        return (P * lev).sum(axis=-1) / tot, (dP * lev).sum(axis=-1) / tot
-
-    def sigma_z(self, z: np.ndarray, incidence_rad: np.ndarray | float = 0.0) -> np.ndarray:
-        """Axial standard deviation (metres) at depth ``z`` (metres) and incidence angle (radians)."""
-        z = np.asarray(z, dtype=np.float64)
-        th = np.clip(np.asarray(incidence_rad, dtype=np.float64), 0.0, np.radians(85.0))
-        angle = self.axial_angle_c_m / np.sqrt(np.maximum(z, 1e-3)) * th**2 / (np.pi / 2 - th) ** 2
-        return self.axial_a_m + self.axial_b_per_m * (z - self.axial_z0_m) ** 2 + angle
 
 
 @lru_cache(maxsize=8)
