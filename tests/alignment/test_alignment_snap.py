@@ -23,6 +23,17 @@ def _perturb(T: Transform, t_m, rotvec_rad) -> Transform:
     return Transform(T.rotation, T.translation + np.asarray(t_m)) @ Transform.from_rotvec(rotvec_rad)
 
 
+def _context(points, hint: Transform, template_name: str, intrinsics):
+    """The snap's shared context (:class:`alignment.snap._Context`) for ``points`` cropped around ``hint``, with
+    the default settings and the Kinect sensor model, the way :func:`alignment.snap.snap` builds it."""
+    from alignment.sensor import KinectSensor
+    from alignment.snap import SnapParams, _Context, _crop, _prepare, _renderer
+
+    t, p = get_template(template_name), SnapParams()
+    prep = _prepare(_crop(np.asarray(points).reshape(-1, 3), hint, t, p), hint, t, p, seed=0)
+    return _Context(prep, _renderer(t, intrinsics, p.coarse_points), intrinsics, p, t, KinectSensor(), 1.0)
+
+
 # The limits below are at most 3x the worst value measured over OpenBLAS's Prescott, Haswell, Zen and SkylakeX
 # kernels and numba's generic target (docs/testing.md); "measured" gives that range. Each test also runs its
 # check once on a known wrong answer (the truth moved 1 mm, or a plane tilted) to show the check can fail.
@@ -99,25 +110,8 @@ def test_trust_check_rejects_a_wrong_pose_that_fits(valve_scene):
     """The verification must catch what fitness alone does not: the valve template pushed 5 cm into the wall
     behind the real valve still has inliers (the wall is there) but the camera sees the real wheel in front of
     it; a pose floating in free space in front of the wall has the camera seeing *through* it."""
-    from alignment.preprocess import prepare_scene
-    from alignment.sensor import KinectSensor
-    from alignment.snap import SnapParams, _Context, _renderer
-
     sc = valve_scene
-    t = get_template("valve")
-    p = SnapParams()
-    prep = prepare_scene(
-        sc.cloud.points,
-        sc.T_cam_obj,
-        template_radius_m=t.radius_m,
-        template_extents_m=t.extents_m,
-        crop_margin_m=p.crop_margin_m,
-        voxel_m=p.voxel_m,
-        remove_plane=True,
-        plane_distance_m=p.plane_distance_m,
-        min_crop_points=p.min_crop_points,
-    )
-    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+    ctx = _context(sc.cloud.points, sc.T_cam_obj, "valve", sc.intrinsics)
     good = ctx.features(sc.T_cam_obj)
     floating = ctx.features(_perturb(sc.T_cam_obj, [0.0, 0.18, 0.0], [0.0, 0.0, 0.0]))  # beside the valve
     assert good.free_space < 0.012 and good.score > 0.6  # measured 0.0045, 0.87
@@ -163,27 +157,12 @@ def test_hint_behind_camera_and_bad_cloud_and_method(valve_scene):
 def test_translation_search_finds_a_known_offset(valve_scene):
     """The FFT occupancy cross-correlation (hypotheses for large guess errors) recovers a 19 cm shift to within
     the ICP capture range."""
-    from alignment.preprocess import prepare_scene
-    from alignment.sensor import KinectSensor
-    from alignment.snap import SnapParams, _Context, _renderer, translation_peaks
+    from alignment.snap import translation_peaks
 
     sc = valve_scene
-    t = get_template("valve")
-    p = SnapParams()
     off = np.array([0.15, -0.10, 0.05])
     hint = Transform(sc.T_cam_obj.rotation, sc.T_cam_obj.translation + off)
-    prep = prepare_scene(
-        sc.cloud.points,
-        hint,
-        template_radius_m=t.radius_m,
-        template_extents_m=t.extents_m,
-        crop_margin_m=p.crop_margin_m,
-        voxel_m=p.voxel_m,
-        remove_plane=True,
-        plane_distance_m=p.plane_distance_m,
-        min_crop_points=p.min_crop_points,
-    )
-    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+    ctx = _context(sc.cloud.points, hint, "valve", sc.intrinsics)
     peaks = translation_peaks(ctx, hint, n_peaks=3)
     best = min(np.linalg.norm(T.translation - sc.T_cam_obj.translation) for T in peaks)
     assert best < 0.015  # measured 0.0064 m
@@ -196,33 +175,19 @@ def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone():
     whole crop once and cuts every later region (and the fine stages' tree) from it. Within every stage's reach
     that gives the voxels, and the pairs, that voxelising the region's ball alone gives: a voxel's points are
     summed in the crop's order either way. Around a small object the balls stay (the valve's holds a fraction)."""
-    from alignment.preprocess import prepare_scene
-    from alignment.sensor import KinectSensor
-    from alignment.snap import SnapParams, _Context, _renderer
+    from alignment.snap import _Context
     from datasets.synthetic import make_scene
 
-    p = SnapParams()
-
-    def context(sc, t):
-        prep = prepare_scene(
-            sc.cloud.points,
-            sc.T_cam_obj,
-            template_radius_m=t.radius_m,
-            template_extents_m=t.extents_m,
-            crop_margin_m=p.crop_margin_m,
-            voxel_m=p.voxel_m,
-            remove_plane=True,
-            plane_distance_m=p.plane_distance_m,
-            min_crop_points=p.min_crop_points,
-        )
-        return _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+    def context(sc, name):
+        return _context(sc.cloud.points, sc.T_cam_obj, name, sc.intrinsics)
 
     sc, t = make_scene("door_handle", 3), get_template("door_handle")
+    door = "door_handle"
     far = _perturb(sc.T_cam_obj, [0.12, -0.05, 0.0], [0.0, 0.0, 0.1])  # a hypothesis 13 cm from the first region
-    moved = context(sc, t)
+    moved = context(sc, door)
     moved.voxels_near(sc.T_cam_obj)
     moved.fine_target(sc.T_cam_obj)
-    cut, fresh = moved.voxels_near(far), context(sc, t).voxels_near(far)
+    cut, fresh = moved.voxels_near(far), context(sc, door).voxels_near(far)
     assert moved._crop_voxels is not None  # the second region came from the whole crop
     reach = t.radius_m + 0.06 + _Context._REGION_SLACK_M
     for a, b in zip(cut, fresh, strict=True):
@@ -230,7 +195,7 @@ def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone():
         kb = np.linalg.norm(b - far.translation, axis=1) <= reach
         assert ka.sum() > 500 and np.array_equal(a[ka], b[kb])  # the same voxels, bit for bit, in the same order
     # the fine stages' pairs: the whole crop's tree finds the nearest points the ball's tree finds
-    (pa, ta), (pb, tb) = moved.fine_target(far), context(sc, t).fine_target(far)
+    (pa, ta), (pb, tb) = moved.fine_target(far), context(sc, door).fine_target(far)
     assert len(pa) > len(pb)  # the whole crop's fine voxels against the ball's
     q = far.apply(moved.view(far, fine=True).points_obj)
     da, ja = ta.query(q, k=1, distance_upper_bound=0.06)  # the ball holds every point this near the template
@@ -240,7 +205,7 @@ def test_regions_cut_from_the_whole_crop_match_the_ball_voxelised_alone():
     assert np.array_equal(pa[ja[hit]], pb[jb[hit]])
     # a valve in front of a wall: its ball holds a fraction of the crop, so later regions are balls too
     vs = make_scene("valve", 11, n_distractors=1, background="wall")
-    small = context(vs, get_template("valve"))
+    small = context(vs, "valve")
     small.voxels_near(vs.T_cam_obj)
     small.voxels_near(_perturb(vs.T_cam_obj, [0.12, 0.0, 0.0], [0.0, 0.0, 0.0]))
     assert small._crop_voxels is None
@@ -263,28 +228,14 @@ def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbo
     """Clutter: a whole copy of the valve 25 cm to the side overlays the template better than the true valve, of
     which half is hidden. By overlay alone the translation search ranks the copy first; with the hint's prior
     (``prior_sigma_m``, the snap's ``hint_sigma_m``) the true valve, 2 cm from the hint, comes first."""
-    from alignment.preprocess import prepare_scene
-    from alignment.sensor import KinectSensor
-    from alignment.snap import SnapParams, _Context, _renderer, translation_peaks
+    from alignment.snap import SnapParams, translation_peaks
 
     sc = valve_scene
-    t = get_template("valve")
     p = SnapParams()
     scene, shift = _half_hidden_beside_a_copy(valve_scene)
     c = sc.T_cam_obj.translation
     hint = Transform(sc.T_cam_obj.rotation, c + np.array([0.0, 0.02, 0.0]))
-    prep = prepare_scene(
-        scene,
-        hint,
-        template_radius_m=t.radius_m,
-        template_extents_m=t.extents_m,
-        crop_margin_m=p.crop_margin_m,
-        voxel_m=p.voxel_m,
-        remove_plane=True,
-        plane_distance_m=p.plane_distance_m,
-        min_crop_points=p.min_crop_points,
-    )
-    ctx = _Context(prep, _renderer(t, sc.intrinsics, p.coarse_points), sc.intrinsics, p, t, KinectSensor(), 1.0)
+    ctx = _context(scene, hint, "valve", sc.intrinsics)
     (flat,) = translation_peaks(ctx, hint, n_peaks=1)
     (prior,) = translation_peaks(ctx, hint, n_peaks=1, prior_sigma_m=p.hint_sigma_m)
     assert np.linalg.norm(flat.translation - (c + shift)) < 0.03  # the neighbour overlays better
