@@ -588,6 +588,13 @@ def _one(
             case.case_id,
         )
     ]
+    return out + _stop_records(case, r, e, method, i, group, criterion)
+
+
+def _stop_records(case: Case, r, e: float, method: str, i: int, group, criterion: str) -> list[SampleRecord]:
+    """One ``<method>@stop`` record per pose where the snap ``r``'s search could have stopped, finished from there
+    (``record_stops`` params), judged as the snap is; the snap's own pose is left out."""
+    out = []
     for T_s, f_s in getattr(r, "stops", ()):
         if T_s.almost_equal(r.T_cam_obj, atol_m=1e-6, atol_rad=1e-6):
             continue

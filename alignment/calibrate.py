@@ -100,23 +100,7 @@ def _fit_trust_model(
         raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
     if repeats < 1:
         raise CalibrationError(f"repeats must be at least 1, got {repeats}")
-    from .verify import DEPTH_FEATURES, model_features
-
-    names = model_features(features)
-    cols = [FEATURE_NAMES.index(n) for n in names]
-    X_all, y = features_matrix(records)
-    X = X_all[:, cols] if len(X_all) else X_all.reshape(0, len(cols))
-    depth = [j for j, n in enumerate(names) if n not in DEPTH_FEATURES]
-    lack = np.isnan(X[:, depth]).any(axis=0) if len(X) else np.zeros(len(depth), dtype=bool)
-    if lack.any():
-        bad = [names[depth[j]] for j in np.flatnonzero(lack)]
-        n_bad = int(np.isnan(X[:, depth]).any(axis=1).sum())
-        raise CalibrationError(
-            f"{n_bad} of {len(X)} calibration records have no {', '.join(bad)} (written before the feature "
-            "existed): re-run the calibration snaps, or fit on the features they have (features=...)"
-        )
-    if len(y) < 20 or y.all() or not y.any():
-        raise CalibrationError(f"calibration needs successes and failures: {int(y.sum())} of {len(y)} succeeded")
+    names, X_all, X, y = _calibration_matrix(records, features)
     gate = success_gate(X, y, names)
     inside = gate_mask(X_all, gate)
     if kind == "boosted":
@@ -160,6 +144,30 @@ def _fit_trust_model(
         "successes_outside_gate": int((~inside & y).sum()),
     }
     return export(model_all, thr, gate), report
+
+
+def _calibration_matrix(records: Sequence[Any], features: Sequence[str] | None):
+    """(names, X_all, X, y): the model's feature names, every record's features (:data:`FEATURE_NAMES` order) and
+    the model's columns of them, and success per record; refuses records that lack one of the features (the
+    viewpoint-only ones may be NaN) and a set without both successes and failures."""
+    from .verify import DEPTH_FEATURES, model_features
+
+    names = model_features(features)
+    cols = [FEATURE_NAMES.index(n) for n in names]
+    X_all, y = features_matrix(records)
+    X = X_all[:, cols] if len(X_all) else X_all.reshape(0, len(cols))
+    depth = [j for j, n in enumerate(names) if n not in DEPTH_FEATURES]
+    lack = np.isnan(X[:, depth]).any(axis=0) if len(X) else np.zeros(len(depth), dtype=bool)
+    if lack.any():
+        bad = [names[depth[j]] for j in np.flatnonzero(lack)]
+        n_bad = int(np.isnan(X[:, depth]).any(axis=1).sum())
+        raise CalibrationError(
+            f"{n_bad} of {len(X)} calibration records have no {', '.join(bad)} (written before the feature "
+            "existed): re-run the calibration snaps, or fit on the features they have (features=...)"
+        )
+    if len(y) < 20 or y.all() or not y.any():
+        raise CalibrationError(f"calibration needs successes and failures: {int(y.sum())} of {len(y)} succeeded")
+    return names, X_all, X, y
 
 
 def _lowest_threshold(score: np.ndarray, y: np.ndarray, precision_target: float) -> float:
