@@ -152,6 +152,11 @@ def test_bench_align_smoke(runner, app, tmp_path):
     doc = json.loads((tmp_path / "align_bench.json").read_text())
     assert doc["source"] == "synthetic" and doc["seed"] == 3 and doc["samples"] == 1
     assert set(doc["methods"]) == {"default", "baseline"}
+    # the machine it ran on, before and after: what its times are to be read against
+    for when in ("start", "end"):
+        m = doc["machine"][when]
+        assert m["cores"] >= 1 and m["reference_s"] > 0 and isinstance(m["cpu"], str)
+        assert m["load_average"] is None or len(m["load_average"]) == 3
     # the ceiling: the same scene snapped from its true pose, kept apart from the methods, in the guess's bin
     (ceil,) = doc["ceiling"].values()
     assert doc["command"].endswith("--ceiling")

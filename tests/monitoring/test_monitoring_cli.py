@@ -86,6 +86,7 @@ def test_bench_monitor_on_a_small_library(small_db, tmp_path):
     ):
         assert key in res
     assert res["source"] == "sim" and res["n"] == 18 and res["matches_brute_force"] is True
+    assert res["machine"]["start"]["reference_s"] > 0 and res["machine"]["end"]["cores"] >= 1
     assert res["loo_accuracy"] == 1.0
     assert set(res["online"]) == {"detected_rate", "median_delay_s", "false_alarm_rate"}
     assert (out_dir / "confusion.png").exists() and (out_dir / "flagged_example.png").exists()

@@ -83,3 +83,50 @@ def write_yaml(path: Path | str, data: Any) -> Path:
     from geometry.fileio import write_yaml as _write
 
     return _write(path, data)
+
+
+def machine_snapshot() -> dict:
+    """What the machine was like at this moment, for a benchmark's JSON: its CPU model and cores, the load average
+    (1, 5 and 15 min) and ``reference_s``, the median over 5 runs of a fixed workload that does not depend on ugm's
+    code (a seeded 200 x 200 SVD, a sort of 10^6 numbers, 10^5 interpreted steps). Speed figures of two runs
+    compare after dividing by their ``reference_s``: on the shared machine the same code has run 1.5-2.1 times
+    slower one day than the day before (docs/alignment.md, "Measured")."""
+    import os
+    import platform
+    import time
+
+    import numpy as np
+
+    def workload() -> float:
+        rng = np.random.default_rng(0)
+        a, x = rng.standard_normal((200, 200)), rng.standard_normal(1_000_000)
+        t0 = time.perf_counter()
+        np.linalg.svd(a)
+        np.sort(x)
+        acc = 0
+        for i in range(100_000):
+            acc += i & 7
+        return time.perf_counter() - t0
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "load_average": load,
+        "reference_s": float(np.median([workload() for _ in range(5)])),
+    }
+
+
+def stamp_machine(path: Path | str, before: dict) -> None:
+    """Add ``machine`` (``start``: ``before``, ``end``: now, :func:`machine_snapshot`) to the JSON at ``path``."""
+    import json
+
+    doc = json.loads(Path(path).read_text())
+    doc["machine"] = {"start": before, "end": machine_snapshot()}
+    write_json(path, doc)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, progress, split_list, write_json
+from ._common import console, machine_snapshot, progress, split_list, stamp_machine, write_json
 
 templates_app = typer.Typer(
     help="The template library (shapes to snap, with symmetry and grasp frames).", no_args_is_help=True
@@ -253,6 +253,7 @@ def bench_align(
     per_object = source in ("bop", "scans", "clutter")
     ms = split_list(methods) or (list(METHODS) + ([PLAIN] if per_object else []))
     refused: list[str] = []
+    machine = machine_snapshot()
     if records is not None:
         recs, samples, ms, source, seed = _bench_rescore(records, cfg, samples, source, seed)
     else:
@@ -266,6 +267,7 @@ def bench_align(
     if records is not None:
         doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
     _bench_write(doc, recs, cfg, out, source, seed, samples)
+    stamp_machine(out / "align_bench.json", machine)
 
 
 def _bench_source(real: str | None, clutter: bool, data_dir: Path | None) -> tuple[str, Path | None]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, progress, write_json
+from ._common import console, machine_snapshot, progress, stamp_machine, write_json
 
 library_app = typer.Typer(help="The trajectory library (one SQLite file of labelled executions).", no_args_is_help=True)
 
@@ -255,6 +255,7 @@ def bench_monitor(
 
     if split not in ("placement", "loo"):
         raise typer.BadParameter(f"unknown split '{split}' (known: placement, loo)", param_hint="--split")
+    machine = machine_snapshot()
     with progress("bench monitor") as p:
         tasks: dict[str, int] = {}
 
@@ -272,6 +273,7 @@ def bench_monitor(
 
     # The resolved configuration beside the metrics (the JSON's "settings" holds the monitor settings used).
     write_config(Path(out) / "config.yaml", ctx.obj.config())
+    stamp_machine(Path(out) / "monitor_bench.json", machine)
     _print_bench(res, Table)
     console.print(f"wrote {Path(out) / 'monitor_bench.json'}")
 
