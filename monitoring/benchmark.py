@@ -676,6 +676,7 @@ class _SplitRun:
     inner: list = field(default_factory=list)
     against_plain: list = field(default_factory=list)  # (plain inner accuracy, advantage z, required z) per fold
     phase_choices: list = field(default_factory=list)
+    phase_bounds: list = field(default_factory=list)  # the phase rule's own false-alarm bound per fold
     records: list = field(default_factory=list)  # one monitor_executions.jsonl row per held-out execution
 
 
@@ -760,6 +761,8 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
     )
     if mon.phase_rule is not None:
         run.phase_choices.append(mon.phase_rule.label)
+        if mon.phase_rule.false_alarm_bound is not None:
+            run.phase_bounds.append(mon.phase_rule.false_alarm_bound)
     spans = data.get("spans") or [None] * M
     for e in test:
         t1, c1 = time.perf_counter(), time.thread_time()
@@ -888,6 +891,11 @@ def _split_summary(
         "tuned_inner_accuracy": {"median": float(np.median(run.inner))} if run.inner else {},
         "tuned_against_plain": _against_plain(run.against_plain),
         "online_phase_chosen": _counts(run.phase_choices),
+        "online_false_alarm_bound": (
+            {"median": float(np.median(run.phase_bounds)), "max": float(np.max(run.phase_bounds))}
+            if run.phase_bounds
+            else None
+        ),
         "seed": seed,
         "settings": asdict(settings),
     }

@@ -225,6 +225,16 @@ class PhaseRule:
     def label(self) -> str:
         return " | ".join(t.term.label() for t in self.terms) or "none"
 
+    @property
+    def false_alarm_bound(self) -> float | None:
+        """The calibration's bound on a new success's false-alarm probability, ``spent / (S + 1)`` (the allowance
+        its terms spent over its S successes; module docstring), None without a report. It holds for each term
+        taken alone; a held-out run can exceed it, since the terms are chosen on the same successes."""
+        if not self.report:
+            return None
+        spent = sum(int(r["successes_flagged"]) + 1 for r in self.report)
+        return spent / (int(self.report[0]["inner_successes"]) + 1)
+
     def first_hit(self, x: np.ndarray, t_rel: np.ndarray, spans) -> int | None:
         """Index of the first sample of a whole series ``x`` (N, C) at ``t_rel`` (N,) s at which a term hits."""
         b = phase_bins(t_rel, spans, self.bins_per_phase)

@@ -105,6 +105,9 @@ def test_more_successes_allow_more_terms_within_the_budget():
     rule = select_phase_rule(X, T, S, ok, g, ev, grid=grid, budget=0.05)  # 48 successes: floor(0.05 * 49) = 2
     assert 1 <= len(rule.terms) <= 2
     assert rule.report[-1]["inner_detected_cumulative"] == int((~ok).sum())
+    # the bound it reports: the allowance its terms spent over S + 1, within the budget
+    spent = sum(r["successes_flagged"] + 1 for r in rule.report)
+    assert rule.false_alarm_bound == pytest.approx(spent / (int(ok.sum()) + 1)) and rule.false_alarm_bound <= 0.05
 
 
 def test_streaming_equals_the_whole_series():

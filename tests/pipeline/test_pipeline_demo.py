@@ -140,6 +140,8 @@ def test_leave_one_placement_out_bench_on_the_demo_library(demo, tmp_path) -> No
     assert sum(not f and row["online_flag_s"] is not None for f, row in zip(fail, rows)) == res["online_false_alarms"]
     kinds = {row["outcome"] for row, f in zip(rows, fail) if f}
     assert kinds == set(res["by_failure_kind"])
+    bound = res["online_false_alarm_bound"]  # the phase rule's own bound per fold, beside the measured rate
+    assert bound is None or 0.0 < bound["median"] <= bound["max"] <= 1.0
 
 
 def test_the_demo_follows_its_config() -> None:
