@@ -259,8 +259,9 @@ def as_hint(T: Transform | np.ndarray | Sequence) -> Transform:
 
 def scene_tree(points: np.ndarray):
     """A ``scipy.spatial.cKDTree`` over scene points, built for one snap's queries: unbalanced, without compacted
-    nodes. Its nearest neighbours are the same exact ones; it builds in half the time (a door's 8 10^4 fine voxels:
-    19 ms against 37 ms) and answers the stages' queries as fast or faster (2.5 against 2.9 ms per 2000)."""
+    nodes. Its nearest neighbours are the exact ones; it moved 5 of seed 0's 300 snaps by at most 2e-13 cm against
+    the balanced tree's (rounding), and it builds in half the time (a door's 8 10^4 fine voxels: 19 ms against
+    37 ms) and answers the stages' queries as fast or faster (2.5 against 2.9 ms per 2000)."""
     from scipy.spatial import cKDTree
 
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
