@@ -52,7 +52,7 @@ import numpy as np
 
 from datasets.types import Cloud, Intrinsics
 from geometry import Transform, TransformError, symmetric_pose_error, symmetry_group
-from geometry.fileio import atomic_write_text
+from geometry.fileio import write_jsonl
 
 from .errors import AlignmentError
 from .snap import METHODS, SnapParams, snap
@@ -814,4 +814,4 @@ def read_records(path: str | Path) -> list[SampleRecord]:
 
 def write_records(records: Sequence[SampleRecord], path: str | Path) -> Path:
     """All records as JSON Lines (atomically), for calibration and for looking at failures."""
-    return atomic_write_text(path, "".join(json.dumps(r.to_dict(), default=float) + "\n" for r in records))
+    return write_jsonl(path, (r.to_dict() for r in records), default=float)

@@ -32,7 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from geometry.fileio import atomic_write_text, write_json
+from geometry.fileio import write_json, write_jsonl
 
 from .errors import AlignmentError
 
@@ -244,7 +244,7 @@ def evaluate_manifest(
             _run_dask(items, base, settings, snap_fn, workers, scheduler, keep)
     wall = time.perf_counter() - t0
     results.sort(key=lambda r: r.get("line") or 0)
-    atomic_write_text(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in results))
+    write_jsonl(out / "results.jsonl", results)
     partial.unlink(missing_ok=True)
     summary = summarise_results(results, wall_s=wall, executor=executor, workers=workers, scheduler=scheduler)
     write_json(out / "summary.json", summary)

@@ -11,7 +11,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -24,6 +24,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "write_json",
+    "write_jsonl",
     "write_yaml",
     "json_default",
 ]
@@ -92,6 +93,12 @@ def json_default(o: Any) -> Any:
 def write_json(path: str | os.PathLike, data: Any, *, indent: int | None = 2) -> Path:
     """JSON (numpy-aware), written atomically, with a final newline."""
     return atomic_write_text(path, json.dumps(data, indent=indent, default=json_default) + "\n")
+
+
+def write_jsonl(path: str | os.PathLike, rows: Iterable[Any], *, default: Callable[[Any], Any] = json_default) -> Path:
+    """JSON Lines, one compact document per row, written atomically (``default``: ``json.dumps``' fallback,
+    numpy-aware by default)."""
+    return atomic_write_text(path, "".join(json.dumps(r, default=default) + "\n" for r in rows))
 
 
 def write_yaml(path: str | os.PathLike, data: Any) -> Path:

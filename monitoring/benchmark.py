@@ -32,7 +32,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geometry.fileio import atomic_write_text, json_default, write_json
+from geometry.fileio import write_json, write_jsonl
 
 from .dtw import Normaliser, distance_matrix
 from .errors import SeriesError
@@ -721,15 +721,8 @@ def run_split_bench(
     res = _split_summary(data, split, source, seed, settings, fail, run, base_joint, base_task, detect_within_s, online)
     _split_plots(out, data, fail, run.called, run.flag_t)
     write_json(out / "monitor_bench.json", res)
-    _write_jsonl(out / "monitor_executions.jsonl", sorted(run.records, key=lambda r: r["index"]))
+    write_jsonl(out / "monitor_executions.jsonl", sorted(run.records, key=lambda r: r["index"]))
     return res
-
-
-def _write_jsonl(path: Path, rows: Sequence[dict]) -> None:
-    """One JSON document per line, atomically."""
-    import json
-
-    atomic_write_text(path, "".join(json.dumps(r, default=json_default) + "\n" for r in rows))
 
 
 def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, online: bool) -> None:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from geometry.fileio import atomic_path, atomic_write, atomic_write_bytes, write_json
+from geometry.fileio import atomic_path, atomic_write, atomic_write_bytes, write_json, write_jsonl
 
 
 def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
@@ -28,6 +28,16 @@ def test_write_json_takes_numpy_and_ends_with_a_newline(tmp_path):
     with pytest.raises(TypeError, match="not JSON serialisable"):
         write_json(tmp_path / "b.json", {"x": object()})
     assert not (tmp_path / "b.json").exists()
+
+
+def test_write_jsonl_writes_one_numpy_aware_document_per_line(tmp_path):
+    rows = [{"i": np.int64(k), "x": np.float64(k / 2), "ok": np.bool_(k % 2)} for k in range(3)]
+    p = write_jsonl(tmp_path / "a.jsonl", rows)
+    lines = p.read_text().splitlines()
+    assert [json.loads(line) for line in lines] == [{"i": k, "x": k / 2, "ok": bool(k % 2)} for k in range(3)]
+    with pytest.raises(TypeError, match="not JSON serialisable"):
+        write_jsonl(tmp_path / "b.jsonl", [{"x": object()}])
+    assert not (tmp_path / "b.jsonl").exists()  # nothing half-written
 
 
 def test_atomic_path_replaces_a_folder_only_once_the_new_one_is_complete(tmp_path):
