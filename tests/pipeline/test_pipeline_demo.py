@@ -141,6 +141,7 @@ def test_leave_one_placement_out_bench_on_the_demo_library(demo, tmp_path) -> No
     kinds = {row["outcome"] for row, f in zip(rows, fail) if f}
     assert kinds == set(res["by_failure_kind"])
     bound = res["online_false_alarm_bound"]  # the phase rule's own bound per fold, beside the measured rate
+    assert (bound is None) == (not res["online_phase_chosen"])  # reported exactly when a phase rule was fitted
     assert bound is None or 0.0 < bound["median"] <= bound["max"] <= 1.0
 
 

@@ -124,7 +124,8 @@ def machine_snapshot() -> dict:
 
 
 def stamp_machine(path: Path | str, before: dict) -> None:
-    """Add ``machine`` (``start``: ``before``, ``end``: now, :func:`machine_snapshot`) to the JSON at ``path``."""
+    """Add ``machine`` (``start``: ``before``, ``end``: now, :func:`machine_snapshot`) to the JSON at ``path``: for
+    a benchmark whose JSON its package writes (``ugm bench monitor``)."""
     import json
 
     doc = json.loads(Path(path).read_text())

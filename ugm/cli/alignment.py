@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from ._common import console, machine_snapshot, progress, split_list, stamp_machine, write_json
+from ._common import console, machine_snapshot, progress, split_list, write_json
 
 templates_app = typer.Typer(
     help="The template library (shapes to snap, with symmetry and grasp frames).", no_args_is_help=True
@@ -266,8 +266,8 @@ def bench_align(
             console.print(f"[yellow]left out: {r}[/]")
     if records is not None:
         doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
+    doc["machine"] = {"start": machine, "end": machine_snapshot()}
     _bench_write(doc, recs, cfg, out, source, seed, samples)
-    stamp_machine(out / "align_bench.json", machine)
 
 
 def _bench_source(real: str | None, clutter: bool, data_dir: Path | None) -> tuple[str, Path | None]:
