@@ -33,15 +33,25 @@ def features_matrix(records: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
     which the field's criterion is what "right" means), else its E < 0.3 success; snaps without a viewpoint (their
     depth features are None) are left out: they are never trusted."""
     X, y = [], []
-    for r in records:
-        f = r.features
-        if not f or r.error is not None or any(f.get(k) is None for k in ("free_space", "consistent")):
-            continue
-        F = Features.from_dict(f)
+    for r in filter(_usable, records):
+        F = Features.from_dict(r.features)
         X.append(F.vector())
         add = getattr(r, "success_add", None)
         y.append(bool(add) if add is not None else bool(r.success))
     return np.asarray(X, dtype=np.float64), np.asarray(y, dtype=bool)
+
+
+def _usable(r: Any) -> bool:
+    """Whether a record enters the fit: it has features, no error and a viewpoint's depth features."""
+    f = r.features
+    return bool(f) and r.error is None and not any(f.get(k) is None for k in ("free_space", "consistent"))
+
+
+def _stop_mask(records: Sequence[Any]) -> np.ndarray:
+    """(n,) bool over the records :func:`features_matrix` keeps: the stop records (method ``<name>@stop``)."""
+    from .benchmark import STOP_SUFFIX
+
+    return np.array([str(getattr(r, "method", "")).endswith(STOP_SUFFIX) for r in records if _usable(r)], dtype=bool)
 
 
 #: The boosted trees' settings (scikit-learn ``HistGradientBoostingClassifier``): chosen on the calibration runs
@@ -122,6 +132,8 @@ def _fit_trust_model(
         oofs.append(oof)
     # one threshold per shuffle, each on single models' answers (as the shipped model gives them), then their median
     thr = round(float(np.median(thresholds)), 4)
+    stop = _stop_mask(records)
+    stop_report = _stop_threshold(oofs, y, stop, thr, precision_target)
     sel = np.concatenate(oofs) >= thr
     y_rep = np.tile(y, repeats)
     report = {
@@ -142,8 +154,39 @@ def _fit_trust_model(
         "seed": seed,
         "outside_gate": int((~inside).sum()),
         "successes_outside_gate": int((~inside & y).sum()),
+        **stop_report,
     }
-    return export(model_all, thr, gate), report
+    return export(model_all, thr, gate, stop_report["stop_threshold"]), report
+
+
+def _stop_threshold(oofs: Sequence[np.ndarray], y: np.ndarray, stop: np.ndarray, thr: float, target: float) -> dict:
+    """The search's stop threshold and its report: the median over the shuffles of the lowest threshold whose
+    precision on the stop records' out-of-fold predictions reaches ``target`` (1.0 on a shuffle where none does),
+    never below the trust threshold ``thr``; ``None`` (the trust threshold applies) without stop records.
+
+    A stop record is the snap finished where its search asked the model whether to stop; a stopped search never
+    sees its other hypotheses, and these poses are mostly wrong ones that fit well (79 of the shipped calibration's
+    99), so the model's precision on them at the trust threshold is far below its precision on final poses."""
+    n = int(stop.sum())
+    if n == 0:
+        return {"n_stop_records": 0, "stop_threshold": None}
+    per = [_lowest_threshold(o[stop], y[stop], target) for o in oofs]
+    bar = max(thr, round(float(np.median(per)), 4))
+    ys, scores = np.tile(y[stop], len(oofs)), np.concatenate([o[stop] for o in oofs])
+
+    def precision(t: float) -> float | None:
+        sel = scores >= t
+        return float(ys[sel].mean()) if sel.any() else None
+
+    return {
+        "n_stop_records": n,
+        "n_stop_successes": int(y[stop].sum()),
+        "stop_threshold": bar,
+        "stop_threshold_per_shuffle": {"min": float(np.min(per)), "max": float(np.max(per))},
+        "stop_precision_at_threshold": precision(thr),
+        "stop_precision_at_stop_threshold": precision(bar),
+        "stop_recall_at_stop_threshold": float((scores >= bar)[ys].mean()) if ys.any() else None,
+    }
 
 
 def _calibration_matrix(records: Sequence[Any], features: Sequence[str] | None):
@@ -188,7 +231,7 @@ def _boosted(seed: int, names: Sequence[str]):
     def fit(X, y):
         return HistGradientBoostingClassifier(**BOOSTED_PARAMS, early_stopping=False, random_state=seed).fit(X, y)
 
-    def export(clf, thr, gate) -> BoostedTrustModel:
+    def export(clf, thr, gate, stop_thr=None) -> BoostedTrustModel:
         return BoostedTrustModel(
             export_trees(clf),
             float(np.ravel(clf._baseline_prediction)[0]),
@@ -196,6 +239,7 @@ def _boosted(seed: int, names: Sequence[str]):
             {"kind": "boosted"},
             gate=gate,
             features=names,
+            stop_threshold=stop_thr,
         )
 
     return fit, export
@@ -252,7 +296,7 @@ def _logistic(X: np.ndarray, C: float, expansion: str, seed: int, names: Sequenc
     def fit(Xs, ys):
         return _Fitted(LogisticRegression(C=C, max_iter=5000, random_state=seed).fit(inputs(Xs), ys))
 
-    def export(m, thr, gate) -> TrustModel:
+    def export(m, thr, gate, stop_thr=None) -> TrustModel:
         return TrustModel(
             m.lr.coef_[0],
             float(m.lr.intercept_[0]),
@@ -265,6 +309,7 @@ def _logistic(X: np.ndarray, C: float, expansion: str, seed: int, names: Sequenc
             scale2=scale2,
             gate=gate,
             features=names,
+            stop_threshold=stop_thr,
         )
 
     return fit, export

@@ -18,11 +18,11 @@ Methods
               when the verification score of the refined hint is low: more hypotheses (a translation search by
               3-D cross-correlation of occupancy grids, rotations about the symmetry / viewing axes), tried in
               the order of their overlay times a prior on their distance and turn from the hint
-              (``hint_sigma_m``, ``hint_sigma_deg``), kept by the score, stopped at the first pose the trust
-              model trusts (``stop_when_trusted``); and a global FPFH + RANSAC fallback in the crop only when
-              the score still says the local result is wrong. A template face found resting on the removed
-              plane is seated on it before the last iterations, which then only slide and turn it in the plane
-              (:mod:`alignment.support`).
+              (``hint_sigma_m``, ``hint_sigma_deg``), kept by the score, stopped at the first pose whose
+              confidence reaches the trust model's stop threshold (``stop_when_trusted``); and a global FPFH +
+              RANSAC fallback in the crop only when the score still says the local result is wrong. A template
+              face found resting on the removed plane is seated on it before the last iterations, which then
+              only slide and turn it in the plane (:mod:`alignment.support`).
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ class SnapParams:
     # prior on their distance from the hint, so in clutter a neighbour that overlays better but lies far from where
     # the operator put the template is refined after the near candidates, not instead of them (0: no prior)
     hint_sigma_m: float = 0.15
-    stop_when_trusted: bool = True  # the hypotheses stop at the first pose the trust model trusts
+    stop_when_trusted: bool = True  # the hypotheses stop at the first pose at the trust model's stop threshold
     # calibration only: at every pose the stop rule asks the trust model about, also finish the snap from there
     # (polish, seat, exact iterations) and keep that pose with its features (AlignmentResult.stops): the poses a
     # stopped search returns, which a whole search (stop_when_trusted off) never returns itself
@@ -1017,7 +1017,9 @@ def _search(ctx: _Context, template: Template, hint: Transform, seed: int) -> tu
             ctx.stops.append(_finished_at(ctx, template, hint, T))
         if not p.stop_when_trusted or ctx.trust is None or ctx.viewless:
             return False
-        return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.threshold
+        # stopping forgoes the other hypotheses, so it asks for more than trusting a final pose does: the stop
+        # threshold is fitted on the poses where searches stopped (TrustModel.stop_threshold)
+        return ctx.trust.confidence(_verify(ctx, T)) >= ctx.trust.stop_threshold
 
     best_T = ctx.refine(hint)
     best_f = ctx.features(best_T)

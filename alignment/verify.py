@@ -403,7 +403,8 @@ class TrustModel:
     Parameters are read from JSON (``weights``, ``bias``, ``mean``, ``scale``, ``threshold``, and for the
     quadratic form ``expansion``, ``mean2``, ``scale2``; optionally ``gate``, ``{feature: [">=" or "<=",
     bound]}``, outside which the confidence is 0); ``trusted`` means ``confidence >= threshold`` (chosen
-    for the precision target on out-of-fold predictions of the calibration set, see :mod:`alignment.calibrate`).
+    for the precision target on out-of-fold predictions of the calibration set, see :mod:`alignment.calibrate`);
+    optionally ``stop_threshold``, the confidence at which a search stops (:attr:`stop_threshold`).
     """
 
     def __init__(
@@ -420,13 +421,14 @@ class TrustModel:
         scale2=None,
         gate: Mapping[str, Sequence] | None = None,
         features: Sequence[str] | None = None,
+        stop_threshold: float | None = None,
     ):
         self._set_features(features)
         self.weights = np.asarray(weights, dtype=np.float64)
         self.bias = float(bias)
         self.mean = np.asarray(mean, dtype=np.float64)
         self.scale = np.asarray(scale, dtype=np.float64)
-        self.threshold = float(threshold)
+        self._set_thresholds(threshold, stop_threshold)
         self.meta = dict(meta or {})
         self.expansion = expansion
         self.gate = _parse_gate(gate, self.features)
@@ -446,6 +448,29 @@ class TrustModel:
             raise CalibrationError(f"unknown trust model expansion {expansion!r} (linear or quadratic)")
         if self.weights.shape != (n,):
             raise CalibrationError(f"{expansion} trust model must have {n} weights (features {list(self.features)})")
+
+    def _set_thresholds(self, threshold: float, stop_threshold: float | None) -> None:
+        self.threshold = float(threshold)
+        if stop_threshold is not None:
+            try:
+                stop_threshold = float(stop_threshold)
+            except (TypeError, ValueError):
+                raise CalibrationError(f"trust model stop_threshold must be a number, got {stop_threshold!r}") from None
+            if not 0.0 <= stop_threshold <= 1.0:
+                raise CalibrationError(f"trust model stop_threshold must lie in [0, 1], got {stop_threshold}")
+        self._stop_threshold = stop_threshold
+
+    @property
+    def stop_threshold(self) -> float:
+        """The confidence at which the snap's search stops at a pose instead of refining its other hypotheses
+        (``snap``: ``stop_when_trusted``), never below ``threshold``: fitted on the calibration's stop records
+        (the snaps finished where a search could stop), whose out-of-fold precision at the trust threshold is
+        far below that of final poses (:mod:`alignment.calibrate`). ``threshold`` when the file has none."""
+        return self.threshold if self._stop_threshold is None else max(self.threshold, self._stop_threshold)
+
+    @stop_threshold.setter
+    def stop_threshold(self, value: float | None) -> None:
+        self._set_thresholds(self.threshold, value)
 
     def _set_features(self, features: Sequence[str] | None) -> None:
         self.features = model_features(features)
@@ -490,6 +515,8 @@ class TrustModel:
             "threshold": self.threshold,
             "meta": self.meta,
         }
+        if self._stop_threshold is not None:
+            d["stop_threshold"] = self._stop_threshold
         if self.expansion == "quadratic":
             d["mean2"], d["scale2"] = self.mean2.tolist(), self.scale2.tolist()
         if self.gate:
@@ -543,10 +570,11 @@ class BoostedTrustModel(TrustModel):
         *,
         gate: Mapping[str, Sequence] | None = None,
         features: Sequence[str] | None = None,
+        stop_threshold: float | None = None,
     ):
         self._set_features(features)
         self.baseline = float(baseline)
-        self.threshold = float(threshold)
+        self._set_thresholds(threshold, stop_threshold)
         self.meta = dict(meta or {})
         self.gate = _parse_gate(gate, self.features)
         self.expansion = "trees"
@@ -611,6 +639,8 @@ class BoostedTrustModel(TrustModel):
             "threshold": self.threshold,
             "meta": self.meta,
         }
+        if self._stop_threshold is not None:
+            d["stop_threshold"] = self._stop_threshold
         if self.gate:
             d["gate"] = {k: [op, b] for k, (op, b) in self.gate.items()}
         return d
@@ -649,7 +679,13 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
         kind = d.get("kind", "logistic")
         if kind == "boosted":
             return BoostedTrustModel(
-                d["trees"], d["baseline"], d["threshold"], d.get("meta"), gate=d.get("gate"), features=features
+                d["trees"],
+                d["baseline"],
+                d["threshold"],
+                d.get("meta"),
+                gate=d.get("gate"),
+                features=features,
+                stop_threshold=d.get("stop_threshold"),
             )
         if kind != "logistic":
             raise CalibrationError(f"unknown trust model kind {kind!r} (boosted or logistic)")
@@ -665,6 +701,7 @@ def _load_trust_model(p: Path, *, explicit: bool) -> TrustModel:
             scale2=d.get("scale2"),
             gate=d.get("gate"),
             features=features,
+            stop_threshold=d.get("stop_threshold"),
         )
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CalibrationError(f"{p}: malformed calibration file ({type(e).__name__}: {e})") from None

@@ -245,8 +245,8 @@ def test_the_hint_prior_ranks_the_near_object_ahead_of_a_better_overlaid_neighbo
 def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
     """The half-hidden valve beside a whole copy, from a hint 2 cm off: the hint's refinement is right but scores
     low (0.60: half of it is missing), so hypotheses run. A trust model that trusts every pose stops the search
-    there; with ``stop_when_trusted`` off, or a model that trusts none, the other hypotheses are refined too, and the
-    same way."""
+    there; with ``stop_when_trusted`` off, a model that trusts none, or one that trusts every pose but whose stop
+    threshold is above every confidence, the other hypotheses are refined too, and the same way."""
     import dataclasses
 
     from alignment.snap import SnapParams
@@ -256,13 +256,19 @@ def test_the_hypotheses_stop_at_a_trusted_pose(valve_scene):
     scene, _ = _half_hidden_beside_a_copy(sc)
     hint = _perturb(sc.T_cam_obj, [0.0, 0.02, 0.0], [0.0, 0.0, 0.0])
     every, none = TrustModel.heuristic(), TrustModel.heuristic()
-    every.threshold, none.threshold = 0.0, 1.1  # confidences lie in [0, 1]
+    every.threshold, none.threshold = 0.0, 1.1  # confidences lie in [0, 1]; the stop thresholds follow
     p = SnapParams()
     off = dataclasses.replace(p, stop_when_trusted=False)
     r_every = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every, params=p)
     r_off = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every, params=off)
     r_none = snap(scene, "valve", hint, camera=sc.intrinsics, trust=none, params=p)
     assert r_every.hypotheses < r_off.hypotheses == r_none.hypotheses  # measured 2 against 8
+    # a model that trusts every pose but stops at none (its stop threshold above every confidence) searches on
+    every_no_stop = TrustModel.heuristic()
+    every_no_stop.threshold, every_no_stop.stop_threshold = 0.0, 1.0
+    r_on = snap(scene, "valve", hint, camera=sc.intrinsics, trust=every_no_stop, params=p)
+    assert r_on.hypotheses == r_off.hypotheses and r_on.trusted
+    assert np.allclose(r_on.T_cam_obj.matrix, r_off.T_cam_obj.matrix)
     assert np.linalg.norm(r_every.T_cam_obj.translation - sc.T_cam_obj.translation) < 0.01  # stopped on the valve
     # the whole search is the same with either model (the model only stops it); on this scene it ends on the whole
     # copy, which scores 0.88 against the half valve's 0.60 (a half missing with nothing in front of it)

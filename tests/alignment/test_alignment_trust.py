@@ -58,6 +58,38 @@ def test_fit_recovers_a_known_separation_and_meets_its_precision_target(kind):
     assert model.confidence(dataclasses.replace(f0, free_space=0.3)) == 0.0
 
 
+def test_the_stop_threshold_is_fitted_on_the_stop_records(tmp_path):
+    """Stop records (``<method>@stop``: the snap finished where its search could stop) that look like successes
+    but are mostly failures, as the calibration's are: the search's stop threshold rises above the trust
+    threshold, the file keeps it, and a fit without stop records stops where it trusts."""
+    rng = np.random.default_rng(5)
+    recs = [
+        SimpleNamespace(features=_feat(rng, ok), success=ok, error=None, method="default")
+        for ok in rng.random(400) < 0.6
+    ]
+    plain, rep0 = fit_trust_model(recs, precision_target=0.95, seed=0, repeats=3)
+    assert rep0["n_stop_records"] == 0 and rep0["stop_threshold"] is None
+    assert plain.stop_threshold == plain.threshold and "stop_threshold" not in plain.to_dict()
+    # 12 stop records drawn like successes, two in three of them failures
+    stops = [
+        SimpleNamespace(features=_feat(rng, True), success=bool(i % 3 == 0), error=None, method="default@stop")
+        for i in range(12)
+    ]
+    model, rep = fit_trust_model(recs + stops, precision_target=0.95, seed=0, repeats=3)
+    assert rep["n_stop_records"] == 12 and rep["n_stop_successes"] == 4
+    assert rep["stop_threshold"] == model.stop_threshold > model.threshold
+    assert rep["stop_precision_at_threshold"] < 0.9  # the trust threshold lets the look-alike failures stop
+    p = tmp_path / "cal.json"
+    p.write_text(json.dumps(model.to_dict()))
+    assert load_trust_model(p).stop_threshold == model.stop_threshold
+    for bad in ("high", 1.5):
+        d = model.to_dict()
+        d["stop_threshold"] = bad
+        p.write_text(json.dumps(d))
+        with pytest.raises(CalibrationError, match="stop_threshold"):
+            load_trust_model(p)
+
+
 def test_boosted_trees_answer_as_scikit_learn_does():
     """The exported node arrays, walked in numpy, give the fitted estimator's own log-odds."""
     from sklearn.ensemble import HistGradientBoostingClassifier
