@@ -151,6 +151,12 @@ class SnapParams:
     # 0.9 keeps every success of 0.97 at 11-14 % less CPU, while 0.85 loses a door panel and no polish 3 snaps
     # in 550 (docs/alignment.md, "Polish below a score of 0.9")
     polish_below_score: float = 0.9
+    # ... and only for a template that is mostly large flat faces (Template.flat_share at least this; a point-cloud
+    # template, which has no faces, is polished): the polish undoes a slide along a face, which a curved template
+    # does not make. On calibration clutter seed 7000 (372 snaps, LM-O's scanned meshes) it changed no success at
+    # 12 % of the median CPU; on synthetic seed 2000 the 14 snaps it changed were boxes, doors and cinder blocks
+    # (docs/alignment.md, "Polish only flat templates"). None: polish every template
+    polish_flat_share: float | None = 0.5
     polish_peaks: int = 1  # translation peaks among the candidates
     polish_turn_deg: float = 0.0  # turns about z among the candidates (0: none)
     polish_max_shift_m: float = 0.08
@@ -952,7 +958,9 @@ def _finish(ctx: _Context, template: Template, hint: Transform, T: Transform) ->
     """The chosen pose's last steps: the local polish, the seat on its support and the exact iterations; returns
     the pose and the polish's extra hypotheses."""
     n_more = 0
-    if ctx.params.polish:
+    p = ctx.params
+    flat = template.flat_share
+    if p.polish and (p.polish_flat_share is None or flat is None or flat >= p.polish_flat_share):
         T, n_more = _polish(ctx, T, hint)
     return ctx.exact_refine(ctx.seat(T, template)), n_more
 

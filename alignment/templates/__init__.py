@@ -124,6 +124,23 @@ class Template:
             h.update(a.data)
         return h.hexdigest()
 
+    @functools.cached_property
+    def flat_share(self) -> float | None:
+        """The share of the mesh's surface area whose face normals point in a direction that holds at least 5 %
+        of the area (normals quantised to 1/20 per axis, about 3 deg): how much of the shape is large flat faces,
+        along which a fit can slide. 1.0 for a box, 0.86 for the door panel, 0.61 for the hand tool, 0.0 for
+        the valve and for every LM-O scanned mesh (a curved or scanned surface spreads its normals); None for a
+        point-cloud model (no faces). Computed on first use (a few ms for 45 000 faces)."""
+        if self.mesh is None or len(self.mesh.faces) == 0:
+            return None
+        q = 20
+        key = np.rint(np.asarray(self.mesh.face_normals, dtype=np.float64) * q).astype(np.int64) + q
+        key = (key[:, 0] * (2 * q + 1) + key[:, 1]) * (2 * q + 1) + key[:, 2]
+        _, inv = np.unique(key, return_inverse=True)
+        area = np.bincount(inv.ravel(), weights=np.asarray(self.mesh.area_faces, dtype=np.float64))
+        total = float(area.sum())
+        return float(area[area >= 0.05 * total].sum() / total) if total > 0 else None
+
     @property
     def vertices(self) -> np.ndarray:
         """(V, 3) float64 mesh vertices or model points, object frame, metres."""

@@ -138,3 +138,27 @@ def test_geometry_digest_follows_the_shape_not_the_name_or_the_object():
     moved = Template("m", "cloud", points=pts + [0.0, 0.0, 1e-9])
     assert cloud.geometry_digest != moved.geometry_digest
     assert geometry_key(a, 0.003, 6) == (a.geometry_digest, 0.003, 6)
+
+
+def test_flat_share_tells_faceted_shapes_from_curved_ones():
+    """A box is all large flat faces, whatever its pose in the object frame; a finely meshed sphere spreads its
+    normals over every direction; a cylinder's two caps are flat and its side is not; a point cloud has no faces.
+    The snap polishes only the faceted ones (``SnapParams.polish_flat_share``)."""
+    import trimesh
+
+    from alignment.templates import Template, template_from_dict
+
+    box = template_from_dict({"kind": "box", "params": {"extents": [0.2, 0.1, 0.05]}}, where="b")
+    assert box.flat_share == pytest.approx(1.0)
+    turned = trimesh.creation.box([0.2, 0.1, 0.05])
+    turned.apply_transform(Transform.from_rotvec([0.3, -0.2, 0.5]).matrix)
+    assert Template("t", "mesh", mesh=turned).flat_share == pytest.approx(1.0)
+    sphere = Template("s", "mesh", mesh=trimesh.creation.icosphere(subdivisions=4, radius=0.1))
+    assert sphere.flat_share < 0.05
+    # the 64-gon caps' area over the whole surface's (about r / (r + h) = 0.2; the side's facets are each 1/64)
+    r, h, n = 0.05, 0.2, 64
+    cyl = Template("c", "mesh", mesh=trimesh.creation.cylinder(radius=r, height=h, sections=n))
+    caps, side = n * r * r * np.sin(2 * np.pi / n), n * 2 * r * np.sin(np.pi / n) * h
+    assert cyl.flat_share == pytest.approx(caps / (caps + side), abs=1e-9)
+    assert Template("p", "cloud", points=np.random.default_rng(0).normal(size=(50, 3))).flat_share is None
+    assert get_template("valve").flat_share < 0.5 <= get_template("door_handle").flat_share
