@@ -408,6 +408,8 @@ def run_benchmark(
     ceiling: bool = False,
     sensor: str = "auto",
     refused: list[str] | None = None,
+    warmup: bool = True,
+    on_warmup: Callable[[float], None] | None = None,
 ) -> list[SampleRecord]:
     """Run the protocol; returns one :class:`SampleRecord` per (sample, method). ``on_sample(i)`` is called after
     each sample (progress bars), ``on_total(n)`` once the number of samples is known (per-object sources).
@@ -415,7 +417,9 @@ def run_benchmark(
     (default: the shipped calibration); the features do not depend on it, so a calibration run may pass
     :meth:`TrustModel.heuristic`. ``source`` is one of :data:`SOURCES`; ``data_dir`` the milk, BOP or scans folder,
     ``models_dir`` the BOP models folder the clutter frames draw objects from (default: the synthetic objects only).
-    ``refused`` collects why annotated objects were left out (BOP ground truth the reader refuses).
+    ``refused`` collects why annotated objects were left out (BOP ground truth the reader refuses). With
+    ``warmup``, one snap of the first case from its true pose is run and discarded before the first timed snap
+    (:func:`_warm_up`); ``on_warmup(seconds)`` gets its wall time.
     """
     from .verify import load_trust_model
 
@@ -440,11 +444,16 @@ def run_benchmark(
             ceiling,
             sensor,
             refused,
+            warmup,
+            on_warmup,
         )
     objects, milk = _synthetic_or_milk(source, objects, milk_dir if milk_dir is not None else data_dir)
     if on_total is not None:
         on_total(samples)
     out: list[SampleRecord] = []
+    if warmup and samples > 0 and any(m != PLAIN for m in methods):
+        first = synthetic_case(objects, seed, 0)[0] if source == "synthetic" else milk
+        _warm_up(first, params, trust, sensor, on_warmup)
     for i in range(samples):
         if source == "synthetic":
             case, rng = synthetic_case(objects, seed, i)
@@ -479,7 +488,21 @@ def _synthetic_or_milk(source: str, objects: Sequence[str] | None, milk_dir) -> 
 
 
 def _run_per_object(
-    samples, seed, methods, source, data_dir, models_dir, params, trust, on_sample, on_total, ceiling, sensor, refused
+    samples,
+    seed,
+    methods,
+    source,
+    data_dir,
+    models_dir,
+    params,
+    trust,
+    on_sample,
+    on_total,
+    ceiling,
+    sensor,
+    refused,
+    warmup=True,
+    on_warmup=None,
 ) -> list[SampleRecord]:
     """The per-object sources (see the module): ``samples`` hints per object (bop, scans) or ``samples`` frames
     with one hint per bin and object (clutter)."""
@@ -500,6 +523,8 @@ def _run_per_object(
         cases = clutter_cases(seed, f, models_dir) if source == "clutter" else all_cases
         if on_total is not None and source != "clutter":
             on_total(len(cases) * per_case)
+        if warmup and n_case == 0 and cases and per_case > 0 and any(m != PLAIN for m in methods):
+            _warm_up(cases[0], params, trust, sensor, on_warmup)
         for case in cases:
             group = symmetry_group(case.template.symmetry)
             for j in range(per_case):
@@ -517,6 +542,24 @@ def _run_per_object(
         if on_sample is not None and source == "clutter":
             on_sample(int(f))
     return out
+
+
+def _warm_up(case: Case, params, trust, sensor: str, on_warmup: Callable[[float], None] | None) -> None:
+    """One snap of ``case`` from its true pose, discarded. The first snap of a process loads the compiled kernels
+    and Open3D's ray caster and fills the template's caches: on the LM-O frame's first object it took 1.7 s
+    against 0.35 s for the same snap after others. That is a cost of starting the process, which ``ugm bench
+    align`` reports apart (``warmup_s``), not of a snap. The snaps that follow are the same with or without it."""
+    import time
+
+    t0 = time.perf_counter()
+    try:
+        snap(
+            case.cloud, case.template, case.T_cam_obj, camera=case.intrinsics, sensor=sensor, params=params, trust=trust
+        )
+    except AlignmentError:
+        pass  # the timed snaps report it
+    if on_warmup is not None:
+        on_warmup(time.perf_counter() - t0)
 
 
 def _one(

@@ -120,6 +120,21 @@ def test_bench_align_real_bop_on_a_folder_of_datasets(bop_dir, tmp_path):
     assert doc["methods"]["default"]["bins_add"]["good"] == 1.0
     assert len(doc["refused_ground_truth"]) == 1 and "(obj_id 2)" in doc["refused_ground_truth"][0]
     assert "--real bop" in doc["command"]
+    assert doc["warmup_s"] > 0  # the process's first snap, untimed
+
+
+def test_the_warm_up_snap_changes_no_timed_snap():
+    """The benchmark's untimed first snap (the true pose of the first case) leaves every timed snap as it is."""
+    from alignment.benchmark import run_benchmark
+
+    kw = dict(samples=2, seed=3, methods=["default"], objects=["box", "valve"])
+    seen: list[float] = []
+    warm = run_benchmark(**kw, on_warmup=seen.append)
+    cold = run_benchmark(**kw, warmup=False, on_warmup=seen.append)
+    assert len(seen) == 1 and seen[0] > 0
+    assert [(r.et_cm, r.eq_deg, r.confidence, r.hypotheses) for r in warm] == [
+        (r.et_cm, r.eq_deg, r.confidence, r.hypotheses) for r in cold
+    ]
 
 
 def test_bench_align_real_bop_names_a_folder_without_datasets(tmp_path):

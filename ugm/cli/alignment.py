@@ -253,12 +253,16 @@ def bench_align(
     per_object = source in ("bop", "scans", "clutter")
     ms = split_list(methods) or (list(METHODS) + ([PLAIN] if per_object else []))
     refused: list[str] = []
+    warmup: list[float] = []
     machine = machine_snapshot()
     if records is not None:
         recs, samples, ms, source, seed = _bench_rescore(records, cfg, samples, source, seed)
     else:
-        recs = _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused)
+        recs = _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused, warmup)
     doc = summarise(recs, source=source, seed=seed, samples=samples)
+    if warmup:
+        # the process's first snap (compiled kernels, Open3D, template caches), run untimed before the samples
+        doc["warmup_s"] = warmup[0]
     doc["command"] = _bench_command(doc, samples, seed, ms, obj, source, data_dir, meshes)
     if refused:
         doc["refused_ground_truth"] = refused
@@ -268,6 +272,8 @@ def bench_align(
         doc["rescored"] = {"records": str(records), "command": f"ugm bench align --records {records}"}
     doc["machine"] = {"start": machine, "end": machine_snapshot()}
     _bench_write(doc, recs, cfg, out, source, seed, samples)
+    if warmup:
+        console.print(f"the process's first snap, untimed before the samples: {warmup[0]:.2f} s")
 
 
 def _bench_source(real: str | None, clutter: bool, data_dir: Path | None) -> tuple[str, Path | None]:
@@ -305,8 +311,9 @@ def _bench_rescore(records: Path, cfg, samples: int, source: str, seed: int):
     return recs, samples, ms, source, seed
 
 
-def _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused):
-    """Run the protocol with a progress bar; the records (``refused`` collects objects left out)."""
+def _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, ceiling, refused, warmup):
+    """Run the protocol with a progress bar; the records (``refused`` collects objects left out, ``warmup`` the
+    untimed first snap's wall time)."""
     from alignment.benchmark import run_benchmark
     from alignment.verify import load_trust_model
 
@@ -329,6 +336,7 @@ def _bench_run(cfg, samples, seed, ms, obj, source, milk_dir, data_dir, meshes, 
             ceiling=ceiling,
             sensor=cfg.sensor,
             refused=refused,
+            on_warmup=warmup.append,
         )
 
 
