@@ -333,6 +333,22 @@ def test_ui_command_refuses_poses_in_another_frame(milk, tmp_path) -> None:
         recorded_page_inputs(milk["scene"], None, milk["template"], None, None, tmp_path / "mount.json")
 
 
+def _wait_for_camera(client, timeout_s: float = 60.0, quiet_s: float = 0.5) -> None:
+    """Wait until the page has reported its camera and the reports have stopped for ``quiet_s``: the page reports
+    it once it has drawn, which a fixed wait of 2 s did not always cover on a loaded machine (the drag then missed
+    the gizmo)."""
+    deadline = time.time() + timeout_s
+    last, since = client.camera.update_timestamp, time.time()
+    while time.time() < deadline:
+        ts = client.camera.update_timestamp
+        if ts != last:
+            last, since = ts, time.time()
+        elif ts > 0 and time.time() - since >= quiet_s:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the page reported no settled camera within {timeout_s:.0f} s")
+
+
 def _screen(client, p: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
     """Where the browser draws the world point ``p``: the page's own camera (viser reports it), a pinhole with
     viser's vertical field of view, OpenGL axes (the camera looks along its -z, y up)."""
@@ -352,6 +368,7 @@ def _screen(client, p: np.ndarray, size: tuple[int, int]) -> tuple[float, float]
 def test_browser_on_a_recorded_cloud_drag_snap_and_error(milk, tmp_path: Path) -> None:
     """The milk scene in headless chromium: the gizmo starts at the hint; dragging its x arrow moves the hint (the
     page says so); Snap reports trusted or not and the error against the ground truth, as the session computed."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     cap, ui = _milk_page(milk)
@@ -369,20 +386,28 @@ def test_browser_on_a_recorded_cloud_drag_snap_and_error(milk, tmp_path: Path) -
                 time.sleep(0.2)
             session = next(iter(ui.sessions.values()))
             client = ui.server.get_clients()[next(iter(ui.sessions))]
-            time.sleep(2.0)  # the page reports its camera once it has drawn
+            _wait_for_camera(client)
             start = session.T_base_obj_hint
             # the x arrow of the gizmo (drawn along the hint's x axis, a third of its scale out): press, drag, release
             scale = max(2.0 * session.template.radius_m, 0.1)
             a = start.apply(np.array([0.35 * scale, 0.0, 0.0]))
             b = start.apply(np.array([0.35 * scale + 0.04, 0.0, 0.0]))
-            (ua, va), (ub, vb) = _screen(client, a, size), _screen(client, b, size)
-            page.mouse.move(ua, va)
-            page.mouse.down()
-            for k in range(1, 11):
-                page.mouse.move(ua + (ub - ua) * k / 10, va + (vb - va) * k / 10)
-                time.sleep(0.05)
-            page.mouse.up()
-            page.get_by_text("hint moved: press Snap").wait_for(timeout=30_000)
+            # a drag the page has not drawn the gizmo for yet is lost: on a loaded machine, drag again (at most 3)
+            for attempt in range(3):
+                _wait_for_camera(client)
+                (ua, va), (ub, vb) = _screen(client, a, size), _screen(client, b, size)
+                page.mouse.move(ua, va)
+                page.mouse.down()
+                for k in range(1, 11):
+                    page.mouse.move(ua + (ub - ua) * k / 10, va + (vb - va) * k / 10)
+                    time.sleep(0.05)
+                page.mouse.up()
+                try:
+                    page.get_by_text("hint moved: press Snap").wait_for(timeout=15_000)
+                    break
+                except PlaywrightTimeout:
+                    if attempt == 2:
+                        raise
             moved = session.T_base_obj_hint
             assert moved is not start and pose_error(moved, start).et_cm > 0.5
             page.get_by_role("button", name="Snap").click(timeout=60_000)
