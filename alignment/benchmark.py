@@ -430,23 +430,10 @@ def run_benchmark(
     if source not in SOURCES:
         raise AlignmentError(f"unknown benchmark source {source!r}; choose one of {', '.join(SOURCES)}")
     if source in ("bop", "scans", "clutter"):
-        return _run_per_object(
-            samples,
-            seed,
-            methods,
-            source,
-            data_dir,
-            models_dir,
-            params,
-            trust,
-            on_sample,
-            on_total,
-            ceiling,
-            sensor,
-            refused,
-            warmup,
-            on_warmup,
+        run = _Run(
+            samples, seed, tuple(methods), params, trust, sensor, ceiling, on_sample, on_total, warmup, on_warmup
         )
+        return _run_per_object(run, source, data_dir, models_dir, refused)
     objects, milk = _synthetic_or_milk(source, objects, milk_dir if milk_dir is not None else data_dir)
     if on_total is not None:
         on_total(samples)
@@ -487,25 +474,27 @@ def _synthetic_or_milk(source: str, objects: Sequence[str] | None, milk_dir) -> 
     return objects, None
 
 
-def _run_per_object(
-    samples,
-    seed,
-    methods,
-    source,
-    data_dir,
-    models_dir,
-    params,
-    trust,
-    on_sample,
-    on_total,
-    ceiling,
-    sensor,
-    refused,
-    warmup=True,
-    on_warmup=None,
-) -> list[SampleRecord]:
+@dataclass(frozen=True)
+class _Run:
+    """What every sample of a per-object run shares (the arguments of :func:`run_benchmark` of the same names)."""
+
+    samples: int
+    seed: int
+    methods: tuple[str, ...]
+    params: SnapParams | None
+    trust: Any
+    sensor: str
+    ceiling: bool
+    on_sample: Callable[[int], None] | None
+    on_total: Callable[[int], None] | None
+    warmup: bool
+    on_warmup: Callable[[float], None] | None
+
+
+def _run_per_object(run: _Run, source: str, data_dir, models_dir, refused: list[str] | None) -> list[SampleRecord]:
     """The per-object sources (see the module): ``samples`` hints per object (bop, scans) or ``samples`` frames
     with one hint per bin and object (clutter)."""
+    samples, seed, params, trust, sensor = run.samples, run.seed, run.params, run.trust, run.sensor
     if source == "clutter":
         frames = range(samples)
         per_case = len(BINS)
@@ -521,26 +510,26 @@ def _run_per_object(
     n_case = 0
     for f in frames:
         cases = clutter_cases(seed, f, models_dir) if source == "clutter" else all_cases
-        if on_total is not None and source != "clutter":
-            on_total(len(cases) * per_case)
-        if warmup and n_case == 0 and cases and per_case > 0 and any(m != PLAIN for m in methods):
-            _warm_up(cases[0], params, trust, sensor, on_warmup)
+        if run.on_total is not None and source != "clutter":
+            run.on_total(len(cases) * per_case)
+        if run.warmup and n_case == 0 and cases and per_case > 0 and any(m != PLAIN for m in run.methods):
+            _warm_up(cases[0], params, trust, sensor, run.on_warmup)
         for case in cases:
             group = symmetry_group(case.template.symmetry)
             for j in range(per_case):
                 rng = np.random.default_rng(np.random.SeedSequence([seed, n_case, j]))
                 hint, e = perturb_in_bin(case.T_cam_obj, j, rng)
-                for m in methods:
+                for m in run.methods:
                     out.extend(_one(case, hint, e, m, i, group, params, seed, trust, sensor, criterion))
-                if ceiling:
+                if run.ceiling:
                     rec = _one(case, case.T_cam_obj, e, "default", i, group, params, seed, trust, sensor, criterion)[0]
                     out.append(dataclasses.replace(rec, method="default" + CEILING_SUFFIX))
                 i += 1
-                if on_sample is not None and source != "clutter":
-                    on_sample(i - 1)
+                if run.on_sample is not None and source != "clutter":
+                    run.on_sample(i - 1)
             n_case += 1
-        if on_sample is not None and source == "clutter":
-            on_sample(int(f))
+        if run.on_sample is not None and source == "clutter":
+            run.on_sample(int(f))
     return out
 
 
