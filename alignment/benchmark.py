@@ -429,6 +429,7 @@ def run_benchmark(
             raise AlignmentError(f"unknown method {m!r}; choose from {', '.join(METHODS + (PLAIN,))}")
     if source not in SOURCES:
         raise AlignmentError(f"unknown benchmark source {source!r}; choose one of {', '.join(SOURCES)}")
+    warmup = warmup and samples > 0 and any(m != PLAIN for m in methods)  # plain has nothing to warm
     if source in ("bop", "scans", "clutter"):
         run = _Run(
             samples, seed, tuple(methods), params, trust, sensor, ceiling, on_sample, on_total, warmup, on_warmup
@@ -438,7 +439,7 @@ def run_benchmark(
     if on_total is not None:
         on_total(samples)
     out: list[SampleRecord] = []
-    if warmup and samples > 0 and any(m != PLAIN for m in methods):
+    if warmup:
         first = synthetic_case(objects, seed, 0)[0] if source == "synthetic" else milk
         _warm_up(first, params, trust, sensor, on_warmup)
     for i in range(samples):
@@ -512,7 +513,7 @@ def _run_per_object(run: _Run, source: str, data_dir, models_dir, refused: list[
         cases = clutter_cases(seed, f, models_dir) if source == "clutter" else all_cases
         if run.on_total is not None and source != "clutter":
             run.on_total(len(cases) * per_case)
-        if run.warmup and n_case == 0 and cases and per_case > 0 and any(m != PLAIN for m in run.methods):
+        if run.warmup and n_case == 0 and cases:
             _warm_up(cases[0], params, trust, sensor, run.on_warmup)
         for case in cases:
             group = symmetry_group(case.template.symmetry)
