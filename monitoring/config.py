@@ -2,7 +2,7 @@
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 OnlineRuleName = Literal["unlike-success", "failed-neighbours", "channel-breakaway", "sample-novelty"]
 
@@ -132,6 +132,24 @@ class MonitorSettingsConfig(BaseModel):
     online_phase_within_s: float = Field(
         0.5, gt=0.0, description="Phase envelope: a failure counts as detected when flagged this soon after its event."
     )
+    online_phase_windows: list[list[str]] = Field(
+        [[], ["approach"], ["approach_hold"], ["turn", "turn_hold"], ["return", "return_hold"]],
+        description="Phase envelope: the windows of phases in which each term is judged, each window its own "
+        "candidate with its own limit ([]: the whole run). A term judged where its event happens is not held "
+        "back by a success's excursion elsewhere in the run.",
+    )
+
+    @field_validator("online_phase_windows")
+    @classmethod
+    def _known_phases(cls, v: list[list[str]]) -> list[list[str]]:
+        from .phase import PHASES
+
+        bad = sorted({p for w in v for p in w if p not in PHASES})
+        if bad:
+            raise ValueError(f"unknown phases {bad}; the valve run's phases are {list(PHASES)}")
+        if not v:
+            raise ValueError("give at least one window ([] is the whole run)")
+        return v
 
 
 class ExecutionConfig(BaseModel):

@@ -98,6 +98,8 @@ class MonitorSettings:
     online_phase: bool = False
     online_phase_budget: float = 0.01
     online_phase_within_s: float = 0.5
+    #: The windows of phases in which each phase term is judged, each its own candidate (``()``: all phases).
+    online_phase_windows: tuple[tuple[str, ...], ...] = ((),)
     success_label: str = "success"
     outlier_label: str = "failure"
 
@@ -142,6 +144,7 @@ class MonitorSettings:
             online_phase=cfg.online_phase,
             online_phase_budget=cfg.online_phase_budget,
             online_phase_within_s=cfg.online_phase_within_s,
+            online_phase_windows=tuple(tuple(w) for w in cfg.online_phase_windows),
         )
 
     def log1p_compared(self) -> tuple[int, ...]:
@@ -503,6 +506,7 @@ class Monitor:
             grid=grid,
             budget=settings.online_phase_budget,
             within_s=settings.online_phase_within_s,
+            windows=settings.online_phase_windows,
         )
 
     @staticmethod

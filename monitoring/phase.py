@@ -13,12 +13,16 @@ last ``lag`` samples (recording rate). Its exceedance at a sample is the largest
 outside the successes' range (min / max) in the same bin widened by ``band`` bins -- on either side, or only
 below (a width collapsing) or only above (a force rising) -- divided by the successes' spread there (the standard
 deviation of their samples in those bins, at least ``scale_floor`` times its spread over the whole motion); it
-*hits* when the exceedance stays above the term's limit for ``persist`` samples in a row. The rule flags when any
-of its terms hits.
+*hits* when the exceedance stays above the term's limit for ``persist`` samples in a row. A term may be judged in
+a *window* of phases only (``phases``: the hand closing, the turn and its hold, ...; outside it its exceedance is
+0): an event shows in the phase where it happens, and a success's harmless excursion elsewhere in the run (the
+tube rolling in the pads on the return) then does not set the term's limit where the event happens. The rule
+flags when any of its terms hits.
 
 Calibration (:func:`select_phase_rule`), all leave-one-group-out (a group is a valve placement: a new placement's
 success is judged against the envelope of the other placements): each success's *score* for a term is its
-largest ``persist``-sample exceedance against the other groups' successes. A term whose limit is ``margin``
+largest ``persist``-sample exceedance (within the term's window) against the other groups' successes; each
+(term, window) pair of the grid and ``windows`` is a candidate of its own. A term whose limit is ``margin``
 times the ``(k + 1)``-th largest success score flags k of the S calibration successes and, the scores being
 exchangeable, a new success with probability at most ``(k + 1) / (S + 1)``. The rule gets an allowance of
 ``A = max(1, floor(budget * (S + 1)))``; terms are chosen greedily from a grid, each time the (term, k) adding most
@@ -30,7 +34,7 @@ false-alarm probability, ``A / (S + 1)``, then stays within ``budget`` (above ``
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,6 +80,8 @@ class PhaseTerm:
     name: str = ""
     #: which way a feature may leave the band: ``both``, ``below`` (under the successes' minimum) or ``above``
     side: str = "both"
+    #: the phases (names of :data:`PHASES`) in which the term is judged; empty: all of them
+    phases: tuple[str, ...] = ()
 
     def __post_init__(self):
         if len(self.channels) == 0 or min(self.channels) < 0:
@@ -84,10 +90,20 @@ class PhaseTerm:
             raise ValueError(f"phase term lag must be >= 0 and persist >= 1, got {self.lag}, {self.persist}")
         if self.side not in ("both", "below", "above"):
             raise ValueError(f"phase term side must be both, below or above, got {self.side!r}")
+        unknown = [p for p in self.phases if p not in PHASES]
+        if unknown:
+            raise ValueError(f"phase term phases {unknown} are not phases of the valve run {list(PHASES)}")
 
     def label(self) -> str:
         side = "" if self.side == "both" else f" {self.side}"
-        return f"{self.name or ','.join(map(str, self.channels))}{side} lag{self.lag} persist{self.persist}"
+        where = f" in {'+'.join(self.phases)}" if self.phases else ""
+        return f"{self.name or ','.join(map(str, self.channels))}{side} lag{self.lag} persist{self.persist}{where}"
+
+    def bin_mask(self, bins_per_phase: int) -> np.ndarray:
+        """(7 * bins_per_phase,) bool: the bins in which the term is judged."""
+        if not self.phases:
+            return np.ones(len(PHASES) * bins_per_phase, dtype=bool)
+        return np.repeat(np.isin(np.array(PHASES), self.phases), bins_per_phase)
 
     def features(self, x: np.ndarray) -> np.ndarray:
         """Un-scaled features ``(N, F)`` of a series ``x`` (N, C), causal (the change from the first sample
@@ -240,7 +256,8 @@ class PhaseRule:
         b = phase_bins(t_rel, spans, self.bins_per_phase)
         first = None
         for ft in self.terms:
-            e = _run_min(_exceedance(ft.term.features(x), b, ft.lo, ft.hi, ft.scale, ft.term.side), ft.term.persist)
+            e = _exceedance(ft.term.features(x), b, ft.lo, ft.hi, ft.scale, ft.term.side)
+            e = _run_min(e * ft.term.bin_mask(self.bins_per_phase)[b], ft.term.persist)
             hit = np.flatnonzero(e > ft.limit)
             if len(hit) and (first is None or hit[0] < first):
                 first = int(hit[0])
@@ -260,6 +277,7 @@ class PhaseStream:
         self.keep = 1 + max((ft.term.lag for ft in rule.terms), default=0)
         self.recent: list[np.ndarray] = []
         self.runs = [0] * len(rule.terms)
+        self.masks = [ft.term.bin_mask(rule.bins_per_phase) for ft in rule.terms]
 
     def push(self, t_rel: float, x: np.ndarray) -> bool:
         """Whether a term hits at this sample ``x`` (C,)."""
@@ -275,7 +293,7 @@ class PhaseStream:
                 prev = self.recent[max(len(self.recent) - 1 - ft.term.lag, 0)][ch]
                 f = np.concatenate([f, f - prev])
             e = _outside(f, ft.lo[b], ft.hi[b], ft.term.side) / (ft.scale[b] if ft.scale.ndim == 2 else ft.scale)
-            e = float(np.max(np.where(np.isfinite(e), e, 0.0)))
+            e = float(np.max(np.where(np.isfinite(e), e, 0.0))) if self.masks[j][b] else 0.0
             self.runs[j] = self.runs[j] + 1 if e > ft.limit else 0
             hit = hit or self.runs[j] >= ft.term.persist
         return hit
@@ -297,12 +315,15 @@ def select_phase_rule(
     band: int = 1,
     scale: str = "bin",
     scale_floor: float = 0.05,
+    windows: Sequence[Sequence[str]] = ((),),
 ) -> PhaseRule:
     """Calibrate the rule on library executions (module docstring): ``series`` (N_i, C) at the recording rate
     with sample ``times`` (N_i,) s, their phase ``spans``, ``is_success``, ``groups`` (placements; every
     execution its own group when they are all None) and ``events_s`` (a failure's physical event, seconds from
-    its start; None: counted detected if flagged at all). Raises :class:`EmptyLibraryError` without at least two
-    groups holding successes (nothing to judge a placement's successes against)."""
+    its start; None: counted detected if flagged at all). ``windows``: the windows of phases each term is judged
+    in (``()``: the whole run); the envelopes are the same, each window gets its own limit. Raises
+    :class:`EmptyLibraryError` without at least two groups holding successes (nothing to judge a placement's
+    successes against)."""
     if not grid:
         raise SeriesError("the phase-envelope rule needs candidate terms (the task representation's channels)")
     ok = np.asarray(list(is_success), dtype=bool)
@@ -332,28 +353,32 @@ def select_phase_rule(
         def scale_of(keep: np.ndarray, sums=(gn, g1, g2), gscale=gscale) -> np.ndarray:
             return _scale(keep, sums, gscale, band, scale, scale_floor)
 
-        score = np.zeros(M)
-        curves = {}
+        raw = {}
         for k in range(G):
             lo, hi = _widen(np.delete(glo, k, axis=0).min(axis=0), np.delete(ghi, k, axis=0).max(axis=0), band)
             sc = scale_of(np.arange(G) != k)
             for m in np.flatnonzero(gi == k):
-                curves[m] = _run_min(_exceedance(F[m], bins[m], lo, hi, sc, term.side), term.persist)
-                score[m] = curves[m].max() if len(curves[m]) else 0.0
-        top = np.sort(score[succ])[::-1]
+                raw[m] = _exceedance(F[m], bins[m], lo, hi, sc, term.side)
         lo, hi = _widen(glo.min(axis=0), ghi.max(axis=0), band)
         full_scale = scale_of(np.ones(G, dtype=bool))
-        for k in range(min(allowance, S)):
-            # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
-            # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
-            limit = float(margin * top[k])
-            det = np.zeros(len(fail), dtype=bool)
-            for j, m in enumerate(fail):
-                hit = np.flatnonzero(curves[m] > limit)
-                if len(hit):
-                    ev = events_s[m]
-                    det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
-            cands.append((ti, k + 1, _FittedTerm(term, full_scale, lo, hi, limit), det))
+        # the same envelope judged in each window of phases: a window is its own candidate (its own limit)
+        for wi, phases in enumerate(windows):
+            wt = replace(term, phases=tuple(phases))
+            mask = wt.bin_mask(bins_per_phase)
+            curves = {m: _run_min(e * mask[bins[m]], term.persist) for m, e in raw.items()}
+            score = np.array([curves[m].max() if len(curves[m]) else 0.0 for m in range(M)])
+            top = np.sort(score[succ])[::-1]
+            for k in range(min(allowance, S)):
+                # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
+                # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
+                limit = float(margin * top[k])
+                det = np.zeros(len(fail), dtype=bool)
+                for j, m in enumerate(fail):
+                    hit = np.flatnonzero(curves[m] > limit)
+                    if len(hit):
+                        ev = events_s[m]
+                        det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
+                cands.append(((ti, wi), k + 1, _FittedTerm(wt, full_scale, lo, hi, limit), det))
     chosen, report = _choose_terms(cands, len(fail), allowance, S)
     return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
 

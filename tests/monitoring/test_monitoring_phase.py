@@ -153,3 +153,51 @@ def test_no_phase_rule_without_spans_or_when_off():
     kw = dict(channel_names=TASK_CHANNELS, event_times=ev, times=T, groups=g)
     assert Monitor.fit(X, labels, settings=MonitorSettings(online_phase=True), **kw).phase_rule is None
     assert Monitor.fit(X, labels, settings=MonitorSettings(online_phase=False), spans=S, **kw).phase_rule is None
+
+
+def _library_with_a_wandering_success(seed: int = 3):
+    """:func:`_library`, with failures whose width falls only to 16 mm during the turn (a partial slide), and in
+    every placement one success whose width dips to 2 mm for a moment of the return (the tube rolling in the
+    pads), at another moment in each placement."""
+    rng = np.random.default_rng(seed)
+    X, T, S, ok, g, ev = [], [], [], [], [], []
+    for p in range(6):
+        sp = _spans(0.8 + 0.08 * p)
+        for i in range(12):
+            fail = i % 3 == 2
+            t, x = _run(rng, sp)
+            at = None
+            if fail:
+                at = sp["turn"][0] + 0.5 * (sp["turn"][1] - sp["turn"][0])
+                x[(t >= at) & (t < sp["return"][1]), W] = 0.016
+            elif i == 0:  # at another point of the return in each placement
+                r0, r1 = sp["return"]
+                a = r0 + (0.05 + 0.15 * p) * (r1 - r0)
+                x[(t >= a) & (t < a + 0.1 * (r1 - r0)), W] = 0.002
+            X.append(x), T.append(t), S.append(sp), ok.append(not fail), g.append(p), ev.append(at)
+    return X, T, S, np.array(ok), g, ev
+
+
+def test_a_term_judged_in_a_window_of_phases_is_not_blinded_by_a_success_elsewhere():
+    X, T, S, ok, g, ev = _library_with_a_wandering_success()
+    term = PhaseTerm((W,), lag=0, persist=1, name="width", side="below")
+    whole = select_phase_rule(X, T, S, ok, g, ev, grid=(term,), budget=0.01)
+    # judged over the whole run, the wandering successes set the limit: no partial slide is caught
+    assert whole.report[0]["inner_detected"] == 0
+    windows = ((), ("turn", "turn_hold"), ("return", "return_hold"))
+    rule = select_phase_rule(X, T, S, ok, g, ev, grid=(term,), budget=0.01, windows=windows)
+    assert rule.terms[0].term.phases == ("turn", "turn_hold")
+    assert rule.report[0]["inner_detected"] == int((~ok).sum())
+    assert rule.terms[0].term.label() == "width below lag0 persist1 in turn+turn_hold"
+    for m in range(len(X)):  # the window holds in the stream as on the whole series
+        hit = rule.first_hit(X[m], T[m], S[m])
+        if ok[m]:
+            assert hit is None  # the wandering successes' return is outside the window
+        else:
+            # at most one sample after the slide (the limit sits at the successes' noise in the turn, so a noisy
+            # sample of a failure can pass it a little earlier: the rule knows nothing of the event)
+            assert hit is not None and T[m][hit] - ev[m] <= 0.05
+        st = rule.stream(S[m])
+        assert next((i for i in range(len(X[m])) if st.push(float(T[m][i]), X[m][i])), None) == hit
+    with pytest.raises(ValueError, match="not phases of the valve run"):
+        PhaseTerm((W,), phases=("closing",))
