@@ -366,21 +366,28 @@ def select_phase_rule(
             wt = replace(term, phases=tuple(phases))
             mask = wt.bin_mask(bins_per_phase)
             curves = {m: _run_min(e * mask[bins[m]], term.persist) for m, e in raw.items()}
-            score = np.array([curves[m].max() if len(curves[m]) else 0.0 for m in range(M)])
-            top = np.sort(score[succ])[::-1]
-            for k in range(min(allowance, S)):
-                # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
-                # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
-                limit = float(margin * top[k])
-                det = np.zeros(len(fail), dtype=bool)
-                for j, m in enumerate(fail):
-                    hit = np.flatnonzero(curves[m] > limit)
-                    if len(hit):
-                        ev = events_s[m]
-                        det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
-                cands.append(((ti, wi), k + 1, _FittedTerm(wt, full_scale, lo, hi, limit), det))
+            for cost, limit, det in _limits(curves, succ, fail, t_rel, events_s, allowance, margin, within_s):
+                cands.append(((ti, wi), cost, _FittedTerm(wt, full_scale, lo, hi, limit), det))
     chosen, report = _choose_terms(cands, len(fail), allowance, S)
     return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
+
+
+def _limits(curves: dict, succ, fail, t_rel, events_s, allowance: int, margin: float, within_s: float):
+    """A candidate's limits, one per cost ``k + 1`` of the allowance: ``(cost, limit, detected (n_fail,) bool)``
+    from each execution's exceedance ``curves`` (leave-one-group-out)."""
+    score = np.array([curves[m].max() if len(curves[m]) else 0.0 for m in sorted(curves)])
+    top = np.sort(score[succ])[::-1]
+    for k in range(min(allowance, len(succ))):
+        # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
+        # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
+        limit = float(margin * top[k])
+        det = np.zeros(len(fail), dtype=bool)
+        for j, m in enumerate(fail):
+            hit = np.flatnonzero(curves[m] > limit)
+            if len(hit):
+                ev = events_s[m]
+                det[j] = ev is None or float(t_rel[m][hit[0]]) - float(ev) <= within_s
+        yield k + 1, limit, det
 
 
 def _group_stats(F, bins, succ, gi, G: int, n_bins: int, d: int):
