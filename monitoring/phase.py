@@ -375,8 +375,7 @@ def select_phase_rule(
 def _limits(curves: dict, succ, fail, t_rel, events_s, allowance: int, margin: float, within_s: float):
     """A candidate's limits, one per cost ``k + 1`` of the allowance: ``(cost, limit, detected (n_fail,) bool)``
     from each execution's exceedance ``curves`` (leave-one-group-out)."""
-    score = np.array([curves[m].max() if len(curves[m]) else 0.0 for m in sorted(curves)])
-    top = np.sort(score[succ])[::-1]
+    top = np.sort([curves[m].max() if len(curves[m]) else 0.0 for m in succ])[::-1]
     for k in range(min(allowance, len(succ))):
         # the (k + 1)-th largest success score: the term flags k of the S successes (cost k + 1 of the
         # allowance: a new success exceeds it with probability at most (k + 1) / (S + 1))
