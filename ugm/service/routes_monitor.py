@@ -459,7 +459,9 @@ class MonitorService:
                 t, x = np.concatenate(s.t), np.concatenate(s.x)
                 raw = np.concatenate(s.q)
                 if len(x) >= 2 * s.monitor.settings.decimate:
-                    out["final"] = s.monitor.classify(x).to_dict()
+                    # the whole run, judged as `ugm execute` judges it: with the plan's phases, the phase rule too
+                    spans = s.frame.frame.spans if s.frame is not None else None
+                    out["final"] = s.monitor.classify(x, times=t - t[0], spans=spans).to_dict()
                 if body.label is not None:
                     names = TASK_CHANNELS if s.representation == "task" else s.channel_names
                     keep_raw = s.representation == "task" or raw.shape[1] > len(s.channel_names)
