@@ -29,8 +29,10 @@ Watched at the recording rate, the first physical event decides the outcome of a
   half its diameter): they closed on air, on the tube's edge and squeezed it out, or were stopped by a spoke;
   event: when the finger gap passed the tube's diameter, else the end of the closing;
 * ``slip``: the rim slid through the pads by more than ``slip_m`` along its tube; event: the start of that slide;
-* ``stall``: the arm's torque sat at a joint's limit and the valve did not turn far enough; event: the first
-  sample of that saturation;
+* ``stall``: the valve did not turn far enough while the pads held it; event: the first sample of a joint's
+  torque sitting at its limit for ``saturation_s``, or the first sample at which the valve was behind the
+  commanded turn by ``stall_fraction`` of it while the rim had slid less than half ``slip_m``, whichever came
+  first (the end of the turn when neither happened);
 * ``slip_off``: the tube left the pads before the end of the return (for ``lost_s`` the fingers closed past
   half its diameter, or past its width less ``held_width_margin_m`` with a pad off the rim); event: the last
   sample that held it.
@@ -890,7 +892,7 @@ class _Run:
             ev.slip_t = ev.slide_start_t if ev.slide_start_t is not None else t
         ev.slide_m = max(ev.slide_m, slide)
         # the arm stalls: a joint's torque at its limit for saturation_s, or the valve falls behind the commanded
-        # turn by the share a success may miss, during the turn
+        # turn by stall_fraction of it, during the turn
         if self.t_turn0 <= t <= self.t_turn1 and ev.stall_t is None:
             sat = bool(np.any(np.abs(self.tau) >= 0.98 * np.asarray(p.torque_limit_nm)))
             if sat:
