@@ -20,6 +20,10 @@ Definitions (as the seed counted them)
   (negative = earlier). ``false_alarm_rate``: successful executions flagged at any time.
   ``online_detected_within_s`` (beyond the seed's keys): per delay of :data:`DELAYS_REPORTED_S`, the failures
   flagged no later than that after their event.
+* ``online_phase_reach`` (``--split placement``): the failures that at least one of the phase rule's candidate
+  terms flags within ``online_phase_within_s`` of the event at a limit flagging no success of the other
+  placements (no false-alarm budget; :func:`monitoring.phase.phase_term_reach`): what the terms can reach at
+  all, beside what the budgeted rule reached (``online``).
 """
 
 from __future__ import annotations
@@ -719,6 +723,8 @@ def run_split_bench(
     base_task = _baseline_split(data["q"], fail, folds, baseline_window)
     prog("baselines", 1, 1)
     res = _split_summary(data, split, source, seed, settings, fail, run, base_joint, base_task, detect_within_s, online)
+    res["online_phase_reach"] = _phase_reach(data, settings, fail) if split == "placement" and online else None
+    prog("phase-term reach", 1, 1)
     _split_plots(out, data, fail, run.called, run.flag_t)
     write_json(out / "monitor_bench.json", res)
     write_jsonl(out / "monitor_executions.jsonl", sorted(run.records, key=lambda r: r["index"]))
@@ -809,6 +815,39 @@ def _stream_flag(mon: Monitor, t: np.ndarray, q: np.ndarray, spans=None, chunk: 
         if v.flagged:
             return float(v.flagged_at_s - t[0])
     return None
+
+
+def _phase_reach(data: dict, settings: MonitorSettings, fail: np.ndarray) -> dict | None:
+    """What the phase rule's candidate terms can reach at all (:func:`monitoring.phase.phase_term_reach`, every
+    execution judged against the successes of the other placements, no false-alarm budget): the failures and
+    the share of each kind that one candidate or more flags within ``online_phase_within_s`` of the event.
+    None when the phase rule does not apply (off, no phases, not the task channels)."""
+    from .phase import default_phase_grid, phase_term_reach
+
+    grid = default_phase_grid(data.get("channels"))
+    spans = data.get("spans")
+    if not settings.online_phase or not grid or spans is None or any(s is None for s in spans):
+        return None
+    outcomes = data.get("outcomes") or [("failure" if f else "success") for f in fail]
+    reach = phase_term_reach(
+        data["q"],
+        data["t"],
+        spans,
+        ~fail,
+        data["groups"],
+        data["events"],
+        grid=grid,
+        within_s=settings.online_phase_within_s,
+        windows=settings.online_phase_windows,
+    )
+    kinds = sorted({o for o, f in zip(outcomes, fail) if f})
+    return {
+        "detected": int(reach.sum()),
+        "failures": int(fail.sum()),
+        "detected_rate": float(reach.sum() / max(1, int(fail.sum()))),
+        "within_s": settings.online_phase_within_s,
+        "by_failure_kind": {k: float(np.mean([reach[e] for e in range(len(fail)) if outcomes[e] == k])) for k in kinds},
+    }
 
 
 def _by_failure_kind(outcomes, fail, called, det, flag_t, events, online: bool) -> dict:

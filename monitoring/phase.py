@@ -47,6 +47,7 @@ __all__ = [
     "PhaseStream",
     "phase_bins",
     "select_phase_rule",
+    "phase_term_reach",
     "default_phase_grid",
 ]
 
@@ -324,52 +325,117 @@ def select_phase_rule(
     in (``()``: the whole run); the envelopes are the same, each window gets its own limit. Raises
     :class:`EmptyLibraryError` without at least two groups holding successes (nothing to judge a placement's
     successes against)."""
-    if not grid:
-        raise SeriesError("the phase-envelope rule needs candidate terms (the task representation's channels)")
-    ok = np.asarray(list(is_success), dtype=bool)
-    M = len(series)
-    g = np.asarray([m if v is None else v for m, v in enumerate(groups)], dtype=object)
-    ug = sorted(set(g.tolist()), key=str)
-    gi = np.array([ug.index(v) for v in g])
-    if len(set(gi[ok].tolist())) < 2:
-        raise EmptyLibraryError("the phase-envelope rule needs successes in at least two placements")
-    t_rel = [np.asarray(t, dtype=np.float64) - float(t[0]) for t in times]
-    bins = [phase_bins(t_rel[m], spans[m], bins_per_phase) for m in range(M)]
-    n_bins = len(PHASES) * bins_per_phase
-    succ = np.flatnonzero(ok)
-    fail = np.flatnonzero(~ok)
+    c = _Calibration.of(series, times, spans, is_success, groups, grid, bins_per_phase)
+    succ, fail = np.flatnonzero(c.ok), np.flatnonzero(~c.ok)
     S = len(succ)
     allowance = max(1, int(np.floor(budget * (S + 1) + 1e-9)))
     cands = []
+    for ti, wi, ft, curves in _candidates(c, grid, windows, band, scale, scale_floor):
+        for cost, limit, det in _limits(curves, succ, fail, c.t_rel, events_s, allowance, margin, within_s):
+            cands.append(((ti, wi), cost, replace(ft, limit=limit), det))
+    chosen, report = _choose_terms(cands, len(fail), allowance, S)
+    return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
+
+
+@dataclass(frozen=True, eq=False)
+class _Calibration:
+    """The executions a rule is calibrated on, prepared once: whether each succeeded, its group's index, its
+    times from its start and its phase bins."""
+
+    series: Sequence[np.ndarray]
+    ok: np.ndarray
+    gi: np.ndarray
+    n_groups: int
+    t_rel: list
+    bins: list
+    n_bins: int
+
+    @classmethod
+    def of(cls, series, times, spans, is_success, groups, grid, bins_per_phase: int) -> _Calibration:
+        if not grid:
+            raise SeriesError("the phase-envelope rule needs candidate terms (the task representation's channels)")
+        ok = np.asarray(list(is_success), dtype=bool)
+        M = len(series)
+        g = np.asarray([m if v is None else v for m, v in enumerate(groups)], dtype=object)
+        ug = sorted(set(g.tolist()), key=str)
+        gi = np.array([ug.index(v) for v in g])
+        if len(set(gi[ok].tolist())) < 2:
+            raise EmptyLibraryError("the phase-envelope rule needs successes in at least two placements")
+        t_rel = [np.asarray(t, dtype=np.float64) - float(t[0]) for t in times]
+        bins = [phase_bins(t_rel[m], spans[m], bins_per_phase) for m in range(M)]
+        return cls(series, ok, gi, len(ug), t_rel, bins, len(PHASES) * bins_per_phase)
+
+
+def _candidates(c: _Calibration, grid, windows, band: int, scale: str, scale_floor: float):
+    """Every (term, window) candidate: ``(term index, window index, fitted term with limit 0, curves)``, the
+    curves being each execution's exceedance (``persist`` samples in a row, inside the window) against the
+    successes of the other groups; the fitted term's envelope is all the successes'."""
+    succ = np.flatnonzero(c.ok)
+    G, bins = c.n_groups, c.bins
+    bpp = c.n_bins // len(PHASES)
     for ti, term in enumerate(grid):
-        F = [term.features(x) for x in series]
+        F = [term.features(x) for x in c.series]
         gscale = np.std(np.concatenate([F[m] for m in succ]), axis=0)
         gscale = np.where(gscale > 1e-12, gscale, 1.0)
-        d = F[0].shape[1]
         # per-group extremes of the successes, then each group's envelope from the others
-        G = len(ug)
-        glo, ghi, gn, g1, g2 = _group_stats(F, bins, succ, gi, G, n_bins, d)
-
-        def scale_of(keep: np.ndarray, sums=(gn, g1, g2), gscale=gscale) -> np.ndarray:
-            return _scale(keep, sums, gscale, band, scale, scale_floor)
-
+        glo, ghi, gn, g1, g2 = _group_stats(F, bins, succ, c.gi, G, c.n_bins, F[0].shape[1])
         raw = {}
         for k in range(G):
             lo, hi = _widen(np.delete(glo, k, axis=0).min(axis=0), np.delete(ghi, k, axis=0).max(axis=0), band)
-            sc = scale_of(np.arange(G) != k)
-            for m in np.flatnonzero(gi == k):
+            sc = _scale(np.arange(G) != k, (gn, g1, g2), gscale, band, scale, scale_floor)
+            for m in np.flatnonzero(c.gi == k):
                 raw[m] = _exceedance(F[m], bins[m], lo, hi, sc, term.side)
         lo, hi = _widen(glo.min(axis=0), ghi.max(axis=0), band)
-        full_scale = scale_of(np.ones(G, dtype=bool))
+        full_scale = _scale(np.ones(G, dtype=bool), (gn, g1, g2), gscale, band, scale, scale_floor)
         # the same envelope judged in each window of phases: a window is its own candidate (its own limit)
         for wi, phases in enumerate(windows):
             wt = replace(term, phases=tuple(phases))
-            mask = wt.bin_mask(bins_per_phase)
+            mask = wt.bin_mask(bpp)
             curves = {m: _run_min(e * mask[bins[m]], term.persist) for m, e in raw.items()}
-            for cost, limit, det in _limits(curves, succ, fail, t_rel, events_s, allowance, margin, within_s):
-                cands.append(((ti, wi), cost, _FittedTerm(wt, full_scale, lo, hi, limit), det))
-    chosen, report = _choose_terms(cands, len(fail), allowance, S)
-    return PhaseRule(tuple(chosen), bins_per_phase, tuple(report))
+            yield ti, wi, _FittedTerm(wt, full_scale, lo, hi, 0.0), curves
+
+
+def phase_term_reach(
+    series: Sequence[np.ndarray],
+    times: Sequence[np.ndarray],
+    spans: Sequence[Mapping[str, Sequence[float]]],
+    is_success: Sequence[bool],
+    groups: Sequence,
+    events_s: Sequence[float | None],
+    *,
+    grid: Sequence[PhaseTerm],
+    within_s: float = 0.5,
+    bins_per_phase: int = 20,
+    band: int = 1,
+    scale: str = "bin",
+    scale_floor: float = 0.05,
+    windows: Sequence[Sequence[str]] = ((),),
+) -> np.ndarray:
+    """What the candidate terms can reach at all: for each execution (M,) bool, whether it is a failure that at
+    least one (term, window) candidate flags within ``within_s`` of its physical event (None: at all) at a limit
+    that flags no success of the other groups -- each execution judged against the other groups' successes,
+    the limit being the largest score of the successes outside its own group. No false-alarm budget: the union
+    of every candidate would flag far more successes than the rule may, so this bounds what a rule of these
+    terms detects in time (a chosen term's limit is lower only where it spends more than one unit of the
+    allowance). The arguments are :func:`select_phase_rule`'s."""
+    c = _Calibration.of(series, times, spans, is_success, groups, grid, bins_per_phase)
+    succ, fail = np.flatnonzero(c.ok), np.flatnonzero(~c.ok)
+    # a failure is detected in time when its curve exceeds the limit within its first `upto` samples (times
+    # increase: those no later than `within_s` after its event)
+    upto = [
+        len(c.t_rel[m]) if events_s[m] is None else int(np.sum(c.t_rel[m] - float(events_s[m]) <= within_s))
+        for m in fail
+    ]
+    reach = np.zeros(len(fail), dtype=bool)
+    for _, _, _, curves in _candidates(c, grid, windows, band, scale, scale_floor):
+        score = np.array([curves[m].max() if len(curves[m]) else 0.0 for m in succ])
+        others = [score[c.gi[succ] != k] for k in range(c.n_groups)]
+        top = np.array([o.max() if o.size else np.inf for o in others])
+        early = np.array([curves[m][:u].max() if u else 0.0 for m, u in zip(fail, upto)])
+        reach |= early > top[c.gi[fail]]
+    out = np.zeros(len(c.ok), dtype=bool)
+    out[fail] = reach
+    return out
 
 
 def _limits(curves: dict, succ, fail, t_rel, events_s, allowance: int, margin: float, within_s: float):

@@ -7,7 +7,14 @@ import pytest
 
 from monitoring.errors import SeriesError
 from monitoring.monitor import Monitor, MonitorSettings
-from monitoring.phase import PHASES, PhaseTerm, default_phase_grid, phase_bins, select_phase_rule
+from monitoring.phase import (
+    PHASES,
+    PhaseTerm,
+    default_phase_grid,
+    phase_bins,
+    phase_term_reach,
+    select_phase_rule,
+)
 from monitoring.representation import TASK_CHANNELS
 
 RATE = 50.0
@@ -201,3 +208,19 @@ def test_a_term_judged_in_a_window_of_phases_is_not_blinded_by_a_success_elsewhe
         assert next((i for i in range(len(X[m])) if st.push(float(T[m][i]), X[m][i])), None) == hit
     with pytest.raises(ValueError, match="not phases of the valve run"):
         PhaseTerm((W,), phases=("closing",))
+
+
+def test_the_terms_reach_is_what_one_candidate_flags_in_time_at_a_limit_no_other_placements_success_passes():
+    X, T, S, ok, g, ev = _library_with_a_wandering_success()
+    term = PhaseTerm((W,), lag=0, persist=1, name="width", side="below")
+    # over the whole run a wandering success of another placement passes below every partial slide
+    whole = phase_term_reach(X, T, S, ok, g, ev, grid=(term,))
+    assert not whole.any()
+    windows = ((), ("turn", "turn_hold"))
+    reach = phase_term_reach(X, T, S, ok, g, ev, grid=(term,), windows=windows)
+    assert reach[~ok].all() and not reach[ok].any()  # successes are never counted
+    # the slide shows at its event, not before it: nothing reaches it 0.5 s ahead
+    assert not phase_term_reach(X, T, S, ok, g, ev, grid=(term,), windows=windows, within_s=-0.5).any()
+    # it bounds the budgeted rule of the same candidates (here one term, at the limit that flags no success)
+    rule = select_phase_rule(X, T, S, ok, g, ev, grid=(term,), budget=0.01, windows=windows)
+    assert rule.report[0]["inner_detected"] <= int(reach.sum())

@@ -143,6 +143,10 @@ def test_leave_one_placement_out_bench_on_the_demo_library(demo, tmp_path) -> No
     bound = res["online_false_alarm_bound"]  # the phase rule's own bound per fold, beside the measured rate
     assert (bound is None) == (not res["online_phase_chosen"])  # reported exactly when a phase rule was fitted
     assert bound is None or 0.0 < bound["median"] <= bound["max"] <= 1.0
+    reach = res["online_phase_reach"]  # what the phase terms reach at all, over the same failures
+    assert (reach is None) == (not res["online_phase_chosen"])
+    assert reach is None or (reach["failures"] == res["n_failure"] and 0 <= reach["detected"] <= reach["failures"])
+    assert reach is None or set(reach["by_failure_kind"]) == kinds
 
 
 def test_the_demo_follows_its_config() -> None:

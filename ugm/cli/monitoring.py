@@ -354,6 +354,9 @@ def _print_bench(res: dict, Table) -> None:
         table.add_row(f"online {k}", "-" if v is None else f"{v:.3f}")
     for k, v in (res.get("by_failure_kind") or {}).items():
         table.add_row(f"{k} (n={v['count']})", f"{v['detected_rate']:.3f}")
+    if res.get("online_phase_reach"):  # what any one phase term flags in time, no false-alarm budget
+        r = res["online_phase_reach"]
+        table.add_row("phase-term reach (no budget)", f"{r['detected']} / {r['failures']} ({r['detected_rate']:.3f})")
     for what, r in [("", res), *((f"{t} ", res[t]) for t in ("binary", "classes") if t in res)]:
         if what:
             table.add_row(
