@@ -415,9 +415,9 @@ def phase_term_reach(
     least one (term, window) candidate flags within ``within_s`` of its physical event (None: at all) at a limit
     that flags no success of the other groups -- each execution judged against the other groups' successes,
     the limit being the largest score of the successes outside its own group. No false-alarm budget: the union
-    of every candidate would flag far more successes than the rule may, so this bounds what a rule of these
-    terms detects in time (a chosen term's limit is lower only where it spends more than one unit of the
-    allowance). The arguments are :func:`select_phase_rule`'s."""
+    of every candidate would flag far more successes than the rule may, so this is the reference for what a rule
+    of these terms can detect in time. It is not a strict bound: a chosen term that spends more than one unit of
+    the allowance has a lower limit. The arguments are :func:`select_phase_rule`'s."""
     c = _Calibration.of(series, times, spans, is_success, groups, grid, bins_per_phase)
     succ, fail = np.flatnonzero(c.ok), np.flatnonzero(~c.ok)
     # a failure is detected in time when its curve exceeds the limit within its first `upto` samples (times
