@@ -29,7 +29,7 @@ in it, split and directed as above (draws from ``SeedSequence([seed, case, j])``
              ``samples`` hints per pair; success E < 0.3.
 ``clutter``  synthetic cluttered tabletop frames (:mod:`alignment.scenes`; objects of a BOP models folder and the
              table-top synthetic objects); ``samples`` frames, 4 hints (one per bin) per object at least 50 %
-             visible; success as ``bop`` (and E < 0.3 for calibration: the exact ground truth allows it).
+             visible; success as ``bop`` (ADD), which is also the label the trust model is calibrated on.
 
 The ``plain`` method (per-object sources) is what a user would try first: Open3D point-to-plane ICP from the hint
 on a ball crop of radius 0.75 x the template's extent (its largest side), at voxels of 1/20, 1/40 and 1/80 of the
@@ -505,7 +505,9 @@ def _run_per_object(run: _Run, source: str, data_dir, models_dir, refused: list[
         all_cases = bop_cases(data_dir, refused=refused) if source == "bop" else scan_cases(data_dir)
         frames = [None]
         per_case = samples
-    criterion = "add" if source == "bop" else "e"
+    # the objects of real frames and of clutter have a diameter: ADD(-S) < 0.1 d is what "right" means there (the
+    # trust model learns the same label, alignment.calibrate.features_matrix); scans are judged by E
+    criterion = "add" if source in ("bop", "clutter") else "e"
     out: list[SampleRecord] = []
     i = 0
     n_case = 0

@@ -155,3 +155,23 @@ def test_bench_align_real_bop_names_a_folder_without_datasets(tmp_path):
     err = " ".join(p.stderr.split())
     assert p.returncode == 2 and "Traceback" not in err, err
     assert "models_info.json not found, nor in a subfolder" in err
+
+
+def test_bench_align_clutter_judges_success_by_add_as_the_trust_model_learns_it(tmp_path):
+    """`ugm bench align --clutter` without `--meshes` (a pool of our three task objects, fewer than a frame's
+    least count of four) makes its frames, and a snap's success is ADD(-S) < 0.1 d, the label the trust model is
+    calibrated on, in the records and the trust block alike. (Here every snap is exact, so the success column
+    agrees with any criterion; the seed-200 run with LM-O's meshes in docs/alignment.md is where they part.)"""
+    from ugm.cli import app
+
+    out = tmp_path / "c"
+    r = CliRunner().invoke(
+        app, ["bench", "align", "--clutter", "--samples", "1", "--seed", "3", "--methods", "default", "--out", str(out)]
+    )
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(line) for line in (out / "align_samples.jsonl").read_text().splitlines()]
+    assert rows and all(row["success_add"] is not None for row in rows)
+    assert [row["success"] for row in rows] == [row["success_add"] for row in rows]
+    doc = json.loads((out / "align_bench.json").read_text())
+    trust = doc["methods"]["default"]["trust"]
+    assert trust["n_success"] == sum(row["success_add"] for row in rows)
