@@ -138,9 +138,7 @@ def clutter_frame(
 
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
     cam = CAMERAS[int(rng.integers(len(CAMERAS)))]
-    # a pool smaller than the least count (our three task objects without --meshes) puts all of it in the frame
-    hi = min(n_objects[1], len(pool))
-    k = int(rng.integers(min(n_objects[0], hi), hi + 1))
+    k = int(rng.integers(min(n_objects[0], len(pool)), min(n_objects[1], len(pool)) + 1))  # a small pool: all
     chosen = rng.choice(len(pool), size=k, replace=False)
     items: list[tuple[trimesh.Trimesh, Transform, float]] = []  # mesh, T_table_mesh, footprint radius
     placed: list[tuple[np.ndarray, float]] = []
