@@ -821,13 +821,16 @@ def _phase_reach(data: dict, settings: MonitorSettings, fail: np.ndarray) -> dic
     """What the phase rule's candidate terms can reach at all (:func:`monitoring.phase.phase_term_reach`, every
     execution judged against the successes of the other placements, no false-alarm budget): the failures and
     the share of each kind that one candidate or more flags within ``online_phase_within_s`` of the event.
-    None when the phase rule does not apply (off, no phases, not the task channels)."""
+    None when the phase rule does not apply (off, no phases, not the task channels, successes in fewer than two
+    placements)."""
     from .phase import default_phase_grid, phase_term_reach
 
     grid = default_phase_grid(data.get("channels"))
     spans = data.get("spans")
     if not settings.online_phase or not grid or spans is None or any(s is None for s in spans):
         return None
+    if len({g for g, f in zip(data["groups"], fail) if not f}) < 2:
+        return None  # as for the rule itself (Monitor.fit): no placement's successes to judge another's against
     outcomes = data.get("outcomes") or [("failure" if f else "success") for f in fail]
     reach = phase_term_reach(
         data["q"],
