@@ -778,17 +778,23 @@ def _held_out_fold(data, y, test, settings, grid, cache, full, run: _SplitRun, o
 
 def _execution_record(data: dict, y: np.ndarray, e: int, v, flag_s: float | None) -> dict:
     """One held-out execution's row of ``monitor_executions.jsonl``: who it is (index in the library's load
-    order, placement, label, failure kind and physical event), the offline verdict with its nearest library
-    executions, and the online flag's time (seconds from its start, None: never flagged)."""
-    groups, outcomes, events = data.get("groups"), data.get("outcomes"), data.get("events")
+    order, library id, placement, label, failure kind and physical event), the offline verdict with its nearest
+    library executions (each by library ``id`` and load-order ``index``), and the online flag's time (seconds
+    from its start, None: never flagged)."""
+    groups, outcomes, events, ids = data.get("groups"), data.get("outcomes"), data.get("events"), data.get("ids")
     ev = None if events is None else events[e]
+    verdict = v.to_dict()
+    for m in verdict["nearest"]:  # the fold's monitor names its rows by load-order index (``ids=train``)
+        m["index"] = int(m["id"])
+        m["id"] = m["index"] if ids is None else ids[m["index"]]
     return {
         "index": int(e),
+        "id": None if ids is None else ids[e],
         "placement": None if groups is None else groups[e],
         "label": str(y[e]),
         "outcome": None if outcomes is None else outcomes[e],
         "event_s": None if ev is None else float(ev),
-        "verdict": v.to_dict(),
+        "verdict": verdict,
         "online_flag_s": flag_s,
     }
 

@@ -133,6 +133,16 @@ def test_leave_one_placement_out_bench_on_the_demo_library(demo, tmp_path) -> No
     rows = [json.loads(line) for line in (out / "monitor_executions.jsonl").read_text().splitlines()]
     assert [row["index"] for row in rows] == list(range(res["n"]))
     assert len({row["placement"] for row in rows}) == res["n_placements"]
+    # rows and neighbours name library ids (what `ugm library show` takes) and load-order indices, consistently
+    from monitoring.library import Library
+
+    with Library(db, create=False) as lib:
+        for row in rows:
+            rec = lib.get(row["id"])
+            assert (rec.label, rec.placement) == (row["label"], row["placement"])
+            for m in row["verdict"]["nearest"]:
+                assert lib.get(m["id"]).label == m["label"] and rows[m["index"]]["id"] == m["id"]
+                assert rows[m["index"]]["placement"] != row["placement"]  # never its own placement
     fail = [row["label"] != "success" for row in rows]
     called = [row["verdict"]["status"] != "ok" for row in rows]
     assert np.mean([c == f for c, f in zip(called, fail)]) == pytest.approx(res["accuracy"])
